@@ -9,7 +9,7 @@ Known URIs (see :data:`KNOWN_URIS`):
 * ``pcan:CHANNEL``: PEAK PCAN (e.g. ``pcan:PCAN_USBBUS1``).
 * ``can:INTERFACE:CHANNEL``: any python-can interface by name.
 
-The bare ``vcan`` URI (a simulated card) is resolved by :mod:`hil.backends`,
+The bare ``vcan`` URI (a simulated card) is resolved by :mod:`hil.rig.backends`,
 which must start the simulator first. ``serial:PATH[@BAUD]`` is the card's own
 serial transport (PROTOCOL.md §9), through :mod:`drivers.serial_card`.
 """
@@ -139,14 +139,14 @@ def parse_uri(uri: str) -> BackendUri:
     """Parse a backend URI that :func:`open_card` can open.
 
     Raises:
-        BackendUnavailable: ``vcan`` (handled by hil.backends), ``serial:``
+        BackendUnavailable: ``vcan`` (handled by hil.rig.backends), ``serial:``
             (issue #4), an unknown scheme (the message lists the known ones),
             or a malformed URI.
     """
     uri = uri.strip()
     if uri == "vcan":
         raise BackendUnavailable(
-            "'vcan' is the simulated card: open it with hil.backends.open_backend "
+            "'vcan' is the simulated card: open it with hil.rig.backends.open_backend "
             "(hil run --backend vcan), not drivers.registry.open_card"
         )
     if _BARE_SOCKETCAN_RE.fullmatch(uri):

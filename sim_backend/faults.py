@@ -123,7 +123,7 @@ EVENT_EVERY: Final = 100
 
 DEFAULT_WINDOW_FRACTION: Final = 0.8
 """Lockstep latency: replies later than this many periods miss the host's feedback wait
-(hil.loop waits 0.8 periods per cycle for feedback)."""
+(hil.control.loop waits 0.8 periods per cycle for feedback)."""
 
 _EPS_S: Final = 1e-9  # the firmware's clock is whole sub-steps: t = 2.0 must match 2000 ms
 _I32: Final = struct.Struct("<i")

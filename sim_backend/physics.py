@@ -369,7 +369,7 @@ class CartPendulum:
     ) -> tuple[float, ...]:
         """Time derivative of ``state`` for an *ideal acceleration-driven* cart, ``xdd = u``.
 
-        This is the design assumption of hil.model (the cart follows the commanded
+        This is the design assumption of hil.control.model (the cart follows the commanded
         acceleration exactly); the links obey the full nonlinear equations with
         joint friction, tilt and the tip force.
 

@@ -3,7 +3,7 @@ speed and log size, measured side by side in one run (alternating repeats, media
 
     cd /work/main && python tools/bench.py [--quick] [--rt-seconds 60] [--repeats 5]
 
-Every figure comes from the real path, :func:`hil.runner.run_once` against the simulated
+Every figure comes from the real path, :func:`hil.run.runner.run_once` against the simulated
 card on ``vcan`` (python-can's virtual bus when the kernel has no vcan0):
 
 * compute (feedback received -> command sent, the loop's ``compute_us``), median and p99,
@@ -39,11 +39,11 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.backends import open_backend
-from hil.design import build_controller
-from hil.loop import ControlLoop, FrameCollector, LoopStatus
-from hil.recording import McapRecorder
-from hil.runner import RunOptions, configured_rig, run_once
+from hil.control.design import build_controller
+from hil.control.loop import ControlLoop, FrameCollector, LoopStatus
+from hil.rig.backends import open_backend
+from hil.run.runner import RunOptions, configured_rig, run_once
+from hil.runlog.recording import McapRecorder
 
 RIGS = ("single", "double")
 PERIOD_S = 0.005  # both rig presets run at 200 Hz

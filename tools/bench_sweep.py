@@ -23,7 +23,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.sweep import Campaign, parse_campaign, plan_batches, run_batch, worker_environment
+from hil.campaigns.sweep import (
+    Campaign,
+    parse_campaign,
+    plan_batches,
+    run_batch,
+    worker_environment,
+)
 
 CAMPAIGN = """
 [campaign]
@@ -66,7 +72,7 @@ high = 0.4
 
 def _warm(delay_s: float) -> int:
     """Import the run path in a worker and hold it, so every worker gets one."""
-    import hil.runner  # noqa: F401
+    import hil.run.runner  # noqa: F401
 
     time.sleep(delay_s)
     return os.getpid()

@@ -10,7 +10,7 @@ Usage (from the repository root)::
 
 The MCAP files of the runs (about 11 MB per 30 s run) go to a temporary directory that is
 deleted at the end unless ``--runs-dir`` is given. The logic lives in
-:mod:`hil.experiments`; this script only parses arguments and reports.
+:mod:`hil.campaigns.experiments`; this script only parses arguments and reports.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from hil.campaigns.experiments import run_paper_experiments  # noqa: E402
 from hil.errors import HilError  # noqa: E402
-from hil.experiments import run_paper_experiments  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""Child process for the SIGKILL test of :mod:`hil.recording` (not a test module).
+"""Child process for the SIGKILL test of :mod:`hil.runlog.recording` (not a test module).
 
 Usage: ``python tests/hil/_writer_proc.py PATH [FLUSH_INTERVAL_S]``
 
@@ -19,7 +19,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from hil.recording import McapRecorder
+from hil.runlog.recording import McapRecorder
 
 PERIOD_S = 0.005
 MAX_CYCLES = 6000  # 30 s of simulated time: a safety net, the test kills us long before

@@ -41,7 +41,7 @@ def make_params(
     cart_coulomb_N: float = 0.3,
     node_id: int = 1,
 ) -> SimParams:
-    """A single rig like hil/rigs/single.toml (built here so the tests do not
+    """A single rig like hil/rig/rigs/single.toml (built here so the tests do not
     depend on the preset file)."""
     plant = PlantParams(
         cart_mass_kg=CART_MASS_KG,

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from firmware_protocol.messages import CommandMode
-from hil.model import linear_model
+from hil.control.model import linear_model
 from sim_backend.params import EncoderParams, PlantParams, RailParams, SimParams
 from sim_backend.physics import CartPendulum, wrap_int32
 
-RIGS = Path(__file__).resolve().parents[2] / "hil" / "rigs"
+RIGS = Path(__file__).resolve().parents[2] / "hil" / "rig" / "rigs"
 ACC = CommandMode.ACCELERATION
 VEL = CommandMode.VELOCITY
 

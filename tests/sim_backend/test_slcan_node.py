@@ -2,7 +2,7 @@
 
 Three levels: the command parser on its own (the replies LAWICEL specifies), python-can's
 own ``slcan`` interface against a node on a pty, and the full loop, ``hil run --backend
-slcan:PATH`` (:func:`hil.runner.run_once`) against a ``hil sim --transport slcan-pty``
+slcan:PATH`` (:func:`hil.run.runner.run_once`) against a ``hil sim --transport slcan-pty``
 subprocess. Waits are bounded only so that a broken build fails instead of hanging.
 """
 
@@ -20,14 +20,14 @@ from can.interfaces.slcan import slcanBus
 
 from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
-from hil.config import load_rig, parse_assignment
+from hil.control.loop import TOLERATED_EVENTS
 from hil.errors import ExitCode
-from hil.loop import TOLERATED_EVENTS
-from hil.mcap_read import read_run
-from hil.runner import RunOptions, run_once
+from hil.rig.config import load_rig, parse_assignment
+from hil.run.runner import RunOptions, run_once
+from hil.runlog.mcap_read import read_run
 from sim_backend.firmware import CardFirmware
 from sim_backend.slcan_node import BEL, OK, SlcanCodec, SlcanNode
-from tests.hil.test_sim_process import RELAXED_SAFETY, start_sim, stop_sim
+from tests.hil.run.test_sim_process import RELAXED_SAFETY, start_sim, stop_sim
 from tests.sim_backend.test_firmware import POLE_CPR, make_params
 
 WAIT_S = 5.0  # generous: only a failing test waits this long

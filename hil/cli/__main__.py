@@ -1,0 +1,5 @@
+"""``python -m hil.cli``: the ``hil`` command."""
+
+from hil.cli.app import main
+
+main()

@@ -1,0 +1,331 @@
+"""The ``hil`` command line.
+
+Every error the project raises on purpose ends as one line on stderr
+(``hil: error: ...``) and a documented exit code (:class:`hil.errors.ExitCode`);
+what was already logged is kept.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import click
+
+from hil.cli.common import (
+    errors_to_exit,
+    fail,
+    initial_angle_option,
+    rig_option,
+    seed_option,
+    set_option,
+)
+from hil.cli.sim import fault_option
+from hil.errors import ConfigError, ExitCode, HilError
+
+log = logging.getLogger(__name__)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("-v", "--verbose", count=True, help="More log output on stderr (-v info, -vv debug).")
+@click.version_option(package_name="hil")
+def cli(verbose: int) -> None:
+    """hil: hardware-in-the-loop control of linear inverted-pendulum rigs.
+
+    Exit codes: 0 ok, 1 failure, 2 usage/config error, 3 backend unavailable,
+    4 card timeout, 5 protocol error or mismatch, 6 card fault, 7 safety stop,
+    130 interrupted.
+    """
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+@cli.command()
+@click.option("--backend", default="vcan", show_default=True, help="Backend URI, as for hil run.")
+@rig_option
+@click.option(
+    "--cycles",
+    default=50,
+    show_default=True,
+    type=click.IntRange(1, 10000),
+    help="SYNC cycles for the latency check.",
+)
+def doctor(backend: str, rig_name: str, cycles: int) -> None:
+    """Preflight check of a rig: interface, handshake, latency, encoders, limits.
+
+    The drive is never enabled. Exit 0 when every check passes, 1 otherwise.
+    """
+    from rich.console import Console
+    from rich.table import Table
+
+    from hil.rig.config import load_rig
+    from hil.rig.doctor import run_doctor
+
+    with errors_to_exit():
+        rig = load_rig(rig_name)
+        checks = run_doctor(backend, rig, cycles=cycles)
+        table = Table(title=f"hil doctor: {backend} ({rig.name} rig)")
+        table.add_column("")
+        table.add_column("check")
+        table.add_column("result")
+        table.add_column("hint")
+        for c in checks:
+            table.add_row("✓" if c.ok else "✗", c.name, c.detail, c.hint)
+        Console().print(table)
+        if not all(c.ok for c in checks):
+            sys.exit(int(ExitCode.FAILURE))
+
+
+@cli.group()
+def experiment() -> None:
+    """Experiments in the lockstep simulation."""
+
+
+@experiment.command("paper")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("docs"),
+    show_default=True,
+    help="Where the reports and figures go.",
+)
+@click.option("--quick", is_flag=True, help="Short runs (a smoke test, not the real figures).")
+def experiment_paper(out_dir: Path, quick: bool) -> None:
+    """Reproduce the paper's Fig. 3 and Fig. 6 comparisons and sweep eta.
+
+    Writes OUT/paper-reproduction.md, OUT/paper-gains.md and OUT/figures/*.png.
+    """
+    from hil.campaigns.experiments import run_paper_experiments
+
+    with errors_to_exit():
+        path = run_paper_experiments(out_dir, quick)
+        click.echo(f"wrote {path}")
+
+
+def _register_subcommands() -> None:
+    from hil.cli import logs, sim, sweep
+
+    logs.register(cli)
+    sim.register(cli)
+    sweep.register(cli)
+
+
+_register_subcommands()
+
+
+def main() -> None:
+    """Console-script entry point."""
+    try:
+        cli.main(standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("hil: interrupted", err=True)
+        sys.exit(int(ExitCode.INTERRUPTED))
+    except click.ClickException as err:
+        err.show()
+        sys.exit(int(ExitCode.USAGE))
+    except HilError as err:
+        fail(err)
+    except SystemExit:
+        raise
+
+
+def _default_log_path(rig: str, controller: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}-{rig}-{controller}.mcap"
+
+
+@cli.command()
+@click.option(
+    "--backend",
+    default="vcan",
+    show_default=True,
+    help="vcan (simulated rig), can0, serial:PATH[@BAUD], slcan:PATH, pcan:CHANNEL, "
+    "virtual:NAME, can:IF:CH.",
+)
+@rig_option
+@click.option(
+    "--controller",
+    default="pidnnc",
+    show_default=True,
+    type=click.Choice(["lqr", "pidnnc"]),
+    help="Controller.",
+)
+@click.option(
+    "--duration",
+    "duration_s",
+    default=10.0,
+    show_default=True,
+    type=float,
+    help="Run length in seconds.",
+)
+@click.option(
+    "--lockstep",
+    is_flag=True,
+    help="Simulated card only: advance one period per SYNC, "
+    "as fast as the CPU allows (deterministic).",
+)
+@click.option(
+    "--log",
+    "log_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="MCAP log path [default: runs/<timestamp>-<rig>-<controller>.mcap].",
+)
+@initial_angle_option
+@seed_option
+@click.option(
+    "--eta", type=float, default=None, help="PIDNNC: fixed learning rate (overrides rig)."
+)
+@click.option(
+    "--eta-mode",
+    type=click.Choice(["fixed", "adaptive"]),
+    default=None,
+    help="PIDNNC: learning-rate mode (overrides rig).",
+)
+@click.option(
+    "--gains",
+    type=click.Choice(["designed", "paper"]),
+    default="designed",
+    show_default=True,
+    help="Initial gains: the designed LQR, or the paper's K.",
+)
+@set_option
+@click.option(
+    "--pulse",
+    "pulses",
+    multiple=True,
+    metavar="T,WIDTH,FORCE[,cart|pole]",
+    help="Simulated rig: a force pulse of FORCE N at T s for WIDTH s (repeatable).",
+)
+@click.option(
+    "--live/--no-live",
+    default=None,
+    help="Live status display [default: on when stdout is a terminal].",
+)
+@fault_option
+def run(
+    backend: str,
+    rig_name: str,
+    controller: str,
+    duration_s: float,
+    lockstep: bool,
+    log_path: Path | None,
+    initial_angle_rad: float,
+    seed: int,
+    eta: float | None,
+    eta_mode: str | None,
+    gains: str,
+    assignments: tuple[str, ...],
+    pulses: tuple[str, ...],
+    live: bool | None,
+    faults: tuple[str, ...],
+) -> None:
+    """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
+    from hil.rig.config import parse_assignment
+    from hil.run.runner import RunOptions
+
+    with errors_to_exit():
+        if duration_s <= 0:
+            raise ConfigError(f"--duration must be positive, got {duration_s}")
+        opts = RunOptions(
+            backend=backend,
+            rig=rig_name,
+            controller=controller,
+            duration_s=duration_s,
+            lockstep=lockstep,
+            log_path=log_path or _default_log_path(Path(rig_name).stem, controller),
+            initial_angle_rad=initial_angle_rad,
+            seed=seed,
+            eta=eta,
+            eta_mode=eta_mode,
+            gains=gains,
+            assignments=tuple(parse_assignment(a) for a in assignments),
+            pulses=tuple(_parse_pulse(p) for p in pulses),
+            faults=faults,
+        )
+        _run_with_display(opts, live)
+
+
+def _parse_pulse(text: str) -> dict[str, Any]:
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) not in (3, 4):
+        raise ConfigError(f"--pulse expects T,WIDTH,FORCE[,cart|pole], got {text!r}")
+    try:
+        t_start, width, force = (float(v) for v in parts[:3])
+    except ValueError as err:
+        raise ConfigError(f"--pulse {text!r}: {err}") from err
+    target = parts[3] if len(parts) == 4 else "cart"
+    if target not in ("cart", "pole"):
+        raise ConfigError(f"--pulse {text!r}: target must be cart or pole")
+    return {"t_start_s": t_start, "width_s": width, "force_N": force, "target": target}
+
+
+def _run_with_display(opts: Any, live: bool | None) -> None:
+    from rich.console import Console
+
+    from hil.cli.ui import LiveStatus, print_summary
+    from hil.run.runner import run_once
+
+    console = Console()
+    show_live = console.is_terminal if live is None else live
+    status = LiveStatus(console, opts) if show_live else None
+    result: Any = None
+    stopper: list[Callable[[str], None]] = []
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        name = signal.Signals(signum).name
+        if stopper:
+            stopper[0](name)
+        else:
+            raise KeyboardInterrupt(name)
+
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    try:
+        if status is not None:
+            status.start()
+        result = run_once(
+            opts,
+            on_status=status.update if status is not None else None,
+            register_stop=stopper.append,
+        )
+    finally:
+        if status is not None:
+            status.stop()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    print_summary(console, result)
+    if result.error is not None:
+        fail(result.error)
+
+
+@cli.command()
+@rig_option
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def design(rig_name: str, as_json: bool) -> None:
+    """Print the LQR gain K and the matching PIDNNC initial weights."""
+    from hil.control.design import design_report
+    from hil.rig.config import load_rig
+
+    with errors_to_exit():
+        rig = load_rig(rig_name)
+        report = design_report(rig)
+        if as_json:
+            click.echo(json.dumps(report, indent=2))
+            return
+        from rich.console import Console
+
+        from hil.cli.ui import print_design
+
+        print_design(Console(), report)
+
+
+if __name__ == "__main__":
+    main()

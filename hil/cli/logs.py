@@ -1,0 +1,320 @@
+"""``hil info``, ``hil replay``, ``hil plot`` and ``hil export``: working with run logs.
+
+Standalone click commands; :func:`register` adds them to the ``hil`` group. Errors end
+as one line on stderr (``hil: error: ...``) with these exit codes:
+
+* 0: done (``replay --verify``: every command reproduced bit for bit);
+* 1: ``replay --verify`` found a divergence, or another failure (writing an output);
+* 2: a missing, unreadable or corrupt run log (:class:`RunLogError`), a bad option, or
+  metadata that does not describe a rebuildable run (:class:`ConfigError`);
+* 3: ``replay --to``: the bus cannot be opened;
+* 130: interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+from contextlib import AbstractContextManager
+from pathlib import Path
+
+import click
+
+from hil.cli.common import errors_to_exit
+from hil.errors import ConfigError, ExitCode
+from hil.runlog.mcap_read import RunLog, RunLogError, read_run
+
+__all__ = ["export", "info", "plot", "register", "replay"]
+
+log = logging.getLogger(__name__)
+
+_PATH = click.Path(dir_okay=False, path_type=Path)
+
+
+def _errors_to_exit() -> AbstractContextManager[None]:
+    # RunLogError is a plain HilError (exit 1 in exit_code_for); a file that cannot be
+    # read is a usage problem of these commands, hence 2.
+    return errors_to_exit({RunLogError: ExitCode.USAGE})
+
+
+def _read(path: Path) -> RunLog:
+    runlog = read_run(path)
+    if runlog.truncated:
+        click.echo(
+            f"hil: note: {path} is truncated; using the {runlog.message_count} messages recovered",
+            err=True,
+        )
+    return runlog
+
+
+# -- info --------------------------------------------------------------------------------
+
+
+@click.command()
+@click.argument("run", type=_PATH)
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@click.option(
+    "--max-events",
+    default=20,
+    show_default=True,
+    type=int,
+    help="Events listed in the text output.",
+)
+def info(run: Path, as_json: bool, max_events: int) -> None:
+    """Summarise the run log RUN: rig, controller, events, timing, performance."""
+    from hil.runlog.info import format_info, info_dict, run_info
+
+    with _errors_to_exit():
+        ri = run_info(read_run(run))
+        if as_json:
+            click.echo(json.dumps(info_dict(ri), indent=2, default=str))
+            return
+        for line in format_info(ri, max_events=max_events):
+            click.echo(line)
+
+
+# -- replay ------------------------------------------------------------------------------
+
+
+def _g(v: float) -> str:
+    return "n/a" if math.isnan(v) else f"{v:.6g}"
+
+
+@click.command()
+@click.argument("run", type=_PATH)
+@click.option(
+    "--verify",
+    is_flag=True,
+    help="Re-run the logged controller offline on the logged feedback and check "
+    "every command bit for bit (exit 1 on the first divergence).",
+)
+@click.option(
+    "--controller",
+    type=click.Choice(["lqr", "pidnnc"]),
+    default=None,
+    help="Open-loop counterfactual: this controller over the logged feedback.",
+)
+@click.option("--eta", type=float, default=None, help="Counterfactual PIDNNC: fixed eta.")
+@click.option(
+    "--eta-mode",
+    type=click.Choice(["fixed", "adaptive"]),
+    default=None,
+    help="Counterfactual PIDNNC: learning-rate mode.",
+)
+@click.option(
+    "--gains",
+    type=click.Choice(["designed", "paper"]),
+    default="designed",
+    show_default=True,
+    help="Counterfactual: initial gains.",
+)
+@click.option(
+    "-o",
+    "--output",
+    "out_path",
+    type=_PATH,
+    default=None,
+    help="Counterfactual: output MCAP [default: RUN-<controller>-openloop.mcap].",
+)
+@click.option(
+    "--to",
+    "to_uri",
+    default=None,
+    help="Re-send the logged host-to-card frames: vcan (python-can virtual bus "
+    "--channel), virtual:NAME, vcanN; real hardware (canN, slcan:, pcan:, ...) "
+    "only with --force.",
+)
+@click.option(
+    "--channel",
+    default="hil-replay",
+    show_default=True,
+    help="--to vcan: the python-can virtual channel.",
+)
+@click.option(
+    "--speed",
+    default=1.0,
+    show_default=True,
+    type=float,
+    help="--to: time scale of the frame timing (0: no waiting).",
+)
+@click.option(
+    "--cycle-timing",
+    is_flag=True,
+    help="--to: time the frames on the cycle grid (k * T) instead of the logged "
+    "host frame times (for lockstep runs, which ran as fast as the CPU allowed).",
+)
+@click.option("--force", is_flag=True, help="--to: allow a real CAN interface.")
+def replay(
+    run: Path,
+    verify: bool,
+    controller: str | None,
+    eta: float | None,
+    eta_mode: str | None,
+    gains: str,
+    out_path: Path | None,
+    to_uri: str | None,
+    channel: str,
+    speed: float,
+    cycle_timing: bool,
+    force: bool,
+) -> None:
+    """Replay the run log RUN: --verify, --controller (counterfactual) or --to (bus)."""
+    with _errors_to_exit():
+        modes = [
+            m
+            for m, on in (
+                ("--verify", verify),
+                ("--controller", controller is not None),
+                ("--to", to_uri is not None),
+            )
+            if on
+        ]
+        if len(modes) != 1:
+            raise ConfigError("choose exactly one of --verify, --controller, --to")
+        if controller is None and (eta is not None or eta_mode is not None or out_path):
+            raise ConfigError("--eta, --eta-mode and -o apply to --controller only")
+        runlog = _read(run)
+        if verify:
+            _verify(runlog)
+        elif controller is not None:
+            _counterfactual(runlog, controller, eta, eta_mode, gains, out_path)
+        else:
+            assert to_uri is not None
+            _to_bus(runlog, to_uri, channel, speed, force, cycle_timing)
+
+
+def _verify(runlog: RunLog) -> None:
+    from hil.runlog.replay import verify
+
+    res = verify(runlog)
+    if res.ok:
+        click.echo(
+            f"OK: {res.cycles} cycles, every command (u, u_raw, saturated) reproduced bit for "
+            f"bit; {res.end}"
+        )
+        return
+    assert res.divergence is not None
+    click.echo(f"DIVERGED after {res.cycles} identical cycles, at {res.divergence.describe()}")
+    sys.exit(int(ExitCode.FAILURE))
+
+
+def _counterfactual(
+    runlog: RunLog,
+    controller: str,
+    eta: float | None,
+    eta_mode: str | None,
+    gains: str,
+    out_path: Path | None,
+) -> None:
+    from hil.runlog.info import controller_summary
+    from hil.runlog.replay import counterfactual, write_counterfactual
+
+    res = counterfactual(runlog, controller, eta=eta, eta_mode=eta_mode, gains=gains)
+    out = out_path or Path(runlog.path).with_name(
+        f"{Path(runlog.path).stem}-{controller}-openloop.mcap"
+    )
+    write_counterfactual(runlog, res, out)
+    c = res.comparison
+    orig = controller_summary(res.original_controller or {})
+    click.echo(
+        "open-loop counterfactual: the commands below were never applied; the "
+        "feedback is the logged run's"
+    )
+    click.echo(f"  logged:         {orig}")
+    click.echo(f"  counterfactual: {controller_summary(res.controller)}")
+    click.echo(f"  cycles compared: {c.cycles}")
+    click.echo(f"  RMS u: logged {_g(c.rms_a)}, counterfactual {_g(c.rms_b)} m/s²")
+    click.echo(
+        f"  RMS difference {_g(c.rms_difference)} m/s², max |difference| "
+        f"{_g(c.max_abs_difference)} m/s² at k={c.max_difference_k}, "
+        f"correlation {_g(c.correlation)}"
+    )
+    if c.identical:
+        click.echo("  the commands are bit-for-bit identical to the logged ones")
+    for s in res.stops:
+        what = "would have tripped (carried on, open loop)" if s.continued else "stopped"
+        click.echo(f"  {what} at k={s.k}: {s.kind}: {s.message}")
+    click.echo(f"wrote {out}")
+
+
+def _to_bus(
+    runlog: RunLog, uri: str, channel: str, speed: float, force: bool, cycle_timing: bool
+) -> None:
+    from hil.runlog.replay import parse_target, replay_to_bus
+
+    target = parse_target(uri, channel=channel)
+    n = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)
+    where = f"{target.interface} channel '{target.channel}'"
+    click.echo(f"sent {n} logged host-to-card frames on {where}")
+
+
+# -- plot --------------------------------------------------------------------------------
+
+
+@click.command()
+@click.argument("runs", nargs=-1, required=True, type=_PATH)
+@click.option(
+    "--compare",
+    "compare",
+    multiple=True,
+    type=_PATH,
+    help="Another run log on the same axes (repeatable).",
+)
+@click.option(
+    "-o",
+    "--output",
+    "out_path",
+    type=_PATH,
+    default=None,
+    help="Figure file (.png, .pdf, .svg) [default: RUN.png].",
+)
+@click.option("--title", default=None, help="Figure title.")
+def plot(
+    runs: tuple[Path, ...], compare: tuple[Path, ...], out_path: Path | None, title: str | None
+) -> None:
+    """Plot RUN (and --compare runs): displacement, angles, command, weights, lateness."""
+    from hil.runlog.plotting import plot_runs
+
+    with _errors_to_exit():
+        logs = [_read(p) for p in (*runs, *compare)]
+        out = out_path or runs[0].with_suffix(".png")
+        plot_runs(logs, out, title=title)
+        click.echo(f"wrote {out} ({len(logs)} run{'s' if len(logs) > 1 else ''})")
+
+
+# -- export ------------------------------------------------------------------------------
+
+
+@click.command()
+@click.argument("run", type=_PATH)
+@click.option(
+    "--format",
+    "fmt",
+    required=True,
+    type=click.Choice(["csv", "parquet", "blf", "asc"]),
+    help="csv/parquet: per-cycle signals; blf/asc: raw CAN frames.",
+)
+@click.option(
+    "-o",
+    "--output",
+    "out_path",
+    type=_PATH,
+    default=None,
+    help="Output file [default: RUN.<format>].",
+)
+def export(run: Path, fmt: str, out_path: Path | None) -> None:
+    """Export RUN: signals to CSV/Parquet, raw CAN frames to BLF/ASC."""
+    from hil.runlog.export import CAN_FORMATS, export_run
+
+    with _errors_to_exit():
+        res = export_run(_read(run), fmt, out_path)
+        what = "frames" if fmt in CAN_FORMATS else "rows"
+        click.echo(f"wrote {res.path} ({res.rows} {what})")
+
+
+def register(group: click.Group) -> None:
+    """Add ``info``, ``replay``, ``plot`` and ``export`` to ``group`` (the ``hil`` CLI)."""
+    for cmd in (info, replay, plot, export):
+        group.add_command(cmd)

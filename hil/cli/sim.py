@@ -1,0 +1,165 @@
+"""``hil sim``: run the simulated rig and card as a process of its own.
+
+A click command that :func:`register` adds to the ``hil`` group
+(:mod:`hil.cli.app`). The first line on stdout names
+the port and the ``hil run --backend`` URI that drives it, flushed at once so that a
+script can read it::
+
+    hil sim: serial card on /dev/pts/7 (use: hil run --backend serial:/dev/pts/7)
+
+Exit codes (:class:`hil.errors.ExitCode`): 0 after ``--duration``; 2 a bad rig file,
+override or option; 3 the transport is unavailable (no pty, no ``vcan0``); 1 the card
+or its log failed while running; 130 stopped by SIGINT (Ctrl-C) or SIGTERM. Errors are
+one line on stderr, ``hil: error: ...``.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, NoReturn
+
+import click
+
+from hil.cli.common import initial_angle_option, rig_option, seed_option, set_option
+from hil.errors import ConfigError, ExitCode, HilError, exit_code_for
+
+__all__ = ["fault_option", "register", "sim"]
+
+log = logging.getLogger(__name__)
+
+
+def _fail(err: BaseException) -> NoReturn:
+    msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+    click.echo(f"hil: error: {msg}", err=True)
+    sys.exit(int(exit_code_for(err)))
+
+
+@contextmanager
+def _errors_to_exit() -> Iterator[None]:
+    try:
+        yield
+    except HilError as err:
+        _fail(err)
+    except KeyboardInterrupt:
+        click.echo("hil: interrupted", err=True)
+        sys.exit(int(ExitCode.INTERRUPTED))
+
+
+def _default_log_path(rig: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}-sim-{rig}.mcap"
+
+
+def fault_option(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The ``--fault`` option (repeatable; parameter ``faults: tuple[str, ...]``) of ``hil
+    sim`` and ``hil run``: lab faults injected into the simulated card
+    (:mod:`sim_backend.faults`, docs/fault-policy.md). Parsed where the card is built, so a
+    bad one is a ConfigError there (exit 2)."""
+    return click.option(
+        "--fault",
+        "faults",
+        multiple=True,
+        metavar="KIND[:KEY=VALUE,...]",
+        help="Simulated card: inject a lab fault (repeatable; times in s of simulation "
+        "time): drop:p=P, burst:t=T,n=N, latency:ms=MS[,jitter_ms=J], corrupt:p=P (serial), "
+        "mute:t=T, reboot:t=T, glitch:t=T[,axis=A,counts=C], limit:t=T[,side=min|max], "
+        "busoff:t=T (CAN); drop/latency/corrupt/mute also take t= and until=. "
+        "See docs/fault-policy.md.",
+    )(command)
+
+
+@click.command()
+@rig_option
+@click.option(
+    "--transport",
+    type=click.Choice(["pty", "slcan-pty", "vcan0"]),
+    default="pty",
+    show_default=True,
+    help="pty: the card's serial framing (hil run --backend serial:PATH); slcan-pty: an "
+    "emulated slcan USB-CAN adapter (--backend slcan:PATH); vcan0: SocketCAN vcan0.",
+)
+@click.option(
+    "--lockstep",
+    is_flag=True,
+    help="Advance one period per SYNC instead of following the wall clock.",
+)
+@click.option(
+    "--log",
+    "log_path",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="MCAP log of the sim [default: runs/<timestamp>-sim-<rig>.mcap].",
+)
+@initial_angle_option
+@seed_option
+@set_option
+@click.option(
+    "--duration",
+    "duration_s",
+    type=float,
+    default=None,
+    help="Stop after this many seconds [default: run until SIGTERM or Ctrl-C].",
+)
+@click.option(
+    "--hold/--no-hold",
+    default=True,
+    show_default=True,
+    help="Real time: hold the pendulum at its initial angle until the host enables the drive.",
+)
+@fault_option
+def sim(
+    rig_name: str,
+    transport: str,
+    lockstep: bool,
+    log_path: Path | None,
+    initial_angle_rad: float,
+    seed: int,
+    assignments: tuple[str, ...],
+    duration_s: float | None,
+    hold: bool,
+    faults: tuple[str, ...],
+) -> None:
+    """Run the simulated rig and card on a pty or vcan0 for a separate `hil run`."""
+    from hil.rig.config import parse_assignment
+    from hil.run.sim_process import SimOptions, run_sim
+
+    with _errors_to_exit():
+        if duration_s is not None and not duration_s > 0:
+            raise ConfigError(f"--duration must be positive, got {duration_s}")
+        opts = SimOptions(
+            rig=rig_name,
+            transport=transport,
+            lockstep=lockstep,
+            log_path=log_path or _default_log_path(Path(rig_name).stem),
+            initial_angle_rad=initial_angle_rad,
+            seed=seed,
+            assignments=tuple(parse_assignment(a) for a in assignments),
+            duration_s=duration_s,
+            hold=hold,
+            faults=faults,
+        )
+        # click.echo flushes: a script waiting for the first line gets it at once
+        result = run_sim(opts, announce=click.echo, handle_signals=True)
+        stats = result.stats
+        last = f"; last card event: {result.events[-1].kind}" if result.events else ""
+        click.echo(
+            f"hil sim: stopped ({result.stop_reason}) after {result.wall_time_s:.1f} s, "
+            f"sim time {result.sim_time_s:.3f} s: {stats.syncs} Syncs, "
+            f"{stats.commands} Commands, {len(result.events)} card events{last}; "
+            f"log {result.log_path}"
+        )
+        if result.error is not None:
+            _fail(result.error)
+        if result.stop_reason in ("SIGINT", "SIGTERM"):
+            click.echo(f"hil: interrupted ({result.stop_reason})", err=True)
+            sys.exit(int(ExitCode.INTERRUPTED))
+
+
+def register(group: click.Group) -> None:
+    """Add ``sim`` to a click group (the ``hil`` CLI). Idempotent."""
+    if "sim" not in group.commands:
+        group.add_command(sim)

@@ -1,0 +1,468 @@
+"""The PID-like neural network controller (PIDNNC) of Cong and Liang.
+
+Implements equations (1)-(4), (7), (8), (13) and Theorem 1 (14)-(16) of the
+paper, following the real-time procedure of section V-A. See docs/pidnnc.md for
+the mapping, the rules this implementation had to define (sgn of a zero
+difference, guards of the adaptive learning rate, initial conditions) and the
+scale of the learning rate.
+
+Plain Python floats and tuples are used on purpose: with s <= 3 outputs, numpy's
+per-call overhead would dominate the 200 Hz loop's per-cycle budget.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, Literal, cast
+
+import numpy as np
+
+from hil.control.controllers.base import ControlOutput, Measurement
+from hil.errors import ConfigError, SafetyStop
+
+__all__ = [
+    "NODE_ORDER",
+    "EtaMode",
+    "Pidnnc",
+    "PidnncConfig",
+    "PidnncHistoryInit",
+]
+
+log = logging.getLogger(__name__)
+
+EtaMode = Literal["fixed", "adaptive"]
+PidnncHistoryInit = Literal["paper", "first-sample"]
+
+#: Hidden nodes in index order: i = 1 integral, i = 2 proportional, i = 3 derivative.
+NODE_ORDER: tuple[str, str, str] = ("I", "P", "D")
+
+_DEFAULT_NAMES = {2: ("x", "theta"), 3: ("x", "theta1", "theta2")}
+_DEFAULT_UNITS = {2: ("m", "rad"), 3: ("m", "rad", "rad")}
+
+
+def _floats(name: str, values: Iterable[Any]) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"pidnnc: {name} must be a list of numbers: {err}") from err
+    if not all(math.isfinite(v) for v in out):
+        raise ConfigError(f"pidnnc: {name} must be finite, got {out}")
+    return out
+
+
+def _normalise_nodes(nodes: str | Iterable[str]) -> tuple[str, ...]:
+    items = list(nodes) if not isinstance(nodes, str) else list(nodes.upper())
+    bad = [n for n in items if n not in NODE_ORDER]
+    if bad:
+        raise ConfigError(f"pidnnc: unknown hidden node(s) {bad}; use a subset of I, P, D")
+    chosen = tuple(n for n in NODE_ORDER if n in items)
+    if not chosen:
+        raise ConfigError("pidnnc: at least one hidden node (I, P or D) is required")
+    return chosen
+
+
+@dataclass(frozen=True)
+class PidnncConfig:
+    """Everything that defines a :class:`Pidnnc` (frozen; JSON round-trips).
+
+    Attributes:
+        period_s: sampling period T in seconds (recorded; the equations are in
+            cycles, T only matters through the initial weights).
+        nodes: active hidden nodes, any non-empty subset of ``I``, ``P``, ``D``
+            (``"PD"`` or ``("P", "D")``); always stored as a tuple in I, P, D order.
+        w1: initial integral-node weights ``w1j(0)``, length s (None: zeros).
+        w2: initial proportional-node weights ``w2j(0)`` (None: zeros).
+        w3: initial derivative-node weights ``w3j(0)`` (None: zeros).
+            Weights of inactive nodes are ignored and reported as 0.
+        eta_mode: ``"fixed"`` (``eta`` every cycle) or ``"adaptive"``
+            (``adaptive_fraction`` times the Theorem-1 bound, ``|eta| <= eta_max``).
+        eta: the fixed learning rate; any sign, 0 turns learning off.
+        adaptive_fraction: fraction of the Theorem-1 bound, in (0, 1]; 0.5 is
+            the midpoint, which minimises the predicted ΔV of (28).
+        eta_max: cap on ``|eta|`` in adaptive mode (> 0, required there).
+        weight_clamp: bound on ``|w_ij|``; a weight update beyond it (or a
+            non-finite weight) raises ``SafetyStop("weight_clamp", ...)``.
+        w_eps: weights with ``|w| < w_eps`` are left out of Theorem 1's
+            reciprocal sums.
+        history_init: ``"paper"`` (section V-A step 3: u(-1) = a1(-1) = 0,
+            e(-1) = w3(-1) = y(-1) = 0) or ``"first-sample"`` (e(-1) = e(0),
+            w3(-1) = w3(0), y(-1) = y(0), u(-1) = u(0): bumpless).
+        reference: set points r_j in the output units (None: zeros, regulation).
+        output_names: names of the s outputs (None: x, theta[, ...]).
+        output_units: units of the s outputs (None: m, rad[, ...]).
+        name: controller name.
+
+    Raises:
+        ConfigError: on any invalid or inconsistent field.
+    """
+
+    period_s: float
+    nodes: tuple[str, ...] | str = ("P", "D")
+    w1: tuple[float, ...] | None = None
+    w2: tuple[float, ...] | None = None
+    w3: tuple[float, ...] | None = None
+    eta_mode: EtaMode = "fixed"
+    eta: float = 0.0
+    adaptive_fraction: float = 0.5
+    eta_max: float | None = None
+    weight_clamp: float = 1.0e5
+    w_eps: float = 1.0e-9
+    history_init: PidnncHistoryInit = "paper"
+    reference: tuple[float, ...] | None = None
+    output_names: tuple[str, ...] | None = None
+    output_units: tuple[str, ...] | None = None
+    name: str = "pidnnc"
+
+    def __post_init__(self) -> None:
+        # Normalise in place (frozen): callers may pass lists or "PD"-style strings.
+        def put(attr: str, value: object) -> None:
+            object.__setattr__(self, attr, value)
+
+        if not (isinstance(self.period_s, int | float) and math.isfinite(self.period_s)):
+            raise ConfigError(f"pidnnc: period_s must be a finite number, got {self.period_s!r}")
+        if self.period_s <= 0:
+            raise ConfigError(f"pidnnc: period_s must be > 0, got {self.period_s}")
+        put("period_s", float(self.period_s))
+        put("nodes", _normalise_nodes(self.nodes))
+
+        given = {
+            n: _floats(n, v)
+            for n, v in (("w1", self.w1), ("w2", self.w2), ("w3", self.w3))
+            if v is not None
+        }
+        if not given:
+            raise ConfigError("pidnnc: give at least one of w1, w2, w3")
+        lengths = {len(v) for v in given.values()}
+        if len(lengths) != 1 or 0 in lengths:
+            raise ConfigError(f"pidnnc: w1/w2/w3 must have the same length s >= 1, got {lengths}")
+        s = lengths.pop()
+        for i, n in enumerate(("w1", "w2", "w3")):
+            if NODE_ORDER[i] in self.nodes:
+                put(n, given.get(n, (0.0,) * s))
+            else:
+                put(n, (0.0,) * s)
+
+        if self.eta_mode not in ("fixed", "adaptive"):
+            raise ConfigError(
+                f"pidnnc: eta_mode must be 'fixed' or 'adaptive', got {self.eta_mode!r}"
+            )
+        put("eta", _floats("eta", [self.eta])[0])
+        frac = _floats("adaptive_fraction", [self.adaptive_fraction])[0]
+        if not 0.0 < frac <= 1.0:
+            raise ConfigError(f"pidnnc: adaptive_fraction must be in (0, 1], got {frac}")
+        put("adaptive_fraction", frac)
+        if self.eta_max is not None:
+            eta_max = _floats("eta_max", [self.eta_max])[0]
+            if eta_max <= 0:
+                raise ConfigError(f"pidnnc: eta_max must be > 0, got {eta_max}")
+            put("eta_max", eta_max)
+        elif self.eta_mode == "adaptive":
+            raise ConfigError("pidnnc: eta_max (cap on |eta|) is required in adaptive mode")
+
+        clamp = _floats("weight_clamp", [self.weight_clamp])[0]
+        if clamp <= 0:
+            raise ConfigError(f"pidnnc: weight_clamp must be > 0, got {clamp}")
+        put("weight_clamp", clamp)
+        w_eps = _floats("w_eps", [self.w_eps])[0]
+        if w_eps < 0:
+            raise ConfigError(f"pidnnc: w_eps must be >= 0, got {w_eps}")
+        put("w_eps", w_eps)
+        for i, n in enumerate(("w1", "w2", "w3")):
+            for j, w in enumerate(cast(tuple[float, ...], getattr(self, n))):
+                if abs(w) > clamp:
+                    raise ConfigError(
+                        f"pidnnc: initial w{i + 1}{j + 1} = {w} exceeds weight_clamp {clamp}"
+                    )
+        if self.history_init not in ("paper", "first-sample"):
+            raise ConfigError(
+                f"pidnnc: history_init must be 'paper' or 'first-sample', got {self.history_init!r}"
+            )
+
+        ref = (0.0,) * s if self.reference is None else _floats("reference", self.reference)
+        if len(ref) != s:
+            raise ConfigError(f"pidnnc: reference must have {s} entries, got {len(ref)}")
+        put("reference", ref)
+        names = self.output_names
+        names = _DEFAULT_NAMES.get(s, tuple(f"y{j}" for j in range(s))) if names is None else names
+        units = self.output_units
+        units = _DEFAULT_UNITS.get(s, ("",) * s) if units is None else units
+        if len(names) != s or len(units) != s:
+            raise ConfigError(f"pidnnc: output_names and output_units must have {s} entries")
+        put("output_names", tuple(str(v) for v in names))
+        put("output_units", tuple(str(v) for v in units))
+
+    @property
+    def n_outputs(self) -> int:
+        """Number of inputs s (measured outputs)."""
+        return len(cast(tuple[float, ...], self.w2))
+
+    def weights0(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Initial weights ``(w1, w2, w3)`` with inactive nodes' rows zero."""
+        return (
+            cast(tuple[float, ...], self.w1),
+            cast(tuple[float, ...], self.w2),
+            cast(tuple[float, ...], self.w3),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form (tuples as lists); :meth:`from_dict` inverts it."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PidnncConfig:
+        """Build from a mapping (e.g. :meth:`to_dict` output or a TOML table).
+
+        Raises:
+            ConfigError: on unknown keys, a missing ``period_s`` or invalid values.
+        """
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known - {"type"})
+        if unknown:
+            raise ConfigError(f"pidnnc: unknown keys {unknown}")
+        if "period_s" not in d:
+            raise ConfigError("pidnnc: period_s is required")
+        kw: dict[str, Any] = {}
+        for k, v in d.items():
+            if k == "type":
+                continue
+            kw[k] = tuple(v) if isinstance(v, list) else v
+        return cls(**kw)
+
+
+def _sign(v: float) -> float:
+    # NaN compares false both ways and so reads as 0 (no gradient information).
+    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+
+
+class Pidnnc:
+    """PIDNNC as a pure controller: deterministic, no I/O, :meth:`reset` restores it.
+
+    ``step`` uses ``meas.y`` only (``x_hat`` is ignored: the D node
+    differentiates the errors itself). Internals per cycle, for ``/controller``:
+    ``e``, ``a`` (a1, a2, a3), ``w`` (3 x s, the weights used at k), ``w_next``,
+    ``eta``, ``eta_bound`` ([lo, hi] or null), ``eta_bound_defined``,
+    ``eta_branch`` ("14", "15" or null), ``eta_in_bound``, ``p``, ``q``, ``S``,
+    ``D``, ``sgn``, ``dV_pred`` (ΔV predicted by (28) for the η used).
+
+    Args:
+        config: the frozen configuration.
+    """
+
+    def __init__(self, config: PidnncConfig) -> None:
+        self.config = config
+        self.name = config.name
+        s = config.n_outputs
+        self._s = s
+        self._range = range(s)
+        self._zeros: tuple[float, ...] = (0.0,) * s
+        self._r = cast(tuple[float, ...], config.reference)
+        self._use = tuple(n in config.nodes for n in NODE_ORDER)
+        self._active_rows = tuple(i for i in range(3) if self._use[i])
+        self._first_sample = config.history_init == "first-sample"
+        self._adaptive = config.eta_mode == "adaptive"
+        self.reset()
+
+    # -- state ---------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Initial weights, empty history (section V-A step 3 or first-sample)."""
+        self._w: tuple[tuple[float, ...], ...] = self.config.weights0()
+        self._primed = False
+        self._a1_prev = 0.0
+        self._u_prev = 0.0
+        self._e_prev: Sequence[float] = self._zeros
+        self._y_prev: Sequence[float] = self._zeros
+        self._w3_prev: Sequence[float] = self._zeros
+        self._k = 0
+
+    @property
+    def weights(self) -> tuple[tuple[float, ...], ...]:
+        """The weights ``w(k)`` the next step will use, ``(w1, w2, w3)`` each length s."""
+        return self._w
+
+    @property
+    def cycles(self) -> int:
+        """Number of completed steps since the last reset."""
+        return self._k
+
+    # -- the algorithm (section V-A step 5) ----------------------------------
+
+    def step(self, meas: Measurement) -> ControlOutput:
+        """One cycle: errors, hidden outputs, u(k), learning rate, weight update.
+
+        Returns:
+            ``u(k)`` in m/s^2 and the internals listed in the class docstring.
+
+        Raises:
+            ValueError: if ``meas.y`` does not have s entries.
+            SafetyStop: ``kind="weight_clamp"`` if an updated weight would exceed
+                ``weight_clamp`` or is not finite; the state is then left as it
+                was before this call.
+        """
+        yv = meas.y
+        y: list[float] = yv.tolist() if isinstance(yv, np.ndarray) else [float(v) for v in yv]
+        rng = self._range
+        if len(y) != self._s:
+            raise ValueError(f"pidnnc: y has {len(y)} entries, expected {self._s}")
+        r = self._r
+        e = [r[j] - y[j] for j in rng]  # (8)
+        w1, w2, w3 = self._w
+        use_i, use_p, use_d = self._use
+
+        if self._primed:
+            e_prev, y_prev, w3_prev = self._e_prev, self._y_prev, self._w3_prev
+            a1_prev = self._a1_prev
+        elif self._first_sample:
+            e_prev, y_prev, w3_prev = e, y, w3
+            a1_prev = 0.0
+        else:
+            e_prev = y_prev = w3_prev = self._zeros
+            a1_prev = 0.0
+
+        a1 = a2 = a3 = 0.0
+        if use_i:  # (1): output feedback a1(k-1)
+            a1 = a1_prev
+            for j in rng:
+                a1 += w1[j] * e[j]
+        if use_p:  # (2)
+            for j in rng:
+                a2 += w2[j] * e[j]
+        if use_d:  # (3): activation feedback with the previous weights and errors
+            for j in rng:
+                a3 += w3[j] * e[j] - w3_prev[j] * e_prev[j]
+        u = a1 + a2 + a3  # (4) with w_i = 1 (7)
+
+        u_prev = self._u_prev if (self._primed or not self._first_sample) else u
+        du = u - u_prev
+        s_du = _sign(du)
+        # sgn(Δy_j/Δu) as sgn(Δy_j)·sgn(Δu): no division, and 0 when either is 0.
+        sgn = [_sign(y[j] - y_prev[j]) * s_du for j in rng]
+        p = 0.0
+        e2 = 0.0
+        for j in rng:
+            p += e[j] * sgn[j]  # (22)
+            e2 += e[j] * e[j]
+        q = p * e2  # (16)/(25)
+
+        # Theorem 1: c_j = Σ_i 1/w_ij over active nodes with |w_ij| >= w_eps.
+        w_eps = self.config.w_eps
+        big_s = 0.0
+        big_d = 0.0
+        for j in rng:
+            c = 0.0
+            for i in self._active_rows:
+                wij = self._w[i][j]
+                if abs(wij) >= w_eps:
+                    c += 1.0 / wij
+            big_s += e[j] * c
+            big_d += c * c
+        dq = big_d * q
+        bound: list[float] | None = None
+        branch: str | None = None
+        b = 0.0
+        if dq != 0.0:
+            b = -2.0 * big_s / dq
+            if math.isfinite(b):
+                # Sign test rather than S*q < 0, which can underflow to 0.
+                if big_s != 0.0 and (big_s < 0.0) != (q < 0.0):
+                    branch = "14"
+                    bound = [0.0, b]
+                else:
+                    branch = "15"
+                    bound = [b, 0.0]
+
+        if self._adaptive:
+            if bound is None:
+                eta = 0.0  # no certificate (and Δw = 0 anyway when q = 0)
+            else:
+                eta = self.config.adaptive_fraction * b
+                cap = cast(float, self.config.eta_max)
+                if eta > cap:
+                    eta = cap
+                elif eta < -cap:
+                    eta = -cap
+                eta += 0.0  # -0.0 -> 0.0
+        else:
+            eta = self.config.eta
+
+        if branch == "14":
+            in_bound = 0.0 < eta <= b
+        elif branch == "15":
+            in_bound = b <= eta <= 0.0
+        else:
+            # Dq = 0 ⇒ q = 0 or D = 0 (then S = 0): (28) predicts ΔV = 0 for every η.
+            in_bound = True
+        dv_pred = big_s * q * eta + 0.5 * big_d * q * q * eta * eta  # (28)
+
+        # (13) with η_ij = η: Δw_ij = η p e_j, the same for every active node i.
+        g = eta * p
+        dw = [g * e[j] for j in rng]
+        clamp = self.config.weight_clamp
+        new_rows: list[tuple[float, ...]] = []
+        for i in range(3):
+            row = self._w[i]
+            if not self._use[i]:
+                new_rows.append(row)
+                continue
+            nrow = tuple(row[j] + dw[j] for j in rng)
+            for j in rng:
+                if not abs(nrow[j]) <= clamp:  # also catches NaN
+                    raise SafetyStop(
+                        "weight_clamp",
+                        f"w{i + 1}{j + 1} would become {nrow[j]!r} at cycle {self._k} "
+                        f"(|w| bound {clamp}, was {row[j]!r}, eta {eta!r}, p {p!r})",
+                    )
+            new_rows.append(nrow)
+        w_next = tuple(new_rows)
+
+        internals: dict[str, Any] = {
+            "e": e,
+            "a": [a1, a2, a3],
+            "w": [list(w1), list(w2), list(w3)],
+            "w_next": [list(w_next[0]), list(w_next[1]), list(w_next[2])],
+            "eta": eta,
+            "eta_bound": bound,
+            "eta_bound_defined": bound is not None,
+            "eta_branch": branch,
+            "eta_in_bound": in_bound,
+            "p": p,
+            "q": q,
+            "S": big_s,
+            "D": big_d,
+            "sgn": sgn,
+            "dV_pred": dv_pred,
+        }
+
+        self._a1_prev = a1
+        self._u_prev = u
+        self._e_prev = e
+        self._y_prev = y
+        self._w3_prev = w3
+        self._w = w_next
+        self._primed = True
+        self._k += 1
+        return ControlOutput(u=u, internals=internals)
+
+    def describe(self) -> dict[str, Any]:
+        """The full configuration (JSON-serialisable), enough to rebuild it for replay."""
+        out: dict[str, Any] = {"type": "pidnnc"}
+        out.update(self.config.to_dict())
+        return out
+
+    @classmethod
+    def from_describe(cls, d: Mapping[str, Any]) -> Pidnnc:
+        """Rebuild from :meth:`describe` output.
+
+        Raises:
+            ConfigError: if ``d`` is not a valid PIDNNC description.
+        """
+        if d.get("type", "pidnnc") != "pidnnc":
+            raise ConfigError(f"not a PIDNNC description: type {d.get('type')!r}")
+        return cls(PidnncConfig.from_dict(d))

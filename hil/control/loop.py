@@ -1,0 +1,522 @@
+"""The 200 Hz control loop.
+
+One cycle: wait for the deadline → SYNC → feedback (with a timeout) → safety
+check → state estimate (backward differences) → controller → limits → command →
+log. Deadlines are absolute on a monotonic clock (sleep, then spin for the last
+few hundred microseconds); a late cycle is counted and the loop re-joins the
+period grid, it never catches up with a burst of cycles. In lockstep the
+simulated card advances one period per SYNC and nothing sleeps.
+
+Missed feedback (docs/fault-policy.md): the loop waits at most
+:data:`FEEDBACK_WAIT_FRACTION` of a period for a cycle's feedback set. A cycle without
+one sends the previous command again (with its own seq), is counted in
+:attr:`RunSummary.missed_feedback` and logged as a ``feedback_missed`` event (the first
+and every :data:`MISSED_EVENT_EVERY`-th); the controller does not run and nothing is
+written to ``/feedback``, ``/controller`` or ``/command`` for it. ``[safety]
+feedback_timeout_periods`` such cycles in a row stop the run (CardTimeout).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from drivers.base import Card, Feedback
+from firmware_protocol import CommandMode
+from hil.control.controllers.base import Controller, Measurement
+from hil.control.estimator import BackwardDifference
+from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
+from hil.errors import CardError, CardTimeout, HilError, Interrupted, SafetyStop
+from hil.rig.config import RigConfig
+
+log = logging.getLogger(__name__)
+
+HEARTBEAT_EVERY = 20  # cycles: 10 Hz at 200 Hz
+DRIVE_AXES = 0x1  # only axis 0 (the cart) has a drive on pendulum rigs
+
+#: /events kinds of every run: the start and the end.
+ROUTINE_EVENTS = frozenset({"handshake", "enabled", "disabled"})
+#: /events kinds of faults the policy tolerates (the run goes on).
+TOLERATED_EVENTS = frozenset({"feedback_missed", "bus_errors"})
+#: /events kinds that are not what stopped a run.
+NON_TRIP_EVENTS = ROUTINE_EVENTS | TOLERATED_EVENTS | {"disable_failed", "card_fault_event"}
+#: Per-cycle feedback wait, in periods: a missed set never costs more than its own slot.
+FEEDBACK_WAIT_FRACTION = 0.8
+#: A ``feedback_missed`` event at the first miss and at every this many.
+MISSED_EVENT_EVERY = 100
+#: How often the drive is disabled at the end if the request or its Ack is lost.
+DISABLE_ATTEMPTS = 3
+#: At most one ``bus_errors`` event per this many cycles (1 s at 200 Hz).
+BUS_ERROR_EVENT_CYCLES = 200
+
+
+class Recorder(Protocol):
+    """What the loop needs from a run log (see :mod:`hil.runlog.recording`)."""
+
+    def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
+
+
+class FrameCollector:
+    """Collects the raw frames of the current cycle for ``/can/rx`` and ``/can/tx``.
+
+    Pass :meth:`tap` to the card as its frame tap.
+    """
+
+    def __init__(self) -> None:
+        self.rx: list[dict[str, Any]] = []
+        self.tx: list[dict[str, Any]] = []
+        self._t0 = time.monotonic()
+
+    def tap(self, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
+        """Frame tap: record one frame (t relative to the collector's creation)."""
+        # data.hex(): bytes, bytearray and memoryview all have it, no copy needed.
+        item = {"t": t_s - self._t0, "id": arb_id, "data": data.hex()}
+        (self.rx if direction == "rx" else self.tx).append(item)
+
+    def take(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+        """Return and clear the frames collected since the last call."""
+        rx, tx = self.rx, self.tx
+        self.rx, self.tx = [], []
+        return rx, tx
+
+
+@dataclass
+class LoopStatus:
+    """A snapshot for the live display."""
+
+    k: int
+    t_s: float
+    y: tuple[float, ...]
+    u: float
+    late_us: float
+    missed: int
+
+
+@dataclass
+class RunSummary:
+    """What a run did. Angles in rad, positions in m, times in µs."""
+
+    cycles: int = 0
+    duration_s: float = 0.0
+    max_abs_x_m: float = 0.0
+    final_x_m: float = math.nan
+    rms_theta_rad: tuple[float, ...] = ()
+    events: list[dict[str, Any]] = field(default_factory=list)
+    late_p99_us: float = 0.0
+    late_max_us: float = 0.0
+    compute_median_us: float = 0.0
+    compute_p99_us: float = 0.0
+    missed_deadlines: int = 0
+    saturated_cycles: int = 0
+    stop_kind: str | None = None
+    stop_message: str | None = None
+    #: cycles without valid feedback (the previous command was held)
+    missed_feedback: int = 0
+    #: error frames the card's transport saw (CAN bus errors, a card gone bus-off)
+    bus_errors: int = 0
+
+
+class ControlLoop:
+    """Runs a controller against a card at the rig's period.
+
+    Args:
+        card: an open card (handshake not yet done).
+        controller: a pure controller object.
+        rig: rig configuration (period, safety limits, outputs).
+        recorder: run log, or None.
+        lockstep: True when the card is simulated and advances one period per
+            SYNC: no sleeping, time is ``k * period_s``.
+        frames: collector whose tap the card was opened with (for ``/can/*``).
+        truth: ``seq -> dict | None`` ground truth of a simulated card.
+        on_status: called every ``status_every`` cycles (live display).
+        estimator: state estimator (default backward differences, first-sample).
+        clock: monotonic clock in seconds.
+    """
+
+    def __init__(
+        self,
+        card: Card,
+        controller: Controller,
+        rig: RigConfig,
+        *,
+        recorder: Recorder | None = None,
+        lockstep: bool = False,
+        frames: FrameCollector | None = None,
+        truth: Callable[[int], dict[str, Any] | None] | None = None,
+        on_status: Callable[[LoopStatus], None] | None = None,
+        status_every: int = 20,
+        estimator: BackwardDifference | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        spin_s: float = 0.0003,
+    ) -> None:
+        self.card = card
+        self.controller = controller
+        self.rig = rig
+        self.recorder = recorder
+        self.lockstep = lockstep
+        self.frames = frames
+        self.truth = truth
+        self.on_status = on_status
+        self.status_every = max(1, status_every)
+        self.period_s = rig.period_s
+        self.estimator = estimator or BackwardDifference(rig.period_s, rig.n_outputs)
+        self.safety = SafetyMonitor(rig)
+        self.clock = clock
+        self.spin_s = spin_s
+        self.summary = RunSummary()
+        self._stop_reason: str | None = None
+        self.wall0_ns = time.time_ns()
+        self._t0 = 0.0
+        self._late_us: list[float] = []
+        self._sq_sum: list[float] = []
+        self._compute_us: list[float] = []
+        self._bus_errors_logged = 0
+        self._next_bus_event_k = 0
+
+    # -- control -----------------------------------------------------------------
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to stop at the next cycle (safe from a signal handler)."""
+        self._stop_reason = reason
+
+    # -- logging helpers ---------------------------------------------------------
+
+    def _log_time_ns(self, k: int, mono_s: float) -> int:
+        if self.lockstep:
+            return round(k * self.period_s * 1e9)
+        return self.wall0_ns + int((mono_s - self._t0) * 1e9)
+
+    def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
+        self.summary.events.append({"t": t_s, "kind": kind, "message": message})
+        log.info("event %s at t=%.3f s: %s", kind, t_s, message)
+        if self.recorder is not None:
+            self.recorder.write(
+                "/events",
+                self._log_time_ns(k, self.clock()),
+                {"t": t_s, "kind": kind, "message": message},
+            )
+
+    # -- the run -----------------------------------------------------------------
+
+    def start(self) -> None:
+        """Handshake, set the card watchdog, clear faults and enable the drive."""
+        info = self.card.handshake()
+        self._event(
+            0,
+            0.0,
+            "handshake",
+            f"card protocol {info.proto_major}.{info.proto_minor}, "
+            f"firmware {'.'.join(map(str, info.fw_version))}, {info.axis_count} axes, "
+            f"boot {info.boot_counter}",
+        )
+        self.card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
+        self.card.clear_fault(0xF)
+        self.card.enable(DRIVE_AXES)
+        self.safety.arm(info.boot_counter)
+        self._event(0, 0.0, "enabled", "drive enabled on axis 0")
+
+    def run(self, duration_s: float) -> RunSummary:
+        """Run for ``duration_s`` of loop time; always ends with the drive disabled.
+
+        Raises:
+            SafetyStop, CardError (CardTimeout, CardFault, ProtocolError ...),
+            Interrupted: after the drive was disabled and the event logged.
+        """
+        n_cycles = max(1, round(duration_s / self.period_s))
+        self.controller.reset()
+        self.estimator.reset()
+        self.safety.reset()
+        self._t0 = self.clock()
+        k = 0
+        t_s = 0.0
+        try:
+            self.start()
+            self._t0 = self.clock()
+            k = self._cycles(n_cycles)
+            t_s = k * self.period_s
+        except SafetyStop as err:
+            k = self.summary.cycles
+            t_s = k * self.period_s
+            self._trip(k, t_s, err.kind, err.message)
+            if err.kind in CONTROLLED_STOP_KINDS:
+                self._controlled_stop(k)
+            raise
+        except CardTimeout as err:
+            k = self.summary.cycles
+            t_s = k * self.period_s
+            self._trip(k, t_s, "feedback_timeout", str(err))
+            raise
+        except CardError as err:
+            k = self.summary.cycles
+            t_s = k * self.period_s
+            self._trip(k, t_s, type(err).__name__, str(err))
+            raise
+        except (KeyboardInterrupt, Interrupted) as err:
+            k = self.summary.cycles
+            t_s = k * self.period_s
+            reason = self._stop_reason or "interrupted"
+            self._trip(k, t_s, "interrupted", reason)
+            if isinstance(err, KeyboardInterrupt):
+                raise Interrupted(reason) from err
+            raise
+        finally:
+            self._disable(k, t_s)
+            self._finish_summary()
+        return self.summary
+
+    def _trip(self, k: int, t_s: float, kind: str, message: str) -> None:
+        self.summary.stop_kind = kind
+        self.summary.stop_message = message
+        self._event(k, t_s, kind, message)
+
+    def _disable(self, k: int, t_s: float) -> None:
+        failure: HilError | None = None
+        for attempt in range(1, DISABLE_ATTEMPTS + 1):
+            try:
+                self.card.disable(0xF)
+            except CardTimeout as err:
+                # A lossy link may have eaten the request or its Ack: ask again.
+                failure = err
+                log.warning("disable, attempt %d of %d: %s", attempt, DISABLE_ATTEMPTS, err)
+                continue
+            except HilError as err:
+                failure = err
+                break
+            message = "drive disabled" + (f" (attempt {attempt})" if attempt > 1 else "")
+            self._event(k, t_s, "disabled", message)
+            return
+        # The card may be gone; its own watchdog stops the drive then.
+        self._event(k, t_s, "disable_failed", f"{failure}; relying on the card watchdog")
+
+    def _check_bus_errors(self, k: int, t_s: float) -> None:
+        """Count the transport's error frames; an event when there are new ones (rate-limited)."""
+        n = self.card.stats.bus_errors
+        self.summary.bus_errors = n
+        if n > self._bus_errors_logged and k >= self._next_bus_event_k:
+            self._next_bus_event_k = k + BUS_ERROR_EVENT_CYCLES
+            self._event(
+                k,
+                t_s,
+                "bus_errors",
+                f"{n - self._bus_errors_logged} error frame(s) on the bus since the last "
+                f"report ({n} in all): bus errors, or the card is bus-off",
+            )
+            self._bus_errors_logged = n
+
+    def _controlled_stop(self, k: int) -> None:
+        """Brake the cart with a zero-velocity setpoint for up to stop_ramp_s."""
+        n = max(1, round(self.rig.safety.stop_ramp_s / self.period_s))
+        prev_x: float | None = None
+        timeout = self.rig.safety.feedback_timeout_periods * self.period_s
+        try:
+            for i in range(n):
+                kk = k + i
+                if not self.lockstep:
+                    self._wait(kk)
+                self.card.sync(kk)
+                fb = self.card.read_feedback(kk, timeout)
+                self.card.command(kk, 0.0, axis=0, mode=CommandMode.VELOCITY)
+                x = fb.y[0]
+                if prev_x is not None and abs(x - prev_x) / self.period_s < 0.005:
+                    break
+                prev_x = x
+        except HilError as err:
+            log.warning("controlled stop cut short: %s", err)
+
+    def _wait(self, slot: int) -> float:
+        """Sleep, then spin, until the absolute deadline of ``slot``; return lateness s."""
+        deadline = self._t0 + slot * self.period_s
+        now = self.clock()
+        remaining = deadline - now - self.spin_s
+        if remaining > 0:
+            time.sleep(remaining)
+        while self.clock() < deadline:
+            pass
+        return self.clock() - deadline
+
+    def _cycles(self, n_cycles: int) -> int:
+        card = self.card
+        rec = self.recorder
+        period = self.period_s
+        wait_s = FEEDBACK_WAIT_FRACTION * period
+        max_missed = self.rig.safety.feedback_timeout_periods
+        missed_run = 0
+        u_held = 0.0  # what a newly enabled drive holds until its first Command
+        n_out = self.rig.n_outputs
+        clock = self.clock
+        summary = self.summary
+        late_list = self._late_us
+        comp_list = self._compute_us
+        sq_sum = self._sq_sum = [0.0] * (n_out - 1)
+        lockstep = self.lockstep
+        slot = 0
+        fb: Feedback
+        for k in range(n_cycles):
+            if self._stop_reason is not None:
+                raise Interrupted(f"stopped by {self._stop_reason}")
+            if lockstep:
+                late_s = 0.0
+                wake = clock()
+                t_s = k * period
+            else:
+                late_s = self._wait(slot)
+                wake = clock()
+                t_s = wake - self._t0
+            card.sync(k)
+            # _log_time_ns() written out for lockstep (the same expression).
+            log_ns = round(k * period * 1e9) if lockstep else self._log_time_ns(k, wake)
+            try:
+                fb = card.read_feedback(k, wait_s)
+            except CardTimeout as err:
+                missed_run += 1
+                summary.missed_feedback += 1
+                self._check_bus_errors(k, t_s)
+                if missed_run >= max_missed:
+                    raise CardTimeout(
+                        f"no valid feedback for {missed_run} consecutive cycles "
+                        f"(feedback_timeout_periods = {max_missed}): {err}"
+                    ) from err
+                self._hold(k, t_s, u_held, missed_run)
+                summary.cycles = k + 1
+                slot = self._end_cycle(k, t_s, log_ns, slot)
+                continue
+            gap = missed_run + 1  # periods since the previous valid sample
+            missed_run = 0
+            t_fb = clock()
+            y = fb.y[:n_out]
+            if rec is not None:
+                rec.write(
+                    "/feedback",
+                    log_ns,
+                    {
+                        "k": k,
+                        "t": t_s,
+                        "seq": fb.seq,
+                        "card_time_s": fb.card_time_s,
+                        "counts": list(fb.counts),
+                        "y": list(y),
+                    },
+                )
+            self.safety.check_feedback(fb, gap)
+            y_arr = np.asarray(y, dtype=np.float64)
+            x_hat = self.estimator.update(y_arr, gap)
+            out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+            if rec is not None:
+                rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
+            lim = self.safety.limit(out.u)
+            peer_s = card.peer_time_s
+            card.command(k, lim.u)
+            u_held = lim.u
+            t_done = clock()
+            # The host's own work: an in-process simulated card handles the Command
+            # inside command(); that is the card's time, not the host's.
+            compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
+            late_us = late_s * 1e6
+            late_list.append(late_us)
+            comp_list.append(compute_us)
+            summary.cycles = k + 1
+            x = y[0]
+            if abs(x) > summary.max_abs_x_m:
+                summary.max_abs_x_m = abs(x)
+            for i in range(n_out - 1):
+                sq_sum[i] += y[i + 1] * y[i + 1]
+            summary.final_x_m = x
+            if rec is not None:
+                rec.write(
+                    "/command",
+                    log_ns,
+                    {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
+                )
+                rec.write(
+                    "/timing",
+                    log_ns,
+                    {"k": k, "late_us": late_us, "compute_us": compute_us},
+                )
+                if self.truth is not None:
+                    truth = self.truth(k)
+                    if truth is not None:
+                        rec.write("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
+            if self.on_status is not None and k % self.status_every == 0:
+                self.on_status(
+                    LoopStatus(
+                        k=k,
+                        t_s=t_s,
+                        y=tuple(y),
+                        u=lim.u,
+                        late_us=late_us,
+                        missed=summary.missed_deadlines,
+                    )
+                )
+            slot = self._end_cycle(k, t_s, log_ns, slot)
+        return n_cycles
+
+    def _hold(self, k: int, t_s: float, u: float, in_a_row: int) -> None:
+        """A cycle without feedback: send the previous command again, count and log it."""
+        self.card.command(k, u)
+        n = self.summary.missed_feedback
+        if n == 1 or n % MISSED_EVENT_EVERY == 0:
+            self._event(
+                k,
+                t_s,
+                "feedback_missed",
+                f"no valid feedback for k={k}: holding u = {u:+.4f} m/s^2 "
+                f"({n} missed so far, {in_a_row} in a row)",
+            )
+
+    def _end_cycle(self, k: int, t_s: float, log_ns: int, slot: int) -> int:
+        """The end of every cycle, held or not: heartbeat, raw frames, fault events,
+        the period grid; returns the next slot."""
+        card = self.card
+        rec = self.recorder
+        if k % HEARTBEAT_EVERY == 0:
+            card.heartbeat()
+            self._check_bus_errors(k, t_s)
+        if self.frames is not None:
+            rx, tx = self.frames.take()
+            if rec is not None:
+                rec.write("/can/rx", log_ns, {"k": k, "frames": rx})
+                rec.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        for ev in card.take_fault_events():
+            self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
+        if self.lockstep:
+            return slot
+        # Re-join the period grid: a cycle that overran its slot is counted as
+        # missed and the slots it overlapped are skipped, never caught up.
+        end_slot = int((self.clock() - self._t0) / self.period_s)
+        if end_slot > slot:
+            self.summary.missed_deadlines += end_slot - slot
+            slot = end_slot
+        return slot + 1
+
+    def _finish_summary(self) -> None:
+        s = self.summary
+        s.duration_s = s.cycles * self.period_s
+        s.bus_errors = self.card.stats.bus_errors
+        s.saturated_cycles = self.safety.saturated_cycles
+        n_valid = len(self._compute_us)  # one entry per cycle with valid feedback
+        if n_valid:
+            s.rms_theta_rad = tuple(math.sqrt(v / n_valid) for v in self._sq_sum)
+        if self._late_us:
+            late = np.asarray(self._late_us)
+            comp = np.asarray(self._compute_us)
+            s.late_p99_us = float(np.percentile(late, 99))
+            s.late_max_us = float(late.max())
+            s.compute_median_us = float(np.median(comp))
+            s.compute_p99_us = float(np.percentile(comp, 99))
+
+    @property
+    def compute_us(self) -> list[float]:
+        """Per-cycle compute times in µs (feedback received → command sent, less the
+        time an in-process simulated card spent handling the Command)."""
+        return self._compute_us
+
+    @property
+    def late_us(self) -> list[float]:
+        """Per-cycle wake-up lateness in µs."""
+        return self._late_us

@@ -1,0 +1,172 @@
+"""Host-side safety: every trip raises with a reason, the loop disables the drive.
+
+Trips (kind → exception → exit code):
+
+* ``card_fault``: a fault or limit flag from the card → :class:`CardFault` (6)
+* ``non_finite``: NaN or inf in feedback or command → :class:`SafetyStop` (7)
+* ``soft_limit``: the cart beyond ``[rail].soft_limit_m`` → SafetyStop (7), controlled stop
+* ``fallen``: an angle beyond ``[safety].theta_max_rad`` → SafetyStop (7), controlled stop
+* ``saturation``: the command clamped at ``u_max_mps2`` for longer than
+  ``saturation_trip_s`` → SafetyStop (7)
+* ``feedback_timeout``: no valid feedback for ``feedback_timeout_periods``
+  cycles in a row → :class:`CardTimeout` (4); fewer missed cycles are
+  tolerated: the last command is held and the miss counted
+* ``card_rebooted``: the card's boot counter changed → CardFault (6)
+* ``drive_lost``: the card reports the drive disabled without a fault → CardFault (6)
+* ``encoder_glitch``: an output jumped further in one period than the rig can
+  move (``max_step_m`` / ``max_step_rad``) → SafetyStop (7)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from drivers.base import Feedback
+from hil.errors import CardFault, SafetyStop
+from hil.rig.config import RigConfig
+
+log = logging.getLogger(__name__)
+
+#: Trips after which the cart is braked (velocity setpoint 0) before disabling,
+#: because letting a moving cart coast into the end stop is worse.
+CONTROLLED_STOP_KINDS = frozenset({"soft_limit", "fallen"})
+
+
+@dataclass(frozen=True)
+class LimitedCommand:
+    """A command after the safety limits.
+
+    Attributes:
+        u: the command sent, m/s^2.
+        u_raw: what the controller asked for, m/s^2.
+        saturated: whether ``u`` was clamped.
+    """
+
+    u: float
+    u_raw: float
+    saturated: bool
+
+
+class SafetyMonitor:
+    """Checks each cycle's feedback and command against the rig's limits.
+
+    Args:
+        rig: the rig configuration (``[rail]`` and ``[safety]``).
+    """
+
+    def __init__(self, rig: RigConfig) -> None:
+        self._soft_limit_m = rig.rail.soft_limit_m
+        self._theta_max_rad = rig.safety.theta_max_rad
+        self._u_max = rig.safety.u_max_mps2
+        self._sat_trip_cycles = max(1, round(rig.safety.saturation_trip_s / rig.period_s))
+        self._n_outputs = rig.n_outputs
+        self._names = rig.output_names
+        self._sat_run = 0
+        self.saturated_cycles = 0
+        steps = [rig.safety.max_step_m] + [rig.safety.max_step_rad] * (rig.n_outputs - 1)
+        self._max_step = tuple(steps)
+        self._prev_y: tuple[float, ...] | None = None
+        self._boot_counter: int | None = None
+        self._expect_enabled = False
+
+    def reset(self) -> None:
+        """Forget the saturation and glitch history."""
+        self._sat_run = 0
+        self.saturated_cycles = 0
+        self._prev_y = None
+
+    def arm(self, boot_counter: int) -> None:
+        """The drive is now enabled on a card with ``boot_counter``: from now on
+        a reboot or a drive the card disabled by itself is a fault."""
+        self._boot_counter = boot_counter
+        self._expect_enabled = True
+
+    def check_feedback(self, fb: Feedback, periods: int = 1) -> None:
+        """Check one feedback sample, ``periods`` periods after the previous one (more
+        than 1 after missed feedback: the glitch limits scale with it).
+
+        Raises:
+            CardFault: the card reports a fault, e-stop, watchdog or limit switch.
+            SafetyStop: non-finite values, cart beyond the soft limit, pendulum fallen.
+        """
+        if self._boot_counter is not None and fb.boot_counter != self._boot_counter:
+            raise CardFault(
+                f"card rebooted (boot counter {self._boot_counter} -> {fb.boot_counter}); "
+                "its drive is disabled"
+            )
+        for axis, st in enumerate(fb.status):
+            if st.any_fault:
+                flags = st.flag_names
+                raise CardFault(
+                    f"card axis {axis} reports fault {st.fault.name}"
+                    + (f" ({', '.join(flags)})" if flags else "")
+                )
+        if self._expect_enabled and not fb.status[0].enabled:
+            raise CardFault("the card reports the drive disabled (no fault latched)")
+        self.check_outputs(fb.y, periods)
+
+    def check_outputs(self, y: Sequence[float], periods: int = 1) -> None:
+        """Check measured outputs ``[x_m, theta_rad, ...]``, ``periods`` periods after the
+        previous ones.
+
+        Raises:
+            SafetyStop: kind ``non_finite``, ``soft_limit`` or ``fallen``.
+        """
+        for name, v in zip(self._names, y, strict=False):
+            if not math.isfinite(v):
+                raise SafetyStop("non_finite", f"{name} is {v}")
+        prev = self._prev_y
+        if prev is not None:
+            for name, v, p, lim in zip(self._names, y, prev, self._max_step, strict=False):
+                step = v - p
+                if name != self._names[0]:
+                    step = math.remainder(step, math.tau)  # angles wrap at ±pi
+                if abs(step) > lim * periods:
+                    span = "one period" if periods == 1 else f"{periods} periods"
+                    raise SafetyStop(
+                        "encoder_glitch",
+                        f"{name} jumped {step:+.4f} in {span} (limit ±{lim}"
+                        + (")" if periods == 1 else " a period)"),
+                    )
+        self._prev_y = tuple(y)
+        x = y[0]
+        if abs(x) > self._soft_limit_m:
+            raise SafetyStop(
+                "soft_limit",
+                f"cart at x = {x:+.4f} m beyond the soft limit ±{self._soft_limit_m} m",
+            )
+        for name, th in zip(self._names[1:], y[1 : self._n_outputs], strict=False):
+            if abs(th) > self._theta_max_rad:
+                raise SafetyStop(
+                    "fallen", f"{name} = {th:+.4f} rad beyond ±{self._theta_max_rad} rad"
+                )
+
+    def limit(self, u_raw: float) -> LimitedCommand:
+        """Clamp a command to ±``u_max_mps2``.
+
+        Raises:
+            SafetyStop: kind ``non_finite`` (NaN/inf command) or ``saturation``
+                (clamped for longer than ``saturation_trip_s``).
+        """
+        if not math.isfinite(u_raw):
+            raise SafetyStop("non_finite", f"controller output u = {u_raw}")
+        if u_raw > self._u_max:
+            u, sat = self._u_max, True
+        elif u_raw < -self._u_max:
+            u, sat = -self._u_max, True
+        else:
+            u, sat = u_raw, False
+        if sat:
+            self._sat_run += 1
+            self.saturated_cycles += 1
+            if self._sat_run > self._sat_trip_cycles:
+                raise SafetyStop(
+                    "saturation",
+                    f"command saturated at ±{self._u_max} m/s² for {self._sat_run} cycles",
+                )
+        else:
+            self._sat_run = 0
+        return LimitedCommand(u=u, u_raw=u_raw, saturated=sat)

@@ -1,0 +1,256 @@
+"""Backends by URI: ``vcan`` (a simulated card started here) or real hardware.
+
+``vcan`` puts the simulated card on SocketCAN ``vcan0`` when it is up, else on a
+private python-can ``virtual`` bus; ``vcan:virtual`` always takes the private bus
+(parallel runs cannot see each other), ``vcan:vcan0`` insists on the kernel's.
+
+``vcan`` starts the simulated rig and card (:mod:`sim_backend`) and connects the
+same :class:`drivers.can_card.CanCard` that drives a real card, over SocketCAN's
+``vcan0`` where the kernel has one that is up, else over python-can's
+``virtual`` interface (no kernel needed). Every other URI goes to
+:func:`drivers.registry.open_card`.
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from drivers.base import AxisConfig, Card, FrameTap
+from drivers.can_card import CanCard
+from drivers.registry import open_card, socketcan_up
+from hil.errors import BackendUnavailable, ConfigError
+from hil.rig.config import RigConfig
+
+log = logging.getLogger(__name__)
+
+SIM_SCHEMES = ("vcan",)
+
+#: A pause of the host process longer than this, s, is skipped by the in-process
+#: simulated card's clock (and logged as a ``clock_stall`` sim event).
+STALL_SKIP_S = 0.02
+
+
+def axis_configs(rig: RigConfig) -> list[AxisConfig]:
+    """The host's SI conversion of each card axis, from the rig's ``[[encoders]]``."""
+    return [
+        AxisConfig(
+            name=e.name, unit=e.unit, counts_per_unit=e.counts_per_unit, zero_count=e.zero_count
+        )
+        for e in rig.encoders
+    ]
+
+
+def is_simulated(uri: str) -> bool:
+    """Whether ``uri`` names a simulated card started by hil."""
+    return uri.split(":", 1)[0] in SIM_SCHEMES
+
+
+@dataclass
+class Backend:
+    """An open card plus, for ``vcan``, the simulated card behind it."""
+
+    card: Card
+    description: str
+    sim: Any | None = None  # sim_backend.can_node.SimCanNode
+    sim_events: list[tuple[float, str, str]] | None = None  # filled by close()
+
+    def truth(self, k: int) -> dict[str, Any] | None:
+        """Ground truth the simulated card latched at cycle ``k`` (None for hardware)."""
+        if self.sim is None:
+            return None
+        truth = self.sim.truth_for(k & 0xFFFF)
+        # to_dict() builds a new dict each call: the caller may keep or change it.
+        return None if truth is None else truth.to_dict()
+
+    def close(self) -> None:
+        """Close the card (drive disabled) and stop the sim. Idempotent."""
+        try:
+            self.card.close()
+        finally:
+            if self.sim is not None:
+                self.sim.close()
+                self.sim_events = list(self.sim.events)
+                self.sim = None
+
+
+def sim_params(rig: RigConfig) -> Any:
+    """The simulator's parameters from the rig file.
+
+    Raises:
+        ConfigError: the sim rejects a value.
+    """
+    from sim_backend.params import SimParams
+
+    try:
+        return SimParams.from_dict(rig.to_dict()["tables"])
+    except ValueError as err:
+        raise ConfigError(f"{rig.source}: {err}") from err
+
+
+def pulse_disturbances(rig: RigConfig) -> list[Any]:
+    """The rig's ``[[disturbance.pulse]]`` tables as the sim's pulse disturbances.
+
+    Raises:
+        ConfigError: a pulse table is invalid.
+    """
+    from sim_backend.firmware import PulseDisturbance
+
+    pulses = rig.table("disturbance").get("pulse", [])
+    if isinstance(pulses, Mapping):
+        pulses = [pulses]
+    out = []
+    for i, p in enumerate(pulses):
+        where = f"{rig.source} [[disturbance.pulse]] #{i}"
+        if not isinstance(p, Mapping):
+            raise ConfigError(f"{where}: must be a table")
+        unknown = set(p) - {"t_start_s", "width_s", "force_N", "target"}
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+        try:
+            out.append(
+                PulseDisturbance(
+                    t_start_s=float(p["t_start_s"]),
+                    width_s=float(p["width_s"]),
+                    force_N=float(p["force_N"]),
+                    target=p.get("target", "cart"),
+                )
+            )
+        except KeyError as err:
+            raise ConfigError(f"{where}: missing key {err.args[0]!r}") from err
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{where}: {err}") from err
+    return out
+
+
+def rig_fault_plan(rig: RigConfig, specs: Sequence[Any] = (), transport: str = "can") -> Any:
+    """The simulated card's faults (:class:`sim_backend.faults.FaultPlan`): the rig's
+    ``[[fault]]`` tables, then ``specs`` (``--fault`` strings or fault objects), checked
+    against ``transport`` (``"can"``, ``"serial"`` or ``"slcan"``).
+
+    Raises:
+        ConfigError: a bad table or specification, or a fault the transport cannot carry.
+    """
+    from sim_backend.faults import FaultPlan, fault_from_table, fault_plan
+
+    tables = rig.tables.get("fault", ())
+    if isinstance(tables, Mapping):
+        tables = [tables]
+    try:
+        from_rig = [fault_from_table(t, f"[[fault]] #{i}") for i, t in enumerate(tables)]
+    except ValueError as err:
+        raise ConfigError(f"{rig.source}: {err}") from err
+    try:
+        plan = FaultPlan((*from_rig, *fault_plan(specs).faults))
+        plan.check_transport(transport)  # type: ignore[arg-type]
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+    return plan
+
+
+def open_backend(
+    uri: str,
+    rig: RigConfig,
+    *,
+    lockstep: bool = False,
+    seed: int = 0,
+    initial_angle_rad: float = 0.0,
+    tap: FrameTap | None = None,
+    sim_options: Mapping[str, Any] | None = None,
+    bitrate: int = 1_000_000,
+) -> Backend:
+    """Open the backend named by ``uri`` for ``rig``.
+
+    Args:
+        uri: ``vcan`` or a hardware URI (``can0``, ``slcan:PATH``, ...).
+        lockstep: simulated card only: each SYNC advances one period.
+        seed: simulated card only: seed of its encoder noise.
+        initial_angle_rad: simulated card only: initial angle of every link.
+        tap: frame tap for raw-frame logging.
+        sim_options: extra keyword arguments for the simulated card's firmware;
+            ``faults`` (``--fault`` strings) are added to the rig's ``[[fault]]`` tables.
+
+    Raises:
+        BackendUnavailable: the interface is missing or the URI is unknown.
+        ConfigError: ``--lockstep`` asked of real hardware, or a bad sim value.
+    """
+    axes = axis_configs(rig)
+    sim_kw = dict(sim_options or {})
+    if not is_simulated(uri):
+        if lockstep:
+            raise ConfigError(f"--lockstep needs a simulated backend (vcan), not '{uri}'")
+        if sim_kw.get("faults"):
+            raise ConfigError(f"--fault needs a simulated backend (vcan), not '{uri}'")
+        if rig.tables.get("fault"):
+            log.warning("%s: [[fault]] ignored: faults go into a simulated card only", rig.source)
+        card = open_card(uri, axes, node_id=rig.node_id, tap=tap, bitrate=bitrate)
+        return Backend(card=card, description=uri)
+
+    from sim_backend.can_node import SimCanNode
+    from sim_backend.firmware import CardFirmware
+
+    params = sim_params(rig)
+    firmware_kw: dict[str, Any] = {
+        "disturbances": pulse_disturbances(rig),
+        "watchdog_timeout_ms": rig.safety.watchdog_ms,
+        "faults": rig_fault_plan(rig, sim_kw.pop("faults", None) or ()),
+    }
+    firmware_kw.update(sim_kw)
+    where_to = uri.split(":", 1)[1] if ":" in uri else "auto"
+    if where_to not in ("auto", "virtual", "vcan0"):
+        raise BackendUnavailable(
+            f"unknown simulated bus {uri!r}: use vcan, vcan:virtual or vcan:vcan0"
+        )
+    if where_to == "vcan0" and not socketcan_up("vcan0"):
+        raise BackendUnavailable("vcan:vcan0 asked for, but SocketCAN vcan0 is missing or down")
+    if where_to == "vcan0" or (where_to == "auto" and socketcan_up("vcan0")):
+        make_bus: Callable[[], can.BusABC] = lambda: can.Bus(  # noqa: E731
+            interface="socketcan", channel="vcan0"
+        )
+        where = "SocketCAN vcan0"
+        kernel_bus = True
+    else:
+        channel = f"hil-{uuid.uuid4().hex[:12]}"
+        make_bus = lambda: can.Bus(interface="virtual", channel=channel)  # noqa: E731
+        where = f"python-can virtual bus '{channel}'"
+        kernel_bus = False
+    try:
+        sim_bus = make_bus()
+        host_bus = make_bus()
+    except (can.CanError, OSError, ImportError) as err:
+        raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
+    firmware = CardFirmware(
+        params,
+        node_id=rig.node_id,
+        lockstep=lockstep,
+        seed=seed,
+        initial_angle_rad=initial_angle_rad,
+        **firmware_kw,
+    )
+    # The card shares this process: it is polled from the host's own thread (every
+    # frame the host sends is handed to it at once, and it is polled while the host
+    # waits), lockstep or real time. In real time its clock follows the wall clock,
+    # except that a pause of the host's thread longer than STALL_SKIP_S (a VM
+    # deschedule, a long GC) is skipped: with a card thread of its own, such a pause
+    # advanced the simulated world while the host could not act, and tripped the
+    # card's watchdog for a host that never stalled on a real rig.
+    # On kernel vcan0 a frame takes its time through the kernel, so a real-time card
+    # there keeps a thread of its own (and a pause of the whole process is skipped).
+    node = SimCanNode(
+        sim_bus, firmware, owns_bus=True, skip_stalls_s=None if lockstep else STALL_SKIP_S
+    )
+    if lockstep or not kernel_bus:
+        card = CanCard(host_bus, axes, node_id=rig.node_id, peer=node, tap=tap)
+    else:
+        node.start()
+        card = CanCard(host_bus, axes, node_id=rig.node_id, tap=tap)
+    mode = "lockstep" if lockstep else "real time"
+    log.info("simulated %s rig on %s (%s)", rig.name, where, mode)
+    return Backend(
+        card=card, description=f"vcan: simulated {rig.name} rig on {where}, {mode}", sim=node
+    )

@@ -1,0 +1,307 @@
+"""Truncation-tolerant reader of the MCAP files written by :mod:`hil.runlog.recording`.
+
+mcap's own readers need the summary at the end of the file, or (``StreamReader``) accept a
+chunk that is cut short and then fail somewhere inside it. A run killed mid-write has no
+summary and usually ends in a partial record, so this module walks the records itself:
+each record's 9-byte header gives its length, and a record is only parsed once all of its
+bytes are present. A file cut at any byte therefore yields every complete chunk (and so
+every message in it) before the cut, and nothing after.
+
+Policy:
+
+* A file that is a proper prefix of a valid MCAP, including the empty file and a cut
+  inside the 8-byte magic or the header, is a truncated run: it reads as
+  ``truncated=True`` with whatever complete records it holds (possibly none). The
+  recorder hands the magic and header to the OS on creation, so an empty file can only
+  come from a recorder killed within microseconds of starting.
+* A file that does not start with the MCAP magic raises :class:`RunLogError`
+  ("not an MCAP file: PATH").
+* A *complete* record that cannot be parsed (bad CRC, bad JSON, unknown channel, ...)
+  is corruption, not truncation, and raises :class:`RunLogError`. The one exception is a
+  zero-filled tail (opcode 0 is reserved), which a filesystem can leave after a power
+  loss: it is treated as the end of the data, with ``truncated=True``.
+* Messages of channels whose encoding is not ``json`` are skipped (with a warning).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import struct
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from io import BytesIO
+from typing import Any, BinaryIO, Final
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Header, Metadata, Schema
+
+from hil.errors import HilError
+
+__all__ = ["RunLog", "RunLogError", "iter_messages", "read_run"]
+
+logger = logging.getLogger(__name__)
+
+MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
+_RECORD_HEADER: Final = struct.Struct("<BQ")  # opcode, record length
+_MESSAGE_HEADER: Final = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_RUN_METADATA: Final = (
+    "run"  # same as hil.runlog.recording.RUN_METADATA (no import: reader stands alone)
+)
+
+
+class RunLogError(HilError):
+    """A file is not an MCAP file, or holds a complete record that is corrupt."""
+
+
+@dataclass(frozen=True)
+class RunLog:
+    """Everything recovered from one recording.
+
+    Attributes:
+        path: the file read.
+        messages_by_topic: decoded JSON payloads per topic, in file order; each dict also
+            has the message's log time under ``"log_time_ns"`` (int, ns).
+        metadata: MCAP metadata records by name (a later record of the same name wins).
+        truncated: True if the file does not end with a complete footer and magic (the
+            recorder did not close it), whatever was recovered.
+        message_count: number of messages recovered (all topics).
+        last_log_time_ns: largest log time recovered, ns; None if there are no messages.
+        profile: the MCAP header's profile ("" if absent or not recovered).
+    """
+
+    path: str
+    messages_by_topic: dict[str, list[dict[str, Any]]]
+    metadata: dict[str, dict[str, str]]
+    truncated: bool
+    message_count: int
+    last_log_time_ns: int | None
+    profile: str = ""
+
+    def topic(self, name: str) -> list[dict[str, Any]]:
+        """The payloads of topic ``name`` (an empty list if it has none)."""
+        return self.messages_by_topic.get(name, [])
+
+    def run_config(self) -> dict[str, Any]:
+        """The run configuration (metadata ``"run"``) with its JSON values decoded.
+
+        Returns an empty dict if the file has no ``"run"`` metadata.
+
+        Raises:
+            RunLogError: a value is not valid JSON.
+        """
+        raw = self.metadata.get(_RUN_METADATA, {})
+        try:
+            return {key: json.loads(value) for key, value in raw.items()}
+        except json.JSONDecodeError as err:
+            raise RunLogError(f"run metadata in {self.path} is not JSON: {err}") from err
+
+
+class _Scanner:
+    """Walks the records of one file; collects metadata and the truncation state."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.truncated = False
+        self.profile = ""
+        self.metadata: dict[str, dict[str, str]] = {}
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._skipped_channels: set[int] = set()
+
+    def _corrupt(self, offset: int, what: str) -> RunLogError:
+        return RunLogError(f"corrupt MCAP file {self.path} at byte {offset}: {what}")
+
+    def messages(self) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        try:
+            stream: BinaryIO = open(self.path, "rb")
+        except OSError as err:
+            raise RunLogError(f"cannot open run log {self.path}: {err}") from err
+        with stream:
+            size = os.fstat(stream.fileno()).st_size
+            magic = stream.read(len(MCAP_MAGIC))
+            if magic != MCAP_MAGIC:
+                if MCAP_MAGIC.startswith(magic):
+                    self.truncated = True
+                    return
+                raise RunLogError(f"not an MCAP file: {self.path}")
+            offset = len(MCAP_MAGIC)
+            while True:
+                head = stream.read(_RECORD_HEADER.size)
+                if len(head) < _RECORD_HEADER.size:
+                    self.truncated = True
+                    return
+                opcode, length = _RECORD_HEADER.unpack(head)
+                if opcode == 0:
+                    logger.warning("%s: zero-filled data from byte %d; stopping", self.path, offset)
+                    self.truncated = True
+                    return
+                # Compare with the file size before reading: a cut leaves a length that
+                # runs past the end, and reading a garbage length could exhaust memory.
+                if offset + _RECORD_HEADER.size + length > size:
+                    self.truncated = True
+                    return
+                body = stream.read(length)
+                if len(body) < length:  # the file shrank under us
+                    self.truncated = True
+                    return
+                if opcode == Opcode.FOOTER:
+                    tail = stream.read(len(MCAP_MAGIC))
+                    if tail != MCAP_MAGIC:
+                        if not MCAP_MAGIC.startswith(tail):
+                            raise self._corrupt(offset, "no magic after the footer")
+                        self.truncated = True
+                    return
+                yield from self._record(opcode, body, offset)
+                offset += _RECORD_HEADER.size + length
+
+    def _record(
+        self, opcode: int, body: bytes, offset: int
+    ) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        try:
+            if opcode == Opcode.CHUNK:
+                chunk = Chunk.read(ReadDataStream(BytesIO(body)))
+                data = self._chunk_data(chunk, offset)
+                yield from self._chunk_records(data, offset)
+            elif opcode == Opcode.MESSAGE:
+                message = self._message(memoryview(body), 0, len(body), offset)
+                if message is not None:
+                    yield message
+            elif opcode == Opcode.SCHEMA:
+                schema = Schema.read(ReadDataStream(BytesIO(body)))
+                self._schemas[schema.id] = schema
+            elif opcode == Opcode.CHANNEL:
+                channel = Channel.read(ReadDataStream(BytesIO(body)))
+                self._channels[channel.id] = channel
+            elif opcode == Opcode.METADATA:
+                meta = Metadata.read(ReadDataStream(BytesIO(body)))
+                self.metadata[meta.name] = meta.metadata
+            elif opcode == Opcode.HEADER:
+                self.profile = Header.read(ReadDataStream(BytesIO(body))).profile
+            # Everything else (indexes, statistics, attachments, unknown opcodes) is not
+            # needed to recover messages and is skipped, as the MCAP spec asks of readers.
+        except RunLogError:
+            raise
+        except Exception as err:  # mcap's EndOfFile, struct.error, UnicodeDecodeError, ...
+            raise self._corrupt(offset, f"bad record (opcode 0x{opcode:02x}): {err!r}") from err
+
+    def _chunk_data(self, chunk: Chunk, offset: int) -> bytes:
+        if chunk.compression == "":
+            data = chunk.data
+        elif chunk.compression == "zstd":
+            try:
+                import zstandard
+            except ImportError as err:
+                raise RunLogError(f"{self.path}: zstd chunks need 'zstandard'") from err
+            data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+        elif chunk.compression == "lz4":
+            try:
+                import lz4.frame
+            except ImportError as err:
+                raise RunLogError(f"{self.path}: lz4 chunks need 'lz4'") from err
+            data = lz4.frame.decompress(chunk.data)
+        else:
+            raise self._corrupt(offset, f"unknown chunk compression {chunk.compression!r}")
+        if len(data) != chunk.uncompressed_size:
+            raise self._corrupt(offset, "chunk size does not match its header")
+        if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+            raise self._corrupt(offset, "chunk CRC mismatch")
+        return bytes(data)
+
+    def _chunk_records(self, data: bytes, offset: int) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        view = memoryview(data)
+        pos = 0
+        end = len(data)
+        while pos < end:
+            if pos + _RECORD_HEADER.size > end:
+                raise self._corrupt(offset, "record header runs past the chunk end")
+            opcode, length = _RECORD_HEADER.unpack_from(data, pos)
+            start = pos + _RECORD_HEADER.size
+            stop = start + length
+            if stop > end:
+                raise self._corrupt(offset, "record runs past the chunk end")
+            if opcode == Opcode.MESSAGE:
+                message = self._message(view, start, stop, offset)
+                if message is not None:
+                    yield message
+            elif opcode == Opcode.SCHEMA:
+                schema = Schema.read(ReadDataStream(BytesIO(data[start:stop])))
+                self._schemas[schema.id] = schema
+            elif opcode == Opcode.CHANNEL:
+                channel = Channel.read(ReadDataStream(BytesIO(data[start:stop])))
+                self._channels[channel.id] = channel
+            pos = stop
+
+    def _message(
+        self, view: memoryview, start: int, stop: int, offset: int
+    ) -> tuple[str, int, dict[str, Any]] | None:
+        if stop - start < _MESSAGE_HEADER.size:
+            raise self._corrupt(offset, "message record too short")
+        channel_id, _sequence, log_time_ns, _publish = _MESSAGE_HEADER.unpack_from(view, start)
+        channel = self._channels.get(channel_id)
+        if channel is None:
+            raise self._corrupt(offset, f"message on unknown channel {channel_id}")
+        if channel.message_encoding != "json":
+            if channel_id not in self._skipped_channels:
+                self._skipped_channels.add(channel_id)
+                logger.warning(
+                    "%s: skipping topic %s (encoding %r, not json)",
+                    self.path,
+                    channel.topic,
+                    channel.message_encoding,
+                )
+            return None
+        try:
+            payload = json.loads(bytes(view[start + _MESSAGE_HEADER.size : stop]))
+        except ValueError as err:  # JSONDecodeError and UnicodeDecodeError
+            raise self._corrupt(offset, f"message on {channel.topic} is not JSON: {err}") from err
+        if not isinstance(payload, dict):
+            raise self._corrupt(offset, f"message on {channel.topic} is not a JSON object")
+        return channel.topic, log_time_ns, payload
+
+
+def iter_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """Yield ``(topic, log_time_ns, payload)`` for every message recoverable, in file order.
+
+    Stops quietly at a truncation (see the module docstring for the policy).
+
+    Raises:
+        RunLogError: the file cannot be opened, is not an MCAP file or is corrupt.
+    """
+    yield from _Scanner(os.fspath(path)).messages()
+
+
+def read_run(path: str | os.PathLike[str]) -> RunLog:
+    """Read every recoverable message and metadata record of a recording.
+
+    Raises:
+        RunLogError: the file cannot be opened, is not an MCAP file or is corrupt. A
+            truncated file does not raise: it reads with ``truncated=True``.
+    """
+    scanner = _Scanner(os.fspath(path))
+    by_topic: dict[str, list[dict[str, Any]]] = {}
+    count = 0
+    last: int | None = None
+    for topic, log_time_ns, payload in scanner.messages():
+        payload["log_time_ns"] = log_time_ns
+        bucket = by_topic.get(topic)
+        if bucket is None:
+            bucket = by_topic[topic] = []
+        bucket.append(payload)
+        count += 1
+        if last is None or log_time_ns > last:
+            last = log_time_ns
+    if scanner.truncated:
+        logger.info("%s is truncated; recovered %d messages", scanner.path, count)
+    return RunLog(
+        path=scanner.path,
+        messages_by_topic=by_topic,
+        metadata=scanner.metadata,
+        truncated=scanner.truncated,
+        message_count=count,
+        last_log_time_ns=last,
+        profile=scanner.profile,
+    )

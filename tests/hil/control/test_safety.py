@@ -1,0 +1,131 @@
+"""Each host-side safety trip raises with its kind; limits clamp."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import pytest
+
+from drivers.base import AxisStatus, Feedback
+from firmware_protocol import CardState, FaultCode
+from hil.control.safety import SafetyMonitor
+from hil.errors import CardFault, SafetyStop
+from hil.rig.config import parse_rig
+from tests.hil.rig_fixtures import MINIMAL_SINGLE
+
+OK = AxisStatus(False, False, False, False, False, FaultCode.NONE)
+
+
+def _rig():  # type: ignore[no-untyped-def]
+    return parse_rig(tomllib.loads(MINIMAL_SINGLE), "unit.toml")
+
+
+def _fb(y: tuple[float, ...], status: tuple[AxisStatus, ...] = (OK,) * 4) -> Feedback:
+    return Feedback(
+        k=0,
+        seq=0,
+        card_time_s=0.0,
+        counts=(0,) * 4,
+        raw_counts=(0,) * 4,
+        y=y,
+        status=status,
+        boot_counter=1,
+        state=CardState.RUNNING,
+        rx_time_s=0.0,
+    )
+
+
+def test_nominal_feedback_passes() -> None:
+    SafetyMonitor(_rig()).check_feedback(_fb((0.1, 0.05)))
+
+
+@pytest.mark.parametrize(
+    ("y", "kind"),
+    [
+        ((0.36, 0.0), "soft_limit"),  # soft limit is 0.35 m
+        ((-0.36, 0.0), "soft_limit"),
+        ((0.0, 0.51), "fallen"),  # theta_max is 0.5 rad
+        ((0.0, -math.pi), "fallen"),
+        ((math.nan, 0.0), "non_finite"),
+        ((0.0, math.inf), "non_finite"),
+    ],
+)
+def test_feedback_trips(y: tuple[float, float], kind: str) -> None:
+    with pytest.raises(SafetyStop) as info:
+        SafetyMonitor(_rig()).check_feedback(_fb(y))
+    assert info.value.kind == kind
+
+
+@pytest.mark.parametrize(
+    "status",
+    [
+        AxisStatus(False, True, False, False, False, FaultCode.LIMIT_MIN),
+        AxisStatus(False, False, False, True, False, FaultCode.WATCHDOG),
+        AxisStatus(False, False, False, False, True, FaultCode.ESTOP),
+        AxisStatus(False, False, False, False, False, FaultCode.DRIVE),
+    ],
+)
+def test_card_fault_flags_trip(status: AxisStatus) -> None:
+    with pytest.raises(CardFault, match=status.fault.name):
+        SafetyMonitor(_rig()).check_feedback(_fb((0.0, 0.0), (status, OK, OK, OK)))
+
+
+def test_limit_clamps_and_saturation_trips() -> None:
+    mon = SafetyMonitor(_rig())  # u_max 8 m/s^2, saturation_trip_s 0.05 s = 10 periods
+    lim = mon.limit(3.0)
+    assert (lim.u, lim.saturated) == (3.0, False)
+    lim = mon.limit(-20.0)
+    assert (lim.u, lim.u_raw, lim.saturated) == (-8.0, -20.0, True)
+    mon.limit(0.0)  # an unsaturated cycle resets the run
+    for _ in range(10):
+        assert mon.limit(100.0).u == 8.0
+    with pytest.raises(SafetyStop) as info:
+        mon.limit(100.0)
+    assert info.value.kind == "saturation"
+    assert mon.saturated_cycles == 12
+
+
+def test_non_finite_command_trips() -> None:
+    with pytest.raises(SafetyStop) as info:
+        SafetyMonitor(_rig()).limit(math.nan)
+    assert info.value.kind == "non_finite"
+
+
+def test_reboot_and_lost_drive_are_card_faults() -> None:
+    mon = SafetyMonitor(_rig())
+    on = AxisStatus(True, False, False, False, False, FaultCode.NONE)
+    mon.check_feedback(_fb((0.0, 0.0), (OK,) * 4))  # not armed: a disabled drive is fine
+    mon.arm(boot_counter=1)
+    mon.check_feedback(_fb((0.0, 0.0), (on, OK, OK, OK)))
+    with pytest.raises(CardFault, match="disabled"):
+        mon.check_feedback(_fb((0.0, 0.0), (OK,) * 4))
+    rebooted = Feedback(
+        k=0,
+        seq=0,
+        card_time_s=0.0,
+        counts=(0,) * 4,
+        raw_counts=(0,) * 4,
+        y=(0.0, 0.0),
+        status=(on, OK, OK, OK),
+        boot_counter=2,
+        state=CardState.READY,
+        rx_time_s=0.0,
+    )
+    with pytest.raises(CardFault, match="rebooted"):
+        mon.check_feedback(rebooted)
+
+
+@pytest.mark.parametrize(
+    ("y1", "ok"),
+    [((0.019, 0.0), True), ((0.021, 0.0), False), ((0.0, 0.19), True), ((0.0, -0.21), False)],
+)
+def test_encoder_glitch(y1: tuple[float, float], ok: bool) -> None:
+    mon = SafetyMonitor(_rig())  # default limits: 0.02 m and 0.2 rad per period
+    mon.check_outputs((0.0, 0.0))
+    if ok:
+        mon.check_outputs(y1)
+    else:
+        with pytest.raises(SafetyStop) as info:
+            mon.check_outputs(y1)
+        assert info.value.kind == "encoder_glitch"

@@ -1,0 +1,73 @@
+"""Rig files: presets load, bad values give one-line ConfigErrors."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from hil.errors import ConfigError
+from hil.rig.config import load_rig, parse_rig, with_table_overrides
+from tests.hil.rig_fixtures import MINIMAL_SINGLE
+
+
+def test_minimal_rig_parses() -> None:
+    rig = parse_rig(tomllib.loads(MINIMAL_SINGLE), "unit.toml")
+    assert rig.kind == "single"
+    assert rig.n_outputs == 2 and rig.n_states == 4
+    assert rig.output_names == ("x", "theta")
+    assert rig.rail.soft_limit_m == 0.35
+    assert rig.lqr.q_diag == (10.0, 1.0, 100.0, 1.0)
+    assert rig.design_table()["cart_mass_kg"] == 1.0  # no [model]: falls back to [plant]
+
+
+@pytest.mark.parametrize("name", ["single", "double"])
+def test_presets_load(name: str) -> None:
+    rig = load_rig(name)
+    assert rig.kind == name
+    assert rig.period_s == 0.005  # the paper's T (section V)
+    assert len(rig.encoders) >= rig.n_outputs
+
+
+def test_file_path(tmp_path: Path) -> None:
+    p = tmp_path / "my.toml"
+    p.write_text(MINIMAL_SINGLE)
+    assert load_rig(str(p)).name == "unit"
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "needle"),
+    [
+        ('kind = "single"', 'kind = "triple"', "kind"),
+        ("period_s = 0.005", "period_s = -1.0", "period_s"),
+        ("soft_limit_m = 0.35", "soft_limit_m = 0.44", "soft_limit_m"),
+        ("q_diag = [10.0, 1.0, 100.0, 1.0]", "q_diag = [1.0]", "q_diag"),
+        ('unit = "rad"', 'unit = "deg"', "unit"),
+        ("watchdog_ms = 50", "watchdog_ms = 1", "watchdog_ms"),
+    ],
+)
+def test_bad_values_raise_one_line(old: str, new: str, needle: str) -> None:
+    text = MINIMAL_SINGLE.replace(old, new)
+    assert text != MINIMAL_SINGLE
+    with pytest.raises(ConfigError) as info:
+        parse_rig(tomllib.loads(text), "bad.toml")
+    msg = str(info.value)
+    assert needle in msg and "\n" not in msg
+
+
+def test_missing_file_and_bad_toml(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="neither a preset"):
+        load_rig(str(tmp_path / "nope.toml"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[rig\n")
+    with pytest.raises(ConfigError, match="invalid TOML"):
+        load_rig(str(bad))
+
+
+def test_table_overrides() -> None:
+    rig = parse_rig(tomllib.loads(MINIMAL_SINGLE), "unit.toml")
+    rig2 = with_table_overrides(rig, {"plant": {"cart_mass_kg": 2.0}, "sim": {"rk4_hz": 2000}})
+    assert rig2.table("plant")["cart_mass_kg"] == 2.0
+    assert rig2.table("sim")["rk4_hz"] == 2000
+    assert rig.table("plant")["cart_mass_kg"] == 1.0  # the original is untouched

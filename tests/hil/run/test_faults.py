@@ -1,0 +1,557 @@
+"""Every lab fault injected into the simulated card (sim_backend.faults), and how the host
+handles it (docs/fault-policy.md).
+
+Lockstep runs against the simulated card on a python-can virtual bus, except where said.
+In lockstep the simulation clock is ``k * T`` at the k-th Sync, so a fault at ``t = 2``
+(k = 400 with T = 5 ms) is seen by the host's cycle 400 or 401; the numbers below are
+counted by hand from the frames of a cycle (PROTOCOL.md §5: the host's Sync, the card's
+four AxisFeedback frames and FeedbackTime, the host's Command).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import pytest
+from click.testing import CliRunner
+
+from drivers.registry import open_card
+from hil.control.design import build_controller
+from hil.control.loop import ControlLoop, FrameCollector
+from hil.errors import ConfigError, ExitCode, exit_code_for
+from hil.rig.backends import axis_configs, sim_params
+from hil.rig.config import load_rig, with_assignments
+from hil.run import runner
+from hil.run.runner import RunOptions, RunResult, run_once
+from hil.runlog.mcap_read import RunLog, read_run
+from hil.runlog.recording import McapRecorder
+from sim_backend.can_node import SimCanNode
+from sim_backend.faults import (
+    EVENT_KIND,
+    Burst,
+    Corrupt,
+    Drop,
+    FaultInjector,
+    FaultPlan,
+    Glitch,
+    Latency,
+    Limit,
+    Mute,
+    fault_from_table,
+    fault_plan,
+    parse_fault,
+    spec_of,
+)
+from sim_backend.firmware import CardFirmware
+from sim_backend.stream_node import StreamNode
+
+RIG = load_rig("single")
+T = RIG.period_s  # 5 ms
+#: /sim/events kinds after which the cart's drive is off
+DRIVE_OFF = frozenset(
+    {"disable", "watchdog", "limit_min", "limit_max", "estop", "drive", "bus", "reboot"}
+)
+
+
+# --- helpers ------------------------------------------------------------------------------
+
+
+class Run:
+    """A finished run: the result, its log and the simulated card (closed, inspectable)."""
+
+    def __init__(self, result: RunResult, log: RunLog, node: SimCanNode) -> None:
+        self.result = result
+        self.log = log
+        self.node = node
+        self.events = log.topic("/events")
+        self.sim_events = log.topic("/sim/events")
+
+    @property
+    def exit_code(self) -> ExitCode:
+        err = self.result.error
+        return ExitCode.OK if err is None else exit_code_for(err)
+
+    def kinds(self) -> list[str]:
+        return [e["kind"] for e in self.events]
+
+    def trip(self) -> dict[str, Any]:
+        """The host's stop event (its detection of the fault)."""
+        kind = self.result.summary.stop_kind
+        assert kind is not None, "the run was not stopped"
+        return next(e for e in self.events if e["kind"] == kind)
+
+    def drive_off_t(self) -> float:
+        """When the simulated drive went off for good (sim time, s)."""
+        assert not self.node.firmware.drive_enabled, "the simulated drive is still enabled"
+        last_off = None
+        for ev in self.sim_events:
+            if ev["kind"] == "enable":
+                last_off = None
+            elif ev["kind"] in DRIVE_OFF and last_off is None:
+                last_off = ev["t"]
+        assert last_off is not None, [e["kind"] for e in self.sim_events]
+        return float(last_off)
+
+    def injected(self) -> list[str]:
+        return [e["message"] for e in self.sim_events if e["kind"] == EVENT_KIND]
+
+
+def _run(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    *faults: str,
+    duration_s: float = 3.0,
+    sets: Sequence[tuple[str, Any]] = (),
+    lockstep: bool = True,
+    **kw: Any,
+) -> Run:
+    nodes: list[SimCanNode] = []
+    real_open = runner.open_backend
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        backend = real_open(*args, **kwargs)
+        assert isinstance(backend.sim, SimCanNode)
+        nodes.append(backend.sim)
+        return backend
+
+    monkeypatch.setattr(runner, "open_backend", spy)
+    path = tmp_path / "run.mcap"
+    opts = RunOptions(
+        backend="vcan",
+        lockstep=lockstep,
+        controller="lqr",
+        duration_s=duration_s,
+        log_path=path,
+        faults=faults,
+        assignments=tuple(sets),
+        **kw,
+    )
+    result = run_once(opts)
+    log = read_run(path)
+    assert not log.truncated, "the log must be finalised whatever happened"
+    return Run(result, log, nodes[0])
+
+
+def _assert_stopped_and_disabled(run: Run, code: ExitCode, kind: str) -> float:
+    """The run stopped with ``code``/``kind`` and the simulated drive was off within two
+    periods of the host's detection; returns the detection time."""
+    assert run.exit_code is code, run.result.error
+    assert run.result.summary.stop_kind == kind
+    trip_t = float(run.trip()["t"])
+    assert run.drive_off_t() <= trip_t + 2 * T + 1e-9
+    return trip_t
+
+
+def _assert_balanced(run: Run) -> None:
+    assert run.result.error is None, run.result.error
+    fb = run.log.topic("/feedback")
+    late = [m for m in fb if m["t"] >= run.result.options.duration_s - 1.0]
+    assert late and max(abs(m["y"][1]) for m in late) < 0.02
+    assert run.kinds()[-1] == "disabled"
+    assert not run.node.firmware.drive_enabled
+
+
+def _assert_missed_events(run: Run) -> None:
+    missed = run.result.summary.missed_feedback
+    events = [e for e in run.events if e["kind"] == "feedback_missed"]
+    # rate-limited: the first miss, then every 100th
+    assert len(events) == 1 + missed // 100
+    assert events[0]["message"].startswith("no valid feedback")
+
+
+# --- parsing ------------------------------------------------------------------------------
+
+
+def test_parse_every_kind_and_round_trip() -> None:
+    cases = {
+        "drop:p=0.05": Drop(p=0.05),
+        "burst:t=2.0,n=20": Burst(t_s=2.0, n=20),
+        "latency:ms=2,jitter_ms=1": Latency(latency_ms=2.0, jitter_ms=1.0),
+        "corrupt:p=0.001": Corrupt(p=0.001),
+        "mute:t=3": Mute(t_s=3.0),
+        "reboot:t=3": parse_fault("reboot:t=3.0"),
+        "glitch:t=2,axis=1,counts=500": Glitch(t_s=2.0, axis=1, counts=500),
+        "limit:t=2,side=max": Limit(t_s=2.0, side="max"),
+        "busoff:t=2": parse_fault("busoff : t = 2"),
+        "mute:t=1,until=1.5": Mute(t_s=1.0, until_s=1.5),
+    }
+    for text, expected in cases.items():
+        fault = parse_fault(text)
+        assert fault == expected
+        assert parse_fault(spec_of(fault)) == fault
+    table = fault_from_table({"kind": "glitch", "t": 2, "counts": -300})
+    assert table == Glitch(t_s=2.0, axis=1, counts=-300)
+    plan = fault_plan(["drop:p=0.1"], tables=[{"kind": "reboot", "t": 1.0}])
+    assert plan.specs() == ["reboot:t=1", "drop:p=0.1"]
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("explode:t=1", "unknown fault kind 'explode'"),
+        ("drop", "missing key(s) p"),
+        ("drop:p=1.5", "probability"),
+        ("drop:q=0.1", "unknown key(s) q"),
+        ("drop:p0.1", "expected key=value"),
+        ("drop:p=0.1,p=0.2", "given twice"),
+        ("burst:t=1,n=2.5", "integer"),
+        ("burst:t=-1,n=3", ">= 0"),
+        ("mute:t=2,until=1", "must be after t"),
+        ("glitch:t=1,counts=0", "must not be 0"),
+        ("glitch:t=1,axis=4", "0..3"),
+        ("limit:t=1,side=left", "'min' or 'max'"),
+        ("latency:ms=nan", "finite"),
+        ("reboot:t=x", "must be a number"),
+    ],
+)
+def test_parse_errors_are_clear(text: str, needle: str) -> None:
+    with pytest.raises(ValueError, match="--fault") as info:
+        parse_fault(text)
+    assert needle in str(info.value)
+
+
+def test_table_errors_name_the_table() -> None:
+    with pytest.raises(ValueError, match=r"\[\[fault\]\] #3: needs kind"):
+        fault_from_table({"t": 1.0}, "[[fault]] #3")
+    with pytest.raises(ValueError, match="n must be an integer"):
+        fault_from_table({"kind": "burst", "t": 1.0, "n": True})
+
+
+def test_bad_fault_is_a_config_error_exit_2(tmp_path: Path) -> None:
+    opts = RunOptions(backend="vcan", lockstep=True, log_path=tmp_path / "x.mcap")
+    for faults in (("drop:p=2",), ("corrupt:p=0.01",)):  # corrupt: CAN carries whole frames
+        with pytest.raises(ConfigError) as info:
+            run_once(dataclasses.replace(opts, faults=faults))
+        assert exit_code_for(info.value) is ExitCode.USAGE
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_busoff_and_corrupt_need_their_transport() -> None:
+    with pytest.raises(ValueError, match="needs the card on a CAN bus"):
+        FaultPlan((parse_fault("busoff:t=1"),)).check_transport("serial")
+    with pytest.raises(ValueError, match="serial link"):
+        FaultPlan((parse_fault("corrupt:p=0.1"),)).check_transport("slcan")
+    fw = CardFirmware(sim_params(RIG), faults=("busoff:t=1",))
+    with pytest.raises(ValueError, match="needs the card on a CAN bus"):
+        StreamNode.open_pty(fw)
+
+
+# --- frame faults -------------------------------------------------------------------------
+
+
+def test_drop_small_is_tolerated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # p = 1 %, from t = 0.1 s (after the handshake); up to 4 misses in a row tolerated
+    p = 0.01
+    run = _run(
+        tmp_path,
+        monkeypatch,
+        f"drop:p={p},t=0.1",
+        duration_s=5.0,
+        sets=[("safety.feedback_timeout_periods", 5)],
+    )
+    _assert_balanced(run)
+    missed = run.result.summary.missed_feedback
+    # A cycle misses if its Sync or one of its five feedback frames is lost:
+    # q = 1 - (1 - p)^6 = 5.85 %, over the 980 cycles after t = 0.1 s: 57 +- 7.4 (1 sigma).
+    n = round((5.0 - 0.1) / T)
+    q = 1.0 - (1.0 - p) ** 6
+    mean, sigma = n * q, math.sqrt(n * q * (1.0 - q))
+    assert mean - 4 * sigma < missed < mean + 4 * sigma
+    _assert_missed_events(run)
+    stats = run.node.firmware.fault_injector.stats  # type: ignore[union-attr]
+    assert stats.rx_lost + stats.tx_lost > missed  # lost Commands cost no feedback
+    assert any(m.startswith("drop:p=0.01,t=0.1: active") for m in run.injected())
+
+
+def test_drop_beyond_tolerance_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # 5 %: a cycle misses with q = 26 %; two in a row (the preset's limit) end the run
+    run = _run(tmp_path, monkeypatch, "drop:p=0.05,t=0.1", duration_s=10.0)
+    _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    assert "2 consecutive cycles" in run.trip()["message"]
+    assert run.result.summary.missed_feedback >= 2
+    assert run.result.summary.cycles < 2000
+    _assert_missed_events(run)
+
+
+def test_short_burst_costs_one_cycle(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # From t = 2.05 s (k = 410; not a heartbeat instant of either side): the 5 frames
+    # lost are the feedback set of k = 410 (its Sync arrived at t = 2.045 s and brought
+    # the clock to 2.05 s): exactly one missed cycle, then the loop goes on.
+    run = _run(tmp_path, monkeypatch, "burst:t=2.05,n=5", duration_s=3.0)
+    _assert_balanced(run)
+    assert run.result.summary.missed_feedback == 1
+    missed = next(e for e in run.events if e["kind"] == "feedback_missed")
+    assert missed["t"] == pytest.approx(410 * T)
+    ks = {m["k"] for m in run.log.topic("/feedback")}
+    assert 410 not in ks and {409, 411} <= ks
+    assert any("5 frames lost" in m for m in run.injected())
+    # Offline replay over the gap reproduces every command bit for bit.
+    from hil.runlog.replay import verify
+
+    assert verify(run.log).ok
+
+
+def test_long_burst_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # 8 frames: feedback of k = 410 (5), Command 410, Sync 411 (its feedback is never
+    # sent), and the host's first disable. Cycle 411 is the second miss in a row: stop;
+    # the disable is repeated and the second one gets through.
+    run = _run(tmp_path, monkeypatch, "burst:t=2.05,n=8", duration_s=3.0)
+    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    assert trip_t == pytest.approx(411 * T)
+    assert run.result.summary.missed_feedback == 2
+    assert run.kinds()[-1] == "disabled"
+    assert run.events[-1]["message"] == "drive disabled (attempt 2)"
+    stats = run.node.firmware.fault_injector.stats  # type: ignore[union-attr]
+    assert (stats.rx_lost, stats.tx_lost) == (3, 5)
+
+
+def test_small_latency_is_tolerated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # 2..3 ms is within the host's 0.8 T = 4 ms feedback wait: nothing missed
+    run = _run(tmp_path, monkeypatch, "latency:ms=2,jitter_ms=1", duration_s=3.0)
+    _assert_balanced(run)
+    assert run.result.summary.missed_feedback == 0
+    stats = run.node.firmware.fault_injector.stats  # type: ignore[union-attr]
+    assert stats.tx_delayed > 600 * 5 and stats.tx_late == 0
+
+
+def test_latency_beyond_the_wait_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # From t = 1 s every reply is 10 ms late: k = 200 and 201 miss, stop. The card still
+    # receives the host's disable (the drive goes off) but its Ack never arrives in time.
+    run = _run(tmp_path, monkeypatch, "latency:ms=10,t=1", duration_s=3.0)
+    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    assert trip_t == pytest.approx(201 * T)
+    assert run.result.summary.missed_feedback == 2
+    assert "disable_failed" in run.kinds()
+    assert any(e["kind"] == "disable" and "host" in e["message"] for e in run.sim_events)
+
+
+def test_latency_in_real_time_delays_frames_on_the_clock() -> None:
+    # A real-time card polled by hand with a fake clock: the replies leave 2 ms late.
+    import can
+
+    now = [0.0]
+    fw = CardFirmware(sim_params(RIG), lockstep=False, faults=("latency:ms=2",))
+    channel = f"faults-{id(fw)}"
+    host = can.Bus(interface="virtual", channel=channel)
+    node = SimCanNode(
+        can.Bus(interface="virtual", channel=channel), fw, owns_bus=True, clock=lambda: now[0]
+    )
+    try:
+        host.send(can.Message(arbitration_id=0x021, data=b"\x05\x00", is_extended_id=False))
+        now[0] = 0.0101
+        node.poll()
+        assert host.recv(0.0) is None
+        now[0] = 0.0115
+        node.poll()
+        assert host.recv(0.0) is None  # 1.4 ms after the Sync: still held
+        now[0] = 0.0122
+        node.poll()
+        got = []
+        while (msg := host.recv(0.0)) is not None:
+            got.append(msg.arbitration_id)
+        assert got == [0x101, 0x111, 0x121, 0x131, 0x141]
+    finally:
+        node.close()
+        host.shutdown()
+
+
+def test_mute_stops_and_the_host_disable_still_acts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    run = _run(tmp_path, monkeypatch, "mute:t=2", duration_s=3.0)
+    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    assert trip_t == pytest.approx(401 * T)
+    # the card heard the host's disable though it could not answer it
+    off = [e for e in run.sim_events if e["kind"] == "disable"]
+    assert off and off[-1]["t"] == pytest.approx(401 * T)
+    assert "disable_failed" in run.kinds()
+    assert any(m.startswith("mute:t=2: the card stops transmitting") for m in run.injected())
+
+
+def test_short_mute_is_tolerated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # mute from t = 2.000 to 2.004 s: only the feedback of k = 400 (t = 2.000 s) is lost
+    run = _run(tmp_path, monkeypatch, "mute:t=2,until=2.004", duration_s=3.0)
+    _assert_balanced(run)
+    assert run.result.summary.missed_feedback == 1
+
+
+# --- timed card faults --------------------------------------------------------------------
+
+
+def test_reboot_is_a_card_fault(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    run = _run(tmp_path, monkeypatch, "reboot:t=2", duration_s=3.0)
+    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_FAULT, "CardFault")
+    assert "rebooted" in run.trip()["message"]
+    # the reboot fires after the latch of k = 400; k = 401 shows the new boot counter
+    assert trip_t == pytest.approx(401 * T)
+    reboot = next(e for e in run.sim_events if e["kind"] == "reboot")
+    assert reboot["t"] == pytest.approx(400 * T)
+    assert run.node.firmware.boot_counter == 2
+    assert any(m.startswith("reboot:t=2: card reset") for m in run.injected())
+
+
+def test_encoder_glitch_is_a_safety_stop(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # 500 counts at 1591.5 counts/rad is 0.314 rad in one period, beyond max_step_rad 0.2
+    run = _run(tmp_path, monkeypatch, "glitch:t=2,axis=1,counts=500", duration_s=3.0)
+    trip_t = _assert_stopped_and_disabled(run, ExitCode.SAFETY_STOP, "encoder_glitch")
+    assert trip_t == pytest.approx(400 * T)
+    fb = {m["k"]: m for m in run.log.topic("/feedback")}
+    assert fb[400]["counts"][1] - fb[399]["counts"][1] > 400
+    assert "theta jumped" in run.trip()["message"]
+
+
+def test_limit_switch_is_a_card_fault(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    run = _run(tmp_path, monkeypatch, "limit:t=2,side=max", duration_s=3.0)
+    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_FAULT, "CardFault")
+    assert "LIMIT_MAX" in run.trip()["message"]
+    assert trip_t == pytest.approx(401 * T)
+    lim = next(e for e in run.sim_events if e["kind"] == "limit_max")
+    assert lim["t"] == pytest.approx(400 * T)
+
+
+def test_busoff_error_frames_and_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    run = _run(tmp_path, monkeypatch, "busoff:t=2", duration_s=3.0)
+    _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    summary = run.result.summary
+    stats = run.node.firmware.fault_injector.stats  # type: ignore[union-attr]
+    # the host counted every error frame the card sent while it was still listening
+    assert 0 < summary.bus_errors <= stats.error_frames
+    bus_events = [e for e in run.events if e["kind"] == "bus_errors"]
+    assert bus_events and "error frame" in bus_events[0]["message"]
+    # the card latched BUS (PROTOCOL.md §6.8), which disabled its drive at t = 2 s
+    bus = next(e for e in run.sim_events if e["kind"] == "bus")
+    assert bus["t"] == pytest.approx(400 * T)
+
+
+def test_rig_file_fault_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    preset = Path(__file__).resolve().parents[3] / "hil" / "rig" / "rigs" / "single.toml"
+    rig_file = tmp_path / "faulty.toml"
+    rig_file.write_text(preset.read_text() + '\n[[fault]]\nkind = "limit"\nt = 1.0\nside = "min"\n')
+    run = _run(tmp_path, monkeypatch, rig=str(rig_file), duration_s=2.0)
+    _assert_stopped_and_disabled(run, ExitCode.CARD_FAULT, "CardFault")
+    assert "LIMIT_MIN" in run.trip()["message"]
+    assert run.log.run_config()["faults"] == ["limit:t=1,side=min"]
+    bad = with_assignments(load_rig("single"), [("fault", [{"kind": "limit", "t": -1}])])
+    with pytest.raises(ConfigError, match=r"\[\[fault\]\] #0"):
+        from hil.rig.backends import open_backend
+
+        open_backend("vcan", bad, lockstep=True)
+
+
+# --- serial: corrupted bytes over a pty ---------------------------------------------------
+
+
+def test_corrupt_bytes_on_serial_are_missed_and_tolerated(tmp_path: Path) -> None:
+    # The card (lockstep) on a pty in its own thread, the host's SerialCard on the slave.
+    rig = with_assignments(
+        RIG, [("safety.feedback_timeout_periods", 10), ("safety.watchdog_ms", 1000)]
+    )
+    fw = CardFirmware(
+        sim_params(rig), lockstep=True, initial_angle_rad=0.05, faults=("corrupt:p=0.001,t=0.1",)
+    )
+    node = StreamNode.open_pty(fw)
+    node.start()
+    frames = FrameCollector()
+    rec = McapRecorder(tmp_path / "serial.mcap")
+    try:
+        assert node.path is not None
+        card = open_card(f"serial:{node.path}", axis_configs(rig), tap=frames.tap)
+        try:
+            loop = ControlLoop(
+                card, build_controller("lqr", rig), rig, recorder=rec, lockstep=True, frames=frames
+            )
+            loop.run(3.0)
+            stats = card.stats
+        finally:
+            card.close()
+    finally:
+        node.close()
+        rec.close()
+    summary = loop.summary
+    injected = fw.fault_injector.stats  # type: ignore[union-attr]
+    assert injected.bytes_corrupted > 0
+    assert stats.malformed > 0  # the deframer dropped the damaged frames (CRC, COBS)
+    assert summary.missed_feedback > 0
+    assert summary.cycles == 600 and not fw.drive_enabled
+    log = read_run(tmp_path / "serial.mcap")
+    assert [e["kind"] for e in log.topic("/events")][-1] == "disabled"
+    assert any(e.kind == EVENT_KIND and e.message.startswith("corrupt") for e in fw.events)
+
+
+# --- real time: a burst that swallows the host's disable ----------------------------------
+
+
+def test_real_time_card_watchdog_when_the_host_cannot_reach_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # From t = 0.5 s nothing gets through: the host stops (feedback timeout), its disable
+    # is lost too, and the card's own command watchdog disables the drive. Relaxed limits
+    # (40 periods, 200 ms) so that a stall of this shared machine does not stop it first.
+    run = _run(
+        tmp_path,
+        monkeypatch,
+        "burst:t=0.5,n=1000000",
+        duration_s=3.0,
+        lockstep=False,
+        sets=[("safety.feedback_timeout_periods", 40), ("safety.watchdog_ms", 200)],
+    )
+    assert run.exit_code is ExitCode.CARD_TIMEOUT, run.result.error
+    assert "disable_failed" in run.kinds()
+    assert not run.node.firmware.drive_enabled
+    watchdog = [e for e in run.sim_events if e["kind"] == "watchdog"]
+    assert watchdog and watchdog[0]["t"] > 0.5
+    assert not any(e["kind"] == "disable" for e in run.sim_events)
+
+
+# --- hil sim --fault ----------------------------------------------------------------------
+
+
+def test_hil_sim_fault_option(tmp_path: Path) -> None:
+    from hil.cli.sim import sim
+
+    log = tmp_path / "sim.mcap"
+    res = CliRunner().invoke(
+        sim, ["--fault", "reboot:t=0.05", "--duration", "0.3", "--no-hold", "--log", str(log)]
+    )
+    assert res.exit_code == 0, res.output
+    events = read_run(log).topic("/sim/events")
+    kinds = [e["kind"] for e in events]
+    assert EVENT_KIND in kinds and "reboot" in kinds
+    assert kinds.index(EVENT_KIND) < kinds.index("reboot")
+    for args in (
+        ["--fault", "corrupt:p=0.1", "--transport", "slcan-pty"],
+        ["--fault", "busoff:t=1"],
+        ["--fault", "nonsense"],
+    ):
+        bad = CliRunner().invoke(sim, [*args, "--duration", "0.1", "--log", str(log)])
+        assert bad.exit_code == ExitCode.USAGE, bad.output
+
+
+def test_injector_is_deterministic_per_seed() -> None:
+    def lost(seed: int) -> list[bool]:
+        fw = CardFirmware(sim_params(RIG), seed=seed)
+        inj = FaultInjector(("drop:p=0.3",), seed=seed, node_id=1, period_s=T)
+        return [inj.tx(fw, [(0x101, b"\0" * 8)], 0.0) == [] for _ in range(200)]
+
+    a, b, c = lost(1), lost(1), lost(2)
+    assert a == b and a != c
+    assert 20 < sum(a) < 100  # 30 % of 200 = 60 +- 6.5
+
+
+def test_glitch_limit_scales_with_the_periods_since_the_last_sample() -> None:
+    # After missed feedback the previous sample is n periods old: a cart moving at its
+    # top speed covers n times the per-period step, which is no glitch.
+    from hil.control.safety import SafetyMonitor
+    from hil.errors import SafetyStop
+
+    step_m = RIG.safety.max_step_m
+    mon = SafetyMonitor(RIG)
+    mon.check_outputs((0.0, 0.0))
+    mon.check_outputs((1.5 * step_m, 0.0), periods=2)  # 0.75 step a period
+    with pytest.raises(SafetyStop, match=r"x jumped .* in 3 periods") as info:
+        mon.check_outputs((1.5 * step_m + 3.5 * step_m, 0.0), periods=3)
+    assert info.value.kind == "encoder_glitch"

@@ -1,0 +1,408 @@
+"""Tests of hil.runlog.recording (crash-safe MCAP writer) and hil.runlog.mcap_read
+(tolerant reader)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from mcap.reader import make_reader
+
+from hil.errors import ConfigError, HilError
+from hil.runlog.mcap_read import RunLogError, iter_messages, read_run
+from hil.runlog.recording import TOPICS, McapRecorder
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[2]
+WRITER_PROC = HERE.parent / "_writer_proc.py"
+
+
+class FakeClock:
+    """Manually advanced clock for the recorder's flush policy."""
+
+    def __init__(self) -> None:
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def _sample_messages() -> list[tuple[str, int, dict[str, Any]]]:
+    msgs: list[tuple[str, int, dict[str, Any]]] = []
+    for k in range(20):
+        t = k * 0.005
+        ns = k * 5_000_000
+        msgs.append(
+            (
+                "/feedback",
+                ns,
+                {
+                    "k": k,
+                    "t": t,
+                    "counts": [k, -k, 0, 0],
+                    "y": [0.001 * k, -0.01 * k],
+                    "card_time_s": t + 1e-4,
+                    "seq": k & 0xFFFF,
+                    "status": [1, 1, 0, 0],
+                },
+            )
+        )
+        msgs.append(
+            (
+                "/command",
+                ns,
+                {"k": k, "t": t, "u": 0.1 * k, "u_raw": 0.2 * k, "saturated": k % 2 == 0},
+            )
+        )
+        msgs.append(("/controller", ns, {"k": k, "e": [0.1, 0.2], "nn": {"w": [[1, 2], [3]]}}))
+        msgs.append(("/timing", ns, {"k": k, "late_us": 12.5, "compute_us": 80.0}))
+        msgs.append(
+            (
+                "/can/tx",
+                ns,
+                {"k": k, "t": t, "frames": [{"t": t, "id": 0x11, "data": "0500", "dlc": 2}]},
+            )
+        )
+        msgs.append(("/sim/truth", ns, {"k": k, "t": t, "state": [0.0, 0.0, 0.01, 0.0]}))
+        msgs.append(("/custom/topic", ns, {"anything": "goes", "k": k}))
+    return msgs
+
+
+def _expected_by_topic(
+    msgs: list[tuple[str, int, dict[str, Any]]],
+) -> dict[str, list[dict[str, Any]]]:
+    out: dict[str, list[dict[str, Any]]] = {}
+    for topic, ns, payload in msgs:
+        out.setdefault(topic, []).append({**payload, "log_time_ns": ns})
+    return out
+
+
+def test_round_trip_topics_metadata_events(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    msgs = _sample_messages()
+    with McapRecorder(path, profile="hil") as rec:
+        rec.run_config({"rig": "single", "period_s": 0.005, "gains": [1.5, 2.0], "where": path})
+        rec.metadata("card", {"fw": "1.2.3", "node_id": "1"})
+        rec.event(0.0, "start", "run started")
+        for topic, ns, payload in msgs:
+            rec.write(topic, ns, payload)
+        rec.event(0.1, "stop", "done")
+    log = read_run(path)
+
+    expected = _expected_by_topic(msgs)
+    expected["/events"] = [
+        {"t": 0.0, "kind": "start", "message": "run started", "log_time_ns": 0},
+        {"t": 0.1, "kind": "stop", "message": "done", "log_time_ns": 100_000_000},
+    ]
+    assert log.messages_by_topic == expected
+    assert not log.truncated
+    assert log.message_count == len(msgs) + 2
+    assert log.last_log_time_ns == 100_000_000
+    assert log.profile == "hil"
+    assert log.metadata["card"] == {"fw": "1.2.3", "node_id": "1"}
+    # run metadata values are JSON strings; a Path is stored as its str
+    assert json.loads(log.metadata["run"]["gains"]) == [1.5, 2.0]
+    assert log.run_config() == {
+        "rig": "single",
+        "period_s": 0.005,
+        "gains": [1.5, 2.0],
+        "where": str(path),
+    }
+    # iter_messages gives the same messages, in write order, without the added key
+    assert [(t, ns) for t, ns, _ in iter_messages(path)][1:-1] == [(t, ns) for t, ns, _ in msgs]
+
+
+def test_file_opens_with_mcap_standard_reader(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    msgs = _sample_messages()
+    with McapRecorder(path) as rec:
+        rec.metadata("card", {"fw": "1.2.3"})
+        for topic, ns, payload in msgs:
+            rec.write(topic, ns, payload)
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == len(msgs)
+        for channel in summary.channels.values():
+            assert channel.message_encoding == "json"
+            schema = summary.schemas[channel.schema_id]
+            assert schema.encoding == "jsonschema"
+            assert json.loads(schema.data)["type"] == "object"
+        got = [
+            (channel.topic, message.log_time, json.loads(message.data))
+            for _schema, channel, message in reader.iter_messages(log_time_order=False)
+        ]
+        assert got == msgs
+        assert [(m.name, m.metadata) for m in reader.iter_metadata()] == [("card", {"fw": "1.2.3"})]
+
+
+def test_schemas_are_valid_json_schema_and_match_messages(tmp_path: Path) -> None:
+    jsonschema = pytest.importorskip("jsonschema")
+    for spec in TOPICS.values():
+        jsonschema.Draft202012Validator.check_schema(json.loads(spec.schema_bytes()))
+    for topic, _ns, payload in _sample_messages():
+        if topic in TOPICS:
+            jsonschema.validate(payload, TOPICS[topic].schema)
+    # a sanitised NaN (null) is allowed by the float fields
+    jsonschema.validate({"k": 1, "t": 0.0, "u": None}, TOPICS["/command"].schema)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({"t": 0.0, "kind": "trip"}, TOPICS["/events"].schema)
+
+
+def _record_with_sizes(
+    path: Path, n_cycles: int
+) -> tuple[list[tuple[str, int]], list[int], list[int]]:
+    """Record 3 messages per cycle with a flush every 4 cycles; return the written
+    (topic, k), and the on-disk size and the number of messages written at each in-run
+    flush. Clock values are exact binary fractions so the flush cycles are exact."""
+    clock = FakeClock()
+    written: list[tuple[str, int]] = []
+    sizes: list[int] = []
+    counts: list[int] = []
+    with McapRecorder(path, flush_interval_s=1.0, clock=clock) as rec:
+        for k in range(n_cycles):
+            clock.now_s = k * 0.25
+            for topic in ("/feedback", "/command", "/timing"):
+                before = rec.flush_count
+                rec.write(topic, k * 5_000_000, {"k": k, "t": clock.now_s, "x": [k] * 3})
+                written.append((topic, k))
+                if rec.flush_count != before:
+                    sizes.append(os.path.getsize(path))
+                    counts.append(len(written))
+    return written, sizes, counts
+
+
+def test_every_flush_point_holds_everything_written_so_far(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    written, sizes, counts = _record_with_sizes(path, 40)
+    data = path.read_bytes()
+    # 1 s interval at 0.25 s per cycle: the first write of cycles 4, 8, ..., 36 flushes,
+    # when 3 k + 1 messages have been written
+    assert counts == [3 * k + 1 for k in range(4, 40, 4)]
+    cut = tmp_path / "cut.mcap"
+    for size, count in zip(sizes, counts, strict=True):
+        cut.write_bytes(data[:size])
+        log = read_run(cut)
+        got = [(t, p["k"]) for t, _ns, p in iter_messages(cut)]
+        assert got == written[:count]
+        assert log.truncated and log.message_count == count
+
+
+def test_truncated_at_any_byte_gives_a_prefix(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    written, sizes, _counts = _record_with_sizes(path, 40)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cuts = sorted({*range(0, len(data), 97), *sizes, *(s - 1 for s in sizes), len(data) - 1})
+    previous = 0
+    for n in cuts:
+        cut.write_bytes(data[:n])
+        log = read_run(cut)  # must never raise: cuts inside the magic read as empty
+        assert log.truncated
+        got = [(t, p["k"]) for t, _ns, p in iter_messages(cut)]
+        assert got == written[: len(got)], f"cut at {n}: not a prefix"
+        assert len(got) >= previous, f"cut at {n}: fewer messages than a shorter cut"
+        previous = len(got)
+        if n < 40:  # inside magic + header: nothing to recover
+            assert log.message_count == 0 and log.last_log_time_ns is None
+    # a cut inside the trailing magic loses no message
+    cut.write_bytes(data[:-1])
+    assert read_run(cut).message_count == len(written)
+    full = read_run(path)
+    assert not full.truncated and full.message_count == len(written)
+
+
+def test_flush_policy_interval_events_and_metadata(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    clock = FakeClock()
+    with McapRecorder(path, flush_interval_s=0.25, clock=clock) as rec:
+        for k in range(10):
+            clock.now_s = 0.01 * k  # stays below the interval
+            rec.write("/feedback", k, {"k": k})
+        # still in the chunk builder: a kill now would lose these (one interval's worth)
+        assert read_run(path).message_count == 0
+        clock.now_s = 0.25
+        rec.write("/feedback", 10, {"k": 10})
+        log = read_run(path)
+        assert [p["k"] for p in log.topic("/feedback")] == list(range(11))
+        rec.write("/feedback", 11, {"k": 11})
+        rec.event(0.26, "trip", "theta limit")  # an event is on disk at once
+        log = read_run(path)
+        assert log.topic("/events")[0]["kind"] == "trip"
+        assert log.message_count == 13
+        rec.metadata("note", {"a": "b"})
+        assert read_run(path).metadata["note"] == {"a": "b"}
+        assert read_run(path).truncated
+
+
+def test_nan_and_inf_stored_as_null(tmp_path: Path) -> None:
+    np = pytest.importorskip("numpy")
+    path = tmp_path / "run.mcap"
+    with McapRecorder(path) as rec:
+        rec.write("/command", 0, {"k": 0, "u": math.nan, "y": [1.0, math.inf, -math.inf]})
+        rec.write("/controller", 1, {"k": 1, "e": {"deep": [math.nan]}, "ok": 2.5})
+        rec.write("/controller", 2, {"k": 2, "e": np.array([0.5, np.nan]), "g": np.float32(2)})
+    log = read_run(path)
+    assert log.topic("/command") == [{"k": 0, "u": None, "y": [1.0, None, None], "log_time_ns": 0}]
+    assert log.topic("/controller") == [
+        {"k": 1, "e": {"deep": [None]}, "ok": 2.5, "log_time_ns": 1},
+        {"k": 2, "e": [0.5, None], "g": 2.0, "log_time_ns": 2},
+    ]
+
+    # the bytes on disk are strict JSON (no NaN/Infinity tokens)
+    def _reject(token: str) -> None:
+        raise AssertionError(f"non-standard JSON token {token}")
+
+    with open(path, "rb") as f:
+        for _s, _c, message in make_reader(f).iter_messages():
+            json.loads(message.data, parse_constant=_reject)
+
+
+def test_exception_in_with_block_finalises_and_close_is_idempotent(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with pytest.raises(RuntimeError, match="boom"), McapRecorder(path) as rec:
+        rec.write("/timing", 5, {"k": 0, "late_us": 1.0, "compute_us": 2.0})
+        raise RuntimeError("boom")
+    assert rec.closed
+    rec.close()  # second close: no error, file unchanged
+    log = read_run(path)
+    assert not log.truncated
+    assert log.topic("/timing") == [{"k": 0, "late_us": 1.0, "compute_us": 2.0, "log_time_ns": 5}]
+    with pytest.raises(ValueError, match="closed"):
+        rec.write("/timing", 6, {"k": 1})
+
+
+def test_optional_zstd_compression_round_trips(tmp_path: Path) -> None:
+    pytest.importorskip("zstandard")
+    from mcap.writer import CompressionType
+
+    path = tmp_path / "z.mcap"
+    with McapRecorder(path, compression=CompressionType.ZSTD) as rec:
+        for k in range(50):
+            rec.write("/timing", k, {"k": k, "late_us": 1.0, "compute_us": 2.0})
+    assert [p["k"] for p in read_run(path).topic("/timing")] == list(range(50))
+
+
+def test_invalid_inputs_to_recorder(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError):
+        McapRecorder(tmp_path / "never.mcap", flush_interval_s=0.0)
+    with McapRecorder(tmp_path / "run.mcap") as rec:
+        with pytest.raises(ValueError, match="log_time_ns"):
+            rec.write("/timing", -1, {"k": 0})
+        with pytest.raises(TypeError):
+            rec.write("/timing", 0, {"k": object()})
+        with pytest.raises(TypeError):
+            rec.metadata("bad", {"x": 1})  # type: ignore[dict-item]
+
+
+def test_not_mcap_and_empty_files(tmp_path: Path) -> None:
+    bogus = tmp_path / "bogus.mcap"
+    bogus.write_bytes(b"this is a text file, not MCAP\n")
+    with pytest.raises(RunLogError, match="not an MCAP file") as info:
+        read_run(bogus)
+    assert isinstance(info.value, HilError)
+    with pytest.raises(RunLogError, match="cannot open"):
+        read_run(tmp_path / "missing.mcap")
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    log = read_run(empty)
+    assert log.truncated and log.message_count == 0 and log.messages_by_topic == {}
+
+
+def test_corrupt_chunk_raises_but_zero_filled_tail_is_truncation(tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    with McapRecorder(path) as rec:
+        rec.write("/feedback", 0, {"k": 0, "marker": "ABCDEFGH"})
+        rec.flush()
+        good_size = os.path.getsize(path)
+        rec.write("/feedback", 1, {"k": 1})
+    data = bytearray(path.read_bytes())
+    # a power loss can leave zeros after the last data the OS wrote back
+    zeroed = tmp_path / "zeroed.mcap"
+    zeroed.write_bytes(bytes(data[:good_size]) + bytes(4096))
+    log = read_run(zeroed)
+    assert log.truncated and [p["k"] for p in log.topic("/feedback")] == [0]
+    # a flipped byte inside a complete chunk fails its CRC: corruption, not truncation
+    i = data.index(b"ABCDEFGH")
+    data[i] ^= 0x01
+    corrupt = tmp_path / "corrupt.mcap"
+    corrupt.write_bytes(bytes(data))
+    with pytest.raises(RunLogError, match="CRC"):
+        read_run(corrupt)
+
+
+def _read_lines(proc: subprocess.Popen[bytes], buf: bytearray, timeout_s: float) -> list[str]:
+    """Lines available from the child's stdout within timeout_s ([] on timeout or EOF)."""
+    assert proc.stdout is not None
+    fd = proc.stdout.fileno()
+    ready, _, _ = select.select([fd], [], [], timeout_s)
+    if not ready:
+        return []
+    chunk = os.read(fd, 65536)
+    if not chunk:
+        raise AssertionError(f"writer exited early (rc={proc.poll()})")
+    buf.extend(chunk)
+    *lines, rest = buf.split(b"\n")
+    buf[:] = rest
+    return [line.decode() for line in lines]
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL and select on pipes are POSIX")
+def test_sigkill_loses_at_most_one_flush_interval(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    flush_interval_s = 0.25
+    period_s = 0.005  # _writer_proc.PERIOD_S
+    cycles_per_flush = round(flush_interval_s / period_s)  # 50: the writer's clock is sim time
+    kill_after = 120
+    proc = subprocess.Popen(
+        [sys.executable, str(WRITER_PROC), str(path), str(flush_interval_s)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        bufsize=0,
+    )
+    buf = bytearray()
+    last_k = -1
+    try:
+        deadline = time.monotonic() + 60.0  # only a hang guard; no timing is asserted
+        while last_k < kill_after:
+            assert time.monotonic() < deadline, "writer made no progress"
+            lines = _read_lines(proc, buf, 1.0)
+            if lines:
+                last_k = int(lines[-1])
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+        assert proc.stdout is not None and proc.stderr is not None
+        proc.stdout.close()
+        stderr = proc.stderr.read().decode()
+        proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL, stderr
+
+    log = read_run(path)
+    assert log.truncated
+    ks = [p["k"] for p in log.topic("/feedback")]
+    # a prefix: every cycle from 0, none missing, and /command in step with /feedback
+    assert ks == list(range(len(ks)))
+    assert [p["k"] for p in log.topic("/command")] == ks[: len(log.topic("/command"))]
+    assert len(log.topic("/command")) >= len(ks) - 1
+    # the writer had finished cycle last_k before the kill. Its flush clock is sim time,
+    # so it flushed at some cycle c > last_k - (cycles_per_flush + 1) (the +1 allows for
+    # float rounding of k * period_s), and a flush at c holds /feedback of cycle c; one
+    # more cycle of margin on top
+    assert ks[-1] >= last_k - cycles_per_flush - 1
+    assert log.topic("/events")[0]["kind"] == "start"
