@@ -21,6 +21,17 @@ Policy:
   zero-filled tail (opcode 0 is reserved), which a filesystem can leave after a power
   loss: it is treated as the end of the data, with ``truncated=True``.
 * Messages of channels whose encoding is not ``json`` are skipped (with a warning).
+
+Shapes. Payloads are given back in the shape the run's code uses, for logs written before
+and after the recorder adopted Foxglove's shapes (:mod:`hil.runlog.recording`):
+
+* ``/events`` and ``/sim/events``: ``{"t", "kind", "message"}``, plus ``"level"`` (a
+  lower-case ``foxglove.LogLevel`` name, e.g. ``"error"``) when the file has one. A
+  ``foxglove.Log`` message gives ``kind`` from its ``name`` and ``t`` from its ``t`` (or,
+  without one, from its ``timestamp``); a message of the old shape is left as it is.
+* ``/controller``: ``w`` and ``w_next`` as lists of rows ``[I, P, D]``; the file's
+  ``{"I": [...], "P": [...], "D": [...]}`` is turned back into that, the old list of
+  lists is left as it is.
 """
 
 from __future__ import annotations
@@ -51,6 +62,45 @@ _MESSAGE_HEADER: Final = struct.Struct("<HIQQ")  # channel id, sequence, log tim
 _RUN_METADATA: Final = (
     "run"  # same as hil.runlog.recording.RUN_METADATA (no import: reader stands alone)
 )
+#: hil.runlog.recording.WEIGHT_ROWS: the row keys of /controller's w and w_next, in order.
+_WEIGHT_ROWS: Final = ("I", "P", "D")
+_WEIGHT_FIELDS: Final = ("w", "w_next")
+#: foxglove.LogLevel names by value (lower case, as RunLog gives them).
+_LEVEL_NAMES: Final = ("unknown", "debug", "info", "warning", "error", "fatal")
+
+
+def _event(payload: dict[str, Any]) -> dict[str, Any]:
+    """A ``foxglove.Log`` event as ``{t, kind, message[, level, file, line]}``."""
+    name = payload.get("name")
+    if "kind" in payload or not isinstance(name, str):
+        return payload  # the old shape (or not an event at all): as it is
+    t = payload.get("t")
+    if not isinstance(t, int | float) or isinstance(t, bool):
+        stamp = payload.get("timestamp")
+        stamp = stamp if isinstance(stamp, dict) else {}
+        t = int(stamp.get("sec", 0)) + int(stamp.get("nsec", 0)) * 1e-9
+    out: dict[str, Any] = {"t": t, "kind": name, "message": payload.get("message", "")}
+    level = payload.get("level")
+    if isinstance(level, int) and 0 <= level < len(_LEVEL_NAMES):
+        out["level"] = _LEVEL_NAMES[level]
+    if payload.get("file"):
+        out["file"] = payload["file"]
+        out["line"] = payload.get("line", 0)
+    return out
+
+
+def _controller(payload: dict[str, Any]) -> dict[str, Any]:
+    """``w``/``w_next`` written as rows by node, back to lists of rows."""
+    for field in _WEIGHT_FIELDS:
+        rows = payload.get(field)
+        if isinstance(rows, dict):
+            width = max((len(r) for r in rows.values() if isinstance(r, list)), default=0)
+            payload[field] = [rows.get(name, [0.0] * width) for name in _WEIGHT_ROWS]
+    return payload
+
+
+_SHAPES: Final = {"/events": _event, "/sim/events": _event, "/controller": _controller}
+"""Per topic: the function that gives a file payload the run's shape (module docstring)."""
 
 
 class RunLogError(HilError):
@@ -63,8 +113,9 @@ class RunLog:
 
     Attributes:
         path: the file read.
-        messages_by_topic: decoded JSON payloads per topic, in file order; each dict also
-            has the message's log time under ``"log_time_ns"`` (int, ns).
+        messages_by_topic: decoded JSON payloads per topic, in file order and in the run's
+            shapes (module docstring); each dict also has the message's log time under
+            ``"log_time_ns"`` (int, ns).
         metadata: MCAP metadata records by name (a later record of the same name wins).
         truncated: True if the file does not end with a complete footer and magic (the
             recorder did not close it), whatever was recovered.
@@ -266,12 +317,16 @@ class _Scanner:
 def iter_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """Yield ``(topic, log_time_ns, payload)`` for every message recoverable, in file order.
 
+    Payloads are in the run's shapes (module docstring).
+
     Stops quietly at a truncation (see the module docstring for the policy).
 
     Raises:
         RunLogError: the file cannot be opened, is not an MCAP file or is corrupt.
     """
-    yield from _Scanner(os.fspath(path)).messages()
+    for topic, log_time_ns, payload in _Scanner(os.fspath(path)).messages():
+        shape = _SHAPES.get(topic)
+        yield topic, log_time_ns, (payload if shape is None else shape(payload))
 
 
 def read_run(path: str | os.PathLike[str]) -> RunLog:
@@ -285,7 +340,9 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
     by_topic: dict[str, list[dict[str, Any]]] = {}
     count = 0
     last: int | None = None
-    for topic, log_time_ns, payload in scanner.messages():
+    for topic, log_time_ns, raw in scanner.messages():
+        shape = _SHAPES.get(topic)
+        payload = raw if shape is None else shape(raw)
         payload["log_time_ns"] = log_time_ns
         bucket = by_topic.get(topic)
         if bucket is None:

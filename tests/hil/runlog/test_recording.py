@@ -100,8 +100,8 @@ def test_round_trip_topics_metadata_events(tmp_path: Path) -> None:
 
     expected = _expected_by_topic(msgs)
     expected["/events"] = [
-        {"t": 0.0, "kind": "start", "message": "run started", "log_time_ns": 0},
-        {"t": 0.1, "kind": "stop", "message": "done", "log_time_ns": 100_000_000},
+        {"t": 0.0, "kind": "start", "message": "run started", "level": "info", "log_time_ns": 0},
+        {"t": 0.1, "kind": "stop", "message": "done", "level": "info", "log_time_ns": 10**8},
     ]
     assert log.messages_by_topic == expected
     assert not log.truncated
@@ -154,8 +154,9 @@ def test_schemas_are_valid_json_schema_and_match_messages(tmp_path: Path) -> Non
     for topic, _ns, payload in _sample_messages():
         if topic in TOPICS:
             jsonschema.validate(payload, TOPICS[topic].schema)
-    # a sanitised NaN (null) is allowed by the float fields
-    jsonschema.validate({"k": 1, "t": 0.0, "u": None}, TOPICS["/command"].schema)
+    # null is no number (Foxglove types a field once): the recorder leaves such values out
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({"k": 1, "t": 0.0, "u": None}, TOPICS["/command"].schema)
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({"t": 0.0, "kind": "trip"}, TOPICS["/events"].schema)
 
@@ -246,19 +247,22 @@ def test_flush_policy_interval_events_and_metadata(tmp_path: Path) -> None:
         assert read_run(path).truncated
 
 
-def test_nan_and_inf_stored_as_null(tmp_path: Path) -> None:
+def test_none_nan_and_inf_left_out_of_objects_null_in_arrays(tmp_path: Path) -> None:
     np = pytest.importorskip("numpy")
     path = tmp_path / "run.mcap"
     with McapRecorder(path) as rec:
         rec.write("/command", 0, {"k": 0, "u": math.nan, "y": [1.0, math.inf, -math.inf]})
-        rec.write("/controller", 1, {"k": 1, "e": {"deep": [math.nan]}, "ok": 2.5})
+        rec.write("/controller", 1, {"k": 1, "e": {"deep": [math.nan], "x": None}, "ok": 2.5})
         rec.write("/controller", 2, {"k": 2, "e": np.array([0.5, np.nan]), "g": np.float32(2)})
+        rec.write("/feedback", 3, {"k": 3, "t": 0.0, "card_time_s": None, "note": "null"})
     log = read_run(path)
-    assert log.topic("/command") == [{"k": 0, "u": None, "y": [1.0, None, None], "log_time_ns": 0}]
+    assert log.topic("/command") == [{"k": 0, "y": [1.0, None, None], "log_time_ns": 0}]
     assert log.topic("/controller") == [
         {"k": 1, "e": {"deep": [None]}, "ok": 2.5, "log_time_ns": 1},
         {"k": 2, "e": [0.5, None], "g": 2.0, "log_time_ns": 2},
     ]
+    # an absent value is absent; the text "null" in a string is kept
+    assert log.topic("/feedback") == [{"k": 3, "t": 0.0, "note": "null", "log_time_ns": 3}]
 
     # the bytes on disk are strict JSON (no NaN/Infinity tokens)
     def _reject(token: str) -> None:
