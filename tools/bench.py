@@ -18,15 +18,26 @@ card on ``vcan`` (python-can's virtual bus when the kernel has no vcan0):
 * a per-component breakdown (µs per lockstep cycle, logging on) from one instrumented run:
   each component's own time, excluding the components it calls.
 
+``--live`` measures only the live view (issue #10): 200 Hz real-time runs and lockstep
+runs of the single rig, logging on, alternating three variants: no live view, the live
+view serving with no client, and the live view with a Foxglove WebSocket client
+(``websockets``, in a process of its own, as Foxglove is) subscribed to every topic;
+lateness, missed deadlines, compute and what the client received.
+
+    python tools/bench.py --live [--live-seconds 10] [--repeats 2]
+
 Prints only; the machine (nproc, CPU model, Python, load average) comes first.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -40,10 +51,11 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hil.control.design import build_controller
-from hil.control.loop import ControlLoop, FrameCollector, LoopStatus
+from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
+from hil.errors import HilError
 from hil.rig.backends import open_backend
 from hil.run.runner import RunOptions, configured_rig, run_once
-from hil.runlog.recording import McapRecorder
+from hil.runlog.recording import McapRecorder, MessageSink
 
 RIGS = ("single", "double")
 PERIOD_S = 0.005  # both rig presets run at 200 Hz
@@ -95,7 +107,8 @@ def print_machine() -> None:
     print(f"- OS: {platform.platform()}")
     print(
         f"- python-can {package_version('python-can')}, mcap {package_version('mcap')}, "
-        f"numpy {package_version('numpy')}"
+        f"numpy {package_version('numpy')}, foxglove-sdk {package_version('foxglove-sdk')}, "
+        f"websockets {package_version('websockets')}"
     )
     print(f"- load average at start: {load_average()}")
     print()
@@ -474,6 +487,219 @@ def breakdown(rig: str, seconds: float, log_path: Path) -> tuple[dict[str, float
 # --- report ------------------------------------------------------------------------------
 
 
+# --- live view (issue #10) ---------------------------------------------------------------
+
+
+class LiveClient:
+    """A Foxglove WebSocket client in a process of its own (as Foxglove is): subscribes to
+    every channel the server advertises and counts the message frames it receives. Runs
+    ``python tools/bench.py --live-client URL``; :meth:`close` ends it and reads its counts.
+    """
+
+    def __init__(self, url: str) -> None:
+        self.messages = 0
+        self.bytes = 0
+        self._proc = subprocess.Popen(
+            [sys.executable, __file__, "--live-client", url],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert self._proc.stdout is not None
+        line = self._proc.stdout.readline()
+        if line.strip() != "connected":
+            self._proc.kill()
+            raise RuntimeError(f"live client could not connect to {url}: {line!r}")
+
+    def close(self) -> None:
+        """Stop the client (closing its stdin) and read what it received."""
+        out, _ = self._proc.communicate(timeout=30)
+        counts = json.loads(out.strip().splitlines()[-1])
+        self.messages, self.bytes = counts["messages"], counts["bytes"]
+
+
+def live_client_main(url: str) -> int:
+    """``--live-client URL``: subscribe to everything; print ``connected``, then, when
+    stdin closes, ``{"messages": N, "bytes": B}``."""
+    import websockets
+    from websockets.typing import Subprotocol
+
+    from hil.runlog.live import SUBPROTOCOL
+
+    counts = {"messages": 0, "bytes": 0}
+
+    async def client() -> None:
+        loop = asyncio.get_running_loop()
+        stdin_closed = loop.run_in_executor(None, sys.stdin.read)
+        async with websockets.connect(url, subprotocols=[Subprotocol(SUBPROTOCOL)]) as ws:
+            await ws.recv()  # serverInfo
+            print("connected", flush=True)
+            next_id = 0
+            while not stdin_closed.done():
+                try:
+                    frame = await asyncio.wait_for(ws.recv(), 0.1)
+                except TimeoutError:
+                    continue
+                if isinstance(frame, bytes):
+                    counts["messages"] += 1
+                    counts["bytes"] += len(frame)
+                    continue
+                msg = json.loads(frame)
+                if msg.get("op") == "advertise":
+                    subs = [
+                        {"id": next_id + i, "channelId": ch["id"]}
+                        for i, ch in enumerate(msg["channels"])
+                    ]
+                    next_id += len(subs)
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+
+    try:
+        asyncio.run(client())
+    except Exception as err:
+        print(f"error: {err!r}", flush=True)
+        return 1
+    print(json.dumps(counts), flush=True)
+    return 0
+
+
+def run_with_sinks(
+    rig: str, seconds: float, log_path: Path, *, lockstep: bool, sinks: list[MessageSink]
+) -> tuple[RunSummary, str]:
+    """The pieces of ``run_once`` (rig, controller, backend with the frame tap, logged
+    loop) with ``sinks`` on the recorder; the summary and the error that ended it ("")."""
+    opts = RunOptions(
+        backend="vcan",
+        rig=rig,
+        lockstep=lockstep,
+        duration_s=seconds,
+        assignments=() if lockstep else RELAXED_TRIPS,
+    )
+    rig_cfg = configured_rig(opts)
+    controller = build_controller(
+        opts.controller, rig_cfg, eta=opts.eta, eta_mode=opts.eta_mode, gains=opts.gains
+    )
+    frames = FrameCollector()
+    backend = open_backend(
+        opts.backend,
+        rig_cfg,
+        lockstep=lockstep,
+        seed=opts.seed,
+        initial_angle_rad=opts.initial_angle_rad,
+        tap=frames.tap,
+        sim_options=opts.sim_options,
+    )
+    error = ""
+    try:
+        with McapRecorder(log_path, sinks=sinks) as rec:
+            loop = ControlLoop(
+                backend.card,
+                controller,
+                rig_cfg,
+                recorder=rec,
+                lockstep=lockstep,
+                frames=frames,
+                truth=backend.truth,
+            )
+            try:
+                loop.run(seconds)
+            except HilError as err:
+                error = f"{type(err).__name__}: {err}"
+    finally:
+        backend.close()
+    return loop.summary, error
+
+
+LIVE_VARIANTS = ("no live view", "live view, no client", "live view + client (all topics)")
+
+
+def live_variant(
+    variant: str, seconds: float, log_path: Path, *, lockstep: bool
+) -> tuple[RunSummary, str, int, int]:
+    """One run of ``variant``: summary, error, messages and bytes the client received."""
+    from hil.runlog.live import LiveView
+
+    if variant == LIVE_VARIANTS[0]:
+        summary, error = run_with_sinks("single", seconds, log_path, lockstep=lockstep, sinks=[])
+        return summary, error, 0, 0
+    with LiveView(port=0) as view:
+        client = LiveClient(view.url) if variant == LIVE_VARIANTS[2] else None
+        try:
+            summary, error = run_with_sinks(
+                "single", seconds, log_path, lockstep=lockstep, sinks=[view]
+            )
+            time.sleep(0.3)  # let the last frames arrive before counting
+        finally:
+            if client is not None:
+                client.close()
+    if client is None:
+        return summary, error, 0, 0
+    return summary, error, client.messages, client.bytes
+
+
+def live_main(seconds: float, repeats: int) -> int:
+    """``--live``: the live view's cost, three variants alternating, real time and lockstep."""
+    try:
+        import foxglove  # noqa: F401
+        import websockets  # noqa: F401
+    except ImportError as err:
+        print(f"--live needs foxglove-sdk and websockets (pip install -e '.[test]'): {err}")
+        return 2
+    print(
+        f"live view: single rig, logging on, {repeats} repeats x {seconds:g} s per variant "
+        "(variants alternate); real time with the trips relaxed ("
+        + ", ".join(f"{k} = {v}" for k, v in RELAXED_TRIPS)
+        + ") so that a stall of the machine does not end a run"
+    )
+    print()
+    with tempfile.TemporaryDirectory(prefix="hil-bench-live-") as tmp:
+        log_path = Path(tmp) / "live.mcap"
+        run_with_sinks("single", 0.5, log_path, lockstep=True, sinks=[])  # warm-up
+        for lockstep in (False, True):
+            results: dict[str, list[tuple[RunSummary, str, int, int]]] = {
+                v: [] for v in LIVE_VARIANTS
+            }
+            for rep in range(repeats):
+                order = LIVE_VARIANTS if rep % 2 == 0 else tuple(reversed(LIVE_VARIANTS))
+                for variant in order:
+                    results[variant].append(
+                        live_variant(variant, seconds, log_path, lockstep=lockstep)
+                    )
+            mode = "lockstep" if lockstep else "real time, 200 Hz"
+            print(f"## Live view, {mode} (median over the repeats; per run in brackets)")
+            print()
+            print(
+                "| variant | cycles | lateness p99 / max (µs) | missed deadlines "
+                "| compute median / p99 (µs) | client received (messages, kB/s) |"
+            )
+            print("|---|---|---|---|---|---|")
+            for variant, runs in results.items():
+                sums = [r[0] for r in runs]
+                errors = [r[1] for r in runs if r[1]]
+                received = (
+                    f"{median([float(r[2]) for r in runs]):.0f}, "
+                    f"{median([r[3] / max(r[0].duration_s, PERIOD_S) / 1e3 for r in runs]):.0f}"
+                    if variant == LIVE_VARIANTS[2]
+                    else "—"
+                )
+                late = (
+                    f"{median([x.late_p99_us for x in sums]):.1f} / "
+                    f"{median([x.late_max_us for x in sums]):.0f} "
+                    f"({', '.join(f'{x.late_p99_us:.0f}' for x in sums)})"
+                    if not lockstep
+                    else "— (lockstep)"
+                )
+                print(
+                    f"| {variant} | {median([float(x.cycles) for x in sums]):.0f} | {late} "
+                    f"| {median([float(x.missed_deadlines) for x in sums]):.0f} "
+                    f"| {median([x.compute_median_us for x in sums]):.1f} / "
+                    f"{median([x.compute_p99_us for x in sums]):.1f} "
+                    f"({', '.join(f'{x.compute_median_us:.1f}' for x in sums)}) "
+                    f"| {received} |" + (f" ended early: {'; '.join(errors)}" if errors else "")
+                )
+            print()
+    return 0
+
+
 def median(values: list[float]) -> float:
     """Median (nan for no values)."""
     return statistics.median(values) if values else float("nan")
@@ -492,7 +718,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep-seconds", type=float, default=None, help="simulated s per run")
     ap.add_argument("--repeats", type=int, default=None, help="lockstep repeats per variant")
     ap.add_argument("--no-breakdown", action="store_true", help="skip the component breakdown")
+    ap.add_argument("--live", action="store_true", help="only the live view's cost (issue #10)")
+    ap.add_argument("--live-seconds", type=float, default=10.0, help="--live: s per run")
+    ap.add_argument("--live-client", metavar="URL", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.live_client:
+        return live_client_main(args.live_client)
     rt_seconds = args.rt_seconds if args.rt_seconds is not None else (10.0 if args.quick else 60.0)
     ls_seconds = args.lockstep_seconds or (10.0 if args.quick else 30.0)
     repeats = args.repeats or (3 if args.quick else 5)
@@ -501,6 +732,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"command: python tools/bench.py {' '.join(sys.argv[1:] if argv is None else argv)}")
     print()
     print_machine()
+    if args.live:
+        return live_main(args.live_seconds, args.repeats or 2)
     print(
         f"lockstep: {repeats} repeats x {ls_seconds:g} s simulated per rig and variant, "
         f"logging on/off alternating; real time: {rt_seconds:g} s at 200 Hz (single rig)"

@@ -22,7 +22,16 @@ set-membership test (the subscriptions are tracked through foxglove-sdk's
 one call into foxglove-sdk, which copies the bytes into each subscriber's queue and
 returns; the sending happens on the SDK's own threads. The queue is bounded
 (``backlog`` messages per client): a client that cannot keep up loses its oldest
-messages, never the loop's time. tools/bench.py ``--live`` measures both cases.
+messages, never the loop's time.
+
+Handing a message over can wake the SDK's sender thread, and on a busy 2-core machine
+that wake-up took ~50 µs from the thread that made it (tools/bench.py ``--live``: the
+compute time, feedback to command, rose from ~150 to ~250 µs with a client subscribed to
+every topic). The loop writes ``/feedback`` and ``/controller`` inside that window, so
+messages of the *held* topics (:data:`HELD_TOPICS`) wait and go out just before the next
+message of another topic (``/command``, written once the command is on the bus), which
+put the compute time back where it is without a client. A held message waits until the
+cycle's next message of another topic, 64 held messages, or :meth:`LiveView.close`.
 """
 
 from __future__ import annotations
@@ -37,7 +46,14 @@ from typing import Any, Final, cast
 from hil.errors import BackendUnavailable, ConfigError
 from hil.runlog.recording import TopicSpec
 
-__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "SUBPROTOCOL", "LiveView", "parse_address"]
+__all__ = [
+    "DEFAULT_HOST",
+    "DEFAULT_PORT",
+    "HELD_TOPICS",
+    "SUBPROTOCOL",
+    "LiveView",
+    "parse_address",
+]
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +65,13 @@ DEFAULT_PORT: Final = 8765
 
 SUBPROTOCOL: Final = "foxglove.sdk.v1"
 """The WebSocket subprotocol foxglove-sdk's server speaks."""
+
+HELD_TOPICS: Final = frozenset({"/feedback", "/controller"})
+"""Topics the loop writes between a cycle's feedback and its command: their messages are
+handed to foxglove-sdk with the next message of another topic (module docstring)."""
+
+_MAX_HELD: Final = 64
+"""Held messages are handed over anyway once this many wait."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -123,6 +146,7 @@ class LiveView:
         port: TCP port (0: any free port; see :attr:`port`).
         name: server name shown by Foxglove.
         backlog: messages queued per client before its oldest are dropped.
+        held_topics: topics whose messages wait for the next message of another topic.
 
     Raises:
         BackendUnavailable: foxglove-sdk is not installed (``pip install 'hil[live]'``), or
@@ -136,6 +160,7 @@ class LiveView:
         *,
         name: str = "hil",
         backlog: int = 1024,
+        held_topics: frozenset[str] = HELD_TOPICS,
     ) -> None:
         try:
             import foxglove
@@ -147,6 +172,8 @@ class LiveView:
         self._context = foxglove.Context()
         self._subscriptions = _Subscriptions()
         self._channels: list[Any] = []
+        self._held_topics = held_topics
+        self._held: list[tuple[Callable[[bytes, int], None], bytes, int]] = []
         self._failed = False
         self._closed = False
         try:
@@ -195,30 +222,63 @@ class LiveView:
         channel_id = ch.id()
         subscribed = self._subscriptions.channel_ids
         send_raw = ch.base.log  # the SDK's own call, without the wrapper's type dispatch
+        held = self._held
+        release = self._release
 
-        def send(data: bytes, log_time_ns: int) -> None:
+        if topic in self._held_topics:
+
+            def send(data: bytes, log_time_ns: int) -> None:
+                if channel_id in subscribed:
+                    held.append((send_raw, data, log_time_ns))
+                    if len(held) >= _MAX_HELD:  # a writer of held topics only
+                        release()
+
+            return send
+
+        def send_now(data: bytes, log_time_ns: int) -> None:
+            if held:
+                release()
             if channel_id not in subscribed or self._failed:
                 return
             try:
                 send_raw(data, log_time_ns)
             except Exception as err:
-                # The run and its log matter more than the view: stop feeding it.
-                self._failed = True
-                log.warning("live view: sending on %s failed (%s); view stopped", topic, err)
+                self._fail(topic, err)
 
-        return send
+        return send_now
+
+    def _release(self) -> None:
+        """Hand the held messages to the SDK, in the order they were written."""
+        held = list(self._held)
+        self._held.clear()
+        if self._failed:
+            return
+        for send_raw, data, log_time_ns in held:
+            try:
+                send_raw(data, log_time_ns)
+            except Exception as err:
+                self._fail("a held topic", err)
+                return
+
+    def _fail(self, topic: str, err: Exception) -> None:
+        # The run and its log matter more than the view: stop feeding it.
+        self._failed = True
+        log.warning("live view: sending on %s failed (%s); view stopped", topic, err)
 
     def close(self) -> None:
         """Stop the server (clients are disconnected). Idempotent."""
         if self._closed:
             return
         self._closed = True
+        self._release()
+        # The server first: closing a channel while a client is connected unadvertises it
+        # and races with that client's subscription.
+        self._server.stop()
         for ch in self._channels:
             try:
                 ch.close()
             except Exception as err:
                 log.debug("live view: closing a channel: %s", err)
-        self._server.stop()
 
     def __enter__(self) -> LiveView:
         return self

@@ -471,3 +471,61 @@ def test_live_view_serves_recorded_messages(tmp_path: Path) -> None:
     for log_time_ns, payload in got["messages"]:
         assert log_time_ns == on_file[payload["k"]]["log_time_ns"]
         assert {**payload, "log_time_ns": log_time_ns} == on_file[payload["k"]]
+
+
+def test_parse_address() -> None:
+    from hil.errors import ConfigError
+    from hil.runlog.live import parse_address
+
+    assert parse_address("8765") == ("127.0.0.1", 8765)
+    assert parse_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
+    assert parse_address("localhost:0") == ("localhost", 0)
+    assert parse_address("[::1]:8765") == ("::1", 8765)
+    for bad in ("", "port", "127.0.0.1:", "127.0.0.1:70000", "::1:8765", "[nope]:1", ":8765"):
+        with pytest.raises(ConfigError, match="--foxglove"):
+            parse_address(bad)
+
+
+def test_live_view_errors_are_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("foxglove")
+    from hil.errors import BackendUnavailable
+    from hil.runlog.live import LiveView
+
+    with LiveView(port=0) as view:
+        with pytest.raises(BackendUnavailable, match=r"cannot serve the live view.*in use"):
+            LiveView(port=view.port)
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # as if not installed
+    with pytest.raises(BackendUnavailable, match=r"pip install 'hil\[live\]'"):
+        LiveView(port=0)
+
+
+def _resolves(schema: Mapping[str, Any], fields: str) -> bool:
+    """Whether a Foxglove message path's field part (``.w.P[1]``) exists in ``schema``."""
+    node: Mapping[str, Any] = schema
+    for part in fields.strip(".").split("."):
+        name, _bracket, index = part.partition("[")
+        sub = node.get("properties", {}).get(name)
+        if not isinstance(sub, Mapping):
+            return False
+        if index:
+            if sub.get("type") != "array" or not index.rstrip("]").isdigit():
+                return False
+            sub = sub["items"]
+        node = sub
+    return node.get("type") in ("number", "integer", "boolean")
+
+
+def test_layout_paths_exist_in_the_schemas() -> None:
+    """docs/foxglove-layout.json plots fields the schemas have (file and live alike: the
+    live view advertises the same schemas) and its Log panels show foxglove.Log topics."""
+    layout = json.loads((REPO / "docs" / "foxglove-layout.json").read_text())
+    paths = [p["value"] for c in layout["configById"].values() for p in c.get("paths", [])]
+    assert "/controller.w.P[1]" in paths and "/controller.w.D[1]" in paths
+    for path in paths:
+        topic, dot, fields = path.partition(".")
+        assert dot and topic in TOPICS, path
+        assert _resolves(TOPICS[topic].schema, fields), path
+    logs = [c["topicToRender"] for k, c in layout["configById"].items() if k.startswith("RosOut!")]
+    assert sorted(logs) == ["/events", "/sim/events"]
+    assert {TOPICS[t].schema_name for t in logs} == {"foxglove.Log"}
+    assert not _resolves(TOPICS["/controller"].schema, ".w[1][1]")  # the old path is gone
