@@ -17,7 +17,7 @@ from sim_backend.firmware import (
     PulseDisturbance,
 )
 from sim_backend.params import SimParams
-from sim_backend.physics import Truth
+from sim_backend.truth import Truth
 
 __all__ = [
     "CardEvent",

@@ -20,7 +20,7 @@ from typing import ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
 from sim_backend.firmware import CardEvent, CardFirmware, FirmwareStats, Frame
-from sim_backend.physics import Truth
+from sim_backend.truth import Truth
 
 __all__ = ["FirmwareNode"]
 

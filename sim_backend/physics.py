@@ -1,33 +1,10 @@
 """Nonlinear cart-pendulum physics of the simulated rig, with the card's cart servo.
 
-Model
------
-Generalised coordinates ``q = [x, theta1(, theta2)]``: cart position along the
-track (m) and *absolute* link angles from upright (rad), counter-clockwise
-positive with +x to the right, so link ``i``'s tip is at
-``x - sum_j L_j sin(theta_j)`` (docs/architecture.md). The links are rigid
-bodies with their inertia about the centre of mass. With
-
-* ``h_j = m_j c_j + L_j * sum_{i>j} m_i`` (first moment of everything above joint j),
-* ``M_xx = M + sum m``, ``M_xj = -h_j cos(theta_j)``,
-* ``M_jj = J_j + m_j c_j^2 + L_j^2 sum_{i>j} m_i``, ``M_jk = L_j h_k cos(theta_j - theta_k)``
-  (j < k),
-
-Lagrange's equations (no small-angle shortcut) are ::
-
-    M_xx xdd + sum_j M_xj thdd_j = Q_x - sum_j h_j sin(th_j) thd_j^2 + M_tot g sin(alpha)
-    M_xj xdd + sum_k M_jk thdd_k = Q_j - sum_{k!=j} L_min h_max sin(th_j - th_k) thd_k^2
-                                   + g h_j sin(th_j - alpha)
-
-where ``alpha`` is the track tilt (positive: the +x end is lower; the angles are
-measured from the track normal, as the encoders on the cart see them, so the
-balanced position on a tilted track is ``theta = alpha``). ``Q`` holds the drive
-force, friction (viscous + tanh-smoothed Coulomb on the cart, viscous on the
-relative joint velocities) and the external forces; a horizontal force ``F_p``
-at the top link's tip enters through the Jacobian as ``Q_x += F_p``,
-``Q_j -= L_j cos(theta_j) F_p``. The system ``M(q) qdd = f`` is solved in closed
-form each evaluation (Schur complement on the cart row; plain floats, because
-numpy on 3x3 arrays costs more than the whole evaluation).
+The state of the simulated rig and its integration: :class:`CartPendulum` holds the cart
+and link state, advances it with classical RK4 under the card's cart servo and the rail,
+and latches the encoders. The equations of motion themselves (generalised coordinates,
+signs, friction, tilt, external forces) are :mod:`sim_backend.rig_model`; the ground
+truth snapshot is :class:`sim_backend.truth.Truth`.
 
 Cart servo (the card's axis, as on Googol rigs)
 -----------------------------------------------
@@ -51,11 +28,8 @@ Integration: classical RK4 at a fixed sub-step of ``1 / rk4_hz``.
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
-from typing import Any
 
 import numpy as np
 
@@ -68,6 +42,8 @@ from sim_backend.params import (
     ServoParams,
     SimParams,
 )
+from sim_backend.rig_model import COULOMB_SMOOTHING_MPS, AccFn, RigModel, pack_state
+from sim_backend.truth import Truth
 
 __all__ = [
     "COULOMB_SMOOTHING_MPS",
@@ -77,14 +53,6 @@ __all__ = [
     "Truth",
     "wrap_int32",
 ]
-
-_log = logging.getLogger(__name__)
-
-COULOMB_SMOOTHING_MPS = 1e-3
-"""Coulomb friction is ``Fc * tanh(xdot / COULOMB_SMOOTHING_MPS)``: a sign()
-would make the ODE discontinuous at rest and RK4 would chatter."""
-
-_TWO_PI = 2.0 * math.pi
 
 
 def wrap_int32(value: int) -> int:
@@ -100,73 +68,6 @@ def _clamped_ref(a_ref: float, v_ref: float, vmax: float) -> tuple[float, float]
     if v_ref <= -vmax:
         return (0.0 if a_ref < 0.0 else a_ref), -vmax
     return a_ref, v_ref
-
-
-@dataclass(frozen=True, slots=True)
-class Truth:
-    """Ground truth of the simulated rig at ``t_s`` (for logging and tests, never for control).
-
-    Attributes:
-        t_s: simulation time, s.
-        x_m, xdot_mps: cart position and velocity.
-        theta_rad, thetadot_radps: absolute link angles from upright (unwrapped)
-            and their rates, lower link first.
-        cart_force_N: drive force at ``t_s`` (after saturation; 0 when disabled).
-        a_ref_mps2: the servo's effective acceleration reference.
-        v_ref_mps: the servo's velocity reference.
-        drive_enabled: the drive state during the last step.
-        at_stop: -1 / +1 when the cart is at the -/+ end stop, else 0.
-        limit_min, limit_max: the limit switches (|x| >= limit_switch_m).
-    """
-
-    t_s: float
-    x_m: float
-    xdot_mps: float
-    theta_rad: tuple[float, ...]
-    thetadot_radps: tuple[float, ...]
-    cart_force_N: float
-    a_ref_mps2: float
-    drive_enabled: bool
-    at_stop: int
-    limit_min: bool
-    limit_max: bool
-    v_ref_mps: float = 0.0
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict (tuples become lists), keys in field order.
-
-        Spelt out rather than ``dataclasses.asdict`` (which recurses through every field
-        and costs ~10x more): it runs once per logged cycle. ``_check_truth_to_dict``
-        proves at import that it has the same keys, in the same order, as ``asdict``.
-        """
-        return {
-            "t_s": self.t_s,
-            "x_m": self.x_m,
-            "xdot_mps": self.xdot_mps,
-            "theta_rad": list(self.theta_rad),
-            "thetadot_radps": list(self.thetadot_radps),
-            "cart_force_N": self.cart_force_N,
-            "a_ref_mps2": self.a_ref_mps2,
-            "drive_enabled": self.drive_enabled,
-            "at_stop": self.at_stop,
-            "limit_min": self.limit_min,
-            "limit_max": self.limit_max,
-            "v_ref_mps": self.v_ref_mps,
-        }
-
-
-def _check_truth_to_dict() -> None:
-    """Fail at import if :meth:`Truth.to_dict` and ``dataclasses.asdict`` disagree."""
-    t = Truth(0.5, 0.1, -0.2, (0.3, 0.4), (-0.5, 0.6), 1.5, -2.5, True, -1, True, False, 0.7)
-    ref = asdict(t)
-    ref["theta_rad"] = list(t.theta_rad)
-    ref["thetadot_radps"] = list(t.thetadot_radps)
-    got = t.to_dict()
-    if list(got.items()) != list(ref.items()):
-        raise RuntimeError("sim_backend.physics: Truth.to_dict disagrees with its fields")
-
-
-_check_truth_to_dict()
 
 
 class CartPendulum:
@@ -221,8 +122,10 @@ class CartPendulum:
                 "cart_coulomb_N / velocity_gain_Ns_per_m"
             )
 
-        self._setup_constants()
-        self._acc = self._make_acc()
+        self.model = RigModel(plant)
+        """The equations of motion this plant integrates."""
+        self._mtot = plant.total_mass_kg
+        self._acc: AccFn = self.model.acc
         tau = servo.tau_s
         self._tau = tau
         self._e_half = math.exp(-0.5 * self._h / tau)
@@ -244,87 +147,6 @@ class CartPendulum:
         """Build from the full :class:`SimParams` of a rig."""
         return cls(params.plant, params.servo, params.rail, params.encoders, params.rk4_hz)
 
-    # --- constants -----------------------------------------------------------
-
-    def _setup_constants(self) -> None:
-        p = self.plant
-        links = p.links
-        n = len(links)
-        masses = [lk.mass_kg for lk in links]
-        self._mtot = p.total_mass_kg
-        self._ca = math.cos(p.track_tilt_rad)
-        self._sa = math.sin(p.track_tilt_rad)
-        # h_j and the constant parts of the mass matrix (see module docstring).
-        self._hj = [
-            links[j].mass_kg * links[j].com_m + links[j].length_m * sum(masses[j + 1 :])
-            for j in range(n)
-        ]
-        self._djj = [
-            links[j].inertia_kgm2
-            + links[j].mass_kg * links[j].com_m ** 2
-            + links[j].length_m ** 2 * sum(masses[j + 1 :])
-            for j in range(n)
-        ]
-        self._c12 = links[0].length_m * self._hj[1] if n == 2 else 0.0
-        self._lengths = [lk.length_m for lk in links]
-        self._bj = [lk.joint_viscous_Nms_per_rad for lk in links]
-
-    # --- dynamics ------------------------------------------------------------
-
-    def _rhs(
-        self, x: float, xd: float, th: Sequence[float], thd: Sequence[float], fx: float, fp: float
-    ) -> tuple[float, list[float], list[float], list[float]]:
-        """Mass-matrix blocks and right-hand side at a state (slow generic path).
-
-        Returns ``(f0, b, f, Dflat)`` with ``M = [[M_tot, b^T], [b, D]]``,
-        ``M qdd = [f0, f]``, where ``fx`` is every horizontal cart force except
-        the tip force ``fp``; D is returned row-major.
-        """
-        p = self.plant
-        g = p.gravity_mps2
-        ca, sa = self._ca, self._sa
-        n = self.n_links
-        s = [math.sin(t) for t in th]
-        c = [math.cos(t) for t in th]
-        hj = self._hj
-        f0 = fx + fp + self._mtot * g * sa - sum(hj[j] * s[j] * thd[j] ** 2 for j in range(n))
-        b = [-hj[j] * c[j] for j in range(n)]
-        f = [g * hj[j] * (s[j] * ca - c[j] * sa) - self._lengths[j] * c[j] * fp for j in range(n)]
-        # Joint friction: joint 1 acts on thd1, joint 2 on thd2 - thd1.
-        f[0] -= self._bj[0] * thd[0]
-        if n == 1:
-            return f0, b, f, [self._djj[0]]
-        rel = thd[1] - thd[0]
-        f[0] += self._bj[1] * rel
-        f[1] -= self._bj[1] * rel
-        s12 = math.sin(th[0] - th[1])
-        f[0] -= self._c12 * s12 * thd[1] ** 2
-        f[1] += self._c12 * s12 * thd[0] ** 2
-        d12 = self._c12 * math.cos(th[0] - th[1])
-        return f0, b, f, [self._djj[0], d12, d12, self._djj[1]]
-
-    @staticmethod
-    def _solve_d(dflat: list[float], v: list[float]) -> list[float]:
-        if len(v) == 1:
-            return [v[0] / dflat[0]]
-        d11, d12, _, d22 = dflat
-        det = d11 * d22 - d12 * d12
-        return [(d22 * v[0] - d12 * v[1]) / det, (d11 * v[1] - d12 * v[0]) / det]
-
-    def _state_split(self, state: Sequence[float]) -> tuple[float, float, list[float], list[float]]:
-        n = self.n_links
-        if len(state) != 2 + 2 * n:
-            raise ValueError(f"state must have {2 + 2 * n} entries, got {len(state)}")
-        st = [float(v) for v in state]
-        return st[0], st[1], st[2::2], st[3::2]
-
-    @staticmethod
-    def _pack(xd: float, xdd: float, thd: list[float], thdd: list[float]) -> tuple[float, ...]:
-        out = [xd, xdd]
-        for w, a in zip(thd, thdd, strict=True):
-            out += [w, a]
-        return tuple(out)
-
     def force_derivative(
         self,
         state: Sequence[float],
@@ -332,60 +154,24 @@ class CartPendulum:
         ext_cart_force_N: float = 0.0,
         ext_pole_force_N: float = 0.0,
     ) -> tuple[float, ...]:
-        """Time derivative of ``state`` (paper ordering) with a given drive force.
-
-        The full nonlinear dynamics with friction, tilt and external forces, no
-        servo and no rail (the end stops are not modelled here). This is the
-        same code that :meth:`step` integrates.
-
-        Args:
-            state: ``[x, xdot, theta1, theta1dot(, theta2, theta2dot)]`` (m, m/s, rad, rad/s).
-            force_N: horizontal drive force on the cart.
-            ext_cart_force_N: extra horizontal force on the cart.
-            ext_pole_force_N: horizontal force at the top link's tip.
-
-        Returns:
-            ``d state / dt`` in the same ordering.
+        """Time derivative of ``state`` with a given drive force, no servo, no rail: see
+        :meth:`sim_backend.rig_model.RigModel.force_derivative` (N, paper ordering).
 
         Raises:
             ValueError: wrong state length.
         """
-        _x, xd, th, thd = self._state_split(state)
-        two = self.n_links == 2
-        xdd, thdd1, thdd2 = self._acc(
-            xd,
-            th[0],
-            thd[0],
-            th[1] if two else 0.0,
-            thd[1] if two else 0.0,
-            float(force_N) + float(ext_cart_force_N),
-            float(ext_pole_force_N),
-            0,
-        )
-        return self._pack(xd, xdd, thd, [thdd1, thdd2] if two else [thdd1])
+        return self.model.force_derivative(state, force_N, ext_cart_force_N, ext_pole_force_N)
 
     def accel_driven_derivative(
         self, state: Sequence[float], u_mps2: float, ext_pole_force_N: float = 0.0
     ) -> tuple[float, ...]:
-        """Time derivative of ``state`` for an *ideal acceleration-driven* cart, ``xdd = u``.
-
-        This is the design assumption of hil.control.model (the cart follows the commanded
-        acceleration exactly); the links obey the full nonlinear equations with
-        joint friction, tilt and the tip force.
-
-        Args:
-            state: ``[x, xdot, theta1, theta1dot(, theta2, theta2dot)]``.
-            u_mps2: cart acceleration.
-            ext_pole_force_N: horizontal force at the top link's tip.
+        """Time derivative of ``state`` for an ideal acceleration-driven cart (``xdd = u``,
+        m/s^2): see :meth:`sim_backend.rig_model.RigModel.accel_driven_derivative`.
 
         Raises:
             ValueError: wrong state length.
         """
-        x, xd, th, thd = self._state_split(state)
-        _f0, b, f, dflat = self._rhs(x, xd, th, thd, 0.0, ext_pole_force_N)
-        rhs = [fi - bi * u_mps2 for fi, bi in zip(f, b, strict=True)]
-        thdd = self._solve_d(dflat, rhs)
-        return self._pack(xd, float(u_mps2), thd, thdd)
+        return self.model.accel_driven_derivative(state, u_mps2, ext_pole_force_N)
 
     # --- servo ------------------------------------------------------------------
 
@@ -396,111 +182,6 @@ class CartPendulum:
         return fmax if f > fmax else (-fmax if f < -fmax else f)
 
     # --- integration -----------------------------------------------------------
-
-    def _make_acc(self) -> Any:
-        """The hot-path dynamics, specialised for 1 or 2 links, constants bound
-        as closure cells (an attribute lookup per constant would double the cost).
-
-        ``acc(xd, th1, thd1, th2, thd2, f_cart, fp, contact) -> (xdd, thdd1, thdd2)``
-        where ``f_cart`` is the drive plus external cart force (friction and the
-        tilt are added here) and ``fp`` the tip force; for one link th2/thd2 are
-        ignored and thdd2 is 0.
-        """
-        p = self.plant
-        sin, cos, tanh = math.sin, math.cos, math.tanh
-        g = p.gravity_mps2
-        ca, sa = self._ca, self._sa
-        mt = self._mtot
-        f_tilt = mt * g * sa
-        bc = p.cart_viscous_Ns_per_m
-        fc = p.cart_coulomb_N
-        ivs = 1.0 / COULOMB_SMOOTHING_MPS
-        h1 = self._hj[0]
-        gh1 = g * h1
-        ln1 = self._lengths[0]
-        bj1 = self._bj[0]
-
-        if self.n_links == 1:
-            i_d = 1.0 / self._djj[0]
-
-            def acc1(
-                xd: float,
-                th1: float,
-                thd1: float,
-                th2: float,
-                thd2: float,
-                f_cart: float,
-                fp: float,
-                contact: int,
-            ) -> tuple[float, float, float]:
-                s1 = sin(th1)
-                c1 = cos(th1)
-                b1 = -h1 * c1
-                f0 = f_cart + fp + f_tilt - bc * xd - fc * tanh(xd * ivs) - h1 * s1 * thd1 * thd1
-                f1 = gh1 * (s1 * ca - c1 * sa) - bj1 * thd1 - ln1 * c1 * fp
-                xdd = (f0 - b1 * f1 * i_d) / (mt - b1 * b1 * i_d)
-                if contact and xdd * contact > 0.0:
-                    xdd = 0.0
-                return xdd, (f1 - b1 * xdd) * i_d, 0.0
-
-            return acc1
-
-        h2 = self._hj[1]
-        gh2 = g * h2
-        ln2 = self._lengths[1]
-        bj2 = self._bj[1]
-        d11, d22 = self._djj
-        c12 = self._c12
-
-        def acc2(
-            xd: float,
-            th1: float,
-            thd1: float,
-            th2: float,
-            thd2: float,
-            f_cart: float,
-            fp: float,
-            contact: int,
-        ) -> tuple[float, float, float]:
-            s1 = sin(th1)
-            c1 = cos(th1)
-            s2 = sin(th2)
-            c2 = cos(th2)
-            d = th1 - th2
-            s12 = sin(d)
-            d12 = c12 * cos(d)
-            b1 = -h1 * c1
-            b2 = -h2 * c2
-            rel = bj2 * (thd2 - thd1)
-            f0 = (
-                f_cart
-                + fp
-                + f_tilt
-                - bc * xd
-                - fc * tanh(xd * ivs)
-                - h1 * s1 * thd1 * thd1
-                - h2 * s2 * thd2 * thd2
-            )
-            f1 = (
-                gh1 * (s1 * ca - c1 * sa)
-                - bj1 * thd1
-                + rel
-                - ln1 * c1 * fp
-                - c12 * s12 * thd2 * thd2
-            )
-            f2 = gh2 * (s2 * ca - c2 * sa) - rel - ln2 * c2 * fp + c12 * s12 * thd1 * thd1
-            i_det = 1.0 / (d11 * d22 - d12 * d12)
-            # y = D^-1 f, z = D^-1 b (explicit 2x2 inverse)
-            y1 = (d22 * f1 - d12 * f2) * i_det
-            y2 = (d11 * f2 - d12 * f1) * i_det
-            z1 = (d22 * b1 - d12 * b2) * i_det
-            z2 = (d11 * b2 - d12 * b1) * i_det
-            xdd = (f0 - b1 * y1 - b2 * y2) / (mt - b1 * z1 - b2 * z2)
-            if contact and xdd * contact > 0.0:
-                xdd = 0.0
-            return xdd, y1 - z1 * xdd, y2 - z2 * xdd
-
-        return acc2
 
     def _integrate(
         self,
@@ -668,8 +349,7 @@ class CartPendulum:
         """Plastic impact at a stop: M dq = e_x lambda with xdot+ = 0,
         hence d(thetadot) = D^-1 b xdot (b = -h_j cos theta_j)."""
         xd = self._xd
-        _f0, b, _f, dflat = self._rhs(self._x, xd, self._th, self._thd, 0.0, 0.0)
-        dthd = self._solve_d(dflat, [bi * xd for bi in b])
+        dthd = self.model.impact_rate_jump(self._x, xd, self._th, self._thd)
         self._thd = [w + d for w, d in zip(self._thd, dthd, strict=True)]
         self._xd = 0.0
 
@@ -773,7 +453,7 @@ class CartPendulum:
 
     def state(self) -> tuple[float, ...]:
         """The mechanical state in the paper ordering ``[x, xdot, theta1, theta1dot, ...]``."""
-        return self._pack(self._x, self._xd, list(self._th), list(self._thd))
+        return pack_state(self._x, self._xd, list(self._th), list(self._thd))
 
     def set_state(
         self,
@@ -837,29 +517,8 @@ class CartPendulum:
         )
 
     def energy_j(self) -> float:
-        """Total mechanical energy, J: kinetic + potential, potential zero with
-        the cart at x = 0 and every centre of mass at pivot height."""
-        p = self.plant
-        g = p.gravity_mps2
-        ca, sa = self._ca, self._sa
-        xd = self._xd
-        ke = 0.5 * p.cart_mass_kg * xd * xd
-        pe = -p.cart_mass_kg * g * sa * self._x
-        # Walk up the chain: position/velocity of each joint, then of each COM.
-        jx, jy, jvx, jvy = self._x, 0.0, xd, 0.0
-        for link, th, w in zip(p.links, self._th, self._thd, strict=True):
-            s, c = math.sin(th), math.cos(th)
-            gx = jx - link.com_m * s
-            gy = jy + link.com_m * c
-            gvx = jvx - link.com_m * c * w
-            gvy = jvy - link.com_m * s * w
-            ke += 0.5 * link.mass_kg * (gvx * gvx + gvy * gvy) + 0.5 * link.inertia_kgm2 * w * w
-            pe += link.mass_kg * g * (ca * gy - sa * gx)
-            jx -= link.length_m * s
-            jy += link.length_m * c
-            jvx -= link.length_m * c * w
-            jvy -= link.length_m * s * w
-        return ke + pe
+        """Total mechanical energy now, J (:meth:`sim_backend.rig_model.RigModel.energy_j`)."""
+        return self.model.energy_j(self._x, self._xd, self._th, self._thd)
 
     # --- encoders ----------------------------------------------------------------
 

@@ -14,7 +14,7 @@ from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
 from sim_backend.can_node import SimCanNode
 from sim_backend.firmware import CardFirmware
-from tests.sim_backend.test_firmware import make_params
+from tests.sim_backend.sim_fixtures import make_params
 
 GENEROUS_TIMEOUT_S = 10.0  # only ever an upper bound, never a timing assertion
 

@@ -1,5 +1,6 @@
-"""Tests of the simulated plant: dynamics vs. the design model, energy, free fall,
-servo, rail, encoders, parameter validation.
+"""Tests of the simulated plant (sim_backend.physics.CartPendulum): energy, free fall,
+servo, rail, encoders, parameter validation. The equations of motion alone are
+tests/sim_backend/test_rig_model.py.
 
 Expected numbers come from first principles (hand formulas in the tests), not
 from the code under test.
@@ -8,131 +9,15 @@ from the code under test.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import math
-import tomllib
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-from firmware_protocol.messages import CommandMode
-from hil.control.model import linear_model
-from sim_backend.params import EncoderParams, PlantParams, RailParams, SimParams
+from sim_backend.params import EncoderParams, PlantParams, SimParams
 from sim_backend.physics import CartPendulum, wrap_int32
-
-RIGS = Path(__file__).resolve().parents[2] / "hil" / "rig" / "rigs"
-ACC = CommandMode.ACCELERATION
-VEL = CommandMode.VELOCITY
-
-
-def rig_doc(name: str) -> dict[str, Any]:
-    with (RIGS / f"{name}.toml").open("rb") as f:
-        return tomllib.load(f)
-
-
-def make_sim(
-    name: str,
-    *,
-    frictionless: bool = False,
-    wide_rail: bool = False,
-    plant_changes: dict[str, Any] | None = None,
-    servo_changes: dict[str, Any] | None = None,
-) -> CartPendulum:
-    params = SimParams.from_dict(rig_doc(name))
-    plant = params.plant
-    if frictionless:
-        plant = dataclasses.replace(
-            plant,
-            cart_viscous_Ns_per_m=0.0,
-            cart_coulomb_N=0.0,
-            links=tuple(
-                dataclasses.replace(lk, joint_viscous_Nms_per_rad=0.0) for lk in plant.links
-            ),
-        )
-    if plant_changes:
-        plant = dataclasses.replace(plant, **plant_changes)
-    servo = params.servo
-    if servo_changes:
-        servo = dataclasses.replace(servo, **servo_changes)
-    rail = RailParams(100.0, 99.0, 98.0) if wide_rail else params.rail
-    return CartPendulum(plant, servo, rail, params.encoders, params.rk4_hz)
-
-
-# --- (1) linearisation matches the analytic design model ------------------------------
-
-
-def numeric_jacobian(sim: CartPendulum) -> tuple[np.ndarray, np.ndarray]:
-    n = 2 + 2 * sim.n_links
-    eps = 1e-6
-    a = np.zeros((n, n))
-    for j in range(n):
-        dp = [0.0] * n
-        dm = [0.0] * n
-        dp[j] = eps
-        dm[j] = -eps
-        fp = np.array(sim.accel_driven_derivative(dp, 0.0))
-        fm = np.array(sim.accel_driven_derivative(dm, 0.0))
-        a[:, j] = (fp - fm) / (2 * eps)
-    zero = [0.0] * n
-    b = (
-        np.array(sim.accel_driven_derivative(zero, eps))
-        - np.array(sim.accel_driven_derivative(zero, -eps))
-    ) / (2 * eps)
-    return a, b.reshape(n, 1)
-
-
-def assert_close_1pct(numeric: np.ndarray, analytic: np.ndarray) -> None:
-    scale = np.abs(analytic).max()
-    # Element-wise 1 %, with an absolute floor for the structural zeros.
-    np.testing.assert_allclose(numeric, analytic, rtol=0.01, atol=1e-6 * scale)
-
-
-@pytest.mark.parametrize("name", ["single", "double"])
-def test_jacobian_matches_design_model(name: str) -> None:
-    doc = rig_doc(name)
-    sim = make_sim(name)
-    a_num, b_num = numeric_jacobian(sim)
-    a_an, b_an = linear_model(doc["plant"], doc["rig"]["kind"])
-    assert_close_1pct(a_num, a_an)
-    assert_close_1pct(b_num, b_an)
-
-
-def test_single_preset_first_principles() -> None:
-    # theta'' = m g l / (I + m l^2) theta + m l / (I + m l^2) u, issue #2: "26 theta + 2.7 u"
-    m, l_com, inertia, g = 0.109, 0.25, 0.0034, 9.81
-    d0 = inertia + m * l_com**2
-    assert m * g * l_com / d0 == pytest.approx(26.18, abs=0.01)
-    assert m * l_com / d0 == pytest.approx(2.668, abs=0.001)
-    a_num, b_num = numeric_jacobian(make_sim("single"))
-    assert a_num[3, 2] == pytest.approx(26.18, rel=2e-3)
-    assert b_num[3, 0] == pytest.approx(2.668, rel=2e-3)
-    assert b_num[1, 0] == pytest.approx(1.0)
-
-
-@pytest.mark.parametrize("name", ["single", "double"])
-def test_force_and_accel_driven_paths_agree(name: str) -> None:
-    # Full dynamics with a force F give some xdd; prescribing that xdd to the
-    # acceleration-driven equations must give the same link accelerations.
-    sim = make_sim(name)
-    n = sim.n_links
-    state = [0.1, 0.3, 0.4, -1.2] + ([-0.3, 2.0] if n == 2 else [])
-    d_force = sim.force_derivative(state, 7.0, ext_cart_force_N=0.5, ext_pole_force_N=0.2)
-    d_acc = sim.accel_driven_derivative(state, d_force[1], ext_pole_force_N=0.2)
-    np.testing.assert_allclose(d_force, d_acc, rtol=1e-9, atol=1e-12)
-
-
-def test_single_force_input_at_upright_by_hand() -> None:
-    # Frictionless, upright at rest: (M+m) xdd - m l thdd = F ; -m l xdd + (I+m l^2) thdd = 0
-    sim = make_sim("single", frictionless=True)
-    big_m, m, l_com, inertia = 1.096, 0.109, 0.25, 0.0034
-    d0 = inertia + m * l_com**2
-    xdd = 1.0 / ((big_m + m) - (m * l_com) ** 2 / d0)
-    d = sim.force_derivative([0.0, 0.0, 0.0, 0.0], 1.0)
-    assert d[1] == pytest.approx(xdd, rel=1e-12)
-    assert d[3] == pytest.approx(m * l_com * xdd / d0, rel=1e-12)
-
+from tests.sim_backend.sim_fixtures import ACC, VEL, make_sim, rig_doc
 
 # --- (2) energy -------------------------------------------------------------------------
 

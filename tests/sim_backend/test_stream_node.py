@@ -24,7 +24,7 @@ from firmware_protocol import messages as m
 from firmware_protocol.serial_framing import Deframer, encode_frame, encode_message
 from sim_backend.firmware import CardFirmware
 from sim_backend.stream_node import CobsCodec, StreamNode
-from tests.sim_backend.test_firmware import CART_CPM, PERIOD_S, POLE_CPR, make_params
+from tests.sim_backend.sim_fixtures import CART_CPM, PERIOD_S, POLE_CPR, make_params
 
 WAIT_S = 5.0  # generous: only a failing test waits this long
 LOST_S = 0.3  # how long to wait for an answer that must never come
