@@ -10,12 +10,8 @@ Depends only on ``firmware_protocol`` (never on ``hil`` or ``drivers``)::
 from __future__ import annotations
 
 from sim_backend.can_node import SimCanNode
-from sim_backend.firmware import (
-    CardEvent,
-    CardFirmware,
-    FirmwareStats,
-    PulseDisturbance,
-)
+from sim_backend.card_types import CardEvent, FirmwareStats, PulseDisturbance
+from sim_backend.firmware import CardFirmware
 from sim_backend.params import SimParams
 from sim_backend.truth import Truth
 

@@ -31,8 +31,9 @@ from typing import Any, ClassVar, Final
 
 import can
 
+from sim_backend.card_types import Frame
 from sim_backend.faults import ERROR_FRAME, FaultInjector, RxVerdict
-from sim_backend.firmware import CardFirmware, Frame
+from sim_backend.firmware import CardFirmware
 from sim_backend.node import FirmwareNode
 
 __all__ = ["DEFAULT_RX_TIMEOUT_S", "SimCanNode"]

@@ -48,9 +48,10 @@ import struct
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Final, Protocol, TypeAlias
+from typing import Final, Protocol
 
 from firmware_protocol.messages import AXIS_COUNT, FaultCode, MessageId
+from sim_backend.card_types import Frame
 from sim_backend.fault_plan import (
     FAULT_KINDS,
     Burst,
@@ -102,9 +103,6 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
-
-Frame: TypeAlias = tuple[int, bytes]
-"""One CAN frame ``(arbitration_id, data)`` (as :data:`sim_backend.firmware.Frame`)."""
 
 ERROR_FRAME: Final[Frame] = (-1, b"")
 """Stands for a CAN error frame in :meth:`FaultInjector.tx`'s output (bus-off)."""

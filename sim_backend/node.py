@@ -19,7 +19,8 @@ from types import TracebackType
 from typing import ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
-from sim_backend.firmware import CardEvent, CardFirmware, FirmwareStats, Frame
+from sim_backend.card_types import CardEvent, FirmwareStats, Frame
+from sim_backend.firmware import CardFirmware
 from sim_backend.truth import Truth
 
 __all__ = ["FirmwareNode"]

@@ -50,8 +50,8 @@ from typing import ClassVar, Final, cast
 import can
 
 from firmware_protocol.messages import BITRATE
+from sim_backend.card_types import Frame
 from sim_backend.faults import Transport
-from sim_backend.firmware import Frame
 from sim_backend.stream_node import (
     StreamCodec,
     StreamNode,

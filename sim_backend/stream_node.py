@@ -45,8 +45,9 @@ from collections.abc import Callable
 from typing import ClassVar, Final, Protocol, Self
 
 from firmware_protocol.serial_framing import Deframer, DeframerStats, encode_frame
+from sim_backend.card_types import Frame
 from sim_backend.faults import FaultInjector, RxVerdict, Transport
-from sim_backend.firmware import CardFirmware, Frame
+from sim_backend.firmware import CardFirmware
 from sim_backend.node import FirmwareNode
 from sim_backend.pty_link import PtyLink, open_pty
 

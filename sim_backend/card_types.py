@@ -1,0 +1,142 @@
+"""The values a simulated card's firmware takes and gives, whatever implements it.
+
+:class:`sim_backend.firmware.CardFirmware` takes :class:`PulseDisturbance` and an
+:data:`InitialState`, exchanges :data:`Frame` values with its node, and reports
+:class:`CardEvent` and :class:`FirmwareStats`; the nodes (:mod:`sim_backend.node`) and
+:mod:`sim_backend.faults` use the same types. This module depends on nothing of
+sim_backend.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, NamedTuple, TypeAlias
+
+__all__ = [
+    "CardEvent",
+    "FirmwareStats",
+    "Frame",
+    "InitialState",
+    "PulseDisturbance",
+    "split_initial_state",
+]
+
+Frame: TypeAlias = tuple[int, bytes]
+"""One CAN frame: ``(arbitration_id, data)``."""
+
+InitialState: TypeAlias = (
+    float | Sequence[float] | tuple[float, float, Sequence[float], Sequence[float]]
+)
+"""A start angle for every link (rad), a flat paper-ordered state vector, or
+``(x_m, xdot_mps, thetas_rad, thetadots_radps)``."""
+
+
+@dataclass(frozen=True, slots=True)
+class PulseDisturbance:
+    """A rectangular force pulse applied to the plant (never seen by the host).
+
+    Attributes:
+        t_start_s: start, s of simulation time (not card time: a reboot does not move it).
+        width_s: duration, s; rounded to whole RK4 sub-steps.
+        force_N: horizontal force, N (positive towards +x).
+        target: ``"cart"`` (on the cart body) or ``"pole"`` (at the top link's tip).
+
+    Raises:
+        ValueError: non-finite values, negative start, non-positive width, bad target.
+    """
+
+    t_start_s: float
+    width_s: float
+    force_N: float
+    target: Literal["cart", "pole"] = "cart"
+
+    def __post_init__(self) -> None:
+        if not all(math.isfinite(v) for v in (self.t_start_s, self.width_s, self.force_N)):
+            raise ValueError(f"PulseDisturbance values must be finite: {self!r}")
+        if self.t_start_s < 0.0:
+            raise ValueError(f"PulseDisturbance.t_start_s must be >= 0, got {self.t_start_s}")
+        if self.width_s <= 0.0:
+            raise ValueError(f"PulseDisturbance.width_s must be > 0, got {self.width_s}")
+        if self.target not in ("cart", "pole"):
+            raise ValueError(
+                f"PulseDisturbance.target must be 'cart' or 'pole', got {self.target!r}"
+            )
+
+
+class CardEvent(NamedTuple):
+    """Something the card did that a post-mortem wants to know.
+
+    Attributes:
+        t_s: simulation time, s.
+        kind: ``"watchdog"``, ``"limit_min"``, ``"limit_max"``, ``"estop"``,
+            ``"drive"``, ``"bus"`` (faults, the lower-case FaultCode name),
+            ``"enable"``, ``"disable"``, ``"clear_fault"``, ``"reboot"`` or
+            ``"fault_injected"`` (:mod:`sim_backend.faults`).
+        message: human-readable detail.
+    """
+
+    t_s: float
+    kind: str
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class FirmwareStats:
+    """Counters of a :class:`CardFirmware` (a snapshot).
+
+    Attributes:
+        frames_rx: every frame given to ``handle``.
+        malformed: frames for this node that failed to decode (dropped).
+        foreign: frames for another node id, or not an 11-bit id (ignored).
+        ignored_frames: well-formed card-to-host frames carrying this node id.
+        ignored_commands: Commands for an axis without a drive or a disabled drive.
+        syncs: Syncs answered.
+        commands: Commands received (applied or not).
+        faults_latched: faults latched on any axis.
+    """
+
+    frames_rx: int = 0
+    malformed: int = 0
+    foreign: int = 0
+    ignored_frames: int = 0
+    ignored_commands: int = 0
+    syncs: int = 0
+    commands: int = 0
+    faults_latched: int = 0
+
+
+def split_initial_state(
+    state: InitialState, n_links: int
+) -> tuple[float, float, list[float], list[float]]:
+    """``(x_m, xdot_mps, thetas_rad, thetadots_radps)`` of an :data:`InitialState` for a rig
+    of ``n_links`` links.
+
+    Raises:
+        ValueError: not one of the three forms, or the wrong number of values.
+    """
+
+    def is_num(v: object) -> bool:
+        return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+    def floats(v: Any) -> list[float]:
+        return [float(v)] if is_num(v) else [float(e) for e in v]
+
+    try:
+        if is_num(state):
+            return 0.0, 0.0, [float(state)] * n_links, [0.0] * n_links  # type: ignore[arg-type]
+        items: list[Any] = list(state)  # type: ignore[arg-type]
+        if len(items) == 4 and not all(is_num(v) for v in items):
+            x, xd, ths, thds = items
+            return float(x), float(xd), floats(ths), floats(thds)
+        if len(items) == 2 + 2 * n_links and all(is_num(v) for v in items):
+            flat = [float(v) for v in items]
+            return flat[0], flat[1], flat[2::2], flat[3::2]
+    except TypeError:
+        pass
+    raise ValueError(
+        "initial_state must be an angle, a flat state of "
+        f"{2 + 2 * n_links} numbers or (x, xdot, thetas, thetadots), got {state!r}"
+    )
