@@ -23,13 +23,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.campaigns.sweep import (
-    Campaign,
-    parse_campaign,
-    plan_batches,
-    run_batch,
-    worker_environment,
-)
+from hil.campaigns.sweep.campaign import Campaign
+from hil.campaigns.sweep.execution import plan_batches, worker_environment
+from hil.campaigns.sweep.parsing import parse_campaign
+from hil.campaigns.sweep.runs import run_batch
 
 CAMPAIGN = """
 [campaign]

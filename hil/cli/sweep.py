@@ -32,7 +32,7 @@ def _print_summary(campaign: Any, outcome: Any, n_bins: int) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    from hil.campaigns.sweep import stability_summary, stop_kind_counts
+    from hil.campaigns.sweep.summary import stability_summary, stop_kind_counts
 
     console = Console()
     table = Table(title=f"{campaign.name}: stable fraction per parameter bin")
@@ -128,7 +128,9 @@ def sweep(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-    from hil.campaigns.sweep import load_campaign, plot_stability_map, run_campaign
+    from hil.campaigns.sweep.execution import run_campaign
+    from hil.campaigns.sweep.parsing import load_campaign
+    from hil.campaigns.sweep.summary import plot_stability_map
 
     try:
         campaign = load_campaign(campaign_file)

@@ -1,0 +1,215 @@
+"""One run of a campaign and its metrics: the unit of work a worker executes.
+
+Holds :func:`run_batch` (some runs, one row each), the per-run lockstep simulation through
+:func:`hil.run.runner.run_once`, the metrics computed from its summary and MCAP log
+(:func:`metric_columns` names them in file order), and :func:`toml_dumps` (a worker
+writes each run's rig document as a TOML file).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.campaigns.sweep.campaign import Campaign, run_pulses
+from hil.campaigns.sweep.sampling import RunSpec
+from hil.errors import ConfigError, HilError
+from hil.rig.config import dump_toml
+
+__all__ = ["metric_columns", "one_line", "run_batch", "toml_dumps"]
+
+
+def toml_dumps(doc: Mapping[str, Any]) -> str:
+    """Serialise a plain TOML document (:func:`hil.rig.config.dump_toml`).
+
+    Raises:
+        ValueError: a value TOML cannot hold (None, an object).
+    """
+    try:
+        return dump_toml(doc)
+    except ConfigError as err:
+        raise ValueError(str(err)) from err
+
+
+def _weight_columns(names: Sequence[str]) -> list[str]:
+    return [f"w{i}_{n}" for i in (1, 2, 3) for n in names]
+
+
+def metric_columns(campaign: Campaign) -> list[tuple[str, str]]:
+    """(column, arrow type) of the metrics, in file order."""
+    names = campaign.output_names
+    cols: list[tuple[str, str]] = [("stable", "bool"), ("stop_kind", "str"), ("error", "str")]
+    for group in campaign.metrics:
+        if group == "rms_theta":
+            cols += [(f"rms_{n}_rad", "float") for n in names[1:]]
+        elif group == "weights":
+            cols += [(c, "float") for c in _weight_columns(names)]
+        elif group in ("cycles", "saturated_cycles"):
+            cols.append((group, "int"))
+        else:
+            cols.append((group, "float"))
+    return cols
+
+
+def _finite_or_none(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
+def _run_metrics(
+    campaign: Campaign,
+    spec: RunSpec,
+    summary: Any,
+    stop_kind: str | None,
+    feedback: list[dict[str, Any]],
+    last_controller: dict[str, Any] | None,
+) -> dict[str, Any]:
+    names = campaign.output_names
+    crit = campaign.stability
+    t = np.asarray([m["t"] for m in feedback], dtype=np.float64)
+    th = np.asarray([m["y"][1:] for m in feedback], dtype=np.float64).reshape(
+        len(feedback), len(names) - 1
+    )
+    window = t >= campaign.duration_s - crit.window_s - 1e-9
+    expected = max(1, round(campaign.duration_s / _period_s(campaign)))
+    ran_out = stop_kind is None and summary.cycles >= expected
+    stable = bool(
+        ran_out and window.any() and float(np.max(np.abs(th[window]))) < crit.theta_max_rad
+    )
+    recovery: float | None = None
+    pulse = campaign.run_pulse(spec)
+    if stable and pulse is not None:
+        ref = th[window].mean(axis=0)
+        after = t >= pulse.t_start_s - 1e-9
+        outside = np.any(np.abs(th - ref) >= crit.recovery_band_rad, axis=1) & after
+        if outside.any():
+            last = float(t[np.nonzero(outside)[0][-1]])
+            recovery = last + _period_s(campaign) - pulse.t_start_s
+        else:
+            recovery = 0.0
+    values: dict[str, Any] = {
+        "max_abs_x_m": float(summary.max_abs_x_m),
+        "final_x_m": _finite_or_none(float(summary.final_x_m)),
+        "max_abs_theta_rad": float(np.max(np.abs(th))) if th.size else None,
+        "recovery_time_s": recovery,
+        "cycles": int(summary.cycles),
+        "saturated_cycles": int(summary.saturated_cycles),
+    }
+    rms = tuple(summary.rms_theta_rad)
+    for i, n in enumerate(names[1:]):
+        values[f"rms_{n}_rad"] = float(rms[i]) if i < len(rms) else None
+    weights = None
+    if last_controller is not None:
+        weights = last_controller.get("w_next", last_controller.get("w"))
+    for i, row in enumerate(weights if weights is not None else [[None] * len(names)] * 3):
+        for j, n in enumerate(names):
+            v = row[j]
+            values[f"w{i + 1}_{n}"] = None if v is None else _finite_or_none(float(v))
+    values["stable"] = stable
+    return values
+
+
+def _period_s(campaign: Campaign) -> float:
+    return float(campaign.rig_doc()["rig"]["period_s"])
+
+
+def _row(campaign: Campaign, spec: RunSpec, metrics: Mapping[str, Any]) -> dict[str, Any]:
+    row: dict[str, Any] = {"run_id": spec.run_id, "seed": spec.seed}
+    row.update(spec.values)
+    for col, _ in metric_columns(campaign):
+        row[col] = metrics.get(col)
+    return row
+
+
+def one_line(err: BaseException) -> str:
+    """``Type: first line of the message`` (or ``Type``) of an exception."""
+    text = str(err).splitlines()[0] if str(err) else ""
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
+def _run_one(
+    campaign: Campaign, spec: RunSpec, workdir: Path, keep_mcap: Path | None
+) -> dict[str, Any]:
+    from hil.control.loop import Interrupted
+    from hil.run.runner import RunOptions, run_once
+    from hil.runlog.mcap_read import read_run
+
+    rig_path = workdir / "rig.toml"
+    rig_path.write_text(toml_dumps(campaign.run_doc(spec)), encoding="utf-8")
+    if keep_mcap is not None:
+        keep_mcap.mkdir(parents=True, exist_ok=True)
+        log_path = keep_mcap / f"run_{spec.run_id:06d}.mcap"
+    else:
+        log_path = workdir / "run.mcap"
+    settings = campaign.run_settings(spec)
+    try:
+        opts = RunOptions(
+            # A private bus per run: concurrent runs never share a kernel vcan0.
+            backend="vcan:virtual",
+            rig=str(rig_path),
+            controller=settings["controller"],
+            duration_s=campaign.duration_s,
+            lockstep=True,
+            log_path=log_path,
+            initial_angle_rad=float(settings["initial_angle_rad"]),
+            seed=spec.seed,
+            eta=settings["eta"],
+            eta_mode=settings["eta_mode"],
+            gains=settings["gains"],
+            sim_options={"disturbances": run_pulses(campaign, spec)},
+        )
+        result = run_once(opts)
+    except (HilError, ValueError) as err:
+        # A sampled value the rig or the sim rejects is a result of the run, not a crash
+        # of the campaign; the temp path is replaced so that the row is deterministic.
+        message = one_line(err).replace(str(rig_path), campaign.rig_label)
+        return _row(
+            campaign,
+            spec,
+            {"stable": False, "stop_kind": f"error:{type(err).__name__}", "error": message},
+        )
+    if isinstance(result.error, Interrupted):
+        raise KeyboardInterrupt(str(result.error))
+    summary = result.summary
+    stop_kind = summary.stop_kind
+    if stop_kind is None and result.error is not None:
+        stop_kind = type(result.error).__name__
+    runlog = read_run(log_path)
+    controller_msgs = runlog.topic("/controller")
+    metrics = _run_metrics(
+        campaign,
+        spec,
+        summary,
+        stop_kind,
+        runlog.topic("/feedback"),
+        controller_msgs[-1] if controller_msgs else None,
+    )
+    metrics["stop_kind"] = stop_kind
+    metrics["error"] = None if result.error is None else one_line(result.error)
+    if keep_mcap is None:
+        log_path.unlink(missing_ok=True)
+    return _row(campaign, spec, metrics)
+
+
+def run_batch(
+    campaign: Campaign, run_ids: Sequence[int], keep_mcap: str | None = None
+) -> list[dict[str, Any]]:
+    """Run some runs of a campaign (the unit of work of a worker); one row per run.
+
+    Each run is a lockstep simulation through :func:`hil.run.runner.run_once`; its MCAP log
+    goes to a temporary directory (deleted) or to ``keep_mcap/run_NNNNNN.mcap``.
+
+    Raises:
+        KeyboardInterrupt: a run was interrupted (its row is not returned).
+        HilError: an MCAP log cannot be read back.
+    """
+    keep = None if keep_mcap is None else Path(keep_mcap)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="hil-sweep-") as tmp:
+        for run_id in run_ids:
+            rows.append(_run_one(campaign, campaign.run_spec(int(run_id)), Path(tmp), keep))
+    return rows

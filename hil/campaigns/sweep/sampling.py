@@ -1,0 +1,148 @@
+"""Per-run randomness of a campaign: the varied parameters and how each run draws them.
+
+Holds :class:`ParameterSpec` (one ``[[parameter]]`` table: a grid, or a distribution and
+how to draw from it), :class:`RunSpec` (one run's id, simulator seed and values) and the
+seeding scheme: run ``i`` draws each parameter from ``SeedSequence(seed, spawn_key=(i,
+crc32(name)))`` and its simulator seed from ``SeedSequence(seed, spawn_key=(i,))``, never
+from a shared stream, so a run's values depend on (seed, run id, name) only.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from hil.errors import HilError
+
+__all__ = [
+    "DISTRIBUTIONS",
+    "DType",
+    "ParameterSpec",
+    "RunSpec",
+    "Scalar",
+    "param_rng",
+    "run_seed",
+]
+
+DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
+
+_NORMAL_MAX_TRIES = 10_000
+
+Scalar = float | int | str | bool
+DType = Literal["float", "int", "str", "bool"]
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One varied parameter (a ``[[parameter]]`` table).
+
+    Attributes:
+        name: the target, e.g. ``plant.cart_mass_kg`` (see ``docs/campaigns.md``).
+        kind: ``"grid"`` (every value in ``values``) or ``"random"`` (drawn per run).
+        dtype: column type: ``"float"``, ``"int"`` (rounded), ``"str"`` or ``"bool"``.
+        values: grid points, or the choices of ``distribution = "choice"``.
+        distribution: random parameters: one of :data:`DISTRIBUTIONS`.
+        low, high: bounds (uniform, loguniform; optional truncation of normal).
+        mean, std: normal distribution.
+        weights: choice probabilities (normalised), or None for equal ones.
+        log_scale: loguniform or a log-spaced grid (plots and bins use a log axis).
+    """
+
+    name: str
+    kind: Literal["grid", "random"]
+    dtype: DType = "float"
+    values: tuple[Scalar, ...] = ()
+    distribution: str | None = None
+    low: float | None = None
+    high: float | None = None
+    mean: float | None = None
+    std: float | None = None
+    weights: tuple[float, ...] | None = None
+    log_scale: bool = False
+
+    @property
+    def discrete(self) -> bool:
+        """True for grid and choice parameters (summarised per value, not per bin)."""
+        return self.kind == "grid" or self.distribution == "choice"
+
+    def sample(self, rng: np.random.Generator) -> Scalar:
+        """Draw one value of a random parameter.
+
+        Raises:
+            HilError: a truncated normal that keeps missing its bounds.
+        """
+        if self.distribution == "choice":
+            p = None
+            if self.weights is not None:
+                w = np.asarray(self.weights, dtype=np.float64)
+                p = w / w.sum()
+            return self._cast(self.values[int(rng.choice(len(self.values), p=p))])
+        if self.distribution == "uniform":
+            assert self.low is not None and self.high is not None
+            return self._cast(float(rng.uniform(self.low, self.high)))
+        if self.distribution == "loguniform":
+            assert self.low is not None and self.high is not None
+            return self._cast(float(math.exp(rng.uniform(math.log(self.low), math.log(self.high)))))
+        assert self.mean is not None and self.std is not None
+        lo = -math.inf if self.low is None else self.low
+        hi = math.inf if self.high is None else self.high
+        for _ in range(_NORMAL_MAX_TRIES):
+            # Truncation by rejection: clipping would pile probability mass on the bounds.
+            v = float(rng.normal(self.mean, self.std))
+            if lo <= v <= hi:
+                return self._cast(v)
+        raise HilError(f"parameter {self.name}: normal draws keep missing [{lo}, {hi}]")
+
+    def _cast(self, value: Scalar) -> Scalar:
+        if self.dtype == "int" and not isinstance(value, bool):
+            return round(float(value))
+        if self.dtype == "float" and not isinstance(value, bool | str):
+            return float(value)
+        return value
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form (for the fingerprint and the file's metadata)."""
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "dtype": self.dtype,
+            "values": list(self.values),
+            "distribution": self.distribution,
+            "low": self.low,
+            "high": self.high,
+            "mean": self.mean,
+            "std": self.std,
+            "weights": None if self.weights is None else list(self.weights),
+            "log_scale": self.log_scale,
+        }
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a campaign: its id, simulator seed and parameter values."""
+
+    run_id: int
+    seed: int
+    values: tuple[tuple[str, Scalar], ...]
+
+    def value_map(self) -> dict[str, Scalar]:
+        """The parameter values by name."""
+        return dict(self.values)
+
+
+def run_seed(campaign_seed: int, run_id: int) -> int:
+    """The simulator seed of run ``run_id`` (32 bits), from the campaign seed and id only."""
+    seq = np.random.SeedSequence(campaign_seed, spawn_key=(run_id,))
+    return int(seq.generate_state(1, np.uint32)[0])
+
+
+def param_rng(campaign_seed: int, run_id: int, name: str) -> np.random.Generator:
+    """The generator parameter ``name`` of run ``run_id`` draws from."""
+    # One stream per (run, parameter name): adding or reordering parameters leaves the
+    # draws of the others unchanged.
+    key = zlib.crc32(name.encode("utf-8"))
+    return np.random.default_rng(np.random.SeedSequence(campaign_seed, spawn_key=(run_id, key)))

@@ -1,0 +1,153 @@
+"""hil.campaigns.sweep.execution: batches, a local process pool, a real Dask LocalCluster,
+deterministic Parquet, refusing an existing file, kill-and-resume."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.campaigns.sweep.campaign import Campaign
+from hil.campaigns.sweep.execution import plan_batches, run_campaign
+from hil.campaigns.sweep.results import read_results
+from hil.campaigns.sweep.sampling import run_seed
+from hil.errors import ConfigError
+from tests.hil.campaigns.sweep.common import BASE, CAMPAIGN_20, REPO, campaign_from_file, parse_text
+
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+
+
+def test_plan_batches() -> None:
+    assert plan_batches([0, 1, 2, 5, 6], 2) == [[0, 1], [2, 5], [6]]
+    with pytest.raises(ValueError):
+        plan_batches([0], 0)
+
+
+@pytest.fixture(scope="module")
+def pool_result(tmp_path_factory: pytest.TempPathFactory) -> tuple[Campaign, Path]:
+    """The 20-run campaign on a local process pool of 2 workers."""
+    tmp = tmp_path_factory.mktemp("pool")
+    campaign = campaign_from_file(tmp, CAMPAIGN_20)
+    out = tmp / "pool.parquet"
+    outcome = run_campaign(campaign, out, workers=2)
+    assert outcome.executor == "process-pool(2)"
+    assert outcome.n_run == 20
+    return campaign, out
+
+
+def test_local_pool_results_are_complete_and_physical(pool_result: tuple[Campaign, Path]) -> None:
+    campaign, out = pool_result
+    table, meta = read_results(out)
+    assert meta["fingerprint"] == campaign.fingerprint()
+    rows = table.to_pylist()
+    assert [r["run_id"] for r in rows] == list(range(20))
+    assert [r["seed"] for r in rows] == [run_seed(7, i) for i in range(20)]
+    for r in rows:
+        spec = campaign.run_spec(r["run_id"]).value_map()
+        assert {k: r[k] for k in spec} == spec
+        if r["disturbance.force_N"] == 0.0:
+            assert r["stable"], r
+            assert r["stop_kind"] is None and r["cycles"] == 300
+            assert r["recovery_time_s"] is not None and r["recovery_time_s"] >= 0.0
+        else:
+            assert not r["stable"], r
+            assert r["stop_kind"] is not None and r["recovery_time_s"] is None
+        assert r["w2_theta"] is not None and math.isfinite(r["w2_theta"])
+    # eta = 0 turns learning off: the final weights are the initial ones of every run.
+    frozen = {
+        (r["w2_x"], r["w2_theta"], r["w3_x"], r["w3_theta"])
+        for r in rows
+        if r["controller.eta"] == 0
+    }
+    assert len(frozen) == 1
+    assert not list(out.parent.glob(".pool.parquet.tmp-*"))
+
+
+def test_dask_local_cluster_gives_the_identical_file(
+    pool_result: tuple[Campaign, Path], tmp_path: Path
+) -> None:
+    distributed = pytest.importorskip("distributed")
+    campaign, pool_out = pool_result
+    out = tmp_path / "dask.parquet"
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+    ) as cluster:
+        outcome = run_campaign(campaign, out, scheduler=cluster.scheduler_address, batch_size=3)
+    assert outcome.executor.startswith("dask(")
+    assert pq.read_table(out).equals(pq.read_table(pool_out), check_metadata=True)
+    assert out.read_bytes() == pool_out.read_bytes()
+
+
+def test_existing_file_needs_resume_or_force(
+    pool_result: tuple[Campaign, Path], tmp_path: Path
+) -> None:
+    campaign, pool_out = pool_result
+    out = tmp_path / "r.parquet"
+    out.write_bytes(pool_out.read_bytes())
+    with pytest.raises(ConfigError, match="--resume"):
+        run_campaign(campaign, out, workers=1)
+    outcome = run_campaign(campaign, out, workers=1, resume=True)  # complete: nothing to run
+    assert (outcome.n_run, outcome.n_skipped) == (0, 20)
+    assert out.read_bytes() == pool_out.read_bytes()
+    other = parse_text(BASE.format(campaign="runs = 1"))
+    with pytest.raises(ConfigError, match="different campaign"):
+        run_campaign(other, out, workers=1, resume=True)
+
+
+def _rows_in(path: Path) -> int:
+    try:
+        return pq.read_metadata(path).num_rows
+    except (OSError, pa.ArrowException):
+        return 0
+
+
+def test_killed_campaign_resumes_without_gaps_or_duplicates(
+    pool_result: tuple[Campaign, Path], tmp_path: Path
+) -> None:
+    campaign, pool_out = pool_result
+    camp_file = tmp_path / "c.toml"
+    camp_file.write_text(CAMPAIGN_20, encoding="utf-8")
+    out = tmp_path / "res.parquet"
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(REPO), "TMPDIR": str(scratch)}
+    cmd = [sys.executable, "-m", "hil.cli.sweep", str(camp_file), "--out", str(out)]
+    proc = subprocess.Popen(
+        [*cmd, "--workers", "1", "--batch-size", "2"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        while _rows_in(out) < 2 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        still_running = proc.poll() is None
+        rows_at_kill = _rows_in(out)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        _, err = proc.communicate(timeout=30)
+    assert still_running, f"the campaign ended before it could be killed: {err.decode()}"
+    assert 2 <= rows_at_kill < 20
+    before = pq.read_table(out).column("run_id").to_pylist()
+    assert before == sorted(set(before)) and len(before) % 2 == 0  # whole batches only
+
+    outcome = run_campaign(campaign, out, workers=1, resume=True)
+    assert outcome.n_skipped == len(before) and outcome.n_run == 20 - len(before)
+    ids = pq.read_table(out).column("run_id").to_pylist()
+    assert ids == list(range(20))
+    assert out.read_bytes() == pool_out.read_bytes()
