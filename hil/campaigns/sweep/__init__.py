@@ -25,6 +25,7 @@ batches in flight, and ``resume=True`` runs only the ``run_id`` s missing from i
 Modules, each importing only the ones above it:
 
 * :mod:`~hil.campaigns.sweep.sampling`: the varied parameters and the per-run seeding;
+* :mod:`~hil.campaigns.sweep.checks`: the bounds of a campaign and the value checks;
 * :mod:`~hil.campaigns.sweep.campaign`: the parsed campaign and what one run is;
 * :mod:`~hil.campaigns.sweep.parsing`: reading and checking the campaign file;
 * :mod:`~hil.campaigns.sweep.runs`: one run and its metrics (the unit of work);

@@ -11,6 +11,7 @@ too, since both the parser and the runs need them.
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import json
 import math
@@ -283,10 +284,12 @@ def resolve(doc: Any, path: str, what: str) -> tuple[Any, Any]:
             key: Any = int(part)
         elif isinstance(node, dict):
             if part not in node:
-                raise ConfigError(
-                    f"{what} {path}: the rig has no {here} (add it to the rig file with its "
-                    "nominal value)"
-                )
+                close = difflib.get_close_matches(part, [str(k) for k in node], n=1)
+                if close:
+                    hint = f"did you mean {'.'.join([*parts[:i], close[0]])}?"
+                else:
+                    hint = "add it to the rig file with its nominal value"
+                raise ConfigError(f"{what} {path}: the rig has no {here} ({hint})")
             key = part
         else:
             raise ConfigError(f"{what} {path}: {'.'.join(parts[:i])} is not a table or array")

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.campaigns.sweep.campaign import Campaign
+from hil.campaigns.sweep.checks import MAX_RUNS
 from hil.campaigns.sweep.results import read_results, require, results_table, write_atomic
 from hil.campaigns.sweep.runs import one_line, run_batch
 from hil.errors import BackendUnavailable, ConfigError, HilError
@@ -140,7 +141,7 @@ def run_campaign(
 
     Raises:
         ConfigError: ``out`` exists (without ``resume``/``overwrite``) or belongs to
-            another campaign.
+            another campaign; more than ``checks.MAX_RUNS`` runs.
         BackendUnavailable: the Dask scheduler cannot be reached.
         HilError: a missing optional dependency, or a batch that failed.
         KeyboardInterrupt: after the batches in flight were collected and written.
@@ -149,6 +150,13 @@ def run_campaign(
     size = batch_size if batch_size is not None else campaign.batch_size
     if size < 1:
         raise ConfigError(f"batch size must be >= 1, got {size}")
+    if campaign.n_runs > MAX_RUNS:
+        # parse_campaign refuses these; a Campaign built by hand is checked here, before
+        # the run ids are listed.
+        raise ConfigError(
+            f"{campaign.source}: {campaign.n_runs:,} runs, more than the {MAX_RUNS:,} a "
+            "campaign may have"
+        )
     require("pyarrow.parquet", "writing campaign results")
     rows: dict[int, dict[str, Any]] = {}
     _remove_stale_temps(path)

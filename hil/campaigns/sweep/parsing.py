@@ -13,12 +13,13 @@ import json
 import math
 import os
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hil.campaigns.sweep import checks
 from hil.campaigns.sweep.campaign import (
     CONTROLLER_OPTIONS,
     METRICS,
@@ -30,7 +31,13 @@ from hil.campaigns.sweep.campaign import (
     resolve,
     run_pulses,
 )
-from hil.campaigns.sweep.sampling import DISTRIBUTIONS, DType, ParameterSpec, Scalar
+from hil.campaigns.sweep.sampling import (
+    DISTRIBUTIONS,
+    INT_PARAMETER_MAX,
+    DType,
+    ParameterSpec,
+    Scalar,
+)
 from hil.errors import ConfigError
 from hil.rig.config import PRESETS, load_rig, parse_rig
 
@@ -42,39 +49,6 @@ _STR_CHOICES: dict[str, tuple[str, ...]] = {
     "controller.name": ("lqr", "pidnnc"),
     "disturbance.target": ("cart", "pole"),
 }
-
-
-def _check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
-    unknown = set(table) - set(allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
-
-
-def _number(table: Mapping[str, Any], key: str, where: str, default: float | None = None) -> float:
-    value = table.get(key, default)
-    if value is None:
-        raise ConfigError(f"{where}: missing key '{key}'")
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ConfigError(f"{where}.{key}: expected a finite number, got {value!r}")
-    return float(value)
-
-
-def _opt_number(table: Mapping[str, Any], key: str, where: str) -> float | None:
-    return None if key not in table else _number(table, key, where)
-
-
-def _integer(table: Mapping[str, Any], key: str, where: str, default: int, minimum: int) -> int:
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ConfigError(f"{where}.{key}: expected an integer >= {minimum}, got {value!r}")
-    return value
-
-
-def _string(table: Mapping[str, Any], key: str, where: str, default: str) -> str:
-    value = table.get(key, default)
-    if not isinstance(value, str):
-        raise ConfigError(f"{where}.{key}: expected a string, got {value!r}")
-    return value
 
 
 def _flatten(table: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
@@ -109,10 +83,36 @@ def _target_dtype(name: str, base_doc: Mapping[str, Any], where: str) -> DType:
     raise ConfigError(f"{where}: {name} is a table or array; vary one element (e.g. {name}.0)")
 
 
+def _int_range(value: float, where: str) -> float:
+    """``value`` if it is within the range of an integer parameter.
+
+    Raises:
+        ConfigError: ``|value| > INT_PARAMETER_MAX``.
+    """
+    if abs(value) > INT_PARAMETER_MAX:
+        raise ConfigError(
+            f"{where}: {value!r} is beyond +-2**53 ({INT_PARAMETER_MAX:,}), the range of an "
+            "integer parameter"
+        )
+    return value
+
+
+def _finite_range(low: float, high: float, where: str) -> None:
+    """``high - low`` fits a float (a uniform draw or a linear grid needs the difference).
+
+    Raises:
+        ConfigError: the difference overflows.
+    """
+    if not math.isfinite(high - low):
+        raise ConfigError(f"{where}: high - low overflows a float; narrow the range")
+
+
 def _parse_parameter(
-    t: Mapping[str, Any], where: str, base_doc: Mapping[str, Any], has_pulse: bool
+    t: Any, where: str, base_doc: Mapping[str, Any], has_pulse: bool
 ) -> ParameterSpec:
-    _check_keys(
+    if not isinstance(t, Mapping):
+        raise ConfigError(f"{where}: expected a table ([[parameter]]), got {t!r}")
+    checks.check_keys(
         t,
         (
             "name",
@@ -148,13 +148,18 @@ def _parse_parameter(
             dtype = "int" if t["integer"] else "float"
     dist = t.get("distribution")
     values_raw = t.get("values")
-    spacing = _string(t, "spacing", where, "linear")
+    spacing = checks.string(t, "spacing", where, "linear")
     if spacing not in ("linear", "log"):
         raise ConfigError(f"{where}.spacing must be 'linear' or 'log'")
 
     def cast_values(raw: Any) -> tuple[Scalar, ...]:
         if not isinstance(raw, list) or not raw:
             raise ConfigError(f"{where}.values: expected a non-empty array")
+        if len(raw) > checks.MAX_GRID_POINTS:
+            raise ConfigError(
+                f"{where}.values: {len(raw):,} values, more than the "
+                f"{checks.MAX_GRID_POINTS:,} a parameter may have"
+            )
         out: list[Scalar] = []
         for v in raw:
             if dtype == "str":
@@ -171,11 +176,14 @@ def _parse_parameter(
             else:
                 if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                     raise ConfigError(f"{where}.values: expected finite numbers, got {v!r}")
-                out.append(round(v) if dtype == "int" else float(v))
+                if dtype == "int":
+                    out.append(round(_int_range(v, f"{where}.values")))
+                else:
+                    out.append(float(v))
         return tuple(out)
 
     if dist is None:
-        _check_keys(t, ("name", "values", "low", "high", "num", "spacing", "integer"), where)
+        checks.check_keys(t, ("name", "values", "low", "high", "num", "spacing", "integer"), where)
         if values_raw is not None:
             if {"low", "high", "num"} & set(t):
                 raise ConfigError(f"{where}: give 'values' or 'low'/'high'/'num', not both")
@@ -188,13 +196,18 @@ def _parse_parameter(
             )
         if dtype in ("str", "bool"):
             raise ConfigError(f"{where}: {name} needs 'values'")
-        low, high = _number(t, "low", where), _number(t, "high", where)
-        num = _integer(t, "num", where, 0, 1)
+        low, high = checks.number(t, "low", where), checks.number(t, "high", where)
+        # Before linspace allocates: num = 10**11 asked for 745 GiB.
+        num = checks.integer(t, "num", where, 0, 1, checks.MAX_GRID_POINTS)
+        if dtype == "int":
+            _int_range(low, f"{where}.low")
+            _int_range(high, f"{where}.high")
         if spacing == "log":
             if low <= 0 or high <= 0:
                 raise ConfigError(f"{where}: a log grid needs low, high > 0")
             points = np.geomspace(low, high, num)
         else:
+            _finite_range(low, high, where)
             points = np.linspace(low, high, num)
         return ParameterSpec(
             name=name,
@@ -207,14 +220,14 @@ def _parse_parameter(
     if dist not in DISTRIBUTIONS:
         raise ConfigError(f"{where}.distribution must be one of {', '.join(DISTRIBUTIONS)}")
     if dist == "choice":
-        _check_keys(t, ("name", "distribution", "values", "weights", "integer"), where)
+        checks.check_keys(t, ("name", "distribution", "values", "weights", "integer"), where)
         values = cast_values(values_raw)
         weights: tuple[float, ...] | None = None
         if "weights" in t:
             raw_w = t["weights"]
             if not isinstance(raw_w, list) or len(raw_w) != len(values):
                 raise ConfigError(f"{where}.weights: expected {len(values)} numbers")
-            weights = tuple(_number({"w": w}, "w", f"{where}.weights") for w in raw_w)
+            weights = tuple(checks.number({"w": w}, "w", f"{where}.weights") for w in raw_w)
             if any(w < 0 for w in weights) or sum(weights) <= 0:
                 raise ConfigError(f"{where}.weights must be >= 0 and not all 0")
         return ParameterSpec(
@@ -228,12 +241,17 @@ def _parse_parameter(
     if dtype in ("str", "bool"):
         raise ConfigError(f"{where}: {name} takes distribution = 'choice' only")
     if dist in ("uniform", "loguniform"):
-        _check_keys(t, ("name", "distribution", "low", "high", "integer"), where)
-        low, high = _number(t, "low", where), _number(t, "high", where)
+        checks.check_keys(t, ("name", "distribution", "low", "high", "integer"), where)
+        low, high = checks.number(t, "low", where), checks.number(t, "high", where)
         if not low < high:
             raise ConfigError(f"{where}: need low < high")
         if dist == "loguniform" and low <= 0:
             raise ConfigError(f"{where}: loguniform needs low > 0")
+        if dist == "uniform":
+            _finite_range(low, high, where)
+        if dtype == "int":
+            _int_range(low, f"{where}.low")
+            _int_range(high, f"{where}.high")
         return ParameterSpec(
             name=name,
             kind="random",
@@ -243,23 +261,39 @@ def _parse_parameter(
             high=high,
             log_scale=dist == "loguniform",
         )
-    _check_keys(t, ("name", "distribution", "mean", "std", "low", "high", "integer"), where)
-    std = _number(t, "std", where)
+    checks.check_keys(t, ("name", "distribution", "mean", "std", "low", "high", "integer"), where)
+    std = checks.number(t, "std", where)
     if std <= 0:
         raise ConfigError(f"{where}.std must be > 0")
-    low_n, high_n = _opt_number(t, "low", where), _opt_number(t, "high", where)
+    low_n, high_n = checks.opt_number(t, "low", where), checks.opt_number(t, "high", where)
     if low_n is not None and high_n is not None and not low_n < high_n:
         raise ConfigError(f"{where}: need low < high")
-    return ParameterSpec(
+    mean = checks.number(t, "mean", where)
+    if dtype == "int":
+        for key, value in (("mean", mean), ("low", low_n), ("high", high_n)):
+            if value is not None:
+                _int_range(value, f"{where}.{key}")
+    spec = ParameterSpec(
         name=name,
         kind="random",
         dtype=dtype,
         distribution=dist,
-        mean=_number(t, "mean", where),
+        mean=mean,
         std=std,
         low=low_n,
         high=high_n,
     )
+    lo, hi = spec.normal_bounds()
+    mass = checks.normal_mass(mean, std, lo, hi)
+    if mass < checks.NORMAL_MIN_MASS:
+        # Draws are redrawn until they fall in the bounds: with this little mass there,
+        # every run would spin (or, after the tries, fail) in a worker.
+        raise ConfigError(
+            f"{where}: normal(mean={mean:g}, std={std:g}) puts {mass:.2g} of its probability "
+            f"in [{lo:g}, {hi:g}], less than the {checks.NORMAL_MIN_MASS:g} needed; widen "
+            "low/high or move the mean"
+        )
+    return spec
 
 
 def _load_base_rig(rig_name: str, base_dir: Path | None) -> tuple[str, dict[str, Any]]:
@@ -285,27 +319,30 @@ def parse_campaign(
         base_dir: a relative ``base.rig`` path is relative to this directory.
 
     Raises:
-        ConfigError: an unknown key, a bad value, a parameter that names nothing in the
-            rig, or a first run that cannot be configured.
+        ConfigError: an unknown key, a bad value, a value beyond the bounds of
+            :mod:`~hil.campaigns.sweep.checks` (runs, grid points, 64-bit integers, finite
+            numbers, a truncated normal with too little mass), a parameter that names
+            nothing in the rig, or a first run that cannot be configured.
     """
-    _check_keys(
+    checks.check_keys(
         doc, ("campaign", "base", "set", "disturbance", "stability", "parameter", "plot"), source
     )
+    checks.check_numbers(doc, source)
     camp = doc.get("campaign", {})
     base = doc.get("base", {})
     if not isinstance(camp, Mapping) or not isinstance(base, Mapping):
         raise ConfigError(f"{source}: [campaign] and [base] must be tables")
     w = f"{source} [campaign]"
-    _check_keys(camp, ("name", "seed", "runs", "batch_size", "metrics"), w)
-    seed = _integer(camp, "seed", w, 0, 0)
-    batch_size = _integer(camp, "batch_size", w, 8, 1)
+    checks.check_keys(camp, ("name", "seed", "runs", "batch_size", "metrics"), w)
+    seed = checks.integer(camp, "seed", w, 0, 0)
+    batch_size = checks.integer(camp, "batch_size", w, 8, 1)
     metrics_raw = camp.get("metrics", list(METRICS))
     if not isinstance(metrics_raw, list) or any(m not in METRICS for m in metrics_raw):
         raise ConfigError(f"{w}.metrics: a list of {', '.join(METRICS)}")
     metrics = tuple(m for m in METRICS if m in metrics_raw)
 
     wb = f"{source} [base]"
-    _check_keys(
+    checks.check_keys(
         base,
         (
             "rig",
@@ -319,8 +356,8 @@ def parse_campaign(
         ),
         wb,
     )
-    rig_name = _string(base, "rig", wb, "single")
-    design = _string(base, "design", wb, "nominal")
+    rig_name = checks.string(base, "rig", wb, "single")
+    design = checks.string(base, "design", wb, "nominal")
     if design not in ("nominal", "sampled"):
         raise ConfigError(f"{wb}.design must be 'nominal' or 'sampled'")
     rig_label, rig_doc = _load_base_rig(rig_name, base_dir)
@@ -344,14 +381,14 @@ def parse_campaign(
         wd = f"{source} [disturbance]"
         if not isinstance(d, Mapping):
             raise ConfigError(f"{wd} must be a table")
-        _check_keys(d, PULSE_KEYS, wd)
-        target = _string(d, "target", wd, "cart")
+        checks.check_keys(d, PULSE_KEYS, wd)
+        target = checks.string(d, "target", wd, "cart")
         if target not in ("cart", "pole"):
             raise ConfigError(f"{wd}.target must be 'cart' or 'pole'")
         pulse = PulseSpec(
-            t_start_s=_number(d, "t_start_s", wd),
-            width_s=_number(d, "width_s", wd),
-            force_N=_number(d, "force_N", wd),
+            t_start_s=checks.number(d, "t_start_s", wd),
+            width_s=checks.number(d, "width_s", wd),
+            force_N=checks.number(d, "force_N", wd),
             target=target,
         )
 
@@ -359,11 +396,11 @@ def parse_campaign(
     ws = f"{source} [stability]"
     if not isinstance(st, Mapping):
         raise ConfigError(f"{ws} must be a table")
-    _check_keys(st, ("window_s", "theta_max_rad", "recovery_band_rad"), ws)
+    checks.check_keys(st, ("window_s", "theta_max_rad", "recovery_band_rad"), ws)
     stability = StabilityCriteria(
-        window_s=_number(st, "window_s", ws, 0.5),
-        theta_max_rad=_number(st, "theta_max_rad", ws, 0.05),
-        recovery_band_rad=_number(st, "recovery_band_rad", ws, 0.02),
+        window_s=checks.number(st, "window_s", ws, 0.5),
+        theta_max_rad=checks.number(st, "theta_max_rad", ws, 0.05),
+        recovery_band_rad=checks.number(st, "recovery_band_rad", ws, 0.02),
     )
     if min(vars(stability).values()) <= 0:
         raise ConfigError(f"{ws}: values must be > 0")
@@ -382,35 +419,51 @@ def parse_campaign(
     has_grid = any(p.kind == "grid" for p in params)
     if "runs" not in camp and not has_grid:
         raise ConfigError(f"{w}: 'runs' is required when no parameter is a grid")
-    runs = _integer(camp, "runs", w, 1, 1)
+    runs = checks.integer(camp, "runs", w, 1, 1, checks.MAX_RUNS)
+    grid_shape = [len(p.values) for p in params if p.kind == "grid"]
+    n_runs = math.prod(grid_shape) * runs
+    if n_runs > checks.MAX_RUNS:
+        # Before anything is planned: the run ids of 10**12 runs took 24 GB.
+        points = " x ".join(f"{n:,}" for n in grid_shape)
+        raise ConfigError(
+            f"{w}.runs: {points} grid points x {runs:,} runs = {n_runs:,} runs, more than the "
+            f"{checks.MAX_RUNS:,} a campaign may have; split it into campaigns with different "
+            "seeds"
+        )
 
     plot = doc.get("plot", {})
     wp = f"{source} [plot]"
     if not isinstance(plot, Mapping):
         raise ConfigError(f"{wp} must be a table")
-    _check_keys(plot, ("x", "y"), wp)
+    checks.check_keys(plot, ("x", "y"), wp)
     for axis in ("x", "y"):
         if axis in plot and plot[axis] not in names:
             raise ConfigError(f"{wp}.{axis}: {plot[axis]!r} is not a parameter")
 
-    eta = _opt_number(base, "eta", wb)
+    eta = checks.opt_number(base, "eta", wb)
     eta_mode = base.get("eta_mode")
     if eta_mode is not None and eta_mode not in ("fixed", "adaptive"):
         raise ConfigError(f"{wb}.eta_mode must be 'fixed' or 'adaptive'")
-    duration_s = _number(base, "duration_s", wb, 3.0)
+    duration_s = checks.number(base, "duration_s", wb, 3.0)
     if duration_s <= 0:
         raise ConfigError(f"{wb}.duration_s must be > 0")
+    period_s = float(rig_doc["rig"]["period_s"])
+    if duration_s / period_s > checks.MAX_RUN_CYCLES:
+        raise ConfigError(
+            f"{wb}.duration_s: {duration_s:g} s is {duration_s / period_s:,.0f} control "
+            f"cycles of {period_s:g} s, more than the {checks.MAX_RUN_CYCLES:,} a run may have"
+        )
     campaign = Campaign(
-        name=_string(camp, "name", w, Path(source).stem),
+        name=checks.string(camp, "name", w, Path(source).stem),
         seed=seed,
         rig_label=rig_label,
         rig_json=json.dumps(rig_doc, sort_keys=True),
-        controller=_string(base, "controller", wb, "pidnnc"),
-        gains=_string(base, "gains", wb, "designed"),
+        controller=checks.string(base, "controller", wb, "pidnnc"),
+        gains=checks.string(base, "gains", wb, "designed"),
         eta=eta,
         eta_mode=eta_mode,
         duration_s=duration_s,
-        initial_angle_rad=_number(base, "initial_angle_rad", wb, 0.05),
+        initial_angle_rad=checks.number(base, "initial_angle_rad", wb, 0.05),
         design=design,
         pulse=pulse,
         parameters=params,
@@ -441,6 +494,8 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: invalid TOML: {err}") from err
+    except ValueError as err:  # an integer of more than 4300 digits
+        raise ConfigError(f"{p}: invalid TOML: {str(err).split(';')[0]}") from err
     return parse_campaign(doc, str(p), p.parent)
 
 

@@ -16,10 +16,11 @@ from typing import Any, Literal
 
 import numpy as np
 
-from hil.errors import HilError
+from hil.errors import ConfigError
 
 __all__ = [
     "DISTRIBUTIONS",
+    "INT_PARAMETER_MAX",
     "DType",
     "ParameterSpec",
     "RunSpec",
@@ -30,7 +31,13 @@ __all__ = [
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
 
-_NORMAL_MAX_TRIES = 10_000
+INT_PARAMETER_MAX = 2**53
+"""Largest magnitude of an integer parameter (bounds, values, draws). Draws are made in
+float64 and rounded, and float64 holds every integer exactly only up to 2**53."""
+
+# Enough for any normal that keeps checks.NORMAL_MIN_MASS in its bounds (a miss has
+# probability ~e**-100); the draws before a hit are the same whatever the limit.
+_NORMAL_MAX_TRIES = 100_000
 
 Scalar = float | int | str | bool
 DType = Literal["float", "int", "str", "bool"]
@@ -73,7 +80,8 @@ class ParameterSpec:
         """Draw one value of a random parameter.
 
         Raises:
-            HilError: a truncated normal that keeps missing its bounds.
+            ConfigError: a truncated normal that keeps missing its bounds (the parser
+                rejects bounds that hold less than ``checks.NORMAL_MIN_MASS``).
         """
         if self.distribution == "choice":
             p = None
@@ -88,14 +96,21 @@ class ParameterSpec:
             assert self.low is not None and self.high is not None
             return self._cast(float(math.exp(rng.uniform(math.log(self.low), math.log(self.high)))))
         assert self.mean is not None and self.std is not None
-        lo = -math.inf if self.low is None else self.low
-        hi = math.inf if self.high is None else self.high
+        lo, hi = self.normal_bounds()
         for _ in range(_NORMAL_MAX_TRIES):
             # Truncation by rejection: clipping would pile probability mass on the bounds.
             v = float(rng.normal(self.mean, self.std))
             if lo <= v <= hi:
                 return self._cast(v)
-        raise HilError(f"parameter {self.name}: normal draws keep missing [{lo}, {hi}]")
+        raise ConfigError(f"parameter {self.name}: normal draws keep missing [{lo}, {hi}]")
+
+    def normal_bounds(self) -> tuple[float, float]:
+        """The interval a normal parameter is truncated to: ``[low, high]``, an absent bound
+        infinite, or :data:`INT_PARAMETER_MAX` for an integer parameter."""
+        unbounded = float(INT_PARAMETER_MAX) if self.dtype == "int" else math.inf
+        lo = -unbounded if self.low is None else self.low
+        hi = unbounded if self.high is None else self.high
+        return lo, hi
 
     def _cast(self, value: Scalar) -> Scalar:
         if self.dtype == "int" and not isinstance(value, bool):

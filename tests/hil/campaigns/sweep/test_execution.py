@@ -3,6 +3,7 @@ deterministic Parquet, refusing an existing file, kill-and-resume."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -22,6 +23,15 @@ from tests.hil.campaigns.sweep.common import BASE, CAMPAIGN_20, REPO, campaign_f
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
+
+
+def test_a_campaign_built_by_hand_is_bounded_too(tmp_path: Path) -> None:
+    # parse_campaign refuses runs > MAX_RUNS; run_campaign checks again before it lists
+    # the run ids (10**12 of them took 24 GB).
+    huge = dataclasses.replace(parse_text(BASE.format(campaign="runs = 1")), runs=10**12)
+    with pytest.raises(ConfigError, match="1,000,000,000,000 runs, more than the 100,000"):
+        run_campaign(huge, tmp_path / "o.parquet", workers=1)
+    assert not (tmp_path / "o.parquet").exists()
 
 
 def test_plan_batches() -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import hil.campaigns.sweep as sweep
 
 # The order of the package docstring: a module may import only the ones before it.
-ORDER = ("sampling", "campaign", "parsing", "runs", "results", "execution", "summary")
+ORDER = ("sampling", "checks", "campaign", "parsing", "runs", "results", "execution", "summary")
 
 
 def _sweep_imports(path: Path) -> set[str]:
@@ -17,7 +17,9 @@ def _sweep_imports(path: Path) -> set[str]:
     found: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         names: list[str] = []
-        if isinstance(node, ast.ImportFrom) and node.module:
+        if isinstance(node, ast.ImportFrom) and node.module == prefix[:-1]:
+            names = [prefix + a.name for a in node.names]  # from hil.campaigns.sweep import x
+        elif isinstance(node, ast.ImportFrom) and node.module:
             names = [node.module]
         elif isinstance(node, ast.Import):
             names = [a.name for a in node.names]

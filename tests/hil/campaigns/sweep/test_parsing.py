@@ -72,3 +72,29 @@ def test_first_run_is_configured_up_front() -> None:
     # run 0 must find it at parse time rather than on every worker.
     with pytest.raises(ConfigError, match="run 0"):
         parse_text(BASE.format(campaign="runs = 1") + "[set]\nplant.cart_mass_kg = -1.0\n")
+
+
+def test_a_values_list_is_bounded_like_a_grid_axis() -> None:
+    many = ", ".join(["1.0"] * 10_001)
+    with pytest.raises(ConfigError, match=r"values: 10,001 values, more than the 10,000"):
+        parse_text(
+            BASE.format(campaign="")
+            + f'[[parameter]]\nname = "plant.cart_mass_kg"\nvalues = [{many}]\n'
+        )
+
+
+def test_the_bounds_themselves_are_accepted() -> None:
+    # 10 x 10,000 grid points x 1 run = 100,000 runs: exactly the limit, and a 300 s run
+    # of 60,000 cycles at 200 Hz. Parsing plans nothing, so this is cheap.
+    c = parse_text(
+        BASE.format(campaign="").replace("duration_s = 1.0", "duration_s = 300.0")
+        + '[[parameter]]\nname = "controller.eta"\nlow = 0.0\nhigh = 1.0\nnum = 10\n'
+        + '[[parameter]]\nname = "plant.cart_mass_kg"\nlow = 1.0\nhigh = 1.2\nnum = 10000\n'
+    )
+    assert c.n_runs == 100_000
+    offset = parse_text(
+        BASE.format(campaign="runs = 2")
+        + '[[parameter]]\nname = "sim.encoder_offset_counts.1"\n'
+        + f"distribution = 'uniform'\nlow = {-(2**53)}\nhigh = {2**53}\n"
+    )
+    assert offset.parameters[0].dtype == "int"

@@ -6,8 +6,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from hil.campaigns.sweep.sampling import run_seed
+from hil.campaigns.sweep.sampling import ParameterSpec, run_seed
+from hil.errors import ConfigError
 from tests.hil.campaigns.sweep.common import BASE, parse_text, random_campaign
 
 
@@ -95,3 +97,23 @@ std = 0.01
     assert len({s.seed for s in forward}) == 30
     other_seed = parse_text(BASE.format(campaign="runs = 30").replace("seed = 11", "seed = 12") + a)
     assert other_seed.run_spec(0).value_map() != c1.run_spec(0).value_map()
+
+
+def test_an_integer_normal_is_truncated_to_the_integer_range() -> None:
+    spec = ParameterSpec(
+        name="n", kind="random", dtype="int", distribution="normal", mean=0.0, std=1.0
+    )
+    assert spec.normal_bounds() == (-(2.0**53), 2.0**53)
+    as_float = ParameterSpec(
+        name="n", kind="random", dtype="float", distribution="normal", mean=0.0, std=1.0, low=-1.0
+    )
+    assert as_float.normal_bounds() == (-1.0, math.inf)
+
+
+def test_a_normal_that_keeps_missing_is_a_config_error() -> None:
+    # The parser refuses this (mass ~1e-88 in the bounds); built by hand, the draw gives up.
+    spec = ParameterSpec(
+        name="n", kind="random", distribution="normal", mean=0.0, std=1.0, low=20.0, high=21.0
+    )
+    with pytest.raises(ConfigError, match="normal draws keep missing"):
+        spec.sample(np.random.default_rng(0))
