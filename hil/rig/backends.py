@@ -254,3 +254,23 @@ def open_backend(
     return Backend(
         card=card, description=f"vcan: simulated {rig.name} rig on {where}, {mode}", sim=node
     )
+
+
+def sim_pulse(t_start_s: float, width_s: float, force_N: float, target: str = "cart") -> Any:
+    """One force pulse for the simulated rig (``sim_options["disturbances"]``).
+
+    The campaigns and experiments build their pulses here, so only :mod:`hil.rig`
+    reaches into :mod:`sim_backend` (docs/architecture.md).
+
+    Args:
+        t_start_s: start, s of simulation time.
+        width_s: duration, s.
+        force_N: force, N.
+        target: ``"cart"`` or ``"pole"`` (the tip of the top link).
+
+    Raises:
+        ValueError: an invalid pulse.
+    """
+    from sim_backend.firmware import PulseDisturbance
+
+    return PulseDisturbance(t_start_s, width_s, force_N, target)  # type: ignore[arg-type]

@@ -64,7 +64,7 @@ PULSE_KEYS = ("t_start_s", "width_s", "force_N", "target")
 
 @dataclass(frozen=True)
 class PulseSpec:
-    """The campaign's force pulse (see :class:`sim_backend.firmware.PulseDisturbance`).
+    """The campaign's force pulse (see :func:`hil.rig.backends.sim_pulse`).
 
     Attributes:
         t_start_s: start, s of simulation time.
@@ -305,13 +305,13 @@ def run_pulses(campaign: Campaign, spec: RunSpec) -> list[Any]:
     Raises:
         ValueError: an invalid pulse.
     """
-    from sim_backend.firmware import PulseDisturbance
+    from hil.rig.backends import sim_pulse
 
     out = []
     rig_pulses = campaign.run_doc(spec).get("disturbance", {}).get("pulse", [])
     for p in [rig_pulses] if isinstance(rig_pulses, dict) else rig_pulses:
         out.append(
-            PulseDisturbance(
+            sim_pulse(
                 float(p["t_start_s"]),
                 float(p["width_s"]),
                 float(p["force_N"]),
@@ -321,11 +321,11 @@ def run_pulses(campaign: Campaign, spec: RunSpec) -> list[Any]:
     pulse = campaign.run_pulse(spec)
     if pulse is not None:
         out.append(
-            PulseDisturbance(
+            sim_pulse(
                 float(pulse.t_start_s),
                 float(pulse.width_s),
                 float(pulse.force_N),
-                pulse.target,  # type: ignore[arg-type]
+                pulse.target,
             )
         )
     return out
