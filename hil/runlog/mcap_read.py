@@ -62,7 +62,7 @@ _MESSAGE_HEADER: Final = struct.Struct("<HIQQ")  # channel id, sequence, log tim
 _RUN_METADATA: Final = (
     "run"  # same as hil.runlog.recording.RUN_METADATA (no import: reader stands alone)
 )
-#: hil.runlog.recording.WEIGHT_ROWS: the row keys of /controller's w and w_next, in order.
+#: hil.runlog.topics.WEIGHT_ROWS: the row keys of /controller's w and w_next, in order.
 _WEIGHT_ROWS: Final = ("I", "P", "D")
 _WEIGHT_FIELDS: Final = ("w", "w_next")
 #: foxglove.LogLevel names by value (lower case, as RunLog gives them).

@@ -24,14 +24,8 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.runlog.mcap_read import read_run
-from hil.runlog.recording import (
-    GENERIC_SCHEMA,
-    LOG_SCHEMA,
-    TOPICS,
-    LogLevel,
-    McapRecorder,
-    event_level,
-)
+from hil.runlog.recording import McapRecorder
+from hil.runlog.topics import GENERIC_SCHEMA, LOG_SCHEMA, TOPICS, LogLevel, event_level
 
 jsonschema = pytest.importorskip("jsonschema")
 
