@@ -9,25 +9,15 @@
         fb = card.read_feedback(k, timeout_s=0.01)
         card.command(k, u_mps2)
 
-:class:`base.Card` is the interface, :class:`base.FramedCard` the
-transport-independent protocol logic, :class:`can_card.CanCard` its python-can
-transport and :func:`registry.open_card` opens one from a URI.
+:class:`base.Card` is the interface, :class:`framed.FramedCard` the
+transport-independent protocol logic (its wire helpers in :mod:`wire`),
+:mod:`types` the data types, :class:`can_card.CanCard` its python-can transport
+and :func:`registry.open_card` opens one from a URI.
 """
 
 from __future__ import annotations
 
-from drivers.base import (
-    AxisConfig,
-    AxisStatus,
-    Card,
-    CardInfo,
-    CardStats,
-    Feedback,
-    FramedCard,
-    FrameTap,
-    Pollable,
-    wrap_to_pi,
-)
+from drivers.base import Card
 from drivers.can_card import CanCard
 from drivers.errors import (
     BackendUnavailable,
@@ -37,7 +27,18 @@ from drivers.errors import (
     ProtocolError,
     ProtocolMismatch,
 )
+from drivers.framed import FramedCard
 from drivers.registry import KNOWN_URIS, BackendUri, open_card, parse_uri, socketcan_up
+from drivers.types import (
+    AxisConfig,
+    AxisStatus,
+    CardInfo,
+    CardStats,
+    Feedback,
+    FrameTap,
+    Pollable,
+    wrap_to_pi,
+)
 
 __all__ = [
     "KNOWN_URIS",

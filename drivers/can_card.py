@@ -10,8 +10,9 @@ from typing import Any, Final
 
 import can
 
-from drivers.base import AxisConfig, FramedCard, FrameTap, Pollable
 from drivers.errors import CardError
+from drivers.framed import FramedCard
+from drivers.types import AxisConfig, FrameTap, Pollable
 
 __all__ = ["CanCard"]
 

@@ -26,9 +26,10 @@ from typing import Any, Final
 
 import can
 
-from drivers.base import AxisConfig, Card, FrameTap, Pollable
+from drivers.base import Card
 from drivers.can_card import CanCard
 from drivers.errors import BackendUnavailable
+from drivers.types import AxisConfig, FrameTap, Pollable
 from firmware_protocol.messages import BITRATE
 
 __all__ = ["KNOWN_URIS", "BackendUri", "open_card", "parse_uri", "socketcan_up"]

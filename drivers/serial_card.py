@@ -1,6 +1,6 @@
 """The card over a serial byte stream (USB CDC ACM, a UART adapter, any pyserial URL).
 
-The protocol logic is :class:`drivers.base.FramedCard`'s; this module only
+The protocol logic is :class:`drivers.framed.FramedCard`'s; this module only
 moves frames, framed by :mod:`firmware_protocol.serial_framing`
 (PROTOCOL.md §9). pyserial is imported only by :func:`open_serial_card`;
 :class:`SerialCard` itself takes any object shaped like ``serial.SerialBase``
@@ -22,8 +22,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Final, Protocol
 
-from drivers.base import AxisConfig, FramedCard, FrameTap
 from drivers.errors import BackendUnavailable, CardError
+from drivers.framed import FramedCard
+from drivers.types import AxisConfig, FrameTap
 from firmware_protocol.serial_framing import DEFAULT_BAUD, Deframer, DeframerStats, encode_frame
 
 __all__ = [

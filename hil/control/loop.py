@@ -27,7 +27,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from drivers.base import Card, Feedback
+from drivers.base import Card
+from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, Measurement
 from hil.control.estimator import BackwardDifference

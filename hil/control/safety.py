@@ -24,7 +24,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from drivers.base import Feedback
+from drivers.types import Feedback
 from hil.errors import CardFault, SafetyStop
 from hil.rig.config import RigConfig
 

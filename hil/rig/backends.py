@@ -21,9 +21,10 @@ from typing import Any
 
 import can
 
-from drivers.base import AxisConfig, Card, FrameTap
+from drivers.base import Card
 from drivers.can_card import CanCard
 from drivers.registry import open_card, socketcan_up
+from drivers.types import AxisConfig, FrameTap
 from hil.errors import BackendUnavailable, ConfigError
 from hil.rig.config import RigConfig
 

@@ -22,8 +22,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from drivers.base import Card, Feedback
+from drivers.base import Card
 from drivers.registry import parse_uri, socketcan_up
+from drivers.types import Feedback
 from firmware_protocol import BITRATE
 from hil.errors import BackendUnavailable, CardTimeout, HilError, ProtocolMismatch
 from hil.rig.backends import Backend, is_simulated, open_backend

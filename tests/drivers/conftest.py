@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 import can
 import pytest
 
-from drivers.base import AxisConfig
 from drivers.can_card import CanCard
+from drivers.types import AxisConfig
 from tests.drivers.fake_card import FakeCard
 
 COUNTS_PER_M = 10_000.0  # 0.1 mm per count

@@ -2,7 +2,7 @@
 
 It is *not* the simulator: it answers exactly as scripted, so that each test
 can provoke one behaviour (a wrong version, a refused Ack, a missing or stale
-frame, a corrupted payload). It is a :class:`drivers.base.Pollable`: the host
+frame, a corrupted payload). It is a :class:`drivers.types.Pollable`: the host
 polls it in the test's own thread, so there are no threads.
 """
 

@@ -9,9 +9,9 @@ import threading
 import can
 import pytest
 
-from drivers.base import AxisConfig, AxisStatus, Feedback, wrap_to_pi
 from drivers.can_card import CanCard
 from drivers.errors import CardError, CardFault, CardTimeout, ProtocolError, ProtocolMismatch
+from drivers.types import AxisConfig, AxisStatus, Feedback, wrap_to_pi
 from firmware_protocol import encode
 from firmware_protocol import messages as m
 from tests.drivers.conftest import AXES, COUNTS_PER_M, X_ZERO_COUNT, Rig, new_channel
@@ -263,7 +263,7 @@ def test_malformed_frame_is_counted_and_the_run_continues(
     rig: Rig, caplog: pytest.LogCaptureFixture
 ) -> None:
     rig.fake.inject_before_feedback = [(0x101, b"\x01\x02\x03")]  # AxisFeedback 0, DLC 3
-    with caplog.at_level(logging.WARNING, logger="drivers.base"):
+    with caplog.at_level(logging.WARNING, logger="drivers.framed"):
         fb = cycle(rig, 3)
     assert fb.k == 3
     assert rig.card.stats.malformed == 1

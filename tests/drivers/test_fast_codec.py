@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import base
+from drivers import wire
 from drivers.can_card import CanCard
 from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
@@ -32,7 +32,7 @@ payloads = st.one_of(
 @settings(max_examples=300, deadline=None)
 @given(payloads)
 def test_axis_feedback_fast_path_matches_codec(data: bytes) -> None:
-    fast = base._fast_axis_feedback(data)
+    fast = wire.fast_axis_feedback(data)
     try:
         _, msg = decode(0x121, data)
     except ProtocolError:
@@ -45,7 +45,7 @@ def test_axis_feedback_fast_path_matches_codec(data: bytes) -> None:
 @settings(max_examples=300, deadline=None)
 @given(payloads)
 def test_feedback_time_fast_path_matches_codec(data: bytes) -> None:
-    fast = base._fast_feedback_time(data)
+    fast = wire.fast_feedback_time(data)
     try:
         _, msg = decode(0x141, data)
     except ProtocolError:

@@ -20,9 +20,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.base import Feedback
 from drivers.can_card import CanCard
 from drivers.errors import CardTimeout, HilError
+from drivers.types import Feedback
 from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
 from firmware_protocol.errors import ProtocolError

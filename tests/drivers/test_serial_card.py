@@ -304,7 +304,7 @@ def test_silent_card_times_out_and_close_still_returns(
         with pytest.raises(CardTimeout, match="HelloReply"):
             card.handshake(timeout_s=0.02)
         assert card.stats.timeouts == 1
-        with caplog.at_level(logging.WARNING, logger="drivers.base"):
+        with caplog.at_level(logging.WARNING, logger="drivers.framed"):
             card.close()  # the disable is not acked: logged, not raised
         assert card.closed
         assert any("could not disable" in r.getMessage() for r in caplog.records)

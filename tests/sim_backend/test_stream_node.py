@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import pytest
 
-from drivers.base import AxisConfig
 from drivers.errors import CardTimeout
 from drivers.serial_card import SerialCard, open_serial_card
+from drivers.types import AxisConfig
 from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
 from firmware_protocol.serial_framing import Deframer, encode_frame, encode_message

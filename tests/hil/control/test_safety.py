@@ -7,7 +7,7 @@ import tomllib
 
 import pytest
 
-from drivers.base import AxisStatus, Feedback
+from drivers.types import AxisStatus, Feedback
 from firmware_protocol import CardState, FaultCode
 from hil.control.safety import SafetyMonitor
 from hil.errors import CardFault, SafetyStop

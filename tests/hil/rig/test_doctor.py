@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from drivers.base import AxisStatus, Feedback
+from drivers.types import AxisStatus, Feedback
 from firmware_protocol import CardState, FaultCode
 from hil.cli.app import cli
 from hil.rig.config import load_rig, with_assignments
