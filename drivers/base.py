@@ -64,7 +64,10 @@ class Card(abc.ABC):
     def close(self) -> None:
         """Disable all drives (best effort), then release the transport.
 
-        Idempotent; never raises (problems are logged).
+        A card whose drives may be enabled (an enable was sent and no disable of them
+        acknowledged since) is disabled with an Ack wait, and a failure is a warning;
+        any other card gets one disable frame, not waited for, and nothing is logged
+        at warning level. Idempotent; never raises (problems are logged).
         """
         if self._closed:
             return
@@ -82,7 +85,7 @@ class Card(abc.ABC):
 
     @abc.abstractmethod
     def _disable_on_close(self) -> None:
-        """Disable every axis; may raise (close() logs it)."""
+        """Disable every axis; may raise (close() logs it as a warning)."""
 
     @abc.abstractmethod
     def _close_transport(self) -> None:
@@ -118,8 +121,9 @@ class Card(abc.ABC):
         """
 
     @abc.abstractmethod
-    def disable(self, axis_mask: int = AXIS_MASK_ALL) -> None:
-        """Disable the drives of the axes in ``axis_mask``.
+    def disable(self, axis_mask: int = AXIS_MASK_ALL, *, timeout_s: float | None = None) -> None:
+        """Disable the drives of the axes in ``axis_mask``, waiting up to ``timeout_s``
+        (None: the card's Ack timeout) for the Ack.
 
         Raises:
             ValueError: mask outside 1..0xF.
@@ -127,8 +131,9 @@ class Card(abc.ABC):
         """
 
     @abc.abstractmethod
-    def estop(self, reason: int = 0) -> None:
-        """Emergency stop: disable all axes and latch ESTOP (``reason`` u8 for the log).
+    def estop(self, reason: int = 0, *, timeout_s: float | None = None) -> None:
+        """Emergency stop: disable all axes and latch ESTOP (``reason`` u8 for the log),
+        waiting up to ``timeout_s`` (None: the card's Ack timeout) for the Ack.
 
         Raises:
             CardTimeout: the card did not acknowledge. CardError: refused.

@@ -27,7 +27,14 @@ from collections.abc import Callable, Sequence
 from typing import Final
 
 from drivers.base import Card
-from drivers.errors import CardError, CardFault, CardTimeout, ProtocolError, ProtocolMismatch
+from drivers.errors import (
+    CardError,
+    CardFault,
+    CardTimeout,
+    HilError,
+    ProtocolError,
+    ProtocolMismatch,
+)
 from drivers.types import AxisConfig, AxisStatus, CardInfo, CardStats, Feedback, FrameTap
 from drivers.wire import (
     ACK_HINTS,
@@ -124,6 +131,8 @@ class FramedCard(Card):
         self._clock = clock
         self._info: CardInfo | None = None
         self._refused = False  # major version mismatch: send nothing but EStop
+        # Axes an enable was sent for and no disable of them acknowledged since.
+        self._maybe_enabled_mask = 0
         self._hb_counter = 0
         self._last_hb: CardHeartbeat | None = None
         self._fault_events: deque[FaultEvent] = deque(maxlen=_FAULT_EVENTS_MAX)
@@ -216,6 +225,12 @@ class FramedCard(Card):
         return self._last_hb
 
     @property
+    def may_be_enabled(self) -> bool:
+        """True if an enable was sent and no disable of those axes (or EStop) was
+        acknowledged since: what :meth:`close` has to make sure of."""
+        return bool(self._maybe_enabled_mask)
+
+    @property
     def rebooted(self) -> bool:
         """True if a boot counter other than the handshake's was seen since:
         the card lost its state (PROTOCOL.md §6.7) and needs a new handshake."""
@@ -296,27 +311,33 @@ class FramedCard(Card):
                 fault (nothing enabled). CardError: otherwise refused.
         """
         mask = check_mask(axis_mask)
+        # Before sending: a lost Ack leaves the drive possibly enabled.
+        self._maybe_enabled_mask |= mask
         self._request(AxisEnable(mask, 1), f"enable(axis_mask=0x{mask:X})")
 
-    def disable(self, axis_mask: int = AXIS_MASK_ALL) -> None:
-        """Disable the drives of the axes in ``axis_mask``, waiting for the Ack.
+    def disable(self, axis_mask: int = AXIS_MASK_ALL, *, timeout_s: float | None = None) -> None:
+        """Disable the drives of the axes in ``axis_mask``, waiting up to ``timeout_s``
+        (None: ``ack_timeout_s``) for the Ack.
 
         Raises:
             ValueError: mask outside 1..0xF.
             CardTimeout: no Ack. CardError: refused.
         """
         mask = check_mask(axis_mask)
-        self._request(AxisEnable(mask, 0), f"disable(axis_mask=0x{mask:X})")
+        self._request(AxisEnable(mask, 0), f"disable(axis_mask=0x{mask:X})", timeout_s=timeout_s)
+        self._maybe_enabled_mask &= ~mask
 
-    def estop(self, reason: int = 0) -> None:
-        """Emergency stop, waiting for the card's Ack (the FaultEvents that
-        precede it land in :attr:`fault_events`). Allowed even on a refused card.
+    def estop(self, reason: int = 0, *, timeout_s: float | None = None) -> None:
+        """Emergency stop, waiting up to ``timeout_s`` (None: ``ack_timeout_s``) for the
+        card's Ack (the FaultEvents that precede it land in :attr:`fault_events`).
+        Allowed even on a refused card.
 
         Raises:
             ProtocolError: reason outside 0..255.
             CardTimeout: the card did not acknowledge. CardError: refused.
         """
-        self._request(EStop(reason), f"estop(reason={reason})", force=True)
+        self._request(EStop(reason), f"estop(reason={reason})", force=True, timeout_s=timeout_s)
+        self._maybe_enabled_mask = 0
 
     def clear_fault(self, axis_mask: int = AXIS_MASK_ALL) -> None:
         """Clear latched faults of the axes in ``axis_mask``, waiting for the Ack.
@@ -608,8 +629,10 @@ class FramedCard(Card):
             f"no {what} from card node {self._node_id} within {timeout_s * 1e3:.0f} ms"
         )
 
-    def _request(self, msg: Message, what: str, *, force: bool = False) -> Ack:
-        """Send a request and wait for its Ack.
+    def _request(
+        self, msg: Message, what: str, *, force: bool = False, timeout_s: float | None = None
+    ) -> Ack:
+        """Send a request and wait up to ``timeout_s`` (None: ``ack_timeout_s``) for its Ack.
 
         Raises:
             CardTimeout: no Ack. CardFault: FAULT_ACTIVE. CardError: other refusals.
@@ -618,7 +641,7 @@ class FramedCard(Card):
         self._transmit_msg(msg, force=force)
         ack = self._await(
             lambda m: isinstance(m, Ack) and m.function == function,
-            self._ack_timeout_s,
+            self._ack_timeout_s if timeout_s is None else timeout_s,
             f"Ack for {what}",
         )
         assert isinstance(ack, Ack)
@@ -636,4 +659,12 @@ class FramedCard(Card):
         if self._refused:
             log.info("card node %d was refused; not sending a disable on close", self._node_id)
             return
-        self.disable(AXIS_MASK_ALL)
+        if self._maybe_enabled_mask:
+            self.disable(AXIS_MASK_ALL)
+            return
+        # Never enabled from here (or its disable was acknowledged): one disable for
+        # good measure, not waited for, and quiet: there may be no card at all.
+        try:
+            self._transmit_msg(AxisEnable(AXIS_MASK_ALL, 0))
+        except HilError as err:
+            log.debug("card node %d: disable on close not sent: %s", self._node_id, err)

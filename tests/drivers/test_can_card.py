@@ -79,10 +79,52 @@ def test_handshake_times_out_without_peer_on_a_silent_bus() -> None:
     try:
         with pytest.raises(CardTimeout):
             card.handshake(timeout_s=0.01)
+        card.close()
+        # Nothing was enabled: close sends one disable and does not wait for an Ack.
+        assert card.stats.timeouts == 1
+        sent = [other.recv(0.0) for _ in range(2)]
+        assert [msg.arbitration_id if msg else None for msg in sent] == [
+            encode(m.Hello(1, 0), 1)[0],
+            encode(m.AxisEnable(0xF, 0), 1)[0],
+        ]
+        assert sent[1] is not None and bytes(sent[1].data) == encode(m.AxisEnable(0xF, 0), 1)[1]
     finally:
         card.close()
         other.shutdown()
-    assert card.stats.timeouts == 2  # the handshake and the disable on close
+
+
+def test_close_of_an_enabled_card_waits_for_the_disable_ack(
+    rig: Rig, caplog: pytest.LogCaptureFixture
+) -> None:
+    rig.card.handshake(timeout_s=0.05)
+    rig.card.enable(0x1)
+    assert rig.card.may_be_enabled
+    rig.fake.ack_results[m.MessageId.AXIS_ENABLE] = (m.AckResult.REJECTED, 0x1)
+    with caplog.at_level(logging.WARNING, logger="drivers.base"):
+        rig.card.close()
+    assert rig.card.closed
+    assert rig.fake.received_of(m.AxisEnable)[-1] == m.AxisEnable(0xF, 0)
+    assert any("could not disable" in r.getMessage() for r in caplog.records)
+
+
+def test_an_acknowledged_disable_or_estop_clears_may_be_enabled(rig: Rig) -> None:
+    rig.card.handshake(timeout_s=0.05)
+    assert not rig.card.may_be_enabled
+    rig.card.enable(0x1)
+    rig.card.disable(0xF, timeout_s=0.05)
+    assert not rig.card.may_be_enabled
+    rig.card.enable(0x1)
+    rig.card.estop(3, timeout_s=0.05)
+    assert not rig.card.may_be_enabled
+    assert rig.fake.received_of(m.EStop) == [m.EStop(3)]
+
+
+def test_a_lost_enable_ack_leaves_the_drive_possibly_enabled(rig: Rig) -> None:
+    rig.card.handshake(timeout_s=0.05)
+    rig.fake.respond_acks = False
+    with pytest.raises(CardTimeout):
+        rig.card.enable(0x1)
+    assert rig.card.may_be_enabled  # close() must disable it and wait for the Ack
 
 
 # --- requests and Acks ---------------------------------------------------------------

@@ -270,10 +270,14 @@ def test_garbage_and_corruption_on_the_line_are_survived(rig: PtyRig) -> None:
 
 def test_close_is_idempotent_and_disables(rig: PtyRig) -> None:
     rig.card.handshake(timeout_s=WAIT_S)
-    rig.card.close()
+    rig.card.enable(0x1)
+    rig.card.close()  # an enabled card: the disable waits for its Ack
     rig.card.close()
     assert rig.card.closed
-    assert rig.responder.received_of(m.AxisEnable) == [m.AxisEnable(m.AXIS_MASK_ALL, 0)]
+    assert rig.responder.received_of(m.AxisEnable) == [
+        m.AxisEnable(0x1, 1),
+        m.AxisEnable(m.AXIS_MASK_ALL, 0),
+    ]
     assert (
         not rig.port._port.is_open if isinstance(rig.port, NoFilenoPort) else not rig.port.is_open
     )
@@ -304,10 +308,12 @@ def test_silent_card_times_out_and_close_still_returns(
         with pytest.raises(CardTimeout, match="HelloReply"):
             card.handshake(timeout_s=0.02)
         assert card.stats.timeouts == 1
-        with caplog.at_level(logging.WARNING, logger="drivers.framed"):
-            card.close()  # the disable is not acked: logged, not raised
+        with caplog.at_level(logging.DEBUG):
+            card.close()  # never enabled: one disable, not waited for, nothing warned
         assert card.closed
-        assert any("could not disable" in r.getMessage() for r in caplog.records)
+        assert card.stats.timeouts == 1
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert responder.wait_for(lambda got: m.AxisEnable(0xF, 0) in got)
     finally:
         card.close()
         responder.stop()
