@@ -20,9 +20,11 @@ __all__ = [
     "CardFault",
     "CardTimeout",
     "ConfigError",
+    "DisableFailed",
     "ExitCode",
     "HilError",
     "Interrupted",
+    "NoCard",
     "ProtocolError",
     "ProtocolMismatch",
     "SafetyStop",
@@ -47,6 +49,23 @@ class Interrupted(HilError):
     """Ctrl-C or SIGTERM stopped the run (exit code 130)."""
 
 
+class NoCard(CardTimeout):
+    """No card answered the handshake: nothing was enabled (exit code 4, event
+    ``no_card``)."""
+
+
+class DisableFailed(HilError):
+    """The end of a run could not confirm the drive disabled: the disable was lost or
+    refused (exit code 8, event ``disable_failed``). ``estop_acked`` tells whether the
+    EStop sent after it was acknowledged (the drive is then off, with ESTOP latched);
+    if not, only the card's own watchdog stands between the rig and a running drive.
+    The error that ended the run before, if any, is the ``__cause__``."""
+
+    def __init__(self, message: str, *, estop_acked: bool) -> None:
+        super().__init__(message)
+        self.estop_acked = estop_acked
+
+
 @unique
 class ExitCode(IntEnum):
     """Exit codes of the ``hil`` CLI (documented in README)."""
@@ -59,11 +78,16 @@ class ExitCode(IntEnum):
     PROTOCOL = 5  # malformed traffic or handshake mismatch
     CARD_FAULT = 6  # the card reported a fault or limit switch
     SAFETY_STOP = 7  # a host-side safety trip
+    DISABLE_FAILED = 8  # the drive's disable was not acknowledged at the end (EStop sent)
     INTERRUPTED = 130  # Ctrl-C / SIGTERM
 
 
 def exit_code_for(err: BaseException) -> ExitCode:
     """Map an exception to the CLI exit code documented in README."""
+    # First: whatever else went wrong, a drive not confirmed off is what the operator
+    # has to hear about.
+    if isinstance(err, DisableFailed):
+        return ExitCode.DISABLE_FAILED
     if isinstance(err, ConfigError):
         return ExitCode.USAGE
     if isinstance(err, BackendUnavailable):

@@ -14,6 +14,19 @@ one sends the previous command again (with its own seq), is counted in
 and every :data:`MISSED_EVENT_EVERY`-th); the controller does not run and nothing is
 written to ``/feedback``, ``/controller`` or ``/command`` for it. ``[safety]
 feedback_timeout_periods`` such cycles in a row stop the run (CardTimeout).
+
+Sample times: the velocity estimate and the glitch limits use the card's time between
+two samples (``Feedback.card_time_s``, :func:`hil.control.estimator.sample_periods`), not
+the host's cycle count: a Sync the host sent late latched late.
+
+The end of a run (docs/fault-policy.md): if an enable was sent, the drive is disabled,
+waiting one period for the Ack. A disable that is lost or refused is escalated at once
+to an EStop, retried every period until the card's own watchdog must have fired, and
+raised as :class:`DisableFailed` (exit 8) with ``disable_failed`` and ``estop`` /
+``estop_failed`` events. The frames of the end (controlled stop, disable, EStop) and
+their replies are written to ``/can/tx`` and ``/can/rx`` like those of a cycle. A card
+that never answered the handshake is a ``no_card`` stop (:class:`NoCard`), and nothing
+is disabled because nothing was enabled.
 """
 
 from __future__ import annotations
@@ -31,9 +44,17 @@ from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, Measurement
-from hil.control.estimator import BackwardDifference
+from hil.control.estimator import BackwardDifference, sample_periods
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
-from hil.errors import CardError, CardTimeout, HilError, Interrupted, SafetyStop
+from hil.errors import (
+    CardError,
+    CardTimeout,
+    DisableFailed,
+    HilError,
+    Interrupted,
+    NoCard,
+    SafetyStop,
+)
 from hil.rig.config import RigConfig
 
 log = logging.getLogger(__name__)
@@ -45,14 +66,20 @@ DRIVE_AXES = 0x1  # only axis 0 (the cart) has a drive on pendulum rigs
 ROUTINE_EVENTS = frozenset({"handshake", "enabled", "disabled"})
 #: /events kinds of faults the policy tolerates (the run goes on).
 TOLERATED_EVENTS = frozenset({"feedback_missed", "bus_errors"})
-#: /events kinds that are not what stopped a run.
-NON_TRIP_EVENTS = ROUTINE_EVENTS | TOLERATED_EVENTS | {"disable_failed", "card_fault_event"}
+#: /events kinds that are not what stopped a run (``estop`` is the remedy of a
+#: ``disable_failed``, which is).
+NON_TRIP_EVENTS = ROUTINE_EVENTS | TOLERATED_EVENTS | {"card_fault_event", "estop"}
+#: How long the handshake waits for the card's HelloReply, s.
+HANDSHAKE_TIMEOUT_S = 0.5
+#: The ``reason`` byte of the EStop that follows a failed disable (PROTOCOL.md: for the log).
+ESTOP_REASON_DISABLE_FAILED = 1
 #: Per-cycle feedback wait, in periods: a missed set never costs more than its own slot.
 FEEDBACK_WAIT_FRACTION = 0.8
 #: A ``feedback_missed`` event at the first miss and at every this many.
 MISSED_EVENT_EVERY = 100
-#: How often the drive is disabled at the end if the request or its Ack is lost.
-DISABLE_ATTEMPTS = 3
+#: EStops sent after a failed disable, at least (one period apart; more when the card's
+#: watchdog is longer, so that the retries outlast it).
+ESTOP_ATTEMPTS_MIN = 3
 #: At most one ``bus_errors`` event per this many cycles (1 s at 200 Hz).
 BUS_ERROR_EVENT_CYCLES = 200
 
@@ -121,6 +148,10 @@ class RunSummary:
     missed_feedback: int = 0
     #: error frames the card's transport saw (CAN bus errors, a card gone bus-off)
     bus_errors: int = 0
+    #: how the run left the drive: ``disabled`` (disable acknowledged), ``estop`` (the
+    #: disable failed, an EStop was acknowledged), ``unconfirmed`` (neither was: only
+    #: the card's watchdog stops it), ``not_enabled`` (no enable was ever sent)
+    drive_at_end: str = ""
 
 
 class ControlLoop:
@@ -138,6 +169,8 @@ class ControlLoop:
         on_status: called every ``status_every`` cycles (live display).
         estimator: state estimator (default backward differences, first-sample).
         clock: monotonic clock in seconds.
+        sleep: sleeps for the given number of seconds (tests pass a simulated clock's).
+        backend: the backend's name, for messages (``no card answered ... on BACKEND``).
     """
 
     def __init__(
@@ -155,6 +188,8 @@ class ControlLoop:
         estimator: BackwardDifference | None = None,
         clock: Callable[[], float] = time.monotonic,
         spin_s: float = 0.0003,
+        sleep: Callable[[float], None] = time.sleep,
+        backend: str = "",
     ) -> None:
         self.card = card
         self.controller = controller
@@ -170,6 +205,8 @@ class ControlLoop:
         self.safety = SafetyMonitor(rig)
         self.clock = clock
         self.spin_s = spin_s
+        self.sleep = sleep
+        self.backend = backend
         self.summary = RunSummary()
         self._stop_reason: str | None = None
         self.wall0_ns = time.time_ns()
@@ -179,6 +216,9 @@ class ControlLoop:
         self._compute_us: list[float] = []
         self._bus_errors_logged = 0
         self._next_bus_event_k = 0
+        self._enable_sent = False
+        #: the next cycle number (seq) free for a Sync, and the last one frames belong to
+        self._next_k = 0
 
     # -- control -----------------------------------------------------------------
 
@@ -206,8 +246,20 @@ class ControlLoop:
     # -- the run -----------------------------------------------------------------
 
     def start(self) -> None:
-        """Handshake, set the card watchdog, clear faults and enable the drive."""
-        info = self.card.handshake()
+        """Handshake, set the card watchdog, clear faults and enable the drive.
+
+        Raises:
+            NoCard: no HelloReply within :data:`HANDSHAKE_TIMEOUT_S`.
+            CardError: see :class:`drivers.base.Card`.
+        """
+        try:
+            info = self.card.handshake(HANDSHAKE_TIMEOUT_S)
+        except CardTimeout as err:
+            where = f" on {self.backend}" if self.backend else ""
+            raise NoCard(
+                f"no card (node {self.rig.node_id}) answered the handshake{where} "
+                f"within {HANDSHAKE_TIMEOUT_S * 1e3:.0f} ms"
+            ) from err
         self._event(
             0,
             0.0,
@@ -218,15 +270,20 @@ class ControlLoop:
         )
         self.card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
         self.card.clear_fault(0xF)
+        # From here on the drive may be enabled (the Ack may be what gets lost).
+        self._enable_sent = True
         self.card.enable(DRIVE_AXES)
         self.safety.arm(info.boot_counter)
         self._event(0, 0.0, "enabled", "drive enabled on axis 0")
 
     def run(self, duration_s: float) -> RunSummary:
-        """Run for ``duration_s`` of loop time; always ends with the drive disabled.
+        """Run for ``duration_s`` of loop time; always ends with the drive disabled
+        (if it was ever enabled) and the reason logged.
 
         Raises:
-            SafetyStop, CardError (CardTimeout, CardFault, ProtocolError ...),
+            DisableFailed: the disable at the end was lost or refused (whatever else
+                stopped the run, which is its ``__cause__``).
+            SafetyStop, CardError (NoCard, CardTimeout, CardFault, ProtocolError ...),
             Interrupted: after the drive was disabled and the event logged.
         """
         n_cycles = max(1, round(duration_s / self.period_s))
@@ -234,66 +291,150 @@ class ControlLoop:
         self.estimator.reset()
         self.safety.reset()
         self._t0 = self.clock()
-        k = 0
-        t_s = 0.0
+        self._enable_sent = False
+        self._next_k = 0
+        failure: BaseException | None = None
         try:
             self.start()
             self._t0 = self.clock()
-            k = self._cycles(n_cycles)
-            t_s = k * self.period_s
-        except SafetyStop as err:
-            k = self.summary.cycles
-            t_s = k * self.period_s
+            self._cycles(n_cycles)
+        except BaseException as err:  # every way out goes through the shutdown below
+            failure = self._on_stop(err)
+        k = self.summary.cycles
+        t_s = k * self.period_s
+        not_off = self._shutdown(k, t_s)
+        self._finish_summary()
+        if not_off is not None:
+            raise not_off from failure
+        if failure is not None:
+            raise failure
+        return self.summary
+
+    def _on_stop(self, err: BaseException) -> BaseException:
+        """Log what stopped the run (and brake first where the kind asks for it);
+        returns the exception to raise once the drive is off."""
+        self.flush_frames(self.summary.cycles)  # the frames of the cycle cut short
+        k = self.summary.cycles
+        t_s = k * self.period_s
+        if isinstance(err, SafetyStop):
             self._trip(k, t_s, err.kind, err.message)
             if err.kind in CONTROLLED_STOP_KINDS:
-                self._controlled_stop(k)
-            raise
-        except CardTimeout as err:
-            k = self.summary.cycles
-            t_s = k * self.period_s
+                self._controlled_stop(self._next_k)
+        elif isinstance(err, NoCard):
+            self._trip(k, t_s, "no_card", str(err))
+        elif isinstance(err, CardTimeout):
             self._trip(k, t_s, "feedback_timeout", str(err))
-            raise
-        except CardError as err:
-            k = self.summary.cycles
-            t_s = k * self.period_s
+        elif isinstance(err, CardError):
             self._trip(k, t_s, type(err).__name__, str(err))
-            raise
-        except (KeyboardInterrupt, Interrupted) as err:
-            k = self.summary.cycles
-            t_s = k * self.period_s
+        elif isinstance(err, KeyboardInterrupt | Interrupted):
             reason = self._stop_reason or "interrupted"
             self._trip(k, t_s, "interrupted", reason)
             if isinstance(err, KeyboardInterrupt):
-                raise Interrupted(reason) from err
-            raise
-        finally:
-            self._disable(k, t_s)
-            self._finish_summary()
-        return self.summary
+                wrapped = Interrupted(reason)
+                wrapped.__cause__ = err
+                return wrapped
+        elif isinstance(err, Exception):
+            # A bug or an unexpected error still gets its reason logged.
+            self._trip(k, t_s, type(err).__name__, str(err))
+        return err
 
     def _trip(self, k: int, t_s: float, kind: str, message: str) -> None:
         self.summary.stop_kind = kind
         self.summary.stop_message = message
         self._event(k, t_s, kind, message)
 
-    def _disable(self, k: int, t_s: float) -> None:
-        failure: HilError | None = None
-        for attempt in range(1, DISABLE_ATTEMPTS + 1):
+    def _shutdown(self, k: int, t_s: float) -> DisableFailed | None:
+        """Disable the drive if an enable was sent: one disable (Ack within a period);
+        if it is lost or refused, EStops a period apart until the card's watchdog must
+        have fired. Logs the frames of it all; returns the error to raise if the disable
+        failed."""
+        try:
+            if not self._enable_sent:
+                self.summary.drive_at_end = "not_enabled"
+                return None
             try:
-                self.card.disable(0xF)
-            except CardTimeout as err:
-                # A lossy link may have eaten the request or its Ack: ask again.
-                failure = err
-                log.warning("disable, attempt %d of %d: %s", attempt, DISABLE_ATTEMPTS, err)
-                continue
+                self.card.disable(0xF, timeout_s=self.period_s)
             except HilError as err:
-                failure = err
-                break
-            message = "drive disabled" + (f" (attempt {attempt})" if attempt > 1 else "")
-            self._event(k, t_s, "disabled", message)
+                first = err
+            else:
+                self.summary.drive_at_end = "disabled"
+                self._end_event(k, t_s, "disabled", "drive disabled")
+                return None
+            self._event(k, t_s, "disable_failed", f"{first}: sending EStop")
+            return self._estop(k, t_s, first)
+        finally:
+            self.flush_frames()
+
+    def _end_event(self, k: int, t_s: float, kind: str, message: str) -> None:
+        """The event that says how the drive was left, last: after the FaultEvents that
+        came meanwhile (an EStop's, a fault latched during the shutdown)."""
+        for ev in self.card.take_fault_events():
+            self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
+        self._event(k, t_s, kind, message)
+
+    def _estop(self, k: int, t_s: float, first: HilError) -> DisableFailed:
+        """The escalation of a failed disable: EStop, retried a period apart."""
+        period = self.period_s
+        watchdog_s = self.rig.safety.watchdog_ms / 1000.0
+        attempts = max(ESTOP_ATTEMPTS_MIN, math.ceil(watchdog_s / period - 1e-9) + 2)
+        last: HilError = first
+        for attempt in range(1, attempts + 1):
+            try:
+                self.card.estop(ESTOP_REASON_DISABLE_FAILED, timeout_s=period)
+            except HilError as err:
+                last = err
+                self._let_a_period_pass()
+                continue
+            self.summary.drive_at_end = "estop"
+            again = f" (try {attempt})" if attempt > 1 else ""
+            self._end_event(k, t_s, "estop", f"EStop acknowledged{again}: drive off, ESTOP latched")
+            return DisableFailed(
+                f"the drive's disable was not acknowledged ({first}); the EStop that "
+                f"followed was{again}: drive off, ESTOP latched",
+                estop_acked=True,
+            )
+        self.summary.drive_at_end = "unconfirmed"
+        watchdog = f"only the card's watchdog ({self.rig.safety.watchdog_ms} ms) stops it"
+        self._end_event(
+            k,
+            t_s,
+            "estop_failed",
+            f"EStop not acknowledged after {attempts} tries one period apart ({last}): "
+            f"the drive may still be enabled; {watchdog}",
+        )
+        return DisableFailed(
+            f"drive not confirmed disabled: the disable and {attempts} EStops went "
+            f"unacknowledged; {watchdog}. Check the rig",
+            estop_acked=False,
+        )
+
+    def _let_a_period_pass(self) -> None:
+        """Between two shutdown retries. In real time the Ack wait was the period; in
+        lockstep the card's clock only moves on Sync, so one Sync lets its period pass
+        (and its watchdog run, as a real card's would while the host retries)."""
+        if not self.lockstep:
             return
-        # The card may be gone; its own watchdog stops the drive then.
-        self._event(k, t_s, "disable_failed", f"{failure}; relying on the card watchdog")
+        try:
+            self.card.sync(self._next_k)
+        except HilError as err:
+            log.debug("shutdown Sync not sent: %s", err)
+        self._next_k += 1
+
+    def flush_frames(self, k: int | None = None) -> None:
+        """Write the raw frames collected since the last cycle (the controlled stop, the
+        disable, the EStop, a card's close and their replies) to ``/can/rx`` and
+        ``/can/tx``, as cycle ``k`` (default: the first cycle number no Sync used yet, so
+        the frames of the end come after every cycle's)."""
+        if self.frames is None:
+            return
+        rx, tx = self.frames.take()
+        if self.recorder is None or not (rx or tx):
+            return
+        if k is None:
+            k = self._next_k
+        log_ns = self._log_time_ns(k, self.clock())
+        self.recorder.write("/can/rx", log_ns, {"k": k, "frames": rx})
+        self.recorder.write("/can/tx", log_ns, {"k": k, "frames": tx})
 
     def _check_bus_errors(self, k: int, t_s: float) -> None:
         """Count the transport's error frames; an event when there are new ones (rate-limited)."""
@@ -311,18 +452,21 @@ class ControlLoop:
             self._bus_errors_logged = n
 
     def _controlled_stop(self, k: int) -> None:
-        """Brake the cart with a zero-velocity setpoint for up to stop_ramp_s."""
+        """Brake the cart with a zero-velocity setpoint for up to stop_ramp_s, cycles
+        ``k``, ``k + 1``, ... (their frames logged like a cycle's)."""
         n = max(1, round(self.rig.safety.stop_ramp_s / self.period_s))
         prev_x: float | None = None
         timeout = self.rig.safety.feedback_timeout_periods * self.period_s
         try:
             for i in range(n):
                 kk = k + i
+                self._next_k = kk + 1
                 if not self.lockstep:
                     self._wait(kk)
                 self.card.sync(kk)
                 fb = self.card.read_feedback(kk, timeout)
                 self.card.command(kk, 0.0, axis=0, mode=CommandMode.VELOCITY)
+                self.flush_frames(kk)
                 x = fb.y[0]
                 if prev_x is not None and abs(x - prev_x) / self.period_s < 0.005:
                     break
@@ -336,7 +480,7 @@ class ControlLoop:
         now = self.clock()
         remaining = deadline - now - self.spin_s
         if remaining > 0:
-            time.sleep(remaining)
+            self.sleep(remaining)
         while self.clock() < deadline:
             pass
         return self.clock() - deadline
@@ -357,8 +501,10 @@ class ControlLoop:
         sq_sum = self._sq_sum = [0.0] * (n_out - 1)
         lockstep = self.lockstep
         slot = 0
+        prev_card_t: float | None = None  # card time of the last valid sample
         fb: Feedback
         for k in range(n_cycles):
+            self._next_k = k + 1
             if self._stop_reason is not None:
                 raise Interrupted(f"stopped by {self._stop_reason}")
             if lockstep:
@@ -387,7 +533,10 @@ class ControlLoop:
                 summary.cycles = k + 1
                 slot = self._end_cycle(k, t_s, log_ns, slot)
                 continue
-            gap = missed_run + 1  # periods since the previous valid sample
+            # Periods since the previous valid sample, by the card's clock: a host stall
+            # or a missed set shows there, not in the cycle count.
+            periods = sample_periods(fb.card_time_s, prev_card_t, period, missed_run + 1)
+            prev_card_t = fb.card_time_s
             missed_run = 0
             t_fb = clock()
             y = fb.y[:n_out]
@@ -404,9 +553,9 @@ class ControlLoop:
                         "y": list(y),
                     },
                 )
-            self.safety.check_feedback(fb, gap)
+            self.safety.check_feedback(fb, periods)
             y_arr = np.asarray(y, dtype=np.float64)
-            x_hat = self.estimator.update(y_arr, gap)
+            x_hat = self.estimator.update(y_arr, periods)
             out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
             if rec is not None:
                 rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})

@@ -13,8 +13,15 @@ Trips (kind → exception → exit code):
   tolerated: the last command is held and the miss counted
 * ``card_rebooted``: the card's boot counter changed → CardFault (6)
 * ``drive_lost``: the card reports the drive disabled without a fault → CardFault (6)
-* ``encoder_glitch``: an output jumped further in one period than the rig can
-  move (``max_step_m`` / ``max_step_rad``) → SafetyStop (7)
+* ``encoder_glitch``: an output jumped further between two samples than the rig can
+  move in the card's time between them (``max_step_m`` / ``max_step_rad`` a period)
+  → SafetyStop (7)
+
+Raised by :mod:`hil.control.loop` itself, not here:
+
+* ``no_card``: no card answered the handshake → :class:`hil.errors.NoCard` (4)
+* ``disable_failed``: the disable at the end was lost or refused (an EStop follows)
+  → :class:`hil.errors.DisableFailed` (8), whatever stopped the run before
 """
 
 from __future__ import annotations
@@ -84,9 +91,10 @@ class SafetyMonitor:
         self._boot_counter = boot_counter
         self._expect_enabled = True
 
-    def check_feedback(self, fb: Feedback, periods: int = 1) -> None:
-        """Check one feedback sample, ``periods`` periods after the previous one (more
-        than 1 after missed feedback: the glitch limits scale with it).
+    def check_feedback(self, fb: Feedback, periods: float = 1) -> None:
+        """Check one feedback sample, ``periods`` periods after the previous one by the
+        card's clock (:func:`hil.control.estimator.sample_periods`; more than 1 after
+        missed feedback or a host stall: the glitch limits scale with it).
 
         Raises:
             CardFault: the card reports a fault, e-stop, watchdog or limit switch.
@@ -108,7 +116,7 @@ class SafetyMonitor:
             raise CardFault("the card reports the drive disabled (no fault latched)")
         self.check_outputs(fb.y, periods)
 
-    def check_outputs(self, y: Sequence[float], periods: int = 1) -> None:
+    def check_outputs(self, y: Sequence[float], periods: float = 1) -> None:
         """Check measured outputs ``[x_m, theta_rad, ...]``, ``periods`` periods after the
         previous ones.
 
@@ -125,7 +133,7 @@ class SafetyMonitor:
                 if name != self._names[0]:
                     step = math.remainder(step, math.tau)  # angles wrap at ±pi
                 if abs(step) > lim * periods:
-                    span = "one period" if periods == 1 else f"{periods} periods"
+                    span = "one period" if periods == 1 else f"{periods:.4g} periods"
                     raise SafetyStop(
                         "encoder_glitch",
                         f"{name} jumped {step:+.4f} in {span} (limit ±{lim}"

@@ -14,7 +14,7 @@ from typing import Any
 
 from hil.control.design import build_controller
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
-from hil.errors import ConfigError, HilError, Interrupted
+from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
@@ -132,6 +132,8 @@ def run_once(
 
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
+        NoCard: no card answered the handshake (nothing ran, nothing was enabled;
+            the log, finalised, has the ``no_card`` event and the Hello frame).
     """
     rig = configured_rig(opts)
     controller = build_controller(
@@ -177,6 +179,7 @@ def run_once(
             frames=frames,
             truth=backend.truth if backend.sim is not None else None,
             on_status=on_status,
+            backend=opts.backend,
         )
         meta = _run_metadata(
             opts,
@@ -202,7 +205,11 @@ def run_once(
                 backend.close()
             except HilError as err:
                 log.warning("closing the backend: %s", err)
+            loop.flush_frames()  # what closing the card sent (its disable)
             _log_sim_events(recorder, backend, 0 if opts.lockstep else loop.wall0_ns)
+    if isinstance(result.error, NoCard):
+        # Not a run: one line says so, no summary of zeros.
+        raise result.error
     return result
 
 

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +21,11 @@ import pytest
 from click.testing import CliRunner
 
 from drivers.registry import open_card
+from firmware_protocol import decode, encode
+from firmware_protocol.messages import Ack, AckResult, AxisEnable, EStop, Message, MessageId, Sync
 from hil.control.design import build_controller
-from hil.control.loop import ControlLoop, FrameCollector
-from hil.errors import ConfigError, ExitCode, exit_code_for
+from hil.control.loop import NON_TRIP_EVENTS, ControlLoop, FrameCollector
+from hil.errors import ConfigError, DisableFailed, ExitCode, exit_code_for
 from hil.rig.backends import axis_configs, sim_params
 from hil.rig.config import load_rig, with_assignments
 from hil.run import runner
@@ -31,6 +34,7 @@ from hil.runlog.mcap_read import RunLog, read_run
 from hil.runlog.recording import McapRecorder
 from sim_backend.can_node import SimCanNode
 from sim_backend.faults import (
+    ERROR_FRAME,
     EVENT_KIND,
     Burst,
     Corrupt,
@@ -51,6 +55,9 @@ from sim_backend.stream_node import StreamNode
 
 RIG = load_rig("single")
 T = RIG.period_s  # 5 ms
+ERROR_FRAME_ID = ERROR_FRAME[0]
+#: /events kinds of the end of a run (how the drive was left)
+SHUTDOWN_KINDS = frozenset({"disabled", "disable_failed", "estop", "estop_failed"})
 #: /sim/events kinds after which the cart's drive is off
 DRIVE_OFF = frozenset(
     {"disable", "watchdog", "limit_min", "limit_max", "estop", "drive", "bus", "reboot"}
@@ -75,8 +82,36 @@ class Run:
         err = self.result.error
         return ExitCode.OK if err is None else exit_code_for(err)
 
+    @property
+    def cause_code(self) -> ExitCode:
+        """The exit code of what stopped the run (under a DisableFailed, its cause)."""
+        err = self.result.error
+        if isinstance(err, DisableFailed) and err.__cause__ is not None:
+            err = err.__cause__
+        return ExitCode.OK if err is None else exit_code_for(err)
+
+    def shutdown_frames(self) -> tuple[list[Message], list[Message]]:
+        """The frames sent and received after the last control cycle (decoded)."""
+        end = self.result.summary.cycles
+        out: list[list[Message]] = []
+        for topic in ("/can/tx", "/can/rx"):
+            msgs = [m for m in self.log.topic(topic) if m["k"] >= end]
+            out.append(
+                [
+                    decode(f["id"], bytes.fromhex(f["data"]))[1]
+                    for m in msgs
+                    for f in m["frames"]
+                    if f["id"] != ERROR_FRAME_ID
+                ]
+            )
+        return out[0], out[1]
+
     def kinds(self) -> list[str]:
         return [e["kind"] for e in self.events]
+
+    def host_kinds(self) -> list[str]:
+        """The host's own event kinds (not the card's FaultEvents it relays)."""
+        return [k for k in self.kinds() if k != "card_fault_event"]
 
     def trip(self) -> dict[str, Any]:
         """The host's stop event (its detection of the fault)."""
@@ -107,6 +142,7 @@ def _run(
     duration_s: float = 3.0,
     sets: Sequence[tuple[str, Any]] = (),
     lockstep: bool = True,
+    tamper: Callable[[CardFirmware], None] | None = None,
     **kw: Any,
 ) -> Run:
     nodes: list[SimCanNode] = []
@@ -116,6 +152,8 @@ def _run(
         backend = real_open(*args, **kwargs)
         assert isinstance(backend.sim, SimCanNode)
         nodes.append(backend.sim)
+        if tamper is not None:
+            tamper(backend.sim.firmware)
         return backend
 
     monkeypatch.setattr(runner, "open_backend", spy)
@@ -136,11 +174,20 @@ def _run(
     return Run(result, log, nodes[0])
 
 
-def _assert_stopped_and_disabled(run: Run, code: ExitCode, kind: str) -> float:
-    """The run stopped with ``code``/``kind`` and the simulated drive was off within two
-    periods of the host's detection; returns the detection time."""
-    assert run.exit_code is code, run.result.error
-    assert run.result.summary.stop_kind == kind
+def _assert_stopped_and_disabled(
+    run: Run, code: ExitCode, kind: str, *, drive_at_end: str = "disabled"
+) -> float:
+    """The run stopped with ``code``/``kind`` (under exit 8 when the disable failed) and
+    the simulated drive was off within two periods of the host's detection; returns the
+    detection time."""
+    summary = run.result.summary
+    assert summary.drive_at_end == drive_at_end, run.kinds()
+    if drive_at_end == "disabled":
+        assert run.exit_code is code, run.result.error
+    else:
+        assert run.exit_code is ExitCode.DISABLE_FAILED, run.result.error
+        assert run.cause_code is code, run.result.error
+    assert summary.stop_kind == kind
     trip_t = float(run.trip()["t"])
     assert run.drive_off_t() <= trip_t + 2 * T + 1e-9
     return trip_t
@@ -270,7 +317,10 @@ def test_drop_small_is_tolerated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 def test_drop_beyond_tolerance_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # 5 %: a cycle misses with q = 26 %; two in a row (the preset's limit) end the run
     run = _run(tmp_path, monkeypatch, "drop:p=0.05,t=0.1", duration_s=10.0)
-    _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    # (seed 0: the link also lost the disable or its Ack; the EStop after it got through)
+    _assert_stopped_and_disabled(
+        run, ExitCode.CARD_TIMEOUT, "feedback_timeout", drive_at_end="estop"
+    )
     assert "2 consecutive cycles" in run.trip()["message"]
     assert run.result.summary.missed_feedback >= 2
     assert run.result.summary.cycles < 2000
@@ -297,16 +347,19 @@ def test_short_burst_costs_one_cycle(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
 def test_long_burst_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # 8 frames: feedback of k = 410 (5), Command 410, Sync 411 (its feedback is never
-    # sent), and the host's first disable. Cycle 411 is the second miss in a row: stop;
-    # the disable is repeated and the second one gets through.
+    # sent), and the host's disable. Cycle 411 is the second miss in a row: stop; the
+    # disable is lost, so an EStop follows at once, and gets through.
     run = _run(tmp_path, monkeypatch, "burst:t=2.05,n=8", duration_s=3.0)
-    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    trip_t = _assert_stopped_and_disabled(
+        run, ExitCode.CARD_TIMEOUT, "feedback_timeout", drive_at_end="estop"
+    )
     assert trip_t == pytest.approx(411 * T)
     assert run.result.summary.missed_feedback == 2
-    assert run.kinds()[-1] == "disabled"
-    assert run.events[-1]["message"] == "drive disabled (attempt 2)"
+    assert run.host_kinds()[-2:] == ["disable_failed", "estop"]
+    assert run.events[-1]["message"] == "EStop acknowledged: drive off, ESTOP latched"
     stats = run.node.firmware.fault_injector.stats  # type: ignore[union-attr]
     assert (stats.rx_lost, stats.tx_lost) == (3, 5)
+    assert any(e["kind"] == "estop" for e in run.sim_events)
 
 
 def test_small_latency_is_tolerated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -322,9 +375,13 @@ def test_latency_beyond_the_wait_stops(tmp_path: Path, monkeypatch: pytest.Monke
     # From t = 1 s every reply is 10 ms late: k = 200 and 201 miss, stop. The card still
     # receives the host's disable (the drive goes off) but its Ack never arrives in time.
     run = _run(tmp_path, monkeypatch, "latency:ms=10,t=1", duration_s=3.0)
-    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    summary = run.result.summary
+    trip_t = _assert_stopped_and_disabled(
+        run, ExitCode.CARD_TIMEOUT, "feedback_timeout", drive_at_end=summary.drive_at_end
+    )
+    assert summary.drive_at_end in ("estop", "unconfirmed")  # late Acks: not in time
     assert trip_t == pytest.approx(201 * T)
-    assert run.result.summary.missed_feedback == 2
+    assert summary.missed_feedback == 2
     assert "disable_failed" in run.kinds()
     assert any(e["kind"] == "disable" and "host" in e["message"] for e in run.sim_events)
 
@@ -363,12 +420,16 @@ def test_mute_stops_and_the_host_disable_still_acts(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     run = _run(tmp_path, monkeypatch, "mute:t=2", duration_s=3.0)
-    trip_t = _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    trip_t = _assert_stopped_and_disabled(
+        run, ExitCode.CARD_TIMEOUT, "feedback_timeout", drive_at_end="unconfirmed"
+    )
     assert trip_t == pytest.approx(401 * T)
     # the card heard the host's disable though it could not answer it
     off = [e for e in run.sim_events if e["kind"] == "disable"]
     assert off and off[-1]["t"] == pytest.approx(401 * T)
-    assert "disable_failed" in run.kinds()
+    # nothing confirmed it, so the host escalated: EStops (heard too), then said so
+    assert run.host_kinds()[-2:] == ["disable_failed", "estop_failed"]
+    assert any(e["kind"] == "estop" for e in run.sim_events)
     assert any(m.startswith("mute:t=2: the card stops transmitting") for m in run.injected())
 
 
@@ -415,7 +476,10 @@ def test_limit_switch_is_a_card_fault(tmp_path: Path, monkeypatch: pytest.Monkey
 
 def test_busoff_error_frames_and_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     run = _run(tmp_path, monkeypatch, "busoff:t=2", duration_s=3.0)
-    _assert_stopped_and_disabled(run, ExitCode.CARD_TIMEOUT, "feedback_timeout")
+    # the card's Acks are error frames now: the disable is not confirmed
+    _assert_stopped_and_disabled(
+        run, ExitCode.CARD_TIMEOUT, "feedback_timeout", drive_at_end="unconfirmed"
+    )
     summary = run.result.summary
     stats = run.node.firmware.fault_injector.stats  # type: ignore[union-attr]
     # the host counted every error frame the card sent while it was still listening
@@ -440,6 +504,192 @@ def test_rig_file_fault_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
         from hil.rig.backends import open_backend
 
         open_backend("vcan", bad, lockstep=True)
+
+
+# --- the end of a run: the disable, and what follows when it fails ------------------------
+
+
+def test_a_lost_disable_escalates_to_estop_and_exit_8(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Issue #9 item 4: the burst starts with the last cycle's feedback and swallows the
+    # end: the disable, and every EStop after it. The run itself was fine.
+    run = _run(tmp_path, monkeypatch, "burst:t=2.995,n=40", duration_s=3.0)
+    summary = run.result.summary
+    assert run.exit_code is ExitCode.DISABLE_FAILED, run.result.error
+    assert isinstance(run.result.error, DisableFailed) and not run.result.error.estop_acked
+    assert run.result.error.__cause__ is None and summary.stop_kind is None
+    assert summary.drive_at_end == "unconfirmed"
+    assert run.host_kinds()[-2:] == ["disable_failed", "estop_failed"]
+    failed = run.events[-2]["message"]
+    assert "within 5 ms" in failed and "sending EStop" in failed  # one period, not 100 ms
+    assert "12 tries one period apart" in run.events[-1]["message"]
+    tx, rx = run.shutdown_frames()
+    assert tx[0] == AxisEnable(0xF, 0) and rx == []
+    # an EStop at once, then one every period (in lockstep a period is one Sync)
+    after = tx[1:]
+    estops = [i for i, m in enumerate(after) if isinstance(m, EStop)]
+    assert len(estops) == 12 and estops[0] == 0
+    assert all(isinstance(after[i + 1], Sync) for i in estops[:-1])
+    assert [m for m in after if not isinstance(m, EStop | Sync)] == [AxisEnable(0xF, 0)]
+    # the card's watchdog ran while the host retried, as it would on a rig
+    assert run.drive_off_t() <= 3.0 + RIG.safety.watchdog_ms / 1000 + T + 1e-9
+    assert next(e for e in reversed(run.sim_events) if e["kind"] == "watchdog")
+
+
+def _reject_disable(fw: CardFirmware) -> None:
+    """The card answers every disable REJECTED (and handles everything else)."""
+    real_handle = fw.handle
+    enable_fn = int(MessageId.AXIS_ENABLE)
+
+    def handle(arb_id: int, data: bytes, now_s: float = 0.0) -> list[tuple[int, bytes]]:
+        if arb_id >> 4 == enable_fn and len(data) == 2 and data[1] == 0:
+            return [encode(Ack(enable_fn, AckResult.REJECTED, data[0]), fw.node_id)]
+        return real_handle(arb_id, data, now_s)
+
+    fw.handle = handle  # type: ignore[method-assign]
+
+
+def test_a_rejected_disable_is_followed_by_estop_at_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    run = _run(tmp_path, monkeypatch, duration_s=1.0, tamper=_reject_disable)
+    err = run.result.error
+    assert run.exit_code is ExitCode.DISABLE_FAILED, err
+    assert isinstance(err, DisableFailed) and err.estop_acked
+    assert run.result.summary.drive_at_end == "estop"
+    assert run.host_kinds()[-2:] == ["disable_failed", "estop"]
+    failed = next(e for e in run.events if e["kind"] == "disable_failed")
+    assert "REJECTED" in failed["message"]
+    tx, rx = run.shutdown_frames()
+    assert tx[:2] == [AxisEnable(0xF, 0), EStop(1)]  # nothing in between
+    acks = [m for m in rx if isinstance(m, Ack)]
+    assert acks[:2] == [
+        Ack(int(MessageId.AXIS_ENABLE), AckResult.REJECTED, 0xF),
+        Ack(int(MessageId.ESTOP), AckResult.OK, 0xF),
+    ]
+    assert not run.node.firmware.drive_enabled
+    assert run.sim_events[-1]["kind"] == "estop"  # ESTOP latched on every axis
+    # and the card's FaultEvents of it are relayed in /events, before the end event
+    relayed = [e["message"] for e in run.events if e["kind"] == "card_fault_event"]
+    assert relayed == [f"axis {a}: ESTOP" for a in range(4)]
+
+
+def test_disable_failed_has_its_own_exit_code() -> None:
+    err = DisableFailed("x", estop_acked=True)
+    # whatever stopped the run before (here a ConfigError, exit 2) is second to it
+    err.__cause__ = ConfigError("whatever stopped the run")
+    assert exit_code_for(err) is ExitCode.DISABLE_FAILED
+    assert int(ExitCode.DISABLE_FAILED) == 8
+    assert len({int(c) for c in ExitCode}) == len(ExitCode)
+
+
+@dataclass
+class _Outcome:
+    """What a fault run left: its log, the simulated card and the card's events."""
+
+    log: RunLog
+    firmware: CardFirmware
+    sim_events: list[dict[str, Any]]
+    cycles: int
+
+
+def _serial_corrupt_outcome(tmp_path: Path) -> _Outcome:
+    """``corrupt`` needs a byte stream: the card on a pty, the host's SerialCard on it."""
+    rig = with_assignments(
+        RIG, [("safety.feedback_timeout_periods", 10), ("safety.watchdog_ms", 1000)]
+    )
+    fw = CardFirmware(
+        sim_params(rig), lockstep=True, initial_angle_rad=0.05, faults=("corrupt:p=0.001,t=0.1",)
+    )
+    node = StreamNode.open_pty(fw)
+    node.start()
+    frames = FrameCollector()
+    rec = McapRecorder(tmp_path / "serial.mcap")
+    try:
+        assert node.path is not None
+        card = open_card(f"serial:{node.path}", axis_configs(rig), tap=frames.tap)
+        loop = ControlLoop(
+            card, build_controller("lqr", rig), rig, recorder=rec, lockstep=True, frames=frames
+        )
+        try:
+            loop.run(1.0)
+        finally:
+            card.close()
+            loop.flush_frames()
+    finally:
+        node.close()
+        rec.close()
+    events = [{"t": e.t_s, "kind": e.kind, "message": e.message} for e in fw.events]
+    return _Outcome(read_run(tmp_path / "serial.mcap"), fw, events, loop.summary.cycles)
+
+
+#: One fault of every kind of the fault policy (`hil run --help`, docs/fault-policy.md).
+EVERY_FAULT_KIND = [
+    "drop:p=0.05,t=0.1",
+    "burst:t=2.05,n=8",
+    "latency:ms=10,t=1",
+    "corrupt:p=0.001,t=0.1",
+    "mute:t=2",
+    "reboot:t=2",
+    "glitch:t=2,axis=1,counts=500",
+    "limit:t=2,side=max",
+    "busoff:t=2",
+]
+
+
+def test_every_fault_kind_is_covered() -> None:
+    from sim_backend.faults import FAULT_KINDS
+
+    assert [parse_fault(spec).KIND for spec in EVERY_FAULT_KIND] == list(FAULT_KINDS)
+
+
+@pytest.mark.parametrize("spec", EVERY_FAULT_KIND, ids=lambda s: s.split(":")[0])
+def test_every_fault_ends_with_the_drive_disabled_logged(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, spec: str
+) -> None:
+    """Issue #9's done criterion: whatever the fault, the simulated card's drive is off at
+    the end, the log has the host's disable frames after the last cycle, and the reason
+    is logged on both sides (/events: why the run stopped and how the drive was left;
+    /sim/events: what turned the drive off)."""
+    if spec.startswith("corrupt"):
+        out = _serial_corrupt_outcome(tmp_path)
+    else:
+        run = _run(tmp_path, monkeypatch, spec, duration_s=3.0)
+        out = _Outcome(run.log, run.node.firmware, run.sim_events, run.result.summary.cycles)
+    assert not out.firmware.drive_enabled, spec
+    events = out.log.topic("/events")
+    kinds = [e["kind"] for e in events]
+    # how the drive was left, last
+    assert kinds[-1] in ("disabled", "estop", "estop_failed"), kinds
+    # why the run stopped, if it did: a trip event before the shutdown ones
+    stops = [k for k in kinds if k not in NON_TRIP_EVENTS and k not in SHUTDOWN_KINDS]
+    assert stops or "disabled" == kinds[-1], kinds
+    # the host's disable (and its EStops) are in /can/tx after the last cycle
+    tx = [
+        decode(f["id"], bytes.fromhex(f["data"]))[1]
+        for m in out.log.topic("/can/tx")
+        if m["k"] >= out.cycles
+        for f in m["frames"]
+    ]
+    assert AxisEnable(0xF, 0) in tx, tx
+    if kinds[-1] == "disabled":  # an acknowledged disable: its Ack is in /can/rx
+        rx = [
+            decode(f["id"], bytes.fromhex(f["data"]))[1]
+            for m in out.log.topic("/can/rx")
+            if m["k"] >= out.cycles
+            for f in m["frames"]
+            if f["id"] != ERROR_FRAME_ID
+        ]
+        assert Ack(int(MessageId.AXIS_ENABLE), AckResult.OK, 0xF) in rx, rx
+    # the card side: what turned the drive off last is in its events
+    off = None
+    for ev in out.sim_events:
+        if ev["kind"] == "enable":
+            off = None
+        elif ev["kind"] in DRIVE_OFF and off is None:
+            off = ev
+    assert off is not None, [e["kind"] for e in out.sim_events]
 
 
 # --- serial: corrupted bytes over a pty ---------------------------------------------------
@@ -499,8 +749,10 @@ def test_real_time_card_watchdog_when_the_host_cannot_reach_it(
         lockstep=False,
         sets=[("safety.feedback_timeout_periods", 40), ("safety.watchdog_ms", 200)],
     )
-    assert run.exit_code is ExitCode.CARD_TIMEOUT, run.result.error
-    assert "disable_failed" in run.kinds()
+    assert run.exit_code is ExitCode.DISABLE_FAILED, run.result.error
+    assert run.cause_code is ExitCode.CARD_TIMEOUT
+    assert run.host_kinds()[-2:] == ["disable_failed", "estop_failed"]
+    assert run.result.summary.drive_at_end == "unconfirmed"
     assert not run.node.firmware.drive_enabled
     watchdog = [e for e in run.sim_events if e["kind"] == "watchdog"]
     assert watchdog and watchdog[0]["t"] > 0.5

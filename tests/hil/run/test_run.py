@@ -6,16 +6,21 @@ These go through the real path: rig file → controller → CanCard → python-c
 
 from __future__ import annotations
 
+import logging
 import math
+import uuid
 from pathlib import Path
 from typing import Any
 
 import pytest
+from click.testing import CliRunner
 
+from firmware_protocol import decode
+from firmware_protocol.messages import Ack, AckResult, AxisEnable, CommandMode, Message, MessageId
 from hil.control.controllers.base import ControlOutput, Measurement
 from hil.control.design import build_controller
 from hil.control.loop import ControlLoop, FrameCollector
-from hil.errors import CardFault, CardTimeout, ProtocolMismatch, SafetyStop
+from hil.errors import CardFault, CardTimeout, ExitCode, NoCard, ProtocolMismatch, SafetyStop
 from hil.rig.backends import open_backend
 from hil.rig.config import load_rig, with_table_overrides
 from hil.run.runner import RunOptions, run_once
@@ -24,7 +29,8 @@ from hil.runlog.recording import McapRecorder
 
 
 def _run(tmp_path: Path, name: str = "run.mcap", backend_override: str = "vcan", **kw: Any) -> Any:
-    opts = RunOptions(backend=backend_override, lockstep=True, log_path=tmp_path / name, **kw)
+    kw.setdefault("lockstep", True)
+    opts = RunOptions(backend=backend_override, log_path=tmp_path / name, **kw)
     return run_once(opts)
 
 
@@ -65,12 +71,69 @@ def test_same_seed_gives_identical_commands(tmp_path: Path) -> None:
     assert len(ca) == 600 and ca == cb
 
 
+def _frames(log: Any, topic: str, k_min: int = 0) -> list[Message]:
+    return [
+        decode(f["id"], bytes.fromhex(f["data"]))[1]
+        for m in log.topic(topic)
+        if m["k"] >= k_min
+        for f in m["frames"]
+    ]
+
+
 def test_handshake_mismatch_is_refused(tmp_path: Path) -> None:
     res = _run(tmp_path, duration_s=1.0, sim_options={"protocol_version": (2, 0)})
     assert isinstance(res.error, ProtocolMismatch)
     assert "2.0" in str(res.error)
-    kinds = [e["kind"] for e in read_run(tmp_path / "run.mcap").topic("/events")]
-    assert "ProtocolMismatch" in kinds
+    log = read_run(tmp_path / "run.mcap")
+    kinds = [e["kind"] for e in log.topic("/events")]
+    assert kinds == ["ProtocolMismatch"]  # nothing enabled: no disable, no disable_failed
+    assert res.summary.drive_at_end == "not_enabled"
+    assert not any(isinstance(m, AxisEnable) for m in _frames(log, "/can/tx"))
+
+
+def test_the_disable_at_the_end_is_in_the_log(tmp_path: Path) -> None:
+    # Issue #9 item 2: the frames after the last cycle reach /can/tx and /can/rx.
+    res = _run(tmp_path, duration_s=1.0, controller="lqr")
+    assert res.error is None and res.summary.drive_at_end == "disabled"
+    log = read_run(tmp_path / "run.mcap")
+    end = res.summary.cycles
+    tx, rx = _frames(log, "/can/tx", end), _frames(log, "/can/rx", end)
+    assert tx[0] == AxisEnable(0xF, 0)
+    assert rx[0] == Ack(int(MessageId.AXIS_ENABLE), AckResult.OK, 0xF)
+    # the same message shape as every cycle's, after every cycle's
+    last_tx = log.topic("/can/tx")[-1]
+    assert set(last_tx) == set(log.topic("/can/tx")[0]) and last_tx["k"] >= end
+    assert log.topic("/events")[-1]["kind"] == "disabled"
+
+
+def test_no_card_is_one_line_and_nothing_is_disabled(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # Issue #9 item 8: a bus with no card on it.
+    bus = f"virtual:nobody-{uuid.uuid4().hex[:8]}"
+    with caplog.at_level(logging.WARNING), pytest.raises(NoCard) as info:
+        _run(tmp_path, duration_s=1.0, backend_override=bus, lockstep=False)
+    text = str(info.value)
+    assert text == f"no card (node 1) answered the handshake on {bus} within 500 ms"
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    log = read_run(tmp_path / "run.mcap")
+    assert not log.truncated
+    assert [(e["kind"], e["message"]) for e in log.topic("/events")] == [("no_card", text)]
+    tx = _frames(log, "/can/tx")
+    # the Hello, and at most the one quiet disable of closing the card
+    assert tx[0].__class__.__name__ == "Hello" and tx[1:] in ([], [AxisEnable(0xF, 0)])
+
+
+def test_hil_run_with_no_card_says_so_in_one_line(tmp_path: Path) -> None:
+    from hil.cli.app import cli
+
+    bus = f"virtual:nobody-{uuid.uuid4().hex[:8]}"
+    res = CliRunner().invoke(
+        cli, ["run", "--backend", bus, "--duration", "1", "--log", str(tmp_path / "x.mcap")]
+    )
+    assert res.exit_code == ExitCode.CARD_TIMEOUT, res.output
+    lines = [line for line in res.output.splitlines() if line.strip()]
+    assert lines == [f"hil: error: no card (node 1) answered the handshake on {bus} within 500 ms"]
 
 
 def _loop(tmp_path: Path, rig: Any, controller: Any = None, **backend_kw: Any) -> Any:
@@ -108,6 +171,10 @@ def _trip(
     log = read_run(tmp_path / "trip.mcap")
     kinds = [e["kind"] for e in log.topic("/events")]
     assert kinds[-1] == "disabled"
+    # and the disable is in the log, with its Ack, after every cycle's frames
+    end = loop.summary.cycles
+    assert AxisEnable(0xF, 0) in _frames(log, "/can/tx", end)
+    assert Ack(int(MessageId.AXIS_ENABLE), AckResult.OK, 0xF) in _frames(log, "/can/rx", end)
     return info.value, kinds
 
 
@@ -118,6 +185,16 @@ def test_trip_soft_limit(tmp_path: Path) -> None:
     rig = with_table_overrides(rig, {"sim": {"encoder_offset_counts": [int(0.31 * cpm), 0]}})
     err, kinds = _trip(tmp_path, rig, SafetyStop)
     assert err.kind == "soft_limit" and "soft_limit" in kinds  # type: ignore[attr-defined]
+    # the controlled stop's braking commands are logged too, each as its own cycle
+    log = read_run(tmp_path / "trip.mcap")
+    braking = [
+        m["k"]
+        for m in log.topic("/can/tx")
+        for f in m["frames"]
+        if f["id"] >> 4 == MessageId.COMMAND
+        and decode(f["id"], bytes.fromhex(f["data"]))[1].mode is CommandMode.VELOCITY  # type: ignore[attr-defined]
+    ]
+    assert braking and braking == sorted(set(braking))
 
 
 def test_trip_fallen(tmp_path: Path) -> None:
@@ -203,7 +280,8 @@ def test_trip_card_fault_limit_switch(tmp_path: Path) -> None:
     _err, kinds = _trip(tmp_path, rig, (CardFault, SafetyStop), controller=Push())
     # Either the card's limit switch (CardFault) or the host's soft limit may
     # see it first; both must end disabled with the reason logged.
-    assert kinds[-2] in ("CardFault", "soft_limit"), kinds
+    host = [k for k in kinds if k != "card_fault_event"]
+    assert host[-2] in ("CardFault", "soft_limit"), kinds
 
 
 def test_vcan_bus_selectors(tmp_path: Path) -> None:
