@@ -52,7 +52,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hil.control.design import build_controller
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
-from hil.errors import HilError
 from hil.rig.backends import open_backend
 from hil.run.runner import RunOptions, configured_rig, run_once
 from hil.runlog.recording import McapRecorder, MessageSink
@@ -565,48 +564,19 @@ def live_client_main(url: str) -> int:
 def run_with_sinks(
     rig: str, seconds: float, log_path: Path, *, lockstep: bool, sinks: list[MessageSink]
 ) -> tuple[RunSummary, str]:
-    """The pieces of ``run_once`` (rig, controller, backend with the frame tap, logged
-    loop) with ``sinks`` on the recorder; the summary and the error that ended it ("")."""
+    """``run_once`` with ``sinks`` on its recorder (real time: with the trips relaxed);
+    the summary and the error that ended it ("")."""
     opts = RunOptions(
         backend="vcan",
         rig=rig,
         lockstep=lockstep,
         duration_s=seconds,
+        log_path=log_path,
         assignments=() if lockstep else RELAXED_TRIPS,
     )
-    rig_cfg = configured_rig(opts)
-    controller = build_controller(
-        opts.controller, rig_cfg, eta=opts.eta, eta_mode=opts.eta_mode, gains=opts.gains
-    )
-    frames = FrameCollector()
-    backend = open_backend(
-        opts.backend,
-        rig_cfg,
-        lockstep=lockstep,
-        seed=opts.seed,
-        initial_angle_rad=opts.initial_angle_rad,
-        tap=frames.tap,
-        sim_options=opts.sim_options,
-    )
-    error = ""
-    try:
-        with McapRecorder(log_path, sinks=sinks) as rec:
-            loop = ControlLoop(
-                backend.card,
-                controller,
-                rig_cfg,
-                recorder=rec,
-                lockstep=lockstep,
-                frames=frames,
-                truth=backend.truth,
-            )
-            try:
-                loop.run(seconds)
-            except HilError as err:
-                error = f"{type(err).__name__}: {err}"
-    finally:
-        backend.close()
-    return loop.summary, error
+    res = run_once(opts, sinks=sinks)
+    error = "" if res.error is None else f"{type(res.error).__name__}: {res.error}"
+    return res.summary, error
 
 
 LIVE_VARIANTS = ("no live view", "live view, no client", "live view + client (all topics)")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +18,7 @@ from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
-from hil.runlog.recording import McapRecorder
+from hil.runlog.recording import McapRecorder, MessageSink
 
 log = logging.getLogger(__name__)
 
@@ -125,10 +125,14 @@ def run_once(
     register_stop: Callable[[Callable[[str], None]], None] | None = None,
     run_versions: dict[str, str] | None = None,
     git_rev: str | None = None,
+    sinks: Sequence[MessageSink] = (),
 ) -> RunResult:
     """Run once. Errors before the loop starts (bad rig, missing interface)
     are raised; errors during the loop end the run cleanly (drive disabled,
     event logged, log finalised) and are returned in ``RunResult.error``.
+
+    ``sinks`` get every message of the log as it is written (``hil run --foxglove``:
+    a :class:`hil.runlog.live.LiveView`); the caller opens and closes them.
 
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
@@ -162,7 +166,7 @@ def run_once(
             raise ConfigError("no log path given")
         try:
             log_path.parent.mkdir(parents=True, exist_ok=True)
-            recorder = McapRecorder(log_path)
+            recorder = McapRecorder(log_path, sinks=sinks)
         except OSError as err:
             raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
     except BaseException:

@@ -86,8 +86,11 @@ class LogLevel(IntEnum):
 
 #: /events kinds written by the recorder's other users (hil sim, replay) that are routine.
 _ROUTINE_EVENTS: Final = ROUTINE_EVENTS | {"start", "stop", "counterfactual"}
-#: /events kinds that are no trip but worth a look: tolerated faults, an operator's stop.
-_WARNING_EVENTS: Final = TOLERATED_EVENTS | {"card_fault_event", "interrupted"}
+#: /events kinds that are no trip but worth a look: tolerated faults, an operator's stop,
+#: the EStop that turned the drive off after a failed disable.
+_WARNING_EVENTS: Final = TOLERATED_EVENTS | {"card_fault_event", "interrupted", "estop"}
+#: /events kinds after which the drive may still be enabled.
+_FATAL_EVENTS: Final = frozenset({"estop_failed"})
 #: /sim/events kinds of the simulated card's routine steps.
 _SIM_ROUTINE_EVENTS: Final = frozenset({"enable", "disable", "clear_fault"})
 #: /sim/events kinds that are a latched card fault (the card disabled its drive).
@@ -99,11 +102,15 @@ def event_level(topic: str, kind: str) -> int:
 
     ``/events``: a routine step of a run (handshake, enabled, disabled, start, stop,
     counterfactual) is INFO; a fault the policy tolerates (feedback_missed, bus_errors,
-    card_fault_event) and an operator's stop (interrupted) are WARNING; anything else is
-    what stopped the run (a trip: fallen, saturation, feedback_timeout, a card error,
-    disable_failed, ...) and is ERROR. ``/sim/events``: enable, disable and clear_fault
-    are INFO, a latched card fault (watchdog, limit_min, estop, ...) is ERROR, and the
-    rest (an injected fault, a clock stall) WARNING.
+    card_fault_event), an operator's stop (interrupted) and the EStop that turned the
+    drive off after a failed disable (estop) are WARNING; an EStop that was not
+    acknowledged either (estop_failed: the drive may still be enabled) is FATAL; anything
+    else is what stopped the run (a trip: fallen, saturation, feedback_timeout,
+    no_card, a card error, disable_failed, ...) and is ERROR.
+
+    ``/sim/events``: enable, disable and clear_fault are INFO, a latched card fault
+    (watchdog, limit_min, estop, ...) is ERROR, and the rest (an injected fault, a clock
+    stall) WARNING.
     """
     if topic == "/sim/events":
         if kind in _SIM_ROUTINE_EVENTS:
@@ -111,6 +118,8 @@ def event_level(topic: str, kind: str) -> int:
         return int(LogLevel.ERROR if kind in _SIM_FAULT_EVENTS else LogLevel.WARNING)
     if kind in _ROUTINE_EVENTS:
         return int(LogLevel.INFO)
+    if kind in _FATAL_EVENTS:
+        return int(LogLevel.FATAL)
     return int(LogLevel.WARNING if kind in _WARNING_EVENTS else LogLevel.ERROR)
 
 

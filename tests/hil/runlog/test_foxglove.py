@@ -300,6 +300,9 @@ def test_event_levels() -> None:
     assert event_level("/events", "bus_errors") == LogLevel.WARNING
     assert event_level("/events", "interrupted") == LogLevel.WARNING
     assert event_level("/events", "start") == LogLevel.INFO
+    assert event_level("/events", "estop") == LogLevel.WARNING
+    assert event_level("/events", "estop_failed") == LogLevel.FATAL
+    assert event_level("/events", "no_card") == LogLevel.ERROR
     assert event_level("/sim/events", "watchdog") == LogLevel.ERROR
     assert event_level("/sim/events", "limit_max") == LogLevel.ERROR
     assert event_level("/sim/events", "clear_fault") == LogLevel.INFO
@@ -464,6 +467,50 @@ def test_live_view_serves_recorded_messages(tmp_path: Path) -> None:
     on_file = {m["k"]: m for m in read_run(path).topic("/feedback")}
     for log_time_ns, payload in got["messages"]:
         assert log_time_ns == on_file[payload["k"]]["log_time_ns"]
+        assert {**payload, "log_time_ns": log_time_ns} == on_file[payload["k"]]
+
+
+def test_live_view_during_a_real_time_run(tmp_path: Path) -> None:
+    """``run_once`` with a live view: a WebSocket client subscribed to /feedback receives
+    the run's feedback while it runs, in the schema the file has."""
+    pytest.importorskip("foxglove")
+    from hil.run.runner import RunOptions, run_once
+    from hil.runlog.live import LiveView
+
+    path = tmp_path / "rt.mcap"
+    with LiveView(port=0) as view:
+        ready, done = threading.Event(), threading.Event()
+        result: list[dict[str, Any]] = []
+        client = threading.Thread(
+            target=lambda: result.append(_frames(view.url, "/feedback", 50, ready, done))
+        )
+        client.start()
+        assert ready.wait(WAIT_S)
+        try:
+            run_once(
+                RunOptions(
+                    backend="vcan",
+                    duration_s=2.0,
+                    log_path=path,
+                    # a shared, loaded machine: this is about the view, not about deadlines
+                    assignments=(
+                        ("safety.feedback_timeout_periods", 100),
+                        ("safety.watchdog_ms", 2000),
+                    ),
+                ),
+                sinks=[view],
+            )
+        finally:
+            done.set()
+            client.join(WAIT_S)
+    (got,) = result
+    assert len(got["messages"]) == 50
+    validator = jsonschema.Draft202012Validator(json.loads(got["schema"]["schema"]))
+    on_file = {m["k"]: m for m in read_run(path).topic("/feedback")}
+    ks = [payload["k"] for _ns, payload in got["messages"]]
+    assert ks == sorted(ks) and len(set(ks)) == len(ks)
+    for log_time_ns, payload in got["messages"]:
+        assert not list(validator.iter_errors(payload))
         assert {**payload, "log_time_ns": log_time_ns} == on_file[payload["k"]]
 
 
