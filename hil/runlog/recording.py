@@ -277,6 +277,16 @@ class McapRecorder:
             data = b"null"
         if b"null" not in data:
             return data
+        if any(value is None for value in payload.values()):
+            # The usual null: an optional value absent this cycle (the PIDNNC's undefined
+            # bound). Leaving those out and encoding again costs far less than the walk.
+            payload = {key: value for key, value in payload.items() if value is not None}
+            try:
+                data = orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
+            except TypeError:
+                data = b"null"
+            if b"null" not in data:
+                return data
         clean = sanitize_json(payload)
         try:
             return orjson.dumps(clean, option=_ORJSON_OPTIONS)

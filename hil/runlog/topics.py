@@ -59,8 +59,6 @@ WEIGHT_ROWS: Final = ("I", "P", "D")
 """Keys of the rows of ``/controller``'s ``w`` and ``w_next`` in the file, in row order
 (the PIDNNC's hidden nodes i = 1, 2, 3; :data:`hil.control.controllers.pidnnc.NODE_ORDER`)."""
 
-_WEIGHT_FIELDS: Final = ("w", "w_next")
-
 
 def _load_log_schema() -> dict[str, Any]:
     text = resources.files(__package__).joinpath("schemas", "foxglove.Log.json").read_text()
@@ -374,14 +372,20 @@ def _as_log(topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> Mapping
 
 def _rows_as_objects(payload: Mapping[str, Any]) -> Mapping[str, Any]:
     """``/controller`` with its 3-row weight matrices as ``{"I": row, "P": row, "D": row}``."""
-    out: dict[str, Any] | None = None
-    for name in _WEIGHT_FIELDS:
-        w = payload.get(name)
-        if isinstance(w, list | tuple) and len(w) == len(WEIGHT_ROWS):
-            if out is None:
-                out = dict(payload)
-            out[name] = dict(zip(WEIGHT_ROWS, w, strict=True))
-    return payload if out is None else out
+    # Written out for the 3 rows (no loop, no zip): this runs on every logged cycle.
+    w = payload.get("w")
+    w_next = payload.get("w_next")
+    is_w = isinstance(w, list | tuple) and len(w) == 3
+    is_next = isinstance(w_next, list | tuple) and len(w_next) == 3
+    if not (is_w or is_next):
+        return payload
+    out = dict(payload)
+    i, p, d = WEIGHT_ROWS
+    if is_w:
+        out["w"] = {i: w[0], p: w[1], d: w[2]}  # type: ignore[index]
+    if is_next:
+        out["w_next"] = {i: w_next[0], p: w_next[1], d: w_next[2]}  # type: ignore[index]
+    return out
 
 
 def file_shape(topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> Mapping[str, Any]:
