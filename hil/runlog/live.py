@@ -32,6 +32,12 @@ messages of the *held* topics (:data:`HELD_TOPICS`) wait and go out just before 
 message of another topic (``/command``, written once the command is on the bus), which
 put the compute time back where it is without a client. A held message waits until the
 cycle's next message of another topic, 64 held messages, or :meth:`LiveView.close`.
+
+Channels. The topics the run will write are advertised before the server starts, so a
+client sees them all as soon as it connects. A channel created while a client is
+connected races with that client's subscription in foxglove-sdk 0.30 ("attempted to
+subscribe to unknown channel" under load, and the client never gets its messages); only
+a topic not announced up front is created late.
 """
 
 from __future__ import annotations
@@ -39,12 +45,12 @@ from __future__ import annotations
 import ipaddress
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from types import TracebackType
 from typing import Any, Final, cast
 
 from hil.errors import BackendUnavailable, ConfigError
-from hil.runlog.recording import TopicSpec
+from hil.runlog.topics import TOPICS, TopicSpec, spec_for
 
 __all__ = [
     "DEFAULT_HOST",
@@ -147,6 +153,8 @@ class LiveView:
         name: server name shown by Foxglove.
         backlog: messages queued per client before its oldest are dropped.
         held_topics: topics whose messages wait for the next message of another topic.
+        topics: the topics to advertise from the start (the well-known :data:`TOPICS`
+            unless told; e.g. :data:`hil.runlog.topics.RUN_TOPICS`).
 
     Raises:
         BackendUnavailable: foxglove-sdk is not installed (``pip install 'hil[live]'``), or
@@ -161,6 +169,7 @@ class LiveView:
         name: str = "hil",
         backlog: int = 1024,
         held_topics: frozenset[str] = HELD_TOPICS,
+        topics: Iterable[str] = tuple(TOPICS),
     ) -> None:
         try:
             import foxglove
@@ -176,6 +185,9 @@ class LiveView:
         self._held: list[tuple[Callable[[bytes, int], None], bytes, int]] = []
         self._failed = False
         self._closed = False
+        self._senders: dict[str, Callable[[bytes, int], None]] = {}
+        for topic in topics:  # before the server: see "Channels" in the module docstring
+            self._senders[topic] = self._open_channel(topic, spec_for(topic))
         try:
             self._server = foxglove.start_server(
                 name=name,
@@ -208,7 +220,14 @@ class LiveView:
         return f"ws://{host}:{self._port}"
 
     def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]:
-        """Advertise ``topic`` and return its non-blocking send function (MessageSink)."""
+        """The non-blocking send function of ``topic`` (MessageSink); advertises it now if
+        it was not among the topics announced up front."""
+        send = self._senders.get(topic)
+        if send is None:
+            send = self._senders[topic] = self._open_channel(topic, spec)
+        return send
+
+    def _open_channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]:
         fox = self._foxglove
         ch = fox.Channel(
             topic,

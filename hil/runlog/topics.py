@@ -41,6 +41,8 @@ __all__ = [
     "EVENT_TOPICS",
     "GENERIC_SCHEMA",
     "LOG_SCHEMA",
+    "RUN_TOPICS",
+    "SIM_TOPICS",
     "TOPICS",
     "WEIGHT_ROWS",
     "LogLevel",
@@ -339,6 +341,22 @@ TOPICS: Final[Mapping[str, TopicSpec]] = {
     ),
 }
 """The well-known topics. Topics sharing a schema name share one schema record."""
+
+RUN_TOPICS: Final = (
+    "/feedback",
+    "/controller",
+    "/command",
+    "/timing",
+    "/events",
+    "/can/rx",
+    "/can/tx",
+    "/sim/truth",
+    "/sim/events",
+)
+"""The topics ``hil run`` writes (the ``/sim/*`` ones with a simulated card only)."""
+
+SIM_TOPICS: Final = ("/sim/truth", "/sim/command", "/sim/events", "/events")
+"""The topics ``hil sim`` writes."""
 
 GENERIC_SCHEMA: Final = TopicSpec("hil.Object", _object_schema("Free-form object", {}))
 """Schema used for a topic that is not in :data:`TOPICS`."""

@@ -25,7 +25,15 @@ from mcap.reader import make_reader
 
 from hil.runlog.mcap_read import read_run
 from hil.runlog.recording import McapRecorder
-from hil.runlog.topics import GENERIC_SCHEMA, LOG_SCHEMA, TOPICS, LogLevel, event_level
+from hil.runlog.topics import (
+    GENERIC_SCHEMA,
+    LOG_SCHEMA,
+    RUN_TOPICS,
+    SIM_TOPICS,
+    TOPICS,
+    LogLevel,
+    event_level,
+)
 
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -34,7 +42,7 @@ REPO = HERE.parents[2]
 DATA = HERE / "data"
 OLD_LOGS = (DATA / "pre-foxglove-trip.mcap", DATA / "pre-foxglove-double.mcap")
 HIL = [sys.executable, "-m", "hil.cli"]
-WAIT_S = 10.0  # generous: only a failing test waits this long
+WAIT_S = 30.0  # generous: only a failing test waits this long
 
 # --- Foxglove's schema rules ------------------------------------------------------------
 
@@ -224,7 +232,11 @@ def test_the_logs_hold_what_they_should(logs: dict[str, Path]) -> None:
     run_topics = {"/feedback", "/controller", "/command", "/timing", "/events", "/can/rx"}
     for name in ("single", "double", "lqr", "trip"):
         assert run_topics | {"/can/tx", "/sim/truth", "/sim/events"} <= topics[name], name
-    assert {"/sim/truth", "/sim/command", "/sim/events", "/events"} <= topics["sim"]
+    assert {"/sim/truth", "/sim/command", "/sim/events", "/events"} == topics["sim"]
+    assert set(SIM_TOPICS) == topics["sim"]
+    for name in ("single", "double", "lqr", "trip", "host_serial"):
+        # the live view advertises RUN_TOPICS up front: a run writes no other
+        assert topics[name] <= set(RUN_TOPICS), name
     assert run_topics <= topics["host_serial"]
     assert {"/original/command", "/command", "/feedback", "/events"} <= topics["counterfactual"]
     kinds = [e["kind"] for e in read_run(logs["trip"]).topic("/events")]
@@ -395,11 +407,15 @@ def test_rewriting_an_old_log_gives_the_new_shapes(tmp_path: Path) -> None:
 def _frames(
     url: str, topic: str, want: int, ready: threading.Event, done: threading.Event
 ) -> dict[str, Any]:
-    """A Foxglove WebSocket client: subscribe to ``topic``, collect ``want`` messages."""
+    """A Foxglove WebSocket client: subscribe to ``topic``, collect up to ``want`` messages.
+
+    Stops with ``want`` messages, when the server closes the connection, 2 s after
+    ``done`` is set, or after 60 s; ``got["error"]`` holds what ended it otherwise.
+    """
     websockets = pytest.importorskip("websockets")
     from hil.runlog.live import SUBPROTOCOL
 
-    got: dict[str, Any] = {"messages": [], "schema": None, "server": None}
+    got: dict[str, Any] = {"messages": [], "schema": None, "server": None, "error": None}
 
     async def client() -> None:
         async with websockets.connect(url, subprotocols=[SUBPROTOCOL]) as ws:
@@ -408,9 +424,12 @@ def _frames(
             ready.set()
             subscription = 7
             deadline = time.monotonic() + 60
+            done_at: float | None = None
             while len(got["messages"]) < want and time.monotonic() < deadline:
-                if done.is_set() and got["schema"] is None:
-                    break
+                if done.is_set():
+                    done_at = done_at or time.monotonic()
+                    if time.monotonic() > done_at + 2.0:
+                        break
                 try:
                     frame = await asyncio.wait_for(ws.recv(), 0.2)
                 except TimeoutError:
@@ -430,7 +449,12 @@ def _frames(
                 assert opcode == 1 and sub_id == subscription
                 got["messages"].append((log_time_ns, json.loads(frame[13:])))
 
-    asyncio.run(client())
+    try:
+        asyncio.run(client())
+    except websockets.ConnectionClosed as err:  # the view closed: the run is over
+        got["error"] = err
+    finally:
+        ready.set()
     return got
 
 
@@ -463,7 +487,7 @@ def test_live_view_serves_recorded_messages(tmp_path: Path) -> None:
     assert got["subprotocol"] == "foxglove.sdk.v1" and got["server"]["op"] == "serverInfo"
     assert got["schema"]["encoding"] == "json" and got["schema"]["schemaEncoding"] == "jsonschema"
     assert json.loads(got["schema"]["schema"]) == TOPICS["/feedback"].schema
-    assert len(got["messages"]) == 20
+    assert len(got["messages"]) == 20, got["error"]
     on_file = {m["k"]: m for m in read_run(path).topic("/feedback")}
     for log_time_ns, payload in got["messages"]:
         assert log_time_ns == on_file[payload["k"]]["log_time_ns"]
@@ -504,7 +528,7 @@ def test_live_view_during_a_real_time_run(tmp_path: Path) -> None:
             done.set()
             client.join(WAIT_S)
     (got,) = result
-    assert len(got["messages"]) == 50
+    assert len(got["messages"]) == 50, got["error"]
     validator = jsonschema.Draft202012Validator(json.loads(got["schema"]["schema"]))
     on_file = {m["k"]: m for m in read_run(path).topic("/feedback")}
     ks = [payload["k"] for _ns, payload in got["messages"]]
