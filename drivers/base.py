@@ -22,6 +22,7 @@ from typing import Self
 from drivers.types import CardInfo, CardStats, Feedback
 from firmware_protocol.messages import (
     AXIS_MASK_ALL,
+    Ack,
     CardHeartbeat,
     CommandMode,
     FaultEvent,
@@ -197,6 +198,11 @@ class Card(abc.ABC):
     @abc.abstractmethod
     def take_fault_events(self) -> list[FaultEvent]:
         """Return and forget the FaultEvents received so far."""
+
+    def take_late_acks(self) -> list[Ack]:
+        """Return and forget the Acks that came after their request had timed out
+        (none for a card that does not track them)."""
+        return []
 
     @property
     @abc.abstractmethod

@@ -136,6 +136,7 @@ class FramedCard(Card):
         self._hb_counter = 0
         self._last_hb: CardHeartbeat | None = None
         self._fault_events: deque[FaultEvent] = deque(maxlen=_FAULT_EVENTS_MAX)
+        self._late_acks: deque[Ack] = deque(maxlen=_FAULT_EVENTS_MAX)
         self._seen_boot: int | None = None
         # counters (plain ints on the hot path; see stats)
         self._n_rx = 0
@@ -218,6 +219,12 @@ class FramedCard(Card):
         events = list(self._fault_events)
         self._fault_events.clear()
         return events
+
+    def take_late_acks(self) -> list[Ack]:
+        """Return and forget the Acks that came after their request had timed out."""
+        acks = list(self._late_acks)
+        self._late_acks.clear()
+        return acks
 
     @property
     def last_card_heartbeat(self) -> CardHeartbeat | None:
@@ -595,6 +602,11 @@ class FramedCard(Card):
             self._fault_events.append(msg)
         elif isinstance(msg, AxisFeedback | FeedbackTime):
             self._n_stale += 1
+        elif isinstance(msg, Ack):
+            # An Ack nobody waits for is a late one: its request had timed out. Kept, so
+            # a disable whose Ack was merely slow is still known to have taken effect.
+            log.debug("card node %d: late %r", self._node_id, msg)
+            self._late_acks.append(msg)
         else:
             log.debug("card node %d: ignored unsolicited %r", self._node_id, msg)
 

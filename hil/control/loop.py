@@ -43,6 +43,7 @@ import numpy as np
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
+from firmware_protocol.messages import AckResult, MessageId
 from hil.control.controllers.base import Controller, Measurement
 from hil.control.estimator import BackwardDifference, sample_periods
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
@@ -361,6 +362,7 @@ class ControlLoop:
                 self._end_event(k, t_s, "disabled", "drive disabled")
                 return None
             self._event(k, t_s, "disable_failed", f"{first}: sending EStop")
+            self.card.take_late_acks()  # only Acks from now on can be the disable's
             return self._estop(k, t_s, first)
         finally:
             self.flush_frames()
@@ -372,7 +374,7 @@ class ControlLoop:
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
         self._event(k, t_s, kind, message)
 
-    def _estop(self, k: int, t_s: float, first: HilError) -> DisableFailed:
+    def _estop(self, k: int, t_s: float, first: HilError) -> DisableFailed | None:
         """The escalation of a failed disable: EStop, retried a period apart."""
         period = self.period_s
         watchdog_s = self.rig.safety.watchdog_ms / 1000.0
@@ -383,8 +385,12 @@ class ControlLoop:
                 self.card.estop(ESTOP_REASON_DISABLE_FAILED, timeout_s=period)
             except HilError as err:
                 last = err
+                if self._disable_acked_late(k, t_s):
+                    return None
                 self._let_a_period_pass()
                 continue
+            if self._disable_acked_late(k, t_s):
+                return None
             self.summary.drive_at_end = "estop"
             again = f" (try {attempt})" if attempt > 1 else ""
             self._end_event(k, t_s, "estop", f"EStop acknowledged{again}: drive off, ESTOP latched")
@@ -407,6 +413,19 @@ class ControlLoop:
             f"unacknowledged; {watchdog}. Check the rig",
             estop_acked=False,
         )
+
+    def _disable_acked_late(self, k: int, t_s: float) -> bool:
+        """Whether the disable's Ack came after all, late (a host or link stall longer
+        than a period): then the drive is off by the disable itself, the run ends as a
+        normal one, and the lateness is logged."""
+        for ack in self.card.take_late_acks():
+            if ack.function == MessageId.AXIS_ENABLE and ack.result is AckResult.OK:
+                self.summary.drive_at_end = "disabled"
+                self._end_event(
+                    k, t_s, "disabled", "drive disabled (its Ack came late, after the EStop)"
+                )
+                return True
+        return False
 
     def _let_a_period_pass(self) -> None:
         """Between two shutdown retries. In real time the Ack wait was the period; in

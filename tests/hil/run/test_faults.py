@@ -373,16 +373,20 @@ def test_small_latency_is_tolerated(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 
 def test_latency_beyond_the_wait_stops(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # From t = 1 s every reply is 10 ms late: k = 200 and 201 miss, stop. The card still
-    # receives the host's disable (the drive goes off) but its Ack never arrives in time.
+    # receives the host's disable (the drive goes off) but its Ack misses the one-period
+    # wait: an EStop follows at once, and the disable's Ack, when it comes (two periods
+    # late), proves the drive off: the run ends as stopped by its trip, not exit 8.
     run = _run(tmp_path, monkeypatch, "latency:ms=10,t=1", duration_s=3.0)
     summary = run.result.summary
     trip_t = _assert_stopped_and_disabled(
-        run, ExitCode.CARD_TIMEOUT, "feedback_timeout", drive_at_end=summary.drive_at_end
+        run, ExitCode.CARD_TIMEOUT, "feedback_timeout", drive_at_end="disabled"
     )
-    assert summary.drive_at_end in ("estop", "unconfirmed")  # late Acks: not in time
     assert trip_t == pytest.approx(201 * T)
     assert summary.missed_feedback == 2
-    assert "disable_failed" in run.kinds()
+    assert run.host_kinds()[-2:] == ["disable_failed", "disabled"]
+    assert run.events[-1]["message"] == "drive disabled (its Ack came late, after the EStop)"
+    _, rx = run.shutdown_frames()
+    assert any(isinstance(m, Ack) and m.function == MessageId.AXIS_ENABLE for m in rx)
     assert any(e["kind"] == "disable" and "host" in e["message"] for e in run.sim_events)
 
 
