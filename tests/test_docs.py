@@ -12,6 +12,7 @@ becomes a hyphen; a slug seen before on the page gets ``-1``, ``-2``, ... append
 from __future__ import annotations
 
 import functools
+import re
 import unicodedata
 from collections.abc import Iterator
 from pathlib import Path
@@ -209,3 +210,13 @@ def test_every_docs_page_is_in_the_index() -> None:
     }
     pages = {page.resolve() for page in DOCS.glob("*.md")} - {DOCS_INDEX.resolve()}
     assert sorted(p.name for p in pages - linked) == []
+
+
+def test_readme_exit_code_table_is_the_cli_s() -> None:
+    """Every code of :class:`hil.errors.ExitCode` is in README's table, and no other."""
+    from hil.errors import ExitCode
+
+    text = README.read_text(encoding="utf-8")
+    section = text.split("## Exit codes", 1)[1].split("\n## ", 1)[0]
+    codes = {int(m) for m in re.findall(r"^\| (\d+) \|", section, flags=re.MULTILINE)}
+    assert codes == {int(c) for c in ExitCode}
