@@ -1,0 +1,432 @@
+"""The scenarios of the paper reproduction and how they are run.
+
+Holds the biased scenario rigs (:func:`scenario_rig_tables`: heavier true links than the
+design model, and a top-link encoder zero error fitted to the paper's LQR offset), one run
+(:func:`run_scenario`, through :func:`hil.run.runner.run_once` on the lockstep simulated
+card), and the whole set of runs behind the figures and the sweep (:func:`run_all`, collected
+in :class:`Results`).
+
+``hil`` imports ``sim_backend`` only to start simulated cards; this module does so too,
+lazily, to build the force pulses (:class:`sim_backend.firmware.PulseDisturbance`).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from hil.campaigns.experiments.formatting import fmt_eta
+from hil.campaigns.experiments.metrics import RunMetrics, metrics_from_log
+from hil.campaigns.experiments.settings import (
+    FINE_ENCODER_SCALE,
+    PAPER_ETA,
+    PAPER_FIGURES,
+    ExperimentSettings,
+    Kind,
+    Pulse,
+)
+from hil.control.design import lqr_design
+from hil.errors import ConfigError
+from hil.rig.config import RigConfig, dump_toml, load_rig, parse_rig
+from hil.run.runner import RunOptions, run_once
+from hil.runlog.mcap_read import read_run
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RigBias:
+    """The bias that gives the designed LQR a steady cart offset (an encoder zero error).
+
+    With an acceleration input the loop is at rest only when ``u = -K X = 0``; the true
+    angles are then 0, so the measured angles are the encoder offsets ``delta`` and
+    ``x_ss = -(sum_j k_theta_j delta_j) / k_x``.
+
+    Attributes:
+        axis: card axis whose encoder has the zero error (the top link's angle).
+        axis_name: its name (``theta``, ``theta2``).
+        offset_counts: the error, counts (the sim adds it to the true count).
+        offset_rad: the same in rad.
+        target_offset_m: the paper's LQR cart offset the bias was fitted to, m.
+        predicted_offset_m: linear prediction of the LQR offset for ``offset_counts``, m.
+        K: the designed LQR gains used for the fit.
+    """
+
+    axis: int
+    axis_name: str
+    offset_counts: int
+    offset_rad: float
+    target_offset_m: float
+    predicted_offset_m: float
+    K: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One run.
+
+    Attributes:
+        kind: ``"single"`` or ``"double"``.
+        controller: ``"lqr"`` or ``"pidnnc"``.
+        eta: PIDNNC fixed learning rate (None for the LQR).
+        duration_s: run length, s.
+        pulse: disturbance, or None.
+        initial_angle_rad: start angle of every link, rad.
+        gains: ``"designed"`` or ``"paper"``.
+        rig: ``"scenario"`` (the biased rig of :func:`scenario_rig_tables`), ``"fine"``
+            (the same with :data:`FINE_ENCODER_SCALE` times finer encoders) or
+            ``"preset"`` (the unmodified preset).
+    """
+
+    kind: Kind
+    controller: Literal["lqr", "pidnnc"]
+    eta: float | None
+    duration_s: float
+    pulse: Pulse | None = None
+    initial_angle_rad: float = 0.02
+    gains: Literal["designed", "paper"] = "designed"
+    rig: Literal["scenario", "preset", "fine"] = "scenario"
+
+    @property
+    def label(self) -> str:
+        """Legend label."""
+        name = "LQR" if self.controller == "lqr" else f"PIDNNC η = {fmt_eta(self.eta)}"
+        return name + (" (paper K)" if self.gains == "paper" else "")
+
+    @property
+    def stem(self) -> str:
+        """A file name stem unique to the run's parameters."""
+        parts: list[str] = [self.kind, self.rig, self.controller, self.gains]
+        if self.eta is not None:
+            parts.append(f"eta{self.eta:+.0e}".replace("+", "p").replace("-", "m"))
+        if self.pulse is not None:
+            parts.append(f"{self.pulse.target}{self.pulse.force_N:g}N")
+        parts.append(f"{self.duration_s:g}s")
+        return "_".join(parts).replace(".", "_")
+
+
+@dataclass(frozen=True, eq=False)
+class ScenarioRun:
+    """A finished run: its scenario, log file, metrics and the series to plot.
+
+    Attributes:
+        scenario: what was run.
+        mcap_path: the run's log.
+        metrics: its figures.
+        t_s: feedback times, s.
+        y: outputs per sample (x, angles), SI.
+        w2: PIDNNC proportional-row weights per sample (None for the LQR).
+    """
+
+    scenario: Scenario
+    mcap_path: Path
+    metrics: RunMetrics
+    t_s: npt.NDArray[np.float64]
+    y: npt.NDArray[np.float64]
+    w2: npt.NDArray[np.float64] | None = None
+
+
+# --- the scenario rigs ----------------------------------------------------------------
+
+
+def rig_toml(tables: Mapping[str, Any]) -> str:
+    """Serialise rig tables (``RigConfig.to_dict()["tables"]``) to a TOML document.
+
+    Raises:
+        ConfigError: a value TOML cannot hold.
+    """
+    body = dump_toml(tables)
+    return (
+        "# Written by hil.campaigns.experiments (a scenario rig of the paper reproduction).\n\n"
+        + body
+    )
+
+
+def write_rig_file(tables: Mapping[str, Any], path: Path) -> RigConfig:
+    """Write ``tables`` as a rig TOML file and load it back (the runner loads it by path).
+
+    Raises:
+        ConfigError: the tables are not a valid rig, or the file cannot be written.
+    """
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(rig_toml(tables), encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"cannot write the rig file {path}: {err.strerror}") from err
+    return load_rig(str(path))
+
+
+def calibrate_bias(rig: RigConfig, target_offset_m: float) -> RigBias:
+    """Size the top link's encoder zero error so the designed LQR settles at ``target_offset_m``.
+
+    Uses the linear equilibrium ``x_ss = -k_theta_top * delta / k_x`` of ``u = -K X = 0``
+    and rounds ``delta`` to whole counts.
+
+    Raises:
+        ConfigError: the design fails or ``k_x`` is 0.
+    """
+    K = lqr_design(rig).gains
+    k_x = K[0]
+    k_top = K[-2]
+    if k_x == 0.0 or k_top == 0.0:
+        raise ConfigError("calibrate_bias: k_x or the top angle gain is 0")
+    axis = rig.n_outputs - 1
+    enc = rig.encoders[axis]
+    delta_rad = -target_offset_m * k_x / k_top
+    counts = round(delta_rad * enc.counts_per_unit)
+    offset_rad = counts / enc.counts_per_unit
+    return RigBias(
+        axis=axis,
+        axis_name=enc.name,
+        offset_counts=int(counts),
+        offset_rad=offset_rad,
+        target_offset_m=target_offset_m,
+        predicted_offset_m=-k_top * offset_rad / k_x,
+        K=K,
+    )
+
+
+def scenario_rig_tables(kind: Kind, settings: ExperimentSettings) -> tuple[dict[str, Any], RigBias]:
+    """The tables of the biased scenario rig of ``kind`` and the bias it carries.
+
+    Starting from the preset: ``[model]`` is the preset's ``[plant]`` (the design sees the
+    nominal rig); the true ``[plant]`` has every link's mass and inertia scaled by
+    ``settings.link_mass_scale``; the top link's encoder has the zero error of
+    :func:`calibrate_bias` for the paper's LQR offset; ``[pidnnc]`` sets
+    ``history_init = "first-sample"`` (bumpless, so the PIDNNC at eta = 0 is the LQR
+    exactly, and no derivative kick at k = 0 as with the paper's history).
+
+    Raises:
+        ConfigError: the preset is invalid.
+    """
+    preset = load_rig(kind)
+    tables: dict[str, Any] = copy.deepcopy(preset.to_dict()["tables"])
+    tables["model"] = copy.deepcopy(tables["plant"])
+    for link in tables["plant"]["links"]:
+        link["mass_kg"] = link["mass_kg"] * settings.link_mass_scale
+        link["inertia_kgm2"] = link["inertia_kgm2"] * settings.link_mass_scale
+    tables["rig"]["name"] = f"{kind}-paper-scenario"
+    tables["pidnnc"] = {"history_init": "first-sample"}
+    bias = calibrate_bias(
+        parse_rig(tables, f"scenario:{kind}"), PAPER_FIGURES[kind]["lqr_offset_m"]
+    )
+    n_enc = len(tables["encoders"])
+    offsets = list(tables.get("sim", {}).get("encoder_offset_counts", [0] * n_enc))
+    offsets[bias.axis] = bias.offset_counts
+    tables.setdefault("sim", {})["encoder_offset_counts"] = offsets
+    return tables, bias
+
+
+def fine_encoder_tables(tables: Mapping[str, Any], scale: float) -> dict[str, Any]:
+    """A copy of rig ``tables`` whose encoders have ``scale`` times the counts per unit, with
+    the sim's encoder offsets scaled to the same angle (rounded to whole counts).
+
+    Raises:
+        ConfigError: ``scale`` is not positive.
+    """
+    if not scale > 0:
+        raise ConfigError(f"scale must be > 0, got {scale}")
+    out: dict[str, Any] = copy.deepcopy(dict(tables))
+    for enc in out["encoders"]:
+        enc["counts_per_unit"] = enc["counts_per_unit"] * scale
+    sim = out.setdefault("sim", {})
+    sim["encoder_offset_counts"] = [round(v * scale) for v in sim.get("encoder_offset_counts", [])]
+    out["rig"]["name"] = f"{out['rig'].get('name', 'rig')}-fine-encoders"
+    return out
+
+
+# --- running ------------------------------------------------------------------------
+
+
+def _sim_options(pulse: Pulse | None) -> dict[str, Any]:
+    if pulse is None:
+        return {}
+    from sim_backend.firmware import PulseDisturbance
+
+    return {
+        "disturbances": [
+            PulseDisturbance(pulse.t_start_s, pulse.width_s, pulse.force_N, pulse.target)
+        ]
+    }
+
+
+def run_scenario(
+    scenario: Scenario, rig: str, runs_dir: Path, settings: ExperimentSettings
+) -> ScenarioRun:
+    """Run one scenario in the lockstep sim through :func:`hil.run.runner.run_once`.
+
+    Args:
+        scenario: what to run.
+        rig: the rig for ``run_once`` (a preset name or a rig file path).
+        runs_dir: the MCAP goes to ``runs_dir / (scenario.stem + ".mcap")``.
+        settings: windows for the metrics and the seed.
+
+    A run that trips (fallen pendulum, soft limit, weight clamp ...) is a result, not an
+    error: it shows in ``metrics.safety_events``.
+
+    Raises:
+        ConfigError, BackendUnavailable, HilError: the run could not start.
+        RunLogError: its log cannot be read.
+    """
+    path = runs_dir / f"{scenario.stem}.mcap"
+    opts = RunOptions(
+        backend="vcan",
+        rig=rig,
+        controller=scenario.controller,
+        duration_s=scenario.duration_s,
+        lockstep=True,
+        log_path=path,
+        initial_angle_rad=scenario.initial_angle_rad,
+        seed=settings.seed,
+        eta=scenario.eta,
+        eta_mode="fixed" if scenario.controller == "pidnnc" else None,
+        gains=scenario.gains,
+        sim_options=_sim_options(scenario.pulse),
+    )
+    result = run_once(opts)
+    if result.error is not None:
+        log.info("%s ended early: %s", scenario.stem, result.error)
+    runlog = read_run(path)
+    metrics = metrics_from_log(
+        runlog,
+        expected_duration_s=scenario.duration_s,
+        steady_window_s=settings.steady_window_s,
+        settle_s=settings.settle_s,
+        pulse=scenario.pulse,
+    )
+    fb = runlog.topic("/feedback")
+    t = np.array([float(m["t"]) for m in fb])
+    y = np.array([[float(v) for v in m["y"]] for m in fb])
+    ctl = runlog.topic("/controller")
+    w2 = np.array([[float(v) for v in m["w"][1]] for m in ctl]) if ctl and "w" in ctl[0] else None
+    return ScenarioRun(scenario=scenario, mcap_path=path, metrics=metrics, t_s=t, y=y, w2=w2)
+
+
+class Runner:
+    """Runs scenarios once each (identical scenarios share a run) on prepared rigs."""
+
+    def __init__(
+        self,
+        runs_dir: Path,
+        settings: ExperimentSettings,
+        progress: Callable[[str], None] | None,
+    ) -> None:
+        self.runs_dir = runs_dir
+        self.settings = settings
+        self.progress = progress
+        self.rig_paths: dict[tuple[str, str], str] = {}
+        self.biases: dict[str, RigBias] = {}
+        self.rigs: dict[str, RigConfig] = {}
+        self.cache: dict[Scenario, ScenarioRun] = {}
+        self.wall_s = 0.0
+
+    def prepare(self, kind: Kind) -> None:
+        tables, bias = scenario_rig_tables(kind, self.settings)
+        path = self.runs_dir / f"rig-{kind}-scenario.toml"
+        self.rigs[kind] = write_rig_file(tables, path)
+        self.rig_paths[(kind, "scenario")] = str(path)
+        fine = fine_encoder_tables(tables, FINE_ENCODER_SCALE)
+        fine_path = self.runs_dir / f"rig-{kind}-fine-encoders.toml"
+        write_rig_file(fine, fine_path)
+        self.rig_paths[(kind, "fine")] = str(fine_path)
+        self.biases[kind] = bias
+
+    def run(self, scenario: Scenario) -> ScenarioRun:
+        if scenario in self.cache:
+            return self.cache[scenario]
+        rig = self.rig_paths.get((scenario.kind, scenario.rig), scenario.kind)
+        t0 = time.monotonic()
+        res = run_scenario(scenario, rig, self.runs_dir, self.settings)
+        self.wall_s += time.monotonic() - t0
+        self.cache[scenario] = res
+        if self.progress is not None:
+            m = res.metrics
+            self.progress(
+                f"{scenario.stem}: x_ss = {m.steady_offset_m:+.4f} m, max|x| = "
+                f"{m.max_abs_x_m:.3f} m{', ' + m.safety_events[0] if m.safety_events else ''}"
+            )
+        return res
+
+
+@dataclass
+class Results:
+    settings: ExperimentSettings
+    biases: dict[str, RigBias]
+    rigs: dict[str, RigConfig]
+    figures: dict[str, list[ScenarioRun]] = field(default_factory=dict)
+    sweeps: dict[str, list[ScenarioRun]] = field(default_factory=dict)
+    eta_best: dict[str, float] = field(default_factory=dict)
+    long_runs: dict[str, ScenarioRun] = field(default_factory=dict)
+    cart_pulse: ScenarioRun | None = None
+    paper_k_runs: dict[str, ScenarioRun] = field(default_factory=dict)
+    fine_runs: dict[str, tuple[ScenarioRun, ScenarioRun]] = field(default_factory=dict)
+    figure_files: dict[str, str] = field(default_factory=dict)
+
+
+def choose_eta(runs: Sequence[ScenarioRun]) -> float:
+    """The sweep eta with the smallest |steady offset| among runs without a safety event."""
+    ok = [r for r in runs if r.metrics.completed and r.scenario.eta is not None]
+    if not ok:
+        return PAPER_ETA
+    best = min(ok, key=lambda r: (abs(r.metrics.steady_offset_m), abs(r.scenario.eta or 0.0)))
+    return float(best.scenario.eta or PAPER_ETA)
+
+
+def run_all(runner: Runner, settings: ExperimentSettings) -> Results:
+    res = Results(settings=settings, biases=runner.biases, rigs=runner.rigs)
+    d = settings.duration_s
+    th0 = settings.initial_angle_rad
+    pulse = settings.pulse
+    kinds: tuple[Kind, ...] = ("single", "double")
+    for kind in kinds:
+
+        def scn(
+            controller: Literal["lqr", "pidnnc"],
+            eta: float | None,
+            p: Pulse | None,
+            duration_s: float = d,
+            kind: Kind = kind,
+        ) -> Scenario:
+            return Scenario(kind, controller, eta, duration_s, p, th0)
+
+        sweep = [runner.run(scn("pidnnc", eta, pulse)) for eta in settings.sweep_etas]
+        res.sweeps[kind] = sweep
+        best = choose_eta(sweep)
+        res.eta_best[kind] = best
+        fig_a, fig_b = ("3a", "3b") if kind == "single" else ("6a", "6b")
+        res.figures[fig_a] = [
+            runner.run(scn("lqr", None, None)),
+            runner.run(scn("pidnnc", PAPER_ETA, None)),
+            runner.run(scn("pidnnc", best, None)),
+        ]
+        res.figures[fig_b] = [
+            runner.run(scn("lqr", None, pulse)),
+            runner.run(scn("pidnnc", PAPER_ETA, pulse)),
+            runner.run(scn("pidnnc", best, pulse)),
+        ]
+        if kind == "single":
+            res.figures["3c"] = [
+                runner.run(scn("pidnnc", PAPER_ETA, None)),
+                runner.run(scn("pidnnc", -PAPER_ETA, None)),
+                runner.run(scn("pidnnc", abs(best), None)),
+                runner.run(scn("pidnnc", -abs(best), None)),
+            ]
+            res.cart_pulse = runner.run(scn("lqr", None, settings.cart_pulse))
+        if settings.long_duration_s > 0:
+            res.long_runs[kind] = runner.run(scn("pidnnc", best, None, settings.long_duration_s))
+        res.fine_runs[kind] = (
+            runner.run(Scenario(kind, "lqr", None, d, None, th0, rig="fine")),
+            runner.run(Scenario(kind, "pidnnc", best, d, None, th0, rig="fine")),
+        )
+        res.paper_k_runs[kind] = runner.run(
+            Scenario(kind, "lqr", None, settings.paper_gain_run_s, None, th0, "paper", "preset")
+        )
+    return res
