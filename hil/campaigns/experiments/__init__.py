@@ -5,21 +5,23 @@ card (``--backend vcan --lockstep``), so every run uses the whole stack (wire pr
 CanCard, loop, safety, MCAP) and leaves an MCAP file; the metrics are computed from
 those files (:func:`hil.runlog.mcap_read.read_run`), never from the loop's objects.
 
-The modules, each importing only those above it:
+The modules, none importing a module listed after it:
 
 * :mod:`~hil.campaigns.experiments.settings`: the paper's figures, :class:`Pulse`,
   :class:`ExperimentSettings`;
 * :mod:`~hil.campaigns.experiments.metrics`: the metric functions
   :func:`steady_state_offset`, :func:`recovery_time`, :func:`rms` and
   :func:`metrics_from_log`;
-* :mod:`~hil.campaigns.experiments.formatting`: number formatting for the reports;
+* :mod:`~hil.campaigns.experiments.formatting`: number formatting for the reports and
+  figures;
 * :mod:`~hil.campaigns.experiments.scenarios`: the scenario rigs, :func:`run_scenario`
   and the set of runs behind the figures;
 * :mod:`~hil.campaigns.experiments.gains`: :func:`paper_gain_analysis`, the closed-loop
   eigenvalues of the paper's K and of its sign/unit variants on a rig;
 * :mod:`~hil.campaigns.experiments.figures`: the PNG figures;
-* :mod:`~hil.campaigns.experiments.discussion` and
-  :mod:`~hil.campaigns.experiments.report`: the generated documents;
+* :mod:`~hil.campaigns.experiments.discussion`: the facts the report's discussion states;
+* :mod:`~hil.campaigns.experiments.report`: renders ``paper-reproduction.md`` and
+  ``paper-gains.md`` from the Jinja templates in ``templates/`` (all of their words);
 * :mod:`~hil.campaigns.experiments.paper`: :func:`run_paper_experiments`, which runs every
   scenario and writes ``paper-reproduction.md``, ``paper-gains.md`` and
   ``figures/*.png`` (used by ``tools/reproduce_paper.py`` and ``hil experiment paper``).

@@ -1,28 +1,154 @@
-"""The discussion section of ``paper-reproduction.md``, written from the numbers of the runs."""
+"""The facts behind the discussion of ``paper-reproduction.md``, computed from the runs.
+
+:func:`rig_discussions` compares, on each rig, the PIDNNC at the paper's η and at η* with
+the LQR, summarises the η sweep, the long run and the fine-encoder runs. The words are in
+``templates/_discussion.md.j2``; this module only decides what is true (which is larger,
+which η first has an effect, whether the PIDNNC beats the LQR).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
-from hil.campaigns.experiments.formatting import (
-    fmt_eta,
-    fmt_m,
-    fmt_mm,
-    fmt_pct,
-    recovery_cell,
-    weights_cell,
-)
 from hil.campaigns.experiments.metrics import steady_state_offset
 from hil.campaigns.experiments.scenarios import Results, ScenarioRun
 from hil.campaigns.experiments.settings import (
     EFFECT_THRESHOLD_M,
-    FINE_ENCODER_SCALE,
     PAPER_FIGURES,
     RECOVERY_BAND_M,
     Kind,
 )
+
+#: A long run's P weights "kept drifting" when they moved by more than this fraction between
+#: the end of a normal run and the end of the long run (the template says "5 %").
+WEIGHTS_DRIFT_FRACTION = 0.05
+
+Relation = Literal["within", "smaller", "larger"]
+
+
+@dataclass(frozen=True)
+class SweepSummary:
+    """What the η sweep of one rig shows, against the LQR run with the same pulse.
+
+    Attributes:
+        onset_positive_eta: smallest η > 0 that changes x_ss or the pulse peak by more than
+            :data:`EFFECT_THRESHOLD_M` or trips (None: none does).
+        onset_negative_eta: the same for η < 0 (signed).
+        trip_positive_eta: smallest η > 0 whose run stopped on a safety event (None: none).
+        trip_negative_eta: the same for η < 0 (signed).
+        n_reducing_positive: completed runs with η > 0 whose x_ss is below the LQR's by more
+            than :data:`EFFECT_THRESHOLD_M`.
+        n_reducing_negative: the same for η < 0.
+        smallest_peak: the completed run with a pulse peak that has the smallest peak (None
+            when no completed run has one).
+        smallest_offset: among the same runs, the one with the smallest |x_ss|.
+        opposite_signs: ``smallest_peak`` and ``smallest_offset`` have η of opposite signs.
+    """
+
+    onset_positive_eta: float | None
+    onset_negative_eta: float | None
+    trip_positive_eta: float | None
+    trip_negative_eta: float | None
+    n_reducing_positive: int
+    n_reducing_negative: int
+    smallest_peak: ScenarioRun | None
+    smallest_offset: ScenarioRun | None
+    opposite_signs: bool
+
+
+@dataclass(frozen=True)
+class LongRunSummary:
+    """The long run at η* of one rig.
+
+    Attributes:
+        run: the run.
+        mark_s: the time compared with the end: a normal run's length (or the run's end), s.
+        x_mark_m: steady offset at ``mark_s`` (mean over the steady window before it), m.
+        w2_mark: P weights at ``mark_s`` (None without weight samples).
+        w2_end: P weights at the end (None without weight samples).
+        w2_change: max relative change between the two (None without weight samples).
+        weights_drifting: ``w2_change > WEIGHTS_DRIFT_FRACTION``.
+    """
+
+    run: ScenarioRun
+    mark_s: float
+    x_mark_m: float
+    w2_mark: tuple[float, ...] | None
+    w2_end: tuple[float, ...] | None
+    w2_change: float | None
+    weights_drifting: bool
+
+
+@dataclass(frozen=True)
+class RigDiscussion:
+    """The facts the discussion states about one rig.
+
+    Attributes:
+        kind: the rig.
+        paper: the paper's cart figures for the rig (:data:`PAPER_FIGURES`).
+        lqr, pid, best: LQR, PIDNNC at the paper's η and at η*, no disturbance.
+        lqr_b, pid_b, best_b: the same with the pulse.
+        eta_best: η*.
+        pid_offset_change_m: PIDNNC (paper's η) x_ss minus the LQR's, m.
+        pid_like_lqr: that change is at most :data:`EFFECT_THRESHOLD_M`.
+        pid_beats_pulse: the PIDNNC at the paper's η beats the LQR on the pulse.
+        best_beats_offset: the PIDNNC at η* beats the LQR on the steady offset.
+        best_beats_pulse: the PIDNNC at η* beats the LQR on the pulse.
+        best_oscillates: at η* the x standard deviation is over twice the LQR's.
+        best_pulse_oscillates: at η* with the pulse it completed with an x standard
+            deviation above a quarter of :data:`RECOVERY_BAND_M`.
+        sweep: the η sweep.
+        long_run: the long run (None: none was made).
+        fine: LQR and PIDNNC at η* with finer encoders (None: not run).
+    """
+
+    kind: Kind
+    paper: Mapping[str, float]
+    lqr: ScenarioRun
+    pid: ScenarioRun
+    best: ScenarioRun
+    lqr_b: ScenarioRun
+    pid_b: ScenarioRun
+    best_b: ScenarioRun
+    eta_best: float
+    pid_offset_change_m: float
+    pid_like_lqr: bool
+    pid_beats_pulse: bool
+    best_beats_offset: bool
+    best_beats_pulse: bool
+    best_oscillates: bool
+    best_pulse_oscillates: bool
+    sweep: SweepSummary
+    long_run: LongRunSummary | None
+    fine: tuple[ScenarioRun, ScenarioRun] | None
+
+
+def relation(a: float, b: float) -> Relation:
+    """``a`` against ``b``: ``"within"`` :data:`EFFECT_THRESHOLD_M`, else smaller or larger."""
+    if abs(a - b) <= EFFECT_THRESHOLD_M:
+        return "within"
+    return "smaller" if a < b else "larger"
+
+
+def beats_lqr(run: ScenarioRun, lqr: ScenarioRun, pulse: bool) -> bool:
+    """Whether ``run`` beats ``lqr``: with a pulse, a peak smaller by more than
+    :data:`EFFECT_THRESHOLD_M` and a recovery no slower; without, a |x_ss| smaller by more
+    than :data:`EFFECT_THRESHOLD_M`. A stopped run never does."""
+    m, lm = run.metrics, lqr.metrics
+    if not m.completed:
+        return False
+    if pulse:
+        better_peak = (m.max_dev_after_pulse_m or 0.0) < (
+            lm.max_dev_after_pulse_m or 0.0
+        ) - EFFECT_THRESHOLD_M
+        rec, lrec = m.recovery_time_s, lm.recovery_time_s
+        no_worse_rec = lrec is None or (rec is not None and rec <= lrec)
+        return better_peak and no_worse_rec
+    return abs(m.steady_offset_m) < abs(lm.steady_offset_m) - EFFECT_THRESHOLD_M
 
 
 def _effect_onset(
@@ -50,132 +176,7 @@ def _effect_onset(
     return onset, trip
 
 
-def _compare(a: float, b: float) -> str:
-    """'within 1 mm of', 'smaller than' or 'larger than' (a against b)."""
-    if abs(a - b) <= EFFECT_THRESHOLD_M:
-        return f"within {EFFECT_THRESHOLD_M * 1e3:g} mm of"
-    return "smaller than" if a < b else "larger than"
-
-
-def _at_eta(eta: float | None) -> str:
-    return "at no η of the sweep" if eta is None else f"at η = {fmt_eta(eta)}"
-
-
-def _pulse_sentence(run: ScenarioRun, lqr: ScenarioRun) -> str:
-    m, lm = run.metrics, lqr.metrics
-    if not m.completed:
-        return f"With the pulse the run stopped: {m.safety_events[0]} (t = {m.duration_s:.2f} s)."
-    if not lm.completed:
-        return "With the pulse the LQR run stopped; no comparison."
-    peak = _compare(m.max_dev_after_pulse_m or 0.0, lm.max_dev_after_pulse_m or 0.0)
-    return (
-        f"With the pulse its largest deviation from x_ss, {fmt_m(m.max_dev_after_pulse_m)} m, is "
-        f"{peak} the LQR's {fmt_m(lm.max_dev_after_pulse_m)} m; recovery to ±"
-        f"{RECOVERY_BAND_M * 1e3:g} mm: {recovery_cell(m)} vs {recovery_cell(lm)} for the LQR."
-    )
-
-
-def _beats_lqr(run: ScenarioRun, lqr: ScenarioRun, pulse: bool) -> bool:
-    m, lm = run.metrics, lqr.metrics
-    if not m.completed:
-        return False
-    if pulse:
-        better_peak = (m.max_dev_after_pulse_m or 0.0) < (
-            lm.max_dev_after_pulse_m or 0.0
-        ) - EFFECT_THRESHOLD_M
-        rec, lrec = m.recovery_time_s, lm.recovery_time_s
-        no_worse_rec = lrec is None or (rec is not None and rec <= lrec)
-        return better_peak and no_worse_rec
-    return abs(m.steady_offset_m) < abs(lm.steady_offset_m) - EFFECT_THRESHOLD_M
-
-
-def _rig_discussion(res: Results, kind: Kind) -> list[str]:
-    fa, fb = ("3a", "3b") if kind == "single" else ("6a", "6b")
-    lqr, pid, best = res.figures[fa]
-    lqr_b, pid_b, best_b = res.figures[fb]
-    paper = PAPER_FIGURES[kind]
-    name = kind.capitalize()
-    out: list[str] = []
-
-    d_ss = pid.metrics.steady_offset_m - lqr.metrics.steady_offset_m
-    rel = pid.metrics.max_rel_weight_change or 0.0
-    text = f"**{name} rig, η = 1e-3 (the paper's).** "
-    if not pid.metrics.completed:
-        text += f"The run stopped: {pid.metrics.safety_events[0]}."
-    elif abs(d_ss) <= EFFECT_THRESHOLD_M:
-        text += (
-            f"The PIDNNC is practically the LQR: its steady offset "
-            f"{fmt_m(pid.metrics.steady_offset_m)} m is {fmt_mm(abs(d_ss))} from the LQR's "
-            f"{fmt_m(lqr.metrics.steady_offset_m)} m, and over the "
-            f"{pid.scenario.duration_s:g} s run its weights moved by at most "
-            f"{fmt_pct(rel)} of their initial values. This is the expected scale: "
-            "Δw = η·p·e_j with errors of order 1e-2 (m, rad) is of order η·1e-4 per cycle, "
-            "against weights of 1e1–1e3 (docs/pidnnc.md, 'Units and the scale of η'). The "
-            f"paper's PIDNNC offset of {paper['pidnnc_offset_m']:g} m against "
-            f"{paper['lqr_offset_m']:g} m for the LQR is **not reproduced at η = 1e-3** with "
-            "the errors in SI units; the paper does not state its units for e, and so "
-            "what its η means."
-        )
-    else:
-        text += (
-            f"The PIDNNC's steady offset is {fmt_m(pid.metrics.steady_offset_m)} m against the "
-            f"LQR's {fmt_m(lqr.metrics.steady_offset_m)} m ({fmt_mm(d_ss)}); its weights moved "
-            f"by up to {fmt_pct(rel)}."
-        )
-    text += " " + _pulse_sentence(pid_b, lqr_b)
-    if not _beats_lqr(pid_b, lqr_b, pulse=True):
-        text += (
-            " The paper's 'much smaller displacement and much shorter time of coming back' "
-            "is not seen at this η."
-        )
-    out += [text, ""]
-
-    eta = res.eta_best[kind]
-    bm = best.metrics
-    text = (
-        f"**{name} rig, η\\* = {fmt_eta(eta)}** (picked from the sweep for the smallest "
-        "offset: a best case for the PIDNNC, not a prediction). "
-    )
-    if bm.completed:
-        text += (
-            f"Without disturbance the steady offset is {fmt_m(bm.steady_offset_m)} m "
-            f"(± {fmt_m(bm.steady_std_m)} m), "
-            f"{_compare(bm.steady_offset_m, lqr.metrics.steady_offset_m)} the LQR's "
-            f"{fmt_m(lqr.metrics.steady_offset_m)} m; the paper reports "
-            f"{paper['pidnnc_offset_m']:g} m for the PIDNNC and {paper['lqr_offset_m']:g} m "
-            f"for the LQR. The weights ended at {weights_cell(bm)}."
-        )
-        if "pidnnc_max_m" in paper:
-            text += (
-                f" Max |x| is {fmt_m(bm.max_abs_x_m, 3)} m vs "
-                f"{fmt_m(lqr.metrics.max_abs_x_m, 3)} m "
-                f"for the LQR (paper: {paper['pidnnc_max_m']:g} m vs {paper['lqr_max_m']:g} m)."
-            )
-        if bm.steady_std_m > 2 * lqr.metrics.steady_std_m:
-            text += (
-                " The price is a larger cart oscillation about x_ss (standard deviation "
-                f"{fmt_mm(bm.steady_std_m)} vs {fmt_mm(lqr.metrics.steady_std_m)} for the LQR)."
-            )
-    else:
-        text += f"The undisturbed run stopped: {bm.safety_events[0]} (t = {bm.duration_s:.2f} s)."
-    text += " " + _pulse_sentence(best_b, lqr_b)
-    if best_b.metrics.completed and best_b.metrics.steady_std_m > RECOVERY_BAND_M / 4:
-        text += (
-            f" (Its oscillation about x_ss, std {fmt_mm(best_b.metrics.steady_std_m)}, "
-            "is not small "
-            f"against the ±{RECOVERY_BAND_M * 1e3:g} mm band, which lengthens the measured "
-            "recovery.)"
-        )
-    losses = []
-    if not _beats_lqr(best, lqr, pulse=False):
-        losses.append("the steady offset")
-    if not _beats_lqr(best_b, lqr_b, pulse=True):
-        losses.append("the pulse (peak and recovery)")
-    if losses:
-        text += f" **The PIDNNC does not beat the LQR here on {' nor on '.join(losses)}.**"
-    out += [text, ""]
-
-    sweep = res.sweeps[kind]
+def _sweep_summary(sweep: Sequence[ScenarioRun], lqr_b: ScenarioRun) -> SweepSummary:
     on_p, trip_p = _effect_onset(sweep, lqr_b, 1)
     on_n, trip_n = _effect_onset(sweep, lqr_b, -1)
 
@@ -188,149 +189,94 @@ def _rig_discussion(res: Results, kind: Kind) -> list[str]:
             and r.metrics.steady_offset_m < lqr_b.metrics.steady_offset_m - EFFECT_THRESHOLD_M
         )
 
-    n_neg, n_pos = reducers(-1), reducers(1)
-    text = (
-        f"**{name} rig, sweep.** The adaptation first changes x_ss or the pulse peak by more "
-        f"than {EFFECT_THRESHOLD_M * 1e3:g} mm {_at_eta(on_p)} (positive η) and "
-        f"{_at_eta(on_n)} (negative η). The first safety stop comes {_at_eta(trip_p)} "
-        f"(positive) and {_at_eta(trip_n)} (negative). Of the sweep, {n_neg} negative and "
-        f"{n_pos} positive η reduce the offset by more than {EFFECT_THRESHOLD_M * 1e3:g} mm."
-    )
-    if n_neg > n_pos:
-        text += (
-            " The negative sign works better on this rig, as the paper says of Fig. 3(c) "
-            '("system can work even better than it works with the positive one").'
-        )
-    elif n_pos > n_neg:
-        text += " Here the positive sign reduces the offset more often."
     done = [r for r in sweep if r.metrics.completed and r.metrics.max_dev_after_pulse_m]
+    peak = off = None
     if done:
         peak = min(done, key=lambda r: r.metrics.max_dev_after_pulse_m or 0.0)
         off = min(done, key=lambda r: abs(r.metrics.steady_offset_m))
-        text += (
-            " The smallest pulse peak of the sweep is "
-            f"{fmt_m(peak.metrics.max_dev_after_pulse_m)} m "
-            f"at η = {fmt_eta(peak.scenario.eta)} (LQR {fmt_m(lqr_b.metrics.max_dev_after_pulse_m)}"
-            f" m), the smallest offset {fmt_m(off.metrics.steady_offset_m)} m at "
-            f"η = {fmt_eta(off.scenario.eta)}"
-        )
-        if (peak.scenario.eta or 0.0) * (off.scenario.eta or 0.0) < 0:
-            text += ": the offset and the pulse response are best at opposite signs of η."
-        else:
-            text += "."
-    out += [text, ""]
-    long = res.long_runs.get(kind)
-    if long is not None:
-        out += [_long_run_sentence(res, long, kind), ""]
-    if kind in res.fine_runs:
-        out += [_fine_sentence(res, kind), ""]
-    return out
+    opposite = (
+        peak is not None
+        and off is not None
+        and (peak.scenario.eta or 0.0) * (off.scenario.eta or 0.0) < 0
+    )
+    return SweepSummary(
+        onset_positive_eta=on_p,
+        onset_negative_eta=on_n,
+        trip_positive_eta=trip_p,
+        trip_negative_eta=trip_n,
+        n_reducing_positive=reducers(1),
+        n_reducing_negative=reducers(-1),
+        smallest_peak=peak,
+        smallest_offset=off,
+        opposite_signs=opposite,
+    )
 
 
-def _long_run_sentence(res: Results, long: ScenarioRun, kind: Kind) -> str:
-    lm = long.metrics
+def _long_run_summary(long: ScenarioRun, duration_s: float, window_s: float) -> LongRunSummary:
     t = long.t_s
-    mark = min(res.settings.duration_s, float(t[-1]))
+    mark = min(duration_s, float(t[-1]))
     early = t <= mark
-    x_mark = steady_state_offset(t[early], long.y[early, 0], res.settings.steady_window_s)
-    drift = ""
+    x_mark = steady_state_offset(t[early], long.y[early, 0], window_s)
+    w_mark = w_end = None
+    change: float | None = None
     if long.w2 is not None and long.w2.shape[0] > 1:
         i_mark = int(np.searchsorted(t[: long.w2.shape[0]], mark))
         i_mark = min(max(i_mark, 1), long.w2.shape[0] - 1)
-        w_mark, w_end = long.w2[i_mark], long.w2[-1]
+        w_mark = tuple(float(v) for v in long.w2[i_mark])
+        w_end = tuple(float(v) for v in long.w2[-1])
         change = max(abs(b - a) / abs(a) for a, b in zip(w_mark, w_end, strict=True) if a != 0.0)
-        state = "kept drifting" if change > 0.05 else "had nearly settled (within 5 %)"
-        drift = (
-            f" The P weights {state}: w2 = [{', '.join(f'{v:.2f}' for v in w_mark)}] at "
-            f"t = {mark:g} s and [{', '.join(f'{v:.2f}' for v in w_end)}] at the end "
-            f"(up to {fmt_pct(change)} apart)."
-        )
-    head = (
-        f"**{kind.capitalize()} rig, long run ({long.scenario.duration_s:g} s at "
-        f"η\\* = {fmt_eta(long.scenario.eta)}, no disturbance).** "
+    return LongRunSummary(
+        run=long,
+        mark_s=mark,
+        x_mark_m=x_mark,
+        w2_mark=w_mark,
+        w2_end=w_end,
+        w2_change=change,
+        weights_drifting=change is not None and change > WEIGHTS_DRIFT_FRACTION,
     )
-    if lm.completed:
-        body = (
-            f"It stayed up: x_ss = {fmt_m(x_mark)} m at t = {mark:g} s and "
-            f"{fmt_m(lm.steady_offset_m)} m at the end (max |x| {fmt_m(lm.max_abs_x_m, 3)} m)."
-        )
-    else:
-        body = f"It stopped: {lm.safety_events[0]} (t = {lm.duration_s:.1f} s)."
-    lqr_std = res.figures["3a" if kind == "single" else "6a"][0].metrics.steady_std_m
-    tail = (
-        f" In its last {res.settings.steady_window_s:g} s, "
-        f"{fmt_pct(lm.learning_active_fraction or 0.0)} of the cycles still changed the weights "
-        f"(p ≠ 0). The loop never comes to rest (even the LQR keeps a limit cycle of x std "
-        f"{fmt_mm(lqr_std)}), and sgn(Δy/Δu) discards the size of Δy, so motion of a few "
-        "encoder counts gives full-size updates."
-    )
-    return head + body + drift + tail
 
 
-def _fine_sentence(res: Results, kind: Kind) -> str:
-    lqr_f, pid_f = res.fine_runs[kind]
-    coarse = res.figures["3a" if kind == "single" else "6a"][2]
-    text = (
-        f"**{kind.capitalize()} rig, encoder resolution.** With {FINE_ENCODER_SCALE:g}× finer "
-        "encoders (the same offset angle), the LQR settles at "
-        f"{fmt_m(lqr_f.metrics.steady_offset_m)} "
-        f"m and the PIDNNC at η\\* = {fmt_eta(pid_f.scenario.eta)} "
+def rig_discussion(res: Results, kind: Kind) -> RigDiscussion:
+    """The facts the discussion states about the rig ``kind`` of ``res``.
+
+    Raises:
+        KeyError: ``res`` lacks the figure or sweep runs of ``kind``.
+    """
+    fa, fb = ("3a", "3b") if kind == "single" else ("6a", "6b")
+    lqr, pid, best = res.figures[fa]
+    lqr_b, pid_b, best_b = res.figures[fb]
+    d_ss = pid.metrics.steady_offset_m - lqr.metrics.steady_offset_m
+    long = res.long_runs.get(kind)
+    return RigDiscussion(
+        kind=kind,
+        paper=PAPER_FIGURES[kind],
+        lqr=lqr,
+        pid=pid,
+        best=best,
+        lqr_b=lqr_b,
+        pid_b=pid_b,
+        best_b=best_b,
+        eta_best=res.eta_best[kind],
+        pid_offset_change_m=d_ss,
+        pid_like_lqr=abs(d_ss) <= EFFECT_THRESHOLD_M,
+        pid_beats_pulse=beats_lqr(pid_b, lqr_b, pulse=True),
+        best_beats_offset=beats_lqr(best, lqr, pulse=False),
+        best_beats_pulse=beats_lqr(best_b, lqr_b, pulse=True),
+        best_oscillates=best.metrics.steady_std_m > 2 * lqr.metrics.steady_std_m,
+        best_pulse_oscillates=(
+            best_b.metrics.completed and best_b.metrics.steady_std_m > RECOVERY_BAND_M / 4
+        ),
+        sweep=_sweep_summary(res.sweeps[kind], lqr_b),
+        long_run=(
+            None
+            if long is None
+            else _long_run_summary(long, res.settings.duration_s, res.settings.steady_window_s)
+        ),
+        fine=res.fine_runs.get(kind),
     )
-    if pid_f.metrics.completed:
-        text += (
-            f"at {fmt_m(pid_f.metrics.steady_offset_m)} m (with the rig's encoders: "
-            f"{fmt_m(coarse.metrics.steady_offset_m)} m), learning in "
-            f"{fmt_pct(pid_f.metrics.learning_active_fraction or 0.0)} of the steady cycles "
-            f"(vs {fmt_pct(coarse.metrics.learning_active_fraction or 0.0)})."
-        )
-    else:
-        text += (
-            f"**stopped**: {pid_f.metrics.safety_events[0]} (t = {pid_f.metrics.duration_s:.1f}"
-            " s), where it stayed up with the rig's encoders."
-        )
-    text += (
-        " sgn(Δy/Δu) only asks whether Δy is 0, and how often it is exactly 0 depends on the "
-        "encoder resolution, so the effective adaptation rate does too"
-    )
-    text += (
-        ": an η found on one rig need not carry over to another."
-        if not pid_f.metrics.completed
-        else "."
-    )
-    return text
 
 
-def discussion(res: Results) -> list[str]:
-    lines = ["## Discussion (written by the tool from the numbers above)", ""]
-    if res.settings.quick:
-        lines += [
-            "*Quick mode*: the runs are too short for a steady state; the numbers only "
-            "exercise the pipeline.",
-            "",
-        ]
+def rig_discussions(res: Results) -> list[RigDiscussion]:
+    """:func:`rig_discussion` of the single and the double rig, in that order."""
     kinds: tuple[Kind, ...] = ("single", "double")
-    for kind in kinds:
-        lines += _rig_discussion(res, kind)
-    lines += [
-        "**Mechanism.** At rest Δy = 0, so p = 0 and nothing is learnt; the weights move "
-        "only in transients and in the small limit cycle about the equilibrium. "
-        "Δw_ij = η p e_j is the same for the P and the D row, so it moves the P weights "
-        "(tens) much more in relative terms than the D weights (thousands), and the offset "
-        "x_ss = −Σ_j w2j δ_j / w21 follows the ratio of the P weights. The sweep and the "
-        "weight plot show which way each sign of η drives them on these rigs. Theorem 1 "
-        "bounds η for the paper's local model (20) of ∂e/∂w, which is not this plant, so "
-        "it does not predict where the sweep loses stability.",
-        "",
-    ]
-    if res.cart_pulse is not None:
-        cm = res.cart_pulse.metrics
-        lines += [
-            f"**Why the pulse is on the pole.** A pulse of "
-            f"{res.settings.cart_pulse.describe()} moved the LQR's cart by at most "
-            f"{fmt_mm(cm.max_dev_after_pulse_m)} from x_ss: the card's servo closes the force "
-            "loop (acceleration set point, velocity-tracking gain), so a force on the cart is "
-            "largely rejected by the drive before the pendulum loop sees it. A tap on the "
-            "pole is what the controller itself has to correct.",
-            "",
-        ]
-    return lines
+    return [rig_discussion(res, kind) for kind in kinds]

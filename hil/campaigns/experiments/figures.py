@@ -158,6 +158,13 @@ def _weights_figure(path: Path, runs: Sequence[tuple[str, ScenarioRun]]) -> Path
 
 
 def write_figures(res: Results, fig_dir: Path) -> None:
+    """Draw every figure of ``res`` into ``fig_dir`` and record each file, relative to the
+    documents (``figures/<name>.png``), in ``res.figure_files``.
+
+    Raises:
+        ImportError: matplotlib is not installed.
+        OSError: a file cannot be written.
+    """
     files: dict[str, str] = {}
     p = res.settings.pulse
 

@@ -1,16 +1,18 @@
-"""Number formatting shared by the reports, the figures and the scenario labels
-(η as ``1e-3``, metres, millimetres, percentages, eigenvalues).
+"""Number formatting shared by the reports (as template filters), the figures and the scenario
+labels: η as ``1e-3``, metres, millimetres, percentages, eigenvalue lists.
+
+Leaf module of :mod:`hil.campaigns.experiments`: it imports nothing from its siblings.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-
-from hil.campaigns.experiments.metrics import RunMetrics
+from typing import Any
 
 
 def fmt_eta(eta: float | None) -> str:
+    """η as ``1e-3`` / ``-1e2`` for powers of ten, ``%g`` otherwise, ``—`` for None."""
     if eta is None:
         return "—"
     if eta == 0:
@@ -23,24 +25,28 @@ def fmt_eta(eta: float | None) -> str:
 
 
 def fmt_m(v: float | None, digits: int = 4) -> str:
+    """A length in m with ``digits`` decimals; ``—`` for None, NaN or infinity."""
     if v is None or not math.isfinite(v):
         return "—"
     return f"{v:.{digits}f}"
 
 
 def fmt_mm(v: float | None) -> str:
+    """A length given in m, written in mm with one decimal; ``—`` for None, NaN or infinity."""
     if v is None or not math.isfinite(v):
         return "—"
     return f"{v * 1e3:.1f} mm"
 
 
 def fmt_cplx(v: complex, digits: int = 3) -> str:
+    """``re`` or ``re ± |im|j`` with ``digits`` decimals."""
     if abs(v.imag) < 10 ** (-digits):
         return f"{v.real:.{digits}f}"
     return f"{v.real:.{digits}f} ± {abs(v.imag):.{digits}f}j"
 
 
 def eig_list(values: Iterable[complex], digits: int = 3) -> str:
+    """Eigenvalues by decreasing real part, each conjugate pair once (``re ± im j``)."""
     seen: list[str] = []
     for v in sorted(values, key=lambda z: (-z.real, -abs(z.imag))):
         if v.imag < -(10 ** (-digits)):
@@ -50,33 +56,11 @@ def eig_list(values: Iterable[complex], digits: int = 3) -> str:
 
 
 def fmt_pct(fraction: float) -> str:
+    """A fraction as a percentage: ``%.0f`` from 100 % up, three significant digits below."""
     p = 100.0 * fraction
     return f"{p:.0f} %" if p >= 100 else f"{p:.3g} %"
 
 
-def safety_cell(m: RunMetrics) -> str:
-    if not m.safety_events:
-        return "none"
-    first = m.safety_events[0].split(":")[0]
-    return f"**{first}** at t = {m.duration_s:.2f} s"
-
-
-def recovery_cell(m: RunMetrics) -> str:
-    if m.recovered is None:
-        return "—"
-    if not m.completed:
-        return "— (run stopped)"
-    if m.recovery_time_s is None:
-        return "not recovered"
-    return f"{m.recovery_time_s:.2f} s"
-
-
-def weights_cell(m: RunMetrics) -> str:
-    if m.final_weights is None or m.initial_weights is None:
-        return "—"
-    w2 = ", ".join(f"{v:.2f}" for v in m.final_weights[1])
-    return f"w2 = [{w2}] (max rel. change {fmt_pct(m.max_rel_weight_change or 0.0)})"
-
-
-def theta_cell(values: tuple[float, ...]) -> str:
-    return ", ".join(fmt_m(v, 4) for v in values)
+def fmt_spec(value: Any, spec: str) -> str:
+    """``format(value, spec)``: an f-string format spec (``".3f"``, ``"g"``) as a function."""
+    return format(value, spec)

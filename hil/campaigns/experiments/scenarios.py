@@ -15,7 +15,7 @@ from __future__ import annotations
 import copy
 import logging
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -311,7 +311,18 @@ def run_scenario(
 
 
 class Runner:
-    """Runs scenarios once each (identical scenarios share a run) on prepared rigs."""
+    """Runs scenarios once each (identical scenarios share a run) on prepared rigs.
+
+    Attributes:
+        runs_dir: where the MCAP files and the scenario rig files go.
+        settings: the experiment settings.
+        progress: called with one line per finished run (None: silent).
+        rig_paths: rig file per ``(kind, "scenario" | "fine")``.
+        biases: the bias of each scenario rig, by kind.
+        rigs: the scenario rigs, by kind.
+        cache: every finished run, by scenario.
+        wall_s: wall time spent in runs, s.
+    """
 
     def __init__(
         self,
@@ -329,6 +340,11 @@ class Runner:
         self.wall_s = 0.0
 
     def prepare(self, kind: Kind) -> None:
+        """Write the scenario and fine-encoder rig files of ``kind`` to ``runs_dir``.
+
+        Raises:
+            ConfigError: the preset is invalid or a file cannot be written.
+        """
         tables, bias = scenario_rig_tables(kind, self.settings)
         path = self.runs_dir / f"rig-{kind}-scenario.toml"
         self.rigs[kind] = write_rig_file(tables, path)
@@ -340,6 +356,12 @@ class Runner:
         self.biases[kind] = bias
 
     def run(self, scenario: Scenario) -> ScenarioRun:
+        """The run of ``scenario``: from the cache, else :func:`run_scenario` on its rig.
+
+        Raises:
+            ConfigError, BackendUnavailable, HilError: the run could not start.
+            RunLogError: its log cannot be read.
+        """
         if scenario in self.cache:
             return self.cache[scenario]
         rig = self.rig_paths.get((scenario.kind, scenario.rig), scenario.kind)
@@ -358,6 +380,24 @@ class Runner:
 
 @dataclass
 class Results:
+    """Every run of the reproduction, grouped as the figures and the report use them.
+
+    Attributes:
+        settings: the experiment settings.
+        biases: the bias of each scenario rig, by kind.
+        rigs: the scenario rigs, by kind.
+        figures: runs per figure key (``"3a"``, ``"3b"``, ``"3c"``, ``"6a"``, ``"6b"``):
+            LQR, PIDNNC at the paper's η, PIDNNC at η* (Fig. 3(c): ±paper η, ±|η*|).
+        sweeps: the η sweep runs (with the pulse), by kind.
+        eta_best: η* (:func:`choose_eta`), by kind.
+        long_runs: the long runs at η*, by kind (empty when not made).
+        cart_pulse: the LQR run with the pulse on the cart (single rig).
+        paper_k_runs: the paper's K as printed on the unmodified preset, by kind.
+        fine_runs: LQR and PIDNNC at η* with finer encoders, by kind.
+        figure_files: figure key (and ``"sweep"``, ``"weights"``) to the PNG's path
+            relative to the documents (filled by ``figures.write_figures``).
+    """
+
     settings: ExperimentSettings
     biases: dict[str, RigBias]
     rigs: dict[str, RigConfig]
@@ -381,6 +421,12 @@ def choose_eta(runs: Sequence[ScenarioRun]) -> float:
 
 
 def run_all(runner: Runner, settings: ExperimentSettings) -> Results:
+    """Run every scenario of the reproduction with ``runner`` (whose rigs are prepared).
+
+    Raises:
+        ConfigError, BackendUnavailable, HilError: a run could not start.
+        RunLogError: a log cannot be read.
+    """
     res = Results(settings=settings, biases=runner.biases, rigs=runner.rigs)
     d = settings.duration_s
     th0 = settings.initial_angle_rad
@@ -430,3 +476,21 @@ def run_all(runner: Runner, settings: ExperimentSettings) -> Results:
             Scenario(kind, "lqr", None, settings.paper_gain_run_s, None, th0, "paper", "preset")
         )
     return res
+
+
+def all_runs(res: Results) -> Iterator[ScenarioRun]:
+    """Each distinct run of ``res`` once (identical scenarios share a run)."""
+    seen: set[Scenario] = set()
+    groups: list[Iterable[ScenarioRun]] = [
+        *res.figures.values(),
+        *res.sweeps.values(),
+        res.long_runs.values(),
+        res.paper_k_runs.values(),
+        [r for pair in res.fine_runs.values() for r in pair],
+        [res.cart_pulse] if res.cart_pulse is not None else [],
+    ]
+    for group in groups:
+        for r in group:
+            if r.scenario not in seen:
+                seen.add(r.scenario)
+                yield r

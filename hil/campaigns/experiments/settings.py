@@ -57,14 +57,6 @@ class Pulse:
         """Force times width, N s."""
         return self.force_N * self.width_s
 
-    def describe(self) -> str:
-        """One line for the reports."""
-        where = "at the top link's tip" if self.target == "pole" else "on the cart body"
-        return (
-            f"{self.force_N:g} N for {self.width_s * 1e3:g} ms {where} from "
-            f"t = {self.t_start_s:g} s (impulse {self.impulse_Ns:g} N s)"
-        )
-
 
 @dataclass(frozen=True)
 class ExperimentSettings:
