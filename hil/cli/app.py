@@ -106,7 +106,7 @@ def experiment_paper(out_dir: Path, quick: bool) -> None:
     from hil.campaigns.experiments import run_paper_experiments
 
     with errors_to_exit():
-        path = run_paper_experiments(out_dir, quick)
+        path = run_paper_experiments(out_dir, quick, generator="hil experiment paper")
         click.echo(f"wrote {path}")
 
 

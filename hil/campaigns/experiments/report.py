@@ -45,6 +45,9 @@ from hil.campaigns.experiments.settings import (
 from hil.control.design import design_matrices, lqr_design
 from hil.rig.config import RigConfig
 
+#: The command named in the documents' header line when the caller names none.
+DEFAULT_GENERATOR = "python tools/reproduce_paper.py"
+
 
 def _paragraph(text: str) -> str:
     """The non-blank lines of ``text``, stripped and joined by one space, then a newline."""
@@ -102,7 +105,9 @@ def _link_masses_kg(links: Sequence[Mapping[str, Any]]) -> list[float]:
     return [float(link["mass_kg"]) for link in links]
 
 
-def render_reproduction(res: Results, date: str, elapsed_s: float) -> str:
+def render_reproduction(
+    res: Results, date: str, elapsed_s: float, generator: str = DEFAULT_GENERATOR
+) -> str:
     """``paper-reproduction.md`` for the runs ``res``.
 
     Args:
@@ -110,6 +115,7 @@ def render_reproduction(res: Results, date: str, elapsed_s: float) -> str:
             write_figures` fills ``res.figure_files``).
         date: the generation date for the header line.
         elapsed_s: the wall time of the whole reproduction, s.
+        generator: the command named in the header line.
 
     Raises:
         KeyError: ``res`` lacks a run or a figure file the report shows.
@@ -134,6 +140,7 @@ def render_reproduction(res: Results, date: str, elapsed_s: float) -> str:
         "paper-reproduction.md.j2",
         res=res,
         date=date,
+        generator=generator,
         elapsed_s=elapsed_s,
         n_runs=sum(1 for _ in all_runs(res)),
         servo_bandwidth_hz=float(single.table("servo").get("bandwidth_hz", 0.0)),
@@ -221,6 +228,7 @@ def render_gains_report(
     date: str,
     paper_k_runs: Mapping[str, ScenarioRun] | None = None,
     settle_s: float = 3.0,
+    generator: str = DEFAULT_GENERATOR,
 ) -> str:
     """``docs/paper-gains.md``: the eigenvalue analysis of the paper's K on each rig.
 
@@ -229,6 +237,7 @@ def render_gains_report(
         date: the generation date for the header line.
         paper_k_runs: optional sim runs of the paper's K as printed, by kind.
         settle_s: the time from which their angle statistics were taken, s.
+        generator: the command named in the header line.
 
     Raises:
         ConfigError: a rig's design model is invalid.
@@ -237,6 +246,7 @@ def render_gains_report(
     return _render(
         "paper-gains.md.j2",
         date=date,
+        generator=generator,
         rigs=[_gains_rig(kind, rig, runs.get(kind)) for kind, rig in rigs.items()],
         settle_s=settle_s,
     )
