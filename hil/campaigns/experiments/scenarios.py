@@ -6,8 +6,8 @@ design model, and a top-link encoder zero error fitted to the paper's LQR offset
 card), and the whole set of runs behind the figures and the sweep (:func:`run_all`, collected
 in :class:`Results`).
 
-``hil`` imports ``sim_backend`` only to start simulated cards; this module does so too,
-lazily, to build the force pulses (:class:`sim_backend.firmware.PulseDisturbance`).
+The force pulses are built by :func:`hil.rig.backends.sim_pulse` (only ``hil.rig`` and
+``hil.run`` reach into ``sim_backend``).
 """
 
 from __future__ import annotations
@@ -249,12 +249,10 @@ def fine_encoder_tables(tables: Mapping[str, Any], scale: float) -> dict[str, An
 def _sim_options(pulse: Pulse | None) -> dict[str, Any]:
     if pulse is None:
         return {}
-    from sim_backend.firmware import PulseDisturbance
+    from hil.rig.backends import sim_pulse
 
     return {
-        "disturbances": [
-            PulseDisturbance(pulse.t_start_s, pulse.width_s, pulse.force_N, pulse.target)
-        ]
+        "disturbances": [sim_pulse(pulse.t_start_s, pulse.width_s, pulse.force_N, pulse.target)]
     }
 
 
