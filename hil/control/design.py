@@ -46,8 +46,9 @@ def design_matrices(rig: RigConfig) -> tuple[np.ndarray, np.ndarray]:
     Raises:
         ConfigError: the design table is invalid.
     """
+    where = "model" if rig.table("model") else "plant"
     try:
-        params = DesignParams.from_table(rig.design_table())
+        params = DesignParams.from_table(rig.design_table(), where)
     except ValueError as err:
         raise ConfigError(f"{rig.source}: {err}") from err
     if len(params.links) != rig.n_links:

@@ -1,15 +1,15 @@
 """Rig configuration: TOML rig files loaded into frozen dataclasses.
 
-The schema is documented in ``docs/rig-file.md``. Presets ship in
-``hil/rig/rigs/`` and are selected by name (``--rig single``); any other value is a
-path to a TOML file. CLI flags override the file through
-:func:`dataclasses.replace`.
+The schema is documented in ``docs/rig-file.md`` and checked, every table, key and
+value, by :mod:`hil.rig.schema`. Presets ship in ``hil/rig/rigs/`` and are selected by
+name (``--rig single``); any other value is a path to a TOML file. ``--set
+TABLE.KEY=VALUE`` overrides go through :func:`with_assignments`, validated like a file.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
-import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -19,6 +19,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from hil.errors import ConfigError
+from hil.rig import schema
 
 log = logging.getLogger(__name__)
 
@@ -121,7 +122,9 @@ class RigConfig:
 
     def design_table(self) -> dict[str, Any]:
         """The nominal parameters for the controller design: ``[model]``,
-        falling back to ``[plant]`` when the file has no ``[model]``."""
+        falling back to ``[plant]`` when the file has no ``[model]``
+        (:func:`with_assignments` keeps the nominal ``[plant]`` as ``[model]``
+        when it changes ``[plant]``)."""
         model = self.table("model")
         return model if model else self.table("plant")
 
@@ -153,120 +156,57 @@ def _freeze(value: Any) -> Any:
     return value
 
 
-def _num(table: Mapping[str, Any], key: str, where: str, *, positive: bool = True) -> float:
-    try:
-        value = table[key]
-    except KeyError:
-        raise ConfigError(f"{where}: missing key '{key}'") from None
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"{where}.{key}: expected a number, got {value!r}")
-    value = float(value)
-    if not math.isfinite(value) or (positive and value <= 0):
-        raise ConfigError(f"{where}.{key}: must be a positive finite number, got {value!r}")
-    return value
-
-
-def _int(table: Mapping[str, Any], key: str, where: str, default: int | None = None) -> int:
-    value = table.get(key, default)
-    if value is None:
-        raise ConfigError(f"{where}: missing key '{key}'")
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{where}.{key}: expected an integer, got {value!r}")
-    return value
-
-
-def _table(doc: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
-    value = doc.get(key)
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"{where}: missing table [{key}]")
-    return value
+def _opt(table: Mapping[str, Any], tname: str, key: str) -> Any:
+    """``table[key]``, else the schema's documented default."""
+    return table[key] if key in table else schema.default(tname, key)
 
 
 def parse_rig(doc: Mapping[str, Any], source: str = "<string>") -> RigConfig:
-    """Build a :class:`RigConfig` from a parsed TOML document.
+    """Build a :class:`RigConfig` from a parsed TOML document, after checking it against
+    the schema (:func:`hil.rig.schema.validate`: every table, key, type and range).
 
     Raises:
-        ConfigError: on a missing key or a bad value (one-line message naming
-            the file and the key).
+        ConfigError: an unknown table or key, a missing key or a bad value (a
+            :class:`~hil.rig.schema.RigFileError`, one line naming the file, the table
+            and the key).
     """
-    where = source
-    rig = _table(doc, "rig", where)
-    kind = rig.get("kind")
-    if kind not in PRESETS:
-        raise ConfigError(f"{where}: [rig].kind must be 'single' or 'double', got {kind!r}")
-    period_s = _num(rig, "period_s", f"{where} [rig]")
-    node_id = _int(rig, "node_id", f"{where} [rig]", default=1)
-    if not 1 <= node_id <= 15:
-        raise ConfigError(f"{where} [rig].node_id must be 1..15, got {node_id}")
-
-    enc_list = doc.get("encoders")
-    if not isinstance(enc_list, list) or not enc_list:
-        raise ConfigError(f"{where}: missing [[encoders]] tables")
-    encoders = []
-    for i, e in enumerate(enc_list):
-        w = f"{where} [[encoders]] #{i}"
-        unit = e.get("unit")
-        if unit not in ("m", "rad"):
-            raise ConfigError(f"{w}.unit must be 'm' or 'rad', got {unit!r}")
-        encoders.append(
-            EncoderAxis(
-                name=str(e.get("name", f"axis{i}")),
-                unit=unit,
-                counts_per_unit=_num(e, "counts_per_unit", w),
-                zero_count=_int(e, "zero_count", w, default=0),
-            )
+    schema.validate(doc, source)
+    rig = doc["rig"]
+    kind: RigKind = rig["kind"]
+    encoders = tuple(
+        EncoderAxis(
+            name=str(e.get("name", f"axis{i}")),
+            unit=e["unit"],
+            counts_per_unit=float(e["counts_per_unit"]),
+            zero_count=_opt(e, "encoders", "zero_count"),
         )
-    n_outputs = 2 if kind == "single" else 3
-    if len(encoders) < n_outputs:
-        raise ConfigError(
-            f"{where}: a {kind} rig needs {n_outputs} [[encoders]], got {len(encoders)}"
-        )
-
-    r = _table(doc, "rail", where)
+        for i, e in enumerate(doc["encoders"])
+    )
+    r = doc["rail"]
     rail = RailConfig(
-        stop_m=_num(r, "stop_m", f"{where} [rail]"),
-        limit_switch_m=_num(r, "limit_switch_m", f"{where} [rail]"),
-        soft_limit_m=_num(r, "soft_limit_m", f"{where} [rail]"),
+        stop_m=float(r["stop_m"]),
+        limit_switch_m=float(r["limit_switch_m"]),
+        soft_limit_m=float(r["soft_limit_m"]),
     )
-    if not rail.soft_limit_m < rail.limit_switch_m < rail.stop_m:
-        raise ConfigError(f"{where} [rail]: need soft_limit_m < limit_switch_m < stop_m")
-
-    s = _table(doc, "safety", where)
-    w = f"{where} [safety]"
+    s = doc["safety"]
     safety = SafetyConfig(
-        theta_max_rad=_num(s, "theta_max_rad", w),
-        u_max_mps2=_num(s, "u_max_mps2", w),
-        saturation_trip_s=_num(s, "saturation_trip_s", w),
-        feedback_timeout_periods=_int(s, "feedback_timeout_periods", w, default=2),
-        watchdog_ms=_int(s, "watchdog_ms", w, default=50),
-        stop_ramp_s=float(s.get("stop_ramp_s", 0.3)),
-        max_step_m=float(s.get("max_step_m", 0.02)),
-        max_step_rad=float(s.get("max_step_rad", 0.2)),
+        theta_max_rad=float(s["theta_max_rad"]),
+        u_max_mps2=float(s["u_max_mps2"]),
+        saturation_trip_s=float(s["saturation_trip_s"]),
+        feedback_timeout_periods=_opt(s, "safety", "feedback_timeout_periods"),
+        watchdog_ms=_opt(s, "safety", "watchdog_ms"),
+        stop_ramp_s=float(_opt(s, "safety", "stop_ramp_s")),
+        max_step_m=float(_opt(s, "safety", "max_step_m")),
+        max_step_rad=float(_opt(s, "safety", "max_step_rad")),
     )
-    if safety.feedback_timeout_periods < 1:
-        raise ConfigError(f"{w}.feedback_timeout_periods must be >= 1")
-    if not 10 <= safety.watchdog_ms <= 60000:
-        raise ConfigError(f"{w}.watchdog_ms must be 10..60000")
-
-    q = _table(doc, "lqr", where)
-    q_diag = q.get("q_diag")
-    if not isinstance(q_diag, list) or len(q_diag) != 2 * n_outputs:
-        raise ConfigError(f"{where} [lqr].q_diag must list {2 * n_outputs} numbers")
-    try:
-        q_tuple = tuple(float(v) for v in q_diag)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"{where} [lqr].q_diag: {err}") from err
-    if any(v < 0 or not math.isfinite(v) for v in q_tuple):
-        raise ConfigError(f"{where} [lqr].q_diag must be finite and >= 0")
-    lqr = LqrConfig(q_diag=q_tuple, r=_num(q, "r", f"{where} [lqr]"))
-
-    _table(doc, "plant", where)
+    q = doc["lqr"]
+    lqr = LqrConfig(q_diag=tuple(float(v) for v in q["q_diag"]), r=float(q["r"]))
     return RigConfig(
         name=str(rig.get("name", Path(source).stem)),
         kind=kind,
-        period_s=period_s,
-        node_id=node_id,
-        encoders=tuple(encoders),
+        period_s=float(rig["period_s"]),
+        node_id=_opt(rig, "rig", "node_id"),
+        encoders=encoders,
         rail=rail,
         safety=safety,
         lqr=lqr,
@@ -305,13 +245,14 @@ def load_rig(name_or_path: str) -> RigConfig:
 
 def with_table_overrides(rig: RigConfig, overrides: Mapping[str, Mapping[str, Any]]) -> RigConfig:
     """A copy of ``rig`` with keys of its raw tables replaced (CLI overrides of
-    sim/disturbance settings). Nested ``{table: {key: value}}``."""
-    tables = {k: _plain(v) for k, v in rig.tables.items()}
-    for tname, values in overrides.items():
-        merged = dict(tables.get(tname, {}))
-        merged.update(values)
-        tables[tname] = merged
-    return parse_rig(tables, rig.source)
+    sim/disturbance settings). Nested ``{table: {key: value}}``; validated like a file.
+
+    Raises:
+        ConfigError: the result is invalid.
+    """
+    return with_assignments(
+        rig, [(f"{t}.{k}", v) for t, values in overrides.items() for k, v in values.items()]
+    )
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:
@@ -332,16 +273,35 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     return path, value
 
 
+def _touches(assigned: str, paths: tuple[tuple[Any, ...], ...]) -> bool:
+    parts = tuple(assigned.split("."))
+    for path in paths:
+        p = tuple(str(v) for v in path)
+        n = min(len(p), len(parts))
+        if p[:n] == parts[:n]:
+            return True
+    return False
+
+
 def with_assignments(rig: RigConfig, assignments: list[tuple[str, Any]]) -> RigConfig:
     """A copy of ``rig`` with dotted paths set, e.g. ``plant.cart_mass_kg`` or
     ``plant.links.0.mass_kg`` (integer parts index arrays). Missing tables are
     created; the result is validated like a file.
 
+    Model mismatch: when the rig has no ``[model]`` and a path sets ``plant.*`` or
+    ``model.*``, ``[model]`` is first made a copy of the rig's own (nominal)
+    ``[plant]``. So ``plant.*`` changes the simulated rig only (the design keeps the
+    nominal plant) and ``model.*`` the design only.
+
     Raises:
         ConfigError: a path runs through a value that is not a table or array,
-            an index is out of range, or the result is invalid.
+            an index is out of range, or the result is invalid (the message starts
+            with ``--set PATH`` when that assignment is to blame).
     """
     doc: dict[str, Any] = {k: _plain(v) for k, v in rig.tables.items()}
+    if "model" not in doc and isinstance(doc.get("plant"), dict):
+        if any(path.split(".", 1)[0] in ("plant", "model") for path, _ in assignments):
+            doc["model"] = copy.deepcopy(doc["plant"])
     for path, value in assignments:
         parts = path.split(".")
         node: Any = doc
@@ -361,7 +321,13 @@ def with_assignments(rig: RigConfig, assignments: list[tuple[str, Any]]) -> RigC
                     node = node.setdefault(part, {})
             else:
                 raise ConfigError(f"--set {path}: {'.'.join(parts[:i])} is not a table")
-    return parse_rig(doc, rig.source)
+    try:
+        return parse_rig(doc, rig.source)
+    except schema.RigFileError as err:
+        for path, _value in reversed(assignments):
+            if _touches(path, err.paths):
+                raise ConfigError(err.text(f"--set {path}")) from err
+        raise
 
 
 def dump_toml(doc: Mapping[str, Any]) -> str:

@@ -490,14 +490,14 @@ def test_real_time_card_watchdog_when_the_host_cannot_reach_it(
 ) -> None:
     # From t = 0.5 s nothing gets through: the host stops (feedback timeout), its disable
     # is lost too, and the card's own command watchdog disables the drive. Relaxed limits
-    # (40 periods, 200 ms) so that a stall of this shared machine does not stop it first.
+    # (39 periods, 200 ms) so that a stall of this shared machine does not stop it first.
     run = _run(
         tmp_path,
         monkeypatch,
         "burst:t=0.5,n=1000000",
         duration_s=3.0,
         lockstep=False,
-        sets=[("safety.feedback_timeout_periods", 40), ("safety.watchdog_ms", 200)],
+        sets=[("safety.feedback_timeout_periods", 39), ("safety.watchdog_ms", 200)],
     )
     assert run.exit_code is ExitCode.CARD_TIMEOUT, run.result.error
     assert "disable_failed" in run.kinds()

@@ -177,14 +177,14 @@ def test_trip_feedback_timeout(tmp_path: Path) -> None:
 
 
 def test_trip_card_fault_limit_switch(tmp_path: Path) -> None:
-    # Drive the cart into the rail: soft limit and safety off (huge), so the
-    # card's own limit switch is what stops it.
+    # Drive the cart into the rail: soft limit and safety as wide as the rig file allows,
+    # so the card's own limit switch is what stops it.
     rig = load_rig("single")
     rig = with_table_overrides(
         rig,
         {
             "rail": {"soft_limit_m": rig.rail.limit_switch_m - 1e-3},
-            "safety": {"theta_max_rad": 10.0, "saturation_trip_s": 100.0},
+            "safety": {"theta_max_rad": math.pi / 2, "saturation_trip_s": 60.0},
         },
     )
 

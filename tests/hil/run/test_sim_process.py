@@ -48,7 +48,8 @@ START_S = 60.0  # a process' start (imports) on a loaded 2-core machine
 # there: stalls of tens of ms happen. The preset's 10 ms feedback timeout and 50 ms
 # watchdog are for a real rig; these tests are about the plumbing, so they relax both
 # (on the host, and on the sim, whose boot watchdog the host overwrites anyway).
-RELAXED_SAFETY = ("safety.feedback_timeout_periods=40", "safety.watchdog_ms=200")
+# 39 periods = 195 ms: the host's feedback timeout must be shorter than the card watchdog
+RELAXED_SAFETY = ("safety.feedback_timeout_periods=39", "safety.watchdog_ms=200")
 _ANNOUNCE = re.compile(r"^hil sim: .* on (\S+) \(use: hil run --backend (\S+)\)$")
 
 
