@@ -20,6 +20,9 @@ from typing import Any
 import click
 
 from hil.cli.common import (
+    HilGroup,
+    check_options,
+    duration_option,
     errors_to_exit,
     fail,
     initial_angle_option,
@@ -28,12 +31,12 @@ from hil.cli.common import (
     set_option,
 )
 from hil.cli.sim import fault_option
-from hil.errors import ConfigError, ExitCode, HilError
+from hil.errors import ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group("hil", cls=HilGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-v info, -vv debug).")
 @click.version_option(package_name="hil")
 def cli(verbose: int) -> None:
@@ -122,19 +125,8 @@ _register_subcommands()
 
 
 def main() -> None:
-    """Console-script entry point."""
-    try:
-        cli.main(standalone_mode=False)
-    except click.exceptions.Abort:
-        click.echo("hil: interrupted", err=True)
-        sys.exit(int(ExitCode.INTERRUPTED))
-    except click.ClickException as err:
-        err.show()
-        sys.exit(int(ExitCode.USAGE))
-    except HilError as err:
-        fail(err)
-    except SystemExit:
-        raise
+    """Console-script entry point (errors and exit codes: :class:`hil.cli.common.HilGroup`)."""
+    cli.main(prog_name="hil")
 
 
 def _default_log_path(rig: str, controller: str) -> Path:
@@ -158,14 +150,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
     type=click.Choice(["lqr", "pidnnc"]),
     help="Controller.",
 )
-@click.option(
-    "--duration",
-    "duration_s",
-    default=10.0,
-    show_default=True,
-    type=float,
-    help="Run length in seconds.",
-)
+@duration_option(10.0, "Run length in seconds, up to a day.")
 @click.option(
     "--lockstep",
     is_flag=True,
@@ -181,7 +166,10 @@ def _default_log_path(rig: str, controller: str) -> Path:
 @initial_angle_option
 @seed_option
 @click.option(
-    "--eta", type=float, default=None, help="PIDNNC: fixed learning rate (overrides rig)."
+    "--eta",
+    type=float,
+    default=None,
+    help="PIDNNC: fixed learning rate (overrides rig).",
 )
 @click.option(
     "--eta-mode",
@@ -232,8 +220,14 @@ def run(
     from hil.run.runner import RunOptions
 
     with errors_to_exit():
-        if duration_s <= 0:
-            raise ConfigError(f"--duration must be positive, got {duration_s}")
+        check_options(
+            {
+                "--duration": duration_s,
+                "--initial-angle": initial_angle_rad,
+                "--seed": seed,
+                "--eta": eta,
+            }
+        )
         opts = RunOptions(
             backend=backend,
             rig=rig_name,
@@ -254,6 +248,14 @@ def run(
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:
+    """``T,WIDTH,FORCE[,cart|pole]`` as a ``[[disturbance.pulse]]`` table, checked
+    against the rig file's ranges.
+
+    Raises:
+        ConfigError: malformed, or a value out of range.
+    """
+    from hil.rig.schema import check_pulse
+
     parts = [p.strip() for p in text.split(",")]
     if len(parts) not in (3, 4):
         raise ConfigError(f"--pulse expects T,WIDTH,FORCE[,cart|pole], got {text!r}")
@@ -262,9 +264,9 @@ def _parse_pulse(text: str) -> dict[str, Any]:
     except ValueError as err:
         raise ConfigError(f"--pulse {text!r}: {err}") from err
     target = parts[3] if len(parts) == 4 else "cart"
-    if target not in ("cart", "pole"):
-        raise ConfigError(f"--pulse {text!r}: target must be cart or pole")
-    return {"t_start_s": t_start, "width_s": width, "force_N": force, "target": target}
+    pulse = {"t_start_s": t_start, "width_s": width, "force_N": force, "target": target}
+    check_pulse(pulse, f"--pulse {text!r}")
+    return pulse
 
 
 def _run_with_display(opts: Any, live: bool | None) -> None:

@@ -45,6 +45,62 @@ def errors_to_exit(codes: Mapping[type[BaseException], ExitCode] | None = None) 
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+
+def check_options(values: Mapping[str, Any]) -> None:
+    """Check the options ``hil run`` and ``hil sim`` share (``{"--duration": 10.0, ...}``;
+    None: not given) against their ranges in :data:`hil.rig.schema.OPTION_SPECS`.
+
+    Raises:
+        ConfigError: a value out of range, not finite (one line naming the option).
+    """
+    from hil.rig.schema import check_option
+
+    for name, value in values.items():
+        if value is not None:
+            check_option(name, value)
+
+
+class HilGroup(click.Group):
+    """The ``hil`` group: click's usage errors as one line (``hil: error: ...``, exit 2)
+    instead of click's three, Ctrl-C as exit 130, the project's errors as their exit
+    code; the same under the console script and under ``click.testing.CliRunner``."""
+
+    def main(
+        self,
+        args: Any = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        **extra: Any,
+    ) -> Any:
+        """Run the command line; with ``standalone_mode`` exit with its code."""
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, False, **extra)
+        except click.exceptions.Abort:
+            click.echo("hil: interrupted", err=True)
+            sys.exit(int(ExitCode.INTERRUPTED))
+        except click.exceptions.NoArgsIsHelpError as err:
+            err.show()  # `hil` alone: the help text, as click prints it
+            sys.exit(int(ExitCode.USAGE))
+        except click.ClickException as err:
+            click.echo(usage_error_line(err), err=True)
+            sys.exit(int(ExitCode.USAGE))
+        except HilError as err:
+            fail(err)
+        sys.exit(rv if isinstance(rv, int) else int(ExitCode.OK))
+
+
+def usage_error_line(err: click.ClickException) -> str:
+    """A click usage error as one line, ``hil: error: ...`` (click's own is three), its
+    "did you mean" hint kept and the command's ``--help`` named."""
+    msg = " ".join(err.format_message().split())
+    ctx = getattr(err, "ctx", None)
+    hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+    return f"hil: error: {msg}{hint}"
+
+
 #: ``--rig``: a preset name or a rig TOML file (parameter ``rig_name``).
 rig_option: Callable[[F], F] = click.option(
     "--rig",
@@ -70,10 +126,26 @@ initial_angle_option: Callable[[F], F] = click.option(
     default=0.05,
     show_default=True,
     type=float,
-    help="Simulated rig: initial angle of the pendulum (rad from upright).",
+    help="Simulated rig: initial angle of the pendulum (rad from upright, -pi..pi).",
 )
 
 #: ``--seed`` of the simulated rig's encoder noise.
 seed_option: Callable[[F], F] = click.option(
-    "--seed", default=0, show_default=True, type=int, help="Simulated rig: encoder-noise seed."
+    "--seed",
+    default=0,
+    show_default=True,
+    type=int,
+    help="Simulated rig: encoder-noise seed (0..2**32-1).",
 )
+
+
+def duration_option(default: float | None, help_text: str) -> Callable[[F], F]:
+    """``--duration`` in seconds (parameter ``duration_s``), (0, 1 day]."""
+    return click.option(
+        "--duration",
+        "duration_s",
+        default=default,
+        show_default=default is not None,
+        type=float,
+        help=help_text,
+    )

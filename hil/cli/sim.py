@@ -18,36 +18,27 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import click
 
-from hil.cli.common import initial_angle_option, rig_option, seed_option, set_option
-from hil.errors import ConfigError, ExitCode, HilError, exit_code_for
+from hil.cli.common import (
+    check_options,
+    duration_option,
+    errors_to_exit,
+    fail,
+    initial_angle_option,
+    rig_option,
+    seed_option,
+    set_option,
+)
+from hil.errors import ExitCode
 
 __all__ = ["fault_option", "register", "sim"]
 
 log = logging.getLogger(__name__)
-
-
-def _fail(err: BaseException) -> NoReturn:
-    msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-    click.echo(f"hil: error: {msg}", err=True)
-    sys.exit(int(exit_code_for(err)))
-
-
-@contextmanager
-def _errors_to_exit() -> Iterator[None]:
-    try:
-        yield
-    except HilError as err:
-        _fail(err)
-    except KeyboardInterrupt:
-        click.echo("hil: interrupted", err=True)
-        sys.exit(int(ExitCode.INTERRUPTED))
 
 
 def _default_log_path(rig: str) -> Path:
@@ -97,12 +88,8 @@ def fault_option(command: Callable[..., Any]) -> Callable[..., Any]:
 @initial_angle_option
 @seed_option
 @set_option
-@click.option(
-    "--duration",
-    "duration_s",
-    type=float,
-    default=None,
-    help="Stop after this many seconds [default: run until SIGTERM or Ctrl-C].",
+@duration_option(
+    None, "Stop after this many seconds, up to a day [default: run until SIGTERM or Ctrl-C]."
 )
 @click.option(
     "--hold/--no-hold",
@@ -127,9 +114,10 @@ def sim(
     from hil.rig.config import parse_assignment
     from hil.run.sim_process import SimOptions, run_sim
 
-    with _errors_to_exit():
-        if duration_s is not None and not duration_s > 0:
-            raise ConfigError(f"--duration must be positive, got {duration_s}")
+    with errors_to_exit():
+        check_options(
+            {"--duration": duration_s, "--initial-angle": initial_angle_rad, "--seed": seed}
+        )
         opts = SimOptions(
             rig=rig_name,
             transport=transport,
@@ -153,7 +141,7 @@ def sim(
             f"log {result.log_path}"
         )
         if result.error is not None:
-            _fail(result.error)
+            fail(result.error)
         if result.stop_reason in ("SIGINT", "SIGTERM"):
             click.echo(f"hil: interrupted ({result.stop_reason})", err=True)
             sys.exit(int(ExitCode.INTERRUPTED))
