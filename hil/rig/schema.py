@@ -355,13 +355,15 @@ RIG_SCHEMA: Final = Table(
                 "encoder_noise_counts": Num(
                     0.0, 1.0e6, "counts", default=0.0, doc="encoder noise standard deviation"
                 ),
+                # the sim wraps its counts to 32 bits, so any offset is sound; +-2**53 keeps
+                # it exact as a float (a sweep may draw it from a float distribution)
                 "encoder_offset_counts": Array(
-                    Num(INT32_MIN, INT32_MAX, "counts", integer=True),
+                    Num(-(2**53), 2**53, "counts", integer=True),
                     1,
                     4,
                     required=False,
                     length_text="one per `[[encoders]]`",
-                    doc="the sim encoders' zero error",
+                    doc="the sim encoders' zero error (counts wrap at 32 bits)",
                 ),
             },
             required=False,
