@@ -254,7 +254,7 @@ def _parse_pulse(text: str) -> dict[str, Any]:
     Raises:
         ConfigError: malformed, or a value out of range.
     """
-    from hil.rig.schema import check_pulse
+    from hil.rig.validate import check_pulse
 
     parts = [p.strip() for p in text.split(",")]
     if len(parts) not in (3, 4):

@@ -19,7 +19,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from hil.errors import ConfigError
-from hil.rig import schema
+from hil.rig import schema, specs, validate
 
 log = logging.getLogger(__name__)
 
@@ -163,14 +163,14 @@ def _opt(table: Mapping[str, Any], tname: str, key: str) -> Any:
 
 def parse_rig(doc: Mapping[str, Any], source: str = "<string>") -> RigConfig:
     """Build a :class:`RigConfig` from a parsed TOML document, after checking it against
-    the schema (:func:`hil.rig.schema.validate`: every table, key, type and range).
+    the schema (:func:`hil.rig.validate.validate`: every table, key, type and range).
 
     Raises:
         ConfigError: an unknown table or key, a missing key or a bad value (a
-            :class:`~hil.rig.schema.RigFileError`, one line naming the file, the table
+            :class:`~hil.rig.specs.RigFileError`, one line naming the file, the table
             and the key).
     """
-    schema.validate(doc, source)
+    validate.validate(doc, source)
     rig = doc["rig"]
     kind: RigKind = rig["kind"]
     encoders = tuple(
@@ -323,7 +323,7 @@ def with_assignments(rig: RigConfig, assignments: list[tuple[str, Any]]) -> RigC
                 raise ConfigError(f"--set {path}: {'.'.join(parts[:i])} is not a table")
     try:
         return parse_rig(doc, rig.source)
-    except schema.RigFileError as err:
+    except specs.RigFileError as err:
         for path, _value in reversed(assignments):
             if _touches(path, err.paths):
                 raise ConfigError(err.text(f"--set {path}")) from err

@@ -1,0 +1,368 @@
+"""Validation of a parsed rig document: the walk over :data:`hil.rig.schema.RIG_SCHEMA`
+and the checks of the keys that constrain each other (one place for every rule).
+
+Raises :class:`~hil.rig.specs.RigFileError` (exit code 2), one line naming the table and key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from hil.rig.schema import (
+    RIG_SCHEMA,
+    default,
+    spec_at,
+)
+from hil.rig.specs import (
+    Array,
+    RigFileError,
+    Spec,
+    Table,
+    Tables,
+    _fmt,
+    _show,
+    suggest,
+)
+
+# --- the walk -----------------------------------------------------------------------------
+
+
+def _all_keys() -> Iterator[tuple[str, str]]:
+    """(table label, key) of every key in the schema."""
+
+    def walk(spec: Spec, name: str, array: bool) -> Iterator[tuple[str, str]]:
+        if isinstance(spec, Tables) and spec.table is not None:
+            yield from walk(spec.table, name, True)
+        elif isinstance(spec, Table):
+            for key, sub in spec.keys.items():
+                if isinstance(sub, Table | Tables):
+                    yield from walk(sub, f"{name}.{key}" if name else key, False)
+                elif name:
+                    yield (f"[[{name}]]" if array else f"[{name}]", key)
+
+    yield from walk(RIG_SCHEMA, "", False)
+
+
+@dataclass
+class _Walker:
+    source: str
+    errors: list[RigFileError] = field(default_factory=list)
+
+    def fail(self, where: str, problem: str, *paths: tuple[Any, ...]) -> RigFileError:
+        return RigFileError(self.source, where, problem, paths)
+
+    def root(self, doc: Any) -> None:
+        if not isinstance(doc, Mapping):
+            raise self.fail("", f"a rig file must be a TOML table, got {_show(doc)}", ())
+        for name, value in doc.items():
+            if name in RIG_SCHEMA.keys:
+                continue
+            hint = suggest(name, RIG_SCHEMA.keys, "[{}]")
+            if not hint:
+                keys: dict[str, str] = {}
+                for label, key in _all_keys():
+                    keys.setdefault(key, label)
+                close = difflib.get_close_matches(name, list(keys), n=1, cutoff=0.6)
+                if close:
+                    hint = f" (did you mean {close[0]!r} in {keys[close[0]]}?)"
+            what = "table" if isinstance(value, Mapping | list) else "key"
+            shown = f"[{name}]" if what == "table" else repr(name)
+            raise self.fail("", f"unknown {what} {shown} at the top level{hint}", (name,))
+        for name, spec in RIG_SCHEMA.keys.items():
+            self._value(spec, doc.get(name), name, (name,), name, top=True, present=name in doc)
+
+    def _value(
+        self,
+        spec: Spec,
+        value: Any,
+        where: str,
+        path: tuple[Any, ...],
+        tname: str,
+        *,
+        top: bool = False,
+        present: bool = True,
+    ) -> None:
+        if not present:
+            if spec.required:
+                label = f"[[{tname}]]" if isinstance(spec, Tables) else f"[{tname}]"
+                raise self.fail("", f"missing the table {label}", path)
+            return
+        if isinstance(spec, Table):
+            self._table(spec, value, f"[{tname}]", path, tname)
+        elif isinstance(spec, Tables):
+            self._tables(spec, value, path, tname)
+        elif isinstance(spec, Array):
+            self._array(spec, value, where, path)
+        else:
+            problem = spec.problem(value)
+            if problem is not None:
+                raise self.fail(where, problem, path)
+
+    def _table(
+        self, spec: Table, value: Any, label: str, path: tuple[Any, ...], tname: str
+    ) -> None:
+        if not isinstance(value, Mapping):
+            raise self.fail(label, f"must be a table, got {_show(value)}", path)
+        for key in value:
+            if key not in spec.keys:
+                raise self.fail(
+                    label, f"has no key {key!r}{suggest(str(key), spec.keys)}", (*path, key)
+                )
+        for key, sub in spec.keys.items():
+            here = (*path, key)
+            where = f"{label} {key}".strip()
+            if key not in value:
+                if isinstance(sub, Table | Tables):
+                    self._value(sub, None, where, here, f"{tname}.{key}", present=False)
+                elif sub.required:
+                    raise self.fail(label, f"is missing the key {key!r}", here)
+                continue
+            if isinstance(sub, Table):
+                self._table(sub, value[key], f"[{tname}.{key}]", here, f"{tname}.{key}")
+            elif isinstance(sub, Tables):
+                self._tables(sub, value[key], here, f"{tname}.{key}")
+            else:
+                self._value(sub, value[key], where, here, tname)
+
+    def _tables(self, spec: Tables, value: Any, path: tuple[Any, ...], tname: str) -> None:
+        label = f"[[{tname}]]"
+        if spec.single_ok and isinstance(value, Mapping):
+            value = [value]
+        if not isinstance(value, list | tuple) or not all(isinstance(v, Mapping) for v in value):
+            raise self.fail(label, f"must be an array of tables, got {_show(value)}", path)
+        if not spec.min_len <= len(value) <= spec.max_len:
+            raise self.fail(
+                label,
+                f"must have {spec.min_len} to {spec.max_len} tables, got {len(value)}",
+                path,
+            )
+        for i, item in enumerate(value):
+            item_label = f"{label} #{i}"
+            if spec.table is not None:
+                self._table(spec.table, item, item_label, (*path, i), tname)
+
+    def _array(self, spec: Array, value: Any, where: str, path: tuple[Any, ...]) -> None:
+        if not isinstance(value, list | tuple):
+            raise self.fail(where, f"must be an array, got {_show(value)}", path)
+        if not spec.min_len <= len(value) <= spec.max_len:
+            raise self.fail(
+                where,
+                f"must have {spec.min_len} to {spec.max_len} entries, got {len(value)}",
+                path,
+            )
+        for i, item in enumerate(value):
+            problem = spec.item.problem(item)
+            if problem is not None:
+                raise self.fail(f"{where}[{i}]", problem, (*path, i))
+
+
+def _cross_checks(doc: Mapping[str, Any], w: _Walker) -> None:
+    """The keys that constrain each other (every single value is already in range)."""
+    rig = doc["rig"]
+    kind = rig["kind"]
+    n_links = 1 if kind == "single" else 2
+    n_out = 1 + n_links
+    period_s = float(rig["period_s"])
+    for tname in ("plant", "model"):
+        if tname not in doc:
+            continue
+        links = doc[tname]["links"]
+        links = [links] if isinstance(links, Mapping) else links
+        if len(links) != n_links:
+            raise w.fail(
+                f"[[{tname}.links]]",
+                f"must have {n_links} table(s) for [rig] kind = {kind!r}, got {len(links)}",
+                (tname, "links"),
+                ("rig", "kind"),
+            )
+        for i, link in enumerate(links):
+            if link["com_m"] > link["length_m"]:
+                raise w.fail(
+                    f"[[{tname}.links]] #{i} com_m",
+                    f"= {_fmt(link['com_m'])} m must not exceed length_m = "
+                    f"{_fmt(link['length_m'])} m",
+                    (tname, "links", i, "com_m"),
+                    (tname, "links", i, "length_m"),
+                )
+
+    encoders = doc["encoders"]
+    if len(encoders) != n_out:
+        raise w.fail(
+            "[[encoders]]",
+            f"must have {n_out} tables for [rig] kind = {kind!r} (x and one angle per link), "
+            f"got {len(encoders)}",
+            ("encoders",),
+            ("rig", "kind"),
+        )
+    names = [str(e.get("name", f"axis{i}")) for i, e in enumerate(encoders)]
+    for i, e in enumerate(encoders):
+        want = "m" if i == 0 else "rad"
+        if e["unit"] != want:
+            axis = "the cart (axis 0)" if i == 0 else f"an angle (axis {i})"
+            raise w.fail(
+                f"[[encoders]] #{i} unit",
+                f"must be {want!r} for {axis}, got {e['unit']!r}",
+                ("encoders", i, "unit"),
+            )
+        if names.index(names[i]) != i:
+            raise w.fail(
+                f"[[encoders]] #{i} name",
+                f"{names[i]!r} is already the name of axis {names.index(names[i])}",
+                ("encoders", i, "name"),
+            )
+
+    rail = doc["rail"]
+    if not rail["soft_limit_m"] < rail["limit_switch_m"] < rail["stop_m"]:
+        raise w.fail(
+            "[rail]",
+            "needs soft_limit_m < limit_switch_m < stop_m, got "
+            f"{_fmt(rail['soft_limit_m'])} / {_fmt(rail['limit_switch_m'])} / "
+            f"{_fmt(rail['stop_m'])}",
+            ("rail", "soft_limit_m"),
+            ("rail", "limit_switch_m"),
+            ("rail", "stop_m"),
+        )
+
+    q_diag = doc["lqr"]["q_diag"]
+    if len(q_diag) != 2 * n_out:
+        raise w.fail(
+            "[lqr] q_diag",
+            f"must list {2 * n_out} numbers (one per state of a {kind} rig), got {len(q_diag)}",
+            ("lqr", "q_diag"),
+            ("rig", "kind"),
+        )
+
+    sim = doc.get("sim", {})
+    offsets = sim.get("encoder_offset_counts")
+    if offsets is not None and len(offsets) != len(encoders):
+        raise w.fail(
+            "[sim] encoder_offset_counts",
+            f"must have one entry per [[encoders]] table ({len(encoders)}), got {len(offsets)}",
+            ("sim", "encoder_offset_counts"),
+        )
+    rk4_hz = float(sim.get("rk4_hz", default("sim", "rk4_hz")))
+    n_sub = rk4_hz * period_s
+    if abs(n_sub - round(n_sub)) > 1e-9 * max(1.0, n_sub):
+        raise w.fail(
+            "[sim] rk4_hz",
+            f"= {_fmt(rk4_hz)} Hz times [rig] period_s = {_fmt(period_s)} s must be a whole "
+            f"number of sub-steps, got {_fmt(n_sub)}",
+            ("sim", "rk4_hz"),
+            ("rig", "period_s"),
+        )
+
+    # Fixed-step RK4 is stable for real eigenvalues up to ~2.78 per sub-step; the sim
+    # refuses more than 2 for its stiffest cart mode (sim_backend.physics.CartPendulum).
+    from sim_backend.physics import COULOMB_SMOOTHING_MPS
+
+    plant, servo = doc["plant"], doc["servo"]
+    stiff_per_s = (
+        plant.get("cart_coulomb_N", default("plant", "cart_coulomb_N")) / COULOMB_SMOOTHING_MPS
+        + plant.get("cart_viscous_Ns_per_m", default("plant", "cart_viscous_Ns_per_m"))
+        + servo["velocity_gain_Ns_per_m"]
+    ) / plant["cart_mass_kg"]
+    if stiff_per_s / rk4_hz > 2.0:
+        raise w.fail(
+            "[sim] rk4_hz",
+            f"= {_fmt(rk4_hz)} Hz is too coarse for the cart: (cart_coulomb_N / "
+            f"{_fmt(COULOMB_SMOOTHING_MPS)} m/s + cart_viscous_Ns_per_m + [servo] "
+            f"velocity_gain_Ns_per_m) / [plant] cart_mass_kg = {stiff_per_s:.0f} 1/s needs "
+            f"rk4_hz >= {_fmt(math.ceil(stiff_per_s / 2.0))} Hz",
+            ("sim", "rk4_hz"),
+            ("plant", "cart_mass_kg"),
+            ("plant", "cart_coulomb_N"),
+            ("plant", "cart_viscous_Ns_per_m"),
+            ("servo", "velocity_gain_Ns_per_m"),
+        )
+
+    _rk4_stiffness_check(doc, w, rk4_hz)
+
+    safety = doc["safety"]
+    periods = safety.get("feedback_timeout_periods", default("safety", "feedback_timeout_periods"))
+    watchdog_ms = safety.get("watchdog_ms", default("safety", "watchdog_ms"))
+    blind_ms = periods * period_s * 1000.0
+    # The host holds its last command while feedback is missing, and those Commands feed
+    # the card's watchdog: the host's own timeout must come first, or nothing bounds it.
+    if not blind_ms < watchdog_ms:
+        raise w.fail(
+            "[safety]",
+            f"feedback_timeout_periods = {periods} times [rig] period_s = {_fmt(period_s)} s = "
+            f"{_fmt(blind_ms)} ms without feedback must be shorter than the card watchdog, "
+            f"[safety] watchdog_ms = {watchdog_ms} ms",
+            ("safety", "feedback_timeout_periods"),
+            ("safety", "watchdog_ms"),
+            ("rig", "period_s"),
+        )
+
+
+def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> None:
+    """The simulated rig must be numerically sound at its RK4 step: every eigenvalue of
+    its dynamics (the drive's velocity loop closed, linearised at rest at a few link
+    angles) within the 2 / h that the sim allows its cart mode. Tiny inertias with
+    joint friction, say, make a mode too fast for the step, and the sim then blows up to
+    NaN counts in the middle of a run."""
+    import numpy as np
+
+    from sim_backend.params import SimParams
+    from sim_backend.physics import CartPendulum
+
+    try:
+        params = SimParams.from_dict(doc)
+        phys = CartPendulum(params.plant, params.servo, params.rail, params.encoders, rk4_hz)
+    except ValueError as err:  # every value passed the schema; the sim disagrees
+        raise w.fail("", str(err), ("plant",), ("servo",), ("sim",)) from None
+    n_links = params.plant.n_links
+    kv = params.servo.velocity_gain_Ns_per_m
+    grid = (0.0, math.pi / 2, math.pi)
+    configs = [(a,) for a in grid] if n_links == 1 else [(a, b) for a in grid for b in grid]
+    worst = 0.0
+    for angles in configs:
+        s0 = np.zeros(2 + 2 * n_links)
+        s0[2::2] = angles
+
+        def rate(s: Any) -> Any:
+            return np.asarray(phys.force_derivative(s, -kv * s[1]))
+
+        jac = np.empty((s0.size, s0.size))
+        for i in range(s0.size):
+            step = np.zeros(s0.size)
+            step[i] = 1e-7
+            jac[:, i] = (rate(s0 + step) - rate(s0 - step)) / 2e-7
+        worst = max(worst, float(np.max(np.abs(np.linalg.eigvals(jac)))))
+    if not worst / rk4_hz <= 2.0:
+        raise w.fail(
+            "[sim] rk4_hz",
+            f"= {_fmt(rk4_hz)} Hz is too coarse for this rig: its fastest mode, from the "
+            f"[plant] masses, inertias and frictions and [servo] velocity_gain_Ns_per_m, is "
+            f"{worst:.0f} 1/s and needs rk4_hz >= {_fmt(math.ceil(worst / 2.0))} Hz",
+            ("sim", "rk4_hz"),
+            ("plant",),
+            ("servo", "velocity_gain_Ns_per_m"),
+        )
+
+
+def validate(doc: Any, source: str) -> None:
+    """Check a parsed rig document against :data:`RIG_SCHEMA` and the cross-checks.
+
+    Raises:
+        RigFileError: the first problem found, one line naming ``source``, the table
+            and the key (with a "did you mean" hint for an unknown name).
+    """
+    w = _Walker(source)
+    w.root(doc)
+    _cross_checks(doc, w)
+
+
+def check_pulse(pulse: Mapping[str, Any], label: str) -> None:
+    """Check one ``[[disturbance.pulse]]`` table (e.g. from ``--pulse``).
+
+    Raises:
+        RigFileError: an unknown or missing key, or a bad value; ``label`` comes first.
+    """
+    spec = spec_at(["disturbance", "pulse"])
+    assert isinstance(spec, Tables) and spec.table is not None
+    _Walker(label)._table(spec.table, pulse, "", ("disturbance", "pulse", 0), "disturbance.pulse")
