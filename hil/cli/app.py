@@ -25,7 +25,9 @@ from hil.cli.common import (
     duration_option,
     errors_to_exit,
     fail,
+    foxglove_option,
     initial_angle_option,
+    live_view,
     rig_option,
     seed_option,
     set_option,
@@ -198,6 +200,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="Live status display [default: on when stdout is a terminal].",
 )
 @fault_option
+@foxglove_option
 def run(
     backend: str,
     rig_name: str,
@@ -214,6 +217,7 @@ def run(
     pulses: tuple[str, ...],
     live: bool | None,
     faults: tuple[str, ...],
+    foxglove: str | None,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
     from hil.rig.config import parse_assignment
@@ -244,7 +248,10 @@ def run(
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
         )
-        _run_with_display(opts, live)
+        from hil.runlog.topics import RUN_TOPICS
+
+        with live_view(foxglove, RUN_TOPICS) as sinks:
+            _run_with_display(opts, live, sinks)
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:
@@ -269,7 +276,7 @@ def _parse_pulse(text: str) -> dict[str, Any]:
     return pulse
 
 
-def _run_with_display(opts: Any, live: bool | None) -> None:
+def _run_with_display(opts: Any, live: bool | None, sinks: list[Any]) -> None:
     from rich.console import Console
 
     from hil.cli.ui import LiveStatus, print_summary
@@ -297,6 +304,7 @@ def _run_with_display(opts: Any, live: bool | None) -> None:
             opts,
             on_status=status.update if status is not None else None,
             register_stop=stopper.append,
+            sinks=sinks,
         )
     finally:
         if status is not None:

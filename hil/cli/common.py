@@ -149,3 +149,40 @@ def duration_option(default: float | None, help_text: str) -> Callable[[F], F]:
         type=float,
         help=help_text,
     )
+
+
+#: ``--foxglove [HOST:]PORT`` of ``hil run`` and ``hil sim``: the live view
+#: (:mod:`hil.runlog.live`; parameter ``foxglove: str | None``).
+foxglove_option: Callable[[F], F] = click.option(
+    "--foxglove",
+    "foxglove",
+    default=None,
+    metavar="[HOST:]PORT",
+    help="Serve the log's topics live over the Foxglove WebSocket protocol on HOST:PORT "
+    "(HOST 127.0.0.1 unless given; 0.0.0.0 opens it to the network). In Foxglove: Open "
+    "connection, Foxglove WebSocket, ws://HOST:PORT. Needs foxglove-sdk "
+    "(pip install 'hil[live]').",
+)
+
+
+@contextmanager
+def live_view(address: str | None, topics: tuple[str, ...]) -> Iterator[list[Any]]:
+    """The sinks of a run's recorder: a started :class:`hil.runlog.live.LiveView` for
+    ``--foxglove ADDRESS`` (its URL on stderr), none without; stopped on leaving.
+
+    Raises:
+        ConfigError: ``ADDRESS`` is not ``[HOST:]PORT``.
+        BackendUnavailable: foxglove-sdk is missing, or the port cannot be listened on.
+    """
+    if address is None:
+        yield []
+        return
+    from hil.runlog.live import LiveView, parse_address
+
+    host, port = parse_address(address)
+    with LiveView(host, port, topics=topics) as view:
+        click.echo(
+            f"hil: live view on {view.url} (Foxglove: Open connection, Foxglove WebSocket)",
+            err=True,
+        )
+        yield [view]

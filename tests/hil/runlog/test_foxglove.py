@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import json
 import struct
+import subprocess
 import sys
 import threading
 import time
@@ -594,3 +595,110 @@ def test_layout_paths_exist_in_the_schemas() -> None:
     assert sorted(logs) == ["/events", "/sim/events"]
     assert {TOPICS[t].schema_name for t in logs} == {"foxglove.Log"}
     assert not _resolves(TOPICS["/controller"].schema, ".w[1][1]")  # the old path is gone
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
+    """``hil run --foxglove 127.0.0.1:PORT --backend vcan``: a client that connects while
+    the run starts gets every topic the run writes, /feedback for every cycle."""
+    pytest.importorskip("foxglove")
+    websockets = pytest.importorskip("websockets")
+    from hil.runlog.live import SUBPROTOCOL
+
+    port = _free_port()
+    log = tmp_path / "live.mcap"
+    relax = ["--set", "safety.feedback_timeout_periods=100", "--set", "safety.watchdog_ms=2000"]
+    proc = subprocess.Popen(
+        [
+            *HIL,
+            "run",
+            "--backend",
+            "vcan",
+            "--duration",
+            "3",
+            "--no-live",
+            "--log",
+            str(log),
+            "--foxglove",
+            f"127.0.0.1:{port}",
+            *relax,
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    counts: dict[str, int] = {}
+
+    async def client() -> None:
+        deadline = time.monotonic() + 120  # the process' start (imports) on a loaded machine
+        while True:
+            try:
+                ws = await websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL])
+                break
+            except OSError:
+                assert proc.poll() is None and time.monotonic() < deadline
+                await asyncio.sleep(0.05)
+        async with ws:
+            assert json.loads(await ws.recv())["op"] == "serverInfo"
+            advertise = json.loads(await ws.recv())
+            topics = {ch["id"]: ch["topic"] for ch in advertise["channels"]}
+            assert set(topics.values()) == set(RUN_TOPICS)
+            subs = [{"id": cid, "channelId": cid} for cid in topics]
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            try:
+                while True:
+                    frame = await asyncio.wait_for(ws.recv(), 60)
+                    if isinstance(frame, bytes):
+                        topic = topics[struct.unpack_from("<I", frame, 1)[0]]
+                        counts[topic] = counts.get(topic, 0) + 1
+            except websockets.ConnectionClosed:
+                pass  # the run is over
+
+    try:
+        asyncio.run(client())
+        _out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert f"hil: live view on ws://127.0.0.1:{port}" in err
+    on_file = read_run(log)
+    assert len(on_file.topic("/feedback")) == 600
+    # The client connects while the process starts the backend, before the loop: it has
+    # (nearly: a loaded machine may delay its subscription) every message of the file.
+    assert counts["/feedback"] >= 550
+    for topic in RUN_TOPICS:
+        assert 0 < counts.get(topic, 0) <= len(on_file.topic(topic)), topic
+
+
+def test_hil_run_foxglove_bad_address_and_busy_port(tmp_path: Path) -> None:
+    pytest.importorskip("foxglove")
+    from hil.runlog.live import LiveView
+
+    args = ["run", "--backend", "vcan", "--lockstep", "--duration", "0.1"]
+    bad = _hil_code(*args, "--log", str(tmp_path / "a.mcap"), "--foxglove", "127.0.0.1:99999")
+    assert bad[0] == 2 and bad[1].startswith("hil: error: --foxglove '127.0.0.1:99999'")
+    with LiveView(port=0) as view:
+        busy = _hil_code(*args, "--log", str(tmp_path / "b.mcap"), "--foxglove", str(view.port))
+    assert busy[0] == 3 and busy[1].startswith("hil: error: cannot serve the live view")
+    assert not (tmp_path / "a.mcap").exists() and not (tmp_path / "b.mcap").exists()
+
+
+def _hil_code(*args: str) -> tuple[int, str]:
+    """``hil ARGS`` in this process: exit code and stderr."""
+    from click.testing import CliRunner
+
+    from hil.cli.app import cli
+
+    res = CliRunner().invoke(cli, list(args))
+    return res.exit_code, res.stderr
