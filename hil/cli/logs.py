@@ -186,7 +186,7 @@ def replay(
 
 
 def _verify(runlog: RunLog) -> None:
-    from hil.runlog.replay import verify
+    from hil.runlog.verify import verify
 
     res = verify(runlog)
     if res.ok:
@@ -208,8 +208,8 @@ def _counterfactual(
     gains: str,
     out_path: Path | None,
 ) -> None:
+    from hil.runlog.counterfactual import counterfactual, write_counterfactual
     from hil.runlog.info import controller_summary
-    from hil.runlog.replay import counterfactual, write_counterfactual
 
     res = counterfactual(runlog, controller, eta=eta, eta_mode=eta_mode, gains=gains)
     out = out_path or Path(runlog.path).with_name(
@@ -242,7 +242,7 @@ def _counterfactual(
 def _to_bus(
     runlog: RunLog, uri: str, channel: str, speed: float, force: bool, cycle_timing: bool
 ) -> None:
-    from hil.runlog.replay import parse_target, replay_to_bus
+    from hil.runlog.bus_replay import parse_target, replay_to_bus
 
     target = parse_target(uri, channel=channel)
     n = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)

@@ -3,16 +3,9 @@
 :class:`SimProcess` builds the card firmware (:class:`sim_backend.firmware.CardFirmware`)
 from a rig file exactly as ``hil run --backend vcan`` does (:func:`hil.rig.backends.sim_params`,
 :func:`hil.rig.backends.pulse_disturbances`, the rig's watchdog time and node id), puts it on a
-transport and runs it until a duration has passed, a signal arrives or its ``stop`` event
-is set:
-
-* ``pty``: a pseudo-terminal speaking the card's serial framing (PROTOCOL.md §9,
-  :class:`sim_backend.stream_node.StreamNode`); the host uses ``serial:PATH``.
-* ``slcan-pty``: a pseudo-terminal with an emulated LAWICEL/slcan USB-CAN adapter in
-  front of the card (:class:`sim_backend.slcan_node.SlcanNode`); the host uses
-  ``slcan:PATH`` (python-can's own ``slcan`` interface).
-* ``vcan0``: SocketCAN ``vcan0`` (:class:`sim_backend.can_node.SimCanNode`), if the
-  kernel has it up; the host uses ``vcan0``.
+transport (``pty``, ``slcan-pty`` or ``vcan0``: :mod:`hil.run.sim_transport`) and runs it
+until a duration has passed, a signal arrives or its ``stop`` event is set, logging the
+card's traffic (:mod:`hil.run.sim_log`).
 
 Clock. Real time (the default): the plant follows the wall clock, time zero being the
 start of the process. Lockstep: each Sync advances exactly one period (the firmware does
@@ -25,22 +18,10 @@ holding the pole, until the host first enables the drive; then it is let go and 
 held again. ``hold=False`` lets it move from the start. (Lockstep needs no hold: nothing
 moves before the first Sync.)
 
-Log (MCAP, :class:`hil.runlog.recording.McapRecorder`, crash-safe):
-
-* ``/sim/truth``: the true state latched at every Sync: ``k`` (the Sync's seq, unwrapped),
-  ``seq``, ``t`` (simulation time, s), ``state`` (paper ordering, SI) and every field of
-  :class:`sim_backend.physics.Truth`.
-* ``/sim/command``: every Command the card received: ``k``, ``seq``, ``t`` (simulation
-  time at reception, s), ``axis``, ``mode``, ``setpoint_micro``, ``setpoint`` (SI).
-* ``/sim/events``: the firmware's events (``kind`` = watchdog, limit_min, limit_max,
-  estop, enable, disable, clear_fault, reboot, ...; ``t`` = simulation time, s), flushed
-  to disk at once.
-* ``/events``: the process's own ``start`` and ``stop``.
-* metadata ``sim``: the rig, transport, clock, seed, injected faults, versions (JSON
-  values).
-
-Log times are the wall clock in real time (so the file lines up with the host's log) and
-the simulation time from 0 in lockstep.
+Log (MCAP, crash-safe): ``/sim/truth``, ``/sim/command``, ``/sim/events``
+(:mod:`hil.run.sim_log`), ``/events`` (the process's own ``start`` and ``stop``) and the
+metadata record ``sim`` (the rig, transport, clock, seed, injected faults, versions;
+JSON values).
 """
 
 from __future__ import annotations
@@ -48,9 +29,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-import select
 import signal
-import struct
 import threading
 import time
 from collections.abc import Callable
@@ -61,23 +40,25 @@ from typing import Any, Final
 
 import can
 
-from drivers.registry import socketcan_up
-from firmware_protocol.messages import SETPOINT_SCALE, MessageId
-from hil.errors import BackendUnavailable, ConfigError, HilError
+from hil.errors import ConfigError, HilError
 from hil.provenance import git_revision, versions
 from hil.rig.backends import pulse_disturbances, rig_fault_plan, sim_params
 from hil.rig.config import RigConfig, load_rig, with_assignments
+from hil.run.sim_log import SIM_METADATA, SimLog
+from hil.run.sim_transport import (
+    FAULT_TRANSPORTS,
+    TRANSPORTS,
+    SimNode,
+    node_fileno,
+    open_transport,
+    wait_for_frames,
+)
 from hil.runlog.recording import McapRecorder
-from sim_backend.can_node import SimCanNode
-from sim_backend.faults import Transport
 from sim_backend.firmware import CardEvent, CardFirmware, FirmwareStats, Frame
 from sim_backend.physics import Truth
-from sim_backend.slcan_node import SlcanNode
 from sim_backend.stream_node import StreamNode
 
 __all__ = [
-    "SIM_METADATA",
-    "TRANSPORTS",
     "SimOptions",
     "SimProcess",
     "SimResult",
@@ -86,23 +67,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-TRANSPORTS: Final = ("pty", "slcan-pty", "vcan0")
-"""The transports ``hil sim --transport`` accepts."""
-
-SIM_METADATA: Final = "sim"
-"""Name of the MCAP metadata record describing the sim process."""
-
-_VCAN: Final = "vcan0"
-_FAULT_TRANSPORTS: Final[dict[str, Transport]] = {
-    "pty": "serial",
-    "slcan-pty": "slcan",
-    "vcan0": "can",
-}
 _WAIT_S: Final = 0.05  # main thread: how often it checks the duration, the stop event, errors
-_COMMAND_LAYOUT: Final = struct.Struct("<HBBi")  # PROTOCOL.md §3.6
-_EVENT_FUNCTIONS: Final = frozenset(
-    {int(MessageId.FAULT_EVENT), int(MessageId.ACK), int(MessageId.CARD_HEARTBEAT)}
-)
 
 
 @dataclass(frozen=True)
@@ -194,146 +159,6 @@ class _HeldFirmware(CardFirmware):
         self.physics.set_state(*self._held)
 
 
-class _SeqUnwrap:
-    """Full cycle numbers from 16-bit seqs (PROTOCOL.md §7), relative to the last one."""
-
-    def __init__(self) -> None:
-        self._k: int | None = None
-
-    def sync(self, seq: int) -> int:
-        k = self.near(seq)
-        self._k = k
-        return k
-
-    def near(self, seq: int) -> int:
-        if self._k is None:
-            return seq
-        k = self._k
-        return k + ((seq - k + 0x8000) & 0xFFFF) - 0x8000
-
-
-class _SimLog:
-    """Turns the card's traffic into ``/sim/*`` messages (called in the node's thread)."""
-
-    def __init__(
-        self,
-        recorder: McapRecorder | None,
-        node_id: int,
-        events: Callable[[], list[CardEvent]],
-        truth_for: Callable[[int], Truth | None],
-        lockstep: bool,
-    ) -> None:
-        self.recorder = recorder
-        self._events = events
-        self._truth_for = truth_for
-        self._lockstep = lockstep
-        self.wall0_ns = 0  # wall-clock time of simulation time 0 (real time)
-        self._feedback_time_id = int(MessageId.FEEDBACK_TIME) << 4 | node_id
-        self._command_id = int(MessageId.COMMAND) << 4 | node_id
-        self._node_id = node_id
-        self._seq = _SeqUnwrap()
-        self._last_event: CardEvent | None = None
-        self.n_events = 0
-
-    def log_ns(self, t_s: float) -> int:
-        """Log time of simulation time ``t_s``, ns."""
-        base = 0 if self._lockstep else self.wall0_ns
-        return base + round(t_s * 1e9)
-
-    def tap(self, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
-        if arb_id & 0xF != self._node_id:
-            return
-        rec = self.recorder
-        if direction == "tx":
-            if arb_id == self._feedback_time_id and len(data) == 8:
-                seq = data[0] | data[1] << 8
-                truth = self._truth_for(seq)
-                if truth is not None and rec is not None:
-                    self._write_truth(rec, self._seq.sync(seq), seq, truth)
-            elif arb_id >> 4 in _EVENT_FUNCTIONS:
-                self.poll_events()
-        elif arb_id == self._command_id and len(data) == 8 and rec is not None:
-            seq, axis, mode, setpoint_micro = _COMMAND_LAYOUT.unpack(data)
-            rec.write(
-                "/sim/command",
-                self.log_ns(t_s),
-                {
-                    "k": self._seq.near(seq),
-                    "seq": seq,
-                    "t": t_s,
-                    "axis": axis,
-                    "mode": mode,
-                    "setpoint_micro": setpoint_micro,
-                    "setpoint": setpoint_micro * SETPOINT_SCALE,
-                },
-            )
-
-    def _write_truth(self, rec: McapRecorder, k: int, seq: int, truth: Truth) -> None:
-        state: list[float] = [truth.x_m, truth.xdot_mps]
-        for th, thd in zip(truth.theta_rad, truth.thetadot_radps, strict=True):
-            state += (th, thd)
-        payload = {"k": k, "seq": seq, "t": truth.t_s, "state": state, **truth.to_dict()}
-        rec.write("/sim/truth", self.log_ns(truth.t_s), payload)
-
-    def poll_events(self) -> None:
-        """Write the firmware events not logged yet to ``/sim/events`` and flush."""
-        events = self._events()
-        last = self._last_event
-        new = events
-        if last is not None:
-            for i in range(len(events) - 1, -1, -1):
-                if events[i] is last:
-                    new = events[i + 1 :]
-                    break
-        if not new:
-            return
-        self._last_event = new[-1]
-        self.n_events += len(new)
-        rec = self.recorder
-        for ev in new:
-            log.info("card event %s at t=%.3f s: %s", ev.kind, ev.t_s, ev.message)
-            if rec is not None:
-                rec.write(
-                    "/sim/events",
-                    self.log_ns(ev.t_s),
-                    {"t": ev.t_s, "kind": ev.kind, "message": ev.message},
-                )
-        if rec is not None:
-            # a post-mortem needs the trip on disk even if this process is killed next
-            rec.flush()
-
-
-class _TappedBus(can.BusABC):
-    """A python-can bus that reports every 11-bit data frame to ``on_frame``."""
-
-    def __init__(self, inner: can.BusABC, on_frame: Callable[[str, int, bytes], None]) -> None:
-        self._inner = inner
-        self._on_frame = on_frame
-        super().__init__(channel=inner.channel_info)
-        self.channel_info = inner.channel_info
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        msg = self._inner.recv(timeout)
-        if msg is not None and not (
-            msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame
-        ):
-            self._on_frame("rx", msg.arbitration_id, bytes(msg.data))
-        return msg, True
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._inner.send(msg, timeout)
-        self._on_frame("tx", msg.arbitration_id, bytes(msg.data))
-
-    def fileno(self) -> int:
-        return int(self._inner.fileno())
-
-    def shutdown(self) -> None:
-        try:
-            self._inner.shutdown()
-        finally:
-            super().shutdown()
-
-
 def _configured_rig(opts: SimOptions) -> RigConfig:
     rig = load_rig(opts.rig)
     return with_assignments(rig, list(opts.assignments)) if opts.assignments else rig
@@ -364,7 +189,7 @@ class SimProcess:
         self.rig = _configured_rig(opts)
         params = sim_params(self.rig)
         firmware_cls = CardFirmware if opts.lockstep or not opts.hold else _HeldFirmware
-        self.faults = rig_fault_plan(self.rig, opts.faults, _FAULT_TRANSPORTS[opts.transport])
+        self.faults = rig_fault_plan(self.rig, opts.faults, FAULT_TRANSPORTS[opts.transport])
         try:
             self.firmware = firmware_cls(
                 params,
@@ -383,8 +208,8 @@ class SimProcess:
         self.backend_uri = ""
         self.announcement = ""
         self._recorder: McapRecorder | None = None
-        self._node: StreamNode | SimCanNode | None = None
-        self._simlog = _SimLog(None, self.rig.node_id, self._events, self._truth_for, opts.lockstep)
+        self._node: SimNode | None = None
+        self._simlog = SimLog(None, self.rig.node_id, self._events, self._truth_for, opts.lockstep)
         # The transport first: a missing vcan0 must not leave an empty log behind.
         self._node = self._open_transport()
         try:
@@ -406,50 +231,12 @@ class SimProcess:
         except OSError as err:
             raise ConfigError(f"cannot write the log {path}: {err.strerror or err}") from err
 
-    def _open_transport(self) -> StreamNode | SimCanNode:
-        transport = self.opts.transport
-        if transport == _VCAN:
-            return self._open_vcan()
-        cls = SlcanNode if transport == "slcan-pty" else StreamNode
-        try:
-            node = cls.open_pty(self.firmware, tap=self._simlog.tap)
-        except OSError as err:
-            raise BackendUnavailable(f"cannot open a pseudo-terminal: {err}") from err
-        assert node.path is not None
-        self.endpoint = node.path
-        if transport == "slcan-pty":
-            self.backend_uri = f"slcan:{node.path}"
-            what = "slcan adapter"
-        else:
-            self.backend_uri = f"serial:{node.path}"
-            what = "serial card"
-        self.announcement = (
-            f"hil sim: {what} on {node.path} (use: hil run --backend {self.backend_uri})"
-        )
-        return node
-
-    def _open_vcan(self) -> SimCanNode:
-        if not socketcan_up(_VCAN):
-            raise BackendUnavailable(
-                f"SocketCAN interface '{_VCAN}' is missing or down; create it with "
-                f"'sudo ip link add dev {_VCAN} type vcan && sudo ip link set {_VCAN} up', "
-                "or use --transport pty"
-            )
-        try:
-            inner = can.Bus(interface="socketcan", channel=_VCAN)
-        except (can.CanError, OSError, ImportError) as err:
-            raise BackendUnavailable(f"cannot open SocketCAN {_VCAN}: {err}") from err
-        fw = self.firmware
-        tap = self._simlog.tap
-
-        def on_frame(direction: str, arb_id: int, data: bytes) -> None:
-            # runs in the node's thread, the only one that advances the firmware
-            tap(direction, fw.time_s, arb_id, data)
-
-        self.endpoint = _VCAN
-        self.backend_uri = _VCAN
-        self.announcement = f"hil sim: card on SocketCAN {_VCAN} (use: hil run --backend {_VCAN})"
-        return SimCanNode(_TappedBus(inner, on_frame), fw, owns_bus=True)
+    def _open_transport(self) -> SimNode:
+        opened = open_transport(self.opts.transport, self.firmware, self._simlog.tap)
+        self.endpoint = opened.endpoint
+        self.backend_uri = opened.backend_uri
+        self.announcement = opened.announcement
+        return opened.node
 
     # --- firmware access for the log (thread-safe through the node) -------------
 
@@ -558,17 +345,17 @@ class SimProcess:
         # /events is flushed at once by the recorder; t is simulation time, as in /sim/*
         rec.write("/events", self._simlog.log_ns(t_s), {"t": t_s, "kind": kind, "message": message})
 
-    def _loop(self, node: StreamNode | SimCanNode, stop: threading.Event, t_start: float) -> str:
+    def _loop(self, node: SimNode, stop: threading.Event, t_start: float) -> str:
         duration = self.opts.duration_s
         deadline = math.inf if duration is None else t_start + duration
         lockstep = self.opts.lockstep
-        wait_fd = _fileno(node) if lockstep else None
+        wait_fd = node_fileno(node) if lockstep else None
         while True:
             if lockstep:
                 if isinstance(node, StreamNode):
                     node.poll(_WAIT_S)
                 else:
-                    _wait_readable(wait_fd, _WAIT_S)
+                    wait_for_frames(wait_fd, _WAIT_S)
                     node.poll()
                 if stop.is_set():
                     return "stopped"
@@ -634,22 +421,6 @@ class SimProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def _fileno(node: StreamNode | SimCanNode) -> int | None:
-    if not isinstance(node, SimCanNode):
-        return None
-    try:
-        return int(node.bus.fileno())
-    except (NotImplementedError, OSError, ValueError, can.CanError):
-        return None
-
-
-def _wait_readable(fd: int | None, timeout_s: float) -> None:
-    if fd is None:
-        time.sleep(min(timeout_s, 0.001))
-        return
-    select.select([fd], [], [], timeout_s)
 
 
 def run_sim(

@@ -25,8 +25,8 @@ from typing import Any, Final
 import can
 
 from hil.errors import ConfigError, HilError
+from hil.runlog.contents import logged_frames, run_metadata
 from hil.runlog.mcap_read import RunLog
-from hil.runlog.replay import logged_frames, run_metadata
 
 __all__ = [
     "CAN_FORMATS",

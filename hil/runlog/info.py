@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata, stop_event
 from hil.runlog.mcap_read import RunLog
-from hil.runlog.replay import COUNTERFACTUAL_MODE, run_metadata, stop_event
 
 __all__ = ["RunInfo", "Stats", "controller_summary", "format_info", "info_dict", "run_info"]
 

@@ -16,9 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import HilError
+from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata
 from hil.runlog.info import controller_summary
 from hil.runlog.mcap_read import RunLog
-from hil.runlog.replay import COUNTERFACTUAL_MODE, run_metadata
 
 __all__ = ["RunSeries", "default_label", "make_figure", "plot_runs", "run_series"]
 

@@ -290,7 +290,7 @@ def test_short_burst_costs_one_cycle(tmp_path: Path, monkeypatch: pytest.MonkeyP
     assert 410 not in ks and {409, 411} <= ks
     assert any("5 frames lost" in m for m in run.injected())
     # Offline replay over the gap reproduces every command bit for bit.
-    from hil.runlog.replay import verify
+    from hil.runlog.verify import verify
 
     assert verify(run.log).ok
 

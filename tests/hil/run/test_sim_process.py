@@ -19,24 +19,20 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
-from typing import Any
 
-import can
 import click
 import pytest
 from click.testing import CliRunner
 
-from drivers.can_card import CanCard
 from drivers.registry import socketcan_up
 from drivers.serial_card import open_serial_card
 from hil.cli.sim import register
 from hil.errors import ExitCode
 from hil.rig.backends import axis_configs
 from hil.rig.config import load_rig, parse_assignment, with_assignments
-from hil.run import sim_process
-from hil.run.sim_process import SIM_METADATA, SimOptions, SimProcess, SimResult
+from hil.run.sim_log import SIM_METADATA
+from hil.run.sim_process import SimOptions, SimProcess, SimResult
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 
 REPO = Path(__file__).resolve().parents[3]
@@ -183,49 +179,6 @@ def test_real_time_hold_until_enable(tmp_path: Path, hold: bool) -> None:
         assert fb.y[1] == pytest.approx(theta0, abs=1.0 / axes[1].counts_per_unit)
     else:
         assert abs(fb.y[1]) > theta0 * math.cosh(math.sqrt(26.2) * 0.2)
-
-
-def test_can_transport_logs_through_the_tapped_bus(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The vcan0 path, with python-can's virtual bus standing in for SocketCAN."""
-    channel = f"sim-test-{uuid.uuid4().hex}"
-    host_bus = can.Bus(interface="virtual", channel=channel)
-    real_bus = can.Bus
-
-    def fake_bus(**kwargs: Any) -> can.BusABC:
-        assert kwargs == {"interface": "socketcan", "channel": "vcan0"}
-        return real_bus(interface="virtual", channel=channel)
-
-    monkeypatch.setattr(sim_process, "socketcan_up", lambda name: name == "vcan0")
-    monkeypatch.setattr(sim_process.can, "Bus", fake_bus)
-    log = tmp_path / "sim.mcap"
-    proc = SimProcess(SimOptions(transport="vcan0", lockstep=True, log_path=log))
-    assert proc.backend_uri == "vcan0" and "vcan0" in proc.announcement
-    stop = threading.Event()
-    thread, results = _run_in_thread(proc, stop)
-    try:
-        card = CanCard(host_bus, axis_configs(proc.rig), ack_timeout_s=WAIT_S, owns_bus=False)
-        card.handshake(timeout_s=WAIT_S)
-        card.set_watchdog(1.0)
-        card.enable(0x1)
-        for k in range(5):
-            card.sync(k)
-            card.read_feedback(k, WAIT_S)
-            card.command(k, 0.25)
-        card.close()
-    finally:
-        stop.set()
-        thread.join(30)
-        proc.close()
-        host_bus.shutdown()
-    (res,) = results
-    assert res.error is None and res.stats.syncs == 5
-    run = read_run(log)
-    assert [t["k"] for t in run.topic("/sim/truth")] == list(range(5))
-    # the last Command can be in flight when the stop event is set
-    assert [c["setpoint"] for c in run.topic("/sim/command")][:4] == [0.25] * 4
-    assert [e["kind"] for e in run.topic("/sim/events")][:1] == ["enable"]
 
 
 # --- the CLI --------------------------------------------------------------------------

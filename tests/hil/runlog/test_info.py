@@ -15,8 +15,8 @@ from hil.cli.logs import info as info_cmd
 from hil.runlog.info import Stats, format_info, run_info
 from hil.runlog.mcap_read import read_run
 from hil.runlog.recording import McapRecorder
-from hil.runlog.replay import verify
-from tests.hil.runlog.test_replay import unit_rig, write_synthetic_run
+from hil.runlog.verify import verify
+from tests.hil.runlog.synthetic import unit_rig, write_synthetic_run
 
 
 def _hand_log(path: Path) -> Path:

@@ -26,7 +26,7 @@ from hil.runlog.export import (
 from hil.runlog.mcap_read import read_run
 from hil.runlog.plotting import make_figure, plot_runs, run_series
 from hil.runlog.recording import McapRecorder
-from tests.hil.runlog.test_replay import unit_rig, write_synthetic_run
+from tests.hil.runlog.synthetic import unit_rig, write_synthetic_run
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

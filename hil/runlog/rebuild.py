@@ -1,0 +1,257 @@
+"""The run rebuilt offline from its log, and the loop's command path replayed over it.
+
+:func:`rig_from_log`, :func:`controller_from_log` and :func:`estimator_from_log` rebuild
+what ran from the ``"run"`` metadata; :func:`replay_commands` feeds logged ``/feedback``
+through the loop's per-cycle command path (:mod:`hil.control.loop`)::
+
+    check_outputs(y) -> x_hat = estimator.update(y, periods) -> out = controller.step(...)
+    -> lim = SafetyMonitor.limit(out.u) -> logged u = lim.u, u_raw = lim.u_raw
+
+Used by :mod:`hil.runlog.verify` (the same controller, bit for bit) and
+:mod:`hil.runlog.counterfactual` (another controller, open loop).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from hil.control.controllers.base import Controller, Measurement
+from hil.control.controllers.lqr import LqrController
+from hil.control.controllers.pidnnc import Pidnnc
+from hil.control.estimator import BackwardDifference, HistoryInit
+from hil.control.safety import LimitedCommand, SafetyMonitor
+from hil.errors import ConfigError, SafetyStop
+from hil.rig.config import RigConfig, parse_rig
+from hil.runlog.contents import run_metadata
+from hil.runlog.mcap_read import RunLog, RunLogError
+
+__all__ = [
+    "ReplayStop",
+    "ReplayedCycle",
+    "controller_from_description",
+    "controller_from_log",
+    "estimator_from_log",
+    "replay_commands",
+    "rig_from_log",
+]
+
+log = logging.getLogger(__name__)
+
+
+def _required(meta: Mapping[str, Any], key: str, runlog: RunLog) -> Any:
+    if key not in meta:
+        raise RunLogError(
+            f"{runlog.path}: run metadata has no '{key}': cannot rebuild the run offline"
+        )
+    return meta[key]
+
+
+def rig_from_log(runlog: RunLog) -> RigConfig:
+    """Rebuild the run's :class:`RigConfig` from metadata ``rig`` (``RigConfig.to_dict()``).
+
+    The logged ``period_s`` wins over the rig tables' if they differ (a CLI override).
+
+    Raises:
+        RunLogError: no ``rig`` metadata, or it is not a rig description.
+        ConfigError: the logged rig tables do not parse.
+    """
+    meta = run_metadata(runlog)
+    rig_d = _required(meta, "rig", runlog)
+    if not isinstance(rig_d, Mapping) or not isinstance(rig_d.get("tables"), Mapping):
+        raise RunLogError(f"{runlog.path}: metadata 'rig' holds no rig tables")
+    rig = parse_rig(rig_d["tables"], str(rig_d.get("source") or runlog.path))
+    period = meta.get("period_s", rig_d.get("period_s"))
+    if isinstance(period, int | float) and float(period) != rig.period_s:
+        rig = replace(rig, period_s=float(period))
+    return rig
+
+
+def controller_from_description(desc: Mapping[str, Any]) -> Controller:
+    """Rebuild a controller from its ``describe()`` output.
+
+    Raises:
+        ConfigError: unknown ``type`` or an invalid description.
+    """
+    kind = desc.get("type")
+    if kind == "lqr":
+        return LqrController.from_describe(dict(desc))
+    if kind == "pidnnc":
+        return Pidnnc.from_describe(desc)
+    raise ConfigError(f"cannot rebuild a controller of type {kind!r} (known: lqr, pidnnc)")
+
+
+def controller_from_log(runlog: RunLog) -> Controller:
+    """The run's controller, rebuilt from metadata ``controller``.
+
+    Raises:
+        RunLogError: no ``controller`` metadata.
+        ConfigError: it does not describe a known controller.
+    """
+    desc = _required(run_metadata(runlog), "controller", runlog)
+    if not isinstance(desc, Mapping):
+        raise RunLogError(f"{runlog.path}: metadata 'controller' is not an object")
+    return controller_from_description(desc)
+
+
+def estimator_from_log(runlog: RunLog, rig: RigConfig) -> BackwardDifference:
+    """The run's state estimator (metadata ``estimator``: ``{kind, history_init}``).
+
+    A log without ``estimator`` metadata gets the loop's default (``first-sample``).
+
+    Raises:
+        ConfigError: an unknown estimator kind or history_init.
+    """
+    est = run_metadata(runlog).get("estimator")
+    history: HistoryInit = "first-sample"
+    if isinstance(est, Mapping):
+        kind = est.get("kind", "backward_difference")
+        if kind != "backward_difference":
+            raise ConfigError(f"cannot rebuild an estimator of kind {kind!r}")
+        h = est.get("history_init", "first-sample")
+        if h not in ("first-sample", "zero"):
+            raise ConfigError(f"unknown estimator history_init {h!r}")
+        history = h
+    else:
+        log.warning("%s: no estimator metadata; assuming first-sample history", runlog.path)
+    return BackwardDifference(rig.period_s, rig.n_outputs, history_init=history)
+
+
+# -- the replayed command path -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReplayedCycle:
+    """One cycle recomputed offline.
+
+    Attributes:
+        k: cycle index.
+        t_s: the logged cycle time, s.
+        log_time_ns: the ``/feedback`` message's log time, ns.
+        u: command after the limits, m/s^2.
+        u_raw: controller output before the limits, m/s^2.
+        saturated: whether ``u`` was clamped.
+        internals: the controller's internals of this cycle.
+    """
+
+    k: int
+    t_s: float
+    log_time_ns: int
+    u: float
+    u_raw: float
+    saturated: bool
+    internals: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ReplayStop:
+    """A safety trip met during the replay.
+
+    Attributes:
+        k: cycle at which it happened (no command was produced for it unless
+            ``continued``).
+        kind: the :class:`SafetyStop` kind (``fallen``, ``saturation``, ...).
+        message: its text.
+        continued: True if an open-loop replay carried on past it (saturation only).
+    """
+
+    k: int
+    kind: str
+    message: str
+    continued: bool = False
+
+
+def _y_of(fb: Mapping[str, Any]) -> list[float] | None:
+    """``y`` as floats; None if a value was non-finite (logged as null) or absent."""
+    ys = fb.get("y")
+    if not isinstance(ys, list) or any(not isinstance(v, int | float) for v in ys):
+        return None
+    return [float(v) for v in ys]
+
+
+def _clamp(u_raw: float, u_max: float) -> LimitedCommand:
+    if u_raw > u_max:
+        return LimitedCommand(u=u_max, u_raw=u_raw, saturated=True)
+    if u_raw < -u_max:
+        return LimitedCommand(u=-u_max, u_raw=u_raw, saturated=True)
+    return LimitedCommand(u=u_raw, u_raw=u_raw, saturated=False)
+
+
+def replay_commands(
+    feedback: Sequence[Mapping[str, Any]],
+    controller: Controller,
+    estimator: BackwardDifference,
+    rig: RigConfig,
+    *,
+    open_loop: bool = False,
+) -> tuple[list[ReplayedCycle], list[ReplayStop]]:
+    """Recompute the commands of the loop for the logged ``/feedback`` messages.
+
+    Resets ``controller`` and ``estimator`` first, then runs the loop's command path for
+    each message in order, with a fresh :class:`SafetyMonitor` of ``rig``.
+
+    Args:
+        feedback: ``/feedback`` payloads (``k``, ``t``, ``y``; ``log_time_ns`` if read).
+        controller: the controller to run.
+        estimator: the state estimator.
+        rig: limits (``[safety]``, ``[rail]``) and period.
+        open_loop: counterfactual mode: a ``saturation`` trip is recorded (``continued``)
+            and the command is still clamped, instead of ending the replay, because a
+            controller that was never in the loop is not judged by the original run's trip.
+
+    Returns:
+        The cycles that produced a command, and the trips met (the last one ends the
+        replay unless it was ``continued``).
+    """
+    controller.reset()
+    estimator.reset()
+    safety = SafetyMonitor(rig)
+    u_max = rig.safety.u_max_mps2
+    n_out = rig.n_outputs
+    cycles: list[ReplayedCycle] = []
+    stops: list[ReplayStop] = []
+    prev_k: int | None = None
+    for fb in feedback:
+        k = int(fb["k"])
+        # Cycles whose feedback was missed (and tolerated) are not in /feedback; the
+        # live run's glitch check allowed for the periods since the last sample.
+        periods = 1 if prev_k is None else max(1, k - prev_k)
+        prev_k = k
+        t_s = float(fb.get("t", k * rig.period_s))
+        y = _y_of(fb)
+        try:
+            if y is None:
+                raise SafetyStop("non_finite", f"feedback y of cycle {k} is {fb.get('y')!r}")
+            y = y[:n_out]
+            safety.check_outputs(y, periods)
+            y_arr = np.asarray(y, dtype=np.float64)
+            x_hat = estimator.update(y_arr, periods)
+            out = controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+        except SafetyStop as err:
+            stops.append(ReplayStop(k, err.kind, err.message))
+            break
+        try:
+            lim = safety.limit(out.u)
+        except SafetyStop as err:
+            if not (open_loop and err.kind == "saturation"):
+                stops.append(ReplayStop(k, err.kind, err.message))
+                break
+            if not any(s.kind == "saturation" for s in stops):
+                stops.append(ReplayStop(k, err.kind, err.message, continued=True))
+            lim = _clamp(out.u, u_max)
+        cycles.append(
+            ReplayedCycle(
+                k=k,
+                t_s=t_s,
+                log_time_ns=int(fb.get("log_time_ns", round(k * rig.period_s * 1e9))),
+                u=lim.u,
+                u_raw=lim.u_raw,
+                saturated=lim.saturated,
+                internals=dict(out.internals),
+            )
+        )
+    return cycles, stops
