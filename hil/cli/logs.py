@@ -124,7 +124,8 @@ def _g(v: float) -> str:
     default=None,
     help="Re-send the logged host-to-card frames: vcan (python-can virtual bus "
     "--channel), virtual:NAME, vcanN; real hardware (canN, slcan:, pcan:, ...) "
-    "only with --force.",
+    "only with --force. Always ends by disabling the drives (EStop if no card "
+    "acknowledges).",
 )
 @click.option(
     "--channel",
@@ -245,9 +246,13 @@ def _to_bus(
     from hil.runlog.bus_replay import parse_target, replay_to_bus
 
     target = parse_target(uri, channel=channel)
-    n = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)
+    res = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)
     where = f"{target.interface} channel '{target.channel}'"
-    click.echo(f"sent {n} logged host-to-card frames on {where}")
+    click.echo(f"sent {res.frames_sent} logged host-to-card frames on {where}")
+    for node in res.shutdown:
+        click.echo(f"end, node {node.node_id}: {node.state()}")
+        for line in node.sent():
+            click.echo(f"  sent {line}")
 
 
 # -- plot --------------------------------------------------------------------------------
