@@ -5,8 +5,10 @@ as one line on stderr (``hil: error: ...``) with these exit codes:
 
 * 0: done (``replay --verify``: every command reproduced bit for bit);
 * 1: ``replay --verify`` found a divergence, or another failure (writing an output);
-* 2: a missing, unreadable or corrupt run log (:class:`RunLogError`), a bad option, or
-  metadata that does not describe a rebuildable run (:class:`ConfigError`);
+* 2: a missing, empty, unreadable or corrupt log, a log with nothing the command can
+  use (a ``hil sim`` log for replay/plot/export, a run without cycles or frames to plot
+  or export) (:class:`RunLogError`), a bad option, or metadata that does not describe a
+  rebuildable run (:class:`ConfigError`);
 * 3: ``replay --to``: the bus cannot be opened;
 * 130: interrupted.
 """
@@ -39,9 +41,20 @@ def _errors_to_exit() -> AbstractContextManager[None]:
     return errors_to_exit({RunLogError: ExitCode.USAGE})
 
 
-def _read(path: Path) -> RunLog:
+def _read(path: Path, what: str | None = None, *, note: bool = True) -> RunLog:
+    """Read ``path``; refuse a log with nothing in it and, if ``what`` (the command) needs
+    a host run log, a ``hil sim`` log; note a truncated file on stderr (``note``).
+
+    Raises:
+        RunLogError: unreadable, corrupt, empty, or a sim log where ``what`` needs a run.
+    """
+    from hil.runlog.contents import require_data, require_host_log
+
     runlog = read_run(path)
-    if runlog.truncated:
+    require_data(runlog)
+    if what is not None:
+        require_host_log(runlog, what)
+    if note and runlog.truncated:
         click.echo(
             f"hil: note: {path} is truncated; using the {runlog.message_count} messages recovered",
             err=True,
@@ -63,15 +76,24 @@ def _read(path: Path) -> RunLog:
     help="Events listed in the text output.",
 )
 def info(run: Path, as_json: bool, max_events: int) -> None:
-    """Summarise the run log RUN: rig, controller, events, timing, performance."""
+    """Summarise the log RUN: rig, controller, events, timing, performance; for a
+    ``hil sim`` log: transport, clock, duration, frame counts, card events."""
+    from hil.runlog.contents import log_kind
     from hil.runlog.info import format_info, info_dict, run_info
+    from hil.runlog.sim_info import format_sim_info, sim_info, sim_info_dict
 
     with _errors_to_exit():
-        ri = run_info(read_run(run))
+        runlog = _read(run, note=False)  # the summary says itself that it is truncated
+        if log_kind(runlog) == "sim":
+            si = sim_info(runlog)
+            d, lines = sim_info_dict(si), format_sim_info(si, max_events=max_events)
+        else:
+            ri = run_info(runlog)
+            d, lines = info_dict(ri), format_info(ri, max_events=max_events)
         if as_json:
-            click.echo(json.dumps(info_dict(ri), indent=2, default=str))
+            click.echo(json.dumps(d, indent=2, default=str))
             return
-        for line in format_info(ri, max_events=max_events):
+        for line in lines:
             click.echo(line)
 
 
@@ -176,7 +198,7 @@ def replay(
             raise ConfigError("choose exactly one of --verify, --controller, --to")
         if controller is None and (eta is not None or eta_mode is not None or out_path):
             raise ConfigError("--eta, --eta-mode and -o apply to --controller only")
-        runlog = _read(run)
+        runlog = _read(run, "hil replay")
         if verify:
             _verify(runlog)
         elif controller is not None:
@@ -283,7 +305,7 @@ def plot(
     from hil.runlog.plotting import plot_runs
 
     with _errors_to_exit():
-        logs = [_read(p) for p in (*runs, *compare)]
+        logs = [_read(p, "hil plot") for p in (*runs, *compare)]
         out = out_path or runs[0].with_suffix(".png")
         plot_runs(logs, out, title=title)
         click.echo(f"wrote {out} ({len(logs)} run{'s' if len(logs) > 1 else ''})")
@@ -314,7 +336,7 @@ def export(run: Path, fmt: str, out_path: Path | None) -> None:
     from hil.runlog.export import CAN_FORMATS, export_run
 
     with _errors_to_exit():
-        res = export_run(_read(run), fmt, out_path)
+        res = export_run(_read(run, "hil export"), fmt, out_path)
         what = "frames" if fmt in CAN_FORMATS else "rows"
         click.echo(f"wrote {res.path} ({res.rows} {what})")
 

@@ -13,8 +13,10 @@ and writes, through a :class:`hil.runlog.recording.McapRecorder` (crash-safe):
   to disk at once.
 
 :class:`hil.run.sim_process.SimProcess` adds ``/events`` (its own ``start`` and ``stop``)
-and the metadata record :data:`SIM_METADATA` (the rig, transport, clock, seed, injected
-faults, versions; JSON values).
+and the metadata record :data:`SIM_METADATA` (``format`` :data:`SIM_FORMAT`, the rig,
+transport, clock, seed, injected faults, versions; JSON values), by which the log tools
+(:func:`hil.runlog.contents.log_kind`) know a sim log. (Both names live in
+:mod:`hil.runlog.recording`, so that ``hil sim`` does not import the control stack.)
 
 Log times are the wall clock in real time (so the file lines up with the host's log) and
 the simulation time from 0 in lockstep.
@@ -28,16 +30,13 @@ from collections.abc import Callable
 from typing import Final
 
 from firmware_protocol.messages import SETPOINT_SCALE, MessageId
-from hil.runlog.recording import McapRecorder
+from hil.runlog.recording import SIM_FORMAT, SIM_METADATA, McapRecorder
 from sim_backend.firmware import CardEvent
 from sim_backend.physics import Truth
 
-__all__ = ["SIM_METADATA", "SimLog"]
+__all__ = ["SIM_FORMAT", "SIM_METADATA", "SimLog"]
 
 log = logging.getLogger(__name__)
-
-SIM_METADATA: Final = "sim"
-"""Name of the MCAP metadata record describing the sim process."""
 
 _COMMAND_LAYOUT: Final = struct.Struct("<HBBi")  # PROTOCOL.md §3.6
 _EVENT_FUNCTIONS: Final = frozenset(

@@ -44,7 +44,7 @@ from hil.errors import ConfigError, HilError
 from hil.provenance import git_revision, versions
 from hil.rig.backends import pulse_disturbances, rig_fault_plan, sim_params
 from hil.rig.config import RigConfig, load_rig, with_assignments
-from hil.run.sim_log import SIM_METADATA, SimLog
+from hil.run.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
 from hil.run.sim_transport import (
     FAULT_TRANSPORTS,
     TRANSPORTS,
@@ -254,7 +254,7 @@ class SimProcess:
         rig = self.rig
         opts = self.opts
         meta: dict[str, Any] = {
-            "format": "hil-sim/1",
+            "format": SIM_FORMAT,
             "rig": rig.to_dict(),
             "transport": opts.transport,
             "endpoint": self.endpoint,

@@ -42,8 +42,8 @@ from firmware_protocol.messages import (
 )
 from hil.control.loop import DISABLE_ATTEMPTS
 from hil.errors import BackendUnavailable, ConfigError, HilError
-from hil.runlog.contents import logged_frames, run_metadata
-from hil.runlog.mcap_read import RunLog
+from hil.runlog.contents import logged_frames, require_host_log, run_metadata
+from hil.runlog.mcap_read import RunLog, RunLogError
 
 __all__ = [
     "DEFAULT_PERIOD_S",
@@ -522,9 +522,10 @@ def replay_to_bus(
         ConfigError: ``target`` is real hardware and ``force`` is False; a bad speed.
         BackendUnavailable: the bus cannot be opened.
         HilError: a send failed (after the drives were stopped).
-        RunLogError: malformed frames in the log.
+        RunLogError: a ``hil sim`` log, no ``/can/tx`` frames, or malformed ones.
         KeyboardInterrupt: interrupted (after the drives were stopped).
     """
+    require_host_log(runlog, "hil replay --to")
     if target.hardware and not force:
         raise ConfigError(
             f"refusing to send logged frames to real hardware '{target.uri}' "
@@ -532,6 +533,8 @@ def replay_to_bus(
         )
     _check_speed(speed)
     frames = logged_frames(runlog, "/can/tx", cycle_timing=cycle_timing)
+    if not frames:
+        raise RunLogError(f"{runlog.path}: no host-to-card frames (/can/tx) to replay")
     nodes = _node_ids(frames)
     watchdogs = _watchdogs(frames)
     timeout_s = _period_s(runlog) if ack_timeout_s is None else ack_timeout_s

@@ -1,29 +1,53 @@
-"""What a run log holds, decoded: the run metadata, the stop event, the logged frames.
+"""What a log holds, decoded: which kind of log it is, its metadata, the stop event,
+the logged frames.
 
-Shared by everything that reads a run back (:mod:`hil.runlog.info`, :mod:`hil.runlog.plotting`,
-:mod:`hil.runlog.export`, :mod:`hil.runlog.verify`, :mod:`hil.runlog.counterfactual`,
-:mod:`hil.runlog.bus_replay`). Lenient by design: a missing topic or metadata key is an
-empty result, never an exception, except for a malformed frame record.
+Shared by everything that reads a log back (:mod:`hil.runlog.info`,
+:mod:`hil.runlog.sim_info`, :mod:`hil.runlog.plotting`, :mod:`hil.runlog.export`,
+:mod:`hil.runlog.verify`, :mod:`hil.runlog.counterfactual`, :mod:`hil.runlog.bus_replay`).
+Lenient by design: a missing topic or metadata key is an empty result, never an
+exception, except for a malformed frame record and the checks :func:`require_data` and
+:func:`require_host_log`.
+
+Two kinds of log share the format. A *host run log* (``hil run``, or a counterfactual made
+from one) has the metadata record ``"run"`` and the cycle topics ``/feedback``,
+``/command``, ``/can/tx`` ...; a *sim log* (``hil sim``, :mod:`hil.run.sim_log`) has the
+metadata record :data:`SIM_METADATA` (``format`` :data:`SIM_FORMAT`) and only the
+simulated card's topics ``/sim/truth``, ``/sim/command``, ``/sim/events`` and its own
+``/events`` (start, stop).
 """
 
 from __future__ import annotations
 
 import json
-from typing import Any, Final
+import os
+from typing import Any, Final, Literal
 
 import can
 
 from hil.control.loop import NON_TRIP_EVENTS
 from hil.runlog.mcap_read import RunLog, RunLogError
-from hil.runlog.recording import RUN_METADATA
+from hil.runlog.recording import RUN_METADATA, SIM_FORMAT, SIM_METADATA
 
 __all__ = [
     "COUNTERFACTUAL_MODE",
     "NON_TRIP_EVENT_KINDS",
+    "SIM_FORMAT",
+    "SIM_METADATA",
+    "LogKind",
+    "decoded_metadata",
+    "log_kind",
     "logged_frames",
+    "require_data",
+    "require_host_log",
     "run_metadata",
+    "sim_metadata",
     "stop_event",
 ]
+
+LogKind = Literal["run", "sim"]
+"""``"run"``: a host run log; ``"sim"``: a ``hil sim`` log."""
+
+_HOST_TOPICS: Final = frozenset({"/feedback", "/command", "/controller", "/timing", "/can/tx"})
 
 COUNTERFACTUAL_MODE: Final = "open-loop counterfactual"
 """Value of the metadata key ``mode`` (and text printed) for a counterfactual run."""
@@ -32,14 +56,14 @@ NON_TRIP_EVENT_KINDS: Final = NON_TRIP_EVENTS | {"counterfactual"}
 """``/events`` kinds that are part of every run; any other kind is what stopped it."""
 
 
-def run_metadata(runlog: RunLog) -> dict[str, Any]:
-    """The ``"run"`` metadata with each value JSON-decoded where it is JSON.
+def decoded_metadata(runlog: RunLog, name: str) -> dict[str, Any]:
+    """The metadata record ``name`` with each value JSON-decoded where it is JSON.
 
     Lenient on purpose: a value that is not valid JSON (a plain string such as
     ``backend = "vcan"``) is returned as the string itself, so that a log is never
-    unreadable because of one badly encoded field. Empty dict if there is no metadata.
+    unreadable because of one badly encoded field. Empty dict if there is no such record.
     """
-    raw = runlog.metadata.get(RUN_METADATA, {})
+    raw = runlog.metadata.get(name, {})
     out: dict[str, Any] = {}
     for key, value in raw.items():
         try:
@@ -47,6 +71,76 @@ def run_metadata(runlog: RunLog) -> dict[str, Any]:
         except json.JSONDecodeError:
             out[key] = value
     return out
+
+
+def run_metadata(runlog: RunLog) -> dict[str, Any]:
+    """The ``"run"`` metadata, decoded (:func:`decoded_metadata`); {} if absent."""
+    return decoded_metadata(runlog, RUN_METADATA)
+
+
+def sim_metadata(runlog: RunLog) -> dict[str, Any]:
+    """The :data:`SIM_METADATA` metadata of a sim log, decoded; {} if absent."""
+    return decoded_metadata(runlog, SIM_METADATA)
+
+
+def log_kind(runlog: RunLog) -> LogKind:
+    """``"sim"`` for a ``hil sim`` log, else ``"run"``.
+
+    A sim log is one with :data:`SIM_METADATA`, or, cut before that record was written,
+    one with no ``"run"`` metadata whose topics are only the sim's (``/sim/*``,
+    ``/events``). A host run of the simulated card (``hil run --backend vcan``) also has
+    ``/sim/truth`` and ``/sim/events``, but with its ``"run"`` metadata and cycle topics.
+    """
+    if SIM_METADATA in runlog.metadata and RUN_METADATA not in runlog.metadata:
+        return "sim"
+    topics = set(runlog.messages_by_topic)
+    if (
+        RUN_METADATA not in runlog.metadata
+        and not topics & _HOST_TOPICS
+        and any(t.startswith("/sim/") for t in topics)
+    ):
+        return "sim"
+    return "run"
+
+
+def require_data(runlog: RunLog) -> None:
+    """Refuse a log from which nothing at all was recovered (no message, no metadata).
+
+    :func:`hil.runlog.mcap_read.read_run` reads an empty file, or one cut inside its
+    first records, as a truncated log with nothing in it; there is nothing to summarise,
+    plot, export or replay in it.
+
+    Raises:
+        RunLogError: nothing was recovered.
+    """
+    if runlog.message_count > 0 or runlog.metadata:
+        return
+    try:
+        size = f"{os.path.getsize(runlog.path)} bytes"
+    except OSError:
+        size = "size unknown"
+    if runlog.truncated:
+        why = "the file is empty, or was cut before any message or metadata record was complete"
+    else:
+        why = "a complete MCAP file with no messages and no metadata"
+    raise RunLogError(f"{runlog.path} holds no log data ({size}): {why}")
+
+
+def require_host_log(runlog: RunLog, what: str) -> None:
+    """Refuse a ``hil sim`` log where a host run log is needed.
+
+    Args:
+        runlog: the log.
+        what: what needs it, for the message (e.g. ``"hil plot"``).
+
+    Raises:
+        RunLogError: ``runlog`` is a sim log.
+    """
+    if log_kind(runlog) == "sim":
+        raise RunLogError(
+            f"{runlog.path} is a hil sim log (the simulated card's own log), not a host "
+            f"run log: {what} needs the log 'hil run --log' wrote; 'hil info' summarises it"
+        )
 
 
 def stop_event(runlog: RunLog) -> dict[str, Any] | None:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from hil.errors import HilError
-from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata
+from hil.runlog.contents import COUNTERFACTUAL_MODE, require_host_log, run_metadata
 from hil.runlog.mcap_read import RunLog, RunLogError
 from hil.runlog.rebuild import (
     ReplayedCycle,
@@ -128,11 +128,12 @@ def counterfactual(
     used: the replay stops where the safety check of the logged outputs trips.
 
     Raises:
-        RunLogError: the log lacks the metadata or feedback.
+        RunLogError: a ``hil sim`` log; the log lacks the metadata or feedback.
         ConfigError: invalid controller settings or rig.
     """
     from hil.control.design import build_controller  # control's import is slow; only when needed
 
+    require_host_log(runlog, "hil replay --controller")
     rig = rig_from_log(runlog)
     controller = build_controller(controller_name, rig, eta=eta, eta_mode=eta_mode, gains=gains)
     estimator = estimator_from_log(runlog, rig)

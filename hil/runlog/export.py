@@ -25,8 +25,8 @@ from typing import Any, Final
 import can
 
 from hil.errors import ConfigError, HilError
-from hil.runlog.contents import logged_frames, run_metadata
-from hil.runlog.mcap_read import RunLog
+from hil.runlog.contents import logged_frames, require_host_log, run_metadata
+from hil.runlog.mcap_read import RunLog, RunLogError
 
 __all__ = [
     "CAN_FORMATS",
@@ -114,12 +114,15 @@ def export_can(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
 
     Raises:
         ConfigError: the suffix is not ``.blf``/``.asc``.
+        RunLogError: the log has no frames (nothing is written).
         HilError: the file cannot be written.
     """
     out = Path(out_path)
     if out.suffix.lower().lstrip(".") not in CAN_FORMATS:
         raise ConfigError(f"CAN export writes .blf or .asc files, not '{out.name}'")
     messages = can_messages(runlog, base_s=wall_clock_base_s(runlog))
+    if not messages:
+        raise RunLogError(f"{runlog.path}: no CAN frames (/can/rx, /can/tx) to export")
     try:
         writer = can.Logger(str(out))
         try:
@@ -200,6 +203,13 @@ def signal_table(runlog: RunLog) -> tuple[list[str], list[list[Any]]]:
     return header, rows
 
 
+def _signal_rows(runlog: RunLog) -> tuple[list[str], list[list[Any]]]:
+    header, rows = signal_table(runlog)
+    if not rows:
+        raise RunLogError(f"{runlog.path}: no cycles (/feedback, /command, /timing) to export")
+    return header, rows
+
+
 def _csv_cell(v: Any) -> str:
     if v is None:
         return ""
@@ -217,9 +227,10 @@ def export_csv(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
         Rows written (without the header).
 
     Raises:
+        RunLogError: the log has no cycles (nothing is written).
         HilError: the file cannot be written.
     """
-    header, rows = signal_table(runlog)
+    header, rows = _signal_rows(runlog)
     out = Path(out_path)
     try:
         with out.open("w", newline="", encoding="utf-8") as fh:
@@ -248,6 +259,7 @@ def export_parquet(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
         Rows written.
 
     Raises:
+        RunLogError: the log has no cycles (nothing is written).
         HilError: pyarrow is not installed (:data:`PYARROW_MISSING`), or writing failed.
     """
     try:
@@ -255,7 +267,7 @@ def export_parquet(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
         import pyarrow.parquet as pq
     except ImportError as err:
         raise HilError(PYARROW_MISSING) from err
-    header, rows = signal_table(runlog)
+    header, rows = _signal_rows(runlog)
     types = {"bool": pa.bool_(), "int64": pa.int64(), "float64": pa.float64()}
     arrays = {}
     for i, name in enumerate(header):
@@ -282,8 +294,11 @@ def export_run(
     Raises:
         ConfigError: unknown format, a CAN output with the wrong suffix, or the output
             would overwrite the run log.
+        RunLogError: a ``hil sim`` log, or nothing to export (no cycles, no frames);
+            no file is written then.
         HilError: the output cannot be written, or pyarrow is missing for parquet.
     """
+    require_host_log(runlog, "hil export")
     fmt = fmt.lower()
     if fmt not in FORMATS:
         raise ConfigError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")

@@ -75,6 +75,8 @@ class RunInfo:
         saturated_cycles: commands that were clamped.
         topics: message count per topic.
         final_weights: the last PIDNNC ``w_next`` (3 x s), if logged.
+        kind: always ``"run"`` (tells a run summary from a sim log's,
+            :class:`hil.runlog.sim_info.SimInfo`, in ``--json``).
     """
 
     path: str
@@ -103,6 +105,7 @@ class RunInfo:
     saturated_cycles: int
     topics: dict[str, int] = field(default_factory=dict)
     final_weights: list[list[float]] | None = None
+    kind: str = "run"
 
 
 def _num(v: Any) -> float | None:

@@ -16,9 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import HilError
-from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata
+from hil.runlog.contents import COUNTERFACTUAL_MODE, require_host_log, run_metadata
 from hil.runlog.info import controller_summary
-from hil.runlog.mcap_read import RunLog
+from hil.runlog.mcap_read import RunLog, RunLogError
 
 __all__ = ["RunSeries", "default_label", "make_figure", "plot_runs", "run_series"]
 
@@ -123,6 +123,12 @@ def _nan(vs: Sequence[float | None]) -> list[float]:
     return [float("nan") if v is None else v for v in vs]
 
 
+def _legend(axes: Any, **kwargs: Any) -> None:
+    # matplotlib warns ("No artists with labels found") for a legend of an empty panel
+    if axes.get_legend_handles_labels()[0]:
+        axes.legend(loc="best", **kwargs)
+
+
 def make_figure(series: Sequence[RunSeries], *, title: str | None = None) -> Any:
     """A :class:`matplotlib.figure.Figure` of the runs (Agg canvas attached).
 
@@ -176,10 +182,10 @@ def make_figure(series: Sequence[RunSeries], *, title: str | None = None) -> Any
     axes[-1].set_xlabel("Time (s)")
     for a in axes:
         a.grid(True, linewidth=0.4, alpha=0.6)
-    ax["x"].legend(loc="best", fontsize="small")
-    ax["angles"].legend(loc="best", fontsize="small")
+    _legend(ax["x"], fontsize="small")
+    _legend(ax["angles"], fontsize="small")
     if has_w:
-        ax["w"].legend(loc="best", fontsize="x-small", ncol=2)
+        _legend(ax["w"], fontsize="x-small", ncol=2)
     fig.suptitle(title or "Cart displacement versus time")
     return fig
 
@@ -196,10 +202,16 @@ def plot_runs(
     e.g. ``.png``, ``.pdf``, ``.svg``).
 
     Raises:
-        HilError: matplotlib missing, nothing to plot, or the file cannot be written.
+        RunLogError: a log is a ``hil sim`` log, or has neither ``/feedback`` nor
+            ``/command`` (nothing to plot).
+        HilError: matplotlib missing, no logs, or the file cannot be written.
     """
     if labels is not None and len(labels) != len(runlogs):
         raise HilError("one label per run is needed")
+    for runlog in runlogs:
+        require_host_log(runlog, "hil plot")
+        if not runlog.topic("/feedback") and not runlog.topic("/command"):
+            raise RunLogError(f"{runlog.path}: nothing to plot: no /feedback or /command messages")
     series = [run_series(r, None if labels is None else labels[i]) for i, r in enumerate(runlogs)]
     if title is None and len(runlogs) == 1:
         ctrl = run_metadata(runlogs[0]).get("controller")

@@ -50,6 +50,8 @@ __all__ = [
     "GENERIC_SCHEMA",
     "LIBRARY",
     "RUN_METADATA",
+    "SIM_FORMAT",
+    "SIM_METADATA",
     "TOPICS",
     "McapRecorder",
     "TopicSpec",
@@ -63,6 +65,12 @@ LIBRARY: Final = "hil-recorder"
 
 RUN_METADATA: Final = "run"
 """Name of the metadata record holding the run configuration (JSON-encoded values)."""
+
+SIM_METADATA: Final = "sim"
+"""Name of the metadata record of a ``hil sim`` log (:mod:`hil.run.sim_log`)."""
+
+SIM_FORMAT: Final = "hil-sim/1"
+"""Value of ``format`` in the :data:`SIM_METADATA` record."""
 
 _NUM: Final[dict[str, Any]] = {"type": ["number", "null"]}  # null: a sanitised NaN/inf
 _INT: Final[dict[str, Any]] = {"type": "integer"}

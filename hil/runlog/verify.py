@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Final
 
-from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata, stop_event
+from hil.runlog.contents import COUNTERFACTUAL_MODE, require_host_log, run_metadata, stop_event
 from hil.runlog.mcap_read import RunLog, RunLogError
 from hil.runlog.rebuild import (
     ReplayStop,
@@ -104,9 +104,11 @@ def verify(runlog: RunLog) -> VerifyResult:
     counterfactual file (metadata ``mode``) is replayed open-loop, as it was made.
 
     Raises:
-        RunLogError: the log lacks the metadata, or has no feedback/commands to verify.
+        RunLogError: a ``hil sim`` log; the log lacks the metadata, or has no
+            feedback/commands to verify.
         ConfigError: the metadata does not describe a rebuildable run.
     """
+    require_host_log(runlog, "hil replay --verify")
     meta = run_metadata(runlog)
     rig = rig_from_log(runlog)
     controller = controller_from_log(runlog)

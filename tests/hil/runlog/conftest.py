@@ -1,10 +1,13 @@
-"""Fixtures shared by the run-log tests: fresh lockstep runs of the whole stack."""
+"""Fixtures shared by the run-log tests: fresh lockstep runs of the whole stack, a real
+``hil sim`` log."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+
+from tests.hil.runlog.sim_logs import write_sim_log
 
 
 @pytest.fixture(scope="session")
@@ -31,3 +34,9 @@ def real_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     except Exception as err:  # the stack is being integrated
         pytest.skip(f"run_once does not work yet: {err!r}")
     return out
+
+
+@pytest.fixture(scope="session")
+def sim_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real ``hil sim`` log (:func:`tests.hil.runlog.sim_logs.write_sim_log`)."""
+    return write_sim_log(tmp_path_factory.mktemp("sim") / "sim.mcap")

@@ -143,8 +143,11 @@ def test_cli_info_truncated_and_errors(tmp_path: Path) -> None:
     empty = tmp_path / "empty.mcap"
     empty.write_bytes(b"")
     r = CliRunner().invoke(info_cmd, [str(empty)])
-    assert r.exit_code == 0
-    assert "truncated: 0 messages recovered up to t = n/a s" in r.stdout
+    assert r.exit_code == 2 and r.stdout == ""
+    assert r.stderr == (
+        f"hil: error: {empty} holds no log data (0 bytes): the file is empty, or was cut "
+        "before any message or metadata record was complete\n"
+    )
 
 
 def _real_run(path: Path, **kw: object) -> object:
