@@ -4,7 +4,9 @@ Holds :mod:`hil.runlog.recording` (the crash-safe MCAP writer),
 :mod:`hil.runlog.mcap_read` (a log to arrays), :mod:`hil.runlog.contents` (its
 metadata, stop event and frames decoded), :mod:`hil.runlog.info`, the offline replays
 :mod:`hil.runlog.verify` and :mod:`hil.runlog.counterfactual` (both on
-:mod:`hil.runlog.rebuild`), :mod:`hil.runlog.bus_replay` (frames re-sent on a bus),
+:mod:`hil.runlog.rebuild`), :mod:`hil.runlog.bus_replay` (frames re-sent on a bus,
+ending with :mod:`hil.runlog.drive_stop`), :mod:`hil.runlog.sim_info` (a ``hil sim``
+log),
 :mod:`hil.runlog.plotting` and :mod:`hil.runlog.export`.
 
 May import :mod:`hil.errors`, :mod:`hil.rig`, :mod:`hil.control` and :mod:`drivers`;

@@ -1,4 +1,4 @@
-"""Tests of hil.runlog.bus_replay and ``hil replay --to``.
+"""Tests of hil.runlog.bus_replay, hil.runlog.drive_stop and ``hil replay --to``.
 
 The end of a replay (drives stopped) is tested three ways: against a scripted bus
 (which Acks come back), against a bare python-can virtual bus (nothing answers), and
@@ -27,13 +27,9 @@ from hil.cli.logs import replay as replay_cmd
 from hil.errors import ConfigError
 from hil.rig.backends import sim_params
 from hil.rig.config import load_rig, parse_assignment, with_assignments
-from hil.runlog.bus_replay import (
-    parse_target,
-    replay_to_bus,
-    send_frames,
-    stop_drives,
-)
+from hil.runlog.bus_replay import parse_target, replay_to_bus, send_frames
 from hil.runlog.contents import logged_frames
+from hil.runlog.drive_stop import stop_drives
 from hil.runlog.mcap_read import RunLog, read_run
 from sim_backend.can_node import SimCanNode
 from sim_backend.firmware import CardFirmware
@@ -432,7 +428,7 @@ def test_interrupted_replay_onto_the_card_ends_with_the_drive_disabled(
             assert node.firmware.drive_enabled
             raise KeyboardInterrupt
 
-    caplog.set_level(logging.INFO, logger="hil.runlog.bus_replay")
+    caplog.set_level(logging.INFO, logger="hil.runlog")
     with pytest.raises(KeyboardInterrupt):
         replay_to_bus(
             runlog,
