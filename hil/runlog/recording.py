@@ -75,6 +75,8 @@ __all__ = [
     "LIBRARY",
     "LOG_SCHEMA",
     "RUN_METADATA",
+    "SIM_FORMAT",
+    "SIM_METADATA",
     "TOPICS",
     "WEIGHT_ROWS",
     "LogLevel",
@@ -93,6 +95,12 @@ LIBRARY: Final = "hil-recorder"
 
 RUN_METADATA: Final = "run"
 """Name of the metadata record holding the run configuration (JSON-encoded values)."""
+
+SIM_METADATA: Final = "sim"
+"""Name of the metadata record of a ``hil sim`` log (:mod:`hil.run.sim_log`)."""
+
+SIM_FORMAT: Final = "hil-sim/1"
+"""Value of ``format`` in the :data:`SIM_METADATA` record."""
 
 
 class MessageSink(Protocol):

@@ -35,7 +35,7 @@ from importlib import resources
 from typing import Any, Final
 
 from firmware_protocol import FaultCode
-from hil.control.loop import ROUTINE_EVENTS, TOLERATED_EVENTS
+from hil.control.events import ROUTINE_EVENTS, TOLERATED_EVENTS
 
 __all__ = [
     "EVENT_TOPICS",
