@@ -28,7 +28,6 @@ from firmware_protocol.messages import (
     MessageId,
     SetWatchdog,
 )
-from hil.control.loop import DISABLE_ATTEMPTS
 
 __all__ = [
     "NodeShutdown",
@@ -40,6 +39,9 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+#: Disables (then EStops) a replay sends at its end, one control period apart.
+DISABLE_ATTEMPTS = 3
 
 _DRAIN_MAX: Final = 1_000_000  # frames read at most before the end's first request
 

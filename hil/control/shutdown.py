@@ -1,0 +1,148 @@
+"""The end of a run: the disable, and the EStop escalation when the disable fails.
+
+:class:`ShutdownMixin` is the part of :class:`hil.control.loop.ControlLoop` that leaves
+the drive off (docs/fault-policy.md, "The end of a run"): one disable whose Ack is
+awaited one period; a lost or refused one escalates at once to EStops a period apart
+until the card's watchdog must have fired. Kept apart from the 200 Hz cycle so that
+the safety-critical end of every run reads on one page.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import TYPE_CHECKING, Protocol
+
+from firmware_protocol.messages import AckResult, MessageId
+from hil.errors import DisableFailed, HilError
+
+if TYPE_CHECKING:
+    from drivers.base import Card
+    from hil.rig.config import RigConfig
+
+__all__ = ["ESTOP_ATTEMPTS_MIN", "ESTOP_REASON_DISABLE_FAILED", "ShutdownMixin"]
+
+log = logging.getLogger(__name__)
+
+#: EStops sent after a failed disable, at least (one period apart; more when the card's
+#: watchdog is longer, so that the retries outlast it).
+ESTOP_ATTEMPTS_MIN = 3
+#: The ``reason`` byte of the EStop that follows a failed disable (PROTOCOL.md: for the log).
+ESTOP_REASON_DISABLE_FAILED = 1
+
+
+class _Summary(Protocol):
+    drive_at_end: str
+
+
+class ShutdownMixin:
+    """The shutdown of :class:`~hil.control.loop.ControlLoop` (which supplies these)."""
+
+    card: Card
+    rig: RigConfig
+    summary: _Summary
+    period_s: float
+    lockstep: bool
+    _enable_sent: bool
+    _next_k: int
+
+    def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
+        raise NotImplementedError
+
+    def flush_frames(self, k: int | None = None) -> None:
+        raise NotImplementedError
+
+    def _shutdown(self, k: int, t_s: float) -> DisableFailed | None:
+        """Disable the drive if an enable was sent: one disable (Ack within a period);
+        if it is lost or refused, EStops a period apart until the card's watchdog must
+        have fired. Logs the frames of it all; returns the error to raise if the disable
+        failed."""
+        try:
+            if not self._enable_sent:
+                self.summary.drive_at_end = "not_enabled"
+                return None
+            try:
+                self.card.disable(0xF, timeout_s=self.period_s)
+            except HilError as err:
+                first = err
+            else:
+                self.summary.drive_at_end = "disabled"
+                self._end_event(k, t_s, "disabled", "drive disabled")
+                return None
+            self._event(k, t_s, "disable_failed", f"{first}: sending EStop")
+            self.card.take_late_acks()  # only Acks from now on can be the disable's
+            return self._estop(k, t_s, first)
+        finally:
+            self.flush_frames()
+
+    def _end_event(self, k: int, t_s: float, kind: str, message: str) -> None:
+        """The event that says how the drive was left, last: after the FaultEvents that
+        came meanwhile (an EStop's, a fault latched during the shutdown)."""
+        for ev in self.card.take_fault_events():
+            self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
+        self._event(k, t_s, kind, message)
+
+    def _estop(self, k: int, t_s: float, first: HilError) -> DisableFailed | None:
+        """The escalation of a failed disable: EStop, retried a period apart."""
+        period = self.period_s
+        watchdog_s = self.rig.safety.watchdog_ms / 1000.0
+        attempts = max(ESTOP_ATTEMPTS_MIN, math.ceil(watchdog_s / period - 1e-9) + 2)
+        last: HilError = first
+        for attempt in range(1, attempts + 1):
+            try:
+                self.card.estop(ESTOP_REASON_DISABLE_FAILED, timeout_s=period)
+            except HilError as err:
+                last = err
+                if self._disable_acked_late(k, t_s):
+                    return None
+                self._let_a_period_pass()
+                continue
+            if self._disable_acked_late(k, t_s):
+                return None
+            self.summary.drive_at_end = "estop"
+            again = f" (try {attempt})" if attempt > 1 else ""
+            self._end_event(k, t_s, "estop", f"EStop acknowledged{again}: drive off, ESTOP latched")
+            return DisableFailed(
+                f"the drive's disable was not acknowledged ({first}); the EStop that "
+                f"followed was{again}: drive off, ESTOP latched",
+                estop_acked=True,
+            )
+        self.summary.drive_at_end = "unconfirmed"
+        watchdog = f"only the card's watchdog ({self.rig.safety.watchdog_ms} ms) stops it"
+        self._end_event(
+            k,
+            t_s,
+            "estop_failed",
+            f"EStop not acknowledged after {attempts} tries one period apart ({last}): "
+            f"the drive may still be enabled; {watchdog}",
+        )
+        return DisableFailed(
+            f"drive not confirmed disabled: the disable and {attempts} EStops went "
+            f"unacknowledged; {watchdog}. Check the rig",
+            estop_acked=False,
+        )
+
+    def _disable_acked_late(self, k: int, t_s: float) -> bool:
+        """Whether the disable's Ack came after all, late (a host or link stall longer
+        than a period): then the drive is off by the disable itself, the run ends as a
+        normal one, and the lateness is logged."""
+        for ack in self.card.take_late_acks():
+            if ack.function == MessageId.AXIS_ENABLE and ack.result is AckResult.OK:
+                self.summary.drive_at_end = "disabled"
+                self._end_event(
+                    k, t_s, "disabled", "drive disabled (its Ack came late, after the EStop)"
+                )
+                return True
+        return False
+
+    def _let_a_period_pass(self) -> None:
+        """Between two shutdown retries. In real time the Ack wait was the period; in
+        lockstep the card's clock only moves on Sync, so one Sync lets its period pass
+        (and its watchdog run, as a real card's would while the host retries)."""
+        if not self.lockstep:
+            return
+        try:
+            self.card.sync(self._next_k)
+        except HilError as err:
+            log.debug("shutdown Sync not sent: %s", err)
+        self._next_k += 1
