@@ -29,7 +29,9 @@ from hil.cli.common import (
     duration_option,
     errors_to_exit,
     fail,
+    foxglove_option,
     initial_angle_option,
+    live_view,
     rig_option,
     seed_option,
     set_option,
@@ -98,6 +100,7 @@ def fault_option(command: Callable[..., Any]) -> Callable[..., Any]:
     help="Real time: hold the pendulum at its initial angle until the host enables the drive.",
 )
 @fault_option
+@foxglove_option
 def sim(
     rig_name: str,
     transport: str,
@@ -109,6 +112,7 @@ def sim(
     duration_s: float | None,
     hold: bool,
     faults: tuple[str, ...],
+    foxglove: str | None,
 ) -> None:
     """Run the simulated rig and card on a pty or vcan0 for a separate `hil run`."""
     from hil.rig.config import parse_assignment
@@ -130,8 +134,11 @@ def sim(
             hold=hold,
             faults=faults,
         )
-        # click.echo flushes: a script waiting for the first line gets it at once
-        result = run_sim(opts, announce=click.echo, handle_signals=True)
+        from hil.runlog.topics import SIM_TOPICS
+
+        with live_view(foxglove, SIM_TOPICS) as sinks:
+            # click.echo flushes: a script waiting for the first line gets it at once
+            result = run_sim(opts, announce=click.echo, handle_signals=True, sinks=sinks)
         stats = result.stats
         last = f"; last card event: {result.events[-1].kind}" if result.events else ""
         click.echo(

@@ -32,7 +32,7 @@ import math
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -53,7 +53,7 @@ from hil.run.sim_transport import (
     open_transport,
     wait_for_frames,
 )
-from hil.runlog.recording import McapRecorder
+from hil.runlog.recording import McapRecorder, MessageSink
 from sim_backend.firmware import CardEvent, CardFirmware, FirmwareStats, Frame
 from sim_backend.physics import Truth
 from sim_backend.stream_node import StreamNode
@@ -169,6 +169,9 @@ class SimProcess:
 
     Args:
         opts: what to run.
+        sinks: consumers of every message of the log (``hil sim --foxglove``: a
+            :class:`hil.runlog.live.LiveView`; the caller opens and closes them). Without
+            a log they get nothing.
 
     Raises:
         ConfigError: a bad rig file, override, option or log path.
@@ -176,7 +179,7 @@ class SimProcess:
             down).
     """
 
-    def __init__(self, opts: SimOptions) -> None:
+    def __init__(self, opts: SimOptions, *, sinks: Sequence[MessageSink] = ()) -> None:
         if opts.transport not in TRANSPORTS:
             raise ConfigError(
                 f"unknown transport {opts.transport!r}; known: {', '.join(TRANSPORTS)}"
@@ -213,7 +216,7 @@ class SimProcess:
         # The transport first: a missing vcan0 must not leave an empty log behind.
         self._node = self._open_transport()
         try:
-            self._recorder = self._open_recorder(opts.log_path)
+            self._recorder = self._open_recorder(opts.log_path, sinks)
         except BaseException:
             self.close()
             raise
@@ -222,12 +225,12 @@ class SimProcess:
     # --- construction -----------------------------------------------------------
 
     @staticmethod
-    def _open_recorder(path: Path | None) -> McapRecorder | None:
+    def _open_recorder(path: Path | None, sinks: Sequence[MessageSink]) -> McapRecorder | None:
         if path is None:
             return None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            return McapRecorder(path)
+            return McapRecorder(path, sinks=sinks)
         except OSError as err:
             raise ConfigError(f"cannot write the log {path}: {err.strerror or err}") from err
 
@@ -341,9 +344,14 @@ class SimProcess:
             error = HilError(f"sim card stopped: {node.error}")
         return self._finish(outcome, time.monotonic() - t_start, error)
 
-    def _process_event(self, rec: McapRecorder, t_s: float, kind: str, message: str) -> None:
+    def _process_event(
+        self, rec: McapRecorder, t_s: float, kind: str, message: str, level: str | None = None
+    ) -> None:
         # /events is flushed at once by the recorder; t is simulation time, as in /sim/*
-        rec.write("/events", self._simlog.log_ns(t_s), {"t": t_s, "kind": kind, "message": message})
+        payload: dict[str, Any] = {"t": t_s, "kind": kind, "message": message}
+        if level is not None:
+            payload["level"] = level
+        rec.write("/events", self._simlog.log_ns(t_s), payload)
 
     def _loop(self, node: SimNode, stop: threading.Event, t_start: float) -> str:
         duration = self.opts.duration_s
@@ -386,7 +394,9 @@ class SimProcess:
             if isinstance(node, StreamNode):
                 message += f", {node.rx_errors} bad frames dropped, {node.tx_dropped} bytes unsent"
             try:
-                self._process_event(rec, sim_time_s, "stop", message)
+                # A stop is routine (INFO) unless the card or its transport failed.
+                level = "error" if outcome == "error" else None
+                self._process_event(rec, sim_time_s, "stop", message, level)
             except (OSError, ValueError) as err:
                 log.warning("logging the stop failed: %s", err)
         result = SimResult(
@@ -429,13 +439,15 @@ def run_sim(
     stop: threading.Event | None = None,
     announce: Callable[[str], None] | None = None,
     handle_signals: bool = True,
+    sinks: Sequence[MessageSink] = (),
 ) -> SimResult:
-    """Build a :class:`SimProcess` from ``opts`` and run it (see :meth:`SimProcess.run`).
+    """Build a :class:`SimProcess` from ``opts`` (and ``sinks``) and run it (see
+    :meth:`SimProcess.run`).
 
     Raises:
         ConfigError, BackendUnavailable: before anything runs.
     """
-    proc = SimProcess(opts)
+    proc = SimProcess(opts, sinks=sinks)
     try:
         return proc.run(stop, announce=announce, handle_signals=handle_signals)
     finally:

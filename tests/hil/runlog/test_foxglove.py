@@ -702,3 +702,58 @@ def _hil_code(*args: str) -> tuple[int, str]:
 
     res = CliRunner().invoke(cli, list(args))
     return res.exit_code, res.stderr
+
+
+def test_hil_sim_live_view_serves_the_true_state(tmp_path: Path) -> None:
+    """``hil sim --foxglove``: SimProcess with a live view, driven by a host over its pty;
+    a client subscribed to /sim/truth gets the plant's true state while it runs."""
+    pytest.importorskip("foxglove")
+    from hil.run.runner import RunOptions, run_once
+    from hil.run.sim_process import SimOptions, SimProcess
+    from hil.runlog.live import LiveView
+
+    sim_log = tmp_path / "sim.mcap"
+    with LiveView(port=0, topics=SIM_TOPICS) as view:
+        ready, done = threading.Event(), threading.Event()
+        result: list[dict[str, Any]] = []
+        client = threading.Thread(
+            target=lambda: result.append(_frames(view.url, "/sim/truth", 50, ready, done))
+        )
+        client.start()
+        assert ready.wait(WAIT_S)
+        proc = SimProcess(
+            SimOptions(transport="pty", lockstep=True, log_path=sim_log), sinks=[view]
+        )
+        stop = threading.Event()
+        thread = threading.Thread(target=proc.run, args=(stop,), daemon=True)
+        thread.start()
+        try:
+            run_once(
+                RunOptions(
+                    backend=f"serial:{proc.endpoint}",
+                    duration_s=1.0,
+                    log_path=tmp_path / "host.mcap",
+                    assignments=(
+                        ("safety.feedback_timeout_periods", 40),
+                        ("safety.watchdog_ms", 500),
+                    ),
+                )
+            )
+        finally:
+            stop.set()
+            thread.join(30)
+            proc.close()
+            done.set()
+            client.join(WAIT_S)
+    (got,) = result
+    assert len(got["messages"]) == 50, got["error"]
+    assert json.loads(got["schema"]["schema"]) == TOPICS["/sim/truth"].schema
+    on_file = {m["k"]: m for m in read_run(sim_log).topic("/sim/truth")}
+    for log_time_ns, payload in got["messages"]:
+        assert {**payload, "log_time_ns": log_time_ns} == on_file[payload["k"]]
+        assert len(payload["state"]) == 4
+
+
+def test_hil_sim_foxglove_bad_address() -> None:
+    code, err = _hil_code("sim", "--duration", "1", "--foxglove", "host:port")
+    assert code == 2 and err.startswith("hil: error: --foxglove 'host:port'"), err
