@@ -236,6 +236,8 @@ def write_counterfactual(
                             "t": float(fb.get("t", 0.0)),
                             "kind": stop.kind,
                             "message": f"{what}: {stop.message}",
+                            # a trip the open-loop replay carried on past is no stop
+                            "level": "warning" if stop.continued else "error",
                         },
                     )
     except OSError as err:

@@ -757,3 +757,25 @@ def test_hil_sim_live_view_serves_the_true_state(tmp_path: Path) -> None:
 def test_hil_sim_foxglove_bad_address() -> None:
     code, err = _hil_code("sim", "--duration", "1", "--foxglove", "host:port")
     assert code == 2 and err.startswith("hil: error: --foxglove 'host:port'"), err
+
+
+def test_counterfactual_trip_levels(logs: dict[str, Path], tmp_path: Path) -> None:
+    """A counterfactual's trip is an ERROR, one the open-loop replay carried on past a
+    WARNING (real run and replay; the continued stop added to the replay's result)."""
+    import dataclasses
+
+    from hil.runlog.counterfactual import counterfactual, write_counterfactual
+    from hil.runlog.rebuild import ReplayStop
+
+    runlog = read_run(logs["single"])
+    result = counterfactual(runlog, "lqr")
+    k = result.cycles[10].k
+    result = dataclasses.replace(
+        result,
+        stops=[ReplayStop(k, "saturation", "|u| at the limit", continued=True)],
+    )
+    out = write_counterfactual(runlog, result, tmp_path / "cf.mcap")
+    events = {e["kind"]: e["level"] for e in read_run(out).topic("/events")}
+    assert events == {"counterfactual": "info", "saturation": "warning"}
+    trip = read_run(logs["counterfactual"]).topic("/events")
+    assert trip[0]["level"] == "info"
