@@ -1,0 +1,107 @@
+"""A fresh lockstep run gives the same deterministic log content as the committed reference.
+
+``data/lockstep_reference.json`` was made by the command in its ``"command"`` field (run
+from the repository root, before the speed work of issue #13), digested by
+:func:`digest`: for every deterministic topic the number of messages, a SHA-256 of their
+decoded content and the first and last message in full (to show where a difference is).
+The CAN topics are compared by cycle, log time and each frame's id and data; wall-clock
+fields (``/timing``'s times, each frame's ``"t"``) are left out.
+
+Regenerate (only for an intended change of behaviour, and say so in the commit)::
+
+    python -m tests.hil.run.test_reference_run
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from click.testing import CliRunner
+
+from hil.cli.app import cli as cli_main
+from hil.runlog.mcap_read import read_run
+
+REFERENCE = Path(__file__).with_name("data") / "lockstep_reference.json"
+RUN_ARGS = [
+    "run",
+    "--lockstep",
+    "--duration",
+    "1",
+    "--seed",
+    "3",
+    "--pulse",
+    "0.5,0.05,2",
+    "--no-live",
+]
+TOPICS = ("/command", "/controller", "/feedback", "/sim/truth", "/sim/events", "/events")
+
+
+def _canonical(messages: list[Any]) -> tuple[int, str]:
+    text = json.dumps(messages, sort_keys=True, separators=(",", ":"))
+    return len(messages), hashlib.sha256(text.encode()).hexdigest()
+
+
+def digest(path: Path) -> dict[str, Any]:
+    """The deterministic content of the run log at ``path``, digested per topic."""
+    log = read_run(path)
+    topics: dict[str, list[Any]] = {t: log.topic(t) for t in TOPICS}
+    for topic in ("/can/rx", "/can/tx"):
+        topics[topic] = [
+            [m["k"], m["log_time_ns"], [[f["id"], f["data"]] for f in m["frames"]]]
+            for m in log.topic(topic)
+        ]
+    topics["/timing (k)"] = [m["k"] for m in log.topic("/timing")]
+    out: dict[str, Any] = {}
+    for topic, messages in topics.items():
+        count, sha = _canonical(messages)
+        out[topic] = {
+            "count": count,
+            "sha256": sha,
+            "first": messages[0] if messages else None,
+            "last": messages[-1] if messages else None,
+        }
+    return out
+
+
+def _run(log_path: Path) -> None:
+    result = CliRunner().invoke(cli_main, [*RUN_ARGS, "--log", str(log_path)])
+    assert result.exit_code == 0, result.output
+
+
+def test_a_fresh_lockstep_run_matches_the_reference(tmp_path: Path) -> None:
+    reference = json.loads(REFERENCE.read_text())
+    assert reference["command"] == "hil " + " ".join(RUN_ARGS)
+    log_path = tmp_path / "run.mcap"
+    _run(log_path)
+    fresh = digest(log_path)
+    assert set(fresh) == set(reference["topics"])
+    for topic, expected in reference["topics"].items():
+        got = fresh[topic]
+        assert got["count"] == expected["count"], topic
+        assert got["first"] == expected["first"], topic
+        assert got["last"] == expected["last"], topic
+        assert got["sha256"] == expected["sha256"], topic
+    # and the offline replay reproduces every command of the fresh log
+    verify = CliRunner().invoke(cli_main, ["replay", "--verify", str(log_path)])
+    assert verify.exit_code == 0, verify.output
+    assert verify.output.startswith("OK: 200 cycles")
+
+
+def _regenerate() -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log_path = Path(tmp) / "run.mcap"
+        _run(log_path)
+        data = {"command": "hil " + " ".join(RUN_ARGS), "topics": digest(log_path)}
+    REFERENCE.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    print(f"wrote {REFERENCE}")
+
+
+if __name__ == "__main__":
+    _regenerate()
+    sys.exit(0)
