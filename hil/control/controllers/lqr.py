@@ -13,10 +13,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, TypedDict
 
-import control
 import numpy as np
 import numpy.typing as npt
 
+from hil.control import design_cache
 from hil.control.controllers.base import ControlOutput, FloatArray, Measurement
 from hil.errors import ConfigError
 
@@ -141,13 +141,14 @@ def design_lqr(
         raise ConfigError(f"design_lqr: r must be finite and > 0, got {r}")
     if not (math.isfinite(period_s) and period_s > 0):
         raise ConfigError(f"design_lqr: period_s must be finite and > 0, got {period_s}")
-    sysd = control.c2d(control.ss(a, b, np.eye(n), np.zeros((n, 1))), period_s, method="zoh")
-    ad = np.asarray(sysd.A, dtype=np.float64)
-    bd = np.asarray(sysd.B, dtype=np.float64)
-    try:
-        k, _s, eig = control.dlqr(ad, bd, np.diag(q), np.array([[float(r)]]))
-    except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as err:
-        raise ConfigError(f"design_lqr: no stabilising solution: {err}") from err
+    entry = design_cache.load(a, b, q, float(r), float(period_s))
+    if entry is None:
+        entry = _solve(a, b, q, float(r), float(period_s))
+        design_cache.store(a, b, q, float(r), float(period_s), entry)
+    ad = np.asarray(entry["Ad"], dtype=np.float64)
+    bd = np.asarray(entry["Bd"], dtype=np.float64)
+    k = np.asarray(entry["K"], dtype=np.float64)
+    eig = np.array([complex(re, im) for re, im in entry["eigenvalues"]], dtype=np.complex128)
     design = LqrDesign(
         K=_frozen(np.asarray(k).reshape(1, n)),
         Ad=_frozen(ad),
@@ -159,6 +160,38 @@ def design_lqr(
     )
     log.debug("LQR K=%s, spectral radius %.6f", design.gains, design.spectral_radius)
     return design
+
+
+def _solve(
+    a: npt.NDArray[np.float64],
+    b: npt.NDArray[np.float64],
+    q: tuple[float, ...],
+    r: float,
+    period_s: float,
+) -> design_cache.CacheEntry:
+    """The design itself, with python-control (imported here: it takes ~1 s, with scipy
+    and matplotlib, and a cached design does not need it).
+
+    Raises:
+        ConfigError: no stabilising solution.
+    """
+    import control
+
+    n = a.shape[0]
+    sysd = control.c2d(control.ss(a, b, np.eye(n), np.zeros((n, 1))), period_s, method="zoh")
+    ad = np.asarray(sysd.A, dtype=np.float64)
+    bd = np.asarray(sysd.B, dtype=np.float64)
+    try:
+        k, s, eig = control.dlqr(ad, bd, np.diag(q), np.array([[r]]))
+    except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as err:
+        raise ConfigError(f"design_lqr: no stabilising solution: {err}") from err
+    return {
+        "K": np.asarray(k, dtype=np.float64).reshape(1, n).tolist(),
+        "Ad": ad.tolist(),
+        "Bd": bd.tolist(),
+        "S": np.asarray(s, dtype=np.float64).tolist(),
+        "eigenvalues": [[float(v.real), float(v.imag)] for v in np.asarray(eig).ravel()],
+    }
 
 
 def pidnnc_initial_weights(
