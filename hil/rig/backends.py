@@ -1,13 +1,14 @@
 """Backends by URI: ``vcan`` (a simulated card started here) or real hardware.
 
 ``vcan`` puts the simulated card on SocketCAN ``vcan0`` when it is up, else on a
-private python-can ``virtual`` bus; ``vcan:virtual`` always takes the private bus
-(parallel runs cannot see each other), ``vcan:vcan0`` insists on the kernel's.
+private in-process bus (:mod:`drivers.local_bus`, a python-can ``BusABC``);
+``vcan:virtual`` always takes the private bus (parallel runs cannot see each other),
+``vcan:vcan0`` insists on the kernel's.
 
 ``vcan`` starts the simulated rig and card (:mod:`sim_backend`) and connects the
 same :class:`drivers.can_card.CanCard` that drives a real card, over SocketCAN's
-``vcan0`` where the kernel has one that is up, else over python-can's
-``virtual`` interface (no kernel needed). Every other URI goes to
+``vcan0`` where the kernel has one that is up, else over a two-ended in-process bus
+(no kernel needed). Every other URI goes to
 :func:`drivers.registry.open_card`.
 """
 
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import uuid
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,6 +24,7 @@ import can
 
 from drivers.base import Card
 from drivers.can_card import CanCard
+from drivers.local_bus import local_bus_pair
 from drivers.registry import open_card, socketcan_up
 from drivers.types import AxisConfig, FrameTap
 from hil.errors import BackendUnavailable, ConfigError
@@ -210,21 +212,20 @@ def open_backend(
     if where_to == "vcan0" and not socketcan_up("vcan0"):
         raise BackendUnavailable("vcan:vcan0 asked for, but SocketCAN vcan0 is missing or down")
     if where_to == "vcan0" or (where_to == "auto" and socketcan_up("vcan0")):
-        make_bus: Callable[[], can.BusABC] = lambda: can.Bus(  # noqa: E731
-            interface="socketcan", channel="vcan0"
-        )
+        try:
+            sim_bus: can.BusABC = can.Bus(interface="socketcan", channel="vcan0")
+            host_bus: can.BusABC = can.Bus(interface="socketcan", channel="vcan0")
+        except (can.CanError, OSError, ImportError) as err:
+            raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
         where = "SocketCAN vcan0"
         kernel_bus = True
     else:
+        # The card is polled from the host's thread (below): a bus of two ends in this
+        # process, without the virtual bus's deep copy and queue locks per frame.
         channel = f"hil-{uuid.uuid4().hex[:12]}"
-        make_bus = lambda: can.Bus(interface="virtual", channel=channel)  # noqa: E731
-        where = f"python-can virtual bus '{channel}'"
+        sim_bus, host_bus = local_bus_pair(channel)
+        where = f"in-process virtual bus '{channel}'"
         kernel_bus = False
-    try:
-        sim_bus = make_bus()
-        host_bus = make_bus()
-    except (can.CanError, OSError, ImportError) as err:
-        raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
     firmware = CardFirmware(
         params,
         node_id=rig.node_id,
