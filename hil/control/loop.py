@@ -559,30 +559,36 @@ class ControlLoop:
             missed_run = 0
             t_fb = clock()
             y = fb.y[:n_out]
-            if rec is not None:
-                rec.write(
-                    "/feedback",
-                    log_ns,
-                    {
-                        "k": k,
-                        "t": t_s,
-                        "seq": fb.seq,
-                        "card_time_s": fb.card_time_s,
-                        "counts": list(fb.counts),
-                        "y": list(y),
-                    },
-                )
-            self.safety.check_feedback(fb, periods)
-            y_arr = np.asarray(y, dtype=np.float64)
-            x_hat = self.estimator.update(y_arr, periods)
-            out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
-            if rec is not None:
-                rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
-            lim = self.safety.limit(out.u)
-            peer_s = card.peer_time_s
-            card.command(k, lim.u)
-            u_held = lim.u
-            t_done = clock()
+            # Feedback to command first, the log after: /feedback and /controller are
+            # written once the command is out (or on the way out of a trip), so their
+            # encoding is not part of the cycle's latency. Same messages, same order.
+            out = None
+            try:
+                self.safety.check_feedback(fb, periods)
+                y_arr = np.asarray(y, dtype=np.float64)
+                x_hat = self.estimator.update(y_arr, periods)
+                out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+                lim = self.safety.limit(out.u)
+                peer_s = card.peer_time_s
+                card.command(k, lim.u)
+                u_held = lim.u
+                t_done = clock()
+            finally:
+                if rec is not None:
+                    rec.write(
+                        "/feedback",
+                        log_ns,
+                        {
+                            "k": k,
+                            "t": t_s,
+                            "seq": fb.seq,
+                            "card_time_s": fb.card_time_s,
+                            "counts": list(fb.counts),
+                            "y": list(y),
+                        },
+                    )
+                    if out is not None:
+                        rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
             # The host's own work: an in-process simulated card handles the Command
             # inside command(); that is the card's time, not the host's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
