@@ -210,6 +210,18 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="Live status display [default: on when stdout is a terminal].",
 )
 @fault_option
+@click.option(
+    "--rt",
+    is_flag=True,
+    help="Real time on a lab PC: SCHED_FIFO, locked memory, the loop pinned to one CPU, "
+    "no garbage collection (each with a warning where not permitted). Not with --lockstep.",
+)
+@click.option(
+    "--rt-cpu",
+    type=click.IntRange(min=0),
+    default=None,
+    help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
+)
 def run(
     backend: str,
     rig_name: str,
@@ -226,9 +238,12 @@ def run(
     pulses: tuple[str, ...],
     live: bool | None,
     faults: tuple[str, ...],
+    rt: bool,
+    rt_cpu: int | None,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
     from hil.rig.config import parse_assignment
+    from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
 
     with errors_to_exit():
@@ -249,7 +264,10 @@ def run(
             assignments=tuple(parse_assignment(a) for a in assignments),
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
+            rt=RtSettings(cpu=rt_cpu) if rt else None,
         )
+        if rt_cpu is not None and not rt:
+            raise ConfigError("--rt-cpu needs --rt")
         _run_with_display(opts, live)
 
 

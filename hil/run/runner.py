@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
+from hil.run.realtime import RtReport, RtSettings, realtime
 from hil.runlog.recording import McapRecorder
 
 log = logging.getLogger(__name__)
@@ -46,6 +48,9 @@ class RunOptions:
     #: ``--fault KIND[:KEY=VALUE,...]`` lab faults injected into the simulated card
     #: (``vcan`` only), after the rig file's ``[[fault]]`` tables (sim_backend.faults).
     faults: tuple[str, ...] = ()
+    #: ``--rt``: real-time treatment of the loop (SCHED_FIFO, locked memory, one CPU,
+    #: no garbage collection; :mod:`hil.run.realtime`); real-time runs only.
+    rt: RtSettings | None = None
 
 
 @dataclass
@@ -135,6 +140,10 @@ def run_once(
         NoCard: no card answered the handshake (nothing ran, nothing was enabled;
             the log, finalised, has the ``no_card`` event and the Hello frame).
     """
+    if opts.rt is not None and opts.lockstep:
+        raise ConfigError(
+            "--rt is for real-time runs: a lockstep run never sleeps and would hold its CPU"
+        )
     rig = configured_rig(opts)
     controller = build_controller(
         opts.controller, rig, eta=opts.eta, eta_mode=opts.eta_mode, gains=opts.gains
@@ -169,7 +178,8 @@ def run_once(
         backend.close()
         raise
     result.log_path = log_path
-    with recorder:
+    rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
+    with recorder, rt_context as rt_report:
         loop = ControlLoop(
             backend.card,
             controller,
@@ -192,6 +202,8 @@ def run_once(
         meta["estimator"] = json.dumps(
             {"kind": "backward_difference", "history_init": loop.estimator.history_init}
         )
+        if isinstance(rt_report, RtReport):
+            meta["realtime"] = json.dumps(rt_report.to_dict())
         recorder.metadata("run", meta)
         if register_stop is not None:
             register_stop(loop.request_stop)
