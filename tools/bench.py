@@ -1,477 +1,70 @@
-"""Benchmark of the per-cycle path (issue #2): compute time, real-time lateness, lockstep
-speed and log size, measured side by side in one run (alternating repeats, medians).
+"""Benchmark of hil's speed (issues #2, #13): lockstep speed, compute per cycle, start-up,
+real-time lateness against a bare loop, and log size, measured side by side in one run.
 
-    cd /work/main && python tools/bench.py [--quick] [--rt-seconds 60] [--repeats 5]
+    python tools/bench.py [--quick] [--rt] [--rt-seconds 60] [--repeats 5]
 
 Every figure comes from the real path, :func:`hil.run.runner.run_once` against the simulated
-card on ``vcan`` (python-can's virtual bus when the kernel has no vcan0):
+card on ``vcan`` (an in-process bus when the kernel has no vcan0), or from ``hil run``
+spawned as a process:
 
+* lockstep speed, simulated seconds per wall second of the whole ``run_once`` (rig,
+  controller design, handshake, loop, log finalised), logging on and off, alternating;
+  and the same per CPU second of this process (what the run reaches with a CPU to
+  itself: on a shared machine the wall figure also holds everybody else's load);
 * compute (feedback received -> command sent, the loop's ``compute_us``), median and p99,
   from the lockstep runs with logging on;
-* lockstep speed, simulated seconds per wall second of the whole ``run_once`` (rig,
-  controller design, handshake, loop, log finalised), logging on; and logging off: the
-  same pieces as ``run_once`` (rig, controller, backend, loop) without the recorder, the
-  frame tap and the ground-truth lookups (``run_once`` always logs);
-* a 200 Hz real-time run (``lockstep=False``: the simulated card runs in its own thread
-  in this process), live display off: lateness p99 and max, missed deadlines;
-* MCAP bytes per second of run, from the lockstep and real-time logs;
-* a per-component breakdown (µs per lockstep cycle, logging on) from one instrumented run:
-  each component's own time, excluding the components it calls.
+* start-up: ``hil run`` spawned, to its first Sync on the bus, and the whole
+  ``hil run --lockstep --duration 30``; the imports of a run by package;
+* real time: a 200 Hz ``run_once`` (``lockstep=False``), between two halves of a bare
+  sleep-then-spin loop at the same period (no hil code), so both see the same machine:
+  lateness p99/max of each and their ratio (``--rt``: both under ``hil run --rt``'s
+  settings);
+* MCAP bytes per second of run;
+* a per-component breakdown of a logged lockstep cycle (CPU time by default).
 
-Prints only; the machine (nproc, CPU model, Python, load average) comes first.
+Prints only; the machine (nproc, CPU model, Python, load average) comes first. To measure
+another checkout with this tool: ``PYTHONPATH=CHECKOUT python tools/bench.py``.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import tempfile
-import time
-from collections import defaultdict
-from collections.abc import Callable
-from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not os.environ.get("PYTHONPATH"):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.control.design import build_controller
-from hil.control.loop import ControlLoop, FrameCollector, LoopStatus
-from hil.rig.backends import open_backend
-from hil.run.runner import RunOptions, configured_rig, run_once
-from hil.runlog.recording import McapRecorder
-
-RIGS = ("single", "double")
-PERIOD_S = 0.005  # both rig presets run at 200 Hz
-
-GOAL_COMPUTE_MEDIAN_US = 50.0
-GOAL_COMPUTE_P99_US = 150.0
-GOAL_RT_LATE_P99_US = 200.0
-GOAL_LOCKSTEP_X = 50.0
-
-
-# --- machine ---------------------------------------------------------------------------
-
-
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo ("unknown" elsewhere)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.lower().startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def load_average() -> str:
-    """The 1/5/15-minute load average, or "n/a"."""
-    try:
-        return " ".join(f"{v:.2f}" for v in os.getloadavg())
-    except OSError:
-        return "n/a"
-
-
-def package_version(dist: str) -> str:
-    """Installed version of ``dist``, or "not installed"."""
-    try:
-        return version(dist)
-    except PackageNotFoundError:
-        return "not installed"
-
-
-def print_machine() -> None:
-    """Print the machine facts the figures depend on."""
-    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "n/a"
-    print("## Machine")
-    print(f"- nproc: {os.cpu_count()} (usable by this process: {affinity})")
-    print(f"- CPU: {cpu_model()}")
-    print(f"- Python: {platform.python_implementation()} {platform.python_version()}")
-    print(f"- OS: {platform.platform()}")
-    print(
-        f"- python-can {package_version('python-can')}, mcap {package_version('mcap')}, "
-        f"numpy {package_version('numpy')}"
-    )
-    print(f"- load average at start: {load_average()}")
-    print()
-
-
-# --- measurements ----------------------------------------------------------------------
-
-
-BREAKDOWN_REPEATS = 3
-STATUS_EVERY = 20  # cycles between two loop-speed stamps (the loop's on_status callback)
-
-
-@dataclass
-class LockstepResult:
-    """One lockstep run. ``window_speed_x``: simulated s per wall s of the loop alone,
-    the median over windows of ``STATUS_EVERY`` cycles (start-up excluded, and robust to
-    the few windows a stall of the machine hits)."""
-
-    wall_s: float
-    sim_s: float
-    window_speed_x: float
-    compute_median_us: float = float("nan")
-    compute_p99_us: float = float("nan")
-    mcap_bytes: int = 0
-
-    @property
-    def speed_x(self) -> float:
-        """Simulated seconds per wall second, end to end."""
-        return self.sim_s / self.wall_s
-
-
-class Stamps:
-    """An ``on_status`` callback that only notes the time; no display."""
-
-    def __init__(self) -> None:
-        self.t_s: list[float] = []
-
-    def __call__(self, _status: LoopStatus) -> None:
-        self.t_s.append(time.perf_counter())
-
-    def window_speed_x(self) -> float:
-        """Median simulated/wall speed over the windows between stamps (nan if < 2)."""
-        windows = [b - a for a, b in zip(self.t_s, self.t_s[1:], strict=False)]
-        if not windows:
-            return float("nan")
-        return STATUS_EVERY * PERIOD_S / statistics.median(windows)
-
-
-def lockstep_logged(rig: str, seconds: float, log_path: Path) -> LockstepResult:
-    """A lockstep ``run_once`` with its MCAP log, timed end to end.
-
-    Raises:
-        RuntimeError: the run ended with an error.
-    """
-    opts = RunOptions(backend="vcan", rig=rig, lockstep=True, duration_s=seconds, log_path=log_path)
-    stamps = Stamps()
-    t0 = time.perf_counter()
-    res = run_once(opts, on_status=stamps)
-    wall_s = time.perf_counter() - t0
-    if res.error is not None:
-        raise RuntimeError(f"lockstep {rig} run failed: {res.error!r}")
-    s = res.summary
-    return LockstepResult(
-        wall_s=wall_s,
-        sim_s=s.duration_s,
-        window_speed_x=stamps.window_speed_x(),
-        compute_median_us=s.compute_median_us,
-        compute_p99_us=s.compute_p99_us,
-        mcap_bytes=log_path.stat().st_size,
-    )
-
-
-def lockstep_unlogged(rig: str, seconds: float) -> LockstepResult:
-    """The pieces of ``run_once`` (rig, controller, backend, loop) without any logging.
-
-    Raises:
-        RuntimeError: the run ended with an error.
-    """
-    opts = RunOptions(backend="vcan", rig=rig, lockstep=True, duration_s=seconds)
-    stamps = Stamps()
-    t0 = time.perf_counter()
-    rig_cfg = configured_rig(opts)
-    controller = build_controller(
-        opts.controller, rig_cfg, eta=opts.eta, eta_mode=opts.eta_mode, gains=opts.gains
-    )
-    backend = open_backend(
-        opts.backend,
-        rig_cfg,
-        lockstep=True,
-        seed=opts.seed,
-        initial_angle_rad=opts.initial_angle_rad,
-        sim_options=opts.sim_options,
-    )
-    try:
-        loop = ControlLoop(backend.card, controller, rig_cfg, lockstep=True, on_status=stamps)
-        summary = loop.run(seconds)
-    finally:
-        backend.close()
-    wall_s = time.perf_counter() - t0
-    if loop.summary.stop_kind is not None:
-        raise RuntimeError(f"lockstep {rig} run stopped: {loop.summary.stop_message}")
-    return LockstepResult(
-        wall_s=wall_s,
-        sim_s=summary.duration_s,
-        window_speed_x=stamps.window_speed_x(),
-        compute_median_us=summary.compute_median_us,
-        compute_p99_us=summary.compute_p99_us,
-    )
-
-
-@dataclass
-class RealTimeResult:
-    """One real-time run (``error``: what ended it early, "" if it ran to the end)."""
-
-    seconds: float
-    late_p99_us: float
-    late_max_us: float
-    missed: int
-    cycles: int
-    compute_median_us: float
-    compute_p99_us: float
-    mcap_bytes: int
-    error: str
-
-
-# A stall of the whole process (the VM, not hil) longer than the rig's watchdog (50 ms) or
-# feedback timeout (2 periods) ends a real-time run; with these the run goes on, so the
-# timing distribution covers the whole duration. Only used when the rig-as-is run ended
-# early, and labelled as such.
-RELAXED_TRIPS: tuple[tuple[str, Any], ...] = (
-    ("safety.watchdog_ms", 2000),
-    ("safety.feedback_timeout_periods", 100),
+from bench_breakdown import BREAKDOWN_REPEATS, breakdown
+from bench_runs import (
+    PERIOD_S,
+    RELAXED_TRIPS,
+    RIGS,
+    Lateness,
+    LockstepResult,
+    RealTimeResult,
+    bare_loop,
+    import_breakdown,
+    load_average,
+    lockstep_logged,
+    lockstep_unlogged,
+    machine_jitter,
+    print_machine,
+    real_time,
+    startup,
 )
 
-
-def real_time(rig: str, seconds: float, log_path: Path, relaxed: bool = False) -> RealTimeResult:
-    """A 200 Hz real-time ``run_once`` (simulated card in its own thread), no live display.
-
-    A run that a trip ends early (a feedback timeout, or the card's watchdog, when the
-    machine stalls the process) is reported with its error and the cycles it ran.
-    ``relaxed``: with :data:`RELAXED_TRIPS`.
-    """
-    opts = RunOptions(
-        backend="vcan",
-        rig=rig,
-        lockstep=False,
-        duration_s=seconds,
-        log_path=log_path,
-        assignments=RELAXED_TRIPS if relaxed else (),
-    )
-    res = run_once(opts)
-    s = res.summary
-    return RealTimeResult(
-        seconds=s.duration_s,
-        late_p99_us=s.late_p99_us,
-        late_max_us=s.late_max_us,
-        missed=s.missed_deadlines,
-        cycles=s.cycles,
-        compute_median_us=s.compute_median_us,
-        compute_p99_us=s.compute_p99_us,
-        mcap_bytes=log_path.stat().st_size,
-        error="" if res.error is None else f"{type(res.error).__name__}: {res.error}",
-    )
-
-
-@dataclass
-class Jitter:
-    """How punctual the machine itself is (no hil code involved), µs."""
-
-    sleep_median_us: float
-    sleep_p99_us: float
-    sleep_max_us: float
-    spin_gaps: int
-    spin_gap_max_us: float
-    spin_s: float
-
-
-def machine_jitter(n_sleeps: int = 2000, spin_s: float = 2.0) -> Jitter:
-    """Overshoot of ``time.sleep(1 ms)`` and the gaps (> 0.5 ms) a busy loop sees: the
-    floor under any real-time figure of a Python process on this machine."""
-    clock = time.perf_counter
-    over: list[float] = []
-    for _ in range(n_sleeps):
-        t0 = clock()
-        time.sleep(0.001)
-        over.append((clock() - t0 - 0.001) * 1e6)
-    over.sort()
-    gaps: list[float] = []
-    last = clock()
-    t_end = last + spin_s
-    while last < t_end:
-        now = clock()
-        if now - last > 0.0005:
-            gaps.append((now - last) * 1e6)
-        last = now
-    return Jitter(
-        sleep_median_us=statistics.median(over),
-        sleep_p99_us=over[int(0.99 * (len(over) - 1))],
-        sleep_max_us=over[-1],
-        spin_gaps=len(gaps),
-        spin_gap_max_us=max(gaps, default=0.0),
-        spin_s=spin_s,
-    )
-
-
-def startup_s(rig: str, log_path: Path, repeats: int = 3) -> float:
-    """Median wall time of a 1-cycle lockstep ``run_once``: the fixed cost of a run (rig,
-    controller design, sim start, handshake, log open and finalise), s."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        lockstep_logged(rig, PERIOD_S, log_path)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
-# --- per-component breakdown -------------------------------------------------------------
-
-
-class Breakdown:
-    """Exclusive wall time per component: each wrapped call's duration minus the time of
-    the wrapped calls it made, corrected for the wrappers' own cost.
-
-    :meth:`calibrate` measures what a wrapper adds to a call, split into the part inside
-    the timed interval (charged to the callee, subtracted from it) and the part outside
-    (charged to the caller, subtracted from it); :attr:`overhead_s` is the total of both
-    over all wrapped calls, to be taken off the instrumented run's total.
-    """
-
-    def __init__(self) -> None:
-        self.seconds: defaultdict[str, float] = defaultdict(float)
-        self.calls: defaultdict[str, int] = defaultdict(int)
-        self._stack: list[float] = []
-        self.inner_s = 0.0  # wrapper cost inside the timed interval, per call
-        self.outer_s = 0.0  # wrapper cost outside it (in the caller's time), per call
-
-    @property
-    def overhead_s(self) -> float:
-        """Total instrumentation cost of all wrapped calls so far, s."""
-        return sum(self.calls.values()) * (self.inner_s + self.outer_s)
-
-    def wrap(self, obj: Any, name: str, label: str) -> None:
-        """Replace ``obj.name`` (an instance attribute) by a timing wrapper."""
-        fn: Callable[..., Any] = getattr(obj, name)
-        clock = time.perf_counter
-        seconds = self.seconds
-        calls = self.calls
-        stack = self._stack
-        bd = self
-
-        def timed(*args: Any, **kwargs: Any) -> Any:
-            stack.append(0.0)
-            t0 = clock()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                dt = clock() - t0
-                child = stack.pop()
-                seconds[label] += dt - child - bd.inner_s
-                calls[label] += 1
-                if stack:
-                    stack[-1] += dt + bd.outer_s
-
-        setattr(obj, name, timed)
-
-    def calibrate(self, n: int = 200_000) -> None:
-        """Measure the wrapper's cost on a no-op (median of 5 rounds of ``n`` calls)."""
-
-        class Target:
-            def noop(self) -> None:
-                pass
-
-        clock = time.perf_counter
-        inner: list[float] = []
-        outer: list[float] = []
-        for _ in range(5):
-            raw_target, wrapped_target = Target(), Target()
-            calib = Breakdown()
-            calib.wrap(wrapped_target, "noop", "noop")
-            raw, wrapped = raw_target.noop, wrapped_target.noop
-            t0 = clock()
-            for _ in range(n):
-                pass
-            t_loop = clock() - t0
-            t0 = clock()
-            for _ in range(n):
-                raw()
-            t_raw = clock() - t0
-            calib._stack.append(0.0)  # as if called from another wrapped call
-            t0 = clock()
-            for _ in range(n):
-                wrapped()
-            t_wrapped = clock() - t0
-            call_s = max(t_raw - t_loop, 0.0) / n
-            timed_s = calib.seconds["noop"] / n  # the interval, noop included
-            inner.append(max(timed_s - call_s, 0.0))
-            outer.append(max((t_wrapped - t_raw) / n - inner[-1], 0.0))
-        self.inner_s = statistics.median(inner)
-        self.outer_s = statistics.median(outer)
-
-
-def breakdown(rig: str, seconds: float, log_path: Path) -> tuple[dict[str, float], float, float]:
-    """One instrumented lockstep run with logging (the run_once pieces, built here so that
-    every component can be wrapped). Returns µs per cycle: by component, the loop's total
-    less the instrumentation, and the instrumentation itself."""
-    opts = RunOptions(backend="vcan", rig=rig, lockstep=True, duration_s=seconds)
-    rig_cfg = configured_rig(opts)
-    controller = build_controller(
-        opts.controller, rig_cfg, eta=opts.eta, eta_mode=opts.eta_mode, gains=opts.gains
-    )
-    bd = Breakdown()
-    bd.calibrate()
-    frames = FrameCollector()
-    bd.wrap(frames, "tap", "host: frame tap (/can/* dicts)")
-    backend = open_backend(
-        opts.backend,
-        rig_cfg,
-        lockstep=True,
-        seed=opts.seed,
-        initial_angle_rad=opts.initial_angle_rad,
-        tap=frames.tap,
-        sim_options=opts.sim_options,
-    )
-    card: Any = backend.card
-    node: Any = backend.sim
-    fw = node.firmware
-    for name in ("sync", "read_feedback", "command", "heartbeat", "_recv_frame", "_send_frame"):
-        bd.wrap(card, name, "host: CanCard (protocol, decode, SI)")
-    bd.wrap(card.bus, "recv", "python-can: host bus recv")
-    bd.wrap(card.bus, "send", "python-can: host bus send (virtual: copy to queue)")
-    bd.wrap(node, "poll", "sim: SimCanNode (frames in/out)")
-    bd.wrap(node.bus, "recv", "python-can: sim bus recv")
-    bd.wrap(node.bus, "send", "python-can: sim bus send (virtual: copy to queue)")
-    bd.wrap(fw, "handle", "sim: firmware (state machine, encode)")
-    bd.wrap(fw.physics, "step_substeps", "sim: physics (RK4, 5 sub-steps)")
-    bd.wrap(fw.physics, "encoder_counts", "sim: encoder latch + noise")
-    bd.wrap(fw.physics, "truth", "sim: truth snapshot")
-    bd.wrap(backend, "truth", "host: /sim/truth lookup + to_dict")
-    try:
-        with McapRecorder(log_path) as rec:
-            bd.wrap(rec, "write", "recorder: write (MCAP record, flush)")
-            bd.wrap(rec, "_encode", "recorder: JSON encode")
-            loop = ControlLoop(
-                card,
-                controller,
-                rig_cfg,
-                recorder=rec,
-                lockstep=True,
-                frames=frames,
-                truth=backend.truth,
-            )
-            bd.wrap(loop.controller, "step", "controller: step")
-            bd.wrap(loop.estimator, "update", "loop: estimator")
-            bd.wrap(loop.safety, "check_feedback", "loop: safety")
-            bd.wrap(loop.safety, "limit", "loop: safety")
-            # Time only the cycles: start() (handshake, enable) is outside the loop figure.
-            inner = loop._cycles
-
-            def cycles(n: int) -> int:
-                t0 = time.perf_counter()
-                try:
-                    return inner(n)
-                finally:
-                    cycles_s[0] = time.perf_counter() - t0
-
-            cycles_s = [0.0]
-            loop._cycles = cycles  # type: ignore[method-assign,assignment]
-            summary = loop.run(seconds)
-    finally:
-        backend.close()
-    n = summary.cycles
-    per_cycle = {label: s / n * 1e6 for label, s in bd.seconds.items()}
-    return per_cycle, (cycles_s[0] - bd.overhead_s) / n * 1e6, bd.overhead_s / n * 1e6
-
-
-# --- report ------------------------------------------------------------------------------
+# The targets of issue #13.
+GOAL_LOCKSTEP_X = {"single": 100.0, "double": 80.0}
+GOAL_COMPUTE_MEDIAN_US = 20.0
+GOAL_COMPUTE_P99_US = 80.0
+GOAL_FIRST_SYNC_S = 0.5
+GOAL_WHOLE_RUN_S = 1.0
+GOAL_MCAP_BPS = 100e3
+GOAL_RT_RATIO = 1.2
 
 
 def median(values: list[float]) -> float:
@@ -484,6 +77,127 @@ def fmt(value: float, unit: str = "", digits: int = 1) -> str:
     return f"{value:.{digits}f}{unit}"
 
 
+def met(ok: bool) -> str:
+    """A goal-met cell."""
+    return "yes" if ok else "**no**"
+
+
+def print_lockstep(
+    logged: dict[str, list[LockstepResult]], unlogged: dict[str, list[LockstepResult]]
+) -> dict[str, dict[str, float]]:
+    """The lockstep table; returns the medians per rig."""
+    print("## Lockstep runs (each: median over the repeats)")
+    print()
+    print(
+        "| rig | logging | speed, wall (x real time) | speed, CPU (x real time) "
+        "| wall / CPU per cycle (µs) | loop alone, 20-cycle windows (x) "
+        "| compute median / p99 (µs) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    stats: dict[str, dict[str, float]] = {}
+    for rig in RIGS:
+        stats[rig] = {
+            "compute_median": median([r.compute_median_us for r in logged[rig]]),
+            "compute_p99": median([r.compute_p99_us for r in logged[rig]]),
+            "speed_on": median([r.speed_x for r in logged[rig]]),
+            "speed_off": median([r.speed_x for r in unlogged[rig]]),
+            "cpu_on": median([r.cpu_speed_x for r in logged[rig]]),
+            "cpu_off": median([r.cpu_speed_x for r in unlogged[rig]]),
+            "bytes_per_s": median([r.mcap_bytes / r.sim_s for r in logged[rig]]),
+        }
+        for label, runs in (("on", logged[rig]), ("off", unlogged[rig])):
+            speed = median([r.speed_x for r in runs])
+            cpu = median([r.cpu_speed_x for r in runs])
+            print(
+                f"| {rig} | {label} | {speed:.1f} "
+                f"(runs: {', '.join(f'{r.speed_x:.1f}' for r in runs)}) "
+                f"| {cpu:.1f} (runs: {', '.join(f'{r.cpu_speed_x:.1f}' for r in runs)}) "
+                f"| {PERIOD_S / speed * 1e6:.0f} / {PERIOD_S / cpu * 1e6:.0f} "
+                f"| {median([r.window_speed_x for r in runs]):.1f} "
+                f"| {median([r.compute_median_us for r in runs]):.1f} / "
+                f"{median([r.compute_p99_us for r in runs]):.1f} |"
+            )
+    print()
+    return stats
+
+
+def print_breakdown(
+    components: dict[str, tuple[dict[str, float], float, float]],
+    clock: str,
+    stats: dict[str, dict[str, float]],
+) -> None:
+    """The per-component table."""
+    print(
+        f"## Where a lockstep cycle goes (logging on; own {clock} time per cycle; the "
+        f"median of {BREAKDOWN_REPEATS} instrumented runs)"
+    )
+    print()
+    print(
+        "The instrumented runs are slower than the timed ones (the wrappers' cost is "
+        "calibrated on a no-op and taken off, but not all of it); the shares are the "
+        "robust part."
+    )
+    print()
+    totals = {rig: components[rig][1] for rig in RIGS}
+    rest = {rig: totals[rig] - sum(components[rig][0].values()) for rig in RIGS}
+    ordered = sorted(
+        {label for per, _t, _o in components.values() for label in per},
+        key=lambda lb: -components[RIGS[0]][0].get(lb, 0.0),
+    )
+    print("| component | " + " | ".join(f"{rig} µs | {rig} %" for rig in RIGS) + " |")
+    print("|---|" + "---|---|" * len(RIGS))
+
+    def cells(values: dict[str, float]) -> str:
+        return " | ".join(
+            f"{values[rig]:.1f} | {100 * values[rig] / totals[rig]:.0f}" for rig in RIGS
+        )
+
+    for label in ordered:
+        per_rig = {rig: components[rig][0].get(label, 0.0) for rig in RIGS}
+        print(f"| {label} | {cells(per_rig)} |")
+    print(f"| loop itself (payload dicts, bookkeeping) | {cells(rest)} |")
+    print(
+        "| **total per cycle** (instrumented, less instrumentation) | "
+        + " | ".join(f"**{totals[rig]:.1f}** | 100" for rig in RIGS)
+        + " |"
+    )
+    print(
+        "| (instrumentation taken off) | "
+        + " | ".join(f"{components[rig][2]:.1f} | " for rig in RIGS)
+        + " |"
+    )
+    key = "cpu_on" if clock == "cpu" else "speed_on"
+    print(
+        f"| (timed runs above: {clock} per cycle, logging on) | "
+        + " | ".join(f"{PERIOD_S / stats[rig][key] * 1e6:.1f} | " for rig in RIGS)
+        + " |"
+    )
+    print()
+
+
+def print_real_time(
+    rt_seconds: float, rt_runs: list[tuple[str, RealTimeResult]], bare: Lateness, rt: bool
+) -> None:
+    """The real-time section: hil's run(s) beside the bare loop."""
+    print(f"## Real time, single rig, {rt_seconds:g} s at 200 Hz" + (" (--rt)" if rt else ""))
+    print()
+    print(
+        f"- bare sleep-then-spin loop, same period, {rt_seconds / 2:g} s before and "
+        f"{rt_seconds / 2:g} s after hil's run: {bare.cycles} cycles, lateness median "
+        f"{bare.median_us:.1f} µs, p99 {bare.p99_us:.1f} µs, max {bare.max_us:.1f} µs"
+    )
+    for label, r in rt_runs:
+        ended = f" — **ended early**: {r.error}" if r.error else ""
+        print(
+            f"- hil, {label}: {r.cycles} cycles{ended}. Lateness p99 {r.late_p99_us:.1f} µs "
+            f"({r.late_p99_us / bare.p99_us:.2f}× the bare loop's), max {r.late_max_us:.1f} µs "
+            f"({r.late_max_us / bare.max_us:.2f}×), missed deadlines {r.missed}; compute "
+            f"median {r.compute_median_us:.1f} µs, p99 {r.compute_p99_us:.1f} µs; MCAP "
+            f"{r.mcap_bytes / max(r.seconds, PERIOD_S) / 1e3:.1f} kB/s"
+        )
+    print()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print the report."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -492,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep-seconds", type=float, default=None, help="simulated s per run")
     ap.add_argument("--repeats", type=int, default=None, help="lockstep repeats per variant")
     ap.add_argument("--no-breakdown", action="store_true", help="skip the component breakdown")
+    ap.add_argument("--breakdown-clock", choices=("cpu", "wall"), default="cpu")
+    ap.add_argument("--no-startup", action="store_true", help="skip the start-up figures")
+    ap.add_argument("--rt", action="store_true", help="real-time runs as hil run --rt")
     args = ap.parse_args(argv)
     rt_seconds = args.rt_seconds if args.rt_seconds is not None else (10.0 if args.quick else 60.0)
     ls_seconds = args.lockstep_seconds or (10.0 if args.quick else 30.0)
@@ -524,11 +241,14 @@ def main(argv: list[str] | None = None) -> int:
                     unlogged[rig].append(lockstep_unlogged(rig, ls_seconds))
                     logged[rig].append(lockstep_logged(rig, ls_seconds, log_path))
                 log_path.unlink()
-        fixed_s = {rig: startup_s(rig, tmp_dir / "startup.mcap") for rig in RIGS}
+        boot = None if args.no_startup else startup(3 if args.quick else 5, tmp_dir)
+        imports = None if args.no_startup else import_breakdown(tmp_dir)
         jitter = machine_jitter()
-        rt = real_time("single", rt_seconds, tmp_dir / "rt.mcap")
+        bare_before = bare_loop(rt_seconds / 2, rt=args.rt)
+        rt = real_time("single", rt_seconds, tmp_dir / "rt.mcap", rt=args.rt)
+        bare_after = bare_loop(rt_seconds / 2, rt=args.rt)
         rt_relaxed = (
-            real_time("single", rt_seconds, tmp_dir / "rt-relaxed.mcap", relaxed=True)
+            real_time("single", rt_seconds, tmp_dir / "rt-relaxed.mcap", relaxed=True, rt=args.rt)
             if rt.error
             else None
         )
@@ -539,50 +259,35 @@ def main(argv: list[str] | None = None) -> int:
                 # whole run, so that its components add up to its total).
                 bd_runs = sorted(
                     (
-                        breakdown(rig, min(ls_seconds, 10.0), tmp_dir / "bd.mcap")
+                        breakdown(
+                            rig, min(ls_seconds, 10.0), tmp_dir / "bd.mcap", args.breakdown_clock
+                        )
                         for _ in range(BREAKDOWN_REPEATS)
                     ),
                     key=lambda run: run[1],
                 )
                 components[rig] = bd_runs[len(bd_runs) // 2]
 
-    print("## Lockstep runs (each: median over the repeats)")
-    print()
-    print(
-        "| rig | logging | speed, end to end (x real time) | wall per cycle (µs) "
-        "| loop alone, median 20-cycle window (x) | compute median / p99 (µs) |"
-    )
-    print("|---|---|---|---|---|---|")
-    stats: dict[str, dict[str, float]] = {}
-    for rig in RIGS:
-        on = median([r.speed_x for r in logged[rig]])
-        off = median([r.speed_x for r in unlogged[rig]])
-        stats[rig] = {
-            "compute_median": median([r.compute_median_us for r in logged[rig]]),
-            "compute_p99": median([r.compute_p99_us for r in logged[rig]]),
-            "speed_on": on,
-            "speed_off": off,
-            "window_on": median([r.window_speed_x for r in logged[rig]]),
-            "window_off": median([r.window_speed_x for r in unlogged[rig]]),
-            "bytes_per_s": median([r.mcap_bytes / r.sim_s for r in logged[rig]]),
-        }
-        for label, runs, speed in (("on", logged[rig], on), ("off", unlogged[rig], off)):
-            print(
-                f"| {rig} | {label} | {speed:.1f} "
-                f"(runs: {', '.join(f'{r.speed_x:.1f}' for r in runs)}) "
-                f"| {PERIOD_S / speed * 1e6:.0f} "
-                f"| {median([r.window_speed_x for r in runs]):.1f} "
-                f"| {median([r.compute_median_us for r in runs]):.1f} / "
-                f"{median([r.compute_p99_us for r in runs]):.1f} |"
-            )
-    print()
-    print(
-        "fixed cost of a run (a 1-cycle run_once; included in the wall times above): "
-        + ", ".join(f"{rig} {fixed_s[rig] * 1e3:.0f} ms" for rig in RIGS)
-    )
-    print()
-    print(f"## Real time, single rig, {rt_seconds:g} s at 200 Hz")
-    print()
+    stats = print_lockstep(logged, unlogged)
+    if boot is not None and imports is not None:
+        print("## Start-up (`hil run` spawned as a process)")
+        print()
+        print(
+            f"- spawn to the first Sync on the bus: median {median(boot.first_sync_s):.3f} s "
+            f"(runs: {', '.join(f'{v:.3f}' for v in boot.first_sync_s)}); CPU of a whole "
+            f"1-cycle run: median {median(boot.one_cycle_cpu_s):.3f} s"
+        )
+        print(
+            f"- whole `hil run --lockstep --duration 30 --no-live`: median "
+            f"{median(boot.whole_s):.3f} s wall (runs: "
+            f"{', '.join(f'{v:.3f}' for v in boot.whole_s)}), "
+            f"{median(boot.whole_cpu_s):.3f} s CPU"
+        )
+        total_ms = sum(ms for _p, ms in imports)
+        top = ", ".join(f"{p} {ms:.0f}" for p, ms in imports[:12])
+        print(f"- imports of a run (`-X importtime`, own time by package, ms): {total_ms:.0f} in")
+        print(f"  all; {top}")
+        print()
     print(
         f"machine alone (no hil code): time.sleep(1 ms) overshoot median "
         f"{jitter.sleep_median_us:.0f} µs, p99 {jitter.sleep_p99_us:.0f} µs, "
@@ -590,172 +295,87 @@ def main(argv: list[str] | None = None) -> int:
         f"{jitter.spin_gaps} gaps > 0.5 ms, the longest {jitter.spin_gap_max_us:.0f} µs"
     )
     print()
+    bare = Lateness(
+        cycles=bare_before.cycles + bare_after.cycles,
+        p99_us=max(bare_before.p99_us, bare_after.p99_us),
+        max_us=max(bare_before.max_us, bare_after.max_us),
+        median_us=(bare_before.median_us + bare_after.median_us) / 2,
+    )
     rt_runs = [("rig as is", rt)]
     if rt_relaxed is not None:
         trips = ", ".join(f"{k} = {v}" for k, v in RELAXED_TRIPS)
         rt_runs.append((f"trips relaxed ({trips})", rt_relaxed))
-    for label, r in rt_runs:
-        ended = f" — **ended early**: {r.error}" if r.error else ""
-        print(
-            f"- {label}: {r.cycles} cycles{ended}. Lateness p99 {r.late_p99_us:.1f} µs, "
-            f"max {r.late_max_us:.1f} µs, missed deadlines {r.missed}; compute median "
-            f"{r.compute_median_us:.1f} µs, p99 {r.compute_p99_us:.1f} µs; MCAP "
-            f"{r.mcap_bytes / max(r.seconds, PERIOD_S) / 1e3:.1f} kB/s"
-        )
-    print()
-
+    print_real_time(rt_seconds, rt_runs, bare, args.rt)
     if components:
-        print(
-            "## Where a lockstep cycle goes (logging on; own time per cycle; the median "
-            f"of {BREAKDOWN_REPEATS} instrumented runs)"
-        )
-        print()
-        print(
-            "The instrumented runs are slower than the timed ones (the wrappers' cost is "
-            "calibrated on a no-op and taken off, but not all of it); the shares are the "
-            "robust part."
-        )
-        print()
-        totals = {rig: components[rig][1] for rig in RIGS}
-        rest = {rig: totals[rig] - sum(components[rig][0].values()) for rig in RIGS}
-        ordered = sorted(
-            {label for per, _t, _o in components.values() for label in per},
-            key=lambda lb: -components[RIGS[0]][0].get(lb, 0.0),
-        )
-        print("| component | " + " | ".join(f"{rig} µs | {rig} %" for rig in RIGS) + " |")
-        print("|---|" + "---|---|" * len(RIGS))
-
-        def cells(values: dict[str, float]) -> str:
-            return " | ".join(
-                f"{values[rig]:.1f} | {100 * values[rig] / totals[rig]:.0f}" for rig in RIGS
-            )
-
-        for label in ordered:
-            per_rig = {rig: components[rig][0].get(label, 0.0) for rig in RIGS}
-            print(f"| {label} | {cells(per_rig)} |")
-        print(f"| loop itself (payload dicts, bookkeeping) | {cells(rest)} |")
-        print(
-            "| **total per cycle** (instrumented, less instrumentation) | "
-            + " | ".join(f"**{totals[rig]:.1f}** | 100" for rig in RIGS)
-            + " |"
-        )
-        print(
-            "| (instrumentation taken off) | "
-            + " | ".join(f"{components[rig][2]:.1f} | " for rig in RIGS)
-            + " |"
-        )
-        print(
-            "| (timed runs above: wall per cycle, logging on) | "
-            + " | ".join(f"{PERIOD_S / stats[rig]['speed_on'] * 1e6:.1f} | " for rig in RIGS)
-            + " |"
-        )
-        print()
-
-    def met(ok: bool) -> str:
-        return "yes" if ok else "**no**"
+        print_breakdown(components, args.breakdown_clock, stats)
 
     s, d = stats["single"], stats["double"]
     rows = [
         (
-            "compute median (lockstep, logging on)",
-            f"≤ {GOAL_COMPUTE_MEDIAN_US:g} µs",
-            fmt(s["compute_median"], " µs"),
-            fmt(d["compute_median"], " µs"),
-            met(max(s["compute_median"], d["compute_median"]) <= GOAL_COMPUTE_MEDIAN_US),
-        ),
-        (
-            "compute p99 (lockstep, logging on)",
-            f"≤ {GOAL_COMPUTE_P99_US:g} µs",
-            fmt(s["compute_p99"], " µs"),
-            fmt(d["compute_p99"], " µs"),
-            met(max(s["compute_p99"], d["compute_p99"]) <= GOAL_COMPUTE_P99_US),
-        ),
-        (
-            f"real-time lateness p99 (200 Hz, {rt_seconds:g} s)"
-            + (f" — ended early after {rt.cycles} cycles" if rt.error else ""),
-            f"≤ {GOAL_RT_LATE_P99_US:g} µs",
-            fmt(rt.late_p99_us, " µs"),
-            "—",
-            met(rt.late_p99_us <= GOAL_RT_LATE_P99_US and not rt.error),
-        ),
-        ("real-time lateness max", "reported", fmt(rt.late_max_us, " µs"), "—", "—"),
-        (
-            "real-time missed deadlines",
-            "0",
-            str(rt.missed),
-            "—",
-            met(rt.missed == 0 and not rt.error),
-        ),
-        (
-            "lockstep speed, logging on",
-            f"≥ {GOAL_LOCKSTEP_X:g}× real time",
+            "lockstep speed, logging on, wall",
+            "≥ 100× single, ≥ 80× double",
             fmt(s["speed_on"], "×"),
             fmt(d["speed_on"], "×"),
-            met(min(s["speed_on"], d["speed_on"]) >= GOAL_LOCKSTEP_X),
+            met(all(stats[r]["speed_on"] >= GOAL_LOCKSTEP_X[r] for r in RIGS)),
         ),
         (
-            "lockstep speed, logging off",
+            "lockstep speed, logging on, CPU",
+            "(same goal, one CPU to itself)",
+            fmt(s["cpu_on"], "×"),
+            fmt(d["cpu_on"], "×"),
+            met(all(stats[r]["cpu_on"] >= GOAL_LOCKSTEP_X[r] for r in RIGS)),
+        ),
+        (
+            "lockstep speed, logging off, wall / CPU",
             "reported",
-            fmt(s["speed_off"], "×"),
-            fmt(d["speed_off"], "×"),
+            f"{s['speed_off']:.1f}× / {s['cpu_off']:.1f}×",
+            f"{d['speed_off']:.1f}× / {d['cpu_off']:.1f}×",
             "—",
         ),
         (
-            "lockstep loop alone (median 20-cycle window), logging on / off",
-            "reported",
-            f"{s['window_on']:.1f}× / {s['window_off']:.1f}×",
-            f"{d['window_on']:.1f}× / {d['window_off']:.1f}×",
-            "—",
-        ),
-        (
-            "logging off / on speed ratio",
-            "reported",
-            fmt(s["speed_off"] / s["speed_on"], "", 2),
-            fmt(d["speed_off"] / d["speed_on"], "", 2),
-            "—",
+            "compute median / p99 (lockstep, logging on)",
+            f"≤ {GOAL_COMPUTE_MEDIAN_US:g} / {GOAL_COMPUTE_P99_US:g} µs",
+            f"{s['compute_median']:.1f} / {s['compute_p99']:.1f} µs",
+            f"{d['compute_median']:.1f} / {d['compute_p99']:.1f} µs",
+            met(
+                max(s["compute_median"], d["compute_median"]) <= GOAL_COMPUTE_MEDIAN_US
+                and max(s["compute_p99"], d["compute_p99"]) <= GOAL_COMPUTE_P99_US
+            ),
         ),
         (
             "MCAP bytes per second of run (lockstep)",
-            "reported",
+            f"≤ {GOAL_MCAP_BPS / 1e3:g} kB/s",
             f"{s['bytes_per_s'] / 1e3:.1f} kB/s",
             f"{d['bytes_per_s'] / 1e3:.1f} kB/s",
-            "—",
-        ),
-        (
-            "MCAP bytes per second of run (real time)",
-            "reported",
-            f"{rt.mcap_bytes / max(rt.seconds, PERIOD_S) / 1e3:.1f} kB/s",
-            "—",
-            "—",
+            met(max(s["bytes_per_s"], d["bytes_per_s"]) <= GOAL_MCAP_BPS),
         ),
     ]
-    if rt_relaxed is not None:
-        r = rt_relaxed
-        rows[5:5] = [
+    if boot is not None:
+        rows += [
             (
-                f"real-time lateness p99, trips relaxed ({r.cycles} cycles"
-                + (f", ended early: {r.error}" if r.error else "")
-                + ")",
-                f"≤ {GOAL_RT_LATE_P99_US:g} µs",
-                fmt(r.late_p99_us, " µs"),
+                "`hil run` spawn to first Sync",
+                f"≤ {GOAL_FIRST_SYNC_S:g} s",
+                fmt(median(boot.first_sync_s), " s", 3),
                 "—",
-                met(r.late_p99_us <= GOAL_RT_LATE_P99_US and not r.error),
+                met(median(boot.first_sync_s) <= GOAL_FIRST_SYNC_S),
             ),
             (
-                "real-time lateness max, trips relaxed",
-                "reported",
-                fmt(r.late_max_us, " µs"),
+                "whole `hil run --lockstep --duration 30`, wall",
+                f"≤ {GOAL_WHOLE_RUN_S:g} s",
+                fmt(median(boot.whole_s), " s", 3),
                 "—",
-                "—",
-            ),
-            (
-                "real-time missed deadlines, trips relaxed",
-                "0",
-                str(r.missed),
-                "—",
-                met(r.missed == 0 and not r.error),
+                met(median(boot.whole_s) <= GOAL_WHOLE_RUN_S),
             ),
         ]
+    rows.append(
+        (
+            "real-time lateness p99 / max, hil ÷ bare loop",
+            f"≤ {GOAL_RT_RATIO:g}×",
+            f"{rt.late_p99_us / bare.p99_us:.2f}× / {rt.late_max_us / bare.max_us:.2f}×",
+            "—",
+            met(rt.late_p99_us / bare.p99_us <= GOAL_RT_RATIO and not rt.error),
+        )
+    )
     print("## Summary")
     print()
     print("| figure | goal | measured (single) | measured (double) | goal met |")
