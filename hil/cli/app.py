@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -286,14 +287,20 @@ def _parse_pulse(text: str) -> dict[str, Any]:
 
 
 def _run_with_display(opts: Any, live: bool | None) -> None:
-    from rich.console import Console
-
-    from hil.cli.ui import LiveStatus, print_summary
     from hil.run.runner import run_once
 
-    console = Console()
-    show_live = console.is_terminal if live is None else live
-    status = LiveStatus(console, opts) if show_live else None
+    console: Any = None
+    status: Any = None
+    # rich (~90 ms of imports) only comes before the run if there is a live display;
+    # otherwise it is imported for the summary, after the run.
+    if live or (live is None and _may_be_terminal()):
+        from rich.console import Console
+
+        from hil.cli.ui import LiveStatus
+
+        console = Console()
+        if live or console.is_terminal:
+            status = LiveStatus(console, opts)
     result: Any = None
     stopper: list[Callable[[str], None]] = []
 
@@ -319,9 +326,24 @@ def _run_with_display(opts: Any, live: bool | None) -> None:
             status.stop()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
-    print_summary(console, result)
+    from rich.console import Console
+
+    from hil.cli.ui import print_summary
+
+    print_summary(console if console is not None else Console(), result)
     if result.error is not None:
         fail(result.error)
+
+
+def _may_be_terminal() -> bool:
+    """Whether rich might see a terminal on stdout (a tty, or rich told so by FORCE_TERMINAL
+    or TTY_COMPATIBLE); only then is rich asked before the run."""
+    return (
+        sys.stdout.isatty()
+        or "FORCE_TERMINAL" in os.environ
+        or "TTY_COMPATIBLE" in os.environ
+        or "JUPYTER_COLUMNS" in os.environ
+    )
 
 
 @cli.command()

@@ -115,6 +115,28 @@ class FrameCollector:
         return rx, tx
 
 
+def percentile(ordered: list[float], q: float) -> float:
+    """The ``q``-th percentile (0..100) of the ascending, non-empty ``ordered``, as
+    ``numpy.percentile``'s default (linear) method computes it, to the last bit; without
+    numpy, whose median and percentile import numpy.ma (~30 ms) at the end of every run."""
+    pos = (len(ordered) - 1) * (q / 100.0)
+    lo = math.floor(pos)
+    hi = min(lo + 1, len(ordered) - 1)
+    t = pos - lo
+    a, b = ordered[lo], ordered[hi]
+    diff = b - a
+    # numpy's _lerp: from the nearer end, so that t = 1 gives b exactly
+    return b - diff * (1.0 - t) if t >= 0.5 else a + diff * t
+
+
+def median(ordered: list[float]) -> float:
+    """The median of the ascending, non-empty ``ordered``, as ``numpy.median`` computes it
+    (the mean of the middle two for an even count)."""
+    n = len(ordered)
+    mid = n // 2
+    return ordered[mid] if n % 2 else (ordered[mid - 1] + ordered[mid]) / 2.0
+
+
 @dataclass
 class LoopStatus:
     """A snapshot for the live display."""
@@ -678,12 +700,13 @@ class ControlLoop:
         if n_valid:
             s.rms_theta_rad = tuple(math.sqrt(v / n_valid) for v in self._sq_sum)
         if self._late_us:
-            late = np.asarray(self._late_us)
-            comp = np.asarray(self._compute_us)
-            s.late_p99_us = float(np.percentile(late, 99))
-            s.late_max_us = float(late.max())
-            s.compute_median_us = float(np.median(comp))
-            s.compute_p99_us = float(np.percentile(comp, 99))
+            late = sorted(self._late_us)
+            s.late_p99_us = percentile(late, 99.0)
+            s.late_max_us = late[-1]
+            if self._compute_us:
+                comp = sorted(self._compute_us)
+                s.compute_median_us = median(comp)
+                s.compute_p99_us = percentile(comp, 99.0)
 
     @property
     def compute_us(self) -> list[float]:
