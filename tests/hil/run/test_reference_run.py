@@ -1,7 +1,7 @@
 """A fresh lockstep run gives the same deterministic log content as the committed reference.
 
 ``data/lockstep_reference.json`` was made by the command in its ``"command"`` field (run
-from the repository root, before the speed work of issue #13), digested by
+from the repository root on main at 18cc483, without the speed work of issue #13), digested by
 :func:`digest`: for every deterministic topic the number of messages, a SHA-256 of their
 decoded content and the first and last message in full (to show where a difference is).
 The CAN topics are compared by cycle, log time and each frame's id and data; wall-clock
