@@ -19,8 +19,11 @@ Timestamps (``Feedback.rx_time_s`` and the tap's ``t_s``) come from the card's
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 import time
+from collections.abc import Callable
+from typing import Final
 
 from drivers.errors import (
     CardTimeout,
@@ -53,6 +56,27 @@ from firmware_protocol.messages import (
 )
 
 __all__ = ["FramedCard"]
+
+_new_object = object.__new__
+
+
+def _feedback_slots() -> tuple[Callable[[Feedback, object], None], ...] | None:
+    """The slot setters of :class:`Feedback`, in field order, for building one a cycle
+    without the frozen dataclass's ``__init__`` (one ``object.__setattr__`` per field:
+    ~2 µs of a cycle); None (the ordinary constructor) unless it is a plain slotted
+    dataclass, checked here against the constructor on a sample."""
+    names = [f.name for f in dataclasses.fields(Feedback)]
+    if hasattr(Feedback, "__post_init__") or names != list(getattr(Feedback, "__slots__", ())):
+        return None
+    setters = tuple(getattr(Feedback, name).__set__ for name in names)
+    values = (7, 7, 0.5, (1, 2, 3, 4), (1, 2, 3, 4), (0.1,), (), 3, CardState.READY, 1.5)
+    fast = _new_object(Feedback)
+    for setter, value in zip(setters, values, strict=True):
+        setter(fast, value)
+    return setters if fast == Feedback(*values) else None
+
+
+_FEEDBACK_SLOTS: Final = _feedback_slots()
 
 
 class FramedCard(FramedSession):
@@ -192,18 +216,36 @@ class FramedCard(FramedSession):
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
-        return Feedback(
-            k=k,
-            seq=seq,
-            card_time_s=time_us * 1e-6,
-            counts=counts,
-            raw_counts=tuple(raw),
-            y=tuple([ax.to_si(counts[i]) for i, ax in enumerate(self._axes)]),
-            status=tuple(self._fb_status),  # type: ignore[arg-type]  # all four set
-            boot_counter=boot,
-            state=state,
-            rx_time_s=rx_time_s,
+        y = tuple([ax.to_si(counts[i]) for i, ax in enumerate(self._axes)])
+        status = tuple(self._fb_status)
+        if _FEEDBACK_SLOTS is None:
+            return Feedback(
+                k=k,
+                seq=seq,
+                card_time_s=time_us * 1e-6,
+                counts=counts,
+                raw_counts=tuple(raw),
+                y=y,
+                status=status,  # type: ignore[arg-type]  # all four set
+                boot_counter=boot,
+                state=state,
+                rx_time_s=rx_time_s,
+            )
+        fb = _new_object(Feedback)
+        set_k, set_seq, set_t, set_c, set_raw, set_y, set_st, set_boot, set_state, set_rx = (
+            _FEEDBACK_SLOTS
         )
+        set_k(fb, k)
+        set_seq(fb, seq)
+        set_t(fb, time_us * 1e-6)
+        set_c(fb, counts)
+        set_raw(fb, tuple(raw))
+        set_y(fb, y)
+        set_st(fb, status)
+        set_boot(fb, boot)
+        set_state(fb, state)
+        set_rx(fb, rx_time_s)
+        return fb
 
     def _transmit(self, arb_id: int, data: bytes) -> None:
         """Send an already built cyclic frame (Sync, Command)."""

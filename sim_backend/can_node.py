@@ -17,8 +17,9 @@ A firmware built with a fault plan (``CardFirmware(..., faults=...)``,
 :mod:`sim_backend.faults`) has its frames lost, delayed, muted, glitched or turned into
 error frames (bus-off) here.
 
-The firmware is guarded by one lock, so the host may read :meth:`truth_for`,
-:attr:`events` and :attr:`stats` while the real-time thread runs.
+The firmware is guarded by one lock while the real-time thread runs, so the host may read
+:meth:`truth_for`, :attr:`events` and :attr:`stats` from its own thread meanwhile; polled
+(cooperative), everything happens in one thread and the lock is not taken.
 """
 
 from __future__ import annotations
@@ -214,7 +215,6 @@ class SimCanNode(FirmwareNode):
         if self._thread is not None:
             raise RuntimeError("SimCanNode.poll() while its real-time thread is running")
         fw = self._fw
-        lock = self._lock
         recv = self._bus.recv
         faults = self._faults
         skip_s = self._skip_stalls_s
@@ -227,11 +227,13 @@ class SimCanNode(FirmwareNode):
                 # (and with it this card) was paused; let the card live skip_s of it.
                 self._skip_stall(wake - last - skip_s)
         now_s = self._clock() - self._t0
+        # No lock: polled, the card runs only in the caller's thread (the real-time thread,
+        # the one other user of the lock, is refused above), and every reader of its state
+        # (truth_for, events, stats) is that same thread.
         if not fw.lockstep:
-            with lock:
-                out = fw.advance_to(now_s)
-                if faults is not None:
-                    out = faults.tx(fw, out, now_s)
+            out = fw.advance_to(now_s)
+            if faults is not None:
+                out = faults.tx(fw, out, now_s)
             if out:
                 self._send(out)
         while True:
@@ -241,11 +243,10 @@ class SimCanNode(FirmwareNode):
             if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
                 self._skipped += 1
                 continue
-            with lock:
-                if faults is None:
-                    out = fw.handle(msg.arbitration_id, msg.data, now_s)
-                else:
-                    out = self._handle_faulty(faults, msg, now_s)
+            if faults is None:
+                out = fw.handle(msg.arbitration_id, msg.data, now_s)
+            else:
+                out = self._handle_faulty(faults, msg, now_s)
             if out:
                 self._send(out)
 
