@@ -47,6 +47,7 @@ from hil.control.controllers.base import Controller, Measurement
 from hil.control.estimator import BackwardDifference, sample_periods
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
 from hil.control.shutdown import ShutdownMixin
+from hil.control.stats import median, percentile
 from hil.errors import (
     CardError,
     CardTimeout,
@@ -107,28 +108,6 @@ class FrameCollector:
         rx, tx = self.rx, self.tx
         self.rx, self.tx = [], []
         return rx, tx
-
-
-def percentile(ordered: list[float], q: float) -> float:
-    """The ``q``-th percentile (0..100) of the ascending, non-empty ``ordered``, as
-    ``numpy.percentile``'s default (linear) method computes it, to the last bit; without
-    numpy, whose median and percentile import numpy.ma (~30 ms) at the end of every run."""
-    pos = (len(ordered) - 1) * (q / 100.0)
-    lo = math.floor(pos)
-    hi = min(lo + 1, len(ordered) - 1)
-    t = pos - lo
-    a, b = ordered[lo], ordered[hi]
-    diff = b - a
-    # numpy's _lerp: from the nearer end, so that t = 1 gives b exactly
-    return b - diff * (1.0 - t) if t >= 0.5 else a + diff * t
-
-
-def median(ordered: list[float]) -> float:
-    """The median of the ascending, non-empty ``ordered``, as ``numpy.median`` computes it
-    (the mean of the middle two for an even count)."""
-    n = len(ordered)
-    mid = n // 2
-    return ordered[mid] if n % 2 else (ordered[mid - 1] + ordered[mid]) / 2.0
 
 
 @dataclass

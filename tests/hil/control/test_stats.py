@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hil.control.loop import median, percentile
+from hil.control.stats import median, percentile
 
 values = st.lists(
     st.floats(min_value=0.0, max_value=1e7, allow_nan=False), min_size=1, max_size=300
