@@ -1,0 +1,177 @@
+"""Build the C card firmware (``firmware_protocol/c/``) as a host shared library.
+
+The C sources are the card's side of the protocol for a microcontroller; on the host
+they are compiled with the system C compiler into a shared library that ctypes loads
+(:mod:`sim_backend.c_firmware`, the codec tests). Nothing in :mod:`firmware_protocol`
+imports this module: the protocol package works without a compiler.
+
+The library is compiled on first use into a cache directory and named by a hash of the
+sources, the compiler and the flags, so an edit of a ``.c`` file (editable installs) is
+picked up by the next run, and two processes building at once both end with a complete
+file (each compiles to a temporary name, then renames it into place).
+
+Stdlib only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Final
+
+__all__ = [
+    "SOURCES",
+    "STRICT_WARNINGS",
+    "CBuildError",
+    "CCompilerUnavailable",
+    "build_shared",
+    "cache_dir",
+    "find_compiler",
+    "source_dir",
+]
+
+_log = logging.getLogger(__name__)
+
+SOURCES: Final = ("hil_protocol.c", "hil_card.c")
+"""The C files of the firmware, in ``firmware_protocol/c/``."""
+
+STRICT_WARNINGS: Final = (
+    "-std=c99",
+    "-pedantic",
+    "-Wall",
+    "-Wextra",
+    "-Wconversion",
+    "-Wsign-conversion",
+    "-Wshadow",
+    "-Wstrict-prototypes",
+    "-Wmissing-prototypes",
+)
+"""Warnings the sources are kept clean of (CI builds them with ``-Werror``)."""
+
+_COMPILERS: Final = ("cc", "gcc", "clang")
+
+
+class CCompilerUnavailable(RuntimeError):
+    """No C compiler on this machine: the C firmware cannot be built."""
+
+
+class CBuildError(RuntimeError):
+    """The C compiler failed; the message carries its output."""
+
+
+def source_dir() -> Path:
+    """The directory of the C sources (``firmware_protocol/c``)."""
+    return Path(__file__).resolve().with_name("c")
+
+
+def find_compiler() -> list[str] | None:
+    """The C compiler command: ``$CC`` (may carry arguments) if set, else the first of
+    ``cc``, ``gcc``, ``clang`` on PATH; None if there is none."""
+    env = os.environ.get("CC", "").strip()
+    if env:
+        argv = shlex.split(env)
+        path = shutil.which(argv[0])
+        return [path, *argv[1:]] if path else None
+    for name in _COMPILERS:
+        path = shutil.which(name)
+        if path:
+            return [path]
+    return None
+
+
+def cache_dir() -> Path:
+    """Where built libraries are kept: ``$HIL_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/hil``, else ``~/.cache/hil``."""
+    env = os.environ.get("HIL_CACHE_DIR")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg) if xdg else Path.home() / ".cache"
+    return base / "hil"
+
+
+def _suffix() -> str:
+    if sys.platform == "darwin":
+        return ".dylib"
+    if sys.platform == "win32":
+        return ".dll"
+    return ".so"
+
+
+def build_shared(
+    out_dir: Path | None = None,
+    *,
+    sources: Sequence[str] = SOURCES,
+    extra_flags: Sequence[str] = (),
+    werror: bool = False,
+) -> Path:
+    """Compile the firmware into a shared library (or reuse an identical earlier build).
+
+    Args:
+        out_dir: where to put it; None: :func:`cache_dir` (a fresh temporary directory
+            if that cannot be created).
+        sources: the C files to compile, names in :func:`source_dir` (the codec alone is
+            ``("hil_protocol.c",)``).
+        extra_flags: more compiler flags (e.g. ``-DHIL_...``).
+        werror: turn warnings into errors (the CI check; off for users, so that a new
+            compiler's new warning does not stop a run).
+
+    Returns:
+        The library's path.
+
+    Raises:
+        CCompilerUnavailable: no C compiler (``--firmware c needs a C compiler``).
+        CBuildError: the compiler failed.
+    """
+    cc = find_compiler()
+    if cc is None:
+        raise CCompilerUnavailable(
+            "--firmware c needs a C compiler (none of $CC, cc, gcc, clang found on PATH)"
+        )
+    src = source_dir()
+    flags = [*STRICT_WARNINGS, "-O2", "-fPIC", "-shared", *extra_flags]
+    if werror:
+        flags.append("-Werror")
+    digest = hashlib.sha256()
+    headers = sorted(p.name for p in src.glob("*.h"))
+    for name in (*sources, *headers):
+        digest.update(name.encode())
+        digest.update((src / name).read_bytes())
+    digest.update("\0".join([*cc, *flags]).encode())
+    name = f"libhilcard-{digest.hexdigest()[:16]}{_suffix()}"
+
+    target_dir = out_dir if out_dir is not None else cache_dir()
+    try:
+        target_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        if out_dir is not None:
+            raise
+        _log.warning("cannot create %s (%s): building in a temporary directory", target_dir, err)
+        target_dir = Path(tempfile.mkdtemp(prefix="hil-cfirmware-"))
+    target = target_dir / name
+    if target.is_file():
+        return target
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", dir=target_dir)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    cmd = [*cc, *flags, "-I", str(src), *(str(src / s) for s in sources), "-o", str(tmp)]
+    _log.info("building the C firmware: %s", shlex.join(cmd))
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise CBuildError(
+                f"building the C firmware failed (exit {proc.returncode}): "
+                f"{shlex.join(cmd)}\n{proc.stdout}{proc.stderr}".rstrip()
+            )
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return target
