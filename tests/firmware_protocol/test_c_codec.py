@@ -479,3 +479,12 @@ def test_sources_are_in_the_package() -> None:
     src = c_build.source_dir()
     assert (src / "hil_protocol.h").is_file() and (src / "hil_protocol.c").is_file()
     assert Path(fp.__file__).parent / "c" == src
+
+
+def test_whole_firmware_builds_warning_free(tmp_path: Path) -> None:
+    if c_build.find_compiler() is None:
+        pytest.skip("no C compiler ($CC, cc, gcc or clang) on this machine")
+    # codec and state machine, -Wall -Wextra -pedantic -Wconversion ... -Werror
+    lib = ctypes.CDLL(str(c_build.build_shared(tmp_path, werror=True)))
+    lib.hil_card_sizeof.restype = ctypes.c_size_t
+    assert lib.hil_card_sizeof() > 0
