@@ -327,6 +327,8 @@ class CFirmware:
         self._frame = _Frame()
         self._frame_data = ctypes.addressof(self._frame) + _Frame.data.offset
         self._stats_buf = _Stats()
+        # The C card counts since its boot; these are since construction (as CardFirmware).
+        self._stats_before_boot = FirmwareStats()
         size = int(self._lib.hil_card_sizeof())
         self._card = (ctypes.c_uint64 * ((size + 7) // 8))()
         self._card_p = ctypes.cast(self._card, ctypes.c_void_p)
@@ -587,6 +589,7 @@ class CFirmware:
         initialised again with ``boot_counter`` + 1; the plant keeps moving."""
         self._boot = (self._boot + 1) & 0xFF
         self._boot_tick = self._ticks
+        self._stats_before_boot = self.stats
         self._out = []  # hil_card_init transmits nothing
         self._boot_card()
         self._event("reboot", f"card rebooted, boot_counter={self._boot}, drive disabled")
@@ -633,18 +636,19 @@ class CFirmware:
 
     @property
     def stats(self) -> FirmwareStats:
-        """A snapshot of the C card's frame counters."""
+        """A snapshot of the C card's frame counters, summed over its boots."""
         s = self._stats_buf
         self._lib.hil_card_get_stats(self._card_p, ctypes.byref(s))
+        b = self._stats_before_boot
         return FirmwareStats(
-            frames_rx=s.frames_rx,
-            malformed=s.malformed,
-            foreign=s.foreign,
-            ignored_frames=s.ignored_frames,
-            ignored_commands=s.ignored_commands,
-            syncs=s.syncs,
-            commands=s.commands,
-            faults_latched=s.faults_latched,
+            frames_rx=b.frames_rx + s.frames_rx,
+            malformed=b.malformed + s.malformed,
+            foreign=b.foreign + s.foreign,
+            ignored_frames=b.ignored_frames + s.ignored_frames,
+            ignored_commands=b.ignored_commands + s.ignored_commands,
+            syncs=b.syncs + s.syncs,
+            commands=b.commands + s.commands,
+            faults_latched=b.faults_latched + s.faults_latched,
         )
 
     @property
