@@ -19,6 +19,7 @@ from types import TracebackType
 from typing import ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
+from sim_backend.c_firmware import CFirmware
 from sim_backend.firmware import CardEvent, CardFirmware, FirmwareStats, Frame
 from sim_backend.physics import Truth
 
@@ -57,7 +58,7 @@ class FirmwareNode(abc.ABC):
     def __init__(
         self, firmware: CardFirmware, *, rx_timeout_s: float, clock: Callable[[], float]
     ) -> None:
-        if not isinstance(firmware, CardFirmware):
+        if not isinstance(firmware, CardFirmware | CFirmware):
             raise TypeError(self._BAD_FIRMWARE.format(type(firmware).__name__))
         if not rx_timeout_s > 0.0:
             raise ValueError(f"rx_timeout_s must be > 0, got {rx_timeout_s!r}")

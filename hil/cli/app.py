@@ -210,6 +210,14 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="Live status display [default: on when stdout is a terminal].",
 )
 @fault_option
+@click.option(
+    "--firmware",
+    type=click.Choice(["python", "c"]),
+    default="python",
+    show_default=True,
+    help="Simulated card: its firmware, the Python model or the portable C one "
+    "(firmware_protocol/c; built on first use, needs a C compiler).",
+)
 def run(
     backend: str,
     rig_name: str,
@@ -226,6 +234,7 @@ def run(
     pulses: tuple[str, ...],
     live: bool | None,
     faults: tuple[str, ...],
+    firmware: str,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
     from hil.rig.config import parse_assignment
@@ -249,6 +258,7 @@ def run(
             assignments=tuple(parse_assignment(a) for a in assignments),
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
+            sim_options={"firmware": firmware} if firmware != "python" else {},
         )
         _run_with_display(opts, live)
 

@@ -181,7 +181,12 @@ def open_backend(
     """
     axes = axis_configs(rig)
     sim_kw = dict(sim_options or {})
+    firmware_name = sim_kw.pop("firmware", "python")
+    if firmware_name not in ("python", "c"):
+        raise ConfigError(f"--firmware must be python or c, got {firmware_name!r}")
     if not is_simulated(uri):
+        if firmware_name != "python":
+            raise ConfigError(f"--firmware needs a simulated backend (vcan), not '{uri}'")
         if lockstep:
             raise ConfigError(f"--lockstep needs a simulated backend (vcan), not '{uri}'")
         if sim_kw.get("faults"):
@@ -194,6 +199,15 @@ def open_backend(
     from sim_backend.can_node import SimCanNode
     from sim_backend.firmware import CardFirmware
 
+    firmware_cls: Any = CardFirmware
+    if firmware_name == "c":
+        from sim_backend.c_firmware import CFirmware, CFirmwareUnavailable, load_library
+
+        try:
+            load_library()  # builds it on first use: fail before anything is opened
+        except CFirmwareUnavailable as err:
+            raise BackendUnavailable(str(err)) from err
+        firmware_cls = CFirmware
     params = sim_params(rig)
     firmware_kw: dict[str, Any] = {
         "disturbances": pulse_disturbances(rig),
@@ -224,7 +238,7 @@ def open_backend(
         host_bus = make_bus()
     except (can.CanError, OSError, ImportError) as err:
         raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
-    firmware = CardFirmware(
+    firmware = firmware_cls(
         params,
         node_id=rig.node_id,
         lockstep=lockstep,
