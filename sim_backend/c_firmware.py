@@ -1,8 +1,10 @@
 """The C card firmware (``firmware_protocol/c/hil_card.c``) on the simulated rig.
 
 :class:`CFirmware` is a drop-in for :class:`sim_backend.firmware.CardFirmware`: the same
-constructor, ``handle``/``advance_to`` and accessors, but the card's state machine is the
-portable C one that a real card runs, loaded as a shared library with ctypes. Its
+constructor, ``handle``/``advance_to`` and accessors (both are a
+:class:`sim_backend.firmware_api.Firmware`), but the card's state machine is the
+portable C one that a real card runs, loaded as a shared library with ctypes
+(:mod:`sim_backend.c_bindings`). Its
 hardware interface (``hil_hal_t``) is implemented here on the project's own pendulum
 physics (:class:`sim_backend.physics.CartPendulum`):
 
@@ -23,7 +25,7 @@ lockstep each Sync after the first first advances exactly one period, then the C
 latches. So at the default 1 kHz sub-step rate the C card's clock, watchdog and
 heartbeat fall on exactly the sub-steps of the Python card's.
 
-The library is compiled on first use (:func:`firmware_protocol.c_build.build_shared`)
+The library is compiled on first use (:func:`sim_backend.c_bindings.load_library`)
 unless ``$HIL_CFIRMWARE_LIB`` names a prebuilt one; without a C compiler construction
 raises :class:`CFirmwareUnavailable` ("--firmware c needs a C compiler ...").
 """
@@ -33,8 +35,6 @@ from __future__ import annotations
 import ctypes
 import logging
 import math
-import os
-import threading
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from pathlib import Path
@@ -42,7 +42,6 @@ from typing import Any, Final
 
 import numpy as np
 
-from firmware_protocol import c_build
 from firmware_protocol.messages import (
     AXIS_COUNT,
     PROTOCOL_VERSION,
@@ -52,183 +51,55 @@ from firmware_protocol.messages import (
     FaultCode,
     MessageId,
 )
-from sim_backend.faults import Fault, FaultInjector, FaultPlan, as_plan
-from sim_backend.firmware import (
-    DEFAULT_WATCHDOG_TIMEOUT_MS,
-    TRUTH_HISTORY,
+from sim_backend.c_bindings import (
+    DECODE_ERROR_TEXT,
+    LIBRARY_ENV,
+    CConfig,
+    CEvent,
+    CFirmwareUnavailable,
+    CFrame,
+    CHal,
+    CStats,
+    DriveEnableFn,
+    DriveSetpointFn,
+    EventFn,
+    EventKind,
+    FaultCause,
+    LatchFn,
+    NowUsFn,
+    ReadLimitsFn,
+    SendFn,
+    limit_bits,
+    load_library,
+)
+from sim_backend.card_types import (
     CardEvent,
     FirmwareStats,
     Frame,
     InitialState,
     PulseDisturbance,
-    _check_u8_tuple,
-    _split_initial_state,
+    check_node_id,
+    check_u8_tuple,
+    check_watchdog_ms,
+    pulse_windows,
+    split_initial_state,
 )
+from sim_backend.fault_plan import Fault, FaultPlan, as_plan
+from sim_backend.faults import FaultInjector
+from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS, TRUTH_HISTORY
 from sim_backend.params import SimParams
-from sim_backend.physics import CartPendulum, Truth
+from sim_backend.physics import CartPendulum
+from sim_backend.truth import Truth
 
+# The library's loader is sim_backend.c_bindings'; re-exported for CFirmware's users.
 __all__ = ["LIBRARY_ENV", "CFirmware", "CFirmwareUnavailable", "load_library"]
 
 _log = logging.getLogger(__name__)
-
-LIBRARY_ENV: Final = "HIL_CFIRMWARE_LIB"
-"""Environment variable naming a prebuilt library (skips the compiler)."""
 
 _EVENT_HISTORY: Final = 10_000
 _MALFORMED_LOG_FIRST: Final = 20
 _MALFORMED_LOG_EVERY: Final = 1000
 _DRIVE_MASK: Final = 0x01  # only axis 0 (the cart) has a drive, as on the Python card
-
-
-class CFirmwareUnavailable(RuntimeError):
-    """The C firmware cannot be built or loaded (no C compiler, a failed build)."""
-
-
-# --- the C types (hil_protocol.h, hil_card.h) ---------------------------------------
-
-_u8, _u16, _u32, _i32 = ctypes.c_uint8, ctypes.c_uint16, ctypes.c_uint32, ctypes.c_int32
-
-
-class _Frame(ctypes.Structure):
-    _fields_ = [("id", _u16), ("dlc", _u8), ("data", _u8 * 8)]
-
-
-class _Event(ctypes.Structure):
-    _fields_ = [
-        ("kind", _u8),
-        ("axis", _u8),
-        ("code", _u8),
-        ("mask", _u8),
-        ("cause", _u8),
-        ("reason", _u8),
-        ("can_id", _u16),
-        ("time_us", _u32),
-    ]
-
-
-_NOW_US = ctypes.CFUNCTYPE(_u32, ctypes.c_void_p)
-_LATCH = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(_i32))
-_READ_LIMITS = ctypes.CFUNCTYPE(_u8, ctypes.c_void_p)
-_DRIVE_ENABLE = ctypes.CFUNCTYPE(None, ctypes.c_void_p, _u8, ctypes.c_bool)
-_DRIVE_SETPOINT = ctypes.CFUNCTYPE(None, ctypes.c_void_p, _u8, _u8, _i32)
-_SEND = ctypes.CFUNCTYPE(ctypes.c_bool, ctypes.c_void_p, ctypes.POINTER(_Frame))
-_EVENT = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(_Event))
-
-
-class _Hal(ctypes.Structure):
-    _fields_ = [
-        ("ctx", ctypes.c_void_p),
-        ("now_us", _NOW_US),
-        ("latch_encoders", _LATCH),
-        ("read_limits", _READ_LIMITS),
-        ("drive_enable", _DRIVE_ENABLE),
-        ("drive_setpoint", _DRIVE_SETPOINT),
-        ("send", _SEND),
-        ("event", _EVENT),
-    ]
-
-
-class _Config(ctypes.Structure):
-    _fields_ = [
-        ("node_id", _u8),
-        ("boot_counter", _u8),
-        ("drive_mask", _u8),
-        ("fw_major", _u8),
-        ("fw_minor", _u8),
-        ("fw_patch", _u8),
-        ("proto_major", _u8),
-        ("proto_minor", _u8),
-        ("watchdog_ms", _u16),
-    ]
-
-
-class _Stats(ctypes.Structure):
-    _fields_ = [
-        (name, _u32)
-        for name in (
-            "frames_rx",
-            "malformed",
-            "foreign",
-            "ignored_frames",
-            "ignored_commands",
-            "syncs",
-            "commands",
-            "faults_latched",
-            "tx_failed",
-        )
-    ]
-
-
-_EVENT_FAULT, _EVENT_ENABLE, _EVENT_DISABLE, _EVENT_CLEAR, _EVENT_MALFORMED = 1, 2, 3, 4, 5
-_EVENT_TX_FAILED = 6
-_CAUSE_WATCHDOG, _CAUSE_LIMIT, _CAUSE_ESTOP, _CAUSE_PORT = 1, 2, 3, 4
-_ERROR_TEXT: Final = {
-    1: "not an 11-bit id",
-    2: "node id 0",
-    3: "unknown function",
-    4: "wrong length",
-    5: "field out of range",
-}
-_LIMIT_MIN_AXIS0: Final = 0x01
-_LIMIT_MAX_AXIS0: Final = 0x10
-
-_LIB_LOCK = threading.Lock()
-_LIBS: dict[str, ctypes.CDLL] = {}
-
-
-def _declare(lib: ctypes.CDLL) -> None:
-    p = ctypes.c_void_p
-    signatures: dict[str, tuple[Any, list[Any]]] = {
-        "hil_card_sizeof": (ctypes.c_size_t, []),
-        "hil_card_init": (ctypes.c_int, [p, ctypes.POINTER(_Hal), ctypes.POINTER(_Config)]),
-        "hil_card_start": (None, [p]),
-        "hil_card_rx": (None, [p, ctypes.POINTER(_Frame)]),
-        "hil_card_poll": (None, [p]),
-        "hil_card_us_until_due": (_u32, [p, _u32]),
-        "hil_card_fault": (ctypes.c_int, [p, _u8, _u8]),
-        "hil_card_state": (_u8, [p]),
-        "hil_card_fault_mask": (_u8, [p]),
-        "hil_card_enabled_mask": (_u8, [p]),
-        "hil_card_fault_of": (_u8, [p, _u8]),
-        "hil_card_watchdog_ms": (_u16, [p]),
-        "hil_card_last_host_heartbeat": (ctypes.c_int, [p]),
-        "hil_card_get_stats": (None, [p, ctypes.POINTER(_Stats)]),
-    }
-    for name, (restype, argtypes) in signatures.items():
-        fn = getattr(lib, name)
-        fn.restype = restype
-        fn.argtypes = argtypes
-
-
-def load_library(path: str | Path | None = None) -> ctypes.CDLL:
-    """The C firmware as a loaded library (built on first use, then cached).
-
-    Args:
-        path: a prebuilt library; None: ``$HIL_CFIRMWARE_LIB`` if set, else build
-            (:func:`firmware_protocol.c_build.build_shared`, cached by source hash).
-
-    Raises:
-        CFirmwareUnavailable: no C compiler, the build failed, or the library cannot
-            be loaded.
-    """
-    if path is None:
-        env = os.environ.get(LIBRARY_ENV)
-        path = Path(env) if env else None
-    with _LIB_LOCK:
-        try:
-            built = Path(path) if path is not None else c_build.build_shared()
-        except (c_build.CCompilerUnavailable, c_build.CBuildError, OSError) as err:
-            raise CFirmwareUnavailable(str(err)) from err
-        key = str(built)
-        lib = _LIBS.get(key)
-        if lib is None:
-            try:
-                lib = ctypes.CDLL(key)
-                _declare(lib)
-            except (OSError, AttributeError) as err:
-                raise CFirmwareUnavailable(f"cannot load the C firmware {key}: {err}") from err
-            _LIBS[key] = lib
-        return lib
 
 
 class CFirmware:
@@ -261,19 +132,11 @@ class CFirmware:
         faults: FaultPlan | Sequence[str | Fault] | None = None,
         library: str | Path | None = None,
     ) -> None:
-        node = params.node_id if node_id is None else node_id
-        if isinstance(node, bool) or not isinstance(node, int) or not 1 <= node <= 15:
-            raise ValueError(f"node_id must be 1..15, got {node!r}")
-        self._proto = _check_u8_tuple("protocol_version", protocol_version, 2)
-        self._fw = _check_u8_tuple("fw_version", fw_version, 3)
-        (boot,) = _check_u8_tuple("boot_counter", (boot_counter,), 1)
-        if (
-            isinstance(watchdog_timeout_ms, bool)
-            or not isinstance(watchdog_timeout_ms, int)
-            or not 10 <= watchdog_timeout_ms <= 60_000
-        ):
-            raise ValueError(f"watchdog_timeout_ms must be 10..60000, got {watchdog_timeout_ms!r}")
-        self._default_wd_ms = watchdog_timeout_ms
+        node = check_node_id(params.node_id if node_id is None else node_id)
+        self._proto = check_u8_tuple("protocol_version", protocol_version, 2)
+        self._fw = check_u8_tuple("fw_version", fw_version, 3)
+        (boot,) = check_u8_tuple("boot_counter", (boot_counter,), 1)
+        self._default_wd_ms = check_watchdog_ms(watchdog_timeout_ms)
 
         self.params = params
         self.node_id = node
@@ -283,7 +146,7 @@ class CFirmware:
             raise ValueError("give initial_state or initial_angle_rad, not both")
         if initial_state is None:
             initial_state = 0.0 if initial_angle_rad is None else float(initial_angle_rad)
-        x, xd, ths, thds = _split_initial_state(initial_state, self._phys.n_links)
+        x, xd, ths, thds = split_initial_state(initial_state, self._phys.n_links)
         self._phys.set_state(x, xd, ths, thds)
         self._rng = np.random.default_rng(seed)
         plan = as_plan(faults)
@@ -296,15 +159,7 @@ class CFirmware:
         self._h_s = 1.0 / params.rk4_hz
         self._us_per_tick = 1e6 / params.rk4_hz
         self._ticks_per_period = params.substeps_per_period
-        self._pulses = tuple(
-            (
-                round(d.t_start_s * params.rk4_hz),
-                round((d.t_start_s + d.width_s) * params.rk4_hz),
-                d.target == "pole",
-                float(d.force_N),
-            )
-            for d in disturbances
-        )
+        self._pulses = pulse_windows(disturbances, params.rk4_hz)
         self._ticks = 0
         self._synced = False
         self._boot = boot
@@ -324,24 +179,24 @@ class CFirmware:
 
         self._sync_id = MessageId.SYNC << 4 | node
         self._clear_fault_id = MessageId.CLEAR_FAULT << 4 | node
-        self._frame = _Frame()
-        self._frame_data = ctypes.addressof(self._frame) + _Frame.data.offset
-        self._stats_buf = _Stats()
+        self._frame = CFrame()
+        self._frame_data = ctypes.addressof(self._frame) + CFrame.data.offset
+        self._stats_buf = CStats()
         # The C card counts since its boot; these are since construction (as CardFirmware).
         self._stats_before_boot = FirmwareStats()
         size = int(self._lib.hil_card_sizeof())
         self._card = (ctypes.c_uint64 * ((size + 7) // 8))()
         self._card_p = ctypes.cast(self._card, ctypes.c_void_p)
         # The callbacks must outlive the card: they are kept in the HAL struct here.
-        self._hal = _Hal(
+        self._hal = CHal(
             None,
-            _NOW_US(self._cb_now_us),
-            _LATCH(self._cb_latch),
-            _READ_LIMITS(self._cb_read_limits),
-            _DRIVE_ENABLE(self._cb_drive_enable),
-            _DRIVE_SETPOINT(self._cb_drive_setpoint),
-            _SEND(self._cb_send),
-            _EVENT(self._cb_event),
+            NowUsFn(self._cb_now_us),
+            LatchFn(self._cb_latch),
+            ReadLimitsFn(self._cb_read_limits),
+            DriveEnableFn(self._cb_drive_enable),
+            DriveSetpointFn(self._cb_drive_setpoint),
+            SendFn(self._cb_send),
+            EventFn(self._cb_event),
         )
         self._boot_card()
 
@@ -373,7 +228,7 @@ class CFirmware:
 
     def _cb_read_limits(self, _ctx: Any) -> int:
         lim_min, lim_max = self._phys.limit_switches()
-        return (_LIMIT_MIN_AXIS0 if lim_min else 0) | (_LIMIT_MAX_AXIS0 if lim_max else 0)
+        return limit_bits(0, lim_min, lim_max)
 
     def _cb_drive_enable(self, _ctx: Any, axis: int, enable: bool) -> None:
         try:
@@ -414,29 +269,29 @@ class CFirmware:
         axes = [str(a) for a in range(AXIS_COUNT) if mask >> a & 1]
         return ("axis " if len(axes) == 1 else "axes ") + ", ".join(axes)
 
-    def _on_event(self, ev: _Event) -> None:
+    def _on_event(self, ev: CEvent) -> None:
         kind = ev.kind
-        if kind == _EVENT_FAULT:
+        if kind == EventKind.FAULT:
             fault = FaultCode(ev.code)
-            if ev.cause == _CAUSE_WATCHDOG:
+            if ev.cause == FaultCause.WATCHDOG:
                 why = f"command watchdog: no Command for {self.watchdog_timeout_ms} ms"
-            elif ev.cause == _CAUSE_LIMIT:
+            elif ev.cause == FaultCause.LIMIT:
                 side = "min" if fault is FaultCode.LIMIT_MIN else "max"
                 why = f"{side} limit switch pressed at x={self._phys.truth().x_m:+.4f} m"
-            elif ev.cause == _CAUSE_ESTOP:
+            elif ev.cause == FaultCause.ESTOP:
                 why = f"EStop received, reason={ev.reason}"
             else:
                 why = self._port_message
             text = f"axis {ev.axis}: {fault.name} latched, drive disabled ({why})"
             self._event(fault.name.lower(), text)
             _log.warning("card %d at t=%.3f s: %s", self.node_id, self.time_s, text)
-        elif kind == _EVENT_ENABLE:
+        elif kind == EventKind.ENABLE:
             self._event("enable", f"{self._axes(ev.mask)} drive enabled")
             _log.info("card %d: %s drive enabled", self.node_id, self._axes(ev.mask))
-        elif kind == _EVENT_DISABLE:
+        elif kind == EventKind.DISABLE:
             self._event("disable", f"{self._axes(ev.mask)} drive disabled by the host")
             _log.info("card %d: %s drive disabled", self.node_id, self._axes(ev.mask))
-        elif kind == _EVENT_CLEAR:
+        elif kind == EventKind.CLEAR:
             before = self._cleared_from
             cleared = [
                 f"axis {a} {before[a].name}" if before else f"axis {a}"
@@ -444,7 +299,7 @@ class CFirmware:
                 if ev.mask >> a & 1
             ]
             self._event("clear_fault", "cleared " + ", ".join(cleared))
-        elif kind == _EVENT_MALFORMED:
+        elif kind == EventKind.MALFORMED:
             self._malformed_logged += 1
             n = self._malformed_logged
             if n <= _MALFORMED_LOG_FIRST or n % _MALFORMED_LOG_EVERY == 0:
@@ -452,16 +307,16 @@ class CFirmware:
                     "card %d: malformed frame 0x%03X dropped (%s) [%d so far]",
                     self.node_id,
                     ev.can_id,
-                    _ERROR_TEXT.get(ev.code, f"error {ev.code}"),
+                    DECODE_ERROR_TEXT.get(ev.code, f"error {ev.code}"),
                     n,
                 )
-        elif kind == _EVENT_TX_FAILED:  # never: _cb_send always queues
+        elif kind == EventKind.TX_FAILED:  # never: _cb_send always queues
             _log.error("card %d: frame 0x%03X not sent", self.node_id, ev.can_id)
 
     # --- booting ----------------------------------------------------------------------
 
     def _boot_card(self) -> None:
-        config = _Config(
+        config = CConfig(
             self.node_id,
             self._boot,
             _DRIVE_MASK,

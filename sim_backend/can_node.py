@@ -1,4 +1,4 @@
-"""Put a simulated card (:class:`sim_backend.firmware.CardFirmware`) on a python-can bus.
+"""Put a simulated card (a :class:`sim_backend.firmware_api.Firmware`) on a python-can bus.
 
 Two ways to run it:
 
@@ -31,8 +31,9 @@ from typing import Any, ClassVar, Final
 
 import can
 
+from sim_backend.card_types import Frame
 from sim_backend.faults import ERROR_FRAME, FaultInjector, RxVerdict
-from sim_backend.firmware import CardFirmware, Frame
+from sim_backend.firmware_api import Firmware
 from sim_backend.node import FirmwareNode
 
 __all__ = ["DEFAULT_RX_TIMEOUT_S", "SimCanNode"]
@@ -131,7 +132,7 @@ def _error_frame() -> can.Message:
 
 
 class SimCanNode(FirmwareNode):
-    """A :class:`CardFirmware` attached to a python-can bus.
+    """A card's :class:`Firmware` attached to a python-can bus.
 
     Args:
         bus: any ``can.BusABC`` (tests use ``can.Bus(interface="virtual", channel=...)``).
@@ -147,7 +148,7 @@ class SimCanNode(FirmwareNode):
             process, which pauses with it; None (default) keeps strict wall time.
 
     Raises:
-        TypeError: ``firmware`` is not a :class:`CardFirmware` (e.g. swapped arguments).
+        TypeError: ``firmware`` is not a :class:`Firmware` (e.g. swapped arguments).
         ValueError: ``rx_timeout_s`` not positive, or the firmware's fault plan has a
             fault a CAN bus cannot carry (``corrupt``).
     """
@@ -159,7 +160,7 @@ class SimCanNode(FirmwareNode):
     def __init__(
         self,
         bus: can.BusABC,
-        firmware: CardFirmware,
+        firmware: Firmware,
         *,
         owns_bus: bool = False,
         rx_timeout_s: float = DEFAULT_RX_TIMEOUT_S,
@@ -182,7 +183,7 @@ class SimCanNode(FirmwareNode):
     @classmethod
     def open(
         cls,
-        firmware: CardFirmware,
+        firmware: Firmware,
         interface: str = "virtual",
         channel: str | int = "sim",
         **bus_kwargs: Any,

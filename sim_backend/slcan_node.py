@@ -50,8 +50,8 @@ from typing import ClassVar, Final, cast
 import can
 
 from firmware_protocol.messages import BITRATE
+from sim_backend.card_types import Frame
 from sim_backend.faults import Transport
-from sim_backend.firmware import Frame
 from sim_backend.stream_node import (
     StreamCodec,
     StreamNode,
@@ -336,7 +336,8 @@ class SlcanCodec(StreamCodec):
 
 
 class SlcanNode(StreamNode):
-    """A :class:`CardFirmware` behind an emulated slcan adapter on a byte stream.
+    """A card's firmware (a :class:`sim_backend.firmware_api.Firmware`) behind an emulated
+    slcan adapter on a byte stream.
 
     Args:
         stream: a file descriptor or a pyserial-shaped port (see :class:`StreamNode`).

@@ -1,4 +1,4 @@
-"""Put a simulated card (:class:`sim_backend.firmware.CardFirmware`) on a byte stream.
+"""Put a simulated card (a :class:`sim_backend.firmware_api.Firmware`) on a byte stream.
 
 The stream is the card's end of a serial cable: the master of a pseudo-terminal
 (:meth:`StreamNode.open_pty`, the host opens the slave path), any file descriptor, or a
@@ -45,8 +45,9 @@ from collections.abc import Callable
 from typing import ClassVar, Final, Protocol, Self
 
 from firmware_protocol.serial_framing import Deframer, DeframerStats, encode_frame
+from sim_backend.card_types import Frame
 from sim_backend.faults import FaultInjector, RxVerdict, Transport
-from sim_backend.firmware import CardFirmware, Frame
+from sim_backend.firmware_api import Firmware
 from sim_backend.node import FirmwareNode
 from sim_backend.pty_link import PtyLink, open_pty
 
@@ -236,7 +237,7 @@ class _PortIO:
 
 
 class StreamNode(FirmwareNode):
-    """A :class:`CardFirmware` on a byte stream.
+    """A card's :class:`Firmware` on a byte stream.
 
     Args:
         stream: a file descriptor (switched to non-blocking mode) or a pyserial-shaped
@@ -254,7 +255,7 @@ class StreamNode(FirmwareNode):
         max_backlog_bytes: drop answers while ``backlog()`` exceeds this.
 
     Raises:
-        TypeError: ``firmware`` is not a :class:`CardFirmware`.
+        TypeError: ``firmware`` is not a :class:`Firmware`.
         ValueError: ``rx_timeout_s`` or ``max_backlog_bytes`` not positive, or the
             firmware's fault plan has a fault this transport cannot carry (``busoff``).
         OSError: ``stream`` is an invalid file descriptor.
@@ -270,7 +271,7 @@ class StreamNode(FirmwareNode):
     def __init__(
         self,
         stream: int | PortLike,
-        firmware: CardFirmware,
+        firmware: Firmware,
         *,
         codec: StreamCodec | None = None,
         owns_stream: bool = False,
@@ -316,7 +317,7 @@ class StreamNode(FirmwareNode):
     @classmethod
     def open_pty(
         cls,
-        firmware: CardFirmware,
+        firmware: Firmware,
         *,
         rx_timeout_s: float = DEFAULT_RX_TIMEOUT_S,
         clock: Callable[[], float] = time.monotonic,

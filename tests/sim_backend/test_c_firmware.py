@@ -13,7 +13,7 @@ from firmware_protocol import c_build, encode
 from firmware_protocol import messages as m
 from sim_backend.c_firmware import LIBRARY_ENV, CFirmware, CFirmwareUnavailable, load_library
 from sim_backend.firmware import CardFirmware
-from tests.sim_backend.test_firmware import make_params
+from tests.sim_backend.sim_fixtures import make_params
 
 
 def test_no_compiler_fails_with_one_clear_line(

@@ -27,7 +27,7 @@ from firmware_protocol import messages as m
 from sim_backend.c_firmware import CFirmware
 from sim_backend.faults import RxVerdict
 from sim_backend.firmware import CardFirmware
-from tests.sim_backend.test_firmware import (
+from tests.sim_backend.sim_fixtures import (
     LIMIT_SWITCH_M,
     PERIOD_S,
     Host,

@@ -1,0 +1,236 @@
+"""The ctypes face of the C card firmware (``firmware_protocol/c/hil_card.h``).
+
+The C structures (:class:`CFrame`, :class:`CEvent`, :class:`CHal`, :class:`CConfig`,
+:class:`CStats`), the HAL's function-pointer types, the event and cause codes, and
+:func:`load_library`, which builds the library on first use
+(:func:`firmware_protocol.c_build.build_shared`, cached by a hash of the sources) unless
+``$HIL_CFIRMWARE_LIB`` names a prebuilt one, loads it and declares every function's
+signature. :class:`sim_backend.c_firmware.CFirmware` is the card built on these.
+
+The layouts here are the header's: a change of one of the C structs must be made here
+too (tests/sim_backend/test_c_firmware.py drives every function through them).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import enum
+import os
+import threading
+from pathlib import Path
+from typing import Any, Final
+
+from firmware_protocol import c_build
+
+__all__ = [
+    "DECODE_ERROR_TEXT",
+    "LIBRARY_ENV",
+    "CConfig",
+    "CEvent",
+    "CFirmwareUnavailable",
+    "CFrame",
+    "CHal",
+    "CStats",
+    "DriveEnableFn",
+    "DriveSetpointFn",
+    "EventFn",
+    "EventKind",
+    "FaultCause",
+    "LatchFn",
+    "NowUsFn",
+    "ReadLimitsFn",
+    "SendFn",
+    "limit_bits",
+    "load_library",
+]
+
+LIBRARY_ENV: Final = "HIL_CFIRMWARE_LIB"
+"""Environment variable naming a prebuilt library (skips the compiler)."""
+
+
+class CFirmwareUnavailable(RuntimeError):
+    """The C firmware cannot be built or loaded (no C compiler, a failed build)."""
+
+
+_u8, _u16, _u32, _i32 = ctypes.c_uint8, ctypes.c_uint16, ctypes.c_uint32, ctypes.c_int32
+
+
+class CFrame(ctypes.Structure):
+    """``hil_frame_t``: an 11-bit id, a length and up to 8 data bytes."""
+
+    _fields_ = [("id", _u16), ("dlc", _u8), ("data", _u8 * 8)]
+
+
+class CEvent(ctypes.Structure):
+    """``hil_event_t``: what the card did (:class:`EventKind`), for the port's log."""
+
+    _fields_ = [
+        ("kind", _u8),
+        ("axis", _u8),
+        ("code", _u8),
+        ("mask", _u8),
+        ("cause", _u8),
+        ("reason", _u8),
+        ("can_id", _u16),
+        ("time_us", _u32),
+    ]
+
+
+NowUsFn = ctypes.CFUNCTYPE(_u32, ctypes.c_void_p)
+"""``uint32_t now_us(void *ctx)``: the card clock, µs since boot."""
+LatchFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(_i32))
+"""``void latch_encoders(void *ctx, int32_t counts[4])``: all four counts at one instant."""
+ReadLimitsFn = ctypes.CFUNCTYPE(_u8, ctypes.c_void_p)
+"""``uint8_t read_limits(void *ctx)``: the pressed switches (:func:`limit_bits`)."""
+DriveEnableFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, _u8, ctypes.c_bool)
+"""``void drive_enable(void *ctx, uint8_t axis, bool enable)``."""
+DriveSetpointFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, _u8, _u8, _i32)
+"""``void drive_setpoint(void *ctx, uint8_t axis, uint8_t mode, int32_t setpoint_micro)``."""
+SendFn = ctypes.CFUNCTYPE(ctypes.c_bool, ctypes.c_void_p, ctypes.POINTER(CFrame))
+"""``bool send(void *ctx, const hil_frame_t *frame)``: queue a frame, false if full."""
+EventFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(CEvent))
+"""``void event(void *ctx, const hil_event_t *event)`` (optional in C)."""
+
+
+class CHal(ctypes.Structure):
+    """``hil_hal_t``: the port's hardware, as function pointers and their context."""
+
+    _fields_ = [
+        ("ctx", ctypes.c_void_p),
+        ("now_us", NowUsFn),
+        ("latch_encoders", LatchFn),
+        ("read_limits", ReadLimitsFn),
+        ("drive_enable", DriveEnableFn),
+        ("drive_setpoint", DriveSetpointFn),
+        ("send", SendFn),
+        ("event", EventFn),
+    ]
+
+
+class CConfig(ctypes.Structure):
+    """``hil_card_config_t``: what the card announces and its boot watchdog timeout."""
+
+    _fields_ = [
+        ("node_id", _u8),
+        ("boot_counter", _u8),
+        ("drive_mask", _u8),
+        ("fw_major", _u8),
+        ("fw_minor", _u8),
+        ("fw_patch", _u8),
+        ("proto_major", _u8),
+        ("proto_minor", _u8),
+        ("watchdog_ms", _u16),
+    ]
+
+
+class CStats(ctypes.Structure):
+    """``hil_card_stats_t``: the card's counters since its boot."""
+
+    _fields_ = [
+        (name, _u32)
+        for name in (
+            "frames_rx",
+            "malformed",
+            "foreign",
+            "ignored_frames",
+            "ignored_commands",
+            "syncs",
+            "commands",
+            "faults_latched",
+            "tx_failed",
+        )
+    ]
+
+
+class EventKind(enum.IntEnum):
+    """``HIL_EVENT_*``: the kind of a :class:`CEvent`."""
+
+    FAULT = 1
+    ENABLE = 2
+    DISABLE = 3
+    CLEAR = 4
+    MALFORMED = 5
+    TX_FAILED = 6
+
+
+class FaultCause(enum.IntEnum):
+    """``HIL_CAUSE_*``: why a fault was latched (``CEvent.cause``)."""
+
+    WATCHDOG = 1
+    LIMIT = 2
+    ESTOP = 3
+    PORT = 4
+
+
+DECODE_ERROR_TEXT: Final = {
+    1: "not an 11-bit id",
+    2: "node id 0",
+    3: "unknown function",
+    4: "wrong length",
+    5: "field out of range",
+}
+"""A MALFORMED event's ``code`` (``-HIL_ERR_*``) in words."""
+
+
+def limit_bits(axis: int, limit_min: bool, limit_max: bool) -> int:
+    """The ``read_limits`` bits of one axis' switches (``HIL_LIMIT_MIN/MAX(axis)``)."""
+    return (1 << axis if limit_min else 0) | (0x10 << axis if limit_max else 0)
+
+
+_LIB_LOCK = threading.Lock()
+_LIBS: dict[str, ctypes.CDLL] = {}
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p = ctypes.c_void_p
+    signatures: dict[str, tuple[Any, list[Any]]] = {
+        "hil_card_sizeof": (ctypes.c_size_t, []),
+        "hil_card_init": (ctypes.c_int, [p, ctypes.POINTER(CHal), ctypes.POINTER(CConfig)]),
+        "hil_card_start": (None, [p]),
+        "hil_card_rx": (None, [p, ctypes.POINTER(CFrame)]),
+        "hil_card_poll": (None, [p]),
+        "hil_card_us_until_due": (_u32, [p, _u32]),
+        "hil_card_fault": (ctypes.c_int, [p, _u8, _u8]),
+        "hil_card_state": (_u8, [p]),
+        "hil_card_fault_mask": (_u8, [p]),
+        "hil_card_enabled_mask": (_u8, [p]),
+        "hil_card_fault_of": (_u8, [p, _u8]),
+        "hil_card_watchdog_ms": (_u16, [p]),
+        "hil_card_last_host_heartbeat": (ctypes.c_int, [p]),
+        "hil_card_get_stats": (None, [p, ctypes.POINTER(CStats)]),
+    }
+    for name, (restype, argtypes) in signatures.items():
+        fn = getattr(lib, name)
+        fn.restype = restype
+        fn.argtypes = argtypes
+
+
+def load_library(path: str | Path | None = None) -> ctypes.CDLL:
+    """The C firmware as a loaded library (built on first use, then cached).
+
+    Args:
+        path: a prebuilt library; None: ``$HIL_CFIRMWARE_LIB`` if set, else build
+            (:func:`firmware_protocol.c_build.build_shared`, cached by source hash).
+
+    Raises:
+        CFirmwareUnavailable: no C compiler, the build failed, or the library cannot
+            be loaded.
+    """
+    if path is None:
+        env = os.environ.get(LIBRARY_ENV)
+        path = Path(env) if env else None
+    with _LIB_LOCK:
+        try:
+            built = Path(path) if path is not None else c_build.build_shared()
+        except (c_build.CCompilerUnavailable, c_build.CBuildError, OSError) as err:
+            raise CFirmwareUnavailable(str(err)) from err
+        key = str(built)
+        lib = _LIBS.get(key)
+        if lib is None:
+            try:
+                lib = ctypes.CDLL(key)
+                _declare(lib)
+            except (OSError, AttributeError) as err:
+                raise CFirmwareUnavailable(f"cannot load the C firmware {key}: {err}") from err
+            _LIBS[key] = lib
+        return lib
