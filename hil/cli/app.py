@@ -30,7 +30,7 @@ from hil.cli.common import (
     seed_option,
     set_option,
 )
-from hil.cli.sim import fault_option
+from hil.cli.sim import fault_option, firmware_option
 from hil.errors import ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
@@ -198,14 +198,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="Live status display [default: on when stdout is a terminal].",
 )
 @fault_option
-@click.option(
-    "--firmware",
-    type=click.Choice(["python", "c"]),
-    default="python",
-    show_default=True,
-    help="Simulated card: its firmware, the Python model or the portable C one "
-    "(firmware_protocol/c; built on first use, needs a C compiler).",
-)
+@firmware_option
 def run(
     backend: str,
     rig_name: str,

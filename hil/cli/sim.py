@@ -8,7 +8,8 @@ script can read it::
     hil sim: serial card on /dev/pts/7 (use: hil run --backend serial:/dev/pts/7)
 
 Exit codes (:class:`hil.errors.ExitCode`): 0 after ``--duration``; 2 a bad rig file,
-override or option; 3 the transport is unavailable (no pty, no ``vcan0``); 1 the card
+override or option; 3 the transport is unavailable (no pty, no ``vcan0``) or
+``--firmware c`` cannot be built (no C compiler); 1 the card
 or its log failed while running; 130 stopped by SIGINT (Ctrl-C) or SIGTERM. Errors are
 one line on stderr, ``hil: error: ...``.
 """
@@ -36,7 +37,7 @@ from hil.cli.common import (
 )
 from hil.errors import ExitCode
 
-__all__ = ["fault_option", "register", "sim"]
+__all__ = ["fault_option", "firmware_option", "register", "sim"]
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +62,19 @@ def fault_option(command: Callable[..., Any]) -> Callable[..., Any]:
         "mute:t=T, reboot:t=T, glitch:t=T[,axis=A,counts=C], limit:t=T[,side=min|max], "
         "busoff:t=T (CAN); drop/latency/corrupt/mute also take t= and until=. "
         "See docs/fault-policy.md.",
+    )(command)
+
+
+def firmware_option(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The ``--firmware python|c`` option (parameter ``firmware: str``) of ``hil sim`` and
+    ``hil run``: the simulated card's firmware (:data:`hil.rig.backends.FIRMWARES`)."""
+    return click.option(
+        "--firmware",
+        type=click.Choice(["python", "c"]),
+        default="python",
+        show_default=True,
+        help="Simulated card: its firmware, the Python model or the portable C one "
+        "(firmware_protocol/c; built on first use, needs a C compiler).",
     )(command)
 
 
@@ -98,6 +112,7 @@ def fault_option(command: Callable[..., Any]) -> Callable[..., Any]:
     help="Real time: hold the pendulum at its initial angle until the host enables the drive.",
 )
 @fault_option
+@firmware_option
 def sim(
     rig_name: str,
     transport: str,
@@ -109,6 +124,7 @@ def sim(
     duration_s: float | None,
     hold: bool,
     faults: tuple[str, ...],
+    firmware: str,
 ) -> None:
     """Run the simulated rig and card on a pty or vcan0 for a separate `hil run`."""
     from hil.rig.config import parse_assignment
@@ -129,6 +145,7 @@ def sim(
             duration_s=duration_s,
             hold=hold,
             faults=faults,
+            firmware=firmware,
         )
         # click.echo flushes: a script waiting for the first line gets it at once
         result = run_sim(opts, announce=click.echo, handle_signals=True)

@@ -31,7 +31,7 @@ from typing import Final
 
 from firmware_protocol.messages import SETPOINT_SCALE, MessageId
 from hil.runlog.recording import SIM_FORMAT, SIM_METADATA, McapRecorder
-from sim_backend.firmware import CardEvent
+from sim_backend.card_types import CardEvent
 from sim_backend.physics import Truth
 
 __all__ = ["SIM_FORMAT", "SIM_METADATA", "SimLog"]

@@ -1,6 +1,8 @@
 """``hil sim``: the simulated rig and card as a process of its own.
 
-:class:`SimProcess` builds the card firmware (:class:`sim_backend.firmware.CardFirmware`)
+:class:`SimProcess` builds the card firmware (the Python card
+:class:`sim_backend.firmware.CardFirmware` or, ``firmware="c"``, the portable C card
+:class:`sim_backend.c_firmware.CFirmware`, :func:`hil.rig.backends.firmware_class`)
 from a rig file exactly as ``hil run --backend vcan`` does (:func:`hil.rig.backends.sim_params`,
 :func:`hil.rig.backends.pulse_disturbances`, the rig's watchdog time and node id), puts it on a
 transport (``pty``, ``slcan-pty`` or ``vcan0``: :mod:`hil.run.sim_transport`) and runs it
@@ -15,7 +17,8 @@ Hold. A standalone sim starts long before a host connects (python-can's slcan in
 alone waits 2 s after opening the port), and an unattended inverted pendulum falls in
 well under a second. So in real time the plant is held at its initial state, like a hand
 holding the pole, until the host first enables the drive; then it is let go and never
-held again. ``hold=False`` lets it move from the start. (Lockstep needs no hold: nothing
+held again (:class:`hil.run.sim_hold.HeldFirmware`, for either firmware). ``hold=False``
+lets it move from the start. (Lockstep needs no hold: nothing
 moves before the first Sync.)
 
 Log (MCAP, crash-safe): ``/sim/truth``, ``/sim/command``, ``/sim/events``
@@ -42,8 +45,15 @@ import can
 
 from hil.errors import ConfigError, HilError
 from hil.provenance import git_revision, versions
-from hil.rig.backends import pulse_disturbances, rig_fault_plan, sim_params
+from hil.rig.backends import (
+    FIRMWARES,
+    firmware_class,
+    pulse_disturbances,
+    rig_fault_plan,
+    sim_params,
+)
 from hil.rig.config import RigConfig, load_rig, with_assignments
+from hil.run.sim_hold import HeldFirmware
 from hil.run.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
 from hil.run.sim_transport import (
     FAULT_TRANSPORTS,
@@ -54,9 +64,10 @@ from hil.run.sim_transport import (
     wait_for_frames,
 )
 from hil.runlog.recording import McapRecorder
-from sim_backend.firmware import CardEvent, CardFirmware, FirmwareStats, Frame
-from sim_backend.physics import Truth
+from sim_backend.card_types import CardEvent, FirmwareStats
+from sim_backend.firmware_api import Firmware
 from sim_backend.stream_node import StreamNode
+from sim_backend.truth import Truth
 
 __all__ = [
     "SimOptions",
@@ -87,6 +98,8 @@ class SimOptions:
         hold: real time: hold the plant at its initial state until the first enable.
         faults: ``--fault`` specifications injected into the card, after the rig file's
             ``[[fault]]`` tables (:mod:`sim_backend.faults`).
+        firmware: the card's firmware, one of :data:`hil.rig.backends.FIRMWARES`
+            (``"python"`` or ``"c"``).
     """
 
     rig: str = "single"
@@ -99,6 +112,7 @@ class SimOptions:
     duration_s: float | None = None
     hold: bool = True
     faults: tuple[str, ...] = ()
+    firmware: str = "python"
 
 
 @dataclass(frozen=True)
@@ -125,40 +139,6 @@ class SimResult:
     error: BaseException | None = None
 
 
-class _HeldFirmware(CardFirmware):
-    """A card whose plant is held at its initial state until the drive is first enabled.
-
-    The node advances the firmware to the clock before it hands it a frame, so the
-    state is put back after every advance (and after every frame), and a Sync before
-    the enable latches the held state.
-    """
-
-    def __init__(self, params: Any, **kwargs: Any) -> None:
-        super().__init__(params, **kwargs)
-        t = self.truth()
-        self._held = (t.x_m, t.xdot_mps, t.theta_rad, t.thetadot_radps)
-        self._holding = True
-
-    def advance_to(self, now_s: float) -> list[Frame]:
-        out = super().advance_to(now_s)
-        if self._holding:
-            self._hold()
-        return out
-
-    def handle(self, arb_id: int, data: bytes | bytearray, now_s: float = 0.0) -> list[Frame]:
-        out = super().handle(arb_id, data, now_s)
-        if self._holding:
-            self._hold()
-        return out
-
-    def _hold(self) -> None:
-        if self.drive_enabled:
-            self._holding = False
-            log.info("t=%.3f s: drive enabled, the pendulum is let go", self.time_s)
-            return
-        self.physics.set_state(*self._held)
-
-
 def _configured_rig(opts: SimOptions) -> RigConfig:
     rig = load_rig(opts.rig)
     return with_assignments(rig, list(opts.assignments)) if opts.assignments else rig
@@ -173,7 +153,7 @@ class SimProcess:
     Raises:
         ConfigError: a bad rig file, override, option or log path.
         BackendUnavailable: the transport cannot be opened (no pty; vcan0 missing or
-            down).
+            down), or ``firmware="c"`` and the C firmware cannot be built (no C compiler).
     """
 
     def __init__(self, opts: SimOptions) -> None:
@@ -185,13 +165,15 @@ class SimProcess:
             raise ConfigError(f"--duration must be positive, got {opts.duration_s}")
         if not math.isfinite(opts.initial_angle_rad):
             raise ConfigError(f"--initial-angle must be finite, got {opts.initial_angle_rad}")
+        if opts.firmware not in FIRMWARES:
+            raise ConfigError(f"unknown firmware {opts.firmware!r}; known: {', '.join(FIRMWARES)}")
         self.opts = opts
         self.rig = _configured_rig(opts)
         params = sim_params(self.rig)
-        firmware_cls = CardFirmware if opts.lockstep or not opts.hold else _HeldFirmware
         self.faults = rig_fault_plan(self.rig, opts.faults, FAULT_TRANSPORTS[opts.transport])
+        firmware_cls = firmware_class(opts.firmware)  # the C one is built here, if needed
         try:
-            self.firmware = firmware_cls(
+            firmware: Firmware = firmware_cls(
                 params,
                 node_id=self.rig.node_id,
                 lockstep=opts.lockstep,
@@ -203,6 +185,7 @@ class SimProcess:
             )
         except ValueError as err:
             raise ConfigError(f"{self.rig.source}: {err}") from err
+        self.firmware = firmware if opts.lockstep or not opts.hold else HeldFirmware(firmware)
         self._closed = False
         self.endpoint = ""
         self.backend_uri = ""
@@ -268,6 +251,7 @@ class SimProcess:
             "watchdog_ms": rig.safety.watchdog_ms,
             "rk4_hz": self.firmware.params.rk4_hz,
             "faults": self.faults.specs(),
+            "firmware": opts.firmware,
             "units": {"t": "s (simulation time)", "state": "SI, paper ordering"},
             "versions": versions(),
             "git_revision": git_revision(),

@@ -1,7 +1,7 @@
 """The transports of ``hil sim``: where the simulated card listens, and how to wait on it.
 
-:func:`open_transport` puts a :class:`sim_backend.firmware.CardFirmware` on one of
-:data:`TRANSPORTS`, with a frame tap (``tap(direction, t_s, arb_id, data)``, called in the
+:func:`open_transport` puts a card's firmware (a :class:`sim_backend.firmware_api.Firmware`)
+on one of :data:`TRANSPORTS`, with a frame tap (``tap(direction, t_s, arb_id, data)``, called in the
 node's thread with the simulation time) for the sim's log:
 
 * ``pty``: a pseudo-terminal speaking the card's serial framing (PROTOCOL.md §9,
@@ -30,7 +30,7 @@ from drivers.registry import socketcan_up
 from hil.errors import BackendUnavailable
 from sim_backend.can_node import SimCanNode
 from sim_backend.faults import Transport
-from sim_backend.firmware import CardFirmware
+from sim_backend.firmware_api import Firmware
 from sim_backend.slcan_node import SlcanNode
 from sim_backend.stream_node import StreamNode
 
@@ -111,7 +111,7 @@ class _TappedBus(can.BusABC):
             super().shutdown()
 
 
-def open_transport(transport: str, firmware: CardFirmware, tap: FrameTap) -> OpenTransport:
+def open_transport(transport: str, firmware: Firmware, tap: FrameTap) -> OpenTransport:
     """Put ``firmware`` on ``transport`` (one of :data:`TRANSPORTS`), tapped by ``tap``.
 
     Raises:
@@ -136,7 +136,7 @@ def open_transport(transport: str, firmware: CardFirmware, tap: FrameTap) -> Ope
     return OpenTransport(node, node.path, backend_uri, announcement)
 
 
-def _open_vcan(fw: CardFirmware, tap: FrameTap) -> OpenTransport:
+def _open_vcan(fw: Firmware, tap: FrameTap) -> OpenTransport:
     if not socketcan_up(_VCAN):
         raise BackendUnavailable(
             f"SocketCAN interface '{_VCAN}' is missing or down; create it with "

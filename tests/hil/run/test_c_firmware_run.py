@@ -10,7 +10,6 @@ import pytest
 from click.testing import CliRunner
 from mcap.reader import make_reader
 
-from firmware_protocol import c_build
 from hil.cli.app import cli
 from hil.errors import ExitCode
 from hil.rig.config import load_rig
@@ -22,13 +21,6 @@ from hil.runlog.mcap_read import read_run
 def c_firmware_env(monkeypatch: pytest.MonkeyPatch, c_library: Path) -> None:
     """Point the runs at the session's C library (built warning-free in a tmp dir)."""
     monkeypatch.setenv("HIL_CFIRMWARE_LIB", str(c_library))
-
-
-@pytest.fixture(scope="session")
-def c_library(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    if c_build.find_compiler() is None:
-        pytest.skip("no C compiler ($CC, cc, gcc or clang) on this machine")
-    return c_build.build_shared(tmp_path_factory.mktemp("c_firmware"), werror=True)
 
 
 def _commands(path: Path) -> list[bytes]:

@@ -3,7 +3,9 @@
 In-process runs of :class:`hil.run.sim_process.SimProcess` (lockstep recording, the hold),
 the CLI's errors and exit codes, and the host-death scenario with two real processes:
 ``hil sim --transport pty`` and ``hil run --backend serial:PATH``, the host SIGKILLed
-while balancing. Times are measured on the sim's own clock (its log), never on the
+while balancing. The runs that a card's firmware decides (the lockstep log, the hold,
+the host's death) run on both firmwares, the Python model and the C card
+(``--firmware c``). Times are measured on the sim's own clock (its log), never on the
 wall clock; waits are bounded only so that a broken build fails instead of hanging.
 """
 
@@ -27,9 +29,9 @@ from click.testing import CliRunner
 
 from drivers.registry import socketcan_up
 from drivers.serial_card import open_serial_card
-from hil.cli.sim import register
-from hil.errors import ExitCode
-from hil.rig.backends import axis_configs
+from hil.cli.sim import register, sim
+from hil.errors import ConfigError, ExitCode
+from hil.rig.backends import FIRMWARES, axis_configs
 from hil.rig.config import load_rig, parse_assignment, with_assignments
 from hil.run.sim_log import SIM_METADATA
 from hil.run.sim_process import SimOptions, SimProcess, SimResult
@@ -97,6 +99,15 @@ def _read_live(path: Path) -> RunLog | None:
 # --- in-process -----------------------------------------------------------------------
 
 
+@pytest.fixture(params=["python", "c"])
+def firmware(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """The sim's ``--firmware``; for ``c`` the session's C library, for this process and
+    the ``hil sim`` processes it starts (``$HIL_CFIRMWARE_LIB``, so nothing is compiled)."""
+    if request.param == "c":
+        monkeypatch.setenv("HIL_CFIRMWARE_LIB", str(request.getfixturevalue("c_library")))
+    return str(request.param)
+
+
 def _run_in_thread(
     proc: SimProcess, stop: threading.Event
 ) -> tuple[threading.Thread, list[SimResult]]:
@@ -106,9 +117,9 @@ def _run_in_thread(
     return thread, results
 
 
-def test_lockstep_sim_logs_truth_commands_and_events(tmp_path: Path) -> None:
+def test_lockstep_sim_logs_truth_commands_and_events(tmp_path: Path, firmware: str) -> None:
     log = tmp_path / "sim.mcap"
-    proc = SimProcess(SimOptions(transport="pty", lockstep=True, log_path=log))
+    proc = SimProcess(SimOptions(transport="pty", lockstep=True, log_path=log, firmware=firmware))
     stop = threading.Event()
     thread, results = _run_in_thread(proc, stop)
     rig = proc.rig
@@ -151,12 +162,14 @@ def test_lockstep_sim_logs_truth_commands_and_events(tmp_path: Path) -> None:
     assert [e["kind"] for e in run.topic("/events")] == ["start", "stop"]
     meta = run.metadata[SIM_METADATA]
     assert meta["lockstep"] == "true" and meta["backend_uri"] == f'"serial:{proc.endpoint}"'
+    assert meta["firmware"] == f'"{firmware}"'
 
 
 @pytest.mark.parametrize("hold", [True, False])
-def test_real_time_hold_until_enable(tmp_path: Path, hold: bool) -> None:
+def test_real_time_hold_until_enable(tmp_path: Path, hold: bool, firmware: str) -> None:
     theta0 = 0.05
-    proc = SimProcess(SimOptions(transport="pty", hold=hold, initial_angle_rad=theta0))
+    opts = SimOptions(transport="pty", hold=hold, initial_angle_rad=theta0, firmware=firmware)
+    proc = SimProcess(opts)
     stop = threading.Event()
     thread, results = _run_in_thread(proc, stop)
     try:
@@ -225,6 +238,33 @@ def test_vcan0_missing_is_exit_3(tmp_path: Path) -> None:
     assert not (tmp_path / "x.mcap").exists()
 
 
+def test_firmware_c_without_a_compiler_is_exit_3(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("HIL_CFIRMWARE_LIB", raising=False)
+    monkeypatch.delenv("CC", raising=False)
+    monkeypatch.setenv("PATH", str(tmp_path))  # no cc, gcc, clang here
+    monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path / "cache"))
+    res = CliRunner().invoke(_cli(), ["sim", "--firmware", "c", "--log", str(tmp_path / "x.mcap")])
+    assert res.exit_code == ExitCode.BACKEND_UNAVAILABLE, res.output
+    lines = res.stderr.strip().splitlines()
+    assert lines == [
+        "hil: error: --firmware c needs a C compiler (none of $CC, cc, gcc, clang found on PATH)"
+    ]
+    assert res.stdout == "" and not (tmp_path / "x.mcap").exists()
+
+
+def test_the_firmware_option_offers_every_firmware() -> None:
+    (option,) = [p for p in sim.params if p.name == "firmware"]
+    assert isinstance(option.type, click.Choice)
+    assert tuple(option.type.choices) == FIRMWARES
+
+
+def test_an_unknown_firmware_is_a_config_error() -> None:
+    with pytest.raises(ConfigError, match="unknown firmware 'fortran'"):
+        SimProcess(SimOptions(firmware="fortran"))
+
+
 def test_duration_ends_with_exit_0_and_a_complete_log(tmp_path: Path) -> None:
     log = tmp_path / "sim.mcap"
     res = CliRunner().invoke(_cli(), ["sim", "--duration", "0.3", "--log", str(log)])
@@ -251,14 +291,21 @@ def _why_no_trip(sim_log: Path, sim_err: Path) -> str:
 # --- host death -----------------------------------------------------------------------
 
 
-def test_host_death_trips_the_card_watchdog(tmp_path: Path) -> None:
+def test_host_death_trips_the_card_watchdog(tmp_path: Path, firmware: str) -> None:
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
     rig = with_assignments(load_rig("single"), [parse_assignment(a) for a in RELAXED_SAFETY])
     watchdog_s = rig.safety.watchdog_ms / 1000.0
     substep_s = 1.0 / float(rig.table("sim")["rk4_hz"])
     sets = [arg for a in RELAXED_SAFETY for arg in ("--set", a)]
     sim, path = start_sim(
-        "--transport", "pty", "--log", str(sim_log), *sets, stderr_path=tmp_path / "sim.err"
+        "--transport",
+        "pty",
+        "--firmware",
+        firmware,
+        "--log",
+        str(sim_log),
+        *sets,
+        stderr_path=tmp_path / "sim.err",
     )
     host: subprocess.Popen[str] | None = None
     try:
@@ -318,6 +365,7 @@ def test_host_death_trips_the_card_watchdog(tmp_path: Path) -> None:
 
     sim_run = read_run(sim_log)
     assert not sim_run.truncated  # SIGTERM: finalised
+    assert sim_run.metadata[SIM_METADATA]["firmware"] == f'"{firmware}"'
     events = sim_run.topic("/sim/events")
     # enabled by the host, then disabled by the watchdog; the dead host disabled nothing
     assert [e["kind"] for e in events] == ["enable", "watchdog"], (
@@ -326,6 +374,9 @@ def test_host_death_trips_the_card_watchdog(tmp_path: Path) -> None:
     )
     trip = events[1]
     assert "watchdog" in trip["message"] and "drive disabled" in trip["message"]
+    # the firmware asked for tripped: its own log line (the C card's glue logs it)
+    source = "sim_backend.c_firmware" if firmware == "c" else "sim_backend.firmware_core"
+    assert f"WARNING {source}: card 1 at t=" in (tmp_path / "sim.err").read_text()
     cmds = sim_run.topic("/sim/command")
     truth = sim_run.topic("/sim/truth")
     assert len(cmds) >= 300 and all(c["t"] < trip["t"] for c in cmds)

@@ -1,4 +1,5 @@
-"""Shared fixtures of the sim_backend tests: the C firmware, built once per session."""
+"""Fixtures shared by every test package: the C card firmware, built once per session
+(tests/sim_backend for the conformance suite, tests/hil/run for hil run and hil sim)."""
 
 from __future__ import annotations
 
