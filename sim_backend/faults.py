@@ -34,8 +34,9 @@ every advance of the clock, to release delayed frames and fire timed faults) and
 :meth:`FaultInjector.corrupt` for the bytes a serial node writes.
 
 The injector acts on the card only through :class:`FaultTarget` (its clock, its event
-log, reboot and fault latching), which :class:`sim_backend.firmware.CardFirmware`
-satisfies structurally: this module never imports the firmware.
+log, reboot and fault latching), which both cards
+(:class:`sim_backend.firmware.CardFirmware`, :class:`sim_backend.c_firmware.CFirmware`)
+satisfy structurally: this module never imports a firmware.
 """
 
 from __future__ import annotations
@@ -124,8 +125,9 @@ _I32: Final = struct.Struct("<i")
 class FaultTarget(Protocol):
     """What :class:`FaultInjector` needs of the card whose traffic it disturbs.
 
-    :class:`sim_backend.firmware.CardFirmware` has all of it; any other implementation of
-    the card can be given faults by providing the same.
+    :class:`sim_backend.firmware.CardFirmware` and :class:`sim_backend.c_firmware.CFirmware`
+    have all of it (it is part of :class:`sim_backend.firmware_api.Firmware`); any other
+    implementation of the card can be given faults by providing the same.
     """
 
     @property

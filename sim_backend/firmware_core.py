@@ -54,6 +54,10 @@ from sim_backend.card_types import (
     Frame,
     InitialState,
     PulseDisturbance,
+    check_node_id,
+    check_u8_tuple,
+    check_watchdog_ms,
+    pulse_windows,
     split_initial_state,
 )
 from sim_backend.fault_plan import Fault, FaultPlan, as_plan
@@ -81,14 +85,6 @@ TRUTH_HISTORY = 64
 """How many latched ground-truth samples :meth:`FirmwareCore.truth_for` keeps."""
 
 _EVENT_HISTORY = 10_000  # bounds memory if a host floods EStop/enable requests
-
-
-def _check_u8_tuple(name: str, value: Sequence[int], length: int) -> tuple[int, ...]:
-    if len(value) != length or not all(
-        isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 0xFF for v in value
-    ):
-        raise ValueError(f"{name} must be {length} integers 0..255, got {value!r}")
-    return tuple(value)
 
 
 class FirmwareCore:
@@ -137,13 +133,11 @@ class FirmwareCore:
         watchdog_timeout_ms: int = DEFAULT_WATCHDOG_TIMEOUT_MS,
         faults: FaultPlan | Sequence[str | Fault] | None = None,
     ) -> None:
-        node = params.node_id if node_id is None else node_id
-        if isinstance(node, bool) or not isinstance(node, int) or not 1 <= node <= 15:
-            raise ValueError(f"node_id must be 1..15, got {node!r}")
-        self._proto = _check_u8_tuple("protocol_version", protocol_version, 2)
-        self._fw = _check_u8_tuple("fw_version", fw_version, 3)
-        (boot,) = _check_u8_tuple("boot_counter", (boot_counter,), 1)
-        self._default_wd_ms = self._check_watchdog_ms(watchdog_timeout_ms)
+        node = check_node_id(params.node_id if node_id is None else node_id)
+        self._proto = check_u8_tuple("protocol_version", protocol_version, 2)
+        self._fw = check_u8_tuple("fw_version", fw_version, 3)
+        (boot,) = check_u8_tuple("boot_counter", (boot_counter,), 1)
+        self._default_wd_ms = check_watchdog_ms(watchdog_timeout_ms)
 
         self.params = params
         self.node_id = node
@@ -166,15 +160,7 @@ class FirmwareCore:
         self._us_per_tick = 1e6 / params.rk4_hz
         self._ticks_per_period = params.substeps_per_period
         self._hb_ticks = max(1, round(HEARTBEAT_PERIOD_S * params.rk4_hz))
-        self._pulses = tuple(
-            (
-                round(d.t_start_s * params.rk4_hz),
-                round((d.t_start_s + d.width_s) * params.rk4_hz),
-                d.target == "pole",
-                float(d.force_N),
-            )
-            for d in disturbances
-        )
+        self._pulses = pulse_windows(disturbances, params.rk4_hz)
 
         self._ticks = 0  # sub-steps since construction (physics time)
         self._synced = False  # lockstep: the first Sync latches without advancing
@@ -362,16 +348,6 @@ class FirmwareCore:
         return self._host_heartbeat
 
     # --- time ---------------------------------------------------------------------
-
-    @staticmethod
-    def _check_watchdog_ms(timeout_ms: int) -> int:
-        if (
-            isinstance(timeout_ms, bool)
-            or not isinstance(timeout_ms, int)
-            or not 10 <= timeout_ms <= 60_000
-        ):
-            raise ValueError(f"watchdog_timeout_ms must be 10..60000, got {timeout_ms!r}")
-        return timeout_ms
 
     def _ms_to_ticks(self, ms: int) -> int:
         return max(1, math.ceil(ms * 1e-3 * self._rk4_hz - 1e-9))

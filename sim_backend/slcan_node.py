@@ -336,7 +336,8 @@ class SlcanCodec(StreamCodec):
 
 
 class SlcanNode(StreamNode):
-    """A :class:`CardFirmware` behind an emulated slcan adapter on a byte stream.
+    """A card's firmware (a :class:`sim_backend.firmware_api.Firmware`) behind an emulated
+    slcan adapter on a byte stream.
 
     Args:
         stream: a file descriptor or a pyserial-shaped port (see :class:`StreamNode`).

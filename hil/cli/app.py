@@ -31,7 +31,7 @@ from hil.cli.common import (
     seed_option,
     set_option,
 )
-from hil.cli.sim import fault_option
+from hil.cli.sim import fault_option, firmware_option
 from hil.errors import ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
@@ -211,6 +211,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
     default=None,
     help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
 )
+@firmware_option
 def run(
     backend: str,
     rig_name: str,
@@ -229,6 +230,7 @@ def run(
     faults: tuple[str, ...],
     rt: bool,
     rt_cpu: int | None,
+    firmware: str,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
     from hil.rig.config import parse_assignment
@@ -260,6 +262,7 @@ def run(
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
             rt=RtSettings(cpu=rt_cpu) if rt else None,
+            sim_options={"firmware": firmware} if firmware != "python" else {},
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")

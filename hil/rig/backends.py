@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import logging
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, Final
 
 import can
 
@@ -30,9 +30,17 @@ from drivers.types import AxisConfig, FrameTap
 from hil.errors import BackendUnavailable, ConfigError
 from hil.rig.config import RigConfig
 
+if TYPE_CHECKING:
+    from sim_backend.firmware_api import Firmware
+
 log = logging.getLogger(__name__)
 
 SIM_SCHEMES = ("vcan",)
+
+FIRMWARES: Final = ("python", "c")
+"""The simulated card's firmwares (``--firmware``): the Python model of the card
+(:class:`sim_backend.firmware.CardFirmware`) or the portable C card of
+``firmware_protocol/c`` (:class:`sim_backend.c_firmware.CFirmware`)."""
 
 #: A pause of the host process longer than this, s, is skipped by the in-process
 #: simulated card's clock (and logged as a ``clock_stall`` sim event).
@@ -102,7 +110,7 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
     Raises:
         ConfigError: a pulse table is invalid.
     """
-    from sim_backend.firmware import PulseDisturbance
+    from sim_backend.card_types import PulseDisturbance
 
     pulses = rig.table("disturbance").get("pulse", [])
     if isinstance(pulses, Mapping):
@@ -129,6 +137,32 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
         except (TypeError, ValueError) as err:
             raise ConfigError(f"{where}: {err}") from err
     return out
+
+
+def firmware_class(name: str) -> Callable[..., Firmware]:
+    """The simulated card's firmware named ``name`` (one of :data:`FIRMWARES`); both take
+    :class:`sim_backend.firmware_core.FirmwareCore`'s arguments. For ``"c"`` the library is
+    built (on first use) and loaded here, so a missing compiler fails before any bus or
+    pty is opened.
+
+    Raises:
+        ConfigError: ``name`` is not one of :data:`FIRMWARES`.
+        BackendUnavailable: ``"c"``, and the C firmware cannot be built or loaded (no C
+            compiler, a failed build): one line, exit code 3.
+    """
+    if name == "python":
+        from sim_backend.firmware import CardFirmware
+
+        return CardFirmware
+    if name != "c":
+        raise ConfigError(f"--firmware must be {' or '.join(FIRMWARES)}, got {name!r}")
+    from sim_backend.c_firmware import CFirmware, CFirmwareUnavailable, load_library
+
+    try:
+        load_library()
+    except CFirmwareUnavailable as err:
+        raise BackendUnavailable(str(err)) from err
+    return CFirmware
 
 
 def rig_fault_plan(rig: RigConfig, specs: Sequence[Any] = (), transport: str = "can") -> Any:
@@ -184,7 +218,12 @@ def open_backend(
     """
     axes = axis_configs(rig)
     sim_kw = dict(sim_options or {})
+    firmware_name = sim_kw.pop("firmware", "python")
+    if firmware_name not in FIRMWARES:
+        raise ConfigError(f"--firmware must be {' or '.join(FIRMWARES)}, got {firmware_name!r}")
     if not is_simulated(uri):
+        if firmware_name != "python":
+            raise ConfigError(f"--firmware needs a simulated backend (vcan), not '{uri}'")
         if lockstep:
             raise ConfigError(f"--lockstep needs a simulated backend (vcan), not '{uri}'")
         if sim_kw.get("faults"):
@@ -195,8 +234,8 @@ def open_backend(
         return Backend(card=card, description=uri)
 
     from sim_backend.can_node import SimCanNode
-    from sim_backend.firmware import CardFirmware
 
+    firmware_cls = firmware_class(firmware_name)
     params = sim_params(rig)
     firmware_kw: dict[str, Any] = {
         "disturbances": pulse_disturbances(rig),
@@ -226,7 +265,7 @@ def open_backend(
         sim_bus, host_bus = local_bus_pair(channel)
         where = f"in-process virtual bus '{channel}'"
         kernel_bus = False
-    firmware = CardFirmware(
+    firmware = firmware_cls(
         params,
         node_id=rig.node_id,
         lockstep=lockstep,
