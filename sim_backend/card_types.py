@@ -21,6 +21,10 @@ __all__ = [
     "Frame",
     "InitialState",
     "PulseDisturbance",
+    "check_node_id",
+    "check_u8_tuple",
+    "check_watchdog_ms",
+    "pulse_windows",
     "split_initial_state",
 ]
 
@@ -139,4 +143,59 @@ def split_initial_state(
     raise ValueError(
         "initial_state must be an angle, a flat state of "
         f"{2 + 2 * n_links} numbers or (x, xdot, thetas, thetadots), got {state!r}"
+    )
+
+
+def check_node_id(node_id: object) -> int:
+    """``node_id`` if it is a CAN node id 1..15.
+
+    Raises:
+        ValueError: anything else (a bool too).
+    """
+    if isinstance(node_id, bool) or not isinstance(node_id, int) or not 1 <= node_id <= 15:
+        raise ValueError(f"node_id must be 1..15, got {node_id!r}")
+    return node_id
+
+
+def check_u8_tuple(name: str, value: Sequence[int], length: int) -> tuple[int, ...]:
+    """``value`` as a tuple if it is ``length`` integers 0..255 (a version, a boot counter).
+
+    Raises:
+        ValueError: another length, or a value that is not such an integer; names ``name``.
+    """
+    if len(value) != length or not all(
+        isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 0xFF for v in value
+    ):
+        raise ValueError(f"{name} must be {length} integers 0..255, got {value!r}")
+    return tuple(value)
+
+
+def check_watchdog_ms(timeout_ms: object) -> int:
+    """``timeout_ms`` if it is a command watchdog timeout the card accepts, 10..60000 ms.
+
+    Raises:
+        ValueError: anything else.
+    """
+    if (
+        isinstance(timeout_ms, bool)
+        or not isinstance(timeout_ms, int)
+        or not 10 <= timeout_ms <= 60_000
+    ):
+        raise ValueError(f"watchdog_timeout_ms must be 10..60000, got {timeout_ms!r}")
+    return timeout_ms
+
+
+def pulse_windows(
+    disturbances: Sequence[PulseDisturbance], rk4_hz: float
+) -> tuple[tuple[int, int, bool, float], ...]:
+    """Each pulse as ``(start_tick, end_tick, on_pole, force_N)``: the sub-steps
+    (``1 / rk4_hz`` s each, since construction) in ``[start_tick, end_tick)`` feel it."""
+    return tuple(
+        (
+            round(d.t_start_s * rk4_hz),
+            round((d.t_start_s + d.width_s) * rk4_hz),
+            d.target == "pole",
+            float(d.force_N),
+        )
+        for d in disturbances
     )

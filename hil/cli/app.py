@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -32,7 +33,7 @@ from hil.cli.common import (
     seed_option,
     set_option,
 )
-from hil.cli.sim import fault_option
+from hil.cli.sim import fault_option, firmware_option
 from hil.errors import ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
@@ -200,6 +201,19 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="Live status display [default: on when stdout is a terminal].",
 )
 @fault_option
+@click.option(
+    "--rt",
+    is_flag=True,
+    help="Real time on a lab PC: SCHED_FIFO, locked memory, the loop pinned to one CPU, "
+    "no garbage collection (each with a warning where not permitted). Not with --lockstep.",
+)
+@click.option(
+    "--rt-cpu",
+    type=click.IntRange(min=0),
+    default=None,
+    help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
+)
+@firmware_option
 @foxglove_option
 def run(
     backend: str,
@@ -217,10 +231,14 @@ def run(
     pulses: tuple[str, ...],
     live: bool | None,
     faults: tuple[str, ...],
+    rt: bool,
+    rt_cpu: int | None,
+    firmware: str,
     foxglove: str | None,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
     from hil.rig.config import parse_assignment
+    from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
 
     with errors_to_exit():
@@ -247,7 +265,11 @@ def run(
             assignments=tuple(parse_assignment(a) for a in assignments),
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
+            rt=RtSettings(cpu=rt_cpu) if rt else None,
+            sim_options={"firmware": firmware} if firmware != "python" else {},
         )
+        if rt_cpu is not None and not rt:
+            raise ConfigError("--rt-cpu needs --rt")
         from hil.runlog.topics import RUN_TOPICS
 
         with live_view(foxglove, RUN_TOPICS) as sinks:
@@ -277,14 +299,20 @@ def _parse_pulse(text: str) -> dict[str, Any]:
 
 
 def _run_with_display(opts: Any, live: bool | None, sinks: list[Any]) -> None:
-    from rich.console import Console
-
-    from hil.cli.ui import LiveStatus, print_summary
     from hil.run.runner import run_once
 
-    console = Console()
-    show_live = console.is_terminal if live is None else live
-    status = LiveStatus(console, opts) if show_live else None
+    console: Any = None
+    status: Any = None
+    # rich (~90 ms of imports) only comes before the run if there is a live display;
+    # otherwise it is imported for the summary, after the run.
+    if live or (live is None and _may_be_terminal()):
+        from rich.console import Console
+
+        from hil.cli.ui import LiveStatus
+
+        console = Console()
+        if live or console.is_terminal:
+            status = LiveStatus(console, opts)
     result: Any = None
     stopper: list[Callable[[str], None]] = []
 
@@ -311,9 +339,24 @@ def _run_with_display(opts: Any, live: bool | None, sinks: list[Any]) -> None:
             status.stop()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
-    print_summary(console, result)
+    from rich.console import Console
+
+    from hil.cli.ui import print_summary
+
+    print_summary(console if console is not None else Console(), result)
     if result.error is not None:
         fail(result.error)
+
+
+def _may_be_terminal() -> bool:
+    """Whether rich might see a terminal on stdout (a tty, or rich told so by FORCE_TERMINAL
+    or TTY_COMPATIBLE); only then is rich asked before the run."""
+    return (
+        sys.stdout.isatty()
+        or "FORCE_TERMINAL" in os.environ
+        or "TTY_COMPATIBLE" in os.environ
+        or "JUPYTER_COLUMNS" in os.environ
+    )
 
 
 @cli.command()
