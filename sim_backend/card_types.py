@@ -74,7 +74,8 @@ class CardEvent(NamedTuple):
         kind: ``"watchdog"``, ``"limit_min"``, ``"limit_max"``, ``"estop"``,
             ``"drive"``, ``"bus"`` (faults, the lower-case FaultCode name),
             ``"enable"``, ``"disable"``, ``"clear_fault"``, ``"reboot"`` or
-            ``"fault_injected"`` (:mod:`sim_backend.faults`).
+            ``"fault_injected"`` (:mod:`sim_backend.faults`) or ``"operator"`` (the
+            scripted person of :mod:`sim_backend.operator`).
         message: human-readable detail.
     """
 

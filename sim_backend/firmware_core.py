@@ -58,6 +58,7 @@ from sim_backend.card_types import (
 )
 from sim_backend.fault_plan import Fault, FaultPlan, as_plan
 from sim_backend.faults import FaultInjector
+from sim_backend.operator import ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
@@ -114,6 +115,9 @@ class FirmwareCore:
         faults: lab faults to inject (a :class:`sim_backend.faults.FaultPlan`, or
             faults / ``--fault`` strings); the node carrying the card applies them
             through :attr:`fault_injector`, seeded from ``seed``.
+        operator: a scripted person at the rig (:mod:`sim_backend.operator`): raises
+            the pole by hand, pushes the cart off a limit switch. Its actions are
+            ``operator`` events.
 
     Raises:
         ValueError: a bad node id, version tuple, boot counter, initial state
@@ -136,6 +140,7 @@ class FirmwareCore:
         disturbances: Sequence[PulseDisturbance] = (),
         watchdog_timeout_ms: int = DEFAULT_WATCHDOG_TIMEOUT_MS,
         faults: FaultPlan | Sequence[str | Fault] | None = None,
+        operator: ScriptedOperator | None = None,
     ) -> None:
         node = params.node_id if node_id is None else node_id
         if isinstance(node, bool) or not isinstance(node, int) or not 1 <= node <= 15:
@@ -175,6 +180,19 @@ class FirmwareCore:
             )
             for d in disturbances
         )
+
+        op = operator or ScriptedOperator()
+        self._raise = op.pole_raise
+        self._push = op.switch_push_off
+        if self._raise is not None:
+            self._raise_ticks = (
+                round(self._raise.t_start_s * params.rk4_hz),
+                round(self._raise.t_release_s * params.rk4_hz),
+            )
+        self._grip: list[float] | None = None  # link angles where the hand took them
+        self._released = False
+        self._push_rest_tick: int | None = None  # at rest on a switch, drive off, since
+        self._push_side = 0  # +1 / -1: pushing the cart off the max / min switch
 
         self._ticks = 0  # sub-steps since construction (physics time)
         self._synced = False  # lockstep: the first Sync latches without advancing
@@ -412,8 +430,21 @@ class FirmwareCore:
                             n = end - tick
                     elif tick < start and start - tick < n:
                         n = start - tick
+            torques = None
+            if self._raise is not None:
+                torques, n = self._hand_on_pole(tick, n)
+            if self._push is not None:
+                f_push, n = self._hand_on_cart(tick, n, enabled)
+                f_cart += f_push
             done = step(
-                n, self._setpoint, self._mode, enabled, f_cart, f_pole, stop_at_limit=enabled
+                n,
+                self._setpoint,
+                self._mode,
+                enabled,
+                f_cart,
+                f_pole,
+                stop_at_limit=enabled,
+                link_torques_Nm=torques,
             )
             self._ticks += done
             n_ticks -= done
@@ -432,6 +463,63 @@ class FirmwareCore:
                     )
                 )
                 self._hb_counter = (self._hb_counter + 1) & 0xFF
+
+    # --- the scripted operator --------------------------------------------------
+
+    def _hand_on_pole(self, tick: int, n: int) -> tuple[list[float] | None, int]:
+        """The hand's link torques for the next run of sub-steps (None: no hand), and
+        how many sub-steps that run may take (one at a time while the hand holds on)."""
+        hand = self._raise
+        assert hand is not None
+        start, release = self._raise_ticks
+        if tick < start:
+            return None, min(n, start - tick)
+        if tick >= release:
+            if self._grip is not None and not self._released:
+                self._released = True
+                self._event("operator", "the operator lets go of the pole")
+            return None, n
+        state = self._phys.state()
+        thetas, rates = state[2::2], state[3::2]
+        if self._grip is None:
+            self._grip = list(thetas)
+            self._event(
+                "operator",
+                f"the operator takes the pole and raises it to {hand.target_rad:+.3f} rad "
+                f"in {hand.raise_s:g} s, holds it {hand.hold_s:g} s",
+            )
+        return hand.torques(tick * self._h_s, self._grip, thetas, rates), 1
+
+    def _hand_on_cart(self, tick: int, n: int, enabled: bool) -> tuple[float, int]:
+        """The hand's force on the cart for the next run of sub-steps, N, and how many
+        sub-steps that run may take: the person pushes a cart at rest on a limit switch
+        with the drive off back towards the centre."""
+        push = self._push
+        assert push is not None
+        x, xd = self._phys.state()[:2]
+        if self._push_side:
+            if enabled or abs(x) <= self.params.rail.limit_switch_m - push.clear_m:
+                self._push_side = 0
+                self._event("operator", f"the operator lets go of the cart at x={x:+.4f} m")
+                return 0.0, n
+            return -self._push_side * push.force_N, 1
+        lim_min, lim_max = self._phys.limit_switches()
+        if enabled or not (lim_min or lim_max):
+            self._push_rest_tick = None
+            return 0.0, n
+        if abs(xd) >= push.rest_mps:
+            self._push_rest_tick = None
+            return 0.0, 1  # coasting on the switch: look again after each sub-step
+        if self._push_rest_tick is None:
+            self._push_rest_tick = tick
+        due = self._push_rest_tick + round(push.delay_s * self._rk4_hz)
+        if tick < due:
+            return 0.0, min(n, due - tick)
+        self._push_side = 1 if lim_max else -1
+        self._push_rest_tick = None
+        side = "max" if lim_max else "min"
+        self._event("operator", f"the operator pushes the cart off the {side} limit switch")
+        return -self._push_side * push.force_N, 1
 
     # --- faults -------------------------------------------------------------------
 

@@ -60,16 +60,6 @@ def wrap_int32(value: int) -> int:
     return ((value + 0x8000_0000) & 0xFFFF_FFFF) - 0x8000_0000
 
 
-def _clamped_ref(a_ref: float, v_ref: float, vmax: float) -> tuple[float, float]:
-    """Clamp the velocity reference to +-vmax; the acceleration reference is
-    0 while the velocity is at its limit and pushing outwards."""
-    if v_ref >= vmax:
-        return (0.0 if a_ref > 0.0 else a_ref), vmax
-    if v_ref <= -vmax:
-        return (0.0 if a_ref < 0.0 else a_ref), -vmax
-    return a_ref, v_ref
-
-
 class CartPendulum:
     """A cart with one or two pendulum links, driven by the card's servo.
 
@@ -126,6 +116,9 @@ class CartPendulum:
         """The equations of motion this plant integrates."""
         self._mtot = plant.total_mass_kg
         self._acc: AccFn = self.model.acc
+        # Link torques (a hand): read by the dynamics' torque variant, built on first use.
+        self._tq = [0.0, 0.0]
+        self._acc_tq: AccFn | None = None
         tau = servo.tau_s
         self._tau = tau
         self._e_half = math.exp(-0.5 * self._h / tau)
@@ -191,13 +184,14 @@ class CartPendulum:
         fext: float,
         fp: float,
         limit_m: float = math.inf,
+        acc: AccFn | None = None,
     ) -> int:
         """``n_sub`` RK4 sub-steps with the servo references advanced in closed form.
 
         Stops early after the first sub-step that ends with ``|x| >= limit_m`` (a limit
-        switch pressed); returns the number of sub-steps taken.
+        switch pressed); returns the number of sub-steps taken. ``acc``: the dynamics.
         """
-        acc = self._acc
+        acc = acc or self._acc
         h = self._h
         hh = 0.5 * h
         w = h / 6.0
@@ -235,8 +229,10 @@ class CartPendulum:
                     v0, vm, ve = v_ref, v_ref + 0.5 * dv, v_ref + dv
                     a_lag_next = ae
                 else:
-                    # _clamped_ref() at the three RK4 stage times, written out (three
-                    # calls per sub-step were a tenth of the integration's cost).
+                    # The velocity reference clamped to +-vmax (the acceleration reference
+                    # is 0 while at the limit and pushing outwards) at the three RK4 stage
+                    # times, written out (three calls per sub-step were a tenth of the
+                    # integration's cost).
                     if v_ref >= vmax:
                         a0, v0 = (0.0 if a_lag > 0.0 else a_lag), vmax
                     elif v_ref <= neg_vmax:
@@ -361,6 +357,7 @@ class CartPendulum:
         drive_enabled: bool = True,
         ext_cart_force_N: float = 0.0,
         ext_pole_force_N: float = 0.0,
+        link_torques_Nm: Sequence[float] | None = None,
     ) -> None:
         """Integrate ``dt_s`` holding the inputs constant.
 
@@ -371,10 +368,13 @@ class CartPendulum:
             drive_enabled: False leaves the motor free (F = 0, the cart coasts).
             ext_cart_force_N: horizontal disturbance force on the cart.
             ext_pole_force_N: horizontal disturbance force at the top link's tip.
+            link_torques_Nm: external torques on the links, N m, one per link, reacting
+                on the ground (an operator's hand, :mod:`sim_backend.operator`); None:
+                none.
 
         Raises:
             ValueError: dt_s negative or not a whole number of sub-steps, bad mode,
-                non-finite inputs.
+                non-finite inputs, not one torque per link.
         """
         # The card firmware calls this once per 1 ms sub-step, so the checks are kept cheap.
         if dt_s == self._h:
@@ -394,7 +394,21 @@ class CartPendulum:
         if not (math.isfinite(setpoint) and math.isfinite(fext) and math.isfinite(fp)):
             raise ValueError("setpoint and external forces must be finite")
         self._drive = bool(drive_enabled)
-        self._integrate(n, setpoint, mode == CommandMode.VELOCITY, fext, fp)
+        acc = None if link_torques_Nm is None else self._torque_acc(link_torques_Nm)
+        self._integrate(n, setpoint, mode == CommandMode.VELOCITY, fext, fp, acc=acc)
+
+    def _torque_acc(self, torques: Sequence[float]) -> AccFn:
+        """The dynamics with the link torques ``torques`` (N m) until the next call."""
+        if len(torques) != self.n_links:
+            raise ValueError(f"need {self.n_links} link torque(s), got {len(torques)}")
+        values = [float(t) for t in torques]
+        if not all(math.isfinite(t) for t in values):
+            raise ValueError(f"link torques must be finite, got {torques!r}")
+        tq = self._tq
+        tq[: len(values)] = values
+        if self._acc_tq is None:
+            self._acc_tq = self.model.make_acc(tq)
+        return self._acc_tq
 
     def step_substeps(
         self,
@@ -406,6 +420,7 @@ class CartPendulum:
         ext_pole_force_N: float = 0.0,
         *,
         stop_at_limit: bool = False,
+        link_torques_Nm: Sequence[float] | None = None,
     ) -> int:
         """Integrate ``n_sub`` RK4 sub-steps (``n_sub / rk4_hz`` s) holding the inputs constant.
 
@@ -421,13 +436,15 @@ class CartPendulum:
             stop_at_limit: stop after the first sub-step that ends with a limit switch
                 pressed (``limit_switches()`` true), as a card that checks its switches
                 every sub-step would see it.
+            link_torques_Nm: as for :meth:`step` (None: none, and none of their cost).
 
         Returns:
             The number of sub-steps taken: ``n_sub``, or fewer if ``stop_at_limit`` stopped
             it early.
 
         Raises:
-            ValueError: ``n_sub`` negative or not an int, bad mode, non-finite inputs.
+            ValueError: ``n_sub`` negative or not an int, bad mode, non-finite inputs,
+                not one torque per link.
         """
         if isinstance(n_sub, bool) or not isinstance(n_sub, int) or n_sub < 0:
             raise ValueError(f"n_sub must be an int >= 0, got {n_sub!r}")
@@ -442,7 +459,10 @@ class CartPendulum:
         if n_sub == 0:
             return 0
         limit_m = self.rail.limit_switch_m if stop_at_limit else math.inf
-        return self._integrate(n_sub, setpoint, mode == CommandMode.VELOCITY, fext, fp, limit_m)
+        acc = None if link_torques_Nm is None else self._torque_acc(link_torques_Nm)
+        return self._integrate(
+            n_sub, setpoint, mode == CommandMode.VELOCITY, fext, fp, limit_m, acc
+        )
 
     # --- state access ----------------------------------------------------------
 

@@ -118,13 +118,22 @@ class RigModel:
     # --- generic form (slow path) ---------------------------------------------
 
     def rhs(
-        self, x: float, xd: float, th: Sequence[float], thd: Sequence[float], fx: float, fp: float
+        self,
+        x: float,
+        xd: float,
+        th: Sequence[float],
+        thd: Sequence[float],
+        fx: float,
+        fp: float,
+        torques: Sequence[float] = (),
     ) -> tuple[float, list[float], list[float], list[float]]:
         """Mass-matrix blocks and right-hand side at a state (slow generic path).
 
         Returns ``(f0, b, f, Dflat)`` with ``M = [[M_tot, b^T], [b, D]]``,
         ``M qdd = [f0, f]``, where ``fx`` is every horizontal cart force except
-        the tip force ``fp``; D is returned row-major.
+        the tip force ``fp``; D is returned row-major. ``torques`` (N m, one per link or
+        none) are external torques on the links that react on the ground (a hand), so
+        with absolute angles they add to the links' generalised forces only.
         """
         p = self.plant
         g = p.gravity_mps2
@@ -136,6 +145,8 @@ class RigModel:
         f0 = fx + fp + self._mtot * g * sa - sum(hj[j] * s[j] * thd[j] ** 2 for j in range(n))
         b = [-hj[j] * c[j] for j in range(n)]
         f = [g * hj[j] * (s[j] * ca - c[j] * sa) - self._lengths[j] * c[j] * fp for j in range(n)]
+        for j, tau in enumerate(torques):
+            f[j] += tau
         # Joint friction: joint 1 acts on thd1, joint 2 on thd2 - thd1.
         f[0] -= self._bj[0] * thd[0]
         if n == 1:
@@ -176,6 +187,7 @@ class RigModel:
         force_N: float,
         ext_cart_force_N: float = 0.0,
         ext_pole_force_N: float = 0.0,
+        link_torques_Nm: Sequence[float] = (),
     ) -> tuple[float, ...]:
         """Time derivative of ``state`` (paper ordering) with a given drive force.
 
@@ -188,16 +200,23 @@ class RigModel:
             force_N: horizontal drive force on the cart.
             ext_cart_force_N: extra horizontal force on the cart.
             ext_pole_force_N: horizontal force at the top link's tip.
+            link_torques_Nm: external torques on the links, reacting on the ground
+                (:meth:`make_acc`), one per link, or none.
 
         Returns:
             ``d state / dt`` in the same ordering.
 
         Raises:
-            ValueError: wrong state length.
+            ValueError: wrong state length, or not one torque per link.
         """
         _x, xd, th, thd = self.split_state(state)
         two = self.n_links == 2
-        xdd, thdd1, thdd2 = self.acc(
+        acc = self.acc
+        if link_torques_Nm:
+            if len(link_torques_Nm) != self.n_links:
+                raise ValueError(f"need {self.n_links} link torque(s), got {len(link_torques_Nm)}")
+            acc = self.make_acc([float(t) for t in link_torques_Nm] + [0.0])
+        xdd, thdd1, thdd2 = acc(
             xd,
             th[0],
             thd[0],
@@ -243,7 +262,7 @@ class RigModel:
 
     # --- hot path ---------------------------------------------------------------
 
-    def make_acc(self) -> AccFn:
+    def make_acc(self, torques: list[float] | None = None) -> AccFn:
         """The hot-path dynamics, specialised for 1 or 2 links, constants bound
         as closure cells (an attribute lookup per constant would double the cost).
 
@@ -251,7 +270,15 @@ class RigModel:
         where ``f_cart`` is the drive plus external cart force (friction and the
         tilt are added here) and ``fp`` the tip force; for one link th2/thd2 are
         ignored and thdd2 is 0.
+
+        ``torques``: a list ``[tau1, tau2]`` (N m) the returned function reads at every
+        call, external torques on the links that react on the ground (an operator's
+        hand), so the caller changes them between calls without building a new
+        function. None (the default, and :attr:`acc`): no such torques, and none of
+        their cost.
         """
+        if torques is not None:
+            return self._make_acc_torques(torques)
         p = self.plant
         sin, cos, tanh = math.sin, math.cos, math.tanh
         g = p.gravity_mps2
@@ -347,6 +374,78 @@ class RigModel:
             return xdd, y1 - z1 * xdd, y2 - z2 * xdd
 
         return acc2
+
+    def _make_acc_torques(self, tq: list[float]) -> AccFn:
+        """:meth:`make_acc` with the link torques ``tq[0]``, ``tq[1]`` added to the links'
+        generalised forces: the equations are linear in the generalised forces at a
+        given state, so the torques' share is superposed on the default function's
+        solution (without contact; the end-stop clamp is applied to the sum)."""
+        if len(tq) < 2:
+            raise ValueError(f"torques must be a list [tau1, tau2], got {tq!r}")
+        base = self.make_acc()
+        cos = math.cos
+        mt = self._mtot
+        if self.n_links == 1:
+            h1 = self._hj[0]
+            i_d = 1.0 / self._djj[0]
+
+            def acc1t(
+                xd: float,
+                th1: float,
+                thd1: float,
+                th2: float,
+                thd2: float,
+                f_cart: float,
+                fp: float,
+                contact: int,
+            ) -> tuple[float, float, float]:
+                # M [xdd, thdd] = f + [0, tau]: by the Schur complement on the cart row,
+                # the torque adds -b1 tau / D to the cart's effective force.
+                xdd0, thdd0, _ = base(xd, th1, thd1, th2, thd2, f_cart, fp, 0)
+                tau = tq[0]
+                b1 = -h1 * cos(th1)
+                dx = -b1 * tau * i_d / (mt - b1 * b1 * i_d)
+                xdd = xdd0 + dx
+                if contact and xdd * contact > 0.0:
+                    xdd = 0.0
+                # thdd = (f1 + tau - b1 xdd) / D, and thdd0 = (f1 - b1 xdd0) / D
+                return xdd, thdd0 + (tau - b1 * (xdd - xdd0)) * i_d, 0.0
+
+            return acc1t
+
+        h1, h2 = self._hj
+        d11, d22 = self._djj
+        c12 = self._c12
+
+        def acc2t(
+            xd: float,
+            th1: float,
+            thd1: float,
+            th2: float,
+            thd2: float,
+            f_cart: float,
+            fp: float,
+            contact: int,
+        ) -> tuple[float, float, float]:
+            xdd0, a1, a2 = base(xd, th1, thd1, th2, thd2, f_cart, fp, 0)
+            t1, t2 = tq[0], tq[1]
+            b1 = -h1 * cos(th1)
+            b2 = -h2 * cos(th2)
+            d12 = c12 * cos(th1 - th2)
+            i_det = 1.0 / (d11 * d22 - d12 * d12)
+            # y = D^-1 tau, z = D^-1 b: the torque's share, superposed on the base solution
+            y1 = (d22 * t1 - d12 * t2) * i_det
+            y2 = (d11 * t2 - d12 * t1) * i_det
+            z1 = (d22 * b1 - d12 * b2) * i_det
+            z2 = (d11 * b2 - d12 * b1) * i_det
+            dx = -(b1 * y1 + b2 * y2) / (mt - b1 * z1 - b2 * z2)
+            xdd = xdd0 + dx
+            if contact and xdd * contact > 0.0:
+                xdd = 0.0
+            ddx = xdd - xdd0
+            return xdd, a1 + y1 - z1 * ddx, a2 + y2 - z2 * ddx
+
+        return acc2t
 
     # --- energy -----------------------------------------------------------------
 

@@ -1,0 +1,151 @@
+"""A scripted operator at the simulated rig: the hands of a person, to test the lab workflow.
+
+Two things a person does at a pendulum rig, scripted so that ``hil run --start catch`` and
+``hil home`` run end to end on the simulated rig (:class:`sim_backend.firmware.CardFirmware`
+takes a :class:`ScriptedOperator`):
+
+* :class:`PoleRaise`: the person takes the hanging pole at ``t_start_s``, raises it by
+  hand along a smooth path to ``target_rad`` (near upright: a hand is not exact) in
+  ``raise_s``, holds it there for ``hold_s`` and lets go. The hand is a stiff
+  spring-damper to the path, ``tau_j = k (theta_ref - theta_j) + d (thetadot_ref -
+  thetadot_j)`` on every link (the person holds the pole straight), an external torque
+  that reacts on the ground, not on the cart (``RigModel.make_acc(torques)``).
+* :class:`SwitchPushOff`: when the card has stopped the cart on a limit switch (the drive
+  is off and the switch pressed, PROTOCOL.md §6.5: the card refuses to clear the fault
+  while it is), the person waits ``delay_s`` and pushes the cart towards the centre with
+  ``force_N`` until it is ``clear_m`` inside the switch, then lets go.
+
+Everything is in simulation time (s) and SI units. The objects are frozen and pure: the
+firmware keeps the state (when the hand took the pole, whether it is pushing).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+__all__ = ["PoleRaise", "ScriptedOperator", "SwitchPushOff"]
+
+
+def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and value <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if nonneg and value < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class PoleRaise:
+    """Raise the pole by hand from where it hangs to near upright, hold it, let go.
+
+    Attributes:
+        t_start_s: when the hand takes the pole, s of simulation time.
+        raise_s: how long the raise takes, s (a smooth cosine path).
+        hold_s: how long the hand holds the pole at ``target_rad`` after the raise, s.
+        target_rad: the angle the hand holds, rad from upright (every link).
+        stiffness_Nm_per_rad: the grip's stiffness, per link.
+        damping_Nms_per_rad: the grip's damping, per link.
+
+    Raises:
+        ValueError: a value not finite, a time negative, a duration or gain not positive,
+            or ``|target_rad|`` beyond 0.5 rad.
+    """
+
+    t_start_s: float = 1.0
+    raise_s: float = 3.0
+    hold_s: float = 1.5
+    target_rad: float = 0.02
+    stiffness_Nm_per_rad: float = 5.0
+    damping_Nms_per_rad: float = 0.5
+
+    def __post_init__(self) -> None:
+        _finite("PoleRaise.t_start_s", self.t_start_s, nonneg=True)
+        _finite("PoleRaise.raise_s", self.raise_s, positive=True)
+        _finite("PoleRaise.hold_s", self.hold_s, nonneg=True)
+        _finite("PoleRaise.target_rad", self.target_rad)
+        _finite("PoleRaise.stiffness_Nm_per_rad", self.stiffness_Nm_per_rad, positive=True)
+        _finite("PoleRaise.damping_Nms_per_rad", self.damping_Nms_per_rad, nonneg=True)
+        if abs(self.target_rad) > 0.5:
+            raise ValueError(f"PoleRaise.target_rad must be within ±0.5 rad, got {self.target_rad}")
+
+    @property
+    def t_release_s(self) -> float:
+        """When the hand lets go, s of simulation time."""
+        return self.t_start_s + self.raise_s + self.hold_s
+
+    def target_for(self, grip_rad: float) -> float:
+        """The target as an unwrapped angle: the upright nearest the path from
+        ``grip_rad`` (the angle where the hand took the link), rad."""
+        return self.target_rad + math.tau * round((grip_rad - self.target_rad) / math.tau)
+
+    def reference(self, t_s: float, grip_rad: float) -> tuple[float, float]:
+        """``(theta_ref_rad, thetadot_ref_radps)`` of the hand's path at ``t_s`` for a link
+        taken at ``grip_rad``."""
+        target = self.target_for(grip_rad)
+        tau = (t_s - self.t_start_s) / self.raise_s
+        if tau <= 0.0:
+            return grip_rad, 0.0
+        if tau >= 1.0:
+            return target, 0.0
+        span = target - grip_rad
+        ref = grip_rad + span * 0.5 * (1.0 - math.cos(math.pi * tau))
+        rate = span * 0.5 * math.pi * math.sin(math.pi * tau) / self.raise_s
+        return ref, rate
+
+    def torques(
+        self,
+        t_s: float,
+        grip_rad: Sequence[float],
+        thetas: Sequence[float],
+        thetadots: Sequence[float],
+    ) -> list[float]:
+        """The hand's torque on each link at ``t_s``, N m (the caller applies them only
+        between ``t_start_s`` and :attr:`t_release_s`)."""
+        k, d = self.stiffness_Nm_per_rad, self.damping_Nms_per_rad
+        out = []
+        for g, th, thd in zip(grip_rad, thetas, thetadots, strict=True):
+            ref, rate = self.reference(t_s, g)
+            out.append(k * (ref - th) + d * (rate - thd))
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class SwitchPushOff:
+    """Push the cart off a limit switch by hand once the card has stopped it there.
+
+    Attributes:
+        delay_s: how long the person waits with the cart at rest on the switch, s.
+        force_N: the push, N (towards the centre).
+        clear_m: how far inside the switch the person pushes the cart, m.
+        rest_mps: the cart counts as at rest below this speed, m/s.
+
+    Raises:
+        ValueError: a value not finite, or not positive (``delay_s`` may be 0).
+    """
+
+    delay_s: float = 1.0
+    force_N: float = 1.0
+    clear_m: float = 0.02
+    rest_mps: float = 0.005
+
+    def __post_init__(self) -> None:
+        _finite("SwitchPushOff.delay_s", self.delay_s, nonneg=True)
+        _finite("SwitchPushOff.force_N", self.force_N, positive=True)
+        _finite("SwitchPushOff.clear_m", self.clear_m, positive=True)
+        _finite("SwitchPushOff.rest_mps", self.rest_mps, positive=True)
+
+
+@dataclass(frozen=True, slots=True)
+class ScriptedOperator:
+    """What the scripted person at the simulated rig does (either may be None).
+
+    Attributes:
+        pole_raise: raise the pole by hand (``hil run --start catch`` on the sim).
+        switch_push_off: push the cart off a limit switch (``hil home`` on the sim).
+    """
+
+    pole_raise: PoleRaise | None = None
+    switch_push_off: SwitchPushOff | None = None
