@@ -17,6 +17,15 @@ Trips (kind → exception → exit code):
   move in the card's time between them (``max_step_m`` / ``max_step_rad`` a period)
   → SafetyStop (7)
 
+Which checks apply: the rail (``soft_limit``), the command (``limit``), the card's status,
+non-finite values and encoder glitches always; the angle limit (``fallen``) only while the
+pendulum is being balanced. :meth:`SafetyMonitor.set_checks` turns the angle limit off for
+the phases of a run where the pendulum is not balanced yet (waiting to catch it, swinging
+it up: :mod:`hil.control.start`) and for the procedures with the pendulum hanging
+(``hil zero``, ``hil jog``); the soft limit is off only while ``hil home`` looks for the
+limit switches, before the cart's zero is known (the card's limit switches guard the rail
+then).
+
 Raised by :mod:`hil.control.loop` itself, not here:
 
 * ``no_card``: no card answered the handshake → :class:`hil.errors.NoCard` (4)
@@ -78,6 +87,28 @@ class SafetyMonitor:
         self._prev_y: tuple[float, ...] | None = None
         self._boot_counter: int | None = None
         self._expect_enabled = False
+        self._angle_limit = True
+        self._soft_limit = True
+
+    def set_checks(
+        self, *, angle_limit: bool | None = None, soft_limit: bool | None = None
+    ) -> None:
+        """Turn the angle limit (``fallen``) or the soft limit (``soft_limit``) on or off
+        (None: unchanged); every other check always applies (module docstring)."""
+        if angle_limit is not None:
+            self._angle_limit = angle_limit
+        if soft_limit is not None:
+            self._soft_limit = soft_limit
+
+    @property
+    def angle_limit(self) -> bool:
+        """Whether the angle limit (``fallen``) applies."""
+        return self._angle_limit
+
+    @property
+    def soft_limit(self) -> bool:
+        """Whether the rail's soft limit (``soft_limit``) applies."""
+        return self._soft_limit
 
     def reset(self) -> None:
         """Forget the saturation and glitch history."""
@@ -85,11 +116,12 @@ class SafetyMonitor:
         self.saturated_cycles = 0
         self._prev_y = None
 
-    def arm(self, boot_counter: int) -> None:
-        """The drive is now enabled on a card with ``boot_counter``: from now on
-        a reboot or a drive the card disabled by itself is a fault."""
+    def arm(self, boot_counter: int, drive_enabled: bool = True) -> None:
+        """The card has ``boot_counter``: from now on a reboot is a fault; with
+        ``drive_enabled`` the drive is on, and a drive the card disabled by itself is a
+        fault too (False: the drive is off on purpose, e.g. while waiting to catch)."""
         self._boot_counter = boot_counter
-        self._expect_enabled = True
+        self._expect_enabled = drive_enabled
 
     def check_feedback(self, fb: Feedback, periods: float = 1) -> None:
         """Check one feedback sample, ``periods`` periods after the previous one by the
@@ -141,11 +173,13 @@ class SafetyMonitor:
                     )
         self._prev_y = tuple(y)
         x = y[0]
-        if abs(x) > self._soft_limit_m:
+        if self._soft_limit and abs(x) > self._soft_limit_m:
             raise SafetyStop(
                 "soft_limit",
                 f"cart at x = {x:+.4f} m beyond the soft limit ±{self._soft_limit_m} m",
             )
+        if not self._angle_limit:
+            return
         for name, th in zip(self._names[1:], y[1 : self._n_outputs], strict=False):
             if abs(th) > self._theta_max_rad:
                 raise SafetyStop(

@@ -1,0 +1,83 @@
+"""Write calibration results back into a rig TOML file, keeping everything else.
+
+``hil zero --write`` and ``hil home --write`` change the ``zero_count`` of some
+``[[encoders]]`` tables in place. The file is edited with tomlkit, which keeps its
+comments, order and layout (a rig file's comments give the source of every number:
+rewriting it from the parsed tables would lose them). The result is checked by loading it
+as a rig file again before it replaces the original (written to a temporary file beside
+it, then renamed, so a crash leaves the old file or the new one, never half of one).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import tomlkit
+from tomlkit.exceptions import TOMLKitError
+
+from hil.errors import ConfigError
+from hil.rig.config import PRESETS, RigConfig, load_rig
+
+__all__ = ["rig_file_path", "write_zero_counts"]
+
+log = logging.getLogger(__name__)
+
+
+def rig_file_path(rig_name: str) -> Path:
+    """The file ``--write`` edits for ``--rig RIG_NAME``.
+
+    Raises:
+        ConfigError: a preset (``single``, ``double``) is not written over: copy it to a
+            file of your rig first.
+    """
+    if rig_name in PRESETS:
+        raise ConfigError(
+            f"--write needs a rig file, not the preset '{rig_name}': copy the preset "
+            f"(hil config show --rig {rig_name} --toml > myrig.toml) and pass --rig myrig.toml"
+        )
+    return Path(rig_name)
+
+
+def write_zero_counts(path: Path, zero_counts: Mapping[int, int]) -> RigConfig:
+    """Set ``zero_count`` of the ``[[encoders]]`` tables by index (0 = the cart) in the rig
+    file ``path``, keeping its comments; returns the rig file as loaded afterwards.
+
+    Raises:
+        ConfigError: the file cannot be read, parsed or written, an index has no
+            ``[[encoders]]`` table, or the result is not a valid rig file.
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"cannot read rig file {path}: {err.strerror}") from err
+    try:
+        doc = tomlkit.parse(text)
+    except TOMLKitError as err:
+        raise ConfigError(f"{path}: invalid TOML: {err}") from err
+    encoders = doc.get("encoders")
+    if not isinstance(encoders, list):
+        raise ConfigError(f"{path}: no [[encoders]] tables")
+    for index, count in sorted(zero_counts.items()):
+        if not 0 <= index < len(encoders):
+            raise ConfigError(f"{path}: no [[encoders]] table #{index}")
+        encoders[index]["zero_count"] = int(count)
+    new_text = tomlkit.dumps(doc)
+    tmp_name = ""
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(new_text)
+        load_rig(tmp_name)  # a valid rig file, or the original stays
+        os.replace(tmp_name, path)
+        tmp_name = ""
+    except OSError as err:
+        raise ConfigError(f"cannot write rig file {path}: {err.strerror}") from err
+    finally:
+        if tmp_name:
+            Path(tmp_name).unlink(missing_ok=True)
+    log.info("wrote zero_count %s to %s", dict(zero_counts), path)
+    return load_rig(str(path))

@@ -1,0 +1,299 @@
+"""A session with a card outside ``hil run``: what ``hil zero``, ``hil home`` and ``hil jog``
+share.
+
+:class:`CardSession` opens the backend (for ``vcan`` the simulated rig, hanging at rest
+unless told otherwise), shakes hands, sets the card's watchdog and then runs cycles at the
+rig's period, in lockstep or on the period grid of the wall clock: a Sync, the feedback set
+(waiting at most 0.8 T, as the loop does; ``[safety] feedback_timeout_periods`` misses in a
+row stop it), a Command when the drive is on (which feeds the card's watchdog) and a
+heartbeat every 20 cycles. Its safety monitor is the loop's
+(:class:`hil.control.safety.SafetyMonitor`), with the checks the procedure asks for.
+
+Whatever ends a session (its work done, a trip, an error, Ctrl-C), the drive ends disabled
+if it was ever enabled, a lost or refused disable is escalated to an EStop, and the reason
+is an event: in the Python log and, with a log path, on ``/events`` of an MCAP log that
+also holds ``/feedback``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from drivers.types import Feedback
+from firmware_protocol import CommandMode
+from hil.control.loop import FEEDBACK_WAIT_FRACTION, HANDSHAKE_TIMEOUT_S, HEARTBEAT_EVERY
+from hil.control.safety import SafetyMonitor
+from hil.errors import CardTimeout, ConfigError, DisableFailed, HilError, NoCard
+from hil.rig.backends import Backend, open_backend
+from hil.rig.config import RigConfig
+from hil.runlog.recording import McapRecorder
+
+__all__ = ["CardSession"]
+
+log = logging.getLogger(__name__)
+
+DRIVE_AXES = 0x1
+
+
+class CardSession:
+    """A card, cycle by cycle, with the drive disabled at every way out (module docstring).
+
+    Args:
+        uri: the backend (``vcan`` or a hardware URI, as for ``hil run``).
+        rig: the rig configuration.
+        name: what the session is (``zero``, ``home``, ``jog``), for its events.
+        lockstep: simulated card only: one period per Sync.
+        seed: simulated card only: the encoder-noise seed.
+        initial_angle_rad: simulated card only: where the pendulum starts (hanging).
+        sim_options: simulated card only: more keyword arguments of its firmware.
+        log_path: an MCAP log of the session (None: the Python log only).
+
+    Raises:
+        ConfigError, BackendUnavailable: from :func:`hil.rig.backends.open_backend`.
+    """
+
+    def __init__(
+        self,
+        uri: str,
+        rig: RigConfig,
+        name: str,
+        *,
+        lockstep: bool = False,
+        seed: int = 0,
+        initial_angle_rad: float = math.pi,
+        sim_options: Mapping[str, Any] | None = None,
+        log_path: Path | None = None,
+    ) -> None:
+        self.uri = uri
+        self.rig = rig
+        self.name = name
+        self.lockstep = lockstep
+        self.period_s = rig.period_s
+        self.safety = SafetyMonitor(rig)
+        self.events: list[dict[str, Any]] = []
+        self.k = 0
+        self.enabled = False
+        self._enable_sent = False
+        self._missed_run = 0
+        self._prev_card_t: float | None = None
+        self._t0 = 0.0
+        self._recorder: McapRecorder | None = None
+        self._log_path = log_path
+        self._backend_args: dict[str, Any] = {
+            "lockstep": lockstep,
+            "seed": seed,
+            "initial_angle_rad": initial_angle_rad,
+            "sim_options": dict(sim_options or {}),
+        }
+        self.backend: Backend | None = None
+
+    # -- the session's frame -------------------------------------------------------
+
+    def __enter__(self) -> CardSession:
+        self.backend = open_backend(self.uri, self.rig, **self._backend_args)
+        try:
+            if self._log_path is not None:
+                try:
+                    self._log_path.parent.mkdir(parents=True, exist_ok=True)
+                    self._recorder = McapRecorder(self._log_path)
+                except OSError as err:
+                    raise ConfigError(
+                        f"cannot write the log {self._log_path}: {err.strerror}"
+                    ) from err
+                meta = {
+                    "procedure": json.dumps(self.name),
+                    "rig": json.dumps(self.rig.to_dict()),
+                    "backend": json.dumps(self.uri),
+                    "backend_description": json.dumps(self.backend.description),
+                    "lockstep": json.dumps(self.lockstep),
+                    "period_s": json.dumps(self.period_s),
+                }
+                self._recorder.metadata("run", meta)
+            self._handshake()
+        except BaseException:
+            self._close()
+            raise
+        self._t0 = time.monotonic()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc is not None:
+            kind = getattr(exc, "kind", None) or type(exc).__name__
+            self.event("stopped", f"{self.name} stopped: {kind}: {exc}")
+        try:
+            not_off = self._disable_at_end()
+        finally:
+            self._close()
+        if not_off is not None:
+            raise not_off from exc
+
+    def _handshake(self) -> None:
+        assert self.backend is not None
+        card = self.backend.card
+        try:
+            info = card.handshake(HANDSHAKE_TIMEOUT_S)
+        except CardTimeout as err:
+            raise NoCard(
+                f"no card (node {self.rig.node_id}) answered the handshake on {self.uri} "
+                f"within {HANDSHAKE_TIMEOUT_S * 1e3:.0f} ms"
+            ) from err
+        self.boot_counter = info.boot_counter
+        self.event(
+            "handshake",
+            f"card protocol {info.proto_major}.{info.proto_minor}, firmware "
+            f"{'.'.join(map(str, info.fw_version))}, boot {info.boot_counter}",
+        )
+        card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
+        self.safety.arm(info.boot_counter, drive_enabled=False)
+
+    def _disable_at_end(self) -> DisableFailed | None:
+        if not self._enable_sent or self.backend is None:
+            return None
+        card = self.backend.card
+        try:
+            card.disable(0xF, timeout_s=max(self.period_s, 0.05))
+        except HilError as err:
+            self.event("disable_failed", f"{err}: sending EStop")
+            try:
+                card.estop(1, timeout_s=max(self.period_s, 0.05))
+            except HilError as err2:
+                self.event("estop_failed", f"EStop not acknowledged: {err2}")
+                return DisableFailed(
+                    f"drive not confirmed disabled ({err2}); only the card's watchdog stops it",
+                    estop_acked=False,
+                )
+            self.event("estop", "EStop acknowledged: drive off, ESTOP latched")
+            return DisableFailed(
+                f"the drive's disable was not acknowledged ({err}); the EStop was",
+                estop_acked=True,
+            )
+        self.enabled = False
+        self.event("disabled", "drive disabled")
+        return None
+
+    def _close(self) -> None:
+        try:
+            if self.backend is not None:
+                try:
+                    self.backend.close()
+                except HilError as err:
+                    log.warning("closing the backend: %s", err)
+                if self._recorder is not None and self.backend.sim_events:
+                    for t_s, kind, message in self.backend.sim_events:
+                        payload = {"t": t_s, "kind": kind, "message": message}
+                        self._recorder.write("/sim/events", round(t_s * 1e9), payload)
+        finally:
+            if self._recorder is not None:
+                self._recorder.close()
+                self._recorder = None
+
+    # -- what a procedure does ---------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        """Time since the session started: ``k * period_s`` (lockstep) or the wall clock."""
+        if self.lockstep:
+            return self.k * self.period_s
+        return time.monotonic() - self._t0
+
+    def event(self, kind: str, message: str) -> None:
+        """Log an event (the Python log, ``/events``)."""
+        t_s = self.t_s if self.backend is not None else 0.0
+        self.events.append({"t": t_s, "kind": kind, "message": message})
+        log.info("%s event %s at t=%.3f s: %s", self.name, kind, t_s, message)
+        if self._recorder is not None:
+            payload = {"t": t_s, "kind": kind, "message": message}
+            self._recorder.write("/events", round(t_s * 1e9), payload)
+
+    def enable(self) -> None:
+        """Clear the card's faults and enable the drive; the safety monitor expects it on.
+
+        Raises:
+            CardError: the card refused (a fault still present, a limit switch pressed).
+        """
+        assert self.backend is not None
+        card = self.backend.card
+        card.clear_fault(0xF)
+        self._enable_sent = True
+        card.enable(DRIVE_AXES)
+        self.enabled = True
+        self.safety.arm(self.boot_counter, drive_enabled=True)
+        self.event("enabled", "drive enabled on axis 0")
+
+    def drive_stopped_by_card(self) -> None:
+        """The card disabled the drive itself (an expected limit switch): the safety
+        monitor no longer expects it on."""
+        self.enabled = False
+        self.safety.arm(self.boot_counter, drive_enabled=False)
+
+    def cycle(
+        self, setpoint: float = 0.0, mode: CommandMode = CommandMode.VELOCITY
+    ) -> Feedback | None:
+        """One cycle: wait for its slot (real time), Sync, the feedback set, then (drive
+        on) the Command ``setpoint`` in ``mode`` (m/s or m/s^2). Returns the feedback, or
+        None when it was missed (the previous command is not repeated: the procedures
+        command a velocity, which the card holds).
+
+        Raises:
+            CardTimeout: ``feedback_timeout_periods`` cycles in a row without feedback.
+        """
+        assert self.backend is not None
+        card = self.backend.card
+        k = self.k
+        if not self.lockstep:
+            deadline = self._t0 + k * self.period_s
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        card.sync(k)
+        fb: Feedback | None
+        try:
+            fb = card.read_feedback(k, FEEDBACK_WAIT_FRACTION * self.period_s)
+        except CardTimeout as err:
+            self._missed_run += 1
+            if self._missed_run >= self.rig.safety.feedback_timeout_periods:
+                raise CardTimeout(
+                    f"no valid feedback for {self._missed_run} consecutive cycles: {err}"
+                ) from err
+            fb = None
+        if fb is not None:
+            self._missed_run = 0
+            if self._recorder is not None:
+                self._recorder.write(
+                    "/feedback",
+                    round(self.t_s * 1e9),
+                    {
+                        "k": k,
+                        "t": self.t_s,
+                        "seq": fb.seq,
+                        "card_time_s": fb.card_time_s,
+                        "counts": list(fb.counts),
+                        "y": list(fb.y[: self.rig.n_outputs]),
+                    },
+                )
+        if self.enabled:
+            card.command(k, setpoint, axis=0, mode=mode)
+        if k % HEARTBEAT_EVERY == 0:
+            card.heartbeat()
+        self.k += 1
+        return fb
+
+    def periods_since_last(self, fb: Feedback) -> float:
+        """Periods between this feedback and the previous one, by the card's clock."""
+        from hil.control.estimator import sample_periods
+
+        periods = sample_periods(fb.card_time_s, self._prev_card_t, self.period_s)
+        self._prev_card_t = fb.card_time_s
+        return periods
