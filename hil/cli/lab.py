@@ -15,8 +15,9 @@ from typing import Any, TypeVar
 import click
 
 from hil.cli.common import errors_to_exit, rig_option, seed_option, set_option
+from hil.errors import ExitCode
 
-__all__ = ["register", "zero"]
+__all__ = ["home", "jog", "register", "zero"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -136,8 +137,137 @@ def zero(
             click.echo(f"wrote zero_count of {len(result.links)} link(s) to {path}")
 
 
+@click.command()
+@_common
+@click.option(
+    "--speed",
+    "speed_mps",
+    default=0.02,
+    show_default=True,
+    type=float,
+    help="Speed towards each switch, m/s (at most 0.2; the switch's position is measured "
+    "to about speed x 1 ms).",
+)
+@click.option(
+    "--tolerance",
+    "tolerance_m",
+    default=0.005,
+    show_default=True,
+    type=click.FloatRange(0.0, 0.1),
+    help="How far the travel may differ from 2 x [rail] limit_switch_m, m.",
+)
+@click.option("--write", is_flag=True, help="Put the cart's new zero_count into the rig file.")
+def home(
+    backend: str,
+    rig_name: str,
+    assignments: tuple[str, ...],
+    lockstep: bool,
+    seed: int,
+    log_path: Path | None,
+    speed_mps: float,
+    tolerance_m: float,
+    write: bool,
+) -> None:
+    """Home the cart: find both limit switches at a low speed, then stop at the centre.
+
+    The card stops the cart at each switch; push it off by hand (on the simulated rig a
+    scripted operator does). Reports the travel in counts and metres against [rail], and
+    the cart's zero_count (the centre). Exit 0, 1 if the travel disagrees with [rail].
+    """
+    from hil.rig.rig_edit import rig_file_path, write_zero_counts
+    from hil.run.homing import home as run_home
+
+    with errors_to_exit():
+        path = rig_file_path(rig_name) if write else None
+        rig = _rig(rig_name, assignments)
+        result = run_home(
+            backend,
+            rig,
+            speed_mps=speed_mps,
+            travel_tolerance_m=tolerance_m,
+            lockstep=lockstep,
+            seed=seed,
+            log_path=log_path,
+            prompt=lambda msg: click.echo(f"hil home: {msg}"),
+        )
+        cpm = result.counts_per_m
+        centre = 0.5 * (result.min_count + result.max_count)
+        click.echo(f"hil home: {backend} ({rig.name} rig)")
+        click.echo(
+            f"  min limit switch  count {result.min_count:11.1f}  "
+            f"x = {(result.min_count - centre) / cpm:+.5f} m"
+        )
+        click.echo(
+            f"  max limit switch  count {result.max_count:11.1f}  "
+            f"x = {(result.max_count - centre) / cpm:+.5f} m"
+        )
+        click.echo(
+            f"  travel            {result.travel_counts:.1f} counts = {result.travel_m:.5f} m; "
+            f"[rail] 2 x limit_switch_m = {result.travel_expected_m:.5f} m: "
+            f"{result.travel_error_m * 1e3:+.2f} mm "
+            f"({'within' if result.ok else 'BEYOND'} ±{tolerance_m * 1e3:g} mm)"
+        )
+        click.echo(f"  stopped at        x = {result.final_x_m:+.5f} m from the centre")
+        click.echo(result.toml_lines())
+        if not result.ok:
+            click.echo(
+                "hil: error: the travel disagrees with [rail]: check limit_switch_m and the "
+                "cart encoder's counts_per_unit",
+                err=True,
+            )
+            raise SystemExit(int(ExitCode.FAILURE))
+        if path is not None:
+            write_zero_counts(path, {0: result.zero_count})
+            click.echo(f"wrote the cart's zero_count to {path}")
+
+
+@click.command()
+@click.argument("distance_m", metavar="DISTANCE_M", type=float)
+@_common
+@click.option(
+    "--speed",
+    "speed_mps",
+    default=0.05,
+    show_default=True,
+    type=float,
+    help="Speed at most, m/s (at most 0.2).",
+)
+def jog(
+    distance_m: float,
+    backend: str,
+    rig_name: str,
+    assignments: tuple[str, ...],
+    lockstep: bool,
+    seed: int,
+    log_path: Path | None,
+    speed_mps: float,
+) -> None:
+    """Move the cart by DISTANCE_M metres (negative: towards -x) at a bounded speed.
+
+    The target must be inside [rail] soft_limit_m; the pendulum may hang. Exit 0, 2 for
+    a target beyond the soft limit, the safety exit codes otherwise.
+    """
+    from hil.run.homing import jog as run_jog
+
+    with errors_to_exit():
+        rig = _rig(rig_name, assignments)
+        result = run_jog(
+            backend,
+            rig,
+            distance_m,
+            speed_mps=speed_mps,
+            lockstep=lockstep,
+            seed=seed,
+            log_path=log_path,
+        )
+        click.echo(
+            f"hil jog: x {result.start_x_m:+.4f} m -> {result.final_x_m:+.4f} m "
+            f"(asked {distance_m:+.4f} m, moved {result.final_x_m - result.start_x_m:+.4f} m)"
+        )
+
+
 def register(group: click.Group) -> None:
     """Add the lab commands to a click group (the ``hil`` CLI). Idempotent."""
-    for command in (zero,):
+    for command in (zero, home, jog):
         if command.name not in group.commands:
             group.add_command(command)

@@ -89,6 +89,15 @@ class SafetyMonitor:
         self._expect_enabled = False
         self._angle_limit = True
         self._soft_limit = True
+        self._expected_limit: str | None = None
+
+    def expect_limit(self, side: str | None) -> None:
+        """``hil home`` drives to the ``"min"`` or ``"max"`` limit switch on purpose: that
+        switch and the fault the card latches for it (its drive then off) are not a trip
+        (None: every limit switch is one again). Any other fault still is."""
+        if side not in (None, "min", "max"):
+            raise ValueError(f"side must be 'min', 'max' or None, got {side!r}")
+        self._expected_limit = side
 
     def set_checks(
         self, *, angle_limit: bool | None = None, soft_limit: bool | None = None
@@ -137,14 +146,20 @@ class SafetyMonitor:
                 f"card rebooted (boot counter {self._boot_counter} -> {fb.boot_counter}); "
                 "its drive is disabled"
             )
+        limit_hit = False
         for axis, st in enumerate(fb.status):
             if st.any_fault:
                 flags = st.flag_names
+                if axis == 0 and self._expected_limit is not None:
+                    name = f"limit_{self._expected_limit}"
+                    if set(flags) <= {name} and st.fault.name.lower() in ("none", name):
+                        limit_hit = True
+                        continue
                 raise CardFault(
                     f"card axis {axis} reports fault {st.fault.name}"
                     + (f" ({', '.join(flags)})" if flags else "")
                 )
-        if self._expect_enabled and not fb.status[0].enabled:
+        if self._expect_enabled and not fb.status[0].enabled and not limit_hit:
             raise CardFault("the card reports the drive disabled (no fault latched)")
         self.check_outputs(fb.y, periods)
 
