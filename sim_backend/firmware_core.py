@@ -191,6 +191,7 @@ class FirmwareCore:
             )
         self._grip: list[float] | None = None  # link angles where the hand took them
         self._released = False
+        self._hand_enabled_at: int | None = None
         self._push_rest_tick: int | None = None  # at rest on a switch, drive off, since
         self._push_side = 0  # +1 / -1: pushing the cart off the max / min switch
 
@@ -474,10 +475,16 @@ class FirmwareCore:
         start, release = self._raise_ticks
         if tick < start:
             return None, min(n, start - tick)
-        if tick >= release:
+        if self._enabled and hand.release_s is not None and self._grip is not None:
+            # The person feels the drive take over and lets go (once: release never grows).
+            release = min(
+                release, self._hand_enable_tick(tick) + round(hand.release_s * self._rk4_hz)
+            )
+        if tick >= release or self._released:
             if self._grip is not None and not self._released:
                 self._released = True
-                self._event("operator", "the operator lets go of the pole")
+                why = "the drive took over" if tick < self._raise_ticks[1] else "held long enough"
+                self._event("operator", f"the operator lets go of the pole ({why})")
             return None, n
         state = self._phys.state()
         thetas, rates = state[2::2], state[3::2]
@@ -489,6 +496,12 @@ class FirmwareCore:
                 f"in {hand.raise_s:g} s, holds it {hand.hold_s:g} s",
             )
         return hand.torques(tick * self._h_s, self._grip, thetas, rates), 1
+
+    def _hand_enable_tick(self, tick: int) -> int:
+        """The sub-step at which the hand first felt the drive on."""
+        if self._hand_enabled_at is None:
+            self._hand_enabled_at = tick
+        return self._hand_enabled_at
 
     def _hand_on_cart(self, tick: int, n: int, enabled: bool) -> tuple[float, int]:
         """The hand's force on the cart for the next run of sub-steps, N, and how many

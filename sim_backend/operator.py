@@ -6,7 +6,8 @@ takes a :class:`ScriptedOperator`):
 
 * :class:`PoleRaise`: the person takes the hanging pole at ``t_start_s``, raises it by
   hand along a smooth path to ``target_rad`` (near upright: a hand is not exact) in
-  ``raise_s``, holds it there for ``hold_s`` and lets go. The hand is a stiff
+  ``raise_s``, holds it there for ``hold_s`` and lets go; or earlier, ``release_s`` after
+  the drive comes on (the person feels the cart take over and lets go). The hand is a stiff
   spring-damper to the path, ``tau_j = k (theta_ref - theta_j) + d (thetadot_ref -
   thetadot_j)`` on every link (the person holds the pole straight), an external torque
   that reacts on the ground, not on the cart (``RigModel.make_acc(torques)``).
@@ -48,6 +49,8 @@ class PoleRaise:
         target_rad: the angle the hand holds, rad from upright (every link).
         stiffness_Nm_per_rad: the grip's stiffness, per link.
         damping_Nms_per_rad: the grip's damping, per link.
+        release_s: the person lets go this long after the card's drive is enabled, s
+            (None: only after ``hold_s``).
 
     Raises:
         ValueError: a value not finite, a time negative, a duration or gain not positive,
@@ -60,6 +63,7 @@ class PoleRaise:
     target_rad: float = 0.02
     stiffness_Nm_per_rad: float = 5.0
     damping_Nms_per_rad: float = 0.5
+    release_s: float | None = 0.1
 
     def __post_init__(self) -> None:
         _finite("PoleRaise.t_start_s", self.t_start_s, nonneg=True)
@@ -68,6 +72,8 @@ class PoleRaise:
         _finite("PoleRaise.target_rad", self.target_rad)
         _finite("PoleRaise.stiffness_Nm_per_rad", self.stiffness_Nm_per_rad, positive=True)
         _finite("PoleRaise.damping_Nms_per_rad", self.damping_Nms_per_rad, nonneg=True)
+        if self.release_s is not None:
+            _finite("PoleRaise.release_s", self.release_s, nonneg=True)
         if abs(self.target_rad) > 0.5:
             raise ValueError(f"PoleRaise.target_rad must be within ±0.5 rad, got {self.target_rad}")
 

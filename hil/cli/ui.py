@@ -14,7 +14,10 @@ from hil.control.loop import NON_TRIP_EVENTS, LoopStatus
 
 
 class LiveStatus:
-    """A live status line for ``hil run``, refreshed at most 4 times a second.
+    """The live display of ``hil run``, redrawn at most 4 times a second: the rig,
+    controller and backend; the phase and the drive; the time left; the state and the
+    command with their units; missed deadlines apart from held feedback; the last event;
+    the stop keys.
 
     Refreshing happens in the loop's thread right after a command was sent
     (``auto_refresh=False``), so no rendering thread competes with the loop.
@@ -34,33 +37,40 @@ class LiveStatus:
         """Remove the display."""
         self._live.stop()
 
+    def render(self, st: LoopStatus) -> Table:
+        """The display for one status (a rich table)."""
+        o = self._opts
+        left = max(0.0, getattr(o, "duration_s", st.t_s) - st.t_s)
+        table = Table.grid(padding=(0, 2))
+        table.add_column(justify="right", style="bold")
+        table.add_column()
+        table.add_row(
+            "hil run",
+            f"rig {getattr(o, 'rig', '?')} · controller {getattr(o, 'controller', '?')} · "
+            f"backend {getattr(o, 'backend', '?')}",
+        )
+        drive = "[green]ON[/green]" if st.drive_on else "[yellow]off[/yellow]"
+        table.add_row("phase", f"[bold]{st.phase}[/bold] · drive {drive}")
+        table.add_row("time", f"t = {st.t_s:7.2f} s · {left:6.1f} s left · cycle {st.k}")
+        angles = "  ".join(f"θ{i + 1} = {v:+.4f} rad" for i, v in enumerate(st.y[1:]))
+        table.add_row("state", f"x = {st.y[0]:+.4f} m  {angles}")
+        table.add_row("command", f"u = {st.u:+.3f} m/s²")
+        table.add_row(
+            "timing",
+            f"late {st.late_us:5.0f} µs · missed deadlines {st.missed} · "
+            f"missed feedback (held) {st.missed_feedback}",
+        )
+        table.add_row("last event", st.last_event or "-")
+        table.add_row("stop", "space or q: drive off at once and end the run · Ctrl-C")
+        return table
+
     def update(self, st: LoopStatus) -> None:
         """Loop callback: redraw when 0.25 s have passed since the last redraw."""
         now = time.monotonic()
         if now - self._last < 0.25:
             return
         self._last = now
-        table = Table(show_header=True, header_style="bold", box=None)
-        for col in (
-            "t [s]",
-            "k",
-            "x [m]",
-            *[f"θ{i + 1} [rad]" for i in range(len(st.y) - 1)],
-            "u [m/s²]",
-            "late [µs]",
-            "missed",
-        ):
-            table.add_column(col, justify="right")
-        table.add_row(
-            f"{st.t_s:7.2f}",
-            str(st.k),
-            f"{st.y[0]:+.4f}",
-            *[f"{v:+.4f}" for v in st.y[1:]],
-            f"{st.u:+.3f}",
-            f"{st.late_us:6.0f}",
-            str(st.missed),
-        )
-        self._live.update(table, refresh=True)
+        self._live.update(self.render(st), refresh=True)
 
 
 def _fmt(v: float, spec: str) -> str:

@@ -43,9 +43,10 @@ import numpy as np
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from hil.control.controllers.base import Controller, Measurement
+from hil.control.controllers.base import Controller, ControlOutput, Measurement
 from hil.control.estimator import BackwardDifference, sample_periods
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
+from hil.control.start import BALANCE, StartSequence
 from hil.errors import (
     CardError,
     CardTimeout,
@@ -62,8 +63,8 @@ log = logging.getLogger(__name__)
 HEARTBEAT_EVERY = 20  # cycles: 10 Hz at 200 Hz
 DRIVE_AXES = 0x1  # only axis 0 (the cart) has a drive on pendulum rigs
 
-#: /events kinds of every run: the start and the end.
-ROUTINE_EVENTS = frozenset({"handshake", "enabled", "disabled"})
+#: /events kinds of every run: the start, the phases (hil.control.start) and the end.
+ROUTINE_EVENTS = frozenset({"handshake", "enabled", "disabled", "phase"})
 #: /events kinds of faults the policy tolerates (the run goes on).
 TOLERATED_EVENTS = frozenset({"feedback_missed", "bus_errors"})
 #: /events kinds that are not what stopped a run (``estop`` is the remedy of a
@@ -116,7 +117,7 @@ class FrameCollector:
 
 @dataclass
 class LoopStatus:
-    """A snapshot for the live display."""
+    """A snapshot for the live display (units: s, m, rad, m/s^2, µs)."""
 
     k: int
     t_s: float
@@ -124,6 +125,13 @@ class LoopStatus:
     u: float
     late_us: float
     missed: int
+    #: the run's phase (``waiting``, ``swing-up``, ``balance``: hil.control.start)
+    phase: str = BALANCE
+    drive_on: bool = True
+    #: cycles whose feedback was missed (the command held), apart from missed deadlines
+    missed_feedback: int = 0
+    #: the last /events message, ``kind: message``
+    last_event: str = ""
 
 
 @dataclass
@@ -171,6 +179,7 @@ class ControlLoop:
         clock: monotonic clock in seconds.
         sleep: sleeps for the given number of seconds (tests pass a simulated clock's).
         backend: the backend's name, for messages (``no card answered ... on BACKEND``).
+        start: how the run starts (:class:`hil.control.start.StartSequence`; None: ``now``).
     """
 
     def __init__(
@@ -190,6 +199,7 @@ class ControlLoop:
         spin_s: float = 0.0003,
         sleep: Callable[[float], None] = time.sleep,
         backend: str = "",
+        start: StartSequence | None = None,
     ) -> None:
         self.card = card
         self.controller = controller
@@ -219,12 +229,22 @@ class ControlLoop:
         self._enable_sent = False
         #: the next cycle number (seq) free for a Sync, and the last one frames belong to
         self._next_k = 0
+        self.start_sequence = start if start is not None and start.mode != "now" else None
+        self._operator_stop: str | None = None
+        self._boot_counter = 0
+        self._drive_on = False
+        self._last_event = ""
 
     # -- control -----------------------------------------------------------------
 
-    def request_stop(self, reason: str) -> None:
-        """Ask the loop to stop at the next cycle (safe from a signal handler)."""
-        self._stop_reason = reason
+    def request_stop(self, reason: str, *, operator: bool = False) -> None:
+        """Ask the loop to stop at the next cycle (safe from a signal handler, or another
+        thread). ``operator``: the person at the rig asked for it (the stop key): the run
+        ends cleanly, an ``operator_stop`` event, the drive disabled at once, no error."""
+        if operator:
+            self._operator_stop = reason
+        else:
+            self._stop_reason = reason
 
     # -- logging helpers ---------------------------------------------------------
 
@@ -235,6 +255,7 @@ class ControlLoop:
 
     def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
         self.summary.events.append({"t": t_s, "kind": kind, "message": message})
+        self._last_event = f"{kind}: {message}"
         log.info("event %s at t=%.3f s: %s", kind, t_s, message)
         if self.recorder is not None:
             self.recorder.write(
@@ -270,11 +291,32 @@ class ControlLoop:
         )
         self.card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
         self.card.clear_fault(0xF)
+        self._boot_counter = info.boot_counter
+        seq = self.start_sequence
+        if seq is not None:
+            self.safety.set_checks(angle_limit=False)  # not balancing yet (hil.control.start)
+            self._event(0, 0.0, "phase", seq.first_phase_message())
+            if not seq.drive_at_start:
+                self.safety.arm(info.boot_counter, drive_enabled=False)
+                return
+        self._enable_drive(0, 0.0)
+
+    def _enable_drive(self, k: int, t_s: float) -> None:
         # From here on the drive may be enabled (the Ack may be what gets lost).
         self._enable_sent = True
         self.card.enable(DRIVE_AXES)
-        self.safety.arm(info.boot_counter)
-        self._event(0, 0.0, "enabled", "drive enabled on axis 0")
+        self._drive_on = True
+        self.safety.arm(self._boot_counter)
+        self._event(k, t_s, "enabled", "drive enabled on axis 0")
+
+    def _handover(self, k: int, t_s: float, seq: StartSequence) -> None:
+        """The first ``balance`` cycle: the drive on, the controller reset, the angle
+        limit on, the event with the state at the handover."""
+        self._event(k, t_s, "phase", seq.handover_message())
+        if not self._drive_on:
+            self._enable_drive(k, t_s)
+        self.controller.reset()
+        self.safety.set_checks(angle_limit=True)
 
     def run(self, duration_s: float) -> RunSummary:
         """Run for ``duration_s`` of loop time; always ends with the drive disabled
@@ -292,7 +334,10 @@ class ControlLoop:
         self.safety.reset()
         self._t0 = self.clock()
         self._enable_sent = False
+        self._drive_on = False
         self._next_k = 0
+        if self.start_sequence is not None:
+            self.start_sequence.reset()
         failure: BaseException | None = None
         try:
             self.start()
@@ -502,11 +547,19 @@ class ControlLoop:
         lockstep = self.lockstep
         slot = 0
         prev_card_t: float | None = None  # card time of the last valid sample
+        seq = self.start_sequence
+        self._balance_cycles = 0
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
             if self._stop_reason is not None:
                 raise Interrupted(f"stopped by {self._stop_reason}")
+            if self._operator_stop is not None:
+                t_stop = k * period if lockstep else clock() - self._t0
+                self._trip(
+                    k, t_stop, "operator_stop", f"stopped by the operator ({self._operator_stop})"
+                )
+                return k
             if lockstep:
                 late_s = 0.0
                 wake = clock()
@@ -556,7 +609,17 @@ class ControlLoop:
             self.safety.check_feedback(fb, periods)
             y_arr = np.asarray(y, dtype=np.float64)
             x_hat = self.estimator.update(y_arr, periods)
-            out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+            if seq is not None and seq.active:
+                dec = seq.step(k, t_s, y, periods)
+                if dec.changed:
+                    self._handover(k, t_s, seq)
+                out = (
+                    ControlOutput(dec.u, dec.internals)
+                    if dec.u is not None
+                    else self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+                )
+            else:
+                out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
             if rec is not None:
                 rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
             lim = self.safety.limit(out.u)
@@ -574,8 +637,10 @@ class ControlLoop:
             x = y[0]
             if abs(x) > summary.max_abs_x_m:
                 summary.max_abs_x_m = abs(x)
-            for i in range(n_out - 1):
-                sq_sum[i] += y[i + 1] * y[i + 1]
+            if seq is None or not seq.active:  # RMS theta: of the balancing cycles only
+                self._balance_cycles += 1
+                for i in range(n_out - 1):
+                    sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
             if rec is not None:
                 rec.write(
@@ -601,6 +666,10 @@ class ControlLoop:
                         u=lim.u,
                         late_us=late_us,
                         missed=summary.missed_deadlines,
+                        phase=BALANCE if seq is None else seq.phase,
+                        drive_on=self._drive_on,
+                        missed_feedback=summary.missed_feedback,
+                        last_event=self._last_event,
                     )
                 )
             slot = self._end_cycle(k, t_s, log_ns, slot)
@@ -649,7 +718,7 @@ class ControlLoop:
         s.duration_s = s.cycles * self.period_s
         s.bus_errors = self.card.stats.bus_errors
         s.saturated_cycles = self.safety.saturated_cycles
-        n_valid = len(self._compute_us)  # one entry per cycle with valid feedback
+        n_valid = getattr(self, "_balance_cycles", 0)  # valid feedback while balancing
         if n_valid:
             s.rms_theta_rad = tuple(math.sqrt(v / n_valid) for v in self._sq_sum)
         if self._late_us:

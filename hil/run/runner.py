@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,9 +15,10 @@ from typing import Any
 
 from hil.control.design import build_controller
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
+from hil.control.start import StartSequence
 from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
-from hil.rig.backends import Backend, open_backend
+from hil.rig.backends import Backend, is_simulated, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
 from hil.runlog.recording import McapRecorder
 
@@ -46,6 +48,10 @@ class RunOptions:
     #: ``--fault KIND[:KEY=VALUE,...]`` lab faults injected into the simulated card
     #: (``vcan`` only), after the rig file's ``[[fault]]`` tables (sim_backend.faults).
     faults: tuple[str, ...] = ()
+    #: how the run starts (hil.control.start): ``now`` (balance at once), ``catch`` (drive
+    #: off until the pendulum is caught; the simulated rig starts hanging and a scripted
+    #: operator raises it), ``swing-up`` (single rig, from hanging)
+    start: str = "now"
 
 
 @dataclass
@@ -94,7 +100,29 @@ def _run_metadata(
         "format": json.dumps("hil-run/1"),
         "git_revision": json.dumps(git_rev),
         "faults": json.dumps(_fault_specs(backend)),
+        "start": json.dumps(opts.start),
     }
+
+
+def start_sequence(opts: RunOptions, rig: RigConfig) -> StartSequence:
+    """How the run starts (:mod:`hil.control.start`), with the swing-up for ``swing-up``.
+
+    Raises:
+        ConfigError: an unknown ``start``, or ``swing-up`` on a double rig.
+    """
+    from hil.control.controllers.swingup import SwingUp, SwingUpConfig
+
+    swing_up = SwingUp(SwingUpConfig.for_rig(rig)) if opts.start == "swing-up" else None
+    return StartSequence(opts.start, rig.period_s, rig.n_outputs, swing_up=swing_up)
+
+
+def sim_operator_raise() -> Any:
+    """The simulated rig's scripted operator for ``--start catch``: takes the hanging pole
+    at 1 s, raises it to 0.02 rad in 3 s, holds it 1.5 s, lets go
+    (:class:`sim_backend.operator.PoleRaise`)."""
+    from sim_backend.operator import PoleRaise, ScriptedOperator
+
+    return ScriptedOperator(pole_raise=PoleRaise())
 
 
 def _fault_specs(backend: Backend) -> list[str]:
@@ -136,11 +164,25 @@ def run_once(
             the log, finalised, has the ``no_card`` event and the Hello frame).
     """
     rig = configured_rig(opts)
+    start = start_sequence(opts, rig)
+    # A handover mid-run is bumpless only if the controller's history starts at its first
+    # sample (PIDNNC's "paper" history takes e(-1) = 0: a derivative kick).
+    overrides = {"history_init": "first-sample"} if start.mode != "now" else None
     controller = build_controller(
-        opts.controller, rig, eta=opts.eta, eta_mode=opts.eta_mode, gains=opts.gains
+        opts.controller,
+        rig,
+        eta=opts.eta,
+        eta_mode=opts.eta_mode,
+        gains=opts.gains,
+        overrides=overrides if opts.controller == "pidnnc" else None,
     )
     frames = FrameCollector()
-    sim_options = opts.sim_options
+    sim_options = dict(opts.sim_options)
+    initial_angle_rad = opts.initial_angle_rad
+    if start.mode != "now" and is_simulated(opts.backend):
+        initial_angle_rad = math.pi  # the lab pendulum hangs with the drive off
+        if start.mode == "catch" and "operator" not in sim_options:
+            sim_options["operator"] = sim_operator_raise()
     if opts.faults:
         sim_options = {
             **sim_options,
@@ -151,7 +193,7 @@ def run_once(
         rig,
         lockstep=opts.lockstep,
         seed=opts.seed,
-        initial_angle_rad=opts.initial_angle_rad,
+        initial_angle_rad=initial_angle_rad,
         tap=frames.tap,
         sim_options=sim_options,
     )
@@ -180,6 +222,7 @@ def run_once(
             truth=backend.truth if backend.sim is not None else None,
             on_status=on_status,
             backend=opts.backend,
+            start=start,
         )
         meta = _run_metadata(
             opts,

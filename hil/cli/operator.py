@@ -1,0 +1,209 @@
+"""The person at the rig and ``hil run``: the confirmation before a real drive is enabled,
+the stop key, and the run with its live display.
+
+* :func:`confirm_enable`: on a hardware backend, ``hil run`` shows the rig, backend,
+  controller, start, limits and watchdog and asks before the first enable. ``--yes``
+  skips the question (scripts); without ``--yes`` a stdin that is not a terminal is
+  refused with one line (exit 2). Answering no ends with exit 1, nothing enabled.
+* :class:`StopKeys`: while a run shows its live display on a terminal, space or ``q``
+  asks the loop to stop at once (``ControlLoop.request_stop(..., operator=True)``): the
+  drive is disabled, the run ends cleanly with an ``operator_stop`` event, exit 0.
+* :func:`run_with_display`: ``hil run``'s body: the two above, the live display
+  (:class:`hil.cli.ui.LiveStatus`), Ctrl-C / SIGTERM, the summary and the exit code.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterator
+from types import FrameType
+from typing import IO, Any
+
+import click
+
+from hil.cli.common import fail
+from hil.errors import ConfigError, ExitCode
+
+__all__ = ["STOP_KEYS", "StopKeys", "confirm_enable", "resolve_start", "run_with_display"]
+
+#: The keys that stop a run from its live display.
+STOP_KEYS = (" ", "q", "Q")
+
+
+def resolve_start(backend: str, start: str | None) -> str:
+    """``--start``'s default: ``catch`` on a real backend (the pendulum hangs when the
+    drive is off), ``now`` on the simulated rig (it starts near upright)."""
+    from hil.rig.backends import is_simulated
+
+    if start is not None:
+        return start
+    return "now" if is_simulated(backend) else "catch"
+
+
+def enable_summary(opts: Any, rig: Any) -> list[tuple[str, str]]:
+    """What the person confirms: ``(what, value)`` rows, with units."""
+    s = rig.safety
+    return [
+        ("rig", f"{rig.name} ({rig.kind}, {rig.source})"),
+        ("backend", opts.backend),
+        ("controller", f"{opts.controller} (gains {opts.gains})"),
+        ("start", opts.start),
+        ("duration", f"{opts.duration_s:g} s"),
+        ("rail", f"soft limit ±{rig.rail.soft_limit_m} m, switches ±{rig.rail.limit_switch_m} m"),
+        (
+            "limits",
+            f"|θ| < {s.theta_max_rad} rad, |u| ≤ {s.u_max_mps2} m/s² "
+            f"(saturated at most {s.saturation_trip_s} s)",
+        ),
+        (
+            "watchdog",
+            f"{s.watchdog_ms} ms on the card; "
+            f"feedback timeout {s.feedback_timeout_periods} periods",
+        ),
+        ("stop", "space or q in the live display, Ctrl-C"),
+    ]
+
+
+def confirm_enable(
+    opts: Any,
+    rig: Any,
+    *,
+    yes: bool,
+    stdin: IO[str] | None = None,
+    echo: Callable[[str], None] = click.echo,
+) -> None:
+    """Ask before a real drive is enabled (module docstring); nothing to ask for ``vcan``.
+
+    Raises:
+        ConfigError: stdin is not a terminal and ``--yes`` was not given (exit 2).
+        SystemExit: the person said no (exit 1).
+    """
+    from hil.rig.backends import is_simulated
+
+    if is_simulated(opts.backend):
+        return
+    echo(f"hil run is about to enable a real drive on {opts.backend}:")
+    for what, value in enable_summary(opts, rig):
+        echo(f"  {what:<11} {value}")
+    if yes:
+        echo("  --yes given: enabling without asking")
+        return
+    stream = stdin if stdin is not None else sys.stdin
+    if not stream.isatty():
+        raise ConfigError(
+            "refusing to enable a real drive without confirmation: stdin is not a terminal "
+            "(pass --yes to skip the question)"
+        )
+    if not click.confirm("Enable the drive?", default=False):
+        echo("hil run: not started, nothing was enabled")
+        raise SystemExit(int(ExitCode.FAILURE))
+
+
+class StopKeys:
+    """Reads the terminal while a run goes on: space or ``q`` calls ``stop`` with the key.
+
+    The terminal is put in cbreak mode (keys arrive at once, unechoed) and restored at the
+    end; a thread polls it every 50 ms. Not a terminal: does nothing.
+    """
+
+    def __init__(self, stop: Callable[[str], None], stream: IO[str] | None = None) -> None:
+        self._stop = stop
+        self._stream = stream if stream is not None else sys.stdin
+        self._thread: threading.Thread | None = None
+        self._done = threading.Event()
+        self._saved: Any = None
+        self.pressed: str | None = None
+
+    def __enter__(self) -> StopKeys:
+        try:
+            fd = self._stream.fileno()
+        except (OSError, ValueError, AttributeError):
+            return self
+        if not os.isatty(fd):
+            return self
+        import termios
+        import tty
+
+        self._saved = termios.tcgetattr(fd)
+        tty.setcbreak(fd)
+        self._thread = threading.Thread(target=self._read, args=(fd,), daemon=True)
+        self._thread.start()
+        return self
+
+    def _read(self, fd: int) -> None:
+        while not self._done.is_set():
+            ready, _, _ = select.select([fd], [], [], 0.05)
+            if not ready:
+                continue
+            key = os.read(fd, 1).decode(errors="replace")
+            if key in STOP_KEYS:
+                self.pressed = "space" if key == " " else "q"
+                self._stop(f"key {self.pressed!r} pressed")
+                return
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        if self._saved is not None:
+            import termios
+
+            termios.tcsetattr(self._stream.fileno(), termios.TCSADRAIN, self._saved)
+
+
+@contextlib.contextmanager
+def _signals(stopper: list[Callable[..., None]]) -> Iterator[None]:
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        name = signal.Signals(signum).name
+        if stopper:
+            stopper[0](name)
+        else:
+            raise KeyboardInterrupt(name)
+
+    old_int = signal.signal(signal.SIGINT, on_signal)
+    old_term = signal.signal(signal.SIGTERM, on_signal)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+
+
+def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None:
+    """``hil run``: confirm (hardware), run with the live display and the stop keys, print
+    the summary, exit with the run's code (an operator stop is a clean end: 0)."""
+    from rich.console import Console
+
+    from hil.cli.ui import LiveStatus, print_summary
+    from hil.run.runner import configured_rig, run_once
+
+    console = Console()
+    confirm_enable(opts, configured_rig(opts), yes=yes)
+    show_live = console.is_terminal if live is None else live
+    status = LiveStatus(console, opts) if show_live else None
+    stopper: list[Callable[..., None]] = []
+
+    def key_stop(reason: str) -> None:
+        if stopper:
+            stopper[0](reason, operator=True)
+
+    with _signals(stopper), StopKeys(key_stop) if show_live else contextlib.nullcontext():
+        if status is not None:
+            status.start()
+        try:
+            result = run_once(
+                opts,
+                on_status=status.update if status is not None else None,
+                register_stop=stopper.append,
+            )
+        finally:
+            if status is not None:
+                status.stop()
+    print_summary(console, result)
+    if result.error is not None:
+        fail(result.error)
