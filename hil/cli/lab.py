@@ -17,7 +17,7 @@ import click
 from hil.cli.common import errors_to_exit, rig_option, seed_option, set_option
 from hil.errors import ExitCode
 
-__all__ = ["home", "jog", "register", "zero"]
+__all__ = ["config", "flatten", "home", "jog", "register", "zero"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -266,8 +266,75 @@ def jog(
         )
 
 
+def flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"plant.links.0.mass_kg": 0.109, ...}`` of a rig file's tables."""
+    if isinstance(value, dict):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(flatten(item, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        out = {}
+        for i, item in enumerate(value):
+            out.update(flatten(item, f"{prefix}.{i}"))
+        return out
+    return {prefix: value}
+
+
+@click.group()
+def config() -> None:
+    """The rig configuration as a run sees it."""
+
+
+@config.command("show")
+@rig_option
+@set_option
+@click.option("--toml", "as_toml", is_flag=True, help="Print the effective rig file as TOML.")
+@click.option("--all", "show_all", is_flag=True, help="Every key, not only what differs.")
+def config_show(rig_name: str, assignments: tuple[str, ...], as_toml: bool, show_all: bool) -> None:
+    """The effective configuration after every --set, marking what differs from the preset.
+
+    The preset compared with is --rig itself when it is one, else the preset of the rig
+    file's kind (single or double). Exit 0, 2 for a bad rig file or --set.
+    """
+    from rich.console import Console
+    from rich.table import Table
+
+    from hil.rig.config import dump_toml, load_rig
+
+    with errors_to_exit():
+        rig = _rig(rig_name, assignments)
+        tables = rig.to_dict()["tables"]
+        if as_toml:
+            click.echo(dump_toml(tables), nl=False)
+            return
+        preset = load_rig(rig.kind)
+        mine, theirs = flatten(tables), flatten(preset.to_dict()["tables"])
+        keys = sorted(set(mine) | set(theirs), key=lambda k: (k.split(".")[0], k))
+        differ = [k for k in keys if mine.get(k, "(absent)") != theirs.get(k, "(absent)")]
+        table = Table(
+            title=f"hil config show: {rig.source}"
+            + (f" with {len(assignments)} --set" if assignments else "")
+            + f", compared with preset:{preset.kind}"
+        )
+        table.add_column("")
+        table.add_column("key")
+        table.add_column("value", justify="right")
+        table.add_column(f"preset {preset.kind}", justify="right")
+        for key in keys if show_all else differ:
+            mark = "*" if key in differ else ""
+            table.add_row(
+                mark, key, repr(mine.get(key, "(absent)")), repr(theirs.get(key, "(absent)"))
+            )
+        Console().print(table)
+        click.echo(
+            f"{len(differ)} of {len(keys)} values differ from preset:{preset.kind}"
+            + ("" if show_all else " (--all lists every value)")
+        )
+
+
 def register(group: click.Group) -> None:
     """Add the lab commands to a click group (the ``hil`` CLI). Idempotent."""
-    for command in (zero, home, jog):
+    for command in (zero, home, jog, config):
         if command.name not in group.commands:
             group.add_command(command)

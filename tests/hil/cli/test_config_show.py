@@ -1,0 +1,51 @@
+"""``hil config show``: the effective configuration after every override, and what differs
+from the preset."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from click.testing import CliRunner
+
+from hil.cli.lab import config, flatten
+from hil.rig.config import load_rig, parse_rig
+
+PRESETS = Path(__file__).resolve().parents[3] / "hil" / "rig" / "rigs"
+
+
+def test_config_show_marks_what_differs_from_the_preset() -> None:
+    out = CliRunner().invoke(
+        config, ["show", "--set", "plant.cart_mass_kg=1.3", "--set", "encoders.1.zero_count=17"]
+    )
+    assert out.exit_code == 0, out.output
+    rows = [line for line in out.output.splitlines() if "│ * │" in line]
+    assert len(rows) == 2
+    assert "plant.cart_mass_kg" in rows[1] or "plant.cart_mass_kg" in rows[0]
+    assert any("encoders.1.zero_count" in r and "17" in r for r in rows)
+    total = len(flatten(load_rig("single").to_dict()["tables"]))
+    assert f"2 of {total} values differ from preset:single" in out.output
+
+
+def test_config_show_of_a_rig_file_compares_with_the_preset_of_its_kind(tmp_path: Path) -> None:
+    rig_file = tmp_path / "lab.toml"
+    text = (PRESETS / "double.toml").read_text(encoding="utf-8")
+    rig_file.write_text(text.replace("stop_m = 0.40 ", "stop_m = 0.42 "), encoding="utf-8")
+    out = CliRunner().invoke(config, ["show", "--rig", str(rig_file), "--all"])
+    assert out.exit_code == 0, out.output
+    assert "compared with preset:double" in out.output
+    assert "1 of" in out.output and "rail.stop_m" in out.output
+
+
+def test_config_show_toml_is_the_effective_rig_file() -> None:
+    out = CliRunner().invoke(config, ["show", "--toml", "--set", "safety.u_max_mps2=7.5"])
+    assert out.exit_code == 0, out.output
+    rig = parse_rig(tomllib.loads(out.output), "<shown>")
+    assert rig.safety.u_max_mps2 == 7.5
+    assert rig.encoders == load_rig("single").encoders
+
+
+def test_config_show_bad_override_is_one_line_exit_2() -> None:
+    out = CliRunner().invoke(config, ["show", "--set", "rail.stop_m.x=1"])
+    assert out.exit_code == 2
+    assert out.output.startswith("hil: error: --set rail.stop_m.x")
