@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import click
@@ -24,7 +21,6 @@ from hil.cli.common import (
     check_options,
     duration_option,
     errors_to_exit,
-    fail,
     initial_angle_option,
     rig_option,
     seed_option,
@@ -114,8 +110,9 @@ def experiment_paper(out_dir: Path, quick: bool) -> None:
 
 
 def _register_subcommands() -> None:
-    from hil.cli import logs, sim, sweep
+    from hil.cli import lab, logs, sim, sweep
 
+    lab.register(cli)
     logs.register(cli)
     sim.register(cli)
     sweep.register(cli)
@@ -198,6 +195,19 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="Live status display [default: on when stdout is a terminal].",
 )
 @fault_option
+@click.option(
+    "--start",
+    type=click.Choice(["catch", "swing-up", "now"]),
+    default=None,
+    help="catch: drive off until the pendulum is raised by hand into the capture window; "
+    "swing-up: swing it up from hanging (single rig); now: balance at once "
+    "[default: catch on a real backend, now on vcan]. See docs/lab.md.",
+)
+@click.option(
+    "--yes",
+    is_flag=True,
+    help="A real backend: enable the drive without asking (scripts).",
+)
 def run(
     backend: str,
     rig_name: str,
@@ -214,8 +224,15 @@ def run(
     pulses: tuple[str, ...],
     live: bool | None,
     faults: tuple[str, ...],
+    start: str | None,
+    yes: bool,
 ) -> None:
-    """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
+    """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP.
+
+    On a real backend it asks before it enables the drive (--yes: it does not). In the
+    live display, space or q disables the drive at once and ends the run.
+    """
+    from hil.cli.operator import resolve_start, run_with_display
     from hil.rig.config import parse_assignment
     from hil.run.runner import RunOptions
 
@@ -243,8 +260,9 @@ def run(
             assignments=tuple(parse_assignment(a) for a in assignments),
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
+            start=resolve_start(backend, start),
         )
-        _run_with_display(opts, live)
+        run_with_display(opts, live, yes=yes)
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:
@@ -267,45 +285,6 @@ def _parse_pulse(text: str) -> dict[str, Any]:
     pulse = {"t_start_s": t_start, "width_s": width, "force_N": force, "target": target}
     check_pulse(pulse, f"--pulse {text!r}")
     return pulse
-
-
-def _run_with_display(opts: Any, live: bool | None) -> None:
-    from rich.console import Console
-
-    from hil.cli.ui import LiveStatus, print_summary
-    from hil.run.runner import run_once
-
-    console = Console()
-    show_live = console.is_terminal if live is None else live
-    status = LiveStatus(console, opts) if show_live else None
-    result: Any = None
-    stopper: list[Callable[[str], None]] = []
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        name = signal.Signals(signum).name
-        if stopper:
-            stopper[0](name)
-        else:
-            raise KeyboardInterrupt(name)
-
-    old_int = signal.signal(signal.SIGINT, on_signal)
-    old_term = signal.signal(signal.SIGTERM, on_signal)
-    try:
-        if status is not None:
-            status.start()
-        result = run_once(
-            opts,
-            on_status=status.update if status is not None else None,
-            register_stop=stopper.append,
-        )
-    finally:
-        if status is not None:
-            status.stop()
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
-    print_summary(console, result)
-    if result.error is not None:
-        fail(result.error)
 
 
 @cli.command()

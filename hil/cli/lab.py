@@ -112,11 +112,11 @@ def zero(
         )
         for col in (
             "link",
-            "mean [counts]",
-            "noise σ [counts]",
-            "σ [mrad]",
-            "spread [counts]",
-            "hanging read [rad]",
+            "mean (counts)",
+            "noise σ (counts)",
+            "σ (mrad)",
+            "spread (counts)",
+            "hanging reads (rad)",
             "zero_count",
         ):
             table.add_column(col, justify="left" if col == "link" else "right")

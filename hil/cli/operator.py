@@ -27,9 +27,21 @@ from typing import IO, Any
 import click
 
 from hil.cli.common import fail
-from hil.errors import ConfigError, ExitCode
+from hil.errors import ConfigError, HilError
 
-__all__ = ["STOP_KEYS", "StopKeys", "confirm_enable", "resolve_start", "run_with_display"]
+__all__ = [
+    "STOP_KEYS",
+    "NotConfirmed",
+    "StopKeys",
+    "confirm_enable",
+    "resolve_start",
+    "run_with_display",
+]
+
+
+class NotConfirmed(HilError):
+    """The person at the rig answered no: nothing was enabled (exit code 1)."""
+
 
 #: The keys that stop a run from its live display.
 STOP_KEYS = (" ", "q", "Q")
@@ -78,10 +90,11 @@ def confirm_enable(
     echo: Callable[[str], None] = click.echo,
 ) -> None:
     """Ask before a real drive is enabled (module docstring); nothing to ask for ``vcan``.
+    ``hil run`` calls it after the handshake (the card is there), before the first enable.
 
     Raises:
         ConfigError: stdin is not a terminal and ``--yes`` was not given (exit 2).
-        SystemExit: the person said no (exit 1).
+        NotConfirmed: the person said no (exit 1).
     """
     from hil.rig.backends import is_simulated
 
@@ -100,15 +113,15 @@ def confirm_enable(
             "(pass --yes to skip the question)"
         )
     if not click.confirm("Enable the drive?", default=False):
-        echo("hil run: not started, nothing was enabled")
-        raise SystemExit(int(ExitCode.FAILURE))
+        raise NotConfirmed("not started: the answer was no, nothing was enabled")
 
 
 class StopKeys:
     """Reads the terminal while a run goes on: space or ``q`` calls ``stop`` with the key.
 
     The terminal is put in cbreak mode (keys arrive at once, unechoed) and restored at the
-    end; a thread polls it every 50 ms. Not a terminal: does nothing.
+    end; a thread polls it every 50 ms. :meth:`pause` hands the terminal back (while a
+    question is asked). Not a terminal: does nothing.
     """
 
     def __init__(self, stop: Callable[[str], None], stream: IO[str] | None = None) -> None:
@@ -119,20 +132,41 @@ class StopKeys:
         self._saved: Any = None
         self.pressed: str | None = None
 
-    def __enter__(self) -> StopKeys:
+    def _fd(self) -> int | None:
         try:
             fd = self._stream.fileno()
         except (OSError, ValueError, AttributeError):
-            return self
-        if not os.isatty(fd):
-            return self
+            return None
+        return fd if os.isatty(fd) else None
+
+    def resume(self) -> None:
+        """Start reading the keys (cbreak mode)."""
+        fd = self._fd()
+        if fd is None or self._thread is not None or self.pressed is not None:
+            return
         import termios
         import tty
 
         self._saved = termios.tcgetattr(fd)
         tty.setcbreak(fd)
+        self._done.clear()
         self._thread = threading.Thread(target=self._read, args=(fd,), daemon=True)
         self._thread.start()
+
+    def pause(self) -> None:
+        """Stop reading the keys and give the terminal back as it was."""
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+            self._thread = None
+        if self._saved is not None:
+            import termios
+
+            termios.tcsetattr(self._stream.fileno(), termios.TCSADRAIN, self._saved)
+            self._saved = None
+
+    def __enter__(self) -> StopKeys:
+        self.resume()
         return self
 
     def _read(self, fd: int) -> None:
@@ -147,13 +181,29 @@ class StopKeys:
                 return
 
     def __exit__(self, *exc: object) -> None:
-        self._done.set()
-        if self._thread is not None:
-            self._thread.join(timeout=1.0)
-        if self._saved is not None:
-            import termios
+        self.pause()
 
-            termios.tcsetattr(self._stream.fileno(), termios.TCSADRAIN, self._saved)
+
+def _confirm(status: Any, keys: StopKeys | None, opts: Any, rig: Any, yes: bool) -> None:
+    """The question, with the live display and the stop keys out of its way."""
+    if status is not None:
+        status.stop()
+    if keys is not None:
+        keys.pause()
+    try:
+        confirm_enable(opts, rig, yes=yes)
+    finally:
+        if keys is not None:
+            keys.resume()
+        if status is not None:
+            status.start()
+
+
+def _unconfirmed(err: BaseException | None) -> bool:
+    """A run that ended at the question (no summary of zeros for it)."""
+    return isinstance(err, NotConfirmed) or (
+        isinstance(err, ConfigError) and "without confirmation" in str(err)
+    )
 
 
 @contextlib.contextmanager
@@ -180,10 +230,9 @@ def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None
     from rich.console import Console
 
     from hil.cli.ui import LiveStatus, print_summary
-    from hil.run.runner import configured_rig, run_once
+    from hil.run.runner import run_once
 
     console = Console()
-    confirm_enable(opts, configured_rig(opts), yes=yes)
     show_live = console.is_terminal if live is None else live
     status = LiveStatus(console, opts) if show_live else None
     stopper: list[Callable[..., None]] = []
@@ -192,7 +241,8 @@ def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None
         if stopper:
             stopper[0](reason, operator=True)
 
-    with _signals(stopper), StopKeys(key_stop) if show_live else contextlib.nullcontext():
+    keys = StopKeys(key_stop) if show_live else None
+    with _signals(stopper), keys if keys is not None else contextlib.nullcontext():
         if status is not None:
             status.start()
         try:
@@ -200,10 +250,12 @@ def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None
                 opts,
                 on_status=status.update if status is not None else None,
                 register_stop=stopper.append,
+                confirm=lambda rig: _confirm(status, keys, opts, rig, yes),
             )
         finally:
             if status is not None:
                 status.stop()
-    print_summary(console, result)
+    if not (result.summary.drive_at_end == "not_enabled" and _unconfirmed(result.error)):
+        print_summary(console, result)
     if result.error is not None:
         fail(result.error)

@@ -84,11 +84,18 @@ def print_summary(console: Console, result: Any) -> None:
     table.add_column("figure")
     table.add_column("value", justify="right")
     table.add_row("backend", result.backend)
+    phases = [e for e in s.events if e["kind"] == "phase"]
+    if phases:
+        table.add_row(
+            "phases",
+            " → ".join(f"{e['message'].split(':')[0]} at {e['t']:.2f} s" for e in phases),
+        )
     table.add_row("cycles", f"{s.cycles} ({s.duration_s:.2f} s)")
     table.add_row("max |x|", f"{_fmt(s.max_abs_x_m, '.4f')} m")
     table.add_row("final x", f"{_fmt(s.final_x_m, '+.4f')} m")
     for i, v in enumerate(s.rms_theta_rad):
-        table.add_row(f"RMS θ{i + 1}", f"{_fmt(v, '.5f')} rad")
+        label = f"RMS θ{i + 1}" + (" (balancing)" if phases else "")
+        table.add_row(label, f"{_fmt(v, '.5f')} rad")
     trips = [e for e in s.events if e["kind"] not in NON_TRIP_EVENTS]
     table.add_row("events", str(len(trips)) + (f" ({trips[0]['kind']})" if trips else ""))
     table.add_row("lateness p99 / max", f"{s.late_p99_us:.0f} / {s.late_max_us:.0f} µs")

@@ -181,6 +181,8 @@ class ControlLoop:
         sleep: sleeps for the given number of seconds (tests pass a simulated clock's).
         backend: the backend's name, for messages (``no card answered ... on BACKEND``).
         start: how the run starts (:class:`hil.control.start.StartSequence`; None: ``now``).
+        confirm: called after the handshake, before anything is enabled (``hil run``
+            asks the person at a real rig); what it raises ends the run, nothing enabled.
     """
 
     def __init__(
@@ -201,8 +203,10 @@ class ControlLoop:
         sleep: Callable[[float], None] = time.sleep,
         backend: str = "",
         start: StartSequence | None = None,
+        confirm: Callable[[], None] | None = None,
     ) -> None:
         self.card = card
+        self.confirm = confirm
         self.controller = controller
         self.rig = rig
         self.recorder = recorder
@@ -290,6 +294,8 @@ class ControlLoop:
             f"firmware {'.'.join(map(str, info.fw_version))}, {info.axis_count} axes, "
             f"boot {info.boot_counter}",
         )
+        if self.confirm is not None:
+            self.confirm()
         self.card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
         self.card.clear_fault(0xF)
         self._boot_counter = info.boot_counter

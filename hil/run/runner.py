@@ -150,13 +150,16 @@ def run_once(
     opts: RunOptions,
     *,
     on_status: Callable[[LoopStatus], None] | None = None,
-    register_stop: Callable[[Callable[[str], None]], None] | None = None,
+    register_stop: Callable[[Callable[..., None]], None] | None = None,
     run_versions: dict[str, str] | None = None,
     git_rev: str | None = None,
+    confirm: Callable[[RigConfig], None] | None = None,
 ) -> RunResult:
     """Run once. Errors before the loop starts (bad rig, missing interface)
     are raised; errors during the loop end the run cleanly (drive disabled,
     event logged, log finalised) and are returned in ``RunResult.error``.
+    ``confirm(rig)``: on a hardware backend, called after the handshake and before the
+    first enable (``hil run``'s question); what it raises ends the run, nothing enabled.
 
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
@@ -223,6 +226,11 @@ def run_once(
             on_status=on_status,
             backend=opts.backend,
             start=start,
+            confirm=(
+                (lambda: confirm(rig))
+                if confirm is not None and not is_simulated(opts.backend)
+                else None
+            ),
         )
         meta = _run_metadata(
             opts,

@@ -16,12 +16,12 @@ PRESETS = Path(__file__).resolve().parents[3] / "hil" / "rig" / "rigs"
 
 def test_config_show_marks_what_differs_from_the_preset() -> None:
     out = CliRunner().invoke(
-        config, ["show", "--set", "plant.cart_mass_kg=1.3", "--set", "encoders.1.zero_count=17"]
+        config, ["show", "--set", "safety.u_max_mps2=8", "--set", "encoders.1.zero_count=17"]
     )
     assert out.exit_code == 0, out.output
     rows = [line for line in out.output.splitlines() if "│ * │" in line]
     assert len(rows) == 2
-    assert "plant.cart_mass_kg" in rows[1] or "plant.cart_mass_kg" in rows[0]
+    assert any("safety.u_max_mps2" in r and "10.0" in r for r in rows)
     assert any("encoders.1.zero_count" in r and "17" in r for r in rows)
     total = len(flatten(load_rig("single").to_dict()["tables"]))
     assert f"2 of {total} values differ from preset:single" in out.output
@@ -49,3 +49,10 @@ def test_config_show_bad_override_is_one_line_exit_2() -> None:
     out = CliRunner().invoke(config, ["show", "--set", "rail.stop_m.x=1"])
     assert out.exit_code == 2
     assert out.output.startswith("hil: error: --set rail.stop_m.x")
+
+
+def test_config_show_an_override_of_the_plant_keeps_the_design_model() -> None:
+    # --set plant.* is a model mismatch: the design keeps the preset's plant as [model].
+    out = CliRunner().invoke(config, ["show", "--set", "plant.cart_mass_kg=1.3"])
+    assert out.exit_code == 0, out.output
+    assert "plant.cart_mass_kg" in out.output and "model.cart_mass_kg" in out.output

@@ -19,7 +19,7 @@ from hil.runlog.mcap_read import read_run
 from tests.hil.run.test_sim_process import RELAXED_SAFETY, START_S, _kill, start_sim
 
 REPO = Path(__file__).resolve().parents[3]
-ENTRY = [sys.executable, str(REPO / "tests" / "hil" / "cli" / "_lab_run.py")]
+ENTRY = [sys.executable, "-m", "hil.cli"]
 RELAXED = [a for s in RELAXED_SAFETY for a in ("--set", s)]
 
 
@@ -65,8 +65,9 @@ def test_a_real_drive_is_enabled_only_after_the_person_says_yes(
         child.close()
         if answer == "n":
             assert child.exitstatus == 1
-            assert "not started, nothing was enabled" in child.before
-            assert not log.exists()
+            assert "hil: error: not started: the answer was no, nothing was enabled" in child.before
+            kinds = [e["kind"] for e in read_run(log).topic("/events")]
+            assert kinds == ["handshake", "NotConfirmed"]  # the card answered; nothing enabled
         else:
             assert child.exitstatus == 0, child.before
             kinds = [e["kind"] for e in read_run(log).topic("/events")]
@@ -103,7 +104,8 @@ def test_no_terminal_and_no_yes_refuses_in_one_line(tmp_path: Path) -> None:
         "hil: error: refusing to enable a real drive without confirmation: stdin is not a "
         "terminal (pass --yes to skip the question)"
     ]
-    assert not (tmp_path / "run.mcap").exists()
+    kinds = [e["kind"] for e in read_run(tmp_path / "run.mcap").topic("/events")]
+    assert kinds == ["handshake", "ConfigError"]  # asked after the handshake; nothing enabled
 
 
 @pytest.mark.parametrize("key", [" ", "q"])

@@ -323,6 +323,10 @@ def test_host_death_trips_the_card_watchdog(tmp_path: Path) -> None:
                     "--no-live",
                     "--controller",
                     "lqr",
+                    # a real backend to hil run: it would ask, and catch by default
+                    "--yes",
+                    "--start",
+                    "now",
                     *sets,
                 ],
                 stdout=subprocess.DEVNULL,

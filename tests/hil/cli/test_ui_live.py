@@ -1,0 +1,58 @@
+"""The live display and the summary a person reads (hil.cli.ui)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+from rich.console import Console
+
+from hil.cli.ui import LiveStatus, print_summary
+from hil.control.loop import LoopStatus, RunSummary
+
+
+def _text(renderable: object) -> str:
+    console = Console(width=120, record=True)
+    console.print(renderable)
+    return console.export_text()
+
+
+def test_the_live_display_names_the_run_and_gives_units() -> None:
+    opts = SimpleNamespace(rig="single", controller="pidnnc", backend="can0", duration_s=30.0)
+    st = LoopStatus(
+        k=400,
+        t_s=2.0,
+        y=(0.0123, -0.0456),
+        u=1.25,
+        late_us=87.0,
+        missed=3,
+        phase="waiting",
+        drive_on=False,
+        missed_feedback=2,
+        last_event="phase: waiting: ...",
+    )
+    text = _text(LiveStatus(Console(), opts).render(st))
+    for part in (
+        "rig single · controller pidnnc · backend can0",
+        "waiting · drive off",
+        "t =    2.00 s ·   28.0 s left · cycle 400",
+        "x = +0.0123 m  θ1 = -0.0456 rad",
+        "u = +1.250 m/s²",
+        "late    87 µs · missed deadlines 3 · missed feedback (held) 2",
+        "last event  phase: waiting: ...",
+        "space or q: drive off at once",
+    ):
+        assert part in text, (part, text)
+
+
+def test_the_summary_shows_the_phases() -> None:
+    summary = RunSummary(cycles=100, duration_s=0.5, rms_theta_rad=(0.01,))
+    summary.events = [
+        {"t": 0.0, "kind": "phase", "message": "swing-up: energy-based ..."},
+        {"t": 6.355, "kind": "phase", "message": "balance: caught ..."},
+    ]
+    result = SimpleNamespace(summary=summary, backend="vcan", log_path="x.mcap")
+    console = Console(width=120, record=True)
+    print_summary(console, result)
+    text = console.export_text()
+    assert "swing-up at 0.00 s → balance at 6.36 s" in text
+    assert "RMS θ1 (balancing)" in text
