@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata, stop_event
 from hil.runlog.mcap_read import RunLog
-from hil.runlog.replay import COUNTERFACTUAL_MODE, run_metadata, stop_event
 
 __all__ = ["RunInfo", "Stats", "controller_summary", "format_info", "info_dict", "run_info"]
 
@@ -75,6 +75,8 @@ class RunInfo:
         saturated_cycles: commands that were clamped.
         topics: message count per topic.
         final_weights: the last PIDNNC ``w_next`` (3 x s), if logged.
+        kind: always ``"run"`` (tells a run summary from a sim log's,
+            :class:`hil.runlog.sim_info.SimInfo`, in ``--json``).
     """
 
     path: str
@@ -103,6 +105,7 @@ class RunInfo:
     saturated_cycles: int
     topics: dict[str, int] = field(default_factory=dict)
     final_weights: list[list[float]] | None = None
+    kind: str = "run"
 
 
 def _num(v: Any) -> float | None:
