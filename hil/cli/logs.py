@@ -297,17 +297,34 @@ def _to_bus(
     default=None,
     help="Figure file (.png, .pdf, .svg) [default: RUN.png].",
 )
-@click.option("--title", default=None, help="Figure title.")
+@click.option("--title", default=None, help="Figure title [default: names the run].")
+@click.option("--from", "t_from_s", type=float, default=None, help="Start of the window, s.")
+@click.option("--to", "t_to_s", type=float, default=None, help="End of the window, s.")
+@click.option(
+    "--signals",
+    default=None,
+    metavar="x,theta,u,w,late",
+    help="The panels, comma-separated [default: all that the log has; late only for "
+    "real-time runs].",
+)
 def plot(
-    runs: tuple[Path, ...], compare: tuple[Path, ...], out_path: Path | None, title: str | None
+    runs: tuple[Path, ...],
+    compare: tuple[Path, ...],
+    out_path: Path | None,
+    title: str | None,
+    t_from_s: float | None,
+    t_to_s: float | None,
+    signals: str | None,
 ) -> None:
-    """Plot RUN (and --compare runs): displacement, angles, command, weights, lateness."""
+    """Plot RUN (and --compare runs): displacement, angles (the true state beside them on
+    the simulated rig), command, weights, lateness, with the events as markers."""
     from hil.runlog.plotting import plot_runs
 
     with _errors_to_exit():
         logs = [_read(p, "hil plot") for p in (*runs, *compare)]
         out = out_path or runs[0].with_suffix(".png")
-        plot_runs(logs, out, title=title)
+        chosen = [v.strip() for v in signals.split(",") if v.strip()] if signals else None
+        plot_runs(logs, out, title=title, t_from_s=t_from_s, t_to_s=t_to_s, signals=chosen)
         click.echo(f"wrote {out} ({len(logs)} run{'s' if len(logs) > 1 else ''})")
 
 

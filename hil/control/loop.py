@@ -43,11 +43,12 @@ import numpy as np
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from hil.control.controllers.base import Controller, ControlOutput, Measurement
+from hil.control.controllers.base import Controller, Measurement
 from hil.control.estimator import BackwardDifference, sample_periods
+from hil.control.phases import LoopStatus, PhasesMixin
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
 from hil.control.shutdown import ShutdownMixin
-from hil.control.start import BALANCE, StartSequence
+from hil.control.start import StartSequence
 from hil.errors import (
     CardError,
     CardTimeout,
@@ -61,7 +62,6 @@ from hil.rig.config import RigConfig
 log = logging.getLogger(__name__)
 
 HEARTBEAT_EVERY = 20  # cycles: 10 Hz at 200 Hz
-DRIVE_AXES = 0x1  # only axis 0 (the cart) has a drive on pendulum rigs
 
 #: /events kinds of every run: the start, the phases (hil.control.start) and the end.
 ROUTINE_EVENTS = frozenset({"handshake", "enabled", "disabled", "phase"})
@@ -111,25 +111,6 @@ class FrameCollector:
 
 
 @dataclass
-class LoopStatus:
-    """A snapshot for the live display (units: s, m, rad, m/s^2, µs)."""
-
-    k: int
-    t_s: float
-    y: tuple[float, ...]
-    u: float
-    late_us: float
-    missed: int
-    #: the run's phase (``waiting``, ``swing-up``, ``balance``: hil.control.start)
-    phase: str = BALANCE
-    drive_on: bool = True
-    #: cycles whose feedback was missed (the command held), apart from missed deadlines
-    missed_feedback: int = 0
-    #: the last /events message, ``kind: message``
-    last_event: str = ""
-
-
-@dataclass
 class RunSummary:
     """What a run did. Angles in rad, positions in m, times in µs."""
 
@@ -157,7 +138,7 @@ class RunSummary:
     drive_at_end: str = ""
 
 
-class ControlLoop(ShutdownMixin):
+class ControlLoop(PhasesMixin, ShutdownMixin):
     """Runs a controller against a card at the rig's period.
 
     Args:
@@ -230,18 +211,13 @@ class ControlLoop(ShutdownMixin):
         self._enable_sent = False
         #: the next cycle number (seq) free for a Sync, and the last one frames belong to
         self._next_k = 0
-        self.start_sequence = start if start is not None and start.mode != "now" else None
-        self._operator_stop: str | None = None
-        self._boot_counter = 0
-        self._drive_on = False
-        self._last_event = ""
+        self._init_phases(start)
 
     # -- control -----------------------------------------------------------------
 
     def request_stop(self, reason: str, *, operator: bool = False) -> None:
         """Ask the loop to stop at the next cycle (safe from a signal handler, or another
-        thread). ``operator``: the person at the rig asked for it (the stop key): the run
-        ends cleanly, an ``operator_stop`` event, the drive disabled at once, no error."""
+        thread); ``operator``: the stop key (:meth:`PhasesMixin.stop_for_the_operator`)."""
         if operator:
             self._operator_stop = reason
         else:
@@ -294,32 +270,7 @@ class ControlLoop(ShutdownMixin):
             self.confirm()
         self.card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
         self.card.clear_fault(0xF)
-        self._boot_counter = info.boot_counter
-        seq = self.start_sequence
-        if seq is not None:
-            self.safety.set_checks(angle_limit=False)  # not balancing yet (hil.control.start)
-            self._event(0, 0.0, "phase", seq.first_phase_message())
-            if not seq.drive_at_start:
-                self.safety.arm(info.boot_counter, drive_enabled=False)
-                return
-        self._enable_drive(0, 0.0)
-
-    def _enable_drive(self, k: int, t_s: float) -> None:
-        # From here on the drive may be enabled (the Ack may be what gets lost).
-        self._enable_sent = True
-        self.card.enable(DRIVE_AXES)
-        self._drive_on = True
-        self.safety.arm(self._boot_counter)
-        self._event(k, t_s, "enabled", "drive enabled on axis 0")
-
-    def _handover(self, k: int, t_s: float, seq: StartSequence) -> None:
-        """The first ``balance`` cycle: the drive on, the controller reset, the angle
-        limit on, the event with the state at the handover."""
-        self._event(k, t_s, "phase", seq.handover_message())
-        if not self._drive_on:
-            self._enable_drive(k, t_s)
-        self.controller.reset()
-        self.safety.set_checks(angle_limit=True)
+        self._begin_phases(info.boot_counter)  # enables the drive, unless catching
 
     def run(self, duration_s: float) -> RunSummary:
         """Run for ``duration_s`` of loop time; always ends with the drive disabled
@@ -337,10 +288,8 @@ class ControlLoop(ShutdownMixin):
         self.safety.reset()
         self._t0 = self.clock()
         self._enable_sent = False
-        self._drive_on = False
         self._next_k = 0
-        if self.start_sequence is not None:
-            self.start_sequence.reset()
+        self._reset_phases()
         failure: BaseException | None = None
         try:
             self.start()
@@ -481,10 +430,7 @@ class ControlLoop(ShutdownMixin):
             if self._stop_reason is not None:
                 raise Interrupted(f"stopped by {self._stop_reason}")
             if self._operator_stop is not None:
-                t_stop = k * period if lockstep else clock() - self._t0
-                self._trip(
-                    k, t_stop, "operator_stop", f"stopped by the operator ({self._operator_stop})"
-                )
+                self._stop_for_the_operator(k)
                 return k
             if lockstep:
                 late_s = 0.0
@@ -536,14 +482,7 @@ class ControlLoop(ShutdownMixin):
             y_arr = np.asarray(y, dtype=np.float64)
             x_hat = self.estimator.update(y_arr, periods)
             if seq is not None and seq.active:
-                dec = seq.step(k, t_s, y, periods)
-                if dec.changed:
-                    self._handover(k, t_s, seq)
-                out = (
-                    ControlOutput(dec.u, dec.internals)
-                    if dec.u is not None
-                    else self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
-                )
+                out = self._phase_step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat), periods)
             else:
                 out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
             if rec is not None:
@@ -584,20 +523,7 @@ class ControlLoop(ShutdownMixin):
                     if truth is not None:
                         rec.write("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
             if self.on_status is not None and k % self.status_every == 0:
-                self.on_status(
-                    LoopStatus(
-                        k=k,
-                        t_s=t_s,
-                        y=tuple(y),
-                        u=lim.u,
-                        late_us=late_us,
-                        missed=summary.missed_deadlines,
-                        phase=BALANCE if seq is None else seq.phase,
-                        drive_on=self._drive_on,
-                        missed_feedback=summary.missed_feedback,
-                        last_event=self._last_event,
-                    )
-                )
+                self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot)
         return n_cycles
 

@@ -2,25 +2,49 @@
 
 The first panel is the cart displacement versus time (the paper's figures); the others
 are the pendulum angles, the command, the PIDNNC weight changes (when a run logged
-them) and the loop's wake-up lateness. Several runs share the axes, one colour each,
-with a legend. matplotlib is an optional dependency (the ``plot`` extra) and is used
-through its object API with the Agg canvas only: no pyplot state, no display needed.
+them) and the loop's wake-up lateness (real-time runs only: in lockstep it is zero).
+Several runs share the axes, one colour each, with a legend. For a person reading one
+run: the title names the run (file, controller, rig, backend, start), the simulated
+rig's true state (``/sim/truth``) is drawn thin beside the measured one, and the events
+(phase changes, trips, the card's faults, injected faults, the scripted operator, force
+pulses) are vertical markers, named in the top panel. ``t_from_s``/``t_to_s`` cut a
+window, ``signals`` choose the panels. Every axis has its unit. matplotlib is an
+optional dependency (the ``plot`` extra) and is used through its object API with the
+Agg canvas only: no pyplot state, no display needed.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from hil.errors import HilError
+from hil.errors import ConfigError, HilError
 from hil.runlog.contents import COUNTERFACTUAL_MODE, require_host_log, run_metadata
 from hil.runlog.info import controller_summary
 from hil.runlog.mcap_read import RunLog, RunLogError
 
-__all__ = ["RunSeries", "default_label", "make_figure", "plot_runs", "run_series"]
+__all__ = [
+    "SIGNALS",
+    "RunSeries",
+    "default_label",
+    "make_figure",
+    "plot_runs",
+    "run_series",
+    "run_title",
+]
+
+#: The panels ``signals`` chooses from, in their order.
+SIGNALS = ("x", "theta", "u", "w", "late")
+#: /events kinds that are not worth a marker (every run has them).
+_QUIET_EVENTS = frozenset({"handshake", "enabled", "disabled", "feedback_missed", "bus_errors"})
+#: /sim/events kinds worth a marker.
+_SIM_MARKERS = frozenset(
+    {"fault_injected", "operator", "limit_min", "limit_max", "watchdog", "estop", "reboot"}
+)
 
 MATPLOTLIB_MISSING = "plotting needs matplotlib: pip install 'hil[plot]'"
 
@@ -40,6 +64,10 @@ class RunSeries:
         late_us: lateness, µs.
         t_w_s: ``/controller`` times of cycles with weights, s.
         dw: weight change ``w_ij(k) - w_ij(0)`` per label ``"Δw_ij"``.
+        real_time: the run was not lockstep (its lateness means something).
+        markers: ``(t_s, text)`` of the events worth a marker.
+        t_truth_s: ``/sim/truth`` times, s.
+        truth: the true ``[x, theta1, ...]`` per truth sample (angles wrapped).
     """
 
     label: str
@@ -52,6 +80,10 @@ class RunSeries:
     late_us: list[float | None]
     t_w_s: list[float]
     dw: dict[str, list[float]]
+    real_time: bool = True
+    markers: list[tuple[float, str]] | None = None
+    t_truth_s: list[float] | None = None
+    truth: list[list[float | None]] | None = None
 
 
 def default_label(runlog: RunLog) -> str:
@@ -105,6 +137,10 @@ def run_series(runlog: RunLog, label: str | None = None) -> RunSeries:
                 series = [float(c["w"][i][j]) - float(v0) for c in ctrl]
                 if float(v0) != 0.0 or any(s != 0.0 for s in series):
                     dw[f"Δw{i + 1}{j + 1}"] = series
+    truth_msgs = runlog.topic("/sim/truth")
+    truth = [
+        [_f(m.get("x_m"))] + [_wrap(v) for v in (m.get("theta_rad") or [])] for m in truth_msgs
+    ]
     return RunSeries(
         label=label or default_label(runlog),
         output_names=names,
@@ -116,7 +152,41 @@ def run_series(runlog: RunLog, label: str | None = None) -> RunSeries:
         late_us=[_f(m.get("late_us")) for m in timing],
         t_w_s=[_t(m, period, t0) for m in ctrl],
         dw=dw,
+        real_time=meta.get("lockstep") is not True,
+        markers=_markers(runlog, meta, period, t0),
+        t_truth_s=[_t(m, period, t0) for m in truth_msgs],
+        truth=truth,
     )
+
+
+def _wrap(v: Any) -> float | None:
+    f = _f(v)
+    return None if f is None else math.remainder(f, math.tau)
+
+
+def _markers(
+    runlog: RunLog, meta: Mapping[str, Any], period: float | None, t0: int | None
+) -> list[tuple[float, str]]:
+    """The events a person wants to see on the time axis, with a short text."""
+    out: list[tuple[float, str]] = []
+    for e in runlog.topic("/events"):
+        kind = str(e.get("kind", ""))
+        if kind in _QUIET_EVENTS:
+            continue
+        text = str(e.get("message", "")).split(":")[0] if kind == "phase" else kind
+        out.append((_t(e, period, t0), text))
+    for e in runlog.topic("/sim/events"):
+        kind = str(e.get("kind", ""))
+        if kind in _SIM_MARKERS:
+            text = "operator" if kind == "operator" else kind.replace("_injected", "")
+            out.append((_t(e, period, t0), text))
+    rig = meta.get("rig")
+    tables = rig.get("tables", {}) if isinstance(rig, Mapping) else {}
+    pulses = tables.get("disturbance", {}).get("pulse", []) if isinstance(tables, Mapping) else []
+    for pulse in pulses if isinstance(pulses, list) else []:
+        if isinstance(pulse, Mapping) and _f(pulse.get("t_start_s")) is not None:
+            out.append((float(pulse["t_start_s"]), f"pulse {pulse.get('force_N')} N"))
+    return sorted(out)
 
 
 def _nan(vs: Sequence[float | None]) -> list[float]:
@@ -129,65 +199,158 @@ def _legend(axes: Any, **kwargs: Any) -> None:
         axes.legend(loc="best", **kwargs)
 
 
-def make_figure(series: Sequence[RunSeries], *, title: str | None = None) -> Any:
-    """A :class:`matplotlib.figure.Figure` of the runs (Agg canvas attached).
+def _cut(
+    ts: Sequence[float], vals: Sequence[Any], t_from: float | None, t_to: float | None
+) -> tuple[list[float], list[Any]]:
+    """The samples of the window [t_from, t_to] (None: open)."""
+    if t_from is None and t_to is None:
+        return list(ts), list(vals)
+    lo = -math.inf if t_from is None else t_from
+    hi = math.inf if t_to is None else t_to
+    keep = [i for i, t in enumerate(ts) if lo <= t <= hi]
+    return [ts[i] for i in keep], [vals[i] for i in keep]
+
+
+def make_figure(
+    series: Sequence[RunSeries],
+    *,
+    title: str | None = None,
+    t_from_s: float | None = None,
+    t_to_s: float | None = None,
+    signals: Sequence[str] | None = None,
+) -> Any:
+    """A :class:`matplotlib.figure.Figure` of the runs (Agg canvas attached): the panels of
+    ``signals`` (default all of :data:`SIGNALS` that have data; ``late`` only for real-time
+    runs), the window ``t_from_s``..``t_to_s`` (s).
 
     Raises:
-        HilError: matplotlib is not installed, or ``series`` is empty.
+        HilError: matplotlib is not installed, ``series`` is empty, or no chosen panel has
+            data.
+        ConfigError: an unknown signal, or ``t_from_s`` not before ``t_to_s``.
     """
     if not series:
         raise HilError("nothing to plot")
+    wanted = tuple(signals) if signals else SIGNALS
+    unknown = [w for w in wanted if w not in SIGNALS]
+    if unknown:
+        raise ConfigError(
+            f"unknown signal(s) {', '.join(unknown)}: choose from {', '.join(SIGNALS)}"
+        )
+    if t_from_s is not None and t_to_s is not None and not t_from_s < t_to_s:
+        raise ConfigError(f"--from {t_from_s} s must be before --to {t_to_s} s")
     try:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError as err:
         raise HilError(MATPLOTLIB_MISSING) from err
-    has_w = any(s.dw for s in series)
-    panels = ["x", "angles", "u"] + (["w"] if has_w else []) + ["late"]
+    has = {
+        "x": True,
+        "theta": True,
+        "u": True,
+        "w": any(s.dw for s in series),
+        "late": any(s.real_time for s in series),
+    }
+    panels = [p for p in SIGNALS if p in wanted and has[p]]
+    if not panels:
+        raise HilError(f"none of the signals {', '.join(wanted)} is in the log(s)")
     heights = [1.6 if p == "x" else 1.0 for p in panels]
     fig = Figure(figsize=(8.0, 1.9 * len(panels) + 0.8), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(panels), 1, sharex=True, gridspec_kw={"height_ratios": heights})
+    axes = list(axes) if len(panels) > 1 else [axes]
     ax = dict(zip(panels, axes, strict=True))
     colours = [f"C{i % 10}" for i in range(len(series))]
     styles = ["-", "--", ":", "-."]
+    many = len(series) > 1
+    lo, hi = t_from_s, t_to_s
     for s, colour in zip(series, colours, strict=True):
-        if s.y:
-            ax["x"].plot(s.t_fb_s, _nan([y[0] for y in s.y]), color=colour, label=s.label)
+        t_fb, ys = _cut(s.t_fb_s, s.y, lo, hi)
+        t_tr, tr = _cut(s.t_truth_s or [], s.truth or [], lo, hi)
+        if "x" in ax and ys:
+            ax["x"].plot(t_fb, _nan([y[0] for y in ys]), color=colour, label=s.label)
+            if tr:
+                ax["x"].plot(
+                    t_tr, _nan([v[0] for v in tr]), color=colour, linewidth=0.7, alpha=0.6,
+                    linestyle=":", label=f"true x, {s.label}" if many else "true x (/sim/truth)",
+                )  # fmt: skip
+        if "theta" in ax and ys:
             for j, name in enumerate(s.output_names[1:], start=1):
-                ax["angles"].plot(
-                    s.t_fb_s,
-                    _nan([y[j] for y in s.y]),
+                ax["theta"].plot(
+                    t_fb,
+                    _nan([y[j] for y in ys]),
                     color=colour,
                     linestyle=styles[(j - 1) % len(styles)],
-                    label=f"{name}, {s.label}" if len(series) > 1 else name,
+                    label=f"{name}, {s.label}" if many else name,
                 )
-        ax["u"].plot(s.t_cmd_s, _nan(s.u), color=colour, linewidth=0.9, label=s.label)
-        if has_w:
+                if tr and len(tr[0]) > j:
+                    ax["theta"].plot(
+                        t_tr, _nan([v[j] for v in tr]), color=colour, linewidth=0.7, alpha=0.6,
+                        linestyle=":", label=f"true {name}" + (f", {s.label}" if many else ""),
+                    )  # fmt: skip
+        if "u" in ax:
+            t_u, us = _cut(s.t_cmd_s, s.u, lo, hi)
+            ax["u"].plot(t_u, _nan(us), color=colour, linewidth=0.9, label=s.label)
+        if "w" in ax:
             for i, (name, vals) in enumerate(s.dw.items()):
+                t_w, ws = _cut(s.t_w_s, vals, lo, hi)
                 ax["w"].plot(
-                    s.t_w_s,
-                    vals,
+                    t_w,
+                    ws,
                     color=colour,
                     linestyle=styles[i % len(styles)],
-                    label=f"{name}, {s.label}" if len(series) > 1 else name,
+                    label=f"{name}, {s.label}" if many else name,
                 )
-        ax["late"].plot(s.t_timing_s, _nan(s.late_us), color=colour, linewidth=0.8, label=s.label)
-    ax["x"].set_ylabel("Displacement (m)")
-    ax["angles"].set_ylabel("Angle (rad)")
-    ax["u"].set_ylabel("u (m/s²)")
-    if has_w:
-        ax["w"].set_ylabel("w(k) − w(0)")
-    ax["late"].set_ylabel("Lateness (µs)")
-    axes[-1].set_xlabel("Time (s)")
-    for a in axes:
+        if "late" in ax and s.real_time:
+            t_l, late = _cut(s.t_timing_s, s.late_us, lo, hi)
+            ax["late"].plot(t_l, _nan(late), color=colour, linewidth=0.8, label=s.label)
+        for t_m, text in s.markers or []:
+            if (lo is not None and t_m < lo) or (hi is not None and t_m > hi):
+                continue
+            for a in axes:
+                a.axvline(t_m, color=colour, linewidth=0.7, alpha=0.5, linestyle="--")
+            axes[0].annotate(
+                text, (t_m, 1.0), xycoords=("data", "axes fraction"), rotation=90,
+                fontsize=6, va="top", ha="right", color=colour,
+            )  # fmt: skip
+    units = {
+        "x": "Displacement (m)",
+        "theta": "Angle (rad)",
+        "u": "u (m/s²)",
+        "w": "w(k) − w(0) (u per error unit)",
+        "late": "Lateness (µs)",
+    }
+    for name, a in ax.items():
+        a.set_ylabel(units[name])
         a.grid(True, linewidth=0.4, alpha=0.6)
-    _legend(ax["x"], fontsize="small")
-    _legend(ax["angles"], fontsize="small")
-    if has_w:
+    axes[-1].set_xlabel("Time (s)")
+    if lo is not None or hi is not None:
+        axes[-1].set_xlim(left=lo, right=hi)
+    for name in ("x", "theta"):
+        if name in ax:
+            _legend(ax[name], fontsize="small")
+    if "w" in ax:
         _legend(ax["w"], fontsize="x-small", ncol=2)
     fig.suptitle(title or "Cart displacement versus time")
     return fig
+
+
+def run_title(runlog: RunLog) -> str:
+    """A title that names the run: its file, controller, rig, backend and start."""
+    meta = run_metadata(runlog)
+    parts = [Path(runlog.path).name]
+    ctrl = meta.get("controller")
+    if isinstance(ctrl, Mapping):
+        parts.append(controller_summary(ctrl).split(",")[0])
+    rig = meta.get("rig")
+    if isinstance(rig, Mapping):
+        parts.append(f"{rig.get('name', '?')} rig")
+    backend = meta.get("backend")
+    if isinstance(backend, str):
+        parts.append(backend + (", lockstep" if meta.get("lockstep") is True else ""))
+    start = meta.get("start")
+    if isinstance(start, str) and start != "now":
+        parts.append(f"start {start}")
+    return " · ".join(parts)
 
 
 def plot_runs(
@@ -197,9 +360,13 @@ def plot_runs(
     labels: Sequence[str] | None = None,
     title: str | None = None,
     dpi: int = 120,
+    t_from_s: float | None = None,
+    t_to_s: float | None = None,
+    signals: Sequence[str] | None = None,
 ) -> Path:
     """Plot ``runlogs`` on shared axes and save to ``out_path`` (format from the suffix,
-    e.g. ``.png``, ``.pdf``, ``.svg``).
+    e.g. ``.png``, ``.pdf``, ``.svg``); the window and the panels as for
+    :func:`make_figure`.
 
     Raises:
         RunLogError: a log is a ``hil sim`` log, or has neither ``/feedback`` nor
@@ -214,10 +381,8 @@ def plot_runs(
             raise RunLogError(f"{runlog.path}: nothing to plot: no /feedback or /command messages")
     series = [run_series(r, None if labels is None else labels[i]) for i, r in enumerate(runlogs)]
     if title is None and len(runlogs) == 1:
-        ctrl = run_metadata(runlogs[0]).get("controller")
-        if isinstance(ctrl, Mapping):
-            title = f"Cart displacement versus time: {controller_summary(ctrl).split(',')[0]}"
-    fig = make_figure(series, title=title)
+        title = run_title(runlogs[0])
+    fig = make_figure(series, title=title, t_from_s=t_from_s, t_to_s=t_to_s, signals=signals)
     out = Path(out_path)
     try:
         fig.savefig(out, dpi=dpi)

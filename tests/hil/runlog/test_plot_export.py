@@ -61,9 +61,9 @@ def test_figure_panels_and_legend(runs: dict[str, Path]) -> None:
     assert sorted(pid.dw) == ["Δw21", "Δw22", "Δw31", "Δw32"]
     assert all(v[0] == 0.0 for v in pid.dw.values())
     fig = make_figure([lqr])
-    assert len(fig.axes) == 4  # x, angles, u, lateness
+    assert len(fig.axes) == 3  # x, angles, u: lockstep runs have no lateness panel
     fig = make_figure([lqr, pid])
-    assert len(fig.axes) == 5  # + weights
+    assert len(fig.axes) == 4  # + weights
     x_ax = fig.axes[0]
     assert x_ax.get_ylabel() == "Displacement (m)"
     assert fig.axes[-1].get_xlabel() == "Time (s)"
@@ -241,3 +241,46 @@ def test_foxglove_layout_paths() -> None:
         return leaves(node["first"]) + leaves(node["second"])
 
     assert sorted(leaves(layout["layout"])) == sorted(layout["configById"])
+
+
+def test_plot_for_people_title_markers_truth_window_signals(tmp_path: Path) -> None:
+    # A real lockstep run from hanging, caught after the scripted raise: phase events,
+    # the operator's sim events and /sim/truth are in its log.
+    from hil.run.runner import RunOptions, run_once
+    from hil.runlog.plotting import run_title
+
+    log_path = tmp_path / "catch.mcap"
+    run_once(RunOptions(start="catch", lockstep=True, duration_s=6.0, log_path=log_path))
+    runlog = read_run(log_path)
+    series = run_series(runlog)
+    assert not series.real_time
+    texts = [text for _t, text in series.markers or []]
+    assert texts[0] == "waiting" and "balance" in texts and "operator" in texts
+    assert series.truth and len(series.truth) == len(series.t_fb_s)
+    assert (
+        run_title(runlog)
+        == "catch.mcap · pidnnc 'pidnnc' · single rig · vcan, lockstep · start catch"
+    )
+    fig = make_figure([series], t_from_s=3.0, t_to_s=5.0)
+    assert [a.get_ylabel() for a in fig.axes] == [
+        "Displacement (m)",
+        "Angle (rad)",
+        "u (m/s²)",
+        "w(k) − w(0) (u per error unit)",
+    ]
+    x_ax, th_ax = fig.axes[0], fig.axes[1]
+    measured, true = th_ax.get_lines()[0], th_ax.get_lines()[1]
+    assert true.get_label() == "true theta"
+    assert min(measured.get_xdata()) >= 3.0 and max(measured.get_xdata()) <= 5.0
+    names = [t.get_text() for t in x_ax.texts]
+    assert "balance" in names and "waiting" not in names  # outside the window
+    assert len(make_figure([series], signals=["x", "u"]).axes) == 2
+    with pytest.raises(ConfigError, match="unknown signal"):
+        make_figure([series], signals=["speed"])
+    out = tmp_path / "w.png"
+    r = CliRunner().invoke(
+        plot_cmd,
+        [str(log_path), "--from", "3", "--to", "5", "--signals", "x,theta", "-o", str(out)],
+    )
+    assert r.exit_code == 0, r.output
+    assert out.read_bytes().startswith(PNG_MAGIC)
