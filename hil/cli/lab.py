@@ -157,6 +157,7 @@ def zero(
     help="How far the travel may differ from 2 x [rail] limit_switch_m, m.",
 )
 @click.option("--write", is_flag=True, help="Put the cart's new zero_count into the rig file.")
+@click.option("--yes", is_flag=True, help="A real backend: move the cart without asking.")
 def home(
     backend: str,
     rig_name: str,
@@ -167,19 +168,28 @@ def home(
     speed_mps: float,
     tolerance_m: float,
     write: bool,
+    yes: bool,
 ) -> None:
     """Home the cart: find both limit switches at a low speed, then stop at the centre.
 
     The card stops the cart at each switch; push it off by hand (on the simulated rig a
-    scripted operator does). Reports the travel in counts and metres against [rail], and
-    the cart's zero_count (the centre). Exit 0, 1 if the travel disagrees with [rail].
+    scripted operator does). A real backend asks first (--yes: it does not). Reports the
+    travel in counts and metres against [rail], and the cart's zero_count (the centre).
+    Exit 0, 1 if the travel disagrees with [rail].
     """
+    from hil.cli.operator import confirm_motion
     from hil.rig.rig_edit import rig_file_path, write_zero_counts
     from hil.run.homing import home as run_home
 
     with errors_to_exit():
         path = rig_file_path(rig_name) if write else None
         rig = _rig(rig_name, assignments)
+        confirm_motion(
+            backend,
+            rig,
+            f"hil home moves the cart to both limit switches at {speed_mps:g} m/s",
+            yes=yes,
+        )
         result = run_home(
             backend,
             rig,
@@ -232,6 +242,7 @@ def home(
     type=float,
     help="Speed at most, m/s (at most 0.2).",
 )
+@click.option("--yes", is_flag=True, help="A real backend: move the cart without asking.")
 def jog(
     distance_m: float,
     backend: str,
@@ -241,16 +252,20 @@ def jog(
     seed: int,
     log_path: Path | None,
     speed_mps: float,
+    yes: bool,
 ) -> None:
     """Move the cart by DISTANCE_M metres (negative: towards -x) at a bounded speed.
 
-    The target must be inside [rail] soft_limit_m; the pendulum may hang. Exit 0, 2 for
-    a target beyond the soft limit, the safety exit codes otherwise.
+    The target must be inside [rail] soft_limit_m; the pendulum may hang. A real backend
+    asks first (--yes: it does not). Exit 0, 2 for a target beyond the soft limit, the
+    safety exit codes otherwise.
     """
+    from hil.cli.operator import confirm_motion
     from hil.run.homing import jog as run_jog
 
     with errors_to_exit():
         rig = _rig(rig_name, assignments)
+        confirm_motion(backend, rig, f"hil jog moves the cart {distance_m:+.4f} m", yes=yes)
         result = run_jog(
             backend,
             rig,

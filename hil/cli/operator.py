@@ -34,6 +34,7 @@ __all__ = [
     "NotConfirmed",
     "StopKeys",
     "confirm_enable",
+    "confirm_motion",
     "resolve_start",
     "run_with_display",
 ]
@@ -204,6 +205,40 @@ def _unconfirmed(err: BaseException | None) -> bool:
     return isinstance(err, NotConfirmed) or (
         isinstance(err, ConfigError) and "without confirmation" in str(err)
     )
+
+
+def confirm_motion(
+    backend: str, rig: Any, what: str, *, yes: bool, stdin: IO[str] | None = None
+) -> None:
+    """``hil home`` and ``hil jog`` on a real backend: say what will move and ask, as
+    ``hil run`` does (``--yes`` skips; a non-terminal stdin without it is refused).
+
+    Raises:
+        ConfigError: stdin is not a terminal and ``--yes`` was not given (exit 2).
+        NotConfirmed: the person said no (exit 1).
+    """
+    from hil.rig.backends import is_simulated
+
+    if is_simulated(backend):
+        return
+    s = rig.safety
+    click.echo(f"{what} on {backend} ({rig.name} rig): the drive will be enabled")
+    rail = rig.rail
+    click.echo(
+        f"  rail        soft limit ±{rail.soft_limit_m} m, switches ±{rail.limit_switch_m} m"
+    )
+    click.echo(f"  watchdog    {s.watchdog_ms} ms on the card")
+    click.echo("  stop        Ctrl-C (the drive is disabled)")
+    if yes:
+        return
+    stream = stdin if stdin is not None else sys.stdin
+    if not stream.isatty():
+        raise ConfigError(
+            "refusing to move a real cart without confirmation: stdin is not a terminal "
+            "(pass --yes to skip the question)"
+        )
+    if not click.confirm("Move the cart?", default=False):
+        raise NotConfirmed("not started: the answer was no, nothing was enabled")
 
 
 @contextlib.contextmanager

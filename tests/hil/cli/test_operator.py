@@ -129,3 +129,31 @@ def test_the_stop_key_disables_the_drive_and_ends_the_run_cleanly(tmp_path: Path
     named = "space" if key == " " else "q"
     assert f"key '{named}' pressed" in events[-2]["message"]
     assert events[-1]["t"] < 60.0
+
+
+@pytest.mark.parametrize("command", [["home"], ["jog", "0.05"]])
+def test_home_and_jog_on_a_real_backend_ask_too(tmp_path: Path, command: list[str]) -> None:
+    sim, path = start_sim()
+    try:
+        out = subprocess.run(
+            [*ENTRY, *command, "--backend", f"serial:{path}"],
+            stdin=subprocess.DEVNULL,
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=START_S,
+        )
+        assert out.returncode == 2
+        assert out.stderr.strip().splitlines() == [
+            "hil: error: refusing to move a real cart without confirmation: stdin is not a "
+            "terminal (pass --yes to skip the question)"
+        ]
+        child = _spawn([*command, "--backend", f"serial:{path}"])
+        child.expect(r"Move the cart\? \[y/N\]")
+        child.sendline("n")
+        child.expect(pexpect.EOF)
+        child.close()
+        assert child.exitstatus == 1
+        assert "hil: error: not started: the answer was no" in child.before
+    finally:
+        _kill(sim)
