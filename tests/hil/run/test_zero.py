@@ -97,7 +97,13 @@ def test_cli_zero_writes_the_rig_file_keeping_its_comments(tmp_path: Path) -> No
     )
     # Zeroed: running it again changes nothing.
     again = runner.invoke(zero, ["--rig", str(rig_file), "--lockstep", "--duration", "0.5"])
-    assert again.exit_code == 0 and "2468 → 2468" in again.output
+    assert again.exit_code == 0 and "zero_count = 2468" in again.output
+    assert (
+        measure_zero("vcan", load_rig(str(rig_file)), duration_s=0.1, lockstep=True)
+        .links[0]
+        .change_counts
+        == 0
+    )
 
 
 def test_cli_zero_write_refuses_a_preset_and_a_moving_pole() -> None:
