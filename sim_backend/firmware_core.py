@@ -54,11 +54,15 @@ from sim_backend.card_types import (
     Frame,
     InitialState,
     PulseDisturbance,
+    check_node_id,
+    check_u8_tuple,
+    check_watchdog_ms,
+    pulse_windows,
     split_initial_state,
 )
 from sim_backend.fault_plan import Fault, FaultPlan, as_plan
 from sim_backend.faults import FaultInjector
-from sim_backend.operator import ScriptedOperator
+from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
@@ -82,14 +86,6 @@ TRUTH_HISTORY = 64
 """How many latched ground-truth samples :meth:`FirmwareCore.truth_for` keeps."""
 
 _EVENT_HISTORY = 10_000  # bounds memory if a host floods EStop/enable requests
-
-
-def _check_u8_tuple(name: str, value: Sequence[int], length: int) -> tuple[int, ...]:
-    if len(value) != length or not all(
-        isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 0xFF for v in value
-    ):
-        raise ValueError(f"{name} must be {length} integers 0..255, got {value!r}")
-    return tuple(value)
 
 
 class FirmwareCore:
@@ -142,13 +138,11 @@ class FirmwareCore:
         faults: FaultPlan | Sequence[str | Fault] | None = None,
         operator: ScriptedOperator | None = None,
     ) -> None:
-        node = params.node_id if node_id is None else node_id
-        if isinstance(node, bool) or not isinstance(node, int) or not 1 <= node <= 15:
-            raise ValueError(f"node_id must be 1..15, got {node!r}")
-        self._proto = _check_u8_tuple("protocol_version", protocol_version, 2)
-        self._fw = _check_u8_tuple("fw_version", fw_version, 3)
-        (boot,) = _check_u8_tuple("boot_counter", (boot_counter,), 1)
-        self._default_wd_ms = self._check_watchdog_ms(watchdog_timeout_ms)
+        node = check_node_id(params.node_id if node_id is None else node_id)
+        self._proto = check_u8_tuple("protocol_version", protocol_version, 2)
+        self._fw = check_u8_tuple("fw_version", fw_version, 3)
+        (boot,) = check_u8_tuple("boot_counter", (boot_counter,), 1)
+        self._default_wd_ms = check_watchdog_ms(watchdog_timeout_ms)
 
         self.params = params
         self.node_id = node
@@ -171,29 +165,13 @@ class FirmwareCore:
         self._us_per_tick = 1e6 / params.rk4_hz
         self._ticks_per_period = params.substeps_per_period
         self._hb_ticks = max(1, round(HEARTBEAT_PERIOD_S * params.rk4_hz))
-        self._pulses = tuple(
-            (
-                round(d.t_start_s * params.rk4_hz),
-                round((d.t_start_s + d.width_s) * params.rk4_hz),
-                d.target == "pole",
-                float(d.force_N),
-            )
-            for d in disturbances
-        )
+        self._pulses = pulse_windows(disturbances, params.rk4_hz)
 
-        op = operator or ScriptedOperator()
-        self._raise = op.pole_raise
-        self._push = op.switch_push_off
-        if self._raise is not None:
-            self._raise_ticks = (
-                round(self._raise.t_start_s * params.rk4_hz),
-                round(self._raise.t_release_s * params.rk4_hz),
-            )
-        self._grip: list[float] | None = None  # link angles where the hand took them
-        self._released = False
-        self._hand_enabled_at: int | None = None
-        self._push_rest_tick: int | None = None  # at rest on a switch, drive off, since
-        self._push_side = 0  # +1 / -1: pushing the cart off the max / min switch
+        self._hands = (
+            Hands(operator, params.rk4_hz, params.rail.limit_switch_m, self._event)
+            if operator is not None
+            else None
+        )
 
         self._ticks = 0  # sub-steps since construction (physics time)
         self._synced = False  # lockstep: the first Sync latches without advancing
@@ -382,16 +360,6 @@ class FirmwareCore:
 
     # --- time ---------------------------------------------------------------------
 
-    @staticmethod
-    def _check_watchdog_ms(timeout_ms: int) -> int:
-        if (
-            isinstance(timeout_ms, bool)
-            or not isinstance(timeout_ms, int)
-            or not 10 <= timeout_ms <= 60_000
-        ):
-            raise ValueError(f"watchdog_timeout_ms must be 10..60000, got {timeout_ms!r}")
-        return timeout_ms
-
     def _ms_to_ticks(self, ms: int) -> int:
         return max(1, math.ceil(ms * 1e-3 * self._rk4_hz - 1e-9))
 
@@ -432,10 +400,8 @@ class FirmwareCore:
                     elif tick < start and start - tick < n:
                         n = start - tick
             torques = None
-            if self._raise is not None:
-                torques, n = self._hand_on_pole(tick, n)
-            if self._push is not None:
-                f_push, n = self._hand_on_cart(tick, n, enabled)
+            if self._hands is not None:
+                torques, f_push, n = self._hands.apply(tick, n, phys, enabled)
                 f_cart += f_push
             done = step(
                 n,
@@ -464,75 +430,6 @@ class FirmwareCore:
                     )
                 )
                 self._hb_counter = (self._hb_counter + 1) & 0xFF
-
-    # --- the scripted operator --------------------------------------------------
-
-    def _hand_on_pole(self, tick: int, n: int) -> tuple[list[float] | None, int]:
-        """The hand's link torques for the next run of sub-steps (None: no hand), and
-        how many sub-steps that run may take (one at a time while the hand holds on)."""
-        hand = self._raise
-        assert hand is not None
-        start, release = self._raise_ticks
-        if tick < start:
-            return None, min(n, start - tick)
-        if self._enabled and hand.release_s is not None and self._grip is not None:
-            # The person feels the drive take over and lets go (once: release never grows).
-            release = min(
-                release, self._hand_enable_tick(tick) + round(hand.release_s * self._rk4_hz)
-            )
-        if tick >= release or self._released:
-            if self._grip is not None and not self._released:
-                self._released = True
-                why = "the drive took over" if tick < self._raise_ticks[1] else "held long enough"
-                self._event("operator", f"the operator lets go of the pole ({why})")
-            return None, n
-        state = self._phys.state()
-        thetas, rates = state[2::2], state[3::2]
-        if self._grip is None:
-            self._grip = list(thetas)
-            self._event(
-                "operator",
-                f"the operator takes the pole and raises it to {hand.target_rad:+.3f} rad "
-                f"in {hand.raise_s:g} s, holds it {hand.hold_s:g} s",
-            )
-        return hand.torques(tick * self._h_s, self._grip, thetas, rates), 1
-
-    def _hand_enable_tick(self, tick: int) -> int:
-        """The sub-step at which the hand first felt the drive on."""
-        if self._hand_enabled_at is None:
-            self._hand_enabled_at = tick
-        return self._hand_enabled_at
-
-    def _hand_on_cart(self, tick: int, n: int, enabled: bool) -> tuple[float, int]:
-        """The hand's force on the cart for the next run of sub-steps, N, and how many
-        sub-steps that run may take: the person pushes a cart at rest on a limit switch
-        with the drive off back towards the centre."""
-        push = self._push
-        assert push is not None
-        x, xd = self._phys.state()[:2]
-        if self._push_side:
-            if enabled or abs(x) <= self.params.rail.limit_switch_m - push.clear_m:
-                self._push_side = 0
-                self._event("operator", f"the operator lets go of the cart at x={x:+.4f} m")
-                return 0.0, n
-            return -self._push_side * push.force_N, 1
-        lim_min, lim_max = self._phys.limit_switches()
-        if enabled or not (lim_min or lim_max):
-            self._push_rest_tick = None
-            return 0.0, n
-        if abs(xd) >= push.rest_mps:
-            self._push_rest_tick = None
-            return 0.0, 1  # coasting on the switch: look again after each sub-step
-        if self._push_rest_tick is None:
-            self._push_rest_tick = tick
-        due = self._push_rest_tick + round(push.delay_s * self._rk4_hz)
-        if tick < due:
-            return 0.0, min(n, due - tick)
-        self._push_side = 1 if lim_max else -1
-        self._push_rest_tick = None
-        side = "max" if lim_max else "min"
-        self._event("operator", f"the operator pushes the cart off the {side} limit switch")
-        return -self._push_side * push.force_N, 1
 
     # --- faults -------------------------------------------------------------------
 

@@ -1,8 +1,10 @@
 """What a simulated card's node does whatever its transport: :class:`FirmwareNode`.
 
 :class:`sim_backend.can_node.SimCanNode` (a python-can bus) and
-:class:`sim_backend.stream_node.StreamNode` (a byte stream) put a
-:class:`sim_backend.firmware.CardFirmware` on a link. Both guard the firmware with one
+:class:`sim_backend.stream_node.StreamNode` (a byte stream) put a card's firmware (any
+:class:`sim_backend.firmware_api.Firmware`: the Python card
+:class:`sim_backend.firmware.CardFirmware` or the C card
+:class:`sim_backend.c_firmware.CFirmware`) on a link. Both guard the firmware with one
 lock, run it either polled from the host's thread or in a real-time daemon thread, and
 share the thread's start and stop, the thread-safe accessors and the context manager
 here. The per-frame work (``poll``, ``_run`` and what they call) stays in the subclasses,
@@ -20,7 +22,7 @@ from typing import ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
 from sim_backend.card_types import CardEvent, FirmwareStats, Frame
-from sim_backend.firmware import CardFirmware
+from sim_backend.firmware_api import Firmware
 from sim_backend.truth import Truth
 
 __all__ = ["FirmwareNode"]
@@ -31,7 +33,7 @@ _JOIN_TIMEOUT_S: Final = 5.0
 
 
 class FirmwareNode(abc.ABC):
-    """A :class:`CardFirmware` on some link, guarded by one lock (base of the card nodes).
+    """A card's :class:`Firmware` on some link, guarded by one lock (base of the card nodes).
 
     A subclass provides the real-time loop :meth:`_run` (run in the thread
     :meth:`start` starts, until ``self._stop_event`` is set; it stores an exception that
@@ -44,7 +46,7 @@ class FirmwareNode(abc.ABC):
         clock: monotonic clock in seconds.
 
     Raises:
-        TypeError: ``firmware`` is not a :class:`CardFirmware`.
+        TypeError: ``firmware`` is not a :class:`Firmware`.
         ValueError: ``rx_timeout_s`` not positive.
     """
 
@@ -56,9 +58,9 @@ class FirmwareNode(abc.ABC):
     """TypeError message for a wrong firmware, ``{}`` standing for its type's name."""
 
     def __init__(
-        self, firmware: CardFirmware, *, rx_timeout_s: float, clock: Callable[[], float]
+        self, firmware: Firmware, *, rx_timeout_s: float, clock: Callable[[], float]
     ) -> None:
-        if not isinstance(firmware, CardFirmware):
+        if not isinstance(firmware, Firmware):
             raise TypeError(self._BAD_FIRMWARE.format(type(firmware).__name__))
         if not rx_timeout_s > 0.0:
             raise ValueError(f"rx_timeout_s must be > 0, got {rx_timeout_s!r}")
@@ -123,16 +125,16 @@ class FirmwareNode(abc.ABC):
     # --- common -------------------------------------------------------------------
 
     def reboot(self) -> None:
-        """Reboot the card (:meth:`CardFirmware.reboot`), thread-safely."""
+        """Reboot the card (:meth:`Firmware.reboot`), thread-safely."""
         with self._lock:
             self._fw.reboot()
 
     def inject_fault(self, axis: int, fault: FaultCode, message: str = "injected") -> None:
-        """Latch a fault (:meth:`CardFirmware.inject_fault`) and send its FaultEvent
+        """Latch a fault (:meth:`Firmware.inject_fault`) and send its FaultEvent
         (from the caller's thread; a :class:`StreamNode`'s tap does not see it).
 
         Raises:
-            ValueError: see :meth:`CardFirmware.inject_fault`.
+            ValueError: see :meth:`Firmware.inject_fault`.
         """
         with self._lock:
             out = self._fw.inject_fault(axis, fault, message)
@@ -156,7 +158,7 @@ class FirmwareNode(abc.ABC):
             return self._fw.stats
 
     @property
-    def firmware(self) -> CardFirmware:
+    def firmware(self) -> Firmware:
         """The firmware itself; not thread-safe while the real-time thread runs."""
         return self._fw
 

@@ -16,17 +16,22 @@ takes a :class:`ScriptedOperator`):
   while it is), the person waits ``delay_s`` and pushes the cart towards the centre with
   ``force_N`` until it is ``clear_m`` inside the switch, then lets go.
 
-Everything is in simulation time (s) and SI units. The objects are frozen and pure: the
-firmware keeps the state (when the hand took the pole, whether it is pushing).
+Everything is in simulation time (s) and SI units. The descriptions are frozen and pure;
+:class:`Hands` carries out one on a simulated card (either firmware: the Python model or
+the C card), run of sub-steps by run of sub-steps, and keeps its state.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-__all__ = ["PoleRaise", "ScriptedOperator", "SwitchPushOff"]
+if TYPE_CHECKING:
+    from sim_backend.physics import CartPendulum
+
+__all__ = ["Hands", "PoleRaise", "ScriptedOperator", "SwitchPushOff"]
 
 
 def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
@@ -155,3 +160,112 @@ class ScriptedOperator:
 
     pole_raise: PoleRaise | None = None
     switch_push_off: SwitchPushOff | None = None
+
+
+class Hands:
+    """The scripted operator at work on one simulated card.
+
+    Before each run of sub-steps the firmware asks :meth:`apply` what the hands do (the
+    link torques, the force on the cart) and how long the run may be: one sub-step at a
+    time while a hand acts, so that its grip follows the state.
+
+    Args:
+        operator: what the person does.
+        rk4_hz: the sub-step rate.
+        limit_switch_m: where the switches are (``[rail]``).
+        note: ``note(kind, message)`` records an event of the card (``operator``).
+    """
+
+    def __init__(
+        self,
+        operator: ScriptedOperator,
+        rk4_hz: float,
+        limit_switch_m: float,
+        note: Callable[[str, str], None],
+    ) -> None:
+        self._raise = operator.pole_raise
+        self._push = operator.switch_push_off
+        self._h_s = 1.0 / rk4_hz
+        self._rk4_hz = rk4_hz
+        self._limit_m = limit_switch_m
+        self._note = note
+        if self._raise is not None:
+            self._raise_ticks = (
+                round(self._raise.t_start_s * rk4_hz),
+                round(self._raise.t_release_s * rk4_hz),
+            )
+        self._grip: list[float] | None = None  # link angles where the hand took them
+        self._released = False
+        self._enabled_at: int | None = None  # when the hand first felt the drive on
+        self._rest_tick: int | None = None  # at rest on a switch, drive off, since
+        self._push_side = 0  # +1 / -1: pushing the cart off the max / min switch
+
+    def apply(
+        self, tick: int, n: int, phys: CartPendulum, enabled: bool
+    ) -> tuple[list[float] | None, float, int]:
+        """``(link torques or None, cart force N, sub-steps)`` for the run from ``tick``."""
+        torques = None
+        f_cart = 0.0
+        if self._raise is not None:
+            torques, n = self._on_pole(tick, n, phys, enabled)
+        if self._push is not None:
+            f_cart, n = self._on_cart(tick, n, phys, enabled)
+        return torques, f_cart, n
+
+    def _on_pole(
+        self, tick: int, n: int, phys: CartPendulum, enabled: bool
+    ) -> tuple[list[float] | None, int]:
+        hand = self._raise
+        assert hand is not None
+        start, release = self._raise_ticks
+        if tick < start:
+            return None, min(n, start - tick)
+        if enabled and hand.release_s is not None and self._grip is not None:
+            # The person feels the drive take over and lets go.
+            if self._enabled_at is None:
+                self._enabled_at = tick
+            release = min(release, self._enabled_at + round(hand.release_s * self._rk4_hz))
+        if tick >= release or self._released:
+            if self._grip is not None and not self._released:
+                self._released = True
+                why = "the drive took over" if tick < self._raise_ticks[1] else "held long enough"
+                self._note("operator", f"the operator lets go of the pole ({why})")
+            return None, n
+        state = phys.state()
+        thetas, rates = state[2::2], state[3::2]
+        if self._grip is None:
+            self._grip = list(thetas)
+            self._note(
+                "operator",
+                f"the operator takes the pole and raises it to {hand.target_rad:+.3f} rad "
+                f"in {hand.raise_s:g} s, holds it {hand.hold_s:g} s",
+            )
+        return hand.torques(tick * self._h_s, self._grip, thetas, rates), 1
+
+    def _on_cart(self, tick: int, n: int, phys: CartPendulum, enabled: bool) -> tuple[float, int]:
+        push = self._push
+        assert push is not None
+        x, xd = phys.state()[:2]
+        if self._push_side:
+            if enabled or abs(x) <= self._limit_m - push.clear_m:
+                self._push_side = 0
+                self._note("operator", f"the operator lets go of the cart at x={x:+.4f} m")
+                return 0.0, n
+            return -self._push_side * push.force_N, 1
+        lim_min, lim_max = phys.limit_switches()
+        if enabled or not (lim_min or lim_max):
+            self._rest_tick = None
+            return 0.0, n
+        if abs(xd) >= push.rest_mps:
+            self._rest_tick = None
+            return 0.0, 1  # coasting on the switch: look again after each sub-step
+        if self._rest_tick is None:
+            self._rest_tick = tick
+        due = self._rest_tick + round(push.delay_s * self._rk4_hz)
+        if tick < due:
+            return 0.0, min(n, due - tick)
+        self._push_side = 1 if lim_max else -1
+        self._rest_tick = None
+        side = "max" if lim_max else "min"
+        self._note("operator", f"the operator pushes the cart off the {side} limit switch")
+        return -self._push_side * push.force_N, 1

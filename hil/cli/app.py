@@ -26,7 +26,7 @@ from hil.cli.common import (
     seed_option,
     set_option,
 )
-from hil.cli.sim import fault_option
+from hil.cli.sim import fault_option, firmware_option
 from hil.errors import ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
@@ -208,6 +208,19 @@ def _default_log_path(rig: str, controller: str) -> Path:
     is_flag=True,
     help="A real backend: enable the drive without asking (scripts).",
 )
+@click.option(
+    "--rt",
+    is_flag=True,
+    help="Real time on a lab PC: SCHED_FIFO, locked memory, the loop pinned to one CPU, "
+    "no garbage collection (each with a warning where not permitted). Not with --lockstep.",
+)
+@click.option(
+    "--rt-cpu",
+    type=click.IntRange(min=0),
+    default=None,
+    help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
+)
+@firmware_option
 def run(
     backend: str,
     rig_name: str,
@@ -226,6 +239,9 @@ def run(
     faults: tuple[str, ...],
     start: str | None,
     yes: bool,
+    rt: bool,
+    rt_cpu: int | None,
+    firmware: str,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP.
 
@@ -234,6 +250,7 @@ def run(
     """
     from hil.cli.operator import resolve_start, run_with_display
     from hil.rig.config import parse_assignment
+    from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
 
     with errors_to_exit():
@@ -261,7 +278,11 @@ def run(
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
             start=resolve_start(backend, start),
+            rt=RtSettings(cpu=rt_cpu) if rt else None,
+            sim_options={"firmware": firmware} if firmware != "python" else {},
         )
+        if rt_cpu is not None and not rt:
+            raise ConfigError("--rt-cpu needs --rt")
         run_with_display(opts, live, yes=yes)
 
 

@@ -259,17 +259,35 @@ def _signals(stopper: list[Callable[..., None]]) -> Iterator[None]:
         signal.signal(signal.SIGTERM, old_term)
 
 
+def _may_be_terminal() -> bool:
+    """Whether rich might see a terminal on stdout (a tty, or rich told so by FORCE_TERMINAL
+    or TTY_COMPATIBLE); only then is rich imported before the run."""
+    return (
+        sys.stdout.isatty()
+        or "FORCE_TERMINAL" in os.environ
+        or "TTY_COMPATIBLE" in os.environ
+        or "JUPYTER_COLUMNS" in os.environ
+    )
+
+
 def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None:
     """``hil run``: confirm (hardware), run with the live display and the stop keys, print
     the summary, exit with the run's code (an operator stop is a clean end: 0)."""
-    from rich.console import Console
-
-    from hil.cli.ui import LiveStatus, print_summary
     from hil.run.runner import run_once
 
-    console = Console()
-    show_live = console.is_terminal if live is None else live
-    status = LiveStatus(console, opts) if show_live else None
+    console: Any = None
+    status: Any = None
+    # rich (~90 ms of imports) only comes before the run if there is a live display;
+    # otherwise it is imported for the summary, after the run.
+    if live or (live is None and _may_be_terminal()):
+        from rich.console import Console
+
+        from hil.cli.ui import LiveStatus
+
+        console = Console()
+        if live or console.is_terminal:
+            status = LiveStatus(console, opts)
+    show_live = status is not None
     stopper: list[Callable[..., None]] = []
 
     def key_stop(reason: str) -> None:
@@ -291,6 +309,10 @@ def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None
             if status is not None:
                 status.stop()
     if not (result.summary.drive_at_end == "not_enabled" and _unconfirmed(result.error)):
-        print_summary(console, result)
+        from rich.console import Console
+
+        from hil.cli.ui import print_summary
+
+        print_summary(console if console is not None else Console(), result)
     if result.error is not None:
         fail(result.error)

@@ -101,11 +101,13 @@ class PhasesMixin:
         self.safety.arm(self._boot_counter)
         self._event(k, t_s, "enabled", "drive enabled on axis 0")
 
-    def _phase_step(self, meas: Measurement, periods: float) -> ControlOutput:
-        """One cycle before the handover: the start sequence's command, or at the
-        handover the drive on, the controller reset and its first command."""
+    def _control(self, meas: Measurement, periods: float) -> ControlOutput:
+        """The cycle's command: the balancing controller's; before the handover the start
+        sequence's, and at the handover the drive on, the controller reset and its first
+        command."""
         seq = self.start_sequence
-        assert seq is not None
+        if seq is None or not seq.active:
+            return self.controller.step(meas)
         dec = seq.step(meas.k, meas.t_s, meas.y.tolist(), periods)
         if dec.changed:
             self._event(meas.k, meas.t_s, "phase", seq.handover_message())

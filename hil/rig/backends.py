@@ -1,13 +1,14 @@
 """Backends by URI: ``vcan`` (a simulated card started here) or real hardware.
 
 ``vcan`` puts the simulated card on SocketCAN ``vcan0`` when it is up, else on a
-private python-can ``virtual`` bus; ``vcan:virtual`` always takes the private bus
-(parallel runs cannot see each other), ``vcan:vcan0`` insists on the kernel's.
+private in-process bus (:mod:`drivers.local_bus`, a python-can ``BusABC``);
+``vcan:virtual`` always takes the private bus (parallel runs cannot see each other),
+``vcan:vcan0`` insists on the kernel's.
 
 ``vcan`` starts the simulated rig and card (:mod:`sim_backend`) and connects the
 same :class:`drivers.can_card.CanCard` that drives a real card, over SocketCAN's
-``vcan0`` where the kernel has one that is up, else over python-can's
-``virtual`` interface (no kernel needed). Every other URI goes to
+``vcan0`` where the kernel has one that is up, else over a two-ended in-process bus
+(no kernel needed). Every other URI goes to
 :func:`drivers.registry.open_card`.
 """
 
@@ -17,20 +18,29 @@ import logging
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, Final
 
 import can
 
 from drivers.base import Card
 from drivers.can_card import CanCard
+from drivers.local_bus import local_bus_pair
 from drivers.registry import open_card, socketcan_up
 from drivers.types import AxisConfig, FrameTap
 from hil.errors import BackendUnavailable, ConfigError
 from hil.rig.config import RigConfig
 
+if TYPE_CHECKING:
+    from sim_backend.firmware_api import Firmware
+
 log = logging.getLogger(__name__)
 
 SIM_SCHEMES = ("vcan",)
+
+FIRMWARES: Final = ("python", "c")
+"""The simulated card's firmwares (``--firmware``): the Python model of the card
+(:class:`sim_backend.firmware.CardFirmware`) or the portable C card of
+``firmware_protocol/c`` (:class:`sim_backend.c_firmware.CFirmware`)."""
 
 #: A pause of the host process longer than this, s, is skipped by the in-process
 #: simulated card's clock (and logged as a ``clock_stall`` sim event).
@@ -100,7 +110,7 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
     Raises:
         ConfigError: a pulse table is invalid.
     """
-    from sim_backend.firmware import PulseDisturbance
+    from sim_backend.card_types import PulseDisturbance
 
     pulses = rig.table("disturbance").get("pulse", [])
     if isinstance(pulses, Mapping):
@@ -127,6 +137,32 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
         except (TypeError, ValueError) as err:
             raise ConfigError(f"{where}: {err}") from err
     return out
+
+
+def firmware_class(name: str) -> Callable[..., Firmware]:
+    """The simulated card's firmware named ``name`` (one of :data:`FIRMWARES`); both take
+    :class:`sim_backend.firmware_core.FirmwareCore`'s arguments. For ``"c"`` the library is
+    built (on first use) and loaded here, so a missing compiler fails before any bus or
+    pty is opened.
+
+    Raises:
+        ConfigError: ``name`` is not one of :data:`FIRMWARES`.
+        BackendUnavailable: ``"c"``, and the C firmware cannot be built or loaded (no C
+            compiler, a failed build): one line, exit code 3.
+    """
+    if name == "python":
+        from sim_backend.firmware import CardFirmware
+
+        return CardFirmware
+    if name != "c":
+        raise ConfigError(f"--firmware must be {' or '.join(FIRMWARES)}, got {name!r}")
+    from sim_backend.c_firmware import CFirmware, CFirmwareUnavailable, load_library
+
+    try:
+        load_library()
+    except CFirmwareUnavailable as err:
+        raise BackendUnavailable(str(err)) from err
+    return CFirmware
 
 
 def rig_fault_plan(rig: RigConfig, specs: Sequence[Any] = (), transport: str = "can") -> Any:
@@ -182,7 +218,12 @@ def open_backend(
     """
     axes = axis_configs(rig)
     sim_kw = dict(sim_options or {})
+    firmware_name = sim_kw.pop("firmware", "python")
+    if firmware_name not in FIRMWARES:
+        raise ConfigError(f"--firmware must be {' or '.join(FIRMWARES)}, got {firmware_name!r}")
     if not is_simulated(uri):
+        if firmware_name != "python":
+            raise ConfigError(f"--firmware needs a simulated backend (vcan), not '{uri}'")
         if lockstep:
             raise ConfigError(f"--lockstep needs a simulated backend (vcan), not '{uri}'")
         if sim_kw.get("faults"):
@@ -193,8 +234,8 @@ def open_backend(
         return Backend(card=card, description=uri)
 
     from sim_backend.can_node import SimCanNode
-    from sim_backend.firmware import CardFirmware
 
+    firmware_cls = firmware_class(firmware_name)
     params = sim_params(rig)
     firmware_kw: dict[str, Any] = {
         "disturbances": pulse_disturbances(rig),
@@ -210,22 +251,21 @@ def open_backend(
     if where_to == "vcan0" and not socketcan_up("vcan0"):
         raise BackendUnavailable("vcan:vcan0 asked for, but SocketCAN vcan0 is missing or down")
     if where_to == "vcan0" or (where_to == "auto" and socketcan_up("vcan0")):
-        make_bus: Callable[[], can.BusABC] = lambda: can.Bus(  # noqa: E731
-            interface="socketcan", channel="vcan0"
-        )
+        try:
+            sim_bus: can.BusABC = can.Bus(interface="socketcan", channel="vcan0")
+            host_bus: can.BusABC = can.Bus(interface="socketcan", channel="vcan0")
+        except (can.CanError, OSError, ImportError) as err:
+            raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
         where = "SocketCAN vcan0"
         kernel_bus = True
     else:
+        # The card is polled from the host's thread (below): a bus of two ends in this
+        # process, without the virtual bus's deep copy and queue locks per frame.
         channel = f"hil-{uuid.uuid4().hex[:12]}"
-        make_bus = lambda: can.Bus(interface="virtual", channel=channel)  # noqa: E731
-        where = f"python-can virtual bus '{channel}'"
+        sim_bus, host_bus = local_bus_pair(channel)
+        where = f"in-process virtual bus '{channel}'"
         kernel_bus = False
-    try:
-        sim_bus = make_bus()
-        host_bus = make_bus()
-    except (can.CanError, OSError, ImportError) as err:
-        raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
-    firmware = CardFirmware(
+    firmware = firmware_cls(
         params,
         node_id=rig.node_id,
         lockstep=lockstep,

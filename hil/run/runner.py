@@ -9,6 +9,7 @@ import json
 import logging
 import math
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, is_simulated, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
+from hil.run.realtime import RtReport, RtSettings, realtime
 from hil.runlog.recording import McapRecorder
 
 log = logging.getLogger(__name__)
@@ -52,6 +54,9 @@ class RunOptions:
     #: off until the pendulum is caught; the simulated rig starts hanging and a scripted
     #: operator raises it), ``swing-up`` (single rig, from hanging)
     start: str = "now"
+    #: ``--rt``: real-time treatment of the loop (SCHED_FIFO, locked memory, one CPU,
+    #: no garbage collection; :mod:`hil.run.realtime`); real-time runs only.
+    rt: RtSettings | None = None
 
 
 @dataclass
@@ -166,6 +171,10 @@ def run_once(
         NoCard: no card answered the handshake (nothing ran, nothing was enabled;
             the log, finalised, has the ``no_card`` event and the Hello frame).
     """
+    if opts.rt is not None and opts.lockstep:
+        raise ConfigError(
+            "--rt is for real-time runs: a lockstep run never sleeps and would hold its CPU"
+        )
     rig = configured_rig(opts)
     start = start_sequence(opts, rig)
     # A handover mid-run is bumpless only if the controller's history starts at its first
@@ -214,7 +223,8 @@ def run_once(
         backend.close()
         raise
     result.log_path = log_path
-    with recorder:
+    rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
+    with recorder, rt_context as rt_report:
         loop = ControlLoop(
             backend.card,
             controller,
@@ -243,6 +253,8 @@ def run_once(
         meta["estimator"] = json.dumps(
             {"kind": "backward_difference", "history_init": loop.estimator.history_init}
         )
+        if isinstance(rt_report, RtReport):
+            meta["realtime"] = json.dumps(rt_report.to_dict())
         recorder.metadata("run", meta)
         if register_stop is not None:
             register_stop(loop.request_stop)
