@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 import click
 
 from hil.cli.common import errors_to_exit, rig_option, seed_option, set_option
+from hil.cli.sim import firmware_option
 from hil.errors import ExitCode
 
 __all__ = ["config", "flatten", "home", "jog", "register", "zero"]
@@ -23,7 +24,8 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _common(command: F) -> F:
-    """``--backend``, ``--rig``, ``--set``, ``--lockstep``, ``--seed``, ``--log``."""
+    """``--backend``, ``--rig``, ``--set``, ``--lockstep``, ``--seed``, ``--firmware``,
+    ``--log``."""
     for option in reversed(
         (
             click.option(
@@ -40,6 +42,7 @@ def _common(command: F) -> F:
                 help="Simulated card only: one period per SYNC (deterministic, fast).",
             ),
             seed_option,
+            firmware_option,
             click.option(
                 "--log",
                 "log_path",
@@ -51,6 +54,11 @@ def _common(command: F) -> F:
     ):
         command = option(command)
     return command
+
+
+def _sim_options(firmware: str) -> dict[str, Any]:
+    """The simulated card's options of ``--firmware`` (nothing for the default)."""
+    return {"firmware": firmware} if firmware != "python" else {}
 
 
 def _rig(rig_name: str, assignments: tuple[str, ...]) -> Any:
@@ -83,6 +91,7 @@ def zero(
     assignments: tuple[str, ...],
     lockstep: bool,
     seed: int,
+    firmware: str,
     log_path: Path | None,
     duration_s: float,
     write: bool,
@@ -103,7 +112,13 @@ def zero(
         path = rig_file_path(rig_name) if write else None
         rig = _rig(rig_name, assignments)
         result = measure_zero(
-            backend, rig, duration_s=duration_s, lockstep=lockstep, seed=seed, log_path=log_path
+            backend,
+            rig,
+            duration_s=duration_s,
+            lockstep=lockstep,
+            seed=seed,
+            log_path=log_path,
+            sim_options=_sim_options(firmware),
         )
         console = Console()
         table = Table(
@@ -164,6 +179,7 @@ def home(
     assignments: tuple[str, ...],
     lockstep: bool,
     seed: int,
+    firmware: str,
     log_path: Path | None,
     speed_mps: float,
     tolerance_m: float,
@@ -184,12 +200,7 @@ def home(
     with errors_to_exit():
         path = rig_file_path(rig_name) if write else None
         rig = _rig(rig_name, assignments)
-        confirm_motion(
-            backend,
-            rig,
-            f"hil home moves the cart to both limit switches at {speed_mps:g} m/s",
-            yes=yes,
-        )
+        what = f"hil home moves the cart to both limit switches at {speed_mps:g} m/s"
         result = run_home(
             backend,
             rig,
@@ -198,7 +209,9 @@ def home(
             lockstep=lockstep,
             seed=seed,
             log_path=log_path,
+            sim_options=_sim_options(firmware),
             prompt=lambda msg: click.echo(f"hil home: {msg}"),
+            confirm=lambda: confirm_motion(backend, rig, what, yes=yes),
         )
         cpm = result.counts_per_m
         centre = 0.5 * (result.min_count + result.max_count)
@@ -250,6 +263,7 @@ def jog(
     assignments: tuple[str, ...],
     lockstep: bool,
     seed: int,
+    firmware: str,
     log_path: Path | None,
     speed_mps: float,
     yes: bool,
@@ -265,7 +279,7 @@ def jog(
 
     with errors_to_exit():
         rig = _rig(rig_name, assignments)
-        confirm_motion(backend, rig, f"hil jog moves the cart {distance_m:+.4f} m", yes=yes)
+        what = f"hil jog moves the cart {distance_m:+.4f} m"
         result = run_jog(
             backend,
             rig,
@@ -274,6 +288,8 @@ def jog(
             lockstep=lockstep,
             seed=seed,
             log_path=log_path,
+            sim_options=_sim_options(firmware),
+            confirm=lambda: confirm_motion(backend, rig, what, yes=yes),
         )
         click.echo(
             f"hil jog: x {result.start_x_m:+.4f} m -> {result.final_x_m:+.4f} m "

@@ -305,8 +305,10 @@ def home(
     sim_options: Mapping[str, Any] | None = None,
     log_path: Path | None = None,
     prompt: Callable[[str], None] = lambda _msg: None,
+    confirm: Callable[[], None] | None = None,
 ) -> HomeResult:
-    """Home the cart (module docstring). ``prompt`` tells the operator what to do.
+    """Home the cart (module docstring). ``prompt`` tells the operator what to do;
+    ``confirm`` is asked after the handshake, before the drive is enabled.
 
     Raises:
         ConfigError: a speed beyond :data:`SPEED_MAX_MPS`.
@@ -317,7 +319,14 @@ def home(
     _check_speed(fast_mps, "the fast speed")
     options = _sim_operator(uri, sim_options)
     with CardSession(
-        uri, rig, "home", lockstep=lockstep, seed=seed, sim_options=options, log_path=log_path
+        uri,
+        rig,
+        "home",
+        lockstep=lockstep,
+        seed=seed,
+        sim_options=options,
+        log_path=log_path,
+        confirm=confirm,
     ) as session:
         session.safety.set_checks(angle_limit=False, soft_limit=False)
         mover = _Mover(session, prompt)
@@ -370,8 +379,10 @@ def jog(
     seed: int = 0,
     sim_options: Mapping[str, Any] | None = None,
     log_path: Path | None = None,
+    confirm: Callable[[], None] | None = None,
 ) -> JogResult:
-    """Move the cart by ``distance_m`` at ``speed_mps`` at most and stop there.
+    """Move the cart by ``distance_m`` at ``speed_mps`` at most and stop there;
+    ``confirm`` is asked after the handshake, before the drive is enabled.
 
     Raises:
         ConfigError: a speed beyond :data:`SPEED_MAX_MPS`, or a target beyond the soft limit.
@@ -381,7 +392,14 @@ def jog(
     if not math.isfinite(distance_m):
         raise ConfigError(f"DISTANCE must be finite, got {distance_m}")
     with CardSession(
-        uri, rig, "jog", lockstep=lockstep, seed=seed, sim_options=sim_options, log_path=log_path
+        uri,
+        rig,
+        "jog",
+        lockstep=lockstep,
+        seed=seed,
+        sim_options=sim_options,
+        log_path=log_path,
+        confirm=confirm,
     ) as session:
         session.safety.set_checks(angle_limit=False)
         mover = _Mover(session, lambda _m: None)

@@ -21,7 +21,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -54,6 +54,9 @@ class CardSession:
         initial_angle_rad: simulated card only: where the pendulum starts (hanging).
         sim_options: simulated card only: more keyword arguments of its firmware.
         log_path: an MCAP log of the session (None: the Python log only).
+        confirm: called after the handshake, before anything is enabled (the question
+            ``hil home`` and ``hil jog`` ask at a real rig); what it raises ends the
+            session, nothing enabled.
 
     Raises:
         ConfigError, BackendUnavailable: from :func:`hil.rig.backends.open_backend`.
@@ -70,8 +73,10 @@ class CardSession:
         initial_angle_rad: float = math.pi,
         sim_options: Mapping[str, Any] | None = None,
         log_path: Path | None = None,
+        confirm: Callable[[], None] | None = None,
     ) -> None:
         self.uri = uri
+        self._confirm = confirm
         self.rig = rig
         self.name = name
         self.lockstep = lockstep
@@ -117,6 +122,8 @@ class CardSession:
                 }
                 self._recorder.metadata("run", meta)
             self._handshake()
+            if self._confirm is not None:
+                self._confirm()
         except BaseException:
             self._close()
             raise
