@@ -22,6 +22,10 @@ spawned as a process:
 * MCAP bytes per second of run;
 * a per-component breakdown of a logged lockstep cycle (CPU time by default).
 
+``--live`` measures only the live view's cost instead (``tools/bench_live.py``: lateness
+and compute with no view, a view without client, a view with a client subscribed to every
+topic; ``--live-seconds``, ``--repeats``).
+
 Prints only; the machine (nproc, CPU model, Python, load average) comes first. To measure
 another checkout with this tool: ``PYTHONPATH=CHECKOUT python tools/bench.py``.
 """
@@ -209,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--breakdown-clock", choices=("cpu", "wall"), default="cpu")
     ap.add_argument("--no-startup", action="store_true", help="skip the start-up figures")
     ap.add_argument("--rt", action="store_true", help="real-time runs as hil run --rt")
+    ap.add_argument("--live", action="store_true", help="only the live view's cost (issue #10)")
+    ap.add_argument("--live-seconds", type=float, default=10.0, help="--live: s per run")
     args = ap.parse_args(argv)
     rt_seconds = args.rt_seconds if args.rt_seconds is not None else (10.0 if args.quick else 60.0)
     ls_seconds = args.lockstep_seconds or (10.0 if args.quick else 30.0)
@@ -218,6 +224,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"command: python tools/bench.py {' '.join(sys.argv[1:] if argv is None else argv)}")
     print()
     print_machine()
+    if args.live:
+        from bench_live import live_main
+
+        return live_main(args.live_seconds, args.repeats or 2)
     print(
         f"lockstep: {repeats} repeats x {ls_seconds:g} s simulated per rig and variant, "
         f"logging on/off alternating; real time: {rt_seconds:g} s at 200 Hz (single rig)"

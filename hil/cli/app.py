@@ -21,7 +21,9 @@ from hil.cli.common import (
     check_options,
     duration_option,
     errors_to_exit,
+    foxglove_option,
     initial_angle_option,
+    live_view,
     rig_option,
     seed_option,
     set_option,
@@ -221,6 +223,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
 )
 @firmware_option
+@foxglove_option
 def run(
     backend: str,
     rig_name: str,
@@ -242,6 +245,7 @@ def run(
     rt: bool,
     rt_cpu: int | None,
     firmware: str,
+    foxglove: str | None,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP.
 
@@ -283,7 +287,10 @@ def run(
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")
-        run_with_display(opts, live, yes=yes)
+        from hil.runlog.topics import RUN_TOPICS
+
+        with live_view(foxglove, RUN_TOPICS) as sinks:
+            run_with_display(opts, live, yes=yes, sinks=sinks)
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:

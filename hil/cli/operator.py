@@ -20,7 +20,7 @@ import select
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from types import FrameType
 from typing import IO, Any
 
@@ -270,9 +270,12 @@ def _may_be_terminal() -> bool:
     )
 
 
-def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None:
+def run_with_display(
+    opts: Any, live: bool | None, *, yes: bool = False, sinks: Sequence[Any] = ()
+) -> None:
     """``hil run``: confirm (hardware), run with the live display and the stop keys, print
-    the summary, exit with the run's code (an operator stop is a clean end: 0)."""
+    the summary, exit with the run's code (an operator stop is a clean end: 0). ``sinks``
+    get every message of the log (``--foxglove``'s live view)."""
     from hil.run.runner import run_once
 
     console: Any = None
@@ -304,6 +307,7 @@ def run_with_display(opts: Any, live: bool | None, *, yes: bool = False) -> None
                 on_status=status.update if status is not None else None,
                 register_stop=stopper.append,
                 confirm=lambda rig: _confirm(status, keys, opts, rig, yes),
+                sinks=sinks,
             )
         finally:
             if status is not None:

@@ -30,7 +30,9 @@ from hil.cli.common import (
     duration_option,
     errors_to_exit,
     fail,
+    foxglove_option,
     initial_angle_option,
+    live_view,
     rig_option,
     seed_option,
     set_option,
@@ -113,6 +115,7 @@ def firmware_option(command: Callable[..., Any]) -> Callable[..., Any]:
 )
 @fault_option
 @firmware_option
+@foxglove_option
 def sim(
     rig_name: str,
     transport: str,
@@ -125,6 +128,7 @@ def sim(
     hold: bool,
     faults: tuple[str, ...],
     firmware: str,
+    foxglove: str | None,
 ) -> None:
     """Run the simulated rig and card on a pty or vcan0 for a separate `hil run`."""
     from hil.rig.config import parse_assignment
@@ -147,8 +151,11 @@ def sim(
             faults=faults,
             firmware=firmware,
         )
-        # click.echo flushes: a script waiting for the first line gets it at once
-        result = run_sim(opts, announce=click.echo, handle_signals=True)
+        from hil.runlog.topics import SIM_TOPICS
+
+        with live_view(foxglove, SIM_TOPICS) as sinks:
+            # click.echo flushes: a script waiting for the first line gets it at once
+            result = run_sim(opts, announce=click.echo, handle_signals=True, sinks=sinks)
         stats = result.stats
         last = f"; last card event: {result.events[-1].kind}" if result.events else ""
         click.echo(

@@ -45,6 +45,11 @@ from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, Measurement
 from hil.control.estimator import BackwardDifference, sample_periods
+
+# The /events kinds live in a module without imports (the run log uses them); re-exported.
+from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
+from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
+from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
 from hil.control.phases import LoopStatus, PhasesMixin
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
 from hil.control.shutdown import ShutdownMixin
@@ -64,13 +69,6 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_EVERY = 20  # cycles: 10 Hz at 200 Hz
 
-#: /events kinds of every run: the start, the phases (hil.control.start) and the end.
-ROUTINE_EVENTS = frozenset({"handshake", "enabled", "disabled", "phase"})
-#: /events kinds of faults the policy tolerates (the run goes on).
-TOLERATED_EVENTS = frozenset({"feedback_missed", "bus_errors"})
-#: /events kinds that are not what stopped a run (``estop`` is the remedy of a
-#: ``disable_failed``, which is).
-NON_TRIP_EVENTS = ROUTINE_EVENTS | TOLERATED_EVENTS | {"card_fault_event", "estop"}
 #: How long the handshake waits for the card's HelloReply, s.
 HANDSHAKE_TIMEOUT_S = 0.5
 #: Per-cycle feedback wait, in periods: a missed set never costs more than its own slot.

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +22,7 @@ from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, is_simulated, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
 from hil.run.realtime import RtReport, RtSettings, realtime
-from hil.runlog.recording import McapRecorder
+from hil.runlog.recording import McapRecorder, MessageSink
 
 log = logging.getLogger(__name__)
 
@@ -159,12 +159,16 @@ def run_once(
     run_versions: dict[str, str] | None = None,
     git_rev: str | None = None,
     confirm: Callable[[RigConfig], None] | None = None,
+    sinks: Sequence[MessageSink] = (),
 ) -> RunResult:
     """Run once. Errors before the loop starts (bad rig, missing interface)
     are raised; errors during the loop end the run cleanly (drive disabled,
     event logged, log finalised) and are returned in ``RunResult.error``.
     ``confirm(rig)``: on a hardware backend, called after the handshake and before the
     first enable (``hil run``'s question); what it raises ends the run, nothing enabled.
+
+    ``sinks`` get every message of the log as it is written (``hil run --foxglove``:
+    a :class:`hil.runlog.live.LiveView`); the caller opens and closes them.
 
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
@@ -216,7 +220,7 @@ def run_once(
             raise ConfigError("no log path given")
         try:
             log_path.parent.mkdir(parents=True, exist_ok=True)
-            recorder = McapRecorder(log_path)
+            recorder = McapRecorder(log_path, sinks=sinks)
         except OSError as err:
             raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
     except BaseException:

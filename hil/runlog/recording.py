@@ -1,8 +1,16 @@
-"""Crash-safe MCAP recording of a run.
+"""Crash-safe MCAP recording of a run, in the shapes Foxglove reads.
 
 Every message is JSON (``message_encoding="json"``) with a ``jsonschema`` schema, so
 Foxglove opens the file and plots any field. The well-known topics and their schemas are
 in :data:`TOPICS`; any other topic is accepted with a permissive object schema.
+
+Foxglove. Each field has one JSON type, as Foxglove's schema parser requires; the
+schemas and the shapes the payloads are put in (events as ``foxglove.Log``, the weight
+matrices by row) are in :mod:`hil.runlog.topics`. A value that is ``None``, or a float
+that is not finite, is left out of its object (JSON has no NaN, and a field Foxglove
+reads as a number must not be null). Inside an array a non-finite float is written as
+``null`` so that the indices keep their meaning: only a computation that already failed
+produces one (the safety monitor trips on non-finite feedback and weights).
 
 Crash safety. A chunked MCAP writer keeps the chunk in progress in memory, and the
 chunk index / summary are only written by ``finish()``: a process that dies before
@@ -14,6 +22,10 @@ close. After a SIGKILL every message except those of the last flush interval is 
 and :func:`hil.runlog.mcap_read.read_run` recovers it (the OS page cache survives the death of
 the process; a *power* loss can still lose what the OS has not written back, since the
 recorder does not ``fsync`` in the loop).
+
+Sinks. A :class:`MessageSink` (the live view, :mod:`hil.runlog.live`) is handed every
+message the recorder writes, already encoded, so a second consumer costs no second
+JSON encode.
 
 Cost. In the 200 Hz loop each write is one JSON encode (orjson; the stdlib's encoder only
 for what orjson refuses, with the same values) plus an in-memory record append;
@@ -35,27 +47,45 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
 from types import TracebackType
-from typing import IO, Any, Final
+from typing import IO, Any, Final, Protocol
 
 import orjson
 from mcap.exceptions import McapError
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from hil.errors import ConfigError
+from hil.runlog.topics import (
+    EVENT_TOPICS,
+    GENERIC_SCHEMA,
+    LOG_SCHEMA,
+    TOPICS,
+    WEIGHT_ROWS,
+    LogLevel,
+    TopicSpec,
+    event_level,
+    file_shape,
+    spec_for,
+)
 
 __all__ = [
+    "EVENT_TOPICS",
     "GENERIC_SCHEMA",
     "LIBRARY",
+    "LOG_SCHEMA",
     "RUN_METADATA",
     "SIM_FORMAT",
     "SIM_METADATA",
     "TOPICS",
+    "WEIGHT_ROWS",
+    "LogLevel",
     "McapRecorder",
+    "MessageSink",
     "TopicSpec",
+    "event_level",
     "sanitize_json",
+    "spec_for",
 ]
 
 logger = logging.getLogger(__name__)
@@ -72,143 +102,17 @@ SIM_METADATA: Final = "sim"
 SIM_FORMAT: Final = "hil-sim/1"
 """Value of ``format`` in the :data:`SIM_METADATA` record."""
 
-_NUM: Final[dict[str, Any]] = {"type": ["number", "null"]}  # null: a sanitised NaN/inf
-_INT: Final[dict[str, Any]] = {"type": "integer"}
-_NUM_ARRAY: Final[dict[str, Any]] = {"type": "array", "items": _NUM}
-_INT_ARRAY: Final[dict[str, Any]] = {"type": "array", "items": _INT}
 
+class MessageSink(Protocol):
+    """A second consumer of every message a :class:`McapRecorder` writes (the live view).
 
-def _object_schema(
-    title: str, properties: Mapping[str, Any], required: tuple[str, ...] = ()
-) -> dict[str, Any]:
-    # additionalProperties stays open: other packages may add fields without a schema change.
-    schema: dict[str, Any] = {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "type": "object",
-        "properties": dict(properties),
-        "additionalProperties": True,
-    }
-    if required:
-        schema["required"] = list(required)
-    return schema
+    :meth:`channel` is called once per topic, before the topic's first message; the
+    function it returns is then called with each message's JSON bytes (exactly what goes
+    into the MCAP file) and its log time in ns, from the recorder's thread. That function
+    must return at once (never block the loop) and never raise.
+    """
 
-
-@dataclass(frozen=True)
-class TopicSpec:
-    """A topic's MCAP schema name and its JSON Schema (a ``"type": "object"`` schema)."""
-
-    schema_name: str
-    schema: Mapping[str, Any]
-
-    def schema_bytes(self) -> bytes:
-        """The schema as UTF-8 JSON, as stored in the MCAP schema record."""
-        return json.dumps(self.schema, separators=(",", ":"), sort_keys=True).encode()
-
-
-_CAN_FRAMES: Final[dict[str, Any]] = {
-    "type": "array",
-    "items": {
-        "type": "object",
-        "properties": {
-            "t": {"type": "number", "description": "host monotonic time of the frame, s"},
-            "id": {"type": "integer", "description": "CAN arbitration id"},
-            "data": {"type": "string", "description": "payload bytes as lower-case hex"},
-            "dlc": {"type": "integer", "minimum": 0, "maximum": 64},
-        },
-        "required": ["t", "id", "data"],
-    },
-}
-
-TOPICS: Final[Mapping[str, TopicSpec]] = {
-    "/feedback": TopicSpec(
-        "hil.Feedback",
-        _object_schema(
-            "Card feedback of one cycle",
-            {
-                "k": _INT,
-                "t": {"type": "number", "description": "host time, s"},
-                "counts": _INT_ARRAY,
-                "y": {**_NUM_ARRAY, "description": "outputs in SI: [x_m, theta_rad, ...]"},
-                "card_time_s": _NUM,
-                "seq": _INT,
-                "status": _INT_ARRAY,
-                "fault": _INT_ARRAY,
-            },
-            ("k", "t"),
-        ),
-    ),
-    "/command": TopicSpec(
-        "hil.Command",
-        _object_schema(
-            "Command sent this cycle",
-            {
-                "k": _INT,
-                "t": {"type": "number"},
-                "u": {**_NUM, "description": "commanded cart acceleration, m/s^2"},
-                "u_raw": {**_NUM, "description": "controller output before limits, m/s^2"},
-                "saturated": {"type": "boolean"},
-            },
-            ("k", "t"),
-        ),
-    ),
-    "/controller": TopicSpec(
-        "hil.Controller",
-        _object_schema(
-            "Controller internals (free-form)",
-            {"k": _INT, "t": {"type": "number"}, "e": _NUM_ARRAY},
-            ("k",),
-        ),
-    ),
-    "/timing": TopicSpec(
-        "hil.Timing",
-        _object_schema(
-            "Loop timing of one cycle",
-            {
-                "k": _INT,
-                "late_us": {**_NUM, "description": "wake-up lateness, us"},
-                "compute_us": {**_NUM, "description": "compute time of the cycle, us"},
-            },
-            ("k",),
-        ),
-    ),
-    "/events": TopicSpec(
-        "hil.Event",
-        _object_schema(
-            "Run event (start, trip, stop, ...)",
-            {"t": {"type": "number"}, "kind": {"type": "string"}, "message": {"type": "string"}},
-            ("t", "kind", "message"),
-        ),
-    ),
-    "/can/rx": TopicSpec(
-        "hil.CanFrames",
-        _object_schema(
-            "CAN frames received in one cycle",
-            {"k": _INT, "t": {"type": "number"}, "frames": _CAN_FRAMES},
-            ("k", "t", "frames"),
-        ),
-    ),
-    "/can/tx": TopicSpec(
-        "hil.CanFrames",
-        _object_schema(
-            "CAN frames sent in one cycle",
-            {"k": _INT, "t": {"type": "number"}, "frames": _CAN_FRAMES},
-            ("k", "t", "frames"),
-        ),
-    ),
-    "/sim/truth": TopicSpec(
-        "hil.SimTruth",
-        _object_schema(
-            "True simulated state (sim backend only)",
-            {"k": _INT, "t": {"type": "number"}, "state": _NUM_ARRAY},
-            ("k", "t"),
-        ),
-    ),
-}
-"""The well-known topics. ``/can/rx`` and ``/can/tx`` share one schema."""
-
-GENERIC_SCHEMA: Final = TopicSpec("hil.Object", _object_schema("Free-form object", {}))
-"""Schema used for a topic that is not in :data:`TOPICS`."""
+    def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]: ...
 
 
 # orjson with the stdlib encoder's acceptance rules: non-str keys converted as json does,
@@ -236,15 +140,25 @@ def _jsonable(obj: Any) -> Any:
 
 
 def sanitize_json(obj: Any) -> Any:
-    """Return a copy of ``obj`` with every non-finite float replaced by ``None``.
+    """Return a copy of ``obj`` as the recorder writes it: JSON values Foxglove can type.
 
-    Also converts numpy arrays/scalars (anything with ``tolist()``/``item()``) and tuples
-    to plain lists/values. Used on the slow path only, after a fast encode failed.
+    An object's entry whose value is ``None`` or a non-finite float is left out; inside a
+    list such a value becomes ``None`` (``null``), which keeps the indices. Also converts
+    numpy arrays/scalars (anything with ``tolist()``/``item()``) and tuples to plain
+    lists/values. Used on the slow path only, when a fast encode wrote a ``null``.
+
+    Raises:
+        TypeError: a value JSON cannot represent.
     """
+    if isinstance(obj, dict):
+        out = {}
+        for key, value in obj.items():
+            clean = sanitize_json(value)
+            if clean is not None:
+                out[key] = clean
+        return out
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: sanitize_json(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
         return [sanitize_json(v) for v in obj]
     if obj is None or isinstance(obj, str | int | bool):
@@ -268,6 +182,8 @@ class McapRecorder:
         compression: chunk compression. ``NONE`` by default: zstd/lz4 are optional packages
             and compressing every small chunk costs CPU in the loop.
         chunk_size_bytes: a chunk is also finalised (in memory) when it grows past this.
+        sinks: consumers handed every message too (e.g. :class:`hil.runlog.live.LiveView`);
+            the recorder does not close them.
 
     Raises:
         OSError: the file cannot be created.
@@ -283,6 +199,7 @@ class McapRecorder:
         clock: Callable[[], float] = time.monotonic,
         compression: CompressionType = CompressionType.NONE,
         chunk_size_bytes: int = 1024 * 1024,
+        sinks: Sequence[MessageSink] = (),
     ) -> None:
         if not flush_interval_s > 0.0:
             raise ConfigError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
@@ -290,7 +207,8 @@ class McapRecorder:
         self._flush_interval_s = float(flush_interval_s)
         self._clock = clock
         self._encoder = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_jsonable)
-        self._channels: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, tuple[Callable[[bytes, int], None], ...]]] = {}
+        self._sinks = tuple(sinks)
         self._schemas: dict[str, int] = {}
         self._message_count = 0
         self._flush_count = 0
@@ -336,8 +254,8 @@ class McapRecorder:
 
     # -- writing ----------------------------------------------------------------------
 
-    def _channel_for(self, topic: str) -> int:
-        spec = TOPICS.get(topic, GENERIC_SCHEMA)
+    def _channel_for(self, topic: str) -> tuple[int, tuple[Callable[[bytes, int], None], ...]]:
+        spec = spec_for(topic)
         schema_id = self._schemas.get(spec.schema_name)
         if schema_id is None:
             schema_id = self._writer.register_schema(
@@ -349,34 +267,54 @@ class McapRecorder:
         channel_id = self._writer.register_channel(
             topic=topic, message_encoding="json", schema_id=schema_id
         )
-        self._channels[topic] = channel_id
-        return channel_id
+        entry = (channel_id, tuple(sink.channel(topic, spec) for sink in self._sinks))
+        self._channels[topic] = entry
+        return entry
 
     def _encode(self, payload: Mapping[str, Any]) -> bytes:
         # JSON encoding was the largest cost of a logged cycle (float formatting: ~14 µs for
         # a /controller message with the stdlib, ~1 µs with orjson). orjson writes the same
-        # values (shortest round-trip floats, NaN/inf as null, UTF-8 instead of \u escapes);
-        # what it refuses (ints beyond 64 bits, nesting deeper than 254, unserialisable
-        # objects) goes the stdlib way below, which accepts it or raises as before.
+        # values (shortest round-trip floats, UTF-8 instead of \u escapes) but NaN/inf and
+        # None as null; a null anywhere (one substring search) sends the payload the slow
+        # way, which leaves such values out of their objects (sanitize_json). What orjson
+        # refuses (ints beyond 64 bits, nesting deeper than 254, unserialisable objects)
+        # goes the stdlib way, which accepts it or raises as before.
         try:
-            return orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
+            data = orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
         except TypeError:
-            pass
+            data = b"null"
+        if b"null" not in data:
+            return data
+        if any(value is None for value in payload.values()):
+            # The usual null: an optional value absent this cycle (the PIDNNC's undefined
+            # bound). Leaving those out and encoding again costs far less than the walk.
+            payload = {key: value for key, value in payload.items() if value is not None}
+            try:
+                data = orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
+            except TypeError:
+                data = b"null"
+            if b"null" not in data:
+                return data
+        clean = sanitize_json(payload)
         try:
-            return self._encoder.encode(payload).encode()
-        except ValueError:
-            # Slow path, rare: NaN/inf somewhere (allow_nan=False refuses them). Store null.
-            return self._encoder.encode(sanitize_json(payload)).encode()
+            return orjson.dumps(clean, option=_ORJSON_OPTIONS)
+        except TypeError:
+            return self._encoder.encode(clean).encode()
 
     def write(self, topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> None:
-        """Append one message.
+        """Append one message (and hand it to the sinks).
 
         Args:
             topic: channel topic (see :data:`TOPICS`; others get a free-form schema).
             log_time_ns: message log time in ns (>= 0), the run's time base.
-            payload: JSON-serialisable mapping; non-finite floats are stored as ``null``,
-                numpy arrays/scalars are converted. The key ``log_time_ns`` is reserved
-                (:func:`hil.runlog.mcap_read.read_run` adds it on read).
+            payload: JSON-serialisable mapping. ``None`` and non-finite floats are left
+                out of objects and written as ``null`` inside arrays; numpy arrays/scalars
+                are converted. On ``/events`` and ``/sim/events`` the payload is
+                ``{t, kind, message}`` (optionally ``level``, ``file``, ``line``) and is
+                written as ``foxglove.Log``; on ``/controller`` the weight matrices
+                ``w``/``w_next`` are written as rows by node (module docstring). The key
+                ``log_time_ns`` is reserved (:func:`hil.runlog.mcap_read.read_run` adds it
+                on read).
 
         Raises:
             ValueError: the recorder is closed or ``log_time_ns`` is negative.
@@ -387,32 +325,43 @@ class McapRecorder:
             raise ValueError(f"McapRecorder for {self._path} is closed")
         if log_time_ns < 0:
             raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
-        channel_id = self._channels.get(topic)
-        if channel_id is None:
-            channel_id = self._channel_for(topic)
+        entry = self._channels.get(topic)
+        if entry is None:
+            entry = self._channel_for(topic)
+        channel_id, sinks = entry
+        is_event = topic in EVENT_TOPICS
+        if is_event or topic == "/controller":
+            payload = file_shape(topic, log_time_ns, payload)
         data = self._encode(payload)
         self._writer.add_message(
             channel_id=channel_id, log_time=log_time_ns, data=data, publish_time=log_time_ns
         )
+        for sink in sinks:
+            sink(data, log_time_ns)
         self._message_count += 1
-        if topic == "/events" or self._clock() - self._last_flush_s >= self._flush_interval_s:
+        if is_event or self._clock() - self._last_flush_s >= self._flush_interval_s:
             self._flush()
 
-    def event(self, t_s: float, kind: str, message: str) -> None:
-        """Write an ``/events`` message ``{t, kind, message}`` and flush it to the OS at once.
+    def event(self, t_s: float, kind: str, message: str, level: int | str | None = None) -> None:
+        """Write an ``/events`` message (``foxglove.Log``) and flush it to the OS at once.
 
         Args:
             t_s: event time in seconds of the run's time base (>= 0); log time is
                 ``round(t_s * 1e9)`` ns.
-            kind: short machine-readable kind, e.g. ``"start"``, ``"trip"``, ``"stop"``.
+            kind: short machine-readable kind, e.g. ``"start"``, ``"trip"``, ``"stop"``
+                (the Log's ``name``).
             message: human-readable text.
+            level: a :class:`LogLevel` (or its name); None: :func:`event_level` of ``kind``.
 
         Raises:
             ValueError: the recorder is closed or ``t_s`` is negative or not finite.
         """
         if not math.isfinite(t_s):
             raise ValueError(f"event time must be finite, got {t_s!r}")
-        self.write("/events", round(t_s * 1e9), {"t": t_s, "kind": kind, "message": message})
+        payload: dict[str, Any] = {"t": t_s, "kind": kind, "message": message}
+        if level is not None:
+            payload["level"] = level
+        self.write("/events", round(t_s * 1e9), payload)
 
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write an MCAP metadata record and flush it to the OS.
