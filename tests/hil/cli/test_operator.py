@@ -38,7 +38,7 @@ def _spawn(args: list[str]) -> pexpect.spawn:
 def test_a_real_drive_is_enabled_only_after_the_person_says_yes(
     tmp_path: Path, answer: str
 ) -> None:
-    sim, path = start_sim("--set", "safety.watchdog_ms=200")
+    sim, path = start_sim("--log", str(tmp_path / "sim.mcap"), "--set", "safety.watchdog_ms=200")
     try:
         log = tmp_path / "run.mcap"
         child = _spawn(
@@ -78,7 +78,7 @@ def test_a_real_drive_is_enabled_only_after_the_person_says_yes(
 
 
 def test_no_terminal_and_no_yes_refuses_in_one_line(tmp_path: Path) -> None:
-    sim, path = start_sim()
+    sim, path = start_sim("--log", str(tmp_path / "sim.mcap"))
     try:
         out = subprocess.run(
             [
@@ -133,7 +133,7 @@ def test_the_stop_key_disables_the_drive_and_ends_the_run_cleanly(tmp_path: Path
 
 @pytest.mark.parametrize("command", [["home"], ["jog", "0.05"]])
 def test_home_and_jog_on_a_real_backend_ask_too(tmp_path: Path, command: list[str]) -> None:
-    sim, path = start_sim()
+    sim, path = start_sim("--log", str(tmp_path / "sim.mcap"))
     try:
         out = subprocess.run(
             [*ENTRY, *command, "--backend", f"serial:{path}"],
