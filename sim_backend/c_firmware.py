@@ -87,6 +87,7 @@ from sim_backend.card_types import (
 from sim_backend.fault_plan import Fault, FaultPlan, as_plan
 from sim_backend.faults import FaultInjector
 from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS, TRUTH_HISTORY
+from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
@@ -131,6 +132,7 @@ class CFirmware:
         watchdog_timeout_ms: int = DEFAULT_WATCHDOG_TIMEOUT_MS,
         faults: FaultPlan | Sequence[str | Fault] | None = None,
         library: str | Path | None = None,
+        operator: ScriptedOperator | None = None,
     ) -> None:
         node = check_node_id(params.node_id if node_id is None else node_id)
         self._proto = check_u8_tuple("protocol_version", protocol_version, 2)
@@ -154,6 +156,11 @@ class CFirmware:
             FaultInjector(plan, seed=seed, node_id=node, period_s=params.period_s) if plan else None
         )
         self._lib = load_library(library)
+        self._hands = (
+            Hands(operator, params.rk4_hz, params.rail.limit_switch_m, self._event)
+            if operator is not None
+            else None
+        )
 
         self._rk4_hz = params.rk4_hz
         self._h_s = 1.0 / params.rk4_hz
@@ -365,8 +372,19 @@ class CFirmware:
                     elif tick < start and start - tick < n:
                         n = start - tick
             enabled = self._enabled
+            torques = None
+            if self._hands is not None:
+                torques, f_push, n = self._hands.apply(tick, n, phys, enabled)
+                f_cart += f_push
             done = step(
-                n, self._setpoint, self._mode, enabled, f_cart, f_pole, stop_at_limit=enabled
+                n,
+                self._setpoint,
+                self._mode,
+                enabled,
+                f_cart,
+                f_pole,
+                stop_at_limit=enabled,
+                link_torques_Nm=torques,
             )
             self._ticks += done
             n_ticks -= done

@@ -62,6 +62,7 @@ from sim_backend.card_types import (
 )
 from sim_backend.fault_plan import Fault, FaultPlan, as_plan
 from sim_backend.faults import FaultInjector
+from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
@@ -110,6 +111,9 @@ class FirmwareCore:
         faults: lab faults to inject (a :class:`sim_backend.faults.FaultPlan`, or
             faults / ``--fault`` strings); the node carrying the card applies them
             through :attr:`fault_injector`, seeded from ``seed``.
+        operator: a scripted person at the rig (:mod:`sim_backend.operator`): raises
+            the pole by hand, pushes the cart off a limit switch. Its actions are
+            ``operator`` events.
 
     Raises:
         ValueError: a bad node id, version tuple, boot counter, initial state
@@ -132,6 +136,7 @@ class FirmwareCore:
         disturbances: Sequence[PulseDisturbance] = (),
         watchdog_timeout_ms: int = DEFAULT_WATCHDOG_TIMEOUT_MS,
         faults: FaultPlan | Sequence[str | Fault] | None = None,
+        operator: ScriptedOperator | None = None,
     ) -> None:
         node = check_node_id(params.node_id if node_id is None else node_id)
         self._proto = check_u8_tuple("protocol_version", protocol_version, 2)
@@ -161,6 +166,12 @@ class FirmwareCore:
         self._ticks_per_period = params.substeps_per_period
         self._hb_ticks = max(1, round(HEARTBEAT_PERIOD_S * params.rk4_hz))
         self._pulses = pulse_windows(disturbances, params.rk4_hz)
+
+        self._hands = (
+            Hands(operator, params.rk4_hz, params.rail.limit_switch_m, self._event)
+            if operator is not None
+            else None
+        )
 
         self._ticks = 0  # sub-steps since construction (physics time)
         self._synced = False  # lockstep: the first Sync latches without advancing
@@ -388,8 +399,19 @@ class FirmwareCore:
                             n = end - tick
                     elif tick < start and start - tick < n:
                         n = start - tick
+            torques = None
+            if self._hands is not None:
+                torques, f_push, n = self._hands.apply(tick, n, phys, enabled)
+                f_cart += f_push
             done = step(
-                n, self._setpoint, self._mode, enabled, f_cart, f_pole, stop_at_limit=enabled
+                n,
+                self._setpoint,
+                self._mode,
+                enabled,
+                f_cart,
+                f_pole,
+                stop_at_limit=enabled,
+                link_torques_Nm=torques,
             )
             self._ticks += done
             n_ticks -= done

@@ -9,13 +9,9 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import signal
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import click
@@ -25,7 +21,6 @@ from hil.cli.common import (
     check_options,
     duration_option,
     errors_to_exit,
-    fail,
     foxglove_option,
     initial_angle_option,
     live_view,
@@ -117,8 +112,9 @@ def experiment_paper(out_dir: Path, quick: bool) -> None:
 
 
 def _register_subcommands() -> None:
-    from hil.cli import logs, sim, sweep
+    from hil.cli import lab, logs, sim, sweep
 
+    lab.register(cli)
     logs.register(cli)
     sim.register(cli)
     sweep.register(cli)
@@ -202,6 +198,19 @@ def _default_log_path(rig: str, controller: str) -> Path:
 )
 @fault_option
 @click.option(
+    "--start",
+    type=click.Choice(["catch", "swing-up", "now"]),
+    default=None,
+    help="catch: drive off until the pendulum is raised by hand into the capture window; "
+    "swing-up: swing it up from hanging (single rig); now: balance at once "
+    "[default: catch on a real backend, now on vcan]. See docs/lab.md.",
+)
+@click.option(
+    "--yes",
+    is_flag=True,
+    help="A real backend: enable the drive without asking (scripts).",
+)
+@click.option(
     "--rt",
     is_flag=True,
     help="Real time on a lab PC: SCHED_FIFO, locked memory, the loop pinned to one CPU, "
@@ -231,12 +240,19 @@ def run(
     pulses: tuple[str, ...],
     live: bool | None,
     faults: tuple[str, ...],
+    start: str | None,
+    yes: bool,
     rt: bool,
     rt_cpu: int | None,
     firmware: str,
     foxglove: str | None,
 ) -> None:
-    """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
+    """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP.
+
+    On a real backend it asks before it enables the drive (--yes: it does not). In the
+    live display, space or q disables the drive at once and ends the run.
+    """
+    from hil.cli.operator import resolve_start, run_with_display
     from hil.rig.config import parse_assignment
     from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
@@ -265,6 +281,7 @@ def run(
             assignments=tuple(parse_assignment(a) for a in assignments),
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
+            start=resolve_start(backend, start),
             rt=RtSettings(cpu=rt_cpu) if rt else None,
             sim_options={"firmware": firmware} if firmware != "python" else {},
         )
@@ -273,7 +290,7 @@ def run(
         from hil.runlog.topics import RUN_TOPICS
 
         with live_view(foxglove, RUN_TOPICS) as sinks:
-            _run_with_display(opts, live, sinks)
+            run_with_display(opts, live, yes=yes, sinks=sinks)
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:
@@ -296,67 +313,6 @@ def _parse_pulse(text: str) -> dict[str, Any]:
     pulse = {"t_start_s": t_start, "width_s": width, "force_N": force, "target": target}
     check_pulse(pulse, f"--pulse {text!r}")
     return pulse
-
-
-def _run_with_display(opts: Any, live: bool | None, sinks: list[Any]) -> None:
-    from hil.run.runner import run_once
-
-    console: Any = None
-    status: Any = None
-    # rich (~90 ms of imports) only comes before the run if there is a live display;
-    # otherwise it is imported for the summary, after the run.
-    if live or (live is None and _may_be_terminal()):
-        from rich.console import Console
-
-        from hil.cli.ui import LiveStatus
-
-        console = Console()
-        if live or console.is_terminal:
-            status = LiveStatus(console, opts)
-    result: Any = None
-    stopper: list[Callable[[str], None]] = []
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        name = signal.Signals(signum).name
-        if stopper:
-            stopper[0](name)
-        else:
-            raise KeyboardInterrupt(name)
-
-    old_int = signal.signal(signal.SIGINT, on_signal)
-    old_term = signal.signal(signal.SIGTERM, on_signal)
-    try:
-        if status is not None:
-            status.start()
-        result = run_once(
-            opts,
-            on_status=status.update if status is not None else None,
-            register_stop=stopper.append,
-            sinks=sinks,
-        )
-    finally:
-        if status is not None:
-            status.stop()
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
-    from rich.console import Console
-
-    from hil.cli.ui import print_summary
-
-    print_summary(console if console is not None else Console(), result)
-    if result.error is not None:
-        fail(result.error)
-
-
-def _may_be_terminal() -> bool:
-    """Whether rich might see a terminal on stdout (a tty, or rich told so by FORCE_TERMINAL
-    or TTY_COMPATIBLE); only then is rich asked before the run."""
-    return (
-        sys.stdout.isatty()
-        or "FORCE_TERMINAL" in os.environ
-        or "TTY_COMPATIBLE" in os.environ
-        or "JUPYTER_COLUMNS" in os.environ
-    )
 
 
 @cli.command()

@@ -50,8 +50,10 @@ from hil.control.estimator import BackwardDifference, sample_periods
 from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
 from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
 from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
+from hil.control.phases import LoopStatus, PhasesMixin
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
 from hil.control.shutdown import ShutdownMixin
+from hil.control.start import StartSequence
 from hil.control.stats import median, percentile
 from hil.errors import (
     CardError,
@@ -66,7 +68,6 @@ from hil.rig.config import RigConfig
 log = logging.getLogger(__name__)
 
 HEARTBEAT_EVERY = 20  # cycles: 10 Hz at 200 Hz
-DRIVE_AXES = 0x1  # only axis 0 (the cart) has a drive on pendulum rigs
 
 #: How long the handshake waits for the card's HelloReply, s.
 HANDSHAKE_TIMEOUT_S = 0.5
@@ -109,18 +110,6 @@ class FrameCollector:
 
 
 @dataclass
-class LoopStatus:
-    """A snapshot for the live display."""
-
-    k: int
-    t_s: float
-    y: tuple[float, ...]
-    u: float
-    late_us: float
-    missed: int
-
-
-@dataclass
 class RunSummary:
     """What a run did. Angles in rad, positions in m, times in µs."""
 
@@ -148,7 +137,7 @@ class RunSummary:
     drive_at_end: str = ""
 
 
-class ControlLoop(ShutdownMixin):
+class ControlLoop(PhasesMixin, ShutdownMixin):
     """Runs a controller against a card at the rig's period.
 
     Args:
@@ -165,6 +154,9 @@ class ControlLoop(ShutdownMixin):
         clock: monotonic clock in seconds.
         sleep: sleeps for the given number of seconds (tests pass a simulated clock's).
         backend: the backend's name, for messages (``no card answered ... on BACKEND``).
+        start: how the run starts (:class:`hil.control.start.StartSequence`; None: ``now``).
+        confirm: called after the handshake, before anything is enabled (``hil run``
+            asks the person at a real rig); what it raises ends the run, nothing enabled.
     """
 
     summary: RunSummary
@@ -186,8 +178,11 @@ class ControlLoop(ShutdownMixin):
         spin_s: float = 0.0003,
         sleep: Callable[[float], None] = time.sleep,
         backend: str = "",
+        start: StartSequence | None = None,
+        confirm: Callable[[], None] | None = None,
     ) -> None:
         self.card = card
+        self.confirm = confirm
         self.controller = controller
         self.rig = rig
         self.recorder = recorder
@@ -215,12 +210,17 @@ class ControlLoop(ShutdownMixin):
         self._enable_sent = False
         #: the next cycle number (seq) free for a Sync, and the last one frames belong to
         self._next_k = 0
+        self._init_phases(start)
 
     # -- control -----------------------------------------------------------------
 
-    def request_stop(self, reason: str) -> None:
-        """Ask the loop to stop at the next cycle (safe from a signal handler)."""
-        self._stop_reason = reason
+    def request_stop(self, reason: str, *, operator: bool = False) -> None:
+        """Ask the loop to stop at the next cycle (safe from a signal handler, or another
+        thread); ``operator``: the stop key (:meth:`PhasesMixin.stop_for_the_operator`)."""
+        if operator:
+            self._operator_stop = reason
+        else:
+            self._stop_reason = reason
 
     # -- logging helpers ---------------------------------------------------------
 
@@ -231,6 +231,7 @@ class ControlLoop(ShutdownMixin):
 
     def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
         self.summary.events.append({"t": t_s, "kind": kind, "message": message})
+        self._last_event = f"{kind}: {message}"
         log.info("event %s at t=%.3f s: %s", kind, t_s, message)
         if self.recorder is not None:
             self.recorder.write(
@@ -264,13 +265,11 @@ class ControlLoop(ShutdownMixin):
             f"firmware {'.'.join(map(str, info.fw_version))}, {info.axis_count} axes, "
             f"boot {info.boot_counter}",
         )
+        if self.confirm is not None:
+            self.confirm()
         self.card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
         self.card.clear_fault(0xF)
-        # From here on the drive may be enabled (the Ack may be what gets lost).
-        self._enable_sent = True
-        self.card.enable(DRIVE_AXES)
-        self.safety.arm(info.boot_counter)
-        self._event(0, 0.0, "enabled", "drive enabled on axis 0")
+        self._begin_phases(info.boot_counter)  # enables the drive, unless catching
 
     def run(self, duration_s: float) -> RunSummary:
         """Run for ``duration_s`` of loop time; always ends with the drive disabled
@@ -289,6 +288,7 @@ class ControlLoop(ShutdownMixin):
         self._t0 = self.clock()
         self._enable_sent = False
         self._next_k = 0
+        self._reset_phases()
         failure: BaseException | None = None
         try:
             self.start()
@@ -421,11 +421,16 @@ class ControlLoop(ShutdownMixin):
         lockstep = self.lockstep
         slot = 0
         prev_card_t: float | None = None  # card time of the last valid sample
+        seq = self.start_sequence
+        self._balance_cycles = 0
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
             if self._stop_reason is not None:
                 raise Interrupted(f"stopped by {self._stop_reason}")
+            if self._operator_stop is not None:
+                self._stop_for_the_operator(k)
+                return k
             if lockstep:
                 late_s = 0.0
                 wake = clock()
@@ -467,7 +472,7 @@ class ControlLoop(ShutdownMixin):
                 self.safety.check_feedback(fb, periods)
                 y_arr = np.asarray(y, dtype=np.float64)
                 x_hat = self.estimator.update(y_arr, periods)
-                out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+                out = self._control(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat), periods)
                 lim = self.safety.limit(out.u)
                 peer_s = card.peer_time_s
                 card.command(k, lim.u)
@@ -499,8 +504,10 @@ class ControlLoop(ShutdownMixin):
             x = y[0]
             if abs(x) > summary.max_abs_x_m:
                 summary.max_abs_x_m = abs(x)
-            for i in range(n_out - 1):
-                sq_sum[i] += y[i + 1] * y[i + 1]
+            if seq is None or not seq.active:  # RMS theta: of the balancing cycles only
+                self._balance_cycles += 1
+                for i in range(n_out - 1):
+                    sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
             if rec is not None:
                 rec.write(
@@ -518,16 +525,7 @@ class ControlLoop(ShutdownMixin):
                     if truth is not None:
                         rec.write("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
             if self.on_status is not None and k % self.status_every == 0:
-                self.on_status(
-                    LoopStatus(
-                        k=k,
-                        t_s=t_s,
-                        y=tuple(y),
-                        u=lim.u,
-                        late_us=late_us,
-                        missed=summary.missed_deadlines,
-                    )
-                )
+                self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot)
         return n_cycles
 
@@ -574,7 +572,7 @@ class ControlLoop(ShutdownMixin):
         s.duration_s = s.cycles * self.period_s
         s.bus_errors = self.card.stats.bus_errors
         s.saturated_cycles = self.safety.saturated_cycles
-        n_valid = len(self._compute_us)  # one entry per cycle with valid feedback
+        n_valid = getattr(self, "_balance_cycles", 0)  # valid feedback while balancing
         if n_valid:
             s.rms_theta_rad = tuple(math.sqrt(v / n_valid) for v in self._sq_sum)
         if self._late_us:

@@ -1,0 +1,271 @@
+"""A scripted operator at the simulated rig: the hands of a person, to test the lab workflow.
+
+Two things a person does at a pendulum rig, scripted so that ``hil run --start catch`` and
+``hil home`` run end to end on the simulated rig (:class:`sim_backend.firmware.CardFirmware`
+takes a :class:`ScriptedOperator`):
+
+* :class:`PoleRaise`: the person takes the hanging pole at ``t_start_s``, raises it by
+  hand along a smooth path to ``target_rad`` (near upright: a hand is not exact) in
+  ``raise_s``, holds it there for ``hold_s`` and lets go; or earlier, ``release_s`` after
+  the drive comes on (the person feels the cart take over and lets go). The hand is a stiff
+  spring-damper to the path, ``tau_j = k (theta_ref - theta_j) + d (thetadot_ref -
+  thetadot_j)`` on every link (the person holds the pole straight), an external torque
+  that reacts on the ground, not on the cart (``RigModel.make_acc(torques)``).
+* :class:`SwitchPushOff`: when the card has stopped the cart on a limit switch (the drive
+  is off and the switch pressed, PROTOCOL.md §6.5: the card refuses to clear the fault
+  while it is), the person waits ``delay_s`` and pushes the cart towards the centre with
+  ``force_N`` until it is ``clear_m`` inside the switch, then lets go.
+
+Everything is in simulation time (s) and SI units. The descriptions are frozen and pure;
+:class:`Hands` carries out one on a simulated card (either firmware: the Python model or
+the C card), run of sub-steps by run of sub-steps, and keeps its state.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sim_backend.physics import CartPendulum
+
+__all__ = ["Hands", "PoleRaise", "ScriptedOperator", "SwitchPushOff"]
+
+
+def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    if positive and value <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    if nonneg and value < 0.0:
+        raise ValueError(f"{name} must be >= 0, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class PoleRaise:
+    """Raise the pole by hand from where it hangs to near upright, hold it, let go.
+
+    Attributes:
+        t_start_s: when the hand takes the pole, s of simulation time.
+        raise_s: how long the raise takes, s (a smooth cosine path).
+        hold_s: how long the hand holds the pole at ``target_rad`` after the raise, s.
+        target_rad: the angle the hand holds, rad from upright (every link).
+        stiffness_Nm_per_rad: the grip's stiffness, per link.
+        damping_Nms_per_rad: the grip's damping, per link.
+        release_s: the person lets go this long after the card's drive is enabled, s
+            (None: only after ``hold_s``).
+
+    Raises:
+        ValueError: a value not finite, a time negative, a duration or gain not positive,
+            or ``|target_rad|`` beyond 0.5 rad.
+    """
+
+    t_start_s: float = 1.0
+    raise_s: float = 3.0
+    hold_s: float = 1.5
+    target_rad: float = 0.02
+    stiffness_Nm_per_rad: float = 5.0
+    damping_Nms_per_rad: float = 0.5
+    release_s: float | None = 0.1
+
+    def __post_init__(self) -> None:
+        _finite("PoleRaise.t_start_s", self.t_start_s, nonneg=True)
+        _finite("PoleRaise.raise_s", self.raise_s, positive=True)
+        _finite("PoleRaise.hold_s", self.hold_s, nonneg=True)
+        _finite("PoleRaise.target_rad", self.target_rad)
+        _finite("PoleRaise.stiffness_Nm_per_rad", self.stiffness_Nm_per_rad, positive=True)
+        _finite("PoleRaise.damping_Nms_per_rad", self.damping_Nms_per_rad, nonneg=True)
+        if self.release_s is not None:
+            _finite("PoleRaise.release_s", self.release_s, nonneg=True)
+        if abs(self.target_rad) > 0.5:
+            raise ValueError(f"PoleRaise.target_rad must be within ±0.5 rad, got {self.target_rad}")
+
+    @property
+    def t_release_s(self) -> float:
+        """When the hand lets go, s of simulation time."""
+        return self.t_start_s + self.raise_s + self.hold_s
+
+    def target_for(self, grip_rad: float) -> float:
+        """The target as an unwrapped angle: the upright nearest the path from
+        ``grip_rad`` (the angle where the hand took the link), rad."""
+        return self.target_rad + math.tau * round((grip_rad - self.target_rad) / math.tau)
+
+    def reference(self, t_s: float, grip_rad: float) -> tuple[float, float]:
+        """``(theta_ref_rad, thetadot_ref_radps)`` of the hand's path at ``t_s`` for a link
+        taken at ``grip_rad``."""
+        target = self.target_for(grip_rad)
+        tau = (t_s - self.t_start_s) / self.raise_s
+        if tau <= 0.0:
+            return grip_rad, 0.0
+        if tau >= 1.0:
+            return target, 0.0
+        span = target - grip_rad
+        ref = grip_rad + span * 0.5 * (1.0 - math.cos(math.pi * tau))
+        rate = span * 0.5 * math.pi * math.sin(math.pi * tau) / self.raise_s
+        return ref, rate
+
+    def torques(
+        self,
+        t_s: float,
+        grip_rad: Sequence[float],
+        thetas: Sequence[float],
+        thetadots: Sequence[float],
+    ) -> list[float]:
+        """The hand's torque on each link at ``t_s``, N m (the caller applies them only
+        between ``t_start_s`` and :attr:`t_release_s`)."""
+        k, d = self.stiffness_Nm_per_rad, self.damping_Nms_per_rad
+        out = []
+        for g, th, thd in zip(grip_rad, thetas, thetadots, strict=True):
+            ref, rate = self.reference(t_s, g)
+            out.append(k * (ref - th) + d * (rate - thd))
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class SwitchPushOff:
+    """Push the cart off a limit switch by hand once the card has stopped it there.
+
+    Attributes:
+        delay_s: how long the person waits with the cart at rest on the switch, s.
+        force_N: the push, N (towards the centre).
+        clear_m: how far inside the switch the person pushes the cart, m.
+        rest_mps: the cart counts as at rest below this speed, m/s.
+
+    Raises:
+        ValueError: a value not finite, or not positive (``delay_s`` may be 0).
+    """
+
+    delay_s: float = 1.0
+    force_N: float = 1.0
+    clear_m: float = 0.02
+    rest_mps: float = 0.005
+
+    def __post_init__(self) -> None:
+        _finite("SwitchPushOff.delay_s", self.delay_s, nonneg=True)
+        _finite("SwitchPushOff.force_N", self.force_N, positive=True)
+        _finite("SwitchPushOff.clear_m", self.clear_m, positive=True)
+        _finite("SwitchPushOff.rest_mps", self.rest_mps, positive=True)
+
+
+@dataclass(frozen=True, slots=True)
+class ScriptedOperator:
+    """What the scripted person at the simulated rig does (either may be None).
+
+    Attributes:
+        pole_raise: raise the pole by hand (``hil run --start catch`` on the sim).
+        switch_push_off: push the cart off a limit switch (``hil home`` on the sim).
+    """
+
+    pole_raise: PoleRaise | None = None
+    switch_push_off: SwitchPushOff | None = None
+
+
+class Hands:
+    """The scripted operator at work on one simulated card.
+
+    Before each run of sub-steps the firmware asks :meth:`apply` what the hands do (the
+    link torques, the force on the cart) and how long the run may be: one sub-step at a
+    time while a hand acts, so that its grip follows the state.
+
+    Args:
+        operator: what the person does.
+        rk4_hz: the sub-step rate.
+        limit_switch_m: where the switches are (``[rail]``).
+        note: ``note(kind, message)`` records an event of the card (``operator``).
+    """
+
+    def __init__(
+        self,
+        operator: ScriptedOperator,
+        rk4_hz: float,
+        limit_switch_m: float,
+        note: Callable[[str, str], None],
+    ) -> None:
+        self._raise = operator.pole_raise
+        self._push = operator.switch_push_off
+        self._h_s = 1.0 / rk4_hz
+        self._rk4_hz = rk4_hz
+        self._limit_m = limit_switch_m
+        self._note = note
+        if self._raise is not None:
+            self._raise_ticks = (
+                round(self._raise.t_start_s * rk4_hz),
+                round(self._raise.t_release_s * rk4_hz),
+            )
+        self._grip: list[float] | None = None  # link angles where the hand took them
+        self._released = False
+        self._enabled_at: int | None = None  # when the hand first felt the drive on
+        self._rest_tick: int | None = None  # at rest on a switch, drive off, since
+        self._push_side = 0  # +1 / -1: pushing the cart off the max / min switch
+
+    def apply(
+        self, tick: int, n: int, phys: CartPendulum, enabled: bool
+    ) -> tuple[list[float] | None, float, int]:
+        """``(link torques or None, cart force N, sub-steps)`` for the run from ``tick``."""
+        torques = None
+        f_cart = 0.0
+        if self._raise is not None:
+            torques, n = self._on_pole(tick, n, phys, enabled)
+        if self._push is not None:
+            f_cart, n = self._on_cart(tick, n, phys, enabled)
+        return torques, f_cart, n
+
+    def _on_pole(
+        self, tick: int, n: int, phys: CartPendulum, enabled: bool
+    ) -> tuple[list[float] | None, int]:
+        hand = self._raise
+        assert hand is not None
+        start, release = self._raise_ticks
+        if tick < start:
+            return None, min(n, start - tick)
+        if enabled and hand.release_s is not None and self._grip is not None:
+            # The person feels the drive take over and lets go.
+            if self._enabled_at is None:
+                self._enabled_at = tick
+            release = min(release, self._enabled_at + round(hand.release_s * self._rk4_hz))
+        if tick >= release or self._released:
+            if self._grip is not None and not self._released:
+                self._released = True
+                why = "the drive took over" if tick < self._raise_ticks[1] else "held long enough"
+                self._note("operator", f"the operator lets go of the pole ({why})")
+            return None, n
+        state = phys.state()
+        thetas, rates = state[2::2], state[3::2]
+        if self._grip is None:
+            self._grip = list(thetas)
+            self._note(
+                "operator",
+                f"the operator takes the pole and raises it to {hand.target_rad:+.3f} rad "
+                f"in {hand.raise_s:g} s, holds it {hand.hold_s:g} s",
+            )
+        return hand.torques(tick * self._h_s, self._grip, thetas, rates), 1
+
+    def _on_cart(self, tick: int, n: int, phys: CartPendulum, enabled: bool) -> tuple[float, int]:
+        push = self._push
+        assert push is not None
+        x, xd = phys.state()[:2]
+        if self._push_side:
+            if enabled or abs(x) <= self._limit_m - push.clear_m:
+                self._push_side = 0
+                self._note("operator", f"the operator lets go of the cart at x={x:+.4f} m")
+                return 0.0, n
+            return -self._push_side * push.force_N, 1
+        lim_min, lim_max = phys.limit_switches()
+        if enabled or not (lim_min or lim_max):
+            self._rest_tick = None
+            return 0.0, n
+        if abs(xd) >= push.rest_mps:
+            self._rest_tick = None
+            return 0.0, 1  # coasting on the switch: look again after each sub-step
+        if self._rest_tick is None:
+            self._rest_tick = tick
+        due = self._rest_tick + round(push.delay_s * self._rk4_hz)
+        if tick < due:
+            return 0.0, min(n, due - tick)
+        self._push_side = 1 if lim_max else -1
+        self._rest_tick = None
+        side = "max" if lim_max else "min"
+        self._note("operator", f"the operator pushes the cart off the {side} limit switch")
+        return -self._push_side * push.force_N, 1
