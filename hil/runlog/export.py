@@ -2,10 +2,14 @@
 
 * ``blf``/``asc``: every logged frame (``/can/rx`` and ``/can/tx``, merged in time order)
   through :class:`can.Logger`, so any tool that reads Vector logs (or python-can's
-  :class:`can.LogReader`) can open them. Timestamps are the logged host frame times,
-  moved to Unix time for a real-time run (:func:`wall_clock_base_s`); a lockstep run has
-  no wall clock, so its times start near 0 (the files' start date then reads 1970).
-  ``is_rx`` tells direction: rx = card to host.
+  :class:`can.LogReader`) can open them. A real-time run keeps its measured host frame
+  times, moved to Unix time (:func:`wall_clock_base_s`). A lockstep run ran as fast as the
+  CPU allowed, so its measured times are meaningless (a 10 s run lasts ~0.7 s): its frames
+  are stamped on the simulated time axis instead (:func:`lockstep_messages`), cycle k at
+  the MCAP log time ``k * T`` plus :data:`LOCKSTEP_FRAME_STEP_S` per frame before it in
+  that cycle, so the export lines up with the MCAP, the SYNCs are ``T`` apart and
+  ``python -m can.player`` replays it at the rig's speed; its times start at 0 (the
+  files' start date then reads 1970). ``is_rx`` tells direction: rx = card to host.
 * ``csv`` (stdlib :mod:`csv`) / ``parquet`` (optional ``pyarrow``): one row per cycle with
   the feedback outputs, the command and the loop timing.
 
@@ -31,6 +35,7 @@ from hil.runlog.mcap_read import RunLog, RunLogError
 __all__ = [
     "CAN_FORMATS",
     "FORMATS",
+    "LOCKSTEP_FRAME_STEP_S",
     "SIGNAL_FORMATS",
     "ExportResult",
     "can_messages",
@@ -39,6 +44,8 @@ __all__ = [
     "export_csv",
     "export_parquet",
     "export_run",
+    "is_lockstep",
+    "lockstep_messages",
     "signal_table",
     "wall_clock_base_s",
 ]
@@ -92,13 +99,68 @@ def wall_clock_base_s(runlog: RunLog) -> float:
     return 0.0
 
 
-def can_messages(runlog: RunLog, *, base_s: float = 0.0) -> list[can.Message]:
-    """All logged frames, rx and tx, sorted by timestamp (a stable sort: frames of one
-    direction keep their logged order). ``base_s`` is added to every timestamp.
+LOCKSTEP_FRAME_STEP_S: Final = 10e-6
+"""Spacing of the frames of one cycle in a lockstep export, s (shrunk to fit in a cycle)."""
+
+
+def is_lockstep(runlog: RunLog) -> bool:
+    """Whether ``runlog`` is of a lockstep run (run metadata ``lockstep`` is true)."""
+    return run_metadata(runlog).get("lockstep") is True
+
+
+def _frames_with_cycle(runlog: RunLog, topic: str) -> list[tuple[int, can.Message]]:
+    """(log time ns of its message, frame) for every frame of ``topic``, in logged order."""
+    frames = logged_frames(runlog, topic)
+    cycles = [
+        int(m.get("log_time_ns", 0))
+        for m in runlog.topic(topic)
+        for _ in range(len(m.get("frames") or []))
+    ]
+    return list(zip(cycles, frames, strict=True))
+
+
+def lockstep_messages(runlog: RunLog) -> list[can.Message]:
+    """All frames of a lockstep log, rx and tx, stamped on the simulated time axis.
+
+    The frames logged with one log time (cycle k's rx and tx messages: ``k * T``) keep
+    their measured order (host frame time; a stable sort) and are stamped
+    ``k * T + i * step``, i their rank in the cycle, ``step`` :data:`LOCKSTEP_FRAME_STEP_S`
+    or less so that all of them stay inside the cycle (before ``(k + 1) * T``).
 
     Raises:
         RunLogError: a frame record is malformed.
     """
+    period_s = run_metadata(runlog).get("period_s")
+    by_cycle: dict[int, list[can.Message]] = {}
+    for topic in ("/can/rx", "/can/tx"):
+        for ns, msg in _frames_with_cycle(runlog, topic):
+            by_cycle.setdefault(ns, []).append(msg)
+    out: list[can.Message] = []
+    for ns in sorted(by_cycle):
+        group = sorted(by_cycle[ns], key=lambda m: m.timestamp)
+        step = LOCKSTEP_FRAME_STEP_S
+        if isinstance(period_s, int | float) and period_s > 0:
+            step = min(step, float(period_s) / (len(group) + 1))
+        for i, msg in enumerate(group):
+            msg.timestamp = ns / 1e9 + i * step
+        out += group
+    return out
+
+
+def can_messages(runlog: RunLog, *, base_s: float | None = None) -> list[can.Message]:
+    """All logged frames, rx and tx, in time order, stamped as the export writes them.
+
+    A lockstep log: :func:`lockstep_messages`. Otherwise the measured host frame times
+    plus ``base_s`` (default :func:`wall_clock_base_s`: Unix times), sorted (a stable
+    sort: frames of one direction keep their logged order).
+
+    Raises:
+        RunLogError: a frame record is malformed.
+    """
+    if is_lockstep(runlog):
+        return lockstep_messages(runlog)
+    if base_s is None:
+        base_s = wall_clock_base_s(runlog)
     frames = logged_frames(runlog, "/can/rx") + logged_frames(runlog, "/can/tx")
     if base_s:
         for msg in frames:
@@ -120,7 +182,7 @@ def export_can(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
     out = Path(out_path)
     if out.suffix.lower().lstrip(".") not in CAN_FORMATS:
         raise ConfigError(f"CAN export writes .blf or .asc files, not '{out.name}'")
-    messages = can_messages(runlog, base_s=wall_clock_base_s(runlog))
+    messages = can_messages(runlog)
     if not messages:
         raise RunLogError(f"{runlog.path}: no CAN frames (/can/rx, /can/tx) to export")
     try:
