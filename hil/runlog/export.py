@@ -11,7 +11,9 @@
   ``python -m can.player`` replays it at the rig's speed; its times start at 0 (the
   files' start date then reads 1970). ``is_rx`` tells direction: rx = card to host.
 * ``csv`` (stdlib :mod:`csv`) / ``parquet`` (optional ``pyarrow``): one row per cycle with
-  the feedback outputs, the command and the loop timing.
+  the feedback outputs, the command and the loop timing, the same types in both
+  (``saturated`` true/false); the Parquet file carries the run's provenance and the
+  columns' units as key-value metadata (:func:`parquet_metadata`).
 
 Nothing here prints.
 """
@@ -19,8 +21,11 @@ Nothing here prints.
 from __future__ import annotations
 
 import csv
+import hashlib
+import json
 import math
 import os
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,16 +34,19 @@ from typing import Any, Final
 import can
 
 from hil.errors import ConfigError, HilError
+from hil.provenance import versions
 from hil.runlog.contents import logged_frames, require_host_log, run_metadata
 from hil.runlog.mcap_read import RunLog, RunLogError
 
 __all__ = [
     "CAN_FORMATS",
+    "EXPORT_FORMAT",
     "FORMATS",
     "LOCKSTEP_FRAME_STEP_S",
     "SIGNAL_FORMATS",
     "ExportResult",
     "can_messages",
+    "column_units",
     "default_output",
     "export_can",
     "export_csv",
@@ -46,6 +54,7 @@ __all__ = [
     "export_run",
     "is_lockstep",
     "lockstep_messages",
+    "parquet_metadata",
     "signal_table",
     "wall_clock_base_s",
 ]
@@ -197,7 +206,8 @@ def export_can(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
     return len(messages)
 
 
-def _output_columns(meta: Mapping[str, Any], n: int) -> list[str]:
+def _output_columns(meta: Mapping[str, Any], n: int) -> list[tuple[str, str]]:
+    """(column, unit) of the ``n`` outputs: ``<output>_<unit>`` from the rig's encoders."""
     names = meta.get("outputs")
     if not (isinstance(names, list) and len(names) >= n):
         names = ["x"] + [f"y{j}" for j in range(1, n)]
@@ -210,8 +220,34 @@ def _output_columns(meta: Mapping[str, Any], n: int) -> list[str]:
     cols = []
     for j in range(n):
         unit = units[j] if j < len(units) and units[j] else ""
-        cols.append(f"{names[j]}_{unit}" if unit else str(names[j]))
+        cols.append((f"{names[j]}_{unit}" if unit else str(names[j]), unit))
     return cols
+
+
+_FIXED_UNITS: Final = {
+    "k": "1",
+    "t_s": "s",
+    "u_mps2": "m/s^2",
+    "u_raw_mps2": "m/s^2",
+    "saturated": "bool",
+    "late_us": "us",
+    "compute_us": "us",
+    "card_time_s": "s",
+    "seq": "1",
+}
+"""Units of the fixed columns (``"1"``: a count or index, ``"bool"``: true/false)."""
+
+
+def column_units(runlog: RunLog) -> dict[str, str]:
+    """Unit of every :func:`signal_table` column, in column order (``"1"``: a count or
+    index; ``"bool"``: true/false; an output without a unit in the rig: ``""``)."""
+    header, _ = signal_table(runlog)
+    return _units(header, run_metadata(runlog))
+
+
+def _units(header: Sequence[str], meta: Mapping[str, Any]) -> dict[str, str]:
+    outputs = dict(_output_columns(meta, len(header) - len(_FIXED_UNITS)))
+    return {c: _FIXED_UNITS.get(c, outputs.get(c, "")) for c in header}
 
 
 def signal_table(runlog: RunLog) -> tuple[list[str], list[list[Any]]]:
@@ -228,7 +264,7 @@ def signal_table(runlog: RunLog) -> tuple[list[str], list[list[Any]]]:
     commands = {int(m["k"]): m for m in runlog.topic("/command") if isinstance(m.get("k"), int)}
     timing = {int(m["k"]): m for m in runlog.topic("/timing") if isinstance(m.get("k"), int)}
     n_out = max((len(m.get("y") or []) for m in feedback.values()), default=0)
-    out_cols = _output_columns(meta, n_out)
+    out_cols = [c for c, _ in _output_columns(meta, n_out)]
     header = [
         "k",
         "t_s",
@@ -276,14 +312,16 @@ def _csv_cell(v: Any) -> str:
     if v is None:
         return ""
     if isinstance(v, bool):
-        return "1" if v else "0"
+        return "true" if v else "false"
     if isinstance(v, float):
         return repr(v) if math.isfinite(v) else ""
     return str(v)
 
 
 def export_csv(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
-    """Write :func:`signal_table` as CSV (floats with ``repr``: exact; empty = absent).
+    """Write :func:`signal_table` as CSV (floats with ``repr``: exact; empty = absent;
+    ``saturated`` as ``true``/``false``, which pandas and pyarrow read as a bool, the
+    type it has in the Parquet export).
 
     Returns:
         Rows written (without the header).
@@ -314,8 +352,73 @@ def _column_type(values: Sequence[Any]) -> str:
     return "float64"
 
 
+EXPORT_FORMAT: Final = "hil-export/1"
+"""Value of the Parquet key-value metadata ``format``."""
+
+
+def _sha256(path: str | os.PathLike[str]) -> str | None:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
+_SWEEP_RUN_FILE: Final = re.compile(r"run_(\d{6})\.mcap")
+
+
+def parquet_metadata(runlog: RunLog, units: Mapping[str, str]) -> dict[str, str]:
+    """The key-value metadata of a Parquet export (all values str; JSON where marked).
+
+    ``format`` (:data:`EXPORT_FORMAT`), ``source`` (the log's absolute path),
+    ``source_sha256``, ``run_id`` (only for a log ``hil sweep --keep-mcap`` kept,
+    ``run_NNNNNN.mcap``: the sweep's run id), ``rig`` and ``controller`` (names),
+    ``rig_config``/``controller_config`` (JSON: the run metadata's), ``backend``,
+    ``lockstep`` (``true``/``false``), ``period_s``, ``git_revision`` and ``versions``
+    (JSON) of the run, ``mode`` (a counterfactual's), ``exported_by`` (JSON: the
+    versions exporting), and ``units`` (JSON: column -> unit, :func:`column_units`).
+    A key the run metadata lacks is left out.
+    """
+    meta = run_metadata(runlog)
+    out: dict[str, str] = {"format": EXPORT_FORMAT, "source": str(Path(runlog.path).resolve())}
+    digest = _sha256(runlog.path)
+    if digest is not None:
+        out["source_sha256"] = digest
+    run_id = meta.get("run_id")
+    m = _SWEEP_RUN_FILE.fullmatch(Path(runlog.path).name)
+    if run_id is None and m is not None:
+        run_id = int(m.group(1))
+    if run_id is not None:
+        out["run_id"] = str(run_id)
+    rig, ctrl = meta.get("rig"), meta.get("controller")
+    if isinstance(rig, Mapping) and rig.get("name") is not None:
+        out["rig"] = str(rig["name"])
+    if isinstance(ctrl, Mapping) and ctrl.get("type") is not None:
+        out["controller"] = str(ctrl["type"])
+    for key, name in (("rig", "rig_config"), ("controller", "controller_config")):
+        if key in meta:
+            out[name] = json.dumps(meta[key], sort_keys=True)
+    for key in ("backend", "git_revision", "mode"):
+        if isinstance(meta.get(key), str):
+            out[key] = meta[key]
+    if isinstance(meta.get("lockstep"), bool):
+        out["lockstep"] = "true" if meta["lockstep"] else "false"
+    if isinstance(meta.get("period_s"), int | float):
+        out["period_s"] = repr(float(meta["period_s"]))
+    if "versions" in meta:
+        out["versions"] = json.dumps(meta["versions"], sort_keys=True)
+    out["exported_by"] = json.dumps(versions(), sort_keys=True)
+    out["units"] = json.dumps(dict(units))
+    return out
+
+
 def export_parquet(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
-    """Write :func:`signal_table` as Parquet (needs the optional ``pyarrow``).
+    """Write :func:`signal_table` as Parquet (needs the optional ``pyarrow``), with the
+    key-value metadata :func:`parquet_metadata` and each column's unit in its field
+    metadata (``unit``).
 
     Returns:
         Rows written.
@@ -330,15 +433,18 @@ def export_parquet(runlog: RunLog, out_path: str | os.PathLike[str]) -> int:
     except ImportError as err:
         raise HilError(PYARROW_MISSING) from err
     header, rows = _signal_rows(runlog)
+    units = _units(header, run_metadata(runlog))
     types = {"bool": pa.bool_(), "int64": pa.int64(), "float64": pa.float64()}
-    arrays = {}
+    fields, arrays = [], []
     for i, name in enumerate(header):
         col = [r[i] for r in rows]
-        kind = _column_type(col)
+        kind = "bool" if name == "saturated" else _column_type(col)
         if kind == "float64":
             col = [None if v is None else float(v) for v in col]
-        arrays[name] = pa.array(col, type=types[kind])
-    table = pa.table(arrays)
+        fields.append(pa.field(name, types[kind], metadata={"unit": units.get(name, "")}))
+        arrays.append(pa.array(col, type=types[kind]))
+    schema = pa.schema(fields, metadata=parquet_metadata(runlog, units))
+    table = pa.Table.from_arrays(arrays, schema=schema)
     out = Path(out_path)
     try:
         pq.write_table(table, str(out))

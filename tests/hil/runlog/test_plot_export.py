@@ -177,7 +177,7 @@ def test_export_csv_exact_values(runs: dict[str, Path], tmp_path: Path) -> None:
         # floats are written with repr, so they read back bit for bit
         assert float(row["x_m"]) == f["y"][0] and float(row["theta_rad"]) == f["y"][1]
         assert float(row["u_mps2"]) == c["u"] and float(row["u_raw_mps2"]) == c["u_raw"]
-        assert row["saturated"] == ("1" if c["saturated"] else "0")
+        assert row["saturated"] == ("true" if c["saturated"] else "false")
 
 
 def test_signal_table_marks_missing_command(tmp_path: Path) -> None:
