@@ -54,7 +54,14 @@ from hil.campaigns.sweep.execution import (
 from hil.campaigns.sweep.parsing import load_campaign, parse_campaign
 from hil.campaigns.sweep.results import read_results, results_table
 from hil.campaigns.sweep.runs import run_batch, toml_dumps
-from hil.campaigns.sweep.sampling import DISTRIBUTIONS, ParameterSpec, RunSpec, run_seed
+from hil.campaigns.sweep.sampling import (
+    DISTRIBUTIONS,
+    ParameterSpec,
+    RunSpec,
+    param_column,
+    param_name,
+    run_seed,
+)
 from hil.campaigns.sweep.summary import (
     BinSummary,
     plot_stability_map,
@@ -74,6 +81,8 @@ __all__ = [
     "StabilityCriteria",
     "SweepOutcome",
     "load_campaign",
+    "param_column",
+    "param_name",
     "parse_campaign",
     "plan_batches",
     "plot_stability_map",

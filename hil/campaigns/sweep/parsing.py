@@ -37,6 +37,7 @@ from hil.campaigns.sweep.sampling import (
     DType,
     ParameterSpec,
     Scalar,
+    check_column_name,
 )
 from hil.errors import ConfigError
 from hil.rig.config import PRESETS, load_rig, parse_rig
@@ -133,6 +134,7 @@ def _parse_parameter(
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: missing 'name'")
     where = f"{where} ({name})"
+    check_column_name(name, where)
     if name.startswith("controller.") and name not in CONTROLLER_OPTIONS:
         raise ConfigError(
             f"{where}: controller parameters are {', '.join(CONTROLLER_OPTIONS)}; other "

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from hil.campaigns.sweep.campaign import Campaign, run_pulses
-from hil.campaigns.sweep.sampling import RunSpec
+from hil.campaigns.sweep.sampling import RunSpec, param_column
 from hil.errors import ConfigError, HilError
 from hil.rig.config import dump_toml
 
@@ -119,7 +119,7 @@ def _period_s(campaign: Campaign) -> float:
 
 def _row(campaign: Campaign, spec: RunSpec, metrics: Mapping[str, Any]) -> dict[str, Any]:
     row: dict[str, Any] = {"run_id": spec.run_id, "seed": spec.seed}
-    row.update(spec.values)
+    row.update((param_column(name), v) for name, v in spec.values)
     for col, _ in metric_columns(campaign):
         row[col] = metrics.get(col)
     return row

@@ -10,24 +10,74 @@ from a shared stream, so a run's values depend on (seed, run id, name) only.
 from __future__ import annotations
 
 import math
+import re
 import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 
 from hil.errors import ConfigError
 
 __all__ = [
+    "COLUMN_SEP",
     "DISTRIBUTIONS",
     "INT_PARAMETER_MAX",
     "DType",
     "ParameterSpec",
     "RunSpec",
     "Scalar",
+    "check_column_name",
+    "param_column",
+    "param_name",
     "param_rng",
     "run_seed",
 ]
+
+COLUMN_SEP: Final = "__"
+"""What a dot of a parameter name becomes in its results column."""
+
+_IDENTIFIER: Final = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def param_column(name: str) -> str:
+    """The results column of parameter ``name``: each dot becomes :data:`COLUMN_SEP`
+    (``controller.eta`` -> ``controller__eta``, ``plant.masses.0`` -> ``plant__masses__0``),
+    a name that works unquoted in SQL (duckdb) and in ``pandas.DataFrame.query``."""
+    return name.replace(".", COLUMN_SEP)
+
+
+def param_name(column: str, columns: Mapping[str, str] | None = None) -> str:
+    """The parameter name of results column ``column`` (the inverse of :func:`param_column`).
+
+    Args:
+        column: a results column, e.g. ``controller__eta``.
+        columns: the file's ``parameter_columns`` metadata (column -> parameter name; see
+            :func:`hil.campaigns.sweep.results.read_results`); without it every
+            :data:`COLUMN_SEP` becomes a dot again, which is exact too, since a parameter
+            name never holds one (:func:`check_column_name`).
+    """
+    if columns is not None and column in columns:
+        return columns[column]
+    return column.replace(COLUMN_SEP, ".")
+
+
+def check_column_name(name: str, where: str) -> None:
+    """Refuse a parameter name whose results column would not be a plain identifier.
+
+    Raises:
+        ConfigError: ``name`` holds characters other than letters, digits, ``_`` and
+            dots, or a ``_`` next to a dot or another ``_`` (its column could not be
+            mapped back).
+    """
+    column = param_column(name)
+    if not _IDENTIFIER.fullmatch(column) or param_name(column) != name:
+        raise ConfigError(
+            f"{where}: {name!r} cannot name a results column: use letters, digits, single "
+            f"'_' within words and dots (a dot becomes {COLUMN_SEP!r} in the column)"
+        )
+
 
 DISTRIBUTIONS = ("uniform", "normal", "loguniform", "choice")
 
@@ -70,6 +120,11 @@ class ParameterSpec:
     std: float | None = None
     weights: tuple[float, ...] | None = None
     log_scale: bool = False
+
+    @property
+    def column(self) -> str:
+        """Its results column (:func:`param_column`)."""
+        return param_column(self.name)
 
     @property
     def discrete(self) -> bool:

@@ -86,7 +86,7 @@ def stability_summary(campaign: Campaign, table: Any, n_bins: int = 5) -> list[B
     if not stable:
         return out
     for spec in campaign.parameters:
-        labels, idx = _bins(spec, table.column(spec.name).to_pylist(), n_bins)
+        labels, idx = _bins(spec, table.column(spec.column).to_pylist(), n_bins)
         runs = [0] * len(labels)
         ok = [0] * len(labels)
         for i, s in zip(idx, stable, strict=True):
@@ -137,8 +137,8 @@ def plot_stability_map(
     if xs not in specs or ys not in specs or xs == ys:
         raise ConfigError("a stability map needs two different parameters of the campaign")
     stable = np.asarray([bool(v) for v in table.column("stable").to_pylist()])
-    xl, xi = _bins(specs[xs], table.column(xs).to_pylist(), n_bins)
-    yl, yi = _bins(specs[ys], table.column(ys).to_pylist(), n_bins)
+    xl, xi = _bins(specs[xs], table.column(specs[xs].column).to_pylist(), n_bins)
+    yl, yi = _bins(specs[ys], table.column(specs[ys].column).to_pylist(), n_bins)
     runs = np.zeros((len(yl), len(xl)), dtype=np.int64)
     ok = np.zeros_like(runs)
     for i, j, s in zip(yi, xi, stable, strict=True):

@@ -4,19 +4,22 @@ deterministic Parquet, refusing an existing file, kill-and-resume."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import signal
 import subprocess
 import sys
 import time
+import tomllib
+import urllib.request
 from pathlib import Path
 
 import pytest
 
 from hil.campaigns.sweep.campaign import Campaign
 from hil.campaigns.sweep.execution import plan_batches, run_campaign
-from hil.campaigns.sweep.results import read_results
+from hil.campaigns.sweep.results import param_column, param_name, read_results
 from hil.campaigns.sweep.sampling import run_seed
 from hil.errors import ConfigError
 from tests.hil.campaigns.sweep.common import BASE, CAMPAIGN_20, REPO, campaign_from_file, parse_text
@@ -61,8 +64,8 @@ def test_local_pool_results_are_complete_and_physical(pool_result: tuple[Campaig
     assert [r["seed"] for r in rows] == [run_seed(7, i) for i in range(20)]
     for r in rows:
         spec = campaign.run_spec(r["run_id"]).value_map()
-        assert {k: r[k] for k in spec} == spec
-        if r["disturbance.force_N"] == 0.0:
+        assert {k: r[param_column(k)] for k in spec} == spec
+        if r["disturbance__force_N"] == 0.0:
             assert r["stable"], r
             assert r["stop_kind"] is None and r["cycles"] == 300
             assert r["recovery_time_s"] is not None and r["recovery_time_s"] >= 0.0
@@ -74,7 +77,7 @@ def test_local_pool_results_are_complete_and_physical(pool_result: tuple[Campaig
     frozen = {
         (r["w2_x"], r["w2_theta"], r["w3_x"], r["w3_theta"])
         for r in rows
-        if r["controller.eta"] == 0
+        if r["controller__eta"] == 0
     }
     assert len(frozen) == 1
     assert not list(out.parent.glob(".pool.parquet.tmp-*"))
@@ -161,3 +164,74 @@ def test_killed_campaign_resumes_without_gaps_or_duplicates(
     ids = pq.read_table(out).column("run_id").to_pylist()
     assert ids == list(range(20))
     assert out.read_bytes() == pool_out.read_bytes()
+
+
+def test_parameter_columns_work_unquoted_in_pandas_and_sql(
+    pool_result: tuple[Campaign, Path],
+) -> None:
+    campaign, out = pool_result
+    _, meta = read_results(out)
+    columns = meta["parameter_columns"]
+    assert columns == {
+        "controller__eta": "controller.eta",
+        "disturbance__force_N": "disturbance.force_N",
+        "initial_angle_rad": "initial_angle_rad",
+    }
+    assert [param_name(c, columns) for c in columns] == [p.name for p in campaign.parameters]
+    pd = pytest.importorskip("pandas")
+    df = pd.read_parquet(out)
+    quiet = df.query("controller__eta == 0 and disturbance__force_N == 0")
+    assert len(quiet) == 5 and quiet["stable"].all()
+    try:
+        import duckdb  # optional: not a dependency, used only where it is installed
+    except ImportError:
+        return
+    n = duckdb.sql(f"SELECT count(*) FROM '{out}' WHERE controller__eta = 30 AND stable").fetchone()
+    assert n is not None and n[0] == int(df.query("controller__eta == 30")["stable"].sum())
+
+
+def test_resume_continues_a_file_with_the_old_dotted_columns(
+    pool_result: tuple[Campaign, Path], tmp_path: Path
+) -> None:
+    # A results file as hil sweep wrote it before the columns were renamed: dotted
+    # parameter columns, no parameter_columns in its metadata; 8 of the 20 runs done.
+    campaign, pool_out = pool_result
+    new = pq.read_table(pool_out)
+    key = b"hil.campaigns.sweep"
+    meta = json.loads(new.schema.metadata[key])
+    del meta["parameter_columns"]
+    old = new.slice(0, 8).rename_columns(
+        [param_name(c) if "__" in c else c for c in new.column_names]
+    )
+    old = old.replace_schema_metadata({key: json.dumps(meta, sort_keys=True).encode()})
+    assert "controller.eta" in old.column_names
+    out = tmp_path / "old.parquet"
+    pq.write_table(old, out)
+    table, _ = read_results(out)
+    assert table.column_names == new.column_names  # read back under the new names
+    eta = table.column("controller__eta").to_pylist()
+    assert eta == new.column("controller__eta").to_pylist()[:8]
+    outcome = run_campaign(campaign, out, workers=1, resume=True)
+    assert (outcome.n_skipped, outcome.n_run) == (8, 12)
+    # The continued file is the one an uninterrupted campaign writes, new names and all.
+    assert out.read_bytes() == pool_out.read_bytes()
+
+
+def test_sweep_extra_brings_the_dask_dashboard() -> None:
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"][
+        "optional-dependencies"
+    ]
+    assert any(req.startswith("bokeh") for req in extras["sweep"])
+    distributed = pytest.importorskip("distributed")
+    pytest.importorskip("bokeh")
+    with distributed.LocalCluster(
+        n_workers=1,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
+    ) as cluster:
+        with urllib.request.urlopen(cluster.dashboard_link, timeout=30) as page:
+            body = page.read()
+    # Without bokeh, distributed serves a page "Dask needs bokeh>=3.1.0 for the dashboard".
+    assert page.status == 200 and b"Dask needs" not in body and b"bokeh" in body.lower()

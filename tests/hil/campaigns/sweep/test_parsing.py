@@ -53,6 +53,9 @@ def test_random_campaign_needs_runs() -> None:
         ('name = "controller.eta"\ndistribution = "uniform"\nlow = 1\nhigh = 1', "low < high"),
         ('name = "controller.eta"\ndistribution = "loguniform"\nlow = 0\nhigh = 1', "low > 0"),
         ('name = "controller.eta"\nvalues = [1.0]\nmean = 3', "unknown key"),
+        ('name = "plant.cart-mass"\nvalues = [1.0]', "cannot name a results column"),
+        ('name = "plant.cart_mass_kg_.x"\nvalues = [1.0]', "cannot name a results column"),
+        ('name = "plant.cart__mass_kg"\nvalues = [1.0]', "cannot name a results column"),
     ],
 )
 def test_bad_parameters_are_config_errors(param: str, match: str) -> None:

@@ -31,7 +31,7 @@ high = 2.0
     mass = [1.05, 1.15, 1.25, 1.35, 1.45, 1.55, 1.65, 1.75, 1.85, 1.95]
     stable = [True, True, False, False, True, False, False, True, False, True]
     rows = [
-        {"run_id": i, "controller.eta": e, "plant.cart_mass_kg": m, "stable": s}
+        {"run_id": i, "controller__eta": e, "plant__cart_mass_kg": m, "stable": s}
         for i, (e, m, s) in enumerate(zip(eta, mass, stable, strict=True))
     ]
     out = stability_summary(c, results_table(c, rows), n_bins=5)
