@@ -321,7 +321,10 @@ def plot(
     "fmt",
     required=True,
     type=click.Choice(["csv", "parquet", "blf", "asc"]),
-    help="csv/parquet: per-cycle signals; blf/asc: raw CAN frames.",
+    help=(
+        "csv/parquet: per-cycle signals (parquet with the run's provenance and units); "
+        "blf/asc: raw CAN frames (a lockstep run's on its simulated time axis)."
+    ),
 )
 @click.option(
     "-o",
