@@ -1,20 +1,56 @@
-"""State estimate from measured outputs: velocities by backward difference.
+"""State estimate from measured outputs: the velocities the controllers feed on.
 
-The time between two samples is the card's (:func:`sample_periods`): the card latches
-its encoders when a Sync reaches it and stamps the set with its own clock, so a Sync
-the host sent late (a host stall), or a cycle whose feedback was missed, shows in the
-card's time and not in the host's cycle count.
+Three estimators, chosen by the rig file's ``[estimator]`` table (:class:`EstimatorConfig`,
+:func:`estimator_for_rig`), all with the :class:`StateEstimator` interface:
+
+* ``backward_difference`` (default, the paper's): ``v = (y(k) - y(k-1)) / dt``.
+* ``filtered_derivative``: that difference through a first-order low-pass of cutoff
+  ``cutoff_hz``, its pole discretised exactly over each interval:
+  ``v(k) = a v(k-1) + (1 - a) (y(k) - y(k-1)) / dt``, ``a = exp(-2 pi f_c dt)``.
+* ``observer``: a steady-state Kalman filter of the design model
+  (:class:`hil.control.observer.KalmanObserver`).
+
+The time between two samples, ``dt``, is the card's (:func:`sample_periods`): the card
+latches its encoders when a Sync reaches it and stamps the set with its own clock, so a
+Sync the host sent late (a host stall), or a cycle whose feedback was missed, shows in
+the card's time and not in the host's cycle count.
 """
 
 from __future__ import annotations
 
-from typing import Final, Literal
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any, Final, Literal, Protocol, cast, runtime_checkable
 
 import numpy as np
 
 from hil.control.controllers.base import FloatArray
+from hil.errors import ConfigError
+
+if TYPE_CHECKING:
+    from hil.rig.config import RigConfig
+
+__all__ = [
+    "DEFAULT_ACCEL_NOISE",
+    "ESTIMATOR_KINDS",
+    "MIN_SAMPLE_PERIODS",
+    "ON_GRID_TOLERANCE_S",
+    "BackwardDifference",
+    "EstimatorConfig",
+    "EstimatorKind",
+    "FilteredDerivative",
+    "HistoryInit",
+    "StateEstimator",
+    "estimator_for_rig",
+    "estimator_from_description",
+    "make_estimator",
+    "sample_periods",
+]
 
 HistoryInit = Literal["first-sample", "zero"]
+EstimatorKind = Literal["backward_difference", "filtered_derivative", "observer"]
+ESTIMATOR_KINDS: Final = ("backward_difference", "filtered_derivative", "observer")
 
 #: Two card times this close (s) to a whole number of periods apart are that whole
 #: number: the card clock counts µs, and its float seconds carry rounding noise.
@@ -56,6 +92,38 @@ def sample_periods(
     return max(periods, MIN_SAMPLE_PERIODS)
 
 
+@runtime_checkable
+class StateEstimator(Protocol):
+    """What the loop and the replay call, once per valid sample and once per command."""
+
+    @property
+    def kind(self) -> str:
+        """The ``[estimator] kind`` this estimator implements."""
+        ...
+
+    @property
+    def history_init(self) -> str:
+        """What the estimate assumes before the first sample (``first-sample``, ``zero``)."""
+        ...
+
+    def reset(self) -> None:
+        """Forget the history."""
+        ...
+
+    def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
+        """The state estimate ``[x, xdot, theta, thetadot, ...]`` (SI) for sample ``y``,
+        ``periods`` (:func:`sample_periods`) after the previous valid one."""
+        ...
+
+    def command_applied(self, u_mps2: float) -> None:
+        """The command (after the loop's limits) the card applies from this sample on."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-serialisable configuration, for the run's metadata ``estimator``."""
+        ...
+
+
 class BackwardDifference:
     """``x_hat = [y0, (y0 - y0_prev)/dt, y1, (y1 - y1_prev)/dt, ...]``, ``dt = periods * T``.
 
@@ -81,9 +149,18 @@ class BackwardDifference:
         self.history_init: HistoryInit = history_init
         self._prev: FloatArray | None = None
 
+    kind = "backward_difference"
+
     def reset(self) -> None:
         """Forget the history."""
         self._prev = None
+
+    def command_applied(self, u_mps2: float) -> None:
+        """Not used: a difference needs no model."""
+
+    def describe(self) -> dict[str, Any]:
+        """``{"kind": "backward_difference", "history_init": ...}``."""
+        return {"kind": self.kind, "history_init": self.history_init}
 
     def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
         """Return the state estimate for this sample and remember ``y``.
@@ -106,3 +183,225 @@ class BackwardDifference:
         x_hat[0::2] = y
         x_hat[1::2] = vel
         return x_hat
+
+
+class FilteredDerivative:
+    """The backward difference through a first-order low-pass (module docstring).
+
+    ``v(k) = a v(k-1) + (1 - a) (y(k) - y(k-1)) / dt``, ``a = exp(-2 pi f_c dt)``,
+    ``dt = periods * T``: the exact discretisation of ``1 / (1 + s / (2 pi f_c))`` with
+    the difference quotient held over the interval. A constant velocity V is returned
+    as V once the filter has settled (time constant ``1 / (2 pi f_c)``); a position
+    step D gives ``(1 - a) D / T`` at once, decaying by ``a`` a period.
+
+    Args:
+        period_s: sampling period T, s.
+        n_outputs: number of measured outputs s.
+        cutoff_hz: the low-pass cutoff f_c, Hz (> 0).
+        history_init: ``"first-sample"`` (``y(-1) = y(0)``, v(-1) = 0) or ``"zero"``
+            (``y(-1) = 0``, v(-1) = 0).
+
+    Raises:
+        ValueError: ``period_s`` or ``cutoff_hz`` not positive.
+    """
+
+    kind = "filtered_derivative"
+
+    def __init__(
+        self,
+        period_s: float,
+        n_outputs: int,
+        cutoff_hz: float,
+        history_init: HistoryInit = "first-sample",
+    ) -> None:
+        if period_s <= 0:
+            raise ValueError("period_s must be positive")
+        if not (math.isfinite(cutoff_hz) and cutoff_hz > 0):
+            raise ValueError(f"cutoff_hz must be finite and > 0, got {cutoff_hz}")
+        self._diff = BackwardDifference(period_s, n_outputs, history_init)
+        self.period_s = period_s
+        self.n_outputs = n_outputs
+        self.cutoff_hz = float(cutoff_hz)
+        self.history_init: HistoryInit = history_init
+        self._omega = 2.0 * math.pi * self.cutoff_hz
+        self._a1 = math.exp(-self._omega * period_s)
+        self._v: FloatArray | None = None
+
+    def reset(self) -> None:
+        """Forget the history."""
+        self._diff.reset()
+        self._v = None
+
+    def command_applied(self, u_mps2: float) -> None:
+        """Not used: a filter needs no model."""
+
+    def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
+        """The estimate for this sample (see the class docstring)."""
+        x_hat = self._diff.update(y, periods)
+        p = periods if periods > 0 else 1
+        a = self._a1 if p == 1 else math.exp(-self._omega * self.period_s * p)
+        raw = x_hat[1::2]
+        v = (1.0 - a) * raw if self._v is None else a * self._v + (1.0 - a) * raw
+        self._v = v
+        x_hat[1::2] = v
+        return x_hat
+
+    def describe(self) -> dict[str, Any]:
+        """Kind, cutoff and history (JSON-serialisable)."""
+        return {"kind": self.kind, "history_init": self.history_init, "cutoff_hz": self.cutoff_hz}
+
+
+#: The observer's default process noise (``accel_noise``), per degree of freedom:
+#: cart m/s^2, then each angle rad/s^2. See docs/pidnnc.md ("Velocity estimates").
+DEFAULT_ACCEL_NOISE: Final = {"cart": 1.0, "angle": 10.0}
+
+
+def _positive_floats(name: str, value: Any, n: int) -> tuple[float, ...]:
+    items = list(value) if isinstance(value, list | tuple) else [value] * n
+    if len(items) != n:
+        raise ConfigError(f"[estimator] {name} must have {n} entries, got {len(items)}")
+    out: list[float] = []
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            raise ConfigError(f"[estimator] {name} must be finite numbers > 0, got {v!r}")
+        out.append(float(v))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The ``[estimator]`` table: which velocity estimate the controllers get.
+
+    Attributes:
+        kind: ``backward_difference`` (default; the paper's), ``filtered_derivative``
+            or ``observer``.
+        history_init: ``first-sample`` (default, bumpless) or ``zero`` (``y(-1) = 0``).
+        cutoff_hz: the filtered derivative's cutoff, Hz (required for that kind, else
+            not allowed).
+        accel_noise: the observer's process noise per degree of freedom (one number for
+            all, or s numbers: m/s^2 for the cart, rad/s^2 for the angles); None:
+            :data:`DEFAULT_ACCEL_NOISE`. Observer only.
+        measurement_noise: the observer's measurement noise per output, SI; None: the
+            encoder's quantisation ``1 / (counts_per_unit sqrt(12))``. Observer only.
+
+    Raises:
+        ConfigError: an unknown kind or history, a key the kind does not use, or an
+            invalid value.
+    """
+
+    kind: EstimatorKind = "backward_difference"
+    history_init: HistoryInit = "first-sample"
+    cutoff_hz: float | None = None
+    accel_noise: tuple[float, ...] | float | None = None
+    measurement_noise: tuple[float, ...] | float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ESTIMATOR_KINDS:
+            raise ConfigError(
+                f"[estimator] kind must be one of {', '.join(ESTIMATOR_KINDS)}, got {self.kind!r}"
+            )
+        if self.history_init not in ("first-sample", "zero"):
+            raise ConfigError(
+                f"[estimator] history_init must be 'first-sample' or 'zero', "
+                f"got {self.history_init!r}"
+            )
+        if self.kind == "filtered_derivative":
+            if self.cutoff_hz is None:
+                raise ConfigError("[estimator] kind 'filtered_derivative' needs cutoff_hz")
+            _positive_floats("cutoff_hz", self.cutoff_hz, 1)
+            object.__setattr__(self, "cutoff_hz", float(self.cutoff_hz))
+        elif self.cutoff_hz is not None:
+            raise ConfigError(f"[estimator] cutoff_hz does not apply to kind {self.kind!r}")
+        if self.kind != "observer":
+            for key in ("accel_noise", "measurement_noise"):
+                if getattr(self, key) is not None:
+                    raise ConfigError(f"[estimator] {key} does not apply to kind {self.kind!r}")
+
+    @classmethod
+    def from_table(cls, table: Mapping[str, Any]) -> EstimatorConfig:
+        """From a ``[estimator]`` table or a :meth:`StateEstimator.describe` record (whose
+        results, such as an observer's gain, are ignored: they are rebuilt).
+
+        Raises:
+            ConfigError: see the class docstring, or an unknown key.
+        """
+        known = {f.name for f in fields(cls)}
+        results = {"gain", "eigenvalues_re", "eigenvalues_im", "poles_hz"}
+        unknown = sorted(set(table) - known - results)
+        if unknown:
+            raise ConfigError(f"[estimator]: unknown key(s) {', '.join(unknown)}")
+        kw: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in table.items() if k in known
+        }
+        return cls(**kw)
+
+
+def make_estimator(
+    config: EstimatorConfig,
+    period_s: float,
+    n_outputs: int,
+    *,
+    design: tuple[Any, Any] | None = None,
+    resolution: Sequence[float] | None = None,
+) -> StateEstimator:
+    """Build the estimator ``config`` names.
+
+    Args:
+        config: the ``[estimator]`` choice.
+        period_s: sampling period T, s.
+        n_outputs: number of measured outputs s.
+        design: the continuous design model ``(A, B)`` (observer only).
+        resolution: each output's quantisation step, SI (``1 / counts_per_unit``), for
+            the observer's default measurement noise.
+
+    Raises:
+        ConfigError: the observer without a design model, or an invalid design.
+    """
+    if config.kind == "backward_difference":
+        return BackwardDifference(period_s, n_outputs, config.history_init)
+    if config.kind == "filtered_derivative":
+        return FilteredDerivative(
+            period_s, n_outputs, cast(float, config.cutoff_hz), config.history_init
+        )
+    if design is None:
+        raise ConfigError("[estimator] kind 'observer' needs the rig's design model")
+    from hil.control.observer import KalmanObserver  # python-control only when used
+
+    if config.accel_noise is None:
+        accel = (DEFAULT_ACCEL_NOISE["cart"],) + (DEFAULT_ACCEL_NOISE["angle"],) * (n_outputs - 1)
+    else:
+        accel = _positive_floats("accel_noise", config.accel_noise, n_outputs)
+    if config.measurement_noise is not None:
+        noise = _positive_floats("measurement_noise", config.measurement_noise, n_outputs)
+    elif resolution is not None:
+        noise = tuple(float(q) / math.sqrt(12.0) for q in resolution)
+    else:
+        raise ConfigError("[estimator] the observer needs measurement_noise or the encoders")
+    return KalmanObserver(design[0], design[1], period_s, accel, noise, config.history_init)
+
+
+def estimator_for_rig(rig: RigConfig, table: Mapping[str, Any] | None = None) -> StateEstimator:
+    """The estimator of ``rig``'s ``[estimator]`` table (or of ``table``, e.g. a logged
+    :meth:`StateEstimator.describe` record); an absent table is the backward difference.
+
+    Raises:
+        ConfigError: an invalid table or design model.
+    """
+    config = EstimatorConfig.from_table(rig.table("estimator") if table is None else table)
+    design = None
+    if config.kind == "observer":
+        from hil.control.design import design_matrices
+
+        design = design_matrices(rig)
+    resolution = [1.0 / e.counts_per_unit for e in rig.encoders[: rig.n_outputs]]
+    return make_estimator(config, rig.period_s, rig.n_outputs, design=design, resolution=resolution)
+
+
+def estimator_from_description(desc: Mapping[str, Any], rig: RigConfig) -> StateEstimator:
+    """Rebuild a run's estimator from its metadata record (:meth:`StateEstimator.describe`)
+    and the run's rig (the observer is designed again on the rig's design model).
+
+    Raises:
+        ConfigError: an unknown kind or key, or an invalid value.
+    """
+    return estimator_for_rig(rig, desc)

@@ -24,7 +24,9 @@ from hil.control.controllers.base import ControlOutput, Measurement
 from hil.errors import ConfigError, SafetyStop
 
 __all__ = [
+    "D_INPUTS",
     "NODE_ORDER",
+    "DInput",
     "EtaMode",
     "Pidnnc",
     "PidnncConfig",
@@ -35,6 +37,12 @@ log = logging.getLogger(__name__)
 
 EtaMode = Literal["fixed", "adaptive"]
 PidnncHistoryInit = Literal["paper", "first-sample"]
+DInput = Literal["error_difference", "velocity_estimate"]
+
+#: What the D node differentiates: ``error_difference`` is (3) itself, on the raw errors;
+#: ``velocity_estimate`` takes the change of e_j from the loop's state estimate (see
+#: :class:`PidnncConfig`).
+D_INPUTS: tuple[str, str] = ("error_difference", "velocity_estimate")
 
 #: Hidden nodes in index order: i = 1 integral, i = 2 proportional, i = 3 derivative.
 NODE_ORDER: tuple[str, str, str] = ("I", "P", "D")
@@ -90,6 +98,13 @@ class PidnncConfig:
         history_init: ``"paper"`` (section V-A step 3: u(-1) = a1(-1) = 0,
             e(-1) = w3(-1) = y(-1) = 0) or ``"first-sample"`` (e(-1) = e(0),
             w3(-1) = w3(0), y(-1) = y(0), u(-1) = u(0): bumpless).
+        d_input: what the D node differentiates. ``"error_difference"`` (default):
+            (3) exactly, ``a3 = Σ_j w3j(k) e_j(k) - Σ_j w3j(k-1) e_j(k-1)``, on the
+            raw errors. ``"velocity_estimate"``: the error's change over the period is
+            taken from the loop's state estimate, ``Δê_j = -T v̂_j`` (``v̂_j`` =
+            ``x_hat[2j+1]``), and ``a3 = Σ_j w3j(k) Δê_j + Σ_j (w3j(k) - w3j(k-1))
+            e_j(k-1)``, which is (3) rewritten with ``e_j(k) - e_j(k-1)`` replaced by
+            ``Δê_j``: with a backward difference over one period it equals (3).
         reference: set points r_j in the output units (None: zeros, regulation).
         output_names: names of the s outputs (None: x, theta[, ...]).
         output_units: units of the s outputs (None: m, rad[, ...]).
@@ -111,6 +126,7 @@ class PidnncConfig:
     weight_clamp: float = 1.0e5
     w_eps: float = 1.0e-9
     history_init: PidnncHistoryInit = "paper"
+    d_input: DInput = "error_difference"
     reference: tuple[float, ...] | None = None
     output_names: tuple[str, ...] | None = None
     output_units: tuple[str, ...] | None = None
@@ -181,6 +197,11 @@ class PidnncConfig:
                 f"pidnnc: history_init must be 'paper' or 'first-sample', got {self.history_init!r}"
             )
 
+        if self.d_input not in D_INPUTS:
+            raise ConfigError(
+                f"pidnnc: d_input must be one of {', '.join(D_INPUTS)}, got {self.d_input!r}"
+            )
+
         ref = (0.0,) * s if self.reference is None else _floats("reference", self.reference)
         if len(ref) != s:
             raise ConfigError(f"pidnnc: reference must have {s} entries, got {len(ref)}")
@@ -244,10 +265,13 @@ def _sign(v: float) -> float:
 class Pidnnc:
     """PIDNNC as a pure controller: deterministic, no I/O, :meth:`reset` restores it.
 
-    ``step`` uses ``meas.y`` only (``x_hat`` is ignored: the D node
-    differentiates the errors itself). Internals per cycle, for ``/controller``:
+    ``step`` uses ``meas.y``, and ``meas.x_hat``'s velocities only with
+    ``d_input = "velocity_estimate"`` (else the D node differentiates the errors
+    itself). Internals per cycle, for ``/controller``:
     ``e``, ``a`` (a1, a2, a3), ``w`` (3 x s, the weights used at k), ``w_next``,
-    ``eta``, ``eta_bound`` ([lo, hi] or null), ``eta_bound_defined``,
+    ``eta``, ``eta_uncapped`` (the η the rule asked for: adaptive, fraction x bound
+    before the cap; fixed, ``eta``), ``eta_capped`` (true when the adaptive cap
+    ``eta_max`` bound η), ``eta_bound`` ([lo, hi] or null), ``eta_bound_defined``,
     ``eta_branch`` ("14", "15" or null), ``eta_in_bound``, ``p``, ``q``, ``S``,
     ``D``, ``sgn``, ``dV_pred`` (ΔV predicted by (28) for the η used).
 
@@ -267,6 +291,7 @@ class Pidnnc:
         self._active_rows = tuple(i for i in range(3) if self._use[i])
         self._first_sample = config.history_init == "first-sample"
         self._adaptive = config.eta_mode == "adaptive"
+        self._d_estimate = config.d_input == "velocity_estimate"
         self.reset()
 
     # -- state ---------------------------------------------------------------
@@ -301,7 +326,8 @@ class Pidnnc:
             ``u(k)`` in m/s^2 and the internals listed in the class docstring.
 
         Raises:
-            ValueError: if ``meas.y`` does not have s entries.
+            ValueError: if ``meas.y`` does not have s entries (or ``meas.x_hat`` 2 s,
+                with ``d_input = "velocity_estimate"``).
             SafetyStop: ``kind="weight_clamp"`` if an updated weight would exceed
                 ``weight_clamp`` or is not finite; the state is then left as it
                 was before this call.
@@ -334,7 +360,17 @@ class Pidnnc:
         if use_p:  # (2)
             for j in rng:
                 a2 += w2[j] * e[j]
-        if use_d:  # (3): activation feedback with the previous weights and errors
+        if use_d and self._d_estimate:
+            # (3) as Σ w3j(k) (e_j(k) - e_j(k-1)) + Σ (w3j(k) - w3j(k-1)) e_j(k-1), the
+            # error's change taken from the state estimate: Δe_j = -Δy_j = -T v̂_j.
+            xh = meas.x_hat
+            v = xh.tolist() if isinstance(xh, np.ndarray) else [float(x) for x in xh]
+            if len(v) != 2 * self._s:
+                raise ValueError(f"pidnnc: x_hat has {len(v)} entries, expected {2 * self._s}")
+            period = self.config.period_s
+            for j in rng:
+                a3 += w3[j] * (-period * v[2 * j + 1]) + (w3[j] - w3_prev[j]) * e_prev[j]
+        elif use_d:  # (3): activation feedback with the previous weights and errors
             for j in rng:
                 a3 += w3[j] * e[j] - w3_prev[j] * e_prev[j]
         u = a1 + a2 + a3  # (4) with w_i = 1 (7)
@@ -378,19 +414,19 @@ class Pidnnc:
                     branch = "15"
                     bound = [b, 0.0]
 
+        capped = False
         if self._adaptive:
             if bound is None:
-                eta = 0.0  # no certificate (and Δw = 0 anyway when q = 0)
+                eta = eta_uncapped = 0.0  # no certificate (and Δw = 0 anyway when q = 0)
             else:
-                eta = self.config.adaptive_fraction * b
+                eta = eta_uncapped = self.config.adaptive_fraction * b + 0.0  # -0.0 -> 0.0
                 cap = cast(float, self.config.eta_max)
                 if eta > cap:
-                    eta = cap
+                    eta, capped = cap, True
                 elif eta < -cap:
-                    eta = -cap
-                eta += 0.0  # -0.0 -> 0.0
+                    eta, capped = -cap, True
         else:
-            eta = self.config.eta
+            eta = eta_uncapped = self.config.eta
 
         if branch == "14":
             in_bound = 0.0 < eta <= b
@@ -428,6 +464,8 @@ class Pidnnc:
             "w": [list(w1), list(w2), list(w3)],
             "w_next": [list(w_next[0]), list(w_next[1]), list(w_next[2])],
             "eta": eta,
+            "eta_uncapped": eta_uncapped,
+            "eta_capped": capped,
             "eta_bound": bound,
             "eta_bound_defined": bound is not None,
             "eta_branch": branch,

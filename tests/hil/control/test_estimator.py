@@ -1,11 +1,29 @@
-"""Backward-difference state estimate."""
+"""State estimates: backward difference, filtered derivative, the [estimator] table.
+
+Expected velocities are worked out from the estimators' defining equations (docstrings of
+hil.control.estimator) in the comments, not by running the code.
+"""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 
-from hil.control.estimator import BackwardDifference
+from hil.control.estimator import (
+    BackwardDifference,
+    EstimatorConfig,
+    FilteredDerivative,
+    StateEstimator,
+    estimator_for_rig,
+    estimator_from_description,
+    make_estimator,
+)
+from hil.errors import ConfigError
+from hil.rig.config import load_rig
+
+T = 0.005
 
 
 def test_velocity_by_backward_difference_and_history_init() -> None:
@@ -15,6 +33,8 @@ def test_velocity_by_backward_difference_and_history_init() -> None:
     assert x[1] == pytest.approx(0.01 / 0.005) and x[3] == pytest.approx(-0.01 / 0.005)
     zero = BackwardDifference(0.005, 1, history_init="zero")
     assert zero.update(np.array([0.05]))[1] == pytest.approx(0.05 / 0.005)
+    assert isinstance(est, StateEstimator)
+    assert est.describe() == {"kind": "backward_difference", "history_init": "first-sample"}
 
 
 def test_a_gap_divides_by_the_time_that_passed() -> None:
@@ -22,3 +42,118 @@ def test_a_gap_divides_by_the_time_that_passed() -> None:
     est.update(np.array([0.0]))
     # two periods since the previous sample (one was missed): 0.02 m in 10 ms = 2 m/s
     assert est.update(np.array([0.02]), periods=2)[1] == pytest.approx(2.0)
+
+
+def test_backward_difference_of_a_position_step() -> None:
+    # A step of D = 1 mm at k = 3: D/T = 0.2 m/s at k = 3, 0 before and after.
+    est = BackwardDifference(T, 1)
+    v = [est.update(np.array([0.001 if k >= 3 else 0.0]))[1] for k in range(8)]
+    assert v == pytest.approx([0, 0, 0, 0.2, 0, 0, 0, 0], abs=1e-12)
+
+
+def test_filtered_derivative_of_a_position_step() -> None:
+    # f_c = 20 Hz: a = exp(-2 pi 20 T) = exp(-0.2 pi) = 0.533488. A step D = 1 mm at k = 3
+    # gives v(3) = (1 - a) D / T = 0.466512 * 0.2 = 0.0933025 m/s, then v(k) = a v(k-1).
+    a = math.exp(-2 * math.pi * 20 * T)
+    assert a == pytest.approx(0.533488, abs=1e-6)
+    est = FilteredDerivative(T, 1, cutoff_hz=20.0)
+    v = [est.update(np.array([0.001 if k >= 3 else 0.0]))[1] for k in range(10)]
+    expected = [0.0] * 3 + [0.0933025 * a ** (k - 3) for k in range(3, 10)]
+    assert v == pytest.approx(expected, rel=1e-5, abs=1e-12)
+    # The area under the velocity is the step (the filter has unit DC gain): sum(v) T -> D.
+    est.reset()
+    total = sum(est.update(np.array([0.001 if k >= 3 else 0.0]))[1] for k in range(200)) * T
+    assert total == pytest.approx(0.001, rel=1e-9)
+
+
+def test_filtered_derivative_settles_on_a_constant_velocity_and_uses_the_card_interval() -> None:
+    # y = V t with V = 0.3 m/s: every difference quotient is V, so v -> V geometrically
+    # (after 60 periods the residual is a^60 V ~ 4e-17 V). One sample missing (periods = 2)
+    # leaves it at V: the difference is divided by 2 T and the pole by exp(-w 2T).
+    v_mps = 0.3
+    est = FilteredDerivative(T, 1, cutoff_hz=20.0)
+    for k in range(60):
+        x = est.update(np.array([v_mps * k * T]))
+    assert x[1] == pytest.approx(v_mps, rel=1e-9)
+    x = est.update(np.array([v_mps * 61 * T]), periods=2)
+    assert x[1] == pytest.approx(v_mps, rel=1e-9)
+    assert x[0] == pytest.approx(v_mps * 61 * T)
+    # After a jump of the interval the pole is exp(-w dt): a half-period sliver
+    # (MIN_SAMPLE_PERIODS) weights the new quotient by 1 - exp(-w T/2).
+    est.reset()
+    est.update(np.array([0.0]))
+    x = est.update(np.array([0.001]), periods=0.5)
+    a_half = math.exp(-2 * math.pi * 20 * T * 0.5)
+    assert x[1] == pytest.approx((1 - a_half) * 0.001 / (0.5 * T))
+
+
+def test_filtered_derivative_history_init_zero_and_describe() -> None:
+    est = FilteredDerivative(T, 1, cutoff_hz=20.0, history_init="zero")
+    a = math.exp(-2 * math.pi * 20 * T)
+    assert est.update(np.array([0.01]))[1] == pytest.approx((1 - a) * 0.01 / T)
+    assert est.describe() == {
+        "kind": "filtered_derivative",
+        "history_init": "zero",
+        "cutoff_hz": 20.0,
+    }
+    with pytest.raises(ValueError, match="cutoff_hz"):
+        FilteredDerivative(T, 1, cutoff_hz=0.0)
+
+
+def test_estimator_config_validation() -> None:
+    assert EstimatorConfig.from_table({}) == EstimatorConfig()
+    assert (
+        EstimatorConfig.from_table({"kind": "filtered_derivative", "cutoff_hz": 25}).cutoff_hz
+        == 25.0
+    )
+    bad = [
+        ({"kind": "kalman"}, "kind must be one of"),
+        ({"kind": "filtered_derivative"}, "needs cutoff_hz"),
+        ({"kind": "filtered_derivative", "cutoff_hz": -1.0}, "cutoff_hz must be finite"),
+        ({"kind": "filtered_derivative", "cutoff_hz": math.nan}, "cutoff_hz must be finite"),
+        ({"cutoff_hz": 20.0}, "does not apply"),
+        ({"kind": "filtered_derivative", "cutoff_hz": 20.0, "accel_noise": 1.0}, "does not apply"),
+        ({"history_init": "paper"}, "history_init"),
+        ({"kind": "observer", "cuttoff_hz": 3.0}, "unknown key"),
+    ]
+    for table, match in bad:
+        with pytest.raises(ConfigError, match=match):
+            EstimatorConfig.from_table(table)
+    with pytest.raises(ConfigError, match="design model"):
+        make_estimator(EstimatorConfig(kind="observer"), T, 2)
+    rig = load_rig("single")
+    with pytest.raises(ConfigError, match="accel_noise must have 2"):
+        estimator_for_rig(rig, {"kind": "observer", "accel_noise": [1.0, 2.0, 3.0]})
+    with pytest.raises(ConfigError, match="> 0"):
+        estimator_for_rig(rig, {"kind": "observer", "measurement_noise": 0.0})
+
+
+@pytest.mark.parametrize(
+    "table",
+    [
+        {},
+        {"kind": "filtered_derivative", "cutoff_hz": 30.0, "history_init": "zero"},
+        {"kind": "observer"},
+        {"kind": "observer", "accel_noise": [0.5, 4.0], "measurement_noise": 1e-4},
+    ],
+    ids=["default", "filtered", "observer", "observer-tuned"],
+)
+def test_rig_estimators_rebuild_from_their_description(table: dict[str, object]) -> None:
+    rig = load_rig("single")
+    est = estimator_for_rig(rig, table)
+    assert est.kind == table.get("kind", "backward_difference")
+    rebuilt = estimator_from_description(est.describe(), rig)
+    assert rebuilt.describe() == est.describe()
+    rng = np.random.default_rng(3)
+    for k in range(50):
+        y = np.round(0.01 * rng.standard_normal(2) * 1600) / 1600
+        xa, xb = est.update(y, 1 + (k % 7 == 3)), rebuilt.update(y, 1 + (k % 7 == 3))
+        assert xa.tolist() == xb.tolist()
+        est.command_applied(float(k % 5))
+        rebuilt.command_applied(float(k % 5))
+
+
+def test_an_absent_table_is_the_paper_backward_difference() -> None:
+    est = estimator_for_rig(load_rig("double"))
+    assert isinstance(est, BackwardDifference)
+    assert est.history_init == "first-sample" and est.n_outputs == 3
