@@ -44,7 +44,7 @@ from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, Measurement
-from hil.control.estimator import BackwardDifference, sample_periods
+from hil.control.estimator import StateEstimator, estimator_for_rig, sample_periods
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
 from hil.errors import (
     CardError,
@@ -148,6 +148,10 @@ class RunSummary:
     missed_feedback: int = 0
     #: error frames the card's transport saw (CAN bus errors, a card gone bus-off)
     bus_errors: int = 0
+    #: PIDNNC cycles whose Theorem-1 bound was defined, and those of them on which the
+    #: adaptive cap ``eta_max`` bound η (``/controller`` ``eta_capped``)
+    eta_bound_cycles: int = 0
+    eta_capped_cycles: int = 0
     #: how the run left the drive: ``disabled`` (disable acknowledged), ``estop`` (the
     #: disable failed, an EStop was acknowledged), ``unconfirmed`` (neither was: only
     #: the card's watchdog stops it), ``not_enabled`` (no enable was ever sent)
@@ -167,7 +171,8 @@ class ControlLoop:
         frames: collector whose tap the card was opened with (for ``/can/*``).
         truth: ``seq -> dict | None`` ground truth of a simulated card.
         on_status: called every ``status_every`` cycles (live display).
-        estimator: state estimator (default backward differences, first-sample).
+        estimator: state estimator (default: the rig's ``[estimator]`` table, whose
+            default is the backward difference, first-sample).
         clock: monotonic clock in seconds.
         sleep: sleeps for the given number of seconds (tests pass a simulated clock's).
         backend: the backend's name, for messages (``no card answered ... on BACKEND``).
@@ -185,7 +190,7 @@ class ControlLoop:
         truth: Callable[[int], dict[str, Any] | None] | None = None,
         on_status: Callable[[LoopStatus], None] | None = None,
         status_every: int = 20,
-        estimator: BackwardDifference | None = None,
+        estimator: StateEstimator | None = None,
         clock: Callable[[], float] = time.monotonic,
         spin_s: float = 0.0003,
         sleep: Callable[[float], None] = time.sleep,
@@ -201,7 +206,7 @@ class ControlLoop:
         self.on_status = on_status
         self.status_every = max(1, status_every)
         self.period_s = rig.period_s
-        self.estimator = estimator or BackwardDifference(rig.period_s, rig.n_outputs)
+        self.estimator = estimator or estimator_for_rig(rig)
         self.safety = SafetyMonitor(rig)
         self.clock = clock
         self.spin_s = spin_s
@@ -562,7 +567,12 @@ class ControlLoop:
             lim = self.safety.limit(out.u)
             peer_s = card.peer_time_s
             card.command(k, lim.u)
+            self.estimator.command_applied(lim.u)
             u_held = lim.u
+            if out.internals.get("eta_bound_defined") is True:
+                summary.eta_bound_cycles += 1
+                if out.internals.get("eta_capped") is True:
+                    summary.eta_capped_cycles += 1
             t_done = clock()
             # The host's own work: an in-process simulated card handles the Command
             # inside command(); that is the card's time, not the host's.

@@ -189,9 +189,7 @@ def run_once(
             run_versions if run_versions is not None else versions(),
             git_rev if git_rev is not None else git_revision(),
         )
-        meta["estimator"] = json.dumps(
-            {"kind": "backward_difference", "history_init": loop.estimator.history_init}
-        )
+        meta["estimator"] = json.dumps(loop.estimator.describe())
         recorder.metadata("run", meta)
         if register_stop is not None:
             register_stop(loop.request_stop)
