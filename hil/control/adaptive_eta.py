@@ -199,6 +199,8 @@ class EtaStats:
         branch_15: defined cycles in branch (15) (η must be <= 0).
         median_abs_uncapped: median ``|eta_uncapped|`` over the defined cycles (adaptive:
             fraction x bound; fixed: η), or None.
+        median_abs_bound: median of the bound's magnitude ``|b|`` (the end of
+            ``eta_bound`` that is not 0) over the defined cycles, or None.
     """
 
     cycles: int
@@ -208,6 +210,7 @@ class EtaStats:
     branch_14: int
     branch_15: int
     median_abs_uncapped: float | None
+    median_abs_bound: float | None = None
 
     @property
     def capped_fraction(self) -> float | None:
@@ -227,6 +230,7 @@ def eta_statistics(messages: Iterable[Mapping[str, Any]]) -> EtaStats | None:
     """
     cycles = defined = capped = inside = b14 = b15 = 0
     unc: list[float] = []
+    bounds: list[float] = []
     for m in messages:
         if "eta" not in m:
             continue
@@ -242,7 +246,11 @@ def eta_statistics(messages: Iterable[Mapping[str, Any]]) -> EtaStats | None:
         value = m.get("eta_uncapped", m.get("eta"))
         if isinstance(value, int | float) and math.isfinite(value):
             unc.append(abs(float(value)))
+        bound = m.get("eta_bound")
+        if isinstance(bound, list | tuple) and len(bound) == 2:
+            bounds.append(max(abs(float(bound[0])), abs(float(bound[1]))))
     if not cycles:
         return None
     median = float(np.median(unc)) if unc else None
-    return EtaStats(cycles, defined, capped, inside, b14, b15, median)
+    median_b = float(np.median(bounds)) if bounds else None
+    return EtaStats(cycles, defined, capped, inside, b14, b15, median, median_b)

@@ -33,6 +33,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEFAULT_ACCEL_NOISE",
+    "DEFAULT_INPUT_NOISE",
     "ESTIMATOR_KINDS",
     "MIN_SAMPLE_PERIODS",
     "ON_GRID_TOLERANCE_S",
@@ -253,7 +254,9 @@ class FilteredDerivative:
 
 #: The observer's default process noise (``accel_noise``), per degree of freedom:
 #: cart m/s^2, then each angle rad/s^2. See docs/pidnnc.md ("Velocity estimates").
-DEFAULT_ACCEL_NOISE: Final = {"cart": 1.0, "angle": 10.0}
+DEFAULT_ACCEL_NOISE: Final = {"cart": 0.1, "angle": 1.0}
+#: The observer's default noise on the cart's acceleration against the command, m/s^2.
+DEFAULT_INPUT_NOISE: Final = 1.0
 
 
 def _positive_floats(name: str, value: Any, n: int) -> tuple[float, ...]:
@@ -283,6 +286,9 @@ class EstimatorConfig:
             :data:`DEFAULT_ACCEL_NOISE`. Observer only.
         measurement_noise: the observer's measurement noise per output, SI; None: the
             encoder's quantisation ``1 / (counts_per_unit sqrt(12))``. Observer only.
+        input_noise: the observer's noise on the cart's acceleration against the command,
+            m/s^2, entering through the model's B (>= 0); None:
+            :data:`DEFAULT_INPUT_NOISE`. Observer only.
 
     Raises:
         ConfigError: an unknown kind or history, a key the kind does not use, or an
@@ -294,6 +300,7 @@ class EstimatorConfig:
     cutoff_hz: float | None = None
     accel_noise: tuple[float, ...] | float | None = None
     measurement_noise: tuple[float, ...] | float | None = None
+    input_noise: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ESTIMATOR_KINDS:
@@ -313,7 +320,7 @@ class EstimatorConfig:
         elif self.cutoff_hz is not None:
             raise ConfigError(f"[estimator] cutoff_hz does not apply to kind {self.kind!r}")
         if self.kind != "observer":
-            for key in ("accel_noise", "measurement_noise"):
+            for key in ("accel_noise", "measurement_noise", "input_noise"):
                 if getattr(self, key) is not None:
                     raise ConfigError(f"[estimator] {key} does not apply to kind {self.kind!r}")
 
@@ -377,7 +384,17 @@ def make_estimator(
         noise = tuple(float(q) / math.sqrt(12.0) for q in resolution)
     else:
         raise ConfigError("[estimator] the observer needs measurement_noise or the encoders")
-    return KalmanObserver(design[0], design[1], period_s, accel, noise, config.history_init)
+    if config.input_noise is None:
+        u_noise = DEFAULT_INPUT_NOISE
+    else:
+        u_noise = float(config.input_noise)
+        if isinstance(config.input_noise, bool) or not (math.isfinite(u_noise) and u_noise >= 0):
+            raise ConfigError(
+                f"[estimator] input_noise must be a finite number >= 0, got {u_noise}"
+            )
+    return KalmanObserver(
+        design[0], design[1], period_s, accel, noise, config.history_init, u_noise
+    )
 
 
 def estimator_for_rig(rig: RigConfig, table: Mapping[str, Any] | None = None) -> StateEstimator:

@@ -60,6 +60,7 @@ def observer_gain(
     period_s: float,
     accel_noise: Sequence[float],
     measurement_noise: Sequence[float],
+    input_noise: float = 0.0,
 ) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.complex128]]:
     """Design the steady-state Kalman filter of the discretised design model.
 
@@ -70,6 +71,9 @@ def observer_gain(
         accel_noise: standard deviation of the white acceleration on each of the
             ``s = n/2`` degrees of freedom, SI (m/s^2, rad/s^2), > 0.
         measurement_noise: standard deviation of each position measurement, SI, > 0.
+        input_noise: standard deviation of the error of the cart's acceleration against
+            the command, m/s^2 (>= 0): it enters where u enters, through ``Bd``, so it
+            moves the angles as the model says a cart acceleration does.
 
     Returns:
         ``(Ad, Bd, M, eigenvalues)``: the ZOH model, the current-form gain ``M``
@@ -92,6 +96,8 @@ def observer_gain(
         raise ConfigError(f"observer: accel_noise and measurement_noise need {s} entries each")
     if not all(math.isfinite(v) and v > 0 for v in qa + rv):
         raise ConfigError(f"observer: noises must be finite and > 0, got {qa}, {rv}")
+    if not (math.isfinite(input_noise) and input_noise >= 0):
+        raise ConfigError(f"observer: input_noise must be finite and >= 0, got {input_noise}")
     if not (math.isfinite(period_s) and period_s > 0):
         raise ConfigError(f"observer: period_s must be finite and > 0, got {period_s}")
     ad, bd = _zoh(a, b, period_s)
@@ -102,6 +108,9 @@ def observer_gain(
         g[2 * j, j] = period_s**2 / 2.0
         g[2 * j + 1, j] = period_s
     qn = np.diag(np.square(qa))
+    if input_noise > 0:
+        g = np.hstack([g, bd])
+        qn = np.diag(np.square([*qa, input_noise]))
     rn = np.diag(np.square(rv))
     try:
         _l, p, _e = control.dlqe(ad, g, c, qn, rn)
@@ -125,6 +134,7 @@ class KalmanObserver:
         history_init: ``"first-sample"`` (the first estimate is ``[y(0), 0, ...]``,
             no velocity kick) or ``"zero"`` (the prior before the first sample is 0,
             like the paper's ``e(-1) = 0``).
+        input_noise: the cart's acceleration error against the command, m/s^2.
 
     Raises:
         ConfigError: see :func:`observer_gain`, or an unknown ``history_init``.
@@ -140,6 +150,7 @@ class KalmanObserver:
         accel_noise: Sequence[float],
         measurement_noise: Sequence[float],
         history_init: str = "first-sample",
+        input_noise: float = 0.0,
     ) -> None:
         if history_init not in ("first-sample", "zero"):
             raise ConfigError(f"observer: unknown history_init {history_init!r}")
@@ -149,8 +160,9 @@ class KalmanObserver:
         self.accel_noise = tuple(float(v) for v in accel_noise)
         self.measurement_noise = tuple(float(v) for v in measurement_noise)
         self.history_init = history_init
+        self.input_noise = float(input_noise)
         ad, bd, m, eig = observer_gain(
-            self._a, self._b, period_s, self.accel_noise, self.measurement_noise
+            self._a, self._b, period_s, self.accel_noise, self.measurement_noise, self.input_noise
         )
         self.n_outputs = self._a.shape[0] // 2
         self.Ad, self.Bd, self.M, self.eigenvalues = ad, bd, m, eig
@@ -218,6 +230,7 @@ class KalmanObserver:
         return {
             "kind": self.kind,
             "history_init": self.history_init,
+            "input_noise": self.input_noise,
             "accel_noise": list(self.accel_noise),
             "measurement_noise": list(self.measurement_noise),
             "gain": [[float(v) for v in row] for row in self.M],

@@ -106,10 +106,12 @@ def test_eta_statistics_counts_cycles() -> None:
             "eta_capped": True,
             "eta_in_bound": True,
             "eta_branch": "14",
+            "eta_bound": [0.0, 1000.0],
         },
         {
             "eta": -1.0,
             "eta_uncapped": -30.0,
+            "eta_bound": [-60.0, 0.0],
             "eta_bound_defined": True,
             "eta_capped": True,
             "eta_in_bound": True,
@@ -131,6 +133,7 @@ def test_eta_statistics_counts_cycles() -> None:
     assert (st.cycles, st.bound_defined, st.capped, st.in_bound) == (5, 4, 2, 3)
     assert (st.branch_14, st.branch_15) == (1, 3)
     assert st.median_abs_uncapped == pytest.approx(np.median([500.0, 30.0, 0.2, 0.5]))
+    assert st.median_abs_bound == pytest.approx(530.0)  # of 1000 and 60
     assert st.capped_fraction == pytest.approx(0.5)
     assert st.in_bound_fraction == pytest.approx(0.75)
     assert eta_statistics([{"x_hat": []}]) is None

@@ -114,6 +114,7 @@ def test_estimator_config_validation() -> None:
         ({"cutoff_hz": 20.0}, "does not apply"),
         ({"kind": "filtered_derivative", "cutoff_hz": 20.0, "accel_noise": 1.0}, "does not apply"),
         ({"history_init": "paper"}, "history_init"),
+        ({"input_noise": 1.0}, "does not apply"),
         ({"kind": "observer", "cuttoff_hz": 3.0}, "unknown key"),
     ]
     for table, match in bad:
@@ -126,6 +127,8 @@ def test_estimator_config_validation() -> None:
         estimator_for_rig(rig, {"kind": "observer", "accel_noise": [1.0, 2.0, 3.0]})
     with pytest.raises(ConfigError, match="> 0"):
         estimator_for_rig(rig, {"kind": "observer", "measurement_noise": 0.0})
+    with pytest.raises(ConfigError, match="input_noise"):
+        estimator_for_rig(rig, {"kind": "observer", "input_noise": -1.0})
 
 
 @pytest.mark.parametrize(
@@ -135,8 +138,9 @@ def test_estimator_config_validation() -> None:
         {"kind": "filtered_derivative", "cutoff_hz": 30.0, "history_init": "zero"},
         {"kind": "observer"},
         {"kind": "observer", "accel_noise": [0.5, 4.0], "measurement_noise": 1e-4},
+        {"kind": "observer", "input_noise": 0.0},
     ],
-    ids=["default", "filtered", "observer", "observer-tuned"],
+    ids=["default", "filtered", "observer", "observer-tuned", "observer-no-input-noise"],
 )
 def test_rig_estimators_rebuild_from_their_description(table: dict[str, object]) -> None:
     rig = load_rig("single")

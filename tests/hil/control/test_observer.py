@@ -45,25 +45,26 @@ def test_the_observer_converges_on_its_own_model(kind: str) -> None:
     x0 = np.zeros(n_states)
     x0[0::2] = 0.01
     x0[1::2] = 0.05  # velocities the first-sample prior (0) does not know
-    xs, us = _trajectory(obs, K, 400, x0)
+    xs, us = _trajectory(obs, K, 600, x0)
     err = []
-    for k in range(400):
+    for k in range(600):
         x_hat = obs.update(xs[k, 0::2])
         obs.command_applied(us[k])
         err.append(np.max(np.abs(x_hat[1::2] - xs[k, 1::2])))
         assert x_hat[0::2].tolist() == xs[k, 0::2].tolist()  # measured positions pass through
     assert err[0] == pytest.approx(0.05)
-    # The error decays with the observer's poles (slowest ~37 Hz): gone after 0.5 s.
-    assert max(err[100:]) < 1e-9
+    # The error decays with the observer's poles (slowest ~12 Hz): gone after 2 s.
+    assert max(err[400:]) < 1e-9
     assert all(abs(z) < 1 for z in obs.eigenvalues)
 
 
 def test_the_observer_filters_quantisation_better_than_a_difference() -> None:
     # The same model trajectory read through the preset's encoders (40000 counts/m,
-    # 1591.55 counts/rad): the observer's velocity error is a fraction of the difference's
-    # (here with a process noise that trusts the model more than the default does).
+    # 1591.55 counts/rad): the observer's angle-rate error is a fraction of the
+    # difference's. The cart's counts are fine (25 um) against its process noise, so there
+    # the observer follows the encoder about as closely as the difference does.
     rig = load_rig("single")
-    obs, K = _observer("single", accel_noise=[0.3, 1.0])
+    obs, K = _observer("single")
     x0 = np.array([0.02, 0.0, 0.01, 0.0])
     xs, us = _trajectory(obs, K, 1000, x0)
     counts = np.array([e.counts_per_unit for e in rig.encoders[:2]])
@@ -79,7 +80,8 @@ def test_the_observer_filters_quantisation_better_than_a_difference() -> None:
             e_bd.append(v_bd - xs[k, 1::2])
     rms_obs = np.sqrt(np.mean(np.square(e_obs), axis=0))
     rms_bd = np.sqrt(np.mean(np.square(e_bd), axis=0))
-    assert np.all(rms_obs < 0.5 * rms_bd), (rms_obs, rms_bd)
+    assert rms_obs[1] < 0.2 * rms_bd[1], (rms_obs, rms_bd)
+    assert rms_obs[0] < rms_bd[0], (rms_obs, rms_bd)
 
 
 def test_a_cart_step_gives_the_gain_times_the_step() -> None:
@@ -128,6 +130,7 @@ def test_describe_and_history() -> None:
     rig = load_rig("double")
     q = [1.0 / e.counts_per_unit / math.sqrt(12.0) for e in rig.encoders[:3]]
     assert d["measurement_noise"] == pytest.approx(q)
+    assert d["input_noise"] == 1.0 and d["accel_noise"] == [0.1, 1.0, 1.0]
     zero = estimator_for_rig(rig, {"kind": "observer", "history_init": "zero"})
     x = zero.update(np.array([0.01, 0.0, 0.0]))
     assert x[1] > 0  # the prior was 0: the first sample reads as motion
@@ -139,6 +142,8 @@ def test_observer_gain_errors() -> None:
         observer_gain(A, B, T, [1.0], [1e-4, 1e-4])
     with pytest.raises(ConfigError, match="> 0"):
         observer_gain(A, B, T, [1.0, -1.0], [1e-4, 1e-4])
+    with pytest.raises(ConfigError, match="input_noise"):
+        observer_gain(A, B, T, [1.0, 1.0], [1e-4, 1e-4], input_noise=math.nan)
     with pytest.raises(ConfigError, match="period_s"):
         observer_gain(A, B, 0.0, [1.0, 1.0], [1e-4, 1e-4])
     with pytest.raises(ConfigError, match="history_init"):
