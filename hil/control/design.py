@@ -97,6 +97,8 @@ def pidnnc_config(
 ) -> PidnncConfig:
     """The PIDNNC of the rig: initial weights from K, the rest from ``[pidnnc]``,
     then CLI overrides (``eta``, ``eta_mode``, any other field in ``overrides``).
+    ``d_input = "auto"`` (the default) is eq (3) on the errors with the ``[estimator]``
+    backward difference, and the estimator's velocities with any other estimator.
 
     Raises:
         ConfigError: an invalid ``[pidnnc]`` key or value.
@@ -111,6 +113,7 @@ def pidnnc_config(
         "weight_clamp",
         "w_eps",
         "history_init",
+        "d_input",
     }
     unknown = set(table) - allowed
     if unknown:
@@ -120,6 +123,13 @@ def pidnnc_config(
     if eta_mode is not None:
         table["eta_mode"] = eta_mode
     table.update(overrides or {})
+    if table.get("d_input", "auto") == "auto":
+        # The D node differentiates e itself (eq (3)) when the estimate is the same
+        # backward difference; with a filtered or model-based estimate it takes that.
+        kind = rig.table("estimator").get("kind", "backward_difference")
+        table["d_input"] = (
+            "error_difference" if kind == "backward_difference" else "velocity_estimate"
+        )
     if isinstance(table.get("nodes"), list):
         table["nodes"] = tuple(table["nodes"])
     weights = pidnnc_initial_weights(K, rig.period_s)

@@ -260,7 +260,9 @@ DEFAULT_INPUT_NOISE: Final = 1.0
 
 
 def _positive_floats(name: str, value: Any, n: int) -> tuple[float, ...]:
-    items = list(value) if isinstance(value, list | tuple) else [value] * n
+    items = list(value) if isinstance(value, list | tuple) else [value]
+    if len(items) == 1:
+        items *= n
     if len(items) != n:
         raise ConfigError(f"[estimator] {name} must have {n} entries, got {len(items)}")
     out: list[float] = []
@@ -281,8 +283,8 @@ class EstimatorConfig:
         history_init: ``first-sample`` (default, bumpless) or ``zero`` (``y(-1) = 0``).
         cutoff_hz: the filtered derivative's cutoff, Hz (required for that kind, else
             not allowed).
-        accel_noise: the observer's process noise per degree of freedom (one number for
-            all, or s numbers: m/s^2 for the cart, rad/s^2 for the angles); None:
+        accel_noise: the observer's process noise per degree of freedom (one number, or
+            one entry, for all, or s numbers: m/s^2 for the cart, rad/s^2 for the angles); None:
             :data:`DEFAULT_ACCEL_NOISE`. Observer only.
         measurement_noise: the observer's measurement noise per output, SI; None: the
             encoder's quantisation ``1 / (counts_per_unit sqrt(12))``. Observer only.

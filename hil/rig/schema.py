@@ -211,6 +211,48 @@ RIG_SCHEMA: Final = Table(
                     doc="u(-1), e(-1), w3(-1), y(-1): the paper's zeros, or bumpless "
                     "(the presets: `first-sample`)",
                 ),
+                "d_input": Choice(
+                    ("auto", "error_difference", "velocity_estimate"),
+                    default="auto",
+                    doc="what the D node differentiates: eq (3) on the errors, or the "
+                    "`[estimator]`'s velocities; `auto`: (3) with the backward difference, "
+                    "else the estimate",
+                ),
+            },
+            required=False,
+        ),
+        "estimator": Table(
+            {
+                "kind": Choice(
+                    ("backward_difference", "filtered_derivative", "observer"),
+                    default="backward_difference",
+                    doc="the velocity estimate (docs/pidnnc.md)",
+                ),
+                "history_init": Choice(
+                    ("first-sample", "zero"), default="first-sample", doc="y(-1): y(0) or 0"
+                ),
+                "cutoff_hz": Num(
+                    0.0, 1.0e4, "Hz", lo_open=True, required=False, doc="filtered_derivative"
+                ),
+                "input_noise": Num(
+                    0.0, 1.0e4, "m/s^2", default=1.0, doc="observer: cart acceleration error"
+                ),
+                "accel_noise": Array(
+                    Num(0.0, 1.0e4, lo_open=True),
+                    1,
+                    3,
+                    required=False,
+                    length_text="one, or one per output",
+                    doc="observer: per-DOF process noise (m/s^2, rad/s^2); default 0.1, 1",
+                ),
+                "measurement_noise": Array(
+                    Num(0.0, 1.0, lo_open=True),
+                    1,
+                    3,
+                    required=False,
+                    length_text="one, or one per output",
+                    doc="observer: per-output noise (m, rad); default the quantisation",
+                ),
             },
             required=False,
         ),

@@ -280,6 +280,7 @@ def _cross_checks(doc: Mapping[str, Any], w: _Walker) -> None:
         )
 
     _rk4_stiffness_check(doc, w, rk4_hz)
+    _estimator_check(doc, w, n_out)
 
     safety = doc["safety"]
     periods = safety.get("feedback_timeout_periods", default("safety", "feedback_timeout_periods"))
@@ -343,6 +344,42 @@ def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> N
             ("plant",),
             ("servo", "velocity_gain_Ns_per_m"),
         )
+
+
+def _estimator_check(doc: Mapping[str, Any], w: _Walker, n_out: int) -> None:
+    """``[estimator]``: each kind's keys, and the observer's arrays one per output."""
+    est = doc.get("estimator")
+    if est is None:
+        return
+    kind = est.get("kind", default("estimator", "kind"))
+    own = {
+        "backward_difference": set(),
+        "filtered_derivative": {"cutoff_hz"},
+        "observer": {"input_noise", "accel_noise", "measurement_noise"},
+    }[kind]
+    for key in ("cutoff_hz", "input_noise", "accel_noise", "measurement_noise"):
+        if key in est and key not in own:
+            raise w.fail(
+                f"[estimator] {key}",
+                f"does not apply to kind = {kind!r}",
+                ("estimator", key),
+                ("estimator", "kind"),
+            )
+    if kind == "filtered_derivative" and "cutoff_hz" not in est:
+        raise w.fail(
+            "[estimator] cutoff_hz",
+            "is required with kind = 'filtered_derivative'",
+            ("estimator", "cutoff_hz"),
+            ("estimator", "kind"),
+        )
+    for key in ("accel_noise", "measurement_noise"):
+        if key in est and len(est[key]) not in (1, n_out):
+            raise w.fail(
+                f"[estimator] {key}",
+                f"must have 1 or {n_out} entries (one per output), got {len(est[key])}",
+                ("estimator", key),
+                ("rig", "kind"),
+            )
 
 
 def validate(doc: Any, source: str) -> None:

@@ -21,7 +21,7 @@ from hil.control.estimator import (
     make_estimator,
 )
 from hil.errors import ConfigError
-from hil.rig.config import load_rig
+from hil.rig.config import load_rig, with_assignments
 
 T = 0.005
 
@@ -161,3 +161,40 @@ def test_an_absent_table_is_the_paper_backward_difference() -> None:
     est = estimator_for_rig(load_rig("double"))
     assert isinstance(est, BackwardDifference)
     assert est.history_init == "first-sample" and est.n_outputs == 3
+
+
+@pytest.mark.parametrize(
+    ("assignments", "match"),
+    [
+        ([("estimator.kind", "kalman")], "must be one of"),
+        ([("estimator.kind", "filtered_derivative")], "cutoff_hz is required"),
+        ([("estimator.cutoff_hz", 20.0)], "does not apply to kind = 'backward_difference'"),
+        (
+            [("estimator.kind", "filtered_derivative"), ("estimator.cutoff_hz", 0.0)],
+            r"must be in \(0, 10000\] Hz",
+        ),
+        ([("estimator.kind", "observer"), ("estimator.accel_noise", [1.0, 2.0, 3.0])], "1 or 2"),
+        ([("estimator.kind", "observer"), ("estimator.input_noise", -1.0)], "must be in"),
+        ([("estimator.kind", "observer"), ("estimator.cutof_hz", 1.0)], "did you mean"),
+        ([("pidnnc.d_input", "estimate")], "must be one of"),
+    ],
+)
+def test_the_rig_file_checks_the_estimator_table(
+    assignments: list[tuple[str, object]], match: str
+) -> None:
+    with pytest.raises(ConfigError, match=match):
+        with_assignments(load_rig("single"), assignments)
+
+
+def test_a_valid_estimator_table_is_accepted() -> None:
+    rig = with_assignments(
+        load_rig("double"),
+        [
+            ("estimator.kind", "observer"),
+            ("estimator.accel_noise", [0.2]),
+            ("estimator.measurement_noise", [1e-5, 1e-4, 1e-4]),
+        ],
+    )
+    est = estimator_for_rig(rig)
+    assert est.describe()["accel_noise"] == [0.2, 0.2, 0.2]
+    assert est.describe()["measurement_noise"] == [1e-5, 1e-4, 1e-4]

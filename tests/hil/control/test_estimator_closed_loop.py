@@ -23,7 +23,7 @@ ESTIMATORS: dict[str, tuple[tuple[str, Any], ...]] = {
 
 
 @pytest.mark.parametrize("kind", list(ESTIMATORS))
-@pytest.mark.parametrize("controller", ["lqr"])
+@pytest.mark.parametrize("controller", ["lqr", "pidnnc"])
 def test_each_estimator_balances_and_is_in_the_metadata(
     tmp_path: Path, kind: str, controller: str
 ) -> None:
@@ -42,6 +42,12 @@ def test_each_estimator_balances_and_is_in_the_metadata(
     log = read_run(tmp_path / "run.mcap")
     meta = json.loads(log.metadata["run"]["estimator"])
     assert meta["kind"] == kind
+    if controller == "pidnnc":
+        # d_input = "auto": eq (3) on the errors with the backward difference, else the estimate
+        d_input = json.loads(log.metadata["run"]["controller"])["d_input"]
+        assert d_input == (
+            "error_difference" if kind == "backward_difference" else "velocity_estimate"
+        )
     theta = np.array([m["y"][1] for m in log.messages_by_topic["/feedback"]])
     assert np.max(np.abs(theta[-200:])) < 0.01  # balanced for the last second
     u = np.array([m["u"] for m in log.messages_by_topic["/command"]])
