@@ -101,16 +101,34 @@ def experiment() -> None:
     help="Where the reports and figures go.",
 )
 @click.option("--quick", is_flag=True, help="Short runs (a smoke test, not the real figures).")
-def experiment_paper(out_dir: Path, quick: bool) -> None:
+@click.option(
+    "--keep-logs",
+    is_flag=True,
+    help="Keep every run's MCAP log and the scenario rig files in OUT/runs "
+    "(about 11 MB per 30 s run); by default they go to a temporary directory that is deleted.",
+)
+def experiment_paper(out_dir: Path, quick: bool, keep_logs: bool) -> None:
     """Reproduce the paper's Fig. 3 and Fig. 6 comparisons and sweep eta.
 
-    Writes OUT/paper-reproduction.md, OUT/paper-gains.md and OUT/figures/*.png.
+    Writes OUT/paper-reproduction.md, OUT/paper-gains.md and OUT/figures/*.png; with
+    --keep-logs also OUT/runs/*.mcap (one per run) and the scenario rig files.
     """
+    import tempfile
+
     from hil.campaigns.experiments import run_paper_experiments
 
     with errors_to_exit():
-        path = run_paper_experiments(out_dir, quick, generator="hil experiment paper")
-        click.echo(f"wrote {path}")
+        if keep_logs:
+            path = run_paper_experiments(
+                out_dir, quick, runs_dir=out_dir / "runs", generator="hil experiment paper"
+            )
+            click.echo(f"wrote {path} (run logs in {out_dir / 'runs'})")
+        else:
+            with tempfile.TemporaryDirectory(prefix="hil-paper-runs-") as tmp:
+                path = run_paper_experiments(
+                    out_dir, quick, runs_dir=Path(tmp), generator="hil experiment paper"
+                )
+            click.echo(f"wrote {path}")
 
 
 def _register_subcommands() -> None:

@@ -35,8 +35,10 @@ from hil.errors import ConfigError
 
 __all__ = [
     "DEFAULT_EPSILON",
+    "CapDerivation",
     "EtaStats",
     "WeightMargin",
+    "derive_cap",
     "derived_eta_max",
     "drift_exposure",
     "eta_statistics",
@@ -171,6 +173,50 @@ def derived_eta_max(
     if not x > 0.0:
         raise ConfigError("derived_eta_max: the errors are all zero; no drift to bound")
     return epsilon * margin.box_radius / x
+
+
+@dataclass(frozen=True)
+class CapDerivation:
+    """The adaptive cap of a rig, from its design model and a run's errors.
+
+    Attributes:
+        margin: the weights' margin on the design model (:func:`weight_margin`).
+        exposure: ``X_j`` of the run's errors (:func:`drift_exposure`), one per output.
+        cycles: how many cycles the errors cover.
+        epsilon: the share of the box margin the worst-case drift may use.
+        eta_max: ``epsilon r_box / max_j X_j``.
+        rounded: ``eta_max`` rounded down to 1, 2 or 5 times a power of ten (the default).
+    """
+
+    margin: WeightMargin
+    exposure: tuple[float, ...]
+    cycles: int
+    epsilon: float
+    eta_max: float
+    rounded: float
+
+
+def derive_cap(
+    Ad: npt.ArrayLike,
+    Bd: npt.ArrayLike,
+    K: Sequence[float],
+    period_s: float,
+    errors: npt.ArrayLike,
+    epsilon: float = DEFAULT_EPSILON,
+) -> CapDerivation:
+    """The cap of :func:`derived_eta_max` for the design ``(Ad, Bd, K)`` and ``errors``
+    (``(N, s)``, e.g. a run of the LQR the weights were taught by).
+
+    Raises:
+        ConfigError: see :func:`weight_margin` and :func:`derived_eta_max`.
+    """
+    margin = weight_margin(Ad, Bd, K, period_s)
+    e = np.atleast_2d(np.asarray(errors, dtype=np.float64))
+    x = drift_exposure(e)
+    cap = derived_eta_max(margin, x, epsilon)
+    return CapDerivation(
+        margin, tuple(float(v) for v in x), int(e.shape[0]), epsilon, cap, round_down_125(cap)
+    )
 
 
 def round_down_125(value: float) -> float:

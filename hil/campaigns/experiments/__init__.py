@@ -16,6 +16,8 @@ The modules, none importing a module listed after it:
   figures;
 * :mod:`~hil.campaigns.experiments.scenarios`: the scenario rigs, :func:`run_scenario`
   and the set of runs behind the figures;
+* :mod:`~hil.campaigns.experiments.studies`: the adaptive-η runs with the cap derived
+  from the weights' margin, and the velocity-estimate comparison (issue #15);
 * :mod:`~hil.campaigns.experiments.gains`: :func:`paper_gain_analysis`, the closed-loop
   eigenvalues of the paper's K and of its sign/unit variants on a rig;
 * :mod:`~hil.campaigns.experiments.figures`: the PNG figures;

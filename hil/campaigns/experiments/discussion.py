@@ -1,9 +1,11 @@
 """The facts behind the discussion of ``paper-reproduction.md``, computed from the runs.
 
 :func:`rig_discussions` compares, on each rig, the PIDNNC at the paper's η and at η* with
-the LQR, summarises the η sweep, the long run and the fine-encoder runs. The words are in
-``templates/_discussion.md.j2``; this module only decides what is true (which is larger,
-which η first has an effect, whether the PIDNNC beats the LQR).
+the LQR, summarises the η sweep, the long run and the fine-encoder runs; :func:`rig_study`
+gathers the adaptive-η and velocity-estimate studies. The words are in
+``templates/_discussion.md.j2`` and ``templates/_studies.md.j2``; this module only decides
+what is true (which is larger, which η first has an effect, whether the PIDNNC beats the
+LQR, which cap first loses the rig).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from typing import Literal
 
 import numpy as np
 
+from hil.campaigns.experiments.formatting import fmt_eta
 from hil.campaigns.experiments.metrics import steady_state_offset
 from hil.campaigns.experiments.scenarios import Results, ScenarioRun
 from hil.campaigns.experiments.settings import (
@@ -22,6 +25,7 @@ from hil.campaigns.experiments.settings import (
     RECOVERY_BAND_M,
     Kind,
 )
+from hil.control.adaptive_eta import CapDerivation
 
 #: A long run's P weights "kept drifting" when they moved by more than this fraction between
 #: the end of a normal run and the end of the long run (the template says "5 %").
@@ -280,3 +284,127 @@ def rig_discussions(res: Results) -> list[RigDiscussion]:
     """:func:`rig_discussion` of the single and the double rig, in that order."""
     kinds: tuple[Kind, ...] = ("single", "double")
     return [rig_discussion(res, kind) for kind in kinds]
+
+
+# --- the studies of issue #15 ---------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EstimatorRow:
+    """One row of the velocity-estimate table: a controller with one estimate.
+
+    Attributes:
+        estimator: the ``[estimator] kind``.
+        controller: the controller's label (``LQR``, ``PIDNNC η = ...``).
+        quiet: the run without disturbance (steady offset, chatter, angles).
+        pulse: the run with the pulse (peak, recovery).
+    """
+
+    estimator: str
+    controller: str
+    quiet: ScenarioRun
+    pulse: ScenarioRun
+
+
+@dataclass(frozen=True)
+class RigStudy:
+    """The facts of the adaptive-η and velocity-estimate studies on one rig.
+
+    Attributes:
+        kind: ``"single"`` or ``"double"``.
+        names: the output names (x, angles).
+        cap: the derived cap (``Results.caps``).
+        preset_cap: the preset's ``[pidnnc] eta_max`` (None: not set).
+        adaptive: the adaptive runs (``Results.adaptive``), pulse runs first.
+        first_unstable_cap: the smallest cap whose run at fraction 0.5 with the pulse
+            stopped on a safety event (None: none did).
+        largest_stable_cap: the largest cap whose run at fraction 0.5 completed (None).
+        in_bound_positive: (min, max) share of the defined cycles whose fixed η > 0 was
+            inside (14)/(15), over the sweep (None: no such run).
+        in_bound_negative: the same for η < 0.
+        in_bound_stopped: (min, max) of that share over the sweep runs that stopped (None).
+        median_bound: (min, max) of the sweep runs' median |b| (None).
+        max_stable_eta: the largest |η| of a completed sweep run (None).
+        lqr_quiet: the LQR without disturbance (its angles).
+        best_quiet: the PIDNNC at η* without disturbance.
+        estimators: the rows of the velocity-estimate table.
+    """
+
+    kind: str
+    names: tuple[str, ...]
+    cap: CapDerivation
+    preset_cap: float | None
+    adaptive: list[ScenarioRun]
+    first_unstable_cap: float | None
+    largest_stable_cap: float | None
+    in_bound_positive: tuple[float, float] | None
+    in_bound_negative: tuple[float, float] | None
+    in_bound_stopped: tuple[float, float] | None
+    median_bound: tuple[float, float] | None
+    max_stable_eta: float | None
+    lqr_quiet: ScenarioRun
+    best_quiet: ScenarioRun
+    estimators: list[EstimatorRow]
+
+
+def _span(values: Sequence[float]) -> tuple[float, float] | None:
+    return (min(values), max(values)) if values else None
+
+
+def _in_bound(runs: Sequence[ScenarioRun]) -> list[float]:
+    out = []
+    for r in runs:
+        st = r.metrics.eta_stats
+        if st is not None and st.in_bound_fraction is not None:
+            out.append(st.in_bound_fraction)
+    return out
+
+
+def rig_study(res: Results, kind: Kind, preset_cap: float | None) -> RigStudy:
+    """The :class:`RigStudy` of ``kind`` (``res`` has run the studies)."""
+    sweep = res.sweeps[kind]
+    half = [r for r in res.adaptive[kind] if r.scenario.pulse is not None]
+    half = sorted(
+        (r for r in half if r.scenario.adaptive_fraction == 0.5),
+        key=lambda r: r.scenario.eta_max or 0.0,
+    )
+    unstable = [r.scenario.eta_max for r in half if not r.metrics.completed]
+    stable = [r.scenario.eta_max for r in half if r.metrics.completed]
+    bounds = [
+        st.median_abs_bound
+        for r in sweep
+        if (st := r.metrics.eta_stats) is not None and st.median_abs_bound is not None
+    ]
+    rows: list[EstimatorRow] = []
+    runs = res.estimators[kind]
+    for quiet in (r for r in runs if r.scenario.pulse is None):
+        pulse = next(
+            r
+            for r in runs
+            if r.scenario.pulse is not None
+            and r.scenario.estimator == quiet.scenario.estimator
+            and r.scenario.controller == quiet.scenario.controller
+        )
+        eta = quiet.scenario.eta
+        label = "LQR" if quiet.scenario.controller == "lqr" else f"PIDNNC η = {fmt_eta(eta)}"
+        rows.append(EstimatorRow(quiet.scenario.estimator, label, quiet, pulse))
+    fig = "3a" if kind == "single" else "6a"
+    return RigStudy(
+        kind=kind,
+        names=tuple(res.rigs[kind].output_names),
+        cap=res.caps[kind],
+        preset_cap=preset_cap,
+        adaptive=sorted(res.adaptive[kind], key=lambda r: r.scenario.pulse is None),
+        first_unstable_cap=min((c for c in unstable if c is not None), default=None),
+        largest_stable_cap=max((c for c in stable if c is not None), default=None),
+        in_bound_positive=_span(_in_bound([r for r in sweep if (r.scenario.eta or 0) > 0])),
+        in_bound_negative=_span(_in_bound([r for r in sweep if (r.scenario.eta or 0) < 0])),
+        in_bound_stopped=_span(_in_bound([r for r in sweep if not r.metrics.completed])),
+        median_bound=_span(bounds),
+        max_stable_eta=max(
+            (abs(r.scenario.eta or 0.0) for r in sweep if r.metrics.completed), default=None
+        ),
+        lqr_quiet=res.figures[fig][0],
+        best_quiet=res.figures[fig][2],
+        estimators=rows,
+    )

@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.campaigns.experiments.settings import RECOVERY_BAND_M, Pulse
+from hil.control.adaptive_eta import EtaStats, eta_statistics
 from hil.control.loop import ROUTINE_EVENTS
 from hil.errors import ConfigError
 from hil.runlog.mcap_read import RunLog
@@ -46,6 +47,12 @@ class RunMetrics:
         max_rel_weight_change: max over active weights of ``|w - w(0)| / |w(0)|``.
         learning_active_fraction: fraction of the steady-window cycles with ``p != 0``
             (a weight update happens only then); None for the LQR.
+        rms_theta_true_rad: RMS of each *true* link angle (``/sim/truth``) from
+            ``settle_s`` on, rad; None without ground truth. The measured angles above
+            carry the encoders' zero errors and quantisation.
+        chatter_mps2: RMS of the change of the command between cycles, ``Δu``, over the
+            steady window, m/s^2 (the encoder's quantisation shows here).
+        eta_stats: Theorem 1 and the learning rate over the run (PIDNNC only).
     """
 
     duration_s: float
@@ -63,6 +70,9 @@ class RunMetrics:
     final_weights: tuple[tuple[float, ...], ...] | None = None
     max_rel_weight_change: float | None = None
     learning_active_fraction: float | None = None
+    rms_theta_true_rad: tuple[float, ...] | None = None
+    chatter_mps2: float | None = None
+    eta_stats: EtaStats | None = None
 
     @property
     def safety_event(self) -> bool:
@@ -157,6 +167,28 @@ def _weights(rows: Any) -> tuple[tuple[float, ...], ...]:
     return tuple(tuple(float(v) for v in row) for row in rows)
 
 
+def _true_angle_rms(runlog: RunLog, settle_s: float) -> tuple[float, ...] | None:
+    """RMS of each link angle of ``/sim/truth`` from ``settle_s`` on (None: no truth)."""
+    truth = [m for m in runlog.topic("/sim/truth") if isinstance(m.get("theta_rad"), list)]
+    if not truth:
+        return None
+    t = np.array([float(m["t"]) for m in truth])
+    theta = np.array([[float(v) for v in m["theta_rad"]] for m in truth])
+    later = t >= settle_s
+    return tuple(rms(theta[later, j]) for j in range(theta.shape[1]))
+
+
+def _chatter(runlog: RunLog, steady_window_s: float) -> float | None:
+    """RMS of ``Δu`` between consecutive commands over the last ``steady_window_s``."""
+    cmd = runlog.topic("/command")
+    if len(cmd) < 3:
+        return None
+    t = np.array([float(m["t"]) for m in cmd])
+    u = np.array([float(m["u"]) for m in cmd])
+    sel = t >= t[-1] - steady_window_s - 1e-12
+    return rms(np.diff(u[sel])) if sel.sum() > 1 else None
+
+
 def metrics_from_log(
     runlog: RunLog,
     *,
@@ -222,6 +254,9 @@ def metrics_from_log(
         csel = t_ctl >= t_ctl[-1] - steady_window_s - 1e-12
         active = float(np.mean(p[csel] != 0.0))
     return RunMetrics(
+        rms_theta_true_rad=_true_angle_rms(runlog, settle_s),
+        chatter_mps2=_chatter(runlog, steady_window_s),
+        eta_stats=eta_statistics(ctl),
         duration_s=float(t[-1]),
         completed=bool(completed),
         steady_offset_m=x_ss,

@@ -19,6 +19,7 @@ from hil.campaigns.experiments.report import (
 )
 from hil.campaigns.experiments.scenarios import Runner, run_all
 from hil.campaigns.experiments.settings import ExperimentSettings, Kind
+from hil.campaigns.experiments.studies import run_adaptive, run_estimators
 from hil.errors import ConfigError
 from hil.rig.config import load_rig
 
@@ -66,6 +67,8 @@ def run_paper_experiments(
     for kind in kinds:
         runner.prepare(kind)
     res = run_all(runner, settings)
+    run_adaptive(runner, res)
+    run_estimators(runner, res)
     write_figures(res, out_dir / "figures")
     gains_md = render_gains_report(
         {"single": load_rig("single"), "double": load_rig("double")},

@@ -19,7 +19,7 @@ from typing import Any
 
 import jinja2
 
-from hil.campaigns.experiments.discussion import relation, rig_discussions
+from hil.campaigns.experiments.discussion import relation, rig_discussions, rig_study
 from hil.campaigns.experiments.formatting import (
     eig_list,
     fmt_eta,
@@ -37,13 +37,15 @@ from hil.campaigns.experiments.gains import (
 from hil.campaigns.experiments.scenarios import Results, ScenarioRun, all_runs
 from hil.campaigns.experiments.settings import (
     EFFECT_THRESHOLD_M,
+    ESTIMATOR_LABELS,
+    FILTER_CUTOFF_HZ,
     FINE_ENCODER_SCALE,
     PAPER_ETA,
     PAPER_FIGURES,
     RECOVERY_BAND_M,
 )
 from hil.control.design import design_matrices, lqr_design
-from hil.rig.config import RigConfig
+from hil.rig.config import RigConfig, load_rig
 
 #: The command named in the documents' header line when the caller names none.
 DEFAULT_GENERATOR = "python tools/reproduce_paper.py"
@@ -81,6 +83,8 @@ def _environment() -> jinja2.Environment:
         effect_threshold_mm=EFFECT_THRESHOLD_M * 1e3,
         recovery_band_mm=RECOVERY_BAND_M * 1e3,
         fine_encoder_scale=FINE_ENCODER_SCALE,
+        estimator_labels=ESTIMATOR_LABELS,
+        filter_cutoff_hz=FILTER_CUTOFF_HZ,
     )
     return env
 
@@ -103,6 +107,11 @@ def _paper_cells(kind: str, with_values: bool) -> dict[str, str]:
 
 def _link_masses_kg(links: Sequence[Mapping[str, Any]]) -> list[float]:
     return [float(link["mass_kg"]) for link in links]
+
+
+def _preset_cap(kind: str) -> float | None:
+    value = load_rig(kind).table("pidnnc").get("eta_max")
+    return float(value) if isinstance(value, int | float) else None
 
 
 def render_reproduction(
@@ -149,6 +158,9 @@ def render_reproduction(
         paper_cells=_paper_cells,
         sweep_tables=sweep_tables,
         rig_discussions=rig_discussions(res),
+        studies=[rig_study(res, kind, _preset_cap(kind)) for kind in ("single", "double")]
+        if res.adaptive and res.estimators
+        else [],
     )
     return text.rstrip() + "\n"
 

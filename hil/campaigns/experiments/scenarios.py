@@ -26,6 +26,8 @@ import numpy.typing as npt
 from hil.campaigns.experiments.formatting import fmt_eta
 from hil.campaigns.experiments.metrics import RunMetrics, metrics_from_log
 from hil.campaigns.experiments.settings import (
+    ESTIMATOR_LABELS,
+    ESTIMATOR_SETUPS,
     FINE_ENCODER_SCALE,
     PAPER_ETA,
     PAPER_FIGURES,
@@ -33,6 +35,7 @@ from hil.campaigns.experiments.settings import (
     Kind,
     Pulse,
 )
+from hil.control.adaptive_eta import CapDerivation
 from hil.control.design import lqr_design
 from hil.errors import ConfigError
 from hil.rig.config import RigConfig, dump_toml, load_rig, parse_rig
@@ -84,6 +87,11 @@ class Scenario:
         rig: ``"scenario"`` (the biased rig of :func:`scenario_rig_tables`), ``"fine"``
             (the same with :data:`FINE_ENCODER_SCALE` times finer encoders) or
             ``"preset"`` (the unmodified preset).
+        eta_mode: the PIDNNC's ``fixed`` η (``eta``) or ``adaptive`` (Theorem 1, capped at
+            ``eta_max``, ``adaptive_fraction`` of the bound).
+        eta_max: the adaptive cap (``[pidnnc] eta_max``; None: the rig's).
+        adaptive_fraction: the adaptive fraction (None: the rig's).
+        estimator: the velocity estimate, a key of :data:`ESTIMATOR_SETUPS`.
     """
 
     kind: Kind
@@ -94,12 +102,34 @@ class Scenario:
     initial_angle_rad: float = 0.02
     gains: Literal["designed", "paper"] = "designed"
     rig: Literal["scenario", "preset", "fine"] = "scenario"
+    eta_mode: Literal["fixed", "adaptive"] = "fixed"
+    eta_max: float | None = None
+    adaptive_fraction: float | None = None
+    estimator: str = "backward_difference"
 
     @property
     def label(self) -> str:
         """Legend label."""
-        name = "LQR" if self.controller == "lqr" else f"PIDNNC η = {fmt_eta(self.eta)}"
+        if self.controller == "lqr":
+            name = "LQR"
+        elif self.eta_mode == "adaptive":
+            cap = "rig's" if self.eta_max is None else fmt_eta(self.eta_max)
+            frac = "" if self.adaptive_fraction is None else f", f = {self.adaptive_fraction:g}"
+            name = f"PIDNNC adaptive η (η_max = {cap}{frac})"
+        else:
+            name = f"PIDNNC η = {fmt_eta(self.eta)}"
+        if self.estimator != "backward_difference":
+            name += f", {ESTIMATOR_LABELS[self.estimator]}"
         return name + (" (paper K)" if self.gains == "paper" else "")
+
+    def assignments(self) -> tuple[tuple[str, object], ...]:
+        """The ``--set`` overrides of the rig this scenario needs (estimator, adaptive η)."""
+        out = list(ESTIMATOR_SETUPS[self.estimator])
+        if self.eta_max is not None:
+            out.append(("pidnnc.eta_max", self.eta_max))
+        if self.adaptive_fraction is not None:
+            out.append(("pidnnc.adaptive_fraction", self.adaptive_fraction))
+        return tuple(out)
 
     @property
     def stem(self) -> str:
@@ -107,6 +137,14 @@ class Scenario:
         parts: list[str] = [self.kind, self.rig, self.controller, self.gains]
         if self.eta is not None:
             parts.append(f"eta{self.eta:+.0e}".replace("+", "p").replace("-", "m"))
+        if self.eta_mode == "adaptive":
+            parts.append("adaptive")
+            if self.eta_max is not None:
+                parts.append(f"cap{self.eta_max:.0e}".replace("+", "p").replace("-", "m"))
+            if self.adaptive_fraction is not None:
+                parts.append(f"f{self.adaptive_fraction:g}")
+        if self.estimator != "backward_difference":
+            parts.append(self.estimator)
         if self.pulse is not None:
             parts.append(f"{self.pulse.target}{self.pulse.force_N:g}N")
         parts.append(f"{self.duration_s:g}s")
@@ -124,6 +162,9 @@ class ScenarioRun:
         t_s: feedback times, s.
         y: outputs per sample (x, angles), SI.
         w2: PIDNNC proportional-row weights per sample (None for the LQR).
+        theta_true: the true link angles per ``/sim/truth`` sample (rad), at ``t_s``'s
+            cycles (None without ground truth).
+        u: the command per cycle (``/command`` u, after the limits), m/s^2.
     """
 
     scenario: Scenario
@@ -132,6 +173,8 @@ class ScenarioRun:
     t_s: npt.NDArray[np.float64]
     y: npt.NDArray[np.float64]
     w2: npt.NDArray[np.float64] | None = None
+    theta_true: npt.NDArray[np.float64] | None = None
+    u: npt.NDArray[np.float64] | None = None
 
 
 # --- the scenario rigs ----------------------------------------------------------------
@@ -285,9 +328,10 @@ def run_scenario(
         initial_angle_rad=scenario.initial_angle_rad,
         seed=settings.seed,
         eta=scenario.eta,
-        eta_mode="fixed" if scenario.controller == "pidnnc" else None,
+        eta_mode=scenario.eta_mode if scenario.controller == "pidnnc" else None,
         gains=scenario.gains,
         sim_options=_sim_options(scenario.pulse),
+        assignments=scenario.assignments(),
     )
     result = run_once(opts)
     if result.error is not None:
@@ -305,7 +349,24 @@ def run_scenario(
     y = np.array([[float(v) for v in m["y"]] for m in fb])
     ctl = runlog.topic("/controller")
     w2 = np.array([[float(v) for v in m["w"][1]] for m in ctl]) if ctl and "w" in ctl[0] else None
-    return ScenarioRun(scenario=scenario, mcap_path=path, metrics=metrics, t_s=t, y=y, w2=w2)
+    by_k = {m["k"]: m["theta_rad"] for m in runlog.topic("/sim/truth") if "theta_rad" in m}
+    ks = [m["k"] for m in fb]
+    theta_true = (
+        np.array([[float(v) for v in by_k[k]] for k in ks])
+        if by_k and all(k in by_k for k in ks)
+        else None
+    )
+    u = np.array([float(m["u"]) for m in runlog.topic("/command")])
+    return ScenarioRun(
+        scenario=scenario,
+        mcap_path=path,
+        metrics=metrics,
+        t_s=t,
+        y=y,
+        w2=w2,
+        theta_true=theta_true,
+        u=u,
+    )
 
 
 class Runner:
@@ -394,6 +455,10 @@ class Results:
         fine_runs: LQR and PIDNNC at η* with finer encoders, by kind.
         figure_files: figure key (and ``"sweep"``, ``"weights"``) to the PNG's path
             relative to the documents (filled by ``figures.write_figures``).
+        caps: the adaptive cap derived for each scenario rig (``studies.run_adaptive``).
+        adaptive: the adaptive-η runs, by kind (``studies.run_adaptive``).
+        estimators: the velocity-estimate comparison runs, by kind
+            (``studies.run_estimators``).
     """
 
     settings: ExperimentSettings
@@ -407,6 +472,9 @@ class Results:
     paper_k_runs: dict[str, ScenarioRun] = field(default_factory=dict)
     fine_runs: dict[str, tuple[ScenarioRun, ScenarioRun]] = field(default_factory=dict)
     figure_files: dict[str, str] = field(default_factory=dict)
+    caps: dict[str, CapDerivation] = field(default_factory=dict)
+    adaptive: dict[str, list[ScenarioRun]] = field(default_factory=dict)
+    estimators: dict[str, list[ScenarioRun]] = field(default_factory=dict)
 
 
 def choose_eta(runs: Sequence[ScenarioRun]) -> float:
@@ -483,6 +551,8 @@ def all_runs(res: Results) -> Iterator[ScenarioRun]:
         *res.figures.values(),
         *res.sweeps.values(),
         res.long_runs.values(),
+        *res.adaptive.values(),
+        *res.estimators.values(),
         res.paper_k_runs.values(),
         [r for pair in res.fine_runs.values() for r in pair],
         [res.cart_pulse] if res.cart_pulse is not None else [],

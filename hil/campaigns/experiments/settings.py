@@ -35,6 +35,27 @@ PAPER_FIGURES: Mapping[str, Mapping[str, float]] = {
 
 Kind = Literal["single", "double"]
 
+#: The filtered derivative's cutoff in the estimator comparison, Hz.
+FILTER_CUTOFF_HZ = 20.0
+
+#: The velocity estimates compared (``[estimator]`` settings, as ``--set`` paths), by name;
+#: the observer with its defaults (docs/pidnnc.md, "Velocity estimates").
+ESTIMATOR_SETUPS: Mapping[str, tuple[tuple[str, object], ...]] = {
+    "backward_difference": (),
+    "filtered_derivative": (
+        ("estimator.kind", "filtered_derivative"),
+        ("estimator.cutoff_hz", FILTER_CUTOFF_HZ),
+    ),
+    "observer": (("estimator.kind", "observer"),),
+}
+
+#: How the estimators are named in the tables and legends.
+ESTIMATOR_LABELS: Mapping[str, str] = {
+    "backward_difference": "backward difference",
+    "filtered_derivative": f"filtered derivative {FILTER_CUTOFF_HZ:g} Hz",
+    "observer": "Kalman observer",
+}
+
 
 @dataclass(frozen=True)
 class Pulse:

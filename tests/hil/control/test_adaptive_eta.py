@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from hil.control.adaptive_eta import (
+    derive_cap,
     derived_eta_max,
     drift_exposure,
     eta_statistics,
@@ -75,6 +76,10 @@ def test_drift_exposure_and_the_derived_cap() -> None:
     # epsilon r_box / max X = 0.1 * 10 / 6
     assert derived_eta_max(m, x) == pytest.approx(1.0 / 6.0, rel=1e-5)
     assert derived_eta_max(m, x, epsilon=1.0) == pytest.approx(10.0 / 6.0, rel=1e-5)
+    cap = derive_cap(ad, bd, [10.0, 5.0], T, [[1.0, -2.0], [0.5, 0.0]])
+    assert cap.eta_max == pytest.approx(1.0 / 6.0, rel=1e-5)
+    assert cap.rounded == pytest.approx(0.1) and cap.cycles == 2
+    assert cap.exposure == pytest.approx((3.25, 6.0))
     with pytest.raises(ConfigError, match="epsilon"):
         derived_eta_max(m, x, epsilon=0.0)
     with pytest.raises(ConfigError, match="all zero"):

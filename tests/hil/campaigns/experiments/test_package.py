@@ -14,6 +14,7 @@ ORDER = (
     "metrics",
     "formatting",
     "scenarios",
+    "studies",
     "gains",
     "figures",
     "discussion",

@@ -32,6 +32,7 @@ def test_every_template_is_package_data() -> None:
     assert names == [
         "_cells.md.j2",
         "_discussion.md.j2",
+        "_studies.md.j2",
         "paper-gains.md.j2",
         "paper-reproduction.md.j2",
     ]
