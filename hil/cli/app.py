@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -216,6 +217,18 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="Live status display [default: on when stdout is a terminal].",
 )
 @fault_option
+@click.option(
+    "--rt",
+    is_flag=True,
+    help="Real time on a lab PC: SCHED_FIFO, locked memory, the loop pinned to one CPU, "
+    "no garbage collection (each with a warning where not permitted). Not with --lockstep.",
+)
+@click.option(
+    "--rt-cpu",
+    type=click.IntRange(min=0),
+    default=None,
+    help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
+)
 def run(
     backend: str,
     rig_name: str,
@@ -232,9 +245,12 @@ def run(
     pulses: tuple[str, ...],
     live: bool | None,
     faults: tuple[str, ...],
+    rt: bool,
+    rt_cpu: int | None,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
     from hil.rig.config import parse_assignment
+    from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
 
     with errors_to_exit():
@@ -261,7 +277,10 @@ def run(
             assignments=tuple(parse_assignment(a) for a in assignments),
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
+            rt=RtSettings(cpu=rt_cpu) if rt else None,
         )
+        if rt_cpu is not None and not rt:
+            raise ConfigError("--rt-cpu needs --rt")
         _run_with_display(opts, live)
 
 
@@ -288,14 +307,20 @@ def _parse_pulse(text: str) -> dict[str, Any]:
 
 
 def _run_with_display(opts: Any, live: bool | None) -> None:
-    from rich.console import Console
-
-    from hil.cli.ui import LiveStatus, print_summary
     from hil.run.runner import run_once
 
-    console = Console()
-    show_live = console.is_terminal if live is None else live
-    status = LiveStatus(console, opts) if show_live else None
+    console: Any = None
+    status: Any = None
+    # rich (~90 ms of imports) only comes before the run if there is a live display;
+    # otherwise it is imported for the summary, after the run.
+    if live or (live is None and _may_be_terminal()):
+        from rich.console import Console
+
+        from hil.cli.ui import LiveStatus
+
+        console = Console()
+        if live or console.is_terminal:
+            status = LiveStatus(console, opts)
     result: Any = None
     stopper: list[Callable[[str], None]] = []
 
@@ -321,9 +346,24 @@ def _run_with_display(opts: Any, live: bool | None) -> None:
             status.stop()
         signal.signal(signal.SIGINT, old_int)
         signal.signal(signal.SIGTERM, old_term)
-    print_summary(console, result)
+    from rich.console import Console
+
+    from hil.cli.ui import print_summary
+
+    print_summary(console if console is not None else Console(), result)
     if result.error is not None:
         fail(result.error)
+
+
+def _may_be_terminal() -> bool:
+    """Whether rich might see a terminal on stdout (a tty, or rich told so by FORCE_TERMINAL
+    or TTY_COMPATIBLE); only then is rich asked before the run."""
+    return (
+        sys.stdout.isatty()
+        or "FORCE_TERMINAL" in os.environ
+        or "TTY_COMPATIBLE" in os.environ
+        or "JUPYTER_COLUMNS" in os.environ
+    )
 
 
 @cli.command()

@@ -35,7 +35,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -43,14 +43,15 @@ import numpy as np
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from firmware_protocol.messages import AckResult, MessageId
 from hil.control.controllers.base import Controller, Measurement
 from hil.control.estimator import StateEstimator, estimator_for_rig, sample_periods
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
+from hil.control.shutdown import ShutdownMixin
+from hil.control.stats import median, percentile
+from hil.control.summary import RunSummary
 from hil.errors import (
     CardError,
     CardTimeout,
-    DisableFailed,
     HilError,
     Interrupted,
     NoCard,
@@ -72,15 +73,10 @@ TOLERATED_EVENTS = frozenset({"feedback_missed", "bus_errors"})
 NON_TRIP_EVENTS = ROUTINE_EVENTS | TOLERATED_EVENTS | {"card_fault_event", "estop"}
 #: How long the handshake waits for the card's HelloReply, s.
 HANDSHAKE_TIMEOUT_S = 0.5
-#: The ``reason`` byte of the EStop that follows a failed disable (PROTOCOL.md: for the log).
-ESTOP_REASON_DISABLE_FAILED = 1
 #: Per-cycle feedback wait, in periods: a missed set never costs more than its own slot.
 FEEDBACK_WAIT_FRACTION = 0.8
 #: A ``feedback_missed`` event at the first miss and at every this many.
 MISSED_EVENT_EVERY = 100
-#: EStops sent after a failed disable, at least (one period apart; more when the card's
-#: watchdog is longer, so that the retries outlast it).
-ESTOP_ATTEMPTS_MIN = 3
 #: At most one ``bus_errors`` event per this many cycles (1 s at 200 Hz).
 BUS_ERROR_EVENT_CYCLES = 200
 
@@ -127,39 +123,7 @@ class LoopStatus:
     missed: int
 
 
-@dataclass
-class RunSummary:
-    """What a run did. Angles in rad, positions in m, times in µs."""
-
-    cycles: int = 0
-    duration_s: float = 0.0
-    max_abs_x_m: float = 0.0
-    final_x_m: float = math.nan
-    rms_theta_rad: tuple[float, ...] = ()
-    events: list[dict[str, Any]] = field(default_factory=list)
-    late_p99_us: float = 0.0
-    late_max_us: float = 0.0
-    compute_median_us: float = 0.0
-    compute_p99_us: float = 0.0
-    missed_deadlines: int = 0
-    saturated_cycles: int = 0
-    stop_kind: str | None = None
-    stop_message: str | None = None
-    #: cycles without valid feedback (the previous command was held)
-    missed_feedback: int = 0
-    #: error frames the card's transport saw (CAN bus errors, a card gone bus-off)
-    bus_errors: int = 0
-    #: PIDNNC cycles whose Theorem-1 bound was defined, and those of them on which the
-    #: adaptive cap ``eta_max`` bound η (``/controller`` ``eta_capped``)
-    eta_bound_cycles: int = 0
-    eta_capped_cycles: int = 0
-    #: how the run left the drive: ``disabled`` (disable acknowledged), ``estop`` (the
-    #: disable failed, an EStop was acknowledged), ``unconfirmed`` (neither was: only
-    #: the card's watchdog stops it), ``not_enabled`` (no enable was ever sent)
-    drive_at_end: str = ""
-
-
-class ControlLoop:
+class ControlLoop(ShutdownMixin):
     """Runs a controller against a card at the rig's period.
 
     Args:
@@ -178,6 +142,8 @@ class ControlLoop:
         sleep: sleeps for the given number of seconds (tests pass a simulated clock's).
         backend: the backend's name, for messages (``no card answered ... on BACKEND``).
     """
+
+    summary: RunSummary
 
     def __init__(
         self,
@@ -349,101 +315,6 @@ class ControlLoop:
         self.summary.stop_message = message
         self._event(k, t_s, kind, message)
 
-    def _shutdown(self, k: int, t_s: float) -> DisableFailed | None:
-        """Disable the drive if an enable was sent: one disable (Ack within a period);
-        if it is lost or refused, EStops a period apart until the card's watchdog must
-        have fired. Logs the frames of it all; returns the error to raise if the disable
-        failed."""
-        try:
-            if not self._enable_sent:
-                self.summary.drive_at_end = "not_enabled"
-                return None
-            try:
-                self.card.disable(0xF, timeout_s=self.period_s)
-            except HilError as err:
-                first = err
-            else:
-                self.summary.drive_at_end = "disabled"
-                self._end_event(k, t_s, "disabled", "drive disabled")
-                return None
-            self._event(k, t_s, "disable_failed", f"{first}: sending EStop")
-            self.card.take_late_acks()  # only Acks from now on can be the disable's
-            return self._estop(k, t_s, first)
-        finally:
-            self.flush_frames()
-
-    def _end_event(self, k: int, t_s: float, kind: str, message: str) -> None:
-        """The event that says how the drive was left, last: after the FaultEvents that
-        came meanwhile (an EStop's, a fault latched during the shutdown)."""
-        for ev in self.card.take_fault_events():
-            self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
-        self._event(k, t_s, kind, message)
-
-    def _estop(self, k: int, t_s: float, first: HilError) -> DisableFailed | None:
-        """The escalation of a failed disable: EStop, retried a period apart."""
-        period = self.period_s
-        watchdog_s = self.rig.safety.watchdog_ms / 1000.0
-        attempts = max(ESTOP_ATTEMPTS_MIN, math.ceil(watchdog_s / period - 1e-9) + 2)
-        last: HilError = first
-        for attempt in range(1, attempts + 1):
-            try:
-                self.card.estop(ESTOP_REASON_DISABLE_FAILED, timeout_s=period)
-            except HilError as err:
-                last = err
-                if self._disable_acked_late(k, t_s):
-                    return None
-                self._let_a_period_pass()
-                continue
-            if self._disable_acked_late(k, t_s):
-                return None
-            self.summary.drive_at_end = "estop"
-            again = f" (try {attempt})" if attempt > 1 else ""
-            self._end_event(k, t_s, "estop", f"EStop acknowledged{again}: drive off, ESTOP latched")
-            return DisableFailed(
-                f"the drive's disable was not acknowledged ({first}); the EStop that "
-                f"followed was{again}: drive off, ESTOP latched",
-                estop_acked=True,
-            )
-        self.summary.drive_at_end = "unconfirmed"
-        watchdog = f"only the card's watchdog ({self.rig.safety.watchdog_ms} ms) stops it"
-        self._end_event(
-            k,
-            t_s,
-            "estop_failed",
-            f"EStop not acknowledged after {attempts} tries one period apart ({last}): "
-            f"the drive may still be enabled; {watchdog}",
-        )
-        return DisableFailed(
-            f"drive not confirmed disabled: the disable and {attempts} EStops went "
-            f"unacknowledged; {watchdog}. Check the rig",
-            estop_acked=False,
-        )
-
-    def _disable_acked_late(self, k: int, t_s: float) -> bool:
-        """Whether the disable's Ack came after all, late (a host or link stall longer
-        than a period): then the drive is off by the disable itself, the run ends as a
-        normal one, and the lateness is logged."""
-        for ack in self.card.take_late_acks():
-            if ack.function == MessageId.AXIS_ENABLE and ack.result is AckResult.OK:
-                self.summary.drive_at_end = "disabled"
-                self._end_event(
-                    k, t_s, "disabled", "drive disabled (its Ack came late, after the EStop)"
-                )
-                return True
-        return False
-
-    def _let_a_period_pass(self) -> None:
-        """Between two shutdown retries. In real time the Ack wait was the period; in
-        lockstep the card's clock only moves on Sync, so one Sync lets its period pass
-        (and its watchdog run, as a real card's would while the host retries)."""
-        if not self.lockstep:
-            return
-        try:
-            self.card.sync(self._next_k)
-        except HilError as err:
-            log.debug("shutdown Sync not sent: %s", err)
-        self._next_k += 1
-
     def flush_frames(self, k: int | None = None) -> None:
         """Write the raw frames collected since the last cycle (the controlled stop, the
         disable, the EStop, a card's close and their replies) to ``/can/rx`` and
@@ -564,35 +435,41 @@ class ControlLoop:
             missed_run = 0
             t_fb = clock()
             y = fb.y[:n_out]
-            if rec is not None:
-                rec.write(
-                    "/feedback",
-                    log_ns,
-                    {
-                        "k": k,
-                        "t": t_s,
-                        "seq": fb.seq,
-                        "card_time_s": fb.card_time_s,
-                        "counts": list(fb.counts),
-                        "y": list(y),
-                    },
-                )
-            self.safety.check_feedback(fb, periods)
-            y_arr = np.asarray(y, dtype=np.float64)
-            x_hat = self.estimator.update(y_arr, periods)
-            out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
-            if rec is not None:
-                rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
-            lim = self.safety.limit(out.u)
-            peer_s = card.peer_time_s
-            card.command(k, lim.u)
-            self.estimator.command_applied(lim.u)
-            u_held = lim.u
-            if out.internals.get("eta_bound_defined") is True:
-                summary.eta_bound_cycles += 1
-                if out.internals.get("eta_capped") is True:
-                    summary.eta_capped_cycles += 1
-            t_done = clock()
+            # Feedback to command first, the log after: /feedback and /controller are
+            # written once the command is out (or on the way out of a trip), so their
+            # encoding is not part of the cycle's latency. Same messages, same order.
+            out = None
+            try:
+                self.safety.check_feedback(fb, periods)
+                y_arr = np.asarray(y, dtype=np.float64)
+                x_hat = self.estimator.update(y_arr, periods)
+                out = self.controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+                lim = self.safety.limit(out.u)
+                peer_s = card.peer_time_s
+                card.command(k, lim.u)
+                self.estimator.command_applied(lim.u)
+                u_held = lim.u
+                t_done = clock()
+                if out.internals.get("eta_bound_defined") is True:
+                    summary.eta_bound_cycles += 1
+                    if out.internals.get("eta_capped") is True:
+                        summary.eta_capped_cycles += 1
+            finally:
+                if rec is not None:
+                    rec.write(
+                        "/feedback",
+                        log_ns,
+                        {
+                            "k": k,
+                            "t": t_s,
+                            "seq": fb.seq,
+                            "card_time_s": fb.card_time_s,
+                            "counts": list(fb.counts),
+                            "y": list(y),
+                        },
+                    )
+                    if out is not None:
+                        rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
             # The host's own work: an in-process simulated card handles the Command
             # inside command(); that is the card's time, not the host's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
@@ -682,12 +559,13 @@ class ControlLoop:
         if n_valid:
             s.rms_theta_rad = tuple(math.sqrt(v / n_valid) for v in self._sq_sum)
         if self._late_us:
-            late = np.asarray(self._late_us)
-            comp = np.asarray(self._compute_us)
-            s.late_p99_us = float(np.percentile(late, 99))
-            s.late_max_us = float(late.max())
-            s.compute_median_us = float(np.median(comp))
-            s.compute_p99_us = float(np.percentile(comp, 99))
+            late = sorted(self._late_us)
+            s.late_p99_us = percentile(late, 99.0)
+            s.late_max_us = late[-1]
+            if self._compute_us:
+                comp = sorted(self._compute_us)
+                s.compute_median_us = median(comp)
+                s.compute_p99_us = percentile(comp, 99.0)
 
     @property
     def compute_us(self) -> list[float]:

@@ -1,4 +1,5 @@
-"""Each ``[estimator]`` balances the simulated rig through the whole stack and is logged."""
+"""Each ``[estimator]`` balances the simulated rig through the whole stack, is logged, and
+is rebuilt from the log by the replay (``hil replay --verify``) bit for bit."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 
 from hil.run.runner import RunOptions, run_once
 from hil.runlog.mcap_read import read_run
+from hil.runlog.verify import verify
 
 ESTIMATORS: dict[str, tuple[tuple[str, Any], ...]] = {
     "backward_difference": (),
@@ -52,3 +54,6 @@ def test_each_estimator_balances_and_is_in_the_metadata(
     assert np.max(np.abs(theta[-200:])) < 0.01  # balanced for the last second
     u = np.array([m["u"] for m in log.messages_by_topic["/command"]])
     assert np.all(np.isfinite(u))
+    # the offline replay rebuilds the estimator from the metadata, bit for bit
+    result = verify(log)
+    assert result.ok and result.cycles == len(u), result.end
