@@ -88,6 +88,12 @@ def print_summary(console: Console, result: Any) -> None:
         table.add_row("bus errors", str(s.bus_errors))
     table.add_row("compute median / p99", f"{s.compute_median_us:.1f} / {s.compute_p99_us:.1f} µs")
     table.add_row("saturated cycles", str(s.saturated_cycles))
+    if s.eta_mode == "adaptive" and s.eta_bound_cycles:
+        share = 100.0 * s.eta_capped_cycles / s.eta_bound_cycles
+        table.add_row(
+            "η cap bound (adaptive)",
+            f"{s.eta_capped_cycles} of {s.eta_bound_cycles} cycles with a bound ({share:.0f} %)",
+        )
     if s.stop_kind:
         table.add_row("stopped by", f"{s.stop_kind}: {s.stop_message}")
     table.add_row("log", str(result.log_path))

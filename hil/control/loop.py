@@ -179,7 +179,7 @@ class ControlLoop(ShutdownMixin):
         self.spin_s = spin_s
         self.sleep = sleep
         self.backend = backend
-        self.summary = RunSummary()
+        self.summary = RunSummary(eta_mode=controller.describe().get("eta_mode"))
         self._stop_reason: str | None = None
         self.wall0_ns = time.time_ns()
         self._t0 = 0.0

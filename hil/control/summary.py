@@ -36,6 +36,8 @@ class RunSummary:
     #: adaptive cap ``eta_max`` bound η (``/controller`` ``eta_capped``)
     eta_bound_cycles: int = 0
     eta_capped_cycles: int = 0
+    #: the PIDNNC's ``eta_mode`` (``fixed``, ``adaptive``; None for another controller)
+    eta_mode: str | None = None
     #: how the run left the drive: ``disabled`` (disable acknowledged), ``estop`` (the
     #: disable failed, an EStop was acknowledged), ``unconfirmed`` (neither was: only
     #: the card's watchdog stops it), ``not_enabled`` (no enable was ever sent)

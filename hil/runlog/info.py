@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.control.adaptive_eta import EtaStats, eta_statistics
 from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata, stop_event
 from hil.runlog.mcap_read import RunLog
 
@@ -71,7 +72,13 @@ class RunInfo:
         late_us: wake-up lateness statistics, µs.
         compute_us: compute-time statistics, µs.
         max_abs_x_m: largest ``|x|`` in ``/feedback``, m.
-        rms_angles_rad: RMS of each angle output over ``/feedback``, rad, by name.
+        rms_angles_rad: RMS of each angle output over ``/feedback``, rad, by name (the
+            measured angles, through the encoders).
+        rms_angles_true_rad: RMS of each true link angle over ``/sim/truth``, rad, by the
+            same names (empty without ground truth, e.g. a run on a real card).
+        eta_stats: the PIDNNC's learning rate and Theorem 1 over ``/controller``
+            (:func:`hil.control.adaptive_eta.eta_statistics`; None for another controller):
+            how often the adaptive cap bound η, how often η was inside (14)/(15).
         saturated_cycles: commands that were clamped.
         topics: message count per topic.
         final_weights: the last PIDNNC ``w_next`` (3 x s), if logged.
@@ -106,6 +113,8 @@ class RunInfo:
     topics: dict[str, int] = field(default_factory=dict)
     final_weights: list[list[float]] | None = None
     kind: str = "run"
+    rms_angles_true_rad: dict[str, float] = field(default_factory=dict)
+    eta_stats: EtaStats | None = None
 
 
 def _num(v: Any) -> float | None:
@@ -162,6 +171,17 @@ def run_info(runlog: RunLog) -> RunInfo:
             if vals:
                 rms[name] = math.sqrt(sum(v * v for v in vals) / len(vals))
 
+    # The simulated plant's own link angles, named as the measured ones (x is not in them).
+    rms_true: dict[str, float] = {}
+    truth = runlog.topic("/sim/truth")
+    thetas = [m["theta_rad"] for m in truth if isinstance(m.get("theta_rad"), list)]
+    n_links = max((len(th) for th in thetas), default=0)
+    for j, name in enumerate(_output_names(meta, 1 + n_links)[1:]):
+        vals = [v for v in (_num(th[j]) for th in thetas if len(th) > j) if v is not None]
+        vals = [v for v in vals if math.isfinite(v)]
+        if vals:
+            rms_true[name] = math.sqrt(sum(v * v for v in vals) / len(vals))
+
     final_w = None
     for c in reversed(runlog.topic("/controller")):
         w = c.get("w_next")
@@ -202,6 +222,8 @@ def run_info(runlog: RunLog) -> RunInfo:
         saturated_cycles=sum(1 for c in commands if c.get("saturated") is True),
         topics={t: len(m) for t, m in sorted(runlog.messages_by_topic.items())},
         final_weights=final_w,
+        rms_angles_true_rad=rms_true,
+        eta_stats=eta_statistics(runlog.topic("/controller")),
     )
 
 
@@ -238,6 +260,19 @@ def _stats_line(name: str, st: Stats) -> str:
     return (
         f"{name}: median {_fmt(st.median, '.1f')}, p99 {_fmt(st.p99, '.1f')}, "
         f"max {_fmt(st.max, '.1f')} us"
+    )
+
+
+def _eta_line(st: EtaStats) -> str:
+    def share(n: int) -> str:
+        return f"{n} of {st.bound_defined} ({100 * n / st.bound_defined:.0f} %)"
+
+    if not st.bound_defined:
+        return f"eta:        Theorem-1 bound never defined ({st.cycles} cycles)"
+    median = "" if st.median_abs_bound is None else f"; median |bound| {st.median_abs_bound:.3g}"
+    return (
+        f"eta:        cap bound on {share(st.capped)} cycles with a Theorem-1 bound; "
+        f"inside (14)/(15) on {share(st.in_bound)}{median}"
     )
 
 
@@ -296,6 +331,11 @@ def format_info(info: RunInfo, *, max_events: int = 20) -> list[str]:
     if info.rms_angles_rad:
         rms = ", ".join(f"{n} {v:.5f}" for n, v in info.rms_angles_rad.items())
         lines.append(f"RMS angle:  {rms} rad")
+    if info.rms_angles_true_rad:
+        rms = ", ".join(f"{n} {v:.5f}" for n, v in info.rms_angles_true_rad.items())
+        lines.append(f"RMS true:   {rms} rad (/sim/truth, without the encoders)")
+    if info.eta_stats is not None:
+        lines.append(_eta_line(info.eta_stats))
     lines.append(f"saturated:  {info.saturated_cycles} cycles")
     if info.final_weights is not None:
         rows = "; ".join(

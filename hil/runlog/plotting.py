@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,9 @@ class RunSeries:
         late_us: lateness, µs.
         t_w_s: ``/controller`` times of cycles with weights, s.
         dw: weight change ``w_ij(k) - w_ij(0)`` per label ``"Δw_ij"``.
+        t_truth_s: ``/sim/truth`` times, s (empty without ground truth).
+        theta_true: the true link angles per ``/sim/truth`` sample, rad (the simulated
+            plant's, without the encoders' zero errors and quantisation).
     """
 
     label: str
@@ -52,6 +55,8 @@ class RunSeries:
     late_us: list[float | None]
     t_w_s: list[float]
     dw: dict[str, list[float]]
+    t_truth_s: list[float] = field(default_factory=list)
+    theta_true: list[list[float | None]] = field(default_factory=list)
 
 
 def default_label(runlog: RunLog) -> str:
@@ -96,6 +101,7 @@ def run_series(runlog: RunLog, label: str | None = None) -> RunSeries:
     ys = [[_f(v) for v in (m.get("y") or [])] + [None] * (n - len(m.get("y") or [])) for m in fb]
     cmds = runlog.topic("/command")
     timing = runlog.topic("/timing")
+    truth = [m for m in runlog.topic("/sim/truth") if isinstance(m.get("theta_rad"), list)]
     ctrl = [c for c in runlog.topic("/controller") if isinstance(c.get("w"), list)]
     dw: dict[str, list[float]] = {}
     if ctrl:
@@ -116,6 +122,8 @@ def run_series(runlog: RunLog, label: str | None = None) -> RunSeries:
         late_us=[_f(m.get("late_us")) for m in timing],
         t_w_s=[_t(m, period, t0) for m in ctrl],
         dw=dw,
+        t_truth_s=[_t(m, period, t0) for m in truth],
+        theta_true=[[_f(v) for v in m["theta_rad"]] for m in truth],
     )
 
 
@@ -162,6 +170,18 @@ def make_figure(series: Sequence[RunSeries], *, title: str | None = None) -> Any
                     linestyle=styles[(j - 1) % len(styles)],
                     label=f"{name}, {s.label}" if len(series) > 1 else name,
                 )
+        for j, name in enumerate(s.output_names[1:]):
+            # the true angle, where the simulated card logged it: a wide faint line under
+            # the measured one, so the encoder's zero error shows as the gap between them
+            if s.theta_true and all(len(th) > j for th in s.theta_true):
+                ax["angles"].plot(
+                    s.t_truth_s,
+                    _nan([th[j] for th in s.theta_true]),
+                    color=colour,
+                    linewidth=2.2,
+                    alpha=0.35,
+                    label=f"{name} true, {s.label}" if len(series) > 1 else f"{name} true",
+                )
         ax["u"].plot(s.t_cmd_s, _nan(s.u), color=colour, linewidth=0.9, label=s.label)
         if has_w:
             for i, (name, vals) in enumerate(s.dw.items()):
@@ -174,7 +194,7 @@ def make_figure(series: Sequence[RunSeries], *, title: str | None = None) -> Any
                 )
         ax["late"].plot(s.t_timing_s, _nan(s.late_us), color=colour, linewidth=0.8, label=s.label)
     ax["x"].set_ylabel("Displacement (m)")
-    ax["angles"].set_ylabel("Angle (rad)")
+    ax["angles"].set_ylabel("Angle (rad)\nmeasured; true (wide)")
     ax["u"].set_ylabel("u (m/s²)")
     if has_w:
         ax["w"].set_ylabel("w(k) − w(0)")

@@ -323,6 +323,7 @@ class RigStudy:
             inside (14)/(15), over the sweep (None: no such run).
         in_bound_negative: the same for η < 0.
         in_bound_stopped: (min, max) of that share over the sweep runs that stopped (None).
+        in_bound_completed: the same over the sweep runs that completed (None).
         median_bound: (min, max) of the sweep runs' median |b| (None).
         max_stable_eta: the largest |η| of a completed sweep run (None).
         lqr_quiet: the LQR without disturbance (its angles).
@@ -340,6 +341,7 @@ class RigStudy:
     in_bound_positive: tuple[float, float] | None
     in_bound_negative: tuple[float, float] | None
     in_bound_stopped: tuple[float, float] | None
+    in_bound_completed: tuple[float, float] | None
     median_bound: tuple[float, float] | None
     max_stable_eta: float | None
     lqr_quiet: ScenarioRun
@@ -400,6 +402,7 @@ def rig_study(res: Results, kind: Kind, preset_cap: float | None) -> RigStudy:
         in_bound_positive=_span(_in_bound([r for r in sweep if (r.scenario.eta or 0) > 0])),
         in_bound_negative=_span(_in_bound([r for r in sweep if (r.scenario.eta or 0) < 0])),
         in_bound_stopped=_span(_in_bound([r for r in sweep if not r.metrics.completed])),
+        in_bound_completed=_span(_in_bound([r for r in sweep if r.metrics.completed])),
         median_bound=_span(bounds),
         max_stable_eta=max(
             (abs(r.scenario.eta or 0.0) for r in sweep if r.metrics.completed), default=None

@@ -248,6 +248,16 @@ def _theorem1_figure(path: Path, res: Results) -> Path:
                     label=f"derived cap η_max = {fmt_eta(cap.rounded)}",
                 )
             ax.set_xlabel("|η| (fixed)")
+        lo, hi = bottom.get_xlim()
+        bottom.plot(
+            [lo, hi],
+            [lo, hi],
+            color="grey",
+            linewidth=0.8,
+            linestyle=":",
+            label="|b| = |η| (below: |η| beyond the bound)",
+        )
+        bottom.set_xlim(lo, hi)
         top.set_ylim(0, 100)
         top.set_ylabel("cycles with η inside (14)/(15) (%)")
         top.set_title(f"{kind} rig: Theorem 1 over the η sweep", fontsize=10)
