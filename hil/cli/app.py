@@ -26,12 +26,14 @@ from hil.cli.common import (
     duration_option,
     errors_to_exit,
     fail,
+    foxglove_option,
     initial_angle_option,
+    live_view,
     rig_option,
     seed_option,
     set_option,
 )
-from hil.cli.sim import fault_option
+from hil.cli.sim import fault_option, firmware_option
 from hil.errors import ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
@@ -229,6 +231,8 @@ def _default_log_path(rig: str, controller: str) -> Path:
     default=None,
     help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
 )
+@firmware_option
+@foxglove_option
 def run(
     backend: str,
     rig_name: str,
@@ -247,6 +251,8 @@ def run(
     faults: tuple[str, ...],
     rt: bool,
     rt_cpu: int | None,
+    firmware: str,
+    foxglove: str | None,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP."""
     from hil.rig.config import parse_assignment
@@ -278,10 +284,14 @@ def run(
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
             rt=RtSettings(cpu=rt_cpu) if rt else None,
+            sim_options={"firmware": firmware} if firmware != "python" else {},
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")
-        _run_with_display(opts, live)
+        from hil.runlog.topics import RUN_TOPICS
+
+        with live_view(foxglove, RUN_TOPICS) as sinks:
+            _run_with_display(opts, live, sinks)
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:
@@ -306,7 +316,7 @@ def _parse_pulse(text: str) -> dict[str, Any]:
     return pulse
 
 
-def _run_with_display(opts: Any, live: bool | None) -> None:
+def _run_with_display(opts: Any, live: bool | None, sinks: list[Any]) -> None:
     from hil.run.runner import run_once
 
     console: Any = None
@@ -340,6 +350,7 @@ def _run_with_display(opts: Any, live: bool | None) -> None:
             opts,
             on_status=status.update if status is not None else None,
             register_stop=stopper.append,
+            sinks=sinks,
         )
     finally:
         if status is not None:

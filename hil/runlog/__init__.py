@@ -1,6 +1,8 @@
 """The run log: MCAP recording and everything that reads a log back.
 
-Holds :mod:`hil.runlog.recording` (the crash-safe MCAP writer),
+Holds :mod:`hil.runlog.recording` (the crash-safe MCAP writer), :mod:`hil.runlog.topics`
+(the topics, their schemas and the shapes Foxglove reads), :mod:`hil.runlog.live` (the
+live view over the Foxglove WebSocket protocol, a sink of the writer),
 :mod:`hil.runlog.mcap_read` (a log to arrays), :mod:`hil.runlog.contents` (its
 metadata, stop event and frames decoded), :mod:`hil.runlog.info`, the offline replays
 :mod:`hil.runlog.verify` and :mod:`hil.runlog.counterfactual` (both on

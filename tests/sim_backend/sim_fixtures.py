@@ -11,7 +11,7 @@ from typing import Any
 
 from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
-from sim_backend.firmware import CardFirmware
+from sim_backend.firmware_api import Firmware
 from sim_backend.params import (
     EncoderParams,
     LinkParams,
@@ -119,7 +119,7 @@ def make_params(
 class Host:
     """Talks to a firmware directly: encodes requests, decodes every answer."""
 
-    def __init__(self, fw: CardFirmware, node_id: int = 1) -> None:
+    def __init__(self, fw: Firmware, node_id: int = 1) -> None:
         self.fw = fw
         self.node_id = node_id
         self.k = 0
