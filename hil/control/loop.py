@@ -35,7 +35,6 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -44,7 +43,7 @@ from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, Measurement
-from hil.control.estimator import BackwardDifference, sample_periods
+from hil.control.estimator import StateEstimator, estimator_for_rig, sample_periods
 
 # The /events kinds live in a module without imports (the run log uses them); re-exported.
 from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
@@ -55,6 +54,7 @@ from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
 from hil.control.shutdown import ShutdownMixin
 from hil.control.start import StartSequence
 from hil.control.stats import median, percentile
+from hil.control.summary import RunSummary
 from hil.errors import (
     CardError,
     CardTimeout,
@@ -109,34 +109,6 @@ class FrameCollector:
         return rx, tx
 
 
-@dataclass
-class RunSummary:
-    """What a run did. Angles in rad, positions in m, times in µs."""
-
-    cycles: int = 0
-    duration_s: float = 0.0
-    max_abs_x_m: float = 0.0
-    final_x_m: float = math.nan
-    rms_theta_rad: tuple[float, ...] = ()
-    events: list[dict[str, Any]] = field(default_factory=list)
-    late_p99_us: float = 0.0
-    late_max_us: float = 0.0
-    compute_median_us: float = 0.0
-    compute_p99_us: float = 0.0
-    missed_deadlines: int = 0
-    saturated_cycles: int = 0
-    stop_kind: str | None = None
-    stop_message: str | None = None
-    #: cycles without valid feedback (the previous command was held)
-    missed_feedback: int = 0
-    #: error frames the card's transport saw (CAN bus errors, a card gone bus-off)
-    bus_errors: int = 0
-    #: how the run left the drive: ``disabled`` (disable acknowledged), ``estop`` (the
-    #: disable failed, an EStop was acknowledged), ``unconfirmed`` (neither was: only
-    #: the card's watchdog stops it), ``not_enabled`` (no enable was ever sent)
-    drive_at_end: str = ""
-
-
 class ControlLoop(PhasesMixin, ShutdownMixin):
     """Runs a controller against a card at the rig's period.
 
@@ -150,7 +122,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         frames: collector whose tap the card was opened with (for ``/can/*``).
         truth: ``seq -> dict | None`` ground truth of a simulated card.
         on_status: called every ``status_every`` cycles (live display).
-        estimator: state estimator (default backward differences, first-sample).
+        estimator: state estimator (default: the rig's ``[estimator]`` table, whose
+            default is the backward difference, first-sample).
         clock: monotonic clock in seconds.
         sleep: sleeps for the given number of seconds (tests pass a simulated clock's).
         backend: the backend's name, for messages (``no card answered ... on BACKEND``).
@@ -173,7 +146,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         truth: Callable[[int], dict[str, Any] | None] | None = None,
         on_status: Callable[[LoopStatus], None] | None = None,
         status_every: int = 20,
-        estimator: BackwardDifference | None = None,
+        estimator: StateEstimator | None = None,
         clock: Callable[[], float] = time.monotonic,
         spin_s: float = 0.0003,
         sleep: Callable[[float], None] = time.sleep,
@@ -192,13 +165,13 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         self.on_status = on_status
         self.status_every = max(1, status_every)
         self.period_s = rig.period_s
-        self.estimator = estimator or BackwardDifference(rig.period_s, rig.n_outputs)
+        self.estimator = estimator or estimator_for_rig(rig)
         self.safety = SafetyMonitor(rig)
         self.clock = clock
         self.spin_s = spin_s
         self.sleep = sleep
         self.backend = backend
-        self.summary = RunSummary()
+        self.summary = RunSummary(eta_mode=controller.describe().get("eta_mode"))
         self._stop_reason: str | None = None
         self.wall0_ns = time.time_ns()
         self._t0 = 0.0
@@ -476,8 +449,13 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                 lim = self.safety.limit(out.u)
                 peer_s = card.peer_time_s
                 card.command(k, lim.u)
+                self.estimator.command_applied(lim.u)
                 u_held = lim.u
                 t_done = clock()
+                if out.internals.get("eta_bound_defined") is True:
+                    summary.eta_bound_cycles += 1
+                    if out.internals.get("eta_capped") is True:
+                        summary.eta_capped_cycles += 1
             finally:
                 if rec is not None:
                     rec.write(

@@ -254,9 +254,7 @@ def run_once(
             run_versions if run_versions is not None else versions(),
             git_rev if git_rev is not None else git_revision(),
         )
-        meta["estimator"] = json.dumps(
-            {"kind": "backward_difference", "history_init": loop.estimator.history_init}
-        )
+        meta["estimator"] = json.dumps(loop.estimator.describe())
         if isinstance(rt_report, RtReport):
             meta["realtime"] = json.dumps(rt_report.to_dict())
         recorder.metadata("run", meta)

@@ -85,6 +85,11 @@ class RunSeries:
     t_truth_s: list[float] | None = None
     truth: list[list[float | None]] | None = None
 
+    @property
+    def theta_true(self) -> list[list[float | None]]:
+        """The true link angles per ``/sim/truth`` sample, rad (empty without truth)."""
+        return [row[1:] for row in self.truth or []]
+
 
 def default_label(runlog: RunLog) -> str:
     """``<file stem> (<controller type>)``, plus ``open loop`` for a counterfactual."""

@@ -23,7 +23,12 @@ import numpy as np
 from hil.control.controllers.base import Controller, Measurement
 from hil.control.controllers.lqr import LqrController
 from hil.control.controllers.pidnnc import Pidnnc
-from hil.control.estimator import BackwardDifference, HistoryInit
+from hil.control.estimator import (
+    BackwardDifference,
+    StateEstimator,
+    estimator_from_description,
+    sample_periods,
+)
 from hil.control.safety import LimitedCommand, SafetyMonitor
 from hil.errors import ConfigError, SafetyStop
 from hil.rig.config import RigConfig, parse_rig
@@ -98,27 +103,22 @@ def controller_from_log(runlog: RunLog) -> Controller:
     return controller_from_description(desc)
 
 
-def estimator_from_log(runlog: RunLog, rig: RigConfig) -> BackwardDifference:
-    """The run's state estimator (metadata ``estimator``: ``{kind, history_init}``).
+def estimator_from_log(runlog: RunLog, rig: RigConfig) -> StateEstimator:
+    """The run's state estimator from its metadata ``estimator`` (the estimator's
+    ``describe()``: kind, history_init and the kind's settings; an observer is designed
+    again on the logged rig's design model).
 
-    A log without ``estimator`` metadata gets the loop's default (``first-sample``).
+    A log without ``estimator`` metadata gets the loop's default (backward difference,
+    ``first-sample``).
 
     Raises:
-        ConfigError: an unknown estimator kind or history_init.
+        ConfigError: an unknown estimator kind, key or value.
     """
     est = run_metadata(runlog).get("estimator")
-    history: HistoryInit = "first-sample"
     if isinstance(est, Mapping):
-        kind = est.get("kind", "backward_difference")
-        if kind != "backward_difference":
-            raise ConfigError(f"cannot rebuild an estimator of kind {kind!r}")
-        h = est.get("history_init", "first-sample")
-        if h not in ("first-sample", "zero"):
-            raise ConfigError(f"unknown estimator history_init {h!r}")
-        history = h
-    else:
-        log.warning("%s: no estimator metadata; assuming first-sample history", runlog.path)
-    return BackwardDifference(rig.period_s, rig.n_outputs, history_init=history)
+        return estimator_from_description(est, rig)
+    log.warning("%s: no estimator metadata; assuming first-sample history", runlog.path)
+    return BackwardDifference(rig.period_s, rig.n_outputs, history_init="first-sample")
 
 
 # -- the replayed command path -----------------------------------------------------------
@@ -184,7 +184,7 @@ def _clamp(u_raw: float, u_max: float) -> LimitedCommand:
 def replay_commands(
     feedback: Sequence[Mapping[str, Any]],
     controller: Controller,
-    estimator: BackwardDifference,
+    estimator: StateEstimator,
     rig: RigConfig,
     *,
     open_loop: bool = False,
@@ -197,7 +197,7 @@ def replay_commands(
     Args:
         feedback: ``/feedback`` payloads (``k``, ``t``, ``y``; ``log_time_ns`` if read).
         controller: the controller to run.
-        estimator: the state estimator.
+        estimator: the state estimator (told each replayed command, as in the loop).
         rig: limits (``[safety]``, ``[rail]``) and period.
         open_loop: counterfactual mode: a ``saturation`` trip is recorded (``continued``)
             and the command is still clamped, instead of ending the replay, because a
@@ -215,11 +215,19 @@ def replay_commands(
     cycles: list[ReplayedCycle] = []
     stops: list[ReplayStop] = []
     prev_k: int | None = None
+    prev_card_t: float | None = None
     for fb in feedback:
         k = int(fb["k"])
-        # Cycles whose feedback was missed (and tolerated) are not in /feedback; the
-        # live run's glitch check allowed for the periods since the last sample.
-        periods = 1 if prev_k is None else max(1, k - prev_k)
+        # Cycles whose feedback was missed (and tolerated) are not in /feedback; the live
+        # run took the periods since the last sample from the card's clock, as here when
+        # the log has it (hil.control.estimator.sample_periods).
+        cycles_since = 1 if prev_k is None else max(1, k - prev_k)
+        card_t = fb.get("card_time_s")
+        if isinstance(card_t, int | float) and not isinstance(card_t, bool):
+            periods = sample_periods(float(card_t), prev_card_t, rig.period_s, cycles_since)
+            prev_card_t = float(card_t)
+        else:
+            periods = cycles_since
         prev_k = k
         t_s = float(fb.get("t", k * rig.period_s))
         y = _y_of(fb)
@@ -243,6 +251,7 @@ def replay_commands(
             if not any(s.kind == "saturation" for s in stops):
                 stops.append(ReplayStop(k, err.kind, err.message, continued=True))
             lim = _clamp(out.u, u_max)
+        estimator.command_applied(lim.u)
         cycles.append(
             ReplayedCycle(
                 k=k,

@@ -282,6 +282,8 @@ TOPICS: Final[Mapping[str, TopicSpec]] = {
                 "w": _weights("weights used at k"),
                 "w_next": _weights("weights after the update, used at k+1"),
                 "eta": _num("learning rate used"),
+                "eta_uncapped": _num("the eta the rule asked for (adaptive: before the cap)"),
+                "eta_capped": _BOOL,
                 "eta_bound": _array(_NUM, "Theorem 1 interval [lo, hi] (absent: undefined)"),
                 "eta_bound_defined": _BOOL,
                 "eta_branch": {"type": "string", "description": "'14' or '15' (absent: none)"},

@@ -4,7 +4,9 @@
 from the repository root on main at 18cc483, without the speed work of issue #13; made
 again for issue #10's Foxglove shapes, which leave an undefined ``eta_bound`` and
 ``eta_branch`` out of ``/controller`` and give events a ``level``: with those two
-differences put back, the new log's content was bit-identical to the old reference), digested by
+differences put back, the new log's content was bit-identical to the old reference; and
+again when ``/controller`` gained ``eta_uncapped`` and ``eta_capped``, issue #15, every
+other value unchanged), digested by
 :func:`digest`: for every deterministic topic the number of messages, a SHA-256 of their
 decoded content and the first and last message in full (to show where a difference is).
 The CAN topics are compared by cycle, log time and each frame's id and data; wall-clock
