@@ -130,6 +130,9 @@ def pidnnc_config(
         table["d_input"] = (
             "error_difference" if kind == "backward_difference" else "velocity_estimate"
         )
+    # A run starts bumpless unless the rig asks for the paper's zero history (issue #9
+    # item 7: the paper's history clamps the first command at u_max for one cycle).
+    table.setdefault("history_init", "first-sample")
     if isinstance(table.get("nodes"), list):
         table["nodes"] = tuple(table["nodes"])
     weights = pidnnc_initial_weights(K, rig.period_s)

@@ -207,9 +207,8 @@ RIG_SCHEMA: Final = Table(
                 "w_eps": Num(0.0, 1.0, default=1.0e-9, doc="Theorem 1: weights left out"),
                 "history_init": Choice(
                     ("first-sample", "paper"),
-                    default="paper",
-                    doc="u(-1), e(-1), w3(-1), y(-1): the paper's zeros, or bumpless "
-                    "(the presets: `first-sample`)",
+                    default="first-sample",
+                    doc="u(-1), e(-1), w3(-1), y(-1): bumpless, or the paper's zeros",
                 ),
                 "d_input": Choice(
                     ("auto", "error_difference", "velocity_estimate"),

@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from hil.cli.logs import replay as replay_cmd
-from hil.control.design import build_controller, lqr_design
+from hil.control.design import build_controller
 from hil.errors import ConfigError
 from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata
 from hil.runlog.counterfactual import compare_commands, counterfactual, write_counterfactual
@@ -68,23 +68,16 @@ def test_counterfactual_same_controller_reproduces_log(tmp_path: Path, name: str
 
 def test_counterfactual_pidnnc_eta0_over_lqr_run(tmp_path: Path) -> None:
     """With eta = 0 the PIDNNC is the LQR in another form (docs/pidnnc.md): the D node
-    computes w3 (e(k) - e(k-1)) = -(K_vel / T) (y(k) - y(k-1)). It differs from the LQR
-    only at k = 0, where its 'paper' history takes e(-1) = 0 (a derivative kick of
-    -(K_vel / T) y(0)) while the run's estimator takes y(-1) = y(0)."""
-    rig = unit_rig()
+    computes w3 (e(k) - e(k-1)) = -(K_vel / T) (y(k) - y(k-1)). With the default, bumpless
+    history (e(-1) = e(0), as the run's estimator takes y(-1) = y(0)) it equals the LQR
+    from the first cycle on: no derivative kick at k = 0 (issue #9 item 7)."""
     src = write_synthetic_run(tmp_path / "lqr.mcap")
     runlog = read_run(src)
     res = counterfactual(runlog, "pidnnc", eta=0.0)
-    K = lqr_design(rig).gains
-    y0 = runlog.topic("/feedback")[0]["y"]
-    kick = -sum(K[2 * j + 1] / rig.period_s * y0[j] for j in range(2))
     logged_raw = {c["k"]: c["u_raw"] for c in runlog.topic("/command")}
     cyc = {c.k: c for c in res.cycles}
-    assert cyc[0].u_raw - logged_raw[0] == pytest.approx(kick, rel=1e-9)
-    for k in range(1, 200):
+    for k in range(200):
         assert cyc[k].u_raw == pytest.approx(logged_raw[k], rel=1e-9, abs=1e-9)
-    assert res.comparison.max_difference_k == 0
-    assert not res.comparison.identical
 
 
 def test_counterfactual_cli_prints_comparison(tmp_path: Path) -> None:
