@@ -35,8 +35,6 @@ import math
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 
-import numpy as np
-
 from firmware_protocol import codec
 from firmware_protocol.messages import (
     AXIS_COUNT,
@@ -48,19 +46,16 @@ from firmware_protocol.messages import (
     FaultEvent,
     MessageId,
 )
+from sim_backend.card_setup import card_setup
 from sim_backend.card_types import (
     CardEvent,
     FirmwareStats,
     Frame,
     InitialState,
     PulseDisturbance,
-    check_node_id,
-    check_u8_tuple,
-    check_watchdog_ms,
     pulse_windows,
-    split_initial_state,
 )
-from sim_backend.fault_plan import Fault, FaultPlan, as_plan
+from sim_backend.fault_plan import Fault, FaultPlan
 from sim_backend.faults import FaultInjector
 from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
@@ -138,27 +133,29 @@ class FirmwareCore:
         faults: FaultPlan | Sequence[str | Fault] | None = None,
         operator: ScriptedOperator | None = None,
     ) -> None:
-        node = check_node_id(params.node_id if node_id is None else node_id)
-        self._proto = check_u8_tuple("protocol_version", protocol_version, 2)
-        self._fw = check_u8_tuple("fw_version", fw_version, 3)
-        (boot,) = check_u8_tuple("boot_counter", (boot_counter,), 1)
-        self._default_wd_ms = check_watchdog_ms(watchdog_timeout_ms)
+        setup = card_setup(
+            params,
+            node_id=node_id,
+            protocol_version=protocol_version,
+            fw_version=fw_version,
+            boot_counter=boot_counter,
+            watchdog_timeout_ms=watchdog_timeout_ms,
+            initial_state=initial_state,
+            initial_angle_rad=initial_angle_rad,
+            seed=seed,
+            faults=faults,
+        )
+        node, boot = setup.node_id, setup.boot_counter
+        self._proto = setup.protocol_version
+        self._fw = setup.fw_version
+        self._default_wd_ms = setup.watchdog_ms
 
         self.params = params
         self.node_id = node
         self.lockstep = bool(lockstep)
-        self._phys = CartPendulum.from_params(params)
-        if initial_state is not None and initial_angle_rad is not None:
-            raise ValueError("give initial_state or initial_angle_rad, not both")
-        if initial_state is None:
-            initial_state = 0.0 if initial_angle_rad is None else float(initial_angle_rad)
-        x, xd, ths, thds = split_initial_state(initial_state, self._phys.n_links)
-        self._phys.set_state(x, xd, ths, thds)
-        self._rng = np.random.default_rng(seed)
-        plan = as_plan(faults)
-        self._fault_injector = (
-            FaultInjector(plan, seed=seed, node_id=node, period_s=params.period_s) if plan else None
-        )
+        self._phys = setup.physics
+        self._rng = setup.rng
+        self._fault_injector = setup.fault_injector
 
         self._rk4_hz = params.rk4_hz
         self._h_s = 1.0 / params.rk4_hz

@@ -191,3 +191,14 @@ def logged_frames(
                 )
             )
     return out
+
+
+def describe_rig(name: str | None, kind: str | None, period_s: float | None) -> str:
+    """``hil info``'s rig line: ``single (single pendulum), period 5 ms`` (``n/a`` parts
+    left out)."""
+    rig = name or "n/a"
+    if kind:
+        rig += f" ({kind} pendulum)"
+    if period_s is not None:
+        rig += f", period {period_s * 1e3:g} ms"
+    return rig

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from hil.control.adaptive_eta import EtaStats, eta_statistics
-from hil.runlog.contents import COUNTERFACTUAL_MODE, run_metadata, stop_event
+from hil.runlog.contents import COUNTERFACTUAL_MODE, describe_rig, run_metadata, stop_event
 from hil.runlog.mcap_read import RunLog
 
 __all__ = ["RunInfo", "Stats", "controller_summary", "format_info", "info_dict", "run_info"]
@@ -287,11 +287,7 @@ def format_info(info: RunInfo, *, max_events: int = 20) -> list[str]:
         )
     else:
         lines.append(f"messages:   {info.message_count} (file complete)")
-    rig = info.rig_name or "n/a"
-    if info.rig_kind:
-        rig += f" ({info.rig_kind} pendulum)"
-    if info.period_s is not None:
-        rig += f", period {info.period_s * 1e3:g} ms"
+    rig = describe_rig(info.rig_name, info.rig_kind, info.period_s)
     lines.append(f"rig:        {rig}")
     lines.append(f"controller: {controller_summary(info.controller)}")
     backend = info.backend or "n/a"

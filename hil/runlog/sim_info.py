@@ -13,7 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from hil.runlog.contents import sim_metadata
+from hil.runlog.contents import describe_rig, sim_metadata
 from hil.runlog.mcap_read import RunLog
 
 __all__ = ["SimInfo", "format_sim_info", "sim_info", "sim_info_dict"]
@@ -162,11 +162,7 @@ def format_sim_info(info: SimInfo, *, max_events: int = 20) -> list[str]:
         )
     else:
         lines.append(f"messages:   {info.message_count} (file complete)")
-    rig = info.rig_name or "n/a"
-    if info.rig_kind:
-        rig += f" ({info.rig_kind} pendulum)"
-    if info.period_s is not None:
-        rig += f", period {info.period_s * 1e3:g} ms"
+    rig = describe_rig(info.rig_name, info.rig_kind, info.period_s)
     if info.node_id is not None:
         rig += f", card node {info.node_id}"
     lines.append(f"rig:        {rig}")

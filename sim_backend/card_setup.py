@@ -1,0 +1,81 @@
+"""What every simulated card's firmware (Python or C) builds from its arguments.
+
+:func:`card_setup` checks the constructor arguments that
+:class:`sim_backend.firmware_core.FirmwareCore` and
+:class:`sim_backend.c_firmware.CFirmware` share and builds the plant at its initial state,
+the noise generator and the fault injector, so the two firmwares cannot drift apart in
+how a card starts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from sim_backend.card_types import (
+    InitialState,
+    check_node_id,
+    check_u8_tuple,
+    check_watchdog_ms,
+    split_initial_state,
+)
+from sim_backend.fault_plan import Fault, FaultPlan, as_plan
+from sim_backend.faults import FaultInjector
+from sim_backend.params import SimParams
+from sim_backend.physics import CartPendulum
+
+__all__ = ["CardSetup", "card_setup"]
+
+
+class CardSetup(NamedTuple):
+    """The checked identity, the plant and the randomness of a card."""
+
+    node_id: int
+    protocol_version: tuple[int, ...]
+    fw_version: tuple[int, ...]
+    boot_counter: int
+    watchdog_ms: int
+    physics: CartPendulum
+    rng: np.random.Generator
+    fault_injector: FaultInjector | None
+
+
+def card_setup(
+    params: SimParams,
+    *,
+    node_id: int | None,
+    protocol_version: tuple[int, int],
+    fw_version: tuple[int, int, int],
+    boot_counter: int,
+    watchdog_timeout_ms: int,
+    initial_state: InitialState | None,
+    initial_angle_rad: float | None,
+    seed: int,
+    faults: FaultPlan | Sequence[str | Fault] | None,
+) -> CardSetup:
+    """Check a card's arguments and build its plant (at the initial state), its seeded
+    noise generator and its fault injector (None without faults).
+
+    Raises:
+        ValueError: a bad node id, version, boot counter, watchdog timeout, initial state
+            (or both ``initial_state`` and ``initial_angle_rad``), or fault.
+    """
+    node = check_node_id(params.node_id if node_id is None else node_id)
+    proto = check_u8_tuple("protocol_version", protocol_version, 2)
+    fw = check_u8_tuple("fw_version", fw_version, 3)
+    (boot,) = check_u8_tuple("boot_counter", (boot_counter,), 1)
+    wd_ms = check_watchdog_ms(watchdog_timeout_ms)
+    phys = CartPendulum.from_params(params)
+    if initial_state is not None and initial_angle_rad is not None:
+        raise ValueError("give initial_state or initial_angle_rad, not both")
+    if initial_state is None:
+        initial_state = 0.0 if initial_angle_rad is None else float(initial_angle_rad)
+    x, xd, ths, thds = split_initial_state(initial_state, phys.n_links)
+    phys.set_state(x, xd, ths, thds)
+    plan = as_plan(faults)
+    injector = (
+        FaultInjector(plan, seed=seed, node_id=node, period_s=params.period_s) if plan else None
+    )
+    return CardSetup(node, proto, fw, boot, wd_ms, phys, np.random.default_rng(seed), injector)
