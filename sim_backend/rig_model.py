@@ -41,12 +41,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import TypeAlias
+from typing import NamedTuple, TypeAlias
 
 from sim_backend.params import PlantParams
 
 __all__ = [
     "COULOMB_SMOOTHING_MPS",
+    "AccConstants",
     "AccFn",
     "RigModel",
     "pack_state",
@@ -61,6 +62,53 @@ AccFn: TypeAlias = Callable[
 ]
 """``acc(xd, th1, thd1, th2, thd2, f_cart, fp, contact) -> (xdd, thdd1, thdd2)``, see
 :meth:`RigModel.make_acc`."""
+
+
+class AccConstants(NamedTuple):
+    """The constants of the hot-path dynamics (:meth:`RigModel.make_acc`), computed once.
+
+    One source for every copy of the hot-path expressions (``make_acc`` and the
+    integrators of :class:`sim_backend.physics.CartPendulum` that write them out), so
+    that each copy multiplies by the very same float. The ``*2`` fields and ``d1122`` are
+    0.0 for one link.
+    """
+
+    mt: float
+    """Total mass, kg."""
+    f_tilt: float
+    """The tilt's pull on the whole rig, ``M_tot g sin(alpha)``, N."""
+    ca: float
+    """``cos(alpha)``."""
+    sa: float
+    """``sin(alpha)``."""
+    bc: float
+    """Cart viscous friction, N s/m."""
+    fc: float
+    """Cart Coulomb friction, N."""
+    ivs: float
+    """``1 / COULOMB_SMOOTHING_MPS``, s/m."""
+    h1: float
+    """``h_1``, kg m."""
+    gh1: float
+    """``g h_1``."""
+    ln1: float
+    """Length of link 1, m."""
+    bj1: float
+    """Joint 1 viscous friction, N m s/rad."""
+    i_d: float
+    """``1 / D`` of one link (0.0 for two)."""
+    h2: float
+    gh2: float
+    ln2: float
+    bj2: float
+    d11: float
+    """``M_11`` (two links; 0.0 for one)."""
+    d22: float
+    """``M_22``."""
+    d1122: float
+    """``d11 * d22``, the constant product in the 2x2 determinant."""
+    c12: float
+    """``L_1 h_2``: ``M_12 = c12 cos(theta1 - theta2)``."""
 
 
 def pack_state(
@@ -112,6 +160,31 @@ class RigModel:
         self._c12 = links[0].length_m * self._hj[1] if n == 2 else 0.0
         self._lengths = [lk.length_m for lk in links]
         self._bj = [lk.joint_viscous_Nms_per_rad for lk in links]
+        g = p.gravity_mps2
+        two = n == 2
+        self.constants = AccConstants(
+            mt=self._mtot,
+            f_tilt=self._mtot * g * self._sa,
+            ca=self._ca,
+            sa=self._sa,
+            bc=p.cart_viscous_Ns_per_m,
+            fc=p.cart_coulomb_N,
+            ivs=1.0 / COULOMB_SMOOTHING_MPS,
+            h1=self._hj[0],
+            gh1=g * self._hj[0],
+            ln1=self._lengths[0],
+            bj1=self._bj[0],
+            i_d=0.0 if two else 1.0 / self._djj[0],
+            h2=self._hj[1] if two else 0.0,
+            gh2=g * self._hj[1] if two else 0.0,
+            ln2=self._lengths[1] if two else 0.0,
+            bj2=self._bj[1] if two else 0.0,
+            d11=self._djj[0] if two else 0.0,
+            d22=self._djj[1] if two else 0.0,
+            d1122=self._djj[0] * self._djj[1] if two else 0.0,
+            c12=self._c12,
+        )
+        """The hot path's constants (:class:`AccConstants`)."""
         self.acc: AccFn = self.make_acc()
         """The hot-path dynamics (:meth:`make_acc`)."""
 
@@ -279,22 +352,13 @@ class RigModel:
         """
         if torques is not None:
             return self._make_acc_torques(torques)
-        p = self.plant
         sin, cos, tanh = math.sin, math.cos, math.tanh
-        g = p.gravity_mps2
-        ca, sa = self._ca, self._sa
-        mt = self._mtot
-        f_tilt = mt * g * sa
-        bc = p.cart_viscous_Ns_per_m
-        fc = p.cart_coulomb_N
-        ivs = 1.0 / COULOMB_SMOOTHING_MPS
-        h1 = self._hj[0]
-        gh1 = g * h1
-        ln1 = self._lengths[0]
-        bj1 = self._bj[0]
+        k = self.constants
+        mt, f_tilt, ca, sa, bc, fc, ivs = k.mt, k.f_tilt, k.ca, k.sa, k.bc, k.fc, k.ivs
+        h1, gh1, ln1, bj1 = k.h1, k.gh1, k.ln1, k.bj1
 
         if self.n_links == 1:
-            i_d = 1.0 / self._djj[0]
+            i_d = k.i_d
 
             def acc1(
                 xd: float,
@@ -318,12 +382,8 @@ class RigModel:
 
             return acc1
 
-        h2 = self._hj[1]
-        gh2 = g * h2
-        ln2 = self._lengths[1]
-        bj2 = self._bj[1]
-        d11, d22 = self._djj
-        c12 = self._c12
+        h2, gh2, ln2, bj2 = k.h2, k.gh2, k.ln2, k.bj2
+        d11, d22, d1122, c12 = k.d11, k.d22, k.d1122, k.c12
 
         def acc2(
             xd: float,
@@ -362,7 +422,7 @@ class RigModel:
                 - c12 * s12 * thd2 * thd2
             )
             f2 = gh2 * (s2 * ca - c2 * sa) - rel - ln2 * c2 * fp + c12 * s12 * thd1 * thd1
-            i_det = 1.0 / (d11 * d22 - d12 * d12)
+            i_det = 1.0 / (d1122 - d12 * d12)
             # y = D^-1 f, z = D^-1 b (explicit 2x2 inverse)
             y1 = (d22 * f1 - d12 * f2) * i_det
             y2 = (d11 * f2 - d12 * f1) * i_det

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import random
 from typing import Any
 
 import numpy as np
@@ -311,6 +312,59 @@ def test_encoder_noise_is_seeded_and_has_the_configured_spread() -> None:
     samples = np.array([sim.encoder_counts(rng)[0] for _ in range(4000)], dtype=float)
     assert samples.mean() == pytest.approx(4000 - 0.5, abs=0.3)  # floor shifts by 1/2
     assert samples.std() == pytest.approx(math.sqrt(25 + 1 / 12), rel=0.05)
+
+
+# --- (7) the written-out integrators ------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("name", "tilt"), [("single", 0.0), ("double", 0.0), ("single", 0.03), ("double", 0.03)]
+)
+def test_written_out_integrators_match_the_generic_loop_bit_for_bit(name: str, tilt: float) -> None:
+    """CartPendulum's one- and two-link loops (RigModel.make_acc's expressions written out
+    per RK4 stage) give exactly the floats of the generic loop that calls ``model.acc``:
+    every servo mode, the drive on and off, external forces, the end stops and the limit
+    switches included."""
+    fast = make_sim(name, plant_changes={"track_tilt_rad": tilt})
+    ref = make_sim(name, plant_changes={"track_tilt_rad": tilt})
+
+    def generic(refs: Any, drive: bool, fext: float, fp: float, limit_m: float) -> int:
+        return ref._integrate_with(ref.model.acc, refs, drive, fext, fp, limit_m)
+
+    setattr(ref, "_integrate_1" if ref.n_links == 1 else "_integrate_2", generic)
+    rnd = random.Random(5)
+    n = fast.n_links
+    for sim in (fast, ref):
+        sim.set_state(0.0, 0.0, [0.05] * n, [0.0] * n)
+    seen_stop = seen_limit_stop = seen_vel = 0
+    stop = fast.rail.stop_m
+    for i in range(1500):
+        if i % 60 == 30:  # towards a stop at speed: an impact, then pressed against it
+            side = 1.0 if i % 120 == 30 else -1.0
+            for sim in (fast, ref):
+                sim.set_state(side * (stop - 0.002), side * 0.8, [0.1] * n, [0.5] * n)
+        mode = VEL if i % 7 == 3 else ACC
+        args = (
+            rnd.randint(0, 7),
+            rnd.uniform(-30.0, 30.0) if mode == ACC else rnd.uniform(-2.0, 2.0),
+            mode,
+            rnd.random() < 0.85,
+            rnd.choice([0.0, rnd.uniform(-6.0, 6.0)]),
+            rnd.choice([0.0, rnd.uniform(-0.5, 0.5)]),
+        )
+        stop_at_limit = rnd.random() < 0.5
+        done = [sim.step_substeps(*args, stop_at_limit=stop_at_limit) for sim in (fast, ref)]
+        assert done[0] == done[1]
+        assert repr(fast.state()) == repr(ref.state())
+        assert repr(fast.truth()) == repr(ref.truth())
+        seen_stop += fast.at_stop() != 0
+        seen_limit_stop += stop_at_limit and done[0] < args[0]
+        seen_vel += mode == VEL and args[3]
+    assert seen_stop > 20 and seen_limit_stop > 20 and seen_vel > 20, (
+        seen_stop,
+        seen_limit_stop,
+        seen_vel,
+    )
 
 
 # --- misc: truth, validation ---------------------------------------------------------------
