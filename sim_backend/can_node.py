@@ -217,20 +217,24 @@ class SimCanNode(FirmwareNode):
         fw = self._fw
         recv = self._bus.recv
         faults = self._faults
-        skip_s = self._skip_stalls_s
-        if skip_s is not None and not fw.lockstep:
-            wake = self._clock()
-            last = self._last_poll
-            self._last_poll = wake
-            if last is not None and wake - last > skip_s:
-                # Polled from the host's thread: a gap this long means that thread
-                # (and with it this card) was paused; let the card live skip_s of it.
-                self._skip_stall(wake - last - skip_s)
-        now_s = self._clock() - self._t0
         # No lock: polled, the card runs only in the caller's thread (the real-time thread,
         # the one other user of the lock, is refused above), and every reader of its state
         # (truth_for, events, stats) is that same thread.
-        if not fw.lockstep:
+        if fw.lockstep:
+            # The card keeps its own time (Syncs move it): in lockstep neither the firmware
+            # nor the fault injector reads now_s, so the clock is not read.
+            now_s = 0.0
+        else:
+            skip_s = self._skip_stalls_s
+            if skip_s is not None:
+                wake = self._clock()
+                last = self._last_poll
+                self._last_poll = wake
+                if last is not None and wake - last > skip_s:
+                    # Polled from the host's thread: a gap this long means that thread
+                    # (and with it this card) was paused; let the card live skip_s of it.
+                    self._skip_stall(wake - last - skip_s)
+            now_s = self._clock() - self._t0
             out = fw.advance_to(now_s)
             if faults is not None:
                 out = faults.tx(fw, out, now_s)

@@ -149,8 +149,10 @@ def _check_fast_codecs() -> None:
         MessageId.FEEDBACK_TIME << 4 | node,
         _FEEDBACK_TIME_LAYOUT.pack(ft.seq, ft.card_time_us, ft.boot_counter, int(ft.state)),
     )
-    if not ok:
-        raise RuntimeError("sim_backend.firmware hot-path layouts disagree with the codec")
+    if not ok or AXIS_COUNT != 4:
+        raise RuntimeError(
+            "sim_backend.firmware hot-path layouts disagree with the codec (or AXIS_COUNT != 4)"
+        )
 
 
 _check_fast_codecs()
@@ -246,8 +248,9 @@ class CardFirmware(FirmwareCore):
             self._synced = True
         self._syncs += 1
         # One latch for all four axes, at the same instant (PROTOCOL.md §5).
-        counts = self._phys.encoder_counts(self._rng)
-        truth = self._phys.truth()
+        phys = self._phys
+        counts = phys.encoder_counts(self._rng)
+        truth = phys.truth()
         history = self._truth
         history[seq] = truth
         history.move_to_end(seq)
@@ -266,15 +269,17 @@ class CardFirmware(FirmwareCore):
             status0 |= _STATUS_LIMIT_MAX
         ids = self._axis_feedback_ids
         pack = _AXIS_FEEDBACK_LAYOUT.pack
-        out.append((ids[0], pack(counts[0], seq, status0, f0)))
-        for axis in range(1, AXIS_COUNT):
-            f = faults[axis]
-            out.append((ids[axis], pack(counts[axis], seq, status_for.get(f, _STATUS_FAULT), f)))
-        out.append(
+        f1, f2, f3 = faults[1], faults[2], faults[3]
+        # The four axes written out (AXIS_COUNT is 4, checked at import): one extend.
+        out += (
+            (ids[0], pack(counts[0], seq, status0, f0)),
+            (ids[1], pack(counts[1], seq, status_for.get(f1, _STATUS_FAULT), f1)),
+            (ids[2], pack(counts[2], seq, status_for.get(f2, _STATUS_FAULT), f2)),
+            (ids[3], pack(counts[3], seq, status_for.get(f3, _STATUS_FAULT), f3)),
             (
                 self._feedback_time_id,
                 _FEEDBACK_TIME_LAYOUT.pack(seq, self.card_time_us, self._boot, self.state),
-            )
+            ),
         )
 
     def _on_command(self, msg: Message, out: list[Frame]) -> None:

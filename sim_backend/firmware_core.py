@@ -80,6 +80,12 @@ HEARTBEAT_PERIOD_S = 0.1
 TRUTH_HISTORY = 64
 """How many latched ground-truth samples :meth:`FirmwareCore.truth_for` keeps."""
 
+# The states as module globals: a member lookup on the enum class costs ~0.1 µs, and the
+# state goes out with every Sync's FeedbackTime.
+_STATE_FAULT = CardState.FAULT
+_STATE_RUNNING = CardState.RUNNING
+_STATE_READY = CardState.READY
+
 _EVENT_HISTORY = 10_000  # bounds memory if a host floods EStop/enable requests
 
 
@@ -327,8 +333,8 @@ class FirmwareCore:
     def state(self) -> CardState:
         """The card state (never BOOT: the sim boots instantly)."""
         if any(self._faults):
-            return CardState.FAULT
-        return CardState.RUNNING if self._enabled else CardState.READY
+            return _STATE_FAULT
+        return _STATE_RUNNING if self._enabled else _STATE_READY
 
     @property
     def drive_enabled(self) -> bool:

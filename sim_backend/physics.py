@@ -216,12 +216,16 @@ class CartPendulum:
         tau, e_half, e_full = self._tau, self._e_half, self._e_full
         neg_vmax = -vmax
         a_lag, v_ref = self._a_lag, self._v_ref
+        # Products of constants, hoisted (each is the very float the expressions below
+        # used to compute per sub-step).
+        dv_min, dv_max = -amax * h, amax * h
+        rise_half, rise_full = 1.0 - e_half, 1.0 - e_full  # the lag's step response
         refs: list[_ServoRefs] = []
         append = refs.append
         if velocity_mode:
             sp = min(max(setpoint, -vmax), vmax)
             for _ in range(n_sub):
-                dv = min(max(sp - v_ref, -amax * h), amax * h)
+                dv = min(max(sp - v_ref, dv_min), dv_max)
                 a = dv / h
                 ff = mt * a + fext - fext
                 v_end = v_ref + dv
@@ -229,6 +233,7 @@ class CartPendulum:
                 a_lag, v_ref = a, v_end
             return refs
         sp = min(max(setpoint, -amax), amax)
+        sp_hh, sp_h = sp * hh, sp * h
         for _ in range(n_sub):
             # The velocity reference clamped to +-vmax (the acceleration reference is 0
             # while at the limit and pushing outwards) at the three stage times.
@@ -240,14 +245,14 @@ class CartPendulum:
                 a0, v0 = a_lag, v_ref
             da = a_lag - sp
             am = sp + da * e_half
-            vm = v_ref + sp * hh + da * tau * (1.0 - e_half)
+            vm = v_ref + sp_hh + da * tau * rise_half
             if vm >= vmax:
                 am, vm = (0.0 if am > 0.0 else am), vmax
             elif vm <= neg_vmax:
                 am, vm = (0.0 if am < 0.0 else am), neg_vmax
             a_lag = sp + da * e_full
             ae = a_lag
-            ve = v_ref + sp * h + da * tau * (1.0 - e_full)
+            ve = v_ref + sp_h + da * tau * rise_full
             if ve >= vmax:
                 ae, ve = (0.0 if ae > 0.0 else ae), vmax
             elif ve <= neg_vmax:
@@ -323,6 +328,8 @@ class CartPendulum:
         kv = sv.velocity_gain_Ns_per_m
         fmax = sv.force_max_N
         stop = self.rail.stop_m
+        # Negated constants, hoisted: -c * y is (-c) * y, the same float.
+        neg_fmax, neg_stop = -fmax, -stop
         x, xd = self._x, self._xd
         th1 = self._th[0]
         thd1 = self._thd[0]
@@ -339,7 +346,7 @@ class CartPendulum:
             # Per stage: the drive force (saturated) plus the external cart force.
             if drive:
                 f = g0 + kv * (v0 - xd)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             k1v, k1a, k1b = acc(xd, th1, thd1, th2, thd2, fc, fp, contact)
 
@@ -348,7 +355,7 @@ class CartPendulum:
             k2u = thd2 + hh * k1b
             if drive:
                 f = gm + kv * (vm - k2x)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             k2v, k2a, k2b = acc(k2x, th1 + hh * thd1, k2t, th2 + hh * thd2, k2u, fc, fp, contact)
 
@@ -357,7 +364,7 @@ class CartPendulum:
             k3u = thd2 + hh * k2b
             if drive:
                 f = gm + kv * (vm - k3x)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             k3v, k3a, k3b = acc(k3x, th1 + hh * k2t, k3t, th2 + hh * k2u, k3u, fc, fp, contact)
 
@@ -366,7 +373,7 @@ class CartPendulum:
             k4u = thd2 + h * k3b
             if drive:
                 f = ge + kv * (ve - k4x)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             k4v, k4a, k4b = acc(k4x, th1 + h * k3t, k4t, th2 + h * k3u, k4u, fc, fp, contact)
 
@@ -377,7 +384,7 @@ class CartPendulum:
             th2 += w * (thd2 + 2.0 * (k2u + k3u) + k4u)
             thd2 += w * (k1b + 2.0 * (k2b + k3b) + k4b)
 
-            if contact or x >= stop or x <= -stop:
+            if contact or x >= stop or x <= neg_stop:
                 self._x, self._xd = x, xd
                 self._th = [th1, th2] if two else [th1]
                 self._thd = [thd1, thd2] if two else [thd1]
@@ -408,10 +415,13 @@ class CartPendulum:
         kv = sv.velocity_gain_Ns_per_m
         fmax = sv.force_max_N
         stop = self.rail.stop_m
+        # Negated constants, hoisted: -c * y is (-c) * y, the same float.
+        neg_fmax, neg_stop = -fmax, -stop
         sin, cos, tanh = math.sin, math.cos, math.tanh
         k = self.model.constants
         mt, f_tilt, ca, sa, bc, fcoul, ivs = k.mt, k.f_tilt, k.ca, k.sa, k.bc, k.fc, k.ivs
         h1, gh1, ln1, bj1, i_d = k.h1, k.gh1, k.ln1, k.bj1, k.i_d
+        neg_h1 = -h1
         x, xd = self._x, self._xd
         th1 = self._th[0]
         thd1 = self._thd[0]
@@ -425,11 +435,11 @@ class CartPendulum:
             v, p1, w1 = xd, th1, thd1
             if drive:
                 f = g0 + kv * (v0 - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
-            b1 = -h1 * c1
+            b1 = neg_h1 * c1
             f0 = fc + fp + f_tilt - bc * v - fcoul * tanh(v * ivs) - h1 * s1 * w1 * w1
             f1 = gh1 * (s1 * ca - c1 * sa) - bj1 * w1 - ln1 * c1 * fp
             k1v = (f0 - b1 * f1 * i_d) / (mt - b1 * b1 * i_d)
@@ -442,11 +452,11 @@ class CartPendulum:
             k2t = w1 = thd1 + hh * k1a
             if drive:
                 f = gm + kv * (vm - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
-            b1 = -h1 * c1
+            b1 = neg_h1 * c1
             f0 = fc + fp + f_tilt - bc * v - fcoul * tanh(v * ivs) - h1 * s1 * w1 * w1
             f1 = gh1 * (s1 * ca - c1 * sa) - bj1 * w1 - ln1 * c1 * fp
             k2v = (f0 - b1 * f1 * i_d) / (mt - b1 * b1 * i_d)
@@ -459,11 +469,11 @@ class CartPendulum:
             k3t = w1 = thd1 + hh * k2a
             if drive:
                 f = gm + kv * (vm - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
-            b1 = -h1 * c1
+            b1 = neg_h1 * c1
             f0 = fc + fp + f_tilt - bc * v - fcoul * tanh(v * ivs) - h1 * s1 * w1 * w1
             f1 = gh1 * (s1 * ca - c1 * sa) - bj1 * w1 - ln1 * c1 * fp
             k3v = (f0 - b1 * f1 * i_d) / (mt - b1 * b1 * i_d)
@@ -476,11 +486,11 @@ class CartPendulum:
             k4t = w1 = thd1 + h * k3a
             if drive:
                 f = ge + kv * (ve - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
-            b1 = -h1 * c1
+            b1 = neg_h1 * c1
             f0 = fc + fp + f_tilt - bc * v - fcoul * tanh(v * ivs) - h1 * s1 * w1 * w1
             f1 = gh1 * (s1 * ca - c1 * sa) - bj1 * w1 - ln1 * c1 * fp
             k4v = (f0 - b1 * f1 * i_d) / (mt - b1 * b1 * i_d)
@@ -493,7 +503,7 @@ class CartPendulum:
             th1 += w * (thd1 + 2.0 * (k2t + k3t) + k4t)
             thd1 += w * (k1a + 2.0 * (k2a + k3a) + k4a)
 
-            if contact or x >= stop or x <= -stop:
+            if contact or x >= stop or x <= neg_stop:
                 self._x, self._xd = x, xd
                 self._th = [th1]
                 self._thd = [thd1]
@@ -523,12 +533,15 @@ class CartPendulum:
         kv = sv.velocity_gain_Ns_per_m
         fmax = sv.force_max_N
         stop = self.rail.stop_m
+        # Negated constants, hoisted: -c * y is (-c) * y, the same float.
+        neg_fmax, neg_stop = -fmax, -stop
         sin, cos, tanh = math.sin, math.cos, math.tanh
         k = self.model.constants
         mt, f_tilt, ca, sa, bc, fcoul, ivs = k.mt, k.f_tilt, k.ca, k.sa, k.bc, k.fc, k.ivs
         h1, gh1, ln1, bj1 = k.h1, k.gh1, k.ln1, k.bj1
         h2, gh2, ln2, bj2 = k.h2, k.gh2, k.ln2, k.bj2
         d11, d22, d1122, c12 = k.d11, k.d22, k.d1122, k.c12
+        neg_h1, neg_h2 = -h1, -h2
         x, xd = self._x, self._xd
         th1, th2 = self._th
         thd1, thd2 = self._thd
@@ -542,7 +555,7 @@ class CartPendulum:
             v, p1, w1, p2, w2 = xd, th1, thd1, th2, thd2
             if drive:
                 f = g0 + kv * (v0 - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
@@ -551,8 +564,8 @@ class CartPendulum:
             d = p1 - p2
             s12 = sin(d)
             d12 = c12 * cos(d)
-            b1 = -h1 * c1
-            b2 = -h2 * c2
+            b1 = neg_h1 * c1
+            b2 = neg_h2 * c2
             rel = bj2 * (w2 - w1)
             f0 = (
                 fc
@@ -583,7 +596,7 @@ class CartPendulum:
             k2u = w2 = thd2 + hh * k1b
             if drive:
                 f = gm + kv * (vm - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
@@ -592,8 +605,8 @@ class CartPendulum:
             d = p1 - p2
             s12 = sin(d)
             d12 = c12 * cos(d)
-            b1 = -h1 * c1
-            b2 = -h2 * c2
+            b1 = neg_h1 * c1
+            b2 = neg_h2 * c2
             rel = bj2 * (w2 - w1)
             f0 = (
                 fc
@@ -624,7 +637,7 @@ class CartPendulum:
             k3u = w2 = thd2 + hh * k2b
             if drive:
                 f = gm + kv * (vm - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
@@ -633,8 +646,8 @@ class CartPendulum:
             d = p1 - p2
             s12 = sin(d)
             d12 = c12 * cos(d)
-            b1 = -h1 * c1
-            b2 = -h2 * c2
+            b1 = neg_h1 * c1
+            b2 = neg_h2 * c2
             rel = bj2 * (w2 - w1)
             f0 = (
                 fc
@@ -665,7 +678,7 @@ class CartPendulum:
             k4u = w2 = thd2 + h * k3b
             if drive:
                 f = ge + kv * (ve - v)
-                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                f = fmax if f > fmax else (neg_fmax if f < neg_fmax else f)
                 fc = f + fext
             s1 = sin(p1)
             c1 = cos(p1)
@@ -674,8 +687,8 @@ class CartPendulum:
             d = p1 - p2
             s12 = sin(d)
             d12 = c12 * cos(d)
-            b1 = -h1 * c1
-            b2 = -h2 * c2
+            b1 = neg_h1 * c1
+            b2 = neg_h2 * c2
             rel = bj2 * (w2 - w1)
             f0 = (
                 fc
@@ -706,7 +719,7 @@ class CartPendulum:
             th2 += w * (thd2 + 2.0 * (k2u + k3u) + k4u)
             thd2 += w * (k1b + 2.0 * (k2b + k3b) + k4b)
 
-            if contact or x >= stop or x <= -stop:
+            if contact or x >= stop or x <= neg_stop:
                 self._x, self._xd = x, xd
                 self._th = [th1, th2]
                 self._thd = [thd1, thd2]
@@ -911,22 +924,23 @@ class CartPendulum:
 
     def truth(self) -> Truth:
         """The ground truth now."""
-        lmin, lmax = self.limit_switches()
+        x = self._x
+        lim = self.rail.limit_switch_m
+        drive = self._drive
+        # Positional, in the field order: keywords cost ~0.5 µs more, once per Sync.
         return Truth(
-            t_s=self.t_s,
-            x_m=self._x,
-            xdot_mps=self._xd,
-            theta_rad=tuple(self._th),
-            thetadot_radps=tuple(self._thd),
-            cart_force_N=(
-                self._drive_force(self._a_eff, self._v_ref, self._xd) if self._drive else 0.0
-            ),
-            a_ref_mps2=self._a_eff,
-            drive_enabled=self._drive,
-            at_stop=self._contact,
-            limit_min=lmin,
-            limit_max=lmax,
-            v_ref_mps=self._v_ref,
+            self._n_sub * self._h,
+            x,
+            self._xd,
+            tuple(self._th),
+            tuple(self._thd),
+            self._drive_force(self._a_eff, self._v_ref, self._xd) if drive else 0.0,
+            self._a_eff,
+            drive,
+            self._contact,
+            x <= -lim,
+            x >= lim,
+            self._v_ref,
         )
 
     def energy_j(self) -> float:
