@@ -33,7 +33,9 @@ form each evaluation (Schur complement on the cart row; plain floats, because
 numpy on 3x3 arrays costs more than the whole evaluation).
 
 The hot path (:meth:`RigModel.make_acc`) is specialised for one and for two links, its
-constants bound as closure cells; :meth:`RigModel.rhs` is the slow generic form of the same
+constants (:attr:`RigModel.constants`) bound as closure cells; the integrators of
+:class:`sim_backend.physics.CartPendulum` write its expressions out per RK4 stage (tests
+hold them to it bit for bit). :meth:`RigModel.rhs` is the slow generic form of the same
 equations (impacts, the accel-driven derivative) and the tests check that they agree.
 """
 
