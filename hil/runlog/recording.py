@@ -6,36 +6,47 @@ in :data:`TOPICS`; any other topic is accepted with a permissive object schema.
 
 Foxglove. Each field has one JSON type, as Foxglove's schema parser requires; the
 schemas and the shapes the payloads are put in (events as ``foxglove.Log``, the weight
-matrices by row) are in :mod:`hil.runlog.topics`. A value that is ``None``, or a float
-that is not finite, is left out of its object (JSON has no NaN, and a field Foxglove
-reads as a number must not be null). Inside an array a non-finite float is written as
-``null`` so that the indices keep their meaning: only a computation that already failed
-produces one (the safety monitor trips on non-finite feedback and weights).
+matrices by row, host clock readings to the nanosecond) are in :mod:`hil.runlog.topics`.
+A value that is ``None``, or a float that is not finite, is left out of its object (JSON
+has no NaN, and a field Foxglove reads as a number must not be null). Inside an array a
+non-finite float is written as ``null`` so that the indices keep their meaning: only a
+computation that already failed produces one (the safety monitor trips on non-finite
+feedback and weights).
+
+Writer and compression. The MCAP writer is foxglove-sdk's (mcap-rust, through
+``foxglove.open_mcap``), each recorder with its own ``foxglove.Context``. Chunks are
+compressed with zstd at level :data:`ZSTD_LEVEL` by default (``compression=NONE`` writes
+them uncompressed, ``LZ4`` with lz4): a run log is ~80-95 kB per second of run instead of
+~400 (docs/benchmark.md). Every chunk has its CRC and the message indexes Foxglove's
+indexed reader needs.
 
 Crash safety. A chunked MCAP writer keeps the chunk in progress in memory, and the
-chunk index / summary are only written by ``finish()``: a process that dies before
-``finish()`` would otherwise leave nothing readable. :class:`McapRecorder` therefore calls
-the writer's ``flush()`` (finalise the chunk in progress, write it and flush the stream to
-the OS) whenever ``flush_interval_s`` has passed since the last flush, on every ``/events``
-message (so a trip reason is on disk at once), after every metadata record and before
-close. After a SIGKILL every message except those of the last flush interval is on disk
-and :func:`hil.runlog.mcap_read.read_run` recovers it (the OS page cache survives the death of
-the process; a *power* loss can still lose what the OS has not written back, since the
-recorder does not ``fsync`` in the loop).
+chunk index / summary are only written on close: a process that dies before that would
+otherwise leave nothing readable. :class:`McapRecorder` therefore calls the writer's
+``flush()`` (finalise and compress the chunk in progress, write it with its CRC and
+message indexes, and hand it to the OS) whenever ``flush_interval_s`` has passed since the
+last flush, on every ``/events`` message (so a trip reason is on disk at once), after every
+metadata record and before close. After a SIGKILL every message except those of the last
+flush interval is on disk and :func:`hil.runlog.mcap_read.read_run` recovers it (the OS
+page cache survives the death of the process; a *power* loss can still lose what the OS
+has not written back, since the recorder does not ``fsync`` in the loop). The writer puts
+a chunk's record header on disk when the chunk starts, with the length left at its
+placeholder (all ones) until the flush: the reader sees a record that runs past the end
+of the file, i.e. a truncation, whatever moment the process died.
 
 Sinks. A :class:`MessageSink` (the live view, :mod:`hil.runlog.live`) is handed every
 message the recorder writes, already encoded, so a second consumer costs no second
 JSON encode.
 
 Cost. In the 200 Hz loop each write is one JSON encode (orjson; the stdlib's encoder only
-for what orjson refuses, with the same values) plus an in-memory record append;
-flushes cost a chunk CRC and two ``write()`` syscalls every ``flush_interval_s``. The MCAP
-writer is mcap-python's own ``Writer``; its per-message cost (~5 µs) is the largest part
-of the recorder's share of a cycle (see docs/benchmark.md).
-``/can/rx`` and ``/can/tx`` hold *one message per cycle* with that cycle's frames, not one
-message per frame: a cycle carries ~10 frames (SYNC, per-axis feedback, time, commands)
-and each MCAP message costs a fixed ~1 µs of Python plus a record header and an index
-entry, so per-frame messages would more than double the recorder's share of the cycle.
+for what orjson refuses, with the same values) plus one call into foxglove-sdk that
+appends the record to the chunk in memory (~1 µs; mcap-python's ``Writer`` took ~4);
+a flush compresses the chunk (zstd level 1: ~0.2 ms for the ~95 kB of a real-time
+run's 0.25 s) and writes it. ``/can/rx`` and ``/can/tx`` hold *one message per cycle*
+with that cycle's frames, not one message per frame: a cycle carries ~10 frames (SYNC,
+per-axis feedback, time, commands) and each MCAP message costs a fixed ~1 µs of Python, a
+record header and a 16-byte index entry outside the compressed chunk, so per-frame
+messages would cost several times the recorder's share of the cycle and of the file.
 
 Not thread-safe: call a recorder from one thread (the loop's).
 """
@@ -49,11 +60,12 @@ import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from types import TracebackType
-from typing import IO, Any, Final, Protocol
+from typing import Any, Final, Protocol
 
+import foxglove
 import orjson
-from mcap.exceptions import McapError
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+from mcap.writer import CompressionType
 
 from hil.errors import ConfigError
 from hil.runlog.topics import (
@@ -63,22 +75,25 @@ from hil.runlog.topics import (
     TOPICS,
     WEIGHT_ROWS,
     LogLevel,
+    Shaper,
     TopicSpec,
     event_level,
-    file_shape,
+    shaper_for,
     spec_for,
 )
 
 __all__ = [
+    "DEFAULT_COMPRESSION",
     "EVENT_TOPICS",
     "GENERIC_SCHEMA",
-    "LIBRARY",
     "LOG_SCHEMA",
     "RUN_METADATA",
     "SIM_FORMAT",
     "SIM_METADATA",
     "TOPICS",
     "WEIGHT_ROWS",
+    "ZSTD_LEVEL",
+    "CompressionType",
     "LogLevel",
     "McapRecorder",
     "MessageSink",
@@ -90,8 +105,20 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-LIBRARY: Final = "hil-recorder"
-"""Written as the MCAP header's ``library`` (together with mcap-python's identifier)."""
+DEFAULT_COMPRESSION: Final = CompressionType.ZSTD
+"""The chunk compression of :class:`McapRecorder` unless told otherwise."""
+
+ZSTD_LEVEL: Final = 1
+"""zstd level of the chunks. Level 1 is both the cheapest and, on these JSON chunks, the
+smallest of the fast levels (a 10 s real-time double-rig log: level 1 ~94 kB/s, 3 ~97,
+5 ~95; 19 ~80 at ~20x the CPU): the float digits that make up most of the payload do not
+compress whatever the effort, and level 1's matcher finds the repeated keys as well."""
+
+_COMPRESSIONS: Final[Mapping[CompressionType, MCAPCompression | None]] = {
+    CompressionType.NONE: None,
+    CompressionType.ZSTD: MCAPCompression.Zstd,
+    CompressionType.LZ4: MCAPCompression.Lz4,
+}
 
 RUN_METADATA: Final = "run"
 """Name of the metadata record holding the run configuration (JSON-encoded values)."""
@@ -179,15 +206,18 @@ class McapRecorder:
         profile: MCAP header profile (empty: none).
         clock: monotonic clock in seconds used only for the flush policy (injectable for
             tests).
-        compression: chunk compression. ``NONE`` by default: zstd/lz4 are optional packages
-            and compressing every small chunk costs CPU in the loop.
-        chunk_size_bytes: a chunk is also finalised (in memory) when it grows past this.
+        compression: chunk compression: :data:`DEFAULT_COMPRESSION` (zstd at
+            :data:`ZSTD_LEVEL`) unless told; ``CompressionType.NONE`` turns it off (a file
+            ~4x as large, for a tool that cannot decompress), ``LZ4`` is lz4.
+        chunk_size_bytes: a chunk is also finalised (in memory) when its uncompressed
+            records grow past this.
         sinks: consumers handed every message too (e.g. :class:`hil.runlog.live.LiveView`);
             the recorder does not close them.
 
     Raises:
         OSError: the file cannot be created.
-        ConfigError: the requested compression is not installed or the interval is not > 0.
+        ConfigError: ``compression`` is not a :class:`CompressionType`, or the interval or
+            the chunk size is not > 0.
     """
 
     def __init__(
@@ -197,37 +227,58 @@ class McapRecorder:
         flush_interval_s: float = 0.25,
         profile: str = "",
         clock: Callable[[], float] = time.monotonic,
-        compression: CompressionType = CompressionType.NONE,
+        compression: CompressionType = DEFAULT_COMPRESSION,
         chunk_size_bytes: int = 1024 * 1024,
         sinks: Sequence[MessageSink] = (),
     ) -> None:
         if not flush_interval_s > 0.0:
             raise ConfigError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+        if not chunk_size_bytes > 0:
+            raise ConfigError(f"chunk_size_bytes must be > 0, got {chunk_size_bytes!r}")
+        if compression not in _COMPRESSIONS:
+            raise ConfigError(f"unknown MCAP compression {compression!r}")
         self._path = str(path)
         self._flush_interval_s = float(flush_interval_s)
         self._clock = clock
         self._encoder = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_jsonable)
-        self._channels: dict[str, tuple[int, tuple[Callable[[bytes, int], None], ...]]] = {}
+        self._channels: dict[
+            str, tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]
+        ] = {}
         self._sinks = tuple(sinks)
-        self._schemas: dict[str, int] = {}
         self._message_count = 0
         self._flush_count = 0
         self._closed = False
+        # Python creates the file, so that a failure is an OSError with its errno and
+        # strerror (foxglove-sdk's carries neither); the writer then opens it again.
+        with open(self._path, "wb"):
+            pass
+        mcap_compression = _COMPRESSIONS[compression]
+        options = MCAPWriteOptions(
+            compression=mcap_compression,
+            compression_level=ZSTD_LEVEL if mcap_compression is MCAPCompression.Zstd else 0,
+            # No compression threads: a flush compresses in the calling thread and returns
+            # with the chunk written (what crash safety needs), and no thread of the SDK
+            # competes with the loop for a core.
+            compression_threads=0,
+            chunk_size=int(chunk_size_bytes),
+            profile=profile or None,
+        )
+        # Each recorder its own context: its channels reach this file and nothing else.
+        self._context = foxglove.Context()
+        self._writer = foxglove.open_mcap(
+            self._path, allow_overwrite=True, context=self._context, writer_options=options
+        )
         self._last_flush_s = self._clock()
-        self._stream: IO[bytes] = open(self._path, "wb")
         try:
-            self._writer = Writer(
-                self._stream, chunk_size=chunk_size_bytes, compression=compression
-            )
-            self._writer.start(profile=profile, library=f"{LIBRARY}; {LIBRARY_IDENTIFIER}")
-            # Magic + header on disk at once: a kill before the first interval still leaves
-            # a file that read_run recognises as a (truncated, empty) MCAP.
+            # Magic + header on disk at once: a kill before the first interval still
+            # leaves a file that read_run recognises as a (truncated, empty) MCAP.
             self._flush()
-        except McapError as err:
-            self._stream.close()
-            raise ConfigError(f"MCAP compression {compression.name} unavailable: {err}") from err
         except BaseException:
-            self._stream.close()
+            self._closed = True
+            try:
+                self._writer.close()
+            except RuntimeError as err:  # the write that failed, once more
+                logger.debug("closing %s after a failed start: %s", self._path, err)
             raise
 
     # -- properties -------------------------------------------------------------------
@@ -254,20 +305,22 @@ class McapRecorder:
 
     # -- writing ----------------------------------------------------------------------
 
-    def _channel_for(self, topic: str) -> tuple[int, tuple[Callable[[bytes, int], None], ...]]:
+    def _channel_for(
+        self, topic: str
+    ) -> tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]:
         spec = spec_for(topic)
-        schema_id = self._schemas.get(spec.schema_name)
-        if schema_id is None:
-            schema_id = self._writer.register_schema(
-                name=spec.schema_name, encoding="jsonschema", data=spec.schema_bytes()
-            )
-            self._schemas[spec.schema_name] = schema_id
         if topic not in TOPICS:
             logger.debug("topic %s is not in TOPICS; using the free-form schema", topic)
-        channel_id = self._writer.register_channel(
-            topic=topic, message_encoding="json", schema_id=schema_id
+        schema = foxglove.Schema(
+            name=spec.schema_name, encoding="jsonschema", data=spec.schema_bytes()
         )
-        entry = (channel_id, tuple(sink.channel(topic, spec) for sink in self._sinks))
+        # The writer stores a schema once however many channels share it (by content).
+        channel = _create_channel(self._context, topic, schema)
+        entry = (
+            channel.log,
+            shaper_for(topic),
+            tuple(sink.channel(topic, spec) for sink in self._sinks),
+        )
         self._channels[topic] = entry
         return entry
 
@@ -312,14 +365,16 @@ class McapRecorder:
                 are converted. On ``/events`` and ``/sim/events`` the payload is
                 ``{t, kind, message}`` (optionally ``level``, ``file``, ``line``) and is
                 written as ``foxglove.Log``; on ``/controller`` the weight matrices
-                ``w``/``w_next`` are written as rows by node (module docstring). The key
-                ``log_time_ns`` is reserved (:func:`hil.runlog.mcap_read.read_run` adds it
-                on read).
+                ``w``/``w_next`` are written as rows by node; the host clock readings of
+                ``/can/rx``, ``/can/tx`` (each frame's ``t``) and ``/timing`` are written
+                to the nanosecond (:mod:`hil.runlog.topics`). The key ``log_time_ns`` is
+                reserved (:func:`hil.runlog.mcap_read.read_run` adds it on read).
 
         Raises:
             ValueError: the recorder is closed or ``log_time_ns`` is negative.
             TypeError: the payload holds a value JSON cannot represent.
-            OSError: writing the file failed (on a flush).
+            OSError: writing the file failed (on a flush: foxglove-sdk reports a failed
+                write there, and drops the messages of that interval with a warning).
         """
         if self._closed:
             raise ValueError(f"McapRecorder for {self._path} is closed")
@@ -328,18 +383,15 @@ class McapRecorder:
         entry = self._channels.get(topic)
         if entry is None:
             entry = self._channel_for(topic)
-        channel_id, sinks = entry
-        is_event = topic in EVENT_TOPICS
-        if is_event or topic == "/controller":
-            payload = file_shape(topic, log_time_ns, payload)
+        log, shape, sinks = entry
+        if shape is not None:
+            payload = shape(log_time_ns, payload)
         data = self._encode(payload)
-        self._writer.add_message(
-            channel_id=channel_id, log_time=log_time_ns, data=data, publish_time=log_time_ns
-        )
+        log(data, log_time_ns)
         for sink in sinks:
             sink(data, log_time_ns)
         self._message_count += 1
-        if is_event or self._clock() - self._last_flush_s >= self._flush_interval_s:
+        if topic in EVENT_TOPICS or self._clock() - self._last_flush_s >= self._flush_interval_s:
             self._flush()
 
     def event(self, t_s: float, kind: str, message: str, level: int | str | None = None) -> None:
@@ -366,9 +418,12 @@ class McapRecorder:
     def metadata(self, name: str, data: Mapping[str, str]) -> None:
         """Write an MCAP metadata record and flush it to the OS.
 
+        An empty ``data`` writes no record (foxglove-sdk's writer skips it).
+
         Raises:
             ValueError: the recorder is closed.
             TypeError: a key or value is not a ``str``.
+            OSError: writing the file failed.
         """
         if self._closed:
             raise ValueError(f"McapRecorder for {self._path} is closed")
@@ -378,7 +433,10 @@ class McapRecorder:
                     f"metadata {name!r}: keys and values must be str, got "
                     f"{type(key).__name__}: {type(value).__name__}"
                 )
-        self._writer.add_metadata(name, dict(data))
+        try:
+            self._writer.write_metadata(name, dict(data))
+        except RuntimeError as err:
+            raise self._write_error(err) from err
         self._flush()
 
     def run_config(self, config: Mapping[str, Any]) -> None:
@@ -409,9 +467,15 @@ class McapRecorder:
         self._flush()
 
     def _flush(self) -> None:
-        self._writer.flush()
+        try:
+            self._writer.flush()
+        except RuntimeError as err:  # foxglove-sdk's FoxgloveError, e.g. ENOSPC
+            raise self._write_error(err) from err
         self._flush_count += 1
         self._last_flush_s = self._clock()
+
+    def _write_error(self, err: RuntimeError) -> OSError:
+        return OSError(f"writing the run log {self._path} failed: {err}")
 
     # -- closing ----------------------------------------------------------------------
 
@@ -426,11 +490,11 @@ class McapRecorder:
         if self._closed:
             return
         self._closed = True
+        self._channels.clear()
         try:
-            self._writer.finish()
-            self._stream.flush()
-        finally:
-            self._stream.close()
+            self._writer.close()  # the last chunk, the summary and the footer; closes the file
+        except RuntimeError as err:
+            raise self._write_error(err) from err
         logger.debug(
             "closed %s: %d messages, %d flushes", self._path, self._message_count, self._flush_count
         )
@@ -445,6 +509,25 @@ class McapRecorder:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def _create_channel(
+    context: foxglove.Context, topic: str, schema: foxglove.Schema
+) -> foxglove._foxglove_py.BaseChannel:
+    """A JSON channel of ``topic`` in ``context`` (only that context's sinks receive it).
+
+    ``foxglove.Channel`` also enters every channel into a module-level registry that is never
+    emptied, which would keep ~25 kB per recorder alive in a long-lived process (a campaign
+    worker records thousands of runs); the context's own constructor, which it calls, does
+    not. Where a foxglove-sdk lacks that constructor, the public class is used.
+    """
+    create = getattr(context, "_create_channel", None)
+    if create is None:
+        return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context).base
+    channel: foxglove._foxglove_py.BaseChannel = create(
+        topic, message_encoding="json", schema=schema
+    )
+    return channel
 
 
 def _sanitize_lenient(obj: Any) -> Any:

@@ -19,6 +19,13 @@ does not parse. Every schema in :data:`TOPICS` therefore gives each field exactl
   ``timestamp`` is the log time and ``t`` (the run's time, s) is kept as one extra field.
   Writers still pass ``{"t", "kind", "message"}`` (optionally ``"level"``); the reader
   gives that shape back.
+* The host clock readings, each CAN frame's ``t`` on ``/can/rx`` and ``/can/tx`` and
+  ``/timing``'s ``late_us`` and ``compute_us``, are written to the nanosecond (the
+  resolution of the monotonic clock they come from). The difference of two clock readings
+  carries float noise below 1e-10 s in its last digits, and those digits were the largest
+  part of the compressed file that was no information (a 10 s real-time run of the double
+  rig: ~96 kB/s with them, ~94 without; docs/benchmark.md). Same field, same type: readers
+  need nothing to read either.
 
 A value that is ``None`` or not finite is left out of its object by the recorder's
 encoder (:func:`hil.runlog.recording.sanitize_json`), so no schema lists ``null``.
@@ -28,7 +35,7 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
 from importlib import resources
@@ -46,9 +53,11 @@ __all__ = [
     "TOPICS",
     "WEIGHT_ROWS",
     "LogLevel",
+    "Shaper",
     "TopicSpec",
     "event_level",
     "file_shape",
+    "shaper_for",
     "spec_for",
 ]
 
@@ -186,7 +195,7 @@ _CAN_FRAMES: Final[dict[str, Any]] = {
     "items": {
         "type": "object",
         "properties": {
-            "t": _num("host monotonic time of the frame, s"),
+            "t": _num("host monotonic time of the frame, s (to the ns)"),
             "id": {"type": "integer", "description": "CAN arbitration id"},
             "data": {"type": "string", "description": "payload bytes as lower-case hex"},
             "dlc": {"type": "integer", "minimum": 0, "maximum": 64},
@@ -305,8 +314,8 @@ TOPICS: Final[Mapping[str, TopicSpec]] = {
             "Loop timing of one cycle",
             {
                 "k": _INT,
-                "late_us": _num("wake-up lateness, us"),
-                "compute_us": _num("compute time of the cycle, us"),
+                "late_us": _num("wake-up lateness, us (to the ns)"),
+                "compute_us": _num("compute time of the cycle, us (to the ns)"),
             },
             ("k",),
         ),
@@ -408,14 +417,74 @@ def _rows_as_objects(payload: Mapping[str, Any]) -> Mapping[str, Any]:
     return out
 
 
+def _frames_to_ns(log_time_ns: int, payload: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``/can/rx`` or ``/can/tx`` with each frame's host time ``t`` to the nanosecond."""
+    frames = payload.get("frames")
+    if not frames:
+        return payload
+    out = []
+    try:
+        for frame in frames:
+            t = frame["t"]
+            if t.__class__ is float:
+                frame = {**frame, "t": round(t * 1e9) / 1e9}
+            out.append(frame)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        # Not the frames the tap gives (no "t", not a dict, a non-finite time): written
+        # as they are, and the encoder deals with the rest.
+        return payload
+    return {**payload, "frames": out}
+
+
+def _timing_to_ns(log_time_ns: int, payload: Mapping[str, Any]) -> Mapping[str, Any]:
+    """``/timing`` with ``late_us`` and ``compute_us`` to the nanosecond."""
+    late = payload.get("late_us")
+    compute = payload.get("compute_us")
+    out = dict(payload)
+    try:
+        if late.__class__ is float:
+            out["late_us"] = round(late * 1e3) / 1e3
+        if compute.__class__ is float:
+            out["compute_us"] = round(compute * 1e3) / 1e3
+    except (ValueError, OverflowError):  # not finite: left to the encoder
+        return payload
+    return out
+
+
+Shaper = Callable[[int, Mapping[str, Any]], Mapping[str, Any]]
+"""``shape(log_time_ns, payload)``: a payload in the shape it is written in (not copied
+when it needs no change; the caller's payload is never modified)."""
+
+
+def _as_event(topic: str) -> Shaper:
+    def shape(log_time_ns: int, payload: Mapping[str, Any]) -> Mapping[str, Any]:
+        return _as_log(topic, log_time_ns, payload)
+
+    return shape
+
+
+_SHAPERS: Final[Mapping[str, Shaper]] = {
+    "/events": _as_event("/events"),
+    "/sim/events": _as_event("/sim/events"),
+    "/controller": lambda _ns, payload: _rows_as_objects(payload),
+    "/can/rx": _frames_to_ns,
+    "/can/tx": _frames_to_ns,
+    "/timing": _timing_to_ns,
+}
+
+
+def shaper_for(topic: str) -> Shaper | None:
+    """The function that puts ``topic``'s payloads in their file shape (module
+    docstring), or None when they are written as they are."""
+    return _SHAPERS.get(topic)
+
+
 def file_shape(topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> Mapping[str, Any]:
     """``payload`` of ``topic`` in the shape it is written in (module docstring).
 
     Events become ``foxglove.Log`` (``log_time_ns`` is its timestamp), ``/controller``'s
-    weight matrices rows by node; any other payload is returned as it is (not copied).
+    weight matrices rows by node, the host clock readings of ``/can/*`` and ``/timing``
+    are given to the nanosecond; any other payload is returned as it is (not copied).
     """
-    if topic in EVENT_TOPICS:
-        return _as_log(topic, log_time_ns, payload)
-    if topic == "/controller":
-        return _rows_as_objects(payload)
-    return payload
+    shape = _SHAPERS.get(topic)
+    return payload if shape is None else shape(log_time_ns, payload)

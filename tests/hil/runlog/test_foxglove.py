@@ -399,7 +399,38 @@ def test_rewriting_an_old_log_gives_the_new_shapes(tmp_path: Path) -> None:
     again = read_run(out)
     strip = lambda ms: [{k: v for k, v in m.items() if k != "level"} for m in ms]  # noqa: E731
     for topic in old.messages_by_topic:
+        if topic in _NS_TIMES:
+            continue
         assert strip(again.topic(topic)) == old.topic(topic), topic
+    # the host clock readings come back to the nanosecond, and nothing else changed
+    for topic, (path, scale) in _NS_TIMES.items():
+        got, want = again.topic(topic), old.topic(topic)
+        assert len(got) == len(want) and got, topic
+        assert [_without(m, path) for m in got] == [_without(m, path) for m in want], topic
+        for a, b in zip(_values(got, path), _values(want, path), strict=True):
+            assert a == round(b * scale) / scale, (topic, a, b)
+            assert abs(a - b) <= 0.5 / scale + 1e-12 * abs(b), (topic, a, b)
+
+
+#: The fields the recorder writes to the ns: topic -> (path, 1 / (one ns in the unit)).
+_NS_TIMES: dict[str, tuple[tuple[str, ...], float]] = {
+    "/can/rx": (("frames", "t"), 1e9),
+    "/can/tx": (("frames", "t"), 1e9),
+    "/timing": (("late_us", "compute_us"), 1e3),
+}
+
+
+def _values(messages: list[dict[str, Any]], path: tuple[str, ...]) -> list[float]:
+    if path[0] == "frames":
+        return [fr["t"] for m in messages for fr in m["frames"]]
+    return [m[key] for m in messages for key in path if key in m]
+
+
+def _without(message: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
+    if path[0] == "frames":
+        frames = [{k: v for k, v in fr.items() if k != "t"} for fr in message["frames"]]
+        return {**message, "frames": frames}
+    return {k: v for k, v in message.items() if k not in path}
 
 
 # --- the live view ------------------------------------------------------------------------

@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 
 from hil.errors import ConfigError, HilError
 from hil.runlog.mcap_read import RunLogError, iter_messages, read_run
-from hil.runlog.recording import TOPICS, McapRecorder
+from hil.runlog.recording import TOPICS, CompressionType, McapRecorder
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[2]
@@ -324,10 +324,13 @@ def test_not_mcap_and_empty_files(tmp_path: Path) -> None:
     assert log.truncated and log.message_count == 0 and log.messages_by_topic == {}
 
 
-def test_corrupt_chunk_raises_but_zero_filled_tail_is_truncation(tmp_path: Path) -> None:
+@pytest.mark.parametrize("compression", [CompressionType.NONE, CompressionType.ZSTD])
+def test_corrupt_chunk_raises_but_zero_filled_tail_is_truncation(
+    tmp_path: Path, compression: CompressionType
+) -> None:
     path = tmp_path / "run.mcap"
-    with McapRecorder(path) as rec:
-        rec.write("/feedback", 0, {"k": 0, "marker": "ABCDEFGH"})
+    with McapRecorder(path, compression=compression) as rec:
+        rec.write("/feedback", 0, {"k": 0, "marker": "ABCDEFGH" * 8})
         rec.flush()
         good_size = os.path.getsize(path)
         rec.write("/feedback", 1, {"k": 1})
@@ -337,13 +340,21 @@ def test_corrupt_chunk_raises_but_zero_filled_tail_is_truncation(tmp_path: Path)
     zeroed.write_bytes(bytes(data[:good_size]) + bytes(4096))
     log = read_run(zeroed)
     assert log.truncated and [p["k"] for p in log.topic("/feedback")] == [0]
-    # a flipped byte inside a complete chunk fails its CRC: corruption, not truncation
-    i = data.index(b"ABCDEFGH")
+    # a flipped byte inside a complete chunk fails its CRC (or, compressed, its
+    # decompression): corruption, not truncation
+    if compression is CompressionType.NONE:
+        i = data.index(b"ABCDEFGH")
+    else:
+        i = data.index(b"\x28\xb5\x2f\xfd") + 12  # inside the first chunk's zstd frame
+        assert i < good_size
     data[i] ^= 0x01
     corrupt = tmp_path / "corrupt.mcap"
     corrupt.write_bytes(bytes(data))
-    with pytest.raises(RunLogError, match="CRC"):
+    with pytest.raises(RunLogError, match="corrupt MCAP file"):
         read_run(corrupt)
+    if compression is CompressionType.NONE:
+        with pytest.raises(RunLogError, match="CRC"):
+            read_run(corrupt)
 
 
 def _read_lines(proc: subprocess.Popen[bytes], buf: bytearray, timeout_s: float) -> list[str]:
