@@ -40,13 +40,15 @@ JSON encode.
 
 Cost. In the 200 Hz loop each write is one JSON encode (orjson; the stdlib's encoder only
 for what orjson refuses, with the same values) plus one call into foxglove-sdk that
-appends the record to the chunk in memory (~1 µs; mcap-python's ``Writer`` took ~4);
-a flush compresses the chunk (zstd level 1: ~0.2 ms for the ~95 kB of a real-time
-run's 0.25 s) and writes it. ``/can/rx`` and ``/can/tx`` hold *one message per cycle*
-with that cycle's frames, not one message per frame: a cycle carries ~10 frames (SYNC,
-per-axis feedback, time, commands) and each MCAP message costs a fixed ~1 µs of Python, a
-record header and a 16-byte index entry outside the compressed chunk, so per-frame
-messages would cost several times the recorder's share of the cycle and of the file.
+appends the record to the chunk in memory (~1.2 µs, the chunk's compression included;
+mcap-python's ``Writer`` took ~3.5 without compression); a flush compresses
+the chunk (zstd level 1: ~0.25 ms for the ~95 kB of a real-time run's 0.25 s, in the
+loop's thread, after the cycle's command is out) and writes it. ``/can/rx`` and
+``/can/tx`` hold *one message per cycle* with that cycle's frames, not one message per
+frame: a cycle carries ~10 frames (SYNC, per-axis feedback, time, commands) and each MCAP
+message costs a fixed ~1 µs of Python, a record header and a 16-byte index entry outside
+the compressed chunk, so per-frame messages would cost several times the recorder's share
+of the cycle and of the file.
 
 Not thread-safe: call a recorder from one thread (the loop's).
 """
@@ -109,10 +111,11 @@ DEFAULT_COMPRESSION: Final = CompressionType.ZSTD
 """The chunk compression of :class:`McapRecorder` unless told otherwise."""
 
 ZSTD_LEVEL: Final = 1
-"""zstd level of the chunks. Level 1 is both the cheapest and, on these JSON chunks, the
-smallest of the fast levels (a 10 s real-time double-rig log: level 1 ~94 kB/s, 3 ~97,
-5 ~95; 19 ~80 at ~20x the CPU): the float digits that make up most of the payload do not
-compress whatever the effort, and level 1's matcher finds the repeated keys as well."""
+"""zstd level of the chunks. On these JSON chunks level 1 is both the cheapest level and
+the smallest of the fast ones (a 10 s real-time double-rig log, 0.25 s chunks: level 1
+~94 kB/s, 3 ~97, 5 ~95): the float digits that make up most of a payload do not compress
+whatever the effort, and level 1 finds the repeated keys as well as the others. A flush
+of a real-time run's 0.25 s chunk (~95 kB) costs ~0.25 ms at level 1, ~1.6 ms at 9."""
 
 _COMPRESSIONS: Final[Mapping[CompressionType, MCAPCompression | None]] = {
     CompressionType.NONE: None,

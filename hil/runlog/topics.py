@@ -437,18 +437,20 @@ def _frames_to_ns(log_time_ns: int, payload: Mapping[str, Any]) -> Mapping[str, 
 
 
 def _timing_to_ns(log_time_ns: int, payload: Mapping[str, Any]) -> Mapping[str, Any]:
-    """``/timing`` with ``late_us`` and ``compute_us`` to the nanosecond."""
+    """``/timing`` with ``late_us`` and ``compute_us`` to the nanosecond (both floats, as
+    the loop writes them; anything else is written as it is)."""
     late = payload.get("late_us")
     compute = payload.get("compute_us")
-    out = dict(payload)
+    if late.__class__ is not float or compute.__class__ is not float:
+        return payload
     try:
-        if late.__class__ is float:
-            out["late_us"] = round(late * 1e3) / 1e3
-        if compute.__class__ is float:
-            out["compute_us"] = round(compute * 1e3) / 1e3
+        return {
+            **payload,
+            "late_us": round(late * 1e3) / 1e3,
+            "compute_us": round(compute * 1e3) / 1e3,
+        }
     except (ValueError, OverflowError):  # not finite: left to the encoder
         return payload
-    return out
 
 
 Shaper = Callable[[int, Mapping[str, Any]], Mapping[str, Any]]

@@ -8,6 +8,7 @@ time, /timing), so these are size tests, not timing tests.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -143,6 +144,9 @@ def test_frame_and_timing_clock_readings_are_written_to_the_ns(tmp_path: Path) -
         rec.write("/can/rx", 0, payload)
         rec.write("/timing", 0, timing)
         rec.write("/can/tx", 0, {"k": 6, "frames": [{"id": 1, "data": "00"}]})  # no "t"
+        rec.write("/can/tx", 1, {"k": 7, "frames": [{"t": math.inf, "id": 2, "data": ""}]})
+        rec.write("/timing", 1, {"k": 6, "late_us": 0, "compute_us": 1.00000001})  # an int
+        rec.write("/timing", 2, {"k": 7, "late_us": math.nan, "compute_us": 2.00000001})
     # the caller's payloads are not modified
     assert frames[0]["t"] == 2.512162981000074 and timing["late_us"] == 0.10599978850223124
     log = read_run(path)
@@ -151,6 +155,12 @@ def test_frame_and_timing_clock_readings_are_written_to_the_ns(tmp_path: Path) -
     assert log.topic("/timing")[0]["late_us"] == 0.106
     assert log.topic("/timing")[0]["compute_us"] == 42.401
     assert log.topic("/can/tx")[0]["frames"] == [{"id": 1, "data": "00"}]
+    assert log.topic("/can/tx")[1]["frames"] == [{"id": 2, "data": ""}]  # inf: left out
+    # not two floats: as it is (a NaN left out by the encoder, as everywhere)
+    assert log.topic("/timing")[1:] == [
+        {"k": 6, "late_us": 0, "compute_us": 1.00000001, "log_time_ns": 1},
+        {"k": 7, "compute_us": 2.00000001, "log_time_ns": 2},
+    ]
     with open(path, "rb") as f:
         raw = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages()]
     assert raw[0]["frames"][0]["t"] == 2.512162981

@@ -408,6 +408,7 @@ def test_sigkill_loses_at_most_one_flush_interval(tmp_path: Path) -> None:
         proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL, stderr
 
+    assert b"zstd" in path.read_bytes()  # the default: compressed chunks survive a kill too
     log = read_run(path)
     assert log.truncated
     ks = [p["k"] for p in log.topic("/feedback")]
