@@ -522,15 +522,21 @@ def _create_channel(
     ``foxglove.Channel`` also enters every channel into a module-level registry that is never
     emptied, which would keep ~25 kB per recorder alive in a long-lived process (a campaign
     worker records thousands of runs); the context's own constructor, which it calls, does
-    not. Where a foxglove-sdk lacks that constructor, the public class is used.
+    not. Where a foxglove-sdk lacks that constructor (or it takes other arguments), the
+    public class is used.
     """
     create = getattr(context, "_create_channel", None)
-    if create is None:
-        return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context).base
-    channel: foxglove._foxglove_py.BaseChannel = create(
-        topic, message_encoding="json", schema=schema
-    )
-    return channel
+    if create is not None:
+        try:
+            channel: foxglove._foxglove_py.BaseChannel = create(
+                topic, message_encoding="json", schema=schema
+            )
+        except TypeError:
+            # A private constructor whose signature moved in another SDK version.
+            logger.debug("foxglove Context._create_channel refused; using foxglove.Channel")
+        else:
+            return channel
+    return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context).base
 
 
 def _sanitize_lenient(obj: Any) -> Any:
