@@ -1,11 +1,35 @@
-"""Benchmark of ``hil sweep``: runs per second on one core, and the speed-up from one to
-two local worker processes, measured side by side (alternating repeats, medians).
+"""Benchmark of ``hil sweep``: campaign runs per CPU core-second, the fixed cost of a run
+beside the cost of its cycles, and the speed-up from one to two local worker processes.
 
-    cd /work/main && python tools/bench_sweep.py [--runs 24] [--duration 2.0] [--repeats 5]
+    python tools/bench_sweep.py [--runs 12] [--duration 2.0] [--short 0.05] [--repeats 3]
 
-Every run is a full lockstep run (protocol, sim firmware, loop, MCAP log written, read
-back and deleted), exactly as in a campaign. Pool start-up (spawning, importing hil) is
-excluded: each pool is warmed up before it is timed.
+Every run is a full lockstep run exactly as ``hil sweep`` runs it (rig, controller design,
+simulated card, handshake, loop, the run's record, the metrics). CPU time is this
+process's plus that of the processes it waited for (``git``), or, in a pool, every
+worker's, so that other load on the machine does not count; wall figures are printed
+beside. Repeats alternate between the variants measured (so drifting load hits each
+alike) and the figures are medians. Pool start-up (spawning, importing hil) is excluded:
+each pool is warmed up before it is timed.
+
+Fixed cost and cost per cycle: the same campaign is run with ``--duration`` and with
+``--short`` simulated seconds (alternately); with the cycles the runs actually ran,
+``cpu = runs x fixed + cycles x per_cycle`` is solved for both.
+
+To measure another tree's code (main's, an old commit's) put it first on the path:
+
+    PYTHONPATH=/work/main python tools/bench_sweep.py --runs 12 --repeats 3
+
+(the tool then imports hil from there; it needs only ``parse_campaign``, ``run_batch``,
+``plan_batches`` and ``worker_environment`` of :mod:`hil.campaigns.sweep`.)
+
+In process, BLAS starts the threads its environment asks for, as in ``hil sweep
+--workers 1``; a pool worker gets one (``worker_environment``). To measure in process as
+a worker runs, set ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1``.
+
+    python tools/bench_sweep.py --breakdown [--runs 40]
+
+profiles short runs in process (cProfile) and prints where a run's fixed cost goes, per
+step of its set-up and tear-down (profiled times: inflated, read them as shares).
 
     python tools/bench_sweep.py --limits
 
@@ -19,25 +43,32 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import cProfile
 import multiprocessing
 import os
 import platform
+import pstats
+import resource
 import statistics
 import sys
 import tempfile
 import time
 import tomllib
 import tracemalloc
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not os.environ.get("PYTHONPATH"):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.campaigns.sweep.campaign import Campaign
+import hil
 from hil.campaigns.sweep.execution import plan_batches, worker_environment
 from hil.campaigns.sweep.parsing import parse_campaign
-from hil.campaigns.sweep.results import results_table, write_atomic
 from hil.campaigns.sweep.runs import run_batch
+
+#: What worker_environment sets in a pool worker (BLAS threads).
+SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 CAMPAIGN = """
 [campaign]
@@ -77,6 +108,43 @@ low = 0.0
 high = 0.4
 """
 
+#: Steps of a run's set-up and tear-down for --breakdown: (label, file suffix, function).
+#: Names that a tree does not have are left out of its table.
+STEPS: tuple[tuple[str, str, str], ...] = (
+    ("whole run (campaign's _run_one)", "campaigns/sweep/runs.py", "_run_one"),
+    ("  run document as TOML", "campaigns/sweep/runs.py", "toml_dumps"),
+    ("  rig parse + validation", "hil/rig/config.py", "parse_rig"),
+    ("  controller build (LQR design, cache)", "hil/control/design.py", "build_controller"),
+    ("  simulated card + bus (open_backend)", "hil/rig/backends.py", "open_backend"),
+    ("  provenance: versions()", "hil/provenance.py", "versions"),
+    ("  provenance: git_revision()", "hil/provenance.py", "git_revision"),
+    ("  MCAP recorder created", "hil/runlog/recording.py", "__init__"),
+    ("  handshake + start (loop.start)", "hil/control/loop.py", "start"),
+    ("  the cycles (loop._cycles)", "hil/control/loop.py", "_cycles"),
+    ("  shutdown (disable, events)", "hil/control/shutdown.py", "_shutdown"),
+    ("  MCAP log finalised (close)", "hil/runlog/recording.py", "close"),
+    ("  log read back (read_run)", "hil/runlog/mcap_read.py", "read_run"),
+    ("  metrics", "campaigns/sweep/runs.py", "_run_metrics"),
+)
+
+
+def _campaign(runs: int, duration_s: float) -> Any:
+    return parse_campaign(tomllib.loads(CAMPAIGN.format(runs=runs, duration=duration_s)), "bench")
+
+
+def _cpu_s() -> float:
+    """CPU s of this process and of the children it has waited for (``git``)."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def _timed_batch(campaign: Any, run_ids: Sequence[int]) -> tuple[float, float, int]:
+    """Run a batch here: (CPU s, wall s, cycles run)."""
+    c0, w0 = _cpu_s(), time.perf_counter()
+    rows = run_batch(campaign, run_ids)
+    cpu, wall = _cpu_s() - c0, time.perf_counter() - w0
+    return cpu, wall, sum(int(r["cycles"]) for r in rows)
+
 
 def _warm(delay_s: float) -> int:
     """Import the run path in a worker and hold it, so every worker gets one."""
@@ -86,19 +154,13 @@ def _warm(delay_s: float) -> int:
     return os.getpid()
 
 
-def _time_inline(campaign: Campaign) -> float:
-    t0 = time.perf_counter()
-    run_batch(campaign, range(campaign.n_runs))
-    return time.perf_counter() - t0
-
-
-def _time_pool(pool: cf.ProcessPoolExecutor, campaign: Campaign, batch_size: int) -> float:
+def _time_pool(pool: cf.ProcessPoolExecutor, campaign: Any, batch_size: int) -> tuple[float, float]:
+    """(CPU s of the workers and of this process, wall s) of one campaign on ``pool``."""
     batches = plan_batches(range(campaign.n_runs), batch_size)
-    t0 = time.perf_counter()
-    futures = [pool.submit(run_batch, campaign, b) for b in batches]
-    for f in futures:
-        f.result()
-    return time.perf_counter() - t0
+    c0, w0 = _cpu_s(), time.perf_counter()
+    futures = [pool.submit(_timed_batch, campaign, b) for b in batches]
+    worker_cpu = sum(f.result()[0] for f in futures)
+    return worker_cpu + _cpu_s() - c0, time.perf_counter() - w0
 
 
 def _peak_rss_mb() -> float:
@@ -126,7 +188,9 @@ def _run_rss(duration_s: float) -> tuple[float, float, int]:
 
 def _limits() -> None:
     """Print the figures behind MAX_RUNS and MAX_RUN_CYCLES."""
-    campaign = parse_campaign(tomllib.loads(CAMPAIGN.format(runs=100_000, duration=0.2)), "bench")
+    from hil.campaigns.sweep.results import results_table, write_atomic
+
+    campaign = _campaign(100_000, 0.2)
     row = run_batch(campaign, [0])[0]  # one real row, every metric group
     print(f"python {platform.python_version()}, {os.cpu_count()} CPUs; rows of {len(row)} columns")
     with tempfile.TemporaryDirectory() as tmp:
@@ -153,29 +217,68 @@ def _limits() -> None:
     print(f"1-min load average: {os.getloadavg()[0]:.2f}")
 
 
-def main() -> None:
-    """Run the benchmark and print the figures."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--runs", type=int, default=24, help="runs per timed campaign")
-    ap.add_argument("--duration", type=float, default=2.0, help="simulated s per run")
-    ap.add_argument("--repeats", type=int, default=5, help="timed repeats (medians)")
-    ap.add_argument("--batch-size", type=int, default=2, help="runs per pool task")
-    ap.add_argument("--limits", action="store_true", help="measure the campaign bounds instead")
-    args = ap.parse_args()
-    if args.limits:
-        _limits()
-        return
+def _breakdown(runs: int, duration_s: float) -> None:
+    """Profile ``runs`` short runs in process; print the fixed cost's steps per run."""
+    campaign = _campaign(runs, duration_s)
+    run_batch(campaign, [0])  # imports and first-run caches, as a worker's first batch
+    cpu, _, cycles = _timed_batch(campaign, range(runs))
+    prof = cProfile.Profile()
+    prof.enable()
+    run_batch(campaign, range(runs))
+    prof.disable()
+    stats: dict[Any, Any] = pstats.Stats(prof).stats  # type: ignore[attr-defined]
+    cum: dict[tuple[str, str], float] = {}
+    for (filename, _line, func), (_cc, _nc, _tt, ct, _callers) in stats.items():
+        for _label, suffix, name in STEPS:
+            if func == name and filename.replace(os.sep, "/").endswith(suffix):
+                cum[(suffix, name)] = cum.get((suffix, name), 0.0) + ct
+    print(
+        f"{runs} runs x {duration_s} s ({cycles / runs:.0f} cycles each): "
+        f"{cpu / runs * 1e3:.2f} ms CPU per run unprofiled"
+    )
+    whole = cum.get((STEPS[0][1], STEPS[0][2]))
+    print(f"{'step (profiled; cumulative)':42} {'ms/run':>8} {'share':>6}")
+    for label, suffix, name in STEPS:
+        t = cum.get((suffix, name))
+        if t is None:
+            continue
+        share = f"{t / whole:6.1%}" if whole else ""
+        print(f"{label:42} {t / runs * 1e3:8.2f} {share}")
 
-    campaign = parse_campaign(
-        tomllib.loads(CAMPAIGN.format(runs=args.runs, duration=args.duration)), "bench"
+
+def _in_process(args: argparse.Namespace) -> None:
+    long_c = _campaign(args.runs, args.duration)
+    short_c = _campaign(args.runs, args.short)
+    run_batch(long_c, [0])  # warm this process (imports, first-run caches)
+    run_batch(short_c, [0])
+    long_t: list[tuple[float, float, int]] = []
+    short_t: list[tuple[float, float, int]] = []
+    for _ in range(args.repeats):  # alternate, so that drifting machine load hits both
+        long_t.append(_timed_batch(long_c, range(args.runs)))
+        short_t.append(_timed_batch(short_c, range(args.runs)))
+    cpu_l = statistics.median(t[0] for t in long_t)
+    wall_l = statistics.median(t[1] for t in long_t)
+    cpu_s = statistics.median(t[0] for t in short_t)
+    cyc_l, cyc_s = long_t[0][2], short_t[0][2]  # deterministic: the same every repeat
+    per_cycle = (cpu_l - cpu_s) / (cyc_l - cyc_s)
+    fixed = (cpu_s - cyc_s * per_cycle) / args.runs
+    n = args.runs
+    print(
+        f"one core, in process: {n / cpu_l:6.2f} runs per core-second "
+        f"({n / wall_l:.2f} runs/s wall; {n * args.duration / cpu_l:.0f} x real time per core)"
     )
     print(
-        f"python {platform.python_version()}, {os.cpu_count()} CPUs, {args.runs} runs x "
-        f"{args.duration} s simulated, {args.repeats} repeats, batch size {args.batch_size}"
+        f"  per run: {cpu_l / n * 1e3:.1f} ms CPU = fixed {fixed * 1e3:.2f} ms + "
+        f"{cyc_l / n:.0f} cycles x {per_cycle * 1e6:.1f} us "
+        f"(fixed share {fixed * n / cpu_l:.0%}; short runs: {cyc_s / n:.0f} cycles, "
+        f"{cpu_s / n * 1e3:.2f} ms)"
     )
-    load_before = os.getloadavg()[0]
-    run_batch(campaign, [0])  # warm this process (imports, first-run caches)
-    inline = [_time_inline(campaign) for _ in range(args.repeats)]
+    print("  CPU s per repeat: " + ", ".join(f"{t[0]:.3f}" for t in long_t))
+    print("  short runs:       " + ", ".join(f"{t[0]:.3f}" for t in short_t))
+
+
+def _pools(args: argparse.Namespace) -> None:
+    campaign = _campaign(args.runs, args.duration)
     ctx = multiprocessing.get_context("spawn")
     pools = {n: cf.ProcessPoolExecutor(max_workers=n, mp_context=ctx) for n in (1, 2)}
     try:
@@ -183,25 +286,60 @@ def main() -> None:
             with worker_environment():  # as hil sweep's pool (spawned in submit)
                 warm = [pool.submit(_warm, 0.5) for _ in range(n)]
             assert len({f.result() for f in warm}) == n, "a worker was not warmed up"
-        times: dict[int, list[float]] = {1: [], 2: []}
+            _time_pool(pool, campaign, args.batch_size)  # first-run caches in every worker
+        times: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
         for _ in range(args.repeats):
             for n in (1, 2):  # alternate, so that drifting machine load hits both
                 times[n].append(_time_pool(pools[n], campaign, args.batch_size))
     finally:
         for pool in pools.values():
             pool.shutdown()
-
-    t_inline = statistics.median(inline)
-    t1, t2 = statistics.median(times[1]), statistics.median(times[2])
-    rate = args.runs / t_inline
-    print(f"one core, in process:  {rate:6.2f} runs/s  ({rate * args.duration:6.1f} x real time)")
-    print(f"pool, 1 worker:        {args.runs / t1:6.2f} runs/s  (median of {args.repeats})")
-    print(f"pool, 2 workers:       {args.runs / t2:6.2f} runs/s  (median of {args.repeats})")
-    print(f"speed-up 1 -> 2 workers: {t1 / t2:.2f}x")
-    print("all times (s): inline " + ", ".join(f"{t:.2f}" for t in inline))
+    wall = {n: statistics.median(t[1] for t in times[n]) for n in (1, 2)}
     for n in (1, 2):
-        print(f"  {n} worker(s): " + ", ".join(f"{t:.2f}" for t in times[n]))
-    # Other processes on the box distort the figures: say how busy it was.
+        cpu = statistics.median(t[0] for t in times[n])
+        print(
+            f"pool, {n} worker(s): {args.runs / cpu:6.2f} runs per core-second, "
+            f"{args.runs / wall[n]:6.2f} runs/s wall"
+        )
+    print(f"  wall speed-up 1 -> 2 workers: {wall[1] / wall[2]:.2f}x")
+    for n in (1, 2):
+        cells = ", ".join(f"{c:.2f}/{w:.2f}" for c, w in times[n])
+        print(f"  {n} worker(s), CPU s/wall s per repeat: {cells}")
+
+
+def main() -> None:
+    """Run the benchmark and print the figures."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--runs", type=int, default=12, help="runs per timed campaign")
+    ap.add_argument("--duration", type=float, default=2.0, help="simulated s per run")
+    ap.add_argument("--short", type=float, default=0.05, help="simulated s of the short runs")
+    ap.add_argument("--repeats", type=int, default=3, help="timed repeats (medians)")
+    ap.add_argument("--batch-size", type=int, default=2, help="runs per pool task")
+    ap.add_argument("--no-pool", action="store_true", help="in process only")
+    ap.add_argument("--breakdown", action="store_true", help="profile the fixed cost instead")
+    ap.add_argument("--limits", action="store_true", help="measure the campaign bounds instead")
+    args = ap.parse_args()
+    if args.limits:
+        _limits()
+        return
+    blas = {k: os.environ[k] for k in SINGLE_THREAD_ENV if k in os.environ}
+    print(
+        f"hil from {Path(hil.__file__).resolve().parents[1]}; python {platform.python_version()}, "
+        f"{os.cpu_count()} CPUs; in process BLAS threads {blas or 'as numpy starts them'} "
+        "(pool workers: one)"
+    )
+    if args.breakdown:
+        _breakdown(args.runs, args.short)
+        return
+    print(
+        f"{args.runs} runs x {args.duration} s simulated (short: {args.short} s), "
+        f"{args.repeats} repeats, pool batch size {args.batch_size}"
+    )
+    load_before = os.getloadavg()[0]
+    _in_process(args)
+    if not args.no_pool:
+        _pools(args)
+    # Other processes on the box distort the wall figures: say how busy it was.
     print(f"1-min load average: {load_before:.2f} before, {os.getloadavg()[0]:.2f} after")
 
 

@@ -8,11 +8,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Callable, Sequence
-from contextlib import nullcontext
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from hil.control.design import build_controller
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
@@ -57,6 +57,16 @@ class RunOptions:
     #: ``--rt``: real-time treatment of the loop (SCHED_FIFO, locked memory, one CPU,
     #: no garbage collection; :mod:`hil.run.realtime`); real-time runs only.
     rt: RtSettings | None = None
+
+
+class RunRecorder(AbstractContextManager[Any], Protocol):
+    """What records a run: the loop's :class:`hil.control.loop.Recorder` (``write``),
+    ``metadata`` and a context manager that finalises the record; an
+    :class:`~hil.runlog.recording.McapRecorder` is one."""
+
+    def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
+
+    def metadata(self, name: str, data: Mapping[str, str]) -> None: ...
 
 
 @dataclass
@@ -160,6 +170,7 @@ def run_once(
     git_rev: str | None = None,
     confirm: Callable[[RigConfig], None] | None = None,
     sinks: Sequence[MessageSink] = (),
+    recorder: RunRecorder | None = None,
 ) -> RunResult:
     """Run once. Errors before the loop starts (bad rig, missing interface)
     are raised; errors during the loop end the run cleanly (drive disabled,
@@ -169,6 +180,10 @@ def run_once(
 
     ``sinks`` get every message of the log as it is written (``hil run --foxglove``:
     a :class:`hil.runlog.live.LiveView`); the caller opens and closes them.
+
+    ``recorder``: records the run instead of an MCAP log at ``opts.log_path`` (then
+    unused, and ``sinks`` too); entered and left by the run (``hil sweep`` without
+    ``--keep-mcap``: only what the run's metrics need, no file).
 
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
@@ -214,19 +229,20 @@ def run_once(
         sim_options=sim_options,
     )
     result = RunResult(options=opts, summary=RunSummary(), rig=rig, backend=backend.description)
-    try:
-        log_path = opts.log_path
-        if log_path is None:
-            raise ConfigError("no log path given")
+    if recorder is None:
         try:
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-            recorder = McapRecorder(log_path, sinks=sinks)
-        except OSError as err:
-            raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
-    except BaseException:
-        backend.close()
-        raise
-    result.log_path = log_path
+            log_path = opts.log_path
+            if log_path is None:
+                raise ConfigError("no log path given")
+            try:
+                log_path.parent.mkdir(parents=True, exist_ok=True)
+                recorder = McapRecorder(log_path, sinks=sinks)
+            except OSError as err:
+                raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
+        except BaseException:
+            backend.close()
+            raise
+        result.log_path = log_path
     rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
     with recorder, rt_context as rt_report:
         loop = ControlLoop(
@@ -278,7 +294,7 @@ def run_once(
     return result
 
 
-def _log_sim_events(recorder: McapRecorder, backend: Backend, wall0_ns: int) -> None:
+def _log_sim_events(recorder: RunRecorder, backend: Backend, wall0_ns: int) -> None:
     """Copy the simulated card's own events (watchdog, limits, e-stop) to ``/sim/events``."""
     if backend.sim_events is None:
         return

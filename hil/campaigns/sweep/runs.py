@@ -1,17 +1,26 @@
 """One run of a campaign and its metrics: the unit of work a worker executes.
 
 Holds :func:`run_batch` (some runs, one row each), the per-run lockstep simulation through
-:func:`hil.run.runner.run_once`, the metrics computed from its summary and MCAP log
+:func:`hil.run.runner.run_once`, the metrics computed from its summary and its messages
 (:func:`metric_columns` names them in file order), and :func:`toml_dumps` (a worker
 writes each run's rig document as a TOML file).
+
+The messages. With ``keep_mcap`` a run writes its MCAP log and the metrics are computed
+from the log as read back (:func:`hil.runlog.mcap_read.read_run`). Without, no log is
+written (it would be deleted unread): a :class:`MetricsRecorder` keeps what the metrics
+read, the ``/feedback`` payloads and the last ``/controller`` one, as the loop hands them
+over, and :func:`_run_metrics` reads them as it reads the log's, so the rows are the same
+bit for bit (tests/hil/campaigns/sweep/test_runs.py runs both ways).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import numpy as np
@@ -21,7 +30,7 @@ from hil.campaigns.sweep.sampling import RunSpec, param_column
 from hil.errors import ConfigError, HilError
 from hil.rig.config import dump_toml
 
-__all__ = ["metric_columns", "one_line", "run_batch", "toml_dumps"]
+__all__ = ["MetricsRecorder", "metric_columns", "one_line", "run_batch", "toml_dumps"]
 
 
 def toml_dumps(doc: Mapping[str, Any]) -> str:
@@ -56,6 +65,41 @@ def metric_columns(campaign: Campaign) -> list[tuple[str, str]]:
     return cols
 
 
+class MetricsRecorder:
+    """The record of a run whose log is not kept: what :func:`_run_metrics` reads.
+
+    A :class:`hil.run.runner.RunRecorder`: keeps every ``/feedback`` payload and the last
+    ``/controller`` one as the loop writes them (the loop builds a new payload each cycle
+    and never changes one it has handed over); every other message and the metadata are
+    dropped.
+    """
+
+    def __init__(self) -> None:
+        self.feedback: list[dict[str, Any]] = []
+        self.last_controller: dict[str, Any] | None = None
+
+    def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None:
+        """Keep ``payload`` if the metrics read its topic."""
+        if topic == "/feedback":
+            self.feedback.append(payload)
+        elif topic == "/controller":
+            self.last_controller = payload
+
+    def metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Nothing: the metrics read no metadata."""
+
+    def __enter__(self) -> MetricsRecorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        return None
+
+
 def _finite_or_none(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
@@ -74,6 +118,9 @@ def _run_metrics(
     th = np.asarray([m["y"][1:] for m in feedback], dtype=np.float64).reshape(
         len(feedback), len(names) - 1
     )
+    # The log has no non-finite floats: inside an array they are null, which is NaN here.
+    # The payloads of a MetricsRecorder still hold them: make them what the log gives.
+    th[~np.isfinite(th)] = np.nan
     window = t >= campaign.duration_s - crit.window_s - 1e-9
     expected = max(1, round(campaign.duration_s / _period_s(campaign)))
     ran_out = stop_kind is None and summary.cycles >= expected
@@ -104,7 +151,10 @@ def _run_metrics(
         values[f"rms_{n}_rad"] = float(rms[i]) if i < len(rms) else None
     weights = None
     if last_controller is not None:
-        weights = last_controller.get("w_next", last_controller.get("w"))
+        # A None is left out of the log's object: the same fallback for a payload's.
+        weights = last_controller.get("w_next")
+        if weights is None:
+            weights = last_controller.get("w")
     for i, row in enumerate(weights if weights is not None else [[None] * len(names)] * 3):
         for j, n in enumerate(names):
             v = row[j]
@@ -131,6 +181,15 @@ def one_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
+@functools.cache
+def _provenance() -> tuple[dict[str, str], str | None]:
+    """The versions and git revision of this process's code: read once per process (the
+    code a worker runs is the code it imported, whatever changes on disk later)."""
+    from hil.provenance import git_revision, versions
+
+    return versions(), git_revision()
+
+
 def _run_one(
     campaign: Campaign, spec: RunSpec, workdir: Path, keep_mcap: Path | None
 ) -> dict[str, Any]:
@@ -140,12 +199,13 @@ def _run_one(
 
     rig_path = workdir / "rig.toml"
     rig_path.write_text(toml_dumps(campaign.run_doc(spec)), encoding="utf-8")
+    log_path = None
     if keep_mcap is not None:
         keep_mcap.mkdir(parents=True, exist_ok=True)
         log_path = keep_mcap / f"run_{spec.run_id:06d}.mcap"
-    else:
-        log_path = workdir / "run.mcap"
     settings = campaign.run_settings(spec)
+    record = MetricsRecorder() if keep_mcap is None else None
+    run_versions, git_rev = _provenance()
     try:
         opts = RunOptions(
             # A private bus per run: concurrent runs never share a kernel vcan0.
@@ -162,7 +222,7 @@ def _run_one(
             gains=settings["gains"],
             sim_options={"disturbances": run_pulses(campaign, spec)},
         )
-        result = run_once(opts)
+        result = run_once(opts, run_versions=run_versions, git_rev=git_rev, recorder=record)
     except (HilError, ValueError) as err:
         # A sampled value the rig or the sim rejects is a result of the run, not a crash
         # of the campaign; the temp path is replaced so that the row is deterministic.
@@ -178,20 +238,17 @@ def _run_one(
     stop_kind = summary.stop_kind
     if stop_kind is None and result.error is not None:
         stop_kind = type(result.error).__name__
-    runlog = read_run(log_path)
-    controller_msgs = runlog.topic("/controller")
-    metrics = _run_metrics(
-        campaign,
-        spec,
-        summary,
-        stop_kind,
-        runlog.topic("/feedback"),
-        controller_msgs[-1] if controller_msgs else None,
-    )
+    if record is not None:
+        feedback, last_controller = record.feedback, record.last_controller
+    else:
+        assert log_path is not None
+        runlog = read_run(log_path)
+        controller_msgs = runlog.topic("/controller")
+        feedback = runlog.topic("/feedback")
+        last_controller = controller_msgs[-1] if controller_msgs else None
+    metrics = _run_metrics(campaign, spec, summary, stop_kind, feedback, last_controller)
     metrics["stop_kind"] = stop_kind
     metrics["error"] = None if result.error is None else one_line(result.error)
-    if keep_mcap is None:
-        log_path.unlink(missing_ok=True)
     return _row(campaign, spec, metrics)
 
 
@@ -200,8 +257,10 @@ def run_batch(
 ) -> list[dict[str, Any]]:
     """Run some runs of a campaign (the unit of work of a worker); one row per run.
 
-    Each run is a lockstep simulation through :func:`hil.run.runner.run_once`; its MCAP log
-    goes to a temporary directory (deleted) or to ``keep_mcap/run_NNNNNN.mcap``.
+    Each run is a lockstep simulation through :func:`hil.run.runner.run_once`; with
+    ``keep_mcap`` its MCAP log is written to ``keep_mcap/run_NNNNNN.mcap``, without it
+    none is written (the metrics come from the messages as the run made them; the
+    module docstring). The rig document of each run is written to a temporary directory.
 
     Raises:
         KeyboardInterrupt: a run was interrupted (its row is not returned).

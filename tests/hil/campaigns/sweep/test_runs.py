@@ -1,15 +1,18 @@
-"""hil.campaigns.sweep.runs: the rig document as TOML, and the metrics of a run computed by hand."""
+"""hil.campaigns.sweep.runs: the rig document as TOML, the metrics of a run computed by
+hand, and the same rows whether the metrics read the log or the run's messages."""
 
 from __future__ import annotations
 
+import math
 import tomllib
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
-from hil.campaigns.sweep.runs import _run_metrics, toml_dumps
+from hil.campaigns.sweep.runs import _run_metrics, run_batch, toml_dumps
 from hil.rig.config import load_rig
-from tests.hil.campaigns.sweep.common import BASE, parse_text
+from tests.hil.campaigns.sweep.common import BASE, CAMPAIGN_20, parse_text
 
 
 @pytest.mark.parametrize("preset", ["single", "double"])
@@ -53,3 +56,45 @@ def test_recovery_time_and_stability_by_hand() -> None:
     assert tripped["stable"] is False and tripped["recovery_time_s"] is None
     short = SimpleNamespace(**{**vars(summary), "cycles": n - 1})
     assert _run_metrics(c, c.run_spec(0), short, None, feedback, None)["stable"] is False
+
+
+def _bits(row: dict[str, object]) -> list[tuple[str, str]]:
+    # repr of a float round-trips: equal reprs are equal bits (and nan equals nan).
+    return [(k, f"{type(v).__name__}:{v!r}") for k, v in row.items()]
+
+
+def test_rows_are_the_same_bit_for_bit_with_and_without_the_logs(tmp_path: Path) -> None:
+    # Without keep_mcap no log is written and the metrics come from the messages as the
+    # run made them; with it, from the log read back. A stable run, a fallen one, the
+    # PIDNNC's learnt weights and a pulse's recovery time are all compared.
+    c = parse_text(CAMPAIGN_20.replace("duration_s = 1.5", "duration_s = 1.0"))
+    ids = [0, 5, 10, 15]  # (eta, force) = (0, 0), (0, 3), (30, 0), (30, 3)
+    from_messages = run_batch(c, ids)
+    from_logs = run_batch(c, ids, keep_mcap=str(tmp_path / "logs"))
+    assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == [
+        f"run_{i:06d}.mcap" for i in ids
+    ]
+    assert [_bits(r) for r in from_messages] == [_bits(r) for r in from_logs]
+    assert [r["stable"] for r in from_logs] == [True, False, True, False]
+    assert all(r["w2_theta"] is not None for r in from_logs)
+    assert from_logs[2]["recovery_time_s"] is not None
+
+
+def test_metrics_read_a_payload_as_they_read_the_log() -> None:
+    # What the log cannot hold: a non-finite angle is null in its array (NaN here), a None
+    # weight matrix is left out of its object (so w stands in for w_next).
+    c = parse_text(BASE.format(campaign="runs = 1"))
+    summary = SimpleNamespace(
+        cycles=200, max_abs_x_m=0.0, final_x_m=0.0, rms_theta_rad=(0.0,), saturated_cycles=0
+    )
+    w = [[1.0, 2.0], [3.0, math.inf], [5.0, 6.0]]
+
+    def metrics(theta: float | None, last: dict[str, object]) -> list[tuple[str, str]]:
+        feedback = [{"t": k * 0.005, "y": [0.0, theta if k == 7 else 0.01]} for k in range(200)]
+        return _bits(_run_metrics(c, c.run_spec(0), summary, None, feedback, last))
+
+    logged = metrics(None, {"w": [[1.0, 2.0], [3.0, None], [5.0, 6.0]]})
+    assert metrics(math.inf, {"w": w, "w_next": None}) == logged
+    assert metrics(math.nan, {"w": w}) == logged
+    assert dict(logged)["w2_theta"] == "NoneType:None"
+    assert dict(logged)["w3_theta"] == "float:6.0"
