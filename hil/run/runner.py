@@ -183,7 +183,9 @@ def run_once(
 
     ``recorder``: records the run instead of an MCAP log at ``opts.log_path`` (then
     unused, and ``sinks`` too); entered and left by the run (``hil sweep`` without
-    ``--keep-mcap``: only what the run's metrics need, no file).
+    ``--keep-mcap``: only what the run's metrics need, no file). A recorder whose
+    ``topics`` (a set) lacks ``/can/rx`` or ``/sim/truth`` gets no raw frames or no
+    simulated truth.
 
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
@@ -207,7 +209,10 @@ def run_once(
         gains=opts.gains,
         overrides=overrides if opts.controller == "pidnnc" else None,
     )
-    frames = FrameCollector()
+    # A recorder that keeps only some topics (``topics``, hil sweep's) needs neither the
+    # raw frames collected nor the simulated truth looked up: neither steers the run.
+    topics = getattr(recorder, "topics", None)
+    frames = FrameCollector() if topics is None or "/can/rx" in topics else None
     sim_options = dict(opts.sim_options)
     initial_angle_rad = opts.initial_angle_rad
     if start.mode != "now" and is_simulated(opts.backend):
@@ -225,7 +230,7 @@ def run_once(
         lockstep=opts.lockstep,
         seed=opts.seed,
         initial_angle_rad=initial_angle_rad,
-        tap=frames.tap,
+        tap=None if frames is None else frames.tap,
         sim_options=sim_options,
     )
     result = RunResult(options=opts, summary=RunSummary(), rig=rig, backend=backend.description)
@@ -252,7 +257,11 @@ def run_once(
             recorder=recorder,
             lockstep=opts.lockstep,
             frames=frames,
-            truth=backend.truth if backend.sim is not None else None,
+            truth=(
+                backend.truth
+                if backend.sim is not None and (topics is None or "/sim/truth" in topics)
+                else None
+            ),
             on_status=on_status,
             backend=opts.backend,
             start=start,

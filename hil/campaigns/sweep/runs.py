@@ -71,8 +71,12 @@ class MetricsRecorder:
     A :class:`hil.run.runner.RunRecorder`: keeps every ``/feedback`` payload and the last
     ``/controller`` one as the loop writes them (the loop builds a new payload each cycle
     and never changes one it has handed over); every other message and the metadata are
-    dropped.
+    dropped, and the run collects no raw frames and looks up no simulated truth for it
+    (:attr:`topics`).
     """
+
+    #: The topics kept (:func:`hil.run.runner.run_once` reads it).
+    topics = frozenset({"/feedback", "/controller"})
 
     def __init__(self) -> None:
         self.feedback: list[dict[str, Any]] = []
