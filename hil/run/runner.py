@@ -147,13 +147,14 @@ def _fault_specs(backend: Backend) -> list[str]:
     return list(injector.plan.specs()) if injector is not None else []
 
 
-def configured_rig(opts: RunOptions) -> RigConfig:
-    """The rig file with the run's ``--set`` and ``--pulse`` overrides applied.
+def configured_rig(opts: RunOptions, loaded: RigConfig | None = None) -> RigConfig:
+    """The rig file (or ``loaded``, the rig ``opts.rig`` names, already loaded) with the
+    run's ``--set`` and ``--pulse`` overrides applied.
 
     Raises:
         ConfigError: a bad file or override.
     """
-    rig = load_rig(opts.rig)
+    rig = load_rig(opts.rig) if loaded is None else loaded
     assignments = list(opts.assignments)
     if opts.pulses:
         existing = rig.table("disturbance").get("pulse", [])
@@ -171,6 +172,7 @@ def run_once(
     confirm: Callable[[RigConfig], None] | None = None,
     sinks: Sequence[MessageSink] = (),
     recorder: RunRecorder | None = None,
+    rig: RigConfig | None = None,
 ) -> RunResult:
     """Run once. Errors before the loop starts (bad rig, missing interface)
     are raised; errors during the loop end the run cleanly (drive disabled,
@@ -187,6 +189,9 @@ def run_once(
     ``topics`` (a set) lacks ``/can/rx`` or ``/sim/truth`` gets no raw frames or no
     simulated truth.
 
+    ``rig``: the rig ``opts.rig`` names, already loaded (``hil sweep``: parsed from the
+    run's document, :func:`hil.rig.config.parse_rig`, without a file).
+
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
         NoCard: no card answered the handshake (nothing ran, nothing was enabled;
@@ -196,7 +201,7 @@ def run_once(
         raise ConfigError(
             "--rt is for real-time runs: a lockstep run never sleeps and would hold its CPU"
         )
-    rig = configured_rig(opts)
+    rig = configured_rig(opts, rig)
     start = start_sequence(opts, rig)
     # A handover mid-run is bumpless only if the controller's history starts at its first
     # sample (PIDNNC's "paper" history takes e(-1) = 0: a derivative kick).

@@ -2,8 +2,16 @@
 
 Holds :func:`run_batch` (some runs, one row each), the per-run lockstep simulation through
 :func:`hil.run.runner.run_once`, the metrics computed from its summary and its messages
-(:func:`metric_columns` names them in file order), and :func:`toml_dumps` (a worker
-writes each run's rig document as a TOML file).
+(:func:`metric_columns` names them in file order), :func:`toml_dumps` and
+:func:`run_rig_doc` (each run's rig document as its TOML file would read back).
+
+The rig. A run's rig is its document as a rig file holding it would load
+(:func:`hil.rig.config.load_rig`: TOML read back, then :func:`hil.rig.config.parse_rig`
+with the file's path as the source, which messages name). :func:`run_rig_doc` gives that
+document without writing and reading the file: the base document is read back once per
+process and the run's scalar values are set in it, which is what reading back the run's
+own file gives (a value replaced by a scalar keeps its place; anything else takes the
+round trip itself; tests/hil/campaigns/sweep/test_runs.py compares the two).
 
 The messages. With ``keep_mcap`` a run writes its MCAP log and the metrics are computed
 from the log as read back (:func:`hil.runlog.mcap_read.read_run`). Without, no log is
@@ -16,8 +24,10 @@ bit for bit (tests/hil/campaigns/sweep/test_runs.py runs both ways).
 from __future__ import annotations
 
 import functools
+import json
 import math
 import tempfile
+import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -25,12 +35,19 @@ from typing import Any
 
 import numpy as np
 
-from hil.campaigns.sweep.campaign import Campaign, run_pulses
+from hil.campaigns.sweep.campaign import Campaign, is_rig_path, resolve, run_pulses
 from hil.campaigns.sweep.sampling import RunSpec, param_column
 from hil.errors import ConfigError, HilError
 from hil.rig.config import dump_toml
 
-__all__ = ["MetricsRecorder", "metric_columns", "one_line", "run_batch", "toml_dumps"]
+__all__ = [
+    "MetricsRecorder",
+    "metric_columns",
+    "one_line",
+    "run_batch",
+    "run_rig_doc",
+    "toml_dumps",
+]
 
 
 def toml_dumps(doc: Mapping[str, Any]) -> str:
@@ -43,6 +60,39 @@ def toml_dumps(doc: Mapping[str, Any]) -> str:
         return dump_toml(doc)
     except ConfigError as err:
         raise ValueError(str(err)) from err
+
+
+_SCALARS = (float, int, str, bool)
+
+
+@functools.lru_cache(maxsize=8)
+def _read_back(rig_json: str) -> str:
+    """The base rig document (canonical JSON) as its TOML file reads back, as JSON."""
+    return json.dumps(tomllib.loads(toml_dumps(json.loads(rig_json))))
+
+
+def run_rig_doc(campaign: Campaign, spec: RunSpec) -> dict[str, Any]:
+    """The run's rig document as a TOML file of :meth:`Campaign.run_doc` reads back
+    (``tomllib.loads(toml_dumps(campaign.run_doc(spec)))``), values, types and key order.
+
+    Raises:
+        ValueError: a value TOML cannot hold.
+    """
+    doc: dict[str, Any] = json.loads(_read_back(campaign.rig_json))
+    for name, value in spec.values:
+        if not is_rig_path(name):
+            continue
+        container, key = resolve(doc, name, "parameter")
+        old = container[key]
+        if (
+            type(value) not in _SCALARS
+            or isinstance(old, dict)
+            or (isinstance(old, list) and any(isinstance(v, dict) for v in old))
+        ):
+            # Not a scalar in a scalar's place: TOML may write it elsewhere in its table.
+            return tomllib.loads(toml_dumps(campaign.run_doc(spec)))
+        container[key] = value
+    return doc
 
 
 def _weight_columns(names: Sequence[str]) -> list[str]:
@@ -198,11 +248,13 @@ def _run_one(
     campaign: Campaign, spec: RunSpec, workdir: Path, keep_mcap: Path | None
 ) -> dict[str, Any]:
     from hil.control.loop import Interrupted
+    from hil.rig.config import parse_rig
     from hil.run.runner import RunOptions, run_once
     from hil.runlog.mcap_read import read_run
 
+    # Named as the file it stands for (messages and the log's metadata give this path).
     rig_path = workdir / "rig.toml"
-    rig_path.write_text(toml_dumps(campaign.run_doc(spec)), encoding="utf-8")
+    rig_doc = run_rig_doc(campaign, spec)
     log_path = None
     if keep_mcap is not None:
         keep_mcap.mkdir(parents=True, exist_ok=True)
@@ -226,7 +278,10 @@ def _run_one(
             gains=settings["gains"],
             sim_options={"disturbances": run_pulses(campaign, spec)},
         )
-        result = run_once(opts, run_versions=run_versions, git_rev=git_rev, recorder=record)
+        rig = parse_rig(rig_doc, str(rig_path))
+        result = run_once(
+            opts, run_versions=run_versions, git_rev=git_rev, recorder=record, rig=rig
+        )
     except (HilError, ValueError) as err:
         # A sampled value the rig or the sim rejects is a result of the run, not a crash
         # of the campaign; the temp path is replaced so that the row is deterministic.
@@ -264,7 +319,7 @@ def run_batch(
     Each run is a lockstep simulation through :func:`hil.run.runner.run_once`; with
     ``keep_mcap`` its MCAP log is written to ``keep_mcap/run_NNNNNN.mcap``, without it
     none is written (the metrics come from the messages as the run made them; the
-    module docstring). The rig document of each run is written to a temporary directory.
+    module docstring).
 
     Raises:
         KeyboardInterrupt: a run was interrupted (its row is not returned).

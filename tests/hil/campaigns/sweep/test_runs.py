@@ -1,5 +1,6 @@
 """hil.campaigns.sweep.runs: the rig document as TOML, the metrics of a run computed by
-hand, and the same rows whether the metrics read the log or the run's messages."""
+hand, the same rows whether the metrics read the log or the run's messages, and the run's
+rig document as its file would read back."""
 
 from __future__ import annotations
 
@@ -10,9 +11,11 @@ from types import SimpleNamespace
 
 import pytest
 
-from hil.campaigns.sweep.runs import _run_metrics, run_batch, toml_dumps
+from hil.campaigns.sweep.parsing import load_campaign
+from hil.campaigns.sweep.runs import _run_metrics, run_batch, run_rig_doc, toml_dumps
+from hil.campaigns.sweep.sampling import RunSpec
 from hil.rig.config import load_rig
-from tests.hil.campaigns.sweep.common import BASE, CAMPAIGN_20, parse_text
+from tests.hil.campaigns.sweep.common import BASE, CAMPAIGN_20, REPO, parse_text
 
 
 @pytest.mark.parametrize("preset", ["single", "double"])
@@ -98,3 +101,24 @@ def test_metrics_read_a_payload_as_they_read_the_log() -> None:
     assert metrics(math.nan, {"w": w}) == logged
     assert dict(logged)["w2_theta"] == "NoneType:None"
     assert dict(logged)["w3_theta"] == "float:6.0"
+
+
+@pytest.mark.parametrize("source", ["eta_single", "adaptive_eta_single", "double"])
+def test_run_rig_doc_is_the_run_file_read_back(source: str) -> None:
+    # repr tells 1 from 1.0 from True and shows the key order: equal reprs, same document.
+    if source == "double":
+        c = parse_text(
+            BASE.replace('rig = "single"', 'rig = "double"').format(campaign="runs = 6")
+            + '[set]\n"plant.links.1.mass_kg" = 0.2\n'
+            + '[[parameter]]\nname = "plant.links.1.length_m"\nlow = 0.5\nhigh = 0.7\n'
+            + 'distribution = "uniform"\n'
+            + '[[parameter]]\nname = "sim.rk4_hz"\nvalues = [1000, 2000]\n'
+        )
+    else:
+        c = load_campaign(REPO / "docs" / "campaigns" / f"{source}.toml")
+    specs = [c.run_spec(i) for i in range(0, c.n_runs, max(1, c.n_runs // 7))]
+    # A value that is not a scalar takes the round trip itself.
+    specs.append(RunSpec(0, 1, (("lqr.q_diag", [1, 2.0, 3, 4.0]),)))  # type: ignore[arg-type]
+    for spec in specs:
+        expected = tomllib.loads(toml_dumps(c.run_doc(spec)))
+        assert repr(run_rig_doc(c, spec)) == repr(expected), spec
