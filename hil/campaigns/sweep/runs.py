@@ -34,6 +34,7 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from hil.campaigns.sweep.campaign import Campaign, is_rig_path, resolve, run_pulses
 from hil.campaigns.sweep.sampling import RunSpec, param_column
@@ -327,7 +328,13 @@ def run_batch(
     """
     keep = None if keep_mcap is None else Path(keep_mcap)
     rows = []
-    with tempfile.TemporaryDirectory(prefix="hil-sweep-") as tmp:
+    # A run is single-threaded, but a multi-threaded BLAS lets its threads spin after each
+    # call (the design cache's checks, a new design): measured, twice the CPU of a short
+    # run with a sampled design. One thread here as in a pool worker (worker_environment).
+    with (
+        threadpool_limits(1, user_api="blas"),
+        tempfile.TemporaryDirectory(prefix="hil-sweep-") as tmp,
+    ):
         for run_id in run_ids:
             rows.append(_run_one(campaign, campaign.run_spec(int(run_id)), Path(tmp), keep))
     return rows
