@@ -26,6 +26,12 @@ In process, BLAS starts the threads its environment asks for, as in ``hil sweep
 --workers 1``; a pool worker gets one (``worker_environment``). To measure in process as
 a worker runs, set ``OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1``.
 
+    python tools/bench_sweep.py --compare /tmp/old /work/main . [--repeats 5]
+
+runs the in-process measurement of each tree in turn, a process each with
+``PYTHONPATH=TREE``, ``--repeats`` rounds (so that drifting load hits every tree alike),
+and prints the medians side by side with the ratio to the first tree.
+
     python tools/bench_sweep.py --breakdown [--runs 40]
 
 profiles short runs in process (cProfile) and prints where a run's fixed cost goes, per
@@ -44,12 +50,14 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import cProfile
+import json
 import multiprocessing
 import os
 import platform
 import pstats
 import resource
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -246,7 +254,8 @@ def _breakdown(runs: int, duration_s: float) -> None:
         print(f"{label:42} {t / runs * 1e3:8.2f} {share}")
 
 
-def _in_process(args: argparse.Namespace) -> None:
+def _measure_in_process(args: argparse.Namespace) -> dict[str, Any]:
+    """CPU and wall s of the long and the short campaign in this process, per repeat."""
     long_c = _campaign(args.runs, args.duration)
     short_c = _campaign(args.runs, args.short)
     run_batch(long_c, [0])  # warm this process (imports, first-run caches)
@@ -256,25 +265,85 @@ def _in_process(args: argparse.Namespace) -> None:
     for _ in range(args.repeats):  # alternate, so that drifting machine load hits both
         long_t.append(_timed_batch(long_c, range(args.runs)))
         short_t.append(_timed_batch(short_c, range(args.runs)))
-    cpu_l = statistics.median(t[0] for t in long_t)
-    wall_l = statistics.median(t[1] for t in long_t)
-    cpu_s = statistics.median(t[0] for t in short_t)
-    cyc_l, cyc_s = long_t[0][2], short_t[0][2]  # deterministic: the same every repeat
-    per_cycle = (cpu_l - cpu_s) / (cyc_l - cyc_s)
-    fixed = (cpu_s - cyc_s * per_cycle) / args.runs
+    return {
+        "long_cpu": [t[0] for t in long_t],
+        "long_wall": [t[1] for t in long_t],
+        "short_cpu": [t[0] for t in short_t],
+        # deterministic: the same every repeat
+        "long_cycles": long_t[0][2],
+        "short_cycles": short_t[0][2],
+    }
+
+
+def _fit(m: dict[str, Any], runs: int) -> dict[str, float]:
+    """Medians, and ``cpu = runs x fixed + cycles x per_cycle`` solved (s)."""
+    cpu_l = statistics.median(m["long_cpu"])
+    cpu_s = statistics.median(m["short_cpu"])
+    per_cycle = (cpu_l - cpu_s) / (m["long_cycles"] - m["short_cycles"])
+    return {
+        "cpu_l": cpu_l,
+        "wall_l": statistics.median(m["long_wall"]),
+        "cpu_s": cpu_s,
+        "per_cycle": per_cycle,
+        "fixed": (cpu_s - m["short_cycles"] * per_cycle) / runs,
+    }
+
+
+def _in_process(args: argparse.Namespace) -> None:
+    m = _measure_in_process(args)
+    f = _fit(m, args.runs)
+    n = args.runs
+    cyc_l, cyc_s = m["long_cycles"], m["short_cycles"]
+    print(
+        f"one core, in process: {n / f['cpu_l']:6.2f} runs per core-second "
+        f"({n / f['wall_l']:.2f} runs/s wall; {n * args.duration / f['cpu_l']:.0f} x real "
+        "time per core)"
+    )
+    print(
+        f"  per run: {f['cpu_l'] / n * 1e3:.1f} ms CPU = fixed {f['fixed'] * 1e3:.2f} ms + "
+        f"{cyc_l / n:.0f} cycles x {f['per_cycle'] * 1e6:.1f} us "
+        f"(fixed share {f['fixed'] * n / f['cpu_l']:.0%}; short runs: {cyc_s / n:.0f} cycles, "
+        f"{f['cpu_s'] / n * 1e3:.2f} ms)"
+    )
+    print("  CPU s per repeat: " + ", ".join(f"{t:.3f}" for t in m["long_cpu"]))
+    print("  short runs:       " + ", ".join(f"{t:.3f}" for t in m["short_cpu"]))
+
+
+def _compare(args: argparse.Namespace) -> None:
+    """In process, one tree after the other per round (PYTHONPATH=TREE, a process each),
+    so that drifting load hits every tree alike; medians over the rounds."""
+    per_tree: dict[str, dict[str, list[float]]] = {}
+    cycles: dict[str, tuple[int, int]] = {}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--json", "--no-pool"]
+    cmd += ["--runs", str(args.runs), "--duration", str(args.duration)]
+    cmd += ["--short", str(args.short), "--repeats", "1"]
+    for _ in range(args.repeats):
+        for tree in args.compare:
+            env = {**os.environ, "PYTHONPATH": str(Path(tree).resolve())}
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            m = json.loads(out.stdout.strip().splitlines()[-1])
+            acc = per_tree.setdefault(tree, {"long_cpu": [], "long_wall": [], "short_cpu": []})
+            for key in acc:
+                acc[key] += m[key]
+            cycles[tree] = (m["long_cycles"], m["short_cycles"])
     n = args.runs
     print(
-        f"one core, in process: {n / cpu_l:6.2f} runs per core-second "
-        f"({n / wall_l:.2f} runs/s wall; {n * args.duration / cpu_l:.0f} x real time per core)"
+        f"{'tree':32} {'runs/core-s':>11} {'x first':>7} {'ms/run':>7} {'fixed ms':>8} "
+        f"{'us/cycle':>8}"
     )
-    print(
-        f"  per run: {cpu_l / n * 1e3:.1f} ms CPU = fixed {fixed * 1e3:.2f} ms + "
-        f"{cyc_l / n:.0f} cycles x {per_cycle * 1e6:.1f} us "
-        f"(fixed share {fixed * n / cpu_l:.0%}; short runs: {cyc_s / n:.0f} cycles, "
-        f"{cpu_s / n * 1e3:.2f} ms)"
-    )
-    print("  CPU s per repeat: " + ", ".join(f"{t[0]:.3f}" for t in long_t))
-    print("  short runs:       " + ", ".join(f"{t[0]:.3f}" for t in short_t))
+    first: float | None = None
+    for tree in args.compare:
+        m = {**per_tree[tree], "long_cycles": cycles[tree][0], "short_cycles": cycles[tree][1]}
+        f = _fit(m, n)
+        rate = n / f["cpu_l"]
+        first = rate if first is None else first
+        print(
+            f"{tree:32} {rate:11.2f} {rate / first:7.2f} {f['cpu_l'] / n * 1e3:7.1f} "
+            f"{f['fixed'] * 1e3:8.2f} {f['per_cycle'] * 1e6:8.1f}"
+        )
+    for tree in args.compare:
+        cells = ", ".join(f"{t:.3f}" for t in per_tree[tree]["long_cpu"])
+        print(f"  {tree}: CPU s per round {cells}")
 
 
 def _pools(args: argparse.Namespace) -> None:
@@ -318,7 +387,18 @@ def main() -> None:
     ap.add_argument("--no-pool", action="store_true", help="in process only")
     ap.add_argument("--breakdown", action="store_true", help="profile the fixed cost instead")
     ap.add_argument("--limits", action="store_true", help="measure the campaign bounds instead")
+    ap.add_argument(
+        "--compare",
+        nargs="+",
+        metavar="TREE",
+        help="in process, each TREE's code in turn (a process each, PYTHONPATH=TREE), "
+        "--repeats rounds; the first is the reference",
+    )
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # for --compare
     args = ap.parse_args()
+    if args.json:
+        print(json.dumps(_measure_in_process(args)))
+        return
     if args.limits:
         _limits()
         return
@@ -330,6 +410,15 @@ def main() -> None:
     )
     if args.breakdown:
         _breakdown(args.runs, args.short)
+        return
+    if args.compare:
+        print(
+            f"{args.runs} runs x {args.duration} s simulated (short: {args.short} s), "
+            f"{args.repeats} rounds, in process"
+        )
+        load_before = os.getloadavg()[0]
+        _compare(args)
+        print(f"1-min load average: {load_before:.2f} before, {os.getloadavg()[0]:.2f} after")
         return
     print(
         f"{args.runs} runs x {args.duration} s simulated (short: {args.short} s), "
