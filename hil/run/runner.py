@@ -8,11 +8,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Callable, Sequence
-from contextlib import nullcontext
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from hil.control.design import build_controller
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
@@ -57,6 +57,16 @@ class RunOptions:
     #: ``--rt``: real-time treatment of the loop (SCHED_FIFO, locked memory, one CPU,
     #: no garbage collection; :mod:`hil.run.realtime`); real-time runs only.
     rt: RtSettings | None = None
+
+
+class RunRecorder(AbstractContextManager[Any], Protocol):
+    """What records a run: the loop's :class:`hil.control.loop.Recorder` (``write``),
+    ``metadata`` and a context manager that finalises the record; an
+    :class:`~hil.runlog.recording.McapRecorder` is one."""
+
+    def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
+
+    def metadata(self, name: str, data: Mapping[str, str]) -> None: ...
 
 
 @dataclass
@@ -137,13 +147,14 @@ def _fault_specs(backend: Backend) -> list[str]:
     return list(injector.plan.specs()) if injector is not None else []
 
 
-def configured_rig(opts: RunOptions) -> RigConfig:
-    """The rig file with the run's ``--set`` and ``--pulse`` overrides applied.
+def configured_rig(opts: RunOptions, loaded: RigConfig | None = None) -> RigConfig:
+    """The rig file (or ``loaded``, the rig ``opts.rig`` names, already loaded) with the
+    run's ``--set`` and ``--pulse`` overrides applied.
 
     Raises:
         ConfigError: a bad file or override.
     """
-    rig = load_rig(opts.rig)
+    rig = load_rig(opts.rig) if loaded is None else loaded
     assignments = list(opts.assignments)
     if opts.pulses:
         existing = rig.table("disturbance").get("pulse", [])
@@ -160,6 +171,8 @@ def run_once(
     git_rev: str | None = None,
     confirm: Callable[[RigConfig], None] | None = None,
     sinks: Sequence[MessageSink] = (),
+    recorder: RunRecorder | None = None,
+    rig: RigConfig | None = None,
 ) -> RunResult:
     """Run once. Errors before the loop starts (bad rig, missing interface)
     are raised; errors during the loop end the run cleanly (drive disabled,
@@ -170,6 +183,15 @@ def run_once(
     ``sinks`` get every message of the log as it is written (``hil run --foxglove``:
     a :class:`hil.runlog.live.LiveView`); the caller opens and closes them.
 
+    ``recorder``: records the run instead of an MCAP log at ``opts.log_path`` (then
+    unused, and ``sinks`` too); entered and left by the run (``hil sweep`` without
+    ``--keep-mcap``: only what the run's metrics need, no file). A recorder whose
+    ``topics`` (a set) lacks ``/can/rx`` or ``/sim/truth`` gets no raw frames or no
+    simulated truth.
+
+    ``rig``: the rig ``opts.rig`` names, already loaded (``hil sweep``: parsed from the
+    run's document, :func:`hil.rig.config.parse_rig`, without a file).
+
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
         NoCard: no card answered the handshake (nothing ran, nothing was enabled;
@@ -179,7 +201,7 @@ def run_once(
         raise ConfigError(
             "--rt is for real-time runs: a lockstep run never sleeps and would hold its CPU"
         )
-    rig = configured_rig(opts)
+    rig = configured_rig(opts, rig)
     start = start_sequence(opts, rig)
     # A handover mid-run is bumpless only if the controller's history starts at its first
     # sample (PIDNNC's "paper" history takes e(-1) = 0: a derivative kick).
@@ -192,7 +214,10 @@ def run_once(
         gains=opts.gains,
         overrides=overrides if opts.controller == "pidnnc" else None,
     )
-    frames = FrameCollector()
+    # A recorder that keeps only some topics (``topics``, hil sweep's) needs neither the
+    # raw frames collected nor the simulated truth looked up: neither steers the run.
+    topics = getattr(recorder, "topics", None)
+    frames = FrameCollector() if topics is None or "/can/rx" in topics else None
     sim_options = dict(opts.sim_options)
     initial_angle_rad = opts.initial_angle_rad
     if start.mode != "now" and is_simulated(opts.backend):
@@ -210,23 +235,24 @@ def run_once(
         lockstep=opts.lockstep,
         seed=opts.seed,
         initial_angle_rad=initial_angle_rad,
-        tap=frames.tap,
+        tap=None if frames is None else frames.tap,
         sim_options=sim_options,
     )
     result = RunResult(options=opts, summary=RunSummary(), rig=rig, backend=backend.description)
-    try:
-        log_path = opts.log_path
-        if log_path is None:
-            raise ConfigError("no log path given")
+    if recorder is None:
         try:
-            log_path.parent.mkdir(parents=True, exist_ok=True)
-            recorder = McapRecorder(log_path, sinks=sinks)
-        except OSError as err:
-            raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
-    except BaseException:
-        backend.close()
-        raise
-    result.log_path = log_path
+            log_path = opts.log_path
+            if log_path is None:
+                raise ConfigError("no log path given")
+            try:
+                log_path.parent.mkdir(parents=True, exist_ok=True)
+                recorder = McapRecorder(log_path, sinks=sinks)
+            except OSError as err:
+                raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
+        except BaseException:
+            backend.close()
+            raise
+        result.log_path = log_path
     rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
     with recorder, rt_context as rt_report:
         loop = ControlLoop(
@@ -236,7 +262,11 @@ def run_once(
             recorder=recorder,
             lockstep=opts.lockstep,
             frames=frames,
-            truth=backend.truth if backend.sim is not None else None,
+            truth=(
+                backend.truth
+                if backend.sim is not None and (topics is None or "/sim/truth" in topics)
+                else None
+            ),
             on_status=on_status,
             backend=opts.backend,
             start=start,
@@ -278,7 +308,7 @@ def run_once(
     return result
 
 
-def _log_sim_events(recorder: McapRecorder, backend: Backend, wall0_ns: int) -> None:
+def _log_sim_events(recorder: RunRecorder, backend: Backend, wall0_ns: int) -> None:
     """Copy the simulated card's own events (watchdog, limits, e-stop) to ``/sim/events``."""
     if backend.sim_events is None:
         return
