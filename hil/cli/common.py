@@ -160,8 +160,7 @@ foxglove_option: Callable[[F], F] = click.option(
     metavar="[HOST:]PORT",
     help="Serve the log's topics live over the Foxglove WebSocket protocol on HOST:PORT "
     "(HOST 127.0.0.1 unless given; 0.0.0.0 opens it to the network). In Foxglove: Open "
-    "connection, Foxglove WebSocket, ws://HOST:PORT. Needs foxglove-sdk "
-    "(pip install 'hil[live]').",
+    "connection, Foxglove WebSocket, ws://HOST:PORT.",
 )
 
 

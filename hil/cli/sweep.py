@@ -100,7 +100,8 @@ def _worker_log_level() -> int:
     "--keep-mcap",
     type=click.Path(file_okay=False, path_type=Path),
     default=None,
-    help="Keep every run's MCAP log in this directory (run_NNNNNN.mcap).",
+    help="Write every run's MCAP log into this directory (run_NNNNNN.mcap); without it "
+    "no log is written.",
 )
 @click.option(
     "--bins",

@@ -157,7 +157,7 @@ class LiveView:
             unless told; e.g. :data:`hil.runlog.topics.RUN_TOPICS`).
 
     Raises:
-        BackendUnavailable: foxglove-sdk is not installed (``pip install 'hil[live]'``), or
+        BackendUnavailable: foxglove-sdk (a dependency of hil) cannot be imported, or
             the server cannot listen there (the port is in use, no such address).
     """
 
@@ -175,7 +175,7 @@ class LiveView:
             import foxglove
         except ImportError as err:
             raise BackendUnavailable(
-                "the live view needs foxglove-sdk: pip install 'hil[live]' (or foxglove-sdk)"
+                f"the live view needs foxglove-sdk, which cannot be imported ({err}): reinstall hil"
             ) from err
         self._foxglove = foxglove
         self._context = foxglove.Context()

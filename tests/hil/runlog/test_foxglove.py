@@ -591,8 +591,8 @@ def test_live_view_errors_are_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
     with LiveView(port=0) as view:
         with pytest.raises(BackendUnavailable, match=r"cannot serve the live view.*in use"):
             LiveView(port=view.port)
-    monkeypatch.setitem(sys.modules, "foxglove", None)  # as if not installed
-    with pytest.raises(BackendUnavailable, match=r"pip install 'hil\[live\]'"):
+    monkeypatch.setitem(sys.modules, "foxglove", None)  # as if broken in this install
+    with pytest.raises(BackendUnavailable, match=r"needs foxglove-sdk.*reinstall hil$"):
         LiveView(port=0)
 
 
