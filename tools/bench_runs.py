@@ -401,8 +401,33 @@ def _child_cpu_s() -> float:
 def startup(repeats: int, tmp_dir: Path, duration_s: float = 30.0) -> Startup:
     """Spawn ``hil run`` ``repeats`` times each way (alternating), timing from just before
     the spawn. The first-Sync runs are 1-cycle lockstep runs; the whole runs are
-    ``hil run --lockstep --duration 30 --no-live``, as a user would type it."""
+    ``hil run --lockstep --duration 30 --no-live``, as a user would type it.
+
+    The children run with Python's bytecode cache, as an installed hil has it (pip
+    compiles the ``.pyc`` files at install time; an editable install writes them on the
+    first import): ``PYTHONDONTWRITEBYTECODE``, which some machines (CI images among them)
+    set, is removed from their environment, and one unmeasured run first writes the cache.
+    Without it every start compiles hil's ~120 modules from source again (~0.1 s of CPU).
+    """
     hil = Path(sys.executable).with_name("hil")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "run",
+            "--lockstep",
+            "--no-live",
+            "--duration",
+            "0.005",
+            "--log",
+            str(tmp_dir / "warm-up.mcap"),
+        ],
+        check=True,
+        capture_output=True,
+        env=env,
+    )
     first: list[float] = []
     whole: list[float] = []
     whole_cpu: list[float] = []
@@ -417,6 +442,7 @@ def startup(repeats: int, tmp_dir: Path, duration_s: float = 30.0) -> Startup:
             [sys.executable, "-c", _FIRST_SYNC_BOOT, str(stamp), *args, "--duration", "0.005"],
             check=True,
             capture_output=True,
+            env=env,
         )
         first.append(float(stamp.read_text()) - t0)
         one_cpu.append(_child_cpu_s() - c0)
@@ -424,7 +450,7 @@ def startup(repeats: int, tmp_dir: Path, duration_s: float = 30.0) -> Startup:
         c0 = _child_cpu_s()
         t0 = time.monotonic()
         subprocess.run(
-            [*cmd, *args, "--duration", f"{duration_s:g}"], check=True, capture_output=True
+            [*cmd, *args, "--duration", f"{duration_s:g}"], check=True, capture_output=True, env=env
         )
         whole.append(time.monotonic() - t0)
         whole_cpu.append(_child_cpu_s() - c0)
@@ -458,6 +484,8 @@ def import_breakdown(tmp_dir: Path) -> list[tuple[str, float]]:
             check=True,
             capture_output=True,
             text=True,
+            # with the bytecode cache, as startup() runs (its warm-up wrote it)
+            env={k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"},
         )
     by_package: defaultdict[str, float] = defaultdict(float)
     for line in proc.stderr.splitlines():
