@@ -29,10 +29,12 @@ last flush, on every ``/events`` message (so a trip reason is on disk at once), 
 metadata record and before close. After a SIGKILL every message except those of the last
 flush interval is on disk and :func:`hil.runlog.mcap_read.read_run` recovers it (the OS
 page cache survives the death of the process; a *power* loss can still lose what the OS
-has not written back, since the recorder does not ``fsync`` in the loop). The writer puts
-a chunk's record header on disk when the chunk starts, with the length left at its
-placeholder (all ones) until the flush: the reader sees a record that runs past the end
-of the file, i.e. a truncation, whatever moment the process died.
+has not written back, since the recorder does not ``fsync`` in the loop). The writer
+writes into a :class:`hil.runlog.tail_file.TailFile`, which puts bytes on disk only
+right after a flush: the file always ends on a record boundary (or inside a complete
+record), never in the chunk in progress, whose record length is a placeholder until the
+chunk is closed. That is what Foxglove's stream reader needs to open a killed run's log
+(it throws on the placeholder; the module explains).
 
 Sinks. A :class:`MessageSink` (the live view, :mod:`hil.runlog.live`) is handed every
 message the recorder writes, already encoded, so a second consumer costs no second
@@ -70,6 +72,7 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from mcap.writer import CompressionType
 
 from hil.errors import ConfigError
+from hil.runlog.tail_file import TailFile
 from hil.runlog.topics import (
     EVENT_TOPICS,
     GENERIC_SCHEMA,
@@ -251,10 +254,10 @@ class McapRecorder:
         self._message_count = 0
         self._flush_count = 0
         self._closed = False
-        # Python creates the file, so that a failure is an OSError with its errno and
-        # strerror (foxglove-sdk's carries neither); the writer then opens it again.
-        with open(self._path, "wb"):
-            pass
+        # Python owns the file (a failure is an OSError with its errno and strerror;
+        # foxglove-sdk's carry neither) and puts on disk only what a flush completed
+        # (hil.runlog.tail_file: why Foxglove needs that of a killed run's log).
+        self._file = TailFile(self._path)
         mcap_compression = _COMPRESSIONS[compression]
         options = MCAPWriteOptions(
             compression=mcap_compression,
@@ -268,9 +271,13 @@ class McapRecorder:
         )
         # Each recorder its own context: its channels reach this file and nothing else.
         self._context = foxglove.Context()
-        self._writer = foxglove.open_mcap(
-            self._path, allow_overwrite=True, context=self._context, writer_options=options
-        )
+        try:
+            self._writer = foxglove.open_mcap(
+                self._file, context=self._context, writer_options=options
+            )
+        except BaseException:
+            self._file.close()
+            raise
         self._last_flush_s = self._clock()
         try:
             # Magic + header on disk at once: a kill before the first interval still
@@ -282,6 +289,11 @@ class McapRecorder:
                 self._writer.close()
             except RuntimeError as err:  # the write that failed, once more
                 logger.debug("closing %s after a failed start: %s", self._path, err)
+            finally:
+                try:
+                    self._file.close()
+                except OSError as err:
+                    logger.debug("closing %s after a failed start: %s", self._path, err)
             raise
 
     # -- properties -------------------------------------------------------------------
@@ -472,8 +484,9 @@ class McapRecorder:
     def _flush(self) -> None:
         try:
             self._writer.flush()
-        except RuntimeError as err:  # foxglove-sdk's FoxgloveError, e.g. ENOSPC
+        except RuntimeError as err:  # foxglove-sdk's FoxgloveError
             raise self._write_error(err) from err
+        self._file.commit()  # the chunk is closed and its indexes written: to the OS now
         self._flush_count += 1
         self._last_flush_s = self._clock()
 
@@ -495,9 +508,11 @@ class McapRecorder:
         self._closed = True
         self._channels.clear()
         try:
-            self._writer.close()  # the last chunk, the summary and the footer; closes the file
+            self._writer.close()  # the last chunk, the summary and the footer
         except RuntimeError as err:
+            self._file.close()  # keeps what was committed
             raise self._write_error(err) from err
+        self._file.close()
         logger.debug(
             "closed %s: %d messages, %d flushes", self._path, self._message_count, self._flush_count
         )
