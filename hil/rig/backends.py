@@ -1,9 +1,11 @@
 """Backends by URI: ``vcan`` (a simulated card started here) or real hardware.
 
 ``vcan`` puts the simulated card on SocketCAN ``vcan0`` when it is up, else on a
-private in-process bus (:mod:`drivers.local_bus`, a python-can ``BusABC``);
-``vcan:virtual`` always takes the private bus (parallel runs cannot see each other),
-``vcan:vcan0`` insists on the kernel's.
+private in-process bus (:mod:`drivers.local_bus`, a python-can ``BusABC``, the fastest);
+``vcan:local`` always takes that private bus (parallel runs cannot see each other),
+``vcan:virtual`` python-can's own ``virtual`` interface on a private channel (the same
+frames through python-can's code: deep copies and queues), ``vcan:vcan0`` insists on the
+kernel's.
 
 ``vcan`` starts the simulated rig and card (:mod:`sim_backend`) and connects the
 same :class:`drivers.can_card.CanCard` that drives a real card, over SocketCAN's
@@ -244,9 +246,9 @@ def open_backend(
     }
     firmware_kw.update(sim_kw)
     where_to = uri.split(":", 1)[1] if ":" in uri else "auto"
-    if where_to not in ("auto", "virtual", "vcan0"):
+    if where_to not in ("auto", "local", "virtual", "vcan0"):
         raise BackendUnavailable(
-            f"unknown simulated bus {uri!r}: use vcan, vcan:virtual or vcan:vcan0"
+            f"unknown simulated bus {uri!r}: use vcan, vcan:local, vcan:virtual or vcan:vcan0"
         )
     if where_to == "vcan0" and not socketcan_up("vcan0"):
         raise BackendUnavailable("vcan:vcan0 asked for, but SocketCAN vcan0 is missing or down")
@@ -258,12 +260,21 @@ def open_backend(
             raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
         where = "SocketCAN vcan0"
         kernel_bus = True
+    elif where_to == "virtual":
+        channel = f"hil-{uuid.uuid4().hex[:12]}"
+        try:
+            sim_bus = can.Bus(interface="virtual", channel=channel)
+            host_bus = can.Bus(interface="virtual", channel=channel)
+        except (can.CanError, OSError, ImportError) as err:
+            raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
+        where = f"python-can virtual bus '{channel}'"
+        kernel_bus = False
     else:
         # The card is polled from the host's thread (below): a bus of two ends in this
         # process, without the virtual bus's deep copy and queue locks per frame.
         channel = f"hil-{uuid.uuid4().hex[:12]}"
         sim_bus, host_bus = local_bus_pair(channel)
-        where = f"in-process virtual bus '{channel}'"
+        where = f"in-process bus '{channel}'"
         kernel_bus = False
     firmware = firmware_cls(
         params,

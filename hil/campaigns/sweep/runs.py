@@ -266,7 +266,7 @@ def _run_one(
     try:
         opts = RunOptions(
             # A private bus per run: concurrent runs never share a kernel vcan0.
-            backend="vcan:virtual",
+            backend="vcan:local",
             rig=str(rig_path),
             controller=settings["controller"],
             duration_s=campaign.duration_s,

@@ -12,6 +12,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import can
 import pytest
 from click.testing import CliRunner
 
@@ -285,8 +286,28 @@ def test_trip_card_fault_limit_switch(tmp_path: Path) -> None:
 
 
 def test_vcan_bus_selectors(tmp_path: Path) -> None:
-    res = _run(tmp_path, "v.mcap", duration_s=0.5, backend_override="vcan:virtual")
-    assert res.error is None and "virtual bus" in res.backend
+    """vcan:virtual runs over python-can's own virtual interface, vcan:local over the
+    private in-process bus; the same seed gives the same deterministic log on both."""
+    from tests.hil.run.test_reference_run import digest
+
+    real = can.Bus
+    interfaces: list[str] = []
+
+    def spy(*args: Any, **kw: Any) -> Any:
+        bus = real(*args, **kw)
+        interfaces.append(type(bus).__name__)
+        return bus
+
+    args: dict[str, Any] = {"duration_s": 1.0, "seed": 5, "initial_angle_rad": 0.1}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(can, "Bus", spy)
+        virtual = _run(tmp_path, "v.mcap", backend_override="vcan:virtual", **args)
+    assert virtual.error is None and "python-can virtual bus" in virtual.backend
+    assert interfaces == ["VirtualBus", "VirtualBus"]
+    local = _run(tmp_path, "l.mcap", backend_override="vcan:local", **args)
+    assert local.error is None and "in-process bus" in local.backend
+    a, b = digest(tmp_path / "v.mcap"), digest(tmp_path / "l.mcap")
+    assert a == b and a["/feedback"]["count"] == 200
 
 
 def test_vcan_unknown_bus_is_refused(tmp_path: Path) -> None:
