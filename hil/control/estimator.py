@@ -148,7 +148,7 @@ class BackwardDifference:
         self.period_s = period_s
         self.n_outputs = n_outputs
         self.history_init: HistoryInit = history_init
-        self._prev: FloatArray | None = None
+        self._prev: list[float] | None = None
 
     kind = "backward_difference"
 
@@ -167,23 +167,44 @@ class BackwardDifference:
         """Return the state estimate for this sample and remember ``y``.
 
         Args:
-            y: the measured outputs (SI).
+            y: the measured outputs (SI), one dimension.
             periods: periods since the previous sample (:func:`sample_periods`: more
                 than 1 after missed samples or a host stall, a fraction when two
                 latches came closer): the difference is divided by the time that
                 really passed. Not positive counts as 1.
         """
-        y = np.asarray(y, dtype=np.float64)
-        if self._prev is None:
-            prev = y if self.history_init == "first-sample" else np.zeros_like(y)
+        ys, vel = self._difference(y, periods)
+        return _interleave(ys, vel)
+
+    def _difference(self, y: FloatArray, periods: float) -> tuple[list[float], list[float]]:
+        """The positions and the backward-difference velocities of this sample, as Python
+        floats: with s <= 3 outputs, numpy's per-call overhead would be most of the cost,
+        and each element's subtraction and division are the same IEEE operations."""
+        ys: list[float] = np.asarray(y, dtype=_F64).tolist()
+        prev = self._prev
+        if prev is None:
+            prev = ys if self.history_init == "first-sample" else [0.0] * len(ys)
+        elif len(prev) != len(ys):
+            raise ValueError(f"y has {len(ys)} entries, the previous sample {len(prev)}")
+        dt = self.period_s * (periods if periods > 0 else 1)
+        if dt == 0.0:  # an interval so short it underflows: numpy's inf/nan, not an error
+            vel = ((np.asarray(ys) - np.asarray(prev)) / dt).tolist()
         else:
-            prev = self._prev
-        vel = (y - prev) / (self.period_s * (periods if periods > 0 else 1))
-        self._prev = y.copy()
-        x_hat = np.empty(2 * y.shape[0], dtype=np.float64)
-        x_hat[0::2] = y
-        x_hat[1::2] = vel
-        return x_hat
+            vel = [(ys[j] - prev[j]) / dt for j in range(len(ys))]
+        self._prev = ys
+        return ys, vel
+
+
+_F64: Final = np.float64
+
+
+def _interleave(ys: list[float], vel: list[float]) -> FloatArray:
+    """``[ys[0], vel[0], ys[1], vel[1], ...]`` as a new float64 array (a list of Python
+    floats becomes one)."""
+    x_hat = [0.0] * (2 * len(ys))
+    x_hat[0::2] = ys
+    x_hat[1::2] = vel
+    return np.array(x_hat, dtype=_F64)
 
 
 class FilteredDerivative:
@@ -226,7 +247,7 @@ class FilteredDerivative:
         self.history_init: HistoryInit = history_init
         self._omega = 2.0 * math.pi * self.cutoff_hz
         self._a1 = math.exp(-self._omega * period_s)
-        self._v: FloatArray | None = None
+        self._v: list[float] | None = None
 
     def reset(self) -> None:
         """Forget the history."""
@@ -238,14 +259,17 @@ class FilteredDerivative:
 
     def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
         """The estimate for this sample (see the class docstring)."""
-        x_hat = self._diff.update(y, periods)
+        ys, raw = self._diff._difference(y, periods)
         p = periods if periods > 0 else 1
         a = self._a1 if p == 1 else math.exp(-self._omega * self.period_s * p)
-        raw = x_hat[1::2]
-        v = (1.0 - a) * raw if self._v is None else a * self._v + (1.0 - a) * raw
+        one_minus_a = 1.0 - a
+        v_prev = self._v
+        if v_prev is None:
+            v = [one_minus_a * r for r in raw]
+        else:
+            v = [a * v_prev[j] + one_minus_a * raw[j] for j in range(len(raw))]
         self._v = v
-        x_hat[1::2] = v
-        return x_hat
+        return _interleave(ys, v)
 
     def describe(self) -> dict[str, Any]:
         """Kind, cutoff and history (JSON-serialisable)."""

@@ -42,7 +42,7 @@ import numpy as np
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from hil.control.controllers.base import Controller, Measurement
+from hil.control.controllers.base import Controller, measurement
 from hil.control.estimator import StateEstimator, estimator_for_rig, sample_periods
 
 # The /events kinds live in a module without imports (the run log uses them); re-exported.
@@ -88,25 +88,32 @@ class Recorder(Protocol):
 class FrameCollector:
     """Collects the raw frames of the current cycle for ``/can/rx`` and ``/can/tx``.
 
-    Pass :meth:`tap` to the card as its frame tap.
+    Pass :meth:`tap` to the card as its frame tap. The tap only keeps each frame (the
+    card calls it inside the cycle, the Command's between feedback and command); the
+    ``{"t", "id", "data"}`` items are made by :meth:`take`, after the command is out.
     """
 
     def __init__(self) -> None:
-        self.rx: list[dict[str, Any]] = []
-        self.tx: list[dict[str, Any]] = []
+        self._rx: list[tuple[float, int, bytes]] = []
+        self._tx: list[tuple[float, int, bytes]] = []
         self._t0 = time.monotonic()
 
     def tap(self, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
         """Frame tap: record one frame (t relative to the collector's creation)."""
-        # data.hex(): bytes, bytearray and memoryview all have it, no copy needed.
-        item = {"t": t_s - self._t0, "id": arb_id, "data": data.hex()}
-        (self.rx if direction == "rx" else self.tx).append(item)
+        if type(data) is not bytes:  # a bytearray or memoryview may change after the call
+            data = bytes(data)
+        (self._rx if direction == "rx" else self._tx).append((t_s, arb_id, data))
 
     def take(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-        """Return and clear the frames collected since the last call."""
-        rx, tx = self.rx, self.tx
-        self.rx, self.tx = [], []
-        return rx, tx
+        """Return and clear the frames collected since the last call, received and sent,
+        each ``{"t": s since the collector's creation, "id": arb_id, "data": hex}``."""
+        rx, tx = self._rx, self._tx
+        self._rx, self._tx = [], []
+        t0 = self._t0
+        return (
+            [{"t": t - t0, "id": arb_id, "data": data.hex()} for t, arb_id, data in rx],
+            [{"t": t - t0, "id": arb_id, "data": data.hex()} for t, arb_id, data in tx],
+        )
 
 
 class ControlLoop(PhasesMixin, ShutdownMixin):
@@ -396,6 +403,19 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         prev_card_t: float | None = None  # card time of the last valid sample
         seq = self.start_sequence
         self._balance_cycles = 0
+        # The objects' methods of every cycle, looked up once (none of them changes
+        # during a run).
+        sync = card.sync
+        read_feedback = card.read_feedback
+        command = card.command
+        check_feedback = self.safety.check_feedback
+        limit = self.safety.limit
+        estimate = self.estimator.update
+        command_applied = self.estimator.command_applied
+        step = self.controller.step
+        truth_of = self.truth
+        as_array = np.asarray
+        f64 = np.float64
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
@@ -412,11 +432,11 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                 late_s = self._wait(slot)
                 wake = clock()
                 t_s = wake - self._t0
-            card.sync(k)
+            sync(k)
             # _log_time_ns() written out for lockstep (the same expression).
             log_ns = round(k * period * 1e9) if lockstep else self._log_time_ns(k, wake)
             try:
-                fb = card.read_feedback(k, wait_s)
+                fb = read_feedback(k, wait_s)
             except CardTimeout as err:
                 missed_run += 1
                 summary.missed_feedback += 1
@@ -442,19 +462,20 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
             # encoding is not part of the cycle's latency. Same messages, same order.
             out = None
             try:
-                self.safety.check_feedback(fb, periods)
-                y_arr = np.asarray(y, dtype=np.float64)
-                x_hat = self.estimator.update(y_arr, periods)
-                out = self._control(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat), periods)
-                lim = self.safety.limit(out.u)
+                check_feedback(fb, periods)
+                y_arr = as_array(y, dtype=f64)
+                meas = measurement(k, t_s, y_arr, estimate(y_arr, periods))
+                out = step(meas) if seq is None else self._control(meas, periods)
+                lim = limit(out.u)
                 peer_s = card.peer_time_s
-                card.command(k, lim.u)
-                self.estimator.command_applied(lim.u)
+                command(k, lim.u)
+                command_applied(lim.u)
                 u_held = lim.u
                 t_done = clock()
-                if out.internals.get("eta_bound_defined") is True:
+                internals = out.internals
+                if internals.get("eta_bound_defined") is True:
                     summary.eta_bound_cycles += 1
-                    if out.internals.get("eta_capped") is True:
+                    if internals.get("eta_capped") is True:
                         summary.eta_capped_cycles += 1
             finally:
                 if rec is not None:
@@ -498,8 +519,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                     log_ns,
                     {"k": k, "late_us": late_us, "compute_us": compute_us},
                 )
-                if self.truth is not None:
-                    truth = self.truth(k)
+                if truth_of is not None:
+                    truth = truth_of(k)
                     if truth is not None:
                         rec.write("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
             if self.on_status is not None and k % self.status_every == 0:

@@ -166,8 +166,12 @@ class KalmanObserver:
         )
         self.n_outputs = self._a.shape[0] // 2
         self.Ad, self.Bd, self.M, self.eigenvalues = ad, bd, m, eig
-        self._c_rows = [2 * j for j in range(self.n_outputs)]
+        # The measured rows of the state, 0, 2, 4, ...: a slice (a view), not a list of
+        # indices, so that reading and writing them makes no copy.
+        self._c_rows = slice(0, 2 * self.n_outputs, 2)
+        # (Ad, Bd's column) per interval; one period's is kept apart (the common case).
         self._cache: dict[float, tuple[FloatArray, FloatArray]] = {}
+        self._one_period = (ad, np.array(bd[:, 0]))
         self.reset()
 
     def reset(self) -> None:
@@ -180,13 +184,15 @@ class KalmanObserver:
         self._u = float(u_mps2)
 
     def _transition(self, periods: float) -> tuple[FloatArray, FloatArray]:
+        """``(Ad, Bd[:, 0])`` over ``periods`` periods."""
         if periods == 1:
-            return self.Ad, self.Bd
+            return self._one_period
         hit = self._cache.get(periods)
         if hit is None:
             if len(self._cache) >= _CACHE_MAX:
                 self._cache.clear()
-            hit = self._cache[periods] = _zoh(self._a, self._b, periods * self.period_s)
+            ad, bd = _zoh(self._a, self._b, periods * self.period_s)
+            hit = self._cache[periods] = (ad, np.array(bd[:, 0]))
         return hit
 
     def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
@@ -203,8 +209,8 @@ class KalmanObserver:
             if self.history_init == "first-sample":
                 prior[self._c_rows] = yv
         else:
-            ad, bd = self._transition(periods if periods > 0 else 1)
-            prior = ad @ self._x + bd[:, 0] * self._u
+            ad, bd_col = self._transition(periods if periods > 0 else 1)
+            prior = ad @ self._x + bd_col * self._u
         x = prior + self.M @ (yv - prior[self._c_rows])
         self._x = x
         # The controllers get the measured positions and the estimated velocities: the

@@ -39,8 +39,10 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Final
 
-from drivers.types import Feedback
+from drivers.types import AxisStatus, Feedback
+from hil.control.controllers.base import builds_like_init
 from hil.errors import CardFault, SafetyStop
 from hil.rig.config import RigConfig
 
@@ -49,6 +51,8 @@ log = logging.getLogger(__name__)
 #: Trips after which the cart is braked (velocity setpoint 0) before disabling,
 #: because letting a moving cart coast into the end stop is worse.
 CONTROLLED_STOP_KINDS = frozenset({"soft_limit", "fallen"})
+
+_new_object = object.__new__
 
 
 @dataclass(frozen=True)
@@ -84,12 +88,26 @@ class SafetyMonitor:
         self.saturated_cycles = 0
         steps = [rig.safety.max_step_m] + [rig.safety.max_step_rad] * (rig.n_outputs - 1)
         self._max_step = tuple(steps)
+        # Per output, what the checks below read every cycle, worked out once: whether
+        # its step wraps at ±pi (every output not named as the cart is an angle), and
+        # the outputs the glitch and angle limits look at (zip() of the names, values
+        # and limits: the shortest of them).
+        names = self._names
+        self._wraps = tuple(name != names[0] for name in names)
+        self._n_glitch = min(len(names), len(self._max_step))
+        self._n_angle = min(len(names), self._n_outputs)
         self._prev_y: tuple[float, ...] | None = None
         self._boot_counter: int | None = None
         self._expect_enabled = False
         self._angle_limit = True
         self._soft_limit = True
         self._expected_limit: str | None = None
+        # The last fb.status that passed the status checks under the current arm() and
+        # expect_limit() (both clear it): the checks are a function of the AxisStatus
+        # values alone, and the card hands the same immutable AxisStatus objects every
+        # cycle its status is unchanged, so an equal status has the same verdict and the
+        # tuple comparison (identity first) is the check's fast way.
+        self._status_ok: tuple[AxisStatus, ...] | None = None
 
     def expect_limit(self, side: str | None) -> None:
         """``hil home`` drives to the ``"min"`` or ``"max"`` limit switch on purpose: that
@@ -98,6 +116,7 @@ class SafetyMonitor:
         if side not in (None, "min", "max"):
             raise ValueError(f"side must be 'min', 'max' or None, got {side!r}")
         self._expected_limit = side
+        self._status_ok = None
 
     def set_checks(
         self, *, angle_limit: bool | None = None, soft_limit: bool | None = None
@@ -124,6 +143,7 @@ class SafetyMonitor:
         self._sat_run = 0
         self.saturated_cycles = 0
         self._prev_y = None
+        self._status_ok = None
 
     def arm(self, boot_counter: int, drive_enabled: bool = True) -> None:
         """The card has ``boot_counter``: from now on a reboot is a fault; with
@@ -131,6 +151,7 @@ class SafetyMonitor:
         fault too (False: the drive is off on purpose, e.g. while waiting to catch)."""
         self._boot_counter = boot_counter
         self._expect_enabled = drive_enabled
+        self._status_ok = None
 
     def check_feedback(self, fb: Feedback, periods: float = 1) -> None:
         """Check one feedback sample, ``periods`` periods after the previous one by the
@@ -146,8 +167,21 @@ class SafetyMonitor:
                 f"card rebooted (boot counter {self._boot_counter} -> {fb.boot_counter}); "
                 "its drive is disabled"
             )
+        status = fb.status
+        if status != self._status_ok:
+            self._check_status(status)
+            self._status_ok = status
+        self.check_outputs(fb.y, periods)
+
+    def _check_status(self, status: tuple[AxisStatus, ...]) -> None:
+        """The status checks of :meth:`check_feedback`.
+
+        Raises:
+            CardFault: a fault or flag (other than the limit switch :meth:`expect_limit`
+                expects), or the drive disabled while it should be on.
+        """
         limit_hit = False
-        for axis, st in enumerate(fb.status):
+        for axis, st in enumerate(status):
             if st.any_fault:
                 flags = st.flag_names
                 if axis == 0 and self._expected_limit is not None:
@@ -159,9 +193,8 @@ class SafetyMonitor:
                     f"card axis {axis} reports fault {st.fault.name}"
                     + (f" ({', '.join(flags)})" if flags else "")
                 )
-        if self._expect_enabled and not fb.status[0].enabled and not limit_hit:
+        if self._expect_enabled and not status[0].enabled and not limit_hit:
             raise CardFault("the card reports the drive disabled (no fault latched)")
-        self.check_outputs(fb.y, periods)
 
     def check_outputs(self, y: Sequence[float], periods: float = 1) -> None:
         """Check measured outputs ``[x_m, theta_rad, ...]``, ``periods`` periods after the
@@ -170,22 +203,22 @@ class SafetyMonitor:
         Raises:
             SafetyStop: kind ``non_finite``, ``soft_limit`` or ``fallen``.
         """
-        for name, v in zip(self._names, y, strict=False):
-            if not math.isfinite(v):
-                raise SafetyStop("non_finite", f"{name} is {v}")
+        # The checks in order, each over the outputs it covers (see __init__); the
+        # messages are built only on the way to a trip.
+        isfinite = math.isfinite
+        for v in y[: len(self._names)]:
+            if not isfinite(v):
+                self._non_finite(y)
         prev = self._prev_y
         if prev is not None:
-            for name, v, p, lim in zip(self._names, y, prev, self._max_step, strict=False):
-                step = v - p
-                if name != self._names[0]:
+            max_step = self._max_step
+            wraps = self._wraps
+            for j in range(min(self._n_glitch, len(y), len(prev))):
+                step = y[j] - prev[j]
+                if wraps[j]:
                     step = math.remainder(step, math.tau)  # angles wrap at ±pi
-                if abs(step) > lim * periods:
-                    span = "one period" if periods == 1 else f"{periods:.4g} periods"
-                    raise SafetyStop(
-                        "encoder_glitch",
-                        f"{name} jumped {step:+.4f} in {span} (limit ±{lim}"
-                        + (")" if periods == 1 else " a period)"),
-                    )
+                if abs(step) > max_step[j] * periods:
+                    self._glitch(j, step, periods)
         self._prev_y = tuple(y)
         x = y[0]
         if self._soft_limit and abs(x) > self._soft_limit_m:
@@ -195,11 +228,29 @@ class SafetyMonitor:
             )
         if not self._angle_limit:
             return
-        for name, th in zip(self._names[1:], y[1 : self._n_outputs], strict=False):
-            if abs(th) > self._theta_max_rad:
+        theta_max = self._theta_max_rad
+        for j in range(1, min(self._n_angle, len(y))):
+            th = y[j]
+            if abs(th) > theta_max:
                 raise SafetyStop(
-                    "fallen", f"{name} = {th:+.4f} rad beyond ±{self._theta_max_rad} rad"
+                    "fallen", f"{self._names[j]} = {th:+.4f} rad beyond ±{theta_max} rad"
                 )
+
+    def _non_finite(self, y: Sequence[float]) -> None:
+        """Raise the ``non_finite`` trip for the first non-finite output of ``y``."""
+        for name, v in zip(self._names, y, strict=False):
+            if not math.isfinite(v):
+                raise SafetyStop("non_finite", f"{name} is {v}")
+
+    def _glitch(self, j: int, step: float, periods: float) -> None:
+        """Raise the ``encoder_glitch`` trip for output ``j``."""
+        lim = self._max_step[j]
+        span = "one period" if periods == 1 else f"{periods:.4g} periods"
+        raise SafetyStop(
+            "encoder_glitch",
+            f"{self._names[j]} jumped {step:+.4f} in {span} (limit ±{lim}"
+            + (")" if periods == 1 else " a period)"),
+        )
 
     def limit(self, u_raw: float) -> LimitedCommand:
         """Clamp a command to ±``u_max_mps2``.
@@ -210,10 +261,11 @@ class SafetyMonitor:
         """
         if not math.isfinite(u_raw):
             raise SafetyStop("non_finite", f"controller output u = {u_raw}")
-        if u_raw > self._u_max:
-            u, sat = self._u_max, True
-        elif u_raw < -self._u_max:
-            u, sat = -self._u_max, True
+        u_max = self._u_max
+        if u_raw > u_max:
+            u, sat = u_max, True
+        elif u_raw < -u_max:
+            u, sat = -u_max, True
         else:
             u, sat = u_raw, False
         if sat:
@@ -226,4 +278,19 @@ class SafetyMonitor:
                 )
         else:
             self._sat_run = 0
-        return LimitedCommand(u=u, u_raw=u_raw, saturated=sat)
+        return _limited(u, u_raw, sat)
+
+
+_FAST_LIMITED: Final = builds_like_init(LimitedCommand, ("u", "u_raw", "saturated"))
+
+
+def _limited(u: float, u_raw: float, saturated: bool) -> LimitedCommand:
+    """``LimitedCommand(u, u_raw, saturated)`` (see :func:`builds_like_init`)."""
+    if not _FAST_LIMITED:
+        return LimitedCommand(u, u_raw, saturated)
+    lim = _new_object(LimitedCommand)
+    d = lim.__dict__
+    d["u"] = u
+    d["u_raw"] = u_raw
+    d["saturated"] = saturated
+    return lim

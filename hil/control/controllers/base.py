@@ -7,8 +7,8 @@ applies limits to the :class:`ControlOutput` they return.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from dataclasses import dataclass, field, fields
+from typing import Any, Final, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -47,6 +47,56 @@ class ControlOutput:
 
     u: float
     internals: dict[str, Any] = field(default_factory=dict)
+
+
+_new_object = object.__new__
+
+
+def builds_like_init(cls: type, names: tuple[str, ...]) -> bool:
+    """Whether ``cls`` is a frozen dataclass with exactly the fields ``names``, in order,
+    kept in its instance ``__dict__`` and set by ``__init__`` alone (no ``__post_init__``):
+    then filling the ``__dict__`` of ``object.__new__(cls)`` builds the same object as the
+    constructor, which sets each field through ``object.__setattr__`` (~0.4 µs an object
+    a cycle). Checked here against the constructor on sample values."""
+    if hasattr(cls, "__post_init__") or hasattr(cls, "__slots__"):
+        return False
+    if tuple(f.name for f in fields(cls)) != names:
+        return False
+    values = tuple(object() for _ in names)
+    fast: Any = _new_object(cls)
+    fast.__dict__.update(zip(names, values, strict=True))
+    slow = cls(*values)
+    return list(vars(fast).items()) == list(vars(slow).items())
+
+
+_FAST_MEASUREMENT: Final = builds_like_init(Measurement, ("k", "t_s", "y", "x_hat"))
+_FAST_OUTPUT: Final = builds_like_init(ControlOutput, ("u", "internals"))
+
+
+def measurement(k: int, t_s: float, y: FloatArray, x_hat: FloatArray) -> Measurement:
+    """``Measurement(k, t_s, y, x_hat)``, built without the frozen dataclass's ``__init__``
+    where that gives the same object (the loop builds one a cycle)."""
+    if not _FAST_MEASUREMENT:
+        return Measurement(k, t_s, y, x_hat)
+    meas = _new_object(Measurement)
+    d = meas.__dict__
+    d["k"] = k
+    d["t_s"] = t_s
+    d["y"] = y
+    d["x_hat"] = x_hat
+    return meas
+
+
+def control_output(u: float, internals: dict[str, Any]) -> ControlOutput:
+    """``ControlOutput(u, internals)``, built as :func:`measurement` is (a controller
+    returns one a cycle)."""
+    if not _FAST_OUTPUT:
+        return ControlOutput(u, internals)
+    out = _new_object(ControlOutput)
+    d = out.__dict__
+    d["u"] = u
+    d["internals"] = internals
+    return out
 
 
 @runtime_checkable

@@ -20,7 +20,7 @@ from typing import Any, Literal, cast
 
 import numpy as np
 
-from hil.control.controllers.base import ControlOutput, Measurement
+from hil.control.controllers.base import ControlOutput, Measurement, control_output
 from hil.errors import ConfigError, SafetyStop
 
 __all__ = [
@@ -292,6 +292,13 @@ class Pidnnc:
         self._first_sample = config.history_init == "first-sample"
         self._adaptive = config.eta_mode == "adaptive"
         self._d_estimate = config.d_input == "velocity_estimate"
+        # The configuration's numbers, read once per cycle (the config is frozen).
+        self._period_s = config.period_s
+        self._eta = config.eta
+        self._fraction = config.adaptive_fraction
+        self._eta_max = cast(float, config.eta_max) if config.eta_max is not None else 0.0
+        self._w_eps = config.w_eps
+        self._clamp = config.weight_clamp
         self.reset()
 
     # -- state ---------------------------------------------------------------
@@ -322,6 +329,9 @@ class Pidnnc:
     def step(self, meas: Measurement) -> ControlOutput:
         """One cycle: errors, hidden outputs, u(k), learning rate, weight update.
 
+        Every sum below adds its terms in the order j = 0, 1, ... (and i = 1, 2, 3)
+        from a 0.0 start, so the results are the same floats whatever the loop's shape.
+
         Returns:
             ``u(k)`` in m/s^2 and the internals listed in the class docstring.
 
@@ -334,12 +344,13 @@ class Pidnnc:
         """
         yv = meas.y
         y: list[float] = yv.tolist() if isinstance(yv, np.ndarray) else [float(v) for v in yv]
-        rng = self._range
         if len(y) != self._s:
             raise ValueError(f"pidnnc: y has {len(y)} entries, expected {self._s}")
+        rng = self._range
         r = self._r
         e = [r[j] - y[j] for j in rng]  # (8)
-        w1, w2, w3 = self._w
+        w = self._w
+        w1, w2, w3 = w
         use_i, use_p, use_d = self._use
 
         if self._primed:
@@ -367,7 +378,7 @@ class Pidnnc:
             v = xh.tolist() if isinstance(xh, np.ndarray) else [float(x) for x in xh]
             if len(v) != 2 * self._s:
                 raise ValueError(f"pidnnc: x_hat has {len(v)} entries, expected {2 * self._s}")
-            period = self.config.period_s
+            period = self._period_s
             for j in rng:
                 a3 += w3[j] * (-period * v[2 * j + 1]) + (w3[j] - w3_prev[j]) * e_prev[j]
         elif use_d:  # (3): activation feedback with the previous weights and errors
@@ -377,24 +388,30 @@ class Pidnnc:
 
         u_prev = self._u_prev if (self._primed or not self._first_sample) else u
         du = u - u_prev
-        s_du = _sign(du)
+        # _sign() written out: NaN compares false both ways and so reads as 0.
+        s_du = 1.0 if du > 0.0 else (-1.0 if du < 0.0 else 0.0)
         # sgn(Δy_j/Δu) as sgn(Δy_j)·sgn(Δu): no division, and 0 when either is 0.
-        sgn = [_sign(y[j] - y_prev[j]) * s_du for j in rng]
+        sgn = []
         p = 0.0
         e2 = 0.0
         for j in rng:
-            p += e[j] * sgn[j]  # (22)
-            e2 += e[j] * e[j]
+            dy = y[j] - y_prev[j]
+            sj = (1.0 if dy > 0.0 else (-1.0 if dy < 0.0 else 0.0)) * s_du
+            sgn.append(sj)
+            ej = e[j]
+            p += ej * sj  # (22)
+            e2 += ej * ej
         q = p * e2  # (16)/(25)
 
         # Theorem 1: c_j = Σ_i 1/w_ij over active nodes with |w_ij| >= w_eps.
-        w_eps = self.config.w_eps
+        w_eps = self._w_eps
         big_s = 0.0
         big_d = 0.0
+        active = self._active_rows
         for j in rng:
             c = 0.0
-            for i in self._active_rows:
-                wij = self._w[i][j]
+            for i in active:
+                wij = w[i][j]
                 if abs(wij) >= w_eps:
                     c += 1.0 / wij
             big_s += e[j] * c
@@ -419,14 +436,14 @@ class Pidnnc:
             if bound is None:
                 eta = eta_uncapped = 0.0  # no certificate (and Δw = 0 anyway when q = 0)
             else:
-                eta = eta_uncapped = self.config.adaptive_fraction * b + 0.0  # -0.0 -> 0.0
-                cap = cast(float, self.config.eta_max)
+                eta = eta_uncapped = self._fraction * b + 0.0  # -0.0 -> 0.0
+                cap = self._eta_max
                 if eta > cap:
                     eta, capped = cap, True
                 elif eta < -cap:
                     eta, capped = -cap, True
         else:
-            eta = eta_uncapped = self.config.eta
+            eta = eta_uncapped = self._eta
 
         if branch == "14":
             in_bound = 0.0 < eta <= b
@@ -440,14 +457,13 @@ class Pidnnc:
         # (13) with η_ij = η: Δw_ij = η p e_j, the same for every active node i.
         g = eta * p
         dw = [g * e[j] for j in rng]
-        clamp = self.config.weight_clamp
+        clamp = self._clamp
         new_rows: list[tuple[float, ...]] = []
-        for i in range(3):
-            row = self._w[i]
+        for i, row in enumerate(w):
             if not self._use[i]:
                 new_rows.append(row)
                 continue
-            nrow = tuple(row[j] + dw[j] for j in rng)
+            nrow = tuple([row[j] + dw[j] for j in rng])
             for j in rng:
                 if not abs(nrow[j]) <= clamp:  # also catches NaN
                     raise SafetyStop(
@@ -486,7 +502,7 @@ class Pidnnc:
         self._w = w_next
         self._primed = True
         self._k += 1
-        return ControlOutput(u=u, internals=internals)
+        return control_output(u, internals)
 
     def describe(self) -> dict[str, Any]:
         """The full configuration (JSON-serialisable), enough to rebuild it for replay."""

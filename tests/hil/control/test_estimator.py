@@ -198,3 +198,45 @@ def test_a_valid_estimator_table_is_accepted() -> None:
     est = estimator_for_rig(rig)
     assert est.describe()["accel_noise"] == [0.2, 0.2, 0.2]
     assert est.describe()["measurement_noise"] == [1e-5, 1e-4, 1e-4]
+
+
+def _numpy_backward_difference(ys: list[np.ndarray], periods: list[float]) -> list[np.ndarray]:
+    """The backward difference as array expressions (what the estimator computed with
+    numpy before it used Python floats): the estimates must be the same floats."""
+    out, prev = [], None
+    for y, p in zip(ys, periods, strict=True):
+        prev = y if prev is None else prev
+        vel = (y - prev) / (T * (p if p > 0 else 1))
+        prev = y.copy()
+        x = np.empty(2 * y.shape[0])
+        x[0::2], x[1::2] = y, vel
+        out.append(x)
+    return out
+
+
+def test_the_estimates_are_the_same_floats_as_the_array_expressions() -> None:
+    rng = np.random.default_rng(7)
+    ys = [rng.normal(0.0, 0.1, 3) for _ in range(200)]
+    periods = [float(p) for p in rng.choice([1, 1, 2, 0.5, 1.37, 0], size=200)]
+    expected = _numpy_backward_difference(ys, periods)
+    est = BackwardDifference(T, 3)
+    got = [est.update(y, p) for y, p in zip(ys, periods, strict=True)]
+    assert len(got) == len(expected)
+    for g, e in zip(got, expected, strict=True):
+        assert g.dtype == np.float64 and g.tobytes() == e.tobytes()
+    # The filtered derivative: v = a v_prev + (1 - a) raw, elementwise, per interval.
+    fd = FilteredDerivative(T, 3, 20.0)
+    v = None
+    for y, p, e in zip(ys, periods, expected, strict=True):
+        x = fd.update(y, p)
+        a = math.exp(-2.0 * math.pi * 20.0 * T * (p if p > 0 else 1))
+        raw = e[1::2]
+        v = (1.0 - a) * raw if v is None else a * v + (1.0 - a) * raw
+        assert x[0::2].tobytes() == e[0::2].tobytes() and x[1::2].tobytes() == v.tobytes()
+
+
+def test_a_sample_of_another_length_is_refused() -> None:
+    est = BackwardDifference(T, 2)
+    est.update(np.array([0.0, 0.0]))
+    with pytest.raises(ValueError, match="entries"):
+        est.update(np.array([0.0, 0.0, 0.0]))

@@ -129,3 +129,57 @@ def test_encoder_glitch(y1: tuple[float, float], ok: bool) -> None:
         with pytest.raises(SafetyStop) as info:
             mon.check_outputs(y1)
         assert info.value.kind == "encoder_glitch"
+
+
+DISABLED = AxisStatus(False, False, False, False, False, FaultCode.NONE)
+ENABLED = AxisStatus(True, False, False, False, False, FaultCode.NONE)
+ESTOP = AxisStatus(True, False, False, False, True, FaultCode.NONE)
+
+
+def test_every_cycle_s_status_is_checked_after_one_that_passed() -> None:
+    # The monitor remembers the last status that passed (the card hands the same
+    # AxisStatus objects while nothing changes): a status that differs is checked anew.
+    mon = SafetyMonitor(_rig())
+    mon.arm(1, drive_enabled=True)
+    for _ in range(3):
+        mon.check_feedback(_fb((0.0, 0.0), (ENABLED, OK, OK, OK)))
+    with pytest.raises(CardFault, match="estop"):
+        mon.check_feedback(_fb((0.0, 0.0), (ESTOP, OK, OK, OK)))
+    with pytest.raises(CardFault, match="drive disabled"):
+        mon.check_feedback(_fb((0.0, 0.0), (DISABLED, OK, OK, OK)))
+    mon.check_feedback(_fb((0.0, 0.0), (ENABLED, OK, OK, OK)))
+
+
+def test_a_status_that_passed_is_checked_again_once_the_expectations_change() -> None:
+    mon = SafetyMonitor(_rig())
+    drive_off = (DISABLED, OK, OK, OK)
+    mon.arm(1, drive_enabled=False)  # waiting to catch: the drive is off on purpose
+    mon.check_feedback(_fb((0.0, 0.0), drive_off))
+    mon.arm(1, drive_enabled=True)  # the same status is now a fault
+    with pytest.raises(CardFault, match="drive disabled"):
+        mon.check_feedback(_fb((0.0, 0.0), drive_off))
+    limit = AxisStatus(False, True, False, False, False, FaultCode.LIMIT_MIN)
+    mon.expect_limit("min")
+    mon.check_feedback(_fb((0.0, 0.0), (limit, OK, OK, OK)))
+    mon.expect_limit(None)  # the same status trips again
+    with pytest.raises(CardFault, match="LIMIT_MIN"):
+        mon.check_feedback(_fb((0.0, 0.0), (limit, OK, OK, OK)))
+
+
+def test_a_status_equal_to_one_that_passed_but_not_the_same_objects_passes() -> None:
+    mon = SafetyMonitor(_rig())
+    mon.arm(1, drive_enabled=True)
+    mon.check_feedback(_fb((0.0, 0.0), (ENABLED, OK, OK, OK)))
+    copies = tuple(AxisStatus(*(getattr(s, f) for f in s.__slots__)) for s in (ENABLED, OK, OK, OK))
+    assert copies == (ENABLED, OK, OK, OK) and copies[0] is not ENABLED
+    mon.check_feedback(_fb((0.0, 0.0), copies))
+
+
+def test_limit_returns_a_limited_command_equal_to_the_constructor_s() -> None:
+    from hil.control.safety import LimitedCommand
+
+    mon = SafetyMonitor(_rig())
+    u_max = _rig().safety.u_max_mps2
+    assert mon.limit(0.5) == LimitedCommand(u=0.5, u_raw=0.5, saturated=False)
+    assert mon.limit(2 * u_max) == LimitedCommand(u=u_max, u_raw=2 * u_max, saturated=True)
+    assert mon.limit(-2 * u_max) == LimitedCommand(u=-u_max, u_raw=-2 * u_max, saturated=True)

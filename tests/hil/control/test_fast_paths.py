@@ -1,0 +1,65 @@
+"""The loop's per-cycle shortcuts build the same objects as the ordinary way."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from hil.control.controllers.base import (
+    ControlOutput,
+    Measurement,
+    builds_like_init,
+    control_output,
+    measurement,
+)
+from hil.control.loop import FrameCollector
+
+
+def test_measurement_and_control_output_equal_the_constructors() -> None:
+    y, x_hat = np.array([0.1, 0.2]), np.array([0.1, 0.0, 0.2, 0.0])
+    meas = measurement(3, 0.015, y, x_hat)
+    ref = Measurement(k=3, t_s=0.015, y=y, x_hat=x_hat)
+    assert type(meas) is Measurement and vars(meas) == vars(ref)
+    assert list(vars(meas)) == ["k", "t_s", "y", "x_hat"]
+    internals = {"x_hat": [0.1]}
+    out = control_output(-1.5, internals)
+    assert out == ControlOutput(u=-1.5, internals=internals) and out.internals is internals
+
+
+def test_builds_like_init_refuses_what_the_shortcut_would_get_wrong() -> None:
+    @dataclass(frozen=True)
+    class Plain:
+        a: int
+        b: int
+
+    @dataclass(frozen=True)
+    class Checked:
+        a: int
+
+        def __post_init__(self) -> None:
+            if self.a < 0:
+                raise ValueError("a < 0")
+
+    @dataclass(frozen=True, slots=True)
+    class Slotted:
+        a: int
+
+    assert builds_like_init(Plain, ("a", "b"))
+    assert not builds_like_init(Plain, ("b", "a"))  # another field order
+    assert not builds_like_init(Checked, ("a",))
+    assert not builds_like_init(Slotted, ("a",))
+
+
+def test_the_frame_collector_gives_the_frames_of_the_cycle_as_items() -> None:
+    frames = FrameCollector()
+    t0 = frames._t0
+    buf = bytearray(b"\x01\x02")
+    frames.tap("rx", t0 + 0.5, 0x181, buf)
+    buf[0] = 0xFF  # the caller's buffer changes after the tap: the frame does not
+    frames.tap("tx", t0 + 0.25, 0x201, b"\xab")
+    rx, tx = frames.take()
+    assert rx == [{"t": pytest.approx(0.5), "id": 0x181, "data": "0102"}]
+    assert tx == [{"t": pytest.approx(0.25), "id": 0x201, "data": "ab"}]
+    assert frames.take() == ([], [])
