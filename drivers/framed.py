@@ -20,6 +20,7 @@ Timestamps (``Feedback.rx_time_s`` and the tap's ``t_s``) come from the card's
 from __future__ import annotations
 
 import dataclasses
+import math
 import struct
 import time
 from collections.abc import Callable
@@ -38,11 +39,13 @@ from drivers.wire import (
     COMMAND_LAYOUT,
     COMMAND_MODES,
     FAULT_BY_CODE,
+    FEEDBACK_TIME_LAYOUT,
+    FEEDBACK_TIME_SIZE,
     SEQ_MASK,
     SETPOINT_MAX,
     SETPOINT_MIN,
+    STATE_BY_CODE,
     SYNC_LAYOUT,
-    fast_feedback_time,
 )
 from firmware_protocol import decode
 from firmware_protocol.messages import (
@@ -58,6 +61,9 @@ from firmware_protocol.messages import (
 __all__ = ["FramedCard"]
 
 _new_object = object.__new__
+_remainder = math.remainder
+_PI: Final = math.pi
+_TWO_PI: Final = 2.0 * math.pi  # drivers.types.wrap_to_pi's
 
 
 def _feedback_slots() -> tuple[Callable[[Feedback, object], None], ...] | None:
@@ -138,7 +144,9 @@ class FramedCard(FramedSession):
         recv = self._recv_frame
         tap = self._tap
         unpack_axis_feedback = AXIS_FEEDBACK_LAYOUT.unpack
+        unpack_feedback_time = FEEDBACK_TIME_LAYOUT.unpack
         fault_by_code = FAULT_BY_CODE
+        state_by_code = STATE_BY_CODE
         have = 0
         closing: tuple[int, int, CardState] | None = None  # (card_time_us, boot, state)
         rx_time_s = 0.0
@@ -183,16 +191,19 @@ class FramedCard(FramedSession):
                             self._n_stale += 1
                         continue
             elif arb_id == time_id:
-                ft = fast_feedback_time(data)
-                if ft is not None:
-                    if ft[0] == seq:
-                        closing = (ft[1], ft[2], ft[3])
-                        rx_time_s = t_s
-                        if have == AXIS_MASK_ALL:
-                            return self._assemble(k, seq, closing, rx_time_s)
-                    else:
-                        self._n_stale += 1
-                    continue
+                # fast_feedback_time() written out (once a cycle).
+                if len(data) == FEEDBACK_TIME_SIZE:
+                    ft_seq, t_us, boot, code = unpack_feedback_time(data)
+                    state = state_by_code[code]
+                    if state is not None:
+                        if ft_seq == seq:
+                            closing = (t_us, boot, state)
+                            rx_time_s = t_s
+                            if have == AXIS_MASK_ALL:
+                                return self._assemble(k, seq, closing, rx_time_s)
+                        else:
+                            self._n_stale += 1
+                        continue
             # everything else (and anything the fast path refused) goes the generic way
             msg = self._decode_own(arb_id, data)
             if msg is not None:
@@ -216,7 +227,7 @@ class FramedCard(FramedSession):
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
-        y = tuple([ax.to_si(counts[i]) for i, ax in enumerate(self._axes)])
+        y = self._to_si(counts)
         status = tuple(self._fb_status)
         if _FEEDBACK_SLOTS is None:
             return Feedback(
@@ -246,6 +257,24 @@ class FramedCard(FramedSession):
         set_state(fb, state)
         set_rx(fb, rx_time_s)
         return fb
+
+    def _to_si(self, counts: tuple[int, ...]) -> tuple[float, ...]:
+        """Each axis's :meth:`AxisConfig.to_si` of its unwrapped count, in axis order:
+        written out for plain AxisConfig axes (the same operations, without two calls
+        an axis), through ``to_si`` for any other."""
+        si_axes = self._si_axes
+        if not si_axes:
+            return tuple([ax.to_si(counts[i]) for i, ax in enumerate(self._axes)])
+        y = []
+        for i in range(len(si_axes)):
+            zero_count, counts_per_unit, angle = si_axes[i]
+            value = (counts[i] - zero_count) / counts_per_unit
+            if angle:  # wrap_to_pi()
+                value = _remainder(value, _TWO_PI)
+                if value <= -_PI:
+                    value = _PI
+            y.append(value)
+        return tuple(y)
 
     def _transmit(self, arb_id: int, data: bytes) -> None:
         """Send an already built cyclic frame (Sync, Command)."""

@@ -104,6 +104,13 @@ class FramedSession(Card):
         if not isinstance(node_id, int) or not 1 <= node_id <= 15:
             raise ValueError(f"node_id must be in 1..15, not {node_id!r}")
         self._axes: tuple[AxisConfig, ...] = tuple(axes)
+        # (zero_count, counts_per_unit, is an angle) per axis, for FramedCard._to_si;
+        # () if an axis is not a plain AxisConfig (its own to_si is called then).
+        self._si_axes: tuple[tuple[int, float, bool], ...] = (
+            tuple((ax.zero_count, ax.counts_per_unit, ax.unit == "rad") for ax in self._axes)
+            if all(type(ax) is AxisConfig for ax in self._axes)
+            else ()
+        )
         self._node_id = node_id
         self._tap = tap
         self._ack_timeout_s = ack_timeout_s

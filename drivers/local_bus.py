@@ -74,10 +74,16 @@ class LocalBus(can.BusABC):
         Raises:
             can.CanOperationError: this end is shut down.
         """
-        # The common case written out: a message already there, no filters.
+        # The common cases written out: a message already there, no filters; or none
+        # there and no wait (each poll of a co-simulated card ends with one of those).
         inbox = self._inbox
-        if inbox and self._filters is None and not self._is_shutdown:
-            return inbox.popleft()
+        if inbox:
+            if self._filters is None and not self._is_shutdown:
+                return inbox.popleft()
+        elif timeout is not None and timeout <= 0.0:
+            if self._is_shutdown:
+                raise can.CanOperationError("Cannot operate on a closed bus")
+            return None
         return super().recv(timeout)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

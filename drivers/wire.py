@@ -42,6 +42,7 @@ __all__ = [
     "COMMAND_MODES",
     "FAULT_BY_CODE",
     "FEEDBACK_TIME_LAYOUT",
+    "FEEDBACK_TIME_SIZE",
     "SEQ_MASK",
     "SETPOINT_MAX",
     "SETPOINT_MIN",
@@ -123,6 +124,7 @@ class Unwrapper:
 AXIS_FEEDBACK_LAYOUT: Final = struct.Struct("<iHBB")  # PROTOCOL.md §3.4
 AXIS_FEEDBACK_SIZE: Final = AXIS_FEEDBACK_LAYOUT.size
 FEEDBACK_TIME_LAYOUT: Final = struct.Struct("<HIBB")  # PROTOCOL.md §3.5
+FEEDBACK_TIME_SIZE: Final = FEEDBACK_TIME_LAYOUT.size
 SYNC_LAYOUT: Final = struct.Struct("<H")  # PROTOCOL.md §3.2
 COMMAND_LAYOUT: Final = struct.Struct("<HBBi")  # PROTOCOL.md §3.6
 FAULT_BY_CODE: Final[tuple[FaultCode | None, ...]] = tuple(
@@ -147,7 +149,7 @@ def fast_axis_feedback(data: bytes | bytearray) -> tuple[int, int, int, int] | N
 
 def fast_feedback_time(data: bytes | bytearray) -> tuple[int, int, int, CardState] | None:
     """``(seq, card_time_us, boot_counter, state)`` of a valid FeedbackTime payload, else None."""
-    if len(data) != FEEDBACK_TIME_LAYOUT.size:
+    if len(data) != FEEDBACK_TIME_SIZE:
         return None
     seq, t_us, boot, code = FEEDBACK_TIME_LAYOUT.unpack(data)
     state = STATE_BY_CODE[code]

@@ -117,7 +117,9 @@ class StateEstimator(Protocol):
         ...
 
     def command_applied(self, u_mps2: float) -> None:
-        """The command (after the loop's limits) the card applies from this sample on."""
+        """The command (after the loop's limits) the card applies from this sample on.
+        An estimator whose ``uses_command`` attribute is False (one that needs no model)
+        may not be called (the attribute is optional: without it, it is called)."""
         ...
 
     def describe(self) -> dict[str, Any]:
@@ -151,6 +153,8 @@ class BackwardDifference:
         self._prev: list[float] | None = None
 
     kind = "backward_difference"
+    #: :meth:`command_applied` does nothing: the loop need not call it.
+    uses_command = False
 
     def reset(self) -> None:
         """Forget the history."""
@@ -228,6 +232,8 @@ class FilteredDerivative:
     """
 
     kind = "filtered_derivative"
+    #: :meth:`command_applied` does nothing: the loop need not call it.
+    uses_command = False
 
     def __init__(
         self,

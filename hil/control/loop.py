@@ -411,7 +411,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         check_feedback = self.safety.check_feedback
         limit = self.safety.limit
         estimate = self.estimator.update
-        command_applied = self.estimator.command_applied
+        # None: the estimator needs no model, and so not the command either.
+        command_applied = (
+            self.estimator.command_applied
+            if getattr(self.estimator, "uses_command", True)
+            else None
+        )
         step = self.controller.step
         truth_of = self.truth
         as_array = np.asarray
@@ -469,7 +474,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                 lim = limit(out.u)
                 peer_s = card.peer_time_s
                 command(k, lim.u)
-                command_applied(lim.u)
+                if command_applied is not None:
+                    command_applied(lim.u)
                 u_held = lim.u
                 t_done = clock()
                 internals = out.internals

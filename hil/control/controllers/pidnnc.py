@@ -459,11 +459,13 @@ class Pidnnc:
         dw = [g * e[j] for j in rng]
         clamp = self._clamp
         new_rows: list[tuple[float, ...]] = []
+        w_next_lists: list[list[float]] = []  # for the internals (a copy of each row)
         for i, row in enumerate(w):
             if not self._use[i]:
                 new_rows.append(row)
+                w_next_lists.append(list(row))
                 continue
-            nrow = tuple([row[j] + dw[j] for j in rng])
+            nrow = [row[j] + dw[j] for j in rng]
             for j in rng:
                 if not abs(nrow[j]) <= clamp:  # also catches NaN
                     raise SafetyStop(
@@ -471,14 +473,15 @@ class Pidnnc:
                         f"w{i + 1}{j + 1} would become {nrow[j]!r} at cycle {self._k} "
                         f"(|w| bound {clamp}, was {row[j]!r}, eta {eta!r}, p {p!r})",
                     )
-            new_rows.append(nrow)
+            new_rows.append(tuple(nrow))
+            w_next_lists.append(nrow)
         w_next = tuple(new_rows)
 
         internals: dict[str, Any] = {
             "e": e,
             "a": [a1, a2, a3],
             "w": [list(w1), list(w2), list(w3)],
-            "w_next": [list(w_next[0]), list(w_next[1]), list(w_next[2])],
+            "w_next": w_next_lists,
             "eta": eta,
             "eta_uncapped": eta_uncapped,
             "eta_capped": capped,
