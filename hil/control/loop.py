@@ -411,12 +411,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         check_feedback = self.safety.check_feedback
         limit = self.safety.limit
         estimate = self.estimator.update
-        # None: the estimator needs no model, and so not the command either.
-        command_applied = (
-            self.estimator.command_applied
-            if getattr(self.estimator, "uses_command", True)
-            else None
-        )
+        est = self.estimator  # (None: it needs no model, and so not the command either)
+        command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
         truth_of = self.truth
         as_array = np.asarray
