@@ -166,7 +166,23 @@ class CanCard(FramedCard):
         return f"CanCard(bus={self._bus.channel_info!r}, node_id={self._node_id})"
 
     def _send_frame(self, arb_id: int, data: bytes) -> None:
-        msg = _frame(arb_id, data)
+        msg: can.Message
+        if _DIRECT_SLOTS:  # _frame() written out: two frames a cycle
+            msg = _Frame.__new__(_Frame)
+            msg.timestamp = 0.0
+            msg.arbitration_id = arb_id
+            msg.is_extended_id = False
+            msg.is_remote_frame = False
+            msg.is_error_frame = False
+            msg.channel = None
+            msg.dlc = len(data)
+            msg.data = bytearray(data)
+            msg.is_fd = False
+            msg.is_rx = True
+            msg.bitrate_switch = False
+            msg.error_state_indicator = False
+        else:
+            msg = _frame(arb_id, data)
         try:
             self._bus.send(msg, timeout=self._send_timeout_s)
         except (can.CanError, OSError) as err:

@@ -122,7 +122,14 @@ class FramedCard(FramedSession):
             data = COMMAND_LAYOUT.pack(k & SEQ_MASK, axis, mode, round(setpoint / SETPOINT_SCALE))
         except struct.error as err:  # rounding at the very edge of the i32 range
             raise ValueError(f"setpoint {setpoint!r} outside the wire range") from err
-        self._transmit(self._command_id, data)
+        # _transmit() written out (between a cycle's feedback and its command).
+        if self._closed or self._refused:
+            self._transmit_msg(decode(self._command_id, data)[1])  # raises the right error
+            return
+        self._send_frame(self._command_id, data)
+        self._n_tx += 1
+        if self._tap is not None:
+            self._tap("tx", self._clock(), self._command_id, data)
 
     def read_feedback(self, k: int, timeout_s: float) -> Feedback:
         """Collect the four AxisFeedback frames and the FeedbackTime of cycle ``k``.

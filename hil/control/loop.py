@@ -94,15 +94,15 @@ class FrameCollector:
     """
 
     def __init__(self) -> None:
-        self._rx: list[tuple[float, int, bytes]] = []
-        self._tx: list[tuple[float, int, bytes]] = []
+        self._rx: list[tuple[float, int, str]] = []
+        self._tx: list[tuple[float, int, str]] = []
         self._t0 = time.monotonic()
 
     def tap(self, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
         """Frame tap: record one frame (t relative to the collector's creation)."""
-        if type(data) is not bytes:  # a bytearray or memoryview may change after the call
-            data = bytes(data)
-        (self._rx if direction == "rx" else self._tx).append((t_s, arb_id, data))
+        # data.hex(): bytes, bytearray and memoryview all have it; taken now, what the
+        # caller does with its buffer afterwards does not matter.
+        (self._rx if direction == "rx" else self._tx).append((t_s, arb_id, data.hex()))
 
     def take(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
         """Return and clear the frames collected since the last call, received and sent,
@@ -111,8 +111,8 @@ class FrameCollector:
         self._rx, self._tx = [], []
         t0 = self._t0
         return (
-            [{"t": t - t0, "id": arb_id, "data": data.hex()} for t, arb_id, data in rx],
-            [{"t": t - t0, "id": arb_id, "data": data.hex()} for t, arb_id, data in tx],
+            [{"t": t - t0, "id": arb_id, "data": data} for t, arb_id, data in rx],
+            [{"t": t - t0, "id": arb_id, "data": data} for t, arb_id, data in tx],
         )
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.control import design_cache
-from hil.control.controllers.base import ControlOutput, FloatArray, Measurement
+from hil.control.controllers.base import ControlOutput, FloatArray, Measurement, control_output
 from hil.errors import ConfigError
 
 __all__ = [
@@ -277,7 +277,7 @@ class LqrController:
         u = 0.0
         for k, xi in zip(self.K, x, strict=True):
             u -= k * xi
-        return ControlOutput(u=u, internals={"x_hat": x})
+        return control_output(u, {"x_hat": x})
 
     def describe(self) -> dict[str, Any]:
         """JSON-serialisable configuration: gains and, if known, the design inputs."""

@@ -390,10 +390,14 @@ class Pidnnc:
         du = u - u_prev
         # _sign() written out: NaN compares false both ways and so reads as 0.
         s_du = 1.0 if du > 0.0 else (-1.0 if du < 0.0 else 0.0)
+        # One pass over the outputs for p and |e|^2 (22) and Theorem 1's S and D, each
+        # summed in output order as if in a loop of its own.
         # sgn(Δy_j/Δu) as sgn(Δy_j)·sgn(Δu): no division, and 0 when either is 0.
+        # Theorem 1: c_j = Σ_i 1/w_ij over active nodes with |w_ij| >= w_eps.
+        w_eps = self._w_eps
+        active_w = [w[i] for i in self._active_rows]
         sgn = []
-        p = 0.0
-        e2 = 0.0
+        p = e2 = big_s = big_d = 0.0
         for j in rng:
             dy = y[j] - y_prev[j]
             sj = (1.0 if dy > 0.0 else (-1.0 if dy < 0.0 else 0.0)) * s_du
@@ -401,21 +405,14 @@ class Pidnnc:
             ej = e[j]
             p += ej * sj  # (22)
             e2 += ej * ej
-        q = p * e2  # (16)/(25)
-
-        # Theorem 1: c_j = Σ_i 1/w_ij over active nodes with |w_ij| >= w_eps.
-        w_eps = self._w_eps
-        big_s = 0.0
-        big_d = 0.0
-        active = self._active_rows
-        for j in rng:
             c = 0.0
-            for i in active:
-                wij = w[i][j]
+            for row in active_w:
+                wij = row[j]
                 if abs(wij) >= w_eps:
                     c += 1.0 / wij
-            big_s += e[j] * c
+            big_s += ej * c
             big_d += c * c
+        q = p * e2  # (16)/(25)
         dq = big_d * q
         bound: list[float] | None = None
         branch: str | None = None
