@@ -106,7 +106,8 @@ class SafetyMonitor:
         # expect_limit() (both clear it): the checks are a function of the AxisStatus
         # values alone, and the card hands the same immutable AxisStatus objects every
         # cycle its status is unchanged, so an equal status has the same verdict and the
-        # tuple comparison (identity first) is the check's fast way.
+        # tuple comparison (identity first) is the check's fast way. A status of another
+        # type (a list, a stand-in object) is never remembered, so always checked.
         self._status_ok: tuple[AxisStatus, ...] | None = None
 
     def expect_limit(self, side: str | None) -> None:
@@ -170,7 +171,9 @@ class SafetyMonitor:
         status = fb.status
         if status != self._status_ok:
             self._check_status(status)
-            self._status_ok = status
+            # Remembered only when immutable all through (a tuple of AxisStatus).
+            if type(status) is tuple and all(type(st) is AxisStatus for st in status):
+                self._status_ok = status
         self.check_outputs(fb.y, periods)
 
     def _check_status(self, status: tuple[AxisStatus, ...]) -> None:

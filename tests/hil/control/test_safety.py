@@ -183,3 +183,14 @@ def test_limit_returns_a_limited_command_equal_to_the_constructor_s() -> None:
     assert mon.limit(0.5) == LimitedCommand(u=0.5, u_raw=0.5, saturated=False)
     assert mon.limit(2 * u_max) == LimitedCommand(u=u_max, u_raw=2 * u_max, saturated=True)
     assert mon.limit(-2 * u_max) == LimitedCommand(u=-u_max, u_raw=-2 * u_max, saturated=True)
+
+
+def test_a_status_that_may_change_in_place_is_checked_every_time() -> None:
+    mon = SafetyMonitor(_rig())
+    mon.arm(1, drive_enabled=True)
+    status = [ENABLED, OK, OK, OK]  # a list: the same object could change in place
+    fb = _fb((0.0, 0.0), status)  # type: ignore[arg-type]
+    mon.check_feedback(fb)
+    status[0] = ESTOP
+    with pytest.raises(CardFault, match="estop"):
+        mon.check_feedback(fb)
