@@ -184,7 +184,7 @@ class CanCard(FramedCard):
         else:
             msg = _frame(arb_id, data)
         try:
-            self._bus.send(msg, timeout=self._send_timeout_s)
+            self._bus.send(msg, self._send_timeout_s)
         except (can.CanError, OSError) as err:
             raise CardError(
                 f"CAN send of 0x{arb_id:03X} on {self._bus.channel_info} failed: {err}"

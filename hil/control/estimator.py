@@ -61,6 +61,8 @@ ON_GRID_TOLERANCE_S: Final = 1e-6
 #: quantisation step by that sliver would turn it into a velocity spike.
 MIN_SAMPLE_PERIODS: Final = 0.5
 
+_F64: Final = np.float64
+
 
 def sample_periods(
     card_time_s: float, prev_card_time_s: float | None, period_s: float, cycles: int = 1
@@ -177,13 +179,13 @@ class BackwardDifference:
                 latches came closer): the difference is divided by the time that
                 really passed. Not positive counts as 1.
         """
-        ys, vel = self._difference(y, periods)
-        return _interleave(ys, vel)
+        return np.array(self._difference(y, periods), dtype=_F64)
 
-    def _difference(self, y: FloatArray, periods: float) -> tuple[list[float], list[float]]:
-        """The positions and the backward-difference velocities of this sample, as Python
-        floats: with s <= 3 outputs, numpy's per-call overhead would be most of the cost,
-        and each element's subtraction and division are the same IEEE operations."""
+    def _difference(self, y: FloatArray, periods: float) -> list[float]:
+        """``[y0, v0, y1, v1, ...]``: this sample's positions and backward-difference
+        velocities, as Python floats (with s <= 3 outputs, numpy's per-call overhead would
+        be most of the cost; each element's subtraction and division are the same IEEE
+        operations)."""
         ys: list[float] = np.asarray(y, dtype=_F64).tolist()
         prev = self._prev
         if prev is None:
@@ -191,24 +193,14 @@ class BackwardDifference:
         elif len(prev) != len(ys):
             raise ValueError(f"y has {len(ys)} entries, the previous sample {len(prev)}")
         dt = self.period_s * (periods if periods > 0 else 1)
+        x_hat = [0.0] * (2 * len(ys))
+        x_hat[0::2] = ys
         if dt == 0.0:  # an interval so short it underflows: numpy's inf/nan, not an error
-            vel = ((np.asarray(ys) - np.asarray(prev)) / dt).tolist()
+            x_hat[1::2] = ((np.asarray(ys) - np.asarray(prev)) / dt).tolist()
         else:
-            vel = [(ys[j] - prev[j]) / dt for j in range(len(ys))]
+            x_hat[1::2] = [(ys[j] - prev[j]) / dt for j in range(len(ys))]
         self._prev = ys
-        return ys, vel
-
-
-_F64: Final = np.float64
-
-
-def _interleave(ys: list[float], vel: list[float]) -> FloatArray:
-    """``[ys[0], vel[0], ys[1], vel[1], ...]`` as a new float64 array (a list of Python
-    floats becomes one)."""
-    x_hat = [0.0] * (2 * len(ys))
-    x_hat[0::2] = ys
-    x_hat[1::2] = vel
-    return np.array(x_hat, dtype=_F64)
+        return x_hat
 
 
 class FilteredDerivative:
@@ -265,7 +257,8 @@ class FilteredDerivative:
 
     def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
         """The estimate for this sample (see the class docstring)."""
-        ys, raw = self._diff._difference(y, periods)
+        x_hat = self._diff._difference(y, periods)
+        raw = x_hat[1::2]
         p = periods if periods > 0 else 1
         a = self._a1 if p == 1 else math.exp(-self._omega * self.period_s * p)
         one_minus_a = 1.0 - a
@@ -275,7 +268,8 @@ class FilteredDerivative:
         else:
             v = [a * v_prev[j] + one_minus_a * raw[j] for j in range(len(raw))]
         self._v = v
-        return _interleave(ys, v)
+        x_hat[1::2] = v
+        return np.array(x_hat, dtype=_F64)
 
     def describe(self) -> dict[str, Any]:
         """Kind, cutoff and history (JSON-serialisable)."""

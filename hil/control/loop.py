@@ -464,7 +464,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
             out = None
             try:
                 check_feedback(fb, periods)
-                y_arr = as_array(y, dtype=f64)
+                y_arr = as_array(y, f64)
                 meas = measurement(k, t_s, y_arr, estimate(y_arr, periods))
                 out = step(meas) if seq is None else self._control(meas, periods)
                 lim = limit(out.u)

@@ -457,14 +457,16 @@ class Pidnnc:
         clamp = self._clamp
         new_rows: list[tuple[float, ...]] = []
         w_next_lists: list[list[float]] = []  # for the internals (a copy of each row)
+        use = self._use
         for i, row in enumerate(w):
-            if not self._use[i]:
+            if not use[i]:
                 new_rows.append(row)
                 w_next_lists.append(list(row))
                 continue
             nrow = [row[j] + dw[j] for j in rng]
-            for j in rng:
-                if not abs(nrow[j]) <= clamp:  # also catches NaN
+            for v in nrow:
+                if not abs(v) <= clamp:  # also catches NaN
+                    j = next(j for j in rng if not abs(nrow[j]) <= clamp)  # the first
                     raise SafetyStop(
                         "weight_clamp",
                         f"w{i + 1}{j + 1} would become {nrow[j]!r} at cycle {self._k} "
