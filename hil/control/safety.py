@@ -208,10 +208,8 @@ class SafetyMonitor:
         """
         # The checks in order, each over the outputs it covers (see __init__); the
         # messages are built only on the way to a trip.
-        isfinite = math.isfinite
-        for v in y[: len(self._names)]:
-            if not isfinite(v):
-                self._non_finite(y)
+        if not all(map(math.isfinite, y[: len(self._names)])):
+            self._non_finite(y)
         prev = self._prev_y
         if prev is not None:
             max_step = self._max_step
@@ -231,19 +229,24 @@ class SafetyMonitor:
             )
         if not self._angle_limit:
             return
-        theta_max = self._theta_max_rad
-        for j in range(1, min(self._n_angle, len(y))):
-            th = y[j]
-            if abs(th) > theta_max:
-                raise SafetyStop(
-                    "fallen", f"{self._names[j]} = {th:+.4f} rad beyond ±{theta_max} rad"
-                )
+        angles = y[1 : self._n_angle]
+        # Finite by now (checked above), so max() of their sizes is well defined.
+        if len(angles) and max(map(abs, angles)) > self._theta_max_rad:
+            self._fallen(angles)
 
     def _non_finite(self, y: Sequence[float]) -> None:
         """Raise the ``non_finite`` trip for the first non-finite output of ``y``."""
         for name, v in zip(self._names, y, strict=False):
             if not math.isfinite(v):
                 raise SafetyStop("non_finite", f"{name} is {v}")
+
+    def _fallen(self, angles: Sequence[float]) -> None:
+        """Raise the ``fallen`` trip for the first of ``angles`` (outputs 1, 2, ...)
+        beyond the limit."""
+        theta_max = self._theta_max_rad
+        for name, th in zip(self._names[1:], angles, strict=False):
+            if abs(th) > theta_max:
+                raise SafetyStop("fallen", f"{name} = {th:+.4f} rad beyond ±{theta_max} rad")
 
     def _glitch(self, j: int, step: float, periods: float) -> None:
         """Raise the ``encoder_glitch`` trip for output ``j``."""

@@ -257,11 +257,6 @@ class PidnncConfig:
         return cls(**kw)
 
 
-def _sign(v: float) -> float:
-    # NaN compares false both ways and so reads as 0 (no gradient information).
-    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
-
-
 class Pidnnc:
     """PIDNNC as a pure controller: deterministic, no I/O, :meth:`reset` restores it.
 
@@ -368,27 +363,34 @@ class Pidnnc:
             a1 = a1_prev
             for j in rng:
                 a1 += w1[j] * e[j]
-        if use_p:  # (2)
+        if use_p and use_d and not self._d_estimate:
+            # (2) and (3) in one pass (each summed in output order, as below)
             for j in rng:
-                a2 += w2[j] * e[j]
-        if use_d and self._d_estimate:
-            # (3) as Σ w3j(k) (e_j(k) - e_j(k-1)) + Σ (w3j(k) - w3j(k-1)) e_j(k-1), the
-            # error's change taken from the state estimate: Δe_j = -Δy_j = -T v̂_j.
-            xh = meas.x_hat
-            v = xh.tolist() if isinstance(xh, np.ndarray) else [float(x) for x in xh]
-            if len(v) != 2 * self._s:
-                raise ValueError(f"pidnnc: x_hat has {len(v)} entries, expected {2 * self._s}")
-            period = self._period_s
-            for j in rng:
-                a3 += w3[j] * (-period * v[2 * j + 1]) + (w3[j] - w3_prev[j]) * e_prev[j]
-        elif use_d:  # (3): activation feedback with the previous weights and errors
-            for j in rng:
-                a3 += w3[j] * e[j] - w3_prev[j] * e_prev[j]
+                ej = e[j]
+                a2 += w2[j] * ej
+                a3 += w3[j] * ej - w3_prev[j] * e_prev[j]
+        else:
+            if use_p:  # (2)
+                for j in rng:
+                    a2 += w2[j] * e[j]
+            if use_d and self._d_estimate:
+                # (3) as Σ w3j(k) (e_j(k) - e_j(k-1)) + Σ (w3j(k) - w3j(k-1)) e_j(k-1), the
+                # error's change taken from the state estimate: Δe_j = -Δy_j = -T v̂_j.
+                xh = meas.x_hat
+                v = xh.tolist() if isinstance(xh, np.ndarray) else [float(x) for x in xh]
+                if len(v) != 2 * self._s:
+                    raise ValueError(f"pidnnc: x_hat has {len(v)} entries, expected {2 * self._s}")
+                period = self._period_s
+                for j in rng:
+                    a3 += w3[j] * (-period * v[2 * j + 1]) + (w3[j] - w3_prev[j]) * e_prev[j]
+            elif use_d:  # (3): activation feedback with the previous weights and errors
+                for j in rng:
+                    a3 += w3[j] * e[j] - w3_prev[j] * e_prev[j]
         u = a1 + a2 + a3  # (4) with w_i = 1 (7)
 
         u_prev = self._u_prev if (self._primed or not self._first_sample) else u
         du = u - u_prev
-        # _sign() written out: NaN compares false both ways and so reads as 0.
+        # sgn(): NaN compares false both ways and so reads as 0 (no gradient information).
         s_du = 1.0 if du > 0.0 else (-1.0 if du < 0.0 else 0.0)
         # One pass over the outputs for p and |e|^2 (22) and Theorem 1's S and D, each
         # summed in output order as if in a loop of its own.
