@@ -281,8 +281,8 @@ RIG_SCHEMA: Final = Table(
             MAX_ITEMS,
             required=False,
             single_ok=True,
-            # Their kinds and keys belong to the simulated card (sim_backend.faults), which
-            # checks them when hil run --backend vcan or hil sim builds it (exit 2 as well).
+            # Their kinds and keys belong to the simulated card (sim_backend.fault_plan):
+            # hil.rig.validate checks each table with its parser when the file is read.
             doc="lab faults of the simulated card (docs/fault-policy.md)",
         ),
     }

@@ -392,6 +392,30 @@ def validate(doc: Any, source: str) -> None:
     w = _Walker(source)
     w.root(doc)
     _cross_checks(doc, w)
+    _fault_checks(doc, w)
+
+
+def _fault_checks(doc: Mapping[str, Any], w: _Walker) -> None:
+    """Each ``[[fault]]`` table's kind, keys and values, as the simulated card reads them.
+
+    Checked here, with the rest of the file, so that every command that loads the rig
+    (``hil design``, ``hil doctor``, ``hil config show``, ...) refuses a bad one, not only
+    the ones that build a simulated card. Whether a fault can travel on the chosen
+    transport (a ``corrupt`` fault needs serial) depends on the backend and is checked when
+    the card is built.
+    """
+    tables = doc.get("fault", ())
+    if isinstance(tables, Mapping):
+        tables = [tables]
+    if not tables:
+        return
+    from sim_backend.fault_plan import fault_from_table
+
+    for i, table in enumerate(tables):
+        try:
+            fault_from_table(table, f"[[fault]] #{i}")
+        except ValueError as err:
+            raise w.fail("", str(err), ("fault", i)) from err
 
 
 def check_pulse(pulse: Mapping[str, Any], label: str) -> None:

@@ -163,3 +163,14 @@ def test_default_run_starts_bumpless(tmp_path: Path, rig: str) -> None:
     assert not default["saturated"] and abs(default["u_raw"]) < 10.0
     paper = first_command("--set", "pidnnc.history_init=paper")
     assert paper["saturated"] and abs(paper["u_raw"]) > 100.0
+
+
+@pytest.mark.parametrize("command", [["design"], ["doctor"], ["config", "show"]])
+def test_a_bad_fault_table_stops_every_command_that_reads_the_rig(
+    tmp_path: Path, command: list[str]
+) -> None:
+    preset = Path(__file__).resolve().parents[3] / "hil" / "rig" / "rigs" / "single.toml"
+    rig = tmp_path / "bad-fault.toml"
+    rig.write_text(preset.read_text() + '\n[[fault]]\nkind = "mute"\nt = 1.0\nbogus = 1\n')
+    line = _one_line_usage_error(_invoke(*command, "--rig", str(rig)))
+    assert "[[fault]] #0: mute: unknown key(s) bogus" in line

@@ -151,6 +151,30 @@ def test_a_bad_file_value_names_the_file_and_the_key() -> None:
         parse_rig(doc, "unit.toml")
 
 
+@pytest.mark.parametrize(
+    ("table", "needle"),
+    [
+        ('kind = "mute"\nt = 1.0\nbogus = 1', "[[fault]] #0: mute: unknown key(s) bogus"),
+        ('kind = "jam"\nt = 1.0', "[[fault]] #0"),
+        ('kind = "drop"\np = 2.0', "[[fault]] #0"),
+        ("t = 1.0", "[[fault]] #0"),
+    ],
+)
+def test_a_bad_fault_table_is_refused_when_the_file_is_read(table: str, needle: str) -> None:
+    """Every command that reads the rig refuses it (hil design and doctor too), not only
+    the ones that build a simulated card."""
+    doc = tomllib.loads(MINIMAL_SINGLE + "\n[[fault]]\n" + table + "\n")
+    with pytest.raises(ConfigError) as err:
+        parse_rig(doc, "unit.toml")
+    assert str(err.value).startswith("unit.toml: ") and needle in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_a_good_fault_table_is_accepted_when_the_file_is_read() -> None:
+    doc = tomllib.loads(MINIMAL_SINGLE + '\n[[fault]]\nkind = "mute"\nt = 1.0\n')
+    assert parse_rig(doc, "unit.toml").tables["fault"]
+
+
 def test_every_key_of_the_presets_is_in_the_schema_and_the_docs_table() -> None:
     for name in ("single", "double"):
         doc = tomllib.loads((PRESET_DIR / f"{name}.toml").read_text())

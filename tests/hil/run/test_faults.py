@@ -503,11 +503,9 @@ def test_rig_file_fault_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -
     _assert_stopped_and_disabled(run, ExitCode.CARD_FAULT, "CardFault")
     assert "LIMIT_MIN" in run.trip()["message"]
     assert run.log.run_config()["faults"] == ["limit:t=1,side=min"]
-    bad = with_assignments(load_rig("single"), [("fault", [{"kind": "limit", "t": -1}])])
-    with pytest.raises(ConfigError, match=r"\[\[fault\]\] #0"):
-        from hil.rig.backends import open_backend
-
-        open_backend("vcan", bad, lockstep=True)
+    # a bad table is refused when the rig is read, before any card is built
+    with pytest.raises(ConfigError, match=r"\[\[fault\]\] #0: limit: t must be >= 0"):
+        with_assignments(load_rig("single"), [("fault", [{"kind": "limit", "t": -1}])])
 
 
 # --- the end of a run: the disable, and what follows when it fails ------------------------
