@@ -77,6 +77,7 @@ from sim_backend.card_types import (
     Frame,
     InitialState,
     PulseDisturbance,
+    latch_log_level,
     pulse_windows,
 )
 from sim_backend.fault_plan import Fault, FaultPlan
@@ -180,6 +181,8 @@ class CFirmware:
         self._cleared_from: tuple[FaultCode, ...] = ()
         self._callback_error: BaseException | None = None
         self._malformed_logged = 0
+        # what each axis has latched, as the events told (for latch_log_level)
+        self._latched_faults = [FaultCode.NONE] * AXIS_COUNT
 
         self._sync_id = MessageId.SYNC << 4 | node
         self._clear_fault_id = MessageId.CLEAR_FAULT << 4 | node
@@ -288,7 +291,10 @@ class CFirmware:
                 why = self._port_message
             text = f"axis {ev.axis}: {fault.name} latched, drive disabled ({why})"
             self._event(fault.name.lower(), text)
-            _log.warning("card %d at t=%.3f s: %s", self.node_id, self.time_s, text)
+            previous = self._latched_faults[ev.axis]
+            self._latched_faults[ev.axis] = fault
+            level = latch_log_level(ev.axis, fault, previous)
+            _log.log(level, "card %d at t=%.3f s: %s", self.node_id, self.time_s, text)
         elif kind == EventKind.ENABLE:
             self._event("enable", f"{self._axes(ev.mask)} drive enabled")
             _log.info("card %d: %s drive enabled", self.node_id, self._axes(ev.mask))
@@ -303,6 +309,9 @@ class CFirmware:
                 if ev.mask >> a & 1
             ]
             self._event("clear_fault", "cleared " + ", ".join(cleared))
+            for a in range(AXIS_COUNT):
+                if ev.mask >> a & 1:
+                    self._latched_faults[a] = FaultCode.NONE
         elif kind == EventKind.MALFORMED:
             self._malformed_logged += 1
             n = self._malformed_logged
@@ -331,6 +340,7 @@ class CFirmware:
             self._proto[1],
             self._default_wd_ms,
         )
+        self._latched_faults = [FaultCode.NONE] * AXIS_COUNT  # a boot clears them
         rc = self._lib.hil_card_init(self._card_p, ctypes.byref(self._hal), ctypes.byref(config))
         self._check_callbacks()
         if rc != 0:

@@ -4,16 +4,19 @@
 :data:`InitialState`, exchanges :data:`Frame` values with its node, and reports
 :class:`CardEvent` and :class:`FirmwareStats`; the nodes (:mod:`sim_backend.node`) and
 :mod:`sim_backend.faults` use the same types. This module depends on nothing of
-sim_backend.
+sim_backend (of firmware_protocol only).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, NamedTuple, TypeAlias
+
+from firmware_protocol.messages import FaultCode
 
 __all__ = [
     "CardEvent",
@@ -24,6 +27,7 @@ __all__ = [
     "check_node_id",
     "check_u8_tuple",
     "check_watchdog_ms",
+    "latch_log_level",
     "pulse_windows",
     "split_initial_state",
 ]
@@ -200,3 +204,17 @@ def pulse_windows(
         )
         for d in disturbances
     )
+
+
+def latch_log_level(axis: int, fault: FaultCode, previous: FaultCode) -> int:
+    """The logging level of a fault latch: a warning once a latch, not once an axis.
+
+    An EStop latches ESTOP on every axis at once, and a host whose disable went
+    unacknowledged repeats the EStop every period until the watchdog must have fired:
+    one warning per axis and per EStop made 48 lines of one event. Axis 0's first ESTOP
+    is a warning; the other axes' and a repeated one are debug. Every other latch is a
+    warning. Every latch is in the card's events and FaultEvent frames all the same.
+    """
+    if fault is FaultCode.ESTOP and (axis != 0 or previous is FaultCode.ESTOP):
+        return logging.DEBUG
+    return logging.WARNING

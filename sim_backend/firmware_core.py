@@ -53,6 +53,7 @@ from sim_backend.card_types import (
     Frame,
     InitialState,
     PulseDisturbance,
+    latch_log_level,
     pulse_windows,
 )
 from sim_backend.fault_plan import Fault, FaultPlan
@@ -440,13 +441,15 @@ class FirmwareCore:
         self._events.append(CardEvent(self.time_s, kind, message))
 
     def _latch_fault(self, axis: int, fault: FaultCode, message: str, out: list[Frame]) -> None:
+        previous = self._faults[axis]
         self._faults[axis] = fault
         self._faults_latched += 1
         t_us = self.card_time_us
         out.append(codec.encode(FaultEvent(axis, fault, t_us), self.node_id))
         text = f"axis {axis}: {fault.name} latched, drive disabled ({message})"
         self._event(fault.name.lower(), text)
-        _log.warning("card %d at t=%.3f s: %s", self.node_id, self.time_s, text)
+        level = latch_log_level(axis, fault, previous)
+        _log.log(level, "card %d at t=%.3f s: %s", self.node_id, self.time_s, text)
 
     def _trip_limit(self, lim_min: bool, out: list[Frame]) -> None:
         self._enabled = False

@@ -13,6 +13,7 @@ injected faults) and require the same answers byte for byte.
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import struct
 from collections.abc import Callable
@@ -403,6 +404,31 @@ def test_estop_overwrites_a_latched_fault(make_fw: Factory) -> None:
     host.send(m.EStop())
     assert fw.faults == (m.FaultCode.ESTOP,) * 4
     assert fw.stats.faults_latched == 5
+
+
+def test_an_estop_is_one_warning_however_many_axes_and_repeats(
+    make_fw: Factory, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A host whose disable went unacknowledged sends an EStop every period: the card
+    says so once (a warning), the other axes and the repeats at debug; its events and
+    FaultEvent frames still name every axis every time."""
+    fw = make_fw(make_params())
+    host = Host(fw)
+    host.enable()
+    with caplog.at_level(logging.DEBUG, logger="sim_backend"):
+        for _ in range(3):
+            frames = host.send(m.EStop(1))
+            assert len(fault_events(frames)) == 4
+    warnings = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings) == 1 and "axis 0: ESTOP latched" in warnings[0].getMessage()
+    assert sum("ESTOP latched" in r.getMessage() for r in caplog.records) == 12
+    assert sum(e.kind == "estop" for e in fw.events) == 12
+    # cleared, a new EStop is a new warning
+    host.send(m.ClearFault(0x0F))
+    caplog.clear()
+    with caplog.at_level(logging.DEBUG, logger="sim_backend"):
+        host.send(m.EStop(1))
+    assert sum(r.levelno >= logging.WARNING for r in caplog.records) == 1
 
 
 def test_clear_fault_of_healthy_axes_is_ok(make_fw: Factory) -> None:
