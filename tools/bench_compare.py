@@ -30,6 +30,9 @@ import time
 from pathlib import Path
 
 TOOLS = Path(__file__).resolve().parent
+sys.path.insert(0, str(TOOLS))
+
+from bench_runs import child_cpu_s, installed_env  # noqa: E402 (the tools' directory first)
 
 _CHILD = r"""
 import json, sys, tempfile
@@ -54,15 +57,9 @@ print(json.dumps(out))
 
 
 def _env(tree: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
-    env["PYTHONPATH"] = str(tree)
+    env = installed_env(str(tree))
     env.setdefault("HIL_CACHE_DIR", str(Path(tempfile.gettempdir()) / "hil-bench-cache"))
     return env
-
-
-def _children_cpu_s() -> float:
-    t = os.times()
-    return t.children_user + t.children_system
 
 
 def measure(tree: Path, seconds: float, tmp: Path) -> dict[str, float]:
@@ -84,12 +81,12 @@ def measure(tree: Path, seconds: float, tmp: Path) -> dict[str, float]:
     }
     log = tmp / "whole.mcap"
     cmd = [sys.executable, "-m", "hil.cli", "run", "--lockstep", "--duration", "30"]
-    c0, t0 = _children_cpu_s(), time.monotonic()
+    c0, t0 = child_cpu_s(), time.monotonic()
     subprocess.run(
         [*cmd, "--no-live", "--log", str(log)], env=env, capture_output=True, check=True, cwd=tmp
     )
     flat["whole_30s_run.wall_s"] = time.monotonic() - t0
-    flat["whole_30s_run.cpu_s"] = _children_cpu_s() - c0
+    flat["whole_30s_run.cpu_s"] = child_cpu_s() - c0
     return flat
 
 

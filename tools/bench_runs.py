@@ -393,9 +393,20 @@ class Startup:
     one_cycle_cpu_s: list[float]
 
 
-def _child_cpu_s() -> float:
+def child_cpu_s() -> float:
+    """CPU seconds (user + system) of the child processes waited for so far."""
     usage = os.times()
     return usage.children_user + usage.children_system
+
+
+def installed_env(pythonpath: str | None = None) -> dict[str, str]:
+    """This environment for a child ``hil``, with Python's bytecode cache as an installed
+    hil has it (``PYTHONDONTWRITEBYTECODE`` removed: see :func:`startup`); ``pythonpath``
+    set as ``PYTHONPATH`` (another tree's code) when given."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    if pythonpath is not None:
+        env["PYTHONPATH"] = pythonpath
+    return env
 
 
 def startup(repeats: int, tmp_dir: Path, duration_s: float = 30.0) -> Startup:
@@ -410,7 +421,7 @@ def startup(repeats: int, tmp_dir: Path, duration_s: float = 30.0) -> Startup:
     Without it every start compiles hil's ~120 modules from source again (~0.1 s of CPU).
     """
     hil = Path(sys.executable).with_name("hil")
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env = installed_env()
     subprocess.run(
         [
             sys.executable,
@@ -436,7 +447,7 @@ def startup(repeats: int, tmp_dir: Path, duration_s: float = 30.0) -> Startup:
     stamp = tmp_dir / "first-sync.txt"
     args = ["run", "--lockstep", "--no-live", "--log", str(log)]
     for _ in range(repeats):
-        c0 = _child_cpu_s()
+        c0 = child_cpu_s()
         t0 = time.monotonic()
         subprocess.run(
             [sys.executable, "-c", _FIRST_SYNC_BOOT, str(stamp), *args, "--duration", "0.005"],
@@ -445,15 +456,15 @@ def startup(repeats: int, tmp_dir: Path, duration_s: float = 30.0) -> Startup:
             env=env,
         )
         first.append(float(stamp.read_text()) - t0)
-        one_cpu.append(_child_cpu_s() - c0)
+        one_cpu.append(child_cpu_s() - c0)
         cmd = [str(hil)] if hil.exists() else [sys.executable, "-m", "hil.cli"]
-        c0 = _child_cpu_s()
+        c0 = child_cpu_s()
         t0 = time.monotonic()
         subprocess.run(
             [*cmd, *args, "--duration", f"{duration_s:g}"], check=True, capture_output=True, env=env
         )
         whole.append(time.monotonic() - t0)
-        whole_cpu.append(_child_cpu_s() - c0)
+        whole_cpu.append(child_cpu_s() - c0)
     return Startup(
         first_sync_s=first, whole_s=whole, whole_cpu_s=whole_cpu, one_cycle_cpu_s=one_cpu
     )
@@ -485,7 +496,7 @@ def import_breakdown(tmp_dir: Path) -> list[tuple[str, float]]:
             capture_output=True,
             text=True,
             # with the bytecode cache, as startup() runs (its warm-up wrote it)
-            env={k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"},
+            env=installed_env(),
         )
     by_package: defaultdict[str, float] = defaultdict(float)
     for line in proc.stderr.splitlines():
