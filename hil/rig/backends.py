@@ -192,6 +192,23 @@ def rig_fault_plan(rig: RigConfig, specs: Sequence[Any] = (), transport: str = "
     return plan
 
 
+def _bus_pair(interface: str, channel: str) -> tuple[can.BusABC, can.BusABC]:
+    """Two ends of python-can ``interface`` on ``channel``: the card's, the host's.
+
+    Raises:
+        BackendUnavailable: python-can cannot open them.
+    """
+    try:
+        sim_bus = can.Bus(interface=interface, channel=channel)
+    except (can.CanError, OSError, ImportError) as err:
+        raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
+    try:
+        return sim_bus, can.Bus(interface=interface, channel=channel)
+    except (can.CanError, OSError, ImportError) as err:
+        sim_bus.shutdown()
+        raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
+
+
 def open_backend(
     uri: str,
     rig: RigConfig,
@@ -252,21 +269,15 @@ def open_backend(
         )
     if where_to == "vcan0" and not socketcan_up("vcan0"):
         raise BackendUnavailable("vcan:vcan0 asked for, but SocketCAN vcan0 is missing or down")
+    sim_bus: can.BusABC
+    host_bus: can.BusABC
     if where_to == "vcan0" or (where_to == "auto" and socketcan_up("vcan0")):
-        try:
-            sim_bus: can.BusABC = can.Bus(interface="socketcan", channel="vcan0")
-            host_bus: can.BusABC = can.Bus(interface="socketcan", channel="vcan0")
-        except (can.CanError, OSError, ImportError) as err:
-            raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
+        sim_bus, host_bus = _bus_pair("socketcan", "vcan0")
         where = "SocketCAN vcan0"
         kernel_bus = True
     elif where_to == "virtual":
         channel = f"hil-{uuid.uuid4().hex[:12]}"
-        try:
-            sim_bus = can.Bus(interface="virtual", channel=channel)
-            host_bus = can.Bus(interface="virtual", channel=channel)
-        except (can.CanError, OSError, ImportError) as err:
-            raise BackendUnavailable(f"cannot open the simulated bus: {err}") from err
+        sim_bus, host_bus = _bus_pair("virtual", channel)
         where = f"python-can virtual bus '{channel}'"
         kernel_bus = False
     else:
