@@ -396,8 +396,11 @@ def test_host_death_trips_the_card_watchdog(tmp_path: Path, firmware: str) -> No
     host_run = read_run(host_log)
     assert host_run.truncated  # SIGKILL: never finalised, still readable
     ks = [f["k"] for f in host_run.topic("/feedback")]
-    # a prefix of the run; a cycle whose feedback was missed (tolerated) has no sample
-    assert len(ks) >= 300 and ks[0] == 0
+    # a prefix of the run; a cycle whose feedback was missed (tolerated) has no sample, the
+    # first ones included (a loaded machine can miss k = 0), but never more than the run's
+    # feedback_timeout_periods in a row
+    timeout_periods = rig.safety.feedback_timeout_periods
+    assert len(ks) >= 300 and ks[0] < timeout_periods
     assert all(b > a for a, b in itertools.pairwise(ks))
     # the host logged no more cycles than the card received Commands
     assert ks[-1] <= cmds[-1]["k"]
