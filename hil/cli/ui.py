@@ -16,8 +16,8 @@ from hil.control.loop import NON_TRIP_EVENTS, LoopStatus
 class LiveStatus:
     """The live display of ``hil run``, redrawn at most 4 times a second: the rig,
     controller and backend; the phase and the drive; the time left; the state and the
-    command with their units; missed deadlines apart from held feedback; the last event;
-    the stop keys.
+    command with their units; missed deadlines apart from held feedback; a loop-health
+    warning when the loop nears a ``realtime_lost`` trip; the last event; the stop keys.
 
     Refreshing happens in the loop's thread right after a command was sent
     (``auto_refresh=False``), so no rendering thread competes with the loop.
@@ -60,6 +60,9 @@ class LiveStatus:
             f"late {st.late_us:5.0f} µs · missed deadlines {st.missed} · "
             f"missed feedback (held) {st.missed_feedback}",
         )
+        warning = getattr(st, "health_warning", "")
+        if warning:  # before [safety]'s loop-health limits trip the run (realtime_lost)
+            table.add_row("[bold red]warning[/bold red]", f"[bold red]{warning}[/bold red]")
         table.add_row("last event", st.last_event or "-")
         table.add_row("stop", "space or q: drive off at once and end the run · Ctrl-C")
         return table

@@ -49,6 +49,8 @@ from hil.control.estimator import StateEstimator, estimator_for_rig, sample_peri
 from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
 from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
 from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
+from hil.control.frames import FrameCollector as FrameCollector
+from hil.control.loop_health import HealthMixin
 from hil.control.phases import LoopStatus, PhasesMixin
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
 from hil.control.shutdown import ShutdownMixin
@@ -85,38 +87,7 @@ class Recorder(Protocol):
     def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
 
 
-class FrameCollector:
-    """Collects the raw frames of the current cycle for ``/can/rx`` and ``/can/tx``.
-
-    Pass :meth:`tap` to the card as its frame tap. The tap only keeps each frame (the
-    card calls it inside the cycle, the Command's between feedback and command); the
-    ``{"t", "id", "data"}`` items are made by :meth:`take`, after the command is out.
-    """
-
-    def __init__(self) -> None:
-        self._rx: list[tuple[float, int, str]] = []
-        self._tx: list[tuple[float, int, str]] = []
-        self._t0 = time.monotonic()
-
-    def tap(self, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
-        """Frame tap: record one frame (t relative to the collector's creation)."""
-        # data.hex(): bytes, bytearray and memoryview all have it; taken now, what the
-        # caller does with its buffer afterwards does not matter.
-        (self._rx if direction == "rx" else self._tx).append((t_s, arb_id, data.hex()))
-
-    def take(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-        """Return and clear the frames collected since the last call, received and sent,
-        each ``{"t": s since the collector's creation, "id": arb_id, "data": hex}``."""
-        rx, tx = self._rx, self._tx
-        self._rx, self._tx = [], []
-        t0 = self._t0
-        return (
-            [{"t": t - t0, "id": arb_id, "data": data} for t, arb_id, data in rx],
-            [{"t": t - t0, "id": arb_id, "data": data} for t, arb_id, data in tx],
-        )
-
-
-class ControlLoop(PhasesMixin, ShutdownMixin):
+class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     """Runs a controller against a card at the rig's period.
 
     Args:
@@ -191,6 +162,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         #: the next cycle number (seq) free for a Sync, and the last one frames belong to
         self._next_k = 0
         self._init_phases(start)
+        self._init_health()
 
     # -- control -----------------------------------------------------------------
 
@@ -252,8 +224,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         self._begin_phases(info.boot_counter)  # enables the drive, unless catching
 
     def run(self, duration_s: float) -> RunSummary:
-        """Run for ``duration_s`` of loop time; always ends with the drive disabled
-        (if it was ever enabled) and the reason logged.
+        """Run for ``duration_s`` on the card's clock (lockstep: cycles × period, the
+        same); always ends with the drive disabled (if ever enabled), the reason logged.
 
         Raises:
             DisableFailed: the disable at the end was lost or refused (whatever else
@@ -269,6 +241,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         self._enable_sent = False
         self._next_k = 0
         self._reset_phases()
+        self._reset_health(duration_s)
         failure: BaseException | None = None
         try:
             self.start()
@@ -402,6 +375,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         slot = 0
         prev_card_t: float | None = None  # card time of the last valid sample
         seq = self.start_sequence
+        fixed_t = self._fixed_t
         self._balance_cycles = 0
         # The objects' methods of every cycle, looked up once (none of them changes
         # during a run).
@@ -449,12 +423,14 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                     ) from err
                 self._hold(k, t_s, u_held, missed_run)
                 summary.cycles = k + 1
-                slot = self._end_cycle(k, t_s, log_ns, slot)
+                slot = self._end_cycle(k, t_s, log_ns, slot, late_s)
                 continue
             # Periods since the previous valid sample, by the card's clock: a host stall
             # or a missed set shows there, not in the cycle count.
             periods = sample_periods(fb.card_time_s, prev_card_t, period, missed_run + 1)
             prev_card_t = fb.card_time_s
+            if fixed_t and (seq is None or not seq.active):
+                self._check_interval(periods, missed_run + 1)
             missed_run = 0
             t_fb = clock()
             y = fb.y[:n_out]
@@ -527,7 +503,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                         rec.write("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
-            slot = self._end_cycle(k, t_s, log_ns, slot)
+            slot = self._end_cycle(k, t_s, log_ns, slot, late_s)
+            if not lockstep and self._card_time_done(fb.card_time_s):
+                return k + 1  # --duration is card time
         return n_cycles
 
     def _hold(self, k: int, t_s: float, u: float, in_a_row: int) -> None:
@@ -543,7 +521,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                 f"({n} missed so far, {in_a_row} in a row)",
             )
 
-    def _end_cycle(self, k: int, t_s: float, log_ns: int, slot: int) -> int:
+    def _end_cycle(self, k: int, t_s: float, log_ns: int, slot: int, late_s: float) -> int:
         """The end of every cycle, held or not: heartbeat, raw frames, fault events,
         the period grid; returns the next slot."""
         card = self.card
@@ -560,17 +538,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
         if self.lockstep:
             return slot
-        # Re-join the period grid: a cycle that overran its slot is counted as
-        # missed and the slots it overlapped are skipped, never caught up.
-        end_slot = int((self.clock() - self._t0) / self.period_s)
-        if end_slot > slot:
-            self.summary.missed_deadlines += end_slot - slot
-            slot = end_slot
-        return slot + 1
+        return self._rejoin_grid(k, t_s, slot, late_s)  # the policy (loop_health)
 
     def _finish_summary(self) -> None:
         s = self.summary
-        s.duration_s = s.cycles * self.period_s
+        card_s = None if self.lockstep else self.card_duration_s
+        s.duration_s = s.cycles * self.period_s if card_s is None else card_s
         s.bus_errors = self.card.stats.bus_errors
         s.saturated_cycles = self.safety.saturated_cycles
         n_valid = getattr(self, "_balance_cycles", 0)  # valid feedback while balancing

@@ -46,6 +46,8 @@ class LoopStatus:
     missed_feedback: int = 0
     #: the last /events message, ``kind: message``
     last_event: str = ""
+    #: the loop-health warning (hil.control.loop_health), empty while the loop keeps up
+    health_warning: str = ""
 
 
 class PhasesMixin:
@@ -141,4 +143,5 @@ class PhasesMixin:
             drive_on=self._drive_on,
             missed_feedback=self.summary.missed_feedback,
             last_event=self._last_event,
+            health_warning=self.health.warning if hasattr(self, "health") else "",
         )

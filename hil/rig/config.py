@@ -65,6 +65,12 @@ class SafetyConfig:
     stop_ramp_s: float = 0.3
     max_step_m: float = 0.02
     max_step_rad: float = 0.2
+    #: loop health (:mod:`hil.control.loop_health`)
+    late_limit_us: float = 2500.0
+    late_cycles_in_a_row: int = 10
+    late_share_max: float = 0.2
+    late_window_s: float = 1.0
+    interval_slack_periods: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -198,6 +204,11 @@ def parse_rig(doc: Mapping[str, Any], source: str = "<string>") -> RigConfig:
         stop_ramp_s=float(_opt(s, "safety", "stop_ramp_s")),
         max_step_m=float(_opt(s, "safety", "max_step_m")),
         max_step_rad=float(_opt(s, "safety", "max_step_rad")),
+        late_limit_us=float(_opt(s, "safety", "late_limit_us")),
+        late_cycles_in_a_row=int(_opt(s, "safety", "late_cycles_in_a_row")),
+        late_share_max=float(_opt(s, "safety", "late_share_max")),
+        late_window_s=float(_opt(s, "safety", "late_window_s")),
+        interval_slack_periods=float(_opt(s, "safety", "interval_slack_periods")),
     )
     q = doc["lqr"]
     lqr = LqrConfig(q_diag=tuple(float(v) for v in q["q_diag"]), r=float(q["r"]))

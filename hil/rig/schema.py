@@ -192,6 +192,39 @@ RIG_SCHEMA: Final = Table(
                     range_text="(0, pi)",
                     doc="glitch: angle step a period",
                 ),
+                # loop health (hil.control.loop_health; docs/safety.md "Loop health")
+                "late_limit_us": Num(
+                    0.0,
+                    1.0e6,
+                    "us",
+                    lo_open=True,
+                    default=2500.0,
+                    range_text="(0, `period_s`)",
+                    doc="a cycle waking later than this is late",
+                ),
+                "late_cycles_in_a_row": Num(
+                    1, 1_000_000, "cycles", integer=True, default=10, doc="late in a row: trip"
+                ),
+                "late_share_max": Num(
+                    0.0, 1.0, lo_open=True, default=0.2, doc="share of late slots: trip"
+                ),
+                "late_window_s": Num(
+                    0.0,
+                    60.0,
+                    "s",
+                    lo_open=True,
+                    default=1.0,
+                    range_text="[`period_s`, 60] s",
+                    doc="window of `late_share_max`",
+                ),
+                "interval_slack_periods": Num(
+                    0.0,
+                    1000.0,
+                    "periods",
+                    lo_open=True,
+                    default=0.5,
+                    doc="fixed-T controller: card interval beyond the cycles",
+                ),
             }
         ),
         "pidnnc": Table(

@@ -298,6 +298,23 @@ def _cross_checks(doc: Mapping[str, Any], w: _Walker) -> None:
             ("safety", "watchdog_ms"),
             ("rig", "period_s"),
         )
+    late_limit_us = safety.get("late_limit_us", default("safety", "late_limit_us"))
+    if not late_limit_us < period_s * 1e6:
+        raise w.fail(
+            "[safety] late_limit_us",
+            f"= {_fmt(late_limit_us)} µs must be shorter than [rig] period_s = "
+            f"{_fmt(period_s)} s (a cycle that late has lost its slot)",
+            ("safety", "late_limit_us"),
+            ("rig", "period_s"),
+        )
+    window_s = safety.get("late_window_s", default("safety", "late_window_s"))
+    if not window_s >= period_s:
+        raise w.fail(
+            "[safety] late_window_s",
+            f"= {_fmt(window_s)} s must be at least [rig] period_s = {_fmt(period_s)} s",
+            ("safety", "late_window_s"),
+            ("rig", "period_s"),
+        )
 
 
 def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> None:

@@ -202,7 +202,13 @@ def test_a_long_host_stall_is_no_encoder_glitch() -> None:
     assert step_m > rig.safety.max_step_m, "the test needs a step beyond the per-period limit"
     assert run.error is None, run.error
     assert "encoder_glitch" not in [e["kind"] for e in run.loop.summary.events]
-    assert run.loop.summary.cycles == round(0.6 / T)
+    # --duration is time on the card's clock: the slots the stall skipped are not made up
+    summary = run.loop.summary
+    assert summary.missed_deadlines >= 11
+    assert summary.cycles == round(0.6 / T) - summary.missed_deadlines
+    assert summary.duration_s == pytest.approx(0.6, abs=T / 2 + 1e-3)
+    fb = run.rec.topics["/feedback"]
+    assert fb[-1]["card_time_s"] - fb[0]["card_time_s"] + T == pytest.approx(0.6, abs=T)
 
 
 def test_without_a_stall_every_sample_is_one_period_apart() -> None:

@@ -1,0 +1,298 @@
+"""Loop health: a real-time loop that falls behind stops the run (``realtime_lost``).
+
+A late loop drives on old data: its commands go out late, its samples are far apart,
+and a controller whose equations assume a fixed period T (the PIDNNC's, section II of
+the paper: the D node is a difference of one sample, ``w3j = k_vj / T``) computes the
+wrong command. docs/safety.md, "Loop health", has the policy, its measured defaults and
+the tests that hold it.
+
+The policy (``[safety]`` of the rig file, :class:`LoopHealth`), on the host's period
+grid, real-time runs only (a lockstep run is never late):
+
+* A **late slot** is a period slot whose cycle woke more than ``late_limit_us`` after its
+  deadline, or a slot no cycle ran at all (the loop overran and skipped it,
+  :attr:`hil.control.summary.RunSummary.missed_deadlines`).
+* ``late_share_max`` of the slots of the last ``late_window_s`` late trips the run: the
+  loop is starved (a CPU hog, a process stopped again and again).
+* ``late_cycles_in_a_row`` cycles in a row, each late or followed by skipped slots,
+  trip the run: the loop never catches up. One long stall (a GC, a deschedule) is one
+  late cycle: the card's watchdog bounds that, not this policy.
+* At :data:`WARN_FRACTION` of either limit the live display warns, and a
+  ``realtime_warning`` event is logged (at most once a window).
+
+And across a skipped slot (:func:`check_interval`): a controller that assumes a fixed T
+(:func:`assumes_fixed_period`) is not given a sample more than
+``interval_slack_periods`` beyond the host's cycles since the previous one: the run
+trips instead of rescaling the paper's equations.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Final
+
+from hil.errors import SafetyStop
+
+__all__ = [
+    "REALTIME_LOST",
+    "REALTIME_WARNING",
+    "WARN_FRACTION",
+    "LoopHealth",
+    "assumes_fixed_period",
+    "check_interval",
+]
+
+#: The /events kind (and SafetyStop kind, exit 7) of a loop that fell behind.
+REALTIME_LOST: Final = "realtime_lost"
+#: The /events kind of a loop nearing a limit (the run goes on).
+REALTIME_WARNING: Final = "realtime_warning"
+#: Share of a limit at which the display warns.
+WARN_FRACTION: Final = 0.5
+
+
+class LoopHealth:
+    """The loop-health policy: a pure object fed one cycle at a time.
+
+    Args:
+        period_s: the control period, s.
+        late_limit_us: a cycle that woke later than this after its deadline is late, µs.
+        late_cycles_in_a_row: this many late cycles in a row trip (>= 1).
+        late_share_max: this share of late slots in the window trips, (0, 1].
+        late_window_s: the window, s (at least one period).
+
+    Raises:
+        ValueError: a setting out of range (the rig file's schema checks them first).
+    """
+
+    def __init__(
+        self,
+        period_s: float,
+        *,
+        late_limit_us: float,
+        late_cycles_in_a_row: int,
+        late_share_max: float,
+        late_window_s: float,
+    ) -> None:
+        values = (period_s, late_limit_us, late_share_max, late_window_s)
+        if not all(math.isfinite(v) for v in values) or period_s <= 0:
+            raise ValueError(f"loop health: settings must be finite, period > 0: {values}")
+        if late_limit_us <= 0 or late_cycles_in_a_row < 1 or not 0 < late_share_max <= 1:
+            raise ValueError(
+                "loop health: late_limit_us > 0, late_cycles_in_a_row >= 1 and "
+                f"late_share_max in (0, 1] needed, got {late_limit_us}, "
+                f"{late_cycles_in_a_row}, {late_share_max}"
+            )
+        self.period_s = period_s
+        self.late_limit_us = late_limit_us
+        self.late_cycles_in_a_row = int(late_cycles_in_a_row)
+        self.late_share_max = late_share_max
+        self.window_slots = max(1, round(late_window_s / period_s))
+        #: late slots in the window that trip (at least one)
+        self.late_slots_max = max(1, math.ceil(late_share_max * self.window_slots - 1e-9))
+        self._warn_in_a_row = max(1, math.ceil(WARN_FRACTION * self.late_cycles_in_a_row))
+        self._warn_slots = max(1, math.ceil(WARN_FRACTION * self.late_slots_max))
+        self.reset()
+
+    @classmethod
+    def for_rig(cls, rig: Any) -> LoopHealth:
+        """The policy of a :class:`hil.rig.config.RigConfig` (its ``[safety]``)."""
+        s = rig.safety
+        return cls(
+            rig.period_s,
+            late_limit_us=s.late_limit_us,
+            late_cycles_in_a_row=s.late_cycles_in_a_row,
+            late_share_max=s.late_share_max,
+            late_window_s=s.late_window_s,
+        )
+
+    def reset(self) -> None:
+        """Forget every slot (the start of a run)."""
+        self._ring = bytearray(self.window_slots)
+        self._pos = 0
+        #: late slots among the last ``window_slots``
+        self.late_in_window = 0
+        #: late cycles in a row up to the last one
+        self.in_a_row = 0
+        #: late slots and skipped slots since reset
+        self.late_slots = 0
+        self.slots = 0
+        self._warned_at_slot: int | None = None
+        self._newly_warned = False
+
+    def _push(self, late: int, n: int) -> None:
+        ring = self._ring
+        size = len(ring)
+        pos = self._pos
+        count = self.late_in_window
+        for _ in range(min(n, size)):
+            count += late - ring[pos]
+            ring[pos] = late
+            pos += 1
+            if pos == size:
+                pos = 0
+        self._pos = pos
+        self.late_in_window = count
+        self.slots += n
+        if late:
+            self.late_slots += n
+
+    def cycle(self, late_us: float, skipped: int = 0) -> None:
+        """Count one cycle: it woke ``late_us`` after its deadline, and ``skipped`` slots
+        after it ran no cycle (it overran them).
+
+        Raises:
+            SafetyStop: ``realtime_lost``, a limit was reached (the message says which).
+        """
+        late = late_us > self.late_limit_us
+        self._push(1 if late else 0, 1)
+        if skipped > 0:
+            self._push(1, skipped)
+        if late or skipped > 0:
+            self.in_a_row += 1
+        else:
+            self.in_a_row = 0
+        if self.in_a_row >= self.late_cycles_in_a_row:
+            raise SafetyStop(
+                REALTIME_LOST,
+                f"the loop fell behind: {self.in_a_row} cycles in a row late (woke more than "
+                f"{self.late_limit_us:.0f} µs after the deadline, or overran it); "
+                f"[safety] late_cycles_in_a_row = {self.late_cycles_in_a_row}",
+            )
+        if self.late_in_window >= self.late_slots_max:
+            raise SafetyStop(
+                REALTIME_LOST,
+                f"the loop fell behind: {self.late_in_window} of the last "
+                f"{self.window_slots} period slots late or skipped "
+                f"({100.0 * self.late_in_window / self.window_slots:.0f} %); "
+                f"[safety] late_share_max = {self.late_share_max:g} over "
+                f"late_window_s = {self.window_slots * self.period_s:g} s",
+            )
+        if self.in_a_row >= self._warn_in_a_row or self.late_in_window >= self._warn_slots:
+            at = self._warned_at_slot
+            if at is None or self.slots - at >= self.window_slots:
+                self._warned_at_slot = self.slots
+                self._newly_warned = True
+
+    @property
+    def warning(self) -> str:
+        """What the live display shows: empty while the loop is healthy, else how near
+        it is to a trip."""
+        if self.in_a_row < self._warn_in_a_row and self.late_in_window < self._warn_slots:
+            return ""
+        return (
+            f"loop falling behind: {self.late_in_window}/{self.late_slots_max} late slots "
+            f"in {self.window_slots * self.period_s:g} s, {self.in_a_row}/"
+            f"{self.late_cycles_in_a_row} late in a row (trips at either)"
+        )
+
+    def take_warning(self) -> str:
+        """The warning to log as a ``realtime_warning`` event, once a window (empty:
+        nothing new)."""
+        if not self._newly_warned:
+            return ""
+        self._newly_warned = False
+        return self.warning
+
+
+def assumes_fixed_period(controller: Any) -> bool:
+    """Whether ``controller``'s equations assume one period T between two samples.
+
+    The PIDNNC's do with the D node of eq (3) on the raw errors (``error_difference``:
+    ``w3j = k_vj / T`` divides a one-sample difference by T) and with the I node
+    (eq (1) sums one error a sample). Controllers that take the velocity from the
+    loop's estimate, which divides by the card's interval (LQR, the PIDNNC's
+    ``velocity_estimate`` D node without an I node), do not.
+    """
+    desc = controller.describe()
+    if desc.get("type") != "pidnnc":
+        return False
+    return desc.get("d_input") == "error_difference" or "I" in desc.get("nodes", ())
+
+
+def check_interval(periods: float, cycles: int, slack_periods: float, period_s: float) -> None:
+    """Trip when the card's interval between two samples (``periods``) is more than
+    ``slack_periods`` beyond the ``cycles`` the host ran since the previous one (a
+    skipped slot, or a Sync sent that late), for a fixed-T controller.
+
+    Raises:
+        SafetyStop: ``realtime_lost``.
+    """
+    if periods - cycles > slack_periods:
+        raise SafetyStop(
+            REALTIME_LOST,
+            f"the card's interval between two samples was {periods * period_s * 1e3:.1f} ms "
+            f"({periods:.2f} periods) over {cycles} host cycle(s): the controller's "
+            f"equations assume T = {period_s * 1e3:g} ms, so the run stops rather than "
+            f"rescale them ([safety] interval_slack_periods = {slack_periods:g})",
+        )
+
+
+class HealthMixin:
+    """The loop-health part of :class:`hil.control.loop.ControlLoop` (which supplies
+    these): the period grid, the policy, the fixed-T check and the run's end on the
+    card's clock (``--duration`` is card time)."""
+
+    rig: Any
+    controller: Any
+    period_s: float
+    lockstep: bool
+    _t0: float
+    clock: Any
+    summary: Any
+
+    def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
+        raise NotImplementedError
+
+    def _init_health(self) -> None:
+        self.health = LoopHealth.for_rig(self.rig)
+        #: the balancing controller assumes one T between samples (a real-time run only)
+        self._fixed_t = not self.lockstep and assumes_fixed_period(self.controller)
+        self._slack_periods = self.rig.safety.interval_slack_periods
+        self._card_first_s: float | None = None
+        self._card_last_s: float | None = None
+        self._duration_s = 0.0
+
+    def _reset_health(self, duration_s: float) -> None:
+        self.health.reset()
+        self._card_first_s = self._card_last_s = None
+        self._duration_s = duration_s
+
+    def _check_interval(self, periods: float, cycles: int) -> None:
+        """Fixed-T controller: trip on a sample the card latched too long after the last."""
+        check_interval(periods, cycles, self._slack_periods, self.period_s)
+
+    def _card_time_done(self, card_time_s: float) -> bool:
+        """Whether the run's ``--duration`` has passed on the card's clock, the cycle of
+        the sample at ``card_time_s`` included (half a period's tolerance)."""
+        if self._card_first_s is None:
+            self._card_first_s = card_time_s
+        self._card_last_s = card_time_s
+        covered_s = card_time_s - self._card_first_s + self.period_s
+        return covered_s >= self._duration_s - 0.5 * self.period_s
+
+    @property
+    def card_duration_s(self) -> float | None:
+        """Card time the run's cycles covered, s (None: lockstep, or no sample yet)."""
+        if self._card_first_s is None or self._card_last_s is None:
+            return None
+        return self._card_last_s - self._card_first_s + self.period_s
+
+    def _rejoin_grid(self, k: int, t_s: float, slot: int, late_s: float) -> int:
+        """Re-join the period grid after cycle ``k`` (real time): a cycle that overran its
+        slot skips the slots it overlapped (counted as missed deadlines, never caught up);
+        the cycle and the slots it skipped go to the policy. Returns the next slot.
+
+        Raises:
+            SafetyStop: ``realtime_lost`` (:meth:`LoopHealth.cycle`).
+        """
+        end_slot = int((self.clock() - self._t0) / self.period_s)
+        skipped = 0
+        if end_slot > slot:
+            skipped = end_slot - slot
+            self.summary.missed_deadlines += skipped
+            slot = end_slot
+        health = self.health
+        health.cycle(late_s * 1e6, skipped)
+        if health._newly_warned:
+            self._event(k, t_s, REALTIME_WARNING, health.take_warning())
+        return slot + 1

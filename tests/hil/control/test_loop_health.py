@@ -1,0 +1,176 @@
+"""The loop-health policy (hil.control.loop_health) on synthetic lateness sequences."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from hil.control.design import build_controller
+from hil.control.loop_health import (
+    REALTIME_LOST,
+    LoopHealth,
+    assumes_fixed_period,
+    check_interval,
+)
+from hil.errors import SafetyStop
+from hil.rig.config import load_rig
+
+RIG = load_rig("single")
+T = RIG.period_s
+
+
+def _health(**kw: float) -> LoopHealth:
+    s = RIG.safety
+    args = {
+        "late_limit_us": s.late_limit_us,
+        "late_cycles_in_a_row": s.late_cycles_in_a_row,
+        "late_share_max": s.late_share_max,
+        "late_window_s": s.late_window_s,
+    }
+    args.update(kw)
+    return LoopHealth(T, **args)  # type: ignore[arg-type]
+
+
+def _feed(h: LoopHealth, seq: list[tuple[float, int]]) -> tuple[int | None, list[str]]:
+    """Feed ``(late_us, skipped)`` cycles; the index that tripped (None) and the
+    warnings seen before it."""
+    warnings: list[str] = []
+    for i, (late_us, skipped) in enumerate(seq):
+        try:
+            h.cycle(late_us, skipped)
+        except SafetyStop as err:
+            assert err.kind == REALTIME_LOST
+            return i, warnings
+        if h.warning:
+            warnings.append(h.warning)
+    return None, warnings
+
+
+def test_the_defaults_are_the_documented_ones() -> None:
+    s = RIG.safety
+    assert (s.late_limit_us, s.late_cycles_in_a_row, s.late_share_max, s.late_window_s) == (
+        2500.0,
+        10,
+        0.2,
+        1.0,
+    )
+    assert s.interval_slack_periods == 0.5
+
+
+def test_a_quiet_loop_with_rare_stalls_never_trips() -> None:
+    # an hour at 200 Hz: lateness of a busy PC (a few hundred µs), a late wake-up of 3 ms
+    # every 50 cycles, and a 60 ms stall (12 slots skipped) every 10 s
+    seq = []
+    for k in range(720_000):
+        if k % 2000 == 1999:
+            seq.append((60_000.0, 12))
+        elif k % 50 == 49:
+            seq.append((3000.0, 0))
+        else:
+            seq.append((300.0 + (k % 7) * 50.0, 0))
+    h = _health()
+    tripped, warnings = _feed(h, seq)
+    assert tripped is None
+    assert warnings == []
+    assert h.late_slots == 720_000 // 2000 * 13 + (720_000 // 50 - 720_000 // 2000)
+
+
+def test_half_the_slots_skipped_trips_within_a_window() -> None:
+    # a process stopped half the time (SIGSTOP/SIGCONT duty cycle of 100 ms): every 10
+    # cycles one wakes 50 ms late and 10 slots are skipped
+    seq = [(50_000.0, 10) if k % 10 == 0 else (100.0, 0) for k in range(10_000)]
+    h = _health()
+    tripped, warnings = _feed(h, seq)
+    assert tripped is not None
+    # the window is 200 slots, 40 late ones trip: within 40 cycles (4 stops)
+    assert tripped <= 40
+    assert warnings, "the display warns before the trip"
+
+
+def test_every_other_cycle_late_trips_on_the_share() -> None:
+    seq = [(3000.0, 0) if k % 2 else (100.0, 0) for k in range(1000)]
+    h = _health()
+    tripped, _ = _feed(h, seq)
+    assert tripped is not None
+    assert h.in_a_row <= 1  # the share, not the run, tripped it
+    assert h.late_in_window == h.late_slots_max == 40
+
+
+def test_late_cycles_in_a_row_trip() -> None:
+    h = _health(late_share_max=1.0)
+    tripped, warnings = _feed(h, [(100.0, 0)] * 5 + [(4000.0, 0)] * 20)
+    assert tripped == 5 + 10 - 1
+    assert len(warnings) >= 4  # from 5 in a row on (half the limit)
+
+
+def test_an_overrun_counts_as_late_even_on_time() -> None:
+    h = _health(late_share_max=1.0)
+    tripped, _ = _feed(h, [(10.0, 1)] * 20)
+    assert tripped == 9
+
+
+def test_nine_late_in_a_row_then_one_on_time_does_not_trip_the_run_limit() -> None:
+    h = _health(late_share_max=1.0)
+    tripped, _ = _feed(h, ([(4000.0, 0)] * 9 + [(100.0, 0)]) * 100)
+    assert tripped is None
+
+
+def test_the_warning_event_comes_once_a_window() -> None:
+    h = _health(late_share_max=1.0, late_cycles_in_a_row=1000)
+    texts = []
+    for k in range(1000):  # 5 s of 99 cycles in 100 late
+        h.cycle(4000.0 if k % 100 else 100.0)
+        text = h.take_warning()
+        if text:
+            texts.append(text)
+    assert 4 <= len(texts) <= 6, texts
+    assert "late" in texts[0]
+
+
+def test_reset_forgets_the_window() -> None:
+    h = _health()
+    for _ in range(30):
+        h.cycle(100.0, 1)
+        h.cycle(100.0, 0)
+    assert h.late_in_window == 30
+    h.reset()
+    assert (h.late_in_window, h.in_a_row, h.slots, h.warning) == (0, 0, 0, "")
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"late_limit_us": 0.0},
+        {"late_limit_us": math.nan},
+        {"late_cycles_in_a_row": 0},
+        {"late_share_max": 0.0},
+        {"late_share_max": 1.5},
+        {"late_window_s": math.inf},
+    ],
+)
+def test_bad_settings_raise(kw: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        _health(**kw)
+
+
+# --- a fixed T across a skipped slot -------------------------------------------------------
+
+
+def test_which_controllers_assume_a_fixed_period() -> None:
+    assert assumes_fixed_period(build_controller("pidnnc", RIG))  # error_difference D node
+    assert not assumes_fixed_period(build_controller("lqr", RIG))
+    v_hat = {"d_input": "velocity_estimate"}
+    assert not assumes_fixed_period(build_controller("pidnnc", RIG, overrides=v_hat))
+    with_i = {**v_hat, "nodes": "PID"}
+    assert assumes_fixed_period(build_controller("pidnnc", RIG, overrides=with_i))
+
+
+def test_check_interval_trips_beyond_the_slack() -> None:
+    check_interval(1, 1, 0.5, T)
+    check_interval(1.4, 1, 0.5, T)  # a Sync sent 2 ms late
+    check_interval(2, 2, 0.5, T)  # one missed feedback set: its own policy
+    with pytest.raises(SafetyStop) as err:
+        check_interval(2, 1, 0.5, T)  # one slot skipped
+    assert err.value.kind == REALTIME_LOST
+    assert "10.0 ms (2.00 periods) over 1 host cycle" in str(err.value)
