@@ -429,8 +429,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             # or a missed set shows there, not in the cycle count.
             periods = sample_periods(fb.card_time_s, prev_card_t, period, missed_run + 1)
             prev_card_t = fb.card_time_s
-            if fixed_t and (seq is None or not seq.active):
-                self._check_interval(periods, missed_run + 1)
+            cycles_since = missed_run + 1
             missed_run = 0
             t_fb = clock()
             y = fb.y[:n_out]
@@ -440,6 +439,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             out = None
             try:
                 check_feedback(fb, periods)
+                if fixed_t and (seq is None or not seq.active):
+                    self._check_interval(periods, cycles_since)  # loop_health
                 y_arr = as_array(y, f64)
                 meas = measurement(k, t_s, y_arr, estimate(y_arr, periods))
                 out = step(meas) if seq is None else self._control(meas, periods)

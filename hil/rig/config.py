@@ -70,7 +70,7 @@ class SafetyConfig:
     late_cycles_in_a_row: int = 10
     late_share_max: float = 0.2
     late_window_s: float = 1.0
-    interval_slack_periods: float = 0.5
+    interval_slack_periods: float = 0.7
 
 
 @dataclass(frozen=True)

@@ -222,7 +222,7 @@ RIG_SCHEMA: Final = Table(
                     1000.0,
                     "periods",
                     lo_open=True,
-                    default=0.5,
+                    default=0.7,
                     doc="fixed-T controller: card interval beyond the cycles",
                 ),
             }

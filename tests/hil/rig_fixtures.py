@@ -51,3 +51,12 @@ saturation_trip_s = 0.05
 feedback_timeout_periods = 2
 watchdog_ms = 50
 """
+
+#: ``--set`` assignments that turn the loop-health policy off (docs/safety.md, "Loop
+#: health"), for real-time test runs on a shared, loaded machine that are about something
+#: else than deadlines. The tests of the policy itself never use them.
+LOOP_HEALTH_OFF = (
+    "safety.late_share_max=1",
+    "safety.late_cycles_in_a_row=1000000",
+    "safety.interval_slack_periods=1000",
+)

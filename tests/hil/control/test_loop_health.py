@@ -55,7 +55,7 @@ def test_the_defaults_are_the_documented_ones() -> None:
         0.2,
         1.0,
     )
-    assert s.interval_slack_periods == 0.5
+    assert s.interval_slack_periods == 0.7
 
 
 def test_a_quiet_loop_with_rare_stalls_never_trips() -> None:
@@ -167,10 +167,11 @@ def test_which_controllers_assume_a_fixed_period() -> None:
 
 
 def test_check_interval_trips_beyond_the_slack() -> None:
-    check_interval(1, 1, 0.5, T)
-    check_interval(1.4, 1, 0.5, T)  # a Sync sent 2 ms late
-    check_interval(2, 2, 0.5, T)  # one missed feedback set: its own policy
+    check_interval(1, 1, 0.7, T)
+    check_interval(1.4, 1, 0.7, T)  # a Sync sent 2 ms late
+    check_interval(1.6, 1, 0.7, T)  # 2.5 ms late and the card clock's 1 ms tick
+    check_interval(2, 2, 0.7, T)  # one missed feedback set: its own policy
     with pytest.raises(SafetyStop) as err:
-        check_interval(2, 1, 0.5, T)  # one slot skipped
+        check_interval(2, 1, 0.7, T)  # one slot skipped
     assert err.value.kind == REALTIME_LOST
     assert "10.0 ms (2.00 periods) over 1 host cycle" in str(err.value)

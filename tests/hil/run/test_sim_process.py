@@ -36,6 +36,7 @@ from hil.rig.config import load_rig, parse_assignment, with_assignments
 from hil.run.sim_log import SIM_METADATA
 from hil.run.sim_process import SimOptions, SimProcess, SimResult
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 
 REPO = Path(__file__).resolve().parents[3]
 SIM = [sys.executable, "-m", "hil.cli", "sim"]
@@ -47,7 +48,13 @@ START_S = 60.0  # a process' start (imports) on a loaded 2-core machine
 # watchdog are for a real rig; these tests are about the plumbing, so they relax both
 # (on the host, and on the sim, whose boot watchdog the host overwrites anyway).
 # 39 periods = 195 ms: the host's feedback timeout must be shorter than the card watchdog
-RELAXED_SAFETY = ("safety.feedback_timeout_periods=39", "safety.watchdog_ms=200")
+# (a shared, loaded machine: these runs are about other things than deadlines, so the
+# loop-health policy of docs/safety.md "Loop health" is relaxed too)
+RELAXED_SAFETY = (
+    "safety.feedback_timeout_periods=39",
+    "safety.watchdog_ms=200",
+    *LOOP_HEALTH_OFF,
+)
 _ANNOUNCE = re.compile(r"^hil sim: .* on (\S+) \(use: hil run --backend (\S+)\)$")
 
 

@@ -24,6 +24,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
+from hil.rig.config import parse_assignment
 from hil.runlog.mcap_read import read_run
 from hil.runlog.recording import McapRecorder
 from hil.runlog.topics import (
@@ -35,6 +36,7 @@ from hil.runlog.topics import (
     LogLevel,
     event_level,
 )
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -185,7 +187,11 @@ def _sim_logs(directory: Path) -> tuple[Path, Path]:
                 duration_s=1.0,
                 log_path=host_log,
                 # a shared, loaded machine: this is about the log, not about deadlines
-                assignments=(("safety.feedback_timeout_periods", 40), ("safety.watchdog_ms", 500)),
+                assignments=(
+                    ("safety.feedback_timeout_periods", 40),
+                    ("safety.watchdog_ms", 500),
+                    *(parse_assignment(a) for a in LOOP_HEALTH_OFF),
+                ),
             )
         )
     finally:
@@ -552,6 +558,7 @@ def test_live_view_during_a_real_time_run(tmp_path: Path) -> None:
                     assignments=(
                         ("safety.feedback_timeout_periods", 100),
                         ("safety.watchdog_ms", 2000),
+                        *(parse_assignment(a) for a in LOOP_HEALTH_OFF),
                     ),
                 ),
                 sinks=[view],
@@ -647,6 +654,7 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
     port = _free_port()
     log = tmp_path / "live.mcap"
     relax = ["--set", "safety.feedback_timeout_periods=100", "--set", "safety.watchdog_ms=2000"]
+    relax += [arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)]
     proc = subprocess.Popen(
         [
             *HIL,
@@ -704,10 +712,12 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
     assert proc.returncode == 0, err
     assert f"hil: live view on ws://127.0.0.1:{port}" in err
     on_file = read_run(log)
-    assert len(on_file.topic("/feedback")) == 600
+    fb = on_file.topic("/feedback")
+    # --duration is card time: 3 s of it (600 cycles less any slot a loaded machine skipped)
+    assert fb[-1]["card_time_s"] - fb[0]["card_time_s"] + 0.005 == pytest.approx(3.0, abs=0.006)
     # The client connects while the process starts the backend, before the loop: it has
     # (nearly: a loaded machine may delay its subscription) every message of the file.
-    assert counts["/feedback"] >= 550
+    assert counts["/feedback"] >= len(fb) - 50
     for topic in RUN_TOPICS:
         assert 0 < counts.get(topic, 0) <= len(on_file.topic(topic)), topic
 
@@ -767,6 +777,7 @@ def test_hil_sim_live_view_serves_the_true_state(tmp_path: Path) -> None:
                     assignments=(
                         ("safety.feedback_timeout_periods", 40),
                         ("safety.watchdog_ms", 500),
+                        *(parse_assignment(a) for a in LOOP_HEALTH_OFF),
                     ),
                 )
             )
