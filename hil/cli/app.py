@@ -59,7 +59,8 @@ def cli(verbose: int) -> None:
     help="SYNC cycles for the latency check.",
 )
 def doctor(backend: str, rig_name: str, cycles: int) -> None:
-    """Preflight check of a rig: interface, handshake, latency, encoders, limits.
+    """Preflight check of a rig: interface, handshake, latency, encoders, limits, and
+    real time (a bare-loop lateness measurement; what --rt would get).
 
     The drive is never enabled. Exit 0 when every check passes, 1 otherwise.
     """
@@ -68,10 +69,12 @@ def doctor(backend: str, rig_name: str, cycles: int) -> None:
 
     from hil.rig.config import load_rig
     from hil.rig.doctor import run_doctor
+    from hil.run.rt_check import realtime_checks
 
     with errors_to_exit():
         rig = load_rig(rig_name)
         checks = run_doctor(backend, rig, cycles=cycles)
+        checks += realtime_checks(rig)
         table = Table(title=f"hil doctor: {backend} ({rig.name} rig)")
         table.add_column("")
         table.add_column("check")
