@@ -267,6 +267,7 @@ def run(
     rt_cpu: int | None,
     firmware: str,
     foxglove: str | None,
+    foxglove_clients: int,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP.
 
@@ -310,7 +311,7 @@ def run(
             raise ConfigError("--rt-cpu needs --rt")
         from hil.runlog.topics import RUN_TOPICS
 
-        with live_view(foxglove, RUN_TOPICS) as sinks:
+        with live_view(foxglove, RUN_TOPICS, foxglove_clients) as sinks:
             run_with_display(opts, live, yes=yes, sinks=sinks)
 
 

@@ -151,9 +151,7 @@ def duration_option(default: float | None, help_text: str) -> Callable[[F], F]:
     )
 
 
-#: ``--foxglove [HOST:]PORT`` of ``hil run`` and ``hil sim``: the live view
-#: (:mod:`hil.runlog.live`; parameter ``foxglove: str | None``).
-foxglove_option: Callable[[F], F] = click.option(
+_foxglove_address: Callable[[F], F] = click.option(
     "--foxglove",
     "foxglove",
     default=None,
@@ -162,10 +160,28 @@ foxglove_option: Callable[[F], F] = click.option(
     "(HOST 127.0.0.1 unless given; 0.0.0.0 opens it to the network). In Foxglove: Open "
     "connection, Foxglove WebSocket, ws://HOST:PORT.",
 )
+_foxglove_clients: Callable[[F], F] = click.option(
+    "--foxglove-clients",
+    "foxglove_clients",
+    default=4,
+    show_default=True,
+    type=click.IntRange(1, 64),
+    help="--foxglove: clients served at once; more are refused (HTTP 503), so that "
+    "serving them never takes the loop's CPU.",
+)
+
+
+def foxglove_option(f: F) -> F:
+    """``--foxglove [HOST:]PORT`` and ``--foxglove-clients N`` of ``hil run`` and ``hil
+    sim``: the live view (:mod:`hil.runlog.live`; parameters ``foxglove: str | None`` and
+    ``foxglove_clients: int``)."""
+    return _foxglove_address(_foxglove_clients(f))
 
 
 @contextmanager
-def live_view(address: str | None, topics: tuple[str, ...]) -> Iterator[list[Any]]:
+def live_view(
+    address: str | None, topics: tuple[str, ...], max_clients: int = 4
+) -> Iterator[list[Any]]:
     """The sinks of a run's recorder: a started :class:`hil.runlog.live.LiveView` for
     ``--foxglove ADDRESS`` (its URL on stderr), none without; stopped on leaving.
 
@@ -179,7 +195,7 @@ def live_view(address: str | None, topics: tuple[str, ...]) -> Iterator[list[Any
     from hil.runlog.live import LiveView, parse_address
 
     host, port = parse_address(address)
-    with LiveView(host, port, topics=topics) as view:
+    with LiveView(host, port, topics=topics, max_clients=max_clients) as view:
         click.echo(
             f"hil: live view on {view.url} (Foxglove: Open connection, Foxglove WebSocket)",
             err=True,

@@ -129,6 +129,7 @@ def sim(
     faults: tuple[str, ...],
     firmware: str,
     foxglove: str | None,
+    foxglove_clients: int,
 ) -> None:
     """Run the simulated rig and card on a pty or vcan0 for a separate `hil run`."""
     from hil.rig.config import parse_assignment
@@ -153,7 +154,7 @@ def sim(
         )
         from hil.runlog.topics import SIM_TOPICS
 
-        with live_view(foxglove, SIM_TOPICS) as sinks:
+        with live_view(foxglove, SIM_TOPICS, foxglove_clients) as sinks:
             # click.echo flushes: a script waiting for the first line gets it at once
             result = run_sim(opts, announce=click.echo, handle_signals=True, sinks=sinks)
         stats = result.stats

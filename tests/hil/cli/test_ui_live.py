@@ -56,3 +56,20 @@ def test_the_summary_shows_the_phases() -> None:
     text = console.export_text()
     assert "swing-up at 0.00 s → balance at 6.36 s" in text
     assert "RMS θ1 (balancing)" in text
+
+
+def test_the_live_display_warns_before_the_loop_health_trips() -> None:
+    opts = SimpleNamespace(rig="single", controller="pidnnc", backend="vcan", duration_s=30.0)
+    quiet = LoopStatus(k=1, t_s=0.005, y=(0.0, 0.0), u=0.0, late_us=10.0, missed=0)
+    assert "warning" not in _text(LiveStatus(Console(), opts).render(quiet))
+    st = LoopStatus(
+        k=400,
+        t_s=2.0,
+        y=(0.0, 0.0),
+        u=0.0,
+        late_us=4000.0,
+        missed=30,
+        health_warning="loop falling behind: 22/40 late slots in 1 s",
+    )
+    text = _text(LiveStatus(Console(), opts).render(st))
+    assert "warning  loop falling behind: 22/40 late slots in 1 s" in text, text

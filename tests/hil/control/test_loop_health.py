@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 
@@ -175,3 +176,23 @@ def test_check_interval_trips_beyond_the_slack() -> None:
         check_interval(2, 1, 0.7, T)  # one slot skipped
     assert err.value.kind == REALTIME_LOST
     assert "10.0 ms (2.00 periods) over 1 host cycle" in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "says"),
+    [
+        ("late_limit_us", 5000.0, "must be shorter than [rig] period_s"),
+        ("late_limit_us", math.nan, "finite"),
+        ("late_window_s", 0.001, "must be at least [rig] period_s"),
+        ("late_share_max", 1.5, "late_share_max"),
+        ("late_cycles_in_a_row", 0, "late_cycles_in_a_row"),
+        ("interval_slack_periods", -1.0, "interval_slack_periods"),
+        ("late_limits_us", 1.0, "did you mean"),
+    ],
+)
+def test_the_settings_are_checked_in_the_rig_file(key: str, value: float, says: str) -> None:
+    from hil.errors import ConfigError
+    from hil.rig.config import with_assignments
+
+    with pytest.raises(ConfigError, match=re.escape(says)):
+        with_assignments(RIG, [(f"safety.{key}", value)])
