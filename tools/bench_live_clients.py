@@ -7,7 +7,7 @@ tests/hil/runlog/test_foxglove.py's client) each subscribed to every topic. Repo
 loop's missed deadlines, lateness and compute time, how many clients the view served
 and refused, and what they received.
 
-    python tools/bench_live_clients.py [--clients 0 50] [--seconds 10] [--repeats 2]
+    python tools/bench_live_clients.py [--clients 0 50] [--seconds 10] [--repeats 2] [--rt]
 """
 
 from __future__ import annotations
@@ -94,8 +94,10 @@ def client_main(url: str, n: int) -> int:
     return 0
 
 
-def one_run(n_clients: int, seconds: float, log_path: Path) -> dict[str, Any]:
-    """One real-time run with ``n_clients`` clients; its figures."""
+def one_run(n_clients: int, seconds: float, log_path: Path, rt: bool = False) -> dict[str, Any]:
+    """One real-time run with ``n_clients`` clients (``rt``: as ``hil run --rt``); its
+    figures."""
+    from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions, run_once
     from hil.runlog.live import LiveView
 
@@ -121,6 +123,7 @@ def one_run(n_clients: int, seconds: float, log_path: Path) -> dict[str, Any]:
                     duration_s=seconds,
                     log_path=log_path,
                     assignments=RELAXED,
+                    rt=RtSettings() if rt else None,
                 ),
                 sinks=[view],
             )
@@ -132,6 +135,7 @@ def one_run(n_clients: int, seconds: float, log_path: Path) -> dict[str, Any]:
     s = res.summary
     slots = s.cycles + s.missed_deadlines
     return {
+        "rt": rt,
         "clients": n_clients,
         "served": served,
         "refused": refused,
@@ -153,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clients", type=int, nargs="+", default=[0, 50])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--rt", action="store_true", help="the runs as hil run --rt")
     args = ap.parse_args(argv)
     if args.client:
         return client_main(args.client, args.n)
@@ -160,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         for rep in range(args.repeats):
             order = args.clients if rep % 2 == 0 else list(reversed(args.clients))
             for n in order:
-                print(json.dumps(one_run(n, args.seconds, Path(tmp) / "run.mcap")), flush=True)
+                figures = one_run(n, args.seconds, Path(tmp) / "run.mcap", rt=args.rt)
+                print(json.dumps(figures), flush=True)
     return 0
 
 

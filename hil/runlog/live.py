@@ -18,22 +18,33 @@ message-data frames (opcode 1, subscription id, log time in ns, the JSON message
 
 Cost in the loop. While no client subscribes to a topic, a message of that topic costs one
 set-membership test (the subscriptions are tracked through foxglove-sdk's
-``ServerListener`` callbacks, which run on the SDK's threads). A subscribed message is
-appended to a queue, and that is all the loop does: a sender thread of the view hands
-the queue to foxglove-sdk every :data:`SEND_EVERY_S` (the SDK copies the bytes into each
-subscriber's queue and its own threads send them). The loop therefore never calls into
-the SDK, never wakes a thread, and its cost does not grow with the clients. The SDK's
-queues are bounded (``backlog`` messages per client): a client that cannot keep up loses
-its oldest messages, never the loop's time; the view's own queue is bounded too
-(:data:`MAX_QUEUED`, the oldest dropped).
+``ServerListener`` callbacks, which run on the SDK's threads). A subscribed message costs
+one call into foxglove-sdk, which copies the bytes into each subscriber's queue and
+returns; the sending happens on the SDK's own threads. The queue is bounded
+(``backlog`` messages per client): a client that cannot keep up loses its oldest
+messages, never the loop's time.
+
+Handing a message over can wake the SDK's sender thread, and on a busy 2-core machine
+that wake-up took ~50 µs from the thread that made it (tools/bench.py ``--live``: the
+compute time, feedback to command, rose from ~150 to ~250 µs with a client subscribed to
+every topic). The loop writes ``/feedback`` and ``/controller`` inside that window, so
+messages of the *held* topics (:data:`HELD_TOPICS`) wait and go out just before the next
+message of another topic (``/command``, written once the command is on the bus), which
+put the compute time back where it is without a client. A held message waits until the
+cycle's next message of another topic, 64 held messages, or :meth:`LiveView.close`.
 
 Clients are capped (``max_clients``, ``--foxglove-clients``, :data:`DEFAULT_MAX_CLIENTS`):
 50 subscribed clients made the loop miss 14-45 % of its deadlines on a 2-core machine
 (issue #19; docs/benchmark.md, "Live view with many clients"), because the SDK's threads
-then need the CPU the loop needs. The view listens on the address itself and forwards
-each accepted connection to foxglove-sdk's server, which listens on an ephemeral port of
-the loopback interface; a connection beyond the cap is answered ``HTTP/1.1 503`` and
-closed (a WebSocket client reports the status), with a warning in the log.
+then need the CPU the loop needs, and each message is copied once a subscriber. foxglove-sdk
+0.30's server has no limit of its own and no hook to refuse a client, so it listens on an
+ephemeral port of the loopback interface, and a front door, a process of its own
+(:mod:`hil.runlog.live_door`, so that forwarding never holds the run's GIL), listens on
+the address asked for and forwards each accepted connection to it; a connection beyond
+the cap is answered ``HTTP/1.1 503`` and closed (a WebSocket client reports the status),
+with a warning in the log. (Handing the messages to the SDK from a thread of the view
+instead of the loop's was tried, and was worse: the loop then waited for the GIL that
+thread held, and missed deadlines even under ``--rt``.)
 
 Channels. The topics the run will write are advertised before the server starts, so a
 client sees them all as soon as it connects. A channel created while a client is
@@ -46,9 +57,10 @@ from __future__ import annotations
 
 import ipaddress
 import logging
-import socket
+import select
+import subprocess
+import sys
 import threading
-from collections import deque
 from collections.abc import Callable, Iterable
 from types import TracebackType
 from typing import Any, Final, cast
@@ -60,6 +72,7 @@ __all__ = [
     "DEFAULT_HOST",
     "DEFAULT_MAX_CLIENTS",
     "DEFAULT_PORT",
+    "HELD_TOPICS",
     "SUBPROTOCOL",
     "LiveView",
     "parse_address",
@@ -76,23 +89,21 @@ DEFAULT_PORT: Final = 8765
 SUBPROTOCOL: Final = "foxglove.sdk.v1"
 """The WebSocket subprotocol foxglove-sdk's server speaks."""
 
+HELD_TOPICS: Final = frozenset({"/feedback", "/controller"})
+"""Topics the loop writes between a cycle's feedback and its command: their messages are
+handed to foxglove-sdk with the next message of another topic (module docstring)."""
+
 DEFAULT_MAX_CLIENTS: Final = 4
 """Clients served at once unless told otherwise (``--foxglove-clients``)."""
 
 MAX_CLIENTS_LIMIT: Final = 64
 """The most clients ``--foxglove-clients`` accepts."""
 
-SEND_EVERY_S: Final = 0.01
-"""How often the sender thread hands the queued messages to foxglove-sdk, s."""
+DOOR_START_S: Final = 30.0
+"""How long the view waits for its front door (:mod:`hil.runlog.live_door`) to listen, s."""
 
-MAX_QUEUED: Final = 4096
-"""Messages the view queues for its sender thread; beyond it the oldest are dropped."""
-
-_REFUSAL: Final = (
-    b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\n"
-    b"Content-Length: 40\r\nConnection: close\r\n\r\n"
-    b"hil live view: too many clients (cap).\r\n"
-)
+_MAX_HELD: Final = 64
+"""Held messages are handed over anyway once this many wait."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -157,117 +168,88 @@ class _Subscriptions:
 
 
 class _Door:
-    """The view's listening socket: forwards up to ``max_clients`` connections at a time
-    to foxglove-sdk's server at ``target`` and answers any more with HTTP 503.
+    """The front door (:mod:`hil.runlog.live_door`), a process of its own: listens on
+    ``host:port``, forwards up to ``max_clients`` connections at a time to ``target``
+    (foxglove-sdk's server) and answers any more with HTTP 503. A thread here reads its
+    one-line events (it wakes only when a client comes or goes).
 
-    One accepting thread, and per connection two forwarding threads (one a direction);
-    all of them wait in socket calls, which release the GIL, and never touch the loop.
+    Raises:
+        OSError: the door cannot listen there (its reason), or did not start.
     """
 
     def __init__(self, host: str, port: int, target: tuple[str, int], max_clients: int):
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self._sock = socket.socket(family, socket.SOCK_STREAM)
-        try:
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            self._sock.bind((host, port))
-            self._sock.listen(16)
-        except OSError:
-            self._sock.close()
-            raise
-        self._sock.settimeout(0.2)
-        self.port = int(self._sock.getsockname()[1])
-        self._target = target
+        self._proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "hil.runlog.live_door",
+                host,
+                str(port),
+                target[0],
+                str(target[1]),
+                str(max_clients),
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert self._proc.stdout is not None
+        ready, _, _ = select.select([self._proc.stdout], [], [], DOOR_START_S)
+        first = self._proc.stdout.readline().strip() if ready else ""
+        if not first.startswith("port "):
+            self._stop()
+            raise OSError(first.removeprefix("error ") or "the live view's door did not start")
+        self.port = int(first.split()[1])
         self._max = max_clients
         self._lock = threading.Lock()
-        self._conns: set[socket.socket] = set()
+        self._now = 0
         self.served = 0
         self.refused = 0
-        self._closed = False
-        self._thread = threading.Thread(target=self._accept, name="hil-live-door", daemon=True)
-        self._thread.start()
+        self._reader = threading.Thread(target=self._read, name="hil-live-door", daemon=True)
+        self._reader.start()
 
     @property
     def clients(self) -> int:
         """Clients connected now."""
         with self._lock:
-            return len(self._conns) // 2
+            return self._now
 
-    def _accept(self) -> None:
-        while not self._closed:
-            try:
-                conn, addr = self._sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                return  # closed
-            conn.settimeout(None)
-            if self.clients >= self._max:
-                self.refused += 1
+    def _read(self) -> None:
+        assert self._proc.stdout is not None
+        for line in self._proc.stdout:
+            what, _, who = line.strip().partition(" ")
+            with self._lock:
+                if what == "served":
+                    self._now += 1
+                    self.served += 1
+                elif what == "left":
+                    self._now -= 1
+                elif what == "refused":
+                    self.refused += 1
+            if what == "refused":
                 log.warning(
                     "live view: client %s refused, %d clients already (the cap, "
                     "--foxglove-clients)",
-                    addr[0],
+                    who,
                     self._max,
                 )
-                try:
-                    conn.sendall(_REFUSAL)
-                except OSError:
-                    pass
-                conn.close()
-                continue
-            try:
-                upstream = socket.create_connection(self._target, timeout=5.0)
-                upstream.settimeout(None)
-            except OSError as err:
-                log.warning("live view: cannot reach the server: %s", err)
-                conn.close()
-                continue
-            for sk in (conn, upstream):
-                sk.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            with self._lock:
-                self._conns.update((conn, upstream))
-            self.served += 1
-            for src, dst in ((conn, upstream), (upstream, conn)):
-                threading.Thread(
-                    target=self._pump, args=(src, dst), name="hil-live-pump", daemon=True
-                ).start()
 
-    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
-        buf = bytearray(65536)
-        view = memoryview(buf)
+    def _stop(self) -> None:
+        proc = self._proc
         try:
-            while True:
-                n = src.recv_into(buf)
-                if not n:
-                    break
-                dst.sendall(view[:n])
-        except OSError:
-            pass
-        for sk in (src, dst):
-            try:
-                sk.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-        with self._lock:
-            for sk in (src, dst):
-                if sk in self._conns:
-                    self._conns.discard(sk)
-                    sk.close()
+            if proc.stdin is not None:
+                proc.stdin.close()  # the door's signal to end
+            proc.wait(5.0)
+        except (OSError, subprocess.TimeoutExpired):
+            proc.kill()
+            proc.wait()
 
     def close(self) -> None:
-        """Stop accepting and drop every connection. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        self._sock.close()
-        self._thread.join(2.0)
-        with self._lock:
-            conns = list(self._conns)
-        for sk in conns:
-            try:
-                sk.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
+        """End the door (its connections with it). Idempotent."""
+        if self._proc.returncode is None:
+            self._stop()
+        if self._proc.stdout is not None:
+            self._proc.stdout.close()
 
 
 class LiveView:
@@ -281,6 +263,7 @@ class LiveView:
         port: TCP port (0: any free port; see :attr:`port`).
         name: server name shown by Foxglove.
         backlog: messages queued per client before its oldest are dropped.
+        held_topics: topics whose messages wait for the next message of another topic.
         topics: the topics to advertise from the start (the well-known :data:`TOPICS`
             unless told; e.g. :data:`hil.runlog.topics.RUN_TOPICS`).
         max_clients: clients served at once, 1..:data:`MAX_CLIENTS_LIMIT`; more are
@@ -299,6 +282,7 @@ class LiveView:
         *,
         name: str = "hil",
         backlog: int = 1024,
+        held_topics: frozenset[str] = HELD_TOPICS,
         topics: Iterable[str] = tuple(TOPICS),
         max_clients: int = DEFAULT_MAX_CLIENTS,
     ) -> None:
@@ -316,9 +300,8 @@ class LiveView:
         self._context = foxglove.Context()
         self._subscriptions = _Subscriptions()
         self._channels: list[Any] = []
-        self._queue: deque[tuple[Callable[[bytes, int], None], bytes, int]] = deque(
-            maxlen=MAX_QUEUED
-        )
+        self._held_topics = held_topics
+        self._held: list[tuple[Callable[[bytes, int], None], bytes, int]] = []
         self._failed = False
         self._closed = False
         self._senders: dict[str, Callable[[bytes, int], None]] = {}
@@ -334,7 +317,7 @@ class LiveView:
                 server_listener=cast(Any, self._subscriptions),  # the callbacks it needs
                 message_backlog_size=backlog,
             )
-        except Exception as err:  # foxglove.FoxgloveError: no such address
+        except Exception as err:  # foxglove.FoxgloveError: the port is taken, no such address
             raise BackendUnavailable(f"cannot serve the live view on {host}:{port}: {err}") from err
         try:
             self._door = _Door(host, port, (inner_host, int(self._server.port)), max_clients)
@@ -346,9 +329,6 @@ class LiveView:
         self._host = host
         self._port = self._door.port
         self.max_clients = max_clients
-        self._wake = threading.Event()
-        self._sender = threading.Thread(target=self._send_loop, name="hil-live-send", daemon=True)
-        self._sender.start()
         log.info("live view on ws://%s:%d (Foxglove WebSocket)", host, self._port)
 
     @property
@@ -395,48 +375,55 @@ class LiveView:
         channel_id = ch.id()
         subscribed = self._subscriptions.channel_ids
         send_raw = ch.base.log  # the SDK's own call, without the wrapper's type dispatch
-        put = self._queue.append
+        held = self._held
+        release = self._release
 
-        def send(data: bytes, log_time_ns: int) -> None:
-            # The loop's whole cost: a membership test and an append (module docstring).
-            if channel_id in subscribed:
-                put((send_raw, data, log_time_ns))
+        if topic in self._held_topics:
 
-        return send
+            def send(data: bytes, log_time_ns: int) -> None:
+                if channel_id in subscribed:
+                    held.append((send_raw, data, log_time_ns))
+                    if len(held) >= _MAX_HELD:  # a writer of held topics only
+                        release()
 
-    def _send_loop(self) -> None:
-        """The sender thread: hands the queue to foxglove-sdk every SEND_EVERY_S."""
-        while not self._wake.wait(SEND_EVERY_S):
-            self._flush()
-        self._flush()
+            return send
 
-    def _flush(self) -> None:
-        queue = self._queue
-        pop = queue.popleft
-        while queue:
-            try:
-                send_raw, data, log_time_ns = pop()
-            except IndexError:
+        def send_now(data: bytes, log_time_ns: int) -> None:
+            if held:
+                release()
+            if channel_id not in subscribed or self._failed:
                 return
-            if self._failed:
-                continue
             try:
                 send_raw(data, log_time_ns)
             except Exception as err:
-                self._fail(err)
+                self._fail(topic, err)
 
-    def _fail(self, err: Exception) -> None:
+        return send_now
+
+    def _release(self) -> None:
+        """Hand the held messages to the SDK, in the order they were written."""
+        held = list(self._held)
+        self._held.clear()
+        if self._failed:
+            return
+        for send_raw, data, log_time_ns in held:
+            try:
+                send_raw(data, log_time_ns)
+            except Exception as err:
+                self._fail("a held topic", err)
+                return
+
+    def _fail(self, topic: str, err: Exception) -> None:
         # The run and its log matter more than the view: stop feeding it.
         self._failed = True
-        log.warning("live view: sending failed (%s); view stopped", err)
+        log.warning("live view: sending on %s failed (%s); view stopped", topic, err)
 
     def close(self) -> None:
         """Stop the server (clients are disconnected). Idempotent."""
         if self._closed:
             return
         self._closed = True
-        self._wake.set()
-        self._sender.join(5.0)
+        self._release()
         # The server first: closing a channel while a client is connected unadvertises it
         # and races with that client's subscription.
         self._door.close()

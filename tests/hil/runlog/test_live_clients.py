@@ -1,17 +1,12 @@
-"""The live view caps its clients, and the loop's sending never calls into foxglove-sdk.
-
-The cap is tested with real WebSocket clients (``websockets``, as Foxglove is one)
-against the real foxglove-sdk server; where the SDK is called from is tested with a
-stand-in for foxglove-sdk that records the calling thread.
+"""The live view caps its clients (hil.runlog.live, hil.runlog.live_door), tested with
+real WebSocket clients (``websockets``, as Foxglove is one) against foxglove-sdk's server.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import sys
 import threading
-import types
 from typing import Any
 
 import pytest
@@ -79,59 +74,35 @@ def test_hil_run_refuses_a_cap_out_of_range() -> None:
     assert "--foxglove-clients" in res.output
 
 
-class _FakeFoxglove(types.ModuleType):
-    """Stands in for foxglove-sdk: records the thread each message is logged from."""
+def test_only_the_served_clients_subscribe_so_a_message_is_copied_at_most_cap_times() -> None:
+    pytest.importorskip("foxglove")
+    websockets = pytest.importorskip("websockets")
+    from hil.runlog.live import SUBPROTOCOL, LiveView
 
-    def __init__(self) -> None:
-        super().__init__("foxglove")
-        self.logged: list[tuple[str, bytes]] = []
-        self.logged_event = threading.Event()
-        fake = self
+    async def subscribe_all(url: str, n: int) -> tuple[int, int]:
+        served = refused = 0
+        open_ws = []
+        for _ in range(n):
+            try:
+                ws = await websockets.connect(url, subprotocols=[SUBPROTOCOL], open_timeout=30)
+            except websockets.InvalidStatus:
+                refused += 1
+                continue
+            served += 1
+            open_ws.append(ws)
+            await asyncio.wait_for(ws.recv(), 30)  # serverInfo
+            advertise = json.loads(await asyncio.wait_for(ws.recv(), 30))
+            subs = [{"id": ch["id"], "channelId": ch["id"]} for ch in advertise["channels"]]
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        for _ in range(200):  # the SDK's threads report the subscriptions
+            if view._subscriptions._count and min(view._subscriptions._count.values()) >= 2:
+                break
+            await asyncio.sleep(0.05)
+        counts = dict(view._subscriptions._count)
+        for ws in open_ws:
+            await ws.close()
+        assert set(counts.values()) == {served}, counts
+        return served, refused
 
-        class Channel:
-            _next = 1
-
-            def __init__(self, topic: str, **_kw: Any) -> None:
-                self.topic = topic
-                self._id = Channel._next
-                Channel._next += 1
-                self.base = types.SimpleNamespace(log=self._log)
-
-            def id(self) -> int:
-                return self._id
-
-            def _log(self, data: bytes, log_time_ns: int) -> None:
-                fake.logged.append((threading.current_thread().name, data))
-                fake.logged_event.set()
-
-            def close(self) -> None:
-                pass
-
-        class Server:
-            port = 1  # the door forwards there; nothing connects in this test
-
-            def stop(self) -> None:
-                pass
-
-        self.Channel = Channel
-        self.Schema = lambda **_kw: None
-        self.Context = lambda: None
-        self.start_server = lambda **_kw: Server()
-
-
-def test_the_loops_send_only_queues_and_the_view_thread_calls_the_sdk(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    fake = _FakeFoxglove()
-    monkeypatch.setitem(sys.modules, "foxglove", fake)
-    from hil.runlog.live import LiveView
-    from hil.runlog.topics import spec_for
-
-    with LiveView(port=0, topics=("/feedback", "/command")) as view:
-        sends = {t: view.channel(t, spec_for(t)) for t in ("/feedback", "/command")}
-        channel = types.SimpleNamespace(id=1, topic="/feedback")  # the first one opened
-        view._subscriptions.on_subscribe(types.SimpleNamespace(id=9), channel)
-        sends["/command"](b"not subscribed", 1)
-        sends["/feedback"](b'{"k": 0}', 2)
-        assert fake.logged_event.wait(30), "the view's sender thread hands it over"
-    assert fake.logged == [("hil-live-send", b'{"k": 0}')]
+    with LiveView(port=0, max_clients=2, topics=("/feedback", "/command")) as view:
+        assert asyncio.run(subscribe_all(view.url, 4)) == (2, 2)
