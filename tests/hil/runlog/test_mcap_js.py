@@ -28,6 +28,9 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.runlog.mcap_read import read_run
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
+
+LOOP_HEALTH_OFF_ARGS = [arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)]
 
 REPO = Path(__file__).resolve().parents[3]
 JS = REPO / "tests" / "js"
@@ -123,7 +126,7 @@ def test_an_old_uncompressed_log_opens_too() -> None:
 def test_a_killed_run_opens_by_streaming_with_what_hil_recovers(tmp_path: Path) -> None:
     log = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
-        [*HIL, "run", "--no-live", "--duration", "60", "--log", str(log)],
+        [*HIL, "run", "--no-live", "--duration", "60", "--log", str(log), *LOOP_HEALTH_OFF_ARGS],
         cwd=tmp_path,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
