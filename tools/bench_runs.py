@@ -224,10 +224,14 @@ class RealTimeResult:
 # A stall of the whole process (the VM, not hil) longer than the rig's watchdog (50 ms) or
 # feedback timeout (2 periods) ends a real-time run; with these the run goes on, so the
 # timing distribution covers the whole duration. Only used when the rig-as-is run ended
-# early, and labelled as such.
+# early, and labelled as such. The loop-health policy (docs/safety.md, "Loop health") is
+# relaxed with them: a late loop is what these runs measure.
 RELAXED_TRIPS: tuple[tuple[str, Any], ...] = (
     ("safety.watchdog_ms", 2000),
     ("safety.feedback_timeout_periods", 100),
+    ("safety.late_share_max", 1.0),
+    ("safety.late_cycles_in_a_row", 1_000_000),
+    ("safety.interval_slack_periods", 1000.0),
 )
 
 
