@@ -28,6 +28,7 @@ class LiveStatus:
         self._opts = opts
         self._live = Live(console=console, auto_refresh=False, transient=True)
         self._last = 0.0
+        self._warned = False
 
     def start(self) -> None:
         """Show the display."""
@@ -68,9 +69,13 @@ class LiveStatus:
         return table
 
     def update(self, st: LoopStatus) -> None:
-        """Loop callback: redraw when 0.25 s have passed since the last redraw."""
+        """Loop callback: redraw when 0.25 s have passed since the last redraw, and at
+        once when a loop-health warning appears (it may come shortly before the trip)."""
         now = time.monotonic()
-        if now - self._last < 0.25:
+        warning = bool(getattr(st, "health_warning", ""))
+        new_warning = warning and not self._warned
+        self._warned = warning
+        if now - self._last < 0.25 and not new_warning:
             return
         self._last = now
         self._live.update(self.render(st), refresh=True)

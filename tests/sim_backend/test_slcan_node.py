@@ -260,7 +260,11 @@ def test_full_loop_balances_over_slcan(tmp_path: Path, monkeypatch: pytest.Monke
         )
         assert result.error is None, result.error
         assert result.summary.stop_kind is None
-        assert result.summary.cycles == 600  # 3 s at 200 Hz
+        # --duration is card time: 3 s of it (600 cycles less the slots a loaded machine
+        # made the host skip)
+        assert result.summary.duration_s == pytest.approx(3.0, abs=0.0051)
+        n = result.summary.cycles
+        assert n + result.summary.missed_deadlines == pytest.approx(600, abs=2)
         rc, out = stop_sim(proc, signal.SIGTERM)
     finally:
         if proc.poll() is None:
@@ -273,7 +277,7 @@ def test_full_loop_balances_over_slcan(tmp_path: Path, monkeypatch: pytest.Monke
     kinds = [e["kind"] for e in host.topic("/events") if e["kind"] not in TOLERATED_EVENTS]
     assert kinds == ["handshake", "enabled", "disabled"]
     fb = host.topic("/feedback")
-    assert len(fb) == 600 - result.summary.missed_feedback
+    assert len(fb) == n - result.summary.missed_feedback
     last_second = [abs(f["y"][1]) for f in fb[-200:]]
     # rad: balanced, a seventh of theta_max (0.35); the 0.05 rad start settles to ~0.01
     assert max(last_second) < 0.05
@@ -282,7 +286,7 @@ def test_full_loop_balances_over_slcan(tmp_path: Path, monkeypatch: pytest.Monke
     assert not sim.truncated
     assert [e["kind"] for e in sim.topic("/sim/events")] == ["enable", "disable"]
     truth = sim.topic("/sim/truth")
-    assert [t["k"] for t in truth] == list(range(600))
+    assert [t["k"] for t in truth] == list(range(n))
     # the true angle agrees: the pendulum is up at the end, not just measured so
     assert abs(truth[-1]["theta_rad"][0]) < 0.05
     # held until the enable: the first latch is at the initial angle

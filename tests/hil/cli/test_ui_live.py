@@ -73,3 +73,15 @@ def test_the_live_display_warns_before_the_loop_health_trips() -> None:
     )
     text = _text(LiveStatus(Console(), opts).render(st))
     assert "warning  loop falling behind: 22/40 late slots in 1 s" in text, text
+
+
+def test_a_new_loop_health_warning_is_drawn_at_once() -> None:
+    opts = SimpleNamespace(rig="single", controller="lqr", backend="vcan", duration_s=30.0)
+    drawn: list[str] = []
+    view = LiveStatus(Console(), opts)
+    view._live.update = lambda renderable, refresh=False: drawn.append(_text(renderable))  # type: ignore[method-assign]
+    base = {"y": (0.0, 0.0), "u": 0.0, "late_us": 10.0, "missed": 0}
+    view.update(LoopStatus(k=0, t_s=0.0, **base))  # the first redraw
+    view.update(LoopStatus(k=20, t_s=0.1, **base))  # within 0.25 s: not drawn
+    view.update(LoopStatus(k=40, t_s=0.2, health_warning="loop falling behind", **base))
+    assert len(drawn) == 2 and "loop falling behind" in drawn[-1]

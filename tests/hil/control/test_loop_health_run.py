@@ -68,7 +68,13 @@ class Run:
     error: BaseException | None
 
 
-def _run(controller: str, oversleep: Any, duration_s: float = 1.0, rig: RigConfig = RIG) -> Run:
+def _run(
+    controller: str,
+    oversleep: Any,
+    duration_s: float = 1.0,
+    rig: RigConfig = RIG,
+    on_status: Any = None,
+) -> Run:
     clock = StarvedClock()
     fw = CardFirmware(
         sim_params(rig),
@@ -95,6 +101,8 @@ def _run(controller: str, oversleep: Any, duration_s: float = 1.0, rig: RigConfi
         recorder=rec,
         clock=clock.now,
         sleep=clock.sleep,
+        on_status=on_status,
+        status_every=1,
     )
     clock.oversleep = oversleep
     error: BaseException | None = None
@@ -115,8 +123,16 @@ def _drive_disabled_by_the_host(run: Run) -> None:
 
 def test_a_loop_stopped_half_the_time_trips_realtime_lost_with_the_drive_off() -> None:
     # every 10th sleep lasts 50 ms longer: the process stopped half the time
-    run = _run("lqr", lambda n: 0.050 if n % 10 == 0 else 0.0, duration_s=5.0)
+    warnings: list[str] = []
+    run = _run(
+        "lqr",
+        lambda n: 0.050 if n % 10 == 0 else 0.0,
+        duration_s=5.0,
+        on_status=lambda st: warnings.append(st.health_warning),
+    )
     assert isinstance(run.error, SafetyStop), run.error
+    # what the live display is given: empty while healthy, then the warning
+    assert warnings[0] == "" and "loop falling behind" in warnings[-1]
     assert run.error.kind == "realtime_lost"
     assert run.loop.summary.stop_kind == "realtime_lost"
     kinds = run.rec.kinds()

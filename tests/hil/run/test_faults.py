@@ -27,7 +27,7 @@ from hil.control.design import build_controller
 from hil.control.loop import NON_TRIP_EVENTS, ControlLoop, FrameCollector
 from hil.errors import ConfigError, DisableFailed, ExitCode, exit_code_for
 from hil.rig.backends import axis_configs, sim_params
-from hil.rig.config import load_rig, with_assignments
+from hil.rig.config import load_rig, parse_assignment, with_assignments
 from hil.run import runner
 from hil.run.runner import RunOptions, RunResult, run_once
 from hil.runlog.mcap_read import RunLog, read_run
@@ -52,6 +52,7 @@ from sim_backend.faults import (
 )
 from sim_backend.firmware import CardFirmware
 from sim_backend.stream_node import StreamNode
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 
 RIG = load_rig("single")
 T = RIG.period_s  # 5 ms
@@ -749,7 +750,11 @@ def test_real_time_card_watchdog_when_the_host_cannot_reach_it(
         "burst:t=0.5,n=1000000",
         duration_s=3.0,
         lockstep=False,
-        sets=[("safety.feedback_timeout_periods", 39), ("safety.watchdog_ms", 200)],
+        sets=[
+            ("safety.feedback_timeout_periods", 39),
+            ("safety.watchdog_ms", 200),
+            *(parse_assignment(a) for a in LOOP_HEALTH_OFF),
+        ],
     )
     assert run.exit_code is ExitCode.DISABLE_FAILED, run.result.error
     assert run.cause_code is ExitCode.CARD_TIMEOUT
