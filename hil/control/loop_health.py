@@ -16,7 +16,7 @@ grid, real-time runs only (a lockstep run is never late):
   loop is starved (a CPU hog, a process stopped again and again).
 * ``late_cycles_in_a_row`` cycles in a row, each late or followed by skipped slots,
   trip the run: the loop never catches up. One long stall (a GC, a deschedule) is one
-  late cycle: the card's watchdog bounds that, not this policy.
+  late cycle: the card's watchdog bounds that, and the share counts its slots.
 * At :data:`WARN_FRACTION` of either limit the live display warns, and a
   ``realtime_warning`` event is logged (at most once a window).
 
@@ -37,6 +37,7 @@ __all__ = [
     "REALTIME_LOST",
     "REALTIME_WARNING",
     "WARN_FRACTION",
+    "HealthMixin",
     "LoopHealth",
     "assumes_fixed_period",
     "check_interval",
@@ -293,6 +294,7 @@ class HealthMixin:
             slot = end_slot
         health = self.health
         health.cycle(late_s * 1e6, skipped)
-        if health._newly_warned:
-            self._event(k, t_s, REALTIME_WARNING, health.take_warning())
+        warning = health.take_warning()
+        if warning:
+            self._event(k, t_s, REALTIME_WARNING, warning)
         return slot + 1
