@@ -33,6 +33,19 @@ message of another topic (``/command``, written once the command is on the bus),
 put the compute time back where it is without a client. A held message waits until the
 cycle's next message of another topic, 64 held messages, or :meth:`LiveView.close`.
 
+Clients are capped (``max_clients``, ``--foxglove-clients``, :data:`DEFAULT_MAX_CLIENTS`):
+50 subscribed clients made the loop miss 14-45 % of its deadlines on a 2-core machine
+(issue #19; docs/benchmark.md, "Live view with many clients"), because the SDK's threads
+then need the CPU the loop needs, and each message is copied once a subscriber. foxglove-sdk
+0.30's server has no limit of its own and no hook to refuse a client, so it listens on an
+ephemeral port of the loopback interface, and a front door, a process of its own
+(:mod:`hil.runlog.live_door`, so that forwarding never holds the run's GIL), listens on
+the address asked for and forwards each accepted connection to it; a connection beyond
+the cap is answered ``HTTP/1.1 503`` and closed (a WebSocket client reports the status),
+with a warning in the log. (Handing the messages to the SDK from a thread of the view
+instead of the loop's was tried, and was worse: the loop then waited for the GIL that
+thread held, and missed deadlines even under ``--rt``.)
+
 Channels. The topics the run will write are advertised before the server starts, so a
 client sees them all as soon as it connects. A channel created while a client is
 connected races with that client's subscription in foxglove-sdk 0.30 ("attempted to
@@ -44,6 +57,9 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import select
+import subprocess
+import sys
 import threading
 from collections.abc import Callable, Iterable
 from types import TracebackType
@@ -54,6 +70,7 @@ from hil.runlog.topics import TOPICS, TopicSpec, spec_for
 
 __all__ = [
     "DEFAULT_HOST",
+    "DEFAULT_MAX_CLIENTS",
     "DEFAULT_PORT",
     "HELD_TOPICS",
     "SUBPROTOCOL",
@@ -75,6 +92,15 @@ SUBPROTOCOL: Final = "foxglove.sdk.v1"
 HELD_TOPICS: Final = frozenset({"/feedback", "/controller"})
 """Topics the loop writes between a cycle's feedback and its command: their messages are
 handed to foxglove-sdk with the next message of another topic (module docstring)."""
+
+DEFAULT_MAX_CLIENTS: Final = 4
+"""Clients served at once unless told otherwise (``--foxglove-clients``)."""
+
+MAX_CLIENTS_LIMIT: Final = 64
+"""The most clients ``--foxglove-clients`` accepts."""
+
+DOOR_START_S: Final = 30.0
+"""How long the view waits for its front door (:mod:`hil.runlog.live_door`) to listen, s."""
 
 _MAX_HELD: Final = 64
 """Held messages are handed over anyway once this many wait."""
@@ -141,6 +167,91 @@ class _Subscriptions:
         log.info("live view: client %s unsubscribed from %s", client.id, channel.topic)
 
 
+class _Door:
+    """The front door (:mod:`hil.runlog.live_door`), a process of its own: listens on
+    ``host:port``, forwards up to ``max_clients`` connections at a time to ``target``
+    (foxglove-sdk's server) and answers any more with HTTP 503. A thread here reads its
+    one-line events (it wakes only when a client comes or goes).
+
+    Raises:
+        OSError: the door cannot listen there (its reason), or did not start.
+    """
+
+    def __init__(self, host: str, port: int, target: tuple[str, int], max_clients: int):
+        self._proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "hil.runlog.live_door",
+                host,
+                str(port),
+                target[0],
+                str(target[1]),
+                str(max_clients),
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert self._proc.stdout is not None
+        ready, _, _ = select.select([self._proc.stdout], [], [], DOOR_START_S)
+        first = self._proc.stdout.readline().strip() if ready else ""
+        if not first.startswith("port "):
+            self._stop()
+            raise OSError(first.removeprefix("error ") or "the live view's door did not start")
+        self.port = int(first.split()[1])
+        self._max = max_clients
+        self._lock = threading.Lock()
+        self._now = 0
+        self.served = 0
+        self.refused = 0
+        self._reader = threading.Thread(target=self._read, name="hil-live-door", daemon=True)
+        self._reader.start()
+
+    @property
+    def clients(self) -> int:
+        """Clients connected now."""
+        with self._lock:
+            return self._now
+
+    def _read(self) -> None:
+        assert self._proc.stdout is not None
+        for line in self._proc.stdout:
+            what, _, who = line.strip().partition(" ")
+            with self._lock:
+                if what == "served":
+                    self._now += 1
+                    self.served += 1
+                elif what == "left":
+                    self._now -= 1
+                elif what == "refused":
+                    self.refused += 1
+            if what == "refused":
+                log.warning(
+                    "live view: client %s refused, %d clients already (the cap, "
+                    "--foxglove-clients)",
+                    who,
+                    self._max,
+                )
+
+    def _stop(self) -> None:
+        proc = self._proc
+        try:
+            if proc.stdin is not None:
+                proc.stdin.close()  # the door's signal to end
+            proc.wait(5.0)
+        except (OSError, subprocess.TimeoutExpired):
+            proc.kill()
+            proc.wait()
+
+    def close(self) -> None:
+        """End the door (its connections with it). Idempotent."""
+        if self._proc.returncode is None:
+            self._stop()
+        if self._proc.stdout is not None:
+            self._proc.stdout.close()
+
+
 class LiveView:
     """A Foxglove WebSocket server fed by a :class:`hil.runlog.recording.McapRecorder`.
 
@@ -155,8 +266,11 @@ class LiveView:
         held_topics: topics whose messages wait for the next message of another topic.
         topics: the topics to advertise from the start (the well-known :data:`TOPICS`
             unless told; e.g. :data:`hil.runlog.topics.RUN_TOPICS`).
+        max_clients: clients served at once, 1..:data:`MAX_CLIENTS_LIMIT`; more are
+            refused (HTTP 503).
 
     Raises:
+        ConfigError: ``max_clients`` out of range.
         BackendUnavailable: foxglove-sdk (a dependency of hil) cannot be imported, or
             the server cannot listen there (the port is in use, no such address).
     """
@@ -170,7 +284,12 @@ class LiveView:
         backlog: int = 1024,
         held_topics: frozenset[str] = HELD_TOPICS,
         topics: Iterable[str] = tuple(TOPICS),
+        max_clients: int = DEFAULT_MAX_CLIENTS,
     ) -> None:
+        if not (isinstance(max_clients, int) and 1 <= max_clients <= MAX_CLIENTS_LIMIT):
+            raise ConfigError(
+                f"--foxglove-clients must be an integer 1..{MAX_CLIENTS_LIMIT}, got {max_clients!r}"
+            )
         try:
             import foxglove
         except ImportError as err:
@@ -188,19 +307,28 @@ class LiveView:
         self._senders: dict[str, Callable[[bytes, int], None]] = {}
         for topic in topics:  # before the server: see "Channels" in the module docstring
             self._senders[topic] = self._open_channel(topic, spec_for(topic))
+        inner_host = "::1" if ":" in host else "127.0.0.1"
         try:
             self._server = foxglove.start_server(
                 name=name,
-                host=host,
-                port=port,
+                host=inner_host,
+                port=0,
                 context=self._context,
                 server_listener=cast(Any, self._subscriptions),  # the callbacks it needs
                 message_backlog_size=backlog,
             )
         except Exception as err:  # foxglove.FoxgloveError: the port is taken, no such address
             raise BackendUnavailable(f"cannot serve the live view on {host}:{port}: {err}") from err
+        try:
+            self._door = _Door(host, port, (inner_host, int(self._server.port)), max_clients)
+        except OSError as err:
+            self._server.stop()
+            raise BackendUnavailable(
+                f"cannot serve the live view on {host}:{port}: {err.strerror or err}"
+            ) from err
         self._host = host
-        self._port = int(self._server.port)
+        self._port = self._door.port
+        self.max_clients = max_clients
         log.info("live view on ws://%s:%d (Foxglove WebSocket)", host, self._port)
 
     @property
@@ -218,6 +346,12 @@ class LiveView:
         """``ws://HOST:PORT``, what Foxglove's "Open connection" asks for."""
         host = f"[{self._host}]" if ":" in self._host else self._host
         return f"ws://{host}:{self._port}"
+
+    @property
+    def clients(self) -> tuple[int, int, int]:
+        """Clients connected now, served in all, and refused (beyond the cap)."""
+        door = self._door
+        return door.clients, door.served, door.refused
 
     def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]:
         """The non-blocking send function of ``topic`` (MessageSink); advertises it now if
@@ -292,6 +426,7 @@ class LiveView:
         self._release()
         # The server first: closing a channel while a client is connected unadvertises it
         # and races with that client's subscription.
+        self._door.close()
         self._server.stop()
         for ch in self._channels:
             try:
