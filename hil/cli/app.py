@@ -28,6 +28,7 @@ from hil.cli.common import (
     seed_option,
     set_option,
 )
+from hil.cli.controller import controller_option
 from hil.cli.sim import fault_option, firmware_option
 from hil.errors import ConfigError, ExitCode
 
@@ -130,8 +131,9 @@ def experiment_paper(out_dir: Path, quick: bool, keep_logs: bool) -> None:
 
 
 def _register_subcommands() -> None:
-    from hil.cli import lab, logs, sim, sweep
+    from hil.cli import controller, lab, logs, sim, sweep
 
+    controller.register(cli)
     lab.register(cli)
     logs.register(cli)
     sim.register(cli)
@@ -144,6 +146,14 @@ _register_subcommands()
 def main() -> None:
     """Console-script entry point (errors and exit codes: :class:`hil.cli.common.HilGroup`)."""
     cli.main(prog_name="hil")
+
+
+def _log_name(controller: str | None) -> str:
+    """A controller reference as a file-name part (``dir/pp.py:PolePlacement`` -> ``pp``)."""
+    if not controller:
+        return "run"
+    left = controller.rpartition(":")[0] or controller
+    return Path(left).stem.replace(".", "-") or "run"
 
 
 def _default_log_path(rig: str, controller: str) -> Path:
@@ -160,12 +170,9 @@ def _default_log_path(rig: str, controller: str) -> Path:
     "virtual:NAME, can:IF:CH.",
 )
 @rig_option
-@click.option(
-    "--controller",
-    default="pidnnc",
-    show_default=True,
-    type=click.Choice(["lqr", "pidnnc"]),
-    help="Controller.",
+@controller_option(
+    "the rig's [controller] name, else pidnnc",
+    "Controller: a name, FILE.py:Class or package.module:Class (docs/controllers.md).",
 )
 @duration_option(10.0, "Run length in seconds, up to a day.")
 @click.option(
@@ -245,7 +252,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
 def run(
     backend: str,
     rig_name: str,
-    controller: str,
+    controller: str | None,
     duration_s: float,
     lockstep: bool,
     log_path: Path | None,
@@ -290,7 +297,7 @@ def run(
             controller=controller,
             duration_s=duration_s,
             lockstep=lockstep,
-            log_path=log_path or _default_log_path(Path(rig_name).stem, controller),
+            log_path=log_path or _default_log_path(Path(rig_name).stem, _log_name(controller)),
             initial_angle_rad=initial_angle_rad,
             seed=seed,
             eta=eta,
@@ -337,13 +344,17 @@ def _parse_pulse(text: str) -> dict[str, Any]:
 @rig_option
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def design(rig_name: str, as_json: bool) -> None:
-    """Print the LQR gain K and the matching PIDNNC initial weights."""
+    """Print the LQR gain K and the matching PIDNNC initial weights (and the
+    controllers installed by name)."""
     from hil.control.design import design_report
     from hil.rig.config import load_rig
 
     with errors_to_exit():
         rig = load_rig(rig_name)
         report = design_report(rig)
+        from hil.cli.controller import installed_names
+
+        report["controllers"] = installed_names()
         if as_json:
             click.echo(json.dumps(report, indent=2))
             return
@@ -352,6 +363,7 @@ def design(rig_name: str, as_json: bool) -> None:
         from hil.cli.ui import print_design
 
         print_design(Console(), report)
+        click.echo(f"controllers installed: {', '.join(report['controllers'])}")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from pathlib import Path
 import click
 
 from hil.cli.common import errors_to_exit
+from hil.cli.controller import controller_option
 from hil.errors import ConfigError, ExitCode
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 
@@ -112,11 +113,10 @@ def _g(v: float) -> str:
     help="Re-run the logged controller offline on the logged feedback and check "
     "every command bit for bit (exit 1 on the first divergence).",
 )
-@click.option(
-    "--controller",
-    type=click.Choice(["lqr", "pidnnc"]),
-    default=None,
-    help="Open-loop counterfactual: this controller over the logged feedback.",
+@controller_option(
+    "none",
+    "Open-loop counterfactual: this controller (a name, FILE.py:Class or "
+    "package.module:Class) over the logged feedback.",
 )
 @click.option("--eta", type=float, default=None, help="Counterfactual PIDNNC: fixed eta.")
 @click.option(
@@ -236,7 +236,7 @@ def _counterfactual(
 
     res = counterfactual(runlog, controller, eta=eta, eta_mode=eta_mode, gains=gains)
     out = out_path or Path(runlog.path).with_name(
-        f"{Path(runlog.path).stem}-{controller}-openloop.mcap"
+        f"{Path(runlog.path).stem}-{res.controller.get('type', 'controller')}-openloop.mcap"
     )
     write_counterfactual(runlog, res, out)
     c = res.comparison

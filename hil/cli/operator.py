@@ -64,7 +64,11 @@ def enable_summary(opts: Any, rig: Any) -> list[tuple[str, str]]:
     return [
         ("rig", f"{rig.name} ({rig.kind}, {rig.source})"),
         ("backend", opts.backend),
-        ("controller", f"{opts.controller} (gains {opts.gains})"),
+        (
+            "controller",
+            f"{opts.controller or rig.table('controller').get('name') or 'pidnnc'} "
+            f"(gains {opts.gains})",
+        ),
         ("start", opts.start),
         ("duration", f"{opts.duration_s:g} s"),
         ("rail", f"soft limit ±{rig.rail.soft_limit_m} m, switches ±{rig.rail.limit_switch_m} m"),

@@ -42,3 +42,7 @@ class RunSummary:
     #: disable failed, an EStop was acknowledged), ``unconfirmed`` (neither was: only
     #: the card's watchdog stops it), ``not_enabled`` (no enable was ever sent)
     drive_at_end: str = ""
+    #: controller steps longer than their budget (hil.control.controllers.plugin), and
+    #: the longest step, µs
+    step_overruns: int = 0
+    step_max_us: float = 0.0

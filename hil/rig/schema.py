@@ -220,6 +220,26 @@ RIG_SCHEMA: Final = Table(
             },
             required=False,
         ),
+        "controller": Table(
+            {
+                "name": Text(
+                    required=False,
+                    doc="the controller: a name (`hil run --help` lists them), "
+                    "`FILE.py:Class` (relative to this file) or `package.module:Class`; "
+                    "`--controller` overrides it (docs/controllers.md)",
+                ),
+                "step_budget_us": Num(
+                    1.0,
+                    1.0e6,
+                    "us",
+                    required=False,
+                    doc="a step() longer than this is counted as an overrun "
+                    "(default: the controller's own, else 20 % of `period_s`)",
+                ),
+            },
+            required=False,
+            open_tables=True,
+        ),
         "estimator": Table(
             {
                 "kind": Choice(
@@ -364,6 +384,11 @@ def range_table_markdown() -> str:
             full = f"{name}.{key}" if name else key
             if isinstance(sub, Table):
                 table(sub, full, f"[{full}]")
+                if sub.open_tables:
+                    rows.append(
+                        f"| `[{full}.<name>]` | table | the controller's declared settings "
+                        "| the controller's | docs/controllers.md |"
+                    )
             elif isinstance(sub, Tables):
                 if sub.table is None:
                     sim = "checked by the sim"

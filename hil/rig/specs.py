@@ -211,6 +211,11 @@ class Array:
     required: bool = True
     length_text: str = ""
     doc: str = ""
+    default: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.default is not None:
+            object.__setattr__(self, "required", False)
 
     def bounds(self) -> str:
         """The constraint as text."""
@@ -219,11 +224,14 @@ class Array:
 
 @dataclass(frozen=True)
 class Table:
-    """A TOML table with exactly these ``keys`` (none other)."""
+    """A TOML table with exactly these ``keys`` (none other); with ``open_tables``, also
+    sub-tables of any name, each checked by its owner (``[controller.<name>]``: the
+    controller's declared settings, :func:`hil.rig.validate.check_settings`)."""
 
     keys: Mapping[str, Spec]
     required: bool = True
     doc: str = ""
+    open_tables: bool = False
 
 
 @dataclass(frozen=True)

@@ -109,6 +109,8 @@ class _Walker:
             raise self.fail(label, f"must be a table, got {_show(value)}", path)
         for key in value:
             if key not in spec.keys:
+                if spec.open_tables and isinstance(value[key], Mapping):
+                    continue  # checked by its owner (check_settings)
                 raise self.fail(
                     label, f"has no key {key!r}{suggest(str(key), spec.keys)}", (*path, key)
                 )
@@ -427,3 +429,29 @@ def check_pulse(pulse: Mapping[str, Any], label: str) -> None:
     spec = spec_at(["disturbance", "pulse"])
     assert isinstance(spec, Tables) and spec.table is not None
     _Walker(label)._table(spec.table, pulse, "", ("disturbance", "pulse", 0), "disturbance.pulse")
+
+
+def check_settings(
+    settings: Mapping[str, Spec], table: Any, label: str, source: str, path: tuple[Any, ...]
+) -> dict[str, Any]:
+    """Check a table of settings declared by its owner (a controller's
+    ``[controller.<name>]``) as a rig-file table is checked: an unknown key is an error
+    with a "did you mean", every value of its type, finite and in its range; returns the
+    table with the declared defaults filled in (arrays as lists).
+
+    Raises:
+        RigFileError: the first problem, one line naming ``source``, ``label`` and the key.
+    """
+    w = _Walker(source)
+    spec = Table(dict(settings))
+    w._table(spec, {} if table is None else table, label, path, label.strip("[]"))
+    out: dict[str, Any] = {}
+    for key, sub in settings.items():
+        value = table.get(key) if isinstance(table, Mapping) else None
+        if value is None:
+            value = getattr(sub, "default", None)
+        if isinstance(value, list | tuple):
+            value = list(value)
+        if value is not None:
+            out[key] = value
+    return out

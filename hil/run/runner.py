@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from hil.control.design import build_controller
+from hil.control.controllers.plugin import GuardedController, build, controller_ref
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
 from hil.control.start import StartSequence
 from hil.errors import ConfigError, HilError, Interrupted, NoCard
@@ -33,7 +33,9 @@ class RunOptions:
 
     backend: str = "vcan"
     rig: str = "single"
-    controller: str = "pidnnc"
+    #: a name, ``FILE.py:Class`` or ``package.module:Class``; None: the rig file's
+    #: ``[controller] name``, else ``pidnnc`` (hil.control.controllers.registry)
+    controller: str | None = "pidnnc"
     duration_s: float = 10.0
     lockstep: bool = False
     log_path: Path | None = None
@@ -206,14 +208,7 @@ def run_once(
     # A handover mid-run is bumpless only if the controller's history starts at its first
     # sample (PIDNNC's "paper" history takes e(-1) = 0: a derivative kick).
     overrides = {"history_init": "first-sample"} if start.mode != "now" else None
-    controller = build_controller(
-        opts.controller,
-        rig,
-        eta=opts.eta,
-        eta_mode=opts.eta_mode,
-        gains=opts.gains,
-        overrides=overrides if opts.controller == "pidnnc" else None,
-    )
+    controller = build_for_run(opts, rig, overrides)
     # A recorder that keeps only some topics (``topics``, hil sweep's) needs neither the
     # raw frames collected nor the simulated truth looked up: neither steers the run.
     topics = getattr(recorder, "topics", None)
@@ -288,6 +283,7 @@ def run_once(
         if isinstance(rt_report, RtReport):
             meta["realtime"] = json.dumps(rt_report.to_dict())
         recorder.metadata("run", meta)
+        _declare_internals(recorder, controller)
         if register_stop is not None:
             register_stop(loop.request_stop)
         try:
@@ -296,6 +292,7 @@ def run_once(
             result.error = err if isinstance(err, HilError) else Interrupted(str(err))
         finally:
             result.summary = loop.summary
+            _count_overruns(recorder, loop, controller, opts.lockstep)
             try:
                 backend.close()
             except HilError as err:
@@ -315,3 +312,59 @@ def _log_sim_events(recorder: RunRecorder, backend: Backend, wall0_ns: int) -> N
     for t_s, kind, message in backend.sim_events:
         log_ns = wall0_ns + round(t_s * 1e9)
         recorder.write("/sim/events", log_ns, {"t": t_s, "kind": kind, "message": message})
+
+
+def build_for_run(
+    opts: RunOptions, rig: RigConfig, overrides: Mapping[str, Any] | None = None
+) -> GuardedController:
+    """The run's controller (``opts.controller``, else the rig's ``[controller] name``),
+    guarded (:mod:`hil.control.controllers.plugin`).
+
+    Raises:
+        ConfigError: unresolvable, bad settings, not a Controller.
+    """
+    ref, base_dir, where = controller_ref(rig, opts.controller)
+    return build(
+        ref,
+        rig,
+        base_dir=base_dir,
+        where=where,
+        eta=opts.eta,
+        eta_mode=opts.eta_mode,
+        gains=opts.gains,
+        overrides=overrides,
+    )
+
+
+def _declare_internals(recorder: RunRecorder, controller: GuardedController) -> None:
+    """A controller's own ``/controller`` schema, where it declares one."""
+    props = controller.plugin.internals_schema
+    declare = getattr(recorder, "declare", None)
+    if props and declare is not None:
+        from hil.runlog.topics import controller_spec
+
+        declare("/controller", controller_spec(controller.plugin.name, props))
+
+
+def _count_overruns(
+    recorder: RunRecorder, loop: ControlLoop, controller: GuardedController, lockstep: bool
+) -> None:
+    """The steps longer than their budget: in the summary, and one ``step_overruns``
+    event at the end of a run that had any."""
+    s = loop.summary
+    s.step_overruns = controller.overruns
+    s.step_max_us = controller.max_step_s * 1e6
+    if controller.overruns:
+        t_s = s.cycles * loop.period_s
+        log_ns = round(t_s * 1e9) if lockstep else loop.wall0_ns + round(t_s * 1e9)
+        recorder.write(
+            "/events",
+            log_ns,
+            {
+                "t": t_s,
+                "kind": "step_overruns",
+                "message": f"{controller.overruns} step(s) of {controller.name} took longer "
+                f"than the budget of {controller.budget_s * 1e6:.0f} us "
+                f"(longest {s.step_max_us:.0f} us)",
+            },
+        )

@@ -123,7 +123,9 @@ def counterfactual(
 ) -> CounterfactualResult:
     """Run another controller, open loop, over the logged feedback.
 
-    The controller is built by :func:`hil.control.design.build_controller` for the run's rig;
+    The controller (a name, ``FILE.py:Class`` or ``package.module:Class``) is built by
+    :func:`hil.control.controllers.plugin.build` for the run's rig, its settings from the
+    logged rig's ``[controller.<name>]``;
     the estimator is the run's. Only the feedback cycles the original run accepted are
     used: the replay stops where the safety check of the logged outputs trips.
 
@@ -131,11 +133,12 @@ def counterfactual(
         RunLogError: a ``hil sim`` log; the log lacks the metadata or feedback.
         ConfigError: invalid controller settings or rig.
     """
-    from hil.control.design import build_controller  # control's import is slow; only when needed
+    # control's import is slow; only when needed
+    from hil.control.controllers.plugin import build
 
     require_host_log(runlog, "hil replay --controller")
     rig = rig_from_log(runlog)
-    controller = build_controller(controller_name, rig, eta=eta, eta_mode=eta_mode, gains=gains)
+    controller = build(controller_name, rig, eta=eta, eta_mode=eta_mode, gains=gains)
     estimator = estimator_from_log(runlog, rig)
     feedback = runlog.topic("/feedback")
     if not feedback:

@@ -76,12 +76,19 @@ def rig_from_log(runlog: RunLog) -> RigConfig:
     return rig
 
 
-def controller_from_description(desc: Mapping[str, Any]) -> Controller:
-    """Rebuild a controller from its ``describe()`` output.
+def controller_from_description(
+    desc: Mapping[str, Any], rig: RigConfig | None = None
+) -> Controller:
+    """Rebuild a controller from its ``describe()`` output (a plug-in's, with its
+    ``plugin`` record, on ``rig``: :func:`hil.control.controllers.plugin.rebuild`).
 
     Raises:
         ConfigError: unknown ``type`` or an invalid description.
     """
+    if "plugin" in desc and rig is not None:
+        from hil.control.controllers.plugin import rebuild
+
+        return rebuild(desc, rig)
     kind = desc.get("type")
     if kind == "lqr":
         return LqrController.from_describe(dict(desc))
@@ -100,7 +107,7 @@ def controller_from_log(runlog: RunLog) -> Controller:
     desc = _required(run_metadata(runlog), "controller", runlog)
     if not isinstance(desc, Mapping):
         raise RunLogError(f"{runlog.path}: metadata 'controller' is not an object")
-    return controller_from_description(desc)
+    return controller_from_description(desc, rig_from_log(runlog) if "plugin" in desc else None)
 
 
 def estimator_from_log(runlog: RunLog, rig: RigConfig) -> StateEstimator:

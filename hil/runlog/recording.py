@@ -251,6 +251,7 @@ class McapRecorder:
             str, tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]
         ] = {}
         self._sinks = tuple(sinks)
+        self._declared: dict[str, TopicSpec] = {}
         self._message_count = 0
         self._flush_count = 0
         self._closed = False
@@ -320,10 +321,21 @@ class McapRecorder:
 
     # -- writing ----------------------------------------------------------------------
 
+    def declare(self, topic: str, spec: TopicSpec) -> None:
+        """Use ``spec`` as the schema of ``topic`` (a controller's own ``/controller``
+        schema); before the topic's first message.
+
+        Raises:
+            ValueError: the topic was already written.
+        """
+        if topic in self._channels:
+            raise ValueError(f"{topic} already has a schema in {self._path}")
+        self._declared[topic] = spec
+
     def _channel_for(
         self, topic: str
     ) -> tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]:
-        spec = spec_for(topic)
+        spec = self._declared.get(topic) or spec_for(topic)
         if topic not in TOPICS:
             logger.debug("topic %s is not in TOPICS; using the free-form schema", topic)
         schema = foxglove.Schema(

@@ -53,6 +53,7 @@ __all__ = [
     "TOPICS",
     "WEIGHT_ROWS",
     "LogLevel",
+    "controller_spec",
     "Shaper",
     "TopicSpec",
     "event_level",
@@ -368,6 +369,19 @@ RUN_TOPICS: Final = (
 
 SIM_TOPICS: Final = ("/sim/truth", "/sim/command", "/sim/events", "/events")
 """The topics ``hil sim`` writes."""
+
+def controller_spec(name: str, properties: Mapping[str, Any]) -> TopicSpec:
+    """``/controller``'s schema for a controller that declares the fields of its internals
+    (``internals_schema``, docs/controllers.md): ``k``, ``t`` and those."""
+    return TopicSpec(
+        f"hil.Controller.{name}",
+        _object_schema(
+            f"Controller internals ({name})",
+            {"k": _INT, "t": _num("cycle time, s"), **properties},
+            ("k",),
+        ),
+    )
+
 
 GENERIC_SCHEMA: Final = TopicSpec("hil.Object", _object_schema("Free-form object", {}))
 """Schema used for a topic that is not in :data:`TOPICS`."""
