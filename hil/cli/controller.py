@@ -119,7 +119,9 @@ def template(name: str, file_name: str) -> tuple[str, str]:
     if keyword.iskeyword(cls):
         cls += "Controller"
     title = name.replace("-", " ").replace("_", " ")
-    return cls, _TEMPLATE.format(title=title, file=file_name, cls=cls, name=name.lower())
+    return cls, _TEMPLATE.format(
+        title=title, file=file_name, cls=cls, name=name.lower().replace("-", "_")
+    )
 
 
 @click.group("controller")

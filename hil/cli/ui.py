@@ -105,6 +105,11 @@ def print_summary(console: Console, result: Any) -> None:
         table.add_row("bus errors", str(s.bus_errors))
     table.add_row("compute median / p99", f"{s.compute_median_us:.1f} / {s.compute_p99_us:.1f} µs")
     table.add_row("saturated cycles", str(s.saturated_cycles))
+    if getattr(s, "step_overruns", 0):
+        table.add_row(
+            "controller steps over budget",
+            f"{s.step_overruns} (longest {s.step_max_us:.0f} µs)",
+        )
     if s.eta_mode == "adaptive" and s.eta_bound_cycles:
         share = 100.0 * s.eta_capped_cycles / s.eta_bound_cycles
         table.add_row(

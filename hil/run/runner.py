@@ -292,7 +292,7 @@ def run_once(
             result.error = err if isinstance(err, HilError) else Interrupted(str(err))
         finally:
             result.summary = loop.summary
-            _count_overruns(recorder, loop, controller, opts.lockstep)
+            _count_overruns(recorder, loop, controller)
             try:
                 backend.close()
             except HilError as err:
@@ -347,24 +347,20 @@ def _declare_internals(recorder: RunRecorder, controller: GuardedController) -> 
 
 
 def _count_overruns(
-    recorder: RunRecorder, loop: ControlLoop, controller: GuardedController, lockstep: bool
+    recorder: RunRecorder, loop: ControlLoop, controller: GuardedController
 ) -> None:
-    """The steps longer than their budget: in the summary, and one ``step_overruns``
-    event at the end of a run that had any."""
+    """The steps longer than their budget: in the summary, and in the log as the metadata
+    record ``controller_timing`` (``step_overruns``, ``step_max_us``, ``step_budget_us``),
+    written at the end of every run, lockstep ones too (whose count is only a look at
+    the host's speed: a lockstep run has no deadline)."""
     s = loop.summary
     s.step_overruns = controller.overruns
     s.step_max_us = controller.max_step_s * 1e6
-    if controller.overruns:
-        t_s = s.cycles * loop.period_s
-        log_ns = round(t_s * 1e9) if lockstep else loop.wall0_ns + round(t_s * 1e9)
-        recorder.write(
-            "/events",
-            log_ns,
-            {
-                "t": t_s,
-                "kind": "step_overruns",
-                "message": f"{controller.overruns} step(s) of {controller.name} took longer "
-                f"than the budget of {controller.budget_s * 1e6:.0f} us "
-                f"(longest {s.step_max_us:.0f} us)",
-            },
-        )
+    recorder.metadata(
+        "controller_timing",
+        {
+            "step_overruns": json.dumps(controller.overruns),
+            "step_max_us": json.dumps(round(s.step_max_us, 3)),
+            "step_budget_us": json.dumps(round(controller.budget_s * 1e6, 3)),
+        },
+    )

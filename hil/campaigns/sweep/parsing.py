@@ -31,6 +31,7 @@ from hil.campaigns.sweep.campaign import (
     resolve,
     run_pulses,
 )
+from hil.campaigns.sweep.controllers import prepare_controller
 from hil.campaigns.sweep.sampling import (
     DISTRIBUTIONS,
     INT_PARAMETER_MAX,
@@ -135,10 +136,12 @@ def _parse_parameter(
         raise ConfigError(f"{where}: missing 'name'")
     where = f"{where} ({name})"
     check_column_name(name, where)
-    if name.startswith("controller.") and name not in CONTROLLER_OPTIONS:
+    # controller.NAME.KEY: a setting of the campaign's controller (a rig path)
+    if name.startswith("controller.") and name not in CONTROLLER_OPTIONS and name.count(".") < 2:
         raise ConfigError(
-            f"{where}: controller parameters are {', '.join(CONTROLLER_OPTIONS)}; other "
-            "PIDNNC settings are rig paths (pidnnc.KEY)"
+            f"{where}: controller parameters are {', '.join(CONTROLLER_OPTIONS)} and "
+            "controller.NAME.KEY (a setting of the controller); other PIDNNC settings are "
+            "rig paths (pidnnc.KEY)"
         )
     if name.startswith("disturbance.") and not is_rig_path(name) and not has_pulse:
         raise ConfigError(f"{where}: varies the pulse, but the campaign has no [disturbance]")
@@ -368,6 +371,10 @@ def parse_campaign(
         # plant.* tests robustness instead of redesigning for every sample.
         rig_doc["model"] = json.loads(json.dumps(rig_doc["plant"]))
 
+    controller = prepare_controller(
+        checks.string(base, "controller", wb, "pidnnc"), rig_doc, base_dir
+    )
+
     set_table = doc.get("set", {})
     if not isinstance(set_table, Mapping):
         raise ConfigError(f"{source}: [set] must be a table")
@@ -460,7 +467,7 @@ def parse_campaign(
         seed=seed,
         rig_label=rig_label,
         rig_json=json.dumps(rig_doc, sort_keys=True),
-        controller=checks.string(base, "controller", wb, "pidnnc"),
+        controller=controller,
         gains=checks.string(base, "gains", wb, "designed"),
         eta=eta,
         eta_mode=eta_mode,
@@ -503,7 +510,7 @@ def load_campaign(path: str | os.PathLike[str]) -> Campaign:
 
 def _dry_run(campaign: Campaign, run_id: int) -> None:
     """Configure (not run) one run: rig, sim parameters, pulse and controller."""
-    from hil.control.design import build_controller
+    from hil.control.controllers.plugin import build
     from hil.rig.backends import sim_params
 
     spec = campaign.run_spec(run_id)
@@ -513,9 +520,7 @@ def _dry_run(campaign: Campaign, run_id: int) -> None:
         sim_params(rig)
         run_pulses(campaign, spec)
         s = campaign.run_settings(spec)
-        build_controller(
-            s["controller"], rig, eta=s["eta"], eta_mode=s["eta_mode"], gains=s["gains"]
-        )
+        build(s["controller"], rig, eta=s["eta"], eta_mode=s["eta_mode"], gains=s["gains"])
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from err
     except (ValueError, TypeError) as err:

@@ -5,7 +5,7 @@ A plug-in is a *factory* (a class, or a function) found by
 :func:`hil.control.controllers.registry.resolve`, with these attributes (all optional
 but ``name``)::
 
-    name = "pole-placement"          # its settings table [controller.pole-placement]
+    name = "pole_placement"          # its settings table [controller.pole_placement]
     settings = {"speed": Num(0.1, 10.0, default=1.0, doc="...")}   # hil.rig.specs
     internals_schema = {"x_hat": {"type": "array", "items": {"type": "number"}}}
     step_budget_s = 0.0005           # a step() longer than this is an overrun
@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import time
 import traceback
 from collections.abc import Callable, Mapping
@@ -67,6 +68,8 @@ log = logging.getLogger(__name__)
 CONTROLLER_ERROR: Final = "controller_error"
 #: A step's budget, unless the controller or ``[controller] step_budget_us`` says.
 DEFAULT_BUDGET_FRACTION: Final = 0.2
+#: A controller's name: its settings table, a campaign's column (no '-', no '.').
+_NAME: Final = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
 #: ``/controller`` keys the loop writes itself.
 RESERVED_INTERNALS: Final = frozenset({"k", "t"})
 
@@ -172,8 +175,11 @@ class Plugin:
         if not callable(f):
             raise ConfigError(f"{where}: {res.ref} is not a class or function")
         name = getattr(f, "name", None)
-        if not isinstance(name, str) or not name.strip():
-            raise ConfigError(f"{where}: {res.ref} has no `name` (a string: its settings table)")
+        if not isinstance(name, str) or not _NAME.fullmatch(name):
+            raise ConfigError(
+                f"{where}: {res.ref}.name must be a string of letters, digits and '_', "
+                f"starting with a letter (its settings table [controller.<name>]), got {name!r}"
+            )
         settings = getattr(f, "settings", {}) or {}
         if not isinstance(settings, Mapping) or not all(
             isinstance(s, Num | Choice | Text | NodeSet | Array) for s in settings.values()
@@ -191,7 +197,7 @@ class Plugin:
             isinstance(budget, int | float) and math.isfinite(budget) and budget > 0
         ):
             raise ConfigError(f"{where}: {res.ref}.step_budget_s must be a number > 0 s")
-        return cls(res, name.strip(), dict(settings), dict(schema), budget)
+        return cls(res, name, dict(settings), dict(schema), budget)
 
 
 def internals_schema_problems(properties: Any, where: str = "") -> list[str]:
@@ -220,15 +226,18 @@ def internals_schema_problems(properties: Any, where: str = "") -> list[str]:
             elif item not in ("number", "integer", "boolean", "string"):
                 out.append(f"{path}: array items need one scalar or object type, got {item!r}")
         else:
-            out.append(f"{path}: needs one type (number, integer, string, boolean, "
-                       f"object, array), got {kind!r}")
+            out.append(
+                f"{path}: needs one type (number, integer, string, boolean, "
+                f"object, array), got {kind!r}"
+            )
     return out
 
 
 def _last_line(err: BaseException) -> str:
     """The last line of the traceback, with where in the controller's code it came from."""
     text = traceback.format_exception_only(type(err), err)[-1].strip()
-    frames = traceback.extract_tb(err.__traceback__)
+    # the controller's own frames (the call from here is not one)
+    frames = [f for f in traceback.extract_tb(err.__traceback__) if f.filename != __file__]
     if frames:
         fr = frames[-1]
         text += f" ({Path(fr.filename).name}:{fr.lineno} in {fr.name})"
@@ -245,8 +254,9 @@ class GuardedController:
         on_overrun: called ``(k, step_s)`` at each overrun (a loop-health policy).
     """
 
-    def __init__(self, inner: Controller, plugin: Plugin, settings: Mapping[str, Any],
-                 budget_s: float) -> None:
+    def __init__(
+        self, inner: Controller, plugin: Plugin, settings: Mapping[str, Any], budget_s: float
+    ) -> None:
         self.inner = inner
         self.plugin = plugin
         self.settings = dict(settings)
@@ -257,6 +267,10 @@ class GuardedController:
         self.on_overrun: Callable[[int, float], None] | None = None
         self._step = inner.step
         self._checked = False
+        # hil's own controllers' internals are JSON by construction; anyone else's are
+        # looked at every cycle (a shallow walk, ~0.1 µs a value), so that a bad one is a
+        # trip, not an error of the recorder's
+        self._check_every = not plugin.builtin
 
     def _fail(self, what: str, err: BaseException) -> SafetyStop:
         return SafetyStop(CONTROLLER_ERROR, f"{self.name}: {what}: {_last_line(err)}")
@@ -296,14 +310,19 @@ class GuardedController:
             self._check_output(out, meas.k)
         if not self._checked:
             self._check_internals(out, meas.k)
+        elif self._check_every:
+            bad = _not_json(out.internals)
+            if bad is not None:
+                raise SafetyStop(
+                    CONTROLLER_ERROR, f"{self.name}: internals at k={meas.k} are not JSON: {bad}"
+                )
         return out
 
     def _check_output(self, out: Any, k: int) -> None:
         if not isinstance(out, ControlOutput):
             raise SafetyStop(
                 CONTROLLER_ERROR,
-                f"{self.name}: step() at k={k} returned {type(out).__name__}, "
-                "not a ControlOutput",
+                f"{self.name}: step() at k={k} returned {type(out).__name__}, not a ControlOutput",
             )
         u = out.u
         if isinstance(u, bool) or not isinstance(u, int | float | np.floating | np.integer):
@@ -323,6 +342,11 @@ class GuardedController:
                 CONTROLLER_ERROR,
                 f"{self.name}: internals may not use the key(s) {', '.join(sorted(clash))} "
                 "(the loop writes k and t)",
+            )
+        bad = _not_json(internals)
+        if bad is not None:
+            raise SafetyStop(
+                CONTROLLER_ERROR, f"{self.name}: internals at k={k} are not JSON: {bad}"
             )
         try:
             json.dumps(internals, default=_numpy_json)
@@ -348,6 +372,40 @@ class GuardedController:
         return d
 
 
+_SCALARS: Final = (float, int, str, bool, type(None))
+
+
+def _not_json(value: Any, depth: int = 0) -> str | None:
+    """What in ``value`` JSON cannot hold (None: nothing): scalars, lists, tuples, dicts
+    with string keys, numpy arrays and scalars."""
+    cls = value.__class__
+    if cls in _SCALARS:
+        return None
+    if depth > 32:
+        return "nested deeper than 32"
+    if cls is list or cls is tuple:
+        for item in value:
+            if item.__class__ not in _SCALARS:
+                bad = _not_json(item, depth + 1)
+                if bad is not None:
+                    return bad
+        return None
+    if isinstance(value, dict):
+        for key, item in value.items():
+            if not isinstance(key, str):
+                return f"a key of type {type(key).__name__}"
+            if item.__class__ not in _SCALARS:
+                bad = _not_json(item, depth + 1)
+                if bad is not None:
+                    return f"{key}: {bad}"
+        return None
+    if isinstance(value, np.ndarray):
+        return None if value.dtype.kind in "biuf" else f"an array of {value.dtype}"
+    if isinstance(value, np.generic):
+        return None if value.dtype.kind in "biuf" else f"a numpy {value.dtype}"
+    return f"a value of type {cls.__name__}"
+
+
 def _numpy_json(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
@@ -371,7 +429,10 @@ def controller_ref(rig: RigConfig, cli: str | None) -> tuple[str, Path | None, s
 
 
 def _cli_settings(
-    plugin: Plugin, eta: float | None, eta_mode: str | None, gains: str | None,
+    plugin: Plugin,
+    eta: float | None,
+    eta_mode: str | None,
+    gains: str | None,
     overrides: Mapping[str, Any] | None,
 ) -> dict[str, Any]:
     """``--eta``, ``--eta-mode``, ``--gains`` and the run's own overrides as settings, for
@@ -380,8 +441,9 @@ def _cli_settings(
     for key, value in (("eta", eta), ("eta_mode", eta_mode)):
         if value is not None:
             if key not in plugin.settings:
-                raise ConfigError(f"--eta and --eta-mode apply to --controller pidnnc only, "
-                                  f"not {plugin.name}")
+                raise ConfigError(
+                    f"--eta and --eta-mode apply to --controller pidnnc only, not {plugin.name}"
+                )
             out[key] = value
     if gains is not None and "gains" in plugin.settings:
         out["gains"] = gains
@@ -422,15 +484,18 @@ def build(
         table = ctl.get(plugin.name, {})
     merged = {**dict(table or {}), **_cli_settings(plugin, eta, eta_mode, gains, overrides)}
     label = f"[controller.{plugin.name}]"
-    checked = check_settings(plugin.settings, merged, label, rig.source,
-                             ("controller", plugin.name))
+    checked = check_settings(
+        plugin.settings, merged, label, rig.source, ("controller", plugin.name)
+    )
     model = DesignModel.for_rig(rig)
     try:
         inner = plugin.resolved.factory(model, dict(checked))
     except HilError:
         raise
     except Exception as err:  # the user's constructor: one line, exit 2
-        raise ConfigError(f"{where}: building {plugin.resolved.ref}: {_last_line(err)}") from err
+        raise ConfigError(
+            f"{where}: {plugin.resolved.ref}(model, settings) failed: {_last_line(err)}"
+        ) from err
     if not isinstance(inner, Controller):
         missing = [a for a in ("name", "reset", "step", "describe") if not hasattr(inner, a)]
         raise ConfigError(
@@ -459,12 +524,18 @@ def rebuild(desc: Mapping[str, Any], rig: RigConfig) -> GuardedController:
     if not isinstance(rec, Mapping) or not isinstance(rec.get("ref"), str):
         raise ConfigError("the logged controller has no plug-in record to rebuild it from")
     settings = rec.get("settings")
-    ctl = build(rec["ref"], rig, where="the logged controller",
-                settings=settings if isinstance(settings, Mapping) else {})
+    ctl = build(
+        rec["ref"],
+        rig,
+        where="the logged controller",
+        settings=settings if isinstance(settings, Mapping) else {},
+    )
     sha = rec.get("sha256")
     if sha and ctl.plugin.resolved.sha256 not in (None, sha):
         log.warning(
             "%s changed since the run (SHA-256 %s..., logged %s...)",
-            ctl.plugin.resolved.ref, str(ctl.plugin.resolved.sha256)[:12], str(sha)[:12],
+            ctl.plugin.resolved.ref,
+            str(ctl.plugin.resolved.sha256)[:12],
+            str(sha)[:12],
         )
     return ctl

@@ -116,7 +116,8 @@ def test_sim_checks_like_run(tmp_path: Path, args: list[str], needle: str) -> No
             ["No such option '--bogus'", "Did you mean '--log'?", "hil run --help"],
         ),
         (["nope"], ["No such command 'nope'"]),
-        (["run", "--controller", "pid"], ["'--controller'", "'lqr', 'pidnnc'"]),
+        # a controller is a name, FILE.py:Class or module:Class (docs/controllers.md)
+        (["run", "--controller", "pid"], ["--controller", "did you mean 'pidnnc'", "lqr"]),
         (["run", "--duration", "abc"], ["'--duration'", "'abc' is not a valid float"]),
         (["sim", "--transport", "pty0"], ["'--transport'"]),
     ],
