@@ -15,7 +15,7 @@ poles of ``Ad - Bd K`` at ``z_i = exp(s_i T)`` with ``s_i = -speed_radps * sprea
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.signal import place_poles
@@ -27,12 +27,12 @@ class PolePlacement:
     """``u = -K x_hat`` with K placing the discrete closed-loop poles."""
 
     name = "pole_placement"
-    settings = {
+    settings: ClassVar = {
         "speed_radps": Num(
             0.5, 30.0, "rad/s", default=3.0, doc="the slowest closed-loop pole, -speed_radps"
         ),
     }
-    internals_schema = {
+    internals_schema: ClassVar = {
         "x_hat": {"type": "array", "items": {"type": "number"}, "description": "state, SI"},
         "u_raw": {"type": "number", "description": "-K x_hat, m/s^2"},
     }

@@ -60,7 +60,7 @@ LQR design: it balances the preset rigs. Change ``step`` (and ``__init__``) to y
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -73,11 +73,11 @@ class {cls}:
     #: the settings table [controller.{name}] of the rig file
     name = "{name}"
     #: its keys, each with its type, range and default (checked when the rig is read)
-    settings = {{
+    settings: ClassVar = {{
         "gain_scale": Num(0.0, 10.0, default=1.0, doc="multiplies the LQR gain"),
     }}
     #: the fields of its internals on /controller (Foxglove plots them)
-    internals_schema = {{
+    internals_schema: ClassVar = {{
         "x_hat": {{"type": "array", "items": {{"type": "number"}}, "description": "state, SI"}},
         "u_raw": {{"type": "number", "description": "-K x_hat, m/s^2"}},
     }}

@@ -370,6 +370,7 @@ RUN_TOPICS: Final = (
 SIM_TOPICS: Final = ("/sim/truth", "/sim/command", "/sim/events", "/events")
 """The topics ``hil sim`` writes."""
 
+
 def controller_spec(name: str, properties: Mapping[str, Any]) -> TopicSpec:
     """``/controller``'s schema for a controller that declares the fields of its internals
     (``internals_schema``, docs/controllers.md): ``k``, ``t`` and those."""

@@ -222,7 +222,7 @@ def internals_schema_problems(properties: Any, where: str = "") -> list[str]:
             items = sub.get("items")
             item = items.get("type") if isinstance(items, Mapping) else None
             if item == "object":
-                out += internals_schema_problems(items.get("properties"), path)  # type: ignore[union-attr]
+                out += internals_schema_problems(items.get("properties"), path)
             elif item not in ("number", "integer", "boolean", "string"):
                 out.append(f"{path}: array items need one scalar or object type, got {item!r}")
         else:
