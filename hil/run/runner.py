@@ -323,17 +323,26 @@ def build_for_run(
     Raises:
         ConfigError: unresolvable, bad settings, not a Controller.
     """
+    from hil.rig.specs import RigFileError
+
     ref, base_dir, where = controller_ref(rig, opts.controller)
-    return build(
-        ref,
-        rig,
-        base_dir=base_dir,
-        where=where,
-        eta=opts.eta,
-        eta_mode=opts.eta_mode,
-        gains=opts.gains,
-        overrides=overrides,
-    )
+    try:
+        return build(
+            ref,
+            rig,
+            base_dir=base_dir,
+            where=where,
+            eta=opts.eta,
+            eta_mode=opts.eta_mode,
+            gains=opts.gains,
+            overrides=overrides,
+        )
+    except RigFileError as err:  # a setting: name the --set that made it, if one did
+        for path, _value in reversed(opts.assignments):
+            parts = tuple(path.split("."))
+            if any(tuple(map(str, p))[: len(parts)] == parts[: len(p)] for p in err.paths):
+                raise ConfigError(err.text(f"--set {path}")) from err
+        raise
 
 
 def _declare_internals(recorder: RunRecorder, controller: GuardedController) -> None:

@@ -247,6 +247,11 @@ def controller_summary(desc: Mapping[str, Any]) -> str:
             f"pidnnc '{desc.get('name', 'pidnnc')}', nodes {nodes}, {eta}, "
             f"history {desc.get('history_init')}"
         )
+    plugin = desc.get("plugin")
+    if isinstance(plugin, Mapping) and isinstance(plugin.get("ref"), str):
+        settings = plugin.get("settings")
+        shown = ", ".join(f"{k} = {v!r}" for k, v in settings.items()) if settings else ""
+        return f"{kind} ({plugin['ref']}){f', {shown}' if shown else ''}"
     return "unknown" if not desc else f"{kind!r}"
 
 

@@ -391,3 +391,8 @@ def test_the_docs_example_balances_both_rigs_and_verifies(tmp_path: Path) -> Non
         desc = log.run_config()["controller"]
         assert desc["type"] == "pole_placement" and desc["speed_radps"] == 3.0
         assert verify(log).ok
+
+
+def test_the_docs_page_shows_the_example_file_as_it_is() -> None:
+    page = (REPO / "docs" / "controllers.md").read_text()
+    assert f"```python\n{EXAMPLE.read_text()}```" in page
