@@ -13,7 +13,7 @@ import json
 import math
 import os
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, MutableMapping
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,6 @@ from hil.campaigns.sweep.campaign import (
     resolve,
     run_pulses,
 )
-from hil.campaigns.sweep.controllers import prepare_controller
 from hil.campaigns.sweep.sampling import (
     DISTRIBUTIONS,
     INT_PARAMETER_MAX,
@@ -371,7 +370,7 @@ def parse_campaign(
         # plant.* tests robustness instead of redesigning for every sample.
         rig_doc["model"] = json.loads(json.dumps(rig_doc["plant"]))
 
-    controller = prepare_controller(
+    controller = _prepare_controller(
         checks.string(base, "controller", wb, "pidnnc"), rig_doc, base_dir
     )
 
@@ -486,6 +485,34 @@ def parse_campaign(
     )
     _dry_run(campaign, 0)
     return campaign
+
+
+def _prepare_controller(ref: str, rig_doc: MutableMapping[str, Any], base_dir: Path | None) -> str:
+    """A controller of one's own (``[base] controller = "FILE.py:Class"``): its
+    reference made absolute (every worker loads it by that path), after adding its
+    declared settings' defaults to ``rig_doc``'s ``[controller.<name>]`` (keys already
+    there are kept), so that ``[[parameter]]`` and ``[set]`` vary them as
+    ``controller.<name>.<key>`` like any other rig value.
+
+    Raises:
+        ConfigError: the controller cannot be resolved (one line).
+    """
+    from hil.control.controllers.plugin import Plugin
+
+    plugin = Plugin.load(ref, base_dir=base_dir, where="[base] controller")
+    if plugin.builtin:
+        return ref  # their settings are [base]'s gains, eta and eta_mode, as before
+    ref = plugin.resolved.ref
+    table = rig_doc.setdefault("controller", {}).setdefault(plugin.name, {})
+    for key, spec in plugin.settings.items():
+        value = getattr(spec, "default", None)
+        if value is not None and key not in table:
+            table[key] = list(value) if isinstance(value, tuple) else value
+    if not table:
+        del rig_doc["controller"][plugin.name]
+        if not rig_doc["controller"]:
+            del rig_doc["controller"]
+    return ref
 
 
 def load_campaign(path: str | os.PathLike[str]) -> Campaign:

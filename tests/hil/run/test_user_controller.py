@@ -396,3 +396,16 @@ def test_the_docs_example_balances_both_rigs_and_verifies(tmp_path: Path) -> Non
 def test_the_docs_page_shows_the_example_file_as_it_is() -> None:
     page = (REPO / "docs" / "controllers.md").read_text()
     assert f"```python\n{EXAMPLE.read_text()}```" in page
+
+
+def test_it_takes_over_a_caught_pendulum_like_the_builtins(user_dir: Path) -> None:
+    """``--start catch``: the drive off until the scripted operator has raised the
+    pendulum into the capture window, then the user's controller, reset, balances it."""
+    res = _run(user_dir, "catch.mcap", duration=9.0, start="catch")
+    assert res.error is None, res.error
+    phases = [e for e in res.summary.events if e["kind"] == "phase"]
+    assert [p["message"].split(":")[0] for p in phases] == ["waiting", "balance"]
+    t_balance = phases[-1]["t"]
+    log = read_run(user_dir / "catch.mcap")
+    late = [m for m in log.topic("/feedback") if m["t"] >= t_balance + 2.0]
+    assert late and all(abs(m["y"][1]) < 0.02 for m in late)
