@@ -175,7 +175,7 @@ def test_the_design_model_is_the_rigs() -> None:
     rig = load_rig("double")
     model = DesignModel.for_rig(rig)
     a, b = design_matrices(rig)
-    assert np.array_equal(model.A, a) and model.B.shape == (6, 1)
+    assert np.array_equal(model.A, a) and np.array_equal(model.B, np.reshape(b, (6, 1)))
     assert model.period_s == rig.period_s and model.kind == "double"
     assert model.state_names[:2] == ("x", "xdot")
     assert model.lqr().gains == lqr_design(rig).gains
