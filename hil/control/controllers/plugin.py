@@ -358,9 +358,18 @@ class GuardedController:
         """The controller's own description; for a plug-in that is not hil's, with
         ``type`` (its name, unless it gives one) and ``plugin``: how to build it again
         (reference, settings, the file's SHA-256), which ``hil replay`` uses."""
-        d = dict(self.inner.describe())
+        try:
+            d = dict(self.inner.describe())
+        except HilError:
+            raise
+        except Exception as err:  # before the run: a configuration error, exit 2
+            raise ConfigError(f"{self.name}: describe() raised: {_last_line(err)}") from err
         if self.plugin.builtin:
             return d
+        try:  # numpy values as lists and floats, as the run's metadata stores them
+            d = json.loads(json.dumps(d, default=_numpy_json))
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{self.name}: describe() is not JSON: {err}") from err
         d.setdefault("type", self.plugin.name)
         d["plugin"] = {
             "ref": self.plugin.resolved.ref,
@@ -509,7 +518,12 @@ def build(
         budget_s = float(plugin.step_budget_s)
     else:
         budget_s = DEFAULT_BUDGET_FRACTION * rig.period_s
-    return GuardedController(inner, plugin, checked, budget_s)
+    ctl = GuardedController(inner, plugin, checked, budget_s)
+    try:  # logged with the run: it must be JSON, and is checked before anything starts
+        json.dumps(ctl.describe(), default=_numpy_json)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{where}: {plugin.resolved.ref}.describe() is not JSON: {err}") from err
+    return ctl
 
 
 def rebuild(desc: Mapping[str, Any], rig: RigConfig) -> GuardedController:

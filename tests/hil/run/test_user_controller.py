@@ -87,7 +87,7 @@ class Mine:
         return ControlOutput(u, {"x_hat": meas.x_hat.tolist(), "u_lqr": u, "mode": self.mode})
 
     def describe(self):
-        return {"type": self.name, "K": self.K.tolist(), **self.settings}
+        return {"type": self.name, "K": self.K, **self.settings}  # numpy: logged as a list
 """
 
 
@@ -261,6 +261,13 @@ def test_its_settings_are_checked_like_every_other(
             "class Mine:\n    name = 'mine'\n    def __init__(self, m, s):\n        1 / 0\n",
             "bad.py:Mine",
             "ZeroDivisionError",
+        ),
+        (
+            "class Mine:\n    name = 'mine'\n    def __init__(self, m, s):\n        pass\n"
+            "    def reset(self):\n        pass\n    def step(self, meas):\n        pass\n"
+            "    def describe(self):\n        return {'f': open}\n",
+            "bad.py:Mine",
+            "describe() is not JSON",
         ),
         (
             "class Mine:\n    name = 'mine'\n    internals_schema = {'w': {'type': 'array',"
