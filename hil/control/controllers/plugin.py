@@ -489,8 +489,8 @@ def build(
     plugin = Plugin.load(ref, base_dir=base_dir, where=where)
     table: Any = settings
     if table is None:
-        ctl = rig.table("controller")
-        table = ctl.get(plugin.name, {})
+        tables = rig.table("controller")
+        table = tables.get(plugin.name, {})
     merged = {**dict(table or {}), **_cli_settings(plugin, eta, eta_mode, gains, overrides)}
     label = f"[controller.{plugin.name}]"
     checked = check_settings(
