@@ -416,3 +416,17 @@ def test_it_takes_over_a_caught_pendulum_like_the_builtins(user_dir: Path) -> No
     log = read_run(user_dir / "catch.mcap")
     late = [m for m in log.topic("/feedback") if m["t"] >= t_balance + 2.0]
     assert late and all(abs(m["y"][1]) < 0.02 for m in late)
+
+
+def test_foxglove_s_own_mcap_reader_opens_its_log(user_dir: Path) -> None:
+    """Foxglove's TypeScript MCAP reader (tests/js) reads the run of a user's controller
+    as the Python reader does, its ``/controller`` under the controller's schema."""
+    from tests.hil.runlog import test_mcap_js as js
+
+    if js.NODE is None or not (js.JS / "node_modules" / "@mcap" / "core").is_dir():
+        pytest.skip("needs node and Foxglove's MCAP readers: npm ci --prefix tests/js")
+    assert _run(user_dir, "js.mcap", duration=1.0).error is None
+    got = js._read_js(user_dir / "js.mcap")
+    assert got["mode"] == "indexed"
+    assert got["topics"]["/controller"]["schema"] == "hil.Controller.mine"
+    js._assert_same(got, js._read_python(user_dir / "js.mcap"))
