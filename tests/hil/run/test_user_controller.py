@@ -430,3 +430,19 @@ def test_foxglove_s_own_mcap_reader_opens_its_log(user_dir: Path) -> None:
     assert got["mode"] == "indexed"
     assert got["topics"]["/controller"]["schema"] == "hil.Controller.mine"
     js._assert_same(got, js._read_python(user_dir / "js.mcap"))
+
+
+def test_a_file_changed_since_the_run_is_said_and_the_replay_diverges(
+    user_dir: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    assert _run(user_dir, "v.mcap", duration=1.0).error is None
+    path = user_dir / "mine.py"
+    path.write_text(
+        path.read_text().replace(
+            "u = -float(self.K @ meas.x_hat)", "u = -1.01 * float(self.K @ meas.x_hat)"
+        )
+    )
+    res = _hil("replay", "v.mcap", "--verify")
+    assert res.exit_code == ExitCode.FAILURE, res.output
+    assert "changed since the run" in caplog.text  # a warning on stderr from the CLI
+    assert "cycle k=0: u logged" in res.output + res.stderr
