@@ -148,10 +148,17 @@ def main() -> None:
     cli.main(prog_name="hil")
 
 
-def _log_name(controller: str | None) -> str:
-    """A controller reference as a file-name part (``dir/pp.py:PolePlacement`` -> ``pp``)."""
+def _log_name(controller: str | None, rig_name: str) -> str:
+    """The run's controller as a file-name part (``dir/pp.py:PolePlacement`` -> ``pp``);
+    None: the rig file's ``[controller] name``, else ``pidnnc``.
+
+    Raises:
+        ConfigError: the rig file is invalid.
+    """
     if not controller:
-        return "run"
+        from hil.rig.config import load_rig
+
+        controller = str(load_rig(rig_name).table("controller").get("name") or "pidnnc")
     left = controller.rpartition(":")[0] or controller
     return Path(left).stem.replace(".", "-") or "run"
 
@@ -297,7 +304,8 @@ def run(
             controller=controller,
             duration_s=duration_s,
             lockstep=lockstep,
-            log_path=log_path or _default_log_path(Path(rig_name).stem, _log_name(controller)),
+            log_path=log_path
+            or _default_log_path(Path(rig_name).stem, _log_name(controller, rig_name)),
             initial_angle_rad=initial_angle_rad,
             seed=seed,
             eta=eta,

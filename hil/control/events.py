@@ -12,7 +12,7 @@ __all__ = ["NON_TRIP_EVENTS", "ROUTINE_EVENTS", "TOLERATED_EVENTS"]
 #: /events kinds of every run: the start, the phases (hil.control.start) and the end.
 ROUTINE_EVENTS = frozenset({"handshake", "enabled", "disabled", "phase"})
 #: /events kinds of faults the policy tolerates (the run goes on).
-TOLERATED_EVENTS = frozenset({"feedback_missed", "bus_errors", "step_overruns"})
+TOLERATED_EVENTS = frozenset({"feedback_missed", "bus_errors"})
 #: /events kinds that are not what stopped a run (``estop`` is the remedy of a
 #: ``disable_failed``, which is).
 NON_TRIP_EVENTS = ROUTINE_EVENTS | TOLERATED_EVENTS | {"card_fault_event", "estop"}
