@@ -523,6 +523,14 @@ def build(
         json.dumps(ctl.describe(), default=_numpy_json)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{where}: {plugin.resolved.ref}.describe() is not JSON: {err}") from err
+    if not plugin.builtin:
+        # The loop's first reset comes before the card is even opened: one that fails is
+        # a controller that cannot start, said here (exit 2); a later one (the handover of
+        # --start catch) is the controller_error trip.
+        try:
+            ctl.reset()
+        except SafetyStop as err:
+            raise ConfigError(f"{where}: {err.message}") from err
     return ctl
 
 

@@ -270,6 +270,13 @@ def test_its_settings_are_checked_like_every_other(
             "describe() is not JSON",
         ),
         (
+            "class Mine:\n    name = 'mine'\n    def __init__(self, m, s):\n        pass\n"
+            "    def reset(self):\n        raise OSError('no')\n    def step(self, meas):\n"
+            "        pass\n    def describe(self):\n        return {}\n",
+            "bad.py:Mine",
+            "mine: reset() raised: OSError: no (bad.py:6 in reset)",
+        ),
+        (
             "class Mine:\n    name = 'mine'\n    internals_schema = {'w': {'type': 'array',"
             " 'items': {'type': 'array'}}}\n",
             "bad.py:Mine",
