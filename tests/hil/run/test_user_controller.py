@@ -41,7 +41,10 @@ class Mine:
     settings = {
         "gain_scale": Num(0.0, 10.0, default=1.0, doc="times the LQR gain"),
         "misbehave": Choice(
-            ("no", "raise", "nan_u", "saturate", "run_away", "not_output", "slow", "bad_internals"),
+            (
+                "no", "raise", "nan_u", "saturate", "run_away", "not_output", "slow",
+                "bad_internals", "reset_later",
+            ),
             default="no",
         ),
         "after_k": Num(0, 100000, integer=True, default=100),
@@ -60,7 +63,9 @@ class Mine:
         self.after_k = settings["after_k"]
 
     def reset(self):
-        pass
+        self.resets = getattr(self, "resets", 0) + 1
+        if self.mode == "reset_later" and self.resets >= 3:  # build, run, handover
+            raise KeyError("no history")
 
     def step(self, meas):
         u = -float(self.K @ meas.x_hat)
@@ -453,3 +458,16 @@ def test_a_file_changed_since_the_run_is_said_and_the_replay_diverges(
     assert res.exit_code == ExitCode.FAILURE, res.output
     assert "changed since the run" in caplog.text  # a warning on stderr from the CLI
     assert "cycle k=0: u logged" in res.output + res.stderr
+
+
+def test_a_reset_that_raises_at_the_handover_is_the_controller_error_trip(
+    user_dir: Path,
+) -> None:
+    res = _run(user_dir, "h.mcap", "controller.mine.misbehave=reset_later", duration=8.0,
+               start="catch")  # fmt: skip
+    assert res.error is not None and res.summary.stop_kind == "controller_error"
+    assert "reset() raised: KeyError: 'no history' (mine.py:" in res.summary.stop_message
+    events = read_run(user_dir / "h.mcap").topic("/events")
+    kinds = [e["kind"] for e in events]
+    assert kinds[-2:] == ["controller_error", "disabled"], kinds
+    assert res.summary.drive_at_end == "disabled"
