@@ -307,7 +307,7 @@ def test_a_plugin_that_does_not_load_is_one_line_exit_2(
         (
             "raise",
             "controller_error",
-            "ZeroDivisionError: float division by zero (mine.py:36 in step)",
+            "ZeroDivisionError: float division by zero (mine.py:",
         ),
         ("not_output", "controller_error", "returned float, not a ControlOutput"),
         ("bad_internals", "controller_error", "internals at k=100 are not JSON"),
@@ -330,6 +330,8 @@ def test_each_failure_ends_with_the_drive_off_and_the_reason_logged(
     trips = [e for e in events if e["kind"] not in ("handshake", "enabled", "disabled")]
     assert trips and trips[0]["kind"] == kind, events
     assert needle in trips[0]["message"]
+    if mode == "raise":  # where in the user's file it was raised
+        assert trips[0]["message"].endswith(" in step)")
     assert events[-1]["kind"] == "disabled"  # the drive is off, and the log says so
     truth = log.topic("/sim/truth")
     assert truth[-1]["drive_enabled"] is False or any(
