@@ -20,7 +20,9 @@ Choices where the brief and PROTOCOL.md leave room (see also the report):
   ``detail`` = the axes that have no drive.
 * Limit switches latch only while the drive is enabled (§6.8). ``ClearFault`` of
   a limit fault while that switch is still pressed is refused (§6.5: ``REJECTED``,
-  ``detail`` = the mask still faulted).
+  ``detail`` = the mask still faulted). The switch is the axis' own: only axis 0 has
+  switches, so a limit fault latched on axes 1..3 (by a fault injection) is cleared
+  whatever the cart's switches say, as the C card does.
 * ``EStop`` always overwrites a latched fault (it is the most important cause).
 * A malformed AxisEnable/ClearFault/SetWatchdog/EStop addressed to this card is
   dropped and answered ``Ack(fn, BAD_ARGUMENT, 0)``; an unknown function code
@@ -348,8 +350,10 @@ class CardFirmware(FirmwareCore):
             if not msg.axis_mask & (1 << axis):
                 continue
             fault = self._faults[axis]
-            if (fault is FaultCode.LIMIT_MIN and lim_min) or (
-                fault is FaultCode.LIMIT_MAX and lim_max
+            # The cause is the axis' own switch (§6.5); only axis 0, the cart, has any.
+            if axis == 0 and (
+                (fault is FaultCode.LIMIT_MIN and lim_min)
+                or (fault is FaultCode.LIMIT_MAX and lim_max)
             ):
                 still |= 1 << axis
                 continue

@@ -368,6 +368,24 @@ def test_limit_switch_seen_but_not_latched_while_disabled(make_fw: Factory) -> N
     assert event == m.FaultEvent(0, m.FaultCode.LIMIT_MAX, 4 * 5000 + 1000)
 
 
+@pytest.mark.parametrize("axis", [1, 2, 3])
+def test_clear_fault_looks_at_the_axis_own_switch(make_fw: Factory, axis: int) -> None:
+    """§6.5: a limit fault the port latched on axis 1..3 (which has no switches) is
+    cleared while the cart's own switch of that direction is pressed; the cart's own
+    fault is not (both firmwares once disagreed here: issue #19)."""
+    fw = make_fw(make_params(), initial_state=(-0.38, 0.0, [math.pi], [0.0]))
+    host = Host(fw)
+    axes, _ = feedback(host.sync())
+    assert axes[0].status & m.StatusFlags.LIMIT_MIN
+    fw.inject_fault(axis, m.FaultCode.LIMIT_MIN)
+    fw.inject_fault(0, m.FaultCode.LIMIT_MIN)
+    assert fw.fault_mask == 1 | 1 << axis
+    assert host.send(m.ClearFault(1 << axis)) == [m.Ack(0x23, OK, 1 << axis)]
+    assert fw.faults[axis] is m.FaultCode.NONE
+    assert host.send(m.ClearFault(1 | 1 << axis)) == [m.Ack(0x23, REJECTED, 1)]
+    assert fw.faults[0] is m.FaultCode.LIMIT_MIN
+
+
 # --- e-stop and clear-fault (§6.4, §6.5) ------------------------------------------------
 
 
