@@ -25,6 +25,7 @@ __all__ = [
     "HilError",
     "Interrupted",
     "NoCard",
+    "NotCaught",
     "ProtocolError",
     "ProtocolMismatch",
     "SafetyStop",
@@ -66,6 +67,18 @@ class DisableFailed(HilError):
         self.estop_acked = estop_acked
 
 
+class NotCaught(SafetyStop):
+    """``--start catch``: the run ended without the pendulum ever being raised into the
+    capture window, so the drive was never enabled (exit code 9, event ``not_caught``).
+    Its text is the message alone: "the pendulum was not raised into the capture window
+    in N s"."""
+
+    def __init__(self, message: str) -> None:
+        HilError.__init__(self, message)
+        self.kind = "not_caught"
+        self.message = message
+
+
 @unique
 class ExitCode(IntEnum):
     """Exit codes of the ``hil`` CLI (documented in README)."""
@@ -79,6 +92,7 @@ class ExitCode(IntEnum):
     CARD_FAULT = 6  # the card reported a fault or limit switch
     SAFETY_STOP = 7  # a host-side safety trip
     DISABLE_FAILED = 8  # the drive's disable was not acknowledged at the end (EStop sent)
+    NOT_CAUGHT = 9  # --start catch: the pendulum was never raised into the capture window
     INTERRUPTED = 130  # Ctrl-C / SIGTERM
 
 
@@ -98,6 +112,8 @@ def exit_code_for(err: BaseException) -> ExitCode:
         return ExitCode.PROTOCOL
     if isinstance(err, CardFault):
         return ExitCode.CARD_FAULT
+    if isinstance(err, NotCaught):
+        return ExitCode.NOT_CAUGHT
     if isinstance(err, SafetyStop):
         return ExitCode.SAFETY_STOP
     if isinstance(err, KeyboardInterrupt | Interrupted):

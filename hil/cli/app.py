@@ -42,7 +42,8 @@ def cli(verbose: int) -> None:
 
     Exit codes: 0 ok, 1 failure, 2 usage/config error, 3 backend unavailable,
     4 card timeout, 5 protocol error or mismatch, 6 card fault, 7 safety stop,
-    130 interrupted.
+    8 disable not acknowledged (EStop sent), 9 pendulum never raised into the
+    capture window (--start catch), 130 interrupted.
     """
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")

@@ -274,6 +274,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
             self.start()
             self._t0 = self.clock()
             self._cycles(n_cycles)
+            self._check_caught()  # --start catch: the end of the duration, never raised
         except BaseException as err:  # every way out goes through the shutdown below
             failure = self._on_stop(err)
         k = self.summary.cycles

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from hil.control.controllers.base import ControlOutput, Measurement
-from hil.control.start import BALANCE
+from hil.control.start import BALANCE, WAITING
+from hil.errors import NotCaught
 
 if TYPE_CHECKING:
     from drivers.base import Card
@@ -118,6 +119,19 @@ class PhasesMixin:
         if dec.u is not None:
             return ControlOutput(dec.u, dec.internals)
         return self.controller.step(meas)
+
+    def _check_caught(self) -> None:
+        """At the end of the duration: a catch still waiting is a failure, not a run.
+
+        Raises:
+            NotCaught: the pendulum never came into the capture window.
+        """
+        seq = self.start_sequence
+        if seq is not None and seq.phase == WAITING:
+            waited_s = self.summary.cycles * self.period_s
+            raise NotCaught(
+                f"the pendulum was not raised into the capture window in {waited_s:.0f} s"
+            )
 
     def _stop_for_the_operator(self, k: int) -> None:
         """The stop key was pressed: the run ends here, cleanly (no error), and the

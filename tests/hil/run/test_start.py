@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from hil.control.start import CaptureWindow, StartSequence
-from hil.errors import ConfigError
+from hil.errors import ConfigError, ExitCode, NotCaught, exit_code_for
 from hil.run.runner import RunOptions, run_once
 from hil.runlog.mcap_read import read_run
 
@@ -67,9 +67,14 @@ def test_the_angle_limit_applies_only_while_balancing(tmp_path: Path) -> None:
 
     late = ScriptedOperator(pole_raise=PoleRaise(t_start_s=100.0))
     res, log = _run(tmp_path, start="catch", duration_s=2.0, sim_options={"operator": late})
-    assert res.error is None  # type: ignore[attr-defined]
+    # A catch that never came is said (issue #26): one line, exit 9, an event.
+    assert isinstance(res.error, NotCaught)  # type: ignore[attr-defined]
+    assert str(res.error) == "the pendulum was not raised into the capture window in 2 s"  # type: ignore[attr-defined]
+    assert exit_code_for(res.error) == ExitCode.NOT_CAUGHT == 9  # type: ignore[attr-defined]
     assert res.summary.drive_at_end == "not_enabled"  # type: ignore[attr-defined]
-    assert [e["kind"] for e in log.topic("/events")] == ["handshake", "phase"]  # type: ignore[attr-defined]
+    events = log.topic("/events")  # type: ignore[attr-defined]
+    assert [e["kind"] for e in events] == ["handshake", "phase", "not_caught"]
+    assert events[-1]["message"] == str(res.error)  # type: ignore[attr-defined]
     # The rail still applies while waiting: a cart pushed beyond the soft limit trips.
     res, log = _run(
         tmp_path,
