@@ -49,6 +49,15 @@ log = logging.getLogger(__name__)
 
 #: Highest speed either procedure accepts, m/s.
 SPEED_MAX_MPS = 0.2
+#: Lowest speed either procedure accepts, m/s: bounds a seek's time (the whole rail at
+#: this speed takes 2 * stop_m / 0.005 = 160 s on the presets).
+SPEED_MIN_MPS = 0.005
+#: Stall detection while seeking a switch: over this window of the cart's motion ...
+STALL_WINDOW_S = 0.5
+#: ... the cart moved less than this share of the commanded distance ...
+STALL_SHARE = 0.25
+#: ... while at least this distance was commanded, m (not while the ramp starts).
+STALL_MIN_M = 0.002
 #: The velocity setpoint's ramp, m/s^2 (also kept below ``[safety] u_max_mps2``).
 RAMP_MPS2 = 0.5
 #: Position loop of the moves, 1/s: v = gain * (target - x), clamped to the speed.
@@ -154,6 +163,8 @@ class _Mover:
         #: turn the soft limit on once the cart is inside it (it may rest between the
         #: soft limit and a switch after being pushed off)
         self.soft_limit_pending = False
+        #: the seek's last cycles: (count + 1/2, commanded distance of the cycle, m)
+        self.motion: list[tuple[float, float]] = []
 
     def step(self, v_target: float) -> Feedback | None:
         """One cycle towards the velocity ``v_target`` (m/s), ramped; checked."""
@@ -186,16 +197,39 @@ class _Mover:
             return 0.0
         return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0]) / self.cpm
 
-    def seek_switch(self, side: str, speed: float, fast: float, slow_from: float | None) -> float:
+    def seek_switch(
+        self,
+        side: str,
+        speed: float,
+        fast: float,
+        slow_from: float | None,
+        *,
+        beyond_m: float,
+        beyond_what: str,
+    ) -> float:
         """Drive to the ``side`` switch (fast until the count ``slow_from``) and return the
-        count where the cart crossed it (module docstring)."""
+        count where the cart crossed it (module docstring).
+
+        Three trips end a seek that finds no switch, before the cart reaches a hard stop
+        or pushes against it for long: the cart does not move as commanded (a stall:
+        less than :data:`STALL_SHARE` of the commanded distance over
+        :data:`STALL_WINDOW_S`), it went ``beyond_m`` metres from where the seek began
+        (``beyond_what`` says where that is) without a switch, or the seek took longer
+        than the whole rail at ``speed`` would.
+
+        Raises:
+            HomingFailed: one of these, or a switch hit before a steady approach.
+        """
         s = self.s
         sign = 1.0 if side == "max" else -1.0
         limit = FaultCode.LIMIT_MAX if side == "max" else FaultCode.LIMIT_MIN
         s.safety.expect_limit(side)
         s.event("home", f"seeking the {side} limit switch at {speed:g} m/s")
         self.history.clear()
-        n_max = math.ceil((4.0 * self.rig.rail.stop_m / speed + 10.0) / s.period_s)
+        self.motion.clear()
+        start = self.x_count() if self.fb is not None else None
+        window = max(2, round(STALL_WINDOW_S / s.period_s))
+        n_max = math.ceil((2.0 * self.rig.rail.stop_m / speed + 5.0) / s.period_s)
         for _ in range(n_max):
             v = speed
             if slow_from is not None and sign * (slow_from - self.x_count()) > 0:
@@ -213,10 +247,34 @@ class _Mover:
                 self.v_cmd = 0.0
                 s.drive_stopped_by_card()
                 return self._crossing(pre_trip, fb, limit, side)
+            if start is None:
+                start = self.x_count()
+            travelled_m = sign * (self.x_count() - start) / self.cpm
+            if travelled_m > beyond_m:
+                raise HomingFailed(
+                    f"no {side} limit switch: the cart is {travelled_m:.3f} m from where the "
+                    f"seek began, past {beyond_what}: is the switch wired?"
+                )
+            self._check_stall(side, sign, window)
         raise HomingFailed(
             f"no {side} limit switch within {n_max * s.period_s:.0f} s: is it wired, "
             "and the cart free to move?"
         )
+
+    def _check_stall(self, side: str, sign: float, window: int) -> None:
+        """Trip when the cart has not moved as commanded over the last ``window`` cycles."""
+        self.motion.append((self.x_count(), sign * self.v_cmd * self.s.period_s))
+        del self.motion[:-window]
+        if len(self.motion) < window:
+            return
+        commanded_m = sum(d for _c, d in self.motion[1:])
+        moved_m = sign * (self.motion[-1][0] - self.motion[0][0]) / self.cpm
+        if commanded_m >= STALL_MIN_M and moved_m < STALL_SHARE * commanded_m:
+            raise HomingFailed(
+                f"stall while seeking the {side} switch: the cart moved {moved_m * 1e3:+.1f} "
+                f"mm in {STALL_WINDOW_S:g} s against {commanded_m * 1e3:.1f} mm commanded: "
+                "is it blocked, or against a hard stop with a switch that never trips?"
+            )
 
     def _crossing(
         self, pre: list[tuple[float, float]], fb: Feedback, limit: FaultCode, side: str
@@ -278,8 +336,10 @@ class _Mover:
 
 
 def _check_speed(speed_mps: float, what: str) -> None:
-    if not 0.0 < speed_mps <= SPEED_MAX_MPS:
-        raise ConfigError(f"{what} must be in (0, {SPEED_MAX_MPS}] m/s, got {speed_mps}")
+    if not SPEED_MIN_MPS <= speed_mps <= SPEED_MAX_MPS:
+        raise ConfigError(
+            f"{what} must be in [{SPEED_MIN_MPS}, {SPEED_MAX_MPS}] m/s, got {speed_mps}"
+        )
 
 
 def _sim_operator(uri: str, sim_options: Mapping[str, Any] | None) -> dict[str, Any]:
@@ -337,11 +397,32 @@ def home(
             mover.wait_pushed_off(side)
         else:
             session.enable()
-        c_min = mover.seek_switch("min", speed_mps, speed_mps, None)
+        rail = rig.rail
+        c_min = mover.seek_switch(
+            "min",
+            speed_mps,
+            speed_mps,
+            None,
+            # from anywhere on the rail the min switch is at most this far
+            beyond_m=rail.stop_m + rail.limit_switch_m,
+            beyond_what="the whole rail ([rail] stop_m + limit_switch_m)",
+        )
         mover.wait_pushed_off("min")
-        expect_max = c_min + 2.0 * rig.rail.limit_switch_m * mover.cpm
+        expect_max = c_min + 2.0 * rail.limit_switch_m * mover.cpm
         slow_from = expect_max - slow_zone_m * mover.cpm
-        c_max = mover.seek_switch("max", speed_mps, fast_mps, slow_from)
+        # past the max switch where [rail] puts it, half-way to the hard stop
+        overrun_m = 0.5 * (rail.stop_m - rail.limit_switch_m)
+        c_max = mover.seek_switch(
+            "max",
+            speed_mps,
+            fast_mps,
+            slow_from,
+            beyond_m=(expect_max - mover.x_count()) / mover.cpm + overrun_m,
+            beyond_what=(
+                f"where [rail] puts the max switch ({2.0 * rail.limit_switch_m:g} m from "
+                f"the min one) by {overrun_m:g} m"
+            ),
+        )
         mover.wait_pushed_off("max")
         centre = 0.5 * (c_min + c_max)
         mover.centre_count = centre

@@ -3,6 +3,7 @@ travel, the centre, and the drive disabled at every way out."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -10,9 +11,9 @@ from click.testing import CliRunner
 
 from hil.cli.lab import home as home_cli
 from hil.cli.lab import jog as jog_cli
-from hil.errors import SafetyStop
+from hil.errors import ConfigError, SafetyStop
 from hil.rig.config import load_rig, with_assignments
-from hil.run.homing import HomeResult, home, jog
+from hil.run.homing import HomeResult, HomingFailed, home, jog
 from hil.runlog.mcap_read import read_run
 
 PRESETS = Path(__file__).resolve().parents[3] / "hil" / "rig" / "rigs"
@@ -83,7 +84,7 @@ def test_jog_moves_by_the_distance_and_refuses_the_soft_limit() -> None:
     assert out.exit_code == 2
     assert out.output.startswith("hil: error: jog to x = +0.3100 m is beyond the soft limit")
     out = runner.invoke(jog_cli, ["0.05", "--lockstep", "--speed", "0.5"])
-    assert out.exit_code == 2 and "--speed must be in (0, 0.2]" in out.output
+    assert out.exit_code == 2 and "--speed must be in [0.005, 0.2]" in out.output
 
 
 def test_cli_home_writes_the_cart_zero(tmp_path: Path) -> None:
@@ -98,3 +99,62 @@ def test_cli_home_writes_the_cart_zero(tmp_path: Path) -> None:
     assert "zero_count = -321" in out.output
     assert load_rig(str(rig_file)).encoders[0].zero_count == -321
     assert "# assumed: cart homed at the track centre" in rig_file.read_text(encoding="utf-8")
+
+
+def _sim_switches_at(monkeypatch: pytest.MonkeyPatch, limit_switch_m: float) -> None:
+    """The simulated rig's switches at ``limit_switch_m`` whatever the rig file says
+    (10 m: switches that never trip)."""
+    import dataclasses
+
+    import hil.rig.backends as backends
+
+    real = backends.sim_params
+
+    def moved(rig: object) -> object:
+        params = real(rig)  # type: ignore[arg-type]
+        rail = dataclasses.replace(params.rail, limit_switch_m=limit_switch_m)
+        return dataclasses.replace(params, rail=rail)
+
+    monkeypatch.setattr(backends, "sim_params", moved)
+
+
+def test_home_trips_on_a_stall_against_the_hard_stop(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Switches that never trip (issue #19): the cart reaches the hard stop at -0.40 m and
+    the seek ends there, within a second, with the drive disabled and the reason logged."""
+    _sim_switches_at(monkeypatch, 10.0)
+    log = tmp_path / "home.mcap"
+    with pytest.raises(HomingFailed, match="stall while seeking the min switch"):
+        home("vcan", load_rig("single"), lockstep=True, log_path=log)
+    run = read_run(log)
+    events = run.topic("/events")
+    assert events[-2]["kind"] == "stopped" and "against a hard stop" in events[-2]["message"]
+    assert events[-1]["kind"] == "disabled"
+    fb = run.topic("/feedback")
+    at_stop = [m for m in fb if m["y"][0] <= -0.399]
+    assert at_stop, "the cart never reached the hard stop"
+    # the trip comes at most a second after the cart reached the stop
+    assert fb[-1]["t"] - at_stop[0]["t"] < 1.0
+
+
+def test_home_trips_past_where_the_rail_puts_the_max_switch(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The rig file says the switches are at +-0.30 m, the rig's are at +-0.36 m: the seek
+    of the max switch ends 0.05 m past where [rail] puts it, before the hard stop."""
+    _sim_switches_at(monkeypatch, 0.36)
+    rig = with_assignments(
+        load_rig("single"), [("rail.limit_switch_m", 0.30), ("rail.soft_limit_m", 0.25)]
+    )
+    with pytest.raises(HomingFailed, match="past where \\[rail\\] puts the max switch"):
+        home("vcan", rig, lockstep=True)
+
+
+def test_home_and_jog_bound_the_speed_from_below() -> None:
+    rig = load_rig("single")
+    for bad in (1e-9, 5e-324, 0.0, -0.01, math.nan, math.inf):
+        with pytest.raises(ConfigError, match="--speed must be in"):
+            home("vcan", rig, speed_mps=bad, lockstep=True)
+        with pytest.raises(ConfigError, match="--speed must be in"):
+            jog("vcan", rig, 0.01, speed_mps=bad, lockstep=True)
