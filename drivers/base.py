@@ -19,6 +19,7 @@ import logging
 from types import TracebackType
 from typing import Self
 
+from drivers.errors import CardError
 from drivers.types import CardInfo, CardStats, Feedback
 from firmware_protocol.messages import (
     AXIS_MASK_ALL,
@@ -148,6 +149,19 @@ class Card(abc.ABC):
             ValueError: mask outside 1..0xF.
             CardTimeout: no Ack. CardError: a cause is still present (REJECTED).
         """
+
+    def set_homing(self, axis_mask: int, on: bool) -> None:
+        """Turn the card's homing mode (PROTOCOL.md §6.9, protocol 1.1) on or off for the
+        axes in ``axis_mask``: while on, the card lets an axis drive off the limit switch
+        of its latched limit fault, only away from it and at a bounded speed, and clears
+        that fault once the switch opens.
+
+        Raises:
+            ValueError: mask outside 1..0xF.
+            CardTimeout: no Ack. CardError: refused (a 1.0 card, axes without a drive),
+                or a card class without the mode (this default).
+        """
+        raise CardError(f"{type(self).__name__} has no homing mode")
 
     @abc.abstractmethod
     def sync(self, k: int) -> None:

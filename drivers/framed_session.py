@@ -55,6 +55,7 @@ from firmware_protocol.messages import (
     FeedbackTime,
     Hello,
     HelloReply,
+    Homing,
     HostHeartbeat,
     Message,
     MessageId,
@@ -342,6 +343,18 @@ class FramedSession(Card):
         """
         mask = check_mask(axis_mask)
         self._request(ClearFault(mask), f"clear_fault(axis_mask=0x{mask:X})")
+
+    def set_homing(self, axis_mask: int, on: bool) -> None:
+        """Homing mode on or off for the axes in ``axis_mask``, waiting for the Ack
+        (PROTOCOL.md §6.9; :meth:`drivers.base.Card.set_homing`).
+
+        Raises:
+            ValueError: mask outside 1..0xF.
+            CardTimeout: no Ack. CardError: refused (a 1.0 card, axes without a drive).
+        """
+        mask = check_mask(axis_mask)
+        what = f"homing(axis_mask=0x{mask:X}, {'on' if on else 'off'})"
+        self._request(Homing(mask, int(bool(on))), what)
 
     def heartbeat(self) -> None:
         """Send a HostHeartbeat (the counter increments and wraps at 256)."""

@@ -41,6 +41,7 @@ from firmware_protocol.messages import (
     FeedbackTime,
     Hello,
     HelloReply,
+    Homing,
     HostHeartbeat,
     Message,
     MessageId,
@@ -226,9 +227,16 @@ _LAYOUTS: Final[tuple[_Layout, ...]] = (
         _enum("result", AckResult),
         _plain("detail", _U16),
     ),
-    # PROTOCOL.md §3.13 HostHeartbeat: counter u8
+    # PROTOCOL.md §3.13 Homing: axis_mask u8 (bits 0..3), on u8 (0/1)
+    _layout(
+        Homing,
+        "<BB",
+        _ranged("axis_mask", 0, AXIS_MASK_ALL),
+        _ranged("on", 0, 1),
+    ),
+    # PROTOCOL.md §3.14 HostHeartbeat: counter u8
     _layout(HostHeartbeat, "<B", _plain("counter", _U8)),
-    # PROTOCOL.md §3.14 CardHeartbeat: counter u8, state u8, fault_mask u8, boot_counter u8
+    # PROTOCOL.md §3.15 CardHeartbeat: counter u8, state u8, fault_mask u8, boot_counter u8
     _layout(
         CardHeartbeat,
         "<BBBB",

@@ -23,6 +23,7 @@ __all__ = [
     "AXIS_COUNT",
     "AXIS_MASK_ALL",
     "BITRATE",
+    "HOMING_SPEED_MAX_MICRO",
     "MESSAGE_TYPES",
     "NODE_ID_MAX",
     "NODE_ID_MIN",
@@ -48,6 +49,7 @@ __all__ = [
     "FeedbackTime",
     "Hello",
     "HelloReply",
+    "Homing",
     "HostHeartbeat",
     "Message",
     "MessageId",
@@ -58,8 +60,12 @@ __all__ = [
 
 # --- constants (PROTOCOL.md §1, §2, §3, §7) ----------------------------------
 
-PROTOCOL_VERSION: tuple[int, int] = (1, 0)
-"""(major, minor) spoken by this implementation. A major mismatch is refused."""
+PROTOCOL_VERSION: tuple[int, int] = (1, 1)
+"""(major, minor) spoken by this implementation. A major mismatch is refused; 1.1 adds
+the homing mode (PROTOCOL.md §6.9)."""
+
+HOMING_SPEED_MAX_MICRO: int = 100_000
+"""In homing mode the card clamps velocity setpoints to this, 1e-6 m/s (0.1 m/s, §6.9)."""
 
 SETPOINT_SCALE: float = 1e-6
 """SI value of one unit of ``Command.setpoint_micro`` (m/s^2 or m/s)."""
@@ -113,6 +119,7 @@ class MessageId(IntEnum):
     CLEAR_FAULT = 0x23
     SET_WATCHDOG = 0x24
     ACK = 0x25
+    HOMING = 0x26
     HOST_HEARTBEAT = 0x30
     CARD_HEARTBEAT = 0x31
 
@@ -360,8 +367,21 @@ class Ack:
 
 
 @dataclass(frozen=True, slots=True)
+class Homing:
+    """Homing mode on (``on=1``) or off (0) for the axes in ``axis_mask`` (bits 0..3)
+    (PROTOCOL.md §3.13, §6.9; protocol 1.1)."""
+
+    MESSAGE_ID: ClassVar[MessageId] = MessageId.HOMING
+    DIRECTION: ClassVar[Direction] = Direction.H2C
+    DLC: ClassVar[int] = 2
+
+    axis_mask: int
+    on: int
+
+
+@dataclass(frozen=True, slots=True)
 class HostHeartbeat:
-    """Host liveness, 10 Hz, ``counter`` u8 wraps (PROTOCOL.md §3.13)."""
+    """Host liveness, 10 Hz, ``counter`` u8 wraps (PROTOCOL.md §3.14)."""
 
     MESSAGE_ID: ClassVar[MessageId] = MessageId.HOST_HEARTBEAT
     DIRECTION: ClassVar[Direction] = Direction.H2C
@@ -372,7 +392,7 @@ class HostHeartbeat:
 
 @dataclass(frozen=True, slots=True)
 class CardHeartbeat:
-    """Card liveness, 10 Hz (PROTOCOL.md §3.14).
+    """Card liveness, 10 Hz (PROTOCOL.md §3.15).
 
     ``fault_mask`` has one bit per axis with a latched fault (bits 0..3).
     """
@@ -400,6 +420,7 @@ Message: TypeAlias = (
     | ClearFault
     | SetWatchdog
     | Ack
+    | Homing
     | HostHeartbeat
     | CardHeartbeat
 )
@@ -418,6 +439,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ClearFault,
     SetWatchdog,
     Ack,
+    Homing,
     HostHeartbeat,
     CardHeartbeat,
 )

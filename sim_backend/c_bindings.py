@@ -151,6 +151,8 @@ class EventKind(enum.IntEnum):
     CLEAR = 4
     MALFORMED = 5
     TX_FAILED = 6
+    HOMING = 7
+    RELEASE = 8
 
 
 class FaultCause(enum.IntEnum):

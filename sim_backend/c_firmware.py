@@ -122,7 +122,7 @@ class CFirmware:
         initial_state: InitialState | None = None,
         initial_angle_rad: float | None = None,
         protocol_version: tuple[int, int] = PROTOCOL_VERSION,
-        fw_version: tuple[int, int, int] = (1, 0, 0),
+        fw_version: tuple[int, int, int] = (1, 1, 0),
         boot_counter: int = 1,
         disturbances: Sequence[PulseDisturbance] = (),
         watchdog_timeout_ms: int = DEFAULT_WATCHDOG_TIMEOUT_MS,
@@ -309,6 +309,17 @@ class CFirmware:
                 if ev.mask >> a & 1
             ]
             self._event("clear_fault", "cleared " + ", ".join(cleared))
+            for a in range(AXIS_COUNT):
+                if ev.mask >> a & 1:
+                    self._latched_faults[a] = FaultCode.NONE
+        elif kind == EventKind.HOMING:
+            mask = ev.mask
+            now = f"homing mode on {self._axes(mask)}" if mask else "homing mode off"
+            self._event("homing", now)
+        elif kind == EventKind.RELEASE:
+            self._event(
+                "release", f"{self._axes(ev.mask)}: limit fault released, the switch is open"
+            )
             for a in range(AXIS_COUNT):
                 if ev.mask >> a & 1:
                     self._latched_faults[a] = FaultCode.NONE

@@ -61,6 +61,7 @@ from firmware_protocol.messages import (
     FeedbackTime,
     Hello,
     HelloReply,
+    Homing,
     HostHeartbeat,
     Message,
     MessageId,
@@ -100,6 +101,7 @@ _ACKED_FUNCTIONS = frozenset(
         int(MessageId.AXIS_ENABLE),
         int(MessageId.CLEAR_FAULT),
         int(MessageId.SET_WATCHDOG),
+        int(MessageId.HOMING),
     }
 )
 _KNOWN_FUNCTIONS = frozenset(int(m) for m in MessageId)
@@ -295,6 +297,9 @@ class CardFirmware(FirmwareCore):
         if axis != 0 or not self._enabled:
             self._ignored_commands += 1
             return
+        if self._homing:
+            setpoint_micro = self._homing_setpoint(mode, setpoint_micro)
+            mode = CommandMode.VELOCITY
         self._setpoint = setpoint_micro * SETPOINT_SCALE
         self._mode = mode
 
@@ -310,6 +315,8 @@ class CardFirmware(FirmwareCore):
         fn = int(MessageId.AXIS_ENABLE)
         mask = msg.axis_mask
         if not msg.enable:
+            if mask & _DRIVE_AXES_MASK:
+                self._homing = False  # the host's disable ends it (PROTOCOL.md §6.9)
             if mask & _DRIVE_AXES_MASK and self._enabled:
                 self._enabled = False
                 self._event("disable", "axis 0 drive disabled by the host")
@@ -321,6 +328,8 @@ class CardFirmware(FirmwareCore):
             self._ack(fn, AckResult.REJECTED, no_drive, out)
             return
         faulted = mask & self.fault_mask
+        if faulted & _DRIVE_AXES_MASK and self._backing_off(*self._phys.limit_switches()):
+            faulted &= ~_DRIVE_AXES_MASK  # homing mode: it may drive off the switch (§6.9)
         if faulted:
             self._ack(fn, AckResult.FAULT_ACTIVE, faulted, out)
             return
@@ -337,7 +346,7 @@ class CardFirmware(FirmwareCore):
                 _log.info("card %d: axis 0 drive enabled", self.node_id)
             # A newly enabled axis holds zero setpoint until its first Command.
             self._setpoint = 0.0
-            self._mode = CommandMode.ACCELERATION
+            self._mode = CommandMode.VELOCITY if self._homing else CommandMode.ACCELERATION
             self._wd_deadline = self._ticks + self._wd_ticks
         self._ack(fn, AckResult.OK, mask, out)
 
@@ -375,9 +384,27 @@ class CardFirmware(FirmwareCore):
         self._wd_ticks = self._ms_to_ticks(msg.timeout_ms)
         self._ack(int(MessageId.SET_WATCHDOG), AckResult.OK, 0, out)
 
+    def _on_homing(self, msg: Message, out: list[Frame]) -> None:
+        assert isinstance(msg, Homing)
+        fn = int(MessageId.HOMING)
+        if self._proto[0] == 1 and self._proto[1] < 1:
+            self._ack(fn, AckResult.REJECTED, 0, out)  # a 1.0 card does not know it
+            return
+        no_drive = msg.axis_mask & ~_DRIVE_AXES_MASK
+        if msg.on and no_drive:
+            self._ack(fn, AckResult.REJECTED, no_drive, out)
+            return
+        if msg.axis_mask & _DRIVE_AXES_MASK:
+            self._homing = bool(msg.on)
+        self._event("homing", "homing mode on axis 0" if self._homing else "homing mode off")
+        if self._homing:
+            self._release_open_switch()
+        self._ack(fn, AckResult.OK, msg.axis_mask, out)
+
     def _on_estop(self, msg: Message, out: list[Frame]) -> None:
         assert isinstance(msg, EStop)
         self._enabled = False
+        self._homing = False
         for axis in range(AXIS_COUNT):
             self._latch_fault(axis, FaultCode.ESTOP, f"EStop received, reason={msg.reason}", out)
         self._ack(int(MessageId.ESTOP), AckResult.OK, AXIS_MASK_ALL, out)
@@ -394,6 +421,7 @@ class CardFirmware(FirmwareCore):
         AxisEnable: _on_axis_enable,
         ClearFault: _on_clear_fault,
         SetWatchdog: _on_set_watchdog,
+        Homing: _on_homing,
         EStop: _on_estop,
         HostHeartbeat: _on_host_heartbeat,
     }

@@ -38,6 +38,7 @@ from collections.abc import Sequence
 from firmware_protocol import codec
 from firmware_protocol.messages import (
     AXIS_COUNT,
+    HOMING_SPEED_MAX_MICRO,
     PROTOCOL_VERSION,
     CardHeartbeat,
     CardState,
@@ -133,7 +134,7 @@ class FirmwareCore:
         initial_state: InitialState | None = None,
         initial_angle_rad: float | None = None,
         protocol_version: tuple[int, int] = PROTOCOL_VERSION,
-        fw_version: tuple[int, int, int] = (1, 0, 0),
+        fw_version: tuple[int, int, int] = (1, 1, 0),
         boot_counter: int = 1,
         disturbances: Sequence[PulseDisturbance] = (),
         watchdog_timeout_ms: int = DEFAULT_WATCHDOG_TIMEOUT_MS,
@@ -183,6 +184,7 @@ class FirmwareCore:
         self._boot_tick = 0  # card clock origin (moves at reboot)
         self._faults = [FaultCode.NONE] * AXIS_COUNT
         self._enabled = False  # the drive of axis 0
+        self._homing = False  # axis 0 in homing mode (PROTOCOL.md §6.9)
         self._setpoint = 0.0
         self._mode = CommandMode.ACCELERATION
         self._wd_ms = self._default_wd_ms
@@ -251,6 +253,7 @@ class FirmwareCore:
         """
         self._boot = (self._boot + 1) & 0xFF
         self._enabled = False
+        self._homing = False
         self._faults = [FaultCode.NONE] * AXIS_COUNT
         self._setpoint = 0.0
         self._mode = CommandMode.ACCELERATION
@@ -278,6 +281,8 @@ class FirmwareCore:
         out: list[Frame] = []
         if axis == 0 or fault in (FaultCode.WATCHDOG, FaultCode.ESTOP, FaultCode.BUS):
             self._enabled = False
+            if fault not in (FaultCode.LIMIT_MIN, FaultCode.LIMIT_MAX):
+                self._homing = False  # every fault but a switch ends it (§6.9)
         self._latch_fault(axis, fault, message, out)
         return out
 
@@ -419,9 +424,11 @@ class FirmwareCore:
             )
             self._ticks += done
             n_ticks -= done
+            if self._homing:
+                self._release_open_switch()
             if enabled:
                 lim_min, lim_max = phys.limit_switches()
-                if lim_min or lim_max:
+                if (lim_min or lim_max) and not self._backing_off(lim_min, lim_max):
                     self._trip_limit(lim_min, out)
                 elif self._ticks >= self._wd_deadline:
                     self._trip_watchdog(out)
@@ -451,6 +458,36 @@ class FirmwareCore:
         level = latch_log_level(axis, fault, previous)
         _log.log(level, "card %d at t=%.3f s: %s", self.node_id, self.time_s, text)
 
+    # --- homing mode (PROTOCOL.md §6.9) ------------------------------------------------
+
+    def _backing_off(self, lim_min: bool, lim_max: bool) -> bool:
+        """Homing mode: the cart sits on the switch of its latched limit fault."""
+        f0 = self._faults[0]
+        return self._homing and (
+            (f0 is FaultCode.LIMIT_MIN and lim_min) or (f0 is FaultCode.LIMIT_MAX and lim_max)
+        )
+
+    def _release_open_switch(self) -> None:
+        """Homing mode: clear the cart's limit fault once its switch is open."""
+        f0 = self._faults[0]
+        if f0 is not FaultCode.LIMIT_MIN and f0 is not FaultCode.LIMIT_MAX:
+            return
+        lim_min, lim_max = self._phys.limit_switches()
+        if not (lim_min if f0 is FaultCode.LIMIT_MIN else lim_max):
+            self._faults[0] = FaultCode.NONE
+            self._event("release", "axis 0: limit fault released, the switch is open")
+
+    def _homing_setpoint(self, mode: CommandMode, setpoint_micro: int) -> int:
+        """Homing mode: the velocity setpoint the drive gets, 1e-6 m/s (clamped, and never
+        towards the switch the cart backs off)."""
+        if mode is not CommandMode.VELOCITY:
+            return 0
+        sp = max(-HOMING_SPEED_MAX_MICRO, min(HOMING_SPEED_MAX_MICRO, setpoint_micro))
+        f0 = self._faults[0]
+        if (f0 is FaultCode.LIMIT_MIN and sp < 0) or (f0 is FaultCode.LIMIT_MAX and sp > 0):
+            return 0
+        return sp
+
     def _trip_limit(self, lim_min: bool, out: list[Frame]) -> None:
         self._enabled = False
         fault = FaultCode.LIMIT_MIN if lim_min else FaultCode.LIMIT_MAX
@@ -461,5 +498,6 @@ class FirmwareCore:
 
     def _trip_watchdog(self, out: list[Frame]) -> None:
         self._enabled = False
+        self._homing = False
         msg = f"command watchdog: no Command for {self._wd_ms} ms"
         self._latch_fault(0, FaultCode.WATCHDOG, msg, out)

@@ -7,8 +7,9 @@
  * 0); card-to-host frames with this node id are ignored (never answered);
  * limit switches latch only while the drive is enabled; EStop overwrites a
  * latched fault; ClearFault of a limit fault while that switch is still
- * pressed is refused; enabling an axis without a drive is REJECTED with
- * detail = those axes.
+ * pressed is refused (the axis' own switch); enabling an axis without a
+ * drive is REJECTED with detail = those axes. Homing mode (§6.9): the mode
+ * only on axes with a drive; an ACCELERATION Command applied as VELOCITY 0.
  */
 #include "hil_card.h"
 
@@ -98,6 +99,61 @@ static void latch(hil_card_t *c, uint8_t axis, uint8_t code, uint8_t cause, uint
     emit(c, &ev);
 }
 
+/* The switch of a limit fault: LIMIT_MIN -> HIL_LIMIT_MIN(axis), ...; 0 for others. */
+static uint8_t switch_of(uint8_t axis, uint8_t fault)
+{
+    if (fault == HIL_FAULT_LIMIT_MIN) {
+        return HIL_LIMIT_MIN(axis);
+    }
+    if (fault == HIL_FAULT_LIMIT_MAX) {
+        return HIL_LIMIT_MAX(axis);
+    }
+    return 0u;
+}
+
+/* Homing mode (§6.9): the axis sits on the switch of its latched limit fault. */
+static bool backing_off(const hil_card_t *c, uint8_t axis, uint8_t limits)
+{
+    uint8_t sw = switch_of(axis, c->faults[axis]);
+    return (c->homing & bit(axis)) != 0u && sw != 0u && (limits & sw) != 0u;
+}
+
+/* Homing mode: the setpoint the drive gets (clamped speed, never towards the switch
+ * it backs off). */
+static void homing_setpoint(const hil_card_t *c, uint8_t axis, uint8_t *mode, int32_t *sp)
+{
+    uint8_t fault = c->faults[axis];
+    if (*mode != HIL_MODE_VELOCITY) {
+        *mode = HIL_MODE_VELOCITY;
+        *sp = 0;
+    }
+    if (*sp > HIL_HOMING_SPEED_MAX_MICRO) {
+        *sp = HIL_HOMING_SPEED_MAX_MICRO;
+    } else if (*sp < -HIL_HOMING_SPEED_MAX_MICRO) {
+        *sp = -HIL_HOMING_SPEED_MAX_MICRO;
+    }
+    if ((fault == HIL_FAULT_LIMIT_MIN && *sp < 0) || (fault == HIL_FAULT_LIMIT_MAX && *sp > 0)) {
+        *sp = 0;
+    }
+}
+
+/* Homing mode: release the limit faults whose switch is open (§6.9). */
+static void release_open_switches(hil_card_t *c, uint8_t limits)
+{
+    uint8_t released = 0u;
+    uint8_t axis;
+    for (axis = 0; axis < HIL_AXIS_COUNT; axis++) {
+        uint8_t sw = switch_of(axis, c->faults[axis]);
+        if ((c->homing & bit(axis)) && sw != 0u && !(limits & sw)) {
+            c->faults[axis] = HIL_FAULT_NONE;
+            released |= bit(axis);
+        }
+    }
+    if (released) {
+        event_mask(c, HIL_EVENT_RELEASE, released);
+    }
+}
+
 static void feed_watchdog(hil_card_t *c) { c->wd_deadline_us = now_us(c) + (uint32_t)c->watchdog_ms * 1000u; }
 
 static uint8_t status_of_fault(uint8_t fault)
@@ -147,6 +203,7 @@ int hil_card_init(hil_card_t *card, const hil_hal_t *hal, const hil_card_config_
     card->cfg = *cfg;
     card->booting = 1u;
     card->enabled = 0u;
+    card->homing = 0u;
     for (axis = 0; axis < HIL_AXIS_COUNT; axis++) {
         card->faults[axis] = HIL_FAULT_NONE;
         /* Whatever the hardware did before the reset: drives off, setpoint zero. */
@@ -204,6 +261,8 @@ uint8_t hil_card_state(const hil_card_t *card)
 }
 
 uint8_t hil_card_enabled_mask(const hil_card_t *card) { return card->enabled; }
+
+uint8_t hil_card_homing_mask(const hil_card_t *card) { return card->homing; }
 
 uint8_t hil_card_fault_of(const hil_card_t *card, uint8_t axis)
 {
@@ -277,6 +336,13 @@ static void on_command(hil_card_t *c, const hil_command_t *cmd)
         c->stats.ignored_commands++;
         return;
     }
+    if (c->homing & bit(cmd->axis)) {
+        uint8_t mode = cmd->mode;
+        int32_t sp = cmd->setpoint_micro;
+        homing_setpoint(c, cmd->axis, &mode, &sp);
+        c->hal.drive_setpoint(c->hal.ctx, cmd->axis, mode, sp);
+        return;
+    }
     c->hal.drive_setpoint(c->hal.ctx, cmd->axis, cmd->mode, cmd->setpoint_micro);
 }
 
@@ -309,6 +375,7 @@ static void on_axis_enable(hil_card_t *c, uint8_t mask, uint8_t enable)
         /* Disable is always accepted (§6.3). */
         uint8_t off = (uint8_t)(mask & c->enabled);
         disable(c, off);
+        c->homing = (uint8_t)(c->homing & ~mask); /* the host's disable ends it (§6.9) */
         if (off) {
             event_mask(c, HIL_EVENT_DISABLE, off);
         }
@@ -322,6 +389,15 @@ static void on_axis_enable(hil_card_t *c, uint8_t mask, uint8_t enable)
     }
     faulted = (uint8_t)(mask & hil_card_fault_mask(c));
     if (faulted) {
+        /* Homing mode: an axis on the switch of its limit fault may back off (§6.9). */
+        uint8_t limits = c->hal.read_limits(c->hal.ctx);
+        for (axis = 0; axis < HIL_AXIS_COUNT; axis++) {
+            if ((faulted & bit(axis)) && backing_off(c, axis, limits)) {
+                faulted = (uint8_t)(faulted & ~bit(axis));
+            }
+        }
+    }
+    if (faulted) {
         /* All or nothing: no axis is enabled. */
         ack(c, HIL_FN_AXIS_ENABLE, HIL_ACK_FAULT_ACTIVE, faulted);
         return;
@@ -332,8 +408,9 @@ static void on_axis_enable(hil_card_t *c, uint8_t mask, uint8_t enable)
             continue;
         }
         /* A newly enabled axis holds zero setpoint until its first Command:
-         * set it before the amplifier is switched on. */
-        c->hal.drive_setpoint(c->hal.ctx, axis, HIL_MODE_ACCELERATION, 0);
+         * set it before the amplifier is switched on (homing: velocity 0). */
+        c->hal.drive_setpoint(c->hal.ctx, axis,
+                              (c->homing & bit(axis)) ? HIL_MODE_VELOCITY : HIL_MODE_ACCELERATION, 0);
         if (newly & bit(axis)) {
             c->hal.drive_enable(c->hal.ctx, axis, true);
         }
@@ -387,6 +464,40 @@ static void on_clear_fault(hil_card_t *c, uint8_t mask)
     }
 }
 
+static void on_homing(hil_card_t *c, uint8_t mask, uint8_t on)
+{
+    uint8_t no_drive = (uint8_t)(mask & ~c->cfg.drive_mask);
+    if (c->booting) {
+        ack(c, HIL_FN_HOMING, HIL_ACK_REJECTED, mask);
+        return;
+    }
+    if (c->cfg.proto_major == 1u && c->cfg.proto_minor < 1u) {
+        ack(c, HIL_FN_HOMING, HIL_ACK_REJECTED, 0u); /* a 1.0 card does not know it */
+        return;
+    }
+    if (on && no_drive) {
+        ack(c, HIL_FN_HOMING, HIL_ACK_REJECTED, no_drive);
+        return;
+    }
+    if (on) {
+        c->homing |= mask;
+    } else {
+        c->homing = (uint8_t)(c->homing & ~mask);
+    }
+    {
+        hil_event_t ev = {0};
+        ev.kind = HIL_EVENT_HOMING;
+        ev.mask = c->homing;
+        ev.code = on;
+        ev.time_us = now_us(c);
+        emit(c, &ev);
+    }
+    if (on) {
+        release_open_switches(c, c->hal.read_limits(c->hal.ctx));
+    }
+    ack(c, HIL_FN_HOMING, HIL_ACK_OK, mask);
+}
+
 static void on_set_watchdog(hil_card_t *c, uint16_t timeout_ms)
 {
     if (c->booting) {
@@ -403,6 +514,7 @@ static void on_estop(hil_card_t *c, uint8_t reason)
     uint8_t axis;
     /* In every state, BOOT included: the stop always wins. */
     disable(c, ALL_AXES);
+    c->homing = 0u;
     for (axis = 0; axis < HIL_AXIS_COUNT; axis++) {
         latch(c, axis, HIL_FAULT_ESTOP, HIL_CAUSE_ESTOP, reason);
     }
@@ -423,7 +535,8 @@ static void on_malformed(hil_card_t *c, const hil_frame_t *f, int rc)
     case HIL_FN_ESTOP:
     case HIL_FN_AXIS_ENABLE:
     case HIL_FN_CLEAR_FAULT:
-    case HIL_FN_SET_WATCHDOG: ack(c, function, HIL_ACK_BAD_ARGUMENT, 0u); break;
+    case HIL_FN_SET_WATCHDOG:
+    case HIL_FN_HOMING: ack(c, function, HIL_ACK_BAD_ARGUMENT, 0u); break;
     default:
         if (hil_dlc_of(function) < 0) {
             ack(c, function, HIL_ACK_REJECTED, 0u); /* unknown request */
@@ -457,6 +570,7 @@ void hil_card_rx(hil_card_t *card, const hil_frame_t *frame)
     case HIL_FN_AXIS_ENABLE: on_axis_enable(card, m.u.axis_enable.axis_mask, m.u.axis_enable.enable); break;
     case HIL_FN_CLEAR_FAULT: on_clear_fault(card, m.u.clear_fault.axis_mask); break;
     case HIL_FN_SET_WATCHDOG: on_set_watchdog(card, m.u.set_watchdog.timeout_ms); break;
+    case HIL_FN_HOMING: on_homing(card, m.u.homing.axis_mask, m.u.homing.on); break;
     case HIL_FN_ESTOP: on_estop(card, m.u.estop.reason); break;
     case HIL_FN_HOST_HEARTBEAT:
         /* Liveness only: the command watchdog protects the motion (§6.7). */
@@ -482,11 +596,14 @@ void hil_card_poll(hil_card_t *card)
         return;
     }
     now = now_us(card);
-    if (card->enabled) {
+    if (card->enabled || card->homing) {
         uint8_t limits = card->hal.read_limits(card->hal.ctx);
+        if (card->homing) {
+            release_open_switches(card, limits);
+        }
         for (axis = 0; axis < HIL_AXIS_COUNT; axis++) {
             uint8_t code;
-            if (!(card->enabled & bit(axis))) {
+            if (!(card->enabled & bit(axis)) || backing_off(card, axis, limits)) {
                 continue;
             }
             if (limits & HIL_LIMIT_MIN(axis)) {
@@ -503,6 +620,7 @@ void hil_card_poll(hil_card_t *card)
     if (card->enabled && reached(now, card->wd_deadline_us)) {
         uint8_t tripped = card->enabled;
         disable(card, tripped);
+        card->homing = 0u;
         for (axis = 0; axis < HIL_AXIS_COUNT; axis++) {
             if (tripped & bit(axis)) {
                 latch(card, axis, HIL_FAULT_WATCHDOG, HIL_CAUSE_WATCHDOG, 0u);
@@ -556,8 +674,12 @@ int hil_card_fault(hil_card_t *card, uint8_t axis, uint8_t code)
     }
     if (code == HIL_FAULT_WATCHDOG || code == HIL_FAULT_ESTOP || code == HIL_FAULT_BUS) {
         disable(card, ALL_AXES);
+        card->homing = 0u;
     } else {
         disable(card, bit(axis));
+        if (code != HIL_FAULT_LIMIT_MIN && code != HIL_FAULT_LIMIT_MAX) {
+            card->homing = (uint8_t)(card->homing & ~bit(axis));
+        }
     }
     latch(card, axis, code, HIL_CAUSE_PORT, 0u);
     return HIL_OK;

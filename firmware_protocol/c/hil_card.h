@@ -4,7 +4,7 @@
  * Behaves as firmware_protocol/PROTOCOL.md and the simulated card
  * (sim_backend/firmware.py) do: the handshake, enable and disable, SYNC
  * latching, the command watchdog, limit switches, e-stop, clear-fault, the
- * heartbeat, fault events and the boot counter. tests/sim_backend/
+ * heartbeat, fault events, the boot counter and the homing mode (1.1, §6.9). tests/sim_backend/
  * test_conformance.py runs the same tests against both.
  *
  * A port implements the small hardware interface hil_hal_t (read the clock,
@@ -32,7 +32,7 @@ extern "C" {
 #endif
 
 #define HIL_FW_VERSION_MAJOR 1u
-#define HIL_FW_VERSION_MINOR 0u
+#define HIL_FW_VERSION_MINOR 1u
 #define HIL_FW_VERSION_PATCH 0u
 
 /* read_limits() result: one bit per switch, active (pressed) = 1. */
@@ -47,6 +47,8 @@ extern "C" {
 #define HIL_EVENT_CLEAR 4u     /* the host cleared the faults in mask */
 #define HIL_EVENT_MALFORMED 5u /* a frame for this node was dropped: can_id, code = -error */
 #define HIL_EVENT_TX_FAILED 6u /* hal.send refused a frame: can_id */
+#define HIL_EVENT_HOMING 7u    /* homing mode: mask now in it (code 1 on, 0 off) */
+#define HIL_EVENT_RELEASE 8u   /* homing mode: the limit faults in mask released (switch open) */
 
 /* Why a fault was latched (hil_event_t.cause). */
 #define HIL_CAUSE_WATCHDOG 1u /* no Command for watchdog_ms */
@@ -118,6 +120,7 @@ typedef struct hil_card {
     hil_card_config_t cfg;
     uint8_t booting;
     uint8_t enabled;            /* mask of enabled drives */
+    uint8_t homing;             /* mask of axes in homing mode (protocol 1.1, §6.9) */
     uint8_t faults[HIL_AXIS_COUNT];
     uint8_t hb_counter;
     uint8_t host_hb_counter;
@@ -167,6 +170,7 @@ int hil_card_fault(hil_card_t *card, uint8_t axis, uint8_t code);
 uint8_t hil_card_state(const hil_card_t *card);        /* HIL_STATE_* */
 uint8_t hil_card_fault_mask(const hil_card_t *card);   /* bit i: axis i faulted */
 uint8_t hil_card_enabled_mask(const hil_card_t *card); /* bit i: drive i enabled */
+uint8_t hil_card_homing_mask(const hil_card_t *card);  /* bit i: axis i in homing mode */
 uint8_t hil_card_fault_of(const hil_card_t *card, uint8_t axis);
 uint16_t hil_card_watchdog_ms(const hil_card_t *card);
 /* Counter of the last HostHeartbeat since boot, or -1 if none came. */

@@ -60,6 +60,7 @@ int hil_dlc_of(uint8_t function)
     case HIL_FN_CLEAR_FAULT: return HIL_DLC_CLEAR_FAULT;
     case HIL_FN_SET_WATCHDOG: return HIL_DLC_SET_WATCHDOG;
     case HIL_FN_ACK: return HIL_DLC_ACK;
+    case HIL_FN_HOMING: return HIL_DLC_HOMING;
     case HIL_FN_HOST_HEARTBEAT: return HIL_DLC_HOST_HEARTBEAT;
     case HIL_FN_CARD_HEARTBEAT: return HIL_DLC_CARD_HEARTBEAT;
     default: return -1;
@@ -87,6 +88,7 @@ static bool fields_ok(uint8_t function, const hil_msg_t *m)
     case HIL_FN_AXIS_ENABLE:
         return mask_ok(m->u.axis_enable.axis_mask) && m->u.axis_enable.enable <= 1u;
     case HIL_FN_CLEAR_FAULT: return mask_ok(m->u.clear_fault.axis_mask);
+    case HIL_FN_HOMING: return mask_ok(m->u.homing.axis_mask) && m->u.homing.on <= 1u;
     case HIL_FN_SET_WATCHDOG: return watchdog_ok(m->u.set_watchdog.timeout_ms);
     case HIL_FN_ACK: return m->u.ack.function <= HIL_FUNCTION_MAX && m->u.ack.result <= HIL_ACK_MAX;
     case HIL_FN_CARD_HEARTBEAT:
@@ -172,6 +174,10 @@ int hil_encode(const hil_msg_t *msg, hil_frame_t *out)
         d[1] = msg->u.axis_enable.enable;
         break;
     case HIL_FN_CLEAR_FAULT: d[0] = msg->u.clear_fault.axis_mask; break;
+    case HIL_FN_HOMING:
+        d[0] = msg->u.homing.axis_mask;
+        d[1] = msg->u.homing.on;
+        break;
     case HIL_FN_SET_WATCHDOG: put_u16(d, msg->u.set_watchdog.timeout_ms); break;
     case HIL_FN_ACK:
         d[0] = msg->u.ack.function;
@@ -269,6 +275,10 @@ int hil_decode(const hil_frame_t *frame, hil_msg_t *out)
         m.u.axis_enable.enable = d[1];
         break;
     case HIL_FN_CLEAR_FAULT: m.u.clear_fault.axis_mask = d[0]; break;
+    case HIL_FN_HOMING:
+        m.u.homing.axis_mask = d[0];
+        m.u.homing.on = d[1];
+        break;
     case HIL_FN_SET_WATCHDOG: m.u.set_watchdog.timeout_ms = get_u16(d); break;
     case HIL_FN_ACK:
         m.u.ack.function = d[0];

@@ -25,7 +25,7 @@ extern "C" {
 /* --- constants (§1, §2, §3, §7) ------------------------------------------ */
 
 #define HIL_PROTO_MAJOR 1u
-#define HIL_PROTO_MINOR 0u
+#define HIL_PROTO_MINOR 1u /* 1.1: the homing mode (§6.9) */
 #define HIL_BITRATE 1000000u            /* nominal CAN bit rate, bit/s */
 #define HIL_AXIS_COUNT 4u               /* axes per card, 0..3 */
 #define HIL_AXIS_MASK_ALL 0x0Fu         /* every axis bit; bits 4..7 invalid */
@@ -42,6 +42,7 @@ extern "C" {
 #define HIL_WATCHDOG_MIN_MS 10u
 #define HIL_WATCHDOG_MAX_MS 60000u
 #define HIL_WATCHDOG_DEFAULT_MS 100u    /* after boot, §6.2 */
+#define HIL_HOMING_SPEED_MAX_MICRO 100000l /* homing mode: |velocity| <= 0.1 m/s, §6.9 */
 #define HIL_HEARTBEAT_PERIOD_US 100000u /* 10 Hz, §6.7 */
 #define HIL_STATUS_RESERVED_MASK 0xC0u  /* AxisFeedback.status bits 6, 7 */
 
@@ -67,6 +68,7 @@ extern "C" {
 #define HIL_FN_CLEAR_FAULT 0x23u
 #define HIL_FN_SET_WATCHDOG 0x24u
 #define HIL_FN_ACK 0x25u
+#define HIL_FN_HOMING 0x26u /* protocol 1.1 */
 #define HIL_FN_HOST_HEARTBEAT 0x30u
 #define HIL_FN_CARD_HEARTBEAT 0x31u
 
@@ -83,6 +85,7 @@ extern "C" {
 #define HIL_DLC_CLEAR_FAULT 1u
 #define HIL_DLC_SET_WATCHDOG 2u
 #define HIL_DLC_ACK 4u
+#define HIL_DLC_HOMING 2u
 #define HIL_DLC_HOST_HEARTBEAT 1u
 #define HIL_DLC_CARD_HEARTBEAT 4u
 
@@ -192,8 +195,9 @@ typedef struct {                                                /* §3.12 */
     uint8_t result;
     uint16_t detail;
 } hil_ack_t;
-typedef struct { uint8_t counter; } hil_host_heartbeat_t;       /* §3.13 */
-typedef struct {                                                /* §3.14 */
+typedef struct { uint8_t axis_mask, on; } hil_homing_t;         /* §3.13 */
+typedef struct { uint8_t counter; } hil_host_heartbeat_t;       /* §3.14 */
+typedef struct {                                                /* §3.15 */
     uint8_t counter, state, fault_mask, boot_counter;
 } hil_card_heartbeat_t;
 
@@ -214,6 +218,7 @@ typedef struct hil_msg {
         hil_hello_reply_t hello_reply;
         hil_axis_enable_t axis_enable;
         hil_clear_fault_t clear_fault;
+        hil_homing_t homing;
         hil_set_watchdog_t set_watchdog;
         hil_ack_t ack;
         hil_host_heartbeat_t host_heartbeat;

@@ -36,7 +36,7 @@ def test_handshake_ok(rig: Rig) -> None:
     assert info.axis_count == 4
     assert info.boot_counter == 7
     assert rig.card.info == info
-    assert rig.fake.received_of(m.Hello) == [m.Hello(1, 0)]
+    assert rig.fake.received_of(m.Hello) == [m.Hello(1, 1)]
 
 
 def test_handshake_major_mismatch_refuses_card(rig: Rig) -> None:
@@ -45,7 +45,7 @@ def test_handshake_major_mismatch_refuses_card(rig: Rig) -> None:
         rig.card.handshake(timeout_s=0.05)
     text = str(exc.value)
     assert "\n" not in text
-    assert "2.5" in text and "1.0" in text
+    assert "2.5" in text and "1.1" in text
     # PROTOCOL.md §6.1: nothing but EStop goes to a refused card, not even the
     # disable on close.
     with pytest.raises(ProtocolMismatch):
@@ -84,7 +84,7 @@ def test_handshake_times_out_without_peer_on_a_silent_bus() -> None:
         assert card.stats.timeouts == 1
         sent = [other.recv(0.0) for _ in range(2)]
         assert [msg.arbitration_id if msg else None for msg in sent] == [
-            encode(m.Hello(1, 0), 1)[0],
+            encode(m.Hello(1, 1), 1)[0],
             encode(m.AxisEnable(0xF, 0), 1)[0],
         ]
         assert sent[1] is not None and bytes(sent[1].data) == encode(m.AxisEnable(0xF, 0), 1)[1]

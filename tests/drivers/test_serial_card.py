@@ -215,13 +215,13 @@ def test_handshake(rig: PtyRig) -> None:
     assert info.fw_version == (2, 3, 4)
     assert (info.proto_major, info.proto_minor, info.axis_count) == (1, 0, 4)
     assert info.boot_counter == 7
-    assert rig.responder.received_of(m.Hello) == [m.Hello(1, 0)]
+    assert rig.responder.received_of(m.Hello) == [m.Hello(1, 1)]
     # the very first byte on the line is the resync delimiter (PROTOCOL.md §9)
     assert rig.responder.raw_rx[:1] == b"\x00"
-    assert rig.responder.raw_rx[1:] == encode_message(m.Hello(1, 0), 1)
+    assert rig.responder.raw_rx[1:] == encode_message(m.Hello(1, 1), 1)
     tx = [f for f in rig.frames if f[0] == "tx"]
     rx = [f for f in rig.frames if f[0] == "rx"]
-    assert [(a, d) for _, _, a, d in tx] == [encode(m.Hello(1, 0), 1)]
+    assert [(a, d) for _, _, a, d in tx] == [encode(m.Hello(1, 1), 1)]
     assert [(a, d) for _, _, a, d in rx] == [encode(rig.responder.hello, 1)]
 
 

@@ -77,6 +77,7 @@ _C_TYPES: dict[type[Any], tuple[str, Any]] = {
     m.ClearFault: ("clear_fault", [("axis_mask", u8)]),
     m.SetWatchdog: ("set_watchdog", [("timeout_ms", u16)]),
     m.Ack: ("ack", [("function", u8), ("result", u8), ("detail", u16)]),
+    m.Homing: ("homing", [("axis_mask", u8), ("on", u8)]),
     m.HostHeartbeat: ("host_heartbeat", [("counter", u8)]),
     m.CardHeartbeat: (
         "card_heartbeat",

@@ -61,6 +61,7 @@ HAND_FRAMES: list[tuple[m.Message, int, int, bytes]] = [
         0x251,
         b"\x22\x03\x03\x00",
     ),
+    (m.Homing(axis_mask=0b0001, on=1), 1, 0x261, b"\x01\x01"),
     (m.HostHeartbeat(counter=255), 1, 0x301, b"\xff"),
     (
         m.CardHeartbeat(counter=1, state=m.CardState.FAULT, fault_mask=0x0F, boot_counter=200),
@@ -112,6 +113,8 @@ EDGE_MESSAGES: list[m.Message] = [
     m.SetWatchdog(60_000),
     m.Ack(0, m.AckResult.OK, 0),
     m.Ack(0x7F, m.AckResult.FAULT_ACTIVE, 0xFFFF),
+    m.Homing(0, 0),
+    m.Homing(0x0F, 1),
     m.HostHeartbeat(0),
     m.HostHeartbeat(255),
     m.CardHeartbeat(0, m.CardState.BOOT, 0, 0),
@@ -179,6 +182,7 @@ TABLE: dict[type[m.Message], tuple[int, str, int, tuple[str, ...]]] = {
     m.ClearFault: (0x23, "H2C", 1, ("axis_mask",)),
     m.SetWatchdog: (0x24, "H2C", 2, ("timeout_ms",)),
     m.Ack: (0x25, "C2H", 4, ("function", "result", "detail")),
+    m.Homing: (0x26, "H2C", 2, ("axis_mask", "on")),
     m.HostHeartbeat: (0x30, "H2C", 1, ("counter",)),
     m.CardHeartbeat: (0x31, "C2H", 4, ("counter", "state", "fault_mask", "boot_counter")),
 }
@@ -210,6 +214,7 @@ def test_message_ids_enum() -> None:
         "CLEAR_FAULT": 0x23,
         "SET_WATCHDOG": 0x24,
         "ACK": 0x25,
+        "HOMING": 0x26,
         "HOST_HEARTBEAT": 0x30,
         "CARD_HEARTBEAT": 0x31,
     }
@@ -255,7 +260,7 @@ def test_enum_values() -> None:
 
 
 def test_constants() -> None:
-    assert fp.PROTOCOL_VERSION == (1, 0)
+    assert fp.PROTOCOL_VERSION == (1, 1)
     assert fp.SETPOINT_SCALE == 1e-6
     assert fp.AXIS_COUNT == 4
     assert fp.SEQ_MODULO == 65536

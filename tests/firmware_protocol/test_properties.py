@@ -65,6 +65,7 @@ STRATEGIES: dict[type[Any], st.SearchStrategy[Any]] = {
     m.Ack: st.builds(
         m.Ack, function=st.integers(0, 0x7F), result=_enum_or_int(m.AckResult), detail=U16
     ),
+    m.Homing: st.builds(m.Homing, axis_mask=MASK, on=st.integers(0, 1)),
     m.HostHeartbeat: st.builds(m.HostHeartbeat, counter=U8),
     m.CardHeartbeat: st.builds(
         m.CardHeartbeat, counter=U8, state=STATE, fault_mask=MASK, boot_counter=U8

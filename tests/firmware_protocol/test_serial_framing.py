@@ -131,6 +131,7 @@ SAMPLE_MESSAGES: list[m.Message] = [
     m.ClearFault(0),
     m.SetWatchdog(60_000),
     m.Ack(0x22, m.AckResult.FAULT_ACTIVE, 0x000F),
+    m.Homing(0x1, 1),
     m.HostHeartbeat(0),
     m.CardHeartbeat(255, m.CardState.RUNNING, 0, 9),
 ]

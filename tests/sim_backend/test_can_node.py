@@ -130,7 +130,7 @@ def test_inject_fault_and_reboot_through_the_node(
     node.reboot()
     send(host_bus, m.Hello())
     node.poll()
-    assert drain(host_bus) == [m.HelloReply(1, 0, 1, 0, 0, 4, 2)]
+    assert drain(host_bus) == [m.HelloReply(1, 1, 1, 1, 0, 4, 2)]
     assert [e.kind for e in node.events] == ["drive", "reboot"]
     node.close()
 
@@ -147,7 +147,7 @@ def test_real_time_thread_answers_hello_and_stops(
         with pytest.raises(RuntimeError):
             node.poll()  # two readers on one bus
         send(host_bus, m.Hello())
-        assert wait_for(host_bus, m.HelloReply) == m.HelloReply(1, 0, 1, 0, 0, 4, 1)
+        assert wait_for(host_bus, m.HelloReply) == m.HelloReply(1, 1, 1, 1, 0, 4, 1)
         send(host_bus, m.Sync(321))
         ft = wait_for(host_bus, m.FeedbackTime)
         assert isinstance(ft, m.FeedbackTime) and ft.seq == 321
@@ -162,7 +162,7 @@ def test_real_time_thread_answers_hello_and_stops(
     # Stopped: poll() works again (e.g. to finish a run cooperatively).
     send(host_bus, m.Hello())
     node.poll()
-    assert m.HelloReply(1, 0, 1, 0, 0, 4, 1) in drain(host_bus)
+    assert m.HelloReply(1, 1, 1, 1, 0, 4, 1) in drain(host_bus)
     node.close()
 
 

@@ -74,7 +74,7 @@ def both(request: pytest.FixtureRequest) -> tuple[Factory, Factory]:
 
 def test_hello_reply_defaults(make_fw: Factory) -> None:
     host = Host(make_fw(make_params()))
-    assert host.send(m.Hello(1, 0)) == [m.HelloReply(1, 0, 1, 0, 0, 4, 1)]
+    assert host.send(m.Hello(1, 0)) == [m.HelloReply(1, 1, 1, 1, 0, 4, 1)]
 
 
 def test_hello_reply_is_the_cards_own_version_and_changes_nothing(make_fw: Factory) -> None:
@@ -386,6 +386,102 @@ def test_clear_fault_looks_at_the_axis_own_switch(make_fw: Factory, axis: int) -
     assert fw.faults[0] is m.FaultCode.LIMIT_MIN
 
 
+# --- homing mode (§6.9, protocol 1.1) ---------------------------------------------------
+
+
+def _drive_onto_the_switch(host: Host, sign: int, v_mps: float) -> list[m.Message]:
+    """Velocity commands towards the ``sign`` switch until it trips; the tripping frames."""
+    for _ in range(2000):
+        frames = host.sync()
+        if fault_events(frames):
+            return frames
+        host.command(sign * v_mps, VEL)
+    raise AssertionError("no switch")
+
+
+@pytest.mark.parametrize("sign", [+1, -1])
+def test_homing_mode_drives_off_a_switch_only_away_from_it(make_fw: Factory, sign: int) -> None:
+    fw = make_fw(make_params(), initial_state=math.pi)
+    host = Host(fw)
+    assert host.enable() == m.Ack(0x22, OK, 1)
+    assert host.send(m.Homing(1, 1)) == [m.Ack(0x26, OK, 1)]
+    side = m.FaultCode.LIMIT_MAX if sign > 0 else m.FaultCode.LIMIT_MIN
+    flag = m.StatusFlags.LIMIT_MAX if sign > 0 else m.StatusFlags.LIMIT_MIN
+    # 1 m/s asked, 0.1 m/s given: the speed bound of the mode
+    frames = _drive_onto_the_switch(host, sign, 1.0)
+    assert max(abs(fw.truth_for(k).xdot_mps) for k in range(host.k - 40, host.k)) <= 0.1001
+    # the switch trips as always (§6.8)
+    (event,) = fault_events(frames)
+    assert event.fault is side and not fw.drive_enabled
+    assert host.send(m.ClearFault(1)) == [m.Ack(0x23, REJECTED, 1)]
+    # ... and the cart may be enabled on it, to back off; the fault stays latched meanwhile
+    assert host.enable() == m.Ack(0x22, OK, 1)
+    axes, ft = feedback(host.sync())
+    assert axes[0].fault is side and ft.state is m.CardState.FAULT
+    assert axes[0].status == m.StatusFlags.ENABLED | flag | m.StatusFlags.FAULT
+    # towards the switch: held (no new trip, the cart does not go further)
+    x_on = fw.truth().x_m
+    for _ in range(100):
+        host.command(sign * 0.05, VEL)
+        assert fault_events(host.sync()) == []
+    assert sign * fw.truth().x_m <= sign * x_on + 1e-4 and fw.drive_enabled
+    # away from it: the fault is released when the switch opens, the drive stays on
+    for _ in range(200):
+        host.command(-sign * 0.05, VEL)
+        axes, ft = feedback(host.sync())
+        if axes[0].fault is m.FaultCode.NONE:
+            break
+    assert axes[0].fault is m.FaultCode.NONE and ft.state is m.CardState.RUNNING
+    assert axes[0].status == m.StatusFlags.ENABLED
+    assert sign * fw.truth().x_m < LIMIT_SWITCH_M and fw.drive_enabled
+    assert [e.kind for e in fw.events if e.kind in ("homing", "release")] == ["homing", "release"]
+    assert host.send(m.Homing(1, 0)) == [m.Ack(0x26, OK, 1)]
+
+
+def test_homing_mode_requests(make_fw: Factory) -> None:
+    fw = make_fw(make_params(), initial_state=math.pi)
+    host = Host(fw)
+    # only axes with a drive; off is always accepted
+    assert host.send(m.Homing(0b0110, 1)) == [m.Ack(0x26, REJECTED, 0b0110)]
+    assert host.send(m.Homing(0b0111, 0)) == [m.Ack(0x26, OK, 0b0111)]
+    # malformed: on = 2
+    assert [decode(*f)[1] for f in fw.handle(can_id(0x26, 1), b"\x01\x02", 0.0)] == [
+        m.Ack(0x26, BAD_ARGUMENT, 0)
+    ]
+    # without the mode a latched limit fault on a pressed switch refuses the enable
+    fw2 = make_fw(make_params(), initial_state=(0.38, 0.0, [math.pi], [0.0]))
+    h2 = Host(fw2)
+    h2.sync()  # (the first Sync latches without advancing)
+    h2.enable()
+    assert fault_events(h2.sync()) and h2.enable() == m.Ack(0x22, FAULT_ACTIVE, 1)
+    # ... and EStop ends the mode: after it, the enable on the switch is refused again
+    assert h2.send(m.Homing(1, 1)) == [m.Ack(0x26, OK, 1)]
+    assert h2.enable() == m.Ack(0x22, OK, 1)
+    h2.send(m.EStop())
+    h2.send(m.ClearFault(0x0F))
+    h2.enable()
+    assert fault_events(h2.sync()) and h2.enable() == m.Ack(0x22, FAULT_ACTIVE, 1)
+    # ... and so does the host's disable (a session's end); the LIMIT_MAX fault is latched
+    assert h2.send(m.Homing(1, 1)) == [m.Ack(0x26, OK, 1)]
+    assert h2.enable() == m.Ack(0x22, OK, 1)
+    h2.send(m.AxisEnable(1, 0))
+    assert h2.enable() == m.Ack(0x22, FAULT_ACTIVE, 1)
+    # an ACCELERATION command in the mode holds the cart (velocity 0)
+    assert host.enable() == m.Ack(0x22, OK, 1)
+    assert host.send(m.Homing(1, 1)) == [m.Ack(0x26, OK, 1)]
+    for _ in range(100):
+        host.sync()
+        host.command(5.0, ACC)
+    assert abs(fw.truth().xdot_mps) < 0.01 and abs(fw.truth().x_m) < 0.01
+
+
+def test_a_protocol_1_0_card_rejects_the_homing_mode(make_fw: Factory) -> None:
+    fw = make_fw(make_params(), protocol_version=(1, 0))
+    host = Host(fw)
+    assert host.send(m.Hello(1, 1))[0].proto_minor == 0
+    assert host.send(m.Homing(1, 1)) == [m.Ack(0x26, REJECTED, 0)]
+
+
 # --- e-stop and clear-fault (§6.4, §6.5) ------------------------------------------------
 
 
@@ -496,7 +592,7 @@ def test_reboot_new_boot_counter_and_clean_state(make_fw: Factory) -> None:
     assert fw.watchdog_timeout_ms == 100 and fw.last_host_heartbeat is None
     assert fw.card_time_us == 0
     (reply,) = host.send(m.Hello())
-    assert reply == m.HelloReply(1, 0, 1, 0, 0, 4, 0)
+    assert reply == m.HelloReply(1, 1, 1, 1, 0, 4, 0)
     axes, ft = feedback(host.sync())
     assert ft.card_time_us == 5000 and ft.boot_counter == 0
     assert all(a.fault is m.FaultCode.NONE for a in axes)

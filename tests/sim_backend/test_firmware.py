@@ -38,7 +38,7 @@ def test_hello_reply_defaults() -> None:
             proto_major=m.PROTOCOL_VERSION[0],
             proto_minor=m.PROTOCOL_VERSION[1],
             fw_major=1,
-            fw_minor=0,
+            fw_minor=1,
             fw_patch=0,
             axis_count=4,
             boot_counter=1,

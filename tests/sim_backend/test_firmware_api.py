@@ -54,7 +54,7 @@ def test_a_can_node_carries_either_card(name: str, c_library: Path) -> None:
             reply = host.recv(timeout=1.0)
             assert reply is not None
             assert decode(reply.arbitration_id, bytes(reply.data))[1] == m.HelloReply(
-                1, 0, 1, 0, 0, 4, 1
+                1, 1, 1, 1, 0, 4, 1
             )
     finally:
         host.shutdown()
@@ -69,7 +69,7 @@ def test_a_stream_node_carries_either_card(name: str, c_library: Path) -> None:
             host.settimeout(1.0)
             node.poll(timeout_s=1.0)
             got = Deframer("host").feed(host.recv(256))
-            assert [decode(a, d)[1] for a, d in got] == [m.HelloReply(1, 0, 1, 0, 0, 4, 1)]
+            assert [decode(a, d)[1] for a, d in got] == [m.HelloReply(1, 1, 1, 1, 0, 4, 1)]
     finally:
         host.close()
         card_end.close()

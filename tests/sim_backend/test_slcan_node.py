@@ -195,7 +195,7 @@ def test_python_can_slcan_frames_both_ways(node: SlcanNode) -> None:
         assert bus.get_serial_number(WAIT_S) == "SIM1"
         _send(bus, m.Hello(1, 0))
         (reply,) = _receive(bus, 1)
-        assert reply == m.HelloReply(1, 0, 1, 0, 0, m.AXIS_COUNT, 1)
+        assert reply == m.HelloReply(1, 1, 1, 1, 0, m.AXIS_COUNT, 1)
         _send(bus, m.Sync(42))
         got = _receive(bus, 5)
         assert [type(g) for g in got] == [m.AxisFeedback] * 4 + [m.FeedbackTime]
