@@ -7,9 +7,16 @@ Homing, at a low bounded speed (velocity commands, ramped at a bounded accelerat
 2. the switch's position is where the cart crossed it: the line fitted to the count of
    the last samples before it (a count n is a position in [n, n + 1): its middle, n + 1/2),
    at the time of the card's FaultEvent less half a switch-check interval;
-3. the card refuses to clear the fault while the switch is pressed (§6.5), so the operator
-   pushes the cart off it by hand (:data:`PUSH_OFF_TIMEOUT_S` at most; on the simulated
-   rig the scripted operator of :mod:`sim_backend.operator` does); then ClearFault, enable;
+3. off the switch: a card of protocol 1.1 or later has the homing mode (PROTOCOL.md §6.9),
+   which ``hil home`` turns on before it first enables the drive: the host enables the drive
+   on the switch and drives the cart off it at ``speed_mps`` (the card allows only that
+   direction, at most 0.1 m/s), the card releases the fault when the switch opens, the cart
+   goes on for :data:`OFF_SWITCH_M` and stops. Nobody need be at the rig. A 1.0 card
+   refuses to clear the fault while the switch is pressed (§6.5), so a person pushes the
+   cart off it by hand (:data:`PUSH_OFF_TIMEOUT_S` at most; one line says so at the start,
+   another at each switch); then ClearFault, enable. (A simulated 1.0 card has a scripted
+   person only if its side was given one: ``hil sim --operator push-off``, or the vcan
+   backend's ``operator`` option);
 4. the same towards the max switch (fast up to ``slow_zone_m`` before where ``[rail]``
    puts it, then at ``speed_mps``);
 5. back to the centre, half-way between the two, and stop there.
@@ -39,7 +46,6 @@ import numpy as np
 from drivers.types import Feedback
 from firmware_protocol import CommandMode, FaultCode
 from hil.errors import ConfigError, HilError
-from hil.rig.backends import is_simulated
 from hil.rig.config import RigConfig
 from hil.run.procedure import CardSession
 
@@ -66,8 +72,12 @@ POSITION_GAIN = 10.0
 ARRIVED_M = 0.001
 #: ... at rest (below this speed, m/s) for this many cycles.
 ARRIVED_CYCLES = 20
-#: How long the operator has to push the cart off a switch, s.
+#: How long the operator has to push the cart off a switch, s (a protocol-1.0 card).
 PUSH_OFF_TIMEOUT_S = 120.0
+#: The card protocol from which on it has the homing mode (PROTOCOL.md §6.9).
+HOMING_PROTOCOL = (1, 1)
+#: With the homing mode the cart drives this far past where its switch opened, m.
+OFF_SWITCH_M = 0.02
 #: Samples of the approach the switch crossing is fitted to (40 ms: short, because the
 #: hanging pendulum swings and makes the cart's speed wobble).
 FIT_SAMPLES = 8
@@ -318,6 +328,74 @@ class _Mover:
                 return
         raise HomingFailed(f"the cart was not pushed off the {side} switch in time")
 
+    def drive_off(self, side: str, speed: float) -> None:
+        """Protocol 1.1: drive the cart off the ``side`` switch in the card's homing mode
+        (module docstring), :data:`OFF_SWITCH_M` beyond where it opened, and stop there.
+
+        Raises:
+            HomingFailed: the card did not latch the switch, or release it, in time.
+        """
+        s = self.s
+        sign = 1.0 if side == "min" else -1.0  # away from the switch
+        limit = FaultCode.LIMIT_MAX if side == "max" else FaultCode.LIMIT_MIN
+        s.event("home", f"driving the cart off the {side} limit switch (the card's homing mode)")
+        if self.fb is None or self.fb.status[0].fault is not limit:
+            # On the switch with no fault latched (at the start): the card latches it at
+            # its first check of the switches after the enable.
+            s.enable()
+            for _ in range(ARRIVED_CYCLES):
+                fb = self.step(0.0)
+                if fb is not None and fb.status[0].fault is limit:
+                    break
+            else:
+                raise HomingFailed(f"the card did not latch the pressed {side} switch")
+            s.drive_stopped_by_card()
+        s.enable(clear=False)
+        self.v_cmd = 0.0
+        released: float | None = None
+        rail = self.rig.rail
+        way_m = rail.stop_m - rail.limit_switch_m + OFF_SWITCH_M
+        n_max = math.ceil((way_m / speed + 10.0) / s.period_s)
+        for _ in range(n_max):
+            fb = self.step(sign * speed)
+            if fb is None:
+                continue
+            st = fb.status[0]
+            if released is None:
+                if st.fault is FaultCode.NONE and not (st.limit_min or st.limit_max):
+                    released = self.x_count()
+                    s.safety.expect_limit(None)
+                    s.event("home", f"off the {side} switch: the card released its fault")
+            elif sign * (self.x_count() - released) / self.cpm >= OFF_SWITCH_M:
+                self.stop()
+                return
+        raise HomingFailed(
+            f"the cart did not get off the {side} switch within {n_max * s.period_s:.0f} s"
+        )
+
+    def stop(self) -> None:
+        """Ramp the velocity down to 0 and wait until the cart rests.
+
+        Raises:
+            HomingFailed: it did not come to rest within 10 s.
+        """
+        still = 0
+        for _ in range(math.ceil(10.0 / self.s.period_s)):
+            if self.step(0.0) is None:
+                continue
+            at_rest = self.v_cmd == 0.0 and abs(self.speed_mps()) < 0.002
+            still = still + 1 if at_rest else 0
+            if still >= ARRIVED_CYCLES:
+                return
+        raise HomingFailed("the cart did not come to rest within 10 s")
+
+    def leave(self, side: str, speed: float, automatic: bool) -> None:
+        """Off the ``side`` switch: the card's homing mode, or a person's hands."""
+        if automatic:
+            self.drive_off(side, speed)
+        else:
+            self.wait_pushed_off(side)
+
     def move_to(self, target_count: float, speed: float) -> None:
         """Drive to the count ``target_count`` and stop there, at rest."""
         s = self.s
@@ -340,16 +418,6 @@ def _check_speed(speed_mps: float, what: str) -> None:
         raise ConfigError(
             f"{what} must be in [{SPEED_MIN_MPS}, {SPEED_MAX_MPS}] m/s, got {speed_mps}"
         )
-
-
-def _sim_operator(uri: str, sim_options: Mapping[str, Any] | None) -> dict[str, Any]:
-    """On the simulated rig, a scripted person pushes the cart off the switches."""
-    options = dict(sim_options or {})
-    if is_simulated(uri) and "operator" not in options:
-        from sim_backend.operator import ScriptedOperator, SwitchPushOff
-
-        options["operator"] = ScriptedOperator(switch_push_off=SwitchPushOff())
-    return options
 
 
 def home(
@@ -377,24 +445,39 @@ def home(
     """
     _check_speed(speed_mps, "--speed")
     _check_speed(fast_mps, "the fast speed")
-    options = _sim_operator(uri, sim_options)
     with CardSession(
         uri,
         rig,
         "home",
         lockstep=lockstep,
         seed=seed,
-        sim_options=options,
+        sim_options=sim_options,
         log_path=log_path,
         confirm=confirm,
     ) as session:
         session.safety.set_checks(angle_limit=False, soft_limit=False)
         mover = _Mover(session, prompt)
+        assert session.backend is not None
+        card = session.backend.card
+        automatic = session.card_protocol >= HOMING_PROTOCOL
+        version = ".".join(map(str, session.card_protocol))
+        if automatic:
+            card.set_homing(0x1, True)
+            session.event(
+                "home", f"homing mode on (card protocol {version}): nobody need push the cart"
+            )
+        else:
+            line = (
+                f"the card speaks protocol {version}, without a homing mode: a person must "
+                "push the cart off each limit switch, by hand"
+            )
+            prompt(line)
+            session.event("home", line)
         fb = mover.step(0.0)
         if fb is not None and (fb.status[0].limit_min or fb.status[0].limit_max):
             side = "min" if fb.status[0].limit_min else "max"
             session.safety.expect_limit(side)
-            mover.wait_pushed_off(side)
+            mover.leave(side, speed_mps, automatic)
         else:
             session.enable()
         rail = rig.rail
@@ -407,7 +490,7 @@ def home(
             beyond_m=rail.stop_m + rail.limit_switch_m,
             beyond_what="the whole rail ([rail] stop_m + limit_switch_m)",
         )
-        mover.wait_pushed_off("min")
+        mover.leave("min", speed_mps, automatic)
         expect_max = c_min + 2.0 * rail.limit_switch_m * mover.cpm
         slow_from = expect_max - slow_zone_m * mover.cpm
         # past the max switch where [rail] puts it, half-way to the hard stop
@@ -423,13 +506,16 @@ def home(
                 f"the min one) by {overrun_m:g} m"
             ),
         )
-        mover.wait_pushed_off("max")
+        mover.leave("max", speed_mps, automatic)
         centre = 0.5 * (c_min + c_max)
         mover.centre_count = centre
         session.safety.reset()  # x is read from the new centre: no step from the old zero
         mover.soft_limit_pending = True
         session.event("home", f"moving to the centre, count {centre:.1f}")
         mover.move_to(centre, fast_mps)
+        if automatic:
+            card.set_homing(0x1, False)
+            session.event("home", "homing mode off")
         final_x = (mover.x_count() - centre) / mover.cpm
         result = HomeResult(
             counts_per_m=mover.cpm,

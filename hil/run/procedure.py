@@ -85,6 +85,8 @@ class CardSession:
         self.events: list[dict[str, Any]] = []
         self.k = 0
         self.enabled = False
+        #: the card's (major, minor) protocol version, from the handshake
+        self.card_protocol = (0, 0)
         self._enable_sent = False
         self._missed_run = 0
         self._prev_card_t: float | None = None
@@ -157,6 +159,7 @@ class CardSession:
                 f"within {HANDSHAKE_TIMEOUT_S * 1e3:.0f} ms"
             ) from err
         self.boot_counter = info.boot_counter
+        self.card_protocol = (info.proto_major, info.proto_minor)
         self.event(
             "handshake",
             f"card protocol {info.proto_major}.{info.proto_minor}, firmware "
@@ -224,15 +227,18 @@ class CardSession:
             payload = {"t": t_s, "kind": kind, "message": message}
             self._recorder.write("/events", round(t_s * 1e9), payload)
 
-    def enable(self) -> None:
-        """Clear the card's faults and enable the drive; the safety monitor expects it on.
+    def enable(self, *, clear: bool = True) -> None:
+        """Clear the card's faults (``clear``) and enable the drive; the safety monitor
+        expects it on. ``clear=False``: the card's homing mode drives the cart off the
+        switch of its latched limit fault (PROTOCOL.md §6.9), which stays latched.
 
         Raises:
             CardError: the card refused (a fault still present, a limit switch pressed).
         """
         assert self.backend is not None
         card = self.backend.card
-        card.clear_fault(0xF)
+        if clear:
+            card.clear_fault(0xF)
         self._enable_sent = True
         card.enable(DRIVE_AXES)
         self.enabled = True

@@ -43,8 +43,44 @@ def test_home_finds_both_limits_and_the_travel_within_one_count(
     assert kinds.count("enabled") == 3 and kinds[-1] == "disabled"
     sim = [(e["kind"], e["message"]) for e in run.topic("/sim/events")]
     assert [k for k, _m in sim if k.startswith("limit")] == ["limit_min", "limit_max"]
-    assert sum("pushes the cart off" in m for _k, m in sim) == 2
+    # nobody pushed: the card's homing mode let the host drive the cart off each switch
+    assert not any(k == "operator" for k, _m in sim)
+    assert [k for k, _m in sim if k in ("homing", "release")] == [
+        "homing",
+        "release",
+        "release",
+        "homing",
+    ]
     assert sim[-1][0] == "disable"  # the card's own record: the host disabled the drive
+
+
+@pytest.mark.parametrize("firmware", ["python", "c"])
+def test_home_with_a_protocol_1_0_card_needs_a_person(tmp_path: Path, firmware: str) -> None:
+    """A 1.0 card has no homing mode: one line says a person must push the cart off, and
+    the scripted person the sim's side was given does; the C card homes the same way."""
+    from sim_backend.operator import ScriptedOperator, SwitchPushOff
+
+    lines: list[str] = []
+    rig = load_rig("single")
+    options = {
+        "protocol_version": (1, 0),
+        "operator": ScriptedOperator(switch_push_off=SwitchPushOff()),
+    }
+    if firmware == "c":
+        options["firmware"] = "c"
+    result = home("vcan", rig, lockstep=True, sim_options=options, prompt=lines.append)
+    assert result.ok and abs(result.final_x_m) < 0.001
+    assert lines[0] == (
+        "the card speaks protocol 1.0, without a homing mode: a person must push the cart off "
+        "each limit switch, by hand"
+    )
+    assert sum("by hand" in line for line in lines) == 3
+
+
+def test_home_with_the_c_card_in_homing_mode() -> None:
+    result = home("vcan", load_rig("single"), lockstep=True, sim_options={"firmware": "c"})
+    assert result.ok and abs(result.final_x_m) < 0.001
+    assert any("homing mode on" in e["message"] for e in result.events)
 
 
 def test_a_fault_while_homing_ends_with_the_drive_disabled_and_the_reason_logged(
@@ -95,7 +131,7 @@ def test_cli_home_writes_the_cart_zero(tmp_path: Path) -> None:
     )
     out = CliRunner().invoke(home_cli, ["--rig", str(rig_file), "--lockstep", "--write"])
     assert out.exit_code == 0, out.output
-    assert "travel            28799.6 counts = 0.71999 m" in out.output
+    assert "travel            28799.8 counts = 0.72000 m" in out.output
     assert "zero_count = -321" in out.output
     assert load_rig(str(rig_file)).encoders[0].zero_count == -321
     assert "# assumed: cart homed at the track centre" in rig_file.read_text(encoding="utf-8")
