@@ -23,6 +23,7 @@ the C card), run of sub-steps by run of sub-steps, and keeps its state.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -31,7 +32,14 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from sim_backend.physics import CartPendulum
 
-__all__ = ["Hands", "PoleRaise", "ScriptedOperator", "SwitchPushOff"]
+__all__ = [
+    "OPERATOR_ACTIONS",
+    "Hands",
+    "PoleRaise",
+    "ScriptedOperator",
+    "SwitchPushOff",
+    "parse_operator",
+]
 
 
 def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
@@ -160,6 +168,54 @@ class ScriptedOperator:
 
     pole_raise: PoleRaise | None = None
     switch_push_off: SwitchPushOff | None = None
+
+
+def _raise_at(operator: ScriptedOperator, value: str | None) -> ScriptedOperator:
+    if value is None:
+        raise ValueError("raise-at needs a time: raise-at=T (s of simulation time)")
+    pole = PoleRaise(t_start_s=float(value))
+    return dataclasses.replace(operator, pole_raise=pole)
+
+
+def _push_off(operator: ScriptedOperator, value: str | None) -> ScriptedOperator:
+    push = SwitchPushOff() if value is None else SwitchPushOff(delay_s=float(value))
+    return dataclasses.replace(operator, switch_push_off=push)
+
+
+#: The ``--operator`` actions of ``hil sim`` (and the vcan backend's ``operator`` option):
+#: name -> how it changes the operator, given the text after ``=`` (None without one).
+OPERATOR_ACTIONS: dict[str, Callable[[ScriptedOperator, str | None], ScriptedOperator]] = {
+    # at T s the person takes the hanging pole and raises it into the capture window
+    # (PoleRaise's defaults: in 3 s, to 0.02 rad; lets go 0.1 s after the drive takes over)
+    "raise-at": _raise_at,
+    # the person pushes the cart off a limit switch the card stopped it on (a protocol-1.0
+    # card, without the homing mode), after DELAY s at rest there (default 1 s)
+    "push-off": _push_off,
+}
+
+
+def parse_operator(specs: Sequence[str]) -> ScriptedOperator | None:
+    """The scripted person of ``--operator`` specifications (``raise-at=T``, ``push-off``,
+    ``push-off=DELAY``; :data:`OPERATOR_ACTIONS`), None for none.
+
+    Raises:
+        ValueError: an unknown action, a missing or bad value (one line, naming it).
+    """
+    operator = ScriptedOperator()
+    for spec in specs:
+        name, sep, value = spec.partition("=")
+        action = OPERATOR_ACTIONS.get(name.strip())
+        if action is None:
+            raise ValueError(
+                f"--operator {spec!r}: unknown action; known: {', '.join(OPERATOR_ACTIONS)}"
+            )
+        try:
+            operator = action(operator, value.strip() if sep else None)
+        except ValueError as err:
+            raise ValueError(f"--operator {spec!r}: {err}") from err
+    if operator == ScriptedOperator():
+        return None
+    return operator
 
 
 class Hands:

@@ -113,6 +113,26 @@ def firmware_option(command: Callable[..., Any]) -> Callable[..., Any]:
     show_default=True,
     help="Real time: hold the pendulum at its initial angle until the host enables the drive.",
 )
+@click.option(
+    "--operator",
+    "operator",
+    multiple=True,
+    metavar="ACTION[=VALUE]",
+    help="A scripted person at the simulated rig (repeatable): raise-at=T takes the hanging "
+    "pole at T s of simulation time and raises it into the capture window in 3 s (hil run "
+    "--start catch; the pendulum then starts hanging unless --initial-angle is given); "
+    "push-off[=DELAY] pushes the cart off a limit switch the card stopped it on, after "
+    "DELAY s (default 1) at rest there (a --protocol 1.0 card: hil home).",
+)
+@click.option(
+    "--protocol",
+    "protocol",
+    type=click.Choice(["1.0", "1.1"]),
+    default="1.1",
+    show_default=True,
+    help="The protocol version the card announces: 1.0 has no homing mode "
+    "(PROTOCOL.md §6.9), so hil home needs a person (--operator push-off).",
+)
 @fault_option
 @firmware_option
 @foxglove_option
@@ -126,11 +146,20 @@ def sim(
     assignments: tuple[str, ...],
     duration_s: float | None,
     hold: bool,
+    operator: tuple[str, ...],
+    protocol: str,
     faults: tuple[str, ...],
     firmware: str,
     foxglove: str | None,
 ) -> None:
     """Run the simulated rig and card on a pty or vcan0 for a separate `hil run`."""
+    import math
+
+    ctx = click.get_current_context()
+    if any(a.startswith("raise-at") for a in operator) and (
+        ctx.get_parameter_source("initial_angle_rad") is click.core.ParameterSource.DEFAULT
+    ):
+        initial_angle_rad = math.pi  # a lab pendulum hangs until the operator raises it
     from hil.rig.config import parse_assignment
     from hil.run.sim_process import SimOptions, run_sim
 
@@ -150,6 +179,8 @@ def sim(
             hold=hold,
             faults=faults,
             firmware=firmware,
+            operator=operator,
+            protocol_version=(1, int(protocol.split(".")[1])),
         )
         from hil.runlog.topics import SIM_TOPICS
 

@@ -253,7 +253,15 @@ def open_backend(
         return Backend(card=card, description=uri)
 
     from sim_backend.can_node import SimCanNode
+    from sim_backend.operator import parse_operator
 
+    operator = sim_kw.get("operator")
+    if isinstance(operator, list | tuple):
+        # the vcan backend's own option: --operator actions, as for hil sim
+        try:
+            sim_kw["operator"] = parse_operator(operator)
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
     firmware_cls = firmware_class(firmware_name)
     params = sim_params(rig)
     firmware_kw: dict[str, Any] = {

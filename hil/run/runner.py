@@ -131,13 +131,10 @@ def start_sequence(opts: RunOptions, rig: RigConfig) -> StartSequence:
     return StartSequence(opts.start, rig.period_s, rig.n_outputs, swing_up=swing_up)
 
 
-def sim_operator_raise() -> Any:
-    """The simulated rig's scripted operator for ``--start catch``: takes the hanging pole
-    at 1 s, raises it to 0.02 rad in 3 s, holds it 1.5 s, lets go
-    (:class:`sim_backend.operator.PoleRaise`)."""
-    from sim_backend.operator import PoleRaise, ScriptedOperator
-
-    return ScriptedOperator(pole_raise=PoleRaise())
+#: The vcan backend's scripted operator for ``--start catch`` unless ``sim_options`` has
+#: one: takes the hanging pole at 1 s and raises it into the capture window
+#: (``hil sim --operator`` actions, :mod:`sim_backend.operator`; the simulated rig's side).
+CATCH_OPERATOR = ("raise-at=1",)
 
 
 def _fault_specs(backend: Backend) -> list[str]:
@@ -223,7 +220,7 @@ def run_once(
     if start.mode != "now" and is_simulated(opts.backend):
         initial_angle_rad = math.pi  # the lab pendulum hangs with the drive off
         if start.mode == "catch" and "operator" not in sim_options:
-            sim_options["operator"] = sim_operator_raise()
+            sim_options["operator"] = CATCH_OPERATOR
     if opts.faults:
         sim_options = {
             **sim_options,

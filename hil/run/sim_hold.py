@@ -34,10 +34,13 @@ class HeldFirmware:
 
     Args:
         firmware: the card, just built (its plant at the state to hold).
+        until_s: let go at this simulation time at the latest, s (``hil sim --operator
+            raise-at=T``: the scripted hand takes the pole then); None: at the enable only.
     """
 
-    def __init__(self, firmware: Firmware) -> None:
+    def __init__(self, firmware: Firmware, *, until_s: float | None = None) -> None:
         self._fw = firmware
+        self._until_s = until_s
         t = firmware.truth()
         self._held = (t.x_m, t.xdot_mps, t.theta_rad, t.thetadot_radps)
         self._holding = True
@@ -51,6 +54,10 @@ class HeldFirmware:
         if self._fw.drive_enabled:
             self._holding = False
             log.info("t=%.3f s: drive enabled, the pendulum is let go", self._fw.time_s)
+            return
+        if self._until_s is not None and self._fw.time_s >= self._until_s:
+            self._holding = False
+            log.info("t=%.3f s: the operator's hand takes over the pole", self._fw.time_s)
             return
         self._fw.physics.set_state(*self._held)
 

@@ -43,6 +43,7 @@ from typing import Any, Final
 
 import can
 
+from firmware_protocol.messages import PROTOCOL_VERSION
 from hil.errors import ConfigError, HilError
 from hil.provenance import git_revision, versions
 from hil.rig.backends import (
@@ -66,6 +67,7 @@ from hil.run.sim_transport import (
 from hil.runlog.recording import McapRecorder, MessageSink
 from sim_backend.card_types import CardEvent, FirmwareStats
 from sim_backend.firmware_api import Firmware
+from sim_backend.operator import parse_operator
 from sim_backend.stream_node import StreamNode
 from sim_backend.truth import Truth
 
@@ -100,6 +102,11 @@ class SimOptions:
             ``[[fault]]`` tables (:mod:`sim_backend.faults`).
         firmware: the card's firmware, one of :data:`hil.rig.backends.FIRMWARES`
             (``"python"`` or ``"c"``).
+        protocol_version: what the card announces (``--protocol``; (1, 0): no homing
+            mode, PROTOCOL.md §6.9).
+        operator: ``--operator`` actions of a scripted person at the rig
+            (:func:`sim_backend.operator.parse_operator`: ``raise-at=T``, ``push-off``).
+            A raise ends the hold when the hand takes the pole.
     """
 
     rig: str = "single"
@@ -113,6 +120,8 @@ class SimOptions:
     hold: bool = True
     faults: tuple[str, ...] = ()
     firmware: str = "python"
+    operator: tuple[str, ...] = ()
+    protocol_version: tuple[int, int] = PROTOCOL_VERSION
 
 
 @dataclass(frozen=True)
@@ -176,6 +185,10 @@ class SimProcess:
         self.faults = rig_fault_plan(self.rig, opts.faults, FAULT_TRANSPORTS[opts.transport])
         firmware_cls = firmware_class(opts.firmware)  # the C one is built here, if needed
         try:
+            operator = parse_operator(opts.operator)
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
+        try:
             firmware: Firmware = firmware_cls(
                 params,
                 node_id=self.rig.node_id,
@@ -185,10 +198,17 @@ class SimProcess:
                 disturbances=pulse_disturbances(self.rig),
                 watchdog_timeout_ms=self.rig.safety.watchdog_ms,
                 faults=self.faults,
+                operator=operator,
+                protocol_version=opts.protocol_version,
             )
         except ValueError as err:
             raise ConfigError(f"{self.rig.source}: {err}") from err
-        self.firmware = firmware if opts.lockstep or not opts.hold else HeldFirmware(firmware)
+        raise_s = None if operator is None or operator.pole_raise is None else operator.pole_raise
+        self.firmware = (
+            firmware
+            if opts.lockstep or not opts.hold
+            else HeldFirmware(firmware, until_s=None if raise_s is None else raise_s.t_start_s)
+        )
         self._closed = False
         self.endpoint = ""
         self.backend_uri = ""
@@ -255,6 +275,8 @@ class SimProcess:
             "rk4_hz": self.firmware.params.rk4_hz,
             "faults": self.faults.specs(),
             "firmware": opts.firmware,
+            "operator": list(opts.operator),
+            "protocol_version": list(opts.protocol_version),
             "units": {"t": "s (simulation time)", "state": "SI, paper ordering"},
             "versions": versions(),
             "git_revision": git_revision(),
