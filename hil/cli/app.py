@@ -59,20 +59,46 @@ def cli(verbose: int) -> None:
     type=click.IntRange(1, 10000),
     help="SYNC cycles for the latency check.",
 )
-def doctor(backend: str, rig_name: str, cycles: int) -> None:
+@set_option
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print the checks as one JSON object (checks: name, ok, detail, hint) instead of a table.",
+)
+def doctor(
+    backend: str, rig_name: str, cycles: int, assignments: tuple[str, ...], as_json: bool
+) -> None:
     """Preflight check of a rig: interface, handshake, latency, encoders, limits.
 
-    The drive is never enabled. Exit 0 when every check passes, 1 otherwise.
+    The drive is never enabled. --set overrides the rig file as for the other commands
+    (so one $SETS, e.g. the relaxed timing of docs/sim.md, goes to every command of a
+    procedure). Exit 0 when every check passes, 1 otherwise.
     """
     from rich.console import Console
     from rich.table import Table
 
-    from hil.rig.config import load_rig
+    from hil.rig.config import load_rig, parse_assignment, with_assignments
     from hil.rig.doctor import run_doctor
 
     with errors_to_exit():
         rig = load_rig(rig_name)
+        if assignments:
+            rig = with_assignments(rig, [parse_assignment(a) for a in assignments])
         checks = run_doctor(backend, rig, cycles=cycles)
+        if as_json:
+            doc = {
+                "backend": backend,
+                "rig": rig.name,
+                "ok": all(c.ok for c in checks),
+                "checks": [
+                    {"name": c.name, "ok": c.ok, "detail": c.detail, "hint": c.hint} for c in checks
+                ],
+            }
+            click.echo(json.dumps(doc, ensure_ascii=False))
+            if not doc["ok"]:
+                sys.exit(int(ExitCode.FAILURE))
+            return
         table = Table(title=f"hil doctor: {backend} ({rig.name} rig)")
         table.add_column("")
         table.add_column("check")

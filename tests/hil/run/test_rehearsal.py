@@ -1,0 +1,119 @@
+"""The whole lab procedure against ``hil sim`` as a process of its own, nobody at the rig.
+
+doctor -> zero -> home -> jog -> run --start catch -> info, each a separate ``hil``
+process, against one ``hil sim --lockstep --operator raise-at=T`` process, over the serial
+framing on a pty and over the slcan emulator (issue #26). The card's homing mode (protocol
+1.1) takes the cart off the switches; the sim's scripted person raises the pendulum at
+T s of simulation time, while the catch waits. In lockstep the sim stands still between
+the commands, so T falls inside the catch run however loaded the machine is: the
+commands before it take about 22 s of simulation time (zero 3 s, home at 0.05 m/s about
+17 s, jog about 1 s, their handshakes).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hil.runlog.mcap_read import read_run
+from tests.hil.run.test_sim_process import HIL, REPO, _kill, start_sim, stop_sim
+
+#: The relaxed timing of docs/sim.md and docs/lab.md (a shared machine stalls), within the
+#: blind-interval bound of both presets (1/2 u_max t^2 <= limit_switch_m - soft_limit_m:
+#: t <= 0.11 s on the single rig, 0.10 s on the double).
+RELAXED = ("--set", "safety.watchdog_ms=100", "--set", "safety.feedback_timeout_periods=19")
+RAISE_AT_S = 30.0
+COMMAND_TIMEOUT_S = 180.0
+
+
+def _hil(*args: str) -> subprocess.CompletedProcess[str]:
+    """``hil ARGS``; once more if a stall of the shared machine stopped it (exit 4, no
+    feedback for 19 cycles: the documented end of a stall beyond the relaxed timing, the
+    drive disabled), as a person rehearsing on a loaded machine would."""
+    for attempt in range(2):
+        done = subprocess.run(
+            [*HIL, *args],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=COMMAND_TIMEOUT_S,
+            stdin=subprocess.DEVNULL,
+        )
+        stalled = done.returncode == 4 and "no valid feedback for" in done.stderr
+        if not stalled or attempt == 1:
+            return done
+    raise AssertionError("unreachable")
+
+
+@pytest.mark.parametrize(("transport", "scheme"), [("pty", "serial"), ("slcan-pty", "slcan")])
+def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
+    tmp_path: Path, transport: str, scheme: str
+) -> None:
+    sim_log = tmp_path / "sim.mcap"
+    proc = None
+    try:
+        proc, path = start_sim(
+            "--transport",
+            transport,
+            "--lockstep",
+            "--operator",
+            f"raise-at={RAISE_AT_S:g}",
+            *RELAXED,
+            "--log",
+            str(sim_log),
+        )
+        uri = f"{scheme}:{path}"
+        doctor = _hil("doctor", "--backend", uri, *RELAXED, "--json")
+        assert doctor.returncode in (0, 1), doctor.stdout + doctor.stderr
+        checks = {c["name"]: c for c in json.loads(doctor.stdout)["checks"]}
+        # Every check passes but the latency one, whose verdict (median round trip under
+        # half a period) is the machine's load: on a loaded 2-core machine it may fail.
+        assert "feedback latency" in checks and "hanging down" in checks["theta encoder"]["detail"]
+        assert all(c["ok"] for name, c in checks.items() if name != "feedback latency"), checks
+        assert doctor.returncode == (0 if checks["feedback latency"]["ok"] else 1)
+        zero = _hil("zero", "--backend", uri, *RELAXED)
+        assert zero.returncode == 0, zero.stdout + zero.stderr
+        home = _hil("home", "--backend", uri, *RELAXED, "--speed", "0.05", "--yes")
+        assert home.returncode == 0, home.stdout + home.stderr
+        assert "(within ±5 mm)" in home.stdout and "by hand" not in home.stdout
+        jog = _hil("jog", "0.05", "--backend", uri, *RELAXED, "--yes")
+        assert jog.returncode == 0, jog.stdout + jog.stderr
+        run_log = tmp_path / "run.mcap"
+        run = _hil(
+            "run",
+            "--backend",
+            uri,
+            *RELAXED,
+            "--start",
+            "catch",
+            "--duration",
+            "25",
+            "--yes",
+            "--log",
+            str(run_log),
+        )
+        assert run.returncode == 0, run.stdout + run.stderr
+        info = _hil("info", str(run_log))
+        assert info.returncode == 0, info.stdout + info.stderr
+        assert "stop:       none (ran to the end)" in info.stdout
+        code, _out = stop_sim(proc, signal.SIGTERM)
+        proc = None
+        assert code == 130
+    finally:
+        _kill(proc)
+    events = read_run(run_log).topic("/events")
+    caught = [e for e in events if e["message"].startswith("balance: caught")]
+    assert len(caught) == 1
+    sim = read_run(sim_log).topic("/sim/events")
+    kinds = [e["kind"] for e in sim]
+    # nobody pushed the cart: the homing mode took it off both switches
+    assert kinds.count("release") == 2 and kinds.count("limit_min") == 1
+    operator = [e["message"] for e in sim if e["kind"] == "operator"]
+    assert operator and all("cart" not in m for m in operator)
+    assert any("raises it" in m for m in operator)
+    raise_t = next(e["t"] for e in sim if e["kind"] == "operator")
+    assert raise_t == pytest.approx(RAISE_AT_S, abs=0.01)
