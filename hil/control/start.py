@@ -52,6 +52,8 @@ __all__ = [
 ]
 
 START_MODES: Final = ("catch", "swing-up", "now")
+#: The capture window keeps the cart this far inside the soft limit, m: room to balance.
+CAPTURE_MARGIN_M: Final = 0.1
 WAITING: Final = "waiting"
 SWING_UP: Final = "swing-up"
 BALANCE: Final = "balance"
@@ -60,7 +62,9 @@ BALANCE: Final = "balance"
 @dataclass(frozen=True)
 class CaptureWindow:
     """Where the balancing controller may take over: every link within ``theta_rad`` of
-    upright, turning slower than ``thetadot_radps``, for ``cycles`` cycles in a row.
+    upright, turning slower than ``thetadot_radps``, the cart near rest (slower than
+    ``xdot_mps``) and inside ``|x| < x_max_m`` (the soft limit less a margin: room to
+    balance), for ``cycles`` cycles in a row.
 
     Raises:
         ConfigError: a bound not positive, or ``cycles`` < 2 (the first cycle of the
@@ -70,6 +74,8 @@ class CaptureWindow:
     theta_rad: float = 0.1
     thetadot_radps: float = 1.5
     cycles: int = 5
+    xdot_mps: float = math.inf
+    x_max_m: float = math.inf
 
     def __post_init__(self) -> None:
         if not (0.0 < self.theta_rad <= 0.5 and math.isfinite(self.theta_rad)):
@@ -82,19 +88,47 @@ class CaptureWindow:
             )
         if not 2 <= self.cycles <= 1000:
             raise ConfigError(f"capture window: cycles must be 2..1000, got {self.cycles}")
+        if not self.xdot_mps > 0.0:
+            raise ConfigError(f"capture window: xdot_mps must be > 0, got {self.xdot_mps}")
+        if not self.x_max_m > 0.0:
+            raise ConfigError(f"capture window: x_max_m must be > 0, got {self.x_max_m}")
 
-    def contains(self, thetas: Iterable[float], rates: Iterable[float]) -> bool:
+    def contains(
+        self,
+        thetas: Iterable[float],
+        rates: Iterable[float],
+        x_m: float = 0.0,
+        xdot_mps: float = 0.0,
+    ) -> bool:
         """Whether one sample is inside the window."""
-        return all(abs(t) < self.theta_rad for t in thetas) and all(
-            abs(w) < self.thetadot_radps for w in rates
+        return (
+            abs(x_m) < self.x_max_m
+            and abs(xdot_mps) < self.xdot_mps
+            and all(abs(t) < self.theta_rad for t in thetas)
+            and all(abs(w) < self.thetadot_radps for w in rates)
         )
 
     def describe(self) -> str:
         """One line, with units."""
+        cart = f", |ẋ| < {self.xdot_mps:g} m/s" if math.isfinite(self.xdot_mps) else ""
+        if math.isfinite(self.x_max_m):
+            cart += f", |x| < {self.x_max_m:g} m"
         return (
-            f"|θ| < {self.theta_rad} rad and |θ̇| < {self.thetadot_radps} rad/s "
+            f"|θ| < {self.theta_rad} rad and |θ̇| < {self.thetadot_radps} rad/s{cart} "
             f"for {self.cycles} cycles"
         )
+
+    @classmethod
+    def for_catch(cls, soft_limit_m: float) -> CaptureWindow:
+        """``--start catch``'s window on a rig whose soft limit is ``soft_limit_m``: the
+        pendulum held nearly still (|θ̇| < 0.1 rad/s), the cart near rest (|ẋ| < 0.05 m/s)
+        and inside the soft limit less :data:`CAPTURE_MARGIN_M` (or half of it, if
+        smaller). Measured by tools/catch_window.py: with the angles-only window
+        (|θ̇| < 1.5 rad/s) the double rig took over on the way up, its first commands
+        reached 11.5 of 12 m/s^2 and the cart 0.17 m; with this one 5.5 m/s^2 and
+        0.034 m (the single rig: 5.5 of 10 m/s^2 before; see docs/lab.md)."""
+        margin = min(CAPTURE_MARGIN_M, 0.5 * soft_limit_m)
+        return cls(thetadot_radps=0.1, xdot_mps=0.05, x_max_m=soft_limit_m - margin)
 
 
 @dataclass(frozen=True)
@@ -197,7 +231,8 @@ class StartSequence:
             return Decision(BALANCE, False, True, None)
         x_hat = self._state(y, periods)
         thetas, rates = x_hat[2::2], x_hat[3::2]
-        self._inside = self._inside + 1 if self.window.contains(thetas, rates) else 0
+        inside = self.window.contains(thetas, rates, x_hat[0], x_hat[1])
+        self._inside = self._inside + 1 if inside else 0
         if self._inside >= self.window.cycles:
             self.phase = BALANCE
             return Decision(BALANCE, True, True, None)

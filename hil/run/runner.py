@@ -126,9 +126,11 @@ def start_sequence(opts: RunOptions, rig: RigConfig) -> StartSequence:
         ConfigError: an unknown ``start``, or ``swing-up`` on a double rig.
     """
     from hil.control.controllers.swingup import SwingUp, SwingUpConfig
+    from hil.control.start import CaptureWindow
 
     swing_up = SwingUp(SwingUpConfig.for_rig(rig)) if opts.start == "swing-up" else None
-    return StartSequence(opts.start, rig.period_s, rig.n_outputs, swing_up=swing_up)
+    window = CaptureWindow.for_catch(rig.rail.soft_limit_m) if opts.start == "catch" else None
+    return StartSequence(opts.start, rig.period_s, rig.n_outputs, window=window, swing_up=swing_up)
 
 
 #: The vcan backend's scripted operator for ``--start catch`` unless ``sim_options`` has

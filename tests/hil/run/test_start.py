@@ -100,3 +100,30 @@ def test_now_is_todays_behaviour(tmp_path: Path) -> None:
     _res, log = _run(tmp_path, duration_s=2.0)
     assert [e["kind"] for e in log.topic("/events")] == ["handshake", "enabled", "disabled"]  # type: ignore[attr-defined]
     assert log.run_config()["start"] == "now"  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("rig", ["single", "double"])
+def test_the_catch_hands_over_where_the_first_commands_stay_well_inside_u_max(
+    tmp_path: Path, rig: str
+) -> None:
+    """Issue #26: with the angles-only window the double rig took over on the way up and
+    its first commands reached 11.5 of 12 m/s^2 (tools/catch_window.py)."""
+    res, log = _run(tmp_path, rig=rig, start="catch", duration_s=8.0)
+    assert res.error is None  # type: ignore[attr-defined]
+    events = log.topic("/events")  # type: ignore[attr-defined]
+    t0 = next(e["t"] for e in events if e["message"].startswith("balance: caught"))
+    first = [m["u"] for m in log.topic("/command") if t0 <= m["t"] < t0 + 1.0]  # type: ignore[attr-defined]
+    u_max = res.rig.safety.u_max_mps2  # type: ignore[attr-defined]
+    assert max(abs(u) for u in first) < 0.5 * u_max
+    assert max(abs(m["y"][0]) for m in log.topic("/feedback")) < 0.1  # type: ignore[attr-defined]
+
+
+def test_the_catch_window_needs_the_cart_at_rest_inside_a_margin_of_the_soft_limit() -> None:
+    w = CaptureWindow.for_catch(0.30)
+    assert w.x_max_m == pytest.approx(0.20) and w.xdot_mps == 0.05
+    assert w.contains([0.02], [0.0], 0.0, 0.0)
+    assert not w.contains([0.02], [0.0], 0.21, 0.0)  # too near the soft limit
+    assert not w.contains([0.02], [0.0], 0.0, 0.1)  # the cart moving
+    assert not w.contains([0.02], [0.5], 0.0, 0.0)  # the pole on its way up
+    assert "|x| < 0.2 m" in w.describe()
+    assert CaptureWindow.for_catch(0.1).x_max_m == pytest.approx(0.05)
