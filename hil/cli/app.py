@@ -78,19 +78,23 @@ def doctor(
     from rich.console import Console
     from rich.table import Table
 
+    from hil.rig.backends import is_simulated
     from hil.rig.config import load_rig, parse_assignment, with_assignments
     from hil.rig.doctor import run_doctor
+    from hil.rig.rig_edit import calibration_warnings
 
     with errors_to_exit():
         rig = load_rig(rig_name)
         if assignments:
             rig = with_assignments(rig, [parse_assignment(a) for a in assignments])
         checks = run_doctor(backend, rig, cycles=cycles)
+        warnings = [] if is_simulated(backend) else calibration_warnings(rig)
         if as_json:
             doc = {
                 "backend": backend,
                 "rig": rig.name,
                 "ok": all(c.ok for c in checks),
+                "warnings": warnings,
                 "checks": [
                     {"name": c.name, "ok": c.ok, "detail": c.detail, "hint": c.hint} for c in checks
                 ],
@@ -107,6 +111,8 @@ def doctor(
         for c in checks:
             table.add_row("✓" if c.ok else "✗", c.name, c.detail, c.hint)
         Console().print(table)
+        for warning in warnings:
+            click.echo(f"hil doctor: WARNING: {warning}", err=True)
         if not all(c.ok for c in checks):
             sys.exit(int(ExitCode.FAILURE))
 

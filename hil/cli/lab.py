@@ -105,7 +105,7 @@ def zero(
     from rich.console import Console
     from rich.table import Table
 
-    from hil.rig.rig_edit import rig_file_path, write_zero_counts
+    from hil.rig.rig_edit import rig_file_path, utc_now, write_zero_counts
     from hil.run.zero import measure_zero
 
     with errors_to_exit():
@@ -148,8 +148,14 @@ def zero(
         console.print(table)
         click.echo(result.toml_lines())
         if path is not None:
-            write_zero_counts(path, result.zero_counts)
-            click.echo(f"wrote zero_count of {len(result.links)} link(s) to {path}")
+            calibration = {
+                "zeroed_utc": utc_now(),
+                "zero_noise_counts": [round(link.std_counts, 3) for link in result.links],
+            }
+            write_zero_counts(path, result.zero_counts, calibration)
+            click.echo(
+                f"wrote zero_count of {len(result.links)} link(s) and [calibration] to {path}"
+            )
 
 
 @click.command()
@@ -194,7 +200,7 @@ def home(
     Exit 0, 1 if the travel disagrees with [rail].
     """
     from hil.cli.operator import confirm_motion
-    from hil.rig.rig_edit import rig_file_path, write_zero_counts
+    from hil.rig.rig_edit import rig_file_path, utc_now, write_zero_counts
     from hil.run.homing import home as run_home
 
     with errors_to_exit():
@@ -240,8 +246,13 @@ def home(
             )
             raise SystemExit(int(ExitCode.FAILURE))
         if path is not None:
-            write_zero_counts(path, {0: result.zero_count})
-            click.echo(f"wrote the cart's zero_count to {path}")
+            calibration = {
+                "homed_utc": utc_now(),
+                "travel_m": round(result.travel_m, 6),
+                "travel_error_m": round(result.travel_error_m, 6),
+            }
+            write_zero_counts(path, {0: result.zero_count}, calibration)
+            click.echo(f"wrote the cart's zero_count and [calibration] to {path}")
 
 
 @click.command()

@@ -101,9 +101,13 @@ def confirm_enable(
 
     if is_simulated(opts.backend):
         return
+    from hil.rig.rig_edit import calibration_warnings
+
     echo(f"hil run is about to enable a real drive on {opts.backend}:")
     for what, value in enable_summary(opts, rig):
         echo(f"  {what:<11} {value}")
+    for warning in calibration_warnings(rig):
+        echo(f"  WARNING     {warning}")
     if yes:
         echo("  --yes given: enabling without asking")
         return

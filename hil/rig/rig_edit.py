@@ -1,11 +1,13 @@
 """Write calibration results back into a rig TOML file, keeping everything else.
 
 ``hil zero --write`` and ``hil home --write`` change the ``zero_count`` of some
-``[[encoders]]`` tables in place. The file is edited with tomlkit, which keeps its
-comments, order and layout (a rig file's comments give the source of every number:
-rewriting it from the parsed tables would lose them). The result is checked by loading it
-as a rig file again before it replaces the original (written to a temporary file beside
-it, then renamed, so a crash leaves the old file or the new one, never half of one).
+``[[encoders]]`` tables in place, and record in ``[calibration]`` when they ran and what
+they found (checked by the schema, :mod:`hil.rig.schema`, like every other key). The file
+is edited with tomlkit, which keeps its comments, order and layout (a rig file's comments
+give the source of every number: rewriting it from the parsed tables would lose them).
+The result is checked by loading it as a rig file again before it replaces the original
+(written to a temporary file beside it, then renamed, so a crash leaves the old file or
+the new one, never half of one).
 """
 
 from __future__ import annotations
@@ -14,7 +16,9 @@ import logging
 import os
 import tempfile
 from collections.abc import Mapping
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import tomlkit
 from tomlkit.exceptions import TOMLKitError
@@ -22,7 +26,7 @@ from tomlkit.exceptions import TOMLKitError
 from hil.errors import ConfigError
 from hil.rig.config import PRESETS, RigConfig, load_rig
 
-__all__ = ["rig_file_path", "write_zero_counts"]
+__all__ = ["calibration_warnings", "rig_file_path", "utc_now", "write_zero_counts"]
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +46,29 @@ def rig_file_path(rig_name: str) -> Path:
     return Path(rig_name)
 
 
-def write_zero_counts(path: Path, zero_counts: Mapping[int, int]) -> RigConfig:
+def utc_now() -> str:
+    """Now, as ``[calibration]`` records it: ISO 8601, UTC, to the second."""
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def calibration_warnings(rig: RigConfig) -> list[str]:
+    """What a rig file's ``[calibration]`` says is missing: never zeroed, never homed
+    (``hil zero --write``, ``hil home --write`` record it). Empty when both ran."""
+    cal = rig.table("calibration")
+    out = []
+    if "zeroed_utc" not in cal:
+        out.append(f"{rig.source} was never zeroed: run hil zero --write")
+    if "homed_utc" not in cal:
+        out.append(f"{rig.source} was never homed: run hil home --write")
+    return out
+
+
+def write_zero_counts(
+    path: Path, zero_counts: Mapping[int, int], calibration: Mapping[str, Any] | None = None
+) -> RigConfig:
     """Set ``zero_count`` of the ``[[encoders]]`` tables by index (0 = the cart) in the rig
-    file ``path``, keeping its comments; returns the rig file as loaded afterwards.
+    file ``path``, and the ``calibration`` keys of its ``[calibration]`` table (when it
+    ran, what it found), keeping its comments; returns the rig file as loaded afterwards.
 
     Raises:
         ConfigError: the file cannot be read, parsed or written, an index has no
@@ -65,6 +89,13 @@ def write_zero_counts(path: Path, zero_counts: Mapping[int, int]) -> RigConfig:
         if not 0 <= index < len(encoders):
             raise ConfigError(f"{path}: no [[encoders]] table #{index}")
         encoders[index]["zero_count"] = int(count)
+    if calibration:
+        table = doc.get("calibration")
+        if table is None:
+            table = tomlkit.table()
+            doc["calibration"] = table
+        for key, value in calibration.items():
+            table[key] = value
     new_text = tomlkit.dumps(doc)
     tmp_name = ""
     try:

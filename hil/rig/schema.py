@@ -275,6 +275,31 @@ RIG_SCHEMA: Final = Table(
             },
             required=False,
         ),
+        "calibration": Table(
+            {
+                "zeroed_utc": Text(
+                    required=False, doc="when `hil zero --write` last ran (ISO 8601, UTC)"
+                ),
+                "zero_noise_counts": Array(
+                    Num(0.0, 1.0e6, "counts"),
+                    1,
+                    3,
+                    required=False,
+                    length_text="one per link",
+                    doc="the pendulum encoders' noise σ `hil zero` found",
+                ),
+                "homed_utc": Text(
+                    required=False, doc="when `hil home --write` last ran (ISO 8601, UTC)"
+                ),
+                "travel_m": Num(
+                    0.0, 200.0, "m", lo_open=True, required=False, doc="travel `hil home` found"
+                ),
+                "travel_error_m": Num(
+                    -100.0, 100.0, "m", required=False, doc="that less 2 x `limit_switch_m`"
+                ),
+            },
+            required=False,
+        ),
         "fault": Tables(
             None,
             0,

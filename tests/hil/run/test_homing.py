@@ -134,6 +134,15 @@ def test_cli_home_writes_the_cart_zero(tmp_path: Path) -> None:
     assert "travel            28799.8 counts = 0.72000 m" in out.output
     assert "zero_count = -321" in out.output
     assert load_rig(str(rig_file)).encoders[0].zero_count == -321
+    # the calibration is recorded: when, and what it found (issue #26)
+    cal = load_rig(str(rig_file)).table("calibration")
+    assert set(cal) == {"homed_utc", "travel_m", "travel_error_m"}
+    assert cal["homed_utc"].endswith("Z") and cal["travel_m"] == pytest.approx(0.72, abs=1e-4)
+    from hil.rig.rig_edit import calibration_warnings
+
+    assert calibration_warnings(load_rig(str(rig_file))) == [
+        f"{rig_file} was never zeroed: run hil zero --write"
+    ]
     assert "# assumed: cart homed at the track centre" in rig_file.read_text(encoding="utf-8")
 
 

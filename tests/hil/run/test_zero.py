@@ -81,15 +81,23 @@ def test_cli_zero_writes_the_rig_file_keeping_its_comments(tmp_path: Path) -> No
     )
     assert result.exit_code == 0, result.output
     assert "zero_count = 2468" in result.output
-    assert f"wrote zero_count of 1 link(s) to {rig_file}" in result.output
+    assert f"wrote zero_count of 1 link(s) and [calibration] to {rig_file}" in result.output
     new_text = rig_file.read_text(encoding="utf-8")
-    assert load_rig(str(rig_file)).encoders[1].zero_count == 2468
-    # Only that value changed: every comment and every other line is kept.
+    rig = load_rig(str(rig_file))
+    assert rig.encoders[1].zero_count == 2468
+    # when it ran and what it found, in [calibration] (issue #26)
+    cal = rig.table("calibration")
+    assert cal["zeroed_utc"].endswith("Z") and cal["zero_noise_counts"] == [0.0]
+    # Only that value changed: every comment and every other line is kept, and the
+    # [calibration] table follows.
     old_lines = text.replace(
         "encoder_offset_counts = [0, 0]", "encoder_offset_counts = [0, 2468]"
     ).splitlines()
     new_lines = new_text.splitlines()
-    changed = [(a, b) for a, b in zip(old_lines, new_lines, strict=True) if a != b]
+    assert "[calibration]" in new_lines[len(old_lines) :]
+    changed = [
+        (a, b) for a, b in zip(old_lines, new_lines[: len(old_lines)], strict=True) if a != b
+    ]
     assert len(changed) == 1
     assert (
         changed[0][1].startswith("zero_count = 2468")
