@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("firmware_protocol", "drivers", "sim_backend", "hil")
 
 #: The rooms of ``hil`` in layer order: a room may import the rooms before it, never after.
-HIL_ROOMS = ("rig", "control", "runlog", "run", "campaigns", "cli")
+HIL_ROOMS = ("rig", "control", "runlog", "run", "sim", "campaigns", "cli")
 #: ``hil`` modules that every room shares; they import no room.
 HIL_SHARED = frozenset({"hil", "hil.errors", "hil.provenance"})
 
@@ -29,8 +29,11 @@ PACKAGE_DEPS = {
     "hil": frozenset({"firmware_protocol", "drivers", "sim_backend"}),
 }
 #: The rooms of ``hil`` that may reach ``sim_backend``: only to start a simulated card
-#: (``--backend vcan`` in hil.rig, ``hil sim`` in hil.run).
-SIM_USERS = frozenset({"rig", "run"})
+#: (``--backend vcan`` in hil.rig, ``hil sim`` in hil.sim). Not hil.run: the host's
+#: procedures know no stand-in for a person at the rig (issue #26).
+SIM_USERS = frozenset({"rig", "sim"})
+#: Rooms that may not import one another although the layer order would allow it.
+APART = {("sim", "run")}
 MAX_MODULE_LINES = 600
 
 
@@ -131,10 +134,12 @@ def test_imports_follow_the_layers(module: str) -> None:
                 bad.append((line, target, "a shared hil module imports a room"))
             elif HIL_ROOMS.index(dst_room) > HIL_ROOMS.index(src_room):
                 bad.append((line, target, f"room {src_room} imports the later room {dst_room}"))
+            elif (src_room, dst_room) in APART:
+                bad.append((line, target, f"room {src_room} may not import {dst_room}"))
         elif tpkg not in PACKAGE_DEPS[pkg]:
             bad.append((line, target, f"{pkg} may not import {tpkg}"))
         elif tpkg == "sim_backend" and room_of(module) not in SIM_USERS:
-            bad.append((line, target, "only hil.rig and hil.run may start the simulated card"))
+            bad.append((line, target, "only hil.rig and hil.sim may start the simulated card"))
     assert not bad, "\n".join(f"{MODULES[module]}:{ln}: {t}: {why}" for ln, t, why in bad)
 
 

@@ -161,7 +161,7 @@ def sim(
     ):
         initial_angle_rad = math.pi  # a lab pendulum hangs until the operator raises it
     from hil.rig.config import parse_assignment
-    from hil.run.sim_process import SimOptions, run_sim
+    from hil.sim.sim_process import SimOptions, run_sim
 
     with errors_to_exit():
         check_options(

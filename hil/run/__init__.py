@@ -1,10 +1,13 @@
-"""One run end to end: the host's closed-loop run and the simulated rig as a process.
+"""The host's procedures: one closed-loop run end to end, and the sessions outside it.
 
 Holds :mod:`hil.run.runner` (``run_once``: backend, controller, loop and recorder put
-together) and :mod:`hil.run.sim_process` (``hil sim``: the simulated card on a pty,
-an emulated slcan adapter or vcan0 (:mod:`hil.run.sim_transport`), with its own log
-(:mod:`hil.run.sim_log`)).
+together), :mod:`hil.run.procedure` (a card session outside ``hil run``),
+:mod:`hil.run.zero`, :mod:`hil.run.homing` and :mod:`hil.run.realtime`. They know no
+stand-in for a person at the rig, as they cannot at a real one: the simulated rig's
+scripted operator is configured on the sim's side (:mod:`hil.sim`, or the vcan backend's
+own ``operator`` option in :mod:`hil.rig.backends`).
 
 May import :mod:`hil.errors`, :mod:`hil.provenance`, :mod:`hil.rig`,
-:mod:`hil.control` and :mod:`hil.runlog`; never campaigns or the CLI.
+:mod:`hil.control` and :mod:`hil.runlog`; never :mod:`sim_backend`, :mod:`hil.sim`,
+campaigns or the CLI.
 """

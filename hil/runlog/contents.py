@@ -10,7 +10,7 @@ exception, except for a malformed frame record and the checks :func:`require_dat
 
 Two kinds of log share the format. A *host run log* (``hil run``, or a counterfactual made
 from one) has the metadata record ``"run"`` and the cycle topics ``/feedback``,
-``/command``, ``/can/tx`` ...; a *sim log* (``hil sim``, :mod:`hil.run.sim_log`) has the
+``/command``, ``/can/tx`` ...; a *sim log* (``hil sim``, :mod:`hil.sim.sim_log`) has the
 metadata record :data:`SIM_METADATA` (``format`` :data:`SIM_FORMAT`) and only the
 simulated card's topics ``/sim/truth``, ``/sim/command``, ``/sim/events`` and its own
 ``/events`` (start, stop).

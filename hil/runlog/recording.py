@@ -130,7 +130,7 @@ RUN_METADATA: Final = "run"
 """Name of the metadata record holding the run configuration (JSON-encoded values)."""
 
 SIM_METADATA: Final = "sim"
-"""Name of the metadata record of a ``hil sim`` log (:mod:`hil.run.sim_log`)."""
+"""Name of the metadata record of a ``hil sim`` log (:mod:`hil.sim.sim_log`)."""
 
 SIM_FORMAT: Final = "hil-sim/1"
 """Value of ``format`` in the :data:`SIM_METADATA` record."""

@@ -1,7 +1,7 @@
 """Summary of a ``hil sim`` log for ``hil info``: what ran, how long, what the card saw.
 
 A sim log (:func:`hil.runlog.contents.log_kind` ``== "sim"``) is the simulated card's own
-record (:mod:`hil.run.sim_log`), not a host run: it has no control cycles, so
+record (:mod:`hil.sim.sim_log`), not a host run: it has no control cycles, so
 :func:`hil.runlog.info.run_info` has nothing to say about it. :func:`sim_info` computes a
 :class:`SimInfo` from it (truncated files included); :func:`format_sim_info` renders it as
 text lines. Nothing here prints.

@@ -27,7 +27,7 @@ from hil.run.runner import RunOptions, run_once
 from hil.runlog.mcap_read import read_run
 from sim_backend.firmware import CardFirmware
 from sim_backend.slcan_node import BEL, OK, SlcanCodec, SlcanNode
-from tests.hil.run.test_sim_process import RELAXED_SAFETY, start_sim, stop_sim
+from tests.hil.sim.test_sim_process import RELAXED_SAFETY, start_sim, stop_sim
 from tests.sim_backend.sim_fixtures import POLE_CPR, make_params
 
 WAIT_S = 5.0  # generous: only a failing test waits this long

@@ -16,7 +16,7 @@ import pexpect
 import pytest
 
 from hil.runlog.mcap_read import read_run
-from tests.hil.run.test_sim_process import RELAXED_SAFETY, START_S, _kill, start_sim
+from tests.hil.sim.test_sim_process import RELAXED_SAFETY, START_S, _kill, start_sim
 
 REPO = Path(__file__).resolve().parents[3]
 ENTRY = [sys.executable, "-m", "hil.cli"]

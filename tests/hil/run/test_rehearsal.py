@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from hil.runlog.mcap_read import read_run
-from tests.hil.run.test_sim_process import HIL, REPO, _kill, start_sim, stop_sim
+from tests.hil.sim.test_sim_process import HIL, REPO, _kill, start_sim, stop_sim
 
 #: The relaxed timing of docs/sim.md and docs/lab.md (a shared machine stalls), within the
 #: blind-interval bound of both presets (1/2 u_max t^2 <= limit_switch_m - soft_limit_m:

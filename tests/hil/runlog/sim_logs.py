@@ -16,7 +16,7 @@ def write_sim_log(log: Path) -> Path:
     stopped (its stop event)."""
     from drivers.serial_card import open_serial_card
     from hil.rig.backends import axis_configs
-    from hil.run.sim_process import SimOptions, SimProcess, SimResult
+    from hil.sim.sim_process import SimOptions, SimProcess, SimResult
 
     wait_s = 5.0  # only a failing test waits this long
     proc = SimProcess(SimOptions(transport="pty", lockstep=True, log_path=log))

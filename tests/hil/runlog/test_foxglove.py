@@ -170,7 +170,7 @@ def _run(path: Path, **options: Any) -> Path:
 def _sim_logs(directory: Path) -> tuple[Path, Path]:
     """A ``hil sim`` log (lockstep, pty) and the log of the host run that drove it."""
     from hil.run.runner import RunOptions, run_once
-    from hil.run.sim_process import SimOptions, SimProcess
+    from hil.sim.sim_process import SimOptions, SimProcess
 
     sim_log = directory / "sim.mcap"
     host_log = directory / "host-serial.mcap"
@@ -740,8 +740,8 @@ def test_hil_sim_live_view_serves_the_true_state(tmp_path: Path) -> None:
     a client subscribed to /sim/truth gets the plant's true state while it runs."""
     pytest.importorskip("foxglove")
     from hil.run.runner import RunOptions, run_once
-    from hil.run.sim_process import SimOptions, SimProcess
     from hil.runlog.live import LiveView
+    from hil.sim.sim_process import SimOptions, SimProcess
 
     sim_log = tmp_path / "sim.mcap"
     with LiveView(port=0, topics=SIM_TOPICS) as view:

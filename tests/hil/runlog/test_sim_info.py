@@ -94,7 +94,7 @@ def test_info_of_a_truncated_sim_log(sim_log: Path, tmp_path: Path) -> None:
 
 
 def test_sim_info_of_a_sim_without_host(tmp_path: Path) -> None:
-    from hil.run.sim_process import SimOptions, run_sim
+    from hil.sim.sim_process import SimOptions, run_sim
 
     log = tmp_path / "idle.mcap"
     res = run_sim(

@@ -1,6 +1,6 @@
 """``hil sim``: the simulated rig as its own process.
 
-In-process runs of :class:`hil.run.sim_process.SimProcess` (lockstep recording, the hold),
+In-process runs of :class:`hil.sim.sim_process.SimProcess` (lockstep recording, the hold),
 the CLI's errors and exit codes, and the host-death scenario with two real processes:
 ``hil sim --transport pty`` and ``hil run --backend serial:PATH``, the host SIGKILLed
 while balancing. The runs that a card's firmware decides (the lockstep log, the hold,
@@ -33,9 +33,9 @@ from hil.cli.sim import register, sim
 from hil.errors import ConfigError, ExitCode
 from hil.rig.backends import FIRMWARES, axis_configs
 from hil.rig.config import load_rig, parse_assignment, with_assignments
-from hil.run.sim_log import SIM_METADATA
-from hil.run.sim_process import SimOptions, SimProcess, SimResult
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
+from hil.sim.sim_log import SIM_METADATA
+from hil.sim.sim_process import SimOptions, SimProcess, SimResult
 
 REPO = Path(__file__).resolve().parents[3]
 SIM = [sys.executable, "-m", "hil.cli", "sim"]

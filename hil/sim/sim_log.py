@@ -1,6 +1,6 @@
 """The ``hil sim`` log: the simulated card's traffic as ``/sim/*`` MCAP messages.
 
-:class:`SimLog` is the frame tap of the sim's transport (:mod:`hil.run.sim_transport`)
+:class:`SimLog` is the frame tap of the sim's transport (:mod:`hil.sim.sim_transport`)
 and writes, through a :class:`hil.runlog.recording.McapRecorder` (crash-safe):
 
 * ``/sim/truth``: the true state latched at every Sync: ``k`` (the Sync's seq, unwrapped),
@@ -12,7 +12,7 @@ and writes, through a :class:`hil.runlog.recording.McapRecorder` (crash-safe):
   estop, enable, disable, clear_fault, reboot, ...; ``t`` = simulation time, s), flushed
   to disk at once.
 
-:class:`hil.run.sim_process.SimProcess` adds ``/events`` (its own ``start`` and ``stop``)
+:class:`hil.sim.sim_process.SimProcess` adds ``/events`` (its own ``start`` and ``stop``)
 and the metadata record :data:`SIM_METADATA` (``format`` :data:`SIM_FORMAT`, the rig,
 transport, clock, seed, injected faults, versions; JSON values), by which the log tools
 (:func:`hil.runlog.contents.log_kind`) know a sim log. (Both names live in

@@ -1,6 +1,6 @@
-"""Tests of hil.run.sim_transport: the transports of ``hil sim``.
+"""Tests of hil.sim.sim_transport: the transports of ``hil sim``.
 
-The pty transports are exercised by tests/hil/run/test_sim_process.py (and the slcan
+The pty transports are exercised by tests/hil/sim/test_sim_process.py (and the slcan
 adapter by tests/sim_backend/test_slcan_node.py); here the vcan0 path, whose SocketCAN
 bus is replaced by python-can's virtual bus.
 """
@@ -17,10 +17,10 @@ import pytest
 
 from drivers.can_card import CanCard
 from hil.rig.backends import axis_configs
-from hil.run import sim_transport
-from hil.run.sim_process import SimOptions, SimProcess
 from hil.runlog.mcap_read import read_run
-from tests.hil.run.test_sim_process import WAIT_S, _run_in_thread
+from hil.sim import sim_transport
+from hil.sim.sim_process import SimOptions, SimProcess
+from tests.hil.sim.test_sim_process import WAIT_S, _run_in_thread
 
 
 def test_can_transport_logs_through_the_tapped_bus(

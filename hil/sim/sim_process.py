@@ -5,9 +5,9 @@
 :class:`sim_backend.c_firmware.CFirmware`, :func:`hil.rig.backends.firmware_class`)
 from a rig file exactly as ``hil run --backend vcan`` does (:func:`hil.rig.backends.sim_params`,
 :func:`hil.rig.backends.pulse_disturbances`, the rig's watchdog time and node id), puts it on a
-transport (``pty``, ``slcan-pty`` or ``vcan0``: :mod:`hil.run.sim_transport`) and runs it
+transport (``pty``, ``slcan-pty`` or ``vcan0``: :mod:`hil.sim.sim_transport`) and runs it
 until a duration has passed, a signal arrives or its ``stop`` event is set, logging the
-card's traffic (:mod:`hil.run.sim_log`).
+card's traffic (:mod:`hil.sim.sim_log`).
 
 Clock. Real time (the default): the plant follows the wall clock, time zero being the
 start of the process. Lockstep: each Sync advances exactly one period (the firmware does
@@ -17,12 +17,12 @@ Hold. A standalone sim starts long before a host connects (python-can's slcan in
 alone waits 2 s after opening the port), and an unattended inverted pendulum falls in
 well under a second. So in real time the plant is held at its initial state, like a hand
 holding the pole, until the host first enables the drive; then it is let go and never
-held again (:class:`hil.run.sim_hold.HeldFirmware`, for either firmware). ``hold=False``
+held again (:class:`hil.sim.sim_hold.HeldFirmware`, for either firmware). ``hold=False``
 lets it move from the start. (Lockstep needs no hold: nothing
 moves before the first Sync.)
 
 Log (MCAP, crash-safe): ``/sim/truth``, ``/sim/command``, ``/sim/events``
-(:mod:`hil.run.sim_log`), ``/events`` (the process's own ``start`` and ``stop``) and the
+(:mod:`hil.sim.sim_log`), ``/events`` (the process's own ``start`` and ``stop``) and the
 metadata record ``sim`` (the rig, transport, clock, seed, injected faults, versions;
 JSON values).
 """
@@ -54,9 +54,10 @@ from hil.rig.backends import (
     sim_params,
 )
 from hil.rig.config import RigConfig, load_rig, with_assignments
-from hil.run.sim_hold import HeldFirmware
-from hil.run.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
-from hil.run.sim_transport import (
+from hil.runlog.recording import McapRecorder, MessageSink
+from hil.sim.sim_hold import HeldFirmware
+from hil.sim.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
+from hil.sim.sim_transport import (
     FAULT_TRANSPORTS,
     TRANSPORTS,
     SimNode,
@@ -64,7 +65,6 @@ from hil.run.sim_transport import (
     open_transport,
     wait_for_frames,
 )
-from hil.runlog.recording import McapRecorder, MessageSink
 from sim_backend.card_types import CardEvent, FirmwareStats
 from sim_backend.firmware_api import Firmware
 from sim_backend.operator import parse_operator
