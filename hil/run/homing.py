@@ -350,6 +350,8 @@ class _Mover:
             else:
                 raise HomingFailed(f"the card did not latch the pressed {side} switch")
             s.drive_stopped_by_card()
+            # its FaultEvent is no crossing: the next seek fits its own (_crossing)
+            s.backend.card.take_fault_events()  # type: ignore[union-attr]
         s.enable(clear=False)
         self.v_cmd = 0.0
         released: float | None = None
@@ -473,8 +475,13 @@ def home(
             )
             prompt(line)
             session.event("home", line)
-        fb = mover.step(0.0)
-        if fb is not None and (fb.status[0].limit_min or fb.status[0].limit_max):
+        # The first sample, unchecked: a cart left on a switch is where homing starts, not
+        # a trip (the safety checks expect that switch from here on).
+        fb = None
+        while fb is None:  # bounded: feedback_timeout_periods misses raise CardTimeout
+            fb = session.cycle(0.0, CommandMode.VELOCITY)
+        mover.fb = fb
+        if fb.status[0].limit_min or fb.status[0].limit_max:
             side = "min" if fb.status[0].limit_min else "max"
             session.safety.expect_limit(side)
             mover.leave(side, speed_mps, automatic)

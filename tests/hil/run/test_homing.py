@@ -203,3 +203,30 @@ def test_home_and_jog_bound_the_speed_from_below() -> None:
             home("vcan", rig, speed_mps=bad, lockstep=True)
         with pytest.raises(ConfigError, match="--speed must be in"):
             jog("vcan", rig, 0.01, speed_mps=bad, lockstep=True)
+
+
+@pytest.mark.parametrize("firmware", ["python", "c"])
+def test_home_starts_with_the_cart_on_a_switch(
+    monkeypatch: pytest.MonkeyPatch, firmware: str
+) -> None:
+    """A cart left on the min switch (a session that ended there): the homing mode takes it
+    off first, nobody pushes, then homing goes on as usual."""
+    import math
+
+    import hil.run.procedure as procedure
+
+    real = procedure.open_backend
+
+    def on_the_switch(uri: str, rig: object, **kw: object) -> object:
+        kw["initial_angle_rad"] = None
+        options = dict(kw.pop("sim_options") or {})  # type: ignore[call-overload]
+        options["initial_state"] = (-0.37, 0.0, [math.pi], [0.0])
+        return real(uri, rig, sim_options=options, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(procedure, "open_backend", on_the_switch)
+    options = {"firmware": firmware} if firmware == "c" else {}
+    result = home("vcan", load_rig("single"), lockstep=True, sim_options=options)
+    assert result.ok and abs(result.final_x_m) < 0.001
+    messages = [e["message"] for e in result.events]
+    assert sum("driving the cart off the min" in m for m in messages) == 2
+    assert sum("released its fault" in m for m in messages) == 3
