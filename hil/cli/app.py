@@ -43,7 +43,8 @@ def cli(verbose: int) -> None:
 
     Exit codes: 0 ok, 1 failure, 2 usage/config error, 3 backend unavailable,
     4 card timeout, 5 protocol error or mismatch, 6 card fault, 7 safety stop,
-    130 interrupted.
+    8 disable not acknowledged (EStop sent), 9 pendulum never raised into the
+    capture window (--start catch), 130 interrupted.
     """
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
@@ -59,23 +60,53 @@ def cli(verbose: int) -> None:
     type=click.IntRange(1, 10000),
     help="SYNC cycles for the latency check.",
 )
-def doctor(backend: str, rig_name: str, cycles: int) -> None:
+@set_option
+@click.option(
+    "--json",
+    "as_json",
+    is_flag=True,
+    help="Print the checks as one JSON object (checks: name, ok, detail, hint) instead of a table.",
+)
+def doctor(
+    backend: str, rig_name: str, cycles: int, assignments: tuple[str, ...], as_json: bool
+) -> None:
     """Preflight check of a rig: interface, handshake, latency, encoders, limits, and
     real time (a bare-loop lateness measurement; what --rt would get).
 
-    The drive is never enabled. Exit 0 when every check passes, 1 otherwise.
+    The drive is never enabled. --set overrides the rig file as for the other commands
+    (so one $SETS, e.g. the relaxed timing of docs/sim.md, goes to every command of a
+    procedure). Exit 0 when every check passes, 1 otherwise.
     """
     from rich.console import Console
     from rich.table import Table
 
-    from hil.rig.config import load_rig
+    from hil.rig.backends import is_simulated
+    from hil.rig.config import load_rig, parse_assignment, with_assignments
     from hil.rig.doctor import run_doctor
+    from hil.rig.rig_edit import calibration_warnings
     from hil.run.rt_check import realtime_checks
 
     with errors_to_exit():
         rig = load_rig(rig_name)
+        if assignments:
+            rig = with_assignments(rig, [parse_assignment(a) for a in assignments])
         checks = run_doctor(backend, rig, cycles=cycles)
         checks += realtime_checks(rig)
+        warnings = [] if is_simulated(backend) else calibration_warnings(rig)
+        if as_json:
+            doc = {
+                "backend": backend,
+                "rig": rig.name,
+                "ok": all(c.ok for c in checks),
+                "warnings": warnings,
+                "checks": [
+                    {"name": c.name, "ok": c.ok, "detail": c.detail, "hint": c.hint} for c in checks
+                ],
+            }
+            click.echo(json.dumps(doc, ensure_ascii=False))
+            if not doc["ok"]:
+                sys.exit(int(ExitCode.FAILURE))
+            return
         table = Table(title=f"hil doctor: {backend} ({rig.name} rig)")
         table.add_column("")
         table.add_column("check")
@@ -84,6 +115,8 @@ def doctor(backend: str, rig_name: str, cycles: int) -> None:
         for c in checks:
             table.add_row("✓" if c.ok else "✗", c.name, c.detail, c.hint)
         Console().print(table)
+        for warning in warnings:
+            click.echo(f"hil doctor: WARNING: {warning}", err=True)
         if not all(c.ok for c in checks):
             sys.exit(int(ExitCode.FAILURE))
 

@@ -7,9 +7,16 @@ Homing, at a low bounded speed (velocity commands, ramped at a bounded accelerat
 2. the switch's position is where the cart crossed it: the line fitted to the count of
    the last samples before it (a count n is a position in [n, n + 1): its middle, n + 1/2),
    at the time of the card's FaultEvent less half a switch-check interval;
-3. the card refuses to clear the fault while the switch is pressed (§6.5), so the operator
-   pushes the cart off it by hand (:data:`PUSH_OFF_TIMEOUT_S` at most; on the simulated
-   rig the scripted operator of :mod:`sim_backend.operator` does); then ClearFault, enable;
+3. off the switch: a card of protocol 1.1 or later has the homing mode (PROTOCOL.md §6.9),
+   which ``hil home`` turns on before it first enables the drive: the host enables the drive
+   on the switch and drives the cart off it at ``speed_mps`` (the card allows only that
+   direction, at most 0.1 m/s), the card releases the fault when the switch opens, the cart
+   goes on for :data:`OFF_SWITCH_M` and stops. Nobody need be at the rig. A 1.0 card
+   refuses to clear the fault while the switch is pressed (§6.5), so a person pushes the
+   cart off it by hand (:data:`PUSH_OFF_TIMEOUT_S` at most; one line says so at the start,
+   another at each switch); then ClearFault, enable. (A simulated 1.0 card has a scripted
+   person only if its side was given one: ``hil sim --operator push-off``, or the vcan
+   backend's ``operator`` option);
 4. the same towards the max switch (fast up to ``slow_zone_m`` before where ``[rail]``
    puts it, then at ``speed_mps``);
 5. back to the centre, half-way between the two, and stop there.
@@ -39,7 +46,6 @@ import numpy as np
 from drivers.types import Feedback
 from firmware_protocol import CommandMode, FaultCode
 from hil.errors import ConfigError, HilError
-from hil.rig.backends import is_simulated
 from hil.rig.config import RigConfig
 from hil.run.procedure import CardSession
 
@@ -49,6 +55,15 @@ log = logging.getLogger(__name__)
 
 #: Highest speed either procedure accepts, m/s.
 SPEED_MAX_MPS = 0.2
+#: Lowest speed either procedure accepts, m/s: bounds a seek's time (the whole rail at
+#: this speed takes 2 * stop_m / 0.005 = 160 s on the presets).
+SPEED_MIN_MPS = 0.005
+#: Stall detection while seeking a switch: over this window of the cart's motion ...
+STALL_WINDOW_S = 0.5
+#: ... the cart moved less than this share of the commanded distance ...
+STALL_SHARE = 0.25
+#: ... while at least this distance was commanded, m (not while the ramp starts).
+STALL_MIN_M = 0.002
 #: The velocity setpoint's ramp, m/s^2 (also kept below ``[safety] u_max_mps2``).
 RAMP_MPS2 = 0.5
 #: Position loop of the moves, 1/s: v = gain * (target - x), clamped to the speed.
@@ -57,8 +72,12 @@ POSITION_GAIN = 10.0
 ARRIVED_M = 0.001
 #: ... at rest (below this speed, m/s) for this many cycles.
 ARRIVED_CYCLES = 20
-#: How long the operator has to push the cart off a switch, s.
+#: How long the operator has to push the cart off a switch, s (a protocol-1.0 card).
 PUSH_OFF_TIMEOUT_S = 120.0
+#: The card protocol from which on it has the homing mode (PROTOCOL.md §6.9).
+HOMING_PROTOCOL = (1, 1)
+#: With the homing mode the cart drives this far past where its switch opened, m.
+OFF_SWITCH_M = 0.02
 #: Samples of the approach the switch crossing is fitted to (40 ms: short, because the
 #: hanging pendulum swings and makes the cart's speed wobble).
 FIT_SAMPLES = 8
@@ -154,6 +173,8 @@ class _Mover:
         #: turn the soft limit on once the cart is inside it (it may rest between the
         #: soft limit and a switch after being pushed off)
         self.soft_limit_pending = False
+        #: the seek's last cycles: (count + 1/2, commanded distance of the cycle, m)
+        self.motion: list[tuple[float, float]] = []
 
     def step(self, v_target: float) -> Feedback | None:
         """One cycle towards the velocity ``v_target`` (m/s), ramped; checked."""
@@ -186,16 +207,39 @@ class _Mover:
             return 0.0
         return (h[-1][1] - h[0][1]) / (h[-1][0] - h[0][0]) / self.cpm
 
-    def seek_switch(self, side: str, speed: float, fast: float, slow_from: float | None) -> float:
+    def seek_switch(
+        self,
+        side: str,
+        speed: float,
+        fast: float,
+        slow_from: float | None,
+        *,
+        beyond_m: float,
+        beyond_what: str,
+    ) -> float:
         """Drive to the ``side`` switch (fast until the count ``slow_from``) and return the
-        count where the cart crossed it (module docstring)."""
+        count where the cart crossed it (module docstring).
+
+        Three trips end a seek that finds no switch, before the cart reaches a hard stop
+        or pushes against it for long: the cart does not move as commanded (a stall:
+        less than :data:`STALL_SHARE` of the commanded distance over
+        :data:`STALL_WINDOW_S`), it went ``beyond_m`` metres from where the seek began
+        (``beyond_what`` says where that is) without a switch, or the seek took longer
+        than the whole rail at ``speed`` would.
+
+        Raises:
+            HomingFailed: one of these, or a switch hit before a steady approach.
+        """
         s = self.s
         sign = 1.0 if side == "max" else -1.0
         limit = FaultCode.LIMIT_MAX if side == "max" else FaultCode.LIMIT_MIN
         s.safety.expect_limit(side)
         s.event("home", f"seeking the {side} limit switch at {speed:g} m/s")
         self.history.clear()
-        n_max = math.ceil((4.0 * self.rig.rail.stop_m / speed + 10.0) / s.period_s)
+        self.motion.clear()
+        start = self.x_count() if self.fb is not None else None
+        window = max(2, round(STALL_WINDOW_S / s.period_s))
+        n_max = math.ceil((2.0 * self.rig.rail.stop_m / speed + 5.0) / s.period_s)
         for _ in range(n_max):
             v = speed
             if slow_from is not None and sign * (slow_from - self.x_count()) > 0:
@@ -213,10 +257,34 @@ class _Mover:
                 self.v_cmd = 0.0
                 s.drive_stopped_by_card()
                 return self._crossing(pre_trip, fb, limit, side)
+            if start is None:
+                start = self.x_count()
+            travelled_m = sign * (self.x_count() - start) / self.cpm
+            if travelled_m > beyond_m:
+                raise HomingFailed(
+                    f"no {side} limit switch: the cart is {travelled_m:.3f} m from where the "
+                    f"seek began, past {beyond_what}: is the switch wired?"
+                )
+            self._check_stall(side, sign, window)
         raise HomingFailed(
             f"no {side} limit switch within {n_max * s.period_s:.0f} s: is it wired, "
             "and the cart free to move?"
         )
+
+    def _check_stall(self, side: str, sign: float, window: int) -> None:
+        """Trip when the cart has not moved as commanded over the last ``window`` cycles."""
+        self.motion.append((self.x_count(), sign * self.v_cmd * self.s.period_s))
+        del self.motion[:-window]
+        if len(self.motion) < window:
+            return
+        commanded_m = sum(d for _c, d in self.motion[1:])
+        moved_m = sign * (self.motion[-1][0] - self.motion[0][0]) / self.cpm
+        if commanded_m >= STALL_MIN_M and moved_m < STALL_SHARE * commanded_m:
+            raise HomingFailed(
+                f"stall while seeking the {side} switch: the cart moved {moved_m * 1e3:+.1f} "
+                f"mm in {STALL_WINDOW_S:g} s against {commanded_m * 1e3:.1f} mm commanded: "
+                "is it blocked, or against a hard stop with a switch that never trips?"
+            )
 
     def _crossing(
         self, pre: list[tuple[float, float]], fb: Feedback, limit: FaultCode, side: str
@@ -260,6 +328,76 @@ class _Mover:
                 return
         raise HomingFailed(f"the cart was not pushed off the {side} switch in time")
 
+    def drive_off(self, side: str, speed: float) -> None:
+        """Protocol 1.1: drive the cart off the ``side`` switch in the card's homing mode
+        (module docstring), :data:`OFF_SWITCH_M` beyond where it opened, and stop there.
+
+        Raises:
+            HomingFailed: the card did not latch the switch, or release it, in time.
+        """
+        s = self.s
+        sign = 1.0 if side == "min" else -1.0  # away from the switch
+        limit = FaultCode.LIMIT_MAX if side == "max" else FaultCode.LIMIT_MIN
+        s.event("home", f"driving the cart off the {side} limit switch (the card's homing mode)")
+        if self.fb is None or self.fb.status[0].fault is not limit:
+            # On the switch with no fault latched (at the start): the card latches it at
+            # its first check of the switches after the enable.
+            s.enable()
+            for _ in range(ARRIVED_CYCLES):
+                fb = self.step(0.0)
+                if fb is not None and fb.status[0].fault is limit:
+                    break
+            else:
+                raise HomingFailed(f"the card did not latch the pressed {side} switch")
+            s.drive_stopped_by_card()
+            # its FaultEvent is no crossing: the next seek fits its own (_crossing)
+            s.backend.card.take_fault_events()  # type: ignore[union-attr]
+        s.enable(clear=False)
+        self.v_cmd = 0.0
+        released: float | None = None
+        rail = self.rig.rail
+        way_m = rail.stop_m - rail.limit_switch_m + OFF_SWITCH_M
+        n_max = math.ceil((way_m / speed + 10.0) / s.period_s)
+        for _ in range(n_max):
+            fb = self.step(sign * speed)
+            if fb is None:
+                continue
+            st = fb.status[0]
+            if released is None:
+                if st.fault is FaultCode.NONE and not (st.limit_min or st.limit_max):
+                    released = self.x_count()
+                    s.safety.expect_limit(None)
+                    s.event("home", f"off the {side} switch: the card released its fault")
+            elif sign * (self.x_count() - released) / self.cpm >= OFF_SWITCH_M:
+                self.stop()
+                return
+        raise HomingFailed(
+            f"the cart did not get off the {side} switch within {n_max * s.period_s:.0f} s"
+        )
+
+    def stop(self) -> None:
+        """Ramp the velocity down to 0 and wait until the cart rests.
+
+        Raises:
+            HomingFailed: it did not come to rest within 10 s.
+        """
+        still = 0
+        for _ in range(math.ceil(10.0 / self.s.period_s)):
+            if self.step(0.0) is None:
+                continue
+            at_rest = self.v_cmd == 0.0 and abs(self.speed_mps()) < 0.002
+            still = still + 1 if at_rest else 0
+            if still >= ARRIVED_CYCLES:
+                return
+        raise HomingFailed("the cart did not come to rest within 10 s")
+
+    def leave(self, side: str, speed: float, automatic: bool) -> None:
+        """Off the ``side`` switch: the card's homing mode, or a person's hands."""
+        if automatic:
+            self.drive_off(side, speed)
+        else:
+            self.wait_pushed_off(side)
+
     def move_to(self, target_count: float, speed: float) -> None:
         """Drive to the count ``target_count`` and stop there, at rest."""
         s = self.s
@@ -278,18 +416,10 @@ class _Mover:
 
 
 def _check_speed(speed_mps: float, what: str) -> None:
-    if not 0.0 < speed_mps <= SPEED_MAX_MPS:
-        raise ConfigError(f"{what} must be in (0, {SPEED_MAX_MPS}] m/s, got {speed_mps}")
-
-
-def _sim_operator(uri: str, sim_options: Mapping[str, Any] | None) -> dict[str, Any]:
-    """On the simulated rig, a scripted person pushes the cart off the switches."""
-    options = dict(sim_options or {})
-    if is_simulated(uri) and "operator" not in options:
-        from sim_backend.operator import ScriptedOperator, SwitchPushOff
-
-        options["operator"] = ScriptedOperator(switch_push_off=SwitchPushOff())
-    return options
+    if not SPEED_MIN_MPS <= speed_mps <= SPEED_MAX_MPS:
+        raise ConfigError(
+            f"{what} must be in [{SPEED_MIN_MPS}, {SPEED_MAX_MPS}] m/s, got {speed_mps}"
+        )
 
 
 def home(
@@ -317,38 +447,82 @@ def home(
     """
     _check_speed(speed_mps, "--speed")
     _check_speed(fast_mps, "the fast speed")
-    options = _sim_operator(uri, sim_options)
     with CardSession(
         uri,
         rig,
         "home",
         lockstep=lockstep,
         seed=seed,
-        sim_options=options,
+        sim_options=sim_options,
         log_path=log_path,
         confirm=confirm,
     ) as session:
         session.safety.set_checks(angle_limit=False, soft_limit=False)
         mover = _Mover(session, prompt)
-        fb = mover.step(0.0)
-        if fb is not None and (fb.status[0].limit_min or fb.status[0].limit_max):
+        assert session.backend is not None
+        card = session.backend.card
+        automatic = session.card_protocol >= HOMING_PROTOCOL
+        version = ".".join(map(str, session.card_protocol))
+        if automatic:
+            card.set_homing(0x1, True)
+            session.event(
+                "home", f"homing mode on (card protocol {version}): nobody need push the cart"
+            )
+        else:
+            line = (
+                f"the card speaks protocol {version}, without a homing mode: a person must "
+                "push the cart off each limit switch, by hand"
+            )
+            prompt(line)
+            session.event("home", line)
+        # The first sample, unchecked: a cart left on a switch is where homing starts, not
+        # a trip (the safety checks expect that switch from here on).
+        fb = None
+        while fb is None:  # bounded: feedback_timeout_periods misses raise CardTimeout
+            fb = session.cycle(0.0, CommandMode.VELOCITY)
+        mover.fb = fb
+        if fb.status[0].limit_min or fb.status[0].limit_max:
             side = "min" if fb.status[0].limit_min else "max"
             session.safety.expect_limit(side)
-            mover.wait_pushed_off(side)
+            mover.leave(side, speed_mps, automatic)
         else:
             session.enable()
-        c_min = mover.seek_switch("min", speed_mps, speed_mps, None)
-        mover.wait_pushed_off("min")
-        expect_max = c_min + 2.0 * rig.rail.limit_switch_m * mover.cpm
+        rail = rig.rail
+        c_min = mover.seek_switch(
+            "min",
+            speed_mps,
+            speed_mps,
+            None,
+            # from anywhere on the rail the min switch is at most this far
+            beyond_m=rail.stop_m + rail.limit_switch_m,
+            beyond_what="the whole rail ([rail] stop_m + limit_switch_m)",
+        )
+        mover.leave("min", speed_mps, automatic)
+        expect_max = c_min + 2.0 * rail.limit_switch_m * mover.cpm
         slow_from = expect_max - slow_zone_m * mover.cpm
-        c_max = mover.seek_switch("max", speed_mps, fast_mps, slow_from)
-        mover.wait_pushed_off("max")
+        # past the max switch where [rail] puts it, half-way to the hard stop
+        overrun_m = 0.5 * (rail.stop_m - rail.limit_switch_m)
+        c_max = mover.seek_switch(
+            "max",
+            speed_mps,
+            fast_mps,
+            slow_from,
+            beyond_m=(expect_max - mover.x_count()) / mover.cpm + overrun_m,
+            beyond_what=(
+                f"where [rail] puts the max switch ({2.0 * rail.limit_switch_m:g} m from "
+                f"the min one) by {overrun_m:g} m"
+            ),
+        )
+        mover.leave("max", speed_mps, automatic)
         centre = 0.5 * (c_min + c_max)
         mover.centre_count = centre
         session.safety.reset()  # x is read from the new centre: no step from the old zero
         mover.soft_limit_pending = True
         session.event("home", f"moving to the centre, count {centre:.1f}")
         mover.move_to(centre, fast_mps)
+        if automatic:
+            card.set_homing(0x1, False)
+            session.event("home", "homing mode off")
         final_x = (mover.x_count() - centre) / mover.cpm
         result = HomeResult(
             counts_per_m=mover.cpm,

@@ -27,7 +27,7 @@ from hil.run.runner import RunOptions, run_once
 from hil.runlog.mcap_read import read_run
 from sim_backend.firmware import CardFirmware
 from sim_backend.slcan_node import BEL, OK, SlcanCodec, SlcanNode
-from tests.hil.run.test_sim_process import RELAXED_SAFETY, start_sim, stop_sim
+from tests.hil.sim.test_sim_process import RELAXED_SAFETY, start_sim, stop_sim
 from tests.sim_backend.sim_fixtures import POLE_CPR, make_params
 
 WAIT_S = 5.0  # generous: only a failing test waits this long
@@ -195,7 +195,7 @@ def test_python_can_slcan_frames_both_ways(node: SlcanNode) -> None:
         assert bus.get_serial_number(WAIT_S) == "SIM1"
         _send(bus, m.Hello(1, 0))
         (reply,) = _receive(bus, 1)
-        assert reply == m.HelloReply(1, 0, 1, 0, 0, m.AXIS_COUNT, 1)
+        assert reply == m.HelloReply(1, 1, 1, 1, 0, m.AXIS_COUNT, 1)
         _send(bus, m.Sync(42))
         got = _receive(bus, 5)
         assert [type(g) for g in got] == [m.AxisFeedback] * 4 + [m.FeedbackTime]

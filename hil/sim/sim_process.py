@@ -5,9 +5,9 @@
 :class:`sim_backend.c_firmware.CFirmware`, :func:`hil.rig.backends.firmware_class`)
 from a rig file exactly as ``hil run --backend vcan`` does (:func:`hil.rig.backends.sim_params`,
 :func:`hil.rig.backends.pulse_disturbances`, the rig's watchdog time and node id), puts it on a
-transport (``pty``, ``slcan-pty`` or ``vcan0``: :mod:`hil.run.sim_transport`) and runs it
+transport (``pty``, ``slcan-pty`` or ``vcan0``: :mod:`hil.sim.sim_transport`) and runs it
 until a duration has passed, a signal arrives or its ``stop`` event is set, logging the
-card's traffic (:mod:`hil.run.sim_log`).
+card's traffic (:mod:`hil.sim.sim_log`).
 
 Clock. Real time (the default): the plant follows the wall clock, time zero being the
 start of the process. Lockstep: each Sync advances exactly one period (the firmware does
@@ -17,12 +17,12 @@ Hold. A standalone sim starts long before a host connects (python-can's slcan in
 alone waits 2 s after opening the port), and an unattended inverted pendulum falls in
 well under a second. So in real time the plant is held at its initial state, like a hand
 holding the pole, until the host first enables the drive; then it is let go and never
-held again (:class:`hil.run.sim_hold.HeldFirmware`, for either firmware). ``hold=False``
+held again (:class:`hil.sim.sim_hold.HeldFirmware`, for either firmware). ``hold=False``
 lets it move from the start. (Lockstep needs no hold: nothing
 moves before the first Sync.)
 
 Log (MCAP, crash-safe): ``/sim/truth``, ``/sim/command``, ``/sim/events``
-(:mod:`hil.run.sim_log`), ``/events`` (the process's own ``start`` and ``stop``) and the
+(:mod:`hil.sim.sim_log`), ``/events`` (the process's own ``start`` and ``stop``) and the
 metadata record ``sim`` (the rig, transport, clock, seed, injected faults, versions;
 JSON values).
 """
@@ -43,6 +43,7 @@ from typing import Any, Final
 
 import can
 
+from firmware_protocol.messages import PROTOCOL_VERSION
 from hil.errors import ConfigError, HilError
 from hil.provenance import git_revision, versions
 from hil.rig.backends import (
@@ -53,9 +54,10 @@ from hil.rig.backends import (
     sim_params,
 )
 from hil.rig.config import RigConfig, load_rig, with_assignments
-from hil.run.sim_hold import HeldFirmware
-from hil.run.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
-from hil.run.sim_transport import (
+from hil.runlog.recording import McapRecorder, MessageSink
+from hil.sim.sim_hold import HeldFirmware
+from hil.sim.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
+from hil.sim.sim_transport import (
     FAULT_TRANSPORTS,
     TRANSPORTS,
     SimNode,
@@ -63,9 +65,9 @@ from hil.run.sim_transport import (
     open_transport,
     wait_for_frames,
 )
-from hil.runlog.recording import McapRecorder, MessageSink
 from sim_backend.card_types import CardEvent, FirmwareStats
 from sim_backend.firmware_api import Firmware
+from sim_backend.operator import parse_operator
 from sim_backend.stream_node import StreamNode
 from sim_backend.truth import Truth
 
@@ -100,6 +102,11 @@ class SimOptions:
             ``[[fault]]`` tables (:mod:`sim_backend.faults`).
         firmware: the card's firmware, one of :data:`hil.rig.backends.FIRMWARES`
             (``"python"`` or ``"c"``).
+        protocol_version: what the card announces (``--protocol``; (1, 0): no homing
+            mode, PROTOCOL.md §6.9).
+        operator: ``--operator`` actions of a scripted person at the rig
+            (:func:`sim_backend.operator.parse_operator`: ``raise-at=T``, ``push-off``).
+            A raise ends the hold when the hand takes the pole.
     """
 
     rig: str = "single"
@@ -113,6 +120,8 @@ class SimOptions:
     hold: bool = True
     faults: tuple[str, ...] = ()
     firmware: str = "python"
+    operator: tuple[str, ...] = ()
+    protocol_version: tuple[int, int] = PROTOCOL_VERSION
 
 
 @dataclass(frozen=True)
@@ -176,6 +185,10 @@ class SimProcess:
         self.faults = rig_fault_plan(self.rig, opts.faults, FAULT_TRANSPORTS[opts.transport])
         firmware_cls = firmware_class(opts.firmware)  # the C one is built here, if needed
         try:
+            operator = parse_operator(opts.operator)
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
+        try:
             firmware: Firmware = firmware_cls(
                 params,
                 node_id=self.rig.node_id,
@@ -185,10 +198,17 @@ class SimProcess:
                 disturbances=pulse_disturbances(self.rig),
                 watchdog_timeout_ms=self.rig.safety.watchdog_ms,
                 faults=self.faults,
+                operator=operator,
+                protocol_version=opts.protocol_version,
             )
         except ValueError as err:
             raise ConfigError(f"{self.rig.source}: {err}") from err
-        self.firmware = firmware if opts.lockstep or not opts.hold else HeldFirmware(firmware)
+        raise_s = None if operator is None or operator.pole_raise is None else operator.pole_raise
+        self.firmware = (
+            firmware
+            if opts.lockstep or not opts.hold
+            else HeldFirmware(firmware, until_s=None if raise_s is None else raise_s.t_start_s)
+        )
         self._closed = False
         self.endpoint = ""
         self.backend_uri = ""
@@ -255,6 +275,8 @@ class SimProcess:
             "rk4_hz": self.firmware.params.rk4_hz,
             "faults": self.faults.specs(),
             "firmware": opts.firmware,
+            "operator": list(opts.operator),
+            "protocol_version": list(opts.protocol_version),
             "units": {"t": "s (simulation time)", "state": "SI, paper ordering"},
             "versions": versions(),
             "git_revision": git_revision(),
