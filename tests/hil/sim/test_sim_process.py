@@ -34,9 +34,9 @@ from hil.errors import ConfigError, ExitCode
 from hil.rig.backends import FIRMWARES, axis_configs
 from hil.rig.config import load_rig, parse_assignment, with_assignments
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
-from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 from hil.sim.sim_log import SIM_METADATA
 from hil.sim.sim_process import SimOptions, SimProcess, SimResult
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 
 REPO = Path(__file__).resolve().parents[3]
 SIM = [sys.executable, "-m", "hil.cli", "sim"]
