@@ -11,6 +11,9 @@ takes a :class:`ScriptedOperator`):
   spring-damper to the path, ``tau_j = k (theta_ref - theta_j) + d (thetadot_ref -
   thetadot_j)`` on every link (the person holds the pole straight), an external torque
   that reacts on the ground, not on the cart (``RigModel.make_acc(torques)``).
+* :class:`PoleSwing`: the person takes the hanging pendulum at ``t_start_s``, moves it
+  ``amplitude_rad`` aside along a smooth path, holds it there and lets go: the free swing
+  of ``hil identify`` (the same hand as :class:`PoleRaise`).
 * :class:`SwitchPushOff`: when the card has stopped the cart on a limit switch (the drive
   is off and the switch pressed, PROTOCOL.md §6.5: the card refuses to clear the fault
   while it is), the person waits ``delay_s`` and pushes the cart towards the centre with
@@ -31,7 +34,15 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from sim_backend.physics import CartPendulum
 
-__all__ = ["Hands", "PoleRaise", "ScriptedOperator", "SwitchPushOff"]
+__all__ = [
+    "Hands",
+    "PoleRaise",
+    "PoleSwing",
+    "ScriptedOperator",
+    "SwitchPushOff",
+    "parse_operator",
+    "parse_swing",
+]
 
 
 def _finite(name: str, value: float, *, positive: bool = False, nonneg: bool = False) -> None:
@@ -124,6 +135,110 @@ class PoleRaise:
 
 
 @dataclass(frozen=True, slots=True)
+class PoleSwing:
+    """Give the hanging pendulum a swing by hand: take it, move it aside, let go.
+
+    Attributes:
+        t_start_s: when the hand takes the pendulum, s of simulation time.
+        amplitude_rad: how far the hand moves the lower link from where it took it, rad.
+        upper_rad: how far it moves the upper link (double rig), rad (None: as the lower;
+            a different value puts more of the swing into the second mode).
+        move_s: how long the move takes, s (a smooth cosine path).
+        hold_s: how long the hand holds the pendulum there before it lets go, s.
+        stiffness_Nm_per_rad: the grip's stiffness, per link.
+        damping_Nms_per_rad: the grip's damping, per link.
+
+    Raises:
+        ValueError: a value not finite, a time negative, a duration or gain not positive,
+            or an amplitude beyond 0.5 rad.
+    """
+
+    t_start_s: float = 0.5
+    amplitude_rad: float = 0.1
+    upper_rad: float | None = None
+    move_s: float = 0.5
+    hold_s: float = 0.5
+    stiffness_Nm_per_rad: float = 5.0
+    damping_Nms_per_rad: float = 0.5
+
+    def __post_init__(self) -> None:
+        _finite("PoleSwing.t_start_s", self.t_start_s, nonneg=True)
+        _finite("PoleSwing.move_s", self.move_s, positive=True)
+        _finite("PoleSwing.hold_s", self.hold_s, nonneg=True)
+        _finite("PoleSwing.stiffness_Nm_per_rad", self.stiffness_Nm_per_rad, positive=True)
+        _finite("PoleSwing.damping_Nms_per_rad", self.damping_Nms_per_rad, nonneg=True)
+        for name, amp in (("amplitude_rad", self.amplitude_rad), ("upper_rad", self.upper_rad)):
+            if amp is None:
+                continue
+            _finite(f"PoleSwing.{name}", amp)
+            if abs(amp) > 0.5:
+                raise ValueError(f"PoleSwing.{name} must be within ±0.5 rad, got {amp}")
+
+    @property
+    def t_release_s(self) -> float:
+        """When the hand lets go, s of simulation time."""
+        return self.t_start_s + self.move_s + self.hold_s
+
+    def torques(
+        self,
+        t_s: float,
+        grip_rad: Sequence[float],
+        thetas: Sequence[float],
+        thetadots: Sequence[float],
+    ) -> list[float]:
+        """The hand's torque on each link at ``t_s``, N m, for links taken at ``grip_rad``."""
+        tau = min(1.0, max(0.0, (t_s - self.t_start_s) / self.move_s))
+        shape = 0.5 * (1.0 - math.cos(math.pi * tau))
+        slope = 0.5 * math.pi * math.sin(math.pi * tau) / self.move_s if 0.0 < tau < 1.0 else 0.0
+        upper = self.amplitude_rad if self.upper_rad is None else self.upper_rad
+        amps = (self.amplitude_rad, upper)
+        k, d = self.stiffness_Nm_per_rad, self.damping_Nms_per_rad
+        out = []
+        for j, (g, th, thd) in enumerate(zip(grip_rad, thetas, thetadots, strict=True)):
+            out.append(k * (g + amps[j] * shape - th) + d * (amps[j] * slope - thd))
+        return out
+
+
+def parse_swing(spec: str) -> PoleSwing:
+    """A :class:`PoleSwing` from ``T[:AMP[:UPPER]]`` (s, rad, rad): what ``swing=`` of
+    ``--operator`` takes, e.g. ``0.5`` or ``1:0.1:-0.05``.
+
+    Raises:
+        ValueError: not numbers, or out of range.
+    """
+    parts = spec.split(":")
+    if not 1 <= len(parts) <= 3:
+        raise ValueError(f"swing takes T[:AMP[:UPPER]], got {spec!r}")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"swing takes numbers T[:AMP[:UPPER]], got {spec!r}") from None
+    kwargs: dict[str, float] = {"t_start_s": values[0]}
+    if len(values) > 1:
+        kwargs["amplitude_rad"] = values[1]
+    if len(values) > 2:
+        kwargs["upper_rad"] = values[2]
+    return PoleSwing(**kwargs)
+
+
+def parse_operator(specs: Sequence[str]) -> ScriptedOperator | None:
+    """A :class:`ScriptedOperator` from ``--operator ACTION=VALUE`` strings (None for
+    none): ``swing=T[:AMP[:UPPER]]`` (:func:`parse_swing`).
+
+    Raises:
+        ValueError: an unknown action or a bad value.
+    """
+    swing = None
+    for spec in specs:
+        action, sep, value = spec.partition("=")
+        if action.strip() == "swing" and sep:
+            swing = parse_swing(value.strip())
+        else:
+            raise ValueError(f"unknown --operator action {spec!r}: known is swing=T[:AMP[:UPPER]]")
+    return None if swing is None else ScriptedOperator(pole_swing=swing)
+
+
+@dataclass(frozen=True, slots=True)
 class SwitchPushOff:
     """Push the cart off a limit switch by hand once the card has stopped it there.
 
@@ -156,10 +271,12 @@ class ScriptedOperator:
     Attributes:
         pole_raise: raise the pole by hand (``hil run --start catch`` on the sim).
         switch_push_off: push the cart off a limit switch (``hil home`` on the sim).
+        pole_swing: give the hanging pendulum a swing (``hil identify`` on the sim).
     """
 
     pole_raise: PoleRaise | None = None
     switch_push_off: SwitchPushOff | None = None
+    pole_swing: PoleSwing | None = None
 
 
 class Hands:
@@ -199,6 +316,13 @@ class Hands:
         self._enabled_at: int | None = None  # when the hand first felt the drive on
         self._rest_tick: int | None = None  # at rest on a switch, drive off, since
         self._push_side = 0  # +1 / -1: pushing the cart off the max / min switch
+        self._swing = operator.pole_swing
+        self._swing_grip: list[float] | None = None
+        if self._swing is not None:
+            self._swing_ticks = (
+                round(self._swing.t_start_s * rk4_hz),
+                round(self._swing.t_release_s * rk4_hz),
+            )
 
     def apply(
         self, tick: int, n: int, phys: CartPendulum, enabled: bool
@@ -210,7 +334,32 @@ class Hands:
             torques, n = self._on_pole(tick, n, phys, enabled)
         if self._push is not None:
             f_cart, n = self._on_cart(tick, n, phys, enabled)
+        if self._swing is not None and torques is None:
+            torques, n = self._on_swing(tick, n, phys)
         return torques, f_cart, n
+
+    def _on_swing(self, tick: int, n: int, phys: CartPendulum) -> tuple[list[float] | None, int]:
+        hand = self._swing
+        assert hand is not None
+        start, release = self._swing_ticks
+        if tick < start:
+            return None, min(n, start - tick)
+        if tick >= release:
+            if self._swing_grip is not None:
+                self._swing_grip = None
+                self._swing_ticks = (start, -1)  # done: never again
+                self._note("operator", "the operator lets go of the pendulum: it swings")
+            return None, n
+        state = phys.state()
+        thetas, rates = state[2::2], state[3::2]
+        if self._swing_grip is None:
+            self._swing_grip = list(thetas)
+            self._note(
+                "operator",
+                f"the operator takes the pendulum and moves it {hand.amplitude_rad:+.3f} rad "
+                f"aside in {hand.move_s:g} s, holds it {hand.hold_s:g} s",
+            )
+        return hand.torques(tick * self._h_s, self._swing_grip, thetas, rates), 1
 
     def _on_pole(
         self, tick: int, n: int, phys: CartPendulum, enabled: bool

@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("firmware_protocol", "drivers", "sim_backend", "hil")
 
 #: The rooms of ``hil`` in layer order: a room may import the rooms before it, never after.
-HIL_ROOMS = ("rig", "control", "runlog", "run", "campaigns", "cli")
+HIL_ROOMS = ("rig", "control", "runlog", "run", "identify", "campaigns", "cli")
 #: ``hil`` modules that every room shares; they import no room.
 HIL_SHARED = frozenset({"hil", "hil.errors", "hil.provenance"})
 
@@ -29,8 +29,10 @@ PACKAGE_DEPS = {
     "hil": frozenset({"firmware_protocol", "drivers", "sim_backend"}),
 }
 #: The rooms of ``hil`` that may reach ``sim_backend``: only to start a simulated card
-#: (``--backend vcan`` in hil.rig, ``hil sim`` in hil.run).
-SIM_USERS = frozenset({"rig", "run"})
+#: (``--backend vcan`` in hil.rig, ``hil sim`` in hil.run), and ``hil identify``, whose fit
+#: simulates the project's own model (``sim_backend.physics``) to compare it with the
+#: encoders (hil.identify).
+SIM_USERS = frozenset({"rig", "run", "identify"})
 MAX_MODULE_LINES = 600
 
 
@@ -134,7 +136,7 @@ def test_imports_follow_the_layers(module: str) -> None:
         elif tpkg not in PACKAGE_DEPS[pkg]:
             bad.append((line, target, f"{pkg} may not import {tpkg}"))
         elif tpkg == "sim_backend" and room_of(module) not in SIM_USERS:
-            bad.append((line, target, "only hil.rig and hil.run may start the simulated card"))
+            bad.append((line, target, "only hil.rig, hil.run and hil.identify may use the simulated rig"))
     assert not bad, "\n".join(f"{MODULES[module]}:{ln}: {t}: {why}" for ln, t, why in bad)
 
 

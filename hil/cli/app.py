@@ -130,8 +130,9 @@ def experiment_paper(out_dir: Path, quick: bool, keep_logs: bool) -> None:
 
 
 def _register_subcommands() -> None:
-    from hil.cli import lab, logs, sim, sweep
+    from hil.cli import identify, lab, logs, sim, sweep
 
+    identify.register(cli)
     lab.register(cli)
     logs.register(cli)
     sim.register(cli)

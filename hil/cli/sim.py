@@ -116,6 +116,15 @@ def firmware_option(command: Callable[..., Any]) -> Callable[..., Any]:
 @fault_option
 @firmware_option
 @foxglove_option
+@click.option(
+    "--operator",
+    "operator",
+    multiple=True,
+    metavar="ACTION=VALUE",
+    help="A scripted person at the simulated rig (repeatable): swing=T[:AMP[:UPPER]] "
+    "gives the hanging pendulum a swing by hand at T s of simulation time, AMP rad "
+    "(default 0.1; UPPER: the upper link's, double rig), for hil identify.",
+)
 def sim(
     rig_name: str,
     transport: str,
@@ -129,6 +138,7 @@ def sim(
     faults: tuple[str, ...],
     firmware: str,
     foxglove: str | None,
+    operator: tuple[str, ...],
 ) -> None:
     """Run the simulated rig and card on a pty or vcan0 for a separate `hil run`."""
     from hil.rig.config import parse_assignment
@@ -150,6 +160,7 @@ def sim(
             hold=hold,
             faults=faults,
             firmware=firmware,
+            operator=operator,
         )
         from hil.runlog.topics import SIM_TOPICS
 

@@ -117,6 +117,26 @@ def print_summary(console: Console, result: Any) -> None:
     console.print(table)
 
 
+def closed_loop_poles_line(eigenvalues: list[list[float]], period_s: float) -> str:
+    """The closed-loop poles of a design as continuous-time ``s = ln(z) / T`` (1/s), the
+    model's prediction of how the loop moves: ``-a ± bj`` with the natural frequency."""
+    import cmath
+
+    parts = []
+    seen: list[complex] = []
+    for re, im in eigenvalues:
+        z = complex(re, im)
+        if z == 0 or any(abs(z.conjugate() - w) < 1e-12 for w in seen):
+            continue
+        seen.append(z)
+        s = cmath.log(z) / period_s
+        if abs(s.imag) > 1e-9:
+            parts.append(f"{s.real:.3f} ± {abs(s.imag):.3f}j (ωn {abs(s):.3f})")
+        else:
+            parts.append(f"{s.real:.3f}")
+    return "closed-loop poles s = ln(z)/T (1/s): " + ", ".join(parts)
+
+
 def print_design(console: Console, report: dict[str, Any]) -> None:
     """``hil design`` output: K, closed-loop eigenvalues, PIDNNC initial weights."""
     table = Table(title=f"LQR design for rig '{report['rig']}' (T = {report['period_s']} s)")
@@ -129,6 +149,7 @@ def print_design(console: Console, report: dict[str, Any]) -> None:
         "closed-loop |λ| (discrete): "
         + ", ".join(f"{abs(complex(*e)):.4f}" for e in report["eigenvalues"])
     )
+    console.print(closed_loop_poles_line(report["eigenvalues"], report["period_s"]))
     w = Table(title="PIDNNC initial weights (w2j = position gains, w3j = velocity gains / T)")
     w.add_column("input j")
     w.add_column("w1j", justify="right")

@@ -15,6 +15,7 @@ import os
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import tomlkit
 from tomlkit.exceptions import TOMLKitError
@@ -22,7 +23,7 @@ from tomlkit.exceptions import TOMLKitError
 from hil.errors import ConfigError
 from hil.rig.config import PRESETS, RigConfig, load_rig
 
-__all__ = ["rig_file_path", "write_zero_counts"]
+__all__ = ["rig_file_path", "write_model_table", "write_zero_counts"]
 
 log = logging.getLogger(__name__)
 
@@ -50,14 +51,7 @@ def write_zero_counts(path: Path, zero_counts: Mapping[int, int]) -> RigConfig:
         ConfigError: the file cannot be read, parsed or written, an index has no
             ``[[encoders]]`` table, or the result is not a valid rig file.
     """
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as err:
-        raise ConfigError(f"cannot read rig file {path}: {err.strerror}") from err
-    try:
-        doc = tomlkit.parse(text)
-    except TOMLKitError as err:
-        raise ConfigError(f"{path}: invalid TOML: {err}") from err
+    doc = _parse(path)
     encoders = doc.get("encoders")
     if not isinstance(encoders, list):
         raise ConfigError(f"{path}: no [[encoders]] tables")
@@ -65,7 +59,66 @@ def write_zero_counts(path: Path, zero_counts: Mapping[int, int]) -> RigConfig:
         if not 0 <= index < len(encoders):
             raise ConfigError(f"{path}: no [[encoders]] table #{index}")
         encoders[index]["zero_count"] = int(count)
-    new_text = tomlkit.dumps(doc)
+    _replace(path, tomlkit.dumps(doc))
+    log.info("wrote zero_count %s to %s", dict(zero_counts), path)
+    return load_rig(str(path))
+
+
+def _parse(path: Path) -> tomlkit.TOMLDocument:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(f"cannot read rig file {path}: {err.strerror}") from err
+    try:
+        return tomlkit.parse(text)
+    except TOMLKitError as err:
+        raise ConfigError(f"{path}: invalid TOML: {err}") from err
+
+
+def write_model_table(path: Path, model: Mapping[str, Any], comment: str = "") -> RigConfig:
+    """Put ``model`` (a ``[model]`` table with its ``links`` list) into the rig file
+    ``path``: the keys of an existing ``[model]`` and its ``[[model.links]]`` are set in
+    place (their comments kept), a missing one is added at the end (``comment`` on its
+    header line); returns the rig file as loaded afterwards.
+
+    Raises:
+        ConfigError: the file cannot be read, parsed or written, its ``[model]`` has a
+            different number of links, or the result is not a valid rig file.
+    """
+    doc = _parse(path)
+    links = list(model["links"])
+    scalars = {k: v for k, v in model.items() if k != "links"}
+    table = doc.get("model")
+    if table is None:
+        table = tomlkit.table()
+        if comment:
+            table.comment(comment)
+        for key, value in scalars.items():
+            table[key] = value
+        aot = tomlkit.aot()
+        for link in links:
+            lt = tomlkit.table()
+            for key, value in link.items():
+                lt[key] = value
+            aot.append(lt)
+        table["links"] = aot
+        doc["model"] = table
+    else:
+        for key, value in scalars.items():
+            table[key] = value
+        old = table.get("links")
+        if not isinstance(old, list) or len(old) != len(links):
+            raise ConfigError(f"{path}: [model] has not {len(links)} [[model.links]] tables")
+        for lt, link in zip(old, links, strict=True):
+            for key, value in link.items():
+                lt[key] = value
+    _replace(path, tomlkit.dumps(doc))
+    log.info("wrote [model] to %s", path)
+    return load_rig(str(path))
+
+
+def _replace(path: Path, new_text: str) -> None:
+    """Write ``new_text`` beside ``path``, check it is a rig file, then rename it over."""
     tmp_name = ""
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent or ".")
@@ -79,5 +132,3 @@ def write_zero_counts(path: Path, zero_counts: Mapping[int, int]) -> RigConfig:
     finally:
         if tmp_name:
             Path(tmp_name).unlink(missing_ok=True)
-    log.info("wrote zero_count %s to %s", dict(zero_counts), path)
-    return load_rig(str(path))

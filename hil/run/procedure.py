@@ -224,6 +224,13 @@ class CardSession:
             payload = {"t": t_s, "kind": kind, "message": message}
             self._recorder.write("/events", round(t_s * 1e9), payload)
 
+    def record(self, topic: str, payload: dict[str, Any]) -> None:
+        """Write ``payload`` on ``topic`` of the session's MCAP log at the session's time
+        (nothing without a log): what a procedure logs besides ``/feedback`` and
+        ``/events`` (``hil identify``'s commands)."""
+        if self._recorder is not None:
+            self._recorder.write(topic, round(self.t_s * 1e9), payload)
+
     def enable(self) -> None:
         """Clear the card's faults and enable the drive; the safety monitor expects it on.
 

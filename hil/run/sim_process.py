@@ -100,6 +100,8 @@ class SimOptions:
             ``[[fault]]`` tables (:mod:`sim_backend.faults`).
         firmware: the card's firmware, one of :data:`hil.rig.backends.FIRMWARES`
             (``"python"`` or ``"c"``).
+        operator: ``--operator`` actions of the scripted person at the rig
+            (:func:`sim_backend.operator.parse_operator`, e.g. ``swing=1``).
     """
 
     rig: str = "single"
@@ -113,6 +115,23 @@ class SimOptions:
     hold: bool = True
     faults: tuple[str, ...] = ()
     firmware: str = "python"
+    operator: tuple[str, ...] = ()
+
+
+def _operator_kw(specs: tuple[str, ...]) -> dict[str, Any]:
+    """The firmware's ``operator`` argument of ``--operator`` (nothing without one).
+
+    Raises:
+        ConfigError: a bad action.
+    """
+    if not specs:
+        return {}
+    from sim_backend.operator import parse_operator
+
+    try:
+        return {"operator": parse_operator(specs)}
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
 
 
 @dataclass(frozen=True)
@@ -185,6 +204,7 @@ class SimProcess:
                 disturbances=pulse_disturbances(self.rig),
                 watchdog_timeout_ms=self.rig.safety.watchdog_ms,
                 faults=self.faults,
+                **_operator_kw(opts.operator),
             )
         except ValueError as err:
             raise ConfigError(f"{self.rig.source}: {err}") from err

@@ -1,0 +1,344 @@
+"""From the two experiments' records to the identified model: the staged fit.
+
+1. **Free swing** (drive off): the link parameters that the encoders fix
+   (:func:`hil.identify.model.link_param_names`), each joint's damping, the swing's initial
+   angles and rates and the angle encoders' offsets. The starting point comes from the
+   linearised model: the swing's frequencies (the spectrum's peaks) set the starting
+   inertias, and a first pass on the first 30 % of the swing keeps the fit in the valley
+   of the right period.
+2. **Cart excitation** (drive on, pendulum hanging): the servo's bandwidth and the cart's
+   viscous and Coulomb friction, with the link parameters of step 1 (and the excitation's
+   initial pendulum state) .
+
+Each step is fitted twice: with the channels weighted by their spread, then by the first
+fit's residual RMS (the noise level), whose Jacobian gives the intervals
+(:mod:`hil.identify.fit`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from hil.control.model import DesignParams, linear_model
+from hil.identify.fit import Estimate, FitFailed, FitResult, Segment, fit, quality, residual_noise
+from hil.identify.model import ModelSpace, Param, link_param_names
+from hil.identify.records import Record
+
+__all__ = ["Identification", "identify_model", "linear_coefficients"]
+
+log = logging.getLogger(__name__)
+
+#: How far a fitted physical parameter may go from its start (a factor either way).
+SPAN = 4.0
+
+
+@dataclass
+class Identification:
+    """What :func:`identify_model` found.
+
+    Attributes:
+        swing: the free swing's fit.
+        excitation: the excitation's fit (None without an excitation record).
+        values: every parameter's value (plant, servo and nuisance), by name.
+        estimates: the physical parameters' and derived quantities' estimates.
+        quality: ``{record: {channel: (NRMSE fit %, VAF %)}}`` on held-out data.
+        segments: the fitted segments.
+        start: the starting values of the plant and servo parameters.
+    """
+
+    swing: FitResult
+    excitation: FitResult | None
+    values: dict[str, float]
+    estimates: dict[str, Estimate]
+    quality: dict[str, dict[int, tuple[float, float]]]
+    segments: dict[str, Segment]
+    start: dict[str, float]
+
+
+def linear_coefficients(model_table: Mapping[str, object]) -> dict[str, float]:
+    """The linearised link rows of a ``[model]``/``[plant]`` table: ``thetadd_i = sum_j
+    a_ij theta_j + c_ii thetadot_i + b_i u`` (upright, the design's A and B), by name
+    ``a11``, ``b1``, ``c11`` ... (1/s^2, 1/m, 1/s)."""
+    A, B = linear_model(DesignParams.from_table(model_table))
+    n = (A.shape[0] - 2) // 2
+    out = {}
+    for i in range(n):
+        row = 3 + 2 * i
+        for j in range(n):
+            out[f"a{i + 1}{j + 1}"] = float(A[row, 2 + 2 * j])
+        out[f"c{i + 1}{i + 1}"] = float(A[row, row])
+        out[f"b{i + 1}"] = float(B[row, 0])
+    return out
+
+
+def _model_table(space: ModelSpace, values: Mapping[str, float]) -> dict[str, Any]:
+    plant, _servo = space.build(realise(values, space))
+    return {
+        "cart_mass_kg": plant.cart_mass_kg,
+        "gravity_mps2": plant.gravity_mps2,
+        "links": [
+            {
+                "mass_kg": lk.mass_kg,
+                "length_m": lk.length_m,
+                "com_m": lk.com_m,
+                "inertia_kgm2": lk.inertia_kgm2,
+                "joint_viscous_Nms_per_rad": lk.joint_viscous_Nms_per_rad,
+            }
+            for lk in plant.links
+        ],
+    }
+
+
+def _peaks_hz(y: np.ndarray, period_s: float, n_peaks: int) -> list[float]:
+    """The strongest spectral peaks of ``y`` (detrended, Hann window), Hz, ascending."""
+    y = y - np.mean(y)
+    n = len(y)
+    nfft = 1 << max(12, math.ceil(math.log2(8 * n)))
+    spec = np.abs(np.fft.rfft(y * np.hanning(n), nfft))
+    f = np.fft.rfftfreq(nfft, period_s)
+    spec[f < 0.1] = 0.0
+    peaks = []
+    for _ in range(n_peaks):
+        i = int(np.argmax(spec))
+        if spec[i] <= 0:
+            break
+        peaks.append(float(f[i]))
+        width = max(3, int(0.15 * f[i] / (f[1] - f[0])))
+        spec[max(0, i - width) : i + width + 1] = 0.0
+    return sorted(peaks)
+
+
+def _hanging_hz(space: ModelSpace, values: Mapping[str, float]) -> np.ndarray:
+    """The linearised model's hanging-mode frequencies, Hz (ascending)."""
+    A, _ = linear_model(DesignParams.from_table(_model_table(space, values)))
+    n = space.n_links
+    rows = [2 + 2 * i for i in range(n)]
+    ath = A[np.ix_([r + 1 for r in rows], rows)]
+    # hanging: theta = pi + dtheta flips the sign of gravity's (and the coupling) terms
+    ev = np.linalg.eigvals(ath)
+    return np.sort(np.sqrt(np.abs(ev.real))) / (2 * math.pi)
+
+
+def _start_links(space: ModelSpace, rec: Record, values: dict[str, float]) -> None:
+    """Starting link parameters whose hanging frequencies match the swing's peaks."""
+    from scipy.optimize import least_squares
+
+    names = link_param_names(space.n_links)
+    seen = _peaks_hz(rec.y[:, 1], rec.period_s, space.n_links)
+    if space.n_links == 2:
+        both = _peaks_hz(rec.y[:, 1] + rec.y[:, 2], rec.period_s, 2)
+        seen = sorted(set(seen) | set(both))[:2] if len(seen) < 2 else seen
+    if len(seen) < space.n_links:
+        return
+    base = np.array([values[n] for n in names])
+
+    def mismatch(z: np.ndarray) -> np.ndarray:
+        vals = dict(values)
+        vals.update({n: float(b * math.exp(v)) for n, b, v in zip(names, base, z, strict=True)})
+        try:
+            hz = _hanging_hz(space, vals)
+        except ValueError:
+            return np.full(len(seen) + len(z), 1e3)
+        return np.concatenate([np.log(hz / np.array(seen)) * 10.0, 0.1 * z])
+
+    sol = least_squares(mismatch, np.zeros(len(names)), bounds=(-1.0, 1.0))
+    for n, b, v in zip(names, base, sol.x, strict=True):
+        values[n] = float(b * math.exp(v))
+    log.info("start from the swing's peaks %s Hz: %s", seen, {n: values[n] for n in names})
+
+
+def _rate0(y: np.ndarray, period_s: float) -> float:
+    return float((-3.0 * y[0] + 4.0 * y[1] - y[2]) / (2.0 * period_s))
+
+
+def _nuisance(rec: Record, offsets: Mapping[str, float], cart: bool) -> list[Param]:
+    out = []
+    if cart:
+        out.append(Param(f"{rec.name}.xdot_0", _rate0(rec.y[:, 0], rec.period_s), unit="m/s"))
+    for j in range(rec.n_links):
+        th = rec.y[:, 1 + j] - offsets.get(f"theta{j + 1}_offset", 0.0)
+        out.append(Param(f"{rec.name}.theta{j + 1}_0", float(th[0]), unit="rad"))
+        out.append(Param(f"{rec.name}.thetadot{j + 1}_0", _rate0(th, rec.period_s), unit="rad/s"))
+    return out
+
+
+def _link_param(space: ModelSpace, name: str, value: float) -> Param:
+    """A link parameter of the fit. An inertia is fitted as it is, and may go negative:
+    with the kept masses and centres of mass the identified ratios may need that, and
+    :func:`realise` moves the difference into the lower link's mass and centre of mass."""
+    if "inertia" not in name:
+        return _physical(name, value, "m")
+    j = int(name.split(".")[1])
+    plant = space.plant
+    lk = plant.links[j]
+    above = sum(x.mass_kg for x in plant.links[j + 1 :])
+    rest = lk.mass_kg * lk.com_m**2 + lk.length_m**2 * above
+    d = value + rest
+    return Param(name, value, lower=-0.9 * rest, upper=SPAN * d, unit="kg m^2")
+
+
+def _physical(name: str, value: float, unit: str) -> Param:
+    return Param(name, value, log=True, lower=value / SPAN, upper=value * SPAN, unit=unit)
+
+
+def _two_pass(
+    space: ModelSpace,
+    seg: Segment,
+    free: list[Param],
+    fixed: dict[str, float],
+    first_horizon: float = 1.0,
+) -> FitResult:
+    """A first fit weighted by the channels' spread (on the first ``first_horizon`` of the
+    fitted part), then the fit weighted by its residuals' RMS, whose Jacobian gives the
+    intervals."""
+    rough = fit(space, [seg], free, fixed, horizon=first_horizon)
+    noise = {seg.name: residual_noise(seg, rough.sims[seg.name], first_horizon)}
+    free = [_moved(p, rough.values[p.name]) for p in free]
+    return fit(space, [seg], free, fixed, noise=noise, max_nfev=40)
+
+
+def _moved(p: Param, value: float) -> Param:
+    return Param(p.name, value, p.log, p.lower, p.upper, p.unit)
+
+
+def identify_model(
+    space: ModelSpace, swing: Record, excitation: Record | None, *, holdout: float = 0.25
+) -> Identification:
+    """The staged fit (module docstring) on a free swing and (optionally) an excitation.
+
+    Raises:
+        FitFailed: a record too short, or a fit that does not determine the model.
+    """
+    n = space.n_links
+    if swing.n < 200:
+        raise FitFailed(f"the free swing has {swing.n} samples: at least 200 (1 s) are needed")
+    start = {name: space.value(name) for name in link_param_names(n)}
+    for j in range(n):
+        start[f"links.{j}.joint_viscous_Nms_per_rad"] = max(
+            space.value(f"links.{j}.joint_viscous_Nms_per_rad"), 1e-5
+        )
+    start["servo.bandwidth_hz"] = space.value("servo.bandwidth_hz")
+    start["cart_viscous_Ns_per_m"] = max(space.value("cart_viscous_Ns_per_m"), 0.05)
+    start["cart_coulomb_N"] = min(max(space.value("cart_coulomb_N"), 0.1), space.coulomb_max_N())
+    values = dict(start)
+    _start_links(space, swing.window(0, round(swing.n * (1 - holdout))), values)
+
+    offsets = {
+        f"theta{j + 1}_offset": float(np.nanmean(swing.y[:, 1 + j]) - math.pi) for j in range(n)
+    }
+    seg_s = Segment(swing, tuple(range(1, n + 1)), holdout=holdout, decimate=2)
+    free = [_link_param(space, nm, values[nm]) for nm in link_param_names(n)]
+    free += [
+        Param(
+            f"links.{j}.joint_viscous_Nms_per_rad",
+            values[f"links.{j}.joint_viscous_Nms_per_rad"],
+            log=True,
+            lower=1e-7,
+            upper=1.0,
+            unit="N m s/rad",
+        )
+        for j in range(n)
+    ]
+    free += [Param(k, v, unit="rad") for k, v in offsets.items()]
+    free += _nuisance(swing, offsets, cart=False)
+    fixed = {k: v for k, v in values.items() if k not in {p.name for p in free}}
+    res_s = _two_pass(space, seg_s, free, fixed, first_horizon=0.3)
+    values.update(res_s.values)
+    segments = {"swing": seg_s}
+    qual = {"swing": quality(seg_s, res_s.sims["swing"])}
+    res_e = None
+    res_d: FitResult | None = None
+    if excitation is not None:
+        if excitation.n < 200:
+            raise FitFailed(f"the excitation has {excitation.n} samples: at least 200 are needed")
+        seg_e = Segment(excitation, tuple(range(n + 1)), holdout=holdout, decimate=2)
+        cmax = space.coulomb_max_N()
+        free_e = [
+            _physical("servo.bandwidth_hz", values["servo.bandwidth_hz"], "Hz"),
+            Param(
+                "cart_viscous_Ns_per_m",
+                values["cart_viscous_Ns_per_m"],
+                log=True,
+                lower=1e-4,
+                upper=100.0,
+                unit="N s/m",
+            ),
+            Param(
+                "cart_coulomb_N",
+                min(values["cart_coulomb_N"], 0.9 * cmax),
+                log=True,
+                lower=1e-4,
+                upper=cmax,
+                unit="N",
+            ),
+        ]
+        offs = {k: values[k] for k in offsets}
+        free_e += _nuisance(excitation, offs, cart=True)
+        names_e = {p.name for p in free_e}
+        fixed_e = {k: v for k, v in values.items() if k not in names_e}
+        res_e = _two_pass(space, seg_e, free_e, fixed_e)
+        values.update(res_e.values)
+        segments["excitation"] = seg_e
+        qual["excitation"] = quality(seg_e, res_e.sims["excitation"])
+        # The swing's damping again, with the cart's friction now known: the cart is free
+        # in the swing, and its friction takes a share of the swing's energy.
+        again = {f"links.{j}.joint_viscous_Nms_per_rad" for j in range(n)}
+        again |= {p.name for p in _nuisance(swing, offsets, cart=False)}
+        free_d = [_moved(p, values[p.name]) for p in free if p.name in again]
+        fixed_d = {k: v for k, v in values.items() if k not in again}
+        res_d = fit(space, [seg_s], free_d, fixed_d, noise=res_s.noise, max_nfev=30)
+        values.update(res_d.values)
+        res_s.params.update(res_d.params)
+        res_s.sims = res_d.sims
+        qual["swing"] = quality(seg_s, res_d.sims["swing"])
+    # the derived coefficients are computed from the final values
+    res_s.values = dict(values)
+    if res_d is not None:
+        res_d.values = dict(values)
+    estimates: dict[str, Estimate] = dict(res_s.params)
+    if res_e is not None:
+        estimates.update(res_e.params)
+
+    def coef(key: str):  # type: ignore[no-untyped-def]
+        return lambda vals: linear_coefficients(_model_table(space, vals))[key]
+
+    for key in linear_coefficients(_model_table(space, values)):
+        unit = {"a": "1/s^2", "b": "rad/m", "c": "1/s"}[key[0]]
+        # the damping's last fit is the second swing fit (with the cart's friction known)
+        source = res_d if key[0] == "c" and res_d is not None else res_s
+        estimates[key] = source.derived(coef(key), key, unit)
+    return Identification(res_s, res_e, values, estimates, qual, segments, start)
+
+
+def realise(values: Mapping[str, float], space: ModelSpace) -> dict[str, float]:
+    """``values`` with a physical lower link: if its fitted inertia is negative, the same
+    ``h_1`` and ``D_11`` (what the encoders fix) with a positive inertia, moving the centre of
+    mass (and the mass, keeping ``m_1 c_1``) towards the pivot."""
+    out = dict(values)
+    name = "links.0.inertia_kgm2"
+    inertia = out.get(name, space.value(name))
+    if inertia >= 0:
+        return out
+    m = out.get("links.0.mass_kg", space.value("links.0.mass_kg"))
+    c = out.get("links.0.com_m", space.value("links.0.com_m"))
+    first = m * c  # h_1's own part
+    second = inertia + m * c * c  # D_11's own part
+    c_new = 0.95 * second / first
+    out["links.0.com_m"] = c_new
+    out["links.0.mass_kg"] = first / c_new
+    out[name] = second - first * c_new
+    return out
+
+
+def model_table(ident: Identification, space: ModelSpace) -> dict[str, Any]:
+    """The identified ``[model]`` table (plain values, a physical realisation)."""
+    table = _model_table(space, ident.values)
+    table["cart_viscous_Ns_per_m"] = ident.values["cart_viscous_Ns_per_m"]
+    table["cart_coulomb_N"] = ident.values["cart_coulomb_N"]
+    return table
