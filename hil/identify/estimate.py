@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 #: How far a fitted physical parameter may go from its start (a factor either way).
 SPAN = 4.0
+#: The swing moves the cart when its position spans more than this, m.
+CART_MOVES_M = 0.001
 
 
 @dataclass
@@ -183,6 +185,28 @@ def _link_param(space: ModelSpace, name: str, value: float) -> Param:
     return Param(name, value, lower=-0.9 * rest, upper=SPAN * d, unit="kg m^2")
 
 
+def _friction(values: Mapping[str, float], coulomb_max_N: float) -> list[Param]:
+    """The cart's viscous and Coulomb friction as parameters of a fit."""
+    return [
+        Param(
+            "cart_viscous_Ns_per_m",
+            values["cart_viscous_Ns_per_m"],
+            log=True,
+            lower=1e-4,
+            upper=100.0,
+            unit="N s/m",
+        ),
+        Param(
+            "cart_coulomb_N",
+            min(values["cart_coulomb_N"], 0.9 * coulomb_max_N),
+            log=True,
+            lower=1e-4,
+            upper=coulomb_max_N,
+            unit="N",
+        ),
+    ]
+
+
 def _physical(name: str, value: float, unit: str) -> Param:
     return Param(name, value, log=True, lower=value / SPAN, upper=value * SPAN, unit=unit)
 
@@ -197,7 +221,7 @@ def _two_pass(
     """A first fit weighted by the channels' spread (on the first ``first_horizon`` of the
     fitted part), then the fit weighted by its residuals' RMS, whose Jacobian gives the
     intervals."""
-    rough = fit(space, [seg], free, fixed, horizon=first_horizon)
+    rough = fit(space, [seg], free, fixed, horizon=first_horizon, tol=1e-4)
     noise = {seg.name: residual_noise(seg, rough.sims[seg.name], first_horizon)}
     free = [_moved(p, rough.values[p.name]) for p in free]
     return fit(space, [seg], free, fixed, noise=noise, max_nfev=40)
@@ -232,7 +256,12 @@ def identify_model(
     offsets = {
         f"theta{j + 1}_offset": float(np.nanmean(swing.y[:, 1 + j]) - math.pi) for j in range(n)
     }
-    seg_s = Segment(swing, tuple(range(1, n + 1)), holdout=holdout, decimate=2)
+    # The cart is free in the swing. When the swing moves it (a double pendulum's does,
+    # against the Coulomb friction), its position and friction are part of the fit.
+    x = swing.y[:, 0]
+    cart_moves = bool(np.nanmax(x) - np.nanmin(x) > CART_MOVES_M)
+    channels = tuple(range(n + 1)) if cart_moves else tuple(range(1, n + 1))
+    seg_s = Segment(swing, channels, holdout=holdout, decimate=2)
     free = [_link_param(space, nm, values[nm]) for nm in link_param_names(n)]
     free += [
         Param(
@@ -246,7 +275,9 @@ def identify_model(
         for j in range(n)
     ]
     free += [Param(k, v, unit="rad") for k, v in offsets.items()]
-    free += _nuisance(swing, offsets, cart=False)
+    if cart_moves:
+        free += _friction(values, space.coulomb_max_N())
+    free += _nuisance(swing, offsets, cart=cart_moves)
     fixed = {k: v for k, v in values.items() if k not in {p.name for p in free}}
     res_s = _two_pass(space, seg_s, free, fixed, first_horizon=0.3)
     values.update(res_s.values)
@@ -259,25 +290,13 @@ def identify_model(
             raise FitFailed(f"the excitation has {excitation.n} samples: at least 200 are needed")
         seg_e = Segment(excitation, tuple(range(n + 1)), holdout=holdout, decimate=2)
         cmax = space.coulomb_max_N()
+        # the cart's mass sets the servo's velocity loop (K_v / M_tot) and the links'
+        # reaction on the cart: the excitation fixes it
         free_e = [
             _physical("servo.bandwidth_hz", values["servo.bandwidth_hz"], "Hz"),
-            Param(
-                "cart_viscous_Ns_per_m",
-                values["cart_viscous_Ns_per_m"],
-                log=True,
-                lower=1e-4,
-                upper=100.0,
-                unit="N s/m",
-            ),
-            Param(
-                "cart_coulomb_N",
-                min(values["cart_coulomb_N"], 0.9 * cmax),
-                log=True,
-                lower=1e-4,
-                upper=cmax,
-                unit="N",
-            ),
+            _physical("cart_mass_kg", space.value("cart_mass_kg"), "kg"),
         ]
+        free_e += _friction(values, space.coulomb_max_N())
         offs = {k: values[k] for k in offsets}
         free_e += _nuisance(excitation, offs, cart=True)
         names_e = {p.name for p in free_e}
@@ -289,7 +308,7 @@ def identify_model(
         # The swing's damping again, with the cart's friction now known: the cart is free
         # in the swing, and its friction takes a share of the swing's energy.
         again = {f"links.{j}.joint_viscous_Nms_per_rad" for j in range(n)}
-        again |= {p.name for p in _nuisance(swing, offsets, cart=False)}
+        again |= {p.name for p in _nuisance(swing, offsets, cart=cart_moves)}
         free_d = [_moved(p, values[p.name]) for p in free if p.name in again]
         fixed_d = {k: v for k, v in values.items() if k not in again}
         res_d = fit(space, [seg_s], free_d, fixed_d, noise=res_s.noise, max_nfev=30)

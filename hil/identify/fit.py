@@ -161,6 +161,7 @@ def fit(
     noise: Mapping[str, np.ndarray] | None = None,
     horizon: float = 1.0,
     max_nfev: int = 60,
+    tol: float = 1e-7,
 ) -> FitResult:
     """Fit ``free`` (the rest at ``fixed``) to ``segments`` (module docstring).
 
@@ -170,6 +171,7 @@ def fit(
         horizon: the share of each segment's fitted part that is used (a first pass on
             the start of a long oscillation keeps the fit out of a wrong period's valley).
         max_nfev: the most residual evaluations.
+        tol: ``ftol`` and ``xtol`` of ``least_squares`` (a rough first pass: larger).
 
     Raises:
         FitFailed: the model cannot be simulated at the start, or the Jacobian is singular.
@@ -225,8 +227,8 @@ def fit(
         method="trf",
         x_scale="jac",
         max_nfev=max_nfev,
-        ftol=1e-7,
-        xtol=1e-7,
+        ftol=tol,
+        xtol=tol,
     )
     m, p = sol.fun.size, len(x0)
     jac = sol.jac

@@ -81,7 +81,7 @@ class IdentifyReport:
         out = ["[model]                        # hil identify: the identified design model"]
         for key in ("cart_mass_kg", "cart_viscous_Ns_per_m", "cart_coulomb_N", "gravity_mps2"):
             note = {
-                "cart_mass_kg": "   # kept (the design ignores it)",
+                "cart_mass_kg": "   # identified (the design ignores it)",
                 "gravity_mps2": "   # kept",
             }.get(key, "   # identified")
             out.append(f"{key} = {_num(m[key])}{note}")
