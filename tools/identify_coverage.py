@@ -62,9 +62,8 @@ def main() -> None:
             print("  ".join(line), flush=True)
     print(f"{args.kind} rig, encoder noise σ = {args.noise:g} counts, {args.runs} runs:")
     for key, n in covered.items():
-        print(
-            f"  {key}: true {true[key]:.5g}, covered in {n}/{args.runs} ({100 * n / args.runs:.0f} %)"
-        )
+        share = 100 * n / args.runs
+        print(f"  {key}: true {true[key]:.5g}, covered in {n}/{args.runs} ({share:.0f} %)")
 
 
 if __name__ == "__main__":

@@ -221,10 +221,12 @@ def _two_pass(
     """A first fit weighted by the channels' spread (on the first ``first_horizon`` of the
     fitted part), then the fit weighted by its residuals' RMS, whose Jacobian gives the
     intervals."""
-    rough = fit(space, [seg], free, fixed, horizon=first_horizon, tol=1e-4)
+    angles = tuple(range(1, space.n_links + 1))
+    rough = fit(space, [seg], free, fixed, horizon=first_horizon, tol=1e-4, project=angles)
     noise = {seg.name: residual_noise(seg, rough.sims[seg.name], first_horizon)}
     free = [_moved(p, rough.values[p.name]) for p in free]
-    return fit(space, [seg], free, fixed, noise=noise, max_nfev=40)
+    fixed = {**fixed, **{k: v for k, v in rough.values.items() if k.endswith("_offset")}}
+    return fit(space, [seg], free, fixed, noise=noise, max_nfev=40, project=angles)
 
 
 def _moved(p: Param, value: float) -> Param:
@@ -274,10 +276,13 @@ def identify_model(
         )
         for j in range(n)
     ]
-    free += [Param(k, v, unit="rad") for k, v in offsets.items()]
     if cart_moves:
+        # the cart's mass against the links' first moments: what the links' reaction
+        # does to the free cart (the kept masses fix the scale of the links' part)
+        free.append(_physical("cart_mass_kg", space.value("cart_mass_kg"), "kg"))
         free += _friction(values, space.coulomb_max_N())
     free += _nuisance(swing, offsets, cart=cart_moves)
+    values.update(offsets)
     fixed = {k: v for k, v in values.items() if k not in {p.name for p in free}}
     res_s = _two_pass(space, seg_s, free, fixed, first_horizon=0.3)
     values.update(res_s.values)
@@ -289,19 +294,20 @@ def identify_model(
         if excitation.n < 200:
             raise FitFailed(f"the excitation has {excitation.n} samples: at least 200 are needed")
         seg_e = Segment(excitation, tuple(range(n + 1)), holdout=holdout, decimate=2)
-        cmax = space.coulomb_max_N()
         # the cart's mass sets the servo's velocity loop (K_v / M_tot) and the links'
         # reaction on the cart: the excitation fixes it
         free_e = [
             _physical("servo.bandwidth_hz", values["servo.bandwidth_hz"], "Hz"),
-            _physical("cart_mass_kg", space.value("cart_mass_kg"), "kg"),
+            _physical(
+                "cart_mass_kg", values.get("cart_mass_kg", space.value("cart_mass_kg")), "kg"
+            ),
         ]
         free_e += _friction(values, space.coulomb_max_N())
         offs = {k: values[k] for k in offsets}
         free_e += _nuisance(excitation, offs, cart=True)
         names_e = {p.name for p in free_e}
         fixed_e = {k: v for k, v in values.items() if k not in names_e}
-        res_e = _two_pass(space, seg_e, free_e, fixed_e)
+        res_e = _two_pass(space, seg_e, free_e, fixed_e, first_horizon=0.5)
         values.update(res_e.values)
         segments["excitation"] = seg_e
         qual["excitation"] = quality(seg_e, res_e.sims["excitation"])
@@ -311,7 +317,15 @@ def identify_model(
         again |= {p.name for p in _nuisance(swing, offsets, cart=cart_moves)}
         free_d = [_moved(p, values[p.name]) for p in free if p.name in again]
         fixed_d = {k: v for k, v in values.items() if k not in again}
-        res_d = fit(space, [seg_s], free_d, fixed_d, noise=res_s.noise, max_nfev=30)
+        res_d = fit(
+            space,
+            [seg_s],
+            free_d,
+            fixed_d,
+            noise=res_s.noise,
+            max_nfev=30,
+            project=tuple(range(1, n + 1)),
+        )
         values.update(res_d.values)
         res_s.params.update(res_d.params)
         res_s.sims = res_d.sims

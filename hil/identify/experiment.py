@@ -261,7 +261,7 @@ def run_experiments(
                     u = chirp.command(xr[nxt], vr[nxt], ar[nxt], x, v)
             cycle(0.0)
             excitation = rows.record("excitation", T, e_start, len(rows.y) - 1)
-            s.event("identify", "excitation done: the drive is disabled")
+            s.event("identify", "excitation done: disabling the drive")
         swing = rows.record("swing", T, start, stop)
         result = Experiments(swing, excitation, tuple(float(v) for v in rest))
     result.events = list(s.events)

@@ -162,6 +162,7 @@ def fit(
     horizon: float = 1.0,
     max_nfev: int = 60,
     tol: float = 1e-7,
+    project: Sequence[int] = (),
 ) -> FitResult:
     """Fit ``free`` (the rest at ``fixed``) to ``segments`` (module docstring).
 
@@ -172,6 +173,10 @@ def fit(
             the start of a long oscillation keeps the fit out of a wrong period's valley).
         max_nfev: the most residual evaluations.
         tol: ``ftol`` and ``xtol`` of ``least_squares`` (a rough first pass: larger).
+        project: the angle channels (1 = theta1, ...) whose encoder offset is not a
+            parameter of the search but solved for at each step (the mean residual: a
+            constant offset enters linearly; variable projection), and returned as
+            ``thetaJ_offset`` on top of the value in ``fixed``.
 
     Raises:
         FitFailed: the model cannot be simulated at the start, or the Jacobian is singular.
@@ -200,6 +205,8 @@ def fit(
         vals.update({n: p.from_x(float(v)) for n, p, v in zip(names, free, x, strict=True)})
         return vals
 
+    shift: dict[int, list[float]] = {c: [] for c in project}
+
     def residuals(x: np.ndarray) -> np.ndarray:
         count[0] += 1
         vals = values_of(x)
@@ -212,7 +219,14 @@ def fit(
             except (ValueError, ZeroDivisionError, OverflowError):
                 out.append(np.full(len(i) * len(ch), 1e3))
                 continue
-            r = (s.record.y[i][:, ch] - sim[i][:, ch]) * weights[s.name]
+            d = s.record.y[i][:, ch] - sim[i][:, ch]
+            for c in project:
+                if c in ch:
+                    k = ch.index(c)
+                    mean = float(np.mean(d[:, k]))
+                    d[:, k] -= mean
+                    shift[c] = [mean]
+            r = d * weights[s.name]
             out.append(np.nan_to_num(r, nan=1e3, posinf=1e3, neginf=-1e3).ravel())
         return np.concatenate(out)
 
@@ -237,7 +251,12 @@ def fit(
         cov = np.linalg.inv(jac.T @ jac) * s2
     except np.linalg.LinAlgError as err:
         raise FitFailed("the data do not determine the model (singular Jacobian)") from err
+    residuals(sol.x)  # the projected offsets at the optimum
     vals = values_of(sol.x)
+    for c, mean in shift.items():
+        if mean:
+            key = f"theta{c}_offset"
+            vals[key] = vals.get(key, 0.0) + mean[0]
     params = {}
     for i, prm in enumerate(free):
         sd = math.sqrt(max(cov[i, i], 0.0))

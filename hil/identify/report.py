@@ -176,6 +176,8 @@ def plot_fit(ident: Identification, rig: Any, path: Path) -> None:
                 ax.set_title(f"{rec.name}{fit_txt}")
                 ax.legend(loc="upper right", fontsize=7)
         axes[len(seg.channels) - 1][col].set_xlabel("t (s)")
+        for row in range(len(seg.channels), n_rows):
+            axes[row][col].set_visible(False)
     fig.tight_layout()
     try:
         fig.savefig(path)

@@ -26,7 +26,7 @@ FACTORS: dict[str, dict[str, Any]] = {
         "bandwidth": 0.75,
     },
     "double": {
-        "links": [(1.2, 0.9, 0.75, 1.3), (0.8, 1.15, 1.3, 0.7)],
+        "links": [(1.3, 0.85, 0.75, 1.3), (0.8, 1.2, 1.3, 0.7)],
         "cart_viscous": 1.3,
         "cart_coulomb": 0.7,
         "bandwidth": 0.75,

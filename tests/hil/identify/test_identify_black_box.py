@@ -15,7 +15,7 @@ import pytest
 from hil.identify.estimate import linear_coefficients
 from hil.rig.config import load_rig
 from tests.hil.identify.rigs import PRESETS, perturbed_rig, relative_error
-from tests.hil.run.test_sim_process import HIL, REPO, RELAXED_SAFETY, _kill, start_sim
+from tests.hil.run.test_sim_process import HIL, RELAXED_SAFETY, REPO, _kill, start_sim
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -33,9 +33,10 @@ def test_identify_against_hil_sim_as_its_own_process(tmp_path: Path) -> None:
             "--initial-angle", repr(math.pi),
             "--log", str(tmp_path / "sim.mcap"), *relaxed,
         )  # fmt: skip
+        args = ["identify", "--backend", f"serial:{pty}", "--rig", str(mine), "--yes"]
+        args += ["--write", "--json", "--log", str(tmp_path / "identify.mcap"), *relaxed]
         host = subprocess.run(
-            [*HIL, "identify", "--backend", f"serial:{pty}", "--rig", str(mine), "--yes"]
-            + ["--write", "--json", "--log", str(tmp_path / "identify.mcap"), *relaxed],
+            [*HIL, *args],
             capture_output=True,
             text=True,
             cwd=REPO,

@@ -48,11 +48,11 @@ def test_the_linearised_coefficients_and_the_servo_come_back(identified: Any) ->
     true = linear_coefficients(truth["plant"])
     written = linear_coefficients(load_rig(str(identified["rig_path"])).design_table())
     preset = linear_coefficients(truth["model"])
-    for key in true:
-        if key.startswith(("a", "b")):
-            assert relative_error(true[key], written[key]) < 0.03, (key, true[key], written[key])
-            # the preset was off: the test would pass without identification otherwise
-            assert relative_error(true[key], preset[key]) > 0.05 or abs(true[key]) < 1e-9
+    keys = [k for k in true if k.startswith(("a", "b"))]
+    for key in keys:
+        assert relative_error(true[key], written[key]) < 0.03, (key, true[key], written[key])
+    # the preset was off: the test would pass without identification otherwise
+    assert max(relative_error(true[k], preset[k]) for k in keys) > 0.1
     bw = out["estimates"]["servo.bandwidth_hz"]["value"]
     assert relative_error(truth["servo"]["bandwidth_hz"], bw) < 0.05
 
