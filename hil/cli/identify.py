@@ -268,10 +268,13 @@ def identify(
 def _confirm(keys: Any, backend: str, rig: Any, what: str, yes: bool) -> None:
     from hil.cli.operator import confirm_motion
 
+    from hil.rig.backends import is_simulated
+
     keys.pause()
     try:
         confirm_motion(backend, rig, what, yes=yes)
-        click.echo("  stop        space or q (the drive is disabled)")
+        if not is_simulated(backend):
+            click.echo("  stop        space or q, once it runs (the drive is disabled)")
     finally:
         keys.resume()
 
