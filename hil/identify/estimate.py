@@ -99,7 +99,8 @@ def _model_table(space: ModelSpace, values: Mapping[str, float]) -> dict[str, An
 
 def _peaks_hz(y: np.ndarray, period_s: float, n_peaks: int) -> list[float]:
     """The strongest spectral peaks of ``y`` (detrended, Hann window), Hz, ascending."""
-    y = y - np.mean(y)
+    mean = float(np.nanmean(y))
+    y = np.where(np.isfinite(y), y, mean) - mean  # a missed sample: the mean
     n = len(y)
     nfft = 1 << max(12, math.ceil(math.log2(8 * n)))
     spec = np.abs(np.fft.rfft(y * np.hanning(n), nfft))
@@ -156,7 +157,21 @@ def _start_links(space: ModelSpace, rec: Record, values: dict[str, float]) -> No
 
 
 def _rate0(y: np.ndarray, period_s: float) -> float:
-    return float((-3.0 * y[0] + 4.0 * y[1] - y[2]) / (2.0 * period_s))
+    """The rate at the first sample: a line through the first few finite samples."""
+    t = np.arange(min(len(y), 6)) * period_s
+    head = y[: len(t)]
+    ok = np.isfinite(head)
+    if ok.sum() < 2:
+        return 0.0
+    return float(np.polyfit(t[ok], head[ok], 1)[0])
+
+
+def _trim(rec: Record) -> Record:
+    """The record from its first complete sample (a real-time host may miss one)."""
+    ok = np.flatnonzero(np.all(np.isfinite(rec.y), axis=1))
+    if len(ok) == 0:
+        raise FitFailed(f"the {rec.name} record has no complete sample")
+    return rec.window(int(ok[0])) if ok[0] > 0 else rec
 
 
 def _nuisance(rec: Record, offsets: Mapping[str, float], cart: bool) -> list[Param]:
@@ -242,6 +257,8 @@ def identify_model(
         FitFailed: a record too short, or a fit that does not determine the model.
     """
     n = space.n_links
+    swing = _trim(swing)
+    excitation = None if excitation is None else _trim(excitation)
     if swing.n < 200:
         raise FitFailed(f"the free swing has {swing.n} samples: at least 200 (1 s) are needed")
     start = {name: space.value(name) for name in link_param_names(n)}

@@ -230,20 +230,26 @@ def fit(
             out.append(np.nan_to_num(r, nan=1e3, posinf=1e3, neginf=-1e3).ravel())
         return np.concatenate(out)
 
+    if not np.all(np.isfinite(x0)):
+        bad = [n for n, v in zip(names, x0, strict=True) if not math.isfinite(v)]
+        raise FitFailed(f"no starting value for {', '.join(bad)} (too few complete samples?)")
     try:
         residuals(x0)
     except Exception as err:  # any failure of the model at the start
         raise FitFailed(f"the model cannot be simulated from its starting values: {err}") from err
-    sol = least_squares(
-        residuals,
-        x0,
-        bounds=(lo, hi),
-        method="trf",
-        x_scale="jac",
-        max_nfev=max_nfev,
-        ftol=tol,
-        xtol=tol,
-    )
+    try:
+        sol = least_squares(
+            residuals,
+            x0,
+            bounds=(lo, hi),
+            method="trf",
+            x_scale="jac",
+            max_nfev=max_nfev,
+            ftol=tol,
+            xtol=tol,
+        )
+    except (ValueError, np.linalg.LinAlgError) as err:
+        raise FitFailed(f"the fit failed: {err}") from err
     m, p = sol.fun.size, len(x0)
     jac = sol.jac
     s2 = 2.0 * sol.cost / max(m - p, 1)
