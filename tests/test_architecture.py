@@ -136,7 +136,9 @@ def test_imports_follow_the_layers(module: str) -> None:
         elif tpkg not in PACKAGE_DEPS[pkg]:
             bad.append((line, target, f"{pkg} may not import {tpkg}"))
         elif tpkg == "sim_backend" and room_of(module) not in SIM_USERS:
-            bad.append((line, target, "only hil.rig, hil.run and hil.identify may use the simulated rig"))
+            bad.append(
+                (line, target, "only hil.rig, hil.run and hil.identify may use the simulated rig")
+            )
     assert not bad, "\n".join(f"{MODULES[module]}:{ln}: {t}: {why}" for ln, t, why in bad)
 
 

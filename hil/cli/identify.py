@@ -267,7 +267,6 @@ def identify(
 
 def _confirm(keys: Any, backend: str, rig: Any, what: str, yes: bool) -> None:
     from hil.cli.operator import confirm_motion
-
     from hil.rig.backends import is_simulated
 
     keys.pause()
