@@ -167,9 +167,10 @@ def experiment_paper(out_dir: Path, quick: bool, keep_logs: bool) -> None:
 
 
 def _register_subcommands() -> None:
-    from hil.cli import controller, lab, logs, sim, sweep
+    from hil.cli import controller, identify, lab, logs, sim, sweep
 
     controller.register(cli)
+    identify.register(cli)
     lab.register(cli)
     logs.register(cli)
     sim.register(cli)

@@ -122,7 +122,9 @@ def firmware_option(command: Callable[..., Any]) -> Callable[..., Any]:
     "pole at T s of simulation time and raises it into the capture window in 3 s (hil run "
     "--start catch; the pendulum then starts hanging unless --initial-angle is given); "
     "push-off[=DELAY] pushes the cart off a limit switch the card stopped it on, after "
-    "DELAY s (default 1) at rest there (a --protocol 1.0 card: hil home).",
+    "DELAY s (default 1) at rest there (a --protocol 1.0 card: hil home); "
+    "swing=T[:AMP[:UPPER]] gives the hanging pendulum a swing by hand at T s, AMP rad "
+    "(default 0.1; UPPER: the upper link's, double rig), for hil identify.",
 )
 @click.option(
     "--protocol",

@@ -105,7 +105,8 @@ class SimOptions:
         protocol_version: what the card announces (``--protocol``; (1, 0): no homing
             mode, PROTOCOL.md §6.9).
         operator: ``--operator`` actions of a scripted person at the rig
-            (:func:`sim_backend.operator.parse_operator`: ``raise-at=T``, ``push-off``).
+            (:func:`sim_backend.operator.parse_operator`: ``raise-at=T``, ``push-off``,
+            ``swing=T``).
             A raise ends the hold when the hand takes the pole.
     """
 
