@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.control.controllers.base import Controller, Measurement
+from hil.control.controllers.base import ControlOutput, Controller, Measurement
 from hil.control.controllers.lqr import LqrController
 from hil.control.controllers.pidnnc import Pidnnc
 from hil.control.estimator import (
@@ -30,6 +30,7 @@ from hil.control.estimator import (
     sample_periods,
 )
 from hil.control.safety import LimitedCommand, SafetyMonitor
+from hil.control.start import START_MODES, StartSequence
 from hil.errors import ConfigError, SafetyStop
 from hil.rig.config import RigConfig, parse_rig
 from hil.runlog.contents import run_metadata
@@ -43,6 +44,7 @@ __all__ = [
     "estimator_from_log",
     "replay_commands",
     "rig_from_log",
+    "start_from_log",
 ]
 
 log = logging.getLogger(__name__)
@@ -121,6 +123,26 @@ def estimator_from_log(runlog: RunLog, rig: RigConfig) -> StateEstimator:
     return BackwardDifference(rig.period_s, rig.n_outputs, history_init="first-sample")
 
 
+def start_from_log(runlog: RunLog, rig: RigConfig) -> StartSequence | None:
+    """The run's start sequence (``--start catch`` or ``swing-up``: metadata ``start``),
+    rebuilt as :func:`hil.run.runner.start_sequence` built it; None for ``now`` (or a log
+    without it, from before phases).
+
+    Raises:
+        RunLogError: ``start`` is not one of :data:`hil.control.start.START_MODES`.
+        ConfigError: ``swing-up`` on a rig that has no swing-up (a double rig).
+    """
+    mode = run_metadata(runlog).get("start", "now")
+    if mode not in START_MODES:
+        raise RunLogError(f"{runlog.path}: metadata 'start' is {mode!r}, not one of {START_MODES}")
+    if mode == "now":
+        return None
+    from hil.control.controllers.swingup import SwingUp, SwingUpConfig
+
+    swing_up = SwingUp(SwingUpConfig.for_rig(rig)) if mode == "swing-up" else None
+    return StartSequence(mode, rig.period_s, rig.n_outputs, swing_up=swing_up)
+
+
 # -- the replayed command path -----------------------------------------------------------
 
 
@@ -181,6 +203,26 @@ def _clamp(u_raw: float, u_max: float) -> LimitedCommand:
     return LimitedCommand(u=u_raw, u_raw=u_raw, saturated=False)
 
 
+def _phase_step(
+    start: StartSequence | None,
+    controller: Controller,
+    safety: SafetyMonitor,
+    meas: Measurement,
+    periods: float,
+) -> ControlOutput:
+    """The loop's ``PhasesMixin._control``: the start sequence's command before the
+    handover; at the handover the controller reset and the angle limit on."""
+    if start is None or not start.active:
+        return controller.step(meas)
+    dec = start.step(meas.k, meas.t_s, meas.y.tolist(), periods)
+    if dec.changed:
+        controller.reset()
+        safety.set_checks(angle_limit=True)
+    if dec.u is not None:
+        return ControlOutput(dec.u, dec.internals)
+    return controller.step(meas)
+
+
 def replay_commands(
     feedback: Sequence[Mapping[str, Any]],
     controller: Controller,
@@ -188,6 +230,7 @@ def replay_commands(
     rig: RigConfig,
     *,
     open_loop: bool = False,
+    start: StartSequence | None = None,
 ) -> tuple[list[ReplayedCycle], list[ReplayStop]]:
     """Recompute the commands of the loop for the logged ``/feedback`` messages.
 
@@ -202,6 +245,9 @@ def replay_commands(
         open_loop: counterfactual mode: a ``saturation`` trip is recorded (``continued``)
             and the command is still clamped, instead of ending the replay, because a
             controller that was never in the loop is not judged by the original run's trip.
+        start: the run's phases (:func:`start_from_log`), replayed as the loop runs them
+            (:class:`hil.control.phases.PhasesMixin`): the start sequence's command and no
+            angle limit until the handover, where the controller is reset.
 
     Returns:
         The cycles that produced a command, and the trips met (the last one ends the
@@ -210,6 +256,10 @@ def replay_commands(
     controller.reset()
     estimator.reset()
     safety = SafetyMonitor(rig)
+    if start is not None:
+        start.reset()
+        if start.active:
+            safety.set_checks(angle_limit=False)  # not balancing yet
     u_max = rig.safety.u_max_mps2
     n_out = rig.n_outputs
     cycles: list[ReplayedCycle] = []
@@ -238,7 +288,8 @@ def replay_commands(
             safety.check_outputs(y, periods)
             y_arr = np.asarray(y, dtype=np.float64)
             x_hat = estimator.update(y_arr, periods)
-            out = controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+            meas = Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat)
+            out = _phase_step(start, controller, safety, meas, periods)
         except SafetyStop as err:
             stops.append(ReplayStop(k, err.kind, err.message))
             break

@@ -24,6 +24,7 @@ from hil.runlog.rebuild import (
     estimator_from_log,
     replay_commands,
     rig_from_log,
+    start_from_log,
 )
 
 __all__ = ["Divergence", "VerifyResult", "same_float", "verify"]
@@ -118,7 +119,10 @@ def verify(runlog: RunLog) -> VerifyResult:
     if not feedback or not commands:
         raise RunLogError(f"{runlog.path}: no /feedback and /command messages to verify")
     open_loop = meta.get("mode") == COUNTERFACTUAL_MODE
-    cycles, stops = replay_commands(feedback, controller, estimator, rig, open_loop=open_loop)
+    start = None if open_loop else start_from_log(runlog, rig)
+    cycles, stops = replay_commands(
+        feedback, controller, estimator, rig, open_loop=open_loop, start=start
+    )
     final_stop = stops[-1] if stops and not stops[-1].continued else None
     logged_stop = stop_event(runlog)
     checked = 0
