@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.control.controllers.base import ControlOutput, Controller, Measurement
+from hil.control.controllers.base import Controller, ControlOutput, Measurement
 from hil.control.controllers.lqr import LqrController
 from hil.control.controllers.pidnnc import Pidnnc
 from hil.control.estimator import (
