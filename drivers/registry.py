@@ -96,7 +96,7 @@ def _parse_slcan(rest: str) -> BackendUri:
         raise BackendUnavailable("slcan: needs a serial port, e.g. slcan:/dev/ttyACM0@1000000")
     bitrate: int | None = None
     if at:
-        if not rate.isdigit() or int(rate) <= 0:
+        if not (rate.isascii() and rate.isdigit()) or int(rate) <= 0:
             raise BackendUnavailable(f"slcan: bit rate {rate!r} is not a positive integer")
         bitrate = int(rate)
     return BackendUri("slcan", "slcan", path, bitrate)

@@ -232,7 +232,7 @@ def parse_serial_uri(uri: str) -> tuple[str, int]:
         )
     if not at:
         return path, DEFAULT_BAUD
-    if not rate.isdigit() or int(rate) <= 0:
+    if not (rate.isascii() and rate.isdigit()) or int(rate) <= 0:
         raise BackendUnavailable(f"serial: baud {rate!r} is not a positive integer")
     return path, int(rate)
 

@@ -15,6 +15,7 @@ from drivers.errors import (
 )
 
 __all__ = [
+    "EXIT_CODE_SUMMARY",
     "BackendUnavailable",
     "CardError",
     "CardFault",
@@ -80,6 +81,21 @@ class ExitCode(IntEnum):
     SAFETY_STOP = 7  # a host-side safety trip
     DISABLE_FAILED = 8  # the drive's disable was not acknowledged at the end (EStop sent)
     INTERRUPTED = 130  # Ctrl-C / SIGTERM
+
+
+#: A few words per exit code, for ``hil --help`` (README's table has the long form).
+EXIT_CODE_SUMMARY: dict[ExitCode, str] = {
+    ExitCode.OK: "ok",
+    ExitCode.FAILURE: "failure",
+    ExitCode.USAGE: "usage/config error",
+    ExitCode.BACKEND_UNAVAILABLE: "backend unavailable",
+    ExitCode.CARD_TIMEOUT: "card timeout",
+    ExitCode.PROTOCOL: "protocol error or mismatch",
+    ExitCode.CARD_FAULT: "card fault",
+    ExitCode.SAFETY_STOP: "safety stop",
+    ExitCode.DISABLE_FAILED: "drive disable not acknowledged (EStop sent)",
+    ExitCode.INTERRUPTED: "interrupted",
+}
 
 
 def exit_code_for(err: BaseException) -> ExitCode:

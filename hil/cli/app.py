@@ -28,8 +28,9 @@ from hil.cli.common import (
     seed_option,
     set_option,
 )
+from hil.cli.params import number
 from hil.cli.sim import fault_option, firmware_option
-from hil.errors import ConfigError, ExitCode
+from hil.errors import EXIT_CODE_SUMMARY, ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
 
@@ -38,12 +39,7 @@ log = logging.getLogger(__name__)
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-v info, -vv debug).")
 @click.version_option(package_name="hil")
 def cli(verbose: int) -> None:
-    """hil: hardware-in-the-loop control of linear inverted-pendulum rigs.
-
-    Exit codes: 0 ok, 1 failure, 2 usage/config error, 3 backend unavailable,
-    4 card timeout, 5 protocol error or mismatch, 6 card fault, 7 safety stop,
-    130 interrupted.
-    """
+    """hil: hardware-in-the-loop control of linear inverted-pendulum rigs."""
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
 
@@ -55,7 +51,7 @@ def cli(verbose: int) -> None:
     "--cycles",
     default=50,
     show_default=True,
-    type=click.IntRange(1, 10000),
+    type=number("doctor --cycles"),
     help="SYNC cycles for the latency check.",
 )
 def doctor(backend: str, rig_name: str, cycles: int) -> None:
@@ -129,6 +125,16 @@ def experiment_paper(out_dir: Path, quick: bool, keep_logs: bool) -> None:
             click.echo(f"wrote {path}")
 
 
+def _exit_codes_help() -> str:
+    """The group's help: its first line, then every :class:`ExitCode` (generated, so that
+    none is left out)."""
+    codes = ", ".join(f"{int(c)} {EXIT_CODE_SUMMARY[c]}" for c in ExitCode)
+    return f"{cli.help}\n\nExit codes: {codes}."
+
+
+cli.help = _exit_codes_help()
+
+
 def _register_subcommands() -> None:
     from hil.cli import lab, logs, sim, sweep
 
@@ -184,7 +190,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
 @seed_option
 @click.option(
     "--eta",
-    type=float,
+    type=number("run --eta"),
     default=None,
     help="PIDNNC: fixed learning rate (overrides rig).",
 )
@@ -236,7 +242,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
 )
 @click.option(
     "--rt-cpu",
-    type=click.IntRange(min=0),
+    type=number("run --rt-cpu"),
     default=None,
     help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
 )

@@ -9,6 +9,7 @@ from typing import Any, NoReturn, TypeVar
 
 import click
 
+from hil.cli.params import INITIAL_ANGLE, SEED, Number, number
 from hil.errors import ExitCode, HilError, exit_code_for
 
 
@@ -125,7 +126,7 @@ initial_angle_option: Callable[[F], F] = click.option(
     "initial_angle_rad",
     default=0.05,
     show_default=True,
-    type=float,
+    type=Number(INITIAL_ANGLE),
     help="Simulated rig: initial angle of the pendulum (rad from upright, -pi..pi).",
 )
 
@@ -134,7 +135,7 @@ seed_option: Callable[[F], F] = click.option(
     "--seed",
     default=0,
     show_default=True,
-    type=int,
+    type=Number(SEED),
     help="Simulated rig: encoder-noise seed (0..2**32-1).",
 )
 
@@ -146,7 +147,7 @@ def duration_option(default: float | None, help_text: str) -> Callable[[F], F]:
         "duration_s",
         default=default,
         show_default=default is not None,
-        type=float,
+        type=number("run --duration"),
         help=help_text,
     )
 

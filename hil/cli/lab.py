@@ -15,6 +15,7 @@ from typing import Any, TypeVar
 import click
 
 from hil.cli.common import errors_to_exit, rig_option, seed_option, set_option
+from hil.cli.params import number
 from hil.cli.sim import firmware_option
 from hil.errors import ExitCode
 
@@ -77,7 +78,7 @@ def _rig(rig_name: str, assignments: tuple[str, ...]) -> Any:
     "duration_s",
     default=3.0,
     show_default=True,
-    type=click.FloatRange(0.1, 60.0),
+    type=number("zero --duration"),
     help="How long to read the hanging pendulum, s.",
 )
 @click.option(
@@ -159,7 +160,7 @@ def zero(
     "speed_mps",
     default=0.02,
     show_default=True,
-    type=float,
+    type=number("home --speed"),
     help="Speed towards each switch, m/s (at most 0.2; the switch's position is measured "
     "to about speed x 1 ms).",
 )
@@ -168,7 +169,7 @@ def zero(
     "tolerance_m",
     default=0.005,
     show_default=True,
-    type=click.FloatRange(0.0, 0.1),
+    type=number("home --tolerance"),
     help="How far the travel may differ from 2 x [rail] limit_switch_m, m.",
 )
 @click.option("--write", is_flag=True, help="Put the cart's new zero_count into the rig file.")
@@ -245,14 +246,14 @@ def home(
 
 
 @click.command()
-@click.argument("distance_m", metavar="DISTANCE_M", type=float)
+@click.argument("distance_m", metavar="DISTANCE_M", type=number("jog DISTANCE_M"))
 @_common
 @click.option(
     "--speed",
     "speed_mps",
     default=0.05,
     show_default=True,
-    type=float,
+    type=number("jog --speed"),
     help="Speed at most, m/s (at most 0.2).",
 )
 @click.option("--yes", is_flag=True, help="A real backend: move the cart without asking.")

@@ -25,6 +25,7 @@ from pathlib import Path
 import click
 
 from hil.cli.common import errors_to_exit
+from hil.cli.params import number
 from hil.errors import ConfigError, ExitCode
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 
@@ -72,7 +73,7 @@ def _read(path: Path, what: str | None = None, *, note: bool = True) -> RunLog:
     "--max-events",
     default=20,
     show_default=True,
-    type=int,
+    type=number("info --max-events"),
     help="Events listed in the text output.",
 )
 def info(run: Path, as_json: bool, max_events: int) -> None:
@@ -118,7 +119,9 @@ def _g(v: float) -> str:
     default=None,
     help="Open-loop counterfactual: this controller over the logged feedback.",
 )
-@click.option("--eta", type=float, default=None, help="Counterfactual PIDNNC: fixed eta.")
+@click.option(
+    "--eta", type=number("replay --eta"), default=None, help="Counterfactual PIDNNC: fixed eta."
+)
 @click.option(
     "--eta-mode",
     type=click.Choice(["fixed", "adaptive"]),
@@ -159,8 +162,8 @@ def _g(v: float) -> str:
     "--speed",
     default=1.0,
     show_default=True,
-    type=float,
-    help="--to: time scale of the frame timing (0: no waiting).",
+    type=number("replay --speed", also=(0.0,)),
+    help="--to: time scale of the frame timing, 0.001..1000 (0: no waiting).",
 )
 @click.option(
     "--cycle-timing",
@@ -298,8 +301,12 @@ def _to_bus(
     help="Figure file (.png, .pdf, .svg) [default: RUN.png].",
 )
 @click.option("--title", default=None, help="Figure title [default: names the run].")
-@click.option("--from", "t_from_s", type=float, default=None, help="Start of the window, s.")
-@click.option("--to", "t_to_s", type=float, default=None, help="End of the window, s.")
+@click.option(
+    "--from", "t_from_s", type=number("plot --from"), default=None, help="Start of the window, s."
+)
+@click.option(
+    "--to", "t_to_s", type=number("plot --to"), default=None, help="End of the window, s."
+)
 @click.option(
     "--signals",
     default=None,

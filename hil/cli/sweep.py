@@ -19,6 +19,7 @@ from typing import Any
 import click
 
 from hil.cli.common import fail
+from hil.cli.params import number
 from hil.errors import ExitCode, HilError
 
 __all__ = ["main", "register", "sweep"]
@@ -81,13 +82,13 @@ def _worker_log_level() -> int:
 )
 @click.option(
     "--workers",
-    type=click.IntRange(min=1),
+    type=number("sweep --workers"),
     default=None,
     help="Local worker processes [default: all cores]; 1 runs in this process.",
 )
 @click.option(
     "--batch-size",
-    type=click.IntRange(min=1),
+    type=number("sweep --batch-size"),
     default=None,
     help="Runs per task [default: the campaign's batch_size].",
 )
@@ -105,7 +106,7 @@ def _worker_log_level() -> int:
 )
 @click.option(
     "--bins",
-    type=click.IntRange(min=1),
+    type=number("sweep --bins"),
     default=5,
     show_default=True,
     help="Bins of continuous parameters in the summary (and the map: 8).",

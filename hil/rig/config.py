@@ -308,7 +308,7 @@ def with_assignments(rig: RigConfig, assignments: list[tuple[str, Any]]) -> RigC
         for i, part in enumerate(parts):
             last = i == len(parts) - 1
             if isinstance(node, list):
-                if not part.isdigit() or int(part) >= len(node):
+                if not (part.isascii() and part.isdigit()) or int(part) >= len(node):
                     raise ConfigError(f"--set {path}: no element {part!r} in that array")
                 if last:
                     node[int(part)] = value

@@ -279,7 +279,7 @@ def resolve(doc: Any, path: str, what: str) -> tuple[Any, Any]:
         here = ".".join(parts[: i + 1])
         last = i == len(parts) - 1
         if isinstance(node, list):
-            if not part.isdigit() or int(part) >= len(node):
+            if not (part.isascii() and part.isdigit()) or int(part) >= len(node):
                 raise ConfigError(f"{what} {path}: {here} is not an element of the rig's array")
             key: Any = int(part)
         elif isinstance(node, dict):

@@ -117,7 +117,7 @@ def test_sim_checks_like_run(tmp_path: Path, args: list[str], needle: str) -> No
         ),
         (["nope"], ["No such command 'nope'"]),
         (["run", "--controller", "pid"], ["'--controller'", "'lqr', 'pidnnc'"]),
-        (["run", "--duration", "abc"], ["'--duration'", "'abc' is not a valid float"]),
+        (["run", "--duration", "abc"], ["--duration must be a number, got 'abc'"]),
         (["sim", "--transport", "pty0"], ["'--transport'"]),
     ],
 )
