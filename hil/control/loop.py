@@ -210,13 +210,15 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         return self.wall0_ns + int((mono_s - self._t0) * 1e9)
 
     def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
+        if not self.lockstep and self._next_k:  # one clock in the log: the /feedback's
+            t_s = self.clock() - self._t0
         self.summary.events.append({"t": t_s, "kind": kind, "message": message})
         self._last_event = f"{kind}: {message}"
         log.info("event %s at t=%.3f s: %s", kind, t_s, message)
         if self.recorder is not None:
             self.recorder.write(
                 "/events",
-                self._log_time_ns(k, self.clock()),
+                self._log_time_ns(k, self._t0 + t_s),
                 {"t": t_s, "kind": kind, "message": message},
             )
 

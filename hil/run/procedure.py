@@ -88,7 +88,8 @@ class CardSession:
         self._enable_sent = False
         self._missed_run = 0
         self._prev_card_t: float | None = None
-        self._t0 = 0.0
+        self._t0 = 0.0  # the log's time origin: the session's start (t_s)
+        self._grid0 = 0.0  # the period grid's origin: after the handshake and the question
         self._recorder: McapRecorder | None = None
         self._log_path = log_path
         self._backend_args: dict[str, Any] = {
@@ -102,6 +103,9 @@ class CardSession:
     # -- the session's frame -------------------------------------------------------
 
     def __enter__(self) -> CardSession:
+        # One clock for the whole log, the handshake's event included (it was stamped
+        # with the machine's uptime).
+        self._t0 = time.monotonic()
         self.backend = open_backend(self.uri, self.rig, **self._backend_args)
         try:
             if self._log_path is not None:
@@ -127,7 +131,7 @@ class CardSession:
         except BaseException:
             self._close()
             raise
-        self._t0 = time.monotonic()
+        self._grid0 = time.monotonic()
         return self
 
     def __exit__(
@@ -260,7 +264,7 @@ class CardSession:
         card = self.backend.card
         k = self.k
         if not self.lockstep:
-            deadline = self._t0 + k * self.period_s
+            deadline = self._grid0 + k * self.period_s
             delay = deadline - time.monotonic()
             if delay > 0:
                 time.sleep(delay)

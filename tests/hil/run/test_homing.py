@@ -83,7 +83,7 @@ def test_jog_moves_by_the_distance_and_refuses_the_soft_limit() -> None:
     assert out.exit_code == 2
     assert out.output.startswith("hil: error: jog to x = +0.3100 m is beyond the soft limit")
     out = runner.invoke(jog_cli, ["0.05", "--lockstep", "--speed", "0.5"])
-    assert out.exit_code == 2 and "--speed must be in (0, 0.2]" in out.output
+    assert out.exit_code == 2 and "--speed must be in [0.001, 0.2] m/s" in out.output
 
 
 def test_cli_home_writes_the_cart_zero(tmp_path: Path) -> None:
