@@ -58,6 +58,18 @@ def _print_summary(campaign: Any, outcome: Any, n_bins: int) -> None:
     )
 
 
+def _fail_if_nothing_ran(outcome: Any) -> None:
+    """Exit 1 when every run of the campaign failed to run (``stop_kind`` ``error:*``: a
+    value the rig or the simulation refused): nothing was measured."""
+    kinds = outcome.table.column("stop_kind").to_pylist()
+    if kinds and all(isinstance(k, str) and k.startswith("error:") for k in kinds):
+        first = outcome.table.column("error").to_pylist()[0]
+        fail(
+            HilError(f"all {len(kinds)} runs failed, nothing was measured; the first: {first}"),
+            ExitCode.FAILURE,
+        )
+
+
 def _worker_log_level() -> int:
     # Trips are expected outcomes of a campaign: keep the workers' warnings about them
     # quiet unless -v asked for more.
@@ -173,6 +185,15 @@ def sweep(
                 )
                 sys.exit(int(ExitCode.INTERRUPTED))
         _print_summary(campaign, outcome, bins)
+        if outcome.rejected:
+            shown = "; ".join(outcome.rejected[:3])
+            more = f"; and {len(outcome.rejected) - 3} more" if len(outcome.rejected) > 3 else ""
+            click.echo(
+                f"hil: note: --resume ran {len(outcome.rejected)} row(s) of {out_path} again, "
+                f"which failed the check against the campaign: {shown}{more}",
+                err=True,
+            )
+        _fail_if_nothing_ran(outcome)
         if plot is not None:
             written = plot_stability_map(campaign, outcome.table, plot, x=plot_x, y=plot_y)
             click.echo(f"stability map: {written}")

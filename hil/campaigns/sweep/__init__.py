@@ -17,7 +17,8 @@ this process, on a local process pool or on a Dask cluster.
 
 Incremental results: the Parquet file is rewritten (temporary file, then
 :func:`os.replace`) after every completed batch, so a killed campaign loses at most the
-batches in flight, and ``resume=True`` runs only the ``run_id`` s missing from it.
+batches in flight, and ``resume=True`` runs only the ``run_id`` s missing from it or whose
+rows fail the check against the campaign (:mod:`~hil.campaigns.sweep.resume`).
 
 ``pyarrow`` (results), ``dask[distributed]`` (``scheduler=``) and ``matplotlib``
 (stability map) are optional: ``pip install 'hil[sweep]'``.
@@ -30,6 +31,7 @@ Modules, each importing only the ones above it:
 * :mod:`~hil.campaigns.sweep.parsing`: reading and checking the campaign file;
 * :mod:`~hil.campaigns.sweep.runs`: one run and its metrics (the unit of work);
 * :mod:`~hil.campaigns.sweep.results`: the Parquet results file;
+* :mod:`~hil.campaigns.sweep.resume`: which rows of a results file ``resume`` keeps;
 * :mod:`~hil.campaigns.sweep.execution`: inline, local pool or Dask, and resume;
 * :mod:`~hil.campaigns.sweep.summary`: stable fractions and the stability map.
 

@@ -14,9 +14,14 @@ from __future__ import annotations
 import difflib
 import math
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from hil.errors import ConfigError
+from hil.rig.schema import OPTION_SPECS, spec_at
+from hil.rig.specs import DAY_S, Num
+
+if TYPE_CHECKING:
+    from hil.campaigns.sweep.sampling import ParameterSpec
 
 __all__ = [
     "INT64_MAX",
@@ -25,8 +30,12 @@ __all__ = [
     "MAX_RUNS",
     "MAX_RUN_CYCLES",
     "NORMAL_MIN_MASS",
+    "NORMAL_SPAN_STD",
+    "RANGES",
     "check_keys",
     "check_numbers",
+    "check_parameter_range",
+    "in_range",
     "integer",
     "normal_mass",
     "number",
@@ -183,3 +192,67 @@ def normal_mass(mean: float, std: float, low: float, high: float) -> float:
     if b <= 0:
         return 0.5 * (math.erfc(-b / r) - math.erfc(-a / r))
     return 1.0 - 0.5 * math.erfc(-a / r) - 0.5 * math.erfc(b / r)
+
+
+def _pulse_spec(key: str) -> Num:
+    spec = spec_at(["disturbance", "pulse", key])
+    assert isinstance(spec, Num)
+    return spec
+
+
+#: The ranges of what a campaign sets outside the rig document (which the rig schema
+#: checks run by run): those of ``hil run --initial-angle``, ``--eta`` and ``--pulse``.
+RANGES: dict[str, Num] = {
+    "initial_angle_rad": OPTION_SPECS["--initial-angle"],
+    "duration_s": OPTION_SPECS["--duration"],
+    "controller.eta": OPTION_SPECS["--eta"],
+    "disturbance.t_start_s": _pulse_spec("t_start_s"),
+    "disturbance.width_s": _pulse_spec("width_s"),
+    "disturbance.force_N": _pulse_spec("force_N"),
+    "stability.window_s": Num(0.0, DAY_S, "s", lo_open=True),
+    "stability.theta_max_rad": Num(0.0, math.pi, "rad", lo_open=True, range_text="(0, pi]"),
+    "stability.recovery_band_rad": Num(0.0, math.pi, "rad", lo_open=True, range_text="(0, pi]"),
+}
+
+
+#: How far from its mean an unbounded normal parameter is taken to reach, in std.
+NORMAL_SPAN_STD = 10.0
+
+
+def in_range(value: float, name: str, where: str) -> float:
+    """``value`` if it is in the range of ``name`` (:data:`RANGES`).
+
+    Raises:
+        ConfigError: out of range (one line naming the key and the range).
+    """
+    problem = RANGES[name].problem(value)
+    if problem is not None:
+        raise ConfigError(f"{where} {problem}")
+    return value
+
+
+def check_parameter_range(spec: ParameterSpec, where: str) -> ParameterSpec:
+    """Every value a parameter of :data:`RANGES` can take is in its range: each grid or
+    choice value, a uniform's ends, a normal's bounds (where one is not given: the mean
+    -+ :data:`NORMAL_SPAN_STD` std).
+
+    Raises:
+        ConfigError: a value out of range.
+    """
+    if spec.name not in RANGES:
+        return spec
+    for v in spec.values:
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            in_range(v, spec.name, f"{where}.values:")
+    if spec.kind == "random" and spec.distribution != "choice":
+        low, high = spec.low, spec.high
+        if spec.distribution == "normal":
+            # Unbounded, a normal draw stays within 10 std of its mean (but for 1e-23).
+            assert spec.mean is not None and spec.std is not None
+            low = spec.mean - NORMAL_SPAN_STD * spec.std if low is None else low
+            high = spec.mean + NORMAL_SPAN_STD * spec.std if high is None else high
+        assert low is not None and high is not None
+        span = "" if (spec.low, spec.high) == (low, high) else " (mean -+ 10 std)"
+        in_range(low, spec.name, f"{where}.low{span}")
+        in_range(high, spec.name, f"{where}.high{span}")
+    return spec

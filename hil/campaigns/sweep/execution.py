@@ -23,6 +23,7 @@ from typing import Any
 from hil.campaigns.sweep.campaign import Campaign
 from hil.campaigns.sweep.checks import MAX_RUNS
 from hil.campaigns.sweep.results import read_results, require, results_table, write_atomic
+from hil.campaigns.sweep.resume import kept_rows
 from hil.campaigns.sweep.runs import one_line, run_batch
 from hil.errors import BackendUnavailable, ConfigError, HilError
 
@@ -61,6 +62,8 @@ class SweepOutcome:
         n_run: runs executed now.
         executor: ``"inline"``, ``"process-pool(N)"``, ``"dask(ADDRESS)"`` or
             ``"nothing to run"``.
+        rejected: ``resume``: why each row of the file that failed the check against
+            the campaign was run again (:func:`hil.campaigns.sweep.resume.kept_rows`).
     """
 
     table: Any
@@ -69,6 +72,7 @@ class SweepOutcome:
     n_skipped: int
     n_run: int
     executor: str
+    rejected: tuple[str, ...] = ()
 
 
 SINGLE_THREAD_ENV = {
@@ -133,7 +137,8 @@ def run_campaign(
             its workers (which must be able to import hil). None: run locally.
         workers: local processes (default: all cores); 1 runs in this process.
         batch_size: runs per task (default: the campaign's).
-        resume: keep the runs already in ``out`` and run only the missing ones.
+        resume: keep the runs already in ``out`` that pass the check against the campaign
+            (:func:`~hil.campaigns.sweep.resume.kept_rows`) and run the others.
         overwrite: replace an existing ``out`` instead of refusing.
         keep_mcap: keep each run's MCAP log in this directory (on the worker's host).
         progress: called as ``progress(done, total)`` after each batch (runs).
@@ -159,6 +164,7 @@ def run_campaign(
         )
     require("pyarrow.parquet", "writing campaign results")
     rows: dict[int, dict[str, Any]] = {}
+    rejected: list[str] = []
     _remove_stale_temps(path)
     if path.exists():
         if resume:
@@ -168,16 +174,12 @@ def run_campaign(
                     f"{path} holds the results of a different campaign (or rig); "
                     "use another --out, or --force to start again"
                 )
-            for r in table.to_pylist():
-                rows[int(r["run_id"])] = r
+            rows, rejected = kept_rows(campaign, table, meta)
         elif not overwrite:
             raise ConfigError(
                 f"{path} exists: use --resume to continue it or --force to replace it"
             )
     n_total = campaign.n_runs
-    bad = [rid for rid in rows if not 0 <= rid < n_total]
-    if bad:
-        raise ConfigError(f"{path}: run_id {bad[0]} is not part of this campaign")
     n_skipped = len(rows)
     pending = [i for i in range(n_total) if i not in rows]
     batches = plan_batches(pending, size)
@@ -217,6 +219,7 @@ def run_campaign(
         n_skipped=n_skipped,
         n_run=len(pending),
         executor=executor,
+        rejected=tuple(rejected),
     )
 
 

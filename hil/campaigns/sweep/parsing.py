@@ -388,9 +388,15 @@ def parse_campaign(
         if target not in ("cart", "pole"):
             raise ConfigError(f"{wd}.target must be 'cart' or 'pole'")
         pulse = PulseSpec(
-            t_start_s=checks.number(d, "t_start_s", wd),
-            width_s=checks.number(d, "width_s", wd),
-            force_N=checks.number(d, "force_N", wd),
+            t_start_s=checks.in_range(
+                checks.number(d, "t_start_s", wd), "disturbance.t_start_s", f"{wd}.t_start_s"
+            ),
+            width_s=checks.in_range(
+                checks.number(d, "width_s", wd), "disturbance.width_s", f"{wd}.width_s"
+            ),
+            force_N=checks.in_range(
+                checks.number(d, "force_N", wd), "disturbance.force_N", f"{wd}.force_N"
+            ),
             target=target,
         )
 
@@ -400,18 +406,26 @@ def parse_campaign(
         raise ConfigError(f"{ws} must be a table")
     checks.check_keys(st, ("window_s", "theta_max_rad", "recovery_band_rad"), ws)
     stability = StabilityCriteria(
-        window_s=checks.number(st, "window_s", ws, 0.5),
-        theta_max_rad=checks.number(st, "theta_max_rad", ws, 0.05),
-        recovery_band_rad=checks.number(st, "recovery_band_rad", ws, 0.02),
+        **{
+            key: checks.in_range(
+                checks.number(st, key, ws, dflt), f"stability.{key}", f"{ws}.{key}"
+            )
+            for key, dflt in (
+                ("window_s", 0.5),
+                ("theta_max_rad", 0.05),
+                ("recovery_band_rad", 0.02),
+            )
+        }
     )
-    if min(vars(stability).values()) <= 0:
-        raise ConfigError(f"{ws}: values must be > 0")
 
     raw_params = doc.get("parameter", [])
     if not isinstance(raw_params, list):
         raise ConfigError(f"{source}: parameters are [[parameter]] tables")
     params = tuple(
-        _parse_parameter(t, f"{source} [[parameter]] #{i}", rig_doc, pulse is not None)
+        checks.check_parameter_range(
+            _parse_parameter(t, f"{source} [[parameter]] #{i}", rig_doc, pulse is not None),
+            f"{source} [[parameter]] #{i} ({t.get('name') if isinstance(t, Mapping) else t})",
+        )
         for i, t in enumerate(raw_params)
     )
     names = [p.name for p in params]
@@ -443,12 +457,14 @@ def parse_campaign(
             raise ConfigError(f"{wp}.{axis}: {plot[axis]!r} is not a parameter")
 
     eta = checks.opt_number(base, "eta", wb)
+    if eta is not None:
+        checks.in_range(eta, "controller.eta", f"{wb}.eta")
     eta_mode = base.get("eta_mode")
     if eta_mode is not None and eta_mode not in ("fixed", "adaptive"):
         raise ConfigError(f"{wb}.eta_mode must be 'fixed' or 'adaptive'")
-    duration_s = checks.number(base, "duration_s", wb, 3.0)
-    if duration_s <= 0:
-        raise ConfigError(f"{wb}.duration_s must be > 0")
+    duration_s = checks.in_range(
+        checks.number(base, "duration_s", wb, 3.0), "duration_s", f"{wb}.duration_s"
+    )
     period_s = float(rig_doc["rig"]["period_s"])
     if duration_s / period_s > checks.MAX_RUN_CYCLES:
         raise ConfigError(
@@ -465,7 +481,11 @@ def parse_campaign(
         eta=eta,
         eta_mode=eta_mode,
         duration_s=duration_s,
-        initial_angle_rad=checks.number(base, "initial_angle_rad", wb, 0.05),
+        initial_angle_rad=checks.in_range(
+            checks.number(base, "initial_angle_rad", wb, 0.05),
+            "initial_angle_rad",
+            f"{wb}.initial_angle_rad",
+        ),
         design=design,
         pulse=pulse,
         parameters=params,

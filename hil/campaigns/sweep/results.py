@@ -14,6 +14,7 @@ columns) are read with their columns renamed, so ``resume`` continues them.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterable, Mapping
@@ -32,6 +33,7 @@ __all__ = [
     "read_results",
     "require",
     "results_table",
+    "row_digest",
     "write_atomic",
 ]
 
@@ -50,7 +52,35 @@ def require(module: str, what: str) -> Any:
         raise HilError(f"{what} needs '{module}': {SWEEP_EXTRA_HINT}") from err
 
 
-def _arrow_schema(campaign: Campaign) -> Any:
+def _column_types(campaign: Campaign) -> list[tuple[str, str]]:
+    """(column, dtype) of every column, in file order."""
+    cols = [("run_id", "int"), ("seed", "int")]
+    cols += [(p.column, p.dtype) for p in campaign.parameters]
+    return cols + metric_columns(campaign)
+
+
+_NORMAL = {"float": float, "int": int, "str": str, "bool": bool}
+
+
+def row_digest(columns: list[tuple[str, str]], row: Mapping[str, Any]) -> str:
+    """A digest of one row's values (as the file stores them: each by its column's type),
+    kept in the metadata (``row_digests``) so that ``--resume`` tells a row as the sweep
+    wrote it from one changed since. Values of the wrong type digest as their ``repr``.
+    """
+    values = []
+    for col, dtype in columns:
+        v = row.get(col)
+        if v is not None and not (isinstance(v, bool) and dtype != "bool"):
+            try:
+                v = _NORMAL[dtype](v)
+            except (TypeError, ValueError, OverflowError):
+                v = repr(v)
+        values.append(v if v is None or isinstance(v, str | bool | int) else repr(v))
+    text = json.dumps(values, separators=(",", ":"), default=repr)
+    return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
+
+
+def _arrow_schema(campaign: Campaign, digests: Mapping[str, str] | None = None) -> Any:
     pa = require("pyarrow", "writing campaign results")
     types = {"float": pa.float64(), "int": pa.int64(), "str": pa.string(), "bool": pa.bool_()}
     fields = [pa.field("run_id", pa.int64(), nullable=False), pa.field("seed", pa.int64())]
@@ -62,6 +92,8 @@ def _arrow_schema(campaign: Campaign) -> Any:
         "campaign": campaign.to_dict(),
         "parameter_columns": {p.column: p.name for p in campaign.parameters},
     }
+    if digests is not None:
+        meta["row_digests"] = dict(digests)
     return pa.schema(fields, metadata={_META_KEY: json.dumps(meta, sort_keys=True).encode()})
 
 
@@ -79,7 +111,9 @@ def results_table(campaign: Campaign, rows: Iterable[Mapping[str, Any]]) -> Any:
             raise ValueError(f"run_id {rid} appears twice")
         by_id[rid] = row
     ordered = [dict(by_id[k]) for k in sorted(by_id)]
-    return pa.Table.from_pylist(ordered, schema=_arrow_schema(campaign))
+    columns = _column_types(campaign)
+    digests = {str(r["run_id"]): row_digest(columns, r) for r in ordered}
+    return pa.Table.from_pylist(ordered, schema=_arrow_schema(campaign, digests))
 
 
 def write_atomic(table: Any, path: Path) -> None:
@@ -96,6 +130,12 @@ def write_atomic(table: Any, path: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def one_line_text(err: BaseException) -> str:
+    """The first line of an error's text (pyarrow's may run over several)."""
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 def read_results(path: str | os.PathLike[str]) -> tuple[Any, dict[str, Any]]:
     """Read a results file: ``(pyarrow.Table, metadata)`` where the metadata holds
     ``format``, ``fingerprint``, ``campaign`` (see :meth:`Campaign.to_dict`) and
@@ -105,22 +145,34 @@ def read_results(path: str | os.PathLike[str]) -> tuple[Any, dict[str, Any]]:
     with them renamed, and ``parameter_columns`` filled in.
 
     Raises:
-        ConfigError: not a results file of this tool, or unreadable.
+        ConfigError: not a results file of this tool, unreadable, or its metadata is
+            damaged (one line; exit code 2).
     """
     pq = require("pyarrow.parquet", "reading campaign results")
     pa = require("pyarrow", "reading campaign results")
     try:
         table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as err:
-        raise ConfigError(f"cannot read results file {path}: {err}") from err
+        table.column_names  # noqa: B018 - a damaged schema fails here, not later
+    except (OSError, ValueError, pa.ArrowException) as err:  # ValueError: UnicodeDecodeError
+        raise ConfigError(f"cannot read results file {path}: {one_line_text(err)}") from err
     raw = (table.schema.metadata or {}).get(_META_KEY)
     if raw is None:
         raise ConfigError(f"{path} is not a results file of hil sweep")
-    meta: dict[str, Any] = json.loads(raw)
+    try:
+        meta = json.loads(raw)
+    except ValueError as err:  # JSONDecodeError, UnicodeDecodeError
+        raise ConfigError(f"{path}: its hil sweep metadata is damaged ({err})") from err
+    if not isinstance(meta, dict):
+        raise ConfigError(f"{path}: its hil sweep metadata is damaged (not an object)")
     if meta.get("format") != FORMAT:
         raise ConfigError(f"{path}: unsupported results format {meta.get('format')!r}")
-    params = meta.get("campaign", {}).get("parameters", [])
+    camp = meta.get("campaign")
+    params = camp.get("parameters") if isinstance(camp, dict) else None
+    if not isinstance(params, list):
+        params = []
     names = [str(p["name"]) for p in params if isinstance(p, dict) and "name" in p]
+    if not isinstance(meta.get("parameter_columns", {}), dict):
+        raise ConfigError(f"{path}: its hil sweep metadata is damaged (parameter_columns)")
     if "parameter_columns" not in meta:
         dotted = set(names) & set(table.column_names)
         table = table.rename_columns(

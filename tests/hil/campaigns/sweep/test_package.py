@@ -8,7 +8,17 @@ from pathlib import Path
 import hil.campaigns.sweep as sweep
 
 # The order of the package docstring: a module may import only the ones before it.
-ORDER = ("sampling", "checks", "campaign", "parsing", "runs", "results", "execution", "summary")
+ORDER = (
+    "sampling",
+    "checks",
+    "campaign",
+    "parsing",
+    "runs",
+    "results",
+    "resume",
+    "execution",
+    "summary",
+)
 
 
 def _sweep_imports(path: Path) -> set[str]:
