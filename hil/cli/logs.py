@@ -29,7 +29,7 @@ from hil.cli.params import number
 from hil.errors import ConfigError, ExitCode
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 
-__all__ = ["export", "info", "plot", "register", "replay"]
+__all__ = ["export", "info", "plot", "printable", "register", "replay"]
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,18 @@ def _errors_to_exit() -> AbstractContextManager[None]:
     # RunLogError is a plain HilError (exit 1 in exit_code_for); a file that cannot be
     # read is a usage problem of these commands, hence 2.
     return errors_to_exit({RunLogError: ExitCode.USAGE})
+
+
+def printable(text: str) -> str:
+    """``text`` with every control or format character (a NUL, an escape sequence, a
+    line break of its own, a bidi override) written as its ``\\x..``/``\\u....`` escape:
+    what a log holds is never sent raw to the terminal."""
+    if text.isprintable():
+        return text
+    return "".join(
+        ch if ch.isprintable() or ch == " " else ch.encode("unicode_escape").decode("ascii")
+        for ch in text
+    )
 
 
 def _read(path: Path, what: str | None = None, *, note: bool = True) -> RunLog:
@@ -95,7 +107,7 @@ def info(run: Path, as_json: bool, max_events: int) -> None:
             click.echo(json.dumps(d, indent=2, default=str))
             return
         for line in lines:
-            click.echo(line)
+            click.echo(printable(line))
 
 
 # -- replay ------------------------------------------------------------------------------

@@ -17,7 +17,9 @@ Policy:
 * A file that does not start with the MCAP magic raises :class:`RunLogError`
   ("not an MCAP file: PATH").
 * A *complete* record that cannot be parsed (bad CRC, bad JSON, unknown channel, ...)
-  is corruption, not truncation, and raises :class:`RunLogError`. The one exception is a
+  is corruption, not truncation, and raises :class:`RunLogError`; so is a DataEnd record
+  whose CRC-32 of the data section (every byte before it, the metadata records and the
+  header included: they carry no CRC of their own) does not match. The one exception is a
   zero-filled tail (opcode 0 is reserved), which a filesystem can leave after a power
   loss: it is treated as the end of the data, with ``truncated=True``.
 * Messages of channels whose encoding is not ``json`` are skipped (with a warning).
@@ -157,6 +159,7 @@ class _Scanner:
     def __init__(self, path: str) -> None:
         self.path = path
         self.truncated = False
+        self.data_crc_checked = False
         self.profile = ""
         self.metadata: dict[str, dict[str, str]] = {}
         self._schemas: dict[int, Schema] = {}
@@ -180,6 +183,7 @@ class _Scanner:
                     return
                 raise RunLogError(f"not an MCAP file: {self.path}")
             offset = len(MCAP_MAGIC)
+            crc = zlib.crc32(magic)  # of the data section, for the DataEnd record's
             while True:
                 head = stream.read(_RECORD_HEADER.size)
                 if len(head) < _RECORD_HEADER.size:
@@ -199,6 +203,9 @@ class _Scanner:
                 if len(body) < length:  # the file shrank under us
                     self.truncated = True
                     return
+                if opcode == Opcode.DATA_END:
+                    self._check_data_crc(body, crc, offset)
+                crc = zlib.crc32(body, zlib.crc32(head, crc))
                 if opcode == Opcode.FOOTER:
                     tail = stream.read(len(MCAP_MAGIC))
                     if tail != MCAP_MAGIC:
@@ -208,6 +215,17 @@ class _Scanner:
                     return
                 yield from self._record(opcode, body, offset)
                 offset += _RECORD_HEADER.size + length
+
+    def _check_data_crc(self, body: bytes, crc: int, offset: int) -> None:
+        """The DataEnd record's CRC-32 of every byte before it (the MCAP spec's data
+        section check): what makes a changed byte anywhere in the data (a metadata
+        record has no CRC of its own) corruption, not a log that reads as complete."""
+        if len(body) < 4:
+            raise self._corrupt(offset, "DataEnd record too short")
+        (want,) = struct.unpack_from("<I", body)
+        if want != 0 and want != crc:  # 0: the writer did not compute it
+            raise self._corrupt(offset, "data section CRC mismatch")
+        self.data_crc_checked = want != 0
 
     def _record(
         self, opcode: int, body: bytes, offset: int
