@@ -5,8 +5,8 @@ specification (:class:`hil.rig.specs.Num`): a value that does not parse, is not 
 (``nan``, ``inf``), or is outside its documented range is a click usage error, which
 :class:`hil.cli.common.HilGroup` prints as one line (``hil: error: ...``) with exit code 2,
 before anything is opened or enabled. :data:`CLI_NUMBERS` holds the range of every
-numeric option of every command in :mod:`hil.cli` (docs/cli-ranges.md is generated from it,
-:func:`ranges_markdown`; a test keeps every command's numeric options on this type).
+numeric option of every command in :mod:`hil.cli` (docs/cli.md carries its table,
+:func:`ranges_markdown`; tests keep the two equal and every numeric option on this type).
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ def number(key: str, also: tuple[float, ...] = ()) -> Number:
 
 
 def ranges_markdown() -> str:
-    """The table of :data:`CLI_NUMBERS` (docs/safety.md carries it; a test keeps it)."""
+    """The table of :data:`CLI_NUMBERS` (docs/cli.md carries it; a test keeps it)."""
     rows = ["| option | type | range | meaning |", "|---|---|---|---|"]
     for key, spec in CLI_NUMBERS.items():
         rows.append(f"| `hil {key}` | {spec.kind()} | {spec.bounds()} | {spec.doc} |")

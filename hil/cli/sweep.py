@@ -189,8 +189,8 @@ def sweep(
             shown = "; ".join(outcome.rejected[:3])
             more = f"; and {len(outcome.rejected) - 3} more" if len(outcome.rejected) > 3 else ""
             click.echo(
-                f"hil: note: --resume ran {len(outcome.rejected)} row(s) of {out_path} again, "
-                f"which failed the check against the campaign: {shown}{more}",
+                f"hil: note: --resume: rows of {out_path} failed the check against the "
+                f"campaign and their runs were run again: {shown}{more}",
                 err=True,
             )
         _fail_if_nothing_ran(outcome)

@@ -105,6 +105,7 @@ def kept_rows(
     counts = Counter(i for i in ids if isinstance(i, int) and not isinstance(i, bool))
     kept: dict[int, dict[str, Any]] = {}
     notes: list[str] = []
+    dropped: set[int] = set()
     for row in rows:
         rid = row["run_id"]
         if not isinstance(rid, int) or isinstance(rid, bool):
@@ -113,12 +114,15 @@ def kept_rows(
         if not 0 <= rid < n:
             notes.append(f"run_id {rid}: not one of the campaign's 0..{n - 1}")
             continue
+        if counts[rid] > 1 and rid in dropped:
+            continue  # a duplicate: said once
         problem = _row_problem(campaign, row, counts[rid])
         if problem is None and digests is not None:
             if digests.get(str(rid)) != row_digest(types, row):
                 problem = "its values are not the ones the sweep wrote (row digest)"
         if problem is not None:
             notes.append(f"run_id {rid}: {problem}")
+            dropped.add(rid)
             continue
         kept[rid] = row
     for note in notes:

@@ -223,3 +223,11 @@ def test_help_lists_every_exit_code() -> None:
     listed = text.split("Exit codes:", 1)[1]
     for code in ExitCode:
         assert f" {int(code)} " in f" {listed}", (code, listed)
+
+
+def test_docs_cli_carries_the_ranges_table() -> None:
+    """docs/cli.md's table of the numeric options is :func:`ranges_markdown` (the code's)."""
+    from hil.cli.params import ranges_markdown
+
+    text = (Path(__file__).resolve().parents[3] / "docs" / "cli.md").read_text(encoding="utf-8")
+    assert ranges_markdown() in text

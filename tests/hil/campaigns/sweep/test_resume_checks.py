@@ -139,7 +139,7 @@ def test_cli_resume_note(done: tuple[Campaign, Path, Path], tmp_path: Path) -> N
         cli, ["sweep", str(file), "--out", str(out), "--resume", "--workers", "1"]
     )
     assert res.exit_code == 0, res.output
-    assert "hil: note: --resume ran 1 row(s)" in res.output and "run_id 2: seed" in res.output
+    assert "hil: note: --resume: rows of" in res.output and "run_id 2: seed" in res.output
 
 
 def _with_metadata(full: Path, dst: Path, raw: bytes) -> Path:
