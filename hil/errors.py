@@ -26,6 +26,7 @@ __all__ = [
     "HilError",
     "Interrupted",
     "NoCard",
+    "NotCaught",
     "ProtocolError",
     "ProtocolMismatch",
     "SafetyStop",
@@ -53,6 +54,12 @@ class Interrupted(HilError):
 class NoCard(CardTimeout):
     """No card answered the handshake: nothing was enabled (exit code 4, event
     ``no_card``)."""
+
+
+class NotCaught(HilError):
+    """A ``--start catch`` or ``swing-up`` run reached its duration without the handover
+    to the balancing controller: nothing was balanced (exit code 1, event
+    ``not_caught``)."""
 
 
 class DisableFailed(HilError):

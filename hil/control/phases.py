@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from hil.control.controllers.base import ControlOutput, Measurement
-from hil.control.start import BALANCE
+from hil.control.start import BALANCE, WAITING
+from hil.errors import NotCaught
 
 if TYPE_CHECKING:
     from drivers.base import Card
@@ -124,6 +125,25 @@ class PhasesMixin:
         shutdown disables the drive at once (no braking ramp)."""
         t_s = k * self.period_s if self.lockstep else self.clock() - self._t0
         self._trip(k, t_s, "operator_stop", f"stopped by the operator ({self._operator_stop})")
+
+    def check_handover(self) -> None:
+        """After a run that ended by its duration: a start sequence that never handed
+        over is what stopped it, an event (``not_caught``) and an error, not a success.
+
+        Raises:
+            NotCaught: the pendulum was never caught (exit code 1).
+        """
+        seq = self.start_sequence
+        if seq is None or not seq.active or self.summary.stop_kind is not None:
+            return
+        if seq.phase == WAITING:
+            what = "the pendulum was never raised into the capture window: the drive stayed off"
+        else:
+            what = "the swing-up never brought the pendulum into the capture window"
+        k = self.summary.cycles
+        message = f"{what} for the whole run ({k} cycles); nothing was balanced"
+        self._trip(k, k * self.period_s, "not_caught", message)
+        raise NotCaught(message)
 
     def _status(
         self, k: int, t_s: float, y: tuple[float, ...], u: float, late_us: float

@@ -292,6 +292,7 @@ def run_once(
             register_stop(loop.request_stop)
         try:
             loop.run(opts.duration_s)
+            loop.check_handover()  # a catch never caught is not a success
         except (HilError, KeyboardInterrupt) as err:
             result.error = err if isinstance(err, HilError) else Interrupted(str(err))
         finally:

@@ -8,8 +8,9 @@ from pathlib import Path
 import pytest
 
 from hil.control.start import CaptureWindow, StartSequence
-from hil.errors import ConfigError
+from hil.errors import ConfigError, ExitCode, NotCaught, exit_code_for
 from hil.run.runner import RunOptions, run_once
+from hil.runlog.contents import stop_event
 from hil.runlog.mcap_read import read_run
 
 
@@ -67,9 +68,12 @@ def test_the_angle_limit_applies_only_while_balancing(tmp_path: Path) -> None:
 
     late = ScriptedOperator(pole_raise=PoleRaise(t_start_s=100.0))
     res, log = _run(tmp_path, start="catch", duration_s=2.0, sim_options={"operator": late})
-    assert res.error is None  # type: ignore[attr-defined]
+    # ... and a run that never caught its pendulum says so: an event and exit 1, not 0
+    assert isinstance(res.error, NotCaught)  # type: ignore[attr-defined]
+    assert exit_code_for(res.error) == ExitCode.FAILURE  # type: ignore[attr-defined]
     assert res.summary.drive_at_end == "not_enabled"  # type: ignore[attr-defined]
-    assert [e["kind"] for e in log.topic("/events")] == ["handshake", "phase"]  # type: ignore[attr-defined]
+    assert [e["kind"] for e in log.topic("/events")] == ["handshake", "phase", "not_caught"]  # type: ignore[attr-defined]
+    assert stop_event(log)["kind"] == "not_caught"  # type: ignore[arg-type,index]
     # The rail still applies while waiting: a cart pushed beyond the soft limit trips.
     res, log = _run(
         tmp_path,
