@@ -199,6 +199,9 @@ def sweep(
             click.echo(f"stability map: {written}")
     except HilError as err:
         fail(err)
+    except OSError as err:  # writing the results or the map (a full disk, no permission)
+        where = f"{err.filename}: " if err.filename else ""
+        fail(HilError(f"{where}{err.strerror or err}"), ExitCode.FAILURE)
 
 
 def register(group: click.Group) -> None:

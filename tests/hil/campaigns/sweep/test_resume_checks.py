@@ -307,3 +307,16 @@ def test_fuzz_damaged_file_is_a_config_error_or_checked_rows(
     reference = {r["run_id"]: r for r in pq.read_table(full).to_pylist()}
     for rid, row in kept.items():
         assert row == reference[rid]
+
+
+def test_a_results_file_that_cannot_be_written_is_one_line_exit_1(
+    done: tuple[Campaign, Path, Path],
+) -> None:
+    """An OSError of pyarrow's writer (here: /proc takes no files) was a traceback."""
+    _campaign, file, _full = done
+    res = CliRunner().invoke(
+        cli, ["sweep", str(file), "--out", "/proc/hil-results.parquet", "--workers", "1"]
+    )
+    assert res.exit_code == 1, (res.output, res.exception)
+    assert isinstance(res.exception, SystemExit) and "Traceback" not in res.output
+    assert res.output.strip().splitlines()[-1].startswith("hil: error: ")
