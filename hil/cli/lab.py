@@ -245,7 +245,8 @@ def home(
             click.echo(f"wrote the cart's zero_count to {path}")
 
 
-@click.command()
+# A negative DISTANCE_M ("-0.05") is not an unknown option: click would refuse it as one.
+@click.command(context_settings={"ignore_unknown_options": True})
 @click.argument("distance_m", metavar="DISTANCE_M", type=number("jog DISTANCE_M"))
 @_common
 @click.option(

@@ -96,6 +96,14 @@ def test_the_errors_name_the_option_and_its_range() -> None:
     assert "[0.001, 1000] or 0" in result.output
 
 
+def test_jog_takes_a_negative_distance() -> None:
+    """``hil jog -0.05`` was refused as an unknown option '-0' (exit 2)."""
+    result = _invoke(["jog", "-0.05", "--lockstep"])
+    assert result.exit_code == 0, result.output
+    assert "asked -0.0500 m" in result.output
+    assert_one_line_error(_invoke(["jog", "0.05", "--lockstpe"]))
+
+
 def test_replay_speed_0_still_means_no_waiting() -> None:
     assert Number(CLI_NUMBERS["replay --speed"], also=(0.0,)).convert("0", None, None) == 0.0
 
@@ -163,8 +171,7 @@ def test_fuzz_every_numeric_option(index: int, text: str) -> None:
         if name.startswith("-"):
             args += [name, text]
         else:
-            args += [text]
-        # (a negative DISTANCE_M reads as an unknown option: also one line, exit 2)
+            args += ["--", text]  # an argument: even one that reads like an option
         assert_one_line_error(_invoke(args))
         return
     assert isinstance(value, int | float) and math.isfinite(value)
