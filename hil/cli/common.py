@@ -13,10 +13,22 @@ from hil.cli.params import INITIAL_ANGLE, SEED, Number, number
 from hil.errors import ExitCode, HilError, exit_code_for
 
 
+def printable(text: str) -> str:
+    """``text`` with every control or format character (a NUL, an escape sequence, a
+    line break of its own, a bidi override) written as its ``\\x..``/``\\u....``
+    escape: what a log or a file holds is never sent raw to the terminal."""
+    if text.isprintable():
+        return text
+    return "".join(
+        ch if ch.isprintable() or ch == " " else ch.encode("unicode_escape").decode("ascii")
+        for ch in text
+    )
+
+
 def fail(err: BaseException, code: int | None = None) -> NoReturn:
-    """Print ``hil: error: <first line>`` on stderr and exit with ``code``
-    (default: :func:`hil.errors.exit_code_for`)."""
-    msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+    """Print ``hil: error: <first line>`` on stderr (control characters escaped) and exit
+    with ``code`` (default: :func:`hil.errors.exit_code_for`)."""
+    msg = printable(str(err).splitlines()[0]) if str(err).strip() else type(err).__name__
     click.echo(f"hil: error: {msg}", err=True)
     sys.exit(int(exit_code_for(err) if code is None else code))
 
@@ -96,7 +108,7 @@ class HilGroup(click.Group):
 def usage_error_line(err: click.ClickException) -> str:
     """A click usage error as one line, ``hil: error: ...`` (click's own is three), its
     "did you mean" hint kept and the command's ``--help`` named."""
-    msg = " ".join(err.format_message().split())
+    msg = printable(" ".join(err.format_message().split()))
     ctx = getattr(err, "ctx", None)
     hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
     return f"hil: error: {msg}{hint}"

@@ -24,12 +24,12 @@ from pathlib import Path
 
 import click
 
-from hil.cli.common import errors_to_exit
+from hil.cli.common import errors_to_exit, printable
 from hil.cli.params import number
 from hil.errors import ConfigError, ExitCode
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 
-__all__ = ["export", "info", "plot", "printable", "register", "replay"]
+__all__ = ["export", "info", "plot", "register", "replay"]
 
 log = logging.getLogger(__name__)
 
@@ -40,18 +40,6 @@ def _errors_to_exit() -> AbstractContextManager[None]:
     # RunLogError is a plain HilError (exit 1 in exit_code_for); a file that cannot be
     # read is a usage problem of these commands, hence 2.
     return errors_to_exit({RunLogError: ExitCode.USAGE})
-
-
-def printable(text: str) -> str:
-    """``text`` with every control or format character (a NUL, an escape sequence, a
-    line break of its own, a bidi override) written as its ``\\x..``/``\\u....`` escape:
-    what a log holds is never sent raw to the terminal."""
-    if text.isprintable():
-        return text
-    return "".join(
-        ch if ch.isprintable() or ch == " " else ch.encode("unicode_escape").decode("ascii")
-        for ch in text
-    )
 
 
 def _read(path: Path, what: str | None = None, *, note: bool = True) -> RunLog:
@@ -111,6 +99,11 @@ def info(run: Path, as_json: bool, max_events: int) -> None:
 
 
 # -- replay ------------------------------------------------------------------------------
+
+
+def _echo(text: str) -> None:
+    """A line of output that may hold text from the log: escaped (:func:`printable`)."""
+    click.echo(printable(text))
 
 
 def _g(v: float) -> str:
@@ -228,13 +221,13 @@ def _verify(runlog: RunLog) -> None:
 
     res = verify(runlog)
     if res.ok:
-        click.echo(
+        _echo(
             f"OK: {res.cycles} cycles, every command (u, u_raw, saturated) reproduced bit for "
             f"bit; {res.end}"
         )
         return
     assert res.divergence is not None
-    click.echo(f"DIVERGED after {res.cycles} identical cycles, at {res.divergence.describe()}")
+    _echo(f"DIVERGED after {res.cycles} identical cycles, at {res.divergence.describe()}")
     sys.exit(int(ExitCode.FAILURE))
 
 
@@ -256,25 +249,25 @@ def _counterfactual(
     write_counterfactual(runlog, res, out)
     c = res.comparison
     orig = controller_summary(res.original_controller or {})
-    click.echo(
+    _echo(
         "open-loop counterfactual: the commands below were never applied; the "
         "feedback is the logged run's"
     )
-    click.echo(f"  logged:         {orig}")
-    click.echo(f"  counterfactual: {controller_summary(res.controller)}")
-    click.echo(f"  cycles compared: {c.cycles}")
-    click.echo(f"  RMS u: logged {_g(c.rms_a)}, counterfactual {_g(c.rms_b)} m/s²")
-    click.echo(
+    _echo(f"  logged:         {orig}")
+    _echo(f"  counterfactual: {controller_summary(res.controller)}")
+    _echo(f"  cycles compared: {c.cycles}")
+    _echo(f"  RMS u: logged {_g(c.rms_a)}, counterfactual {_g(c.rms_b)} m/s²")
+    _echo(
         f"  RMS difference {_g(c.rms_difference)} m/s², max |difference| "
         f"{_g(c.max_abs_difference)} m/s² at k={c.max_difference_k}, "
         f"correlation {_g(c.correlation)}"
     )
     if c.identical:
-        click.echo("  the commands are bit-for-bit identical to the logged ones")
+        _echo("  the commands are bit-for-bit identical to the logged ones")
     for s in res.stops:
         what = "would have tripped (carried on, open loop)" if s.continued else "stopped"
-        click.echo(f"  {what} at k={s.k}: {s.kind}: {s.message}")
-    click.echo(f"wrote {out}")
+        _echo(f"  {what} at k={s.k}: {s.kind}: {s.message}")
+    _echo(f"wrote {out}")
 
 
 def _to_bus(
@@ -285,11 +278,11 @@ def _to_bus(
     target = parse_target(uri, channel=channel)
     res = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)
     where = f"{target.interface} channel '{target.channel}'"
-    click.echo(f"sent {res.frames_sent} logged host-to-card frames on {where}")
+    _echo(f"sent {res.frames_sent} logged host-to-card frames on {where}")
     for node in res.shutdown:
-        click.echo(f"end, node {node.node_id}: {node.state()}")
+        _echo(f"end, node {node.node_id}: {node.state()}")
         for line in node.sent():
-            click.echo(f"  sent {line}")
+            _echo(f"  sent {line}")
 
 
 # -- plot --------------------------------------------------------------------------------

@@ -129,3 +129,11 @@ def test_fuzz_info_of_a_mutated_log(
     assert all(ch == "\n" or ch.isprintable() for ch in res.output), repr(res.output)
     if res.exit_code == 2:
         assert len(res.output.strip().splitlines()) == 1
+
+
+def test_an_error_line_never_carries_control_characters(tmp_path: Path) -> None:
+    """The one error line escapes what a file name (or a log) holds."""
+    res = CliRunner().invoke(cli, ["info", str(tmp_path / "a\x1b[2J\x07.mcap")])
+    assert res.exit_code == 2
+    assert "\x1b" not in res.output and "\x07" not in res.output
+    assert "a\\x1b[2J\\x07.mcap" in res.output
