@@ -28,6 +28,7 @@ from hil.runlog.rebuild import (
     estimator_from_log,
     replay_commands,
     rig_from_log,
+    start_from_log,
 )
 from hil.runlog.recording import RUN_METADATA, McapRecorder
 from hil.runlog.verify import same_float
@@ -124,7 +125,9 @@ def counterfactual(
     """Run another controller, open loop, over the logged feedback.
 
     The controller is built by :func:`hil.control.design.build_controller` for the run's rig;
-    the estimator is the run's. Only the feedback cycles the original run accepted are
+    the estimator is the run's, and so are the phases of a ``--start catch`` or
+    ``swing-up`` run (the start sequence's command until the handover, where this
+    controller takes over). Only the feedback cycles the original run accepted are
     used: the replay stops where the safety check of the logged outputs trips.
 
     Raises:
@@ -140,7 +143,12 @@ def counterfactual(
     feedback = runlog.topic("/feedback")
     if not feedback:
         raise RunLogError(f"{runlog.path}: no /feedback messages to replay")
-    cycles, stops = replay_commands(feedback, controller, estimator, rig, open_loop=True)
+    # A run with phases (--start catch, swing-up): the same phases, driven by the logged
+    # feedback; the other controller takes over at the same handover.
+    start = start_from_log(runlog, rig)
+    cycles, stops = replay_commands(
+        feedback, controller, estimator, rig, open_loop=True, start=start
+    )
     original = {
         int(c["k"]): float(c["u"])
         for c in runlog.topic("/command")

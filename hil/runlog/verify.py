@@ -119,7 +119,7 @@ def verify(runlog: RunLog) -> VerifyResult:
     if not feedback or not commands:
         raise RunLogError(f"{runlog.path}: no /feedback and /command messages to verify")
     open_loop = meta.get("mode") == COUNTERFACTUAL_MODE
-    start = None if open_loop else start_from_log(runlog, rig)
+    start = start_from_log(runlog, rig)  # a counterfactual of a phased run has them too
     cycles, stops = replay_commands(
         feedback, controller, estimator, rig, open_loop=open_loop, start=start
     )

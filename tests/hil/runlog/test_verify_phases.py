@@ -72,3 +72,23 @@ def test_verify_still_finds_a_change_before_the_handover(
     bad = verify(read_run(rewrite_run(phase_runs[start], tmp_path / "bad.mcap", bump)))
     assert not bad.ok and bad.divergence is not None
     assert (bad.divergence.k, bad.divergence.field) == (k_bad, "u")
+
+
+@pytest.mark.parametrize("start", ["catch", "swing-up"])
+def test_counterfactual_of_a_phased_run_takes_over_at_the_handover(
+    phase_runs: dict[str, Path], tmp_path: Path, start: str
+) -> None:
+    """``--controller lqr`` over a catch/swing-up log: the same phases, the other
+    controller from the handover on (before, it stopped at k = 0: fallen); its file
+    verifies."""
+    out = tmp_path / "cf.mcap"
+    result = CliRunner().invoke(
+        cli, ["replay", str(phase_runs[start]), "--controller", "lqr", "-o", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    runlog = read_run(phase_runs[start])
+    assert f"cycles compared: {len(runlog.topic('/command'))}" in result.output
+    assert "stopped at" not in result.output
+    res = verify(read_run(out))
+    assert res.ok, res.divergence
+    assert res.cycles == len(runlog.topic("/command"))
