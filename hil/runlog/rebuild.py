@@ -33,6 +33,7 @@ from hil.control.safety import LimitedCommand, SafetyMonitor
 from hil.control.start import START_MODES, StartSequence
 from hil.errors import ConfigError, SafetyStop
 from hil.rig.config import RigConfig, parse_rig
+from hil.rig.specs import Num
 from hil.runlog.contents import run_metadata
 from hil.runlog.mcap_read import RunLog, RunLogError
 
@@ -74,6 +75,13 @@ def rig_from_log(runlog: RunLog) -> RigConfig:
     rig = parse_rig(rig_d["tables"], str(rig_d.get("source") or runlog.path))
     period = meta.get("period_s", rig_d.get("period_s"))
     if isinstance(period, int | float) and float(period) != rig.period_s:
+        # the rig file's own range ([rig] period_s): a damaged value is refused here
+        from hil.rig.schema import spec_at
+
+        spec = spec_at(["rig", "period_s"])
+        problem = spec.problem(period) if isinstance(spec, Num) else None
+        if problem is not None:
+            raise RunLogError(f"{runlog.path}: metadata 'period_s' {problem}")
         rig = replace(rig, period_s=float(period))
     return rig
 

@@ -137,3 +137,56 @@ def test_an_error_line_never_carries_control_characters(tmp_path: Path) -> None:
     assert res.exit_code == 2
     assert "\x1b" not in res.output and "\x07" not in res.output
     assert "a\\x1b[2J\\x07.mcap" in res.output
+
+
+METADATA_VALUES = [
+    "5",
+    '"x"',
+    "null",
+    "[]",
+    "{}",
+    "-1",
+    "1e308",
+    "true",
+    '"\\u0000"',
+    '{"tables": 5}',
+    '{"tables": {}}',
+    '{"type": "lqr"}',
+    '{"kind": "observer"}',
+    "not json",
+]
+
+
+@settings(FUZZ, max_examples=25)
+@given(
+    changes=st.lists(
+        st.tuples(st.integers(0, 100), st.sampled_from(METADATA_VALUES)), min_size=1, max_size=2
+    )
+)
+@example(changes=[(-1, "-1")])  # period_s = -1: a ValueError traceback in replay --verify
+def test_fuzz_run_metadata_of_any_type(
+    real_log: tuple[bytes, RunLog], tmp_path: Path, changes: list[tuple[int, str]]
+) -> None:
+    """A log with valid CRCs whose run metadata holds values of any type (another tool,
+    an older hil): info, replay --verify and export end with 0, 1 or 2, one line."""
+    _, runlog = real_log
+    meta = dict(runlog.metadata["run"])
+    keys = sorted(meta)
+    for index, value in changes:
+        meta["period_s" if index < 0 else keys[index % len(keys)]] = value
+    path = tmp_path / "meta.mcap"
+    with McapRecorder(path) as rec:
+        rec.metadata("run", meta)
+        for topic, msgs in runlog.messages_by_topic.items():
+            for m in msgs:
+                payload = {k: v for k, v in m.items() if k != "log_time_ns"}
+                rec.write(topic, m["log_time_ns"], payload)
+    for args in (
+        ["info", str(path)],
+        ["replay", str(path), "--verify"],
+        ["export", str(path), "--format", "csv", "-o", str(tmp_path / "x.csv")],
+    ):
+        res = CliRunner().invoke(cli, args)
+        assert res.exit_code in (0, 1, 2), (args, res.exit_code, res.output, res.exception)
+        assert res.exception is None or isinstance(res.exception, SystemExit), repr(res.exception)
+        assert "Traceback" not in res.output
