@@ -204,7 +204,7 @@ def _pulse_spec(key: str) -> Num:
 #: checks run by run): those of ``hil run --initial-angle``, ``--eta`` and ``--pulse``.
 RANGES: dict[str, Num] = {
     "initial_angle_rad": OPTION_SPECS["--initial-angle"],
-    "duration_s": OPTION_SPECS["--duration"],
+    "duration_s": OPTION_SPECS["--duration"],  # (the cycles bound above is tighter)
     "controller.eta": OPTION_SPECS["--eta"],
     "disturbance.t_start_s": _pulse_spec("t_start_s"),
     "disturbance.width_s": _pulse_spec("width_s"),

@@ -462,9 +462,9 @@ def parse_campaign(
     eta_mode = base.get("eta_mode")
     if eta_mode is not None and eta_mode not in ("fixed", "adaptive"):
         raise ConfigError(f"{wb}.eta_mode must be 'fixed' or 'adaptive'")
-    duration_s = checks.in_range(
-        checks.number(base, "duration_s", wb, 3.0), "duration_s", f"{wb}.duration_s"
-    )
+    duration_s = checks.number(base, "duration_s", wb, 3.0)
+    if duration_s <= 0:  # the upper bound: MAX_RUN_CYCLES, below (tighter than a day)
+        raise ConfigError(f"{wb}.duration_s must be > 0")
     period_s = float(rig_doc["rig"]["period_s"])
     if duration_s / period_s > checks.MAX_RUN_CYCLES:
         raise ConfigError(
