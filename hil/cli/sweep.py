@@ -18,7 +18,7 @@ from typing import Any
 
 import click
 
-from hil.cli.common import fail
+from hil.cli.common import fail, usage_error_line
 from hil.cli.params import number
 from hil.errors import ExitCode, HilError
 
@@ -218,7 +218,7 @@ def main() -> None:
         click.echo("hil: interrupted", err=True)
         sys.exit(int(ExitCode.INTERRUPTED))
     except click.ClickException as err:
-        err.show()
+        click.echo(usage_error_line(err), err=True)  # one line, as under `hil`
         sys.exit(int(ExitCode.USAGE))
 
 

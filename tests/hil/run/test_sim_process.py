@@ -219,7 +219,9 @@ def _cli() -> click.Group:
 def test_bad_input_is_one_line_and_its_exit_code(
     tmp_path: Path, args: list[str], code: int, needle: str
 ) -> None:
-    res = CliRunner().invoke(_cli(), ["sim", "--log", str(tmp_path / "x.mcap"), *args])
+    from hil.cli.app import cli  # its one-line usage errors (a bad --duration is one)
+
+    res = CliRunner().invoke(cli, ["sim", "--log", str(tmp_path / "x.mcap"), *args])
     assert res.exit_code == code, res.output
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("hil: error: ") and needle in lines[0]
