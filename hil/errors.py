@@ -15,6 +15,7 @@ from drivers.errors import (
 )
 
 __all__ = [
+    "EXIT_CODE_SUMMARY",
     "BackendUnavailable",
     "CardError",
     "CardFault",
@@ -69,7 +70,8 @@ class DisableFailed(HilError):
 
 class NotCaught(SafetyStop):
     """``--start catch``: the run ended without the pendulum ever being raised into the
-    capture window, so the drive was never enabled (exit code 9, event ``not_caught``).
+    capture window, so the drive was never enabled; or ``--start swing-up``: the swing-up
+    never brought it there (exit code 9, event ``not_caught``).
     Its text is the message alone: "the pendulum was not raised into the capture window
     in N s"."""
 
@@ -94,6 +96,22 @@ class ExitCode(IntEnum):
     DISABLE_FAILED = 8  # the drive's disable was not acknowledged at the end (EStop sent)
     NOT_CAUGHT = 9  # --start catch: the pendulum was never raised into the capture window
     INTERRUPTED = 130  # Ctrl-C / SIGTERM
+
+
+#: A few words per exit code, for ``hil --help`` (README's table has the long form).
+EXIT_CODE_SUMMARY: dict[ExitCode, str] = {
+    ExitCode.OK: "ok",
+    ExitCode.FAILURE: "failure",
+    ExitCode.USAGE: "usage/config error",
+    ExitCode.BACKEND_UNAVAILABLE: "backend unavailable",
+    ExitCode.CARD_TIMEOUT: "card timeout",
+    ExitCode.PROTOCOL: "protocol error or mismatch",
+    ExitCode.CARD_FAULT: "card fault",
+    ExitCode.SAFETY_STOP: "safety stop",
+    ExitCode.DISABLE_FAILED: "drive disable not acknowledged (EStop sent)",
+    ExitCode.NOT_CAUGHT: "pendulum never brought into the capture window (--start)",
+    ExitCode.INTERRUPTED: "interrupted",
+}
 
 
 def exit_code_for(err: BaseException) -> ExitCode:

@@ -9,13 +9,26 @@ from typing import Any, NoReturn, TypeVar
 
 import click
 
+from hil.cli.params import INITIAL_ANGLE, SEED, Number, number
 from hil.errors import ExitCode, HilError, exit_code_for
 
 
+def printable(text: str) -> str:
+    """``text`` with every control or format character (a NUL, an escape sequence, a
+    line break of its own, a bidi override) written as its ``\\x..``/``\\u....``
+    escape: what a log or a file holds is never sent raw to the terminal."""
+    if text.isprintable():
+        return text
+    return "".join(
+        ch if ch.isprintable() or ch == " " else ch.encode("unicode_escape").decode("ascii")
+        for ch in text
+    )
+
+
 def fail(err: BaseException, code: int | None = None) -> NoReturn:
-    """Print ``hil: error: <first line>`` on stderr and exit with ``code``
-    (default: :func:`hil.errors.exit_code_for`)."""
-    msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+    """Print ``hil: error: <first line>`` on stderr (control characters escaped) and exit
+    with ``code`` (default: :func:`hil.errors.exit_code_for`)."""
+    msg = printable(str(err).splitlines()[0]) if str(err).strip() else type(err).__name__
     click.echo(f"hil: error: {msg}", err=True)
     sys.exit(int(exit_code_for(err) if code is None else code))
 
@@ -95,7 +108,7 @@ class HilGroup(click.Group):
 def usage_error_line(err: click.ClickException) -> str:
     """A click usage error as one line, ``hil: error: ...`` (click's own is three), its
     "did you mean" hint kept and the command's ``--help`` named."""
-    msg = " ".join(err.format_message().split())
+    msg = printable(" ".join(err.format_message().split()))
     ctx = getattr(err, "ctx", None)
     hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
     return f"hil: error: {msg}{hint}"
@@ -125,7 +138,7 @@ initial_angle_option: Callable[[F], F] = click.option(
     "initial_angle_rad",
     default=0.05,
     show_default=True,
-    type=float,
+    type=Number(INITIAL_ANGLE),
     help="Simulated rig: initial angle of the pendulum (rad from upright, -pi..pi).",
 )
 
@@ -134,7 +147,7 @@ seed_option: Callable[[F], F] = click.option(
     "--seed",
     default=0,
     show_default=True,
-    type=int,
+    type=Number(SEED),
     help="Simulated rig: encoder-noise seed (0..2**32-1).",
 )
 
@@ -146,7 +159,7 @@ def duration_option(default: float | None, help_text: str) -> Callable[[F], F]:
         "duration_s",
         default=default,
         show_default=default is not None,
-        type=float,
+        type=number("run --duration"),
         help=help_text,
     )
 
@@ -165,7 +178,7 @@ _foxglove_clients: Callable[[F], F] = click.option(
     "foxglove_clients",
     default=4,
     show_default=True,
-    type=click.IntRange(1, 64),
+    type=number("run --foxglove-clients"),
     help="--foxglove: clients served at once; more are refused (HTTP 503), so that "
     "serving them never takes the loop's CPU.",
 )

@@ -18,6 +18,7 @@ from typing import Any
 import click
 
 from hil.cli.common import errors_to_exit, rig_option, seed_option, set_option
+from hil.cli.params import number
 from hil.cli.sim import firmware_option
 
 __all__ = ["identify", "register"]
@@ -113,7 +114,7 @@ def _print_report(report: Any, design: dict[str, Any] | None) -> None:
     "swing_s",
     default=10.0,
     show_default=True,
-    type=click.FloatRange(2.0, 120.0),
+    type=number("identify --swing-duration"),
     help="How long the free swing is recorded, s.",
 )
 @click.option(
@@ -121,7 +122,7 @@ def _print_report(report: Any, design: dict[str, Any] | None) -> None:
     "wait_s",
     default=120.0,
     show_default=True,
-    type=click.FloatRange(1.0, 600.0),
+    type=number("identify --wait"),
     help="How long to wait for the pendulum to be swung, s.",
 )
 @click.option(
@@ -129,7 +130,7 @@ def _print_report(report: Any, design: dict[str, Any] | None) -> None:
     "excite_s",
     default=16.0,
     show_default=True,
-    type=click.FloatRange(4.0, 120.0),
+    type=number("identify --excitation-duration"),
     help="How long the chirp lasts, s.",
 )
 @click.option(
@@ -137,14 +138,14 @@ def _print_report(report: Any, design: dict[str, Any] | None) -> None:
     "travel_m",
     default=0.03,
     show_default=True,
-    type=click.FloatRange(0.005, 0.2),
+    type=number("identify --travel"),
     help="The excitation's travel about the cart's rest, ± m (within the soft limit).",
 )
 @click.option(
     "--accel",
     "accel_mps2",
     default=None,
-    type=click.FloatRange(0.1, 50.0),
+    type=number("identify --accel"),
     help="The excitation's acceleration, m/s^2 [default: 0.3 x [safety] u_max_mps2].",
 )
 @click.option(

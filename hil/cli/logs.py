@@ -24,8 +24,9 @@ from pathlib import Path
 
 import click
 
-from hil.cli.common import errors_to_exit
+from hil.cli.common import errors_to_exit, printable
 from hil.cli.controller import controller_option
+from hil.cli.params import number
 from hil.errors import ConfigError, ExitCode
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 
@@ -73,7 +74,7 @@ def _read(path: Path, what: str | None = None, *, note: bool = True) -> RunLog:
     "--max-events",
     default=20,
     show_default=True,
-    type=int,
+    type=number("info --max-events"),
     help="Events listed in the text output.",
 )
 def info(run: Path, as_json: bool, max_events: int) -> None:
@@ -95,10 +96,15 @@ def info(run: Path, as_json: bool, max_events: int) -> None:
             click.echo(json.dumps(d, indent=2, default=str))
             return
         for line in lines:
-            click.echo(line)
+            click.echo(printable(line))
 
 
 # -- replay ------------------------------------------------------------------------------
+
+
+def _echo(text: str) -> None:
+    """A line of output that may hold text from the log: escaped (:func:`printable`)."""
+    click.echo(printable(text))
 
 
 def _g(v: float) -> str:
@@ -118,7 +124,9 @@ def _g(v: float) -> str:
     "Open-loop counterfactual: this controller (a name, FILE.py:Class or "
     "package.module:Class) over the logged feedback.",
 )
-@click.option("--eta", type=float, default=None, help="Counterfactual PIDNNC: fixed eta.")
+@click.option(
+    "--eta", type=number("replay --eta"), default=None, help="Counterfactual PIDNNC: fixed eta."
+)
 @click.option(
     "--eta-mode",
     type=click.Choice(["fixed", "adaptive"]),
@@ -159,8 +167,8 @@ def _g(v: float) -> str:
     "--speed",
     default=1.0,
     show_default=True,
-    type=float,
-    help="--to: time scale of the frame timing (0: no waiting).",
+    type=number("replay --speed", also=(0.0,)),
+    help="--to: time scale of the frame timing, 0.001..1000 (0: no waiting).",
 )
 @click.option(
     "--cycle-timing",
@@ -213,13 +221,13 @@ def _verify(runlog: RunLog) -> None:
 
     res = verify(runlog)
     if res.ok:
-        click.echo(
+        _echo(
             f"OK: {res.cycles} cycles, every command (u, u_raw, saturated) reproduced bit for "
             f"bit; {res.end}"
         )
         return
     assert res.divergence is not None
-    click.echo(f"DIVERGED after {res.cycles} identical cycles, at {res.divergence.describe()}")
+    _echo(f"DIVERGED after {res.cycles} identical cycles, at {res.divergence.describe()}")
     sys.exit(int(ExitCode.FAILURE))
 
 
@@ -241,25 +249,25 @@ def _counterfactual(
     write_counterfactual(runlog, res, out)
     c = res.comparison
     orig = controller_summary(res.original_controller or {})
-    click.echo(
+    _echo(
         "open-loop counterfactual: the commands below were never applied; the "
         "feedback is the logged run's"
     )
-    click.echo(f"  logged:         {orig}")
-    click.echo(f"  counterfactual: {controller_summary(res.controller)}")
-    click.echo(f"  cycles compared: {c.cycles}")
-    click.echo(f"  RMS u: logged {_g(c.rms_a)}, counterfactual {_g(c.rms_b)} m/s²")
-    click.echo(
+    _echo(f"  logged:         {orig}")
+    _echo(f"  counterfactual: {controller_summary(res.controller)}")
+    _echo(f"  cycles compared: {c.cycles}")
+    _echo(f"  RMS u: logged {_g(c.rms_a)}, counterfactual {_g(c.rms_b)} m/s²")
+    _echo(
         f"  RMS difference {_g(c.rms_difference)} m/s², max |difference| "
         f"{_g(c.max_abs_difference)} m/s² at k={c.max_difference_k}, "
         f"correlation {_g(c.correlation)}"
     )
     if c.identical:
-        click.echo("  the commands are bit-for-bit identical to the logged ones")
+        _echo("  the commands are bit-for-bit identical to the logged ones")
     for s in res.stops:
         what = "would have tripped (carried on, open loop)" if s.continued else "stopped"
-        click.echo(f"  {what} at k={s.k}: {s.kind}: {s.message}")
-    click.echo(f"wrote {out}")
+        _echo(f"  {what} at k={s.k}: {s.kind}: {s.message}")
+    _echo(f"wrote {out}")
 
 
 def _to_bus(
@@ -270,11 +278,11 @@ def _to_bus(
     target = parse_target(uri, channel=channel)
     res = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)
     where = f"{target.interface} channel '{target.channel}'"
-    click.echo(f"sent {res.frames_sent} logged host-to-card frames on {where}")
+    _echo(f"sent {res.frames_sent} logged host-to-card frames on {where}")
     for node in res.shutdown:
-        click.echo(f"end, node {node.node_id}: {node.state()}")
+        _echo(f"end, node {node.node_id}: {node.state()}")
         for line in node.sent():
-            click.echo(f"  sent {line}")
+            _echo(f"  sent {line}")
 
 
 # -- plot --------------------------------------------------------------------------------
@@ -298,8 +306,12 @@ def _to_bus(
     help="Figure file (.png, .pdf, .svg) [default: RUN.png].",
 )
 @click.option("--title", default=None, help="Figure title [default: names the run].")
-@click.option("--from", "t_from_s", type=float, default=None, help="Start of the window, s.")
-@click.option("--to", "t_to_s", type=float, default=None, help="End of the window, s.")
+@click.option(
+    "--from", "t_from_s", type=number("plot --from"), default=None, help="Start of the window, s."
+)
+@click.option(
+    "--to", "t_to_s", type=number("plot --to"), default=None, help="End of the window, s."
+)
 @click.option(
     "--signals",
     default=None,

@@ -18,7 +18,8 @@ from typing import Any
 
 import click
 
-from hil.cli.common import fail
+from hil.cli.common import fail, usage_error_line
+from hil.cli.params import number
 from hil.errors import ExitCode, HilError
 
 __all__ = ["main", "register", "sweep"]
@@ -57,6 +58,18 @@ def _print_summary(campaign: Any, outcome: Any, n_bins: int) -> None:
     )
 
 
+def _fail_if_nothing_ran(outcome: Any) -> None:
+    """Exit 1 when every run of the campaign failed to run (``stop_kind`` ``error:*``: a
+    value the rig or the simulation refused): nothing was measured."""
+    kinds = outcome.table.column("stop_kind").to_pylist()
+    if kinds and all(isinstance(k, str) and k.startswith("error:") for k in kinds):
+        first = outcome.table.column("error").to_pylist()[0]
+        fail(
+            HilError(f"all {len(kinds)} runs failed, nothing was measured; the first: {first}"),
+            ExitCode.FAILURE,
+        )
+
+
 def _worker_log_level() -> int:
     # Trips are expected outcomes of a campaign: keep the workers' warnings about them
     # quiet unless -v asked for more.
@@ -81,13 +94,13 @@ def _worker_log_level() -> int:
 )
 @click.option(
     "--workers",
-    type=click.IntRange(min=1),
+    type=number("sweep --workers"),
     default=None,
     help="Local worker processes [default: all cores]; 1 runs in this process.",
 )
 @click.option(
     "--batch-size",
-    type=click.IntRange(min=1),
+    type=number("sweep --batch-size"),
     default=None,
     help="Runs per task [default: the campaign's batch_size].",
 )
@@ -105,7 +118,7 @@ def _worker_log_level() -> int:
 )
 @click.option(
     "--bins",
-    type=click.IntRange(min=1),
+    type=number("sweep --bins"),
     default=5,
     show_default=True,
     help="Bins of continuous parameters in the summary (and the map: 8).",
@@ -172,11 +185,23 @@ def sweep(
                 )
                 sys.exit(int(ExitCode.INTERRUPTED))
         _print_summary(campaign, outcome, bins)
+        if outcome.rejected:
+            shown = "; ".join(outcome.rejected[:3])
+            more = f"; and {len(outcome.rejected) - 3} more" if len(outcome.rejected) > 3 else ""
+            click.echo(
+                f"hil: note: --resume: rows of {out_path} failed the check against the "
+                f"campaign and their runs were run again: {shown}{more}",
+                err=True,
+            )
+        _fail_if_nothing_ran(outcome)
         if plot is not None:
             written = plot_stability_map(campaign, outcome.table, plot, x=plot_x, y=plot_y)
             click.echo(f"stability map: {written}")
     except HilError as err:
         fail(err)
+    except OSError as err:  # writing the results or the map (a full disk, no permission)
+        where = f"{err.filename}: " if err.filename else ""
+        fail(HilError(f"{where}{err.strerror or err}"), ExitCode.FAILURE)
 
 
 def register(group: click.Group) -> None:
@@ -193,7 +218,7 @@ def main() -> None:
         click.echo("hil: interrupted", err=True)
         sys.exit(int(ExitCode.INTERRUPTED))
     except click.ClickException as err:
-        err.show()
+        click.echo(usage_error_line(err), err=True)  # one line, as under `hil`
         sys.exit(int(ExitCode.USAGE))
 
 

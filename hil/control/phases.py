@@ -129,11 +129,13 @@ class PhasesMixin:
             NotCaught: the pendulum never came into the capture window.
         """
         seq = self.start_sequence
-        if seq is not None and seq.phase == WAITING:
+        if seq is not None and seq.active:
             waited_s = self.summary.cycles * self.period_s
-            raise NotCaught(
-                f"the pendulum was not raised into the capture window in {waited_s:.0f} s"
-            )
+            if seq.phase == WAITING:
+                what = "the pendulum was not raised into the capture window"
+            else:
+                what = "the swing-up did not bring the pendulum into the capture window"
+            raise NotCaught(f"{what} in {waited_s:.0f} s")
 
     def _stop_for_the_operator(self, k: int) -> None:
         """The stop key was pressed: the run ends here, cleanly (no error), and the

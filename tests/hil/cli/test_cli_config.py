@@ -118,7 +118,7 @@ def test_sim_checks_like_run(tmp_path: Path, args: list[str], needle: str) -> No
         (["nope"], ["No such command 'nope'"]),
         # a controller is a name, FILE.py:Class or module:Class (docs/controllers.md)
         (["run", "--controller", "pid"], ["--controller", "did you mean 'pidnnc'", "lqr"]),
-        (["run", "--duration", "abc"], ["'--duration'", "'abc' is not a valid float"]),
+        (["run", "--duration", "abc"], ["--duration must be a number, got 'abc'"]),
         (["sim", "--transport", "pty0"], ["'--transport'"]),
     ],
 )
