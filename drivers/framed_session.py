@@ -293,7 +293,7 @@ class FramedSession(Card):
                 f"watchdog timeout {timeout_s!r} s outside "
                 f"{WATCHDOG_TIMEOUT_MIN_MS / 1000}..{WATCHDOG_TIMEOUT_MAX_MS / 1000} s"
             )
-        self._request(SetWatchdog(timeout_ms), f"SetWatchdog({timeout_ms} ms)")
+        self._request(SetWatchdog(timeout_ms), f"SetWatchdog({timeout_ms} ms)", detail=0)
 
     def enable(self, axis_mask: int = 0x1) -> None:
         """Enable the drives of the axes in ``axis_mask``, waiting for the Ack.
@@ -306,7 +306,7 @@ class FramedSession(Card):
         mask = check_mask(axis_mask)
         # Before sending: a lost Ack leaves the drive possibly enabled.
         self._maybe_enabled_mask |= mask
-        self._request(AxisEnable(mask, 1), f"enable(axis_mask=0x{mask:X})")
+        self._request(AxisEnable(mask, 1), f"enable(axis_mask=0x{mask:X})", detail=mask)
 
     def disable(self, axis_mask: int = AXIS_MASK_ALL, *, timeout_s: float | None = None) -> None:
         """Disable the drives of the axes in ``axis_mask``, waiting up to ``timeout_s``
@@ -317,7 +317,9 @@ class FramedSession(Card):
             CardTimeout: no Ack. CardError: refused.
         """
         mask = check_mask(axis_mask)
-        self._request(AxisEnable(mask, 0), f"disable(axis_mask=0x{mask:X})", timeout_s=timeout_s)
+        self._request(
+            AxisEnable(mask, 0), f"disable(axis_mask=0x{mask:X})", detail=mask, timeout_s=timeout_s
+        )
         self._maybe_enabled_mask &= ~mask
 
     def estop(self, reason: int = 0, *, timeout_s: float | None = None) -> None:
@@ -329,7 +331,13 @@ class FramedSession(Card):
             ProtocolError: reason outside 0..255.
             CardTimeout: the card did not acknowledge. CardError: refused.
         """
-        self._request(EStop(reason), f"estop(reason={reason})", force=True, timeout_s=timeout_s)
+        self._request(
+            EStop(reason),
+            f"estop(reason={reason})",
+            detail=AXIS_MASK_ALL,
+            force=True,
+            timeout_s=timeout_s,
+        )
         self._maybe_enabled_mask = 0
 
     def clear_fault(self, axis_mask: int = AXIS_MASK_ALL) -> None:
@@ -341,7 +349,7 @@ class FramedSession(Card):
                 the message names the axes still faulted).
         """
         mask = check_mask(axis_mask)
-        self._request(ClearFault(mask), f"clear_fault(axis_mask=0x{mask:X})")
+        self._request(ClearFault(mask), f"clear_fault(axis_mask=0x{mask:X})", detail=mask)
 
     def heartbeat(self) -> None:
         """Send a HostHeartbeat (the counter increments and wraps at 256)."""
@@ -477,12 +485,22 @@ class FramedSession(Card):
         )
 
     def _request(
-        self, msg: Message, what: str, *, force: bool = False, timeout_s: float | None = None
+        self,
+        msg: Message,
+        what: str,
+        *,
+        detail: int,
+        force: bool = False,
+        timeout_s: float | None = None,
     ) -> Ack:
-        """Send a request and wait up to ``timeout_s`` (None: ``ack_timeout_s``) for its Ack.
+        """Send a request and wait up to ``timeout_s`` (None: ``ack_timeout_s``) for its Ack,
+        whose ``detail`` must be ``detail`` when it is OK (PROTOCOL.md §6.3-6.6: the mask
+        applied; 0 for SetWatchdog).
 
         Raises:
             CardTimeout: no Ack. CardFault: FAULT_ACTIVE. CardError: other refusals.
+            ProtocolError: an OK Ack for another mask than the one asked for (an enable
+                Acked for no axis has not been done as asked).
         """
         function = msg.MESSAGE_ID
         self._transmit_msg(msg, force=force)
@@ -493,6 +511,11 @@ class FramedSession(Card):
         )
         assert isinstance(ack, Ack)
         if ack.result is AckResult.OK:
+            if ack.detail != detail:
+                raise ProtocolError(
+                    f"card node {self._node_id} acknowledged {what} for axes 0x{ack.detail:X}, "
+                    f"not 0x{detail:X} (PROTOCOL.md §6.3): the request was not done as asked"
+                )
             return ack
         text = (
             f"card node {self._node_id} refused {what}: {ack.result.name} "

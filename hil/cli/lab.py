@@ -1,5 +1,8 @@
 """The lab workflow's commands: ``hil zero``, ``hil home``, ``hil jog`` (docs/lab.md).
 
+Each stops on Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or Ctrl-Z with the drive disabled and the
+reason logged, exit 130 (:mod:`hil.cli.stop_signals`).
+
 :func:`register` adds them to the ``hil`` group (:mod:`hil.cli.app`). Each prints what it
 measured with units, errors are one line (``hil: error: ...``) with the exit codes of
 :class:`hil.errors.ExitCode`; ``--write`` puts the calibration into the rig file, keeping
@@ -16,6 +19,7 @@ import click
 
 from hil.cli.common import errors_to_exit, rig_option, seed_option, set_option
 from hil.cli.sim import firmware_option
+from hil.cli.stop_signals import StopSignals
 from hil.errors import ExitCode
 
 __all__ = ["config", "flatten", "home", "jog", "register", "zero"]
@@ -108,7 +112,7 @@ def zero(
     from hil.rig.rig_edit import rig_file_path, write_zero_counts
     from hil.run.zero import measure_zero
 
-    with errors_to_exit():
+    with errors_to_exit(), StopSignals():
         path = rig_file_path(rig_name) if write else None
         rig = _rig(rig_name, assignments)
         result = measure_zero(
@@ -197,7 +201,7 @@ def home(
     from hil.rig.rig_edit import rig_file_path, write_zero_counts
     from hil.run.homing import home as run_home
 
-    with errors_to_exit():
+    with errors_to_exit(), StopSignals():
         path = rig_file_path(rig_name) if write else None
         rig = _rig(rig_name, assignments)
         what = f"hil home moves the cart to both limit switches at {speed_mps:g} m/s"
@@ -277,7 +281,7 @@ def jog(
     from hil.cli.operator import confirm_motion
     from hil.run.homing import jog as run_jog
 
-    with errors_to_exit():
+    with errors_to_exit(), StopSignals():
         rig = _rig(rig_name, assignments)
         what = f"hil jog moves the cart {distance_m:+.4f} m"
         result = run_jog(

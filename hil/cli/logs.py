@@ -265,10 +265,13 @@ def _counterfactual(
 def _to_bus(
     runlog: RunLog, uri: str, channel: str, speed: float, force: bool, cycle_timing: bool
 ) -> None:
+    from hil.cli.stop_signals import StopSignals
     from hil.runlog.bus_replay import parse_target, replay_to_bus
 
     target = parse_target(uri, channel=channel)
-    res = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)
+    # Every stop signal as Ctrl-C, each one (a second one skips the waits of the end).
+    with StopSignals(raise_every=True):
+        res = replay_to_bus(runlog, target, force=force, speed=speed, cycle_timing=cycle_timing)
     where = f"{target.interface} channel '{target.channel}'"
     click.echo(f"sent {res.frames_sent} logged host-to-card frames on {where}")
     for node in res.shutdown:

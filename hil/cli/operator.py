@@ -9,7 +9,11 @@ the stop key, and the run with its live display.
   asks the loop to stop at once (``ControlLoop.request_stop(..., operator=True)``): the
   drive is disabled, the run ends cleanly with an ``operator_stop`` event, exit 0.
 * :func:`run_with_display`: ``hil run``'s body: the two above, the live display
-  (:class:`hil.cli.ui.LiveStatus`), Ctrl-C / SIGTERM, the summary and the exit code.
+  (:class:`hil.cli.ui.LiveStatus`), the stop signals (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT,
+  Ctrl-Z: :mod:`hil.cli.stop_signals`), the summary and the exit code.
+
+A stop signal, Ctrl-C or the end of input while a question waits for its answer ends the
+command at once, nothing enabled (:class:`QuestionInterrupted`, exit 130).
 """
 
 from __future__ import annotations
@@ -17,21 +21,21 @@ from __future__ import annotations
 import contextlib
 import os
 import select
-import signal
 import sys
 import threading
-from collections.abc import Callable, Iterator, Sequence
-from types import FrameType
+from collections.abc import Callable, Sequence
 from typing import IO, Any
 
 import click
 
 from hil.cli.common import fail
-from hil.errors import ConfigError, HilError
+from hil.cli.stop_signals import StopSignals
+from hil.errors import ConfigError, HilError, Interrupted
 
 __all__ = [
     "STOP_KEYS",
     "NotConfirmed",
+    "QuestionInterrupted",
     "StopKeys",
     "confirm_enable",
     "confirm_motion",
@@ -42,6 +46,31 @@ __all__ = [
 
 class NotConfirmed(HilError):
     """The person at the rig answered no: nothing was enabled (exit code 1)."""
+
+
+class QuestionInterrupted(Interrupted):
+    """Ctrl-C, a stop signal or the end of input came while a question waited for its
+    answer: nothing was enabled (exit code 130)."""
+
+
+def _ask(question: str) -> bool:
+    """``click.confirm(question)``, default no; an interrupted question raises.
+
+    Raises:
+        QuestionInterrupted: Ctrl-C, a stop signal (:class:`hil.cli.stop_signals.StopSignals`
+            raises KeyboardInterrupt inside a question) or end of input.
+    """
+    try:
+        return click.confirm(question, default=False)
+    except click.exceptions.Abort as err:
+        cause = err.__context__  # click raises Abort "from None"; what it caught is here
+        if isinstance(cause, EOFError):
+            why = "end of input"
+        else:
+            why = str(cause) if isinstance(cause, KeyboardInterrupt) and str(cause) else "Ctrl-C"
+        raise QuestionInterrupted(
+            f"{why} at the question: not started, nothing was enabled"
+        ) from None
 
 
 #: The keys that stop a run from its live display.
@@ -96,6 +125,7 @@ def confirm_enable(
     Raises:
         ConfigError: stdin is not a terminal and ``--yes`` was not given (exit 2).
         NotConfirmed: the person said no (exit 1).
+        QuestionInterrupted: Ctrl-C, a stop signal or end of input at the question (130).
     """
     from hil.rig.backends import is_simulated
 
@@ -113,7 +143,7 @@ def confirm_enable(
             "refusing to enable a real drive without confirmation: stdin is not a terminal "
             "(pass --yes to skip the question)"
         )
-    if not click.confirm("Enable the drive?", default=False):
+    if not _ask("Enable the drive?"):
         raise NotConfirmed("not started: the answer was no, nothing was enabled")
 
 
@@ -163,7 +193,10 @@ class StopKeys:
         if self._saved is not None:
             import termios
 
-            termios.tcsetattr(self._stream.fileno(), termios.TCSADRAIN, self._saved)
+            try:
+                termios.tcsetattr(self._stream.fileno(), termios.TCSADRAIN, self._saved)
+            except (termios.error, OSError, ValueError):
+                pass  # the terminal hung up (SIGHUP): nothing left to restore
             self._saved = None
 
     def __enter__(self) -> StopKeys:
@@ -175,7 +208,13 @@ class StopKeys:
             ready, _, _ = select.select([fd], [], [], 0.05)
             if not ready:
                 continue
-            key = os.read(fd, 1).decode(errors="replace")
+            try:
+                data = os.read(fd, 1)
+            except OSError:
+                return
+            if not data:
+                return  # end of input: the terminal hung up
+            key = data.decode(errors="replace")
             if key in STOP_KEYS:
                 self.pressed = "space" if key == " " else "q"
                 self._stop(f"key {self.pressed!r} pressed")
@@ -185,14 +224,18 @@ class StopKeys:
         self.pause()
 
 
-def _confirm(status: Any, keys: StopKeys | None, opts: Any, rig: Any, yes: bool) -> None:
-    """The question, with the live display and the stop keys out of its way."""
+def _confirm(
+    status: Any, keys: StopKeys | None, opts: Any, rig: Any, yes: bool, signals: StopSignals
+) -> None:
+    """The question, with the live display and the stop keys out of its way; a stop
+    signal while it waits ends it at once."""
     if status is not None:
         status.stop()
     if keys is not None:
         keys.pause()
     try:
-        confirm_enable(opts, rig, yes=yes)
+        with signals.raising():
+            confirm_enable(opts, rig, yes=yes)
     finally:
         if keys is not None:
             keys.resume()
@@ -202,7 +245,7 @@ def _confirm(status: Any, keys: StopKeys | None, opts: Any, rig: Any, yes: bool)
 
 def _unconfirmed(err: BaseException | None) -> bool:
     """A run that ended at the question (no summary of zeros for it)."""
-    return isinstance(err, NotConfirmed) or (
+    return isinstance(err, NotConfirmed | QuestionInterrupted) or (
         isinstance(err, ConfigError) and "without confirmation" in str(err)
     )
 
@@ -216,6 +259,7 @@ def confirm_motion(
     Raises:
         ConfigError: stdin is not a terminal and ``--yes`` was not given (exit 2).
         NotConfirmed: the person said no (exit 1).
+        QuestionInterrupted: Ctrl-C, a stop signal or end of input at the question (130).
     """
     from hil.rig.backends import is_simulated
 
@@ -237,26 +281,8 @@ def confirm_motion(
             "refusing to move a real cart without confirmation: stdin is not a terminal "
             "(pass --yes to skip the question)"
         )
-    if not click.confirm("Move the cart?", default=False):
+    if not _ask("Move the cart?"):
         raise NotConfirmed("not started: the answer was no, nothing was enabled")
-
-
-@contextlib.contextmanager
-def _signals(stopper: list[Callable[..., None]]) -> Iterator[None]:
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        name = signal.Signals(signum).name
-        if stopper:
-            stopper[0](name)
-        else:
-            raise KeyboardInterrupt(name)
-
-    old_int = signal.signal(signal.SIGINT, on_signal)
-    old_term = signal.signal(signal.SIGTERM, on_signal)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
 
 
 def _may_be_terminal() -> bool:
@@ -292,21 +318,26 @@ def run_with_display(
             status = LiveStatus(console, opts)
     show_live = status is not None
     stopper: list[Callable[..., None]] = []
+    signals = StopSignals()
+
+    def register_stop(stop: Callable[..., None]) -> None:
+        stopper.append(stop)
+        signals.add_stopper(stop)
 
     def key_stop(reason: str) -> None:
         if stopper:
             stopper[0](reason, operator=True)
 
     keys = StopKeys(key_stop) if show_live else None
-    with _signals(stopper), keys if keys is not None else contextlib.nullcontext():
+    with signals, keys if keys is not None else contextlib.nullcontext():
         if status is not None:
             status.start()
         try:
             result = run_once(
                 opts,
                 on_status=status.update if status is not None else None,
-                register_stop=stopper.append,
-                confirm=lambda rig: _confirm(status, keys, opts, rig, yes),
+                register_stop=register_stop,
+                confirm=lambda rig: _confirm(status, keys, opts, rig, yes, signals),
                 sinks=sinks,
             )
         finally:

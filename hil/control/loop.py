@@ -43,7 +43,7 @@ from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, measurement
-from hil.control.estimator import StateEstimator, estimator_for_rig, sample_periods
+from hil.control.estimator import StateEstimator, estimator_for_rig
 
 # The /events kinds live in a module without imports (the run log uses them); re-exported.
 from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
@@ -294,7 +294,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         t_s = k * self.period_s
         if isinstance(err, SafetyStop):
             self._trip(k, t_s, err.kind, err.message)
-            if err.kind in CONTROLLED_STOP_KINDS:
+            if err.kind in CONTROLLED_STOP_KINDS and self._drive_on:
                 self._controlled_stop(self._next_k)
         elif isinstance(err, NoCard):
             self._trip(k, t_s, "no_card", str(err))
@@ -400,7 +400,6 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         sq_sum = self._sq_sum = [0.0] * (n_out - 1)
         lockstep = self.lockstep
         slot = 0
-        prev_card_t: float | None = None  # card time of the last valid sample
         seq = self.start_sequence
         self._balance_cycles = 0
         # The objects' methods of every cycle, looked up once (none of them changes
@@ -409,6 +408,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         read_feedback = card.read_feedback
         command = card.command
         check_feedback = self.safety.check_feedback
+        card_periods = self.safety.card_periods
         limit = self.safety.limit
         estimate = self.estimator.update
         est = self.estimator  # (None: it needs no model, and so not the command either)
@@ -451,11 +451,6 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
                 summary.cycles = k + 1
                 slot = self._end_cycle(k, t_s, log_ns, slot)
                 continue
-            # Periods since the previous valid sample, by the card's clock: a host stall
-            # or a missed set shows there, not in the cycle count.
-            periods = sample_periods(fb.card_time_s, prev_card_t, period, missed_run + 1)
-            prev_card_t = fb.card_time_s
-            missed_run = 0
             t_fb = clock()
             y = fb.y[:n_out]
             # Feedback to command first, the log after: /feedback and /controller are
@@ -463,13 +458,18 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
             # encoding is not part of the cycle's latency. Same messages, same order.
             out = None
             try:
+                # Periods since the previous valid sample, by the card's clock (checked):
+                # a host stall or a missed set shows there, not in the cycle count.
+                periods = card_periods(fb, wake, missed_run + 1)
+                missed_run = 0
                 check_feedback(fb, periods)
                 y_arr = as_array(y, f64)
                 meas = measurement(k, t_s, y_arr, estimate(y_arr, periods))
                 out = step(meas) if seq is None else self._control(meas, periods)
                 lim = limit(out.u)
                 peer_s = card.peer_time_s
-                command(k, lim.u)
+                if self._drive_on:  # a drive that is off gets no Command (its watchdog)
+                    command(k, lim.u)
                 if command_applied is not None:
                     command_applied(lim.u)
                 u_held = lim.u
@@ -531,8 +531,10 @@ class ControlLoop(PhasesMixin, ShutdownMixin):
         return n_cycles
 
     def _hold(self, k: int, t_s: float, u: float, in_a_row: int) -> None:
-        """A cycle without feedback: send the previous command again, count and log it."""
-        self.card.command(k, u)
+        """A cycle without feedback: send the previous command again (the drive on), count
+        and log it."""
+        if self._drive_on:
+            self.card.command(k, u)
         n = self.summary.missed_feedback
         if n == 1 or n % MISSED_EVENT_EVERY == 0:
             self._event(

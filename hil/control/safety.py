@@ -13,6 +13,11 @@ Trips (kind → exception → exit code):
   tolerated: the last command is held and the miss counted
 * ``card_rebooted``: the card's boot counter changed → CardFault (6)
 * ``drive_lost``: the card reports the drive disabled without a fault → CardFault (6)
+* ``drive_unexpected``: the card reports a drive enabled that the host has not enabled
+  (every cycle, in every phase: while ``--start catch`` waits, in ``hil zero``) → CardFault (6)
+* ``card_clock``: the card's clock stepped back, stood still or jumped further than the
+  host's own clock moved between the two Syncs (:meth:`SafetyMonitor.card_periods`)
+  → :class:`hil.errors.ProtocolError` (5)
 * ``encoder_glitch``: an output jumped further between two samples than the rig can
   move in the card's time between them (``max_step_m`` / ``max_step_rad`` a period)
   → SafetyStop (7)
@@ -43,10 +48,16 @@ from typing import Final
 
 from drivers.types import AxisStatus, Feedback
 from hil.control.controllers.base import builds_like_init
-from hil.errors import CardFault, SafetyStop
+from hil.control.estimator import sample_periods
+from hil.errors import CardFault, ProtocolError, SafetyStop
 from hil.rig.config import RigConfig
 
 log = logging.getLogger(__name__)
+
+#: How much faster than the host's the card's clock may run, relative (a crystal is good
+#: to 1e-4; this leaves room for a host clock that is itself slewed).
+CARD_CLOCK_TOLERANCE = 0.01
+_HALF_WRAP_S = 2**31 * 1e-6  # half the card clock's u32 µs range (PROTOCOL.md §7)
 
 #: Trips after which the cart is braked (velocity setpoint 0) before disabling,
 #: because letting a moving cart coast into the end stop is worse.
@@ -97,6 +108,12 @@ class SafetyMonitor:
         self._n_glitch = min(len(names), len(self._max_step))
         self._n_angle = min(len(names), self._n_outputs)
         self._prev_y: tuple[float, ...] | None = None
+        self._period_s = rig.period_s
+        #: (card time s, host time s of its Sync, boot counter) of the last valid sample
+        self._prev_sample: tuple[float, float, int] | None = None
+        #: the card reported a drive enabled that the host had not enabled (the
+        #: ``drive_unexpected`` trip): the end of the run disables it all the same
+        self.drive_unexpected = False
         self._boot_counter: int | None = None
         self._expect_enabled = False
         self._angle_limit = True
@@ -144,7 +161,54 @@ class SafetyMonitor:
         self._sat_run = 0
         self.saturated_cycles = 0
         self._prev_y = None
+        self._prev_sample = None
+        self.drive_unexpected = False
         self._status_ok = None
+
+    def card_periods(self, fb: Feedback, host_s: float, cycles: int = 1) -> float:
+        """Periods since the previous valid sample by the card's clock
+        (:func:`hil.control.estimator.sample_periods`), once the card's interval is checked
+        to be possible: the card latches a Sync after the host sent it and before the host
+        received its feedback, so between two samples its clock never goes back and moves
+        on at most as far as the host's did from sending the earlier Sync to receiving this
+        feedback (``fb.rx_time_s``), or ``cycles`` periods (a lockstep card's), plus one
+        period for the resolution of its clock (the simulated card's moves in RK4
+        sub-steps, 1 ms by default; a clock that stood still counts the host's cycles).
+
+        Args:
+            fb: this cycle's feedback set.
+            host_s: the host's clock (the card's ``clock``) just before it sent this
+                cycle's Sync, s.
+            cycles: Syncs the host sent since the previous valid sample (1 + missed ones).
+
+        Raises:
+            ProtocolError: kind ``card_clock``: the card's clock stepped back (a step back of
+                1 µs unwraps to +4295 s), or moved on further than the bound: never a scale
+                factor of the glitch limits and the velocity estimate.
+        """
+        prev = self._prev_sample
+        self._prev_sample = (fb.card_time_s, host_s, fb.boot_counter)
+        period = self._period_s
+        if prev is None:
+            return sample_periods(fb.card_time_s, None, period, cycles)
+        prev_card_s, prev_host_s, prev_boot = prev
+        armed = self._boot_counter
+        if fb.boot_counter != prev_boot or (armed is not None and fb.boot_counter != armed):
+            return cycles  # a rebooted card's clock restarts: check_feedback trips on it
+        dt_s = fb.card_time_s - prev_card_s
+        if dt_s > _HALF_WRAP_S:  # the u32 µs unwrapping reads a step back as a ~4295 s jump
+            dt_s -= 2 * _HALF_WRAP_S
+        host_dt_s = fb.rx_time_s - prev_host_s
+        bound_s = max(host_dt_s, cycles * period) * (1 + CARD_CLOCK_TOLERANCE) + period
+        if not 0.0 <= dt_s <= bound_s:
+            what = "stepped back" if dt_s < 0 else "jumped"
+            raise ProtocolError(
+                f"card_clock: the card's clock {what}: {dt_s * 1e3:+.3f} ms between two "
+                f"feedback sets, {cycles} Sync(s) apart, while the host's moved "
+                f"{host_dt_s * 1e3:.3f} ms from the first Sync to the second feedback (at "
+                f"most {bound_s * 1e3:.3f} ms is possible)"
+            )
+        return sample_periods(fb.card_time_s, prev_card_s, period, cycles)
 
     def arm(self, boot_counter: int, drive_enabled: bool = True) -> None:
         """The card has ``boot_counter``: from now on a reboot is a fault; with
@@ -198,6 +262,15 @@ class SafetyMonitor:
                 )
         if self._expect_enabled and not status[0].enabled and not limit_hit:
             raise CardFault("the card reports the drive disabled (no fault latched)")
+        # The host enables axis 0 only, and only when it means to: a card that says
+        # otherwise drives (or may drive) what the host does not command.
+        for axis, st in enumerate(status):
+            if st.enabled and (axis != 0 or not self._expect_enabled):
+                self.drive_unexpected = True
+                raise CardFault(
+                    f"drive_unexpected: the card reports the drive of axis {axis} enabled, "
+                    "but the host has not enabled it" + ("" if axis else " (or has disabled it)")
+                )
 
     def check_outputs(self, y: Sequence[float], periods: float = 1) -> None:
         """Check measured outputs ``[x_m, theta_rad, ...]``, ``periods`` periods after the

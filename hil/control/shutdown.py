@@ -13,11 +13,12 @@ import logging
 import math
 from typing import TYPE_CHECKING, Protocol
 
-from firmware_protocol.messages import AckResult, MessageId
+from firmware_protocol.messages import AXIS_MASK_ALL, AckResult, MessageId
 from hil.errors import DisableFailed, HilError
 
 if TYPE_CHECKING:
     from drivers.base import Card
+    from hil.control.safety import SafetyMonitor
     from hil.rig.config import RigConfig
 
 __all__ = ["ESTOP_ATTEMPTS_MIN", "ESTOP_REASON_DISABLE_FAILED", "ShutdownMixin"]
@@ -40,6 +41,7 @@ class ShutdownMixin:
 
     card: Card
     rig: RigConfig
+    safety: SafetyMonitor
     summary: _Summary
     period_s: float
     lockstep: bool
@@ -53,12 +55,13 @@ class ShutdownMixin:
         raise NotImplementedError
 
     def _shutdown(self, k: int, t_s: float) -> DisableFailed | None:
-        """Disable the drive if an enable was sent: one disable (Ack within a period);
-        if it is lost or refused, EStops a period apart until the card's watchdog must
-        have fired. Logs the frames of it all; returns the error to raise if the disable
-        failed."""
+        """Disable the drive if an enable was sent (or the card reported a drive enabled
+        that the host never enabled: ``drive_unexpected``): one disable (Ack within a
+        period); if it is lost or refused, EStops a period apart until the card's watchdog
+        must have fired. Logs the frames of it all; returns the error to raise if the
+        disable failed."""
         try:
-            if not self._enable_sent:
+            if not self._enable_sent and not self.safety.drive_unexpected:
                 self.summary.drive_at_end = "not_enabled"
                 return None
             try:
@@ -127,7 +130,9 @@ class ShutdownMixin:
         than a period): then the drive is off by the disable itself, the run ends as a
         normal one, and the lateness is logged."""
         for ack in self.card.take_late_acks():
-            if ack.function == MessageId.AXIS_ENABLE and ack.result is AckResult.OK:
+            # (an enable's late Ack is for axis 0 alone; the disable's is for all four)
+            ok = ack.result is AckResult.OK and ack.detail == AXIS_MASK_ALL
+            if ack.function == MessageId.AXIS_ENABLE and ok:
                 self.summary.drive_at_end = "disabled"
                 self._end_event(
                     k, t_s, "disabled", "drive disabled (its Ack came late, after the EStop)"

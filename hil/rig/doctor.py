@@ -7,7 +7,9 @@ It never enables the drive. Each check passes or fails with a hint:
 3. feedback arrives for every SYNC, and the round-trip latency;
 4. the encoders are sane: a pendulum hanging down reads about pi, the cart is
    inside the rail;
-5. no limit switch is pressed and no fault is latched.
+5. no limit switch is pressed and no fault is latched;
+6. the card reports every drive disabled (doctor enables none: a card that says otherwise
+   does not do what the host asks, docs/safety.md "Signals and a card that lies").
 """
 
 from __future__ import annotations
@@ -159,9 +161,24 @@ def _status_check(fb: Feedback) -> Check:
     return Check("limits and faults", True, "no limit switch pressed, no fault latched")
 
 
+def _drive_check(enabled_axes: set[int], samples: int) -> Check:
+    """Whether any of ``samples`` feedback sets reported a drive enabled (``enabled_axes``)."""
+    if enabled_axes:
+        axes = ", ".join(map(str, sorted(enabled_axes)))
+        return Check(
+            "drive off",
+            False,
+            f"the card reports the drive of axis {axes} enabled, but nothing enabled it",
+            "the card's enable state does not follow the host: check its firmware before "
+            "any run (hil run trips on this, exit 6)",
+        )
+    return Check("drive off", True, f"every drive disabled in all {samples} feedback sets")
+
+
 def _feedback_checks(rig: RigConfig, card: Card, cycles: int) -> list[Check]:
     rtt_us: list[float] = []
     fb: Feedback | None = None
+    enabled_axes: set[int] = set()
     timeout = max(0.05, 4 * rig.period_s)
     missed = 0
     for k in range(cycles):
@@ -173,6 +190,7 @@ def _feedback_checks(rig: RigConfig, card: Card, cycles: int) -> list[Check]:
             missed += 1
             continue
         rtt_us.append((fb.rx_time_s - t0) * 1e6)
+        enabled_axes.update(axis for axis, st in enumerate(fb.status) if st.enabled)
         time.sleep(rig.period_s)
     if fb is None:
         return [
@@ -199,6 +217,7 @@ def _feedback_checks(rig: RigConfig, card: Card, cycles: int) -> list[Check]:
     ]
     checks += _encoder_checks(rig, fb)
     checks.append(_status_check(fb))
+    checks.append(_drive_check(enabled_axes, len(rtt_us)))
     return checks
 
 

@@ -177,7 +177,17 @@ RIG_SCHEMA: Final = Table(
                     range_text=">= 1, and times `period_s` < `watchdog_ms`",
                     doc="missing feedback sets in a row that trip",
                 ),
-                "watchdog_ms": Num(10, 60_000, "ms", integer=True, default=50, doc="card watchdog"),
+                # bounded by the rail and u_max_mps2 (a cross-check), within the wire's range
+                "watchdog_ms": Num(
+                    10,
+                    60_000,
+                    "ms",
+                    integer=True,
+                    default=50,
+                    range_text="1/2 `u_max_mps2` t^2 <= `limit_switch_m` - `soft_limit_m`, "
+                    "t in [10, 60000]",
+                    doc="card watchdog",
+                ),
                 "stop_ramp_s": Num(0.0, 10.0, "s", default=0.3, doc="controlled stop, at most"),
                 "max_step_m": Num(
                     0.0, 1.0, "m", lo_open=True, default=0.02, doc="glitch: cart step a period"

@@ -298,6 +298,46 @@ def _cross_checks(doc: Mapping[str, Any], w: _Walker) -> None:
             ("safety", "watchdog_ms"),
             ("rig", "period_s"),
         )
+    _blind_interval_check(doc, w, periods * period_s, watchdog_ms / 1000.0)
+
+
+def blind_interval_max_s(u_max_mps2: float, limit_switch_m: float, soft_limit_m: float) -> float:
+    """The longest time the cart may be driven without the host seeing it, s: at
+    ``u_max_mps2`` from rest at the soft limit it must not reach the limit switch,
+    ½·u_max·t² ≤ limit_switch_m − soft_limit_m (0.1095 s on the single preset)."""
+    return math.sqrt(2.0 * (limit_switch_m - soft_limit_m) / u_max_mps2)
+
+
+def _blind_interval_check(
+    doc: Mapping[str, Any], w: _Walker, feedback_blind_s: float, watchdog_s: float
+) -> None:
+    """Both ways of driving blind are bounded by the rig's physics: the host holding its
+    last command through ``feedback_timeout_periods`` missed feedback sets, and the card
+    holding it until its watchdog fires when the host stops sending (docs/safety.md,
+    "Signals and a card that lies")."""
+    rail, safety = doc["rail"], doc["safety"]
+    u_max = safety["u_max_mps2"]
+    gap_m = rail["limit_switch_m"] - rail["soft_limit_m"]
+    t_max_s = blind_interval_max_s(u_max, rail["limit_switch_m"], rail["soft_limit_m"])
+    why = (
+        f"at [safety] u_max_mps2 = {_fmt(u_max)} m/s^2 the cart gets from the soft limit to "
+        f"the limit switch ([rail] limit_switch_m - soft_limit_m = {_fmt(gap_m)} m) in "
+        f"{t_max_s * 1e3:.1f} ms (1/2 u_max t^2), the longest it may be driven blind"
+    )
+    for key, blind_s, what in (
+        ("watchdog_ms", watchdog_s, "the card watchdog holds the last command"),
+        ("feedback_timeout_periods", feedback_blind_s, "the host holds its last command"),
+    ):
+        if blind_s > t_max_s:
+            paths = [("safety", key), ("safety", "u_max_mps2")]
+            paths += [("rail", "limit_switch_m"), ("rail", "soft_limit_m")]
+            if key == "feedback_timeout_periods":
+                paths.append(("rig", "period_s"))
+            raise w.fail(
+                f"[safety] {key}",
+                f"gives {blind_s * 1e3:.4g} ms of driving blind ({what}), but {why}",
+                *paths,
+            )
 
 
 def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> None:

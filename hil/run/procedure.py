@@ -87,7 +87,8 @@ class CardSession:
         self.enabled = False
         self._enable_sent = False
         self._missed_run = 0
-        self._prev_card_t: float | None = None
+        self._syncs_since_sample = 0  # Syncs since the sample periods_since_last() last saw
+        self._sync_s = 0.0  # the host's clock when the last Sync went out, s
         self._t0 = 0.0
         self._recorder: McapRecorder | None = None
         self._log_path = log_path
@@ -136,7 +137,9 @@ class CardSession:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        if exc is not None:
+        if isinstance(exc, KeyboardInterrupt):  # Ctrl-C, or a stop signal by name
+            self.event("stopped", f"{self.name} stopped: interrupted by {exc or 'Ctrl-C'}")
+        elif exc is not None:
             kind = getattr(exc, "kind", None) or type(exc).__name__
             self.event("stopped", f"{self.name} stopped: {kind}: {exc}")
         try:
@@ -166,7 +169,7 @@ class CardSession:
         self.safety.arm(info.boot_counter, drive_enabled=False)
 
     def _disable_at_end(self) -> DisableFailed | None:
-        if not self._enable_sent or self.backend is None:
+        if self.backend is None or not (self._enable_sent or self.safety.drive_unexpected):
             return None
         card = self.backend.card
         try:
@@ -264,6 +267,8 @@ class CardSession:
             delay = deadline - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+        self._sync_s = time.monotonic()
+        self._syncs_since_sample += 1
         card.sync(k)
         fb: Feedback | None
         try:
@@ -298,9 +303,11 @@ class CardSession:
         return fb
 
     def periods_since_last(self, fb: Feedback) -> float:
-        """Periods between this feedback and the previous one, by the card's clock."""
-        from hil.control.estimator import sample_periods
+        """Periods between this feedback (the last cycle's) and the previous one passed
+        here, by the card's clock (:meth:`hil.control.safety.SafetyMonitor.card_periods`).
 
-        periods = sample_periods(fb.card_time_s, self._prev_card_t, self.period_s)
-        self._prev_card_t = fb.card_time_s
-        return periods
+        Raises:
+            ProtocolError: the card's clock stepped back, stood still or jumped.
+        """
+        cycles, self._syncs_since_sample = max(1, self._syncs_since_sample), 0
+        return self.safety.card_periods(fb, self._sync_s, cycles)

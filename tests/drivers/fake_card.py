@@ -34,7 +34,8 @@ class FakeCard:
     respond_hello: bool = True
     respond_sync: bool = True
     respond_acks: bool = True
-    #: function code -> (result, detail); anything absent is acked OK
+    #: function code -> (result, detail); anything absent is acked OK with the detail
+    #: PROTOCOL.md §6.3-6.6 gives (the mask applied, 0x0F for EStop, 0 for SetWatchdog)
     ack_results: dict[int, tuple[m.AckResult, int]] = field(default_factory=dict)
     counts: list[int] = field(default_factory=lambda: [0] * m.AXIS_COUNT)
     status: list[m.StatusFlags] = field(default_factory=lambda: [m.StatusFlags(0)] * m.AXIS_COUNT)
@@ -106,5 +107,14 @@ class FakeCard:
         elif isinstance(request, m.AxisEnable | m.ClearFault | m.SetWatchdog | m.EStop):
             if self.respond_acks:
                 function = int(request.MESSAGE_ID)
-                result, detail = self.ack_results.get(function, (m.AckResult.OK, 0))
+                result, detail = self.ack_results.get(
+                    function, (m.AckResult.OK, ack_detail(request))
+                )
                 self.send(m.Ack(function, result, detail))
+
+
+def ack_detail(request: m.Message) -> int:
+    """The ``detail`` of an OK Ack for ``request`` (PROTOCOL.md §6.3-6.6)."""
+    if isinstance(request, m.AxisEnable | m.ClearFault):
+        return request.axis_mask
+    return m.AXIS_MASK_ALL if isinstance(request, m.EStop) else 0

@@ -135,6 +135,29 @@ def test_enable_ack_ok(rig: Rig) -> None:
     assert rig.fake.received_of(m.AxisEnable) == [m.AxisEnable(0x1, 1)]
 
 
+@pytest.mark.parametrize(
+    ("function", "detail", "request_it"),
+    [
+        # an enable Acked OK for no axis (issue 19), or for another axis
+        (m.MessageId.AXIS_ENABLE, 0x0, lambda card: card.enable(0x1)),
+        (m.MessageId.AXIS_ENABLE, 0x2, lambda card: card.enable(0x1)),
+        # a disable of every axis Acked for axis 0 alone (an enable's Ack, say)
+        (m.MessageId.AXIS_ENABLE, 0x1, lambda card: card.disable(0xF)),
+        (m.MessageId.ESTOP, 0x1, lambda card: card.estop(0)),
+        (m.MessageId.CLEAR_FAULT, 0x0, lambda card: card.clear_fault(0x3)),
+        (m.MessageId.SET_WATCHDOG, 0x1, lambda card: card.set_watchdog(0.05)),
+    ],
+)
+def test_an_ok_ack_for_another_mask_is_a_protocol_error(
+    rig: Rig, function: m.MessageId, detail: int, request_it: object
+) -> None:
+    rig.fake.ack_results[function] = (m.AckResult.OK, detail)
+    with pytest.raises(ProtocolError, match=f"for axes 0x{detail:X}, not 0x"):
+        request_it(rig.card)  # type: ignore[operator]
+    if rig.fake.received_of(m.AxisEnable) == [m.AxisEnable(0x1, 1)]:
+        assert rig.card.may_be_enabled  # close() still disables it and waits for the Ack
+
+
 def test_enable_fault_active_raises_card_fault(rig: Rig) -> None:
     rig.fake.ack_results[m.MessageId.AXIS_ENABLE] = (m.AckResult.FAULT_ACTIVE, 0x1)
     with pytest.raises(CardFault, match="FAULT_ACTIVE"):

@@ -33,6 +33,7 @@ from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
 from firmware_protocol.serial_framing import Deframer, encode_frame, encode_message
 from tests.drivers.conftest import AXES, COUNTS_PER_M, COUNTS_PER_RAD, X_ZERO_COUNT
+from tests.drivers.fake_card import ack_detail
 
 # Generous: the CI box is a noisy 2-core machine. Only failing tests wait this long.
 WAIT_S = 2.0
@@ -117,7 +118,7 @@ class Responder(threading.Thread):
             os.write(self.fd, burst + encode_message(ft, self.node_id))
             self.card_time_us += 5_000
         elif isinstance(msg, m.AxisEnable | m.ClearFault | m.SetWatchdog | m.EStop):
-            self.send(m.Ack(int(msg.MESSAGE_ID), m.AckResult.OK, 0))
+            self.send(m.Ack(int(msg.MESSAGE_ID), m.AckResult.OK, ack_detail(msg)))
 
 
 class NoFilenoPort:

@@ -51,3 +51,24 @@ saturation_trip_s = 0.05
 feedback_timeout_periods = 2
 watchdog_ms = 50
 """
+
+#: Relaxed timing trips for the real-time tests on a loaded shared machine that are about
+#: plumbing (signals, logs, live views), not deadlines: a 300 ms feedback timeout
+#: (60 periods) and a 320 ms card watchdog. The rig's physics bounds both
+#: (docs/rig-file.md: 1/2 u_max t^2 <= limit_switch_m - soft_limit_m), so they come with
+#: more room on the rail and a lower command clamp: soft limit 0.1 m (0.26 m to the
+#: switch), u_max 5 m/s^2 (a start at 0.05 rad peaks at 3.39 m/s^2), sqrt(2 * 0.26 / 5)
+#: = 322 ms. For ``--set`` (``hil run``, ``hil sim``) or ``parse_assignment``.
+RELAXED_TIMING = (
+    "rail.soft_limit_m=0.1",
+    "safety.u_max_mps2=5",
+    "safety.feedback_timeout_periods=60",
+    "safety.watchdog_ms=320",
+)
+#: :data:`RELAXED_TIMING` as ``RunOptions.assignments``.
+RELAXED_ASSIGNMENTS = (
+    ("rail.soft_limit_m", 0.1),
+    ("safety.u_max_mps2", 5.0),
+    ("safety.feedback_timeout_periods", 60),
+    ("safety.watchdog_ms", 320),
+)

@@ -17,6 +17,7 @@ from click.testing import CliRunner
 from hil.cli.app import cli
 from hil.errors import ExitCode
 from hil.runlog.mcap_read import read_run
+from tests.hil.rig_fixtures import RELAXED_TIMING
 
 HIL = [sys.executable, "-m", "hil.cli"]
 
@@ -96,7 +97,7 @@ def test_design_prints_weights() -> None:
 # These tests are about signals and the log, not timing: a shared VM can stall a
 # process for 100 ms, which the preset's 50 ms card watchdog rightly treats as a
 # dead host. Relax the trips so that a stall does not end the run first.
-RELAXED = ["--set", "safety.watchdog_ms=2000", "--set", "safety.feedback_timeout_periods=100"]
+RELAXED = [arg for a in RELAXED_TIMING for arg in ("--set", a)]
 
 
 def _start_realtime(log: Path, duration: str = "30") -> subprocess.Popen[str]:

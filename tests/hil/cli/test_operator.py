@@ -38,7 +38,7 @@ def _spawn(args: list[str]) -> pexpect.spawn:
 def test_a_real_drive_is_enabled_only_after_the_person_says_yes(
     tmp_path: Path, answer: str
 ) -> None:
-    sim, path = start_sim("--log", str(tmp_path / "sim.mcap"), "--set", "safety.watchdog_ms=200")
+    sim, path = start_sim("--log", str(tmp_path / "sim.mcap"), *RELAXED)
     try:
         log = tmp_path / "run.mcap"
         child = _spawn(
@@ -58,7 +58,7 @@ def test_a_real_drive_is_enabled_only_after_the_person_says_yes(
         )
         child.expect("about to enable a real drive on serial:")
         child.expect("controller +pidnnc")
-        child.expect("watchdog +200 ms on the card")
+        child.expect("watchdog +320 ms on the card")
         child.expect(r"Enable the drive\? \[y/N\]")
         child.sendline(answer)
         child.expect(pexpect.EOF)

@@ -191,10 +191,11 @@ def test_velocity_after_a_host_stall_divides_by_the_card_time(stalled: StallRun)
 
 
 def test_a_long_host_stall_is_no_encoder_glitch() -> None:
-    # 60 ms without the host (a long GC, a VM deschedule), the card's watchdog at 200 ms:
+    # 60 ms without the host (a long GC, a VM deschedule), the card's watchdog at 109 ms
+    # (the longest the preset's rail allows, docs/rig-file.md):
     # the cart moves more than max_step_m (20 mm) between the two samples, but no more
     # than it can in 65 ms, so it is no glitch.
-    rig = with_assignments(RIG, [("safety.watchdog_ms", 200)])
+    rig = with_assignments(RIG, [("safety.watchdog_ms", 109)])
     run = _stall_run(0.15, 0.060, rig=rig)
     k = _first_late_sample(run)
     fb = run.rec.by_k("/feedback")

@@ -84,3 +84,34 @@ def test_cli_exit_0_when_healthy() -> None:
     res = CliRunner().invoke(cli, ["doctor", "--backend", "vcan", "--cycles", "5"])
     assert res.exit_code in (0, 1), res.output  # 1 only if the latency check failed
     assert "handshake" in res.output and "✗" not in res.output.split("feedback latency")[0]
+
+
+@pytest.mark.parametrize("lies", [False, True])
+def test_a_card_that_reports_its_drive_enabled_fails_the_doctor(lies: bool) -> None:
+    """Issue 19: doctor enables nothing, so a card reporting a drive enabled does not do
+    what the host asks: the "drive off" check fails (with a hint); an honest one passes.
+    The card is a test double that speaks the protocol, behind ``virtual:CHANNEL``."""
+    import uuid
+
+    import can
+
+    from firmware_protocol import messages as m
+    from tests.drivers.hostile_card import HostileCard, PollThread
+
+    rig = load_rig("single")
+    channel = f"doctor-{uuid.uuid4().hex}"
+    fake = HostileCard(can.Bus(interface="virtual", channel=channel), lie_enabled=lies)
+    fake.counts[1] = round(math.pi * rig.encoders[1].counts_per_unit)  # hanging
+    try:
+        with PollThread(fake):
+            checks = _by_name(run_doctor(f"virtual:{channel}", rig, cycles=10))
+    finally:
+        fake.close()
+    c = checks["drive off"]
+    assert c.ok is not lies, c
+    if lies:
+        assert "axis 0 enabled, but nothing enabled it" in c.detail and "firmware" in c.hint
+    else:
+        assert c.detail == "every drive disabled in all 10 feedback sets"
+    assert checks["handshake"].ok
+    assert all(not e.enable for e in fake.received_of(m.AxisEnable))  # doctor enables none

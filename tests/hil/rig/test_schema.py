@@ -201,9 +201,47 @@ def test_feedback_timeout_must_be_shorter_than_the_card_watchdog() -> None:
     assert ok.safety.feedback_timeout_periods * ok.period_s < ok.safety.watchdog_ms / 1000.0
     ok = with_assignments(
         load_rig("single"),
-        [("safety.feedback_timeout_periods", 100), ("safety.watchdog_ms", 2000)],
+        [("safety.feedback_timeout_periods", 21), ("safety.watchdog_ms", 109)],
     )
-    assert ok.safety.feedback_timeout_periods == 100
+    assert ok.safety.feedback_timeout_periods == 21
+
+
+# --- issue 19: blind driving is bounded by the rig's physics -----------------------------------
+
+
+def test_the_blind_interval_is_bounded_by_the_rail_and_u_max() -> None:
+    """½·u_max·t² ≤ limit_switch_m − soft_limit_m: 0.1095 s on the single preset
+    (u_max 10 m/s², 6 cm from the soft limit to the switch)."""
+    from hil.rig.validate import blind_interval_max_s
+
+    rig = load_rig("single")
+    t_max = blind_interval_max_s(10.0, 0.36, 0.30)
+    assert t_max == pytest.approx(0.10954, abs=1e-5)
+    # The issue's reproduction: a 5 s watchdog, 999 periods of held commands.
+    msg = _set_error("safety.watchdog_ms=5000", "safety.feedback_timeout_periods=999")
+    assert msg.startswith("--set safety.watchdog_ms: ")
+    assert "5000 ms of driving blind" in msg and "109.5 ms" in msg and "u_max_mps2 = 10" in msg
+    # the watchdog alone: 110 ms is too long, 109 ms is not
+    msg = _set_error("safety.watchdog_ms=110")
+    assert "[safety] watchdog_ms gives 110 ms" in msg and "limit_switch_m - soft_limit_m" in msg
+    ok = with_assignments(rig, [("safety.watchdog_ms", 109)])
+    assert 0.5 * 10.0 * 0.109**2 <= 0.36 - 0.30 + 1e-12 and ok.safety.watchdog_ms == 109
+    # the host's hold is bounded too: it must be shorter than the watchdog (above), and so
+    # 22 periods = 110 ms need a watchdog beyond the bound. A rail with more room allows it.
+    wide = with_assignments(
+        rig,
+        [
+            ("rail.soft_limit_m", 0.2),
+            ("safety.watchdog_ms", 170),
+            ("safety.feedback_timeout_periods", 33),
+        ],
+    )
+    assert wide.safety.watchdog_ms == 170  # sqrt(2 * 0.16 / 10) = 178.9 ms
+    # a faster command clamp shortens the bound: u_max 12 gives 100 ms
+    msg = _set_error("safety.u_max_mps2=12", "safety.watchdog_ms=101")
+    assert "100.0 ms" in msg
+    # the double preset (u_max 12, the same rail) passes with its 50 ms watchdog
+    assert load_rig("double").safety.watchdog_ms == 50
 
 
 # --- item 6: model mismatch from the command line ---------------------------------------------

@@ -36,6 +36,7 @@ from hil.rig.config import load_rig, parse_assignment, with_assignments
 from hil.run.sim_log import SIM_METADATA
 from hil.run.sim_process import SimOptions, SimProcess, SimResult
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
+from tests.hil.rig_fixtures import RELAXED_TIMING
 
 REPO = Path(__file__).resolve().parents[3]
 SIM = [sys.executable, "-m", "hil.cli", "sim"]
@@ -45,9 +46,9 @@ START_S = 60.0  # a process' start (imports) on a loaded 2-core machine
 # Real-time runs of two processes share a noisy 2-core machine with whatever else runs
 # there: stalls of tens of ms happen. The preset's 10 ms feedback timeout and 50 ms
 # watchdog are for a real rig; these tests are about the plumbing, so they relax both
-# (on the host, and on the sim, whose boot watchdog the host overwrites anyway).
-# 39 periods = 195 ms: the host's feedback timeout must be shorter than the card watchdog
-RELAXED_SAFETY = ("safety.feedback_timeout_periods=39", "safety.watchdog_ms=200")
+# (on the host, and on the sim, whose boot watchdog the host overwrites anyway), within
+# what the rig's physics allows (tests/hil/rig_fixtures.py).
+RELAXED_SAFETY = RELAXED_TIMING
 _ANNOUNCE = re.compile(r"^hil sim: .* on (\S+) \(use: hil run --backend (\S+)\)$")
 
 

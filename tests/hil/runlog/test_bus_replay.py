@@ -26,7 +26,7 @@ from firmware_protocol import messages as m
 from hil.cli.logs import replay as replay_cmd
 from hil.errors import ConfigError
 from hil.rig.backends import sim_params
-from hil.rig.config import load_rig, parse_assignment, with_assignments
+from hil.rig.config import load_rig
 from hil.runlog.bus_replay import parse_target, replay_to_bus, send_frames
 from hil.runlog.contents import logged_frames
 from hil.runlog.drive_stop import stop_drives
@@ -330,36 +330,45 @@ def test_e2e_replay_frames_to_virtual_bus(
 
 @pytest.fixture(scope="module")
 def long_watchdog_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 2 s lockstep LQR run of the whole stack whose card watchdog is 5 s."""
+    """A 2 s lockstep LQR run of the whole stack whose logged SetWatchdog asks for 5 s.
+
+    No rig file may set a watchdog that long (docs/rig-file.md: the rail's physics bounds
+    it), so the run's SetWatchdog frame is rewritten: a log from elsewhere may hold
+    anything, and the replay onto a real-time card must outlast this test's waits."""
     from hil.run.runner import RunOptions, run_once
 
-    path = tmp_path_factory.mktemp("wd") / "lqr-wd5s.mcap"
+    tmp = tmp_path_factory.mktemp("wd")
     res = run_once(
         RunOptions(
             backend="vcan",
             lockstep=True,
             duration_s=2.0,
-            log_path=path,
+            log_path=tmp / "lqr.mcap",
             controller="lqr",
-            assignments=(("safety.watchdog_ms", LONG_WATCHDOG_MS),),
         )
     )
     assert res.error is None, res.error
-    return path
+    set_watchdog_id, long_data = encode(m.SetWatchdog(timeout_ms=LONG_WATCHDOG_MS), node_id=1)
+
+    def long_watchdog(topic: str, payload: dict[str, Any]) -> None:
+        if topic == "/can/tx":
+            for fr in payload["frames"]:
+                if fr["id"] == set_watchdog_id:
+                    fr["data"] = long_data.hex()
+
+    return rewrite_run(tmp / "lqr.mcap", tmp / "lqr-wd5s.mcap", long_watchdog)
 
 
 @pytest.fixture
 def sim_card() -> Iterator[tuple[str, SimCanNode]]:
     """The simulated card in real time on its own python-can virtual bus (started)."""
-    rig = with_assignments(
-        load_rig("single"), [parse_assignment(f"safety.watchdog_ms={LONG_WATCHDOG_MS}")]
-    )
+    rig = load_rig("single")
     fw = CardFirmware(
         sim_params(rig),
         node_id=rig.node_id,
         lockstep=False,
         initial_angle_rad=0.05,
-        watchdog_timeout_ms=rig.safety.watchdog_ms,
+        watchdog_timeout_ms=LONG_WATCHDOG_MS,  # the logged SetWatchdog sets it again
     )
     channel = f"hil-replay-card-{uuid.uuid4().hex[:8]}"
     node = SimCanNode(can.Bus(interface="virtual", channel=channel), fw, owns_bus=True)

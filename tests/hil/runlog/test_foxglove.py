@@ -35,6 +35,7 @@ from hil.runlog.topics import (
     LogLevel,
     event_level,
 )
+from tests.hil.rig_fixtures import RELAXED_ASSIGNMENTS, RELAXED_TIMING
 
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -185,7 +186,7 @@ def _sim_logs(directory: Path) -> tuple[Path, Path]:
                 duration_s=1.0,
                 log_path=host_log,
                 # a shared, loaded machine: this is about the log, not about deadlines
-                assignments=(("safety.feedback_timeout_periods", 40), ("safety.watchdog_ms", 500)),
+                assignments=RELAXED_ASSIGNMENTS,
             )
         )
     finally:
@@ -549,10 +550,7 @@ def test_live_view_during_a_real_time_run(tmp_path: Path) -> None:
                     duration_s=2.0,
                     log_path=path,
                     # a shared, loaded machine: this is about the view, not about deadlines
-                    assignments=(
-                        ("safety.feedback_timeout_periods", 100),
-                        ("safety.watchdog_ms", 2000),
-                    ),
+                    assignments=RELAXED_ASSIGNMENTS,
                 ),
                 sinks=[view],
             )
@@ -646,7 +644,7 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
 
     port = _free_port()
     log = tmp_path / "live.mcap"
-    relax = ["--set", "safety.feedback_timeout_periods=100", "--set", "safety.watchdog_ms=2000"]
+    relax = [arg for a in RELAXED_TIMING for arg in ("--set", a)]
     proc = subprocess.Popen(
         [
             *HIL,
@@ -764,10 +762,7 @@ def test_hil_sim_live_view_serves_the_true_state(tmp_path: Path) -> None:
                     backend=f"serial:{proc.endpoint}",
                     duration_s=1.0,
                     log_path=tmp_path / "host.mcap",
-                    assignments=(
-                        ("safety.feedback_timeout_periods", 40),
-                        ("safety.watchdog_ms", 500),
-                    ),
+                    assignments=RELAXED_ASSIGNMENTS,
                 )
             )
         finally:
