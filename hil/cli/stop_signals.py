@@ -23,6 +23,7 @@ import contextlib
 import logging
 import os
 import signal
+import stat
 from collections.abc import Callable, Iterator
 from types import FrameType
 from typing import Any
@@ -39,15 +40,18 @@ STOP_SIGNALS = tuple(
 
 def _detach_terminal() -> None:
     """Point stdout and stderr at /dev/null if they are a terminal (after a hang-up,
-    writing to it fails with EIO)."""
+    writing to it fails with EIO). A hung-up terminal no longer answers ``isatty``, so
+    any character device other than /dev/null counts as one."""
     try:
         null = os.open(os.devnull, os.O_WRONLY)
+        null_dev = os.fstat(null).st_rdev
     except OSError:
         return
     try:
         for fd in (1, 2):
             with contextlib.suppress(OSError):
-                if os.isatty(fd):
+                st = os.fstat(fd)
+                if stat.S_ISCHR(st.st_mode) and st.st_rdev != null_dev:
                     os.dup2(null, fd)
     finally:
         os.close(null)
