@@ -22,7 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Final, Protocol
 
-from drivers.errors import BackendUnavailable, CardError
+from drivers.errors import BackendUnavailable, CardError, CardTimeout
 from drivers.framed import FramedCard
 from drivers.types import AxisConfig, FrameTap
 from firmware_protocol.serial_framing import DEFAULT_BAUD, Deframer, DeframerStats, encode_frame
@@ -138,6 +138,13 @@ class SerialCard(FramedCard):
             written = self._port.write(frame)
         except OSError as err:  # serial.SerialException is an OSError
             self._primed = False
+            # pyserial's write timeout (SerialTimeoutException, by name: pyserial is
+            # imported lazily): the card does not take its bytes, as if it were not there
+            if type(err).__name__ == "SerialTimeoutException":
+                raise CardTimeout(
+                    f"serial write of 0x{arb_id:03X} on {self._name} timed out: the card "
+                    "does not read its port"
+                ) from err
             raise CardError(
                 f"serial write of 0x{arb_id:03X} on {self._name} failed: {err}"
             ) from err

@@ -46,7 +46,7 @@ class SafetyStop(HilError):
 
 
 class Interrupted(HilError):
-    """Ctrl-C or SIGTERM stopped the run (exit code 130)."""
+    """Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or Ctrl-Z stopped the run (exit code 130)."""
 
 
 class NoCard(CardTimeout):
@@ -79,7 +79,7 @@ class ExitCode(IntEnum):
     CARD_FAULT = 6  # the card reported a fault or limit switch
     SAFETY_STOP = 7  # a host-side safety trip
     DISABLE_FAILED = 8  # the drive's disable was not acknowledged at the end (EStop sent)
-    INTERRUPTED = 130  # Ctrl-C / SIGTERM
+    INTERRUPTED = 130  # Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or Ctrl-Z
 
 
 def exit_code_for(err: BaseException) -> ExitCode:

@@ -63,10 +63,11 @@ class StopSignals:
 
     A stop signal calls every stopper added with :meth:`add_stopper` with the signal's
     name (``hil run``: ``ControlLoop.request_stop``, which ends the run at the next cycle).
-    With no stopper, or inside :meth:`raising` (a question waits for an answer), it raises
-    :class:`KeyboardInterrupt` with the name at once, the path Ctrl-C takes; only the first
-    signal raises unless ``raise_every`` (``hil replay --to``, where a second Ctrl-C skips
-    the waits of its end), so that a second one cannot cut the disable short.
+    Inside :meth:`raising` (a question waits for an answer) every stop signal raises
+    :class:`KeyboardInterrupt` with the name at once, the path Ctrl-C takes. With no
+    stopper, so does the first one, and the later ones only with ``raise_every`` (``hil
+    replay --to``, where a second Ctrl-C skips the waits of its end), so that a second
+    one cannot cut the disable short.
 
     Attributes:
         received: the name of the first stop signal received, None before.
@@ -114,7 +115,8 @@ class StopSignals:
         log.info("%s received: stopping (the drive is disabled first)", name)
         for stop in self._stoppers:
             stop(name)
-        if self._raising or not self._stoppers:
-            if self._raise_every or not self._raised:
-                self._raised = True
-                raise KeyboardInterrupt(name)
+        if self._raising:  # a question: nothing is enabled yet, every signal ends it
+            raise KeyboardInterrupt(name)
+        if not self._stoppers and (self._raise_every or not self._raised):
+            self._raised = True
+            raise KeyboardInterrupt(name)

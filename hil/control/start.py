@@ -22,8 +22,8 @@ Which safety checks apply (:class:`hil.control.safety.SafetyMonitor`): the rail'
 limit, the command limit ``u_max_mps2`` and its saturation trip, the card's status,
 non-finite values and encoder glitches **always**; the angle limit ``theta_max_rad``
 (``fallen``) only in ``balance``: a pendulum being raised or swung up is beyond it by
-design. While ``waiting`` the drive is off and no reboot-free card may enable it by
-itself: a drive found enabled then is a ``drive_lost``-like fault only after the handover.
+design. While ``waiting`` the drive is off, the host sends it no Command, and a card that
+reports it enabled trips at once (``drive_unexpected``, a card fault).
 
 Each phase change is an ``/events`` message of kind ``phase`` (``waiting``, ``swing-up``,
 ``balance``, with the state at the change), except for ``now``.

@@ -435,3 +435,19 @@ def test_serial_frame_of_an_unknown_node_is_foreign(pty_pair: tuple[int, str]) -
         assert card.stats.foreign == 1 and card.last_card_heartbeat is None
     finally:
         card.close()
+
+
+def test_a_write_timeout_is_a_card_timeout(pty_pair: tuple[int, str]) -> None:
+    """A card that does not read its port: once the line's buffer is full a write blocks for
+    pyserial's write timeout, a card timeout (exit 4), not a generic failure (issue 19: a
+    suspended host resumed to "serial write timeout", exit 1)."""
+    _master, name = pty_pair  # nobody reads the master
+    port = serial.Serial(name, 1_000_000, timeout=0, write_timeout=0.02)
+    card = SerialCard(port, AXES, owns_port=False, ack_timeout_s=0.01)
+    try:
+        with pytest.raises(CardTimeout, match="timed out: the card does not read its port"):
+            for k in range(1_000_000):
+                card.sync(k)
+    finally:
+        card.close()
+        port.close()

@@ -21,8 +21,21 @@ from click.testing import CliRunner
 
 from hil.cli.app import cli
 from hil.runlog.mcap_read import read_run
-from tests.hil.cli.test_operator import RELAXED, _spawn
+from tests.hil.cli.test_operator import ENTRY, RELAXED, REPO
 from tests.hil.run.test_sim_process import START_S, _kill, _read_live, start_sim, stop_sim
+
+
+def _spawn(args: list[str]) -> pexpect.spawn:
+    """``hil ARGS`` on a pseudo-terminal (its Python stacks on SIGABRT, for a hang)."""
+    return pexpect.spawn(
+        ENTRY[0],
+        [*ENTRY[1:], *args],
+        cwd=str(REPO),
+        env={**os.environ, "PYTHONFAULTHANDLER": "1"},
+        encoding="utf-8",
+        timeout=START_S,
+        dimensions=(40, 160),
+    )
 
 
 def _wait_for_feedback(child: pexpect.spawn, log: Path, n: int) -> None:
@@ -38,6 +51,19 @@ def _wait_for_feedback(child: pexpect.spawn, log: Path, n: int) -> None:
         if run is not None and len(run.topic("/feedback")) >= n:
             return
         time.sleep(0.2)
+
+
+def _expect_end(child: pexpect.spawn) -> None:
+    """Wait for the command's end; if it hangs, its Python stacks (faulthandler) fail the
+    test."""
+    try:
+        child.expect(pexpect.EOF, timeout=START_S)
+    except pexpect.TIMEOUT:
+        os.kill(child.pid, signal.SIGABRT)  # PYTHONFAULTHANDLER: the stacks on the pty
+        child.expect(pexpect.EOF)
+        raise AssertionError(f"the command did not end: {child.before}") from None
+    finally:
+        child.close()
 
 
 def _sim_drive_events(sim_log: Path) -> list[tuple[str, str]]:
@@ -62,8 +88,7 @@ def _stop(child: pexpect.spawn, how: str) -> int:
         child.sendcontrol("\\")
     elif how == "Ctrl-Z":
         child.sendcontrol("z")
-    child.expect(pexpect.EOF)
-    child.close()
+    _expect_end(child)
     return int(child.exitstatus)
 
 
@@ -125,8 +150,7 @@ def test_ctrl_c_at_the_question_aborts_and_nothing_is_enabled(tmp_path: Path) ->
         )
         child.expect(r"Enable the drive\? \[y/N\]")
         child.sendintr()
-        child.expect(pexpect.EOF)
-        child.close()
+        _expect_end(child)
         assert child.exitstatus == 130, child.before
         assert "hil: error: SIGINT at the question: not started, nothing was enabled" in (
             child.before

@@ -32,6 +32,7 @@ from hil.run import runner
 from hil.run.runner import RunOptions, RunResult, run_once
 from hil.runlog.mcap_read import RunLog, read_run
 from hil.runlog.recording import McapRecorder
+from tests.hil.rig_fixtures import RELAXED_ASSIGNMENTS
 from sim_backend.can_node import SimCanNode
 from sim_backend.faults import (
     ERROR_FRAME,
@@ -599,7 +600,7 @@ class _Outcome:
 def _serial_corrupt_outcome(tmp_path: Path) -> _Outcome:
     """``corrupt`` needs a byte stream: the card on a pty, the host's SerialCard on it."""
     rig = with_assignments(
-        RIG, [("safety.feedback_timeout_periods", 10), ("safety.watchdog_ms", 1000)]
+        RIG, [("safety.feedback_timeout_periods", 10), ("safety.watchdog_ms", 109)]
     )
     fw = CardFirmware(
         sim_params(rig), lockstep=True, initial_angle_rad=0.05, faults=("corrupt:p=0.001,t=0.1",)
@@ -700,7 +701,7 @@ def test_every_fault_ends_with_the_drive_disabled_logged(
 def test_corrupt_bytes_on_serial_are_missed_and_tolerated(tmp_path: Path) -> None:
     # The card (lockstep) on a pty in its own thread, the host's SerialCard on the slave.
     rig = with_assignments(
-        RIG, [("safety.feedback_timeout_periods", 10), ("safety.watchdog_ms", 1000)]
+        RIG, [("safety.feedback_timeout_periods", 10), ("safety.watchdog_ms", 109)]
     )
     fw = CardFirmware(
         sim_params(rig), lockstep=True, initial_angle_rad=0.05, faults=("corrupt:p=0.001,t=0.1",)
@@ -742,14 +743,15 @@ def test_real_time_card_watchdog_when_the_host_cannot_reach_it(
 ) -> None:
     # From t = 0.5 s nothing gets through: the host stops (feedback timeout), its disable
     # is lost too, and the card's own command watchdog disables the drive. Relaxed limits
-    # (39 periods, 200 ms) so that a stall of this shared machine does not stop it first.
+    # (60 periods, 320 ms: tests/hil/rig_fixtures.py) so that a stall of this shared
+    # machine does not stop it first.
     run = _run(
         tmp_path,
         monkeypatch,
         "burst:t=0.5,n=1000000",
         duration_s=3.0,
         lockstep=False,
-        sets=[("safety.feedback_timeout_periods", 39), ("safety.watchdog_ms", 200)],
+        sets=list(RELAXED_ASSIGNMENTS),
     )
     assert run.exit_code is ExitCode.DISABLE_FAILED, run.result.error
     assert run.cause_code is ExitCode.CARD_TIMEOUT

@@ -256,13 +256,20 @@ def test_trip_feedback_timeout(tmp_path: Path) -> None:
 
 def test_trip_card_fault_limit_switch(tmp_path: Path) -> None:
     # Drive the cart into the rail: soft limit and safety as wide as the rig file allows,
-    # so the card's own limit switch is what stops it.
+    # so the card's own limit switch is what stops it. A soft limit 1 mm from the switch
+    # needs the shortest blind interval (docs/rig-file.md: 1/2 u_max t^2 <= 1 mm): the
+    # shortest watchdog and feedback timeout (lockstep: neither trips).
     rig = load_rig("single")
     rig = with_table_overrides(
         rig,
         {
             "rail": {"soft_limit_m": rig.rail.limit_switch_m - 1e-3},
-            "safety": {"theta_max_rad": math.pi / 2, "saturation_trip_s": 60.0},
+            "safety": {
+                "theta_max_rad": math.pi / 2,
+                "saturation_trip_s": 60.0,
+                "watchdog_ms": 10,
+                "feedback_timeout_periods": 1,
+            },
         },
     )
 
