@@ -224,10 +224,13 @@ class RealTimeResult:
 # A stall of the whole process (the VM, not hil) longer than the rig's watchdog (50 ms) or
 # feedback timeout (2 periods) ends a real-time run; with these the run goes on, so the
 # timing distribution covers the whole duration. Only used when the rig-as-is run ended
-# early, and labelled as such.
+# early, and labelled as such. The rig's physics bounds both (docs/rig-file.md: 1/2 u_max
+# t^2 <= limit_switch_m - soft_limit_m): a 0.2 m soft limit leaves 0.16 m to the switches,
+# 179 ms at 10 m/s^2 (single), 163 ms at 12 m/s^2 (double; its cart stays within 0.1 m).
 RELAXED_TRIPS: tuple[tuple[str, Any], ...] = (
-    ("safety.watchdog_ms", 2000),
-    ("safety.feedback_timeout_periods", 100),
+    ("rail.soft_limit_m", 0.2),
+    ("safety.watchdog_ms", 160),
+    ("safety.feedback_timeout_periods", 31),
 )
 
 

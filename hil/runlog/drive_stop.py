@@ -204,7 +204,8 @@ def _request(
                     what, f"no Ack within {timeout_s * 1e3:g} ms", acknowledged=False
                 )
             else:
-                ok = ack.result is AckResult.OK
+                # both requests are for every axis: an OK for fewer did not do it (§6.3, §6.4)
+                ok = ack.result is AckResult.OK and ack.detail == AXIS_MASK_ALL
                 outcome = f"Ack {ack.result.name} (axes 0x{ack.detail:X})"
                 step = ShutdownStep(what, outcome, acknowledged=ok, answered=True)
     log.info("end of replay, node %d: sent %s: %s", node_id, what, step.outcome)

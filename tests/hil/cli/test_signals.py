@@ -191,3 +191,53 @@ def test_jog_stopped_by_sighup_disables_the_drive(tmp_path: Path) -> None:
         ]
     finally:
         _kill(sim)
+
+
+def test_replay_to_a_card_stopped_by_sighup_disables_the_drive(tmp_path: Path) -> None:
+    """``hil replay --to``: the simulated card behind an emulated slcan adapter (``hil sim
+    --transport slcan-pty``) gets a logged run's frames at the run's own timing; SIGHUP
+    once the replayed enable is in ends the replay with the drive disabled, exit 130."""
+    from hil.run.runner import RunOptions, run_once
+    from tests.hil.rig_fixtures import RELAXED_ASSIGNMENTS
+
+    run_log = tmp_path / "run.mcap"
+    res = run_once(
+        RunOptions(
+            backend="vcan",
+            lockstep=True,
+            duration_s=20.0,
+            log_path=run_log,
+            controller="lqr",
+            assignments=RELAXED_ASSIGNMENTS,  # its SetWatchdog outlasts a stall here
+        )
+    )
+    assert res.error is None, res.error
+    sim_log = tmp_path / "sim.mcap"
+    sim, path = start_sim("--transport", "slcan-pty", "--log", str(sim_log), *RELAXED)
+    try:
+        child = _spawn(
+            ["replay", str(run_log), "--to", f"slcan:{path}", "--force", "--cycle-timing"]
+        )
+        deadline = time.monotonic() + START_S
+        while not any(kind == "enable" for kind, _ in _sim_drive_events_live(sim_log)):
+            assert child.isalive() and time.monotonic() < deadline, child.before
+            time.sleep(0.2)
+        assert _stop(child, "SIGHUP") == 130
+        stop_sim(sim, signal.SIGTERM)
+        events = _sim_drive_events(sim_log)
+        assert events[:2] == [
+            ("enable", "axis 0 drive enabled"),
+            ("disable", "axis 0 drive disabled by the host"),
+        ]
+        # (the replay's end waits 5 ms for each Ack: over an emulated slcan adapter on a
+        # loaded machine it may miss them and EStop as well; never the watchdog)
+        assert {kind for kind, _ in events[2:]} <= {"estop"}
+    finally:
+        _kill(sim)
+
+
+def _sim_drive_events_live(sim_log: Path) -> list[tuple[str, str]]:
+    run = _read_live(sim_log)
+    if run is None:
+        return []
+    return [(e["kind"], e["message"]) for e in run.topic("/sim/events")]

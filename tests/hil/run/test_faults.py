@@ -32,7 +32,6 @@ from hil.run import runner
 from hil.run.runner import RunOptions, RunResult, run_once
 from hil.runlog.mcap_read import RunLog, read_run
 from hil.runlog.recording import McapRecorder
-from tests.hil.rig_fixtures import RELAXED_ASSIGNMENTS
 from sim_backend.can_node import SimCanNode
 from sim_backend.faults import (
     ERROR_FRAME,
@@ -53,6 +52,7 @@ from sim_backend.faults import (
 )
 from sim_backend.firmware import CardFirmware
 from sim_backend.stream_node import StreamNode
+from tests.hil.rig_fixtures import RELAXED_ASSIGNMENTS
 
 RIG = load_rig("single")
 T = RIG.period_s  # 5 ms

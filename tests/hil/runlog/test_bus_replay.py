@@ -203,6 +203,26 @@ def test_stop_drives_escalates_to_estop_when_refused() -> None:
     assert "drive stopped by EStop" in node.describe()
 
 
+def test_stop_drives_does_not_take_an_ok_for_fewer_axes_for_the_disable() -> None:
+    """Issue 19: an OK Ack must name the mask asked for; a disable of every axis Acked for
+    axis 0 alone is answered, not done: the EStop follows."""
+
+    class FewerAxes(ScriptedBus):
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            self.sent.append((msg.arbitration_id, bytes(msg.data)))
+            _node, req = decode(msg.arbitration_id, bytes(msg.data))
+            detail = 0x1 if isinstance(req, m.AxisEnable) else 0xF
+            ack = m.Ack(function=int(req.MESSAGE_ID), result=m.AckResult.OK, detail=detail)
+            arb, data = encode(ack, node_id=1)
+            self.pending.append(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+
+    bus = FewerAxes({})
+    (node,) = stop_drives(bus, [1], ack_timeout_s=0.001)  # type: ignore[arg-type]
+    assert bus.sent == [DISABLE, ESTOP]
+    assert node.estop_sent and node.steps[0].outcome == "Ack OK (axes 0x1)"
+    assert "drive stopped by EStop" in node.describe()
+
+
 def test_stop_drives_escalates_to_estop_without_acks() -> None:
     bus = ScriptedBus({0x01: [None, m.AckResult.OK]})
     (node,) = stop_drives(bus, [1], ack_timeout_s=0.001)  # type: ignore[arg-type]
