@@ -135,6 +135,41 @@ def test_a_stop_signal_disables_the_drive_and_finalises_the_log(
         _kill(sim)
 
 
+def test_a_run_resumed_after_sigstop_does_not_drive_on(tmp_path: Path) -> None:
+    """SIGSTOP, which no handler sees, then SIGCONT 1.5 s later: the card's watchdog
+    stopped the cart meanwhile, and the resumed run trips on it at its first feedback
+    (card fault, exit 6) instead of driving on; the drive ends disabled."""
+    sim_log = tmp_path / "sim.mcap"
+    sim, path = start_sim("--log", str(sim_log), *RELAXED)
+    child: pexpect.spawn | None = None
+    try:
+        log = tmp_path / "run.mcap"
+        child = _spawn(
+            [
+                *("run", "--backend", f"serial:{path}", "--start", "now", "--yes"),
+                *("--duration", "120", "--log", str(log), "--no-live", *RELAXED),
+            ]
+        )
+        child.expect("--yes given: enabling without asking")
+        _wait_for_feedback(child, log, 200)
+        os.kill(child.pid, signal.SIGSTOP)
+        time.sleep(1.5)  # > the 320 ms watchdog, whatever the load
+        os.kill(child.pid, signal.SIGCONT)
+        _expect_end(child)
+        assert child.exitstatus == 6, child.before
+        events = read_run(log).topic("/events")
+        (trip,) = [e for e in events if e["kind"] == "CardFault"]
+        assert "WATCHDOG" in trip["message"]
+        assert not [e for e in events if e["kind"] == "interrupted"]
+        stop_sim(sim, signal.SIGTERM)
+        kinds = [kind for kind, _ in _sim_drive_events(sim_log)]
+        assert kinds == ["enable", "watchdog"]  # nothing enabled it again
+    finally:
+        if child is not None and not child.closed:
+            child.close(force=True)
+        _kill(sim)
+
+
 def test_ctrl_c_at_the_question_aborts_and_nothing_is_enabled(tmp_path: Path) -> None:
     """Ctrl-C at "Enable the drive? [y/N]" ends ``hil run`` at once with 130; the drive was
     never enabled (the sim saw no enable), and the log says why."""
