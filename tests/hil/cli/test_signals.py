@@ -77,10 +77,11 @@ def _sim_drive_events(sim_log: Path) -> list[tuple[str, str]]:
 def _stop(child: pexpect.spawn, how: str) -> int:
     """Send the stop ``how`` and return the exit code."""
     if how == "hang-up":  # the terminal goes away (an ssh drop): SIGHUP from the kernel
-        os.close(child.child_fd)
+        # Through the file object, so that nothing closes the fd number again later
+        # (by then another test's pty may have it).
+        child.ptyproc.fileobj.close()
         _, status = os.waitpid(child.pid, 0)
-        child.closed = True
-        child.ptyproc.closed = True  # its fd is gone already
+        child.closed = child.ptyproc.closed = True
         return os.waitstatus_to_exitcode(status)
     if how == "SIGHUP":
         os.kill(child.pid, signal.SIGHUP)
