@@ -53,24 +53,47 @@ class QuestionInterrupted(Interrupted):
     answer: nothing was enabled (exit code 130)."""
 
 
-def _ask(question: str) -> bool:
-    """``click.confirm(question)``, default no; an interrupted question raises.
+#: How often a question wakes up while it waits for its answer, s.
+_ASK_POLL_S = 0.1
+
+
+def _ask(question: str, stream: IO[str]) -> bool:
+    """Ask ``question [y/N]`` on the terminal ``stream`` (y/yes, n/no, empty: no).
+
+    The wait polls the terminal every :data:`_ASK_POLL_S` instead of blocking in
+    ``input()``: a signal the kernel hands to another thread of the process would not wake
+    a blocked read, and its handler (:class:`hil.cli.stop_signals.StopSignals`, which
+    raises inside a question) would only run after the answer, "y" included.
 
     Raises:
-        QuestionInterrupted: Ctrl-C, a stop signal (:class:`hil.cli.stop_signals.StopSignals`
-            raises KeyboardInterrupt inside a question) or end of input.
+        QuestionInterrupted: Ctrl-C, a stop signal or end of input at the question.
     """
-    try:
-        return click.confirm(question, default=False)
-    except click.exceptions.Abort as err:
-        cause = err.__context__  # click raises Abort "from None"; what it caught is here
-        if isinstance(cause, EOFError):
-            why = "end of input"
-        else:
-            why = str(cause) if isinstance(cause, KeyboardInterrupt) and str(cause) else "Ctrl-C"
-        raise QuestionInterrupted(
-            f"{why} at the question: not started, nothing was enabled"
-        ) from None
+    fd = stream.fileno()
+    while True:
+        click.echo(f"{question} [y/N]: ", nl=False)
+        line = b""
+        try:
+            while not line.endswith(b"\n"):
+                ready, _, _ = select.select([fd], [], [], _ASK_POLL_S)
+                if not ready:
+                    continue
+                data = os.read(fd, 1024)
+                if not data:
+                    raise QuestionInterrupted(
+                        "end of input at the question: not started, nothing was enabled"
+                    )
+                line += data
+        except KeyboardInterrupt as err:
+            why = str(err) or "Ctrl-C"
+            raise QuestionInterrupted(
+                f"{why} at the question: not started, nothing was enabled"
+            ) from None
+        answer = line.decode(errors="replace").strip().lower()
+        if answer in ("y", "yes"):
+            return True
+        if answer in ("", "n", "no"):
+            return False
+        click.echo("Error: invalid input")
 
 
 #: The keys that stop a run from its live display.
@@ -143,7 +166,7 @@ def confirm_enable(
             "refusing to enable a real drive without confirmation: stdin is not a terminal "
             "(pass --yes to skip the question)"
         )
-    if not _ask("Enable the drive?"):
+    if not _ask("Enable the drive?", stream):
         raise NotConfirmed("not started: the answer was no, nothing was enabled")
 
 
@@ -281,7 +304,7 @@ def confirm_motion(
             "refusing to move a real cart without confirmation: stdin is not a terminal "
             "(pass --yes to skip the question)"
         )
-    if not _ask("Move the cart?"):
+    if not _ask("Move the cart?", stream):
         raise NotConfirmed("not started: the answer was no, nothing was enabled")
 
 

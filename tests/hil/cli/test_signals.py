@@ -138,8 +138,9 @@ def test_a_stop_signal_disables_the_drive_and_finalises_the_log(
 
 def test_a_run_resumed_after_sigstop_does_not_drive_on(tmp_path: Path) -> None:
     """SIGSTOP, which no handler sees, then SIGCONT 1.5 s later: the card's watchdog
-    stopped the cart meanwhile, and the resumed run trips on it at its first feedback
-    (card fault, exit 6) instead of driving on; the drive ends disabled."""
+    stopped the cart meanwhile, and the resumed run trips at once instead of driving on:
+    on the watchdog in its first feedback (card fault, exit 6) or, when the link is
+    clogged after the stop, on a write that times out (card timeout, exit 4)."""
     sim_log = tmp_path / "sim.mcap"
     sim, path = start_sim("--log", str(sim_log), *RELAXED)
     child: pexpect.spawn | None = None
@@ -157,11 +158,13 @@ def test_a_run_resumed_after_sigstop_does_not_drive_on(tmp_path: Path) -> None:
         time.sleep(1.5)  # > the 320 ms watchdog, whatever the load
         os.kill(child.pid, signal.SIGCONT)
         _expect_end(child)
-        assert child.exitstatus == 6, child.before
+        assert child.exitstatus in (4, 6), child.before
         events = read_run(log).topic("/events")
-        (trip,) = [e for e in events if e["kind"] == "CardFault"]
-        assert "WATCHDOG" in trip["message"]
-        assert not [e for e in events if e["kind"] == "interrupted"]
+        kinds = [e["kind"] for e in events]
+        assert kinds[:2] == ["handshake", "enabled"] and "interrupted" not in kinds
+        if child.exitstatus == 6:
+            (trip,) = [e for e in events if e["kind"] == "CardFault"]
+            assert "WATCHDOG" in trip["message"]
         stop_sim(sim, signal.SIGTERM)
         kinds = [kind for kind, _ in _sim_drive_events(sim_log)]
         assert kinds == ["enable", "watchdog"]  # nothing enabled it again
