@@ -131,9 +131,9 @@ def test_a_stop_signal_disables_the_drive_and_finalises_the_log(
             ("disable", "axis 0 drive disabled by the host"),
         ]
     finally:
+        _kill(sim)
         if child is not None and not child.closed:
             child.close(force=True)
-        _kill(sim)
 
 
 def test_a_run_resumed_after_sigstop_does_not_drive_on(tmp_path: Path) -> None:
@@ -169,9 +169,9 @@ def test_a_run_resumed_after_sigstop_does_not_drive_on(tmp_path: Path) -> None:
         kinds = [kind for kind, _ in _sim_drive_events(sim_log)]
         assert kinds == ["enable", "watchdog"]  # nothing enabled it again
     finally:
+        _kill(sim)
         if child is not None and not child.closed:
             child.close(force=True)
-        _kill(sim)
 
 
 def test_ctrl_c_at_the_question_aborts_and_nothing_is_enabled(tmp_path: Path) -> None:
@@ -179,6 +179,7 @@ def test_ctrl_c_at_the_question_aborts_and_nothing_is_enabled(tmp_path: Path) ->
     never enabled (the sim saw no enable), and the log says why."""
     sim_log = tmp_path / "sim.mcap"
     sim, path = start_sim("--log", str(sim_log), *RELAXED)
+    child: pexpect.spawn | None = None
     try:
         log = tmp_path / "run.mcap"
         child = _spawn(
@@ -203,6 +204,8 @@ def test_ctrl_c_at_the_question_aborts_and_nothing_is_enabled(tmp_path: Path) ->
         assert _sim_drive_events(sim_log) == []
     finally:
         _kill(sim)
+        if child is not None and not child.closed:
+            child.close(force=True)
 
 
 def test_jog_stopped_by_sighup_disables_the_drive(tmp_path: Path) -> None:
@@ -210,6 +213,7 @@ def test_jog_stopped_by_sighup_disables_the_drive(tmp_path: Path) -> None:
     SIGHUP while the cart moves ends it with the drive disabled by the host, exit 130."""
     sim_log = tmp_path / "sim.mcap"
     sim, path = start_sim("--log", str(sim_log), *RELAXED)
+    child: pexpect.spawn | None = None
     try:
         log = tmp_path / "jog.mcap"
         child = _spawn(
@@ -230,6 +234,8 @@ def test_jog_stopped_by_sighup_disables_the_drive(tmp_path: Path) -> None:
         ]
     finally:
         _kill(sim)
+        if child is not None and not child.closed:
+            child.close(force=True)
 
 
 def test_replay_to_a_card_stopped_by_sighup_disables_the_drive(tmp_path: Path) -> None:
@@ -253,6 +259,7 @@ def test_replay_to_a_card_stopped_by_sighup_disables_the_drive(tmp_path: Path) -
     assert res.error is None, res.error
     sim_log = tmp_path / "sim.mcap"
     sim, path = start_sim("--transport", "slcan-pty", "--log", str(sim_log), *RELAXED)
+    child: pexpect.spawn | None = None
     try:
         child = _spawn(
             ["replay", str(run_log), "--to", f"slcan:{path}", "--force", "--cycle-timing"]
@@ -273,6 +280,8 @@ def test_replay_to_a_card_stopped_by_sighup_disables_the_drive(tmp_path: Path) -
         assert {kind for kind, _ in events[2:]} <= {"estop"}
     finally:
         _kill(sim)
+        if child is not None and not child.closed:
+            child.close(force=True)
 
 
 def _sim_drive_events_live(sim_log: Path) -> list[tuple[str, str]]:
