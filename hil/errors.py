@@ -48,7 +48,7 @@ class SafetyStop(HilError):
 
 
 class Interrupted(HilError):
-    """Ctrl-C or SIGTERM stopped the run (exit code 130)."""
+    """Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or Ctrl-Z stopped the run (exit code 130)."""
 
 
 class NoCard(CardTimeout):
@@ -95,7 +95,7 @@ class ExitCode(IntEnum):
     SAFETY_STOP = 7  # a host-side safety trip
     DISABLE_FAILED = 8  # the drive's disable was not acknowledged at the end (EStop sent)
     NOT_CAUGHT = 9  # --start catch: the pendulum was never raised into the capture window
-    INTERRUPTED = 130  # Ctrl-C / SIGTERM
+    INTERRUPTED = 130  # Ctrl-C, SIGTERM, SIGHUP, SIGQUIT or Ctrl-Z
 
 
 #: A few words per exit code, for ``hil --help`` (README's table has the long form).

@@ -33,6 +33,7 @@ from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
 from firmware_protocol.serial_framing import Deframer, encode_frame, encode_message
 from tests.drivers.conftest import AXES, COUNTS_PER_M, COUNTS_PER_RAD, X_ZERO_COUNT
+from tests.drivers.fake_card import ack_detail
 
 # Generous: the CI box is a noisy 2-core machine. Only failing tests wait this long.
 WAIT_S = 2.0
@@ -117,7 +118,7 @@ class Responder(threading.Thread):
             os.write(self.fd, burst + encode_message(ft, self.node_id))
             self.card_time_us += 5_000
         elif isinstance(msg, m.AxisEnable | m.ClearFault | m.SetWatchdog | m.EStop):
-            self.send(m.Ack(int(msg.MESSAGE_ID), m.AckResult.OK, 0))
+            self.send(m.Ack(int(msg.MESSAGE_ID), m.AckResult.OK, ack_detail(msg)))
 
 
 class NoFilenoPort:
@@ -434,3 +435,19 @@ def test_serial_frame_of_an_unknown_node_is_foreign(pty_pair: tuple[int, str]) -
         assert card.stats.foreign == 1 and card.last_card_heartbeat is None
     finally:
         card.close()
+
+
+def test_a_write_timeout_is_a_card_timeout(pty_pair: tuple[int, str]) -> None:
+    """A card that does not read its port: once the line's buffer is full a write blocks for
+    pyserial's write timeout, a card timeout (exit 4), not a generic failure (issue 19: a
+    suspended host resumed to "serial write timeout", exit 1)."""
+    _master, name = pty_pair  # nobody reads the master
+    port = serial.Serial(name, 1_000_000, timeout=0, write_timeout=0.02)
+    card = SerialCard(port, AXES, owns_port=False, ack_timeout_s=0.01)
+    try:
+        with pytest.raises(CardTimeout, match="timed out: the card does not read its port"):
+            for k in range(1_000_000):
+                card.sync(k)
+    finally:
+        card.close()
+        port.close()

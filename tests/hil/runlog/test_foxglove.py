@@ -36,7 +36,7 @@ from hil.runlog.topics import (
     LogLevel,
     event_level,
 )
-from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF, RELAXED_ASSIGNMENTS, RELAXED_TIMING
 
 jsonschema = pytest.importorskip("jsonschema")
 
@@ -187,11 +187,7 @@ def _sim_logs(directory: Path) -> tuple[Path, Path]:
                 duration_s=1.0,
                 log_path=host_log,
                 # a shared, loaded machine: this is about the log, not about deadlines
-                assignments=(
-                    ("safety.feedback_timeout_periods", 40),
-                    ("safety.watchdog_ms", 500),
-                    *(parse_assignment(a) for a in LOOP_HEALTH_OFF),
-                ),
+                assignments=(*RELAXED_ASSIGNMENTS, *(parse_assignment(a) for a in LOOP_HEALTH_OFF)),
             )
         )
     finally:
@@ -556,8 +552,7 @@ def test_live_view_during_a_real_time_run(tmp_path: Path) -> None:
                     log_path=path,
                     # a shared, loaded machine: this is about the view, not about deadlines
                     assignments=(
-                        ("safety.feedback_timeout_periods", 100),
-                        ("safety.watchdog_ms", 2000),
+                        *RELAXED_ASSIGNMENTS,
                         *(parse_assignment(a) for a in LOOP_HEALTH_OFF),
                     ),
                 ),
@@ -653,8 +648,7 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
 
     port = _free_port()
     log = tmp_path / "live.mcap"
-    relax = ["--set", "safety.feedback_timeout_periods=100", "--set", "safety.watchdog_ms=2000"]
-    relax += [arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)]
+    relax = [arg for a in (*RELAXED_TIMING, *LOOP_HEALTH_OFF) for arg in ("--set", a)]
     proc = subprocess.Popen(
         [
             *HIL,
@@ -775,8 +769,7 @@ def test_hil_sim_live_view_serves_the_true_state(tmp_path: Path) -> None:
                     duration_s=1.0,
                     log_path=tmp_path / "host.mcap",
                     assignments=(
-                        ("safety.feedback_timeout_periods", 40),
-                        ("safety.watchdog_ms", 500),
+                        *RELAXED_ASSIGNMENTS,
                         *(parse_assignment(a) for a in LOOP_HEALTH_OFF),
                     ),
                 )

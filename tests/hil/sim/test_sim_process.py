@@ -36,7 +36,7 @@ from hil.rig.config import load_rig, parse_assignment, with_assignments
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 from hil.sim.sim_log import SIM_METADATA
 from hil.sim.sim_process import SimOptions, SimProcess, SimResult
-from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF, RELAXED_TIMING
 
 REPO = Path(__file__).resolve().parents[3]
 SIM = [sys.executable, "-m", "hil.cli", "sim"]
@@ -46,15 +46,10 @@ START_S = 60.0  # a process' start (imports) on a loaded 2-core machine
 # Real-time runs of two processes share a noisy 2-core machine with whatever else runs
 # there: stalls of tens of ms happen. The preset's 10 ms feedback timeout and 50 ms
 # watchdog are for a real rig; these tests are about the plumbing, so they relax both
-# (on the host, and on the sim, whose boot watchdog the host overwrites anyway).
-# 39 periods = 195 ms: the host's feedback timeout must be shorter than the card watchdog
-# (a shared, loaded machine: these runs are about other things than deadlines, so the
-# loop-health policy of docs/safety.md "Loop health" is relaxed too)
-RELAXED_SAFETY = (
-    "safety.feedback_timeout_periods=39",
-    "safety.watchdog_ms=200",
-    *LOOP_HEALTH_OFF,
-)
+# (on the host, and on the sim, whose boot watchdog the host overwrites anyway), within
+# what the rig's physics allows (tests/hil/rig_fixtures.py); the loop-health policy of
+# docs/safety.md "Loop health" is relaxed too.
+RELAXED_SAFETY = (*RELAXED_TIMING, *LOOP_HEALTH_OFF)
 _ANNOUNCE = re.compile(r"^hil sim: .* on (\S+) \(use: hil run --backend (\S+)\)$")
 
 
