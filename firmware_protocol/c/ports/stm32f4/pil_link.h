@@ -1,0 +1,31 @@
+/*
+ * pil_link.h - the frames between the PIL card (plant_pil.c) and the plant
+ * process on the host (sim_backend/pil_plant.py, which mirrors these ids).
+ *
+ * Serial framing as PROTOCOL.md §9 (COBS, CRC-16), little-endian fields.
+ * Every request starts with the card's clock, now_us u32, and is answered;
+ * the answer ends with PIL_ID_STATE. FATAL is not answered.
+ */
+#ifndef PIL_LINK_H
+#define PIL_LINK_H
+
+/* card -> plant */
+#define PIL_ID_TICK 0x700u     /* now_us */
+#define PIL_ID_LATCH 0x701u    /* now_us, seq u16 (the Sync being answered) */
+#define PIL_ID_ENABLE 0x702u   /* now_us, axis u8, enable u8 */
+#define PIL_ID_EVENT 0x703u    /* now_us, kind, axis | mask << 4, code, cause | reason << 4 */
+#define PIL_ID_BOOT 0x704u     /* now_us, node_id, drive_mask, 0 */
+#define PIL_ID_FATAL 0x705u    /* now_us, reason (board_fatal); no answer */
+#define PIL_ID_SETPOINT 0x710u /* | axis << 1 | mode: now_us, setpoint_micro i32 */
+
+/* plant -> card */
+#define PIL_ID_COUNTS01 0x781u /* counts of axes 0, 1: i32, i32 (answer to LATCH) */
+#define PIL_ID_COUNTS23 0x782u /* counts of axes 2, 3 */
+#define PIL_ID_STATE 0x780u    /* limits u8 (hil_card.h bits), inject u8 */
+
+/* STATE.inject: a test asks the port to fail (processor-in-the-loop only) */
+#define PIL_INJECT_NONE 0u
+#define PIL_INJECT_UART_OVERRUN 1u /* USART1 as if ORE were set */
+#define PIL_INJECT_HARDFAULT 2u    /* an undefined instruction */
+
+#endif /* PIL_LINK_H */
