@@ -3,8 +3,12 @@
  * process on the host (sim_backend/pil_plant.py, which mirrors these ids).
  *
  * Serial framing as PROTOCOL.md §9 (COBS, CRC-16), little-endian fields.
- * Every request starts with the card's clock, now_us u32, and is answered;
- * the answer ends with PIL_ID_STATE. FATAL is not answered.
+ * Every request starts with the card's clock, now_us u32. TICK, LATCH and
+ * BOOT are answered, the others not (the plant applies them in order); the
+ * last frame of an answer has PIL_ID_END set. Every byte into the emulated
+ * MCU costs a round trip through QEMU's I/O thread (about 100 us on a loaded
+ * host), so the answers are as short as they can be: a latch of a rig with
+ * two encoders is answered by one 15-byte frame.
  */
 #ifndef PIL_LINK_H
 #define PIL_LINK_H
@@ -19,9 +23,10 @@
 #define PIL_ID_SETPOINT 0x710u /* | axis << 1 | mode: now_us, setpoint_micro i32 */
 
 /* plant -> card */
-#define PIL_ID_COUNTS01 0x781u /* counts of axes 0, 1: i32, i32 (answer to LATCH) */
-#define PIL_ID_COUNTS23 0x782u /* counts of axes 2, 3 */
-#define PIL_ID_STATE 0x780u    /* limits u8 (hil_card.h bits), inject u8 */
+#define PIL_ID_END 0x008u      /* the last frame of an answer */
+#define PIL_ID_COUNTS01 0x781u /* counts of axes 0, 1: i32, i32 (LATCH; | END: axes 2, 3 are 0) */
+#define PIL_ID_COUNTS23 0x78Au /* counts of axes 2, 3 (always END) */
+#define PIL_ID_STATE 0x788u    /* limits u8 (hil_card.h bits), inject u8 (TICK, BOOT) */
 
 /* STATE.inject: a test asks the port to fail (processor-in-the-loop only) */
 #define PIL_INJECT_NONE 0u

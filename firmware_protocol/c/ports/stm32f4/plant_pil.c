@@ -37,6 +37,7 @@ static bool lost;
 static uint16_t last_sync_seq;
 static int32_t counts_cache[HIL_AXIS_COUNT];
 static uint32_t last_exchange_us;
+static uint32_t last_tick_us;
 
 static void link_put(const hil_frame_t *frame)
 {
@@ -115,15 +116,20 @@ static void link_wait_reply(uint32_t t0_us)
             uint8_t byte = rx_ring[rx_tail];
             rx_tail = (uint16_t)((rx_tail + 1u) & (PIL_RX_RING - 1u));
             if (hil_deframer_push(&link_rx, byte, &frame)) {
-                if (frame.id == PIL_ID_COUNTS01 && frame.dlc == 8u) {
+                uint16_t id = (uint16_t)(frame.id & ~PIL_ID_END);
+                if (id == PIL_ID_COUNTS01 && frame.dlc == 8u) {
                     counts_cache[0] = get_i32(&frame.data[0]);
                     counts_cache[1] = get_i32(&frame.data[4]);
+                    counts_cache[2] = 0;
+                    counts_cache[3] = 0;
                 } else if (frame.id == PIL_ID_COUNTS23 && frame.dlc == 8u) {
                     counts_cache[2] = get_i32(&frame.data[0]);
                     counts_cache[3] = get_i32(&frame.data[4]);
                 } else if (frame.id == PIL_ID_STATE && frame.dlc == 2u) {
                     limits = frame.data[0];
                     on_inject(frame.data[1]);
+                }
+                if (frame.id & PIL_ID_END) {
                     return;
                 }
             }
@@ -137,7 +143,7 @@ static void link_wait_reply(uint32_t t0_us)
     }
 }
 
-static void exchange(uint16_t id, const uint8_t *payload, uint8_t len)
+static void exchange(uint16_t id, const uint8_t *payload, uint8_t len, bool answered)
 {
     hil_frame_t frame;
     uint8_t i;
@@ -152,7 +158,9 @@ static void exchange(uint16_t id, const uint8_t *payload, uint8_t len)
     }
     last_exchange_us = board_now_us();
     link_put(&frame);
-    link_wait_reply(last_exchange_us);
+    if (answered) {
+        link_wait_reply(last_exchange_us);
+    }
 }
 
 void plant_init(void)
@@ -178,7 +186,7 @@ void plant_init(void)
     boot[1] = BOARD_DRIVE_MASK;
     boot[2] = 0u;
     USART_DR(PERIPH_USART2) = HIL_SERIAL_DELIMITER; /* the plant's deframer starts clean */
-    exchange(PIL_ID_BOOT, boot, 3u);
+    exchange(PIL_ID_BOOT, boot, 3u, true);
 }
 
 uint8_t plant_read_limits(void *ctx)
@@ -194,7 +202,7 @@ void plant_latch_encoders(void *ctx, int32_t counts[HIL_AXIS_COUNT])
     (void)ctx;
     seq[0] = (uint8_t)last_sync_seq;
     seq[1] = (uint8_t)(last_sync_seq >> 8);
-    exchange(PIL_ID_LATCH, seq, 2u);
+    exchange(PIL_ID_LATCH, seq, 2u, true);
     for (axis = 0u; axis < HIL_AXIS_COUNT; axis++) {
         counts[axis] = counts_cache[axis];
     }
@@ -206,7 +214,7 @@ void plant_drive_enable(void *ctx, uint8_t axis, bool enable)
     (void)ctx;
     req[0] = axis;
     req[1] = enable ? 1u : 0u;
-    exchange(PIL_ID_ENABLE, req, 2u);
+    exchange(PIL_ID_ENABLE, req, 2u, false);
 }
 
 void plant_drive_setpoint(void *ctx, uint8_t axis, uint8_t mode, int32_t setpoint_micro)
@@ -214,7 +222,7 @@ void plant_drive_setpoint(void *ctx, uint8_t axis, uint8_t mode, int32_t setpoin
     uint8_t req[4];
     (void)ctx;
     put_u32(req, (uint32_t)setpoint_micro);
-    exchange((uint16_t)(PIL_ID_SETPOINT | ((axis & 3u) << 1) | (mode & 1u)), req, 4u);
+    exchange((uint16_t)(PIL_ID_SETPOINT | ((axis & 3u) << 1) | (mode & 1u)), req, 4u, false);
 }
 
 void plant_event(void *ctx, const hil_event_t *event)
@@ -225,13 +233,14 @@ void plant_event(void *ctx, const hil_event_t *event)
     req[1] = (uint8_t)(event->axis | (event->mask << 4));
     req[2] = event->code;
     req[3] = (uint8_t)(event->cause | (event->reason << 4));
-    exchange(PIL_ID_EVENT, req, 4u);
+    exchange(PIL_ID_EVENT, req, 4u, false);
 }
 
 void plant_tick(uint32_t now_us)
 {
-    if (now_us - last_exchange_us >= PIL_TICK_MS * 1000u) {
-        exchange(PIL_ID_TICK, NULL, 0u);
+    if (now_us - last_tick_us >= PIL_TICK_MS * 1000u) {
+        last_tick_us = now_us;
+        exchange(PIL_ID_TICK, NULL, 0u, true);
     }
 }
 
