@@ -320,12 +320,12 @@ class PilCard:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def wait_exchanges(self, n: int, timeout_s: float = 10.0) -> bool:
-        """Wait until the plant has answered ``n`` exchanges (the card booted); True if
-        it did within ``timeout_s``."""
+    def wait_started(self, timeout_s: float = 20.0) -> bool:
+        """Wait until the card has started (its tick exchanges with the plant: USART1 is
+        up, bytes sent before are lost as on a real card); True if within ``timeout_s``."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if self.plant.exchanges >= n:
+            if self.plant.ticks_seen > 0:
                 return True
             time.sleep(0.01)
         return False

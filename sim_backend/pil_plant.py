@@ -138,6 +138,7 @@ class PilPlant:
         self._truth: OrderedDict[int, Truth] = OrderedDict()
         self._events: deque[CardEvent] = deque(maxlen=_EVENT_HISTORY)
         self.exchanges = 0
+        self.ticks_seen = 0  # TICK requests: the card's 1 kHz tick runs (it has started)
         self.fatal_reason: str | None = None
         self.boots = 0
 
@@ -170,6 +171,8 @@ class PilPlant:
             return b""
         self.exchanges += 1
         raw_us = _U32.unpack_from(data)[0]
+        if arb_id == LinkId.TICK:
+            self.ticks_seen += 1
         if arb_id == LinkId.BOOT:
             self._on_boot(raw_us)
         else:
@@ -224,9 +227,7 @@ class PilPlant:
         while target > self._ticks:
             n = target - self._ticks
             enabled = self._enabled
-            done = phys.step_substeps(
-                n, self._setpoint, self._mode, enabled, stop_at_limit=enabled
-            )
+            done = phys.step_substeps(n, self._setpoint, self._mode, enabled, stop_at_limit=enabled)
             done = max(1, done)
             self._ticks += done
             if self._hold:
@@ -272,7 +273,9 @@ class PilPlant:
         self._enabled = False
         text = FATAL_REASONS.get(reason, f"reason {reason}")
         self.fatal_reason = text
-        _log.error("PIL card at t=%.3f s: fatal (%s): drive disabled, card halted", self.time_s, text)
+        _log.error(
+            "PIL card at t=%.3f s: fatal (%s): drive disabled, card halted", self.time_s, text
+        )
         self._event("fatal", f"card halted ({text}), every drive disabled")
 
     def _event(self, kind: str, message: str) -> None:

@@ -9,7 +9,8 @@ script can read it::
 
 Exit codes (:class:`hil.errors.ExitCode`): 0 after ``--duration``; 2 a bad rig file,
 override or option; 3 the transport is unavailable (no pty, no ``vcan0``) or
-``--firmware c`` cannot be built (no C compiler); 1 the card
+``--firmware c`` cannot be built (no C compiler), or ``--firmware qemu`` has no QEMU or
+cross compiler; 1 the card
 or its log failed while running; 130 stopped by SIGINT (Ctrl-C) or SIGTERM. Errors are
 one line on stderr, ``hil: error: ...``.
 """
@@ -114,7 +115,16 @@ def firmware_option(command: Callable[..., Any]) -> Callable[..., Any]:
     help="Real time: hold the pendulum at its initial angle until the host enables the drive.",
 )
 @fault_option
-@firmware_option
+@click.option(
+    "--firmware",
+    type=click.Choice(["python", "c", "qemu"]),
+    default="python",
+    show_default=True,
+    help="The card's firmware: the Python model, the portable C one (firmware_protocol/c; "
+    "built on first use, needs a C compiler), or qemu: its STM32F4 image on an emulated "
+    "STM32F405 (QEMU netduinoplus2; needs qemu-system-arm and arm-none-eabi-gcc; pty only, "
+    "real time). See docs/porting.md.",
+)
 @foxglove_option
 def sim(
     rig_name: str,

@@ -99,7 +99,8 @@ class SimOptions:
         faults: ``--fault`` specifications injected into the card, after the rig file's
             ``[[fault]]`` tables (:mod:`sim_backend.faults`).
         firmware: the card's firmware, one of :data:`hil.rig.backends.FIRMWARES`
-            (``"python"`` or ``"c"``).
+            (``"python"`` or ``"c"``), or ``"qemu"``: the STM32F4 image on an emulated
+            MCU (:mod:`hil.run.qemu_sim`).
     """
 
     rig: str = "single"
@@ -431,6 +432,13 @@ def run_sim(
     Raises:
         ConfigError, BackendUnavailable: before anything runs.
     """
+    if opts.firmware == "qemu":
+        from hil.run.qemu_sim import run_qemu_sim
+
+        result: SimResult = run_qemu_sim(
+            opts, stop=stop, announce=announce, handle_signals=handle_signals, sinks=sinks
+        )
+        return result
     proc = SimProcess(opts, sinks=sinks)
     try:
         return proc.run(stop, announce=announce, handle_signals=handle_signals)
