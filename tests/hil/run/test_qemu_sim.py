@@ -1,0 +1,203 @@
+"""``hil sim --firmware qemu``: the STM32F4 image on QEMU's netduinoplus2 as the card of a
+real ``hil run --backend serial:PATH``, two real processes (as test_sim_process's
+host-death test for the host builds).
+
+* Without QEMU or the cross compiler: one line, exit 3 (runs everywhere).
+* The host SIGKILLed: the emulated card's own watchdog disables the drive, and the sim's
+  log (the plant's events) shows it; QEMU does not outlive the sim.
+* The 30 s closed loop through the emulated MCU, no trip. Every byte the emulated MCU
+  receives costs a round trip through QEMU's I/O thread; a 200 Hz cycle needs about 40
+  (Sync, Command, the plant's latch answer). Where this machine is too loaded for that
+  (measured first: :func:`_byte_cost_us`), the test skips and says what it measured.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from firmware_protocol import encode
+from firmware_protocol import messages as m
+from firmware_protocol.serial_framing import Deframer, encode_frame
+from hil.errors import ExitCode
+from hil.run.sim_log import SIM_METADATA
+from hil.runlog.mcap_read import read_run
+from tests.hil.run.test_sim_process import HIL, REPO, SIM, _kill, _read_live, start_sim, stop_sim
+from tests.sim_backend.sim_fixtures import make_params
+
+HAVE_QEMU = shutil.which("qemu-system-arm") is not None and shutil.which("arm-none-eabi-gcc")
+needs_qemu = pytest.mark.skipif(
+    not HAVE_QEMU,
+    reason="needs qemu-system-arm and arm-none-eabi-gcc (apt-get install qemu-system-arm "
+    "gcc-arm-none-eabi; .ci/run does)",
+)
+# The host tolerates late feedback and the card waits 2 s for a Command: these runs are
+# about the plumbing and the card's own watchdog, on a loaded machine (as RELAXED_SAFETY).
+RELAXED = ("safety.feedback_timeout_periods=399", "safety.watchdog_ms=2000")
+BYTE_COST_MAX_US = 80.0  # 40 bytes a 5 ms cycle, with room for the plant and the host
+
+
+def _qemu_pids() -> set[int]:
+    out = subprocess.run(["pgrep", "-x", "qemu-system-arm"], capture_output=True, text=True)
+    return {int(p) for p in out.stdout.split()}
+
+
+def _byte_cost_us() -> float:
+    """What one received byte costs the emulated MCU here, µs: 50 Hellos at once."""
+    from sim_backend.pil_card import PilCard
+
+    with PilCard(make_params(), node_id=1) as card:
+        card.start()
+        assert card.wait_started(20.0)
+        fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY)
+        try:
+            blob = encode_frame(*encode(m.Hello(1, 0), 1)) * 50
+            deframer, n = Deframer("cost"), 0
+            t0 = time.perf_counter()
+            os.write(fd, blob)
+            while n < 50:
+                r, _, _ = select.select([fd], [], [], 10.0)
+                assert r, "the card stopped answering"
+                n += sum(1 for a, _ in deframer.feed(os.read(fd, 4096)) if a == 0x211)
+            return (time.perf_counter() - t0) / len(blob) * 1e6
+        finally:
+            os.close(fd)
+
+
+def test_without_qemu_one_line_and_exit_3(tmp_path: Path) -> None:
+    env = dict(os.environ, PATH=str(tmp_path))  # neither qemu nor the cross compiler
+    run = subprocess.run(
+        [*SIM, "--firmware", "qemu", "--duration", "1", "--log", str(tmp_path / "s.mcap")],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=env,
+        timeout=120,
+    )
+    assert run.returncode == ExitCode.BACKEND_UNAVAILABLE, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("hil: error: --firmware qemu needs ")
+    assert not (tmp_path / "s.mcap").exists()
+
+
+@needs_qemu
+def test_host_sigkill_trips_the_image_watchdog(tmp_path: Path) -> None:
+    sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
+    sets = [arg for a in RELAXED for arg in ("--set", a)]
+    before = _qemu_pids()
+    sim, path = start_sim(
+        "--firmware", "qemu", "--log", str(sim_log), stderr_path=tmp_path / "sim.err"
+    )
+    qemu = _qemu_pids() - before
+    host: subprocess.Popen[str] | None = None
+    try:
+        assert len(qemu) == 1, qemu
+        with open(tmp_path / "host.err", "w") as host_err:
+            host = subprocess.Popen(
+                [
+                    *HIL,
+                    *("run", "--backend", f"serial:{path}", "--duration", "60"),
+                    *("--log", str(host_log), "--no-live", "--yes", "--start", "now", *sets),
+                ],
+                stdout=subprocess.DEVNULL,
+                stderr=host_err,
+                text=True,
+                cwd=REPO,
+            )
+        # the card enabled its drive for the host (the plant's event), then a second more
+        deadline = time.monotonic() + 60.0
+        while True:
+            assert host.poll() is None, (tmp_path / "host.err").read_text()
+            assert time.monotonic() < deadline, "the host never enabled the drive"
+            run = _read_live(sim_log)
+            if run is not None and any(e["kind"] == "enable" for e in run.topic("/sim/events")):
+                break
+            time.sleep(0.1)
+        time.sleep(1.0)
+        os.kill(host.pid, signal.SIGKILL)
+        assert host.wait(30) == -signal.SIGKILL, (tmp_path / "host.err").read_text()
+        deadline = time.monotonic() + 60.0
+        while True:
+            assert sim.poll() is None, (tmp_path / "sim.err").read_text()
+            assert time.monotonic() < deadline, (tmp_path / "sim.err").read_text()
+            run = _read_live(sim_log)
+            if run is not None and any(e["kind"] == "watchdog" for e in run.topic("/sim/events")):
+                break
+            time.sleep(0.1)
+        rc, out = stop_sim(sim, signal.SIGTERM)
+    finally:
+        _kill(host)
+        _kill(sim)
+    assert rc == ExitCode.INTERRUPTED, (tmp_path / "sim.err").read_text()
+    assert "stopped (SIGTERM)" in out
+    assert not (qemu & _qemu_pids()), "QEMU outlived hil sim"
+    sim_run = read_run(sim_log)
+    assert not sim_run.truncated
+    assert sim_run.metadata[SIM_METADATA]["firmware"] == '"qemu"'
+    events = sim_run.topic("/sim/events")
+    kinds = [e["kind"] for e in events]
+    # enabled by the host, then disabled by the card's watchdog: the dead host disabled nothing
+    assert kinds == ["enable", "watchdog"], events
+    assert "drive disabled" in events[1]["message"]
+    truth = sim_run.topic("/sim/truth")
+    assert truth and truth[-1]["t"] <= events[1]["t"]
+    assert any(t["drive_enabled"] for t in truth)
+
+
+@needs_qemu
+def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
+    before = _qemu_pids()
+    sim, _ = start_sim("--firmware", "qemu", "--log", str(tmp_path / "s.mcap"))
+    try:
+        qemu = _qemu_pids() - before
+        assert len(qemu) == 1
+        sim.kill()  # SIGKILL: no cleanup runs in hil sim; PR_SET_PDEATHSIG ends QEMU
+        sim.wait(30)
+        deadline = time.monotonic() + 10.0
+        while qemu & _qemu_pids() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not (qemu & _qemu_pids())
+    finally:
+        _kill(sim)
+
+
+@needs_qemu
+def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
+    cost_us = _byte_cost_us()
+    if cost_us > BYTE_COST_MAX_US:
+        pytest.skip(
+            f"this machine is too loaded for a 200 Hz loop through QEMU: a received byte "
+            f"costs the emulated MCU {cost_us:.0f} us (measured), a cycle needs <= "
+            f"{BYTE_COST_MAX_US:.0f}"
+        )
+    sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
+    sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
+    try:
+        host = subprocess.run(
+            [
+                *HIL,
+                *("run", "--backend", f"serial:{path}", "--yes", "--start", "now"),
+                *("--duration", "30", "--log", str(host_log), "--no-live"),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=180,
+        )
+        rc, _ = stop_sim(sim, signal.SIGTERM)
+    finally:
+        _kill(sim)
+    assert host.returncode == 0, host.stderr[-2000:]
+    assert rc == ExitCode.INTERRUPTED
+    events = [e["kind"] for e in read_run(sim_log).topic("/sim/events")]
+    assert "watchdog" not in events and not any(k.startswith("limit") for k in events)
+    truth = read_run(sim_log).topic("/sim/truth")
+    assert len(truth) >= 5000  # 30 s at 200 Hz, a few missed feedbacks aside
+    assert max(abs(t["theta_rad"][0]) for t in truth[-200:]) < 0.05
