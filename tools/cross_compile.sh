@@ -89,3 +89,41 @@ if [ -n "$host_cc" ] && command -v "$host_cc" >/dev/null 2>&1; then
     done
     echo "  warning-free"
 fi
+
+# The STM32F405/F407 board port (firmware_protocol/c/ports/stm32f4, issue #21): its three
+# images with the port's Makefile (the same -Werror flags), their flash and RAM, and the
+# worst stack of each interrupt handler: the call graph, where a call through the card's
+# HAL pointers (__indirect_call) costs the deepest HAL function of that image.
+echo
+echo "== STM32F4 port: images (flash = text + data, RAM = data + bss; stack on top of RAM)"
+make -s -C "$src/ports/stm32f4" OUT="$out/stm32f4" CROSS="$prefix" all || exit 1
+"${prefix}size" "$out"/stm32f4/*.elf | sed "s|$out/stm32f4/||"
+echo
+echo "== STM32F4 port: worst stack of each handler, bytes (call graph + the HAL functions)"
+python3 - "$out/stm32f4" <<'PY'
+import re, sys
+from pathlib import Path
+HAL = ("hal_now_us", "plant_latch_encoders", "plant_read_limits", "plant_drive_enable",
+       "plant_drive_setpoint", "plant_event", "transport_send")
+ENTRIES = ("Reset_Handler", "SysTick_Handler", "USART1_IRQHandler", "CAN1_RX0_IRQHandler",
+           "CAN1_SCE_IRQHandler", "USART2_IRQHandler", "HardFault_Handler")
+for image in ("pil", "serial", "can"):
+    size, calls = {"__indirect_call": 0}, {}
+    for path in (Path(sys.argv[1]) / image).glob("*.ci"):
+        text = path.read_text()
+        for title, label in re.findall(r'node: \{ title: "([^"]+)" label: "([^"]+)"', text):
+            m = re.search(r"(\d+) bytes", label)
+            if m:
+                size[title.split(":")[-1]] = int(m.group(1))
+        for a, b in re.findall(r'edge: \{ sourcename: "([^"]+)" targetname: "([^"]+)"', text):
+            calls.setdefault(a.split(":")[-1], set()).add(b.split(":")[-1])
+    calls["__indirect_call"] = {h for h in HAL if h in size}
+
+    def depth(fn, seen=()):
+        if fn in seen:
+            raise SystemExit(f"recursion through {fn}")
+        below = [depth(c, (*seen, fn)) for c in calls.get(fn, ()) if c in size]
+        return size[fn] + max(below, default=0)
+
+    print(f"  {image}: " + ", ".join(f"{e} {depth(e)}" for e in ENTRIES if e in size))
+PY
