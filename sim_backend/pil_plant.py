@@ -58,6 +58,7 @@ class LinkId(IntEnum):
     EVENT = 0x703
     BOOT = 0x704
     FATAL = 0x705
+    COST = 0x706
     SETPOINT = 0x710  # | axis << 1 | mode
     END = 0x008  # set in the last frame of an answer
     STATE = 0x788
@@ -72,6 +73,7 @@ class Inject(IntEnum):
     NONE = 0
     UART_OVERRUN = 1
     HARDFAULT = 2
+    REPORT_COST = 3  # not a fault: the card sends its handlers' cost (LinkId.COST)
 
 
 FATAL_REASONS: Final = {
@@ -140,6 +142,8 @@ class PilPlant:
         self.exchanges = 0
         self.ticks_seen = 0  # TICK requests: the card's 1 kHz tick runs (it has started)
         self.fatal_reason: str | None = None
+        # The card's handler costs (SysTick counts, 168 MHz) when asked (Inject.REPORT_COST)
+        self.cost: dict[str, int] | None = None
         self.boots = 0
 
     # --- the link ---------------------------------------------------------------------
@@ -166,6 +170,10 @@ class PilPlant:
         return now
 
     def _handle(self, arb_id: int, data: bytes) -> bytes:
+        if arb_id == LinkId.COST and len(data) == 8:
+            rx_frame, rx_byte, tick, frames = struct.unpack("<4H", data)
+            self.cost = {"rx_frame": rx_frame, "rx_byte": rx_byte, "tick": tick, "frames": frames}
+            return b""
         if len(data) < 4:
             _log.warning("PIL link: short frame 0x%03X dropped", arb_id)
             return b""

@@ -54,6 +54,23 @@ void board_defer_fault(uint8_t axis, uint8_t code);
  * drive on the transport if it still works, then halt with interrupts off. */
 void board_fatal(uint8_t reason) __attribute__((noreturn));
 
+/* What the handlers cost, in SysTick counts (168 MHz core clock), the
+ * longest since boot, without the time spent waiting for the PIL plant
+ * (plant_wait_counts). With QEMU's -icount shift=0 one instruction is 1 ns of
+ * virtual time, 0.168 counts: docs/porting.md. */
+typedef struct board_cost {
+    uint32_t rx_frame_max; /* the transport's RX interrupt that completed a frame */
+    uint32_t rx_byte_max;  /* ... that did not */
+    uint32_t tick_max;     /* the SysTick handler (tick, deferred faults, poll) */
+    uint32_t frames;       /* frames measured */
+} board_cost_t;
+extern board_cost_t g_cost;
+uint32_t board_cost_begin(void);
+/* Counts since `begin`, minus the plant waits meanwhile (handlers under 1 ms). */
+uint32_t board_cost_end(uint32_t begin);
+/* SysTick counts the plant side waited (PIL; 0 on the board), cumulative. */
+uint32_t plant_wait_counts(void);
+
 /* --- the transport (uart_transport.c or can_transport.c) ----------------- */
 void transport_init(void);
 bool transport_send(void *ctx, const hil_frame_t *frame);

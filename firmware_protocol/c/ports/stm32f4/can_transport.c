@@ -119,6 +119,8 @@ void CAN1_TX_IRQHandler(void)
 
 void CAN1_RX0_IRQHandler(void)
 {
+    uint32_t begin = board_cost_begin();
+    uint32_t cost;
     if (CAN_RF0R & CAN_RF0R_FOVR0) {
         CAN_RF0R = CAN_RF0R_FOVR0;
         (void)hil_card_fault(&g_card, 0u, HIL_FAULT_BUS);
@@ -143,7 +145,12 @@ void CAN1_RX0_IRQHandler(void)
             f.data[7] = (uint8_t)(hi >> 24);
             plant_on_rx(&f);
             hil_card_rx(&g_card, &f);
+            g_cost.frames++;
         }
+    }
+    cost = board_cost_end(begin);
+    if (cost > g_cost.rx_frame_max) {
+        g_cost.rx_frame_max = cost;
     }
 }
 

@@ -26,6 +26,7 @@
 void SysTick_Handler(void);
 
 hil_card_t g_card;
+board_cost_t g_cost;
 
 static volatile uint8_t g_deferred[HIL_AXIS_COUNT];
 static volatile uint8_t g_fatal_reason;
@@ -129,9 +130,29 @@ static void iwdg_start(void)
 #endif
 }
 
+/* The SysTick's value and the plant waits so far. The waits are read at the
+ * end: their sum minus the sum at the start, as the SysTick counts down. */
+static uint32_t cost_wait0;
+
+uint32_t board_cost_begin(void)
+{
+    cost_wait0 = plant_wait_counts();
+    return SYST_CVR;
+}
+
+uint32_t board_cost_end(uint32_t begin)
+{
+    uint32_t now = SYST_CVR;
+    uint32_t elapsed = (begin >= now) ? begin - now : begin + (SYSTICK_RELOAD + 1u - now);
+    uint32_t waited = plant_wait_counts() - cost_wait0;
+    return elapsed > waited ? elapsed - waited : 0u;
+}
+
 void SysTick_Handler(void)
 {
     uint8_t axis;
+    uint32_t begin = board_cost_begin();
+    uint32_t cost;
     plant_tick(board_now_us());
     for (axis = 0u; axis < HIL_AXIS_COUNT; axis++) {
         uint8_t code = g_deferred[axis];
@@ -142,6 +163,10 @@ void SysTick_Handler(void)
     }
     hil_card_poll(&g_card);
     IWDG_KR = 0xAAAAu;
+    cost = board_cost_end(begin);
+    if (cost > g_cost.tick_max) {
+        g_cost.tick_max = cost;
+    }
 }
 
 void board_fatal(uint8_t reason)

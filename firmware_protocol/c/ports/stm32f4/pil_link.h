@@ -20,6 +20,8 @@
 #define PIL_ID_EVENT 0x703u    /* now_us, kind, axis | mask << 4, code, cause | reason << 4 */
 #define PIL_ID_BOOT 0x704u     /* now_us, node_id, drive_mask, 0 */
 #define PIL_ID_FATAL 0x705u    /* now_us, reason (board_fatal); no answer */
+#define PIL_ID_COST 0x706u     /* rx_frame, rx_byte, tick max, frames: u16 each (board_cost_t),
+                                  no now_us; sent once when asked, then the maxima restart */
 #define PIL_ID_SETPOINT 0x710u /* | axis << 1 | mode: now_us, setpoint_micro i32 */
 
 /* plant -> card */
@@ -32,5 +34,6 @@
 #define PIL_INJECT_NONE 0u
 #define PIL_INJECT_UART_OVERRUN 1u /* USART1 as if ORE were set */
 #define PIL_INJECT_HARDFAULT 2u    /* an undefined instruction */
+#define PIL_INJECT_REPORT_COST 3u  /* not a fault: send PIL_ID_COST at the next tick */
 
 #endif /* PIL_LINK_H */

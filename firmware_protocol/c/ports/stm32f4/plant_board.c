@@ -207,6 +207,11 @@ void plant_on_rx(const hil_frame_t *frame)
     (void)frame;
 }
 
+uint32_t plant_wait_counts(void)
+{
+    return 0u; /* nothing waits on the board */
+}
+
 void plant_all_off(uint8_t reason)
 {
     (void)reason;

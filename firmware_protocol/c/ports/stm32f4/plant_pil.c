@@ -38,6 +38,8 @@ static uint16_t last_sync_seq;
 static int32_t counts_cache[HIL_AXIS_COUNT];
 static uint32_t last_exchange_us;
 static uint32_t last_tick_us;
+static uint32_t wait_counts;
+static volatile uint8_t cost_requested;
 
 static void link_put(const hil_frame_t *frame)
 {
@@ -69,7 +71,9 @@ static int32_t get_i32(const uint8_t *p)
 
 static void on_inject(uint8_t what)
 {
-    if (what == PIL_INJECT_UART_OVERRUN) {
+    if (what == PIL_INJECT_REPORT_COST) {
+        cost_requested = 1u;
+    } else if (what == PIL_INJECT_UART_OVERRUN) {
         transport_inject_status(PIL_SR_ORE);
     } else if (what == PIL_INJECT_HARDFAULT) {
         /* A real fault of the core: an undefined instruction, escalated to
@@ -159,7 +163,11 @@ static void exchange(uint16_t id, const uint8_t *payload, uint8_t len, bool answ
     last_exchange_us = board_now_us();
     link_put(&frame);
     if (answered) {
+        uint32_t begin = SYST_CVR;
+        uint32_t end;
         link_wait_reply(last_exchange_us);
+        end = SYST_CVR;
+        wait_counts += (begin >= end) ? begin - end : begin + (SYST_RVR + 1u - end);
     }
 }
 
@@ -236,8 +244,44 @@ void plant_event(void *ctx, const hil_event_t *event)
     exchange(PIL_ID_EVENT, req, 4u, false);
 }
 
+uint32_t plant_wait_counts(void)
+{
+    return wait_counts;
+}
+
+static uint16_t sat16(uint32_t v)
+{
+    return (uint16_t)(v > 0xFFFFu ? 0xFFFFu : v);
+}
+
+static void report_cost(void)
+{
+    hil_frame_t frame;
+    uint16_t v[4];
+    uint8_t i;
+    v[0] = sat16(g_cost.rx_frame_max);
+    v[1] = sat16(g_cost.rx_byte_max);
+    v[2] = sat16(g_cost.tick_max);
+    v[3] = sat16(g_cost.frames);
+    frame.id = PIL_ID_COST;
+    frame.dlc = 8u;
+    for (i = 0u; i < 4u; i++) {
+        frame.data[2u * i] = (uint8_t)v[i];
+        frame.data[2u * i + 1u] = (uint8_t)(v[i] >> 8);
+    }
+    link_put(&frame);
+    g_cost.rx_frame_max = 0u;
+    g_cost.rx_byte_max = 0u;
+    g_cost.tick_max = 0u;
+    g_cost.frames = 0u;
+}
+
 void plant_tick(uint32_t now_us)
 {
+    if (cost_requested) {
+        cost_requested = 0u;
+        report_cost();
+    }
     if (now_us - last_tick_us >= PIL_TICK_MS * 1000u) {
         last_tick_us = now_us;
         exchange(PIL_ID_TICK, NULL, 0u, true);

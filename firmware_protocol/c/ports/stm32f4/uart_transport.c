@@ -111,6 +111,9 @@ uint32_t transport_overruns(void)
 
 void USART1_IRQHandler(void)
 {
+    uint32_t begin = board_cost_begin();
+    uint32_t cost;
+    bool framed = false;
     uint32_t sr = USART_SR(PERIPH_USART1) | injected_sr;
     injected_sr = 0u;
     if (sr & USART_SR_ORE) {
@@ -125,7 +128,17 @@ void USART1_IRQHandler(void)
         if (hil_deframer_push(&deframer, byte, &frame)) {
             plant_on_rx(&frame);
             hil_card_rx(&g_card, &frame);
+            framed = true;
         }
     }
     tx_pump();
+    cost = board_cost_end(begin);
+    if (framed) {
+        g_cost.frames++;
+        if (cost > g_cost.rx_frame_max) {
+            g_cost.rx_frame_max = cost;
+        }
+    } else if (cost > g_cost.rx_byte_max) {
+        g_cost.rx_byte_max = cost;
+    }
 }

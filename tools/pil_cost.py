@@ -1,0 +1,95 @@
+"""What the STM32F4 image's interrupt handlers cost, in emulated instructions (issue #21).
+
+Runs the PIL image (sim_backend.pil_card) in QEMU with ``-icount shift=0`` (every
+instruction advances the virtual clock by 1 ns; the SysTick counts that clock at
+168 MHz, 0.168 counts an instruction), drives it as a host does at a slow pace (Sync,
+Command, HostHeartbeat each cycle, the drive enabled), then asks the card for the longest
+run of each handler since the last report, without the time its plant side waited for
+the plant process (board_cost_t, ports/stm32f4/board.h). Prints instructions and what
+they would take on a 168 MHz Cortex-M4 at one instruction a cycle (a lower bound: flash
+wait states and multi-cycle instructions come on top).
+
+    python tools/pil_cost.py [--cycles 400]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import select
+import sys
+import time
+
+from firmware_protocol import encode
+from firmware_protocol import messages as m
+from firmware_protocol.serial_framing import Deframer, encode_frame
+from hil.rig.backends import sim_params
+from hil.rig.config import load_rig
+from sim_backend.pil_card import PilCard
+from sim_backend.pil_plant import Inject
+
+COUNTS_PER_INSN = 0.168  # SysTick at 168 MHz of a clock that -icount shift=0 advances 1 ns/insn
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=400)
+    ap.add_argument("--icount", default="shift=0,align=off,sleep=on")
+    args = ap.parse_args()
+    rig = load_rig("single")
+    with PilCard(sim_params(rig), node_id=rig.node_id, icount=args.icount) as card:
+        card.start()
+        if not card.wait_started(30.0):
+            print("pil_cost: the image did not start", file=sys.stderr)
+            return 1
+        fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        deframer = Deframer("pil-cost")
+        try:
+
+            def send(msg: object) -> None:
+                os.write(fd, encode_frame(*encode(msg, rig.node_id)))
+
+            def wait_for(arb_id: int, timeout_s: float = 5.0) -> None:
+                deadline = time.monotonic() + timeout_s
+                while time.monotonic() < deadline:
+                    r, _, _ = select.select([fd], [], [], 0.05)
+                    if r and any(a == arb_id for a, _ in deframer.feed(os.read(fd, 4096))):
+                        return
+                raise SystemExit(f"pil_cost: no frame 0x{arb_id:03X} from the card")
+
+            send(m.AxisEnable(0x01, True))
+            wait_for(0x251)
+            card.plant.inject(Inject.REPORT_COST)  # restart the maxima from here
+            time.sleep(0.1)
+            for k in range(args.cycles):
+                send(m.Sync(k & 0xFFFF))
+                wait_for(0x141)
+                send(m.Command(k & 0xFFFF, 0, m.CommandMode.ACCELERATION, 0))
+                send(m.HostHeartbeat(k & 0xFF))
+                time.sleep(0.01)
+            card.plant.cost = None
+            card.plant.inject(Inject.REPORT_COST)
+            deadline = time.monotonic() + 5.0
+            while card.plant.cost is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+            send(m.AxisEnable(0x01, False))
+        finally:
+            os.close(fd)
+        cost = card.plant.cost
+    if cost is None:
+        print("pil_cost: the card did not report", file=sys.stderr)
+        return 1
+    print(f"QEMU -icount {args.icount}; {args.cycles} cycles, {cost['frames']} frames received")
+    print(f"{'handler (longest run)':<46} {'instructions':>12} {'us at 168 MHz':>14}")
+    for key, what in (
+        ("rx_frame", "USART1 RX IRQ completing a frame (hil_card_rx)"),
+        ("rx_byte", "USART1 RX IRQ, one byte (deframer)"),
+        ("tick", "SysTick (plant tick, faults, hil_card_poll)"),
+    ):
+        insns = cost[key] / COUNTS_PER_INSN
+        print(f"{what:<46} {insns:>12.0f} {insns / 168:>14.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
