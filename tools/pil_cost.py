@@ -10,6 +10,13 @@ they would take on a 168 MHz Cortex-M4 at one instruction a cycle (a lower bound
 wait states and multi-cycle instructions come on top).
 
     python tools/pil_cost.py [--cycles 400]
+    python tools/pil_cost.py --latency   # no -icount: the round trips in wall-clock time
+
+``--latency`` measures, in real time (QEMU without -icount, as ``hil sim --firmware
+qemu`` runs), what a received byte costs the emulated MCU (50 Hellos sent at once), the
+Hello -> HelloReply round trip (no plant exchange) and the Sync -> FeedbackTime round
+trip (with the card's latch exchange with the plant), medians and 90th percentiles, and
+the machine's load average.
 """
 
 from __future__ import annotations
@@ -31,11 +38,59 @@ from sim_backend.pil_plant import Inject
 COUNTS_PER_INSN = 0.168  # SysTick at 168 MHz of a clock that -icount shift=0 advances 1 ns/insn
 
 
+def _latency(n: int) -> int:
+    rig = load_rig("single")
+    with PilCard(sim_params(rig), node_id=rig.node_id) as card:
+        card.start()
+        if not card.wait_started(30.0):
+            print("pil_cost: the image did not start", file=sys.stderr)
+            return 1
+        fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        deframer = Deframer("pil-latency")
+
+        def answered(arb_id: int, count: int) -> None:
+            got = 0
+            while got < count:
+                r, _, _ = select.select([fd], [], [], 5.0)
+                if not r:
+                    raise SystemExit(f"pil_cost: no frame 0x{arb_id:03X} from the card")
+                got += sum(1 for a, _ in deframer.feed(os.read(fd, 4096)) if a == arb_id)
+
+        try:
+            hello = encode_frame(*encode(m.Hello(1, 0), rig.node_id))
+            t0 = time.perf_counter()
+            os.write(fd, hello * 50)
+            answered(0x211, 50)
+            byte_us = (time.perf_counter() - t0) / (50 * len(hello)) * 1e6
+            rtt: dict[str, list[float]] = {"hello": [], "sync": []}
+            for k in range(n):
+                for kind, msg, reply in (
+                    ("hello", m.Hello(1, 0), 0x211),
+                    ("sync", m.Sync(k & 0xFFFF), 0x141),
+                ):
+                    t0 = time.perf_counter()
+                    os.write(fd, encode_frame(*encode(msg, rig.node_id)))
+                    answered(reply, 1)
+                    rtt[kind].append((time.perf_counter() - t0) * 1e3)
+                    time.sleep(0.005)
+        finally:
+            os.close(fd)
+    print(f"load average {os.getloadavg()[0]:.1f} ({os.cpu_count()} CPUs)")
+    print(f"a received byte: {byte_us:.0f} us (50 Hellos, {50 * len(hello)} bytes, at once)")
+    for kind, what in (("hello", "Hello -> HelloReply"), ("sync", "Sync -> FeedbackTime")):
+        v = sorted(rtt[kind])
+        print(f"{what:<22} median {v[len(v) // 2]:.2f} ms, p90 {v[int(0.9 * len(v))]:.2f} ms")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=400)
     ap.add_argument("--icount", default="shift=0,align=off,sleep=on")
+    ap.add_argument("--latency", action="store_true", help="real-time round trips instead")
     args = ap.parse_args()
+    if args.latency:
+        return _latency(args.cycles // 2)
     rig = load_rig("single")
     with PilCard(sim_params(rig), node_id=rig.node_id, icount=args.icount) as card:
         card.start()
