@@ -230,7 +230,7 @@ class PilCard:
         assert sock is not None
         try:
             while True:
-                r, _, _ = select.select([sock, self._stop_r], [], [])
+                r, _, _ = select.select([sock.fileno(), self._stop_r], [], [])
                 if self._stop_r in r:
                     return
                 chunk = sock.recv(4096)
@@ -250,7 +250,7 @@ class PilCard:
         master = pty.master_fd
         try:
             while True:
-                r, _, _ = select.select([sock, master, self._stop_r], [], [])
+                r, _, _ = select.select([sock.fileno(), master, self._stop_r], [], [])
                 if self._stop_r in r:
                     return
                 if master in r:
@@ -261,7 +261,7 @@ class PilCard:
                     if chunk:
                         sock.sendall(chunk)
                         self._tap_frames("rx", to_card, chunk)
-                if sock in r:
+                if sock.fileno() in r:
                     chunk = sock.recv(4096)
                     if not chunk:
                         return

@@ -261,12 +261,13 @@ class PilPlant:
         if kind == EventKind.FAULT:
             fault = FaultCode(code) if code in FaultCode._value2member_map_ else None
             name = fault.name if fault is not None else f"fault {code}"
-            why = {
+            causes: dict[int, str] = {
                 FaultCause.WATCHDOG: "command watchdog: no Command in time",
                 FaultCause.LIMIT: f"limit switch pressed at x={self._phys.truth().x_m:+.4f} m",
                 FaultCause.ESTOP: f"EStop received, reason={reason}",
                 FaultCause.PORT: "reported by the port (UART overrun, plant link lost, ...)",
-            }.get(cause, f"cause {cause}")
+            }
+            why = causes.get(cause, f"cause {cause}")
             text = f"axis {axis}: {name} latched, drive disabled ({why})"
             _log.warning("PIL card at t=%.3f s: %s", self.time_s, text)
             self._event(name.lower(), text)

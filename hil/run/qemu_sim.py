@@ -24,8 +24,9 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from types import FrameType
-from typing import Any, Final
+from typing import Any, Final, NamedTuple
 
 from hil.errors import BackendUnavailable, ConfigError, HilError
 from hil.provenance import git_revision, versions
@@ -33,14 +34,27 @@ from hil.rig.backends import sim_params
 from hil.rig.config import RigConfig, load_rig, with_assignments
 from hil.run.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
 from hil.runlog.recording import McapRecorder, MessageSink
-from sim_backend.card_types import FirmwareStats
+from sim_backend.card_types import CardEvent, FirmwareStats
 
-__all__ = ["QemuSim", "run_qemu_sim"]
+__all__ = ["QemuResult", "QemuSim", "run_qemu_sim"]
 
 log = logging.getLogger(__name__)
 
 _WAIT_S: Final = 0.05
 _BOOT_WAIT_S: Final = 20.0
+
+
+class QemuResult(NamedTuple):
+    """How the run ended: the fields of :class:`hil.run.sim_process.SimResult`, in its
+    order (``run_sim`` makes one of it; this module does not import ``sim_process``)."""
+
+    stop_reason: str
+    sim_time_s: float
+    wall_time_s: float
+    stats: FirmwareStats
+    events: tuple[CardEvent, ...]
+    log_path: Path | None
+    error: BaseException | None = None
 
 
 class QemuSim:
@@ -164,11 +178,9 @@ class QemuSim:
         *,
         announce: Callable[[str], None] | None = None,
         handle_signals: bool = False,
-    ) -> Any:
+    ) -> QemuResult:
         """Run until the duration, ``stop`` or SIGINT/SIGTERM (``handle_signals``); then
-        kill QEMU and close the log. Returns a :class:`hil.run.sim_process.SimResult`."""
-        from hil.run.sim_process import SimResult
-
+        kill QEMU and close the log. A failure of the card is returned in ``error``."""
         stop = stop if stop is not None else threading.Event()
         reason: list[str] = []
 
@@ -226,7 +238,7 @@ class QemuSim:
             self._process_event(plant.time_s, "stop", message, "error" if error else None)
         except (OSError, ValueError) as err:
             log.warning("logging the stop failed: %s", err)
-        result = SimResult(
+        result = QemuResult(
             stop_reason=outcome,
             sim_time_s=plant.time_s,
             wall_time_s=wall_s,
@@ -268,7 +280,7 @@ def run_qemu_sim(
     announce: Callable[[str], None] | None = None,
     handle_signals: bool = True,
     sinks: Sequence[MessageSink] = (),
-) -> Any:
+) -> QemuResult:
     """Build a :class:`QemuSim` and run it (see :meth:`QemuSim.run`).
 
     Raises:

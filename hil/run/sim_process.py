@@ -435,10 +435,10 @@ def run_sim(
     if opts.firmware == "qemu":
         from hil.run.qemu_sim import run_qemu_sim
 
-        result: SimResult = run_qemu_sim(
+        ended = run_qemu_sim(
             opts, stop=stop, announce=announce, handle_signals=handle_signals, sinks=sinks
         )
-        return result
+        return SimResult(*ended)
     proc = SimProcess(opts, sinks=sinks)
     try:
         return proc.run(stop, announce=announce, handle_signals=handle_signals)
