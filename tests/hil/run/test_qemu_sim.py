@@ -92,8 +92,10 @@ def test_host_sigkill_trips_the_image_watchdog(tmp_path: Path) -> None:
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
     sets = [arg for a in RELAXED for arg in ("--set", a)]
     before = _qemu_pids()
+    # upright: driven on late feedback, the cart must not reach a switch before the kill
     sim, path = start_sim(
-        "--firmware", "qemu", "--log", str(sim_log), stderr_path=tmp_path / "sim.err"
+        *("--firmware", "qemu", "--log", str(sim_log), "--initial-angle", "0"),
+        stderr_path=tmp_path / "sim.err",
     )
     qemu = _qemu_pids() - before
     host: subprocess.Popen[str] | None = None
@@ -111,7 +113,7 @@ def test_host_sigkill_trips_the_image_watchdog(tmp_path: Path) -> None:
                 text=True,
                 cwd=REPO,
             )
-        # the card enabled its drive for the host (the plant's event), then a second more
+        # the card enabled its drive for the host (the plant's event): kill the host then
         deadline = time.monotonic() + 60.0
         while True:
             assert host.poll() is None, (tmp_path / "host.err").read_text()
@@ -119,8 +121,7 @@ def test_host_sigkill_trips_the_image_watchdog(tmp_path: Path) -> None:
             run = _read_live(sim_log)
             if run is not None and any(e["kind"] == "enable" for e in run.topic("/sim/events")):
                 break
-            time.sleep(0.1)
-        time.sleep(1.0)
+            time.sleep(0.05)
         os.kill(host.pid, signal.SIGKILL)
         assert host.wait(30) == -signal.SIGKILL, (tmp_path / "host.err").read_text()
         deadline = time.monotonic() + 60.0
