@@ -257,7 +257,8 @@ def test_firmware_c_without_a_compiler_is_exit_3(
 def test_the_firmware_option_offers_every_firmware() -> None:
     (option,) = [p for p in sim.params if p.name == "firmware"]
     assert isinstance(option.type, click.Choice)
-    assert tuple(option.type.choices) == FIRMWARES
+    # the host builds, and the STM32F4 image on QEMU (hil sim only: tests/hil/run/test_qemu_sim.py)
+    assert tuple(option.type.choices) == (*FIRMWARES, "qemu")
 
 
 def test_an_unknown_firmware_is_a_config_error() -> None:
