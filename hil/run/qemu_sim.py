@@ -94,6 +94,11 @@ class QemuSim:
         self._closed = False
         self._recorder: McapRecorder | None = None
         self._simlog = SimLog(None, self.rig.node_id, self._events, self._truth_for, False)
+        # what the host sent the card, counted at the pty (the card's own counters stay
+        # on the emulated MCU)
+        self._sync_id = 0x02 << 4 | self.rig.node_id
+        self._command_id = 0x18 << 4 | self.rig.node_id
+        self._syncs = self._commands = self._frames_rx = 0
         try:
             self.card = PilCard(
                 sim_params(self.rig),
@@ -101,7 +106,7 @@ class QemuSim:
                 seed=opts.seed,
                 initial_angle_rad=opts.initial_angle_rad,
                 hold=opts.hold,
-                tap=self._simlog.tap,
+                tap=self._tap,
             )
             self.card.start()
         except PilUnavailable as err:
@@ -131,6 +136,15 @@ class QemuSim:
             f"hil sim: serial card (STM32F4 image in QEMU netduinoplus2, pid {self.card.pid}) "
             f"on {self.endpoint} (use: hil run --backend {self.backend_uri})"
         )
+
+    def _tap(self, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
+        if direction == "rx":
+            self._frames_rx += 1
+            if arb_id == self._sync_id:
+                self._syncs += 1
+            elif arb_id == self._command_id:
+                self._commands += 1
+        self._simlog.tap(direction, t_s, arb_id, data)
 
     def _events(self) -> list[Any]:
         return self.card.plant.events
@@ -242,7 +256,9 @@ class QemuSim:
             stop_reason=outcome,
             sim_time_s=plant.time_s,
             wall_time_s=wall_s,
-            stats=FirmwareStats(),  # the card's counters stay on the emulated MCU
+            stats=FirmwareStats(
+                frames_rx=self._frames_rx, syncs=self._syncs, commands=self._commands
+            ),
             events=tuple(plant.events),
             log_path=self.opts.log_path if self._recorder is not None else None,
             error=error,

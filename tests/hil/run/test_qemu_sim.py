@@ -87,6 +87,23 @@ def test_without_qemu_one_line_and_exit_3(tmp_path: Path) -> None:
     assert not (tmp_path / "s.mcap").exists()
 
 
+@pytest.mark.parametrize(
+    "args",
+    [("--transport", "slcan-pty"), ("--lockstep",), ("--fault", "mute:t=1")],
+)
+def test_what_the_emulated_card_cannot_do_is_exit_2(tmp_path: Path, args: tuple[str, ...]) -> None:
+    run = subprocess.run(
+        [*SIM, "--firmware", "qemu", *args, "--duration", "1", "--log", str(tmp_path / "s.mcap")],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
+    assert run.returncode == ExitCode.USAGE, run.stderr
+    assert len(run.stderr.strip().splitlines()) == 1 and "--firmware qemu" in run.stderr
+    assert not (tmp_path / "s.mcap").exists()
+
+
 @needs_qemu
 def test_host_sigkill_trips_the_image_watchdog(tmp_path: Path) -> None:
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
@@ -137,7 +154,7 @@ def test_host_sigkill_trips_the_image_watchdog(tmp_path: Path) -> None:
         _kill(host)
         _kill(sim)
     assert rc == ExitCode.INTERRUPTED, (tmp_path / "sim.err").read_text()
-    assert "stopped (SIGTERM)" in out
+    assert "stopped (SIGTERM)" in out and " 0 Syncs" not in out
     assert not (qemu & _qemu_pids()), "QEMU outlived hil sim"
     sim_run = read_run(sim_log)
     assert not sim_run.truncated
