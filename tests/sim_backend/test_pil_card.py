@@ -15,6 +15,7 @@ import os
 import select
 import shutil
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -44,6 +45,7 @@ class SerialHost:
     def __init__(self, path: str) -> None:
         self.fd = os.open(path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         self._deframer = Deframer("test-host")
+        self._pending: deque[Any] = deque()
         self.seq = 0
         os.write(self.fd, b"\0")
 
@@ -59,23 +61,32 @@ class SerialHost:
     def recv_until(
         self, want: Callable[[Any], bool], timeout_s: float = 5.0
     ) -> tuple[Any, list[Any]]:
-        """Messages until one for which ``want`` is true: (that one, all before it)."""
+        """Messages until one for which ``want`` is true: (that one, all before it). The
+        messages after it stay for the next call; at least one read is tried."""
         seen: list[Any] = []
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            r, _, _ = select.select([self.fd], [], [], 0.05)
-            if not r:
-                continue
-            for arb_id, data in self._deframer.feed(os.read(self.fd, 4096)):
-                _, msg = decode(arb_id, data)
+        while True:
+            while self._pending:
+                msg = self._pending.popleft()
                 if want(msg):
                     return msg, seen
                 seen.append(msg)
-        raise AssertionError(f"no such message within {timeout_s} s; got {seen[-10:]}")
+            wait = deadline - time.monotonic()
+            r, _, _ = select.select([self.fd], [], [], max(0.0, min(wait, 0.05)))
+            if r:
+                for arb_id, data in self._deframer.feed(os.read(self.fd, 4096)):
+                    self._pending.append(decode(arb_id, data)[1])
+            elif wait <= 0.0:
+                raise AssertionError(f"no such message within {timeout_s} s; got {seen[-10:]}")
 
     def request(self, msg: Any, kind: type) -> Any:
+        """Send ``msg``, return its answer of type ``kind`` (an Ack: the one for ``msg``'s
+        function, not a late one of an earlier request)."""
+        function = encode(msg, NODE)[0] >> 4
         self.send(msg)
-        return self.recv_until(lambda x: isinstance(x, kind))[0]
+        return self.recv_until(
+            lambda x: isinstance(x, kind) and (kind is not m.Ack or x.function == function)
+        )[0]
 
     def enable(self) -> Any:
         return self.request(m.AxisEnable(0x01, True), m.Ack)
@@ -116,8 +127,14 @@ def host(card: PilCard) -> Iterator[SerialHost]:
     h.close()
 
 
-def fault_events(msgs: list[Any]) -> list[Any]:
-    return [x for x in msgs if isinstance(x, m.FaultEvent)]
+def eventually(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    """The plant hears of the card's acts in its own thread: wait (bounded) for it."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 # --- handshake, enable/disable (PROTOCOL.md §6.1, §6.3) ---------------------------
@@ -140,13 +157,13 @@ def test_enable_disable(host: SerialHost, card: PilCard) -> None:
     host.command(0.0)
     axes, ft = host.sync()
     assert ft.state is m.CardState.RUNNING and axes[0].status & m.StatusFlags.ENABLED
-    assert card.plant.drive_enabled
+    assert eventually(lambda: card.plant.drive_enabled)
     ack = host.request(m.AxisEnable(0x01, False), m.Ack)
     assert ack.result is m.AckResult.OK
     _, ft = host.sync()
-    assert ft.state is m.CardState.READY and not card.plant.drive_enabled
-    kinds = [e.kind for e in card.plant.events]
-    assert kinds[-2:] == ["enable", "disable"]
+    assert ft.state is m.CardState.READY
+    assert eventually(lambda: not card.plant.drive_enabled)
+    assert eventually(lambda: [e.kind for e in card.plant.events][-2:] == ["enable", "disable"])
 
 
 def test_enable_of_axes_without_a_drive_is_rejected(host: SerialHost, card: PilCard) -> None:
@@ -165,11 +182,8 @@ def test_watchdog_disables_the_drive_and_the_plant_sees_it(host: SerialHost, car
     # no more Commands: 100 ms of the card's clock later the watchdog trips
     ev, _ = host.recv_until(lambda x: isinstance(x, m.FaultEvent), timeout_s=5.0)
     assert (ev.axis, ev.fault) == (0, m.FaultCode.WATCHDOG)
-    deadline = time.monotonic() + 2.0
-    while card.plant.drive_enabled and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert not card.plant.drive_enabled
-    assert "watchdog" in [e.kind for e in card.plant.events]
+    assert eventually(lambda: not card.plant.drive_enabled)
+    assert eventually(lambda: "watchdog" in [e.kind for e in card.plant.events])
 
 
 # --- e-stop and clear-fault (§6.5, §6.6) ----------------------------------------
@@ -183,7 +197,8 @@ def test_estop_latches_until_cleared(host: SerialHost, card: PilCard) -> None:
     assert ev.fault is m.FaultCode.ESTOP
     assert host.request(m.AxisEnable(0x01, True), m.Ack).result is m.AckResult.FAULT_ACTIVE
     _, ft = host.sync()
-    assert ft.state is m.CardState.FAULT and not card.plant.drive_enabled
+    assert ft.state is m.CardState.FAULT
+    assert eventually(lambda: not card.plant.drive_enabled)
     assert host.request(m.ClearFault(0x0F), m.Ack).result is m.AckResult.OK
     _, ft = host.sync()
     assert ft.state is m.CardState.READY
@@ -198,17 +213,16 @@ def test_limit_switch_latches_and_disables(host: SerialHost, card: PilCard) -> N
     deadline = time.monotonic() + 30.0
     fault = None
     while fault is None and time.monotonic() < deadline:
-        host.command(0.5, VEL)  # towards the max switch, 0.5 m/s
-        r, _, _ = select.select([host.fd], [], [], 0.02)
-        if r:
-            try:
-                fault, _ = host.recv_until(lambda x: isinstance(x, m.FaultEvent), 0.01)
-            except AssertionError:
-                pass
-    assert fault is not None and fault.fault is m.FaultCode.LIMIT_MAX
-    assert not card.plant.drive_enabled
+        host.command(0.5, VEL)  # towards the max switch, 0.5 m/s; feeds the watchdog
+        try:
+            fault, _ = host.recv_until(lambda x: isinstance(x, m.FaultEvent), 0.02)
+        except AssertionError:
+            pass
+    assert fault is not None, f"no fault; the cart at x={card.plant.truth().x_m:+.3f} m"
+    assert fault.fault is m.FaultCode.LIMIT_MAX, fault
+    assert eventually(lambda: not card.plant.drive_enabled)
     assert card.plant.truth().x_m > 0.0
-    assert "limit_max" in [e.kind for e in card.plant.events]
+    assert eventually(lambda: "limit_max" in [e.kind for e in card.plant.events])
 
 
 # --- malformed frames (§1, §9.5) ---------------------------------------------------
@@ -235,10 +249,7 @@ def test_uart_overrun_latches_bus_fault_and_disables(host: SerialHost, card: Pil
     card.plant.inject(Inject.UART_OVERRUN)
     ev, _ = host.recv_until(lambda x: isinstance(x, m.FaultEvent))
     assert ev.fault is m.FaultCode.BUS
-    deadline = time.monotonic() + 2.0
-    while card.plant.drive_enabled and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert not card.plant.drive_enabled
+    assert eventually(lambda: not card.plant.drive_enabled)
 
 
 def test_hardfault_disables_the_drive_and_sends_a_fault_event(
@@ -249,9 +260,7 @@ def test_hardfault_disables_the_drive_and_sends_a_fault_event(
     card.plant.inject(Inject.HARDFAULT)
     ev, _ = host.recv_until(lambda x: isinstance(x, m.FaultEvent))
     assert (ev.axis, ev.fault) == (0, m.FaultCode.DRIVE)
-    deadline = time.monotonic() + 2.0
-    while card.plant.fatal_reason is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+    assert eventually(lambda: card.plant.fatal_reason is not None)
     assert card.plant.fatal_reason == "HardFault"
     assert not card.plant.drive_enabled
     # the card halted: it answers nothing any more

@@ -94,7 +94,9 @@ static uint16_t rx_tail;
 
 void USART2_IRQHandler(void)
 {
-    while (USART_SR(PERIPH_USART2) & USART_SR_RXNE) {
+    /* One byte an entry: QEMU's model holds the next until DR is read, and
+     * every status read wakes its I/O thread (a loop would read it twice). */
+    if (USART_SR(PERIPH_USART2) & USART_SR_RXNE) {
         rx_ring[rx_head] = (uint8_t)USART_DR(PERIPH_USART2);
         rx_head = (uint16_t)((rx_head + 1u) & (PIL_RX_RING - 1u));
     }
@@ -108,11 +110,21 @@ void TIM2_IRQHandler(void)
     TIM_SR(PERIPH_TIM2) = 0u;
 }
 
+static void link_wait_bytes(uint32_t t0_us);
+
 /* Wait for the answer (counts frames, then the STATE frame that ends every
  * answer), sleeping in WFI between bytes: QEMU then idles the emulated CPU
  * and its I/O thread delivers the bytes at once (a polling loop competes with
  * it for its lock; measured 4x slower). Bounded by PIL_REPLY_TIMEOUT_MS. */
 static void link_wait_reply(uint32_t t0_us)
+{
+    TIM_SR(PERIPH_TIM2) = 0u;
+    TIM_DIER(PERIPH_TIM2) = TIM_DIER_UIE; /* the wake-up only while waiting */
+    link_wait_bytes(t0_us);
+    TIM_DIER(PERIPH_TIM2) = 0u;
+}
+
+static void link_wait_bytes(uint32_t t0_us)
 {
     while (!lost) {
         while (rx_tail != rx_head) {
@@ -186,7 +198,6 @@ void plant_init(void)
     TIM_ARR(PERIPH_TIM2) = 999u;
     TIM_EGR(PERIPH_TIM2) = TIM_EGR_UG;
     TIM_SR(PERIPH_TIM2) = 0u;
-    TIM_DIER(PERIPH_TIM2) = TIM_DIER_UIE;
     TIM_CR1(PERIPH_TIM2) = TIM_CR1_CEN;
     NVIC_IPR_BYTE(IRQ_TIM2) = PIL_LINK_PRIORITY;
     NVIC_ISER(IRQ_TIM2 >> 5) = 1u << (IRQ_TIM2 & 31u);
