@@ -45,15 +45,19 @@ def _latency(n: int) -> int:
         if not card.wait_started(30.0):
             print("pil_cost: the image did not start", file=sys.stderr)
             return 1
-        fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY)  # blocking: whole writes
         deframer = Deframer("pil-latency")
 
         def answered(arb_id: int, count: int) -> None:
             got = 0
             while got < count:
-                r, _, _ = select.select([fd], [], [], 5.0)
+                r, _, _ = select.select([fd], [], [], 10.0)
                 if not r:
-                    raise SystemExit(f"pil_cost: no frame 0x{arb_id:03X} from the card")
+                    raise SystemExit(
+                        f"pil_cost: no frame 0x{arb_id:03X} from the card within 10 s "
+                        f"(plant: {card.plant.exchanges} exchanges, {card.plant.ticks_seen} "
+                        f"ticks, events {card.plant.events[-3:]}, QEMU running: {card.running})"
+                    )
                 got += sum(1 for a, _ in deframer.feed(os.read(fd, 4096)) if a == arb_id)
 
         try:
@@ -97,14 +101,14 @@ def main() -> int:
         if not card.wait_started(30.0):
             print("pil_cost: the image did not start", file=sys.stderr)
             return 1
-        fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY)  # blocking: whole writes
         deframer = Deframer("pil-cost")
         try:
 
             def send(msg: object) -> None:
                 os.write(fd, encode_frame(*encode(msg, rig.node_id)))
 
-            def wait_for(arb_id: int, timeout_s: float = 5.0) -> None:
+            def wait_for(arb_id: int, timeout_s: float = 10.0) -> None:
                 deadline = time.monotonic() + timeout_s
                 while time.monotonic() < deadline:
                     r, _, _ = select.select([fd], [], [], 0.05)
@@ -115,7 +119,6 @@ def main() -> int:
             send(m.AxisEnable(0x01, True))
             wait_for(0x251)
             card.plant.inject(Inject.REPORT_COST)  # restart the maxima from here
-            time.sleep(0.1)
             for k in range(args.cycles):
                 send(m.Sync(k & 0xFFFF))
                 wait_for(0x141)

@@ -110,21 +110,11 @@ void TIM2_IRQHandler(void)
     TIM_SR(PERIPH_TIM2) = 0u;
 }
 
-static void link_wait_bytes(uint32_t t0_us);
-
 /* Wait for the answer (counts frames, then the STATE frame that ends every
  * answer), sleeping in WFI between bytes: QEMU then idles the emulated CPU
  * and its I/O thread delivers the bytes at once (a polling loop competes with
  * it for its lock; measured 4x slower). Bounded by PIL_REPLY_TIMEOUT_MS. */
 static void link_wait_reply(uint32_t t0_us)
-{
-    TIM_SR(PERIPH_TIM2) = 0u;
-    TIM_DIER(PERIPH_TIM2) = TIM_DIER_UIE; /* the wake-up only while waiting */
-    link_wait_bytes(t0_us);
-    TIM_DIER(PERIPH_TIM2) = 0u;
-}
-
-static void link_wait_bytes(uint32_t t0_us)
 {
     while (!lost) {
         while (rx_tail != rx_head) {
@@ -198,6 +188,9 @@ void plant_init(void)
     TIM_ARR(PERIPH_TIM2) = 999u;
     TIM_EGR(PERIPH_TIM2) = TIM_EGR_UG;
     TIM_SR(PERIPH_TIM2) = 0u;
+    /* Always on: QEMU's timer model stops re-arming its alarm after an update
+     * with UIE clear, so a wake-up enabled only while waiting can be lost. */
+    TIM_DIER(PERIPH_TIM2) = TIM_DIER_UIE;
     TIM_CR1(PERIPH_TIM2) = TIM_CR1_CEN;
     NVIC_IPR_BYTE(IRQ_TIM2) = PIL_LINK_PRIORITY;
     NVIC_ISER(IRQ_TIM2 >> 5) = 1u << (IRQ_TIM2 & 31u);
