@@ -44,6 +44,7 @@ _log = logging.getLogger(__name__)
 
 _U32: Final = struct.Struct("<I")
 _I32X2: Final = struct.Struct("<ii")
+_I16X2: Final = struct.Struct("<hh")
 _EVENT_HISTORY: Final = 10_000
 _WRAP_US: Final = 1 << 32
 
@@ -64,6 +65,7 @@ class LinkId(IntEnum):
     STATE = 0x788
     COUNTS01 = 0x781
     COUNTS23 = 0x78A
+    DELTA01 = 0x78B  # i16 moves of axes 0, 1 since the last latch; 2, 3 are 0 (END set)
 
 
 @unique
@@ -137,7 +139,10 @@ class PilPlant:
         t = self._phys.truth()
         self._held = (t.x_m, t.xdot_mps, t.theta_rad, t.thetadot_radps)
         self._inject = Inject.NONE
+        # the counts of the last latch answered, which the card holds (DELTA01 adds to them)
+        self._last_counts: tuple[int, int, int, int] | None = None
         self._truth: OrderedDict[int, Truth] = OrderedDict()
+        self._counts: OrderedDict[int, tuple[int, int, int, int]] = OrderedDict()
         self._events: deque[CardEvent] = deque(maxlen=_EVENT_HISTORY)
         self.exchanges = 0
         self.ticks_seen = 0  # TICK requests: the card's 1 kHz tick runs (it has started)
@@ -190,9 +195,17 @@ class PilPlant:
             c0, c1, c2, c3 = self._phys.encoder_counts(self._rng)
             self._truth[seq] = self._phys.truth()
             self._truth.move_to_end(seq)
+            self._counts[seq] = (c0, c1, c2, c3)
+            self._counts.move_to_end(seq)
             if len(self._truth) > TRUTH_HISTORY:
                 self._truth.popitem(last=False)
-            if c2 == 0 and c3 == 0:  # one frame: every byte into QEMU costs
+                self._counts.popitem(last=False)
+            last, self._last_counts = self._last_counts, (c0, c1, c2, c3)
+            if c2 == 0 and c3 == 0:  # one frame, as short as it can be: every byte costs
+                if last is not None and last[2] == 0 and last[3] == 0:
+                    d0, d1 = c0 - last[0], c1 - last[1]
+                    if -0x8000 <= d0 < 0x8000 and -0x8000 <= d1 < 0x8000:
+                        return encode_frame(LinkId.DELTA01, _I16X2.pack(d0, d1))
                 return encode_frame(LinkId.COUNTS01 | LinkId.END, _I32X2.pack(c0, c1))
             return encode_frame(LinkId.COUNTS01, _I32X2.pack(c0, c1)) + encode_frame(
                 LinkId.COUNTS23, _I32X2.pack(c2, c3)
@@ -223,6 +236,7 @@ class PilPlant:
         self._last_us = raw_us
         base = self._ticks * self._us_per_tick
         self._boot_us = raw_us - round(base)
+        self._last_counts = None  # a booted card holds no counts
         if self.boots > 1:
             self._event("reboot", f"card rebooted (boot {self.boots}), drive disabled")
         self._enabled = False
@@ -296,6 +310,11 @@ class PilPlant:
         """Ground truth latched at the Sync ``seq`` (mod 65536), or None."""
         with self._lock:
             return self._truth.get(seq & 0xFFFF)
+
+    def counts_for(self, seq: int) -> tuple[int, int, int, int] | None:
+        """The encoder counts the plant answered the latch of Sync ``seq`` with, or None."""
+        with self._lock:
+            return self._counts.get(seq & 0xFFFF)
 
     def truth(self) -> Truth:
         """Ground truth now."""

@@ -152,6 +152,17 @@ def test_sync_answers_four_axes_then_time(host: SerialHost, card: PilCard) -> No
     assert card.plant.truth_for(ft.seq) is not None
 
 
+def test_the_card_reports_the_counts_the_plant_latched(host: SerialHost, card: PilCard) -> None:
+    # the cart moving (velocity mode) and the pendulum falling: full and delta answers
+    host.enable()
+    for k in range(40):
+        host.command(0.3 if k < 20 else -0.3, VEL)
+        axes, ft = host.sync()
+        counts = card.plant.counts_for(ft.seq)
+        assert counts is not None and tuple(a.count for a in axes) == counts, k
+    assert card.plant.counts_for(ft.seq) != card.plant.counts_for(1)
+
+
 def test_enable_disable(host: SerialHost, card: PilCard) -> None:
     assert host.enable() == m.Ack(m.MessageId.AXIS_ENABLE, m.AckResult.OK, 0x01)
     host.command(0.0)

@@ -8,7 +8,8 @@
  * last frame of an answer has PIL_ID_END set. Every byte into the emulated
  * MCU costs a round trip through QEMU's I/O thread (about 100 us on a loaded
  * host), so the answers are as short as they can be: a latch of a rig with
- * two encoders is answered by one 15-byte frame.
+ * two encoders is answered by one 11-byte frame (DELTA01) while the counts
+ * moved less than 2^15 since the last latch, else by one of 15.
  */
 #ifndef PIL_LINK_H
 #define PIL_LINK_H
@@ -28,6 +29,8 @@
 #define PIL_ID_END 0x008u      /* the last frame of an answer */
 #define PIL_ID_COUNTS01 0x781u /* counts of axes 0, 1: i32, i32 (LATCH; | END: axes 2, 3 are 0) */
 #define PIL_ID_COUNTS23 0x78Au /* counts of axes 2, 3 (always END) */
+#define PIL_ID_DELTA01 0x78Bu  /* i16, i16: axes 0, 1 since the last latch, 2 and 3 are 0 (END);
+                                  4 bytes fewer into the MCU than COUNTS01 */
 #define PIL_ID_STATE 0x788u    /* limits u8 (hil_card.h bits), inject u8 (TICK, BOOT) */
 
 /* STATE.inject: a test asks the port to fail (processor-in-the-loop only) */

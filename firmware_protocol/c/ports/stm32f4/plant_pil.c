@@ -128,6 +128,12 @@ static void link_wait_reply(uint32_t t0_us)
                     counts_cache[1] = get_i32(&frame.data[4]);
                     counts_cache[2] = 0;
                     counts_cache[3] = 0;
+                } else if (frame.id == PIL_ID_DELTA01 && frame.dlc == 4u) {
+                    /* axes 0, 1 moved by less than 2^15 since the last latch */
+                    counts_cache[0] += (int16_t)(uint16_t)(frame.data[0] | (frame.data[1] << 8));
+                    counts_cache[1] += (int16_t)(uint16_t)(frame.data[2] | (frame.data[3] << 8));
+                    counts_cache[2] = 0;
+                    counts_cache[3] = 0;
                 } else if (frame.id == PIL_ID_COUNTS23 && frame.dlc == 8u) {
                     counts_cache[2] = get_i32(&frame.data[0]);
                     counts_cache[3] = get_i32(&frame.data[4]);
