@@ -6,9 +6,10 @@ host-death test for the host builds).
 * The host SIGKILLed: the emulated card's own watchdog disables the drive, and the sim's
   log (the plant's events) shows it; QEMU does not outlive the sim.
 * The 30 s closed loop through the emulated MCU, no trip. Every byte the emulated MCU
-  receives costs a round trip through QEMU's I/O thread; a 200 Hz cycle needs about 40
-  (Sync, Command, the plant's latch answer). Where this machine is too loaded for that
-  (measured first: :func:`_byte_cost_us`), the test skips and says what it measured.
+  receives costs a round trip through QEMU's I/O thread; a 200 Hz cycle needs about 35
+  (Sync, Command, the plant's latch answer) and its feedback within 4 ms. Where this
+  machine is too loaded for that (measured first: :func:`_sync_round_trip_p90_ms`), the
+  test skips and says what it measured.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ needs_qemu = pytest.mark.skipif(
 # The host tolerates late feedback and the card waits 2 s for a Command: these runs are
 # about the plumbing and the card's own watchdog, on a loaded machine (as RELAXED_SAFETY).
 RELAXED = ("safety.feedback_timeout_periods=399", "safety.watchdog_ms=2000")
-BYTE_COST_MAX_US = 80.0  # 40 bytes a 5 ms cycle, with room for the plant and the host
+SYNC_RTT_P90_MAX_MS = 3.0  # of the host's 4 ms window (0.8 T), with room for the host
 
 
 def _qemu_pids() -> set[int]:
@@ -49,8 +50,9 @@ def _qemu_pids() -> set[int]:
     return {int(p) for p in out.stdout.split()}
 
 
-def _byte_cost_us() -> float:
-    """What one received byte costs the emulated MCU here, µs: 50 Hellos at once."""
+def _sync_round_trip_p90_ms() -> float:
+    """The 90th percentile of Sync -> FeedbackTime through the emulated MCU here, ms (50
+    Syncs, 10 ms apart): what the host's 4 ms feedback window has to hold."""
     from sim_backend.pil_card import PilCard
 
     with PilCard(make_params(), node_id=1) as card:
@@ -58,15 +60,18 @@ def _byte_cost_us() -> float:
         assert card.wait_started(20.0)
         fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY)
         try:
-            blob = encode_frame(*encode(m.Hello(1, 0), 1)) * 50
-            deframer, n = Deframer("cost"), 0
-            t0 = time.perf_counter()
-            os.write(fd, blob)
-            while n < 50:
-                r, _, _ = select.select([fd], [], [], 10.0)
-                assert r, "the card stopped answering"
-                n += sum(1 for a, _ in deframer.feed(os.read(fd, 4096)) if a == 0x211)
-            return (time.perf_counter() - t0) / len(blob) * 1e6
+            deframer, rtt = Deframer("rtt"), []
+            for k in range(50):
+                t0 = time.perf_counter()
+                os.write(fd, encode_frame(*encode(m.Sync(k), 1)))
+                done = False
+                while not done:
+                    r, _, _ = select.select([fd], [], [], 10.0)
+                    assert r, "the card stopped answering"
+                    done = any(a == 0x141 for a, _ in deframer.feed(os.read(fd, 4096)))
+                rtt.append((time.perf_counter() - t0) * 1e3)
+                time.sleep(0.01)
+            return sorted(rtt)[45]
         finally:
             os.close(fd)
 
@@ -188,12 +193,12 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
 
 @needs_qemu
 def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
-    cost_us = _byte_cost_us()
-    if cost_us > BYTE_COST_MAX_US:
+    p90_ms = _sync_round_trip_p90_ms()
+    if p90_ms > SYNC_RTT_P90_MAX_MS:
         pytest.skip(
-            f"this machine is too loaded for a 200 Hz loop through QEMU: a received byte "
-            f"costs the emulated MCU {cost_us:.0f} us (measured), a cycle needs <= "
-            f"{BYTE_COST_MAX_US:.0f}"
+            f"this machine is too loaded for a 200 Hz loop through QEMU: a Sync's feedback "
+            f"takes {p90_ms:.1f} ms (90th percentile, measured), the loop needs <= "
+            f"{SYNC_RTT_P90_MAX_MS:.1f}"
         )
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
     sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
