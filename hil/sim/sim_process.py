@@ -101,7 +101,8 @@ class SimOptions:
         faults: ``--fault`` specifications injected into the card, after the rig file's
             ``[[fault]]`` tables (:mod:`sim_backend.faults`).
         firmware: the card's firmware, one of :data:`hil.rig.backends.FIRMWARES`
-            (``"python"`` or ``"c"``).
+            (``"python"`` or ``"c"``), or ``"qemu"``: the STM32F4 image on an emulated
+            MCU (:mod:`hil.sim.qemu_sim`).
         protocol_version: what the card announces (``--protocol``; (1, 0): no homing
             mode, PROTOCOL.md §6.9).
         operator: ``--operator`` actions of a scripted person at the rig
@@ -454,6 +455,13 @@ def run_sim(
     Raises:
         ConfigError, BackendUnavailable: before anything runs.
     """
+    if opts.firmware == "qemu":
+        from hil.sim.qemu_sim import run_qemu_sim
+
+        ended = run_qemu_sim(
+            opts, stop=stop, announce=announce, handle_signals=handle_signals, sinks=sinks
+        )
+        return SimResult(*ended)
     proc = SimProcess(opts, sinks=sinks)
     try:
         return proc.run(stop, announce=announce, handle_signals=handle_signals)
