@@ -22,7 +22,7 @@ from click.testing import CliRunner
 from hil.cli.app import cli
 from hil.runlog.mcap_read import read_run
 from tests.hil.cli.test_operator import ENTRY, RELAXED, REPO
-from tests.hil.run.test_sim_process import START_S, _kill, _read_live, start_sim, stop_sim
+from tests.hil.sim.test_sim_process import START_S, _kill, _read_live, start_sim, stop_sim
 
 
 def _spawn(args: list[str]) -> pexpect.spawn:

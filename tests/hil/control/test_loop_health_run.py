@@ -25,7 +25,12 @@ from sim_backend.can_node import SimCanNode
 from sim_backend.firmware import CardFirmware
 
 # a watchdog well beyond the stalls below: what trips is the host's policy, not the card
-RIG = with_assignments(load_rig("single"), [("safety.watchdog_ms", 200)])
+# (a 200 ms watchdog is legal with more room to the switches and a lower clamp: the blind
+# interval's bound, docs/rig-file.md)
+RIG = with_assignments(
+    load_rig("single"),
+    [("rail.soft_limit_m", 0.1), ("safety.u_max_mps2", 5.0), ("safety.watchdog_ms", 200)],
+)
 T = RIG.period_s
 
 

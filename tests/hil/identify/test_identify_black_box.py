@@ -15,7 +15,7 @@ import pytest
 from hil.identify.estimate import linear_coefficients
 from hil.rig.config import load_rig
 from tests.hil.identify.rigs import PRESETS, perturbed_rig, relative_error
-from tests.hil.run.test_sim_process import HIL, RELAXED_SAFETY, REPO, _kill, start_sim
+from tests.hil.sim.test_sim_process import HIL, RELAXED_SAFETY, REPO, _kill, start_sim
 
 pytestmark = pytest.mark.timeout(900)
 

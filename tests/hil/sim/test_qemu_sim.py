@@ -30,7 +30,7 @@ from firmware_protocol.serial_framing import Deframer, encode_frame
 from hil.errors import ExitCode
 from hil.runlog.mcap_read import read_run
 from hil.sim.sim_log import SIM_METADATA
-from tests.hil.run.test_sim_process import HIL, REPO, SIM, _kill, _read_live, start_sim, stop_sim
+from tests.hil.sim.test_sim_process import HIL, REPO, SIM, _kill, _read_live, start_sim, stop_sim
 from tests.sim_backend.sim_fixtures import make_params
 
 HAVE_QEMU = shutil.which("qemu-system-arm") is not None and shutil.which("arm-none-eabi-gcc")
