@@ -30,6 +30,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
+from hil.control import design_data
 from hil.control.controllers.base import FloatArray
 from hil.errors import ConfigError
 
@@ -99,6 +100,7 @@ def weight_margin(
     samples: int = 400,
     seed: int = 0,
     limit: float = 1.0e6,
+    use_committed: bool = True,
 ) -> WeightMargin:
     """The stability margin of update (13)'s weight drift on a discrete design model.
 
@@ -110,6 +112,8 @@ def weight_margin(
         samples: random points of the box tried besides its corners and axes.
         seed: their seed (the result is deterministic).
         limit: the largest drift searched, in weight units.
+        use_committed: with the default search, a preset's design takes the committed
+            margin (:mod:`hil.control.design_data`); False searches afresh.
 
     Raises:
         ConfigError: inconsistent shapes, or a loop that is unstable without drift.
@@ -120,6 +124,16 @@ def weight_margin(
     k = np.asarray(K, dtype=np.float64).ravel()
     if ad.shape != (n, n) or k.shape != (n,) or n % 2:
         raise ConfigError(f"weight_margin: Ad {ad.shape}, Bd {bd.shape}, K {k.shape} do not fit")
+    if use_committed and (samples, seed, limit) == (400, 0, 1.0e6):
+        committed = design_data.weight_margin(ad, bd, k, period_s)
+        if committed is not None:
+            # A preset's design: the committed margin (its bisections on eigenvalues from
+            # LAPACK may end a last step apart on another build).
+            return WeightMargin(
+                tuple((float(lo), float(hi)) for lo, hi in committed["column_intervals"]),
+                float(committed["box_radius"]),
+                float(committed["spectral_radius"]),
+            )
     rho0 = _radius(ad, bd, k)
     if not rho0 < 1.0:
         raise ConfigError(f"weight_margin: the loop is unstable without drift (|λ| = {rho0:.4f})")

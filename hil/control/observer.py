@@ -28,20 +28,33 @@ import math
 from collections.abc import Sequence
 from typing import Any, Final
 
-import control
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg
 
+from hil.control import design_data
 from hil.control.controllers.base import FloatArray
 from hil.errors import ConfigError
 
-__all__ = ["KalmanObserver", "observer_gain"]
+__all__ = ["KalmanObserver", "observer_gain", "solve_observer"]
 
 log = logging.getLogger(__name__)
 
 #: Transition matrices for intervals other than one period are cached up to this many.
 _CACHE_MAX: Final = 64
+
+_Rows = tuple[tuple[float, ...], ...]
+
+
+def _rows(matrix: npt.ArrayLike) -> _Rows:
+    return tuple(tuple(float(v) for v in row) for row in np.atleast_2d(np.asarray(matrix)))
+
+
+def _dot(row: tuple[float, ...], xs: Sequence[float]) -> float:
+    """``sum(row[i] * xs[i])`` left to right in IEEE doubles (no FMA, no reordering)."""
+    total = 0.0
+    for a, b in zip(row, xs, strict=True):
+        total += a * b
+    return total
 
 
 def _zoh(a: FloatArray, b: FloatArray, dt_s: float) -> tuple[FloatArray, FloatArray]:
@@ -50,6 +63,8 @@ def _zoh(a: FloatArray, b: FloatArray, dt_s: float) -> tuple[FloatArray, FloatAr
     aug = np.zeros((n + m, n + m))
     aug[:n, :n] = a * dt_s
     aug[:n, n:] = b * dt_s
+    import scipy.linalg  # only for an interval other than a committed design's period
+
     e = scipy.linalg.expm(aug)
     return e[:n, :n].copy(), e[:n, n:].copy()
 
@@ -100,6 +115,35 @@ def observer_gain(
         raise ConfigError(f"observer: input_noise must be finite and >= 0, got {input_noise}")
     if not (math.isfinite(period_s) and period_s > 0):
         raise ConfigError(f"observer: period_s must be finite and > 0, got {period_s}")
+    committed = design_data.observer(a, b, float(period_s), tuple(qa), tuple(rv), input_noise)
+    if committed is not None:
+        # A preset's observer: the committed design, the same on every machine.
+        return (
+            np.asarray(committed["Ad"], dtype=np.float64),
+            np.asarray(committed["Bd"], dtype=np.float64),
+            np.asarray(committed["M"], dtype=np.float64),
+            np.array([complex(re, im) for re, im in committed["eigenvalues"]]),
+        )
+    return solve_observer(a, b, float(period_s), qa, rv, input_noise)
+
+
+def solve_observer(
+    a: FloatArray,
+    b: FloatArray,
+    period_s: float,
+    accel_noise: Sequence[float],
+    measurement_noise: Sequence[float],
+    input_noise: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.complex128]]:
+    """:func:`observer_gain` computed here with scipy and python-control (no committed
+    design; the arguments are checked by the caller).
+
+    Raises:
+        ConfigError: the Riccati equation has no stabilising solution.
+    """
+    n = a.shape[0]
+    s = n // 2
+    qa, rv = list(accel_noise), list(measurement_noise)
     ad, bd = _zoh(a, b, period_s)
     c = np.zeros((s, n))
     g = np.zeros((n, s))
@@ -112,6 +156,8 @@ def observer_gain(
         g = np.hstack([g, bd])
         qn = np.diag(np.square([*qa, input_noise]))
     rn = np.diag(np.square(rv))
+    import control  # only without a committed design: ~1 s with scipy.signal and matplotlib
+
     try:
         _l, p, _e = control.dlqe(ad, g, c, qn, rn)
     except (ValueError, np.linalg.LinAlgError, control.ControlArgument) as err:
@@ -169,21 +215,25 @@ class KalmanObserver:
         # The measured rows of the state, 0, 2, 4, ...: a slice (a view), not a list of
         # indices, so that reading and writing them makes no copy.
         self._c_rows = slice(0, 2 * self.n_outputs, 2)
-        # (Ad, Bd's column) per interval; one period's is kept apart (the common case).
-        self._cache: dict[float, tuple[FloatArray, FloatArray]] = {}
-        self._one_period = (ad, np.array(bd[:, 0]))
+        # The per-step maths is plain Python floats, row by row in a fixed order: numpy's
+        # matrix products of small arrays go to the BLAS, whose kernels (FMA, summation
+        # order) differ between builds and CPUs, and a run must be the same on any machine.
+        # (Ad rows, Bd's column) per interval; one period's is kept apart (the common case).
+        self._cache: dict[float, tuple[_Rows, tuple[float, ...]]] = {}
+        self._one_period = (_rows(ad), tuple(float(v) for v in bd[:, 0]))
+        self._m_rows = _rows(m)
         self.reset()
 
     def reset(self) -> None:
         """Forget the estimate and the last command."""
-        self._x: FloatArray | None = None
+        self._x: list[float] | None = None
         self._u = 0.0
 
     def command_applied(self, u_mps2: float) -> None:
         """The command the card applies from this sample on (after the loop's limits)."""
         self._u = float(u_mps2)
 
-    def _transition(self, periods: float) -> tuple[FloatArray, FloatArray]:
+    def _transition(self, periods: float) -> tuple[_Rows, tuple[float, ...]]:
         """``(Ad, Bd[:, 0])`` over ``periods`` periods."""
         if periods == 1:
             return self._one_period
@@ -192,7 +242,7 @@ class KalmanObserver:
             if len(self._cache) >= _CACHE_MAX:
                 self._cache.clear()
             ad, bd = _zoh(self._a, self._b, periods * self.period_s)
-            hit = self._cache[periods] = (ad, np.array(bd[:, 0]))
+            hit = self._cache[periods] = (_rows(ad), tuple(float(v) for v in bd[:, 0]))
         return hit
 
     def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
@@ -203,27 +253,30 @@ class KalmanObserver:
             periods: the card's time since the previous sample, in periods
                 (:func:`hil.control.estimator.sample_periods`); not positive counts as 1.
         """
-        yv = np.asarray(y, dtype=np.float64)
+        ys = [float(v) for v in y]
+        s = len(ys)
         if self._x is None:
-            prior = np.zeros(2 * yv.shape[0])
+            prior = [0.0] * (2 * s)
             if self.history_init == "first-sample":
-                prior[self._c_rows] = yv
+                prior[0::2] = ys
         else:
             ad, bd_col = self._transition(periods if periods > 0 else 1)
-            prior = ad @ self._x + bd_col * self._u
-        x = prior + self.M @ (yv - prior[self._c_rows])
+            xs, u = self._x, self._u
+            prior = [_dot(row, xs) + bj * u for row, bj in zip(ad, bd_col, strict=True)]
+        innovation = [yj - pj for yj, pj in zip(ys, prior[0::2], strict=True)]
+        x = [pi + _dot(row, innovation) for pi, row in zip(prior, self._m_rows, strict=True)]
         self._x = x
         # The controllers get the measured positions and the estimated velocities: the
         # choice of estimator changes the velocities only (and with eta = 0 the PIDNNC,
         # whose P node reads y, stays the LQR whatever the estimator).
-        out = x.copy()
-        out[self._c_rows] = yv
-        return out
+        out = list(x)
+        out[0::2] = ys
+        return np.array(out, dtype=np.float64)
 
     @property
     def state(self) -> FloatArray | None:
         """The filter's own estimate ``X^(k)`` (filtered positions too), or None."""
-        return None if self._x is None else self._x.copy()
+        return None if self._x is None else np.array(self._x, dtype=np.float64)
 
     def describe(self) -> dict[str, Any]:
         """The design inputs and the resulting gain and poles (JSON-serialisable)."""

@@ -16,7 +16,7 @@ from typing import Any, TypedDict
 import numpy as np
 import numpy.typing as npt
 
-from hil.control import design_cache
+from hil.control import design_cache, design_data
 from hil.control.controllers.base import ControlOutput, FloatArray, Measurement, control_output
 from hil.errors import ConfigError
 
@@ -29,6 +29,7 @@ __all__ = [
     "LqrDesign",
     "design_lqr",
     "pidnnc_initial_weights",
+    "solve_lqr",
 ]
 
 log = logging.getLogger(__name__)
@@ -74,6 +75,9 @@ class LqrDesign:
         period_s: sampling period T in seconds.
         q_diag: diagonal of the state weight Q.
         r: input weight R.
+        source: where the design came from: ``"committed"`` (the package's
+            :mod:`~hil.control.design_data`, the same on every machine), ``"cache"`` or
+            ``"python-control"`` (designed in this process).
     """
 
     K: FloatArray
@@ -83,6 +87,7 @@ class LqrDesign:
     period_s: float
     q_diag: tuple[float, ...]
     r: float
+    source: str = "python-control"
 
     @property
     def gains(self) -> tuple[float, ...]:
@@ -141,9 +146,16 @@ def design_lqr(
         raise ConfigError(f"design_lqr: r must be finite and > 0, got {r}")
     if not (math.isfinite(period_s) and period_s > 0):
         raise ConfigError(f"design_lqr: period_s must be finite and > 0, got {period_s}")
-    entry = design_cache.load(a, b, q, float(r), float(period_s))
+    # A preset's design is the committed one (bit for bit the same on every machine); a
+    # rig of the user's own is designed here, once, and cached.
+    source = "committed"
+    entry = design_data.lqr(a, b, q, float(r), float(period_s))
     if entry is None:
-        entry = _solve(a, b, q, float(r), float(period_s))
+        source = "cache"
+        entry = design_cache.load(a, b, q, float(r), float(period_s))
+    if entry is None:
+        source = "python-control"
+        entry = solve_lqr(a, b, q, float(r), float(period_s))
         design_cache.store(a, b, q, float(r), float(period_s), entry)
     ad = np.asarray(entry["Ad"], dtype=np.float64)
     bd = np.asarray(entry["Bd"], dtype=np.float64)
@@ -157,12 +169,13 @@ def design_lqr(
         period_s=float(period_s),
         q_diag=q,
         r=float(r),
+        source=source,
     )
-    log.debug("LQR K=%s, spectral radius %.6f", design.gains, design.spectral_radius)
+    log.debug("LQR K=%s, spectral radius %.6f (%s)", design.gains, design.spectral_radius, source)
     return design
 
 
-def _solve(
+def solve_lqr(
     a: npt.NDArray[np.float64],
     b: npt.NDArray[np.float64],
     q: tuple[float, ...],

@@ -20,9 +20,11 @@ T = 0.005
 
 
 def _inputs(kind: str = "single") -> tuple[np.ndarray, np.ndarray, tuple[float, ...], float]:
+    """The design inputs of a rig of one's own: the preset with another R (a preset's own
+    design is committed data, hil.control.design_data, and never reaches the cache)."""
     rig = load_rig(kind)
     a, b = design_matrices(rig)
-    return a, b, tuple(rig.lqr.q_diag), float(rig.lqr.r)
+    return a, b, tuple(rig.lqr.q_diag), 3.0 * float(rig.lqr.r)
 
 
 def _files(where: Path) -> list[Path]:
@@ -111,13 +113,24 @@ def test_a_run_from_the_cache_imports_neither_control_nor_scipy_nor_matplotlib(
     code = (
         "import sys\n"
         "from hil.control.design import build_controller\n"
-        "from hil.rig.config import load_rig\n"
+        "from hil.rig.config import load_rig, parse_rig\n"
         "for kind in ('single', 'double'):\n"
-        "    rig = load_rig(kind)\n"
+        "    tables = load_rig(kind).to_dict()['tables']\n"
+        "    tables['lqr']['r'] = 3.0 * tables['lqr']['r']\n"
+        "    rig = parse_rig(tables, 'own')\n"
         "    build_controller('pidnnc', rig); build_controller('lqr', rig)\n"
         "print(sorted(m for m in ('control', 'scipy', 'matplotlib') if m in sys.modules))\n"
     )
     env = {**os.environ, "HIL_CACHE_DIR": str(cache)}
+    # a preset's design is committed: not even the first run needs python-control
+    preset = subprocess.run(
+        [sys.executable, "-c", code.replace("3.0 *", "1.0 *")],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert preset.stdout.strip() == "[]"
     first = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
     )
