@@ -26,6 +26,38 @@ def _design_cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None
         os.environ["HIL_CACHE_DIR"] = old
 
 
+#: The terminal every test sees (issue #20): rich sizes its tables by ``COLUMNS`` where
+#: the output is not a terminal (CliRunner, pipes), and colour follows these variables, so
+#: the developer's terminal must not change what a test sees. Wide enough for the tables'
+#: titles with a temp path in them; a test that prints a path of unknown length keeps it
+#: short (a path relative to its tmp_path) or asserts on structured output.
+TEST_TERMINAL = {"COLUMNS": "200", "LINES": "50", "TERM": "dumb"}
+_COLOUR_VARIABLES = (
+    "FORCE_COLOR",
+    "NO_COLOR",
+    "CLICOLOR_FORCE",
+    "TTY_COMPATIBLE",
+    "TTY_INTERACTIVE",
+)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _fixed_terminal() -> Iterator[None]:
+    """Every test, and every subprocess it starts, sees :data:`TEST_TERMINAL` and no colour
+    forcing, whatever the terminal pytest runs in."""
+    names = (*TEST_TERMINAL, *_COLOUR_VARIABLES)
+    saved = {name: os.environ.get(name) for name in names}
+    for name in _COLOUR_VARIABLES:
+        os.environ.pop(name, None)
+    os.environ.update(TEST_TERMINAL)
+    yield
+    for name, value in saved.items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
+
+
 @pytest.fixture(scope="session")
 def c_library(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The C card firmware as a host shared library, built warning-free into a tmp dir

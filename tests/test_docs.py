@@ -120,11 +120,16 @@ def _fenced_lines(page: Path) -> list[str]:
     ]
 
 
-def _ci_test_command() -> str:
-    """The one command of .ci/run that runs pytest."""
+def _ci_commands() -> list[str]:
+    """The lines of .ci/run that are commands (stripped, no comments, no blank lines)."""
     lines = (ROOT / ".ci" / "run").read_text(encoding="utf-8").splitlines()
-    commands = [s for s in map(str.strip, lines) if "pytest" in s and not s.startswith("#")]
-    assert len(commands) == 1, f".ci/run should run pytest exactly once: {commands}"
+    return [s for s in map(str.strip, lines) if s and not s.startswith("#")]
+
+
+def _ci_test_command() -> str:
+    """The command of .ci/run that installs the test extra and runs the whole suite."""
+    commands = [c for c in _ci_commands() if "pytest" in c and "&&" in c]
+    assert len(commands) == 1, f".ci/run should run README's test command once: {commands}"
     return commands[0]
 
 
@@ -190,6 +195,57 @@ def test_readme_is_a_first_read() -> None:
 
 def test_readme_shows_the_test_command_ci_runs() -> None:
     assert _ci_test_command() in _fenced_lines(README)
+
+
+def test_ci_runs_each_pass_in_a_virtual_environment_it_makes() -> None:
+    """Issue #20: README's command in a fresh venv at the newest versions, then a cheap pass
+    in another fresh venv at the lower bounds; both check the reproduction's pages."""
+    commands = _ci_commands()
+    text = "\n".join(commands)
+    body = text.split("fresh_env() {", 1)[1].split("}", 1)[0]
+    assert 'python -m venv "$ENVS/$1"' in body and 'source "$ENVS/$1/bin/activate"' in body
+    assert 'ENVS="$(mktemp -d' in text  # a new directory on every run, never reused
+    newest = commands.index("fresh_env newest")
+    lowest = commands.index("fresh_env lowest")
+    readme = commands.index(_ci_test_command())
+    assert newest < readme < lowest
+    assert _ci_test_command() == 'python -m pip install -e ".[test]" && python -m pytest'
+    low_install = next(c for c in commands[lowest:] if "pip install" in c)
+    assert "-c .ci/constraints-lowest.txt" in low_install and '-e ".[test]"' in low_install
+    for start, end in ((newest, lowest), (lowest, len(commands))):
+        section = commands[start:end]
+        assert any(c.startswith("hil experiment paper --check docs") for c in section)
+    low_tests = " ".join(commands[lowest:])
+    for path in ("tests/hil/run/test_reference_run.py", "tests/hil/control"):
+        assert path in low_tests
+    # the linters and the firmware's steps are still there
+    for step in ("tools/cross_compile.sh", "npm ci --prefix tests/js", "ruff check .", "mypy"):
+        assert any(c.startswith(step) for c in commands), step
+
+
+def test_the_lowest_constraints_pin_every_lower_bound_of_pyproject() -> None:
+    """.ci/constraints-lowest.txt is exactly the lower bounds of pyproject.toml's
+    dependencies and test extra, each pinned with ``==``."""
+    import tomllib
+
+    from packaging.requirements import Requirement
+    from packaging.version import Version
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    bounds: dict[str, Version] = {}
+    for spec in [*project["dependencies"], *project["optional-dependencies"]["test"]]:
+        req = Requirement(spec)
+        (lower,) = [Version(s.version) for s in req.specifier if s.operator == ">="]
+        bounds[req.name.lower()] = lower
+        if "distributed" in req.extras:  # dask[distributed]: distributed has the same bound
+            bounds["distributed"] = lower
+    pins: dict[str, Version] = {}
+    for line in (ROOT / ".ci" / "constraints-lowest.txt").read_text(encoding="utf-8").splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, version = line.split("==")
+            pins[name.lower()] = Version(version)
+    assert pins == bounds
 
 
 def test_readme_quickstart_installs_and_runs_the_simulated_rig() -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -94,9 +95,17 @@ def experiment() -> None:
     "--out",
     "out_dir",
     type=click.Path(file_okay=False, path_type=Path),
-    default=Path("docs"),
+    default=Path("runs") / "paper",
     show_default=True,
-    help="Where the reports and figures go.",
+    help="Where the reports and figures go; `--out docs` regenerates the committed pages.",
+)
+@click.option(
+    "--check",
+    "check_dir",
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    default=None,
+    help="Generate into --out, then compare the pages with those in CHECK_DIR (e.g. docs): "
+    "exit 1 and print the differences if any differs (CI).",
 )
 @click.option("--quick", is_flag=True, help="Short runs (a smoke test, not the real figures).")
 @click.option(
@@ -105,28 +114,40 @@ def experiment() -> None:
     help="Keep every run's MCAP log and the scenario rig files in OUT/runs "
     "(about 11 MB per 30 s run); by default they go to a temporary directory that is deleted.",
 )
-def experiment_paper(out_dir: Path, quick: bool, keep_logs: bool) -> None:
+def experiment_paper(out_dir: Path, check_dir: Path | None, quick: bool, keep_logs: bool) -> None:
     """Reproduce the paper's Fig. 3 and Fig. 6 comparisons and sweep eta.
 
-    Writes OUT/paper-reproduction.md, OUT/paper-gains.md and OUT/figures/*.png; with
-    --keep-logs also OUT/runs/*.mcap (one per run) and the scenario rig files.
+    Writes OUT/paper-reproduction.md, OUT/paper-gains.md and OUT/figures/*.png (OUT is
+    runs/paper unless --out is given); with --keep-logs also OUT/runs/*.mcap (one per run)
+    and the scenario rig files. Shows run i of N, the scenario, the time spent and left.
+    Exit 0; 1 when --check finds a difference.
     """
     import tempfile
 
-    from hil.campaigns.experiments import run_paper_experiments
+    from hil.campaigns.experiments import compare_pages, run_paper_experiments
+    from hil.cli.progress import paper_progress
 
-    with errors_to_exit():
+    t0 = time.monotonic()
+    with errors_to_exit(), paper_progress() as progress:
         if keep_logs:
             path = run_paper_experiments(
-                out_dir, quick, runs_dir=out_dir / "runs", generator="hil experiment paper"
+                out_dir, quick, runs_dir=out_dir / "runs", progress=progress
             )
-            click.echo(f"wrote {path} (run logs in {out_dir / 'runs'})")
         else:
             with tempfile.TemporaryDirectory(prefix="hil-paper-runs-") as tmp:
-                path = run_paper_experiments(
-                    out_dir, quick, runs_dir=Path(tmp), generator="hil experiment paper"
-                )
-            click.echo(f"wrote {path}")
+                path = run_paper_experiments(out_dir, quick, runs_dir=Path(tmp), progress=progress)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    logs = f" (run logs in {out_dir / 'runs'})" if keep_logs else ""
+    click.echo(
+        f"wrote {path}{logs}; {time.monotonic() - t0:.0f} s on {os.cpu_count()} CPUs, "
+        f"load average {load:.1f} at the end"
+    )
+    if check_dir is not None:
+        diffs = compare_pages(out_dir, check_dir)
+        if diffs:
+            click.echo("".join(diffs), nl=False)
+            raise click.exceptions.Exit(1)
+        click.echo(f"the pages are the same as in {check_dir}")
 
 
 def _register_subcommands() -> None:

@@ -53,10 +53,11 @@ from hil.campaigns.experiments.metrics import (
     rms,
     steady_state_offset,
 )
-from hil.campaigns.experiments.paper import run_paper_experiments
+from hil.campaigns.experiments.paper import PAGES, compare_pages, run_paper_experiments
 from hil.campaigns.experiments.report import render_gains_report
 from hil.campaigns.experiments.scenarios import (
     RigBias,
+    RunProgress,
     Scenario,
     ScenarioRun,
     calibrate_bias,
@@ -75,6 +76,7 @@ from hil.campaigns.experiments.settings import (
 )
 
 __all__ = [
+    "PAGES",
     "PAPER_ETA",
     "PAPER_FIGURES",
     "RECOVERY_BAND_M",
@@ -84,9 +86,11 @@ __all__ = [
     "Pulse",
     "RigBias",
     "RunMetrics",
+    "RunProgress",
     "Scenario",
     "ScenarioRun",
     "calibrate_bias",
+    "compare_pages",
     "fine_encoder_tables",
     "gain_eigenvalues",
     "metrics_from_log",

@@ -47,8 +47,10 @@ from hil.campaigns.experiments.settings import (
 from hil.control.design import design_matrices, lqr_design
 from hil.rig.config import RigConfig, load_rig
 
-#: The command named in the documents' header line when the caller names none.
-DEFAULT_GENERATOR = "python tools/reproduce_paper.py"
+#: The command named in the documents' header line. The same whichever front end ran
+#: (``hil experiment paper`` or ``tools/reproduce_paper.py``): the pages are compared byte
+#: for byte with the committed ones.
+DEFAULT_GENERATOR = "hil experiment paper --out docs"
 
 
 def _paragraph(text: str) -> str:
@@ -114,17 +116,16 @@ def _preset_cap(kind: str) -> float | None:
     return float(value) if isinstance(value, int | float) else None
 
 
-def render_reproduction(
-    res: Results, date: str, elapsed_s: float, generator: str = DEFAULT_GENERATOR
-) -> str:
+def render_reproduction(res: Results, generator: str = DEFAULT_GENERATOR) -> str:
     """``paper-reproduction.md`` for the runs ``res``.
 
     Args:
         res: every run, with its figure files (:func:`hil.campaigns.experiments.figures.
             write_figures` fills ``res.figure_files``).
-        date: the generation date for the header line.
-        elapsed_s: the wall time of the whole reproduction, s.
         generator: the command named in the header line.
+
+    The page holds nothing that depends on when or where it was made (no date, no run
+    time): the same runs give the same bytes.
 
     Raises:
         KeyError: ``res`` lacks a run or a figure file the report shows.
@@ -148,9 +149,7 @@ def render_reproduction(
     text = _render(
         "paper-reproduction.md.j2",
         res=res,
-        date=date,
         generator=generator,
-        elapsed_s=elapsed_s,
         n_runs=sum(1 for _ in all_runs(res)),
         servo_bandwidth_hz=float(single.table("servo").get("bandwidth_hz", 0.0)),
         period_s=single.period_s,
@@ -237,7 +236,6 @@ def _gains_rig(kind: str, rig: RigConfig, paper_k_run: ScenarioRun | None) -> _G
 
 def render_gains_report(
     rigs: Mapping[str, RigConfig],
-    date: str,
     paper_k_runs: Mapping[str, ScenarioRun] | None = None,
     settle_s: float = 3.0,
     generator: str = DEFAULT_GENERATOR,
@@ -246,7 +244,6 @@ def render_gains_report(
 
     Args:
         rigs: the rigs by kind (normally the presets).
-        date: the generation date for the header line.
         paper_k_runs: optional sim runs of the paper's K as printed, by kind.
         settle_s: the time from which their angle statistics were taken, s.
         generator: the command named in the header line.
@@ -257,7 +254,6 @@ def render_gains_report(
     runs = paper_k_runs or {}
     return _render(
         "paper-gains.md.j2",
-        date=date,
         generator=generator,
         rigs=[_gains_rig(kind, rig, runs.get(kind)) for kind, rig in rigs.items()],
         settle_s=settle_s,

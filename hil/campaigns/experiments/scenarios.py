@@ -387,8 +387,9 @@ class Runner:
         self,
         runs_dir: Path,
         settings: ExperimentSettings,
-        progress: Callable[[str], None] | None,
+        progress: Callable[[RunProgress], None] | None,
     ) -> None:
+        self.started = time.monotonic()
         self.runs_dir = runs_dir
         self.settings = settings
         self.progress = progress
@@ -431,10 +432,52 @@ class Runner:
         if self.progress is not None:
             m = res.metrics
             self.progress(
-                f"{scenario.stem}: x_ss = {m.steady_offset_m:+.4f} m, max|x| = "
-                f"{m.max_abs_x_m:.3f} m{', ' + m.safety_events[0] if m.safety_events else ''}"
+                RunProgress(
+                    done=len(self.cache),
+                    expected=self.settings.expected_runs,
+                    scenario=scenario.stem,
+                    elapsed_s=time.monotonic() - self.started,
+                    summary=f"x_ss = {m.steady_offset_m:+.4f} m, max|x| = {m.max_abs_x_m:.3f} m"
+                    f"{', ' + m.safety_events[0] if m.safety_events else ''}",
+                )
             )
         return res
+
+
+@dataclass(frozen=True)
+class RunProgress:
+    """Where the reproduction is, after a finished run.
+
+    Attributes:
+        done: runs finished so far.
+        expected: how many the whole reproduction makes
+            (:attr:`ExperimentSettings.expected_runs`; the last runs depend on earlier
+            results, so this is the count of the committed pages' settings).
+        scenario: the finished run's name (its MCAP file's stem).
+        elapsed_s: wall time since the reproduction started, s.
+        summary: the run's offset, largest excursion and first safety event, one line.
+    """
+
+    done: int
+    expected: int
+    scenario: str
+    elapsed_s: float
+    summary: str
+
+    @property
+    def left_s(self) -> float | None:
+        """The time left at the mean pace so far, s (None before the first run)."""
+        if self.done <= 0:
+            return None
+        return max(0, self.expected - self.done) * self.elapsed_s / self.done
+
+    def __str__(self) -> str:
+        left = self.left_s
+        eta = "" if left is None else f", ~{left:.0f} s left"
+        return (
+            f"run {self.done} of {self.expected} ({self.elapsed_s:.0f} s{eta}) "
+            f"{self.scenario}: {self.summary}"
+        )
 
 
 @dataclass

@@ -96,6 +96,8 @@ class ExperimentSettings:
         long_duration_s: length of the long runs at the chosen eta (0: none), s.
         paper_gain_run_s: length of the sim runs of the paper's K as printed, s.
         seed: sim seed (encoder noise is off, so it only matters if a rig adds noise).
+        expected_runs: how many runs the reproduction makes with these settings (for the
+            progress display; tests/hil/campaigns/experiments/test_paper.py checks it).
     """
 
     quick: bool
@@ -110,6 +112,7 @@ class ExperimentSettings:
     long_duration_s: float = 0.0
     paper_gain_run_s: float = 10.0
     seed: int = 0
+    expected_runs: int = 0
 
     @classmethod
     def full(cls) -> ExperimentSettings:
@@ -125,6 +128,7 @@ class ExperimentSettings:
             sweep_etas=decades + tuple(-e for e in decades),
             long_duration_s=120.0,
             paper_gain_run_s=10.0,
+            expected_runs=85,
         )
 
     @classmethod
@@ -140,4 +144,5 @@ class ExperimentSettings:
             sweep_etas=(1.0e-3, 1.0e2, -1.0e-3, -1.0e2),
             long_duration_s=0.0,
             paper_gain_run_s=1.0,
+            expected_runs=59,
         )

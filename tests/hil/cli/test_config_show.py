@@ -6,6 +6,7 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
 from hil.cli.lab import config, flatten
@@ -27,8 +28,13 @@ def test_config_show_marks_what_differs_from_the_preset() -> None:
     assert f"2 of {total} values differ from preset:single" in out.output
 
 
-def test_config_show_of_a_rig_file_compares_with_the_preset_of_its_kind(tmp_path: Path) -> None:
-    rig_file = tmp_path / "lab.toml"
+def test_config_show_of_a_rig_file_compares_with_the_preset_of_its_kind(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The table's title holds the rig file's path: a relative one, so that the length of
+    # the temp directory's path cannot wrap it (tests/conftest.py fixes the width).
+    monkeypatch.chdir(tmp_path)
+    rig_file = Path("lab.toml")
     text = (PRESETS / "double.toml").read_text(encoding="utf-8")
     rig_file.write_text(text.replace("stop_m = 0.40 ", "stop_m = 0.42 "), encoding="utf-8")
     out = CliRunner().invoke(config, ["show", "--rig", str(rig_file), "--all"])
