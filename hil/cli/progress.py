@@ -17,7 +17,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from hil.campaigns.experiments.scenarios import RunProgress
+from hil.campaigns.experiments.progress import RunProgress
 
 __all__ = ["paper_progress"]
 

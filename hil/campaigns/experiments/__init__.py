@@ -14,6 +14,8 @@ The modules, none importing a module listed after it:
   :func:`metrics_from_log`;
 * :mod:`~hil.campaigns.experiments.formatting`: number formatting for the reports and
   figures;
+* :mod:`~hil.campaigns.experiments.progress`: :class:`RunProgress`, what the progress
+  display shows after each run;
 * :mod:`~hil.campaigns.experiments.scenarios`: the scenario rigs, :func:`run_scenario`
   and the set of runs behind the figures;
 * :mod:`~hil.campaigns.experiments.studies`: the adaptive-η runs with the cap derived
@@ -54,10 +56,10 @@ from hil.campaigns.experiments.metrics import (
     steady_state_offset,
 )
 from hil.campaigns.experiments.paper import PAGES, compare_pages, run_paper_experiments
+from hil.campaigns.experiments.progress import RunProgress
 from hil.campaigns.experiments.report import render_gains_report
 from hil.campaigns.experiments.scenarios import (
     RigBias,
-    RunProgress,
     Scenario,
     ScenarioRun,
     calibrate_bias,

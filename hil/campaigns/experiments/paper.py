@@ -13,12 +13,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 from hil.campaigns.experiments.figures import write_figures
+from hil.campaigns.experiments.progress import RunProgress
 from hil.campaigns.experiments.report import (
     DEFAULT_GENERATOR,
     render_gains_report,
     render_reproduction,
 )
-from hil.campaigns.experiments.scenarios import Runner, RunProgress, run_all
+from hil.campaigns.experiments.scenarios import Runner, run_all
 from hil.campaigns.experiments.settings import ExperimentSettings, Kind
 from hil.campaigns.experiments.studies import run_adaptive, run_estimators
 from hil.errors import ConfigError

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 from mcap.reader import make_reader
 
 from hil.campaigns.experiments.paper import PAGES, run_paper_experiments
-from hil.campaigns.experiments.scenarios import RunProgress
+from hil.campaigns.experiments.progress import RunProgress
 from hil.campaigns.experiments.settings import ExperimentSettings
 from hil.cli.app import cli
 from hil.run.runner import RunOptions, run_once
