@@ -31,7 +31,7 @@ def _design_cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None
 #: the developer's terminal must not change what a test sees. Wide enough for the tables'
 #: titles with a temp path in them; a test that prints a path of unknown length keeps it
 #: short (a path relative to its tmp_path) or asserts on structured output.
-TEST_TERMINAL = {"COLUMNS": "200", "LINES": "50", "TERM": "dumb"}
+TEST_TERMINAL = {"COLUMNS": "200", "LINES": "50"}
 _COLOUR_VARIABLES = (
     "FORCE_COLOR",
     "NO_COLOR",

@@ -29,6 +29,11 @@ from hil.rig.config import RigConfig
 log = logging.getLogger(__name__)
 
 CONTROLLERS = ("lqr", "pidnnc")
+_SOURCES = {
+    "committed": "committed data (hil/control/designs.json), the same on every machine",
+    "cache": "python-control's, from the design cache",
+    "python-control": "python-control's, computed now (and cached)",
+}
 GAIN_SOURCES = ("designed", "paper")
 
 
@@ -194,7 +199,9 @@ def design_report(rig: RigConfig) -> dict[str, Any]:
         "w3": list(w["w3"]),
         "paper_K": list(paper),
         "paper_K_spectral_radius": paper_radius,
+        "source": d.source,
         "notes": [
+            f"design: {_SOURCES.get(d.source, d.source)}",
             f"paper's K as printed on this rig's nominal model: max |λ| = {paper_radius:.4f} "
             f"({'stable' if paper_radius < 1 else 'UNSTABLE'})"
         ],
