@@ -97,7 +97,7 @@ def observer_entry(rig: RigConfig) -> dict[str, Any]:
     """The committed record of ``rig``'s default Kalman observer, designed afresh."""
     obs = observer_of(rig)
     a, b = design_matrices(rig)
-    ad, bd, m, eig = solve_observer(
+    ad, bd, m, eig, p = solve_observer(
         a, b, obs.period_s, obs.accel_noise, obs.measurement_noise, obs.input_noise
     )
     return {
@@ -108,6 +108,7 @@ def observer_entry(rig: RigConfig) -> dict[str, Any]:
         "Ad": ad.tolist(),
         "Bd": bd.tolist(),
         "M": m.tolist(),
+        "P": p.tolist(),
         "eigenvalues": _complex_pairs(eig),
     }
 

@@ -35,7 +35,7 @@ from hil.control import design_data
 from hil.control.controllers.base import FloatArray
 from hil.errors import ConfigError
 
-__all__ = ["KalmanObserver", "observer_gain", "solve_observer"]
+__all__ = ["KalmanObserver", "noise_model", "observer_gain", "solve_observer"]
 
 log = logging.getLogger(__name__)
 
@@ -124,7 +124,32 @@ def observer_gain(
             np.asarray(committed["M"], dtype=np.float64),
             np.array([complex(re, im) for re, im in committed["eigenvalues"]]),
         )
-    return solve_observer(a, b, float(period_s), qa, rv, input_noise)
+    return solve_observer(a, b, float(period_s), qa, rv, input_noise)[:4]
+
+
+def noise_model(
+    bd: FloatArray,
+    period_s: float,
+    accel_noise: Sequence[float],
+    measurement_noise: Sequence[float],
+    input_noise: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``(C, G, Q, R)`` of the module docstring's noise model (``Bd`` is the ZOH input
+    matrix, for the input noise)."""
+    n = bd.shape[0]
+    s = n // 2
+    c = np.zeros((s, n))
+    g = np.zeros((n, s))
+    for j in range(s):
+        c[j, 2 * j] = 1.0
+        g[2 * j, j] = period_s**2 / 2.0
+        g[2 * j + 1, j] = period_s
+    qn = np.diag(np.square(list(accel_noise)))
+    if input_noise > 0:
+        g = np.hstack([g, bd])
+        qn = np.diag(np.square([*accel_noise, input_noise]))
+    rn = np.diag(np.square(list(measurement_noise)))
+    return c, g, qn, rn
 
 
 def solve_observer(
@@ -134,28 +159,17 @@ def solve_observer(
     accel_noise: Sequence[float],
     measurement_noise: Sequence[float],
     input_noise: float,
-) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.complex128]]:
+) -> tuple[FloatArray, FloatArray, FloatArray, npt.NDArray[np.complex128], FloatArray]:
     """:func:`observer_gain` computed here with scipy and python-control (no committed
-    design; the arguments are checked by the caller).
+    design; the arguments are checked by the caller), and the prediction covariance ``P``
+    last: ``(Ad, Bd, M, eigenvalues, P)``.
 
     Raises:
         ConfigError: the Riccati equation has no stabilising solution.
     """
     n = a.shape[0]
-    s = n // 2
-    qa, rv = list(accel_noise), list(measurement_noise)
     ad, bd = _zoh(a, b, period_s)
-    c = np.zeros((s, n))
-    g = np.zeros((n, s))
-    for j in range(s):
-        c[j, 2 * j] = 1.0
-        g[2 * j, j] = period_s**2 / 2.0
-        g[2 * j + 1, j] = period_s
-    qn = np.diag(np.square(qa))
-    if input_noise > 0:
-        g = np.hstack([g, bd])
-        qn = np.diag(np.square([*qa, input_noise]))
-    rn = np.diag(np.square(rv))
+    c, g, qn, rn = noise_model(bd, period_s, accel_noise, measurement_noise, input_noise)
     import control  # only without a committed design: ~1 s with scipy.signal and matplotlib
 
     try:
@@ -165,7 +179,7 @@ def solve_observer(
     p = np.asarray(p, dtype=np.float64)
     m = p @ c.T @ np.linalg.inv(c @ p @ c.T + rn)
     eig = np.linalg.eigvals((np.eye(n) - m @ c) @ ad).astype(np.complex128)
-    return ad, bd, m, eig
+    return ad, bd, m, eig, p
 
 
 class KalmanObserver:

@@ -16,7 +16,7 @@ import pytest
 from hil.control import adaptive_eta, design_data
 from hil.control.controllers.lqr import design_lqr, pidnnc_initial_weights, solve_lqr
 from hil.control.design import build_controller, design_matrices, lqr_design
-from hil.control.observer import solve_observer
+from hil.control.observer import noise_model, solve_observer
 from hil.rig.config import load_rig
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -75,10 +75,17 @@ def test_each_committed_lqr_is_python_controls_design(entry: dict) -> None:
             assert (math.isinf(x) and x == y) or x == pytest.approx(y, rel=MARGIN_RTOL)
 
 
+#: The fine-encoder rigs' observers (encoders 100x finer, measurement noise down to 7e-8 m)
+#: have an ill-conditioned Riccati equation: SciPy 1.11 and 1.17 give gains 1e-7 apart
+#: (measured, issue #20), each a solution to 1e-9 by its residual. Against python-control
+#: they are held to that spread; the residual check below holds every entry to 1e-9.
+OBSERVER_RTOL = {"fine-encoders": 1e-6}
+
+
 @pytest.mark.parametrize("entry", design_data.load_all()["observer"], ids=lambda e: e["rig"])
 def test_each_committed_observer_is_python_controls_design(entry: dict) -> None:
     i = entry["inputs"]
-    ad, bd, m, eig = solve_observer(
+    ad, bd, m, eig, _p = solve_observer(
         np.array(i["A"]),
         np.array(i["B"]),
         i["period_s"],
@@ -86,10 +93,29 @@ def test_each_committed_observer_is_python_controls_design(entry: dict) -> None:
         i["measurement_noise"],
         i["input_noise"],
     )
+    rtol = next((v for k, v in OBSERVER_RTOL.items() if entry["rig"].endswith(k)), DESIGN_RTOL)
     _close(entry["Ad"], ad, DESIGN_RTOL)
     _close(entry["Bd"], bd, DESIGN_RTOL)
-    _close(entry["M"], m, DESIGN_RTOL)
-    _eig_close(entry["eigenvalues"], eig, DESIGN_RTOL)
+    _close(entry["M"], m, rtol)
+    _eig_close(entry["eigenvalues"], eig, rtol)
+
+
+@pytest.mark.parametrize("entry", design_data.load_all()["observer"], ids=lambda e: e["rig"])
+def test_each_committed_observer_solves_its_riccati_equation(entry: dict) -> None:
+    """The committed P is a solution of the filter's discrete Riccati equation and M is its
+    gain, whatever build computed them (a backward-error check, independent of LAPACK)."""
+    i = entry["inputs"]
+    ad, bd = np.array(entry["Ad"]), np.array(entry["Bd"])
+    p, m = np.array(entry["P"]), np.array(entry["M"])
+    c, g, qn, rn = noise_model(
+        bd, i["period_s"], i["accel_noise"], i["measurement_noise"], i["input_noise"]
+    )
+    innovation = c @ p @ c.T + rn
+    residual = (
+        ad @ p @ ad.T - ad @ p @ c.T @ np.linalg.solve(innovation, c @ p @ ad.T) + g @ qn @ g.T - p
+    )
+    assert float(np.max(np.abs(residual))) <= DESIGN_RTOL * float(np.max(np.abs(p)))
+    _close(m, p @ c.T @ np.linalg.inv(innovation), 1e-12)
 
 
 def test_every_design_of_the_presets_and_the_reproduction_is_committed() -> None:
