@@ -15,7 +15,7 @@ import pytest
 
 from hil.control import adaptive_eta, design_data
 from hil.control.controllers.lqr import design_lqr, pidnnc_initial_weights, solve_lqr
-from hil.control.design import build_controller, design_matrices, lqr_design
+from hil.control.design import build_controller, design_matrices, design_report, lqr_design
 from hil.control.observer import noise_model, solve_observer
 from hil.rig.config import load_rig
 
@@ -164,3 +164,4 @@ def test_a_rig_of_ones_own_is_designed_at_run_time(monkeypatch: pytest.MonkeyPat
             *design_matrices(preset), tuple(preset.lqr.q_diag), preset.lqr.r, preset.period_s
         )
         assert entry is not None and list(lqr.describe()["K"]) == entry["K"][0]
+        assert design_report(preset)["source"] == "committed"  # hil design says so
