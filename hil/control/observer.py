@@ -19,6 +19,9 @@ sample of delay). ``dt`` is the card's time between the two samples
 (:func:`hil.control.estimator.sample_periods` periods of T): after a missed sample or a
 host stall the prediction runs over the time that really passed, with the command the
 card held. The gain ``M`` stays the one designed for T.
+
+A preset's observer (and those of the paper reproduction's rigs) is committed data
+(:mod:`hil.control.design_data`), the same on every machine; any other is designed here.
 """
 
 from __future__ import annotations
@@ -226,9 +229,6 @@ class KalmanObserver:
         )
         self.n_outputs = self._a.shape[0] // 2
         self.Ad, self.Bd, self.M, self.eigenvalues = ad, bd, m, eig
-        # The measured rows of the state, 0, 2, 4, ...: a slice (a view), not a list of
-        # indices, so that reading and writing them makes no copy.
-        self._c_rows = slice(0, 2 * self.n_outputs, 2)
         # The per-step maths is plain Python floats, row by row in a fixed order: numpy's
         # matrix products of small arrays go to the BLAS, whose kernels (FMA, summation
         # order) differ between builds and CPUs, and a run must be the same on any machine.
