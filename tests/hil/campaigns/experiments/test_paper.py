@@ -135,6 +135,7 @@ def test_hil_experiment_paper_writes_under_runs_and_checks_against_a_directory(
 
     def fake(out_dir: Path, quick: bool, **kw: Any) -> Path:
         seen["out"] = Path(out_dir)
+        kw["progress"](RunProgress(1, 2, "single_scenario_lqr", 3.0, "x_ss = +0.0100 m"))
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         for name in PAGES:
             (Path(out_dir) / name).write_text(page["text"], encoding="utf-8")
@@ -149,7 +150,9 @@ def test_hil_experiment_paper_writes_under_runs_and_checks_against_a_directory(
     res = CliRunner().invoke(cli, ["experiment", "paper", "--quick", "--check", "committed"])
     assert res.exit_code == 0, res.output
     assert seen["out"] == Path("runs") / "paper"
-    assert res.output.startswith(f"wrote {Path('runs') / 'paper' / 'paper-reproduction.md'}; ")
+    # not a terminal: one line per run (on stderr, which CliRunner mixes in)
+    assert "run 1 of 2 (3 s, ~3 s left) single_scenario_lqr: x_ss = +0.0100 m\n" in res.output
+    assert f"wrote {Path('runs') / 'paper' / 'paper-reproduction.md'}; " in res.output
     assert "load average" in res.output
     assert res.output.endswith("the pages are the same as in committed\n")
     page["text"] = "# page\nanother line\n"
