@@ -13,6 +13,7 @@ ORDER = (
     "settings",
     "metrics",
     "formatting",
+    "progress",
     "scenarios",
     "studies",
     "gains",
