@@ -203,6 +203,6 @@ def design_report(rig: RigConfig) -> dict[str, Any]:
         "notes": [
             f"design: {_SOURCES.get(d.source, d.source)}",
             f"paper's K as printed on this rig's nominal model: max |λ| = {paper_radius:.4f} "
-            f"({'stable' if paper_radius < 1 else 'UNSTABLE'})"
+            f"({'stable' if paper_radius < 1 else 'UNSTABLE'})",
         ],
     }
