@@ -25,6 +25,7 @@ import numpy.typing as npt
 
 from hil.campaigns.experiments.formatting import fmt_eta
 from hil.campaigns.experiments.metrics import RunMetrics, metrics_from_log
+from hil.campaigns.experiments.progress import RunProgress
 from hil.campaigns.experiments.settings import (
     ESTIMATOR_LABELS,
     ESTIMATOR_SETUPS,
@@ -387,8 +388,9 @@ class Runner:
         self,
         runs_dir: Path,
         settings: ExperimentSettings,
-        progress: Callable[[str], None] | None,
+        progress: Callable[[RunProgress], None] | None,
     ) -> None:
+        self.started = time.monotonic()
         self.runs_dir = runs_dir
         self.settings = settings
         self.progress = progress
@@ -431,8 +433,14 @@ class Runner:
         if self.progress is not None:
             m = res.metrics
             self.progress(
-                f"{scenario.stem}: x_ss = {m.steady_offset_m:+.4f} m, max|x| = "
-                f"{m.max_abs_x_m:.3f} m{', ' + m.safety_events[0] if m.safety_events else ''}"
+                RunProgress(
+                    done=len(self.cache),
+                    expected=self.settings.expected_runs,
+                    scenario=scenario.stem,
+                    elapsed_s=time.monotonic() - self.started,
+                    summary=f"x_ss = {m.steady_offset_m:+.4f} m, max|x| = {m.max_abs_x_m:.3f} m"
+                    f"{', ' + m.safety_events[0] if m.safety_events else ''}",
+                )
             )
         return res
 
