@@ -442,7 +442,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 if fixed_t and (seq is None or not seq.active):
                     self._check_interval(periods, cycles_since)  # loop_health
                 y_arr = as_array(y, f64)
-                meas = measurement(k, t_s, y_arr, estimate(y_arr, periods))
+                meas = measurement(k, t_s, y_arr, estimate(y_arr, periods), periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
                 lim = limit(out.u)
                 peer_s = card.peer_time_s

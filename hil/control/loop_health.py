@@ -1,8 +1,9 @@
 """Loop health: a real-time loop that falls behind stops the run (``realtime_lost``).
 
-A late loop drives on old data: its commands go out late, its samples are far apart,
-and a controller whose equations assume a fixed period T (the PIDNNC's, section II of
-the paper: the D node is a difference of one sample, ``w3j = k_vj / T``) computes the
+A late loop drives on old data: its commands go out late and its samples are far apart.
+The controllers are given each sample's interval by the card's clock
+(``Measurement.periods``: the PIDNNC integrates and differentiates over it), but one that
+declares its equations need a fixed period T (``fixed_period = True``) would compute the
 wrong command. docs/safety.md, "Loop health", has the policy, its measured defaults and
 the tests that hold it.
 
@@ -20,10 +21,10 @@ grid, real-time runs only (a lockstep run is never late):
 * At :data:`WARN_FRACTION` of either limit the live display warns, and a
   ``realtime_warning`` event is logged (at most once a window).
 
-And across a skipped slot (:func:`check_interval`): a controller that assumes a fixed T
+And across a skipped slot (:func:`check_interval`): a controller that declares a fixed T
 (:func:`assumes_fixed_period`) is not given a sample more than
 ``interval_slack_periods`` beyond the host's cycles since the previous one: the run
-trips instead of rescaling the paper's equations.
+trips instead of running its equations on the wrong T.
 """
 
 from __future__ import annotations
@@ -196,18 +197,19 @@ class LoopHealth:
 
 
 def assumes_fixed_period(controller: Any) -> bool:
-    """Whether ``controller``'s equations assume one period T between two samples.
+    """Whether ``controller``'s equations need one period T between two samples: it
+    declares ``fixed_period = True`` (a class attribute, docs/controllers.md; a plug-in
+    wrapped by :class:`hil.control.controllers.plugin.GuardedController` is looked at
+    through ``inner``).
 
-    The PIDNNC's do with the D node of eq (3) on the raw errors (``error_difference``:
-    ``w3j = k_vj / T`` divides a one-sample difference by T) and with the I node
-    (eq (1) sums one error a sample). Controllers that take the velocity from the
-    loop's estimate, which divides by the card's interval (LQR, the PIDNNC's
-    ``velocity_estimate`` D node without an I node), do not.
+    hil's own controllers do not: the LQR's state comes from the estimate, whose
+    velocities divide by the card's interval, and the PIDNNC's I and D nodes integrate
+    and differentiate over ``Measurement.periods``.
     """
-    desc = controller.describe()
-    if desc.get("type") != "pidnnc":
-        return False
-    return desc.get("d_input") == "error_difference" or "I" in desc.get("nodes", ())
+    for obj in (controller, getattr(controller, "inner", None)):
+        if obj is not None and getattr(obj, "fixed_period", False) is True:
+            return True
+    return False
 
 
 def check_interval(periods: float, cycles: int, slack_periods: float, period_s: float) -> None:
@@ -222,9 +224,9 @@ def check_interval(periods: float, cycles: int, slack_periods: float, period_s: 
         raise SafetyStop(
             REALTIME_LOST,
             f"the card's interval between two samples was {periods * period_s * 1e3:.1f} ms "
-            f"({periods:.2f} periods) over {cycles} host cycle(s): the controller's "
-            f"equations assume T = {period_s * 1e3:g} ms, so the run stops rather than "
-            f"rescale them ([safety] interval_slack_periods = {slack_periods:g})",
+            f"({periods:.2f} periods) over {cycles} host cycle(s): the controller declares "
+            f"a fixed T = {period_s * 1e3:g} ms (fixed_period), so the run stops rather "
+            f"than run it on another ([safety] interval_slack_periods = {slack_periods:g})",
         )
 
 
@@ -246,7 +248,7 @@ class HealthMixin:
 
     def _init_health(self) -> None:
         self.health = LoopHealth.for_rig(self.rig)
-        #: the balancing controller assumes one T between samples (a real-time run only)
+        #: the balancing controller declares a fixed T (a real-time run only)
         self._fixed_t = not self.lockstep and assumes_fixed_period(self.controller)
         self._slack_periods = self.rig.safety.interval_slack_periods
         self._card_first_s: float | None = None
@@ -259,7 +261,7 @@ class HealthMixin:
         self._duration_s = duration_s
 
     def _check_interval(self, periods: float, cycles: int) -> None:
-        """Fixed-T controller: trip on a sample the card latched too long after the last."""
+        """A fixed-T controller: trip on a sample the card latched too long after the last."""
         check_interval(periods, cycles, self._slack_periods, self.period_s)
 
     def _card_time_done(self, card_time_s: float) -> bool:

@@ -204,7 +204,9 @@ class StartSequence:
         if self.phase == WAITING:
             return Decision(WAITING, False, False, 0.0, {"phase": WAITING})
         assert self.swing_up is not None
-        out = self.swing_up.step(Measurement(k=k, t_s=t_s, y=np.asarray(y), x_hat=x_hat))
+        out = self.swing_up.step(
+            Measurement(k=k, t_s=t_s, y=np.asarray(y), x_hat=x_hat, periods=periods)
+        )
         return Decision(SWING_UP, False, True, out.u, out.internals)
 
     def handover_message(self) -> str:

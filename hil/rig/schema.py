@@ -223,7 +223,7 @@ RIG_SCHEMA: Final = Table(
                     "periods",
                     lo_open=True,
                     default=0.7,
-                    doc="fixed-T controller: card interval beyond the cycles",
+                    doc="`fixed_period` controller: card interval beyond the cycles",
                 ),
             }
         ),

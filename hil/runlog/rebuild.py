@@ -4,7 +4,8 @@
 what ran from the ``"run"`` metadata; :func:`replay_commands` feeds logged ``/feedback``
 through the loop's per-cycle command path (:mod:`hil.control.loop`)::
 
-    check_outputs(y) -> x_hat = estimator.update(y, periods) -> out = controller.step(...)
+    check_outputs(y) -> x_hat = estimator.update(y, periods)
+    -> out = controller.step(Measurement(..., x_hat, periods))
     -> lim = SafetyMonitor.limit(out.u) -> logged u = lim.u, u_raw = lim.u_raw
 
 Used by :mod:`hil.runlog.verify` (the same controller, bit for bit) and
@@ -245,7 +246,7 @@ def replay_commands(
             safety.check_outputs(y, periods)
             y_arr = np.asarray(y, dtype=np.float64)
             x_hat = estimator.update(y_arr, periods)
-            out = controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat))
+            out = controller.step(Measurement(k=k, t_s=t_s, y=y_arr, x_hat=x_hat, periods=periods))
         except SafetyStop as err:
             stops.append(ReplayStop(k, err.kind, err.message))
             break

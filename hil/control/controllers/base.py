@@ -26,14 +26,21 @@ class Measurement:
         y: measured outputs in SI, ``[x_m, theta_rad]`` (single) or
            ``[x_m, theta1_rad, theta2_rad]`` (double).
         x_hat: state estimate in the paper's ordering
-           ``[x, xdot, theta, thetadot, ...]`` (m, m/s, rad, rad/s), velocities by
-           backward difference.
+           ``[x, xdot, theta, thetadot, ...]`` (m, m/s, rad, rad/s), from the rig's
+           ``[estimator]`` (each velocity divides by the card's interval).
+        periods: the interval since the previous valid sample, in periods T, by the
+           card's clock (:func:`hil.control.estimator.sample_periods`): ``1`` in lockstep
+           and on time, an ``int`` on the period grid (2 after a missed feedback set or
+           a skipped slot), else a float (a Sync sent late), at least 0.5. A controller
+           whose equations are in samples uses it to stay right across such an interval,
+           or declares ``fixed_period = True`` (docs/controllers.md).
     """
 
     k: int
     t_s: float
     y: FloatArray
     x_hat: FloatArray
+    periods: float = 1
 
 
 @dataclass(frozen=True)
@@ -69,21 +76,24 @@ def builds_like_init(cls: type, names: tuple[str, ...]) -> bool:
     return list(vars(fast).items()) == list(vars(slow).items())
 
 
-_FAST_MEASUREMENT: Final = builds_like_init(Measurement, ("k", "t_s", "y", "x_hat"))
+_FAST_MEASUREMENT: Final = builds_like_init(Measurement, ("k", "t_s", "y", "x_hat", "periods"))
 _FAST_OUTPUT: Final = builds_like_init(ControlOutput, ("u", "internals"))
 
 
-def measurement(k: int, t_s: float, y: FloatArray, x_hat: FloatArray) -> Measurement:
-    """``Measurement(k, t_s, y, x_hat)``, built without the frozen dataclass's ``__init__``
-    where that gives the same object (the loop builds one a cycle)."""
+def measurement(
+    k: int, t_s: float, y: FloatArray, x_hat: FloatArray, periods: float = 1
+) -> Measurement:
+    """``Measurement(k, t_s, y, x_hat, periods)``, built without the frozen dataclass's
+    ``__init__`` where that gives the same object (the loop builds one a cycle)."""
     if not _FAST_MEASUREMENT:
-        return Measurement(k, t_s, y, x_hat)
+        return Measurement(k, t_s, y, x_hat, periods)
     meas = _new_object(Measurement)
     d = meas.__dict__
     d["k"] = k
     d["t_s"] = t_s
     d["y"] = y
     d["x_hat"] = x_hat
+    d["periods"] = periods
     return meas
 
 

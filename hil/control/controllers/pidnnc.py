@@ -26,6 +26,7 @@ from hil.errors import ConfigError, SafetyStop
 __all__ = [
     "D_INPUTS",
     "NODE_ORDER",
+    "SAMPLE_INTERVALS",
     "DInput",
     "EtaMode",
     "Pidnnc",
@@ -43,6 +44,9 @@ DInput = Literal["error_difference", "velocity_estimate"]
 #: ``velocity_estimate`` takes the change of e_j from the loop's state estimate (see
 #: :class:`PidnncConfig`).
 D_INPUTS: tuple[str, str] = ("error_difference", "velocity_estimate")
+
+#: What the I and D nodes take as the time between two samples (:class:`Pidnnc`).
+SAMPLE_INTERVALS: tuple[str, str] = ("card", "period")
 
 #: Hidden nodes in index order: i = 1 integral, i = 2 proportional, i = 3 derivative.
 NODE_ORDER: tuple[str, str, str] = ("I", "P", "D")
@@ -78,7 +82,8 @@ class PidnncConfig:
 
     Attributes:
         period_s: sampling period T in seconds (recorded; the equations are in
-            cycles, T only matters through the initial weights).
+            periods T, ``Measurement.periods`` a sample; T only matters through the
+            initial weights and ``d_input = "velocity_estimate"``).
         nodes: active hidden nodes, any non-empty subset of ``I``, ``P``, ``D``
             (``"PD"`` or ``("P", "D")``); always stored as a tuple in I, P, D order.
         w1: initial integral-node weights ``w1j(0)``, length s (None: zeros).
@@ -260,7 +265,9 @@ class PidnncConfig:
 class Pidnnc:
     """PIDNNC as a pure controller: deterministic, no I/O, :meth:`reset` restores it.
 
-    ``step`` uses ``meas.y``, and ``meas.x_hat``'s velocities only with
+    ``step`` uses ``meas.y``, ``meas.periods`` (the card's interval since the previous
+    sample: the I node integrates over it, the D node differentiates over it; the
+    learning rule (13) stays per sample), and ``meas.x_hat``'s velocities only with
     ``d_input = "velocity_estimate"`` (else the D node differentiates the errors
     itself). Internals per cycle, for ``/controller``:
     ``e``, ``a`` (a1, a2, a3), ``w`` (3 x s, the weights used at k), ``w_next``,
@@ -272,9 +279,24 @@ class Pidnnc:
 
     Args:
         config: the frozen configuration.
+        sample_interval: ``"card"`` (what every run uses): the I and D nodes use
+            ``meas.periods``; ``"period"``: they assume one T a sample, as the PIDNNC did
+            before it was given the interval; a log whose description has no
+            ``sample_interval`` is replayed so (:meth:`from_describe`), and such a
+            controller declares :attr:`fixed_period`.
+
+    Raises:
+        ConfigError: ``sample_interval`` is neither.
     """
 
-    def __init__(self, config: PidnncConfig) -> None:
+    def __init__(self, config: PidnncConfig, *, sample_interval: str = "card") -> None:
+        if sample_interval not in SAMPLE_INTERVALS:
+            raise ConfigError(
+                f"pidnnc: sample_interval must be one of {', '.join(SAMPLE_INTERVALS)}, "
+                f"got {sample_interval!r}"
+            )
+        self.sample_interval = sample_interval
+        self._card_interval = sample_interval == "card"
         self.config = config
         self.name = config.name
         s = config.n_outputs
@@ -326,6 +348,9 @@ class Pidnnc:
 
         Every sum below adds its terms in the order j = 0, 1, ... (and i = 1, 2, 3)
         from a 0.0 start, so the results are the same floats whatever the loop's shape.
+        Across an interval of ``meas.periods`` T (by the card's clock) eq (1) adds
+        ``net1 * periods`` and eq (3) is ``(net3(k) - net3(k-1)) / periods``; with
+        ``periods == 1`` both are the paper's, bit for bit.
 
         Returns:
             ``u(k)`` in m/s^2 and the internals listed in the class docstring.
@@ -358,34 +383,45 @@ class Pidnnc:
             e_prev = y_prev = w3_prev = self._zeros
             a1_prev = 0.0
 
+        # The card's interval since the previous sample, in periods T (1 on time): (1)
+        # integrates over it and (3) differentiates over it, so that w1 and w3 = k_v / T
+        # keep their meaning across a late or skipped sample. x * 1 and x / 1 are exact:
+        # on time, the arithmetic is the paper's to the bit.
+        periods = meas.periods if self._card_interval else 1
         a1 = a2 = a3 = 0.0
-        if use_i:  # (1): output feedback a1(k-1)
+        if use_i:  # (1): output feedback a1(k-1), net1 over `periods` samples
             a1 = a1_prev
             for j in rng:
-                a1 += w1[j] * e[j]
+                a1 += w1[j] * e[j] * periods
         if use_p and use_d and not self._d_estimate:
             # (2) and (3) in one pass (each summed in output order, as below)
             for j in rng:
                 ej = e[j]
                 a2 += w2[j] * ej
                 a3 += w3[j] * ej - w3_prev[j] * e_prev[j]
+            a3 /= periods
         else:
             if use_p:  # (2)
                 for j in rng:
                     a2 += w2[j] * e[j]
             if use_d and self._d_estimate:
-                # (3) as Σ w3j(k) (e_j(k) - e_j(k-1)) + Σ (w3j(k) - w3j(k-1)) e_j(k-1), the
-                # error's change taken from the state estimate: Δe_j = -Δy_j = -T v̂_j.
+                # (3) as Σ w3j(k) (e_j(k) - e_j(k-1)) + Σ (w3j(k) - w3j(k-1)) e_j(k-1), over
+                # `periods`: the error's change a period taken from the state estimate,
+                # whose velocity divides by the card's interval: Δe_j / periods = -T v̂_j.
                 xh = meas.x_hat
                 v = xh.tolist() if isinstance(xh, np.ndarray) else [float(x) for x in xh]
                 if len(v) != 2 * self._s:
                     raise ValueError(f"pidnnc: x_hat has {len(v)} entries, expected {2 * self._s}")
                 period = self._period_s
                 for j in rng:
-                    a3 += w3[j] * (-period * v[2 * j + 1]) + (w3[j] - w3_prev[j]) * e_prev[j]
+                    a3 += (
+                        w3[j] * (-period * v[2 * j + 1])
+                        + (w3[j] - w3_prev[j]) * e_prev[j] / periods
+                    )
             elif use_d:  # (3): activation feedback with the previous weights and errors
                 for j in rng:
                     a3 += w3[j] * e[j] - w3_prev[j] * e_prev[j]
+                a3 /= periods
         u = a1 + a2 + a3  # (4) with w_i = 1 (7)
 
         u_prev = self._u_prev if (self._primed or not self._first_sample) else u
@@ -508,19 +544,29 @@ class Pidnnc:
         self._k += 1
         return control_output(u, internals)
 
+    @property
+    def fixed_period(self) -> bool:
+        """Whether its equations assume one T a sample (``sample_interval = "period"``:
+        docs/controllers.md, the loop then trips across a skipped slot)."""
+        return not self._card_interval
+
     def describe(self) -> dict[str, Any]:
         """The full configuration (JSON-serialisable), enough to rebuild it for replay."""
-        out: dict[str, Any] = {"type": "pidnnc"}
+        out: dict[str, Any] = {"type": "pidnnc", "sample_interval": self.sample_interval}
         out.update(self.config.to_dict())
         return out
 
     @classmethod
     def from_describe(cls, d: Mapping[str, Any]) -> Pidnnc:
-        """Rebuild from :meth:`describe` output.
+        """Rebuild from :meth:`describe` output. A description without
+        ``sample_interval`` was logged before the PIDNNC used the card's interval: it is
+        rebuilt as it ran then (``"period"``), so that its log still verifies.
 
         Raises:
             ConfigError: if ``d`` is not a valid PIDNNC description.
         """
         if d.get("type", "pidnnc") != "pidnnc":
             raise ConfigError(f"not a PIDNNC description: type {d.get('type')!r}")
-        return cls(PidnncConfig.from_dict(d))
+        rest = dict(d)
+        interval = rest.pop("sample_interval", "period")
+        return cls(PidnncConfig.from_dict(rest), sample_interval=interval)

@@ -9,6 +9,7 @@ but ``name``)::
     settings = {"speed": Num(0.1, 10.0, default=1.0, doc="...")}   # hil.rig.specs
     internals_schema = {"x_hat": {"type": "array", "items": {"type": "number"}}}
     step_budget_s = 0.0005           # a step() longer than this is an overrun
+    fixed_period = False             # True: its equations need one T between samples
 
 It is called as ``factory(model, settings)``: ``model`` is the rig's
 :class:`DesignModel` (A, B, the period, the limits, the LQR design on request) and
@@ -197,6 +198,9 @@ class Plugin:
             isinstance(budget, int | float) and math.isfinite(budget) and budget > 0
         ):
             raise ConfigError(f"{where}: {res.ref}.step_budget_s must be a number > 0 s")
+        fixed = getattr(f, "fixed_period", False)
+        if not isinstance(fixed, bool):
+            raise ConfigError(f"{where}: {res.ref}.fixed_period must be true or false")
         return cls(res, name, dict(settings), dict(schema), budget)
 
 

@@ -22,7 +22,10 @@ def test_measurement_and_control_output_equal_the_constructors() -> None:
     meas = measurement(3, 0.015, y, x_hat)
     ref = Measurement(k=3, t_s=0.015, y=y, x_hat=x_hat)
     assert type(meas) is Measurement and vars(meas) == vars(ref)
-    assert list(vars(meas)) == ["k", "t_s", "y", "x_hat"]
+    assert list(vars(meas)) == ["k", "t_s", "y", "x_hat", "periods"]
+    assert meas.periods == 1
+    late = measurement(4, 0.02, y, x_hat, 1.8)
+    assert vars(late) == vars(Measurement(k=4, t_s=0.02, y=y, x_hat=x_hat, periods=1.8))
     internals = {"x_hat": [0.1]}
     out = control_output(-1.5, internals)
     assert out == ControlOutput(u=-1.5, internals=internals) and out.internals is internals

@@ -158,13 +158,28 @@ def test_bad_settings_raise(kw: dict[str, float]) -> None:
 # --- a fixed T across a skipped slot -------------------------------------------------------
 
 
-def test_which_controllers_assume_a_fixed_period() -> None:
-    assert assumes_fixed_period(build_controller("pidnnc", RIG))  # error_difference D node
+def test_only_a_controller_that_declares_it_assumes_a_fixed_period() -> None:
+    # hil's own controllers use the card's interval (Measurement.periods, the estimate)
     assert not assumes_fixed_period(build_controller("lqr", RIG))
-    v_hat = {"d_input": "velocity_estimate"}
-    assert not assumes_fixed_period(build_controller("pidnnc", RIG, overrides=v_hat))
-    with_i = {**v_hat, "nodes": "PID"}
-    assert assumes_fixed_period(build_controller("pidnnc", RIG, overrides=with_i))
+    for overrides in ({}, {"nodes": "PID"}, {"d_input": "velocity_estimate", "nodes": "PID"}):
+        assert not assumes_fixed_period(build_controller("pidnnc", RIG, overrides=overrides))
+
+    class FixedT:
+        fixed_period = True
+
+    class Wrapped:  # as GuardedController holds a plug-in
+        fixed_period = False
+
+        def __init__(self, inner: object) -> None:
+            self.inner = inner
+
+    class Truthy:
+        fixed_period = 1  # a declaration is True or nothing
+
+    assert assumes_fixed_period(FixedT())
+    assert assumes_fixed_period(Wrapped(FixedT()))
+    assert not assumes_fixed_period(Wrapped(object()))
+    assert not assumes_fixed_period(Truthy())
 
 
 def test_check_interval_trips_beyond_the_slack() -> None:

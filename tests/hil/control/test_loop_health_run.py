@@ -1,5 +1,6 @@
 """The loop-health policy in a run: a starved loop trips ``realtime_lost`` with the drive
-off, a fixed-T controller trips across a skipped slot, ``--duration`` is card time.
+off, a controller that declares a fixed T trips across a skipped slot (the PIDNNC does
+not: it uses the card's interval), ``--duration`` is card time.
 
 As in test_loop_sample_time.py, a real-time simulated card and the loop share one
 simulated clock, polled in the host's thread: deterministic, no wall time involved. The
@@ -8,6 +9,7 @@ clock's ``sleep`` oversleeps as a starved host does.
 
 from __future__ import annotations
 
+import itertools
 import uuid
 from dataclasses import dataclass
 from typing import Any
@@ -16,11 +18,14 @@ import can
 import pytest
 
 from drivers.can_card import CanCard
+from hil.control.controllers.base import Controller, ControlOutput, Measurement
 from hil.control.design import build_controller
+from hil.control.estimator import estimator_for_rig
 from hil.control.loop import ControlLoop
 from hil.errors import SafetyStop
 from hil.rig.backends import axis_configs, sim_params
 from hil.rig.config import RigConfig, load_rig, with_assignments
+from hil.runlog.rebuild import replay_commands
 from sim_backend.can_node import SimCanNode
 from sim_backend.firmware import CardFirmware
 
@@ -69,7 +74,7 @@ class Run:
 
 
 def _run(
-    controller: str,
+    controller: str | Controller,
     oversleep: Any,
     duration_s: float = 1.0,
     rig: RigConfig = RIG,
@@ -96,7 +101,7 @@ def _run(
     rec = Events()
     loop = ControlLoop(
         card,
-        build_controller(controller, rig),
+        build_controller(controller, rig) if isinstance(controller, str) else controller,
         rig,
         recorder=rec,
         clock=clock.now,
@@ -159,19 +164,55 @@ def test_a_quiet_loop_runs_to_the_end() -> None:
     assert "realtime_lost" not in run.rec.kinds()
 
 
-@pytest.mark.parametrize("controller", ["pidnnc", "lqr"])
-def test_a_skipped_slot_trips_a_fixed_period_controller_only(controller: str) -> None:
+class FixedPeriodLqr:
+    """The LQR, declared to need a fixed T (as a plug-in may)."""
+
+    fixed_period = True
+    name = "fixed_period_lqr"
+
+    def __init__(self, rig: RigConfig) -> None:
+        self._inner = build_controller("lqr", rig)
+
+    def reset(self) -> None:
+        self._inner.reset()
+
+    def step(self, meas: Measurement) -> ControlOutput:
+        return self._inner.step(meas)
+
+    def describe(self) -> dict[str, Any]:
+        return {**self._inner.describe(), "fixed_period": True}
+
+
+@pytest.mark.parametrize("controller", ["pidnnc", "lqr", "fixed_period"])
+def test_a_skipped_slot_trips_a_declared_fixed_period_controller_only(controller: str) -> None:
     # one 7 ms stall: one slot skipped, the next sample 2.4 periods after the last
-    run = _run(controller, lambda n: 0.007 if n == 40 else 0.0, duration_s=0.5)
-    if controller == "pidnnc":  # eq (3) on the errors: a one-sample difference over T
+    stall = lambda n: 0.007 if n == 40 else 0.0  # noqa: E731
+    ctl = FixedPeriodLqr(RIG) if controller == "fixed_period" else controller
+    run = _run(ctl, stall, duration_s=0.5)
+    if controller == "fixed_period":
         assert isinstance(run.error, SafetyStop), run.error
         assert run.error.kind == "realtime_lost"
-        assert "assume T = 5 ms" in run.error.message
+        assert "declares a fixed T = 5 ms" in run.error.message
         assert 38 <= run.loop.summary.cycles <= 41
         _drive_disabled_by_the_host(run)
-    else:  # the estimate divides by the card's interval
+    else:  # the PIDNNC's I and D nodes use the card's interval, the LQR's estimate too
         assert run.error is None, run.error
         assert run.loop.summary.missed_deadlines >= 1
+        intervals = [
+            b["card_time_s"] - a["card_time_s"]
+            for a, b in itertools.pairwise(run.rec.topics["/feedback"])
+        ]
+        assert max(intervals) > 2 * T  # the run went across the skipped slot
+        # and the offline replay, given the same intervals, reproduces every command
+        cycles, stops = replay_commands(
+            run.rec.topics["/feedback"],
+            build_controller(controller, RIG),
+            estimator_for_rig(RIG),
+            RIG,
+        )
+        assert not stops
+        logged = run.rec.topics["/command"]
+        assert [(c.u, c.u_raw) for c in cycles] == [(m["u"], m["u_raw"]) for m in logged]
 
 
 def test_duration_is_card_time() -> None:

@@ -29,16 +29,24 @@ def _signal(s: int, n: int, seed: int) -> np.ndarray:
     return ys
 
 
+def _gap(k: int) -> float:
+    """Card intervals of a loaded real-time run: a skipped slot, a late Sync, a short one."""
+    return 2 if k % 50 == 7 else (1.8 if k % 50 == 19 else (0.5 if k % 50 == 31 else 1))
+
+
 @pytest.mark.parametrize("gains", [PAPER_K_SINGLE, PAPER_K_DOUBLE], ids=["single", "double"])
 @pytest.mark.parametrize("nodes", ["PD", "PID"])
 @pytest.mark.parametrize(
     ("pidnnc_init", "est_init"), [("paper", "zero"), ("first-sample", "first-sample")]
 )
+@pytest.mark.parametrize("gaps", [False, True], ids=["on-time", "gaps"])
 def test_d_node_on_a_backward_difference_is_equation_3(
-    gains: Sequence[float], nodes: str, pidnnc_init: str, est_init: str
+    gains: Sequence[float], nodes: str, pidnnc_init: str, est_init: str, gaps: bool
 ) -> None:
     # With a one-period backward difference, -T v_j = e_j(k) - e_j(k-1), so the rewritten
-    # (3) of d_input = "velocity_estimate" is (3) itself, learning included (eta != 0).
+    # (3) of d_input = "velocity_estimate" is (3) itself, learning included (eta != 0);
+    # across an interval of p periods, -T v_j = (e_j(k) - e_j(k-1)) / p, and both are
+    # (3) over p.
     s = len(gains) // 2
     common = dict(
         period_s=T,
@@ -51,7 +59,8 @@ def test_d_node_on_a_backward_difference_is_equation_3(
     est_mode = Pidnnc(PidnncConfig(d_input="velocity_estimate", **common))  # type: ignore[arg-type]
     est = BackwardDifference(T, s, history_init=est_init)  # type: ignore[arg-type]
     for k, y in enumerate(_signal(s, 1000, 11 + s)):
-        m = Measurement(k=k, t_s=k * T, y=y, x_hat=est.update(y))
+        periods = _gap(k) if gaps and k > 0 else 1
+        m = Measurement(k=k, t_s=k * T, y=y, x_hat=est.update(y, periods), periods=periods)
         a, b = ref.step(m), est_mode.step(m)
         assert b.u == pytest.approx(a.u, abs=1e-9), f"cycle {k}"
     for row_a, row_b in zip(ref.weights, est_mode.weights, strict=True):
@@ -84,6 +93,77 @@ def test_eta_zero_on_an_estimate_is_the_lqr_on_that_estimate(
         periods = 2 if k % 50 == 7 else (0.5 if k % 50 == 31 else 1)
         m = Measurement(k=k, t_s=k * T, y=y, x_hat=est.update(y, periods))
         assert pid.step(m).u == pytest.approx(lqr.step(m).u, abs=1e-9), f"cycle {k}"
+
+
+@pytest.mark.parametrize("gains", [PAPER_K_SINGLE, PAPER_K_DOUBLE], ids=["single", "double"])
+@pytest.mark.parametrize(
+    ("pidnnc_init", "est_init"), [("paper", "zero"), ("first-sample", "first-sample")]
+)
+def test_eta_zero_on_the_errors_is_the_lqr_on_a_backward_difference_across_gaps(
+    gains: Sequence[float], pidnnc_init: str, est_init: str
+) -> None:
+    # (3) over the card's interval: w3j (e_j(k) - e_j(k-1)) / p = -k_vel_j (y_j(k) -
+    # y_j(k-1)) / (p T), the backward difference's velocity: w3 = k_vel / T keeps its
+    # meaning across a late or skipped sample (d_input = "error_difference").
+    s = len(gains) // 2
+    est = BackwardDifference(T, s, history_init=est_init)  # type: ignore[arg-type]
+    cfg = PidnncConfig(
+        period_s=T,
+        nodes="PD",
+        eta=0.0,
+        history_init=pidnnc_init,  # type: ignore[arg-type]
+        **pidnnc_initial_weights(gains, T),
+    )
+    pid, lqr = Pidnnc(cfg), LqrController(gains)
+    for k, y in enumerate(_signal(s, 600, 5)):
+        periods = _gap(k) if k > 0 else 1
+        m = Measurement(k=k, t_s=k * T, y=y, x_hat=est.update(y, periods), periods=periods)
+        assert pid.step(m).u == pytest.approx(lqr.step(m).u, abs=1e-9), f"cycle {k}"
+
+
+def _ramp(s: int, k: int) -> np.ndarray:
+    """Outputs moving at a constant speed: their derivative is the same over any interval."""
+    return np.array([0.01 + 0.02 * (j + 1) * k * T for j in range(s)])
+
+
+def test_across_a_skipped_slot_the_i_and_d_nodes_use_the_interval() -> None:
+    # One step with periods = 2 against the two steps of on-time samples (eta = 0, so
+    # the weights stay): the D node is the derivative of net3 over the interval, the
+    # I node adds net1 over both periods.
+    cfg = PidnncConfig(
+        period_s=T, nodes="PID", w1=(0.3, -0.7), w2=(2.0, 5.0), w3=(400.0, 900.0), eta=0.0
+    )
+    on_time, skipped = Pidnnc(cfg), Pidnnc(cfg)
+    y0, y1, y2 = (_ramp(2, k) for k in range(3))
+    z = np.zeros(4)
+    for k, y in enumerate((y0, y1, y2)):
+        a_on = on_time.step(Measurement(k=k, t_s=k * T, y=y, x_hat=z)).internals["a"]
+    skipped.step(Measurement(k=0, t_s=0.0, y=y0, x_hat=z))
+    a_sk = skipped.step(Measurement(k=2, t_s=2 * T, y=y2, x_hat=z, periods=2)).internals["a"]
+    assert a_sk[2] == pytest.approx(a_on[2], rel=1e-12)  # D: the ramp's slope either way
+    assert a_sk[1] == a_on[1]  # P: the same sample
+    net1 = [-(0.3 * y[0] - 0.7 * y[1]) for y in (y0, y1, y2)]
+    assert a_on[0] == pytest.approx(net1[0] + net1[1] + net1[2], rel=1e-12)
+    assert a_sk[0] == pytest.approx(net1[0] + 2 * net1[2], rel=1e-12)  # over both periods
+    # What the paper's T across that gap would have done: twice the D term.
+    assumed = Pidnnc(cfg)
+    assumed.step(Measurement(k=0, t_s=0.0, y=y0, x_hat=z))
+    a_as = assumed.step(Measurement(k=2, t_s=2 * T, y=y2, x_hat=z)).internals["a"]
+    assert a_as[2] == pytest.approx(2 * a_on[2], rel=1e-12)
+
+
+def test_on_time_the_interval_changes_no_bit() -> None:
+    # periods = 1 (int, as sample_periods gives it) and 1.0: the paper's arithmetic.
+    cfg = PidnncConfig(
+        period_s=T, nodes="PID", w1=(0.3, -0.7), w2=(2.0, 5.0), w3=(400.0, 900.0), eta=-3.0
+    )
+    ctls = [Pidnnc(cfg), Pidnnc(cfg), Pidnnc(cfg)]
+    for k, y in enumerate(_signal(2, 300, 3)):
+        outs = [
+            c.step(Measurement(k=k, t_s=k * T, y=y, x_hat=np.zeros(4), **kw))
+            for c, kw in zip(ctls, ({}, {"periods": 1}, {"periods": 1.0}), strict=True)
+        ]
+        assert outs[0].u == outs[1].u == outs[2].u and outs[0].internals == outs[2].internals
 
 
 def test_velocity_estimate_needs_the_state_estimate() -> None:
@@ -137,3 +217,24 @@ def test_an_undefined_bound_is_not_capped() -> None:
     i = Pidnnc(cfg).step(_meas([0.0, 0.0])).internals
     assert i["eta_bound"] is None
     assert (i["eta"], i["eta_uncapped"], i["eta_capped"]) == (0.0, 0.0, False)
+
+
+def test_a_description_logged_before_the_interval_replays_as_it_ran() -> None:
+    cfg = PidnncConfig(period_s=T, nodes="PID", w1=(0.3,), w2=(2.0,), w3=(400.0,))
+    ctl = Pidnnc(cfg)
+    desc = ctl.describe()
+    assert desc["sample_interval"] == "card" and not ctl.fixed_period
+    assert Pidnnc.from_describe(desc).describe() == desc
+    old = {k: v for k, v in desc.items() if k != "sample_interval"}
+    rebuilt = Pidnnc.from_describe(old)  # an older log: one T a sample, declared
+    assert rebuilt.sample_interval == "period" and rebuilt.fixed_period
+    y0, y2 = _ramp(1, 0), _ramp(1, 2)
+    z = np.zeros(2)
+    for c in (rebuilt, Pidnnc(cfg)):
+        c.step(Measurement(k=0, t_s=0.0, y=y0, x_hat=z))
+    a_old = rebuilt.step(Measurement(k=2, t_s=2 * T, y=y2, x_hat=z, periods=2)).internals["a"]
+    a_t = Pidnnc(cfg, sample_interval="period")
+    a_t.step(Measurement(k=0, t_s=0.0, y=y0, x_hat=z))
+    assert a_t.step(Measurement(k=1, t_s=2 * T, y=y2, x_hat=z)).internals["a"] == a_old
+    with pytest.raises(ConfigError, match="sample_interval"):
+        Pidnnc.from_describe({**desc, "sample_interval": "wall"})

@@ -188,3 +188,12 @@ def test_a_plugin_name_must_make_a_table_and_a_column(tmp_path: Path) -> None:
     (tmp_path / "n.py").write_text("class C:\n    name = 'pole-placement'\n")
     with pytest.raises(ConfigError, match="letters, digits and '_'"):
         Plugin.load(f"{tmp_path / 'n.py'}:C", where="--controller")
+
+
+def test_a_fixed_period_declaration_is_true_or_false(tmp_path: Path) -> None:
+    body = "class C:\n    name = 'c'\n    fixed_period = {}\n"
+    (tmp_path / "bad.py").write_text(body.format("'yes'"))
+    with pytest.raises(ConfigError, match="fixed_period must be true or false"):
+        Plugin.load("bad.py:C", base_dir=tmp_path, where="test")
+    (tmp_path / "good.py").write_text(body.format("True"))
+    Plugin.load("good.py:C", base_dir=tmp_path, where="test")
