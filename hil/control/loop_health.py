@@ -118,6 +118,8 @@ class LoopHealth:
         #: late slots and skipped slots since reset
         self.late_slots = 0
         self.slots = 0
+        #: the controller's step overran its budget in the cycle being counted
+        self._overrun = False
         self._warned_at_slot: int | None = None
         self._newly_warned = False
 
@@ -138,6 +140,12 @@ class LoopHealth:
         if late:
             self.late_slots += n
 
+    def note_overrun(self) -> None:
+        """The controller's step in the cycle now running took longer than its budget
+        (``GuardedController.on_overrun``): :meth:`cycle` counts that cycle late, whatever
+        its wake-up, so steps that keep overrunning trip like a loop that falls behind."""
+        self._overrun = True
+
     def cycle(self, late_us: float, skipped: int = 0) -> None:
         """Count one cycle: it woke ``late_us`` after its deadline, and ``skipped`` slots
         after it ran no cycle (it overran them).
@@ -145,7 +153,8 @@ class LoopHealth:
         Raises:
             SafetyStop: ``realtime_lost``, a limit was reached (the message says which).
         """
-        late = late_us > self.late_limit_us
+        late = late_us > self.late_limit_us or self._overrun
+        self._overrun = False
         self._push(1 if late else 0, 1)
         if skipped > 0:
             self._push(1, skipped)
@@ -250,10 +259,18 @@ class HealthMixin:
         self.health = LoopHealth.for_rig(self.rig)
         #: the balancing controller declares a fixed T (a real-time run only)
         self._fixed_t = not self.lockstep and assumes_fixed_period(self.controller)
+        # A plug-in's step that overruns its budget is a late cycle to the policy (issue
+        # #23); real time only: a lockstep run is never late, and stays deterministic.
+        if not self.lockstep and hasattr(self.controller, "on_overrun"):
+            self.controller.on_overrun = self._step_overran
         self._slack_periods = self.rig.safety.interval_slack_periods
         self._card_first_s: float | None = None
         self._card_last_s: float | None = None
         self._duration_s = 0.0
+
+    def _step_overran(self, k: int, step_s: float) -> None:
+        """``GuardedController.on_overrun``: the policy counts this cycle late."""
+        self.health.note_overrun()
 
     def _reset_health(self, duration_s: float) -> None:
         self.health.reset()

@@ -211,3 +211,25 @@ def test_the_settings_are_checked_in_the_rig_file(key: str, value: float, says: 
 
     with pytest.raises(ConfigError, match=re.escape(says)):
         with_assignments(RIG, [(f"safety.{key}", value)])
+
+
+def test_a_step_that_overran_its_budget_counts_its_cycle_late() -> None:
+    """``note_overrun`` (the guarded controller's ``on_overrun``) makes the cycle being
+    counted a late one, however early it woke; the next cycle is judged on its own."""
+    h = _health(late_share_max=1.0)
+    seq_trip = None
+    for i in range(20):
+        h.note_overrun()
+        try:
+            h.cycle(10.0, 0)
+        except SafetyStop as err:
+            assert err.kind == REALTIME_LOST and "cycles in a row late" in err.message
+            seq_trip = i
+            break
+    assert seq_trip == RIG.safety.late_cycles_in_a_row - 1
+    h = _health(late_share_max=1.0)
+    h.note_overrun()
+    h.cycle(10.0, 0)
+    assert h.in_a_row == 1
+    h.cycle(10.0, 0)  # no overrun noted: on time again
+    assert h.in_a_row == 0

@@ -230,3 +230,24 @@ def test_duration_is_card_time() -> None:
     assert run.loop.summary.duration_s == pytest.approx(card_s)
     assert run.loop.summary.cycles == 200 - run.loop.summary.missed_deadlines
     assert run.loop.summary.missed_deadlines >= 11
+
+
+def test_a_plug_in_whose_steps_overrun_their_budget_trips_realtime_lost() -> None:
+    """Issue #23: a step longer than its budget is counted and tripped by the loop-health
+    policy (real time): every step of this guarded LQR overruns a 1 ns budget, so the
+    policy sees late cycles in a row and stops the run with the drive disabled."""
+    from hil.control.controllers.plugin import build
+
+    ctl = build("lqr", RIG)
+    ctl.budget_s = 1e-9  # any step takes longer
+    run = _run(ctl, lambda n: 0.0, duration_s=2.0)
+    assert isinstance(run.error, SafetyStop), run.error
+    assert run.error.kind == "realtime_lost"
+    assert "cycles in a row late" in run.error.message
+    assert ctl.overruns >= RIG.safety.late_cycles_in_a_row
+    _drive_disabled_by_the_host(run)
+    # the same controller on time: within budget, no trip
+    ok = build("lqr", RIG)
+    ok.budget_s = 10.0
+    run = _run(ok, lambda n: 0.0, duration_s=0.5)
+    assert run.error is None and ok.overruns == 0
