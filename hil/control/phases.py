@@ -135,7 +135,7 @@ class PhasesMixin:
                 what = "the pendulum was not raised into the capture window"
             else:
                 what = "the swing-up did not bring the pendulum into the capture window"
-            raise NotCaught(f"{what} in {waited_s:.0f} s")
+            raise NotCaught(f"{what} in {waited_s:g} s")
 
     def _stop_for_the_operator(self, k: int) -> None:
         """The stop key was pressed: the run ends here, cleanly (no error), and the

@@ -252,3 +252,19 @@ class StartSequence:
             for i in range(self.n_outputs - 1)
         )
         return f"balance: caught ({angles}, x = {x_hat[0]:+.4f} m); drive on, controller reset"
+
+
+def start_sequence_for(mode: str, rig: Any) -> StartSequence:
+    """How a run starts (``now``, ``catch`` or ``swing-up``) on ``rig`` (a
+    :class:`hil.rig.config.RigConfig`): the catch's capture window inside the rig's soft
+    limit, the swing-up for ``swing-up``. The one builder of the loop's start sequence and
+    of the replay's, so that both hand over at the same cycle.
+
+    Raises:
+        ConfigError: an unknown ``mode``, or ``swing-up`` on a double rig.
+    """
+    from hil.control.controllers.swingup import SwingUp, SwingUpConfig
+
+    swing_up = SwingUp(SwingUpConfig.for_rig(rig)) if mode == "swing-up" else None
+    window = CaptureWindow.for_catch(rig.rail.soft_limit_m) if mode == "catch" else None
+    return StartSequence(mode, rig.period_s, rig.n_outputs, window=window, swing_up=swing_up)

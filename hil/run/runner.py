@@ -127,12 +127,9 @@ def start_sequence(opts: RunOptions, rig: RigConfig) -> StartSequence:
     Raises:
         ConfigError: an unknown ``start``, or ``swing-up`` on a double rig.
     """
-    from hil.control.controllers.swingup import SwingUp, SwingUpConfig
-    from hil.control.start import CaptureWindow
+    from hil.control.start import start_sequence_for
 
-    swing_up = SwingUp(SwingUpConfig.for_rig(rig)) if opts.start == "swing-up" else None
-    window = CaptureWindow.for_catch(rig.rail.soft_limit_m) if opts.start == "catch" else None
-    return StartSequence(opts.start, rig.period_s, rig.n_outputs, window=window, swing_up=swing_up)
+    return start_sequence_for(opts.start, rig)
 
 
 #: The vcan backend's scripted operator for ``--start catch`` unless ``sim_options`` has

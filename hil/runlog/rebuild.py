@@ -141,8 +141,8 @@ def estimator_from_log(runlog: RunLog, rig: RigConfig) -> StateEstimator:
 
 def start_from_log(runlog: RunLog, rig: RigConfig) -> StartSequence | None:
     """The run's start sequence (``--start catch`` or ``swing-up``: metadata ``start``),
-    rebuilt as :func:`hil.run.runner.start_sequence` built it; None for ``now`` (or a log
-    without it, from before phases).
+    rebuilt by :func:`hil.control.start.start_sequence_for`, as the run built it; None
+    for ``now`` (or a log without it, from before phases).
 
     Raises:
         RunLogError: ``start`` is not one of :data:`hil.control.start.START_MODES`.
@@ -153,10 +153,9 @@ def start_from_log(runlog: RunLog, rig: RigConfig) -> StartSequence | None:
         raise RunLogError(f"{runlog.path}: metadata 'start' is {mode!r}, not one of {START_MODES}")
     if mode == "now":
         return None
-    from hil.control.controllers.swingup import SwingUp, SwingUpConfig
+    from hil.control.start import start_sequence_for
 
-    swing_up = SwingUp(SwingUpConfig.for_rig(rig)) if mode == "swing-up" else None
-    return StartSequence(mode, rig.period_s, rig.n_outputs, swing_up=swing_up)
+    return start_sequence_for(mode, rig)
 
 
 # -- the replayed command path -----------------------------------------------------------

@@ -141,7 +141,9 @@ def eventually(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
 
 
 def test_hello_reply_is_the_host_builds_one(host: SerialHost) -> None:
-    assert host.request(m.Hello(1, 0), m.HelloReply) == m.HelloReply(1, 0, 1, 0, 0, 4, 1)
+    assert host.request(m.Hello(1, 0), m.HelloReply) == m.HelloReply(
+        1, 1, 1, 1, 0, 4, 1
+    )  # protocol 1.1, firmware 1.1.0 (the host builds)
 
 
 def test_sync_answers_four_axes_then_time(host: SerialHost, card: PilCard) -> None:
@@ -248,7 +250,9 @@ def test_malformed_frames_are_dropped_and_the_card_still_answers(host: SerialHos
     host.write(encode_frame(0x201, b"\x01"))  # Hello with a bad length
     host.write(encode_frame(0x200, b"\x01\x00"))  # node 0
     reply = host.request(m.Hello(1, 0), m.HelloReply)
-    assert reply == m.HelloReply(1, 0, 1, 0, 0, 4, 1)
+    assert reply == m.HelloReply(
+        1, 1, 1, 1, 0, 4, 1
+    )  # protocol 1.1, firmware 1.1.0 (the host builds)
 
 
 # --- faults in the port's own code -----------------------------------------------

@@ -22,7 +22,14 @@ from firmware_protocol import messages as m
 from hil.control.design import build_controller
 from hil.control.loop import ControlLoop
 from hil.control.start import StartSequence
-from hil.errors import CardFault, DisableFailed, ExitCode, ProtocolError, exit_code_for
+from hil.errors import (
+    CardFault,
+    DisableFailed,
+    ExitCode,
+    NotCaught,
+    ProtocolError,
+    exit_code_for,
+)
 from hil.rig.backends import axis_configs
 from hil.rig.config import load_rig
 from tests.drivers.hostile_card import HostileCard
@@ -85,7 +92,9 @@ def test_a_drive_that_should_be_off_gets_no_command(bench: Bench) -> None:
     heartbeat, but no Command: nothing it sends keeps a card's drive going."""
     bench.fake.counts[1] = HANGING_COUNTS  # the pendulum hangs: the catch keeps waiting
     loop = bench.loop("catch")
-    summary = loop.run(0.5)
+    with pytest.raises(NotCaught):  # never raised: said at the end (exit 9)
+        loop.run(0.5)
+    summary = loop.summary
     assert summary.cycles == 100 and summary.drive_at_end == "not_enabled"
     assert len(bench.fake.received_of(m.Sync)) == 100
     assert len(bench.fake.received_of(m.HostHeartbeat)) == 5
