@@ -124,12 +124,18 @@ def test_sim_checks_like_run(tmp_path: Path, args: list[str], needle: str) -> No
 def test_usage_errors_are_one_line(args: list[str], needles: list[str]) -> None:
     line = _one_line_usage_error(_invoke(*args))
     for needle in needles:
-        assert needle in line, line
+        assert _unquoted(needle) in _unquoted(line), line
+
+
+def _unquoted(text: str) -> str:
+    """``text`` without click's quoting, which changed in 8.4 ("No such option: --bogus"
+    before, "No such option '--bogus'" after; pyproject allows both)."""
+    return text.replace("'", "").replace(": ", " ")
 
 
 def test_usage_errors_are_one_line_from_the_console_script() -> None:
-    line = _one_line_usage_error(_hil("run", "--bogus"))
-    assert "Did you mean '--log'?" in line and "(see 'hil run --help')" in line
+    line = _unquoted(_one_line_usage_error(_hil("run", "--bogus")))
+    assert "Did you mean --log?" in line and "(see hil run --help)" in line
     res = _hil()  # `hil` alone still prints its help
     assert res.returncode == ExitCode.USAGE and "Commands:" in res.stdout + res.stderr
 
