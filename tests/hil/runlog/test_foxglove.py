@@ -678,7 +678,7 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
             except OSError:
                 assert proc.poll() is None and time.monotonic() < deadline
                 await asyncio.sleep(0.05)
-        async with ws:
+        try:  # not `async with ws`: websockets' connection supports it only from 14 on
             assert json.loads(await ws.recv())["op"] == "serverInfo"
             advertise = json.loads(await ws.recv())
             topics = {ch["id"]: ch["topic"] for ch in advertise["channels"]}
@@ -693,6 +693,8 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
                         counts[topic] = counts.get(topic, 0) + 1
             except websockets.ConnectionClosed:
                 pass  # the run is over
+        finally:
+            await ws.close()
 
     try:
         asyncio.run(client())
