@@ -26,10 +26,13 @@ from typing import Any
 if not os.environ.get("PYTHONPATH"):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-#: real time with the trips relaxed: the loop's lateness is what is measured
+#: real time with the trips relaxed: the loop's lateness is what is measured (the blind
+#: interval within its physics bound, docs/rig-file.md: 0.1 m soft limit, 5 m/s^2, 322 ms)
 RELAXED: tuple[tuple[str, Any], ...] = (
-    ("safety.watchdog_ms", 2000),
-    ("safety.feedback_timeout_periods", 100),
+    ("rail.soft_limit_m", 0.1),
+    ("safety.u_max_mps2", 5.0),
+    ("safety.watchdog_ms", 320),
+    ("safety.feedback_timeout_periods", 60),
     ("safety.late_share_max", 1.0),
     ("safety.late_cycles_in_a_row", 1_000_000),
     ("safety.interval_slack_periods", 1000.0),

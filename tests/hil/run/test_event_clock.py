@@ -13,10 +13,11 @@ from pathlib import Path
 from typing import Any
 
 from hil.control.phases import LoopStatus
-from hil.rig.config import load_rig
+from hil.rig.config import load_rig, parse_assignment
 from hil.run.runner import RunOptions, run_once
 from hil.run.zero import measure_zero
 from hil.runlog.mcap_read import read_run
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 
 STALL_S = 0.3
 
@@ -36,7 +37,13 @@ def _stalled_run(path: Path) -> Any:
             time.sleep(STALL_S)
 
     return run_once(
-        RunOptions(backend="vcan", duration_s=2.0, log_path=path),
+        RunOptions(
+            backend="vcan",
+            duration_s=2.0,
+            log_path=path,
+            # about the clock of the events, not deadlines: a loaded machine
+            assignments=tuple(parse_assignment(a) for a in LOOP_HEALTH_OFF),
+        ),
         on_status=on_status,
         register_stop=stop.append,
     )

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from hil.errors import ExitCode
 from hil.runlog.mcap_read import read_run
+from tests.hil.rig_fixtures import RELAXED_TIMING
 
 REPO = Path(__file__).resolve().parents[3]
 
@@ -29,7 +30,7 @@ def test_a_run_stopped_two_thirds_of_the_time_trips_realtime_lost(tmp_path: Path
         [
             *(sys.executable, "-m", "hil.cli", "run", "--backend", "vcan"),
             *("--duration", "60", "--no-live", "--log", str(log)),
-            *("--set", "safety.watchdog_ms=1000", "--set", "safety.feedback_timeout_periods=100"),
+            *(arg for a in RELAXED_TIMING for arg in ("--set", a)),
         ],
         cwd=REPO,
         stdout=subprocess.DEVNULL,

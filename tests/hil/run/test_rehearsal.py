@@ -20,12 +20,15 @@ from pathlib import Path
 import pytest
 
 from hil.runlog.mcap_read import read_run
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 from tests.hil.sim.test_sim_process import HIL, REPO, _kill, start_sim, stop_sim
 
 #: The relaxed timing of docs/sim.md and docs/lab.md (a shared machine stalls), within the
 #: blind-interval bound of both presets (1/2 u_max t^2 <= limit_switch_m - soft_limit_m:
 #: t <= 0.11 s on the single rig, 0.10 s on the double).
 RELAXED = ("--set", "safety.watchdog_ms=100", "--set", "safety.feedback_timeout_periods=19")
+# the procedure, not the deadlines: the loop-health policy off for the run (a loaded machine)
+RELAXED_RUN = (*RELAXED, *(arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)))
 RAISE_AT_S = 30.0
 COMMAND_TIMEOUT_S = 180.0
 
@@ -87,7 +90,7 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
             "run",
             "--backend",
             uri,
-            *RELAXED,
+            *RELAXED_RUN,
             "--start",
             "catch",
             "--duration",

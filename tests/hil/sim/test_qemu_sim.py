@@ -30,6 +30,7 @@ from firmware_protocol.serial_framing import Deframer, encode_frame
 from hil.errors import ExitCode
 from hil.runlog.mcap_read import read_run
 from hil.sim.sim_log import SIM_METADATA
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 from tests.hil.sim.test_sim_process import HIL, REPO, SIM, _kill, _read_live, start_sim, stop_sim
 from tests.sim_backend.sim_fixtures import make_params
 
@@ -39,9 +40,17 @@ needs_qemu = pytest.mark.skipif(
     reason="needs qemu-system-arm and arm-none-eabi-gcc (apt-get install qemu-system-arm "
     "gcc-arm-none-eabi; .ci/run does)",
 )
-# The host tolerates late feedback and the card waits 2 s for a Command: these runs are
-# about the plumbing and the card's own watchdog, on a loaded machine (as RELAXED_SAFETY).
-RELAXED = ("safety.feedback_timeout_periods=399", "safety.watchdog_ms=2000")
+# The host tolerates late feedback (0.5 s) and the card waits 0.54 s for a Command: these
+# runs are about the plumbing and the card's own watchdog, on a loaded machine (as
+# RELAXED_SAFETY), within the blind-interval bound (docs/rig-file.md: a 0.05 m soft limit
+# and a 2 m/s^2 clamp allow sqrt(2 * 0.31 / 2) = 0.557 s); the loop-health policy is off.
+RELAXED = (
+    "rail.soft_limit_m=0.05",
+    "safety.u_max_mps2=2",
+    "safety.feedback_timeout_periods=100",
+    "safety.watchdog_ms=540",
+    *LOOP_HEALTH_OFF,
+)
 SYNC_RTT_P90_MAX_MS = 3.0  # of the host's 4 ms window (0.8 T), with room for the host
 
 
