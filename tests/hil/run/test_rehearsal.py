@@ -120,3 +120,31 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
     assert any("raises it" in m for m in operator)
     raise_t = next(e["t"] for e in sim if e["kind"] == "operator")
     assert raise_t == pytest.approx(RAISE_AT_S, abs=0.01)
+
+
+@pytest.mark.parametrize("firmware", ["python", "c"])
+def test_home_against_a_sim_process_needs_nobody_in_both_firmwares(
+    tmp_path: Path, firmware: str
+) -> None:
+    """`hil home` against `hil sim` as its own process (pty), for the Python and the C
+    card: the homing mode (protocol 1.1) takes the cart off both switches, nobody
+    pushes, and the sim's log shows both releases."""
+    sim_log = tmp_path / "sim.mcap"
+    proc = None
+    try:
+        proc, path = start_sim(
+            *("--transport", "pty", "--lockstep", "--firmware", firmware, *RELAXED),
+            *("--log", str(sim_log)),
+        )
+        home = _hil("home", "--backend", f"serial:{path}", *RELAXED, "--speed", "0.05", "--yes")
+        assert home.returncode == 0, home.stdout + home.stderr
+        assert "(within ±5 mm)" in home.stdout and "by hand" not in home.stdout
+        code, _out = stop_sim(proc, signal.SIGTERM)
+        proc = None
+        assert code == 130
+    finally:
+        _kill(proc)
+    sim = read_run(sim_log).topic("/sim/events")
+    kinds = [e["kind"] for e in sim]
+    assert kinds.count("release") == 2 and kinds.count("limit_min") == 1
+    assert not any(e["kind"] == "operator" for e in sim)  # no scripted person at all
