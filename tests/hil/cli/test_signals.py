@@ -139,8 +139,9 @@ def test_a_stop_signal_disables_the_drive_and_finalises_the_log(
 def test_a_run_resumed_after_sigstop_does_not_drive_on(tmp_path: Path) -> None:
     """SIGSTOP, which no handler sees, then SIGCONT 1.5 s later: the card's watchdog
     stopped the cart meanwhile, and the resumed run trips at once instead of driving on:
-    on the watchdog in its first feedback (card fault, exit 6) or, when the link is
-    clogged after the stop, on a write that times out (card timeout, exit 4)."""
+    on the 300 period slots it missed (loop health, ``realtime_lost``, exit 7), on the
+    watchdog in its first feedback (card fault, exit 6) or, when the link is clogged after
+    the stop, on a write that times out (card timeout, exit 4)."""
     sim_log = tmp_path / "sim.mcap"
     sim, path = start_sim("--log", str(sim_log), *RELAXED)
     child: pexpect.spawn | None = None
@@ -158,13 +159,15 @@ def test_a_run_resumed_after_sigstop_does_not_drive_on(tmp_path: Path) -> None:
         time.sleep(1.5)  # > the 320 ms watchdog, whatever the load
         os.kill(child.pid, signal.SIGCONT)
         _expect_end(child)
-        assert child.exitstatus in (4, 6), child.before
+        assert child.exitstatus in (4, 6, 7), child.before
         events = read_run(log).topic("/events")
         kinds = [e["kind"] for e in events]
         assert kinds[:2] == ["handshake", "enabled"] and "interrupted" not in kinds
         if child.exitstatus == 6:
             (trip,) = [e for e in events if e["kind"] == "CardFault"]
             assert "WATCHDOG" in trip["message"]
+        if child.exitstatus == 7:
+            assert "realtime_lost" in kinds
         stop_sim(sim, signal.SIGTERM)
         kinds = [kind for kind, _ in _sim_drive_events(sim_log)]
         assert kinds == ["enable", "watchdog"]  # nothing enabled it again
