@@ -20,12 +20,10 @@ from __future__ import annotations
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from types import FrameType
 from typing import Any, Final, NamedTuple
 
 from hil.errors import BackendUnavailable, ConfigError, HilError
@@ -34,6 +32,7 @@ from hil.rig.backends import sim_params
 from hil.rig.config import RigConfig, load_rig, with_assignments
 from hil.runlog.recording import McapRecorder, MessageSink
 from hil.sim.sim_log import SIM_FORMAT, SIM_METADATA, SimLog
+from hil.sim.stop_signals import stop_on_signals
 from sim_backend.card_types import CardEvent, FirmwareStats
 
 __all__ = ["QemuResult", "QemuSim", "run_qemu_sim"]
@@ -196,45 +195,33 @@ class QemuSim:
         """Run until the duration, ``stop`` or SIGINT/SIGTERM (``handle_signals``); then
         kill QEMU and close the log. A failure of the card is returned in ``error``."""
         stop = stop if stop is not None else threading.Event()
-        reason: list[str] = []
-
-        def on_signal(signum: int, _frame: FrameType | None) -> None:
-            reason.append(signal.Signals(signum).name)
-            stop.set()
-
-        old: list[tuple[signal.Signals, Any]] = []
-        if handle_signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old.append((sig, signal.signal(sig, on_signal)))
         t_start = time.monotonic()
         error: BaseException | None = None
         plant = self.card.plant
-        try:
-            if self._recorder is not None:
-                self._recorder.metadata(SIM_METADATA, self._metadata())
-            self._simlog.wall0_ns = time.time_ns() - round(plant.time_s * 1e9)
-            self._process_event(plant.time_s, "start", self.announcement)
-            log.info("%s (real time)", self.announcement)
-            if announce is not None:
-                announce(self.announcement)
-            duration = self.opts.duration_s
-            deadline = math.inf if duration is None else t_start + duration
-            outcome = "stopped"
-            while not stop.wait(_WAIT_S):
-                self._simlog.poll_events()
-                if self.card.error is not None or not self.card.running:
-                    outcome = "error"
-                    why = self.card.error or "QEMU exited"
-                    error = HilError(f"PIL card stopped: {why}")
-                    break
-                if time.monotonic() >= deadline:
-                    outcome = "duration"
-                    break
-        except (HilError, OSError, ValueError) as err:
-            outcome, error = "error", err if isinstance(err, HilError) else HilError(str(err))
-        finally:
-            for sig, handler in old:
-                signal.signal(sig, handler)
+        with stop_on_signals(stop, handle_signals) as reason:
+            try:
+                if self._recorder is not None:
+                    self._recorder.metadata(SIM_METADATA, self._metadata())
+                self._simlog.wall0_ns = time.time_ns() - round(plant.time_s * 1e9)
+                self._process_event(plant.time_s, "start", self.announcement)
+                log.info("%s (real time)", self.announcement)
+                if announce is not None:
+                    announce(self.announcement)
+                duration = self.opts.duration_s
+                deadline = math.inf if duration is None else t_start + duration
+                outcome = "stopped"
+                while not stop.wait(_WAIT_S):
+                    self._simlog.poll_events()
+                    if self.card.error is not None or not self.card.running:
+                        outcome = "error"
+                        why = self.card.error or "QEMU exited"
+                        error = HilError(f"PIL card stopped: {why}")
+                        break
+                    if time.monotonic() >= deadline:
+                        outcome = "duration"
+                        break
+            except (HilError, OSError, ValueError) as err:
+                outcome, error = "error", err if isinstance(err, HilError) else HilError(str(err))
         if outcome == "stopped" and reason:
             outcome = reason[0]
         wall_s = time.monotonic() - t_start

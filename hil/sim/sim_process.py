@@ -32,13 +32,11 @@ from __future__ import annotations
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType
 from typing import Any, Final
 
 import can
@@ -65,6 +63,7 @@ from hil.sim.sim_transport import (
     open_transport,
     wait_for_frames,
 )
+from hil.sim.stop_signals import stop_on_signals
 from sim_backend.card_types import CardEvent, FirmwareStats
 from sim_backend.firmware_api import Firmware
 from sim_backend.operator import parse_operator
@@ -312,40 +311,28 @@ class SimProcess:
             raise RuntimeError("SimProcess.run() after close")
         node = self._node
         stop = stop if stop is not None else threading.Event()
-        reason: list[str] = []
-
-        def on_signal(signum: int, _frame: FrameType | None) -> None:
-            reason.append(signal.Signals(signum).name)
-            stop.set()
-
-        old: list[tuple[signal.Signals, Any]] = []
-        if handle_signals:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                old.append((sig, signal.signal(sig, on_signal)))
         t_start = time.monotonic()
         error: BaseException | None = None
-        try:
-            rec = self._recorder
-            if rec is not None:
-                rec.metadata(SIM_METADATA, self._metadata())
-            if not self.opts.lockstep:
-                node.start()
-            self._simlog.wall0_ns = time.time_ns() - round(self.firmware.time_s * 1e9)
-            if rec is not None:
-                self._process_event(rec, self.firmware.time_s, "start", self.announcement)
-            log.info(
-                "%s (%s)", self.announcement, "lockstep" if self.opts.lockstep else "real time"
-            )
-            if announce is not None:
-                announce(self.announcement)
-            outcome = self._loop(node, stop, t_start)
-        except HilError as err:
-            outcome, error = "error", err
-        except (OSError, can.CanError) as err:
-            outcome, error = "error", HilError(f"sim card stopped: {err}")
-        finally:
-            for sig, handler in old:
-                signal.signal(sig, handler)
+        with stop_on_signals(stop, handle_signals) as reason:
+            try:
+                rec = self._recorder
+                if rec is not None:
+                    rec.metadata(SIM_METADATA, self._metadata())
+                if not self.opts.lockstep:
+                    node.start()
+                self._simlog.wall0_ns = time.time_ns() - round(self.firmware.time_s * 1e9)
+                if rec is not None:
+                    self._process_event(rec, self.firmware.time_s, "start", self.announcement)
+                log.info(
+                    "%s (%s)", self.announcement, "lockstep" if self.opts.lockstep else "real time"
+                )
+                if announce is not None:
+                    announce(self.announcement)
+                outcome = self._loop(node, stop, t_start)
+            except HilError as err:
+                outcome, error = "error", err
+            except (OSError, can.CanError) as err:
+                outcome, error = "error", HilError(f"sim card stopped: {err}")
         if outcome == "stopped" and reason:
             outcome = reason[0]
         if outcome == "error" and error is None:
