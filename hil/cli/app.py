@@ -319,6 +319,12 @@ def _default_log_path(rig: str, controller: str) -> Path:
 )
 @firmware_option
 @foxglove_option
+@click.option(
+    "--scene/--no-scene",
+    default=True,
+    show_default=True,
+    help="Draw the rig in 3D on /rig/scene (Foxglove's 3D panel), 25 per second.",
+)
 def run(
     backend: str,
     rig_name: str,
@@ -342,6 +348,7 @@ def run(
     firmware: str,
     foxglove: str | None,
     foxglove_clients: int,
+    scene: bool,
 ) -> None:
     """Balance the pendulum: the 200 Hz loop against BACKEND, logged to MCAP.
 
@@ -381,12 +388,14 @@ def run(
             start=resolve_start(backend, start),
             rt=RtSettings(cpu=rt_cpu) if rt else None,
             sim_options={"firmware": firmware} if firmware != "python" else {},
+            scene=scene,
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")
         from hil.runlog.topics import RUN_TOPICS
 
-        with live_view(foxglove, RUN_TOPICS, foxglove_clients) as sinks:
+        topics = RUN_TOPICS if scene else tuple(t for t in RUN_TOPICS if t != "/rig/scene")
+        with live_view(foxglove, topics, foxglove_clients) as sinks:
             run_with_display(opts, live, yes=yes, sinks=sinks)
 
 

@@ -23,6 +23,7 @@ from hil.rig.backends import Backend, is_simulated, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
 from hil.run.realtime import RtReport, RtSettings, realtime
 from hil.runlog.recording import McapRecorder, MessageSink
+from hil.runlog.scene import RigGeometry, attach_scene
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +60,8 @@ class RunOptions:
     #: ``--rt``: real-time treatment of the loop (SCHED_FIFO, locked memory, one CPU,
     #: no garbage collection; :mod:`hil.run.realtime`); real-time runs only.
     rt: RtSettings | None = None
+    #: ``/rig/scene``, the rig in 3D (hil.runlog.scene); ``--no-scene``: not drawn.
+    scene: bool = True
 
 
 class RunRecorder(AbstractContextManager[Any], Protocol):
@@ -205,6 +208,7 @@ def run_once(
     # sample (PIDNNC's "paper" history takes e(-1) = 0: a derivative kick).
     overrides = {"history_init": "first-sample"} if start.mode != "now" else None
     controller = build_for_run(opts, rig, overrides)
+    scene = RigGeometry.of_rig(rig) if opts.scene and recorder is None else None
     # A recorder that keeps only some topics (``topics``, hil sweep's) needs neither the
     # raw frames collected nor the simulated truth looked up: neither steers the run.
     topics = getattr(recorder, "topics", None)
@@ -238,6 +242,8 @@ def run_once(
             try:
                 log_path.parent.mkdir(parents=True, exist_ok=True)
                 recorder = McapRecorder(log_path, sinks=sinks)
+                if scene is not None:
+                    attach_scene(recorder, scene)
             except OSError as err:
                 raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
         except BaseException:

@@ -13,8 +13,9 @@ published to the network by default.
 Protocol. foxglove-sdk >= 0.30 speaks the WebSocket subprotocol ``foxglove.sdk.v1``, which
 is the Foxglove WebSocket protocol of ``foxglove.websocket.v1`` under a new name: the
 server sends ``serverInfo`` and ``advertise`` (one channel per topic, with its
-``jsonschema`` schema), a client ``subscribe``s to channels and receives binary
-message-data frames (opcode 1, subscription id, log time in ns, the JSON message).
+``jsonschema`` schema; the 3D scene's, ``/rig/scene``, foxglove-sdk's protobuf one), a client
+``subscribe``s to channels and receives binary message-data frames (opcode 1, subscription
+id, log time in ns, the JSON message or the scene's protobuf).
 
 Cost in the loop. While no client subscribes to a topic, a message of that topic costs one
 set-membership test (the subscriptions are tracked through foxglove-sdk's
@@ -66,7 +67,7 @@ from types import TracebackType
 from typing import Any, Final, cast
 
 from hil.errors import BackendUnavailable, ConfigError
-from hil.runlog.topics import TOPICS, TopicSpec, spec_for
+from hil.runlog.topics import TOPICS, TopicSpec, spec_for, typed_schema
 
 __all__ = [
     "DEFAULT_HOST",
@@ -363,12 +364,12 @@ class LiveView:
 
     def _open_channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]:
         fox = self._foxglove
+        schema = typed_schema(topic)  # the 3D scene: foxglove-sdk's protobuf schema
         ch = fox.Channel(
             topic,
-            schema=fox.Schema(
-                name=spec.schema_name, encoding="jsonschema", data=spec.schema_bytes()
-            ),
-            message_encoding="json",
+            schema=schema
+            or fox.Schema(name=spec.schema_name, encoding="jsonschema", data=spec.schema_bytes()),
+            message_encoding="json" if schema is None else "protobuf",
             context=self._context,
         )
         self._channels.append(ch)

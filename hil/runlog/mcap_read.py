@@ -22,7 +22,8 @@ Policy:
   header included: they carry no CRC of their own) does not match. The one exception is a
   zero-filled tail (opcode 0 is reserved), which a filesystem can leave after a power
   loss: it is treated as the end of the data, with ``truncated=True``.
-* Messages of channels whose encoding is not ``json`` are skipped (with a warning).
+* Messages of channels whose encoding is not ``json`` are skipped (with a warning; the
+  typed topics of :data:`hil.runlog.topics.TYPED_TOPICS`, the 3D scene, silently).
 
 Shapes. Payloads are given back in the shape the run's code uses, for logs written before
 and after the recorder adopted Foxglove's shapes (:mod:`hil.runlog.recording`):
@@ -69,6 +70,8 @@ _WEIGHT_ROWS: Final = ("I", "P", "D")
 _WEIGHT_FIELDS: Final = ("w", "w_next")
 #: foxglove.LogLevel names by value (lower case, as RunLog gives them).
 _LEVEL_NAMES: Final = ("unknown", "debug", "info", "warning", "error", "fatal")
+#: hil.runlog.topics.TYPED_TOPICS's topics (the 3D scene): skipped without a warning.
+_TYPED_TOPICS: Final = frozenset({"/rig/scene"})
 
 
 def _event(payload: dict[str, Any]) -> dict[str, Any]:
@@ -316,7 +319,9 @@ class _Scanner:
         if channel.message_encoding != "json":
             if channel_id not in self._skipped_channels:
                 self._skipped_channels.add(channel_id)
-                logger.warning(
+                # A typed topic (the 3D scene) is for Foxglove; anything else is news.
+                logger.log(
+                    logging.DEBUG if channel.topic in _TYPED_TOPICS else logging.WARNING,
                     "%s: skipping topic %s (encoding %r, not json)",
                     self.path,
                     channel.topic,

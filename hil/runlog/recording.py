@@ -38,7 +38,8 @@ chunk is closed. That is what Foxglove's stream reader needs to open a killed ru
 
 Sinks. A :class:`MessageSink` (the live view, :mod:`hil.runlog.live`) is handed every
 message the recorder writes, already encoded, so a second consumer costs no second
-JSON encode.
+JSON encode. The 3D scene (:mod:`hil.runlog.scene`) draws from what the recorder is given
+(:meth:`McapRecorder.observe`), in foxglove-sdk's own protobuf (``typed_channel``).
 
 Cost. In the 200 Hz loop each write is one JSON encode (orjson; the stdlib's encoder only
 for what orjson refuses, with the same values) plus one call into foxglove-sdk that
@@ -80,11 +81,11 @@ from hil.runlog.topics import (
     TOPICS,
     WEIGHT_ROWS,
     LogLevel,
-    Shaper,
     TopicSpec,
     event_level,
     shaper_for,
     spec_for,
+    typed_schema,
 )
 
 __all__ = [
@@ -247,9 +248,8 @@ class McapRecorder:
         self._flush_interval_s = float(flush_interval_s)
         self._clock = clock
         self._encoder = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_jsonable)
-        self._channels: dict[
-            str, tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]
-        ] = {}
+        self._channels: dict[str, tuple[Any, ...]] = {}  # log, shaper, sinks, observers
+        self._observers: dict[str, tuple[Callable[[int, Mapping[str, Any]], None], ...]] = {}
         self._sinks = tuple(sinks)
         self._declared: dict[str, TopicSpec] = {}
         self._message_count = 0
@@ -332,13 +332,25 @@ class McapRecorder:
             raise ValueError(f"{topic} already has a schema in {self._path}")
         self._declared[topic] = spec
 
-    def _channel_for(
-        self, topic: str
-    ) -> tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]:
+    def observe(self, topic: str, fn: Callable[[int, Mapping[str, Any]], None]) -> None:
+        """Call ``fn(log_time_ns, payload)`` after each write of ``topic``; before its first."""
+        self._observers[topic] = (*self._observers.get(topic, ()), fn)
+
+    def typed_channel(self, topic: str) -> Callable[[bytes, int], None]:
+        """``send(data, log_time_ns)`` of a TYPED_TOPICS topic (data: a message's encode())."""
+        log, _shape, sinks, _observers = self._channels.get(topic) or self._channel_for(topic)
+
+        def send(data: bytes, log_time_ns: int) -> None:
+            for out in (log, *sinks):
+                out(data, log_time_ns)
+
+        return send
+
+    def _channel_for(self, topic: str) -> tuple[Any, ...]:
         spec = self._declared.get(topic) or spec_for(topic)
         if topic not in TOPICS:
             logger.debug("topic %s is not in TOPICS; using the free-form schema", topic)
-        schema = foxglove.Schema(
+        schema = typed_schema(topic) or foxglove.Schema(
             name=spec.schema_name, encoding="jsonschema", data=spec.schema_bytes()
         )
         # The writer stores a schema once however many channels share it (by content).
@@ -347,6 +359,7 @@ class McapRecorder:
             channel.log,
             shaper_for(topic),
             tuple(sink.channel(topic, spec) for sink in self._sinks),
+            self._observers.get(topic, ()),
         )
         self._channels[topic] = entry
         return entry
@@ -410,14 +423,14 @@ class McapRecorder:
         entry = self._channels.get(topic)
         if entry is None:
             entry = self._channel_for(topic)
-        log, shape, sinks = entry
-        if shape is not None:
-            payload = shape(log_time_ns, payload)
-        data = self._encode(payload)
+        log, shape, sinks, observers = entry
+        data = self._encode(payload if shape is None else shape(log_time_ns, payload))
         log(data, log_time_ns)
         for sink in sinks:
             sink(data, log_time_ns)
         self._message_count += 1
+        for observer in observers:
+            observer(log_time_ns, payload)
         if topic in EVENT_TOPICS or self._clock() - self._last_flush_s >= self._flush_interval_s:
             self._flush()
 
@@ -544,7 +557,7 @@ class McapRecorder:
 def _create_channel(
     context: foxglove.Context, topic: str, schema: foxglove.Schema
 ) -> foxglove._foxglove_py.BaseChannel:
-    """A JSON channel of ``topic`` in ``context`` (only that context's sinks receive it).
+    """A JSON (protobuf: a typed topic's) channel of ``topic`` in ``context`` (its sinks only).
 
     ``foxglove.Channel`` also enters every channel into a module-level registry that is never
     emptied, which would keep ~25 kB per recorder alive in a long-lived process (a campaign
@@ -552,18 +565,19 @@ def _create_channel(
     not. Where a foxglove-sdk lacks that constructor (or it takes other arguments), the
     public class is used.
     """
+    encoding = "protobuf" if schema.encoding == "protobuf" else "json"
     create = getattr(context, "_create_channel", None)
     if create is not None:
         try:
             channel: foxglove._foxglove_py.BaseChannel = create(
-                topic, message_encoding="json", schema=schema
+                topic, message_encoding=encoding, schema=schema
             )
         except TypeError:
             # A private constructor whose signature moved in another SDK version.
             logger.debug("foxglove Context._create_channel refused; using foxglove.Channel")
         else:
             return channel
-    return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context).base
+    return foxglove.Channel(topic, schema=schema, message_encoding=encoding, context=context).base
 
 
 def _sanitize_lenient(obj: Any) -> Any:

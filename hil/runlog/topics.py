@@ -51,6 +51,7 @@ __all__ = [
     "RUN_TOPICS",
     "SIM_TOPICS",
     "TOPICS",
+    "TYPED_TOPICS",
     "WEIGHT_ROWS",
     "LogLevel",
     "Shaper",
@@ -60,6 +61,7 @@ __all__ = [
     "file_shape",
     "shaper_for",
     "spec_for",
+    "typed_schema",
 ]
 
 logger = logging.getLogger(__name__)
@@ -364,8 +366,28 @@ RUN_TOPICS: Final = (
     "/can/tx",
     "/sim/truth",
     "/sim/events",
+    "/rig/scene",
 )
-"""The topics ``hil run`` writes (the ``/sim/*`` ones with a simulated card only)."""
+"""The topics ``hil run`` writes (the ``/sim/*`` ones with a simulated card only;
+``/rig/scene`` unless ``--no-scene``)."""
+
+TYPED_TOPICS: Final[Mapping[str, str]] = {"/rig/scene": "SceneUpdate"}
+"""Topics of foxglove-sdk's own message types, with the type's name in
+``foxglove.messages``: protobuf, encoded by the type's ``encode()``, with the schema its
+``get_schema()`` gives (the 3D scene, :mod:`hil.runlog.scene`), not JSON.
+:func:`hil.runlog.mcap_read.read_run` skips them."""
+
+
+def typed_schema(topic: str) -> Any | None:
+    """The ``foxglove.Schema`` of a :data:`TYPED_TOPICS` topic, foxglove-sdk's own for its
+    message type (protobuf); None for any other topic."""
+    name = TYPED_TOPICS.get(topic)
+    if name is None:
+        return None
+    import foxglove.messages
+
+    return getattr(foxglove.messages, name).get_schema()
+
 
 SIM_TOPICS: Final = ("/sim/truth", "/sim/command", "/sim/events", "/events")
 """The topics ``hil sim`` writes."""

@@ -3,18 +3,60 @@
 // A finished log is read as Foxglove reads a local file: McapIndexedReader with the
 // decompressors of @mcap/support. A log without a usable summary (a SIGKILLed run) is
 // read as Foxglove falls back to for such a file: McapStreamReader from the start.
-// Usage: node read_mcap.mjs FILE
+//
+// Messages are decoded as Foxglove decodes them: "json" with JSON.parse; "protobuf" (the 3D
+// scene, foxglove.SceneUpdate with foxglove-sdk's schema) with protobufjs from the schema
+// record's FileDescriptorSet, the schema's name looked up in it, and
+// google.protobuf.Timestamp/Duration given as {sec, nsec}, as Foxglove's
+// parseProtobufSchema does. Any other encoding, or a schema that does not parse, fails.
+// Usage: node read_mcap.mjs FILE [TOPIC...]: every message of each TOPIC is printed too.
 import { open, readFile } from "node:fs/promises";
 import { McapIndexedReader, McapStreamReader } from "@mcap/core";
 import { FileHandleReadable } from "@mcap/nodejs";
 import { loadDecompressHandlers } from "@mcap/support";
+import protobufjs from "protobufjs";
+import descriptor from "protobufjs/ext/descriptor/index.js";
 
 const path = process.argv[2];
+const everyMessage = new Set(process.argv.slice(3));
 const decompressHandlers = await loadDecompressHandlers();
 const decoder = new TextDecoder();
 const topics = {};
+const all = {};
 const compressions = new Set();
+const deserializers = new Map();
 let mode;
+
+function protobufDeserializer(schema) {
+  const root = protobufjs.Root.fromDescriptor(descriptor.FileDescriptorSet.decode(schema.data));
+  root.resolveAll();
+  const type = root.lookupType(schema.name);
+  for (const name of [".google.protobuf.Timestamp", ".google.protobuf.Duration"]) {
+    const time = root.lookup(name);
+    if (!(time instanceof protobufjs.Type)) continue;
+    time.setup();
+    const toObject = time.toObject.bind(time);
+    time.toObject = (msg, options) => {
+      const obj = toObject(msg, { ...options, longs: Number });
+      return { sec: obj.seconds, nsec: obj.nanos };
+    };
+  }
+  return (data) => type.toObject(type.decode(data), { defaults: true });
+}
+
+function deserializer(channel, schema) {
+  let decode = deserializers.get(channel.id);
+  if (decode) return decode;
+  if (channel.messageEncoding === "json") {
+    decode = (data) => JSON.parse(decoder.decode(data));
+  } else if (channel.messageEncoding === "protobuf" && schema?.encoding === "protobuf") {
+    decode = protobufDeserializer(schema);
+  } else {
+    throw new Error(`${channel.topic}: cannot decode ${channel.messageEncoding}`);
+  }
+  deserializers.set(channel.id, decode);
+  return decode;
+}
 
 function add(channel, schema, message) {
   const entry = (topics[channel.topic] ??= {
@@ -26,7 +68,10 @@ function add(channel, schema, message) {
     first: null,
     last: null,
   });
-  const value = JSON.parse(decoder.decode(message.data));
+  const value = deserializer(channel, schema)(message.data);
+  if (everyMessage.has(channel.topic)) {
+    (all[channel.topic] ??= []).push({ log_time_ns: message.logTime.toString(), value });
+  }
   if (entry.count === 0) entry.first = value;
   entry.last = value;
   entry.last_log_time_ns = message.logTime.toString();
@@ -69,4 +114,4 @@ if (mode !== "indexed") {
     }
   }
 }
-process.stdout.write(JSON.stringify({ mode, compressions: [...compressions], topics }));
+process.stdout.write(JSON.stringify({ mode, compressions: [...compressions], topics, all }));

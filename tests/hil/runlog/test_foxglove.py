@@ -33,6 +33,7 @@ from hil.runlog.topics import (
     RUN_TOPICS,
     SIM_TOPICS,
     TOPICS,
+    TYPED_TOPICS,
     LogLevel,
     event_level,
 )
@@ -218,10 +219,15 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def _channels(path: Path) -> Iterator[tuple[str, dict[str, Any], list[dict[str, Any]]]]:
-    """``(topic, schema, payloads)`` per channel, read with mcap's own reader."""
+    """``(topic, schema, payloads)`` per JSON channel, read with mcap's own reader (the
+    typed topics, protobuf with foxglove-sdk's schema, are checked in test_scene.py and,
+    decoded as Foxglove does, in test_mcap_js.py)."""
     by_topic: dict[str, tuple[dict[str, Any], list[dict[str, Any]]]] = {}
     with open(path, "rb") as f:
         for schema, channel, message in make_reader(f).iter_messages():
+            if channel.topic in TYPED_TOPICS:
+                assert schema is not None and schema.encoding == "protobuf"
+                continue
             assert schema is not None and schema.encoding == "jsonschema"
             assert channel.message_encoding == "json"
             entry = by_topic.setdefault(channel.topic, (json.loads(schema.data), []))
@@ -241,9 +247,19 @@ def test_the_logs_hold_what_they_should(logs: dict[str, Path]) -> None:
         # the live view advertises RUN_TOPICS up front: a run writes no other
         assert topics[name] <= set(RUN_TOPICS), name
     assert run_topics <= topics["host_serial"]
+    for name in ("single", "double", "lqr", "trip", "host_serial"):
+        assert "/rig/scene" in _summary_topics(logs[name]), name
+    assert "/rig/scene" not in _summary_topics(logs["sim"])
     assert {"/original/command", "/command", "/feedback", "/events"} <= topics["counterfactual"]
     kinds = [e["kind"] for e in read_run(logs["trip"]).topic("/events")]
     assert "feedback_missed" in kinds and "feedback_timeout" in kinds
+
+
+def _summary_topics(path: Path) -> set[str]:
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return {channel.topic for channel in summary.channels.values()}
 
 
 def test_every_schema_parses_with_foxglove_rules(logs: dict[str, Path]) -> None:
@@ -628,6 +644,19 @@ def test_layout_paths_exist_in_the_schemas() -> None:
     assert sorted(logs) == ["/events", "/sim/events"]
     assert {TOPICS[t].schema_name for t in logs} == {"foxglove.Log"}
     assert not _resolves(TOPICS["/controller"].schema, ".w[1][1]")  # the old path is gone
+    # the rig in 3D beside the plots: a 3D panel that shows /rig/scene
+    scenes = [c for k, c in layout["configById"].items() if k.startswith("3D!")]
+    assert [c["topics"] for c in scenes] == [{"/rig/scene": {"visible": True}}]
+    assert any(k.startswith("3D!") for k in _panels(layout["layout"]))
+
+
+def _panels(node: Any) -> Iterator[str]:
+    """The panel ids of a layout tree."""
+    if isinstance(node, str):
+        yield node
+    elif isinstance(node, dict):
+        yield from _panels(node.get("first"))
+        yield from _panels(node.get("second"))
 
 
 def _free_port() -> int:
@@ -685,6 +714,10 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
             advertise = json.loads(await ws.recv())
             topics = {ch["id"]: ch["topic"] for ch in advertise["channels"]}
             assert set(topics.values()) == set(RUN_TOPICS)
+            scene = [ch for ch in advertise["channels"] if ch["topic"] == "/rig/scene"]
+            assert [(c["encoding"], c["schemaName"], c.get("schemaEncoding")) for c in scene] == [
+                ("protobuf", "foxglove.SceneUpdate", "protobuf")
+            ]
             subs = [{"id": cid, "channelId": cid} for cid in topics]
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
             try:
@@ -714,8 +747,10 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
     # The client connects while the process starts the backend, before the loop: it has
     # (nearly: a loaded machine may delay its subscription) every message of the file.
     assert counts["/feedback"] >= len(fb) - 50
+    scenes = _summary_counts(log)["/rig/scene"]  # protobuf: read_run leaves it out
     for topic in RUN_TOPICS:
-        assert 0 < counts.get(topic, 0) <= len(on_file.topic(topic)), topic
+        in_file = scenes if topic in TYPED_TOPICS else len(on_file.topic(topic))
+        assert 0 < counts.get(topic, 0) <= in_file, topic
 
 
 def test_hil_run_foxglove_bad_address_and_busy_port(tmp_path: Path) -> None:
@@ -729,6 +764,14 @@ def test_hil_run_foxglove_bad_address_and_busy_port(tmp_path: Path) -> None:
         busy = _hil_code(*args, "--log", str(tmp_path / "b.mcap"), "--foxglove", str(view.port))
     assert busy[0] == 3 and busy[1].startswith("hil: error: cannot serve the live view")
     assert not (tmp_path / "a.mcap").exists() and not (tmp_path / "b.mcap").exists()
+
+
+def _summary_counts(path: Path) -> dict[str, int]:
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    counts = summary.statistics.channel_message_counts
+    return {ch.topic: counts.get(ch.id, 0) for ch in summary.channels.values()}
 
 
 def _hil_code(*args: str) -> tuple[int, str]:

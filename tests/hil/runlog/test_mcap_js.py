@@ -6,7 +6,9 @@ packages of foxglove/mcap: ``@mcap/core``'s ``McapIndexedReader`` for a finished
 the decompressors of ``@mcap/support``. ``tests/js/read_mcap.mjs`` runs exactly those on a
 file; these tests hand it real logs (lockstep single and double, a trip, a real-time run
 killed with SIGKILL, a log written before the recorder compressed its chunks) and compare
-what it read with what the Python reader reads.
+what it read with what the Python reader reads. The 3D scene ``/rig/scene`` (protobuf,
+foxglove-sdk's ``foxglove.SceneUpdate``) is decoded as Foxglove decodes it, with
+protobufjs from the schema the log carries, and compared with the state it was drawn from.
 
 The packages are pinned by ``tests/js/package-lock.json``; ``.ci/run`` installs them with
 ``npm ci --prefix tests/js``. Without node or without them these tests are skipped.
@@ -27,7 +29,10 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
+from hil.rig.config import load_rig
 from hil.runlog.mcap_read import read_run
+from hil.runlog.scene import GHOST_OFFSET_M, RigGeometry, link_segments
+from hil.runlog.topics import TYPED_TOPICS
 from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
 
 LOOP_HEALTH_OFF_ARGS = [arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)]
@@ -44,10 +49,10 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _read_js(path: Path) -> dict[str, Any]:
+def _read_js(path: Path, *every_message: str) -> dict[str, Any]:
     assert NODE is not None
     proc = subprocess.run(
-        [NODE, str(JS / "read_mcap.mjs"), str(path)],
+        [NODE, str(JS / "read_mcap.mjs"), str(path), *every_message],
         cwd=JS,
         capture_output=True,
         text=True,
@@ -63,6 +68,8 @@ def _read_python(path: Path) -> dict[str, list[tuple[int, Any]]]:
     topics: dict[str, list[tuple[int, Any]]] = {}
     with path.open("rb") as f:
         for _schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.topic in TYPED_TOPICS:
+                continue  # protobuf: see test_the_scene_decodes_as_foxglove_decodes_it
             topics.setdefault(channel.topic, []).append(
                 (message.log_time, json.loads(message.data))
             )
@@ -83,7 +90,7 @@ def _run(tmp_path: Path, name: str, *args: str) -> Path:
 
 
 def _assert_same(js: dict[str, Any], py: dict[str, list[tuple[int, Any]]]) -> None:
-    assert set(js["topics"]) == set(py)
+    assert set(js["topics"]) - set(TYPED_TOPICS) == set(py)
     for topic, messages in py.items():
         got = js["topics"][topic]
         assert got["count"] == len(messages), topic
@@ -157,3 +164,67 @@ def test_a_killed_run_opens_by_streaming_with_what_hil_recovers(tmp_path: Path) 
         messages = recovered.topic(topic)
         assert js["topics"][topic]["count"] == len(messages) > 0, topic
         assert js["topics"][topic]["last"]["k"] == messages[-1]["k"], topic
+
+
+@pytest.mark.parametrize("rig", ["single", "double"])
+def test_the_scene_decodes_as_foxglove_decodes_it(tmp_path: Path, rig: str) -> None:
+    """/rig/scene of a real run, decoded by protobufjs from the schema in the file (as
+    Foxglove's parseProtobufSchema does): the entities Foxglove's 3D panel draws, where the
+    state logged at the same log time puts them."""
+    log = _run(tmp_path, f"{rig}.mcap", "--lockstep", "--duration", "1", "--rig", rig)
+    js = _read_js(log, "/rig/scene")
+    entry = js["topics"]["/rig/scene"]
+    assert entry["schema"] == "foxglove.SceneUpdate"
+    assert entry["schema_encoding"] == entry["message_encoding"] == "protobuf"
+    scenes = js["all"]["/rig/scene"]
+    assert len(scenes) == entry["count"] == 2 * 25  # 25 per second, measured and truth
+    run = read_run(log)
+    feedback = {m["log_time_ns"]: m["y"] for m in run.topic("/feedback")}
+    truth = {m["log_time_ns"]: m for m in run.topic("/sim/truth")}
+    geometry = RigGeometry.of_rig(load_rig(rig))
+    seen: dict[str, int] = {}
+    for scene in scenes:
+        t_ns = int(scene["log_time_ns"])
+        for entity in scene["value"]["entities"]:
+            seen[entity["id"]] = seen.get(entity["id"], 0) + 1
+            assert entity["frame_id"] == "rig"
+            assert entity["timestamp"]["sec"] * 10**9 + entity["timestamp"]["nsec"] == t_ns
+            if entity["id"] == "track":
+                xs = sorted(round(c["pose"]["position"]["x"], 9) for c in entity["cubes"])
+                r = geometry
+                for edge in (r.stop_m, r.limit_switch_m, r.soft_limit_m):
+                    assert -edge in xs and edge in xs
+                continue
+            if entity["id"] == "measured":
+                x, thetas, lengths, y_m = (
+                    feedback[t_ns][0],
+                    feedback[t_ns][1:],
+                    geometry.link_lengths_m,
+                    0.0,
+                )
+            else:
+                assert entity["id"] == "truth"
+                m = truth[t_ns]
+                x, thetas, lengths = m["x_m"], m["theta_rad"], geometry.true_link_lengths_m
+                y_m = GHOST_OFFSET_M
+            (cart,) = entity["cubes"]
+            assert cart["pose"]["position"]["x"] == pytest.approx(x, abs=1e-12)
+            cylinders = entity["cylinders"]
+            assert len(cylinders) == len(thetas) == (1 if rig == "single" else 2)
+            for cyl, (x0, z0, x1, z1), length in zip(
+                cylinders, link_segments(x, thetas, lengths), lengths, strict=True
+            ):
+                centre = cyl["pose"]["position"]
+                assert (centre["x"], centre["y"], centre["z"]) == pytest.approx(
+                    ((x0 + x1) / 2, y_m, (z0 + z1) / 2), abs=1e-12
+                )
+                assert cyl["size"]["z"] == pytest.approx(length)
+                # the cylinder's axis (its z, turned by its quaternion) along the link
+                q = cyl["pose"]["orientation"]
+                axis = (
+                    2 * (q["x"] * q["z"] + q["w"] * q["y"]),
+                    1 - 2 * (q["x"] ** 2 + q["y"] ** 2),
+                )
+                assert axis == pytest.approx(((x1 - x0) / length, (z1 - z0) / length), abs=1e-12)
+    # the static track with the first scene (and once a second after: a 1 s run, once)
+    assert seen == {"measured": 25, "truth": 25, "track": 1}
