@@ -28,11 +28,10 @@ one, and every entity lives until replaced). The message types, their protobuf s
 its encoding are foxglove-sdk's own (``foxglove.messages``: ``SceneUpdate.encode()`` and
 ``SceneUpdate.get_schema()``, what its ``SceneUpdateChannel`` uses); each update is
 encoded once, and the recorder (:meth:`hil.runlog.recording.McapRecorder.typed_channel`)
-writes those bytes into the run log and hands them to the live view. Encoded once and
-logged as bytes it costs ~3.5 us where the typed channel's ``log(message)``, which
-converts the message again for each context, cost ~13 (a loaded 2-core machine).
-Building the message's objects costs more than both: tools/bench_scene.py measures the
-whole per cycle (docs/benchmark.md).
+writes those bytes into the run log and hands them to the live view (the typed channel's
+``log(message)`` costs several times an ``encode()`` and a write of the bytes, and would
+convert the message again for each context). Building the message's objects costs more
+than either; tools/bench_scene.py measures the parts and the whole per cycle (docs/benchmark.md).
 """
 
 from __future__ import annotations
