@@ -37,6 +37,7 @@ than either; tools/bench_scene.py measures the parts and the whole per cycle (do
 from __future__ import annotations
 
 import functools
+import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -60,6 +61,8 @@ from hil.errors import ConfigError
 
 if TYPE_CHECKING:
     from hil.rig.config import RigConfig
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULT_RATE_HZ",
@@ -271,6 +274,10 @@ class SceneDrawer:
     """Draws ``/rig/scene`` from what the loop logs: :meth:`feedback` and :meth:`command`
     (the measured rig, drawn once the cycle's command is logged), :meth:`truth`.
 
+    A drawing that fails (what ``send`` or foxglove-sdk raises) never reaches the loop:
+    it is logged once as a warning and the scene stops; the run and the rest of its log
+    go on.
+
     Args:
         geometry: the rig's.
         send: called with each :class:`SceneUpdate`, encoded (its ``encode()``), and its
@@ -303,6 +310,7 @@ class SceneDrawer:
         self._next_static_ns = 0
         self._pending: tuple[int, Sequence[Any]] | None = None
         self.updates = 0
+        self.failed = False
 
     def _due(self, log_time_ns: int, next_ns: int) -> int | None:
         """The next due time after drawing at ``log_time_ns``, None: not due yet."""
@@ -323,18 +331,16 @@ class SceneDrawer:
     def command(self, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """A ``/command`` message: draws the measured rig kept by :meth:`feedback`."""
         pending = self._pending
-        if pending is None:
+        if pending is None or self.failed:
             return
         self._pending = None
         t_ns, y = pending
-        g = self.geometry
-        entities = [rig_entity("measured", y[0], y[1:], g.link_lengths_m, t_ns)]
-        self._emit(t_ns, entities)
+        self._emit(t_ns, "measured", y[0], y[1:], self.geometry.link_lengths_m, 0.0)
 
     def truth(self, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """A ``/sim/truth`` message: draws the true rig when due."""
         nxt = self._due(log_time_ns, self._next_truth_ns)
-        if nxt is None:
+        if nxt is None or self.failed:
             return
         x, theta = payload.get("x_m"), payload.get("theta_rad")
         if not (isinstance(x, int | float) and isinstance(theta, Sequence) and theta):
@@ -343,14 +349,30 @@ class SceneDrawer:
             return
         self._next_truth_ns = nxt
         lengths = self.geometry.true_link_lengths_m
-        entity = rig_entity("truth", x, theta, lengths, log_time_ns, y_m=GHOST_OFFSET_M, ghost=True)
-        self._emit(log_time_ns, [entity])
+        self._emit(log_time_ns, "truth", x, theta, lengths, GHOST_OFFSET_M)
 
-    def _emit(self, log_time_ns: int, entities: list[SceneEntity]) -> None:
-        if log_time_ns >= self._next_static_ns:
-            self._next_static_ns = log_time_ns + self._static_ns
-            entities.append(track_entity(self.geometry, log_time_ns))
-        self._send(SceneUpdate(entities=entities).encode(), log_time_ns)
+    def _emit(
+        self,
+        t_ns: int,
+        entity_id: str,
+        x_m: float,
+        theta_rad: Sequence[float],
+        lengths_m: Sequence[float],
+        y_m: float,
+    ) -> None:
+        try:
+            ghost = entity_id == "truth"
+            entities = [
+                rig_entity(entity_id, x_m, theta_rad, lengths_m, t_ns, y_m=y_m, ghost=ghost)
+            ]
+            if t_ns >= self._next_static_ns:
+                self._next_static_ns = t_ns + self._static_ns
+                entities.append(track_entity(self.geometry, t_ns))
+            self._send(SceneUpdate(entities=entities).encode(), t_ns)
+        except Exception as err:  # the scene is for the eye: the run goes on without it
+            self.failed = True
+            logger.warning("the 3D scene (%s) failed and is off for this run: %s", SCENE_TOPIC, err)
+            return
         self.updates += 1
 
 

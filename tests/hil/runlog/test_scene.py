@@ -124,6 +124,22 @@ def test_a_real_rig_has_no_ghost_and_bad_values_draw_nothing() -> None:
     assert not any(b"truth" in d for d, _t in sent)
 
 
+def test_a_failed_drawing_never_reaches_the_loop(caplog: pytest.LogCaptureFixture) -> None:
+    calls: list[int] = []
+
+    def send(_data: bytes, t_ns: int) -> None:
+        calls.append(t_ns)
+        raise OSError("no space left")
+
+    drawer = SceneDrawer(RigGeometry.of_rig(load_rig("single")), send)
+    with caplog.at_level(logging.WARNING, logger="hil.runlog.scene"):
+        for k in range(100):
+            _cycle(drawer, k, [0.0, 0.05])
+    assert drawer.failed and drawer.updates == 0 and calls == [0]  # tried once, then off
+    (record,) = caplog.records
+    assert "3D scene" in record.getMessage() and "no space left" in record.getMessage()
+
+
 def test_bad_rates_are_config_errors() -> None:
     geometry = RigGeometry.of_rig(load_rig("single"))
     for rate in (0.0, -1.0, math.nan, 2000.0):
