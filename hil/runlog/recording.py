@@ -1,8 +1,8 @@
 """Crash-safe MCAP recording of a run, in the shapes Foxglove reads.
 
-Every message is JSON (``message_encoding="json"``) with a ``jsonschema`` schema, so
-Foxglove opens the file and plots any field. The well-known topics and their schemas are
-in :data:`TOPICS`; any other topic is accepted with a permissive object schema.
+Every message is JSON (``message_encoding="json"``) with a ``jsonschema`` schema (but the
+3D scene's, foxglove-sdk's protobuf), so Foxglove opens the file and plots any field. The
+topics and schemas are in :data:`TOPICS`; another topic gets a permissive object schema.
 
 Foxglove. Each field has one JSON type, as Foxglove's schema parser requires; the
 schemas and the shapes the payloads are put in (events as ``foxglove.Log``, the weight
