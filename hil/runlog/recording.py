@@ -348,7 +348,7 @@ class McapRecorder:
 
     def _channel_for(self, topic: str) -> tuple[Any, ...]:
         spec = self._declared.get(topic) or spec_for(topic)
-        if topic not in TOPICS:
+        if topic not in TOPICS and typed_schema(topic) is None:
             logger.debug("topic %s is not in TOPICS; using the free-form schema", topic)
         schema = typed_schema(topic) or foxglove.Schema(
             name=spec.schema_name, encoding="jsonschema", data=spec.schema_bytes()
