@@ -5,12 +5,15 @@ STM32F405) with its plant: a processor-in-the-loop (PIL) card.
   Makefile and ``arm-none-eabi-gcc``, cached (like the host library of ``--firmware c``)
   under :func:`firmware_protocol.c_build.cache_dir`, named by a hash of the port's and
   the core's sources, so an edit is rebuilt by the next run.
-* :class:`PilCard` starts ``qemu-system-arm`` with the image, connects the emulated
-  MCU's USART2 to a :class:`sim_backend.pil_plant.PilPlant` (the physics, in a thread of
-  this process) and its USART1, the card's serial transport, to a pseudo-terminal that
-  ``hil run --backend serial:PATH`` opens; every frame on USART1 goes past a tap (for
-  the sim's log). QEMU is started with ``PR_SET_PDEATHSIG`` (it dies with this process,
-  even a SIGKILLed one) and killed by :meth:`PilCard.close` on every other path.
+* :class:`PilCard` starts ``qemu-system-arm`` with the image and semihosting, connects
+  the image's plant link (two FIFOs in a temporary directory, QEMU's working directory,
+  which the image opens by semihosting) to a :class:`sim_backend.pil_plant.PilPlant`
+  (the physics, in a thread of this process) and its USART1, the card's serial
+  transport, to a pseudo-terminal that ``hil run --backend serial:PATH`` opens (through
+  QEMU's mux chardev, which hands the USART the next received byte as soon as the guest
+  has read the last one); every frame on USART1 goes past a tap (for the sim's log).
+  QEMU is started with ``PR_SET_PDEATHSIG`` (it dies with this process, even a
+  SIGKILLed one) and killed by :meth:`PilCard.close` on every other path.
 
 Without QEMU or the cross compiler, :class:`PilUnavailable` says which is missing.
 """
@@ -47,6 +50,7 @@ QEMU: Final = "qemu-system-arm"
 _CROSS_GCC: Final = "arm-none-eabi-gcc"
 _MACHINE: Final = "netduinoplus2"
 _CONNECT_S: Final = 10.0
+_FIFOS: Final = ("pil-to-plant", "pil-from-plant")  # the image's names (plant_pil.c)
 _BACKLOG_MAX: Final = 4096  # bytes the host has not read: drop whole chunks beyond it
 
 FrameTap = Callable[[str, float, int, bytes], None]
@@ -151,7 +155,8 @@ class PilCard:
         self._dir = tempfile.mkdtemp(prefix="hil-pil-")
         self._pty: PtyLink | None = None
         self._card_sock: socket.socket | None = None
-        self._plant_sock: socket.socket | None = None
+        self._to_plant: int | None = None
+        self._from_plant: int | None = None
         self._threads: list[threading.Thread] = []
         self._stop_r, self._stop_w = os.pipe()
         self._closed = False
@@ -175,43 +180,50 @@ class PilCard:
 
         Raises:
             PilUnavailable: QEMU exited or did not connect within 10 s.
-            OSError: no pty or socket.
+            OSError: no pty, FIFO or socket.
         """
-        listeners = []
-        for name in ("card", "plant"):
-            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            sock.bind(os.path.join(self._dir, f"{name}.sock"))
-            sock.listen(1)
-            sock.settimeout(_CONNECT_S)
-            listeners.append(sock)
+        # The plant's FIFOs first, both ends held here (O_RDWR never blocks on Linux), so
+        # that QEMU's opens of them (the image's SYS_OPEN) return at once.
+        for name in _FIFOS:
+            os.mkfifo(os.path.join(self._dir, name), 0o600)
+        self._to_plant = os.open(os.path.join(self._dir, _FIFOS[0]), os.O_RDWR | os.O_NONBLOCK)
+        self._from_plant = os.open(os.path.join(self._dir, _FIFOS[1]), os.O_RDWR)
+        listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        card_path = os.path.join(self._dir, "card.sock")
+        listener.bind(card_path)
+        listener.listen(1)
+        listener.settimeout(_CONNECT_S)
         cmd = [self._qemu_path, "-M", _MACHINE, "-kernel", str(self.image)]
         cmd += ["-display", "none", "-monitor", "none", "-nodefaults"]
+        cmd += ["-semihosting-config", "enable=on,target=native"]
         if self._icount:
             cmd += ["-icount", self._icount]
-        for i, name in enumerate(("card", "plant")):
-            path = os.path.join(self._dir, f"{name}.sock")
-            cmd += ["-chardev", f"socket,id=s{i},path={path}", "-serial", f"chardev:s{i}"]
+        # USART1 through a mux chardev: it holds received bytes that the USART model
+        # cannot take yet and hands the next one over when the guest reads DR, in the
+        # CPU thread, instead of a round trip through the I/O thread for every byte.
+        # Its escape character (Ctrl-A by default, "C-a x" quits QEMU) becomes 0x00,
+        # which the bridge doubles in every byte to the card: "0x00 0x00" is a 0x00.
+        cmd += ["-echr", "0"]
+        cmd += ["-chardev", f"socket,id=card,path={card_path},mux=on", "-serial", "chardev:card"]
         _log.info("starting %s", " ".join(cmd))
         try:
             self._proc = subprocess.Popen(
                 cmd,
+                cwd=self._dir,
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.PIPE,
                 preexec_fn=_die_with_parent,
             )
             try:
-                self._card_sock, _ = listeners[0].accept()
-                self._plant_sock, _ = listeners[1].accept()
+                self._card_sock, _ = listener.accept()
             except TimeoutError as err:
                 raise PilUnavailable(f"{QEMU} did not connect: {self._qemu_error()}") from err
         except BaseException:
-            for sock in listeners:
-                sock.close()
+            listener.close()
             self.close()
             raise
-        for sock in listeners:
-            sock.close()
+        listener.close()
         self._pty = open_pty()
         for target, name in ((self._serve_plant, "pil-plant"), (self._bridge, "pil-usart1")):
             thread = threading.Thread(target=target, name=name, daemon=True)
@@ -226,19 +238,20 @@ class PilCard:
         return f"exit {proc.returncode}: {err.splitlines()[0] if err else 'no message'}"
 
     def _serve_plant(self) -> None:
-        sock = self._plant_sock
-        assert sock is not None
+        rx, tx = self._to_plant, self._from_plant
+        assert rx is not None and tx is not None
         try:
             while True:
-                r, _, _ = select.select([sock.fileno(), self._stop_r], [], [])
+                r, _, _ = select.select([rx, self._stop_r], [], [])
                 if self._stop_r in r:
                     return
-                chunk = sock.recv(4096)
-                if not chunk:
-                    return  # QEMU went away
+                try:
+                    chunk = os.read(rx, 4096)
+                except BlockingIOError:
+                    continue
                 answer = self.plant.feed(chunk)
                 if answer:
-                    sock.sendall(answer)
+                    os.write(tx, answer)  # one write: the image reads it whole
         except OSError as err:
             if not self._closed:
                 self.error = err
@@ -259,7 +272,7 @@ class PilCard:
                     except BlockingIOError:
                         chunk = b""
                     if chunk:
-                        sock.sendall(chunk)
+                        sock.sendall(chunk.replace(b"\0", b"\0\0"))  # the mux's escape
                         self._tap_frames("rx", to_card, chunk)
                 if sock.fileno() in r:
                     chunk = sock.recv(4096)
@@ -305,9 +318,11 @@ class PilCard:
         os.write(self._stop_w, b"x")
         for thread in self._threads:
             thread.join(timeout=2.0)
-        for sock in (self._card_sock, self._plant_sock):
-            if sock is not None:
-                sock.close()
+        if self._card_sock is not None:
+            self._card_sock.close()
+        for fd in (self._to_plant, self._from_plant):
+            if fd is not None:
+                os.close(fd)
         if self._pty is not None:
             self._pty.close()
         os.close(self._stop_r)

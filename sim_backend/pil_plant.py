@@ -2,7 +2,7 @@
 STM32F4 image of ``firmware_protocol/c`` running in QEMU.
 
 The image's plant-facing HAL functions (``firmware_protocol/c/ports/stm32f4/plant_pil.c``)
-exchange frames with this plant over the emulated MCU's USART2, in the card's serial
+exchange frames with this plant by semihosting on two FIFOs, in the card's serial
 framing (PROTOCOL.md §9: COBS, CRC-16) with ids of their own (``pil_link.h``; mirrored
 by :class:`LinkId`). Every request carries the card's own clock, ``now_us``: the plant
 first advances its physics to that instant (whole RK4 sub-steps of the same
@@ -154,7 +154,7 @@ class PilPlant:
     # --- the link ---------------------------------------------------------------------
 
     def feed(self, chunk: bytes) -> bytes:
-        """Bytes from the card's USART2 in; the plant's answers (bytes for it) out."""
+        """Bytes from the card's plant link in; the plant's answers (bytes for it) out."""
         out = bytearray()
         for arb_id, data in self._deframer.feed(chunk):
             with self._lock:

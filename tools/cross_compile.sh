@@ -106,7 +106,7 @@ from pathlib import Path
 HAL = ("hal_now_us", "plant_latch_encoders", "plant_read_limits", "plant_drive_enable",
        "plant_drive_setpoint", "plant_event", "transport_send")
 ENTRIES = ("Reset_Handler", "SysTick_Handler", "USART1_IRQHandler", "CAN1_RX0_IRQHandler",
-           "CAN1_SCE_IRQHandler", "USART2_IRQHandler", "HardFault_Handler")
+           "CAN1_SCE_IRQHandler", "HardFault_Handler")
 for image in ("pil", "serial", "can"):
     size, calls = {"__indirect_call": 0}, {}
     for path in (Path(sys.argv[1]) / image).glob("*.ci"):

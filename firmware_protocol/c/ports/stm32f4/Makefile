@@ -1,7 +1,7 @@
 # Makefile - the STM32F405/F407 images of the card firmware (arm-none-eabi-gcc).
 #
 #   make            the three images below, in $(OUT) (default: build/)
-#   make pil        hil-stm32f4-pil.elf: USART1 transport, plant over USART2 (QEMU netduinoplus2)
+#   make pil        hil-stm32f4-pil.elf: USART1 transport, plant by semihosting (QEMU netduinoplus2)
 #   make serial     hil-stm32f4-serial.elf: a real board on USART1 (PA9/PA10)
 #   make can        hil-stm32f4-can.elf: a real board on CAN1 (PB8/PB9)
 #   make NODE_ID=3 HSE_HZ=12000000 ...   the card's node id, the board's crystal

@@ -8,7 +8,7 @@
  *   plant_board.c    the real board's plant side: encoder timers, enable GPIOs,
  *                    limit-switch GPIOs, the DAC setpoint
  *   plant_pil.c      the processor-in-the-loop plant side: the same functions as
- *                    exchanges with a plant process over USART2 (QEMU netduinoplus2)
+ *                    exchanges with a plant process by semihosting (QEMU netduinoplus2)
  *
  * A build links startup.c, main.c, one transport and one plant file.
  * Interrupt priorities: USART1, CAN1 RX0/TX/SCE and SysTick all at

@@ -2,14 +2,13 @@
  * pil_link.h - the frames between the PIL card (plant_pil.c) and the plant
  * process on the host (sim_backend/pil_plant.py, which mirrors these ids).
  *
- * Serial framing as PROTOCOL.md §9 (COBS, CRC-16), little-endian fields.
- * Every request starts with the card's clock, now_us u32. TICK, LATCH and
- * BOOT are answered, the others not (the plant applies them in order); the
- * last frame of an answer has PIL_ID_END set. Every byte into the emulated
- * MCU costs a round trip through QEMU's I/O thread (about 100 us on a loaded
- * host), so the answers are as short as they can be: a latch of a rig with
- * two encoders is answered by one 11-byte frame (DELTA01) while the counts
- * moved less than 2^15 since the last latch, else by one of 15.
+ * Serial framing as PROTOCOL.md §9 (COBS, CRC-16), little-endian fields,
+ * carried by semihosting on two FIFOs (plant_pil.c). Every request starts
+ * with the card's clock, now_us u32. TICK, LATCH and BOOT are answered, the
+ * others not (the plant applies them in order); the last frame of an answer
+ * has PIL_ID_END set, and the plant writes an answer whole. A latch of a rig
+ * with two encoders is answered by one 11-byte frame (DELTA01) while the
+ * counts moved less than 2^15 since the last latch, else by one of 15.
  */
 #ifndef PIL_LINK_H
 #define PIL_LINK_H

@@ -2,7 +2,8 @@
  * plant_pil.c - the plant side for processor-in-the-loop runs on QEMU's
  * netduinoplus2: the HAL functions that face the rig (encoders, enable,
  * setpoint, limit switches) become exchanges with a plant process on the
- * host (sim_backend/pil_plant.py) over USART2, polled.
+ * host (sim_backend/pil_plant.py) through ARM semihosting (QEMU's
+ * -semihosting-config enable=on,target=native).
  *
  * Every exchange starts with the card's own clock (board_now_us): the plant
  * first advances its physics to that instant, then applies the request and
@@ -12,9 +13,18 @@
  * hil_serial_encode) with ids of their own, 0x700.., one request then its
  * answer; the request ids and layouts are in pil_link.h.
  *
- * A plant that does not answer within PIL_REPLY_TIMEOUT_MS of card time is
- * lost: the drive is reported faulty (HIL_FAULT_DRIVE, latched at the next
- * tick) and no further exchange is tried.
+ * Why semihosting and not a second USART (docs/porting.md, "The plant link"):
+ * QEMU's USART model takes one received byte at a time, and each costs a
+ * round trip between QEMU's I/O thread and its CPU thread; a request is one
+ * SYS_WRITE and its answer one or two SYS_READs, each a trap that QEMU's CPU
+ * thread serves at once with a read() or write() on a FIFO of the plant's.
+ * The trap blocks the emulated CPU until the plant has answered: the wait is
+ * in the card's time, as the USART wait was. The card's own transport,
+ * USART1, its interrupts and its tick are those of a board image.
+ *
+ * A plant that closes its end (or an I/O error) is lost: the drive is
+ * reported faulty (HIL_FAULT_DRIVE, latched at the next tick) and no further
+ * exchange is tried.
  */
 #include "board.h"
 #include "pil_link.h"
@@ -22,36 +32,96 @@
 
 #define PIL_REPLY_TIMEOUT_MS 500u
 #define PIL_SR_ORE (1u << 3)
-#define PIL_RX_RING 64u          /* power of two */
-#define PIL_LINK_PRIORITY 0x40u  /* above BOARD_IRQ_PRIORITY */
 #ifndef PIL_TICK_MS
-#define PIL_TICK_MS 10u          /* a plant exchange at least this often */
+#define PIL_TICK_MS 10u /* a plant exchange at least this often */
 #endif
-#define TIM_DIER(t) REG32((t) + 0x0Cu) /* RM0090 §18.4.4 */
-#define TIM_DIER_UIE (1u << 0)
-#define TIM_SR(t) REG32((t) + 0x10u)   /* RM0090 §18.4.5 */
+
+/* Semihosting operations ("Semihosting for AArch32 and AArch64", ARM, 2.0):
+ * BKPT 0xAB on M-profile, r0 = the operation, r1 = its argument block, the
+ * result in r0. */
+#define SH_SYS_OPEN 0x01u
+#define SH_SYS_WRITE 0x05u
+#define SH_SYS_READ 0x06u
+#define SH_MODE_RB 1u /* fopen "rb": O_RDONLY */
+#define SH_MODE_WB 5u /* fopen "wb": O_WRONLY | O_CREAT | O_TRUNC */
+
+/* The plant's FIFOs, relative to QEMU's working directory (sim_backend/pil_card.py). */
+static const char to_plant_path[] = "pil-to-plant";
+static const char from_plant_path[] = "pil-from-plant";
 
 static hil_deframer_t link_rx;
 static uint8_t limits;
 static bool lost;
 static uint16_t last_sync_seq;
 static int32_t counts_cache[HIL_AXIS_COUNT];
-static uint32_t last_exchange_us;
-static uint32_t last_tick_us;
 static uint32_t wait_counts;
+static uint32_t last_tick_us;
 static volatile uint8_t cost_requested;
+static int32_t to_plant = -1;
+static int32_t from_plant = -1;
+
+static int32_t semihost(uint32_t op, const uint32_t *args)
+{
+    register uint32_t r0 __asm__("r0") = op;
+    register const uint32_t *r1 __asm__("r1") = args;
+    __asm__ volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
+    return (int32_t)r0;
+}
+
+static int32_t sh_open(const char *path, uint32_t len, uint32_t mode)
+{
+    uint32_t args[3];
+    args[0] = (uint32_t)(uintptr_t)path;
+    args[1] = mode;
+    args[2] = len;
+    return semihost(SH_SYS_OPEN, args);
+}
+
+/* Bytes written or read, or -1. SYS_WRITE and SYS_READ return the bytes
+ * *not* transferred; SYS_READ of nothing (the plant closed its end) is -1
+ * here too. */
+static int32_t sh_transfer(uint32_t op, int32_t fd, const void *buf, uint32_t len)
+{
+    uint32_t args[3];
+    int32_t left;
+    if (fd < 0) {
+        return -1;
+    }
+    args[0] = (uint32_t)fd;
+    args[1] = (uint32_t)(uintptr_t)buf;
+    args[2] = len;
+    left = semihost(op, args);
+    if (left < 0 || (uint32_t)left >= len) {
+        return -1;
+    }
+    return (int32_t)(len - (uint32_t)left);
+}
+
+static void link_lost(void)
+{
+    if (!lost) {
+        lost = true;
+        board_defer_fault(0u, HIL_FAULT_DRIVE);
+    }
+}
+
+static void link_put_bytes(const uint8_t *wire, size_t n)
+{
+    size_t done = 0u;
+    while (!lost && done < n) {
+        int32_t w = sh_transfer(SH_SYS_WRITE, to_plant, &wire[done], (uint32_t)(n - done));
+        if (w < 0) {
+            link_lost();
+        } else {
+            done += (size_t)w;
+        }
+    }
+}
 
 static void link_put(const hil_frame_t *frame)
 {
     uint8_t wire[HIL_SERIAL_MAX_WIRE];
-    size_t n = hil_serial_encode(frame, wire);
-    size_t i;
-    uint32_t spins;
-    for (i = 0u; i < n; i++) {
-        for (spins = 0u; !(USART_SR(PERIPH_USART2) & USART_SR_TXE) && spins < 1000000u; spins++) {
-        }
-        USART_DR(PERIPH_USART2) = wire[i];
-    }
+    link_put_bytes(wire, hil_serial_encode(frame, wire));
 }
 
 static void put_u32(uint8_t *p, uint32_t v)
@@ -62,11 +132,15 @@ static void put_u32(uint8_t *p, uint32_t v)
     p[3] = (uint8_t)(v >> 24);
 }
 
+static uint32_t get_u32(const uint8_t *p)
+{
+    return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) |
+           ((uint32_t)p[3] << 24);
+}
+
 static int32_t get_i32(const uint8_t *p)
 {
-    uint32_t v = (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) |
-                 ((uint32_t)p[3] << 24);
-    return (int32_t)v;
+    return (int32_t)get_u32(p);
 }
 
 static void on_inject(uint8_t what)
@@ -83,45 +157,23 @@ static void on_inject(uint8_t what)
     }
 }
 
-/* The answer's bytes, from the USART2 interrupt (it preempts the card's
- * handlers but touches nothing of the card). */
-void USART2_IRQHandler(void);
-void TIM2_IRQHandler(void);
-
-static volatile uint8_t rx_ring[PIL_RX_RING];
-static volatile uint16_t rx_head;
-static uint16_t rx_tail;
-
-void USART2_IRQHandler(void)
-{
-    /* One byte an entry: QEMU's model holds the next until DR is read, and
-     * every status read wakes its I/O thread (a loop would read it twice). */
-    if (USART_SR(PERIPH_USART2) & USART_SR_RXNE) {
-        rx_ring[rx_head] = (uint8_t)USART_DR(PERIPH_USART2);
-        rx_head = (uint16_t)((rx_head + 1u) & (PIL_RX_RING - 1u));
-    }
-}
-
-/* TIM2's update interrupt, every millisecond at the link's priority: it wakes
- * the wait below from WFI, so that a byte that came just before the WFI, or
- * no answer at all, is seen within a millisecond. */
-void TIM2_IRQHandler(void)
-{
-    TIM_SR(PERIPH_TIM2) = 0u;
-}
-
-/* Wait for the answer (counts frames, then the STATE frame that ends every
- * answer), sleeping in WFI between bytes: QEMU then idles the emulated CPU
- * and its I/O thread delivers the bytes at once (a polling loop competes with
- * it for its lock; measured 4x slower). Bounded by PIL_REPLY_TIMEOUT_MS. */
+/* Read the answer (counts frames, then the STATE frame that ends every
+ * answer) from the plant's FIFO: each SYS_READ blocks the emulated CPU until
+ * the plant has written something. Bounded by PIL_REPLY_TIMEOUT_MS of card
+ * time (a plant that answers with garbage). */
 static void link_wait_reply(uint32_t t0_us)
 {
+    uint8_t buf[32];
     while (!lost) {
-        while (rx_tail != rx_head) {
+        int32_t n = sh_transfer(SH_SYS_READ, from_plant, buf, (uint32_t)sizeof buf);
+        int32_t i;
+        if (n < 0) {
+            link_lost();
+            return;
+        }
+        for (i = 0; i < n; i++) {
             hil_frame_t frame;
-            uint8_t byte = rx_ring[rx_tail];
-            rx_tail = (uint16_t)((rx_tail + 1u) & (PIL_RX_RING - 1u));
-            if (hil_deframer_push(&link_rx, byte, &frame)) {
+            if (hil_deframer_push(&link_rx, buf[i], &frame)) {
                 uint16_t id = (uint16_t)(frame.id & ~PIL_ID_END);
                 if (id == PIL_ID_COUNTS01 && frame.dlc == 8u) {
                     counts_cache[0] = get_i32(&frame.data[0]);
@@ -142,16 +194,15 @@ static void link_wait_reply(uint32_t t0_us)
                     on_inject(frame.data[1]);
                 }
                 if (frame.id & PIL_ID_END) {
+                    /* an answer is one write of the plant's: nothing follows it */
                     return;
                 }
             }
         }
         if (board_now_us() - t0_us > PIL_REPLY_TIMEOUT_MS * 1000u) {
-            lost = true;
-            board_defer_fault(0u, HIL_FAULT_DRIVE);
+            link_lost();
             return;
         }
-        __asm__ volatile("wfi");
     }
 }
 
@@ -168,12 +219,11 @@ static void exchange(uint16_t id, const uint8_t *payload, uint8_t len, bool answ
     for (i = 0u; i < len; i++) {
         frame.data[4u + i] = payload[i];
     }
-    last_exchange_us = board_now_us();
     link_put(&frame);
     if (answered) {
         uint32_t begin = SYST_CVR;
         uint32_t end;
-        link_wait_reply(last_exchange_us);
+        link_wait_reply(get_u32(frame.data));
         end = SYST_CVR;
         wait_counts += (begin >= end) ? begin - end : begin + (SYST_RVR + 1u - end);
     }
@@ -181,29 +231,19 @@ static void exchange(uint16_t id, const uint8_t *payload, uint8_t len, bool answ
 
 void plant_init(void)
 {
+    static const uint8_t delimiter = HIL_SERIAL_DELIMITER;
     uint8_t boot[3];
-    RCC_APB1ENR |= RCC_APB1ENR_USART2EN;
     hil_deframer_init(&link_rx);
-    USART_BRR(PERIPH_USART2) = (BOARD_PCLK1_HZ + 500000u) / 1000000u;
-    USART_CR1(PERIPH_USART2) = USART_CR1_UE | USART_CR1_TE | USART_CR1_RE | USART_CR1_RXNEIE;
-    NVIC_IPR_BYTE(IRQ_USART2) = PIL_LINK_PRIORITY;
-    NVIC_ISER(IRQ_USART2 >> 5) = 1u << (IRQ_USART2 & 31u);
-    /* TIM2: 1 kHz update interrupt (QEMU's timer model counts 1 GHz). */
-    RCC_APB1ENR |= RCC_APB1ENR_TIM2EN;
-    TIM_PSC(PERIPH_TIM2) = 999u;
-    TIM_ARR(PERIPH_TIM2) = 999u;
-    TIM_EGR(PERIPH_TIM2) = TIM_EGR_UG;
-    TIM_SR(PERIPH_TIM2) = 0u;
-    /* Always on: QEMU's timer model stops re-arming its alarm after an update
-     * with UIE clear, so a wake-up enabled only while waiting can be lost. */
-    TIM_DIER(PERIPH_TIM2) = TIM_DIER_UIE;
-    TIM_CR1(PERIPH_TIM2) = TIM_CR1_CEN;
-    NVIC_IPR_BYTE(IRQ_TIM2) = PIL_LINK_PRIORITY;
-    NVIC_ISER(IRQ_TIM2 >> 5) = 1u << (IRQ_TIM2 & 31u);
+    to_plant = sh_open(to_plant_path, (uint32_t)(sizeof to_plant_path - 1u), SH_MODE_WB);
+    from_plant = sh_open(from_plant_path, (uint32_t)(sizeof from_plant_path - 1u), SH_MODE_RB);
+    if (to_plant < 0 || from_plant < 0) {
+        link_lost();
+        return;
+    }
     boot[0] = BOARD_NODE_ID;
     boot[1] = BOARD_DRIVE_MASK;
     boot[2] = 0u;
-    USART_DR(PERIPH_USART2) = HIL_SERIAL_DELIMITER; /* the plant's deframer starts clean */
+    link_put_bytes(&delimiter, 1u); /* the plant's deframer starts clean */
     exchange(PIL_ID_BOOT, boot, 3u, true);
 }
 

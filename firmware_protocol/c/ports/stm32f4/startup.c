@@ -20,8 +20,6 @@ void Default_Handler(void);
 void HardFault_Handler(void);
 void SysTick_Handler(void);
 void USART1_IRQHandler(void);
-void USART2_IRQHandler(void);
-void TIM2_IRQHandler(void);
 void CAN1_TX_IRQHandler(void);
 void CAN1_RX0_IRQHandler(void);
 void CAN1_SCE_IRQHandler(void);
@@ -35,8 +33,6 @@ void CAN1_TX_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
 void CAN1_RX0_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
 void CAN1_SCE_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
 void USART1_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
-void USART2_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
-void TIM2_IRQHandler(void) __attribute__((weak, alias("Default_Handler")));
 
 #define SYSTEM_VECTORS 16u
 
@@ -57,8 +53,6 @@ static const vector_t vectors[SYSTEM_VECTORS + IRQ_COUNT] = {
     [SYSTEM_VECTORS + IRQ_CAN1_RX0] = CAN1_RX0_IRQHandler,
     [SYSTEM_VECTORS + IRQ_CAN1_SCE] = CAN1_SCE_IRQHandler,
     [SYSTEM_VECTORS + IRQ_USART1] = USART1_IRQHandler,
-    [SYSTEM_VECTORS + IRQ_USART2] = USART2_IRQHandler, /* PIL: the plant link */
-    [SYSTEM_VECTORS + IRQ_TIM2] = TIM2_IRQHandler,     /* PIL: the link's wake-up */
 };
 
 void Reset_Handler(void)

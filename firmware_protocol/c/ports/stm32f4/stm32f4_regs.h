@@ -19,7 +19,6 @@
 #define PERIPH_TIM4 0x40000800u
 #define PERIPH_TIM5 0x40000C00u
 #define PERIPH_IWDG 0x40003000u
-#define PERIPH_USART2 0x40004400u
 #define PERIPH_CAN1 0x40006400u
 #define PERIPH_DAC 0x40007400u
 #define PERIPH_TIM8 0x40010400u
@@ -53,7 +52,6 @@
 #define RCC_APB1ENR_TIM3EN (1u << 1)
 #define RCC_APB1ENR_TIM4EN (1u << 2)
 #define RCC_APB1ENR_TIM5EN (1u << 3)
-#define RCC_APB1ENR_USART2EN (1u << 17)
 #define RCC_APB1ENR_CAN1EN (1u << 25)
 #define RCC_APB1ENR_DACEN (1u << 29)
 #define RCC_APB2ENR REG32(PERIPH_RCC + 0x44u)  /* §7.3.14 */
@@ -207,8 +205,6 @@
 #define IRQ_CAN1_RX0 20u
 #define IRQ_CAN1_SCE 22u
 #define IRQ_USART1 37u
-#define IRQ_USART2 38u
-#define IRQ_TIM2 28u
 #define IRQ_COUNT 82u
 
 #endif /* STM32F4_REGS_H */
