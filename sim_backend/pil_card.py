@@ -36,8 +36,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Final
 
+from firmware_protocol import encode
 from firmware_protocol.c_build import cache_dir, source_dir
-from firmware_protocol.serial_framing import Deframer
+from firmware_protocol.messages import MessageId, Sync
+from firmware_protocol.serial_framing import Deframer, encode_frame
 from sim_backend.params import SimParams
 from sim_backend.pil_plant import PilPlant
 from sim_backend.pty_link import PtyLink, open_pty
@@ -148,6 +150,7 @@ class PilCard:
             )
         self.image = build_image(node_id)
         self.plant = PilPlant(params, seed=seed, initial_angle_rad=initial_angle_rad, hold=hold)
+        self._node_id = node_id
         self._qemu_path = qemu
         self._tap = tap
         self._icount = icount
@@ -224,11 +227,40 @@ class PilCard:
             self.close()
             raise
         listener.close()
+        self._start_thread(self._serve_plant, "pil-plant")
+        self._warm_up()
         self._pty = open_pty()
-        for target, name in ((self._serve_plant, "pil-plant"), (self._bridge, "pil-usart1")):
-            thread = threading.Thread(target=target, name=name, daemon=True)
-            thread.start()
-            self._threads.append(thread)
+        self._start_thread(self._bridge, "pil-usart1")
+
+    def _start_thread(self, target: Callable[[], None], name: str) -> None:
+        thread = threading.Thread(target=target, name=name, daemon=True)
+        thread.start()
+        self._threads.append(thread)
+
+    def _warm_up(self) -> None:
+        """One Sync through USART1 before the host can connect, its answers dropped.
+
+        QEMU translates guest code on its first run: the first Sync (the RX interrupt,
+        the latch's plant exchange, five frames encoded and sent) took 13.4 ms, the
+        later ones 4.3 (medians of 8 fresh cards, load average 12; docs/porting.md), and
+        a host trips on two late feedbacks in a row. A chip has no such first time. The
+        card answers any Sync (PROTOCOL.md §3.2, §5) and the plant latches for it
+        (seq 0xFFFF, never logged: the tap is not running yet)."""
+        sock = self._card_sock
+        assert sock is not None
+        if not self.wait_started(_CONNECT_S):
+            return  # the card is not up: the host will find out
+        deframer = Deframer("pil-warm-up")
+        sync = encode_frame(*encode(Sync(0xFFFF), self._node_id))
+        feedback_time_id = int(MessageId.FEEDBACK_TIME) << 4 | self._node_id
+        sock.sendall(sync.replace(b"\0", b"\0\0"))
+        deadline = time.monotonic() + _CONNECT_S
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([sock], [], [], 0.1)
+            if r:
+                chunk = sock.recv(4096)
+                if not chunk or any(a == feedback_time_id for a, _ in deframer.feed(chunk)):
+                    return
 
     def _qemu_error(self) -> str:
         proc = self._proc

@@ -5,11 +5,13 @@ host-death test for the host builds).
 * Without QEMU or the cross compiler: one line, exit 3 (runs everywhere).
 * The host SIGKILLed: the emulated card's own watchdog disables the drive, and the sim's
   log (the plant's events) shows it; QEMU does not outlive the sim.
-* The 30 s closed loop through the emulated MCU, no trip. Every byte the emulated MCU
-  receives costs a round trip through QEMU's I/O thread; a 200 Hz cycle needs about 35
-  (Sync, Command, the plant's latch answer) and its feedback within 4 ms. Where this
-  machine is too loaded for that (measured first: :func:`_sync_round_trip_p90_ms`), the
-  test skips and says what it measured.
+* The 30 s closed loop through the emulated MCU with the default rig and safety settings,
+  no trip (issue #21's "done"). Real time: every byte the emulated MCU receives still
+  takes a turn of QEMU's I/O thread, and the host's window for a Sync's feedback is
+  4 ms. A machine so loaded that a 200 Hz host cannot keep that window (measured first,
+  :func:`_loop_feedback_ms`, the figure in the skip reason; at that load the Python
+  simulated card over a pty trips the host's loop-health policy too, docs/porting.md)
+  skips.
 """
 
 from __future__ import annotations
@@ -51,7 +53,9 @@ RELAXED = (
     "safety.watchdog_ms=540",
     *LOOP_HEALTH_OFF,
 )
-SYNC_RTT_P90_MAX_MS = 3.0  # of the host's 4 ms window (0.8 T), with room for the host
+# The 200 Hz precheck's limit on the 90th percentile of a Sync's feedback, ms, of the
+# host's 4 ms window: docs/porting.md has what a quiet machine measures (about 1 ms).
+FEEDBACK_P90_MAX_MS = 2.0
 
 
 def _qemu_pids() -> set[int]:
@@ -59,28 +63,46 @@ def _qemu_pids() -> set[int]:
     return {int(p) for p in out.stdout.split()}
 
 
-def _sync_round_trip_p90_ms() -> float:
-    """The 90th percentile of Sync -> FeedbackTime through the emulated MCU here, ms (50
-    Syncs, 10 ms apart): what the host's 4 ms feedback window has to hold."""
+def _loop_feedback_ms(cycles: int = 200) -> list[float]:
+    """Sync -> FeedbackTime through the emulated MCU here, ms, sorted, for ``cycles``
+    cycles of a host's 200 Hz loop (Sync, feedback, Command, a HostHeartbeat every 20;
+    the drive enabled, the plant held): what the host's 4 ms window has to hold. A
+    feedback that never came counts as 100 ms."""
     from sim_backend.pil_card import PilCard
 
-    with PilCard(make_params(), node_id=1) as card:
+    with PilCard(make_params(), node_id=1, hold=True) as card:
         card.start()
         assert card.wait_started(20.0)
         fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY)
+        deframer = Deframer("rtt")
+
+        def send(msg: object) -> None:
+            os.write(fd, encode_frame(*encode(msg, 1)))  # type: ignore[arg-type]
+
+        def answered(arb_id: int, timeout_s: float) -> bool:
+            end = time.perf_counter() + timeout_s
+            while (left := end - time.perf_counter()) > 0.0:
+                r, _, _ = select.select([fd], [], [], left)
+                if r and any(a == arb_id for a, _ in deframer.feed(os.read(fd, 4096))):
+                    return True
+            return False
+
         try:
-            deframer, rtt = Deframer("rtt"), []
-            for k in range(50):
-                t0 = time.perf_counter()
-                os.write(fd, encode_frame(*encode(m.Sync(k), 1)))
-                done = False
-                while not done:
-                    r, _, _ = select.select([fd], [], [], 10.0)
-                    assert r, "the card stopped answering"
-                    done = any(a == 0x141 for a, _ in deframer.feed(os.read(fd, 4096)))
-                rtt.append((time.perf_counter() - t0) * 1e3)
-                time.sleep(0.01)
-            return sorted(rtt)[45]
+            send(m.AxisEnable(0x01, True))
+            assert answered(0x251, 10.0), "the card did not enable its drive"
+            rtt: list[float] = []
+            t0 = time.perf_counter()
+            for k in range(cycles):
+                time.sleep(max(0.0, t0 + 0.005 * k - time.perf_counter()))
+                sent = time.perf_counter()
+                send(m.Sync(k))
+                ok = answered(0x141, 0.1)
+                rtt.append((time.perf_counter() - sent) * 1e3 if ok else 100.0)
+                send(m.Command(k, 0, m.CommandMode.ACCELERATION, 0))
+                if k % 20 == 0:
+                    send(m.HostHeartbeat(k & 0xFF))
+            send(m.AxisEnable(0x01, False))
+            return sorted(rtt)
         finally:
             os.close(fd)
 
@@ -201,23 +223,20 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
 
 
 @needs_qemu
-@pytest.mark.xfail(
-    reason="issue #21 not met yet: through QEMU's pty every byte costs an I/O-thread round "
-    "trip, and the loop has tripped on feedback_timeout after at most 2.6 s whenever the "
-    "machine was quiet enough to run this (docs/porting.md)",
-    strict=False,
-)
 def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
-    p90_ms = _sync_round_trip_p90_ms()
-    if p90_ms > SYNC_RTT_P90_MAX_MS:
+    rtt = _loop_feedback_ms()
+    p90_ms = rtt[int(0.9 * len(rtt))]
+    if p90_ms > FEEDBACK_P90_MAX_MS:
         pytest.skip(
-            f"this machine is too loaded for a 200 Hz loop through QEMU: a Sync's feedback "
-            f"takes {p90_ms:.1f} ms (90th percentile, measured), the loop needs <= "
-            f"{SYNC_RTT_P90_MAX_MS:.1f}"
+            f"this machine is too loaded for a 200 Hz loop (load average "
+            f"{os.getloadavg()[0]:.1f}): through the emulated MCU a Sync's feedback took "
+            f"{p90_ms:.1f} ms (90th percentile of 200 cycles at 200 Hz, measured), the "
+            f"loop needs <= {FEEDBACK_P90_MAX_MS:.1f} of its 4 ms window"
         )
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
     sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
     try:
+        # the issue's command: the default rig and safety settings
         host = subprocess.run(
             [
                 *HIL,
@@ -232,10 +251,18 @@ def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
         rc, _ = stop_sim(sim, signal.SIGTERM)
     finally:
         _kill(sim)
-    assert host.returncode == 0, host.stderr[-2000:]
+    assert host.returncode == 0, (
+        f"(precheck: feedback p90 {p90_ms:.2f} ms) " + host.stderr[-2000:] + host.stdout[-1500:]
+    )
     assert rc == ExitCode.INTERRUPTED
-    events = [e["kind"] for e in read_run(sim_log).topic("/sim/events")]
-    assert "watchdog" not in events and not any(k.startswith("limit") for k in events)
-    truth = read_run(sim_log).topic("/sim/truth")
-    assert len(truth) >= 5000  # 30 s at 200 Hz, a few missed feedbacks aside
+    sim_run = read_run(sim_log)
+    kinds = [e["kind"] for e in sim_run.topic("/sim/events")]
+    # enabled once by the host, disabled once by it at the end: no fault on the card
+    assert kinds == ["enable", "disable"], kinds
+    truth = sim_run.topic("/sim/truth")
+    assert len(truth) >= 5950  # 30 s at 200 Hz, a few missed feedbacks aside
+    assert max(abs(t["x_m"]) for t in truth) < 0.30  # inside the soft limit throughout
     assert max(abs(t["theta_rad"][0]) for t in truth[-200:]) < 0.05
+    # the host's own log: its 30 s, the drive enabled once and disabled at the end
+    events = [e["kind"] for e in read_run(host_log).topic("/events")]
+    assert events.count("enabled") == 1 and events[-1] == "disabled", events
