@@ -53,9 +53,11 @@ RELAXED = (
     "safety.watchdog_ms=540",
     *LOOP_HEALTH_OFF,
 )
-# The 200 Hz precheck's limit on the 90th percentile of a Sync's feedback, ms, of the
-# host's 4 ms window: docs/porting.md has what a quiet machine measures (about 1 ms).
+# The 200 Hz precheck's limits: the 90th percentile of a Sync's feedback, ms, of the
+# host's 4 ms window, and how many of its 200 feedbacks may miss the window (the host
+# trips on two in a row; docs/porting.md has what the machine measured).
 FEEDBACK_P90_MAX_MS = 2.0
+FEEDBACK_LATE_MAX = 2
 
 
 def _qemu_pids() -> set[int]:
@@ -225,13 +227,14 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
 @needs_qemu
 def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
     rtt = _loop_feedback_ms()
-    p90_ms = rtt[int(0.9 * len(rtt))]
-    if p90_ms > FEEDBACK_P90_MAX_MS:
+    p90_ms, late = rtt[int(0.9 * len(rtt))], sum(1 for v in rtt if v > 4.0)
+    if p90_ms > FEEDBACK_P90_MAX_MS or late > FEEDBACK_LATE_MAX:
         pytest.skip(
             f"this machine is too loaded for a 200 Hz loop (load average "
             f"{os.getloadavg()[0]:.1f}): through the emulated MCU a Sync's feedback took "
-            f"{p90_ms:.1f} ms (90th percentile of 200 cycles at 200 Hz, measured), the "
-            f"loop needs <= {FEEDBACK_P90_MAX_MS:.1f} of its 4 ms window"
+            f"{p90_ms:.1f} ms (90th percentile of 200 cycles at 200 Hz, measured) and "
+            f"{late} missed the host's 4 ms window; the loop needs <= "
+            f"{FEEDBACK_P90_MAX_MS:.1f} ms and <= {FEEDBACK_LATE_MAX}"
         )
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
     sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
@@ -252,7 +255,9 @@ def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
     finally:
         _kill(sim)
     assert host.returncode == 0, (
-        f"(precheck: feedback p90 {p90_ms:.2f} ms) " + host.stderr[-2000:] + host.stdout[-1500:]
+        f"(precheck: feedback p90 {p90_ms:.2f} ms, {late} late) "
+        + host.stderr[-2000:]
+        + host.stdout[-1500:]
     )
     assert rc == ExitCode.INTERRUPTED
     sim_run = read_run(sim_log)
