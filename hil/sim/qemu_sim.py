@@ -22,6 +22,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Final, NamedTuple
@@ -98,6 +99,10 @@ class QemuSim:
         self._sync_id = 0x02 << 4 | self.rig.node_id
         self._command_id = 0x18 << 4 | self.rig.node_id
         self._syncs = self._commands = self._frames_rx = 0
+        # The bridge thread's frames for the log: written by the run loop's thread, the
+        # recorder's only one (McapRecorder is not thread-safe), and off the path
+        # between the host's bytes and the emulated card's.
+        self._tapped: deque[tuple[str, float, int, bytes]] = deque()
         try:
             self.card = PilCard(
                 sim_params(self.rig),
@@ -143,7 +148,14 @@ class QemuSim:
                 self._syncs += 1
             elif arb_id == self._command_id:
                 self._commands += 1
-        self._simlog.tap(direction, t_s, arb_id, data)
+        self._tapped.append((direction, t_s, arb_id, data))
+
+    def _log_frames(self) -> None:
+        """The frames tapped since the last call into the log, then the card's events."""
+        tapped = self._tapped
+        while tapped:
+            self._simlog.tap(*tapped.popleft())
+        self._simlog.poll_events()
 
     def _events(self) -> list[Any]:
         return self.card.plant.events
@@ -211,7 +223,7 @@ class QemuSim:
                 deadline = math.inf if duration is None else t_start + duration
                 outcome = "stopped"
                 while not stop.wait(_WAIT_S):
-                    self._simlog.poll_events()
+                    self._log_frames()
                     if self.card.error is not None or not self.card.running:
                         outcome = "error"
                         why = self.card.error or "QEMU exited"
@@ -227,7 +239,7 @@ class QemuSim:
         wall_s = time.monotonic() - t_start
         self.card.close()  # QEMU killed first: nothing moves while the log is closed
         try:
-            self._simlog.poll_events()
+            self._log_frames()
         except (OSError, ValueError) as err:
             log.warning("logging the last card events failed: %s", err)
         message = (
