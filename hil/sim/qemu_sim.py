@@ -20,10 +20,12 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Final, NamedTuple
 
@@ -41,7 +43,21 @@ __all__ = ["QemuResult", "QemuSim", "run_qemu_sim"]
 log = logging.getLogger(__name__)
 
 _WAIT_S: Final = 0.05
+# Python's GIL switch interval while the card runs, s (default 0.005): the bridge and
+# plant threads wait at most this long for the GIL when the run loop's thread is
+# writing the log, instead of up to 5 ms of the host's 4 ms feedback window.
+_GIL_SWITCH_S: Final = 0.0002
 _BOOT_WAIT_S: Final = 20.0
+
+
+@contextmanager
+def _short_gil_slices() -> Iterator[None]:
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(min(previous, _GIL_SWITCH_S))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(previous)
 
 
 class QemuResult(NamedTuple):
@@ -205,12 +221,14 @@ class QemuSim:
         handle_signals: bool = False,
     ) -> QemuResult:
         """Run until the duration, ``stop`` or SIGINT/SIGTERM (``handle_signals``); then
-        kill QEMU and close the log. A failure of the card is returned in ``error``."""
+        kill QEMU and close the log. A failure of the card is returned in ``error``.
+        Meanwhile the process's GIL switch interval is at most 0.2 ms (restored after),
+        so that writing the log never holds the bridge or plant thread for long."""
         stop = stop if stop is not None else threading.Event()
         t_start = time.monotonic()
         error: BaseException | None = None
         plant = self.card.plant
-        with stop_on_signals(stop, handle_signals) as reason:
+        with stop_on_signals(stop, handle_signals) as reason, _short_gil_slices():
             try:
                 if self._recorder is not None:
                     self._recorder.metadata(SIM_METADATA, self._metadata())
