@@ -8,20 +8,27 @@ host-death test for the host builds).
 * The 30 s closed loop through the emulated MCU with the default rig and safety settings,
   no trip (issue #21's "done"). Real time: every byte the emulated MCU receives still
   takes a turn of QEMU's I/O thread, and the host's window for a Sync's feedback is
-  4 ms. A machine so loaded that a 200 Hz host cannot keep that window (measured first,
-  :func:`_loop_feedback_ms`, the figure in the skip reason; at that load the Python
-  simulated card over a pty trips the host's loop-health policy too, docs/porting.md)
-  skips.
+  4 ms. Where the system allows it (root, CAP_SYS_NICE) the test and everything it
+  starts (QEMU, ``hil sim``, ``hil run``) run under SCHED_FIFO at a low priority,
+  :func:`_realtime`: what a lab PC gives a HIL run (``hil run --rt``), and here what
+  keeps other sessions' load from descheduling the emulated CPU mid-answer
+  (docs/porting.md). Elsewhere the test runs as it is. Either way a machine that cannot
+  keep the window (measured first, :func:`_loop_feedback_ms`, the figure in the skip
+  reason; at that load the Python simulated card over a pty trips the host's loop-health
+  policy too) skips.
 """
 
 from __future__ import annotations
 
 import os
+import resource
 import select
 import shutil
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -58,6 +65,35 @@ RELAXED = (
 # trips on two in a row; docs/porting.md has what the machine measured).
 FEEDBACK_P90_MAX_MS = 2.0
 FEEDBACK_LATE_MAX = 2
+# SCHED_FIFO priority of the closed-loop test (1..99: above every ordinary process, far
+# below hil run --rt's 80 and the kernel's threads), and the CPU time an RT thread may
+# take without blocking before the kernel sends it SIGXCPU (RLIMIT_RTTIME, us): more
+# than a process's start (imports, the controller's design), and a runaway thread is
+# killed after it instead of holding a CPU for the rest of the test.
+RT_PRIORITY = 10
+RT_CPU_MAX_US = 10_000_000
+
+
+@contextmanager
+def _realtime() -> Iterator[bool]:
+    """This thread, and the threads and processes it starts meanwhile, under SCHED_FIFO
+    at :data:`RT_PRIORITY` with :data:`RT_CPU_MAX_US`; yields whether the system allowed
+    it (if not, nothing changed). Restored on the way out."""
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    limit = resource.getrlimit(resource.RLIMIT_RTTIME)
+    try:
+        # the soft limit only: SIGXCPU (the hard one, SIGKILL, could not be raised back)
+        resource.setrlimit(resource.RLIMIT_RTTIME, (RT_CPU_MAX_US, limit[1]))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+    except OSError:
+        resource.setrlimit(resource.RLIMIT_RTTIME, limit)
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, policy, param)
+        resource.setrlimit(resource.RLIMIT_RTTIME, limit)
 
 
 def _qemu_pids() -> set[int]:
@@ -226,14 +262,19 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
 
 @needs_qemu
 def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
+    with _realtime() as rt:
+        _balance_30_s(tmp_path, "SCHED_FIFO" if rt else "no real-time scheduling")
+
+
+def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
     rtt = _loop_feedback_ms()
     p90_ms, late = rtt[int(0.9 * len(rtt))], sum(1 for v in rtt if v > 4.0)
     if p90_ms > FEEDBACK_P90_MAX_MS or late > FEEDBACK_LATE_MAX:
         pytest.skip(
             f"this machine is too loaded for a 200 Hz loop (load average "
-            f"{os.getloadavg()[0]:.1f}): through the emulated MCU a Sync's feedback took "
-            f"{p90_ms:.1f} ms (90th percentile of 200 cycles at 200 Hz, measured) and "
-            f"{late} missed the host's 4 ms window; the loop needs <= "
+            f"{os.getloadavg()[0]:.1f}, {scheduling}): through the emulated MCU a Sync's "
+            f"feedback took {p90_ms:.1f} ms (90th percentile of 200 cycles at 200 Hz, "
+            f"measured) and {late} missed the host's 4 ms window; the loop needs <= "
             f"{FEEDBACK_P90_MAX_MS:.1f} ms and <= {FEEDBACK_LATE_MAX}"
         )
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
@@ -255,7 +296,7 @@ def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
     finally:
         _kill(sim)
     assert host.returncode == 0, (
-        f"(precheck: feedback p90 {p90_ms:.2f} ms, {late} late) "
+        f"({scheduling}; precheck: feedback p90 {p90_ms:.2f} ms, {late} late) "
         + host.stderr[-2000:]
         + host.stdout[-1500:]
     )
