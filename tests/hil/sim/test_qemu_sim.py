@@ -20,16 +20,19 @@ host-death test for the host builds).
 
 from __future__ import annotations
 
+import itertools
 import os
 import resource
 import select
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -60,11 +63,10 @@ RELAXED = (
     "safety.watchdog_ms=540",
     *LOOP_HEALTH_OFF,
 )
-# The 200 Hz precheck's limits: the 90th percentile of a Sync's feedback, ms, of the
-# host's 4 ms window, and how many of its 200 feedbacks may miss the window (the host
-# trips on two in a row; docs/porting.md has what the machine measured).
+# The 200 Hz precheck's limit on the 90th percentile of a Sync's feedback, ms, of the
+# host's 4 ms window (docs/porting.md has what the machine measured); and it must not
+# have missed the window twice in a row, which trips the host.
 FEEDBACK_P90_MAX_MS = 2.0
-FEEDBACK_LATE_MAX = 2
 # SCHED_FIFO priority of the closed-loop test (1..99: above every ordinary process, far
 # below hil run --rt's 80 and the kernel's threads), and the CPU time an RT thread may
 # take without blocking before the kernel sends it SIGXCPU (RLIMIT_RTTIME, us): more
@@ -102,13 +104,24 @@ def _qemu_pids() -> set[int]:
 
 
 def _loop_feedback_ms(cycles: int = 200) -> list[float]:
-    """Sync -> FeedbackTime through the emulated MCU here, ms, sorted, for ``cycles``
-    cycles of a host's 200 Hz loop (Sync, feedback, Command, a HostHeartbeat every 20;
-    the drive enabled, the plant held): what the host's 4 ms window has to hold. A
-    feedback that never came counts as 100 ms."""
+    """Sync -> FeedbackTime through the emulated MCU here, ms, in cycle order, for
+    ``cycles`` cycles of a host's 200 Hz loop (Sync, feedback, Command, a HostHeartbeat
+    every 20; the drive enabled, the plant held): what the host's 4 ms window has to
+    hold. A feedback that never came counts as 100 ms. The host here shares this
+    process's GIL with the card's bridge and plant threads: its switch interval is
+    0.2 ms meanwhile, as in ``hil sim --firmware qemu``."""
     from sim_backend.pil_card import PilCard
 
-    with PilCard(make_params(), node_id=1, hold=True) as card:
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, 0.0002))
+    try:
+        return _feedback_loop(PilCard(make_params(), node_id=1, hold=True), cycles)
+    finally:
+        sys.setswitchinterval(switch)
+
+
+def _feedback_loop(card: Any, cycles: int) -> list[float]:
+    with card:
         card.start()
         assert card.wait_started(20.0)
         fd = os.open(card.pty_path, os.O_RDWR | os.O_NOCTTY)
@@ -140,7 +153,7 @@ def _loop_feedback_ms(cycles: int = 200) -> list[float]:
                 if k % 20 == 0:
                     send(m.HostHeartbeat(k & 0xFF))
             send(m.AxisEnable(0x01, False))
-            return sorted(rtt)
+            return rtt
         finally:
             os.close(fd)
 
@@ -268,14 +281,16 @@ def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
 
 def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
     rtt = _loop_feedback_ms()
-    p90_ms, late = rtt[int(0.9 * len(rtt))], sum(1 for v in rtt if v > 4.0)
-    if p90_ms > FEEDBACK_P90_MAX_MS or late > FEEDBACK_LATE_MAX:
+    p90_ms = sorted(rtt)[int(0.9 * len(rtt))]
+    late = sum(1 for v in rtt if v > 4.0)
+    in_a_row = sum(1 for a, b in itertools.pairwise(rtt) if a > 4.0 and b > 4.0)
+    if p90_ms > FEEDBACK_P90_MAX_MS or in_a_row:
         pytest.skip(
             f"this machine is too loaded for a 200 Hz loop (load average "
             f"{os.getloadavg()[0]:.1f}, {scheduling}): through the emulated MCU a Sync's "
             f"feedback took {p90_ms:.1f} ms (90th percentile of 200 cycles at 200 Hz, "
-            f"measured) and {late} missed the host's 4 ms window; the loop needs <= "
-            f"{FEEDBACK_P90_MAX_MS:.1f} ms and <= {FEEDBACK_LATE_MAX}"
+            f"measured), {late} missed the host's 4 ms window, {in_a_row} times two in a "
+            f"row; the loop needs <= {FEEDBACK_P90_MAX_MS:.1f} ms and never two in a row"
         )
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
     sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
