@@ -42,7 +42,9 @@ __all__ = ["QemuResult", "QemuSim", "run_qemu_sim"]
 
 log = logging.getLogger(__name__)
 
-_WAIT_S: Final = 0.05
+# The run loop's period, s: it writes the frames tapped meanwhile into the log, so a
+# short one keeps each burst of log writing (about 2 frames a ms) short.
+_WAIT_S: Final = 0.01
 # Python's GIL switch interval while the card runs, s (default 0.005): the bridge and
 # plant threads wait at most this long for the GIL when the run loop's thread is
 # writing the log, instead of up to 5 ms of the host's 4 ms feedback window.
@@ -115,9 +117,9 @@ class QemuSim:
         self._sync_id = 0x02 << 4 | self.rig.node_id
         self._command_id = 0x18 << 4 | self.rig.node_id
         self._syncs = self._commands = self._frames_rx = 0
-        # The bridge thread's frames for the log: written by the run loop's thread, the
-        # recorder's only one (McapRecorder is not thread-safe), and off the path
-        # between the host's bytes and the emulated card's.
+        # The bridge thread's frames for the log: written by the run loop's thread every
+        # 10 ms, the recorder's only one (McapRecorder is not thread-safe), and off the
+        # path between the host's bytes and the emulated card's.
         self._tapped: deque[tuple[str, float, int, bytes]] = deque()
         try:
             self.card = PilCard(
