@@ -20,9 +20,12 @@ from __future__ import annotations
 import json
 import logging
 import math
+import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Final, NamedTuple
 
@@ -39,8 +42,24 @@ __all__ = ["QemuResult", "QemuSim", "run_qemu_sim"]
 
 log = logging.getLogger(__name__)
 
-_WAIT_S: Final = 0.05
+# The run loop's period, s: it writes the frames tapped meanwhile into the log, so a
+# short one keeps each burst of log writing (about 2 frames a ms) short.
+_WAIT_S: Final = 0.01
+# Python's GIL switch interval while the card runs, s (default 0.005): the bridge and
+# plant threads wait at most this long for the GIL when the run loop's thread is
+# writing the log, instead of up to 5 ms of the host's 4 ms feedback window.
+_GIL_SWITCH_S: Final = 0.0002
 _BOOT_WAIT_S: Final = 20.0
+
+
+@contextmanager
+def _short_gil_slices() -> Iterator[None]:
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(min(previous, _GIL_SWITCH_S))
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(previous)
 
 
 class QemuResult(NamedTuple):
@@ -98,6 +117,10 @@ class QemuSim:
         self._sync_id = 0x02 << 4 | self.rig.node_id
         self._command_id = 0x18 << 4 | self.rig.node_id
         self._syncs = self._commands = self._frames_rx = 0
+        # The bridge thread's frames for the log: written by the run loop's thread every
+        # 10 ms, the recorder's only one (McapRecorder is not thread-safe), and off the
+        # path between the host's bytes and the emulated card's.
+        self._tapped: deque[tuple[str, float, int, bytes]] = deque()
         try:
             self.card = PilCard(
                 sim_params(self.rig),
@@ -143,7 +166,14 @@ class QemuSim:
                 self._syncs += 1
             elif arb_id == self._command_id:
                 self._commands += 1
-        self._simlog.tap(direction, t_s, arb_id, data)
+        self._tapped.append((direction, t_s, arb_id, data))
+
+    def _log_frames(self) -> None:
+        """The frames tapped since the last call into the log, then the card's events."""
+        tapped = self._tapped
+        while tapped:
+            self._simlog.tap(*tapped.popleft())
+        self._simlog.poll_events()
 
     def _events(self) -> list[Any]:
         return self.card.plant.events
@@ -193,12 +223,14 @@ class QemuSim:
         handle_signals: bool = False,
     ) -> QemuResult:
         """Run until the duration, ``stop`` or SIGINT/SIGTERM (``handle_signals``); then
-        kill QEMU and close the log. A failure of the card is returned in ``error``."""
+        kill QEMU and close the log. A failure of the card is returned in ``error``.
+        Meanwhile the process's GIL switch interval is at most 0.2 ms (restored after),
+        so that writing the log never holds the bridge or plant thread for long."""
         stop = stop if stop is not None else threading.Event()
         t_start = time.monotonic()
         error: BaseException | None = None
         plant = self.card.plant
-        with stop_on_signals(stop, handle_signals) as reason:
+        with stop_on_signals(stop, handle_signals) as reason, _short_gil_slices():
             try:
                 if self._recorder is not None:
                     self._recorder.metadata(SIM_METADATA, self._metadata())
@@ -211,7 +243,7 @@ class QemuSim:
                 deadline = math.inf if duration is None else t_start + duration
                 outcome = "stopped"
                 while not stop.wait(_WAIT_S):
-                    self._simlog.poll_events()
+                    self._log_frames()
                     if self.card.error is not None or not self.card.running:
                         outcome = "error"
                         why = self.card.error or "QEMU exited"
@@ -227,7 +259,7 @@ class QemuSim:
         wall_s = time.monotonic() - t_start
         self.card.close()  # QEMU killed first: nothing moves while the log is closed
         try:
-            self._simlog.poll_events()
+            self._log_frames()
         except (OSError, ValueError) as err:
             log.warning("logging the last card events failed: %s", err)
         message = (
