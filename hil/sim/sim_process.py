@@ -318,11 +318,13 @@ class SimProcess:
                 rec = self._recorder
                 if rec is not None:
                     rec.metadata(SIM_METADATA, self._metadata())
-                if not self.opts.lockstep:
-                    node.start()
                 self._simlog.wall0_ns = time.time_ns() - round(self.firmware.time_s * 1e9)
                 if rec is not None:
                     self._process_event(rec, self.firmware.time_s, "start", self.announcement)
+                # The recorder is not thread-safe: once the node's thread runs, only its tap
+                # writes, until node.stop() in _finish.
+                if not self.opts.lockstep:
+                    node.start()
                 log.info(
                     "%s (%s)", self.announcement, "lockstep" if self.opts.lockstep else "real time"
                 )
