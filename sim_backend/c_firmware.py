@@ -176,6 +176,7 @@ class CFirmware:
         self._latched: Truth | None = None
         self._truth: OrderedDict[int, Truth] = OrderedDict()
         self._events: deque[CardEvent] = deque(maxlen=_EVENT_HISTORY)
+        self._event_count = 0
         self._out: list[Frame] = []
         self._port_message = ""
         self._cleared_from: tuple[FaultCode, ...] = ()
@@ -270,6 +271,7 @@ class CFirmware:
 
     def _event(self, kind: str, message: str) -> None:
         self._events.append(CardEvent(self.time_s, kind, message))
+        self._event_count += 1
 
     @staticmethod
     def _axes(mask: int) -> str:
@@ -524,6 +526,11 @@ class CFirmware:
     def events(self) -> list[CardEvent]:
         """A copy of the event log, oldest first (at most the last 10 000)."""
         return list(self._events)
+
+    @property
+    def event_count(self) -> int:
+        """How many events the card has noted since it was built."""
+        return self._event_count
 
     @property
     def stats(self) -> FirmwareStats:

@@ -83,6 +83,12 @@ class Firmware(FaultTarget, Protocol):
         ...
 
     @property
+    def event_count(self) -> int:
+        """How many events the card has noted since it was built (a log that keeps
+        only the last ones still counts every one)."""
+        ...
+
+    @property
     def stats(self) -> FirmwareStats:
         """A snapshot of the frame counters."""
         ...

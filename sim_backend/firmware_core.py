@@ -196,6 +196,7 @@ class FirmwareCore:
 
         self._truth: OrderedDict[int, Truth] = OrderedDict()
         self._events: deque[CardEvent] = deque(maxlen=_EVENT_HISTORY)
+        self._event_count = 0
 
         self._frames_rx = 0
         self._malformed = 0
@@ -305,6 +306,12 @@ class FirmwareCore:
     def events(self) -> list[CardEvent]:
         """A copy of the event log, oldest first (at most the last 10 000)."""
         return list(self._events)
+
+    @property
+    def event_count(self) -> int:
+        """How many events the card has noted since it was built (also those that
+        :attr:`events` no longer holds)."""
+        return self._event_count
 
     @property
     def stats(self) -> FirmwareStats:
@@ -446,6 +453,7 @@ class FirmwareCore:
 
     def _event(self, kind: str, message: str) -> None:
         self._events.append(CardEvent(self.time_s, kind, message))
+        self._event_count += 1
 
     def _latch_fault(self, axis: int, fault: FaultCode, message: str, out: list[Frame]) -> None:
         previous = self._faults[axis]

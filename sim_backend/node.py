@@ -151,6 +151,18 @@ class FirmwareNode(abc.ABC):
         with self._lock:
             return self._fw.events
 
+    def events_since(self, count: int) -> tuple[int, list[CardEvent]]:
+        """The events the card noted after its first ``count``, oldest first, and how
+        many it has noted now (thread-safe): ``count, new = node.events_since(count)``
+        takes each event once. The log is copied only when there is something new."""
+        with self._lock:
+            total = self._fw.event_count
+            if total <= count:
+                return total, []
+            events = self._fw.events
+        new = min(total - count, len(events))
+        return total, events[len(events) - new :]
+
     @property
     def stats(self) -> FirmwareStats:
         """The firmware's counters (thread-safe snapshot)."""

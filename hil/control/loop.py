@@ -99,6 +99,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             SYNC: no sleeping, time is ``k * period_s``.
         frames: collector whose tap the card was opened with (for ``/can/*``).
         truth: ``seq -> dict | None`` ground truth of a simulated card.
+        sim_events: ``() -> [(t_s, kind, message)]``, a simulated card's events since the
+            last call: to ``/sim/events`` as the card makes them, at the log time of the
+            cycle that saw them (``t``: the card's clock).
         on_status: called every ``status_every`` cycles (live display).
         estimator: state estimator (default: the rig's ``[estimator]`` table, whose
             default is the backward difference, first-sample).
@@ -122,6 +125,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         lockstep: bool = False,
         frames: FrameCollector | None = None,
         truth: Callable[[int], dict[str, Any] | None] | None = None,
+        sim_events: Callable[[], list[tuple[float, str, str]]] | None = None,
         on_status: Callable[[LoopStatus], None] | None = None,
         status_every: int = 20,
         estimator: StateEstimator | None = None,
@@ -140,6 +144,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         self.lockstep = lockstep
         self.frames = frames
         self.truth = truth
+        self.sim_events = sim_events
         self.on_status = on_status
         self.status_every = max(1, status_every)
         self.period_s = rig.period_s
@@ -252,9 +257,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             self._check_caught()  # --start catch: the end of the duration, never raised
         except BaseException as err:  # every way out goes through the shutdown below
             failure = self._on_stop(err)
-        k = self.summary.cycles
-        t_s = k * self.period_s
-        not_off = self._shutdown(k, t_s)
+        not_off = self._shutdown()
         self._finish_summary()
         if not_off is not None:
             raise not_off from failure
@@ -265,9 +268,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     def _on_stop(self, err: BaseException) -> BaseException:
         """Log what stopped the run (and brake first where the kind asks for it);
         returns the exception to raise once the drive is off."""
-        self.flush_frames(self.summary.cycles)  # the frames of the cycle cut short
-        k = self.summary.cycles
+        k = min(self.summary.cycles, self._card_k())  # the cycle cut short, if one was
         t_s = k * self.period_s
+        self.flush_frames(k)  # its frames
         if isinstance(err, SafetyStop):
             self._trip(k, t_s, err.kind, err.message)
             if err.kind in CONTROLLED_STOP_KINDS and self._drive_on:
@@ -298,18 +301,23 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     def flush_frames(self, k: int | None = None) -> None:
         """Write the raw frames collected since the last cycle (the controlled stop, the
         disable, the EStop, a card's close and their replies) to ``/can/rx`` and
-        ``/can/tx``, as cycle ``k`` (default: the first cycle number no Sync used yet, so
-        the frames of the end come after every cycle's)."""
-        if self.frames is None:
-            return
-        rx, tx = self.frames.take()
-        if self.recorder is None or not (rx or tx):
-            return
+        ``/can/tx``, and the simulated card's events, as cycle ``k`` (default: that of the
+        last Sync, in which a lockstep card, whose clock moves only on Sync, saw them)."""
         if k is None:
-            k = self._next_k
+            k = self._card_k()
         log_ns = self._log_time_ns(k, self.clock())
-        self.recorder.write("/can/rx", log_ns, {"k": k, "frames": rx})
-        self.recorder.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        rx, tx = self.frames.take() if self.frames is not None else ([], [])
+        if self.recorder is not None and (rx or tx):
+            self.recorder.write("/can/rx", log_ns, {"k": k, "frames": rx})
+            self.recorder.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        self._log_sim_events(log_ns)
+
+    def _log_sim_events(self, log_ns: int) -> None:
+        """The simulated card's new events to ``/sim/events``, at ``log_ns``."""
+        if self.sim_events is None or self.recorder is None:
+            return
+        for t_s, kind, message in self.sim_events():
+            self.recorder.write("/sim/events", log_ns, {"t": t_s, "kind": kind, "message": message})
 
     def _check_bus_errors(self, k: int, t_s: float) -> None:
         """Count the transport's error frames; an event when there are new ones (rate-limited)."""
@@ -540,6 +548,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             if rec is not None:
                 rec.write("/can/rx", log_ns, {"k": k, "frames": rx})
                 rec.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        self._log_sim_events(log_ns)
         for ev in card.take_fault_events():
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
         if self.lockstep:

@@ -54,12 +54,23 @@ class ShutdownMixin:
     def flush_frames(self, k: int | None = None) -> None:
         raise NotImplementedError
 
-    def _shutdown(self, k: int, t_s: float) -> DisableFailed | None:
+    def _card_k(self) -> int:
+        """The cycle of the last Sync sent: what the card's clock reads in lockstep."""
+        return max(self._next_k - 1, 0)
+
+    def _now(self) -> tuple[int, float]:
+        """The cycle and time (s) an event of the shutdown is stamped with: the card's
+        cycle, which a retry's Sync moves on (in real time ``_event`` reads the clock)."""
+        k = self._card_k()
+        return k, k * self.period_s
+
+    def _shutdown(self) -> DisableFailed | None:
         """Disable the drive if an enable was sent (or the card reported a drive enabled
         that the host never enabled: ``drive_unexpected``): one disable (Ack within a
         period); if it is lost or refused, EStops a period apart until the card's watchdog
-        must have fired. Logs the frames of it all; returns the error to raise if the
-        disable failed."""
+        must have fired. Logs the frames of it all, each at the cycle in which the card
+        saw it (a retry's frames go out before its Sync); returns the error to raise if
+        the disable failed."""
         try:
             if not self._enable_sent and not self.safety.drive_unexpected:
                 self.summary.drive_at_end = "not_enabled"
@@ -70,22 +81,23 @@ class ShutdownMixin:
                 first = err
             else:
                 self.summary.drive_at_end = "disabled"
-                self._end_event(k, t_s, "disabled", "drive disabled")
+                self._end_event("disabled", "drive disabled")
                 return None
-            self._event(k, t_s, "disable_failed", f"{first}: sending EStop")
+            self._event(*self._now(), "disable_failed", f"{first}: sending EStop")
             self.card.take_late_acks()  # only Acks from now on can be the disable's
-            return self._estop(k, t_s, first)
+            return self._estop(first)
         finally:
             self.flush_frames()
 
-    def _end_event(self, k: int, t_s: float, kind: str, message: str) -> None:
+    def _end_event(self, kind: str, message: str) -> None:
         """The event that says how the drive was left, last: after the FaultEvents that
         came meanwhile (an EStop's, a fault latched during the shutdown)."""
+        k, t_s = self._now()
         for ev in self.card.take_fault_events():
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
         self._event(k, t_s, kind, message)
 
-    def _estop(self, k: int, t_s: float, first: HilError) -> DisableFailed | None:
+    def _estop(self, first: HilError) -> DisableFailed | None:
         """The escalation of a failed disable: EStop, retried a period apart."""
         period = self.period_s
         watchdog_s = self.rig.safety.watchdog_ms / 1000.0
@@ -96,15 +108,15 @@ class ShutdownMixin:
                 self.card.estop(ESTOP_REASON_DISABLE_FAILED, timeout_s=period)
             except HilError as err:
                 last = err
-                if self._disable_acked_late(k, t_s):
+                if self._disable_acked_late():
                     return None
                 self._let_a_period_pass()
                 continue
-            if self._disable_acked_late(k, t_s):
+            if self._disable_acked_late():
                 return None
             self.summary.drive_at_end = "estop"
             again = f" (try {attempt})" if attempt > 1 else ""
-            self._end_event(k, t_s, "estop", f"EStop acknowledged{again}: drive off, ESTOP latched")
+            self._end_event("estop", f"EStop acknowledged{again}: drive off, ESTOP latched")
             return DisableFailed(
                 f"the drive's disable was not acknowledged ({first}); the EStop that "
                 f"followed was{again}: drive off, ESTOP latched",
@@ -113,8 +125,6 @@ class ShutdownMixin:
         self.summary.drive_at_end = "unconfirmed"
         watchdog = f"only the card's watchdog ({self.rig.safety.watchdog_ms} ms) stops it"
         self._end_event(
-            k,
-            t_s,
             "estop_failed",
             f"EStop not acknowledged after {attempts} tries one period apart ({last}): "
             f"the drive may still be enabled; {watchdog}",
@@ -125,7 +135,7 @@ class ShutdownMixin:
             estop_acked=False,
         )
 
-    def _disable_acked_late(self, k: int, t_s: float) -> bool:
+    def _disable_acked_late(self) -> bool:
         """Whether the disable's Ack came after all, late (a host or link stall longer
         than a period): then the drive is off by the disable itself, the run ends as a
         normal one, and the lateness is logged."""
@@ -134,18 +144,18 @@ class ShutdownMixin:
             ok = ack.result is AckResult.OK and ack.detail == AXIS_MASK_ALL
             if ack.function == MessageId.AXIS_ENABLE and ok:
                 self.summary.drive_at_end = "disabled"
-                self._end_event(
-                    k, t_s, "disabled", "drive disabled (its Ack came late, after the EStop)"
-                )
+                self._end_event("disabled", "drive disabled (its Ack came late, after the EStop)")
                 return True
         return False
 
     def _let_a_period_pass(self) -> None:
         """Between two shutdown retries. In real time the Ack wait was the period; in
         lockstep the card's clock only moves on Sync, so one Sync lets its period pass
-        (and its watchdog run, as a real card's would while the host retries)."""
+        (and its watchdog run, as a real card's would while the host retries); the
+        frames of the period that ends go to the log first, as its cycle's."""
         if not self.lockstep:
             return
+        self.flush_frames()
         try:
             self.card.sync(self._next_k)
         except HilError as err:

@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import uuid
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final
 
 import can
@@ -72,6 +72,22 @@ class Backend:
     description: str
     sim: Any | None = None  # sim_backend.can_node.SimCanNode
     sim_events: list[tuple[float, str, str]] | None = None  # filled by close()
+    #: the simulated card's node, kept after close() for :meth:`take_sim_events`
+    _node: Any | None = field(default=None, init=False, repr=False)
+    _events_taken: int = field(default=0, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._node = self.sim
+
+    def take_sim_events(self) -> list[tuple[float, str, str]]:
+        """The simulated card's events not taken yet, oldest first, as ``(t_s, kind,
+        message)`` (``t_s`` on the card's clock, s); ``[]`` for hardware. Works after
+        :meth:`close` too (the events of the close itself)."""
+        node = self._node
+        if node is None:
+            return []
+        self._events_taken, new = node.events_since(self._events_taken)
+        return [(e.t_s, e.kind, e.message) for e in new]
 
     def truth(self, k: int) -> dict[str, Any] | None:
         """Ground truth the simulated card latched at cycle ``k`` (None for hardware)."""

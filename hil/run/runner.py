@@ -184,8 +184,11 @@ def run_once(
     ``recorder``: records the run instead of an MCAP log at ``opts.log_path`` (then
     unused, and ``sinks`` too); entered and left by the run (``hil sweep`` without
     ``--keep-mcap``: only what the run's metrics need, no file). A recorder whose
-    ``topics`` (a set) lacks ``/can/rx`` or ``/sim/truth`` gets no raw frames or no
-    simulated truth.
+    ``topics`` (a set) lacks ``/can/rx``, ``/sim/truth`` or ``/sim/events`` gets no raw
+    frames, simulated truth or simulated card's events.
+
+    The simulated card's events go to ``/sim/events`` as the card makes them (the loop
+    looks at the end of every cycle), at the log time of the cycle that saw them.
 
     ``rig``: the rig ``opts.rig`` names, already loaded (``hil sweep``: parsed from the
     run's document, :func:`hil.rig.config.parse_rig`, without a file).
@@ -258,6 +261,11 @@ def run_once(
                 if backend.sim is not None and (topics is None or "/sim/truth" in topics)
                 else None
             ),
+            sim_events=(
+                backend.take_sim_events
+                if backend.sim is not None and (topics is None or "/sim/events" in topics)
+                else None
+            ),
             on_status=on_status,
             backend=opts.backend,
             start=start,
@@ -293,21 +301,11 @@ def run_once(
                 backend.close()
             except HilError as err:
                 log.warning("closing the backend: %s", err)
-            loop.flush_frames()  # what closing the card sent (its disable)
-            _log_sim_events(recorder, backend, 0 if opts.lockstep else loop.wall0_ns)
+            loop.flush_frames()  # what closing the card sent (its disable), and the card's events
     if isinstance(result.error, NoCard):
         # Not a run: one line says so, no summary of zeros.
         raise result.error
     return result
-
-
-def _log_sim_events(recorder: RunRecorder, backend: Backend, wall0_ns: int) -> None:
-    """Copy the simulated card's own events (watchdog, limits, e-stop) to ``/sim/events``."""
-    if backend.sim_events is None:
-        return
-    for t_s, kind, message in backend.sim_events:
-        log_ns = wall0_ns + round(t_s * 1e9)
-        recorder.write("/sim/events", log_ns, {"t": t_s, "kind": kind, "message": message})
 
 
 def build_for_run(

@@ -127,6 +127,10 @@ class HeldFirmware:
         return self._fw.events
 
     @property
+    def event_count(self) -> int:
+        return self._fw.event_count
+
+    @property
     def stats(self) -> FirmwareStats:
         return self._fw.stats
 

@@ -55,18 +55,28 @@ try {
 } finally {
   await handle.close();
 }
-if (mode !== "indexed") {
+// The stream pass reads the records in file order; it also counts the messages whose log
+// time is below one before them in the file (what an MCAP doctor reports as
+// NON_MONOTONIC_LOG_TIME). A finished log gets it too with --order.
+let backwards = null;
+if (mode !== "indexed" || process.argv[3] === "--order") {
   const stream = new McapStreamReader({ decompressHandlers, validateCrcs: true });
   stream.append(await readFile(path));
   const channels = new Map();
   const schemas = new Map();
+  let latest = -1n;
+  backwards = [];
   for (let record; (record = stream.nextRecord()); ) {
     if (record.type === "Schema") schemas.set(record.id, record);
     else if (record.type === "Channel") channels.set(record.id, record);
     else if (record.type === "Message") {
       const channel = channels.get(record.channelId);
-      add(channel, schemas.get(channel.schemaId), record);
+      if (mode !== "indexed") add(channel, schemas.get(channel.schemaId), record);
+      if (record.logTime < latest) backwards.push([channel.topic, record.logTime.toString()]);
+      else latest = record.logTime;
     }
   }
 }
-process.stdout.write(JSON.stringify({ mode, compressions: [...compressions], topics }));
+process.stdout.write(
+  JSON.stringify({ mode, compressions: [...compressions], topics, backwards }),
+);

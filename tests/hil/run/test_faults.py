@@ -96,7 +96,7 @@ class Run:
         end = self.result.summary.cycles
         out: list[list[Message]] = []
         for topic in ("/can/tx", "/can/rx"):
-            msgs = [m for m in self.log.topic(topic) if m["k"] >= end]
+            msgs = self.log.topic(topic)[end:]  # after every cycle's own message
             out.append(
                 [
                     decode(f["id"], bytes.fromhex(f["data"]))[1]
@@ -671,16 +671,14 @@ def test_every_fault_ends_with_the_drive_disabled_logged(
     # the host's disable (and its EStops) are in /can/tx after the last cycle
     tx = [
         decode(f["id"], bytes.fromhex(f["data"]))[1]
-        for m in out.log.topic("/can/tx")
-        if m["k"] >= out.cycles
+        for m in out.log.topic("/can/tx")[out.cycles :]
         for f in m["frames"]
     ]
     assert AxisEnable(0xF, 0) in tx, tx
     if kinds[-1] == "disabled":  # an acknowledged disable: its Ack is in /can/rx
         rx = [
             decode(f["id"], bytes.fromhex(f["data"]))[1]
-            for m in out.log.topic("/can/rx")
-            if m["k"] >= out.cycles
+            for m in out.log.topic("/can/rx")[out.cycles :]
             for f in m["frames"]
             if f["id"] != ERROR_FRAME_ID
         ]

@@ -72,11 +72,13 @@ def test_same_seed_gives_identical_commands(tmp_path: Path) -> None:
     assert len(ca) == 600 and ca == cb
 
 
-def _frames(log: Any, topic: str, k_min: int = 0) -> list[Message]:
+def _frames(log: Any, topic: str, after_cycles: int = 0) -> list[Message]:
+    """The frames of ``topic``, decoded; with ``after_cycles`` = the run's cycles, those
+    logged after every cycle's own message (one a cycle): the shutdown's, stamped at the
+    cycle in which the card saw them (the last Sync's), and a cycle cut short."""
     return [
         decode(f["id"], bytes.fromhex(f["data"]))[1]
-        for m in log.topic(topic)
-        if m["k"] >= k_min
+        for m in log.topic(topic)[after_cycles:]
         for f in m["frames"]
     ]
 
@@ -103,7 +105,10 @@ def test_the_disable_at_the_end_is_in_the_log(tmp_path: Path) -> None:
     assert rx[0] == Ack(int(MessageId.AXIS_ENABLE), AckResult.OK, 0xF)
     # the same message shape as every cycle's, after every cycle's
     last_tx = log.topic("/can/tx")[-1]
-    assert set(last_tx) == set(log.topic("/can/tx")[0]) and last_tx["k"] >= end
+    assert set(last_tx) == set(log.topic("/can/tx")[0])
+    # at the cycle in which the card saw it: the last Sync's (a lockstep card's clock
+    # moves only on Sync), after that cycle's own frames
+    assert last_tx["k"] == end - 1 and last_tx["log_time_ns"] == round((end - 1) * 0.005e9)
     assert log.topic("/events")[-1]["kind"] == "disabled"
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import math
 import statistics
 import subprocess
 import sys
@@ -14,13 +15,14 @@ from pathlib import Path
 import can
 import pytest
 
-from firmware_protocol import Sync, encode
+from firmware_protocol import EStop, Sync, encode
 from hil.run.runner import RunOptions, run_once
 from hil.runlog.export import LOCKSTEP_FRAME_STEP_S, can_messages, export_run, is_lockstep
 from hil.runlog.mcap_read import read_run
 from hil.runlog.recording import McapRecorder
 
 SYNC_ID, _ = encode(Sync(seq=0), node_id=1)
+ESTOP_ID, _ = encode(EStop(reason=1), node_id=1)
 PERIOD_S = 0.005
 
 
@@ -48,8 +50,9 @@ def test_lockstep_export_spans_the_run_with_a_sync_every_period(
     assert is_lockstep(runlog)
     got = _read(export_run(runlog, fmt, tmp_path / f"ls.{fmt}").path)
     span = got[-1].timestamp - got[0].timestamp
-    # The last frames are the shutdown at log time 10 s, a few steps into that cycle.
-    assert 10.0 <= span < 10.0 + PERIOD_S
+    # The last frames are the shutdown's: in the last cycle (9.995 s), in which the card
+    # saw them (its clock moves only on Sync), after that cycle's own frames.
+    assert 10.0 - PERIOD_S < span < 10.0
     syncs = [m.timestamp for m in got if m.arbitration_id == SYNC_ID and not m.is_rx]
     assert len(syncs) >= 1999
     intervals = [b - a for a, b in itertools.pairwise(syncs)]
@@ -125,3 +128,37 @@ def test_can_player_replays_a_lockstep_export_at_real_speed(tmp_path: Path) -> N
     # Coarse: the 1 s of frames take ~1 s (1.15 s measured with the interpreter start);
     # the old wall-clock stamps of a lockstep run replayed in ~0.07 s.
     assert 0.8 < wall_s < 3.0
+
+
+def test_the_shutdown_is_exported_at_the_cycles_in_which_the_card_saw_it(tmp_path: Path) -> None:
+    # Issue #22: the card stops transmitting at 5 s; the host's disable goes unanswered
+    # and it sends 12 EStops one period apart, a Sync between two (in lockstep one Sync
+    # is one period of the card's clock). Read back by python-can's own ASCReader.
+    path = tmp_path / "mute.mcap"
+    res = run_once(
+        RunOptions(
+            backend="vcan", lockstep=True, duration_s=10.0, log_path=path, faults=("mute:t=5",)
+        )
+    )
+    assert res.summary.drive_at_end == "unconfirmed"
+    runlog = read_run(path)
+    asc = export_run(runlog, "asc", tmp_path / "mute.asc").path
+    with can.ASCReader(asc) as reader:
+        got = list(reader)
+    estops = [m.timestamp for m in got if m.arbitration_id == ESTOP_ID and not m.is_rx]
+    assert len(estops) == 12
+    # a period apart, give or take their rank in their cycles (the first follows the
+    # disable too); they were 10 us apart, all 12 in one cycle, before issue #22
+    assert [b - a for a, b in itertools.pairwise(estops)] == pytest.approx(
+        [PERIOD_S] * 11, abs=LOCKSTEP_FRAME_STEP_S + 1e-9
+    )
+    # each EStop in the cycle of the Sync before it, stamped where the card noted it
+    syncs = [m.timestamp for m in got if m.arbitration_id == SYNC_ID and not m.is_rx]
+    for t in estops:
+        sync_t = max(s for s in syncs if s <= t)
+        assert 0 < t - sync_t < PERIOD_S
+    card = sorted({e["t"] for e in runlog.topic("/sim/events") if e["kind"] == "estop"})
+    assert len(card) == 12
+    assert [math.floor(t / PERIOD_S + 1e-6) for t in estops] == [round(t / PERIOD_S) for t in card]
+    stamps = [m.timestamp for m in got]
+    assert stamps == sorted(stamps)

@@ -44,10 +44,13 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _read_js(path: Path) -> dict[str, Any]:
+def _read_js(path: Path, *flags: str) -> dict[str, Any]:
+    """What Foxglove's readers found in ``path``; ``--order``: a finished log's records are
+    streamed too, for ``backwards`` (messages whose log time is below one before them in
+    the file: an MCAP doctor's NON_MONOTONIC_LOG_TIME)."""
     assert NODE is not None
     proc = subprocess.run(
-        [NODE, str(JS / "read_mcap.mjs"), str(path)],
+        [NODE, str(JS / "read_mcap.mjs"), str(path), *flags],
         cwd=JS,
         capture_output=True,
         text=True,
@@ -107,9 +110,10 @@ def test_a_finished_log_opens_indexed_with_zstd_chunks(
     tmp_path: Path, name: str, args: tuple[str, ...]
 ) -> None:
     log = _run(tmp_path, name, *args)
-    js = _read_js(log)
+    js = _read_js(log, "--order")
     assert js["mode"] == "indexed"
     assert js["compressions"] == ["zstd"]
+    assert js["backwards"] == []  # in log-time order, the card's events and the shutdown's
     _assert_same(js, _read_python(log))
     assert js["topics"]["/feedback"]["count"] >= 200  # at least 1 s of cycles either way
 
@@ -157,3 +161,50 @@ def test_a_killed_run_opens_by_streaming_with_what_hil_recovers(tmp_path: Path) 
         messages = recovered.topic(topic)
         assert js["topics"][topic]["count"] == len(messages) > 0, topic
         assert js["topics"][topic]["last"]["k"] == messages[-1]["k"], topic
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL is POSIX")
+def test_a_killed_lockstep_run_has_the_cards_events_up_to_the_kill_in_order(
+    tmp_path: Path,
+) -> None:
+    # Issue #22: /sim/events was written after the run, so a killed log had none. Two card
+    # events mid-run (a glitch at 1 s, a burst of lost frames at 2 s) that stop nothing.
+    log = tmp_path / "killed-lockstep.mcap"
+    faults = ("--fault", "glitch:t=1,axis=1,counts=3", "--fault", "burst:t=2,n=2")
+    proc = subprocess.Popen(
+        [*HIL, "run", "--lockstep", "--no-live", "--duration", "3600", "--log", str(log), *faults],
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 120.0  # a hang guard only: no timing is asserted
+        # ~86 kB of log a simulated second: past 3 s of the run
+        while not (log.exists() and log.stat().st_size > 300_000):
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            assert time.monotonic() < deadline, "the run wrote no log"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+        if proc.stderr is not None:
+            proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL
+
+    js = _read_js(log)
+    assert js["mode"].startswith("stream")
+    assert js["backwards"] == []  # every message in log-time order, in file order
+    recovered = read_run(log)
+    assert recovered.truncated
+    events = recovered.topic("/sim/events")
+    assert js["topics"]["/sim/events"]["count"] == len(events)
+    assert [e["kind"] for e in events[:4]] == ["enable", *["fault_injected"] * 3]
+    assert [e["t"] for e in events[:4]] == [0.0, 1.0, 2.0, 2.0]
+    # each at the log time of the cycle that saw it: on the run's clock (k * T)
+    assert [e["log_time_ns"] for e in events[:4]] == [0, 10**9, 2 * 10**9, 2 * 10**9]
+    assert js["topics"]["/sim/events"]["last"]["message"] == events[-1]["message"]
+    # and the run went on after them (the kill came later)
+    assert recovered.topic("/feedback")[-1]["t"] > 2.0
