@@ -14,7 +14,9 @@ Protocol. foxglove-sdk >= 0.30 speaks the WebSocket subprotocol ``foxglove.sdk.v
 is the Foxglove WebSocket protocol of ``foxglove.websocket.v1`` under a new name: the
 server sends ``serverInfo`` and ``advertise`` (one channel per topic, with its
 ``jsonschema`` schema), a client ``subscribe``s to channels and receives binary
-message-data frames (opcode 1, subscription id, log time in ns, the JSON message).
+message-data frames (opcode 1, subscription id, log time in ns, the JSON message). A
+client that offers only ``foxglove.websocket.v1`` (Lichtblick before 1.22.1, an old
+Foxglove Studio) is answered HTTP 400 (docs/replay.md, "Watching a run live").
 
 Cost in the loop. While no client subscribes to a topic, a message of that topic costs one
 set-membership test (the subscriptions are tracked through foxglove-sdk's
@@ -46,6 +48,10 @@ with a warning in the log. (Handing the messages to the SDK from a thread of the
 instead of the loop's was tried, and was worse: the loop then waited for the GIL that
 thread held, and missed deadlines even under ``--rt``.)
 
+Late joiners. A client that connects mid-run gets the run's state so far on ``/run/state``
+(:mod:`hil.runlog.live_state`: the run's description, the card, the phase, the drive, the
+last trip and fault), sent whenever it changes and again whenever a client subscribes.
+
 Channels. The topics the run will write are advertised before the server starts, so a
 client sees them all as soon as it connects. A channel created while a client is
 connected races with that client's subscription in foxglove-sdk 0.30 ("attempted to
@@ -66,7 +72,8 @@ from types import TracebackType
 from typing import Any, Final, cast
 
 from hil.errors import BackendUnavailable, ConfigError
-from hil.runlog.topics import TOPICS, TopicSpec, spec_for
+from hil.runlog.live_state import STATE_SPEC, STATE_TOPIC, RunState
+from hil.runlog.topics import EVENT_TOPICS, TOPICS, TopicSpec, spec_for
 
 __all__ = [
     "DEFAULT_HOST",
@@ -146,6 +153,8 @@ class _Subscriptions:
 
     def __init__(self) -> None:
         self.channel_ids: set[int] = set()
+        #: what to call (on the SDK's thread) when a client subscribes to a channel id
+        self.on_subscribed: dict[int, Callable[[], None]] = {}
         self._count: dict[int, int] = {}
         self._lock = threading.Lock()
 
@@ -155,6 +164,9 @@ class _Subscriptions:
             self._count[channel.id] = n
             self.channel_ids.add(channel.id)
         log.info("live view: client %s subscribed to %s", client.id, channel.topic)
+        hook = self.on_subscribed.get(channel.id)
+        if hook is not None:
+            hook()
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
         with self._lock:
@@ -307,6 +319,12 @@ class LiveView:
         self._senders: dict[str, Callable[[bytes, int], None]] = {}
         for topic in topics:  # before the server: see "Channels" in the module docstring
             self._senders[topic] = self._open_channel(topic, spec_for(topic))
+        self._state = RunState()
+        self._latched: tuple[bytes, int] | None = None
+        self._send_state = self._open_channel(STATE_TOPIC, STATE_SPEC)
+        state_channel = self._channels[-1]
+        self._state_raw = state_channel.base.log
+        self._subscriptions.on_subscribed[state_channel.id()] = self._resend_state
         inner_host = "::1" if ":" in host else "127.0.0.1"
         try:
             self._server = foxglove.start_server(
@@ -398,7 +416,49 @@ class LiveView:
             except Exception as err:
                 self._fail(topic, err)
 
+        if topic in EVENT_TOPICS:
+
+            def send_event(data: bytes, log_time_ns: int) -> None:
+                send_now(data, log_time_ns)
+                if self._state.fold(topic, data):
+                    self._publish_state(log_time_ns)
+
+            return send_event
         return send_now
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record of the log (the recorder hands each one over): the run's
+        ``"run"`` record describes the run on ``/run/state``. Never raises."""
+        if name != "run":
+            return
+        try:
+            self._state.describe(data)
+        except ValueError as err:
+            log.debug("live view: run metadata not understood: %s", err)
+            return
+        self._publish_state(0)
+
+    def _publish_state(self, log_time_ns: int) -> None:
+        """The new snapshot of ``/run/state`` to its subscribers, kept for newcomers."""
+        self._latched = (self._state.encode(), log_time_ns)
+        self._send_state(*self._latched)
+
+    def _resend_state(self) -> None:
+        """A client subscribed to ``/run/state`` (on the SDK's thread): the snapshot again,
+        from a thread of its own, so that the SDK has the subscription when it comes."""
+        threading.Thread(target=self._send_latched, name="hil-live-state", daemon=True).start()
+
+    def _send_latched(self) -> None:
+        # No lock (the loop never waits for this thread): a snapshot that changed while
+        # this one went out is sent again, so the last one a newcomer gets is the latest.
+        sent = None
+        while self._latched is not None and self._latched is not sent and not self._failed:
+            sent = self._latched
+            try:
+                self._state_raw(*sent)
+            except Exception as err:
+                log.debug("live view: /run/state not sent: %s", err)
+                return
 
     def _release(self) -> None:
         """Hand the held messages to the SDK, in the order they were written."""

@@ -142,7 +142,8 @@ class MessageSink(Protocol):
     :meth:`channel` is called once per topic, before the topic's first message; the
     function it returns is then called with each message's JSON bytes (exactly what goes
     into the MCAP file) and its log time in ns, from the recorder's thread. That function
-    must return at once (never block the loop) and never raise.
+    must return at once (never block the loop) and never raise. A sink with a
+    ``metadata(name, data)`` method is handed each metadata record too (the same rules).
     """
 
     def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]: ...
@@ -465,6 +466,10 @@ class McapRecorder:
         except RuntimeError as err:
             raise self._write_error(err) from err
         self._flush()
+        for sink in self._sinks:  # those that take metadata too (LiveView.metadata)
+            take = getattr(sink, "metadata", None)
+            if callable(take):
+                take(name, dict(data))
 
     def run_config(self, config: Mapping[str, Any]) -> None:
         """Store the run configuration as metadata ``"run"``, each value JSON-encoded.

@@ -684,7 +684,8 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
             assert json.loads(await ws.recv())["op"] == "serverInfo"
             advertise = json.loads(await ws.recv())
             topics = {ch["id"]: ch["topic"] for ch in advertise["channels"]}
-            assert set(topics.values()) == set(RUN_TOPICS)
+            # and the view's own /run/state (hil.runlog.live_state)
+            assert set(topics.values()) == {*RUN_TOPICS, "/run/state"}
             subs = [{"id": cid, "channelId": cid} for cid in topics]
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
             try:
