@@ -207,10 +207,7 @@ class CardSession:
                     self.backend.close()
                 except HilError as err:
                     log.warning("closing the backend: %s", err)
-                if self._recorder is not None and self.backend.sim_events:
-                    for t_s, kind, message in self.backend.sim_events:
-                        payload = {"t": t_s, "kind": kind, "message": message}
-                        self._recorder.write("/sim/events", round(t_s * 1e9), payload)
+                self._log_sim_events()  # the close's
         finally:
             if self._recorder is not None:
                 self._recorder.close()
@@ -233,6 +230,16 @@ class CardSession:
         if self._recorder is not None:
             payload = {"t": t_s, "kind": kind, "message": message}
             self._recorder.write("/events", round(t_s * 1e9), payload)
+
+    def _log_sim_events(self) -> None:
+        """A simulated card's new events to ``/sim/events`` as they happen (each cycle),
+        at the session's time (``t``: the card's clock), so the log stays in log-time
+        order and a killed session's log has them."""
+        if self._recorder is None or self.backend is None:
+            return
+        for t_s, kind, message in self.backend.take_sim_events():
+            payload = {"t": t_s, "kind": kind, "message": message}
+            self._recorder.write("/sim/events", round(self.t_s * 1e9), payload)
 
     def record(self, topic: str, payload: dict[str, Any]) -> None:
         """Write ``payload`` on ``topic`` of the session's MCAP log at the session's time
@@ -316,6 +323,7 @@ class CardSession:
             card.command(k, setpoint, axis=0, mode=mode)
         if k % HEARTBEAT_EVERY == 0:
             card.heartbeat()
+        self._log_sim_events()
         self.k += 1
         return fb
 
