@@ -158,6 +158,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         self._stop_reason: str | None = None
         self.wall0_ns = time.time_ns()
         self._t0 = 0.0
+        #: real time: the log time of the cycle under way, which its events take too
+        self._cycle_ns: int | None = None
         self._late_us: list[float] = []
         self._sq_sum: list[float] = []
         self._compute_us: list[float] = []
@@ -187,7 +189,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         return self.wall0_ns + int((mono_s - self._t0) * 1e9)
 
     def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
-        if not self.lockstep and self._next_k:  # one clock in the log: the /feedback's
+        cycle_ns = None if self.lockstep else self._cycle_ns
+        if cycle_ns is not None:
+            # Inside a real-time cycle: the cycle's time, as its messages written after
+            # this one have it (the log stays in log-time order).
+            t_s = (cycle_ns - self.wall0_ns) / 1e9
+        elif not self.lockstep and self._next_k:  # one clock in the log: the /feedback's
             t_s = self.clock() - self._t0
         self.summary.events.append({"t": t_s, "kind": kind, "message": message})
         self._last_event = f"{kind}: {message}"
@@ -195,7 +202,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         if self.recorder is not None:
             self.recorder.write(
                 "/events",
-                self._log_time_ns(k, self._t0 + t_s),
+                self._log_time_ns(k, self._t0 + t_s) if cycle_ns is None else cycle_ns,
                 {"t": t_s, "kind": kind, "message": message},
             )
 
@@ -254,6 +261,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             self.start()
             self._t0 = self.clock()
             self._cycles(n_cycles)
+            self._cycle_ns = None
             self._check_caught()  # --start catch: the end of the duration, never raised
         except BaseException as err:  # every way out goes through the shutdown below
             failure = self._on_stop(err)
@@ -268,6 +276,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     def _on_stop(self, err: BaseException) -> BaseException:
         """Log what stopped the run (and brake first where the kind asks for it);
         returns the exception to raise once the drive is off."""
+        self._cycle_ns = None  # what follows is stamped by the clock (real time)
         k = min(self.summary.cycles, self._card_k())  # the cycle cut short, if one was
         t_s = k * self.period_s
         self.flush_frames(k)  # its frames
@@ -405,6 +414,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
+            self._cycle_ns = None  # (a stop before the Sync is the clock's)
             if self._stop_reason is not None:
                 raise Interrupted(f"stopped by {self._stop_reason}")
             if self._operator_stop is not None:
@@ -421,6 +431,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             sync(k)
             # _log_time_ns() written out for lockstep (the same expression).
             log_ns = round(k * period * 1e9) if lockstep else self._log_time_ns(k, wake)
+            self._cycle_ns = log_ns
             try:
                 fb = read_feedback(k, wait_s)
             except CardTimeout as err:

@@ -28,7 +28,7 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.runlog.mcap_read import read_run
-from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
+from tests.hil.rig_fixtures import LOOP_HEALTH_OFF, RELAXED_TIMING
 
 LOOP_HEALTH_OFF_ARGS = [arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)]
 
@@ -208,3 +208,16 @@ def test_a_killed_lockstep_run_has_the_cards_events_up_to_the_kill_in_order(
     assert js["topics"]["/sim/events"]["last"]["message"] == events[-1]["message"]
     # and the run went on after them (the kill came later)
     assert recovered.topic("/feedback")[-1]["t"] > 2.0
+
+
+def test_a_real_time_run_with_events_mid_cycle_is_in_log_time_order(tmp_path: Path) -> None:
+    # An event logged inside a real-time cycle (feedback_missed: after the feedback wait)
+    # took the clock's log time, later than the cycle's own messages written after it.
+    relaxed = [arg for a in (*RELAXED_TIMING, *LOOP_HEALTH_OFF) for arg in ("--set", a)]
+    log = _run(
+        tmp_path, "rt-drops.mcap", "--duration", "2", "--fault", "drop:p=0.02,t=0.2", *relaxed
+    )
+    js = _read_js(log, "--order")
+    assert js["backwards"] == []
+    events = read_run(log).topic("/events")
+    assert any(e["kind"] == "feedback_missed" for e in events), events
