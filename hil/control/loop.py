@@ -99,6 +99,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             SYNC: no sleeping, time is ``k * period_s``.
         frames: collector whose tap the card was opened with (for ``/can/*``).
         truth: ``seq -> dict | None`` ground truth of a simulated card.
+        sim_events: ``() -> [(t_s, kind, message)]``, a simulated card's events since the
+            last call: to ``/sim/events`` as the card makes them, at the log time of the
+            cycle that saw them (``t``: the card's clock).
         on_status: called every ``status_every`` cycles (live display).
         estimator: state estimator (default: the rig's ``[estimator]`` table, whose
             default is the backward difference, first-sample).
@@ -122,6 +125,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         lockstep: bool = False,
         frames: FrameCollector | None = None,
         truth: Callable[[int], dict[str, Any] | None] | None = None,
+        sim_events: Callable[[], list[tuple[float, str, str]]] | None = None,
         on_status: Callable[[LoopStatus], None] | None = None,
         status_every: int = 20,
         estimator: StateEstimator | None = None,
@@ -140,6 +144,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         self.lockstep = lockstep
         self.frames = frames
         self.truth = truth
+        self.sim_events = sim_events
         self.on_status = on_status
         self.status_every = max(1, status_every)
         self.period_s = rig.period_s
@@ -153,6 +158,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         self._stop_reason: str | None = None
         self.wall0_ns = time.time_ns()
         self._t0 = 0.0
+        #: real time: the log time of the cycle under way, which its events take too
+        self._cycle_ns: int | None = None
         self._late_us: list[float] = []
         self._sq_sum: list[float] = []
         self._compute_us: list[float] = []
@@ -182,7 +189,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         return self.wall0_ns + int((mono_s - self._t0) * 1e9)
 
     def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
-        if not self.lockstep and self._next_k:  # one clock in the log: the /feedback's
+        cycle_ns = None if self.lockstep else self._cycle_ns
+        if cycle_ns is not None:
+            # Inside a real-time cycle: the cycle's time, as its messages written after
+            # this one have it (the log stays in log-time order).
+            t_s = (cycle_ns - self.wall0_ns) / 1e9
+        elif not self.lockstep and self._next_k:  # one clock in the log: the /feedback's
             t_s = self.clock() - self._t0
         self.summary.events.append({"t": t_s, "kind": kind, "message": message})
         self._last_event = f"{kind}: {message}"
@@ -190,7 +202,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         if self.recorder is not None:
             self.recorder.write(
                 "/events",
-                self._log_time_ns(k, self._t0 + t_s),
+                self._log_time_ns(k, self._t0 + t_s) if cycle_ns is None else cycle_ns,
                 {"t": t_s, "kind": kind, "message": message},
             )
 
@@ -249,12 +261,11 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             self.start()
             self._t0 = self.clock()
             self._cycles(n_cycles)
+            self._cycle_ns = None
             self._check_caught()  # --start catch: the end of the duration, never raised
         except BaseException as err:  # every way out goes through the shutdown below
             failure = self._on_stop(err)
-        k = self.summary.cycles
-        t_s = k * self.period_s
-        not_off = self._shutdown(k, t_s)
+        not_off = self._shutdown()
         self._finish_summary()
         if not_off is not None:
             raise not_off from failure
@@ -265,9 +276,10 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     def _on_stop(self, err: BaseException) -> BaseException:
         """Log what stopped the run (and brake first where the kind asks for it);
         returns the exception to raise once the drive is off."""
-        self.flush_frames(self.summary.cycles)  # the frames of the cycle cut short
-        k = self.summary.cycles
+        self._cycle_ns = None  # what follows is stamped by the clock (real time)
+        k = min(self.summary.cycles, self._card_k())  # the cycle cut short, if one was
         t_s = k * self.period_s
+        self.flush_frames(k)  # its frames
         if isinstance(err, SafetyStop):
             self._trip(k, t_s, err.kind, err.message)
             if err.kind in CONTROLLED_STOP_KINDS and self._drive_on:
@@ -298,18 +310,23 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     def flush_frames(self, k: int | None = None) -> None:
         """Write the raw frames collected since the last cycle (the controlled stop, the
         disable, the EStop, a card's close and their replies) to ``/can/rx`` and
-        ``/can/tx``, as cycle ``k`` (default: the first cycle number no Sync used yet, so
-        the frames of the end come after every cycle's)."""
-        if self.frames is None:
-            return
-        rx, tx = self.frames.take()
-        if self.recorder is None or not (rx or tx):
-            return
+        ``/can/tx``, and the simulated card's events, as cycle ``k`` (default: that of the
+        last Sync, in which a lockstep card, whose clock moves only on Sync, saw them)."""
         if k is None:
-            k = self._next_k
+            k = self._card_k()
         log_ns = self._log_time_ns(k, self.clock())
-        self.recorder.write("/can/rx", log_ns, {"k": k, "frames": rx})
-        self.recorder.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        rx, tx = self.frames.take() if self.frames is not None else ([], [])
+        if self.recorder is not None and (rx or tx):
+            self.recorder.write("/can/rx", log_ns, {"k": k, "frames": rx})
+            self.recorder.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        self._log_sim_events(log_ns)
+
+    def _log_sim_events(self, log_ns: int) -> None:
+        """The simulated card's new events to ``/sim/events``, at ``log_ns``."""
+        if self.sim_events is None or self.recorder is None:
+            return
+        for t_s, kind, message in self.sim_events():
+            self.recorder.write("/sim/events", log_ns, {"t": t_s, "kind": kind, "message": message})
 
     def _check_bus_errors(self, k: int, t_s: float) -> None:
         """Count the transport's error frames; an event when there are new ones (rate-limited)."""
@@ -397,6 +414,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
+            self._cycle_ns = None  # (a stop before the Sync is the clock's)
             if self._stop_reason is not None:
                 raise Interrupted(f"stopped by {self._stop_reason}")
             if self._operator_stop is not None:
@@ -413,6 +431,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             sync(k)
             # _log_time_ns() written out for lockstep (the same expression).
             log_ns = round(k * period * 1e9) if lockstep else self._log_time_ns(k, wake)
+            self._cycle_ns = log_ns
             try:
                 fb = read_feedback(k, wait_s)
             except CardTimeout as err:
@@ -540,6 +559,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             if rec is not None:
                 rec.write("/can/rx", log_ns, {"k": k, "frames": rx})
                 rec.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        self._log_sim_events(log_ns)
         for ev in card.take_fault_events():
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
         if self.lockstep:

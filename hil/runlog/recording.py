@@ -41,17 +41,11 @@ message the recorder writes, already encoded, so a second consumer costs no seco
 JSON encode. The 3D scene (:mod:`hil.runlog.scene`) draws from what the recorder is given
 (:meth:`McapRecorder.observe`), in foxglove-sdk's own protobuf (``typed_channel``).
 
-Cost. In the 200 Hz loop each write is one JSON encode (orjson; the stdlib's encoder only
-for what orjson refuses, with the same values) plus one call into foxglove-sdk that
-appends the record to the chunk in memory (~1.2 µs, the chunk's compression included;
-mcap-python's ``Writer`` took ~3.5 without compression); a flush compresses
-the chunk (zstd level 1: ~0.25 ms for the ~95 kB of a real-time run's 0.25 s, in the
-loop's thread, after the cycle's command is out) and writes it. ``/can/rx`` and
-``/can/tx`` hold *one message per cycle* with that cycle's frames, not one message per
-frame: a cycle carries ~10 frames (SYNC, per-axis feedback, time, commands) and each MCAP
-message costs a fixed ~1 µs of Python, a record header and a 16-byte index entry outside
-the compressed chunk, so per-frame messages would cost several times the recorder's share
-of the cycle and of the file.
+Cost. Each write is one JSON encode (orjson) plus one call into foxglove-sdk that appends
+the record to the chunk in memory; a flush compresses the chunk (zstd level 1) in the
+loop's thread, after the cycle's command is out (figures: docs/benchmark.md). ``/can/rx``
+and ``/can/tx`` hold *one message per cycle* with that cycle's frames (~10), not one per
+frame: each MCAP message costs a fixed ~1 µs, a record header and an index entry.
 
 Not thread-safe: call a recorder from one thread (the loop's).
 """
@@ -143,7 +137,8 @@ class MessageSink(Protocol):
     :meth:`channel` is called once per topic, before the topic's first message; the
     function it returns is then called with each message's JSON bytes (exactly what goes
     into the MCAP file) and its log time in ns, from the recorder's thread. That function
-    must return at once (never block the loop) and never raise.
+    must return at once (never block the loop) and never raise. A sink with a
+    ``metadata(name, data)`` method is handed each metadata record too (the same rules).
     """
 
     def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]: ...
@@ -478,6 +473,10 @@ class McapRecorder:
         except RuntimeError as err:
             raise self._write_error(err) from err
         self._flush()
+        for sink in self._sinks:  # those that take metadata too (LiveView.metadata)
+            take = getattr(sink, "metadata", None)
+            if callable(take):
+                take(name, dict(data))
 
     def run_config(self, config: Mapping[str, Any]) -> None:
         """Store the run configuration as metadata ``"run"``, each value JSON-encoded.

@@ -9,7 +9,8 @@
 // record's FileDescriptorSet, the schema's name looked up in it, and
 // google.protobuf.Timestamp/Duration given as {sec, nsec}, as Foxglove's
 // parseProtobufSchema does. Any other encoding, or a schema that does not parse, fails.
-// Usage: node read_mcap.mjs FILE [TOPIC...]: every message of each TOPIC is printed too.
+// Usage: node read_mcap.mjs FILE [--order] [TOPIC...]: every message of each TOPIC is printed
+// too; --order streams a finished log as well, for "backwards" (below).
 import { open, readFile } from "node:fs/promises";
 import { McapIndexedReader, McapStreamReader } from "@mcap/core";
 import { FileHandleReadable } from "@mcap/nodejs";
@@ -18,7 +19,9 @@ import protobufjs from "protobufjs";
 import descriptor from "protobufjs/ext/descriptor/index.js";
 
 const path = process.argv[2];
-const everyMessage = new Set(process.argv.slice(3));
+const args = process.argv.slice(3);
+const order = args.includes("--order");
+const everyMessage = new Set(args.filter((arg) => arg !== "--order"));
 const decompressHandlers = await loadDecompressHandlers();
 const decoder = new TextDecoder();
 const topics = {};
@@ -100,18 +103,28 @@ try {
 } finally {
   await handle.close();
 }
-if (mode !== "indexed") {
+// The stream pass reads the records in file order; it also counts the messages whose log
+// time is below one before them in the file (what an MCAP doctor reports as
+// NON_MONOTONIC_LOG_TIME). A finished log gets it too with --order.
+let backwards = null;
+if (mode !== "indexed" || order) {
   const stream = new McapStreamReader({ decompressHandlers, validateCrcs: true });
   stream.append(await readFile(path));
   const channels = new Map();
   const schemas = new Map();
+  let latest = -1n;
+  backwards = [];
   for (let record; (record = stream.nextRecord()); ) {
     if (record.type === "Schema") schemas.set(record.id, record);
     else if (record.type === "Channel") channels.set(record.id, record);
     else if (record.type === "Message") {
       const channel = channels.get(record.channelId);
-      add(channel, schemas.get(channel.schemaId), record);
+      if (mode !== "indexed") add(channel, schemas.get(channel.schemaId), record);
+      if (record.logTime < latest) backwards.push([channel.topic, record.logTime.toString()]);
+      else latest = record.logTime;
     }
   }
 }
-process.stdout.write(JSON.stringify({ mode, compressions: [...compressions], topics, all }));
+process.stdout.write(
+  JSON.stringify({ mode, compressions: [...compressions], topics, all, backwards }),
+);

@@ -713,7 +713,8 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
             assert json.loads(await ws.recv())["op"] == "serverInfo"
             advertise = json.loads(await ws.recv())
             topics = {ch["id"]: ch["topic"] for ch in advertise["channels"]}
-            assert set(topics.values()) == set(RUN_TOPICS)
+            # and the view's own /run/state (hil.runlog.live_state)
+            assert set(topics.values()) == {*RUN_TOPICS, "/run/state"}
             scene = [ch for ch in advertise["channels"] if ch["topic"] == "/rig/scene"]
             assert [(c["encoding"], c["schemaName"], c.get("schemaEncoding")) for c in scene] == [
                 ("protobuf", "foxglove.SceneUpdate", "protobuf")
