@@ -50,6 +50,7 @@ from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
 from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
 from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
 from hil.control.frames import FrameCollector as FrameCollector
+from hil.control.frames import shaped_writer, to_ns_us
 from hil.control.loop_health import HealthMixin
 from hil.control.phases import LoopStatus, PhasesMixin
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
@@ -82,7 +83,14 @@ BUS_ERROR_EVENT_CYCLES = 200
 
 
 class Recorder(Protocol):
-    """What the loop needs from a run log (see :mod:`hil.runlog.recording`)."""
+    """What the loop needs from a run log (see :mod:`hil.runlog.recording`).
+
+    The loop's payloads are built in the shape the log stores (the frames' and
+    ``/timing``'s clock readings to the nanosecond; only ``/controller``'s internals are
+    in the controller's shape). A recorder with a ``write_shaped`` method of the same
+    signature (:class:`~hil.runlog.recording.McapRecorder`) is given them through it,
+    so that it does not shape them again; any other through ``write``.
+    """
 
     def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
 
@@ -308,8 +316,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         if k is None:
             k = self._next_k
         log_ns = self._log_time_ns(k, self.clock())
-        self.recorder.write("/can/rx", log_ns, {"k": k, "frames": rx})
-        self.recorder.write("/can/tx", log_ns, {"k": k, "frames": tx})
+        put = shaped_writer(self.recorder)
+        put("/can/rx", log_ns, {"k": k, "frames": rx})
+        put("/can/tx", log_ns, {"k": k, "frames": tx})
 
     def _check_bus_errors(self, k: int, t_s: float) -> None:
         """Count the transport's error frames; an event when there are new ones (rate-limited)."""
@@ -363,6 +372,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     def _cycles(self, n_cycles: int) -> int:
         card = self.card
         rec = self.recorder
+        put = None if rec is None else shaped_writer(rec)
         period = self.period_s
         wait_s = FEEDBACK_WAIT_FRACTION * period
         max_missed = self.rig.safety.feedback_timeout_periods
@@ -460,20 +470,19 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                     if internals.get("eta_capped") is True:
                         summary.eta_capped_cycles += 1
             finally:
-                if rec is not None:
-                    rec.write(
-                        "/feedback",
-                        log_ns,
-                        {
-                            "k": k,
-                            "t": t_s,
-                            "seq": fb.seq,
-                            "card_time_s": fb.card_time_s,
-                            "counts": list(fb.counts),
-                            "y": list(y),
-                        },
-                    )
-                    if out is not None:
+                if rec is not None and put is not None:
+                    fb_msg = {
+                        "k": k,
+                        "t": t_s,
+                        "seq": fb.seq,
+                        "card_time_s": fb.card_time_s,
+                        "counts": list(fb.counts),
+                        "y": list(y),
+                    }
+                    if fb.card_time_s is None:  # not reported: absent, as the log has it
+                        del fb_msg["card_time_s"]
+                    put("/feedback", log_ns, fb_msg)
+                    if out is not None:  # the internals in their shape: write() shapes
                         rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
             # The host's own work: an in-process simulated card handles the Command
             # inside command(); that is the card's time, not the host's.
@@ -490,21 +499,21 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 for i in range(n_out - 1):
                     sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
-            if rec is not None:
-                rec.write(
+            if put is not None:
+                put(
                     "/command",
                     log_ns,
                     {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
                 )
-                rec.write(
+                put(
                     "/timing",
                     log_ns,
-                    {"k": k, "late_us": late_us, "compute_us": compute_us},
+                    {"k": k, "late_us": to_ns_us(late_us), "compute_us": to_ns_us(compute_us)},
                 )
                 if truth_of is not None:
                     truth = truth_of(k)
                     if truth is not None:
-                        rec.write("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
+                        put("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)
@@ -538,8 +547,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         if self.frames is not None:
             rx, tx = self.frames.take()
             if rec is not None:
-                rec.write("/can/rx", log_ns, {"k": k, "frames": rx})
-                rec.write("/can/tx", log_ns, {"k": k, "frames": tx})
+                put = shaped_writer(rec)
+                put("/can/rx", log_ns, {"k": k, "frames": rx})
+                put("/can/tx", log_ns, {"k": k, "frames": tx})
         for ev in card.take_fault_events():
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
         if self.lockstep:

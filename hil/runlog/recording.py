@@ -40,17 +40,20 @@ Sinks. A :class:`MessageSink` (the live view, :mod:`hil.runlog.live`) is handed 
 message the recorder writes, already encoded, so a second consumer costs no second
 JSON encode.
 
-Cost. In the 200 Hz loop each write is one JSON encode (orjson; the stdlib's encoder only
-for what orjson refuses, with the same values) plus one call into foxglove-sdk that
-appends the record to the chunk in memory (~1.2 µs, the chunk's compression included;
-mcap-python's ``Writer`` took ~3.5 without compression); a flush compresses
-the chunk (zstd level 1: ~0.25 ms for the ~95 kB of a real-time run's 0.25 s, in the
+Cost. In the 200 Hz loop each write is one JSON encode (orjson), one scan of its bytes
+for an object's ``null`` and one call into foxglove-sdk that appends the record to the
+chunk in memory; nothing else is done per message. The shaping is done where the
+payloads are built: the loop's payloads are already in their file shape (the frames'
+and ``/timing``'s clock readings rounded where they are taken, an undefined value left
+out by the controller) and come through :meth:`McapRecorder.write_shaped`; only
+``/controller``'s weights are put by rows here (the internals keep the controller's
+shape for everyone else). The recorder's own work beyond orjson and the SDK is ~0.5 µs
+a message (``tools/bench_recorder.py``, docs/benchmark.md). A flush compresses the
+chunk (zstd level 1: ~0.25 ms for the ~95 kB of a real-time run's 0.25 s, in the
 loop's thread, after the cycle's command is out) and writes it. ``/can/rx`` and
 ``/can/tx`` hold *one message per cycle* with that cycle's frames, not one message per
 frame: a cycle carries ~10 frames (SYNC, per-axis feedback, time, commands) and each MCAP
-message costs a fixed ~1 µs of Python, a record header and a 16-byte index entry outside
-the compressed chunk, so per-frame messages would cost several times the recorder's share
-of the cycle and of the file.
+message costs a record header and a 16-byte index entry outside the compressed chunk.
 
 Not thread-safe: call a recorder from one thread (the loop's).
 """
@@ -72,6 +75,13 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from mcap.writer import CompressionType
 
 from hil.errors import ConfigError
+from hil.runlog.encode import (
+    ORJSON_FAST,
+    encode_checked,
+    jsonable,
+    sanitize_json,
+    sanitize_lenient,
+)
 from hil.runlog.tail_file import TailFile
 from hil.runlog.topics import (
     EVENT_TOPICS,
@@ -148,55 +158,11 @@ class MessageSink(Protocol):
     def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]: ...
 
 
-# orjson with the stdlib encoder's acceptance rules: non-str keys converted as json does,
-# dataclasses and datetimes handed to _jsonable (which refuses them, as json does) instead
-# of serialised natively. numpy values go through _jsonable too (no OPT_SERIALIZE_NUMPY),
-# so a float32 is stored as the same float64 value as with json.
-_ORJSON_OPTIONS: Final = (
-    orjson.OPT_NON_STR_KEYS | orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME
-)
-
-
-def _jsonable(obj: Any) -> Any:
-    """``default`` hook of the encoder: numpy arrays and scalars without importing numpy."""
-    if isinstance(obj, Mapping):
-        return dict(obj)
-    tolist = getattr(obj, "tolist", None)
-    if callable(tolist):
-        return tolist()
-    item = getattr(obj, "item", None)
-    if callable(item):
-        return item()
-    if isinstance(obj, tuple | set | frozenset):
-        return list(obj)
-    raise TypeError(f"object of type {type(obj).__name__} is not JSON serialisable")
-
-
-def sanitize_json(obj: Any) -> Any:
-    """Return a copy of ``obj`` as the recorder writes it: JSON values Foxglove can type.
-
-    An object's entry whose value is ``None`` or a non-finite float is left out; inside a
-    list such a value becomes ``None`` (``null``), which keeps the indices. Also converts
-    numpy arrays/scalars (anything with ``tolist()``/``item()``) and tuples to plain
-    lists/values. Used on the slow path only, when a fast encode wrote a ``null``.
-
-    Raises:
-        TypeError: a value JSON cannot represent.
-    """
-    if isinstance(obj, dict):
-        out = {}
-        for key, value in obj.items():
-            clean = sanitize_json(value)
-            if clean is not None:
-                out[key] = clean
-        return out
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, list | tuple):
-        return [sanitize_json(v) for v in obj]
-    if obj is None or isinstance(obj, str | int | bool):
-        return obj
-    return sanitize_json(_jsonable(obj))
+_Channel = tuple[
+    Callable[[bytes, int], None], Shaper | None, tuple[Callable[[bytes, int], None], ...], bool
+]
+"""A topic's channel: the SDK's ``log``, the topic's shaper, the sinks' functions, and
+whether each message is flushed at once (the event topics)."""
 
 
 class McapRecorder:
@@ -246,10 +212,7 @@ class McapRecorder:
         self._path = str(path)
         self._flush_interval_s = float(flush_interval_s)
         self._clock = clock
-        self._encoder = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_jsonable)
-        self._channels: dict[
-            str, tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]
-        ] = {}
+        self._channels: dict[str, _Channel] = {}
         self._sinks = tuple(sinks)
         self._declared: dict[str, TopicSpec] = {}
         self._message_count = 0
@@ -332,9 +295,10 @@ class McapRecorder:
             raise ValueError(f"{topic} already has a schema in {self._path}")
         self._declared[topic] = spec
 
-    def _channel_for(
-        self, topic: str
-    ) -> tuple[Callable[[bytes, int], None], Shaper | None, tuple[Callable[..., None], ...]]:
+    def _channel_for(self, topic: str) -> _Channel:
+        if self._closed:
+            # close() empties the channels: a write after it always comes here.
+            raise ValueError(f"McapRecorder for {self._path} is closed")
         spec = self._declared.get(topic) or spec_for(topic)
         if topic not in TOPICS:
             logger.debug("topic %s is not in TOPICS; using the free-form schema", topic)
@@ -347,39 +311,10 @@ class McapRecorder:
             channel.log,
             shaper_for(topic),
             tuple(sink.channel(topic, spec) for sink in self._sinks),
+            topic in EVENT_TOPICS,
         )
         self._channels[topic] = entry
         return entry
-
-    def _encode(self, payload: Mapping[str, Any]) -> bytes:
-        # JSON encoding was the largest cost of a logged cycle (float formatting: ~14 µs for
-        # a /controller message with the stdlib, ~1 µs with orjson). orjson writes the same
-        # values (shortest round-trip floats, UTF-8 instead of \u escapes) but NaN/inf and
-        # None as null; a null anywhere (one substring search) sends the payload the slow
-        # way, which leaves such values out of their objects (sanitize_json). What orjson
-        # refuses (ints beyond 64 bits, nesting deeper than 254, unserialisable objects)
-        # goes the stdlib way, which accepts it or raises as before.
-        try:
-            data = orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
-        except TypeError:
-            data = b"null"
-        if b"null" not in data:
-            return data
-        if any(value is None for value in payload.values()):
-            # The usual null: an optional value absent this cycle (the PIDNNC's undefined
-            # bound). Leaving those out and encoding again costs far less than the walk.
-            payload = {key: value for key, value in payload.items() if value is not None}
-            try:
-                data = orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
-            except TypeError:
-                data = b"null"
-            if b"null" not in data:
-                return data
-        clean = sanitize_json(payload)
-        try:
-            return orjson.dumps(clean, option=_ORJSON_OPTIONS)
-        except TypeError:
-            return self._encoder.encode(clean).encode()
 
     def write(self, topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """Append one message (and hand it to the sinks).
@@ -403,22 +338,66 @@ class McapRecorder:
             OSError: writing the file failed (on a flush: foxglove-sdk reports a failed
                 write there, and drops the messages of that interval with a warning).
         """
-        if self._closed:
-            raise ValueError(f"McapRecorder for {self._path} is closed")
-        if log_time_ns < 0:
-            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        # write_shaped()'s body, with the shaper (written out: a second call and lookup
+        # would cost each message more than the shaping of most topics).
         entry = self._channels.get(topic)
         if entry is None:
             entry = self._channel_for(topic)
-        log, shape, sinks = entry
+        if log_time_ns < 0:
+            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        log, shape, sinks, flush_now = entry
         if shape is not None:
             payload = shape(log_time_ns, payload)
-        data = self._encode(payload)
+        try:
+            data = orjson.dumps(payload, default=jsonable, option=ORJSON_FAST)
+        except TypeError:
+            data = encode_checked(payload)
+        else:
+            if b":null" in data:
+                data = encode_checked(payload)
         log(data, log_time_ns)
         for sink in sinks:
             sink(data, log_time_ns)
         self._message_count += 1
-        if topic in EVENT_TOPICS or self._clock() - self._last_flush_s >= self._flush_interval_s:
+        if flush_now or self._clock() - self._last_flush_s >= self._flush_interval_s:
+            self._flush()
+
+    def write_shaped(self, topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> None:
+        """:meth:`write` of a payload its producer has already put in its file shape.
+
+        What the 200 Hz loop uses: its payloads are built in the shape they are written
+        in (the frames' and ``/timing``'s clock readings to the nanosecond where they are
+        taken, :func:`hil.runlog.topics.file_shape` would return them as they are), so
+        nothing is shaped or copied per message here. The payload is still checked on
+        the way: a null that orjson wrote as an object's value (a ``None``, a non-finite
+        float) sends it the slow way, which leaves that value out as :meth:`write` does.
+        A payload in another shape is written as it is (``/controller`` weights by rows
+        must go through :meth:`write`).
+
+        Raises:
+            ValueError, TypeError, OSError: as :meth:`write`.
+        """
+        # The hot path: one dict lookup, one encode, one scan, the SDK's append. The
+        # recorder's closed state is checked where a channel is made (close() empties
+        # them); the slow encode only for what the scan or orjson sends there.
+        entry = self._channels.get(topic)
+        if entry is None:
+            entry = self._channel_for(topic)
+        if log_time_ns < 0:
+            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        try:
+            data = orjson.dumps(payload, default=jsonable, option=ORJSON_FAST)
+        except TypeError:
+            data = encode_checked(payload)
+        else:
+            if b":null" in data:
+                data = encode_checked(payload)
+        log, _shape, sinks, flush_now = entry
+        log(data, log_time_ns)
+        for sink in sinks:
+            sink(data, log_time_ns)
+        self._message_count += 1
+        if flush_now or self._clock() - self._last_flush_s >= self._flush_interval_s:
             self._flush()
 
     def event(self, t_s: float, kind: str, message: str, level: int | str | None = None) -> None:
@@ -477,7 +456,7 @@ class McapRecorder:
             ValueError: the recorder is closed.
         """
         encoded = {
-            str(key): json.dumps(_sanitize_lenient(value), separators=(",", ":"))
+            str(key): json.dumps(sanitize_lenient(value), separators=(",", ":"))
             for key, value in config.items()
         }
         self.metadata(RUN_METADATA, encoded)
@@ -564,23 +543,3 @@ def _create_channel(
         else:
             return channel
     return foxglove.Channel(topic, schema=schema, message_encoding="json", context=context).base
-
-
-def _sanitize_lenient(obj: Any) -> Any:
-    """Like :func:`sanitize_json`, but anything else unknown becomes ``str(obj)``.
-
-    For configuration metadata (paths, enums), where losing a run to a type error is worse
-    than a stringly value.
-    """
-    try:
-        return sanitize_json(obj)
-    except TypeError:
-        pass
-    if isinstance(obj, Mapping):
-        return {str(k): _sanitize_lenient(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple | set | frozenset):
-        return [_sanitize_lenient(v) for v in obj]
-    value = getattr(obj, "value", None)  # Enum members
-    if isinstance(value, str | int | float | bool):
-        return sanitize_json(value)
-    return str(obj)

@@ -273,8 +273,8 @@ class Pidnnc:
     ``e``, ``a`` (a1, a2, a3), ``w`` (3 x s, the weights used at k), ``w_next``,
     ``eta``, ``eta_uncapped`` (the η the rule asked for: adaptive, fraction x bound
     before the cap; fixed, ``eta``), ``eta_capped`` (true when the adaptive cap
-    ``eta_max`` bound η), ``eta_bound`` ([lo, hi] or null), ``eta_bound_defined``,
-    ``eta_branch`` ("14", "15" or null), ``eta_in_bound``, ``p``, ``q``, ``S``,
+    ``eta_max`` bound η), ``eta_bound`` ([lo, hi]; absent when undefined), ``eta_bound_defined``,
+    ``eta_branch`` ("14" or "15"; absent with the bound), ``eta_in_bound``, ``p``, ``q``, ``S``,
     ``D``, ``sgn``, ``dV_pred`` (ΔV predicted by (28) for the η used).
 
     Args:
@@ -522,9 +522,7 @@ class Pidnnc:
             "eta": eta,
             "eta_uncapped": eta_uncapped,
             "eta_capped": capped,
-            "eta_bound": bound,
             "eta_bound_defined": bound is not None,
-            "eta_branch": branch,
             "eta_in_bound": in_bound,
             "p": p,
             "q": q,
@@ -533,6 +531,9 @@ class Pidnnc:
             "sgn": sgn,
             "dV_pred": dv_pred,
         }
+        if bound is not None:  # absent when undefined, as in the log (no nulls there)
+            internals["eta_bound"] = bound
+            internals["eta_branch"] = branch
 
         self._a1_prev = a1
         self._u_prev = u

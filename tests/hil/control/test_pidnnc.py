@@ -240,7 +240,7 @@ def test_first_sample_history_is_bumpless() -> None:
     assert out.internals["sgn"] == [0.0, 0.0]
     assert out.internals["p"] == 0.0
     assert out.internals["w_next"] == out.internals["w"]
-    assert out.internals["eta_bound"] is None and out.internals["eta_bound_defined"] is False
+    assert "eta_bound" not in out.internals and out.internals["eta_bound_defined"] is False
 
 
 # --------------------------------------------------------------------------
@@ -272,7 +272,7 @@ def test_zero_du_and_zero_dy_give_zero_sign() -> None:
     assert i["sgn"] == [0.0, 0.0]
     assert i["p"] == 0.0 and i["q"] == 0.0
     assert i["w_next"] == i["w"] == approx([[0.0, 0.0], [1.0, 1.5], [0.0, 0.0]])
-    assert i["eta_bound"] is None and i["eta_branch"] is None
+    assert "eta_bound" not in i and "eta_branch" not in i
     assert i["eta_in_bound"] is True  # (28) predicts dV = 0 for any eta when q = 0
 
 
@@ -394,7 +394,7 @@ def test_adaptive_eta_stays_in_bound_over_a_run() -> None:
         assert i["eta_in_bound"] is True
         assert abs(i["eta"]) <= 50.0
         assert i["dV_pred"] <= 1e-12
-        if i["eta_bound"] is not None:
+        if "eta_bound" in i:
             defined += 1
             lo, hi = i["eta_bound"]
             assert lo <= i["eta"] <= hi

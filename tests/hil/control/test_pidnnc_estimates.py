@@ -215,7 +215,7 @@ def test_an_undefined_bound_is_not_capped() -> None:
     # y = 0: e = 0, q = 0, the bound is undefined; adaptive eta = 0, not a cap.
     cfg = PidnncConfig(period_s=T, w2=(2, 4), w3=(2, 4), eta_mode="adaptive", eta_max=1e-6)
     i = Pidnnc(cfg).step(_meas([0.0, 0.0])).internals
-    assert i["eta_bound"] is None
+    assert "eta_bound" not in i
     assert (i["eta"], i["eta_uncapped"], i["eta_capped"]) == (0.0, 0.0, False)
 
 
