@@ -1,20 +1,31 @@
-"""Issue #13's figures for several source trees side by side, in interleaved rounds.
+"""Issue #13's and #24's figures for several source trees side by side, in interleaved rounds.
 
     python tools/bench_compare.py TREE [TREE ...] [--rounds 5] [--lockstep-seconds 10]
+        [--whole-seconds 30]
 
 Each round runs, for every tree in turn (a fresh process each, ``PYTHONPATH=TREE``, with
-the bytecode cache as an installed hil has it), the same measurements as
-``tools/bench.py``'s lockstep and start-up parts (their code, from ``bench_runs``):
+the bytecode cache as an installed hil has it), two kinds of measurement:
 
-* a logged lockstep ``run_once`` of each rig: simulated seconds per CPU second of the
-  process (and per wall second), compute median / p99, MCAP bytes per second of run;
-* the same run with logging off;
-* ``hil run --lockstep --duration 30 --no-live`` spawned whole: wall and CPU seconds.
+* **through the CLI** (``cli.*``, every tree: ``hil run`` is the interface every version
+  has): ``hil run --lockstep --rig RIG --duration W --no-live --log FILE`` for each rig,
+  and the same run of 10 cycles. The ``W`` s run's wall and CPU seconds (for the single
+  rig: the issue's whole ``hil run --lockstep --duration 30``); the loop's speed per CPU
+  second with start-up taken off, ``(W - 0.05) / (CPU(W) - CPU(0.05))``; the MCAP bytes
+  per second of run; the compute median the run's summary prints, where it prints one.
+* **in process** (``single.*``, ``double.*``: trees that have the interfaces of
+  ``tools/bench_runs.py``, else "n/a" and the reason once): the measurements of
+  ``tools/bench.py``'s lockstep part (their code): a logged lockstep ``run_once`` of each
+  rig, simulated seconds per CPU second of the process (and per wall second), compute
+  median / p99, MCAP bytes per second of run; the same run with logging off.
+
+Every child masks the import hook of an editable install (that of the checkout this tool
+is installed from), so that a module a tree lacks fails the measurement instead of being
+taken from another tree; each child checks where ``hil`` came from.
 
 The trees take turns within each round, so a change of the machine's load falls on all
 of them; the table gives each figure's median over the rounds and its ratio to the first
-tree's. Prints only. The first tree is the baseline: e.g. a ``git archive`` of the
-commit before a change, then the checkout with it.
+tree's. Prints only. The first tree is the baseline: e.g. ``git worktree add --detach
+/tmp/old COMMIT`` (or a ``git archive`` of it), then the checkout with the change.
 """
 
 from __future__ import annotations
@@ -22,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -30,18 +42,51 @@ import time
 from pathlib import Path
 
 TOOLS = Path(__file__).resolve().parent
-sys.path.insert(0, str(TOOLS))
+RIGS = ("single", "double")
+SHORT_S = 0.05  # the 10-cycle run whose CPU time is taken off (start-up and shut-down)
 
-from bench_runs import child_cpu_s, installed_env  # noqa: E402 (the tools' directory first)
-
-_CHILD = r"""
-import json, sys, tempfile
+# Every child starts with this: without the editable install's finder (it comes after the
+# path finder, so it answers only for what PYTHONPATH's tree lacks: the checkout the tool
+# is installed from would fill the gaps of an older tree with its own modules).
+_PRELUDE = r"""
+import sys
 from pathlib import Path
-sys.path.insert(0, sys.argv[1])  # this tool's bench_runs; hil comes from PYTHONPATH
-from bench_runs import lockstep_logged, lockstep_unlogged
-import hil
-seconds = float(sys.argv[2])
-out = {"hil": str(Path(hil.__file__).resolve().parents[1])}
+def _not_editable(hook):
+    return not getattr(hook, "__module__", "").startswith("__editable__")
+sys.meta_path[:] = [f for f in sys.meta_path if _not_editable(type(f)) and _not_editable(f)]
+sys.path_hooks[:] = [h for h in sys.path_hooks if _not_editable(h)]
+sys.path_importer_cache.clear()
+TREE = Path(sys.argv[1]).resolve()
+def _check_tree():
+    import hil
+    got = Path(hil.__file__).resolve().parents[1]
+    if got != TREE:
+        sys.exit(f"hil came from {got}, not {TREE}")
+"""
+
+_CLI = (
+    _PRELUDE
+    + r"""
+import runpy
+_check_tree()
+sys.argv = ["hil", *sys.argv[2:]]
+runpy.run_module("hil.cli", run_name="__main__", alter_sys=True)
+"""
+)
+
+_IN_PROCESS = (
+    _PRELUDE
+    + r"""
+import json, tempfile
+_check_tree()
+try:
+    sys.path.insert(0, sys.argv[2])  # this tool's bench_runs; hil comes from PYTHONPATH
+    from bench_runs import lockstep_logged, lockstep_unlogged
+except Exception as err:  # an older tree without these interfaces
+    print(json.dumps({"error": f"{type(err).__name__}: {err}"}))
+    sys.exit(0)
+seconds = float(sys.argv[3])
+out = {}
 with tempfile.TemporaryDirectory() as where:
     for rig in ("single", "double"):
         on = lockstep_logged(rig, seconds, Path(where) / f"{rig}.mcap")
@@ -54,79 +99,140 @@ with tempfile.TemporaryDirectory() as where:
         }
 print(json.dumps(out))
 """
+)
+
+#: The compute median in a run's printed summary (a rich table), where it has one.
+_COMPUTE = re.compile(r"compute median / p99\D*?([0-9.]+) / ([0-9.]+)")
+
+
+def child_cpu_s() -> float:
+    """CPU seconds (user + system) of the child processes waited for so far."""
+    usage = os.times()
+    return usage.children_user + usage.children_system
 
 
 def _env(tree: Path) -> dict[str, str]:
-    env = installed_env(str(tree))
+    # The bytecode cache as an installed hil has it (tools/bench_runs.installed_env).
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPATH"] = str(tree)
     env.setdefault("HIL_CACHE_DIR", str(Path(tempfile.gettempdir()) / "hil-bench-cache"))
     return env
 
 
-def measure(tree: Path, seconds: float, tmp: Path) -> dict[str, float]:
-    """One round's figures for ``tree``, flattened to ``rig.figure`` keys."""
-    env = _env(tree)
+def _run(tree: Path, args: list[str], tmp: Path) -> subprocess.CompletedProcess[str]:
     proc = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(TOOLS), str(seconds)],
-        env=env,
+        [sys.executable, "-c", _CLI, str(tree), *args],
+        env=_env(tree),
         capture_output=True,
         text=True,
-        check=True,
         cwd=tmp,
     )
-    data = json.loads(proc.stdout.strip().splitlines()[-1])
-    if Path(data["hil"]) != tree.resolve():
-        raise SystemExit(f"{tree}: the child imported hil from {data['hil']}")
-    flat = {
-        f"{rig}.{key}": value for rig in ("single", "double") for key, value in data[rig].items()
-    }
-    log = tmp / "whole.mcap"
-    cmd = [sys.executable, "-m", "hil.cli", "run", "--lockstep", "--duration", "30"]
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise SystemExit(f"{tree}: hil {' '.join(args)} failed ({proc.returncode}): {tail}")
+    return proc
+
+
+def cli_run(tree: Path, rig: str, seconds: float, tmp: Path) -> tuple[float, float, int, str]:
+    """``hil run --lockstep`` of ``tree``: wall s, CPU s, log bytes, printed output."""
+    log = tmp / f"cli-{rig}.mcap"
+    log.unlink(missing_ok=True)
+    args = ["run", "--lockstep", "--rig", rig, "--duration", f"{seconds:g}", "--no-live"]
     c0, t0 = child_cpu_s(), time.monotonic()
-    subprocess.run(
-        [*cmd, "--no-live", "--log", str(log)], env=env, capture_output=True, check=True, cwd=tmp
+    proc = _run(tree, [*args, "--log", str(log)], tmp)
+    wall, cpu = time.monotonic() - t0, child_cpu_s() - c0
+    return wall, cpu, log.stat().st_size, proc.stdout + proc.stderr
+
+
+def measure(
+    tree: Path, seconds: float, whole_s: float, tmp: Path, notes: dict[Path, str]
+) -> dict[str, float]:
+    """One round's figures for ``tree``, flattened to ``group.figure`` keys (NaN: n/a)."""
+    flat: dict[str, float] = {}
+    proc = subprocess.run(
+        [sys.executable, "-c", _IN_PROCESS, str(tree), str(TOOLS), str(seconds)],
+        env=_env(tree),
+        capture_output=True,
+        text=True,
+        cwd=tmp,
     )
-    flat["whole_30s_run.wall_s"] = time.monotonic() - t0
-    flat["whole_30s_run.cpu_s"] = child_cpu_s() - c0
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise SystemExit(f"{tree}: the in-process measurement failed: {tail}")
+    data = json.loads(proc.stdout.strip().splitlines()[-1])
+    if "error" in data:
+        notes[tree] = f"in-process figures n/a ({data['error']})"
+    for rig in RIGS:
+        for key in ("cpu_x", "wall_x", "cpu_x_unlogged", "compute_median_us", "compute_p99_us"):
+            flat[f"{rig}.{key}"] = data.get(rig, {}).get(key, float("nan"))
+        flat[f"{rig}.mcap_kBps"] = data.get(rig, {}).get("mcap_kBps", float("nan"))
+    for rig in RIGS:
+        wall, cpu, size, text = cli_run(tree, rig, whole_s, tmp)
+        _w, cpu_short, _s, _t = cli_run(tree, rig, SHORT_S, tmp)
+        flat[f"cli.{rig}.whole_{whole_s:g}s.wall_s"] = wall
+        flat[f"cli.{rig}.whole_{whole_s:g}s.cpu_s"] = cpu
+        loop_cpu = cpu - cpu_short
+        flat[f"cli.{rig}.loop_cpu_x"] = (whole_s - SHORT_S) / loop_cpu if loop_cpu > 0 else 0.0
+        flat[f"cli.{rig}.mcap_kBps"] = size / whole_s / 1e3
+        match = _COMPUTE.search(text)
+        flat[f"cli.{rig}.compute_median_us"] = float(match.group(1)) if match else float("nan")
     return flat
+
+
+def _cell(value: float, ref: float, is_base: bool) -> str:
+    if value != value:  # NaN
+        return "n/a"
+    ratio = f" ({value / ref:.2f}×)" if not is_base and ref == ref and ref else ""
+    return f"{value:.3g}{ratio}"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("trees", nargs="+", type=Path, help="source trees; the first is the baseline")
     ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds (default 5)")
-    ap.add_argument("--lockstep-seconds", type=float, default=10.0, help="simulated s per run")
+    ap.add_argument(
+        "--lockstep-seconds", type=float, default=10.0, help="simulated s per in-process run"
+    )
+    ap.add_argument(
+        "--whole-seconds", type=float, default=30.0, help="simulated s of the CLI runs (30)"
+    )
     args = ap.parse_args(argv)
-    if args.rounds < 1 or not args.lockstep_seconds > 0:
-        ap.error("--rounds must be >= 1 and --lockstep-seconds > 0")
+    if args.rounds < 1 or not args.lockstep_seconds > 0 or not args.whole_seconds > SHORT_S:
+        ap.error("--rounds must be >= 1, --lockstep-seconds > 0, --whole-seconds > 0.05")
     for tree in args.trees:
         if not (tree / "hil" / "__init__.py").is_file():
             ap.error(f"{tree} is not a hil source tree")
-    print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
+    print(f"python {sys.version.split()[0]}, {os.cpu_count()} CPUs, load {os.getloadavg()}")
     results: dict[Path, list[dict[str, float]]] = {tree: [] for tree in args.trees}
+    notes: dict[Path, str] = {}
     with tempfile.TemporaryDirectory() as where:
         for tree in args.trees:  # warm-up: bytecode cache and design cache of each tree
-            measure(tree, 0.05, Path(where))
+            measure(tree, 0.05, 0.1, Path(where), notes)
         for i in range(args.rounds):
             for tree in args.trees:
-                results[tree].append(measure(tree, args.lockstep_seconds, Path(where)))
+                results[tree].append(
+                    measure(tree, args.lockstep_seconds, args.whole_seconds, Path(where), notes)
+                )
             print(f"round {i + 1}/{args.rounds} done, load {os.getloadavg()[0]:.2f}", flush=True)
     keys = list(results[args.trees[0]][0])
     base = args.trees[0]
     print()
+    for tree, note in notes.items():
+        print(f"{tree}: {note}")
     print("| figure | " + " | ".join(str(t) for t in args.trees) + " |")
     print("|---|" + "---|" * len(args.trees))
     for key in keys:
-        cells = []
         ref = statistics.median(r[key] for r in results[base])
-        for tree in args.trees:
-            value = statistics.median(r[key] for r in results[tree])
-            ratio = f" ({value / ref:.2f}×)" if tree != base and ref else ""
-            cells.append(f"{value:.3g}{ratio}")
+        cells = [
+            _cell(statistics.median(r[key] for r in results[tree]), ref, tree == base)
+            for tree in args.trees
+        ]
         print(f"| {key} | " + " | ".join(cells) + " |")
     print()
     print(
-        f"{args.rounds} rounds, {args.lockstep_seconds:g} s simulated per lockstep run; "
-        f"medians; load {os.getloadavg()[0]:.2f} at the end"
+        f"{args.rounds} rounds; in process {args.lockstep_seconds:g} s simulated per lockstep "
+        f"run, through the CLI {args.whole_seconds:g} s; medians; load {os.getloadavg()} "
+        "at the end"
     )
     return 0
 
