@@ -17,6 +17,9 @@ the bytecode cache as an installed hil has it), two kinds of measurement:
   ``tools/bench.py``'s lockstep part (their code): a logged lockstep ``run_once`` of each
   rig, simulated seconds per CPU second of the process (and per wall second), compute
   median / p99, MCAP bytes per second of run; the same run with logging off.
+* **imports** (``imports.*``, every tree): a 1-cycle ``hil run --lockstep`` under
+  ``python -X importtime``, each module's own time summed by top-level package (the
+  packages of :data:`IMPORT_PACKAGES`) and in all.
 
 Every child masks the import hook of an editable install (that of the checkout this tool
 is installed from), so that a module a tree lacks fails the measurement instead of being
@@ -144,6 +147,53 @@ def cli_run(tree: Path, rig: str, seconds: float, tmp: Path) -> tuple[float, flo
     return wall, cpu, log.stat().st_size, proc.stdout + proc.stderr
 
 
+#: The packages whose imports are given one by one (each module's own time summed by
+#: top-level package, ``python -X importtime``); the rest is in the total.
+IMPORT_PACKAGES = (
+    "numpy",
+    "hil",
+    "can",
+    "asyncio",
+    "mcap",
+    "rich",
+    "sim_backend",
+    "firmware_protocol",
+    "drivers",
+    "foxglove",
+    "click",
+)
+_ONE_CYCLE = ("run", "--lockstep", "--duration", "0.005", "--no-live", "--log")
+_IMPORT_LINE = re.compile(r"import time:\s+(\d+) \|\s+(\d+) \|( *)(\S+)")
+
+
+def imports(tree: Path, tmp: Path) -> dict[str, float]:
+    """The imports of a 1-cycle ``hil run --lockstep`` of ``tree`` by package, ms."""
+    log = tmp / "imports.mcap"
+    log.unlink(missing_ok=True)
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", _CLI, str(tree), *_ONE_CYCLE, str(log)],
+        env=_env(tree),
+        capture_output=True,
+        text=True,
+        cwd=tmp,
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"{tree}: the import measurement failed ({proc.returncode})")
+    by_package: dict[str, float] = dict.fromkeys(IMPORT_PACKAGES, 0.0)
+    total = 0.0
+    for line in proc.stderr.splitlines():
+        m = _IMPORT_LINE.match(line)
+        if m:
+            own_ms = int(m.group(1)) / 1000.0
+            total += own_ms
+            top = m.group(4).split(".")[0]
+            if top in by_package:
+                by_package[top] += own_ms
+    out = {f"imports.{name}_ms": ms for name, ms in by_package.items()}
+    out["imports.total_ms"] = total
+    return out
+
+
 def measure(
     tree: Path, seconds: float, whole_s: float, tmp: Path, notes: dict[Path, str]
 ) -> dict[str, float]:
@@ -176,6 +226,7 @@ def measure(
         flat[f"cli.{rig}.mcap_kBps"] = size / whole_s / 1e3
         match = _COMPUTE.search(text)
         flat[f"cli.{rig}.compute_median_us"] = float(match.group(1)) if match else float("nan")
+    flat.update(imports(tree, tmp))
     return flat
 
 

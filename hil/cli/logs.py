@@ -21,6 +21,7 @@ import math
 import sys
 from contextlib import AbstractContextManager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
@@ -28,7 +29,9 @@ from hil.cli.common import errors_to_exit, printable
 from hil.cli.controller import controller_option
 from hil.cli.params import number
 from hil.errors import ConfigError, ExitCode
-from hil.runlog.mcap_read import RunLog, RunLogError, read_run
+
+if TYPE_CHECKING:
+    from hil.runlog.mcap_read import RunLog
 
 __all__ = ["export", "info", "plot", "register", "replay"]
 
@@ -39,7 +42,10 @@ _PATH = click.Path(dir_okay=False, path_type=Path)
 
 def _errors_to_exit() -> AbstractContextManager[None]:
     # RunLogError is a plain HilError (exit 1 in exit_code_for); a file that cannot be
-    # read is a usage problem of these commands, hence 2.
+    # read is a usage problem of these commands, hence 2. The reader (and mcap-python's
+    # records) imported here, by the commands that read: not by every hil start.
+    from hil.runlog.mcap_read import RunLogError
+
     return errors_to_exit({RunLogError: ExitCode.USAGE})
 
 
@@ -51,6 +57,7 @@ def _read(path: Path, what: str | None = None, *, note: bool = True) -> RunLog:
         RunLogError: unreadable, corrupt, empty, or a sim log where ``what`` needs a run.
     """
     from hil.runlog.contents import require_data, require_host_log
+    from hil.runlog.mcap_read import read_run
 
     runlog = read_run(path)
     require_data(runlog)

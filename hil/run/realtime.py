@@ -23,8 +23,6 @@ is undone on the way out, in reverse order. What a lab PC should set (PREEMPT_RT
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import gc
 import logging
 import os
@@ -142,6 +140,9 @@ def realtime(settings: RtSettings) -> Iterator[RtReport]:
                 report.applied.append(f"SCHED_FIFO priority {settings.priority}")
         # 2. mlockall
         if settings.lock_memory:
+            import ctypes  # here: only a --rt run needs it (and ctypes.util runs ldconfig)
+            import ctypes.util
+
             libc_name = ctypes.util.find_library("c")
             libc = ctypes.CDLL(libc_name, use_errno=True) if libc_name else None
             if libc is None or not hasattr(libc, "mlockall"):

@@ -66,13 +66,13 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
+from enum import Enum
 from types import TracebackType
 from typing import Any, Final, Protocol
 
 import foxglove
 import orjson
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-from mcap.writer import CompressionType
 
 from hil.errors import ConfigError
 from hil.runlog.encode import (
@@ -120,6 +120,16 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+class CompressionType(Enum):
+    """The chunk compression of a :class:`McapRecorder`: the members of mcap-python's
+    ``mcap.writer.CompressionType``, whose members are accepted too (by name). hil's own,
+    so that a run does not import mcap-python's writer and records for three names."""
+
+    NONE = "none"
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+
+
 DEFAULT_COMPRESSION: Final = CompressionType.ZSTD
 """The chunk compression of :class:`McapRecorder` unless told otherwise."""
 
@@ -130,11 +140,18 @@ the smallest of the fast ones (a 10 s real-time double-rig log, 0.25 s chunks: l
 whatever the effort, and level 1 finds the repeated keys as well as the others. A flush
 of a real-time run's 0.25 s chunk (~95 kB) costs ~0.25 ms at level 1, ~1.6 ms at 9."""
 
-_COMPRESSIONS: Final[Mapping[CompressionType, MCAPCompression | None]] = {
-    CompressionType.NONE: None,
-    CompressionType.ZSTD: MCAPCompression.Zstd,
-    CompressionType.LZ4: MCAPCompression.Lz4,
+_COMPRESSIONS: Final[Mapping[str, MCAPCompression | None]] = {
+    CompressionType.NONE.name: None,
+    CompressionType.ZSTD.name: MCAPCompression.Zstd,
+    CompressionType.LZ4.name: MCAPCompression.Lz4,
 }
+
+
+def _compression_name(compression: object) -> str | None:
+    """The member name of a :class:`CompressionType` (hil's or mcap-python's), else None."""
+    if isinstance(compression, Enum) and type(compression).__name__ == "CompressionType":
+        return compression.name
+    return None
 
 RUN_METADATA: Final = "run"
 """Name of the metadata record holding the run configuration (JSON-encoded values)."""
@@ -207,7 +224,8 @@ class McapRecorder:
             raise ConfigError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
         if not chunk_size_bytes > 0:
             raise ConfigError(f"chunk_size_bytes must be > 0, got {chunk_size_bytes!r}")
-        if compression not in _COMPRESSIONS:
+        compression_name = _compression_name(compression)
+        if compression_name is None or compression_name not in _COMPRESSIONS:
             raise ConfigError(f"unknown MCAP compression {compression!r}")
         self._path = str(path)
         self._flush_interval_s = float(flush_interval_s)
@@ -222,7 +240,7 @@ class McapRecorder:
         # foxglove-sdk's carry neither) and puts on disk only what a flush completed
         # (hil.runlog.tail_file: why Foxglove needs that of a killed run's log).
         self._file = TailFile(self._path)
-        mcap_compression = _COMPRESSIONS[compression]
+        mcap_compression = _COMPRESSIONS[compression_name]
         options = MCAPWriteOptions(
             compression=mcap_compression,
             compression_level=ZSTD_LEVEL if mcap_compression is MCAPCompression.Zstd else 0,

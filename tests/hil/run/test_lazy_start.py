@@ -1,0 +1,56 @@
+"""A lockstep run's process imports only what it uses (issue #24).
+
+``hil run --lockstep`` writes its log with foxglove-sdk and reads none: mcap-python (its
+reader's records, its writer) and hil's log reader are imported by the commands that read
+logs, and ctypes.util (which runs ``ldconfig`` to find libc) only by ``--rt``. The run is
+made in a fresh interpreter, as a user starts it, and its ``sys.modules`` is looked at
+once it has ended; the log it wrote is read here, so the run did run.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from hil.runlog.mcap_read import read_run
+
+#: Modules a lockstep run must not import: (name, why it is not needed).
+NOT_IMPORTED = (
+    ("mcap", "mcap-python: the run writes with foxglove-sdk and reads no log"),
+    ("hil.runlog.mcap_read", "hil's log reader: for info, replay, export, plot"),
+    ("ctypes.util", "only hil run --rt locks memory (mlockall through ctypes)"),
+)
+
+_RUN = r"""
+import json, runpy, sys
+sys.argv = ["hil", "run", "--lockstep", "--duration", "0.05", "--no-live", "--log", sys.argv[1]]
+code = 0
+try:
+    runpy.run_module("hil.cli", run_name="__main__", alter_sys=True)
+except SystemExit as stop:
+    code = stop.code or 0
+print(json.dumps({"exit": code, "modules": sorted(sys.modules)}))
+"""
+
+
+def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) -> None:
+    log = tmp_path / "run.mcap"
+    proc = subprocess.run(
+        [sys.executable, "-c", _RUN, str(log)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["exit"] == 0, proc.stdout + proc.stderr
+    assert len(read_run(log).topic("/feedback")) == 10  # the run ran: 10 cycles logged
+    modules = set(report["modules"])
+    for name, why in NOT_IMPORTED:
+        found = sorted(m for m in modules if m == name or m.startswith(name + "."))
+        assert not found, f"{name} imported by a lockstep run ({why}): {found}"
+    # and what it does use was imported in that process (the check can fail)
+    assert {"hil.runlog.recording", "foxglove", "hil.control.loop"} <= modules
