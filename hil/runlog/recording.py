@@ -120,6 +120,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+
 class CompressionType(Enum):
     """The chunk compression of a :class:`McapRecorder`: the members of mcap-python's
     ``mcap.writer.CompressionType``, whose members are accepted too (by name). hil's own,
@@ -152,6 +153,7 @@ def _compression_name(compression: object) -> str | None:
     if isinstance(compression, Enum) and type(compression).__name__ == "CompressionType":
         return compression.name
     return None
+
 
 RUN_METADATA: Final = "run"
 """Name of the metadata record holding the run configuration (JSON-encoded values)."""
