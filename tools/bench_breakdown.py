@@ -152,7 +152,10 @@ def breakdown(
     try:
         with McapRecorder(log_path) as rec:
             bd.wrap(rec, "write", "recorder: write (MCAP record, flush)")
-            bd.wrap(rec, "_encode", "recorder: JSON encode")
+            if hasattr(rec, "write_shaped"):  # the loop's payloads, already shaped
+                bd.wrap(rec, "write_shaped", "recorder: write (MCAP record, flush)")
+            if hasattr(rec, "_encode"):  # older trees: the encode a method of its own
+                bd.wrap(rec, "_encode", "recorder: JSON encode")
             loop = ControlLoop(
                 card,
                 controller,
