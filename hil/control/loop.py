@@ -50,6 +50,7 @@ from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
 from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
 from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
 from hil.control.frames import FrameCollector as FrameCollector
+from hil.control.frames import shaped_writer, to_ns_us
 from hil.control.loop_health import HealthMixin
 from hil.control.phases import LoopStatus, PhasesMixin
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
@@ -82,7 +83,9 @@ BUS_ERROR_EVENT_CYCLES = 200
 
 
 class Recorder(Protocol):
-    """What the loop needs from a run log (see :mod:`hil.runlog.recording`)."""
+    """What the loop needs from a run log (see :mod:`hil.runlog.recording`). Its payloads
+    are built in the log's shape (but ``/controller``'s): a recorder's ``write_shaped``,
+    where it has one, is given them (:func:`hil.control.frames.shaped_writer`)."""
 
     def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
 
@@ -99,9 +102,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             SYNC: no sleeping, time is ``k * period_s``.
         frames: collector whose tap the card was opened with (for ``/can/*``).
         truth: ``seq -> dict | None`` ground truth of a simulated card.
-        sim_events: ``() -> [(t_s, kind, message)]``, a simulated card's events since the
-            last call: to ``/sim/events`` as the card makes them, at the log time of the
-            cycle that saw them (``t``: the card's clock).
+        sim_events: ``() -> [(t_s, kind, message)]``, a simulated card's new events: to
+            ``/sim/events`` at the log time of the cycle that saw them (``t``: card clock).
         on_status: called every ``status_every`` cycles (live display).
         estimator: state estimator (default: the rig's ``[estimator]`` table, whose
             default is the backward difference, first-sample).
@@ -317,8 +319,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         log_ns = self._log_time_ns(k, self.clock())
         rx, tx = self.frames.take() if self.frames is not None else ([], [])
         if self.recorder is not None and (rx or tx):
-            self.recorder.write("/can/rx", log_ns, {"k": k, "frames": rx})
-            self.recorder.write("/can/tx", log_ns, {"k": k, "frames": tx})
+            put = shaped_writer(self.recorder)
+            put("/can/rx", log_ns, {"k": k, "frames": rx})
+            put("/can/tx", log_ns, {"k": k, "frames": tx})
         self._log_sim_events(log_ns)
 
     def _log_sim_events(self, log_ns: int) -> None:
@@ -380,6 +383,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
     def _cycles(self, n_cycles: int) -> int:
         card = self.card
         rec = self.recorder
+        put = None if rec is None else shaped_writer(rec)
         period = self.period_s
         wait_s = FEEDBACK_WAIT_FRACTION * period
         max_missed = self.rig.safety.feedback_timeout_periods
@@ -479,20 +483,19 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                     if internals.get("eta_capped") is True:
                         summary.eta_capped_cycles += 1
             finally:
-                if rec is not None:
-                    rec.write(
-                        "/feedback",
-                        log_ns,
-                        {
-                            "k": k,
-                            "t": t_s,
-                            "seq": fb.seq,
-                            "card_time_s": fb.card_time_s,
-                            "counts": list(fb.counts),
-                            "y": list(y),
-                        },
-                    )
-                    if out is not None:
+                if rec is not None and put is not None:
+                    fb_msg = {
+                        "k": k,
+                        "t": t_s,
+                        "seq": fb.seq,
+                        "card_time_s": fb.card_time_s,
+                        "counts": list(fb.counts),
+                        "y": list(y),
+                    }
+                    if fb.card_time_s is None:  # not reported: absent, as the log has it
+                        del fb_msg["card_time_s"]
+                    put("/feedback", log_ns, fb_msg)
+                    if out is not None:  # the internals in their shape: write() shapes
                         rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
             # The host's own work: an in-process simulated card handles the Command
             # inside command(); that is the card's time, not the host's.
@@ -509,21 +512,21 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 for i in range(n_out - 1):
                     sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
-            if rec is not None:
-                rec.write(
+            if put is not None:
+                put(
                     "/command",
                     log_ns,
                     {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
                 )
-                rec.write(
+                put(
                     "/timing",
                     log_ns,
-                    {"k": k, "late_us": late_us, "compute_us": compute_us},
+                    {"k": k, "late_us": to_ns_us(late_us), "compute_us": to_ns_us(compute_us)},
                 )
                 if truth_of is not None:
                     truth = truth_of(k)
                     if truth is not None:
-                        rec.write("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
+                        put("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)
@@ -557,8 +560,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         if self.frames is not None:
             rx, tx = self.frames.take()
             if rec is not None:
-                rec.write("/can/rx", log_ns, {"k": k, "frames": rx})
-                rec.write("/can/tx", log_ns, {"k": k, "frames": tx})
+                put = shaped_writer(rec)
+                put("/can/rx", log_ns, {"k": k, "frames": rx})
+                put("/can/tx", log_ns, {"k": k, "frames": tx})
         self._log_sim_events(log_ns)
         for ev in card.take_fault_events():
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")

@@ -41,11 +41,16 @@ message the recorder writes, already encoded, so a second consumer costs no seco
 JSON encode. The 3D scene (:mod:`hil.runlog.scene`) draws from what the recorder is given
 (:meth:`McapRecorder.observe`), in foxglove-sdk's own protobuf (``typed_channel``).
 
-Cost. Each write is one JSON encode (orjson) plus one call into foxglove-sdk that appends
-the record to the chunk in memory; a flush compresses the chunk (zstd level 1) in the
-loop's thread, after the cycle's command is out (figures: docs/benchmark.md). ``/can/rx``
-and ``/can/tx`` hold *one message per cycle* with that cycle's frames (~10), not one per
-frame: each MCAP message costs a fixed ~1 µs, a record header and an index entry.
+Cost. In the 200 Hz loop each write is one JSON encode (orjson), one scan of its bytes
+for an object's ``null`` and one call into foxglove-sdk that appends the record to the
+chunk in memory. The shaping is done where the payloads are built: the loop's payloads
+are already in their file shape and come through :meth:`McapRecorder.write_shaped`; only
+``/controller``'s weights are put by rows here. The recorder's own work beyond orjson and
+the SDK is ~0.5 µs a message (``tools/bench_recorder.py``, docs/benchmark.md). A flush
+compresses the chunk (zstd level 1, ~0.25 ms for a real-time run's 0.25 s) in the
+loop's thread, after the cycle's command is out. ``/can/rx`` and ``/can/tx`` hold *one
+message per cycle* with that cycle's ~10 frames: each MCAP message costs a record header
+and a 16-byte index entry outside the compressed chunk.
 
 Not thread-safe: call a recorder from one thread (the loop's).
 """
@@ -58,15 +63,22 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
+from enum import Enum
 from types import TracebackType
 from typing import Any, Final, Protocol
 
 import foxglove
 import orjson
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-from mcap.writer import CompressionType
 
 from hil.errors import ConfigError
+from hil.runlog.encode import (
+    ORJSON_FAST,
+    encode_checked,
+    jsonable,
+    sanitize_json,
+    sanitize_lenient,
+)
 from hil.runlog.tail_file import TailFile
 from hil.runlog.topics import (
     EVENT_TOPICS,
@@ -75,6 +87,7 @@ from hil.runlog.topics import (
     TOPICS,
     WEIGHT_ROWS,
     LogLevel,
+    Shaper,
     TopicSpec,
     event_level,
     shaper_for,
@@ -105,6 +118,17 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+
+class CompressionType(Enum):
+    """The chunk compression of a :class:`McapRecorder`: the members of mcap-python's
+    ``mcap.writer.CompressionType``, whose members are accepted too (by name). hil's own,
+    so that a run does not import mcap-python's writer and records for three names."""
+
+    NONE = "none"
+    LZ4 = "lz4"
+    ZSTD = "zstd"
+
+
 DEFAULT_COMPRESSION: Final = CompressionType.ZSTD
 """The chunk compression of :class:`McapRecorder` unless told otherwise."""
 
@@ -115,11 +139,19 @@ the smallest of the fast ones (a 10 s real-time double-rig log, 0.25 s chunks: l
 whatever the effort, and level 1 finds the repeated keys as well as the others. A flush
 of a real-time run's 0.25 s chunk (~95 kB) costs ~0.25 ms at level 1, ~1.6 ms at 9."""
 
-_COMPRESSIONS: Final[Mapping[CompressionType, MCAPCompression | None]] = {
-    CompressionType.NONE: None,
-    CompressionType.ZSTD: MCAPCompression.Zstd,
-    CompressionType.LZ4: MCAPCompression.Lz4,
+_COMPRESSIONS: Final[Mapping[str, MCAPCompression | None]] = {
+    CompressionType.NONE.name: None,
+    CompressionType.ZSTD.name: MCAPCompression.Zstd,
+    CompressionType.LZ4.name: MCAPCompression.Lz4,
 }
+
+
+def _compression_name(compression: object) -> str | None:
+    """The member name of a :class:`CompressionType` (hil's or mcap-python's), else None."""
+    if isinstance(compression, Enum) and type(compression).__name__ == "CompressionType":
+        return compression.name
+    return None
+
 
 RUN_METADATA: Final = "run"
 """Name of the metadata record holding the run configuration (JSON-encoded values)."""
@@ -144,55 +176,18 @@ class MessageSink(Protocol):
     def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]: ...
 
 
-# orjson with the stdlib encoder's acceptance rules: non-str keys converted as json does,
-# dataclasses and datetimes handed to _jsonable (which refuses them, as json does) instead
-# of serialised natively. numpy values go through _jsonable too (no OPT_SERIALIZE_NUMPY),
-# so a float32 is stored as the same float64 value as with json.
-_ORJSON_OPTIONS: Final = (
-    orjson.OPT_NON_STR_KEYS | orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME
-)
+Observer = Callable[[int, Mapping[str, Any]], None]
+"""``fn(log_time_ns, payload)``, after each write of a topic (:meth:`McapRecorder.observe`)."""
 
-
-def _jsonable(obj: Any) -> Any:
-    """``default`` hook of the encoder: numpy arrays and scalars without importing numpy."""
-    if isinstance(obj, Mapping):
-        return dict(obj)
-    tolist = getattr(obj, "tolist", None)
-    if callable(tolist):
-        return tolist()
-    item = getattr(obj, "item", None)
-    if callable(item):
-        return item()
-    if isinstance(obj, tuple | set | frozenset):
-        return list(obj)
-    raise TypeError(f"object of type {type(obj).__name__} is not JSON serialisable")
-
-
-def sanitize_json(obj: Any) -> Any:
-    """Return a copy of ``obj`` as the recorder writes it: JSON values Foxglove can type.
-
-    An object's entry whose value is ``None`` or a non-finite float is left out; inside a
-    list such a value becomes ``None`` (``null``), which keeps the indices. Also converts
-    numpy arrays/scalars (anything with ``tolist()``/``item()``) and tuples to plain
-    lists/values. Used on the slow path only, when a fast encode wrote a ``null``.
-
-    Raises:
-        TypeError: a value JSON cannot represent.
-    """
-    if isinstance(obj, dict):
-        out = {}
-        for key, value in obj.items():
-            clean = sanitize_json(value)
-            if clean is not None:
-                out[key] = clean
-        return out
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, list | tuple):
-        return [sanitize_json(v) for v in obj]
-    if obj is None or isinstance(obj, str | int | bool):
-        return obj
-    return sanitize_json(_jsonable(obj))
+_Channel = tuple[
+    Callable[[bytes, int], None],
+    Shaper | None,
+    tuple[Callable[[bytes, int], None], ...],
+    tuple[Observer, ...],
+    bool,
+]
+"""A topic's channel: the SDK's ``log``, the topic's shaper, the sinks' functions, the
+observers, and whether each message is flushed at once (the event topics)."""
 
 
 class McapRecorder:
@@ -237,14 +232,14 @@ class McapRecorder:
             raise ConfigError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
         if not chunk_size_bytes > 0:
             raise ConfigError(f"chunk_size_bytes must be > 0, got {chunk_size_bytes!r}")
-        if compression not in _COMPRESSIONS:
+        compression_name = _compression_name(compression)
+        if compression_name is None or compression_name not in _COMPRESSIONS:
             raise ConfigError(f"unknown MCAP compression {compression!r}")
         self._path = str(path)
         self._flush_interval_s = float(flush_interval_s)
         self._clock = clock
-        self._encoder = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_jsonable)
-        self._channels: dict[str, tuple[Any, ...]] = {}  # log, shaper, sinks, observers
-        self._observers: dict[str, tuple[Callable[[int, Mapping[str, Any]], None], ...]] = {}
+        self._channels: dict[str, _Channel] = {}
+        self._observers: dict[str, tuple[Observer, ...]] = {}
         self._sinks = tuple(sinks)
         self._declared: dict[str, TopicSpec] = {}
         self._message_count = 0
@@ -254,7 +249,7 @@ class McapRecorder:
         # foxglove-sdk's carry neither) and puts on disk only what a flush completed
         # (hil.runlog.tail_file: why Foxglove needs that of a killed run's log).
         self._file = TailFile(self._path)
-        mcap_compression = _COMPRESSIONS[compression]
+        mcap_compression = _COMPRESSIONS[compression_name]
         options = MCAPWriteOptions(
             compression=mcap_compression,
             compression_level=ZSTD_LEVEL if mcap_compression is MCAPCompression.Zstd else 0,
@@ -327,13 +322,15 @@ class McapRecorder:
             raise ValueError(f"{topic} already has a schema in {self._path}")
         self._declared[topic] = spec
 
-    def observe(self, topic: str, fn: Callable[[int, Mapping[str, Any]], None]) -> None:
+    def observe(self, topic: str, fn: Observer) -> None:
         """Call ``fn(log_time_ns, payload)`` after each write of ``topic``; before its first."""
         self._observers[topic] = (*self._observers.get(topic, ()), fn)
 
     def typed_channel(self, topic: str) -> Callable[[bytes, int], None]:
         """``send(data, log_time_ns)`` of a TYPED_TOPICS topic (data: a message's encode())."""
-        log, _shape, sinks, _observers = self._channels.get(topic) or self._channel_for(topic)
+        log, _shape, sinks, _observers, _flush = self._channels.get(topic) or self._channel_for(
+            topic
+        )
 
         def send(data: bytes, log_time_ns: int) -> None:
             for out in (log, *sinks):
@@ -341,7 +338,10 @@ class McapRecorder:
 
         return send
 
-    def _channel_for(self, topic: str) -> tuple[Any, ...]:
+    def _channel_for(self, topic: str) -> _Channel:
+        if self._closed:
+            # close() empties the channels: a write after it always comes here.
+            raise ValueError(f"McapRecorder for {self._path} is closed")
         spec = self._declared.get(topic) or spec_for(topic)
         if topic not in TOPICS and typed_schema(topic) is None:
             logger.debug("topic %s is not in TOPICS; using the free-form schema", topic)
@@ -355,39 +355,10 @@ class McapRecorder:
             shaper_for(topic),
             tuple(sink.channel(topic, spec) for sink in self._sinks),
             self._observers.get(topic, ()),
+            topic in EVENT_TOPICS,
         )
         self._channels[topic] = entry
         return entry
-
-    def _encode(self, payload: Mapping[str, Any]) -> bytes:
-        # JSON encoding was the largest cost of a logged cycle (float formatting: ~14 µs for
-        # a /controller message with the stdlib, ~1 µs with orjson). orjson writes the same
-        # values (shortest round-trip floats, UTF-8 instead of \u escapes) but NaN/inf and
-        # None as null; a null anywhere (one substring search) sends the payload the slow
-        # way, which leaves such values out of their objects (sanitize_json). What orjson
-        # refuses (ints beyond 64 bits, nesting deeper than 254, unserialisable objects)
-        # goes the stdlib way, which accepts it or raises as before.
-        try:
-            data = orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
-        except TypeError:
-            data = b"null"
-        if b"null" not in data:
-            return data
-        if any(value is None for value in payload.values()):
-            # The usual null: an optional value absent this cycle (the PIDNNC's undefined
-            # bound). Leaving those out and encoding again costs far less than the walk.
-            payload = {key: value for key, value in payload.items() if value is not None}
-            try:
-                data = orjson.dumps(payload, default=_jsonable, option=_ORJSON_OPTIONS)
-            except TypeError:
-                data = b"null"
-            if b"null" not in data:
-                return data
-        clean = sanitize_json(payload)
-        try:
-            return orjson.dumps(clean, option=_ORJSON_OPTIONS)
-        except TypeError:
-            return self._encoder.encode(clean).encode()
 
     def write(self, topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """Append one message (and hand it to the sinks).
@@ -411,22 +382,70 @@ class McapRecorder:
             OSError: writing the file failed (on a flush: foxglove-sdk reports a failed
                 write there, and drops the messages of that interval with a warning).
         """
-        if self._closed:
-            raise ValueError(f"McapRecorder for {self._path} is closed")
-        if log_time_ns < 0:
-            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        # write_shaped()'s body, with the shaper (written out: a second call and lookup
+        # would cost each message more than the shaping of most topics).
         entry = self._channels.get(topic)
         if entry is None:
             entry = self._channel_for(topic)
-        log, shape, sinks, observers = entry
-        data = self._encode(payload if shape is None else shape(log_time_ns, payload))
+        if log_time_ns < 0:
+            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        log, shape, sinks, observers, flush_now = entry
+        if shape is not None:
+            payload = shape(log_time_ns, payload)
+        try:
+            data = orjson.dumps(payload, default=jsonable, option=ORJSON_FAST)
+        except TypeError:
+            data = encode_checked(payload)
+        else:
+            if b":null" in data:
+                data = encode_checked(payload)
         log(data, log_time_ns)
         for sink in sinks:
             sink(data, log_time_ns)
         self._message_count += 1
         for observer in observers:
             observer(log_time_ns, payload)
-        if topic in EVENT_TOPICS or self._clock() - self._last_flush_s >= self._flush_interval_s:
+        if flush_now or self._clock() - self._last_flush_s >= self._flush_interval_s:
+            self._flush()
+
+    def write_shaped(self, topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> None:
+        """:meth:`write` of a payload its producer has already put in its file shape.
+
+        What the 200 Hz loop uses: its payloads are built in the shape they are written
+        in (the frames' and ``/timing``'s clock readings to the nanosecond where they are
+        taken, :func:`hil.runlog.topics.file_shape` would return them as they are), so
+        nothing is shaped or copied per message here. The payload is still checked on
+        the way: a null that orjson wrote as an object's value (a ``None``, a non-finite
+        float) sends it the slow way, which leaves that value out as :meth:`write` does.
+        A payload in another shape is written as it is (``/controller`` weights by rows
+        must go through :meth:`write`).
+
+        Raises:
+            ValueError, TypeError, OSError: as :meth:`write`.
+        """
+        # The hot path: one dict lookup, one encode, one scan, the SDK's append. The
+        # recorder's closed state is checked where a channel is made (close() empties
+        # them); the slow encode only for what the scan or orjson sends there.
+        entry = self._channels.get(topic)
+        if entry is None:
+            entry = self._channel_for(topic)
+        if log_time_ns < 0:
+            raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+        try:
+            data = orjson.dumps(payload, default=jsonable, option=ORJSON_FAST)
+        except TypeError:
+            data = encode_checked(payload)
+        else:
+            if b":null" in data:
+                data = encode_checked(payload)
+        log, _shape, sinks, observers, flush_now = entry
+        log(data, log_time_ns)
+        for sink in sinks:
+            sink(data, log_time_ns)
+        self._message_count += 1
+        for observer in observers:
+            observer(log_time_ns, payload)
+        if flush_now or self._clock() - self._last_flush_s >= self._flush_interval_s:
             self._flush()
 
     def event(self, t_s: float, kind: str, message: str, level: int | str | None = None) -> None:
@@ -489,7 +508,7 @@ class McapRecorder:
             ValueError: the recorder is closed.
         """
         encoded = {
-            str(key): json.dumps(_sanitize_lenient(value), separators=(",", ":"))
+            str(key): json.dumps(sanitize_lenient(value), separators=(",", ":"))
             for key, value in config.items()
         }
         self.metadata(RUN_METADATA, encoded)
@@ -577,23 +596,3 @@ def _create_channel(
         else:
             return channel
     return foxglove.Channel(topic, schema=schema, message_encoding=encoding, context=context).base
-
-
-def _sanitize_lenient(obj: Any) -> Any:
-    """Like :func:`sanitize_json`, but anything else unknown becomes ``str(obj)``.
-
-    For configuration metadata (paths, enums), where losing a run to a type error is worse
-    than a stringly value.
-    """
-    try:
-        return sanitize_json(obj)
-    except TypeError:
-        pass
-    if isinstance(obj, Mapping):
-        return {str(k): _sanitize_lenient(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple | set | frozenset):
-        return [_sanitize_lenient(v) for v in obj]
-    value = getattr(obj, "value", None)  # Enum members
-    if isinstance(value, str | int | float | bool):
-        return sanitize_json(value)
-    return str(obj)
