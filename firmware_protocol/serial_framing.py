@@ -15,12 +15,13 @@ arriving in arbitrary chunks into frames, counting and dropping whatever is
 bad without ever raising for it. The payload is not interpreted here: pass the
 frames to :func:`firmware_protocol.decode`.
 
-Stdlib only. CRC-16 is table driven (one table lookup per byte); COBS needs no
+Stdlib only. CRC-16 is :func:`binascii.crc_hqx` with init 0xFFFF (PROTOCOL.md §9.3); COBS needs no
 general 254-byte block handling because a frame is at most 13 bytes.
 """
 
 from __future__ import annotations
 
+import binascii
 import logging
 from dataclasses import dataclass
 from typing import Final, NamedTuple
@@ -79,29 +80,15 @@ MAX_WIRE_SIZE: Final = MAX_ENCODED_SIZE + 1
 _DELIM_BYTES: Final = b"\x00"
 
 
-def _make_crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ CRC16_POLY) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE: Final = _make_crc_table()
-
-
 def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = CRC16_INIT) -> int:
     """CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, not reflected, no final XOR).
 
     ``crc`` continues a previous computation (pass the last result). Returns
     the CRC as an int in 0..0xFFFF; ``crc16_ccitt_false(b"123456789") == 0x29B1``.
     """
-    table = _CRC_TABLE
-    for byte in data:
-        crc = ((crc & 0xFF) << 8) ^ table[(crc >> 8) ^ byte]
-    return crc
+    # binascii.crc_hqx is exactly this CRC (CRC-CCITT, MSB first, no final XOR) in C:
+    # ~10x faster than a table loop in Python. The card's C side keeps its table.
+    return binascii.crc_hqx(data, crc)
 
 
 def _cobs_encode(raw: bytes) -> bytes:

@@ -159,6 +159,40 @@ def test_crc_matches_independent_implementations() -> None:
     assert sf.crc16_ccitt_false(b"6789", sf.crc16_ccitt_false(b"12345")) == 0x29B1
 
 
+def _table_crc(data: bytes, crc: int = 0xFFFF) -> int:
+    """The table loop serial_framing used before binascii.crc_hqx (the C side's way)."""
+    table = []
+    for byte in range(256):
+        c = byte << 8
+        for _ in range(8):
+            c = ((c << 1) ^ 0x1021) if c & 0x8000 else (c << 1)
+        table.append(c & 0xFFFF)
+    for byte in data:
+        crc = ((crc & 0xFF) << 8) ^ table[(crc >> 8) ^ byte]
+    return crc
+
+
+def test_crc_agrees_with_the_table_loop_on_5000_frames() -> None:
+    """Unstuffed frames as the framing hashes them (id, dlc, data), every DLC."""
+    rng = random.Random(22)
+    for _ in range(5000):
+        dlc = rng.randrange(9)
+        raw = rng.randrange(0x800).to_bytes(2, "little") + bytes([dlc]) + rng.randbytes(dlc)
+        assert sf.crc16_ccitt_false(raw) == _table_crc(raw) == ref_crc(raw)
+    assert _table_crc(b"123456789") == sf.crc16_ccitt_false(b"123456789") == 0x29B1
+
+
+@settings(max_examples=300, deadline=None)
+@given(msg=message_strategy, node=st.integers(1, 15), init=st.integers(0, 0xFFFF))
+def test_crc_of_every_message_frame_agrees_with_the_table_loop(
+    msg: Any, node: int, init: int
+) -> None:
+    arb_id, data = fp.encode(msg, node)
+    raw = arb_id.to_bytes(2, "little") + bytes([len(data)]) + data
+    for view in (raw, bytearray(raw), memoryview(raw)):
+        assert sf.crc16_ccitt_false(view, init) == _table_crc(raw, init)
+
+
 # --- encoding by hand ------------------------------------------------------------
 
 
