@@ -342,14 +342,15 @@ def with_assignments(rig: RigConfig, assignments: list[tuple[str, Any]]) -> RigC
 
 
 def dump_toml(doc: Mapping[str, Any]) -> str:
-    """A TOML document of plain tables (e.g. ``RigConfig.to_dict()["tables"]``), by tomli-w.
+    """A TOML document of plain tables (e.g. ``RigConfig.to_dict()["tables"]``), by tomlkit
+    (the rig-file editor's library: scalars first, then tables, in the document's order).
 
     Raises:
         ConfigError: a value TOML cannot hold (None, an object).
     """
-    import tomli_w
+    import tomlkit
 
     try:
-        return tomli_w.dumps(_plain(doc))
-    except TypeError as err:
+        return tomlkit.dumps(_plain(doc))
+    except (TypeError, ValueError) as err:  # tomlkit's ConvertError is both
         raise ConfigError(f"cannot write to TOML: {err}") from err

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import tomli_w
+import tomlkit
 from click.testing import CliRunner
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
@@ -164,10 +164,10 @@ def test_a_mutated_preset_is_refused_in_one_line_or_runs_and_disables(
         rig = Path(tmp) / "rig.toml"
         log = Path(tmp) / "run.mcap"
         try:
-            rig.write_text(tomli_w.dumps(doc))
+            rig.write_text(tomlkit.dumps(doc))
         except (TypeError, ValueError):
             event("not expressible in TOML")
-            return  # tomli_w refuses it: it cannot be a rig file
+            return  # tomlkit refuses it: it cannot be a rig file
         res = CliRunner().invoke(
             cli,
             [

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import tomli_w
+import tomlkit
 from click.testing import CliRunner
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
@@ -97,9 +97,9 @@ def test_fuzz_campaign_file(tmp_path: Path, path: tuple[Any, ...], value: Any, d
     else:
         node[path[-1]] = value
     try:
-        text = tomli_w.dumps(doc)
+        text = tomlkit.dumps(doc)
     except (TypeError, ValueError):
-        return  # not TOML (nan is: tomli-w writes it)
+        return  # not TOML (nan is: tomlkit writes it)
     file = tmp_path / "c.toml"
     file.write_text(text, encoding="utf-8")
     try:
@@ -133,7 +133,7 @@ def test_the_reported_campaign_values_are_refused(
     doc = tomllib.loads(CAMPAIGN_20)
     doc[path[0]][path[1]] = value
     file = tmp_path / "c.toml"
-    file.write_text(tomli_w.dumps(doc), encoding="utf-8")
+    file.write_text(tomlkit.dumps(doc), encoding="utf-8")
     res = CliRunner().invoke(cli, ["sweep", str(file), "--out", str(tmp_path / "o.parquet")])
     assert_one_line_error(res)
     assert f"{path[1]} must be in" in res.output

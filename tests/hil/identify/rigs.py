@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomli_w
+import tomlkit
 
 from hil.control.model import DesignParams, linear_model
 
@@ -50,7 +50,7 @@ def perturbed_rig(kind: str, path: Path, *, noise_counts: float = 0.0) -> dict[s
     doc["servo"]["bandwidth_hz"] *= f["bandwidth"]
     doc["sim"]["encoder_noise_counts"] = noise_counts
     doc["rig"]["name"] = f"{kind}-perturbed"
-    path.write_text(tomli_w.dumps(doc))
+    path.write_text(tomlkit.dumps(doc))
     return doc
 
 

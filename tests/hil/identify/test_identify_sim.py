@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-import tomli_w
+import tomlkit
 from click.testing import CliRunner
 from scipy.optimize import linear_sum_assignment
 
@@ -65,7 +65,7 @@ def test_the_lqr_of_the_written_file_has_the_true_plants_poles(
     K_id = lqr_design(rig).gains
     true_doc = dict(truth)
     true_doc["model"] = {k: v for k, v in truth["plant"].items() if k != "track_tilt_rad"}
-    (tmp_path / "true.toml").write_text(tomli_w.dumps(true_doc))
+    (tmp_path / "true.toml").write_text(tomlkit.dumps(true_doc))
     K_true = lqr_design(load_rig(str(tmp_path / "true.toml"))).gains
     s_id = continuous_poles(truth["plant"], K_id, rig.period_s)
     s_true = continuous_poles(truth["plant"], K_true, rig.period_s)
