@@ -1,11 +1,16 @@
 """Truncation-tolerant reader of the MCAP files written by :mod:`hil.runlog.recording`.
 
-mcap's own readers need the summary at the end of the file, or (``StreamReader``) accept a
-chunk that is cut short and then fail somewhere inside it. A run killed mid-write has no
-summary and usually ends in a partial record, so this module walks the records itself:
-each record's 9-byte header gives its length, and a record is only parsed once all of its
-bytes are present. A file cut at any byte therefore yields every complete chunk (and so
-every message in it) before the cut, and nothing after.
+mcap's indexed readers need the summary at the end of the file, which a run killed
+mid-write does not have; such a file usually ends in a partial record. This module reads
+with mcap's :class:`~mcap.stream_reader.StreamReader` (records in file order, the data
+section's CRC-32 checked) and catches what its last record raises when the file is cut
+(``EndOfFile``, ``struct.error``, a length past the end of the file). Whether that is a
+cut or corruption is decided by the record it failed on: one whose bytes all lie in the
+file is corruption, one that runs past the end is the cut. A file cut at any byte
+therefore yields every complete chunk (and so every message in it) before the cut, and
+nothing after. The chunks' contents are walked here (:meth:`_Scanner._chunk_records`)
+with the corruption checks below; payloads are parsed by orjson (the stdlib's parser for
+what orjson refuses or would round: NaN, integers past 64 bits), with the same values.
 
 Policy:
 
@@ -41,6 +46,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import struct
 import zlib
 from collections.abc import Iterator
@@ -48,9 +54,11 @@ from dataclasses import dataclass
 from io import BytesIO
 from typing import Any, BinaryIO, Final
 
+import orjson
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Header, Metadata, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from hil.errors import HilError
 
@@ -64,6 +72,14 @@ _MESSAGE_HEADER: Final = struct.Struct("<HIQQ")  # channel id, sequence, log tim
 _RUN_METADATA: Final = (
     "run"  # same as hil.runlog.recording.RUN_METADATA (no import: reader stands alone)
 )
+#: The opcodes StreamReader parses (it skips any other, as the MCAP spec asks of readers).
+_KNOWN_OPCODES: Final = frozenset(int(op) for op in Opcode)
+#: Digits to "0", every other byte to " ": a payload without a run of 20 "0"s has no
+#: integer past 64 bits (which orjson would give back as a float) and no need of _BIG_INT.
+_DIGITS: Final = bytes(0x30 if 0x30 <= i <= 0x39 else 0x20 for i in range(256))
+_LONG_RUN: Final = b"0" * 20
+#: An integer literal of 20 digits or more (not a float's fraction or mantissa).
+_BIG_INT: Final = re.compile(rb"(?<![.\d])\d{20,}(?![.eE\d])")
 #: hil.runlog.topics.WEIGHT_ROWS: the row keys of /controller's w and w_next, in order.
 _WEIGHT_ROWS: Final = ("I", "P", "D")
 _WEIGHT_FIELDS: Final = ("w", "w_next")
@@ -153,13 +169,28 @@ class RunLog:
             raise RunLogError(f"run metadata in {self.path} is not JSON: {err}") from err
 
 
+def _loads(data: bytes | memoryview) -> Any:
+    """JSON by orjson, by the stdlib where orjson refuses (NaN, Infinity, a lone
+    surrogate) or would round (an integer past 64 bits): the stdlib's values either way.
+
+    Raises:
+        ValueError: not JSON for either (JSONDecodeError, UnicodeDecodeError).
+    """
+    raw = bytes(data)
+    if _LONG_RUN not in raw.translate(_DIGITS) or _BIG_INT.search(raw) is None:
+        try:
+            return orjson.loads(raw)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(raw)
+
+
 class _Scanner:
-    """Walks the records of one file; collects metadata and the truncation state."""
+    """Reads the records of one file; collects metadata and the truncation state."""
 
     def __init__(self, path: str) -> None:
         self.path = path
         self.truncated = False
-        self.data_crc_checked = False
         self.profile = ""
         self.metadata: dict[str, dict[str, str]] = {}
         self._schemas: dict[int, Schema] = {}
@@ -175,87 +206,118 @@ class _Scanner:
         except OSError as err:
             raise RunLogError(f"cannot open run log {self.path}: {err}") from err
         with stream:
-            size = os.fstat(stream.fileno()).st_size
+            fd = stream.fileno()
+            size = os.fstat(fd).st_size
             magic = stream.read(len(MCAP_MAGIC))
             if magic != MCAP_MAGIC:
                 if MCAP_MAGIC.startswith(magic):
                     self.truncated = True
                     return
                 raise RunLogError(f"not an MCAP file: {self.path}")
+            stream.seek(0)
+            # record_size_limit: a length past the end of the file (a cut, or garbage) is
+            # refused before anything is read, so a garbage length cannot exhaust memory.
+            # emit_chunks: a chunk is handed over whole, so that every record it reads is
+            # seen here and `offset` is always where the next record starts.
+            reader = StreamReader(
+                stream, emit_chunks=True, validate_crcs=True, record_size_limit=size
+            )
+            records = iter(reader.records)
             offset = len(MCAP_MAGIC)
-            crc = zlib.crc32(magic)  # of the data section, for the DataEnd record's
             while True:
-                head = stream.read(_RECORD_HEADER.size)
-                if len(head) < _RECORD_HEADER.size:
-                    self.truncated = True
+                try:
+                    record = next(records)
+                except StopIteration:  # cannot happen before the footer, which ends here
                     return
-                opcode, length = _RECORD_HEADER.unpack(head)
-                if opcode == 0:
-                    logger.warning("%s: zero-filled data from byte %d; stopping", self.path, offset)
-                    self.truncated = True
+                except CRCValidationError as err:
+                    raise self._corrupt(offset, "data section CRC mismatch") from err
+                except Exception as err:  # EndOfFile, struct.error, RecordLengthLimitExceeded, ...
+                    self._failed(stream, offset, size, err)
                     return
-                # Compare with the file size before reading: a cut leaves a length that
-                # runs past the end, and reading a garbage length could exhaust memory.
-                if offset + _RECORD_HEADER.size + length > size:
-                    self.truncated = True
-                    return
-                body = stream.read(length)
-                if len(body) < length:  # the file shrank under us
-                    self.truncated = True
-                    return
-                if opcode == Opcode.DATA_END:
-                    self._check_data_crc(body, crc, offset)
-                crc = zlib.crc32(body, zlib.crc32(head, crc))
-                if opcode == Opcode.FOOTER:
-                    tail = stream.read(len(MCAP_MAGIC))
+                offset = self._start(fd, offset, stream.tell())
+                if offset < 0:
+                    return  # a zero-filled tail
+                if isinstance(record, Footer):
+                    tail = os.pread(fd, len(MCAP_MAGIC), stream.tell())
                     if tail != MCAP_MAGIC:
                         if not MCAP_MAGIC.startswith(tail):
                             raise self._corrupt(offset, "no magic after the footer")
                         self.truncated = True
                     return
-                yield from self._record(opcode, body, offset)
-                offset += _RECORD_HEADER.size + length
+                yield from self._record(record, offset)
+                offset = stream.tell()
 
-    def _check_data_crc(self, body: bytes, crc: int, offset: int) -> None:
-        """The DataEnd record's CRC-32 of every byte before it (the MCAP spec's data
-        section check): what makes a changed byte anywhere in the data (a metadata
-        record has no CRC of its own) corruption, not a log that reads as complete."""
-        if len(body) < 4:
-            raise self._corrupt(offset, "DataEnd record too short")
-        (want,) = struct.unpack_from("<I", body)
-        if want != 0 and want != crc:  # 0: the writer did not compute it
-            raise self._corrupt(offset, "data section CRC mismatch")
-        self.data_crc_checked = want != 0
+    def _start(self, fd: int, offset: int, end: int) -> int:
+        """Where the record that StreamReader just read, from ``offset`` on up to ``end``,
+        starts; -1 at a zero-filled tail (opcode 0, which StreamReader skips as unknown,
+        ends the data here).
 
-    def _record(
-        self, opcode: int, body: bytes, offset: int
-    ) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        Raises:
+            RunLogError: its length is not what StreamReader read (a corrupt length).
+        """
+        while True:
+            opcode, length = _RECORD_HEADER.unpack(os.pread(fd, _RECORD_HEADER.size, offset))
+            if opcode == 0:
+                self._zero_filled(offset)
+                return -1
+            stop = offset + _RECORD_HEADER.size + length
+            if opcode in _KNOWN_OPCODES:
+                if stop != end:
+                    raise self._corrupt(offset, "record length does not match its contents")
+                return offset
+            offset = stop  # a record of an unknown opcode, which StreamReader skipped
+
+    def _zero_filled(self, offset: int) -> None:
+        logger.warning("%s: zero-filled data from byte %d; stopping", self.path, offset)
+        self.truncated = True
+
+    def _failed(self, stream: BinaryIO, offset: int, size: int, err: Exception) -> None:
+        """StreamReader raised reading the records from ``offset`` on: a cut (or a
+        zero-filled tail) if the record it failed on runs past the end of the file,
+        corruption if all of it is there."""
+        while True:
+            if offset + _RECORD_HEADER.size > size:
+                self.truncated = True
+                return
+            opcode, length = _RECORD_HEADER.unpack(os.pread(stream.fileno(), 9, offset))
+            if opcode == 0:
+                self._zero_filled(offset)
+                return
+            if offset + _RECORD_HEADER.size + length > size:
+                self.truncated = True
+                return
+            if opcode in _KNOWN_OPCODES:
+                raise self._corrupt(offset, f"bad record (opcode 0x{opcode:02x}): {err!r}") from err
+            offset += _RECORD_HEADER.size + length  # skipped by StreamReader, as it should
+
+    def _record(self, record: object, offset: int) -> Iterator[tuple[str, int, dict[str, Any]]]:
         try:
-            if opcode == Opcode.CHUNK:
-                chunk = Chunk.read(ReadDataStream(BytesIO(body)))
-                data = self._chunk_data(chunk, offset)
+            if isinstance(record, Chunk):
+                data = self._chunk_data(record, offset)
                 yield from self._chunk_records(data, offset)
-            elif opcode == Opcode.MESSAGE:
-                message = self._message(memoryview(body), 0, len(body), offset)
+            elif isinstance(record, Message):
+                message = self._message(
+                    record.channel_id, record.log_time, memoryview(record.data), offset
+                )
                 if message is not None:
                     yield message
-            elif opcode == Opcode.SCHEMA:
-                schema = Schema.read(ReadDataStream(BytesIO(body)))
-                self._schemas[schema.id] = schema
-            elif opcode == Opcode.CHANNEL:
-                channel = Channel.read(ReadDataStream(BytesIO(body)))
-                self._channels[channel.id] = channel
-            elif opcode == Opcode.METADATA:
-                meta = Metadata.read(ReadDataStream(BytesIO(body)))
-                self.metadata[meta.name] = meta.metadata
-            elif opcode == Opcode.HEADER:
-                self.profile = Header.read(ReadDataStream(BytesIO(body))).profile
-            # Everything else (indexes, statistics, attachments, unknown opcodes) is not
-            # needed to recover messages and is skipped, as the MCAP spec asks of readers.
+            elif isinstance(record, Schema):
+                self._schemas[record.id] = record
+            elif isinstance(record, Channel):
+                self._channels[record.id] = record
+            elif isinstance(record, Metadata):
+                self.metadata[record.name] = record.metadata
+            elif isinstance(record, Header):
+                self.profile = record.profile
+            elif isinstance(record, DataEnd):
+                pass  # its CRC is StreamReader's (validate_crcs): CRCValidationError
+            # Everything else (indexes, statistics, attachments) is not needed to recover
+            # messages and is skipped.
         except RunLogError:
             raise
         except Exception as err:  # mcap's EndOfFile, struct.error, UnicodeDecodeError, ...
-            raise self._corrupt(offset, f"bad record (opcode 0x{opcode:02x}): {err!r}") from err
+            name = type(record).__name__
+            raise self._corrupt(offset, f"bad record ({name}): {err!r}") from err
 
     def _chunk_data(self, chunk: Chunk, offset: int) -> bytes:
         if chunk.compression == "":
@@ -293,7 +355,12 @@ class _Scanner:
             if stop > end:
                 raise self._corrupt(offset, "record runs past the chunk end")
             if opcode == Opcode.MESSAGE:
-                message = self._message(view, start, stop, offset)
+                if length < _MESSAGE_HEADER.size:
+                    raise self._corrupt(offset, "message record too short")
+                channel_id, _seq, log_time_ns, _pub = _MESSAGE_HEADER.unpack_from(view, start)
+                message = self._message(
+                    channel_id, log_time_ns, view[start + _MESSAGE_HEADER.size : stop], offset
+                )
                 if message is not None:
                     yield message
             elif opcode == Opcode.SCHEMA:
@@ -305,11 +372,8 @@ class _Scanner:
             pos = stop
 
     def _message(
-        self, view: memoryview, start: int, stop: int, offset: int
+        self, channel_id: int, log_time_ns: int, data: memoryview, offset: int
     ) -> tuple[str, int, dict[str, Any]] | None:
-        if stop - start < _MESSAGE_HEADER.size:
-            raise self._corrupt(offset, "message record too short")
-        channel_id, _sequence, log_time_ns, _publish = _MESSAGE_HEADER.unpack_from(view, start)
         channel = self._channels.get(channel_id)
         if channel is None:
             raise self._corrupt(offset, f"message on unknown channel {channel_id}")
@@ -324,7 +388,7 @@ class _Scanner:
                 )
             return None
         try:
-            payload = json.loads(bytes(view[start + _MESSAGE_HEADER.size : stop]))
+            payload = _loads(data)
         except ValueError as err:  # JSONDecodeError and UnicodeDecodeError
             raise self._corrupt(offset, f"message on {channel.topic} is not JSON: {err}") from err
         if not isinstance(payload, dict):
