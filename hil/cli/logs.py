@@ -1,4 +1,4 @@
-"""``hil info``, ``hil replay``, ``hil plot`` and ``hil export``: working with run logs.
+"""``hil info``, ``replay``, ``plot``, ``export`` and ``recover``: working with run logs.
 
 Standalone click commands; :func:`register` adds them to the ``hil`` group. Errors end
 as one line on stderr (``hil: error: ...``) with these exit codes:
@@ -30,7 +30,7 @@ from hil.cli.params import number
 from hil.errors import ConfigError, ExitCode
 from hil.runlog.mcap_read import RunLog, RunLogError, read_run
 
-__all__ = ["export", "info", "plot", "register", "replay"]
+__all__ = ["export", "info", "plot", "recover", "register", "replay"]
 
 log = logging.getLogger(__name__)
 
@@ -376,7 +376,26 @@ def export(run: Path, fmt: str, out_path: Path | None) -> None:
         click.echo(f"wrote {res.path} ({res.rows} {what})")
 
 
+# -- recover -----------------------------------------------------------------------------
+
+
+@click.command()
+@click.argument("run", type=_PATH)
+@click.option(
+    "-o", "--output", "out_path", type=_PATH, required=True, help="The rewritten log (not RUN)."
+)
+def recover(run: Path, out_path: Path) -> None:
+    """Rewrite a killed or cut RUN with its index and summary, for tools that need them."""
+    from hil.runlog.recover import recover_log
+
+    with _errors_to_exit():
+        res = recover_log(run, out_path)
+        state = "cut; every complete chunk kept" if res.truncated else "complete"
+        click.echo(f"wrote {res.path} ({res.messages} messages; {printable(str(run))} was {state})")
+
+
 def register(group: click.Group) -> None:
-    """Add ``info``, ``replay``, ``plot`` and ``export`` to ``group`` (the ``hil`` CLI)."""
-    for cmd in (info, replay, plot, export):
+    """Add ``info``, ``replay``, ``plot``, ``export`` and ``recover`` to ``group`` (the
+    ``hil`` CLI)."""
+    for cmd in (info, replay, plot, export, recover):
         group.add_command(cmd)

@@ -8,7 +8,7 @@ section's CRC-32 checked) and catches what its last record raises when the file 
 cut or corruption is decided by the record it failed on: one whose bytes all lie in the
 file is corruption, one that runs past the end is the cut. A file cut at any byte
 therefore yields every complete chunk (and so every message in it) before the cut, and
-nothing after. The chunks' contents are walked here (:meth:`_Scanner._chunk_records`)
+nothing after. The chunks' contents are walked here (:meth:`LogScanner._walk_chunk`)
 with the corruption checks below; payloads are parsed by orjson (the stdlib's parser for
 what orjson refuses or would round: NaN, integers past 64 bits), with the same values.
 
@@ -57,12 +57,12 @@ from typing import Any, BinaryIO, Final
 import orjson
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 
 from hil.errors import HilError
 
-__all__ = ["RunLog", "RunLogError", "iter_messages", "read_run"]
+__all__ = ["LogScanner", "RunLog", "RunLogError", "iter_messages", "read_run"]
 
 logger = logging.getLogger(__name__)
 
@@ -185,8 +185,13 @@ def _loads(data: bytes | memoryview) -> Any:
     return json.loads(raw)
 
 
-class _Scanner:
-    """Reads the records of one file; collects metadata and the truncation state."""
+class LogScanner:
+    """Reads the records of one file (:meth:`messages` or :meth:`records`, once); collects
+    the metadata, the profile and the truncation state (set once the records are read).
+
+    Raises (from its iterators):
+        RunLogError: the file cannot be opened, is not an MCAP file or is corrupt.
+    """
 
     def __init__(self, path: str) -> None:
         self.path = path
@@ -201,6 +206,72 @@ class _Scanner:
         return RunLogError(f"corrupt MCAP file {self.path} at byte {offset}: {what}")
 
     def messages(self) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        """``(topic, log time ns, payload)`` of every message recovered, in file order."""
+        for offset, record in self._top_level():
+            yield from self._record(record, offset)
+
+    def records(self) -> Iterator[Header | Schema | Channel | Message | Metadata | Attachment]:
+        """The records that make up the log's content, chunks opened, in file order, under
+        the same rules as :meth:`messages` (a message's channel checked, its payload not
+        parsed); ``truncated``, ``metadata`` and ``profile`` are set as by it."""
+        for offset, record in self._top_level():
+            try:
+                if isinstance(record, Chunk):
+                    data = self._chunk_data(record, offset)
+                    for opcode, start, stop in self._walk_chunk(data, offset):
+                        sub = self._chunk_record(opcode, data, start, stop, offset)
+                        if sub is not None:
+                            yield sub
+                    continue
+                if isinstance(record, Message):
+                    self._channel_of(record.channel_id, offset)
+                elif isinstance(record, Schema | Channel | Metadata | Header):
+                    self._remember(record)
+                elif not isinstance(record, Attachment):
+                    continue  # indexes, statistics, DataEnd: rebuilt by a writer
+            except RunLogError:
+                raise
+            except Exception as err:
+                name = type(record).__name__
+                raise self._corrupt(offset, f"bad record ({name}): {err!r}") from err
+            yield record
+
+    def _chunk_record(
+        self, opcode: int, data: bytes, start: int, stop: int, offset: int
+    ) -> Schema | Channel | Message | None:
+        if opcode == Opcode.MESSAGE:
+            if stop - start < _MESSAGE_HEADER.size:
+                raise self._corrupt(offset, "message record too short")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(data, start)
+            self._channel_of(channel_id, offset)
+            body = data[start + _MESSAGE_HEADER.size : stop]
+            return Message(channel_id, log_time, body, publish_time, sequence)
+        if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            cls = Schema if opcode == Opcode.SCHEMA else Channel
+            sub = cls.read(ReadDataStream(BytesIO(data[start:stop])))
+            self._remember(sub)
+            return sub
+        return None
+
+    def _channel_of(self, channel_id: int, offset: int) -> Channel:
+        channel = self._channels.get(channel_id)
+        if channel is None:
+            raise self._corrupt(offset, f"message on unknown channel {channel_id}")
+        return channel
+
+    def _remember(self, record: Schema | Channel | Metadata | Header) -> None:
+        if isinstance(record, Schema):
+            self._schemas[record.id] = record
+        elif isinstance(record, Channel):
+            self._channels[record.id] = record
+        elif isinstance(record, Metadata):
+            self.metadata[record.name] = record.metadata
+        else:
+            self.profile = record.profile
+
+    def _top_level(self) -> Iterator[tuple[int, object]]:
+        """``(offset, record)`` of the file's top-level records, chunks whole, up to the
+        footer, a cut or a zero-filled tail; the policy of the module docstring."""
         try:
             stream: BinaryIO = open(self.path, "rb")
         except OSError as err:
@@ -244,7 +315,7 @@ class _Scanner:
                             raise self._corrupt(offset, "no magic after the footer")
                         self.truncated = True
                     return
-                yield from self._record(record, offset)
+                yield offset, record
                 offset = stream.tell()
 
     def _start(self, fd: int, offset: int, end: int) -> int:
@@ -301,16 +372,9 @@ class _Scanner:
                 )
                 if message is not None:
                     yield message
-            elif isinstance(record, Schema):
-                self._schemas[record.id] = record
-            elif isinstance(record, Channel):
-                self._channels[record.id] = record
-            elif isinstance(record, Metadata):
-                self.metadata[record.name] = record.metadata
-            elif isinstance(record, Header):
-                self.profile = record.profile
-            elif isinstance(record, DataEnd):
-                pass  # its CRC is StreamReader's (validate_crcs): CRCValidationError
+            elif isinstance(record, Schema | Channel | Metadata | Header):
+                self._remember(record)
+            # DataEnd: its CRC is StreamReader's (validate_crcs), a CRCValidationError.
             # Everything else (indexes, statistics, attachments) is not needed to recover
             # messages and is skipped.
         except RunLogError:
@@ -342,8 +406,8 @@ class _Scanner:
             raise self._corrupt(offset, "chunk CRC mismatch")
         return bytes(data)
 
-    def _chunk_records(self, data: bytes, offset: int) -> Iterator[tuple[str, int, dict[str, Any]]]:
-        view = memoryview(data)
+    def _walk_chunk(self, data: bytes, offset: int) -> Iterator[tuple[int, int, int]]:
+        """``(opcode, start, stop)`` of each record in a chunk's data (its body's bounds)."""
         pos = 0
         end = len(data)
         while pos < end:
@@ -354,8 +418,14 @@ class _Scanner:
             stop = start + length
             if stop > end:
                 raise self._corrupt(offset, "record runs past the chunk end")
+            yield opcode, start, stop
+            pos = stop
+
+    def _chunk_records(self, data: bytes, offset: int) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        view = memoryview(data)
+        for opcode, start, stop in self._walk_chunk(data, offset):
             if opcode == Opcode.MESSAGE:
-                if length < _MESSAGE_HEADER.size:
+                if stop - start < _MESSAGE_HEADER.size:
                     raise self._corrupt(offset, "message record too short")
                 channel_id, _seq, log_time_ns, _pub = _MESSAGE_HEADER.unpack_from(view, start)
                 message = self._message(
@@ -363,20 +433,13 @@ class _Scanner:
                 )
                 if message is not None:
                     yield message
-            elif opcode == Opcode.SCHEMA:
-                schema = Schema.read(ReadDataStream(BytesIO(data[start:stop])))
-                self._schemas[schema.id] = schema
-            elif opcode == Opcode.CHANNEL:
-                channel = Channel.read(ReadDataStream(BytesIO(data[start:stop])))
-                self._channels[channel.id] = channel
-            pos = stop
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                self._chunk_record(opcode, data, start, stop, offset)
 
     def _message(
         self, channel_id: int, log_time_ns: int, data: memoryview, offset: int
     ) -> tuple[str, int, dict[str, Any]] | None:
-        channel = self._channels.get(channel_id)
-        if channel is None:
-            raise self._corrupt(offset, f"message on unknown channel {channel_id}")
+        channel = self._channel_of(channel_id, offset)
         if channel.message_encoding != "json":
             if channel_id not in self._skipped_channels:
                 self._skipped_channels.add(channel_id)
@@ -406,7 +469,7 @@ def iter_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict
     Raises:
         RunLogError: the file cannot be opened, is not an MCAP file or is corrupt.
     """
-    for topic, log_time_ns, payload in _Scanner(os.fspath(path)).messages():
+    for topic, log_time_ns, payload in LogScanner(os.fspath(path)).messages():
         shape = _SHAPES.get(topic)
         yield topic, log_time_ns, (payload if shape is None else shape(payload))
 
@@ -418,7 +481,7 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
         RunLogError: the file cannot be opened, is not an MCAP file or is corrupt. A
             truncated file does not raise: it reads with ``truncated=True``.
     """
-    scanner = _Scanner(os.fspath(path))
+    scanner = LogScanner(os.fspath(path))
     by_topic: dict[str, list[dict[str, Any]]] = {}
     count = 0
     last: int | None = None
