@@ -10,6 +10,10 @@ A parameter's column is its name with each dot turned into ``__`` (:func:`param_
 ``pandas.DataFrame.query``; the metadata's ``parameter_columns`` maps each such column
 back to the dotted name (:func:`param_name`). Files written before this naming (dotted
 columns) are read with their columns renamed, so ``resume`` continues them.
+
+Like ``hil export``'s Parquet, the file's key-value metadata names the rig, the controller,
+the git revision, the versions and every column's unit (:func:`provenance_metadata`), and
+each field's metadata has its ``unit`` (:func:`column_units`).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import json
 import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from hil.campaigns.sweep.campaign import FORMAT, Campaign
 from hil.campaigns.sweep.runs import metric_columns
@@ -28,8 +32,10 @@ from hil.errors import ConfigError, HilError
 
 __all__ = [
     "SWEEP_EXTRA_HINT",
+    "column_units",
     "param_column",
     "param_name",
+    "provenance_metadata",
     "read_results",
     "require",
     "results_table",
@@ -80,12 +86,92 @@ def row_digest(columns: list[tuple[str, str]], row: Mapping[str, Any]) -> str:
     return hashlib.blake2b(text.encode(), digest_size=8).hexdigest()
 
 
+#: Units of the metric columns that are always the same (``"1"``: a count or index,
+#: ``"bool"``: true/false, ``""``: none), as hil export's (:mod:`hil.runlog.export`).
+_METRIC_UNITS: Final = {
+    "run_id": "1",
+    "seed": "1",
+    "stable": "bool",
+    "stop_kind": "",
+    "error": "",
+    "max_abs_x_m": "m",
+    "final_x_m": "m",
+    "max_abs_theta_rad": "rad",
+    "recovery_time_s": "s",
+    "cycles": "1",
+    "saturated_cycles": "1",
+}
+#: Units of the parameters that are not rig-file values (``hil run`` options, the pulse).
+_OPTION_UNITS: Final = {
+    "initial_angle_rad": "rad",
+    "disturbance.t_start_s": "s",
+    "disturbance.width_s": "s",
+    "disturbance.force_N": "N",
+}
+
+
+def _parameter_unit(name: str) -> str:
+    """A parameter's unit: the rig schema's for a rig-file value (array indices skipped),
+    else :data:`_OPTION_UNITS`'; ``""`` for none (``controller.eta``, a string)."""
+    if name in _OPTION_UNITS:
+        return _OPTION_UNITS[name]
+    from hil.rig.schema import spec_at
+
+    spec = spec_at([part for part in name.split(".") if not part.isdigit()])
+    return str(getattr(spec, "unit", "") or "")
+
+
+def column_units(campaign: Campaign) -> dict[str, str]:
+    """The unit of every results column, in file order (``"1"``: a count or index,
+    ``"bool"``: true/false, ``""``: none: a PIDNNC weight, ``controller.eta``, a string)."""
+    units = {"run_id": "1", "seed": "1"}
+    units.update({p.column: _parameter_unit(p.name) for p in campaign.parameters})
+    for column, _ in metric_columns(campaign):
+        units[column] = _METRIC_UNITS.get(column, "rad" if column.startswith("rms_") else "")
+    return units
+
+
+def provenance_metadata(campaign: Campaign, units: Mapping[str, str]) -> dict[str, str]:
+    """The key-value metadata a results file shares with ``hil export``'s Parquet
+    (:func:`hil.runlog.export.parquet_metadata`): ``format`` (``hil-sweep/1``), ``rig``
+    and ``controller`` (names), ``rig_config`` (JSON: the base rig document),
+    ``git_revision`` (left out outside a checkout), ``versions`` (JSON: Python and the
+    libraries the runs ran with, :func:`hil.provenance.versions`) and ``units`` (JSON:
+    column -> unit, :func:`column_units`). Nothing that differs between two runs of the
+    same campaign in the same checkout: the file stays reproducible byte for byte."""
+    from hil.provenance import git_revision, versions
+
+    rig = campaign.rig_doc()
+    out = {
+        "format": FORMAT,
+        "rig": str(rig.get("rig", {}).get("name") or campaign.rig_label),
+        "controller": campaign.controller,
+        "rig_config": json.dumps(rig, sort_keys=True),
+    }
+    revision = git_revision()
+    if revision is not None:
+        out["git_revision"] = revision
+    out["versions"] = json.dumps(versions(), sort_keys=True)
+    out["units"] = json.dumps(dict(units))
+    return out
+
+
 def _arrow_schema(campaign: Campaign, digests: Mapping[str, str] | None = None) -> Any:
     pa = require("pyarrow", "writing campaign results")
     types = {"float": pa.float64(), "int": pa.int64(), "str": pa.string(), "bool": pa.bool_()}
-    fields = [pa.field("run_id", pa.int64(), nullable=False), pa.field("seed", pa.int64())]
-    fields += [pa.field(p.column, types[p.dtype]) for p in campaign.parameters]
-    fields += [pa.field(c, types[t]) for c, t in metric_columns(campaign)]
+    units = column_units(campaign)
+
+    def unit(column: str) -> dict[str, str]:
+        return {"unit": units[column]}
+
+    fields = [
+        pa.field("run_id", pa.int64(), nullable=False, metadata=unit("run_id")),
+        pa.field("seed", pa.int64(), metadata=unit("seed")),
+    ]
+    fields += [
+        pa.field(p.column, types[p.dtype], metadata=unit(p.column)) for p in campaign.parameters
+    ]
+    fields += [pa.field(c, types[t], metadata=unit(c)) for c, t in metric_columns(campaign)]
     meta = {
         "format": FORMAT,
         "fingerprint": campaign.fingerprint(),
@@ -94,7 +180,11 @@ def _arrow_schema(campaign: Campaign, digests: Mapping[str, str] | None = None) 
     }
     if digests is not None:
         meta["row_digests"] = dict(digests)
-    return pa.schema(fields, metadata={_META_KEY: json.dumps(meta, sort_keys=True).encode()})
+    kv: dict[bytes, bytes] = {
+        k.encode(): v.encode() for k, v in provenance_metadata(campaign, units).items()
+    }
+    kv[_META_KEY] = json.dumps(meta, sort_keys=True).encode()
+    return pa.schema(fields, metadata=kv)
 
 
 def results_table(campaign: Campaign, rows: Iterable[Mapping[str, Any]]) -> Any:

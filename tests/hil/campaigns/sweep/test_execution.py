@@ -83,6 +83,46 @@ def test_local_pool_results_are_complete_and_physical(pool_result: tuple[Campaig
     assert not list(out.parent.glob(".pool.parquet.tmp-*"))
 
 
+def test_a_sweep_s_parquet_carries_units_rig_versions_and_git_revision(
+    pool_result: tuple[Campaign, Path],
+) -> None:
+    """The same provenance keys as hil export's Parquet, read back as pyarrow gives them."""
+    from hil.provenance import git_revision, versions
+
+    campaign, out = pool_result
+    schema = pq.read_schema(out)
+    kv = {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()}
+    assert kv["format"] == "hil-sweep/1"
+    assert kv["rig"] == "single" and kv["controller"] == "pidnnc"
+    assert json.loads(kv["rig_config"]) == campaign.rig_doc()
+    assert kv.get("git_revision") == git_revision()
+    assert json.loads(kv["versions"]) == versions() and "hil" in json.loads(kv["versions"])
+    units = json.loads(kv["units"])
+    assert list(units) == schema.names
+    assert {name: schema.field(name).metadata[b"unit"].decode() for name in schema.names} == units
+    assert units["max_abs_x_m"] == units["final_x_m"] == "m"
+    assert units["max_abs_theta_rad"] == units["rms_theta_rad"] == "rad"
+    assert units["recovery_time_s"] == "s" and units["stable"] == "bool"
+    assert units["run_id"] == units["cycles"] == units["saturated_cycles"] == "1"
+    assert units["disturbance__force_N"] == "N" and units["initial_angle_rad"] == "rad"
+    assert units["controller__eta"] == ""  # a learning rate: no SI unit of its own
+
+
+def test_a_rig_parameter_s_unit_is_the_rig_schema_s() -> None:
+    from hil.campaigns.sweep.results import column_units
+    from tests.hil.campaigns.sweep.common import random_campaign
+
+    c = random_campaign(
+        '[[parameter]]\nname = "plant.links.0.com_m"\ndistribution = "uniform"\n'
+        "low = 0.2\nhigh = 0.3\n"
+        '[[parameter]]\nname = "plant.cart_mass_kg"\ndistribution = "uniform"\n'
+        "low = 1.0\nhigh = 2.0\n",
+        runs=1,
+    )
+    units = column_units(c)
+    assert units["plant__links__0__com_m"] == "m" and units["plant__cart_mass_kg"] == "kg"
+
+
 def test_dask_local_cluster_gives_the_identical_file(
     pool_result: tuple[Campaign, Path], tmp_path: Path
 ) -> None:
