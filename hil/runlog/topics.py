@@ -277,7 +277,8 @@ TOPICS: Final[Mapping[str, TopicSpec]] = {
         "hil.Command", _object_schema("Command sent this cycle", _COMMAND, ("k", "t"))
     ),
     "/original/command": TopicSpec(
-        "hil.Command",
+        # not "hil.Command": a schema of its own (k alone required) needs a name of its own
+        "hil.OriginalCommand",
         _object_schema("The original run's command (replay counterfactual)", _COMMAND, ("k",)),
     ),
     "/controller": TopicSpec(

@@ -21,6 +21,7 @@ function add(channel, schema, message) {
     count: 0,
     schema: schema?.name ?? "",
     schema_encoding: schema?.encoding ?? "",
+    schema_data: schema ? decoder.decode(schema.data) : "",
     message_encoding: channel.messageEncoding,
     first_log_time_ns: message.logTime.toString(),
     first: null,

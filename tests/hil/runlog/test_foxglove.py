@@ -254,6 +254,27 @@ def test_every_schema_parses_with_foxglove_rules(logs: dict[str, Path]) -> None:
             assert schema != GENERIC_SCHEMA.schema, (name, topic)
 
 
+def test_two_different_schemas_never_share_a_name(logs: dict[str, Path]) -> None:
+    """Foxglove keys a schema by its name: two schema records of one name must be the same
+    schema (a counterfactual's /command and /original/command were both hil.Command)."""
+    for name, path in logs.items():
+        by_name: dict[str, set[bytes]] = {}
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None
+        for schema in summary.schemas.values():
+            by_name.setdefault(schema.name, set()).add(schema.data)
+        assert {n: len(d) for n, d in by_name.items() if len(d) > 1} == {}, name
+    cf = {t: schema for t, schema, _ in _channels(logs["counterfactual"])}
+    assert cf["/command"] != cf["/original/command"]
+    with open(logs["counterfactual"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert names["/command"] == "hil.Command"
+    assert names["/original/command"] == "hil.OriginalCommand"
+
+
 def test_every_message_validates_against_its_schema(logs: dict[str, Path]) -> None:
     checked = 0
     for name, path in logs.items():

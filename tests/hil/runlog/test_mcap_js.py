@@ -114,6 +114,31 @@ def test_a_finished_log_opens_indexed_with_zstd_chunks(
     assert js["topics"]["/feedback"]["count"] >= 200  # at least 1 s of cycles either way
 
 
+def test_a_counterfactual_s_schemas_have_names_of_their_own(tmp_path: Path) -> None:
+    """Foxglove's reader on a ``hil replay --controller`` log: its /command and
+    /original/command schemas differ, and so do their names."""
+    log = _run(tmp_path, "run.mcap", "--lockstep", "--duration", "1")
+    cf = tmp_path / "cf.mcap"
+    proc = subprocess.run(
+        [*HIL, "replay", str(log), "--controller", "lqr", "-o", str(cf)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    js = _read_js(cf)
+    assert js["mode"] == "indexed"
+    topics = js["topics"]
+    assert topics["/command"]["schema"] == "hil.Command"
+    assert topics["/original/command"]["schema"] == "hil.OriginalCommand"
+    by_name: dict[str, set[str]] = {}
+    for entry in topics.values():
+        by_name.setdefault(entry["schema"], set()).add(entry["schema_data"])
+    assert all(len(data) == 1 for data in by_name.values()), sorted(by_name)
+    _assert_same(js, _read_python(cf))
+
+
 def test_an_old_uncompressed_log_opens_too() -> None:
     log = DATA / "pre-foxglove-double.mcap"
     js = _read_js(log)
