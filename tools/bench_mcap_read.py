@@ -11,7 +11,9 @@ Records a fresh lockstep run (``--duration`` s, the single preset, the PIDNNC; o
    messages by topic, metadata, truncated, message count, last log time, profile (or the
    same error);
 2. times ``read_run`` of the whole file and of the file cut at its middle, the two readers
-   taking turns in each of ``--rounds`` rounds; prints the median of each and the ratio.
+   taking turns in each of ``--rounds`` rounds, in CPU seconds of this process (less
+   moved by other processes on a shared machine than wall time); prints the median of
+   each and the ratio.
 
 Prints only; exit 1 if the readers disagree anywhere.
 """
@@ -118,10 +120,13 @@ def main() -> None:
         for _ in range(args.rounds):
             for file_name, path in (("whole", src), ("cut at half", half)):
                 for name, read_run in readers:
-                    t0 = time.perf_counter()
+                    t0 = time.process_time()
                     read_run(path)
-                    times.setdefault((file_name, name), []).append(time.perf_counter() - t0)
-        print(f"read_run, median of {args.rounds} interleaved rounds (baseline {args.baseline}):")
+                    times.setdefault((file_name, name), []).append(time.process_time() - t0)
+        print(
+            f"read_run, CPU time, median of {args.rounds} interleaved rounds "
+            f"(baseline {args.baseline}):"
+        )
         for file_name in ("whole", "cut at half"):
             base = statistics.median(times[(file_name, "baseline")])
             mine = statistics.median(times[(file_name, "this tree")])

@@ -46,7 +46,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
 import struct
 import zlib
 from collections.abc import Iterator
@@ -74,12 +73,13 @@ _RUN_METADATA: Final = (
 )
 #: The opcodes StreamReader parses (it skips any other, as the MCAP spec asks of readers).
 _KNOWN_OPCODES: Final = frozenset(int(op) for op in Opcode)
-#: Digits to "0", every other byte to " ": a payload without a run of 20 "0"s has no
-#: integer past 64 bits (which orjson would give back as a float) and no need of _BIG_INT.
-_DIGITS: Final = bytes(0x30 if 0x30 <= i <= 0x39 else 0x20 for i in range(256))
-_LONG_RUN: Final = b"0" * 20
-#: An integer literal of 20 digits or more (not a float's fraction or mantissa).
-_BIG_INT: Final = re.compile(rb"(?<![.\d])\d{20,}(?![.eE\d])")
+#: A payload's bytes with digits as "0", ".", "e" and "E" as ".", "-" as itself, anything
+#: else as " ": what :func:`_has_long_int` looks for integer literals in.
+_NUMBER_SHAPE: Final = bytes(
+    0x30 if 0x30 <= i <= 0x39 else 0x2E if i in b".eE" else 0x2D if i == 0x2D else 0x20
+    for i in range(256)
+)
+_DIGITS_19: Final = b"0" * 19
 #: hil.runlog.topics.WEIGHT_ROWS: the row keys of /controller's w and w_next, in order.
 _WEIGHT_ROWS: Final = ("I", "P", "D")
 _WEIGHT_FIELDS: Final = ("w", "w_next")
@@ -169,6 +169,25 @@ class RunLog:
             raise RunLogError(f"run metadata in {self.path} is not JSON: {err}") from err
 
 
+def _has_long_int(raw: bytes) -> bool:
+    """Whether ``raw`` may hold an integer that orjson would give back as a float: one past
+    64 bits, i.e. of 20 digits or more, or of 19 with a minus sign (below -2**63). One
+    inside a string counts too: the stdlib then parses the payload, with the same values."""
+    shape = b" " + raw.translate(_NUMBER_SHAPE) + b" "
+    i = shape.find(_DIGITS_19)
+    while i >= 0:
+        j = i + len(_DIGITS_19)
+        while shape[j] == 0x30:
+            j += 1
+        before, after = shape[i - 1], shape[j]
+        # a run that starts after a digit or "." is a fraction's; one before "." or an
+        # exponent is a float's integer part
+        if before != 0x2E and after != 0x2E and (j - i >= 20 or before == 0x2D):
+            return True
+        i = shape.find(_DIGITS_19, j)
+    return False
+
+
 def _loads(data: bytes | memoryview) -> Any:
     """JSON by orjson, by the stdlib where orjson refuses (NaN, Infinity, a lone
     surrogate) or would round (an integer past 64 bits): the stdlib's values either way.
@@ -177,7 +196,7 @@ def _loads(data: bytes | memoryview) -> Any:
         ValueError: not JSON for either (JSONDecodeError, UnicodeDecodeError).
     """
     raw = bytes(data)
-    if _LONG_RUN not in raw.translate(_DIGITS) or _BIG_INT.search(raw) is None:
+    if not _has_long_int(raw):
         try:
             return orjson.loads(raw)
         except orjson.JSONDecodeError:

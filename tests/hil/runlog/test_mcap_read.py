@@ -11,6 +11,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.records import Chunk, Footer, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
@@ -117,6 +119,7 @@ def test_payloads_parse_to_the_stdlib_parser_s_values(tmp_path: Path) -> None:
         b'{"k": 1, "x": -0.00015361324497961665, "y": [0.1, 1e-300, 5e-324]}',
         b'{"big": 123456789012345678901234567890, "neg": -18446744073709551616}',
         b'{"u64": 18446744073709551615, "f": 1.2345678901234567e+29}',
+        b'{"i64": -9223372036854775809, "ok": -9223372036854775808, "ns": 1766530000000000000}',
         b'{"nan": NaN, "inf": Infinity, "minf": -Infinity}',
         b'{"s": "\\ud800", "e": "12345678901234567890123"}',
         b'{"a": 1, "a": 2}',
@@ -129,6 +132,27 @@ def test_payloads_parse_to_the_stdlib_parser_s_values(tmp_path: Path) -> None:
     assert math.isnan(mcap_read._loads(b'{"n": NaN}')["n"])
     with pytest.raises(ValueError):
         mcap_read._loads(b'{"k": ')
+
+
+_JSON = st.recursive(
+    st.none()
+    | st.booleans()
+    | st.integers()
+    | st.integers(-(2**70), 2**70)
+    | st.floats()
+    | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4), inner),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(value=st.dictionaries(st.text(max_size=4), _JSON, max_size=5), compact=st.booleans())
+def test_any_payload_parses_to_the_stdlib_parser_s_values(
+    value: dict[str, Any], compact: bool
+) -> None:
+    text = json.dumps(value, separators=(",", ":") if compact else None).encode()
+    assert repr(mcap_read._loads(text)) == repr(json.loads(text))
 
 
 def test_a_big_integer_in_a_log_reads_back_exactly(tmp_path: Path) -> None:
