@@ -153,9 +153,7 @@ def test_a_complete_log_is_rewritten_with_the_same_content(
     assert _content(read_run(twice)) == _content(read_run(once))
 
 
-def test_bad_input_is_one_line_and_a_documented_exit_code(
-    killed_log: Path, tmp_path: Path
-) -> None:
+def test_bad_input_is_one_line_and_a_documented_exit_code(killed_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "out.mcap"
     text = tmp_path / "notes.txt"
     text.write_text("not a log\n")
