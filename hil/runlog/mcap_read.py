@@ -1,11 +1,16 @@
 """Truncation-tolerant reader of the MCAP files written by :mod:`hil.runlog.recording`.
 
-mcap's own readers need the summary at the end of the file, or (``StreamReader``) accept a
-chunk that is cut short and then fail somewhere inside it. A run killed mid-write has no
-summary and usually ends in a partial record, so this module walks the records itself:
-each record's 9-byte header gives its length, and a record is only parsed once all of its
-bytes are present. A file cut at any byte therefore yields every complete chunk (and so
-every message in it) before the cut, and nothing after.
+mcap's indexed readers need the summary at the end of the file, which a run killed
+mid-write does not have; such a file usually ends in a partial record. This module reads
+with mcap's :class:`~mcap.stream_reader.StreamReader` (records in file order, the data
+section's CRC-32 checked) and catches what its last record raises when the file is cut
+(``EndOfFile``, ``struct.error``, a length past the end of the file). Whether that is a
+cut or corruption is decided by the record it failed on: one whose bytes all lie in the
+file is corruption, one that runs past the end is the cut. A file cut at any byte
+therefore yields every complete chunk (and so every message in it) before the cut, and
+nothing after. The chunks' contents are walked here (:meth:`LogScanner._walk_chunk`)
+with the corruption checks below; payloads are parsed by orjson (the stdlib's parser for
+what orjson refuses or would round: NaN, integers past 64 bits), with the same values.
 
 Policy:
 
@@ -49,13 +54,15 @@ from dataclasses import dataclass
 from io import BytesIO
 from typing import Any, BinaryIO, Final
 
+import orjson
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Header, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 
 from hil.errors import HilError
 
-__all__ = ["RunLog", "RunLogError", "iter_messages", "read_run"]
+__all__ = ["LogScanner", "RunLog", "RunLogError", "iter_messages", "read_run"]
 
 logger = logging.getLogger(__name__)
 
@@ -65,6 +72,15 @@ _MESSAGE_HEADER: Final = struct.Struct("<HIQQ")  # channel id, sequence, log tim
 _RUN_METADATA: Final = (
     "run"  # same as hil.runlog.recording.RUN_METADATA (no import: reader stands alone)
 )
+#: The opcodes StreamReader parses (it skips any other, as the MCAP spec asks of readers).
+_KNOWN_OPCODES: Final = frozenset(int(op) for op in Opcode)
+#: A payload's bytes with digits as "0", ".", "e" and "E" as ".", "-" as itself, anything
+#: else as " ": what :func:`_has_long_int` looks for integer literals in.
+_NUMBER_SHAPE: Final = bytes(
+    0x30 if 0x30 <= i <= 0x39 else 0x2E if i in b".eE" else 0x2D if i == 0x2D else 0x20
+    for i in range(256)
+)
+_DIGITS_19: Final = b"0" * 19
 #: hil.runlog.topics.WEIGHT_ROWS: the row keys of /controller's w and w_next, in order.
 _WEIGHT_ROWS: Final = ("I", "P", "D")
 _WEIGHT_FIELDS: Final = ("w", "w_next")
@@ -156,13 +172,52 @@ class RunLog:
             raise RunLogError(f"run metadata in {self.path} is not JSON: {err}") from err
 
 
-class _Scanner:
-    """Walks the records of one file; collects metadata and the truncation state."""
+def _has_long_int(raw: bytes) -> bool:
+    """Whether ``raw`` may hold an integer that orjson would give back as a float: one past
+    64 bits, i.e. of 20 digits or more, or of 19 with a minus sign (below -2**63). One
+    inside a string counts too: the stdlib then parses the payload, with the same values."""
+    shape = b" " + raw.translate(_NUMBER_SHAPE) + b" "
+    i = shape.find(_DIGITS_19)
+    while i >= 0:
+        j = i + len(_DIGITS_19)
+        while shape[j] == 0x30:
+            j += 1
+        before, after = shape[i - 1], shape[j]
+        # a run that starts after a digit or "." is a fraction's; one before "." or an
+        # exponent is a float's integer part
+        if before != 0x2E and after != 0x2E and (j - i >= 20 or before == 0x2D):
+            return True
+        i = shape.find(_DIGITS_19, j)
+    return False
+
+
+def _loads(data: bytes | memoryview) -> Any:
+    """JSON by orjson, by the stdlib where orjson refuses (NaN, Infinity, a lone
+    surrogate) or would round (an integer past 64 bits): the stdlib's values either way.
+
+    Raises:
+        ValueError: not JSON for either (JSONDecodeError, UnicodeDecodeError).
+    """
+    raw = bytes(data)
+    if not _has_long_int(raw):
+        try:
+            return orjson.loads(raw)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(raw)
+
+
+class LogScanner:
+    """Reads the records of one file (:meth:`messages` or :meth:`records`, once); collects
+    the metadata, the profile and the truncation state (set once the records are read).
+
+    Raises (from its iterators):
+        RunLogError: the file cannot be opened, is not an MCAP file or is corrupt.
+    """
 
     def __init__(self, path: str) -> None:
         self.path = path
         self.truncated = False
-        self.data_crc_checked = False
         self.profile = ""
         self.metadata: dict[str, dict[str, str]] = {}
         self._schemas: dict[int, Schema] = {}
@@ -173,92 +228,182 @@ class _Scanner:
         return RunLogError(f"corrupt MCAP file {self.path} at byte {offset}: {what}")
 
     def messages(self) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        """``(topic, log time ns, payload)`` of every message recovered, in file order."""
+        for offset, record in self._top_level():
+            yield from self._record(record, offset)
+
+    def records(self) -> Iterator[Header | Schema | Channel | Message | Metadata | Attachment]:
+        """The records that make up the log's content, chunks opened, in file order, under
+        the same rules as :meth:`messages` (a message's channel checked, its payload not
+        parsed); ``truncated``, ``metadata`` and ``profile`` are set as by it."""
+        for offset, record in self._top_level():
+            try:
+                if isinstance(record, Chunk):
+                    data = self._chunk_data(record, offset)
+                    for opcode, start, stop in self._walk_chunk(data, offset):
+                        sub = self._chunk_record(opcode, data, start, stop, offset)
+                        if sub is not None:
+                            yield sub
+                    continue
+                if isinstance(record, Message):
+                    self._channel_of(record.channel_id, offset)
+                elif isinstance(record, Schema | Channel | Metadata | Header):
+                    self._remember(record)
+                elif not isinstance(record, Attachment):
+                    continue  # indexes, statistics, DataEnd: rebuilt by a writer
+            except RunLogError:
+                raise
+            except Exception as err:
+                name = type(record).__name__
+                raise self._corrupt(offset, f"bad record ({name}): {err!r}") from err
+            yield record
+
+    def _chunk_record(
+        self, opcode: int, data: bytes, start: int, stop: int, offset: int
+    ) -> Schema | Channel | Message | None:
+        if opcode == Opcode.MESSAGE:
+            if stop - start < _MESSAGE_HEADER.size:
+                raise self._corrupt(offset, "message record too short")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEADER.unpack_from(data, start)
+            self._channel_of(channel_id, offset)
+            body = data[start + _MESSAGE_HEADER.size : stop]
+            return Message(channel_id, log_time, body, publish_time, sequence)
+        if opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            cls = Schema if opcode == Opcode.SCHEMA else Channel
+            sub = cls.read(ReadDataStream(BytesIO(data[start:stop])))
+            self._remember(sub)
+            return sub
+        return None
+
+    def _channel_of(self, channel_id: int, offset: int) -> Channel:
+        channel = self._channels.get(channel_id)
+        if channel is None:
+            raise self._corrupt(offset, f"message on unknown channel {channel_id}")
+        return channel
+
+    def _remember(self, record: Schema | Channel | Metadata | Header) -> None:
+        if isinstance(record, Schema):
+            self._schemas[record.id] = record
+        elif isinstance(record, Channel):
+            self._channels[record.id] = record
+        elif isinstance(record, Metadata):
+            self.metadata[record.name] = record.metadata
+        else:
+            self.profile = record.profile
+
+    def _top_level(self) -> Iterator[tuple[int, object]]:
+        """``(offset, record)`` of the file's top-level records, chunks whole, up to the
+        footer, a cut or a zero-filled tail; the policy of the module docstring."""
         try:
             stream: BinaryIO = open(self.path, "rb")
         except OSError as err:
             raise RunLogError(f"cannot open run log {self.path}: {err}") from err
         with stream:
-            size = os.fstat(stream.fileno()).st_size
+            fd = stream.fileno()
+            size = os.fstat(fd).st_size
             magic = stream.read(len(MCAP_MAGIC))
             if magic != MCAP_MAGIC:
                 if MCAP_MAGIC.startswith(magic):
                     self.truncated = True
                     return
                 raise RunLogError(f"not an MCAP file: {self.path}")
+            stream.seek(0)
+            # record_size_limit: a length past the end of the file (a cut, or garbage) is
+            # refused before anything is read, so a garbage length cannot exhaust memory.
+            # emit_chunks: a chunk is handed over whole, so that every record it reads is
+            # seen here and `offset` is always where the next record starts.
+            reader = StreamReader(
+                stream, emit_chunks=True, validate_crcs=True, record_size_limit=size
+            )
+            records = iter(reader.records)
             offset = len(MCAP_MAGIC)
-            crc = zlib.crc32(magic)  # of the data section, for the DataEnd record's
             while True:
-                head = stream.read(_RECORD_HEADER.size)
-                if len(head) < _RECORD_HEADER.size:
-                    self.truncated = True
+                try:
+                    record = next(records)
+                except StopIteration:  # cannot happen before the footer, which ends here
                     return
-                opcode, length = _RECORD_HEADER.unpack(head)
-                if opcode == 0:
-                    logger.warning("%s: zero-filled data from byte %d; stopping", self.path, offset)
-                    self.truncated = True
+                except CRCValidationError as err:
+                    raise self._corrupt(offset, "data section CRC mismatch") from err
+                except Exception as err:  # EndOfFile, struct.error, RecordLengthLimitExceeded, ...
+                    self._failed(stream, offset, size, err)
                     return
-                # Compare with the file size before reading: a cut leaves a length that
-                # runs past the end, and reading a garbage length could exhaust memory.
-                if offset + _RECORD_HEADER.size + length > size:
-                    self.truncated = True
-                    return
-                body = stream.read(length)
-                if len(body) < length:  # the file shrank under us
-                    self.truncated = True
-                    return
-                if opcode == Opcode.DATA_END:
-                    self._check_data_crc(body, crc, offset)
-                crc = zlib.crc32(body, zlib.crc32(head, crc))
-                if opcode == Opcode.FOOTER:
-                    tail = stream.read(len(MCAP_MAGIC))
+                offset = self._start(fd, offset, stream.tell())
+                if offset < 0:
+                    return  # a zero-filled tail
+                if isinstance(record, Footer):
+                    tail = os.pread(fd, len(MCAP_MAGIC), stream.tell())
                     if tail != MCAP_MAGIC:
                         if not MCAP_MAGIC.startswith(tail):
                             raise self._corrupt(offset, "no magic after the footer")
                         self.truncated = True
                     return
-                yield from self._record(opcode, body, offset)
-                offset += _RECORD_HEADER.size + length
+                yield offset, record
+                offset = stream.tell()
 
-    def _check_data_crc(self, body: bytes, crc: int, offset: int) -> None:
-        """The DataEnd record's CRC-32 of every byte before it (the MCAP spec's data
-        section check): what makes a changed byte anywhere in the data (a metadata
-        record has no CRC of its own) corruption, not a log that reads as complete."""
-        if len(body) < 4:
-            raise self._corrupt(offset, "DataEnd record too short")
-        (want,) = struct.unpack_from("<I", body)
-        if want != 0 and want != crc:  # 0: the writer did not compute it
-            raise self._corrupt(offset, "data section CRC mismatch")
-        self.data_crc_checked = want != 0
+    def _start(self, fd: int, offset: int, end: int) -> int:
+        """Where the record that StreamReader just read, from ``offset`` on up to ``end``,
+        starts; -1 at a zero-filled tail (opcode 0, which StreamReader skips as unknown,
+        ends the data here).
 
-    def _record(
-        self, opcode: int, body: bytes, offset: int
-    ) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        Raises:
+            RunLogError: its length is not what StreamReader read (a corrupt length).
+        """
+        while True:
+            opcode, length = _RECORD_HEADER.unpack(os.pread(fd, _RECORD_HEADER.size, offset))
+            if opcode == 0:
+                self._zero_filled(offset)
+                return -1
+            stop = offset + _RECORD_HEADER.size + length
+            if opcode in _KNOWN_OPCODES:
+                if stop != end:
+                    raise self._corrupt(offset, "record length does not match its contents")
+                return offset
+            offset = stop  # a record of an unknown opcode, which StreamReader skipped
+
+    def _zero_filled(self, offset: int) -> None:
+        logger.warning("%s: zero-filled data from byte %d; stopping", self.path, offset)
+        self.truncated = True
+
+    def _failed(self, stream: BinaryIO, offset: int, size: int, err: Exception) -> None:
+        """StreamReader raised reading the records from ``offset`` on: a cut (or a
+        zero-filled tail) if the record it failed on runs past the end of the file,
+        corruption if all of it is there."""
+        while True:
+            if offset + _RECORD_HEADER.size > size:
+                self.truncated = True
+                return
+            opcode, length = _RECORD_HEADER.unpack(os.pread(stream.fileno(), 9, offset))
+            if opcode == 0:
+                self._zero_filled(offset)
+                return
+            if offset + _RECORD_HEADER.size + length > size:
+                self.truncated = True
+                return
+            if opcode in _KNOWN_OPCODES:
+                raise self._corrupt(offset, f"bad record (opcode 0x{opcode:02x}): {err!r}") from err
+            offset += _RECORD_HEADER.size + length  # skipped by StreamReader, as it should
+
+    def _record(self, record: object, offset: int) -> Iterator[tuple[str, int, dict[str, Any]]]:
         try:
-            if opcode == Opcode.CHUNK:
-                chunk = Chunk.read(ReadDataStream(BytesIO(body)))
-                data = self._chunk_data(chunk, offset)
+            if isinstance(record, Chunk):
+                data = self._chunk_data(record, offset)
                 yield from self._chunk_records(data, offset)
-            elif opcode == Opcode.MESSAGE:
-                message = self._message(memoryview(body), 0, len(body), offset)
+            elif isinstance(record, Message):
+                message = self._message(
+                    record.channel_id, record.log_time, memoryview(record.data), offset
+                )
                 if message is not None:
                     yield message
-            elif opcode == Opcode.SCHEMA:
-                schema = Schema.read(ReadDataStream(BytesIO(body)))
-                self._schemas[schema.id] = schema
-            elif opcode == Opcode.CHANNEL:
-                channel = Channel.read(ReadDataStream(BytesIO(body)))
-                self._channels[channel.id] = channel
-            elif opcode == Opcode.METADATA:
-                meta = Metadata.read(ReadDataStream(BytesIO(body)))
-                self.metadata[meta.name] = meta.metadata
-            elif opcode == Opcode.HEADER:
-                self.profile = Header.read(ReadDataStream(BytesIO(body))).profile
-            # Everything else (indexes, statistics, attachments, unknown opcodes) is not
-            # needed to recover messages and is skipped, as the MCAP spec asks of readers.
+            elif isinstance(record, Schema | Channel | Metadata | Header):
+                self._remember(record)
+            # DataEnd: its CRC is StreamReader's (validate_crcs), a CRCValidationError.
+            # Everything else (indexes, statistics, attachments) is not needed to recover
+            # messages and is skipped.
         except RunLogError:
             raise
         except Exception as err:  # mcap's EndOfFile, struct.error, UnicodeDecodeError, ...
-            raise self._corrupt(offset, f"bad record (opcode 0x{opcode:02x}): {err!r}") from err
+            name = type(record).__name__
+            raise self._corrupt(offset, f"bad record ({name}): {err!r}") from err
 
     def _chunk_data(self, chunk: Chunk, offset: int) -> bytes:
         if chunk.compression == "":
@@ -283,8 +428,8 @@ class _Scanner:
             raise self._corrupt(offset, "chunk CRC mismatch")
         return bytes(data)
 
-    def _chunk_records(self, data: bytes, offset: int) -> Iterator[tuple[str, int, dict[str, Any]]]:
-        view = memoryview(data)
+    def _walk_chunk(self, data: bytes, offset: int) -> Iterator[tuple[int, int, int]]:
+        """``(opcode, start, stop)`` of each record in a chunk's data (its body's bounds)."""
         pos = 0
         end = len(data)
         while pos < end:
@@ -295,27 +440,28 @@ class _Scanner:
             stop = start + length
             if stop > end:
                 raise self._corrupt(offset, "record runs past the chunk end")
-            if opcode == Opcode.MESSAGE:
-                message = self._message(view, start, stop, offset)
-                if message is not None:
-                    yield message
-            elif opcode == Opcode.SCHEMA:
-                schema = Schema.read(ReadDataStream(BytesIO(data[start:stop])))
-                self._schemas[schema.id] = schema
-            elif opcode == Opcode.CHANNEL:
-                channel = Channel.read(ReadDataStream(BytesIO(data[start:stop])))
-                self._channels[channel.id] = channel
+            yield opcode, start, stop
             pos = stop
 
+    def _chunk_records(self, data: bytes, offset: int) -> Iterator[tuple[str, int, dict[str, Any]]]:
+        view = memoryview(data)
+        for opcode, start, stop in self._walk_chunk(data, offset):
+            if opcode == Opcode.MESSAGE:
+                if stop - start < _MESSAGE_HEADER.size:
+                    raise self._corrupt(offset, "message record too short")
+                channel_id, _seq, log_time_ns, _pub = _MESSAGE_HEADER.unpack_from(view, start)
+                message = self._message(
+                    channel_id, log_time_ns, view[start + _MESSAGE_HEADER.size : stop], offset
+                )
+                if message is not None:
+                    yield message
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                self._chunk_record(opcode, data, start, stop, offset)
+
     def _message(
-        self, view: memoryview, start: int, stop: int, offset: int
+        self, channel_id: int, log_time_ns: int, data: memoryview, offset: int
     ) -> tuple[str, int, dict[str, Any]] | None:
-        if stop - start < _MESSAGE_HEADER.size:
-            raise self._corrupt(offset, "message record too short")
-        channel_id, _sequence, log_time_ns, _publish = _MESSAGE_HEADER.unpack_from(view, start)
-        channel = self._channels.get(channel_id)
-        if channel is None:
-            raise self._corrupt(offset, f"message on unknown channel {channel_id}")
+        channel = self._channel_of(channel_id, offset)
         if channel.message_encoding != "json":
             if channel_id not in self._skipped_channels:
                 self._skipped_channels.add(channel_id)
@@ -329,7 +475,7 @@ class _Scanner:
                 )
             return None
         try:
-            payload = json.loads(bytes(view[start + _MESSAGE_HEADER.size : stop]))
+            payload = _loads(data)
         except ValueError as err:  # JSONDecodeError and UnicodeDecodeError
             raise self._corrupt(offset, f"message on {channel.topic} is not JSON: {err}") from err
         if not isinstance(payload, dict):
@@ -347,7 +493,7 @@ def iter_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict
     Raises:
         RunLogError: the file cannot be opened, is not an MCAP file or is corrupt.
     """
-    for topic, log_time_ns, payload in _Scanner(os.fspath(path)).messages():
+    for topic, log_time_ns, payload in LogScanner(os.fspath(path)).messages():
         shape = _SHAPES.get(topic)
         yield topic, log_time_ns, (payload if shape is None else shape(payload))
 
@@ -359,7 +505,7 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
         RunLogError: the file cannot be opened, is not an MCAP file or is corrupt. A
             truncated file does not raise: it reads with ``truncated=True``.
     """
-    scanner = _Scanner(os.fspath(path))
+    scanner = LogScanner(os.fspath(path))
     by_topic: dict[str, list[dict[str, Any]]] = {}
     count = 0
     last: int | None = None
