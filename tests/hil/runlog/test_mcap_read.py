@@ -50,11 +50,13 @@ def _chunks_by_mcap(data: bytes) -> list[tuple[int, list[tuple[str, int, Any]]]]
             messages = []
             for sub in breakup_chunk(record, validate_crc=True):
                 if isinstance(sub, Message):
-                    messages.append((channels[sub.channel_id], sub.log_time, json.loads(sub.data)))
-                elif hasattr(sub, "topic"):
+                    if sub.channel_id in channels:  # read_run reads the JSON topics only
+                        topic = channels[sub.channel_id]
+                        messages.append((topic, sub.log_time, json.loads(sub.data)))
+                elif hasattr(sub, "topic") and sub.message_encoding == "json":
                     channels[sub.id] = sub.topic
             out.append((stream.tell(), messages))
-        elif hasattr(record, "topic"):
+        elif hasattr(record, "topic") and record.message_encoding == "json":
             channels[record.id] = record.topic
         elif isinstance(record, Message):
             raise AssertionError("the recorder writes every message in a chunk")

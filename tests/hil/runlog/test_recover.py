@@ -81,21 +81,25 @@ def test_a_killed_log_opens_indexed_after_recover(killed_log: Path, tmp_path: Pa
     out = tmp_path / "recovered.mcap"
     code, output = _recover(killed_log, out)
     assert code == 0, output
-    assert output.strip() == (
-        f"wrote {out} ({killed.message_count} messages; {killed_log} was cut; "
-        "every complete chunk kept)"
-    )
 
     with out.open("rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
-        assert summary.chunk_indexes and summary.statistics.message_count == killed.message_count
         by_topic: dict[str, list[tuple[int, Any]]] = {}
+        n_typed = 0  # the 3D scene's protobuf messages, which read_run leaves out
         for _schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding != "json":
+                n_typed += 1
+                continue
             by_topic.setdefault(channel.topic, []).append(
                 (message.log_time, json.loads(message.data))
             )
+    n_all = killed.message_count + n_typed
+    assert summary.chunk_indexes and summary.statistics.message_count == n_all
+    assert output.strip() == (
+        f"wrote {out} ({n_all} messages; {killed_log} was cut; every complete chunk kept)"
+    )
     assert {t: len(m) for t, m in by_topic.items()} == {
         t: len(m) for t, m in killed.messages_by_topic.items()
     }
@@ -125,10 +129,13 @@ def test_foxglove_s_indexed_reader_opens_the_recovered_log(
     js = json.loads(proc.stdout)
     assert js["mode"] == "indexed" and js["compressions"] == ["zstd"]
     killed = read_run(killed_log)
-    assert {t: e["count"] for t, e in js["topics"].items()} == {
+    # read_run reads the JSON topics; Foxglove decodes the 3D scene's protobuf too
+    json_topics = {t: e for t, e in js["topics"].items() if e["message_encoding"] == "json"}
+    assert set(js["topics"]) - set(json_topics) <= {"/rig/scene"}
+    assert {t: e["count"] for t, e in json_topics.items()} == {
         t: len(m) for t, m in killed.messages_by_topic.items()
     }
-    for topic, entry in js["topics"].items():
+    for topic, entry in json_topics.items():
         assert int(entry["last_log_time_ns"]) == killed.topic(topic)[-1]["log_time_ns"]
 
 
