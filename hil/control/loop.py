@@ -57,6 +57,7 @@ from hil.control.shutdown import ShutdownMixin
 from hil.control.start import StartSequence
 from hil.control.stats import median, percentile
 from hil.control.summary import RunSummary
+from hil.control.tuning import Tuner
 from hil.errors import (
     CardError,
     CardTimeout,
@@ -108,6 +109,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         start: how the run starts (:class:`hil.control.start.StartSequence`; None: ``now``).
         confirm: called after the handshake, before anything is enabled (``hil run``
             asks the person at a real rig); what it raises ends the run, nothing enabled.
+        tuning: live tuning (:mod:`hil.control.tuning`): its changes applied between cycles.
     """
 
     summary: RunSummary
@@ -131,8 +133,10 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         backend: str = "",
         start: StartSequence | None = None,
         confirm: Callable[[], None] | None = None,
+        tuning: Tuner | None = None,
     ) -> None:
         self.card = card
+        self.tuning = tuning
         self.confirm = confirm
         self.controller = controller
         self.rig = rig
@@ -378,6 +382,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         slot = 0
         seq = self.start_sequence
         fixed_t = self._fixed_t
+        tuning = self.tuning
         self._balance_cycles = 0
         # The objects' methods of every cycle, looked up once (none of them changes
         # during a run).
@@ -402,6 +407,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             if self._operator_stop is not None:
                 self._stop_for_the_operator(k)
                 return k
+            if tuning is not None and tuning.pending:  # between two cycles, before the wait
+                t_now = k * period if lockstep else clock() - self._t0
+                log_now = self._log_time_ns(k, self._t0 + t_now)
+                tuning.apply_pending(
+                    k, t_now, log_now, self.controller, self.safety, self._event, rec
+                )
             if lockstep:
                 late_s = 0.0
                 wake = clock()

@@ -156,6 +156,22 @@ class SafetyMonitor:
         """Whether the rail's soft limit (``soft_limit``) applies."""
         return self._soft_limit
 
+    @property
+    def u_max_mps2(self) -> float:
+        """The command clamp in force, m/s^2."""
+        return self._u_max
+
+    def set_u_max(self, u_max_mps2: float) -> None:
+        """The command clamp from the next :meth:`limit` on, m/s^2 (live tuning lowers it;
+        :mod:`hil.control.tuning` checks the value against the rig schema and the file's).
+
+        Raises:
+            ValueError: not a finite number > 0.
+        """
+        if not (math.isfinite(u_max_mps2) and u_max_mps2 > 0):
+            raise ValueError(f"u_max_mps2 must be finite and > 0, got {u_max_mps2!r}")
+        self._u_max = float(u_max_mps2)
+
     def reset(self) -> None:
         """Forget the saturation and glitch history."""
         self._sat_run = 0

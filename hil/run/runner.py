@@ -17,6 +17,7 @@ from typing import Any, Protocol
 from hil.control.controllers.plugin import GuardedController, build, controller_ref
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
 from hil.control.start import StartSequence
+from hil.control.tuning import Tuner
 from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, is_simulated, open_backend
@@ -59,6 +60,9 @@ class RunOptions:
     #: ``--rt``: real-time treatment of the loop (SCHED_FIFO, locked memory, one CPU,
     #: no garbage collection; :mod:`hil.run.realtime`); real-time runs only.
     rt: RtSettings | None = None
+    #: ``--tune K:NAME=VALUE``: live-tuning changes scripted for cycle K, in cycle order
+    #: (:meth:`hil.control.tuning.Tuner.schedule`).
+    tune: tuple[tuple[int, str, Any], ...] = ()
 
 
 class RunRecorder(AbstractContextManager[Any], Protocol):
@@ -244,6 +248,9 @@ def run_once(
             backend.close()
             raise
         result.log_path = log_path
+    # Live tuning: the live view's Foxglove parameters (a sink with attach_tuner), --tune.
+    ports: list[Any] = [s for s in sinks if callable(getattr(s, "attach_tuner", None))]
+    tuner = Tuner.for_run(rig, controller, opts.tune) if ports or opts.tune else None
     rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
     with recorder, rt_context as rt_report:
         loop = ControlLoop(
@@ -266,6 +273,7 @@ def run_once(
                 if confirm is not None and not is_simulated(opts.backend)
                 else None
             ),
+            tuning=tuner,
         )
         meta = _run_metadata(
             opts,
@@ -282,11 +290,15 @@ def run_once(
         _declare_internals(recorder, controller)
         if register_stop is not None:
             register_stop(loop.request_stop)
+        for port in ports:
+            port.attach_tuner(tuner)
         try:
             loop.run(opts.duration_s)
         except (HilError, KeyboardInterrupt) as err:
             result.error = err if isinstance(err, HilError) else Interrupted(str(err))
         finally:
+            for port in ports:
+                port.attach_tuner(None)  # the run is over: nothing more to change
             result.summary = loop.summary
             _count_overruns(recorder, loop, controller)
             try:

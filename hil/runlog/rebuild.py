@@ -32,6 +32,7 @@ from hil.control.estimator import (
 )
 from hil.control.safety import LimitedCommand, SafetyMonitor
 from hil.control.start import START_MODES, StartSequence
+from hil.control.tuning import AppliedChange, apply_change
 from hil.errors import ConfigError, SafetyStop
 from hil.rig.config import RigConfig, parse_rig
 from hil.rig.specs import Num
@@ -246,6 +247,7 @@ def replay_commands(
     *,
     open_loop: bool = False,
     start: StartSequence | None = None,
+    tuning: Sequence[AppliedChange] = (),
 ) -> tuple[list[ReplayedCycle], list[ReplayStop]]:
     """Recompute the commands of the loop for the logged ``/feedback`` messages.
 
@@ -263,6 +265,9 @@ def replay_commands(
         start: the run's phases (:func:`start_from_log`), replayed as the loop runs them
             (:class:`hil.control.phases.PhasesMixin`): the start sequence's command and no
             angle limit until the handover, where the controller is reset.
+        tuning: the run's live-tuning changes (its ``/tuning`` log,
+            :func:`hil.control.tuning.applied_changes`), each applied as the loop did:
+            before the first cycle at or after its ``k``.
 
     Returns:
         The cycles that produced a command, and the trips met (the last one ends the
@@ -275,14 +280,16 @@ def replay_commands(
         start.reset()
         if start.active:
             safety.set_checks(angle_limit=False)  # not balancing yet
-    u_max = rig.safety.u_max_mps2
     n_out = rig.n_outputs
     cycles: list[ReplayedCycle] = []
     stops: list[ReplayStop] = []
     prev_k: int | None = None
     prev_card_t: float | None = None
+    changes = list(tuning)
     for fb in feedback:
         k = int(fb["k"])
+        while changes and changes[0].k <= k:
+            apply_change(changes.pop(0), controller, safety)
         # Cycles whose feedback was missed (and tolerated) are not in /feedback; the live
         # run took the periods since the last sample from the card's clock, as here when
         # the log has it (hil.control.estimator.sample_periods).
@@ -316,7 +323,7 @@ def replay_commands(
                 break
             if not any(s.kind == "saturation" for s in stops):
                 stops.append(ReplayStop(k, err.kind, err.message, continued=True))
-            lim = _clamp(out.u, u_max)
+            lim = _clamp(out.u, safety.u_max_mps2)
         estimator.command_applied(lim.u)
         cycles.append(
             ReplayedCycle(

@@ -42,7 +42,7 @@ from importlib import resources
 from typing import Any, Final
 
 from firmware_protocol import FaultCode
-from hil.control.events import ROUTINE_EVENTS, TOLERATED_EVENTS
+from hil.control.events import REFUSED_TUNING_EVENTS, ROUTINE_EVENTS, TOLERATED_EVENTS
 
 __all__ = [
     "EVENT_TOPICS",
@@ -98,7 +98,9 @@ class LogLevel(IntEnum):
 _ROUTINE_EVENTS: Final = ROUTINE_EVENTS | {"start", "stop", "counterfactual"}
 #: /events kinds that are no trip but worth a look: tolerated faults, an operator's stop,
 #: the EStop that turned the drive off after a failed disable.
-_WARNING_EVENTS: Final = TOLERATED_EVENTS | {"card_fault_event", "interrupted", "estop"}
+_WARNING_EVENTS: Final = (
+    TOLERATED_EVENTS | REFUSED_TUNING_EVENTS | {"card_fault_event", "interrupted", "estop"}
+)
 #: /events kinds after which the drive may still be enabled.
 _FATAL_EVENTS: Final = frozenset({"estop_failed"})
 #: /sim/events kinds of the simulated card's routine steps.
@@ -331,6 +333,24 @@ TOPICS: Final[Mapping[str, TopicSpec]] = {
         "hil.CanFrames",
         _object_schema("CAN frames of one cycle", _CAN_CYCLE, ("k", "frames")),
     ),
+    "/tuning": TopicSpec(
+        "hil.Tuning",
+        _object_schema(
+            "A live-tuning change, applied or refused (hil.control.tuning)",
+            {
+                "k": {"type": "integer", "description": "cycle from which it is in force"},
+                "t": _num("cycle time, s"),
+                "name": {"type": "string", "description": "the setting, e.g. pidnnc.eta"},
+                "status": {"type": "string", "description": "applied, refused or failed"},
+                "old": {"type": "string", "description": "value before, as JSON text"},
+                "new": {"type": "string", "description": "value asked for, as JSON text"},
+                "source": {"type": "string", "description": "who asked (a Foxglove client)"},
+                "reason": {"type": "string", "description": "why it was refused"},
+                "K": _array(_NUM, "the LQR gains re-designed for it, u = -K x"),
+            },
+            ("k", "name", "status"),
+        ),
+    ),
     "/sim/truth": TopicSpec(
         "hil.SimTruth",
         _object_schema("True simulated state (sim backend only)", _SIM_TRUTH, ("k", "t")),
@@ -364,6 +384,7 @@ RUN_TOPICS: Final = (
     "/can/tx",
     "/sim/truth",
     "/sim/events",
+    "/tuning",
 )
 """The topics ``hil run`` writes (the ``/sim/*`` ones with a simulated card only)."""
 

@@ -2,7 +2,8 @@
 
 :func:`verify` rebuilds the estimator, the controller and the safety limits from the
 run's metadata (:mod:`hil.runlog.rebuild`), feeds them the logged ``/feedback`` outputs
-``y`` and checks that every logged ``/command`` (``u``, ``u_raw``, ``saturated``) comes out
+``y`` (with a tuned run's ``/tuning`` changes applied at the cycles the loop applied them)
+and checks that every logged ``/command`` (``u``, ``u_raw``, ``saturated``) comes out
 *bit for bit* the same. Floats are compared by their IEEE-754 bits (:func:`same_float`);
 JSON stores floats with ``repr`` so they survive the round trip exactly.
 
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Final
 
+from hil.control.tuning import TUNING_TOPIC, applied_changes
 from hil.runlog.contents import COUNTERFACTUAL_MODE, require_host_log, run_metadata, stop_event
 from hil.runlog.mcap_read import RunLog, RunLogError
 from hil.runlog.rebuild import (
@@ -120,8 +122,10 @@ def verify(runlog: RunLog) -> VerifyResult:
         raise RunLogError(f"{runlog.path}: no /feedback and /command messages to verify")
     open_loop = meta.get("mode") == COUNTERFACTUAL_MODE
     start = start_from_log(runlog, rig)  # a counterfactual of a phased run has them too
+    # A tuned run's changes, at the cycles the loop applied them (hil.control.tuning).
+    tuning = applied_changes(runlog.topic(TUNING_TOPIC))
     cycles, stops = replay_commands(
-        feedback, controller, estimator, rig, open_loop=open_loop, start=start
+        feedback, controller, estimator, rig, open_loop=open_loop, start=start, tuning=tuning
     )
     final_stop = stops[-1] if stops and not stops[-1].continued else None
     logged_stop = stop_event(runlog)

@@ -275,6 +275,21 @@ class LqrController:
         self.K = gains
         self.design = design
 
+    def set_gains(
+        self, K: Sequence[float] | npt.ArrayLike, design: LqrDesign | None = None
+    ) -> None:
+        """New gains from the next step on (live tuning: a design made off the loop, swapped
+        in between two cycles, :mod:`hil.control.tuning`).
+
+        Raises:
+            ConfigError: not as many finite gains as before.
+        """
+        gains = tuple(float(v) for v in np.asarray(K, dtype=np.float64).ravel())
+        if len(gains) != len(self.K) or not all(math.isfinite(v) for v in gains):
+            raise ConfigError(f"LQR gains must be {len(self.K)} finite numbers, got {gains}")
+        self.K = gains
+        self.design = design
+
     def reset(self) -> None:
         """Nothing to forget: LQR is memoryless (the estimator holds the history)."""
 

@@ -27,6 +27,7 @@ __all__ = [
     "D_INPUTS",
     "NODE_ORDER",
     "SAMPLE_INTERVALS",
+    "TUNABLE_FIELDS",
     "DInput",
     "EtaMode",
     "Pidnnc",
@@ -47,6 +48,9 @@ D_INPUTS: tuple[str, str] = ("error_difference", "velocity_estimate")
 
 #: What the I and D nodes take as the time between two samples (:class:`Pidnnc`).
 SAMPLE_INTERVALS: tuple[str, str] = ("card", "period")
+
+#: The fields :meth:`Pidnnc.retune` may change during a run (the learning rate and its mode).
+TUNABLE_FIELDS: tuple[str, ...] = ("eta", "eta_mode", "adaptive_fraction", "eta_max")
 
 #: Hidden nodes in index order: i = 1 integral, i = 2 proportional, i = 3 derivative.
 NODE_ORDER: tuple[str, str, str] = ("I", "P", "D")
@@ -317,6 +321,23 @@ class Pidnnc:
         self._w_eps = config.w_eps
         self._clamp = config.weight_clamp
         self.reset()
+
+    def retune(self, config: PidnncConfig) -> None:
+        """Use ``config``'s :data:`TUNABLE_FIELDS` from the next step on, weights and history
+        kept (live tuning, between two cycles: :mod:`hil.control.tuning`).
+
+        Raises:
+            ConfigError: ``config`` differs from the current one in another field.
+        """
+        now = self.config
+        other = [f.name for f in fields(config) if getattr(config, f.name) != getattr(now, f.name)]
+        if set(other) - set(TUNABLE_FIELDS):
+            raise ConfigError(f"pidnnc: only {', '.join(TUNABLE_FIELDS)} can change, not {other}")
+        self.config = config
+        self._adaptive = config.eta_mode == "adaptive"
+        self._eta = config.eta
+        self._fraction = config.adaptive_fraction
+        self._eta_max = cast(float, config.eta_max) if config.eta_max is not None else 0.0
 
     # -- state ---------------------------------------------------------------
 
