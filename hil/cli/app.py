@@ -317,6 +317,14 @@ def _default_log_path(rig: str, controller: str) -> Path:
     default=None,
     help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
 )
+@click.option(
+    "--tune",
+    "tunes",
+    multiple=True,
+    metavar="K:NAME=VALUE",
+    help="Change a tunable setting at cycle K, e.g. 400:pidnnc.eta=0.002 (repeatable; "
+    "as from Foxglove's Parameters panel, docs/live-view.md).",
+)
 @firmware_option
 @foxglove_option
 def run(
@@ -339,6 +347,7 @@ def run(
     yes: bool,
     rt: bool,
     rt_cpu: int | None,
+    tunes: tuple[str, ...],
     firmware: str,
     foxglove: str | None,
     foxglove_clients: int,
@@ -349,6 +358,7 @@ def run(
     live display, space or q disables the drive at once and ends the run.
     """
     from hil.cli.operator import resolve_start, run_with_display
+    from hil.control.tuning import parse_tune
     from hil.rig.config import parse_assignment
     from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
@@ -381,12 +391,13 @@ def run(
             start=resolve_start(backend, start),
             rt=RtSettings(cpu=rt_cpu) if rt else None,
             sim_options={"firmware": firmware} if firmware != "python" else {},
+            tune=tuple(parse_tune(t) for t in tunes),
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")
         from hil.runlog.topics import RUN_TOPICS
 
-        with live_view(foxglove, RUN_TOPICS, foxglove_clients) as sinks:
+        with live_view(foxglove, RUN_TOPICS, foxglove_clients, parameters=True) as sinks:
             run_with_display(opts, live, yes=yes, sinks=sinks)
 
 

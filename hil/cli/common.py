@@ -193,10 +193,11 @@ def foxglove_option(f: F) -> F:
 
 @contextmanager
 def live_view(
-    address: str | None, topics: tuple[str, ...], max_clients: int = 4
+    address: str | None, topics: tuple[str, ...], max_clients: int = 4, parameters: bool = False
 ) -> Iterator[list[Any]]:
     """The sinks of a run's recorder: a started :class:`hil.runlog.live.LiveView` for
     ``--foxglove ADDRESS`` (its URL on stderr), none without; stopped on leaving.
+    ``parameters``: it serves the run's live tuning (``hil run``).
 
     Raises:
         ConfigError: ``ADDRESS`` is not ``[HOST:]PORT``.
@@ -208,7 +209,9 @@ def live_view(
     from hil.runlog.live import LiveView, parse_address
 
     host, port = parse_address(address)
-    with LiveView(host, port, topics=topics, max_clients=max_clients) as view:
+    with LiveView(
+        host, port, topics=topics, max_clients=max_clients, parameters=parameters
+    ) as view:
         click.echo(
             f"hil: live view on {view.url} (Foxglove: Open connection, Foxglove WebSocket)",
             err=True,

@@ -147,6 +147,29 @@ def _show(value: Any) -> str:
     return repr(value) if isinstance(value, str) else str(value)
 
 
+def parse_tune(text: str) -> tuple[int, str, Any]:
+    """``K:NAME=VALUE`` (``hil run --tune``) as ``(k, name, value)``; VALUE is read as a
+    TOML value, as ``--set`` reads it. The value is checked when the run schedules it
+    (a refusal is logged, as one from Foxglove is).
+
+    Raises:
+        ConfigError: not ``K:NAME=VALUE`` with K a cycle >= 0, or an unknown NAME.
+    """
+    from hil.rig.config import parse_assignment
+    from hil.rig.specs import suggest
+
+    head, sep, rest = text.partition(":")
+    if not sep or not head.strip().isdigit() or "=" not in rest:
+        raise ConfigError(f"--tune expects K:NAME=VALUE (K a cycle >= 0), got {text!r}")
+    name, value = parse_assignment(rest)
+    if name not in TUNABLES:
+        raise ConfigError(
+            f"--tune {text!r}: no tunable setting {name!r}{suggest(name, TUNABLES)}; "
+            f"tunable: {', '.join(TUNABLES)}"
+        )
+    return int(head), name, value
+
+
 @dataclass(frozen=True)
 class AppliedChange:
     """A change as the loop applies it (and the replay from the log's ``/tuning``).

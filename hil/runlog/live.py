@@ -268,6 +268,8 @@ class LiveView:
             unless told; e.g. :data:`hil.runlog.topics.RUN_TOPICS`).
         max_clients: clients served at once, 1..:data:`MAX_CLIENTS_LIMIT`; more are
             refused (HTTP 503).
+        parameters: serve the run's live tuning as Foxglove parameters
+            (:mod:`hil.runlog.live_params`; the run attaches its tuner, :meth:`attach_tuner`).
 
     Raises:
         ConfigError: ``max_clients`` out of range.
@@ -285,6 +287,7 @@ class LiveView:
         held_topics: frozenset[str] = HELD_TOPICS,
         topics: Iterable[str] = tuple(TOPICS),
         max_clients: int = DEFAULT_MAX_CLIENTS,
+        parameters: bool = False,
     ) -> None:
         if not (isinstance(max_clients, int) and 1 <= max_clients <= MAX_CLIENTS_LIMIT):
             raise ConfigError(
@@ -308,13 +311,20 @@ class LiveView:
         for topic in topics:  # before the server: see "Channels" in the module docstring
             self._senders[topic] = self._open_channel(topic, spec_for(topic))
         inner_host = "::1" if ":" in host else "127.0.0.1"
+        listener: Any = self._subscriptions
+        self._parameters: Any = None
+        if parameters:
+            from hil.runlog.live_params import TuningParameters
+
+            listener = self._parameters = TuningParameters(self._subscriptions, foxglove)
         try:
             self._server = foxglove.start_server(
                 name=name,
                 host=inner_host,
                 port=0,
+                capabilities=[foxglove.Capability.Parameters] if parameters else None,
                 context=self._context,
-                server_listener=cast(Any, self._subscriptions),  # the callbacks it needs
+                server_listener=cast(Any, listener),  # the callbacks it needs
                 message_backlog_size=backlog,
             )
         except Exception as err:  # foxglove.FoxgloveError: the port is taken, no such address
@@ -326,6 +336,8 @@ class LiveView:
             raise BackendUnavailable(
                 f"cannot serve the live view on {host}:{port}: {err.strerror or err}"
             ) from err
+        if self._parameters is not None:
+            self._parameters.server = self._server
         self._host = host
         self._port = self._door.port
         self.max_clients = max_clients
@@ -352,6 +364,12 @@ class LiveView:
         """Clients connected now, served in all, and refused (beyond the cap)."""
         door = self._door
         return door.clients, door.served, door.refused
+
+    def attach_tuner(self, tuner: Any) -> None:
+        """The run's :class:`hil.control.tuning.Tuner` (None: the run is over), served as
+        parameters if the view was opened with ``parameters=True``."""
+        if self._parameters is not None:
+            self._parameters.attach(tuner)
 
     def channel(self, topic: str, spec: TopicSpec) -> Callable[[bytes, int], None]:
         """The non-blocking send function of ``topic`` (MessageSink); advertises it now if

@@ -714,7 +714,7 @@ def test_hil_run_foxglove_serves_the_run_live(tmp_path: Path) -> None:
     # The client connects while the process starts the backend, before the loop: it has
     # (nearly: a loaded machine may delay its subscription) every message of the file.
     assert counts["/feedback"] >= len(fb) - 50
-    for topic in RUN_TOPICS:
+    for topic in set(RUN_TOPICS) - {"/tuning"}:  # /tuning: a tuned run's only
         assert 0 < counts.get(topic, 0) <= len(on_file.topic(topic)), topic
 
 
