@@ -13,9 +13,11 @@ once:
   a PIDNNC setting then by :class:`~hil.control.controllers.pidnnc.PidnncConfig`
   (adaptive mode needs ``eta_max``); an unknown name, a setting of another controller or
   a ``u_max_mps2`` above the file's is refused too;
-* a change of the LQR's weights is re-designed there and then, on the requesting thread,
-  never the loop's (python-control's ``dlqr`` on the rig's model, the design of ``hil
-  design``); a design that fails is refused as ``tune_failed``;
+* a change of the LQR's weights is re-designed there and then, never on the loop's
+  thread: python-control's ``dlqr`` on the rig's model (the design of ``hil design``), in
+  a process of its own during a run (:class:`hil.control.lqr_designer.LqrDesigner`); a
+  design that fails is
+  refused as ``tune_failed``;
 * an accepted change waits in :attr:`Tuner.pending` for the loop, which applies it
   between two cycles (:meth:`Tuner.apply_pending`, after the cycle's stop checks: never
   inside a cycle, never once the drive is being stopped). It is logged there: an event
@@ -44,6 +46,7 @@ from typing import Any, Final, Protocol
 from hil.control.controllers.base import Controller
 from hil.control.controllers.lqr import LqrController, LqrDesign
 from hil.control.controllers.pidnnc import TUNABLE_FIELDS, Pidnnc, PidnncConfig
+from hil.control.lqr_designer import LqrDesigner
 from hil.control.safety import SafetyMonitor
 from hil.errors import ConfigError, HilError
 from hil.rig.config import RigConfig, parse_rig
@@ -292,10 +295,15 @@ class Tuner:
         rig: the run's rig (after ``--set``): the ranges, and the ``u_max_mps2`` no change
             may exceed.
         controller: the run's controller (what it takes: :func:`tunables_for`).
+        designer: where an LQR is re-designed (None: on the requesting thread, with
+            :func:`hil.control.design.lqr_design`).
     """
 
-    def __init__(self, rig: RigConfig, controller: Controller) -> None:
+    def __init__(
+        self, rig: RigConfig, controller: Controller, *, designer: LqrDesigner | None = None
+    ) -> None:
         self._rig = rig
+        self._designer = designer
         self._doc: dict[str, Any] = rig.to_dict()["tables"]
         self._u_max_file = rig.safety.u_max_mps2
         self._controller = controller
@@ -323,16 +331,24 @@ class Tuner:
         cls, rig: RigConfig, controller: Controller, script: Iterable[tuple[int, str, Any]] = ()
     ) -> Tuner:
         """The tuner of a run, with ``script``'s changes (``(k, name, value)``, in cycle
-        order) scheduled. An LQR's tuner imports python-control now, before the loop: its
-        first import takes ~1 s of the interpreter, which a re-design during the run would
-        otherwise take from the loop's thread (the GIL)."""
-        tuner = cls(rig, controller)
-        if _family(controller) == "lqr":
-            import control  # noqa: F401
-
-        for k, name, value in sorted(script, key=lambda item: item[0]):
-            tuner.schedule(k, name, value)
+        order) scheduled. An LQR's is re-designed in a process of its own
+        (:class:`~hil.control.lqr_designer.LqrDesigner`, started here, before the loop);
+        :meth:`close` ends it."""
+        tuner = cls(
+            rig, controller, designer=LqrDesigner() if _family(controller) == "lqr" else None
+        )
+        try:
+            for k, name, value in sorted(script, key=lambda item: item[0]):
+                tuner.schedule(k, name, value)
+        except BaseException:
+            tuner.close()
+            raise
         return tuner
+
+    def close(self) -> None:
+        """End the designer's process, if any (idempotent)."""
+        if self._designer is not None:
+            self._designer.close()
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -420,7 +436,7 @@ class Tuner:
         from hil.control.design import lqr_design
 
         try:
-            design = lqr_design(rig)
+            design = lqr_design(rig) if self._designer is None else self._designer.design(rig)
         except HilError as err:
             raise _Refused(f"the LQR re-design failed: {err}", "tune_failed") from err
         except Exception as err:  # python-control's own errors: the old K stays

@@ -209,6 +209,11 @@ def run_once(
     # sample (PIDNNC's "paper" history takes e(-1) = 0: a derivative kick).
     overrides = {"history_init": "first-sample"} if start.mode != "now" else None
     controller = build_for_run(opts, rig, overrides)
+    # Live tuning: the live view's Foxglove parameters (a sink with attach_tuner), --tune;
+    # before the backend opens (an LQR's tuner starts its designer's process, ~1 s, during
+    # which a real-time simulated rig would already be falling).
+    ports: list[Any] = [s for s in sinks if callable(getattr(s, "attach_tuner", None))]
+    tuner = Tuner.for_run(rig, controller, opts.tune) if ports or opts.tune else None
     # A recorder that keeps only some topics (``topics``, hil sweep's) needs neither the
     # raw frames collected nor the simulated truth looked up: neither steers the run.
     topics = getattr(recorder, "topics", None)
@@ -224,15 +229,20 @@ def run_once(
             **sim_options,
             "faults": (*sim_options.get("faults", ()), *opts.faults),
         }
-    backend = open_backend(
-        opts.backend,
-        rig,
-        lockstep=opts.lockstep,
-        seed=opts.seed,
-        initial_angle_rad=initial_angle_rad,
-        tap=None if frames is None else frames.tap,
-        sim_options=sim_options,
-    )
+    try:
+        backend = open_backend(
+            opts.backend,
+            rig,
+            lockstep=opts.lockstep,
+            seed=opts.seed,
+            initial_angle_rad=initial_angle_rad,
+            tap=None if frames is None else frames.tap,
+            sim_options=sim_options,
+        )
+    except BaseException:
+        if tuner is not None:
+            tuner.close()
+        raise
     result = RunResult(options=opts, summary=RunSummary(), rig=rig, backend=backend.description)
     if recorder is None:
         try:
@@ -246,11 +256,10 @@ def run_once(
                 raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
         except BaseException:
             backend.close()
+            if tuner is not None:
+                tuner.close()
             raise
         result.log_path = log_path
-    # Live tuning: the live view's Foxglove parameters (a sink with attach_tuner), --tune.
-    ports: list[Any] = [s for s in sinks if callable(getattr(s, "attach_tuner", None))]
-    tuner = Tuner.for_run(rig, controller, opts.tune) if ports or opts.tune else None
     rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
     with recorder, rt_context as rt_report:
         loop = ControlLoop(
@@ -299,6 +308,8 @@ def run_once(
         finally:
             for port in ports:
                 port.attach_tuner(None)  # the run is over: nothing more to change
+            if tuner is not None:
+                tuner.close()
             result.summary = loop.summary
             _count_overruns(recorder, loop, controller)
             try:

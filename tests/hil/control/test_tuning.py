@@ -221,3 +221,20 @@ def test_parse_tune() -> None:
             parse_tune(bad)
     with pytest.raises(ConfigError, match=r"did you mean 'pidnnc\.eta'"):
         parse_tune("3:pidnnc.etaa=1")
+
+
+def test_the_designer_process_designs_the_same_k_and_ends() -> None:
+    from hil.control.lqr_designer import LqrDesigner, _answer
+
+    rig = with_assignments(load_rig("single"), [("lqr.r", 2.5)])
+    designer = LqrDesigner()
+    try:
+        design = designer.design(rig)
+        assert design.gains == lqr_design(rig).gains  # the same bits as in this process
+        assert design.spectral_radius == lqr_design(rig).spectral_radius
+    finally:
+        designer.close()
+        designer.close()
+    assert designer._proc.returncode == 0
+    bad = {"A": [[0.0]], "B": [[1.0]], "q_diag": [1.0, 2.0], "r": 1.0, "period_s": 0.005}
+    assert "q_diag must be 1 finite numbers" in _answer(bad)["error"]
