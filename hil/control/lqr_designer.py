@@ -1,6 +1,6 @@
 """Live tuning's LQR re-design in a process of its own.
 
-A re-design is ~60 ms of Python (python-control's ``c2d`` and ``dlqr``, measured on the
+A re-design is tens of ms of Python (python-control's ``c2d`` and ``dlqr``, measured on the
 single rig). On a thread of the run's process it would share the interpreter's lock with
 the 200 Hz loop, which could then wait up to the switch interval (5 ms: a whole period)
 for it. :class:`LqrDesigner` starts this module as a child process before the loop (the

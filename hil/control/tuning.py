@@ -62,6 +62,7 @@ __all__ = [
     "applied_changes",
     "apply_change",
     "tunables_for",
+    "tunables_markdown",
 ]
 
 log = logging.getLogger(__name__)
@@ -100,10 +101,10 @@ class Tunable:
 TUNABLES: Final[Mapping[str, Tunable]] = {
     t.name: t
     for t in (
-        Tunable("pidnnc.eta", "number", "pidnnc", "PIDNNC fixed learning rate eta"),
-        Tunable("pidnnc.eta_mode", "string", "pidnnc", "fixed or adaptive (Theorem 1)"),
-        Tunable("pidnnc.adaptive_fraction", "number", "pidnnc", "adaptive: of the bound"),
-        Tunable("pidnnc.eta_max", "number", "pidnnc", "adaptive: cap on |eta|"),
+        Tunable("pidnnc.eta", "number", "pidnnc", "the fixed learning rate η"),
+        Tunable("pidnnc.eta_mode", "string", "pidnnc", "η fixed, or adaptive (Theorem 1)"),
+        Tunable("pidnnc.adaptive_fraction", "number", "pidnnc", "adaptive: η's share of the bound"),
+        Tunable("pidnnc.eta_max", "number", "pidnnc", "adaptive: the cap on η's size"),
         Tunable("lqr.q_diag", "numbers", "lqr", "LQR state weights, diag(Q)"),
         Tunable("lqr.r", "number", "lqr", "LQR input weight R, (m/s^2)^-2"),
         Tunable("safety.u_max_mps2", "number", "any", "command clamp, m/s^2 (lower only)"),
@@ -112,6 +113,22 @@ TUNABLES: Final[Mapping[str, Tunable]] = {
 """Every tunable setting, by name (the module docstring)."""
 
 assert {t.key for t in TUNABLES.values() if t.table == "pidnnc"} == set(TUNABLE_FIELDS)
+
+
+def tunables_markdown() -> str:
+    """The tunable settings as a markdown table, each with the range the rig schema gives
+    it (docs/live-tuning.md carries it; a test keeps the two equal)."""
+    from hil.rig.schema import spec_at
+
+    rows = ["| parameter | controller | range (the rig schema's) | meaning |", "|---|---|---|---|"]
+    for t in TUNABLES.values():
+        spec = spec_at(t.name.split("."))
+        bounds = spec.bounds() if spec is not None and hasattr(spec, "bounds") else ""
+        if t.name == "safety.u_max_mps2":
+            bounds += ", at most the run's rig file's"
+        who = "every" if t.applies_to == "any" else t.applies_to
+        rows.append(f"| `{t.name}` | {who} | {bounds} | {t.doc} |")
+    return "\n".join(rows) + "\n"
 
 
 def _inner(controller: Controller) -> Any:
@@ -380,7 +397,7 @@ class Tuner:
             except _Refused as err:
                 self.refused += 1
                 item = _Pending(name, value, source, due_k, None, err.kind, err.reason)
-                log.warning("tuning: %s = %r refused: %s", name, value, err.reason)
+                log.warning("%s = %r refused: %s", name, value, err.reason)
                 verdict = Verdict(name, self._values.get(name), err.reason)
             else:
                 self._values[name] = change.value

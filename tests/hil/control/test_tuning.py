@@ -238,3 +238,12 @@ def test_the_designer_process_designs_the_same_k_and_ends() -> None:
     assert designer._proc.returncode == 0
     bad = {"A": [[0.0]], "B": [[1.0]], "q_diag": [1.0, 2.0], "r": 1.0, "period_s": 0.005}
     assert "q_diag must be 1 finite numbers" in _answer(bad)["error"]
+
+
+def test_the_docs_table_is_the_schemas() -> None:
+    from pathlib import Path
+
+    from hil.control.tuning import tunables_markdown
+
+    page = Path(__file__).resolve().parents[3] / "docs" / "live-tuning.md"
+    assert tunables_markdown() in page.read_text(encoding="utf-8")
