@@ -147,8 +147,11 @@ def _family(controller: Controller) -> str:
 
 
 def tunables_for(controller: Controller) -> tuple[str, ...]:
-    """The names of :data:`TUNABLES` that apply to ``controller``'s run."""
+    """The names of :data:`TUNABLES` that apply to ``controller``'s run (an LQR whose K is
+    not a design of ``[lqr]``, the paper's of ``--gains paper``, has no weights to tune)."""
     family = _family(controller)
+    if family == "lqr" and _inner(controller).design is None:
+        family = "other"
     return tuple(n for n, t in TUNABLES.items() if t.applies_to in (family, "any"))
 
 
@@ -411,6 +414,12 @@ class Tuner:
         """The change, checked (and re-designed); raises :class:`_Refused`."""
         if not isinstance(name, str) or name not in TUNABLES:
             raise _Refused(f"no tunable setting {name!r}; tunable: {', '.join(self._names)}")
+        lqr_weights = TUNABLES[name].table == "lqr"
+        if name not in self._names and lqr_weights and _family(self._controller) == "lqr":
+            raise _Refused(
+                f"{name}: this run's LQR has gains no [lqr] weights made (--gains paper): "
+                "there is nothing to re-design"
+            )
         if name not in self._names:
             raise _Refused(
                 f"{name} does not apply to the {_family(self._controller)} controller of this "

@@ -247,3 +247,11 @@ def test_the_docs_table_is_the_schemas() -> None:
 
     page = Path(__file__).resolve().parents[3] / "docs" / "live-tuning.md"
     assert tunables_markdown() in page.read_text(encoding="utf-8")
+
+
+def test_the_papers_k_has_no_weights_to_tune() -> None:
+    rig = load_rig("single")
+    tuner = Tuner(rig, build_controller("lqr", rig, gains="paper"))
+    assert tuner.names == ("safety.u_max_mps2",)
+    assert "--gains paper): there is nothing to re-design" in str(tuner.request("lqr.r", 2).reason)
+    assert "does not apply to the lqr controller" in str(tuner.request("pidnnc.eta", 2).reason)
