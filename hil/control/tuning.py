@@ -225,9 +225,14 @@ class AppliedChange:
         except ValueError as err:
             raise ConfigError(f"/tuning at k={k}: 'new' is not JSON: {err}") from err
         gains = record.get("K")
-        if TUNABLES[str(name)].table == "lqr" and not isinstance(gains, list):
+        lqr = TUNABLES[str(name)].table == "lqr"
+        if lqr and not (
+            isinstance(gains, list)
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in gains)
+        ):
             raise ConfigError(f"/tuning at k={k}: {name} without the re-designed K")
-        return cls(k, str(name), value, tuple(map(float, gains)) if gains else None)
+        k_gains = tuple(float(v) for v in gains) if lqr and isinstance(gains, list) else None
+        return cls(k, str(name), value, k_gains)
 
 
 def applied_changes(records: Iterable[Mapping[str, Any]]) -> list[AppliedChange]:
@@ -248,13 +253,16 @@ def apply_change(
     """Put ``change`` in force, between two cycles: the loop's and the replay's one way.
 
     Raises:
-        ConfigError: the controller does not take it (another kind, a bad value).
-        ValueError: a ``u_max_mps2`` that is not > 0.
+        ConfigError: the controller does not take it (another kind, a bad value: a
+            damaged log's).
     """
     tunable = TUNABLES[change.name]
     inner = _inner(controller)
     if tunable.table == "safety":
-        safety.set_u_max(float(change.value))
+        try:
+            safety.set_u_max(float(change.value))
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{change.name} at k={change.k}: {err}") from err
     elif tunable.table == "pidnnc":
         if not isinstance(inner, Pidnnc):
             raise ConfigError(f"{change.name} applies to the PIDNNC, not {type(inner).__name__}")
@@ -503,7 +511,7 @@ class Tuner:
                 old = self._applied.get(item.name)
                 try:
                     apply_change(change, controller, safety, item.design)
-                except (HilError, ValueError) as err:  # checked when asked: not expected
+                except HilError as err:  # checked when asked: not expected
                     item = replace(item, kind="tune_failed", reason=str(err))
                 else:
                     self._applied[item.name] = change.value

@@ -135,3 +135,26 @@ def test_hil_run_refuses_a_bad_tune(tmp_path: Path, tune: str, message: str) -> 
     res = CliRunner().invoke(cli, [*args, "--log", str(tmp_path / "x.mcap")])
     assert res.exit_code == 2 and message in res.output, res.output
     assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize(
+    ("record", "message"),
+    [
+        ({"name": "safety.u_max_mps2", "new": "-1.0"}, "u_max_mps2 must be finite and > 0"),
+        ({"name": "pidnnc.eta", "new": '"fast"'}, "pidnnc: eta must be a list of numbers"),
+        ({"name": "pidnnc.eta", "new": "{"}, "'new' is not JSON"),
+        ({"name": "lqr.r", "new": "2.0"}, "lqr.r without the re-designed K"),
+        ({"name": "nope", "new": "1"}, "a /tuning record that cannot be replayed"),
+    ],
+)
+def test_a_damaged_tuning_record_is_a_one_line_error(
+    tmp_path: Path, record: dict, message: str
+) -> None:
+    from hil.errors import ConfigError
+
+    path = tmp_path / "tuned.mcap"
+    run_once(RunOptions(lockstep=True, duration_s=0.5, log_path=path))
+    runlog = read_run(path)
+    damaged = {**runlog.messages_by_topic, "/tuning": [{"k": 50, "status": "applied", **record}]}
+    with pytest.raises(ConfigError, match=message):
+        verify(dataclasses.replace(runlog, messages_by_topic=damaged))
