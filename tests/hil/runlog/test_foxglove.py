@@ -210,6 +210,13 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             d / "trip.mcap", duration_s=1.0, initial_angle_rad=0.3, faults=("drop:p=0.05",)
         ),
     }
+    # live tuning (docs/live-tuning.md): /tuning, applied and refused, an LQR's K
+    out["tuned"] = _run(
+        d / "tuned.mcap", duration_s=0.5, tune=((20, "pidnnc.eta", 0.002), (30, "pidnnc.eta", "x"))
+    )
+    out["tuned_lqr"] = _run(
+        d / "tuned-lqr.mcap", controller="lqr", duration_s=0.3, tune=((20, "lqr.r", 2.0),)
+    )
     out["sim"], out["host_serial"] = _sim_logs(d)
     cf = d / "single-lqr-openloop.mcap"
     _hil("replay", str(out["single"]), "--controller", "lqr", "-o", str(cf))
@@ -237,9 +244,10 @@ def test_the_logs_hold_what_they_should(logs: dict[str, Path]) -> None:
         assert run_topics | {"/can/tx", "/sim/truth", "/sim/events"} <= topics[name], name
     assert {"/sim/truth", "/sim/command", "/sim/events", "/events"} == topics["sim"]
     assert set(SIM_TOPICS) == topics["sim"]
-    for name in ("single", "double", "lqr", "trip", "host_serial"):
+    for name in ("single", "double", "lqr", "trip", "host_serial", "tuned", "tuned_lqr"):
         # the live view advertises RUN_TOPICS up front: a run writes no other
         assert topics[name] <= set(RUN_TOPICS), name
+    assert "/tuning" in topics["tuned"] and "/tuning" in topics["tuned_lqr"]
     assert run_topics <= topics["host_serial"]
     assert {"/original/command", "/command", "/feedback", "/events"} <= topics["counterfactual"]
     kinds = [e["kind"] for e in read_run(logs["trip"]).topic("/events")]
@@ -322,6 +330,9 @@ def test_event_levels() -> None:
     assert event_level("/sim/events", "limit_max") == LogLevel.ERROR
     assert event_level("/sim/events", "clear_fault") == LogLevel.INFO
     assert event_level("/sim/events", "clock_stall") == LogLevel.WARNING
+    assert event_level("/events", "tune") == LogLevel.INFO
+    assert event_level("/events", "tune_refused") == LogLevel.WARNING
+    assert event_level("/events", "tune_failed") == LogLevel.WARNING
 
 
 def test_log_schema_is_foxglove_sdks_log() -> None:
