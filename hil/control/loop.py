@@ -51,6 +51,7 @@ from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
 from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
 from hil.control.frames import FrameCollector as FrameCollector
 from hil.control.frames import shaped_writer, to_ns_us
+from hil.control.loop_health import BUS_ERROR_EVENT_CYCLES as BUS_ERROR_EVENT_CYCLES
 from hil.control.loop_health import HealthMixin
 from hil.control.phases import LoopStatus, PhasesMixin
 from hil.control.safety import CONTROLLED_STOP_KINDS, SafetyMonitor
@@ -58,6 +59,7 @@ from hil.control.shutdown import ShutdownMixin
 from hil.control.start import StartSequence
 from hil.control.stats import median, percentile
 from hil.control.summary import RunSummary
+from hil.control.tuning import Tuner
 from hil.errors import (
     CardError,
     CardTimeout,
@@ -78,8 +80,6 @@ HANDSHAKE_TIMEOUT_S = 0.5
 FEEDBACK_WAIT_FRACTION = 0.8
 #: A ``feedback_missed`` event at the first miss and at every this many.
 MISSED_EVENT_EVERY = 100
-#: At most one ``bus_errors`` event per this many cycles (1 s at 200 Hz).
-BUS_ERROR_EVENT_CYCLES = 200
 
 
 class Recorder(Protocol):
@@ -113,6 +113,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         start: how the run starts (:class:`hil.control.start.StartSequence`; None: ``now``).
         confirm: called after the handshake, before anything is enabled (``hil run``
             asks the person at a real rig); what it raises ends the run, nothing enabled.
+        tuning: live tuning (:mod:`hil.control.tuning`): its changes applied between cycles.
     """
 
     summary: RunSummary
@@ -137,8 +138,10 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         backend: str = "",
         start: StartSequence | None = None,
         confirm: Callable[[], None] | None = None,
+        tuning: Tuner | None = None,
     ) -> None:
         self.card = card
+        self.tuning = tuning
         self.confirm = confirm
         self.controller = controller
         self.rig = rig
@@ -331,21 +334,6 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         for t_s, kind, message in self.sim_events():
             self.recorder.write("/sim/events", log_ns, {"t": t_s, "kind": kind, "message": message})
 
-    def _check_bus_errors(self, k: int, t_s: float) -> None:
-        """Count the transport's error frames; an event when there are new ones (rate-limited)."""
-        n = self.card.stats.bus_errors
-        self.summary.bus_errors = n
-        if n > self._bus_errors_logged and k >= self._next_bus_event_k:
-            self._next_bus_event_k = k + BUS_ERROR_EVENT_CYCLES
-            self._event(
-                k,
-                t_s,
-                "bus_errors",
-                f"{n - self._bus_errors_logged} error frame(s) on the bus since the last "
-                f"report ({n} in all): bus errors, or the card is bus-off",
-            )
-            self._bus_errors_logged = n
-
     def _controlled_stop(self, k: int) -> None:
         """Brake the cart with a zero-velocity setpoint for up to stop_ramp_s, cycles
         ``k``, ``k + 1``, ... (their frames logged like a cycle's)."""
@@ -399,6 +387,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         slot = 0
         seq = self.start_sequence
         fixed_t = self._fixed_t
+        tuning = self.tuning
         self._balance_cycles = 0
         # The objects' methods of every cycle, looked up once (none of them changes
         # during a run).
@@ -424,6 +413,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
             if self._operator_stop is not None:
                 self._stop_for_the_operator(k)
                 return k
+            if tuning is not None and tuning.pending:  # between two cycles, before the wait
+                t_now = k * period if lockstep else clock() - self._t0
+                log_now = self._log_time_ns(k, self._t0 + t_now)
+                tuning.apply_pending(
+                    k, t_now, log_now, self.controller, self.safety, self._event, rec
+                )
             if lockstep:
                 late_s = 0.0
                 wake = clock()

@@ -35,6 +35,7 @@ from typing import Any, Final
 from hil.errors import SafetyStop
 
 __all__ = [
+    "BUS_ERROR_EVENT_CYCLES",
     "REALTIME_LOST",
     "REALTIME_WARNING",
     "WARN_FRACTION",
@@ -239,10 +240,14 @@ def check_interval(periods: float, cycles: int, slack_periods: float, period_s: 
         )
 
 
+#: At most one ``bus_errors`` event per this many cycles (1 s at 200 Hz).
+BUS_ERROR_EVENT_CYCLES = 200
+
+
 class HealthMixin:
     """The loop-health part of :class:`hil.control.loop.ControlLoop` (which supplies
     these): the period grid, the policy, the fixed-T check and the run's end on the
-    card's clock (``--duration`` is card time)."""
+    card's clock (``--duration`` is card time), and the bus-error reports."""
 
     rig: Any
     controller: Any
@@ -251,9 +256,27 @@ class HealthMixin:
     _t0: float
     clock: Any
     summary: Any
+    card: Any
+    _bus_errors_logged: int
+    _next_bus_event_k: int
 
     def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
         raise NotImplementedError
+
+    def _check_bus_errors(self, k: int, t_s: float) -> None:
+        """Count the transport's error frames; an event when there are new ones (rate-limited)."""
+        n = self.card.stats.bus_errors
+        self.summary.bus_errors = n
+        if n > self._bus_errors_logged and k >= self._next_bus_event_k:
+            self._next_bus_event_k = k + BUS_ERROR_EVENT_CYCLES
+            self._event(
+                k,
+                t_s,
+                "bus_errors",
+                f"{n - self._bus_errors_logged} error frame(s) on the bus since the last "
+                f"report ({n} in all): bus errors, or the card is bus-off",
+            )
+            self._bus_errors_logged = n
 
     def _init_health(self) -> None:
         self.health = LoopHealth.for_rig(self.rig)

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 from hil.control.controllers.plugin import GuardedController, build, controller_ref
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
 from hil.control.start import StartSequence
+from hil.control.tuning import Tuner
 from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, is_simulated, open_backend
@@ -62,6 +63,9 @@ class RunOptions:
     rt: RtSettings | None = None
     #: ``/rig/scene``, the rig in 3D (hil.runlog.scene); ``--no-scene``: not drawn.
     scene: bool = True
+    #: ``--tune K:NAME=VALUE``: live-tuning changes scripted for cycle K, in cycle order
+    #: (:meth:`hil.control.tuning.Tuner.schedule`).
+    tune: tuple[tuple[int, str, Any], ...] = ()
 
 
 class RunRecorder(AbstractContextManager[Any], Protocol):
@@ -212,6 +216,11 @@ def run_once(
     overrides = {"history_init": "first-sample"} if start.mode != "now" else None
     controller = build_for_run(opts, rig, overrides)
     scene = RigGeometry.of_rig(rig) if opts.scene and recorder is None else None
+    # Live tuning: the live view's Foxglove parameters (a sink with attach_tuner), --tune;
+    # before the backend opens (an LQR's tuner starts its designer's process, ~1 s, during
+    # which a real-time simulated rig would already be falling).
+    ports: list[Any] = [s for s in sinks if callable(getattr(s, "attach_tuner", None))]
+    tuner = Tuner.for_run(rig, controller, opts.tune) if ports or opts.tune else None
     # A recorder that keeps only some topics (``topics``, hil sweep's) needs neither the
     # raw frames collected nor the simulated truth looked up: neither steers the run.
     topics = getattr(recorder, "topics", None)
@@ -227,15 +236,20 @@ def run_once(
             **sim_options,
             "faults": (*sim_options.get("faults", ()), *opts.faults),
         }
-    backend = open_backend(
-        opts.backend,
-        rig,
-        lockstep=opts.lockstep,
-        seed=opts.seed,
-        initial_angle_rad=initial_angle_rad,
-        tap=None if frames is None else frames.tap,
-        sim_options=sim_options,
-    )
+    try:
+        backend = open_backend(
+            opts.backend,
+            rig,
+            lockstep=opts.lockstep,
+            seed=opts.seed,
+            initial_angle_rad=initial_angle_rad,
+            tap=None if frames is None else frames.tap,
+            sim_options=sim_options,
+        )
+    except BaseException:
+        if tuner is not None:
+            tuner.close()
+        raise
     result = RunResult(options=opts, summary=RunSummary(), rig=rig, backend=backend.description)
     if recorder is None:
         try:
@@ -251,6 +265,8 @@ def run_once(
                 raise ConfigError(f"cannot write the log {log_path}: {err.strerror}") from err
         except BaseException:
             backend.close()
+            if tuner is not None:
+                tuner.close()
             raise
         result.log_path = log_path
     rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
@@ -280,6 +296,7 @@ def run_once(
                 if confirm is not None and not is_simulated(opts.backend)
                 else None
             ),
+            tuning=tuner,
         )
         meta = _run_metadata(
             opts,
@@ -296,11 +313,17 @@ def run_once(
         _declare_internals(recorder, controller)
         if register_stop is not None:
             register_stop(loop.request_stop)
+        for port in ports:
+            port.attach_tuner(tuner)
         try:
             loop.run(opts.duration_s)
         except (HilError, KeyboardInterrupt) as err:
             result.error = err if isinstance(err, HilError) else Interrupted(str(err))
         finally:
+            for port in ports:
+                port.attach_tuner(None)  # the run is over: nothing more to change
+            if tuner is not None:
+                tuner.close()
             result.summary = loop.summary
             _count_overruns(recorder, loop, controller)
             try:
