@@ -112,6 +112,10 @@ def build_shared(
     sources: Sequence[str] = SOURCES,
     extra_flags: Sequence[str] = (),
     werror: bool = False,
+    extra_sources: Sequence[Path] = (),
+    libraries: Sequence[str] = (),
+    prefix: str = "libhilcard",
+    what: str = "--firmware c",
 ) -> Path:
     """Compile the firmware into a shared library (or reuse an identical earlier build).
 
@@ -123,6 +127,11 @@ def build_shared(
         extra_flags: more compiler flags (e.g. ``-DHIL_...``).
         werror: turn warnings into errors (the CI check; off for users, so that a new
             compiler's new warning does not stop a run).
+        extra_sources: more C files, by path (the simulated card's own, which lives in
+            ``sim_backend/c``); their directories and headers join the build and the hash.
+        libraries: libraries to link (``-l``), e.g. ``("m",)``.
+        prefix: the library's file name before the hash.
+        what: what needs the compiler, for the error message.
 
     Returns:
         The library's path.
@@ -134,7 +143,7 @@ def build_shared(
     cc = find_compiler()
     if cc is None:
         raise CCompilerUnavailable(
-            "--firmware c needs a C compiler (none of $CC, cc, gcc, clang found on PATH)"
+            f"{what} needs a C compiler (none of $CC, cc, gcc, clang found on PATH)"
         )
     src = source_dir()
     flags = [*STRICT_WARNINGS, "-O2", "-fPIC", "-shared", *extra_flags]
@@ -145,8 +154,14 @@ def build_shared(
     for name in (*sources, *headers):
         digest.update(name.encode())
         digest.update((src / name).read_bytes())
-    digest.update("\0".join([*cc, *flags]).encode())
-    name = f"libhilcard-{digest.hexdigest()[:16]}{_suffix()}"
+    extra = [Path(p) for p in extra_sources]
+    extra_dirs = sorted({str(p.parent) for p in extra})
+    for path in (*extra, *sorted(q for d in extra_dirs for q in Path(d).glob("*.h"))):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    links = [f"-l{lib}" for lib in libraries]
+    digest.update("\0".join([*cc, *flags, *links]).encode())
+    name = f"{prefix}-{digest.hexdigest()[:16]}{_suffix()}"
 
     target_dir = out_dir if out_dir is not None else cache_dir()
     try:
@@ -162,7 +177,17 @@ def build_shared(
     fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", dir=target_dir)
     os.close(fd)
     tmp = Path(tmp_name)
-    cmd = [*cc, *flags, "-I", str(src), *(str(src / s) for s in sources), "-o", str(tmp)]
+    includes = ["-I", str(src)] + [arg for d in extra_dirs for arg in ("-I", d)]
+    cmd = [
+        *cc,
+        *flags,
+        *includes,
+        *(str(src / s) for s in sources),
+        *(str(p) for p in extra),
+        "-o",
+        str(tmp),
+        *links,
+    ]
     _log.info("building the C firmware: %s", shlex.join(cmd))
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)

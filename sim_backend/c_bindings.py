@@ -40,12 +40,29 @@ __all__ = [
     "NowUsFn",
     "ReadLimitsFn",
     "SendFn",
+    "build_sim_library",
     "limit_bits",
     "load_library",
+    "load_sim_library",
 ]
 
 LIBRARY_ENV: Final = "HIL_CFIRMWARE_LIB"
 """Environment variable naming a prebuilt library (skips the compiler)."""
+
+SIM_LIBRARY_ENV: Final = "HIL_CSIM_LIB"
+"""Environment variable naming a prebuilt library of the compiled sim (the card and the
+plant, :mod:`sim_backend.c_sim`)."""
+
+SIM_FLAGS: Final = (
+    "-ffp-contract=off",
+    "-fno-fast-math",
+    "-fno-builtin-sin",
+    "-fno-builtin-cos",
+    "-fno-builtin-tanh",
+)
+"""The compiled sim's floats are the Python sim's: no fused multiply-add, no fast-math, and
+sin/cos/tanh called as written (the C library's, which CPython's math calls; GCC would
+otherwise merge a sin and a cos of one angle into one sincos call)."""
 
 
 class CFirmwareUnavailable(RuntimeError):
@@ -205,6 +222,90 @@ def _declare(lib: ctypes.CDLL) -> None:
         fn = getattr(lib, name)
         fn.restype = restype
         fn.argtypes = argtypes
+
+
+def _declare_sim(lib: ctypes.CDLL) -> None:
+    p = ctypes.c_void_p
+    i64 = ctypes.c_int64
+    signatures: dict[str, tuple[Any, list[Any]]] = {
+        "hil_sim_sizeof": (ctypes.c_size_t, []),
+        "hil_sim_init": (
+            ctypes.c_int,
+            [p, p, p, p, ctypes.POINTER(CConfig), p, _u32, p, _u32, p, _u32],
+        ),
+        "hil_sim_rx_raw": (ctypes.c_int, [p, _u16, _u8, ctypes.c_char_p, _u32, i64]),
+        "hil_sim_advance_to": (ctypes.c_int, [p, i64]),
+        "hil_sim_reboot": (ctypes.c_int, [p, _u8]),
+        "hil_sim_fault": (ctypes.c_int, [p, _u8, _u8, ctypes.POINTER(ctypes.c_int)]),
+        "hil_sim_noise_compact": (_u32, [p]),
+        "hil_sim_card": (p, [p]),
+        "hil_sim_ticks": (i64, [p]),
+        "hil_sim_enabled": (ctypes.c_int, [p]),
+        "hil_sim_n_events": (_u32, [p]),
+        "hil_sim_truth": (None, [p, p]),
+        "hil_sim_truth_for": (ctypes.c_int, [p, _u16, p]),
+        "hil_sim_state": (None, [p, p]),
+        "hil_sim_set_state": (None, [p, *[ctypes.c_double] * 6]),
+    }
+    for name, (restype, argtypes) in signatures.items():
+        fn = getattr(lib, name)
+        fn.restype = restype
+        fn.argtypes = argtypes
+
+
+def _sim_source() -> Path:
+    return Path(__file__).resolve().with_name("c") / "hil_sim.c"
+
+
+def build_sim_library(out_dir: Path | None = None, *, werror: bool = False) -> Path:
+    """Compile the compiled sim's library (or reuse an identical earlier build): the card's
+    sources and ``sim_backend/c/hil_sim.c`` with :data:`SIM_FLAGS`.
+
+    Raises:
+        firmware_protocol.c_build.CCompilerUnavailable: no C compiler.
+        firmware_protocol.c_build.CBuildError: the compiler failed.
+    """
+    return c_build.build_shared(
+        out_dir,
+        extra_sources=(_sim_source(),),
+        extra_flags=SIM_FLAGS,
+        werror=werror,
+        libraries=("m",),
+        prefix="libhilsim",
+        what="the compiled sim (--sim c)",
+    )
+
+
+def load_sim_library(path: str | Path | None = None) -> ctypes.CDLL:
+    """The compiled sim (the C card and the plant, ``sim_backend/c/hil_sim.c``) as a
+    loaded library: built with :data:`SIM_FLAGS` on first use, then cached.
+
+    Args:
+        path: a prebuilt library; None: ``$HIL_CSIM_LIB`` if set, else build.
+
+    Raises:
+        CFirmwareUnavailable: no C compiler, the build failed, or the library cannot
+            be loaded.
+    """
+    if path is None:
+        env = os.environ.get(SIM_LIBRARY_ENV)
+        path = Path(env) if env else None
+    with _LIB_LOCK:
+        try:
+            built = Path(path) if path is not None else build_sim_library()
+        except (c_build.CCompilerUnavailable, c_build.CBuildError, OSError) as err:
+            raise CFirmwareUnavailable(str(err)) from err
+        key = "sim:" + str(built)
+        lib = _LIBS.get(key)
+        if lib is None:
+            try:
+                lib = ctypes.CDLL(str(built))
+                _declare(lib)
+                _declare_sim(lib)
+            except (OSError, AttributeError) as err:
+                raise CFirmwareUnavailable(f"cannot load the compiled sim {built}: {err}") from err
+            _LIBS[key] = lib
+        return lib
 
 
 def load_library(path: str | Path | None = None) -> ctypes.CDLL:

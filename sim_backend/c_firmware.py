@@ -262,44 +262,47 @@ class CFirmware:
 
     def _cb_event(self, _ctx: Any, event: Any) -> None:
         try:
-            self._on_event(event.contents)
+            x_m = self._phys.truth().x_m
+            self._on_event(event.contents, self.time_s, x_m, self.watchdog_timeout_ms)
         except BaseException as err:
             self._failed(err)
 
     # --- events ---------------------------------------------------------------------
 
-    def _event(self, kind: str, message: str) -> None:
-        self._events.append(CardEvent(self.time_s, kind, message))
+    def _event(self, kind: str, message: str, t_s: float | None = None) -> None:
+        self._events.append(CardEvent(self.time_s if t_s is None else t_s, kind, message))
 
     @staticmethod
     def _axes(mask: int) -> str:
         axes = [str(a) for a in range(AXIS_COUNT) if mask >> a & 1]
         return ("axis " if len(axes) == 1 else "axes ") + ", ".join(axes)
 
-    def _on_event(self, ev: CEvent) -> None:
+    def _on_event(self, ev: CEvent, t_s: float, x_m: float, wd_ms: int) -> None:
+        """Log and record one event of the C card, which happened at ``t_s`` (the cart at
+        ``x_m``, the watchdog timeout ``wd_ms``)."""
         kind = ev.kind
         if kind == EventKind.FAULT:
             fault = FaultCode(ev.code)
             if ev.cause == FaultCause.WATCHDOG:
-                why = f"command watchdog: no Command for {self.watchdog_timeout_ms} ms"
+                why = f"command watchdog: no Command for {wd_ms} ms"
             elif ev.cause == FaultCause.LIMIT:
                 side = "min" if fault is FaultCode.LIMIT_MIN else "max"
-                why = f"{side} limit switch pressed at x={self._phys.truth().x_m:+.4f} m"
+                why = f"{side} limit switch pressed at x={x_m:+.4f} m"
             elif ev.cause == FaultCause.ESTOP:
                 why = f"EStop received, reason={ev.reason}"
             else:
                 why = self._port_message
             text = f"axis {ev.axis}: {fault.name} latched, drive disabled ({why})"
-            self._event(fault.name.lower(), text)
+            self._event(fault.name.lower(), text, t_s)
             previous = self._latched_faults[ev.axis]
             self._latched_faults[ev.axis] = fault
             level = latch_log_level(ev.axis, fault, previous)
-            _log.log(level, "card %d at t=%.3f s: %s", self.node_id, self.time_s, text)
+            _log.log(level, "card %d at t=%.3f s: %s", self.node_id, t_s, text)
         elif kind == EventKind.ENABLE:
-            self._event("enable", f"{self._axes(ev.mask)} drive enabled")
+            self._event("enable", f"{self._axes(ev.mask)} drive enabled", t_s)
             _log.info("card %d: %s drive enabled", self.node_id, self._axes(ev.mask))
         elif kind == EventKind.DISABLE:
-            self._event("disable", f"{self._axes(ev.mask)} drive disabled by the host")
+            self._event("disable", f"{self._axes(ev.mask)} drive disabled by the host", t_s)
             _log.info("card %d: %s drive disabled", self.node_id, self._axes(ev.mask))
         elif kind == EventKind.CLEAR:
             before = self._cleared_from
@@ -308,17 +311,17 @@ class CFirmware:
                 for a in range(AXIS_COUNT)
                 if ev.mask >> a & 1
             ]
-            self._event("clear_fault", "cleared " + ", ".join(cleared))
+            self._event("clear_fault", "cleared " + ", ".join(cleared), t_s)
             for a in range(AXIS_COUNT):
                 if ev.mask >> a & 1:
                     self._latched_faults[a] = FaultCode.NONE
         elif kind == EventKind.HOMING:
             mask = ev.mask
             now = f"homing mode on {self._axes(mask)}" if mask else "homing mode off"
-            self._event("homing", now)
+            self._event("homing", now, t_s)
         elif kind == EventKind.RELEASE:
             self._event(
-                "release", f"{self._axes(ev.mask)}: limit fault released, the switch is open"
+                "release", f"{self._axes(ev.mask)}: limit fault released, the switch is open", t_s
             )
             for a in range(AXIS_COUNT):
                 if ev.mask >> a & 1:

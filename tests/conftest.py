@@ -65,3 +65,14 @@ def c_library(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if c_build.find_compiler() is None:
         pytest.skip("no C compiler ($CC, cc, gcc or clang) on this machine")
     return c_build.build_shared(tmp_path_factory.mktemp("c_firmware"), werror=True)
+
+
+@pytest.fixture(scope="session")
+def c_sim_library(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The compiled sim (the C card on the C plant) as a host shared library, built
+    warning-free into a tmp dir (skips the test where no C compiler exists)."""
+    if c_build.find_compiler() is None:
+        pytest.skip("no C compiler ($CC, cc, gcc or clang) on this machine")
+    from sim_backend.c_bindings import build_sim_library
+
+    return build_sim_library(tmp_path_factory.mktemp("c_sim"), werror=True)

@@ -26,6 +26,7 @@ from hypothesis import strategies as st
 from firmware_protocol import can_id, decode, encode
 from firmware_protocol import messages as m
 from sim_backend.c_firmware import CFirmware
+from sim_backend.c_sim import CSim
 from sim_backend.faults import RxVerdict
 from sim_backend.firmware import CardFirmware
 from tests.sim_backend.sim_fixtures import (
@@ -48,12 +49,14 @@ OK, REJECTED, BAD_ARGUMENT, FAULT_ACTIVE = (
 
 Factory = Callable[..., Any]
 
-FIRMWARES = ["python", "c"]
+FIRMWARES = ["python", "c", "csim"]
 
 
 def _factory(name: str, request: pytest.FixtureRequest) -> Factory:
     if name == "python":
         return CardFirmware
+    if name == "csim":
+        return functools.partial(CSim, library=request.getfixturevalue("c_sim_library"))
     return functools.partial(CFirmware, library=request.getfixturevalue("c_library"))
 
 
@@ -63,10 +66,11 @@ def make_fw(request: pytest.FixtureRequest) -> Factory:
     return _factory(request.param, request)
 
 
-@pytest.fixture
+@pytest.fixture(params=["c", "csim"])
 def both(request: pytest.FixtureRequest) -> tuple[Factory, Factory]:
-    """The Python and the C firmware's constructors, for the differential tests."""
-    return _factory("python", request), _factory("c", request)
+    """The Python firmware's constructor and the C firmware's (on the Python plant, or the
+    compiled sim), for the differential tests."""
+    return _factory("python", request), _factory(request.param, request)
 
 
 # --- handshake (PROTOCOL.md §6.1) -----------------------------------------------------
