@@ -34,7 +34,7 @@ import math
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Final
+from typing import ClassVar, Final
 
 import numpy as np
 
@@ -148,6 +148,10 @@ class CSim(CFirmware):
         ValueError: as :class:`CardFirmware`, and for what :func:`unsupported` names.
         CFirmwareUnavailable: the library cannot be built or loaded.
     """
+
+    COMPILED: ClassVar[bool] = True
+    """The card and its plant are compiled (``hil.rig.backends`` names it in the run's
+    backend)."""
 
     def __init__(
         self,

@@ -31,7 +31,7 @@ from hil.cli.common import (
 )
 from hil.cli.controller import controller_option
 from hil.cli.params import number
-from hil.cli.sim import fault_option, firmware_option
+from hil.cli.sim import fault_option, firmware_option, sim_option
 from hil.errors import EXIT_CODE_SUMMARY, ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
@@ -318,6 +318,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
     help="--rt: the CPU to pin the loop to [default: the first isolated CPU, else the last].",
 )
 @firmware_option
+@sim_option
 @foxglove_option
 def run(
     backend: str,
@@ -340,6 +341,7 @@ def run(
     rt: bool,
     rt_cpu: int | None,
     firmware: str,
+    sim_impl: str,
     foxglove: str | None,
     foxglove_clients: int,
 ) -> None:
@@ -380,7 +382,7 @@ def run(
             faults=faults,
             start=resolve_start(backend, start),
             rt=RtSettings(cpu=rt_cpu) if rt else None,
-            sim_options={"firmware": firmware} if firmware != "python" else {},
+            sim_options=_run_sim_options(firmware, sim_impl),
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")
@@ -388,6 +390,14 @@ def run(
 
         with live_view(foxglove, RUN_TOPICS, foxglove_clients) as sinks:
             run_with_display(opts, live, yes=yes, sinks=sinks)
+
+
+def _run_sim_options(firmware: str, sim_impl: str) -> dict[str, Any]:
+    """``--firmware`` and ``--sim`` as the vcan backend's options (none for the defaults)."""
+    options: dict[str, Any] = {"firmware": firmware} if firmware != "python" else {}
+    if sim_impl != "auto":
+        options["sim"] = sim_impl
+    return options
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:

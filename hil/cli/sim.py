@@ -40,7 +40,7 @@ from hil.cli.common import (
 )
 from hil.errors import ExitCode
 
-__all__ = ["fault_option", "firmware_option", "register", "sim"]
+__all__ = ["fault_option", "firmware_option", "register", "sim", "sim_option"]
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +78,22 @@ def firmware_option(command: Callable[..., Any]) -> Callable[..., Any]:
         show_default=True,
         help="Simulated card: its firmware, the Python model or the portable C one "
         "(firmware_protocol/c; built on first use, needs a C compiler).",
+    )(command)
+
+
+def sim_option(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The ``--sim auto|python|c`` option (parameter ``sim_impl: str``) of ``hil run``: the
+    simulated rig's implementation (:data:`hil.rig.backends.SIMS`)."""
+    return click.option(
+        "--sim",
+        "sim_impl",
+        type=click.Choice(["auto", "python", "c"]),
+        default="auto",
+        show_default=True,
+        help="Simulated rig: c = compiled (the C card and the physics in C, bit for bit the "
+        "Python sim, built on first use with the C compiler); python = the reference in "
+        "Python (its card per --firmware); auto = c for a lockstep run where a C compiler "
+        "exists, else python.",
     )(command)
 
 

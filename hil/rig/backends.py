@@ -16,6 +16,7 @@ same :class:`drivers.can_card.CanCard` that drives a real card, over SocketCAN's
 
 from __future__ import annotations
 
+import functools
 import logging
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -43,6 +44,13 @@ FIRMWARES: Final = ("python", "c")
 """The simulated card's firmwares (``--firmware``): the Python model of the card
 (:class:`sim_backend.firmware.CardFirmware`) or the portable C card of
 ``firmware_protocol/c`` (:class:`sim_backend.c_firmware.CFirmware`)."""
+
+SIMS: Final = ("auto", "python", "c")
+"""The simulated rig's implementations (``--sim``): ``c`` the compiled sim
+(:class:`sim_backend.c_sim.CSim`: the C card on the physics in C, bit for bit the Python
+sim's), ``python`` the sim in Python (its card per ``--firmware``), ``auto`` (the default)
+the compiled one for a lockstep run with the default firmware where a C compiler exists
+and the scenario is one it covers, else the Python one."""
 
 #: A pause of the host process longer than this, s, is skipped by the in-process
 #: simulated card's clock (and logged as a ``clock_stall`` sim event).
@@ -167,6 +175,57 @@ def firmware_class(name: str) -> Callable[..., Firmware]:
     return CFirmware
 
 
+@functools.cache
+def compiled_sim() -> Callable[..., Firmware] | None:
+    """The compiled sim's class with its library built and loaded, or None (no C
+    compiler, a failed build: said once per process in one log line)."""
+    from sim_backend.c_sim import CFirmwareUnavailable, CSim, load_sim_library
+
+    try:
+        load_sim_library()
+    except CFirmwareUnavailable as err:
+        log.warning("the compiled sim is unavailable, lockstep runs use the Python sim: %s", err)
+        return None
+    return CSim
+
+
+def sim_class(
+    sim: str,
+    firmware: str,
+    *,
+    lockstep: bool,
+    disturbances: Sequence[Any] = (),
+    operator: Any = None,
+) -> Callable[..., Firmware]:
+    """The simulated card's class for ``--sim`` (:data:`SIMS`) and ``--firmware``.
+
+    Raises:
+        ConfigError: an unknown ``sim``, or ``c`` for a scenario the compiled sim does not
+            cover (a scripted operator) or with a firmware other than C's.
+        BackendUnavailable: ``c`` (or ``--firmware c``) and no C compiler.
+    """
+    if sim not in SIMS:
+        raise ConfigError(f"--sim must be {' or '.join(SIMS)}, got {sim!r}")
+    if sim == "python":
+        return firmware_class(firmware)
+    from sim_backend.c_sim import unsupported
+
+    why = unsupported(disturbances, operator)
+    if sim == "c":
+        if why is not None:
+            raise ConfigError(f"--sim c: {why}; use --sim python")
+        cls = compiled_sim()
+        if cls is None:
+            raise BackendUnavailable("--sim c needs a C compiler (see the log line above)")
+        return cls
+    if not lockstep or firmware != "python":
+        return firmware_class(firmware)
+    if why is not None:
+        log.info("the Python sim runs this: %s", why)
+        return firmware_class(firmware)
+    return compiled_sim() or firmware_class(firmware)
+
+
 def rig_fault_plan(rig: RigConfig, specs: Sequence[Any] = (), transport: str = "can") -> Any:
     """The simulated card's faults (:class:`sim_backend.faults.FaultPlan`): the rig's
     ``[[fault]]`` tables, then ``specs`` (``--fault`` strings or fault objects), checked
@@ -238,11 +297,16 @@ def open_backend(
     axes = axis_configs(rig)
     sim_kw = dict(sim_options or {})
     firmware_name = sim_kw.pop("firmware", "python")
+    sim_name = sim_kw.pop("sim", "auto")
     if firmware_name not in FIRMWARES:
         raise ConfigError(f"--firmware must be {' or '.join(FIRMWARES)}, got {firmware_name!r}")
+    if sim_name not in SIMS:
+        raise ConfigError(f"--sim must be {' or '.join(SIMS)}, got {sim_name!r}")
     if not is_simulated(uri):
         if firmware_name != "python":
             raise ConfigError(f"--firmware needs a simulated backend (vcan), not '{uri}'")
+        if sim_name != "auto":
+            raise ConfigError(f"--sim needs a simulated backend (vcan), not '{uri}'")
         if lockstep:
             raise ConfigError(f"--lockstep needs a simulated backend (vcan), not '{uri}'")
         if sim_kw.get("faults"):
@@ -262,7 +326,6 @@ def open_backend(
             sim_kw["operator"] = parse_operator(operator)
         except ValueError as err:
             raise ConfigError(str(err)) from err
-    firmware_cls = firmware_class(firmware_name)
     params = sim_params(rig)
     firmware_kw: dict[str, Any] = {
         "disturbances": pulse_disturbances(rig),
@@ -270,6 +333,13 @@ def open_backend(
         "faults": rig_fault_plan(rig, sim_kw.pop("faults", None) or ()),
     }
     firmware_kw.update(sim_kw)
+    firmware_cls = sim_class(
+        sim_name,
+        firmware_name,
+        lockstep=lockstep,
+        disturbances=firmware_kw["disturbances"],
+        operator=firmware_kw.get("operator"),
+    )
     where_to = uri.split(":", 1)[1] if ":" in uri else "auto"
     if where_to not in ("auto", "local", "virtual", "vcan0"):
         raise BackendUnavailable(
@@ -321,6 +391,8 @@ def open_backend(
         node.start()
         card = CanCard(host_bus, axes, node_id=rig.node_id, tap=tap)
     mode = "lockstep" if lockstep else "real time"
+    if getattr(firmware_cls, "COMPILED", False):
+        mode += ", compiled sim"
     log.info("simulated %s rig on %s (%s)", rig.name, where, mode)
     return Backend(
         card=card, description=f"vcan: simulated {rig.name} rig on {where}, {mode}", sim=node

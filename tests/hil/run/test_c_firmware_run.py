@@ -33,7 +33,7 @@ def _run(tmp_path: Path, name: str, firmware: str, **kw: Any) -> Any:
         backend="vcan",
         lockstep=True,
         log_path=tmp_path / name,
-        sim_options={"firmware": firmware},
+        sim_options={"firmware": firmware, "sim": "python"},
         **kw,
     )
     return run_once(opts)
