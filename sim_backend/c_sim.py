@@ -31,10 +31,11 @@ from __future__ import annotations
 
 import ctypes
 import math
+import struct
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from pathlib import Path
-from typing import ClassVar, Final
+from typing import Any, ClassVar, Final
 
 import numpy as np
 
@@ -87,6 +88,12 @@ _OVERFLOW: Final = 0x40000
 _NO_NOISE: Final = 0x80000
 _FLAGS: Final = _EVENTS | _NOISE_LOW | _OVERFLOW | _NO_NOISE
 _FRAME_SIZE: Final = ctypes.sizeof(CFrame)
+_FRAME_IN: Final = struct.Struct("<HB8sx")  # hil_frame_t: id, dlc, data[8], padding
+_IN_CAP: Final = 64
+_EIGHTS: Final = b"\x08" * 16
+_LAST_LATCH: Final = struct.Struct(f"<{_TRUTH_LEN + 1}d")
+# n frames of 8 data bytes each (a Sync's answer): their ids and data in one unpack.
+_EIGHT_BYTE_FRAMES: Final = {n: struct.Struct("<" + "H1x8s1x" * n).unpack for n in range(1, 17)}
 _DRIVE_MASK: Final = 0x01
 # Real time: at most this many sub-steps per call, so that a long gap's heartbeats fit
 # the frame buffer (10 s: 100 of them).
@@ -253,7 +260,27 @@ class CSim(CFirmware):
         if rc != 0:
             raise RuntimeError(f"hil_sim_init failed ({rc})")
         self._card_p = ctypes.c_void_p(lib.hil_sim_card(self._sim))
-        self._rx = lib.hil_sim_rx_raw
+        self._sim_p = ctypes.c_void_p(self._sim)
+        # Frames in go through a buffer: a valid Command, which the card answers with
+        # nothing, waits there for the next frame (a cycle is one call, with its Sync).
+        self._in_buf = (CFrame * _IN_CAP)()
+        # the last latch's truth and seq, read without a call (truth_dict_for)
+        self._last_buf = (ctypes.c_double * (_TRUTH_LEN + 1))()
+        self._last_unpack = _LAST_LATCH.unpack_from
+        lib.hil_sim_set_buffers(
+            self._sim,
+            ctypes.addressof(self._in_buf),
+            _IN_CAP,
+            ctypes.addressof(self._last_buf),
+        )
+        self._unpack8 = _EIGHT_BYTE_FRAMES.__getitem__
+        self._pack_in = _FRAME_IN.pack_into
+        self._pending = 0
+        self._command_id = MessageId.COMMAND << 4 | node
+        self._out_view = memoryview(self._out_buf).cast("B")
+        self._batch = lib.hil_sim_rx_batch
+        self._truth_for_fn = lib.hil_sim_truth_for
+        self._truth_p = ctypes.c_void_p(self._truth_addr)
 
     def _numbers(
         self, params: SimParams, phys: CartPendulum, disturbances: Sequence[PulseDisturbance]
@@ -318,12 +345,28 @@ class CSim(CFirmware):
         n = rc & 0xFFFF
         out: list[Frame] = []
         if n:
-            raw = ctypes.string_at(self._out_addr, n * _FRAME_SIZE)
-            for i in range(0, n * _FRAME_SIZE, _FRAME_SIZE):
-                out.append((raw[i] | raw[i + 1] << 8, raw[i + 3 : i + 3 + raw[i + 2]]))
+            size = n * _FRAME_SIZE
+            raw = self._out_view[:size].tobytes()
+            if n <= 16 and raw[2::_FRAME_SIZE] == _EIGHTS[:n]:
+                fields = self._unpack8(n)(raw)
+                out = list(zip(fields[::2], fields[1::2], strict=True))
+            else:
+                out = [
+                    (raw[i] | raw[i + 1] << 8, raw[i + 3 : i + 3 + raw[i + 2]])
+                    for i in range(0, size, _FRAME_SIZE)
+                ]
         if rc & _FLAGS:
             self._flags(rc)
         return out
+
+    def _flush(self) -> None:
+        """Hand the waiting Commands to the card (before anything they may change is read
+        or done: the counters, a reboot, an injected fault)."""
+        n = self._pending
+        if n:
+            self._pending = 0
+            if self._collect(self._batch(self._sim_p, n, -1)):
+                raise RuntimeError("the compiled sim answered a Command")
 
     def _flags(self, rc: int) -> None:
         if rc & _EVENTS:
@@ -343,33 +386,55 @@ class CSim(CFirmware):
         """Process one received frame and return the frames the card transmits (see
         :meth:`CardFirmware.handle`). Never raises for any frame content.
 
+        In lockstep a valid Command for this card (which the card answers with nothing and
+        which changes nothing the host can see before the next frame) is handed to the
+        library with the next frame, in the same order: one call a cycle.
+
         Raises:
             ValueError: real-time mode and ``now_s`` not finite.
         """
+        t = type(data)
+        if t is bytes or t is bytearray:
+            n = len(data)
+            if (
+                arb_id == self._command_id
+                and n == 8
+                and data[2] < AXIS_COUNT
+                and data[3] <= 1
+                and self.lockstep
+                and type(arb_id) is int
+            ):
+                pending = self._pending
+                self._pack_in(self._in_buf, pending * _FRAME_SIZE, arb_id, 8, data)
+                self._pending = pending + 1
+                if pending + 2 >= _IN_CAP:
+                    self._flush()
+                return []
+            payload: bytes | bytearray = data
+        elif isinstance(data, bytes | bytearray | memoryview):
+            payload = bytes(data)
+            n = len(payload)
+        else:
+            payload = b""
+            n = 0xFF
         target = -1
         out: list[Frame] = []
         if not self.lockstep:
             out = self.advance_to(now_s)
             target = math.floor(now_s * self._rk4_hz + 1e-9)
-        if arb_id == self._clear_fault_id:
-            self._cleared_from = self.faults
         valid_id = type(arb_id) is int and 0 <= arb_id <= 0x7FF
-        t = type(data)
-        if t is bytes:
-            payload: bytes | None = data  # type: ignore[assignment]
-        elif t is bytearray or isinstance(data, bytes | bytearray | memoryview):
-            payload = bytes(data)
-        else:
-            payload = None
-        n = len(payload) if payload is not None else 0xFF
-        rc = self._rx(
-            self._sim,
+        if arb_id == self._clear_fault_id and valid_id:
+            self._cleared_from = self.faults
+        i = self._pending
+        self._pending = 0
+        self._pack_in(
+            self._in_buf,
+            i * _FRAME_SIZE,
             arb_id if valid_id else 0xFFFF,
             n if n < 0xFF else 0xFF,
             payload,
-            min(n, 8) if payload is not None else 0,
-            target,
         )
+        rc = self._batch(self._sim_p, i + 1, target)
         if out:
             out += self._collect(rc)
             return out
@@ -416,9 +481,35 @@ class CSim(CFirmware):
 
     def truth_for(self, seq: int) -> Truth | None:
         """Ground truth latched at the Sync ``seq`` (mod 65536), or None."""
-        if not self._lib.hil_sim_truth_for(self._sim, seq & 0xFFFF, self._truth_addr):
+        if not self._truth_for_fn(self._sim_p, seq & 0xFFFF, self._truth_p):
             return None
         return self._truth_of(self._truth_buf[:])
+
+    def truth_dict_for(self, seq: int) -> dict[str, Any] | None:
+        """``truth_for(seq).to_dict()`` (the same dict, key for key), without the
+        :class:`Truth` in between; None as :meth:`truth_for`."""
+        v = self._last_unpack(self._last_buf)
+        if v[_TRUTH_LEN] != seq & 0xFFFF:
+            if not self._truth_for_fn(self._sim_p, seq & 0xFFFF, self._truth_p):
+                return None
+            v = self._truth_buf[:]
+        x = v[1]
+        lim = self._limit_m
+        two = self._n_links == 2
+        return {
+            "t_s": v[0],
+            "x_m": x,
+            "xdot_mps": v[2],
+            "theta_rad": [v[3], v[4]] if two else [v[3]],
+            "thetadot_radps": [v[5], v[6]] if two else [v[5]],
+            "cart_force_N": v[7],
+            "a_ref_mps2": v[8],
+            "drive_enabled": v[9] != 0.0,
+            "at_stop": int(v[10]),
+            "limit_min": x <= -lim,
+            "limit_max": x >= lim,
+            "v_ref_mps": v[11],
+        }
 
     def truth(self) -> Truth:
         """Ground truth now."""
@@ -428,6 +519,7 @@ class CSim(CFirmware):
     def reboot(self) -> None:
         """Simulate a card reset (as :meth:`CFirmware.reboot`): the C card is initialised
         again with ``boot_counter`` + 1; the plant keeps moving."""
+        self._flush()
         self._boot = (self._boot + 1) & 0xFF
         self._boot_tick = int(self._lib.hil_sim_ticks(self._sim))
         self._stats_before_boot = self.stats
@@ -450,6 +542,7 @@ class CSim(CFirmware):
         fault = FaultCode(fault)
         if fault is FaultCode.NONE:
             raise ValueError("cannot inject FaultCode.NONE")
+        self._flush()
         self._port_message = message
         card_rc = ctypes.c_int(0)
         out = self._collect(self._lib.hil_sim_fault(self._sim, axis, int(fault), card_rc))
@@ -476,6 +569,12 @@ class CSim(CFirmware):
         copy._drive = state[10] != 0.0
         copy._contact = int(state[11])
         return copy
+
+    @property
+    def stats(self) -> FirmwareStats:
+        """A snapshot of the C card's frame counters, summed over its boots."""
+        self._flush()
+        return super().stats
 
     @property
     def time_s(self) -> float:

@@ -18,7 +18,7 @@ import logging
 import threading
 from collections.abc import Callable
 from types import TracebackType
-from typing import ClassVar, Final, Self
+from typing import Any, ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
 from sim_backend.card_types import CardEvent, FirmwareStats, Frame
@@ -144,6 +144,17 @@ class FirmwareNode(abc.ABC):
         """Ground truth latched at Sync ``seq`` (mod 65536), or None (thread-safe)."""
         with self._lock:
             return self._fw.truth_for(seq)
+
+    def truth_dict_for(self, seq: int) -> dict[str, Any] | None:
+        """``truth_for(seq).to_dict()``, or None (thread-safe; straight from the compiled
+        sim's buffer where the firmware has ``truth_dict_for``, :mod:`sim_backend.c_sim`)."""
+        with self._lock:
+            fast = getattr(self._fw, "truth_dict_for", None)
+            if fast is not None:
+                result: dict[str, Any] | None = fast(seq)
+                return result
+            truth = self._fw.truth_for(seq)
+        return None if truth is None else truth.to_dict()
 
     @property
     def events(self) -> list[CardEvent]:

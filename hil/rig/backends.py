@@ -85,9 +85,9 @@ class Backend:
         """Ground truth the simulated card latched at cycle ``k`` (None for hardware)."""
         if self.sim is None:
             return None
-        truth = self.sim.truth_for(k & 0xFFFF)
-        # to_dict() builds a new dict each call: the caller may keep or change it.
-        return None if truth is None else truth.to_dict()
+        # A new dict each call: the caller may keep or change it.
+        truth: dict[str, Any] | None = self.sim.truth_dict_for(k & 0xFFFF)
+        return truth
 
     def close(self) -> None:
         """Close the card (drive disabled) and stop the sim. Idempotent."""

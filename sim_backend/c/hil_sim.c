@@ -654,9 +654,8 @@ int hil_sim_init(hil_sim_t *s, const double *p, const int64_t *ip, const double 
     return boot(s, cfg);
 }
 
-int hil_sim_rx(hil_sim_t *s, const hil_frame_t *frame, int64_t target_ticks)
+static void rx_one(hil_sim_t *s, const hil_frame_t *frame, int64_t target_ticks)
 {
-    begin(s);
     if (!s->ip[HIL_SIM_I_LOCKSTEP]) {
         if (target_ticks > s->ticks) {
             advance(s, target_ticks - s->ticks);
@@ -691,6 +690,36 @@ int hil_sim_rx(hil_sim_t *s, const hil_frame_t *frame, int64_t target_ticks)
         s->hist[s->hist_len].seq = seq;
         memcpy(s->hist[s->hist_len].v, s->latch_v, sizeof s->latch_v);
         s->hist_len++;
+        if (s->last != NULL) {
+            memcpy(s->last, s->latch_v, sizeof s->latch_v);
+            s->last[HIL_SIM_TRUTH_LEN] = (double)seq;
+        }
+    }
+}
+
+int hil_sim_rx(hil_sim_t *s, const hil_frame_t *frame, int64_t target_ticks)
+{
+    begin(s);
+    rx_one(s, frame, target_ticks);
+    return result(s);
+}
+
+void hil_sim_set_buffers(hil_sim_t *s, const hil_frame_t *in, uint32_t cap, double *last)
+{
+    s->in = in;
+    s->in_cap = cap;
+    s->last = last;
+    if (last != NULL) {
+        last[HIL_SIM_TRUTH_LEN] = -1.0;
+    }
+}
+
+int hil_sim_rx_batch(hil_sim_t *s, uint32_t n, int64_t target_ticks)
+{
+    uint32_t i;
+    begin(s);
+    for (i = 0; i < n && i < s->in_cap; i++) {
+        rx_one(s, &s->in[i], target_ticks);
     }
     return result(s);
 }

@@ -125,6 +125,9 @@ typedef struct hil_sim {
     int latched;
     double latch_v[HIL_SIM_TRUTH_LEN];
     /* buffers, owned by the caller */
+    const hil_frame_t *in;
+    uint32_t in_cap;
+    double *last; /* the last latch's truth, then its seq (HIL_SIM_TRUTH_LEN + 1) */
     hil_frame_t *out;
     uint32_t out_cap, n_out;
     hil_sim_event_t *events;
@@ -146,6 +149,13 @@ int hil_sim_init(hil_sim_t *s, const double *p, const int64_t *ip, const double 
 /* One frame from the host; target_ticks >= 0 (real time): advance to it first.
  * Returns the frames written to out and HIL_SIM_* flags. */
 int hil_sim_rx(hil_sim_t *s, const hil_frame_t *frame, int64_t target_ticks);
+/* The caller's input buffer of hil_sim_rx_batch, and where each latch copies its truth
+ * and then its seq (HIL_SIM_TRUTH_LEN + 1 doubles, the seq -1 before the first; may be
+ * NULL). */
+void hil_sim_set_buffers(hil_sim_t *s, const hil_frame_t *in, uint32_t cap, double *last);
+/* hil_sim_rx for the first n frames of the input buffer, in order, in one call (their
+ * frames, events and flags together). */
+int hil_sim_rx_batch(hil_sim_t *s, uint32_t n, int64_t target_ticks);
 /* Real time: advance the plant to target_ticks. */
 int hil_sim_advance_to(hil_sim_t *s, int64_t target_ticks);
 /* A reset of the card with boot_counter; the plant keeps moving. */
