@@ -488,7 +488,7 @@ class CSim(CFirmware):
     def truth_dict_for(self, seq: int) -> dict[str, Any] | None:
         """``truth_for(seq).to_dict()`` (the same dict, key for key), without the
         :class:`Truth` in between; None as :meth:`truth_for`."""
-        v = self._last_unpack(self._last_buf)
+        v: Sequence[float] = self._last_unpack(self._last_buf)
         if v[_TRUTH_LEN] != seq & 0xFFFF:
             if not self._truth_for_fn(self._sim_p, seq & 0xFFFF, self._truth_p):
                 return None
