@@ -1,0 +1,146 @@
+"""The compiled sim (:class:`sim_backend.c_sim.CSim`) on its own: its build, the pieces
+the conformance suite does not see (the noise drawn in blocks, the truth's dict, the plant's
+copy, the Commands that wait for the next frame, real time in chunks), and the scenarios it
+leaves to the Python sim. tests/sim_backend/test_conformance.py runs every card test and
+the differential tests on it; tests/hil/run/test_compiled_sim.py holds whole runs' logs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from firmware_protocol import c_build, decode, encode
+from firmware_protocol import messages as m
+from sim_backend.c_bindings import SIM_FLAGS, build_sim_library
+from sim_backend.c_sim import MAX_PULSES, NOISE_BLOCK, CSim, unsupported
+from sim_backend.card_types import PulseDisturbance
+from sim_backend.firmware import CardFirmware
+from sim_backend.operator import PoleRaise, ScriptedOperator
+from sim_backend.params import SimParams
+from tests.sim_backend.sim_fixtures import make_params, rig_doc
+
+ACC = m.CommandMode.ACCELERATION
+
+
+def _pair(c_sim_library: Path, **kw: Any) -> tuple[CardFirmware, CSim]:
+    params = make_params(noise_counts=kw.pop("noise_counts", 0.0))
+    return CardFirmware(params, **kw), CSim(params, library=c_sim_library, **kw)
+
+
+def _cycle(fw: Any, k: int, u: float = 0.0) -> list[Any]:
+    out = list(fw.handle(*encode(m.Sync(k & 0xFFFF), 1)))
+    out += fw.handle(*encode(m.Command(k & 0xFFFF, 0, ACC, round(u * 1e6)), 1))
+    return out
+
+
+def test_the_library_is_built_with_the_float_flags(c_sim_library: Path, tmp_path: Path) -> None:
+    again = build_sim_library(c_sim_library.parent, werror=True)
+    assert again == c_sim_library  # cached by the sources' and flags' hash
+    assert c_sim_library.name.startswith("libhilsim-")
+    assert "-ffp-contract=off" in SIM_FLAGS and "-fno-fast-math" in SIM_FLAGS
+
+
+def test_no_compiler_is_one_clear_error(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    with pytest.raises(c_build.CCompilerUnavailable, match=r"compiled sim \(--sim c\) needs"):
+        build_sim_library(tmp_path)
+
+
+def test_noise_drawn_in_blocks_is_the_generators_stream(c_sim_library: Path) -> None:
+    """More Syncs than one block of noise holds: the counts stay the Python card's."""
+    py, c = _pair(c_sim_library, noise_counts=2.5, seed=9, initial_state=0.1)
+    cycles = NOISE_BLOCK // 2 + 50  # two noisy axes a Sync: past the first refill
+    for k in range(cycles):
+        assert _cycle(py, k) == _cycle(c, k), k
+    # and numpy's block draw is its one-at-a-time draw
+    a, b = np.random.default_rng(4), np.random.default_rng(4)
+    block = np.empty(100)
+    b.standard_normal(out=block)
+    assert [float(a.standard_normal()) for _ in range(100)] == list(block)
+
+
+def test_truth_dict_is_truth_to_dict(c_sim_library: Path) -> None:
+    params = make_params()
+    for links in (1, 2):
+        if links == 2:
+            params = SimParams.from_dict(rig_doc("double"))
+        c = CSim(params, library=c_sim_library, initial_state=0.2)
+        c.handle(*encode(m.AxisEnable(1, 1), 1))
+        for k in range(70):
+            _cycle(c, k, 3.0)
+            got = c.truth_dict_for(k)
+            truth = c.truth_for(k)
+            assert truth is not None and got == truth.to_dict()
+            assert list(got) == list(truth.to_dict())  # key order too
+        # an older seq from the history, and one never latched
+        old = c.truth_for(30)
+        assert old is not None and c.truth_dict_for(30) == old.to_dict()
+        assert c.truth_dict_for(2) is None and c.truth_for(2) is None  # evicted (64 kept)
+
+
+def test_physics_is_a_copy_whose_set_state_places_the_plant(c_sim_library: Path) -> None:
+    py, c = _pair(c_sim_library, initial_state=math.pi)
+    for fw in (py, c):
+        fw.handle(*encode(m.AxisEnable(1, 1), 1))
+        for k in range(20):
+            _cycle(fw, k, 1.0)
+    assert c.physics.state() == py.physics.state()
+    assert c.physics.truth() == py.physics.truth() == c.truth()
+    assert c.physics.energy_j() == py.physics.energy_j()
+    for fw in (py, c):
+        fw.physics.set_state(0.1, 0.0, [math.pi - 0.2], [0.5])
+        for k in range(20, 40):
+            _cycle(fw, k, -1.0)
+    assert c.truth() == py.truth()
+    with pytest.raises(ValueError, match="beyond the end stops"):
+        c.physics.set_state(5.0, 0.0, [0.0], [0.0])
+
+
+def test_a_waiting_command_is_applied_before_what_reads_it(c_sim_library: Path) -> None:
+    """The Command handed over with the next frame: the counters, a reboot and an injected
+    fault see it applied first, as on the Python card."""
+    py, c = _pair(c_sim_library, initial_state=0.0)
+    for fw in (py, c):
+        fw.handle(*encode(m.AxisEnable(1, 1), 1))
+        fw.handle(*encode(m.Sync(0), 1))
+        assert fw.handle(*encode(m.Command(0, 0, ACC, 2_000_000), 1)) == []
+    assert c.stats == py.stats and c.stats.commands == 1
+    for fw in (py, c):
+        fw.handle(*encode(m.Command(1, 0, ACC, 1_000_000), 1))
+    assert py.inject_fault(0, m.FaultCode.DRIVE) == c.inject_fault(0, m.FaultCode.DRIVE)
+    for fw in (py, c):
+        fw.handle(*encode(m.Command(2, 0, ACC, 1_000_000), 1))  # ignored: not enabled
+        fw.reboot()
+    assert c.stats == py.stats and c.stats.ignored_commands == 1
+    assert c.boot_counter == py.boot_counter == 2
+    # more Commands than the input buffer holds, then a Sync
+    for fw in (py, c):
+        fw.handle(*encode(m.AxisEnable(1, 1), 1))
+        for i in range(200):
+            fw.handle(*encode(m.Command(i, 0, ACC, 10_000 * i), 1))
+    assert py.handle(*encode(m.Sync(1), 1)) == c.handle(*encode(m.Sync(1), 1))
+    assert c.stats == py.stats and c.truth() == py.truth()
+
+
+def test_real_time_advances_a_long_gap_in_chunks(c_sim_library: Path) -> None:
+    """A 25 s gap in real time: 250 heartbeats, in calls of at most 10 s each."""
+    py, c = _pair(c_sim_library, lockstep=False, initial_state=math.pi)
+    a, b = py.advance_to(25.0), c.advance_to(25.0)
+    assert a == b and len(b) == 250
+    assert {decode(*f)[1].__class__ for f in b} == {m.CardHeartbeat}
+    assert py.handle(*encode(m.Sync(3), 1), 25.0004) == c.handle(*encode(m.Sync(3), 1), 25.0004)
+    assert c.truth() == py.truth() and c.time_s == py.time_s == 25.0
+
+
+def test_what_the_compiled_sim_leaves_to_the_python_sim(c_sim_library: Path) -> None:
+    operator = ScriptedOperator(pole_raise=PoleRaise())
+    assert "operator" in str(unsupported((), operator))
+    pulses = [PulseDisturbance(0.1 * i, 0.05, 1.0) for i in range(MAX_PULSES + 1)]
+    assert "pulses" in str(unsupported(pulses))
+    assert unsupported(pulses[:MAX_PULSES]) is None
+    with pytest.raises(ValueError, match="compiled sim cannot run this"):
+        CSim(make_params(), library=c_sim_library, operator=operator)
