@@ -18,9 +18,12 @@ Python classes and handed over. The encoder noise is the numpy generator's: draw
 blocks of :data:`NOISE_BLOCK` into a buffer the C latch reads in order (a block draw
 gives the same numbers as one draw at a time; tests/sim_backend/test_c_sim.py holds it).
 
-What it does not cover (:func:`unsupported`): a scripted operator (its hands act on the
-state every sub-step, in Python) and more than :data:`MAX_PULSES` force pulses; for
-those the caller keeps the Python sim (``hil.rig.backends`` says so in one log line).
+A scripted operator (:mod:`sim_backend.operator`: the hands that raise or swing the pole
+and push the cart off a switch) is carried out in C too, as
+:class:`sim_backend.operator.Hands` does (its events' messages are
+:func:`sim_backend.operator.note_text`'s). What it does not cover
+(:func:`unsupported`): more than :data:`MAX_PULSES` force pulses; for those the caller
+keeps the Python sim (``hil.rig.backends`` says so in one log line).
 
 The library is compiled on first use with the machine's C compiler and cached
 (:func:`sim_backend.c_bindings.load_sim_library`, or ``$HIL_CSIM_LIB``); without one,
@@ -54,6 +57,7 @@ from sim_backend.c_bindings import (
     load_sim_library,
 )
 from sim_backend.c_firmware import CFirmware
+from sim_backend.c_sim_setup import MAX_PULSES, operator_numbers, sim_numbers
 from sim_backend.card_setup import card_setup
 from sim_backend.card_types import (
     CardEvent,
@@ -61,24 +65,19 @@ from sim_backend.card_types import (
     Frame,
     InitialState,
     PulseDisturbance,
-    pulse_windows,
 )
 from sim_backend.fault_plan import Fault, FaultPlan
 from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS
-from sim_backend.operator import ScriptedOperator
+from sim_backend.operator import Note, ScriptedOperator, note_text
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
 
 __all__ = ["MAX_PULSES", "NOISE_BLOCK", "CFirmwareUnavailable", "CSim", "unsupported"]
 
-MAX_PULSES: Final = 16
-"""Force pulses the compiled sim takes (``HIL_SIM_MAX_PULSES``)."""
 NOISE_BLOCK: Final = 4096
 """Encoder-noise samples drawn at a time."""
 
-_P_COUNT: Final = 50  # HIL_SIM_P_COUNT
-_I_COUNT: Final = 57  # HIL_SIM_I_COUNT
 _TRUTH_LEN: Final = 13
 _OUT_CAP: Final = 4096
 _EV_CAP: Final = 1024
@@ -88,6 +87,7 @@ _OVERFLOW: Final = 0x40000
 _NO_NOISE: Final = 0x80000
 _FLAGS: Final = _EVENTS | _NOISE_LOW | _OVERFLOW | _NO_NOISE
 _FRAME_SIZE: Final = ctypes.sizeof(CFrame)
+_OPERATOR_NOTE: Final = 100  # HIL_SIM_EVENT_OPERATOR
 _FRAME_IN: Final = struct.Struct("<HB8sx")  # hil_frame_t: id, dlc, data[8], padding
 _IN_CAP: Final = 64
 _EIGHTS: Final = b"\x08" * 16
@@ -137,8 +137,6 @@ def unsupported(
     disturbances: Sequence[PulseDisturbance] = (), operator: ScriptedOperator | None = None
 ) -> str | None:
     """Why the compiled sim cannot run this scenario (None: it can)."""
-    if operator is not None:
-        return "a scripted operator (--operator, --start catch on vcan) runs in the Python sim"
     if len(disturbances) > MAX_PULSES:
         return f"more than {MAX_PULSES} force pulses run in the Python sim"
     return None
@@ -241,7 +239,7 @@ class CSim(CFirmware):
         size = int(lib.hil_sim_sizeof())
         self._sim_buf = (ctypes.c_uint64 * ((size + 7) // 8))()
         self._sim = ctypes.addressof(self._sim_buf)
-        dp, ip, forces = self._numbers(params, phys, disturbances)
+        dp, ip, forces = sim_numbers(params, phys, disturbances, self.lockstep)
         config = CConfig(node, boot, _DRIVE_MASK, *self._fw, *self._proto, self._default_wd_ms)
         self._config = config
         rc = lib.hil_sim_init(
@@ -259,6 +257,10 @@ class CSim(CFirmware):
         )
         if rc != 0:
             raise RuntimeError(f"hil_sim_init failed ({rc})")
+        self._operator = operator
+        if operator is not None:
+            op, oi = operator_numbers(operator, params.rk4_hz)
+            lib.hil_sim_set_operator(self._sim, ctypes.addressof(op), ctypes.addressof(oi))
         self._card_p = ctypes.c_void_p(lib.hil_sim_card(self._sim))
         self._sim_p = ctypes.c_void_p(self._sim)
         # Frames in go through a buffer: a valid Command, which the card answers with
@@ -281,60 +283,6 @@ class CSim(CFirmware):
         self._batch = lib.hil_sim_rx_batch
         self._truth_for_fn = lib.hil_sim_truth_for
         self._truth_p = ctypes.c_void_p(self._truth_addr)
-
-    def _numbers(
-        self, params: SimParams, phys: CartPendulum, disturbances: Sequence[PulseDisturbance]
-    ) -> tuple[
-        ctypes.Array[ctypes.c_double], ctypes.Array[ctypes.c_int64], ctypes.Array[ctypes.c_double]
-    ]:
-        """The library's parameter arrays (hil_sim.h's HIL_SIM_P_* and HIL_SIM_I_*), every
-        float the very one the Python classes computed."""
-        sv = phys.servo
-        model = phys.model
-        hj = [*model._hj, 0.0][:2]
-        djj = [*model._djj, 0.0][:2]
-        th = [*phys._th, 0.0][:2]
-        thd = [*phys._thd, 0.0][:2]
-        encoders = list(phys.encoders)[:AXIS_COUNT]
-        cpu = [e.counts_per_unit for e in encoders] + [0.0] * (AXIS_COUNT - len(encoders))
-        noise = [e.noise_counts for e in encoders] + [0.0] * (AXIS_COUNT - len(encoders))
-        offsets = [e.offset_counts for e in encoders] + [0] * (AXIS_COUNT - len(encoders))
-        values = [
-            phys._h,
-            self._us_per_tick,
-            phys._mtot,
-            sv.velocity_gain_Ns_per_m,
-            sv.force_max_N,
-            sv.accel_max_mps2,
-            sv.vel_max_mps,
-            phys._tau,
-            phys._e_half,
-            phys._e_full,
-            phys.rail.stop_m,
-            phys.rail.limit_switch_m,
-            *model.constants,
-            *hj,
-            *djj,
-            phys._x,
-            phys._xd,
-            *th,
-            *thd,
-            *cpu,
-            *noise,
-        ]
-        if len(values) != _P_COUNT:
-            raise RuntimeError(f"hil_sim: {len(values)} parameters, the library takes {_P_COUNT}")
-        pulses = pulse_windows(disturbances, params.rk4_hz)
-        ints = [phys.n_links, int(self.lockstep), params.substeps_per_period, len(encoders)]
-        ints += offsets
-        ints.append(len(pulses))
-        for start, end, on_pole, _force in pulses:
-            ints += [start, end, int(on_pole)]
-        ints += [0] * (_I_COUNT - len(ints))
-        dp = (ctypes.c_double * _P_COUNT)(*values)
-        ip = (ctypes.c_int64 * _I_COUNT)(*ints)
-        forces = (ctypes.c_double * MAX_PULSES)(*[p[3] for p in pulses])
-        return dp, ip, forces
 
     # --- what a call gives back ---------------------------------------------------------
 
@@ -373,7 +321,11 @@ class CSim(CFirmware):
             h_s = self._h_s
             for i in range(int(self._lib.hil_sim_n_events(self._sim))):
                 rec = self._ev_buf[i]
-                self._on_event(rec.ev, rec.ticks * h_s, rec.x_m, rec.wd_ms)
+                if rec.ev.kind == _OPERATOR_NOTE and self._operator is not None:
+                    text = note_text(self._operator, Note(rec.ev.code), rec.x_m)
+                    self._event("operator", text, rec.ticks * h_s)
+                else:
+                    self._on_event(rec.ev, rec.ticks * h_s, rec.x_m, rec.wd_ms)
         if rc & _NOISE_LOW:
             left = int(self._lib.hil_sim_noise_compact(self._sim))
             self._rng.standard_normal(out=self._noise[left:])

@@ -27,6 +27,7 @@ the C card), run of sub-steps by run of sub-steps, and keeps its state.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -38,10 +39,12 @@ if TYPE_CHECKING:
 __all__ = [
     "OPERATOR_ACTIONS",
     "Hands",
+    "Note",
     "PoleRaise",
     "PoleSwing",
     "ScriptedOperator",
     "SwitchPushOff",
+    "note_text",
     "parse_operator",
     "parse_swing",
 ]
@@ -321,6 +324,47 @@ def parse_operator(specs: Sequence[str]) -> ScriptedOperator | None:
     return operator
 
 
+class Note(enum.IntEnum):
+    """What the operator did, for its event (:func:`note_text`; ``HIL_SIM_NOTE_*`` in
+    ``sim_backend/c/hil_sim.h``, where the compiled sim carries out the same hands)."""
+
+    SWING_RELEASE = 1
+    SWING_TAKE = 2
+    RAISE_RELEASE_DRIVE = 3
+    RAISE_RELEASE_HELD = 4
+    RAISE_TAKE = 5
+    CART_RELEASE = 6
+    PUSH_MAX = 7
+    PUSH_MIN = 8
+
+
+def note_text(operator: ScriptedOperator, note: Note, x_m: float = 0.0) -> str:
+    """The ``operator`` event's message of ``note`` (``x_m``: the cart then, m)."""
+    raise_, swing = operator.pole_raise, operator.pole_swing
+    if note is Note.SWING_RELEASE:
+        return "the operator lets go of the pendulum: it swings"
+    if note is Note.SWING_TAKE:
+        assert swing is not None
+        return (
+            f"the operator takes the pendulum and moves it {swing.amplitude_rad:+.3f} rad "
+            f"aside in {swing.move_s:g} s, holds it {swing.hold_s:g} s"
+        )
+    if note is Note.RAISE_RELEASE_DRIVE:
+        return "the operator lets go of the pole (the drive took over)"
+    if note is Note.RAISE_RELEASE_HELD:
+        return "the operator lets go of the pole (held long enough)"
+    if note is Note.RAISE_TAKE:
+        assert raise_ is not None
+        return (
+            f"the operator takes the pole and raises it to {raise_.target_rad:+.3f} rad "
+            f"in {raise_.raise_s:g} s, holds it {raise_.hold_s:g} s"
+        )
+    if note is Note.CART_RELEASE:
+        return f"the operator lets go of the cart at x={x_m:+.4f} m"
+    side = "max" if note is Note.PUSH_MAX else "min"
+    return f"the operator pushes the cart off the {side} limit switch"
+
+
 class Hands:
     """The scripted operator at work on one simulated card.
 
@@ -342,6 +386,7 @@ class Hands:
         limit_switch_m: float,
         note: Callable[[str, str], None],
     ) -> None:
+        self._operator = operator
         self._raise = operator.pole_raise
         self._push = operator.switch_push_off
         self._h_s = 1.0 / rk4_hz
@@ -365,6 +410,9 @@ class Hands:
                 round(self._swing.t_start_s * rk4_hz),
                 round(self._swing.t_release_s * rk4_hz),
             )
+
+    def _tell(self, note: Note, x_m: float = 0.0) -> None:
+        self._note("operator", note_text(self._operator, note, x_m))
 
     def apply(
         self, tick: int, n: int, phys: CartPendulum, enabled: bool
@@ -390,17 +438,13 @@ class Hands:
             if self._swing_grip is not None:
                 self._swing_grip = None
                 self._swing_ticks = (start, -1)  # done: never again
-                self._note("operator", "the operator lets go of the pendulum: it swings")
+                self._tell(Note.SWING_RELEASE)
             return None, n
         state = phys.state()
         thetas, rates = state[2::2], state[3::2]
         if self._swing_grip is None:
             self._swing_grip = list(thetas)
-            self._note(
-                "operator",
-                f"the operator takes the pendulum and moves it {hand.amplitude_rad:+.3f} rad "
-                f"aside in {hand.move_s:g} s, holds it {hand.hold_s:g} s",
-            )
+            self._tell(Note.SWING_TAKE)
         return hand.torques(tick * self._h_s, self._swing_grip, thetas, rates), 1
 
     def _on_pole(
@@ -419,18 +463,14 @@ class Hands:
         if tick >= release or self._released:
             if self._grip is not None and not self._released:
                 self._released = True
-                why = "the drive took over" if tick < self._raise_ticks[1] else "held long enough"
-                self._note("operator", f"the operator lets go of the pole ({why})")
+                drive = tick < self._raise_ticks[1]
+                self._tell(Note.RAISE_RELEASE_DRIVE if drive else Note.RAISE_RELEASE_HELD)
             return None, n
         state = phys.state()
         thetas, rates = state[2::2], state[3::2]
         if self._grip is None:
             self._grip = list(thetas)
-            self._note(
-                "operator",
-                f"the operator takes the pole and raises it to {hand.target_rad:+.3f} rad "
-                f"in {hand.raise_s:g} s, holds it {hand.hold_s:g} s",
-            )
+            self._tell(Note.RAISE_TAKE)
         return hand.torques(tick * self._h_s, self._grip, thetas, rates), 1
 
     def _on_cart(self, tick: int, n: int, phys: CartPendulum, enabled: bool) -> tuple[float, int]:
@@ -440,7 +480,7 @@ class Hands:
         if self._push_side:
             if enabled or abs(x) <= self._limit_m - push.clear_m:
                 self._push_side = 0
-                self._note("operator", f"the operator lets go of the cart at x={x:+.4f} m")
+                self._tell(Note.CART_RELEASE, x)
                 return 0.0, n
             return -self._push_side * push.force_N, 1
         lim_min, lim_max = phys.limit_switches()
@@ -457,6 +497,5 @@ class Hands:
             return 0.0, min(n, due - tick)
         self._push_side = 1 if lim_max else -1
         self._rest_tick = None
-        side = "max" if lim_max else "min"
-        self._note("operator", f"the operator pushes the cart off the {side} limit switch")
+        self._tell(Note.PUSH_MAX if lim_max else Note.PUSH_MIN)
         return -self._push_side * push.force_N, 1

@@ -239,6 +239,71 @@ static void acc2(const hil_sim_t *s, double v, double p1, double w1, double p2, 
     *kb_out = y2 - z2 * k;
 }
 
+/* RigModel._make_acc_torques: the link torques' share superposed on the dynamics
+ * without contact, then the end-stop clamp (acc1t / acc2t). */
+static void acc_torques(const hil_sim_t *s, double v, double p1, double w1, double p2,
+                        double w2, double fc, double fp, int contact, double *kv_out,
+                        double *ka_out, double *kb_out)
+{
+    double mt = P(MTOT);
+    double xdd0, xdd, dx;
+    if (s->ip[HIL_SIM_I_N_LINKS] == 1) {
+        double thdd0;
+        double h1 = P(HJ1);
+        double i_d = 1.0 / P(DJJ1);
+        double tau = s->tq[0];
+        double b1;
+        acc1(s, v, p1, w1, fc, fp, 0, &xdd0, &thdd0);
+        b1 = -h1 * cos(p1);
+        dx = -b1 * tau * i_d / (mt - b1 * b1 * i_d);
+        xdd = xdd0 + dx;
+        if (contact && xdd * (double)contact > 0.0) {
+            xdd = 0.0;
+        }
+        *kv_out = xdd;
+        *ka_out = thdd0 + (tau - b1 * (xdd - xdd0)) * i_d;
+        *kb_out = 0.0;
+    } else {
+        double a1, a2;
+        double h1 = P(HJ1), h2 = P(HJ2), d11 = P(DJJ1), d22 = P(DJJ2), c12 = P(K_C12);
+        double t1 = s->tq[0], t2 = s->tq[1];
+        double b1, b2, d12, i_det, y1, y2, z1, z2, ddx;
+        acc2(s, v, p1, w1, p2, w2, fc, fp, 0, &xdd0, &a1, &a2);
+        b1 = -h1 * cos(p1);
+        b2 = -h2 * cos(p2);
+        d12 = c12 * cos(p1 - p2);
+        i_det = 1.0 / (d11 * d22 - d12 * d12);
+        y1 = (d22 * t1 - d12 * t2) * i_det;
+        y2 = (d11 * t2 - d12 * t1) * i_det;
+        z1 = (d22 * b1 - d12 * b2) * i_det;
+        z2 = (d11 * b2 - d12 * b1) * i_det;
+        dx = -(b1 * y1 + b2 * y2) / (mt - b1 * z1 - b2 * z2);
+        xdd = xdd0 + dx;
+        if (contact && xdd * (double)contact > 0.0) {
+            xdd = 0.0;
+        }
+        ddx = xdd - xdd0;
+        *kv_out = xdd;
+        *ka_out = a1 + y1 - z1 * ddx;
+        *kb_out = a2 + y2 - z2 * ddx;
+    }
+}
+
+/* One RK4 stage's dynamics: the written-out one or two links, or with link torques. */
+static void stage(const hil_sim_t *s, int two, double v, double p1, double w1, double p2,
+                  double w2, double fc, double fp, int contact, double *kv, double *ka,
+                  double *kb)
+{
+    if (s->tq_on) {
+        acc_torques(s, v, p1, w1, p2, w2, fc, fp, contact, kv, ka, kb);
+    } else if (two) {
+        acc2(s, v, p1, w1, p2, w2, fc, fp, contact, kv, ka, kb);
+    } else {
+        acc1(s, v, p1, w1, fc, fp, contact, kv, ka);
+        *kb = 0.0;
+    }
+}
+
 /* CartPendulum._integrate with RigIntegrator._integrate_1 / _integrate_2: n_sub
  * sub-steps, stopping after the first that ends at |x| >= limit_m; returns those taken. */
 static int64_t integrate(hil_sim_t *s, int64_t n_sub, double setpoint, int velocity_mode,
@@ -281,50 +346,34 @@ static int64_t integrate(hil_sim_t *s, int64_t n_sub, double setpoint, int veloc
         if (drive) {
             fc = stage_force(r.g0, kv, r.v0, v, fmax, fext);
         }
-        if (two) {
-            acc2(s, v, th1, thd1, th2, thd2, fc, fp, contact, &k1v, &k1a, &k1b);
-        } else {
-            acc1(s, v, th1, thd1, fc, fp, contact, &k1v, &k1a);
-        }
+        stage(s, two, v, th1, thd1, th2, thd2, fc, fp, contact, &k1v, &k1a, &k1b);
         /* stage 2 */
         k2x = v = xd + hh * k1v;
         k2t = thd1 + hh * k1a;
         if (drive) {
             fc = stage_force(r.gm, kv, r.vm, v, fmax, fext);
         }
-        if (two) {
-            k2u = thd2 + hh * k1b;
-            acc2(s, v, th1 + hh * thd1, k2t, th2 + hh * thd2, k2u, fc, fp, contact, &k2v, &k2a,
-                 &k2b);
-        } else {
-            acc1(s, v, th1 + hh * thd1, k2t, fc, fp, contact, &k2v, &k2a);
-        }
+        k2u = thd2 + hh * k1b;
+        stage(s, two, v, th1 + hh * thd1, k2t, th2 + hh * thd2, k2u, fc, fp, contact, &k2v,
+              &k2a, &k2b);
         /* stage 3 */
         k3x = v = xd + hh * k2v;
         k3t = thd1 + hh * k2a;
         if (drive) {
             fc = stage_force(r.gm, kv, r.vm, v, fmax, fext);
         }
-        if (two) {
-            k3u = thd2 + hh * k2b;
-            acc2(s, v, th1 + hh * k2t, k3t, th2 + hh * k2u, k3u, fc, fp, contact, &k3v, &k3a,
-                 &k3b);
-        } else {
-            acc1(s, v, th1 + hh * k2t, k3t, fc, fp, contact, &k3v, &k3a);
-        }
+        k3u = thd2 + hh * k2b;
+        stage(s, two, v, th1 + hh * k2t, k3t, th2 + hh * k2u, k3u, fc, fp, contact, &k3v, &k3a,
+              &k3b);
         /* stage 4 */
         k4x = v = xd + h * k3v;
         k4t = thd1 + h * k3a;
         if (drive) {
             fc = stage_force(r.ge, kv, r.ve, v, fmax, fext);
         }
-        if (two) {
-            k4u = thd2 + h * k3b;
-            acc2(s, v, th1 + h * k3t, k4t, th2 + h * k3u, k4u, fc, fp, contact, &k4v, &k4a,
-                 &k4b);
-        } else {
-            acc1(s, v, th1 + h * k3t, k4t, fc, fp, contact, &k4v, &k4a);
-        }
+        k4u = thd2 + h * k3b;
+        stage(s, two, v, th1 + h * k3t, k4t, th2 + h * k3u, k4u, fc, fp, contact, &k4v, &k4a,
+              &k4b);
 
         x += w * (xd + 2.0 * (k2x + k3x) + k4x);
         xd += w * (k1v + 2.0 * (k2v + k3v) + k4v);
@@ -545,6 +594,191 @@ static void hal_event(void *ctx, const hil_event_t *event)
     e->wd_ms = hil_card_watchdog_ms(&s->card);
 }
 
+/* --- the scripted operator: sim_backend/operator.py's Hands ------------------------ */
+
+#define OP(name) (s->hands.op[HIL_SIM_OP_##name])
+#define OI(name) (s->hands.oi[HIL_SIM_OI_##name])
+#define PY_TAU 6.283185307179586 /* math.tau */
+#define PY_PI 3.141592653589793  /* math.pi */
+
+static void note(hil_sim_t *s, uint8_t code)
+{
+    hil_event_t ev;
+    memset(&ev, 0, sizeof ev);
+    ev.kind = HIL_SIM_EVENT_OPERATOR;
+    ev.code = code;
+    hal_event(s, &ev);
+}
+
+static int64_t min_i64(int64_t a, int64_t b) { return b < a ? b : a; }
+
+/* PoleRaise.torques (reference, target_for) of every link. */
+static void raise_torques(const hil_sim_t *s, double t_s, double *tq)
+{
+    int64_t n = s->ip[HIL_SIM_I_N_LINKS];
+    int64_t j;
+    double k = OP(RAISE_K), d = OP(RAISE_D);
+    for (j = 0; j < n; j++) {
+        double g = s->hands.grip[j];
+        double target = OP(RAISE_TARGET) + PY_TAU * nearbyint((g - OP(RAISE_TARGET)) / PY_TAU);
+        double tau = (t_s - OP(RAISE_T0)) / OP(RAISE_S);
+        double ref, rate;
+        if (tau <= 0.0) {
+            ref = g;
+            rate = 0.0;
+        } else if (tau >= 1.0) {
+            ref = target;
+            rate = 0.0;
+        } else {
+            double span = target - g;
+            ref = g + span * 0.5 * (1.0 - cos(PY_PI * tau));
+            rate = span * 0.5 * PY_PI * sin(PY_PI * tau) / OP(RAISE_S);
+        }
+        tq[j] = k * (ref - s->th[j]) + d * (rate - s->thd[j]);
+    }
+}
+
+/* PoleSwing.torques of every link. */
+static void swing_torques(const hil_sim_t *s, double t_s, double *tq)
+{
+    int64_t n = s->ip[HIL_SIM_I_N_LINKS];
+    int64_t j;
+    double k = OP(SWING_K), d = OP(SWING_D);
+    double tau = py_min(1.0, py_max(0.0, (t_s - OP(SWING_T0)) / OP(SWING_MOVE)));
+    double shape = 0.5 * (1.0 - cos(PY_PI * tau));
+    double slope = (0.0 < tau && tau < 1.0) ? 0.5 * PY_PI * sin(PY_PI * tau) / OP(SWING_MOVE) : 0.0;
+    for (j = 0; j < n; j++) {
+        double amp = j == 0 ? OP(SWING_AMP1) : OP(SWING_AMP2);
+        double g = s->hands.swing_grip[j];
+        tq[j] = k * (g + amp * shape - s->th[j]) + d * (amp * slope - s->thd[j]);
+    }
+}
+
+/* Hands._on_pole: 1 if the hand holds the links (torques in tq). */
+static int on_pole(hil_sim_t *s, int64_t tick, int64_t *n, int enabled, double *tq)
+{
+    hil_sim_hands_t *hd = &s->hands;
+    int64_t start = OI(RAISE_START), release = OI(RAISE_RELEASE);
+    if (tick < start) {
+        *n = min_i64(*n, start - tick);
+        return 0;
+    }
+    if (enabled && OI(RAISE_HAS_RELEASE_S) && hd->gripped) {
+        if (!hd->enabled_seen) {
+            hd->enabled_seen = 1;
+            hd->enabled_at = tick;
+        }
+        release = min_i64(release, hd->enabled_at + OI(RAISE_RELEASE_TICKS));
+    }
+    if (tick >= release || hd->released) {
+        if (hd->gripped && !hd->released) {
+            hd->released = 1;
+            note(s, tick < OI(RAISE_RELEASE) ? HIL_SIM_NOTE_RAISE_RELEASE_DRIVE
+                                             : HIL_SIM_NOTE_RAISE_RELEASE_HELD);
+        }
+        return 0;
+    }
+    if (!hd->gripped) {
+        hd->gripped = 1;
+        hd->grip[0] = s->th[0];
+        hd->grip[1] = s->th[1];
+        note(s, HIL_SIM_NOTE_RAISE_TAKE);
+    }
+    raise_torques(s, (double)tick * P(H), tq);
+    *n = 1;
+    return 1;
+}
+
+/* Hands._on_cart: the hand's force on the cart, N. */
+static double on_cart(hil_sim_t *s, int64_t tick, int64_t *n, int enabled)
+{
+    hil_sim_hands_t *hd = &s->hands;
+    double x = s->x, xd = s->xd;
+    double lim = P(LIMIT);
+    int lim_min, lim_max;
+    int64_t due;
+    if (hd->push_side) {
+        if (enabled || fabs(x) <= lim - OP(PUSH_CLEAR)) {
+            hd->push_side = 0;
+            note(s, HIL_SIM_NOTE_CART_RELEASE);
+            return 0.0;
+        }
+        *n = 1;
+        return (double)(-hd->push_side) * OP(PUSH_FORCE);
+    }
+    lim_min = x <= -lim;
+    lim_max = x >= lim;
+    if (enabled || !(lim_min || lim_max)) {
+        hd->resting = 0;
+        return 0.0;
+    }
+    if (fabs(xd) >= OP(PUSH_REST)) {
+        hd->resting = 0;
+        *n = 1;
+        return 0.0;
+    }
+    if (!hd->resting) {
+        hd->resting = 1;
+        hd->rest_tick = tick;
+    }
+    due = hd->rest_tick + OI(PUSH_DELAY_TICKS);
+    if (tick < due) {
+        *n = min_i64(*n, due - tick);
+        return 0.0;
+    }
+    hd->push_side = lim_max ? 1 : -1;
+    hd->resting = 0;
+    note(s, lim_max ? HIL_SIM_NOTE_PUSH_MAX : HIL_SIM_NOTE_PUSH_MIN);
+    *n = 1;
+    return (double)(-hd->push_side) * OP(PUSH_FORCE);
+}
+
+/* Hands._on_swing: 1 if the hand holds the links (torques in tq). */
+static int on_swing(hil_sim_t *s, int64_t tick, int64_t *n, double *tq)
+{
+    hil_sim_hands_t *hd = &s->hands;
+    int64_t start = OI(SWING_START), release = OI(SWING_RELEASE);
+    if (tick < start) {
+        *n = min_i64(*n, start - tick);
+        return 0;
+    }
+    if (tick >= release) {
+        if (hd->swing_gripped) {
+            hd->swing_gripped = 0;
+            OI(SWING_RELEASE) = -1; /* done: never again */
+            note(s, HIL_SIM_NOTE_SWING_RELEASE);
+        }
+        return 0;
+    }
+    if (!hd->swing_gripped) {
+        hd->swing_gripped = 1;
+        hd->swing_grip[0] = s->th[0];
+        hd->swing_grip[1] = s->th[1];
+        note(s, HIL_SIM_NOTE_SWING_TAKE);
+    }
+    swing_torques(s, (double)tick * P(H), tq);
+    *n = 1;
+    return 1;
+}
+
+/* Hands.apply: the link torques (s->tq_on, s->tq) and the cart force of the run from
+ * tick, which it may shorten. */
+static double hands_apply(hil_sim_t *s, int64_t tick, int64_t *n, int enabled)
+{
+    double f_cart = 0.0;
+    s->tq_on = 0;
+    if (OI(RAISE)) {
+        s->tq_on = on_pole(s, tick, n, enabled, s->tq);
+    }
+    if (OI(PUSH)) {
+        f_cart = on_cart(s, tick, n, enabled);
+    }
+    if (OI(SWING) && !s->tq_on) {
+        s->tq_on = on_swing(s, tick, n, s->tq);
+    }
+    return f_cart;
+}
+
 /* --- time: CFirmware._advance ----------------------------------------------------- */
 
 static void advance(hil_sim_t *s, int64_t n_ticks)
@@ -579,6 +813,10 @@ static void advance(hil_sim_t *s, int64_t n_ticks)
             } else if (tick < start && start - tick < n) {
                 n = start - tick;
             }
+        }
+        s->tq_on = 0;
+        if (s->hands.on) {
+            f_cart += hands_apply(s, tick, &n, s->enabled);
         }
         done = step_substeps(s, n, s->setpoint, s->velocity_mode, s->enabled, f_cart, f_pole,
                              s->enabled);
@@ -759,6 +997,14 @@ uint32_t hil_sim_noise_compact(hil_sim_t *s)
     }
     s->noise_pos = 0u;
     return left;
+}
+
+void hil_sim_set_operator(hil_sim_t *s, const double *op, const int64_t *oi)
+{
+    memset(&s->hands, 0, sizeof s->hands);
+    memcpy(s->hands.op, op, sizeof s->hands.op);
+    memcpy(s->hands.oi, oi, sizeof s->hands.oi);
+    s->hands.on = 1;
 }
 
 hil_card_t *hil_sim_card(hil_sim_t *s) { return &s->card; }

@@ -103,6 +103,68 @@ typedef struct hil_sim_truth_entry {
     double v[HIL_SIM_TRUTH_LEN];
 } hil_sim_truth_entry_t;
 
+/* The scripted operator (sim_backend/operator.py: PoleRaise, SwitchPushOff, PoleSwing
+ * carried out by Hands): its numbers (index HIL_SIM_OP_*) and ticks (HIL_SIM_OI_*). */
+enum {
+    HIL_SIM_OP_RAISE_T0,
+    HIL_SIM_OP_RAISE_S,
+    HIL_SIM_OP_RAISE_TARGET,
+    HIL_SIM_OP_RAISE_K,
+    HIL_SIM_OP_RAISE_D,
+    HIL_SIM_OP_PUSH_FORCE,
+    HIL_SIM_OP_PUSH_CLEAR,
+    HIL_SIM_OP_PUSH_REST,
+    HIL_SIM_OP_SWING_T0,
+    HIL_SIM_OP_SWING_AMP1,
+    HIL_SIM_OP_SWING_AMP2,
+    HIL_SIM_OP_SWING_MOVE,
+    HIL_SIM_OP_SWING_K,
+    HIL_SIM_OP_SWING_D,
+    HIL_SIM_OP_COUNT
+};
+enum {
+    HIL_SIM_OI_RAISE,
+    HIL_SIM_OI_RAISE_START,
+    HIL_SIM_OI_RAISE_RELEASE,
+    HIL_SIM_OI_RAISE_HAS_RELEASE_S,
+    HIL_SIM_OI_RAISE_RELEASE_TICKS,
+    HIL_SIM_OI_PUSH,
+    HIL_SIM_OI_PUSH_DELAY_TICKS,
+    HIL_SIM_OI_SWING,
+    HIL_SIM_OI_SWING_START,
+    HIL_SIM_OI_SWING_RELEASE,
+    HIL_SIM_OI_COUNT
+};
+
+/* An operator's note (hil_sim_event_t.ev.kind; ev.code is one of HIL_SIM_NOTE_*). */
+#define HIL_SIM_EVENT_OPERATOR 100u
+enum {
+    HIL_SIM_NOTE_SWING_RELEASE = 1,
+    HIL_SIM_NOTE_SWING_TAKE,
+    HIL_SIM_NOTE_RAISE_RELEASE_DRIVE,
+    HIL_SIM_NOTE_RAISE_RELEASE_HELD,
+    HIL_SIM_NOTE_RAISE_TAKE,
+    HIL_SIM_NOTE_CART_RELEASE,
+    HIL_SIM_NOTE_PUSH_MAX,
+    HIL_SIM_NOTE_PUSH_MIN
+};
+
+typedef struct hil_sim_hands {
+    int on;
+    double op[HIL_SIM_OP_COUNT];
+    int64_t oi[HIL_SIM_OI_COUNT];
+    int gripped;
+    double grip[2];
+    int released;
+    int enabled_seen;
+    int64_t enabled_at;
+    int resting;
+    int64_t rest_tick;
+    int push_side;
+    int swing_gripped;
+    double swing_grip[2];
+} hil_sim_hands_t;
+
 typedef struct hil_sim {
     hil_card_t card;
     hil_hal_t hal;
@@ -116,6 +178,9 @@ typedef struct hil_sim {
     double a_lag, a_eff, v_ref;
     int drive;
     int contact;
+    int tq_on;    /* link torques act in this run of sub-steps (a hand) */
+    double tq[2];
+    hil_sim_hands_t hands;
     /* card side of the HAL */
     int64_t ticks, boot_tick;
     int synced;
@@ -146,6 +211,8 @@ size_t hil_sim_sizeof(void);
 int hil_sim_init(hil_sim_t *s, const double *p, const int64_t *ip, const double *pulse_force,
                  const hil_card_config_t *cfg, hil_frame_t *out, uint32_t out_cap,
                  hil_sim_event_t *events, uint32_t ev_cap, double *noise, uint32_t noise_len);
+/* A scripted operator at the rig (before the first frame). */
+void hil_sim_set_operator(hil_sim_t *s, const double *op, const int64_t *oi);
 /* One frame from the host; target_ticks >= 0 (real time): advance to it first.
  * Returns the frames written to out and HIL_SIM_* flags. */
 int hil_sim_rx(hil_sim_t *s, const hil_frame_t *frame, int64_t target_ticks);

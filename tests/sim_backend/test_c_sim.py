@@ -19,7 +19,7 @@ from sim_backend.c_bindings import SIM_FLAGS, build_sim_library
 from sim_backend.c_sim import MAX_PULSES, NOISE_BLOCK, CSim, unsupported
 from sim_backend.card_types import PulseDisturbance
 from sim_backend.firmware import CardFirmware
-from sim_backend.operator import PoleRaise, ScriptedOperator
+from sim_backend.operator import PoleRaise, PoleSwing, ScriptedOperator, SwitchPushOff
 from sim_backend.params import SimParams
 from tests.sim_backend.sim_fixtures import make_params, rig_doc
 
@@ -136,11 +136,75 @@ def test_real_time_advances_a_long_gap_in_chunks(c_sim_library: Path) -> None:
     assert c.truth() == py.truth() and c.time_s == py.time_s == 25.0
 
 
+def _host_script(fw: Any, enable_at: int | None, cycles: int, u: float) -> list[Any]:
+    out: list[Any] = []
+    out += fw.handle(*encode(m.SetWatchdog(1000), 1))
+    for k in range(cycles):
+        if k == enable_at:
+            out += fw.handle(*encode(m.AxisEnable(1, 1), 1))
+        out += _cycle(fw, k, u if enable_at is not None and k >= enable_at else 0.0)
+        out.append(fw.truth_for(k))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("rig", "operator", "state", "enable_at", "u"),
+    [
+        # raised by hand, let go as the drive comes on (release_s) or after the hold
+        ("single", ScriptedOperator(pole_raise=PoleRaise(0.2, 1.0, 0.3, 0.02)), math.pi, 280, 0.5),
+        ("double", ScriptedOperator(pole_raise=PoleRaise(0.2, 1.0, 0.3, 0.02)), math.pi, None, 0.0),
+        (
+            "single",
+            ScriptedOperator(pole_raise=PoleRaise(0.1, 0.5, 0.2, -0.03, release_s=None)),
+            math.pi + 6.0,
+            200,
+            0.0,
+        ),
+        # pushed off a switch: at rest on it, and after the card tripped on it
+        (
+            "single",
+            ScriptedOperator(switch_push_off=SwitchPushOff(0.3, 0.6, 0.02)),
+            (0.38, 0.0, [math.pi], [0.0]),
+            None,
+            0.0,
+        ),
+        (
+            "single",
+            ScriptedOperator(switch_push_off=SwitchPushOff(0.2)),
+            (0.34, 0.0, [math.pi], [0.0]),
+            5,
+            2.0,
+        ),
+        # swung by hand (the upper link its own amplitude) and let go
+        (
+            "double",
+            ScriptedOperator(pole_swing=PoleSwing(0.1, 0.1, -0.05, 0.3, 0.2)),
+            math.pi,
+            None,
+            0.0,
+        ),
+    ],
+)
+def test_the_operators_hands_are_the_python_sims(
+    c_sim_library: Path, rig: str, operator: ScriptedOperator, state: Any, enable_at: Any, u: float
+) -> None:
+    params = SimParams.from_dict(rig_doc(rig))
+    kw: dict[str, Any] = {"initial_state": state, "operator": operator, "seed": 1}
+    py = CardFirmware(params, **kw)
+    c = CSim(params, library=c_sim_library, **kw)
+    cycles = 500
+    assert _host_script(py, enable_at, cycles, u) == _host_script(c, enable_at, cycles, u)
+    assert [(e.t_s, e.kind, e.message) for e in py.events] == [
+        (e.t_s, e.kind, e.message) for e in c.events
+    ]
+    assert any(e.kind == "operator" for e in c.events)
+    assert c.stats == py.stats and c.truth() == py.truth()
+
+
 def test_what_the_compiled_sim_leaves_to_the_python_sim(c_sim_library: Path) -> None:
-    operator = ScriptedOperator(pole_raise=PoleRaise())
-    assert "operator" in str(unsupported((), operator))
+    assert unsupported((), ScriptedOperator(pole_raise=PoleRaise())) is None
     pulses = [PulseDisturbance(0.1 * i, 0.05, 1.0) for i in range(MAX_PULSES + 1)]
     assert "pulses" in str(unsupported(pulses))
     assert unsupported(pulses[:MAX_PULSES]) is None
     with pytest.raises(ValueError, match="compiled sim cannot run this"):
-        CSim(make_params(), library=c_sim_library, operator=operator)
+        CSim(make_params(), library=c_sim_library, disturbances=pulses)

@@ -1,7 +1,8 @@
 """The compiled sim (``--sim c``, :class:`sim_backend.c_sim.CSim`) against the Python sim
 (``--sim python``, the reference): every topic of a lockstep run's log equal bit for bit,
-over the scenarios of a lockstep run and every fault kind a CAN card can carry; the
-default's choice (``auto``) and its fall-back to the Python sim."""
+over the scenarios of a lockstep run, every fault kind a CAN card can carry and the
+scripted operator's actions; the default's choice (``auto``) and its fall-back to the
+Python sim."""
 
 from __future__ import annotations
 
@@ -52,6 +53,17 @@ SCENARIOS: dict[str, dict[str, Any]] = {
     "fall": {"initial_angle_rad": 0.3, "gains": "paper", "duration_s": 2.0},
     "lqr-rail": {"controller": "lqr", "initial_angle_rad": 0.25, "duration_s": 3.0},
     **{f"fault-{k}": {"faults": (spec,), "duration_s": 1.5} for k, spec in FAULTS.items()},
+    # the scripted operator: it raises the hanging pole into the capture window, the
+    # controller catches it (the hand lets go as the drive takes over)
+    "catch": {"start": "catch", "duration_s": 6.0},
+    "catch-double": {"rig": "double", "start": "catch", "duration_s": 6.0},
+    # it swings the hanging double pendulum and lets go (the drive stays off)
+    "swing": {
+        "rig": "double",
+        "start": "catch",
+        "sim_options": {"operator": ["swing=0.3:0.1:-0.05"]},
+        "duration_s": 2.0,
+    },
 }
 
 
@@ -78,8 +90,9 @@ def _topics(path: Path) -> dict[str, list[Any]]:
 
 
 def _run(tmp_path: Path, name: str, sim: str, **kw: Any) -> Any:
+    options = {**kw.pop("sim_options", {}), "sim": sim}
     opts = RunOptions(
-        backend="vcan", lockstep=True, log_path=tmp_path / name, sim_options={"sim": sim}, **kw
+        backend="vcan", lockstep=True, log_path=tmp_path / name, sim_options=options, **kw
     )
     return run_once(opts)
 
@@ -121,19 +134,30 @@ def test_the_default_is_the_compiled_sim_in_lockstep_only(tmp_path: Path) -> Non
 
 
 @pytest.mark.usefixtures("c_sim_env")
-def test_an_operator_runs_in_the_python_sim(
+def test_what_it_does_not_cover_runs_in_the_python_sim(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    """--start catch on vcan has a scripted operator: auto keeps the Python sim (one log
-    line), --sim c refuses it."""
-    opts: dict[str, Any] = {"start": "catch", "duration_s": 0.5}
+    """More force pulses than the compiled sim takes: auto keeps the Python sim (one log
+    line), --sim c refuses them."""
+    pulses = tuple(
+        {"t_start_s": 0.01 * i, "width_s": 0.005, "force_N": 0.1, "target": "cart"}
+        for i in range(17)
+    )
     with caplog.at_level(logging.INFO, logger="hil.rig.backends"):
-        run_once(RunOptions(backend="vcan", lockstep=True, log_path=tmp_path / "a.mcap", **opts))
+        run_once(
+            RunOptions(
+                backend="vcan",
+                lockstep=True,
+                log_path=tmp_path / "a.mcap",
+                pulses=pulses,
+                duration_s=0.3,
+            )
+        )
     assert "compiled sim" not in _description(tmp_path / "a.mcap")
     lines = [r.getMessage() for r in caplog.records if "Python sim runs this" in r.getMessage()]
-    assert len(lines) == 1 and "operator" in lines[0]
-    with pytest.raises(ConfigError, match="--sim c: a scripted operator"):
-        backends.sim_class("c", "python", lockstep=True, operator=object())
+    assert len(lines) == 1 and "pulses" in lines[0]
+    with pytest.raises(ConfigError, match="--sim c: more than 16 force pulses"):
+        backends.sim_class("c", "python", lockstep=True, disturbances=[object()] * 17)
 
 
 def test_without_a_compiler_auto_falls_back_in_one_line(
