@@ -176,17 +176,22 @@ def firmware_class(name: str) -> Callable[..., Firmware]:
 
 
 @functools.cache
-def compiled_sim() -> Callable[..., Firmware] | None:
-    """The compiled sim's class with its library built and loaded, or None (no C
-    compiler, a failed build: said once per process in one log line)."""
+def compiled_sim() -> Callable[..., Firmware] | str:
+    """The compiled sim's class with its library built and loaded (once per process), or
+    why it cannot be (no C compiler, a failed build)."""
     from sim_backend.c_sim import CFirmwareUnavailable, CSim, load_sim_library
 
     try:
         load_sim_library()
     except CFirmwareUnavailable as err:
-        log.warning("the compiled sim is unavailable, lockstep runs use the Python sim: %s", err)
-        return None
+        return str(err)
     return CSim
+
+
+@functools.cache
+def _say_fallback(why: str) -> None:
+    """The one log line of a process whose lockstep runs fall back to the Python sim."""
+    log.warning("the compiled sim is unavailable, lockstep runs use the Python sim: %s", why)
 
 
 def sim_class(
@@ -197,12 +202,15 @@ def sim_class(
     disturbances: Sequence[Any] = (),
     operator: Any = None,
 ) -> Callable[..., Firmware]:
-    """The simulated card's class for ``--sim`` (:data:`SIMS`) and ``--firmware``.
+    """The simulated card's class for ``--sim`` (:data:`SIMS`) and ``--firmware``:
+    ``auto`` gives the compiled sim to a lockstep run with the default firmware where it
+    can be built and covers the scenario, else the Python sim of ``firmware``.
 
     Raises:
         ConfigError: an unknown ``sim``, or ``c`` for a scenario the compiled sim does not
-            cover (a scripted operator) or with a firmware other than C's.
-        BackendUnavailable: ``c`` (or ``--firmware c``) and no C compiler.
+            cover (:func:`sim_backend.c_sim.unsupported`: more than 16 force pulses).
+        BackendUnavailable: ``c`` and the compiled sim cannot be built (no C compiler),
+            or ``--firmware c`` and the C firmware cannot.
     """
     if sim not in SIMS:
         raise ConfigError(f"--sim must be {' or '.join(SIMS)}, got {sim!r}")
@@ -214,16 +222,20 @@ def sim_class(
     if sim == "c":
         if why is not None:
             raise ConfigError(f"--sim c: {why}; use --sim python")
-        cls = compiled_sim()
-        if cls is None:
-            raise BackendUnavailable("--sim c needs a C compiler (see the log line above)")
-        return cls
+        compiled = compiled_sim()
+        if isinstance(compiled, str):
+            raise BackendUnavailable(compiled)
+        return compiled
     if not lockstep or firmware != "python":
         return firmware_class(firmware)
     if why is not None:
         log.info("the Python sim runs this: %s", why)
         return firmware_class(firmware)
-    return compiled_sim() or firmware_class(firmware)
+    compiled = compiled_sim()
+    if isinstance(compiled, str):
+        _say_fallback(compiled)
+        return firmware_class(firmware)
+    return compiled
 
 
 def rig_fault_plan(rig: RigConfig, specs: Sequence[Any] = (), transport: str = "can") -> Any:

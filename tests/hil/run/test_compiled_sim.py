@@ -167,6 +167,7 @@ def test_without_a_compiler_auto_falls_back_in_one_line(
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path / "cache"))
     backends.compiled_sim.cache_clear()
+    backends._say_fallback.cache_clear()
     try:
         with caplog.at_level(logging.INFO, logger="hil.rig.backends"):
             first = backends.sim_class("auto", "python", lockstep=True)
@@ -174,7 +175,7 @@ def test_without_a_compiler_auto_falls_back_in_one_line(
         assert not getattr(first, "COMPILED", False) and first is second
         lines = [r for r in caplog.records if r.name == "hil.rig.backends"]
         assert len(lines) == 1 and "needs a C compiler" in lines[0].getMessage()
-        with pytest.raises(BackendUnavailable, match="--sim c needs a C compiler"):
+        with pytest.raises(BackendUnavailable, match=r"compiled sim \(--sim c\) needs a C comp"):
             backends.sim_class("c", "python", lockstep=True)
         run_once(RunOptions(backend="vcan", lockstep=True, duration_s=0.1, log_path=tmp_path / "a"))
         assert "compiled sim" not in _description(tmp_path / "a")
