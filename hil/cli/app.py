@@ -31,7 +31,7 @@ from hil.cli.common import (
 )
 from hil.cli.controller import controller_option
 from hil.cli.params import number
-from hil.cli.sim import fault_option, firmware_option
+from hil.cli.sim import fault_option, firmware_option, sim_option
 from hil.errors import EXIT_CODE_SUMMARY, ConfigError, ExitCode
 
 log = logging.getLogger(__name__)
@@ -326,6 +326,7 @@ def _default_log_path(rig: str, controller: str) -> Path:
     "as from Foxglove's Parameters panel, docs/live-tuning.md).",
 )
 @firmware_option
+@sim_option
 @foxglove_option
 @click.option(
     "--scene/--no-scene",
@@ -355,6 +356,7 @@ def run(
     rt_cpu: int | None,
     tunes: tuple[str, ...],
     firmware: str,
+    sim_impl: str,
     foxglove: str | None,
     foxglove_clients: int,
     scene: bool,
@@ -397,7 +399,7 @@ def run(
             faults=faults,
             start=resolve_start(backend, start),
             rt=RtSettings(cpu=rt_cpu) if rt else None,
-            sim_options={"firmware": firmware} if firmware != "python" else {},
+            sim_options=_run_sim_options(firmware, sim_impl),
             scene=scene,
             tune=tuple(parse_tune(t) for t in tunes),
         )
@@ -408,6 +410,14 @@ def run(
         topics = RUN_TOPICS if scene else tuple(t for t in RUN_TOPICS if t != "/rig/scene")
         with live_view(foxglove, topics, foxglove_clients, parameters=True) as sinks:
             run_with_display(opts, live, yes=yes, sinks=sinks)
+
+
+def _run_sim_options(firmware: str, sim_impl: str) -> dict[str, Any]:
+    """``--firmware`` and ``--sim`` as the vcan backend's options (none for the defaults)."""
+    options: dict[str, Any] = {"firmware": firmware} if firmware != "python" else {}
+    if sim_impl != "auto":
+        options["sim"] = sim_impl
+    return options
 
 
 def _parse_pulse(text: str) -> dict[str, Any]:

@@ -16,6 +16,7 @@ same :class:`drivers.can_card.CanCard` that drives a real card, over SocketCAN's
 
 from __future__ import annotations
 
+import functools
 import logging
 import uuid
 from collections.abc import Callable, Mapping, Sequence
@@ -43,6 +44,13 @@ FIRMWARES: Final = ("python", "c")
 """The simulated card's firmwares (``--firmware``): the Python model of the card
 (:class:`sim_backend.firmware.CardFirmware`) or the portable C card of
 ``firmware_protocol/c`` (:class:`sim_backend.c_firmware.CFirmware`)."""
+
+SIMS: Final = ("auto", "python", "c")
+"""The simulated rig's implementations (``--sim``): ``c`` the compiled sim
+(:class:`sim_backend.c_sim.CSim`: the C card on the physics in C, bit for bit the Python
+sim's), ``python`` the sim in Python (its card per ``--firmware``), ``auto`` (the default)
+the compiled one for a lockstep run with the default firmware where a C compiler exists
+and the scenario is one it covers, else the Python one."""
 
 #: A pause of the host process longer than this, s, is skipped by the in-process
 #: simulated card's clock (and logged as a ``clock_stall`` sim event).
@@ -93,9 +101,9 @@ class Backend:
         """Ground truth the simulated card latched at cycle ``k`` (None for hardware)."""
         if self.sim is None:
             return None
-        truth = self.sim.truth_for(k & 0xFFFF)
-        # to_dict() builds a new dict each call: the caller may keep or change it.
-        return None if truth is None else truth.to_dict()
+        # A new dict each call: the caller may keep or change it.
+        truth: dict[str, Any] | None = self.sim.truth_dict_for(k & 0xFFFF)
+        return truth
 
     def close(self) -> None:
         """Close the card (drive disabled) and stop the sim. Idempotent."""
@@ -183,6 +191,69 @@ def firmware_class(name: str) -> Callable[..., Firmware]:
     return CFirmware
 
 
+@functools.cache
+def compiled_sim() -> Callable[..., Firmware] | str:
+    """The compiled sim's class with its library built and loaded (once per process), or
+    why it cannot be (no C compiler, a failed build)."""
+    from sim_backend.c_sim import CFirmwareUnavailable, CSim, load_sim_library
+
+    try:
+        load_sim_library()
+    except CFirmwareUnavailable as err:
+        return str(err)
+    return CSim
+
+
+@functools.cache
+def _say_fallback(why: str) -> None:
+    """The one log line of a process whose lockstep runs fall back to the Python sim."""
+    log.warning("the compiled sim is unavailable, lockstep runs use the Python sim: %s", why)
+
+
+def sim_class(
+    sim: str,
+    firmware: str,
+    *,
+    lockstep: bool,
+    disturbances: Sequence[Any] = (),
+    operator: Any = None,
+) -> Callable[..., Firmware]:
+    """The simulated card's class for ``--sim`` (:data:`SIMS`) and ``--firmware``:
+    ``auto`` gives the compiled sim to a lockstep run with the default firmware where it
+    can be built and covers the scenario, else the Python sim of ``firmware``.
+
+    Raises:
+        ConfigError: an unknown ``sim``, or ``c`` for a scenario the compiled sim does not
+            cover (:func:`sim_backend.c_sim.unsupported`: more than 16 force pulses).
+        BackendUnavailable: ``c`` and the compiled sim cannot be built (no C compiler),
+            or ``--firmware c`` and the C firmware cannot.
+    """
+    if sim not in SIMS:
+        raise ConfigError(f"--sim must be {' or '.join(SIMS)}, got {sim!r}")
+    if sim == "python":
+        return firmware_class(firmware)
+    from sim_backend.c_sim import unsupported
+
+    why = unsupported(disturbances, operator)
+    if sim == "c":
+        if why is not None:
+            raise ConfigError(f"--sim c: {why}; use --sim python")
+        compiled = compiled_sim()
+        if isinstance(compiled, str):
+            raise BackendUnavailable(compiled)
+        return compiled
+    if not lockstep or firmware != "python":
+        return firmware_class(firmware)
+    if why is not None:
+        log.info("the Python sim runs this: %s", why)
+        return firmware_class(firmware)
+    compiled = compiled_sim()
+    if isinstance(compiled, str):
+        _say_fallback(compiled)
+        return firmware_class(firmware)
+    return compiled
+
+
 def rig_fault_plan(rig: RigConfig, specs: Sequence[Any] = (), transport: str = "can") -> Any:
     """The simulated card's faults (:class:`sim_backend.faults.FaultPlan`): the rig's
     ``[[fault]]`` tables, then ``specs`` (``--fault`` strings or fault objects), checked
@@ -254,11 +325,16 @@ def open_backend(
     axes = axis_configs(rig)
     sim_kw = dict(sim_options or {})
     firmware_name = sim_kw.pop("firmware", "python")
+    sim_name = sim_kw.pop("sim", "auto")
     if firmware_name not in FIRMWARES:
         raise ConfigError(f"--firmware must be {' or '.join(FIRMWARES)}, got {firmware_name!r}")
+    if sim_name not in SIMS:
+        raise ConfigError(f"--sim must be {' or '.join(SIMS)}, got {sim_name!r}")
     if not is_simulated(uri):
         if firmware_name != "python":
             raise ConfigError(f"--firmware needs a simulated backend (vcan), not '{uri}'")
+        if sim_name != "auto":
+            raise ConfigError(f"--sim needs a simulated backend (vcan), not '{uri}'")
         if lockstep:
             raise ConfigError(f"--lockstep needs a simulated backend (vcan), not '{uri}'")
         if sim_kw.get("faults"):
@@ -278,7 +354,6 @@ def open_backend(
             sim_kw["operator"] = parse_operator(operator)
         except ValueError as err:
             raise ConfigError(str(err)) from err
-    firmware_cls = firmware_class(firmware_name)
     params = sim_params(rig)
     firmware_kw: dict[str, Any] = {
         "disturbances": pulse_disturbances(rig),
@@ -286,6 +361,13 @@ def open_backend(
         "faults": rig_fault_plan(rig, sim_kw.pop("faults", None) or ()),
     }
     firmware_kw.update(sim_kw)
+    firmware_cls = sim_class(
+        sim_name,
+        firmware_name,
+        lockstep=lockstep,
+        disturbances=firmware_kw["disturbances"],
+        operator=firmware_kw.get("operator"),
+    )
     where_to = uri.split(":", 1)[1] if ":" in uri else "auto"
     if where_to not in ("auto", "local", "virtual", "vcan0"):
         raise BackendUnavailable(
@@ -337,6 +419,8 @@ def open_backend(
         node.start()
         card = CanCard(host_bus, axes, node_id=rig.node_id, tap=tap)
     mode = "lockstep" if lockstep else "real time"
+    if getattr(firmware_cls, "COMPILED", False):
+        mode += ", compiled sim"
     log.info("simulated %s rig on %s (%s)", rig.name, where, mode)
     return Backend(
         card=card, description=f"vcan: simulated {rig.name} rig on {where}, {mode}", sim=node
