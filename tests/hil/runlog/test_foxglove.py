@@ -25,6 +25,7 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.rig.config import parse_assignment
+from hil.runlog.live_state import STATE_TOPIC
 from hil.runlog.mcap_read import read_run
 from hil.runlog.recording import McapRecorder
 from hil.runlog.topics import (
@@ -680,6 +681,12 @@ def test_layout_paths_exist_in_the_schemas() -> None:
     scenes = [c for k, c in layout["configById"].items() if k.startswith("3D!")]
     assert [c["topics"] for c in scenes] == [{"/rig/scene": {"visible": True}}]
     assert any(k.startswith("3D!") for k in _panels(layout["layout"]))
+    # live tuning (foxglove-sdk's parameters) and the latched /run/state of the live view
+    panels = set(_panels(layout["layout"]))
+    assert any(k.startswith("Parameters!") for k in panels)
+    states = [k for k in panels if k.startswith("RawMessages!")]
+    assert [layout["configById"][k]["topicPath"] for k in states] == [STATE_TOPIC]
+    assert set(layout["configById"]) == panels  # every configured panel is in the tree
 
 
 def _panels(node: Any) -> Iterator[str]:
