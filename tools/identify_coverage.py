@@ -6,44 +6,57 @@
 
 Each run: the test rig of ``tests/hil/identify/rigs.py`` (a ``[plant]`` up to 30 % off
 the preset, ``[model]`` = the preset) with ``[sim] encoder_noise_counts = --noise``, the
-two experiments in lockstep on the simulated rig with the run's seed (0, 1, ...), the fit;
-then, for each linearised coefficient and the servo bandwidth, whether its interval holds
-the true plant's value. Prints one line per run and the coverage; writes nothing.
+two experiments in lockstep on the simulated rig with the run's seed (``--first``,
+``--first`` + 1, ...), the fit; then, for every estimate reported with an interval,
+whether it holds the true plant's value (an interval without a true value to check is an
+error). Prints one line per run (each estimate's error in standard deviations,
+``z = (estimate - true) / sd``, a ✗ where it is not covered) and the coverage per
+estimate; writes nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.identify.estimate import identify_model, linear_coefficients
+from hil.identify.estimate import identify_model
 from hil.identify.excitation import Chirp
 from hil.identify.experiment import run_experiments
+from hil.identify.fit import Z95
 from hil.identify.setup import model_space, sim_operator
 from hil.rig.config import load_rig
-from tests.hil.identify.rigs import perturbed_rig
+from tests.hil.identify.rigs import perturbed_rig, true_values
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kind", choices=("single", "double"), default="single")
     ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--first", type=int, default=0, help="the first run's seed")
     ap.add_argument("--noise", type=float, default=2.0, help="encoder noise σ, counts")
     args = ap.parse_args()
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
+    ).stdout.strip()
+    print(f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit or '?'}")
     covered: dict[str, int] = {}
+    zs: dict[str, list[float]] = {}
+    inflation: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "rig.toml"
-        truth = perturbed_rig(args.kind, path, noise_counts=args.noise)
-        true = linear_coefficients(truth["plant"])
-        true["servo.bandwidth_hz"] = truth["servo"]["bandwidth_hz"]
+        true = true_values(perturbed_rig(args.kind, path, noise_counts=args.noise))
         rig = load_rig(str(path))
         u_max = rig.safety.u_max_mps2
         chirp = Chirp(accel_mps2=0.3 * u_max, u_limit_mps2=u_max)
-        for seed in range(args.runs):
+        for seed in range(args.first, args.first + args.runs):
             exps = run_experiments(
                 "vcan",
                 rig,
@@ -53,17 +66,32 @@ def main() -> None:
                 sim_options={"operator": sim_operator(("swing=1.5",))},
             )
             ident = identify_model(model_space(rig), exps.swing, exps.excitation)
+            if ident.final.covariance is not None:
+                inflation.append(float(ident.final.covariance.inflation.max()))
             line = [f"seed {seed:2d}"]
-            for key, value in true.items():
-                e = ident.estimates[key]
-                ok = e.covers(value)
+            for key, e in ident.estimates.items():
+                if not e.has_interval:
+                    continue
+                if key not in true:
+                    raise SystemExit(f"{key} has an interval but no true value to check")
+                ok = e.covers(true[key])
                 covered[key] = covered.get(key, 0) + ok
-                line.append(f"{key} {e.value:.5g} [{e.low:.5g}, {e.high:.5g}] {'✓' if ok else '✗'}")
+                sd = (e.high - e.low) / (2 * Z95)
+                z = (e.value - true[key]) / sd if sd > 0 else float("inf")
+                zs.setdefault(key, []).append(z)
+                line.append(f"{key.removeprefix('links.')} {z:+.1f}{'' if ok else ' ✗'}")
             print("  ".join(line), flush=True)
     print(f"{args.kind} rig, encoder noise σ = {args.noise:g} counts, {args.runs} runs:")
+    print(f"  {'estimate':34s} {'true':>11s} {'covered':>12s} {'rms z':>6s}")
     for key, n in covered.items():
         share = 100 * n / args.runs
-        print(f"  {key}: true {true[key]:.5g}, covered in {n}/{args.runs} ({share:.0f} %)")
+        rms = (sum(z * z for z in zs[key]) / len(zs[key])) ** 0.5
+        print(f"  {key:34s} {true[key]:11.5g} {n:3d}/{args.runs} {share:4.0f} % {rms:6.2f}")
+    if inflation:
+        print(
+            f"  HAC sd / independent-residual sd, largest per run: {min(inflation):.2f}"
+            f" to {max(inflation):.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -56,10 +56,10 @@ def _print_report(report: Any, design: dict[str, Any] | None) -> None:
     for col in ("parameter", "identified", "95 % interval", "unit"):
         table.add_column(col, justify="left" if col in ("parameter", "unit") else "right")
     for name, e in report.estimates.items():
-        if ".theta" in name or ".xdot" in name or name.endswith("_offset"):
-            continue
-        table.add_row(name, f"{e.value:.5g}", f"[{e.low:.5g}, {e.high:.5g}]", e.unit)
+        interval = f"[{e.low:.5g}, {e.high:.5g}]" if e.has_interval else "(carries a combination)"
+        table.add_row(name, f"{e.value:.5g}", interval, e.unit)
     console.print(table)
+    click.echo(f"intervals: {report.interval_method}")
     lin = Table(title="linearised upright: thetadd_i = a_ij theta_j + c_ii thetadot_i + b_i u")
     for col in ("coefficient", "rig file", "identified", "change"):
         lin.add_column(col, justify="left" if col == "coefficient" else "right")

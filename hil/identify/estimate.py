@@ -27,10 +27,10 @@ import numpy as np
 
 from hil.control.model import DesignParams, linear_model
 from hil.identify.fit import Estimate, FitFailed, FitResult, Segment, fit, quality, residual_noise
-from hil.identify.model import ModelSpace, Param, link_param_names
+from hil.identify.model import LINK_SCALE, ModelSpace, Param, link_param_names
 from hil.identify.records import Record
 
-__all__ = ["Identification", "identify_model", "linear_coefficients"]
+__all__ = ["Identification", "identify_model", "linear_coefficients", "physical_combinations"]
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,8 @@ class Identification:
     Attributes:
         swing: the free swing's fit.
         excitation: the excitation's fit (None without an excitation record).
+        final: the fit the estimates come from: both records at once (the swing's fit
+            without an excitation).
         values: every parameter's value (plant, servo and nuisance), by name.
         estimates: the physical parameters' and derived quantities' estimates.
         quality: ``{record: {channel: (NRMSE fit %, VAF %)}}`` on held-out data.
@@ -56,6 +58,7 @@ class Identification:
 
     swing: FitResult
     excitation: FitResult | None
+    final: FitResult
     values: dict[str, float]
     estimates: dict[str, Estimate]
     quality: dict[str, dict[int, tuple[float, float]]]
@@ -76,6 +79,63 @@ def linear_coefficients(model_table: Mapping[str, object]) -> dict[str, float]:
             out[f"a{i + 1}{j + 1}"] = float(A[row, 2 + 2 * j])
         out[f"c{i + 1}{i + 1}"] = float(A[row, row])
         out[f"b{i + 1}"] = float(B[row, 0])
+    return out
+
+
+def physical_combinations(model_table: Mapping[str, Any]) -> dict[str, float]:
+    """What the experiments fix of a ``[model]``/``[plant]`` table's plant (SI):
+    ``total_mass_kg`` (cart and links), and per link ``J`` its first moment about its
+    joint ``links.J.first_moment_kgm`` (``h_J = m_J c_J + L_J sum_{k>J} m_k``), its
+    inertia about the joint ``links.J.pivot_inertia_kgm2`` (``D_JJ = I_J + m_J c_J^2 +
+    L_J^2 sum_{k>J} m_k``) and its ``links.J.joint_viscous_Nms_per_rad``."""
+    links = list(model_table["links"])
+    masses = [float(lk["mass_kg"]) for lk in links]
+    out = {"total_mass_kg": float(model_table["cart_mass_kg"]) + sum(masses)}
+    for j, lk in enumerate(links):
+        above = sum(masses[j + 1 :])
+        m, c, ln = masses[j], float(lk["com_m"]), float(lk["length_m"])
+        out[f"links.{j}.first_moment_kgm"] = m * c + ln * above
+        out[f"links.{j}.pivot_inertia_kgm2"] = float(lk["inertia_kgm2"]) + m * c * c + ln**2 * above
+        out[f"links.{j}.joint_viscous_Nms_per_rad"] = float(lk["joint_viscous_Nms_per_rad"])
+    return out
+
+
+#: The units of the physical combinations (:func:`physical_combinations`), by suffix.
+_UNITS = {
+    "total_mass_kg": "kg",
+    "first_moment_kgm": "kg m",
+    "pivot_inertia_kgm2": "kg m^2",
+    "joint_viscous_Nms_per_rad": "N m s/rad",
+}
+
+
+def _estimates(space: ModelSpace, final: FitResult, excited: bool) -> dict[str, Estimate]:
+    """The reported estimates: an interval (from ``final``'s covariance, the delta method
+    for a function of the parameters) for what the data fix, the bare value of the
+    parameters that carry it with the values kept at the preset (module docstring of
+    :mod:`hil.identify.model`). Without an excitation the links' scale is not fixed:
+    only the linearised coefficients get intervals."""
+    out: dict[str, Estimate] = {}
+    table = _model_table(space, final.values)
+
+    def of(fn_key: str, source: Any) -> Any:
+        return lambda vals: source(_model_table(space, vals))[fn_key]
+
+    if excited:
+        for key in physical_combinations(table):
+            unit = _UNITS[key.rsplit(".", 1)[-1]]
+            out[key] = final.derived(of(key, physical_combinations), key, unit)
+        for key in ("servo.bandwidth_hz", "cart_viscous_Ns_per_m", "cart_coulomb_N"):
+            out[key] = final.params[key]
+    for p in final.free:
+        if p.name in out or ("." in p.name and not p.name.startswith(("links.", "servo."))):
+            continue  # already there, or a nuisance (a record's initial state)
+        if p.name.endswith("joint_viscous_Nms_per_rad") and excited:
+            continue  # fixed with the scale: above
+        out[p.name] = Estimate.point(p.name, final.values[p.name], p.unit)
+    for key in linear_coefficients(table):
+        unit = {"a": "1/s^2", "b": "rad/m", "c": "1/s"}[key[0]]
+        out[key] = final.derived(of(key, linear_coefficients), key, unit)
     return out
 
 
@@ -177,7 +237,11 @@ def _trim(rec: Record) -> Record:
 def _nuisance(rec: Record, offsets: Mapping[str, float], cart: bool) -> list[Param]:
     out = []
     if cart:
-        out.append(Param(f"{rec.name}.xdot_0", _rate0(rec.y[:, 0], rec.period_s), unit="m/s"))
+        # the first sample's position is one noisy sample: the start is fitted, as the
+        # rest of the state (a fixed one would bend the physics to absorb its error)
+        x = rec.y[:, 0]
+        out.append(Param(f"{rec.name}.x_0", float(np.nanmedian(x[:3])), unit="m"))
+        out.append(Param(f"{rec.name}.xdot_0", _rate0(x, rec.period_s), unit="m/s"))
     for j in range(rec.n_links):
         th = rec.y[:, 1 + j] - offsets.get(f"theta{j + 1}_offset", 0.0)
         out.append(Param(f"{rec.name}.theta{j + 1}_0", float(th[0]), unit="rad"))
@@ -306,18 +370,19 @@ def identify_model(
     segments = {"swing": seg_s}
     qual = {"swing": quality(seg_s, res_s.sims["swing"])}
     res_e = None
-    res_d: FitResult | None = None
+    final = res_s
     if excitation is not None:
         if excitation.n < 200:
             raise FitFailed(f"the excitation has {excitation.n} samples: at least 200 are needed")
         seg_e = Segment(excitation, tuple(range(n + 1)), holdout=holdout, decimate=2)
-        # the cart's mass sets the servo's velocity loop (K_v / M_tot) and the links'
-        # reaction on the cart: the excitation fixes it
+        # the cart's mass sets the servo's velocity loop (K_v / M_tot) and, with the
+        # links' scale, their reaction on the cart: the excitation fixes both
         free_e = [
             _physical("servo.bandwidth_hz", values["servo.bandwidth_hz"], "Hz"),
             _physical(
                 "cart_mass_kg", values.get("cart_mass_kg", space.value("cart_mass_kg")), "kg"
             ),
+            _physical(LINK_SCALE, 1.0, ""),
         ]
         free_e += _friction(values, space.coulomb_max_N())
         offs = {k: values[k] for k in offsets}
@@ -327,49 +392,38 @@ def identify_model(
         res_e = _two_pass(space, seg_e, free_e, fixed_e, first_horizon=0.5)
         values.update(res_e.values)
         segments["excitation"] = seg_e
-        qual["excitation"] = quality(seg_e, res_e.sims["excitation"])
-        # The swing's damping again, with the cart's friction now known: the cart is free
-        # in the swing, and its friction takes a share of the swing's energy.
-        again = {f"links.{j}.joint_viscous_Nms_per_rad" for j in range(n)}
-        again |= {p.name for p in _nuisance(swing, offsets, cart=cart_moves)}
-        free_d = [_moved(p, values[p.name]) for p in free if p.name in again]
-        fixed_d = {k: v for k, v in values.items() if k not in again}
-        res_d = fit(
+        # Both records at once, every parameter free: the stages' values are its start;
+        # its Jacobian gives the joint covariance (a stage alone would take the other
+        # stage's values as exact).
+        seen: set[str] = set()
+        free_j = []
+        for p in [*free, *free_e]:
+            if p.name not in seen:
+                seen.add(p.name)
+                free_j.append(_moved(p, values[p.name]))
+        fixed_j = {k: v for k, v in values.items() if k not in seen}
+        final = fit(
             space,
-            [seg_s],
-            free_d,
-            fixed_d,
-            noise=res_s.noise,
-            max_nfev=30,
+            [seg_s, seg_e],
+            free_j,
+            fixed_j,
+            noise={"swing": res_s.noise["swing"], "excitation": res_e.noise["excitation"]},
+            max_nfev=20,
             project=tuple(range(1, n + 1)),
         )
-        values.update(res_d.values)
-        res_s.params.update(res_d.params)
-        res_s.sims = res_d.sims
-        qual["swing"] = quality(seg_s, res_d.sims["swing"])
-    # the derived coefficients are computed from the final values
-    res_s.values = dict(values)
-    if res_d is not None:
-        res_d.values = dict(values)
-    estimates: dict[str, Estimate] = dict(res_s.params)
-    if res_e is not None:
-        estimates.update(res_e.params)
-
-    def coef(key: str):  # type: ignore[no-untyped-def]
-        return lambda vals: linear_coefficients(_model_table(space, vals))[key]
-
-    for key in linear_coefficients(_model_table(space, values)):
-        unit = {"a": "1/s^2", "b": "rad/m", "c": "1/s"}[key[0]]
-        # the damping's last fit is the second swing fit (with the cart's friction known)
-        source = res_d if key[0] == "c" and res_d is not None else res_s
-        estimates[key] = source.derived(coef(key), key, unit)
-    return Identification(res_s, res_e, values, estimates, qual, segments, start)
+        values.update(final.values)
+        qual["excitation"] = quality(seg_e, final.sims["excitation"])
+        qual["swing"] = quality(seg_s, final.sims["swing"])
+    final.values = dict(values)
+    estimates = _estimates(space, final, excitation is not None)
+    return Identification(res_s, res_e, final, values, estimates, qual, segments, start)
 
 
 def realise(values: Mapping[str, float], space: ModelSpace) -> dict[str, float]:
     """``values`` with a physical lower link: if its fitted inertia is negative, the same
     ``h_1`` and ``D_11`` (what the encoders fix) with a positive inertia, moving the centre of
-    mass (and the mass, keeping ``m_1 c_1``) towards the pivot."""
+    mass (and the mass, keeping ``m_1 c_1``) towards the pivot, and the mass's change into
+    the cart's (the moving mass ``M_tot`` stays)."""
     out = dict(values)
     name = "links.0.inertia_kgm2"
     inertia = out.get(name, space.value(name))
@@ -383,6 +437,10 @@ def realise(values: Mapping[str, float], space: ModelSpace) -> dict[str, float]:
     out["links.0.com_m"] = c_new
     out["links.0.mass_kg"] = first / c_new
     out[name] = second - first * c_new
+    # the moving mass (what the excitation fixes) stays: the cart takes the difference
+    scale = out.get(LINK_SCALE, 1.0)
+    cart = out.get("cart_mass_kg", space.value("cart_mass_kg"))
+    out["cart_mass_kg"] = cart + scale * (m - out["links.0.mass_kg"])
     return out
 
 

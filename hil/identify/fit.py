@@ -3,12 +3,13 @@
 The model (:class:`hil.identify.model.ModelSpace`) is simulated over each experiment from
 its first sample, driven by the setpoints the card held, and its encoder positions are
 compared with the measured ones sample by sample. The residuals of a channel are divided
-by its noise level (the RMS of a first fit's residuals), so that the Jacobian at the
-optimum gives the covariance of the estimates: ``cov = s^2 (J^T J)^-1`` with
-``s^2 = SSR / (m - p)``; the intervals are ±1.96 standard deviations (95 %), relative for
-the parameters fitted as logarithms. The last part of each record (``holdout``) is not
-fitted: the model's simulation over it, from the fitted parameters, gives the fit quality
-on held-out data (NRMSE fit % and VAF).
+by its noise level (the RMS of a first fit's residuals). The covariance of the estimates
+is the HAC (Newey-West) sandwich of the Jacobian and the residuals at the optimum
+(:mod:`hil.identify.covariance`): it holds when the residuals are correlated from sample
+to sample, and is ``s^2 (J^T J)^-1`` when they are not. The intervals are ±1.96 standard
+deviations (95 %), relative for the parameters fitted as logarithms. The last part of
+each record (``holdout``) is not fitted: the model's simulation over it, from the fitted
+parameters, gives the fit quality on held-out data (NRMSE fit % and VAF).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hil.errors import HilError
+from hil.identify.covariance import Block, Covariance, hac_covariance
 from hil.identify.model import ModelSpace, Param
 from hil.identify.records import Record
 
@@ -64,7 +66,9 @@ class Segment:
 
 @dataclass(frozen=True)
 class Estimate:
-    """One fitted value with its 95 % confidence interval (SI)."""
+    """One fitted value with its 95 % confidence interval (SI); ``low`` and ``high`` NaN
+    for a value the data do not fix on its own (it carries an identified combination
+    with the values kept at the preset): no interval is claimed for it."""
 
     name: str
     value: float
@@ -72,13 +76,23 @@ class Estimate:
     high: float
     unit: str = ""
 
+    @classmethod
+    def point(cls, name: str, value: float, unit: str = "") -> Estimate:
+        """A value without an interval."""
+        return cls(name, value, math.nan, math.nan, unit)
+
+    @property
+    def has_interval(self) -> bool:
+        """An interval is claimed."""
+        return math.isfinite(self.low) and math.isfinite(self.high)
+
     @property
     def rel_halfwidth(self) -> float:
         """Half the interval over the value."""
         return 0.5 * (self.high - self.low) / abs(self.value) if self.value else math.inf
 
     def covers(self, true: float) -> bool:
-        """``true`` lies in the interval."""
+        """``true`` lies in the interval (False without one)."""
         return self.low <= true <= self.high
 
 
@@ -90,12 +104,13 @@ class FitResult:
         params: every free parameter's estimate, by name.
         values: every parameter's value (free and fixed), by name.
         x: the fit's coordinates of the free parameters.
-        cov: their covariance (fit coordinates).
+        cov: their covariance (fit coordinates, the HAC sandwich).
         free: the free parameters.
         noise: each segment's channel noise levels used as weights.
         sims: each segment's simulated positions over the whole record.
         nfev: model simulations of the Jacobian-free evaluations.
         rms: each segment's weighted residual RMS on the fitted part.
+        covariance: the sandwich and its independent-residual counterpart.
     """
 
     params: dict[str, Estimate]
@@ -107,6 +122,7 @@ class FitResult:
     sims: dict[str, np.ndarray] = field(default_factory=dict)
     nfev: int = 0
     rms: dict[str, float] = field(default_factory=dict)
+    covariance: Covariance | None = None
 
     def derived(
         self, fn: Callable[[Mapping[str, float]], float], name: str, unit: str = ""
@@ -124,8 +140,9 @@ class FitResult:
 
 
 def initial_state(rec: Record, values: Mapping[str, float], prefix: str) -> list[float]:
-    """A segment's initial state (paper ordering) from its nuisance parameters."""
-    x0 = float(rec.y[0, 0])
+    """A segment's initial state (paper ordering) from its nuisance parameters (the cart's
+    position: the first sample's when it is not one)."""
+    x0 = float(values.get(f"{prefix}.x_0", rec.y[0, 0]))
     state = [x0, float(values.get(f"{prefix}.xdot_0", 0.0))]
     for j in range(rec.n_links):
         state += [values[f"{prefix}.theta{j + 1}_0"], values[f"{prefix}.thetadot{j + 1}_0"]]
@@ -205,12 +222,15 @@ def fit(
         vals.update({n: p.from_x(float(v)) for n, p, v in zip(names, free, x, strict=True)})
         return vals
 
+    # the projected offsets of the last evaluation: per channel, per segment
     shift: dict[int, list[float]] = {c: [] for c in project}
 
     def residuals(x: np.ndarray) -> np.ndarray:
         count[0] += 1
         vals = values_of(x)
         out = []
+        for c in project:
+            shift[c] = []
         for s in segments:
             i = idx[s.name]
             ch = list(s.channels)
@@ -225,7 +245,7 @@ def fit(
                     k = ch.index(c)
                     mean = float(np.mean(d[:, k]))
                     d[:, k] -= mean
-                    shift[c] = [mean]
+                    shift[c].append(mean)
             r = d * weights[s.name]
             out.append(np.nan_to_num(r, nan=1e3, posinf=1e3, neginf=-1e3).ravel())
         return np.concatenate(out)
@@ -250,26 +270,31 @@ def fit(
         )
     except (ValueError, np.linalg.LinAlgError) as err:
         raise FitFailed(f"the fit failed: {err}") from err
-    m, p = sol.fun.size, len(x0)
-    jac = sol.jac
-    s2 = 2.0 * sol.cost / max(m - p, 1)
+    blocks, row = [], 0
+    for s in segments:
+        blk = Block(row, len(idx[s.name]), len(s.channels))
+        blocks.append(blk)
+        row = blk.stop
     try:
-        cov = np.linalg.inv(jac.T @ jac) * s2
+        covariance = hac_covariance(np.asarray(sol.jac), sol.fun, blocks)
     except np.linalg.LinAlgError as err:
         raise FitFailed("the data do not determine the model (singular Jacobian)") from err
+    cov = covariance.cov
     residuals(sol.x)  # the projected offsets at the optimum
     vals = values_of(sol.x)
-    for c, mean in shift.items():
-        if mean:
+    for c, means in shift.items():
+        if means:  # one encoder: the segments' mean
             key = f"theta{c}_offset"
-            vals[key] = vals.get(key, 0.0) + mean[0]
+            vals[key] = vals.get(key, 0.0) + float(np.mean(means))
     params = {}
     for i, prm in enumerate(free):
         sd = math.sqrt(max(cov[i, i], 0.0))
         lo_v = prm.from_x(sol.x[i] - Z95 * sd)
         hi_v = prm.from_x(sol.x[i] + Z95 * sd)
         params[prm.name] = Estimate(prm.name, vals[prm.name], lo_v, hi_v, prm.unit)
-    result = FitResult(params, vals, sol.x, cov, free, dict(weights), nfev=count[0])
+    result = FitResult(
+        params, vals, sol.x, cov, free, dict(weights), nfev=count[0], covariance=covariance
+    )
     for s in segments:
         sim = simulate_segment(space, s, vals)
         result.sims[s.name] = sim
@@ -277,7 +302,15 @@ def fit(
         r = (s.record.y[ii][:, list(s.channels)] - sim[ii][:, list(s.channels)]) * weights[s.name]
         result.rms[s.name] = float(np.sqrt(np.mean(r * r)))
     result.noise = {k: 1.0 / w for k, w in weights.items()}
-    log.info("fit: %d simulations, cost %.4g, %s", count[0], sol.cost, sol.message)
+    log.info(
+        "fit: %d simulations (%d Jacobians), cost %.4g, %s; HAC lags %s, sd / white sd %s",
+        count[0],
+        sol.njev or 0,
+        sol.cost,
+        sol.message,
+        covariance.lags,
+        np.round(covariance.inflation, 2),
+    )
     return result
 
 

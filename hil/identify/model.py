@@ -17,7 +17,16 @@ unchanged when ``D`` and ``h`` are scaled together, so the encoders fix only rat
   damping. Both masses, the lengths and the lower link's centre of mass stay at the
   preset; the upper link's centre of mass and both inertias carry the three ratios.
 
-The cart's mass, the servo's velocity gain and its clamps stay as the rig file gives them.
+Those ratios are all the free swing fixes: it is unchanged when the links' masses,
+inertias and joint damping are scaled together (:data:`LINK_SCALE`), and with them the
+cart's mass and friction. The cart excitation is not: the servo's velocity loop
+(``velocity_gain_Ns_per_m``, which the rig file gives) pushes a moving mass ``M_tot`` and
+feels the links' reaction ``h_j``, so it fixes the scale. With it the identifiable set
+is complete: ``M_tot``, each ``h_j`` and ``D_jj`` (pivot inertia), each joint's damping,
+the cart's friction and the servo's bandwidth. How ``M_tot`` splits into the cart and the
+links, and ``h_j`` into a mass and a centre of mass, they cannot tell.
+
+The servo's velocity gain and its clamps stay as the rig file gives them.
 """
 
 from __future__ import annotations
@@ -34,7 +43,10 @@ from sim_backend.params import LinkParams, PlantParams, RailParams, ServoParams
 from sim_backend.physics import CartPendulum
 from sim_backend.rig_model import COULOMB_SMOOTHING_MPS
 
-__all__ = ["ModelSpace", "Param", "link_param_names"]
+__all__ = ["LINK_SCALE", "ModelSpace", "Param", "link_param_names"]
+
+#: A factor on every link's mass, inertia and joint damping (module docstring).
+LINK_SCALE = "link_scale"
 
 _PLANT_FIELDS = frozenset(f.name for f in dataclasses.fields(PlantParams)) - {"links"}
 
@@ -122,6 +134,8 @@ class ModelSpace:
     def value(self, name: str) -> float:
         """The current (starting) value of a plant or servo parameter."""
         plant, servo = self.plant, self.servo
+        if name == LINK_SCALE:
+            return 1.0
         if name.startswith("links."):
             _, j, key = name.split(".")
             return float(getattr(plant.links[int(j)], key))
@@ -142,6 +156,11 @@ class ModelSpace:
                 servo_kw[name.split(".", 1)[1]] = float(v)
             elif name in _PLANT_FIELDS:
                 plant_kw[name] = float(v)
+        scale = float(values.get(LINK_SCALE, 1.0))
+        if scale != 1.0:
+            for lk in links:
+                for key in ("mass_kg", "inertia_kgm2", "joint_viscous_Nms_per_rad"):
+                    lk[key] *= scale
         plant = dataclasses.replace(
             self.plant, links=tuple(LinkParams(**lk) for lk in links), **plant_kw
         )

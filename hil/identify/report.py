@@ -20,16 +20,31 @@ __all__ = ["IdentifyReport", "build_report", "plot_fit"]
 #: The parameters each kind of rig keeps at the preset, and why.
 KEPT = {
     1: (
-        "links.0.mass_kg, links.0.com_m, links.0.length_m: the swing and the excitation fix "
-        "only m l / J_pivot (= omega^2 / g) and b_j / J_pivot, not m, l and J apart; "
-        "J (inertia_kgm2) carries the identified ratio"
+        "links.0.length_m, links.0.com_m, and how the moving mass splits between the cart "
+        "and the link: the swing fixes m c / J_pivot (= omega^2 / g) and b_j / J_pivot, the "
+        "excitation the scale (m c, J_pivot, b_j) and the moving mass M_tot, not m, c and "
+        "the cart's mass apart; the link's mass carries m c (COM kept), inertia_kgm2 the "
+        "rest of J_pivot, cart_mass_kg the rest of M_tot"
     ),
     2: (
-        "links.*.mass_kg, links.*.length_m, links.0.com_m: the encoders fix the ratios "
-        "h1/h2, D11/h2, D22/h2 and the joints' damping, not the masses and lengths; "
-        "links.1.com_m and both inertias carry them"
+        "links.*.length_m, links.0.com_m, and how the moving mass splits between the cart "
+        "and the links: the swing fixes h1/h2, D11/h2, D22/h2 and b_j/h2, the excitation "
+        "the scale (h_j, D_jj, b_j) and the moving mass M_tot; the masses carry the scale, "
+        "links.1.com_m and both inertias the ratios, cart_mass_kg the rest of M_tot"
     ),
 }
+
+#: How the intervals are made (docs/lab.md, "hil identify").
+INTERVAL_METHOD = (
+    "95 % intervals from the joint output-error fit of both records: the Jacobian with a "
+    "HAC (Newey-West, Bartlett, Andrews lag) sandwich for the residuals' correlation, the "
+    "delta method for the combinations; a value without an interval is not fixed by the "
+    "data on its own (it carries a combination with the kept values)"
+)
+#: Without an excitation the links' scale is not fixed (the swing is unchanged by it).
+INTERVAL_METHOD_SWING = (
+    INTERVAL_METHOD + "; without the excitation only the linearised coefficients are fixed"
+)
 
 
 @dataclass
@@ -39,13 +54,16 @@ class IdentifyReport:
     Attributes:
         rig: the rig's name.
         model: the identified ``[model]`` table.
-        estimates: every estimate with its 95 % interval.
+        estimates: every estimate, with its 95 % interval where the data fix it.
         before: the linearised coefficients of the rig file's model.
         after: those of the identified model.
         quality: ``{record: {channel name: (NRMSE fit %, VAF %)}}`` on held-out data.
         kept: what stays at the preset, and why.
         servo_bandwidth_hz: the identified servo bandwidth (not written: the design
             assumes ``xdd = u``; ``[servo]`` describes the simulated card).
+        interval_method: how the intervals are made.
+        scaled: the links' masses were scaled by the identified first moments (an
+            excitation was fitted).
     """
 
     rig: str
@@ -56,6 +74,8 @@ class IdentifyReport:
     quality: dict[str, dict[str, tuple[float, float]]]
     kept: str
     servo_bandwidth_hz: Estimate | None
+    interval_method: str = INTERVAL_METHOD
+    scaled: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values."""
@@ -63,9 +83,15 @@ class IdentifyReport:
             "rig": self.rig,
             "model": self.model,
             "estimates": {
-                k: {"value": e.value, "low": e.low, "high": e.high, "unit": e.unit}
+                k: {
+                    "value": e.value,
+                    "low": e.low if e.has_interval else None,
+                    "high": e.high if e.has_interval else None,
+                    "unit": e.unit,
+                }
                 for k, e in self.estimates.items()
             },
+            "interval_method": self.interval_method,
             "linearised_before": self.before,
             "linearised_after": self.after,
             "held_out_quality": {
@@ -79,20 +105,29 @@ class IdentifyReport:
         """The identified ``[model]`` table as rig-file lines."""
         m = self.model
         out = ["[model]                        # hil identify: the identified design model"]
+        notes = {
+            "cart_mass_kg": (
+                "identified with the links' masses as M_tot (the design ignores it)"
+                if self.scaled
+                else "against the kept link masses, if the swing moved the cart"
+            ),
+            "gravity_mps2": "kept",
+        }
         for key in ("cart_mass_kg", "cart_viscous_Ns_per_m", "cart_coulomb_N", "gravity_mps2"):
-            note = {
-                "cart_mass_kg": "   # identified (the design ignores it)",
-                "gravity_mps2": "   # kept",
-            }.get(key, "   # identified")
-            out.append(f"{key} = {_num(m[key])}{note}")
+            out.append(f"{key} = {_num(m[key])}   # {notes.get(key, 'identified')}")
+        n = len(m["links"])
         for j, link in enumerate(m["links"]):
             out.append("")
             out.append("[[model.links]]")
-            fitted = set(link_param_names(len(m["links"])))
+            fitted = set(link_param_names(n)) | {f"links.{j}.joint_viscous_Nms_per_rad"}
             for key, value in link.items():
-                name = f"links.{j}.{key}"
-                ident = name in fitted or key == "joint_viscous_Nms_per_rad"
-                out.append(f"{key} = {_num(value)}   # {'identified' if ident else 'kept'}")
+                if key == "mass_kg" and self.scaled:
+                    note = "scaled with the identified first moments (the COM kept)"
+                elif f"links.{j}.{key}" in fitted:
+                    note = "identified"
+                else:
+                    note = "kept"
+                out.append(f"{key} = {_num(value)}   # {note}")
         if self.servo_bandwidth_hz is not None:
             e = self.servo_bandwidth_hz
             out.append("")
@@ -115,6 +150,7 @@ def build_report(rig: Any, space: ModelSpace, ident: Identification) -> Identify
             parameters (the preset's masses or lengths are far off: measure them).
     """
     table = model_table(ident, space)
+    excited = ident.excitation is not None
     for j, link in enumerate(table["links"]):
         if link["inertia_kgm2"] < 0 or not 0 <= link["com_m"] <= link["length_m"]:
             raise HilError(
@@ -133,6 +169,8 @@ def build_report(rig: Any, space: ModelSpace, ident: Identification) -> Identify
         quality=quality,
         kept=KEPT[space.n_links],
         servo_bandwidth_hz=ident.estimates.get("servo.bandwidth_hz"),
+        interval_method=INTERVAL_METHOD if excited else INTERVAL_METHOD_SWING,
+        scaled=excited,
     )
 
 
@@ -159,9 +197,7 @@ def plot_fit(ident: Identification, rig: Any, path: Path) -> None:
     labels = ["x (m)"] + [f"{e.name} (rad)" for e in rig.encoders[1 : 1 + rig.n_links]]
     for col, seg in enumerate(segs):
         rec = seg.record
-        sim = ident.swing.sims.get(rec.name)
-        if sim is None and ident.excitation is not None:
-            sim = ident.excitation.sims.get(rec.name)
+        sim = ident.final.sims.get(rec.name)
         t = rec.t_s
         for row, c in enumerate(seg.channels):
             ax = axes[row][col]

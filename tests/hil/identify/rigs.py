@@ -69,3 +69,18 @@ def continuous_poles(table: dict[str, Any], K: Any, period_s: float) -> np.ndarr
 def relative_error(a: float, b: float) -> float:
     """``|b / a - 1|``."""
     return abs(b / a - 1.0) if a else math.inf
+
+
+def true_values(doc: dict[str, Any]) -> dict[str, float]:
+    """What ``hil identify`` reports with an interval, of the test rig's true ``[plant]``
+    and ``[servo]``: the linearised coefficients, the physical combinations the data fix,
+    the servo's bandwidth and the cart's friction."""
+    from hil.identify.estimate import linear_coefficients, physical_combinations
+
+    plant = doc["plant"]
+    out = linear_coefficients(plant)
+    out.update(physical_combinations(plant))
+    out["servo.bandwidth_hz"] = float(doc["servo"]["bandwidth_hz"])
+    out["cart_viscous_Ns_per_m"] = float(plant["cart_viscous_Ns_per_m"])
+    out["cart_coulomb_N"] = float(plant["cart_coulomb_N"])
+    return out
