@@ -127,12 +127,24 @@ def _estimates(space: ModelSpace, final: FitResult, excited: bool) -> dict[str, 
             out[key] = final.derived(of(key, physical_combinations), key, unit)
         for key in ("servo.bandwidth_hz", "cart_viscous_Ns_per_m", "cart_coulomb_N"):
             out[key] = final.params[key]
-    for p in final.free:
-        if p.name in out or ("." in p.name and not p.name.startswith(("links.", "servo."))):
-            continue  # already there, or a nuisance (a record's initial state)
-        if p.name.endswith("joint_viscous_Nms_per_rad") and excited:
-            continue  # fixed with the scale: above
-        out[p.name] = Estimate.point(p.name, final.values[p.name], p.unit)
+    # the values that carry those, as the [model] table has them (realised, scaled)
+    fitted = {p.name for p in final.free}
+    carried = set(link_param_names(space.n_links))
+    if excited:
+        carried |= {f"links.{j}.mass_kg" for j in range(space.n_links)} | {"cart_mass_kg"}
+    else:
+        carried |= {f"links.{j}.joint_viscous_Nms_per_rad" for j in range(space.n_links)}
+        carried |= fitted & {"cart_mass_kg", "cart_viscous_Ns_per_m", "cart_coulomb_N"}
+    units = {"mass_kg": "kg", "com_m": "m", "inertia_kgm2": "kg m^2"}
+    for name in sorted(carried, key=lambda k: (not k.startswith("links."), k)):
+        if name.startswith("links."):
+            _, j, key = name.split(".")
+            value = float(table["links"][int(j)][key])
+            unit = units.get(key, "N m s/rad")
+        else:
+            value = float(table[name] if name in table else final.values[name])
+            unit = {"cart_mass_kg": "kg", "cart_viscous_Ns_per_m": "N s/m"}.get(name, "N")
+        out[name] = Estimate.point(name, value, unit)
     for key in linear_coefficients(table):
         unit = {"a": "1/s^2", "b": "rad/m", "c": "1/s"}[key[0]]
         out[key] = final.derived(of(key, linear_coefficients), key, unit)
@@ -296,13 +308,18 @@ def _two_pass(
     free: list[Param],
     fixed: dict[str, float],
     first_horizon: float = 1.0,
+    fine: bool = True,
 ) -> FitResult:
     """A first fit weighted by the channels' spread (on the first ``first_horizon`` of the
-    fitted part), then the fit weighted by its residuals' RMS, whose Jacobian gives the
-    intervals."""
+    fitted part), then (``fine``) the fit weighted by its residuals' RMS, whose Jacobian
+    gives the intervals. Without ``fine`` the first fit, with those RMS as its ``noise``
+    (the start of the joint fit, which does the rest)."""
     angles = tuple(range(1, space.n_links + 1))
     rough = fit(space, [seg], free, fixed, horizon=first_horizon, tol=1e-4, project=angles)
     noise = {seg.name: residual_noise(seg, rough.sims[seg.name], first_horizon)}
+    if not fine:
+        rough.noise = noise
+        return rough
     free = [_moved(p, rough.values[p.name]) for p in free]
     fixed = {**fixed, **{k: v for k, v in rough.values.items() if k.endswith("_offset")}}
     return fit(space, [seg], free, fixed, noise=noise, max_nfev=40, project=angles)
@@ -365,7 +382,8 @@ def identify_model(
     free += _nuisance(swing, offsets, cart=cart_moves)
     values.update(offsets)
     fixed = {k: v for k, v in values.items() if k not in {p.name for p in free}}
-    res_s = _two_pass(space, seg_s, free, fixed, first_horizon=0.3)
+    # with an excitation the joint fit of both records follows: a first pass is its start
+    res_s = _two_pass(space, seg_s, free, fixed, first_horizon=0.3, fine=excitation is None)
     values.update(res_s.values)
     segments = {"swing": seg_s}
     qual = {"swing": quality(seg_s, res_s.sims["swing"])}
@@ -389,7 +407,7 @@ def identify_model(
         free_e += _nuisance(excitation, offs, cart=True)
         names_e = {p.name for p in free_e}
         fixed_e = {k: v for k, v in values.items() if k not in names_e}
-        res_e = _two_pass(space, seg_e, free_e, fixed_e, first_horizon=0.5)
+        res_e = _two_pass(space, seg_e, free_e, fixed_e, first_horizon=0.5, fine=False)
         values.update(res_e.values)
         segments["excitation"] = seg_e
         # Both records at once, every parameter free: the stages' values are its start;
@@ -408,7 +426,7 @@ def identify_model(
             free_j,
             fixed_j,
             noise={"swing": res_s.noise["swing"], "excitation": res_e.noise["excitation"]},
-            max_nfev=20,
+            max_nfev=30,
             project=tuple(range(1, n + 1)),
         )
         values.update(final.values)
