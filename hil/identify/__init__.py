@@ -8,6 +8,8 @@
   the equations the simulated rig integrates) simulated for a candidate parameter set.
 * :mod:`hil.identify.fit`: the output-error fit (``scipy.optimize.least_squares``),
   confidence intervals from its Jacobian, the fit quality on held-out data.
+* :mod:`hil.identify.covariance`: the intervals' covariance, a HAC (Newey-West) sandwich
+  that holds for residuals correlated from sample to sample.
 * :mod:`hil.identify.report`: the identified ``[model]`` table, what the data cannot
   tell apart, the plots.
 

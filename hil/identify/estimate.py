@@ -6,13 +6,21 @@
    linearised model: the swing's frequencies (the spectrum's peaks) set the starting
    inertias, and a first pass on the first 30 % of the swing keeps the fit in the valley
    of the right period.
-2. **Cart excitation** (drive on, pendulum hanging): the servo's bandwidth and the cart's
-   viscous and Coulomb friction, with the link parameters of step 1 (and the excitation's
-   initial pendulum state) .
+2. **Cart excitation** (drive on, pendulum hanging): the servo's bandwidth, the cart's
+   mass and viscous and Coulomb friction and the links' scale
+   (:data:`hil.identify.model.LINK_SCALE`: the servo's velocity loop feels the links'
+   absolute first moments, the swing only their ratios), with the link parameters of
+   step 1 (and the excitation's initial state, the cart's position included).
+3. **Both records at once**, every parameter of steps 1 and 2 free, from their values:
+   its Jacobian gives the joint covariance (a step alone would take the other step's
+   values as exact), and the estimates with their intervals (:func:`_estimates`): the
+   identifiable quantities (:func:`physical_combinations`, the servo, the friction, the
+   linearised coefficients) get an interval, the parameters that carry them none.
 
-Each step is fitted twice: with the channels weighted by their spread, then by the first
-fit's residual RMS (the noise level), whose Jacobian gives the intervals
-(:mod:`hil.identify.fit`).
+Each step is fitted with the channels weighted by their spread, and the joint fit by the
+steps' residual RMS (the noise level); without an excitation the swing is fitted a second
+time so weighted, and its Jacobian gives the intervals (:mod:`hil.identify.fit`, the HAC
+sandwich of :mod:`hil.identify.covariance`).
 """
 
 from __future__ import annotations
@@ -113,8 +121,8 @@ def _estimates(space: ModelSpace, final: FitResult, excited: bool) -> dict[str, 
     """The reported estimates: an interval (from ``final``'s covariance, the delta method
     for a function of the parameters) for what the data fix, the bare value of the
     parameters that carry it with the values kept at the preset (module docstring of
-    :mod:`hil.identify.model`). Without an excitation the links' scale is not fixed:
-    only the linearised coefficients get intervals."""
+    :mod:`hil.identify.model`). Without an excitation the links' scale and the cart's
+    friction are not fixed: only the linearised a and b coefficients get intervals."""
     out: dict[str, Estimate] = {}
     table = _model_table(space, final.values)
 
@@ -147,6 +155,12 @@ def _estimates(space: ModelSpace, final: FitResult, excited: bool) -> dict[str, 
         out[name] = Estimate.point(name, value, unit)
     for key in linear_coefficients(table):
         unit = {"a": "1/s^2", "b": "rad/m", "c": "1/s"}[key[0]]
+        if key[0] == "c" and not excited:
+            # the swing's decay is the joints' and the free cart's friction together, and
+            # the cart's friction is the excitation's: the damping keeps the kept
+            # friction's error (a bias no interval of the swing's would cover)
+            out[key] = Estimate.point(key, linear_coefficients(table)[key], unit)
+            continue
         out[key] = final.derived(of(key, linear_coefficients), key, unit)
     return out
 

@@ -41,9 +41,12 @@ INTERVAL_METHOD = (
     "delta method for the combinations; a value without an interval is not fixed by the "
     "data on its own (it carries a combination with the kept values)"
 )
-#: Without an excitation the links' scale is not fixed (the swing is unchanged by it).
+#: Without an excitation the links' scale and the cart's friction are not fixed.
 INTERVAL_METHOD_SWING = (
-    INTERVAL_METHOD + "; without the excitation only the linearised coefficients are fixed"
+    "95 % intervals from the output-error fit of the swing alone (the Jacobian with a HAC "
+    "sandwich): only the linearised a and b coefficients; without the excitation the links' "
+    "scale and the cart's friction stay at the rig file's, and the damping (c) carries the "
+    "kept friction's error, so it gets no interval"
 )
 
 

@@ -42,7 +42,7 @@ def noisy(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFacto
     )
     space = model_space(rig)
     ident = identify_model(space, exps.swing, exps.excitation)
-    return true, ident, build_report(rig, space, ident)
+    return true, ident, build_report(rig, space, ident), (space, exps)
 
 
 def test_every_interval_is_of_a_quantity_the_data_fix(noisy: Any) -> None:
@@ -82,3 +82,13 @@ def test_the_report_says_how_and_claims_no_interval_for_a_carrier(noisy: Any) ->
     assert "HAC (Newey-West" in out["interval_method"]
     assert out["estimates"]["cart_mass_kg"]["low"] is None
     assert out["estimates"]["total_mass_kg"]["low"] < out["estimates"]["total_mass_kg"]["high"]
+
+
+def test_without_the_excitation_only_a_and_b_get_an_interval(noisy: Any) -> None:
+    """The swing alone leaves the cart's friction at the rig file's, and the damping
+    carries its error: no interval is claimed for it."""
+    space, exps = noisy[3]
+    ident = identify_model(space, exps.swing, None)
+    with_ci = {k for k, e in ident.estimates.items() if e.has_interval}
+    assert with_ci == {"a11", "b1"}
+    assert ident.estimates["c11"].value < 0
