@@ -46,7 +46,7 @@ def noisy(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFacto
 
 
 def test_every_interval_is_of_a_quantity_the_data_fix(noisy: Any) -> None:
-    true, ident, _ = noisy
+    true, ident = noisy[0], noisy[1]
     with_ci = {k for k, e in ident.estimates.items() if e.has_interval}
     assert with_ci == set(true)
     # the parameters that carry the combinations, with the values kept at the preset
@@ -56,7 +56,7 @@ def test_every_interval_is_of_a_quantity_the_data_fix(noisy: Any) -> None:
 
 
 def test_no_estimate_is_far_outside_its_interval(noisy: Any) -> None:
-    true, ident, _ = noisy
+    true, ident = noisy[0], noisy[1]
     z = {}
     for key, value in true.items():
         e = ident.estimates[key]
@@ -65,7 +65,7 @@ def test_no_estimate_is_far_outside_its_interval(noisy: Any) -> None:
 
 
 def test_the_sandwich_is_the_usual_covariance_for_white_residuals(noisy: Any) -> None:
-    _, ident, _ = noisy
+    ident = noisy[1]
     cov = ident.final.covariance
     physical = [
         i
