@@ -11,7 +11,9 @@ two experiments in lockstep on the simulated rig with the run's seed (``--first`
 whether it holds the true plant's value (an interval without a true value to check is an
 error). Prints one line per run (each estimate's error in standard deviations,
 ``z = (estimate - true) / sd``, a ✗ where it is not covered) and the coverage per
-estimate; writes nothing.
+estimate; writes nothing. ``--kind K --combine LOG ...`` instead reads the saved outputs of
+several invocations (a campaign run in parts side by side) and prints the combined
+coverage of their runs.
 """
 
 from __future__ import annotations
@@ -36,13 +38,49 @@ from tests.hil.identify.rigs import perturbed_rig, true_values
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def combine(kind: str, paths: list[str]) -> None:
+    """The combined coverage of saved outputs, from their per-run lines (an invocation
+    stopped early has no summary; its ``z`` are rounded to 0.1)."""
+    hits: dict[str, int] = {}
+    zs: dict[str, list[float]] = {}
+    seeds: list[int] = []
+    for path in paths:
+        for ln in Path(path).read_text(encoding="utf-8").splitlines():
+            if not ln.startswith("seed "):
+                continue
+            _, seed, rest = ln.split(maxsplit=2)
+            seeds.append(int(seed))
+            for cell in rest.split("  "):
+                key, z, *miss = cell.split()
+                zs.setdefault(key, []).append(float(z))
+                hits[key] = hits.get(key, 0) + (not miss)
+    if len(set(seeds)) != len(seeds):
+        raise SystemExit("a seed is in two of the outputs")
+    with tempfile.TemporaryDirectory() as tmp:
+        true = true_values(perturbed_rig(kind, Path(tmp) / "rig.toml"))
+    print(f"{kind} rig, {len(seeds)} runs, seeds {', '.join(map(str, sorted(seeds)))}:")
+    print(f"  {'estimate':34s} {'true':>11s} {'covered':>12s} {'rms z':>6s}")
+    for key, z in zs.items():
+        name = key if key in true else f"links.{key}"
+        n = len(z)
+        rms = (sum(v * v for v in z) / n) ** 0.5
+        print(
+            f"  {name:34s} {true[name]:11.5g} {hits[key]:3d}/{n} {100 * hits[key] / n:4.0f} % "
+            f"{rms:6.2f}"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kind", choices=("single", "double"), default="single")
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--first", type=int, default=0, help="the first run's seed")
     ap.add_argument("--noise", type=float, default=2.0, help="encoder noise σ, counts")
+    ap.add_argument("--combine", nargs="+", metavar="LOG", help="combine saved outputs")
     args = ap.parse_args()
+    if args.combine:
+        combine(args.kind, args.combine)
+        return
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
     ).stdout.strip()

@@ -56,7 +56,10 @@ def _print_report(report: Any, design: dict[str, Any] | None) -> None:
     for col in ("parameter", "identified", "95 % interval", "unit"):
         table.add_column(col, justify="left" if col in ("parameter", "unit") else "right")
     for name, e in report.estimates.items():
-        interval = f"[{e.low:.5g}, {e.high:.5g}]" if e.has_interval else "(carries a combination)"
+        if e.has_interval:
+            interval = f"[{e.low:.5g}, {e.high:.5g}]"
+        else:
+            interval = f"({e.note or 'carries a combination'})"
         table.add_row(name, f"{e.value:.5g}", interval, e.unit)
     console.print(table)
     click.echo(f"intervals: {report.interval_method}")

@@ -117,6 +117,18 @@ _UNITS = {
 }
 
 
+#: The intervals the coverage campaign (docs/lab.md, ``tools/identify_coverage.py``, 20
+#: seeded runs with encoder noise) found too narrow, by the number of links: they are not
+#: claimed (the value is printed without one).
+UNCALIBRATED: dict[int, dict[str, str]] = {
+    1: {},
+    2: {
+        "total_mass_kg": "no interval: 16 of 20 covered in the campaign",
+        "c11": "no interval: 17 of 20 covered in the campaign",
+    },
+}
+
+
 def _estimates(space: ModelSpace, final: FitResult, excited: bool) -> dict[str, Estimate]:
     """The reported estimates: an interval (from ``final``'s covariance, the delta method
     for a function of the parameters) for what the data fix, the bare value of the
@@ -162,6 +174,9 @@ def _estimates(space: ModelSpace, final: FitResult, excited: bool) -> dict[str, 
             out[key] = Estimate.point(key, linear_coefficients(table)[key], unit)
             continue
         out[key] = final.derived(of(key, linear_coefficients), key, unit)
+    for key, why in UNCALIBRATED[space.n_links].items():
+        if key in out and out[key].has_interval:
+            out[key] = Estimate.point(key, out[key].value, out[key].unit, why)
     return out
 
 

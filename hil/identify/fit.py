@@ -75,11 +75,12 @@ class Estimate:
     low: float
     high: float
     unit: str = ""
+    note: str = ""
 
     @classmethod
-    def point(cls, name: str, value: float, unit: str = "") -> Estimate:
-        """A value without an interval."""
-        return cls(name, value, math.nan, math.nan, unit)
+    def point(cls, name: str, value: float, unit: str = "", note: str = "") -> Estimate:
+        """A value without an interval (``note``: why, if not that it carries one)."""
+        return cls(name, value, math.nan, math.nan, unit, note)
 
     @property
     def has_interval(self) -> bool:

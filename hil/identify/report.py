@@ -11,7 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError, HilError
-from hil.identify.estimate import Identification, linear_coefficients, model_table
+from hil.identify.estimate import (
+    UNCALIBRATED,
+    Identification,
+    linear_coefficients,
+    model_table,
+)
 from hil.identify.fit import Estimate
 from hil.identify.model import ModelSpace, link_param_names
 
@@ -91,6 +96,7 @@ class IdentifyReport:
                     "low": e.low if e.has_interval else None,
                     "high": e.high if e.has_interval else None,
                     "unit": e.unit,
+                    **({"note": e.note} if e.note else {}),
                 }
                 for k, e in self.estimates.items()
             },
@@ -141,6 +147,19 @@ class IdentifyReport:
         return "\n".join(out)
 
 
+def _method(n_links: int, excited: bool) -> str:
+    if not excited:
+        return INTERVAL_METHOD_SWING
+    missing = UNCALIBRATED[n_links]
+    if not missing:
+        return INTERVAL_METHOD
+    return (
+        f"{INTERVAL_METHOD}; on this kind of rig {', '.join(missing)} get none: in the coverage "
+        "campaign with encoder noise (docs/lab.md) their intervals held the true value in "
+        "fewer than 18 of 20 runs"
+    )
+
+
 def _num(value: float) -> str:
     return f"{value:.6g}" if isinstance(value, float) else str(value)
 
@@ -172,7 +191,7 @@ def build_report(rig: Any, space: ModelSpace, ident: Identification) -> Identify
         quality=quality,
         kept=KEPT[space.n_links],
         servo_bandwidth_hz=ident.estimates.get("servo.bandwidth_hz"),
-        interval_method=INTERVAL_METHOD if excited else INTERVAL_METHOD_SWING,
+        interval_method=_method(space.n_links, excited),
         scaled=excited,
     )
 
