@@ -2,7 +2,7 @@
 coverage campaign of both rigs is ``tools/identify_coverage.py``, its output in
 docs/lab.md): every interval is one of a quantity the data fix, with a true value to
 check; the values that only carry a combination get none; no estimate is biased by more
-than a few of its standard deviations (the old intervals missed by 6 to 13); and on the
+than a few of its standard deviations (a fixed noisy start had put three 6 to 13 off); on the
 simulated rig, whose model is exact and whose noise is white, the HAC sandwich agrees
 with the independent-residual covariance for the physical parameters."""
 
