@@ -6,13 +6,21 @@
    linearised model: the swing's frequencies (the spectrum's peaks) set the starting
    inertias, and a first pass on the first 30 % of the swing keeps the fit in the valley
    of the right period.
-2. **Cart excitation** (drive on, pendulum hanging): the servo's bandwidth and the cart's
-   viscous and Coulomb friction, with the link parameters of step 1 (and the excitation's
-   initial pendulum state) .
+2. **Cart excitation** (drive on, pendulum hanging): the servo's bandwidth, the cart's
+   mass and viscous and Coulomb friction and the links' scale
+   (:data:`hil.identify.model.LINK_SCALE`: the servo's velocity loop feels the links'
+   absolute first moments, the swing only their ratios), with the link parameters of
+   step 1 (and the excitation's initial state, the cart's position included).
+3. **Both records at once**, every parameter of steps 1 and 2 free, from their values:
+   its Jacobian gives the joint covariance (a step alone would take the other step's
+   values as exact), and the estimates with their intervals (:func:`_estimates`): the
+   identifiable quantities (:func:`physical_combinations`, the servo, the friction, the
+   linearised coefficients) get an interval, the parameters that carry them none.
 
-Each step is fitted twice: with the channels weighted by their spread, then by the first
-fit's residual RMS (the noise level), whose Jacobian gives the intervals
-(:mod:`hil.identify.fit`).
+Each step is fitted with the channels weighted by their spread, and the joint fit by the
+steps' residual RMS (the noise level); without an excitation the swing is fitted a second
+time so weighted, and its Jacobian gives the intervals (:mod:`hil.identify.fit`, the HAC
+sandwich of :mod:`hil.identify.covariance`).
 """
 
 from __future__ import annotations
@@ -27,10 +35,10 @@ import numpy as np
 
 from hil.control.model import DesignParams, linear_model
 from hil.identify.fit import Estimate, FitFailed, FitResult, Segment, fit, quality, residual_noise
-from hil.identify.model import ModelSpace, Param, link_param_names
+from hil.identify.model import LINK_SCALE, ModelSpace, Param, link_param_names
 from hil.identify.records import Record
 
-__all__ = ["Identification", "identify_model", "linear_coefficients"]
+__all__ = ["Identification", "identify_model", "linear_coefficients", "physical_combinations"]
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +55,8 @@ class Identification:
     Attributes:
         swing: the free swing's fit.
         excitation: the excitation's fit (None without an excitation record).
+        final: the fit the estimates come from: both records at once (the swing's fit
+            without an excitation).
         values: every parameter's value (plant, servo and nuisance), by name.
         estimates: the physical parameters' and derived quantities' estimates.
         quality: ``{record: {channel: (NRMSE fit %, VAF %)}}`` on held-out data.
@@ -56,6 +66,7 @@ class Identification:
 
     swing: FitResult
     excitation: FitResult | None
+    final: FitResult
     values: dict[str, float]
     estimates: dict[str, Estimate]
     quality: dict[str, dict[int, tuple[float, float]]]
@@ -76,6 +87,96 @@ def linear_coefficients(model_table: Mapping[str, object]) -> dict[str, float]:
             out[f"a{i + 1}{j + 1}"] = float(A[row, 2 + 2 * j])
         out[f"c{i + 1}{i + 1}"] = float(A[row, row])
         out[f"b{i + 1}"] = float(B[row, 0])
+    return out
+
+
+def physical_combinations(model_table: Mapping[str, Any]) -> dict[str, float]:
+    """What the experiments fix of a ``[model]``/``[plant]`` table's plant (SI):
+    ``total_mass_kg`` (cart and links), and per link ``J`` its first moment about its
+    joint ``links.J.first_moment_kgm`` (``h_J = m_J c_J + L_J sum_{k>J} m_k``), its
+    inertia about the joint ``links.J.pivot_inertia_kgm2`` (``D_JJ = I_J + m_J c_J^2 +
+    L_J^2 sum_{k>J} m_k``) and its ``links.J.joint_viscous_Nms_per_rad``."""
+    links = list(model_table["links"])
+    masses = [float(lk["mass_kg"]) for lk in links]
+    out = {"total_mass_kg": float(model_table["cart_mass_kg"]) + sum(masses)}
+    for j, lk in enumerate(links):
+        above = sum(masses[j + 1 :])
+        m, c, ln = masses[j], float(lk["com_m"]), float(lk["length_m"])
+        out[f"links.{j}.first_moment_kgm"] = m * c + ln * above
+        out[f"links.{j}.pivot_inertia_kgm2"] = float(lk["inertia_kgm2"]) + m * c * c + ln**2 * above
+        out[f"links.{j}.joint_viscous_Nms_per_rad"] = float(lk["joint_viscous_Nms_per_rad"])
+    return out
+
+
+#: The units of the physical combinations (:func:`physical_combinations`), by suffix.
+_UNITS = {
+    "total_mass_kg": "kg",
+    "first_moment_kgm": "kg m",
+    "pivot_inertia_kgm2": "kg m^2",
+    "joint_viscous_Nms_per_rad": "N m s/rad",
+}
+
+
+#: The intervals the coverage campaign (docs/lab.md, ``tools/identify_coverage.py``, 20
+#: seeded runs with encoder noise) found too narrow, by the number of links: they are not
+#: claimed (the value is printed without one).
+UNCALIBRATED: dict[int, dict[str, str]] = {
+    1: {},
+    2: {
+        "total_mass_kg": "no interval: 16 of 20 covered in the campaign",
+        "c11": "no interval: 17 of 20 covered in the campaign",
+    },
+}
+
+
+def _estimates(space: ModelSpace, final: FitResult, excited: bool) -> dict[str, Estimate]:
+    """The reported estimates: an interval (from ``final``'s covariance, the delta method
+    for a function of the parameters) for what the data fix, the bare value of the
+    parameters that carry it with the values kept at the preset (module docstring of
+    :mod:`hil.identify.model`). Without an excitation the links' scale and the cart's
+    friction are not fixed: only the linearised a and b coefficients get intervals."""
+    out: dict[str, Estimate] = {}
+    table = _model_table(space, final.values)
+
+    def of(fn_key: str, source: Any) -> Any:
+        return lambda vals: source(_model_table(space, vals))[fn_key]
+
+    if excited:
+        for key in physical_combinations(table):
+            unit = _UNITS[key.rsplit(".", 1)[-1]]
+            out[key] = final.derived(of(key, physical_combinations), key, unit)
+        for key in ("servo.bandwidth_hz", "cart_viscous_Ns_per_m", "cart_coulomb_N"):
+            out[key] = final.params[key]
+    # the values that carry those, as the [model] table has them (realised, scaled)
+    fitted = {p.name for p in final.free}
+    carried = set(link_param_names(space.n_links))
+    if excited:
+        carried |= {f"links.{j}.mass_kg" for j in range(space.n_links)} | {"cart_mass_kg"}
+    else:
+        carried |= {f"links.{j}.joint_viscous_Nms_per_rad" for j in range(space.n_links)}
+        carried |= fitted & {"cart_mass_kg", "cart_viscous_Ns_per_m", "cart_coulomb_N"}
+    units = {"mass_kg": "kg", "com_m": "m", "inertia_kgm2": "kg m^2"}
+    for name in sorted(carried, key=lambda k: (not k.startswith("links."), k)):
+        if name.startswith("links."):
+            _, j, key = name.split(".")
+            value = float(table["links"][int(j)][key])
+            unit = units.get(key, "N m s/rad")
+        else:
+            value = float(table[name] if name in table else final.values[name])
+            unit = {"cart_mass_kg": "kg", "cart_viscous_Ns_per_m": "N s/m"}.get(name, "N")
+        out[name] = Estimate.point(name, value, unit)
+    for key in linear_coefficients(table):
+        unit = {"a": "1/s^2", "b": "rad/m", "c": "1/s"}[key[0]]
+        if key[0] == "c" and not excited:
+            # the swing's decay is the joints' and the free cart's friction together, and
+            # the cart's friction is the excitation's: the damping keeps the kept
+            # friction's error (a bias no interval of the swing's would cover)
+            out[key] = Estimate.point(key, linear_coefficients(table)[key], unit)
+            continue
+        out[key] = final.derived(of(key, linear_coefficients), key, unit)
+    for key, why in UNCALIBRATED[space.n_links].items():
+        if key in out and out[key].has_interval:
+            out[key] = Estimate.point(key, out[key].value, out[key].unit, why)
     return out
 
 
@@ -177,7 +278,11 @@ def _trim(rec: Record) -> Record:
 def _nuisance(rec: Record, offsets: Mapping[str, float], cart: bool) -> list[Param]:
     out = []
     if cart:
-        out.append(Param(f"{rec.name}.xdot_0", _rate0(rec.y[:, 0], rec.period_s), unit="m/s"))
+        # the first sample's position is one noisy sample: the start is fitted, as the
+        # rest of the state (a fixed one would bend the physics to absorb its error)
+        x = rec.y[:, 0]
+        out.append(Param(f"{rec.name}.x_0", float(np.nanmedian(x[:3])), unit="m"))
+        out.append(Param(f"{rec.name}.xdot_0", _rate0(x, rec.period_s), unit="m/s"))
     for j in range(rec.n_links):
         th = rec.y[:, 1 + j] - offsets.get(f"theta{j + 1}_offset", 0.0)
         out.append(Param(f"{rec.name}.theta{j + 1}_0", float(th[0]), unit="rad"))
@@ -232,13 +337,18 @@ def _two_pass(
     free: list[Param],
     fixed: dict[str, float],
     first_horizon: float = 1.0,
+    fine: bool = True,
 ) -> FitResult:
     """A first fit weighted by the channels' spread (on the first ``first_horizon`` of the
-    fitted part), then the fit weighted by its residuals' RMS, whose Jacobian gives the
-    intervals."""
+    fitted part), then (``fine``) the fit weighted by its residuals' RMS, whose Jacobian
+    gives the intervals. Without ``fine`` the first fit, with those RMS as its ``noise``
+    (the start of the joint fit, which does the rest)."""
     angles = tuple(range(1, space.n_links + 1))
     rough = fit(space, [seg], free, fixed, horizon=first_horizon, tol=1e-4, project=angles)
     noise = {seg.name: residual_noise(seg, rough.sims[seg.name], first_horizon)}
+    if not fine:
+        rough.noise = noise
+        return rough
     free = [_moved(p, rough.values[p.name]) for p in free]
     fixed = {**fixed, **{k: v for k, v in rough.values.items() if k.endswith("_offset")}}
     return fit(space, [seg], free, fixed, noise=noise, max_nfev=40, project=angles)
@@ -301,75 +411,66 @@ def identify_model(
     free += _nuisance(swing, offsets, cart=cart_moves)
     values.update(offsets)
     fixed = {k: v for k, v in values.items() if k not in {p.name for p in free}}
-    res_s = _two_pass(space, seg_s, free, fixed, first_horizon=0.3)
+    # with an excitation the joint fit of both records follows: a first pass is its start
+    res_s = _two_pass(space, seg_s, free, fixed, first_horizon=0.3, fine=excitation is None)
     values.update(res_s.values)
     segments = {"swing": seg_s}
     qual = {"swing": quality(seg_s, res_s.sims["swing"])}
     res_e = None
-    res_d: FitResult | None = None
+    final = res_s
     if excitation is not None:
         if excitation.n < 200:
             raise FitFailed(f"the excitation has {excitation.n} samples: at least 200 are needed")
         seg_e = Segment(excitation, tuple(range(n + 1)), holdout=holdout, decimate=2)
-        # the cart's mass sets the servo's velocity loop (K_v / M_tot) and the links'
-        # reaction on the cart: the excitation fixes it
+        # the cart's mass sets the servo's velocity loop (K_v / M_tot) and, with the
+        # links' scale, their reaction on the cart: the excitation fixes both
         free_e = [
             _physical("servo.bandwidth_hz", values["servo.bandwidth_hz"], "Hz"),
             _physical(
                 "cart_mass_kg", values.get("cart_mass_kg", space.value("cart_mass_kg")), "kg"
             ),
+            _physical(LINK_SCALE, 1.0, ""),
         ]
         free_e += _friction(values, space.coulomb_max_N())
         offs = {k: values[k] for k in offsets}
         free_e += _nuisance(excitation, offs, cart=True)
         names_e = {p.name for p in free_e}
         fixed_e = {k: v for k, v in values.items() if k not in names_e}
-        res_e = _two_pass(space, seg_e, free_e, fixed_e, first_horizon=0.5)
+        res_e = _two_pass(space, seg_e, free_e, fixed_e, first_horizon=0.5, fine=False)
         values.update(res_e.values)
         segments["excitation"] = seg_e
-        qual["excitation"] = quality(seg_e, res_e.sims["excitation"])
-        # The swing's damping again, with the cart's friction now known: the cart is free
-        # in the swing, and its friction takes a share of the swing's energy.
-        again = {f"links.{j}.joint_viscous_Nms_per_rad" for j in range(n)}
-        again |= {p.name for p in _nuisance(swing, offsets, cart=cart_moves)}
-        free_d = [_moved(p, values[p.name]) for p in free if p.name in again]
-        fixed_d = {k: v for k, v in values.items() if k not in again}
-        res_d = fit(
+        # Both records at once, every parameter free: the stages' values are its start;
+        # its Jacobian gives the joint covariance (a stage alone would take the other
+        # stage's values as exact).
+        seen: set[str] = set()
+        free_j = []
+        for p in [*free, *free_e]:
+            if p.name not in seen:
+                seen.add(p.name)
+                free_j.append(_moved(p, values[p.name]))
+        fixed_j = {k: v for k, v in values.items() if k not in seen}
+        final = fit(
             space,
-            [seg_s],
-            free_d,
-            fixed_d,
-            noise=res_s.noise,
+            [seg_s, seg_e],
+            free_j,
+            fixed_j,
+            noise={"swing": res_s.noise["swing"], "excitation": res_e.noise["excitation"]},
             max_nfev=30,
             project=tuple(range(1, n + 1)),
         )
-        values.update(res_d.values)
-        res_s.params.update(res_d.params)
-        res_s.sims = res_d.sims
-        qual["swing"] = quality(seg_s, res_d.sims["swing"])
-    # the derived coefficients are computed from the final values
-    res_s.values = dict(values)
-    if res_d is not None:
-        res_d.values = dict(values)
-    estimates: dict[str, Estimate] = dict(res_s.params)
-    if res_e is not None:
-        estimates.update(res_e.params)
-
-    def coef(key: str):  # type: ignore[no-untyped-def]
-        return lambda vals: linear_coefficients(_model_table(space, vals))[key]
-
-    for key in linear_coefficients(_model_table(space, values)):
-        unit = {"a": "1/s^2", "b": "rad/m", "c": "1/s"}[key[0]]
-        # the damping's last fit is the second swing fit (with the cart's friction known)
-        source = res_d if key[0] == "c" and res_d is not None else res_s
-        estimates[key] = source.derived(coef(key), key, unit)
-    return Identification(res_s, res_e, values, estimates, qual, segments, start)
+        values.update(final.values)
+        qual["excitation"] = quality(seg_e, final.sims["excitation"])
+        qual["swing"] = quality(seg_s, final.sims["swing"])
+    final.values = dict(values)
+    estimates = _estimates(space, final, excitation is not None)
+    return Identification(res_s, res_e, final, values, estimates, qual, segments, start)
 
 
 def realise(values: Mapping[str, float], space: ModelSpace) -> dict[str, float]:
     """``values`` with a physical lower link: if its fitted inertia is negative, the same
     ``h_1`` and ``D_11`` (what the encoders fix) with a positive inertia, moving the centre of
-    mass (and the mass, keeping ``m_1 c_1``) towards the pivot."""
+    mass (and the mass, keeping ``m_1 c_1``) towards the pivot, and the mass's change into
+    the cart's (the moving mass ``M_tot`` stays)."""
     out = dict(values)
     name = "links.0.inertia_kgm2"
     inertia = out.get(name, space.value(name))
@@ -383,6 +484,10 @@ def realise(values: Mapping[str, float], space: ModelSpace) -> dict[str, float]:
     out["links.0.com_m"] = c_new
     out["links.0.mass_kg"] = first / c_new
     out[name] = second - first * c_new
+    # the moving mass (what the excitation fixes) stays: the cart takes the difference
+    scale = out.get(LINK_SCALE, 1.0)
+    cart = out.get("cart_mass_kg", space.value("cart_mass_kg"))
+    out["cart_mass_kg"] = cart + scale * (m - out["links.0.mass_kg"])
     return out
 
 
