@@ -81,6 +81,19 @@ def _check_time(name: str, value: float, *, allow_inf: bool = False) -> None:
         raise ValueError(f"{name} must be >= 0, got {value!r}")
 
 
+#: The longest ``latency`` delay, ms: far beyond every watchdog and feedback timeout the
+#: rig schema allows (docs/rig-file.md's blind-interval bound, ~0.1 s); a card that stays
+#: silent longer is ``mute``. A huge value (1e308) would only overflow the frame queue's
+#: release times.
+LATENCY_MAX_MS = 10_000.0
+
+
+def _check_delay(name: str, value: float) -> None:
+    _check_time(name, value)
+    if value > LATENCY_MAX_MS:
+        raise ValueError(f"{name} must be <= {LATENCY_MAX_MS:g} ms (use mute), got {value!r}")
+
+
 def _check_probability(kind: str, p: float) -> None:
     if isinstance(p, bool) or not isinstance(p, int | float) or not 0.0 <= p <= 1.0:
         raise ValueError(f"{kind}: p must be a probability 0..1, got {p!r}")
@@ -160,7 +173,7 @@ class Latency:
             :data:`sim_backend.faults.DEFAULT_WINDOW_FRACTION` of the period.
 
     Raises:
-        ValueError: negative or non-finite delays, bad window.
+        ValueError: negative, non-finite or over :data:`LATENCY_MAX_MS` delays, bad window.
     """
 
     KIND: ClassVar[str] = "latency"
@@ -178,8 +191,8 @@ class Latency:
     window_ms: float | None = None
 
     def __post_init__(self) -> None:
-        _check_time("latency: ms", self.latency_ms)
-        _check_time("latency: jitter_ms", self.jitter_ms)
+        _check_delay("latency: ms", self.latency_ms)
+        _check_delay("latency: jitter_ms", self.jitter_ms)
         _check_window(self.KIND, self.t_s, self.until_s)
         if self.window_ms is not None:
             _check_time("latency: window_ms", self.window_ms)

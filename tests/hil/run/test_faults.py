@@ -253,6 +253,8 @@ def test_parse_every_kind_and_round_trip() -> None:
         ("glitch:t=1,axis=4", "0..3"),
         ("limit:t=1,side=left", "'min' or 'max'"),
         ("latency:ms=nan", "finite"),
+        ("latency:ms=1e308", "<= 10000 ms"),
+        ("latency:ms=1,jitter_ms=20000", "<= 10000 ms"),
         ("reboot:t=x", "must be a number"),
     ],
 )
