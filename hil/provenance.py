@@ -24,12 +24,22 @@ def versions() -> dict[str, str]:
     return out
 
 
-def git_revision() -> str | None:
-    """The git revision of the source tree hil runs from, or None outside a checkout."""
-    here = Path(__file__).resolve().parent
+_DESCRIBE = ("--always", "--dirty", "--abbrev=40", "--exclude=*")
+
+
+def git_revision(where: Path | None = None) -> str | None:
+    """The git revision of the source tree hil runs from (or of ``where``), or None
+    outside a checkout.
+
+    The full commit hash, with ``-dirty`` appended when tracked files differ from that
+    commit (``git describe --dirty``): a run of modified code must not claim a commit's
+    name.
+    """
+    here = where if where is not None else Path(__file__).resolve().parent
     try:
         res = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "HEAD"],
+            # --exclude='*': no tag names, the commit hash always (--abbrev=40: in full).
+            ["git", "-C", str(here), "describe", *_DESCRIBE],
             capture_output=True,
             text=True,
             timeout=2,
