@@ -65,7 +65,8 @@ def _read(path: Path, what: str | None = None, *, note: bool = True) -> RunLog:
         require_host_log(runlog, what)
     if note and runlog.truncated:
         click.echo(
-            f"hil: note: {path} is truncated; using the {runlog.message_count} messages recovered",
+            f"hil: note: {path} is truncated; "
+            f"using the {runlog.recovered_count} messages recovered",
             err=True,
         )
     return runlog

@@ -80,7 +80,7 @@ class RunInfo:
             (:func:`hil.control.adaptive_eta.eta_statistics`; None for another controller):
             how often the adaptive cap bound η, how often η was inside (14)/(15).
         saturated_cycles: commands that were clamped.
-        topics: message count per topic.
+        topics: message count per topic (the typed ones, the 3D scene's, counted too).
         final_weights: the last PIDNNC ``w_next`` (3 x s), if logged.
         kind: always ``"run"`` (tells a run summary from a sim log's,
             :class:`hil.runlog.sim_info.SimInfo`, in ``--json``).
@@ -196,7 +196,7 @@ def run_info(runlog: RunLog) -> RunInfo:
     return RunInfo(
         path=runlog.path,
         truncated=runlog.truncated,
-        message_count=runlog.message_count,
+        message_count=runlog.recovered_count,
         recovered_until_s=until,
         rig_name=str(rig["name"]) if "name" in rig else None,
         rig_kind=str(rig["kind"]) if "kind" in rig else None,
@@ -220,7 +220,14 @@ def run_info(runlog: RunLog) -> RunInfo:
         max_abs_x_m=max_x,
         rms_angles_rad=rms,
         saturated_cycles=sum(1 for c in commands if c.get("saturated") is True),
-        topics={t: len(m) for t, m in sorted(runlog.messages_by_topic.items())},
+        topics=dict(
+            sorted(
+                {
+                    **{t: len(m) for t, m in runlog.messages_by_topic.items()},
+                    **runlog.undecoded,
+                }.items()
+            )
+        ),
         final_weights=final_w,
         rms_angles_true_rad=rms_true,
         eta_stats=eta_statistics(runlog.topic("/controller")),

@@ -44,6 +44,7 @@ and after the recorder adopted Foxglove's shapes (:mod:`hil.runlog.recording`):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -140,9 +141,11 @@ class RunLog:
         metadata: MCAP metadata records by name (a later record of the same name wins).
         truncated: True if the file does not end with a complete footer and magic (the
             recorder did not close it), whatever was recovered.
-        message_count: number of messages recovered (all topics).
+        message_count: number of messages recovered and decoded (the JSON topics).
         last_log_time_ns: largest log time recovered, ns; None if there are no messages.
         profile: the MCAP header's profile ("" if absent or not recovered).
+        undecoded: messages recovered on channels not in JSON (the 3D scene's
+            ``/rig/scene``), not decoded here: their number by topic.
     """
 
     path: str
@@ -152,6 +155,12 @@ class RunLog:
     message_count: int
     last_log_time_ns: int | None
     profile: str = ""
+    undecoded: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    @property
+    def recovered_count(self) -> int:
+        """Messages recovered, on every topic: the decoded and the undecoded ones."""
+        return self.message_count + sum(self.undecoded.values())
 
     def topic(self, name: str) -> list[dict[str, Any]]:
         """The payloads of topic ``name`` (an empty list if it has none)."""
@@ -223,6 +232,9 @@ class LogScanner:
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
         self._skipped_channels: set[int] = set()
+        #: Messages recovered but not decoded (a channel not in JSON, e.g. the 3D scene),
+        #: counted by topic.
+        self.undecoded: dict[str, int] = {}
 
     def _corrupt(self, offset: int, what: str) -> RunLogError:
         return RunLogError(f"corrupt MCAP file {self.path} at byte {offset}: {what}")
@@ -463,6 +475,7 @@ class LogScanner:
     ) -> tuple[str, int, dict[str, Any]] | None:
         channel = self._channel_of(channel_id, offset)
         if channel.message_encoding != "json":
+            self.undecoded[channel.topic] = self.undecoded.get(channel.topic, 0) + 1
             if channel_id not in self._skipped_channels:
                 self._skipped_channels.add(channel_id)
                 # A typed topic (the 3D scene) is for Foxglove; anything else is news.
@@ -530,4 +543,5 @@ def read_run(path: str | os.PathLike[str]) -> RunLog:
         message_count=count,
         last_log_time_ns=last,
         profile=scanner.profile,
+        undecoded=dict(scanner.undecoded),
     )

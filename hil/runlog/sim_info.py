@@ -115,7 +115,7 @@ def sim_info(runlog: RunLog) -> SimInfo:
     return SimInfo(
         path=runlog.path,
         truncated=runlog.truncated,
-        message_count=runlog.message_count,
+        message_count=runlog.recovered_count,
         format=_str(meta.get("format")),
         rig_name=_str(rig.get("name")),
         rig_kind=_str(rig.get("kind")),

@@ -182,7 +182,10 @@ def test_e2e_info_and_verify_of_a_cut_real_run(tmp_path: Path) -> None:
     ri = run_info(runlog)
     assert 0 < ri.cycles < 1200
     text = "\n".join(format_info(ri))
-    assert f"truncated: {runlog.message_count} messages recovered up to t = " in text
+    # The 3D scene's messages are recovered and counted, not decoded.
+    assert runlog.undecoded.get("/rig/scene", 0) > 0
+    assert runlog.recovered_count == runlog.message_count + runlog.undecoded["/rig/scene"]
+    assert f"truncated: {runlog.recovered_count} messages recovered up to t = " in text
     res = verify(runlog)
     assert res.ok, res.divergence
     assert res.cycles == ri.cycles

@@ -116,8 +116,8 @@ def _cut_after_the_largest_chunk(src: Path, dst: Path) -> Path:
 def test_truncated_real_log_stays_readable(real_runs: dict[str, Path], tmp_path: Path) -> None:
     cut = _cut_after_the_largest_chunk(real_runs["lqr"], tmp_path / "cut.mcap")
     runlog = read_run(cut)
-    n = runlog.message_count
-    assert runlog.truncated and 0 < n < read_run(real_runs["lqr"]).message_count
+    n = runlog.recovered_count  # the scene's too: info and the note count what was read
+    assert runlog.truncated and 0 < n < read_run(real_runs["lqr"]).recovered_count
     assert runlog.topic("/feedback")
     r = CliRunner().invoke(info_cmd, [str(cut)])
     assert r.exit_code == 0, r.output

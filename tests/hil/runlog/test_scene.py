@@ -7,6 +7,7 @@ recorder's and the CLI's hooks to the file they write.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from pathlib import Path
@@ -218,3 +219,19 @@ def test_hil_run_draws_the_scene_and_no_scene_turns_it_off(tmp_path: Path) -> No
     a, b = read_run(on), read_run(off)
     for topic in ("/feedback", "/command", "/sim/truth", "/controller"):
         assert a.topic(topic) == b.topic(topic), topic
+
+
+def test_hil_info_counts_the_scene_as_mcap_s_statistics_do(tmp_path: Path) -> None:
+    """``hil info``'s topic list and message count hold the typed topic too (it is read,
+    not decoded): the same numbers as the file's own statistics, by mcap-python."""
+    path = tmp_path / "run.mcap"
+    args = ["run", "--lockstep", "--duration", "0.5", "--no-live", "--log", str(path)]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    want = _topics(path)
+    assert want[SCENE_TOPIC] > 0
+    info = CliRunner().invoke(cli, ["info", "--json", str(path)])
+    assert info.exit_code == 0, info.output
+    got = json.loads(info.stdout)
+    assert got["topics"] == want
+    assert got["message_count"] == sum(want.values())

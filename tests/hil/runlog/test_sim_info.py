@@ -88,7 +88,7 @@ def test_info_of_a_truncated_sim_log(sim_log: Path, tmp_path: Path) -> None:
     assert si.truncated and si.syncs <= SIM_CYCLES
     text = "\n".join(format_sim_info(si))
     assert text.startswith(f"sim log:    {cut}")
-    assert f"truncated: {runlog.message_count} messages recovered" in text
+    assert f"truncated: {runlog.recovered_count} messages recovered" in text
     if si.stop_message is None:
         assert "stop:       unknown (the file ends before the sim process did)" in text
 
