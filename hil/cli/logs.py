@@ -31,6 +31,7 @@ from hil.cli.params import number
 from hil.errors import ConfigError, ExitCode
 
 if TYPE_CHECKING:
+    from hil.control.tuning import AppliedChange
     from hil.runlog.mcap_read import RunLog
 
 __all__ = ["export", "info", "plot", "recover", "register", "replay"]
@@ -239,6 +240,12 @@ def _verify(runlog: RunLog) -> None:
     sys.exit(int(ExitCode.FAILURE))
 
 
+def _change(change: AppliedChange) -> str:
+    value = change.value
+    text = ", ".join(map(_g, value)) if isinstance(value, list) else str(value)
+    return f"{change.name} = {text} from k={change.k}"
+
+
 def _counterfactual(
     runlog: RunLog,
     controller: str,
@@ -263,6 +270,11 @@ def _counterfactual(
     )
     _echo(f"  logged:         {orig}")
     _echo(f"  counterfactual: {controller_summary(res.controller)}")
+    for ch in res.limits_applied:
+        _echo(f"  a rig limit tuned during the run, in force here too: {_change(ch)}")
+    if res.left_out:
+        changes = "; ".join(_change(ch) for ch in res.left_out)
+        _echo(f"  the run's tuning of its own controller, not applied here: {changes}")
     _echo(f"  cycles compared: {c.cycles}")
     _echo(f"  RMS u: logged {_g(c.rms_a)}, counterfactual {_g(c.rms_b)} m/s²")
     _echo(

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.control.tuning import TUNABLES, TUNING_TOPIC, AppliedChange, applied_changes
 from hil.errors import HilError
 from hil.runlog.contents import COUNTERFACTUAL_MODE, require_host_log, run_metadata
 from hil.runlog.mcap_read import RunLog, RunLogError
@@ -105,6 +106,11 @@ class CounterfactualResult:
         cycles: the recomputed cycles.
         stops: trips met (a ``continued`` saturation trip, or the one that ended it).
         comparison: original commands (a) vs counterfactual (b).
+        limits_applied: the run's live changes of its rig limits (``safety.*``), applied
+            here at the cycles the loop applied them: the clamp in force is the rig's,
+            whichever controller runs.
+        left_out: the run's live changes of its own controller (``pidnnc.*``,
+            ``lqr.*``), not applied: this controller's settings are the ones asked for.
     """
 
     controller: dict[str, Any]
@@ -112,6 +118,8 @@ class CounterfactualResult:
     cycles: list[ReplayedCycle]
     stops: list[ReplayStop]
     comparison: Comparison
+    limits_applied: tuple[AppliedChange, ...] = ()
+    left_out: tuple[AppliedChange, ...] = ()
 
 
 def counterfactual(
@@ -130,6 +138,8 @@ def counterfactual(
     of a ``--start catch`` or ``swing-up`` run (the start sequence's command until the
     handover, where this controller takes over). Only the feedback cycles the original run
     accepted are used: the replay stops where the safety check of the logged outputs trips.
+    A tuned run's changes of its rig limits are applied at their cycles; its changes of
+    its own controller are not (:class:`CounterfactualResult`'s ``left_out``).
 
     Raises:
         RunLogError: a ``hil sim`` log; the log lacks the metadata or feedback.
@@ -148,8 +158,10 @@ def counterfactual(
     # A run with phases (--start catch, swing-up): the same phases, driven by the logged
     # feedback; the other controller takes over at the same handover.
     start = start_from_log(runlog, rig)
+    changes = applied_changes(runlog.topic(TUNING_TOPIC))
+    limits = tuple(c for c in changes if TUNABLES[c.name].applies_to == "any")
     cycles, stops = replay_commands(
-        feedback, controller, estimator, rig, open_loop=True, start=start
+        feedback, controller, estimator, rig, open_loop=True, start=start, tuning=limits
     )
     original = {
         int(c["k"]): float(c["u"])
@@ -164,6 +176,8 @@ def counterfactual(
         cycles=cycles,
         stops=stops,
         comparison=comparison,
+        limits_applied=limits,
+        left_out=tuple(c for c in changes if c not in limits),
     )
 
 
@@ -177,10 +191,12 @@ def write_counterfactual(
     """Write the counterfactual as an MCAP run log.
 
     It holds the original ``/feedback``, the counterfactual's ``/command`` and
-    ``/controller``, the original commands as ``/original/command``, and ``/events``
-    saying it is an open-loop counterfactual. Its ``"run"`` metadata is the original's
-    with ``controller`` replaced, ``mode = "open-loop counterfactual"`` and a
-    ``counterfactual`` record (source file, original controller).
+    ``/controller``, the original commands as ``/original/command``, ``/events``
+    saying it is an open-loop counterfactual, and the ``/tuning`` records of the limit
+    changes it applied (so that ``hil replay --verify`` of it applies them too). Its
+    ``"run"`` metadata is the original's with ``controller`` replaced,
+    ``mode = "open-loop counterfactual"`` and a ``counterfactual`` record (source file,
+    original controller).
 
     Raises:
         HilError: the output cannot be written (or would overwrite the input).
@@ -212,12 +228,22 @@ def write_counterfactual(
                     f"{result.controller.get('type')}",
                 },
             )
+            # In log-time order: each before the first cycle it is in force at.
+            limit_ks = {(c.k, c.name) for c in result.limits_applied}
+            limit_records = [
+                r
+                for r in runlog.topic(TUNING_TOPIC)
+                if r.get("status") == "applied" and (r.get("k"), r.get("name")) in limit_ks
+            ]
             cmd_by_k = {int(c["k"]): c for c in runlog.topic("/command") if "k" in c}
             by_k = {c.k: c for c in result.cycles}
             stops = {s.k: s for s in result.stops}
             for fb in runlog.topic("/feedback"):
                 k = int(fb["k"])
                 ns = int(fb.get("log_time_ns", first_ns))
+                while limit_records and int(limit_records[0]["k"]) <= k:
+                    record = limit_records.pop(0)
+                    rec.write(TUNING_TOPIC, int(record.get("log_time_ns", ns)), _strip(record))
                 rec.write("/feedback", ns, _strip(fb))
                 cyc = by_k.get(k)
                 if cyc is not None:

@@ -106,3 +106,40 @@ def test_e2e_counterfactual_same_controller_identical(
     res = counterfactual(read_run(real_runs[name]), name)
     assert res.comparison.identical
     assert res.comparison.cycles == 400
+
+
+def test_a_tuned_run_s_limit_holds_in_the_counterfactual_its_controller_tuning_does_not(
+    tmp_path: Path,
+) -> None:
+    """A live change of the rig's clamp is the rig's: the counterfactual runs under it, and
+    its file verifies with it. The run's tuning of its own PIDNNC is left out, and said."""
+    from hil.control.tuning import AppliedChange
+    from hil.run.runner import RunOptions, run_once
+
+    path = tmp_path / "tuned.mcap"
+    tune = ((20, "pidnnc.eta", 0.004), (20, "safety.u_max_mps2", 1.0))
+    res = run_once(RunOptions(lockstep=True, duration_s=2.0, log_path=path, tune=tune))
+    assert res.error is None
+    runlog = read_run(path)
+    cf = counterfactual(runlog, "lqr")
+    assert cf.limits_applied == (AppliedChange(20, "safety.u_max_mps2", 1.0),)
+    assert cf.left_out == (AppliedChange(20, "pidnnc.eta", 0.004),)
+    later = [c for c in cf.cycles if c.k >= 20]
+    assert max(abs(c.u) for c in later) <= 1.0
+    assert max(abs(c.u_raw) for c in later) > 1.0  # the LQR asked for more: the limit held
+    assert max(abs(c.u) for c in cf.cycles if c.k < 20) > 1.0  # not before its cycle
+    out = write_counterfactual(runlog, cf, tmp_path / "cf.mcap")
+    written = read_run(out)
+    assert [(r["k"], r["name"]) for r in written.topic("/tuning")] == [(20, "safety.u_max_mps2")]
+    checked = verify(written)
+    assert checked.ok and checked.cycles == len(cf.cycles), checked
+    r = CliRunner().invoke(replay_cmd, [str(path), "--controller", "lqr", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert (
+        "  a rig limit tuned during the run, in force here too: "
+        "safety.u_max_mps2 = 1.0 from k=20\n" in r.stdout
+    )
+    assert (
+        "  the run's tuning of its own controller, not applied here: "
+        "pidnnc.eta = 0.004 from k=20\n" in r.stdout
+    )
