@@ -17,12 +17,9 @@ The packages are pinned by ``tests/js/package-lock.json``; ``.ci/run`` installs 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +31,7 @@ from hil.runlog.mcap_read import read_run
 from hil.runlog.scene import GHOST_OFFSET_M, RigGeometry, link_segments
 from hil.runlog.topics import TYPED_TOPICS
 from tests.hil.rig_fixtures import LOOP_HEALTH_OFF, RELAXED_TIMING
+from tests.hil.runlog.killed_run import run_and_kill
 
 LOOP_HEALTH_OFF_ARGS = [arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)]
 
@@ -159,31 +157,10 @@ def test_an_old_uncompressed_log_opens_too() -> None:
     _assert_same(js, _read_python(log))
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL is POSIX")
 def test_a_killed_run_opens_by_streaming_with_what_hil_recovers(tmp_path: Path) -> None:
     log = tmp_path / "killed.mcap"
-    proc = subprocess.Popen(
-        [*HIL, "run", "--no-live", "--duration", "60", "--log", str(log), *LOOP_HEALTH_OFF_ARGS],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        deadline = time.monotonic() + 60.0  # a hang guard only: no timing is asserted
-        # several flushes on disk (a flush every 0.25 s writes ~20-25 kB)
-        while not (log.exists() and log.stat().st_size > 60_000):
-            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-            assert time.monotonic() < deadline, "the run wrote no log"
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=30)
-        if proc.stderr is not None:
-            proc.stderr.close()
-    assert proc.returncode == -signal.SIGKILL
+    # several flushes on disk (a flush every 0.25 s writes ~20-25 kB)
+    run_and_kill(["--no-live", "--duration", "60", *LOOP_HEALTH_OFF_ARGS], log, min_bytes=60_000)
 
     js = _read_js(log)
     assert js["mode"].startswith("stream")
@@ -260,7 +237,6 @@ def test_the_scene_decodes_as_foxglove_decodes_it(tmp_path: Path, rig: str) -> N
     assert seen == {"measured": 25, "truth": 25, "track": 1}
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL is POSIX")
 def test_a_killed_lockstep_run_has_the_cards_events_up_to_the_kill_in_order(
     tmp_path: Path,
 ) -> None:
@@ -268,28 +244,9 @@ def test_a_killed_lockstep_run_has_the_cards_events_up_to_the_kill_in_order(
     # events mid-run (a glitch at 1 s, a burst of lost frames at 2 s) that stop nothing.
     log = tmp_path / "killed-lockstep.mcap"
     faults = ("--fault", "glitch:t=1,axis=1,counts=3", "--fault", "burst:t=2,n=2")
-    proc = subprocess.Popen(
-        [*HIL, "run", "--lockstep", "--no-live", "--duration", "3600", "--log", str(log), *faults],
-        cwd=tmp_path,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        deadline = time.monotonic() + 120.0  # a hang guard only: no timing is asserted
-        # ~86 kB of log a simulated second: past 3 s of the run
-        while not (log.exists() and log.stat().st_size > 300_000):
-            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-            assert time.monotonic() < deadline, "the run wrote no log"
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=30)
-        if proc.stderr is not None:
-            proc.stderr.close()
-    assert proc.returncode == -signal.SIGKILL
+    # ~86 kB of log a simulated second: past 3 s of the run
+    args = ["--lockstep", "--no-live", "--duration", "3600", *faults]
+    run_and_kill(args, log, min_bytes=300_000, hang_guard_s=120.0)
 
     js = _read_js(log)
     assert js["mode"].startswith("stream")

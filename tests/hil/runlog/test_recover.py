@@ -7,12 +7,8 @@ it is what hil recovered from the killed log. Bad input: one line, exit 2 or 1."
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -23,42 +19,20 @@ from mcap.reader import make_reader
 from hil.cli.app import cli
 from hil.runlog.mcap_read import RunLog, read_run
 from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
+from tests.hil.runlog.killed_run import run_and_kill
 
 REPO = Path(__file__).resolve().parents[3]
 JS = REPO / "tests" / "js"
 NODE = shutil.which("node")
-HIL = [sys.executable, "-m", "hil.cli"]
 
 
 @pytest.fixture(scope="module")
 def killed_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real-time ``hil run`` killed with SIGKILL after a few flushes."""
-    if sys.platform == "win32":
-        pytest.skip("SIGKILL is POSIX")
     tmp = tmp_path_factory.mktemp("killed")
     log = tmp / "killed.mcap"
     sets = [arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)]
-    proc = subprocess.Popen(
-        [*HIL, "run", "--no-live", "--duration", "60", "--log", str(log), *sets],
-        cwd=tmp,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        deadline = time.monotonic() + 60.0  # a hang guard only: no timing is asserted
-        while not (log.exists() and log.stat().st_size > 60_000):
-            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-            assert time.monotonic() < deadline, "the run wrote no log"
-            time.sleep(0.05)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=30)
-        if proc.stderr is not None:
-            proc.stderr.close()
-    assert proc.returncode == -signal.SIGKILL
+    run_and_kill(["--no-live", "--duration", "60", *sets], log, min_bytes=60_000)
     return log
 
 
