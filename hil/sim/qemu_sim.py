@@ -17,6 +17,7 @@ every other way out.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -60,6 +61,22 @@ def _short_gil_slices() -> Iterator[None]:
         yield
     finally:
         sys.setswitchinterval(previous)
+
+
+@contextmanager
+def _no_full_collections() -> Iterator[None]:
+    """Every object made so far out of the garbage collector's scans for the run
+    (``gc.freeze``). A full collection holds the GIL, so the bridge and plant threads,
+    until it has scanned every object of the process: one took 22.7 ms in the middle
+    of a run (the host's Syncs k and k+1 sat in the pty meanwhile: feedback_timeout;
+    docs/porting.md). Frozen, a collection scans only what the run made since (the
+    collector stays on: a cycle made in the run is still freed)."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 class QemuResult(NamedTuple):
@@ -230,7 +247,11 @@ class QemuSim:
         t_start = time.monotonic()
         error: BaseException | None = None
         plant = self.card.plant
-        with stop_on_signals(stop, handle_signals) as reason, _short_gil_slices():
+        with (
+            stop_on_signals(stop, handle_signals) as reason,
+            _short_gil_slices(),
+            _no_full_collections(),
+        ):
             try:
                 if self._recorder is not None:
                     self._recorder.metadata(SIM_METADATA, self._metadata())
