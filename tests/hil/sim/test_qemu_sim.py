@@ -20,6 +20,7 @@ host-death test for the host builds).
 
 from __future__ import annotations
 
+import gc
 import itertools
 import os
 import resource
@@ -65,8 +66,9 @@ RELAXED = (
 )
 # The 200 Hz precheck's limit on the 90th percentile of a Sync's feedback, ms, of the
 # host's 4 ms window (docs/porting.md has what the machine measured); and it must not
-# have missed the window twice in a row, which trips the host.
+# have missed the window twice in a row, which trips the host. Measured at most twice.
 FEEDBACK_P90_MAX_MS = 2.0
+PRECHECK_TRIES = 2
 # SCHED_FIFO priority of the closed-loop test (1..99: above every ordinary process, far
 # below hil run --rt's 80 and the kernel's threads), and the CPU time an RT thread may
 # take without blocking before the kernel sends it SIGXCPU (RLIMIT_RTTIME, us): more
@@ -109,14 +111,20 @@ def _loop_feedback_ms(cycles: int = 200) -> list[float]:
     every 20; the drive enabled, the plant held): what the host's 4 ms window has to
     hold. A feedback that never came counts as 100 ms. The host here shares this
     process's GIL with the card's bridge and plant threads: its switch interval is
-    0.2 ms meanwhile, as in ``hil sim --firmware qemu``."""
+    0.2 ms meanwhile and its heap frozen (``gc.freeze``), as in ``hil sim --firmware
+    qemu``."""
     from sim_backend.pil_card import PilCard
 
     switch = sys.getswitchinterval()
     sys.setswitchinterval(min(switch, 0.0002))
+    # and, as there, the objects made so far frozen out of the collector: a full
+    # collection of this (pytest's) heap holds the card's threads for tens of ms
+    gc.collect()
+    gc.freeze()
     try:
         return _feedback_loop(PilCard(make_params(), node_id=1, hold=True), cycles)
     finally:
+        gc.unfreeze()
         sys.setswitchinterval(switch)
 
 
@@ -274,30 +282,43 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
 
 
 @needs_qemu
-@pytest.mark.xfail(
-    reason="issue #21 not robust yet: on CI's clean clones it balanced 30 s in 2 of 3 runs "
-    "(the third tripped feedback_timeout at k=665 under SCHED_FIFO, precheck p90 1.17 ms); "
-    "a random CI failure must not block a landing",
-    strict=False,
-)
 def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
     with _realtime() as rt:
         _balance_30_s(tmp_path, "SCHED_FIFO" if rt else "no real-time scheduling")
 
 
-def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
+def _precheck() -> tuple[bool, str]:
+    """One 200-cycle measurement (:func:`_loop_feedback_ms`): whether it is fit for the
+    loop, and its figures."""
     rtt = _loop_feedback_ms()
     p90_ms = sorted(rtt)[int(0.9 * len(rtt))]
     late = sum(1 for v in rtt if v > 4.0)
     in_a_row = sum(1 for a, b in itertools.pairwise(rtt) if a > 4.0 and b > 4.0)
-    if p90_ms > FEEDBACK_P90_MAX_MS or in_a_row:
+    figures = (
+        f"a Sync's feedback took {p90_ms:.1f} ms (90th percentile), {late} missed the "
+        f"host's 4 ms window, {in_a_row} times two in a row (load average "
+        f"{os.getloadavg()[0]:.1f})"
+    )
+    return p90_ms <= FEEDBACK_P90_MAX_MS and not in_a_row, figures
+
+
+def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
+    # A second measurement only if the first one failed: one second of a busy machine
+    # (a burst of another process's start) is not a machine too loaded for the loop.
+    tries: list[str] = []
+    for _ in range(PRECHECK_TRIES):
+        fit, figures = _precheck()
+        tries.append(figures)
+        if fit:
+            break
+    else:
         pytest.skip(
-            f"this machine is too loaded for a 200 Hz loop (load average "
-            f"{os.getloadavg()[0]:.1f}, {scheduling}): through the emulated MCU a Sync's "
-            f"feedback took {p90_ms:.1f} ms (90th percentile of 200 cycles at 200 Hz, "
-            f"measured), {late} missed the host's 4 ms window, {in_a_row} times two in a "
-            f"row; the loop needs <= {FEEDBACK_P90_MAX_MS:.1f} ms and never two in a row"
+            f"this machine is too loaded for a 200 Hz loop ({scheduling}): through the "
+            f"emulated MCU, in 200 cycles at 200 Hz, measured {len(tries)} times: "
+            + "; ".join(tries)
+            + f"; the loop needs <= {FEEDBACK_P90_MAX_MS:.1f} ms and never two in a row"
         )
+    precheck = tries[-1]
     sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
     sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
     try:
@@ -317,9 +338,7 @@ def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
     finally:
         _kill(sim)
     assert host.returncode == 0, (
-        f"({scheduling}; precheck: feedback p90 {p90_ms:.2f} ms, {late} late) "
-        + host.stderr[-2000:]
-        + host.stdout[-1500:]
+        f"({scheduling}; precheck: {precheck}) " + host.stderr[-2000:] + host.stdout[-1500:]
     )
     assert rc == ExitCode.INTERRUPTED
     sim_run = read_run(sim_log)
