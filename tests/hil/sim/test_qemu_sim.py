@@ -282,6 +282,13 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
 
 
 @needs_qemu
+@pytest.mark.xfail(
+    reason="issue #21: this machine's hypervisor stops a CPU for ms now and then (perf "
+    "sched: hil sim's bridge thread 'running' 6.4 ms with 31 us of it accounted, holding "
+    "the GIL the plant thread waited for): two answers in a row 11-18 ms late, a trip. "
+    "64 runs beside 1-2 busy processes: 54 passed, 3 skipped, 7 tripped (docs/porting.md)",
+    strict=False,
+)
 def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
     with _realtime() as rt:
         _balance_30_s(tmp_path, "SCHED_FIFO" if rt else "no real-time scheduling")
