@@ -11,14 +11,19 @@
 
 :class:`base.Card` is the interface, :class:`framed.FramedCard` the
 transport-independent protocol logic (its wire helpers in :mod:`wire`),
-:mod:`types` the data types, :class:`can_card.CanCard` its python-can transport
-and :func:`registry.open_card` opens one from a URI.
+:mod:`types` the data types, :class:`can_card.CanCard` its python-can transport,
+:class:`local_card.LocalCard` its in-process one (:mod:`local_bus`), and
+:func:`registry.open_card` opens one from a URI.
+
+:class:`CanCard` is imported on first use (``drivers.CanCard``): python-can takes
+~0.1 s to import, and a run on the in-process link needs none of it.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 from drivers.base import Card
-from drivers.can_card import CanCard
 from drivers.errors import (
     BackendUnavailable,
     CardError,
@@ -39,6 +44,9 @@ from drivers.types import (
     Pollable,
     wrap_to_pi,
 )
+
+if TYPE_CHECKING:
+    from drivers.can_card import CanCard
 
 __all__ = [
     "KNOWN_URIS",
@@ -64,3 +72,12 @@ __all__ = [
     "socketcan_up",
     "wrap_to_pi",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """``drivers.CanCard``, imported when first asked for (PEP 562)."""
+    if name == "CanCard":
+        from drivers.can_card import CanCard
+
+        return CanCard
+    raise AttributeError(f"module 'drivers' has no attribute {name!r}")

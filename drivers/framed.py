@@ -30,7 +30,7 @@ from drivers.errors import (
     CardTimeout,
     ProtocolError,
 )
-from drivers.framed_session import LATE_FRAMES_MAX, FramedSession
+from drivers.framed_session import LATE_FRAMES_MAX, READY_FRAMES_MAX, FramedSession
 from drivers.types import AxisStatus, Feedback
 from drivers.wire import (
     AXES,
@@ -84,6 +84,9 @@ def _feedback_slots() -> tuple[Callable[[Feedback, object], None], ...] | None:
 
 _FEEDBACK_SLOTS: Final = _feedback_slots()
 
+# Distinct four-axis status combinations kept (see FramedCard._status_set).
+_STATUS_SETS_MAX: Final = 256
+
 
 class FramedCard(FramedSession):
     """The protocol logic of a card, on top of an abstract frame transport.
@@ -126,10 +129,10 @@ class FramedCard(FramedSession):
         if self._closed or self._refused:
             self._transmit_msg(decode(self._command_id, data)[1])  # raises the right error
             return
-        self._send_frame(self._command_id, data)
+        t_s = self._send_frame(self._command_id, data)
         self._n_tx += 1
         if self._tap is not None:
-            self._tap("tx", self._clock(), self._command_id, data)
+            self._tap("tx", self._clock() if t_s is None else t_s, self._command_id, data)
 
     def read_feedback(self, k: int, timeout_s: float) -> Feedback:
         """Collect the four AxisFeedback frames and the FeedbackTime of cycle ``k``.
@@ -144,11 +147,11 @@ class FramedCard(FramedSession):
         """
         seq = k & SEQ_MASK
         raw = self._fb_raw
-        status = self._fb_status
-        cache = self._status_cache
+        keys = self._fb_keys
         axis_by_id = self._axis_by_id
         time_id = self._feedback_time_id
         recv = self._recv_frame
+        ready = self._recv_ready
         tap = self._tap
         unpack_axis_feedback = AXIS_FEEDBACK_LAYOUT.unpack
         unpack_feedback_time = FEEDBACK_TIME_LAYOUT.unpack
@@ -160,61 +163,70 @@ class FramedCard(FramedSession):
         monotonic = time.monotonic
         deadline = monotonic() + timeout_s
         late = 0
-        while True:
-            remaining = deadline - monotonic()
-            if remaining <= 0.0:
-                # Past the deadline, frames already queued are still taken: a
-                # host-side hiccup must not discard a set that arrived in time.
-                late += 1
-                if late > LATE_FRAMES_MAX:
-                    break
-                remaining = 0.0
-            frame = recv(remaining)
-            if frame is None:
-                if late:
-                    break
-                continue
-            arb_id, data, t_s = frame
-            self._n_rx += 1
-            if tap is not None:
-                tap("rx", t_s, arb_id, bytes(data))
-            axis = axis_by_id.get(arb_id)
-            if axis is not None:
-                # fast_axis_feedback() written out (four frames a cycle).
-                if len(data) == AXIS_FEEDBACK_SIZE:
-                    count, fb_seq, st, fault = unpack_axis_feedback(data)
-                    if not st & STATUS_RESERVED_MASK and fault_by_code[fault] is not None:
-                        if fb_seq == seq:
-                            raw[axis] = count
-                            key = st << 8 | fault
-                            ast = cache.get(key)
-                            if ast is None:
-                                ast = cache[key] = AxisStatus.from_wire(st, FaultCode(fault))
-                            status[axis] = ast
-                            have |= 1 << axis
-                            if have == AXIS_MASK_ALL and closing is not None:
-                                return self._assemble(k, seq, closing, rx_time_s)
-                        else:
-                            self._n_stale += 1
+        # Frames already queued are taken without a look at the clock (a set of five is
+        # there at once on an in-process link); after READY_FRAMES_MAX of them every
+        # frame goes the way that checks the deadline (a babbling peer is still bounded).
+        n_ready = READY_FRAMES_MAX if ready is not None else 0
+        n_rx = 0
+        try:
+            while True:
+                frame = None
+                if n_ready:
+                    n_ready -= 1
+                    frame = ready()  # type: ignore[misc]  # not None when n_ready
+                if frame is None:
+                    remaining = deadline - monotonic()
+                    if remaining <= 0.0:
+                        # Past the deadline, frames already queued are still taken: a
+                        # host-side hiccup must not discard a set that arrived in time.
+                        late += 1
+                        if late > LATE_FRAMES_MAX:
+                            break
+                        remaining = 0.0
+                    frame = recv(remaining)
+                    if frame is None:
+                        if late:
+                            break
                         continue
-            elif arb_id == time_id:
-                # fast_feedback_time() written out (once a cycle).
-                if len(data) == FEEDBACK_TIME_SIZE:
-                    ft_seq, t_us, boot, code = unpack_feedback_time(data)
-                    state = state_by_code[code]
-                    if state is not None:
-                        if ft_seq == seq:
-                            closing = (t_us, boot, state)
-                            rx_time_s = t_s
-                            if have == AXIS_MASK_ALL:
-                                return self._assemble(k, seq, closing, rx_time_s)
-                        else:
-                            self._n_stale += 1
-                        continue
-            # everything else (and anything the fast path refused) goes the generic way
-            msg = self._decode_own(arb_id, data)
-            if msg is not None:
-                self._dispatch(msg)
+                arb_id, data, t_s = frame
+                n_rx += 1
+                if tap is not None:
+                    tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
+                axis = axis_by_id.get(arb_id)
+                if axis is not None:
+                    # fast_axis_feedback() written out (four frames a cycle).
+                    if len(data) == AXIS_FEEDBACK_SIZE:
+                        count, fb_seq, st, fault = unpack_axis_feedback(data)
+                        if not st & STATUS_RESERVED_MASK and fault_by_code[fault] is not None:
+                            if fb_seq == seq:
+                                raw[axis] = count
+                                keys[axis] = st << 8 | fault  # the status, built at the end
+                                have |= 1 << axis
+                                if have == AXIS_MASK_ALL and closing is not None:
+                                    return self._assemble(k, seq, closing, rx_time_s)
+                            else:
+                                self._n_stale += 1
+                            continue
+                elif arb_id == time_id:
+                    # fast_feedback_time() written out (once a cycle).
+                    if len(data) == FEEDBACK_TIME_SIZE:
+                        ft_seq, t_us, boot, code = unpack_feedback_time(data)
+                        state = state_by_code[code]
+                        if state is not None:
+                            if ft_seq == seq:
+                                closing = (t_us, boot, state)
+                                rx_time_s = t_s
+                                if have == AXIS_MASK_ALL:
+                                    return self._assemble(k, seq, closing, rx_time_s)
+                            else:
+                                self._n_stale += 1
+                            continue
+                # everything else (and anything the fast path refused) goes the generic way
+                msg = self._decode_own(arb_id, data)
+                if msg is not None:
+                    self._dispatch(msg)
+        finally:
+            self._n_rx += n_rx
         self._n_timeouts += 1
         missing = [i for i in range(AXIS_COUNT) if not have & (1 << i)]
         raise CardTimeout(
@@ -229,22 +241,29 @@ class FramedCard(FramedSession):
         self, k: int, seq: int, closing: tuple[int, int, CardState], rx_time_s: float
     ) -> Feedback:
         raw = self._fb_raw
-        counts = self._unwrap.counts(raw)
+        r0, r1, r2, r3 = raw
+        counts = self._unwrap.counts4(r0, r1, r2, r3)
         t_us, boot, state = closing
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
         y = self._to_si(counts)
-        status = tuple(self._fb_status)
+        # The four axes' status as one key: the same set of AxisStatus objects, built
+        # once per distinct combination (nearly always one for a whole run).
+        k0, k1, k2, k3 = self._fb_keys
+        key = k0 | k1 << 16 | k2 << 32 | k3 << 48
+        status = self._status_sets.get(key)
+        if status is None:
+            status = self._status_set(key)
         if _FEEDBACK_SLOTS is None:
             return Feedback(
                 k=k,
                 seq=seq,
                 card_time_s=time_us * 1e-6,
                 counts=counts,
-                raw_counts=tuple(raw),
+                raw_counts=(r0, r1, r2, r3),
                 y=y,
-                status=status,  # type: ignore[arg-type]  # all four set
+                status=status,
                 boot_counter=boot,
                 state=state,
                 rx_time_s=rx_time_s,
@@ -257,13 +276,31 @@ class FramedCard(FramedSession):
         set_seq(fb, seq)
         set_t(fb, time_us * 1e-6)
         set_c(fb, counts)
-        set_raw(fb, tuple(raw))
+        set_raw(fb, (r0, r1, r2, r3))
         set_y(fb, y)
         set_st(fb, status)
         set_boot(fb, boot)
         set_state(fb, state)
         set_rx(fb, rx_time_s)
         return fb
+
+    def _status_set(self, key: int) -> tuple[AxisStatus, ...]:
+        """The four axes' :class:`AxisStatus` of a status key (see :meth:`_assemble`),
+        built and kept (a bounded number of them: a card flapping through every flag
+        combination must not grow the cache without end)."""
+        cache = self._status_cache
+        status = []
+        for axis in range(AXIS_COUNT):
+            wire = key >> (16 * axis) & 0xFFFF
+            ast = cache.get(wire)
+            if ast is None:
+                ast = cache[wire] = AxisStatus.from_wire(wire >> 8, FaultCode(wire & 0xFF))
+            status.append(ast)
+        sets = self._status_sets
+        if len(sets) >= _STATUS_SETS_MAX:
+            sets.clear()
+        result = sets[key] = tuple(status)
+        return result
 
     def _to_si(self, counts: tuple[int, ...]) -> tuple[float, ...]:
         """Each axis's :meth:`AxisConfig.to_si` of its unwrapped count, in axis order:
@@ -273,9 +310,8 @@ class FramedCard(FramedSession):
         if not si_axes:
             return tuple([ax.to_si(counts[i]) for i, ax in enumerate(self._axes)])
         y = []
-        for i in range(len(si_axes)):
-            zero_count, counts_per_unit, angle = si_axes[i]
-            value = (counts[i] - zero_count) / counts_per_unit
+        for (zero_count, counts_per_unit, angle), count in zip(si_axes, counts, strict=False):
+            value = (count - zero_count) / counts_per_unit
             if angle:  # wrap_to_pi()
                 value = _remainder(value, _TWO_PI)
                 if value <= -_PI:
@@ -288,7 +324,7 @@ class FramedCard(FramedSession):
         if self._closed or self._refused:
             self._transmit_msg(decode(arb_id, data)[1])  # raises the right error
             return
-        self._send_frame(arb_id, data)
+        t_s = self._send_frame(arb_id, data)
         self._n_tx += 1
         if self._tap is not None:
-            self._tap("tx", self._clock(), arb_id, data)
+            self._tap("tx", self._clock() if t_s is None else t_s, arb_id, data)

@@ -71,6 +71,9 @@ _MALFORMED_WARN_LIMIT: Final = 20
 _FAULT_EVENTS_MAX: Final = 1024
 # Frames still taken after a deadline has passed (bounds a babbling bus).
 LATE_FRAMES_MAX: Final = 64
+# Frames read_feedback takes from a transport's queue (_recv_ready) before it looks at
+# the clock again: more than a set of five and a heartbeat, far fewer than a babble.
+READY_FRAMES_MAX: Final = 16
 
 
 class FramedSession(Card):
@@ -135,8 +138,9 @@ class FramedSession(Card):
         self._n_bus_errors = 0  # counted by transports that see error frames (CAN)
         # feedback assembly buffers, reused every cycle
         self._fb_raw: list[int] = [0] * AXIS_COUNT
-        self._fb_status: list[AxisStatus | None] = [None] * AXIS_COUNT
-        self._status_cache: dict[int, AxisStatus] = {}
+        self._fb_keys: list[int] = [0] * AXIS_COUNT  # each axis's status << 8 | fault
+        self._status_cache: dict[int, AxisStatus] = {}  # by status << 8 | fault
+        self._status_sets: dict[int, tuple[AxisStatus, ...]] = {}  # by the four keys
         self._axis_by_id: dict[int, int] = {
             (MessageId.AXIS_FEEDBACK_0 + axis) << 4 | node_id: axis for axis in range(AXIS_COUNT)
         }
@@ -148,8 +152,10 @@ class FramedSession(Card):
     # -- transport primitives ------------------------------------------------
 
     @abc.abstractmethod
-    def _send_frame(self, arb_id: int, data: bytes) -> None:
-        """Put one frame on the wire.
+    def _send_frame(self, arb_id: int, data: bytes) -> float | None:
+        """Put one frame on the wire; return the host clock (``self._clock``) at which it
+        was sent if the transport read it anyway (the tap's ``t_s``), else None (the tap
+        reads the clock itself).
 
         Raises:
             CardError: the transport failed.
@@ -163,6 +169,13 @@ class FramedSession(Card):
         Raises:
             CardError: the transport failed.
         """
+
+    #: A transport whose frames are often queued before they are asked for (an
+    #: in-process link) sets this to a method that takes one such frame without waiting
+    #: (``(arb_id, data, t_s)``, None if none is queued), so that read_feedback does not
+    #: read the clock for the frames of a set already there; None: every frame goes
+    #: through :meth:`_recv_frame`.
+    _recv_ready: Callable[[], tuple[int, bytes | bytearray, float] | None] | None = None
 
     # -- public properties -------------------------------------------------------
 
@@ -406,10 +419,10 @@ class FramedSession(Card):
                 "only EStop may be sent"
             )
         arb_id, data = encode(msg, self._node_id)
-        self._send_frame(arb_id, data)
+        t_s = self._send_frame(arb_id, data)
         self._n_tx += 1
         if self._tap is not None:
-            self._tap("tx", self._clock(), arb_id, data)
+            self._tap("tx", self._clock() if t_s is None else t_s, arb_id, data)
 
     def _accept(self, arb_id: int, data: bytes | bytearray, t_s: float) -> Message | None:
         """Count and tap a received frame; decode it if it is ours and well formed."""

@@ -1,123 +1,132 @@
-"""A CAN bus between two ends in one process: :func:`local_bus_pair`.
+"""A CAN link between two ends in one process: :func:`local_bus_pair`.
 
-The host's :class:`drivers.can_card.CanCard` and a co-simulated card (``hil run
+The host's :class:`drivers.local_card.LocalCard` and a co-simulated card (``hil run
 --backend vcan`` without a kernel ``vcan0``) share one thread: the card is polled from
 the host's own thread before every wait. python-can's ``virtual`` interface works for
 that, but it is built for any number of receivers in any number of threads: it deep-copies
 every frame once per receiver and queues it through a ``queue.Queue`` (a lock and a
-condition per put and get), ~6 µs a frame and seven frames a cycle. A bus with exactly
-two ends needs none of it.
+condition per put and get), and every frame is a :class:`can.Message` of twelve fields
+built and read again. A link with exactly two ends, both in this process, needs none of it.
 
-:class:`LocalBus` is a :class:`can.BusABC`, so nothing above it changes: each end's
-``send`` appends the message to the other end's inbox (a :class:`collections.deque`), and
-``recv`` takes from its own. The receiver gets the very object sent, stamped with the
-send time (``time.time()``, as the virtual bus does) and the channel name: **a sender
-must not change a message after sending it** (CanCard and SimCanNode build a new one per
-frame). Order is kept per direction; nothing is dropped, except what is sent to an end
-that is shut down (as on the virtual bus).
+A frame on a :class:`LocalBus` is what the card protocol needs of a CAN frame: an
+``(arb_id, data)`` tuple of an 11-bit data frame (``data`` bytes, 0..8 of them), or
+``(ERROR_FRAME_ID, b"")`` for a CAN error frame (a simulated bus-off). No python-can is
+imported: a lockstep run does without it (issue #24). Each end's :meth:`LocalBus.send`
+appends the tuple to the other end's inbox (a :class:`collections.deque`), and
+:meth:`LocalBus.recv` takes from its own: the receiver gets the very tuple sent. Order is
+kept per direction; nothing is dropped, except what is sent to an end that is shut down
+(as on any bus).
 
-Waiting: ``recv(timeout)`` on an empty inbox sleeps in slices of at most
-:data:`WAIT_SLICE_S` until a message arrives or the timeout ends. In the cooperative
+Waiting: ``recv(timeout_s)`` on an empty inbox sleeps in slices of at most
+:data:`WAIT_SLICE_S` until a frame arrives or the timeout ends. In the cooperative
 (single-thread) use nothing can arrive while the one thread sleeps, so this is the wait
-the virtual bus would do; a peer in another thread is also served (a deque's ``append``
-and ``popleft`` are atomic), with at most one slice of extra latency. Filters
-(``can_filters``, :meth:`can.BusABC.set_filters`) are honoured on the generic path.
+a bus would do; a peer in another thread is also served (a deque's ``append``,
+``extend`` and ``popleft`` are atomic), with at most one slice of extra latency.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
-from typing import Any, Final
+from collections.abc import Iterable
+from typing import Final, TypeAlias
 
-import can
-
-__all__ = ["WAIT_SLICE_S", "LocalBus", "local_bus_pair"]
+__all__ = ["ERROR_FRAME_ID", "WAIT_SLICE_S", "LinkFrame", "LocalBus", "local_bus_pair"]
 
 #: Longest sleep of a waiting ``recv`` between two looks at the inbox, s.
 WAIT_SLICE_S: Final = 0.0002
 
+ERROR_FRAME_ID: Final = -1
+"""The ``arb_id`` of a CAN error frame on a :class:`LocalBus` (with ``data`` ``b""``):
+what :data:`sim_backend.faults.ERROR_FRAME` stands for (a test holds them equal)."""
 
-class LocalBus(can.BusABC):
-    """One end of an in-process two-ended CAN bus (make both with :func:`local_bus_pair`).
+LinkFrame: TypeAlias = tuple[int, bytes]
+"""``(arb_id, data)``: an 11-bit data frame, or ``(ERROR_FRAME_ID, b"")``."""
+
+
+class LocalBus:
+    """One end of an in-process two-ended CAN link (make both with :func:`local_bus_pair`).
 
     Args:
-        channel: a name for :attr:`channel_info` and the messages' ``channel``.
-        kwargs: :class:`can.BusABC`'s (``can_filters``).
+        channel: a name, for :attr:`channel_info`.
     """
 
-    def __init__(self, channel: str, **kwargs: Any) -> None:
-        self._inbox: deque[can.Message] = deque()
+    def __init__(self, channel: str) -> None:
+        self._inbox: deque[LinkFrame] = deque()
         self._peer: LocalBus | None = None
-        self._channel = channel
+        self._is_shutdown = False
+        self.channel = channel
         self.channel_info = f"hil local bus {channel}"
-        super().__init__(channel=channel, **kwargs)
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Hand ``msg`` to the other end (never blocks: ``timeout`` is not needed).
+    def send(self, arb_id: int, data: bytes) -> None:
+        """Hand one frame to the other end (never blocks).
 
         Raises:
-            can.CanOperationError: this end is shut down.
+            ConnectionError: this end is shut down.
         """
         if self._is_shutdown:
-            raise can.CanOperationError("Cannot operate on a closed bus")
+            raise ConnectionError(f"{self.channel_info} is shut down")
         peer = self._peer
-        if peer is None or peer._is_shutdown:
-            return  # nobody listening: lost, as on any bus (the virtual bus too)
-        msg.timestamp = time.time()
-        msg.channel = self._channel
-        peer._inbox.append(msg)
+        if peer is not None and not peer._is_shutdown:
+            peer._inbox.append((arb_id, data))
+        # else nobody listening: lost, as on any bus
 
-    def recv(self, timeout: float | None = None) -> can.Message | None:
-        """The next message sent to this end, waiting up to ``timeout`` s (None: forever).
+    def send_many(self, frames: Iterable[LinkFrame]) -> None:
+        """Hand ``frames`` to the other end, in order (one call for a card's answers).
 
         Raises:
-            can.CanOperationError: this end is shut down.
+            ConnectionError: this end is shut down.
         """
-        # The common cases written out: a message already there, no filters; or none
-        # there and no wait (each poll of a co-simulated card ends with one of those).
-        inbox = self._inbox
-        if inbox:
-            if self._filters is None and not self._is_shutdown:
-                return inbox.popleft()
-        elif timeout is not None and timeout <= 0.0:
-            if self._is_shutdown:
-                raise can.CanOperationError("Cannot operate on a closed bus")
-            return None
-        return super().recv(timeout)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._is_shutdown:
-            raise can.CanOperationError("Cannot operate on a closed bus")
+            raise ConnectionError(f"{self.channel_info} is shut down")
+        peer = self._peer
+        if peer is not None and not peer._is_shutdown:
+            peer._inbox.extend(frames)
+
+    def recv(self, timeout_s: float | None = 0.0) -> LinkFrame | None:
+        """The next frame sent to this end, waiting up to ``timeout_s`` s (None: forever).
+
+        Raises:
+            ConnectionError: this end is shut down.
+        """
         inbox = self._inbox
         if inbox:
-            return inbox.popleft(), False
-        if timeout is not None and timeout <= 0.0:
-            return None, False
-        deadline = None if timeout is None else time.monotonic() + timeout
+            return inbox.popleft()
+        if self._is_shutdown:
+            raise ConnectionError(f"{self.channel_info} is shut down")
+        if timeout_s is not None and timeout_s <= 0.0:
+            return None
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not inbox:
+            if self._is_shutdown:
+                raise ConnectionError(f"{self.channel_info} is shut down")
             if deadline is None:
                 time.sleep(WAIT_SLICE_S)
                 continue
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
-                return None, False
+                return None
             time.sleep(min(remaining, WAIT_SLICE_S))
-        return inbox.popleft(), False
+        return inbox.popleft()
 
     def shutdown(self) -> None:
         """Close this end (idempotent); what was not received is dropped."""
-        super().shutdown()
+        self._is_shutdown = True
         self._inbox.clear()
 
     @property
+    def is_shutdown(self) -> bool:
+        """True once :meth:`shutdown` was called."""
+        return self._is_shutdown
+
+    @property
     def pending(self) -> int:
-        """Messages sent to this end and not received yet."""
+        """Frames sent to this end and not received yet."""
         return len(self._inbox)
 
 
 def local_bus_pair(channel: str = "local") -> tuple[LocalBus, LocalBus]:
-    """The two ends of a new in-process bus: what one sends, the other receives."""
+    """The two ends of a new in-process link: what one sends, the other receives."""
     a, b = LocalBus(channel), LocalBus(channel)
     a._peer, b._peer = b, a
     return a, b

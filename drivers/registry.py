@@ -22,15 +22,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Final
-
-import can
+from typing import TYPE_CHECKING, Any, Final
 
 from drivers.base import Card
-from drivers.can_card import CanCard
 from drivers.errors import BackendUnavailable
 from drivers.types import AxisConfig, FrameTap, Pollable
 from firmware_protocol.messages import BITRATE
+
+if TYPE_CHECKING:
+    import can
 
 __all__ = ["KNOWN_URIS", "BackendUri", "open_card", "parse_uri", "socketcan_up"]
 
@@ -181,6 +181,12 @@ def _open_bus(uri: BackendUri, bitrate: int, sys_class_net: Path) -> can.BusABC:
     Raises:
         BackendUnavailable: the interface is missing or python-can cannot open it.
     """
+    # python-can (~0.1 s to import: its io loggers, asyncio) only where a bus is opened.
+    try:
+        import can
+    except ImportError as err:
+        raise BackendUnavailable(f"python-can cannot be imported: {_one_line(err)}") from err
+
     kwargs: dict[str, Any] = {}
     if uri.scheme == "socketcan":
         name = uri.channel
@@ -243,6 +249,8 @@ def open_card(
             parsed.channel, parsed.bitrate or DEFAULT_BAUD, axes, node_id=node_id, tap=tap
         )
     bus = _open_bus(parsed, bitrate, sys_class_net)
+    from drivers.can_card import CanCard
+
     try:
         card = CanCard(bus, axes, node_id=node_id, peer=peer, tap=tap, owns_bus=True)
     except BaseException:

@@ -13,6 +13,7 @@ random payloads.
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 from typing import Final
 
 from firmware_protocol import encode
@@ -56,6 +57,8 @@ __all__ = [
 ]
 
 _I32_HALF: Final = 1 << 31
+if AXIS_COUNT != 4:  # pragma: no cover
+    raise RuntimeError("Unwrapper.counts4 and FramedCard._assemble are written for 4 axes")
 _U32_MASK: Final = 0xFFFF_FFFF
 SEQ_MASK: Final = 0xFFFF
 SETPOINT_MIN: Final = -_I32_HALF * SETPOINT_SCALE
@@ -89,25 +92,36 @@ class Unwrapper:
     __slots__ = ("_prev_raw", "_prev_time_us", "_time_us", "_unwrapped")
 
     def __init__(self) -> None:
-        self._prev_raw: list[int] | None = None
-        self._unwrapped: list[int] = [0] * AXIS_COUNT
+        self._prev_raw: tuple[int, int, int, int] | None = None
+        self._unwrapped: tuple[int, int, int, int] = (0, 0, 0, 0)
         self._prev_time_us: int | None = None
         self._time_us = 0
 
-    def counts(self, raw: list[int]) -> tuple[int, ...]:
+    def counts(self, raw: Sequence[int]) -> tuple[int, ...]:
         """Unwrapped counts of all axes, given this set's raw i32 counts."""
-        unw = self._unwrapped
+        r0, r1, r2, r3 = raw
+        return self.counts4(r0, r1, r2, r3)
+
+    def counts4(self, r0: int, r1: int, r2: int, r3: int) -> tuple[int, int, int, int]:
+        """:meth:`counts` of a set's four raw counts (AXIS_COUNT), written out for the
+        four axes: once a cycle, without a loop or a list."""
         prev = self._prev_raw
+        self._prev_raw = (r0, r1, r2, r3)
         if prev is None:
-            unw[:] = raw
-            self._prev_raw = raw[:]
-        else:
-            for i in range(AXIS_COUNT):
-                # signed 32-bit difference
-                d = ((raw[i] - prev[i] + _I32_HALF) & _U32_MASK) - _I32_HALF
-                unw[i] += d
-                prev[i] = raw[i]
-        return tuple(unw)
+            self._unwrapped = (r0, r1, r2, r3)
+            return self._unwrapped
+        p0, p1, p2, p3 = prev
+        u0, u1, u2, u3 = self._unwrapped
+        half = _I32_HALF
+        mask = _U32_MASK
+        # signed 32-bit differences
+        unwrapped = self._unwrapped = (
+            u0 + ((r0 - p0 + half) & mask) - half,
+            u1 + ((r1 - p1 + half) & mask) - half,
+            u2 + ((r2 - p2 + half) & mask) - half,
+            u3 + ((r3 - p3 + half) & mask) - half,
+        )
+        return unwrapped
 
     def time_us(self, t_us: int) -> int:
         """Unwrapped card time, µs, given this set's u32 ``card_time_us``."""

@@ -142,8 +142,13 @@ def breakdown(
     bd.wrap(card.bus, "recv", f"bus ({kind}): host recv")
     bd.wrap(card.bus, "send", f"bus ({kind}): host send")
     bd.wrap(node, "poll", "sim: SimCanNode (frames in/out)")
-    bd.wrap(node.bus, "recv", f"bus ({kind}): sim recv")
-    bd.wrap(node.bus, "send", f"bus ({kind}): sim send")
+    # (the in-process link's node has a link, not a bus; its answers go out in one
+    # send_many; the host's LocalCard takes queued frames from its end's inbox itself)
+    sim_bus = node.bus if hasattr(node, "bus") else node.link
+    bd.wrap(sim_bus, "recv", f"bus ({kind}): sim recv")
+    bd.wrap(sim_bus, "send", f"bus ({kind}): sim send")
+    if hasattr(sim_bus, "send_many"):
+        bd.wrap(sim_bus, "send_many", f"bus ({kind}): sim send")
     bd.wrap(fw, "handle", "sim: firmware (state machine, encode)")
     bd.wrap(fw.physics, "step_substeps", "sim: physics (RK4, 5 sub-steps)")
     bd.wrap(fw.physics, "encoder_counts", "sim: encoder latch + noise")

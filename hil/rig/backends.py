@@ -1,7 +1,8 @@
 """Backends by URI: ``vcan`` (a simulated card started here) or real hardware.
 
 ``vcan`` puts the simulated card on SocketCAN ``vcan0`` when it is up, else on a
-private in-process bus (:mod:`drivers.local_bus`, a python-can ``BusABC``, the fastest);
+private in-process link (:mod:`drivers.local_bus`: frames as tuples, no python-can, the
+fastest);
 ``vcan:local`` always takes that private bus (parallel runs cannot see each other),
 ``vcan:virtual`` python-can's own ``virtual`` interface on a private channel (the same
 frames through python-can's code: deep copies and queues), ``vcan:vcan0`` insists on the
@@ -9,9 +10,11 @@ kernel's.
 
 ``vcan`` starts the simulated rig and card (:mod:`sim_backend`) and connects the
 same :class:`drivers.can_card.CanCard` that drives a real card, over SocketCAN's
-``vcan0`` where the kernel has one that is up, else over a two-ended in-process bus
-(no kernel needed). Every other URI goes to
-:func:`drivers.registry.open_card`.
+``vcan0`` where the kernel has one that is up (or python-can's virtual bus), else
+:class:`drivers.local_card.LocalCard` (the same protocol logic, :class:`FramedCard`'s)
+over a two-ended in-process link (no kernel needed). Every other URI goes to
+:func:`drivers.registry.open_card`. python-can is imported only where a python-can bus is
+opened: the in-process link needs none of it.
 """
 
 from __future__ import annotations
@@ -23,17 +26,15 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final
 
-import can
-
 from drivers.base import Card
-from drivers.can_card import CanCard
-from drivers.local_bus import local_bus_pair
 from drivers.registry import open_card, socketcan_up
 from drivers.types import AxisConfig, FrameTap
 from hil.errors import BackendUnavailable, ConfigError
 from hil.rig.config import RigConfig
 
 if TYPE_CHECKING:
+    import can
+
     from sim_backend.firmware_api import Firmware
 
 log = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ class Backend:
 
     card: Card
     description: str
-    sim: Any | None = None  # sim_backend.can_node.SimCanNode
+    sim: Any | None = None  # sim_backend.link_node.SimLinkNode or can_node.SimCanNode
     sim_events: list[tuple[float, str, str]] | None = None  # filled by close()
     #: the simulated card's node, kept after close() for :meth:`take_sim_events`
     _node: Any | None = field(default=None, init=False, repr=False)
@@ -285,6 +286,8 @@ def _bus_pair(interface: str, channel: str) -> tuple[can.BusABC, can.BusABC]:
     Raises:
         BackendUnavailable: python-can cannot open them.
     """
+    import can
+
     try:
         sim_bus = can.Bus(interface=interface, channel=channel)
     except (can.CanError, OSError, ImportError) as err:
@@ -341,10 +344,11 @@ def open_backend(
             raise ConfigError(f"--fault needs a simulated backend (vcan), not '{uri}'")
         if rig.tables.get("fault"):
             log.warning("%s: [[fault]] ignored: faults go into a simulated card only", rig.source)
-        card = open_card(uri, axes, node_id=rig.node_id, tap=tap, bitrate=bitrate)
-        return Backend(card=card, description=uri)
+        return Backend(
+            card=open_card(uri, axes, node_id=rig.node_id, tap=tap, bitrate=bitrate),
+            description=uri,
+        )
 
-    from sim_backend.can_node import SimCanNode
     from sim_backend.operator import parse_operator
 
     operator = sim_kw.get("operator")
@@ -375,24 +379,19 @@ def open_backend(
         )
     if where_to == "vcan0" and not socketcan_up("vcan0"):
         raise BackendUnavailable("vcan:vcan0 asked for, but SocketCAN vcan0 is missing or down")
-    sim_bus: can.BusABC
-    host_bus: can.BusABC
     if where_to == "vcan0" or (where_to == "auto" and socketcan_up("vcan0")):
-        sim_bus, host_bus = _bus_pair("socketcan", "vcan0")
         where = "SocketCAN vcan0"
         kernel_bus = True
+        buses: tuple[can.BusABC, can.BusABC] | None = _bus_pair("socketcan", "vcan0")
     elif where_to == "virtual":
         channel = f"hil-{uuid.uuid4().hex[:12]}"
-        sim_bus, host_bus = _bus_pair("virtual", channel)
         where = f"python-can virtual bus '{channel}'"
         kernel_bus = False
+        buses = _bus_pair("virtual", channel)
     else:
-        # The card is polled from the host's thread (below): a bus of two ends in this
-        # process, without the virtual bus's deep copy and queue locks per frame.
         channel = f"hil-{uuid.uuid4().hex[:12]}"
-        sim_bus, host_bus = local_bus_pair(channel)
         where = f"in-process bus '{channel}'"
-        kernel_bus = False
+        buses = None
     firmware = firmware_cls(
         params,
         node_id=rig.node_id,
@@ -410,14 +409,30 @@ def open_backend(
     # card's watchdog for a host that never stalled on a real rig.
     # On kernel vcan0 a frame takes its time through the kernel, so a real-time card
     # there keeps a thread of its own (and a pause of the whole process is skipped).
-    node = SimCanNode(
-        sim_bus, firmware, owns_bus=True, skip_stalls_s=None if lockstep else STALL_SKIP_S
-    )
-    if lockstep or not kernel_bus:
-        card = CanCard(host_bus, axes, node_id=rig.node_id, peer=node, tap=tap)
+    skip_stalls_s = None if lockstep else STALL_SKIP_S
+    card: Card
+    node: Any
+    if buses is None:
+        # A link of two ends in this process: frames as tuples, without python-can's
+        # Message per frame, the virtual bus's deep copy and queue locks.
+        from drivers.local_bus import local_bus_pair
+        from drivers.local_card import LocalCard
+        from sim_backend.link_node import SimLinkNode
+
+        sim_end, host_end = local_bus_pair(channel)
+        node = SimLinkNode(sim_end, firmware, owns_link=True, skip_stalls_s=skip_stalls_s)
+        card = LocalCard(host_end, axes, node_id=rig.node_id, peer=node, tap=tap)
     else:
-        node.start()
-        card = CanCard(host_bus, axes, node_id=rig.node_id, tap=tap)
+        from drivers.can_card import CanCard
+        from sim_backend.can_node import SimCanNode
+
+        sim_bus, host_bus = buses
+        node = SimCanNode(sim_bus, firmware, owns_bus=True, skip_stalls_s=skip_stalls_s)
+        if lockstep or not kernel_bus:
+            card = CanCard(host_bus, axes, node_id=rig.node_id, peer=node, tap=tap)
+        else:
+            node.start()
+            card = CanCard(host_bus, axes, node_id=rig.node_id, tap=tap)
     mode = "lockstep" if lockstep else "real time"
     if getattr(firmware_cls, "COMPILED", False):
         mode += ", compiled sim"

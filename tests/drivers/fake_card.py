@@ -9,14 +9,45 @@ polls it in the test's own thread, so there are no threads.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import can
 
+from drivers.local_bus import ERROR_FRAME_ID, LocalBus
 from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
 
 T = TypeVar("T")
+
+
+class LinkAsCanBus(can.BusABC):
+    """The card's end of a :class:`drivers.local_bus.LocalBus` as a python-can bus, so
+    the same FakeCard (and a test's own raw frames) drive a LocalCard: each Message sent
+    becomes the link's ``(arb_id, data)`` (an error frame its ``ERROR_FRAME_ID``), each
+    frame received a Message."""
+
+    def __init__(self, end: LocalBus, **kwargs: Any) -> None:
+        self.end = end
+        self.channel_info = end.channel_info
+        super().__init__(channel=end.channel, **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_error_frame:
+            self.end.send(ERROR_FRAME_ID, b"")
+        else:
+            assert not (msg.is_extended_id or msg.is_remote_frame or msg.is_fd)
+            self.end.send(msg.arbitration_id, bytes(msg.data))
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        frame = self.end.recv(timeout)
+        if frame is None:
+            return None, False
+        arb_id, data = frame
+        return can.Message(arbitration_id=arb_id, data=data, is_extended_id=False), False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self.end.shutdown()
 
 
 @dataclass

@@ -6,8 +6,8 @@ import math
 import random
 import struct
 
-from drivers.can_card import CanCard
 from drivers.local_bus import local_bus_pair
+from drivers.local_card import LocalCard
 from drivers.types import AxisConfig
 from tests.drivers.conftest import AXES, COUNTS_PER_RAD
 
@@ -32,7 +32,7 @@ def test_the_set_s_si_values_are_each_axis_s_to_si_bit_for_bit() -> None:
     samples = [0, 1, -1, 2048, -2048, 2047, -2049, 4096, -4096, 2**31, -(2**31)]
     samples += [rng.randrange(-(2**40), 2**40) for _ in range(300)]
     host, other = local_bus_pair()
-    card = CanCard(host, axes)
+    card = LocalCard(host, axes)
     try:
         for c in samples:
             counts = (c, c + 3, -c, 0)
@@ -48,7 +48,7 @@ def test_the_set_s_si_values_are_each_axis_s_to_si_bit_for_bit() -> None:
 def test_an_axis_type_of_its_own_converts_through_its_to_si() -> None:
     axes = (_Halved("x", "m", 1000.0), AXES[1])
     host, other = local_bus_pair()
-    card = CanCard(host, axes)
+    card = LocalCard(host, axes)
     try:
         assert card._to_si((1000, 0, 0, 0)) == (0.5, 0.0)
     finally:

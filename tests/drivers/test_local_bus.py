@@ -1,39 +1,38 @@
-"""drivers.local_bus: the two-ended in-process bus of a co-simulated card."""
+"""drivers.local_bus and drivers.local_card: the in-process link of a co-simulated card."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 
-import can
 import pytest
 
-from drivers.can_card import CanCard
-from drivers.local_bus import LocalBus, local_bus_pair
+from drivers.errors import CardError, CardTimeout
+from drivers.local_bus import ERROR_FRAME_ID, LocalBus, local_bus_pair
+from drivers.local_card import LocalCard
+from firmware_protocol import encode
 from firmware_protocol import messages as m
+from sim_backend.faults import ERROR_FRAME
 from tests.drivers.conftest import AXES
-from tests.drivers.fake_card import FakeCard
-
-
-def _msg(arb_id: int, data: bytes = b"\x01") -> can.Message:
-    return can.Message(arbitration_id=arb_id, data=data, is_extended_id=False)
+from tests.drivers.fake_card import FakeCard, LinkAsCanBus
 
 
 def test_each_end_receives_what_the_other_sent_in_order() -> None:
     a, b = local_bus_pair("t")
     try:
-        assert isinstance(a, can.BusABC) and isinstance(b, LocalBus)
-        sent = [_msg(i) for i in range(1, 6)]
-        for msg in sent:
-            a.send(msg)
-        b.send(_msg(0x70))
+        assert isinstance(b, LocalBus)
+        sent = [(i, bytes([i])) for i in range(1, 4)]
+        for arb_id, data in sent:
+            a.send(arb_id, data)
+        a.send_many([(4, b"\x04"), (5, b"")])
+        b.send(0x70, b"\x01")
         assert b.pending == 5 and a.pending == 1
-        got = [b.recv(0.0) for _ in sent]
-        # the very objects sent (no copy), stamped like the virtual bus stamps its copies
-        assert all(g is s for g, s in zip(got, sent, strict=True))
-        assert all(g is not None and g.channel == "t" and g.timestamp > 0 for g in got)
+        got = [b.recv(0.0) for _ in range(5)]
+        assert got == [*sent, (4, b"\x04"), (5, b"")]
+        assert got[0] is not None and got[0][1] is sent[0][1]  # the very bytes: no copy
         assert b.recv(0.0) is None  # nothing of its own comes back
-        back = a.recv(0.0)
-        assert back is not None and back.arbitration_id == 0x70
+        assert a.recv(0.0) == (0x70, b"\x01")
         assert "t" in a.channel_info
     finally:
         a.shutdown()
@@ -44,30 +43,13 @@ def test_recv_waits_for_the_timeout_and_for_a_sender_in_another_thread() -> None
     a, b = local_bus_pair()
     try:
         assert b.recv(0.001) is None  # waited, nothing came
-        sender = threading.Timer(0.01, a.send, args=(_msg(0x55),))
+        sender = threading.Timer(0.01, a.send, args=(0x55, b""))
         sender.start()
         try:
             got = b.recv(5.0)
         finally:
             sender.join()
-        assert got is not None and got.arbitration_id == 0x55
-    finally:
-        a.shutdown()
-        b.shutdown()
-
-
-def test_filters_are_honoured() -> None:
-    a, b = local_bus_pair()
-    try:
-        b.set_filters([{"can_id": 0x120, "can_mask": 0x7F0, "extended": False}])
-        for arb_id in (0x101, 0x121, 0x202, 0x12F):
-            a.send(_msg(arb_id))
-        ids = []
-        # (python-can's recv returns None at a non-matching frame once the timeout is
-        # over, so the timeout must leave room to skip the ones filtered out)
-        while (msg := b.recv(0.01)) is not None:
-            ids.append(msg.arbitration_id)
-        assert ids == [0x121, 0x12F]
+        assert got == (0x55, b"")
     finally:
         a.shutdown()
         b.shutdown()
@@ -75,24 +57,31 @@ def test_filters_are_honoured() -> None:
 
 def test_a_shut_down_end_refuses_and_is_not_sent_to() -> None:
     a, b = local_bus_pair()
-    a.send(_msg(0x10))
+    a.send(0x10, b"")
     b.shutdown()
     b.shutdown()  # idempotent
-    assert b.pending == 0  # what it had not received is dropped
-    with pytest.raises(can.CanOperationError):
-        b.send(_msg(0x11))
-    with pytest.raises(can.CanOperationError):
+    assert b.pending == 0 and b.is_shutdown  # what it had not received is dropped
+    with pytest.raises(ConnectionError):
+        b.send(0x11, b"")
+    with pytest.raises(ConnectionError):
+        b.send_many([(0x11, b"")])
+    with pytest.raises(ConnectionError):
         b.recv(0.0)
-    a.send(_msg(0x12))  # nobody listening: dropped, as on any bus
+    a.send(0x12, b"")  # nobody listening: dropped, as on any bus
+    a.send_many([(0x12, b"")])
     assert b.pending == 0
     a.shutdown()
 
 
+def test_the_error_frame_is_the_sim_s() -> None:
+    assert ERROR_FRAME == (ERROR_FRAME_ID, b"")
+
+
 def test_a_card_and_its_co_simulated_peer_talk_over_it() -> None:
-    host_bus, card_bus = local_bus_pair("card")
-    fake = FakeCard(card_bus)
+    card_end, host_end = local_bus_pair("card")
+    fake = FakeCard(LinkAsCanBus(card_end))
     try:
-        with CanCard(host_bus, AXES, peer=fake, ack_timeout_s=0.05) as card:
+        with LocalCard(host_end, AXES, peer=fake, ack_timeout_s=0.05) as card:
             info = card.handshake(timeout_s=0.05)
             assert info.proto_major == m.PROTOCOL_VERSION[0] and info.boot_counter == 7
             card.enable(0x1)
@@ -100,5 +89,61 @@ def test_a_card_and_its_co_simulated_peer_talk_over_it() -> None:
             fb = card.read_feedback(7, timeout_s=0.05)
             assert fb.k == 7 and len(fb.counts) == 4
         assert fake.received_of(m.AxisEnable)[-1] == m.AxisEnable(m.AXIS_MASK_ALL, 0)
+        assert host_end.is_shutdown  # owned by default
     finally:
         fake.close()
+
+
+def test_error_frames_are_counted_as_bus_errors_and_skipped() -> None:
+    card_end, host_end = local_bus_pair()
+    fake = FakeCard(LinkAsCanBus(card_end))
+    seen: list[int] = []
+    card = LocalCard(
+        host_end, AXES, peer=fake, tap=lambda d, t, i, b: seen.append(i), ack_timeout_s=0.02
+    )
+    try:
+        card.sync(3)  # the fake answers with its set; error frames before and among it
+        queued = [host_end.recv(0.0) for _ in range(host_end.pending)]
+        host_end._inbox.extend([ERROR_FRAME, ERROR_FRAME, *queued[:2], ERROR_FRAME, *queued[2:]])
+        fb = card.read_feedback(3, timeout_s=0.05)
+        assert fb.seq == 3
+        stats = card.stats
+        assert stats.bus_errors == 3 and stats.foreign == 3 and stats.frames_rx == 3 + 5
+        assert ERROR_FRAME_ID not in seen  # not tapped, as on a python-can bus
+        host_end._inbox.append(ERROR_FRAME)  # nothing after it: a timeout
+        with pytest.raises(CardTimeout):
+            card.read_feedback(4, timeout_s=0.002)
+        assert card.stats.bus_errors == 4
+    finally:
+        card.close()
+        fake.close()
+
+
+def test_a_shut_down_link_is_a_card_error() -> None:
+    card_end, host_end = local_bus_pair()
+    card = LocalCard(host_end, AXES, owns_bus=False)
+    host_end.shutdown()
+    with pytest.raises(CardError, match="shut down"):
+        card.sync(1)
+    with pytest.raises(CardError, match="shut down"):
+        card.read_feedback(1, timeout_s=0.001)
+    card.close()  # never raises
+    card_end.shutdown()
+
+
+def test_a_borrowed_link_is_not_shut_down_on_close() -> None:
+    card_end, host_end = local_bus_pair()
+    LocalCard(host_end, AXES, owns_bus=False).close()
+    assert not host_end.is_shutdown
+    arb_id, data = encode(m.AxisEnable(m.AXIS_MASK_ALL, 0), 1)
+    assert card_end.recv(0.0) == (arb_id, data)  # the one disable on close
+
+
+def test_the_link_and_its_card_import_no_python_can() -> None:
+    code = (
+        "import sys, drivers.local_card, drivers.local_bus, sim_backend.link_node;"
+        "print(sorted(m for m in sys.modules if m == 'can' or m.startswith('can.')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

@@ -51,6 +51,7 @@ from sim_backend.faults import (
     spec_of,
 )
 from sim_backend.firmware import CardFirmware
+from sim_backend.link_node import SimLinkNode
 from sim_backend.stream_node import StreamNode
 from tests.hil.rig_fixtures import LOOP_HEALTH_OFF, RELAXED_ASSIGNMENTS
 
@@ -71,7 +72,7 @@ DRIVE_OFF = frozenset(
 class Run:
     """A finished run: the result, its log and the simulated card (closed, inspectable)."""
 
-    def __init__(self, result: RunResult, log: RunLog, node: SimCanNode) -> None:
+    def __init__(self, result: RunResult, log: RunLog, node: SimLinkNode) -> None:
         self.result = result
         self.log = log
         self.node = node
@@ -146,12 +147,12 @@ def _run(
     tamper: Callable[[CardFirmware], None] | None = None,
     **kw: Any,
 ) -> Run:
-    nodes: list[SimCanNode] = []
+    nodes: list[SimLinkNode] = []
     real_open = runner.open_backend
 
     def spy(*args: Any, **kwargs: Any) -> Any:
         backend = real_open(*args, **kwargs)
-        assert isinstance(backend.sim, SimCanNode)
+        assert isinstance(backend.sim, SimLinkNode)  # vcan: the in-process link
         nodes.append(backend.sim)
         if tamper is not None:
             tamper(backend.sim.firmware)

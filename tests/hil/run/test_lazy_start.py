@@ -2,7 +2,10 @@
 
 ``hil run --lockstep`` writes its log with foxglove-sdk and reads none: mcap-python (its
 reader's records, its writer) and hil's log reader are imported by the commands that read
-logs, and ctypes.util (which runs ``ldconfig`` to find libc) only by ``--rt``. The run is
+logs, and ctypes.util (which runs ``ldconfig`` to find libc) only by ``--rt``. python-can
+(its io loggers, asyncio and ssl with them) is imported where a python-can bus is opened:
+the simulated card on the in-process link (``vcan`` without a kernel vcan0, as here) needs
+none of it. The run is
 made in a fresh interpreter, as a user starts it, and its ``sys.modules`` is looked at
 once it has ended; the log it wrote is read here, so the run did run.
 """
@@ -14,13 +17,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+from drivers.registry import socketcan_up
 from hil.runlog.mcap_read import read_run
 
-#: Modules a lockstep run must not import: (name, why it is not needed).
+#: Modules a lockstep run must not import: (name, why it is not needed, needs the link:
+#: True where ``vcan`` takes a kernel vcan0 that is up instead of the in-process link).
 NOT_IMPORTED = (
-    ("mcap", "mcap-python: the run writes with foxglove-sdk and reads no log"),
-    ("hil.runlog.mcap_read", "hil's log reader: for info, replay, export, plot"),
-    ("ctypes.util", "only hil run --rt locks memory (mlockall through ctypes)"),
+    ("mcap", "mcap-python: the run writes with foxglove-sdk and reads no log", False),
+    ("hil.runlog.mcap_read", "hil's log reader: for info, replay, export, plot", False),
+    ("ctypes.util", "only hil run --rt locks memory (mlockall through ctypes)", False),
+    ("can", "python-can: the in-process link carries tuples (drivers.local_bus)", True),
+    ("asyncio", "python-can's notifier and io modules are what brought it in", True),
+    ("sim_backend.can_node", "the sim's python-can node: the link's is link_node", True),
+    ("drivers.can_card", "the host's python-can card: the link's is local_card", True),
 )
 
 _RUN = r"""
@@ -49,8 +58,13 @@ def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) ->
     assert report["exit"] == 0, proc.stdout + proc.stderr
     assert len(read_run(log).topic("/feedback")) == 10  # the run ran: 10 cycles logged
     modules = set(report["modules"])
-    for name, why in NOT_IMPORTED:
+    on_the_link = not socketcan_up("vcan0")
+    for name, why, needs_the_link in NOT_IMPORTED:
+        if needs_the_link and not on_the_link:
+            continue
         found = sorted(m for m in modules if m == name or m.startswith(name + "."))
         assert not found, f"{name} imported by a lockstep run ({why}): {found}"
     # and what it does use was imported in that process (the check can fail)
     assert {"hil.runlog.recording", "foxglove", "hil.control.loop"} <= modules
+    if on_the_link:
+        assert {"drivers.local_card", "sim_backend.link_node"} <= modules

@@ -1,0 +1,95 @@
+"""Tests of sim_backend.link_node.SimLinkNode: the card on the host's in-process link.
+
+The lockstep and real-time runs of ``hil run --backend vcan`` (tests/hil/run) drive it
+polled; here the same node against SimCanNode frame for frame, its real-time thread, its
+error frames, and its behaviour once the link is gone.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import can
+
+from drivers.local_bus import local_bus_pair
+from firmware_protocol import decode, encode
+from firmware_protocol import messages as m
+from sim_backend.can_node import SimCanNode
+from sim_backend.faults import ERROR_FRAME
+from sim_backend.firmware import CardFirmware
+from sim_backend.link_node import SimLinkNode
+from tests.sim_backend.sim_fixtures import make_params
+
+GENEROUS_TIMEOUT_S = 10.0  # only ever an upper bound, never a timing assertion
+
+
+def _script() -> list[tuple[int, bytes]]:
+    frames = [encode(m.Hello(*m.PROTOCOL_VERSION), 1), encode(m.AxisEnable(0x1, 1), 1)]
+    for k in range(30):
+        frames.append(encode(m.Sync(k), 1))
+        frames.append(encode(m.Command(k, 0, m.CommandMode.ACCELERATION, 250_000 - k), 1))
+    return frames
+
+
+def test_polled_it_answers_as_the_can_node_does_frame_for_frame() -> None:
+    channel = f"link-test-{uuid.uuid4().hex}"
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    can_node = SimCanNode(
+        can.Bus(interface="virtual", channel=channel),
+        CardFirmware(make_params(), initial_state=0.1, seed=3),
+        owns_bus=True,
+    )
+    card_end, host_end = local_bus_pair()
+    link_node = SimLinkNode(
+        card_end, CardFirmware(make_params(), initial_state=0.1, seed=3), owns_link=True
+    )
+    try:
+        for arb_id, data in _script():
+            host_bus.send(can.Message(arbitration_id=arb_id, data=data, is_extended_id=False))
+            can_node.poll()
+            host_end.send(arb_id, data)
+            link_node.poll()
+        over_can = []
+        while (msg := host_bus.recv(0.0)) is not None:
+            over_can.append((msg.arbitration_id, bytes(msg.data)))
+        over_link = [host_end.recv(0.0) for _ in range(host_end.pending)]
+        assert len(over_can) > 30 * 5 and over_link == over_can
+        assert link_node.truth_for(29) == can_node.truth_for(29)
+    finally:
+        can_node.close()
+        link_node.close()
+        host_bus.shutdown()
+
+
+def test_its_real_time_thread_answers_and_stops() -> None:
+    card_end, host_end = local_bus_pair()
+    node = SimLinkNode(card_end, CardFirmware(make_params(), lockstep=False), owns_link=True)
+    node.start()
+    try:
+        host_end.send(*encode(m.Sync(5), 1))
+        got = []
+        deadline = time.monotonic() + GENEROUS_TIMEOUT_S
+        while len(got) < 5 and time.monotonic() < deadline:
+            frame = host_end.recv(0.1)
+            if frame is not None:
+                got.append(decode(*frame)[1])
+        assert [type(f) for f in got] == [m.AxisFeedback] * 4 + [m.FeedbackTime]
+        assert node.running and node.error is None
+    finally:
+        node.close()
+    assert not node.running and card_end.is_shutdown
+
+
+def test_error_frames_are_skipped_and_a_gone_link_counts_tx_errors() -> None:
+    card_end, host_end = local_bus_pair()
+    node = SimLinkNode(card_end, CardFirmware(make_params()))
+    host_end.send(*ERROR_FRAME)
+    host_end.send(*encode(m.Sync(1), 1))
+    node.poll()
+    assert node.skipped_frames == 1 and node.stats.syncs == 1 and host_end.pending == 5
+    card_end.shutdown()
+    node.inject_fault(0, m.FaultCode.DRIVE)  # its FaultEvent has nowhere to go
+    assert node.tx_errors == 1
+    node.close()
+    node.poll()  # a no-op once closed
