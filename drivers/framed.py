@@ -34,17 +34,17 @@ from drivers.framed_session import LATE_FRAMES_MAX, READY_FRAMES_MAX, FramedSess
 from drivers.types import AxisStatus, Feedback
 from drivers.wire import (
     AXES,
-    AXIS_FEEDBACK_LAYOUT,
+    AXIS_FEEDBACK_KEYED,
     AXIS_FEEDBACK_SIZE,
     COMMAND_LAYOUT,
     COMMAND_MODES,
-    FAULT_BY_CODE,
     FEEDBACK_TIME_LAYOUT,
     FEEDBACK_TIME_SIZE,
     SEQ_MASK,
     SETPOINT_MAX,
     SETPOINT_MIN,
     STATE_BY_CODE,
+    STATUS_KEY_VALID,
     SYNC_LAYOUT,
 )
 from firmware_protocol import decode
@@ -52,7 +52,6 @@ from firmware_protocol.messages import (
     AXIS_COUNT,
     AXIS_MASK_ALL,
     SETPOINT_SCALE,
-    STATUS_RESERVED_MASK,
     CardState,
     CommandMode,
     FaultCode,
@@ -153,9 +152,9 @@ class FramedCard(FramedSession):
         recv = self._recv_frame
         ready = self._recv_ready
         tap = self._tap
-        unpack_axis_feedback = AXIS_FEEDBACK_LAYOUT.unpack
+        unpack_axis_feedback = AXIS_FEEDBACK_KEYED.unpack
         unpack_feedback_time = FEEDBACK_TIME_LAYOUT.unpack
-        fault_by_code = FAULT_BY_CODE
+        key_valid = STATUS_KEY_VALID
         state_by_code = STATE_BY_CODE
         have = 0
         closing: tuple[int, int, CardState] | None = None  # (card_time_us, boot, state)
@@ -194,13 +193,14 @@ class FramedCard(FramedSession):
                     tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
                 axis = axis_by_id.get(arb_id)
                 if axis is not None:
-                    # fast_axis_feedback() written out (four frames a cycle).
+                    # fast_axis_feedback() written out (four frames a cycle), its two
+                    # checks of status and fault one look-up of their u16 key.
                     if len(data) == AXIS_FEEDBACK_SIZE:
-                        count, fb_seq, st, fault = unpack_axis_feedback(data)
-                        if not st & STATUS_RESERVED_MASK and fault_by_code[fault] is not None:
+                        count, fb_seq, key = unpack_axis_feedback(data)
+                        if key_valid[key]:
                             if fb_seq == seq:
                                 raw[axis] = count
-                                keys[axis] = st << 8 | fault  # the status, built at the end
+                                keys[axis] = key  # the status, built at the end
                                 have |= 1 << axis
                                 if have == AXIS_MASK_ALL and closing is not None:
                                     return self._assemble(k, seq, closing, rx_time_s)
@@ -291,10 +291,10 @@ class FramedCard(FramedSession):
         cache = self._status_cache
         status = []
         for axis in range(AXIS_COUNT):
-            wire = key >> (16 * axis) & 0xFFFF
+            wire = key >> (16 * axis) & 0xFFFF  # status | fault << 8
             ast = cache.get(wire)
             if ast is None:
-                ast = cache[wire] = AxisStatus.from_wire(wire >> 8, FaultCode(wire & 0xFF))
+                ast = cache[wire] = AxisStatus.from_wire(wire & 0xFF, FaultCode(wire >> 8))
             status.append(ast)
         sets = self._status_sets
         if len(sets) >= _STATUS_SETS_MAX:

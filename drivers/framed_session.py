@@ -138,8 +138,8 @@ class FramedSession(Card):
         self._n_bus_errors = 0  # counted by transports that see error frames (CAN)
         # feedback assembly buffers, reused every cycle
         self._fb_raw: list[int] = [0] * AXIS_COUNT
-        self._fb_keys: list[int] = [0] * AXIS_COUNT  # each axis's status << 8 | fault
-        self._status_cache: dict[int, AxisStatus] = {}  # by status << 8 | fault
+        self._fb_keys: list[int] = [0] * AXIS_COUNT  # each axis's status | fault << 8
+        self._status_cache: dict[int, AxisStatus] = {}  # by status | fault << 8
         self._status_sets: dict[int, tuple[AxisStatus, ...]] = {}  # by the four keys
         self._axis_by_id: dict[int, int] = {
             (MessageId.AXIS_FEEDBACK_0 + axis) << 4 | node_id: axis for axis in range(AXIS_COUNT)

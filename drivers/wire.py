@@ -37,6 +37,7 @@ from firmware_protocol.messages import (
 __all__ = [
     "ACK_HINTS",
     "AXES",
+    "AXIS_FEEDBACK_KEYED",
     "AXIS_FEEDBACK_LAYOUT",
     "AXIS_FEEDBACK_SIZE",
     "COMMAND_LAYOUT",
@@ -48,6 +49,7 @@ __all__ = [
     "SETPOINT_MAX",
     "SETPOINT_MIN",
     "STATE_BY_CODE",
+    "STATUS_KEY_VALID",
     "SYNC_LAYOUT",
     "Unwrapper",
     "check_fast_codecs",
@@ -147,6 +149,15 @@ FAULT_BY_CODE: Final[tuple[FaultCode | None, ...]] = tuple(
 STATE_BY_CODE: Final[tuple[CardState | None, ...]] = tuple(
     CardState(v) if v in CardState._value2member_map_ else None for v in range(256)
 )
+AXIS_FEEDBACK_KEYED: Final = struct.Struct("<iHH")
+"""AXIS_FEEDBACK_LAYOUT with status and fault read as one u16 key, ``status | fault << 8``
+(little-endian: the status byte first), for read_feedback's hot path."""
+STATUS_KEY_VALID: Final = bytes(
+    0 if key & STATUS_RESERVED_MASK or FAULT_BY_CODE[key >> 8] is None else 1
+    for key in range(1 << 16)
+)
+"""1 for a status key (``status | fault << 8``) whose status has no reserved bit and whose
+fault is a known code: the two checks of :func:`fast_axis_feedback` in one look-up."""
 COMMAND_MODES: Final = frozenset(int(mode) for mode in CommandMode)
 AXES: Final = frozenset(range(AXIS_COUNT))
 
@@ -179,6 +190,11 @@ def check_fast_codecs() -> None:
     ok = arb_id == (MessageId.AXIS_FEEDBACK_0 + 2) << 4 | 3 and AXIS_FEEDBACK_LAYOUT.unpack(
         data
     ) == (fb.count, fb.seq, int(fb.status), int(fb.fault))
+    ok = ok and AXIS_FEEDBACK_KEYED.unpack(data) == (
+        fb.count,
+        fb.seq,
+        int(fb.status) | int(fb.fault) << 8,
+    )
     ft = FeedbackTime(0xCAFE, 0xDEAD_BEEF, 200, CardState.RUNNING)
     arb_id, data = encode(ft, 3)
     ok = ok and (arb_id, FEEDBACK_TIME_LAYOUT.unpack(data)) == (

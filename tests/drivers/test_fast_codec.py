@@ -92,3 +92,11 @@ def test_sync_and_command_fast_encode_match_codec(
         encode(m.Sync(k % m.SEQ_MODULO), 5),
         encode(m.Command(k % m.SEQ_MODULO, axis, mode, micro), 5),
     ]
+
+
+def test_the_status_key_table_accepts_what_fast_axis_feedback_accepts() -> None:
+    # every (status, fault) pair: one look-up of the u16 key read_feedback unpacks
+    for key in range(1 << 16):
+        data = wire.AXIS_FEEDBACK_LAYOUT.pack(-5, 9, key & 0xFF, key >> 8)
+        assert wire.AXIS_FEEDBACK_KEYED.unpack(data) == (-5, 9, key)
+        assert bool(wire.STATUS_KEY_VALID[key]) == (wire.fast_axis_feedback(data) is not None)
