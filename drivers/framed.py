@@ -23,6 +23,7 @@ import dataclasses
 import math
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Final
 
@@ -145,6 +146,11 @@ class FramedCard(FramedSession):
             CardTimeout: the set was not complete within ``timeout_s``.
         """
         seq = k & SEQ_MASK
+        queue = self._rx_queue
+        if queue is not None and len(queue) >= 5:
+            fb = self._queued_set(k, seq, queue)
+            if fb is not None:
+                return fb
         raw = self._fb_raw
         keys = self._fb_keys
         axis_by_id = self._axis_by_id
@@ -203,7 +209,7 @@ class FramedCard(FramedSession):
                                 keys[axis] = key  # the status, built at the end
                                 have |= 1 << axis
                                 if have == AXIS_MASK_ALL and closing is not None:
-                                    return self._assemble(k, seq, closing, rx_time_s)
+                                    return self._assembled(k, seq, closing, rx_time_s)
                             else:
                                 self._n_stale += 1
                             continue
@@ -217,7 +223,7 @@ class FramedCard(FramedSession):
                                 closing = (t_us, boot, state)
                                 rx_time_s = t_s
                                 if have == AXIS_MASK_ALL:
-                                    return self._assemble(k, seq, closing, rx_time_s)
+                                    return self._assembled(k, seq, closing, rx_time_s)
                             else:
                                 self._n_stale += 1
                             continue
@@ -237,21 +243,95 @@ class FramedCard(FramedSession):
 
     # -- internals ------------------------------------------------------------------
 
-    def _assemble(
+    def _queued_set(self, k: int, seq: int, queue: deque[tuple[int, bytes]]) -> Feedback | None:
+        """read_feedback's fast path (nearly every cycle on an in-process link): when the
+        five frames at the head of the transport's queue are this cycle's set in order
+        (axes 0..3, then the FeedbackTime), each well formed, they are taken, tapped and
+        assembled in one step, as the frame-by-frame path would (the same counts, tap
+        calls and Feedback). Anything else returns None and leaves the queue as it was
+        for the frame-by-frame path, which handles every case."""
+        (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = (
+            queue[0],
+            queue[1],
+            queue[2],
+            queue[3],
+            queue[4],
+        )
+        if (a0, a1, a2, a3, a4) != self._set_ids or not (
+            len(d0) == len(d1) == len(d2) == len(d3) == AXIS_FEEDBACK_SIZE
+            and len(d4) == FEEDBACK_TIME_SIZE
+        ):
+            return None
+        unpack = AXIS_FEEDBACK_KEYED.unpack
+        c0, s0, k0 = unpack(d0)
+        c1, s1, k1 = unpack(d1)
+        c2, s2, k2 = unpack(d2)
+        c3, s3, k3 = unpack(d3)
+        ft_seq, t_us, boot, code = FEEDBACK_TIME_LAYOUT.unpack(d4)
+        state = STATE_BY_CODE[code]
+        valid = STATUS_KEY_VALID
+        if not (
+            s0 == seq
+            and s1 == seq
+            and s2 == seq
+            and s3 == seq
+            and ft_seq == seq
+            and state is not None
+            and valid[k0]
+            and valid[k1]
+            and valid[k2]
+            and valid[k3]
+        ):
+            return None
+        popleft = queue.popleft
+        popleft()
+        popleft()
+        popleft()
+        popleft()
+        popleft()
+        self._n_rx += 5
+        t_s = self._rx_queue_s
+        tap = self._tap
+        if tap is not None:
+            for arb_id, data in ((a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4)):
+                tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
+        key = k0 | k1 << 16 | k2 << 32 | k3 << 48
+        return self._assemble(k, seq, c0, c1, c2, c3, key, t_us, boot, state, t_s)
+
+    def _assembled(
         self, k: int, seq: int, closing: tuple[int, int, CardState], rx_time_s: float
     ) -> Feedback:
-        raw = self._fb_raw
-        r0, r1, r2, r3 = raw
-        counts = self._unwrap.counts4(r0, r1, r2, r3)
+        """The Feedback of the set read_feedback collected frame by frame."""
+        r0, r1, r2, r3 = self._fb_raw
+        k0, k1, k2, k3 = self._fb_keys
         t_us, boot, state = closing
+        key = k0 | k1 << 16 | k2 << 32 | k3 << 48
+        return self._assemble(k, seq, r0, r1, r2, r3, key, t_us, boot, state, rx_time_s)
+
+    def _assemble(
+        self,
+        k: int,
+        seq: int,
+        r0: int,
+        r1: int,
+        r2: int,
+        r3: int,
+        key: int,
+        t_us: int,
+        boot: int,
+        state: CardState,
+        rx_time_s: float,
+    ) -> Feedback:
+        """The Feedback of a complete set: raw counts ``r0..r3``, the four axes' status
+        key (each axis's ``status | fault << 8`` in 16 bits, axis 0 lowest), and the
+        FeedbackTime's fields."""
+        counts = self._unwrap.counts4(r0, r1, r2, r3)
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
         y = self._to_si(counts)
         # The four axes' status as one key: the same set of AxisStatus objects, built
         # once per distinct combination (nearly always one for a whole run).
-        k0, k1, k2, k3 = self._fb_keys
-        key = k0 | k1 << 16 | k2 << 32 | k3 << 48
         status = self._status_sets.get(key)
         if status is None:
             status = self._status_set(key)

@@ -145,6 +145,8 @@ class FramedSession(Card):
             (MessageId.AXIS_FEEDBACK_0 + axis) << 4 | node_id: axis for axis in range(AXIS_COUNT)
         }
         self._feedback_time_id = MessageId.FEEDBACK_TIME << 4 | node_id
+        # a set's frames in the order a card sends them (PROTOCOL.md §3.4, §3.5)
+        self._set_ids = (*self._axis_by_id, self._feedback_time_id)
         self._sync_id = MessageId.SYNC << 4 | node_id
         self._command_id = MessageId.COMMAND << 4 | node_id
         self._reset_unwrap()
@@ -176,6 +178,12 @@ class FramedSession(Card):
     #: read the clock for the frames of a set already there; None: every frame goes
     #: through :meth:`_recv_frame`.
     _recv_ready: Callable[[], tuple[int, bytes | bytearray, float] | None] | None = None
+    #: A transport whose received frames wait in a deque of ``(arb_id, data)`` in this
+    #: thread (an in-process link with a peer polled here) gives it here, and in
+    #: ``_rx_queue_s`` the host clock by which every queued frame was there: read_feedback
+    #: then takes a complete set at the head of it in one step (FramedCard._queued_set).
+    _rx_queue: deque[tuple[int, bytes]] | None = None
+    _rx_queue_s: float = 0.0
 
     # -- public properties -------------------------------------------------------
 

@@ -69,12 +69,13 @@ class LocalCard(FramedCard):
         self._peer_s = 0.0
         self._owns_bus = owns_bus
         # When the peer's last poll ended (host clock, s): see _ready.
-        self._queued_s = clock()
+        self._rx_queue_s = clock()
         # With a peer in this thread, read_feedback takes the frames already queued
         # (a lockstep set is there as soon as the Sync went out) without reading the
         # clock for each; without one, frames come from another thread at any time and
         # each is stamped when it is taken.
         self._recv_ready = self._ready if peer is not None else None
+        self._rx_queue = self._inbox if peer is not None else None
 
     @property
     def bus(self) -> LocalBus:
@@ -106,7 +107,7 @@ class LocalCard(FramedCard):
         clock = self._clock
         t0 = clock()
         peer.poll()
-        t1 = self._queued_s = clock()
+        t1 = self._rx_queue_s = clock()
         self._peer_s += t1 - t0
         return t0
 
@@ -133,7 +134,7 @@ class LocalCard(FramedCard):
         arb_id, data = inbox.popleft()
         if arb_id == ERROR_FRAME_ID:
             return self._skip_error_frames(0.0)
-        return arb_id, data, self._queued_s
+        return arb_id, data, self._rx_queue_s
 
     def _wait(self, timeout_s: float) -> tuple[int, bytes] | None:
         """The next frame on an empty inbox: with a peer, poll it, then wait at most 1 ms
@@ -150,7 +151,7 @@ class LocalCard(FramedCard):
             deadline = monotonic() + timeout_s
             while True:
                 peer.poll()
-                self._queued_s = self._clock()  # what it queued and _ready may take
+                self._rx_queue_s = self._clock()  # what it queued and _ready may take
                 frame = bus.recv(0.0)
                 if frame is not None:
                     return frame

@@ -5,12 +5,14 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
+from typing import Any
 
 import pytest
 
 from drivers.errors import CardError, CardTimeout
 from drivers.local_bus import ERROR_FRAME_ID, LocalBus, local_bus_pair
 from drivers.local_card import LocalCard
+from drivers.wire import AXIS_FEEDBACK_LAYOUT
 from firmware_protocol import encode
 from firmware_protocol import messages as m
 from sim_backend.faults import ERROR_FRAME
@@ -147,3 +149,96 @@ def test_the_link_and_its_card_import_no_python_can() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def _scripts() -> list[tuple[str, object]]:
+    """(name, how the FakeCard is changed before the Sync of cycle 5)."""
+
+    def stale_axis(fake: FakeCard) -> None:
+        arb_id, data = encode(m.AxisFeedback(2, 99, 4, m.StatusFlags(0), m.FaultCode.NONE), 1)
+        fake.inject_before_feedback.append((arb_id, data))
+
+    def heartbeat_first(fake: FakeCard) -> None:
+        hb = m.CardHeartbeat(1, m.CardState.READY, 0, 7)
+        fake.inject_before_feedback.append(encode(hb, 1))
+
+    def faulted(fake: FakeCard) -> None:
+        fake.status[0] = m.StatusFlags.ENABLED | m.StatusFlags.LIMIT_MAX
+        fake.faults[0] = m.FaultCode.LIMIT_MAX
+
+    def reserved_bit(fake: FakeCard) -> None:
+        # a malformed axis-1 frame of this cycle ahead of the set: dropped, counted
+        data = AXIS_FEEDBACK_LAYOUT.pack(77, 5, 0x40, 0)
+        fake.inject_before_feedback.append(((m.MessageId.AXIS_FEEDBACK_0 + 1) << 4 | 1, data))
+
+    def early_time(fake: FakeCard) -> None:
+        fake.time_frame_early = True
+
+    def wrapped(fake: FakeCard) -> None:
+        fake.counts[:] = [2**31 - 1, -(2**31), 5, -5]
+
+    return [
+        ("plain", lambda fake: None),
+        ("stale axis", stale_axis),
+        ("heartbeat first", heartbeat_first),
+        ("faulted", faulted),
+        ("reserved bit", reserved_bit),
+        ("early time", early_time),
+        ("wrapped counts", wrapped),
+    ]
+
+
+@pytest.mark.parametrize(("name", "script"), _scripts(), ids=[n for n, _ in _scripts()])
+def test_the_one_step_set_is_the_frame_by_frame_one(name: str, script: object) -> None:
+    # Two LocalCards on two identical FakeCards: one takes a queued set in one step
+    # (FramedCard._queued_set), the other is made to go frame by frame; every cycle's
+    # Feedback (less the host's clock), the counters and the tapped frames agree.
+    got: list[list[object]] = []
+    for one_step in (True, False):
+        card_end, host_end = local_bus_pair()
+        fake = FakeCard(LinkAsCanBus(card_end))
+        taps: list[tuple[str, int, bytes]] = []
+
+        def tap(
+            d: str, t: float, i: int, b: bytes, taps: list[tuple[str, int, bytes]] = taps
+        ) -> None:
+            taps.append((d, i, bytes(b)))
+
+        card = LocalCard(host_end, AXES, peer=fake, tap=tap, ack_timeout_s=0.02)
+        one_steps = [0]
+        if one_step:
+            inner = card._queued_set
+
+            def counted(
+                k: int, seq: int, queue: Any, inner: Any = inner, n: list[int] = one_steps
+            ) -> Any:
+                fb = inner(k, seq, queue)
+                n[0] += fb is not None
+                return fb
+
+            card._queued_set = counted  # type: ignore[method-assign]
+        else:
+            card._rx_queue = None
+        seen: list[object] = []
+        try:
+            for k in range(10):
+                if k == 5:
+                    script(fake)  # type: ignore[operator]
+                card.sync(k)
+                try:
+                    fb = card.read_feedback(k, timeout_s=0.002)
+                except CardTimeout:
+                    seen.append("timeout")
+                else:
+                    fields = (fb.k, fb.seq, fb.card_time_s, fb.counts, fb.raw_counts, fb.y)
+                    seen.append((*fields, fb.status, fb.boot_counter, fb.state))
+                card.command(k, 0.25 * k)
+            seen.append(card.stats)
+            seen.append(taps)
+        finally:
+            card.close()
+            fake.close()
+        got.append(seen)
+        if one_step:
+            assert one_steps[0] >= 5  # the path under test was taken (before cycle 5 at least)
+    assert got[0] == got[1], name
