@@ -152,9 +152,9 @@ STATE_BY_CODE: Final[tuple[CardState | None, ...]] = tuple(
 AXIS_FEEDBACK_KEYED: Final = struct.Struct("<iHH")
 """AXIS_FEEDBACK_LAYOUT with status and fault read as one u16 key, ``status | fault << 8``
 (little-endian: the status byte first), for read_feedback's hot path."""
-STATUS_KEY_VALID: Final = bytes(
-    0 if key & STATUS_RESERVED_MASK or FAULT_BY_CODE[key >> 8] is None else 1
-    for key in range(1 << 16)
+_STATUS_ROW: Final = bytes(0 if status & STATUS_RESERVED_MASK else 1 for status in range(256))
+STATUS_KEY_VALID: Final = b"".join(
+    _STATUS_ROW if FAULT_BY_CODE[fault] is not None else bytes(256) for fault in range(256)
 )
 """1 for a status key (``status | fault << 8``) whose status has no reserved bit and whose
 fault is a known code: the two checks of :func:`fast_axis_feedback` in one look-up."""
