@@ -99,7 +99,14 @@ class FramedCard(FramedSession):
 
     def sync(self, k: int) -> None:
         """Send Sync(seq = k & 0xFFFF): the card latches its encoders."""
-        self._transmit(self._sync_id, SYNC_LAYOUT.pack(k & SEQ_MASK))
+        data = SYNC_LAYOUT.pack(k & SEQ_MASK)
+        if self._closed or self._refused:  # (once a cycle: no call more than needed)
+            self._transmit_msg(decode(self._sync_id, data)[1])  # raises the right error
+            return
+        t_s = self._send_frame(self._sync_id, data)
+        self._n_tx += 1
+        if self._tap is not None:
+            self._tap("tx", self._clock() if t_s is None else t_s, self._sync_id, data)
 
     def command(
         self,
@@ -125,7 +132,6 @@ class FramedCard(FramedSession):
             data = COMMAND_LAYOUT.pack(k & SEQ_MASK, axis, mode, round(setpoint / SETPOINT_SCALE))
         except struct.error as err:  # rounding at the very edge of the i32 range
             raise ValueError(f"setpoint {setpoint!r} outside the wire range") from err
-        # _transmit() written out (between a cycle's feedback and its command).
         if self._closed or self._refused:
             self._transmit_msg(decode(self._command_id, data)[1])  # raises the right error
             return
@@ -386,6 +392,9 @@ class FramedCard(FramedSession):
         """Each axis's :meth:`AxisConfig.to_si` of its unwrapped count, in axis order:
         written out for plain AxisConfig axes (the same operations, without two calls
         an axis), through ``to_si`` for any other."""
+        xy = self._si_xy
+        if xy is not None:
+            return xy(counts)
         si_axes = self._si_axes
         if not si_axes:
             return tuple([ax.to_si(counts[i]) for i, ax in enumerate(self._axes)])
@@ -398,13 +407,3 @@ class FramedCard(FramedSession):
                     value = _PI
             y.append(value)
         return tuple(y)
-
-    def _transmit(self, arb_id: int, data: bytes) -> None:
-        """Send an already built cyclic frame (Sync, Command)."""
-        if self._closed or self._refused:
-            self._transmit_msg(decode(arb_id, data)[1])  # raises the right error
-            return
-        t_s = self._send_frame(arb_id, data)
-        self._n_tx += 1
-        if self._tap is not None:
-            self._tap("tx", self._clock() if t_s is None else t_s, arb_id, data)

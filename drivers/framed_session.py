@@ -30,7 +30,7 @@ from drivers.errors import (
     ProtocolError,
     ProtocolMismatch,
 )
-from drivers.types import AxisConfig, AxisStatus, CardInfo, CardStats, FrameTap
+from drivers.types import AxisConfig, AxisStatus, CardInfo, CardStats, FrameTap, si_function
 from drivers.wire import (
     ACK_HINTS,
     Unwrapper,
@@ -115,6 +115,7 @@ class FramedSession(Card):
             if all(type(ax) is AxisConfig for ax in self._axes)
             else ()
         )
+        self._si_xy = si_function(self._si_axes)
         self._node_id = node_id
         self._tap = tap
         self._ack_timeout_s = ack_timeout_s

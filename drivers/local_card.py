@@ -91,12 +91,13 @@ class LocalCard(FramedCard):
         return f"LocalCard(bus={self._bus.channel_info!r}, node_id={self._node_id})"
 
     def _send_frame(self, arb_id: int, data: bytes) -> float | None:
-        try:
-            self._bus.send(arb_id, data)
-        except ConnectionError as err:
-            raise CardError(
-                f"send of 0x{arb_id:03X} on {self._bus.channel_info} failed: {err}"
-            ) from err
+        bus = self._bus
+        if bus._is_shutdown:
+            raise CardError(f"send of 0x{arb_id:03X} on {bus.channel_info} failed: shut down")
+        # LocalBus.send() written out (two frames a cycle)
+        other = bus._peer
+        if other is not None and not other._is_shutdown:
+            other._inbox.append((arb_id, data))
         peer = self._peer
         if peer is None:
             return None

@@ -87,6 +87,41 @@ class AxisConfig:
         return value
 
 
+def si_function(
+    si_axes: tuple[tuple[int, float, bool], ...],
+) -> Callable[[tuple[int, ...]], tuple[float, ...]] | None:
+    """The SI conversion of a rig's axes (the cart in metres, then one or two angles:
+    the single and the double rig) as one function of the counts, the operations of
+    :meth:`AxisConfig.to_si` written out with the axes' constants bound (once a cycle:
+    FramedCard._to_si); None for any other layout.
+
+    Args:
+        si_axes: ``(zero_count, counts_per_unit, is an angle)`` of each axis, in order.
+    """
+    remainder = math.remainder
+    pi = math.pi
+    two_pi = 2.0 * math.pi  # drivers.types.wrap_to_pi's
+    kinds = tuple(angle for _, _, angle in si_axes)
+    if kinds == (False, True):
+        (z0, c0, _), (z1, c1, _) = si_axes
+
+        def single(counts: tuple[int, ...]) -> tuple[float, ...]:
+            t1 = remainder((counts[1] - z1) / c1, two_pi)
+            return (counts[0] - z0) / c0, pi if t1 <= -pi else t1
+
+        return single
+    if kinds == (False, True, True):
+        (z0, c0, _), (z1, c1, _), (z2, c2, _) = si_axes
+
+        def double(counts: tuple[int, ...]) -> tuple[float, ...]:
+            t1 = remainder((counts[1] - z1) / c1, two_pi)
+            t2 = remainder((counts[2] - z2) / c2, two_pi)
+            return (counts[0] - z0) / c0, pi if t1 <= -pi else t1, pi if t2 <= -pi else t2
+
+        return double
+    return None
+
+
 @dataclass(frozen=True, slots=True)
 class CardInfo:
     """What the card said in its HelloReply."""

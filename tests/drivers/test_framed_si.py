@@ -6,6 +6,8 @@ import math
 import random
 import struct
 
+import pytest
+
 from drivers.local_bus import local_bus_pair
 from drivers.local_card import LocalCard
 from drivers.types import AxisConfig
@@ -25,8 +27,13 @@ def _bits(values: tuple[float, ...]) -> bytes:
     return struct.pack(f"<{len(values)}d", *values)
 
 
-def test_the_set_s_si_values_are_each_axis_s_to_si_bit_for_bit() -> None:
-    axes = (*AXES, AxisConfig("theta2", "rad", -COUNTS_PER_RAD, zero_count=-77))
+@pytest.mark.parametrize("n_axes", [2, 3, 4])  # the single rig, the double, another
+def test_the_set_s_si_values_are_each_axis_s_to_si_bit_for_bit(n_axes: int) -> None:
+    axes = (
+        *AXES,
+        AxisConfig("theta2", "rad", -COUNTS_PER_RAD, zero_count=-77),
+        AxisConfig("y", "m", 3.0, zero_count=11),
+    )[:n_axes]
     rng = random.Random(5)
     # around zero, at the wrap (±pi: 2048 counts a half turn) and far out
     samples = [0, 1, -1, 2048, -2048, 2047, -2049, 4096, -4096, 2**31, -(2**31)]
@@ -39,7 +46,7 @@ def test_the_set_s_si_values_are_each_axis_s_to_si_bit_for_bit() -> None:
             expected = tuple(ax.to_si(counts[i]) for i, ax in enumerate(axes))
             got = card._to_si(counts)
             assert _bits(got) == _bits(expected), (counts, got, expected)
-            assert all(-math.pi < v <= math.pi for v in got[1:])
+            assert all(-math.pi < v <= math.pi for v in got[1:3])
     finally:
         card.close()
         other.shutdown()
