@@ -16,6 +16,9 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 from drivers.registry import socketcan_up
 from hil.runlog.mcap_read import read_run
@@ -68,3 +71,29 @@ def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) ->
     assert {"hil.runlog.recording", "foxglove", "hil.control.loop"} <= modules
     if on_the_link:
         assert {"drivers.local_card", "sim_backend.link_node"} <= modules
+
+
+def test_vcan_still_takes_a_kernel_vcan0_that_is_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The check is sysfs's (drivers.registry.socketcan_up), not python-can's: where vcan0
+    # is up the simulated card goes on it through python-can, else on the in-process link.
+    from hil.errors import BackendUnavailable
+    from hil.rig import backends
+    from hil.rig.config import load_rig
+
+    asked: list[tuple[str, str]] = []
+
+    def bus_pair(interface: str, channel: str) -> Any:
+        asked.append((interface, channel))
+        raise BackendUnavailable("no kernel CAN here")
+
+    monkeypatch.setattr(backends, "_bus_pair", bus_pair)
+    monkeypatch.setattr(backends, "socketcan_up", lambda name: name == "vcan0")
+    with pytest.raises(BackendUnavailable, match="no kernel CAN"):
+        backends.open_backend("vcan", load_rig("single"), lockstep=True)
+    assert asked == [("socketcan", "vcan0")]
+    monkeypatch.setattr(backends, "socketcan_up", lambda name: False)
+    backend = backends.open_backend("vcan", load_rig("single"), lockstep=True)
+    try:
+        assert "in-process bus" in backend.description and asked == [("socketcan", "vcan0")]
+    finally:
+        backend.close()
