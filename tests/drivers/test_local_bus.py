@@ -242,3 +242,19 @@ def test_the_one_step_set_is_the_frame_by_frame_one(name: str, script: object) -
         if one_step:
             assert one_steps[0] >= 5  # the path under test was taken (before cycle 5 at least)
     assert got[0] == got[1], name
+
+
+def test_the_python_can_classes_are_still_the_packages_own_on_first_use() -> None:
+    import drivers
+    import sim_backend
+    from drivers import CanCard
+    from drivers.can_card import CanCard as Direct
+    from sim_backend import SimCanNode
+    from sim_backend.can_node import SimCanNode as DirectNode
+
+    assert CanCard is Direct and drivers.CanCard is Direct and "CanCard" in drivers.__all__
+    assert SimCanNode is DirectNode and sim_backend.SimCanNode is DirectNode
+    with pytest.raises(AttributeError):
+        drivers.NoSuchCard  # noqa: B018
+    with pytest.raises(AttributeError):
+        sim_backend.NoSuchNode  # noqa: B018
