@@ -23,6 +23,7 @@ import dataclasses
 import math
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Final
 
@@ -30,21 +31,21 @@ from drivers.errors import (
     CardTimeout,
     ProtocolError,
 )
-from drivers.framed_session import LATE_FRAMES_MAX, FramedSession
+from drivers.framed_session import LATE_FRAMES_MAX, READY_FRAMES_MAX, FramedSession
 from drivers.types import AxisStatus, Feedback
 from drivers.wire import (
     AXES,
-    AXIS_FEEDBACK_LAYOUT,
+    AXIS_FEEDBACK_KEYED,
     AXIS_FEEDBACK_SIZE,
     COMMAND_LAYOUT,
     COMMAND_MODES,
-    FAULT_BY_CODE,
     FEEDBACK_TIME_LAYOUT,
     FEEDBACK_TIME_SIZE,
     SEQ_MASK,
     SETPOINT_MAX,
     SETPOINT_MIN,
     STATE_BY_CODE,
+    STATUS_KEY_VALID,
     SYNC_LAYOUT,
 )
 from firmware_protocol import decode
@@ -52,7 +53,6 @@ from firmware_protocol.messages import (
     AXIS_COUNT,
     AXIS_MASK_ALL,
     SETPOINT_SCALE,
-    STATUS_RESERVED_MASK,
     CardState,
     CommandMode,
     FaultCode,
@@ -84,6 +84,9 @@ def _feedback_slots() -> tuple[Callable[[Feedback, object], None], ...] | None:
 
 _FEEDBACK_SLOTS: Final = _feedback_slots()
 
+# Distinct four-axis status combinations kept (see FramedCard._status_set).
+_STATUS_SETS_MAX: Final = 256
+
 
 class FramedCard(FramedSession):
     """The protocol logic of a card, on top of an abstract frame transport.
@@ -96,7 +99,14 @@ class FramedCard(FramedSession):
 
     def sync(self, k: int) -> None:
         """Send Sync(seq = k & 0xFFFF): the card latches its encoders."""
-        self._transmit(self._sync_id, SYNC_LAYOUT.pack(k & SEQ_MASK))
+        data = SYNC_LAYOUT.pack(k & SEQ_MASK)
+        if self._closed or self._refused:  # (once a cycle: no call more than needed)
+            self._transmit_msg(decode(self._sync_id, data)[1])  # raises the right error
+            return
+        t_s = self._send_frame(self._sync_id, data)
+        self._n_tx += 1
+        if self._tap is not None:
+            self._tap("tx", self._clock() if t_s is None else t_s, self._sync_id, data)
 
     def command(
         self,
@@ -122,14 +132,13 @@ class FramedCard(FramedSession):
             data = COMMAND_LAYOUT.pack(k & SEQ_MASK, axis, mode, round(setpoint / SETPOINT_SCALE))
         except struct.error as err:  # rounding at the very edge of the i32 range
             raise ValueError(f"setpoint {setpoint!r} outside the wire range") from err
-        # _transmit() written out (between a cycle's feedback and its command).
         if self._closed or self._refused:
             self._transmit_msg(decode(self._command_id, data)[1])  # raises the right error
             return
-        self._send_frame(self._command_id, data)
+        t_s = self._send_frame(self._command_id, data)
         self._n_tx += 1
         if self._tap is not None:
-            self._tap("tx", self._clock(), self._command_id, data)
+            self._tap("tx", self._clock() if t_s is None else t_s, self._command_id, data)
 
     def read_feedback(self, k: int, timeout_s: float) -> Feedback:
         """Collect the four AxisFeedback frames and the FeedbackTime of cycle ``k``.
@@ -143,16 +152,21 @@ class FramedCard(FramedSession):
             CardTimeout: the set was not complete within ``timeout_s``.
         """
         seq = k & SEQ_MASK
+        queue = self._rx_queue
+        if queue is not None and len(queue) >= 5:
+            fb = self._queued_set(k, seq, queue)
+            if fb is not None:
+                return fb
         raw = self._fb_raw
-        status = self._fb_status
-        cache = self._status_cache
+        keys = self._fb_keys
         axis_by_id = self._axis_by_id
         time_id = self._feedback_time_id
         recv = self._recv_frame
+        ready = self._recv_ready
         tap = self._tap
-        unpack_axis_feedback = AXIS_FEEDBACK_LAYOUT.unpack
+        unpack_axis_feedback = AXIS_FEEDBACK_KEYED.unpack
         unpack_feedback_time = FEEDBACK_TIME_LAYOUT.unpack
-        fault_by_code = FAULT_BY_CODE
+        key_valid = STATUS_KEY_VALID
         state_by_code = STATE_BY_CODE
         have = 0
         closing: tuple[int, int, CardState] | None = None  # (card_time_us, boot, state)
@@ -160,61 +174,71 @@ class FramedCard(FramedSession):
         monotonic = time.monotonic
         deadline = monotonic() + timeout_s
         late = 0
-        while True:
-            remaining = deadline - monotonic()
-            if remaining <= 0.0:
-                # Past the deadline, frames already queued are still taken: a
-                # host-side hiccup must not discard a set that arrived in time.
-                late += 1
-                if late > LATE_FRAMES_MAX:
-                    break
-                remaining = 0.0
-            frame = recv(remaining)
-            if frame is None:
-                if late:
-                    break
-                continue
-            arb_id, data, t_s = frame
-            self._n_rx += 1
-            if tap is not None:
-                tap("rx", t_s, arb_id, bytes(data))
-            axis = axis_by_id.get(arb_id)
-            if axis is not None:
-                # fast_axis_feedback() written out (four frames a cycle).
-                if len(data) == AXIS_FEEDBACK_SIZE:
-                    count, fb_seq, st, fault = unpack_axis_feedback(data)
-                    if not st & STATUS_RESERVED_MASK and fault_by_code[fault] is not None:
-                        if fb_seq == seq:
-                            raw[axis] = count
-                            key = st << 8 | fault
-                            ast = cache.get(key)
-                            if ast is None:
-                                ast = cache[key] = AxisStatus.from_wire(st, FaultCode(fault))
-                            status[axis] = ast
-                            have |= 1 << axis
-                            if have == AXIS_MASK_ALL and closing is not None:
-                                return self._assemble(k, seq, closing, rx_time_s)
-                        else:
-                            self._n_stale += 1
+        # Frames already queued are taken without a look at the clock (a set of five is
+        # there at once on an in-process link); after READY_FRAMES_MAX of them every
+        # frame goes the way that checks the deadline (a babbling peer is still bounded).
+        n_ready = READY_FRAMES_MAX if ready is not None else 0
+        n_rx = 0
+        try:
+            while True:
+                frame = None
+                if n_ready:
+                    n_ready -= 1
+                    frame = ready()  # type: ignore[misc]  # not None when n_ready
+                if frame is None:
+                    remaining = deadline - monotonic()
+                    if remaining <= 0.0:
+                        # Past the deadline, frames already queued are still taken: a
+                        # host-side hiccup must not discard a set that arrived in time.
+                        late += 1
+                        if late > LATE_FRAMES_MAX:
+                            break
+                        remaining = 0.0
+                    frame = recv(remaining)
+                    if frame is None:
+                        if late:
+                            break
                         continue
-            elif arb_id == time_id:
-                # fast_feedback_time() written out (once a cycle).
-                if len(data) == FEEDBACK_TIME_SIZE:
-                    ft_seq, t_us, boot, code = unpack_feedback_time(data)
-                    state = state_by_code[code]
-                    if state is not None:
-                        if ft_seq == seq:
-                            closing = (t_us, boot, state)
-                            rx_time_s = t_s
-                            if have == AXIS_MASK_ALL:
-                                return self._assemble(k, seq, closing, rx_time_s)
-                        else:
-                            self._n_stale += 1
-                        continue
-            # everything else (and anything the fast path refused) goes the generic way
-            msg = self._decode_own(arb_id, data)
-            if msg is not None:
-                self._dispatch(msg)
+                arb_id, data, t_s = frame
+                n_rx += 1
+                if tap is not None:
+                    tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
+                axis = axis_by_id.get(arb_id)
+                if axis is not None:
+                    # fast_axis_feedback() written out (four frames a cycle), its two
+                    # checks of status and fault one look-up of their u16 key.
+                    if len(data) == AXIS_FEEDBACK_SIZE:
+                        count, fb_seq, key = unpack_axis_feedback(data)
+                        if key_valid[key]:
+                            if fb_seq == seq:
+                                raw[axis] = count
+                                keys[axis] = key  # the status, built at the end
+                                have |= 1 << axis
+                                if have == AXIS_MASK_ALL and closing is not None:
+                                    return self._assembled(k, seq, closing, rx_time_s)
+                            else:
+                                self._n_stale += 1
+                            continue
+                elif arb_id == time_id:
+                    # fast_feedback_time() written out (once a cycle).
+                    if len(data) == FEEDBACK_TIME_SIZE:
+                        ft_seq, t_us, boot, code = unpack_feedback_time(data)
+                        state = state_by_code[code]
+                        if state is not None:
+                            if ft_seq == seq:
+                                closing = (t_us, boot, state)
+                                rx_time_s = t_s
+                                if have == AXIS_MASK_ALL:
+                                    return self._assembled(k, seq, closing, rx_time_s)
+                            else:
+                                self._n_stale += 1
+                            continue
+                # everything else (and anything the fast path refused) goes the generic way
+                msg = self._decode_own(arb_id, data)
+                if msg is not None:
+                    self._dispatch(msg)
+        finally:
+            self._n_rx += n_rx
         self._n_timeouts += 1
         missing = [i for i in range(AXIS_COUNT) if not have & (1 << i)]
         raise CardTimeout(
@@ -225,26 +249,107 @@ class FramedCard(FramedSession):
 
     # -- internals ------------------------------------------------------------------
 
-    def _assemble(
+    def _queued_set(self, k: int, seq: int, queue: deque[tuple[int, bytes]]) -> Feedback | None:
+        """read_feedback's fast path (nearly every cycle on an in-process link): when the
+        five frames at the head of the transport's queue are this cycle's set in order
+        (axes 0..3, then the FeedbackTime), each well formed, they are taken, tapped and
+        assembled in one step, as the frame-by-frame path would (the same counts, tap
+        calls and Feedback). Anything else returns None and leaves the queue as it was
+        for the frame-by-frame path, which handles every case."""
+        (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = (
+            queue[0],
+            queue[1],
+            queue[2],
+            queue[3],
+            queue[4],
+        )
+        if (a0, a1, a2, a3, a4) != self._set_ids or not (
+            len(d0) == len(d1) == len(d2) == len(d3) == AXIS_FEEDBACK_SIZE
+            and len(d4) == FEEDBACK_TIME_SIZE
+        ):
+            return None
+        unpack = AXIS_FEEDBACK_KEYED.unpack
+        c0, s0, k0 = unpack(d0)
+        c1, s1, k1 = unpack(d1)
+        c2, s2, k2 = unpack(d2)
+        c3, s3, k3 = unpack(d3)
+        ft_seq, t_us, boot, code = FEEDBACK_TIME_LAYOUT.unpack(d4)
+        state = STATE_BY_CODE[code]
+        valid = STATUS_KEY_VALID
+        if not (
+            s0 == seq
+            and s1 == seq
+            and s2 == seq
+            and s3 == seq
+            and ft_seq == seq
+            and state is not None
+            and valid[k0]
+            and valid[k1]
+            and valid[k2]
+            and valid[k3]
+        ):
+            return None
+        popleft = queue.popleft
+        popleft()
+        popleft()
+        popleft()
+        popleft()
+        popleft()
+        self._n_rx += 5
+        t_s = self._rx_queue_s
+        tap = self._tap
+        if tap is not None:
+            for arb_id, data in ((a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4)):
+                tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
+        key = k0 | k1 << 16 | k2 << 32 | k3 << 48
+        return self._assemble(k, seq, c0, c1, c2, c3, key, t_us, boot, state, t_s)
+
+    def _assembled(
         self, k: int, seq: int, closing: tuple[int, int, CardState], rx_time_s: float
     ) -> Feedback:
-        raw = self._fb_raw
-        counts = self._unwrap.counts(raw)
+        """The Feedback of the set read_feedback collected frame by frame."""
+        r0, r1, r2, r3 = self._fb_raw
+        k0, k1, k2, k3 = self._fb_keys
         t_us, boot, state = closing
+        key = k0 | k1 << 16 | k2 << 32 | k3 << 48
+        return self._assemble(k, seq, r0, r1, r2, r3, key, t_us, boot, state, rx_time_s)
+
+    def _assemble(
+        self,
+        k: int,
+        seq: int,
+        r0: int,
+        r1: int,
+        r2: int,
+        r3: int,
+        key: int,
+        t_us: int,
+        boot: int,
+        state: CardState,
+        rx_time_s: float,
+    ) -> Feedback:
+        """The Feedback of a complete set: raw counts ``r0..r3``, the four axes' status
+        key (each axis's ``status | fault << 8`` in 16 bits, axis 0 lowest), and the
+        FeedbackTime's fields."""
+        counts = self._unwrap.counts4(r0, r1, r2, r3)
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
         y = self._to_si(counts)
-        status = tuple(self._fb_status)
+        # The four axes' status as one key: the same set of AxisStatus objects, built
+        # once per distinct combination (nearly always one for a whole run).
+        status = self._status_sets.get(key)
+        if status is None:
+            status = self._status_set(key)
         if _FEEDBACK_SLOTS is None:
             return Feedback(
                 k=k,
                 seq=seq,
                 card_time_s=time_us * 1e-6,
                 counts=counts,
-                raw_counts=tuple(raw),
+                raw_counts=(r0, r1, r2, r3),
                 y=y,
-                status=status,  # type: ignore[arg-type]  # all four set
+                status=status,
                 boot_counter=boot,
                 state=state,
                 rx_time_s=rx_time_s,
@@ -257,7 +362,7 @@ class FramedCard(FramedSession):
         set_seq(fb, seq)
         set_t(fb, time_us * 1e-6)
         set_c(fb, counts)
-        set_raw(fb, tuple(raw))
+        set_raw(fb, (r0, r1, r2, r3))
         set_y(fb, y)
         set_st(fb, status)
         set_boot(fb, boot)
@@ -265,30 +370,40 @@ class FramedCard(FramedSession):
         set_rx(fb, rx_time_s)
         return fb
 
+    def _status_set(self, key: int) -> tuple[AxisStatus, ...]:
+        """The four axes' :class:`AxisStatus` of a status key (see :meth:`_assemble`),
+        built and kept (a bounded number of them: a card flapping through every flag
+        combination must not grow the cache without end)."""
+        cache = self._status_cache
+        status = []
+        for axis in range(AXIS_COUNT):
+            wire = key >> (16 * axis) & 0xFFFF  # status | fault << 8
+            ast = cache.get(wire)
+            if ast is None:
+                ast = cache[wire] = AxisStatus.from_wire(wire & 0xFF, FaultCode(wire >> 8))
+            status.append(ast)
+        sets = self._status_sets
+        if len(sets) >= _STATUS_SETS_MAX:
+            sets.clear()
+        result = sets[key] = tuple(status)
+        return result
+
     def _to_si(self, counts: tuple[int, ...]) -> tuple[float, ...]:
         """Each axis's :meth:`AxisConfig.to_si` of its unwrapped count, in axis order:
         written out for plain AxisConfig axes (the same operations, without two calls
         an axis), through ``to_si`` for any other."""
+        xy = self._si_xy
+        if xy is not None:
+            return xy(counts)
         si_axes = self._si_axes
         if not si_axes:
             return tuple([ax.to_si(counts[i]) for i, ax in enumerate(self._axes)])
         y = []
-        for i in range(len(si_axes)):
-            zero_count, counts_per_unit, angle = si_axes[i]
-            value = (counts[i] - zero_count) / counts_per_unit
+        for (zero_count, counts_per_unit, angle), count in zip(si_axes, counts, strict=False):
+            value = (count - zero_count) / counts_per_unit
             if angle:  # wrap_to_pi()
                 value = _remainder(value, _TWO_PI)
                 if value <= -_PI:
                     value = _PI
             y.append(value)
         return tuple(y)
-
-    def _transmit(self, arb_id: int, data: bytes) -> None:
-        """Send an already built cyclic frame (Sync, Command)."""
-        if self._closed or self._refused:
-            self._transmit_msg(decode(arb_id, data)[1])  # raises the right error
-            return
-        self._send_frame(arb_id, data)
-        self._n_tx += 1
-        if self._tap is not None:
-            self._tap("tx", self._clock(), arb_id, data)
