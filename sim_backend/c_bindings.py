@@ -238,6 +238,7 @@ def _declare_sim(lib: ctypes.CDLL) -> None:
         "hil_sim_set_buffers": (None, [p, p, _u32, p]),
         "hil_sim_set_operator": (None, [p, p, p]),
         "hil_sim_rx_batch": (ctypes.c_int, [p, _u32, i64]),
+        "hil_sim_rx_pending": (ctypes.c_int, [p]),
         "hil_sim_reboot": (ctypes.c_int, [p, _u8]),
         "hil_sim_fault": (ctypes.c_int, [p, _u8, _u8, ctypes.POINTER(ctypes.c_int)]),
         "hil_sim_noise_compact": (_u32, [p]),

@@ -85,15 +85,19 @@ _EVENTS: Final = 0x10000
 _NOISE_LOW: Final = 0x20000
 _OVERFLOW: Final = 0x40000
 _NO_NOISE: Final = 0x80000
+_SHORT: Final = 0x100000  # HIL_SIM_SHORT: a frame out has fewer than 8 data bytes
 _FLAGS: Final = _EVENTS | _NOISE_LOW | _OVERFLOW | _NO_NOISE
 _FRAME_SIZE: Final = ctypes.sizeof(CFrame)
 _OPERATOR_NOTE: Final = 100  # HIL_SIM_EVENT_OPERATOR
 _FRAME_IN: Final = struct.Struct("<HB8sx")  # hil_frame_t: id, dlc, data[8], padding
+# A frame, then the id of the next slot: HIL_SIM_END_ID, where hil_sim_rx_pending stops.
+_FRAME_IN_END: Final = struct.Struct("<HB8sxH")
+_END_ID: Final = 0xFFFE
 _IN_CAP: Final = 64
-_EIGHTS: Final = b"\x08" * 16
 _LAST_LATCH: Final = struct.Struct(f"<{_TRUTH_LEN + 1}d")
-# n frames of 8 data bytes each (a Sync's answer): their ids and data in one unpack.
-_EIGHT_BYTE_FRAMES: Final = {n: struct.Struct("<" + "H1x8s1x" * n).unpack for n in range(1, 17)}
+# n frames of 8 data bytes each (a Sync's answer): their ids and data in one unpack,
+# straight from the frame buffer (index n; 0 is never asked for).
+_EIGHT_BYTE_FRAMES: Final = tuple(struct.Struct("<" + "H1x8s1x" * n).unpack_from for n in range(17))
 _DRIVE_MASK: Final = 0x01
 # Real time: at most this many sub-steps per call, so that a long gap's heartbeats fit
 # the frame buffer (10 s: 100 of them).
@@ -276,8 +280,10 @@ class CSim(CFirmware):
             _IN_CAP,
             ctypes.addressof(self._last_buf),
         )
-        self._unpack8 = _EIGHT_BYTE_FRAMES.__getitem__
+        self._unpack8 = _EIGHT_BYTE_FRAMES
         self._pack_in = _FRAME_IN.pack_into
+        self._pack_in_end = _FRAME_IN_END.pack_into
+        self._rx_pending = lib.hil_sim_rx_pending
         self._pending = 0
         self._command_id = MessageId.COMMAND << 4 | node
         self._out_view = memoryview(self._out_buf).cast("B")
@@ -294,12 +300,14 @@ class CSim(CFirmware):
         n = rc & 0xFFFF
         out: list[Frame] = []
         if n:
-            size = n * _FRAME_SIZE
-            raw = self._out_view[:size].tobytes()
-            if n <= 16 and raw[2::_FRAME_SIZE] == _EIGHTS[:n]:
-                fields = self._unpack8(n)(raw)
+            if n <= 16 and not rc & _SHORT:
+                # A Sync's answer: every frame 8 bytes long (the library says so), so
+                # one unpack of the buffer itself gives all their ids and data.
+                fields = self._unpack8[n](self._out_buf)
                 out = list(zip(fields[::2], fields[1::2], strict=True))
             else:
+                size = n * _FRAME_SIZE
+                raw = self._out_view[:size].tobytes()
                 out = [
                     (raw[i] | raw[i + 1] << 8, raw[i + 3 : i + 3 + raw[i + 2]])
                     for i in range(0, size, _FRAME_SIZE)
@@ -370,15 +378,27 @@ class CSim(CFirmware):
         else:
             payload = b""
             n = 0xFF
-        target = -1
-        out: list[Frame] = []
-        if not self.lockstep:
-            out = self.advance_to(now_s)
-            target = math.floor(now_s * self._rk4_hz + 1e-9)
         valid_id = type(arb_id) is int and 0 <= arb_id <= 0x7FF
+        i = self._pending
+        if self.lockstep:
+            if arb_id == self._clear_fault_id and valid_id:
+                self._cleared_from = self.faults
+            self._pending = 0
+            # The frame and the end mark after it in one pack, and a call with one
+            # argument (ctypes converts each argument it is given: ~0.15 µs apiece).
+            self._pack_in_end(
+                self._in_buf,
+                i * _FRAME_SIZE,
+                arb_id if valid_id else 0xFFFF,
+                n if n < 0xFF else 0xFF,
+                payload,
+                _END_ID,
+            )
+            return self._collect(self._rx_pending(self._sim_p))
+        out = self.advance_to(now_s)
+        target = math.floor(now_s * self._rk4_hz + 1e-9)
         if arb_id == self._clear_fault_id and valid_id:
             self._cleared_from = self.faults
-        i = self._pending
         self._pending = 0
         self._pack_in(
             self._in_buf,

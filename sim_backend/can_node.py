@@ -323,10 +323,30 @@ class SimCanNode(FirmwareNode):
 
     def _send(self, frames: list[Frame]) -> None:
         send = self._bus.send
+        new = _Frame.__new__
         for arb_id, data in frames:
-            # A new Message per frame: some interfaces keep a reference.
+            # A new Message per frame: some interfaces keep a reference (LocalBus hands
+            # the very object over). _frame() written out: five frames a cycle.
+            if arb_id == _ERROR_ID:
+                msg = _error_frame()
+            elif _DIRECT_SLOTS:
+                msg = new(_Frame)
+                msg.timestamp = 0.0
+                msg.arbitration_id = arb_id
+                msg.is_extended_id = False
+                msg.is_remote_frame = False
+                msg.is_error_frame = False
+                msg.channel = None
+                msg.dlc = len(data)
+                msg.data = bytearray(data)
+                msg.is_fd = False
+                msg.is_rx = True
+                msg.bitrate_switch = False
+                msg.error_state_indicator = False
+            else:
+                msg = _frame(arb_id, data)
             try:
-                send(_frame(arb_id, data) if arb_id != _ERROR_ID else _error_frame())
+                send(msg)
             except can.CanError as err:
                 self._tx_errors += 1
                 _log.warning("sim card %d: send 0x%03X failed: %s", self._fw.node_id, arb_id, err)

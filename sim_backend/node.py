@@ -148,8 +148,13 @@ class FirmwareNode(abc.ABC):
     def truth_dict_for(self, seq: int) -> dict[str, Any] | None:
         """``truth_for(seq).to_dict()``, or None (thread-safe; straight from the compiled
         sim's buffer where the firmware has ``truth_dict_for``, :mod:`sim_backend.c_sim`)."""
+        fast = getattr(self._fw, "truth_dict_for", None)
+        if fast is not None and self._thread is None:
+            # Polled (no real-time thread): the card runs in the caller's thread only, as
+            # in poll(), so the lock guards nothing (a lockstep run asks once a cycle).
+            direct: dict[str, Any] | None = fast(seq)
+            return direct
         with self._lock:
-            fast = getattr(self._fw, "truth_dict_for", None)
             if fast is not None:
                 result: dict[str, Any] | None = fast(seq)
                 return result

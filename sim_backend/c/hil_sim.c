@@ -575,6 +575,9 @@ static bool hal_send(void *ctx, const hil_frame_t *frame)
         s->flags |= HIL_SIM_OVERFLOW;
         return false;
     }
+    if (frame->dlc != 8u) {
+        s->flags |= HIL_SIM_SHORT;
+    }
     s->out[s->n_out++] = *frame;
     return true;
 }
@@ -958,6 +961,16 @@ int hil_sim_rx_batch(hil_sim_t *s, uint32_t n, int64_t target_ticks)
     begin(s);
     for (i = 0; i < n && i < s->in_cap; i++) {
         rx_one(s, &s->in[i], target_ticks);
+    }
+    return result(s);
+}
+
+int hil_sim_rx_pending(hil_sim_t *s)
+{
+    uint32_t i;
+    begin(s);
+    for (i = 0; i < s->in_cap && s->in[i].id != HIL_SIM_END_ID; i++) {
+        rx_one(s, &s->in[i], -1);
     }
     return result(s);
 }

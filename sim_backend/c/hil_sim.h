@@ -24,6 +24,11 @@
 #define HIL_SIM_NOISE_LOW 0x20000   /* fewer than 4 noise samples left: refill */
 #define HIL_SIM_OVERFLOW 0x40000    /* the frame or event buffer was full (frames lost) */
 #define HIL_SIM_NO_NOISE 0x80000    /* a latch found no noise sample (a zero was used) */
+#define HIL_SIM_SHORT 0x100000      /* a frame written to out has fewer than 8 data bytes */
+
+/* hil_sim_rx_pending: the input buffer's frames end before the first with this id (no
+ * frame on the bus has it: an 11-bit id is at most 0x7FF, an invalid one is 0xFFFF). */
+#define HIL_SIM_END_ID 0xFFFEu
 
 /* The plant's and the card's numbers, as the Python sim holds them (index: HIL_SIM_P_*). */
 enum {
@@ -223,6 +228,10 @@ void hil_sim_set_buffers(hil_sim_t *s, const hil_frame_t *in, uint32_t cap, doub
 /* hil_sim_rx for the first n frames of the input buffer, in order, in one call (their
  * frames, events and flags together). */
 int hil_sim_rx_batch(hil_sim_t *s, uint32_t n, int64_t target_ticks);
+/* Lockstep: hil_sim_rx_batch(s, n, -1) for the frames of the input buffer before the first
+ * whose id is HIL_SIM_END_ID (at most the buffer's capacity); one argument to convert
+ * instead of three (the cycle's one call from Python). */
+int hil_sim_rx_pending(hil_sim_t *s);
 /* Real time: advance the plant to target_ticks. */
 int hil_sim_advance_to(hil_sim_t *s, int64_t target_ticks);
 /* A reset of the card with boot_counter; the plant keeps moving. */
