@@ -20,6 +20,7 @@ from typing import Any, Literal, cast
 
 import numpy as np
 
+from hil.control.controllers import pidnnc_sums
 from hil.control.controllers.base import ControlOutput, Measurement, control_output
 from hil.errors import ConfigError, SafetyStop
 
@@ -320,6 +321,13 @@ class Pidnnc:
         self._eta_max = cast(float, config.eta_max) if config.eta_max is not None else 0.0
         self._w_eps = config.w_eps
         self._clamp = config.weight_clamp
+        # The sums over the outputs written out where they can be (pidnnc_sums).
+        self._sums = pidnnc_sums.sums
+        self._update = pidnnc_sums.update
+        if self._use[1] and self._use[2] and not self._d_estimate and s in (2, 3):
+            self._sums = pidnnc_sums.sums2 if s == 2 else pidnnc_sums.sums3
+        if s in (2, 3):
+            self._update = pidnnc_sums.update2 if s == 2 else pidnnc_sums.update3
         self.reset()
 
     def retune(self, config: PidnncConfig) -> None:
@@ -343,7 +351,9 @@ class Pidnnc:
 
     def reset(self) -> None:
         """Initial weights, empty history (section V-A step 3 or first-sample)."""
-        self._w: tuple[tuple[float, ...], ...] = self.config.weights0()
+        # The rows are lists, each made once and never changed after (a step makes new
+        # ones): /controller's internals hand them out as they are, without a copy.
+        self._w: tuple[list[float], ...] = tuple(list(row) for row in self.config.weights0())
         self._primed = False
         self._a1_prev = 0.0
         self._u_prev = 0.0
@@ -355,7 +365,7 @@ class Pidnnc:
     @property
     def weights(self) -> tuple[tuple[float, ...], ...]:
         """The weights ``w(k)`` the next step will use, ``(w1, w2, w3)`` each length s."""
-        return self._w
+        return tuple(tuple(row) for row in self._w)
 
     @property
     def cycles(self) -> int:
@@ -367,8 +377,10 @@ class Pidnnc:
     def step(self, meas: Measurement) -> ControlOutput:
         """One cycle: errors, hidden outputs, u(k), learning rate, weight update.
 
-        Every sum below adds its terms in the order j = 0, 1, ... (and i = 1, 2, 3)
-        from a 0.0 start, so the results are the same floats whatever the loop's shape.
+        Every sum adds its terms in the order j = 0, 1, ... (and i = 1, 2, 3) from a
+        0.0 start, so the results are the same floats whatever the loop's shape (the
+        sums over the outputs are :mod:`hil.control.controllers.pidnnc_sums`': loops, or
+        written out for s = 2 and 3).
         Across an interval of ``meas.periods`` T (by the card's clock) eq (1) adds
         ``net1 * periods`` and eq (3) is ``(net3(k) - net3(k-1)) / periods``; with
         ``periods == 1`` both are the paper's, bit for bit.
@@ -387,90 +399,13 @@ class Pidnnc:
         y: list[float] = yv.tolist() if isinstance(yv, np.ndarray) else [float(v) for v in yv]
         if len(y) != self._s:
             raise ValueError(f"pidnnc: y has {len(y)} entries, expected {self._s}")
-        rng = self._range
-        r = self._r
-        e = [r[j] - y[j] for j in rng]  # (8)
-        w = self._w
-        w1, w2, w3 = w
-        use_i, use_p, use_d = self._use
-
-        if self._primed:
-            e_prev, y_prev, w3_prev = self._e_prev, self._y_prev, self._w3_prev
-            a1_prev = self._a1_prev
-        elif self._first_sample:
-            e_prev, y_prev, w3_prev = e, y, w3
-            a1_prev = 0.0
-        else:
-            e_prev = y_prev = w3_prev = self._zeros
-            a1_prev = 0.0
-
         # The card's interval since the previous sample, in periods T (1 on time): (1)
         # integrates over it and (3) differentiates over it, so that w1 and w3 = k_v / T
         # keep their meaning across a late or skipped sample. x * 1 and x / 1 are exact:
         # on time, the arithmetic is the paper's to the bit.
         periods = meas.periods if self._card_interval else 1
-        a1 = a2 = a3 = 0.0
-        if use_i:  # (1): output feedback a1(k-1), net1 over `periods` samples
-            a1 = a1_prev
-            for j in rng:
-                a1 += w1[j] * e[j] * periods
-        if use_p and use_d and not self._d_estimate:
-            # (2) and (3) in one pass (each summed in output order, as below)
-            for j in rng:
-                ej = e[j]
-                a2 += w2[j] * ej
-                a3 += w3[j] * ej - w3_prev[j] * e_prev[j]
-            a3 /= periods
-        else:
-            if use_p:  # (2)
-                for j in rng:
-                    a2 += w2[j] * e[j]
-            if use_d and self._d_estimate:
-                # (3) as Σ w3j(k) (e_j(k) - e_j(k-1)) + Σ (w3j(k) - w3j(k-1)) e_j(k-1), over
-                # `periods`: the error's change a period taken from the state estimate,
-                # whose velocity divides by the card's interval: Δe_j / periods = -T v̂_j.
-                xh = meas.x_hat
-                v = xh.tolist() if isinstance(xh, np.ndarray) else [float(x) for x in xh]
-                if len(v) != 2 * self._s:
-                    raise ValueError(f"pidnnc: x_hat has {len(v)} entries, expected {2 * self._s}")
-                period = self._period_s
-                for j in rng:
-                    a3 += (
-                        w3[j] * (-period * v[2 * j + 1])
-                        + (w3[j] - w3_prev[j]) * e_prev[j] / periods
-                    )
-            elif use_d:  # (3): activation feedback with the previous weights and errors
-                for j in rng:
-                    a3 += w3[j] * e[j] - w3_prev[j] * e_prev[j]
-                a3 /= periods
-        u = a1 + a2 + a3  # (4) with w_i = 1 (7)
-
-        u_prev = self._u_prev if (self._primed or not self._first_sample) else u
-        du = u - u_prev
-        # sgn(): NaN compares false both ways and so reads as 0 (no gradient information).
-        s_du = 1.0 if du > 0.0 else (-1.0 if du < 0.0 else 0.0)
-        # One pass over the outputs for p and |e|^2 (22) and Theorem 1's S and D, each
-        # summed in output order as if in a loop of its own.
-        # sgn(Δy_j/Δu) as sgn(Δy_j)·sgn(Δu): no division, and 0 when either is 0.
-        # Theorem 1: c_j = Σ_i 1/w_ij over active nodes with |w_ij| >= w_eps.
-        w_eps = self._w_eps
-        active_w = [w[i] for i in self._active_rows]
-        sgn = []
-        p = e2 = big_s = big_d = 0.0
-        for j in rng:
-            dy = y[j] - y_prev[j]
-            sj = (1.0 if dy > 0.0 else (-1.0 if dy < 0.0 else 0.0)) * s_du
-            sgn.append(sj)
-            ej = e[j]
-            p += ej * sj  # (22)
-            e2 += ej * ej
-            c = 0.0
-            for row in active_w:
-                wij = row[j]
-                if abs(wij) >= w_eps:
-                    c += 1.0 / wij
-            big_s += ej * c
-            big_d += c * c
+        # (8), (1)-(4) with (7), (22), |e|^2 and Theorem 1's S and D (pidnnc_sums).
+        e, a1, a2, a3, u, sgn, p, e2, big_s, big_d = self._sums(self, y, periods, meas.x_hat)
         q = p * e2  # (16)/(25)
         dq = big_d * q
         bound: list[float] | None = None
@@ -511,35 +446,22 @@ class Pidnnc:
         dv_pred = big_s * q * eta + 0.5 * big_d * q * q * eta * eta  # (28)
 
         # (13) with η_ij = η: Δw_ij = η p e_j, the same for every active node i.
-        g = eta * p
-        dw = [g * e[j] for j in rng]
-        clamp = self._clamp
-        new_rows: list[tuple[float, ...]] = []
-        w_next_lists: list[list[float]] = []  # for the internals (a copy of each row)
-        use = self._use
-        for i, row in enumerate(w):
-            if not use[i]:
-                new_rows.append(row)
-                w_next_lists.append(list(row))
-                continue
-            nrow = [row[j] + dw[j] for j in rng]
-            for v in nrow:
-                if not abs(v) <= clamp:  # also catches NaN
-                    j = next(j for j in rng if not abs(nrow[j]) <= clamp)  # the first
-                    raise SafetyStop(
-                        "weight_clamp",
-                        f"w{i + 1}{j + 1} would become {nrow[j]!r} at cycle {self._k} "
-                        f"(|w| bound {clamp}, was {row[j]!r}, eta {eta!r}, p {p!r})",
-                    )
-            new_rows.append(tuple(nrow))
-            w_next_lists.append(nrow)
-        w_next = tuple(new_rows)
+        w = self._w
+        w_next = self._update(self, e, eta * p)
+        if isinstance(w_next, tuple):  # a weight beyond the clamp: nothing committed
+            i, j = w_next
+            w_bad = w[i][j] + eta * p * e[j]
+            raise SafetyStop(
+                "weight_clamp",
+                f"w{i + 1}{j + 1} would become {w_bad!r} at cycle {self._k} "
+                f"(|w| bound {self._clamp}, was {w[i][j]!r}, eta {eta!r}, p {p!r})",
+            )
 
         internals: dict[str, Any] = {
             "e": e,
             "a": [a1, a2, a3],
-            "w": [list(w1), list(w2), list(w3)],
-            "w_next": w_next_lists,
+            "w": list(w),
+            "w_next": w_next,
             "eta": eta,
             "eta_uncapped": eta_uncapped,
             "eta_capped": capped,
@@ -560,8 +482,8 @@ class Pidnnc:
         self._u_prev = u
         self._e_prev = e
         self._y_prev = y
-        self._w3_prev = w3
-        self._w = w_next
+        self._w3_prev = w[2]
+        self._w = (w_next[0], w_next[1], w_next[2])
         self._primed = True
         self._k += 1
         return control_output(u, internals)
