@@ -193,13 +193,25 @@ class BackwardDifference:
         elif len(prev) != len(ys):
             raise ValueError(f"y has {len(ys)} entries, the previous sample {len(prev)}")
         dt = self.period_s * (periods if periods > 0 else 1)
-        x_hat = [0.0] * (2 * len(ys))
-        x_hat[0::2] = ys
-        if dt == 0.0:  # an interval so short it underflows: numpy's inf/nan, not an error
-            x_hat[1::2] = ((np.asarray(ys) - np.asarray(prev)) / dt).tolist()
-        else:
-            x_hat[1::2] = [(ys[j] - prev[j]) / dt for j in range(len(ys))]
         self._prev = ys
+        n = len(ys)
+        if dt == 0.0:  # an interval so short it underflows: numpy's inf/nan, not an error
+            x_hat = [0.0] * (2 * n)
+            x_hat[0::2] = ys
+            x_hat[1::2] = ((np.asarray(ys) - np.asarray(prev)) / dt).tolist()
+            return x_hat
+        # The rigs' s = 2 and 3 written out (a loop's bookkeeping costs more than the
+        # arithmetic); the same subtraction and division for each output.
+        if n == 2:
+            y0, y1 = ys
+            return [y0, (y0 - prev[0]) / dt, y1, (y1 - prev[1]) / dt]
+        if n == 3:
+            y0, y1, y2 = ys
+            return [y0, (y0 - prev[0]) / dt, y1, (y1 - prev[1]) / dt, y2, (y2 - prev[2]) / dt]
+        x_hat = []
+        for yj, pj in zip(ys, prev, strict=True):
+            x_hat.append(yj)
+            x_hat.append((yj - pj) / dt)
         return x_hat
 
 

@@ -240,3 +240,20 @@ def test_a_sample_of_another_length_is_refused() -> None:
     est.update(np.array([0.0, 0.0]))
     with pytest.raises(ValueError, match="entries"):
         est.update(np.array([0.0, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_backward_difference_every_length_is_the_elementwise_quotient(n: int) -> None:
+    # s = 2 and 3 are written out, other lengths loop: each velocity is (y - y_prev) / dt.
+    rng = np.random.default_rng(n)
+    est = BackwardDifference(T, n, history_init="zero")
+    prev = [0.0] * n
+    for periods in (1, 2, 1.5, 1):
+        y = rng.standard_normal(n)
+        x_hat = est.update(y, periods)
+        assert x_hat.dtype == np.float64 and x_hat.shape == (2 * n,)
+        want = []
+        for j in range(n):
+            want += [float(y[j]), (float(y[j]) - prev[j]) / (T * periods)]
+        assert x_hat.tobytes() == np.array(want).tobytes()
+        prev = y.tolist()
