@@ -64,6 +64,10 @@ _HALF_WRAP_S = 2**31 * 1e-6  # half the card clock's u32 µs range (PROTOCOL.md 
 CONTROLLED_STOP_KINDS = frozenset({"soft_limit", "fallen"})
 
 _new_object = object.__new__
+# Looked up once: check_outputs runs every cycle.
+_isfinite: Final = math.isfinite
+_remainder: Final = math.remainder
+_TAU: Final = math.tau
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,7 @@ class SafetyMonitor:
         names = self._names
         self._wraps = tuple(name != names[0] for name in names)
         self._n_glitch = min(len(names), len(self._max_step))
+        self._n_names = len(names)
         self._n_angle = min(len(names), self._n_outputs)
         self._prev_y: tuple[float, ...] | None = None
         self._period_s = rig.period_s
@@ -297,16 +302,19 @@ class SafetyMonitor:
         """
         # The checks in order, each over the outputs it covers (see __init__); the
         # messages are built only on the way to a trip.
-        if not all(map(math.isfinite, y[: len(self._names)])):
+        if not all(map(_isfinite, y[: self._n_names])):
             self._non_finite(y)
         prev = self._prev_y
         if prev is not None:
             max_step = self._max_step
             wraps = self._wraps
-            for j in range(min(self._n_glitch, len(y), len(prev))):
+            n = self._n_glitch
+            if len(y) < n or len(prev) < n:
+                n = min(n, len(y), len(prev))
+            for j in range(n):
                 step = y[j] - prev[j]
                 if wraps[j]:
-                    step = math.remainder(step, math.tau)  # angles wrap at ±pi
+                    step = _remainder(step, _TAU)  # angles wrap at ±pi
                 if abs(step) > max_step[j] * periods:
                     self._glitch(j, step, periods)
         self._prev_y = tuple(y)
