@@ -62,6 +62,7 @@ ON_GRID_TOLERANCE_S: Final = 1e-6
 MIN_SAMPLE_PERIODS: Final = 0.5
 
 _F64: Final = np.float64
+_F64_DTYPE: Final = np.dtype(np.float64)
 
 
 def sample_periods(
@@ -186,7 +187,12 @@ class BackwardDifference:
         velocities, as Python floats (with s <= 3 outputs, numpy's per-call overhead would
         be most of the cost; each element's subtraction and division are the same IEEE
         operations)."""
-        ys: list[float] = np.asarray(y, dtype=_F64).tolist()
+        # An f64 array (what the loop hands over) straight to floats; anything else as
+        # np.asarray makes it one (the identity test: a byte-swapped one goes that way).
+        if type(y) is np.ndarray and y.dtype is _F64_DTYPE:
+            ys: list[float] = y.tolist()
+        else:
+            ys = np.asarray(y, dtype=_F64).tolist()
         prev = self._prev
         if prev is None:
             prev = ys if self.history_init == "first-sample" else [0.0] * len(ys)
