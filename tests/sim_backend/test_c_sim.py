@@ -126,6 +126,29 @@ def test_a_waiting_command_is_applied_before_what_reads_it(c_sim_library: Path) 
     assert c.stats == py.stats and c.truth() == py.truth()
 
 
+def test_a_cycle_at_the_input_buffers_edge_and_short_answers(c_sim_library: Path) -> None:
+    """The lockstep call takes the waiting Commands and the frame up to an end mark: as
+    many Commands as fit before a flush (and one more), then the Sync; answers shorter
+    than 8 bytes (a HelloReply, an Ack) take the general unpack. All as the Python card."""
+    py, c = _pair(c_sim_library, initial_state=0.0)
+    short = 0
+    for fw in (py, c):
+        fw.handle(*encode(m.AxisEnable(1, 1), 1))
+    for k, waiting in enumerate((0, 1, 61, 62, 63, 64, 125)):
+        outs = []
+        for fw in (py, c):
+            for i in range(waiting):
+                assert fw.handle(*encode(m.Command(i, 0, ACC, 1_000 * i), 1)) == []
+            out = fw.handle(*encode(m.Sync(k), 1))
+            out += fw.handle(*encode(m.Hello(), 1))
+            out += fw.handle(*encode(m.AxisEnable(1, 1), 1))
+            outs.append(out)
+        assert outs[0] == outs[1] and len(outs[1]) >= 7
+        short += sum(len(data) < 8 for _, data in outs[1])
+        assert c.stats == py.stats and c.truth() == py.truth()
+    assert short > 0
+
+
 def test_real_time_advances_a_long_gap_in_chunks(c_sim_library: Path) -> None:
     """A 25 s gap in real time: 250 heartbeats, in calls of at most 10 s each."""
     py, c = _pair(c_sim_library, lockstep=False, initial_state=math.pi)
