@@ -3,31 +3,57 @@ loop's other helpers for payloads built in the log's shape."""
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
+from collections.abc import Set as AbstractSet
+from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["FrameCollector", "shaped_writer", "to_ns_us"]
+__all__ = [
+    "FrameCollector",
+    "LoopWriters",
+    "Put",
+    "flush_check",
+    "shaped_writer",
+    "to_ns_us",
+    "topic_writer",
+]
+
+Put = Callable[[int, dict[str, Any]], None]
+"""``put(log_time_ns, payload)``: one message of one topic (:func:`topic_writer`)."""
 
 
 class FrameCollector:
     """Collects the raw frames of the current cycle for ``/can/rx`` and ``/can/tx``.
 
-    Pass :meth:`tap` to the card as its frame tap. The tap only keeps each frame (the
+    Pass :attr:`tap` to the card as its frame tap. The tap only keeps each frame (the
     card calls it inside the cycle, the Command's between feedback and command); the
     ``{"t", "id", "data"}`` items are made by :meth:`take`, after the command is out.
     """
 
-    def __init__(self) -> None:
-        self._rx: list[tuple[float, int, str]] = []
-        self._tx: list[tuple[float, int, str]] = []
-        self._t0 = time.monotonic()
+    tap: Callable[[str, float, int, bytes], None]
+    """Frame tap ``tap(direction, t_s, arb_id, data)``: record one frame (``direction``
+    ``"rx"`` or ``"tx"``, ``t_s`` the host's monotonic clock)."""
 
-    def tap(self, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
-        """Frame tap: record one frame (t relative to the collector's creation)."""
-        # data.hex(): bytes, bytearray and memoryview all have it; taken now, what the
-        # caller does with its buffer afterwards does not matter.
-        (self._rx if direction == "rx" else self._tx).append((t_s, arb_id, data.hex()))
+    def __init__(self) -> None:
+        rx: list[tuple[float, int, str]] = []
+        tx: list[tuple[float, int, str]] = []
+        self._rx, self._tx = rx, tx
+        self._t0 = time.monotonic()
+        keep_rx, keep_tx = rx.append, tx.append
+
+        # A closure over the two lists' append, not a method: the card calls it for
+        # every frame (~7 a cycle), and the attribute loads of a method were most of it.
+        def tap(direction: str, t_s: float, arb_id: int, data: bytes) -> None:
+            # data.hex(): bytes, bytearray and memoryview all have it; taken now, what
+            # the caller does with its buffer afterwards does not matter.
+            if direction == "rx":
+                keep_rx((t_s, arb_id, data.hex()))
+            else:
+                keep_tx((t_s, arb_id, data.hex()))
+
+        self.tap = tap
 
     def take(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
         """Return and clear the frames collected since the last call, received and sent,
@@ -38,11 +64,70 @@ class FrameCollector:
         where the items are made, instead of copied and rounded again by the recorder.
         """
         rx, tx = self._rx, self._tx
-        self._rx, self._tx = [], []
         t0 = self._t0
-        return (
-            [{"t": round((t - t0) * 1e9) / 1e9, "id": i, "data": d} for t, i, d in rx],
-            [{"t": round((t - t0) * 1e9) / 1e9, "id": i, "data": d} for t, i, d in tx],
+        out_rx = [{"t": round((t - t0) * 1e9) / 1e9, "id": i, "data": d} for t, i, d in rx]
+        out_tx = [{"t": round((t - t0) * 1e9) / 1e9, "id": i, "data": d} for t, i, d in tx]
+        rx.clear()
+        tx.clear()
+        return out_rx, out_tx
+
+
+def topic_writer(rec: Any, topic: str, *, shaped: bool = True) -> Put | None:
+    """``put(log_time_ns, payload)`` of ``topic`` into the run's recorder, found once a
+    run: the recorder's own ``writer(topic)`` where it has one
+    (:meth:`hil.runlog.recording.McapRecorder.writer`: the payload is the caller's, in
+    its file shape, and the caller checks the flush policy: :func:`flush_check`), else
+    its ``write_shaped`` (``shaped``) or ``write`` bound to the topic. None: the recorder
+    keeps no such topic (a ``topics`` set without it: ``hil sweep``'s), so the caller
+    need not build the payload."""
+    topics = getattr(rec, "topics", None)
+    if isinstance(topics, AbstractSet) and topic not in topics:
+        return None
+    make = getattr(rec, "writer", None)
+    if callable(make):
+        put: Put = make(topic)
+        return put
+    write = getattr(rec, "write_shaped", rec.write) if shaped else rec.write
+    return functools.partial(write, topic)
+
+
+def flush_check(rec: Any) -> Callable[[], None] | None:
+    """The recorder's ``flush_if_due`` (its flush policy, once a cycle), or None."""
+    check = getattr(rec, "flush_if_due", None)
+    return check if callable(check) else None
+
+
+@dataclass(frozen=True, slots=True)
+class LoopWriters:
+    """The loop's writer of each topic it writes every cycle (None: not written), and the
+    recorder's flush check (:func:`flush_check`)."""
+
+    fb: Put | None = None
+    ctl: Put | None = None
+    cmd: Put | None = None
+    timing: Put | None = None
+    truth: Put | None = None
+    rx: Put | None = None
+    tx: Put | None = None
+    flush: Callable[[], None] | None = None
+
+    @classmethod
+    def of(cls, rec: Any, *, truth: bool, frames: bool) -> LoopWriters:
+        """The writers into ``rec`` (None: none at all); ``/sim/truth`` if ``truth``, the
+        frames' topics if ``frames``. ``/controller`` goes to ``write``, not
+        ``write_shaped``, where the recorder has no ``writer``: its weight rows are the
+        recorder's to shape."""
+        if rec is None:
+            return cls()
+        return cls(
+            fb=topic_writer(rec, "/feedback"),
+            ctl=topic_writer(rec, "/controller", shaped=False),
+            cmd=topic_writer(rec, "/command"),
+            timing=topic_writer(rec, "/timing"),
+            truth=topic_writer(rec, "/sim/truth") if truth else None,
+            rx=topic_writer(rec, "/can/rx") if frames else None,
+            tx=topic_writer(rec, "/can/tx") if frames else None,
+            flush=flush_check(rec),
         )
 
 

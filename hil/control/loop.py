@@ -50,7 +50,7 @@ from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
 from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
 from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
 from hil.control.frames import FrameCollector as FrameCollector
-from hil.control.frames import shaped_writer, to_ns_us
+from hil.control.frames import LoopWriters, Put, shaped_writer
 from hil.control.loop_health import BUS_ERROR_EVENT_CYCLES as BUS_ERROR_EVENT_CYCLES
 from hil.control.loop_health import HealthMixin
 from hil.control.phases import LoopStatus, PhasesMixin
@@ -84,8 +84,10 @@ MISSED_EVENT_EVERY = 100
 
 class Recorder(Protocol):
     """What the loop needs from a run log (see :mod:`hil.runlog.recording`). Its payloads
-    are built in the log's shape (but ``/controller``'s): a recorder's ``write_shaped``,
-    where it has one, is given them (:func:`hil.control.frames.shaped_writer`)."""
+    are built in the log's shape (but ``/controller``'s weight rows): a recorder's
+    ``writer(topic)``, where it has one, or its ``write_shaped``, is given them
+    (:func:`hil.control.frames.topic_writer`); a recorder whose ``topics`` lacks a topic
+    is not given it."""
 
     def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
 
@@ -173,6 +175,10 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         self._enable_sent = False
         #: the next cycle number (seq) free for a Sync, and the last one frames belong to
         self._next_k = 0
+        #: the run's writers of the frames and the recorder's flush check (_cycles)
+        self._put_rx: Put | None = None
+        self._put_tx: Put | None = None
+        self._flush_if_due: Callable[[], None] | None = None
         self._init_phases(start)
         self._init_health()
 
@@ -357,21 +363,14 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         except HilError as err:
             log.warning("controlled stop cut short: %s", err)
 
-    def _wait(self, slot: int) -> float:
-        """Sleep, then spin, until the absolute deadline of ``slot``; return lateness s."""
-        deadline = self._t0 + slot * self.period_s
-        now = self.clock()
-        remaining = deadline - now - self.spin_s
-        if remaining > 0:
-            self.sleep(remaining)
-        while self.clock() < deadline:
-            pass
-        return self.clock() - deadline
-
     def _cycles(self, n_cycles: int) -> int:
         card = self.card
         rec = self.recorder
-        put = None if rec is None else shaped_writer(rec)
+        # One writer per topic, found once (None: no recorder, or one that does not keep
+        # the topic, and its payload is not built); each payload built in its file shape.
+        w = LoopWriters.of(rec, truth=self.truth is not None, frames=self.frames is not None)
+        put_fb, put_ctl, put_cmd, put_timing, put_truth = w.fb, w.ctl, w.cmd, w.timing, w.truth
+        self._put_rx, self._put_tx, self._flush_if_due = w.rx, w.tx, w.flush
         period = self.period_s
         wait_s = FEEDBACK_WAIT_FRACTION * period
         max_missed = self.rig.safety.feedback_timeout_periods
@@ -401,7 +400,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         est = self.estimator  # (None: it needs no model, and so not the command either)
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
-        truth_of = self.truth
+        truth_of = self.truth if put_truth is not None else None
         as_array = np.asarray
         f64 = np.float64
         fb: Feedback
@@ -478,7 +477,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                     if internals.get("eta_capped") is True:
                         summary.eta_capped_cycles += 1
             finally:
-                if rec is not None and put is not None:
+                if put_fb is not None:
                     fb_msg = {
                         "k": k,
                         "t": t_s,
@@ -489,9 +488,10 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                     }
                     if fb.card_time_s is None:  # not reported: absent, as the log has it
                         del fb_msg["card_time_s"]
-                    put("/feedback", log_ns, fb_msg)
-                    if out is not None:  # the internals in their shape: write() shapes
-                        rec.write("/controller", log_ns, {"k": k, "t": t_s, **out.internals})
+                    put_fb(log_ns, fb_msg)
+                if put_ctl is not None and out is not None:
+                    # The writer puts the weight rows in this dict, the loop's own.
+                    put_ctl(log_ns, {"k": k, "t": t_s, **out.internals})
             # The host's own work: an in-process simulated card handles the Command
             # inside command(); that is the card's time, not the host's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
@@ -507,21 +507,18 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 for i in range(n_out - 1):
                     sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
-            if put is not None:
-                put(
-                    "/command",
+            if put_cmd is not None:
+                put_cmd(
                     log_ns,
                     {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
                 )
-                put(
-                    "/timing",
-                    log_ns,
-                    {"k": k, "late_us": to_ns_us(late_us), "compute_us": to_ns_us(compute_us)},
-                )
-                if truth_of is not None:
-                    truth = truth_of(k)
-                    if truth is not None:
-                        put("/sim/truth", log_ns, {"k": k, "t": t_s, **truth})
+            if put_timing is not None:  # to the ns (frames.to_ns_us, written out)
+                late, comp = round(late_us * 1e3) / 1e3, round(compute_us * 1e3) / 1e3
+                put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
+            if truth_of is not None:
+                truth = truth_of(k)
+                if truth is not None:
+                    put_truth(log_ns, {"k": k, "t": t_s, **truth})  # type: ignore[misc]
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)
@@ -548,19 +545,21 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         """The end of every cycle, held or not: heartbeat, raw frames, fault events,
         the period grid; returns the next slot."""
         card = self.card
-        rec = self.recorder
         if k % HEARTBEAT_EVERY == 0:
             card.heartbeat()
             self._check_bus_errors(k, t_s)
         if self.frames is not None:
             rx, tx = self.frames.take()
-            if rec is not None:
-                put = shaped_writer(rec)
-                put("/can/rx", log_ns, {"k": k, "frames": rx})
-                put("/can/tx", log_ns, {"k": k, "frames": tx})
-        self._log_sim_events(log_ns)
+            put_rx, put_tx = self._put_rx, self._put_tx
+            if put_rx is not None and put_tx is not None:
+                put_rx(log_ns, {"k": k, "frames": rx})
+                put_tx(log_ns, {"k": k, "frames": tx})
+        if self.sim_events is not None:
+            self._log_sim_events(log_ns)
         for ev in card.take_fault_events():
             self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
+        if self._flush_if_due is not None:
+            self._flush_if_due()  # the recorder's flush policy, once a cycle
         if self.lockstep:
             return slot
         return self._rejoin_grid(k, t_s, slot, late_s)  # the policy (loop_health)

@@ -259,6 +259,8 @@ class HealthMixin:
     card: Any
     _bus_errors_logged: int
     _next_bus_event_k: int
+    spin_s: float
+    sleep: Any
 
     def _event(self, k: int, t_s: float, kind: str, message: str) -> None:
         raise NotImplementedError
@@ -319,6 +321,17 @@ class HealthMixin:
         if self._card_first_s is None or self._card_last_s is None:
             return None
         return self._card_last_s - self._card_first_s + self.period_s
+
+    def _wait(self, slot: int) -> float:
+        """Sleep, then spin, until the absolute deadline of ``slot``; return lateness s."""
+        deadline = self._t0 + slot * self.period_s
+        now = self.clock()
+        remaining = deadline - now - self.spin_s
+        if remaining > 0:
+            self.sleep(remaining)
+        while self.clock() < deadline:
+            pass
+        return self.clock() - deadline
 
     def _rejoin_grid(self, k: int, t_s: float, slot: int, late_s: float) -> int:
         """Re-join the period grid after cycle ``k`` (real time): a cycle that overran its

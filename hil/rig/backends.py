@@ -97,6 +97,13 @@ class Backend:
         self._events_taken, new = node.events_since(self._events_taken)
         return [(e.t_s, e.kind, e.message) for e in new]
 
+    def truth_lookup(self) -> Callable[[int], dict[str, Any] | None]:
+        """What the loop calls a cycle for ``/sim/truth``: :meth:`truth`, or while the
+        simulated card runs its ``truth_dict_for`` itself (every sim takes the seq mod
+        65536; one Python call a cycle less)."""
+        fast = getattr(self.sim, "truth_dict_for", None)
+        return fast if callable(fast) else self.truth
+
     def truth(self, k: int) -> dict[str, Any] | None:
         """Ground truth the simulated card latched at cycle ``k`` (None for hardware)."""
         if self.sim is None:

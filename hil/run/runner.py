@@ -279,7 +279,7 @@ def run_once(
             lockstep=opts.lockstep,
             frames=frames,
             truth=(
-                backend.truth
+                backend.truth_lookup()
                 if backend.sim is not None and (topics is None or "/sim/truth" in topics)
                 else None
             ),

@@ -41,16 +41,13 @@ message the recorder writes, already encoded, so a second consumer costs no seco
 JSON encode. The 3D scene (:mod:`hil.runlog.scene`) draws from what the recorder is given
 (:meth:`McapRecorder.observe`), in foxglove-sdk's own protobuf (``typed_channel``).
 
-Cost. In the 200 Hz loop each write is one JSON encode (orjson), one scan of its bytes
+Cost. In the 200 Hz loop each message is one JSON encode (orjson), one scan of its bytes
 for an object's ``null`` and one call into foxglove-sdk that appends the record to the
-chunk in memory. The shaping is done where the payloads are built: the loop's payloads
-are already in their file shape and come through :meth:`McapRecorder.write_shaped`; only
-``/controller``'s weights are put by rows here. The recorder's own work beyond orjson and
-the SDK is ~0.5 µs a message (``tools/bench_recorder.py``, docs/benchmark.md). A flush
-compresses the chunk (zstd level 1, ~0.25 ms for a real-time run's 0.25 s) in the
-loop's thread, after the cycle's command is out. ``/can/rx`` and ``/can/tx`` hold *one
-message per cycle* with that cycle's ~10 frames: each MCAP message costs a record header
-and a 16-byte index entry outside the compressed chunk.
+chunk. The shaping is done where the payloads are built, in their file shape, and the
+loop writes them through one :meth:`McapRecorder.writer` per topic
+(:mod:`hil.runlog.topic_writer`; the flush policy checked once a cycle). A flush
+compresses the chunk (zstd level 1) in the loop's thread, after the cycle's command is
+out. ``/can/rx`` and ``/can/tx`` hold *one message per cycle* with its ~7-10 frames.
 
 Not thread-safe: call a recorder from one thread (the loop's).
 """
@@ -80,6 +77,8 @@ from hil.runlog.encode import (
     sanitize_lenient,
 )
 from hil.runlog.tail_file import TailFile
+from hil.runlog.topic_writer import TopicWriter, make_writer
+from hil.runlog.topic_writer import create_channel as _create_channel
 from hil.runlog.topics import (
     EVENT_TOPICS,
     GENERIC_SCHEMA,
@@ -243,6 +242,9 @@ class McapRecorder:
         self._sinks = tuple(sinks)
         self._declared: dict[str, TopicSpec] = {}
         self._message_count = 0
+        #: the writers' message counts, and their view of whether the recorder is open
+        self._counts: list[list[int]] = []
+        self._open = [True]
         self._flush_count = 0
         self._closed = False
         # Python owns the file (a failure is an OSError with its errno and strerror;
@@ -297,7 +299,7 @@ class McapRecorder:
     @property
     def message_count(self) -> int:
         """Messages written so far."""
-        return self._message_count
+        return self._message_count + sum(c[0] for c in self._counts)
 
     @property
     def flush_count(self) -> int:
@@ -409,23 +411,17 @@ class McapRecorder:
             self._flush()
 
     def write_shaped(self, topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> None:
-        """:meth:`write` of a payload its producer has already put in its file shape.
-
-        What the 200 Hz loop uses: its payloads are built in the shape they are written
-        in (the frames' and ``/timing``'s clock readings to the nanosecond where they are
-        taken, :func:`hil.runlog.topics.file_shape` would return them as they are), so
-        nothing is shaped or copied per message here. The payload is still checked on
-        the way: a null that orjson wrote as an object's value (a ``None``, a non-finite
-        float) sends it the slow way, which leaves that value out as :meth:`write` does.
-        A payload in another shape is written as it is (``/controller`` weights by rows
-        must go through :meth:`write`).
+        """:meth:`write` of a payload its producer has already put in its file shape
+        (:func:`hil.runlog.topics.file_shape` would return it as it is): nothing is
+        shaped or copied. A null that orjson wrote as an object's value (a ``None``, a
+        non-finite float) sends it the slow way, which leaves that value out as
+        :meth:`write` does. A payload in another shape is written as it is.
 
         Raises:
             ValueError, TypeError, OSError: as :meth:`write`.
         """
-        # The hot path: one dict lookup, one encode, one scan, the SDK's append. The
-        # recorder's closed state is checked where a channel is made (close() empties
-        # them); the slow encode only for what the scan or orjson sends there.
+        # One dict lookup, one encode, one scan, the SDK's append (close() empties the
+        # channels: a closed recorder is refused where a channel is made).
         entry = self._channels.get(topic)
         if entry is None:
             entry = self._channel_for(topic)
@@ -447,6 +443,35 @@ class McapRecorder:
             observer(log_time_ns, payload)
         if flush_now or self._clock() - self._last_flush_s >= self._flush_interval_s:
             self._flush()
+
+    def writer(self, topic: str) -> TopicWriter:
+        """``put(log_time_ns, payload)``: :meth:`write_shaped` of one topic, for a
+        producer that builds each payload fresh, in its file shape, and does not touch it
+        again (the 200 Hz loop; :mod:`hil.runlog.topic_writer`). ``/controller``'s weight
+        rows are put in that payload itself; an event topic gets :meth:`write`.
+
+        The flush policy is not checked by ``put``: the producer calls
+        :meth:`flush_if_due` (the loop, once a cycle).
+
+        Raises:
+            ValueError: the recorder is closed (also raised by ``put`` after close).
+        """
+        entry = self._channels.get(topic) or self._channel_for(topic)
+        if entry[4]:  # an event topic: shaped as a Log and flushed at once
+            return lambda log_time_ns, payload: self.write(topic, log_time_ns, payload)
+        self._counts.append(count := [0])
+        rows = topic == "/controller"
+        return make_writer(entry[0], entry[2], entry[3], count, self._open, rows=rows)
+
+    def flush_if_due(self) -> None:
+        """Flush when ``flush_interval_s`` has passed since the last flush (what every
+        :meth:`write` checks; a :meth:`writer`'s producer calls it).
+
+        Raises:
+            ValueError, OSError: as :meth:`flush`.
+        """
+        if self._clock() - self._last_flush_s >= self._flush_interval_s:
+            self.flush()
 
     def event(self, t_s: float, kind: str, message: str, level: int | str | None = None) -> None:
         """Write an ``/events`` message (``foxglove.Log``) and flush it to the OS at once.
@@ -549,6 +574,7 @@ class McapRecorder:
         if self._closed:
             return
         self._closed = True
+        self._open[0] = False
         self._channels.clear()
         try:
             self._writer.close()  # the last chunk, the summary and the footer
@@ -557,7 +583,7 @@ class McapRecorder:
             raise self._write_error(err) from err
         self._file.close()
         logger.debug(
-            "closed %s: %d messages, %d flushes", self._path, self._message_count, self._flush_count
+            "closed %s: %d messages, %d flushes", self._path, self.message_count, self._flush_count
         )
 
     def __enter__(self) -> McapRecorder:
@@ -570,29 +596,3 @@ class McapRecorder:
         tb: TracebackType | None,
     ) -> None:
         self.close()
-
-
-def _create_channel(
-    context: foxglove.Context, topic: str, schema: foxglove.Schema
-) -> foxglove._foxglove_py.BaseChannel:
-    """A JSON (protobuf: a typed topic's) channel of ``topic`` in ``context`` (its sinks only).
-
-    ``foxglove.Channel`` also enters every channel into a module-level registry that is never
-    emptied, which would keep ~25 kB per recorder alive in a long-lived process (a campaign
-    worker records thousands of runs); the context's own constructor, which it calls, does
-    not. Where a foxglove-sdk lacks that constructor (or it takes other arguments), the
-    public class is used.
-    """
-    encoding = "protobuf" if schema.encoding == "protobuf" else "json"
-    create = getattr(context, "_create_channel", None)
-    if create is not None:
-        try:
-            channel: foxglove._foxglove_py.BaseChannel = create(
-                topic, message_encoding=encoding, schema=schema
-            )
-        except TypeError:
-            # A private constructor whose signature moved in another SDK version.
-            logger.debug("foxglove Context._create_channel refused; using foxglove.Channel")
-        else:
-            return channel
-    return foxglove.Channel(topic, schema=schema, message_encoding=encoding, context=context).base

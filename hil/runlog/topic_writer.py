@@ -1,0 +1,146 @@
+"""The 200 Hz loop's way into a run log: one function per topic, made once a run.
+
+:meth:`hil.runlog.recording.McapRecorder.writer` returns ``put(log_time_ns, payload)``
+for one topic, built here. It is the recorder's :meth:`write_shaped` with everything
+that is the same for every message of the topic taken out of the call: the channel is
+looked up once, the sinks and observers are bound (a topic with neither gets a function
+without their loops), and the flush policy is checked once a cycle
+(:meth:`~hil.runlog.recording.McapRecorder.flush_if_due`), not on every message. Left per
+message: the encode, one scan of its bytes for an object's ``null`` (the slow encode
+then leaves that value out, as :meth:`write` does), the SDK's append, a count.
+
+Why the shape is this one: a logged lockstep cycle writes ~7 messages and each Python
+call, attribute load and clock reading of each is paid ~1400 times a simulated second;
+the encode and foxglove-sdk's append are the floor (tools/bench_recorder.py,
+docs/benchmark.md).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+from typing import Any, Final
+
+import foxglove
+import orjson
+
+from hil.runlog.encode import ORJSON_FAST, encode_checked, jsonable
+from hil.runlog.topics import WEIGHT_ROWS
+
+__all__ = ["TopicWriter", "create_channel", "make_writer", "rows_in_place"]
+
+TopicWriter = Callable[[int, dict[str, Any]], None]
+"""``put(log_time_ns, payload)``: one message of the writer's topic."""
+
+logger = logging.getLogger(__name__)
+
+_NULL: Final = b":null"
+
+
+def rows_in_place(payload: dict[str, Any]) -> None:
+    """``/controller``'s 3-row weight matrices ``w`` and ``w_next`` as ``{"I": row,
+    "P": row, "D": row}``, in ``payload`` itself (the key keeps its place: the same bytes
+    as :func:`hil.runlog.topics.file_shape`'s copy)."""
+    i, p, d = WEIGHT_ROWS
+    w = payload.get("w")
+    if isinstance(w, list | tuple) and len(w) == 3:
+        payload["w"] = {i: w[0], p: w[1], d: w[2]}
+    w = payload.get("w_next")
+    if isinstance(w, list | tuple) and len(w) == 3:
+        payload["w_next"] = {i: w[0], p: w[1], d: w[2]}
+
+
+def make_writer(
+    log: Callable[[bytes, int], None],
+    sinks: tuple[Callable[[bytes, int], None], ...],
+    observers: tuple[Callable[[int, Mapping[str, Any]], None], ...],
+    count: list[int],
+    is_open: list[bool],
+    *,
+    rows: bool = False,
+) -> TopicWriter:
+    """``put(log_time_ns, payload)`` of one channel (module docstring).
+
+    Args:
+        log: the SDK channel's ``log``.
+        sinks, observers: as the recorder's channel has them.
+        count: ``[n]``, incremented by each message written.
+        is_open: ``[True]`` while the recorder is open (its close() sets it False).
+        rows: ``/controller``: the weight rows put in place first (:func:`rows_in_place`;
+            the payload is the caller's own, built for this message).
+
+    The function raises ValueError once the recorder is closed or for a negative log
+    time, and TypeError for a payload JSON cannot represent (as ``write`` does).
+    """
+    dumps = orjson.dumps
+    fast = ORJSON_FAST
+
+    if not sinks and not observers and not rows:
+        # The loop's usual topic: nothing but the encode, the check and the append.
+        def put(log_time_ns: int, payload: dict[str, Any]) -> None:
+            if not is_open[0] or log_time_ns < 0:
+                _refuse(is_open[0], log_time_ns)
+            try:
+                data = dumps(payload, default=jsonable, option=fast)
+            except TypeError:
+                data = encode_checked(payload)
+            else:
+                if _NULL in data:
+                    data = encode_checked(payload)
+            log(data, log_time_ns)
+            count[0] += 1
+
+        return put
+
+    def put_all(log_time_ns: int, payload: dict[str, Any]) -> None:
+        if not is_open[0] or log_time_ns < 0:
+            _refuse(is_open[0], log_time_ns)
+        if rows:
+            rows_in_place(payload)
+        try:
+            data = dumps(payload, default=jsonable, option=fast)
+        except TypeError:
+            data = encode_checked(payload)
+        else:
+            if _NULL in data:
+                data = encode_checked(payload)
+        log(data, log_time_ns)
+        for sink in sinks:
+            sink(data, log_time_ns)
+        count[0] += 1
+        for observer in observers:
+            observer(log_time_ns, payload)
+
+    return put_all
+
+
+def _refuse(is_open: bool, log_time_ns: int) -> None:
+    if not is_open:
+        raise ValueError("the run log is closed")
+    raise ValueError(f"log_time_ns must be >= 0, got {log_time_ns}")
+
+
+def create_channel(
+    context: foxglove.Context, topic: str, schema: foxglove.Schema
+) -> foxglove._foxglove_py.BaseChannel:
+    """A JSON (protobuf: a typed topic's) channel of ``topic`` in ``context`` (its sinks only).
+
+    ``foxglove.Channel`` also enters every channel into a module-level registry that is never
+    emptied, which would keep ~25 kB per recorder alive in a long-lived process (a campaign
+    worker records thousands of runs); the context's own constructor, which it calls, does
+    not. Where a foxglove-sdk lacks that constructor (or it takes other arguments), the
+    public class is used.
+    """
+    encoding = "protobuf" if schema.encoding == "protobuf" else "json"
+    create = getattr(context, "_create_channel", None)
+    if create is not None:
+        try:
+            channel: foxglove._foxglove_py.BaseChannel = create(
+                topic, message_encoding=encoding, schema=schema
+            )
+        except TypeError:
+            # A private constructor whose signature moved in another SDK version.
+            logger.debug("foxglove Context._create_channel refused; using foxglove.Channel")
+        else:
+            return channel
+    return foxglove.Channel(topic, schema=schema, message_encoding=encoding, context=context).base
