@@ -39,6 +39,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import struct
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final
@@ -242,28 +243,108 @@ def rig_entity(
 ) -> SceneEntity:
     """The cart at ``x_m`` and each link at its absolute angle from upright (lower first),
     as :func:`link_segments` places them; ``ghost``: drawn translucent (the truth)."""
-    cylinders = []
+    values = _rig_values(x_m, theta_rad, lengths_m)
+    n = len(values) // 4
+    return _rig_from_values(entity_id, values, lengths_m[:n], _stamp(log_time_ns), y_m, ghost)
+
+
+def _rig_values(x_m: float, theta_rad: Sequence[float], lengths_m: Sequence[float]) -> list[float]:
+    """What moves in a drawing of the rig: the cart's x, then each link's centre (x, z)
+    and its orientation's (y, w)."""
+    values = [x_m]
     segments = link_segments(x_m, theta_rad, lengths_m)
-    links = zip(segments, theta_rad, lengths_m, strict=False)  # as many as both have
-    for i, ((x0, z0, x1, z1), theta, length) in enumerate(links):
+    for (x0, z0, x1, z1), theta in zip(segments, theta_rad, strict=False):
         # A cylinder's axis is its z: turned about y by -theta it points along the link.
         half = 0.5 * theta
+        values += (0.5 * (x0 + x1), 0.5 * (z0 + z1), -math.sin(half), math.cos(half))
+    return values
+
+
+def _rig_from_values(
+    entity_id: str,
+    values: Sequence[float],
+    lengths_m: Sequence[float],
+    stamp: Timestamp,
+    y_m: float,
+    ghost: bool,
+) -> SceneEntity:
+    """The rig's entity of :func:`_rig_values`' numbers (one link per length)."""
+    cylinders = []
+    for i, length in enumerate(lengths_m):
+        cx, cz, qy, qw = values[1 + 4 * i : 5 + 4 * i]
         pose = Pose(
-            position=Vector3(x=0.5 * (x0 + x1), y=y_m, z=0.5 * (z0 + z1)),
-            orientation=Quaternion(x=0.0, y=-math.sin(half), z=0.0, w=math.cos(half)),
+            position=Vector3(x=cx, y=y_m, z=cz),
+            orientation=Quaternion(x=0.0, y=qy, z=0.0, w=qw),
         )
-        size = _link_size(length)
         color = _GHOST if ghost else _LINKS[min(i, len(_LINKS) - 1)]
-        cylinders.append(CylinderPrimitive(pose=pose, size=size, color=color))
-    cart = _cube(x_m, y_m, 0.5 * _PIVOT_Z_M, _CART_SIZE, _GHOST if ghost else _CART)
+        cylinders.append(CylinderPrimitive(pose=pose, size=_link_size(length), color=color))
+    cart = _cube(values[0], y_m, 0.5 * _PIVOT_Z_M, _CART_SIZE, _GHOST if ghost else _CART)
     return SceneEntity(
-        timestamp=_stamp(log_time_ns),
+        timestamp=stamp,
         frame_id=FRAME_ID,
         id=entity_id,
         lifetime=_FOREVER,
         cubes=[cart],
         cylinders=cylinders,
     )
+
+
+_DOUBLE: Final = struct.Struct("<d")
+
+
+def _varint(n: int) -> bytes:
+    """Protobuf's base-128 varint of ``n`` >= 0."""
+    out = bytearray()
+    while n >= 0x80:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+class _RigTemplate:
+    """One rig entity's ``SceneUpdate`` bytes, encoded once by foxglove-sdk and patched
+    per update (why: building the message's objects was ~15 µs a scene, several times
+    the rest; tools/bench_scene.py).
+
+    Protobuf writes a double as its 8 bytes at a fixed place, so the template is
+    foxglove-sdk's encode of the entity with a distinct placeholder in each moving value
+    (:func:`_rig_values`), and an update writes the real values over them. What a patch
+    cannot give, :meth:`update` declines (None: build it whole): a value of 0.0, which
+    proto3 leaves out, or a non-finite one. The timestamp (field 1, varints, its length
+    varies) goes in front of the rest; tests/hil/runlog/test_scene.py holds the result
+    equal to foxglove-sdk's own encode, byte for byte.
+    """
+
+    def __init__(self, entity_id: str, lengths_m: Sequence[float], y_m: float, ghost: bool) -> None:
+        n = 1 + 4 * len(lengths_m)
+        marks = [1234.5 + 0.001 * i for i in range(n)]
+        zero = Timestamp(sec=0, nsec=0)
+        entity = _rig_from_values(entity_id, marks, lengths_m, zero, y_m, ghost).encode()
+        self.offsets: list[int] = []
+        if entity[:2] == b"\n\x00":  # an empty timestamp first, as field 1
+            rest = entity[2:]
+            found = [rest.find(_DOUBLE.pack(m)) for m in marks]
+            unique = all(rest.count(_DOUBLE.pack(m)) == 1 for m in marks)
+            if unique and min(found) >= 0:
+                self.offsets = found
+                self._rest = bytearray(rest)
+
+    def update(self, log_time_ns: int, values: Sequence[float]) -> bytes | None:
+        """The ``SceneUpdate`` of this entity alone at ``log_time_ns``, or None."""
+        offsets = self.offsets
+        if len(values) != len(offsets) or not all(v and math.isfinite(v) for v in values):
+            return None
+        rest = self._rest
+        pack = _DOUBLE.pack_into
+        for off, value in zip(offsets, values, strict=True):
+            pack(rest, off, value)
+        sec, nsec = divmod(log_time_ns, _NS)
+        stamp = (b"\x08" + _varint(sec) if sec else b"") + (
+            b"\x10" + _varint(nsec) if nsec else b""
+        )
+        entity = b"\n" + _varint(len(stamp)) + stamp + rest
+        return b"\x12" + _varint(len(entity)) + entity
 
 
 def _finite(values: Sequence[Any]) -> bool:
@@ -309,6 +390,7 @@ class SceneDrawer:
         self._next_truth_ns = 0
         self._next_static_ns = 0
         self._pending: tuple[int, Sequence[Any]] | None = None
+        self._templates: dict[str, _RigTemplate] = {}
         self.updates = 0
         self.failed = False
 
@@ -362,13 +444,23 @@ class SceneDrawer:
     ) -> None:
         try:
             ghost = entity_id == "truth"
-            entities = [
-                rig_entity(entity_id, x_m, theta_rad, lengths_m, t_ns, y_m=y_m, ghost=ghost)
-            ]
-            if t_ns >= self._next_static_ns:
-                self._next_static_ns = t_ns + self._static_ns
-                entities.append(track_entity(self.geometry, t_ns))
-            self._send(SceneUpdate(entities=entities).encode(), t_ns)
+            n = min(len(theta_rad), len(lengths_m))  # as many links as both have
+            values = _rig_values(x_m, theta_rad, lengths_m)
+            data = None
+            if t_ns < self._next_static_ns:  # the usual update: the template patched
+                template = self._templates.get(entity_id)
+                if template is None:
+                    template = _RigTemplate(entity_id, lengths_m[:n], y_m, ghost)
+                    self._templates[entity_id] = template
+                data = template.update(t_ns, values)
+            if data is None:
+                stamp = _stamp(t_ns)
+                entities = [_rig_from_values(entity_id, values, lengths_m[:n], stamp, y_m, ghost)]
+                if t_ns >= self._next_static_ns:
+                    self._next_static_ns = t_ns + self._static_ns
+                    entities.append(track_entity(self.geometry, t_ns))
+                data = SceneUpdate(entities=entities).encode()
+            self._send(data, t_ns)
         except Exception as err:  # the scene is for the eye: the run goes on without it
             self.failed = True
             logger.warning("the 3D scene (%s) failed and is off for this run: %s", SCENE_TOPIC, err)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import random
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +26,15 @@ from hil.runlog import mcap_read
 from hil.runlog.mcap_read import read_run
 from hil.runlog.recording import McapRecorder
 from hil.runlog.scene import (
+    GHOST_OFFSET_M,
     SCENE_TOPIC,
     RigGeometry,
     SceneDrawer,
+    _rig_values,
+    _RigTemplate,
     attach_scene,
     link_segments,
+    rig_entity,
 )
 from hil.runlog.topics import RUN_TOPICS, TYPED_TOPICS, typed_schema
 from sim_backend.physics import CartPendulum
@@ -218,3 +223,46 @@ def test_hil_run_draws_the_scene_and_no_scene_turns_it_off(tmp_path: Path) -> No
     a, b = read_run(on), read_run(off)
     for topic in ("/feedback", "/command", "/sim/truth", "/controller"):
         assert a.topic(topic) == b.topic(topic), topic
+
+
+@pytest.mark.parametrize("rig", ["single", "double"])
+def test_a_patched_scene_is_foxglove_sdks_own_encode_byte_for_byte(rig: str) -> None:
+    # The drawer writes most updates by patching a template that foxglove-sdk encoded
+    # once (scene._RigTemplate); each must be the bytes the SDK's encode of the same
+    # entity gives, for any state: zeros (which proto3 leaves out) and non-finite values
+    # are declined and built whole, so every update below is compared.
+    geometry = RigGeometry.of_rig(load_rig(rig))
+    rng = random.Random(7)
+    n_links = len(geometry.link_lengths_m)
+    specials = [0.0, -0.0, 1e-300, -5e-324, 1e300, math.pi, math.nan, math.inf]  # sin(inf) raises
+    patched = declined = 0
+    for entity_id, y_m, lengths in (
+        ("measured", 0.0, geometry.link_lengths_m),
+        ("truth", GHOST_OFFSET_M, geometry.true_link_lengths_m),
+    ):
+        ghost = entity_id == "truth"
+        template = _RigTemplate(entity_id, lengths, y_m, ghost)
+        assert template.offsets, "the template found its values"
+        for i in range(600):
+            x = rng.choice(specials) if i % 7 == 0 else rng.uniform(-0.5, 0.5)
+            thetas = [
+                rng.choice(specials[:-1]) if i % 11 == 0 else rng.uniform(-4.0, 4.0)
+                for _ in range(n_links)
+            ]
+            t_ns = (
+                rng.choice([0, 1, 999_999_999, 10**9, 2**32 * 10**9 - 1])
+                if i % 5 == 0
+                else (rng.randrange(0, 10**14))
+            )
+            values = _rig_values(x, thetas, lengths)
+            data = template.update(t_ns, values)
+            if data is None:
+                declined += 1
+                assert not all(v and math.isfinite(v) for v in values)
+                continue
+            want = foxglove.messages.SceneUpdate(
+                entities=[rig_entity(entity_id, x, thetas, lengths, t_ns, y_m=y_m, ghost=ghost)]
+            ).encode()
+            assert data == want, (entity_id, x, thetas, t_ns)
+            patched += 1
+    assert patched > 900 and declined > 50
