@@ -198,7 +198,8 @@ class McapRecorder:
     Args:
         path: output file.
         flush_interval_s: maximum age, in seconds of ``clock``, of data not yet handed to the
-            OS. Checked on each write, so the actual interval is this plus one write period.
+            OS. Checked on each write (a :meth:`writer`'s by :meth:`flush_if_due`), so the
+            actual interval is this plus one write period (one cycle).
         profile: MCAP header profile (empty: none).
         clock: monotonic clock in seconds used only for the flush policy (injectable for
             tests).

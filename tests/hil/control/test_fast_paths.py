@@ -14,6 +14,7 @@ from hil.control.controllers.base import (
     control_output,
     measurement,
 )
+from hil.control.frames import LoopWriters
 from hil.control.loop import FrameCollector
 
 
@@ -66,3 +67,40 @@ def test_the_frame_collector_gives_the_frames_of_the_cycle_as_items() -> None:
     assert rx == [{"t": pytest.approx(0.5), "id": 0x181, "data": "0102"}]
     assert tx == [{"t": pytest.approx(0.25), "id": 0x201, "data": "ab"}]
     assert frames.take() == ([], [])
+
+
+def test_the_loop_writes_only_the_topics_a_recorder_keeps() -> None:
+    # hil sweep's recorder keeps /feedback and /controller (its topics set): the loop
+    # builds no other payload for it; a recorder without one gets every topic, through
+    # write_shaped where it has one (but /controller: write, whose shaper it is).
+    written: list[tuple[str, str]] = []
+
+    class Keeps:
+        topics = frozenset({"/feedback", "/controller"})
+
+        def write(self, topic: str, log_time_ns: int, payload: dict[str, object]) -> None:
+            written.append(("write", topic))
+
+    class Shapes:
+        def write(self, topic: str, log_time_ns: int, payload: dict[str, object]) -> None:
+            written.append(("write", topic))
+
+        def write_shaped(self, topic: str, log_time_ns: int, payload: dict[str, object]) -> None:
+            written.append(("write_shaped", topic))
+
+    keeps = LoopWriters.of(Keeps(), truth=True, frames=True)
+    assert keeps.fb is not None and keeps.ctl is not None
+    assert keeps.cmd is keeps.timing is keeps.truth is keeps.rx is keeps.tx is None
+    assert keeps.flush is None and LoopWriters.of(None, truth=True, frames=True) == LoopWriters()
+    every = LoopWriters.of(Shapes(), truth=True, frames=False)
+    assert every.rx is None and every.tx is None
+    for put in (every.fb, every.ctl, every.cmd, every.timing, every.truth):
+        assert put is not None
+        put(0, {"k": 0})
+    assert written == [
+        ("write_shaped", "/feedback"),
+        ("write", "/controller"),
+        ("write_shaped", "/command"),
+        ("write_shaped", "/timing"),
+        ("write_shaped", "/sim/truth"),
+    ]

@@ -422,3 +422,46 @@ def test_sigkill_loses_at_most_one_flush_interval(tmp_path: Path) -> None:
     # more cycle of margin on top
     assert ks[-1] >= last_k - cycles_per_flush - 1
     assert log.topic("/events")[0]["kind"] == "start"
+
+
+def _raw_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    with path.open("rb") as f:
+        return [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages()]
+
+
+def test_a_topic_writer_writes_what_write_writes(tmp_path: Path) -> None:
+    # McapRecorder.writer (the loop's way in): the same bytes as write() for the loop's
+    # payloads, /controller's weight rows included, nulls left out the slow way; the
+    # messages counted; the flush policy left to flush_if_due; refused once closed.
+    w = [[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]]
+    payloads = [
+        ("/controller", {"k": 1, "t": 0.005, "e": [0.1, -0.2], "w": w, "w_next": w, "eta": 0.1}),
+        ("/controller", {"k": 2, "t": 0.01, "w": w[:2], "eta": math.nan, "p": None}),
+        ("/feedback", {"k": 1, "t": 0.005, "seq": 1, "counts": [1, 2], "y": [0.1, math.inf]}),
+        ("/command", {"k": 1, "t": 0.005, "u": 0.5, "u_raw": None, "saturated": False}),
+        ("/timing", {"k": 1, "late_us": 1.5, "compute_us": 30.25}),
+        ("/can/rx", {"k": 1, "frames": [{"t": 0.5, "id": 0x101, "data": "00ff"}]}),
+    ]
+    clock = [0.0]
+    by_write, by_writer = tmp_path / "write.mcap", tmp_path / "writer.mcap"
+    with McapRecorder(by_write) as rec:
+        for i, (topic, payload) in enumerate(payloads):
+            rec.write(topic, i, json.loads(json.dumps(payload)))
+    with McapRecorder(by_writer, clock=lambda: clock[0]) as rec:
+        writers = {topic: rec.writer(topic) for topic, _p in payloads}
+        flushes = rec.flush_count
+        for i, (topic, payload) in enumerate(payloads):
+            writers[topic](i, json.loads(json.dumps(payload)))
+            clock[0] += 1.0
+        assert rec.message_count == len(payloads)
+        assert rec.flush_count == flushes  # a writer leaves the policy to flush_if_due
+        rec.flush_if_due()
+        assert rec.flush_count == flushes + 1
+        put = writers["/command"]
+        with pytest.raises(ValueError, match=">= 0"):
+            put(-1, {"k": 1})
+    with pytest.raises(ValueError, match="closed"):
+        put(10, {"k": 1})
+    assert _raw_messages(by_writer) == _raw_messages(by_write)
+    rows = json.loads(_raw_messages(by_writer)[0][2])
+    assert rows["w"] == {"I": w[0], "P": w[1], "D": w[2]}
