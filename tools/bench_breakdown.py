@@ -14,6 +14,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 from hil.control.design import build_controller
@@ -109,6 +110,19 @@ class Breakdown:
         self.outer_s = statistics.median(outer)
 
 
+def _wrap_writers(bd: Breakdown, rec: Any, label: str) -> None:
+    """Time each function ``rec.writer(topic)`` returns, and ``rec.flush_if_due``."""
+    make = rec.writer
+
+    def writer(topic: str) -> Any:
+        holder = SimpleNamespace(put=make(topic))
+        bd.wrap(holder, "put", label)
+        return holder.put
+
+    rec.writer = writer
+    bd.wrap(rec, "flush_if_due", label)
+
+
 def breakdown(
     rig: str, seconds: float, log_path: Path, clock: str = "cpu"
 ) -> tuple[dict[str, float], float, float]:
@@ -156,6 +170,8 @@ def breakdown(
                 bd.wrap(rec, "write_shaped", "recorder: write (MCAP record, flush)")
             if hasattr(rec, "_encode"):  # older trees: the encode a method of its own
                 bd.wrap(rec, "_encode", "recorder: JSON encode")
+            if hasattr(rec, "writer"):  # the loop's writer of each topic, and its flush
+                _wrap_writers(bd, rec, "recorder: write (MCAP record, flush)")
             loop = ControlLoop(
                 card,
                 controller,
