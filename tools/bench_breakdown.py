@@ -203,3 +203,36 @@ def breakdown(
     n = summary.cycles
     per_cycle = {label: s / n * 1e6 for label, s in bd.seconds.items()}
     return per_cycle, (cycles_s[0] - bd.overhead_s) / n * 1e6, bd.overhead_s / n * 1e6
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python tools/bench_breakdown.py [--rig single] [--seconds 10] [--repeats 3]``:
+    the breakdown alone (the median of the repeats), for the tree on ``PYTHONPATH``."""
+    import argparse
+    import tempfile
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--rig", default="single", choices=("single", "double"))
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--repeats", type=int, default=BREAKDOWN_REPEATS)
+    ap.add_argument("--clock", choices=tuple(CLOCKS), default="cpu")
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as where:
+        runs = [
+            breakdown(args.rig, args.seconds, Path(where) / f"bd{i}.mcap", args.clock)
+            for i in range(args.repeats)
+        ]
+    total = statistics.median(r[1] for r in runs)
+    labels = {label for r in runs for label in r[0]}
+    parts = {label: statistics.median(r[0].get(label, 0.0) for r in runs) for label in labels}
+    print(f"{args.rig}: {total:.1f} us a cycle ({args.clock} time, median of {args.repeats})")
+    for label in sorted(parts, key=lambda name: -parts[name]):
+        print(f"  {parts[label]:6.1f}  {label}")
+    print(f"  {total - sum(parts.values()):6.1f}  loop itself (the rest)")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
