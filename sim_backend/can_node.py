@@ -323,28 +323,10 @@ class SimCanNode(FirmwareNode):
 
     def _send(self, frames: list[Frame]) -> None:
         send = self._bus.send
-        new = _Frame.__new__
         for arb_id, data in frames:
             # A new Message per frame: some interfaces keep a reference (LocalBus hands
-            # the very object over). _frame() written out: five frames a cycle.
-            if arb_id == _ERROR_ID:
-                msg = _error_frame()
-            elif _DIRECT_SLOTS:
-                msg = new(_Frame)
-                msg.timestamp = 0.0
-                msg.arbitration_id = arb_id
-                msg.is_extended_id = False
-                msg.is_remote_frame = False
-                msg.is_error_frame = False
-                msg.channel = None
-                msg.dlc = len(data)
-                msg.data = bytearray(data)
-                msg.is_fd = False
-                msg.is_rx = True
-                msg.bitrate_switch = False
-                msg.error_state_indicator = False
-            else:
-                msg = _frame(arb_id, data)
+            # the very object over).
+            msg = _error_frame() if arb_id == _ERROR_ID else _frame(arb_id, data)
             try:
                 send(msg)
             except can.CanError as err:
