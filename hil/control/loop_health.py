@@ -30,6 +30,7 @@ trips instead of running its equations on the wrong T.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, Final
 
 from hil.errors import SafetyStop
@@ -43,6 +44,8 @@ __all__ = [
     "LoopHealth",
     "assumes_fixed_period",
     "check_interval",
+    "rejoin_grid",
+    "wait_until",
 ]
 
 #: The /events kind (and SafetyStop kind, exit 7) of a loop that fell behind.
@@ -244,6 +247,27 @@ def check_interval(periods: float, cycles: int, slack_periods: float, period_s: 
 BUS_ERROR_EVENT_CYCLES = 200
 
 
+def wait_until(
+    deadline_s: float, clock: Callable[[], float], sleep: Callable[[float], None], spin_s: float
+) -> float:
+    """Sleep until ``spin_s`` before ``deadline_s`` (on ``clock``, s), then spin to it: a
+    sleep alone wakes up to a scheduler tick late. Returns the lateness, s (>= 0)."""
+    remaining = deadline_s - clock() - spin_s
+    if remaining > 0:
+        sleep(remaining)
+    while clock() < deadline_s:
+        pass
+    return clock() - deadline_s
+
+
+def rejoin_grid(slot: int, elapsed_s: float, period_s: float) -> tuple[int, int]:
+    """After the cycle of ``slot`` ends ``elapsed_s`` after the grid's start: the slots it
+    overran (missed deadlines, never caught up) and the next slot to wait for."""
+    end_slot = int(elapsed_s / period_s)
+    skipped = max(0, end_slot - slot)
+    return skipped, max(slot, end_slot) + 1
+
+
 class HealthMixin:
     """The loop-health part of :class:`hil.control.loop.ControlLoop` (which supplies
     these): the period grid, the policy, the fixed-T check and the run's end on the
@@ -324,14 +348,7 @@ class HealthMixin:
 
     def _wait(self, slot: int) -> float:
         """Sleep, then spin, until the absolute deadline of ``slot``; return lateness s."""
-        deadline = self._t0 + slot * self.period_s
-        now = self.clock()
-        remaining = deadline - now - self.spin_s
-        if remaining > 0:
-            self.sleep(remaining)
-        while self.clock() < deadline:
-            pass
-        return self.clock() - deadline
+        return wait_until(self._t0 + slot * self.period_s, self.clock, self.sleep, self.spin_s)
 
     def _rejoin_grid(self, k: int, t_s: float, slot: int, late_s: float) -> int:
         """Re-join the period grid after cycle ``k`` (real time): a cycle that overran its
@@ -341,15 +358,11 @@ class HealthMixin:
         Raises:
             SafetyStop: ``realtime_lost`` (:meth:`LoopHealth.cycle`).
         """
-        end_slot = int((self.clock() - self._t0) / self.period_s)
-        skipped = 0
-        if end_slot > slot:
-            skipped = end_slot - slot
-            self.summary.missed_deadlines += skipped
-            slot = end_slot
+        skipped, next_slot = rejoin_grid(slot, self.clock() - self._t0, self.period_s)
+        self.summary.missed_deadlines += skipped
         health = self.health
         health.cycle(late_s * 1e6, skipped)
         warning = health.take_warning()
         if warning:
             self._event(k, t_s, REALTIME_WARNING, warning)
-        return slot + 1
+        return next_slot

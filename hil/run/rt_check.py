@@ -20,7 +20,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from hil.control.loop_health import LoopHealth
+from hil.control.loop_health import LoopHealth, rejoin_grid, wait_until
 from hil.control.stats import percentile
 from hil.errors import SafetyStop
 from hil.rig.config import RigConfig
@@ -56,17 +56,9 @@ def bare_loop_check(
     t0 = clock()
     slot = 0
     for _ in range(n):
-        deadline = t0 + slot * period
-        remaining = deadline - clock() - _SPIN_S
-        if remaining > 0:
-            sleep(remaining)
-        while clock() < deadline:
-            pass
-        late = clock() - deadline
+        late = wait_until(t0 + slot * period, clock, sleep, _SPIN_S)
         late_us.append(late * 1e6)
-        end_slot = int((clock() - t0) / period)
-        skipped = max(0, end_slot - slot)
-        slot = max(slot, end_slot) + 1
+        skipped, slot = rejoin_grid(slot, clock() - t0, period)
         try:
             health.cycle(late * 1e6, skipped)
         except SafetyStop as err:

@@ -233,3 +233,40 @@ def test_a_step_that_overran_its_budget_counts_its_cycle_late() -> None:
     assert h.in_a_row == 1
     h.cycle(10.0, 0)  # no overrun noted: on time again
     assert h.in_a_row == 0
+
+
+def test_wait_until_sleeps_short_of_the_deadline_then_spins_to_it() -> None:
+    """The loop's and ``hil doctor``'s bare loop's one wait: one sleep that stops
+    ``spin_s`` short, then clock reads until the deadline; the lateness is what the
+    clock says past it."""
+    from hil.control.loop_health import wait_until
+
+    t = [10.0]
+    slept: list[float] = []
+
+    def clock() -> float:
+        t[0] += 1e-5
+        return t[0]
+
+    def sleep(dt_s: float) -> None:
+        slept.append(dt_s)
+        t[0] += dt_s
+
+    late = wait_until(10.005, clock, sleep, 0.0003)
+    assert len(slept) == 1 and slept[0] == pytest.approx(0.005 - 1e-5 - 0.0003)
+    assert 0.0 <= late <= 2e-5
+    slept.clear()
+    assert wait_until(9.0, clock, sleep, 0.0003) > 1.0  # already past: no sleep, the lateness
+    assert slept == []
+
+
+@pytest.mark.parametrize(
+    ("slot", "elapsed_s", "expected"),
+    [(3, 0.0172, (0, 4)), (3, 0.0151, (0, 4)), (3, 0.0251, (2, 6)), (0, 0.0, (0, 1))],
+)
+def test_rejoin_grid_skips_the_slots_an_overrun_covered(
+    slot: int, elapsed_s: float, expected: tuple[int, int]
+) -> None:
+    from hil.control.loop_health import rejoin_grid
+
+    assert rejoin_grid(slot, elapsed_s, 0.005) == expected
