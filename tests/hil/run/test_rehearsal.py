@@ -73,11 +73,15 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
         doctor = _hil("doctor", "--backend", uri, *RELAXED, "--json")
         assert doctor.returncode in (0, 1), doctor.stdout + doctor.stderr
         checks = {c["name"]: c for c in json.loads(doctor.stdout)["checks"]}
-        # Every check passes but the latency one, whose verdict (median round trip under
-        # half a period) is the machine's load: on a loaded 2-core machine it may fail.
-        assert "feedback latency" in checks and "hanging down" in checks["theta encoder"]["detail"]
-        assert all(c["ok"] for name, c in checks.items() if name != "feedback latency"), checks
-        assert doctor.returncode == (0 if checks["feedback latency"]["ok"] else 1)
+        # Every check passes but the two whose verdict is the machine's load, not the
+        # card's or the procedure's: the feedback latency (median round trip under half a
+        # period) and the bare loop's lateness (the loop-health policy's warning share),
+        # either of which a loaded 2-core machine may fail.
+        load_bound = {"feedback latency", "real time: bare loop"}
+        assert load_bound <= set(checks) and "hanging down" in checks["theta encoder"]["detail"]
+        failed = {n: c["detail"] for n, c in checks.items() if not c["ok"]}
+        assert set(failed) <= load_bound, failed
+        assert doctor.returncode == (1 if failed else 0)
         zero = _hil("zero", "--backend", uri, *RELAXED)
         assert zero.returncode == 0, zero.stdout + zero.stderr
         home = _hil("home", "--backend", uri, *RELAXED, "--speed", "0.05", "--yes")

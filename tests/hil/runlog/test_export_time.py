@@ -126,8 +126,10 @@ def test_can_player_replays_a_lockstep_export_at_real_speed(tmp_path: Path) -> N
     wall_s = time.monotonic() - t0
     assert proc.returncode == 0, proc.stderr
     # Coarse: the 1 s of frames take ~1 s (1.15 s measured with the interpreter start);
-    # the old wall-clock stamps of a lockstep run replayed in ~0.07 s.
-    assert 0.8 < wall_s < 3.0
+    # the old wall-clock stamps of a lockstep run replayed in ~0.07 s. The lower bound is
+    # the check (no load makes the player faster); the upper one only catches stamps
+    # scaled wrong, not a loaded machine's slow start (it once took over 3 s here).
+    assert 0.8 < wall_s < 30.0
 
 
 def test_the_shutdown_is_exported_at_the_cycles_in_which_the_card_saw_it(tmp_path: Path) -> None:
