@@ -26,6 +26,7 @@ import logging
 import struct
 import threading
 from collections import OrderedDict, deque
+from collections.abc import Callable
 from enum import IntEnum, unique
 from typing import Final
 
@@ -150,6 +151,11 @@ class PilPlant:
         # The card's handler costs (SysTick counts, 168 MHz) when asked (Inject.REPORT_COST)
         self.cost: dict[str, int] | None = None
         self.boots = 0
+        # Called (in the link's thread) with each latch and each card event, for a
+        # process that mirrors this plant (sim_backend.pil_chain): (seq, truth, counts)
+        # and the event.
+        self.on_latch: Callable[[int, Truth, tuple[int, int, int, int]], None] | None = None
+        self.on_event: Callable[[CardEvent], None] | None = None
 
     # --- the link ---------------------------------------------------------------------
 
@@ -200,6 +206,8 @@ class PilPlant:
             if len(self._truth) > TRUTH_HISTORY:
                 self._truth.popitem(last=False)
                 self._counts.popitem(last=False)
+            if self.on_latch is not None:
+                self.on_latch(seq, self._truth[seq], (c0, c1, c2, c3))
             last, self._last_counts = self._last_counts, (c0, c1, c2, c3)
             if c2 == 0 and c3 == 0:  # one frame, as short as it can be: every byte costs
                 if last is not None and last[2] == 0 and last[3] == 0:
@@ -302,7 +310,10 @@ class PilPlant:
         self._event("fatal", f"card halted ({text}), every drive disabled")
 
     def _event(self, kind: str, message: str) -> None:
-        self._events.append(CardEvent(self._ticks * self._h_s, kind, message))
+        event = CardEvent(self._ticks * self._h_s, kind, message)
+        self._events.append(event)
+        if self.on_event is not None:
+            self.on_event(event)
 
     # --- accessors --------------------------------------------------------------------
 

@@ -52,6 +52,12 @@ class PtyLink:
         self._closed = False
 
     @property
+    def slave_fd(self) -> int:
+        """The link's own descriptor of the host's end (for :meth:`backlog_bytes` in
+        another process)."""
+        return self._slave_fd
+
+    @property
     def closed(self) -> bool:
         """True once :meth:`close` has run."""
         return self._closed

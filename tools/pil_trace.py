@@ -1,94 +1,47 @@
 """Trace the 30 s balance through the emulated MCU, stage by stage (issue #21).
 
-Runs ``hil sim --firmware qemu``'s :class:`hil.sim.qemu_sim.QemuSim` in this process,
-with its USART1 tap and the plant's request handler timed (``time.monotonic``), and
-``hil run --backend serial:PTY --yes --start now --duration 30`` (the issue's command,
-the default rig and safety settings) as a process of its own. Prints how the run ended
-and, per Sync, its latency where the sim sees it (the Sync leaving the bridge towards
-QEMU -> its FeedbackTime coming back from QEMU): the distribution, the Syncs over 3 ms,
-each with the garbage collections of this process (``gc.callbacks``) that overlapped it,
-the plant exchanges that took over 1 ms, and the stages around the host's trip if it
-tripped. The host's own view of the same cycles is in its log (``hil info``, its
-``/can/tx`` and ``/can/rx``).
+Runs ``hil sim --firmware qemu``'s :class:`hil.sim.qemu_sim.QemuSim` in this process
+with its chain process in trace mode (:class:`sim_backend.pil_card.PilCard`'s
+``trace``: the chain notes, with ``time.monotonic()``, when each Sync left for QEMU and
+when its FeedbackTime came back, its plant requests over 1 ms and its own garbage
+collections), and ``hil run --backend serial:PTY --yes --start now --duration 30`` (the
+issue's command, the default rig and safety settings) as a process of its own. Prints
+how the run ended and, per Sync, its latency where the chain sees it: the distribution,
+the Syncs over 3 ms, each with the chain's collections that overlapped it, the slow plant
+requests, and the chain's status (bytes and log records dropped, collections). The
+host's own view of the same cycles is in its log (``hil info``, its ``/can/tx`` and
+``/can/rx``).
 
-    chrt -f 10 python tools/pil_trace.py [--out DIR] [--freeze | --no-freeze]
-
-``--no-freeze`` runs the sim without freezing its heap out of the collector
-(:func:`hil.sim.qemu_sim._no_full_collections` bypassed), as before issue #21's fix. This
-process holds the trace (a tuple per frame), so its heap is larger than ``hil sim``'s:
-full collections come sooner and take longer here.
+    chrt -f 10 python tools/pil_trace.py [--out DIR]
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import gc
 import subprocess
 import sys
 import tempfile
 import threading
-import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from hil.sim import qemu_sim
 from hil.sim.sim_process import SimOptions
-from sim_backend import pil_plant
-
-SYNC_ID, FEEDBACK_TIME_ID, LATCH_ID = 0x021, 0x141, 0x701
+from sim_backend import pil_card
 
 
-def _install(
-    frames: list[tuple[float, str, int, int]], slow: list[tuple[float, float, int]]
-) -> None:
-    tap = qemu_sim.QemuSim._tap
-    handle = pil_plant.PilPlant._handle
-
-    def timed_tap(self: Any, direction: str, t_s: float, arb_id: int, data: bytes) -> None:
-        seq = data[0] | data[1] << 8 if len(data) >= 2 else -1
-        frames.append((time.monotonic(), direction, arb_id, seq))
-        tap(self, direction, t_s, arb_id, data)
-
-    def timed_handle(self: Any, arb_id: int, data: bytes) -> bytes:
-        t0 = time.monotonic()
-        answer = handle(self, arb_id, data)
-        if time.monotonic() - t0 > 0.001:
-            slow.append((t0, time.monotonic() - t0, arb_id))
-        return answer
-
-    qemu_sim.QemuSim._tap = timed_tap  # type: ignore[method-assign]
-    pil_plant.PilPlant._handle = timed_handle  # type: ignore[method-assign]
-
-
-@contextlib.contextmanager
-def _thawed() -> Iterator[None]:
-    yield
+class _TracedCard(pil_card.PilCard):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, trace=True, **kwargs)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="keep the logs here (default: a scratch dir)")
-    ap.add_argument("--freeze", action=argparse.BooleanOptionalAction, default=True)
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="pil-trace-"))
     out.mkdir(parents=True, exist_ok=True)
-    frames: list[tuple[float, str, int, int]] = []
-    slow: list[tuple[float, float, int]] = []
-    collections: list[tuple[float, float, int]] = []
-    started = [0.0]
-
-    def on_gc(phase: str, info: dict[str, int]) -> None:
-        if phase == "start":
-            started[0] = time.monotonic()
-        else:
-            collections.append((started[0], time.monotonic(), info["generation"]))
-
-    _install(frames, slow)
-    if not args.freeze:
-        qemu_sim._no_full_collections = _thawed  # type: ignore[assignment]
-    gc.callbacks.append(on_gc)
+    pil_card.PilCard = _TracedCard  # type: ignore[misc]  # QemuSim's card, traced
     sim = qemu_sim.QemuSim(SimOptions(firmware="qemu", log_path=out / "sim.mcap"))
     stop = threading.Event()
     runner = threading.Thread(target=sim.run, args=(stop,))
@@ -116,16 +69,13 @@ def main() -> int:
     finally:
         stop.set()
         runner.join()
-    gc.callbacks.remove(on_gc)
+    trace = sim.card.trace or {}
+    status = sim.card.plant.chain_status
     err = host.stderr.strip().splitlines()
     print(f"hil run: exit {host.returncode}" + (f": {err[-1]}" if host.returncode else ""))
-    sync: dict[int, float] = {}
-    answer: dict[int, float] = {}
-    for t, direction, arb_id, seq in frames:
-        if direction == "rx" and arb_id == SYNC_ID and seq != 0xFFFF:
-            sync.setdefault(seq, t)
-        elif direction == "tx" and arb_id == FEEDBACK_TIME_ID:
-            answer.setdefault(seq, t)
+    sync: dict[int, float] = {s: t for s, t in trace.get("sync_s", {}).items() if s != 0xFFFF}
+    answer: dict[int, float] = trace.get("answer_s", {})
+    collections = [(t, t + ms / 1e3, ms) for t, ms in trace.get("gc", [])]
     if not sync:
         print("no Sync reached the card")
         return 1
@@ -143,20 +93,19 @@ def main() -> int:
     for ms, seq, t in lat:
         if ms > 3.0:
             near = [
-                f"gen {g} {1e3 * (b - a):.1f} ms"
-                for a, b, g in collections
-                if a <= t + ms / 1e3 and b >= t - 0.005
+                f"{d:.2f} ms" for a, b, d in collections if a <= t + ms / 1e3 and b >= t - 0.005
             ]
-            print(f"  seq {seq} at {t - t0:.3f} s: {ms:.1f} ms; collections: {near or 'none'}")
-    full = [(a - t0, 1e3 * (b - a)) for a, b, g in collections if g == 2]
+            print(
+                f"  seq {seq} at {t - t0:.3f} s: {ms:.1f} ms; chain collections: {near or 'none'}"
+            )
     print(
-        f"garbage collections of this process: {len(collections)}, the longest "
-        f"{max((1e3 * (b - a) for a, b, _ in collections), default=0.0):.1f} ms; full ones "
-        f"(at s from the first Sync, ms): "
-        + (", ".join(f"{a:.3f}: {d:.1f}" for a, d in full) or "none")
+        f"the chain's collections (generation 1, the collector otherwise off): "
+        f"{status.get('gc_runs', 0)}, the longest {status.get('gc_max_ms', 0.0):.2f} ms, "
+        f"{status.get('gc_collected', 0)} objects freed; bytes to the host dropped "
+        f"{status.get('tx_dropped', 0)}, log records dropped {status.get('log_dropped', 0)}"
     )
-    for t, d, arb_id in slow:
-        print(f"  plant request 0x{arb_id:03X} at {t - t0:.3f} s took {d * 1e3:.1f} ms")
+    for t, d in trace.get("slow_plant", []):
+        print(f"  plant request at {t - t0:.3f} s took {d * 1e3:.1f} ms")
     print(f"logs in {out}")
     return 0
 

@@ -3,7 +3,9 @@
 :class:`QemuSim` is :class:`hil.sim.sim_process.SimProcess` for the processor-in-the-loop
 card (:class:`sim_backend.pil_card.PilCard`): it builds the image (cached), starts
 ``qemu-system-arm -M netduinoplus2`` with it and the plant (the rig's physics, from the
-rig file exactly as ``hil sim`` builds it), and exposes the card's USART1 on a pty for
+rig file exactly as ``hil sim`` builds it) in the chain process
+(:mod:`sim_backend.pil_chain`: the plant and USART1's bridge in one loop, sharing no GIL
+with this process's log writer), and exposes the card's USART1 on a pty for
 ``hil run --backend serial:PATH``. It writes the same log as ``hil sim``
 (:mod:`hil.sim.sim_log`: ``/sim/truth``, ``/sim/command``, ``/sim/events``, ``/events``
 and the ``sim`` metadata, with ``firmware = "qemu"``).
@@ -11,22 +13,19 @@ and the ``sim`` metadata, with ``firmware = "qemu"``).
 Only the pty transport and the real-time clock exist here (the emulated MCU keeps its
 own time; the plant follows it), and no ``--fault``: the lab faults are the host
 simulation's. A missing QEMU or cross compiler is a :class:`hil.errors.BackendUnavailable`
-(one line, exit 3). QEMU dies with this process (``PR_SET_PDEATHSIG``) and is killed on
-every other way out.
+(one line, exit 3). QEMU and the chain process die with this process
+(``PR_SET_PDEATHSIG``) and are ended on every other way out.
 """
 
 from __future__ import annotations
 
-import gc
 import json
 import logging
 import math
-import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Final, NamedTuple
 
@@ -43,40 +42,9 @@ __all__ = ["QemuResult", "QemuSim", "run_qemu_sim"]
 
 log = logging.getLogger(__name__)
 
-# The run loop's period, s: it writes the frames tapped meanwhile into the log, so a
-# short one keeps each burst of log writing (about 2 frames a ms) short.
+# The run loop's period, s: it writes the frames reported meanwhile into the log.
 _WAIT_S: Final = 0.01
-# Python's GIL switch interval while the card runs, s (default 0.005): the bridge and
-# plant threads wait at most this long for the GIL when the run loop's thread is
-# writing the log, instead of up to 5 ms of the host's 4 ms feedback window.
-_GIL_SWITCH_S: Final = 0.0002
 _BOOT_WAIT_S: Final = 20.0
-
-
-@contextmanager
-def _short_gil_slices() -> Iterator[None]:
-    previous = sys.getswitchinterval()
-    sys.setswitchinterval(min(previous, _GIL_SWITCH_S))
-    try:
-        yield
-    finally:
-        sys.setswitchinterval(previous)
-
-
-@contextmanager
-def _no_full_collections() -> Iterator[None]:
-    """Every object made so far out of the garbage collector's scans for the run
-    (``gc.freeze``). A full collection holds the GIL, so the bridge and plant threads,
-    until it has scanned every object of the process: one took 22.7 ms in the middle
-    of a run (the host's Syncs k and k+1 sat in the pty meanwhile: feedback_timeout;
-    docs/porting.md). Frozen, a collection scans only what the run made since (the
-    collector stays on: a cycle made in the run is still freed)."""
-    gc.collect()
-    gc.freeze()
-    try:
-        yield
-    finally:
-        gc.unfreeze()
 
 
 class QemuResult(NamedTuple):
@@ -134,9 +102,10 @@ class QemuSim:
         self._sync_id = 0x02 << 4 | self.rig.node_id
         self._command_id = 0x18 << 4 | self.rig.node_id
         self._syncs = self._commands = self._frames_rx = 0
-        # The bridge thread's frames for the log: written by the run loop's thread every
-        # 10 ms, the recorder's only one (McapRecorder is not thread-safe), and off the
-        # path between the host's bytes and the emulated card's.
+        # The frames the chain process reported (PilCard's reader thread) for the log:
+        # written by the run loop's thread every 10 ms, the recorder's only one
+        # (McapRecorder is not thread-safe). The chain itself (the plant and USART1's
+        # bridge) runs in a process of its own: nothing here can stall it.
         self._tapped: deque[tuple[str, float, int, bytes]] = deque()
         try:
             self.card = PilCard(
@@ -240,18 +209,13 @@ class QemuSim:
         handle_signals: bool = False,
     ) -> QemuResult:
         """Run until the duration, ``stop`` or SIGINT/SIGTERM (``handle_signals``); then
-        kill QEMU and close the log. A failure of the card is returned in ``error``.
-        Meanwhile the process's GIL switch interval is at most 0.2 ms (restored after),
-        so that writing the log never holds the bridge or plant thread for long."""
+        kill QEMU and the chain process and close the log. A failure of the card or of
+        the chain is returned in ``error``."""
         stop = stop if stop is not None else threading.Event()
         t_start = time.monotonic()
         error: BaseException | None = None
         plant = self.card.plant
-        with (
-            stop_on_signals(stop, handle_signals) as reason,
-            _short_gil_slices(),
-            _no_full_collections(),
-        ):
+        with stop_on_signals(stop, handle_signals) as reason:
             try:
                 if self._recorder is not None:
                     self._recorder.metadata(SIM_METADATA, self._metadata())
@@ -283,10 +247,15 @@ class QemuSim:
             self._log_frames()
         except (OSError, ValueError) as err:
             log.warning("logging the last card events failed: %s", err)
+        chain = plant.chain_status
         message = (
             f"stopped ({outcome}) at t={plant.time_s:.3f} s: {plant.exchanges} plant "
             f"exchanges, {self._simlog.n_events} card events"
             + (f", fatal: {plant.fatal_reason}" if plant.fatal_reason else "")
+            + f"; chain: {chain.get('tx_dropped', 0)} bytes to the host dropped (not read), "
+            f"{chain.get('log_dropped', 0)} log records dropped, {chain.get('gc_runs', 0)} "
+            f"collections (longest {chain.get('gc_max_ms', 0.0):.2f} ms, "
+            f"{chain.get('gc_collected', 0)} objects freed)"
         )
         try:
             self._process_event(plant.time_s, "stop", message, "error" if error else None)

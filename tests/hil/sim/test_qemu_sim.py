@@ -110,15 +110,15 @@ def _loop_feedback_ms(cycles: int = 200) -> list[float]:
     ``cycles`` cycles of a host's 200 Hz loop (Sync, feedback, Command, a HostHeartbeat
     every 20; the drive enabled, the plant held): what the host's 4 ms window has to
     hold. A feedback that never came counts as 100 ms. The host here shares this
-    process's GIL with the card's bridge and plant threads: its switch interval is
-    0.2 ms meanwhile and its heap frozen (``gc.freeze``), as in ``hil sim --firmware
-    qemu``."""
+    process's GIL with the card's report reader (the chain itself is a process of its
+    own) and pytest's heap: its switch interval is 0.2 ms meanwhile and the heap frozen
+    (``gc.freeze``), so that neither holds this host's loop, as ``hil run`` is not."""
     from sim_backend.pil_card import PilCard
 
     switch = sys.getswitchinterval()
     sys.setswitchinterval(min(switch, 0.0002))
-    # and, as there, the objects made so far frozen out of the collector: a full
-    # collection of this (pytest's) heap holds the card's threads for tens of ms
+    # and the objects made so far frozen out of the collector: a full collection of
+    # this (pytest's) heap holds this host's loop for tens of ms
     gc.collect()
     gc.freeze()
     try:
@@ -264,6 +264,28 @@ def test_host_sigkill_trips_the_image_watchdog(tmp_path: Path) -> None:
     assert any(t["drive_enabled"] for t in truth)
 
 
+def _chain_pids(parent: int) -> set[int]:
+    """The chain processes (``python -m sim_backend.pil_chain``) whose parent is ``parent``."""
+    found = set()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                argv = f.read().split(b"\0")
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # gone meanwhile
+        if ppid == parent and b"sim_backend.pil_chain" in argv:
+            found.add(int(entry))
+    return found
+
+
+def _alive(pids: set[int]) -> set[int]:
+    return {p for p in pids if os.path.exists(f"/proc/{p}")}
+
+
 @needs_qemu
 def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
     before = _qemu_pids()
@@ -271,12 +293,15 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
     try:
         qemu = _qemu_pids() - before
         assert len(qemu) == 1
-        sim.kill()  # SIGKILL: no cleanup runs in hil sim; PR_SET_PDEATHSIG ends QEMU
+        chain = _chain_pids(sim.pid)
+        assert len(chain) == 1, chain  # the plant and USART1's bridge, a process of its own
+        sim.kill()  # SIGKILL: no cleanup runs in hil sim; PR_SET_PDEATHSIG ends both
         sim.wait(30)
         deadline = time.monotonic() + 10.0
-        while qemu & _qemu_pids() and time.monotonic() < deadline:
+        while (qemu & _qemu_pids() or _alive(chain)) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert not (qemu & _qemu_pids())
+        assert not (qemu & _qemu_pids()), "QEMU outlived hil sim"
+        assert not _alive(chain), "the chain process outlived hil sim"
     finally:
         _kill(sim)
 
