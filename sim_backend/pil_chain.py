@@ -82,7 +82,7 @@ R_TRUTH: Final = 1  # (R_TRUTH, seq, truth fields, counts)
 R_EVENT: Final = 2  # (R_EVENT, t_s, kind, message)
 R_STATUS: Final = 3  # (R_STATUS, dict)
 R_COST: Final = 4  # (R_COST, dict)
-R_LOG: Final = 5  # (R_LOG, levelno, logger name, message)
+R_LOG: Final = 5  # (R_LOG, levelno, logger name, message, pathname, lineno)
 R_READY: Final = 6  # (R_READY,): warmed up, the host may connect
 R_SYNC: Final = 7  # (R_SYNC, token, truth fields now)
 R_ERROR: Final = 8  # (R_ERROR, message): the chain stops
@@ -90,6 +90,8 @@ R_TRACE: Final = 9  # (R_TRACE, dict): the trace, once, on the way out (if asked
 # control messages (parent -> child)
 CTL_INJECT: Final = 0  # (CTL_INJECT, Inject value)
 CTL_SYNC: Final = 1  # (CTL_SYNC, token)
+# kept when a batch is dropped: rare, and each says something the parent must know
+_NEVER_DROPPED: Final = frozenset({R_EVENT, R_COST, R_READY, R_SYNC, R_ERROR, R_TRACE})
 
 FLUSH_S: Final = 0.005
 OUT_MAX: Final = 1 << 20
@@ -146,7 +148,16 @@ class _Forward(logging.Handler):
         self._put = put
 
     def emit(self, record: logging.LogRecord) -> None:
-        self._put((R_LOG, record.levelno, record.name, record.getMessage()))
+        self._put(
+            (
+                R_LOG,
+                record.levelno,
+                record.name,
+                record.getMessage(),
+                record.pathname,
+                record.lineno,
+            )
+        )
 
 
 class _Chain:
@@ -220,7 +231,7 @@ class _Chain:
             self.put((R_STATUS, self.status()))
         if self.pending:
             if len(self.out_buf) > OUT_MAX:  # the parent does not read: drop, count
-                kept = [r for r in self.pending if r[0] in (R_EVENT, R_ERROR, R_READY, R_SYNC)]
+                kept = [r for r in self.pending if r[0] in _NEVER_DROPPED]
                 self.log_dropped += len(self.pending) - len(kept)
                 self.pending[:] = kept
                 self.dirty = True  # the count goes with the next status
@@ -244,13 +255,13 @@ class _Chain:
             self.put((R_TRACE, trace))
         self.dirty = True
         deadline = time.monotonic() + 2.0
-        self.flush(time.monotonic())
-        while self.out_buf and time.monotonic() < deadline:
-            select.select([], [self.out], [], 0.1)
-            try:
+        try:
+            self.flush(time.monotonic())
+            while self.out_buf and time.monotonic() < deadline:
+                select.select([], [self.out], [], 0.1)
                 self.flush(time.monotonic())
-            except OSError:
-                return
+        except OSError:  # the parent has gone: nobody to tell
+            return
 
     # --- the loop ----------------------------------------------------------------
 

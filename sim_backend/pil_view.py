@@ -6,6 +6,7 @@ accessors."""
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections import OrderedDict, deque
 from collections.abc import Callable
@@ -23,6 +24,17 @@ __all__ = ["FrameTap", "PilPlantView"]
 FrameTap = Callable[[str, float, int, bytes], None]
 _TRUTH_KEPT: Final = 1024
 _EVENT_HISTORY: Final = 10_000
+
+
+def _relog(level: int, name: str, message: str, pathname: str, lineno: int) -> None:
+    """A log record of the chain process's, as if made here (its logger, file, line)."""
+    logger = logging.getLogger(name)
+    if logger.isEnabledFor(level):
+        filename = os.path.basename(pathname)
+        fields: dict[str, object] = {"name": name, "levelno": level, "msg": message}
+        fields |= {"levelname": logging.getLevelName(level), "pathname": pathname}
+        fields |= {"lineno": lineno, "filename": filename, "module": filename.rsplit(".")[0]}
+        logger.handle(logging.makeLogRecord(fields))
 
 
 class PilPlantView:
@@ -85,7 +97,7 @@ class PilPlantView:
                 elif kind == pil_chain.R_COST:
                     self.cost = rec[1]
                 elif kind == pil_chain.R_LOG:
-                    logging.getLogger(rec[2]).log(rec[1], "%s", rec[3])
+                    _relog(*rec[1:])
                 elif kind == pil_chain.R_SYNC:
                     self._synced = max(self._synced, rec[1])
                     self._now = truth_from(rec[2])
@@ -108,6 +120,11 @@ class PilPlantView:
         with self._cond:
             self._cond.wait_for(lambda: pred() or not self._alive(), timeout_s)
             return pred()
+
+    def sync(self) -> None:
+        """Wait (at most 2 s) until what the chain did so far has been applied here (a
+        barrier through its control pipe; at once where the chain has gone)."""
+        self._barrier()
 
     def _barrier(self) -> None:
         """Wait (at most 2 s) until what the chain did so far has been applied here."""

@@ -219,6 +219,7 @@ class QemuSim:
             try:
                 if self._recorder is not None:
                     self._recorder.metadata(SIM_METADATA, self._metadata())
+                plant.sync()  # the chain's plant time as of now, not its last report
                 self._simlog.wall0_ns = time.time_ns() - round(plant.time_s * 1e9)
                 self._process_event(plant.time_s, "start", self.announcement)
                 log.info("%s (real time)", self.announcement)

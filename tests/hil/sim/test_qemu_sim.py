@@ -6,7 +6,9 @@ host-death test for the host builds).
 * The host SIGKILLed: the emulated card's own watchdog disables the drive, and the sim's
   log (the plant's events) shows it; QEMU does not outlive the sim.
 * The 30 s closed loop through the emulated MCU with the default rig and safety settings,
-  no trip (issue #21's "done"). Real time: every byte the emulated MCU receives still
+  no trip (issue #21's "done"; strict, a retry only after a trip proven to be a stall of
+  this VM, at most 3 attempts: :func:`test_balances_30_s_through_the_emulated_mcu`).
+  Real time: every byte the emulated MCU receives still
   takes a turn of QEMU's I/O thread, and the host's window for a Sync's feedback is
   4 ms. Where the system allows it (root, CAP_SYS_NICE) the test and everything it
   starts (QEMU, ``hil sim``, ``hil run``) run under SCHED_FIFO at a low priority,
@@ -23,6 +25,7 @@ from __future__ import annotations
 import gc
 import itertools
 import os
+import re
 import resource
 import select
 import shutil
@@ -37,10 +40,12 @@ from typing import Any
 
 import pytest
 
-from firmware_protocol import encode
+from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
+from firmware_protocol.errors import ProtocolError
 from firmware_protocol.serial_framing import Deframer, encode_frame
 from hil.errors import ExitCode
+from hil.runlog.contents import logged_frames
 from hil.runlog.mcap_read import read_run
 from hil.sim.sim_log import SIM_METADATA
 from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
@@ -69,6 +74,16 @@ RELAXED = (
 # have missed the window twice in a row, which trips the host. Measured at most twice.
 FEEDBACK_P90_MAX_MS = 2.0
 PRECHECK_TRIES = 2
+# The closed loop's attempts: a retry only after a trip proven to be a stall
+# (_proven_stall); the host's window for a Sync's feedback, ms (0.8 T); the host's
+# events such a trip may have (the drive disabled by its disable, or an EStop after it).
+ATTEMPTS = 3
+FEEDBACK_WINDOW_MS = 4.0
+STALL_HOST_EVENTS = frozenset(
+    {"handshake", "enabled", "feedback_missed", "feedback_timeout", "disabled"}
+    | {"disable_failed", "estop", "card_fault_event"}
+)
+SYNC_ID = 0x021
 # SCHED_FIFO priority of the closed-loop test (1..99: above every ordinary process, far
 # below hil run --rt's 80 and the kernel's threads), and the CPU time an RT thread may
 # take without blocking before the kernel sends it SIGXCPU (RLIMIT_RTTIME, us): more
@@ -307,14 +322,23 @@ def test_sim_killed_leaves_no_qemu(tmp_path: Path) -> None:
 
 
 @needs_qemu
-@pytest.mark.xfail(
-    reason="issue #21: this machine's hypervisor stops a CPU for ms now and then (perf "
-    "sched: hil sim's bridge thread 'running' 6.4 ms with 31 us of it accounted, holding "
-    "the GIL the plant thread waited for): two answers in a row 11-18 ms late, a trip. "
-    "64 runs beside 1-2 busy processes: 54 passed, 3 skipped, 7 tripped (docs/porting.md)",
-    strict=False,
-)
 def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
+    """The issue's two commands balance 30 s with no trip (strict).
+
+    This VM's hypervisor stops a virtual CPU for 8-50 ms now and then, outside any
+    software (docs/porting.md, "What tripped the 30 s loop, traced"); a stall that covers
+    two of the host's 4 ms feedback windows trips it. So an attempt may be retried, at
+    most :data:`ATTEMPTS` in all, only when its trip is proven to be a stall and nothing
+    else (:func:`_proven_stall`): the host exited 4 on ``feedback_timeout``, its log shows
+    the reason and the drive disabled, the sim's log shows the drive disabled (and no
+    fault of the card), the rig did not fall, and the missed feedback frames did arrive
+    later, decoded whole (the host keeps only frames whose CRC holds): late, not lost.
+    Any other outcome fails at once. Each attempt's outcome is printed (``-rA``).
+
+    Measured here with the chain in a process of its own (docs/porting.md): 6 of 35
+    attempts tripped, about one in six, every one a proven stall, in bursts (up to three
+    runs in a row within two minutes, the code before the change alike): three
+    attempts are not independent, and a burst can still fail this test."""
     with _realtime() as rt:
         _balance_30_s(tmp_path, "SCHED_FIFO" if rt else "no real-time scheduling")
 
@@ -351,7 +375,23 @@ def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
             + f"; the loop needs <= {FEEDBACK_P90_MAX_MS:.1f} ms and never two in a row"
         )
     precheck = tries[-1]
-    sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
+    print(f"precheck ({scheduling}): {precheck}")
+    stalls: list[str] = []
+    for attempt in range(1, ATTEMPTS + 1):
+        stall = _attempt(tmp_path / f"attempt{attempt}", f"({scheduling}; precheck: {precheck})")
+        if stall is None:
+            print(f"attempt {attempt}: balanced 30 s, no trip")
+            return
+        print(f"attempt {attempt}: tripped on a proven stall: {stall}")
+        stalls.append(stall)
+    pytest.fail(f"{ATTEMPTS} attempts, each tripped on a stall: " + "; ".join(stalls))
+
+
+def _attempt(out: Path, context: str) -> str | None:
+    """One run of the issue's two commands: None if it balanced 30 s with no trip, the
+    proof if it tripped on a stall (:func:`_proven_stall`); any other outcome fails."""
+    out.mkdir()
+    sim_log, host_log = out / "sim.mcap", out / "host.mcap"
     sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
     try:
         # the issue's command: the default rig and safety settings
@@ -369,11 +409,13 @@ def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
         rc, _ = stop_sim(sim, signal.SIGTERM)
     finally:
         _kill(sim)
-    assert host.returncode == 0, (
-        f"({scheduling}; precheck: {precheck}) " + host.stderr[-2000:] + host.stdout[-1500:]
-    )
-    assert rc == ExitCode.INTERRUPTED
-    sim_run = read_run(sim_log)
+    report = f"{context} host exit {host.returncode}: " + host.stderr[-2000:] + host.stdout[-1500:]
+    assert rc == ExitCode.INTERRUPTED, f"hil sim exit {rc}; {report}"
+    sim_run, host_run = read_run(sim_log), read_run(host_log)
+    if host.returncode != 0:
+        proof = _proven_stall(host, host_run, sim_run)
+        assert proof is not None, report
+        return proof
     kinds = [e["kind"] for e in sim_run.topic("/sim/events")]
     # enabled once by the host, disabled once by it at the end: no fault on the card
     assert kinds == ["enable", "disable"], kinds
@@ -382,5 +424,135 @@ def _balance_30_s(tmp_path: Path, scheduling: str) -> None:
     assert max(abs(t["x_m"]) for t in truth) < 0.30  # inside the soft limit throughout
     assert max(abs(t["theta_rad"][0]) for t in truth[-200:]) < 0.05
     # the host's own log: its 30 s, the drive enabled once and disabled at the end
-    events = [e["kind"] for e in read_run(host_log).topic("/events")]
+    events = [e["kind"] for e in host_run.topic("/events")]
     assert events.count("enabled") == 1 and events[-1] == "disabled", events
+    return None
+
+
+def _proven_stall(
+    host: subprocess.CompletedProcess[str], host_run: Any, sim_run: Any
+) -> str | None:
+    """What proves that the host's trip was the chain stalling and nothing else, or None.
+
+    All of: exit 4 (``CARD_TIMEOUT``) on ``feedback_timeout``; the host's events only
+    the handshake, the enable, missed feedback, the timeout and the drive disabled (by
+    its disable, or by the EStop it sends when the disable's Ack is late, which the card
+    reports as ESTOP faults); the sim's: the enable, then the host's disable or EStop
+    only, no other fault of the card; the truth up to the trip upright and inside
+    the soft limit; the two missed Syncs' feedback sets (four AxisFeedback and the
+    FeedbackTime each) in the host's ``/can/rx``, decoded whole, after the window."""
+    if host.returncode != ExitCode.CARD_TIMEOUT or "feedback_timeout" not in host.stderr:
+        return None
+    events = host_run.topic("/events")
+    kinds = [e["kind"] for e in events]
+    if not kinds or not set(kinds) <= STALL_HOST_EVENTS or kinds[-1] not in ("disabled", "estop"):
+        return None
+    for i, e in enumerate(events):  # the card's ESTOP is the host's EStop, only after
+        if e["kind"] == "card_fault_event":  # its disable's Ack came late
+            if "disable_failed" not in kinds[:i] or not e["message"].endswith(": ESTOP"):
+                return None
+    timeout = [e["message"] for e in events if e["kind"] == "feedback_timeout"]
+    found = re.search(r"k=(\d+) \(seq (\d+)\)", timeout[0]) if len(timeout) == 1 else None
+    if found is None:
+        return None
+    k, seq = int(found[1]), int(found[2])
+    sim_kinds = [e["kind"] for e in sim_run.topic("/sim/events")]
+    if sim_kinds[:1] != ["enable"] or not sim_kinds[1:]:
+        return None
+    if not set(sim_kinds[1:]) <= {"disable", "estop"}:
+        return None  # a fault of the card, or a second enable
+    if any(
+        e["kind"] == "estop" and "EStop received" not in e["message"]
+        for e in sim_run.topic("/sim/events")
+    ):
+        return None
+    truth = sim_run.topic("/sim/truth")
+    if not truth or max(abs(t["x_m"]) for t in truth) >= 0.30:
+        return None
+    if max(abs(th) for t in truth for th in t["theta_rad"]) >= 0.2:
+        return None  # the rig fell
+    sent: dict[int, float] = {}
+    for frame in logged_frames(host_run, "/can/tx"):
+        if frame.arbitration_id == SYNC_ID:
+            sent.setdefault(int.from_bytes(frame.data[:2], "little"), frame.timestamp)
+    got: dict[int, list[tuple[float, Any]]] = {}
+    for frame in logged_frames(host_run, "/can/rx"):
+        try:
+            _, msg = decode(frame.arbitration_id, bytes(frame.data))
+        except ProtocolError:
+            return None  # not a frame this card sends: corrupted
+        if isinstance(msg, m.AxisFeedback | m.FeedbackTime):
+            got.setdefault(msg.seq, []).append((frame.timestamp, msg))
+    late = []
+    for s in ((seq - 1) & 0xFFFF, seq):
+        answers = got.get(s, [])
+        axes = {x.axis for _, x in answers if isinstance(x, m.AxisFeedback)}
+        times = [t for t, x in answers if isinstance(x, m.FeedbackTime)]
+        if s not in sent or axes != {0, 1, 2, 3} or len(times) != 1:
+            return None  # lost, or a duplicate: not a stall
+        late_ms = (times[0] - sent[s]) * 1e3
+        if late_ms <= FEEDBACK_WINDOW_MS:
+            return None  # it was in time: the host tripped for another reason
+        late.append(f"seq {s} {late_ms:.1f} ms")
+    return (
+        f"k = {k}: both missed feedback sets arrived whole and late ({', '.join(late)} after "
+        f"their Sync), the drive disabled on the host ({kinds[-1]}) and on the card "
+        f"({sim_kinds[-1]}), load average {os.getloadavg()[0]:.1f}"
+    )
+
+
+@needs_qemu
+@pytest.mark.parametrize("fault", ["stall", "lost"])
+def test_only_a_stall_of_the_chain_is_a_proven_stall(tmp_path: Path, fault: str) -> None:
+    """The retry's rule on real trips: the chain process stopped 30 ms (SIGSTOP, as the
+    hypervisor stops a CPU) is a proven stall, with the drive disabled on both sides; the
+    chain killed (its answers lost) is not. Under SCHED_FIFO where allowed, as the 30 s
+    run (without it, a loaded machine trips the host's own loop-health first)."""
+    with _realtime():
+        _trip(tmp_path, fault)
+
+
+def _trip(tmp_path: Path, fault: str) -> None:
+    sim_log, host_log = tmp_path / "sim.mcap", tmp_path / "host.mcap"
+    sim, path = start_sim("--firmware", "qemu", "--log", str(sim_log))
+    host: subprocess.Popen[str] | None = None
+    try:
+        (chain,) = _chain_pids(sim.pid)
+        host = subprocess.Popen(
+            [
+                *HIL,
+                *("run", "--backend", f"serial:{path}", "--yes", "--start", "now"),
+                *("--duration", "30", "--log", str(host_log), "--no-live"),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=REPO,
+        )
+        deadline = time.monotonic() + 60.0
+        while True:  # the host's loop runs: the card enabled its drive
+            assert host.poll() is None and time.monotonic() < deadline, host.stderr
+            run = _read_live(sim_log)
+            if run is not None and any(e["kind"] == "enable" for e in run.topic("/sim/events")):
+                break
+            time.sleep(0.05)
+        time.sleep(0.5)
+        if fault == "stall":
+            os.kill(chain, signal.SIGSTOP)
+            time.sleep(0.03)
+            os.kill(chain, signal.SIGCONT)
+        else:
+            os.kill(chain, signal.SIGKILL)
+        out, err = host.communicate(timeout=120)
+        sim.send_signal(signal.SIGTERM)
+        sim.communicate(timeout=30)
+    finally:
+        _kill(host)
+        _kill(sim)
+    done = subprocess.CompletedProcess(host.args, host.returncode, out, err)
+    proof = _proven_stall(done, read_run(host_log), read_run(sim_log))
+    if fault == "stall":
+        assert proof is not None, err[-2000:]
+        assert "arrived whole and late" in proof
+    else:
+        assert host.returncode != 0 and proof is None, (host.returncode, err[-2000:])
