@@ -417,6 +417,13 @@ def _die_with_parent(parent_pid: int) -> None:
 def main(argv: list[str]) -> int:
     """``python -m sim_backend.pil_chain PARENT_PID CTL OUT SOCK RX TX MASTER SLAVE``
     (file descriptors inherited from :class:`sim_backend.pil_card.PilCard`)."""
+    if len(argv) != 8 or not all(a.isdigit() for a in argv):
+        print(
+            "usage: python -m sim_backend.pil_chain PARENT_PID CTL OUT SOCK RX TX MASTER "
+            "SLAVE (started by sim_backend.pil_card.PilCard)",
+            file=sys.stderr,
+        )
+        return 2
     parent_pid, *fds = (int(a) for a in argv)
     _die_with_parent(parent_pid)
     raw = read_message(fds[0])

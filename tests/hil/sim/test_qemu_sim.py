@@ -335,9 +335,9 @@ def test_balances_30_s_through_the_emulated_mcu(tmp_path: Path) -> None:
     later, decoded whole (the host keeps only frames whose CRC holds): late, not lost.
     Any other outcome fails at once. Each attempt's outcome is printed (``-rA``).
 
-    Measured here with the chain in a process of its own (docs/porting.md): 6 of 35
-    attempts tripped, about one in six, every one a proven stall, in bursts (up to three
-    runs in a row within two minutes, the code before the change alike): three
+    Measured here with the chain in a process of its own (docs/porting.md): 6 of 44
+    attempts tripped, about one in seven, every one a proven stall, in bursts (up to
+    three runs in a row within two minutes, the code before the change alike): three
     attempts are not independent, and a burst can still fail this test."""
     with _realtime() as rt:
         _balance_30_s(tmp_path, "SCHED_FIFO" if rt else "no real-time scheduling")
