@@ -65,11 +65,26 @@ class FrameCollector:
         """
         rx, tx = self._rx, self._tx
         t0 = self._t0
-        out_rx = [{"t": round((t - t0) * 1e9) / 1e9, "id": i, "data": d} for t, i, d in rx]
-        out_tx = [{"t": round((t - t0) * 1e9) / 1e9, "id": i, "data": d} for t, i, d in tx]
+        out_rx, out_tx = _items(rx, t0), _items(tx, t0)
         rx.clear()
         tx.clear()
         return out_rx, out_tx
+
+
+def _items(frames: list[tuple[float, int, str]], t0: float) -> list[dict[str, Any]]:
+    """The ``{"t", "id", "data"}`` items of ``frames``. Frames read in one go share their
+    time (a cycle's ~6 received frames one), and a rounding is ~1 k instructions: each
+    time is rounded once, for the frames in a row that have it."""
+    out: list[dict[str, Any]] = []
+    add = out.append
+    last = None
+    t_s = 0.0
+    for t, arb_id, data in frames:
+        if t != last:
+            last = t
+            t_s = round((t - t0) * 1e9) / 1e9
+        add({"t": t_s, "id": arb_id, "data": data})
+    return out
 
 
 def topic_writer(rec: Any, topic: str, *, shaped: bool = True) -> Put | None:

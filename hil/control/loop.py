@@ -512,8 +512,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                     log_ns,
                     {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
                 )
-            if put_timing is not None:  # to the ns (frames.to_ns_us, written out)
-                late, comp = round(late_us * 1e3) / 1e3, round(compute_us * 1e3) / 1e3
+            if put_timing is not None:  # to the ns (frames.to_ns_us, written out; 0.0 as it)
+                late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
+                comp = round(compute_us * 1e3) / 1e3
                 put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
             if truth_of is not None:
                 truth = truth_of(k)

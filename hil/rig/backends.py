@@ -96,6 +96,8 @@ class Backend:
         if node is None:
             return []
         self._events_taken, new = node.events_since(self._events_taken)
+        if not new:  # the usual cycle (the loop asks every cycle): no comprehension's call
+            return []
         return [(e.t_s, e.kind, e.message) for e in new]
 
     def truth_lookup(self) -> Callable[[int], dict[str, Any] | None]:

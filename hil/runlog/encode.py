@@ -93,7 +93,7 @@ def encode_checked(payload: Mapping[str, Any]) -> bytes:
         data = orjson.dumps(payload, default=jsonable, option=ORJSON_OPTIONS)
     except TypeError:
         data = b":null"
-    if b":null" not in data:
+    if data.find(b":null") < 0:
         return data
     if any(value is None for value in payload.values()):
         # The usual null: an optional value absent. Leaving those out and encoding again
@@ -103,7 +103,7 @@ def encode_checked(payload: Mapping[str, Any]) -> bytes:
             data = orjson.dumps(payload, default=jsonable, option=ORJSON_OPTIONS)
         except TypeError:
             data = b":null"
-        if b":null" not in data:
+        if data.find(b":null") < 0:
             return data
     clean = sanitize_json(payload)
     try:

@@ -400,7 +400,7 @@ class McapRecorder:
         except TypeError:
             data = encode_checked(payload)
         else:
-            if b":null" in data:
+            if data.find(b":null") >= 0:  # (not ``in``: hil.runlog.topic_writer's _NULL)
                 data = encode_checked(payload)
         log(data, log_time_ns)
         for sink in sinks:
@@ -433,7 +433,7 @@ class McapRecorder:
         except TypeError:
             data = encode_checked(payload)
         else:
-            if b":null" in data:
+            if data.find(b":null") >= 0:  # (not ``in``: hil.runlog.topic_writer's _NULL)
                 data = encode_checked(payload)
         log, _shape, sinks, observers, flush_now = entry
         log(data, log_time_ns)

@@ -403,6 +403,8 @@ class SceneDrawer:
 
     def feedback(self, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """A ``/feedback`` message: keeps its ``y`` when a scene is due."""
+        if log_time_ns < self._next_measured_ns:
+            return  # not due (7 cycles of 8 at 200 Hz): _due()'s test, without its call
         nxt = self._due(log_time_ns, self._next_measured_ns)
         if nxt is not None:
             y = payload.get("y")
@@ -421,6 +423,8 @@ class SceneDrawer:
 
     def truth(self, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """A ``/sim/truth`` message: draws the true rig when due."""
+        if log_time_ns < self._next_truth_ns:
+            return  # not due (as in feedback())
         nxt = self._due(log_time_ns, self._next_truth_ns)
         if nxt is None or self.failed:
             return

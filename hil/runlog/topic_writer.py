@@ -35,6 +35,10 @@ TopicWriter = Callable[[int, dict[str, Any]], None]
 logger = logging.getLogger(__name__)
 
 _NULL: Final = b":null"
+# Looked for with ``data.find(_NULL)``, not ``_NULL in data``: a bytes ``in`` first tries
+# its operand as an integer (``b"..." in data`` is also ``65 in data``) and makes and
+# drops a TypeError, with its formatted message, on every message (~1 k instructions of
+# the ~2.4 k of the test; valgrind, docs/benchmark.md).
 
 
 def rows_in_place(payload: dict[str, Any]) -> None:
@@ -85,12 +89,33 @@ def make_writer(
             except TypeError:
                 data = encode_checked(payload)
             else:
-                if _NULL in data:
+                if data.find(_NULL) >= 0:
                     data = encode_checked(payload)
             log(data, log_time_ns)
             count[0] += 1
 
         return put
+
+    if not sinks:
+        # The loop's topics the 3D scene observes, and /controller's rows: no live view.
+        def put_observed(log_time_ns: int, payload: dict[str, Any]) -> None:
+            if not is_open[0] or log_time_ns < 0:
+                _refuse(is_open[0], log_time_ns)
+            if rows:
+                rows_in_place(payload)
+            try:
+                data = dumps(payload, default=jsonable, option=fast)
+            except TypeError:
+                data = encode_checked(payload)
+            else:
+                if data.find(_NULL) >= 0:
+                    data = encode_checked(payload)
+            log(data, log_time_ns)
+            count[0] += 1
+            for observer in observers:
+                observer(log_time_ns, payload)
+
+        return put_observed
 
     def put_all(log_time_ns: int, payload: dict[str, Any]) -> None:
         if not is_open[0] or log_time_ns < 0:
@@ -102,7 +127,7 @@ def make_writer(
         except TypeError:
             data = encode_checked(payload)
         else:
-            if _NULL in data:
+            if data.find(_NULL) >= 0:
                 data = encode_checked(payload)
         log(data, log_time_ns)
         for sink in sinks:

@@ -69,6 +69,22 @@ def test_the_frame_collector_gives_the_frames_of_the_cycle_as_items() -> None:
     assert frames.take() == ([], [])
 
 
+def test_frames_read_together_share_one_rounded_time() -> None:
+    # take() rounds a time once for the frames in a row that have it: each item's t is
+    # still its own frame's, to the ns, in the frames' order.
+    frames = FrameCollector()
+    t0 = frames._t0
+    times = [t0 + 0.1234567891, t0 + 0.1234567891, t0 + 0.2, t0 + 0.1234567891, t0 + 0.3]
+    for i, t in enumerate(times):
+        frames.tap("rx", t, 0x100 + i, bytes([i]))
+    rx, tx = frames.take()
+    assert tx == []
+    assert rx == [
+        {"t": round((t - t0) * 1e9) / 1e9, "id": 0x100 + i, "data": f"{i:02x}"}
+        for i, t in enumerate(times)
+    ]
+
+
 def test_the_loop_writes_only_the_topics_a_recorder_keeps() -> None:
     # hil sweep's recorder keeps /feedback and /controller (its topics set): the loop
     # builds no other payload for it; a recorder without one gets every topic, through

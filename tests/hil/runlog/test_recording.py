@@ -447,7 +447,10 @@ def test_a_topic_writer_writes_what_write_writes(tmp_path: Path) -> None:
     with McapRecorder(by_write) as rec:
         for i, (topic, payload) in enumerate(payloads):
             rec.write(topic, i, json.loads(json.dumps(payload)))
+    seen: list[tuple[int, dict[str, Any]]] = []
     with McapRecorder(by_writer, clock=lambda: clock[0]) as rec:
+        # An observer (the 3D scene's way in) on one topic: that writer's own path.
+        rec.observe("/feedback", lambda t, p: seen.append((t, dict(p))))
         writers = {topic: rec.writer(topic) for topic, _p in payloads}
         flushes = rec.flush_count
         for i, (topic, payload) in enumerate(payloads):
@@ -463,5 +466,6 @@ def test_a_topic_writer_writes_what_write_writes(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="closed"):
         put(10, {"k": 1})
     assert _raw_messages(by_writer) == _raw_messages(by_write)
+    assert seen == [(2, payloads[2][1])]  # the payload as given, its inf included
     rows = json.loads(_raw_messages(by_writer)[0][2])
     assert rows["w"] == {"I": w[0], "P": w[1], "D": w[2]}
