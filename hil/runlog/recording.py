@@ -334,6 +334,8 @@ class McapRecorder:
         log, _shape, sinks, _observers, _flush = self._channels.get(topic) or self._channel_for(
             topic
         )
+        if not sinks:
+            return log  # the SDK's own (no live view): one Python call an update less
 
         def send(data: bytes, log_time_ns: int) -> None:
             for out in (log, *sinks):

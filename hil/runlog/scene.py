@@ -292,8 +292,11 @@ def _rig_from_values(
 _DOUBLE: Final = struct.Struct("<d")
 
 
+@functools.lru_cache(maxsize=1024)
 def _varint(n: int) -> bytes:
-    """Protobuf's base-128 varint of ``n`` >= 0."""
+    """Protobuf's base-128 varint of ``n`` >= 0. Cached: an update's four are its
+    lengths (a few values a run), its nanoseconds (200 a second at 200 Hz) and its
+    seconds; the loop below costs several cache lookups."""
     out = bytearray()
     while n >= 0x80:
         out.append((n & 0x7F) | 0x80)
@@ -333,8 +336,12 @@ class _RigTemplate:
     def update(self, log_time_ns: int, values: Sequence[float]) -> bytes | None:
         """The ``SceneUpdate`` of this entity alone at ``log_time_ns``, or None."""
         offsets = self.offsets
-        if len(values) != len(offsets) or not all(v and math.isfinite(v) for v in values):
+        if len(values) != len(offsets):
             return None
+        isfinite = math.isfinite
+        for v in values:  # (a loop, not all() of a generator: a third of its cost)
+            if not v or not isfinite(v):
+                return None
         rest = self._rest
         pack = _DOUBLE.pack_into
         for off, value in zip(offsets, values, strict=True):
@@ -347,8 +354,16 @@ class _RigTemplate:
         return b"\x12" + _varint(len(entity)) + entity
 
 
+#: (a tuple of types: ``int | float`` would build a types.UnionType at every test)
+_NUMBER: Final = (int, float)
+
+
 def _finite(values: Sequence[Any]) -> bool:
-    return all(isinstance(v, int | float) and math.isfinite(v) for v in values)
+    isfinite = math.isfinite
+    for v in values:  # (a loop, not all() of a generator: a third of its cost)
+        if not (isinstance(v, _NUMBER) and isfinite(v)):
+            return False
+    return True
 
 
 class SceneDrawer:
@@ -429,7 +444,7 @@ class SceneDrawer:
         if nxt is None or self.failed:
             return
         x, theta = payload.get("x_m"), payload.get("theta_rad")
-        if not (isinstance(x, int | float) and isinstance(theta, Sequence) and theta):
+        if not (isinstance(x, _NUMBER) and isinstance(theta, Sequence) and theta):
             return
         if not _finite([x, *theta]):
             return

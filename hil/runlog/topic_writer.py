@@ -47,11 +47,16 @@ def rows_in_place(payload: dict[str, Any]) -> None:
     as :func:`hil.runlog.topics.file_shape`'s copy)."""
     i, p, d = WEIGHT_ROWS
     w = payload.get("w")
-    if isinstance(w, list | tuple) and len(w) == 3:
+    if isinstance(w, _ROWS) and len(w) == 3:
         payload["w"] = {i: w[0], p: w[1], d: w[2]}
     w = payload.get("w_next")
-    if isinstance(w, list | tuple) and len(w) == 3:
+    if isinstance(w, _ROWS) and len(w) == 3:
         payload["w_next"] = {i: w[0], p: w[1], d: w[2]}
+
+
+# A tuple of types, not ``list | tuple``: that expression builds a types.UnionType each
+# time it is evaluated (twice a cycle here), and isinstance is slower with one.
+_ROWS: Final = (list, tuple)
 
 
 def make_writer(
