@@ -331,9 +331,8 @@ class McapRecorder:
 
     def typed_channel(self, topic: str) -> Callable[[bytes, int], None]:
         """``send(data, log_time_ns)`` of a TYPED_TOPICS topic (data: a message's encode())."""
-        log, _shape, sinks, _observers, _flush = self._channels.get(topic) or self._channel_for(
-            topic
-        )
+        entry = self._channels.get(topic) or self._channel_for(topic)
+        log, sinks = entry[0], entry[2]
         if not sinks:
             return log  # the SDK's own (no live view): one Python call an update less
 
