@@ -331,9 +331,10 @@ class McapRecorder:
 
     def typed_channel(self, topic: str) -> Callable[[bytes, int], None]:
         """``send(data, log_time_ns)`` of a TYPED_TOPICS topic (data: a message's encode())."""
-        log, _shape, sinks, _observers, _flush = self._channels.get(topic) or self._channel_for(
-            topic
-        )
+        entry = self._channels.get(topic) or self._channel_for(topic)
+        log, sinks = entry[0], entry[2]
+        if not sinks:
+            return log  # the SDK's own (no live view): one Python call an update less
 
         def send(data: bytes, log_time_ns: int) -> None:
             for out in (log, *sinks):
@@ -400,7 +401,7 @@ class McapRecorder:
         except TypeError:
             data = encode_checked(payload)
         else:
-            if b":null" in data:
+            if data.find(b":null") >= 0:  # (not ``in``: hil.runlog.topic_writer's _NULL)
                 data = encode_checked(payload)
         log(data, log_time_ns)
         for sink in sinks:
@@ -433,7 +434,7 @@ class McapRecorder:
         except TypeError:
             data = encode_checked(payload)
         else:
-            if b":null" in data:
+            if data.find(b":null") >= 0:  # (not ``in``: hil.runlog.topic_writer's _NULL)
                 data = encode_checked(payload)
         log, _shape, sinks, observers, flush_now = entry
         log(data, log_time_ns)
