@@ -5,9 +5,11 @@ Kept free of heavy imports so that ``hil sim`` starts fast.
 
 from __future__ import annotations
 
+import os
+import re
 import subprocess
 import sys
-from importlib.metadata import PackageNotFoundError, version
+from importlib.machinery import PathFinder
 from pathlib import Path
 
 DISTRIBUTIONS = ("hil", "python-can", "pyserial", "mcap", "numpy", "control", "click")
@@ -16,11 +18,131 @@ DISTRIBUTIONS = ("hil", "python-can", "pyserial", "mcap", "numpy", "control", "c
 def versions() -> dict[str, str]:
     """Versions of Python and of the libraries a run depends on."""
     out = {"python": sys.version.split()[0]}
+    found = metadata_dirs()
     for dist in DISTRIBUTIONS:
+        got = None if found is None else _version_in(found, dist)
+        out[dist] = got if got is not None else _metadata_version(dist)
+    return out
+
+
+# importlib.metadata costs ~50 ms of imports (email, zipfile, csv), a tenth of a lockstep
+# run's start-up (issue #24), for a few files that every installer writes alike: the
+# distributions' ``*.dist-info`` / ``*.egg-info`` directories on sys.path. They are read
+# here as importlib.metadata finds them (its MetadataPathFinder: the path's directories
+# in order, a distribution's name from its directory's); wherever that could differ (a
+# zip or an .egg on the path, another finder of distributions, a file missing) the
+# answer is importlib.metadata's own. tests/hil/test_provenance.py compares both.
+
+
+def _normalize(name: str) -> str:
+    """A distribution's name as importlib.metadata compares it (``Prepared.normalize``)."""
+    return re.sub(r"[-_.]+", "-", name).lower().replace("-", "_")
+
+
+def metadata_dirs() -> list[tuple[str, Path]] | None:
+    """``(normalized name, directory)`` of every distribution's metadata on sys.path, in
+    the order importlib.metadata finds them; None where only it can say (see above)."""
+    if any(
+        f is not PathFinder and getattr(f, "find_distributions", None) is not None
+        for f in sys.meta_path
+    ):
+        return None
+    out: list[tuple[str, Path]] = []
+    for entry in sys.path:
+        root = entry or "."
         try:
-            out[dist] = version(dist)
-        except PackageNotFoundError:
-            out[dist] = "not installed"
+            children = os.listdir(root)
+        except NotADirectoryError:
+            return None  # a zip: importlib.metadata reads inside it
+        except OSError:
+            if os.path.exists(root):
+                return None
+            continue  # a path that is not there (python311.zip, a path hook's name)
+        if os.path.basename(root).lower().endswith(".egg"):
+            return None
+        here: dict[str, list[Path]] = {}  # a directory's, by name: importlib's order
+        for child in children:
+            low = child.lower()
+            if low.endswith((".dist-info", ".egg-info")):
+                name = low.rpartition(".")[0].partition("-")[0]
+                here.setdefault(_normalize(name), []).append(Path(root, child))
+        out += [(name, where) for name, wheres in here.items() for where in wheres]
+    return out
+
+
+def _headers(where: Path) -> dict[str, str] | None:
+    """The metadata's headers (the lines before the first empty one), lower-case keys;
+    None: no METADATA / PKG-INFO file."""
+    for name in ("METADATA", "PKG-INFO"):
+        try:
+            text = (where / name).read_text(encoding="utf-8")
+        except OSError:
+            continue
+        out: dict[str, str] = {}
+        for line in text.splitlines():
+            if not line.strip():
+                break
+            key, sep, value = line.partition(":")
+            if sep and not line[0].isspace():
+                out.setdefault(key.strip().lower(), value.strip())
+        return out
+    return None
+
+
+def _version_in(found: list[tuple[str, Path]], dist: str) -> str | None:
+    """The version of ``dist`` from ``found``; "not installed" when it is not there; None
+    when its metadata has no readable version (importlib.metadata then answers)."""
+    want = _normalize(dist)
+    for name, where in found:
+        if name == want:
+            headers = _headers(where)
+            return None if headers is None else headers.get("version")
+    return "not installed"
+
+
+def _metadata_version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "not installed"
+
+
+def entry_points(group: str) -> list[tuple[str, str, str]] | None:
+    """``(name, value, distribution name)`` of the entry points in ``group`` of every
+    installed distribution (the first of each name on the path), in importlib.metadata's
+    order; None where only importlib.metadata can say."""
+    found = metadata_dirs()
+    if found is None:
+        return None
+    out: list[tuple[str, str, str]] = []
+    seen: set[str] = set()
+    for name, where in found:
+        if name in seen:
+            continue
+        seen.add(name)
+        try:
+            text = (where / "entry_points.txt").read_text(encoding="utf-8")
+        except FileNotFoundError:
+            continue
+        except OSError:
+            return None
+        section = None
+        for raw in text.splitlines():
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            if line.startswith("[") and line.endswith("]"):
+                section = line.strip("[]")
+            elif section == group:
+                key, sep, value = line.partition("=")
+                if not sep:
+                    return None  # not the format importlib.metadata reads
+                headers = _headers(where)
+                if headers is None or "name" not in headers:
+                    return None
+                out.append((key.strip(), value.strip(), headers["name"]))
     return out
 
 

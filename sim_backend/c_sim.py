@@ -40,8 +40,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Final
 
-import numpy as np
-
 from firmware_protocol.messages import (
     AXIS_COUNT,
     PROTOCOL_VERSION,
@@ -237,8 +235,11 @@ class CSim(CFirmware):
         self._truth_addr = ctypes.addressof(self._truth_buf)
         positions = 1 + phys.n_links
         noisy = any(e.noise_counts > 0.0 for e in phys.encoders[:positions])
-        self._noise = np.zeros(NOISE_BLOCK if noisy else 0, dtype=np.float64)
+        self._noise: Any = ()  # no noise: no buffer, and no numpy imported
         if noisy:
+            import numpy as np
+
+            self._noise = np.zeros(NOISE_BLOCK, dtype=np.float64)
             self._rng.standard_normal(out=self._noise)
 
         size = int(lib.hil_sim_sizeof())

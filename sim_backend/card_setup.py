@@ -10,9 +10,7 @@ how a card starts.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from sim_backend.card_types import (
     InitialState,
@@ -26,7 +24,39 @@ from sim_backend.faults import FaultInjector
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 
-__all__ = ["CardSetup", "card_setup"]
+if TYPE_CHECKING:
+    import numpy as np
+
+__all__ = ["CardSetup", "LazyGenerator", "card_setup"]
+
+
+class LazyGenerator:
+    """``numpy.random.default_rng(seed)``, made at its first use: the same numbers (the
+    generator is the one it would have been, drawn from in the same order), and a card
+    whose encoders have no noise (the rigs' default) never imports numpy (issue #24)."""
+
+    def __init__(self, seed: int) -> None:
+        self._seed = seed
+        self._gen: np.random.Generator | None = None
+
+    @property
+    def generator(self) -> np.random.Generator:
+        """The numpy Generator itself."""
+        if self._gen is None:
+            import numpy as np
+
+            self._gen = np.random.default_rng(self._seed)
+        return self._gen
+
+    def standard_normal(self, *args: Any, **kwargs: Any) -> Any:
+        """``Generator.standard_normal``."""
+        return self.generator.standard_normal(*args, **kwargs)
+
+    def __getattr__(self, name: str) -> Any:
+        # everything else of the Generator's (``_`` names are this object's own)
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.generator, name)
 
 
 class CardSetup(NamedTuple):
@@ -38,7 +68,7 @@ class CardSetup(NamedTuple):
     boot_counter: int
     watchdog_ms: int
     physics: CartPendulum
-    rng: np.random.Generator
+    rng: LazyGenerator
     fault_injector: FaultInjector | None
 
 
@@ -78,4 +108,4 @@ def card_setup(
     injector = (
         FaultInjector(plan, seed=seed, node_id=node, period_s=params.period_s) if plan else None
     )
-    return CardSetup(node, proto, fw, boot, wd_ms, phys, np.random.default_rng(seed), injector)
+    return CardSetup(node, proto, fw, boot, wd_ms, phys, LazyGenerator(seed), injector)

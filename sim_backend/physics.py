@@ -30,8 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from firmware_protocol.messages import CommandMode
 from sim_backend.integration import COAST, RigIntegrator
@@ -44,6 +43,9 @@ from sim_backend.params import (
     SimParams,
 )
 from sim_backend.rig_model import COULOMB_SMOOTHING_MPS, AccFn, RigModel, pack_state
+
+if TYPE_CHECKING:
+    import numpy as np
 from sim_backend.truth import Truth
 
 __all__ = [
@@ -432,7 +434,9 @@ class CartPendulum(RigIntegrator):
 
     # --- encoders ----------------------------------------------------------------
 
-    def encoder_counts(self, rng: np.random.Generator | None = None) -> tuple[int, int, int, int]:
+    def encoder_counts(
+        self, rng: np.random.Generator | Any | None = None
+    ) -> tuple[int, int, int, int]:
         """Raw counts of the 4 card axes, as latched now.
 
         Axis 0 = x * counts_per_m, axis 1 = theta1 * counts_per_rad, axis 2 =

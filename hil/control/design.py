@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
+from hil.control import design_data
 from hil.control.controllers.base import Controller
 from hil.control.controllers.lqr import (
     PAPER_K_DOUBLE,
@@ -22,9 +21,12 @@ from hil.control.controllers.lqr import (
     pidnnc_initial_weights,
 )
 from hil.control.controllers.pidnnc import Pidnnc, PidnncConfig
-from hil.control.model import DesignParams, linear_model
+from hil.control.model import DesignParams, Rows, linear_model_rows
 from hil.errors import ConfigError
 from hil.rig.config import RigConfig
+
+if TYPE_CHECKING:
+    import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +53,18 @@ def design_matrices(rig: RigConfig) -> tuple[np.ndarray, np.ndarray]:
     Raises:
         ConfigError: the design table is invalid.
     """
+    import numpy as np
+
+    a, b = design_rows(rig)
+    return np.array(a, dtype=np.float64), np.array(b, dtype=np.float64)
+
+
+def design_rows(rig: RigConfig) -> tuple[Rows, Rows]:
+    """:func:`design_matrices` as lists of rows of floats (the same doubles, no numpy).
+
+    Raises:
+        ConfigError: the design table is invalid.
+    """
     where = "model" if rig.table("model") else "plant"
     try:
         params = DesignParams.from_table(rig.design_table(), where)
@@ -58,7 +72,7 @@ def design_matrices(rig: RigConfig) -> tuple[np.ndarray, np.ndarray]:
         raise ConfigError(f"{rig.source}: {err}") from err
     if len(params.links) != rig.n_links:
         raise ConfigError(f"{rig.source}: a {rig.kind} rig needs {rig.n_links} design link(s)")
-    return linear_model(params)
+    return linear_model_rows(params)
 
 
 def lqr_design(rig: RigConfig) -> LqrDesign:
@@ -72,8 +86,22 @@ def paper_gains(rig: RigConfig) -> tuple[float, ...]:
     return PAPER_K_SINGLE if rig.kind == "single" else PAPER_K_DOUBLE
 
 
+def designed_gains(rig: RigConfig) -> tuple[float, ...]:
+    """``lqr_design(rig).gains``: for a rig whose design is committed
+    (:mod:`hil.control.design_data`: the presets) its K, looked up by the design inputs
+    as lists of floats (the same key, the same doubles) without numpy; any other is
+    :func:`lqr_design`'s (numpy, the cache or python-control)."""
+    a, b = design_rows(rig)
+    entry = design_data.lqr(a, b, rig.lqr.q_diag, rig.lqr.r, rig.period_s)
+    if entry is not None and len(entry["K"]) == 1 and len(entry["K"][0]) == len(a):
+        return tuple(float(v) for v in entry["K"][0])
+    return lqr_design(rig).gains
+
+
 def closed_loop_eigenvalues(rig: RigConfig, K: tuple[float, ...]) -> np.ndarray:
     """Discrete closed-loop eigenvalues of ``Ad - Bd K`` on the rig's nominal model."""
+    import numpy as np
+
     d = lqr_design(rig)
     k = np.asarray(K, dtype=np.float64).reshape(1, -1)
     return np.linalg.eigvals(np.asarray(d.Ad) - np.asarray(d.Bd) @ k)
@@ -86,7 +114,7 @@ def gains_for(rig: RigConfig, gains: str) -> tuple[float, ...]:
         ConfigError: unknown source.
     """
     if gains == "designed":
-        return lqr_design(rig).gains
+        return designed_gains(rig)
     if gains == "paper":
         return paper_gains(rig)
     raise ConfigError(f"--gains must be one of {', '.join(GAIN_SOURCES)}, got {gains!r}")
@@ -182,6 +210,8 @@ def design_report(rig: RigConfig) -> dict[str, Any]:
     w = pidnnc_initial_weights(d.gains, rig.period_s)
     paper = paper_gains(rig)
     paper_eigs = closed_loop_eigenvalues(rig, paper)
+    import numpy as np
+
     paper_radius = float(np.max(np.abs(paper_eigs)))
     return {
         "rig": rig.name,

@@ -35,12 +35,12 @@ import math
 import os
 import struct
 from functools import lru_cache
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
-import numpy as np
-import numpy.typing as npt
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
 
 __all__ = ["CacheEntry", "cache_dir", "cache_key", "load", "store"]
 
@@ -69,6 +69,9 @@ def cache_dir() -> Path | None:
 @lru_cache(maxsize=1)
 def _library_versions() -> dict[str, str]:
     # Asked once per process: each look-up scans the installed distributions (~3 ms).
+    # (importlib.metadata, ~50 ms of imports, only for a design that is not committed.)
+    from importlib.metadata import PackageNotFoundError, version
+
     out = {}
     for dist in _LIBRARIES:
         try:
@@ -111,6 +114,8 @@ def _zoh(
     a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], t: float
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Zero-order hold by the series of ``exp([[A, B], [0, 0]] T)``, scaled and squared."""
+    import numpy as np
+
     n, m = a.shape[0], b.shape[1]
     big = np.zeros((n + m, n + m))
     big[:n, :n] = a * t
@@ -129,6 +134,8 @@ def _zoh(
 
 
 def _close(x: npt.ArrayLike, y: npt.ArrayLike, rtol: float) -> bool:
+    import numpy as np
+
     xa, ya = np.asarray(x), np.asarray(y)
     if xa.shape != ya.shape or not (np.all(np.isfinite(xa)) and np.all(np.isfinite(ya))):
         return False
@@ -145,6 +152,8 @@ def _check(
     t: float,
 ) -> bool:
     """Whether ``entry`` is a design of exactly these inputs (see the module docstring)."""
+    import numpy as np
+
     if entry.get("format") != FORMAT or entry.get("inputs") != _inputs(a, b, q, r, t):
         return False
     n = a.shape[0]
@@ -178,6 +187,8 @@ def load(
     t: float,
 ) -> CacheEntry | None:
     """The cached, checked design of these inputs, or None (absent, unreadable, stale)."""
+    import numpy as np
+
     path = _path(cache_key(a, b, q, r, t))
     if path is None:
         return None

@@ -27,10 +27,11 @@ import json
 import logging
 from functools import lru_cache
 from importlib import resources
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
-import numpy as np
-import numpy.typing as npt
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
 
 __all__ = [
     "DATA_FILE",
@@ -52,12 +53,17 @@ FORMAT: Final = 1
 
 
 def lqr_inputs(
-    a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], q: tuple[float, ...], r: float, t: float
+    a: npt.NDArray[np.float64] | list[list[float]],
+    b: npt.NDArray[np.float64] | list[list[float]],
+    q: tuple[float, ...],
+    r: float,
+    t: float,
 ) -> dict[str, Any]:
-    """The exact inputs of an LQR design, as recorded (JSON keeps every double exactly)."""
+    """The exact inputs of an LQR design, as recorded (JSON keeps every double exactly).
+    ``a`` and ``b`` may be lists of rows of floats (:func:`hil.control.design.design_rows`)."""
     return {
-        "A": np.asarray(a, dtype=np.float64).tolist(),
-        "B": np.asarray(b, dtype=np.float64).tolist(),
+        "A": _rows(a),
+        "B": _rows(b),
         "q_diag": [float(v) for v in q],
         "r": float(r),
         "period_s": float(t),
@@ -74,13 +80,26 @@ def observer_inputs(
 ) -> dict[str, Any]:
     """The exact inputs of a Kalman observer design, as recorded."""
     return {
-        "A": np.asarray(a, dtype=np.float64).tolist(),
-        "B": np.asarray(b, dtype=np.float64).tolist(),
+        "A": _rows(a),
+        "B": _rows(b),
         "period_s": float(t),
         "accel_noise": [float(v) for v in accel_noise],
         "measurement_noise": [float(v) for v in measurement_noise],
         "input_noise": float(input_noise),
     }
+
+
+def _rows(m: Any) -> list[list[float]]:
+    """A matrix as ``np.asarray(m, dtype=np.float64).tolist()`` gives it; a list of rows
+    of Python floats (the same doubles) without numpy."""
+    if isinstance(m, list) and all(
+        isinstance(row, list) and all(v.__class__ is float for v in row) for row in m
+    ):
+        return [list(row) for row in m]
+    import numpy as np
+
+    rows: list[list[float]] = np.asarray(m, dtype=np.float64).tolist()
+    return rows
 
 
 def _key(inputs: dict[str, Any]) -> str:
@@ -117,7 +136,11 @@ def _index() -> dict[tuple[str, str], dict[str, Any]]:
 
 
 def lqr(
-    a: npt.NDArray[np.float64], b: npt.NDArray[np.float64], q: tuple[float, ...], r: float, t: float
+    a: npt.NDArray[np.float64] | list[list[float]],
+    b: npt.NDArray[np.float64] | list[list[float]],
+    q: tuple[float, ...],
+    r: float,
+    t: float,
 ) -> dict[str, Any] | None:
     """The committed LQR design of exactly these inputs (``K``, ``Ad``, ``Bd``, ``S``,
     ``eigenvalues``, ``name``, ...), or None."""
@@ -144,6 +167,8 @@ def weight_margin(
     """The committed weight margin (:func:`hil.control.adaptive_eta.weight_margin` with its
     default search) of the LQR design whose ``Ad``, ``Bd``, ``K`` and period are exactly
     these, or None."""
+    import numpy as np
+
     ad_l = np.asarray(ad, dtype=np.float64).tolist()
     bd_l = np.asarray(bd, dtype=np.float64).reshape(-1, 1).tolist()
     k_l = np.asarray(k, dtype=np.float64).ravel().tolist()

@@ -19,16 +19,14 @@ the card's time and not in the host's cycle count.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any, Final, Literal, Protocol, cast, runtime_checkable
 
-import numpy as np
-
-from hil.control.controllers.base import FloatArray
 from hil.errors import ConfigError
 
 if TYPE_CHECKING:
+    from hil.control.controllers.base import FloatArray
     from hil.rig.config import RigConfig
 
 __all__ = [
@@ -61,8 +59,49 @@ ON_GRID_TOLERANCE_S: Final = 1e-6
 #: quantisation step by that sliver would turn it into a velocity spike.
 MIN_SAMPLE_PERIODS: Final = 0.5
 
-_F64: Final = np.float64
-_F64_DTYPE: Final = np.dtype(np.float64)
+_np: Any = None
+_F64_DTYPE: Any = None
+
+
+def _numpy() -> Any:
+    """numpy, imported on first use: the loop's plain-float path (``update_floats``)
+    needs none, and a run whose controller takes floats imports none (issue #24)."""
+    global _np, _F64_DTYPE
+    if _np is None:
+        import numpy
+
+        _F64_DTYPE = numpy.dtype(numpy.float64)
+        _np = numpy
+    return _np
+
+
+def outputs_and_estimate(
+    estimator: StateEstimator, floats: bool
+) -> tuple[Callable[[Sequence[float]], Any], Callable[[Any, float], Any]]:
+    """The loop's two per-cycle calls: the outputs ``y`` as the controller takes them,
+    and the estimator's update on them. ``floats`` (a controller that ``takes_floats``)
+    and an estimator with ``update_floats``: a list of Python floats and that update
+    (no numpy; the same values as the arrays' :meth:`update`), else a float64 array
+    and :meth:`update`."""
+    update_floats = getattr(estimator, "update_floats", None)
+    # (a subclass that overrides update() alone must have its update called)
+    if floats and update_floats is not None and _same_class(estimator, "update", "update_floats"):
+        return _float_list, update_floats
+    np = _np or _numpy()
+    as_array, f64 = np.asarray, np.float64
+    return (lambda y: as_array(y, f64)), estimator.update
+
+
+def _same_class(obj: object, name: str, other: str) -> bool:
+    """Whether the class that defines ``obj``'s method ``name`` defines ``other`` too."""
+    for cls in type(obj).__mro__:
+        if name in vars(cls) or other in vars(cls):
+            return name in vars(cls) and other in vars(cls)
+    return False
+
+
+def _float_list(y: Sequence[float]) -> list[float]:
+    return [float(v) for v in y]
 
 
 def sample_periods(
@@ -180,7 +219,13 @@ class BackwardDifference:
                 latches came closer): the difference is divided by the time that
                 really passed. Not positive counts as 1.
         """
-        return np.array(self._difference(y, periods), dtype=_F64)
+        np = _np or _numpy()
+        return np.array(self._difference(y, periods), dtype=np.float64)
+
+    def update_floats(self, ys: list[float], periods: float = 1) -> list[float]:
+        """:meth:`update` for a list of Python floats, returning one: the same values
+        (the loop's path for a controller that takes floats, without numpy)."""
+        return self._difference_floats(ys, periods)
 
     def _difference(self, y: FloatArray, periods: float) -> list[float]:
         """``[y0, v0, y1, v1, ...]``: this sample's positions and backward-difference
@@ -189,10 +234,14 @@ class BackwardDifference:
         operations)."""
         # An f64 array (what the loop hands over) straight to floats; anything else as
         # np.asarray makes it one (the identity test: a byte-swapped one goes that way).
+        np = _np or _numpy()
         if type(y) is np.ndarray and y.dtype is _F64_DTYPE:
             ys: list[float] = y.tolist()
         else:
-            ys = np.asarray(y, dtype=_F64).tolist()
+            ys = np.asarray(y, dtype=np.float64).tolist()
+        return self._difference_floats(ys, periods)
+
+    def _difference_floats(self, ys: list[float], periods: float) -> list[float]:
         prev = self._prev
         if prev is None:
             prev = ys if self.history_init == "first-sample" else [0.0] * len(ys)
@@ -204,6 +253,7 @@ class BackwardDifference:
         if dt == 0.0:  # an interval so short it underflows: numpy's inf/nan, not an error
             x_hat = [0.0] * (2 * n)
             x_hat[0::2] = ys
+            np = _np or _numpy()
             x_hat[1::2] = ((np.asarray(ys) - np.asarray(prev)) / dt).tolist()
             return x_hat
         # The rigs' s = 2 and 3 written out (a loop's bookkeeping costs more than the
@@ -275,7 +325,14 @@ class FilteredDerivative:
 
     def update(self, y: FloatArray, periods: float = 1) -> FloatArray:
         """The estimate for this sample (see the class docstring)."""
-        x_hat = self._diff._difference(y, periods)
+        np = _np or _numpy()
+        return np.array(self._filter(self._diff._difference(y, periods), periods), np.float64)
+
+    def update_floats(self, ys: list[float], periods: float = 1) -> list[float]:
+        """:meth:`update` for a list of Python floats, returning one (the same values)."""
+        return self._filter(self._diff._difference_floats(ys, periods), periods)
+
+    def _filter(self, x_hat: list[float], periods: float) -> list[float]:
         raw = x_hat[1::2]
         p = periods if periods > 0 else 1
         a = self._a1 if p == 1 else math.exp(-self._omega * self.period_s * p)
@@ -287,7 +344,7 @@ class FilteredDerivative:
             v = [a * v_prev[j] + one_minus_a * raw[j] for j in range(len(raw))]
         self._v = v
         x_hat[1::2] = v
-        return np.array(x_hat, dtype=_F64)
+        return x_hat
 
     def describe(self) -> dict[str, Any]:
         """Kind, cutoff and history (JSON-serialisable)."""

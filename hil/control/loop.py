@@ -37,13 +37,11 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
-import numpy as np
-
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, measurement
-from hil.control.estimator import StateEstimator, estimator_for_rig
+from hil.control.estimator import StateEstimator, estimator_for_rig, outputs_and_estimate
 
 # The /events kinds live in a module without imports (the run log uses them); re-exported.
 from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
@@ -396,13 +394,14 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         check_feedback = self.safety.check_feedback
         card_periods = self.safety.card_periods
         limit = self.safety.limit
-        estimate = self.estimator.update
         est = self.estimator  # (None: it needs no model, and so not the command either)
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
         truth_of = self.truth if put_truth is not None else None
-        as_array = np.asarray
-        f64 = np.float64
+        # A controller that ``takes_floats`` (the PIDNNC) gets y and x_hat as lists of
+        # floats, the same values: no numpy in the run (issue #24); any other, arrays.
+        floats = getattr(self.controller, "takes_floats", False) is True
+        as_y, estimate = outputs_and_estimate(est, floats)
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
@@ -460,7 +459,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 check_feedback(fb, periods)
                 if fixed_t and (seq is None or not seq.active):
                     self._check_interval(periods, cycles_since)  # loop_health
-                y_arr = as_array(y, f64)
+                y_arr = as_y(y)
                 meas = measurement(k, t_s, y_arr, estimate(y_arr, periods), periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
                 lim = limit(out.u)

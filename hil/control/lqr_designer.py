@@ -26,8 +26,6 @@ import sys
 import threading
 from typing import Any, Final
 
-import numpy as np
-
 from hil.control.controllers.lqr import LqrDesign, design_lqr
 from hil.errors import ConfigError
 from hil.rig.config import RigConfig
@@ -39,6 +37,8 @@ DESIGN_TIMEOUT_S: Final = 60.0
 
 
 def _frozen(a: Any) -> Any:
+    import numpy as np
+
     arr = np.array(a, dtype=np.float64)
     arr.setflags(write=False)
     return arr
@@ -84,6 +84,8 @@ class LqrDesigner:
         Raises:
             ConfigError: no stabilising solution, or the child gave no answer.
         """
+        import numpy as np
+
         from hil.control.design import design_matrices
 
         a, b = design_matrices(rig)

@@ -38,13 +38,14 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import numpy as np
+if TYPE_CHECKING:
+    from hil.control.controllers.base import FloatArray
 
-from hil.control.controllers.base import FloatArray
+__all__ = ["DesignLink", "DesignParams", "linear_model", "linear_model_rows"]
 
-__all__ = ["DesignLink", "DesignParams", "linear_model"]
+Rows = list[list[float]]
 
 RigKind = Literal["single", "double"]
 
@@ -145,7 +146,23 @@ def linear_model(
 
     Returns:
         ``A`` (n x n) and ``B`` (n x 1), float64, n = 4 (single) or 6 (double),
-        paper state ordering.
+        paper state ordering: :func:`linear_model_rows` as numpy arrays.
+
+    Raises:
+        ValueError: bad parameters, or ``kind`` inconsistent with the links.
+    """
+    import numpy as np
+
+    a, b = linear_model_rows(plant, kind)
+    return np.array(a, dtype=np.float64), np.array(b, dtype=np.float64)
+
+
+def linear_model_rows(
+    plant: DesignParams | Mapping[str, Any], kind: RigKind | None = None
+) -> tuple[Rows, Rows]:
+    """:func:`linear_model`'s ``(A, B)`` as lists of rows of Python floats: the same
+    doubles (each entry is one Python float expression), without numpy, so that a run
+    whose design is committed (:mod:`hil.control.design_data`) imports none.
 
     Raises:
         ValueError: bad parameters, or ``kind`` inconsistent with the links.
@@ -162,14 +179,14 @@ def linear_model(
     if n_links == 1:
         (lk,) = p.links
         d0 = lk.inertia_kgm2 + lk.mass_kg * lk.com_m**2
-        a = np.zeros((4, 4))
-        b = np.zeros((4, 1))
-        a[0, 1] = 1.0
-        a[2, 3] = 1.0
-        a[3, 2] = lk.mass_kg * g * lk.com_m / d0
-        a[3, 3] = -lk.joint_viscous_Nms_per_rad / d0
-        b[1, 0] = 1.0
-        b[3, 0] = lk.mass_kg * lk.com_m / d0
+        a = _zeros(4, 4)
+        b = _zeros(4, 1)
+        a[0][1] = 1.0
+        a[2][3] = 1.0
+        a[3][2] = lk.mass_kg * g * lk.com_m / d0
+        a[3][3] = -lk.joint_viscous_Nms_per_rad / d0
+        b[1][0] = 1.0
+        b[3][0] = lk.mass_kg * lk.com_m / d0
         return a, b
 
     l1, l2 = p.links
@@ -185,23 +202,27 @@ def linear_model(
     # Joint damping matrix Bj on [thd1, thd2]
     bj11, bj12, bj22 = b1 + b2, -b2, b2
 
-    a = np.zeros((6, 6))
-    b = np.zeros((6, 1))
-    a[0, 1] = 1.0
-    a[2, 3] = 1.0
-    a[4, 5] = 1.0
+    a = _zeros(6, 6)
+    b = _zeros(6, 1)
+    a[0][1] = 1.0
+    a[2][3] = 1.0
+    a[4][5] = 1.0
     # theta rows: D0^-1 G
-    a[3, 2] = i11 * g * h1
-    a[3, 4] = i12 * g * h2
-    a[5, 2] = i12 * g * h1
-    a[5, 4] = i22 * g * h2
+    a[3][2] = i11 * g * h1
+    a[3][4] = i12 * g * h2
+    a[5][2] = i12 * g * h1
+    a[5][4] = i22 * g * h2
     # thetadot columns: -D0^-1 Bj
-    a[3, 3] = -(i11 * bj11 + i12 * bj12)
-    a[3, 5] = -(i11 * bj12 + i12 * bj22)
-    a[5, 3] = -(i12 * bj11 + i22 * bj12)
-    a[5, 5] = -(i12 * bj12 + i22 * bj22)
+    a[3][3] = -(i11 * bj11 + i12 * bj12)
+    a[3][5] = -(i11 * bj12 + i12 * bj22)
+    a[5][3] = -(i12 * bj11 + i22 * bj12)
+    a[5][5] = -(i12 * bj12 + i22 * bj22)
     # input: xdd = u, D0^-1 h
-    b[1, 0] = 1.0
-    b[3, 0] = i11 * h1 + i12 * h2
-    b[5, 0] = i12 * h1 + i22 * h2
+    b[1][0] = 1.0
+    b[3][0] = i11 * h1 + i12 * h2
+    b[5][0] = i12 * h1 + i22 * h2
     return a, b
+
+
+def _zeros(n: int, m: int) -> Rows:
+    return [[0.0] * m for _ in range(n)]

@@ -111,7 +111,8 @@ class PhasesMixin:
         seq = self.start_sequence
         if seq is None or not seq.active:
             return self.controller.step(meas)
-        dec = seq.step(meas.k, meas.t_s, meas.y.tolist(), periods)
+        y = meas.y  # a list of floats for a controller that takes_floats, else an array
+        dec = seq.step(meas.k, meas.t_s, y if y.__class__ is list else y.tolist(), periods)
         if dec.changed:
             self._event(meas.k, meas.t_s, "phase", seq.handover_message())
             if not self._drive_on:

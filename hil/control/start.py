@@ -34,12 +34,13 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, Final
 
 from hil.control.controllers.base import Controller, Measurement
 from hil.errors import ConfigError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = [
     "BALANCE",
@@ -188,7 +189,9 @@ class StartSequence:
         self.phase = {"catch": WAITING, "swing-up": SWING_UP, "now": BALANCE}[self.mode]
         self._inside = 0
         self._prev: np.ndarray | None = None
-        self.x_hat = np.zeros(2 * self.n_outputs)
+        # Plain zeros until the first step: a run that starts balancing (``now``) never
+        # steps, and needs no numpy (issue #24's lazy start).
+        self.x_hat: Any = [0.0] * (2 * self.n_outputs)
 
     @property
     def drive_at_start(self) -> bool:
@@ -209,6 +212,8 @@ class StartSequence:
     def _state(self, y: Sequence[float], periods: float) -> np.ndarray:
         """Position, rates: the angle rates by wrap-safe differences (the pendulum swings
         through ±pi while it is raised or swung up)."""
+        import numpy as np
+
         y_arr = np.asarray(y[: self.n_outputs], dtype=np.float64)
         dt = self.period_s * (periods if periods > 0 else 1)
         if self._prev is None:
@@ -239,6 +244,8 @@ class StartSequence:
         if self.phase == WAITING:
             return Decision(WAITING, False, False, 0.0, {"phase": WAITING})
         assert self.swing_up is not None
+        import numpy as np
+
         out = self.swing_up.step(
             Measurement(k=k, t_s=t_s, y=np.asarray(y), x_hat=x_hat, periods=periods)
         )

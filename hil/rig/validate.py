@@ -364,9 +364,12 @@ def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> N
     its dynamics (the drive's velocity loop closed, linearised at rest at a few link
     angles) within the 2 / h that the sim allows its cart mode. Tiny inertias with
     joint friction, say, make a mode too fast for the step, and the sim then blows up to
-    NaN counts in the middle of a run."""
-    import numpy as np
+    NaN counts in the middle of a run.
 
+    Every |eigenvalue| is at most the Jacobian's row-sum and column-sum norms: where
+    those are well within the limit (the rigs' files), the check passes without the
+    eigenvalues, and without numpy (~0.15 s of imports a run, issue #24); otherwise
+    the eigenvalues decide, as always."""
     from sim_backend.params import SimParams
     from sim_backend.physics import CartPendulum
 
@@ -378,7 +381,13 @@ def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> N
     n_links = params.plant.n_links
     kv = params.servo.velocity_gain_Ns_per_m
     grid = (0.0, math.pi / 2, math.pi)
-    configs = [(a,) for a in grid] if n_links == 1 else [(a, b) for a in grid for b in grid]
+    configs: list[tuple[float, ...]] = (
+        [(a,) for a in grid] if n_links == 1 else [(a, b) for a in grid for b in grid]
+    )
+    if _norm_bound(phys, kv, configs, n_links) <= 0.999 * 2.0 * rk4_hz:
+        return
+    import numpy as np
+
     worst = 0.0
     for angles in configs:
         s0 = np.zeros(2 + 2 * n_links)
@@ -403,6 +412,31 @@ def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> N
             ("plant",),
             ("servo", "velocity_gain_Ns_per_m"),
         )
+
+
+def _norm_bound(phys: Any, kv: float, configs: list[tuple[float, ...]], n_links: int) -> float:
+    """An upper bound of every |eigenvalue| :func:`_rk4_stiffness_check` looks at: the
+    smaller of the row-sum and column-sum norms of each central-difference Jacobian
+    (in Python floats), the largest over the configurations."""
+    n = 2 + 2 * n_links
+    worst = 0.0
+    for angles in configs:
+        s0 = [0.0] * n
+        s0[2::2] = angles
+        cols = []
+        for i in range(n):
+            up, down = list(s0), list(s0)
+            up[i] += 1e-7
+            down[i] -= 1e-7
+            hi = phys.force_derivative(up, -kv * up[1])
+            lo = phys.force_derivative(down, -kv * down[1])
+            cols.append([(h - lo_j) / 2e-7 for h, lo_j in zip(hi, lo, strict=True)])
+        rows = [sum(abs(cols[j][i]) for j in range(n)) for i in range(n)]
+        columns = [sum(abs(v) for v in col) for col in cols]
+        if not all(math.isfinite(v) for v in rows + columns):
+            return math.inf  # (max() would pass a NaN over): the eigenvalues decide
+        worst = max(worst, min(max(rows), max(columns)))
+    return worst
 
 
 def _estimator_check(doc: Mapping[str, Any], w: _Walker, n_out: int) -> None:

@@ -63,6 +63,23 @@ def test_noise_drawn_in_blocks_is_the_generators_stream(c_sim_library: Path) -> 
     assert [float(a.standard_normal()) for _ in range(100)] == list(block)
 
 
+def test_the_lazy_generator_is_the_seeded_generator() -> None:
+    """card_setup's generator, made at its first draw (issue #24: no numpy without
+    noise), draws what ``default_rng(seed)`` draws, one at a time and in blocks."""
+    from sim_backend.card_setup import LazyGenerator
+
+    lazy, eager = LazyGenerator(9), np.random.default_rng(9)
+    assert lazy._gen is None  # nothing made before the first draw
+    assert [float(lazy.standard_normal()) for _ in range(5)] == [
+        float(eager.standard_normal()) for _ in range(5)
+    ]
+    block, want = np.empty(64), np.empty(64)
+    lazy.standard_normal(out=block)
+    eager.standard_normal(out=want)
+    assert block.tolist() == want.tolist()
+    assert lazy.random() == eager.random()  # the Generator's other methods too
+
+
 def test_truth_dict_is_truth_to_dict(c_sim_library: Path) -> None:
     params = make_params()
     for links in (1, 2):

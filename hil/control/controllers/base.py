@@ -7,13 +7,27 @@ applies limits to the :class:`ControlOutput` they return.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field, fields
-from typing import Any, Final, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Final, Protocol, runtime_checkable
 
-import numpy as np
-import numpy.typing as npt
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
+    FloatArray = npt.NDArray[np.float64]
+
+
+def __getattr__(name: str) -> Any:
+    # ``FloatArray`` at run time, for code that imports it outside annotations: numpy
+    # (~0.15 s of imports) is imported only then, not by every run (issue #24: a run
+    # whose controller takes plain floats imports no numpy).
+    if name == "FloatArray":
+        import numpy as np
+        import numpy.typing as npt
+
+        return npt.NDArray[np.float64]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass(frozen=True)
@@ -57,6 +71,15 @@ class ControlOutput:
 
 
 _new_object = object.__new__
+
+
+def is_ndarray(value: Any) -> bool:
+    """``isinstance(value, numpy.ndarray)`` without importing numpy: where numpy was
+    never imported, nothing is an array of it."""
+    if value.__class__ is list:
+        return False
+    np = sys.modules.get("numpy")
+    return np is not None and isinstance(value, np.ndarray)
 
 
 def builds_like_init(cls: type, names: tuple[str, ...]) -> bool:
@@ -111,7 +134,13 @@ def control_output(u: float, internals: dict[str, Any]) -> ControlOutput:
 
 @runtime_checkable
 class Controller(Protocol):
-    """A pure discrete-time controller."""
+    """A pure discrete-time controller.
+
+    A controller may declare ``takes_floats = True`` (a class attribute; the default is
+    False): its :meth:`step` then gets ``meas.y`` and ``meas.x_hat`` as lists of Python
+    floats (the same values) instead of float64 arrays, where the estimator can give them
+    so (the backward difference, the filtered derivative), and a run needs no numpy.
+    """
 
     name: str
 

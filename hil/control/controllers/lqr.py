@@ -11,14 +11,17 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, TypedDict
-
-import numpy as np
-import numpy.typing as npt
+from typing import TYPE_CHECKING, Any, TypedDict
 
 from hil.control import design_cache, design_data
-from hil.control.controllers.base import ControlOutput, FloatArray, Measurement, control_output
+from hil.control.controllers.base import ControlOutput, Measurement, control_output, is_ndarray
 from hil.errors import ConfigError
+
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
+
+    from hil.control.controllers.base import FloatArray
 
 __all__ = [
     "PAPER_K_DOUBLE",
@@ -57,7 +60,20 @@ class InitialWeights(TypedDict):
     w3: tuple[float, ...]
 
 
+def _flat_floats(K: Any) -> list[float]:
+    """``[float(v) for v in np.asarray(K, dtype=np.float64).ravel()]``: for a flat tuple
+    or list of numbers (the designed and the paper's gains) the same floats, without numpy
+    (a PIDNNC run imports none, issue #24)."""
+    if isinstance(K, tuple | list) and all(v.__class__ is float or v.__class__ is int for v in K):
+        return [float(v) for v in K]
+    import numpy as np
+
+    return [float(v) for v in np.asarray(K, dtype=np.float64).ravel()]
+
+
 def _frozen(a: npt.ArrayLike) -> FloatArray:
+    import numpy as np
+
     arr = np.array(a, dtype=np.float64)
     arr.setflags(write=False)
     return arr
@@ -97,6 +113,8 @@ class LqrDesign:
     @property
     def spectral_radius(self) -> float:
         """``max |lambda|`` of the closed loop (< 1 means stable)."""
+        import numpy as np
+
         return float(np.max(np.abs(self.eigenvalues)))
 
     def to_dict(self) -> dict[str, Any]:
@@ -134,6 +152,8 @@ def design_lqr(
         ConfigError: on inconsistent shapes or invalid weights/period, or when
             the Riccati equation has no stabilising solution.
     """
+    import numpy as np
+
     a = np.atleast_2d(np.asarray(A, dtype=np.float64))
     b = np.asarray(B, dtype=np.float64).reshape(a.shape[0], -1)
     n = a.shape[0]
@@ -189,6 +209,7 @@ def solve_lqr(
         ConfigError: no stabilising solution.
     """
     import control
+    import numpy as np
 
     n = a.shape[0]
     sysd = control.c2d(control.ss(a, b, np.eye(n), np.zeros((n, 1))), period_s, method="zoh")
@@ -232,7 +253,7 @@ def pidnnc_initial_weights(
     Raises:
         ConfigError: if K has odd length, or lengths or the period are invalid.
     """
-    gains = [float(v) for v in np.asarray(K, dtype=np.float64).ravel()]
+    gains = _flat_floats(K)
     if len(gains) == 0 or len(gains) % 2:
         raise ConfigError(f"K must have 2*s entries, got {len(gains)}")
     if not (math.isfinite(period_s) and period_s > 0):
@@ -262,13 +283,16 @@ class LqrController:
         design: the :class:`LqrDesign` it came from, recorded by :meth:`describe`.
     """
 
+    #: The step takes ``meas.x_hat`` as a list of floats (base.Controller).
+    takes_floats = True
+
     def __init__(
         self,
         K: Sequence[float] | npt.ArrayLike,
         name: str = "lqr",
         design: LqrDesign | None = None,
     ) -> None:
-        gains = tuple(float(v) for v in np.asarray(K, dtype=np.float64).ravel())
+        gains = tuple(_flat_floats(K))
         if not gains or not all(math.isfinite(v) for v in gains):
             raise ConfigError(f"LQR gains must be non-empty and finite, got {gains}")
         self.name = name
@@ -284,7 +308,7 @@ class LqrController:
         Raises:
             ConfigError: not as many finite gains as before.
         """
-        gains = tuple(float(v) for v in np.asarray(K, dtype=np.float64).ravel())
+        gains = tuple(_flat_floats(K))
         if len(gains) != len(self.K) or not all(math.isfinite(v) for v in gains):
             raise ConfigError(f"LQR gains must be {len(self.K)} finite numbers, got {gains}")
         self.K = gains
@@ -299,7 +323,7 @@ class LqrController:
         Raises:
             ValueError: if ``x_hat`` does not have ``len(K)`` entries.
         """
-        x = meas.x_hat.tolist() if isinstance(meas.x_hat, np.ndarray) else list(meas.x_hat)
+        x = meas.x_hat.tolist() if is_ndarray(meas.x_hat) else list(meas.x_hat)
         if len(x) != len(self.K):
             raise ValueError(f"x_hat has {len(x)} entries, K has {len(self.K)}")
         u = 0.0

@@ -18,10 +18,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Literal, cast
 
-import numpy as np
-
 from hil.control.controllers import pidnnc_sums
-from hil.control.controllers.base import ControlOutput, Measurement, control_output
+from hil.control.controllers.base import ControlOutput, Measurement, control_output, is_ndarray
 from hil.errors import ConfigError, SafetyStop
 
 __all__ = [
@@ -294,6 +292,10 @@ class Pidnnc:
         ConfigError: ``sample_interval`` is neither.
     """
 
+    #: The step takes ``meas.y`` and ``meas.x_hat`` as lists of floats (it computes on
+    #: Python floats anyway): the loop then hands them over so, without numpy.
+    takes_floats = True
+
     def __init__(self, config: PidnncConfig, *, sample_interval: str = "card") -> None:
         if sample_interval not in SAMPLE_INTERVALS:
             raise ConfigError(
@@ -396,7 +398,7 @@ class Pidnnc:
                 was before this call.
         """
         yv = meas.y
-        y: list[float] = yv.tolist() if isinstance(yv, np.ndarray) else [float(v) for v in yv]
+        y: list[float] = yv.tolist() if is_ndarray(yv) else [float(v) for v in yv]
         if len(y) != self._s:
             raise ValueError(f"pidnnc: y has {len(y)} entries, expected {self._s}")
         # The card's interval since the previous sample, in periods T (1 on time): (1)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
+from hil.control.controllers.base import is_ndarray
 
 # The controller whose state the functions read: a Pidnnc (not imported: pidnnc imports
 # this module).
@@ -87,7 +87,7 @@ def sums(ctl: Pidnnc, y: list[float], periods: float, x_hat: Any) -> Sums:
             # (3) as Σ w3j(k) (e_j(k) - e_j(k-1)) + Σ (w3j(k) - w3j(k-1)) e_j(k-1), over
             # `periods`: the error's change a period taken from the state estimate,
             # whose velocity divides by the card's interval: Δe_j / periods = -T v̂_j.
-            v = x_hat.tolist() if isinstance(x_hat, np.ndarray) else [float(x) for x in x_hat]
+            v = x_hat.tolist() if is_ndarray(x_hat) else [float(x) for x in x_hat]
             if len(v) != 2 * ctl._s:
                 raise ValueError(f"pidnnc: x_hat has {len(v)} entries, expected {2 * ctl._s}")
             period = ctl._period_s

@@ -33,23 +33,25 @@ import json
 import logging
 import math
 import re
+import sys
 import time
 import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
-import numpy as np
-
-from hil.control.controllers.base import Controller, ControlOutput, FloatArray, Measurement
+from hil.control.controllers.base import Controller, ControlOutput, Measurement
 from hil.control.controllers.lqr import LqrDesign
 from hil.control.controllers.registry import Resolved, resolve
 from hil.errors import ConfigError, HilError, SafetyStop
 from hil.rig.config import RigConfig
 from hil.rig.specs import Array, Choice, NodeSet, Num, Text
 from hil.rig.validate import check_settings
+
+if TYPE_CHECKING:
+    from hil.control.controllers.base import FloatArray
 
 __all__ = [
     "CONTROLLER_ERROR",
@@ -92,8 +94,6 @@ class DesignModel:
         rig: the whole rig configuration, for anything else.
     """
 
-    A: FloatArray
-    B: FloatArray
     period_s: float
     kind: str
     state_names: tuple[str, ...]
@@ -101,6 +101,20 @@ class DesignModel:
     u_max_mps2: float
     theta_max_rad: float
     rig: RigConfig = field(repr=False)
+    #: A and B as lists of rows of floats: the arrays are made when asked for (numpy,
+    #: ~0.15 s of imports, only for a controller that uses them).
+    a_rows: list[list[float]] = field(repr=False, default_factory=list)
+    b_rows: list[list[float]] = field(repr=False, default_factory=list)
+
+    @cached_property
+    def A(self) -> FloatArray:
+        """State matrix ``(n, n)`` of ``Xdot = A X + B u`` (read-only)."""
+        return _read_only(self.a_rows)
+
+    @cached_property
+    def B(self) -> FloatArray:
+        """Input matrix ``(n, 1)`` (read-only)."""
+        return _read_only(self.b_rows)
 
     @classmethod
     def for_rig(cls, rig: RigConfig) -> DesignModel:
@@ -109,16 +123,12 @@ class DesignModel:
         Raises:
             ConfigError: the rig's design table is invalid.
         """
-        from hil.control.design import design_matrices, state_names
+        from hil.control.design import design_rows, state_names
 
-        a, b = design_matrices(rig)
-        a = np.array(a, dtype=np.float64)
-        b = np.array(b, dtype=np.float64).reshape(a.shape[0], 1)
-        a.setflags(write=False)
-        b.setflags(write=False)
+        a, b = design_rows(rig)
         return cls(
-            A=a,
-            B=b,
+            a_rows=a,
+            b_rows=b,
             period_s=rig.period_s,
             kind=rig.kind,
             state_names=state_names(rig),
@@ -145,8 +155,18 @@ class DesignModel:
 
     def discrete(self) -> tuple[FloatArray, FloatArray]:
         """``(Ad, Bd)``: the model discretised with a zero-order hold at ``period_s``."""
+        import numpy as np
+
         d = self.lqr()
         return np.asarray(d.Ad), np.asarray(d.Bd)
+
+
+def _read_only(rows: list[list[float]]) -> FloatArray:
+    import numpy as np
+
+    arr = np.array(rows, dtype=np.float64)
+    arr.setflags(write=False)
+    return arr
 
 
 @dataclass(frozen=True)
@@ -271,6 +291,8 @@ class GuardedController:
         self.on_overrun: Callable[[int, float], None] | None = None
         self._step = inner.step
         self._checked = False
+        #: the inner controller's ``takes_floats`` (base.Controller), for the loop
+        self.takes_floats = getattr(inner, "takes_floats", False) is True
         # hil's own controllers' internals are JSON by construction; anyone else's are
         # looked at every cycle (a shallow walk, ~0.1 µs a value), so that a bad one is a
         # trip, not an error of the recorder's
@@ -329,7 +351,9 @@ class GuardedController:
                 f"{self.name}: step() at k={k} returned {type(out).__name__}, not a ControlOutput",
             )
         u = out.u
-        if isinstance(u, bool) or not isinstance(u, int | float | np.floating | np.integer):
+        np = sys.modules.get("numpy")  # not imported: u is no numpy number
+        numbers = (int, float) if np is None else (int, float, np.floating, np.integer)
+        if isinstance(u, bool) or not isinstance(u, numbers):
             raise SafetyStop(
                 CONTROLLER_ERROR,
                 f"{self.name}: step() at k={k} returned u of type {type(u).__name__}; "
@@ -412,17 +436,19 @@ def _not_json(value: Any, depth: int = 0) -> str | None:
                 if bad is not None:
                     return f"{key}: {bad}"
         return None
-    if isinstance(value, np.ndarray):
+    np = sys.modules.get("numpy")  # not imported: no value is numpy's
+    if np is not None and isinstance(value, np.ndarray):
         return None if value.dtype.kind in "biuf" else f"an array of {value.dtype}"
-    if isinstance(value, np.generic):
+    if np is not None and isinstance(value, np.generic):
         return None if value.dtype.kind in "biuf" else f"a numpy {value.dtype}"
     return f"a value of type {cls.__name__}"
 
 
 def _numpy_json(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
+    np = sys.modules.get("numpy")
+    if np is not None and isinstance(value, np.ndarray):
         return value.tolist()
-    if isinstance(value, np.generic):
+    if np is not None and isinstance(value, np.generic):
         return value.item()
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 

@@ -25,11 +25,11 @@ import importlib.util
 import logging
 import sys
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Final
 
 from hil.errors import ConfigError
+from hil.provenance import entry_points
 from hil.rig.specs import suggest
 
 __all__ = ["BUILTIN", "GROUP", "Entry", "Resolved", "installed", "resolve"]
@@ -85,23 +85,30 @@ def installed() -> dict[str, Entry]:
     """Every controller installed under a name, by name (the built-ins first)."""
     out = {name: Entry(name, ref, "hil") for name, ref in BUILTIN.items()}
     try:
-        eps = metadata.entry_points(group=GROUP)
+        # the dist-info files read directly (hil.provenance: importlib.metadata's ~50 ms
+        # of imports only where they cannot be)
+        eps = entry_points(GROUP)
+        if eps is None:
+            from importlib import metadata
+
+            eps = [
+                (ep.name, ep.value, str(getattr(ep.dist, "name", "?")))
+                for ep in metadata.entry_points(group=GROUP)
+            ]
     except Exception as err:  # a broken distribution must not stop hil: say so, go on
         log.warning("reading the %s entry points: %s", GROUP, err)
         return out
-    for ep in eps:
-        dist = getattr(ep, "dist", None)
-        origin = str(dist.name) if dist is not None else "?"
-        if ep.name in out and out[ep.name].ref != ep.value:
+    for name, value, origin in eps:
+        if name in out and out[name].ref != value:
             log.warning(
                 "controller %r: %s (%s) replaces %s (%s)",
-                ep.name,
-                ep.value,
+                name,
+                value,
                 origin,
-                out[ep.name].ref,
-                out[ep.name].origin,
+                out[name].ref,
+                out[name].origin,
             )
-        out[ep.name] = Entry(ep.name, ep.value, "hil" if ep.name in BUILTIN else origin)
+        out[name] = Entry(name, value, "hil" if name in BUILTIN else origin)
     return out
 
 

@@ -33,6 +33,11 @@ NOT_IMPORTED = (
     ("asyncio", "python-can's notifier and io modules are what brought it in", True),
     ("sim_backend.can_node", "the sim's python-can node: the link's is link_node", True),
     ("drivers.can_card", "the host's python-can card: the link's is local_card", True),
+    # the PIDNNC takes plain floats, its design is committed, the sim draws no noise
+    ("numpy", "the default controller, estimator, design and sim need no array", False),
+    ("control", "python-control: the design is committed (hil/control/designs.json)", False),
+    ("scipy", "SciPy: python-control's, and nothing of the run's", False),
+    ("importlib.metadata", "the entry points and versions are read from the dist-info", False),
 )
 
 _RUN = r"""
