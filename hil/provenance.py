@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import os
 import re
+import stat
 import subprocess
 import sys
+from collections.abc import Callable
 from importlib.machinery import PathFinder
 from pathlib import Path
+from typing import Any
 
 DISTRIBUTIONS = ("hil", "python-can", "pyserial", "mcap", "numpy", "control", "click")
 
@@ -39,7 +42,7 @@ def _normalize(name: str) -> str:
     return re.sub(r"[-_.]+", "-", name).lower().replace("-", "_")
 
 
-def metadata_dirs() -> list[tuple[str, Path]] | None:
+def metadata_dirs() -> list[tuple[str, str]] | None:
     """``(normalized name, directory)`` of every distribution's metadata on sys.path, in
     the order importlib.metadata finds them; None where only it can say (see above)."""
     if any(
@@ -47,49 +50,85 @@ def metadata_dirs() -> list[tuple[str, Path]] | None:
         for f in sys.meta_path
     ):
         return None
-    out: list[tuple[str, Path]] = []
+    out: list[tuple[str, str]] = []
     for entry in sys.path:
-        root = entry or "."
-        try:
-            children = os.listdir(root)
-        except NotADirectoryError:
-            return None  # a zip: importlib.metadata reads inside it
-        except OSError:
-            if os.path.exists(root):
-                return None
-            continue  # a path that is not there (python311.zip, a path hook's name)
-        if os.path.basename(root).lower().endswith(".egg"):
+        listing = _listing(entry or ".")
+        if listing is None:
             return None
-        here: dict[str, list[Path]] = {}  # a directory's, by name: importlib's order
-        for child in children:
-            low = child.lower()
-            if low.endswith((".dist-info", ".egg-info")):
-                name = low.rpartition(".")[0].partition("-")[0]
-                here.setdefault(_normalize(name), []).append(Path(root, child))
-        out += [(name, where) for name, wheres in here.items() for where in wheres]
+        out += listing
     return out
 
 
-def _headers(where: Path) -> dict[str, str] | None:
+#: A directory's listing of metadata directories, by the directory's mtime (as
+#: importlib.metadata caches its look-ups): a campaign resolves its controller every run.
+_LISTINGS: dict[str, tuple[int, list[tuple[str, str]]]] = {}
+#: A metadata file's parse, by its mtime and size.
+_FILES: dict[str, tuple[tuple[int, int], Any]] = {}
+
+
+def _listing(root: str) -> list[tuple[str, str]] | None:
+    try:
+        st = os.stat(root)
+    except OSError:
+        return []  # a path that is not there (python311.zip, a path hook's name)
+    if not stat.S_ISDIR(st.st_mode) or root.lower().endswith(".egg"):
+        return None  # a zip or an egg: importlib.metadata reads inside it
+    cached = _LISTINGS.get(root)
+    if cached is not None and cached[0] == st.st_mtime_ns:
+        return cached[1]
+    try:
+        children = os.listdir(root)
+    except OSError:
+        return None
+    here: dict[str, list[str]] = {}  # a directory's, by name: importlib.metadata's order
+    for child in children:
+        low = child.lower()
+        if low.endswith((".dist-info", ".egg-info")):
+            name = low.rpartition(".")[0].partition("-")[0]
+            here.setdefault(_normalize(name), []).append(os.path.join(root, child))
+    listing = [(name, where) for name, wheres in here.items() for where in wheres]
+    _LISTINGS[root] = (st.st_mtime_ns, listing)
+    return listing
+
+
+def _parsed(path: str, parse: Callable[[str], Any]) -> Any:
+    """``parse(text)`` of the file at ``path`` (cached by its mtime and size); raises
+    OSError as reading it does."""
+    st = os.stat(path)
+    key = (st.st_mtime_ns, st.st_size)
+    cached = _FILES.get(path)
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    with open(path, encoding="utf-8") as f:
+        value = parse(f.read())
+    _FILES[path] = (key, value)
+    return value
+
+
+def _header_lines(text: str) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for line in text.splitlines():
+        if not line.strip():
+            break
+        key, sep, value = line.partition(":")
+        if sep and not line[0].isspace():
+            out.setdefault(key.strip().lower(), value.strip())
+    return out
+
+
+def _headers(where: str) -> dict[str, str] | None:
     """The metadata's headers (the lines before the first empty one), lower-case keys;
     None: no METADATA / PKG-INFO file."""
     for name in ("METADATA", "PKG-INFO"):
         try:
-            text = (where / name).read_text(encoding="utf-8")
+            headers: dict[str, str] = _parsed(os.path.join(where, name), _header_lines)
         except OSError:
             continue
-        out: dict[str, str] = {}
-        for line in text.splitlines():
-            if not line.strip():
-                break
-            key, sep, value = line.partition(":")
-            if sep and not line[0].isspace():
-                out.setdefault(key.strip().lower(), value.strip())
-        return out
+        return headers
     return None
 
 
-def _version_in(found: list[tuple[str, Path]], dist: str) -> str | None:
+def _version_in(found: list[tuple[str, str]], dist: str) -> str | None:
     """The version of ``dist`` from ``found``; "not installed" when it is not there; None
     when its metadata has no readable version (importlib.metadata then answers)."""
     want = _normalize(dist)
@@ -123,26 +162,40 @@ def entry_points(group: str) -> list[tuple[str, str, str]] | None:
             continue
         seen.add(name)
         try:
-            text = (where / "entry_points.txt").read_text(encoding="utf-8")
+            sections = _parsed(os.path.join(where, "entry_points.txt"), _sections)
         except FileNotFoundError:
             continue
         except OSError:
             return None
-        section = None
-        for raw in text.splitlines():
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            if line.startswith("[") and line.endswith("]"):
-                section = line.strip("[]")
-            elif section == group:
-                key, sep, value = line.partition("=")
-                if not sep:
-                    return None  # not the format importlib.metadata reads
-                headers = _headers(where)
-                if headers is None or "name" not in headers:
-                    return None
-                out.append((key.strip(), value.strip(), headers["name"]))
+        if sections is None:
+            return None  # not the format importlib.metadata reads
+        pairs = sections.get(group)
+        if pairs:
+            headers = _headers(where)
+            if headers is None or "name" not in headers:
+                return None
+            out += [(key, value, headers["name"]) for key, value in pairs]
+    return out
+
+
+def _sections(text: str) -> dict[str, list[tuple[str, str]]] | None:
+    """An entry_points.txt's ``{group: [(name, value), ...]}`` as importlib.metadata
+    reads it (its ``Sectioned``: stripped lines, ``#`` comments), None: a line it fails on."""
+    out: dict[str, list[tuple[str, str]]] = {}
+    section = None
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("[") and line.endswith("]"):
+            section = line.strip("[]")
+            continue
+        if section is None:
+            continue  # (before any section: importlib.metadata skips it)
+        key, sep, value = line.partition("=")
+        if not sep:
+            return None
+        out.setdefault(section, []).append((key.strip(), value.strip()))
     return out
 
 
