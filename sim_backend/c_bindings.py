@@ -261,6 +261,25 @@ def _sim_source() -> Path:
     return Path(__file__).resolve().with_name("c") / "hil_sim.c"
 
 
+#: build_sim_library's answers in this process, by what they depend on (_build_key): a
+#: campaign builds a CSim every run, and hashing the C sources each time cost ~1-2 ms.
+_BUILT: dict[tuple[Any, ...], Path] = {}
+
+
+def _build_key(out_dir: Path | None, werror: bool) -> tuple[Any, ...]:
+    """What the library's name depends on besides the compiler's own files: the C
+    sources and headers (by path, size and mtime), $CC, PATH (the compiler found) and
+    the cache directory's variables."""
+    files = []
+    for where in (c_build.source_dir(), _sim_source().parent):
+        for entry in sorted(os.scandir(where), key=lambda e: e.name):
+            if entry.name.endswith((".c", ".h")):
+                st = entry.stat()
+                files.append((entry.path, st.st_size, st.st_mtime_ns))
+    env = tuple(os.environ.get(v) for v in ("CC", "PATH", "HIL_CACHE_DIR", "XDG_CACHE_HOME"))
+    return (str(out_dir), werror, env, tuple(files))
+
+
 def build_sim_library(out_dir: Path | None = None, *, werror: bool = False) -> Path:
     """Compile the compiled sim's library (or reuse an identical earlier build): the card's
     sources and ``sim_backend/c/hil_sim.c`` with :data:`SIM_FLAGS`.
@@ -269,6 +288,16 @@ def build_sim_library(out_dir: Path | None = None, *, werror: bool = False) -> P
         firmware_protocol.c_build.CCompilerUnavailable: no C compiler.
         firmware_protocol.c_build.CBuildError: the compiler failed.
     """
+    key = _build_key(out_dir, werror)
+    built = _BUILT.get(key)
+    if built is not None and built.is_file():
+        return built
+    built = _build_sim_library(out_dir, werror)
+    _BUILT[key] = built
+    return built
+
+
+def _build_sim_library(out_dir: Path | None, werror: bool) -> Path:
     return c_build.build_shared(
         out_dir,
         extra_sources=(_sim_source(),),

@@ -7,6 +7,7 @@ the differential tests on it; tests/hil/run/test_compiled_sim.py holds whole run
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -248,3 +249,32 @@ def test_what_the_compiled_sim_leaves_to_the_python_sim(c_sim_library: Path) -> 
     assert unsupported(pulses[:MAX_PULSES]) is None
     with pytest.raises(ValueError, match="compiled sim cannot run this"):
         CSim(make_params(), library=c_sim_library, disturbances=pulses)
+
+
+def test_the_library_is_looked_up_once_per_process_until_its_inputs_change(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """build_sim_library hashes the C sources once per set of inputs (issue #24: a
+    campaign builds a CSim every run); a changed compiler setting is a new look-up."""
+    from sim_backend import c_bindings
+
+    calls: list[str | None] = []
+    lib = tmp_path / "libhilsim-test.so"
+    lib.write_bytes(b"")
+
+    def build_shared(*args: Any, **kwargs: Any) -> Path:
+        calls.append(os.environ.get("CC"))
+        return lib
+
+    monkeypatch.setattr(c_bindings.c_build, "build_shared", build_shared)
+    monkeypatch.setattr(c_bindings, "_BUILT", {})
+    monkeypatch.delenv("CC", raising=False)
+    assert c_bindings.build_sim_library(tmp_path) == lib
+    assert c_bindings.build_sim_library(tmp_path) == lib
+    assert calls == [None]
+    monkeypatch.setenv("CC", "cc")
+    assert c_bindings.build_sim_library(tmp_path) == lib
+    assert calls == [None, "cc"]
+    lib.unlink()  # a library removed since is built again
+    c_bindings.build_sim_library(tmp_path)
+    assert calls == [None, "cc", "cc"]
