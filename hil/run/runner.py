@@ -190,9 +190,10 @@ def run_once(
 
     ``recorder``: records the run instead of an MCAP log at ``opts.log_path`` (then
     unused, and ``sinks`` too); entered and left by the run (``hil sweep`` without
-    ``--keep-mcap``: only what the run's metrics need, no file). A recorder whose
-    ``topics`` (a set) lacks ``/can/rx``, ``/sim/truth`` or ``/sim/events`` gets no raw
-    frames, simulated truth or simulated card's events.
+    ``--keep-mcap``: only what the run's metrics need, no file); one whose
+    ``keeps_metadata`` is False is given no ``run`` metadata record (not built). A
+    recorder whose ``topics`` (a set) lacks ``/can/rx``, ``/sim/truth`` or
+    ``/sim/events`` gets no raw frames, simulated truth or simulated card's events.
 
     The simulated card's events go to ``/sim/events`` as the card makes them (the loop
     looks at the end of every cycle), at the log time of the cycle that saw them.
@@ -298,18 +299,21 @@ def run_once(
             ),
             tuning=tuner,
         )
-        meta = _run_metadata(
-            opts,
-            rig,
-            controller,
-            backend,
-            run_versions if run_versions is not None else versions(),
-            git_rev if git_rev is not None else git_revision(),
-        )
-        meta["estimator"] = json.dumps(loop.estimator.describe())
-        if isinstance(rt_report, RtReport):
-            meta["realtime"] = json.dumps(rt_report.to_dict())
-        recorder.metadata("run", meta)
+        if getattr(recorder, "keeps_metadata", True) is not False:
+            meta = _run_metadata(
+                opts,
+                rig,
+                controller,
+                backend,
+                run_versions if run_versions is not None else versions(),
+                git_rev if git_rev is not None else git_revision(),
+            )
+            meta["estimator"] = json.dumps(loop.estimator.describe())
+            if isinstance(rt_report, RtReport):
+                meta["realtime"] = json.dumps(rt_report.to_dict())
+            recorder.metadata("run", meta)
+        else:  # (hil sweep's: a record of no metadata) a plug-in's describe() still checked
+            controller.describe()
         _declare_internals(recorder, controller)
         if register_stop is not None:
             register_stop(loop.request_stop)

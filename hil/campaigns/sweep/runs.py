@@ -128,6 +128,9 @@ class MetricsRecorder:
 
     #: The topics kept (:func:`hil.run.runner.run_once` reads it).
     topics = frozenset({"/feedback", "/controller"})
+    #: No metadata kept: the run's ``run`` record (the rig, the controller, the versions as
+    #: JSON) is not built for it (:func:`hil.run.runner.run_once` reads it).
+    keeps_metadata = False
 
     def __init__(self) -> None:
         self.feedback: list[dict[str, Any]] = []
