@@ -224,8 +224,9 @@ class BackwardDifference:
 
     def update_floats(self, ys: list[float], periods: float = 1) -> list[float]:
         """:meth:`update` for a list of Python floats, returning one: the same values
-        (the loop's path for a controller that takes floats, without numpy)."""
-        return self._difference_floats(ys, periods)
+        (the loop's path for a controller that takes floats, without numpy). ``ys`` is
+        copied: the loop hands the same list to the controller."""
+        return self._difference_floats(list(ys), periods)
 
     def _difference(self, y: FloatArray, periods: float) -> list[float]:
         """``[y0, v0, y1, v1, ...]``: this sample's positions and backward-difference
@@ -329,8 +330,9 @@ class FilteredDerivative:
         return np.array(self._filter(self._diff._difference(y, periods), periods), np.float64)
 
     def update_floats(self, ys: list[float], periods: float = 1) -> list[float]:
-        """:meth:`update` for a list of Python floats, returning one (the same values)."""
-        return self._filter(self._diff._difference_floats(ys, periods), periods)
+        """:meth:`update` for a list of Python floats, returning one (the same values);
+        ``ys`` is copied."""
+        return self._filter(self._diff._difference_floats(list(ys), periods), periods)
 
     def _filter(self, x_hat: list[float], periods: float) -> list[float]:
         raw = x_hat[1::2]

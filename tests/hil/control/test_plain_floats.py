@@ -123,3 +123,13 @@ def test_the_builtin_controllers_take_floats_and_give_the_same_step() -> None:
             out_b = b.step(Measurement(k, k * 0.005, list(y), est_b.update_floats(list(y))))
             assert _bits([out_a.u]) == _bits([out_b.u])
             assert out_a.internals == out_b.internals
+
+
+def test_update_floats_keeps_its_own_copy_of_the_sample() -> None:
+    # the loop hands the same list to the controller: what it does to it changes nothing
+    ours, ref = BackwardDifference(0.005, 2), BackwardDifference(0.005, 2)
+    y = [0.1, 0.2]
+    ours.update_floats(y)
+    ref.update_floats([0.1, 0.2])
+    y[0] = 99.0
+    assert ours.update_floats([0.3, 0.4]) == ref.update_floats([0.3, 0.4])
