@@ -62,65 +62,34 @@ def test_versions_name_python_and_every_library() -> None:
     assert {"hil", "python-can", "numpy", "control", "mcap", "click"} <= out.keys()
 
 
-# --- the dist-info read without importlib.metadata (issue #24's lazy start) ---------------
-
-# In a fresh interpreter, as a run has it: in this test session other tests import
-# importlib_metadata (the backport, which adds its own finder: hil.provenance then leaves
-# everything to importlib.metadata) and change the path and the current directory, whose
-# listings importlib.metadata caches.
-_COMPARE = r"""
-import json, sys
-from importlib import metadata
-from pathlib import Path
-from hil import provenance
-from hil.control.controllers.registry import installed
-
-def theirs(group):
-    return [(ep.name, ep.value, str(getattr(ep.dist, "name", "?")))
-            for ep in metadata.entry_points(group=group)]
-
-found = provenance.metadata_dirs()
-assert found is not None, "this venv is read directly"
-got = provenance.versions()
-for dist in provenance.DISTRIBUTIONS:
-    assert got[dist] == provenance._metadata_version(dist), dist
-for dist in metadata.distributions():
-    name = dist.metadata["Name"]
-    for spelling in (name, name.upper(), name.replace("-", "_"), name.replace("_", ".")):
-        assert provenance._version_in(found, spelling) == metadata.version(name), spelling
-assert provenance._version_in(found, "no-such-distribution-here") == "not installed"
-for group in ("hil.controllers", "console_scripts"):
-    assert provenance.entry_points(group) == theirs(group), group
-
-extra = Path(sys.argv[1])
-info = extra / "Extra_Controllers-1.2.dist-info"
-info.mkdir()
-(info / "METADATA").write_text("Metadata-Version: 2.1\nName: extra-controllers\nVersion: 1.2\n")
-(info / "entry_points.txt").write_text(
-    "# a comment\n[hil.controllers]\nswing = extra.mod:Swing\n\n[other]\nx = y:z\n"
-)
-sys.path.insert(0, str(extra))
-assert provenance.entry_points("hil.controllers") == theirs("hil.controllers")
-entry = installed()["swing"]
-assert (entry.ref, entry.origin) == ("extra.mod:Swing", "extra-controllers"), entry
-
-archive = extra / "extra.zip"
-archive.write_bytes(b"PK\x05\x06" + b"\0" * 18)  # an empty zip
-sys.path.insert(0, str(archive))
-assert provenance.metadata_dirs() is None and provenance.entry_points("hil.controllers") is None
-assert provenance.versions()["hil"] not in ("", "not installed")
-print("ok")
-"""
+# --- importlib.metadata's answers kept while the path is unchanged (issue #24) ---------
 
 
-def test_the_dist_info_read_is_importlib_metadatas(tmp_path: Path) -> None:
-    import sys
+def test_entry_points_are_importlib_metadatas_and_see_a_new_distribution(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The kept answer is importlib.metadata's own; a distribution installed into a
+    directory of the path afterwards (a new ``*.dist-info``) is seen at the next call."""
+    from importlib import metadata
 
-    proc = subprocess.run(
-        [sys.executable, "-c", _COMPARE, str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stdout + proc.stderr
+    from hil import provenance
+
+    def theirs(group: str) -> list[tuple[str, str, str]]:
+        return [
+            (ep.name, ep.value, str(getattr(ep.dist, "name", "?")))
+            for ep in metadata.entry_points(group=group)
+        ]
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for group in ("hil.controllers", "console_scripts"):
+        assert provenance.entry_points(group) == theirs(group), group
+    before = provenance.entry_points("hil.controllers")
+    assert provenance.entry_points("hil.controllers") == before  # kept: no change
+    info = tmp_path / "Extra_Controllers-1.2.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: extra-controllers\nVersion: 1.2\n")
+    (info / "entry_points.txt").write_text("[hil.controllers]\nswing = extra.mod:Swing\n")
+    after = provenance.entry_points("hil.controllers")
+    assert ("swing", "extra.mod:Swing", "extra-controllers") in after
+    assert after == theirs("hil.controllers")
+    assert provenance.versions() == versions()

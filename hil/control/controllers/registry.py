@@ -85,16 +85,7 @@ def installed() -> dict[str, Entry]:
     """Every controller installed under a name, by name (the built-ins first)."""
     out = {name: Entry(name, ref, "hil") for name, ref in BUILTIN.items()}
     try:
-        # the dist-info files read directly (hil.provenance: importlib.metadata's ~50 ms
-        # of imports only where they cannot be)
-        eps = entry_points(GROUP)
-        if eps is None:
-            from importlib import metadata
-
-            eps = [
-                (ep.name, ep.value, str(getattr(ep.dist, "name", "?")))
-                for ep in metadata.entry_points(group=GROUP)
-            ]
+        eps = entry_points(GROUP)  # importlib.metadata's, kept while the path is unchanged
     except Exception as err:  # a broken distribution must not stop hil: say so, go on
         log.warning("reading the %s entry points: %s", GROUP, err)
         return out

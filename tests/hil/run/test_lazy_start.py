@@ -37,7 +37,6 @@ NOT_IMPORTED = (
     ("numpy", "the default controller, estimator, design and sim need no array", False),
     ("control", "python-control: the design is committed (hil/control/designs.json)", False),
     ("scipy", "SciPy: python-control's, and nothing of the run's", False),
-    ("importlib.metadata", "the entry points and versions are read from the dist-info", False),
 )
 
 _RUN = r"""
