@@ -11,8 +11,9 @@ tree's (the compiled sim's library too), so the figures are the difference of th
 modules alone:
 
 * **sim**: ``sim_backend/c_sim.py`` + ``sim_backend/can_node.py`` — the compiled sim on a
-  SimCanNode at one end of a LocalBus, the other end sending a cycle's Sync and Command
-  as ``can.Message`` objects and taking the card's frames, and the truth's dict;
+  SimCanNode at one end of a python-can virtual bus, the other end sending a cycle's Sync
+  and Command as ``can.Message`` objects and taking the card's frames, and the truth's
+  dict (the virtual bus's cost is most of it, and falls on both trees alike);
 * **pidnnc**: ``hil/control/controllers/pidnnc.py`` (with ``pidnnc_sums.py`` where a tree
   has it) — the rig presets' PIDNNC (P and D, fixed η, first-sample history) stepped on
   a random walk of outputs, the interval 1, 2 or 1.5 periods now and then;
@@ -41,7 +42,6 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers.local_bus import local_bus_pair
 from firmware_protocol import encode
 from firmware_protocol import messages as m
 from hil.control.controllers.base import measurement
@@ -111,7 +111,12 @@ def _message(frame: tuple[int, bytes]) -> can.Message:
 
 def sim_round(mods: dict[str, ModuleType], rig: str, cycles: int) -> tuple[float, Any]:
     fw = mods["c_sim"].CSim(sim_params(load_rig(rig)), initial_angle_rad=0.05)
-    host, sim_end = local_bus_pair("glue")
+    # python-can's virtual bus for both trees' SimCanNode (the in-process link of
+    # drivers.local_bus carries tuples since issue #24 and is SimLinkNode's): the bus's
+    # cost falls on both alike
+    channel = f"bench-glue-{id(fw)}"
+    host = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    sim_end = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     node = mods["can_node"].SimCanNode(sim_end, fw)
     try:
         for frame in (encode(m.SetWatchdog(60_000), 1), encode(m.AxisEnable(1, 1), 1)):
@@ -127,13 +132,13 @@ def sim_round(mods: dict[str, ModuleType], rig: str, cycles: int) -> tuple[float
         ]
         got: list[Any] = []
         truths = []
-        send, poll, inbox = host.send, node.poll, host._inbox
+        send, poll, recv = host.send, node.poll, host.recv
         t0 = time.thread_time()
         for k in range(cycles):
             send(syncs[k])
             poll()
-            got.extend(inbox)
-            inbox.clear()
+            while (msg := recv(0.0)) is not None:
+                got.append(msg)
             send(commands[k])
             poll()
             truths.append(node.truth_dict_for(k))
@@ -193,6 +198,8 @@ def run_inputs(rig: str) -> tuple[Any, list[tuple[str, tuple[Any, ...]]], tuple[
         for name in ("card_periods", "check_feedback", "limit"):
             _record(safety, name, calls, copy_first=False)
         _record(est, "update", calls, copy_first=True)
+        if hasattr(est, "update_floats"):  # the loop's path for a controller taking floats
+            _record(est, "update_floats", calls, copy_first=True, as_name="update")
         loop.run(3.0)
         armed = (safety._boot_counter, safety._expect_enabled)
     finally:
@@ -200,11 +207,16 @@ def run_inputs(rig: str) -> tuple[Any, list[tuple[str, tuple[Any, ...]]], tuple[
     return rig_cfg, calls, armed, est.describe()
 
 
-def _record(obj: Any, name: str, calls: list[Any], *, copy_first: bool) -> None:
+def _record(
+    obj: Any, name: str, calls: list[Any], *, copy_first: bool, as_name: str | None = None
+) -> None:
+    """Record ``obj.name``'s calls as ``as_name``'s (an ``update_floats`` call as the
+    ``update`` of the same sample, as an array: both trees have ``update``)."""
     fn: Callable[..., Any] = getattr(obj, name)
 
     def recorded(*args: Any) -> Any:
-        calls.append((name, (args[0].copy(), *args[1:]) if copy_first else args))
+        first = np.array(args[0], dtype=np.float64) if copy_first else args[0]
+        calls.append((as_name or name, (first, *args[1:])))
         return fn(*args)
 
     setattr(obj, name, recorded)
