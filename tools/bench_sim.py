@@ -11,10 +11,11 @@ node and the bus. Prints the median and the minimum of the rounds, µs a cycle. 
 only.
 
 With ``--node`` each card is also measured as a lockstep run has it: on a
-:class:`sim_backend.can_node.SimCanNode` at one end of a
-:func:`drivers.local_bus.local_bus_pair`, the other end sending the Sync and the Command
-as ``can.Message`` objects (polling the node after each, as ``CanCard`` does) and taking
-the card's frames from its inbox: the card, the node and the bus's sim side.
+:class:`sim_backend.link_node.SimLinkNode` at one end of a
+:func:`drivers.local_bus.local_bus_pair` (the in-process link of ``(arb_id, data)``
+tuples), the other end sending the Sync and the Command (polling the node after each, as
+the host's ``LocalCard`` does) and taking the card's frames: the card, the node and the
+link's sim side.
 """
 
 from __future__ import annotations
@@ -24,8 +25,6 @@ import statistics
 import time
 from typing import Any
 
-import can
-
 from drivers.local_bus import local_bus_pair
 from firmware_protocol import encode
 from firmware_protocol import messages as m
@@ -33,8 +32,8 @@ from hil.rig.backends import sim_params
 from hil.rig.config import load_rig
 from sim_backend.c_firmware import CFirmware
 from sim_backend.c_sim import CSim
-from sim_backend.can_node import SimCanNode
 from sim_backend.firmware import CardFirmware
+from sim_backend.link_node import SimLinkNode
 
 SIMS: dict[str, Any] = {"python": CardFirmware, "c firmware": CFirmware, "compiled": CSim}
 
@@ -68,36 +67,30 @@ def one_round(cls: Any, params: Any, cycles: int) -> float:
     return (time.thread_time() - t0) / cycles * 1e6
 
 
-def _message(frame: tuple[int, bytes]) -> can.Message:
-    return can.Message(arbitration_id=frame[0], data=frame[1], is_extended_id=False)
-
-
 def one_round_node(cls: Any, params: Any, cycles: int) -> float:
-    """µs of thread CPU time a cycle of the card ``cls`` on a SimCanNode and a LocalBus."""
+    """µs of thread CPU time a cycle of the card ``cls`` on a SimLinkNode and a LocalBus."""
     fw = cls(params, initial_angle_rad=0.05)
     host, sim_end = local_bus_pair("bench")
-    node = SimCanNode(sim_end, fw)
+    node = SimLinkNode(sim_end, fw)
     try:
         for frame in (encode(m.SetWatchdog(60_000), 1), encode(m.AxisEnable(1, 1), 1)):
-            host.send(_message(frame))
+            host.send(*frame)
             node.poll()
         while host.recv(0.0) is not None:
             pass
-        syncs = [_message(encode(m.Sync(k & 0xFFFF), 1)) for k in range(cycles)]
+        syncs = [encode(m.Sync(k & 0xFFFF), 1) for k in range(cycles)]
         commands = [
-            _message(
-                encode(m.Command(k & 0xFFFF, 0, m.CommandMode.ACCELERATION, 1000 * (k % 7 - 3)), 1)
-            )
+            encode(m.Command(k & 0xFFFF, 0, m.CommandMode.ACCELERATION, 1000 * (k % 7 - 3)), 1)
             for k in range(cycles)
         ]
         send, poll, recv = host.send, node.poll, host.recv
         t0 = time.thread_time()
         for k in range(cycles):
-            send(syncs[k])
+            send(*syncs[k])
             poll()
             while recv(0.0) is not None:
                 pass
-            send(commands[k])
+            send(*commands[k])
             poll()
             node.truth_dict_for(k)
         return (time.thread_time() - t0) / cycles * 1e6
@@ -111,7 +104,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--cycles", type=int, default=1000)
-    parser.add_argument("--node", action="store_true", help="also on a SimCanNode and a bus")
+    parser.add_argument("--node", action="store_true", help="also on a SimLinkNode and a link")
     args = parser.parse_args()
     rigs = {name: sim_params(load_rig(name)) for name in ("single", "double")}
     kinds = {"card alone": one_round}
