@@ -25,15 +25,14 @@ Without QEMU or the cross compiler, :class:`PilUnavailable` says which is missin
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import fcntl
+import functools
 import hashlib
 import logging
 import marshal
 import os
 import pickle
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -116,11 +115,6 @@ def build_image(node_id: int = 1, out_dir: Path | None = None) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
     _log.info("built the STM32F4 PIL image %s", elf)
     return elf
-
-
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
 class PilChainError(RuntimeError):
@@ -299,7 +293,8 @@ class PilCard:
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.PIPE,
-                preexec_fn=_die_with_parent,
+                # QEMU dies with this process, also if it died before the prctl.
+                preexec_fn=functools.partial(pil_chain.die_with_parent, os.getpid()),
             )
             try:
                 sock, _ = listener.accept()

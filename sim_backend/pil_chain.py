@@ -69,6 +69,7 @@ __all__ = [
     "FLUSH_S",
     "OUT_MAX",
     "ChainConfig",
+    "die_with_parent",
     "read_message",
     "truth_from",
     "write_message",
@@ -407,7 +408,10 @@ class _Chain:
                     self.collect(now)
 
 
-def _die_with_parent(parent_pid: int) -> None:
+def die_with_parent(parent_pid: int) -> None:  # pragma: no cover - runs in a child
+    """Have the kernel SIGKILL this process when its parent dies (``PR_SET_PDEATHSIG``),
+    and exit at once if ``parent_pid`` already died before the call (then the signal
+    would never come). Used by the chain itself and, as ``preexec_fn``, for QEMU."""
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     if os.getppid() != parent_pid:  # the parent died before the prctl
@@ -425,7 +429,7 @@ def main(argv: list[str]) -> int:
         )
         return 2
     parent_pid, *fds = (int(a) for a in argv)
-    _die_with_parent(parent_pid)
+    die_with_parent(parent_pid)
     raw = read_message(fds[0])
     if raw is None:
         return 1

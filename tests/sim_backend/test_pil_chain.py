@@ -14,6 +14,8 @@ import os
 import shutil
 import signal
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 
@@ -163,3 +165,18 @@ def test_a_dead_chain_is_an_error_and_the_card_stops() -> None:
         assert not card.running
         assert card.plant.truth_for(12345) is None  # no wait on a dead chain
     assert card.pid is None or not card.running
+
+
+def _run_die_with_parent(parent_pid: str) -> int:
+    code = (
+        "import sys; from sim_backend.pil_chain import die_with_parent; "
+        "die_with_parent(int(sys.argv[1])); sys.exit(7)"
+    )
+    return subprocess.run([sys.executable, "-c", code, parent_pid], timeout=60).returncode
+
+
+def test_die_with_parent_exits_at_once_where_the_parent_is_already_gone() -> None:
+    # The chain and QEMU (its preexec_fn) both call it: a child whose parent is not the
+    # pid it was given (the parent died before the prctl) must not live on as an orphan.
+    assert _run_die_with_parent(str(os.getpid())) == 7  # the parent is there: it returns
+    assert _run_die_with_parent("1") == 1  # another parent: it exits at once
