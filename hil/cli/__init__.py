@@ -6,5 +6,6 @@ Holds :mod:`hil.cli.app` (the group, ``run``, ``design``, ``doctor``, ``experime
 shared by several commands, errors to exit codes) and :mod:`hil.cli.ui` (rich output).
 
 May import every other room of :mod:`hil`; nothing in :mod:`hil` imports it. Commands
-register one way: :mod:`hil.cli.app` adds the others' commands to its group.
+register one way: :mod:`hil.cli.app` names the others' commands in its group
+(``LAZY_SUBCOMMANDS``, each module imported when its command is asked for).
 """

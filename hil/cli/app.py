@@ -37,7 +37,30 @@ from hil.errors import EXIT_CODE_SUMMARY, ConfigError, ExitCode
 log = logging.getLogger(__name__)
 
 
-@click.group("hil", cls=HilGroup, context_settings={"help_option_names": ["-h", "--help"]})
+#: The commands of the other modules of :mod:`hil.cli`, imported when asked for.
+LAZY_SUBCOMMANDS = {
+    "config": "hil.cli.lab:config",
+    "controller": "hil.cli.controller:controller_group",
+    "export": "hil.cli.logs:export",
+    "home": "hil.cli.lab:home",
+    "identify": "hil.cli.identify:identify",
+    "info": "hil.cli.logs:info",
+    "jog": "hil.cli.lab:jog",
+    "plot": "hil.cli.logs:plot",
+    "recover": "hil.cli.logs:recover",
+    "replay": "hil.cli.logs:replay",
+    "sim": "hil.cli.sim:sim",
+    "sweep": "hil.cli.sweep:sweep",
+    "zero": "hil.cli.lab:zero",
+}
+
+
+@click.group(
+    "hil",
+    cls=HilGroup,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    lazy_subcommands=LAZY_SUBCOMMANDS,
+)
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-v info, -vv debug).")
 @click.version_option(package_name="hil")
 def cli(verbose: int) -> None:
@@ -190,20 +213,6 @@ def _exit_codes_help() -> str:
 
 
 cli.help = _exit_codes_help()
-
-
-def _register_subcommands() -> None:
-    from hil.cli import controller, identify, lab, logs, sim, sweep
-
-    controller.register(cli)
-    identify.register(cli)
-    lab.register(cli)
-    logs.register(cli)
-    sim.register(cli)
-    sweep.register(cli)
-
-
-_register_subcommands()
 
 
 def main() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -76,7 +77,33 @@ def check_options(values: Mapping[str, Any]) -> None:
 class HilGroup(click.Group):
     """The ``hil`` group: click's usage errors as one line (``hil: error: ...``, exit 2)
     instead of click's three, Ctrl-C as exit 130, the project's errors as their exit
-    code; the same under the console script and under ``click.testing.CliRunner``."""
+    code; the same under the console script and under ``click.testing.CliRunner``.
+
+    ``lazy_subcommands`` (``{name: "module:attribute"}``) are commands whose module is
+    imported only when the command is asked for: ``hil run`` does not import the modules
+    of ``hil sweep`` or ``hil replay`` (click's documented lazy loading, "Complex
+    Applications"); ``hil --help`` lists them with the others (it imports them all).
+    """
+
+    def __init__(
+        self, *args: Any, lazy_subcommands: Mapping[str, str] | None = None, **kwargs: Any
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        self.lazy_subcommands = dict(lazy_subcommands or {})
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        """Every command's name, the lazy ones too, sorted (as click lists its own)."""
+        return sorted({*super().list_commands(ctx), *self.lazy_subcommands})
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        """The command ``cmd_name``, its module imported first if it is a lazy one."""
+        if cmd_name in self.commands or cmd_name not in self.lazy_subcommands:
+            return super().get_command(ctx, cmd_name)
+        module_name, _, attribute = self.lazy_subcommands[cmd_name].partition(":")
+        command = getattr(importlib.import_module(module_name), attribute)
+        if not isinstance(command, click.Command):
+            raise TypeError(f"{self.lazy_subcommands[cmd_name]} is not a click command")
+        return command
 
     def main(
         self,

@@ -37,6 +37,11 @@ NOT_IMPORTED = (
     ("numpy", "the default controller, estimator, design and sim need no array", False),
     ("control", "python-control: the design is committed (hil/control/designs.json)", False),
     ("scipy", "SciPy: python-control's, and nothing of the run's", False),
+    # the other commands' modules: the hil group loads a command when it is asked for
+    ("hil.cli.logs", "info, replay, plot, export, recover", False),
+    ("hil.cli.sweep", "hil sweep", False),
+    ("hil.cli.identify", "hil identify", False),
+    ("hil.cli.lab", "zero, home, jog, config", False),
 )
 
 _RUN = r"""
