@@ -18,11 +18,9 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import shlex
 import shutil
 import subprocess
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Final
@@ -77,6 +75,8 @@ def find_compiler() -> list[str] | None:
     ``cc``, ``gcc``, ``clang`` on PATH; None if there is none."""
     env = os.environ.get("CC", "").strip()
     if env:
+        import shlex
+
         argv = shlex.split(env)
         path = shutil.which(argv[0])
         return [path, *argv[1:]] if path else None
@@ -140,6 +140,8 @@ def build_shared(
         CCompilerUnavailable: no C compiler (``--firmware c needs a C compiler``).
         CBuildError: the compiler failed.
     """
+    # tempfile and shlex are imported below, where a library is built: a run whose
+    # library is built already needs neither (tempfile brings random and its hashes)
     cc = find_compiler()
     if cc is None:
         raise CCompilerUnavailable(
@@ -170,10 +172,15 @@ def build_shared(
         if out_dir is not None:
             raise
         _log.warning("cannot create %s (%s): building in a temporary directory", target_dir, err)
+        import tempfile
+
         target_dir = Path(tempfile.mkdtemp(prefix="hil-cfirmware-"))
     target = target_dir / name
     if target.is_file():
         return target
+    import shlex
+    import tempfile
+
     fd, tmp_name = tempfile.mkstemp(prefix=f".{name}.", dir=target_dir)
     os.close(fd)
     tmp = Path(tmp_name)

@@ -376,9 +376,7 @@ def run(
     live display, space or q disables the drive at once and ends the run.
     """
     from hil.cli.operator import resolve_start, run_with_display
-    from hil.control.tuning import parse_tune
     from hil.rig.config import parse_assignment
-    from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
 
     with errors_to_exit():
@@ -407,10 +405,10 @@ def run(
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
             start=resolve_start(backend, start),
-            rt=RtSettings(cpu=rt_cpu) if rt else None,
+            rt=_rt_settings(rt_cpu) if rt else None,
             sim_options=_run_sim_options(firmware, sim_impl),
             scene=scene,
-            tune=tuple(parse_tune(t) for t in tunes),
+            tune=_parse_tunes(tunes),
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")
@@ -419,6 +417,27 @@ def run(
         topics = RUN_TOPICS if scene else tuple(t for t in RUN_TOPICS if t != "/rig/scene")
         with live_view(foxglove, topics, foxglove_clients, parameters=True) as sinks:
             run_with_display(opts, live, yes=yes, sinks=sinks)
+
+
+def _rt_settings(cpu: int | None) -> Any:
+    """``--rt``'s :class:`hil.run.realtime.RtSettings` (the module only for ``--rt``)."""
+    from hil.run.realtime import RtSettings
+
+    return RtSettings(cpu=cpu)
+
+
+def _parse_tunes(tunes: tuple[str, ...]) -> tuple[tuple[int, str, Any], ...]:
+    """``--tune`` changes (:func:`hil.control.tuning.parse_tune`; the module only when
+    one is given).
+
+    Raises:
+        ConfigError: a malformed change.
+    """
+    if not tunes:
+        return ()
+    from hil.control.tuning import parse_tune
+
+    return tuple(parse_tune(t) for t in tunes)
 
 
 def _run_sim_options(firmware: str, sim_impl: str) -> dict[str, Any]:

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 import json
 import logging
+import pkgutil
 from functools import lru_cache
-from importlib import resources
 from typing import TYPE_CHECKING, Any, Final
 
 if TYPE_CHECKING:
@@ -114,8 +114,12 @@ def load_all() -> dict[str, Any]:
     an unreadable or foreign file counts as empty (and is logged): designs are then made at
     run time, as for any rig."""
     try:
-        text = resources.files("hil.control").joinpath(DATA_FILE).read_text(encoding="utf-8")
-        data = json.loads(text)
+        # read through the package's loader, as importlib.resources would, but without
+        # importing tempfile and zipfile with it: every run's start-up pays for an import
+        raw = pkgutil.get_data("hil.control", DATA_FILE)
+        if raw is None:
+            raise OSError("the package's loader reads no data files")
+        data = json.loads(raw.decode("utf-8"))
     except (OSError, ValueError) as err:
         log.warning("committed designs %s unreadable (%s); designing at run time", DATA_FILE, err)
         return {"format": FORMAT, "lqr": [], "observer": []}

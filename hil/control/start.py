@@ -270,8 +270,10 @@ def start_sequence_for(mode: str, rig: Any) -> StartSequence:
     Raises:
         ConfigError: an unknown ``mode``, or ``swing-up`` on a double rig.
     """
-    from hil.control.controllers.swingup import SwingUp, SwingUpConfig
+    swing_up = None
+    if mode == "swing-up":  # (its module only then)
+        from hil.control.controllers.swingup import SwingUp, SwingUpConfig
 
-    swing_up = SwingUp(SwingUpConfig.for_rig(rig)) if mode == "swing-up" else None
+        swing_up = SwingUp(SwingUpConfig.for_rig(rig))
     window = CaptureWindow.for_catch(rig.rail.soft_limit_m) if mode == "catch" else None
     return StartSequence(mode, rig.period_s, rig.n_outputs, window=window, swing_up=swing_up)

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import copy
 import logging
+import pkgutil
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
@@ -226,6 +226,20 @@ def parse_rig(doc: Mapping[str, Any], source: str = "<string>") -> RigConfig:
     )
 
 
+def _package_text(package: str, resource: str) -> str:
+    """A data file of ``package`` as UTF-8 text, read through the package's loader
+    (:func:`pkgutil.get_data`): importlib.resources would import tempfile and zipfile
+    into every run's start-up.
+
+    Raises:
+        OSError: the file cannot be read.
+    """
+    raw = pkgutil.get_data(package, resource)
+    if raw is None:
+        raise OSError(f"the loader of {package} reads no data files")
+    return raw.decode("utf-8")
+
+
 def load_rig(name_or_path: str) -> RigConfig:
     """Load a preset by name (``single``, ``double``) or a rig TOML file by path.
 
@@ -233,8 +247,7 @@ def load_rig(name_or_path: str) -> RigConfig:
         ConfigError: unknown preset, unreadable file, invalid TOML or values.
     """
     if name_or_path in PRESETS:
-        res = resources.files("hil.rig") / "rigs" / f"{name_or_path}.toml"
-        text = res.read_text(encoding="utf-8")
+        text = _package_text("hil.rig", f"rigs/{name_or_path}.toml")
         source = f"preset:{name_or_path}"
     else:
         path = Path(name_or_path)

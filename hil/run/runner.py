@@ -12,19 +12,21 @@ from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from hil.control.controllers.plugin import GuardedController, build, controller_ref
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
 from hil.control.start import StartSequence
-from hil.control.tuning import Tuner
 from hil.errors import ConfigError, HilError, Interrupted, NoCard
 from hil.provenance import git_revision, versions
 from hil.rig.backends import Backend, is_simulated, open_backend
 from hil.rig.config import RigConfig, load_rig, with_assignments
-from hil.run.realtime import RtReport, RtSettings, realtime
 from hil.runlog.recording import McapRecorder, MessageSink
 from hil.runlog.scene import RigGeometry, attach_scene
+
+if TYPE_CHECKING:  # both imported where used: a run without --rt or tuning needs neither
+    from hil.control.tuning import Tuner
+    from hil.run.realtime import RtSettings
 
 log = logging.getLogger(__name__)
 
@@ -221,7 +223,11 @@ def run_once(
     # before the backend opens (an LQR's tuner starts its designer's process, ~1 s, during
     # which a real-time simulated rig would already be falling).
     ports: list[Any] = [s for s in sinks if callable(getattr(s, "attach_tuner", None))]
-    tuner = Tuner.for_run(rig, controller, opts.tune) if ports or opts.tune else None
+    tuner: Tuner | None = None
+    if ports or opts.tune:
+        from hil.control.tuning import Tuner
+
+        tuner = Tuner.for_run(rig, controller, opts.tune)
     # A recorder that keeps only some topics (``topics``, hil sweep's) needs neither the
     # raw frames collected nor the simulated truth looked up: neither steers the run.
     topics = getattr(recorder, "topics", None)
@@ -270,7 +276,11 @@ def run_once(
                 tuner.close()
             raise
         result.log_path = log_path
-    rt_context = realtime(opts.rt) if opts.rt is not None else nullcontext(None)
+    rt_context: AbstractContextManager[Any] = nullcontext(None)
+    if opts.rt is not None:
+        from hil.run.realtime import realtime
+
+        rt_context = realtime(opts.rt)
     with recorder, rt_context as rt_report:
         loop = ControlLoop(
             backend.card,
@@ -309,7 +319,7 @@ def run_once(
                 git_rev if git_rev is not None else git_revision(),
             )
             meta["estimator"] = json.dumps(loop.estimator.describe())
-            if isinstance(rt_report, RtReport):
+            if rt_report is not None:  # realtime()'s RtReport
                 meta["realtime"] = json.dumps(rt_report.to_dict())
             recorder.metadata("run", meta)
         else:  # (hil sweep's: a record of no metadata) a plug-in's describe() still checked

@@ -42,6 +42,8 @@ NOT_IMPORTED = (
     ("hil.cli.sweep", "hil sweep", False),
     ("hil.cli.identify", "hil identify", False),
     ("hil.cli.lab", "zero, home, jog, config", False),
+    ("hil.run.realtime", "hil run --rt's scheduling, memory lock and collector", False),
+    ("hil.control.controllers.swingup", "--start swing-up's controller", False),
 )
 
 _RUN = r"""
@@ -57,6 +59,14 @@ print(json.dumps({"exit": code, "modules": sorted(sys.modules)}))
 
 
 def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) -> None:
+    from firmware_protocol.c_build import CCompilerUnavailable
+    from sim_backend.c_bindings import build_sim_library
+
+    try:
+        build_sim_library()  # into the session's cache, the run's: it finds it built
+        compiled = True
+    except CCompilerUnavailable:
+        compiled = False
     log = tmp_path / "run.mcap"
     proc = subprocess.run(
         [sys.executable, "-c", _RUN, str(log)],
@@ -69,6 +79,9 @@ def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) ->
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["exit"] == 0, proc.stdout + proc.stderr
     assert len(read_run(log).topic("/feedback")) == 10  # the run ran: 10 cycles logged
+    if compiled:  # the compiled sim, its library built: no build's command line, no tempfile
+        assert "compiled sim" in read_run(log).metadata["run"]["backend_description"]
+        assert "shlex" not in report["modules"]
     modules = set(report["modules"])
     on_the_link = not socketcan_up("vcan0")
     for name, why, needs_the_link in NOT_IMPORTED:
