@@ -7,7 +7,6 @@ import time
 from typing import Any
 
 from rich.console import Console
-from rich.live import Live
 from rich.table import Table
 
 from hil.control.loop import NON_TRIP_EVENTS, LoopStatus
@@ -24,6 +23,8 @@ class LiveStatus:
     """
 
     def __init__(self, console: Console, opts: Any) -> None:
+        from rich.live import Live  # (here: the summary table after a run needs none of it)
+
         self._console = console
         self._opts = opts
         self._live = Live(console=console, auto_refresh=False, transient=True)

@@ -44,6 +44,7 @@ NOT_IMPORTED = (
     ("hil.cli.lab", "zero, home, jog, config", False),
     ("hil.run.realtime", "hil run --rt's scheduling, memory lock and collector", False),
     ("hil.control.controllers.swingup", "--start swing-up's controller", False),
+    ("rich.live", "the live display: --no-live (the summary table needs none of it)", False),
 )
 
 _RUN = r"""
