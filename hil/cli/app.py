@@ -216,8 +216,11 @@ cli.help = _exit_codes_help()
 
 
 def main() -> None:
-    """Console-script entry point (errors and exit codes: :class:`hil.cli.common.HilGroup`)."""
-    cli.main(prog_name="hil")
+    """Console-script entry point (errors and exit codes: :class:`hil.cli.common.HilGroup`):
+    the process is the command's (:mod:`hil.cli.collector`)."""
+    from hil.cli.collector import OWN_PROCESS
+
+    cli.main(prog_name="hil", obj=OWN_PROCESS)
 
 
 def _log_name(controller: str | None, rig_name: str) -> str:
@@ -375,6 +378,11 @@ def run(
     On a real backend it asks before it enables the drive (--yes: it does not). In the
     live display, space or q disables the drive at once and ends the run.
     """
+    from hil.cli.collector import OWN_PROCESS, start_up_collector
+
+    # the collector paused until the run is set up (left when the command ends)
+    ctx = click.get_current_context()
+    started = ctx.with_resource(start_up_collector(ctx.find_root().obj == OWN_PROCESS))
     from hil.cli.operator import resolve_start, run_with_display
     from hil.rig.config import parse_assignment
     from hil.run.runner import RunOptions
@@ -416,7 +424,7 @@ def run(
 
         topics = RUN_TOPICS if scene else tuple(t for t in RUN_TOPICS if t != "/rig/scene")
         with live_view(foxglove, topics, foxglove_clients, parameters=True) as sinks:
-            run_with_display(opts, live, yes=yes, sinks=sinks)
+            run_with_display(opts, live, yes=yes, sinks=sinks, started=started)
 
 
 def _rt_settings(cpu: int | None) -> Any:

@@ -328,11 +328,17 @@ def _may_be_terminal() -> bool:
 
 
 def run_with_display(
-    opts: Any, live: bool | None, *, yes: bool = False, sinks: Sequence[Any] = ()
+    opts: Any,
+    live: bool | None,
+    *,
+    yes: bool = False,
+    sinks: Sequence[Any] = (),
+    started: Callable[[], None] | None = None,
 ) -> None:
     """``hil run``: confirm (hardware), run with the live display and the stop keys, print
     the summary, exit with the run's code (an operator stop is a clean end: 0). ``sinks``
-    get every message of the log (``--foxglove``'s live view)."""
+    get every message of the log (``--foxglove``'s live view); ``started`` is called when
+    the run is set up (:func:`hil.run.runner.run_once`)."""
     from hil.run.runner import run_once
 
     console: Any = None
@@ -370,6 +376,7 @@ def run_with_display(
                 register_stop=register_stop,
                 confirm=lambda rig: _confirm(status, keys, opts, rig, yes, signals),
                 sinks=sinks,
+                started=started,
             )
         finally:
             if status is not None:

@@ -180,6 +180,7 @@ def run_once(
     sinks: Sequence[MessageSink] = (),
     recorder: RunRecorder | None = None,
     rig: RigConfig | None = None,
+    started: Callable[[], None] | None = None,
 ) -> RunResult:
     """Run once. Errors before the loop starts (bad rig, missing interface)
     are raised; errors during the loop end the run cleanly (drive disabled,
@@ -202,6 +203,10 @@ def run_once(
 
     ``rig``: the rig ``opts.rig`` names, already loaded (``hil sweep``: parsed from the
     run's document, :func:`hil.rig.config.parse_rig`, without a file).
+
+    ``started``: called once the run is set up (controller, backend, log), before the
+    loop is made and real time (``--rt``) begins (``hil run``'s collector,
+    :mod:`hil.cli.collector`).
 
     Raises:
         ConfigError, BackendUnavailable, HilError: before anything was logged.
@@ -281,6 +286,8 @@ def run_once(
         from hil.run.realtime import realtime
 
         rt_context = realtime(opts.rt)
+    if started is not None:
+        started()
     with recorder, rt_context as rt_report:
         loop = ControlLoop(
             backend.card,
