@@ -1,13 +1,27 @@
 """Where a run came from: library versions and the git revision (for log metadata).
 
-Kept free of heavy imports so that ``hil sim`` starts fast.
+Kept free of heavy imports so that ``hil sim`` starts fast. The library versions and the
+controllers' entry points are importlib.metadata's answers, kept twice:
+
+* for the process, while the path's directories keep their mtimes (:func:`_path_key`):
+  a campaign asks every run;
+* on disk, for the next process on the same path (``provenance-*.json`` in the cache
+  directory of :mod:`hil.control.design_cache`: ``$HIL_CACHE_DIR``, else
+  ``$XDG_CACHE_HOME/hil``, else ``~/.cache/hil``; ``HIL_CACHE_DIR=off``: not kept),
+  while the distributions on the path are the same (:func:`_distributions_key`: each
+  ``*.dist-info`` and ``*.egg-info`` by name and mtime). importlib.metadata's import
+  (email, zipfile, tempfile, csv) and its scan of every installed distribution are
+  ~70 M of the ~960 M instructions of a 1-cycle ``hil run`` (docs/benchmark.md).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +29,8 @@ DISTRIBUTIONS = ("hil", "python-can", "pyserial", "mcap", "numpy", "control", "c
 
 #: What importlib.metadata answered, by the path it looked along (see :func:`_path_key`).
 _CACHE: dict[tuple[str, tuple[tuple[str, int], ...]], Any] = {}
+#: Bump when the stored file's layout changes.
+_STORE_FORMAT = 1
 
 
 def _path_key() -> tuple[tuple[str, int], ...]:
@@ -30,21 +46,99 @@ def _path_key() -> tuple[tuple[str, int], ...]:
     return tuple(out)
 
 
+def _distributions_key() -> list[Any] | None:
+    """What importlib.metadata's answers depend on: for each entry of ``sys.path``, the
+    names and mtimes of its ``*.dist-info`` and ``*.egg-info`` entries (where it looks
+    for distributions; installing, upgrading or removing one adds or removes such a
+    directory, and writes its files, which changes its mtime), a file entry (a zip) by
+    mtime and size. None when another finder than the path's answers for distributions
+    (its answers could change with nothing of this): then nothing is stored."""
+    from importlib.machinery import PathFinder
+
+    for finder in sys.meta_path:
+        if finder is not PathFinder and hasattr(finder, "find_distributions"):
+            return None
+    key: list[Any] = [sys.version]
+    for entry in sys.path:
+        where = entry or "."
+        try:
+            with os.scandir(where) as it:
+                infos = sorted(  # lists, not tuples: the key is compared with its JSON
+                    [e.name, e.stat().st_mtime_ns]
+                    for e in it
+                    if e.name.lower().endswith((".dist-info", "egg-info"))
+                )
+            key.append([entry, infos])
+        except NotADirectoryError:
+            st = os.stat(where)
+            key.append([entry, st.st_mtime_ns, st.st_size])
+        except OSError:
+            key.append([entry, None])
+    return key
+
+
+def _store_file() -> Path | None:
+    """This path's file of stored answers, None when the cache is off."""
+    explicit = os.environ.get("HIL_CACHE_DIR")
+    if explicit is not None and explicit.strip().lower() in ("", "off", "0", "none"):
+        return None
+    if explicit is not None:
+        where = Path(explicit)
+    else:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        where = Path(base) / "hil"
+    name = hashlib.sha256(json.dumps([sys.executable, sys.path]).encode()).hexdigest()[:16]
+    return where / f"provenance-{name}.json"
+
+
+def _stored(name: str, ask: Callable[[], Any]) -> Any:
+    """The stored answer ``name`` for these distributions, else ``ask()``'s (then stored).
+    An unreadable, foreign or stale file is not an error (nor one that cannot be written):
+    importlib.metadata is asked."""
+    path = _store_file()
+    key = _distributions_key() if path is not None else None
+    if path is None or key is None:
+        return ask()
+    doc: dict[str, Any] = {}
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        pass
+    if not isinstance(doc, dict) or doc.get("format") != _STORE_FORMAT or doc.get("key") != key:
+        doc = {"format": _STORE_FORMAT, "key": key}
+    if name in doc:
+        return doc[name]
+    doc[name] = answer = ask()
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(doc), encoding="utf-8")
+        os.replace(tmp, path)  # whole or not at all, for a process reading it meanwhile
+    except OSError:
+        tmp.unlink(missing_ok=True)
+    return answer
+
+
+def _ask_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": sys.version.split()[0]}
+    for dist in DISTRIBUTIONS:
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
 def versions() -> dict[str, str]:
     """Versions of Python and of the libraries a run depends on (importlib.metadata's,
-    kept for the process while the path's directories are unchanged: a campaign asks
-    every run)."""
+    kept for the process while the path's directories are unchanged, and on disk while
+    the path's distributions are: see the module's docstring)."""
     key = ("versions", _path_key())
     cached = _CACHE.get(key)
     if cached is None:
-        from importlib.metadata import PackageNotFoundError, version
-
-        cached = {"python": sys.version.split()[0]}
-        for dist in DISTRIBUTIONS:
-            try:
-                cached[dist] = version(dist)
-            except PackageNotFoundError:
-                cached[dist] = "not installed"
+        cached = dict(_stored("versions", _ask_versions))
         _CACHE[key] = cached
     return dict(cached)
 
@@ -60,12 +154,16 @@ def entry_points(group: str) -> list[tuple[str, str, str]]:
     key = (f"entry_points:{group}", _path_key())
     cached = _CACHE.get(key)
     if cached is None:
-        from importlib import metadata
 
-        cached = [
-            (ep.name, ep.value, str(getattr(ep.dist, "name", "?")))
-            for ep in metadata.entry_points(group=group)
-        ]
+        def ask() -> list[list[str]]:
+            from importlib import metadata
+
+            return [
+                [ep.name, ep.value, str(getattr(ep.dist, "name", "?"))]
+                for ep in metadata.entry_points(group=group)
+            ]
+
+        cached = [(n, v, d) for n, v, d in _stored(f"entry_points:{group}", ask)]
         _CACHE[key] = cached
     return list(cached)
 

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -93,3 +97,86 @@ def test_entry_points_are_importlib_metadatas_and_see_a_new_distribution(
     assert ("swing", "extra.mod:Swing", "extra-controllers") in after
     assert after == theirs("hil.controllers")
     assert provenance.versions() == versions()
+
+
+# --- ... and on disk for the next process while the path's distributions are the same ---
+
+_ASK = r"""
+import json, sys
+from hil import provenance
+out = {
+    "versions": provenance.versions(),
+    "eps": provenance.entry_points("hil.controllers"),
+    "asked": "importlib.metadata" in sys.modules,
+}
+from importlib import metadata
+out["theirs"] = [
+    [ep.name, ep.value, ep.dist.name] for ep in metadata.entry_points(group="hil.controllers")
+]
+out["their_versions"] = {d: metadata.version(d) for d in ("hil", "click")}
+print(json.dumps(out))
+"""
+
+
+def _ask(tmp_path: Path, cache: str, pythonpath: Path | None = None) -> dict[str, Any]:
+    env = {**os.environ, "HIL_CACHE_DIR": cache}
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    proc = subprocess.run(
+        [sys.executable, "-c", _ASK],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    out: dict[str, Any] = json.loads(proc.stdout)
+    assert out["eps"] == out["theirs"]  # importlib.metadata's answers, whoever gave them
+    for dist, version in out["their_versions"].items():
+        assert out["versions"][dist] == version
+    return out
+
+
+def test_the_next_process_takes_the_stored_answers_without_importlib_metadata(
+    tmp_path: Path,
+) -> None:
+    cache = str(tmp_path / "cache")
+    first = _ask(tmp_path, cache)
+    assert first["asked"] and list((tmp_path / "cache").glob("provenance-*.json"))
+    second = _ask(tmp_path, cache)
+    assert not second["asked"]  # the stored answers, importlib.metadata not even imported
+    assert (second["versions"], second["eps"]) == (first["versions"], first["eps"])
+    (tmp_path / "notes.txt").write_text("x")  # the directory changes, its distributions not
+    assert not _ask(tmp_path, cache)["asked"]
+
+
+def test_a_distribution_installed_on_the_path_is_seen_by_the_next_process(
+    tmp_path: Path,
+) -> None:
+    cache, site = str(tmp_path / "cache"), tmp_path / "site"
+    site.mkdir()
+    assert _ask(tmp_path, cache, site)["asked"]
+    before = _ask(tmp_path, cache, site)
+    assert not before["asked"] and "swing" not in [name for name, _, _ in before["eps"]]
+    info = site / "Extra_Controllers-1.2.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: extra-controllers\nVersion: 1.2\n")
+    (info / "entry_points.txt").write_text("[hil.controllers]\nswing = extra.mod:Swing\n")
+    after = _ask(tmp_path, cache, site)
+    assert after["asked"] and ["swing", "extra.mod:Swing", "extra-controllers"] in after["eps"]
+    (info / "entry_points.txt").unlink()  # uninstalled (its directory's mtime changes)
+    gone = _ask(tmp_path, cache, site)
+    assert gone["asked"] and "swing" not in [name for name, _, _ in gone["eps"]]
+
+
+def test_a_broken_store_is_asked_again_and_off_stores_nothing(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    _ask(tmp_path, str(cache))
+    (stored,) = cache.glob("provenance-*.json")
+    stored.write_text("{not json")
+    assert _ask(tmp_path, str(cache))["asked"]
+    assert not _ask(tmp_path, str(cache))["asked"]  # rewritten whole
+    off = _ask(tmp_path, "off")
+    assert off["asked"] and _ask(tmp_path, "off")["asked"]

@@ -45,6 +45,8 @@ NOT_IMPORTED = (
     ("hil.run.realtime", "hil run --rt's scheduling, memory lock and collector", False),
     ("hil.control.controllers.swingup", "--start swing-up's controller", False),
     ("rich.live", "the live display: --no-live (the summary table needs none of it)", False),
+    ("importlib.metadata", "the versions and entry points: stored by an earlier run", False),
+    ("email", "importlib.metadata's reader of the distributions' METADATA", False),
 )
 
 _RUN = r"""
@@ -69,14 +71,15 @@ def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) ->
     except CCompilerUnavailable:
         compiled = False
     log = tmp_path / "run.mcap"
-    proc = subprocess.run(
-        [sys.executable, "-c", _RUN, str(log)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr
+    for _ in range(2):  # the first stores importlib.metadata's answers (hil.provenance)
+        proc = subprocess.run(
+            [sys.executable, "-c", _RUN, str(log)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+        )
+        assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["exit"] == 0, proc.stdout + proc.stderr
     assert len(read_run(log).topic("/feedback")) == 10  # the run ran: 10 cycles logged
