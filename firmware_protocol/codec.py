@@ -130,6 +130,10 @@ def _status(name: str) -> _Field:
 
 @dataclass(frozen=True, slots=True)
 class _Layout:
+    """One message's payload: its class, function code, struct and fields (the fields
+    whose decoded value needs a range or table check, by position, in ``checked``)."""
+
+    # (a docstring of its own: without one, dataclass makes one from inspect.signature)
     cls: type[Any]
     function: int
     struct: struct.Struct

@@ -200,3 +200,18 @@ def test_the_checker_sees_a_forbidden_arrow(tmp_path: Path) -> None:
     fake.write_text("def f():\n    from hil.cli.app import cli\n    import sim_backend.physics\n")
     found = set(imports_of("hil.control.fake", fake))
     assert (2, "hil.cli.app") in found and (3, "sim_backend.physics") in found
+
+
+def test_every_dataclass_has_a_docstring_of_its_own() -> None:
+    """Without one, ``dataclass`` makes one from ``inspect.signature`` of the class when
+    it is created, at import: ~0.3 M instructions each at every start (issue #24)."""
+    missing = []
+    for name, path in sorted(MODULES.items()):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if not isinstance(node, ast.ClassDef) or ast.get_docstring(node) is not None:
+                continue
+            for deco in node.decorator_list:
+                target = deco.func if isinstance(deco, ast.Call) else deco
+                if ast.unparse(target).rpartition(".")[2] == "dataclass":
+                    missing.append(f"{name}.{node.name}")
+    assert not missing, f"dataclasses without a docstring: {missing}"

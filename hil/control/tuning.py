@@ -296,6 +296,9 @@ class Verdict:
 
 @dataclass(frozen=True)
 class _Pending:
+    """A tuning change waiting for its cycle (``due_k``): what was asked, where from, and
+    what applying it will do (``change``, ``design``), or why it was refused."""
+
     name: str
     asked: Any
     source: str

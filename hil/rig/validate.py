@@ -49,6 +49,9 @@ def _all_keys() -> Iterator[tuple[str, str]]:
 
 @dataclass
 class _Walker:
+    """Checks a rig document against the schema; ``fail`` makes the error to raise, one
+    line naming ``source`` (the file or the preset)."""
+
     source: str
     errors: list[RigFileError] = field(default_factory=list)
 

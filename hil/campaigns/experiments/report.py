@@ -187,6 +187,9 @@ class _SingleRigPolynomial:
 
 @dataclass(frozen=True)
 class _GainsRig:
+    """One rig's part of the gains page: each gain variant with its check, the stable
+    ones, the single rig's polynomial and the run with the paper's K (if any)."""
+
     kind: str
     preset: str
     rows: list[tuple[GainVariant, GainCheck]]
