@@ -346,11 +346,9 @@ def run_with_display(
     # rich (~90 ms of imports) only comes before the run if there is a live display;
     # otherwise it is imported for the summary, after the run.
     if live or (live is None and _may_be_terminal()):
-        from rich.console import Console
+        from hil.cli.ui import LiveStatus, run_console
 
-        from hil.cli.ui import LiveStatus
-
-        console = Console()
+        console = run_console()
         if live or console.is_terminal:
             status = LiveStatus(console, opts)
     show_live = status is not None
@@ -382,10 +380,8 @@ def run_with_display(
             if status is not None:
                 status.stop()
     if not (result.summary.drive_at_end == "not_enabled" and _unconfirmed(result.error)):
-        from rich.console import Console
+        from hil.cli.ui import print_summary, run_console
 
-        from hil.cli.ui import print_summary
-
-        print_summary(console if console is not None else Console(), result)
+        print_summary(console if console is not None else run_console(), result)
     if result.error is not None:
         fail(result.error)

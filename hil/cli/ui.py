@@ -82,6 +82,13 @@ class LiveStatus:
         self._live.update(self.render(st), refresh=True)
 
 
+def run_console() -> Console:
+    """The console of ``hil run``'s live display and summary. Without emoji codes: the
+    summary shows a log path or a stop message as it is (``runs/:fire:.mcap`` stays that,
+    not a flame), and rich's table of ~4 000 emoji names is not imported for it."""
+    return Console(emoji=False)
+
+
 def _fmt(v: float, spec: str) -> str:
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 

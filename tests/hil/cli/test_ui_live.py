@@ -6,7 +6,7 @@ from types import SimpleNamespace
 
 from rich.console import Console
 
-from hil.cli.ui import LiveStatus, print_summary
+from hil.cli.ui import LiveStatus, print_summary, run_console
 from hil.control.loop import LoopStatus, RunSummary
 
 
@@ -85,3 +85,28 @@ def test_a_new_loop_health_warning_is_drawn_at_once() -> None:
     view.update(LoopStatus(k=20, t_s=0.1, **base))  # within 0.25 s: not drawn
     view.update(LoopStatus(k=40, t_s=0.2, health_warning="loop falling behind", **base))
     assert len(drawn) == 2 and "loop falling behind" in drawn[-1]
+
+
+def _summary_lines(console: Console, log_path: str) -> str:
+    summary = RunSummary(cycles=100, duration_s=0.5, rms_theta_rad=(0.01, -0.02))
+    summary.stop_kind, summary.stop_message = "limit", "x = 0.31 m beyond the soft limit ±0.3 m"
+    result = SimpleNamespace(
+        summary=summary, backend="vcan: simulated single rig, lockstep", log_path=log_path
+    )
+    print_summary(console, result)
+    return console.export_text(styles=True)  # colours and styles, as a terminal has them
+
+
+def test_hil_runs_console_prints_the_summary_as_rich_does_without_emoji_codes() -> None:
+    def console(**options: object) -> Console:
+        return Console(
+            width=100, record=True, force_terminal=True, color_system="truecolor", **options
+        )  # type: ignore[arg-type]
+
+    ours = run_console()
+    assert ours._emoji is False  # the one difference from rich's default console
+    theirs = _summary_lines(console(), "runs/x.mcap")
+    assert _summary_lines(console(emoji=False), "runs/x.mcap") == theirs
+    assert "\x1b[" in theirs  # styles were compared too
+    text = _summary_lines(console(emoji=False), "runs/:fire:.mcap")
+    assert "runs/:fire:.mcap" in text and "🔥" not in text  # a path as it is

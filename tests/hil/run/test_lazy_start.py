@@ -45,6 +45,7 @@ NOT_IMPORTED = (
     ("hil.run.realtime", "hil run --rt's scheduling, memory lock and collector", False),
     ("hil.control.controllers.swingup", "--start swing-up's controller", False),
     ("rich.live", "the live display: --no-live (the summary table needs none of it)", False),
+    ("rich._emoji_codes", "the run's console reads no emoji codes (hil.cli.ui.run_console)", False),
     ("importlib.metadata", "the versions and entry points: stored by an earlier run", False),
     ("email", "importlib.metadata's reader of the distributions' METADATA", False),
 )
