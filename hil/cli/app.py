@@ -13,7 +13,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -33,6 +33,9 @@ from hil.cli.controller import controller_option
 from hil.cli.params import number
 from hil.cli.sim import fault_option, firmware_option, sim_option
 from hil.errors import EXIT_CODE_SUMMARY, ConfigError, ExitCode
+
+if TYPE_CHECKING:
+    from hil.run.realtime import RtSettings
 
 log = logging.getLogger(__name__)
 
@@ -427,7 +430,7 @@ def run(
             run_with_display(opts, live, yes=yes, sinks=sinks, started=started)
 
 
-def _rt_settings(cpu: int | None) -> Any:
+def _rt_settings(cpu: int | None) -> RtSettings:
     """``--rt``'s :class:`hil.run.realtime.RtSettings` (the module only for ``--rt``)."""
     from hil.run.realtime import RtSettings
 
