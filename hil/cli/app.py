@@ -13,7 +13,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -34,10 +34,36 @@ from hil.cli.params import number
 from hil.cli.sim import fault_option, firmware_option, sim_option
 from hil.errors import EXIT_CODE_SUMMARY, ConfigError, ExitCode
 
+if TYPE_CHECKING:
+    from hil.run.realtime import RtSettings
+
 log = logging.getLogger(__name__)
 
 
-@click.group("hil", cls=HilGroup, context_settings={"help_option_names": ["-h", "--help"]})
+#: The commands of the other modules of :mod:`hil.cli`, imported when asked for.
+LAZY_SUBCOMMANDS = {
+    "config": "hil.cli.lab:config",
+    "controller": "hil.cli.controller:controller_group",
+    "export": "hil.cli.logs:export",
+    "home": "hil.cli.lab:home",
+    "identify": "hil.cli.identify:identify",
+    "info": "hil.cli.logs:info",
+    "jog": "hil.cli.lab:jog",
+    "plot": "hil.cli.logs:plot",
+    "recover": "hil.cli.logs:recover",
+    "replay": "hil.cli.logs:replay",
+    "sim": "hil.cli.sim:sim",
+    "sweep": "hil.cli.sweep:sweep",
+    "zero": "hil.cli.lab:zero",
+}
+
+
+@click.group(
+    "hil",
+    cls=HilGroup,
+    context_settings={"help_option_names": ["-h", "--help"]},
+    lazy_subcommands=LAZY_SUBCOMMANDS,
+)
 @click.option("-v", "--verbose", count=True, help="More log output on stderr (-v info, -vv debug).")
 @click.version_option(package_name="hil")
 def cli(verbose: int) -> None:
@@ -192,23 +218,12 @@ def _exit_codes_help() -> str:
 cli.help = _exit_codes_help()
 
 
-def _register_subcommands() -> None:
-    from hil.cli import controller, identify, lab, logs, sim, sweep
-
-    controller.register(cli)
-    identify.register(cli)
-    lab.register(cli)
-    logs.register(cli)
-    sim.register(cli)
-    sweep.register(cli)
-
-
-_register_subcommands()
-
-
 def main() -> None:
-    """Console-script entry point (errors and exit codes: :class:`hil.cli.common.HilGroup`)."""
-    cli.main(prog_name="hil")
+    """Console-script entry point (errors and exit codes: :class:`hil.cli.common.HilGroup`):
+    the process is the command's (:mod:`hil.cli.collector`)."""
+    from hil.cli.collector import OWN_PROCESS
+
+    cli.main(prog_name="hil", obj=OWN_PROCESS)
 
 
 def _log_name(controller: str | None, rig_name: str) -> str:
@@ -366,10 +381,13 @@ def run(
     On a real backend it asks before it enables the drive (--yes: it does not). In the
     live display, space or q disables the drive at once and ends the run.
     """
+    from hil.cli.collector import OWN_PROCESS, start_up_collector
+
+    # the collector paused until the run is set up (left when the command ends)
+    ctx = click.get_current_context()
+    started = ctx.with_resource(start_up_collector(ctx.find_root().obj == OWN_PROCESS))
     from hil.cli.operator import resolve_start, run_with_display
-    from hil.control.tuning import parse_tune
     from hil.rig.config import parse_assignment
-    from hil.run.realtime import RtSettings
     from hil.run.runner import RunOptions
 
     with errors_to_exit():
@@ -398,10 +416,10 @@ def run(
             pulses=tuple(_parse_pulse(p) for p in pulses),
             faults=faults,
             start=resolve_start(backend, start),
-            rt=RtSettings(cpu=rt_cpu) if rt else None,
+            rt=_rt_settings(rt_cpu) if rt else None,
             sim_options=_run_sim_options(firmware, sim_impl),
             scene=scene,
-            tune=tuple(parse_tune(t) for t in tunes),
+            tune=_parse_tunes(tunes),
         )
         if rt_cpu is not None and not rt:
             raise ConfigError("--rt-cpu needs --rt")
@@ -409,7 +427,28 @@ def run(
 
         topics = RUN_TOPICS if scene else tuple(t for t in RUN_TOPICS if t != "/rig/scene")
         with live_view(foxglove, topics, foxglove_clients, parameters=True) as sinks:
-            run_with_display(opts, live, yes=yes, sinks=sinks)
+            run_with_display(opts, live, yes=yes, sinks=sinks, started=started)
+
+
+def _rt_settings(cpu: int | None) -> RtSettings:
+    """``--rt``'s :class:`hil.run.realtime.RtSettings` (the module only for ``--rt``)."""
+    from hil.run.realtime import RtSettings
+
+    return RtSettings(cpu=cpu)
+
+
+def _parse_tunes(tunes: tuple[str, ...]) -> tuple[tuple[int, str, Any], ...]:
+    """``--tune`` changes (:func:`hil.control.tuning.parse_tune`; the module only when
+    one is given).
+
+    Raises:
+        ConfigError: a malformed change.
+    """
+    if not tunes:
+        return ()
+    from hil.control.tuning import parse_tune
+
+    return tuple(parse_tune(t) for t in tunes)
 
 
 def _run_sim_options(firmware: str, sim_impl: str) -> dict[str, Any]:

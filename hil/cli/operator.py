@@ -328,11 +328,17 @@ def _may_be_terminal() -> bool:
 
 
 def run_with_display(
-    opts: Any, live: bool | None, *, yes: bool = False, sinks: Sequence[Any] = ()
+    opts: Any,
+    live: bool | None,
+    *,
+    yes: bool = False,
+    sinks: Sequence[Any] = (),
+    started: Callable[[], None] | None = None,
 ) -> None:
     """``hil run``: confirm (hardware), run with the live display and the stop keys, print
     the summary, exit with the run's code (an operator stop is a clean end: 0). ``sinks``
-    get every message of the log (``--foxglove``'s live view)."""
+    get every message of the log (``--foxglove``'s live view); ``started`` is called when
+    the run is set up (:func:`hil.run.runner.run_once`)."""
     from hil.run.runner import run_once
 
     console: Any = None
@@ -340,11 +346,9 @@ def run_with_display(
     # rich (~90 ms of imports) only comes before the run if there is a live display;
     # otherwise it is imported for the summary, after the run.
     if live or (live is None and _may_be_terminal()):
-        from rich.console import Console
+        from hil.cli.ui import LiveStatus, run_console
 
-        from hil.cli.ui import LiveStatus
-
-        console = Console()
+        console = run_console()
         if live or console.is_terminal:
             status = LiveStatus(console, opts)
     show_live = status is not None
@@ -370,15 +374,14 @@ def run_with_display(
                 register_stop=register_stop,
                 confirm=lambda rig: _confirm(status, keys, opts, rig, yes, signals),
                 sinks=sinks,
+                started=started,
             )
         finally:
             if status is not None:
                 status.stop()
     if not (result.summary.drive_at_end == "not_enabled" and _unconfirmed(result.error)):
-        from rich.console import Console
+        from hil.cli.ui import print_summary, run_console
 
-        from hil.cli.ui import print_summary
-
-        print_summary(console if console is not None else Console(), result)
+        print_summary(console if console is not None else run_console(), result)
     if result.error is not None:
         fail(result.error)

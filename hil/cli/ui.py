@@ -7,7 +7,6 @@ import time
 from typing import Any
 
 from rich.console import Console
-from rich.live import Live
 from rich.table import Table
 
 from hil.control.loop import NON_TRIP_EVENTS, LoopStatus
@@ -24,6 +23,8 @@ class LiveStatus:
     """
 
     def __init__(self, console: Console, opts: Any) -> None:
+        from rich.live import Live  # (here: the summary table after a run needs none of it)
+
         self._console = console
         self._opts = opts
         self._live = Live(console=console, auto_refresh=False, transient=True)
@@ -79,6 +80,13 @@ class LiveStatus:
             return
         self._last = now
         self._live.update(self.render(st), refresh=True)
+
+
+def run_console() -> Console:
+    """The console of ``hil run``'s live display and summary. Without emoji codes: the
+    summary shows a log path or a stop message as it is (``runs/:fire:.mcap`` stays that,
+    not a flame), and rich's table of ~4 000 emoji names is not imported for it."""
+    return Console(emoji=False)
 
 
 def _fmt(v: float, spec: str) -> str:

@@ -37,6 +37,17 @@ NOT_IMPORTED = (
     ("numpy", "the default controller, estimator, design and sim need no array", False),
     ("control", "python-control: the design is committed (hil/control/designs.json)", False),
     ("scipy", "SciPy: python-control's, and nothing of the run's", False),
+    # the other commands' modules: the hil group loads a command when it is asked for
+    ("hil.cli.logs", "info, replay, plot, export, recover", False),
+    ("hil.cli.sweep", "hil sweep", False),
+    ("hil.cli.identify", "hil identify", False),
+    ("hil.cli.lab", "zero, home, jog, config", False),
+    ("hil.run.realtime", "hil run --rt's scheduling, memory lock and collector", False),
+    ("hil.control.controllers.swingup", "--start swing-up's controller", False),
+    ("rich.live", "the live display: --no-live (the summary table needs none of it)", False),
+    ("rich._emoji_codes", "the run's console reads no emoji codes (hil.cli.ui.run_console)", False),
+    ("importlib.metadata", "the versions and entry points: stored by an earlier run", False),
+    ("email", "importlib.metadata's reader of the distributions' METADATA", False),
 )
 
 _RUN = r"""
@@ -52,18 +63,30 @@ print(json.dumps({"exit": code, "modules": sorted(sys.modules)}))
 
 
 def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) -> None:
+    from firmware_protocol.c_build import CCompilerUnavailable
+    from sim_backend.c_bindings import build_sim_library
+
+    try:
+        build_sim_library()  # into the session's cache, the run's: it finds it built
+        compiled = True
+    except CCompilerUnavailable:
+        compiled = False
     log = tmp_path / "run.mcap"
-    proc = subprocess.run(
-        [sys.executable, "-c", _RUN, str(log)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
-    )
-    assert proc.returncode == 0, proc.stderr
+    for _ in range(2):  # the first stores importlib.metadata's answers (hil.provenance)
+        proc = subprocess.run(
+            [sys.executable, "-c", _RUN, str(log)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+        )
+        assert proc.returncode == 0, proc.stderr
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report["exit"] == 0, proc.stdout + proc.stderr
     assert len(read_run(log).topic("/feedback")) == 10  # the run ran: 10 cycles logged
+    if compiled:  # the compiled sim, its library built: no build's command line, no tempfile
+        assert "compiled sim" in read_run(log).metadata["run"]["backend_description"]
+        assert "shlex" not in report["modules"]
     modules = set(report["modules"])
     on_the_link = not socketcan_up("vcan0")
     for name, why, needs_the_link in NOT_IMPORTED:
