@@ -79,14 +79,16 @@ def outputs_and_estimate(
     estimator: StateEstimator, floats: bool
 ) -> tuple[Callable[[Sequence[float]], Any], Callable[[Any, float], Any]]:
     """The loop's two per-cycle calls: the outputs ``y`` as the controller takes them,
-    and the estimator's update on them. ``floats`` (a controller that ``takes_floats``)
-    and an estimator with ``update_floats``: a list of Python floats and that update
-    (no numpy; the same values as the arrays' :meth:`update`), else a float64 array
-    and :meth:`update`."""
+    and the estimator's update. ``floats`` (a controller that ``takes_floats``) and an
+    estimator with ``update_floats``: ``list`` (the card's ``Feedback.y`` are Python
+    floats already: the one copy of a cycle, the controller's own) and that update, which
+    the loop hands the card's tuple itself (immutable: the estimator keeps it as its
+    history without a copy; the same values as the arrays' :meth:`update`); else a
+    float64 array and :meth:`update` (given that array)."""
     update_floats = getattr(estimator, "update_floats", None)
     # (a subclass that overrides update() alone must have its update called)
     if floats and update_floats is not None and _same_class(estimator, "update", "update_floats"):
-        return _float_list, update_floats
+        return list, update_floats
     np = _np or _numpy()
     as_array, f64 = np.asarray, np.float64
     return (lambda y: as_array(y, f64)), estimator.update
@@ -98,10 +100,6 @@ def _same_class(obj: object, name: str, other: str) -> bool:
         if name in vars(cls) or other in vars(cls):
             return name in vars(cls) and other in vars(cls)
     return False
-
-
-def _float_list(y: Sequence[float]) -> list[float]:
-    return [float(v) for v in y]
 
 
 def sample_periods(
@@ -192,7 +190,7 @@ class BackwardDifference:
         self.period_s = period_s
         self.n_outputs = n_outputs
         self.history_init: HistoryInit = history_init
-        self._prev: list[float] | None = None
+        self._prev: Sequence[float] | None = None
 
     kind = "backward_difference"
     #: :meth:`command_applied` does nothing: the loop need not call it.
@@ -222,11 +220,14 @@ class BackwardDifference:
         np = _np or _numpy()
         return np.array(self._difference(y, periods), dtype=np.float64)
 
-    def update_floats(self, ys: list[float], periods: float = 1) -> list[float]:
-        """:meth:`update` for a list of Python floats, returning one: the same values
-        (the loop's path for a controller that takes floats, without numpy). ``ys`` is
-        copied: the loop hands the same list to the controller."""
-        return self._difference_floats(list(ys), periods)
+    def update_floats(self, ys: Sequence[float], periods: float = 1) -> list[float]:
+        """:meth:`update` for Python floats, returning a list of them: the same values
+        (the loop's path for a controller that takes floats, without numpy).
+
+        ``ys`` is remembered as the previous sample: a tuple as it is (immutable: the
+        loop hands over the card's ``Feedback.y``), anything else copied first (a list
+        its caller may change, or hand to a controller that does)."""
+        return self._difference_floats(ys if ys.__class__ is tuple else list(ys), periods)
 
     def _difference(self, y: FloatArray, periods: float) -> list[float]:
         """``[y0, v0, y1, v1, ...]``: this sample's positions and backward-difference
@@ -242,7 +243,7 @@ class BackwardDifference:
             ys = np.asarray(y, dtype=np.float64).tolist()
         return self._difference_floats(ys, periods)
 
-    def _difference_floats(self, ys: list[float], periods: float) -> list[float]:
+    def _difference_floats(self, ys: Sequence[float], periods: float) -> list[float]:
         prev = self._prev
         if prev is None:
             prev = ys if self.history_init == "first-sample" else [0.0] * len(ys)
@@ -329,10 +330,11 @@ class FilteredDerivative:
         np = _np or _numpy()
         return np.array(self._filter(self._diff._difference(y, periods), periods), np.float64)
 
-    def update_floats(self, ys: list[float], periods: float = 1) -> list[float]:
-        """:meth:`update` for a list of Python floats, returning one (the same values);
-        ``ys`` is copied."""
-        return self._filter(self._diff._difference_floats(list(ys), periods), periods)
+    def update_floats(self, ys: Sequence[float], periods: float = 1) -> list[float]:
+        """:meth:`update` for Python floats, returning a list (the same values); ``ys``
+        is kept as :meth:`BackwardDifference.update_floats` keeps it."""
+        ys = ys if ys.__class__ is tuple else list(ys)
+        return self._filter(self._diff._difference_floats(ys, periods), periods)
 
     def _filter(self, x_hat: list[float], periods: float) -> list[float]:
         raw = x_hat[1::2]

@@ -459,8 +459,11 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 check_feedback(fb, periods)
                 if fixed_t and (seq is None or not seq.active):
                     self._check_interval(periods, cycles_since)  # loop_health
+                # floats: the estimator keeps the card's own tuple, the controller gets
+                # the cycle's one copy (outputs_and_estimate)
                 y_arr = as_y(y)
-                meas = measurement(k, t_s, y_arr, estimate(y_arr, periods), periods)
+                x_hat = estimate(y if floats else y_arr, periods)
+                meas = measurement(k, t_s, y_arr, x_hat, periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
                 lim = limit(out.u)
                 peer_s = card.peer_time_s

@@ -48,6 +48,12 @@ class Measurement:
            a skipped slot), else a float (a Sync sent late), at least 0.5. A controller
            whose equations are in samples uses it to stay right across such an interval,
            or declares ``fixed_period = True`` (docs/controllers.md).
+
+    ``y`` and ``x_hat`` given as lists (to a controller that ``takes_floats``) are the
+    step's own: the loop makes new ones each cycle and never changes them, so a
+    controller may keep them (the PIDNNC keeps ``y`` as ``y(k-1)``, the LQR logs
+    ``x_hat``) without a copy. A caller that steps a controller directly hands it new
+    lists of floats too, and leaves them alone after the step.
     """
 
     k: int

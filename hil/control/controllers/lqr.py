@@ -323,7 +323,9 @@ class LqrController:
         Raises:
             ValueError: if ``x_hat`` does not have ``len(K)`` entries.
         """
-        x = meas.x_hat.tolist() if is_ndarray(meas.x_hat) else list(meas.x_hat)
+        xv = meas.x_hat
+        # A list is the estimator's, new each cycle (base.Measurement): logged as it is.
+        x = xv if xv.__class__ is list else (xv.tolist() if is_ndarray(xv) else list(xv))
         if len(x) != len(self.K):
             raise ValueError(f"x_hat has {len(x)} entries, K has {len(self.K)}")
         u = 0.0

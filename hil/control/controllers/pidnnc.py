@@ -398,7 +398,14 @@ class Pidnnc:
                 was before this call.
         """
         yv = meas.y
-        y: list[float] = yv.tolist() if is_ndarray(yv) else [float(v) for v in yv]
+        # A list is the loop's (a new one each cycle, of floats): used as it is, and kept
+        # as y(k-1) (base.Measurement: a caller does not change it after the step). An
+        # array or any other sequence is turned into one.
+        y: list[float]
+        if yv.__class__ is list:
+            y = yv  # type: ignore[assignment]
+        else:
+            y = yv.tolist() if is_ndarray(yv) else [float(v) for v in yv]
         if len(y) != self._s:
             raise ValueError(f"pidnnc: y has {len(y)} entries, expected {self._s}")
         # The card's interval since the previous sample, in periods T (1 on time): (1)

@@ -133,3 +133,37 @@ def test_update_floats_keeps_its_own_copy_of_the_sample() -> None:
     ref.update_floats([0.1, 0.2])
     y[0] = 99.0
     assert ours.update_floats([0.3, 0.4]) == ref.update_floats([0.3, 0.4])
+
+
+def test_update_floats_keeps_a_tuple_as_it_is_and_gives_the_same_values() -> None:
+    # the loop hands the card's Feedback.y (a tuple): remembered without a copy
+    by_tuple, by_list = BackwardDifference(0.005, 2), BackwardDifference(0.005, 2)
+    for y, p in (((0.1, 0.2), 1), ((0.15, 0.1), 1), ((0.3, -0.4), 2), ((0.31, -0.41), 1.5)):
+        assert _bits(by_tuple.update_floats(y, p)) == _bits(by_list.update_floats(list(y), p))
+    assert by_tuple._prev is y  # the very tuple (nothing can change it)
+    filt_t = FilteredDerivative(0.005, 2, cutoff_hz=20.0)
+    filt_l = FilteredDerivative(0.005, 2, cutoff_hz=20.0)
+    for y in ((0.1, 0.2), (0.12, 0.19), (0.2, 0.0)):
+        assert _bits(filt_t.update_floats(y)) == _bits(filt_l.update_floats(list(y)))
+
+
+def test_the_controllers_take_the_loops_lists_as_they_are() -> None:
+    # a direct caller of step: a list is used (and kept) as it is, any other sequence or
+    # an array gives the same step
+    from hil.control.controllers.base import Measurement
+
+    rig = load_rig("single")
+    for name in ("pidnnc", "lqr"):
+        by_list, by_tuple, by_array = (build_controller(name, rig) for _ in range(3))
+        est = BackwardDifference(0.005, 2)
+        for k in range(20):
+            y = (0.01 * math.sin(k / 3), 0.05 * math.cos(k / 5))
+            x_hat = est.update_floats(y)
+            y_list, x_list = list(y), list(x_hat)
+            out_l = by_list.step(Measurement(k, k * 0.005, y_list, x_list))
+            out_t = by_tuple.step(Measurement(k, k * 0.005, y, tuple(x_hat)))
+            ya, xa = np.asarray(y, dtype=np.float64), np.asarray(x_hat, dtype=np.float64)
+            out_a = by_array.step(Measurement(k, k * 0.005, ya, xa))
+            assert _bits([out_l.u]) == _bits([out_t.u]) == _bits([out_a.u])
+            assert out_l.internals == out_t.internals == out_a.internals
+            assert y_list == list(y) and x_list == list(x_hat)  # not changed by the step
