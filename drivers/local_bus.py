@@ -115,6 +115,14 @@ class LocalBus:
         self._inbox.clear()
 
     @property
+    def inbox(self) -> deque[LinkFrame]:
+        """The frames sent to this end and not received yet, oldest first: a reader in
+        the sending thread (a co-simulated card polled by the host) may take them with
+        ``popleft`` instead of :meth:`recv` (nothing is in it once this end is shut
+        down)."""
+        return self._inbox
+
+    @property
     def is_shutdown(self) -> bool:
         """True once :meth:`shutdown` was called."""
         return self._is_shutdown

@@ -93,9 +93,8 @@ _FRAME_IN_END: Final = struct.Struct("<HB8sxH")
 _END_ID: Final = 0xFFFE
 _IN_CAP: Final = 64
 _LAST_LATCH: Final = struct.Struct(f"<{_TRUTH_LEN + 1}d")
-# n frames of 8 data bytes each (a Sync's answer): their ids and data in one unpack,
-# straight from the frame buffer (index n; 0 is never asked for).
-_EIGHT_BYTE_FRAMES: Final = tuple(struct.Struct("<" + "H1x8s1x" * n).unpack_from for n in range(17))
+# A frame of 8 data bytes (as every frame of a Sync's answer): its id and data.
+_EIGHT_BYTE_FRAME: Final = struct.Struct("<H1x8s1x")
 _DRIVE_MASK: Final = 0x01
 # Real time: at most this many sub-steps per call, so that a long gap's heartbeats fit
 # the frame buffer (10 s: 100 of them).
@@ -281,7 +280,7 @@ class CSim(CFirmware):
             _IN_CAP,
             ctypes.addressof(self._last_buf),
         )
-        self._unpack8 = _EIGHT_BYTE_FRAMES
+        self._iter8 = _EIGHT_BYTE_FRAME.iter_unpack
         self._pack_in = _FRAME_IN.pack_into
         self._pack_in_end = _FRAME_IN_END.pack_into
         self._rx_pending = lib.hil_sim_rx_pending
@@ -301,11 +300,10 @@ class CSim(CFirmware):
         n = rc & 0xFFFF
         out: list[Frame] = []
         if n:
-            if n <= 16 and not rc & _SHORT:
+            if not rc & _SHORT:
                 # A Sync's answer: every frame 8 bytes long (the library says so), so
-                # one unpack of the buffer itself gives all their ids and data.
-                fields = self._unpack8[n](self._out_buf)
-                out = list(zip(fields[::2], fields[1::2], strict=True))
+                # the buffer itself unpacks to the (id, data) tuples, in C.
+                out = list(self._iter8(self._out_view[: n * _FRAME_SIZE]))
             else:
                 size = n * _FRAME_SIZE
                 raw = self._out_view[:size].tobytes()
@@ -358,6 +356,13 @@ class CSim(CFirmware):
         t = type(data)
         if t is bytes or t is bytearray:
             n = len(data)
+            if arb_id == self._sync_id and n == 2 and self.lockstep and type(arb_id) is int:
+                # A lockstep Sync (once a cycle): valid as it stands (an int id), so
+                # packed as it came, behind the Commands waiting, with the end mark.
+                i = self._pending
+                self._pending = 0
+                self._pack_in_end(self._in_buf, i * _FRAME_SIZE, arb_id, 2, data, _END_ID)
+                return self._collect(self._rx_pending(self._sim_p))
             if (
                 arb_id == self._command_id
                 and n == 8

@@ -34,7 +34,13 @@ _ERROR_ID: Final = ERROR_FRAME[0]
 
 
 class FrameLink(Protocol):
-    """The card's end of an in-process link of :data:`Frame` tuples."""
+    """The card's end of an in-process link of :data:`Frame` tuples.
+
+    A link may also offer its receive queue as ``inbox`` (a :class:`collections.deque`
+    of the frames sent to this end, oldest first, as ``drivers.local_bus.LocalBus``
+    does): a lockstep card polled in the host's thread then takes its frames from there
+    without a ``recv`` call each (two a frame: the one that finds it and the one that
+    finds the queue empty)."""
 
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         """The next frame from the host, waiting up to ``timeout_s`` s; None if none."""
@@ -82,6 +88,11 @@ class SimLinkNode(FirmwareNode):
         if self._faults is not None:
             self._faults.plan.check_transport("can")
         self._link = link
+        # Lockstep without a fault plan, on a link whose inbox is at hand: poll()'s short
+        # way (the frames straight from the queue, the firmware's clock not read).
+        inbox = getattr(link, "inbox", None)
+        plain = firmware.lockstep and self._faults is None and inbox is not None
+        self._plain_inbox = inbox if plain else None
         self._owns_link = owns_link
         self._skip_stalls_s = skip_stalls_s
         self.stalls_skipped = 0
@@ -103,6 +114,18 @@ class SimLinkNode(FirmwareNode):
             return
         if self._thread is not None:
             raise RuntimeError("SimLinkNode.poll() while its real-time thread is running")
+        inbox = self._plain_inbox
+        if inbox is not None:  # (twice a lockstep cycle: the Sync, the Command)
+            handle = self._fw.handle
+            while inbox:
+                arb_id, data = inbox.popleft()
+                if arb_id == _ERROR_ID:
+                    self._skipped += 1
+                    continue
+                out = handle(arb_id, data, 0.0)
+                if out:
+                    self._send(out)
+            return
         fw = self._fw
         recv = self._link.recv
         faults = self._faults

@@ -93,3 +93,39 @@ def test_error_frames_are_skipped_and_a_gone_link_counts_tx_errors() -> None:
     assert node.tx_errors == 1
     node.close()
     node.poll()  # a no-op once closed
+
+
+class _RecvOnly:
+    """A link with recv, send_many and shutdown alone (no ``inbox``): poll()'s general way."""
+
+    def __init__(self, end: object) -> None:
+        self._end = end
+
+    def recv(self, timeout_s: float | None = 0.0) -> tuple[int, bytes] | None:
+        return self._end.recv(timeout_s)  # type: ignore[attr-defined, no-any-return]
+
+    def send_many(self, frames: object) -> None:
+        self._end.send_many(frames)  # type: ignore[attr-defined]
+
+    def shutdown(self) -> None:
+        self._end.shutdown()  # type: ignore[attr-defined]
+
+
+def test_taking_the_frames_from_the_inbox_answers_as_recv_does() -> None:
+    # a lockstep card without a fault plan takes its frames straight from a LocalBus's
+    # inbox; through recv() alone (any other link) the answers are the same
+    answers = []
+    for wrap in (False, True):
+        card_end, host_end = local_bus_pair()
+        link = _RecvOnly(card_end) if wrap else card_end
+        node = SimLinkNode(link, CardFirmware(make_params(), initial_state=0.1, seed=3))
+        assert (node._plain_inbox is None) is wrap
+        for i, (arb_id, data) in enumerate(_script()):
+            host_end.send(arb_id, data)
+            if i % 7 == 3:
+                host_end.send(*ERROR_FRAME)
+            node.poll()
+        answers.append([host_end.recv(0.0) for _ in range(host_end.pending)])
+        assert node.skipped_frames == len(_script()) // 7 + (len(_script()) % 7 > 3)
+        node.close()
+    assert len(answers[0]) > 30 * 5 and answers[0] == answers[1]
