@@ -335,7 +335,8 @@ class FramedCard(FramedSession):
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
-        y = self._to_si(counts)
+        xy = self._si_xy  # (_to_si's common case, without its call)
+        y = xy(counts) if xy is not None else self._to_si(counts)
         # The four axes' status as one key: the same set of AxisStatus objects, built
         # once per distinct combination (nearly always one for a whole run).
         status = self._status_sets.get(key)

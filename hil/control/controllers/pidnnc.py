@@ -457,7 +457,7 @@ class Pidnnc:
         # (13) with η_ij = η: Δw_ij = η p e_j, the same for every active node i.
         w = self._w
         w_next = self._update(self, e, eta * p)
-        if isinstance(w_next, tuple):  # a weight beyond the clamp: nothing committed
+        if type(w_next) is tuple:  # a weight beyond the clamp: nothing committed
             i, j = w_next
             w_bad = w[i][j] + eta * p * e[j]
             raise SafetyStop(

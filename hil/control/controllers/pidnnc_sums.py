@@ -136,7 +136,14 @@ def sums2(ctl: Pidnnc, y: list[float], periods: float, x_hat: Any) -> Sums:
     e1 = r1 - y1
     e = [e0, e1]
     w1, w2, w3 = ctl._w
-    e_prev, y_prev, w3_prev, a1_prev, u_prev = _history(ctl, e, y)
+    if ctl._primed:  # _history()'s every-cycle case, without the call
+        e_prev = ctl._e_prev
+        y_prev = ctl._y_prev
+        w3_prev = ctl._w3_prev
+        a1_prev = ctl._a1_prev
+        u_prev = ctl._u_prev
+    else:
+        e_prev, y_prev, w3_prev, a1_prev, u_prev = _history(ctl, e, y)
     ep0, ep1 = e_prev
     a1 = 0.0
     if ctl._use[0]:
@@ -145,7 +152,8 @@ def sums2(ctl: Pidnnc, y: list[float], periods: float, x_hat: Any) -> Sums:
     a3 = (0.0 + (w3[0] * e0 - w3_prev[0] * ep0) + (w3[1] * e1 - w3_prev[1] * ep1)) / periods
     u = a1 + a2 + a3
 
-    s_du = _sign(u - (u if u_prev is None else u_prev))
+    du = u - (u if u_prev is None else u_prev)
+    s_du = 1.0 if du > 0.0 else (-1.0 if du < 0.0 else 0.0)  # _sign(du)
     dy0 = y0 - y_prev[0]
     s0 = (1.0 if dy0 > 0.0 else (-1.0 if dy0 < 0.0 else 0.0)) * s_du
     dy1 = y1 - y_prev[1]
@@ -191,7 +199,14 @@ def sums3(ctl: Pidnnc, y: list[float], periods: float, x_hat: Any) -> Sums:
     e2_ = r2 - y2
     e = [e0, e1, e2_]
     w1, w2, w3 = ctl._w
-    e_prev, y_prev, w3_prev, a1_prev, u_prev = _history(ctl, e, y)
+    if ctl._primed:  # _history()'s every-cycle case, without the call
+        e_prev = ctl._e_prev
+        y_prev = ctl._y_prev
+        w3_prev = ctl._w3_prev
+        a1_prev = ctl._a1_prev
+        u_prev = ctl._u_prev
+    else:
+        e_prev, y_prev, w3_prev, a1_prev, u_prev = _history(ctl, e, y)
     ep0, ep1, ep2 = e_prev
     a1 = 0.0
     if ctl._use[0]:
@@ -205,7 +220,8 @@ def sums3(ctl: Pidnnc, y: list[float], periods: float, x_hat: Any) -> Sums:
     ) / periods
     u = a1 + a2 + a3
 
-    s_du = _sign(u - (u if u_prev is None else u_prev))
+    du = u - (u if u_prev is None else u_prev)
+    s_du = 1.0 if du > 0.0 else (-1.0 if du < 0.0 else 0.0)  # _sign(du)
     dy0 = y0 - y_prev[0]
     s0 = (1.0 if dy0 > 0.0 else (-1.0 if dy0 < 0.0 else 0.0)) * s_du
     dy1 = y1 - y_prev[1]
@@ -277,24 +293,37 @@ def update(ctl: Pidnnc, e: list[float], g: float) -> list[list[float]] | tuple[i
 
 
 def update2(ctl: Pidnnc, e: list[float], g: float) -> list[list[float]] | tuple[int, int]:
-    """:func:`update` written out for s = 2."""
+    """:func:`update` written out for s = 2 (the rows in order, each checked j = 0, 1)."""
     dw0 = g * e[0]
     dw1 = g * e[1]
     clamp = ctl._clamp
-    use = ctl._use
-    w_next: list[list[float]] = []
-    for i, row in enumerate(ctl._w):
-        if not use[i]:
-            w_next.append(row)
-            continue
-        n0 = row[0] + dw0
-        n1 = row[1] + dw1
+    use_i, use_p, use_d = ctl._use
+    w1, w2, w3 = ctl._w
+    if use_i:
+        n0 = w1[0] + dw0
+        n1 = w1[1] + dw1
         if not abs(n0) <= clamp:  # also catches NaN
-            return i, 0
+            return 0, 0
         if not abs(n1) <= clamp:
-            return i, 1
-        w_next.append([n0, n1])
-    return w_next
+            return 0, 1
+        w1 = [n0, n1]
+    if use_p:
+        n0 = w2[0] + dw0
+        n1 = w2[1] + dw1
+        if not abs(n0) <= clamp:
+            return 1, 0
+        if not abs(n1) <= clamp:
+            return 1, 1
+        w2 = [n0, n1]
+    if use_d:
+        n0 = w3[0] + dw0
+        n1 = w3[1] + dw1
+        if not abs(n0) <= clamp:
+            return 2, 0
+        if not abs(n1) <= clamp:
+            return 2, 1
+        w3 = [n0, n1]
+    return [w1, w2, w3]
 
 
 def update3(ctl: Pidnnc, e: list[float], g: float) -> list[list[float]] | tuple[int, int]:
@@ -303,20 +332,39 @@ def update3(ctl: Pidnnc, e: list[float], g: float) -> list[list[float]] | tuple[
     dw1 = g * e[1]
     dw2 = g * e[2]
     clamp = ctl._clamp
-    use = ctl._use
-    w_next: list[list[float]] = []
-    for i, row in enumerate(ctl._w):
-        if not use[i]:
-            w_next.append(row)
-            continue
-        n0 = row[0] + dw0
-        n1 = row[1] + dw1
-        n2 = row[2] + dw2
+    use_i, use_p, use_d = ctl._use
+    w1, w2, w3 = ctl._w
+    if use_i:
+        n0 = w1[0] + dw0
+        n1 = w1[1] + dw1
+        n2 = w1[2] + dw2
         if not abs(n0) <= clamp:  # also catches NaN
-            return i, 0
+            return 0, 0
         if not abs(n1) <= clamp:
-            return i, 1
+            return 0, 1
         if not abs(n2) <= clamp:
-            return i, 2
-        w_next.append([n0, n1, n2])
-    return w_next
+            return 0, 2
+        w1 = [n0, n1, n2]
+    if use_p:
+        n0 = w2[0] + dw0
+        n1 = w2[1] + dw1
+        n2 = w2[2] + dw2
+        if not abs(n0) <= clamp:
+            return 1, 0
+        if not abs(n1) <= clamp:
+            return 1, 1
+        if not abs(n2) <= clamp:
+            return 1, 2
+        w2 = [n0, n1, n2]
+    if use_d:
+        n0 = w3[0] + dw0
+        n1 = w3[1] + dw1
+        n2 = w3[2] + dw2
+        if not abs(n0) <= clamp:
+            return 2, 0
+        if not abs(n1) <= clamp:
+            return 2, 1
+        if not abs(n2) <= clamp:
+            return 2, 2
+        w3 = [n0, n1, n2]
+    return [w1, w2, w3]
