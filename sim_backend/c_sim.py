@@ -362,7 +362,12 @@ class CSim(CFirmware):
                 i = self._pending
                 self._pending = 0
                 self._pack_in_end(self._in_buf, i * _FRAME_SIZE, arb_id, 2, data, _END_ID)
-                return self._collect(self._rx_pending(self._sim_p))
+                rc = self._rx_pending(self._sim_p)
+                if rc >= 0 and not rc & (_SHORT | _FLAGS):
+                    # _collect()'s usual case without its call: the answer's frames,
+                    # all 8 bytes long, and nothing else to do
+                    return list(self._iter8(self._out_view[: (rc & 0xFFFF) * _FRAME_SIZE]))
+                return self._collect(rc)
             if (
                 arb_id == self._command_id
                 and n == 8

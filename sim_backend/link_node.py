@@ -124,7 +124,10 @@ class SimLinkNode(FirmwareNode):
                     continue
                 out = handle(arb_id, data, 0.0)
                 if out:
-                    self._send(out)
+                    try:  # _send() without its call (a Sync's answer)
+                        self._link.send_many(out)
+                    except ConnectionError as err:
+                        self._send_failed(out, err)
             return
         fw = self._fw
         recv = self._link.recv
@@ -229,10 +232,13 @@ class SimLinkNode(FirmwareNode):
         try:
             self._link.send_many(frames)
         except ConnectionError as err:
-            self._tx_errors += len(frames)
-            _log.warning(
-                "sim card %d: send of %d frames failed: %s", self._fw.node_id, len(frames), err
-            )
+            self._send_failed(frames, err)
+
+    def _send_failed(self, frames: list[Frame], err: ConnectionError) -> None:
+        self._tx_errors += len(frames)
+        _log.warning(
+            "sim card %d: send of %d frames failed: %s", self._fw.node_id, len(frames), err
+        )
 
     def _transmit(self, frames: list[Frame]) -> None:
         self._send(frames)

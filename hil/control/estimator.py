@@ -227,23 +227,10 @@ class BackwardDifference:
         ``ys`` is remembered as the previous sample: a tuple as it is (immutable: the
         loop hands over the card's ``Feedback.y``), anything else copied first (a list
         its caller may change, or hand to a controller that does)."""
-        return self._difference_floats(ys if ys.__class__ is tuple else list(ys), periods)
-
-    def _difference(self, y: FloatArray, periods: float) -> list[float]:
-        """``[y0, v0, y1, v1, ...]``: this sample's positions and backward-difference
-        velocities, as Python floats (with s <= 3 outputs, numpy's per-call overhead would
-        be most of the cost; each element's subtraction and division are the same IEEE
-        operations)."""
-        # An f64 array (what the loop hands over) straight to floats; anything else as
-        # np.asarray makes it one (the identity test: a byte-swapped one goes that way).
-        np = _np or _numpy()
-        if type(y) is np.ndarray and y.dtype is _F64_DTYPE:
-            ys: list[float] = y.tolist()
-        else:
-            ys = np.asarray(y, dtype=np.float64).tolist()
-        return self._difference_floats(ys, periods)
-
-    def _difference_floats(self, ys: Sequence[float], periods: float) -> list[float]:
+        if ys.__class__ is not tuple:
+            ys = list(ys)
+        # The difference itself here, not in a function of its own: the loop calls this
+        # once a cycle (_difference, for arrays, comes here too).
         prev = self._prev
         if prev is None:
             prev = ys if self.history_init == "first-sample" else [0.0] * len(ys)
@@ -271,6 +258,20 @@ class BackwardDifference:
             x_hat.append(yj)
             x_hat.append((yj - pj) / dt)
         return x_hat
+
+    def _difference(self, y: FloatArray, periods: float) -> list[float]:
+        """``[y0, v0, y1, v1, ...]``: this sample's positions and backward-difference
+        velocities, as Python floats (with s <= 3 outputs, numpy's per-call overhead would
+        be most of the cost; each element's subtraction and division are the same IEEE
+        operations)."""
+        # An f64 array (what the loop hands over) straight to floats; anything else as
+        # np.asarray makes it one (the identity test: a byte-swapped one goes that way).
+        np = _np or _numpy()
+        if type(y) is np.ndarray and y.dtype is _F64_DTYPE:
+            ys: list[float] = y.tolist()
+        else:
+            ys = np.asarray(y, dtype=np.float64).tolist()
+        return BackwardDifference.update_floats(self, ys, periods)
 
 
 class FilteredDerivative:
@@ -333,8 +334,7 @@ class FilteredDerivative:
     def update_floats(self, ys: Sequence[float], periods: float = 1) -> list[float]:
         """:meth:`update` for Python floats, returning a list (the same values); ``ys``
         is kept as :meth:`BackwardDifference.update_floats` keeps it."""
-        ys = ys if ys.__class__ is tuple else list(ys)
-        return self._filter(self._diff._difference_floats(ys, periods), periods)
+        return self._filter(self._diff.update_floats(ys, periods), periods)
 
     def _filter(self, x_hat: list[float], periods: float) -> list[float]:
         raw = x_hat[1::2]
