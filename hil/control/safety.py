@@ -317,7 +317,7 @@ class SafetyMonitor:
                     step = _remainder(step, _TAU)  # angles wrap at ±pi
                 if abs(step) > max_step[j] * periods:
                     self._glitch(j, step, periods)
-        self._prev_y = tuple(y)
+        self._prev_y = y if y.__class__ is tuple else tuple(y)
         x = y[0]
         if self._soft_limit and abs(x) > self._soft_limit_m:
             raise SafetyStop(
@@ -326,9 +326,20 @@ class SafetyMonitor:
             )
         if not self._angle_limit:
             return
-        angles = y[1 : self._n_angle]
-        # Finite by now (checked above), so max() of their sizes is well defined.
-        if len(angles) and max(map(abs, angles)) > self._theta_max_rad:
+        n_angle = self._n_angle
+        theta_max = self._theta_max_rad
+        # Finite by now (checked above), so max() of their sizes is well defined; one
+        # and two angles (the rigs) compared without the slice, map and max.
+        if n_angle == 2:
+            if abs(y[1]) > theta_max:
+                self._fallen(y[1:2])
+            return
+        if n_angle == 3:
+            if abs(y[1]) > theta_max or abs(y[2]) > theta_max:
+                self._fallen(y[1:3])
+            return
+        angles = y[1:n_angle]
+        if len(angles) and max(map(abs, angles)) > theta_max:
             self._fallen(angles)
 
     def _non_finite(self, y: Sequence[float]) -> None:
@@ -362,7 +373,7 @@ class SafetyMonitor:
             SafetyStop: kind ``non_finite`` (NaN/inf command) or ``saturation``
                 (clamped for longer than ``saturation_trip_s``).
         """
-        if not math.isfinite(u_raw):
+        if not _isfinite(u_raw):
             raise SafetyStop("non_finite", f"controller output u = {u_raw}")
         u_max = self._u_max
         if u_raw > u_max:
@@ -381,19 +392,14 @@ class SafetyMonitor:
                 )
         else:
             self._sat_run = 0
-        return _limited(u, u_raw, sat)
+        if not _FAST_LIMITED:
+            return LimitedCommand(u, u_raw, sat)
+        lim = _new_object(LimitedCommand)  # (see builds_like_init: once a cycle)
+        d = lim.__dict__
+        d["u"] = u
+        d["u_raw"] = u_raw
+        d["saturated"] = sat
+        return lim
 
 
 _FAST_LIMITED: Final = builds_like_init(LimitedCommand, ("u", "u_raw", "saturated"))
-
-
-def _limited(u: float, u_raw: float, saturated: bool) -> LimitedCommand:
-    """``LimitedCommand(u, u_raw, saturated)`` (see :func:`builds_like_init`)."""
-    if not _FAST_LIMITED:
-        return LimitedCommand(u, u_raw, saturated)
-    lim = _new_object(LimitedCommand)
-    d = lim.__dict__
-    d["u"] = u
-    d["u_raw"] = u_raw
-    d["saturated"] = saturated
-    return lim

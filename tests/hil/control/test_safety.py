@@ -194,3 +194,36 @@ def test_a_status_that_may_change_in_place_is_checked_every_time() -> None:
     status[0] = ESTOP
     with pytest.raises(CardFault, match="estop"):
         mon.check_feedback(fb)
+
+
+def test_the_angle_limit_names_the_angle_beyond_it_on_the_double_rig() -> None:
+    from hil.rig.config import load_rig
+
+    rig = load_rig("double")
+    theta_max = rig.safety.theta_max_rad
+    for y, name in (
+        ((0.0, 0.0, theta_max + 0.01), "theta2"),
+        ((0.0, -theta_max - 0.01, 0.0), "theta1"),
+        ((0.0, theta_max + 0.02, -theta_max - 0.01), "theta1"),
+    ):
+        with pytest.raises(SafetyStop, match=name) as info:
+            SafetyMonitor(rig).check_outputs(y)
+        assert info.value.kind == "fallen"
+    SafetyMonitor(rig).check_outputs((0.0, theta_max, -theta_max))  # at the limit: no trip
+    monitor = SafetyMonitor(rig)
+    monitor.set_checks(angle_limit=False)
+    monitor.check_outputs((0.0, 3.0, -3.0))  # the angle limit off
+
+
+def test_limit_gives_what_the_constructor_gives() -> None:
+    from hil.control.safety import LimitedCommand
+
+    monitor = SafetyMonitor(_rig())
+    u_max = monitor.u_max_mps2
+    for u_raw, want in (
+        (0.5, (0.5, False)),
+        (u_max + 1, (u_max, True)),
+        (-u_max - 1, (-u_max, True)),
+    ):
+        lim = monitor.limit(u_raw)
+        assert lim == LimitedCommand(want[0], u_raw, want[1]) and type(lim) is LimitedCommand
