@@ -256,13 +256,17 @@ class FramedCard(FramedSession):
         assembled in one step, as the frame-by-frame path would (the same counts, tap
         calls and Feedback). Anything else returns None and leaves the queue as it was
         for the frame-by-frame path, which handles every case."""
-        (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = (
-            queue[0],
-            queue[1],
-            queue[2],
-            queue[3],
-            queue[4],
-        )
+        alone = len(queue) == 5  # the set and nothing else (nearly every lockstep cycle)
+        if alone:
+            (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = queue
+        else:
+            (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = (
+                queue[0],
+                queue[1],
+                queue[2],
+                queue[3],
+                queue[4],
+            )
         if (a0, a1, a2, a3, a4) != self._set_ids or not (
             len(d0) == len(d1) == len(d2) == len(d3) == AXIS_FEEDBACK_SIZE
             and len(d4) == FEEDBACK_TIME_SIZE
@@ -289,12 +293,15 @@ class FramedCard(FramedSession):
             and valid[k3]
         ):
             return None
-        popleft = queue.popleft
-        popleft()
-        popleft()
-        popleft()
-        popleft()
-        popleft()
+        if alone:
+            queue.clear()
+        else:
+            popleft = queue.popleft
+            popleft()
+            popleft()
+            popleft()
+            popleft()
+            popleft()
         self._n_rx += 5
         t_s = self._rx_queue_s
         tap = self._tap

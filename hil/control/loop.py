@@ -459,9 +459,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 check_feedback(fb, periods)
                 if fixed_t and (seq is None or not seq.active):
                     self._check_interval(periods, cycles_since)  # loop_health
-                # floats: the estimator keeps the card's own tuple, the controller gets
-                # the cycle's one copy (outputs_and_estimate)
-                y_arr = as_y(y)
+                y_arr = as_y(y)  # floats: the estimator keeps y itself (outputs_and_estimate)
                 x_hat = estimate(y if floats else y_arr, periods)
                 meas = measurement(k, t_s, y_arr, x_hat, periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
@@ -506,8 +504,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 summary.max_abs_x_m = abs(x)
             if seq is None or not seq.active:  # RMS theta: of the balancing cycles only
                 self._balance_cycles += 1
-                for i in range(n_out - 1):
-                    sq_sum[i] += y[i + 1] * y[i + 1]
+                if n_out == 2:  # the single rig's one angle, without the loop
+                    theta = y[1]
+                    sq_sum[0] += theta * theta
+                else:
+                    for i in range(n_out - 1):
+                        sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
             if put_cmd is not None:
                 put_cmd(
