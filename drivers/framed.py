@@ -267,17 +267,17 @@ class FramedCard(FramedSession):
                 queue[3],
                 queue[4],
             )
-        if (a0, a1, a2, a3, a4) != self._set_ids or not (
-            len(d0) == len(d1) == len(d2) == len(d3) == AXIS_FEEDBACK_SIZE
-            and len(d4) == FEEDBACK_TIME_SIZE
-        ):
+        if (a0, a1, a2, a3, a4) != self._set_ids:
             return None
         unpack = AXIS_FEEDBACK_KEYED.unpack
-        c0, s0, k0 = unpack(d0)
-        c1, s1, k1 = unpack(d1)
-        c2, s2, k2 = unpack(d2)
-        c3, s3, k3 = unpack(d3)
-        ft_seq, t_us, boot, code = FEEDBACK_TIME_LAYOUT.unpack(d4)
+        try:  # (an unpack is also the length check: a payload of another size raises)
+            c0, s0, k0 = unpack(d0)
+            c1, s1, k1 = unpack(d1)
+            c2, s2, k2 = unpack(d2)
+            c3, s3, k3 = unpack(d3)
+            ft_seq, t_us, boot, code = FEEDBACK_TIME_LAYOUT.unpack(d4)
+        except (struct.error, TypeError):
+            return None
         state = STATE_BY_CODE[code]
         valid = STATUS_KEY_VALID
         if not (

@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 #: How much faster than the host's the card's clock may run, relative (a crystal is good
 #: to 1e-4; this leaves room for a host clock that is itself slewed).
 CARD_CLOCK_TOLERANCE = 0.01
+_CLOCK_SLACK: Final = 1 + CARD_CLOCK_TOLERANCE
 _HALF_WRAP_S = 2**31 * 1e-6  # half the card clock's u32 µs range (PROTOCOL.md §7)
 
 #: Trips after which the cart is braked (velocity setpoint 0) before disabling,
@@ -220,7 +221,10 @@ class SafetyMonitor:
         if dt_s > _HALF_WRAP_S:  # the u32 µs unwrapping reads a step back as a ~4295 s jump
             dt_s -= 2 * _HALF_WRAP_S
         host_dt_s = fb.rx_time_s - prev_host_s
-        bound_s = max(host_dt_s, cycles * period) * (1 + CARD_CLOCK_TOLERANCE) + period
+        # max(host_dt_s, cycles * period) without the call (once a cycle)
+        cycles_s = cycles * period
+        longest_s = cycles_s if cycles_s > host_dt_s else host_dt_s
+        bound_s = longest_s * _CLOCK_SLACK + period
         if not 0.0 <= dt_s <= bound_s:
             what = "stepped back" if dt_s < 0 else "jumped"
             raise ProtocolError(

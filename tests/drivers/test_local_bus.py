@@ -258,3 +258,25 @@ def test_the_python_can_classes_are_still_the_packages_own_on_first_use() -> Non
         drivers.NoSuchCard  # noqa: B018
     with pytest.raises(AttributeError):
         sim_backend.NoSuchNode  # noqa: B018
+
+
+@pytest.mark.parametrize("bad", ["short", "long", "not bytes"])
+def test_a_queued_set_with_a_payload_of_another_size_goes_frame_by_frame(bad: str) -> None:
+    # the one-step path checks each payload's size by its unpack: anything else leaves
+    # the queue as it was for the frame-by-frame path
+    from collections import deque
+
+    _, host_end = local_bus_pair()
+    card = LocalCard(host_end, AXES)
+    frames = [
+        encode(m.AxisFeedback(i, 10 * i, 0, m.StatusFlags(0), m.FaultCode.NONE), 1)
+        for i in range(4)
+    ]
+    frames.append(encode(m.FeedbackTime(0, 5000, 1, m.CardState.READY), 1))
+    good = deque(frames)
+    assert card._queued_set(0, 0, good) is not None and not good
+    arb_id, data = frames[2]
+    frames[2] = (arb_id, {"short": data[:7], "long": data + b"\0", "not bytes": [0] * 8}[bad])
+    queue = deque(frames)
+    assert card._queued_set(0, 0, queue) is None and list(queue) == frames
+    card.close()
