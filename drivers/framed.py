@@ -237,6 +237,12 @@ class FramedCard(FramedSession):
                 msg = self._decode_own(arb_id, data)
                 if msg is not None:
                     self._dispatch(msg)
+                if not have and closing is None and queue is not None and len(queue) >= 5:
+                    # what came ahead of the set (the card's heartbeat, every 100 ms) is
+                    # taken: the set itself may now be at the head of the queue
+                    fb = self._queued_set(k, seq, queue)
+                    if fb is not None:
+                        return fb
         finally:
             self._n_rx += n_rx
         self._n_timeouts += 1
