@@ -403,7 +403,7 @@ class Pidnnc:
         # array or any other sequence is turned into one.
         y: list[float]
         if yv.__class__ is list:
-            y = yv  # type: ignore[assignment]
+            y = yv
         else:
             y = yv.tolist() if is_ndarray(yv) else [float(v) for v in yv]
         if len(y) != self._s:
@@ -457,7 +457,7 @@ class Pidnnc:
         # (13) with η_ij = η: Δw_ij = η p e_j, the same for every active node i.
         w = self._w
         w_next = self._update(self, e, eta * p)
-        if type(w_next) is tuple:  # a weight beyond the clamp: nothing committed
+        if isinstance(w_next, tuple):  # a weight beyond the clamp: nothing committed
             i, j = w_next
             w_bad = w[i][j] + eta * p * e[j]
             raise SafetyStop(
