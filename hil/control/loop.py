@@ -40,7 +40,7 @@ from typing import Any, Protocol
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from hil.control.controllers.base import Controller, measurement
+from hil.control.controllers.base import Controller, measurement, set_log_internals
 from hil.control.estimator import StateEstimator, estimator_for_rig, outputs_and_estimate
 
 # The /events kinds live in a module without imports (the run log uses them); re-exported.
@@ -398,9 +398,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
         truth_of = self.truth if put_truth is not None else None
-        # A controller that ``takes_floats`` (the PIDNNC) gets y and x_hat as lists of
-        # floats, the same values: no numpy in the run (issue #24); any other, arrays.
+        # takes_floats (the PIDNNC): y and x_hat as lists of floats, no numpy (issue #24)
         floats = getattr(self.controller, "takes_floats", False) is True
+        set_log_internals(self.controller, put_ctl is not None)  # base.Controller
         as_y, estimate = outputs_and_estimate(est, floats)
         fb: Feedback
         for k in range(n_cycles):

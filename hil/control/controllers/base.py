@@ -138,6 +138,15 @@ def control_output(u: float, internals: dict[str, Any]) -> ControlOutput:
     return out
 
 
+def set_log_internals(controller: object, on: bool) -> None:
+    """Set the ``log_internals`` of ``controller`` (see :class:`Controller`), and of the
+    controller it guards (``inner``: :class:`hil.control.controllers.plugin.GuardedController`),
+    where they have one."""
+    for ctl in (controller, getattr(controller, "inner", None)):
+        if ctl is not None and hasattr(ctl, "log_internals"):
+            ctl.log_internals = on
+
+
 @runtime_checkable
 class Controller(Protocol):
     """A pure discrete-time controller.
@@ -146,6 +155,13 @@ class Controller(Protocol):
     False): its :meth:`step` then gets ``meas.y`` and ``meas.x_hat`` as lists of Python
     floats (the same values) instead of float64 arrays, where the estimator can give them
     so (the backward difference, the filtered derivative), and a run needs no numpy.
+
+    A controller may also have a ``log_internals`` attribute (True when it is built):
+    the loop sets it at the start of each run, False when the run's log keeps no
+    ``/controller`` (logging off, or a recorder without the topic). The controller may
+    then leave out of its internals what only the log reads, and keep what the loop
+    itself reads (``eta_bound_defined`` and ``eta_capped``, the run summary's counts):
+    its command is the same. Replay and every direct caller get the full internals.
     """
 
     name: str

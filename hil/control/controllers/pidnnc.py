@@ -297,6 +297,9 @@ class Pidnnc:
     takes_floats = True
 
     def __init__(self, config: PidnncConfig, *, sample_interval: str = "card") -> None:
+        #: False (the loop's, when nothing logs /controller: base.Controller): a step's
+        #: internals are only what the loop reads, the command the same
+        self.log_internals = True
         if sample_interval not in SAMPLE_INTERVALS:
             raise ConfigError(
                 f"pidnnc: sample_interval must be one of {', '.join(SAMPLE_INTERVALS)}, "
@@ -466,26 +469,30 @@ class Pidnnc:
                 f"(|w| bound {self._clamp}, was {w[i][j]!r}, eta {eta!r}, p {p!r})",
             )
 
-        internals: dict[str, Any] = {
-            "e": e,
-            "a": [a1, a2, a3],
-            "w": list(w),
-            "w_next": w_next,
-            "eta": eta,
-            "eta_uncapped": eta_uncapped,
-            "eta_capped": capped,
-            "eta_bound_defined": bound is not None,
-            "eta_in_bound": in_bound,
-            "p": p,
-            "q": q,
-            "S": big_s,
-            "D": big_d,
-            "sgn": sgn,
-            "dV_pred": dv_pred,
-        }
-        if bound is not None:  # absent when undefined, as in the log (no nulls there)
-            internals["eta_bound"] = bound
-            internals["eta_branch"] = branch
+        internals: dict[str, Any]
+        if not self.log_internals:  # only what the loop reads (~5 k instructions a cycle)
+            internals = {"eta_bound_defined": bound is not None, "eta_capped": capped}
+        else:
+            internals = {
+                "e": e,
+                "a": [a1, a2, a3],
+                "w": list(w),
+                "w_next": w_next,
+                "eta": eta,
+                "eta_uncapped": eta_uncapped,
+                "eta_capped": capped,
+                "eta_bound_defined": bound is not None,
+                "eta_in_bound": in_bound,
+                "p": p,
+                "q": q,
+                "S": big_s,
+                "D": big_d,
+                "sgn": sgn,
+                "dV_pred": dv_pred,
+            }
+            if bound is not None:  # absent when undefined, as in the log (no nulls there)
+                internals["eta_bound"] = bound
+                internals["eta_branch"] = branch
 
         self._a1_prev = a1
         self._u_prev = u

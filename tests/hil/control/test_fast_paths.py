@@ -120,3 +120,44 @@ def test_the_loop_writes_only_the_topics_a_recorder_keeps() -> None:
         ("write_shaped", "/timing"),
         ("write_shaped", "/sim/truth"),
     ]
+
+
+@pytest.mark.parametrize("eta_mode", ["fixed", "adaptive"])
+def test_a_run_whose_log_keeps_no_controller_topic_runs_the_same(eta_mode: str) -> None:
+    # without /controller in the log the PIDNNC builds only the internals the loop reads
+    # (base.Controller.log_internals): the same commands and the same run summary
+    import struct
+
+    from hil.control.design import build_controller
+    from hil.control.loop import ControlLoop
+    from hil.rig.backends import open_backend
+    from hil.rig.config import load_rig
+
+    class Keeps:
+        def __init__(self, topics: frozenset[str]) -> None:
+            self.topics = topics
+            self.got: list[tuple[str, dict[str, object]]] = []
+
+        def write(self, topic: str, log_time_ns: int, payload: dict[str, object]) -> None:
+            self.got.append((topic, dict(payload)))
+
+    rig = load_rig("single")
+    runs = []
+    for topics in ({"/command"}, {"/command", "/controller"}):
+        ctl = build_controller("pidnnc", rig, eta_mode=eta_mode)
+        rec = Keeps(frozenset(topics))
+        backend = open_backend("vcan", rig, lockstep=True, initial_angle_rad=0.05)
+        try:
+            loop = ControlLoop(backend.card, ctl, rig, recorder=rec, lockstep=True)
+            summary = loop.run(1.0)
+        finally:
+            backend.close()
+        assert ctl.log_internals is ("/controller" in topics)
+        u = [struct.pack("<d", p["u"]) for t, p in rec.got if t == "/command"]
+        controller = [p for t, p in rec.got if t == "/controller"]
+        counts = (summary.cycles, summary.eta_bound_cycles, summary.eta_capped_cycles)
+        runs.append((u, counts, summary.final_x_m, summary.rms_theta_rad, len(controller)))
+        if controller:
+            assert {"e", "w", "w_next", "dV_pred", "sgn"} <= set(controller[-1])
+    assert runs[0][:4] == runs[1][:4] and runs[0][1][1] > 0
+    assert runs[0][4] == 0 and runs[1][4] == runs[1][1][0]
