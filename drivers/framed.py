@@ -237,6 +237,12 @@ class FramedCard(FramedSession):
                 msg = self._decode_own(arb_id, data)
                 if msg is not None:
                     self._dispatch(msg)
+                if not have and closing is None and queue is not None and len(queue) >= 5:
+                    # what came ahead of the set (the card's heartbeat, every 100 ms) is
+                    # taken: the set itself may now be at the head of the queue
+                    fb = self._queued_set(k, seq, queue)
+                    if fb is not None:
+                        return fb
         finally:
             self._n_rx += n_rx
         self._n_timeouts += 1
@@ -256,24 +262,28 @@ class FramedCard(FramedSession):
         assembled in one step, as the frame-by-frame path would (the same counts, tap
         calls and Feedback). Anything else returns None and leaves the queue as it was
         for the frame-by-frame path, which handles every case."""
-        (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = (
-            queue[0],
-            queue[1],
-            queue[2],
-            queue[3],
-            queue[4],
-        )
-        if (a0, a1, a2, a3, a4) != self._set_ids or not (
-            len(d0) == len(d1) == len(d2) == len(d3) == AXIS_FEEDBACK_SIZE
-            and len(d4) == FEEDBACK_TIME_SIZE
-        ):
+        alone = len(queue) == 5  # the set and nothing else (nearly every lockstep cycle)
+        if alone:
+            (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = queue
+        else:
+            (a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4) = (
+                queue[0],
+                queue[1],
+                queue[2],
+                queue[3],
+                queue[4],
+            )
+        if (a0, a1, a2, a3, a4) != self._set_ids:
             return None
         unpack = AXIS_FEEDBACK_KEYED.unpack
-        c0, s0, k0 = unpack(d0)
-        c1, s1, k1 = unpack(d1)
-        c2, s2, k2 = unpack(d2)
-        c3, s3, k3 = unpack(d3)
-        ft_seq, t_us, boot, code = FEEDBACK_TIME_LAYOUT.unpack(d4)
+        try:  # (an unpack is also the length check: a payload of another size raises)
+            c0, s0, k0 = unpack(d0)
+            c1, s1, k1 = unpack(d1)
+            c2, s2, k2 = unpack(d2)
+            c3, s3, k3 = unpack(d3)
+            ft_seq, t_us, boot, code = FEEDBACK_TIME_LAYOUT.unpack(d4)
+        except (struct.error, TypeError):
+            return None
         state = STATE_BY_CODE[code]
         valid = STATUS_KEY_VALID
         if not (
@@ -289,12 +299,15 @@ class FramedCard(FramedSession):
             and valid[k3]
         ):
             return None
-        popleft = queue.popleft
-        popleft()
-        popleft()
-        popleft()
-        popleft()
-        popleft()
+        if alone:
+            queue.clear()
+        else:
+            popleft = queue.popleft
+            popleft()
+            popleft()
+            popleft()
+            popleft()
+            popleft()
         self._n_rx += 5
         t_s = self._rx_queue_s
         tap = self._tap
@@ -335,7 +348,8 @@ class FramedCard(FramedSession):
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
-        y = self._to_si(counts)
+        xy = self._si_xy  # (_to_si's common case, without its call)
+        y = xy(counts) if xy is not None else self._to_si(counts)
         # The four axes' status as one key: the same set of AxisStatus objects, built
         # once per distinct combination (nearly always one for a whole run).
         status = self._status_sets.get(key)

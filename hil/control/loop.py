@@ -40,7 +40,7 @@ from typing import Any, Protocol
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from hil.control.controllers.base import Controller, measurement
+from hil.control.controllers.base import Controller, measurement, set_log_internals
 from hil.control.estimator import StateEstimator, estimator_for_rig, outputs_and_estimate
 
 # The /events kinds live in a module without imports (the run log uses them); re-exported.
@@ -398,9 +398,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
         truth_of = self.truth if put_truth is not None else None
-        # A controller that ``takes_floats`` (the PIDNNC) gets y and x_hat as lists of
-        # floats, the same values: no numpy in the run (issue #24); any other, arrays.
+        # takes_floats (the PIDNNC): y and x_hat as lists of floats, no numpy (issue #24)
         floats = getattr(self.controller, "takes_floats", False) is True
+        set_log_internals(self.controller, put_ctl is not None)  # base.Controller
         as_y, estimate = outputs_and_estimate(est, floats)
         fb: Feedback
         for k in range(n_cycles):
@@ -459,8 +459,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 check_feedback(fb, periods)
                 if fixed_t and (seq is None or not seq.active):
                     self._check_interval(periods, cycles_since)  # loop_health
-                y_arr = as_y(y)
-                meas = measurement(k, t_s, y_arr, estimate(y_arr, periods), periods)
+                y_arr = as_y(y)  # floats: the estimator keeps y itself (outputs_and_estimate)
+                x_hat = estimate(y if floats else y_arr, periods)
+                meas = measurement(k, t_s, y_arr, x_hat, periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
                 lim = limit(out.u)
                 peer_s = card.peer_time_s
@@ -503,8 +504,12 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 summary.max_abs_x_m = abs(x)
             if seq is None or not seq.active:  # RMS theta: of the balancing cycles only
                 self._balance_cycles += 1
-                for i in range(n_out - 1):
-                    sq_sum[i] += y[i + 1] * y[i + 1]
+                if n_out == 2:  # the single rig's one angle, without the loop
+                    theta = y[1]
+                    sq_sum[0] += theta * theta
+                else:
+                    for i in range(n_out - 1):
+                        sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
             if put_cmd is not None:
                 put_cmd(

@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 #: How much faster than the host's the card's clock may run, relative (a crystal is good
 #: to 1e-4; this leaves room for a host clock that is itself slewed).
 CARD_CLOCK_TOLERANCE = 0.01
+_CLOCK_SLACK: Final = 1 + CARD_CLOCK_TOLERANCE
 _HALF_WRAP_S = 2**31 * 1e-6  # half the card clock's u32 µs range (PROTOCOL.md §7)
 
 #: Trips after which the cart is braked (velocity setpoint 0) before disabling,
@@ -220,7 +221,10 @@ class SafetyMonitor:
         if dt_s > _HALF_WRAP_S:  # the u32 µs unwrapping reads a step back as a ~4295 s jump
             dt_s -= 2 * _HALF_WRAP_S
         host_dt_s = fb.rx_time_s - prev_host_s
-        bound_s = max(host_dt_s, cycles * period) * (1 + CARD_CLOCK_TOLERANCE) + period
+        # max(host_dt_s, cycles * period) without the call (once a cycle)
+        cycles_s = cycles * period
+        longest_s = cycles_s if cycles_s > host_dt_s else host_dt_s
+        bound_s = longest_s * _CLOCK_SLACK + period
         if not 0.0 <= dt_s <= bound_s:
             what = "stepped back" if dt_s < 0 else "jumped"
             raise ProtocolError(
@@ -317,7 +321,7 @@ class SafetyMonitor:
                     step = _remainder(step, _TAU)  # angles wrap at ±pi
                 if abs(step) > max_step[j] * periods:
                     self._glitch(j, step, periods)
-        self._prev_y = tuple(y)
+        self._prev_y = y if y.__class__ is tuple else tuple(y)
         x = y[0]
         if self._soft_limit and abs(x) > self._soft_limit_m:
             raise SafetyStop(
@@ -326,9 +330,20 @@ class SafetyMonitor:
             )
         if not self._angle_limit:
             return
-        angles = y[1 : self._n_angle]
-        # Finite by now (checked above), so max() of their sizes is well defined.
-        if len(angles) and max(map(abs, angles)) > self._theta_max_rad:
+        n_angle = self._n_angle
+        theta_max = self._theta_max_rad
+        # Finite by now (checked above), so max() of their sizes is well defined; one
+        # and two angles (the rigs) compared without the slice, map and max.
+        if n_angle == 2:
+            if abs(y[1]) > theta_max:
+                self._fallen(y[1:2])
+            return
+        if n_angle == 3:
+            if abs(y[1]) > theta_max or abs(y[2]) > theta_max:
+                self._fallen(y[1:3])
+            return
+        angles = y[1:n_angle]
+        if len(angles) and max(map(abs, angles)) > theta_max:
             self._fallen(angles)
 
     def _non_finite(self, y: Sequence[float]) -> None:
@@ -362,7 +377,7 @@ class SafetyMonitor:
             SafetyStop: kind ``non_finite`` (NaN/inf command) or ``saturation``
                 (clamped for longer than ``saturation_trip_s``).
         """
-        if not math.isfinite(u_raw):
+        if not _isfinite(u_raw):
             raise SafetyStop("non_finite", f"controller output u = {u_raw}")
         u_max = self._u_max
         if u_raw > u_max:
@@ -381,19 +396,14 @@ class SafetyMonitor:
                 )
         else:
             self._sat_run = 0
-        return _limited(u, u_raw, sat)
+        if not _FAST_LIMITED:
+            return LimitedCommand(u, u_raw, sat)
+        lim = _new_object(LimitedCommand)  # (see builds_like_init: once a cycle)
+        d = lim.__dict__
+        d["u"] = u
+        d["u_raw"] = u_raw
+        d["saturated"] = sat
+        return lim
 
 
 _FAST_LIMITED: Final = builds_like_init(LimitedCommand, ("u", "u_raw", "saturated"))
-
-
-def _limited(u: float, u_raw: float, saturated: bool) -> LimitedCommand:
-    """``LimitedCommand(u, u_raw, saturated)`` (see :func:`builds_like_init`)."""
-    if not _FAST_LIMITED:
-        return LimitedCommand(u, u_raw, saturated)
-    lim = _new_object(LimitedCommand)
-    d = lim.__dict__
-    d["u"] = u
-    d["u_raw"] = u_raw
-    d["saturated"] = saturated
-    return lim

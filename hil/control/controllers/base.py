@@ -48,6 +48,12 @@ class Measurement:
            a skipped slot), else a float (a Sync sent late), at least 0.5. A controller
            whose equations are in samples uses it to stay right across such an interval,
            or declares ``fixed_period = True`` (docs/controllers.md).
+
+    ``y`` and ``x_hat`` given as lists (to a controller that ``takes_floats``) are the
+    step's own: the loop makes new ones each cycle and never changes them, so a
+    controller may keep them (the PIDNNC keeps ``y`` as ``y(k-1)``, the LQR logs
+    ``x_hat``) without a copy. A caller that steps a controller directly hands it new
+    lists of floats too, and leaves them alone after the step.
     """
 
     k: int
@@ -132,6 +138,15 @@ def control_output(u: float, internals: dict[str, Any]) -> ControlOutput:
     return out
 
 
+def set_log_internals(controller: object, on: bool) -> None:
+    """Set the ``log_internals`` of ``controller`` (see :class:`Controller`), and of the
+    controller it guards (``inner``: :class:`hil.control.controllers.plugin.GuardedController`),
+    where they have one."""
+    for ctl in (controller, getattr(controller, "inner", None)):
+        if ctl is not None and hasattr(ctl, "log_internals"):
+            ctl.log_internals = on
+
+
 @runtime_checkable
 class Controller(Protocol):
     """A pure discrete-time controller.
@@ -140,6 +155,13 @@ class Controller(Protocol):
     False): its :meth:`step` then gets ``meas.y`` and ``meas.x_hat`` as lists of Python
     floats (the same values) instead of float64 arrays, where the estimator can give them
     so (the backward difference, the filtered derivative), and a run needs no numpy.
+
+    A controller may also have a ``log_internals`` attribute (True when it is built):
+    the loop sets it at the start of each run, False when the run's log keeps no
+    ``/controller`` (logging off, or a recorder without the topic). The controller may
+    then leave out of its internals what only the log reads, and keep what the loop
+    itself reads (``eta_bound_defined`` and ``eta_capped``, the run summary's counts):
+    its command is the same. Replay and every direct caller get the full internals.
     """
 
     name: str
