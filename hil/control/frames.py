@@ -4,6 +4,7 @@ loop's other helpers for payloads built in the log's shape."""
 from __future__ import annotations
 
 import functools
+import math
 import time
 from collections.abc import Callable
 from collections.abc import Set as AbstractSet
@@ -27,64 +28,57 @@ Put = Callable[[int, dict[str, Any]], None]
 class FrameCollector:
     """Collects the raw frames of the current cycle for ``/can/rx`` and ``/can/tx``.
 
-    Pass :attr:`tap` to the card as its frame tap. The tap only keeps each frame (the
-    card calls it inside the cycle, the Command's between feedback and command); the
-    ``{"t", "id", "data"}`` items are made by :meth:`take`, after the command is out.
+    Pass :attr:`tap` to the card as its frame tap; :attr:`take` returns the cycle's
+    frames, each already the ``{"t", "id", "data"}`` item the run log stores.
     """
 
     tap: Callable[[str, float, int, bytes], None]
     """Frame tap ``tap(direction, t_s, arb_id, data)``: record one frame (``direction``
     ``"rx"`` or ``"tx"``, ``t_s`` the host's monotonic clock)."""
 
-    def __init__(self) -> None:
-        rx: list[tuple[float, int, str]] = []
-        tx: list[tuple[float, int, str]] = []
-        self._rx, self._tx = rx, tx
-        self._t0 = time.monotonic()
-        keep_rx, keep_tx = rx.append, tx.append
+    take: Callable[[], tuple[list[dict[str, Any]], list[dict[str, Any]]]]
+    """``take()``: return and clear the frames collected since the last call, received
+    and sent, each ``{"t": s since the collector's creation, "id": arb_id, "data": hex}``.
 
-        # A closure over the two lists' append, not a method: the card calls it for
-        # every frame (~7 a cycle), and the attribute loads of a method were most of it.
+    ``t`` is given to the nanosecond, the resolution of the monotonic clock it comes
+    from (what the run log stores: :mod:`hil.runlog.topics`), rounded once where the item
+    is made instead of copied and rounded again by the recorder."""
+
+    def __init__(self) -> None:
+        t0 = time.monotonic()
+        self._t0 = t0
+        rx: list[dict[str, Any]] = []
+        tx: list[dict[str, Any]] = []
+        last_t_s = -math.inf  # (no frame's: the first is rounded)
+        last_t = 0.0
+
+        # Closures, not methods: the card calls the tap for every frame (~7 a cycle) and
+        # a method's attribute loads were most of it. Each frame is made its log item at
+        # once (one dict, no tuple in between to be unpacked into it by take()). Frames
+        # read in one go share their time (a cycle's 5 feedback frames one): a rounding
+        # is ~1 k instructions, so a time is rounded once for the frames that have it.
+        # The work here is after a sent frame is on the wire (the driver taps it then).
         def tap(direction: str, t_s: float, arb_id: int, data: bytes) -> None:
+            nonlocal last_t_s, last_t
+            if t_s != last_t_s:
+                last_t_s = t_s
+                last_t = round((t_s - t0) * 1e9) / 1e9
             # data.hex(): bytes, bytearray and memoryview all have it; taken now, what
             # the caller does with its buffer afterwards does not matter.
+            item = {"t": last_t, "id": arb_id, "data": data.hex()}
             if direction == "rx":
-                keep_rx((t_s, arb_id, data.hex()))
+                rx.append(item)
             else:
-                keep_tx((t_s, arb_id, data.hex()))
+                tx.append(item)
+
+        def take() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+            nonlocal rx, tx
+            out = rx, tx
+            rx, tx = [], []
+            return out
 
         self.tap = tap
-
-    def take(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-        """Return and clear the frames collected since the last call, received and sent,
-        each ``{"t": s since the collector's creation, "id": arb_id, "data": hex}``.
-
-        ``t`` is given to the nanosecond, the resolution of the monotonic clock it comes
-        from (what the run log stores: :mod:`hil.runlog.topics`), rounded here once,
-        where the items are made, instead of copied and rounded again by the recorder.
-        """
-        rx, tx = self._rx, self._tx
-        t0 = self._t0
-        out_rx, out_tx = _items(rx, t0), _items(tx, t0)
-        rx.clear()
-        tx.clear()
-        return out_rx, out_tx
-
-
-def _items(frames: list[tuple[float, int, str]], t0: float) -> list[dict[str, Any]]:
-    """The ``{"t", "id", "data"}`` items of ``frames``. Frames read in one go share their
-    time (a cycle's ~6 received frames one), and a rounding is ~1 k instructions: each
-    time is rounded once, for the frames in a row that have it."""
-    out: list[dict[str, Any]] = []
-    add = out.append
-    last = None
-    t_s = 0.0
-    for t, arb_id, data in frames:
-        if t != last:
-            last = t
-            t_s = round((t - t0) * 1e9) / 1e9
-        add({"t": t_s, "id": arb_id, "data": data})
-    return out
+        self.take = take
 
 
 def topic_writer(rec: Any, topic: str, *, shaped: bool = True) -> Put | None:
