@@ -250,13 +250,22 @@ def rig_entity(
 
 def _rig_values(x_m: float, theta_rad: Sequence[float], lengths_m: Sequence[float]) -> list[float]:
     """What moves in a drawing of the rig: the cart's x, then each link's centre (x, z)
-    and its orientation's (y, w)."""
+    and its orientation's (y, w).
+
+    :func:`link_segments`' pivots and tips, the same operations in the same order (the
+    same floats: tests/hil/runlog/test_scene.py), written out: this runs for every scene,
+    and a ``zip`` with ``strict=`` costs more than a link's arithmetic (CPython parses
+    its keyword on every call)."""
     values = [x_m]
-    segments = link_segments(x_m, theta_rad, lengths_m)
-    for (x0, z0, x1, z1), theta in zip(segments, theta_rad, strict=False):
+    sin, cos = math.sin, math.cos
+    px, pz = x_m, _PIVOT_Z_M
+    for i in range(min(len(theta_rad), len(lengths_m))):
+        theta, length = theta_rad[i], lengths_m[i]
+        tx, tz = px - length * sin(theta), pz + length * cos(theta)
         # A cylinder's axis is its z: turned about y by -theta it points along the link.
         half = 0.5 * theta
-        values += (0.5 * (x0 + x1), 0.5 * (z0 + z1), -math.sin(half), math.cos(half))
+        values += (0.5 * (px + tx), 0.5 * (pz + tz), -sin(half), cos(half))
+        px, pz = tx, tz
     return values
 
 
@@ -305,6 +314,22 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
+def _stamped(log_time_ns: int, rest: bytes | bytearray) -> bytes:
+    """A ``SceneUpdate``'s ``entities`` record (field 2) of an entity whose encode after
+    its timestamp is ``rest``, stamped ``log_time_ns`` (the timestamp, field 1 of the
+    entity, is varints: its length varies)."""
+    sec, nsec = divmod(log_time_ns, _NS)
+    stamp = (b"\x08" + _varint(sec) if sec else b"") + (b"\x10" + _varint(nsec) if nsec else b"")
+    entity = b"\n" + _varint(len(stamp)) + stamp + rest
+    return b"\x12" + _varint(len(entity)) + entity
+
+
+def _unstamped(entity: SceneEntity) -> bytes | None:
+    """``entity``'s encode after its (zero, so empty) timestamp, None: not in that form."""
+    data = entity.encode()
+    return data[2:] if data[:2] == b"\n\x00" else None
+
+
 class _RigTemplate:
     """One rig entity's ``SceneUpdate`` bytes, encoded once by foxglove-sdk and patched
     per update (why: building the message's objects was ~15 µs a scene, several times
@@ -312,46 +337,67 @@ class _RigTemplate:
 
     Protobuf writes a double as its 8 bytes at a fixed place, so the template is
     foxglove-sdk's encode of the entity with a distinct placeholder in each moving value
-    (:func:`_rig_values`), and an update writes the real values over them. What a patch
-    cannot give, :meth:`update` declines (None: build it whole): a value of 0.0, which
-    proto3 leaves out, or a non-finite one. The timestamp (field 1, varints, its length
-    varies) goes in front of the rest; tests/hil/runlog/test_scene.py holds the result
-    equal to foxglove-sdk's own encode, byte for byte.
+    (:func:`_rig_values`), and an update writes the real values over them. A value of
+    0.0 (or -0.0) is one proto3 leaves out: the values that are zero have their own
+    template, made the same way with those placeholders 0.0 (a hanging or upright link,
+    a centred cart: a few forms a run). What a patch cannot give, :meth:`update` declines
+    (None: build it whole): a non-finite value. The timestamp goes in front of the rest
+    (:func:`_stamped`); tests/hil/runlog/test_scene.py holds the result equal to
+    foxglove-sdk's own encode, byte for byte.
     """
 
     def __init__(self, entity_id: str, lengths_m: Sequence[float], y_m: float, ghost: bool) -> None:
+        self._entity = (entity_id, tuple(lengths_m), y_m, ghost)
         n = 1 + 4 * len(lengths_m)
-        marks = [1234.5 + 0.001 * i for i in range(n)]
-        zero = Timestamp(sec=0, nsec=0)
-        entity = _rig_from_values(entity_id, marks, lengths_m, zero, y_m, ghost).encode()
-        self.offsets: list[int] = []
-        if entity[:2] == b"\n\x00":  # an empty timestamp first, as field 1
-            rest = entity[2:]
-            found = [rest.find(_DOUBLE.pack(m)) for m in marks]
-            unique = all(rest.count(_DOUBLE.pack(m)) == 1 for m in marks)
-            if unique and min(found) >= 0:
-                self.offsets = found
-                self._rest = bytearray(rest)
+        # (no offsets: the encode was not of the expected form, and every update declines)
+        self.offsets, self._rest = self._form((False,) * n) or ([], bytearray())
+        #: the templates of the values that are zero, by which are (made when first met)
+        self._zero_forms: dict[tuple[bool, ...], tuple[list[int], bytearray] | None] = {}
+
+    def _form(self, zero: tuple[bool, ...]) -> tuple[list[int], bytearray] | None:
+        """The offsets of the values that are not ``zero`` and the bytes they go into;
+        None: the encode was not of the expected form (nothing can be patched)."""
+        entity_id, lengths_m, y_m, ghost = self._entity
+        marks = [0.0 if z else 1234.5 + 0.001 * i for i, z in enumerate(zero)]
+        entity = _rig_from_values(entity_id, marks, lengths_m, Timestamp(sec=0, nsec=0), y_m, ghost)
+        rest = _unstamped(entity)
+        if rest is not None:
+            packed = [_DOUBLE.pack(m) for m, z in zip(marks, zero, strict=True) if not z]
+            found = [rest.find(m) for m in packed]
+            if all(rest.count(m) == 1 for m in packed) and min(found, default=0) >= 0:
+                return found, bytearray(rest)
+        return None
 
     def update(self, log_time_ns: int, values: Sequence[float]) -> bytes | None:
         """The ``SceneUpdate`` of this entity alone at ``log_time_ns``, or None."""
-        offsets = self.offsets
+        offsets, rest = self.offsets, self._rest
         if len(values) != len(offsets):
             return None
         isfinite = math.isfinite
         for v in values:  # (a loop, not all() of a generator: a third of its cost)
             if not v or not isfinite(v):
-                return None
-        rest = self._rest
+                return self._update_zero(log_time_ns, values)
         pack = _DOUBLE.pack_into
-        for off, value in zip(offsets, values, strict=True):
+        # (the lengths were compared above: strict= would only parse its keyword again)
+        for off, value in zip(offsets, values):  # noqa: B905
             pack(rest, off, value)
-        sec, nsec = divmod(log_time_ns, _NS)
-        stamp = (b"\x08" + _varint(sec) if sec else b"") + (
-            b"\x10" + _varint(nsec) if nsec else b""
-        )
-        entity = b"\n" + _varint(len(stamp)) + stamp + rest
-        return b"\x12" + _varint(len(entity)) + entity
+        return _stamped(log_time_ns, rest)
+
+    def _update_zero(self, log_time_ns: int, values: Sequence[float]) -> bytes | None:
+        """:meth:`update` of values of which some are zero (a non-finite one: None)."""
+        if not all(math.isfinite(v) for v in values):
+            return None
+        zero = tuple(v == 0.0 for v in values)
+        if zero not in self._zero_forms:
+            self._zero_forms[zero] = self._form(zero)
+        form = self._zero_forms[zero]
+        if form is None:
+            return None
+        offsets, rest = form
+        pack = _DOUBLE.pack_into
+        for off, value in zip(offsets, [v for v in values if v], strict=True):
+            pack(rest, off, value)
+        return _stamped(log_time_ns, rest)
 
 
 #: (a tuple of types: ``int | float`` would build a types.UnionType at every test)
@@ -406,6 +452,7 @@ class SceneDrawer:
         self._next_static_ns = 0
         self._pending: tuple[int, Sequence[Any]] | None = None
         self._templates: dict[str, _RigTemplate] = {}
+        self._track_rest: bytes | None = None
         self.updates = 0
         self.failed = False
 
@@ -465,20 +512,27 @@ class SceneDrawer:
             ghost = entity_id == "truth"
             n = min(len(theta_rad), len(lengths_m))  # as many links as both have
             values = _rig_values(x_m, theta_rad, lengths_m)
-            data = None
-            if t_ns < self._next_static_ns:  # the usual update: the template patched
-                template = self._templates.get(entity_id)
-                if template is None:
-                    template = _RigTemplate(entity_id, lengths_m[:n], y_m, ghost)
-                    self._templates[entity_id] = template
-                data = template.update(t_ns, values)
-            if data is None:
+            template = self._templates.get(entity_id)
+            if template is None:
+                template = _RigTemplate(entity_id, lengths_m[:n], y_m, ghost)
+                self._templates[entity_id] = template
+            data = template.update(t_ns, values)
+            if t_ns >= self._next_static_ns:
+                self._next_static_ns = t_ns + self._static_ns
+                # The track's bytes after its timestamp, encoded once (the geometry's):
+                # an update of two entities is their two records one after the other.
+                if self._track_rest is None:
+                    self._track_rest = _unstamped(track_entity(self.geometry, 0)) or b""
+                if data is not None and self._track_rest:
+                    data += _stamped(t_ns, self._track_rest)
+                else:
+                    stamp = _stamp(t_ns)
+                    rig = _rig_from_values(entity_id, values, lengths_m[:n], stamp, y_m, ghost)
+                    data = SceneUpdate(entities=[rig, track_entity(self.geometry, t_ns)]).encode()
+            elif data is None:
                 stamp = _stamp(t_ns)
-                entities = [_rig_from_values(entity_id, values, lengths_m[:n], stamp, y_m, ghost)]
-                if t_ns >= self._next_static_ns:
-                    self._next_static_ns = t_ns + self._static_ns
-                    entities.append(track_entity(self.geometry, t_ns))
-                data = SceneUpdate(entities=entities).encode()
+                rig = _rig_from_values(entity_id, values, lengths_m[:n], stamp, y_m, ghost)
+                data = SceneUpdate(entities=[rig]).encode()
             self._send(data, t_ns)
         except Exception as err:  # the scene is for the eye: the run goes on without it
             self.failed = True

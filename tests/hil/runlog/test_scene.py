@@ -36,6 +36,7 @@ from hil.runlog.scene import (
     attach_scene,
     link_segments,
     rig_entity,
+    track_entity,
 )
 from hil.runlog.topics import RUN_TOPICS, TYPED_TOPICS, typed_schema
 from sim_backend.physics import CartPendulum
@@ -246,13 +247,14 @@ def test_hil_info_counts_the_scene_as_mcap_s_statistics_do(tmp_path: Path) -> No
 def test_a_patched_scene_is_foxglove_sdks_own_encode_byte_for_byte(rig: str) -> None:
     # The drawer writes most updates by patching a template that foxglove-sdk encoded
     # once (scene._RigTemplate); each must be the bytes the SDK's encode of the same
-    # entity gives, for any state: zeros (which proto3 leaves out) and non-finite values
-    # are declined and built whole, so every update below is compared.
+    # entity gives, for any state: zeros (which proto3 leaves out) have templates of
+    # their own, non-finite values are declined and built whole, so every update below
+    # is compared.
     geometry = RigGeometry.of_rig(load_rig(rig))
     rng = random.Random(7)
     n_links = len(geometry.link_lengths_m)
     specials = [0.0, -0.0, 1e-300, -5e-324, 1e300, math.pi, math.nan, math.inf]  # sin(inf) raises
-    patched = declined = 0
+    patched = declined = zeros = 0
     for entity_id, y_m, lengths in (
         ("measured", 0.0, geometry.link_lengths_m),
         ("truth", GHOST_OFFSET_M, geometry.true_link_lengths_m),
@@ -275,11 +277,59 @@ def test_a_patched_scene_is_foxglove_sdks_own_encode_byte_for_byte(rig: str) -> 
             data = template.update(t_ns, values)
             if data is None:
                 declined += 1
-                assert not all(v and math.isfinite(v) for v in values)
+                assert not all(math.isfinite(v) for v in values)
                 continue
             want = foxglove.messages.SceneUpdate(
                 entities=[rig_entity(entity_id, x, thetas, lengths, t_ns, y_m=y_m, ghost=ghost)]
             ).encode()
             assert data == want, (entity_id, x, thetas, t_ns)
             patched += 1
-    assert patched > 900 and declined > 50
+            zeros += not all(values)
+    assert patched > 1000 and declined > 50 and zeros > 50
+
+
+def test_the_drawings_values_are_link_segments_to_the_bit() -> None:
+    # _rig_values writes link_segments' arithmetic out (no zip on the scene's path): the
+    # same operations in the same order, the same floats.
+    rng = random.Random(11)
+    for n_links, lengths in ((1, (0.5,)), (2, (0.18, 0.54))):
+        for _ in range(300):
+            x = rng.uniform(-0.5, 0.5)
+            thetas = [rng.uniform(-4.0, 4.0) for _ in range(n_links)]
+            want = [x]
+            segments = link_segments(x, thetas, lengths)
+            for (x0, z0, x1, z1), theta in zip(segments, thetas, strict=True):
+                half = 0.5 * theta
+                want += [0.5 * (x0 + x1), 0.5 * (z0 + z1), -math.sin(half), math.cos(half)]
+            got = _rig_values(x, thetas, lengths)
+            assert [v.hex() for v in got] == [v.hex() for v in want]
+    # as many links as both have
+    assert len(_rig_values(0.0, [0.1, 0.2], [0.5])) == 5
+
+
+@pytest.mark.parametrize("rig", ["single", "double"])
+def test_the_scenes_with_the_track_are_foxglove_sdks_own_encode(rig: str) -> None:
+    # A scene that sends the static track again is the patched rig's record and the
+    # track's, encoded once and stamped: the bytes of the SDK's encode of both entities,
+    # whether the rig's values have zeros or not.
+    geometry = RigGeometry.of_rig(load_rig(rig))
+    n = len(geometry.link_lengths_m)
+    sent: list[tuple[bytes, int]] = []
+    drawer = SceneDrawer(geometry, lambda data, t: sent.append((data, t)), static_every_s=0.01)
+    states = [[0.01, *[0.02] * n], [0.0] * (n + 1), [0.1, *[math.pi] * n]]
+    states.append([0.2, 0.3, *[0.0] * (n - 1)])
+    for i, y in enumerate(states * 3):
+        t_ns = 1_040_000_000 * i + 7 * (i % 2)
+        drawer.feedback(t_ns, {"y": y})
+        drawer.command(t_ns, {"u": 0.0})
+        data, t = sent[-1]
+        assert t == t_ns
+        lengths = geometry.link_lengths_m
+        want = foxglove.messages.SceneUpdate(
+            entities=[
+                rig_entity("measured", y[0], y[1:], lengths, t_ns),
+                track_entity(geometry, t_ns),
+            ]
+        ).encode()
+        assert data == want, (i, y)
+    assert len(sent) == len(states) * 3
