@@ -462,15 +462,27 @@ class CSim(CFirmware):
     def truth_dict_for(self, seq: int) -> dict[str, Any] | None:
         """``truth_for(seq).to_dict()`` (the same dict, key for key), without the
         :class:`Truth` in between; None as :meth:`truth_for`."""
+        record = self.truth_record_for(seq, 0.0)
+        if record is not None:
+            del record["k"], record["t"]
+        return record
+
+    def truth_record_for(self, k: int, t_s: float) -> dict[str, Any] | None:
+        """``{"k": k, "t": t_s, **truth_dict_for(k)}`` made in one go (a run log's
+        ``/sim/truth`` record: the caller's cycle and time first, no copy of the truth
+        into it); None as :meth:`truth_for`."""
         v: Sequence[float] = self._last_unpack(self._last_buf)
-        if v[_TRUTH_LEN] != seq & 0xFFFF:
-            if not self._truth_for_fn(self._sim_p, seq & 0xFFFF, self._truth_p):
+        seq = k & 0xFFFF
+        if v[_TRUTH_LEN] != seq:
+            if not self._truth_for_fn(self._sim_p, seq, self._truth_p):
                 return None
             v = self._truth_buf[:]
         x = v[1]
         lim = self._limit_m
         two = self._n_links == 2
         return {
+            "k": k,
+            "t": t_s,
             "t_s": v[0],
             "x_m": x,
             "xdot_mps": v[2],

@@ -161,6 +161,20 @@ class FirmwareNode(abc.ABC):
             truth = self._fw.truth_for(seq)
         return None if truth is None else truth.to_dict()
 
+    def truth_record_for(self, k: int, t_s: float) -> dict[str, Any] | None:
+        """``{"k": k, "t": t_s, **truth_dict_for(k)}``, or None (thread-safe; made in one
+        go where the firmware has ``truth_record_for``, :mod:`sim_backend.c_sim`)."""
+        fast = getattr(self._fw, "truth_record_for", None)
+        if fast is not None and self._thread is None:  # polled: as in truth_dict_for
+            direct: dict[str, Any] | None = fast(k, t_s)
+            return direct
+        with self._lock:
+            if fast is not None:
+                result: dict[str, Any] | None = fast(k, t_s)
+                return result
+            truth = self._fw.truth_for(k)
+        return None if truth is None else {"k": k, "t": t_s, **truth.to_dict()}
+
     @property
     def events(self) -> list[CardEvent]:
         """A copy of the firmware's event log (thread-safe)."""

@@ -184,7 +184,7 @@ def breakdown(
                 recorder=rec,
                 lockstep=True,
                 frames=frames,
-                truth=backend.truth,
+                truth=backend.truth_record,
             )
             bd.wrap(loop.controller, "step", "controller: step")
             bd.wrap(loop.estimator, "update", "loop: estimator")

@@ -101,7 +101,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         lockstep: True when the card is simulated and advances one period per
             SYNC: no sleeping, time is ``k * period_s``.
         frames: collector whose tap the card was opened with (for ``/can/*``).
-        truth: ``seq -> dict | None`` ground truth of a simulated card.
+        truth: ``(k, t_s) -> dict | None``: cycle ``k``'s ``/sim/truth`` record (``k``,
+            ``t`` and the ground truth a simulated card latched), made in the log's shape
+            (:meth:`hil.rig.backends.Backend.truth_lookup`).
         sim_events: ``() -> [(t_s, kind, message)]``, a simulated card's new events: to
             ``/sim/events`` at the log time of the cycle that saw them (``t``: card clock).
         on_status: called every ``status_every`` cycles (live display).
@@ -127,7 +129,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         recorder: Recorder | None = None,
         lockstep: bool = False,
         frames: FrameCollector | None = None,
-        truth: Callable[[int], dict[str, Any] | None] | None = None,
+        truth: Callable[[int, float], dict[str, Any] | None] | None = None,
         sim_events: Callable[[], list[tuple[float, str, str]]] | None = None,
         on_status: Callable[[LoopStatus], None] | None = None,
         status_every: int = 20,
@@ -477,16 +479,20 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                         summary.eta_capped_cycles += 1
             finally:
                 if put_fb is not None:
-                    fb_msg = {
-                        "k": k,
-                        "t": t_s,
-                        "seq": fb.seq,
-                        "card_time_s": fb.card_time_s,
-                        "counts": list(fb.counts),
-                        "y": list(y),
-                    }
-                    if fb.card_time_s is None:  # not reported: absent, as the log has it
-                        del fb_msg["card_time_s"]
+                    # counts and y not copied (orjson writes a tuple as a list's array); a
+                    # card time not reported is absent, as the log has it
+                    card_s = fb.card_time_s
+                    if card_s is not None:
+                        fb_msg = {
+                            "k": k,
+                            "t": t_s,
+                            "seq": fb.seq,
+                            "card_time_s": card_s,
+                            "counts": fb.counts,
+                            "y": y,
+                        }
+                    else:
+                        fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": fb.counts, "y": y}
                     put_fb(log_ns, fb_msg)
                 if put_ctl is not None and out is not None:
                     # The writer puts the weight rows in this dict, the loop's own.
@@ -516,9 +522,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 comp = round(compute_us * 1e3) / 1e3
                 put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
             if truth_of is not None:
-                truth = truth_of(k)
+                truth = truth_of(k, t_s)  # the record itself, k and t first: not copied
                 if truth is not None:
-                    put_truth(log_ns, {"k": k, "t": t_s, **truth})  # type: ignore[misc]
+                    put_truth(log_ns, truth)  # type: ignore[misc]
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)

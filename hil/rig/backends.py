@@ -100,12 +100,12 @@ class Backend:
             return []
         return [(e.t_s, e.kind, e.message) for e in new]
 
-    def truth_lookup(self) -> Callable[[int], dict[str, Any] | None]:
-        """What the loop calls a cycle for ``/sim/truth``: :meth:`truth`, or while the
-        simulated card runs its ``truth_dict_for`` itself (every sim takes the seq mod
-        65536; one Python call a cycle less)."""
-        fast = getattr(self.sim, "truth_dict_for", None)
-        return fast if callable(fast) else self.truth
+    def truth_lookup(self) -> Callable[[int, float], dict[str, Any] | None]:
+        """What the loop calls a cycle for ``/sim/truth``: :meth:`truth_record`, or while
+        the simulated card runs its ``truth_record_for`` itself (every sim takes the seq
+        mod 65536; one Python call a cycle less)."""
+        fast = getattr(self.sim, "truth_record_for", None)
+        return fast if callable(fast) else self.truth_record
 
     def truth(self, k: int) -> dict[str, Any] | None:
         """Ground truth the simulated card latched at cycle ``k`` (None for hardware)."""
@@ -114,6 +114,12 @@ class Backend:
         # A new dict each call: the caller may keep or change it.
         truth: dict[str, Any] | None = self.sim.truth_dict_for(k & 0xFFFF)
         return truth
+
+    def truth_record(self, k: int, t_s: float) -> dict[str, Any] | None:
+        """``/sim/truth``'s record of cycle ``k`` at ``t_s``: ``{"k": k, "t": t_s}`` and
+        :meth:`truth` (None for hardware, or a cycle the card did not latch)."""
+        truth = self.truth(k)
+        return None if truth is None else {"k": k, "t": t_s, **truth}
 
     def close(self) -> None:
         """Close the card (drive disabled) and stop the sim. Idempotent."""

@@ -118,9 +118,9 @@ def _stall_run(
     est = RecordingEstimator(rig.period_s, rig.n_outputs)
     rec = MemoryRecorder()
 
-    def truth(k: int) -> dict[str, Any] | None:
+    def truth(k: int, t_s: float) -> dict[str, Any] | None:  # the loop's /sim/truth record
         t = node.truth_for(k & 0xFFFF)
-        return None if t is None else t.to_dict()
+        return None if t is None else {"k": k, "t": t_s, **t.to_dict()}
 
     loop = ControlLoop(
         card,

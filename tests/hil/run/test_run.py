@@ -148,7 +148,13 @@ def _loop(tmp_path: Path, rig: Any, controller: Any = None, **backend_kw: Any) -
     rec = McapRecorder(tmp_path / "trip.mcap")
     ctl = controller or build_controller("lqr", rig)
     loop = ControlLoop(
-        backend.card, ctl, rig, recorder=rec, lockstep=True, frames=frames, truth=backend.truth
+        backend.card,
+        ctl,
+        rig,
+        recorder=rec,
+        lockstep=True,
+        frames=frames,
+        truth=backend.truth_record,
     )
     return loop, backend, rec
 
