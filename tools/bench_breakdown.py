@@ -114,8 +114,8 @@ def _wrap_writers(bd: Breakdown, rec: Any, label: str) -> None:
     """Time each function ``rec.writer(topic)`` returns, and ``rec.flush_if_due``."""
     make = rec.writer
 
-    def writer(topic: str) -> Any:
-        holder = SimpleNamespace(put=make(topic))
+    def writer(topic: str, **kw: Any) -> Any:
+        holder = SimpleNamespace(put=make(topic, **kw))
         bd.wrap(holder, "put", label)
         return holder.put
 

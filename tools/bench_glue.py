@@ -182,7 +182,9 @@ def pidnnc_round(mods: dict[str, ModuleType], inputs: Any) -> tuple[float, Any]:
     for meas in ms:
         outs.append(step(meas))
     dt = time.thread_time() - t0
-    return dt / len(ms) * 1e6, _bits([[o.u, o.internals] for o in outs])
+    # (without the k and t a newer PIDNNC's internals begin with: the step's own results)
+    got = [[o.u, {n: v for n, v in o.internals.items() if n not in ("k", "t")}] for o in outs]
+    return dt / len(ms) * 1e6, _bits(got)
 
 
 def run_inputs(rig: str) -> tuple[Any, list[tuple[str, tuple[Any, ...]]], tuple[Any, bool], Any]:

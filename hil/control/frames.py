@@ -81,20 +81,21 @@ class FrameCollector:
         self.take = take
 
 
-def topic_writer(rec: Any, topic: str, *, shaped: bool = True) -> Put | None:
+def topic_writer(rec: Any, topic: str, *, shaped: bool = True, finite: bool = False) -> Put | None:
     """``put(log_time_ns, payload)`` of ``topic`` into the run's recorder, found once a
     run: the recorder's own ``writer(topic)`` where it has one
     (:meth:`hil.runlog.recording.McapRecorder.writer`: the payload is the caller's, in
     its file shape, and the caller checks the flush policy: :func:`flush_check`), else
     its ``write_shaped`` (``shaped``) or ``write`` bound to the topic. None: the recorder
     keeps no such topic (a ``topics`` set without it: ``hil sweep``'s), so the caller
-    need not build the payload."""
+    need not build the payload. ``finite``: the caller's payloads hold no None and no
+    non-finite float, by construction (the writer need not look for them)."""
     topics = getattr(rec, "topics", None)
     if isinstance(topics, AbstractSet) and topic not in topics:
         return None
     make = getattr(rec, "writer", None)
     if callable(make):
-        put: Put = make(topic)
+        put: Put = make(topic, finite=True) if finite else make(topic)
         return put
     write = getattr(rec, "write_shaped", rec.write) if shaped else rec.write
     return functools.partial(write, topic)
@@ -125,17 +126,19 @@ class LoopWriters:
         """The writers into ``rec`` (None: none at all); ``/sim/truth`` if ``truth``, the
         frames' topics if ``frames``. ``/controller`` goes to ``write``, not
         ``write_shaped``, where the recorder has no ``writer``: its weight rows are the
-        recorder's to shape."""
+        recorder's to shape. ``/timing`` and the frames are ``finite``: the loop's
+        ``round()`` of each of their floats would raise on a NaN or an infinity, and
+        their other values are ints and hex strings."""
         if rec is None:
             return cls()
         return cls(
             fb=topic_writer(rec, "/feedback"),
             ctl=topic_writer(rec, "/controller", shaped=False),
             cmd=topic_writer(rec, "/command"),
-            timing=topic_writer(rec, "/timing"),
+            timing=topic_writer(rec, "/timing", finite=True),
             truth=topic_writer(rec, "/sim/truth") if truth else None,
-            rx=topic_writer(rec, "/can/rx") if frames else None,
-            tx=topic_writer(rec, "/can/tx") if frames else None,
+            rx=topic_writer(rec, "/can/rx", finite=True) if frames else None,
+            tx=topic_writer(rec, "/can/tx", finite=True) if frames else None,
             flush=flush_check(rec),
         )
 

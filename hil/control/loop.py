@@ -400,6 +400,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
         truth_of = self.truth if put_truth is not None else None
+        # Internals that are /controller's record (PIDNNC's; not a swing-up's) go as they are
+        ctl_as_is = getattr(self.controller, "internals_logged", False) is True and seq is None
         # A controller that ``takes_floats`` (the PIDNNC) gets y and x_hat as lists of
         # floats, the same values: no numpy in the run (issue #24); any other, arrays.
         floats = getattr(self.controller, "takes_floats", False) is True
@@ -479,24 +481,23 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                         summary.eta_capped_cycles += 1
             finally:
                 if put_fb is not None:
-                    # counts and y not copied (orjson writes a tuple as a list's array); a
-                    # card time not reported is absent, as the log has it
-                    card_s = fb.card_time_s
+                    card_s = fb.card_time_s  # None: not reported, absent as the log has it
                     if card_s is not None:
                         fb_msg = {
                             "k": k,
                             "t": t_s,
                             "seq": fb.seq,
                             "card_time_s": card_s,
-                            "counts": fb.counts,
-                            "y": y,
+                            "counts": list(fb.counts),
+                            "y": list(y),
                         }
                     else:
-                        fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": fb.counts, "y": y}
+                        fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
+                        fb_msg["y"] = list(y)
                     put_fb(log_ns, fb_msg)
-                if put_ctl is not None and out is not None:
-                    # The writer puts the weight rows in this dict, the loop's own.
-                    put_ctl(log_ns, {"k": k, "t": t_s, **out.internals})
+                if put_ctl is not None and out is not None:  # (the writer puts the rows in)
+                    ints = out.internals
+                    put_ctl(log_ns, ints if ctl_as_is else {"k": k, "t": t_s, **ints})
             # The host's own work: an in-process simulated card handles the Command
             # inside command(); that is the card's time, not the host's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
@@ -521,10 +522,9 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
                 comp = round(compute_us * 1e3) / 1e3
                 put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
-            if truth_of is not None:
-                truth = truth_of(k, t_s)  # the record itself, k and t first: not copied
-                if truth is not None:
-                    put_truth(log_ns, truth)  # type: ignore[misc]
+            # the truth's record itself, k and t first (not copied)
+            if truth_of is not None and (truth := truth_of(k, t_s)) is not None:
+                put_truth(log_ns, truth)  # type: ignore[misc]
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)

@@ -386,8 +386,7 @@ class McapRecorder:
             OSError: writing the file failed (on a flush: foxglove-sdk reports a failed
                 write there, and drops the messages of that interval with a warning).
         """
-        # write_shaped()'s body, with the shaper (written out: a second call and lookup
-        # would cost each message more than the shaping of most topics).
+        # write_shaped()'s body with the shaper, written out (a call less a message).
         entry = self._channels.get(topic)
         if entry is None:
             entry = self._channel_for(topic)
@@ -422,8 +421,7 @@ class McapRecorder:
         Raises:
             ValueError, TypeError, OSError: as :meth:`write`.
         """
-        # One dict lookup, one encode, one scan, the SDK's append (close() empties the
-        # channels: a closed recorder is refused where a channel is made).
+        # (close() empties the channels: a closed recorder is refused in _channel_for)
         entry = self._channels.get(topic)
         if entry is None:
             entry = self._channel_for(topic)
@@ -446,12 +444,12 @@ class McapRecorder:
         if flush_now or self._clock() - self._last_flush_s >= self._flush_interval_s:
             self._flush()
 
-    def writer(self, topic: str) -> TopicWriter:
+    def writer(self, topic: str, *, finite: bool = False) -> TopicWriter:
         """``put(log_time_ns, payload)``: :meth:`write_shaped` of one topic, for a
         producer that builds each payload fresh, in its file shape, and does not touch it
         again (the 200 Hz loop; :mod:`hil.runlog.topic_writer`). ``/controller``'s weight
-        rows are put in that payload itself; an event topic gets :meth:`write`.
-
+        rows are put in that payload itself; an event topic gets :meth:`write`. ``finite``:
+        the payloads hold no None and no non-finite float by construction (not scanned).
         The flush policy is not checked by ``put``: the producer calls
         :meth:`flush_if_due` (the loop, once a cycle).
 
@@ -462,8 +460,8 @@ class McapRecorder:
         if entry[4]:  # an event topic: shaped as a Log and flushed at once
             return lambda log_time_ns, payload: self.write(topic, log_time_ns, payload)
         self._counts.append(count := [0])
-        rows = topic == "/controller"
-        return make_writer(entry[0], entry[2], entry[3], count, self._open, rows=rows)
+        rows, sinks, observers = topic == "/controller", entry[2], entry[3]
+        return make_writer(entry[0], sinks, observers, count, self._open, rows=rows, finite=finite)
 
     def flush_if_due(self) -> None:
         """Flush when ``flush_interval_s`` has passed since the last flush (what every

@@ -24,7 +24,7 @@ from typing import Any, Final
 import foxglove
 import orjson
 
-from hil.runlog.encode import ORJSON_FAST, encode_checked, jsonable
+from hil.runlog.encode import ORJSON_FAST, encode_checked
 from hil.runlog.topics import WEIGHT_ROWS
 
 __all__ = ["TopicWriter", "create_channel", "make_writer", "rows_in_place"]
@@ -67,6 +67,7 @@ def make_writer(
     is_open: list[bool],
     *,
     rows: bool = False,
+    finite: bool = False,
 ) -> TopicWriter:
     """``put(log_time_ns, payload)`` of one channel (module docstring).
 
@@ -77,20 +78,41 @@ def make_writer(
         is_open: ``[True]`` while the recorder is open (its close() sets it False).
         rows: ``/controller``: the weight rows put in place first (:func:`rows_in_place`;
             the payload is the caller's own, built for this message).
+        finite: the producer's payloads hold no ``None`` and no non-finite float, by
+            construction (the loop's ``/timing`` and frames): no scan of the bytes for
+            an object's ``null``. (What orjson refuses still goes the slow way.)
 
     The function raises ValueError once the recorder is closed or for a negative log
     time, and TypeError for a payload JSON cannot represent (as ``write`` does).
     """
+    # orjson.dumps(payload, None, ORJSON_FAST): positional (its keywords are parsed on
+    # every call) and no ``default``: a value that would need jsonable (a numpy number)
+    # makes it raise TypeError, and encode_checked, which has jsonable, encodes it as
+    # before; a normal cycle has none (tests/hil/runlog/test_log_bytes.py).
     dumps = orjson.dumps
     fast = ORJSON_FAST
 
     if not sinks and not observers and not rows:
+        if finite:
+
+            def put_finite(log_time_ns: int, payload: dict[str, Any]) -> None:
+                if not is_open[0] or log_time_ns < 0:
+                    _refuse(is_open[0], log_time_ns)
+                try:
+                    data = dumps(payload, None, fast)
+                except TypeError:
+                    data = encode_checked(payload)
+                log(data, log_time_ns)
+                count[0] += 1
+
+            return put_finite
+
         # The loop's usual topic: nothing but the encode, the check and the append.
         def put(log_time_ns: int, payload: dict[str, Any]) -> None:
             if not is_open[0] or log_time_ns < 0:
                 _refuse(is_open[0], log_time_ns)
             try:
-                data = dumps(payload, default=jsonable, option=fast)
+                data = dumps(payload, None, fast)
             except TypeError:
                 data = encode_checked(payload)
             else:
@@ -101,19 +123,44 @@ def make_writer(
 
         return put
 
+    if not sinks and not observers:
+        # /controller without a live view: rows_in_place() written out (a call less).
+        i, p, d = WEIGHT_ROWS
+
+        def put_rows(log_time_ns: int, payload: dict[str, Any]) -> None:
+            if not is_open[0] or log_time_ns < 0:
+                _refuse(is_open[0], log_time_ns)
+            w = payload.get("w")
+            if isinstance(w, _ROWS) and len(w) == 3:
+                payload["w"] = {i: w[0], p: w[1], d: w[2]}
+            w = payload.get("w_next")
+            if isinstance(w, _ROWS) and len(w) == 3:
+                payload["w_next"] = {i: w[0], p: w[1], d: w[2]}
+            try:
+                data = dumps(payload, None, fast)
+            except TypeError:
+                data = encode_checked(payload)
+            else:
+                if data.find(_NULL) >= 0:
+                    data = encode_checked(payload)
+            log(data, log_time_ns)
+            count[0] += 1
+
+        return put_rows
+
     if not sinks:
-        # The loop's topics the 3D scene observes, and /controller's rows: no live view.
+        # The loop's topics the 3D scene observes: no live view.
         def put_observed(log_time_ns: int, payload: dict[str, Any]) -> None:
             if not is_open[0] or log_time_ns < 0:
                 _refuse(is_open[0], log_time_ns)
             if rows:
                 rows_in_place(payload)
             try:
-                data = dumps(payload, default=jsonable, option=fast)
+                data = dumps(payload, None, fast)
             except TypeError:
                 data = encode_checked(payload)
             else:
-                if data.find(_NULL) >= 0:
+                if finite is False and data.find(_NULL) >= 0:
                     data = encode_checked(payload)
             log(data, log_time_ns)
             count[0] += 1
@@ -128,11 +175,11 @@ def make_writer(
         if rows:
             rows_in_place(payload)
         try:
-            data = dumps(payload, default=jsonable, option=fast)
+            data = dumps(payload, None, fast)
         except TypeError:
             data = encode_checked(payload)
         else:
-            if data.find(_NULL) >= 0:
+            if finite is False and data.find(_NULL) >= 0:
                 data = encode_checked(payload)
         log(data, log_time_ns)
         for sink in sinks:

@@ -272,7 +272,8 @@ class Pidnnc:
     sample: the I node integrates over it, the D node differentiates over it; the
     learning rule (13) stays per sample), and ``meas.x_hat``'s velocities only with
     ``d_input = "velocity_estimate"`` (else the D node differentiates the errors
-    itself). Internals per cycle, for ``/controller``:
+    itself). Internals per cycle, for ``/controller`` (whose record they are, beginning
+    with the measurement's ``k`` and ``t``: :attr:`internals_logged`):
     ``e``, ``a`` (a1, a2, a3), ``w`` (3 x s, the weights used at k), ``w_next``,
     ``eta``, ``eta_uncapped`` (the η the rule asked for: adaptive, fraction x bound
     before the cap; fixed, ``eta``), ``eta_capped`` (true when the adaptive cap
@@ -295,6 +296,10 @@ class Pidnnc:
     #: The step takes ``meas.y`` and ``meas.x_hat`` as lists of floats (it computes on
     #: Python floats anyway): the loop then hands them over so, without numpy.
     takes_floats = True
+    #: The internals begin with the measurement's ``k`` and ``t``: the loop writes them as
+    #: ``/controller``'s record itself (a new dict each step, kept by nobody else), not a
+    #: copy with the cycle's k and t put in front (hil.control.loop).
+    internals_logged = True
 
     def __init__(self, config: PidnncConfig, *, sample_interval: str = "card") -> None:
         if sample_interval not in SAMPLE_INTERVALS:
@@ -460,6 +465,8 @@ class Pidnnc:
             )
 
         internals: dict[str, Any] = {
+            "k": meas.k,
+            "t": meas.t_s,
             "e": e,
             "a": [a1, a2, a3],
             "w": list(w),

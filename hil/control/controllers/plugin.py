@@ -293,6 +293,9 @@ class GuardedController:
         self._checked = False
         #: the inner controller's ``takes_floats`` (base.Controller), for the loop
         self.takes_floats = getattr(inner, "takes_floats", False) is True
+        #: hil's own controller's ``internals_logged`` (its internals, k and t first, are
+        #: /controller's record): the loop's
+        self.internals_logged = plugin.builtin and getattr(inner, "internals_logged", 0) is True
         # hil's own controllers' internals are JSON by construction; anyone else's are
         # looked at every cycle (a shallow walk, ~0.1 µs a value), so that a bad one is a
         # trip, not an error of the recorder's
@@ -365,7 +368,7 @@ class GuardedController:
         if not isinstance(internals, Mapping):
             raise SafetyStop(CONTROLLER_ERROR, f"{self.name}: internals must be a dict")
         clash = RESERVED_INTERNALS & set(internals)
-        if clash:
+        if clash and not self.internals_logged:
             raise SafetyStop(
                 CONTROLLER_ERROR,
                 f"{self.name}: internals may not use the key(s) {', '.join(sorted(clash))} "

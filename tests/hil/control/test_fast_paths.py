@@ -120,3 +120,24 @@ def test_the_loop_writes_only_the_topics_a_recorder_keeps() -> None:
         ("write_shaped", "/timing"),
         ("write_shaped", "/sim/truth"),
     ]
+
+
+def test_the_pidnncs_internals_are_controller_s_record_and_written_as_they_are() -> None:
+    # The PIDNNC's internals begin with the measurement's k and t (internals_logged): the
+    # loop hands them to /controller's writer as they are, where it would otherwise copy
+    # them behind its own k and t; the same keys in the same order, the same values.
+    from hil.control.design import build_controller
+    from hil.rig.config import load_rig
+
+    rig = load_rig("single")
+    pidnnc, lqr = build_controller("pidnnc", rig), build_controller("lqr", rig)
+    assert pidnnc.internals_logged is True and getattr(lqr, "internals_logged", False) is False
+    for k in range(3):
+        meas = Measurement(k=k, t_s=k * 0.005, y=[0.01, -0.02], x_hat=[0.01, 0.0, -0.02, 0.0])
+        internals = pidnnc.step(meas).internals
+        assert list(internals)[:2] == ["k", "t"] and (internals["k"], internals["t"]) == (
+            k,
+            k * 0.005,
+        )
+        copied = {"k": k, "t": k * 0.005, **internals}  # what the loop writes otherwise
+        assert list(copied) == list(internals) and copied == internals

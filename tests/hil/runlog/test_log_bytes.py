@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mcap.reader import make_reader
@@ -69,3 +70,31 @@ def test_every_message_is_what_write_makes_of_its_content(tmp_path: Path, rig: s
         if topic == "/timing":
             timing = json.loads(data)
             assert all(math.isfinite(timing[key]) for key in ("late_us", "compute_us"))
+
+
+def test_a_normal_run_takes_no_slow_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The loop's writers encode without orjson's ``default`` and do not scan /timing's
+    # and the frames' bytes (hil.runlog.topic_writer): a value that needed jsonable (a
+    # numpy number) or a null would send a message to encode_checked. A normal logged
+    # cycle has neither, the PIDNNC's and the LQR's, single and double.
+    import hil.runlog.topic_writer as topic_writer
+
+    slow: list[Any] = []
+    checked = topic_writer.encode_checked
+
+    def counted(payload: Any) -> bytes:
+        slow.append(payload)
+        return checked(payload)
+
+    monkeypatch.setattr(topic_writer, "encode_checked", counted)
+    for rig, controller in (("single", "pidnnc"), ("double", "pidnnc"), ("single", "lqr")):
+        path = tmp_path / f"{rig}-{controller}.mcap"
+        opts = RunOptions(
+            backend="vcan", rig=rig, lockstep=True, duration_s=0.5, controller=controller
+        )
+        rec = McapRecorder(path)
+        attach_scene(rec, RigGeometry.of_rig(configured_rig(opts)))
+        result = run_once(opts, recorder=rec, run_versions={}, git_rev="test")
+        assert result.error is None
+        assert len(_messages(path)) > 7 * 100
+    assert slow == []

@@ -469,3 +469,32 @@ def test_a_topic_writer_writes_what_write_writes(tmp_path: Path) -> None:
     assert seen == [(2, payloads[2][1])]  # the payload as given, its inf included
     rows = json.loads(_raw_messages(by_writer)[0][2])
     assert rows["w"] == {"I": w[0], "P": w[1], "D": w[2]}
+
+
+def test_the_finite_writers_and_the_values_orjson_refuses(tmp_path: Path) -> None:
+    # A writer encodes without orjson's default: a numpy number or a set makes orjson
+    # raise, and the message is encoded the slow way, as write() does. A ``finite``
+    # writer (the loop's /timing and frames: no None, no NaN by construction) skips the
+    # scan for a null and writes the same bytes for such payloads; a null it is handed
+    # all the same is written as orjson writes it (the producer's promise broken).
+    np = pytest.importorskip("numpy")
+    payloads = [
+        ("/timing", {"k": 1, "late_us": 0.0, "compute_us": 30.25}),
+        ("/can/rx", {"k": 1, "frames": [{"t": 0.5, "id": 0x101, "data": "00ff"}]}),
+        ("/timing", {"k": 2, "late_us": np.float64(1.5), "compute_us": np.float32(2.0)}),
+        ("/can/tx", {"k": 2, "frames": ({"t": 0.25, "id": 0x21, "data": "01"},)}),
+        ("/command", {"k": 1, "t": 0.005, "u": np.float64(0.5), "u_raw": None, "x": {1, 2}}),
+    ]
+    by_write, by_writer = tmp_path / "write.mcap", tmp_path / "writer.mcap"
+    with McapRecorder(by_write) as rec:
+        for i, (topic, payload) in enumerate(payloads):
+            rec.write(topic, i, payload)
+    with McapRecorder(by_writer) as rec:
+        finite = {t: rec.writer(t, finite=True) for t in ("/timing", "/can/rx", "/can/tx")}
+        command = rec.writer("/command")
+        for i, (topic, payload) in enumerate(payloads):
+            (finite.get(topic) or command)(i, payload)
+        finite["/timing"](9, {"k": 3, "late_us": math.nan})
+    written = _raw_messages(by_writer)
+    assert written[:-1] == _raw_messages(by_write)
+    assert written[-1] == ("/timing", 9, b'{"k":3,"late_us":null}')
