@@ -480,9 +480,11 @@ class Pidnnc:
             "q": q,
             "S": big_s,
             "D": big_d,
-            "sgn": sgn,
-            "dV_pred": dv_pred,
         }
+        # (after the display: CPython 3.11 builds one of more than 15 items an item at a
+        # time, with its resizes, instead of at once; the same keys in the same order)
+        internals["sgn"] = sgn
+        internals["dV_pred"] = dv_pred
         if bound is not None:  # absent when undefined, as in the log (no nulls there)
             internals["eta_bound"] = bound
             internals["eta_branch"] = branch
