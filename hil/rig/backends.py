@@ -84,9 +84,13 @@ class Backend:
     #: the simulated card's node, kept after close() for :meth:`take_sim_events`
     _node: Any | None = field(default=None, init=False, repr=False)
     _events_taken: int = field(default=0, init=False, repr=False)
+    _firmware: Any | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._node = self.sim
+        # the simulated card's firmware, whose event count take_sim_events reads (None: a
+        # sim without one, asked through its node every time)
+        self._firmware = getattr(self.sim, "firmware", None)
 
     def take_sim_events(self) -> list[tuple[float, str, str]]:
         """The simulated card's events not taken yet, oldest first, as ``(t_s, kind,
@@ -94,6 +98,12 @@ class Backend:
         :meth:`close` too (the events of the close itself)."""
         node = self._node
         if node is None:
+            return []
+        fw = self._firmware
+        # The usual cycle, nothing new: told by the count alone, without the node's lock
+        # and calls (~4 k instructions a cycle; an int's read needs no lock, and a count
+        # read just before the card's thread notes one more is taken the next cycle).
+        if fw is not None and fw.event_count <= self._events_taken:
             return []
         self._events_taken, new = node.events_since(self._events_taken)
         if not new:  # the usual cycle (the loop asks every cycle): no comprehension's call
