@@ -114,8 +114,8 @@ def _wrap_writers(bd: Breakdown, rec: Any, label: str) -> None:
     """Time each function ``rec.writer(topic)`` returns, and ``rec.flush_if_due``."""
     make = rec.writer
 
-    def writer(topic: str) -> Any:
-        holder = SimpleNamespace(put=make(topic))
+    def writer(topic: str, **kw: Any) -> Any:
+        holder = SimpleNamespace(put=make(topic, **kw))
         bd.wrap(holder, "put", label)
         return holder.put
 
@@ -184,7 +184,7 @@ def breakdown(
                 recorder=rec,
                 lockstep=True,
                 frames=frames,
-                truth=backend.truth,
+                truth=backend.truth_record,
             )
             bd.wrap(loop.controller, "step", "controller: step")
             bd.wrap(loop.estimator, "update", "loop: estimator")

@@ -101,7 +101,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         lockstep: True when the card is simulated and advances one period per
             SYNC: no sleeping, time is ``k * period_s``.
         frames: collector whose tap the card was opened with (for ``/can/*``).
-        truth: ``seq -> dict | None`` ground truth of a simulated card.
+        truth: ``(k, t_s) -> dict | None``: cycle ``k``'s ``/sim/truth`` record, ``k`` and
+            ``t`` first, in the log's shape (:meth:`hil.rig.backends.Backend.truth_lookup`).
         sim_events: ``() -> [(t_s, kind, message)]``, a simulated card's new events: to
             ``/sim/events`` at the log time of the cycle that saw them (``t``: card clock).
         on_status: called every ``status_every`` cycles (live display).
@@ -127,7 +128,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         recorder: Recorder | None = None,
         lockstep: bool = False,
         frames: FrameCollector | None = None,
-        truth: Callable[[int], dict[str, Any] | None] | None = None,
+        truth: Callable[[int, float], dict[str, Any] | None] | None = None,
         sim_events: Callable[[], list[tuple[float, str, str]]] | None = None,
         on_status: Callable[[LoopStatus], None] | None = None,
         status_every: int = 20,
@@ -386,8 +387,7 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         fixed_t = self._fixed_t
         tuning = self.tuning
         self._balance_cycles = 0
-        # The objects' methods of every cycle, looked up once (none of them changes
-        # during a run).
+        # The methods every cycle calls, looked up once (none changes during a run).
         sync = card.sync
         read_feedback = card.read_feedback
         command = card.command
@@ -398,6 +398,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
         truth_of = self.truth if put_truth is not None else None
+        # Internals that are /controller's record (PIDNNC's; not a swing-up's) go as they are
+        ctl_as_is = getattr(self.controller, "internals_logged", False) is True and seq is None
         # takes_floats (the PIDNNC): y and x_hat as lists of floats, no numpy (issue #24)
         floats = getattr(self.controller, "takes_floats", False) is True
         set_log_internals(self.controller, put_ctl is not None)  # base.Controller
@@ -446,9 +448,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 continue
             t_fb = clock()
             y = fb.y[:n_out]
-            # Feedback to command first, the log after: /feedback and /controller are
-            # written once the command is out (or on the way out of a trip), so their
-            # encoding is not part of the cycle's latency. Same messages, same order.
+            # Feedback to command first, the log after: /feedback and /controller are written
+            # once the command is out (or on the way out of a trip), not in the latency.
             out = None
             try:
                 # Periods since the previous valid sample, by the card's clock (checked):
@@ -478,22 +479,24 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                         summary.eta_capped_cycles += 1
             finally:
                 if put_fb is not None:
-                    fb_msg = {
-                        "k": k,
-                        "t": t_s,
-                        "seq": fb.seq,
-                        "card_time_s": fb.card_time_s,
-                        "counts": list(fb.counts),
-                        "y": list(y),
-                    }
-                    if fb.card_time_s is None:  # not reported: absent, as the log has it
-                        del fb_msg["card_time_s"]
+                    card_s = fb.card_time_s  # None: not reported, absent as the log has it
+                    if card_s is not None:
+                        fb_msg = {
+                            "k": k,
+                            "t": t_s,
+                            "seq": fb.seq,
+                            "card_time_s": card_s,
+                            "counts": list(fb.counts),
+                            "y": list(y),
+                        }
+                    else:
+                        fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
+                        fb_msg["y"] = list(y)
                     put_fb(log_ns, fb_msg)
-                if put_ctl is not None and out is not None:
-                    # The writer puts the weight rows in this dict, the loop's own.
-                    put_ctl(log_ns, {"k": k, "t": t_s, **out.internals})
-            # The host's own work: an in-process simulated card handles the Command
-            # inside command(); that is the card's time, not the host's.
+                if put_ctl is not None and out is not None:  # (the writer puts the rows in)
+                    ints = out.internals
+                    put_ctl(log_ns, ints if ctl_as_is else {"k": k, "t": t_s, **ints})
+            # The host's own: an in-process sim's time inside command() is the card's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
             late_us = late_s * 1e6
             late_list.append(late_us)
@@ -520,10 +523,8 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
                 comp = round(compute_us * 1e3) / 1e3
                 put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
-            if truth_of is not None:
-                truth = truth_of(k)
-                if truth is not None:
-                    put_truth(log_ns, {"k": k, "t": t_s, **truth})  # type: ignore[misc]
+            if truth_of is not None and (truth := truth_of(k, t_s)) is not None:
+                put_truth(log_ns, truth)  # type: ignore[misc]
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)

@@ -84,9 +84,13 @@ class Backend:
     #: the simulated card's node, kept after close() for :meth:`take_sim_events`
     _node: Any | None = field(default=None, init=False, repr=False)
     _events_taken: int = field(default=0, init=False, repr=False)
+    _firmware: Any | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._node = self.sim
+        # the simulated card's firmware, whose event count take_sim_events reads (None: a
+        # sim without one, asked through its node every time)
+        self._firmware = getattr(self.sim, "firmware", None)
 
     def take_sim_events(self) -> list[tuple[float, str, str]]:
         """The simulated card's events not taken yet, oldest first, as ``(t_s, kind,
@@ -95,17 +99,23 @@ class Backend:
         node = self._node
         if node is None:
             return []
+        fw = self._firmware
+        # The usual cycle, nothing new: told by the count alone, without the node's lock
+        # and calls (~4 k instructions a cycle; an int's read needs no lock, and a count
+        # read just before the card's thread notes one more is taken the next cycle).
+        if fw is not None and fw.event_count <= self._events_taken:
+            return []
         self._events_taken, new = node.events_since(self._events_taken)
         if not new:  # the usual cycle (the loop asks every cycle): no comprehension's call
             return []
         return [(e.t_s, e.kind, e.message) for e in new]
 
-    def truth_lookup(self) -> Callable[[int], dict[str, Any] | None]:
-        """What the loop calls a cycle for ``/sim/truth``: :meth:`truth`, or while the
-        simulated card runs its ``truth_dict_for`` itself (every sim takes the seq mod
-        65536; one Python call a cycle less)."""
-        fast = getattr(self.sim, "truth_dict_for", None)
-        return fast if callable(fast) else self.truth
+    def truth_lookup(self) -> Callable[[int, float], dict[str, Any] | None]:
+        """What the loop calls a cycle for ``/sim/truth``: :meth:`truth_record`, or while
+        the simulated card runs its ``truth_record_for`` itself (every sim takes the seq
+        mod 65536; one Python call a cycle less)."""
+        fast = getattr(self.sim, "truth_record_for", None)
+        return fast if callable(fast) else self.truth_record
 
     def truth(self, k: int) -> dict[str, Any] | None:
         """Ground truth the simulated card latched at cycle ``k`` (None for hardware)."""
@@ -114,6 +124,12 @@ class Backend:
         # A new dict each call: the caller may keep or change it.
         truth: dict[str, Any] | None = self.sim.truth_dict_for(k & 0xFFFF)
         return truth
+
+    def truth_record(self, k: int, t_s: float) -> dict[str, Any] | None:
+        """``/sim/truth``'s record of cycle ``k`` at ``t_s``: ``{"k": k, "t": t_s}`` and
+        :meth:`truth` (None for hardware, or a cycle the card did not latch)."""
+        truth = self.truth(k)
+        return None if truth is None else {"k": k, "t": t_s, **truth}
 
     def close(self) -> None:
         """Close the card (drive disabled) and stop the sim. Idempotent."""

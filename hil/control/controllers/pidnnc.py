@@ -272,7 +272,8 @@ class Pidnnc:
     sample: the I node integrates over it, the D node differentiates over it; the
     learning rule (13) stays per sample), and ``meas.x_hat``'s velocities only with
     ``d_input = "velocity_estimate"`` (else the D node differentiates the errors
-    itself). Internals per cycle, for ``/controller``:
+    itself). Internals per cycle, for ``/controller`` (whose record they are, beginning
+    with the measurement's ``k`` and ``t``: :attr:`internals_logged`):
     ``e``, ``a`` (a1, a2, a3), ``w`` (3 x s, the weights used at k), ``w_next``,
     ``eta``, ``eta_uncapped`` (the η the rule asked for: adaptive, fraction x bound
     before the cap; fixed, ``eta``), ``eta_capped`` (true when the adaptive cap
@@ -295,6 +296,10 @@ class Pidnnc:
     #: The step takes ``meas.y`` and ``meas.x_hat`` as lists of floats (it computes on
     #: Python floats anyway): the loop then hands them over so, without numpy.
     takes_floats = True
+    #: The internals begin with the measurement's ``k`` and ``t``: the loop writes them as
+    #: ``/controller``'s record itself (a new dict each step, kept by nobody else), not a
+    #: copy with the cycle's k and t put in front (hil.control.loop).
+    internals_logged = True
 
     def __init__(self, config: PidnncConfig, *, sample_interval: str = "card") -> None:
         #: False (the loop's, when nothing logs /controller: base.Controller): a step's
@@ -474,6 +479,8 @@ class Pidnnc:
             internals = {"eta_bound_defined": bound is not None, "eta_capped": capped}
         else:
             internals = {
+                "k": meas.k,
+                "t": meas.t_s,
                 "e": e,
                 "a": [a1, a2, a3],
                 "w": list(w),
@@ -487,9 +494,11 @@ class Pidnnc:
                 "q": q,
                 "S": big_s,
                 "D": big_d,
-                "sgn": sgn,
-                "dV_pred": dv_pred,
             }
+            # (after the display: CPython 3.11 builds one of more than 15 items an item
+            # at a time, with its resizes, instead of at once; the same keys, same order)
+            internals["sgn"] = sgn
+            internals["dV_pred"] = dv_pred
             if bound is not None:  # absent when undefined, as in the log (no nulls there)
                 internals["eta_bound"] = bound
                 internals["eta_branch"] = branch
