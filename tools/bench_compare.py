@@ -27,8 +27,10 @@ taken from another tree; each child checks where ``hil`` came from.
 
 The trees take turns within each round, so a change of the machine's load falls on all
 of them; the table gives each figure's median over the rounds and its ratio to the first
-tree's. Prints only. The first tree is the baseline: e.g. ``git worktree add --detach
-/tmp/old COMMIT`` (or a ``git archive`` of it), then the checkout with the change.
+tree's, and beside it the median and range of the ratios taken within each round (a drift
+of the machine's speed over the rounds cancels in those). Prints only. The first tree is
+the baseline: e.g. ``git worktree add --detach /tmp/old COMMIT`` (or a ``git archive`` of
+it), then the checkout with the change.
 """
 
 from __future__ import annotations
@@ -230,11 +232,25 @@ def measure(
     return flat
 
 
-def _cell(value: float, ref: float, is_base: bool) -> str:
+def _cell(value: float, ref: float, is_base: bool, per_round: list[float]) -> str:
+    """A tree's median, its ratio to the baseline's median and, where there are several
+    rounds, the median and range of the ratios taken within each round (the trees of one
+    round ran minutes apart, so a drift of the machine's speed cancels in them)."""
     if value != value:  # NaN
         return "n/a"
-    ratio = f" ({value / ref:.2f}×)" if not is_base and ref == ref and ref else ""
-    return f"{value:.3g}{ratio}"
+    if is_base or not (ref == ref and ref):
+        return f"{value:.3g}"
+    paired = sorted(r for r in per_round if r == r)
+    if len(paired) < 2:
+        return f"{value:.3g} ({value / ref:.2f}×)"
+    spread = f"{statistics.median(paired):.2f}× in {paired[0]:.2f}–{paired[-1]:.2f}"
+    return f"{value:.3g} ({value / ref:.2f}×; per round {spread})"
+
+
+def _round_ratios(
+    mine: list[dict[str, float]], base: list[dict[str, float]], key: str
+) -> list[float]:
+    return [m[key] / b[key] if b[key] else float("nan") for m, b in zip(mine, base, strict=True)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -275,15 +291,20 @@ def main(argv: list[str] | None = None) -> int:
     for key in keys:
         ref = statistics.median(r[key] for r in results[base])
         cells = [
-            _cell(statistics.median(r[key] for r in results[tree]), ref, tree == base)
+            _cell(
+                statistics.median(r[key] for r in results[tree]),
+                ref,
+                tree == base,
+                _round_ratios(results[tree], results[base], key),
+            )
             for tree in args.trees
         ]
         print(f"| {key} | " + " | ".join(cells) + " |")
     print()
     print(
         f"{args.rounds} rounds; in process {args.lockstep_seconds:g} s simulated per lockstep "
-        f"run, through the CLI {args.whole_seconds:g} s; medians; load {os.getloadavg()} "
-        "at the end"
+        f"run, through the CLI {args.whole_seconds:g} s; medians (ratio of the medians; per "
+        f"round: the median and range of each round's ratio); load {os.getloadavg()} at the end"
     )
     return 0
 
