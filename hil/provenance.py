@@ -16,6 +16,7 @@ controllers' entry points are importlib.metadata's answers, kept twice:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -178,8 +179,26 @@ def git_revision(where: Path | None = None) -> str | None:
     The full commit hash, with ``-dirty`` appended when tracked files differ from that
     commit (``git describe --dirty``): a run of modified code must not claim a commit's
     name.
+
+    hil's own tree (``where`` None) is asked once per process, at the first call, and
+    that answer is kept, the ``-dirty`` flag with it: the code a process runs is the code
+    it imported, which a later commit or edit of the files does not change (a module
+    first imported after such an edit would not be described by it; a run imports its
+    modules before it asks). So a campaign of many runs in one process starts ``git``
+    once, not once a run (a fork and ~15-20 ms of wall time each). Another tree
+    (``where`` given) is asked at every call.
     """
-    here = where if where is not None else Path(__file__).resolve().parent
+    return _describe(where) if where is not None else _own_revision()
+
+
+@functools.cache
+def _own_revision() -> str | None:
+    """hil's own tree's revision, asked once per process (:func:`git_revision`)."""
+    return _describe(Path(__file__).resolve().parent)
+
+
+def _describe(here: Path) -> str | None:
+    """``git describe`` of the tree at ``here``; None outside a checkout or without git."""
     try:
         res = subprocess.run(
             # --exclude='*': no tag names, the commit hash always (--abbrev=40: in full).

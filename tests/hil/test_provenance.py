@@ -180,3 +180,37 @@ def test_a_broken_store_is_asked_again_and_off_stores_nothing(tmp_path: Path) ->
     assert not _ask(tmp_path, str(cache))["asked"]  # rewritten whole
     off = _ask(tmp_path, "off")
     assert off["asked"] and _ask(tmp_path, "off")["asked"]
+
+
+# --- hil's own revision: asked once per process (issue #24) ----------------------------
+
+
+def test_hils_own_revision_is_asked_once_per_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A campaign's runs in one process start ``git`` once: the first answer (the code the
+    process imported) is kept; another tree is asked every time."""
+    from hil import provenance
+
+    asked: list[Path] = []
+
+    def describe(here: Path) -> str:
+        asked.append(here)
+        return f"rev-{len(asked)}"
+
+    monkeypatch.setattr(provenance, "_describe", describe)
+    provenance._own_revision.cache_clear()
+    try:
+        first = git_revision()
+        assert [git_revision() for _ in range(3)] == [first] * 3
+        assert asked == [Path(provenance.__file__).resolve().parent]
+        assert git_revision(Path("/elsewhere")) == "rev-2"
+        assert git_revision(Path("/elsewhere")) == "rev-3"  # not kept
+    finally:
+        provenance._own_revision.cache_clear()
+
+
+@needs_git
+def test_hils_own_revision_is_gits_answer_for_its_tree() -> None:
+    from hil import provenance
+
+    here = Path(provenance.__file__).resolve().parent
+    assert git_revision() == git_revision(here)
