@@ -9,6 +9,7 @@ TABLE.KEY=VALUE`` overrides go through :func:`with_assignments`, validated like 
 from __future__ import annotations
 
 import copy
+import functools
 import logging
 import pkgutil
 import tomllib
@@ -260,6 +261,22 @@ def load_rig(name_or_path: str) -> RigConfig:
         except OSError as err:
             raise ConfigError(f"cannot read rig file {path}: {err.strerror}") from err
         source = str(path)
+    return _parsed(text, source)
+
+
+@functools.lru_cache(maxsize=32)
+def _parsed(text: str, source: str) -> RigConfig:
+    """The rig of a file's text, parsed and validated (:func:`parse_rig`); kept for the
+    process by the text and source, which are all it depends on. The same object is
+    returned to every caller: a :class:`RigConfig` is immutable all the way down (frozen
+    dataclasses, tuples, read-only mappings of TOML's immutable values), and what raises
+    is not kept (a bad file is reported every time). A campaign's or a test's runs of
+    one rig file so parse and check it once (~5 ms a run: tomllib and the validation's
+    stiffness check); an edited file is new text, parsed afresh.
+
+    Raises:
+        ConfigError: invalid TOML or values.
+    """
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

@@ -36,6 +36,32 @@ def test_file_path(tmp_path: Path) -> None:
     assert load_rig(str(p)).name == "unit"
 
 
+# --- a rig file parsed and validated once per process per text (issue #24) ------------
+
+
+@pytest.mark.parametrize("name", ["single", "double"])
+def test_a_kept_rig_is_the_one_parsed_afresh(name: str) -> None:
+    """What load_rig keeps is parse_rig's answer for the same text and source."""
+    from hil.rig import config
+
+    text = config._package_text("hil.rig", f"rigs/{name}.toml")
+    fresh = parse_rig(tomllib.loads(text), f"preset:{name}")
+    assert load_rig(name) == fresh and load_rig(name).to_dict() == fresh.to_dict()
+    assert load_rig(name) is load_rig(name)  # the text parsed and checked once
+
+
+def test_an_edited_rig_file_is_read_again(tmp_path: Path) -> None:
+    p = tmp_path / "my.toml"
+    p.write_text(MINIMAL_SINGLE)
+    assert load_rig(str(p)).period_s == 0.005
+    p.write_text(MINIMAL_SINGLE.replace("period_s = 0.005", "period_s = 0.01"))
+    assert load_rig(str(p)).period_s == 0.01
+    p.write_text(MINIMAL_SINGLE.replace("period_s = 0.005", "period_s = -1.0"))
+    for _ in range(2):  # an error is not kept: reported every time
+        with pytest.raises(ConfigError, match="period_s"):
+            load_rig(str(p))
+
+
 @pytest.mark.parametrize(
     ("old", "new", "needle"),
     [

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError
-from hil.rig import validate
+from hil.rig import config, validate
 from hil.rig.config import load_rig, parse_rig
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
@@ -80,5 +80,6 @@ def test_without_the_bound_the_eigenvalues_pass_the_presets(
         return math.inf
 
     monkeypatch.setattr(validate, "_norm_bound", no_bound)
+    config._parsed.cache_clear()  # checked now, not taken from an earlier load
     rig = load_rig(name)
     assert asked == [math.inf] and rig.name == name
