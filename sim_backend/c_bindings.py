@@ -262,22 +262,21 @@ def _sim_source() -> Path:
 
 
 #: build_sim_library's answers in this process, by what they depend on (_build_key): a
-#: campaign builds a CSim every run, and hashing the C sources each time cost ~1-2 ms.
+#: campaign builds a CSim every run, and hashing the C sources each time cost ~1-2 ms
+#: (listing and stat'ing them ~0.2 ms).
 _BUILT: dict[tuple[Any, ...], Path] = {}
 
 
 def _build_key(out_dir: Path | None, werror: bool) -> tuple[Any, ...]:
-    """What the library's name depends on besides the compiler's own files: the C
-    sources and headers (by path, size and mtime), $CC, PATH (the compiler found) and
-    the cache directory's variables."""
-    files = []
-    for where in (c_build.source_dir(), _sim_source().parent):
-        for entry in sorted(os.scandir(where), key=lambda e: e.name):
-            if entry.name.endswith((".c", ".h")):
-                st = entry.stat()
-                files.append((entry.path, st.st_size, st.st_mtime_ns))
+    """What the library's name depends on within a process: the directory, -Werror,
+    $CC, PATH (the compiler found) and the cache directory's variables. The C sources
+    and headers are read (hashed by :func:`firmware_protocol.c_build.build_shared`) at
+    the first build of a key in the process and not looked at again: the ctypes
+    declarations of this module, which must match them, are also the ones the process
+    imported; an edit of the C sources is built by the next process (as an edit of the
+    Python sources is run by it)."""
     env = tuple(os.environ.get(v) for v in ("CC", "PATH", "HIL_CACHE_DIR", "XDG_CACHE_HOME"))
-    return (str(out_dir), werror, env, tuple(files))
+    return (str(out_dir), werror, env)
 
 
 def build_sim_library(out_dir: Path | None = None, *, werror: bool = False) -> Path:

@@ -255,7 +255,8 @@ def test_the_library_is_looked_up_once_per_process_until_its_inputs_change(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """build_sim_library hashes the C sources once per set of inputs (issue #24: a
-    campaign builds a CSim every run); a changed compiler setting is a new look-up."""
+    campaign builds a CSim every run) and does not look at them again in the process; a
+    changed compiler setting is a new look-up."""
     from sim_backend import c_bindings
 
     calls: list[str | None] = []
@@ -270,7 +271,14 @@ def test_the_library_is_looked_up_once_per_process_until_its_inputs_change(
     monkeypatch.setattr(c_bindings, "_BUILT", {})
     monkeypatch.delenv("CC", raising=False)
     assert c_bindings.build_sim_library(tmp_path) == lib
-    assert c_bindings.build_sim_library(tmp_path) == lib
+
+    def no_sources(*args: Any) -> Path:
+        raise AssertionError("the C sources were looked at again")
+
+    with monkeypatch.context() as m:
+        m.setattr(c_bindings, "_sim_source", no_sources)
+        m.setattr(c_bindings.c_build, "source_dir", no_sources)
+        assert c_bindings.build_sim_library(tmp_path) == lib
     assert calls == [None]
     monkeypatch.setenv("CC", "cc")
     assert c_bindings.build_sim_library(tmp_path) == lib
