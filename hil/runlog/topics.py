@@ -35,10 +35,10 @@ from __future__ import annotations
 
 import json
 import logging
+import pkgutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
-from importlib import resources
 from typing import Any, Final
 
 from firmware_protocol import FaultCode
@@ -75,8 +75,13 @@ WEIGHT_ROWS: Final = ("I", "P", "D")
 
 
 def _load_log_schema() -> dict[str, Any]:
-    text = resources.files(__package__).joinpath("schemas", "foxglove.Log.json").read_text()
-    schema: dict[str, Any] = json.loads(text)
+    # Through the package's loader (pkgutil.get_data), as hil.rig.config reads its
+    # presets: importlib.resources would import zipfile and tempfile into every run's
+    # start-up (~8.5 M instructions).
+    raw = pkgutil.get_data(__package__, "schemas/foxglove.Log.json")
+    if raw is None:
+        raise OSError(f"the loader of {__package__} reads no data files")
+    schema: dict[str, Any] = json.loads(raw)
     return schema
 
 
@@ -190,8 +195,14 @@ class TopicSpec:
     schema: Mapping[str, Any]
 
     def schema_bytes(self) -> bytes:
-        """The schema as UTF-8 JSON, as stored in the MCAP schema record."""
-        return json.dumps(self.schema, separators=(",", ":"), sort_keys=True).encode()
+        """The schema as UTF-8 JSON, as stored in the MCAP schema record: encoded at the
+        first call and kept with the spec (a spec's schema is not changed once made, and
+        :data:`TOPICS`' are the process's constants: each run's recorder asks for ~9)."""
+        data: bytes | None = self.__dict__.get("_schema_bytes")
+        if data is None:
+            data = json.dumps(self.schema, separators=(",", ":"), sort_keys=True).encode()
+            object.__setattr__(self, "_schema_bytes", data)  # a memo, not a field
+        return data
 
 
 _CAN_FRAMES: Final[dict[str, Any]] = {

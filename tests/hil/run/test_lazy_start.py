@@ -48,6 +48,8 @@ NOT_IMPORTED = (
     ("rich._emoji_codes", "the run's console reads no emoji codes (hil.cli.ui.run_console)", False),
     ("importlib.metadata", "the versions and entry points: stored by an earlier run", False),
     ("email", "importlib.metadata's reader of the distributions' METADATA", False),
+    ("importlib.resources", "hil's data files are read by pkgutil.get_data", False),
+    ("zipfile", "importlib.resources' and importlib.metadata's", False),
 )
 
 _RUN = r"""
