@@ -148,6 +148,15 @@ class RigConfig:
 
 
 def _plain(value: Any) -> Any:
+    # A rig's tables are read-only mappings, tuples and TOML's scalars (_freeze): those
+    # types are tried first, without the ABC's isinstance (a run copies ~16 tables).
+    kind = type(value)
+    if kind is MappingProxyType or kind is dict:
+        return {str(k): _plain(v) for k, v in value.items()}
+    if kind is tuple or kind is list:
+        return [_plain(v) for v in value]
+    if kind is str or kind is float or kind is int or kind is bool:
+        return value
     if isinstance(value, Mapping):
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, list | tuple):

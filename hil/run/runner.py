@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping, Sequence
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Final, Protocol
 
 from hil.control.controllers.plugin import GuardedController, build, controller_ref
 from hil.control.loop import ControlLoop, FrameCollector, LoopStatus, RunSummary
@@ -92,6 +92,20 @@ class RunResult:
     error: BaseException | None = None
 
 
+#: The run record's ``units``, JSON-encoded (the same every run).
+_UNITS: Final = json.dumps(
+    {
+        "x": "m",
+        "theta": "rad",
+        "u": "m/s^2",
+        "e": "SI (m, rad)",
+        "t": "s",
+        "late_us": "us",
+        "compute_us": "us",
+    }
+)
+
+
 def _run_metadata(
     opts: RunOptions,
     rig: RigConfig,
@@ -110,17 +124,7 @@ def _run_metadata(
         "initial_angle_rad": json.dumps(opts.initial_angle_rad),
         "seed": json.dumps(opts.seed),
         "period_s": json.dumps(rig.period_s),
-        "units": json.dumps(
-            {
-                "x": "m",
-                "theta": "rad",
-                "u": "m/s^2",
-                "e": "SI (m, rad)",
-                "t": "s",
-                "late_us": "us",
-                "compute_us": "us",
-            }
-        ),
+        "units": _UNITS,
         "outputs": json.dumps(list(rig.output_names)),
         "versions": json.dumps(versions),
         "format": json.dumps("hil-run/1"),
