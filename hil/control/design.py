@@ -90,7 +90,16 @@ def designed_gains(rig: RigConfig) -> tuple[float, ...]:
     """``lqr_design(rig).gains``: for a rig whose design is committed
     (:mod:`hil.control.design_data`: the presets) its K, looked up by the design inputs
     as lists of floats (the same key, the same doubles) without numpy; any other is
-    :func:`lqr_design`'s (numpy, the cache or python-control)."""
+    :func:`lqr_design`'s (numpy, the cache or python-control). Made once per rig
+    (:meth:`RigConfig.derived`): a campaign's runs of one rig look it up once.
+
+    Raises:
+        ConfigError: the design table is invalid.
+    """
+    return rig.derived("designed_gains", _designed_gains)
+
+
+def _designed_gains(rig: RigConfig) -> tuple[float, ...]:
     a, b = design_rows(rig)
     entry = design_data.lqr(a, b, rig.lqr.q_diag, rig.lqr.r, rig.period_s)
     if entry is not None and len(entry["K"]) == 1 and len(entry["K"][0]) == len(a):

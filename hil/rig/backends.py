@@ -143,11 +143,16 @@ class Backend:
 
 
 def sim_params(rig: RigConfig) -> Any:
-    """The simulator's parameters from the rig file.
+    """The simulator's parameters from the rig file (frozen; made once per rig:
+    :meth:`RigConfig.derived`).
 
     Raises:
         ConfigError: the sim rejects a value.
     """
+    return rig.derived("sim_params", _make_sim_params)
+
+
+def _make_sim_params(rig: RigConfig) -> Any:
     from sim_backend.params import SimParams
 
     try:

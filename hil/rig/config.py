@@ -13,11 +13,11 @@ import functools
 import logging
 import pkgutil
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from hil.errors import ConfigError
 from hil.rig import schema, specs, validate
@@ -25,6 +25,7 @@ from hil.rig import schema, specs, validate
 log = logging.getLogger(__name__)
 
 RigKind = Literal["single", "double"]
+_T = TypeVar("_T")
 PRESETS = ("single", "double")
 
 
@@ -121,6 +122,27 @@ class RigConfig:
     def output_names(self) -> tuple[str, ...]:
         """Names of the measured outputs, in order."""
         return tuple(e.name for e in self.encoders[: self.n_outputs])
+
+    def derived(self, name: str, make: Callable[[RigConfig], _T]) -> _T:
+        """``make(self)``, made at the first call for ``name`` and kept with this rig.
+
+        For a value that depends on the rig alone (a RigConfig never changes) and that
+        its users do not change (immutable: the sim's frozen parameters, the designed
+        gains, a JSON text): a rig loaded once per process (:func:`load_rig`) so gets it
+        made once, not every run. What ``make`` raises is not kept. A copy made by
+        ``dataclasses.replace`` starts without the kept values.
+
+        Raises:
+            Exception: what ``make`` raises.
+        """
+        key = "_derived:" + name
+        kept = self.__dict__  # beside the fields: no part of eq, hash or repr
+        if key in kept:
+            value: _T = kept[key]
+            return value
+        value = make(self)
+        kept[key] = value
+        return value
 
     def table(self, name: str) -> dict[str, Any]:
         """A plain (mutable) copy of a raw TOML table by name ({} when absent)."""

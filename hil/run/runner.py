@@ -115,7 +115,7 @@ def _run_metadata(
     git_rev: str | None,
 ) -> dict[str, str]:
     return {
-        "rig": json.dumps(rig.to_dict()),
+        "rig": rig.derived("run_metadata_json", lambda r: json.dumps(r.to_dict())),
         "controller": json.dumps(controller.describe()),
         "backend": json.dumps(opts.backend),
         "backend_description": json.dumps(backend.description),

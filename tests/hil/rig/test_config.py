@@ -97,3 +97,50 @@ def test_table_overrides() -> None:
     assert rig2.table("plant")["cart_mass_kg"] == 2.0
     assert rig2.table("sim")["rk4_hz"] == 2000
     assert rig.table("plant")["cart_mass_kg"] == 1.0  # the original is untouched
+
+
+def test_a_value_derived_from_a_rig_is_made_once_and_not_after_a_failure() -> None:
+    from dataclasses import replace
+
+    rig = parse_rig(tomllib.loads(MINIMAL_SINGLE), "unit.toml")
+    made: list[str] = []
+
+    def make(r: object) -> tuple[float, ...]:
+        assert r is rig
+        made.append("x")
+        return (1.0, 2.0)
+
+    assert rig.derived("k", make) == (1.0, 2.0)
+    assert rig.derived("k", make) is rig.derived("k", make) and made == ["x"]
+
+    def broken(_r: object) -> int:
+        raise ValueError("no")
+
+    for _ in range(2):  # not kept: made (and raised) again
+        with pytest.raises(ValueError, match="no"):
+            rig.derived("broken", broken)
+    other = replace(rig, period_s=0.01)
+    assert other.derived("k", lambda r: (r.period_s,)) == (0.01,)  # a copy starts afresh
+    assert rig == parse_rig(tomllib.loads(MINIMAL_SINGLE), "unit.toml")  # not a field
+    assert "derived" not in repr(rig)
+
+
+def test_the_sim_parameters_and_designed_gains_are_kept_with_the_rig() -> None:
+    """What the backend and the design take from a loaded rig is what they make afresh."""
+    from hil.control import design
+    from hil.rig import backends
+    from sim_backend.params import SimParams
+
+    for name in ("single", "double"):
+        rig = load_rig(name)
+        fresh = parse_rig(tomllib.loads(config_text(name)), f"preset:{name}")
+        assert backends.sim_params(rig) is backends.sim_params(rig)
+        assert backends.sim_params(rig) == SimParams.from_dict(fresh.to_dict()["tables"])
+        assert design.designed_gains(rig) == design.designed_gains(fresh)
+        assert design.designed_gains(rig) == design.lqr_design(fresh).gains
+
+
+def config_text(name: str) -> str:
+    from hil.rig import config
+
+    return config._package_text("hil.rig", f"rigs/{name}.toml")
