@@ -78,6 +78,18 @@ def _distributions_key() -> list[Any] | None:
     return key
 
 
+def _kept_distributions_key() -> list[Any] | None:
+    """:func:`_distributions_key`, made once while the path's directories keep their
+    mtimes (:func:`_path_key`, the test the process's own answers make): the versions and
+    the entry points ask for it one after the other, and each scan stats every
+    ``*.dist-info`` on the path (~170 here)."""
+    key = ("distributions", _path_key())
+    if key not in _CACHE:
+        _CACHE[key] = _distributions_key()
+    kept: list[Any] | None = _CACHE[key]
+    return kept
+
+
 def _store_file() -> Path | None:
     """This path's file of stored answers, None when the cache is off."""
     explicit = os.environ.get("HIL_CACHE_DIR")
@@ -97,7 +109,7 @@ def _stored(name: str, ask: Callable[[], Any]) -> Any:
     An unreadable, foreign or stale file is not an error (nor one that cannot be written):
     importlib.metadata is asked."""
     path = _store_file()
-    key = _distributions_key() if path is not None else None
+    key = _kept_distributions_key() if path is not None else None
     if path is None or key is None:
         return ask()
     doc: dict[str, Any] = {}
