@@ -9,7 +9,6 @@ Errors are :class:`RigFileError` (a :class:`~hil.errors.ConfigError`, exit code 
 
 from __future__ import annotations
 
-import difflib
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -252,5 +251,7 @@ Spec = Leaf | Array | Table | Tables
 
 def suggest(name: str, candidates: Iterable[str], fmt: str = "'{}'") -> str:
     """`` (did you mean 'x'?)`` for the candidate closest to ``name``, or ``""``."""
+    import difflib  # only for a bad name: every run's start-up would pay for its import
+
     close = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
     return f" (did you mean {fmt.format(close[0])}?)" if close else ""

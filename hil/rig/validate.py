@@ -6,7 +6,6 @@ Raises :class:`~hil.rig.specs.RigFileError` (exit code 2), one line naming the t
 
 from __future__ import annotations
 
-import difflib
 import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -66,6 +65,8 @@ class _Walker:
                 continue
             hint = suggest(name, RIG_SCHEMA.keys, "[{}]")
             if not hint:
+                import difflib  # only for a bad name (specs.suggest says why)
+
                 keys: dict[str, str] = {}
                 for label, key in _all_keys():
                     keys.setdefault(key, label)

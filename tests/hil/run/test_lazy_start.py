@@ -50,6 +50,7 @@ NOT_IMPORTED = (
     ("email", "importlib.metadata's reader of the distributions' METADATA", False),
     ("importlib.resources", "hil's data files are read by pkgutil.get_data", False),
     ("zipfile", "importlib.resources' and importlib.metadata's", False),
+    ("difflib", "the rig checks' 'did you mean' hint, for a bad name only", False),
 )
 
 _RUN = r"""
