@@ -18,14 +18,14 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-import shutil
 import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Final
+from typing import Final, Literal, overload
 
 __all__ = [
+    "CACHE_OFF",
     "SOURCES",
     "STRICT_WARNINGS",
     "CBuildError",
@@ -73,6 +73,8 @@ def source_dir() -> Path:
 def find_compiler() -> list[str] | None:
     """The C compiler command: ``$CC`` (may carry arguments) if set, else the first of
     ``cc``, ``gcc``, ``clang`` on PATH; None if there is none."""
+    import shutil  # here, not at import: hil.provenance imports this module for cache_dir
+
     env = os.environ.get("CC", "").strip()
     if env:
         import shlex
@@ -87,14 +89,33 @@ def find_compiler() -> list[str] | None:
     return None
 
 
-def cache_dir() -> Path:
-    """Where built libraries are kept: ``$HIL_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/hil``, else ``~/.cache/hil``."""
-    env = os.environ.get("HIL_CACHE_DIR")
-    if env:
-        return Path(env)
+#: ``HIL_CACHE_DIR`` values that turn hil's caches off (compared stripped, lower case).
+CACHE_OFF: Final = ("", "off", "0", "none")
+
+
+@overload
+def cache_dir() -> Path: ...
+@overload
+def cache_dir(*, off_ok: Literal[False]) -> Path: ...
+@overload
+def cache_dir(*, off_ok: bool) -> Path | None: ...
+def cache_dir(*, off_ok: bool = False) -> Path | None:
+    """hil's cache directory (not created here), the one place every cache finds it:
+    ``$HIL_CACHE_DIR``, else ``$XDG_CACHE_HOME/hil``, else ``~/.cache/hil``.
+
+    ``HIL_CACHE_DIR=off`` (or empty, ``0``, ``none``: :data:`CACHE_OFF`) turns the caches
+    off: ``off_ok`` callers, whose cache only saves time (the LQR designs, the provenance
+    store), get None and keep nothing. The built libraries (the C firmware, the compiled
+    sim, the PIL card) must be written somewhere to be loaded at all: without ``off_ok``
+    the switch is not theirs, and they get the directory as if it were unset.
+    """
+    explicit = os.environ.get("HIL_CACHE_DIR")
+    if explicit is not None and explicit.strip().lower() not in CACHE_OFF:
+        return Path(explicit)
+    if explicit is not None and off_ok:
+        return None
     xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg) if xdg else Path.home() / ".cache"
+    base = Path(xdg) if xdg else Path(os.path.expanduser("~")) / ".cache"
     return base / "hil"
 
 

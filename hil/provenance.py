@@ -5,8 +5,8 @@ controllers' entry points are importlib.metadata's answers, kept twice:
 
 * for the process, while the path's directories keep their mtimes (:func:`_path_key`):
   a campaign asks every run;
-* on disk, for the next process on the same path (``provenance-*.json`` in the cache
-  directory of :mod:`hil.control.design_cache`: ``$HIL_CACHE_DIR``, else
+* on disk, for the next process on the same path (``provenance-*.json`` in hil's cache
+  directory, :func:`firmware_protocol.c_build.cache_dir`: ``$HIL_CACHE_DIR``, else
   ``$XDG_CACHE_HOME/hil``, else ``~/.cache/hil``; ``HIL_CACHE_DIR=off``: not kept),
   while the distributions on the path are the same (:func:`_distributions_key`: each
   ``*.dist-info`` and ``*.egg-info`` by name and mtime). importlib.metadata's import
@@ -25,6 +25,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from firmware_protocol import c_build
 
 DISTRIBUTIONS = ("hil", "python-can", "pyserial", "mcap", "numpy", "control", "click")
 
@@ -92,14 +94,9 @@ def _kept_distributions_key() -> list[Any] | None:
 
 def _store_file() -> Path | None:
     """This path's file of stored answers, None when the cache is off."""
-    explicit = os.environ.get("HIL_CACHE_DIR")
-    if explicit is not None and explicit.strip().lower() in ("", "off", "0", "none"):
+    where = c_build.cache_dir(off_ok=True)
+    if where is None:
         return None
-    if explicit is not None:
-        where = Path(explicit)
-    else:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        where = Path(base) / "hil"
     name = hashlib.sha256(json.dumps([sys.executable, sys.path]).encode()).hexdigest()[:16]
     return where / f"provenance-{name}.json"
 

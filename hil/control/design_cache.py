@@ -38,6 +38,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
+from firmware_protocol import c_build
+
 if TYPE_CHECKING:
     import numpy as np
     import numpy.typing as npt
@@ -58,12 +60,9 @@ CacheEntry = dict[str, Any]
 
 
 def cache_dir() -> Path | None:
-    """The cache directory (not created here), None when disabled by ``HIL_CACHE_DIR=off``."""
-    explicit = os.environ.get("HIL_CACHE_DIR")
-    if explicit is not None:
-        return None if explicit.strip().lower() in ("", "off", "0", "none") else Path(explicit)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "hil"
+    """The cache directory (not created here), None when disabled by ``HIL_CACHE_DIR=off``
+    (:func:`firmware_protocol.c_build.cache_dir`, where every cache of hil finds it)."""
+    return c_build.cache_dir(off_ok=True)
 
 
 @lru_cache(maxsize=1)
