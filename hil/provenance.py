@@ -16,6 +16,7 @@ controllers' entry points are importlib.metadata's answers, kept twice:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -125,7 +126,8 @@ def _stored(name: str, ask: Callable[[], Any]) -> Any:
         tmp.write_text(json.dumps(doc), encoding="utf-8")
         os.replace(tmp, path)  # whole or not at all, for a process reading it meanwhile
     except OSError:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # none made, or not a directory
+            tmp.unlink()
     return answer
 
 

@@ -12,7 +12,6 @@ import copy
 import functools
 import logging
 import pkgutil
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +19,7 @@ from types import MappingProxyType
 from typing import Any, Literal, TypeVar
 
 from hil.errors import ConfigError
-from hil.rig import schema, specs, validate
+from hil.rig import doc_store, schema, specs, validate
 
 log = logging.getLogger(__name__)
 
@@ -303,14 +302,15 @@ def _parsed(text: str, source: str) -> RigConfig:
     dataclasses, tuples, read-only mappings of TOML's immutable values), and what raises
     is not kept (a bad file is reported every time). A campaign's or a test's runs of
     one rig file so parse and check it once (~5 ms a run: tomllib and the validation's
-    stiffness check); an edited file is new text, parsed afresh.
+    stiffness check); an edited file is new text, parsed afresh. The TOML document is
+    tomllib's, kept on disk for the next process (:mod:`hil.rig.doc_store`).
 
     Raises:
         ConfigError: invalid TOML or values.
     """
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
+        doc = doc_store.document(text)  # tomllib's, kept on disk for the next process
+    except ValueError as err:  # tomllib.TOMLDecodeError, without importing tomllib here
         raise ConfigError(f"{source}: invalid TOML: {err}") from err
     return parse_rig(doc, source)
 
@@ -338,6 +338,8 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     path = path.strip()
     if not sep or not path:
         raise ConfigError(f"--set expects TABLE.KEY=VALUE, got {text!r}")
+    import tomllib  # only for --set: a run's rig file is read through doc_store
+
     try:
         value: Any = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:

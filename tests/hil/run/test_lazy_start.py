@@ -51,6 +51,7 @@ NOT_IMPORTED = (
     ("importlib.resources", "hil's data files are read by pkgutil.get_data", False),
     ("zipfile", "importlib.resources' and importlib.metadata's", False),
     ("difflib", "the rig checks' 'did you mean' hint, for a bad name only", False),
+    ("tomllib", "the preset's document is stored by an earlier run (hil.rig.doc_store)", False),
 )
 
 _RUN = r"""
