@@ -15,6 +15,7 @@ Stdlib only.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -22,7 +23,7 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Final, Literal, overload
+from typing import Any, Final, Literal, overload
 
 __all__ = [
     "CACHE_OFF",
@@ -163,6 +164,12 @@ def build_shared(
     """
     # tempfile and shlex are imported below, where a library is built: a run whose
     # library is built already needs neither (tempfile brings random and its hashes)
+    target_dir = out_dir if out_dir is not None else cache_dir()
+    inputs = _inputs_key(target_dir, sources, extra_flags, werror, extra_sources, libraries)
+    memo = _memo_file(target_dir, prefix)
+    known = _memo_lookup(memo, inputs, target_dir)
+    if known is not None:
+        return known
     cc = find_compiler()
     if cc is None:
         raise CCompilerUnavailable(
@@ -186,7 +193,6 @@ def build_shared(
     digest.update("\0".join([*cc, *flags, *links]).encode())
     name = f"{prefix}-{digest.hexdigest()[:16]}{_suffix()}"
 
-    target_dir = out_dir if out_dir is not None else cache_dir()
     try:
         target_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -196,8 +202,10 @@ def build_shared(
         import tempfile
 
         target_dir = Path(tempfile.mkdtemp(prefix="hil-cfirmware-"))
+        memo = None  # a directory of this process only
     target = target_dir / name
     if target.is_file():
+        _memo_store(memo, inputs, name)
         return target
     import shlex
     import tempfile
@@ -227,4 +235,104 @@ def build_shared(
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
+    _memo_store(memo, inputs, name)
     return target
+
+
+# --- the last build's inputs, by stat, for the next process ----------------------------
+#
+# Finding the compiler (shutil, ~6 M instructions to import) and hashing the sources
+# cost a process ~13 M instructions before it can load a library that is built already.
+# hil's cache directory keeps, for each directory and prefix, what its last build was
+# made from by name, size and mtime: the sources and headers, this module, the flags, the
+# compiler's variables and the mtimes of PATH's directories (where a compiler appears or
+# goes). While all of that is unchanged, the name that hashing would give is the one
+# kept; anything else, or HIL_CACHE_DIR=off, hashes as before.
+
+_MEMO_FORMAT: Final = 1
+
+
+def _stat(path: Path | str) -> list[Any]:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return [str(path), None]
+    return [str(path), st.st_size, st.st_mtime_ns]
+
+
+def _inputs_key(
+    target_dir: Path,
+    sources: Sequence[str],
+    extra_flags: Sequence[str],
+    werror: bool,
+    extra_sources: Sequence[Path],
+    libraries: Sequence[str],
+) -> list[Any]:
+    src = source_dir()
+    dirs = [src, *sorted({Path(p).parent for p in extra_sources})]
+    files = [src / name for name in sources] + [Path(p) for p in extra_sources]
+    for where in dirs:
+        try:
+            with os.scandir(where) as it:
+                files += sorted(Path(e.path) for e in it if e.name.endswith(".h"))
+        except OSError:
+            pass
+    watched: list[Path | str] = [*dirs, *os.environ.get("PATH", "").split(os.pathsep)]
+    cc = os.environ.get("CC", "").split()
+    if cc and os.sep in cc[0]:
+        watched.append(cc[0])  # a compiler named by its path, wherever it is
+    env = [os.environ.get(v) for v in ("CC", "PATH", "HIL_CACHE_DIR", "XDG_CACHE_HOME")]
+    return [
+        _MEMO_FORMAT,
+        sys.platform,
+        str(target_dir),
+        [*STRICT_WARNINGS, *extra_flags, "-Werror" if werror else ""],
+        list(libraries),
+        env,
+        [_stat(d) for d in watched if d],
+        [_stat(f) for f in (*files, Path(__file__))],
+    ]
+
+
+def _memo_file(target_dir: Path, prefix: str) -> Path | None:
+    """Where the last build of ``prefix`` into ``target_dir`` is kept: in hil's cache
+    directory (not beside the libraries: a directory given to build into holds only
+    them), None when the caches are off."""
+    root = cache_dir(off_ok=True)
+    if root is None:
+        return None
+    where = hashlib.sha256(str(target_dir).encode()).hexdigest()[:16]
+    return root / f"build-{prefix}-{where}.json"
+
+
+def _memo_lookup(memo: Path | None, inputs: list[Any], target_dir: Path) -> Path | None:
+    if memo is None:
+        return None
+    import json
+
+    try:
+        entry = json.loads(memo.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(entry, dict) or entry.get("inputs") != inputs:
+        return None
+    name = entry.get("library")
+    if not isinstance(name, str) or "/" in name or os.sep in name:
+        return None
+    target = target_dir / name
+    return target if target.is_file() else None
+
+
+def _memo_store(memo: Path | None, inputs: list[Any], name: str) -> None:
+    if memo is None:
+        return
+    import json
+
+    tmp = memo.with_name(f".{memo.name}.{os.getpid()}.tmp")
+    try:
+        memo.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps({"inputs": inputs, "library": name}), encoding="utf-8")
+        os.replace(tmp, memo)  # whole or not at all, for a process reading it meanwhile
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
