@@ -5,8 +5,8 @@ controllers' entry points are importlib.metadata's answers, kept twice:
 
 * for the process, while the path's directories keep their mtimes (:func:`_path_key`):
   a campaign asks every run;
-* on disk, for the next process on the same path (``provenance-*.json`` in the cache
-  directory of :mod:`hil.control.design_cache`: ``$HIL_CACHE_DIR``, else
+* on disk, for the next process on the same path (``provenance-*.json`` in hil's cache
+  directory, :func:`firmware_protocol.c_build.cache_dir`: ``$HIL_CACHE_DIR``, else
   ``$XDG_CACHE_HOME/hil``, else ``~/.cache/hil``; ``HIL_CACHE_DIR=off``: not kept),
   while the distributions on the path are the same (:func:`_distributions_key`: each
   ``*.dist-info`` and ``*.egg-info`` by name and mtime). importlib.metadata's import
@@ -16,6 +16,8 @@ controllers' entry points are importlib.metadata's answers, kept twice:
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -24,6 +26,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from firmware_protocol import c_build
 
 DISTRIBUTIONS = ("hil", "python-can", "pyserial", "mcap", "numpy", "control", "click")
 
@@ -77,16 +81,23 @@ def _distributions_key() -> list[Any] | None:
     return key
 
 
+def _kept_distributions_key() -> list[Any] | None:
+    """:func:`_distributions_key`, made once while the path's directories keep their
+    mtimes (:func:`_path_key`, the test the process's own answers make): the versions and
+    the entry points ask for it one after the other, and each scan stats every
+    ``*.dist-info`` on the path (~170 here)."""
+    key = ("distributions", _path_key())
+    if key not in _CACHE:
+        _CACHE[key] = _distributions_key()
+    kept: list[Any] | None = _CACHE[key]
+    return kept
+
+
 def _store_file() -> Path | None:
     """This path's file of stored answers, None when the cache is off."""
-    explicit = os.environ.get("HIL_CACHE_DIR")
-    if explicit is not None and explicit.strip().lower() in ("", "off", "0", "none"):
+    where = c_build.cache_dir(off_ok=True)
+    if where is None:
         return None
-    if explicit is not None:
-        where = Path(explicit)
-    else:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        where = Path(base) / "hil"
     name = hashlib.sha256(json.dumps([sys.executable, sys.path]).encode()).hexdigest()[:16]
     return where / f"provenance-{name}.json"
 
@@ -96,7 +107,7 @@ def _stored(name: str, ask: Callable[[], Any]) -> Any:
     An unreadable, foreign or stale file is not an error (nor one that cannot be written):
     importlib.metadata is asked."""
     path = _store_file()
-    key = _distributions_key() if path is not None else None
+    key = _kept_distributions_key() if path is not None else None
     if path is None or key is None:
         return ask()
     doc: dict[str, Any] = {}
@@ -115,7 +126,8 @@ def _stored(name: str, ask: Callable[[], Any]) -> Any:
         tmp.write_text(json.dumps(doc), encoding="utf-8")
         os.replace(tmp, path)  # whole or not at all, for a process reading it meanwhile
     except OSError:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # none made, or not a directory
+            tmp.unlink()
     return answer
 
 
@@ -178,8 +190,26 @@ def git_revision(where: Path | None = None) -> str | None:
     The full commit hash, with ``-dirty`` appended when tracked files differ from that
     commit (``git describe --dirty``): a run of modified code must not claim a commit's
     name.
+
+    hil's own tree (``where`` None) is asked once per process, at the first call, and
+    that answer is kept, the ``-dirty`` flag with it: the code a process runs is the code
+    it imported, which a later commit or edit of the files does not change (a module
+    first imported after such an edit would not be described by it; a run imports its
+    modules before it asks). So a campaign of many runs in one process starts ``git``
+    once, not once a run (a fork and ~15-20 ms of wall time each). Another tree
+    (``where`` given) is asked at every call.
     """
-    here = where if where is not None else Path(__file__).resolve().parent
+    return _describe(where) if where is not None else _own_revision()
+
+
+@functools.cache
+def _own_revision() -> str | None:
+    """hil's own tree's revision, asked once per process (:func:`git_revision`)."""
+    return _describe(Path(__file__).resolve().parent)
+
+
+def _describe(here: Path) -> str | None:
+    """``git describe`` of the tree at ``here``; None outside a checkout or without git."""
     try:
         res = subprocess.run(
             # --exclude='*': no tag names, the commit hash always (--abbrev=40: in full).

@@ -9,21 +9,22 @@ TABLE.KEY=VALUE`` overrides go through :func:`with_assignments`, validated like 
 from __future__ import annotations
 
 import copy
+import functools
 import logging
 import pkgutil
-import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from hil.errors import ConfigError
-from hil.rig import schema, specs, validate
+from hil.rig import doc_store, schema, specs, validate
 
 log = logging.getLogger(__name__)
 
 RigKind = Literal["single", "double"]
+_T = TypeVar("_T")
 PRESETS = ("single", "double")
 
 
@@ -121,6 +122,27 @@ class RigConfig:
         """Names of the measured outputs, in order."""
         return tuple(e.name for e in self.encoders[: self.n_outputs])
 
+    def derived(self, name: str, make: Callable[[RigConfig], _T]) -> _T:
+        """``make(self)``, made at the first call for ``name`` and kept with this rig.
+
+        For a value that depends on the rig alone (a RigConfig never changes) and that
+        its users do not change (immutable: the sim's frozen parameters, the designed
+        gains, a JSON text): a rig loaded once per process (:func:`load_rig`) so gets it
+        made once, not every run. What ``make`` raises is not kept. A copy made by
+        ``dataclasses.replace`` starts without the kept values.
+
+        Raises:
+            Exception: what ``make`` raises.
+        """
+        key = "_derived:" + name
+        kept = self.__dict__  # beside the fields: no part of eq, hash or repr
+        if key in kept:
+            value: _T = kept[key]
+            return value
+        value = make(self)
+        kept[key] = value
+        return value
+
     def table(self, name: str) -> dict[str, Any]:
         """A plain (mutable) copy of a raw TOML table by name ({} when absent)."""
         value = self.tables.get(name, {})
@@ -147,6 +169,15 @@ class RigConfig:
 
 
 def _plain(value: Any) -> Any:
+    # A rig's tables are read-only mappings, tuples and TOML's scalars (_freeze): those
+    # types are tried first, without the ABC's isinstance (a run copies ~16 tables).
+    kind = type(value)
+    if kind is MappingProxyType or kind is dict:
+        return {str(k): _plain(v) for k, v in value.items()}
+    if kind is tuple or kind is list:
+        return [_plain(v) for v in value]
+    if kind is str or kind is float or kind is int or kind is bool:
+        return value
     if isinstance(value, Mapping):
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -260,9 +291,26 @@ def load_rig(name_or_path: str) -> RigConfig:
         except OSError as err:
             raise ConfigError(f"cannot read rig file {path}: {err.strerror}") from err
         source = str(path)
+    return _parsed(text, source)
+
+
+@functools.lru_cache(maxsize=32)
+def _parsed(text: str, source: str) -> RigConfig:
+    """The rig of a file's text, parsed and validated (:func:`parse_rig`); kept for the
+    process by the text and source, which are all it depends on. The same object is
+    returned to every caller: a :class:`RigConfig` is immutable all the way down (frozen
+    dataclasses, tuples, read-only mappings of TOML's immutable values), and what raises
+    is not kept (a bad file is reported every time). A campaign's or a test's runs of
+    one rig file so parse and check it once (~5 ms a run: tomllib and the validation's
+    stiffness check); an edited file is new text, parsed afresh. The TOML document is
+    tomllib's, kept on disk for the next process (:mod:`hil.rig.doc_store`).
+
+    Raises:
+        ConfigError: invalid TOML or values.
+    """
     try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
+        doc = doc_store.document(text)  # tomllib's, kept on disk for the next process
+    except ValueError as err:  # tomllib.TOMLDecodeError, without importing tomllib here
         raise ConfigError(f"{source}: invalid TOML: {err}") from err
     return parse_rig(doc, source)
 
@@ -290,6 +338,8 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     path = path.strip()
     if not sep or not path:
         raise ConfigError(f"--set expects TABLE.KEY=VALUE, got {text!r}")
+    import tomllib  # only for --set: a run's rig file is read through doc_store
+
     try:
         value: Any = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
