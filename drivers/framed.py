@@ -312,8 +312,13 @@ class FramedCard(FramedSession):
         t_s = self._rx_queue_s
         tap = self._tap
         if tap is not None:
-            for arb_id, data in ((a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4)):
-                tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
+            frames = ((a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4))
+            tap_set = self._tap_set
+            if tap_set is not None:
+                tap_set("rx", t_s, frames)  # one call for the five (the buffers as they are)
+            else:
+                for arb_id, data in frames:
+                    tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
         key = k0 | k1 << 16 | k2 << 32 | k3 << 48
         return self._assemble(k, seq, c0, c1, c2, c3, key, t_us, boot, state, t_s)
 

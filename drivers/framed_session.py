@@ -30,7 +30,15 @@ from drivers.errors import (
     ProtocolError,
     ProtocolMismatch,
 )
-from drivers.types import AxisConfig, AxisStatus, CardInfo, CardStats, FrameTap, si_function
+from drivers.types import (
+    AxisConfig,
+    AxisStatus,
+    CardInfo,
+    CardStats,
+    FrameSetTap,
+    FrameTap,
+    si_function,
+)
 from drivers.wire import (
     ACK_HINTS,
     Unwrapper,
@@ -118,6 +126,9 @@ class FramedSession(Card):
         self._si_xy = si_function(self._si_axes)
         self._node_id = node_id
         self._tap = tap
+        #: the tap's own way to see a set of frames in one call, if it has one
+        #: (drivers.types.FrameSetTap): a cycle's feedback set is tapped with it
+        self._tap_set: FrameSetTap | None = getattr(tap, "frames", None)
         self._ack_timeout_s = ack_timeout_s
         self._clock = clock
         self._info: CardInfo | None = None

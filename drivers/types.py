@@ -6,7 +6,7 @@ co-simulated-peer protocols shared by every transport.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Final, Literal, Protocol, TypeAlias
 
@@ -22,6 +22,8 @@ __all__ = [
     "CardInfo",
     "CardStats",
     "Feedback",
+    "FrameData",
+    "FrameSetTap",
     "FrameTap",
     "Pollable",
     "wrap_to_pi",
@@ -29,6 +31,18 @@ __all__ = [
 
 FrameTap: TypeAlias = Callable[[Literal["rx", "tx"], float, int, bytes], None]
 """``tap(direction, t_s, arb_id, data)``: sees every raw frame sent or received."""
+
+FrameData: TypeAlias = bytes | bytearray | memoryview
+"""A frame's payload as a transport holds it."""
+
+FrameSetTap: TypeAlias = Callable[
+    [Literal["rx", "tx"], float, Iterable[tuple[int, FrameData]]], None
+]
+"""``tap.frames(direction, t_s, frames)``: a set of frames read together at ``t_s``, the
+``(arb_id, data)`` pairs in order, as the tap would see them one by one. A
+:data:`FrameTap` may carry one as its ``frames`` attribute: a card then taps a set it
+takes in one step (a cycle's five feedback frames) with one call. ``data`` is the
+transport's buffer, valid only during the call (what is kept must be copied)."""
 
 
 class Pollable(Protocol):

@@ -6,10 +6,12 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 from typing import Any
+
+from drivers.types import FrameData
 
 __all__ = [
     "FrameCollector",
@@ -28,8 +30,9 @@ Put = Callable[[int, dict[str, Any]], None]
 class FrameCollector:
     """Collects the raw frames of the current cycle for ``/can/rx`` and ``/can/tx``.
 
-    Pass :attr:`tap` to the card as its frame tap; :attr:`take` returns the cycle's
-    frames, each already the ``{"t", "id", "data"}`` item the run log stores.
+    Pass :attr:`tap` to the card as its frame tap (with its ``frames`` attribute, the
+    :data:`drivers.types.FrameSetTap` of a set read together); :attr:`take` returns the
+    cycle's frames, each already the ``{"t", "id", "data"}`` item the run log stores.
     """
 
     tap: Callable[[str, float, int, bytes], None]
@@ -71,12 +74,26 @@ class FrameCollector:
             else:
                 tx.append(item)
 
+        # The tap of a set of frames read together (drivers.types.FrameSetTap: a cycle's
+        # five feedback frames, one call instead of five). Their buffers are the
+        # transport's and are hexed here, at once: the driver need not copy them.
+        def tap_set(direction: str, t_s: float, frames: Iterable[tuple[int, FrameData]]) -> None:
+            nonlocal last_t_s, last_t
+            if t_s != last_t_s:
+                last_t_s = t_s
+                last_t = round((t_s - t0) * 1e9) / 1e9
+            t = last_t
+            append = rx.append if direction == "rx" else tx.append
+            for arb_id, data in frames:  # (a loop: a comprehension is a call more in 3.11)
+                append({"t": t, "id": arb_id, "data": data.hex()})
+
         def take() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
             nonlocal rx, tx
             out = rx, tx
             rx, tx = [], []
             return out
 
+        tap.frames = tap_set  # type: ignore[attr-defined]  # (FrameSetTap's place)
         self.tap = tap
         self.take = take
 

@@ -280,3 +280,37 @@ def test_a_queued_set_with_a_payload_of_another_size_goes_frame_by_frame(bad: st
     queue = deque(frames)
     assert card._queued_set(0, 0, queue) is None and list(queue) == frames
     card.close()
+
+
+def test_a_set_tap_sees_what_the_frame_tap_would() -> None:
+    # A tap with a `frames` attribute (drivers.types.FrameSetTap) is given a cycle's
+    # feedback set in one call: the frames, their order and times are those a tap
+    # without one is given frame by frame.
+    got: list[list[tuple[str, float, int, bytes]]] = []
+    set_calls = [0]
+    for with_set in (True, False):
+        card_end, host_end = local_bus_pair()
+        fake = FakeCard(LinkAsCanBus(card_end))
+        taps: list[tuple[str, float, int, bytes]] = []
+
+        def tap(d: str, t: float, i: int, b: bytes, taps: list[Any] = taps) -> None:
+            taps.append((d, t, i, bytes(b)))
+
+        def tap_set(d: str, t: float, frames: Any, taps: list[Any] = taps) -> None:
+            set_calls[0] += 1
+            taps.extend((d, t, i, bytes(b)) for i, b in frames)
+
+        if with_set:
+            tap.frames = tap_set  # type: ignore[attr-defined]
+        card = LocalCard(host_end, AXES, peer=fake, tap=tap, clock=lambda: 1.5)
+        try:
+            for k in range(4):
+                card.sync(k)
+                card.read_feedback(k, timeout_s=0.002)
+                card.command(k, 0.25 * k)
+        finally:
+            card.close()
+            fake.close()
+        got.append(taps)
+    assert set_calls[0] >= 3  # the one-step set took the set tap
+    assert got[0] == got[1] and len(got[0]) >= 4 * 7

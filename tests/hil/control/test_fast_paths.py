@@ -182,3 +182,16 @@ def test_the_pidnncs_internals_are_controller_s_record_and_written_as_they_are()
         )
         copied = {"k": k, "t": k * 0.005, **internals}  # what the loop writes otherwise
         assert list(copied) == list(internals) and copied == internals
+
+
+def test_the_frame_collectors_set_tap_makes_the_items_the_frame_tap_would() -> None:
+    one, by_set = FrameCollector(), FrameCollector()
+    t0, t1 = one._t0, by_set._t0
+    frames = [(0x181, b"\x01\x02"), (0x182, bytearray(b"\x03")), (0x183, memoryview(b"\x04"))]
+    for arb_id, data in frames:
+        one.tap("rx", t0 + 0.1234567891, arb_id, data)
+    one.tap("tx", t0 + 0.2, 0x201, b"\xab")
+    by_set.tap.frames("rx", t1 + 0.1234567891, frames)  # type: ignore[attr-defined]
+    by_set.tap.frames("tx", t1 + 0.2, [(0x201, b"\xab")])  # type: ignore[attr-defined]
+    assert by_set.take() == one.take()
+    assert by_set.take() == ([], [])
