@@ -101,6 +101,8 @@ LINK_RADIUS_M: Final = 0.008
 """The links' radius, m (a drawing)."""
 
 _NS: Final = 1_000_000_000
+#: a gate that is never passed (a log time beyond any run's: 2**62 ns is ~146 years)
+_NEVER_NS: Final = 1 << 62
 #: Every entity lives until one with its id replaces it.
 _FOREVER: Final = Duration(sec=0, nsec=0)
 _IDENTITY: Final = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
@@ -447,8 +449,12 @@ class SceneDrawer:
         self._send = send
         self._period_ns = round(1e9 / rate_hz)
         self._static_ns = round(static_every_s * 1e9)
-        self._next_measured_ns = 0
-        self._next_truth_ns = 0
+        # When the next measured and true rigs are due, and whether a measured one waits
+        # for its /command: one-item lists, the gates of attach_scene's observers (a
+        # recorder's writer calls an observer only once its gate has passed).
+        self.feedback_gate = [0]
+        self.command_gate = [_NEVER_NS]
+        self.truth_gate = [0]
         self._next_static_ns = 0
         self._pending: tuple[int, Sequence[Any]] | None = None
         self._templates: dict[str, _RigTemplate] = {}
@@ -465,14 +471,16 @@ class SceneDrawer:
 
     def feedback(self, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """A ``/feedback`` message: keeps its ``y`` when a scene is due."""
-        if log_time_ns < self._next_measured_ns:
+        gate = self.feedback_gate
+        if log_time_ns < gate[0]:
             return  # not due (7 cycles of 8 at 200 Hz): _due()'s test, without its call
-        nxt = self._due(log_time_ns, self._next_measured_ns)
+        nxt = self._due(log_time_ns, gate[0])
         if nxt is not None:
             y = payload.get("y")
             if isinstance(y, Sequence) and len(y) >= 2 and _finite(y):
-                self._next_measured_ns = nxt
+                gate[0] = nxt
                 self._pending = (log_time_ns, y)
+                self.command_gate[0] = 0
 
     def command(self, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """A ``/command`` message: draws the measured rig kept by :meth:`feedback`."""
@@ -480,14 +488,16 @@ class SceneDrawer:
         if pending is None or self.failed:
             return
         self._pending = None
+        self.command_gate[0] = _NEVER_NS
         t_ns, y = pending
         self._emit(t_ns, "measured", y[0], y[1:], self.geometry.link_lengths_m, 0.0)
 
     def truth(self, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """A ``/sim/truth`` message: draws the true rig when due."""
-        if log_time_ns < self._next_truth_ns:
+        gate = self.truth_gate
+        if log_time_ns < gate[0]:
             return  # not due (as in feedback())
-        nxt = self._due(log_time_ns, self._next_truth_ns)
+        nxt = self._due(log_time_ns, gate[0])
         if nxt is None or self.failed:
             return
         x, theta = payload.get("x_m"), payload.get("theta_rad")
@@ -495,7 +505,7 @@ class SceneDrawer:
             return
         if not _finite([x, *theta]):
             return
-        self._next_truth_ns = nxt
+        gate[0] = nxt
         lengths = self.geometry.true_link_lengths_m
         self._emit(log_time_ns, "truth", x, theta, lengths, GHOST_OFFSET_M)
 
@@ -552,7 +562,7 @@ def attach_scene(
         ConfigError: a bad rate.
     """
     drawer = SceneDrawer(geometry, recorder.typed_channel(SCENE_TOPIC), rate_hz=rate_hz)
-    recorder.observe("/feedback", drawer.feedback)
-    recorder.observe("/command", drawer.command)
-    recorder.observe("/sim/truth", drawer.truth)
+    recorder.observe("/feedback", drawer.feedback, drawer.feedback_gate)
+    recorder.observe("/command", drawer.command, drawer.command_gate)
+    recorder.observe("/sim/truth", drawer.truth, drawer.truth_gate)
     return drawer

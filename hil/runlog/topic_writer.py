@@ -68,6 +68,7 @@ def make_writer(
     *,
     rows: bool = False,
     finite: bool = False,
+    gate: list[int] | None = None,
 ) -> TopicWriter:
     """``put(log_time_ns, payload)`` of one channel (module docstring).
 
@@ -81,6 +82,8 @@ def make_writer(
         finite: the producer's payloads hold no ``None`` and no non-finite float, by
             construction (the loop's ``/timing`` and frames): no scan of the bytes for
             an object's ``null``. (What orjson refuses still goes the slow way.)
+        gate: the one observer's ``[ns]`` (:meth:`~hil.runlog.recording.McapRecorder.observe`):
+            it is called only for a message at ``log_time_ns >= gate[0]``.
 
     The function raises ValueError once the recorder is closed or for a negative log
     time, and TypeError for a payload JSON cannot represent (as ``write`` does).
@@ -147,6 +150,29 @@ def make_writer(
             count[0] += 1
 
         return put_rows
+
+    if not sinks and gate is not None and not rows:
+        # The loop's topics the 3D scene observes, no live view: the scene, which draws
+        # at 25 Hz, is called only when its gate says it wants the message (a call less
+        # on most cycles).
+        (observer,) = observers
+
+        def put_gated(log_time_ns: int, payload: dict[str, Any]) -> None:
+            if not is_open[0] or log_time_ns < 0:
+                _refuse(is_open[0], log_time_ns)
+            try:
+                data = dumps(payload, None, fast)
+            except TypeError:
+                data = encode_checked(payload)
+            else:
+                if finite is False and data.find(_NULL) >= 0:
+                    data = encode_checked(payload)
+            log(data, log_time_ns)
+            count[0] += 1
+            if log_time_ns >= gate[0]:
+                observer(log_time_ns, payload)
+
+        return put_gated
 
     if not sinks:
         # The loop's topics the 3D scene observes: no live view.

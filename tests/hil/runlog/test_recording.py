@@ -498,3 +498,23 @@ def test_the_finite_writers_and_the_values_orjson_refuses(tmp_path: Path) -> Non
     written = _raw_messages(by_writer)
     assert written[:-1] == _raw_messages(by_write)
     assert written[-1] == ("/timing", 9, b'{"k":3,"late_us":null}')
+
+
+def test_a_gated_observer_is_called_from_its_gate_on(tmp_path: Path) -> None:
+    # observe()'s gate: a writer calls the topic's one observer only for messages at or
+    # after the gate's time, which the observer moves; write() calls it for every one.
+    gate = [20]
+    seen: list[int] = []
+
+    def observer(t: int, payload: Any) -> None:
+        seen.append(t)
+        gate[0] = t + 20
+
+    with McapRecorder(tmp_path / "run.mcap") as rec:
+        rec.observe("/timing", observer, gate)
+        put = rec.writer("/timing", finite=True)
+        for t in range(0, 60, 5):
+            put(t, {"k": t, "late_us": 0.0, "compute_us": 1.0})
+        rec.write("/timing", 61, {"k": 61, "late_us": 0.0, "compute_us": 1.0})
+        assert rec.message_count == 13
+    assert seen == [20, 40, 61]
