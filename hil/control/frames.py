@@ -145,13 +145,15 @@ class LoopWriters:
         ``write_shaped``, where the recorder has no ``writer``: its weight rows are the
         recorder's to shape. ``/timing`` and the frames are ``finite``: the loop's
         ``round()`` of each of their floats would raise on a NaN or an infinity, and
-        their other values are ints and hex strings."""
+        their other values are ints and hex strings; ``/command`` too: its ``u`` and
+        ``u_raw`` are :meth:`~hil.control.safety.SafetyMonitor.limit`'s, which raises on
+        a command that is not finite, ``t`` is ``k`` periods."""
         if rec is None:
             return cls()
         return cls(
             fb=topic_writer(rec, "/feedback"),
             ctl=topic_writer(rec, "/controller", shaped=False),
-            cmd=topic_writer(rec, "/command"),
+            cmd=topic_writer(rec, "/command", finite=True),
             timing=topic_writer(rec, "/timing", finite=True),
             truth=topic_writer(rec, "/sim/truth") if truth else None,
             rx=topic_writer(rec, "/can/rx", finite=True) if frames else None,

@@ -41,6 +41,8 @@ from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.controllers.base import Controller, measurement, set_log_internals
+from hil.control.cycle_log import HEARTBEAT_EVERY as HEARTBEAT_EVERY
+from hil.control.cycle_log import CycleLogMixin
 from hil.control.estimator import StateEstimator, estimator_for_rig, outputs_and_estimate
 
 # The /events kinds live in a module without imports (the run log uses them); re-exported.
@@ -48,7 +50,7 @@ from hil.control.events import NON_TRIP_EVENTS as NON_TRIP_EVENTS
 from hil.control.events import ROUTINE_EVENTS as ROUTINE_EVENTS
 from hil.control.events import TOLERATED_EVENTS as TOLERATED_EVENTS
 from hil.control.frames import FrameCollector as FrameCollector
-from hil.control.frames import LoopWriters, Put, shaped_writer
+from hil.control.frames import LoopWriters, Put
 from hil.control.loop_health import BUS_ERROR_EVENT_CYCLES as BUS_ERROR_EVENT_CYCLES
 from hil.control.loop_health import HealthMixin
 from hil.control.phases import LoopStatus, PhasesMixin
@@ -70,8 +72,6 @@ from hil.rig.config import RigConfig
 
 log = logging.getLogger(__name__)
 
-HEARTBEAT_EVERY = 20  # cycles: 10 Hz at 200 Hz
-
 #: How long the handshake waits for the card's HelloReply, s.
 HANDSHAKE_TIMEOUT_S = 0.5
 #: Per-cycle feedback wait, in periods: a missed set never costs more than its own slot.
@@ -90,7 +90,7 @@ class Recorder(Protocol):
     def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None: ...
 
 
-class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
+class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
     """Runs a controller against a card at the rig's period.
 
     Args:
@@ -317,28 +317,6 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
         self.summary.stop_message = message
         self._event(k, t_s, kind, message)
 
-    def flush_frames(self, k: int | None = None) -> None:
-        """Write the raw frames collected since the last cycle (the controlled stop, the
-        disable, the EStop, a card's close and their replies) to ``/can/rx`` and
-        ``/can/tx``, and the simulated card's events, as cycle ``k`` (default: that of the
-        last Sync, in which a lockstep card, whose clock moves only on Sync, saw them)."""
-        if k is None:
-            k = self._card_k()
-        log_ns = self._log_time_ns(k, self.clock())
-        rx, tx = self.frames.take() if self.frames is not None else ([], [])
-        if self.recorder is not None and (rx or tx):
-            put = shaped_writer(self.recorder)
-            put("/can/rx", log_ns, {"k": k, "frames": rx})
-            put("/can/tx", log_ns, {"k": k, "frames": tx})
-        self._log_sim_events(log_ns)
-
-    def _log_sim_events(self, log_ns: int) -> None:
-        """The simulated card's new events to ``/sim/events``, at ``log_ns``."""
-        if self.sim_events is None or self.recorder is None:
-            return
-        for t_s, kind, message in self.sim_events():
-            self.recorder.write("/sim/events", log_ns, {"t": t_s, "kind": kind, "message": message})
-
     def _controlled_stop(self, k: int) -> None:
         """Brake the cart with a zero-velocity setpoint for up to stop_ramp_s, cycles
         ``k``, ``k + 1``, ... (their frames logged like a cycle's)."""
@@ -546,29 +524,6 @@ class ControlLoop(PhasesMixin, ShutdownMixin, HealthMixin):
                 f"no valid feedback for k={k}: holding u = {u:+.4f} m/s^2 "
                 f"({n} missed so far, {in_a_row} in a row)",
             )
-
-    def _end_cycle(self, k: int, t_s: float, log_ns: int, slot: int, late_s: float) -> int:
-        """The end of every cycle, held or not: heartbeat, raw frames, fault events,
-        the period grid; returns the next slot."""
-        card = self.card
-        if k % HEARTBEAT_EVERY == 0:
-            card.heartbeat()
-            self._check_bus_errors(k, t_s)
-        if self.frames is not None:
-            rx, tx = self.frames.take()
-            put_rx, put_tx = self._put_rx, self._put_tx
-            if put_rx is not None and put_tx is not None:
-                put_rx(log_ns, {"k": k, "frames": rx})
-                put_tx(log_ns, {"k": k, "frames": tx})
-        if self.sim_events is not None:
-            self._log_sim_events(log_ns)
-        for ev in card.take_fault_events():
-            self._event(k, t_s, "card_fault_event", f"axis {ev.axis}: {ev.fault.name}")
-        if self._flush_if_due is not None:
-            self._flush_if_due()  # the recorder's flush policy, once a cycle
-        if self.lockstep:
-            return slot
-        return self._rejoin_grid(k, t_s, slot, late_s)  # the policy (loop_health)
 
     def _finish_summary(self) -> None:
         s = self.summary
