@@ -285,6 +285,10 @@ class LqrController:
 
     #: The step takes ``meas.x_hat`` as a list of floats (base.Controller).
     takes_floats = True
+    #: The internals begin with the measurement's ``k`` and ``t``: the loop writes them as
+    #: ``/controller``'s record itself, not a copy with k and t put in front (as the
+    #: PIDNNC's, hil.control.controllers.pidnnc).
+    internals_logged = True
 
     def __init__(
         self,
@@ -298,6 +302,9 @@ class LqrController:
         self.name = name
         self.K = gains
         self.design = design
+        #: False (the loop's, when nothing logs /controller: base.Controller): a step's
+        #: internals are empty (the loop reads none of them), the command the same
+        self.log_internals = True
 
     def set_gains(
         self, K: Sequence[float] | npt.ArrayLike, design: LqrDesign | None = None
@@ -318,7 +325,8 @@ class LqrController:
         """Nothing to forget: LQR is memoryless (the estimator holds the history)."""
 
     def step(self, meas: Measurement) -> ControlOutput:
-        """``u = -K @ meas.x_hat`` in m/s^2; internals ``{"x_hat": [...]}``.
+        """``u = -K @ meas.x_hat`` in m/s^2; internals ``{"k": meas.k, "t": meas.t_s,
+        "x_hat": [...]}`` (``{}`` while :attr:`log_internals` is False).
 
         Raises:
             ValueError: if ``x_hat`` does not have ``len(K)`` entries.
@@ -326,12 +334,16 @@ class LqrController:
         xv = meas.x_hat
         # A list is the estimator's, new each cycle (base.Measurement): logged as it is.
         x = xv if xv.__class__ is list else (xv.tolist() if is_ndarray(xv) else list(xv))
-        if len(x) != len(self.K):
-            raise ValueError(f"x_hat has {len(x)} entries, K has {len(self.K)}")
+        gains = self.K
+        if len(x) != len(gains):
+            raise ValueError(f"x_hat has {len(x)} entries, K has {len(gains)}")
         u = 0.0
-        for k, xi in zip(self.K, x, strict=True):
+        # the lengths are checked: no strict=, whose keyword CPython parses on every call
+        for k, xi in zip(gains, x):  # noqa: B905
             u -= k * xi
-        return control_output(u, {"x_hat": x})
+        if not self.log_internals:
+            return control_output(u, {})
+        return control_output(u, {"k": meas.k, "t": meas.t_s, "x_hat": x})
 
     def describe(self) -> dict[str, Any]:
         """JSON-serialisable configuration: gains and, if known, the design inputs."""

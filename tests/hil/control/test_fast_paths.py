@@ -163,25 +163,40 @@ def test_a_run_whose_log_keeps_no_controller_topic_runs_the_same(eta_mode: str) 
     assert runs[0][4] == 0 and runs[1][4] == runs[1][1][0]
 
 
-def test_the_pidnncs_internals_are_controller_s_record_and_written_as_they_are() -> None:
-    # The PIDNNC's internals begin with the measurement's k and t (internals_logged): the
-    # loop hands them to /controller's writer as they are, where it would otherwise copy
-    # them behind its own k and t; the same keys in the same order, the same values.
+@pytest.mark.parametrize("name", ["pidnnc", "lqr"])
+def test_the_internals_are_controller_s_record_and_written_as_they_are(name: str) -> None:
+    # The PIDNNC's and the LQR's internals begin with the measurement's k and t
+    # (internals_logged): the loop hands them to /controller's writer as they are, where
+    # it would otherwise copy them behind its own k and t; the same keys in the same
+    # order, the same values.
     from hil.control.design import build_controller
     from hil.rig.config import load_rig
 
     rig = load_rig("single")
-    pidnnc, lqr = build_controller("pidnnc", rig), build_controller("lqr", rig)
-    assert pidnnc.internals_logged is True and getattr(lqr, "internals_logged", False) is False
+    ctl = build_controller(name, rig)
+    assert ctl.internals_logged is True
     for k in range(3):
         meas = Measurement(k=k, t_s=k * 0.005, y=[0.01, -0.02], x_hat=[0.01, 0.0, -0.02, 0.0])
-        internals = pidnnc.step(meas).internals
+        internals = ctl.step(meas).internals
         assert list(internals)[:2] == ["k", "t"] and (internals["k"], internals["t"]) == (
             k,
             k * 0.005,
         )
         copied = {"k": k, "t": k * 0.005, **internals}  # what the loop writes otherwise
         assert list(copied) == list(internals) and copied == internals
+
+
+def test_the_lqrs_command_is_the_same_without_its_internals() -> None:
+    from hil.control.design import build_controller
+    from hil.rig.config import load_rig
+
+    rig = load_rig("single")
+    logged, unlogged = build_controller("lqr", rig), build_controller("lqr", rig)
+    unlogged.log_internals = False
+    meas = Measurement(k=4, t_s=0.02, y=[0.01, -0.02], x_hat=[0.01, 0.3, -0.02, -0.1])
+    full, bare = logged.step(meas), unlogged.step(meas)
+    assert bare.u == full.u and bare.internals == {}
+    assert full.internals == {"k": 4, "t": 0.02, "x_hat": [0.01, 0.3, -0.02, -0.1]}
 
 
 def test_the_frame_collectors_set_tap_makes_the_items_the_frame_tap_would() -> None:
