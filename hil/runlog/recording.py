@@ -239,8 +239,7 @@ class McapRecorder:
         self._flush_interval_s = float(flush_interval_s)
         self._clock = clock
         self._channels: dict[str, _Channel] = {}
-        self._observers: dict[str, tuple[Observer, ...]] = {}
-        self._gates: dict[str, tuple[list[int] | None, ...]] = {}  # (observe's gate)
+        self._observers: dict[str, tuple[tuple[Observer, list[int] | None], ...]] = {}
         self._sinks = tuple(sinks)
         self._declared: dict[str, TopicSpec] = {}
         self._message_count = 0
@@ -328,14 +327,8 @@ class McapRecorder:
 
     def observe(self, topic: str, fn: Observer, gate: list[int] | None = None) -> None:
         """Call ``fn(log_time_ns, payload)`` after each write of ``topic``; before its first.
-
-        ``gate``: ``[ns]``, which ``fn`` moves: it wants no message before that log time
-        (and ignores those it is given). A :meth:`writer` with ``fn`` its topic's only
-        observer then calls it only from that time on: the 3D scene, drawn at 25 Hz, is
-        not called on the 7 cycles of 8 it has nothing to do in. :meth:`write` calls it
-        for every message."""
-        self._observers[topic] = (*self._observers.get(topic, ()), fn)
-        self._gates[topic] = (*self._gates.get(topic, ()), gate)
+        ``gate``: ``[ns]``, moved by ``fn``, before which a :meth:`writer` skips it."""
+        self._observers[topic] = (*self._observers.get(topic, ()), (fn, gate))
 
     def typed_channel(self, topic: str) -> Callable[[bytes, int], None]:
         """``send(data, log_time_ns)`` of a TYPED_TOPICS topic (data: a message's encode())."""
@@ -366,7 +359,7 @@ class McapRecorder:
             channel.log,
             shaper_for(topic),
             tuple(sink.channel(topic, spec) for sink in self._sinks),
-            self._observers.get(topic, ()),
+            tuple(fn for fn, _gate in self._observers.get(topic, ())),
             topic in EVENT_TOPICS,
         )
         self._channels[topic] = entry
@@ -468,12 +461,8 @@ class McapRecorder:
         if entry[4]:  # an event topic: shaped as a Log and flushed at once
             return lambda log_time_ns, payload: self.write(topic, log_time_ns, payload)
         self._counts.append(count := [0])
-        rows, sinks, observers = topic == "/controller", entry[2], entry[3]
-        gates = self._gates.get(topic, ()) if observers else ()
-        gate = gates[0] if len(gates) == 1 and len(observers) == 1 else None
-        return make_writer(
-            entry[0], sinks, observers, count, self._open, rows=rows, finite=finite, gate=gate
-        )
+        rows, sinks, observed = topic == "/controller", entry[2], self._observers.get(topic, ())
+        return make_writer(entry[0], sinks, observed, count, self._open, rows=rows, finite=finite)
 
     def flush_if_due(self) -> None:
         """Flush when ``flush_interval_s`` has passed since the last flush (what every

@@ -62,19 +62,21 @@ _ROWS: Final = (list, tuple)
 def make_writer(
     log: Callable[[bytes, int], None],
     sinks: tuple[Callable[[bytes, int], None], ...],
-    observers: tuple[Callable[[int, Mapping[str, Any]], None], ...],
+    observed: tuple[tuple[Callable[[int, Mapping[str, Any]], None], list[int] | None], ...],
     count: list[int],
     is_open: list[bool],
     *,
     rows: bool = False,
     finite: bool = False,
-    gate: list[int] | None = None,
 ) -> TopicWriter:
     """``put(log_time_ns, payload)`` of one channel (module docstring).
 
     Args:
         log: the SDK channel's ``log``.
-        sinks, observers: as the recorder's channel has them.
+        sinks: as the recorder's channel has them.
+        observed: the channel's observers, each with its gate (``[ns]`` or None:
+            :meth:`~hil.runlog.recording.McapRecorder.observe`); a topic's one observer
+            with a gate is called only for a message at ``log_time_ns >= gate[0]``.
         count: ``[n]``, incremented by each message written.
         is_open: ``[True]`` while the recorder is open (its close() sets it False).
         rows: ``/controller``: the weight rows put in place first (:func:`rows_in_place`;
@@ -82,8 +84,6 @@ def make_writer(
         finite: the producer's payloads hold no ``None`` and no non-finite float, by
             construction (the loop's ``/timing`` and frames): no scan of the bytes for
             an object's ``null``. (What orjson refuses still goes the slow way.)
-        gate: the one observer's ``[ns]`` (:meth:`~hil.runlog.recording.McapRecorder.observe`):
-            it is called only for a message at ``log_time_ns >= gate[0]``.
 
     The function raises ValueError once the recorder is closed or for a negative log
     time, and TypeError for a payload JSON cannot represent (as ``write`` does).
@@ -94,6 +94,8 @@ def make_writer(
     # before; a normal cycle has none (tests/hil/runlog/test_log_bytes.py).
     dumps = orjson.dumps
     fast = ORJSON_FAST
+    observers = tuple(fn for fn, _gate in observed)
+    gate = observed[0][1] if len(observed) == 1 else None
 
     if not sinks and not observers and not rows:
         if finite:
