@@ -299,18 +299,20 @@ class FramedCard(FramedSession):
             and valid[k3]
         ):
             return None
-        # The five (arb_id, data) pairs as the transport queued them (the tap's, without
-        # five new ones built), taken off the queue.
         if alone:
-            frames = tuple(queue)
             queue.clear()
         else:
             popleft = queue.popleft
-            frames = (popleft(), popleft(), popleft(), popleft(), popleft())
+            popleft()
+            popleft()
+            popleft()
+            popleft()
+            popleft()
         self._n_rx += 5
         t_s = self._rx_queue_s
         tap = self._tap
         if tap is not None:
+            frames = ((a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4))
             tap_set = self._tap_set
             if tap_set is not None:
                 tap_set("rx", t_s, frames)  # one call for the five (the buffers as they are)
