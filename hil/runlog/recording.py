@@ -239,7 +239,7 @@ class McapRecorder:
         self._flush_interval_s = float(flush_interval_s)
         self._clock = clock
         self._channels: dict[str, _Channel] = {}
-        self._observers: dict[str, tuple[Observer, ...]] = {}
+        self._observers: dict[str, tuple[tuple[Observer, list[int] | None], ...]] = {}
         self._sinks = tuple(sinks)
         self._declared: dict[str, TopicSpec] = {}
         self._message_count = 0
@@ -325,9 +325,10 @@ class McapRecorder:
             raise ValueError(f"{topic} already has a schema in {self._path}")
         self._declared[topic] = spec
 
-    def observe(self, topic: str, fn: Observer) -> None:
-        """Call ``fn(log_time_ns, payload)`` after each write of ``topic``; before its first."""
-        self._observers[topic] = (*self._observers.get(topic, ()), fn)
+    def observe(self, topic: str, fn: Observer, gate: list[int] | None = None) -> None:
+        """Call ``fn(log_time_ns, payload)`` after each write of ``topic``; before its first.
+        ``gate``: ``[ns]``, moved by ``fn``, before which a :meth:`writer` skips it."""
+        self._observers[topic] = (*self._observers.get(topic, ()), (fn, gate))
 
     def typed_channel(self, topic: str) -> Callable[[bytes, int], None]:
         """``send(data, log_time_ns)`` of a TYPED_TOPICS topic (data: a message's encode())."""
@@ -358,7 +359,7 @@ class McapRecorder:
             channel.log,
             shaper_for(topic),
             tuple(sink.channel(topic, spec) for sink in self._sinks),
-            self._observers.get(topic, ()),
+            tuple(fn for fn, _gate in self._observers.get(topic, ())),
             topic in EVENT_TOPICS,
         )
         self._channels[topic] = entry
@@ -460,8 +461,8 @@ class McapRecorder:
         if entry[4]:  # an event topic: shaped as a Log and flushed at once
             return lambda log_time_ns, payload: self.write(topic, log_time_ns, payload)
         self._counts.append(count := [0])
-        rows, sinks, observers = topic == "/controller", entry[2], entry[3]
-        return make_writer(entry[0], sinks, observers, count, self._open, rows=rows, finite=finite)
+        rows, sinks, observed = topic == "/controller", entry[2], self._observers.get(topic, ())
+        return make_writer(entry[0], sinks, observed, count, self._open, rows=rows, finite=finite)
 
     def flush_if_due(self) -> None:
         """Flush when ``flush_interval_s`` has passed since the last flush (what every

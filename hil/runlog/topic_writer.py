@@ -62,7 +62,7 @@ _ROWS: Final = (list, tuple)
 def make_writer(
     log: Callable[[bytes, int], None],
     sinks: tuple[Callable[[bytes, int], None], ...],
-    observers: tuple[Callable[[int, Mapping[str, Any]], None], ...],
+    observed: tuple[tuple[Callable[[int, Mapping[str, Any]], None], list[int] | None], ...],
     count: list[int],
     is_open: list[bool],
     *,
@@ -73,7 +73,10 @@ def make_writer(
 
     Args:
         log: the SDK channel's ``log``.
-        sinks, observers: as the recorder's channel has them.
+        sinks: as the recorder's channel has them.
+        observed: the channel's observers, each with its gate (``[ns]`` or None:
+            :meth:`~hil.runlog.recording.McapRecorder.observe`); a topic's one observer
+            with a gate is called only for a message at ``log_time_ns >= gate[0]``.
         count: ``[n]``, incremented by each message written.
         is_open: ``[True]`` while the recorder is open (its close() sets it False).
         rows: ``/controller``: the weight rows put in place first (:func:`rows_in_place`;
@@ -91,6 +94,8 @@ def make_writer(
     # before; a normal cycle has none (tests/hil/runlog/test_log_bytes.py).
     dumps = orjson.dumps
     fast = ORJSON_FAST
+    observers = tuple(fn for fn, _gate in observed)
+    gate = observed[0][1] if len(observed) == 1 else None
 
     if not sinks and not observers and not rows:
         if finite:
@@ -147,6 +152,29 @@ def make_writer(
             count[0] += 1
 
         return put_rows
+
+    if not sinks and gate is not None and not rows:
+        # The loop's topics the 3D scene observes, no live view: the scene, which draws
+        # at 25 Hz, is called only when its gate says it wants the message (a call less
+        # on most cycles).
+        (observer,) = observers
+
+        def put_gated(log_time_ns: int, payload: dict[str, Any]) -> None:
+            if not is_open[0] or log_time_ns < 0:
+                _refuse(is_open[0], log_time_ns)
+            try:
+                data = dumps(payload, None, fast)
+            except TypeError:
+                data = encode_checked(payload)
+            else:
+                if finite is False and data.find(_NULL) >= 0:
+                    data = encode_checked(payload)
+            log(data, log_time_ns)
+            count[0] += 1
+            if log_time_ns >= gate[0]:
+                observer(log_time_ns, payload)
+
+        return put_gated
 
     if not sinks:
         # The loop's topics the 3D scene observes: no live view.
