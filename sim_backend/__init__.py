@@ -6,22 +6,23 @@ Depends only on ``firmware_protocol`` (never on ``hil`` or ``drivers``)::
     fw = CardFirmware(params, lockstep=True, seed=0, initial_state=0.05)
     node = SimCanNode(bus, fw)   # node.poll() in lockstep, node.start() in real time
 
-:class:`SimCanNode` is imported on first use (``sim_backend.SimCanNode``): python-can
-takes ~0.1 s to import, and a card on the host's in-process link
-(:mod:`sim_backend.link_node`) needs none of it.
+The names of ``__all__`` are imported on first use (PEP 562): importing any module of the
+package runs this one first, and a run on the compiled sim (:mod:`sim_backend.c_sim`)
+needs neither the Python card nor python-can (:class:`SimCanNode`: ~0.1 s to import; a
+card on the host's in-process link, :mod:`sim_backend.link_node`, needs none of it).
 """
 
 from __future__ import annotations
 
+import importlib
 from typing import TYPE_CHECKING, Any
-
-from sim_backend.card_types import CardEvent, FirmwareStats, PulseDisturbance
-from sim_backend.firmware import CardFirmware
-from sim_backend.params import SimParams
-from sim_backend.truth import Truth
 
 if TYPE_CHECKING:
     from sim_backend.can_node import SimCanNode
+    from sim_backend.card_types import CardEvent, FirmwareStats, PulseDisturbance
+    from sim_backend.firmware import CardFirmware
+    from sim_backend.params import SimParams
+    from sim_backend.truth import Truth
 
 __all__ = [
     "CardEvent",
@@ -33,11 +34,27 @@ __all__ = [
     "Truth",
 ]
 
+#: Where each name of ``__all__`` is defined.
+_HOMES = {
+    "CardEvent": "sim_backend.card_types",
+    "CardFirmware": "sim_backend.firmware",
+    "FirmwareStats": "sim_backend.card_types",
+    "PulseDisturbance": "sim_backend.card_types",
+    "SimCanNode": "sim_backend.can_node",
+    "SimParams": "sim_backend.params",
+    "Truth": "sim_backend.truth",
+}
+
 
 def __getattr__(name: str) -> Any:
-    """``sim_backend.SimCanNode``, imported when first asked for (PEP 562)."""
-    if name == "SimCanNode":
-        from sim_backend.can_node import SimCanNode
+    """A name of ``__all__``, imported from its module when first asked for (PEP 562)."""
+    home = _HOMES.get(name)
+    if home is None:
+        raise AttributeError(f"module 'sim_backend' has no attribute {name!r}")
+    value = getattr(importlib.import_module(home), name)
+    globals()[name] = value  # asked once: the next lookup is the module's own
+    return value
 
-        return SimCanNode
-    raise AttributeError(f"module 'sim_backend' has no attribute {name!r}")
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})
