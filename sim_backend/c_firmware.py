@@ -4,9 +4,8 @@
 constructor, ``handle``/``advance_to`` and accessors (both are a
 :class:`sim_backend.firmware_api.Firmware`), but the card's state machine is the
 portable C one that a real card runs, loaded as a shared library with ctypes
-(:mod:`sim_backend.c_bindings`). Its
-hardware interface (``hil_hal_t``) is implemented here on the project's own pendulum
-physics (:class:`sim_backend.physics.CartPendulum`):
+(:mod:`sim_backend.c_bindings`). Its hardware interface (``hil_hal_t``) is implemented
+here on the project's own pendulum physics (:class:`sim_backend.physics.CartPendulum`):
 
 * ``now_us``: the card clock, whole RK4 sub-steps since the last boot, in µs;
 * ``latch_encoders``: :meth:`CartPendulum.encoder_counts` with the seeded noise
@@ -38,7 +37,7 @@ import math
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 from firmware_protocol.messages import (
     AXIS_COUNT,
@@ -80,13 +79,14 @@ from sim_backend.card_types import (
     latch_log_level,
     pulse_windows,
 )
-from sim_backend.fault_plan import Fault, FaultPlan
-from sim_backend.faults import FaultInjector
 from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS, TRUTH_HISTORY
 from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
+
+if TYPE_CHECKING:  # the types of the faults: a card without faults runs without them
+    from sim_backend.faults import Fault, FaultInjector, FaultPlan
 
 # The library's loader is sim_backend.c_bindings'; re-exported for CFirmware's users.
 __all__ = ["LIBRARY_ENV", "CFirmware", "CFirmwareUnavailable", "load_library"]

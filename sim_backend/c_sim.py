@@ -38,7 +38,7 @@ import struct
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, ClassVar, Final
+from typing import TYPE_CHECKING, Any, ClassVar, Final
 
 from firmware_protocol.messages import (
     AXIS_COUNT,
@@ -64,12 +64,14 @@ from sim_backend.card_types import (
     InitialState,
     PulseDisturbance,
 )
-from sim_backend.fault_plan import Fault, FaultPlan
 from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS
 from sim_backend.operator import Note, ScriptedOperator, note_text
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
+
+if TYPE_CHECKING:  # the types of the faults: a card without faults runs without them
+    from sim_backend.fault_plan import Fault, FaultPlan
 
 __all__ = ["MAX_PULSES", "NOISE_BLOCK", "CFirmwareUnavailable", "CSim", "unsupported"]
 

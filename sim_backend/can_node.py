@@ -28,14 +28,16 @@ import copy
 import logging
 import time
 from collections.abc import Callable
-from typing import Any, ClassVar, Final
+from typing import TYPE_CHECKING, Any, ClassVar, Final
 
 import can
 
-from sim_backend.card_types import Frame
-from sim_backend.faults import ERROR_FRAME, FaultInjector, RxVerdict
+from sim_backend.card_types import ERROR_FRAME, Frame
 from sim_backend.firmware_api import Firmware
 from sim_backend.node import FirmwareNode
+
+if TYPE_CHECKING:  # a card without faults runs without the fault modules
+    from sim_backend.faults import FaultInjector, RxVerdict
 
 __all__ = ["DEFAULT_RX_TIMEOUT_S", "SimCanNode"]
 
@@ -128,7 +130,7 @@ def _frame(arb_id: int, data: bytes) -> can.Message:
 
 
 def _error_frame() -> can.Message:
-    """A CAN error frame (the fault injector's :data:`sim_backend.faults.ERROR_FRAME`)."""
+    """A CAN error frame (the fault injector's :data:`sim_backend.card_types.ERROR_FRAME`)."""
     return can.Message(is_error_frame=True, is_extended_id=False, dlc=0)
 
 
@@ -172,6 +174,9 @@ class SimCanNode(FirmwareNode):
         self._faults: FaultInjector | None = firmware.fault_injector
         if self._faults is not None:
             self._faults.plan.check_transport("can")
+            from sim_backend.faults import RxVerdict  # loaded with the injector
+
+            self._rx_drop: RxVerdict = RxVerdict.DROP
         self._bus = bus
         self._owns_bus = owns_bus
         self._skip_stalls_s = skip_stalls_s
@@ -317,7 +322,7 @@ class SimCanNode(FirmwareNode):
         """``firmware.handle`` through the fault injector (caller holds the lock)."""
         fw = self._fw
         verdict = faults.rx(fw, msg.arbitration_id, msg.data, now_s)
-        if verdict is RxVerdict.DROP:
+        if verdict is self._rx_drop:
             return faults.tx(fw, [], now_s)
         return faults.tx(fw, fw.handle(msg.arbitration_id, msg.data, now_s), now_s, verdict)
 

@@ -19,13 +19,14 @@ from sim_backend.card_types import (
     check_watchdog_ms,
     split_initial_state,
 )
-from sim_backend.fault_plan import Fault, FaultPlan, as_plan
-from sim_backend.faults import FaultInjector
-from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 
 if TYPE_CHECKING:
     import numpy as np
+
+    from sim_backend.fault_plan import Fault, FaultPlan
+    from sim_backend.faults import FaultInjector
+    from sim_backend.params import SimParams
 
 __all__ = ["CardSetup", "LazyGenerator", "card_setup"]
 
@@ -104,8 +105,22 @@ def card_setup(
         initial_state = 0.0 if initial_angle_rad is None else float(initial_angle_rad)
     x, xd, ths, thds = split_initial_state(initial_state, phys.n_links)
     phys.set_state(x, xd, ths, thds)
-    plan = as_plan(faults)
-    injector = (
-        FaultInjector(plan, seed=seed, node_id=node, period_s=params.period_s) if plan else None
-    )
+    injector = _injector(faults, seed=seed, node_id=node, period_s=params.period_s)
     return CardSetup(node, proto, fw, boot, wd_ms, phys, LazyGenerator(seed), injector)
+
+
+def _injector(
+    faults: FaultPlan | Sequence[str | Fault] | None, *, seed: int, node_id: int, period_s: float
+) -> FaultInjector | None:
+    """The fault injector of ``faults`` (None without faults).
+
+    Raises:
+        ValueError: a bad fault.
+    """
+    if faults is None or (isinstance(faults, list | tuple) and not faults):
+        return None  # no fault planned (a run's usual case): the fault modules not imported
+    from sim_backend.fault_plan import as_plan
+    from sim_backend.faults import FaultInjector
+
+    plan = as_plan(faults)
+    return FaultInjector(plan, seed=seed, node_id=node_id, period_s=period_s) if plan else None

@@ -4,7 +4,10 @@
 :data:`InitialState`, exchanges :data:`Frame` values with its node, and reports
 :class:`CardEvent` and :class:`FirmwareStats`; the nodes (:mod:`sim_backend.node`) and
 :mod:`sim_backend.faults` use the same types. This module depends on nothing of
-sim_backend (of firmware_protocol only).
+sim_backend (of firmware_protocol only). What the fault injector needs of a card
+(:class:`FaultTarget`) and its error frame (:data:`ERROR_FRAME`) are here too, re-exported
+by :mod:`sim_backend.faults`: a card and its node run without that module when no fault
+is planned.
 """
 
 from __future__ import annotations
@@ -14,12 +17,14 @@ import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple, TypeAlias
+from typing import Any, Final, Literal, NamedTuple, Protocol, TypeAlias
 
 from firmware_protocol.messages import FaultCode
 
 __all__ = [
+    "ERROR_FRAME",
     "CardEvent",
+    "FaultTarget",
     "FirmwareStats",
     "Frame",
     "InitialState",
@@ -40,6 +45,10 @@ InitialState: TypeAlias = (
 )
 """A start angle for every link (rad), a flat paper-ordered state vector, or
 ``(x_m, xdot_mps, thetas_rad, thetadots_radps)``."""
+
+ERROR_FRAME: Final[Frame] = (-1, b"")
+"""Stands for a CAN error frame in :meth:`sim_backend.faults.FaultInjector.tx`'s output
+(bus-off)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -218,3 +227,41 @@ def latch_log_level(axis: int, fault: FaultCode, previous: FaultCode) -> int:
     if fault is FaultCode.ESTOP and (axis != 0 or previous is FaultCode.ESTOP):
         return logging.DEBUG
     return logging.WARNING
+
+
+class FaultTarget(Protocol):
+    """What :class:`sim_backend.faults.FaultInjector` needs of the card whose traffic it disturbs.
+
+    :class:`sim_backend.firmware.CardFirmware` and :class:`sim_backend.c_firmware.CFirmware`
+    have all of it (it is part of :class:`sim_backend.firmware_api.Firmware`); any other
+    implementation of the card can be given faults by providing the same.
+    """
+
+    @property
+    def node_id(self) -> int:
+        """The card's CAN node id (named in the log lines)."""
+        ...
+
+    @property
+    def lockstep(self) -> bool:
+        """True if the card's clock moves only on Sync: the injector then reads
+        :attr:`time_s` instead of the node's clock."""
+        ...
+
+    @property
+    def time_s(self) -> float:
+        """The card's simulation time, s."""
+        ...
+
+    def note_event(self, kind: str, message: str) -> None:
+        """Add ``(time_s, kind, message)`` to the card's event log."""
+        ...
+
+    def reboot(self) -> None:
+        """Reset the card (``reboot`` fault)."""
+        ...
+
+    def inject_fault(self, axis: int, fault: FaultCode, message: str) -> list[Frame]:
+        """Latch ``fault`` on ``axis`` as if the card had detected it (``limit``, ``busoff``
+        faults) and return the frames the card sends for it (its FaultEvent)."""
+        ...

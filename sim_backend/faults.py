@@ -49,10 +49,10 @@ import struct
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Final, Protocol
+from typing import Final
 
 from firmware_protocol.messages import AXIS_COUNT, FaultCode, MessageId
-from sim_backend.card_types import Frame
+from sim_backend.card_types import ERROR_FRAME, FaultTarget, Frame
 from sim_backend.fault_plan import (
     FAULT_KINDS,
     Burst,
@@ -105,9 +105,6 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-ERROR_FRAME: Final[Frame] = (-1, b"")
-"""Stands for a CAN error frame in :meth:`FaultInjector.tx`'s output (bus-off)."""
-
 EVENT_KIND: Final = "fault_injected"
 """Kind of the firmware events that log an injected fault."""
 
@@ -120,44 +117,6 @@ DEFAULT_WINDOW_FRACTION: Final = 0.8
 
 _EPS_S: Final = 1e-9  # the firmware's clock is whole sub-steps: t = 2.0 must match 2000 ms
 _I32: Final = struct.Struct("<i")
-
-
-class FaultTarget(Protocol):
-    """What :class:`FaultInjector` needs of the card whose traffic it disturbs.
-
-    :class:`sim_backend.firmware.CardFirmware` and :class:`sim_backend.c_firmware.CFirmware`
-    have all of it (it is part of :class:`sim_backend.firmware_api.Firmware`); any other
-    implementation of the card can be given faults by providing the same.
-    """
-
-    @property
-    def node_id(self) -> int:
-        """The card's CAN node id (named in the log lines)."""
-        ...
-
-    @property
-    def lockstep(self) -> bool:
-        """True if the card's clock moves only on Sync: the injector then reads
-        :attr:`time_s` instead of the node's clock."""
-        ...
-
-    @property
-    def time_s(self) -> float:
-        """The card's simulation time, s."""
-        ...
-
-    def note_event(self, kind: str, message: str) -> None:
-        """Add ``(time_s, kind, message)`` to the card's event log."""
-        ...
-
-    def reboot(self) -> None:
-        """Reset the card (``reboot`` fault)."""
-        ...
-
-    def inject_fault(self, axis: int, fault: FaultCode, message: str) -> list[Frame]:
-        """Latch ``fault`` on ``axis`` as if the card had detected it (``limit``, ``busoff``
-        faults) and return the frames the card sends for it (its FaultEvent)."""
-        ...
 
 
 # --- the injector ------------------------------------------------------------------------

@@ -4,20 +4,24 @@ Two implementations satisfy it structurally: :class:`sim_backend.firmware.CardFi
 (the card modelled in Python) and :class:`sim_backend.c_firmware.CFirmware` (the portable
 C card of ``firmware_protocol/c`` on the same physics). The nodes
 (:mod:`sim_backend.node` and its subclasses) take any :class:`Firmware`, and the fault
-injector any :class:`sim_backend.faults.FaultTarget`, which :class:`Firmware` extends.
+injector any :class:`sim_backend.card_types.FaultTarget` (also
+:class:`sim_backend.faults.FaultTarget`), which :class:`Firmware` extends.
 This module implements nothing.
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
-from firmware_protocol.messages import CardState, FaultCode
-from sim_backend.card_types import CardEvent, FirmwareStats, Frame
-from sim_backend.faults import FaultInjector, FaultTarget
-from sim_backend.params import SimParams
-from sim_backend.physics import CartPendulum
-from sim_backend.truth import Truth
+from sim_backend.card_types import FaultTarget
+
+if TYPE_CHECKING:  # the types of the members only: a card without faults needs no injector
+    from firmware_protocol.messages import CardState, FaultCode
+    from sim_backend.card_types import CardEvent, FirmwareStats, Frame
+    from sim_backend.faults import FaultInjector
+    from sim_backend.params import SimParams
+    from sim_backend.physics import CartPendulum
+    from sim_backend.truth import Truth
 
 __all__ = ["Firmware"]
 

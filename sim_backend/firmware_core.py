@@ -34,6 +34,7 @@ import logging
 import math
 from collections import OrderedDict, deque
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from firmware_protocol import codec
 from firmware_protocol.messages import (
@@ -57,12 +58,14 @@ from sim_backend.card_types import (
     latch_log_level,
     pulse_windows,
 )
-from sim_backend.fault_plan import Fault, FaultPlan
-from sim_backend.faults import FaultInjector
 from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
+
+if TYPE_CHECKING:  # the types of the faults: a card without faults runs without them
+    from sim_backend.fault_plan import Fault, FaultPlan
+    from sim_backend.faults import FaultInjector
 
 __all__ = [
     "DEFAULT_WATCHDOG_TIMEOUT_MS",

@@ -8,7 +8,7 @@ firmware returns them (one ``send_many`` for a Sync's five answers), and what th
 sends comes in as ``(arb_id, data)``; no python-can is imported (issue #24). The
 behaviour is SimCanNode's, frame for frame, in the same order: cooperative polling from
 the host's thread (lockstep, or real time with stall skipping), a real-time thread, the
-fault plan (an error frame is :data:`sim_backend.faults.ERROR_FRAME` on the link too).
+fault plan (an error frame is :data:`sim_backend.card_types.ERROR_FRAME` on the link too).
 
 sim_backend never imports drivers: the link is any object with ``recv(timeout_s)``
 (a frame or None), ``send_many(frames)`` and ``shutdown()`` (:class:`FrameLink`).
@@ -19,12 +19,14 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable
-from typing import ClassVar, Final, Protocol
+from typing import TYPE_CHECKING, ClassVar, Final, Protocol
 
-from sim_backend.card_types import Frame
-from sim_backend.faults import ERROR_FRAME, FaultInjector, RxVerdict
+from sim_backend.card_types import ERROR_FRAME, Frame
 from sim_backend.firmware_api import Firmware
 from sim_backend.node import FirmwareNode
+
+if TYPE_CHECKING:  # a card without faults runs without the fault modules
+    from sim_backend.faults import FaultInjector, RxVerdict
 
 __all__ = ["FrameLink", "SimLinkNode"]
 
@@ -87,6 +89,9 @@ class SimLinkNode(FirmwareNode):
         self._faults: FaultInjector | None = firmware.fault_injector
         if self._faults is not None:
             self._faults.plan.check_transport("can")
+            from sim_backend.faults import RxVerdict  # loaded with the injector
+
+            self._rx_drop: RxVerdict = RxVerdict.DROP
         self._link = link
         # Lockstep without a fault plan, on a link whose inbox is at hand: poll()'s short
         # way (the frames straight from the queue, the firmware's clock not read).
@@ -224,7 +229,7 @@ class SimLinkNode(FirmwareNode):
         """``firmware.handle`` through the fault injector (caller holds the lock)."""
         fw = self._fw
         verdict = faults.rx(fw, arb_id, data, now_s)
-        if verdict is RxVerdict.DROP:
+        if verdict is self._rx_drop:
             return faults.tx(fw, [], now_s)
         return faults.tx(fw, fw.handle(arb_id, data, now_s), now_s, verdict)
 

@@ -384,10 +384,12 @@ def open_backend(
         except ValueError as err:
             raise ConfigError(str(err)) from err
     params = sim_params(rig)
+    specs = sim_kw.pop("faults", None) or ()
+    planned = specs or rig.tables.get("fault")  # else None: no fault module imported
     firmware_kw: dict[str, Any] = {
         "disturbances": pulse_disturbances(rig),
         "watchdog_timeout_ms": rig.safety.watchdog_ms,
-        "faults": rig_fault_plan(rig, sim_kw.pop("faults", None) or ()),
+        "faults": rig_fault_plan(rig, specs) if planned else None,
     }
     firmware_kw.update(sim_kw)
     firmware_cls = sim_class(
