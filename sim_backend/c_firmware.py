@@ -69,7 +69,7 @@ from sim_backend.c_bindings import (
     limit_bits,
     load_library,
 )
-from sim_backend.card_setup import card_setup
+from sim_backend.card_setup import card_setup, operator_hands
 from sim_backend.card_types import (
     CardEvent,
     FirmwareStats,
@@ -80,13 +80,13 @@ from sim_backend.card_types import (
     pulse_windows,
 )
 from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS, TRUTH_HISTORY
-from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
 
-if TYPE_CHECKING:  # the types of the faults: a card without faults runs without them
+if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.faults import Fault, FaultInjector, FaultPlan
+    from sim_backend.operator import ScriptedOperator
 
 # The library's loader is sim_backend.c_bindings'; re-exported for CFirmware's users.
 __all__ = ["LIBRARY_ENV", "CFirmware", "CFirmwareUnavailable", "load_library"]
@@ -154,11 +154,7 @@ class CFirmware:
         self._rng = setup.rng
         self._fault_injector = setup.fault_injector
         self._lib = load_library(library)
-        self._hands = (
-            Hands(operator, params.rk4_hz, params.rail.limit_switch_m, self._event)
-            if operator is not None
-            else None
-        )
+        self._hands = operator_hands(operator, params, self._event)
 
         self._rk4_hz = params.rk4_hz
         self._h_s = 1.0 / params.rk4_hz

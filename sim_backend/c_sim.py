@@ -65,13 +65,13 @@ from sim_backend.card_types import (
     PulseDisturbance,
 )
 from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS
-from sim_backend.operator import Note, ScriptedOperator, note_text
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
 
-if TYPE_CHECKING:  # the types of the faults: a card without faults runs without them
+if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.fault_plan import Fault, FaultPlan
+    from sim_backend.operator import ScriptedOperator
 
 __all__ = ["MAX_PULSES", "NOISE_BLOCK", "CFirmwareUnavailable", "CSim", "unsupported"]
 
@@ -332,6 +332,8 @@ class CSim(CFirmware):
             for i in range(int(self._lib.hil_sim_n_events(self._sim))):
                 rec = self._ev_buf[i]
                 if rec.ev.kind == _OPERATOR_NOTE and self._operator is not None:
+                    from sim_backend.operator import Note, note_text  # loaded with the operator
+
                     text = note_text(self._operator, Note(rec.ev.code), rec.x_m)
                     self._event("operator", text, rec.ticks * h_s)
                 else:

@@ -9,7 +9,7 @@ how a card starts.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 from sim_backend.card_types import (
@@ -26,9 +26,10 @@ if TYPE_CHECKING:
 
     from sim_backend.fault_plan import Fault, FaultPlan
     from sim_backend.faults import FaultInjector
+    from sim_backend.operator import Hands, ScriptedOperator
     from sim_backend.params import SimParams
 
-__all__ = ["CardSetup", "LazyGenerator", "card_setup"]
+__all__ = ["CardSetup", "LazyGenerator", "card_setup", "operator_hands"]
 
 
 class LazyGenerator:
@@ -124,3 +125,17 @@ def _injector(
 
     plan = as_plan(faults)
     return FaultInjector(plan, seed=seed, node_id=node_id, period_s=period_s) if plan else None
+
+
+def operator_hands(
+    operator: ScriptedOperator | None,
+    params: SimParams,
+    note: Callable[[str, str], None],
+) -> Hands | None:
+    """The hands of a scripted ``operator`` on the rig of ``params`` (None without one),
+    their actions given to ``note(kind, message)``."""
+    if operator is None:
+        return None  # no operator (a run's usual case): sim_backend.operator not imported
+    from sim_backend.operator import Hands
+
+    return Hands(operator, params.rk4_hz, params.rail.limit_switch_m, note)

@@ -48,7 +48,7 @@ from firmware_protocol.messages import (
     FaultEvent,
     MessageId,
 )
-from sim_backend.card_setup import card_setup
+from sim_backend.card_setup import card_setup, operator_hands
 from sim_backend.card_types import (
     CardEvent,
     FirmwareStats,
@@ -58,14 +58,14 @@ from sim_backend.card_types import (
     latch_log_level,
     pulse_windows,
 )
-from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
 
-if TYPE_CHECKING:  # the types of the faults: a card without faults runs without them
+if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.fault_plan import Fault, FaultPlan
     from sim_backend.faults import FaultInjector
+    from sim_backend.operator import ScriptedOperator
 
 __all__ = [
     "DEFAULT_WATCHDOG_TIMEOUT_MS",
@@ -175,11 +175,7 @@ class FirmwareCore:
         self._hb_ticks = max(1, round(HEARTBEAT_PERIOD_S * params.rk4_hz))
         self._pulses = pulse_windows(disturbances, params.rk4_hz)
 
-        self._hands = (
-            Hands(operator, params.rk4_hz, params.rail.limit_switch_m, self._event)
-            if operator is not None
-            else None
-        )
+        self._hands = operator_hands(operator, params, self._event)
 
         self._ticks = 0  # sub-steps since construction (physics time)
         self._synced = False  # lockstep: the first Sync latches without advancing

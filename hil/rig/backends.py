@@ -374,10 +374,10 @@ def open_backend(
             description=uri,
         )
 
-    from sim_backend.operator import parse_operator
-
     operator = sim_kw.get("operator")
     if isinstance(operator, list | tuple):
+        from sim_backend.operator import parse_operator
+
         # the vcan backend's own option: --operator actions, as for hil sim
         try:
             sim_kw["operator"] = parse_operator(operator)
