@@ -71,6 +71,8 @@ from sim_backend.c_bindings import (
 )
 from sim_backend.card_setup import card_setup, operator_hands
 from sim_backend.card_types import (
+    DEFAULT_WATCHDOG_TIMEOUT_MS,
+    TRUTH_HISTORY,
     CardEvent,
     FirmwareStats,
     Frame,
@@ -79,7 +81,6 @@ from sim_backend.card_types import (
     latch_log_level,
     pulse_windows,
 )
-from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS, TRUTH_HISTORY
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth

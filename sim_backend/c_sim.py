@@ -58,13 +58,13 @@ from sim_backend.c_firmware import CFirmware
 from sim_backend.c_sim_setup import MAX_PULSES, operator_numbers, sim_numbers
 from sim_backend.card_setup import card_setup
 from sim_backend.card_types import (
+    DEFAULT_WATCHDOG_TIMEOUT_MS,
     CardEvent,
     FirmwareStats,
     Frame,
     InitialState,
     PulseDisturbance,
 )
-from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth

@@ -7,7 +7,8 @@
 sim_backend (of firmware_protocol only). What the fault injector needs of a card
 (:class:`FaultTarget`) and its error frame (:data:`ERROR_FRAME`) are here too, re-exported
 by :mod:`sim_backend.faults`: a card and its node run without that module when no fault
-is planned.
+is planned; and the constants every card shares (the Python card's and the compiled
+one's need not import each other).
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from typing import Any, Final, Literal, NamedTuple, Protocol, TypeAlias
 from firmware_protocol.messages import FaultCode
 
 __all__ = [
+    "DEFAULT_WATCHDOG_TIMEOUT_MS",
     "ERROR_FRAME",
+    "TRUTH_HISTORY",
     "CardEvent",
     "FaultTarget",
     "FirmwareStats",
@@ -45,6 +48,12 @@ InitialState: TypeAlias = (
 )
 """A start angle for every link (rad), a flat paper-ordered state vector, or
 ``(x_m, xdot_mps, thetas_rad, thetadots_radps)``."""
+
+DEFAULT_WATCHDOG_TIMEOUT_MS: Final = 100
+"""Command watchdog timeout after boot, ms (PROTOCOL.md §6.2)."""
+
+TRUTH_HISTORY: Final = 64
+"""How many latched ground-truth samples a card's ``truth_for`` keeps."""
 
 ERROR_FRAME: Final[Frame] = (-1, b"")
 """Stands for a CAN error frame in :meth:`sim_backend.faults.FaultInjector.tx`'s output

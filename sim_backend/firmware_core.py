@@ -49,7 +49,9 @@ from firmware_protocol.messages import (
     MessageId,
 )
 from sim_backend.card_setup import card_setup, operator_hands
-from sim_backend.card_types import (
+from sim_backend.card_types import (  # its two constants re-exported (__all__)
+    DEFAULT_WATCHDOG_TIMEOUT_MS,
+    TRUTH_HISTORY,
     CardEvent,
     FirmwareStats,
     Frame,
@@ -76,14 +78,8 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-DEFAULT_WATCHDOG_TIMEOUT_MS = 100
-"""Command watchdog timeout after boot, ms (PROTOCOL.md §6.2)."""
-
 HEARTBEAT_PERIOD_S = 0.1
 """CardHeartbeat period, s of card time (10 Hz, PROTOCOL.md §6.7)."""
-
-TRUTH_HISTORY = 64
-"""How many latched ground-truth samples :meth:`FirmwareCore.truth_for` keeps."""
 
 # The states as module globals: a member lookup on the enum class costs ~0.1 µs, and the
 # state goes out with every Sync's FeedbackTime.

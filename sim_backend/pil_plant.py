@@ -34,8 +34,7 @@ from firmware_protocol.messages import SETPOINT_SCALE, CommandMode, FaultCode
 from firmware_protocol.serial_framing import Deframer, encode_frame
 from sim_backend.c_bindings import EventKind, FaultCause, limit_bits
 from sim_backend.card_setup import card_setup
-from sim_backend.card_types import CardEvent
-from sim_backend.firmware_core import TRUTH_HISTORY
+from sim_backend.card_types import TRUTH_HISTORY, CardEvent
 from sim_backend.params import SimParams
 from sim_backend.truth import Truth
 

@@ -6,7 +6,7 @@ the control never sees it. Built by :meth:`sim_backend.physics.CartPendulum.trut
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["Truth"]
@@ -46,8 +46,8 @@ class Truth:
         """A JSON-serialisable dict (tuples become lists), keys in field order.
 
         Spelt out rather than ``dataclasses.asdict`` (which recurses through every field
-        and costs ~10x more): it runs once per logged cycle. ``_check_truth_to_dict``
-        proves at import that it has the same keys, in the same order, as ``asdict``.
+        and costs ~10x more): it runs once per logged cycle.
+        ``tests/sim_backend/test_truth.py`` holds it equal to ``asdict``, key for key.
         """
         return {
             "t_s": self.t_s,
@@ -63,17 +63,3 @@ class Truth:
             "limit_max": self.limit_max,
             "v_ref_mps": self.v_ref_mps,
         }
-
-
-def _check_truth_to_dict() -> None:
-    """Fail at import if :meth:`Truth.to_dict` and ``dataclasses.asdict`` disagree."""
-    t = Truth(0.5, 0.1, -0.2, (0.3, 0.4), (-0.5, 0.6), 1.5, -2.5, True, -1, True, False, 0.7)
-    ref = asdict(t)
-    ref["theta_rad"] = list(t.theta_rad)
-    ref["thetadot_radps"] = list(t.thetadot_radps)
-    got = t.to_dict()
-    if list(got.items()) != list(ref.items()):
-        raise RuntimeError("sim_backend.truth: Truth.to_dict disagrees with its fields")
-
-
-_check_truth_to_dict()
