@@ -83,11 +83,11 @@ from sim_backend.card_types import (
 )
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
-from sim_backend.truth import Truth
 
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.faults import Fault, FaultInjector, FaultPlan
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.truth import Truth
 
 # The library's loader is sim_backend.c_bindings'; re-exported for CFirmware's users.
 __all__ = ["LIBRARY_ENV", "CFirmware", "CFirmwareUnavailable", "load_library"]

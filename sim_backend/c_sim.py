@@ -67,11 +67,11 @@ from sim_backend.card_types import (
 )
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
-from sim_backend.truth import Truth
 
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.fault_plan import Fault, FaultPlan
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.truth import Truth
 
 __all__ = ["MAX_PULSES", "NOISE_BLOCK", "CFirmwareUnavailable", "CSim", "unsupported"]
 
@@ -219,7 +219,8 @@ class CSim(CFirmware):
         self._callback_error: BaseException | None = None
         self._malformed_logged = 0
         self._latched_faults = [FaultCode.NONE] * AXIS_COUNT
-        self._truth = OrderedDict[int, Truth]()  # unused: the history is the library's
+        self._truth: OrderedDict[int, Truth] = OrderedDict()  # unused: the library's history
+        self._truth_type: type[Truth] | None = None  # imported by the first _truth_of
         self._sync_id = MessageId.SYNC << 4 | node
         self._clear_fault_id = MessageId.CLEAR_FAULT << 4 | node
         self._stats_buf = CStats()
@@ -452,7 +453,12 @@ class CSim(CFirmware):
         x = values[1]
         lim = self._limit_m
         two = self._n_links == 2
-        return Truth(
+        make = self._truth_type
+        if make is None:  # (a run's log takes truth_record_for's dicts: no Truth)
+            from sim_backend.truth import Truth
+
+            make = self._truth_type = Truth
+        return make(
             values[0],
             x,
             values[2],

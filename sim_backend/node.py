@@ -18,12 +18,14 @@ import logging
 import threading
 from collections.abc import Callable
 from types import TracebackType
-from typing import Any, ClassVar, Final, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
 from sim_backend.card_types import CardEvent, FirmwareStats, Frame
 from sim_backend.firmware_api import Firmware
-from sim_backend.truth import Truth
+
+if TYPE_CHECKING:
+    from sim_backend.truth import Truth
 
 __all__ = ["FirmwareNode"]
 

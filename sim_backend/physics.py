@@ -46,7 +46,8 @@ from sim_backend.rig_model import COULOMB_SMOOTHING_MPS, AccFn, RigModel, pack_s
 
 if TYPE_CHECKING:
     import numpy as np
-from sim_backend.truth import Truth
+
+    from sim_backend.truth import Truth
 
 __all__ = [
     "COULOMB_SMOOTHING_MPS",
@@ -62,6 +63,15 @@ __all__ = [
 # step_substeps runs once per control period.
 _ACCELERATION = CommandMode.ACCELERATION
 _VELOCITY = CommandMode.VELOCITY
+
+
+def __getattr__(name: str) -> Any:
+    """``Truth`` (re-exported here), imported when first asked for (PEP 562)."""
+    if name == "Truth":
+        from sim_backend.truth import Truth
+
+        return Truth
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def wrap_int32(value: int) -> int:
@@ -142,6 +152,10 @@ class CartPendulum(RigIntegrator):
         self._v_ref = 0.0
         self._drive = False
         self._contact = 0
+        # sim_backend.truth's class, imported at the first truth(): the compiled sim's
+        # plant is built by this class and never asked for one (and the import is not
+        # done in truth() itself: ~1 µs a call, once a Sync)
+        self._truth_type: type[Truth] | None = None
 
     @classmethod
     def from_params(cls, params: SimParams) -> CartPendulum:
@@ -412,8 +426,13 @@ class CartPendulum(RigIntegrator):
         x = self._x
         lim = self.rail.limit_switch_m
         drive = self._drive
+        make = self._truth_type
+        if make is None:
+            from sim_backend.truth import Truth
+
+            make = self._truth_type = Truth
         # Positional, in the field order: keywords cost ~0.5 µs more, once per Sync.
-        return Truth(
+        return make(
             self._n_sub * self._h,
             x,
             self._xd,
