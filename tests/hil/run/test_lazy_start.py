@@ -48,6 +48,10 @@ NOT_IMPORTED = (
     ("rich._emoji_codes", "the run's console reads no emoji codes (hil.cli.ui.run_console)", False),
     ("importlib.metadata", "the versions and entry points: stored by an earlier run", False),
     ("email", "importlib.metadata's reader of the distributions' METADATA", False),
+    # the sim's modules of what the run does not plan (tests/sim_backend/test_lazy_imports.py)
+    ("sim_backend.fault_plan", "no [[fault]] and no --fault: the card gets no fault plan", False),
+    ("sim_backend.faults", "the fault injector: only for a planned fault", False),
+    ("sim_backend.operator", "the scripted operator: only for --operator or --start catch", False),
 )
 
 _RUN = r"""
