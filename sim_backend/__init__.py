@@ -19,9 +19,10 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from sim_backend.can_node import SimCanNode
-    from sim_backend.card_types import CardEvent, FirmwareStats, PulseDisturbance
+    from sim_backend.card_types import CardEvent, FirmwareStats
     from sim_backend.firmware import CardFirmware
     from sim_backend.params import SimParams
+    from sim_backend.pulse import PulseDisturbance
     from sim_backend.truth import Truth
 
 __all__ = [
@@ -39,7 +40,7 @@ _HOMES = {
     "CardEvent": "sim_backend.card_types",
     "CardFirmware": "sim_backend.firmware",
     "FirmwareStats": "sim_backend.card_types",
-    "PulseDisturbance": "sim_backend.card_types",
+    "PulseDisturbance": "sim_backend.pulse",
     "SimCanNode": "sim_backend.can_node",
     "SimParams": "sim_backend.params",
     "Truth": "sim_backend.truth",

@@ -77,7 +77,6 @@ from sim_backend.card_types import (
     FirmwareStats,
     Frame,
     InitialState,
-    PulseDisturbance,
     latch_log_level,
     pulse_windows,
 )
@@ -87,6 +86,7 @@ from sim_backend.physics import CartPendulum
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.faults import Fault, FaultInjector, FaultPlan
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.pulse import PulseDisturbance
     from sim_backend.truth import Truth
 
 # The library's loader is sim_backend.c_bindings'; re-exported for CFirmware's users.

@@ -63,7 +63,6 @@ from sim_backend.card_types import (
     FirmwareStats,
     Frame,
     InitialState,
-    PulseDisturbance,
 )
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
@@ -71,6 +70,7 @@ from sim_backend.physics import CartPendulum
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.fault_plan import Fault, FaultPlan
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.pulse import PulseDisturbance
     from sim_backend.truth import Truth
 
 __all__ = ["MAX_PULSES", "NOISE_BLOCK", "CFirmwareUnavailable", "CSim", "unsupported"]

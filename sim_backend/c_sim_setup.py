@@ -13,10 +13,10 @@ from sim_backend.card_types import pulse_windows
 from sim_backend.params import AXIS_COUNT
 
 if TYPE_CHECKING:  # a scenario without operator runs without sim_backend.operator
-    from sim_backend.card_types import PulseDisturbance
     from sim_backend.operator import ScriptedOperator
     from sim_backend.params import SimParams
     from sim_backend.physics import CartPendulum
+    from sim_backend.pulse import PulseDisturbance
 
 __all__ = ["MAX_PULSES", "operator_numbers", "sim_numbers"]
 

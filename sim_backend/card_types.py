@@ -14,13 +14,15 @@ one's need not import each other).
 from __future__ import annotations
 
 import logging
-import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Final, Literal, NamedTuple, Protocol, TypeAlias
+from typing import TYPE_CHECKING, Any, Final, NamedTuple, Protocol, TypeAlias
 
 from firmware_protocol.messages import FaultCode
+
+if TYPE_CHECKING:
+    from sim_backend.pulse import PulseDisturbance
 
 __all__ = [
     "DEFAULT_WATCHDOG_TIMEOUT_MS",
@@ -58,38 +60,6 @@ TRUTH_HISTORY: Final = 64
 ERROR_FRAME: Final[Frame] = (-1, b"")
 """Stands for a CAN error frame in :meth:`sim_backend.faults.FaultInjector.tx`'s output
 (bus-off)."""
-
-
-@dataclass(frozen=True, slots=True)
-class PulseDisturbance:
-    """A rectangular force pulse applied to the plant (never seen by the host).
-
-    Attributes:
-        t_start_s: start, s of simulation time (not card time: a reboot does not move it).
-        width_s: duration, s; rounded to whole RK4 sub-steps.
-        force_N: horizontal force, N (positive towards +x).
-        target: ``"cart"`` (on the cart body) or ``"pole"`` (at the top link's tip).
-
-    Raises:
-        ValueError: non-finite values, negative start, non-positive width, bad target.
-    """
-
-    t_start_s: float
-    width_s: float
-    force_N: float
-    target: Literal["cart", "pole"] = "cart"
-
-    def __post_init__(self) -> None:
-        if not all(math.isfinite(v) for v in (self.t_start_s, self.width_s, self.force_N)):
-            raise ValueError(f"PulseDisturbance values must be finite: {self!r}")
-        if self.t_start_s < 0.0:
-            raise ValueError(f"PulseDisturbance.t_start_s must be >= 0, got {self.t_start_s}")
-        if self.width_s <= 0.0:
-            raise ValueError(f"PulseDisturbance.width_s must be > 0, got {self.width_s}")
-        if self.target not in ("cart", "pole"):
-            raise ValueError(
-                f"PulseDisturbance.target must be 'cart' or 'pole', got {self.target!r}"
-            )
 
 
 class CardEvent(NamedTuple):
@@ -133,6 +103,16 @@ class FirmwareStats:
     syncs: int = 0
     commands: int = 0
     faults_latched: int = 0
+
+
+def __getattr__(name: str) -> Any:
+    """``PulseDisturbance`` (re-exported here from :mod:`sim_backend.pulse`), imported when
+    first asked for (PEP 562): a run without force pulses does not make its class."""
+    if name == "PulseDisturbance":
+        from sim_backend.pulse import PulseDisturbance
+
+        return PulseDisturbance
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def split_initial_state(

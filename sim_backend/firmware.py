@@ -69,13 +69,14 @@ from firmware_protocol.messages import (
     StatusFlags,
     Sync,
 )
-from sim_backend.card_types import CardEvent, FirmwareStats, Frame, InitialState, PulseDisturbance
+from sim_backend.card_types import CardEvent, FirmwareStats, Frame, InitialState
 from sim_backend.firmware_core import (
     DEFAULT_WATCHDOG_TIMEOUT_MS,
     HEARTBEAT_PERIOD_S,
     TRUTH_HISTORY,
     FirmwareCore,
 )
+from sim_backend.pulse import PulseDisturbance
 
 __all__ = [
     "DEFAULT_WATCHDOG_TIMEOUT_MS",

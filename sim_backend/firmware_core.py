@@ -56,7 +56,6 @@ from sim_backend.card_types import (  # its two constants re-exported (__all__)
     FirmwareStats,
     Frame,
     InitialState,
-    PulseDisturbance,
     latch_log_level,
     pulse_windows,
 )
@@ -68,6 +67,7 @@ if TYPE_CHECKING:  # a card without faults or operator runs without their module
     from sim_backend.fault_plan import Fault, FaultPlan
     from sim_backend.faults import FaultInjector
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.pulse import PulseDisturbance
 
 __all__ = [
     "DEFAULT_WATCHDOG_TIMEOUT_MS",

@@ -162,8 +162,6 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
     Raises:
         ConfigError: a pulse table is invalid.
     """
-    from sim_backend.card_types import PulseDisturbance
-
     pulses = rig.table("disturbance").get("pulse", [])
     if isinstance(pulses, Mapping):
         pulses = [pulses]
@@ -175,6 +173,8 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
         unknown = set(p) - {"t_start_s", "width_s", "force_N", "target"}
         if unknown:
             raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+        from sim_backend.card_types import PulseDisturbance  # made only for a pulse
+
         try:
             out.append(
                 PulseDisturbance(
