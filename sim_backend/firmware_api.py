@@ -11,6 +11,7 @@ This module implements nothing.
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from sim_backend.card_types import FaultTarget
@@ -23,7 +24,7 @@ if TYPE_CHECKING:  # the types of the members only: a card without faults needs 
     from sim_backend.physics import CartPendulum
     from sim_backend.truth import Truth
 
-__all__ = ["Firmware"]
+__all__ = ["Firmware", "has_firmware_members"]
 
 
 @runtime_checkable
@@ -136,3 +137,20 @@ class Firmware(FaultTarget, Protocol):
     def last_host_heartbeat(self) -> int | None:
         """Counter of the last HostHeartbeat since boot, or None."""
         ...
+
+
+@functools.cache
+def _member_names() -> tuple[str, ...]:
+    """The public members of :class:`Firmware` and its :class:`FaultTarget`."""
+    return tuple(
+        sorted({n for c in (Firmware, FaultTarget) for n in vars(c) if not n.startswith("_")})
+    )
+
+
+def has_firmware_members(obj: object) -> bool:
+    """``isinstance(obj, Firmware)``'s answer without reading a property: each member is
+    on ``obj``'s class (a method, a property) or on ``obj`` itself (an attribute set by its
+    constructor). The protocol's own check reads every property to see it exists (a
+    card's ``physics`` copies its plant, ``stats`` flushes it: ~0.2 ms a node)."""
+    cls = type(obj)
+    return all(hasattr(cls, name) or hasattr(obj, name) for name in _member_names())

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
 from sim_backend.card_types import CardEvent, FirmwareStats, Frame
-from sim_backend.firmware_api import Firmware
+from sim_backend.firmware_api import Firmware, has_firmware_members
 
 if TYPE_CHECKING:
     from sim_backend.truth import Truth
@@ -62,7 +62,7 @@ class FirmwareNode(abc.ABC):
     def __init__(
         self, firmware: Firmware, *, rx_timeout_s: float, clock: Callable[[], float]
     ) -> None:
-        if not isinstance(firmware, Firmware):
+        if not has_firmware_members(firmware):
             raise TypeError(self._BAD_FIRMWARE.format(type(firmware).__name__))
         if not rx_timeout_s > 0.0:
             raise ValueError(f"rx_timeout_s must be > 0, got {rx_timeout_s!r}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import socket
+import types
 from pathlib import Path
 
 import can
@@ -17,7 +18,8 @@ from sim_backend.c_firmware import CFirmware
 from sim_backend.can_node import SimCanNode
 from sim_backend.faults import FaultTarget
 from sim_backend.firmware import CardFirmware
-from sim_backend.firmware_api import Firmware
+from sim_backend.firmware_api import Firmware, _member_names, has_firmware_members
+from sim_backend.physics import CartPendulum
 from sim_backend.stream_node import StreamNode
 from tests.sim_backend.sim_fixtures import make_params
 
@@ -31,13 +33,36 @@ def _firmware(name: str, library: Path) -> Firmware:
 @pytest.mark.parametrize("name", ["python", "c"])
 def test_both_cards_satisfy_the_interfaces(name: str, c_library: Path) -> None:
     fw = _firmware(name, c_library)
-    assert isinstance(fw, Firmware)
+    assert isinstance(fw, Firmware) and has_firmware_members(fw)
     assert FaultTarget in Firmware.__mro__  # so the fault injector takes either card
 
 
 @pytest.mark.parametrize("not_a_card", [object(), "firmware", 42])
 def test_the_interface_refuses_other_objects(not_a_card: object) -> None:
     assert not isinstance(not_a_card, Firmware)
+    assert not has_firmware_members(not_a_card)
+
+
+def test_the_nodes_check_reads_no_property_and_misses_no_member() -> None:
+    read: list[str] = []
+
+    class Watched(CardFirmware):
+        @property
+        def physics(self) -> CartPendulum:
+            read.append("physics")
+            return super().physics
+
+    fw = Watched(make_params())
+    read.clear()
+    assert has_firmware_members(fw) and not read
+    assert isinstance(fw, Firmware) and read == ["physics"]  # what the protocol's check does
+
+    names = _member_names()  # the card's own and the fault injector's
+    assert {"params", "handle", "physics", "stats", "time_s", "note_event", "reboot"} <= set(names)
+    assert has_firmware_members(types.SimpleNamespace(**dict.fromkeys(names, 0)))
+    for missing in names:
+        partial = types.SimpleNamespace(**{n: 0 for n in names if n != missing})
+        assert not has_firmware_members(partial), missing
 
 
 @pytest.mark.parametrize("name", ["python", "c"])
