@@ -38,7 +38,7 @@ import struct
 from collections import OrderedDict, deque
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, ClassVar, Final
+from typing import TYPE_CHECKING, Any, ClassVar, Final
 
 from firmware_protocol.messages import (
     AXIS_COUNT,
@@ -58,18 +58,20 @@ from sim_backend.c_firmware import CFirmware
 from sim_backend.c_sim_setup import MAX_PULSES, operator_numbers, sim_numbers
 from sim_backend.card_setup import card_setup
 from sim_backend.card_types import (
+    DEFAULT_WATCHDOG_TIMEOUT_MS,
     CardEvent,
     FirmwareStats,
     Frame,
     InitialState,
-    PulseDisturbance,
 )
-from sim_backend.fault_plan import Fault, FaultPlan
-from sim_backend.firmware_core import DEFAULT_WATCHDOG_TIMEOUT_MS
-from sim_backend.operator import Note, ScriptedOperator, note_text
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
-from sim_backend.truth import Truth
+
+if TYPE_CHECKING:  # a card without faults or operator runs without their modules
+    from sim_backend.fault_plan import Fault, FaultPlan
+    from sim_backend.operator import ScriptedOperator
+    from sim_backend.pulse import PulseDisturbance
+    from sim_backend.truth import Truth
 
 __all__ = ["MAX_PULSES", "NOISE_BLOCK", "CFirmwareUnavailable", "CSim", "unsupported"]
 
@@ -217,7 +219,8 @@ class CSim(CFirmware):
         self._callback_error: BaseException | None = None
         self._malformed_logged = 0
         self._latched_faults = [FaultCode.NONE] * AXIS_COUNT
-        self._truth = OrderedDict[int, Truth]()  # unused: the history is the library's
+        self._truth: OrderedDict[int, Truth] = OrderedDict()  # unused: the library's history
+        self._truth_type: type[Truth] | None = None  # imported by the first _truth_of
         self._sync_id = MessageId.SYNC << 4 | node
         self._clear_fault_id = MessageId.CLEAR_FAULT << 4 | node
         self._stats_buf = CStats()
@@ -330,6 +333,8 @@ class CSim(CFirmware):
             for i in range(int(self._lib.hil_sim_n_events(self._sim))):
                 rec = self._ev_buf[i]
                 if rec.ev.kind == _OPERATOR_NOTE and self._operator is not None:
+                    from sim_backend.operator import Note, note_text  # loaded with the operator
+
                     text = note_text(self._operator, Note(rec.ev.code), rec.x_m)
                     self._event("operator", text, rec.ticks * h_s)
                 else:
@@ -448,7 +453,12 @@ class CSim(CFirmware):
         x = values[1]
         lim = self._limit_m
         two = self._n_links == 2
-        return Truth(
+        make = self._truth_type
+        if make is None:  # (a run's log takes truth_record_for's dicts: no Truth)
+            from sim_backend.truth import Truth
+
+            make = self._truth_type = Truth
+        return make(
             values[0],
             x,
             values[2],

@@ -4,22 +4,32 @@
 :data:`InitialState`, exchanges :data:`Frame` values with its node, and reports
 :class:`CardEvent` and :class:`FirmwareStats`; the nodes (:mod:`sim_backend.node`) and
 :mod:`sim_backend.faults` use the same types. This module depends on nothing of
-sim_backend (of firmware_protocol only).
+sim_backend (of firmware_protocol only). What the fault injector needs of a card
+(:class:`FaultTarget`) and its error frame (:data:`ERROR_FRAME`) are here too, re-exported
+by :mod:`sim_backend.faults`: a card and its node run without that module when no fault
+is planned; and the constants every card shares (the Python card's and the compiled
+one's need not import each other).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, NamedTuple, TypeAlias
+from typing import TYPE_CHECKING, Any, Final, NamedTuple, Protocol, TypeAlias
 
 from firmware_protocol.messages import FaultCode
 
+if TYPE_CHECKING:
+    from sim_backend.pulse import PulseDisturbance
+
 __all__ = [
+    "DEFAULT_WATCHDOG_TIMEOUT_MS",
+    "ERROR_FRAME",
+    "TRUTH_HISTORY",
     "CardEvent",
+    "FaultTarget",
     "FirmwareStats",
     "Frame",
     "InitialState",
@@ -41,37 +51,15 @@ InitialState: TypeAlias = (
 """A start angle for every link (rad), a flat paper-ordered state vector, or
 ``(x_m, xdot_mps, thetas_rad, thetadots_radps)``."""
 
+DEFAULT_WATCHDOG_TIMEOUT_MS: Final = 100
+"""Command watchdog timeout after boot, ms (PROTOCOL.md §6.2)."""
 
-@dataclass(frozen=True, slots=True)
-class PulseDisturbance:
-    """A rectangular force pulse applied to the plant (never seen by the host).
+TRUTH_HISTORY: Final = 64
+"""How many latched ground-truth samples a card's ``truth_for`` keeps."""
 
-    Attributes:
-        t_start_s: start, s of simulation time (not card time: a reboot does not move it).
-        width_s: duration, s; rounded to whole RK4 sub-steps.
-        force_N: horizontal force, N (positive towards +x).
-        target: ``"cart"`` (on the cart body) or ``"pole"`` (at the top link's tip).
-
-    Raises:
-        ValueError: non-finite values, negative start, non-positive width, bad target.
-    """
-
-    t_start_s: float
-    width_s: float
-    force_N: float
-    target: Literal["cart", "pole"] = "cart"
-
-    def __post_init__(self) -> None:
-        if not all(math.isfinite(v) for v in (self.t_start_s, self.width_s, self.force_N)):
-            raise ValueError(f"PulseDisturbance values must be finite: {self!r}")
-        if self.t_start_s < 0.0:
-            raise ValueError(f"PulseDisturbance.t_start_s must be >= 0, got {self.t_start_s}")
-        if self.width_s <= 0.0:
-            raise ValueError(f"PulseDisturbance.width_s must be > 0, got {self.width_s}")
-        if self.target not in ("cart", "pole"):
-            raise ValueError(
-                f"PulseDisturbance.target must be 'cart' or 'pole', got {self.target!r}"
-            )
+ERROR_FRAME: Final[Frame] = (-1, b"")
+"""Stands for a CAN error frame in :meth:`sim_backend.faults.FaultInjector.tx`'s output
+(bus-off)."""
 
 
 class CardEvent(NamedTuple):
@@ -115,6 +103,16 @@ class FirmwareStats:
     syncs: int = 0
     commands: int = 0
     faults_latched: int = 0
+
+
+def __getattr__(name: str) -> Any:
+    """``PulseDisturbance`` (re-exported here from :mod:`sim_backend.pulse`), imported when
+    first asked for (PEP 562): a run without force pulses does not make its class."""
+    if name == "PulseDisturbance":
+        from sim_backend.pulse import PulseDisturbance
+
+        return PulseDisturbance
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def split_initial_state(
@@ -218,3 +216,41 @@ def latch_log_level(axis: int, fault: FaultCode, previous: FaultCode) -> int:
     if fault is FaultCode.ESTOP and (axis != 0 or previous is FaultCode.ESTOP):
         return logging.DEBUG
     return logging.WARNING
+
+
+class FaultTarget(Protocol):
+    """What :class:`sim_backend.faults.FaultInjector` needs of the card whose traffic it disturbs.
+
+    :class:`sim_backend.firmware.CardFirmware` and :class:`sim_backend.c_firmware.CFirmware`
+    have all of it (it is part of :class:`sim_backend.firmware_api.Firmware`); any other
+    implementation of the card can be given faults by providing the same.
+    """
+
+    @property
+    def node_id(self) -> int:
+        """The card's CAN node id (named in the log lines)."""
+        ...
+
+    @property
+    def lockstep(self) -> bool:
+        """True if the card's clock moves only on Sync: the injector then reads
+        :attr:`time_s` instead of the node's clock."""
+        ...
+
+    @property
+    def time_s(self) -> float:
+        """The card's simulation time, s."""
+        ...
+
+    def note_event(self, kind: str, message: str) -> None:
+        """Add ``(time_s, kind, message)`` to the card's event log."""
+        ...
+
+    def reboot(self) -> None:
+        """Reset the card (``reboot`` fault)."""
+        ...
+
+    def inject_fault(self, axis: int, fault: FaultCode, message: str) -> list[Frame]:
+        """Latch ``fault`` on ``axis`` as if the card had detected it (``limit``, ``busoff``
+        faults) and return the frames the card sends for it (its FaultEvent)."""
+        ...

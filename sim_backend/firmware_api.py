@@ -4,22 +4,27 @@ Two implementations satisfy it structurally: :class:`sim_backend.firmware.CardFi
 (the card modelled in Python) and :class:`sim_backend.c_firmware.CFirmware` (the portable
 C card of ``firmware_protocol/c`` on the same physics). The nodes
 (:mod:`sim_backend.node` and its subclasses) take any :class:`Firmware`, and the fault
-injector any :class:`sim_backend.faults.FaultTarget`, which :class:`Firmware` extends.
+injector any :class:`sim_backend.card_types.FaultTarget` (also
+:class:`sim_backend.faults.FaultTarget`), which :class:`Firmware` extends.
 This module implements nothing.
 """
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import functools
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
-from firmware_protocol.messages import CardState, FaultCode
-from sim_backend.card_types import CardEvent, FirmwareStats, Frame
-from sim_backend.faults import FaultInjector, FaultTarget
-from sim_backend.params import SimParams
-from sim_backend.physics import CartPendulum
-from sim_backend.truth import Truth
+from sim_backend.card_types import FaultTarget
 
-__all__ = ["Firmware"]
+if TYPE_CHECKING:  # the types of the members only: a card without faults needs no injector
+    from firmware_protocol.messages import CardState, FaultCode
+    from sim_backend.card_types import CardEvent, FirmwareStats, Frame
+    from sim_backend.faults import FaultInjector
+    from sim_backend.params import SimParams
+    from sim_backend.physics import CartPendulum
+    from sim_backend.truth import Truth
+
+__all__ = ["Firmware", "has_firmware_members"]
 
 
 @runtime_checkable
@@ -132,3 +137,20 @@ class Firmware(FaultTarget, Protocol):
     def last_host_heartbeat(self) -> int | None:
         """Counter of the last HostHeartbeat since boot, or None."""
         ...
+
+
+@functools.cache
+def _member_names() -> tuple[str, ...]:
+    """The public members of :class:`Firmware` and its :class:`FaultTarget`."""
+    return tuple(
+        sorted({n for c in (Firmware, FaultTarget) for n in vars(c) if not n.startswith("_")})
+    )
+
+
+def has_firmware_members(obj: object) -> bool:
+    """``isinstance(obj, Firmware)``'s answer without reading a property: each member is
+    on ``obj``'s class (a method, a property) or on ``obj`` itself (an attribute set by its
+    constructor). The protocol's own check reads every property to see it exists (a
+    card's ``physics`` copies its plant, ``stats`` flushes it: ~0.2 ms a node)."""
+    cls = type(obj)
+    return all(hasattr(cls, name) or hasattr(obj, name) for name in _member_names())

@@ -34,6 +34,7 @@ import logging
 import math
 from collections import OrderedDict, deque
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from firmware_protocol import codec
 from firmware_protocol.messages import (
@@ -47,22 +48,26 @@ from firmware_protocol.messages import (
     FaultEvent,
     MessageId,
 )
-from sim_backend.card_setup import card_setup
-from sim_backend.card_types import (
+from sim_backend.card_setup import card_setup, operator_hands
+from sim_backend.card_types import (  # its two constants re-exported (__all__)
+    DEFAULT_WATCHDOG_TIMEOUT_MS,
+    TRUTH_HISTORY,
     CardEvent,
     FirmwareStats,
     Frame,
     InitialState,
-    PulseDisturbance,
     latch_log_level,
     pulse_windows,
 )
-from sim_backend.fault_plan import Fault, FaultPlan
-from sim_backend.faults import FaultInjector
-from sim_backend.operator import Hands, ScriptedOperator
 from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
+
+if TYPE_CHECKING:  # a card without faults or operator runs without their modules
+    from sim_backend.fault_plan import Fault, FaultPlan
+    from sim_backend.faults import FaultInjector
+    from sim_backend.operator import ScriptedOperator
+    from sim_backend.pulse import PulseDisturbance
 
 __all__ = [
     "DEFAULT_WATCHDOG_TIMEOUT_MS",
@@ -73,14 +78,8 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-DEFAULT_WATCHDOG_TIMEOUT_MS = 100
-"""Command watchdog timeout after boot, ms (PROTOCOL.md §6.2)."""
-
 HEARTBEAT_PERIOD_S = 0.1
 """CardHeartbeat period, s of card time (10 Hz, PROTOCOL.md §6.7)."""
-
-TRUTH_HISTORY = 64
-"""How many latched ground-truth samples :meth:`FirmwareCore.truth_for` keeps."""
 
 # The states as module globals: a member lookup on the enum class costs ~0.1 µs, and the
 # state goes out with every Sync's FeedbackTime.
@@ -172,11 +171,7 @@ class FirmwareCore:
         self._hb_ticks = max(1, round(HEARTBEAT_PERIOD_S * params.rk4_hz))
         self._pulses = pulse_windows(disturbances, params.rk4_hz)
 
-        self._hands = (
-            Hands(operator, params.rk4_hz, params.rail.limit_switch_m, self._event)
-            if operator is not None
-            else None
-        )
+        self._hands = operator_hands(operator, params, self._event)
 
         self._ticks = 0  # sub-steps since construction (physics time)
         self._synced = False  # lockstep: the first Sync latches without advancing

@@ -167,8 +167,6 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
     Raises:
         ConfigError: a pulse table is invalid.
     """
-    from sim_backend.card_types import PulseDisturbance
-
     pulses = rig.table("disturbance").get("pulse", [])
     if isinstance(pulses, Mapping):
         pulses = [pulses]
@@ -180,6 +178,8 @@ def pulse_disturbances(rig: RigConfig) -> list[Any]:
         unknown = set(p) - {"t_start_s", "width_s", "force_N", "target"}
         if unknown:
             raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
+        from sim_backend.card_types import PulseDisturbance  # made only for a pulse
+
         try:
             out.append(
                 PulseDisturbance(
@@ -379,20 +379,22 @@ def open_backend(
             description=uri,
         )
 
-    from sim_backend.operator import parse_operator
-
     operator = sim_kw.get("operator")
     if isinstance(operator, list | tuple):
+        from sim_backend.operator import parse_operator
+
         # the vcan backend's own option: --operator actions, as for hil sim
         try:
             sim_kw["operator"] = parse_operator(operator)
         except ValueError as err:
             raise ConfigError(str(err)) from err
     params = sim_params(rig)
+    specs = sim_kw.pop("faults", None) or ()
+    planned = specs or rig.tables.get("fault")  # else None: no fault module imported
     firmware_kw: dict[str, Any] = {
         "disturbances": pulse_disturbances(rig),
         "watchdog_timeout_ms": rig.safety.watchdog_ms,
-        "faults": rig_fault_plan(rig, sim_kw.pop("faults", None) or ()),
+        "faults": rig_fault_plan(rig, specs) if planned else None,
     }
     firmware_kw.update(sim_kw)
     firmware_cls = sim_class(

@@ -52,6 +52,10 @@ NOT_IMPORTED = (
     ("zipfile", "importlib.resources' and importlib.metadata's", False),
     ("difflib", "the rig checks' 'did you mean' hint, for a bad name only", False),
     ("tomllib", "the preset's document is stored by an earlier run (hil.rig.doc_store)", False),
+    # the sim's modules of what the run does not plan (tests/sim_backend/test_lazy_imports.py)
+    ("sim_backend.fault_plan", "no [[fault]] and no --fault: the card gets no fault plan", False),
+    ("sim_backend.faults", "the fault injector: only for a planned fault", False),
+    ("sim_backend.operator", "the scripted operator: only for --operator or --start catch", False),
 )
 
 _RUN = r"""
