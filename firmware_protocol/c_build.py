@@ -34,6 +34,7 @@ __all__ = [
     "build_shared",
     "cache_dir",
     "find_compiler",
+    "replace_file",
     "source_dir",
 ]
 
@@ -118,6 +119,27 @@ def cache_dir(*, off_ok: bool = False) -> Path | None:
     xdg = os.environ.get("XDG_CACHE_HOME")
     base = Path(xdg) if xdg else Path(os.path.expanduser("~")) / ".cache"
     return base / "hil"
+
+
+def replace_file(path: Path, text: str) -> bool:
+    """Write ``text`` (UTF-8) to ``path`` whole or not at all: to a temporary file beside
+    it, then :func:`os.replace`, so that a process reading ``path`` meanwhile sees the old
+    file or the whole new one. The caches' one way to write their files (the LQR designs,
+    the provenance store, the rig documents, the build memos); the parent directory is
+    made if missing. Returns False, having left nothing behind, where it cannot be written
+    (read-only, full, a regular file in the path): a cache only saves time.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as err:
+        _log.debug("cache file %s not written: %s", path, err)
+        with contextlib.suppress(OSError):  # none made, or not a directory
+            tmp.unlink()
+        return False
+    return True
 
 
 def _suffix() -> str:
@@ -328,11 +350,4 @@ def _memo_store(memo: Path | None, inputs: list[Any], name: str) -> None:
         return
     import json
 
-    tmp = memo.with_name(f".{memo.name}.{os.getpid()}.tmp")
-    try:
-        memo.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps({"inputs": inputs, "library": name}), encoding="utf-8")
-        os.replace(tmp, memo)  # whole or not at all, for a process reading it meanwhile
-    except OSError:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
+    replace_file(memo, json.dumps({"inputs": inputs, "library": name}))

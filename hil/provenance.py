@@ -16,7 +16,6 @@ controllers' entry points are importlib.metadata's answers, kept twice:
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import hashlib
 import json
@@ -120,14 +119,7 @@ def _stored(name: str, ask: Callable[[], Any]) -> Any:
     if name in doc:
         return doc[name]
     doc[name] = answer = ask()
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(doc), encoding="utf-8")
-        os.replace(tmp, path)  # whole or not at all, for a process reading it meanwhile
-    except OSError:
-        with contextlib.suppress(OSError):  # none made, or not a directory
-            tmp.unlink()
+    c_build.replace_file(path, json.dumps(doc))
     return answer
 
 

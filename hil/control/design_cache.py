@@ -32,7 +32,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 import struct
 from functools import lru_cache
 from pathlib import Path
@@ -229,16 +228,6 @@ def store(
         "inputs": _inputs(a, b, q, r, t),
         **entry,
     }
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
-        os.replace(tmp, path)  # atomic: a reader sees the old file or the whole new one
-    except OSError as err:
-        log.debug("LQR design cache %s not written: %s", path, err)
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
+    if not c_build.replace_file(path, json.dumps(record, indent=1) + "\n"):
         return None
     return path

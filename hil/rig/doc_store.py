@@ -17,10 +17,8 @@ that cannot be written: tomllib is asked.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any, Final
 
@@ -54,7 +52,7 @@ def document(text: str) -> dict[str, Any]:
 
     doc = tomllib.loads(text)
     if path is not None and _exact_in_json(doc):
-        _write(path, {"format": FORMAT, "text": text, "doc": doc})
+        c_build.replace_file(path, json.dumps({"format": FORMAT, "text": text, "doc": doc}))
     return doc
 
 
@@ -73,14 +71,3 @@ def _exact_in_json(value: Any) -> bool:
     if kind is list:
         return all(_exact_in_json(v) for v in value)
     return kind is str or kind is int or kind is float or kind is bool
-
-
-def _write(path: Path, entry: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps(entry), encoding="utf-8")
-        os.replace(tmp, path)  # whole or not at all, for a process reading it meanwhile
-    except OSError:
-        with contextlib.suppress(OSError):  # none made, or not a directory
-            tmp.unlink()

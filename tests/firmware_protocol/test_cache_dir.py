@@ -58,3 +58,20 @@ def test_off_keeps_no_design_nor_provenance_and_builds_where_unset(
     assert c_build.cache_dir(off_ok=True) is None
     monkeypatch.setenv("XDG_CACHE_HOME", str(home / "xdg"))
     assert c_build.cache_dir() == home / "xdg" / "hil"
+
+
+def test_replace_file_writes_whole_and_replaces(tmp_path: Path) -> None:
+    target = tmp_path / "made" / "entry.json"  # the parent is made
+    assert c_build.replace_file(target, '{"a": 1}')
+    assert target.read_text(encoding="utf-8") == '{"a": 1}'
+    assert c_build.replace_file(target, '{"a": 2}')
+    assert target.read_text(encoding="utf-8") == '{"a": 2}'
+    assert sorted(p.name for p in target.parent.iterdir()) == ["entry.json"]  # no temporary
+
+
+def test_replace_file_refused_leaves_nothing(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory", encoding="utf-8")
+    assert not c_build.replace_file(blocker / "entry.json", "{}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+    assert blocker.read_text(encoding="utf-8") == "not a directory"
