@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterable
 from typing import TYPE_CHECKING, Protocol
 
 from firmware_protocol.messages import AXIS_MASK_ALL, AckResult, MessageId
@@ -18,10 +19,17 @@ from hil.errors import DisableFailed, HilError
 
 if TYPE_CHECKING:
     from drivers.base import Card
+    from firmware_protocol.messages import Ack
     from hil.control.safety import SafetyMonitor
     from hil.rig.config import RigConfig
 
-__all__ = ["ESTOP_ATTEMPTS_MIN", "ESTOP_REASON_DISABLE_FAILED", "ShutdownMixin"]
+__all__ = [
+    "ESTOP_ATTEMPTS_MIN",
+    "ESTOP_REASON_DISABLE_FAILED",
+    "ShutdownMixin",
+    "disable_acked_in",
+    "estop_attempts",
+]
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +38,25 @@ log = logging.getLogger(__name__)
 ESTOP_ATTEMPTS_MIN = 3
 #: The ``reason`` byte of the EStop that follows a failed disable (PROTOCOL.md: for the log).
 ESTOP_REASON_DISABLE_FAILED = 1
+
+
+def estop_attempts(watchdog_s: float, wait_s: float) -> int:
+    """The EStops that follow a failed disable, each waiting ``wait_s`` (s) for its Ack:
+    enough that they outlast the card's command watchdog (``watchdog_s``, s) by two
+    waits, and at least :data:`ESTOP_ATTEMPTS_MIN` (the loop's and the sessions' rule)."""
+    return max(ESTOP_ATTEMPTS_MIN, math.ceil(watchdog_s / wait_s - 1e-9) + 2)
+
+
+def disable_acked_in(acks: Iterable[Ack]) -> bool:
+    """Whether ``acks`` (the card's late ones) hold an OK Ack of a disable of all four
+    axes: the drive is then off by the disable itself. (An enable's late Ack is for axis
+    0 alone; a refused disable is never taken for one.)"""
+    return any(
+        ack.function == MessageId.AXIS_ENABLE
+        and ack.result is AckResult.OK
+        and ack.detail == AXIS_MASK_ALL
+        for ack in acks
+    )
 
 
 class _Summary(Protocol):
@@ -101,7 +128,7 @@ class ShutdownMixin:
         """The escalation of a failed disable: EStop, retried a period apart."""
         period = self.period_s
         watchdog_s = self.rig.safety.watchdog_ms / 1000.0
-        attempts = max(ESTOP_ATTEMPTS_MIN, math.ceil(watchdog_s / period - 1e-9) + 2)
+        attempts = estop_attempts(watchdog_s, period)
         last: HilError = first
         for attempt in range(1, attempts + 1):
             try:
@@ -139,14 +166,11 @@ class ShutdownMixin:
         """Whether the disable's Ack came after all, late (a host or link stall longer
         than a period): then the drive is off by the disable itself, the run ends as a
         normal one, and the lateness is logged."""
-        for ack in self.card.take_late_acks():
-            # (an enable's late Ack is for axis 0 alone; the disable's is for all four)
-            ok = ack.result is AckResult.OK and ack.detail == AXIS_MASK_ALL
-            if ack.function == MessageId.AXIS_ENABLE and ok:
-                self.summary.drive_at_end = "disabled"
-                self._end_event("disabled", "drive disabled (its Ack came late, after the EStop)")
-                return True
-        return False
+        if not disable_acked_in(self.card.take_late_acks()):
+            return False
+        self.summary.drive_at_end = "disabled"
+        self._end_event("disabled", "drive disabled (its Ack came late, after the EStop)")
+        return True
 
     def _let_a_period_pass(self) -> None:
         """Between two shutdown retries. In real time the Ack wait was the period; in

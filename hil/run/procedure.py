@@ -30,6 +30,7 @@ from drivers.types import Feedback
 from firmware_protocol import CommandMode
 from hil.control.loop import FEEDBACK_WAIT_FRACTION, HANDSHAKE_TIMEOUT_S, HEARTBEAT_EVERY
 from hil.control.safety import SafetyMonitor
+from hil.control.shutdown import ESTOP_REASON_DISABLE_FAILED, disable_acked_in, estop_attempts
 from hil.errors import CardTimeout, ConfigError, DisableFailed, HilError, NoCard
 from hil.rig.backends import Backend, open_backend
 from hil.rig.config import RigConfig
@@ -40,6 +41,8 @@ __all__ = ["CardSession"]
 log = logging.getLogger(__name__)
 
 DRIVE_AXES = 0x1
+#: The end's Ack waits (the disable's, each EStop's) are a period, but at least this, s.
+ACK_WAIT_MIN_S = 0.05
 
 
 class CardSession:
@@ -143,13 +146,16 @@ class CardSession:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
+        stopped = ""
         if isinstance(exc, KeyboardInterrupt):  # Ctrl-C, or a stop signal by name
-            self.event("stopped", f"{self.name} stopped: interrupted by {exc or 'Ctrl-C'}")
+            stopped = f"{self.name} stopped: interrupted by {exc or 'Ctrl-C'}"
         elif exc is not None:
             kind = getattr(exc, "kind", None) or type(exc).__name__
-            self.event("stopped", f"{self.name} stopped: {kind}: {exc}")
+            stopped = f"{self.name} stopped: {kind}: {exc}"
+        if stopped:
+            self.event("stopped", stopped)
         try:
-            not_off = self._disable_at_end()
+            not_off = self._disable_at_end(stopped)
         finally:
             self._close()
         if not_off is not None:
@@ -175,30 +181,84 @@ class CardSession:
         card.set_watchdog(self.rig.safety.watchdog_ms / 1000.0)
         self.safety.arm(info.boot_counter, drive_enabled=False)
 
-    def _disable_at_end(self) -> DisableFailed | None:
+    def _disable_at_end(self, stopped: str = "") -> DisableFailed | None:
+        """The loop's end of a run (docs/fault-policy.md, "The end of a run"), with an Ack
+        wait of a period but at least :data:`ACK_WAIT_MIN_S`: one disable; if it is lost
+        or refused, EStops one wait apart until the card's watchdog must have fired
+        (:func:`hil.control.shutdown.estop_attempts`; in lockstep a Sync between two moves
+        the card's clock on, as a real card's moves while the host waits), ended early by
+        an EStop's Ack, or by the disable's own Ack come late (then the drive is off by
+        it: not a failure). Returns the error to raise (exit 8), whose one line also
+        says what ``stopped`` the session, if anything did."""
         if self.backend is None or not (self._enable_sent or self.safety.drive_unexpected):
             return None
         card = self.backend.card
+        wait_s = max(self.period_s, ACK_WAIT_MIN_S)
         try:
-            card.disable(0xF, timeout_s=max(self.period_s, 0.05))
+            card.disable(0xF, timeout_s=wait_s)
         except HilError as err:
-            self.event("disable_failed", f"{err}: sending EStop")
+            first = err
+        else:
+            self.enabled = False
+            self.event("disabled", "drive disabled")
+            return None
+        self.event("disable_failed", f"{first}: sending EStop")
+        card.take_late_acks()  # only Acks from now on can be the disable's
+        after = f" ({stopped})" if stopped else ""
+        attempts = estop_attempts(self.rig.safety.watchdog_ms / 1000.0, wait_s)
+        last: HilError = first
+        for attempt in range(1, attempts + 1):
             try:
-                card.estop(1, timeout_s=max(self.period_s, 0.05))
-            except HilError as err2:
-                self.event("estop_failed", f"EStop not acknowledged: {err2}")
-                return DisableFailed(
-                    f"drive not confirmed disabled ({err2}); only the card's watchdog stops it",
-                    estop_acked=False,
-                )
-            self.event("estop", "EStop acknowledged: drive off, ESTOP latched")
+                card.estop(ESTOP_REASON_DISABLE_FAILED, timeout_s=wait_s)
+            except HilError as err:
+                last = err
+                if self._disable_acked_late():
+                    return None
+                if self.lockstep and attempt < attempts:
+                    self._let_the_wait_pass(wait_s)
+                continue
+            if self._disable_acked_late():
+                return None
+            again = f" (try {attempt})" if attempt > 1 else ""
+            self.event("estop", f"EStop acknowledged{again}: drive off, ESTOP latched")
             return DisableFailed(
-                f"the drive's disable was not acknowledged ({err}); the EStop was",
+                f"the drive's disable was not acknowledged ({first}); the EStop that "
+                f"followed was{again}: drive off, ESTOP latched{after}",
                 estop_acked=True,
             )
+        watchdog = f"only the card's watchdog ({self.rig.safety.watchdog_ms} ms) stops it"
+        self.event(
+            "estop_failed",
+            f"EStop not acknowledged after {attempts} tries ({last}): the drive may still "
+            f"be enabled; {watchdog}",
+        )
+        return DisableFailed(
+            f"drive not confirmed disabled: the disable and {attempts} EStops went "
+            f"unacknowledged ({last}); {watchdog}. Check the rig{after}",
+            estop_acked=False,
+        )
+
+    def _disable_acked_late(self) -> bool:
+        """Whether the disable's Ack came after all (a stall of the host, the link or a
+        card starved of CPU): the drive is off by the disable; logged as such."""
+        assert self.backend is not None
+        if not disable_acked_in(self.backend.card.take_late_acks()):
+            return False
         self.enabled = False
-        self.event("disabled", "drive disabled")
-        return None
+        self.event("disabled", "drive disabled (its Ack came late, after the EStop)")
+        return True
+
+    def _let_the_wait_pass(self, wait_s: float) -> None:
+        """Lockstep: the Syncs of ``wait_s`` (s) between two EStops, so that the card's
+        clock, and its watchdog, moves on as a real card's does while the host waits
+        (the feedback they bring is stale to the host and dropped)."""
+        assert self.backend is not None
+        for _ in range(max(1, round(wait_s / self.period_s))):
+            try:
+                self.backend.card.sync(self.k)
+            except HilError as err:
+                log.debug("shutdown Sync not sent: %s", err)
+            self.k += 1
 
     def _close(self) -> None:
         try:
