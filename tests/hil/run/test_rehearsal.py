@@ -15,13 +15,22 @@ from __future__ import annotations
 import json
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
 
 from hil.runlog.mcap_read import read_run
 from tests.hil.rig_fixtures import LOOP_HEALTH_OFF
-from tests.hil.sim.test_sim_process import HIL, REPO, _kill, start_sim, stop_sim
+from tests.hil.sim.test_sim_process import (
+    HIL,
+    REPO,
+    WAIT_S,
+    _kill,
+    _read_live,
+    start_sim,
+    stop_sim,
+)
 
 #: The relaxed timing of docs/sim.md and docs/lab.md (a shared machine stalls), within the
 #: blind-interval bound of both presets (1/2 u_max t^2 <= limit_switch_m - soft_limit_m:
@@ -33,10 +42,55 @@ RAISE_AT_S = 30.0
 COMMAND_TIMEOUT_S = 180.0
 
 
-def _hil(*args: str) -> subprocess.CompletedProcess[str]:
-    """``hil ARGS``; once more if a stall of the shared machine stopped it (exit 4, no
-    feedback for 19 cycles: the documented end of a stall beyond the relaxed timing, the
-    drive disabled), as a person rehearsing on a loaded machine would."""
+#: What the end of a command says when neither the disable nor an EStop was acknowledged
+#: in the retry window, or only an EStop was (docs/safety.md, "When the disable's Ack is
+#: late or lost"): exit 8.
+DISABLE_UNCONFIRMED = ("drive not confirmed disabled", "the EStop that followed was")
+DRIVE_EVENTS = frozenset({"enable", "disable", "estop", "watchdog", "limit_min", "limit_max"})
+
+
+def _drive_off_on_the_card(sim_log: Path) -> bool:
+    """Whether the sim's own log ends with the drive off: its last drive event after the
+    last enable is a disable, an EStop or a watchdog (waits for a sim that was starved
+    to read the host's frames, bounded)."""
+    deadline = time.monotonic() + WAIT_S
+    while True:
+        log = _read_live(sim_log)
+        kinds = [e["kind"] for e in log.topic("/sim/events")] if log is not None else []
+        drive = [k for k in kinds if k in DRIVE_EVENTS]
+        if drive and drive[-1] != "enable":
+            return True
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+
+
+def _stalled(done: subprocess.CompletedProcess[str], sim_log: Path) -> bool:
+    """Whether ``done`` ended as a stall of the shared machine beyond the relaxed timing
+    ends, and nothing else: no feedback for 19 cycles (exit 4, the drive disabled); or,
+    for ``hil zero``, ``home`` and ``jog``, that with the sim's card starved so long
+    that neither the disable's Ack nor an EStop's came in the host's retry window, or
+    only an EStop's (exit 8 with the stall in its one line). The host is right to say
+    then that it could not confirm the drive off (docs/safety.md, "When the disable's
+    Ack is late or lost": past the window only a card's watchdog would stop a drive); a
+    lockstep sim's card stands still while starved and acts on the queued Disable when
+    it runs again, so for exit 8 its own log must show the drive off, or the test fails
+    here. (``hil run``'s exit 8 comes only after the catch, which a retry cannot repeat:
+    the scripted person raises the pendulum once.)"""
+    if done.returncode == 4:
+        return "no valid feedback for" in done.stderr
+    if done.returncode != 8 or "no valid feedback for" not in done.stderr:
+        return False
+    if not any(m in done.stderr for m in DISABLE_UNCONFIRMED):
+        return False
+    assert _drive_off_on_the_card(sim_log), "exit 8 and the sim's card still enabled"
+    return True
+
+
+def _hil(*args: str, sim_log: Path) -> subprocess.CompletedProcess[str]:
+    """``hil ARGS``; once more if a stall of the shared machine stopped it (``_stalled``:
+    the documented ends of a stall beyond the relaxed timing, the drive disabled), as a
+    person rehearsing on a loaded machine would."""
     for attempt in range(2):
         done = subprocess.run(
             [*HIL, *args],
@@ -46,8 +100,7 @@ def _hil(*args: str) -> subprocess.CompletedProcess[str]:
             timeout=COMMAND_TIMEOUT_S,
             stdin=subprocess.DEVNULL,
         )
-        stalled = done.returncode == 4 and "no valid feedback for" in done.stderr
-        if not stalled or attempt == 1:
+        if attempt == 1 or not _stalled(done, sim_log):
             return done
     raise AssertionError("unreachable")
 
@@ -70,7 +123,7 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
             str(sim_log),
         )
         uri = f"{scheme}:{path}"
-        doctor = _hil("doctor", "--backend", uri, *RELAXED, "--json")
+        doctor = _hil("doctor", "--backend", uri, *RELAXED, "--json", sim_log=sim_log)
         assert doctor.returncode in (0, 1), doctor.stdout + doctor.stderr
         checks = {c["name"]: c for c in json.loads(doctor.stdout)["checks"]}
         # Every check passes but the two whose verdict is the machine's load, not the
@@ -82,12 +135,12 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
         failed = {n: c["detail"] for n, c in checks.items() if not c["ok"]}
         assert set(failed) <= load_bound, failed
         assert doctor.returncode == (1 if failed else 0)
-        zero = _hil("zero", "--backend", uri, *RELAXED)
+        zero = _hil("zero", "--backend", uri, *RELAXED, sim_log=sim_log)
         assert zero.returncode == 0, zero.stdout + zero.stderr
-        home = _hil("home", "--backend", uri, *RELAXED, "--speed", "0.05", "--yes")
+        home = _hil("home", "--backend", uri, *RELAXED, "--speed", "0.05", "--yes", sim_log=sim_log)
         assert home.returncode == 0, home.stdout + home.stderr
         assert "(within ±5 mm)" in home.stdout and "by hand" not in home.stdout
-        jog = _hil("jog", "0.05", "--backend", uri, *RELAXED, "--yes")
+        jog = _hil("jog", "0.05", "--backend", uri, *RELAXED, "--yes", sim_log=sim_log)
         assert jog.returncode == 0, jog.stdout + jog.stderr
         run_log = tmp_path / "run.mcap"
         run = _hil(
@@ -102,9 +155,10 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
             "--yes",
             "--log",
             str(run_log),
+            sim_log=sim_log,
         )
         assert run.returncode == 0, run.stdout + run.stderr
-        info = _hil("info", str(run_log))
+        info = _hil("info", str(run_log), sim_log=sim_log)
         assert info.returncode == 0, info.stdout + info.stderr
         assert "stop:       none (ran to the end)" in info.stdout
         code, _out = stop_sim(proc, signal.SIGTERM)
@@ -140,7 +194,10 @@ def test_home_against_a_sim_process_needs_nobody_in_both_firmwares(
             *("--transport", "pty", "--lockstep", "--firmware", firmware, *RELAXED),
             *("--log", str(sim_log)),
         )
-        home = _hil("home", "--backend", f"serial:{path}", *RELAXED, "--speed", "0.05", "--yes")
+        home = _hil(
+            *("home", "--backend", f"serial:{path}", *RELAXED, "--speed", "0.05", "--yes"),
+            sim_log=sim_log,
+        )
         assert home.returncode == 0, home.stdout + home.stderr
         assert "(within ±5 mm)" in home.stdout and "by hand" not in home.stdout
         code, _out = stop_sim(proc, signal.SIGTERM)
