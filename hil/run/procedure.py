@@ -10,9 +10,11 @@ heartbeat every 20 cycles. Its safety monitor is the loop's
 (:class:`hil.control.safety.SafetyMonitor`), with the checks the procedure asks for.
 
 Whatever ends a session (its work done, a trip, an error, Ctrl-C), the drive ends disabled
-if it was ever enabled, a lost or refused disable is escalated to an EStop, and the reason
-is an event: in the Python log and, with a log path, on ``/events`` of an MCAP log that
-also holds ``/feedback``.
+if it was ever enabled, a lost or refused disable is escalated to EStops until the card's
+watchdog must have fired (the loop's rule, docs/safety.md "When the disable's Ack is late
+or lost"; a late disable Ack still proves the drive off), and the reason is an event: in
+the Python log and, with a log path, on ``/events`` of an MCAP log that also holds
+``/feedback``.
 """
 
 from __future__ import annotations
