@@ -6,8 +6,11 @@ framing on a pty and over the slcan emulator (issue #26). The card's homing mode
 1.1) takes the cart off the switches; the sim's scripted person raises the pendulum at
 T s of simulation time, while the catch waits. In lockstep the sim stands still between
 the commands, so T falls inside the catch run however loaded the machine is: the
-commands before it take about 22 s of simulation time (zero 3 s, home at 0.05 m/s about
-17 s, jog about 1 s, their handshakes).
+commands before it take about 26 s of simulation time (zero 3 s, home at 0.05 m/s about
+21 s, jog about 1.5 s, their handshakes), and about 48 s when a stall made ``_hil`` run
+``hil home`` again (a home cut short at its end by a stall was run again from 24.5 s to
+46 s: with the raise at 30 s it came during the second home and the catch run never saw
+it, exit 9), so T is 50 s and the catch run lasts 35 s.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import signal
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -36,9 +40,17 @@ from tests.hil.sim.test_sim_process import (
 #: blind-interval bound of both presets (1/2 u_max t^2 <= limit_switch_m - soft_limit_m:
 #: t <= 0.11 s on the single rig, 0.10 s on the double).
 RELAXED = ("--set", "safety.watchdog_ms=100", "--set", "safety.feedback_timeout_periods=19")
-# the procedure, not the deadlines: the loop-health policy off for the run (a loaded machine)
-RELAXED_RUN = (*RELAXED, *(arg for a in LOOP_HEALTH_OFF for arg in ("--set", a)))
-RAISE_AT_S = 30.0
+# The procedure, not the deadlines: the loop-health policy off for the run (a loaded
+# machine). LOOP_HEALTH_OFF's share of 1 still trips on one stall as long as its window
+# (1 s): a first cycle of 1.16 s (the controller's first step on a starved machine, the
+# drive still off, waiting for the catch) tripped realtime_lost, exit 7; a 60 s window
+# (the longest) cannot fill in a 35 s run.
+RELAXED_RUN = (
+    *RELAXED,
+    *(arg for a in (*LOOP_HEALTH_OFF, "safety.late_window_s=60") for arg in ("--set", a)),
+)
+RAISE_AT_S = 50.0
+RUN_S = 35.0
 COMMAND_TIMEOUT_S = 180.0
 
 
@@ -105,6 +117,14 @@ def _hil(*args: str, sim_log: Path) -> subprocess.CompletedProcess[str]:
     raise AssertionError("unreachable")
 
 
+def _last_home(sim: list[dict[str, Any]]) -> list[str]:
+    """The kinds of the sim's events from the last ``hil home``'s homing mode on (a home
+    a stall cut short was run again: ``_hil``)."""
+    starts = [i for i, e in enumerate(sim) if e["kind"] == "homing" and "mode on" in e["message"]]
+    assert starts, "no homing mode"
+    return [e["kind"] for e in sim[starts[-1] :]]
+
+
 @pytest.mark.parametrize(("transport", "scheme"), [("pty", "serial"), ("slcan-pty", "slcan")])
 def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
     tmp_path: Path, transport: str, scheme: str
@@ -151,7 +171,7 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
             "--start",
             "catch",
             "--duration",
-            "25",
+            f"{RUN_S:g}",
             "--yes",
             "--log",
             str(run_log),
@@ -170,7 +190,7 @@ def test_the_lab_procedure_against_a_sim_process_with_nobody_at_the_rig(
     caught = [e for e in events if e["message"].startswith("balance: caught")]
     assert len(caught) == 1
     sim = read_run(sim_log).topic("/sim/events")
-    kinds = [e["kind"] for e in sim]
+    kinds = _last_home(sim)
     # nobody pushed the cart: the homing mode took it off both switches
     assert kinds.count("release") == 2 and kinds.count("limit_min") == 1
     operator = [e["message"] for e in sim if e["kind"] == "operator"]
@@ -206,6 +226,6 @@ def test_home_against_a_sim_process_needs_nobody_in_both_firmwares(
     finally:
         _kill(proc)
     sim = read_run(sim_log).topic("/sim/events")
-    kinds = [e["kind"] for e in sim]
+    kinds = _last_home(sim)
     assert kinds.count("release") == 2 and kinds.count("limit_min") == 1
     assert not any(e["kind"] == "operator" for e in sim)  # no scripted person at all
