@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from sim_backend.can_node import SimCanNode
-    from sim_backend.card_types import CardEvent, FirmwareStats
+    from sim_backend.card_stats import FirmwareStats
+    from sim_backend.card_types import CardEvent
     from sim_backend.firmware import CardFirmware
     from sim_backend.params import SimParams
     from sim_backend.pulse import PulseDisturbance
@@ -39,7 +40,7 @@ __all__ = [
 _HOMES = {
     "CardEvent": "sim_backend.card_types",
     "CardFirmware": "sim_backend.firmware",
-    "FirmwareStats": "sim_backend.card_types",
+    "FirmwareStats": "sim_backend.card_stats",
     "PulseDisturbance": "sim_backend.pulse",
     "SimCanNode": "sim_backend.can_node",
     "SimParams": "sim_backend.params",

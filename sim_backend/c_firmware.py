@@ -74,18 +74,18 @@ from sim_backend.card_types import (
     DEFAULT_WATCHDOG_TIMEOUT_MS,
     TRUTH_HISTORY,
     CardEvent,
-    FirmwareStats,
     Frame,
     InitialState,
     latch_log_level,
     pulse_windows,
 )
 from sim_backend.params import SimParams
-from sim_backend.physics import CartPendulum
 
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
+    from sim_backend.card_stats import FirmwareStats
     from sim_backend.faults import Fault, FaultInjector, FaultPlan
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.physics import CartPendulum
     from sim_backend.pulse import PulseDisturbance
     from sim_backend.truth import Truth
 
@@ -187,8 +187,9 @@ class CFirmware:
         self._frame = CFrame()
         self._frame_data = ctypes.addressof(self._frame) + CFrame.data.offset
         self._stats_buf = CStats()
-        # The C card counts since its boot; these are since construction (as CardFirmware).
-        self._stats_before_boot = FirmwareStats()
+        # The C card counts since its boot; these are since construction (as CardFirmware):
+        # the counts of the boots before this one (None: none), as a snapshot.
+        self._stats_before_boot: FirmwareStats | None = None
         size = int(self._lib.hil_card_sizeof())
         self._card = (ctypes.c_uint64 * ((size + 7) // 8))()
         self._card_p = ctypes.cast(self._card, ctypes.c_void_p)
@@ -535,9 +536,11 @@ class CFirmware:
     @property
     def stats(self) -> FirmwareStats:
         """A snapshot of the C card's frame counters, summed over its boots."""
+        from sim_backend.card_stats import FirmwareStats  # made when a card is first asked
+
         s = self._stats_buf
         self._lib.hil_card_get_stats(self._card_p, ctypes.byref(s))
-        b = self._stats_before_boot
+        b = self._stats_before_boot or FirmwareStats()
         return FirmwareStats(
             frames_rx=b.frames_rx + s.frames_rx,
             malformed=b.malformed + s.malformed,

@@ -60,7 +60,6 @@ from sim_backend.card_setup import card_setup
 from sim_backend.card_types import (
     DEFAULT_WATCHDOG_TIMEOUT_MS,
     CardEvent,
-    FirmwareStats,
     Frame,
     InitialState,
 )
@@ -68,6 +67,7 @@ from sim_backend.params import SimParams
 from sim_backend.physics import CartPendulum
 
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
+    from sim_backend.card_stats import FirmwareStats
     from sim_backend.fault_plan import Fault, FaultPlan
     from sim_backend.operator import ScriptedOperator
     from sim_backend.pulse import PulseDisturbance
@@ -224,7 +224,7 @@ class CSim(CFirmware):
         self._sync_id = MessageId.SYNC << 4 | node
         self._clear_fault_id = MessageId.CLEAR_FAULT << 4 | node
         self._stats_buf = CStats()
-        self._stats_before_boot = FirmwareStats()
+        self._stats_before_boot: FirmwareStats | None = None  # (CFirmware.stats)
 
         phys = setup.physics
         self._n_links = phys.n_links

@@ -16,12 +16,12 @@ from __future__ import annotations
 import logging
 import numbers
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final, NamedTuple, Protocol, TypeAlias
 
 from firmware_protocol.messages import FaultCode
 
 if TYPE_CHECKING:
+    from sim_backend.card_stats import FirmwareStats
     from sim_backend.pulse import PulseDisturbance
 
 __all__ = [
@@ -80,38 +80,19 @@ class CardEvent(NamedTuple):
     message: str
 
 
-@dataclass(frozen=True, slots=True)
-class FirmwareStats:
-    """Counters of a :class:`CardFirmware` (a snapshot).
-
-    Attributes:
-        frames_rx: every frame given to ``handle``.
-        malformed: frames for this node that failed to decode (dropped).
-        foreign: frames for another node id, or not an 11-bit id (ignored).
-        ignored_frames: well-formed card-to-host frames carrying this node id.
-        ignored_commands: Commands for an axis without a drive or a disabled drive.
-        syncs: Syncs answered.
-        commands: Commands received (applied or not).
-        faults_latched: faults latched on any axis.
-    """
-
-    frames_rx: int = 0
-    malformed: int = 0
-    foreign: int = 0
-    ignored_frames: int = 0
-    ignored_commands: int = 0
-    syncs: int = 0
-    commands: int = 0
-    faults_latched: int = 0
-
-
 def __getattr__(name: str) -> Any:
-    """``PulseDisturbance`` (re-exported here from :mod:`sim_backend.pulse`), imported when
-    first asked for (PEP 562): a run without force pulses does not make its class."""
+    """``PulseDisturbance`` (re-exported here from :mod:`sim_backend.pulse`) and
+    ``FirmwareStats`` (from :mod:`sim_backend.card_stats`), imported when first asked for
+    (PEP 562): a run without force pulses, or that never asks a card for its counters,
+    does not make their class."""
     if name == "PulseDisturbance":
         from sim_backend.pulse import PulseDisturbance
 
         return PulseDisturbance
+    if name == "FirmwareStats":
+        from sim_backend.card_stats import FirmwareStats
+
+        return FirmwareStats
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

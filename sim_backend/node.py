@@ -21,10 +21,11 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, ClassVar, Final, Self
 
 from firmware_protocol.messages import FaultCode
-from sim_backend.card_types import CardEvent, FirmwareStats, Frame
+from sim_backend.card_types import CardEvent, Frame
 from sim_backend.firmware_api import Firmware, has_firmware_members
 
 if TYPE_CHECKING:
+    from sim_backend.card_stats import FirmwareStats
     from sim_backend.truth import Truth
 
 __all__ = ["FirmwareNode"]

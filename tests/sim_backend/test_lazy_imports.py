@@ -70,6 +70,7 @@ NOT_BY_THE_COMPILED_SIM = (
     ("sim_backend.truth", "Truth: the log takes truth_record_for's dicts"),
     ("sim_backend.can_node", "python-can's node: the link's is link_node"),
     ("can", "python-can"),
+    ("sim_backend.card_stats", "FirmwareStats: a snapshot made when a card is asked for one"),
 )
 
 

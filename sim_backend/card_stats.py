@@ -1,0 +1,38 @@
+"""The counters of a simulated card: :class:`FirmwareStats` (``stats`` of every card).
+
+Its own module, re-exported by :mod:`sim_backend.card_types` (and the package): a run
+that never asks a card for its counters, the usual one, does not make the class (a
+frozen dataclass costs ~4 M instructions to make; the cards keep their counters in C or
+as plain integers and build a snapshot when asked).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["FirmwareStats"]
+
+
+@dataclass(frozen=True, slots=True)
+class FirmwareStats:
+    """Counters of a :class:`CardFirmware` (a snapshot).
+
+    Attributes:
+        frames_rx: every frame given to ``handle``.
+        malformed: frames for this node that failed to decode (dropped).
+        foreign: frames for another node id, or not an 11-bit id (ignored).
+        ignored_frames: well-formed card-to-host frames carrying this node id.
+        ignored_commands: Commands for an axis without a drive or a disabled drive.
+        syncs: Syncs answered.
+        commands: Commands received (applied or not).
+        faults_latched: faults latched on any axis.
+    """
+
+    frames_rx: int = 0
+    malformed: int = 0
+    foreign: int = 0
+    ignored_frames: int = 0
+    ignored_commands: int = 0
+    syncs: int = 0
+    commands: int = 0
+    faults_latched: int = 0
