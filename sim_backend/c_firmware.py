@@ -24,9 +24,8 @@ lockstep each Sync after the first first advances exactly one period, then the C
 latches. So at the default 1 kHz sub-step rate the C card's clock, watchdog and
 heartbeat fall on exactly the sub-steps of the Python card's.
 
-The library is compiled on first use (:func:`sim_backend.c_bindings.load_library`)
-unless ``$HIL_CFIRMWARE_LIB`` names a prebuilt one; without a C compiler construction
-raises :class:`CFirmwareUnavailable` ("--firmware c needs a C compiler ...").
+The library is compiled on first use (:func:`sim_backend.c_bindings.load_library`, or
+``$HIL_CFIRMWARE_LIB``); without a C compiler construction raises CFirmwareUnavailable.
 """
 
 from __future__ import annotations
@@ -131,8 +130,11 @@ class CFirmware:
         library: str | Path | None = None,
         operator: ScriptedOperator | None = None,
     ) -> None:
+        from sim_backend.physics import CartPendulum  # here: CSim's plant moves in C
+
         setup = card_setup(
             params,
+            plant=CartPendulum,
             node_id=node_id,
             protocol_version=protocol_version,
             fw_version=fw_version,
@@ -187,8 +189,7 @@ class CFirmware:
         self._frame = CFrame()
         self._frame_data = ctypes.addressof(self._frame) + CFrame.data.offset
         self._stats_buf = CStats()
-        # The C card counts since its boot; these are since construction (as CardFirmware):
-        # the counts of the boots before this one (None: none), as a snapshot.
+        # The C card counts since its boot, stats since construction (None: the first boot).
         self._stats_before_boot: FirmwareStats | None = None
         size = int(self._lib.hil_card_sizeof())
         self._card = (ctypes.c_uint64 * ((size + 7) // 8))()
@@ -540,17 +541,7 @@ class CFirmware:
 
         s = self._stats_buf
         self._lib.hil_card_get_stats(self._card_p, ctypes.byref(s))
-        b = self._stats_before_boot or FirmwareStats()
-        return FirmwareStats(
-            frames_rx=b.frames_rx + s.frames_rx,
-            malformed=b.malformed + s.malformed,
-            foreign=b.foreign + s.foreign,
-            ignored_frames=b.ignored_frames + s.ignored_frames,
-            ignored_commands=b.ignored_commands + s.ignored_commands,
-            syncs=b.syncs + s.syncs,
-            commands=b.commands + s.commands,
-            faults_latched=b.faults_latched + s.faults_latched,
-        )
+        return (self._stats_before_boot or FirmwareStats()).plus(s)
 
     @property
     def time_s(self) -> float:

@@ -64,12 +64,13 @@ from sim_backend.card_types import (
     InitialState,
 )
 from sim_backend.params import SimParams
-from sim_backend.physics import CartPendulum
+from sim_backend.plant_state import PlantState
 
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
     from sim_backend.card_stats import FirmwareStats
     from sim_backend.fault_plan import Fault, FaultPlan
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.physics import CartPendulum
     from sim_backend.pulse import PulseDisturbance
     from sim_backend.truth import Truth
 
@@ -112,28 +113,6 @@ class CSimEvent(ctypes.Structure):
         ("x_m", ctypes.c_double),
         ("wd_ms", ctypes.c_uint16),
     ]
-
-
-class _PlantCopy(CartPendulum):
-    """:attr:`CSim.physics`: a copy of the compiled plant whose :meth:`set_state` places
-    the compiled plant too."""
-
-    owner: CSim | None = None
-
-    def set_state(
-        self, x: float, xdot: float, thetas: Sequence[float], thetadots: Sequence[float]
-    ) -> None:
-        """:meth:`CartPendulum.set_state`, on this copy and on the card's plant.
-
-        Raises:
-            ValueError: as :meth:`CartPendulum.set_state`.
-        """
-        super().set_state(x, xdot, thetas, thetadots)
-        if self.owner is not None:
-            th = [*self._th, 0.0][:2]
-            thd = [*self._thd, 0.0][:2]
-            lib = self.owner._lib
-            lib.hil_sim_set_state(self.owner._sim, self._x, self._xd, th[0], th[1], thd[0], thd[1])
 
 
 def unsupported(
@@ -184,6 +163,7 @@ class CSim(CFirmware):
             raise ValueError(f"the compiled sim cannot run this: {why}")
         setup = card_setup(
             params,
+            plant=PlantState,  # checked and placed; it moves in C (no Python integrator)
             node_id=node_id,
             protocol_version=protocol_version,
             fw_version=fw_version,
@@ -561,10 +541,12 @@ class CSim(CFirmware):
         """The plant now: a :class:`CartPendulum` copied from the library's state (for test
         harnesses and ``hil sim``'s hold). Its ``set_state`` places the card's plant too;
         anything else done to it stays in the copy."""
+        from sim_backend.c_sim_plant import PlantCopy  # the Python plant, for a copy only
+
         state = (ctypes.c_double * 13)()
         self._lib.hil_sim_state(self._sim, state)
         t = self._template
-        copy = _PlantCopy(t.plant, t.servo, t.rail, t.encoders, t.rk4_hz)
+        copy = PlantCopy(t.plant, t.servo, t.rail, t.encoders, t.rk4_hz)
         copy.owner = self
         n = self._n_links
         copy._n_sub = int(state[0])

@@ -15,7 +15,7 @@ from sim_backend.params import AXIS_COUNT
 if TYPE_CHECKING:  # a scenario without operator runs without sim_backend.operator
     from sim_backend.operator import ScriptedOperator
     from sim_backend.params import SimParams
-    from sim_backend.physics import CartPendulum
+    from sim_backend.plant_state import PlantState
     from sim_backend.pulse import PulseDisturbance
 
 __all__ = ["MAX_PULSES", "operator_numbers", "sim_numbers"]
@@ -31,7 +31,7 @@ _OI_COUNT: Final = 10  # HIL_SIM_OI_COUNT
 
 def sim_numbers(
     params: SimParams,
-    phys: CartPendulum,
+    phys: PlantState,
     disturbances: Sequence[PulseDisturbance],
     lockstep: bool,
 ) -> tuple[

@@ -10,7 +10,7 @@ how a card starts.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, Generic, NamedTuple, TypeVar
 
 from sim_backend.card_types import (
     InitialState,
@@ -19,7 +19,7 @@ from sim_backend.card_types import (
     check_watchdog_ms,
     split_initial_state,
 )
-from sim_backend.physics import CartPendulum
+from sim_backend.plant_state import PlantState
 
 if TYPE_CHECKING:
     import numpy as np
@@ -61,7 +61,12 @@ class LazyGenerator:
         return getattr(self.generator, name)
 
 
-class CardSetup(NamedTuple):
+#: The plant a card is set up with: :class:`sim_backend.physics.CartPendulum` for the
+#: Python cards, a :class:`PlantState` for the compiled sim (its plant integrates in C).
+P = TypeVar("P", bound=PlantState)
+
+
+class CardSetup(NamedTuple, Generic[P]):
     """The checked identity, the plant and the randomness of a card."""
 
     node_id: int
@@ -69,7 +74,7 @@ class CardSetup(NamedTuple):
     fw_version: tuple[int, ...]
     boot_counter: int
     watchdog_ms: int
-    physics: CartPendulum
+    physics: P
     rng: LazyGenerator
     fault_injector: FaultInjector | None
 
@@ -77,6 +82,7 @@ class CardSetup(NamedTuple):
 def card_setup(
     params: SimParams,
     *,
+    plant: type[P],
     node_id: int | None,
     protocol_version: tuple[int, int],
     fw_version: tuple[int, int, int],
@@ -86,9 +92,9 @@ def card_setup(
     initial_angle_rad: float | None,
     seed: int,
     faults: FaultPlan | Sequence[str | Fault] | None,
-) -> CardSetup:
-    """Check a card's arguments and build its plant (at the initial state), its seeded
-    noise generator and its fault injector (None without faults).
+) -> CardSetup[P]:
+    """Check a card's arguments and build its plant, a ``plant`` (at the initial state),
+    its seeded noise generator and its fault injector (None without faults).
 
     Raises:
         ValueError: a bad node id, version, boot counter, watchdog timeout, initial state
@@ -99,7 +105,7 @@ def card_setup(
     fw = check_u8_tuple("fw_version", fw_version, 3)
     (boot,) = check_u8_tuple("boot_counter", (boot_counter,), 1)
     wd_ms = check_watchdog_ms(watchdog_timeout_ms)
-    phys = CartPendulum.from_params(params)
+    phys = plant.from_params(params)
     if initial_state is not None and initial_angle_rad is not None:
         raise ValueError("give initial_state or initial_angle_rad, not both")
     if initial_state is None:

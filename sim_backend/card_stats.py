@@ -9,6 +9,7 @@ as plain integers and build a snapshot when asked).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 __all__ = ["FirmwareStats"]
 
@@ -36,3 +37,17 @@ class FirmwareStats:
     syncs: int = 0
     commands: int = 0
     faults_latched: int = 0
+
+    def plus(self, counts: Any) -> FirmwareStats:
+        """These counters plus ``counts``' (anything with the same attributes: the C card's
+        ``hil_card_stats_t``, :class:`sim_backend.c_bindings.CStats`)."""
+        return FirmwareStats(
+            frames_rx=self.frames_rx + counts.frames_rx,
+            malformed=self.malformed + counts.malformed,
+            foreign=self.foreign + counts.foreign,
+            ignored_frames=self.ignored_frames + counts.ignored_frames,
+            ignored_commands=self.ignored_commands + counts.ignored_commands,
+            syncs=self.syncs + counts.syncs,
+            commands=self.commands + counts.commands,
+            faults_latched=self.faults_latched + counts.faults_latched,
+        )

@@ -142,6 +142,7 @@ class FirmwareCore:
     ) -> None:
         setup = card_setup(
             params,
+            plant=CartPendulum,
             node_id=node_id,
             protocol_version=protocol_version,
             fw_version=fw_version,

@@ -36,6 +36,7 @@ from sim_backend.c_bindings import EventKind, FaultCause, limit_bits
 from sim_backend.card_setup import card_setup
 from sim_backend.card_types import TRUTH_HISTORY, CardEvent
 from sim_backend.params import SimParams
+from sim_backend.physics import CartPendulum
 from sim_backend.truth import Truth
 
 __all__ = ["FATAL_REASONS", "Inject", "LinkId", "PilPlant"]
@@ -112,6 +113,7 @@ class PilPlant:
     ) -> None:
         setup = card_setup(
             params,
+            plant=CartPendulum,
             node_id=None,
             protocol_version=(1, 0),
             fw_version=(1, 0, 0),

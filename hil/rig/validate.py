@@ -262,8 +262,8 @@ def _cross_checks(doc: Mapping[str, Any], w: _Walker) -> None:
         )
 
     # Fixed-step RK4 is stable for real eigenvalues up to ~2.78 per sub-step; the sim
-    # refuses more than 2 for its stiffest cart mode (sim_backend.physics.CartPendulum).
-    from sim_backend.physics import COULOMB_SMOOTHING_MPS
+    # refuses more than 2 for its stiffest cart mode (sim_backend.plant_state.PlantState).
+    from sim_backend.rig_model import COULOMB_SMOOTHING_MPS
 
     plant, servo = doc["plant"], doc["servo"]
     stiff_per_s = (
@@ -373,13 +373,15 @@ def _rk4_stiffness_check(doc: Mapping[str, Any], w: _Walker, rk4_hz: float) -> N
     Every |eigenvalue| is at most the Jacobian's row-sum and column-sum norms: where
     those are well within the limit (the rigs' files), the check passes without the
     eigenvalues, and without numpy (~0.15 s of imports a run, issue #24); otherwise
-    the eigenvalues decide, as always."""
+    the eigenvalues decide, as always. The dynamics are the sim's own
+    (:class:`sim_backend.plant_state.PlantState`: its checks and model, without the
+    integrator that a compiled-sim run does not import)."""
     from sim_backend.params import SimParams
-    from sim_backend.physics import CartPendulum
+    from sim_backend.plant_state import PlantState
 
     try:
         params = SimParams.from_dict(doc)
-        phys = CartPendulum(params.plant, params.servo, params.rail, params.encoders, rk4_hz)
+        phys = PlantState(params.plant, params.servo, params.rail, params.encoders, rk4_hz)
     except ValueError as err:  # every value passed the schema; the sim disagrees
         raise w.fail("", str(err), ("plant",), ("servo",), ("sim",)) from None
     n_links = params.plant.n_links

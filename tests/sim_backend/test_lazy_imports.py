@@ -71,6 +71,8 @@ NOT_BY_THE_COMPILED_SIM = (
     ("sim_backend.can_node", "python-can's node: the link's is link_node"),
     ("can", "python-can"),
     ("sim_backend.card_stats", "FirmwareStats: a snapshot made when a card is asked for one"),
+    ("sim_backend.physics", "the Python plant: the compiled sim's is a PlantState, moved in C"),
+    ("sim_backend.integration", "the Python plant's RK4 loops"),
 )
 
 
