@@ -1,7 +1,9 @@
 """The ctypes face of the C card firmware (``firmware_protocol/c/hil_card.h``).
 
-The C structures (:class:`CFrame`, :class:`CEvent`, :class:`CHal`, :class:`CConfig`,
-:class:`CStats`), the HAL's function-pointer types, the event and cause codes, and
+The C structures (:class:`CConfig`, :class:`CStats`, and :mod:`sim_backend.c_structs`'
+:class:`CFrame` and :class:`CEvent`; the HAL's, ``CHal`` and its function-pointer
+types, are :mod:`sim_backend.c_hal`'s: all re-exported here), the event and cause
+codes, and
 :func:`load_library`, which builds the library on first use
 (:func:`firmware_protocol.c_build.build_shared`, cached by a hash of the sources) unless
 ``$HIL_CFIRMWARE_LIB`` names a prebuilt one, loads it and declares every function's
@@ -18,9 +20,22 @@ import enum
 import os
 import threading
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
 
 from firmware_protocol import c_build
+from sim_backend.c_structs import CEvent, CFrame
+
+if TYPE_CHECKING:
+    from sim_backend.c_hal import (
+        CHal,
+        DriveEnableFn,
+        DriveSetpointFn,
+        EventFn,
+        LatchFn,
+        NowUsFn,
+        ReadLimitsFn,
+        SendFn,
+    )
 
 __all__ = [
     "DECODE_ERROR_TEXT",
@@ -70,58 +85,6 @@ class CFirmwareUnavailable(RuntimeError):
 
 
 _u8, _u16, _u32, _i32 = ctypes.c_uint8, ctypes.c_uint16, ctypes.c_uint32, ctypes.c_int32
-
-
-class CFrame(ctypes.Structure):
-    """``hil_frame_t``: an 11-bit id, a length and up to 8 data bytes."""
-
-    _fields_ = [("id", _u16), ("dlc", _u8), ("data", _u8 * 8)]
-
-
-class CEvent(ctypes.Structure):
-    """``hil_event_t``: what the card did (:class:`EventKind`), for the port's log."""
-
-    _fields_ = [
-        ("kind", _u8),
-        ("axis", _u8),
-        ("code", _u8),
-        ("mask", _u8),
-        ("cause", _u8),
-        ("reason", _u8),
-        ("can_id", _u16),
-        ("time_us", _u32),
-    ]
-
-
-NowUsFn = ctypes.CFUNCTYPE(_u32, ctypes.c_void_p)
-"""``uint32_t now_us(void *ctx)``: the card clock, µs since boot."""
-LatchFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(_i32))
-"""``void latch_encoders(void *ctx, int32_t counts[4])``: all four counts at one instant."""
-ReadLimitsFn = ctypes.CFUNCTYPE(_u8, ctypes.c_void_p)
-"""``uint8_t read_limits(void *ctx)``: the pressed switches (:func:`limit_bits`)."""
-DriveEnableFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, _u8, ctypes.c_bool)
-"""``void drive_enable(void *ctx, uint8_t axis, bool enable)``."""
-DriveSetpointFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, _u8, _u8, _i32)
-"""``void drive_setpoint(void *ctx, uint8_t axis, uint8_t mode, int32_t setpoint_micro)``."""
-SendFn = ctypes.CFUNCTYPE(ctypes.c_bool, ctypes.c_void_p, ctypes.POINTER(CFrame))
-"""``bool send(void *ctx, const hil_frame_t *frame)``: queue a frame, false if full."""
-EventFn = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(CEvent))
-"""``void event(void *ctx, const hil_event_t *event)`` (optional in C)."""
-
-
-class CHal(ctypes.Structure):
-    """``hil_hal_t``: the port's hardware, as function pointers and their context."""
-
-    _fields_ = [
-        ("ctx", ctypes.c_void_p),
-        ("now_us", NowUsFn),
-        ("latch_encoders", LatchFn),
-        ("read_limits", ReadLimitsFn),
-        ("drive_enable", DriveEnableFn),
-        ("drive_setpoint", DriveSetpointFn),
-        ("send", SendFn),
-        ("event", EventFn),
-    ]
 
 
 class CConfig(ctypes.Structure):
@@ -191,6 +154,22 @@ DECODE_ERROR_TEXT: Final = {
 """A MALFORMED event's ``code`` (``-HIL_ERR_*``) in words."""
 
 
+#: The HAL's types, :mod:`sim_backend.c_hal`'s ``__all__``, re-exported: made at first use
+#: (by :class:`sim_backend.c_firmware.CFirmware`; the compiled sim's HAL is in C).
+_HAL_NAMES: Final = frozenset(
+    "CHal DriveEnableFn DriveSetpointFn EventFn LatchFn NowUsFn ReadLimitsFn SendFn".split()
+)
+
+
+def __getattr__(name: str) -> Any:
+    """A HAL type of :mod:`sim_backend.c_hal`, imported when first asked for (PEP 562)."""
+    if name in _HAL_NAMES:
+        from sim_backend import c_hal
+
+        return getattr(c_hal, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def limit_bits(axis: int, limit_min: bool, limit_max: bool) -> int:
     """The ``read_limits`` bits of one axis' switches (``HIL_LIMIT_MIN/MAX(axis)``)."""
     return (1 << axis if limit_min else 0) | (0x10 << axis if limit_max else 0)
@@ -201,6 +180,29 @@ _LIBS: dict[str, ctypes.CDLL] = {}
 
 
 def _declare(lib: ctypes.CDLL) -> None:
+    """The card's functions that read it (the compiled sim's card too: CSim's accessors
+    are CFirmware's)."""
+    p = ctypes.c_void_p
+    signatures: dict[str, tuple[Any, list[Any]]] = {
+        "hil_card_state": (_u8, [p]),
+        "hil_card_fault_mask": (_u8, [p]),
+        "hil_card_enabled_mask": (_u8, [p]),
+        "hil_card_fault_of": (_u8, [p, _u8]),
+        "hil_card_watchdog_ms": (_u16, [p]),
+        "hil_card_last_host_heartbeat": (ctypes.c_int, [p]),
+        "hil_card_get_stats": (None, [p, ctypes.POINTER(CStats)]),
+    }
+    for name, (restype, argtypes) in signatures.items():
+        fn = getattr(lib, name)
+        fn.restype = restype
+        fn.argtypes = argtypes
+
+
+def _declare_hal(lib: ctypes.CDLL) -> None:
+    """The card's functions that run it on a HAL of Python callbacks (CFirmware's; the
+    compiled sim's card runs on its C plant, through ``hil_sim_*``)."""
+    from sim_backend.c_hal import CHal
+
     p = ctypes.c_void_p
     signatures: dict[str, tuple[Any, list[Any]]] = {
         "hil_card_sizeof": (ctypes.c_size_t, []),
@@ -210,13 +212,6 @@ def _declare(lib: ctypes.CDLL) -> None:
         "hil_card_poll": (None, [p]),
         "hil_card_us_until_due": (_u32, [p, _u32]),
         "hil_card_fault": (ctypes.c_int, [p, _u8, _u8]),
-        "hil_card_state": (_u8, [p]),
-        "hil_card_fault_mask": (_u8, [p]),
-        "hil_card_enabled_mask": (_u8, [p]),
-        "hil_card_fault_of": (_u8, [p, _u8]),
-        "hil_card_watchdog_ms": (_u16, [p]),
-        "hil_card_last_host_heartbeat": (ctypes.c_int, [p]),
-        "hil_card_get_stats": (None, [p, ctypes.POINTER(CStats)]),
     }
     for name, (restype, argtypes) in signatures.items():
         fn = getattr(lib, name)
@@ -365,6 +360,7 @@ def load_library(path: str | Path | None = None) -> ctypes.CDLL:
             try:
                 lib = ctypes.CDLL(key)
                 _declare(lib)
+                _declare_hal(lib)
             except (OSError, AttributeError) as err:
                 raise CFirmwareUnavailable(f"cannot load the C firmware {key}: {err}") from err
             _LIBS[key] = lib

@@ -54,17 +54,9 @@ from sim_backend.c_bindings import (
     CEvent,
     CFirmwareUnavailable,
     CFrame,
-    CHal,
     CStats,
-    DriveEnableFn,
-    DriveSetpointFn,
-    EventFn,
     EventKind,
     FaultCause,
-    LatchFn,
-    NowUsFn,
-    ReadLimitsFn,
-    SendFn,
     limit_bits,
     load_library,
 )
@@ -130,7 +122,9 @@ class CFirmware:
         library: str | Path | None = None,
         operator: ScriptedOperator | None = None,
     ) -> None:
-        from sim_backend.physics import CartPendulum  # here: CSim's plant moves in C
+        # here, not at import: the compiled sim (a CFirmware) has its plant and HAL in C
+        from sim_backend import c_hal
+        from sim_backend.physics import CartPendulum
 
         setup = card_setup(
             params,
@@ -195,15 +189,15 @@ class CFirmware:
         self._card = (ctypes.c_uint64 * ((size + 7) // 8))()
         self._card_p = ctypes.cast(self._card, ctypes.c_void_p)
         # The callbacks must outlive the card: they are kept in the HAL struct here.
-        self._hal = CHal(
+        self._hal = c_hal.CHal(
             None,
-            NowUsFn(self._cb_now_us),
-            LatchFn(self._cb_latch),
-            ReadLimitsFn(self._cb_read_limits),
-            DriveEnableFn(self._cb_drive_enable),
-            DriveSetpointFn(self._cb_drive_setpoint),
-            SendFn(self._cb_send),
-            EventFn(self._cb_event),
+            c_hal.NowUsFn(self._cb_now_us),
+            c_hal.LatchFn(self._cb_latch),
+            c_hal.ReadLimitsFn(self._cb_read_limits),
+            c_hal.DriveEnableFn(self._cb_drive_enable),
+            c_hal.DriveSetpointFn(self._cb_drive_setpoint),
+            c_hal.SendFn(self._cb_send),
+            c_hal.EventFn(self._cb_event),
         )
         self._boot_card()
 

@@ -73,6 +73,7 @@ NOT_BY_THE_COMPILED_SIM = (
     ("sim_backend.card_stats", "FirmwareStats: a snapshot made when a card is asked for one"),
     ("sim_backend.physics", "the Python plant: the compiled sim's is a PlantState, moved in C"),
     ("sim_backend.integration", "the Python plant's RK4 loops"),
+    ("sim_backend.c_hal", "the C card's HAL of Python callbacks: the compiled sim's is in C"),
 )
 
 
