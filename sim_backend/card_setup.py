@@ -10,7 +10,7 @@ how a card starts.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, Generic, NamedTuple, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 from sim_backend.card_types import (
     InitialState,
@@ -66,17 +66,41 @@ class LazyGenerator:
 P = TypeVar("P", bound=PlantState)
 
 
-class CardSetup(NamedTuple, Generic[P]):
-    """The checked identity, the plant and the randomness of a card."""
+class CardSetup(Generic[P]):
+    """The checked identity, the plant and the randomness of a card (what
+    :func:`card_setup` gives back; a plain class: a NamedTuple costs ~1 M instructions to
+    make, in the first run of every process, and nothing unpacks this one)."""
 
-    node_id: int
-    protocol_version: tuple[int, ...]
-    fw_version: tuple[int, ...]
-    boot_counter: int
-    watchdog_ms: int
-    physics: P
-    rng: LazyGenerator
-    fault_injector: FaultInjector | None
+    __slots__ = (
+        "boot_counter",
+        "fault_injector",
+        "fw_version",
+        "node_id",
+        "physics",
+        "protocol_version",
+        "rng",
+        "watchdog_ms",
+    )
+
+    def __init__(
+        self,
+        node_id: int,
+        protocol_version: tuple[int, ...],
+        fw_version: tuple[int, ...],
+        boot_counter: int,
+        watchdog_ms: int,
+        physics: P,
+        rng: LazyGenerator,
+        fault_injector: FaultInjector | None,
+    ) -> None:
+        self.node_id = node_id
+        self.protocol_version = protocol_version
+        self.fw_version = fw_version
+        self.boot_counter = boot_counter
+        self.watchdog_ms = watchdog_ms
+        self.physics = physics
+        self.rng = rng
+        self.fault_injector = fault_injector
 
 
 def card_setup(
