@@ -58,6 +58,15 @@ NOT_IMPORTED = (
     ("sim_backend.operator", "the scripted operator: only for --operator or --start catch", False),
 )
 
+#: Not imported by a lockstep run on the compiled sim (where a C compiler builds it): its
+#: plant and HAL are in C (tests/sim_backend/test_lazy_imports.py, card by card).
+NOT_ON_THE_COMPILED_SIM = (
+    ("sim_backend.physics", "the Python plant: the compiled sim's is a PlantState, moved in C"),
+    ("sim_backend.integration", "the Python plant's RK4 loops"),
+    ("sim_backend.c_hal", "the C card's HAL of Python callbacks"),
+    ("sim_backend.card_stats", "FirmwareStats: made when a card is asked for its counters"),
+)
+
 _RUN = r"""
 import json, runpy, sys
 sys.argv = ["hil", "run", "--lockstep", "--duration", "0.05", "--no-live", "--log", sys.argv[1]]
@@ -95,6 +104,8 @@ def test_a_lockstep_run_imports_no_log_reader_nor_mcap_python(tmp_path: Path) ->
     if compiled:  # the compiled sim, its library built: no build's command line, no tempfile
         assert "compiled sim" in read_run(log).metadata["run"]["backend_description"]
         assert "shlex" not in report["modules"]
+        for name, why in NOT_ON_THE_COMPILED_SIM:
+            assert name not in report["modules"], f"{name} imported on the compiled sim ({why})"
     modules = set(report["modules"])
     on_the_link = not socketcan_up("vcan0")
     for name, why, needs_the_link in NOT_IMPORTED:
