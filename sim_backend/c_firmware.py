@@ -24,9 +24,8 @@ lockstep each Sync after the first first advances exactly one period, then the C
 latches. So at the default 1 kHz sub-step rate the C card's clock, watchdog and
 heartbeat fall on exactly the sub-steps of the Python card's.
 
-The library is compiled on first use (:func:`sim_backend.c_bindings.load_library`)
-unless ``$HIL_CFIRMWARE_LIB`` names a prebuilt one; without a C compiler construction
-raises :class:`CFirmwareUnavailable` ("--firmware c needs a C compiler ...").
+The library is compiled on first use (:func:`sim_backend.c_bindings.load_library`, or
+``$HIL_CFIRMWARE_LIB``); without a C compiler construction raises CFirmwareUnavailable.
 """
 
 from __future__ import annotations
@@ -55,17 +54,9 @@ from sim_backend.c_bindings import (
     CEvent,
     CFirmwareUnavailable,
     CFrame,
-    CHal,
     CStats,
-    DriveEnableFn,
-    DriveSetpointFn,
-    EventFn,
     EventKind,
     FaultCause,
-    LatchFn,
-    NowUsFn,
-    ReadLimitsFn,
-    SendFn,
     limit_bits,
     load_library,
 )
@@ -74,18 +65,18 @@ from sim_backend.card_types import (
     DEFAULT_WATCHDOG_TIMEOUT_MS,
     TRUTH_HISTORY,
     CardEvent,
-    FirmwareStats,
     Frame,
     InitialState,
     latch_log_level,
     pulse_windows,
 )
 from sim_backend.params import SimParams
-from sim_backend.physics import CartPendulum
 
 if TYPE_CHECKING:  # a card without faults or operator runs without their modules
+    from sim_backend.card_stats import FirmwareStats
     from sim_backend.faults import Fault, FaultInjector, FaultPlan
     from sim_backend.operator import ScriptedOperator
+    from sim_backend.physics import CartPendulum
     from sim_backend.pulse import PulseDisturbance
     from sim_backend.truth import Truth
 
@@ -131,8 +122,13 @@ class CFirmware:
         library: str | Path | None = None,
         operator: ScriptedOperator | None = None,
     ) -> None:
+        # here, not at import: the compiled sim (a CFirmware) has its plant and HAL in C
+        from sim_backend import c_hal
+        from sim_backend.physics import CartPendulum
+
         setup = card_setup(
             params,
+            plant=CartPendulum,
             node_id=node_id,
             protocol_version=protocol_version,
             fw_version=fw_version,
@@ -187,21 +183,21 @@ class CFirmware:
         self._frame = CFrame()
         self._frame_data = ctypes.addressof(self._frame) + CFrame.data.offset
         self._stats_buf = CStats()
-        # The C card counts since its boot; these are since construction (as CardFirmware).
-        self._stats_before_boot = FirmwareStats()
+        # The C card counts since its boot, stats since construction (None: the first boot).
+        self._stats_before_boot: FirmwareStats | None = None
         size = int(self._lib.hil_card_sizeof())
         self._card = (ctypes.c_uint64 * ((size + 7) // 8))()
         self._card_p = ctypes.cast(self._card, ctypes.c_void_p)
         # The callbacks must outlive the card: they are kept in the HAL struct here.
-        self._hal = CHal(
+        self._hal = c_hal.CHal(
             None,
-            NowUsFn(self._cb_now_us),
-            LatchFn(self._cb_latch),
-            ReadLimitsFn(self._cb_read_limits),
-            DriveEnableFn(self._cb_drive_enable),
-            DriveSetpointFn(self._cb_drive_setpoint),
-            SendFn(self._cb_send),
-            EventFn(self._cb_event),
+            c_hal.NowUsFn(self._cb_now_us),
+            c_hal.LatchFn(self._cb_latch),
+            c_hal.ReadLimitsFn(self._cb_read_limits),
+            c_hal.DriveEnableFn(self._cb_drive_enable),
+            c_hal.DriveSetpointFn(self._cb_drive_setpoint),
+            c_hal.SendFn(self._cb_send),
+            c_hal.EventFn(self._cb_event),
         )
         self._boot_card()
 
@@ -535,19 +531,11 @@ class CFirmware:
     @property
     def stats(self) -> FirmwareStats:
         """A snapshot of the C card's frame counters, summed over its boots."""
+        from sim_backend.card_stats import FirmwareStats  # made when a card is first asked
+
         s = self._stats_buf
         self._lib.hil_card_get_stats(self._card_p, ctypes.byref(s))
-        b = self._stats_before_boot
-        return FirmwareStats(
-            frames_rx=b.frames_rx + s.frames_rx,
-            malformed=b.malformed + s.malformed,
-            foreign=b.foreign + s.foreign,
-            ignored_frames=b.ignored_frames + s.ignored_frames,
-            ignored_commands=b.ignored_commands + s.ignored_commands,
-            syncs=b.syncs + s.syncs,
-            commands=b.commands + s.commands,
-            faults_latched=b.faults_latched + s.faults_latched,
-        )
+        return (self._stats_before_boot or FirmwareStats()).plus(s)
 
     @property
     def time_s(self) -> float:

@@ -10,7 +10,7 @@ how a card starts.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 from sim_backend.card_types import (
     InitialState,
@@ -19,7 +19,7 @@ from sim_backend.card_types import (
     check_watchdog_ms,
     split_initial_state,
 )
-from sim_backend.physics import CartPendulum
+from sim_backend.plant_state import PlantState
 
 if TYPE_CHECKING:
     import numpy as np
@@ -61,22 +61,52 @@ class LazyGenerator:
         return getattr(self.generator, name)
 
 
-class CardSetup(NamedTuple):
-    """The checked identity, the plant and the randomness of a card."""
+#: The plant a card is set up with: :class:`sim_backend.physics.CartPendulum` for the
+#: Python cards, a :class:`PlantState` for the compiled sim (its plant integrates in C).
+P = TypeVar("P", bound=PlantState)
 
-    node_id: int
-    protocol_version: tuple[int, ...]
-    fw_version: tuple[int, ...]
-    boot_counter: int
-    watchdog_ms: int
-    physics: CartPendulum
-    rng: LazyGenerator
-    fault_injector: FaultInjector | None
+
+class CardSetup(Generic[P]):
+    """The checked identity, the plant and the randomness of a card (what
+    :func:`card_setup` gives back; a plain class: a NamedTuple costs ~1 M instructions to
+    make, in the first run of every process, and nothing unpacks this one)."""
+
+    __slots__ = (
+        "boot_counter",
+        "fault_injector",
+        "fw_version",
+        "node_id",
+        "physics",
+        "protocol_version",
+        "rng",
+        "watchdog_ms",
+    )
+
+    def __init__(
+        self,
+        node_id: int,
+        protocol_version: tuple[int, ...],
+        fw_version: tuple[int, ...],
+        boot_counter: int,
+        watchdog_ms: int,
+        physics: P,
+        rng: LazyGenerator,
+        fault_injector: FaultInjector | None,
+    ) -> None:
+        self.node_id = node_id
+        self.protocol_version = protocol_version
+        self.fw_version = fw_version
+        self.boot_counter = boot_counter
+        self.watchdog_ms = watchdog_ms
+        self.physics = physics
+        self.rng = rng
+        self.fault_injector = fault_injector
 
 
 def card_setup(
     params: SimParams,
     *,
+    plant: type[P],
     node_id: int | None,
     protocol_version: tuple[int, int],
     fw_version: tuple[int, int, int],
@@ -86,9 +116,9 @@ def card_setup(
     initial_angle_rad: float | None,
     seed: int,
     faults: FaultPlan | Sequence[str | Fault] | None,
-) -> CardSetup:
-    """Check a card's arguments and build its plant (at the initial state), its seeded
-    noise generator and its fault injector (None without faults).
+) -> CardSetup[P]:
+    """Check a card's arguments and build its plant, a ``plant`` (at the initial state),
+    its seeded noise generator and its fault injector (None without faults).
 
     Raises:
         ValueError: a bad node id, version, boot counter, watchdog timeout, initial state
@@ -99,7 +129,7 @@ def card_setup(
     fw = check_u8_tuple("fw_version", fw_version, 3)
     (boot,) = check_u8_tuple("boot_counter", (boot_counter,), 1)
     wd_ms = check_watchdog_ms(watchdog_timeout_ms)
-    phys = CartPendulum.from_params(params)
+    phys = plant.from_params(params)
     if initial_state is not None and initial_angle_rad is not None:
         raise ValueError("give initial_state or initial_angle_rad, not both")
     if initial_state is None:
