@@ -35,9 +35,10 @@ class LocalCard(FramedCard):
         node_id: the card's node id, 1..15.
         peer: a co-simulated card in this thread (lockstep, or real time with the
             card's clock following the wall clock), as for :class:`CanCard`: every frame
-            sent is handed to the peer at once (``peer.poll()``), a frame already queued
-            is taken at once, and the card calls ``peer.poll()`` before each wait and
-            never waits more than 1 ms between polls.
+            sent is handed to the peer at once (``peer.poll()``; but for the ids of
+            its ``deferred_ids``, :class:`drivers.types.Pollable`), a frame already
+            queued is taken at once, and the card calls ``peer.poll()`` before each wait
+            and never waits more than 1 ms between polls.
         tap: sees every frame sent and received (``t_s`` from ``clock``); error frames
             are not tapped: they are counted as foreign and in ``stats.bus_errors``.
         owns_bus: shut the bus down on :meth:`close`.
@@ -66,6 +67,9 @@ class LocalCard(FramedCard):
         # feedback frame of a lockstep cycle) is taken without a call into the bus.
         self._inbox = bus._inbox
         self._peer = peer
+        # The frames the peer takes with the next one (Pollable's deferred_ids): sent
+        # without a poll (a lockstep cycle's Command: one call into the peer a cycle).
+        self._deferred: frozenset[int] = getattr(peer, "deferred_ids", None) or frozenset()
         self._peer_s = 0.0
         self._owns_bus = owns_bus
         # When the peer's last poll ended (host clock, s): see _ready.
@@ -101,11 +105,13 @@ class LocalCard(FramedCard):
         peer = self._peer
         if peer is None:
             return None
+        clock = self._clock
+        if arb_id in self._deferred:
+            return clock()  # the peer takes it with the next frame (its deferred_ids)
         # A co-simulated card acts on a frame when it receives it, as a real card does:
         # a Command takes effect now, not at the next receive. The two clock readings
         # that time it are also the frame's send time (the tap's) and the time by which
         # everything it answered is on this end (_recv_ready's).
-        clock = self._clock
         t0 = clock()
         peer.poll()
         t1 = self._rx_queue_s = clock()

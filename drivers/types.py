@@ -46,7 +46,13 @@ transport's buffer, valid only during the call (what is kept must be copied)."""
 
 
 class Pollable(Protocol):
-    """A co-simulated card run cooperatively in the host's thread (lockstep)."""
+    """A co-simulated card run cooperatively in the host's thread (lockstep).
+
+    A peer may also have ``deferred_ids``, a frozenset of the frame ids it takes together
+    with the next frame it is sent, because taking one at once would change nothing
+    (a lockstep card that only queues a valid Command until its next Sync,
+    ``sim_backend.link_node``): a card that sends one need not poll the peer for it.
+    """
 
     def poll(self) -> None:
         """Process whatever the peer has pending; must not block."""

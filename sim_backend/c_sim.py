@@ -161,6 +161,9 @@ class CSim(CFirmware):
     """The card and its plant are compiled (``hil.rig.backends`` names it in the run's
     backend)."""
 
+    QUEUES_COMMANDS: ClassVar[bool] = True
+    """:meth:`handle` queues a lockstep Command for the next frame (link_node's deferred_ids)."""
+
     def __init__(
         self,
         params: SimParams,
@@ -319,8 +322,7 @@ class CSim(CFirmware):
         return out
 
     def _flush(self) -> None:
-        """Hand the waiting Commands to the card (before anything they may change is read
-        or done: the counters, a reboot, an injected fault)."""
+        """Hand the waiting Commands to the card (before the counters, a reboot, a fault)."""
         n = self._pending
         if n:
             self._pending = 0
@@ -351,9 +353,8 @@ class CSim(CFirmware):
         """Process one received frame and return the frames the card transmits (see
         :meth:`CardFirmware.handle`). Never raises for any frame content.
 
-        In lockstep a valid Command for this card (which the card answers with nothing and
-        which changes nothing the host can see before the next frame) is handed to the
-        library with the next frame, in the same order: one call a cycle.
+        In lockstep a valid Command for this card (answered with nothing, changing nothing
+        the host sees before the next frame) goes to the library with the next frame.
 
         Raises:
             ValueError: real-time mode and ``now_s`` not finite.
@@ -369,8 +370,7 @@ class CSim(CFirmware):
                 self._pack_in_end(self._in_buf, i * _FRAME_SIZE, arb_id, 2, data, _END_ID)
                 rc = self._rx_pending(self._sim_p)
                 if rc >= 0 and not rc & (_SHORT | _FLAGS):
-                    # _collect()'s usual case without its call: the answer's frames,
-                    # all 8 bytes long, and nothing else to do
+                    # _collect()'s usual case without its call: 8-byte frames, no flags
                     return list(self._iter8(self._out_view[: (rc & 0xFFFF) * _FRAME_SIZE]))
                 return self._collect(rc)
             if (

@@ -21,11 +21,14 @@ import time
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, ClassVar, Final, Protocol
 
+from firmware_protocol.messages import MessageId
 from sim_backend.card_types import ERROR_FRAME, Frame
 from sim_backend.firmware_api import Firmware
 from sim_backend.node import FirmwareNode
 
 if TYPE_CHECKING:  # a card without faults runs without the fault modules
+    from firmware_protocol.messages import FaultCode
+    from sim_backend.card_types import FirmwareStats
     from sim_backend.faults import FaultInjector, RxVerdict
 
 __all__ = ["FrameLink", "SimLinkNode"]
@@ -98,6 +101,14 @@ class SimLinkNode(FirmwareNode):
         inbox = getattr(link, "inbox", None)
         plain = firmware.lockstep and self._faults is None and inbox is not None
         self._plain_inbox = inbox if plain else None
+        # A card that queues a lockstep Command until its next frame (QUEUES_COMMANDS,
+        # sim_backend.c_sim) takes it as well from the link's queue with that frame: the
+        # host's end need not poll the node for it (one poll a cycle, not two).
+        queues = plain and getattr(firmware, "QUEUES_COMMANDS", False) is True
+        #: the ids of the frames taken with the next one (drivers.types.Pollable's)
+        self.deferred_ids: frozenset[int] = (
+            frozenset({MessageId.COMMAND << 4 | firmware.node_id}) if queues else frozenset()
+        )
         self._owns_link = owns_link
         self._skip_stalls_s = skip_stalls_s
         self.stalls_skipped = 0
@@ -164,6 +175,36 @@ class SimLinkNode(FirmwareNode):
                 out = self._handle_faulty(faults, arb_id, data, now_s)
             if out:
                 self._send(out)
+
+    def _take_deferred(self) -> None:
+        """The frames the host left for the next one (:attr:`deferred_ids`) handed to the
+        card first, before anything reads its counters or changes it (the compiled card
+        hands its own queued Commands on at those points)."""
+        if self._plain_inbox and self.deferred_ids:
+            self.poll()
+
+    def reboot(self) -> None:
+        """Reboot the card (:meth:`FirmwareNode.reboot`), the frames left for the next
+        one taken first."""
+        self._take_deferred()
+        super().reboot()
+
+    def inject_fault(self, axis: int, fault: FaultCode, message: str = "injected") -> None:
+        """Latch a fault (:meth:`FirmwareNode.inject_fault`), the frames left for the
+        next one taken first.
+
+        Raises:
+            ValueError: see :meth:`Firmware.inject_fault`.
+        """
+        self._take_deferred()
+        super().inject_fault(axis, fault, message)
+
+    @property
+    def stats(self) -> FirmwareStats:
+        """The firmware's counters (:attr:`FirmwareNode.stats`), the frames left for the
+        next one counted."""
+        self._take_deferred()
+        return super().stats
 
     # --- real-time mode -----------------------------------------------------------
 

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import time
 import uuid
+from pathlib import Path
 
 import can
 
 from drivers.local_bus import local_bus_pair
 from firmware_protocol import decode, encode
 from firmware_protocol import messages as m
+from sim_backend.c_sim import CSim
 from sim_backend.can_node import SimCanNode
 from sim_backend.faults import ERROR_FRAME
 from sim_backend.firmware import CardFirmware
@@ -128,4 +130,35 @@ def test_taking_the_frames_from_the_inbox_answers_as_recv_does() -> None:
         answers.append([host_end.recv(0.0) for _ in range(host_end.pending)])
         assert node.skipped_frames == len(_script()) // 7 + (len(_script()) % 7 > 3)
         node.close()
+    assert len(answers[0]) > 30 * 5 and answers[0] == answers[1]
+
+
+def test_a_card_that_queues_commands_is_polled_once_a_cycle_with_the_same_answers(
+    c_sim_library: Path,
+) -> None:
+    # The compiled card queues a lockstep Command until its next frame: its node says so
+    # (deferred_ids), and a host that polls it only for the other frames gets the same
+    # answers and counters as one that polls it after every frame. The Python card
+    # answers a Command at once: nothing deferred.
+    command_id = m.MessageId.COMMAND << 4 | 1
+    python_node = SimLinkNode(local_bus_pair()[0], CardFirmware(make_params()))
+    assert python_node.deferred_ids == frozenset()
+    answers = []
+    stats = []
+    for defer in (False, True):
+        card_end, host_end = local_bus_pair()
+        fw = CSim(make_params(), initial_state=0.1, seed=3, library=c_sim_library)
+        node = SimLinkNode(card_end, fw)
+        assert node.deferred_ids == {command_id}
+        for arb_id, data in _script():
+            host_end.send(arb_id, data)
+            if not (defer and arb_id in node.deferred_ids):
+                node.poll()
+        if defer:  # the last Command still waits in the link's queue: the counters take it
+            assert card_end.pending == 1
+        stats.append(node.stats)
+        assert card_end.pending == 0
+        answers.append([host_end.recv(0.0) for _ in range(host_end.pending)])
+        node.close()
+    assert stats[0] == stats[1] and stats[1].commands == 30
     assert len(answers[0]) > 30 * 5 and answers[0] == answers[1]
