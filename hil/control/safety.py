@@ -48,7 +48,7 @@ from typing import Final
 
 from drivers.types import AxisStatus, Feedback
 from hil.control.controllers.base import builds_like_init
-from hil.control.estimator import sample_periods
+from hil.control.estimator import MIN_SAMPLE_PERIODS, ON_GRID_TOLERANCE_S, sample_periods
 from hil.errors import CardFault, ProtocolError, SafetyStop
 from hil.rig.config import RigConfig
 
@@ -113,6 +113,11 @@ class SafetyMonitor:
         self._n_glitch = min(len(names), len(self._max_step))
         self._n_names = len(names)
         self._n_angle = min(len(names), self._n_outputs)
+        # The single rig's shape (a cart and one angle, each output checked by every
+        # check): check_outputs' checks written out for it, once a cycle.
+        self._cart_and_angle = (
+            self._n_names == self._n_glitch == self._n_angle == 2 and self._wraps == (False, True)
+        )
         self._prev_y: tuple[float, ...] | None = None
         self._period_s = rig.period_s
         #: (card time s, host time s of its Sync, boot counter) of the last valid sample
@@ -208,16 +213,18 @@ class SafetyMonitor:
                 1 µs unwraps to +4295 s), or moved on further than the bound: never a scale
                 factor of the glitch limits and the velocity estimate.
         """
+        card_s = fb.card_time_s
+        boot = fb.boot_counter
         prev = self._prev_sample
-        self._prev_sample = (fb.card_time_s, host_s, fb.boot_counter)
+        self._prev_sample = (card_s, host_s, boot)
         period = self._period_s
         if prev is None:
-            return sample_periods(fb.card_time_s, None, period, cycles)
+            return sample_periods(card_s, None, period, cycles)
         prev_card_s, prev_host_s, prev_boot = prev
         armed = self._boot_counter
-        if fb.boot_counter != prev_boot or (armed is not None and fb.boot_counter != armed):
+        if boot != prev_boot or (armed is not None and boot != armed):
             return cycles  # a rebooted card's clock restarts: check_feedback trips on it
-        dt_s = fb.card_time_s - prev_card_s
+        dt_s = card_s - prev_card_s
         if dt_s > _HALF_WRAP_S:  # the u32 µs unwrapping reads a step back as a ~4295 s jump
             dt_s -= 2 * _HALF_WRAP_S
         host_dt_s = fb.rx_time_s - prev_host_s
@@ -233,7 +240,15 @@ class SafetyMonitor:
                 f"{host_dt_s * 1e3:.3f} ms from the first Sync to the second feedback (at "
                 f"most {bound_s * 1e3:.3f} ms is possible)"
             )
-        return sample_periods(fb.card_time_s, prev_card_s, period, cycles)
+        # sample_periods(card_s, prev_card_s, period, cycles) written out (once a cycle):
+        # dt_s is its difference here (a wrap's correction has raised above), and >= 0.
+        if dt_s == 0.0:
+            return cycles
+        periods = dt_s / period
+        whole = round(periods)
+        if whole >= 1 and abs(periods - whole) * period <= ON_GRID_TOLERANCE_S:
+            return whole
+        return MIN_SAMPLE_PERIODS if MIN_SAMPLE_PERIODS > periods else periods  # max()'s
 
     def arm(self, boot_counter: int, drive_enabled: bool = True) -> None:
         """The card has ``boot_counter``: from now on a reboot is a fault; with
@@ -306,6 +321,11 @@ class SafetyMonitor:
         """
         # The checks in order, each over the outputs it covers (see __init__); the
         # messages are built only on the way to a trip.
+        if self._cart_and_angle and y.__class__ is tuple and len(y) == 2:
+            prev = self._prev_y
+            if prev is None or len(prev) >= 2:
+                self._check_cart_and_angle(y, prev, periods)
+                return
         if not all(map(_isfinite, y[: self._n_names])):
             self._non_finite(y)
         prev = self._prev_y
@@ -345,6 +365,31 @@ class SafetyMonitor:
         angles = y[1:n_angle]
         if len(angles) and max(map(abs, angles)) > theta_max:
             self._fallen(angles)
+
+    def _check_cart_and_angle(
+        self, y: tuple[float, ...], prev: Sequence[float] | None, periods: float
+    ) -> None:
+        """:meth:`check_outputs` of the single rig's ``(x, theta)`` (the previous outputs
+        at least two), the same checks in the same order without the loops."""
+        x, theta = y
+        if not (_isfinite(x) and _isfinite(theta)):
+            self._non_finite(y)
+        if prev is not None:
+            max_step = self._max_step
+            step = x - prev[0]
+            if abs(step) > max_step[0] * periods:
+                self._glitch(0, step, periods)
+            step = _remainder(theta - prev[1], _TAU)  # the angle wraps at ±pi
+            if abs(step) > max_step[1] * periods:
+                self._glitch(1, step, periods)
+        self._prev_y = y
+        if self._soft_limit and abs(x) > self._soft_limit_m:
+            raise SafetyStop(
+                "soft_limit",
+                f"cart at x = {x:+.4f} m beyond the soft limit ±{self._soft_limit_m} m",
+            )
+        if self._angle_limit and abs(theta) > self._theta_max_rad:
+            self._fallen(y[1:2])
 
     def _non_finite(self, y: Sequence[float]) -> None:
         """Raise the ``non_finite`` trip for the first non-finite output of ``y``."""

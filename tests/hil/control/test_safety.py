@@ -227,3 +227,35 @@ def test_limit_gives_what_the_constructor_gives() -> None:
     ):
         lim = monitor.limit(u_raw)
         assert lim == LimitedCommand(want[0], u_raw, want[1]) and type(lim) is LimitedCommand
+
+
+def test_the_single_rigs_written_out_checks_trip_as_the_general_ones() -> None:
+    # A tuple (x, theta) takes check_outputs' written-out way, a list the general one:
+    # the same trips with the same messages, in the same order, across periods.
+    rig = _rig()
+    nan = math.nan
+    cases = [
+        [(0.0, 0.0), (0.019, 0.1)],
+        [(0.0, 0.0), (0.03, nan)],  # non-finite first, before the glitch
+        [(0.0, 3.1), (0.0, -3.1)],  # an angle's step wraps at ±pi: no glitch
+        [(0.0, 0.0), (0.0, 0.21)],
+        [(0.0, 0.0), (0.039, 0.0)],  # within two periods' step
+        [(0.0, 0.0), (0.041, 0.0)],
+        [(rig.rail.soft_limit_m + 0.001, 0.0)],
+        [(0.0, rig.safety.theta_max_rad + 0.001)],
+    ]
+    for ys in cases:
+        outcomes = []
+        for as_tuple in (True, False):
+            mon = SafetyMonitor(rig)
+            try:
+                for y in ys:
+                    mon.check_outputs(y if as_tuple else list(y), 2)
+            except SafetyStop as err:
+                outcomes.append((err.kind, err.message))
+            else:
+                outcomes.append(None)
+        assert outcomes[0] == outcomes[1], ys
+    angle_off = SafetyMonitor(rig)
+    angle_off.set_checks(angle_limit=False)
+    angle_off.check_outputs((0.0, 3.0))
