@@ -14,6 +14,7 @@ from typing import Any
 from drivers.types import FrameData
 
 __all__ = [
+    "CyclePut",
     "FrameCollector",
     "LoopWriters",
     "Put",
@@ -25,6 +26,14 @@ __all__ = [
 
 Put = Callable[[int, dict[str, Any]], None]
 """``put(log_time_ns, payload)``: one message of one topic (:func:`topic_writer`)."""
+
+CyclePut = Callable[
+    [int, dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any] | None],
+    None,
+]
+"""``put_cycle(log_time_ns, feedback, controller, command, timing, truth)``: a cycle's
+``/feedback``, ``/controller``, ``/command``, ``/timing`` and ``/sim/truth`` (None: no
+message) in one call (:attr:`LoopWriters.cycle`)."""
 
 
 class FrameCollector:
@@ -137,6 +146,7 @@ class LoopWriters:
     rx: Put | None = None
     tx: Put | None = None
     flush: Callable[[], None] | None = None
+    cycle: CyclePut | None = None
 
     @classmethod
     def of(cls, rec: Any, *, truth: bool, frames: bool) -> LoopWriters:
@@ -147,18 +157,32 @@ class LoopWriters:
         ``round()`` of each of their floats would raise on a NaN or an infinity, and
         their other values are ints and hex strings; ``/command`` too: its ``u`` and
         ``u_raw`` are :meth:`~hil.control.safety.SafetyMonitor.limit`'s, which raises on
-        a command that is not finite, ``t`` is ``k`` periods."""
+        a command that is not finite, ``t`` is ``k`` periods.
+
+        ``cycle``: the recorder's ``cycle_writer`` of the first five
+        (:func:`hil.runlog.topic_writer.cycle_writer`: a cycle's five messages in one
+        call), where it has one and can join them; None: the loop calls each."""
         if rec is None:
             return cls()
+        fb = topic_writer(rec, "/feedback")
+        ctl = topic_writer(rec, "/controller", shaped=False)
+        cmd = topic_writer(rec, "/command", finite=True)
+        timing = topic_writer(rec, "/timing", finite=True)
+        truth_put = topic_writer(rec, "/sim/truth") if truth else None
+        join = getattr(rec, "cycle_writer", None)
+        cycle = None
+        if callable(join) and None not in (fb, ctl, cmd, timing) and (truth_put or not truth):
+            cycle = join(fb, ctl, cmd, timing, truth_put)
         return cls(
-            fb=topic_writer(rec, "/feedback"),
-            ctl=topic_writer(rec, "/controller", shaped=False),
-            cmd=topic_writer(rec, "/command", finite=True),
-            timing=topic_writer(rec, "/timing", finite=True),
-            truth=topic_writer(rec, "/sim/truth") if truth else None,
+            fb=fb,
+            ctl=ctl,
+            cmd=cmd,
+            timing=timing,
+            truth=truth_put,
             rx=topic_writer(rec, "/can/rx", finite=True) if frames else None,
             tx=topic_writer(rec, "/can/tx", finite=True) if frames else None,
             flush=flush_check(rec),
+            cycle=cycle,
         )
 
 

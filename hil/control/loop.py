@@ -347,6 +347,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
         # the topic, and its payload is not built); each payload built in its file shape.
         w = LoopWriters.of(rec, truth=self.truth is not None, frames=self.frames is not None)
         put_fb, put_ctl, put_cmd, put_timing, put_truth = w.fb, w.ctl, w.cmd, w.timing, w.truth
+        put_cycle = w.cycle  # the five in one call (None: each its own)
         self._put_rx, self._put_tx, self._flush_if_due = w.rx, w.tx, w.flush
         period = self.period_s
         wait_s = FEEDBACK_WAIT_FRACTION * period
@@ -429,6 +430,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
             # Feedback to command first, the log after: /feedback and /controller are written
             # once the command is out (or on the way out of a trip), not in the latency.
             out = None
+            done = False
             try:
                 # Periods since the previous valid sample, by the card's clock (checked):
                 # a host stall or a missed set shows there, not in the cycle count.
@@ -455,8 +457,9 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                     summary.eta_bound_cycles += 1
                     if internals.get("eta_capped") is True:
                         summary.eta_capped_cycles += 1
+                done = True
             finally:
-                if put_fb is not None:
+                if put_fb is not None and (put_cycle is None or not done):  # (else below)
                     card_s = fb.card_time_s  # None: not reported, absent as the log has it
                     if card_s is not None:
                         fb_msg = {
@@ -471,8 +474,8 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                         fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
                         fb_msg["y"] = list(y)
                     put_fb(log_ns, fb_msg)
-                if put_ctl is not None and out is not None:  # (the writer puts the rows in)
-                    ints = out.internals
+                if put_ctl is not None and out is not None and (put_cycle is None or not done):
+                    ints = out.internals  # (the writer puts the rows in)
                     put_ctl(log_ns, ints if ctl_as_is else {"k": k, "t": t_s, **ints})
             # The host's own: an in-process sim's time inside command() is the card's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
@@ -492,17 +495,48 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                     for i in range(n_out - 1):
                         sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
-            if put_cmd is not None:
-                put_cmd(
-                    log_ns,
-                    {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
-                )
-            if put_timing is not None:  # to the ns (frames.to_ns_us, written out; 0.0 as it)
+            if put_cycle is not None:  # the writes of the finally above and of the else below
+                card_s = fb.card_time_s
+                if card_s is not None:
+                    fb_msg = {
+                        "k": k,
+                        "t": t_s,
+                        "seq": fb.seq,
+                        "card_time_s": card_s,
+                        "counts": list(fb.counts),
+                        "y": list(y),
+                    }
+                else:
+                    fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
+                    fb_msg["y"] = list(y)
+                ints = out.internals
                 late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
-                comp = round(compute_us * 1e3) / 1e3
-                put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
-            if truth_of is not None and (truth := truth_of(k, t_s)) is not None:
-                put_truth(log_ns, truth)  # type: ignore[misc]
+                put_cycle(
+                    log_ns,
+                    fb_msg,
+                    ints if ctl_as_is else {"k": k, "t": t_s, **ints},
+                    {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
+                    {"k": k, "late_us": late, "compute_us": round(compute_us * 1e3) / 1e3},
+                    truth_of(k, t_s) if truth_of is not None else None,
+                )
+            else:
+                if put_cmd is not None:
+                    put_cmd(
+                        log_ns,
+                        {
+                            "k": k,
+                            "t": t_s,
+                            "u": lim.u,
+                            "u_raw": lim.u_raw,
+                            "saturated": lim.saturated,
+                        },
+                    )
+                if put_timing is not None:  # to the ns (frames.to_ns_us, written out; 0.0 as it)
+                    late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
+                    comp = round(compute_us * 1e3) / 1e3
+                    put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
+                if truth_of is not None and (truth := truth_of(k, t_s)) is not None:
+                    put_truth(log_ns, truth)  # type: ignore[misc]
             if self.on_status is not None and k % self.status_every == 0:
                 self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)

@@ -69,15 +69,9 @@ import orjson
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from hil.errors import ConfigError
-from hil.runlog.encode import (
-    ORJSON_FAST,
-    encode_checked,
-    jsonable,
-    sanitize_json,
-    sanitize_lenient,
-)
+from hil.runlog.encode import ORJSON_FAST, encode_checked, jsonable, sanitize_json, sanitize_lenient
 from hil.runlog.tail_file import TailFile
-from hil.runlog.topic_writer import TopicWriter, make_writer
+from hil.runlog.topic_writer import TopicWriter, cycle_writer, make_writer
 from hil.runlog.topic_writer import create_channel as _create_channel
 from hil.runlog.topics import (
     EVENT_TOPICS,
@@ -463,6 +457,9 @@ class McapRecorder:
         self._counts.append(count := [0])
         rows, sinks, observed = topic == "/controller", entry[2], self._observers.get(topic, ())
         return make_writer(entry[0], sinks, observed, count, self._open, rows=rows, finite=finite)
+
+    #: The loop's five writers of a cycle as one (:func:`hil.runlog.topic_writer.cycle_writer`).
+    cycle_writer = staticmethod(cycle_writer)
 
     def flush_if_due(self) -> None:
         """Flush when ``flush_interval_s`` has passed since the last flush (what every

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, Final
 
 import foxglove
@@ -27,7 +28,14 @@ import orjson
 from hil.runlog.encode import ORJSON_FAST, encode_checked
 from hil.runlog.topics import WEIGHT_ROWS
 
-__all__ = ["TopicWriter", "create_channel", "make_writer", "rows_in_place"]
+__all__ = [
+    "CycleWriter",
+    "TopicWriter",
+    "create_channel",
+    "cycle_writer",
+    "make_writer",
+    "rows_in_place",
+]
 
 TopicWriter = Callable[[int, dict[str, Any]], None]
 """``put(log_time_ns, payload)``: one message of the writer's topic."""
@@ -92,10 +100,31 @@ def make_writer(
     # every call) and no ``default``: a value that would need jsonable (a numpy number)
     # makes it raise TypeError, and encode_checked, which has jsonable, encodes it as
     # before; a normal cycle has none (tests/hil/runlog/test_log_bytes.py).
-    dumps = orjson.dumps
-    fast = ORJSON_FAST
     observers = tuple(fn for fn, _gate in observed)
     gate = observed[0][1] if len(observed) == 1 else None
+    if not sinks and len(observed) <= 1 and (gate is not None or not observers):
+        parts = _Parts(log, observers[0] if observers else None, gate, rows, finite, count, is_open)
+    else:
+        parts = None
+    put = _make_put(log, sinks, observers, gate, count, is_open, rows=rows, finite=finite)
+    put.parts = parts  # type: ignore[attr-defined]  # (cycle_writer's)
+    return put
+
+
+def _make_put(
+    log: Callable[[bytes, int], None],
+    sinks: tuple[Callable[[bytes, int], None], ...],
+    observers: tuple[Callable[[int, Mapping[str, Any]], None], ...],
+    gate: list[int] | None,
+    count: list[int],
+    is_open: list[bool],
+    *,
+    rows: bool,
+    finite: bool,
+) -> TopicWriter:
+    """make_writer's function, in the shape its topic needs."""
+    dumps = orjson.dumps
+    fast = ORJSON_FAST
 
     if not sinks and not observers and not rows:
         if finite:
@@ -217,6 +246,157 @@ def make_writer(
             observer(log_time_ns, payload)
 
     return put_all
+
+
+@dataclass(frozen=True, slots=True)
+class _Parts:
+    """What a writer without sinks, with at most one observer (gated), is made of:
+    :func:`cycle_writer` joins such writers."""
+
+    log: Callable[[bytes, int], None]
+    observer: Callable[[int, Mapping[str, Any]], None] | None
+    gate: list[int] | None
+    rows: bool
+    finite: bool
+    count: list[int]
+    is_open: list[bool]
+
+
+CycleWriter = Callable[
+    [int, dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any], dict[str, Any] | None],
+    None,
+]
+"""``put_cycle(log_time_ns, feedback, controller, command, timing, truth)``: a cycle's
+five messages (``truth`` None: none this cycle), :func:`cycle_writer`'s."""
+
+_NEVER: Final = [1 << 63]  # the gate of a topic without an observer (a log time never reaches it)
+
+
+def _never_called(log_time_ns: int, payload: Mapping[str, Any]) -> None:
+    raise AssertionError("an observer behind a gate no log time reaches")  # pragma: no cover
+
+
+def _no_log(data: bytes, log_time_ns: int) -> None:
+    raise ValueError("a /sim/truth message to a recorder without the topic")
+
+
+def cycle_writer(
+    fb: TopicWriter,
+    ctl: TopicWriter,
+    cmd: TopicWriter,
+    timing: TopicWriter,
+    truth: TopicWriter | None,
+) -> CycleWriter | None:
+    """The 200 Hz loop's ``/feedback``, ``/controller``, ``/command``, ``/timing`` and
+    ``/sim/truth`` writers (:func:`make_writer`'s, of one recorder) as one function that
+    writes a cycle's five messages, in that order, with one call: what each writer does
+    for its message (the encode, the null scan but for the finite ``/command`` and
+    ``/timing``, ``/controller``'s rows, the SDK's append, the gated observer), the
+    recorder's checks and the count once. A logged cycle calls it once instead of the
+    five writers (each Python call, check and count is paid ~1400 times a simulated
+    second). ``truth`` None: a run without ``/sim/truth`` (its messages are always None).
+    None: a writer that is not such (a live view's sinks, an observer without a gate,
+    other flags): the caller calls the writers.
+    """
+    p_fb, p_ctl, p_cmd, p_timing = (getattr(w, "parts", None) for w in (fb, ctl, cmd, timing))
+    p_truth = getattr(truth, "parts", None)
+    if p_fb is None or p_ctl is None or p_cmd is None or p_timing is None:
+        return None
+    if truth is not None and p_truth is None:
+        return None
+    parts = [p_fb, p_ctl, p_cmd, p_timing] + ([p_truth] if p_truth is not None else [])
+    expected = [(False, False), (True, False), (False, True), (False, True), (False, False)]
+    if (
+        any(p.is_open is not p_fb.is_open for p in parts)
+        or [(p.rows, p.finite) for p in parts] != expected[: len(parts)]
+        or p_ctl.observer is not None
+        or p_timing.observer is not None
+    ):
+        return None
+    dumps = orjson.dumps
+    fast = ORJSON_FAST
+    is_open = p_fb.is_open
+    count = p_fb.count  # (the recorder sums its writers' counts)
+    log_fb, log_ctl, log_cmd = p_fb.log, p_ctl.log, p_cmd.log
+    see_fb = p_fb.observer or _never_called
+    gate_fb = p_fb.gate or _NEVER
+    see_cmd = p_cmd.observer or _never_called
+    gate_cmd = p_cmd.gate or _NEVER
+    log_timing = p_timing.log
+    log_truth = p_truth.log if p_truth is not None else _no_log
+    see_truth = (p_truth.observer if p_truth is not None else None) or _never_called
+    gate_truth = (p_truth.gate if p_truth is not None else None) or _NEVER
+    i, p, d = WEIGHT_ROWS
+
+    def put_cycle(
+        log_time_ns: int,
+        fb: dict[str, Any],
+        ctl: dict[str, Any],
+        cmd: dict[str, Any],
+        timing: dict[str, Any],
+        truth: dict[str, Any] | None,
+    ) -> None:
+        if not is_open[0] or log_time_ns < 0:
+            _refuse(is_open[0], log_time_ns)
+        written = 0
+        try:
+            try:  # /feedback: put's
+                data = dumps(fb, None, fast)
+            except TypeError:
+                data = encode_checked(fb)
+            else:
+                if data.find(_NULL) >= 0:
+                    data = encode_checked(fb)
+            log_fb(data, log_time_ns)
+            written = 1
+            if log_time_ns >= gate_fb[0]:
+                see_fb(log_time_ns, fb)
+            w = ctl.get("w")  # /controller: put_rows'
+            if isinstance(w, _ROWS) and len(w) == 3:
+                ctl["w"] = {i: w[0], p: w[1], d: w[2]}
+            w = ctl.get("w_next")
+            if isinstance(w, _ROWS) and len(w) == 3:
+                ctl["w_next"] = {i: w[0], p: w[1], d: w[2]}
+            try:
+                data = dumps(ctl, None, fast)
+            except TypeError:
+                data = encode_checked(ctl)
+            else:
+                if data.find(_NULL) >= 0:
+                    data = encode_checked(ctl)
+            log_ctl(data, log_time_ns)
+            written = 2
+            try:  # /command: put_finite's (finite)
+                data = dumps(cmd, None, fast)
+            except TypeError:
+                data = encode_checked(cmd)
+            log_cmd(data, log_time_ns)
+            written = 3
+            if log_time_ns >= gate_cmd[0]:
+                see_cmd(log_time_ns, cmd)
+            try:  # /timing: put_finite's
+                data = dumps(timing, None, fast)
+            except TypeError:
+                data = encode_checked(timing)
+            log_timing(data, log_time_ns)
+            written = 4
+            if truth is None:
+                return
+            try:  # /sim/truth: put's
+                data = dumps(truth, None, fast)
+            except TypeError:
+                data = encode_checked(truth)
+            else:
+                if data.find(_NULL) >= 0:
+                    data = encode_checked(truth)
+            log_truth(data, log_time_ns)
+            written = 5
+            if log_time_ns >= gate_truth[0]:
+                see_truth(log_time_ns, truth)
+        finally:
+            count[0] += written
+
+    return put_cycle
 
 
 def _refuse(is_open: bool, log_time_ns: int) -> None:

@@ -242,6 +242,11 @@ class _NanController:
 def test_trip_non_finite(tmp_path: Path) -> None:
     err, kinds = _trip(tmp_path, load_rig("single"), SafetyStop, controller=_NanController(10))
     assert err.kind == "non_finite" and "non_finite" in kinds  # type: ignore[attr-defined]
+    # The trip's cycle: its feedback and the controller's record logged on the way out
+    # (the loop's writers one by one), its command not (none was sent).
+    log = read_run(tmp_path / "trip.mcap")
+    last = {t: log.topic(t)[-1]["k"] for t in ("/feedback", "/controller", "/command", "/timing")}
+    assert last == {"/feedback": 10, "/controller": 10, "/command": 9, "/timing": 9}
 
 
 def test_trip_feedback_timeout(tmp_path: Path) -> None:

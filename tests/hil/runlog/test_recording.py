@@ -518,3 +518,56 @@ def test_a_gated_observer_is_called_from_its_gate_on(tmp_path: Path) -> None:
         rec.write("/timing", 61, {"k": 61, "late_us": 0.0, "compute_us": 1.0})
         assert rec.message_count == 13
     assert seen == [20, 40, 61]
+
+
+def _cycle_payloads(k: int) -> tuple[dict[str, Any], ...]:
+    w = [[0.5, -1.0], [1.5, 2.0], [0.25, 0.125]]
+    return (
+        {"k": k, "t": k * 0.005, "seq": k, "card_time_s": None, "counts": [1, 2], "y": [0.1]},
+        {"k": k, "t": k * 0.005, "w": [list(r) for r in w], "w_next": list(w), "p": 0.5},
+        {"k": k, "t": k * 0.005, "u": 1.0, "u_raw": 1.5, "saturated": True},
+        {"k": k, "late_us": 0.0, "compute_us": 12.5},
+        {"k": k, "t": k * 0.005, "x_m": 0.0, "v_ref_mps": math.nan},
+    )
+
+
+def test_a_cycle_writer_writes_what_the_five_writers_write(tmp_path: Path) -> None:
+    # McapRecorder.cycle_writer (the loop's five topics of a cycle in one call): the same
+    # messages in the same order, the same nulls left out, /controller's rows put in,
+    # the same gated observers called, the same count; a cycle without truth writes four.
+    loop_topics = ("/feedback", "/controller", "/command", "/timing", "/sim/truth")
+    seen: dict[str, list[tuple[str, int]]] = {}
+    counts = []
+    for joined in (False, True):
+        path = tmp_path / f"{joined}.mcap"
+        calls = seen[path.name] = []
+        with McapRecorder(path) as rec:
+            for topic, gate in (("/feedback", [10]), ("/command", [0]), ("/sim/truth", [15])):
+                rec.observe(topic, lambda t, p, topic=topic, c=calls: c.append((topic, t)), gate)
+            writers = [rec.writer(t, finite=t in ("/command", "/timing")) for t in loop_topics]
+            put_cycle = rec.cycle_writer(*writers)
+            assert put_cycle is not None
+            for k in range(0, 30, 5):
+                payloads = _cycle_payloads(k)
+                truth = payloads[4] if k != 10 else None
+                if joined:
+                    put_cycle(k, *payloads[:4], truth)
+                else:
+                    for put, payload in zip(writers, (*payloads[:4], truth), strict=True):
+                        if payload is not None:
+                            put(k, payload)
+            counts.append(rec.message_count)
+            with pytest.raises(ValueError, match=">= 0"):
+                put_cycle(-1, *_cycle_payloads(0))
+    assert counts == [6 * 5 - 1] * 2
+    assert _raw_messages(tmp_path / "True.mcap") == _raw_messages(tmp_path / "False.mcap")
+    assert seen["True.mcap"] == seen["False.mcap"] != []
+    fb = json.loads(_raw_messages(tmp_path / "True.mcap")[0][2])
+    assert "card_time_s" not in fb
+    with McapRecorder(tmp_path / "no-truth.mcap") as rec:  # a run without /sim/truth
+        writers = [rec.writer(t, finite=t in ("/command", "/timing")) for t in loop_topics]
+        assert rec.cycle_writer(*writers[:4], None) is not None
+        # An observer without a gate, or flags of other topics: the loop calls each writer.
+        rec.observe("/timing", lambda t, p: None)
+        assert rec.cycle_writer(*writers[:3], rec.writer("/timing"), None) is None
+        assert rec.cycle_writer(*writers[1:], writers[0]) is None
