@@ -70,7 +70,7 @@ class LocalCard(FramedCard):
         # The frames the peer takes with the next one (Pollable's deferred_ids): sent
         # without a poll (a lockstep cycle's Command: one call into the peer a cycle).
         self._deferred: frozenset[int] = getattr(peer, "deferred_ids", None) or frozenset()
-        self._peer_s = 0.0
+        self.peer_time_s = 0.0
         self._owns_bus = owns_bus
         # When the peer's last poll ended (host clock, s): see _ready.
         self._rx_queue_s = clock()
@@ -86,10 +86,9 @@ class LocalCard(FramedCard):
         """The host's end of the link."""
         return self._bus
 
-    @property
-    def peer_time_s(self) -> float:
-        """Time spent running the co-simulated peer when frames were sent, s (cumulative)."""
-        return self._peer_s
+    peer_time_s: float = 0.0
+    """Time spent running the co-simulated peer when frames were sent, s (cumulative): an
+    attribute, not Card's property (the loop reads it twice a cycle)."""
 
     def __repr__(self) -> str:
         return f"LocalCard(bus={self._bus.channel_info!r}, node_id={self._node_id})"
@@ -115,7 +114,7 @@ class LocalCard(FramedCard):
         t0 = clock()
         peer.poll()
         t1 = self._rx_queue_s = clock()
-        self._peer_s += t1 - t0
+        self.peer_time_s += t1 - t0
         return t0
 
     def _recv_frame(self, timeout_s: float) -> tuple[int, bytes | bytearray, float] | None:

@@ -40,7 +40,14 @@ from typing import Any, Protocol
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from hil.control.controllers.base import Controller, measurement, set_log_internals
+from hil.control.controllers.base import (
+    FAST_MEASUREMENT,
+    Controller,
+    Measurement,
+    measurement,
+    new_object,
+    set_log_internals,
+)
 from hil.control.cycle_log import HEARTBEAT_EVERY as HEARTBEAT_EVERY
 from hil.control.cycle_log import CycleLogMixin
 from hil.control.estimator import StateEstimator, estimator_for_rig, outputs_and_estimate
@@ -60,14 +67,7 @@ from hil.control.start import StartSequence
 from hil.control.stats import median, percentile
 from hil.control.summary import RunSummary
 from hil.control.tuning import Tuner
-from hil.errors import (
-    CardError,
-    CardTimeout,
-    HilError,
-    Interrupted,
-    NoCard,
-    SafetyStop,
-)
+from hil.errors import CardError, CardTimeout, HilError, Interrupted, NoCard, SafetyStop
 from hil.rig.config import RigConfig
 
 log = logging.getLogger(__name__)
@@ -383,6 +383,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
         floats = getattr(self.controller, "takes_floats", False) is True
         set_log_internals(self.controller, put_ctl is not None)  # base.Controller
         as_y, estimate = outputs_and_estimate(est, floats)
+        fast_meas = FAST_MEASUREMENT
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
@@ -442,7 +443,18 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                     self._check_interval(periods, cycles_since)  # loop_health
                 y_arr = as_y(y)  # floats: the estimator keeps y itself (outputs_and_estimate)
                 x_hat = estimate(y if floats else y_arr, periods)
-                meas = measurement(k, t_s, y_arr, x_hat, periods)
+                if fast_meas:  # measurement() written out (once a cycle)
+                    meas = new_object(Measurement)
+                    d = meas.__dict__
+                    d["k"], d["t_s"], d["y"], d["x_hat"], d["periods"] = (
+                        k,
+                        t_s,
+                        y_arr,
+                        x_hat,
+                        periods,
+                    )
+                else:
+                    meas = measurement(k, t_s, y_arr, x_hat, periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
                 lim = limit(out.u)
                 peer_s = card.peer_time_s
@@ -459,7 +471,8 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                         summary.eta_capped_cycles += 1
                 done = True
             finally:
-                if put_fb is not None and (put_cycle is None or not done):  # (else below)
+                # (put_cycle writes them below with the others, but on the way out of a trip)
+                if put_fb is not None:
                     card_s = fb.card_time_s  # None: not reported, absent as the log has it
                     if card_s is not None:
                         fb_msg = {
@@ -473,10 +486,13 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                     else:
                         fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
                         fb_msg["y"] = list(y)
-                    put_fb(log_ns, fb_msg)
-                if put_ctl is not None and out is not None and (put_cycle is None or not done):
-                    ints = out.internals  # (the writer puts the rows in)
-                    put_ctl(log_ns, ints if ctl_as_is else {"k": k, "t": t_s, **ints})
+                    if put_cycle is None or not done:
+                        put_fb(log_ns, fb_msg)
+                if put_ctl is not None and out is not None:  # (the writer puts the rows in)
+                    ints = out.internals
+                    ctl_msg = ints if ctl_as_is else {"k": k, "t": t_s, **ints}
+                    if put_cycle is None or not done:
+                        put_ctl(log_ns, ctl_msg)
             # The host's own: an in-process sim's time inside command() is the card's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
             late_us = late_s * 1e6
@@ -496,25 +512,11 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                         sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
             if put_cycle is not None:  # the writes of the finally above and of the else below
-                card_s = fb.card_time_s
-                if card_s is not None:
-                    fb_msg = {
-                        "k": k,
-                        "t": t_s,
-                        "seq": fb.seq,
-                        "card_time_s": card_s,
-                        "counts": list(fb.counts),
-                        "y": list(y),
-                    }
-                else:
-                    fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
-                    fb_msg["y"] = list(y)
-                ints = out.internals
                 late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
                 put_cycle(
                     log_ns,
                     fb_msg,
-                    ints if ctl_as_is else {"k": k, "t": t_s, **ints},
+                    ctl_msg,
                     {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
                     {"k": k, "late_us": late, "compute_us": round(compute_us * 1e3) / 1e3},
                     truth_of(k, t_s) if truth_of is not None else None,

@@ -105,8 +105,14 @@ def builds_like_init(cls: type, names: tuple[str, ...]) -> bool:
     return list(vars(fast).items()) == list(vars(slow).items())
 
 
-_FAST_MEASUREMENT: Final = builds_like_init(Measurement, ("k", "t_s", "y", "x_hat", "periods"))
-_FAST_OUTPUT: Final = builds_like_init(ControlOutput, ("u", "internals"))
+FAST_MEASUREMENT: Final = builds_like_init(Measurement, ("k", "t_s", "y", "x_hat", "periods"))
+"""Whether :func:`measurement` fills ``new_object(Measurement).__dict__`` (a caller that
+makes one a cycle may do so itself: the loop)."""
+FAST_OUTPUT: Final = builds_like_init(ControlOutput, ("u", "internals"))
+"""Whether :func:`control_output` fills ``new_object(ControlOutput).__dict__`` (a
+controller may do so itself: the PIDNNC)."""
+new_object: Final = _new_object
+"""``object.__new__``: an instance without its ``__init__`` (:func:`builds_like_init`)."""
 
 
 def measurement(
@@ -114,7 +120,7 @@ def measurement(
 ) -> Measurement:
     """``Measurement(k, t_s, y, x_hat, periods)``, built without the frozen dataclass's
     ``__init__`` where that gives the same object (the loop builds one a cycle)."""
-    if not _FAST_MEASUREMENT:
+    if not FAST_MEASUREMENT:
         return Measurement(k, t_s, y, x_hat, periods)
     meas = _new_object(Measurement)
     d = meas.__dict__
@@ -129,7 +135,7 @@ def measurement(
 def control_output(u: float, internals: dict[str, Any]) -> ControlOutput:
     """``ControlOutput(u, internals)``, built as :func:`measurement` is (a controller
     returns one a cycle)."""
-    if not _FAST_OUTPUT:
+    if not FAST_OUTPUT:
         return ControlOutput(u, internals)
     out = _new_object(ControlOutput)
     d = out.__dict__

@@ -19,7 +19,14 @@ from dataclasses import dataclass, fields
 from typing import Any, Literal, cast
 
 from hil.control.controllers import pidnnc_sums
-from hil.control.controllers.base import ControlOutput, Measurement, control_output, is_ndarray
+from hil.control.controllers.base import (
+    FAST_OUTPUT,
+    ControlOutput,
+    Measurement,
+    control_output,
+    is_ndarray,
+    new_object,
+)
 from hil.errors import ConfigError, SafetyStop
 
 __all__ = [
@@ -511,7 +518,13 @@ class Pidnnc:
         self._w = (w_next[0], w_next[1], w_next[2])
         self._primed = True
         self._k += 1
-        return control_output(u, internals)
+        if not FAST_OUTPUT:
+            return control_output(u, internals)
+        out = new_object(ControlOutput)  # control_output() written out (once a cycle)
+        d = out.__dict__
+        d["u"] = u
+        d["internals"] = internals
+        return out
 
     @property
     def fixed_period(self) -> bool:
