@@ -348,6 +348,9 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
         w = LoopWriters.of(rec, truth=self.truth is not None, frames=self.frames is not None)
         put_fb, put_ctl, put_cmd, put_timing, put_truth = w.fb, w.ctl, w.cmd, w.timing, w.truth
         put_cycle = w.cycle  # the five in one call (None: each its own)
+        # /feedback's counts and y as the Feedback's tuples into put_cycle's recorder (its
+        # JSON arrays, its scene takes any sequence), lists for any other (in memory)
+        tuples = put_cycle is not None
         self._put_rx, self._put_tx, self._flush_if_due = w.rx, w.tx, w.flush
         period = self.period_s
         wait_s = FEEDBACK_WAIT_FRACTION * period
@@ -372,7 +375,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
         command = card.command
         check_feedback = self.safety.check_feedback
         card_periods = self.safety.card_periods
-        limit = self.safety.limit
+        clamp = self.safety.clamp  # (limit()'s (u, saturated))
         est = self.estimator  # (None: it needs no model, and so not the command either)
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
@@ -456,13 +459,14 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                 else:
                     meas = measurement(k, t_s, y_arr, x_hat, periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
-                lim = limit(out.u)
+                u_raw = out.u
+                u, saturated = clamp(u_raw)
                 peer_s = card.peer_time_s
                 if self._drive_on:  # a drive that is off gets no Command (its watchdog)
-                    command(k, lim.u)
+                    command(k, u)
                 if command_applied is not None:
-                    command_applied(lim.u)
-                u_held = lim.u
+                    command_applied(u)
+                u_held = u
                 t_done = clock()
                 internals = out.internals
                 if internals.get("eta_bound_defined") is True:
@@ -480,8 +484,8 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                             "t": t_s,
                             "seq": fb.seq,
                             "card_time_s": card_s,
-                            "counts": list(fb.counts),
-                            "y": list(y),
+                            "counts": fb.counts if tuples else list(fb.counts),
+                            "y": y if tuples else list(y),
                         }
                     else:
                         fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
@@ -517,7 +521,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                     log_ns,
                     fb_msg,
                     ctl_msg,
-                    {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
+                    {"k": k, "t": t_s, "u": u, "u_raw": u_raw, "saturated": saturated},
                     {"k": k, "late_us": late, "compute_us": round(compute_us * 1e3) / 1e3},
                     truth_of(k, t_s) if truth_of is not None else None,
                 )
@@ -528,9 +532,9 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                         {
                             "k": k,
                             "t": t_s,
-                            "u": lim.u,
-                            "u_raw": lim.u_raw,
-                            "saturated": lim.saturated,
+                            "u": u,
+                            "u_raw": u_raw,
+                            "saturated": saturated,
                         },
                     )
                 if put_timing is not None:  # to the ns (frames.to_ns_us, written out; 0.0 as it)
@@ -540,7 +544,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                 if truth_of is not None and (truth := truth_of(k, t_s)) is not None:
                     put_truth(log_ns, truth)  # type: ignore[misc]
             if self.on_status is not None and k % self.status_every == 0:
-                self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
+                self.on_status(self._status(k, t_s, tuple(y), u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)
             if not lockstep and self._card_time_done(fb.card_time_s):
                 return k + 1  # --duration is card time

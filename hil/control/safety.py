@@ -422,6 +422,23 @@ class SafetyMonitor:
             SafetyStop: kind ``non_finite`` (NaN/inf command) or ``saturation``
                 (clamped for longer than ``saturation_trip_s``).
         """
+        u, sat = self.clamp(u_raw)
+        if not _FAST_LIMITED:
+            return LimitedCommand(u, u_raw, sat)
+        lim = _new_object(LimitedCommand)  # (see builds_like_init)
+        d = lim.__dict__
+        d["u"] = u
+        d["u_raw"] = u_raw
+        d["saturated"] = sat
+        return lim
+
+    def clamp(self, u_raw: float) -> tuple[float, bool]:
+        """:meth:`limit`'s command and whether it was clamped, ``(u, saturated)``, without
+        the :class:`LimitedCommand` (the loop's, once a cycle); the same checks.
+
+        Raises:
+            SafetyStop: as :meth:`limit`.
+        """
         if not _isfinite(u_raw):
             raise SafetyStop("non_finite", f"controller output u = {u_raw}")
         u_max = self._u_max
@@ -441,14 +458,7 @@ class SafetyMonitor:
                 )
         else:
             self._sat_run = 0
-        if not _FAST_LIMITED:
-            return LimitedCommand(u, u_raw, sat)
-        lim = _new_object(LimitedCommand)  # (see builds_like_init: once a cycle)
-        d = lim.__dict__
-        d["u"] = u
-        d["u_raw"] = u_raw
-        d["saturated"] = sat
-        return lim
+        return u, sat
 
 
 _FAST_LIMITED: Final = builds_like_init(LimitedCommand, ("u", "u_raw", "saturated"))

@@ -259,3 +259,18 @@ def test_the_single_rigs_written_out_checks_trip_as_the_general_ones() -> None:
     angle_off = SafetyMonitor(rig)
     angle_off.set_checks(angle_limit=False)
     angle_off.check_outputs((0.0, 3.0))
+
+
+def test_clamp_is_limits_command_and_flag() -> None:
+    # clamp() (the loop's) is limit() without the LimitedCommand: the same values, the
+    # same saturation count and trips.
+    rig = _rig()
+    u_max = rig.safety.u_max_mps2
+    by_limit, by_clamp = SafetyMonitor(rig), SafetyMonitor(rig)
+    for u_raw in (0.5, u_max * 2, -u_max * 3, 0.0, -0.25):
+        lim = by_limit.limit(u_raw)
+        assert by_clamp.clamp(u_raw) == (lim.u, lim.saturated) and lim.u_raw == u_raw
+    assert by_clamp.saturated_cycles == by_limit.saturated_cycles == 2
+    for mon in (by_limit, by_clamp):
+        with pytest.raises(SafetyStop, match="non_finite"):
+            mon.clamp(math.nan)
