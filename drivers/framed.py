@@ -24,8 +24,7 @@ import math
 import struct
 import time
 from collections import deque
-from collections.abc import Callable
-from typing import Final
+from typing import Final, cast
 
 from drivers.errors import (
     CardTimeout,
@@ -60,29 +59,63 @@ from firmware_protocol.messages import (
 
 __all__ = ["FramedCard"]
 
-_new_object = object.__new__
 _remainder = math.remainder
 _PI: Final = math.pi
 _TWO_PI: Final = 2.0 * math.pi  # drivers.types.wrap_to_pi's
 
 
-def _feedback_slots() -> tuple[Callable[[Feedback, object], None], ...] | None:
-    """The slot setters of :class:`Feedback`, in field order, for building one a cycle
-    without the frozen dataclass's ``__init__`` (one ``object.__setattr__`` per field:
-    ~2 µs of a cycle); None (the ordinary constructor) unless it is a plain slotted
-    dataclass, checked here against the constructor on a sample."""
-    names = [f.name for f in dataclasses.fields(Feedback)]
-    if hasattr(Feedback, "__post_init__") or names != list(getattr(Feedback, "__slots__", ())):
-        return None
-    setters = tuple(getattr(Feedback, name).__set__ for name in names)
+class _FeedbackSlots:
+    """:class:`Feedback`'s slots, in its field order, set by a plain ``__init__``: an
+    instance whose class is then set to Feedback (``__class__`` assignment between two
+    classes of the same slots) is the Feedback the constructor makes, for a fifth of what
+    the frozen ``__init__`` costs (one ``object.__setattr__`` a field) and less than ten
+    slot setters' calls (~5 k instructions a cycle less; once a cycle, checked against
+    the constructor on a sample: :func:`_by_class_swap`)."""
+
+    __slots__ = tuple(f.name for f in dataclasses.fields(Feedback))
+
+    def __init__(
+        self,
+        k: int,
+        seq: int,
+        card_time_s: float,
+        counts: tuple[int, ...],
+        raw_counts: tuple[int, ...],
+        y: tuple[float, ...],
+        status: tuple[AxisStatus, ...],
+        boot_counter: int,
+        state: CardState,
+        rx_time_s: float,
+    ) -> None:
+        self.k = k
+        self.seq = seq
+        self.card_time_s = card_time_s
+        self.counts = counts
+        self.raw_counts = raw_counts
+        self.y = y
+        self.status = status
+        self.boot_counter = boot_counter
+        self.state = state
+        self.rx_time_s = rx_time_s
+
+
+def _by_class_swap() -> bool:
+    """Whether a :class:`_FeedbackSlots` turned into a Feedback is the Feedback of the
+    same values (the same fields in the same slots, no ``__post_init__``)."""
+    if hasattr(Feedback, "__post_init__") or _FeedbackSlots.__slots__ != getattr(
+        Feedback, "__slots__", ()
+    ):
+        return False
     values = (7, 7, 0.5, (1, 2, 3, 4), (1, 2, 3, 4), (0.1,), (), 3, CardState.READY, 1.5)
-    fast = _new_object(Feedback)
-    for setter, value in zip(setters, values, strict=True):
-        setter(fast, value)
-    return setters if fast == Feedback(*values) else None
+    try:
+        fast: object = _FeedbackSlots(*values)
+        fast.__class__ = Feedback
+    except TypeError:  # another layout (another Python): the constructor
+        return False
+    return type(fast) is Feedback and fast == Feedback(*values)
 
 
-_FEEDBACK_SLOTS: Final = _feedback_slots()
+_CLASS_SWAP: Final = _by_class_swap()
 
 # Distinct four-axis status combinations kept (see FramedCard._status_set).
 _STATUS_SETS_MAX: Final = 256
@@ -360,7 +393,7 @@ class FramedCard(FramedSession):
         status = self._status_sets.get(key)
         if status is None:
             status = self._status_set(key)
-        if _FEEDBACK_SLOTS is None:
+        if not _CLASS_SWAP:
             return Feedback(
                 k=k,
                 seq=seq,
@@ -373,21 +406,11 @@ class FramedCard(FramedSession):
                 state=state,
                 rx_time_s=rx_time_s,
             )
-        fb = _new_object(Feedback)
-        set_k, set_seq, set_t, set_c, set_raw, set_y, set_st, set_boot, set_state, set_rx = (
-            _FEEDBACK_SLOTS
+        made: object = _FeedbackSlots(
+            k, seq, time_us * 1e-6, counts, (r0, r1, r2, r3), y, status, boot, state, rx_time_s
         )
-        set_k(fb, k)
-        set_seq(fb, seq)
-        set_t(fb, time_us * 1e-6)
-        set_c(fb, counts)
-        set_raw(fb, (r0, r1, r2, r3))
-        set_y(fb, y)
-        set_st(fb, status)
-        set_boot(fb, boot)
-        set_state(fb, state)
-        set_rx(fb, rx_time_s)
-        return fb
+        made.__class__ = Feedback  # (_FeedbackSlots: the same slots)
+        return cast(Feedback, made)
 
     def _status_set(self, key: int) -> tuple[AxisStatus, ...]:
         """The four axes' :class:`AxisStatus` of a status key (see :meth:`_assemble`),

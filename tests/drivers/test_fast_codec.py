@@ -100,3 +100,23 @@ def test_the_status_key_table_accepts_what_fast_axis_feedback_accepts() -> None:
         data = wire.AXIS_FEEDBACK_LAYOUT.pack(-5, 9, key & 0xFF, key >> 8)
         assert wire.AXIS_FEEDBACK_KEYED.unpack(data) == (-5, 9, key)
         assert bool(wire.STATUS_KEY_VALID[key]) == (wire.fast_axis_feedback(data) is not None)
+
+
+def test_the_feedback_a_cycle_builds_is_the_constructors() -> None:
+    # FramedCard._assemble builds a cycle's Feedback as a plain slotted object turned into
+    # one (drivers.framed._FeedbackSlots): the same type, fields, equality, hash and
+    # frozenness as Feedback(...) makes.
+    import dataclasses
+
+    from drivers import framed
+    from drivers.types import Feedback
+
+    assert framed._CLASS_SWAP  # CPython: the layouts agree
+    values = (9, 9, 0.045, (1, 2, 3, 4), (1, 2, 3, 4), (0.1, 0.2), (), 1, m.CardState.RUNNING, 2.0)
+    made: object = framed._FeedbackSlots(*values)
+    made.__class__ = Feedback
+    ref = Feedback(*values)
+    assert type(made) is Feedback and made == ref and hash(made) == hash(ref)
+    assert dataclasses.astuple(made) == dataclasses.astuple(ref)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        made.k = 10  # type: ignore[attr-defined]
