@@ -113,11 +113,11 @@ class SafetyMonitor:
         self._n_glitch = min(len(names), len(self._max_step))
         self._n_names = len(names)
         self._n_angle = min(len(names), self._n_outputs)
-        # The single rig's shape (a cart and one angle, each output checked by every
-        # check): check_outputs' checks written out for it, once a cycle.
-        self._cart_and_angle = (
-            self._n_names == self._n_glitch == self._n_angle == 2 and self._wraps == (False, True)
-        )
+        # The rigs' shapes (a cart and one or two angles, each output checked by every
+        # check): check_outputs' checks written out for them, once a cycle.
+        n = self._n_names
+        every = n == self._n_glitch == self._n_angle and self._wraps == (False,) + (True,) * (n - 1)
+        self._written_out = n if every and n in (2, 3) else 0
         self._prev_y: tuple[float, ...] | None = None
         self._period_s = rig.period_s
         #: (card time s, host time s of its Sync, boot counter) of the last valid sample
@@ -321,10 +321,14 @@ class SafetyMonitor:
         """
         # The checks in order, each over the outputs it covers (see __init__); the
         # messages are built only on the way to a trip.
-        if self._cart_and_angle and y.__class__ is tuple and len(y) == 2:
+        n = self._written_out
+        if n and y.__class__ is tuple and len(y) == n:
             prev = self._prev_y
-            if prev is None or len(prev) >= 2:
-                self._check_cart_and_angle(y, prev, periods)
+            if prev is None or len(prev) >= n:
+                if n == 2:
+                    self._check_cart_and_angle(y, prev, periods)
+                else:
+                    self._check_cart_and_angles(y, prev, periods)
                 return
         if not all(map(_isfinite, y[: self._n_names])):
             self._non_finite(y)
@@ -390,6 +394,35 @@ class SafetyMonitor:
             )
         if self._angle_limit and abs(theta) > self._theta_max_rad:
             self._fallen(y[1:2])
+
+    def _check_cart_and_angles(
+        self, y: tuple[float, ...], prev: Sequence[float] | None, periods: float
+    ) -> None:
+        """:meth:`check_outputs` of the double rig's ``(x, theta1, theta2)`` (the previous
+        outputs at least three), as :meth:`_check_cart_and_angle`."""
+        x, theta1, theta2 = y
+        if not (_isfinite(x) and _isfinite(theta1) and _isfinite(theta2)):
+            self._non_finite(y)
+        if prev is not None:
+            max_step = self._max_step
+            step = x - prev[0]
+            if abs(step) > max_step[0] * periods:
+                self._glitch(0, step, periods)
+            step = _remainder(theta1 - prev[1], _TAU)
+            if abs(step) > max_step[1] * periods:
+                self._glitch(1, step, periods)
+            step = _remainder(theta2 - prev[2], _TAU)
+            if abs(step) > max_step[2] * periods:
+                self._glitch(2, step, periods)
+        self._prev_y = y
+        if self._soft_limit and abs(x) > self._soft_limit_m:
+            raise SafetyStop(
+                "soft_limit",
+                f"cart at x = {x:+.4f} m beyond the soft limit ±{self._soft_limit_m} m",
+            )
+        theta_max = self._theta_max_rad
+        if self._angle_limit and (abs(theta1) > theta_max or abs(theta2) > theta_max):
+            self._fallen(y[1:3])
 
     def _non_finite(self, y: Sequence[float]) -> None:
         """Raise the ``non_finite`` trip for the first non-finite output of ``y``."""

@@ -274,3 +274,34 @@ def test_clamp_is_limits_command_and_flag() -> None:
     for mon in (by_limit, by_clamp):
         with pytest.raises(SafetyStop, match="non_finite"):
             mon.clamp(math.nan)
+
+
+def test_the_double_rigs_written_out_checks_trip_as_the_general_ones() -> None:
+    from hil.rig.config import load_rig
+
+    rig = load_rig("double")
+    nan, th = math.nan, rig.safety.theta_max_rad
+    cases = [
+        [(0.0, 0.0, 0.0), (0.019, 0.1, -0.1)],
+        [(0.0, 0.0, 0.0), (0.03, 0.0, nan)],
+        [(0.0, 3.1, -3.1), (0.0, -3.1, 3.1)],  # the steps wrap at ±pi
+        [(0.0, 0.0, 0.0), (0.0, 0.0, 0.41)],
+        [(0.0, 0.0, 0.0), (0.0, 0.41, 0.0)],
+        [(0.0, 0.0, 0.0), (0.041, 0.0, 0.0)],
+        [(rig.rail.soft_limit_m + 0.001, 0.0, 0.0)],
+        [(0.0, 0.0, th + 0.001)],
+        [(0.0, -th - 0.01, th + 0.02)],
+    ]
+    for ys in cases:
+        outcomes = []
+        for as_tuple in (True, False):
+            mon = SafetyMonitor(rig)
+            try:
+                for y in ys:
+                    mon.check_outputs(y if as_tuple else list(y), 2)
+            except SafetyStop as err:
+                outcomes.append((err.kind, err.message))
+            else:
+                outcomes.append(None)
+        assert outcomes[0] == outcomes[1], ys
+    assert SafetyMonitor(rig)._written_out == 3 and SafetyMonitor(_rig())._written_out == 2
