@@ -332,6 +332,18 @@ class FramedCard(FramedSession):
             and valid[k3]
         ):
             return None
+        self._n_rx += 5
+        t_s = self._rx_queue_s
+        tap = self._tap
+        if tap is not None:
+            # the set itself when it is all the queue holds (no tuple of it to build)
+            frames = queue if alone else ((a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4))
+            tap_set = self._tap_set
+            if tap_set is not None:
+                tap_set("rx", t_s, frames)  # one call for the five (the buffers as they are)
+            else:
+                for arb_id, data in frames:
+                    tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
         if alone:
             queue.clear()
         else:
@@ -341,17 +353,6 @@ class FramedCard(FramedSession):
             popleft()
             popleft()
             popleft()
-        self._n_rx += 5
-        t_s = self._rx_queue_s
-        tap = self._tap
-        if tap is not None:
-            frames = ((a0, d0), (a1, d1), (a2, d2), (a3, d3), (a4, d4))
-            tap_set = self._tap_set
-            if tap_set is not None:
-                tap_set("rx", t_s, frames)  # one call for the five (the buffers as they are)
-            else:
-                for arb_id, data in frames:
-                    tap("rx", t_s, arb_id, data if data.__class__ is bytes else bytes(data))
         key = k0 | k1 << 16 | k2 << 32 | k3 << 48
         return self._assemble(k, seq, c0, c1, c2, c3, key, t_us, boot, state, t_s)
 
@@ -382,7 +383,8 @@ class FramedCard(FramedSession):
         """The Feedback of a complete set: raw counts ``r0..r3``, the four axes' status
         key (each axis's ``status | fault << 8`` in 16 bits, axis 0 lowest), and the
         FeedbackTime's fields."""
-        counts = self._unwrap.counts4(r0, r1, r2, r3)
+        raw = (r0, r1, r2, r3)  # (the Feedback's raw_counts and the unwrapper's)
+        counts = self._unwrap.counts4(r0, r1, r2, r3, raw)
         time_us = self._unwrap.time_us(t_us)
         if boot != self._seen_boot:
             self._note_boot(boot)
@@ -399,7 +401,7 @@ class FramedCard(FramedSession):
                 seq=seq,
                 card_time_s=time_us * 1e-6,
                 counts=counts,
-                raw_counts=(r0, r1, r2, r3),
+                raw_counts=raw,
                 y=y,
                 status=status,
                 boot_counter=boot,
@@ -407,7 +409,7 @@ class FramedCard(FramedSession):
                 rx_time_s=rx_time_s,
             )
         made: object = _FeedbackSlots(
-            k, seq, time_us * 1e-6, counts, (r0, r1, r2, r3), y, status, boot, state, rx_time_s
+            k, seq, time_us * 1e-6, counts, raw, y, status, boot, state, rx_time_s
         )
         made.__class__ = Feedback  # (_FeedbackSlots: the same slots)
         return cast(Feedback, made)

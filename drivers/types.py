@@ -42,7 +42,8 @@ FrameSetTap: TypeAlias = Callable[
 ``(arb_id, data)`` pairs in order, as the tap would see them one by one. A
 :data:`FrameTap` may carry one as its ``frames`` attribute: a card then taps a set it
 takes in one step (a cycle's five feedback frames) with one call. ``data`` is the
-transport's buffer, valid only during the call (what is kept must be copied)."""
+transport's buffer, and ``frames`` may be the transport's queue itself: both are valid
+only during the call (what is kept must be copied)."""
 
 
 class Pollable(Protocol):

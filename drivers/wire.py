@@ -104,11 +104,14 @@ class Unwrapper:
         r0, r1, r2, r3 = raw
         return self.counts4(r0, r1, r2, r3)
 
-    def counts4(self, r0: int, r1: int, r2: int, r3: int) -> tuple[int, int, int, int]:
+    def counts4(
+        self, r0: int, r1: int, r2: int, r3: int, raw: tuple[int, int, int, int] | None = None
+    ) -> tuple[int, int, int, int]:
         """:meth:`counts` of a set's four raw counts (AXIS_COUNT), written out for the
-        four axes: once a cycle, without a loop or a list."""
+        four axes: once a cycle, without a loop or a list. ``raw``: ``(r0, r1, r2, r3)``
+        where the caller has that tuple already (kept as the previous set's)."""
         prev = self._prev_raw
-        self._prev_raw = (r0, r1, r2, r3)
+        self._prev_raw = (r0, r1, r2, r3) if raw is None else raw
         if prev is None:
             self._unwrapped = (r0, r1, r2, r3)
             return self._unwrapped
