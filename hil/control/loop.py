@@ -449,13 +449,11 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                 if fast_meas:  # measurement() written out (once a cycle)
                     meas = new_object(Measurement)
                     d = meas.__dict__
-                    d["k"], d["t_s"], d["y"], d["x_hat"], d["periods"] = (
-                        k,
-                        t_s,
-                        y_arr,
-                        x_hat,
-                        periods,
-                    )
+                    d["k"] = k
+                    d["t_s"] = t_s
+                    d["y"] = y_arr
+                    d["x_hat"] = x_hat
+                    d["periods"] = periods
                 else:
                     meas = measurement(k, t_s, y_arr, x_hat, periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
