@@ -35,9 +35,10 @@ class LocalCard(FramedCard):
         node_id: the card's node id, 1..15.
         peer: a co-simulated card in this thread (lockstep, or real time with the
             card's clock following the wall clock), as for :class:`CanCard`: every frame
-            sent is handed to the peer at once (``peer.poll()``), a frame already queued
-            is taken at once, and the card calls ``peer.poll()`` before each wait and
-            never waits more than 1 ms between polls.
+            sent is handed to the peer at once (``peer.poll()``; but for the ids of
+            its ``deferred_ids``, :class:`drivers.types.Pollable`), a frame already
+            queued is taken at once, and the card calls ``peer.poll()`` before each wait
+            and never waits more than 1 ms between polls.
         tap: sees every frame sent and received (``t_s`` from ``clock``); error frames
             are not tapped: they are counted as foreign and in ``stats.bus_errors``.
         owns_bus: shut the bus down on :meth:`close`.
@@ -66,7 +67,10 @@ class LocalCard(FramedCard):
         # feedback frame of a lockstep cycle) is taken without a call into the bus.
         self._inbox = bus._inbox
         self._peer = peer
-        self._peer_s = 0.0
+        # The frames the peer takes with the next one (Pollable's deferred_ids): sent
+        # without a poll (a lockstep cycle's Command: one call into the peer a cycle).
+        self._deferred: frozenset[int] = getattr(peer, "deferred_ids", None) or frozenset()
+        self.peer_time_s = 0.0
         self._owns_bus = owns_bus
         # When the peer's last poll ended (host clock, s): see _ready.
         self._rx_queue_s = clock()
@@ -82,10 +86,9 @@ class LocalCard(FramedCard):
         """The host's end of the link."""
         return self._bus
 
-    @property
-    def peer_time_s(self) -> float:
-        """Time spent running the co-simulated peer when frames were sent, s (cumulative)."""
-        return self._peer_s
+    peer_time_s: float = 0.0
+    """Time spent running the co-simulated peer when frames were sent, s (cumulative): an
+    attribute, not Card's property (the loop reads it twice a cycle)."""
 
     def __repr__(self) -> str:
         return f"LocalCard(bus={self._bus.channel_info!r}, node_id={self._node_id})"
@@ -101,15 +104,17 @@ class LocalCard(FramedCard):
         peer = self._peer
         if peer is None:
             return None
+        clock = self._clock
+        if arb_id in self._deferred:
+            return clock()  # the peer takes it with the next frame (its deferred_ids)
         # A co-simulated card acts on a frame when it receives it, as a real card does:
         # a Command takes effect now, not at the next receive. The two clock readings
         # that time it are also the frame's send time (the tap's) and the time by which
         # everything it answered is on this end (_recv_ready's).
-        clock = self._clock
         t0 = clock()
         peer.poll()
         t1 = self._rx_queue_s = clock()
-        self._peer_s += t1 - t0
+        self.peer_time_s += t1 - t0
         return t0
 
     def _recv_frame(self, timeout_s: float) -> tuple[int, bytes | bytearray, float] | None:

@@ -42,11 +42,18 @@ FrameSetTap: TypeAlias = Callable[
 ``(arb_id, data)`` pairs in order, as the tap would see them one by one. A
 :data:`FrameTap` may carry one as its ``frames`` attribute: a card then taps a set it
 takes in one step (a cycle's five feedback frames) with one call. ``data`` is the
-transport's buffer, valid only during the call (what is kept must be copied)."""
+transport's buffer, and ``frames`` may be the transport's queue itself: both are valid
+only during the call (what is kept must be copied)."""
 
 
 class Pollable(Protocol):
-    """A co-simulated card run cooperatively in the host's thread (lockstep)."""
+    """A co-simulated card run cooperatively in the host's thread (lockstep).
+
+    A peer may also have ``deferred_ids``, a frozenset of the frame ids it takes together
+    with the next frame it is sent, because taking one at once would change nothing
+    (a lockstep card that only queues a valid Command until its next Sync,
+    ``sim_backend.link_node``): a card that sends one need not poll the peer for it.
+    """
 
     def poll(self) -> None:
         """Process whatever the peer has pending; must not block."""

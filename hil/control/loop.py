@@ -40,7 +40,14 @@ from typing import Any, Protocol
 from drivers.base import Card
 from drivers.types import Feedback
 from firmware_protocol import CommandMode
-from hil.control.controllers.base import Controller, measurement, set_log_internals
+from hil.control.controllers.base import (
+    FAST_MEASUREMENT,
+    Controller,
+    Measurement,
+    measurement,
+    new_object,
+    set_log_internals,
+)
 from hil.control.cycle_log import HEARTBEAT_EVERY as HEARTBEAT_EVERY
 from hil.control.cycle_log import CycleLogMixin
 from hil.control.estimator import StateEstimator, estimator_for_rig, outputs_and_estimate
@@ -60,14 +67,7 @@ from hil.control.start import StartSequence
 from hil.control.stats import median, percentile
 from hil.control.summary import RunSummary
 from hil.control.tuning import Tuner
-from hil.errors import (
-    CardError,
-    CardTimeout,
-    HilError,
-    Interrupted,
-    NoCard,
-    SafetyStop,
-)
+from hil.errors import CardError, CardTimeout, HilError, Interrupted, NoCard, SafetyStop
 from hil.rig.config import RigConfig
 
 log = logging.getLogger(__name__)
@@ -347,6 +347,10 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
         # the topic, and its payload is not built); each payload built in its file shape.
         w = LoopWriters.of(rec, truth=self.truth is not None, frames=self.frames is not None)
         put_fb, put_ctl, put_cmd, put_timing, put_truth = w.fb, w.ctl, w.cmd, w.timing, w.truth
+        put_cycle = w.cycle  # the five in one call (None: each its own)
+        # /feedback's counts and y as the Feedback's tuples into put_cycle's recorder (its
+        # JSON arrays, its scene takes any sequence), lists for any other (in memory)
+        tuples = put_cycle is not None
         self._put_rx, self._put_tx, self._flush_if_due = w.rx, w.tx, w.flush
         period = self.period_s
         wait_s = FEEDBACK_WAIT_FRACTION * period
@@ -371,7 +375,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
         command = card.command
         check_feedback = self.safety.check_feedback
         card_periods = self.safety.card_periods
-        limit = self.safety.limit
+        clamp = self.safety.clamp  # (limit()'s (u, saturated))
         est = self.estimator  # (None: it needs no model, and so not the command either)
         command_applied = est.command_applied if getattr(est, "uses_command", True) else None
         step = self.controller.step
@@ -382,6 +386,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
         floats = getattr(self.controller, "takes_floats", False) is True
         set_log_internals(self.controller, put_ctl is not None)  # base.Controller
         as_y, estimate = outputs_and_estimate(est, floats)
+        fast_meas = FAST_MEASUREMENT
         fb: Feedback
         for k in range(n_cycles):
             self._next_k = k + 1
@@ -429,6 +434,7 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
             # Feedback to command first, the log after: /feedback and /controller are written
             # once the command is out (or on the way out of a trip), not in the latency.
             out = None
+            done = False
             try:
                 # Periods since the previous valid sample, by the card's clock (checked):
                 # a host stall or a missed set shows there, not in the cycle count.
@@ -440,22 +446,34 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                     self._check_interval(periods, cycles_since)  # loop_health
                 y_arr = as_y(y)  # floats: the estimator keeps y itself (outputs_and_estimate)
                 x_hat = estimate(y if floats else y_arr, periods)
-                meas = measurement(k, t_s, y_arr, x_hat, periods)
+                if fast_meas:  # measurement() written out (once a cycle)
+                    meas = new_object(Measurement)
+                    d = meas.__dict__
+                    d["k"] = k
+                    d["t_s"] = t_s
+                    d["y"] = y_arr
+                    d["x_hat"] = x_hat
+                    d["periods"] = periods
+                else:
+                    meas = measurement(k, t_s, y_arr, x_hat, periods)
                 out = step(meas) if seq is None else self._control(meas, periods)
-                lim = limit(out.u)
+                u_raw = out.u
+                u, saturated = clamp(u_raw)
                 peer_s = card.peer_time_s
                 if self._drive_on:  # a drive that is off gets no Command (its watchdog)
-                    command(k, lim.u)
+                    command(k, u)
                 if command_applied is not None:
-                    command_applied(lim.u)
-                u_held = lim.u
+                    command_applied(u)
+                u_held = u
                 t_done = clock()
                 internals = out.internals
                 if internals.get("eta_bound_defined") is True:
                     summary.eta_bound_cycles += 1
                     if internals.get("eta_capped") is True:
                         summary.eta_capped_cycles += 1
+                done = True
             finally:
+                # (put_cycle writes them below with the others, but on the way out of a trip)
                 if put_fb is not None:
                     card_s = fb.card_time_s  # None: not reported, absent as the log has it
                     if card_s is not None:
@@ -464,16 +482,19 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                             "t": t_s,
                             "seq": fb.seq,
                             "card_time_s": card_s,
-                            "counts": list(fb.counts),
-                            "y": list(y),
+                            "counts": fb.counts if tuples else list(fb.counts),
+                            "y": y if tuples else list(y),
                         }
                     else:
                         fb_msg = {"k": k, "t": t_s, "seq": fb.seq, "counts": list(fb.counts)}
                         fb_msg["y"] = list(y)
-                    put_fb(log_ns, fb_msg)
+                    if put_cycle is None or not done:
+                        put_fb(log_ns, fb_msg)
                 if put_ctl is not None and out is not None:  # (the writer puts the rows in)
                     ints = out.internals
-                    put_ctl(log_ns, ints if ctl_as_is else {"k": k, "t": t_s, **ints})
+                    ctl_msg = ints if ctl_as_is else {"k": k, "t": t_s, **ints}
+                    if put_cycle is None or not done:
+                        put_ctl(log_ns, ctl_msg)
             # The host's own: an in-process sim's time inside command() is the card's.
             compute_us = (t_done - t_fb - (card.peer_time_s - peer_s)) * 1e6
             late_us = late_s * 1e6
@@ -492,19 +513,36 @@ class ControlLoop(PhasesMixin, CycleLogMixin, ShutdownMixin, HealthMixin):
                     for i in range(n_out - 1):
                         sq_sum[i] += y[i + 1] * y[i + 1]
             summary.final_x_m = x
-            if put_cmd is not None:
-                put_cmd(
-                    log_ns,
-                    {"k": k, "t": t_s, "u": lim.u, "u_raw": lim.u_raw, "saturated": lim.saturated},
-                )
-            if put_timing is not None:  # to the ns (frames.to_ns_us, written out; 0.0 as it)
+            if put_cycle is not None:  # the writes of the finally above and of the else below
                 late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
-                comp = round(compute_us * 1e3) / 1e3
-                put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
-            if truth_of is not None and (truth := truth_of(k, t_s)) is not None:
-                put_truth(log_ns, truth)  # type: ignore[misc]
+                put_cycle(
+                    log_ns,
+                    fb_msg,
+                    ctl_msg,
+                    {"k": k, "t": t_s, "u": u, "u_raw": u_raw, "saturated": saturated},
+                    {"k": k, "late_us": late, "compute_us": round(compute_us * 1e3) / 1e3},
+                    truth_of(k, t_s) if truth_of is not None else None,
+                )
+            else:
+                if put_cmd is not None:
+                    put_cmd(
+                        log_ns,
+                        {
+                            "k": k,
+                            "t": t_s,
+                            "u": u,
+                            "u_raw": u_raw,
+                            "saturated": saturated,
+                        },
+                    )
+                if put_timing is not None:  # to the ns (frames.to_ns_us, written out; 0.0 as it)
+                    late = 0.0 if late_us == 0.0 else round(late_us * 1e3) / 1e3
+                    comp = round(compute_us * 1e3) / 1e3
+                    put_timing(log_ns, {"k": k, "late_us": late, "compute_us": comp})
+                if truth_of is not None and (truth := truth_of(k, t_s)) is not None:
+                    put_truth(log_ns, truth)  # type: ignore[misc]
             if self.on_status is not None and k % self.status_every == 0:
-                self.on_status(self._status(k, t_s, tuple(y), lim.u, late_us))
+                self.on_status(self._status(k, t_s, tuple(y), u, late_us))
             slot = self._end_cycle(k, t_s, log_ns, slot, late_s)
             if not lockstep and self._card_time_done(fb.card_time_s):
                 return k + 1  # --duration is card time

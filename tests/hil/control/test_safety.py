@@ -227,3 +227,81 @@ def test_limit_gives_what_the_constructor_gives() -> None:
     ):
         lim = monitor.limit(u_raw)
         assert lim == LimitedCommand(want[0], u_raw, want[1]) and type(lim) is LimitedCommand
+
+
+def test_the_single_rigs_written_out_checks_trip_as_the_general_ones() -> None:
+    # A tuple (x, theta) takes check_outputs' written-out way, a list the general one:
+    # the same trips with the same messages, in the same order, across periods.
+    rig = _rig()
+    nan = math.nan
+    cases = [
+        [(0.0, 0.0), (0.019, 0.1)],
+        [(0.0, 0.0), (0.03, nan)],  # non-finite first, before the glitch
+        [(0.0, 3.1), (0.0, -3.1)],  # an angle's step wraps at ±pi: no glitch
+        [(0.0, 0.0), (0.0, 0.21)],
+        [(0.0, 0.0), (0.039, 0.0)],  # within two periods' step
+        [(0.0, 0.0), (0.041, 0.0)],
+        [(rig.rail.soft_limit_m + 0.001, 0.0)],
+        [(0.0, rig.safety.theta_max_rad + 0.001)],
+    ]
+    for ys in cases:
+        outcomes = []
+        for as_tuple in (True, False):
+            mon = SafetyMonitor(rig)
+            try:
+                for y in ys:
+                    mon.check_outputs(y if as_tuple else list(y), 2)
+            except SafetyStop as err:
+                outcomes.append((err.kind, err.message))
+            else:
+                outcomes.append(None)
+        assert outcomes[0] == outcomes[1], ys
+    angle_off = SafetyMonitor(rig)
+    angle_off.set_checks(angle_limit=False)
+    angle_off.check_outputs((0.0, 3.0))
+
+
+def test_clamp_is_limits_command_and_flag() -> None:
+    # clamp() (the loop's) is limit() without the LimitedCommand: the same values, the
+    # same saturation count and trips.
+    rig = _rig()
+    u_max = rig.safety.u_max_mps2
+    by_limit, by_clamp = SafetyMonitor(rig), SafetyMonitor(rig)
+    for u_raw in (0.5, u_max * 2, -u_max * 3, 0.0, -0.25):
+        lim = by_limit.limit(u_raw)
+        assert by_clamp.clamp(u_raw) == (lim.u, lim.saturated) and lim.u_raw == u_raw
+    assert by_clamp.saturated_cycles == by_limit.saturated_cycles == 2
+    for mon in (by_limit, by_clamp):
+        with pytest.raises(SafetyStop, match="non_finite"):
+            mon.clamp(math.nan)
+
+
+def test_the_double_rigs_written_out_checks_trip_as_the_general_ones() -> None:
+    from hil.rig.config import load_rig
+
+    rig = load_rig("double")
+    nan, th = math.nan, rig.safety.theta_max_rad
+    cases = [
+        [(0.0, 0.0, 0.0), (0.019, 0.1, -0.1)],
+        [(0.0, 0.0, 0.0), (0.03, 0.0, nan)],
+        [(0.0, 3.1, -3.1), (0.0, -3.1, 3.1)],  # the steps wrap at ±pi
+        [(0.0, 0.0, 0.0), (0.0, 0.0, 0.41)],
+        [(0.0, 0.0, 0.0), (0.0, 0.41, 0.0)],
+        [(0.0, 0.0, 0.0), (0.041, 0.0, 0.0)],
+        [(rig.rail.soft_limit_m + 0.001, 0.0, 0.0)],
+        [(0.0, 0.0, th + 0.001)],
+        [(0.0, -th - 0.01, th + 0.02)],
+    ]
+    for ys in cases:
+        outcomes = []
+        for as_tuple in (True, False):
+            mon = SafetyMonitor(rig)
+            try:
+                for y in ys:
+                    mon.check_outputs(y if as_tuple else list(y), 2)
+            except SafetyStop as err:
+                outcomes.append((err.kind, err.message))
+            else:
+                outcomes.append(None)
+        assert outcomes[0] == outcomes[1], ys
+    assert SafetyMonitor(rig)._written_out == 3 and SafetyMonitor(_rig())._written_out == 2
